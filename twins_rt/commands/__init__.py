@@ -1,0 +1,1 @@
+"""Sub-commands of ``twins-rt``: every public module here is one command (see ``twins_rt.cli``)."""

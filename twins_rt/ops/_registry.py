@@ -1,0 +1,211 @@
+"""Backend registry and dispatch for the twins_rt ops.
+
+Every backend declares what it supports (devices, dtypes per device, whether its runtime
+is present) and, per op, may add input-specific limits. Dispatch asks each backend for the
+reasons it cannot take an input; an explicit backend with reasons raises one
+:class:`BackendError` listing them, auto selection walks a priority list and falls back
+with one logged warning per (op, reason) pair.
+
+Decisions where the spec is silent:
+
+- ``TWINS_RT_BACKEND`` is a preference, not an order: if the named backend cannot run an
+  input, auto selection warns once and falls back (an unknown name raises ``ValueError``).
+- Auto priority: CUDA tensors -> ``warp`` then ``torch``; CPU tensors -> ``torch``. Warp's
+  CPU backend is single-threaded and PoCL pays a buffer set-up per call, so on the CPU the
+  kernels are the correctness path, not the fast one (see ``benchmarks/results``).
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import os
+from dataclasses import dataclass, field
+from functools import cache
+from types import ModuleType
+from typing import Callable
+
+import torch
+
+log = logging.getLogger("twins_rt.ops")
+
+OPS = (
+    "corr_volume",
+    "corr_lookup",
+    "corr_lookup_fused",
+    "linear_attention",
+    "pairwise_sqdiff",
+    "pairwise_sqdiff_linear",
+)
+
+# op name -> folder under twins_rt/ops holding reference.py / warp.py / opencl.py
+_OP_FOLDER = {
+    "corr_volume": "corr_volume",
+    "corr_lookup": "corr_lookup",
+    "corr_lookup_fused": "corr_lookup_fused",
+    "linear_attention": "linear_attention",
+    "pairwise_sqdiff": "pairwise_sqdiff",
+    "pairwise_sqdiff_linear": "pairwise_sqdiff_linear",
+}
+
+ENV_VAR = "TWINS_RT_BACKEND"
+
+
+class BackendError(RuntimeError):
+    """An explicitly requested backend cannot run the given input."""
+
+
+@dataclass(frozen=True)
+class Backend:
+    """What a backend supports.
+
+    ``probe`` returns ``None`` when the runtime is usable, else a reason with a fix.
+    ``dtypes`` maps a device type (``"cpu"``, ``"cuda"``) to the dtypes accepted there.
+    """
+
+    name: str
+    dtypes: dict[str, tuple[torch.dtype, ...]]
+    probe: Callable[[], str | None]
+    description: str = ""
+    tolerance: dict[torch.dtype, tuple[float, float]] = field(default_factory=dict)
+
+    @property
+    def devices(self) -> tuple[str, ...]:
+        return tuple(self.dtypes)
+
+    def unavailable_reason(self) -> str | None:
+        return _cached_probe(self.name, self.probe)
+
+    def module(self, op: str) -> ModuleType:
+        """The launcher module of this backend for ``op`` (``twins_rt.ops.<folder>.<name>``)."""
+        if op not in _OP_FOLDER:
+            raise ValueError(f"op must be one of {OPS}, got {op!r}")
+        return importlib.import_module(f"twins_rt.ops.{_OP_FOLDER[op]}.{self.name}")
+
+    def not_supported_reasons(self, op: str, device: torch.device, dtype: torch.dtype,
+                              **inputs: object) -> list[str]:
+        reason = self.unavailable_reason()
+        if reason is not None:
+            return [reason]
+        reasons = []
+        if device.type not in self.dtypes:
+            reasons.append(f"device {device.type!r} not supported (supports {list(self.dtypes)})")
+        elif dtype not in self.dtypes[device.type]:
+            names = [str(d).removeprefix("torch.") for d in self.dtypes[device.type]]
+            reasons.append(f"dtype {str(dtype).removeprefix('torch.')} not supported on "
+                           f"{device.type} (supports {names})")
+        if reasons or self.name == "torch":
+            return reasons
+        limits = getattr(self.module(op), "unsupported", None)
+        if limits is not None:
+            reasons.extend(limits(device=device, dtype=dtype, **inputs))
+        return reasons
+
+
+_PROBES: dict[str, str | None] = {}
+
+
+def _cached_probe(name: str, probe: Callable[[], str | None]) -> str | None:
+    if name not in _PROBES:
+        _PROBES[name] = probe()
+    return _PROBES[name]
+
+
+def _probe_torch() -> str | None:
+    return None
+
+
+def _probe_warp() -> str | None:
+    try:
+        from twins_rt.ops import _warp_runtime
+    except ImportError as exc:  # warp-lang missing or broken
+        return f"warp-lang is not importable ({exc}); fix: pip install warp-lang==1.19.0"
+    return _warp_runtime.unavailable_reason()
+
+
+def _probe_opencl() -> str | None:
+    try:
+        from twins_rt.ops import _opencl_runtime
+    except ImportError as exc:
+        return f"pyopencl is not importable ({exc}); fix: pip install pyopencl pocl-binary-distribution"
+    return _opencl_runtime.unavailable_reason()
+
+
+_F32_64 = (torch.float32, torch.float64)
+_CUDA = (torch.float32, torch.float16, torch.bfloat16)
+
+BACKENDS: dict[str, Backend] = {
+    "torch": Backend(
+        name="torch",
+        dtypes={"cpu": _F32_64 + (torch.bfloat16,), "cuda": _CUDA + (torch.float64,)},
+        probe=_probe_torch,
+        description="pure-PyTorch reference (the ground truth), autograd by torch",
+    ),
+    "warp": Backend(
+        name="warp",
+        dtypes={"cpu": _F32_64, "cuda": (torch.float32, torch.float16, torch.float64)},
+        probe=_probe_warp,
+        description="NVIDIA Warp kernels on the tensor's device, hand-written backward",
+    ),
+    "opencl": Backend(
+        name="opencl",
+        dtypes={"cpu": _F32_64, "cuda": (torch.float32,)},
+        probe=_probe_opencl,
+        description="OpenCL C kernels (PoCL on the CPU; the GPU's OpenCL via host copies)",
+    ),
+}
+
+_AUTO_PRIORITY = {"cuda": ("warp", "torch"), "cpu": ("torch",)}
+
+
+@cache
+def _warn_once(message: str) -> None:
+    log.warning(message)
+
+
+def select_backend(op: str, backend: str | None, device: torch.device, dtype: torch.dtype,
+                   **inputs: object) -> Backend:
+    """Resolve ``backend`` (a name or ``None`` for auto) for one op call."""
+    if backend is not None:
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {sorted(BACKENDS)} or None, got {backend!r}")
+        chosen = BACKENDS[backend]
+        reasons = chosen.not_supported_reasons(op, device, dtype, **inputs)
+        if reasons:
+            raise BackendError(
+                f"backend {backend!r} cannot run {op} on {device.type}/"
+                f"{str(dtype).removeprefix('torch.')}:\n  - " + "\n  - ".join(reasons)
+                + "\n(`twins-rt info` lists the backends available here; pass backend=None "
+                "to choose automatically)"
+            )
+        return chosen
+    env = os.environ.get(ENV_VAR, "").strip()
+    order: tuple[str, ...] = _AUTO_PRIORITY.get(device.type, ("torch",))
+    if env:
+        if env not in BACKENDS:
+            raise ValueError(f"{ENV_VAR} must be one of {sorted(BACKENDS)}, got {env!r}")
+        order = (env,) + tuple(n for n in order if n != env)
+    tried: list[str] = []
+    for name in order + ("torch",):
+        reasons = BACKENDS[name].not_supported_reasons(op, device, dtype, **inputs)
+        if not reasons:
+            if tried:
+                _warn_once(f"twins_rt: {op} falls back to backend {name!r}: " + "; ".join(tried))
+            return BACKENDS[name]
+        tried.append(f"{name}: {', '.join(reasons)}")
+    raise BackendError(f"no backend can run {op} on {device.type}/{dtype}:\n  - " + "\n  - ".join(tried))
+
+
+def backend_report() -> list[dict[str, object]]:
+    """One row per backend: name, available, reason, devices, dtypes (for ``twins-rt info``)."""
+    rows = []
+    for b in BACKENDS.values():
+        reason = b.unavailable_reason()
+        rows.append({
+            "backend": b.name,
+            "available": reason is None,
+            "reason": reason or "",
+            "devices": {d: [str(t).removeprefix("torch.") for t in ts] for d, ts in b.dtypes.items()},
+            "description": b.description,
+        })
+    return rows

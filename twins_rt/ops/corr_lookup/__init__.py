@@ -1,0 +1,64 @@
+"""Pyramid lookup: ``corr_lookup(pyramid, coords, radius, *, mode, backend=None)``.
+
+See ``../shared/spec/ops.md`` section 3. ``coords`` is treated as a constant and gets no
+gradient: the refinement loop detaches the coordinates every iteration, as RAFT-Stereo
+does. Gradients flow to every pyramid level.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from twins_rt.ops import _checks
+from twins_rt.ops._registry import select_backend
+from twins_rt.ops._wiring import apply_kernel
+from twins_rt.ops.corr_lookup import reference
+
+
+def check_pyramid(pyramid: object, coords: torch.Tensor, mode: str) -> list[torch.Tensor]:
+    """Validate a pyramid against ``coords``; returns the levels as a list."""
+    if isinstance(pyramid, torch.Tensor) or not isinstance(pyramid, (list, tuple)) or not pyramid:
+        raise TypeError(f"pyramid must be a non-empty list of tensors, got {type(pyramid).__name__}")
+    levels = list(pyramid)
+    ndim = 4 if mode == "stereo" else 5
+    b, _, h, w = coords.shape
+    for i, v in enumerate(levels):
+        _checks.tensor(f"pyramid[{i}]", v, ndim=ndim)
+        _checks.same(("pyramid[0]", f"pyramid[{i}]"), (levels[0], v), shape=False)
+        if tuple(v.shape[:3]) != (b, h, w):
+            raise ValueError(f"pyramid[{i}] must start with (B, H, W) = {(b, h, w)} of coords, "
+                             f"got shape {tuple(v.shape)}")
+    if coords.device != levels[0].device:
+        raise ValueError(f"coords must be on the device of the pyramid ({levels[0].device}), got {coords.device}")
+    if coords.dtype != levels[0].dtype:
+        raise TypeError(f"coords must have the dtype of the pyramid ({levels[0].dtype}), got {coords.dtype}")
+    return levels
+
+
+def corr_lookup(pyramid: list[torch.Tensor], coords: torch.Tensor, radius: int, *, mode: str,
+                backend: str | None = None) -> torch.Tensor:
+    """Sample every pyramid level around ``coords``.
+
+    Args:
+        pyramid: levels from :func:`corr_pyramid`: stereo ``(B, H, W, W_l)``, flow
+            ``(B, H, W, H_l, W_l)``.
+        coords: stereo ``(B, 1, H, W)`` target x at level 0; flow ``(B, 2, H, W)`` target
+            ``(x, y)``. A constant: no gradient flows to it.
+        radius: window half-size ``r >= 0``.
+        mode: ``"stereo"`` or ``"flow"``.
+
+    Returns ``(B, L*(2r+1), H, W)`` (stereo) or ``(B, L*(2r+1)**2, H, W)`` (flow); channel
+    ``l*(2r+1) + (k+r)``, resp. ``l*(2r+1)**2 + (dy+r)*(2r+1) + (dx+r)``. Samples are
+    linear / bilinear with zeros outside ``[0, W_l-1]`` (x ``[0, H_l-1]``).
+    """
+    _checks.mode(mode)
+    _checks.tensor("coords", coords, ndim=4)
+    _checks.dim("coords", coords, 1, 1 if mode == "stereo" else 2, f"{mode} coordinates")
+    _checks.non_negative_int("radius", radius)
+    levels = check_pyramid(pyramid, coords, mode)
+    chosen = select_backend("corr_lookup", backend, coords.device, coords.dtype, mode=mode,
+                            radius=radius, num_levels=len(levels))
+    if chosen.name == "torch":
+        return reference.corr_lookup(levels, coords, radius, mode=mode)
+    return apply_kernel(chosen.module("corr_lookup"), "corr_lookup", (coords.detach(), *levels),
+                        radius=radius, mode=mode)

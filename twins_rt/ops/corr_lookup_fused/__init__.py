@@ -1,0 +1,52 @@
+"""Fused correlation lookup without the volume.
+
+``corr_lookup_fused(f1, f2, coords, num_levels, radius, *, mode, backend=None)`` returns
+``corr_lookup(corr_pyramid(corr_volume(f1, f2, mode), L, mode), coords, r, mode)`` up to
+float rounding, in O(B*C*H*W + output) memory. The target features are pooled in torch
+(one cheap pooling per level; autograd carries the pooled gradients back to ``f2``), the
+kernels correlate ``f1`` with the pooled levels only at the ``2r+2`` (stereo) or
+``(2r+2)**2`` (flow) integer positions each window needs. ``coords`` gets no gradient.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from twins_rt.ops import _checks
+from twins_rt.ops._registry import select_backend
+from twins_rt.ops._wiring import apply_kernel
+from twins_rt.ops.corr_lookup_fused import reference
+
+
+def corr_lookup_fused(f1: torch.Tensor, f2: torch.Tensor, coords: torch.Tensor, num_levels: int,
+                      radius: int, *, mode: str, backend: str | None = None) -> torch.Tensor:
+    """Correlation-pyramid lookup computed straight from features.
+
+    Args:
+        f1, f2: ``(B, C, H, W)`` target / source features (same shape, dtype, device).
+        coords: stereo ``(B, 1, H, W)`` / flow ``(B, 2, H, W)`` level-0 target positions
+            (a constant: no gradient).
+        num_levels: pyramid levels ``L >= 1``.
+        radius: window half-size ``r >= 0``.
+
+    Returns the tensor :func:`corr_lookup` would return. Gradients flow to ``f1``, ``f2``.
+    """
+    _checks.mode(mode)
+    _checks.tensor("f1", f1, ndim=4)
+    _checks.tensor("f2", f2, ndim=4)
+    _checks.same(("f1", "f2"), (f1, f2))
+    _checks.tensor("coords", coords, ndim=4)
+    _checks.dim("coords", coords, 1, 1 if mode == "stereo" else 2, f"{mode} coordinates")
+    _checks.same(("f1", "coords"), (f1, coords), shape=False)
+    if coords.shape[0] != f1.shape[0] or coords.shape[2:] != f1.shape[2:]:
+        raise ValueError(f"coords must be (B, {coords.shape[1]}, H, W) = "
+                         f"{(f1.shape[0], coords.shape[1], *f1.shape[2:])} to match f1, got {tuple(coords.shape)}")
+    _checks.non_negative_int("num_levels", num_levels, minimum=1)
+    _checks.non_negative_int("radius", radius)
+    chosen = select_backend("corr_lookup_fused", backend, f1.device, f1.dtype, mode=mode, radius=radius,
+                            num_levels=num_levels, channels=f1.shape[1])
+    if chosen.name == "torch":
+        return reference.fused_lookup_torch(f1, f2, coords, num_levels, radius, mode=mode)
+    levels = reference.pool_targets(f2, num_levels, mode=mode)
+    return apply_kernel(chosen.module("corr_lookup_fused"), "corr_lookup_fused",
+                        (f1, coords.detach(), *levels), radius=radius, mode=mode)
