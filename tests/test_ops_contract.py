@@ -1,0 +1,123 @@
+"""Bad inputs raise the named errors; backend selection follows the contract."""
+
+from __future__ import annotations
+
+import logging
+
+import pytest
+import torch
+
+from twins_rt import ops
+from twins_rt.ops import _registry
+
+
+def _feat(*shape, **kw):
+    return torch.randn(*shape, **kw)
+
+
+BAD_CALLS = [
+    ("corr_volume rank", lambda: ops.corr_volume(_feat(2, 3, 4), _feat(2, 3, 4), mode="stereo"), ValueError, "f1"),
+    ("corr_volume shapes", lambda: ops.corr_volume(_feat(1, 3, 4, 5), _feat(1, 3, 4, 6), mode="stereo"),
+     ValueError, "f2 must have the shape"),
+    ("corr_volume dtype", lambda: ops.corr_volume(_feat(1, 3, 4, 5), _feat(1, 3, 4, 5).double(), mode="flow"),
+     TypeError, "dtype"),
+    ("corr_volume device", lambda: ops.corr_volume(_feat(1, 3, 4, 5), _feat(1, 3, 4, 5, device="meta"),
+                                                   mode="flow"), ValueError, "device"),
+    ("corr_volume int", lambda: ops.corr_volume(torch.ones(1, 3, 4, 5, dtype=torch.int64),
+                                                torch.ones(1, 3, 4, 5, dtype=torch.int64), mode="stereo"),
+     TypeError, "floating-point"),
+    ("corr_volume mode", lambda: ops.corr_volume(_feat(1, 3, 4, 5), _feat(1, 3, 4, 5), mode="depth"),
+     ValueError, "mode"),
+    ("corr_pyramid levels", lambda: ops.corr_pyramid(_feat(1, 2, 3, 8), 0, mode="stereo"), ValueError,
+     "num_levels"),
+    ("corr_pyramid too small", lambda: ops.corr_pyramid(_feat(1, 2, 3, 2), 3, mode="stereo"), ValueError,
+     "too small"),
+    ("corr_lookup radius", lambda: ops.corr_lookup([_feat(1, 2, 3, 3)], _feat(1, 1, 2, 3), -1, mode="stereo"),
+     ValueError, "radius"),
+    ("corr_lookup coords channels", lambda: ops.corr_lookup([_feat(1, 2, 3, 3)], _feat(1, 2, 2, 3), 1,
+                                                            mode="stereo"), ValueError, "coords"),
+    ("corr_lookup pyramid type", lambda: ops.corr_lookup(_feat(1, 2, 3, 3), _feat(1, 1, 2, 3), 1, mode="stereo"),
+     TypeError, "pyramid"),
+    ("corr_lookup pyramid shape", lambda: ops.corr_lookup([_feat(1, 2, 4, 3)], _feat(1, 1, 2, 3), 1,
+                                                          mode="stereo"), ValueError, "pyramid[0]"),
+    ("corr_lookup_fused levels", lambda: ops.corr_lookup_fused(_feat(1, 2, 3, 8), _feat(1, 2, 3, 8),
+                                                               _feat(1, 1, 3, 8), 0, 1, mode="stereo"),
+     ValueError, "num_levels"),
+    ("corr_lookup_fused radius type", lambda: ops.corr_lookup_fused(_feat(1, 2, 3, 8), _feat(1, 2, 3, 8),
+                                                                    _feat(1, 1, 3, 8), 1, 1.5, mode="stereo"),
+     TypeError, "radius"),
+    ("corr_lookup_fused coords shape", lambda: ops.corr_lookup_fused(_feat(1, 2, 3, 8), _feat(1, 2, 3, 8),
+                                                                     _feat(1, 2, 3, 7), 1, 1, mode="flow"),
+     ValueError, "coords"),
+    ("linear_attention D", lambda: ops.linear_attention(_feat(1, 4, 3), _feat(1, 5, 2), _feat(1, 5, 2)),
+     ValueError, "k must have the feature size"),
+    ("linear_attention M", lambda: ops.linear_attention(_feat(1, 4, 3), _feat(1, 5, 3), _feat(1, 6, 2)),
+     ValueError, "v must have the length"),
+    ("linear_attention batch", lambda: ops.linear_attention(_feat(2, 4, 3), _feat(1, 5, 3), _feat(1, 5, 2)),
+     ValueError, "leading"),
+    ("linear_attention rank", lambda: ops.linear_attention(_feat(4, 3), _feat(5, 3), _feat(5, 2)),
+     ValueError, "q must have"),
+    ("linear_attention eps", lambda: ops.linear_attention(_feat(1, 4, 3), _feat(1, 5, 3), _feat(1, 5, 2), eps=0.0),
+     ValueError, "eps"),
+    ("pairwise K", lambda: ops.pairwise_sqdiff(_feat(1, 2, 1, 3, 3)), ValueError, "K >= 2"),
+    ("pairwise rank", lambda: ops.pairwise_sqdiff(_feat(2, 1, 3, 3)), ValueError, "preds"),
+    ("pairwise_linear weight", lambda: ops.pairwise_sqdiff_linear(_feat(3, 1, 1, 3, 3), _feat(4, 2)),
+     ValueError, "weight"),
+    ("pairwise_linear bias", lambda: ops.pairwise_sqdiff_linear(_feat(3, 1, 1, 3, 3), _feat(4, 3), _feat(5)),
+     ValueError, "bias"),
+]
+
+
+@pytest.mark.parametrize("call,error,match", [pytest.param(c, e, m, id=i) for i, c, e, m in BAD_CALLS])
+def test_bad_input_raises_named_error(call, error, match):
+    with pytest.raises(error, match=match.replace("[", r"\[").replace("]", r"\]")):
+        call()
+
+
+def test_unknown_backend_lists_choices():
+    with pytest.raises(ValueError, match="backend must be one of"):
+        ops.pairwise_sqdiff(_feat(2, 1, 1, 3, 3), backend="cuda")
+
+
+def test_explicit_backend_that_cannot_run_raises_with_reasons():
+    x = _feat(2, 1, 1, 3, 3, dtype=torch.bfloat16)
+    with pytest.raises(ops.BackendError, match="bfloat16 not supported"):
+        ops.pairwise_sqdiff(x, backend="warp")
+
+
+def test_env_backend_is_used(monkeypatch):
+    seen = []
+    real = _registry.select_backend
+
+    def spy(*args, **kwargs):
+        chosen = real(*args, **kwargs)
+        seen.append(chosen.name)
+        return chosen
+
+    monkeypatch.setattr("twins_rt.ops.pairwise_sqdiff.select_backend", spy)
+    monkeypatch.setenv("TWINS_RT_BACKEND", "opencl")
+    ops.pairwise_sqdiff(_feat(2, 1, 1, 3, 3))
+    assert seen == ["opencl"]
+
+
+def test_env_backend_unknown_raises(monkeypatch):
+    monkeypatch.setenv("TWINS_RT_BACKEND", "nope")
+    with pytest.raises(ValueError, match="TWINS_RT_BACKEND"):
+        ops.pairwise_sqdiff(_feat(2, 1, 1, 3, 3))
+
+
+def test_auto_falls_back_with_one_warning(monkeypatch, caplog):
+    monkeypatch.setenv("TWINS_RT_BACKEND", "warp")
+    _registry._warn_once.cache_clear()
+    x = _feat(2, 1, 1, 3, 3, dtype=torch.bfloat16)  # warp does not take bfloat16 on the CPU
+    with caplog.at_level(logging.WARNING, logger="twins_rt.ops"):
+        a = ops.pairwise_sqdiff(x)
+        b = ops.pairwise_sqdiff(x)
+    assert torch.equal(a, b)
+    warnings = [r for r in caplog.records if "falls back" in r.getMessage()]
+    assert len(warnings) == 1 and "'torch'" in warnings[0].getMessage()
+
+
+def test_auto_on_cpu_picks_torch():
+    chosen = ops.select_backend("corr_volume", None, torch.device("cpu"), torch.float32)
+    assert chosen.name == "torch"

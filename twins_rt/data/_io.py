@@ -1,0 +1,112 @@
+"""File helpers shared by the dataset loaders: every read names the file it could not read."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+
+def require_dir(path: Path, what: str) -> Path:
+    """Return ``path`` if it is a folder, else raise ``FileNotFoundError`` naming it."""
+    if not path.is_dir():
+        raise FileNotFoundError(f"{what}: folder not found: {path}")
+    return path
+
+
+def require_file(path: Path, what: str) -> Path:
+    if not path.is_file():
+        raise FileNotFoundError(f"{what}: file not found: {path}")
+    return path
+
+
+def read_unchanged(path: Path, what: str, *, dtype: type | None = None, channels: int | None = None) -> np.ndarray:
+    """``cv2.imread(path, IMREAD_UNCHANGED)`` with checks on dtype and channel count.
+
+    OpenCV keeps 16-bit PNGs 16-bit only with ``IMREAD_UNCHANGED``; colour images come back BGR.
+    """
+    require_file(path, what)
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise OSError(f"{what}: OpenCV could not decode {path}")
+    if dtype is not None and img.dtype != dtype:
+        raise ValueError(f"{what}: expected {np.dtype(dtype).name} pixels in {path}, got {img.dtype}")
+    got = 1 if img.ndim == 2 else img.shape[2]
+    if channels is not None and got != channels:
+        raise ValueError(f"{what}: expected {channels} channel(s) in {path}, got {got}")
+    return img
+
+
+def read_rgb(path: Path, what: str = "image") -> torch.Tensor:
+    """Read an 8-bit colour image (PNG or JPG) as float32 ``(3,H,W)`` RGB in [0, 1]."""
+    require_file(path, what)
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise OSError(f"{what}: OpenCV could not decode {path}")
+    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float().div_(255.0)
+
+
+def read_indexed(path: Path, what: str) -> np.ndarray:
+    """Read a single-channel label PNG (8 or 16 bit), keeping palette indices of paletted PNGs.
+
+    OpenCV expands paletted PNGs to BGR, which loses the index, so this goes through PIL
+    (installed with matplotlib).
+    """
+    from PIL import Image
+
+    require_file(path, what)
+    with Image.open(path) as im:
+        arr = np.array(im)
+    if arr.ndim != 2:
+        raise ValueError(f"{what}: expected a single-channel (or paletted) PNG at {path}, got shape {arr.shape}")
+    return arr
+
+
+def instances_from_ids(
+    ids: np.ndarray, semantic: np.ndarray, *, ignore_index: int = 255, labels: dict[int, int] | None = None
+) -> dict[str, torch.Tensor]:
+    """Turn an instance-id map (0 = none) into ``{"masks": (N,H,W) bool, "labels": (N,) int64}``.
+
+    ``labels`` maps an instance id to its class (train id); without it the class is the most
+    frequent non-ignored semantic train id under the mask. Instances whose class cannot be
+    determined are dropped.
+    """
+    masks, out_labels = [], []
+    for k in np.unique(ids):
+        if k == 0:
+            continue
+        m = ids == k
+        if labels is not None:
+            lab = labels.get(int(k), ignore_index)
+        else:
+            sem = semantic[m]
+            sem = sem[sem != ignore_index]
+            lab = int(np.bincount(sem).argmax()) if sem.size else ignore_index
+        if lab == ignore_index:
+            continue
+        masks.append(m)
+        out_labels.append(lab)
+    h, w = ids.shape
+    if masks:
+        return {"masks": torch.from_numpy(np.stack(masks)), "labels": torch.tensor(out_labels, dtype=torch.int64)}
+    return {"masks": torch.zeros(0, h, w, dtype=torch.bool), "labels": torch.zeros(0, dtype=torch.int64)}
+
+
+def split_indices(n: int, split: str, train_count: int) -> range:
+    """``train``: the first ``train_count`` of ``n`` sorted items, ``val``: the rest, ``all``: every one."""
+    if split == "train":
+        return range(min(train_count, n))
+    if split == "val":
+        return range(min(train_count, n), n)
+    if split == "all":
+        return range(n)
+    raise ValueError(f"split: expected 'train', 'val' or 'all', got {split!r}")
+
+
+def check_task(task: str) -> str:
+    if task not in ("stereo", "flow"):
+        raise ValueError(f"task: expected 'stereo' or 'flow', got {task!r}")
+    return task
