@@ -251,3 +251,83 @@ def backends_for(op: str) -> list[str]:
     """Backends that have a kernel path for ``op`` distinct from the reference."""
     names = [n for n in ops.BACKENDS if n != "torch"]
     return (["torch"] + names) if op == "corr_lookup_fused" else names
+
+
+# ---------------------------------------------------------------------------- the matrix
+DEFAULT_DTYPES = {"cpu": (torch.float32, torch.float64), "cuda": (torch.float32, torch.float16)}
+
+
+@dataclass(frozen=True)
+class Row:
+    """One line of the ``twins-rt check`` table: an op x backend x device x dtype, worst case."""
+
+    op: str
+    backend: str
+    device: str
+    dtype: str
+    cases: int
+    out_abs: float
+    out_rel: float
+    grad_abs: float
+    grad_rel: float
+    passed: bool
+    message: str
+
+    def as_dict(self) -> dict[str, object]:
+        return dict(self.__dict__)
+
+
+def _aggregate(results: list[Result]) -> Row:
+    r0 = results[0]
+    out = [r.errors.get("out", (math.nan, math.nan)) for r in results]
+    grads = [v for r in results for k, v in r.errors.items() if k != "out"]
+    worst = lambda vals, i: max((v[i] for v in vals), default=0.0, key=lambda x: math.inf if x != x else x)  # noqa: E731
+    failed = [r for r in results if not r.passed]
+    msg = "; ".join(f"{r.case}: {r.message}" for r in failed[:3])
+    return Row(r0.op, r0.backend, r0.device, r0.dtype, len(results), worst(out, 0), worst(out, 1),
+               worst(grads, 0), worst(grads, 1), not failed, msg)
+
+
+def run_matrix(*, devices: list[str], backends: list[str] | None = None,
+               dtypes: dict[str, tuple[torch.dtype, ...]] | None = None, ops_filter: list[str] | None = None,
+               progress: bool = True) -> list[Row]:
+    """Run every case for every (backend, device, dtype) the backend declares; one row each.
+
+    A backend that cannot run on a device (not installed, dtype not declared) is reported
+    as a failed row with its reason, unless it does not declare the device or dtype at all.
+    """
+    from tqdm import tqdm
+
+    dtypes = dtypes or DEFAULT_DTYPES
+    jobs = []
+    for device in devices:
+        for case in cases():
+            if ops_filter and case.op not in ops_filter:
+                continue
+            for backend in backends_for(case.op):
+                if backends and backend not in backends:
+                    continue
+                declared = ops.BACKENDS[backend].dtypes.get(device, ())
+                for dtype in dtypes.get(device, ()):
+                    if dtype in declared:
+                        jobs.append((case, backend, device, dtype))
+    groups: dict[tuple[str, str, str, str], list[Result]] = {}
+    for case, backend, device, dtype in tqdm(jobs, desc="check", disable=not progress, unit="case"):
+        try:
+            res = compare(case, backend, device=device, dtype=dtype)
+        except (ops.BackendError, RuntimeError, ValueError, TypeError) as exc:
+            res = Result(case.op, case.id, backend, device, str(dtype).removeprefix("torch."), passed=False,
+                         message=f"{type(exc).__name__}: {str(exc).splitlines()[0]}")
+        groups.setdefault((case.op, backend, device, res.dtype), []).append(res)
+    return [_aggregate(v) for v in groups.values()]
+
+
+def format_table(rows: list[Row]) -> str:
+    """Markdown table of the matrix."""
+    head = "| op | backend | device | dtype | cases | out abs | out rel | grad abs | grad rel | result |"
+    lines = [head, "|" + "---|" * 10]
+    for r in rows:
+        lines.append(f"| {r.op} | {r.backend} | {r.device} | {r.dtype} | {r.cases} | {r.out_abs:.2e} | "
+                     f"{r.out_rel:.2e} | {r.grad_abs:.2e} | {r.grad_rel:.2e} | "
+                     f"{'pass' if r.passed else 'FAIL: ' + r.message} |")
+    return "\n".join(lines)

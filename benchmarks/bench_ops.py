@@ -1,0 +1,358 @@
+"""Op benchmarks at the model's real shapes: every backend against the torch reference.
+
+Forward and forward+backward time (CUDA events, warm-up, median / p10 / p90 of >= 20
+runs), peak memory (torch's allocator: every backend allocates its outputs and
+temporaries through torch), achieved GB/s or TFLOP/s, and the fraction of this device's
+own limits measured in the same run (device-to-device copy bandwidth, matmul rate).
+
+    python benchmarks/bench_ops.py --out benchmarks/results/<device>   # JSON + markdown + PNG
+
+Runs on CUDA. The OpenCL backend on a CUDA tensor stages data through host memory (there
+is no zero-copy between torch CUDA tensors and OpenCL buffers): its rows include those
+transfers and are labelled so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from twins_rt import ops  # noqa: E402
+
+
+@dataclass
+class Timing:
+    median_ms: float
+    p10_ms: float
+    p90_ms: float
+    runs: int
+
+
+@dataclass
+class Row:
+    group: str
+    case: str
+    variant: str
+    fwd: Timing | None = None
+    fwd_bwd: Timing | None = None
+    peak_fwd_mb: float | None = None
+    peak_fwd_bwd_mb: float | None = None
+    bytes_min: float | None = None
+    flops: float | None = None
+    achieved: str = ""
+    fraction_of_limit: float | None = None
+    error: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+def cuda_time(fn: Callable[[], object], *, warmup: int = 5, runs: int = 30, max_seconds: float = 8.0) -> Timing:
+    """Median of ``runs`` event-timed calls after ``warmup`` calls (fewer if it takes too long)."""
+    for _ in range(warmup):
+        fn()
+    torch.cuda.synchronize()
+    times = []
+    t0 = time.perf_counter()
+    for _ in range(runs):
+        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        start.record()
+        fn()
+        end.record()
+        end.synchronize()
+        times.append(start.elapsed_time(end))
+        if time.perf_counter() - t0 > max_seconds and len(times) >= 20:
+            break
+    times.sort()
+    q = lambda f: times[min(len(times) - 1, int(f * len(times)))]  # noqa: E731
+    return Timing(statistics.median(times), q(0.1), q(0.9), len(times))
+
+
+def peak_mb(fn: Callable[[], object]) -> float:
+    """Peak bytes allocated by torch during ``fn`` above what was allocated before, in MB."""
+    torch.cuda.synchronize()
+    base = torch.cuda.memory_allocated()
+    torch.cuda.reset_peak_memory_stats()
+    out = fn()
+    torch.cuda.synchronize()
+    peak = torch.cuda.max_memory_allocated() - base
+    del out
+    return peak / 2**20
+
+
+def device_limits() -> dict[str, float]:
+    """Copy bandwidth (read + write bytes over time) and fp32 / fp16 / tf32 matmul rates."""
+    n = 1 << 28  # 1 GiB of float32
+    x = torch.randn(n, device="cuda")
+    y = torch.empty_like(x)
+    t = cuda_time(lambda: y.copy_(x), warmup=3, runs=20)
+    copy_gbs = 2 * n * 4 / (t.median_ms * 1e-3) / 1e9
+    del x, y
+    limits = {"copy_GBps": copy_gbs}
+    m = 8192
+    for name, dtype, tf32 in (("matmul_fp32_TFLOPs", torch.float32, False), ("matmul_tf32_TFLOPs", torch.float32, True),
+                              ("matmul_fp16_TFLOPs", torch.float16, False)):
+        torch.backends.cuda.matmul.allow_tf32 = tf32
+        a = torch.randn(m, m, device="cuda", dtype=dtype)
+        b = torch.randn(m, m, device="cuda", dtype=dtype)
+        t = cuda_time(lambda: a @ b, warmup=3, runs=20)
+        limits[name] = 2 * m**3 / (t.median_ms * 1e-3) / 1e12
+    torch.backends.cuda.matmul.allow_tf32 = False
+    return limits
+
+
+def measure(row: Row, make: Callable[[], tuple[Callable, tuple[torch.Tensor, ...]]], *, backward: bool,
+            runs: int) -> Row:
+    """``make()`` -> (forward closure, leaf tensors that take gradients)."""
+    try:
+        fwd, leaves = make()
+        with torch.no_grad():
+            row.fwd = cuda_time(fwd, runs=runs)
+            row.peak_fwd_mb = peak_mb(fwd)
+        if backward and leaves:
+            out = fwd()
+            grad = torch.randn_like(out)
+            del out
+
+            def step():
+                o = fwd()
+                torch.autograd.backward(o, grad)
+                for t in leaves:
+                    t.grad = None
+
+            row.fwd_bwd = cuda_time(step, runs=runs)
+            row.peak_fwd_bwd_mb = peak_mb(step)
+    except (torch.cuda.OutOfMemoryError, RuntimeError, ValueError, ops.BackendError) as exc:
+        row.error = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
+        torch.cuda.empty_cache()
+    return row
+
+
+def _leaf(*shape, dtype=torch.float32, scale=1.0):
+    return (torch.randn(*shape, device="cuda", dtype=dtype) * scale).requires_grad_(True)
+
+
+# ----------------------------------------------------------------------------- groups
+def bench_corr(limits, *, runs, backends, quick) -> list[Row]:
+    rows = []
+    shapes = [("stereo", "640x320", 80, 160, c) for c in ((96,) if quick else (96, 128, 192))]
+    shapes += [("stereo", "KITTI1248x384", 96, 312, 96), ("flow", "640x320/s8", 40, 80, 96),
+               ("flow", "640x320/s4", 80, 160, 96)]
+    for mode, name, h, w, c in shapes:
+        case = f"{mode}-{name}-C{c}-L3-r4"
+        cdim = 1 if mode == "stereo" else 2
+        vol_elems = h * w * w if mode == "stereo" else (h * w) ** 2
+        out_ch = 3 * 9 if mode == "stereo" else 3 * 81
+        min_bytes = (2 * c * h * w + cdim * h * w + out_ch * h * w) * 4
+
+        def make(variant, mode=mode, h=h, w=w, c=c, cdim=cdim):
+            f1, f2 = _leaf(1, c, h, w), _leaf(1, c, h, w)
+            coords = torch.rand(1, cdim, h, w, device="cuda") * w
+            if variant == "reference":
+                fn = lambda: ops.REFERENCES["corr_lookup_fused"](f1, f2, coords, 3, 4, mode=mode)  # noqa: E731
+            else:
+                fn = lambda: ops.corr_lookup_fused(f1, f2, coords, 3, 4, mode=mode, backend=variant)  # noqa: E731
+            return fn, (f1, f2)
+
+        for variant in ["reference", "torch"] + backends:
+            row = measure(Row("corr_lookup_fused", case, variant, bytes_min=min_bytes,
+                              extra={"volume_MB": vol_elems * 4 / 2**20}),
+                          lambda: make(variant), backward=True, runs=runs)
+            if row.fwd:
+                gbs = min_bytes / (row.fwd.median_ms * 1e-3) / 1e9
+                row.achieved, row.fraction_of_limit = f"{gbs:.0f} GB/s (min bytes)", gbs / limits["copy_GBps"]
+            rows.append(row)
+        if mode == "stereo" and name == "640x320":
+            # corr_volume against a bare batched torch.matmul of the same shape
+            flops = 2 * h * w * w * c
+
+            def mm(h=h, w=w, c=c):
+                f1, f2 = _leaf(1, c, h, w), _leaf(1, c, h, w)
+                a = f1.detach().permute(0, 2, 3, 1).reshape(h, w, c).contiguous()
+                b = f2.detach().permute(0, 2, 1, 3).reshape(h, c, w).contiguous()
+                return (lambda: torch.matmul(a, b)), ()
+
+            variants = {"torch.matmul": mm}
+            for v in ["reference"] + backends:
+                def mk(v=v, h=h, w=w, c=c):
+                    f1, f2 = _leaf(1, c, h, w), _leaf(1, c, h, w)
+                    if v == "reference":
+                        return (lambda: ops.REFERENCES["corr_volume"](f1, f2, mode="stereo")), (f1, f2)
+                    return (lambda: ops.corr_volume(f1, f2, mode="stereo", backend=v)), (f1, f2)
+                variants[v] = mk
+            for v, mk in variants.items():
+                row = measure(Row("corr_volume", f"stereo-640x320-C{c}", v, flops=flops), mk,
+                              backward=v != "torch.matmul", runs=runs)
+                if row.fwd:
+                    tf = flops / (row.fwd.median_ms * 1e-3) / 1e12
+                    row.achieved, row.fraction_of_limit = f"{tf:.1f} TFLOP/s", tf / limits["matmul_fp32_TFLOPs"]
+                rows.append(row)
+    return rows
+
+
+def bench_attention(limits, *, runs, backends, quick) -> list[Row]:
+    rows = []
+    grid = [(12800, 96), (12800, 192), (3200, 192), (3200, 384), (800, 384), (800, 768)]
+    if quick:
+        grid = grid[:1]
+    for n, c in grid:
+        min_bytes = 4 * n * c * 4  # q, k, v read once, out written once
+        flops = 4 * n * c * c
+
+        def make(variant, n=n, c=c):
+            q, k, v = _leaf(1, n, c, scale=0.5), _leaf(1, n, c, scale=0.5), _leaf(1, n, c)
+            if variant == "reference":
+                return (lambda: ops.REFERENCES["linear_attention"](q, k, v)), (q, k, v)
+            return (lambda: ops.linear_attention(q, k, v, backend=variant)), (q, k, v)
+
+        for variant in ["reference"] + backends:
+            row = measure(Row("linear_attention", f"N{n}-C{c}", variant, bytes_min=min_bytes, flops=flops),
+                          lambda: make(variant), backward=True, runs=runs)
+            if row.fwd:
+                gbs = min_bytes / (row.fwd.median_ms * 1e-3) / 1e9
+                row.achieved = f"{gbs:.0f} GB/s, {flops / (row.fwd.median_ms * 1e-3) / 1e12:.1f} TFLOP/s"
+                row.fraction_of_limit = gbs / limits["copy_GBps"]
+            rows.append(row)
+    return rows
+
+
+def bench_pairwise(limits, *, runs, backends, quick) -> list[Row]:
+    rows = []
+    h, w, o = 320, 640, 64
+    for k in ((22,) if quick else (8, 22, 32)):
+        p = k * (k - 1) // 2
+        min_bytes = (k * h * w + o * h * w) * 4
+        flops = 3 * p * h * w + 2 * p * o * h * w
+
+        def make(variant, k=k, p=p):
+            preds = _leaf(k, 1, 1, h, w, scale=3.0)
+            weight, bias = _leaf(o, p, scale=1 / math.sqrt(p)), _leaf(o)
+            if variant == "reference":
+                return (lambda: ops.REFERENCES["pairwise_sqdiff_linear"](preds, weight, bias)), (preds, weight, bias)
+            return (lambda: ops.pairwise_sqdiff_linear(preds, weight, bias, backend=variant)), (preds, weight, bias)
+
+        for variant in ["reference"] + backends:
+            row = measure(Row("pairwise_sqdiff_linear", f"K{k}-O{o}-640x320", variant, bytes_min=min_bytes,
+                              flops=flops), lambda: make(variant), backward=True, runs=runs)
+            if row.fwd:
+                tf = flops / (row.fwd.median_ms * 1e-3) / 1e12
+                row.achieved, row.fraction_of_limit = f"{tf:.2f} TFLOP/s", tf / limits["matmul_fp32_TFLOPs"]
+            rows.append(row)
+    return rows
+
+
+# ----------------------------------------------------------------------------- report
+def _ms(t: Timing | None) -> str:
+    return "-" if t is None else f"{t.median_ms:.3f} ({t.p10_ms:.3f}-{t.p90_ms:.3f})"
+
+
+def to_markdown(rows: list[Row], meta: dict) -> str:
+    lines = [f"# Op benchmarks on {meta['device']}", "",
+             f"torch {meta['torch']}, warp {meta.get('warp', '-')}; limits measured in this run: "
+             + ", ".join(f"{k} {v:.1f}" for k, v in meta["limits"].items()), "",
+             "Times in ms: median (p10-p90) over >= 20 CUDA-event-timed runs after warm-up. "
+             "Peak = torch allocator peak above the inputs. Speed-up and memory ratio against the "
+             "`reference` row of the same case.", "",
+             "| op | case | variant | fwd ms | fwd+bwd ms | peak fwd MB | peak fwd+bwd MB | fwd speed-up | "
+             "fwd memory ratio | achieved | of limit | note |", "|" + "---|" * 12]
+    refs = {(r.group, r.case): r for r in rows if r.variant == "reference"}
+    for r in rows:
+        ref = refs.get((r.group, r.case))
+        speed = mem = "-"
+        if ref and ref.fwd and r.fwd:
+            speed = f"{ref.fwd.median_ms / r.fwd.median_ms:.2f}x"
+        if ref and ref.peak_fwd_mb and r.peak_fwd_mb is not None:
+            mem = f"{r.peak_fwd_mb / ref.peak_fwd_mb:.3f}"
+        frac = "-" if r.fraction_of_limit is None else f"{100 * r.fraction_of_limit:.1f} %"
+        pk = lambda v: "-" if v is None else f"{v:.1f}"  # noqa: E731
+        note = r.error or ("includes host<->device transfers" if r.variant == "opencl" else "")
+        lines.append(f"| {r.group} | {r.case} | {r.variant} | {_ms(r.fwd)} | {_ms(r.fwd_bwd)} | {pk(r.peak_fwd_mb)} | "
+                     f"{pk(r.peak_fwd_bwd_mb)} | {speed} | {mem} | {r.achieved} | {frac} | {note} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(rows: list[Row], path: Path, device: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = sorted({r.group for r in rows})
+    fig, axes = plt.subplots(len(groups), 2, figsize=(14, 3.2 * len(groups)), squeeze=False)
+    for gi, g in enumerate(groups):
+        grows = [r for r in rows if r.group == g]
+        cases = list(dict.fromkeys(r.case for r in grows))
+        variants = list(dict.fromkeys(r.variant for r in grows))
+        width = 0.8 / len(variants)
+        for vi, v in enumerate(variants):
+            t = [next((r.fwd.median_ms for r in grows if r.case == c and r.variant == v and r.fwd), float("nan"))
+                 for c in cases]
+            m = [next((r.peak_fwd_mb for r in grows if r.case == c and r.variant == v and r.peak_fwd_mb is not None),
+                      float("nan")) for c in cases]
+            xs = [i + vi * width for i in range(len(cases))]
+            axes[gi][0].bar(xs, t, width, label=v)
+            axes[gi][1].bar(xs, m, width, label=v)
+        for j, (ax, lab) in enumerate(zip(axes[gi], ("forward time (ms)", "forward peak memory (MB)"))):
+            ax.set_yscale("log")
+            ax.set_xticks([i + 0.4 - width / 2 for i in range(len(cases))], cases, rotation=15, fontsize=7)
+            ax.set_title(f"{g}: {lab}", fontsize=9)
+            ax.legend(fontsize=7)
+    fig.suptitle(f"twins_rt ops on {device} (lower is better)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--runs", type=int, default=30)
+    p.add_argument("--backends", default="warp,opencl")
+    p.add_argument("--groups", default="corr,attention,pairwise")
+    p.add_argument("--quick", action="store_true", help="one case per group")
+    a = p.parse_args(argv)
+    if not torch.cuda.is_available():
+        raise SystemExit("bench_ops.py needs a CUDA device")
+    backends = [b for b in a.backends.split(",") if b]
+    for b in backends:
+        reason = ops.BACKENDS[b].unavailable_reason()
+        if reason:
+            print(f"skipping backend {b}: {reason}")
+    backends = [b for b in backends if ops.BACKENDS[b].unavailable_reason() is None]
+    torch.backends.cuda.matmul.allow_tf32 = False
+    torch.backends.cudnn.allow_tf32 = False
+    limits = device_limits()
+    meta = {"device": torch.cuda.get_device_name(), "torch": torch.__version__, "limits": limits,
+            "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+    try:
+        import warp
+
+        meta["warp"] = warp.__version__
+    except ImportError as exc:
+        meta["warp"] = f"not importable: {exc}"
+    print(json.dumps(meta))
+    rows: list[Row] = []
+    benches = {"corr": bench_corr, "attention": bench_attention, "pairwise": bench_pairwise}
+    for g in a.groups.split(","):
+        if g not in benches:
+            raise SystemExit(f"--groups: expected names from {sorted(benches)}, got {g!r}")
+        rows += benches[g](limits, runs=a.runs, backends=backends, quick=a.quick)
+        print(to_markdown([r for r in rows if r.group.startswith(g[:4])], meta).split("\n", 6)[-1][:6000])
+    a.out.mkdir(parents=True, exist_ok=True)
+    (a.out / "ops.json").write_text(json.dumps({"meta": meta, "rows": [asdict(r) for r in rows]}, indent=1))
+    (a.out / "ops.md").write_text(to_markdown(rows, meta))
+    plot(rows, a.out / "ops.png", meta["device"])
+    print(to_markdown(rows, meta))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,39 @@
+/* Shared prelude of every twins_rt OpenCL program (prepended by _opencl_runtime).
+
+   Build options set REAL to float or double (-D REAL=double -D REAL_IS_DOUBLE=1).
+   Conventions of every kernel in kernels/opencl/:
+   - tensors are contiguous, row-major, in the layout their launcher documents;
+   - every integer scalar argument is a `long`, every floating scalar a `REAL`
+     (the launcher converts Python ints / floats accordingly);
+   - 1-D kernels run over a flattened index space rounded up to the work-group size:
+     they start with `if (gid >= total) return;`.
+*/
+#ifdef REAL_IS_DOUBLE
+#pragma OPENCL EXTENSION cl_khr_fp64 : enable
+#endif
+
+#ifndef REAL
+#error "REAL must be defined (-D REAL=float or -D REAL=double)"
+#endif
+
+/* floor(p) as an integer clamped to [lo, hi], and the fractional part p - floor(p).
+   Callers pass bounds outside the valid index range, so a clamped (far-away or
+   non-finite) position still reads as outside and never overflows an int. */
+inline long floor_clamped(REAL p, long lo, long hi, REAL *frac)
+{
+    REAL f = floor(p);
+    *frac = p - f;
+    f = fmin(fmax(f, (REAL)lo), (REAL)hi);
+    return (long)f;
+}
+
+/* out[i] = sum_{c < nchunks} partial[c * n + i]: the deterministic second pass of every
+   kernel that writes per-chunk partial sums (fixed order over chunks). */
+__kernel void sum_chunks(__global const REAL *partial, __global REAL *out, long n, long nchunks)
+{
+    long i = get_global_id(0);
+    if (i >= n) return;
+    REAL s = 0;
+    for (long c = 0; c < nchunks; ++c) s += partial[c * n + i];
+    out[i] = s;
+}

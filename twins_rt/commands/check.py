@@ -1,0 +1,69 @@
+"""``twins-rt check``: the correctness matrix on this machine's devices."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+NAME = "check"
+HELP = ("run every op x backend x dtype against the torch reference (forward and gradients) "
+        "on this machine's devices; exit code 1 on any failure")
+
+_DTYPES = {"float32": torch.float32, "float64": torch.float64, "float16": torch.float16, "bfloat16": torch.bfloat16}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--devices", default=None,
+                   help="comma-separated devices (default: cpu, plus cuda when available)")
+    p.add_argument("--backends", default=None, help="comma-separated backends (default: all)")
+    p.add_argument("--ops", default=None, help="comma-separated ops (default: all)")
+    p.add_argument("--dtypes", default=None,
+                   help="comma-separated dtypes for every device (default: cpu float32,float64; cuda float32,float16)")
+    p.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here")
+    p.add_argument("--markdown", type=Path, default=None, help="also write the table as markdown here")
+
+
+def _split(value: str | None) -> list[str] | None:
+    return [v.strip() for v in value.split(",") if v.strip()] if value else None
+
+
+def run(args: argparse.Namespace) -> int:
+    from twins_rt import ops, verify
+
+    devices = _split(args.devices) or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
+    for d in devices:
+        if d not in ("cpu", "cuda"):
+            raise SystemExit(f"--devices: expected cpu and/or cuda, got {d!r}")
+        if d == "cuda" and not torch.cuda.is_available():
+            raise SystemExit("--devices cuda: torch sees no CUDA device here")
+    dtypes = None
+    if args.dtypes:
+        bad = [n for n in _split(args.dtypes) if n not in _DTYPES]
+        if bad:
+            raise SystemExit(f"--dtypes: expected names from {sorted(_DTYPES)}, got {bad}")
+        dtypes = {d: tuple(_DTYPES[n] for n in _split(args.dtypes)) for d in devices}
+    for name, valid in (("--backends", list(ops.BACKENDS)), ("--ops", list(ops.OPS))):
+        given = _split(getattr(args, name[2:]))
+        if given and any(g not in valid for g in given):
+            raise SystemExit(f"{name}: expected names from {valid}, got {given}")
+    rows = verify.run_matrix(devices=devices, backends=_split(args.backends), dtypes=dtypes,
+                             ops_filter=_split(args.ops))
+    table = verify.format_table(rows)
+    if torch.cuda.is_available() and "cuda" in devices:
+        header = f"device: cuda = {torch.cuda.get_device_name()}, torch {torch.__version__}"
+    else:
+        header = f"device: cpu, torch {torch.__version__}"
+    print(header)
+    print(table)
+    failed = [r for r in rows if not r.passed]
+    print(f"\n{len(rows) - len(failed)} of {len(rows)} rows pass" + (f"; {len(failed)} FAIL" if failed else ""))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"header": header, "rows": [r.as_dict() for r in rows]}, indent=1))
+    if args.markdown:
+        args.markdown.parent.mkdir(parents=True, exist_ok=True)
+        args.markdown.write_text(f"{header}\n\n{table}\n")
+    return 1 if failed or not rows else 0

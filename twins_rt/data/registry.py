@@ -1,0 +1,62 @@
+"""Build a dataset from a typed :class:`DataConfig` (what the commands and the training loop use)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+DATASETS = ("synthetic", "vkitti2", "cityscapes", "kitti2015")
+
+
+@dataclass
+class DataConfig:
+    """Which dataset to read.
+
+    ``name`` is one of ``synthetic`` (the default; needs no files), ``vkitti2``,
+    ``cityscapes``, ``kitti2015``. ``root`` is required for the real datasets. ``options``
+    are passed as keyword arguments to the dataset class (e.g. ``{"size": [64, 128],
+    "num_samples": 8}`` for synthetic, ``{"variations": ["clone", "fog"]}`` for vKITTI2).
+    ``geometry_labels=None`` keeps the dataset's default.
+    """
+
+    name: str = "synthetic"
+    root: str | None = None
+    split: str = "train"
+    task: str = "stereo"
+    semantic: bool = True
+    instances: bool = False
+    geometry_labels: bool | None = None
+    options: dict = field(default_factory=dict)
+
+
+def build_dataset(config: DataConfig) -> torch.utils.data.Dataset:
+    """Instantiate the dataset ``config`` names; errors name the offending field."""
+    from twins_rt.data.cityscapes import Cityscapes
+    from twins_rt.data.kitti2015 import KITTI2015
+    from twins_rt.data.synthetic import SyntheticScenes
+    from twins_rt.data.vkitti2 import VKITTI2
+
+    opts = dict(config.options)
+    if "size" in opts:
+        opts["size"] = tuple(opts["size"])
+    geo = {} if config.geometry_labels is None else {"geometry_labels": config.geometry_labels}
+    if config.name == "synthetic":
+        # the split only changes the seed so train and val scenes differ
+        seed = opts.pop("seed", 0) + {"train": 0, "val": 1_000_003, "all": 0, "test": 2_000_003}.get(config.split, 0)
+        return SyntheticScenes(task=config.task, seed=seed, instances=config.instances, **geo, **opts)
+    if config.root is None:
+        raise ValueError(f"DataConfig.root: dataset {config.name!r} needs a root folder, got None")
+    if config.name == "vkitti2":
+        if "scenes" in opts:
+            opts["scenes"] = tuple(opts["scenes"])
+        if "variations" in opts:
+            opts["variations"] = tuple(opts["variations"])
+        if geo:
+            raise ValueError("DataConfig.geometry_labels: vKITTI2 always has geometry labels; expected None")
+        return VKITTI2(config.root, task=config.task, split=config.split, semantic=config.semantic, instances=config.instances, **opts)
+    if config.name == "cityscapes":
+        return Cityscapes(config.root, split=config.split, task=config.task, semantic=config.semantic, instances=config.instances, **geo, **opts)
+    if config.name == "kitti2015":
+        return KITTI2015(config.root, task=config.task, split=config.split, semantic=config.semantic, instances=config.instances, **geo, **opts)
+    raise ValueError(f"DataConfig.name: expected one of {DATASETS}, got {config.name!r}")
