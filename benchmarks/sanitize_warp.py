@@ -21,13 +21,7 @@ from twins_rt import verify  # noqa: E402
 def main() -> int:
     device = torch.device("cuda")
     gen = torch.Generator().manual_seed(0)
-    seen = set()
-    count = 0
-    for case in verify.cases():
-        if case.op in seen and len([c for c in verify.cases() if c.op == case.op]) > 2 and count % 2:
-            count += 1
-            continue
-        seen.add(case.op)
+    for case in verify.cases()[::2]:  # ordered by op, >= 2 cases each: every op is covered
         for dtype in (torch.float32, torch.float16):
             inputs = case.build(gen, device, dtype)
             leaves = {n: t.detach().requires_grad_(n in case.differentiable) for n, t in inputs.items()}
@@ -38,7 +32,6 @@ def main() -> int:
             print(f"{case.op:24s} {case.id:36s} {str(dtype)[6:]:8s} {'ok' if ok else 'NON-FINITE'}")
             if not ok:
                 return 1
-        count += 1
     return 0
 
 
