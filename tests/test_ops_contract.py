@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import sys
 
 import pytest
 import torch
@@ -94,7 +95,8 @@ def test_env_backend_is_used(monkeypatch):
         seen.append(chosen.name)
         return chosen
 
-    monkeypatch.setattr("twins_rt.ops.pairwise_sqdiff.select_backend", spy)
+    # the package attribute ``ops.pairwise_sqdiff`` is the function; patch its module
+    monkeypatch.setattr(sys.modules["twins_rt.ops.pairwise_sqdiff"], "select_backend", spy)
     monkeypatch.setenv("TWINS_RT_BACKEND", "opencl")
     ops.pairwise_sqdiff(_feat(2, 1, 1, 3, 3))
     assert seen == ["opencl"]
@@ -121,3 +123,17 @@ def test_auto_falls_back_with_one_warning(monkeypatch, caplog):
 def test_auto_on_cpu_picks_torch():
     chosen = ops.select_backend("corr_volume", None, torch.device("cpu"), torch.float32)
     assert chosen.name == "torch"
+
+
+def test_op_backends_context_is_strict_and_scoped():
+    x = _feat(2, 1, 1, 3, 3, dtype=torch.bfloat16)
+    with ops.op_backends({"pairwise_sqdiff": "warp"}):
+        with pytest.raises(ops.BackendError):
+            ops.pairwise_sqdiff(x)
+    assert ops.pairwise_sqdiff(x).dtype == torch.bfloat16  # auto again outside the block
+    with pytest.raises(ValueError, match="unknown op"):
+        with ops.op_backends({"corr": "warp"}):
+            pass
+    with pytest.raises(ValueError, match="op_backends\\['corr_volume'\\]"):
+        with ops.op_backends({"corr_volume": "cuda"}):
+            pass

@@ -6,7 +6,7 @@ explicit ``"torch" | "warp" | "opencl"``. ``REFERENCES`` maps each op to its pur
 ground truth with the same signature.
 """
 
-from twins_rt.ops._registry import BACKENDS, OPS, BackendError, backend_report, select_backend
+from twins_rt.ops._registry import BACKENDS, OPS, BackendError, backend_report, op_backends, select_backend
 from twins_rt.ops.corr_lookup import corr_lookup
 from twins_rt.ops.corr_lookup import reference as _lookup_ref
 from twins_rt.ops.corr_lookup_fused import corr_lookup_fused
@@ -30,7 +30,7 @@ REFERENCES = {
 }
 
 __all__ = [
-    "BACKENDS", "OPS", "REFERENCES", "BackendError", "backend_report", "select_backend",
+    "BACKENDS", "OPS", "REFERENCES", "BackendError", "backend_report", "op_backends", "select_backend",
     "corr_volume", "corr_pyramid", "corr_lookup", "corr_lookup_fused", "linear_attention",
     "pairwise_sqdiff", "pairwise_sqdiff_linear",
 ]

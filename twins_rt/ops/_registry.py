@@ -8,6 +8,8 @@ with one logged warning per (op, reason) pair.
 
 Decisions where the spec is silent:
 
+- Per-op choices (:func:`op_backends`, used by deployment profiles) come first and are
+  strict: a profile that names a backend for an op gets that backend or an error.
 - ``TWINS_RT_BACKEND`` is a preference, not an order: if the named backend cannot run an
   input, auto selection warns once and falls back (an unknown name raises ``ValueError``).
 - Auto priority: CUDA tensors -> ``warp`` then ``torch``; CPU tensors -> ``torch``. Warp's
@@ -17,9 +19,12 @@ Decisions where the spec is silent:
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import importlib
 import logging
 import os
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from functools import cache
 from types import ModuleType
@@ -163,9 +168,37 @@ def _warn_once(message: str) -> None:
     log.warning(message)
 
 
+_OP_CHOICES: contextvars.ContextVar[Mapping[str, str]] = contextvars.ContextVar("twins_rt_op_backends",
+                                                                                  default={})
+
+
+@contextlib.contextmanager
+def op_backends(choices: Mapping[str, str]) -> Iterator[None]:
+    """Within the block, ops called with ``backend=None`` use ``choices[op]`` (strictly).
+
+    ``choices`` maps op names to backend names; ``"auto"`` (or an absent op) keeps
+    automatic selection. Unknown ops or backends raise ``ValueError`` naming the key.
+    """
+    clean = {}
+    for op, name in choices.items():
+        if op not in OPS:
+            raise ValueError(f"op_backends: unknown op {op!r}, expected one of {OPS}")
+        if name != "auto" and name not in BACKENDS:
+            raise ValueError(f"op_backends[{op!r}] must be 'auto' or one of {sorted(BACKENDS)}, got {name!r}")
+        if name != "auto":
+            clean[op] = name
+    token = _OP_CHOICES.set(clean)
+    try:
+        yield
+    finally:
+        _OP_CHOICES.reset(token)
+
+
 def select_backend(op: str, backend: str | None, device: torch.device, dtype: torch.dtype,
                    **inputs: object) -> Backend:
     """Resolve ``backend`` (a name or ``None`` for auto) for one op call."""
+    if backend is None:
+        backend = _OP_CHOICES.get().get(op)
     if backend is not None:
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {sorted(BACKENDS)} or None, got {backend!r}")
