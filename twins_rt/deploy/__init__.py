@@ -1,0 +1,5 @@
+"""Deployment: profiles (TOML -> :class:`DeployProfile`), the fast inference path, tuning."""
+
+from twins_rt.deploy.profile import DeployProfile, ProfileError, load_profile, profile_from_dict
+
+__all__ = ["DeployProfile", "ProfileError", "load_profile", "profile_from_dict"]

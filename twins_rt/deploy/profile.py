@@ -1,0 +1,186 @@
+"""Deployment profiles: a TOML file that loads into a validated :class:`DeployProfile`.
+
+A profile is untrusted input: it is parsed with :mod:`tomllib` (data only, nothing is
+evaluated), every key is checked against the dataclass, and an unknown key or a bad
+value raises :class:`ProfileError` naming the file, the key, what was expected and what
+came. Example (``profiles/tiny-640x320.toml``)::
+
+    name = "tiny-640x320"
+    backbone = "tiny"           # tiny | small | base | large
+    geometry = "stereo"         # stereo | flow
+    parsing = "semantic"        # semantic | instance
+    num_classes = 19
+    size = [640, 320]           # input width, height (multiples of 32)
+    batch = 1
+    iters = 12
+    precision = "fp16"          # fp32 | fp16 | bf16
+    fused_lookup = true
+    cuda_graph = true
+    compile = false
+    channels_last = false
+    device = "cuda"             # cuda | cpu
+
+    [backends]                  # per op: auto | torch | warp | opencl
+    corr_lookup_fused = "warp"
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from twins_rt.ops import BACKENDS, OPS
+
+BACKBONES = ("tiny", "small", "base", "large")
+PRECISIONS = ("fp32", "fp16", "bf16")
+
+
+class ProfileError(ValueError):
+    """A deployment profile is malformed; the message names the key."""
+
+
+@dataclass(frozen=True)
+class DeployProfile:
+    """Everything that decides how the model is built and run for deployment."""
+
+    name: str
+    backbone: str = "tiny"
+    geometry: str = "stereo"
+    parsing: str = "semantic"
+    num_classes: int = 19
+    size: tuple[int, int] = (640, 320)  # (width, height)
+    batch: int = 1
+    iters: int = 12
+    precision: str = "fp32"
+    backends: dict[str, str] = field(default_factory=dict)
+    fused_lookup: bool = True
+    cuda_graph: bool = False
+    compile: bool = False
+    channels_last: bool = False
+    device: str = "cuda"
+
+    @property
+    def width(self) -> int:
+        return self.size[0]
+
+    @property
+    def height(self) -> int:
+        return self.size[1]
+
+    def replace(self, **changes: Any) -> "DeployProfile":
+        """A validated copy with ``changes`` applied."""
+        data = dataclasses.asdict(self)
+        data.update(changes)
+        return profile_from_dict(data, source=f"{self.name} (modified)")
+
+    def to_toml(self) -> str:
+        """TOML text that :func:`load_profile` reads back into an equal profile."""
+        lines = []
+        for f in dataclasses.fields(self):
+            if f.name == "backends":
+                continue
+            lines.append(f"{f.name} = {_toml_value(getattr(self, f.name))}")
+        lines.append("")
+        lines.append("[backends]")
+        lines += [f"{op} = {_toml_value(b)}" for op, b in sorted(self.backends.items())]
+        return "\n".join(lines) + "\n"
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (tuple, list)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def _expect(source: str, key: str, value: Any, ok: bool, what: str) -> None:
+    if not ok:
+        raise ProfileError(f"{source}: key {key!r} must be {what}, got {value!r}")
+
+
+def _int(source: str, key: str, value: Any, minimum: int) -> int:
+    _expect(source, key, value, isinstance(value, int) and not isinstance(value, bool) and value >= minimum,
+            f"an integer >= {minimum}")
+    return value
+
+
+def _bool(source: str, key: str, value: Any) -> bool:
+    _expect(source, key, value, isinstance(value, bool), "true or false")
+    return value
+
+
+def _choice(source: str, key: str, value: Any, choices: tuple[str, ...]) -> str:
+    _expect(source, key, value, value in choices, "one of " + ", ".join(repr(c) for c in choices))
+    return value
+
+
+def profile_from_dict(data: dict[str, Any], *, source: str = "<profile>") -> DeployProfile:
+    """Validate a parsed profile. Raises :class:`ProfileError` naming the offending key."""
+    known = {f.name for f in dataclasses.fields(DeployProfile)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ProfileError(f"{source}: unknown key(s) {unknown}; valid keys are {sorted(known)}")
+    if "name" not in data:
+        raise ProfileError(f"{source}: key 'name' is required")
+    name = data["name"]
+    _expect(source, "name", name, isinstance(name, str) and name.strip() != "", "a non-empty string")
+    kw: dict[str, Any] = {"name": name}
+    if "backbone" in data:
+        kw["backbone"] = _choice(source, "backbone", data["backbone"], BACKBONES)
+    if "geometry" in data:
+        kw["geometry"] = _choice(source, "geometry", data["geometry"], ("stereo", "flow"))
+    if "parsing" in data:
+        kw["parsing"] = _choice(source, "parsing", data["parsing"], ("semantic", "instance"))
+    if "num_classes" in data:
+        kw["num_classes"] = _int(source, "num_classes", data["num_classes"], 1)
+    if "size" in data:
+        size = data["size"]
+        _expect(source, "size", size, isinstance(size, (list, tuple)) and len(size) == 2,
+                "[width, height], two integers")
+        w, h = (_int(source, "size", v, 32) for v in size)
+        _expect(source, "size", size, w % 32 == 0 and h % 32 == 0, "[width, height] with multiples of 32")
+        kw["size"] = (w, h)
+    for key, minimum in (("batch", 1), ("iters", 1)):
+        if key in data:
+            kw[key] = _int(source, key, data[key], minimum)
+    if "precision" in data:
+        kw["precision"] = _choice(source, "precision", data["precision"], PRECISIONS)
+    if "device" in data:
+        kw["device"] = _choice(source, "device", data["device"], ("cuda", "cpu"))
+    for key in ("fused_lookup", "cuda_graph", "compile", "channels_last"):
+        if key in data:
+            kw[key] = _bool(source, key, data[key])
+    if "backends" in data:
+        table = data["backends"]
+        _expect(source, "backends", table, isinstance(table, dict), "a table of op = backend")
+        for op, b in table.items():
+            if op not in OPS:
+                raise ProfileError(f"{source}: key 'backends.{op}' is not an op; valid ops are {list(OPS)}")
+            _choice(source, f"backends.{op}", b, ("auto",) + tuple(BACKENDS))
+        kw["backends"] = dict(table)
+    prof = DeployProfile(**kw)
+    if prof.cuda_graph and prof.device != "cuda":
+        raise ProfileError(f"{source}: key 'cuda_graph' = true needs device = 'cuda', got {prof.device!r}")
+    if prof.precision != "fp32" and prof.device == "cpu" and prof.precision == "fp16":
+        raise ProfileError(f"{source}: key 'precision' = 'fp16' is not supported on device 'cpu' (use fp32 or bf16)")
+    return prof
+
+
+def load_profile(path: str | Path) -> DeployProfile:
+    """Read and validate a TOML deployment profile."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"deployment profile {path} does not exist")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ProfileError(f"{path}: not valid TOML: {exc}") from exc
+    return profile_from_dict(data, source=str(path))
