@@ -57,7 +57,7 @@ def _strided(t: torch.Tensor) -> torch.Tensor:
     out = t.contiguous(memory_format=torch.channels_last) if t.dim() == 4 else t
     if out.is_contiguous():
         out = torch.stack([t, t], dim=-1)[..., 0]  # every other element of a wider buffer
-    assert not out.is_contiguous() and torch.equal(out, t)
+    assert (t.numel() <= 1 or not out.is_contiguous()) and torch.equal(out, t)
     return out
 
 

@@ -1,10 +1,106 @@
-"""Warp runtime helpers: initialisation, availability, torch interop (stub: the Warp backend
-owner fills this in)."""
+"""Warp runtime helpers: quiet initialisation, availability, torch interop, launches.
+
+Only this module and the ``twins_rt/ops/*/warp.py`` launchers touch ``wp.from_torch`` and
+``wp.launch``; the kernel modules under ``kernels/warp`` are plain Warp.
+
+- Tensors reach :func:`arr` detached (``wp.from_torch`` on a tensor that requires grad
+  forces a device-wide sync); strided torch views are passed as strided Warp arrays.
+- :func:`launch` / :func:`launch_tiled` run on torch's CURRENT CUDA stream
+  (``wp.stream_from_torch``) so CUDA-graph capture stays valid; nothing synchronises.
+- :func:`acc` gives the accumulator scalar of a dtype: float32 for float16/float32,
+  float64 for float64 (see ``kernels/warp/common.py``).
+"""
 
 from __future__ import annotations
 
-import warp as wp  # noqa: F401  (ImportError here marks the backend unavailable)
+from functools import cache
+from types import ModuleType
+from typing import Any, Sequence
+
+import torch
+import warp as wp  # ImportError here marks the backend unavailable (see _registry._probe_warp)
+
+from twins_rt._kernel_loader import warp_module
+
+# Threads per block of tiled kernels on CUDA (tile ops run serially on the CPU).
+TILE_BLOCK_DIM = 128
+
+_WP_DTYPES = {torch.float16: wp.float16, torch.float32: wp.float32, torch.float64: wp.float64}
+
+
+@cache
+def _init() -> str | None:
+    # Warp 1.19 has no ``quiet``: a WARNING threshold drops the init banner and the
+    # per-module compile/load lines; warnings and errors still print.
+    wp.config.log_level = wp.LOG_WARNING
+    try:
+        wp.init()
+    except Exception as exc:  # noqa: BLE001  (any native init failure: report it, do not crash dispatch)
+        return f"Warp failed to initialise ({type(exc).__name__}: {exc}); fix: reinstall warp-lang==1.19.0"
+    if wp.get_device("cpu") is None:
+        return "Warp found no CPU device; fix: reinstall warp-lang==1.19.0"
+    return None
 
 
 def unavailable_reason() -> str | None:
-    return "the Warp backend's launchers are not written yet"
+    """``None`` when Warp initialises, else a reason with a fix."""
+    return _init()
+
+
+def kernels(name: str) -> ModuleType:
+    """The Warp kernel module ``kernels/warp/<name>.py`` (after initialising Warp)."""
+    reason = _init()
+    if reason is not None:
+        raise RuntimeError(reason)
+    return warp_module(name)
+
+
+def wp_dtype(dtype: torch.dtype) -> Any:
+    if dtype not in _WP_DTYPES:
+        raise TypeError(f"the Warp backend supports float16/float32/float64 tensors, got {dtype}")
+    return _WP_DTYPES[dtype]
+
+
+def acc(dtype: torch.dtype, value: float) -> Any:
+    """``value`` as the accumulator scalar of ``dtype`` (float64 for float64, else float32)."""
+    return wp.float64(value) if dtype == torch.float64 else wp.float32(value)
+
+
+def acc_dtype(dtype: torch.dtype) -> torch.dtype:
+    return torch.float64 if dtype == torch.float64 else torch.float32
+
+
+def arr(t: torch.Tensor) -> wp.array:
+    """Zero-copy Warp view of a detached tensor (strides kept)."""
+    return wp.from_torch(t.detach(), dtype=wp_dtype(t.dtype))
+
+
+def iarr(t: torch.Tensor) -> wp.array:
+    return wp.from_torch(t.detach(), dtype=wp.int32)
+
+
+def _stream(device: torch.device) -> wp.Stream | None:
+    if device.type == "cuda":
+        return wp.stream_from_torch(torch.cuda.current_stream(device))
+    return None
+
+
+def launch(kernel: wp.Kernel, dim: Sequence[int], inputs: Sequence[Any], device: torch.device) -> None:
+    """``wp.launch`` on the torch device's current stream; skips empty grids."""
+    if any(int(d) == 0 for d in dim):
+        return
+    wp.launch(kernel, dim=tuple(int(d) for d in dim), inputs=list(inputs),
+              device=wp.device_from_torch(device), stream=_stream(device))
+
+
+def launch_tiled(kernel: wp.Kernel, dim: Sequence[int], inputs: Sequence[Any], device: torch.device) -> None:
+    """``wp.launch_tiled`` with :data:`TILE_BLOCK_DIM` threads per block on CUDA."""
+    if any(int(d) == 0 for d in dim):
+        return
+    wp.launch_tiled(kernel, dim=tuple(int(d) for d in dim), inputs=list(inputs),
+                    device=wp.device_from_torch(device), stream=_stream(device),
+                    block_dim=TILE_BLOCK_DIM if device.type == "cuda" else 1)
+
+
+def cdiv(a: int, b: int) -> int:
+    return -(-a // b)

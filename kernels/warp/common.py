@@ -1,0 +1,40 @@
+"""Shared Warp helpers for the twins_rt kernel modules (plain Warp, no torch).
+
+Precision convention of every generic kernel: arrays carry the I/O dtype (float16,
+float32 or float64) and a scalar argument (``scale`` or ``eps``) carries the ACCUMULATOR
+dtype: float32 for float16/float32 I/O, float64 for float64 I/O. Kernels accumulate in
+``type(scale)`` and convert on store. :func:`overload_all` instantiates each kernel for
+those three pairs at import, so a module compiles once (not once per dtype on first use).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import warp as wp
+
+# (I/O dtype, accumulator dtype) pairs every generic kernel is instantiated for.
+DTYPE_PAIRS = ((wp.float16, wp.float32), (wp.float32, wp.float32), (wp.float64, wp.float64))
+
+
+def overload_all(kernel: wp.Kernel, types: Callable[[Any, Any], dict[str, Any]]) -> wp.Kernel:
+    """``wp.overload(kernel, types(io, acc))`` for every pair of :data:`DTYPE_PAIRS`."""
+    for io, acc in DTYPE_PAIRS:
+        wp.overload(kernel, types(io, acc))
+    return kernel
+
+
+@wp.func
+def phi(x: Any):
+    """``elu(x) + 1``."""
+    if x > type(x)(0.0):
+        return x + type(x)(1.0)
+    return wp.exp(x)
+
+
+@wp.func
+def dphi(x: Any):
+    """Derivative of ``elu(x) + 1``: 1 for x > 0, exp(x) otherwise."""
+    if x > type(x)(0.0):
+        return type(x)(1.0)
+    return wp.exp(x)

@@ -1,0 +1,265 @@
+"""Fused (no-volume) correlation lookup kernels (plain Warp).
+
+``f1`` ``(B, C, H, W)``; pooled target levels ``f2_l`` ``(B, C, H_l, W_l)``; ``coords``
+``(B, 1|2, H, W)``. With ``x0 = floor(x/2**l)``, the window of level ``l`` needs the dot
+products at the ``n = 2r+2`` integer positions ``x0-r .. x0+r+1`` (flow: ``n x n``). They
+are held in a buffer ``D`` (stereo ``(B, L*n, H, W)``, flow ``(B, L*n*n, H, W)``, O(output)
+memory), ``D = <f1, f2_l[pos]> / sqrt(C)``, 0 outside the level.
+
+- ``*_dots``: thread per D entry of a group of up to four levels, loop over C (f1 reads
+  coalesced over w), launch ``(B, nl*n[*n], H, W)``.
+- ``*_interp``: thread per output ``(b, channel, h, w)``; linear / bilinear in D.
+- ``*_interp_bwd``: thread per D entry gathering the (<= 2 / 4) outputs that read it:
+  ``gD`` (already times ``1/sqrt(C)``), deterministic.
+- ``*_grad``: thread per ``(b, c, h, w)``: ``g_f1`` is a register sum over levels and
+  taps (deterministic, written or added when ``accumulate``); ``g_f2_l`` is scattered
+  with ``atomic_add`` into accumulator-dtype buffers (the targets of different pixels
+  overlap in a data-dependent way; summation order is not deterministic on CUDA).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from twins_rt._kernel_loader import warp_module
+
+_c = warp_module("common")
+
+
+@wp.func
+def _dot(f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), b: int, h: int, w: int, y: int, x: int, s: Any):
+    acc = type(s)(0.0)
+    if x >= 0 and x < f2.shape[3] and y >= 0 and y < f2.shape[2]:
+        for c in range(f1.shape[1]):
+            acc += type(s)(f1[b, c, h, w]) * type(s)(f2[b, c, y, x])
+    return acc * s
+
+
+@wp.func
+def _level_scale(s0: Any, l: int):
+    s = s0
+    for _ in range(l):
+        s = s * type(s0)(0.5)
+    return s
+
+
+@wp.kernel(enable_backward=False)
+def stereo_dots(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f0: wp.array4d(dtype=Any),
+                fa: wp.array4d(dtype=Any), fb: wp.array4d(dtype=Any), fc: wp.array4d(dtype=Any),
+                dots: wp.array4d(dtype=Any), radius: int, ch0: int, s0: Any, cscale: Any):
+    """dots[b, ch0 + l*n + t, h, w] = <f1, f2_l[b,:,h,x0-r+t]> * cscale (l within the group)."""
+    b, ch, h, w = wp.tid()
+    n = 2 * radius + 2
+    l = ch // n
+    t = ch - l * n
+    x = type(s0)(coords[b, 0, h, w]) * _level_scale(s0, l)
+    xi = int(wp.floor(x)) - radius + t
+    val = type(s0)(0.0)
+    if l == 0:
+        val = _dot(f1, f0, b, h, w, h, xi, cscale)
+    elif l == 1:
+        val = _dot(f1, fa, b, h, w, h, xi, cscale)
+    elif l == 2:
+        val = _dot(f1, fb, b, h, w, h, xi, cscale)
+    else:
+        val = _dot(f1, fc, b, h, w, h, xi, cscale)
+    dots[b, ch0 + ch, h, w] = dots.dtype(val)
+
+
+@wp.kernel(enable_backward=False)
+def flow_dots(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f0: wp.array4d(dtype=Any),
+              fa: wp.array4d(dtype=Any), fb: wp.array4d(dtype=Any), fc: wp.array4d(dtype=Any),
+              dots: wp.array4d(dtype=Any), radius: int, ch0: int, s0: Any, cscale: Any):
+    """dots[b, ch0 + (l*n + ty)*n + tx, h, w] at (y0-r+ty, x0-r+tx) of level l."""
+    b, ch, h, w = wp.tid()
+    n = 2 * radius + 2
+    l = ch // (n * n)
+    rem = ch - l * n * n
+    ty = rem // n
+    tx = rem - ty * n
+    s = _level_scale(s0, l)
+    xi = int(wp.floor(type(s0)(coords[b, 0, h, w]) * s)) - radius + tx
+    yi = int(wp.floor(type(s0)(coords[b, 1, h, w]) * s)) - radius + ty
+    val = type(s0)(0.0)
+    if l == 0:
+        val = _dot(f1, f0, b, h, w, yi, xi, cscale)
+    elif l == 1:
+        val = _dot(f1, fa, b, h, w, yi, xi, cscale)
+    elif l == 2:
+        val = _dot(f1, fb, b, h, w, yi, xi, cscale)
+    else:
+        val = _dot(f1, fc, b, h, w, yi, xi, cscale)
+    dots[b, ch0 + ch, h, w] = dots.dtype(val)
+
+
+@wp.func
+def _frac(c: Any, s: Any):
+    x = type(s)(c) * s
+    return x - wp.floor(x)
+
+
+@wp.kernel(enable_backward=False)
+def stereo_interp(coords: wp.array4d(dtype=Any), dots: wp.array4d(dtype=Any), out: wp.array4d(dtype=Any),
+                  radius: int, s0: Any):
+    """out[b, l*(2r+1) + k + r] = (1-a) D[l*n + k+r] + a D[l*n + k+r+1]."""
+    b, ch, h, w = wp.tid()
+    m = 2 * radius + 1
+    l = ch // m
+    t = ch - l * m
+    a = _frac(coords[b, 0, h, w], _level_scale(s0, l))
+    base = l * (m + 1) + t
+    val = (type(s0)(1.0) - a) * type(s0)(dots[b, base, h, w]) + a * type(s0)(dots[b, base + 1, h, w])
+    out[b, ch, h, w] = out.dtype(val)
+
+
+@wp.kernel(enable_backward=False)
+def stereo_interp_bwd(coords: wp.array4d(dtype=Any), grad: wp.array4d(dtype=Any), gdots: wp.array4d(dtype=Any),
+                      radius: int, s0: Any):
+    """gD[b, l*n + t] = (1-a) g[l*m + t] (t <= 2r) + a g[l*m + t-1] (t >= 1), m = 2r+1."""
+    b, ch, h, w = wp.tid()
+    n = 2 * radius + 2
+    l = ch // n
+    t = ch - l * n
+    a = _frac(coords[b, 0, h, w], _level_scale(s0, l))
+    acc = type(s0)(0.0)
+    if t <= 2 * radius:
+        acc += (type(s0)(1.0) - a) * type(s0)(grad[b, l * (n - 1) + t, h, w])
+    if t >= 1:
+        acc += a * type(s0)(grad[b, l * (n - 1) + t - 1, h, w])
+    gdots[b, ch, h, w] = gdots.dtype(acc)
+
+
+@wp.kernel(enable_backward=False)
+def flow_interp(coords: wp.array4d(dtype=Any), dots: wp.array4d(dtype=Any), out: wp.array4d(dtype=Any),
+                radius: int, s0: Any):
+    """Bilinear in D: out[b, l*m*m + dy*m + dx] from D[l, dy..dy+1, dx..dx+1] (m = 2r+1)."""
+    b, ch, h, w = wp.tid()
+    m = 2 * radius + 1
+    n = m + 1
+    l = ch // (m * m)
+    rem = ch - l * m * m
+    iy = rem // m
+    ix = rem - iy * m
+    s = _level_scale(s0, l)
+    ax = _frac(coords[b, 0, h, w], s)
+    ay = _frac(coords[b, 1, h, w], s)
+    one = type(s0)(1.0)
+    base = (l * n + iy) * n + ix
+    top = (one - ax) * type(s0)(dots[b, base, h, w]) + ax * type(s0)(dots[b, base + 1, h, w])
+    bot = (one - ax) * type(s0)(dots[b, base + n, h, w]) + ax * type(s0)(dots[b, base + n + 1, h, w])
+    out[b, ch, h, w] = out.dtype((one - ay) * top + ay * bot)
+
+
+@wp.kernel(enable_backward=False)
+def flow_interp_bwd(coords: wp.array4d(dtype=Any), grad: wp.array4d(dtype=Any), gdots: wp.array4d(dtype=Any),
+                    radius: int, s0: Any):
+    """gD[b, (l*n + ty)*n + tx] from the <= 4 window outputs whose corners include it."""
+    b, ch, h, w = wp.tid()
+    m = 2 * radius + 1
+    n = m + 1
+    l = ch // (n * n)
+    rem = ch - l * n * n
+    ty = rem // n
+    tx = rem - ty * n
+    s = _level_scale(s0, l)
+    ax = _frac(coords[b, 0, h, w], s)
+    ay = _frac(coords[b, 1, h, w], s)
+    one = type(s0)(1.0)
+    acc = type(s0)(0.0)
+    for i in range(2):
+        iy = ty - i
+        if iy >= 0 and iy < m:
+            wy = one - ay
+            if i == 1:
+                wy = ay
+            for j in range(2):
+                ix = tx - j
+                if ix >= 0 and ix < m:
+                    wx = one - ax
+                    if j == 1:
+                        wx = ax
+                    acc += wy * wx * type(s0)(grad[b, l * m * m + iy * m + ix, h, w])
+    gdots[b, ch, h, w] = gdots.dtype(acc)
+
+
+@wp.func
+def _grad_level(f2: wp.array4d(dtype=Any), g2: wp.array4d(dtype=Any), gdots: wp.array4d(dtype=Any),
+                b: int, c: int, h: int, w: int, f1v: Any, x0: int, y0: int, nrow: int, base: int, radius: int):
+    """Scatter ``gD * f1`` into ``g2`` and return ``sum gD * f2`` over this level's taps.
+
+    ``nrow`` rows of ``n = 2r+2`` taps starting at ``(y0, x0)`` (stereo: ``nrow = 1``)."""
+    n = 2 * radius + 2
+    acc = type(f1v)(0.0)
+    for ty in range(nrow):
+        y = y0 + ty
+        if y >= 0 and y < f2.shape[2]:
+            for tx in range(n):
+                x = x0 + tx
+                if x >= 0 and x < f2.shape[3]:
+                    gd = type(f1v)(gdots[b, base + ty * n + tx, h, w])
+                    acc += gd * type(f1v)(f2[b, c, y, x])
+                    wp.atomic_add(g2, b, c, y, x, g2.dtype(gd * f1v))
+    return acc
+
+
+@wp.kernel(enable_backward=False)
+def grad(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), gdots: wp.array4d(dtype=Any),
+         f0: wp.array4d(dtype=Any), fa: wp.array4d(dtype=Any), fb: wp.array4d(dtype=Any), fc: wp.array4d(dtype=Any),
+         g0: wp.array4d(dtype=Any), ga: wp.array4d(dtype=Any), gb: wp.array4d(dtype=Any), gc: wp.array4d(dtype=Any),
+         gf1: wp.array4d(dtype=Any), radius: int, l0: int, nl: int, flow: int, accumulate: int, s0: Any):
+    """Gradients of a group of ``nl <= 4`` levels starting at level ``l0`` (``s0 = 2**-l0``)."""
+    b, c, h, w = wp.tid()
+    n = 2 * radius + 2
+    nrow = 1
+    if flow != 0:
+        nrow = n
+    f1v = type(s0)(f1[b, c, h, w])
+    acc = type(s0)(0.0)
+    for l in range(nl):
+        s = _level_scale(s0, l)
+        x0 = int(wp.floor(type(s0)(coords[b, 0, h, w]) * s)) - radius
+        y0 = h
+        if flow != 0:
+            y0 = int(wp.floor(type(s0)(coords[b, 1, h, w]) * s)) - radius
+        base = (l0 + l) * nrow * n
+        if l == 0:
+            acc += _grad_level(f0, g0, gdots, b, c, h, w, f1v, x0, y0, nrow, base, radius)
+        elif l == 1:
+            acc += _grad_level(fa, ga, gdots, b, c, h, w, f1v, x0, y0, nrow, base, radius)
+        elif l == 2:
+            acc += _grad_level(fb, gb, gdots, b, c, h, w, f1v, x0, y0, nrow, base, radius)
+        else:
+            acc += _grad_level(fc, gc, gdots, b, c, h, w, f1v, x0, y0, nrow, base, radius)
+    if accumulate != 0:
+        acc += type(s0)(gf1[b, c, h, w])
+    gf1[b, c, h, w] = gf1.dtype(acc)
+
+
+def _dots_types(io, acc):
+    a = wp.array4d(dtype=io)
+    return {"f1": a, "coords": a, "f0": a, "fa": a, "fb": a, "fc": a, "dots": wp.array4d(dtype=acc),
+            "radius": int, "ch0": int, "s0": acc, "cscale": acc}
+
+
+def _interp_types(io, acc):
+    a = wp.array4d(dtype=io)
+    d = wp.array4d(dtype=acc)
+    return {"coords": a, "dots": d, "out": a, "grad": a, "gdots": d, "radius": int, "s0": acc}
+
+
+def _grad_types(io, acc):
+    a = wp.array4d(dtype=io)
+    g = wp.array4d(dtype=acc)
+    return {"f1": a, "coords": a, "gdots": wp.array4d(dtype=acc), "f0": a, "fa": a, "fb": a, "fc": a,
+            "g0": g, "ga": g, "gb": g, "gc": g, "gf1": a, "s0": acc}
+
+
+for _k in (stereo_dots, flow_dots):
+    _c.overload_all(_k, _dots_types)
+for _k in (stereo_interp, flow_interp):
+    _c.overload_all(_k, lambda io, acc: {k: v for k, v in _interp_types(io, acc).items() if k not in ("grad", "gdots")})
+for _k in (stereo_interp_bwd, flow_interp_bwd):
+    _c.overload_all(_k, lambda io, acc: {k: v for k, v in _interp_types(io, acc).items() if k not in ("dots", "out")})
+_c.overload_all(grad, _grad_types)

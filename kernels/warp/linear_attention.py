@@ -1,0 +1,115 @@
+"""Linear attention kernels (plain Warp), ``phi = elu + 1``.
+
+Shapes are 3-D ``(B, rows, cols)``. The state is kept as ``SZ = [S | z]`` ``(B, D, E+1)``
+(accumulator dtype): with ``Vext = [V | 1]`` one GEMM gives ``S = phi(K)^T V`` and
+``z = phi(K)^T 1`` together. Tiles: ``T x T`` outputs, ``TILE_K`` reduction steps.
+
+- ``state``: ``part[b, p] = phi(A_chunk)^T B_chunk`` over row chunk ``p`` (split-K so a
+  few output tiles still fill the GPU); the launcher sums the ``P`` partials.
+  Grid ``(B*P, ceil(D/T), ceil(E1/T))``. Padded rows give ``phi(0) * 0 = 0``.
+- ``attend``: ``out = (phi(Q) @ S) / (phi(Q) @ z + eps)``, grid ``(B, ceil(N/T), ceil(E/T))``.
+- ``rowstats`` (thread per row): ``den_n``, ``c_n = g_n . out_n / den_n``, writes
+  ``Gext = [g / den | -c]`` ``(B, N, E+1)``.
+- ``gemm_nt_dphi``: ``out = (X @ Y^T) * phi'(Z)`` (``gq`` from ``Gext, SZ, q``; ``gk`` from
+  ``Vext, gSZ, k``). ``gemm_phi_nn``: ``out = phi(A) @ Y[:, :E]`` (``gv = phi(K) @ gS``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from twins_rt._kernel_loader import warp_module
+
+_c = warp_module("common")
+
+T = wp.constant(64)
+TILE_K = wp.constant(32)
+
+
+@wp.kernel(enable_backward=False)
+def state(a: wp.array3d(dtype=Any), b: wp.array3d(dtype=Any), part: wp.array4d(dtype=Any),
+          steps: int, scale: Any):
+    bp, i, j = wp.tid()
+    nparts = part.shape[1]
+    bb = bp // nparts
+    p = bp - bb * nparts
+    acc = wp.tile_zeros(shape=(T, T), dtype=type(scale))
+    for s in range(steps):
+        m0 = (p * steps + s) * TILE_K
+        at = wp.tile_map(_c.phi, wp.tile_astype(wp.tile_load(a[bb], shape=(TILE_K, T), offset=(m0, i * T)), type(scale)))
+        bt = wp.tile_astype(wp.tile_load(b[bb], shape=(TILE_K, T), offset=(m0, j * T)), type(scale))
+        wp.tile_matmul(wp.tile_transpose(at), bt, acc)
+    wp.tile_store(part[bb, p], acc, offset=(i * T, j * T))
+
+
+@wp.kernel(enable_backward=False)
+def attend(q: wp.array3d(dtype=Any), sz: wp.array3d(dtype=Any), out: wp.array3d(dtype=Any), eps: Any):
+    b, i, j = wp.tid()
+    e = out.shape[2]
+    num = wp.tile_zeros(shape=(T, T), dtype=type(eps))
+    den = wp.tile_ones(shape=(T, 1), dtype=type(eps)) * eps
+    steps = (q.shape[2] + TILE_K - 1) // TILE_K
+    for s in range(steps):
+        qt = wp.tile_map(_c.phi, wp.tile_astype(wp.tile_load(q[b], shape=(T, TILE_K), offset=(i * T, s * TILE_K)), type(eps)))
+        st = wp.tile_load(sz[b], shape=(TILE_K, T), offset=(s * TILE_K, j * T))
+        zt = wp.tile_load(sz[b], shape=(TILE_K, 1), offset=(s * TILE_K, e))
+        wp.tile_matmul(qt, st, num)
+        wp.tile_matmul(qt, zt, den)
+    r = wp.tile_map(wp.div, num, wp.tile_broadcast(den, shape=(T, T)))
+    wp.tile_store(out[b], wp.tile_astype(r, out.dtype), offset=(i * T, j * T))
+
+
+@wp.kernel(enable_backward=False)
+def rowstats(q: wp.array3d(dtype=Any), sz: wp.array3d(dtype=Any), out: wp.array3d(dtype=Any),
+             g: wp.array3d(dtype=Any), gext: wp.array3d(dtype=Any), eps: Any):
+    b, n = wp.tid()
+    e = out.shape[2]
+    den = eps
+    for d in range(q.shape[2]):
+        den += _c.phi(type(eps)(q[b, n, d])) * sz[b, d, e]
+    c = type(eps)(0.0)
+    for k in range(e):
+        gv = type(eps)(g[b, n, k])
+        c += gv * type(eps)(out[b, n, k])
+        gext[b, n, k] = gext.dtype(gv / den)
+    gext[b, n, e] = gext.dtype(-c / den)
+
+
+@wp.kernel(enable_backward=False)
+def gemm_nt_dphi(x: wp.array3d(dtype=Any), y: wp.array3d(dtype=Any), z: wp.array3d(dtype=Any),
+                 out: wp.array3d(dtype=Any), scale: Any):
+    b, i, j = wp.tid()
+    acc = wp.tile_zeros(shape=(T, T), dtype=type(scale))
+    steps = (x.shape[2] + TILE_K - 1) // TILE_K
+    for s in range(steps):
+        xt = wp.tile_astype(wp.tile_load(x[b], shape=(T, TILE_K), offset=(i * T, s * TILE_K)), type(scale))
+        yt = wp.tile_load(y[b], shape=(T, TILE_K), offset=(j * T, s * TILE_K))
+        wp.tile_matmul(xt, wp.tile_transpose(yt), acc)
+    dz = wp.tile_map(_c.dphi, wp.tile_astype(wp.tile_load(z[b], shape=(T, T), offset=(i * T, j * T)), type(scale)))
+    wp.tile_store(out[b], wp.tile_astype(wp.tile_map(wp.mul, acc, dz), out.dtype), offset=(i * T, j * T))
+
+
+@wp.kernel(enable_backward=False)
+def gemm_phi_nn(a: wp.array3d(dtype=Any), y: wp.array3d(dtype=Any), out: wp.array3d(dtype=Any), scale: Any):
+    b, i, j = wp.tid()
+    acc = wp.tile_zeros(shape=(T, T), dtype=type(scale))
+    steps = (a.shape[2] + TILE_K - 1) // TILE_K
+    for s in range(steps):
+        at = wp.tile_map(_c.phi, wp.tile_astype(wp.tile_load(a[b], shape=(T, TILE_K), offset=(i * T, s * TILE_K)), type(scale)))
+        yt = wp.tile_load(y[b], shape=(TILE_K, T), offset=(s * TILE_K, j * T))
+        wp.tile_matmul(at, yt, acc)
+    wp.tile_store(out[b], wp.tile_astype(acc, out.dtype), offset=(i * T, j * T))
+
+
+def _a3(t):
+    return wp.array3d(dtype=t)
+
+
+_c.overload_all(state, lambda io, acc: {"a": _a3(io), "b": _a3(io), "part": wp.array4d(dtype=acc), "scale": acc})
+_c.overload_all(attend, lambda io, acc: {"q": _a3(io), "sz": _a3(acc), "out": _a3(io), "eps": acc})
+_c.overload_all(rowstats, lambda io, acc: {"q": _a3(io), "sz": _a3(acc), "out": _a3(io), "g": _a3(io),
+                                           "gext": _a3(io), "eps": acc})
+_c.overload_all(gemm_nt_dphi, lambda io, acc: {"x": _a3(io), "y": _a3(acc), "z": _a3(io), "out": _a3(io), "scale": acc})
+_c.overload_all(gemm_phi_nn, lambda io, acc: {"a": _a3(io), "y": _a3(acc), "out": _a3(io), "scale": acc})

@@ -1,0 +1,84 @@
+"""Warp launchers of linear attention (kernels: ``kernels/warp/linear_attention.py``).
+
+Forward: 2 kernel launches + 1 torch sum (split-K partials of ``SZ = phi(K)^T [V | 1]``,
+reduced deterministically) + ``attend``. Backward recomputes ``SZ`` and ``out`` and runs
+``rowstats``, ``state`` (``gSZ = phi(Q)^T Gext``), ``gemm_nt_dphi`` twice (gq, gk) and
+``gemm_phi_nn`` (gv). float16 I/O: state, partials and ``Gext`` scaling accumulate in
+float32 (``Gext`` itself is stored in the I/O dtype).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from twins_rt.ops import _warp_runtime as rt
+
+_TARGET_BLOCKS = 264  # ~2 blocks per H100 SM for the split-K state GEMM
+
+
+def _sz(a: torch.Tensor, b1: torch.Tensor) -> torch.Tensor:
+    """``phi(a)^T b1`` per batch, ``(B, D, E1)`` in the accumulator dtype."""
+    k = rt.kernels("linear_attention")
+    bsz, m, d = a.shape
+    e1 = b1.shape[2]
+    tiles = rt.cdiv(d, k.T) * rt.cdiv(e1, k.T)
+    ksteps = rt.cdiv(m, k.TILE_K)
+    parts = 1 if a.device.type == "cpu" else max(1, min(ksteps, rt.cdiv(_TARGET_BLOCKS, bsz * tiles)))
+    steps = rt.cdiv(ksteps, parts)
+    parts = rt.cdiv(ksteps, steps)
+    part = torch.empty((bsz, parts, d, e1), device=a.device, dtype=rt.acc_dtype(a.dtype))
+    rt.launch_tiled(k.state, (bsz * parts, rt.cdiv(d, k.T), rt.cdiv(e1, k.T)),
+                    [rt.arr(a), rt.arr(b1), rt.arr(part), steps, rt.acc(a.dtype, 1.0)], a.device)
+    return part[:, 0] if parts == 1 else part.sum(1)
+
+
+def _ones_col(v: torch.Tensor) -> torch.Tensor:
+    return torch.cat([v, v.new_ones(v.shape[:2] + (1,))], dim=2)
+
+
+def _attend(q: torch.Tensor, sz: torch.Tensor, e: int, eps: float) -> torch.Tensor:
+    k = rt.kernels("linear_attention")
+    b, n, _ = q.shape
+    out = torch.empty((b, n, e), device=q.device, dtype=q.dtype)
+    rt.launch_tiled(k.attend, (b, rt.cdiv(n, k.T), rt.cdiv(e, k.T)),
+                    [rt.arr(q), rt.arr(sz), rt.arr(out), rt.acc(q.dtype, eps)], q.device)
+    return out
+
+
+def forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, eps: float) -> torch.Tensor:
+    """``(B,N,D), (B,M,D), (B,M,E) -> (B,N,E)``."""
+    sz = _sz(k, _ones_col(v))
+    return _attend(q, sz, v.shape[2], eps)
+
+
+def backward(grad: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *,
+             needs_grad: tuple[bool, ...], eps: float) -> tuple[torch.Tensor | None, ...]:
+    """``(gq, gk, gv)``."""
+    kk = rt.kernels("linear_attention")
+    b, n, d = q.shape
+    e = v.shape[2]
+    dev = q.device
+    vext = _ones_col(v)
+    sz = _sz(k, vext)
+    out = _attend(q, sz, e, eps)
+    gext = torch.empty((b, n, e + 1), device=dev, dtype=q.dtype)
+    rt.launch(kk.rowstats, (b, n), [rt.arr(q), rt.arr(sz), rt.arr(out), rt.arr(grad), rt.arr(gext),
+                                   rt.acc(q.dtype, eps)], dev)
+    one = rt.acc(q.dtype, 1.0)
+    gq = gk = gv = None
+    if needs_grad[0]:
+        gq = torch.empty_like(q)
+        rt.launch_tiled(kk.gemm_nt_dphi, (b, rt.cdiv(n, kk.T), rt.cdiv(d, kk.T)),
+                        [rt.arr(gext), rt.arr(sz), rt.arr(q), rt.arr(gq), one], dev)
+    if needs_grad[1] or needs_grad[2]:
+        gsz = _sz(q, gext)
+        m = k.shape[1]
+        if needs_grad[1]:
+            gk = torch.empty_like(k)
+            rt.launch_tiled(kk.gemm_nt_dphi, (b, rt.cdiv(m, kk.T), rt.cdiv(d, kk.T)),
+                            [rt.arr(vext), rt.arr(gsz), rt.arr(k), rt.arr(gk), one], dev)
+        if needs_grad[2]:
+            gv = torch.empty_like(v)
+            rt.launch_tiled(kk.gemm_phi_nn, (b, rt.cdiv(m, kk.T), rt.cdiv(e, kk.T)),
+                            [rt.arr(k), rt.arr(gsz), rt.arr(gv), one], dev)
+    return gq, gk, gv
