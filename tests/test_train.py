@@ -1,0 +1,159 @@
+"""Pseudo-label threshold, EMA, checkpoints, and tiny supervised / semi-supervised runs that resume exactly."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import pytest
+import torch
+
+from twins_rt.data import DataConfig
+from twins_rt.train import EMATeacher, ModelConfig, TrainConfig, load_checkpoint, pseudo_label_mask, quantile_threshold, save_checkpoint
+from twins_rt.train.logs import read_jsonl
+from twins_rt.train.pseudo import selected_share
+
+# the smallest model the model code offers: timm's ConvNeXt atto and one-layer decoders
+TINY = dict(pixel_decoder_layers=1, decoder_layers=1, decoder_dim=32, num_queries=4, decoder_heads=2, pixel_decoder_ffn=32,
+            decoder_ffn=32, hidden_dim=16, uncertainty_k=2, uncertainty_hidden=8, corr_levels=2, corr_radius=2)
+
+
+def tiny_config(tmp_path, name: str, *, mode: str = "supervised", steps: int = 3, **kw) -> TrainConfig:
+    args = dict(
+        model=ModelConfig(backbone="atto", backend="torch", iters=2, options=TINY),
+        data=DataConfig(options={"num_samples": 3, "size": [32, 80], "num_objects": [1, 2]}),
+        mode=mode, steps=steps, batch_size=1, crop=(32, 64), out_dir=str(tmp_path / name), log_interval=1,
+        checkpoint_interval=10, loss_options={"num_points": 64}, progress=False, ema_decay=0.9,
+    )
+    return TrainConfig(**{**args, **kw})
+
+
+# ----------------------------------------------------------------------------- threshold
+def test_threshold_by_hand():
+    u = torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0]).view(1, 1, 1, 5)
+    # median 3, mean absolute deviation 6 / 5
+    assert quantile_threshold(u, 0.5).item() == pytest.approx(3.0)
+    assert quantile_threshold(u, 0.75).item() == pytest.approx(3.0 + 1.2 * math.log(0.5))
+    assert pseudo_label_mask(u, 0.5).view(-1).tolist() == [True, True, False, False, False]
+    assert quantile_threshold(u.repeat(3, 1, 1, 1), 0.1).shape == (3,)
+    with pytest.raises(ValueError, match="alpha"):
+        quantile_threshold(u, 1.0)
+    with pytest.raises(ValueError, match="u"):
+        quantile_threshold(u[0], 0.5)
+
+
+@pytest.mark.parametrize("alpha", [0.0, 0.2, 0.5, 0.8, 0.95])
+def test_threshold_share_on_laplace_maps(alpha):
+    # For u ~ Laplace(mu, b): F(tau) = 1 - alpha if alpha >= 1/2, else 1 - 1 / (4 (1 - alpha)).
+    g = torch.Generator().manual_seed(0)
+    mu = torch.tensor([0.5, 2.0, 10.0]).view(3, 1, 1, 1)
+    b = torch.tensor([0.1, 1.0, 3.0]).view(3, 1, 1, 1)
+    e = torch.empty(3, 1, 200, 200).exponential_(generator=g)
+    sign = torch.where(torch.rand(3, 1, 200, 200, generator=g) < 0.5, -1.0, 1.0)
+    u = mu + b * sign * e
+    share = pseudo_label_mask(u, alpha).float().mean(dim=(1, 2, 3))
+    expected = selected_share(alpha)
+    assert expected == pytest.approx(1 - alpha if alpha >= 0.5 else 1 - 1 / (4 * (1 - alpha)))
+    assert torch.allclose(share, torch.full((3,), expected), atol=0.01), (share, expected)
+    valid = torch.zeros_like(u, dtype=torch.bool)
+    valid[..., :100, :] = True
+    m = pseudo_label_mask(u, alpha, valid)
+    assert not m[..., 100:, :].any()
+    assert torch.allclose(m[..., :100, :].float().mean(dim=(1, 2, 3)), torch.full((3,), expected), atol=0.015)
+
+
+# ----------------------------------------------------------------------------- EMA, checkpoint
+def test_ema_update():
+    s = torch.nn.Linear(2, 2)
+    t = EMATeacher(s, decay=0.75)
+    w0 = t.module.weight.clone()
+    with torch.no_grad():
+        s.weight.add_(1.0)
+    t.update(s)
+    assert torch.allclose(t.module.weight, 0.75 * w0 + 0.25 * s.weight)
+    assert not t.module.weight.requires_grad and not t.module.training
+
+
+def test_checkpoint_atomic_and_safe(tmp_path):
+    path = save_checkpoint(tmp_path / "c.pt", {"model": {"w": torch.ones(2)}, "step": 3})
+    assert path.exists() and not (tmp_path / "c.pt.tmp").exists()
+    assert load_checkpoint(path)["step"] == 3
+    torch.save({"model": {}, "evil": os.system}, tmp_path / "bad.pt")
+    with pytest.raises(Exception):
+        load_checkpoint(tmp_path / "bad.pt")  # weights_only refuses arbitrary objects
+    with pytest.raises(FileNotFoundError, match="nope.pt"):
+        load_checkpoint(tmp_path / "nope.pt")
+
+
+def test_config_checks(tmp_path):
+    with pytest.raises(ValueError, match="TrainConfig.mode"):
+        tiny_config(tmp_path, "x", mode="unsup")
+    with pytest.raises(ValueError, match="TrainConfig.crop"):
+        tiny_config(tmp_path, "x", crop=(30, 64))
+    cfg = tiny_config(tmp_path, "x")
+    assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    with pytest.raises(ValueError, match="unknown fields"):
+        TrainConfig.from_dict({"stepz": 1})
+
+
+# ----------------------------------------------------------------------------- tiny runs
+def _flat(state: dict) -> dict:
+    out = {}
+    for k, v in state.items():
+        if isinstance(v, dict):
+            out.update({f"{k}.{kk}": vv for kk, vv in _flat(v).items()})
+        else:
+            out[k] = v
+    return out
+
+
+def _same(a, b) -> bool:
+    if torch.is_tensor(a):
+        return torch.equal(a, b)
+    return a == b
+
+
+@pytest.mark.parametrize("mode", ["supervised", "semi"])
+def test_tiny_run_resumes_exactly(tmp_path, mode):
+    from twins_rt.train import Trainer, train
+
+    full = train(tiny_config(tmp_path, "full", mode=mode, steps=3, keep_every=2))
+    assert full.steps == 3 and full.checkpoint.exists() and full.curve.stat().st_size > 0
+    log_full = read_jsonl(full.log)
+    assert [r["step"] for r in log_full] == [1, 2, 3] and all(math.isfinite(r["loss"]) for r in log_full)
+    if mode == "semi":
+        assert all(0.0 <= r["pseudo_share"] <= 1.0 for r in log_full)
+    ckpt = load_checkpoint(tmp_path / "full" / "checkpoint_0000002.pt")
+    assert ckpt["step"] == 2 and (ckpt["teacher"] is not None) == (mode == "semi")
+
+    resumed = Trainer(tiny_config(tmp_path, "resumed", mode=mode, steps=3, resume=str(tmp_path / "full" / "checkpoint_0000002.pt")))
+    state = resumed.state_dict()
+    assert state["step"] == 2
+    for part in ("model", "optimizer", "scheduler", "scaler", "teacher"):
+        if ckpt[part] is None:
+            assert state[part] is None
+            continue
+        a, b = _flat(ckpt[part]), _flat(state[part])
+        assert a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a), part
+    assert torch.equal(state["rng"][0]["torch"], ckpt["rng"][0]["torch"])
+    out = resumed.run()
+    log_res = read_jsonl(out.log)
+    assert [r["step"] for r in log_res] == [3]
+    for k in ("loss", "loss_geometry", "loss_parsing"):
+        assert log_res[0][k] == pytest.approx(log_full[-1][k], rel=1e-5, abs=1e-6), k
+    final_a = load_checkpoint(full.checkpoint)["model"]
+    final_b = load_checkpoint(out.checkpoint)["model"]
+    assert all(torch.allclose(final_a[k].float(), final_b[k].float(), rtol=1e-4, atol=1e-6) for k in final_a)
+
+
+def test_profiles_load():
+    from pathlib import Path
+
+    import twins_rt.train
+
+    folder = Path(twins_rt.train.__file__).parent / "profiles"
+    sup = TrainConfig.from_toml(folder / "vkitti2_supervised.toml")
+    semi = TrainConfig.from_toml(folder / "cityscapes_semi.toml")
+    assert sup.mode == "supervised" and sup.crop == (256, 512) and sup.data.name == "vkitti2" and sup.lr == 1e-4
+    assert semi.mode == "semi" and semi.crop == (512, 1024) and semi.model.num_classes == 19

@@ -1,0 +1,76 @@
+"""``twins-rt eval``: metrics (EPE / D1, mIoU / mFSc, mAP / AP50) as JSON, plus pictures.
+
+With ``--checkpoint`` the model settings come from the checkpoint's training config (flags
+override them); without one a randomly initialised model is evaluated (a smoke test of the
+pipeline). ``--teacher`` evaluates the EMA teacher of a semi-supervised checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+
+from twins_rt.commands.train import add_data_arguments, add_model_arguments, data_overrides, merge, model_overrides
+
+NAME = "eval"
+HELP = "evaluate a checkpoint: EPE/D1, mIoU/mFSc, mAP/AP50 as JSON; colour maps, overlays, uncertainty and pseudo-label pictures"
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", help="checkpoint written by `twins-rt train` (or a bare state dict)")
+    p.add_argument("--teacher", action="store_true", help="evaluate the checkpoint's EMA teacher")
+    p.add_argument("--out", help="folder for metrics.json and pictures/")
+    p.add_argument("--pictures", type=int, default=4, help="number of images to draw (0: none)")
+    p.add_argument("--batch-size", type=int, default=1)
+    p.add_argument("--max-samples", type=int, help="evaluate the first N samples only")
+    p.add_argument("--alpha", type=float, default=0.5, help="alpha of the pseudo-label pictures")
+    p.add_argument("--device", help="cpu | cuda (default: cuda when available)")
+    p.add_argument("--amp", action="store_true", help="autocast on GPU")
+    add_model_arguments(p)
+    add_data_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from twins_rt.data.registry import DataConfig, build_dataset
+    from twins_rt.eval.runner import EvalConfig, evaluate
+    from twins_rt.train.checkpoint import load_checkpoint, model_state
+    from twins_rt.train.config import ModelConfig
+    from twins_rt.train.loop import build_model
+
+    state, model_d, data_d = None, ModelConfig().__dict__.copy(), DataConfig(split="val").__dict__.copy()
+    if args.checkpoint:
+        state = load_checkpoint(args.checkpoint)
+        saved = state.get("config") or {}
+        model_d = merge(model_d, saved.get("model", {}))
+        data_d = merge(data_d, {k: v for k, v in saved.get("data", {}).items() if k != "split"})
+    model_d = merge(model_d, model_overrides(args))
+    data_d = merge(data_d, data_overrides(args))
+    if args.geometry is None:
+        data_d["task"] = model_d["geometry"]
+    if model_d["parsing"] == "instance":
+        data_d["instances"] = True
+    mc, dc = ModelConfig(**model_d), DataConfig(**data_d)
+    dataset = build_dataset(dc)
+    model = build_model(mc, dataset)
+    if state is not None:
+        if args.teacher:
+            if state.get("teacher") is None:
+                raise SystemExit(f"--teacher: {args.checkpoint} has no EMA teacher (not a semi-supervised checkpoint)")
+            model.load_state_dict(state["teacher"])
+        else:
+            model.load_state_dict(model_state(state))
+    else:
+        log.warning("no --checkpoint: evaluating a randomly initialised model")
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    cfg = EvalConfig(iters=mc.iters, batch_size=args.batch_size, device=device, amp=args.amp, out_dir=args.out,
+                     num_pictures=args.pictures, alpha=args.alpha, max_samples=args.max_samples)
+    metrics = evaluate(model, dataset, cfg)
+    clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in metrics.items() if k not in ("iou", "fsc")}
+    print(json.dumps(clean, indent=2))
+    return 0

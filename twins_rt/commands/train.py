@@ -1,0 +1,168 @@
+"""``twins-rt train``: supervised pre-training or semi-supervised training (see :mod:`twins_rt.train.loop`).
+
+Settings come from an optional TOML profile (``--config``) and the flags, which win. Multi-GPU:
+``torchrun --nproc_per_node N -m twins_rt.cli train ...`` (one process per GPU, DDP).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+
+NAME = "train"
+HELP = "train TwInS (supervised or semi-supervised with an EMA teacher); synthetic data by default"
+
+log = logging.getLogger(__name__)
+
+# -- argument helpers shared with the ``eval`` command (argparse stays in twins_rt.commands) --
+
+
+def parse_kv(items: list[str] | None, flag: str) -> dict:
+    """``["a=1", "b=[2, 3]", "c=text"]`` -> ``{"a": 1, "b": [2, 3], "c": "text"}`` (JSON values, else strings)."""
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise SystemExit(f"{flag}: expected KEY=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
+
+
+def add_model_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("model")
+    g.add_argument("--backbone", help="tiny | small | base | large (or atto | femto | pico | nano)")
+    g.add_argument("--geometry", choices=("stereo", "flow"), help="geometry task (also the data task)")
+    g.add_argument("--parsing", choices=("semantic", "instance"))
+    g.add_argument("--num-classes", type=int, help="parsing classes (default: the dataset's)")
+    g.add_argument("--backend", help="twins_rt.ops backend (default: auto)")
+    g.add_argument("--iters", type=int, help="refinement iterations")
+    g.add_argument("--model-opt", action="append", metavar="KEY=VALUE", help="any other create_model argument (repeatable)")
+
+
+def add_data_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("data")
+    g.add_argument("--data", help="synthetic (default) | vkitti2 | cityscapes | kitti2015")
+    g.add_argument("--root", help="dataset root folder (real datasets)")
+    g.add_argument("--split", help="train | val | all (| test for Cityscapes)")
+    g.add_argument("--instances", action="store_true", default=None, help="read instance labels")
+    g.add_argument("--geometry-labels", dest="geometry_labels", action="store_true", default=None,
+                   help="read optional geometry labels (Cityscapes SGM disparity; KITTI reads them by default)")
+    g.add_argument("--no-geometry-labels", dest="geometry_labels", action="store_false")
+    g.add_argument("--data-opt", action="append", metavar="KEY=VALUE", help="dataset keyword argument (repeatable)")
+
+
+def model_overrides(args: argparse.Namespace) -> dict:
+    d = {k: getattr(args, k) for k in ("backbone", "geometry", "parsing", "num_classes", "backend", "iters")
+         if getattr(args, k) is not None}
+    opts = parse_kv(args.model_opt, "--model-opt")
+    if opts:
+        d["options"] = opts
+    return d
+
+
+def data_overrides(args: argparse.Namespace) -> dict:
+    d = {}
+    if args.data is not None:
+        d["name"] = args.data
+    for k in ("root", "split", "instances", "geometry_labels"):
+        if getattr(args, k) is not None:
+            d[k] = getattr(args, k)
+    if args.geometry is not None:
+        d["task"] = args.geometry
+    if args.parsing == "instance":
+        d["instances"] = True
+    opts = parse_kv(args.data_opt, "--data-opt")
+    if opts:
+        d["options"] = opts
+    return d
+
+
+def merge(base: dict, over: dict) -> dict:
+    """Recursive dict merge (``over`` wins; nested ``options`` dicts merge key by key)."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+_SCALARS = {
+    "mode": "mode", "steps": "steps", "batch_size": "batch_size", "lr": "lr", "weight_decay": "weight_decay",
+    "alpha": "alpha", "ema_decay": "ema_decay", "out": "out_dir", "resume": "resume", "init": "init",
+    "log_interval": "log_interval", "checkpoint_interval": "checkpoint_interval", "keep_every": "keep_every",
+    "seed": "seed", "workers": "num_workers", "device": "device", "grad_clip": "grad_clip", "schedule": "schedule",
+    "amp": "amp", "progress": "progress",
+}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", help="TOML profile (TrainConfig fields, [model], [data] tables)")
+    p.add_argument("--mode", choices=("supervised", "semi"))
+    p.add_argument("--steps", type=int)
+    p.add_argument("--batch-size", type=int, help="per process")
+    p.add_argument("--lr", type=float)
+    p.add_argument("--weight-decay", type=float)
+    p.add_argument("--schedule", choices=("constant", "onecycle"))
+    p.add_argument("--grad-clip", type=float)
+    p.add_argument("--crop", type=int, nargs=2, metavar=("H", "W"))
+    p.add_argument("--no-crop", action="store_true", help="train on full images")
+    p.add_argument("--alpha", type=float, help="pseudo-label confidence percentile (semi mode)")
+    p.add_argument("--ema-decay", type=float)
+    p.add_argument("--no-amp", dest="amp", action="store_false", default=None, help="float32 on GPU")
+    p.add_argument("--out", help="output folder (checkpoints, log.jsonl, loss_curve.png)")
+    p.add_argument("--resume", help="checkpoint to resume (same state: model, optimiser, scaler, teacher, step, RNG)")
+    p.add_argument("--init", help="weights to start from (e.g. the supervised teacher for --mode semi)")
+    p.add_argument("--log-interval", type=int)
+    p.add_argument("--checkpoint-interval", type=int)
+    p.add_argument("--keep-every", type=int, help="also keep checkpoint_<step>.pt every N steps")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--workers", type=int, help="data-loader workers")
+    p.add_argument("--device", help="cpu | cuda (default: cuda when available)")
+    p.add_argument("--no-progress", dest="progress", action="store_false", default=None)
+    p.add_argument("--loss-opt", action="append", metavar="KEY=VALUE", help="TwinsLoss keyword argument (repeatable)")
+    add_model_arguments(p)
+    add_data_arguments(p)
+
+
+def build_config(args: argparse.Namespace):
+    """Turn the namespace into a :class:`TrainConfig` (profile first, flags on top)."""
+    import tomllib
+
+    from twins_rt.train.config import TrainConfig
+
+    base = TrainConfig().to_dict()
+    if args.config:
+        with open(args.config, "rb") as f:
+            base = merge(base, tomllib.load(f))
+    over = {field: getattr(args, attr) for attr, field in _SCALARS.items() if getattr(args, attr) is not None}
+    if args.crop is not None:
+        over["crop"] = list(args.crop)
+    if args.no_crop:
+        over["crop"] = None
+    loss_opts = parse_kv(args.loss_opt, "--loss-opt")
+    if loss_opts:
+        over["loss_options"] = loss_opts
+    over["model"] = model_overrides(args)
+    over["data"] = data_overrides(args)
+    d = merge(base, over)
+    if "geometry" in d["model"] and "task" not in over["data"] and args.config is None:
+        d["data"]["task"] = d["model"]["geometry"]
+    return TrainConfig.from_dict(d)
+
+
+def run(args: argparse.Namespace) -> int:
+    from twins_rt.train.loop import train
+
+    config = build_config(args)
+    log.info("training %s for %d steps on %s (%s) -> %s", config.mode, config.steps, config.data.name, config.data.task, config.out_dir)
+    result = train(config)
+    log.info("done: %d steps, last %s", result.steps, {k: round(v, 4) for k, v in result.last.items() if isinstance(v, float)})
+    if result.checkpoint is not None:
+        log.info("checkpoint %s, log %s, curve %s", result.checkpoint, result.log, result.curve)
+    return 0
+
+
+__all__ = ["NAME", "HELP", "add_arguments", "run", "build_config", "add_model_arguments", "add_data_arguments",
+           "model_overrides", "data_overrides", "merge", "parse_kv"]

@@ -1,0 +1,358 @@
+"""The training loop: supervised pre-training and semi-supervised training with an EMA teacher.
+
+One :class:`Trainer` holds the model (DDP-wrapped when ``WORLD_SIZE > 1``), AdamW, the LR
+schedule, the AMP GradScaler, the EMA teacher (semi mode) and the step counter.
+
+Data order (decision): batches are a pure function of ``(seed, step, rank)``. The global
+sample position ``p = (step * world + rank) * batch + j`` picks ``perm_e[p mod N]`` with
+``perm_e`` a permutation seeded by ``(seed, e = p // N)`` (epochs without replacement, ranks
+disjoint), and the augmentation of that sample draws from a generator seeded by
+``(seed, p)``. Resuming at step s therefore replays exactly the batches an uninterrupted
+run would see, with any number of loader workers and no sampler state in the checkpoint.
+
+Semi-supervised step (paper Sect. III-D): the teacher (EMA of the student, eval mode,
+no grad) predicts on the weak view; its last iteration is the pseudo label wherever its
+uncertainty is below the per-image tau (:func:`pseudo_label_mask`); the student is trained
+on the strong view (same crop) with the geometry losses against the pseudo labels
+(geometry ground truth in the data is NOT used in this mode) and the parsing loss against
+the parsing labels, wherever the data has them. The teacher is updated after every
+optimiser step.
+
+A step whose gradient norm is not finite is skipped (no optimiser or EMA update, logged);
+the decision is the same on every rank because DDP all-reduces the gradients first.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from twins_rt.data.augment import WeakStrongViews, collate, train_transform
+from twins_rt.data.registry import build_dataset
+from twins_rt.train.checkpoint import load_checkpoint, model_state, rng_state, save_checkpoint, set_rng_state
+from twins_rt.train.config import ModelConfig, TrainConfig
+from twins_rt.train.ema import EMATeacher
+from twins_rt.train.logs import JsonlLog, plot_loss_curve
+from twins_rt.train.objective import Objective
+from twins_rt.train.pseudo import pseudo_label_mask
+
+log = logging.getLogger(__name__)
+
+
+# ----------------------------------------------------------------------------- data order
+class StepBatches(torch.utils.data.Dataset):
+    """``batches[step]`` = the (collated) batch of ``step`` for this rank; see the module docstring."""
+
+    def __init__(self, dataset, *, batch_size: int, seed: int, rank: int, world: int, crop, mode: str) -> None:
+        self.dataset = dataset
+        self.batch_size = batch_size
+        self.seed = seed
+        self.rank = rank
+        self.world = world
+        self.semi = mode == "semi"
+        self.transform = WeakStrongViews(crop_size=crop) if self.semi else train_transform(crop)
+        self._perm_epoch, self._perm = -1, None
+
+    def __len__(self) -> int:
+        return 2**62
+
+    def _index(self, p: int) -> int:
+        n = len(self.dataset)
+        e = p // n
+        if e != self._perm_epoch:
+            self._perm = np.random.default_rng([self.seed, e]).permutation(n)
+            self._perm_epoch = e
+        return int(self._perm[p % n])
+
+    def __getitem__(self, step: int):
+        samples = []
+        for j in range(self.batch_size):
+            p = (step * self.world + self.rank) * self.batch_size + j
+            g = torch.Generator().manual_seed(int(np.random.SeedSequence([self.seed, p, 1]).generate_state(1, np.uint64)[0] >> 1))
+            samples.append(self.transform(self.dataset[self._index(p)], g))
+        if self.semi:
+            return collate([w for w, _ in samples]), collate([s for _, s in samples])
+        return collate(samples)
+
+
+def _to(batch: dict, device: torch.device) -> dict:
+    out = {}
+    for k, v in batch.items():
+        if torch.is_tensor(v):
+            out[k] = v.to(device, non_blocking=True)
+        elif k == "instances":
+            out[k] = [{kk: vv.to(device) for kk, vv in inst.items()} for inst in v]
+        else:
+            out[k] = v
+    return out
+
+
+# ----------------------------------------------------------------------------- distributed
+@dataclass
+class DistInfo:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+    created: bool = False
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def setup_distributed(device: str | None) -> DistInfo:
+    """Join the torchrun process group when ``WORLD_SIZE > 1`` (NCCL on CUDA, gloo on CPU)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return DistInfo()
+    rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
+    created = False
+    if not dist.is_initialized():
+        use_cuda = torch.cuda.is_available() and (device is None or device.startswith("cuda"))
+        dist.init_process_group(backend="nccl" if use_cuda else "gloo")
+        created = True
+    return DistInfo(rank=rank, world=world, local_rank=local, created=created)
+
+
+# ----------------------------------------------------------------------------- trainer
+@dataclass
+class TrainResult:
+    steps: int
+    last: dict
+    checkpoint: Path | None
+    log: Path | None
+    curve: Path | None
+
+
+def build_model(mc: ModelConfig, dataset=None) -> nn.Module:
+    """:func:`twins_rt.create_model` from a :class:`ModelConfig`; ``num_classes=None`` and, for
+    instance parsing, ``thing_classes`` come from the dataset."""
+    import twins_rt
+
+    num_classes = mc.num_classes if mc.num_classes is not None else getattr(dataset, "num_classes", None)
+    if num_classes is None:
+        raise ValueError("ModelConfig.num_classes: expected an int (the dataset does not say), got None")
+    opts = dict(mc.options)
+    if mc.parsing == "instance" and "thing_classes" not in opts and hasattr(dataset, "thing_classes"):
+        opts["thing_classes"] = tuple(dataset.thing_classes)
+    return twins_rt.create_model(mc.backbone, geometry=mc.geometry, parsing=mc.parsing, num_classes=num_classes,
+                                 backend=mc.backend, **opts)
+
+
+def _identity(batch):
+    return batch
+
+
+def _unwrap(m: nn.Module) -> nn.Module:
+    return m.module if isinstance(m, nn.parallel.DistributedDataParallel) else m
+
+
+class Trainer:
+    """Build the model, optimiser, schedule, scaler and teacher of ``config``; resume when asked.
+
+    Args:
+        config: the run's settings.
+        model: an already built model following ``spec/model.md`` (tests pass tiny ones);
+            default :func:`twins_rt.create_model` from ``config.model``.
+        objective: the loss (``Objective`` from :mod:`twins_rt.train.objective` by default).
+    """
+
+    def __init__(self, config: TrainConfig, *, model: nn.Module | None = None, objective: Objective | None = None) -> None:
+        self.config = config
+        self.dist = setup_distributed(config.device)
+        if config.device is not None:
+            dev = torch.device(config.device)
+        else:
+            dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        if dev.type == "cuda" and self.dist.world > 1:
+            dev = torch.device("cuda", self.dist.local_rank)
+            torch.cuda.set_device(dev)
+        self.device = dev
+        torch.manual_seed(config.seed)
+        np.random.seed(config.seed)
+        self.dataset = build_dataset(config.data)
+        if len(self.dataset) == 0:
+            raise ValueError(f"TrainConfig.data: the dataset {config.data.name!r} ({config.data.split}) is empty")
+        if model is None:
+            model = build_model(config.model, self.dataset)
+        model = model.to(dev)
+        if config.init is not None:
+            model.load_state_dict(model_state(load_checkpoint(config.init)))
+        self.model = model
+        mcfg = getattr(model, "config", None)
+        self.objective = objective if objective is not None else Objective(
+            num_classes=getattr(mcfg, "num_classes", config.model.num_classes), parsing=getattr(mcfg, "parsing", config.model.parsing),
+            geometry_weight=config.geometry_weight, uncertainty_weight=config.uncertainty_weight,
+            parsing_weight=config.parsing_weight, loss_options=config.loss_options,
+        )
+        self.teacher = EMATeacher(model, decay=config.ema_decay) if config.mode == "semi" else None
+        self.optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, eps=config.eps, weight_decay=config.weight_decay)
+        steps = max(config.steps, 1)
+        if config.schedule == "onecycle":
+            warm = max(1, int(0.01 * steps))
+            fn = lambda s: (s + 1) / warm if s < warm else max(0.0, (steps - s) / max(steps - warm, 1))  # noqa: E731
+        else:
+            fn = lambda s: 1.0  # noqa: E731
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, fn)
+        self.amp = config.amp and dev.type == "cuda"
+        self.amp_dtype = torch.bfloat16 if config.amp_dtype == "bfloat16" else torch.float16
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp and self.amp_dtype == torch.float16)
+        self.step = 0
+        if config.resume is not None:
+            self.load(config.resume)
+        if self.dist.world > 1:
+            ids = [dev.index] if dev.type == "cuda" else None
+            self.model = nn.parallel.DistributedDataParallel(model, device_ids=ids, find_unused_parameters=config.find_unused_parameters)
+        self.out_dir = Path(config.out_dir)
+
+    # -- state ------------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        rng = rng_state()
+        if self.dist.world > 1:
+            all_rng = [None] * self.dist.world
+            dist.all_gather_object(all_rng, rng)
+        else:
+            all_rng = [rng]
+        return {
+            "model": _unwrap(self.model).state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "scaler": self.scaler.state_dict(),
+            "teacher": self.teacher.state_dict() if self.teacher is not None else None,
+            "step": self.step,
+            "rng": all_rng,
+            "config": self.config.to_dict(),
+        }
+
+    def load(self, path: str | Path) -> None:
+        """Resume: model, optimiser, scheduler, scaler, teacher, step and this rank's RNG states."""
+        state = load_checkpoint(path, map_location=self.device)
+        _unwrap(self.model).load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        if state.get("scaler"):
+            self.scaler.load_state_dict(state["scaler"])
+        if self.teacher is not None:
+            if state.get("teacher") is not None:
+                self.teacher.load_state_dict(state["teacher"])
+            else:  # resuming a supervised checkpoint in semi mode: the teacher starts as the student
+                self.teacher.load_state_dict(state["model"])
+        self.step = int(state["step"])
+        rngs = state["rng"]
+        if len(rngs) == self.dist.world:
+            set_rng_state(rngs[self.dist.rank])
+        else:
+            log.warning("resume: checkpoint has RNG states of %d process(es), this run has %d; reseeding", len(rngs), self.dist.world)
+            torch.manual_seed(self.config.seed + 1000 * self.step + self.dist.rank)
+
+    def save(self, path: str | Path) -> Path | None:
+        state = self.state_dict()  # collective under DDP: every rank calls it
+        out = save_checkpoint(path, state) if self.dist.main else None
+        if self.dist.world > 1:
+            dist.barrier()
+        return out
+
+    # -- one step -----------------------------------------------------------------------------------
+    def _autocast(self):
+        return torch.autocast(device_type=self.device.type, dtype=self.amp_dtype, enabled=self.amp)
+
+    def train_step(self, batch) -> dict:
+        """One optimiser step on ``batch`` (a collated dict, or ``(weak, strong)`` in semi mode)."""
+        cfg = self.config
+        self.model.train()
+        extra: dict = {}
+        if cfg.mode == "semi":
+            weak, strong = (_to(b, self.device) for b in batch)
+            with torch.no_grad(), self._autocast():
+                tout = self.teacher.module(weak["target"], weak["source"], iters=cfg.model.iters)
+            pseudo = tout["geometry"][-1].float().detach()
+            mask = pseudo_label_mask(tout["uncertainty"].float(), cfg.alpha)
+            extra["pseudo_share"] = float(mask.float().mean())
+            data, geo_target, geo_valid = strong, pseudo, mask
+        else:
+            data = _to(batch, self.device)
+            key = "disparity" if "disparity" in data else "flow"
+            geo_target, geo_valid = data[key], data["valid"]
+        with self._autocast():
+            out = self.model(data["target"], data["source"], iters=cfg.model.iters)
+        losses = self.objective(out, data, geometry_target=geo_target, geometry_valid=geo_valid)
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(losses["loss"]).backward()
+        self.scaler.unscale_(self.optimizer)
+        gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+        finite = bool(torch.isfinite(gnorm))
+        if self.scaler.is_enabled() or finite:
+            self.scaler.step(self.optimizer)  # skips by itself on inf/nan when enabled
+            self.scaler.update()
+            self.scheduler.step()
+            if self.teacher is not None:
+                self.teacher.update(_unwrap(self.model))
+        else:
+            log.warning("step %d: non-finite gradient norm, step skipped", self.step + 1)
+            self.optimizer.zero_grad(set_to_none=True)
+        self.step += 1
+        rec = {k: float(v.detach()) for k, v in losses.items()}
+        rec.update(extra, grad_norm=float(gnorm), lr=self.scheduler.get_last_lr()[0], skipped=not finite)
+        return rec
+
+    # -- the loop ---------------------------------------------------------------------------------
+    def run(self) -> TrainResult:
+        from tqdm import tqdm
+
+        cfg = self.config
+        main = self.dist.main
+        ckpt_path = self.out_dir / "checkpoint_last.pt"
+        log_path = self.out_dir / "log.jsonl"
+        curve_path = self.out_dir / "loss_curve.png"
+        logger = JsonlLog(log_path, resume_step=self.step if cfg.resume else None) if main else None
+        batches = StepBatches(self.dataset, batch_size=cfg.batch_size, seed=cfg.seed, rank=self.dist.rank,
+                              world=self.dist.world, crop=cfg.crop, mode=cfg.mode)
+        loader = torch.utils.data.DataLoader(
+            batches, batch_size=None, sampler=range(self.step, cfg.steps), num_workers=cfg.num_workers,
+            collate_fn=_identity, pin_memory=self.device.type == "cuda",
+            generator=torch.Generator(),  # a private generator: creating the iterator must not draw from the global RNG
+        )
+        bar = tqdm(total=cfg.steps, initial=self.step, disable=not (main and cfg.progress), desc=f"train ({cfg.mode})", dynamic_ncols=True)
+        acc: dict[str, list[float]] = {}
+        last: dict = {}
+        t0 = time.perf_counter()
+        for batch in loader:
+            rec = self.train_step(batch)
+            for k, v in rec.items():
+                if isinstance(v, (int, float)) and not isinstance(v, bool):
+                    acc.setdefault(k, []).append(v)
+            bar.update(1)
+            bar.set_postfix(loss=f"{rec['loss']:.4f}")
+            if self.step % cfg.log_interval == 0 or self.step == cfg.steps:
+                last = {k: float(np.mean(v)) for k, v in acc.items()}
+                last.update(step=self.step, time=time.perf_counter() - t0)
+                if logger is not None:
+                    logger.write(last)
+                acc = {}
+            if self.step % cfg.checkpoint_interval == 0 and self.step != cfg.steps:
+                self.save(ckpt_path)
+                if main:
+                    plot_loss_curve(log_path, curve_path)
+            if cfg.keep_every and self.step % cfg.keep_every == 0:
+                self.save(self.out_dir / f"checkpoint_{self.step:07d}.pt")
+        bar.close()
+        saved = self.save(ckpt_path)
+        if main:
+            plot_loss_curve(log_path, curve_path)
+        if self.dist.created:
+            dist.destroy_process_group()
+        return TrainResult(steps=self.step, last=last, checkpoint=saved, log=log_path if main else None,
+                           curve=curve_path if main else None)
+
+
+def train(config: TrainConfig, *, model: nn.Module | None = None, objective: Objective | None = None) -> TrainResult:
+    """Train as ``config`` says (resuming from ``config.resume``); returns where the outputs are."""
+    return Trainer(config, model=model, objective=objective).run()
