@@ -1,0 +1,140 @@
+"""Deployment runtime on the CPU: engine, profiling report, tuning, inference command.
+
+Tiny models (timm's ``atto`` ConvNeXt, small decoders) at 64x128 keep this quick; the
+GPU fast path (fp16, CUDA graphs) is measured by ``benchmarks/`` on the GPU machine.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from twins_rt.cli import main
+from twins_rt.deploy import DeployProfile, InferenceEngine, build_model, load_profile
+from twins_rt.deploy.report import profile_deployments, reference_of, write_report
+from twins_rt.deploy.tune import Tolerance, tune, write_tune_report
+
+SMALL = dict(backbone="atto", pixel_decoder_layers=1, decoder_layers=1, decoder_dim=32, num_queries=4,
+             decoder_heads=2, pixel_decoder_ffn=64, decoder_ffn=64, uncertainty_k=2, hidden_dim=16,
+             uncertainty_hidden=8)
+
+
+def _profile(**kw) -> DeployProfile:
+    base = dict(name="t", backbone="tiny", size=(128, 64), iters=2, device="cpu", precision="fp32", num_classes=3)
+    base.update(kw)
+    return DeployProfile(**base)
+
+
+def _engine(profile: DeployProfile, seed: int = 0) -> InferenceEngine:
+    torch.manual_seed(seed)
+    return InferenceEngine(profile, model=build_model(profile, **SMALL))
+
+
+def test_engine_runs_profile_and_matches_plain_model():
+    prof = _profile(backends={"corr_volume": "torch", "corr_lookup": "torch"}, fused_lookup=False)
+    eng = _engine(prof)
+    t, s = eng.example_inputs()
+    out = eng(t, s)
+    assert len(out["geometry"]) == 2 and out["geometry"][-1].shape == (1, 1, 64, 128)
+    with torch.no_grad():
+        plain = eng.model(t, s, iters=2)
+    torch.testing.assert_close(out["geometry"][-1], plain["geometry"][-1])
+
+
+def test_engine_fused_and_volume_lookups_agree():
+    a = _engine(_profile(fused_lookup=True))
+    b = _engine(_profile(fused_lookup=False))
+    b.model.load_state_dict(a.model.state_dict())
+    t, s = a.example_inputs()
+    torch.testing.assert_close(a(t, s)["geometry"][-1], b(t, s)["geometry"][-1], rtol=1e-4, atol=1e-4)
+
+
+def test_engine_profile_backends_are_strict():
+    eng = _engine(_profile(backends={"corr_lookup_fused": "warp"}))
+    t, s = eng.example_inputs()
+    eng(t, s)  # warp runs on the CPU
+    with pytest.raises(ValueError, match="target must be a"):
+        eng(t[:, :2], s)
+
+
+def test_engine_refuses_cuda_without_gpu_and_fp16_on_cpu():
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a GPU")  # pragma: no cover
+    with pytest.raises(RuntimeError, match="no CUDA device"):
+        InferenceEngine(_profile(device="cuda"), model=torch.nn.Identity())
+    with pytest.raises(ValueError, match="fp16"):
+        InferenceEngine(dataclasses.replace(_profile(), precision="fp16"), model=torch.nn.Identity())
+
+
+def test_profile_report_writes_json_markdown_plot(tmp_path, monkeypatch):
+    import twins_rt.deploy.report as report
+
+    real = report.InferenceEngine
+    monkeypatch.setattr(report, "InferenceEngine",
+                        lambda p, device=None: real(p, model=build_model(p, **SMALL), device=device))
+    results = profile_deployments([_profile(name="a")], sizes=((64, 64),), warmup=0, runs=2, progress=False)
+    assert [r.role for r in results] == ["profile", "reference", "sweep"]
+    assert all(not r.error and r.fps > 0 and r.p99_ms >= r.median_ms for r in results)
+    paths = write_report(results, tmp_path)
+    data = json.loads(paths[0].read_text())
+    assert data[0]["profile"] == "a" and data[1]["precision"] == "fp32"
+    assert "speed-up vs fp32 eager" in paths[1].read_text()
+    assert paths[2].stat().st_size > 1000
+
+
+def test_reference_is_fp32_eager():
+    ref = reference_of(_profile(precision="bf16", channels_last=True, backends={"linear_attention": "warp"}))
+    assert (ref.precision, ref.cuda_graph, ref.channels_last, ref.backends) == ("fp32", False, False, {})
+
+
+def test_tune_keeps_only_settings_within_tolerance(tmp_path):
+    prof = _profile()
+    result = tune(prof, device="cpu", tolerance=Tolerance(), passes=1, warmup=0, runs=1, progress=False,
+                  model_overrides=SMALL, knobs=("precision", "fused_lookup", "channels_last",
+                                                "backends.linear_attention"))
+    assert result.trials[0].knob == "start" and result.trials[0].accepted
+    chosen = [t for t in result.trials if t.chosen]
+    assert all(t.accepted for t in chosen)
+    # bf16 drifts far more than 0.1 px mean on a random network: it must not be accepted blindly
+    for t in result.trials:
+        if t.accepted:
+            assert t.geometry_mean_px <= 0.1 and t.geometry_max_px <= 2.0
+    knobs = {t.knob for t in result.trials}
+    assert knobs == {"start", "precision", "fused_lookup", "channels_last", "backends.linear_attention"}
+    with pytest.raises(ValueError, match="knobs: unknown"):
+        tune(prof, device="cpu", knobs=("turbo",), model_overrides=SMALL, progress=False)
+    paths = write_tune_report(result, tmp_path, device="cpu")
+    tuned = load_profile(paths[0])
+    assert tuned.name == "t-tuned" and tuned.device == "cpu"
+    assert "| knob |" in paths[2].read_text()
+    strict = tune(prof, device="cpu", tolerance=Tolerance(geometry_mean_px=-1.0), passes=1, warmup=0, runs=1,
+                  progress=False, model_overrides=SMALL, knobs=("precision",))
+    assert not any(t.accepted for t in strict.trials)  # nothing can meet a negative tolerance
+
+
+def test_infer_command_writes_pngs_and_arrays(tmp_path, monkeypatch):
+    import twins_rt.deploy.infer as infer
+
+    real = infer.InferenceEngine
+    monkeypatch.setattr(infer, "InferenceEngine", lambda p, weights=None, device=None: real(
+        p, model=build_model(p, **SMALL), device=device))
+    rng = np.random.default_rng(0)
+    for name in ("a.png", "b.png"):
+        cv2.imwrite(str(tmp_path / name), rng.integers(0, 255, (50, 100, 3), dtype=np.uint8))
+    prof_path = tmp_path / "p.toml"
+    prof_path.write_text(_profile(name="p").to_toml())
+    out = tmp_path / "out"
+    assert main(["infer", "--profile", str(prof_path), "--target", str(tmp_path / "a.png"),
+                 "--source", str(tmp_path / "b.png"), "--out", str(out)]) == 0
+    for f in ("disparity.png", "uncertainty.png", "segmentation.png", "outputs.npz"):
+        assert (out / f).stat().st_size > 0, f
+    arrays = np.load(out / "outputs.npz")
+    assert arrays["geometry"].shape == (1, 50, 100) and arrays["semantic"].shape == (50, 100)
+    assert (arrays["uncertainty"] > 0).all()
+    img = cv2.imread(str(out / "disparity.png"))
+    assert img.shape == (50, 100, 3)

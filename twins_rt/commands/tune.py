@@ -1,0 +1,46 @@
+"""``twins-rt tune PROFILE``: search the deployment knobs on this device within a tolerance."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+NAME = "tune"
+HELP = ("search precision, CUDA graph, fused lookup, per-op backends, channels-last (and compile) "
+        "for PROFILE on this device; keep settings within tolerance of the fp32 eager model")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("profile", type=Path, help="deployment profile (TOML)")
+    p.add_argument("--out", type=Path, default=Path("outputs/tune"), help="folder for the tuned profile and report")
+    p.add_argument("--weights", type=Path, default=None, help="model weights to tune with (recommended)")
+    p.add_argument("--device", default=None, help="override the profile's device")
+    p.add_argument("--geometry-mean-px", type=float, default=0.1)
+    p.add_argument("--geometry-max-px", type=float, default=2.0)
+    p.add_argument("--segmentation-agreement", type=float, default=0.99)
+    p.add_argument("--try-compile", action="store_true", help="also try torch.compile (slow to build)")
+    p.add_argument("--knobs", default=None,
+                   help="comma-separated knobs to search (default: all): precision, cuda_graph, fused_lookup, "
+                        "channels_last, compile, backends or backends.<op>")
+    p.add_argument("--runs", type=int, default=20)
+    p.add_argument("--passes", type=int, default=2)
+
+
+def run(args: argparse.Namespace) -> int:
+    from twins_rt.deploy import load_profile
+    from twins_rt.deploy.report import device_name
+    from twins_rt.deploy.tune import Tolerance, tune, write_tune_report
+
+    import torch
+
+    profile = load_profile(args.profile)
+    tol = Tolerance(geometry_mean_px=args.geometry_mean_px, geometry_max_px=args.geometry_max_px,
+                    segmentation_agreement=args.segmentation_agreement)
+    result = tune(profile, device=args.device, weights=args.weights, tolerance=tol, try_compile=args.try_compile,
+                  runs=args.runs, passes=args.passes,
+                  knobs=tuple(k.strip() for k in args.knobs.split(",")) if args.knobs else None)
+    dev = torch.device(args.device or profile.device)
+    paths = write_tune_report(result, args.out, device=device_name(dev))
+    print(paths[2].read_text())
+    print(f"tuned profile: {paths[0]}  ({result.speedup:.2f}x faster than fp32 eager)")
+    return 0

@@ -1,0 +1,175 @@
+"""The inference engine a deployment profile describes, and the fast path it can take.
+
+:class:`InferenceEngine` builds the model of a :class:`~twins_rt.deploy.DeployProfile`
+and runs ``model(target, source, iters)`` the way the profile asks:
+
+- precision ``fp16`` / ``bf16``: ``torch.autocast`` around the whole forward, so every
+  convolution and matmul runs in half precision with float32 accumulation, while the
+  numerically delicate parts stay float32 (the correlation and its coordinates when the
+  model's ``corr_fp32`` is on, normalisations, softmax); ``fp32`` runs without autocast
+  and with TF32 off, the reference.
+- ``backends``: per-op backend choices through :func:`twins_rt.ops.op_backends` (strict:
+  a named backend that cannot run raises).
+- ``fused_lookup``: the model's ``corr_impl = "fused"`` (no volume) or ``"volume"``.
+- ``channels_last``: model and inputs in channels-last memory format.
+- ``compile``: ``torch.compile`` of the forward (``mode="max-autotune-no-cudagraphs"`` is
+  not used: compile time must stay short; the default mode).
+- ``cuda_graph``: the whole forward, refinement loop included, captured once per input
+  shape into a CUDA graph with static input buffers; a call copies the inputs in and
+  replays. Warp kernels launch on torch's current stream, so they are captured with the
+  rest; nothing in the forward synchronises with the host. Outputs of a replay live in
+  the graph's static buffers and are overwritten by the next call (use ``clone=True`` to
+  keep them).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from twins_rt import ops
+from twins_rt.deploy.profile import DeployProfile
+
+_DTYPES = {"fp32": None, "fp16": torch.float16, "bf16": torch.bfloat16}
+
+
+def load_weights(model: nn.Module, path: str | Path) -> None:
+    """Load a state dict (``.pt``/``.pth`` through ``weights_only=True``, or ``.safetensors``).
+
+    A training checkpoint (a dict with a ``"model"`` entry) is accepted too. Missing or
+    unexpected keys raise ``ValueError`` listing a few of them.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"weights file {path} does not exist")
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        state = load_file(str(path))
+    else:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    if isinstance(state, dict) and "model" in state and isinstance(state["model"], dict):
+        state = state["model"]
+    if not isinstance(state, dict):
+        raise ValueError(f"{path}: expected a state dict, got {type(state).__name__}")
+    result = model.load_state_dict(state, strict=False)
+    if result.missing_keys or result.unexpected_keys:
+        raise ValueError(f"{path}: weights do not match the model: missing {result.missing_keys[:5]}, "
+                         f"unexpected {result.unexpected_keys[:5]}")
+
+
+def build_model(profile: DeployProfile, **overrides) -> nn.Module:
+    """The model a profile names (random init unless weights are loaded later).
+
+    ``overrides`` are extra :class:`~twins_rt.models.TwinsConfig` fields (tests use tiny
+    decoders and timm's ``atto`` backbone); ``fused_lookup`` always decides ``corr_impl``.
+    """
+    from twins_rt import create_model
+
+    kwargs = dict(backbone=profile.backbone, geometry=profile.geometry, parsing=profile.parsing,
+                  num_classes=profile.num_classes, backend=None,
+                  corr_impl="fused" if profile.fused_lookup else "volume")
+    kwargs.update(overrides)  # e.g. small decoders in tests; the profile's corr_impl wins below
+    kwargs["corr_impl"] = "fused" if profile.fused_lookup else "volume"
+    return create_model(**kwargs)
+
+
+class InferenceEngine:
+    """Runs one deployment profile on one device. Call with ``(target, source)`` batches."""
+
+    def __init__(self, profile: DeployProfile, *, model: nn.Module | None = None, weights: str | Path | None = None,
+                 device: str | torch.device | None = None, model_overrides: dict | None = None) -> None:
+        self.profile = profile
+        self.device = torch.device(device or profile.device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise RuntimeError(f"profile {profile.name!r} asks for device 'cuda', but torch sees no CUDA device; "
+                               "use a CPU profile (profiles/cpu-tiny.toml) or --device cpu")
+        if profile.cuda_graph and self.device.type != "cuda":
+            raise ValueError(f"profile {profile.name!r}: cuda_graph needs a CUDA device, got {self.device}")
+        self.dtype = _DTYPES[profile.precision]
+        if self.dtype is torch.float16 and self.device.type == "cpu":
+            raise ValueError(f"profile {profile.name!r}: precision fp16 is not supported on the CPU (use bf16)")
+        model = model if model is not None else build_model(profile, **(model_overrides or {}))
+        if weights is not None:
+            load_weights(model, weights)
+        self.model = model.eval().to(self.device)
+        if hasattr(self.model, "set_backend"):
+            self.model.set_backend(None)  # per-op choices come from the profile's [backends]
+        self.memory_format = torch.channels_last if profile.channels_last else torch.contiguous_format
+        self.model.to(memory_format=self.memory_format)  # also undoes an earlier engine's channels-last
+        self._forward = torch.compile(self._eager) if profile.compile else self._eager
+        self._graph: torch.cuda.CUDAGraph | None = None
+        self._graph_key: tuple | None = None
+        self._static_in: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._static_out: dict | None = None
+
+    # ------------------------------------------------------------------ eager
+    def _context(self):
+        stack = contextlib.ExitStack()
+        stack.enter_context(torch.inference_mode())
+        stack.enter_context(ops.op_backends(self.profile.backends))
+        if self.dtype is not None:
+            stack.enter_context(torch.autocast(self.device.type, dtype=self.dtype))
+        elif self.device.type == "cuda":  # fp32 means fp32: no TF32 convolutions (cuDNN's default)
+            cudnn = torch.backends.cudnn
+            stack.enter_context(cudnn.flags(enabled=cudnn.enabled, benchmark=cudnn.benchmark,
+                                            deterministic=cudnn.deterministic, allow_tf32=False))
+        return stack
+
+    def _eager(self, target: torch.Tensor, source: torch.Tensor) -> dict:
+        with self._context():
+            return self.model(target, source, iters=self.profile.iters)
+
+    def _prepare(self, images: torch.Tensor, name: str) -> torch.Tensor:
+        if not isinstance(images, torch.Tensor) or images.dim() != 4 or images.shape[1] != 3:
+            got = tuple(images.shape) if isinstance(images, torch.Tensor) else type(images).__name__
+            raise ValueError(f"{name} must be a (B, 3, H, W) tensor, got {got}")
+        return images.to(self.device, torch.float32).contiguous(memory_format=self.memory_format)
+
+    # ------------------------------------------------------------------ graph
+    def _capture(self, target: torch.Tensor, source: torch.Tensor) -> None:
+        static_t, static_s = target.clone(), source.clone()
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):
+            for _ in range(2):  # warm-up: kernel builds, cuDNN / cuBLAS plans, allocator pools
+                self._forward(static_t, static_s)
+        torch.cuda.current_stream().wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            out = self._forward(static_t, static_s)
+        self._graph, self._static_in, self._static_out = graph, (static_t, static_s), out
+        self._graph_key = (tuple(target.shape), target.dtype)
+
+    def __call__(self, target: torch.Tensor, source: torch.Tensor, *, clone: bool = False) -> dict:
+        target, source = self._prepare(target, "target"), self._prepare(source, "source")
+        if target.shape != source.shape:
+            raise ValueError(f"source must have the shape of target {tuple(target.shape)}, got {tuple(source.shape)}")
+        if not self.profile.cuda_graph:
+            return self._forward(target, source)
+        if self._graph_key != (tuple(target.shape), target.dtype):
+            self._capture(target, source)
+        self._static_in[0].copy_(target)
+        self._static_in[1].copy_(source)
+        self._graph.replay()
+        out = self._static_out
+        return _clone(out) if clone else out
+
+    def example_inputs(self, *, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+        """Random images of the profile's batch and size (not zeros: those can run faster)."""
+        g = torch.Generator().manual_seed(seed)
+        shape = (self.profile.batch, 3, self.profile.height, self.profile.width)
+        return torch.rand(shape, generator=g).to(self.device), torch.rand(shape, generator=g).to(self.device)
+
+
+def _clone(out):
+    if isinstance(out, torch.Tensor):
+        return out.clone()
+    if isinstance(out, dict):
+        return {k: _clone(v) for k, v in out.items()}
+    if isinstance(out, (list, tuple)):
+        return type(out)(_clone(v) for v in out)
+    return out

@@ -1,0 +1,174 @@
+"""Profile deployment profiles on this device: latency, FPS, peak memory; JSON, markdown, PNG.
+
+Every profile is measured next to the fp32 eager reference model of the same backbone,
+input size and batch (``precision="fp32"``, no CUDA graph, no compile, automatic
+backends, volume or fused lookup as the model picks), in the same process, so speed-ups
+compare numbers from the same run on the same device.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from twins_rt.deploy.engine import InferenceEngine
+from twins_rt.deploy.profile import DeployProfile
+from twins_rt.deploy.timing import measure_latency, peak_memory_mb
+
+
+@dataclass
+class ProfileResult:
+    profile: str
+    role: str  # "profile" | "reference" | "sweep"
+    backbone: str
+    geometry: str
+    parsing: str
+    size: tuple[int, int]
+    batch: int
+    iters: int
+    precision: str
+    cuda_graph: bool
+    compile: bool
+    fused_lookup: bool
+    channels_last: bool
+    backends: dict
+    device: str
+    params_m: float
+    median_ms: float
+    p90_ms: float
+    p99_ms: float
+    fps: float
+    peak_memory_mb: float | None
+    runs: int
+    error: str = ""
+
+
+def reference_of(profile: DeployProfile) -> DeployProfile:
+    """The fp32 eager model of the same backbone, size and batch."""
+    return profile.replace(name=f"{profile.name}@fp32-eager", precision="fp32", cuda_graph=False, compile=False,
+                           channels_last=False, backends={}, fused_lookup=profile.geometry == "flow")
+
+
+def device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"cpu ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)"
+
+
+def measure_profile(profile: DeployProfile, *, role: str = "profile", device: str | None = None, warmup: int = 5,
+                    runs: int = 30, max_seconds: float = 60.0) -> ProfileResult:
+    """Build the profile's engine and time it on random images."""
+    dev = torch.device(device or profile.device)
+    common = dict(profile=profile.name, role=role, backbone=profile.backbone, geometry=profile.geometry,
+                  parsing=profile.parsing, size=profile.size, batch=profile.batch, iters=profile.iters,
+                  precision=profile.precision, cuda_graph=profile.cuda_graph, compile=profile.compile,
+                  fused_lookup=profile.fused_lookup, channels_last=profile.channels_last,
+                  backends=dict(profile.backends), device=device_name(dev))
+    try:
+        engine = InferenceEngine(profile, device=dev)
+        params = sum(p.numel() for p in engine.model.parameters()) / 1e6
+        t, s = engine.example_inputs()
+        lat = measure_latency(lambda: engine(t, s), device=dev, warmup=warmup, runs=runs, max_seconds=max_seconds)
+        peak = peak_memory_mb(lambda: engine(t, s), device=dev)
+        result = ProfileResult(**common, params_m=params, median_ms=lat.median_ms, p90_ms=lat.p90_ms,
+                               p99_ms=lat.p99_ms, fps=lat.fps(profile.batch), peak_memory_mb=peak, runs=lat.runs)
+    except (RuntimeError, ValueError, torch.cuda.OutOfMemoryError) as exc:
+        result = ProfileResult(**common, params_m=float("nan"), median_ms=float("nan"), p90_ms=float("nan"),
+                               p99_ms=float("nan"), fps=float("nan"), peak_memory_mb=None, runs=0,
+                               error=f"{type(exc).__name__}: {str(exc).splitlines()[0][:300]}")
+    finally:
+        if dev.type == "cuda":
+            torch.cuda.empty_cache()
+    return result
+
+
+def profile_deployments(profiles: list[DeployProfile], *, device: str | None = None, reference: bool = True,
+                        batches: tuple[int, ...] = (), sizes: tuple[tuple[int, int], ...] = (), warmup: int = 5,
+                        runs: int = 30, max_seconds: float = 60.0, progress: bool = True) -> list[ProfileResult]:
+    """Measure each profile (plus its fp32 eager reference, batch and size sweeps)."""
+    from tqdm import tqdm
+
+    jobs: list[tuple[DeployProfile, str]] = []
+    for p in profiles:
+        jobs.append((p, "profile"))
+        if reference:
+            jobs.append((reference_of(p), "reference"))
+        jobs += [(p.replace(name=f"{p.name}@b{b}", batch=b), "sweep") for b in batches if b != p.batch]
+        jobs += [(p.replace(name=f"{p.name}@{w}x{h}", size=(w, h)), "sweep") for w, h in sizes if (w, h) != p.size]
+    results = []
+    for prof, role in tqdm(jobs, desc="profile", unit="run", disable=not progress):
+        results.append(measure_profile(prof, role=role, device=device, warmup=warmup, runs=runs,
+                                       max_seconds=max_seconds))
+    return results
+
+
+def to_markdown(results: list[ProfileResult]) -> str:
+    head = ("| profile | role | backbone | size | batch | iters | precision | graph | backends | params M | "
+            "median ms | p90 ms | p99 ms | FPS | peak MB | speed-up vs fp32 eager |")
+    lines = [f"Device: {results[0].device}" if results else "", "", head, "|" + "---|" * 16]
+    refs = {(r.backbone, r.size, r.batch): r for r in results if r.role == "reference"}
+    for r in results:
+        ref = refs.get((r.backbone, r.size, r.batch))
+        speed = f"{ref.median_ms / r.median_ms:.2f}x" if ref and not r.error and not ref.error else "-"
+        peak = "-" if r.peak_memory_mb is None else f"{r.peak_memory_mb:.0f}"
+        be = ",".join(f"{k.replace('corr_lookup_fused', 'lookup')}={v}" for k, v in sorted(r.backends.items())) or "auto"
+        if r.error:
+            lines.append(f"| {r.profile} | {r.role} | {r.backbone} | {r.size[0]}x{r.size[1]} | {r.batch} | {r.iters} | "
+                         f"{r.precision} | {r.cuda_graph} | {be} | - | - | - | - | - | - | ERROR {r.error} |")
+            continue
+        lines.append(f"| {r.profile} | {r.role} | {r.backbone} | {r.size[0]}x{r.size[1]} | {r.batch} | {r.iters} | "
+                     f"{r.precision} | {r.cuda_graph} | {be} | {r.params_m:.2f} | {r.median_ms:.2f} | {r.p90_ms:.2f} | "
+                     f"{r.p99_ms:.2f} | {r.fps:.1f} | {peak} | {speed} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(results: list[ProfileResult], path: Path) -> None:
+    """FPS per profile (with its fp32 eager reference) and FPS against input size."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ok = [r for r in results if not r.error]
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.5))
+    mains = [r for r in ok if r.role == "profile"]
+    refs = {(r.backbone, r.size, r.batch): r for r in ok if r.role == "reference"}
+    xs = range(len(mains))
+    axes[0].bar([x - 0.2 for x in xs], [r.fps for r in mains], 0.4, label="profile")
+    axes[0].bar([x + 0.2 for x in xs], [refs[(r.backbone, r.size, r.batch)].fps if (r.backbone, r.size, r.batch) in refs
+                                         else 0 for r in mains], 0.4, label="fp32 eager reference")
+    axes[0].set_xticks(list(xs), [r.profile for r in mains], rotation=20, fontsize=7)
+    axes[0].set_ylabel("FPS (images / s)")
+    axes[0].set_title("FPS per profile")
+    axes[0].legend(fontsize=8)
+    by_backbone: dict[str, list[ProfileResult]] = {}
+    for r in ok:
+        if r.role in ("profile", "sweep") and r.batch == 1:
+            by_backbone.setdefault(f"{r.backbone} {r.precision}{' graph' if r.cuda_graph else ''}", []).append(r)
+    for label, rs in by_backbone.items():
+        rs = sorted({r.size: r for r in rs}.values(), key=lambda r: r.size[0] * r.size[1])
+        if len(rs) > 1:
+            axes[1].plot([r.size[0] * r.size[1] / 1e6 for r in rs], [r.fps for r in rs], "o-", label=label)
+    axes[1].set_xlabel("input megapixels")
+    axes[1].set_ylabel("FPS")
+    axes[1].set_title("FPS against input size")
+    if axes[1].lines:
+        axes[1].legend(fontsize=8)
+    fig.suptitle(f"twins_rt deployment profiles on {results[0].device if results else '?'}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_report(results: list[ProfileResult], out_dir: Path, *, stem: str = "profiles") -> list[Path]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = [out_dir / f"{stem}.json", out_dir / f"{stem}.md", out_dir / f"{stem}.png"]
+    paths[0].write_text(json.dumps([dataclasses.asdict(r) for r in results], indent=1))
+    paths[1].write_text(to_markdown(results))
+    plot(results, paths[2])
+    return paths
