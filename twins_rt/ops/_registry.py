@@ -107,13 +107,17 @@ class Backend:
         return reasons
 
 
-_PROBES: dict[str, str | None] = {}
+_PROBES: dict[tuple, str | None] = {}
+# Environment variables a probe's answer depends on: part of the cache key, so changing
+# one (tests do, users may) re-probes instead of reusing a stale answer.
+_PROBE_ENV = ("TWINS_RT_OPENCL_PLATFORM", "TWINS_RT_OPENCL_DEVICE")
 
 
 def _cached_probe(name: str, probe: Callable[[], str | None]) -> str | None:
-    if name not in _PROBES:
-        _PROBES[name] = probe()
-    return _PROBES[name]
+    key = (name,) + tuple(os.environ.get(v) for v in _PROBE_ENV)
+    if key not in _PROBES:
+        _PROBES[key] = probe()
+    return _PROBES[key]
 
 
 def _probe_torch() -> str | None:
