@@ -77,6 +77,8 @@ class TwinsConfig:
             (stage 4 attends to the stride-16 hidden state pooled x2; see docs/params.md).
         cta_heads: * heads of the adapter's linear attentions (1 = the paper's formula).
         cta_mlp_ratio: * MLP expansion in the adapter (4).
+        cta_fp32: * run the adapter's linear attentions in float32 under autocast (the fp16
+            normaliser overflows in the torch reference; see ``adapter.py``).
         pixel_decoder_layers, decoder_layers, decoder_dim, num_queries, decoder_heads,
         pixel_decoder_ffn, decoder_ffn, deform_points: Mask2Former sizes.
         uncertainty_k: * number of iterative predictions the uncertainty head reads (the
@@ -111,6 +113,7 @@ class TwinsConfig:
     cta_stages: int = 3
     cta_heads: int = 1
     cta_mlp_ratio: float = 4.0
+    cta_fp32: bool = True
     pixel_decoder_layers: int = 6
     decoder_layers: int = 9
     decoder_dim: int = 256

@@ -1,0 +1,166 @@
+"""Losses against hand-computed small cases."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from twins_rt.train.losses import (HungarianMatcher, SetCriterion, TwinsLoss, dice_loss, laplace_nll,
+                                   semantic_to_targets, sequence_l1_loss, sequence_weights, sigmoid_ce_loss,
+                                   uncertainty_kl, uncertainty_loss)
+
+
+def test_sequence_weights():
+    assert sequence_weights(3, 0.9) == pytest.approx([0.81, 0.9, 1.0])
+    g = 0.9 ** (15 / 2)
+    assert sequence_weights(3, 0.9, adjust_gamma=True) == pytest.approx([g * g, g, 1.0])
+
+
+def test_sequence_l1_hand_computed():
+    gt = torch.zeros(1, 1, 2, 2)
+    valid = torch.tensor([[[True, True], [True, False]]])
+    preds = []
+    for e in (1.0, 2.0, 3.0):
+        p = torch.full((1, 1, 2, 2), e)
+        p[0, 0, 1, 1] = 100.0  # invalid pixel: ignored
+        preds.append(p)
+    loss = sequence_l1_loss(preds, gt, valid, gamma=0.9)
+    assert float(loss) == pytest.approx(0.81 * 1 + 0.9 * 2 + 1.0 * 3)
+
+
+def test_sequence_l1_flow_sums_channels_and_drops_huge_gt():
+    gt = torch.zeros(1, 2, 1, 2)
+    gt[0, :, 0, 1] = 800.0  # |gt| >= 700: invalid
+    pred = torch.zeros(1, 2, 1, 2)
+    pred[0, 0, 0, 0], pred[0, 1, 0, 0] = 1.0, -2.0
+    assert float(sequence_l1_loss([pred], gt)) == pytest.approx(3.0)
+    with pytest.raises(ValueError, match="valid must be"):
+        sequence_l1_loss([pred], gt, torch.ones(1, 3, 3, dtype=torch.bool))
+
+
+def test_laplace_nll_value_and_gradient():
+    gt = torch.zeros(1, 1, 1, 2)
+    pred = torch.tensor([[[[1.0, 3.0]]]], requires_grad=True)
+    sigma = torch.tensor([[[[2.0, 1.0]]]], requires_grad=True)
+    nll = laplace_nll(sigma, pred, gt)
+    expected = ((1 / 2 + math.log(2)) + (3 / 1 + 0.0)) / 2
+    assert float(nll.detach()) == pytest.approx(expected)
+    nll.backward()
+    # d/dsigma (e/s + log s) = -e/s^2 + 1/s, averaged over 2 pixels
+    assert sigma.grad.flatten().tolist() == pytest.approx([(-1 / 4 + 1 / 2) / 2, (-3 + 1) / 2])
+    assert pred.grad is None  # the prediction is detached by default
+
+
+def test_kl_zero_when_sigma_matches_errors_and_positive_otherwise():
+    torch.manual_seed(0)
+    gt = torch.zeros(1, 1, 8, 8)
+    pred = torch.rand(1, 1, 8, 8) * 4
+    same = uncertainty_kl(pred.abs().clone(), pred, gt)
+    assert float(same) == pytest.approx(0.0, abs=1e-6)
+    sigma = torch.full((1, 1, 8, 8), 0.1, requires_grad=True)
+    kl = uncertainty_kl(sigma, pred, gt)
+    assert float(kl.detach()) > 0.01
+    kl.backward()
+    assert sigma.grad.abs().sum() > 0
+    parts = uncertainty_loss(sigma, pred, gt, kl_weight=0.5)
+    assert float(parts["loss"].detach()) == pytest.approx(float(parts["nll"].detach()) + 0.5 * float(parts["kl"].detach()))
+
+
+def test_semantic_to_targets_ignores_255():
+    sem = torch.tensor([[[0, 0, 255], [2, 2, 7]]])
+    (t,) = semantic_to_targets(sem, num_classes=3)
+    assert t["labels"].tolist() == [0, 2]
+    assert t["masks"].tolist() == [[[True, True, False], [False, False, False]],
+                                   [[False, False, False], [True, True, False]]]
+
+
+def _masks_logits(masks: torch.Tensor) -> torch.Tensor:
+    return masks.float() * 20 - 10
+
+
+def test_hungarian_matching_picks_the_right_assignment():
+    h = w = 8
+    t0 = torch.zeros(h, w, dtype=torch.bool)
+    t0[:4] = True
+    t1 = ~t0
+    targets = [{"masks": torch.stack([t0, t1]), "labels": torch.tensor([1, 2])}]
+    # query 2 predicts target 0, query 0 predicts target 1, query 1 is background
+    logits = torch.full((1, 3, 4), -5.0)
+    logits[0, 2, 1] = logits[0, 0, 2] = logits[0, 1, 3] = 5.0
+    masks = torch.stack([_masks_logits(t1), torch.full((h, w), -10.0), _masks_logits(t0)])[None]
+    (src, tgt), = HungarianMatcher(num_points=256)({"pred_logits": logits, "pred_masks": masks}, targets)
+    assert dict(zip(src.tolist(), tgt.tolist())) == {2: 0, 0: 1}
+
+
+def test_set_criterion_values():
+    h = w = 8
+    t0 = torch.zeros(h, w, dtype=torch.bool)
+    t0[:, :4] = True
+    targets = [{"masks": t0[None], "labels": torch.tensor([0])}]
+    logits = torch.zeros(1, 2, 3)
+    masks = torch.stack([_masks_logits(t0), torch.zeros(h, w)])[None]
+    crit = SetCriterion(2, num_points=64)
+    out = {"pred_logits": logits, "pred_masks": masks,
+           "aux_outputs": [{"pred_logits": logits, "pred_masks": masks}]}
+    losses = crit(out, targets)
+    # uniform logits: CE = log 3 for every query, weights (1 for the matched, 0.1 for no-object)
+    assert float(losses["loss_ce"]) == pytest.approx(math.log(3), rel=1e-5)
+    # the matched mask is right: an inverted one costs far more (importance sampling puts 75 % of
+    # the points on the boundary, where interpolated logits are ~0, so the right mask is not ~0)
+    inverted = -_masks_logits(t0)[None, None].expand(1, 2, h, w)
+    wrong = crit({"pred_logits": logits, "pred_masks": inverted}, targets)
+    assert float(losses["loss_mask"]) < 0.5 * float(wrong["loss_mask"])
+    assert float(losses["loss_dice"]) < 0.5 * float(wrong["loss_dice"])
+    uniform = SetCriterion(2, num_points=4096, importance_sample_ratio=0.0)({"pred_logits": logits,
+                                                                            "pred_masks": masks}, targets)
+    assert float(uniform["loss_mask"]) < 0.4 and float(uniform["loss_dice"]) < 0.1  # only the edge band costs
+    expected = sum(2.0 * losses[f"loss_ce{s}"] + 5.0 * losses[f"loss_mask{s}"] + 5.0 * losses[f"loss_dice{s}"]
+                   for s in ("", "_0"))
+    assert float(losses["loss"]) == pytest.approx(float(expected))
+    assert set(losses) == {"loss_ce", "loss_mask", "loss_dice", "loss_ce_0", "loss_mask_0", "loss_dice_0", "loss"}
+    # a (B, H, W) semantic map is converted; an empty image only pays the no-object CE
+    empty = crit({"pred_logits": logits, "pred_masks": masks}, torch.full((1, h, w), 255))
+    assert float(empty["loss_mask"]) == 0.0 and float(empty["loss_ce"]) == pytest.approx(math.log(3), rel=1e-5)
+
+
+def test_point_losses_hand_computed():
+    x = torch.tensor([[0.0, 0.0]])
+    t = torch.tensor([[1.0, 0.0]])
+    assert float(sigmoid_ce_loss(x, t, 1.0)) == pytest.approx(math.log(2))
+    # p = 0.5: dice = 1 - (2*0.5 + 1) / (1 + 1 + 1)
+    assert float(dice_loss(x, t, 1.0)) == pytest.approx(1 - 2 / 3)
+    assert float(F.binary_cross_entropy_with_logits(x, t)) == pytest.approx(math.log(2))
+
+
+def test_twins_loss_sums_terms():
+    torch.manual_seed(0)
+    b, h, w = 1, 8, 8
+    out = {"geometry": [torch.rand(b, 1, h, w) for _ in range(3)], "uncertainty": torch.rand(b, 1, h, w) + 0.5,
+           "pred_logits": torch.randn(b, 4, 3), "pred_masks": torch.randn(b, 4, h // 4, w // 4), "aux_outputs": []}
+    gt = torch.rand(b, 1, h, w)
+    sem = torch.zeros(b, h, w, dtype=torch.int64)
+    losses = TwinsLoss(2, num_points=32)(out, geometry=gt, valid=None, parsing=sem)
+    total = losses["geometry"] + losses["nll"] + losses["kl"] + losses["parsing"]
+    assert float(losses["loss"]) == pytest.approx(float(total))
+    only_parsing = TwinsLoss(2, num_points=32)(out, parsing=sem)
+    assert "geometry" not in only_parsing and "loss_ce" in only_parsing
+
+
+def test_kl_and_nll_are_trainable_on_their_own():
+    torch.manual_seed(0)
+    gt = torch.zeros(1, 1, 16, 16)
+    pred = torch.randn(1, 1, 16, 16) * 2
+    for name, fn in (("kl", uncertainty_kl), ("nll", laplace_nll)):
+        log_sigma = torch.zeros(1, 1, 16, 16, requires_grad=True)
+        opt = torch.optim.Adam([log_sigma], lr=0.05)
+        history = []
+        for _ in range(60):
+            loss = fn(log_sigma.exp(), pred, gt)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            history.append(float(loss.detach()))
+        assert history[-1] < 0.8 * history[0] if name == "kl" else history[-1] < history[0] - 0.3, (name, history[::10])

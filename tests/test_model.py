@@ -1,0 +1,212 @@
+"""TwInS model: contract shapes / ranges, backends agree, training lowers every loss, bad input.
+
+Tiny shapes (64x128) and small decoders; the ConvNeXt is timm's ``atto`` except for one
+contract test on ``tiny``.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import twins_rt
+from twins_rt.models import TwinsConfig, count_model_parameters
+from twins_rt.ops import BACKENDS
+from twins_rt.train.losses import TwinsLoss, semantic_to_targets
+
+H, W = 64, 128
+SMALL = dict(pixel_decoder_layers=1, decoder_layers=2, decoder_dim=64, num_queries=6, decoder_heads=4,
+             pixel_decoder_ffn=128, decoder_ffn=128, uncertainty_k=3, hidden_dim=32, uncertainty_hidden=16)
+NUM_CLASSES = 4
+
+
+def _model(geometry="stereo", parsing="semantic", backbone="atto", **kw):
+    torch.manual_seed(0)
+    return twins_rt.create_model(backbone, geometry=geometry, parsing=parsing, num_classes=NUM_CLASSES,
+                                 backend="torch", **{**SMALL, **kw})
+
+
+def _images(b=1, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(b, 3, H, W, generator=g), torch.rand(b, 3, H, W, generator=g)
+
+
+def _check_contract(out, b, d, iters, q):
+    assert len(out["geometry"]) == iters
+    for pred in out["geometry"]:
+        assert pred.shape == (b, d, H, W) and torch.isfinite(pred).all()
+        if d == 1:
+            assert (pred >= 0).all(), "disparity must be >= 0"
+    assert out["uncertainty"].shape == (b, 1, H, W) and (out["uncertainty"] > 0).all()
+    assert out["pred_logits"].shape == (b, q, NUM_CLASSES + 1)
+    assert out["pred_masks"].shape == (b, q, H // 4, W // 4)
+    assert len(out["aux_outputs"]) == SMALL["decoder_layers"]
+
+
+@pytest.mark.parametrize("geometry", ["stereo", "flow"])
+@pytest.mark.parametrize("parsing", ["semantic", "instance"])
+def test_forward_backward_contract(geometry, parsing):
+    # flow uses the volume here (faster on the CPU); the default fused path runs in test_backends_agree
+    model = _model(geometry, parsing, corr_impl="volume")
+    t, s = _images(b=2)
+    out = model(t, s, iters=3)
+    d = 1 if geometry == "stereo" else 2
+    _check_contract(out, 2, d, 3, SMALL["num_queries"])
+    loss = (sum(p.abs().mean() for p in out["geometry"]) + out["uncertainty"].mean()
+            + out["pred_logits"].mean() + out["pred_masks"].mean())
+    loss.backward()
+    enc = model.encoder.stem[0].weight.grad
+    assert enc is not None and torch.isfinite(enc).all() and enc.abs().sum() > 0
+    post = model.postprocess(out)
+    if parsing == "semantic":
+        assert post["semantic"].shape == (2, H, W) and post["semantic"].dtype == torch.int64
+        assert 0 <= int(post["semantic"].min()) and int(post["semantic"].max()) < NUM_CLASSES
+    else:
+        assert len(post["instances"]) == 2
+        for inst in post["instances"]:
+            n = inst["labels"].shape[0]
+            assert inst["masks"].shape == (n, H, W) and inst["masks"].dtype == torch.bool
+            assert inst["scores"].shape == (n,) and inst["labels"].dtype == torch.int64
+
+
+@pytest.mark.parametrize("fusion,context", [("ffm", "parsing"), ("none", "parsing"), ("cta", "independent")])
+def test_ablation_switches(fusion, context):
+    model = _model(fusion=fusion, context=context, cta_stages=4 if fusion == "cta" else 3)
+    out = model(*_images(), iters=2)
+    _check_contract(out, 1, 1, 2, SMALL["num_queries"])
+    out["pred_masks"].mean().backward()
+
+
+def test_tiny_backbone_contract_and_iters_differ_from_k():
+    model = _model(backbone="tiny", uncertainty_k=4)
+    out = model(*_images(), iters=6)  # K = 4 of 6 iterations are read
+    _check_contract(out, 1, 1, 6, SMALL["num_queries"])
+
+
+def _forward_backward(model, t, s):
+    model.zero_grad(set_to_none=True)
+    out = model(t, s, iters=2)
+    g = torch.Generator().manual_seed(3)
+    w = [torch.randn(p.shape, generator=g) for p in out["geometry"]]
+    loss = (sum((p * wi).sum() for p, wi in zip(out["geometry"], w)) + out["uncertainty"].log().sum()
+            + out["pred_masks"].sum() * 1e-2 + out["pred_logits"].sum())
+    loss.backward()
+    grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+    return out, grads
+
+
+@pytest.mark.parametrize("backend", sorted(BACKENDS))
+@pytest.mark.parametrize("geometry,corr_impl", [("stereo", "volume"), ("stereo", "fused"), ("flow", "fused")])
+def test_backends_agree(backend, geometry, corr_impl):
+    reason = BACKENDS[backend].unavailable_reason()
+    if reason is not None:
+        pytest.skip(f"backend {backend!r} unavailable here: {reason}")
+    model = _model(geometry, corr_impl=corr_impl, uncertainty_detach=False)
+    t, s = _images(seed=5)
+    ref_out, ref_grads = _forward_backward(model.set_backend("torch"), t, s)
+    out, grads = _forward_backward(model.set_backend(backend), t, s)
+    for a, b in zip(ref_out["geometry"], out["geometry"]):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-4)
+    for key in ("uncertainty", "pred_logits", "pred_masks"):
+        torch.testing.assert_close(out[key], ref_out[key], rtol=1e-4, atol=1e-4)
+    assert grads.keys() == ref_grads.keys()
+    for name, g in ref_grads.items():
+        scale = g.abs().max().clamp(min=1.0)
+        torch.testing.assert_close(grads[name] / scale, g / scale, rtol=1e-3, atol=1e-3, msg=lambda m: f"{name}: {m}")
+
+
+def test_set_backend_reaches_every_op_module():
+    model = _model()
+    model.set_backend("warp")
+    from twins_rt.models.twins import OPS_MODULES
+
+    mods = [m for m in model.modules() if isinstance(m, OPS_MODULES)]
+    assert len(mods) >= 5 and all(m.backend == "warp" for m in mods)
+    with pytest.raises(ValueError, match="backend must be one of"):
+        model.set_backend("cuda-magic")
+
+
+@pytest.mark.parametrize("geometry,parsing", [("stereo", "semantic"), ("flow", "instance")])
+def test_training_steps_lower_every_loss(geometry, parsing):
+    torch.manual_seed(0)
+    model = _model(geometry, parsing, corr_impl="volume")
+    t, s = _images(b=1, seed=7)
+    d = 1 if geometry == "stereo" else 2
+    gt = torch.full((1, d, H, W), 3.0)
+    gt[:, :, :, W // 2:] = 6.0
+    valid = torch.ones(1, H, W, dtype=torch.bool)
+    valid[:, :4] = False
+    sem = torch.zeros(1, H, W, dtype=torch.int64)
+    sem[:, H // 2:] = 2
+    sem[:, :, :8] = 255
+    targets = semantic_to_targets(sem, NUM_CLASSES) if parsing == "semantic" else \
+        [{"masks": torch.stack([sem[0] == 0, sem[0] == 2]), "labels": torch.tensor([1, 3])}]
+    loss_fn = TwinsLoss(NUM_CLASSES, num_points=512)
+    opt = torch.optim.AdamW(model.parameters(), lr=5e-4, eps=1e-8, weight_decay=1e-5)
+    history = []
+    for _ in range(8):
+        torch.manual_seed(11)  # same sampling points every step
+        losses = loss_fn(model(t, s, iters=3), geometry=gt, valid=valid, parsing=targets)
+        opt.zero_grad()
+        losses["loss"].backward()
+        opt.step()
+        history.append({k: float(v.detach()) for k, v in losses.items()})
+    # The KL term is left out: its target (the histogram of the current errors) moves as the
+    # geometry trains, and it trades off against the NLL, so it is not monotone over 8 steps;
+    # tests/test_losses.py checks that it is trainable on its own.
+    for key in ("geometry", "nll", "loss_ce", "loss_mask", "loss_dice", "parsing", "loss"):
+        assert history[-1][key] < history[0][key], f"{key} did not decrease: {[h[key] for h in history]}"
+
+
+def test_bad_inputs():
+    model = _model()
+    t, s = _images()
+    with pytest.raises(ValueError, match="multiples of 32"):
+        model(t[..., :48, :], s[..., :48, :], iters=2)
+    with pytest.raises(ValueError, match="same shape"):
+        model(t, s[..., :, :96], iters=2)
+    with pytest.raises(ValueError, match="iters"):
+        model(t, s, iters=1)
+    with pytest.raises(ValueError, match=r"backbone must be one of .*tiny"):
+        twins_rt.create_model("huge")
+    with pytest.raises(ValueError, match="geometry must be one of"):
+        twins_rt.create_model("tiny", geometry="depth")
+    with pytest.raises(ValueError, match="unknown create_model arguments"):
+        twins_rt.create_model("tiny", decoder_layer=3)
+    with pytest.raises(FileNotFoundError, match="nothing is downloaded"):
+        twins_rt.create_model("atto", pretrained="/nonexistent/convnext.pth", **SMALL)
+
+
+def test_pretrained_weights_load_from_local_file(tmp_path):
+    import timm
+
+    src = timm.create_model("convnext_atto", pretrained=False)
+    path = tmp_path / "convnext_atto.pth"
+    torch.save(src.state_dict(), path)
+    model = twins_rt.create_model("atto", pretrained=str(path), **SMALL)
+    torch.testing.assert_close(model.encoder.stages[2].blocks[1].conv_dw.weight, src.stages[2].blocks[1].conv_dw.weight)
+    torch.save({"stem.0.weight": torch.zeros(3)}, path)
+    with pytest.raises(ValueError, match="does not match"):
+        twins_rt.create_model("atto", pretrained=str(path), **SMALL)
+
+
+def test_parameter_counts_without_forward():
+    parts = count_model_parameters("tiny")
+    assert abs(parts["encoder"] / 1e6 - 27.82) < 0.01  # PLATFORM.md
+    assert 50e6 < parts["total"] < 70e6
+    assert TwinsConfig().uncertainty_k == 12
+
+
+def test_params_and_profile_commands(tmp_path, capsys):
+    from twins_rt.cli import main
+    from twins_rt.models.profiling import profile
+
+    assert main(["params", "--backbones", "tiny,large"]) == 0
+    text = capsys.readouterr().out
+    assert "| tiny | 56.61 | 27.82 |" in text and "67.77" in text and "275.89" in text
+    results = profile(["atto"], height=H, width=W, iters=2, device="cpu", warmup=0, repeats=2, backend="torch",
+                      out_dir=tmp_path, model_options=SMALL)
+    assert results[0].latency_ms_median > 0 and results[0].iters == 2 and results[0].backend == "torch"
+    assert {p.name for p in tmp_path.iterdir()} == {"profile.json", "profile.md", "profile.png"}
+    with pytest.raises(ValueError, match="fp16"):
+        profile(["atto"], device="cpu", precision="fp16")

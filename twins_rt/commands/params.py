@@ -1,0 +1,26 @@
+"""``twins-rt params``: parameter counts of the TwInS backbones next to the paper's (no forward is run)."""
+
+from __future__ import annotations
+
+import argparse
+
+NAME = "params"
+HELP = "parameter counts per backbone (and per part) next to the paper's 67.77 / 89.40 / 137.97 / 275.89 M"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backbones", default="tiny,small,base,large", help="comma-separated backbone names")
+    p.add_argument("--geometry", choices=("stereo", "flow"), default="stereo")
+    p.add_argument("--parsing", choices=("semantic", "instance"), default="semantic")
+    p.add_argument("--num-classes", type=int, default=19)
+    p.add_argument("--cta-stages", type=int, choices=(3, 4), default=3, help="adapter stages (3 = spec)")
+    p.add_argument("--parts", action="store_true", help="also print the count of every part")
+
+
+def run(args: argparse.Namespace) -> int:
+    from twins_rt.models.params import params_table
+
+    print(params_table([b.strip() for b in args.backbones.split(",") if b.strip()], geometry=args.geometry,
+                       parsing=args.parsing, num_classes=args.num_classes, cta_stages=args.cta_stages,
+                       parts=args.parts))
+    return 0

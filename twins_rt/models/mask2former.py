@@ -1,0 +1,295 @@
+"""Mask2Former in pure PyTorch: MSDeformAttn pixel decoder, masked-attention decoder, inference.
+
+Follows facebookresearch/Mask2Former (``MSDeformAttnPixelDecoder``,
+``MultiScaleMaskedTransformerDecoder``, ``semantic_inference`` / ``instance_inference``):
+
+- Pixel decoder: input projections Conv1x1 + GN(32) of strides 8/16/32, sine positions +
+  level embeddings, ``pixel_decoder_layers`` deformable-attention encoder layers (8 heads,
+  4 points per level, FFN 1024, post-norm), then an FPN step adding the stride-4 features
+  (lateral Conv1x1 + GN, output Conv3x3 + GN + ReLU) and a Conv1x1 to the mask features.
+  Deformable sampling is ``grid_sample(align_corners=False, padding_mode="zeros")``
+  (``ms_deform_attn_core_pytorch``), so no CUDA extension is needed.
+- Transformer decoder: learnable query features + query positions, ``decoder_layers``
+  layers of masked cross-attention -> self-attention -> FFN (2048), round robin over the
+  strides 32, 16, 8; predictions (class + mask) before the first layer and after each layer:
+  the last is the output, the others are ``aux_outputs`` for deep supervision.
+- Dropout is 0 everywhere (Mask2Former's setting).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class PositionEmbeddingSine(nn.Module):
+    """DETR's normalised sine position embedding, ``2 * num_pos_feats`` channels."""
+
+    def __init__(self, num_pos_feats: int, temperature: float = 10000.0) -> None:
+        super().__init__()
+        self.num_pos_feats, self.temperature, self.scale = num_pos_feats, temperature, 2 * math.pi
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, _, h, w = x.shape
+        ones = torch.ones(b, h, w, device=x.device, dtype=torch.float32)
+        y = ones.cumsum(1)
+        xx = ones.cumsum(2)
+        eps = 1e-6
+        y = y / (y[:, -1:, :] + eps) * self.scale
+        xx = xx / (xx[:, :, -1:] + eps) * self.scale
+        dim_t = torch.arange(self.num_pos_feats, device=x.device, dtype=torch.float32)
+        dim_t = self.temperature ** (2 * torch.div(dim_t, 2, rounding_mode="floor") / self.num_pos_feats)
+        px = xx[:, :, :, None] / dim_t
+        py = y[:, :, :, None] / dim_t
+        px = torch.stack((px[..., 0::2].sin(), px[..., 1::2].cos()), dim=4).flatten(3)
+        py = torch.stack((py[..., 0::2].sin(), py[..., 1::2].cos()), dim=4).flatten(3)
+        return torch.cat((py, px), dim=3).permute(0, 3, 1, 2).to(x.dtype)
+
+
+def ms_deform_attn_core(value: torch.Tensor, shapes: list[tuple[int, int]], locations: torch.Tensor,
+                        weights: torch.Tensor) -> torch.Tensor:
+    """value (N, S, M, D), locations (N, Lq, M, L, P, 2) in [0, 1], weights (N, Lq, M, L, P) -> (N, Lq, M*D)."""
+    n, _, m, d = value.shape
+    _, lq, _, nl, p, _ = locations.shape
+    values = value.split([h * w for h, w in shapes], dim=1)
+    grids = 2 * locations - 1
+    sampled = []
+    for lid, (h, w) in enumerate(shapes):
+        v = values[lid].flatten(2).transpose(1, 2).reshape(n * m, d, h, w)
+        g = grids[:, :, :, lid].transpose(1, 2).flatten(0, 1).to(v.dtype)
+        sampled.append(F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False))
+    w_ = weights.transpose(1, 2).reshape(n * m, 1, lq, nl * p).to(value.dtype)
+    out = (torch.stack(sampled, dim=-2).flatten(-2) * w_).sum(-1).view(n, m * d, lq)
+    return out.transpose(1, 2).contiguous()
+
+
+class MSDeformAttn(nn.Module):
+    def __init__(self, dim: int = 256, levels: int = 3, heads: int = 8, points: int = 4) -> None:
+        super().__init__()
+        self.dim, self.levels, self.heads, self.points = dim, levels, heads, points
+        self.sampling_offsets = nn.Linear(dim, heads * levels * points * 2)
+        self.attention_weights = nn.Linear(dim, heads * levels * points)
+        self.value_proj = nn.Linear(dim, dim)
+        self.output_proj = nn.Linear(dim, dim)
+        self._reset_parameters()
+
+    def _reset_parameters(self) -> None:
+        nn.init.constant_(self.sampling_offsets.weight, 0.0)
+        thetas = torch.arange(self.heads, dtype=torch.float32) * (2.0 * math.pi / self.heads)
+        grid = torch.stack([thetas.cos(), thetas.sin()], -1)
+        grid = (grid / grid.abs().max(-1, keepdim=True)[0]).view(self.heads, 1, 1, 2)
+        grid = grid.repeat(1, self.levels, self.points, 1)
+        for i in range(self.points):
+            grid[:, :, i, :] *= i + 1
+        with torch.no_grad():
+            self.sampling_offsets.bias.copy_(grid.view(-1))
+        nn.init.constant_(self.attention_weights.weight, 0.0)
+        nn.init.constant_(self.attention_weights.bias, 0.0)
+        for lin in (self.value_proj, self.output_proj):
+            nn.init.xavier_uniform_(lin.weight)
+            nn.init.constant_(lin.bias, 0.0)
+
+    def forward(self, query: torch.Tensor, reference: torch.Tensor, src: torch.Tensor,
+                shapes: list[tuple[int, int]]) -> torch.Tensor:
+        n, lq, _ = query.shape
+        value = self.value_proj(src).view(n, src.shape[1], self.heads, self.dim // self.heads)
+        off = self.sampling_offsets(query).view(n, lq, self.heads, self.levels, self.points, 2)
+        attn = self.attention_weights(query).view(n, lq, self.heads, self.levels * self.points)
+        attn = attn.softmax(-1).view(n, lq, self.heads, self.levels, self.points)
+        norm = torch.tensor([[w, h] for h, w in shapes], device=query.device, dtype=off.dtype)
+        loc = reference[:, :, None, :, None, :] + off / norm[None, None, None, :, None, :]
+        return self.output_proj(ms_deform_attn_core(value, shapes, loc, attn))
+
+
+class DeformEncoderLayer(nn.Module):
+    def __init__(self, dim: int, ffn: int, levels: int, heads: int, points: int) -> None:
+        super().__init__()
+        self.attn = MSDeformAttn(dim, levels, heads, points)
+        self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.ffn = nn.Sequential(nn.Linear(dim, ffn), nn.ReLU(inplace=True), nn.Linear(ffn, dim))
+
+    def forward(self, src, pos, reference, shapes):
+        src = self.norm1(src + self.attn(src + pos, reference, src, shapes))
+        return self.norm2(src + self.ffn(src))
+
+
+def _reference_points(shapes: list[tuple[int, int]], levels: int, device, dtype) -> torch.Tensor:
+    refs = []
+    for h, w in shapes:
+        ry, rx = torch.meshgrid(torch.linspace(0.5, h - 0.5, h, device=device, dtype=dtype) / h,
+                                torch.linspace(0.5, w - 0.5, w, device=device, dtype=dtype) / w, indexing="ij")
+        refs.append(torch.stack((rx.reshape(-1), ry.reshape(-1)), -1))
+    ref = torch.cat(refs, 0)  # (S, 2); valid ratios are 1 (no padding)
+    return ref[None, :, None, :].expand(1, -1, levels, -1)
+
+
+def _gn(dim: int) -> nn.GroupNorm:
+    return nn.GroupNorm(32, dim)
+
+
+class PixelDecoder(nn.Module):
+    """MSDeformAttnPixelDecoder over strides 8/16/32 + FPN to stride 4."""
+
+    def __init__(self, in_dims: tuple[int, int, int, int], *, dim: int = 256, layers: int = 6, ffn: int = 1024,
+                 heads: int = 8, points: int = 4, mask_dim: int = 256) -> None:
+        super().__init__()
+        self.levels = 3
+        # order: stride 32, 16, 8 (Mask2Former's, lowest resolution first)
+        self.input_proj = nn.ModuleList(nn.Sequential(nn.Conv2d(c, dim, 1), _gn(dim)) for c in in_dims[1:][::-1])
+        for proj in self.input_proj:
+            nn.init.xavier_uniform_(proj[0].weight, gain=1)
+            nn.init.constant_(proj[0].bias, 0)
+        self.pe = PositionEmbeddingSine(dim // 2)
+        self.level_embed = nn.Parameter(torch.empty(self.levels, dim))
+        nn.init.normal_(self.level_embed)
+        self.layers = nn.ModuleList(DeformEncoderLayer(dim, ffn, self.levels, heads, points) for _ in range(layers))
+        self.lateral = nn.Sequential(nn.Conv2d(in_dims[0], dim, 1, bias=False), _gn(dim))
+        self.output = nn.Sequential(nn.Conv2d(dim, dim, 3, padding=1, bias=False), _gn(dim), nn.ReLU(inplace=True))
+        self.mask_features = nn.Conv2d(dim, mask_dim, 1)
+        for conv in (self.lateral[0], self.output[0], self.mask_features):
+            nn.init.kaiming_uniform_(conv.weight, a=1)
+            if conv.bias is not None:
+                nn.init.constant_(conv.bias, 0)
+
+    def forward(self, feats: list[torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """feats: stage features at strides 4, 8, 16, 32 -> (mask features at stride 4, [s32, s16, s8])."""
+        xs = feats[1:][::-1]
+        srcs, pos, shapes = [], [], []
+        for i, (x, proj) in enumerate(zip(xs, self.input_proj)):
+            s = proj(x)
+            shapes.append((s.shape[2], s.shape[3]))
+            srcs.append(s.flatten(2).transpose(1, 2))
+            pos.append(self.pe(s).flatten(2).transpose(1, 2) + self.level_embed[i].view(1, 1, -1).to(s.dtype))
+        src, p = torch.cat(srcs, 1), torch.cat(pos, 1)
+        ref = _reference_points(shapes, self.levels, src.device, src.dtype).expand(src.shape[0], -1, -1, -1)
+        for layer in self.layers:
+            src = layer(src, p, ref, shapes)
+        b = src.shape[0]
+        outs = [t.transpose(1, 2).reshape(b, -1, h, w) for t, (h, w) in zip(src.split([h * w for h, w in shapes], 1), shapes)]
+        lat = self.lateral(feats[0])
+        y = self.output(lat + F.interpolate(outs[-1], size=lat.shape[-2:], mode="bilinear", align_corners=False))
+        return self.mask_features(y), outs
+
+
+class _CrossAttn(nn.Module):
+    def __init__(self, dim: int, heads: int) -> None:
+        super().__init__()
+        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, tgt, memory, mask, pos, query_pos):
+        out = self.attn(tgt + query_pos, memory + pos, memory, attn_mask=mask, need_weights=False)[0]
+        return self.norm(tgt + out)
+
+
+class _SelfAttn(nn.Module):
+    def __init__(self, dim: int, heads: int) -> None:
+        super().__init__()
+        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, tgt, query_pos):
+        q = tgt + query_pos
+        return self.norm(tgt + self.attn(q, q, tgt, need_weights=False)[0])
+
+
+class _FFN(nn.Module):
+    def __init__(self, dim: int, ffn: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(dim, ffn), nn.ReLU(inplace=True), nn.Linear(ffn, dim))
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, tgt):
+        return self.norm(tgt + self.net(tgt))
+
+
+class MaskedTransformerDecoder(nn.Module):
+    """Mask2Former's MultiScaleMaskedTransformerDecoder (post-norm)."""
+
+    def __init__(self, num_classes: int, *, dim: int = 256, layers: int = 9, queries: int = 100, heads: int = 8,
+                 ffn: int = 2048, mask_dim: int = 256) -> None:
+        super().__init__()
+        self.heads, self.levels = heads, 3
+        self.pe = PositionEmbeddingSine(dim // 2)
+        self.cross = nn.ModuleList(_CrossAttn(dim, heads) for _ in range(layers))
+        self.self_attn = nn.ModuleList(_SelfAttn(dim, heads) for _ in range(layers))
+        self.ffn = nn.ModuleList(_FFN(dim, ffn) for _ in range(layers))
+        for mod in (*self.cross, *self.self_attn, *self.ffn):
+            for prm in mod.parameters():
+                if prm.dim() > 1:
+                    nn.init.xavier_uniform_(prm)
+        self.norm = nn.LayerNorm(dim)
+        self.query_feat = nn.Embedding(queries, dim)
+        self.query_embed = nn.Embedding(queries, dim)
+        self.level_embed = nn.Embedding(self.levels, dim)
+        self.class_embed = nn.Linear(dim, num_classes + 1)
+        self.mask_embed = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(inplace=True), nn.Linear(dim, dim),
+                                        nn.ReLU(inplace=True), nn.Linear(dim, mask_dim))
+
+    def _heads(self, output, mask_features, size):
+        dec = self.norm(output)
+        logits = self.class_embed(dec)
+        masks = torch.einsum("bqc,bchw->bqhw", self.mask_embed(dec), mask_features)
+        attn = F.interpolate(masks, size=size, mode="bilinear", align_corners=False)
+        attn = (attn.sigmoid().flatten(2).unsqueeze(1).repeat(1, self.heads, 1, 1).flatten(0, 1) < 0.5).detach()
+        return logits, masks, attn
+
+    def forward(self, multi_scale: list[torch.Tensor], mask_features: torch.Tensor) -> dict:
+        b = mask_features.shape[0]
+        src, pos, sizes = [], [], []
+        for i, x in enumerate(multi_scale):
+            sizes.append(x.shape[-2:])
+            pos.append(self.pe(x).flatten(2).transpose(1, 2))
+            src.append(x.flatten(2).transpose(1, 2) + self.level_embed.weight[i].view(1, 1, -1).to(x.dtype))
+        query_pos = self.query_embed.weight.unsqueeze(0).expand(b, -1, -1)
+        output = self.query_feat.weight.unsqueeze(0).expand(b, -1, -1)
+        logits, masks, attn = self._heads(output, mask_features, sizes[0])
+        all_logits, all_masks = [logits], [masks]
+        for i in range(len(self.cross)):
+            lvl = i % self.levels
+            attn = attn.clone()
+            attn[torch.where(attn.sum(-1) == attn.shape[-1])] = False
+            output = self.cross[i](output, src[lvl], attn, pos[lvl], query_pos)
+            output = self.self_attn[i](output, query_pos)
+            output = self.ffn[i](output)
+            logits, masks, attn = self._heads(output, mask_features, sizes[(i + 1) % self.levels])
+            all_logits.append(logits)
+            all_masks.append(masks)
+        return {
+            "pred_logits": all_logits[-1],
+            "pred_masks": all_masks[-1],
+            "aux_outputs": [{"pred_logits": a, "pred_masks": m} for a, m in zip(all_logits[:-1], all_masks[:-1])],
+        }
+
+
+# ---------------------------------------------------------------- inference
+def semantic_inference(pred_logits: torch.Tensor, pred_masks: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Mask2Former semantic inference: argmax_c sum_q softmax(cls)[q, c] * sigmoid(mask)[q] -> (B, H, W) int64."""
+    masks = F.interpolate(pred_masks.float(), size=size, mode="bilinear", align_corners=False).sigmoid()
+    cls = pred_logits.float().softmax(-1)[..., :-1]
+    return torch.einsum("bqc,bqhw->bchw", cls, masks).argmax(1)
+
+
+def instance_inference(pred_logits: torch.Tensor, pred_masks: torch.Tensor, size: tuple[int, int], *,
+                       topk: int = 100, thing_classes: tuple[int, ...] | None = None) -> list[dict[str, torch.Tensor]]:
+    """Mask2Former instance inference: top-k (query, class) pairs, score = class prob x mask score."""
+    results = []
+    b, q, k1 = pred_logits.shape
+    k = k1 - 1
+    for i in range(b):
+        scores = pred_logits[i].float().softmax(-1)[:, :-1]
+        labels = torch.arange(k, device=scores.device).unsqueeze(0).repeat(q, 1).flatten(0, 1)
+        s, idx = scores.flatten(0, 1).topk(min(topk, q * k), sorted=False)
+        lab = labels[idx]
+        qi = torch.div(idx, k, rounding_mode="floor")
+        if thing_classes is not None:
+            keep = torch.isin(lab, torch.tensor(thing_classes, device=lab.device))
+            s, lab, qi = s[keep], lab[keep], qi[keep]
+        m = F.interpolate(pred_masks[i, qi][None].float(), size=size, mode="bilinear", align_corners=False)[0]
+        binary = m > 0
+        mask_score = (m.sigmoid().flatten(1) * binary.flatten(1)).sum(1) / (binary.flatten(1).sum(1) + 1e-6)
+        results.append({"masks": binary, "labels": lab, "scores": s * mask_score})
+    return results

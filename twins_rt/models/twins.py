@@ -1,0 +1,138 @@
+"""The TwInS model: shared ConvNeXt, geometric vision stream, cross-task adapter, Mask2Former, uncertainty.
+
+``forward(target, source, iters=12)`` returns (contract: ``../shared/spec/model.md``)::
+
+    geometry      list of `iters` (B, D, H, W): disparity >= 0 (D = 1) or flow (D = 2), full res
+    uncertainty   (B, 1, H, W) sigma > 0 (pixels, Laplace scale)
+    pred_logits   (B, Q, num_classes + 1)
+    pred_masks    (B, Q, H/4, W/4) mask logits
+    aux_outputs   list of {"pred_logits", "pred_masks"} from the earlier decoder layers
+
+Data flow (``context="parsing"``, the paper's model): target and source go through the
+ConvNeXt as one batch; stage-1 outputs of both build the correlation; aligned early
+features of the target's stages 1-3 initialise the three GRU levels, aligned late ones are
+the context; after the last iteration the final hidden states are fused into the target's
+stage features (CTA / FFM / none) that feed Mask2Former. With ``context="independent"``
+(RAFT-Stereo's baseline) the correlation comes from RAFT-Stereo's feature encoder and GRU
+init / context from its context encoder, and the ConvNeXt sees the target only.
+Parsing is predicted for the target image.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from twins_rt.models.adapter import CTAStage, Fusion
+from twins_rt.models.config import TwinsConfig
+from twins_rt.models.encoder import ConvNeXtEncoder
+from twins_rt.models.geometry import ContextEncoder, ConvAlign, CorrBlock, FeatureEncoder, IterativeRefinement
+from twins_rt.models.mask2former import MaskedTransformerDecoder, PixelDecoder, instance_inference, semantic_inference
+from twins_rt.models.uncertainty import UncertaintyHead
+
+# Every module that calls twins_rt.ops; each has a ``backend`` attribute set by set_backend.
+OPS_MODULES = (CorrBlock, CTAStage, UncertaintyHead)
+
+
+class TwinsModel(nn.Module):
+    """Build with :func:`twins_rt.create_model` or ``TwinsModel(TwinsConfig(...))``."""
+
+    def __init__(self, config: TwinsConfig) -> None:
+        super().__init__()
+        self.config = cfg = config
+        dims = cfg.stage_dims
+        hd = cfg.hidden_dim
+        self.encoder = ConvNeXtEncoder(cfg.timm_name, drop_path_rate=cfg.drop_path_rate, pretrained=cfg.pretrained)
+        if cfg.context == "parsing":
+            self.align_early = nn.ModuleList(ConvAlign(d, hd, cfg.align_groups) for d in dims[:3])
+            self.align_late = nn.ModuleList(ConvAlign(d, hd, cfg.align_groups) for d in dims[:3])
+        else:
+            self.feature_encoder = FeatureEncoder(256)
+            self.context_encoder = ContextEncoder(hd)
+        corr = CorrBlock(mode=cfg.geometry, num_levels=cfg.corr_levels, radius=cfg.corr_radius, impl=cfg.corr_impl,
+                         memory_budget_mb=cfg.corr_memory_budget_mb, fp32=cfg.corr_fp32)
+        self.refinement = IterativeRefinement(mode=cfg.geometry, hidden_dim=hd, corr=corr)
+        self.fusion = Fusion(cfg.fusion, dims, hd, stages=cfg.cta_stages, heads=cfg.cta_heads,
+                             mlp_ratio=cfg.cta_mlp_ratio, groups=cfg.align_groups, fp32=cfg.cta_fp32)
+        self.pixel_decoder = PixelDecoder(dims, dim=cfg.decoder_dim, layers=cfg.pixel_decoder_layers,
+                                          ffn=cfg.pixel_decoder_ffn, heads=cfg.decoder_heads,
+                                          points=cfg.deform_points, mask_dim=cfg.decoder_dim)
+        self.decoder = MaskedTransformerDecoder(cfg.num_classes, dim=cfg.decoder_dim, layers=cfg.decoder_layers,
+                                                queries=cfg.num_queries, heads=cfg.decoder_heads,
+                                                ffn=cfg.decoder_ffn, mask_dim=cfg.decoder_dim)
+        self.uncertainty = UncertaintyHead(k=cfg.uncertainty_k, state_dim=cfg.geometry_dim,
+                                           hidden=cfg.uncertainty_hidden, scale=cfg.uncertainty_scale,
+                                           floor=cfg.sigma_floor, detach=cfg.uncertainty_detach)
+        self.set_backend(cfg.backend)
+
+    # ------------------------------------------------------------------ backends
+    @property
+    def backend(self) -> str | None:
+        return self.config.backend
+
+    def set_backend(self, name: str | None) -> "TwinsModel":
+        """Every twins_rt.ops call inside the model uses ``name`` from now on (``None`` = auto)."""
+        from twins_rt.ops import BACKENDS
+
+        if name is not None and name not in BACKENDS:
+            raise ValueError(f"backend must be one of {sorted(BACKENDS)} or None, got {name!r}")
+        self.config.backend = name
+        for module in self.modules():
+            if isinstance(module, OPS_MODULES):
+                module.backend = name
+        return self
+
+    # ------------------------------------------------------------------ forward
+    def _check_inputs(self, target: torch.Tensor, source: torch.Tensor, iters: int) -> None:
+        for name, t in (("target", target), ("source", source)):
+            if not isinstance(t, torch.Tensor):
+                raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+            if t.dim() != 4 or t.shape[1] != 3:
+                raise ValueError(f"{name} must be (B, 3, H, W) RGB, got shape {tuple(t.shape)}")
+        if target.shape != source.shape:
+            raise ValueError(f"target and source must have the same shape, got {tuple(target.shape)} "
+                             f"and {tuple(source.shape)}")
+        h, w = target.shape[-2:]
+        if h % 32 or w % 32:
+            raise ValueError(f"H and W must be multiples of 32, got {h}x{w} (pad or resize the images)")
+        if isinstance(iters, bool) or not isinstance(iters, int) or iters < 2:
+            raise ValueError(f"iters must be an int >= 2 (the uncertainty head compares iterations), got {iters!r}")
+
+    def forward(self, target: torch.Tensor, source: torch.Tensor, iters: int = 12) -> dict:
+        self._check_inputs(target, source, iters)
+        cfg = self.config
+        b = target.shape[0]
+        if cfg.context == "parsing":
+            feats = self.encoder(torch.cat([target, source], 0))
+            f1, f2 = feats.late[0][:b], feats.late[0][b:]
+            hidden = [torch.tanh(a(e[:b])) for a, e in zip(self.align_early, feats.early)]
+            context = [a(l[:b]) for a, l in zip(self.align_late, feats.late)]
+            stages = [s[:b] for s in feats.stages]
+        else:
+            feats = self.encoder(target)
+            fmaps = self.feature_encoder(torch.cat([target, source], 0))
+            f1, f2 = fmaps[:b], fmaps[b:]
+            hidden, context = self.context_encoder(target)
+            stages = feats.stages
+        preds, hidden = self.refinement(f1, f2, hidden, context, iters)
+        fused = self.fusion(stages, hidden)
+        mask_features, multi_scale = self.pixel_decoder(fused)
+        out = self.decoder(multi_scale, mask_features)
+        out["geometry"] = preds
+        out["uncertainty"] = self.uncertainty(preds)
+        return out
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def postprocess(self, out: dict, image_size: tuple[int, int] | None = None) -> dict:
+        """Mask2Former inference at full resolution (``image_size`` defaults to 4x the mask size).
+
+        semantic: ``{"semantic": (B, H, W) int64}``; instance:
+        ``{"instances": [{"masks": (N, H, W) bool, "labels": (N,) int64, "scores": (N,)}] per image}``.
+        """
+        logits, masks = out["pred_logits"], out["pred_masks"]
+        size = tuple(image_size) if image_size is not None else (masks.shape[-2] * 4, masks.shape[-1] * 4)
+        if self.config.parsing == "semantic":
+            return {"semantic": semantic_inference(logits, masks, size)}
+        return {"instances": instance_inference(logits, masks, size, topk=self.config.instance_topk,
+                                                thing_classes=self.config.thing_classes)}

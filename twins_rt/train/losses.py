@@ -1,0 +1,343 @@
+"""TwInS losses: geometry sequence L1, Laplace NLL + SEDNet KL, Mask2Former set loss, and their sum.
+
+API (all tensors on the model's device; ``out`` is the dict the model returns)::
+
+    sequence_l1_loss(preds, gt, valid, gamma=0.9)              -> scalar
+    laplace_nll(sigma, pred, gt, valid)                         -> scalar
+    uncertainty_kl(sigma, pred, gt, valid)                      -> scalar
+    uncertainty_loss(sigma, pred, gt, valid, kl_weight=1.0)     -> {"nll", "kl", "loss"}
+    semantic_to_targets(semantic, num_classes, ignore_index=255) -> [{"masks", "labels"}] per image
+    criterion = SetCriterion(num_classes)                       # Mask2Former set loss
+    criterion(out, targets)  -> {"loss_ce", "loss_mask", "loss_dice", "loss_ce_0", ..., "loss"}
+    loss_fn = TwinsLoss(num_classes)
+    loss_fn(out, geometry=gt, valid=valid, parsing=targets) -> {"geometry", "nll", "kl", "parsing", "loss", ...}
+
+Shapes: ``preds`` list of (B, D, H, W); ``gt`` (B, D, H, W); ``valid`` (B, H, W) or
+(B, 1, H, W), bool or {0, 1}; ``sigma`` (B, 1, H, W) > 0. Parsing targets are a list of
+``{"masks": (N, H, W) bool, "labels": (N,) int64}`` per image, or for semantic
+segmentation a (B, H, W) int64 map (converted with :func:`semantic_to_targets`).
+
+Decisions where paper / spec are silent:
+
+- Geometry error per pixel is the L1 norm over the D channels (``|d - d^|`` for stereo,
+  ``|u - u^| + |v - v^|`` for flow, the paper's ``||x - x^||_1``); the sequence loss
+  averages it over valid pixels per iteration and weights iteration i of n by
+  ``gamma ** (n - 1 - i)`` (RAFT; ``adjust_gamma=True`` gives RAFT-Stereo's
+  ``gamma ** (15 / (n - 1))`` rescaling). Pixels with ``|gt| >= max_magnitude`` (700, as
+  RAFT-Stereo) are invalid.
+- The uncertainty losses read the LAST prediction, detached by default
+  (``detach_pred=True``): the sequence L1 trains the correspondences, the NLL and KL train
+  sigma.
+- KL term as SEDNet (Chen et al. CVPR 2023, ``UC_loss``): bin centres ``mu + s_k * std``
+  of the valid errors with ``s_k = logspace(0, log10 6, n_bins) - 1`` (0..5), soft
+  assignment ``softmax_k(10 exp(-(c_k - x)^2 / 5))``, histograms averaged over pixels,
+  ``KL(P_err || Q_sigma) = sum_k P log(P / Q)``; the error side and the bin statistics are
+  constants (no gradient).
+- Set loss exactly as Mask2Former: matching costs ``2 * class + 5 * mask BCE + 5 * dice`` on
+  12544 uniformly random points shared by predictions and targets; the losses use
+  12544 importance-sampled points (oversample 3, importance 0.75, uncertainty ``-|logit|``)
+  with ``grid_sample(align_corners=False)``; ``num_masks`` = targets in the batch (>= 1).
+  ``"loss"`` is the weighted sum over the final prediction and every aux output.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from scipy.optimize import linear_sum_assignment
+from torch import nn
+
+
+# ---------------------------------------------------------------- geometry
+def _valid_mask(valid: torch.Tensor | None, gt: torch.Tensor, max_magnitude: float | None) -> torch.Tensor:
+    if gt.dim() != 4:
+        raise ValueError(f"gt must be (B, D, H, W), got shape {tuple(gt.shape)}")
+    b, _, h, w = gt.shape
+    if valid is None:
+        mask = torch.ones(b, h, w, dtype=torch.bool, device=gt.device)
+    else:
+        if valid.dim() == 4 and valid.shape[1] == 1:
+            valid = valid[:, 0]
+        if tuple(valid.shape) != (b, h, w):
+            raise ValueError(f"valid must be (B, H, W) or (B, 1, H, W) = {(b, h, w)}, got {tuple(valid.shape)}")
+        mask = valid.bool() if valid.dtype == torch.bool else valid > 0.5
+    mask = mask & torch.isfinite(gt).all(1)
+    if max_magnitude is not None:
+        mask = mask & (gt.abs().sum(1) < max_magnitude)
+    return mask
+
+
+def _l1_error(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    if pred.shape != gt.shape:
+        raise ValueError(f"prediction {tuple(pred.shape)} and gt {tuple(gt.shape)} must have the same shape")
+    return (pred - torch.nan_to_num(gt)).abs().sum(1)
+
+
+def sequence_weights(n: int, gamma: float = 0.9, *, adjust_gamma: bool = False) -> list[float]:
+    """Weight of iteration i (0-based) of n: ``gamma ** (n - 1 - i)`` (RAFT-Stereo rescales gamma if asked)."""
+    if n < 1:
+        raise ValueError(f"need at least one prediction, got {n}")
+    if adjust_gamma and n > 1:
+        gamma = gamma ** (15 / (n - 1))
+    return [gamma ** (n - 1 - i) for i in range(n)]
+
+
+def sequence_l1_loss(preds: Sequence[torch.Tensor], gt: torch.Tensor, valid: torch.Tensor | None = None,
+                     gamma: float = 0.9, *, adjust_gamma: bool = False,
+                     max_magnitude: float | None = 700.0) -> torch.Tensor:
+    """``sum_i gamma**(n-1-i) * mean_valid ||pred_i - gt||_1``; 0 (with gradient) if nothing is valid."""
+    if isinstance(preds, torch.Tensor):
+        raise TypeError("preds must be a list of (B, D, H, W) tensors (one per iteration), got a tensor")
+    mask = _valid_mask(valid, gt, max_magnitude)
+    total = preds[0].new_zeros(())
+    for w, pred in zip(sequence_weights(len(preds), gamma, adjust_gamma=adjust_gamma), preds):
+        err = _l1_error(pred, gt)
+        total = total + w * (err[mask].mean() if mask.any() else err.sum() * 0.0)
+    return total
+
+
+def laplace_nll(sigma: torch.Tensor, pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor | None = None, *,
+                detach_pred: bool = True, max_magnitude: float | None = 700.0) -> torch.Tensor:
+    """Mean over valid pixels of ``||x - x^||_1 / sigma + log sigma`` (Laplace NLL up to log 2)."""
+    mask = _valid_mask(valid, gt, max_magnitude)
+    if sigma.shape != (gt.shape[0], 1, *gt.shape[2:]):
+        raise ValueError(f"sigma must be (B, 1, H, W) = {(gt.shape[0], 1, *gt.shape[2:])}, got {tuple(sigma.shape)}")
+    err = _l1_error(pred.detach() if detach_pred else pred, gt)
+    s = sigma[:, 0]
+    nll = err / s + torch.log(s)
+    return nll[mask].mean() if mask.any() else nll.sum() * 0.0
+
+
+def soft_histogram(x: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
+    """SEDNet's soft assignment: mean over samples of ``softmax_k(10 exp(-(c_k - x)^2 / 5))``."""
+    logits = 10.0 * torch.exp(-((centres[None, :] - x[:, None]) ** 2) / 5.0)
+    return torch.softmax(logits, dim=1).mean(0)
+
+
+def uncertainty_kl(sigma: torch.Tensor, pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor | None = None, *,
+                   n_bins: int = 11, max_magnitude: float | None = 700.0) -> torch.Tensor:
+    """SEDNet's ``KL(P_err || Q_sigma)`` of soft histograms over valid pixels (see module docstring)."""
+    mask = _valid_mask(valid, gt, max_magnitude)
+    if mask.sum() < 2:
+        return sigma.sum() * 0.0
+    err = _l1_error(pred.detach(), gt)[mask]
+    s = sigma[:, 0][mask]
+    offsets = torch.logspace(0, math.log10(6), n_bins, device=err.device, dtype=err.dtype) - 1
+    centres = err.mean() + offsets * err.std()
+    p = soft_histogram(err, centres)
+    q = soft_histogram(s, centres)
+    return torch.sum(p * (torch.log(p) - torch.log(q)))
+
+
+def uncertainty_loss(sigma: torch.Tensor, pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor | None = None, *,
+                     kl_weight: float = 1.0, detach_pred: bool = True, n_bins: int = 11,
+                     max_magnitude: float | None = 700.0) -> dict[str, torch.Tensor]:
+    """``{"nll", "kl", "loss" = nll + kl_weight * kl}``."""
+    nll = laplace_nll(sigma, pred, gt, valid, detach_pred=detach_pred, max_magnitude=max_magnitude)
+    kl = uncertainty_kl(sigma, pred, gt, valid, n_bins=n_bins, max_magnitude=max_magnitude)
+    return {"nll": nll, "kl": kl, "loss": nll + kl_weight * kl}
+
+
+# ---------------------------------------------------------------- parsing targets
+def semantic_to_targets(semantic: torch.Tensor, num_classes: int, ignore_index: int = 255
+                        ) -> list[dict[str, torch.Tensor]]:
+    """(B, H, W) class map -> per image ``{"masks": (N, H, W) bool, "labels": (N,)}`` for the classes present.
+
+    ``ignore_index`` pixels (and labels outside ``[0, num_classes)``) belong to no mask, as
+    in Mask2Former's semantic dataset mapper.
+    """
+    if semantic.dim() != 3:
+        raise ValueError(f"semantic must be (B, H, W), got shape {tuple(semantic.shape)}")
+    targets = []
+    for sem in semantic:
+        classes = torch.unique(sem)
+        classes = classes[(classes != ignore_index) & (classes >= 0) & (classes < num_classes)]
+        targets.append({"masks": sem[None] == classes[:, None, None], "labels": classes.long()})
+    return targets
+
+
+# ---------------------------------------------------------------- Mask2Former set loss
+def point_sample(inputs: torch.Tensor, coords: torch.Tensor, **kwargs) -> torch.Tensor:
+    """detectron2's point_sample: inputs (N, C, H, W), coords (N, P, 2) in [0, 1] -> (N, C, P)."""
+    return F.grid_sample(inputs, 2.0 * coords.unsqueeze(2) - 1.0, **kwargs).squeeze(3)
+
+
+def uncertain_point_coords(logits: torch.Tensor, num_points: int, oversample_ratio: float,
+                           importance_sample_ratio: float) -> torch.Tensor:
+    """PointRend importance sampling on uncertainty ``-|logit|``: logits (R, 1, H, W) -> (R, P, 2)."""
+    r = logits.shape[0]
+    n_sampled = int(num_points * oversample_ratio)
+    coords = torch.rand(r, n_sampled, 2, device=logits.device, dtype=logits.dtype)
+    unc = -point_sample(logits, coords, align_corners=False).abs()
+    n_unc = int(importance_sample_ratio * num_points)
+    n_rand = num_points - n_unc
+    idx = torch.topk(unc[:, 0, :], k=n_unc, dim=1)[1]
+    idx = idx + n_sampled * torch.arange(r, device=logits.device)[:, None]
+    coords = coords.view(-1, 2)[idx.view(-1)].view(r, n_unc, 2)
+    if n_rand > 0:
+        coords = torch.cat([coords, torch.rand(r, n_rand, 2, device=logits.device, dtype=logits.dtype)], 1)
+    return coords
+
+
+def sigmoid_ce_loss(inputs: torch.Tensor, targets: torch.Tensor, num_masks: float) -> torch.Tensor:
+    return F.binary_cross_entropy_with_logits(inputs, targets, reduction="none").mean(1).sum() / num_masks
+
+
+def dice_loss(inputs: torch.Tensor, targets: torch.Tensor, num_masks: float) -> torch.Tensor:
+    p = inputs.sigmoid()
+    num = 2 * (p * targets).sum(-1)
+    den = p.sum(-1) + targets.sum(-1)
+    return (1 - (num + 1) / (den + 1)).sum() / num_masks
+
+
+def batch_sigmoid_ce(inputs: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """Pairwise mean BCE: inputs (Q, P) logits, targets (T, P) -> (Q, T)."""
+    pos = F.binary_cross_entropy_with_logits(inputs, torch.ones_like(inputs), reduction="none")
+    neg = F.binary_cross_entropy_with_logits(inputs, torch.zeros_like(inputs), reduction="none")
+    return (pos @ targets.T + neg @ (1 - targets).T) / inputs.shape[1]
+
+
+def batch_dice(inputs: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    p = inputs.sigmoid()
+    num = 2 * p @ targets.T
+    den = p.sum(-1)[:, None] + targets.sum(-1)[None, :]
+    return 1 - (num + 1) / (den + 1)
+
+
+class HungarianMatcher(nn.Module):
+    """Mask2Former's matcher: ``C = w_class * (-p[class]) + w_mask * BCE + w_dice * dice`` on random points."""
+
+    def __init__(self, cost_class: float = 2.0, cost_mask: float = 5.0, cost_dice: float = 5.0,
+                 num_points: int = 12544) -> None:
+        super().__init__()
+        self.cost_class, self.cost_mask, self.cost_dice, self.num_points = cost_class, cost_mask, cost_dice, num_points
+
+    @torch.no_grad()
+    def forward(self, outputs: dict, targets: list[dict]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        indices = []
+        logits, masks = outputs["pred_logits"], outputs["pred_masks"]
+        for b, tgt in enumerate(targets):
+            labels = tgt["labels"].long()
+            if labels.numel() == 0:
+                empty = torch.empty(0, dtype=torch.int64)
+                indices.append((empty, empty))
+                continue
+            prob = logits[b].float().softmax(-1)
+            cost_class = -prob[:, labels]
+            coords = torch.rand(1, self.num_points, 2, device=masks.device)
+            out_m = point_sample(masks[b][:, None].float(), coords.repeat(masks.shape[1], 1, 1), align_corners=False)[:, 0]
+            tgt_m = point_sample(tgt["masks"][:, None].to(out_m), coords.repeat(labels.numel(), 1, 1),
+                                 align_corners=False)[:, 0]
+            c = (self.cost_mask * batch_sigmoid_ce(out_m, tgt_m) + self.cost_class * cost_class
+                 + self.cost_dice * batch_dice(out_m, tgt_m))
+            i, j = linear_sum_assignment(c.cpu().numpy())
+            indices.append((torch.as_tensor(i, dtype=torch.int64), torch.as_tensor(j, dtype=torch.int64)))
+        return indices
+
+
+class SetCriterion(nn.Module):
+    """Mask2Former set loss with deep supervision over ``out["aux_outputs"]``.
+
+    ``criterion(out, targets)`` returns the unweighted terms ``loss_ce``, ``loss_mask``,
+    ``loss_dice`` (and ``_{i}`` for aux output i) plus ``"loss"``, their weighted sum.
+    ``targets``: list of ``{"masks": (N, H, W), "labels": (N,)}`` or a (B, H, W) semantic map.
+    """
+
+    def __init__(self, num_classes: int, *, class_weight: float = 2.0, mask_weight: float = 5.0,
+                 dice_weight: float = 5.0, no_object_weight: float = 0.1, num_points: int = 12544,
+                 oversample_ratio: float = 3.0, importance_sample_ratio: float = 0.75,
+                 ignore_index: int = 255, deep_supervision: bool = True) -> None:
+        super().__init__()
+        self.num_classes = num_classes
+        self.matcher = HungarianMatcher(class_weight, mask_weight, dice_weight, num_points)
+        self.weights = {"loss_ce": class_weight, "loss_mask": mask_weight, "loss_dice": dice_weight}
+        self.num_points, self.oversample_ratio, self.importance_sample_ratio = num_points, oversample_ratio, importance_sample_ratio
+        self.ignore_index, self.deep_supervision = ignore_index, deep_supervision
+        empty_weight = torch.ones(num_classes + 1)
+        empty_weight[-1] = no_object_weight
+        self.register_buffer("empty_weight", empty_weight, persistent=False)
+
+    def _targets(self, targets) -> list[dict]:
+        if isinstance(targets, torch.Tensor):
+            return semantic_to_targets(targets, self.num_classes, self.ignore_index)
+        for i, t in enumerate(targets):
+            if "masks" not in t or "labels" not in t:
+                raise ValueError(f"targets[{i}] must hold 'masks' (N, H, W) and 'labels' (N,), got keys {list(t)}")
+            if t["masks"].shape[0] != t["labels"].shape[0]:
+                raise ValueError(f"targets[{i}]: {t['masks'].shape[0]} masks but {t['labels'].shape[0]} labels")
+            if t["labels"].numel() and (t["labels"].min() < 0 or t["labels"].max() >= self.num_classes):
+                raise ValueError(f"targets[{i}] labels must lie in [0, {self.num_classes}), got {t['labels'].tolist()}")
+        return list(targets)
+
+    def _single(self, outputs: dict, targets: list[dict], num_masks: float) -> dict[str, torch.Tensor]:
+        indices = self.matcher(outputs, targets)
+        logits = outputs["pred_logits"].float()
+        b_idx = torch.cat([torch.full_like(src, i) for i, (src, _) in enumerate(indices)]).to(logits.device)
+        s_idx = torch.cat([src for src, _ in indices]).to(logits.device)
+        target_classes = torch.full(logits.shape[:2], self.num_classes, dtype=torch.int64, device=logits.device)
+        target_classes[b_idx, s_idx] = torch.cat([t["labels"][j.to(t["labels"].device)].long()
+                                                  for t, (_, j) in zip(targets, indices)]).to(logits.device)
+        loss_ce = F.cross_entropy(logits.transpose(1, 2), target_classes, self.empty_weight.to(logits))
+        if s_idx.numel() == 0:
+            zero = outputs["pred_masks"].sum() * 0.0
+            return {"loss_ce": loss_ce, "loss_mask": zero, "loss_dice": zero}
+        src = outputs["pred_masks"][b_idx, s_idx][:, None].float()
+        tgt = torch.cat([t["masks"][j.to(t["masks"].device)] for t, (_, j) in zip(targets, indices)])
+        tgt = tgt[:, None].to(src)
+        with torch.no_grad():
+            coords = uncertain_point_coords(src, self.num_points, self.oversample_ratio, self.importance_sample_ratio)
+            labels = point_sample(tgt, coords, align_corners=False)[:, 0]
+        pts = point_sample(src, coords, align_corners=False)[:, 0]
+        return {"loss_ce": loss_ce, "loss_mask": sigmoid_ce_loss(pts, labels, num_masks),
+                "loss_dice": dice_loss(pts, labels, num_masks)}
+
+    def forward(self, outputs: dict, targets) -> dict[str, torch.Tensor]:
+        targets = self._targets(targets)
+        if len(targets) != outputs["pred_logits"].shape[0]:
+            raise ValueError(f"got {len(targets)} targets for a batch of {outputs['pred_logits'].shape[0]}")
+        num_masks = max(float(sum(t["labels"].numel() for t in targets)), 1.0)
+        losses = self._single(outputs, targets, num_masks)
+        if self.deep_supervision:
+            for i, aux in enumerate(outputs.get("aux_outputs", [])):
+                losses.update({f"{k}_{i}": v for k, v in self._single(aux, targets, num_masks).items()})
+        losses["loss"] = sum(self.weights[k.rsplit("_", 1)[0] if k[-1].isdigit() else k] * v for k, v in losses.items())
+        return losses
+
+
+class TwinsLoss(nn.Module):
+    """The joint supervised loss: ``w_geo * sequence L1 + w_unc * (NLL + KL) + w_parse * set loss``.
+
+    ``loss_fn(out, geometry=gt, valid=valid, parsing=targets)``; pass ``geometry=None`` to
+    skip the geometry and uncertainty terms (e.g. a batch without correspondence labels) or
+    ``parsing=None`` to skip the set loss. Returns every term plus ``"loss"``.
+    """
+
+    def __init__(self, num_classes: int, *, gamma: float = 0.9, geometry_weight: float = 1.0,
+                 uncertainty_weight: float = 1.0, kl_weight: float = 1.0, parsing_weight: float = 1.0,
+                 max_magnitude: float | None = 700.0, **set_kwargs) -> None:
+        super().__init__()
+        self.criterion = SetCriterion(num_classes, **set_kwargs)
+        self.gamma, self.kl_weight, self.max_magnitude = gamma, kl_weight, max_magnitude
+        self.geometry_weight, self.uncertainty_weight, self.parsing_weight = geometry_weight, uncertainty_weight, parsing_weight
+
+    def forward(self, out: dict, *, geometry: torch.Tensor | None = None, valid: torch.Tensor | None = None,
+                parsing=None) -> dict[str, torch.Tensor]:
+        losses: dict[str, torch.Tensor] = {}
+        total = out["pred_logits"].new_zeros(())
+        if geometry is not None:
+            losses["geometry"] = sequence_l1_loss(out["geometry"], geometry, valid, self.gamma,
+                                                  max_magnitude=self.max_magnitude)
+            unc = uncertainty_loss(out["uncertainty"], out["geometry"][-1], geometry, valid, kl_weight=self.kl_weight,
+                                   max_magnitude=self.max_magnitude)
+            losses["nll"], losses["kl"] = unc["nll"], unc["kl"]
+            total = total + self.geometry_weight * losses["geometry"] + self.uncertainty_weight * unc["loss"]
+        if parsing is not None:
+            set_losses = self.criterion(out, parsing)
+            losses.update({k: v for k, v in set_losses.items() if k != "loss"})
+            losses["parsing"] = set_losses["loss"]
+            total = total + self.parsing_weight * set_losses["loss"]
+        losses["loss"] = total
+        return losses
