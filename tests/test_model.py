@@ -210,3 +210,15 @@ def test_params_and_profile_commands(tmp_path, capsys):
     assert {p.name for p in tmp_path.iterdir()} == {"profile.json", "profile.md", "profile.png"}
     with pytest.raises(ValueError, match="fp16"):
         profile(["atto"], device="cpu", precision="fp16")
+
+
+def test_instance_inference_with_every_detection_filtered_out():
+    from twins_rt.models.mask2former import instance_inference
+
+    logits = torch.zeros(2, 3, 4)
+    logits[..., 0] = 10.0  # every query says class 0 ...
+    masks = torch.randn(2, 3, 4, 5)
+    res = instance_inference(logits, masks, (8, 10), topk=2, thing_classes=(2,))  # ... but only class 2 counts
+    assert len(res) == 2
+    for r in res:
+        assert r["masks"].shape == (0, 8, 10) and r["labels"].numel() == 0 and r["scores"].numel() == 0

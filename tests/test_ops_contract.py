@@ -137,3 +137,13 @@ def test_op_backends_context_is_strict_and_scoped():
     with pytest.raises(ValueError, match="op_backends\\['corr_volume'\\]"):
         with ops.op_backends({"corr_volume": "cuda"}):
             pass
+
+
+def test_linear_attention_reference_does_not_overflow_in_half():
+    q = torch.randn(1, 4096, 16).to(torch.bfloat16)
+    k = (torch.randn(1, 4096, 16) + 3).to(torch.bfloat16)  # phi(k) ~ 4: sums ~ 1.6e4 per feature
+    v = torch.randn(1, 4096, 8).to(torch.bfloat16) * 100
+    out = ops.linear_attention(q, k, v, backend="torch")
+    ref = ops.linear_attention(q.float(), k.float(), v.float(), backend="torch")
+    assert out.dtype == torch.bfloat16 and torch.isfinite(out).all()
+    torch.testing.assert_close(out.float(), ref, rtol=2e-2, atol=2e-1)

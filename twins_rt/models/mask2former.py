@@ -288,6 +288,10 @@ def instance_inference(pred_logits: torch.Tensor, pred_masks: torch.Tensor, size
         if thing_classes is not None:
             keep = torch.isin(lab, torch.tensor(thing_classes, device=lab.device))
             s, lab, qi = s[keep], lab[keep], qi[keep]
+        if qi.numel() == 0:  # every top-k pair was filtered out: no instances in this image
+            results.append({"masks": torch.zeros((0, *size), dtype=torch.bool, device=pred_masks.device),
+                            "labels": lab, "scores": s})
+            continue
         m = F.interpolate(pred_masks[i, qi][None].float(), size=size, mode="bilinear", align_corners=False)[0]
         binary = m > 0
         mask_score = (m.sigmoid().flatten(1) * binary.flatten(1)).sum(1) / (binary.flatten(1).sum(1) + 1e-6)
