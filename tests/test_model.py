@@ -197,19 +197,27 @@ def test_parameter_counts_without_forward():
     assert TwinsConfig().uncertainty_k == 12
 
 
-def test_params_and_profile_commands(tmp_path, capsys):
+def test_params_and_profile_commands(tmp_path, capsys, monkeypatch):
+    import json
+
+    import twins_rt.deploy.report as report
     from twins_rt.cli import main
-    from twins_rt.models.profiling import profile
 
     assert main(["params", "--backbones", "tiny,large"]) == 0
     text = capsys.readouterr().out
     assert "| tiny | 56.61 | 27.82 |" in text and "67.77" in text and "275.89" in text
-    results = profile(["atto"], height=H, width=W, iters=2, device="cpu", warmup=0, repeats=2, backend="torch",
-                      out_dir=tmp_path, model_options=SMALL)
-    assert results[0].latency_ms_median > 0 and results[0].iters == 2 and results[0].backend == "torch"
+    real = report.InferenceEngine
+    monkeypatch.setattr(report, "InferenceEngine", lambda p, device=None, model_overrides=None: real(
+        p, device=device, model_overrides={k: v for k, v in SMALL.items()}))
+    assert main(["profile", "--backbones", "atto", "--size", f"{W}x{H}", "--iters", "2", "--device", "cpu",
+                 "--warmup", "0", "--runs", "2", "--backend", "torch", "--out", str(tmp_path)]) == 0
+    rows = json.loads((tmp_path / "profile.json").read_text())
+    assert len(rows) == 1 and rows[0]["median_ms"] > 0 and rows[0]["iters"] == 2
+    assert set(rows[0]["backends"].values()) == {"torch"} and rows[0]["role"] == "profile"
     assert {p.name for p in tmp_path.iterdir()} == {"profile.json", "profile.md", "profile.png"}
-    with pytest.raises(ValueError, match="fp16"):
-        profile(["atto"], device="cpu", precision="fp16")
+    assert main(["profile", "--backbones", "atto", "--precision", "fp16", "--device", "cpu",
+                 "--out", str(tmp_path)]) == 2
+    assert "'precision' = 'fp16' is not supported on device 'cpu'" in capsys.readouterr().err
 
 
 def test_instance_inference_with_every_detection_filtered_out():

@@ -42,7 +42,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
-    return int(handlers[args.command](args) or 0)
+    try:
+        return int(handlers[args.command](args) or 0)
+    except (ValueError, FileNotFoundError) as exc:
+        # bad input (a profile key, a shape, a missing file): the message names it; -v for the traceback
+        if args.verbose:
+            raise
+        print(f"twins-rt {args.command}: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -1,47 +1,89 @@
-"""``twins-rt profile``: params, latency (median, p90) and FPS per backbone (see :mod:`twins_rt.models.profiling`)."""
+"""``twins-rt profile``: latency (median, p90, p99), FPS and peak memory on this device.
+
+Two ways to say what to run (they combine):
+
+- ``twins-rt profile PROFILE.toml ...``: deployment profiles (each with its fp32 eager
+  reference, measured in the same run);
+- ``twins-rt profile --backbones tiny,small,base,large --size 640x320 [--precision fp16]``:
+  one eager profile per backbone built from the flags.
+
+Writes ``profile.json``, ``profile.md`` and ``profile.png`` (FPS per profile, FPS against
+input size) to ``--out``; the library side is :mod:`twins_rt.deploy.report`.
+"""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 NAME = "profile"
-HELP = "time the full TwInS forward per backbone; writes JSON + markdown table + PNG plot"
+HELP = "time TwInS per deployment profile or per backbone; JSON + markdown table + PNG plot"
 
 
 def _size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"--size must be WIDTHxHEIGHT, e.g. 640x320, got {text!r}") from exc
+        raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, e.g. 640x320, got {text!r}") from exc
     return w, h
 
 
+def _ints(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from exc
+
+
+def _sizes(text: str) -> tuple[tuple[int, int], ...]:
+    return tuple(_size(v) for v in text.split(",") if v.strip())
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--backbones", default="tiny,small,base,large", help="comma-separated backbone names")
-    p.add_argument("--size", type=_size, default=(640, 320), help="WIDTHxHEIGHT (multiples of 32), default 640x320")
-    p.add_argument("--iters", type=int, default=12, help="refinement iterations")
+    p.add_argument("profiles", nargs="*", type=Path, help="deployment profiles (TOML)")
+    p.add_argument("--backbones", default=None, help="comma-separated backbones (tiny,small,base,large)")
+    p.add_argument("--size", type=_size, default=(640, 320), help="WIDTHxHEIGHT for --backbones (default 640x320)")
+    p.add_argument("--iters", type=int, default=12, help="refinement iterations for --backbones")
     p.add_argument("--precision", choices=("fp32", "fp16", "bf16"), default="fp32")
     p.add_argument("--batch", type=int, default=1)
-    p.add_argument("--backend", default=None, help="twins_rt.ops backend (default: auto)")
-    p.add_argument("--device", default=None, help="cuda | cpu (default: cuda if available)")
+    p.add_argument("--backend", default=None, help="twins_rt.ops backend for every op (default: auto)")
+    p.add_argument("--cuda-graph", action="store_true", help="for --backbones: capture the forward in a CUDA graph")
     p.add_argument("--geometry", choices=("stereo", "flow"), default="stereo")
     p.add_argument("--parsing", choices=("semantic", "instance"), default="semantic")
     p.add_argument("--num-classes", type=int, default=19)
-    p.add_argument("--warmup", type=int, default=10)
-    p.add_argument("--repeats", type=int, default=50)
-    p.add_argument("--out", default=None, help="folder for profile.json / profile.md / profile.png")
+    p.add_argument("--device", default=None, help="cuda | cpu (default: each profile's; cuda if available)")
+    p.add_argument("--batches", type=_ints, default=(), help="also run each profile at these batch sizes")
+    p.add_argument("--sizes", type=_sizes, default=(), help="also run each profile at these WxH sizes")
+    p.add_argument("--no-reference", action="store_true", help="skip the fp32 eager reference runs")
+    p.add_argument("--warmup", type=int, default=5)
+    p.add_argument("--runs", type=int, default=30)
+    p.add_argument("--out", type=Path, default=Path("outputs/profile"))
 
 
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from twins_rt.models.profiling import markdown_table, profile
+    from twins_rt.deploy import DeployProfile, load_profile
+    from twins_rt.deploy.report import profile_deployments, write_report
+    from twins_rt.ops import OPS
 
+    profiles = [load_profile(p) for p in args.profiles]
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
-    width, height = args.size
-    results = profile([b.strip() for b in args.backbones.split(",") if b.strip()], height=height, width=width,
-                      iters=args.iters, precision=args.precision, batch=args.batch, backend=args.backend,
-                      device=device, warmup=args.warmup, repeats=args.repeats, geometry=args.geometry,
-                      parsing=args.parsing, num_classes=args.num_classes, out_dir=args.out)
-    print(markdown_table(results))
-    return 0
+    if args.backbones:
+        backends = {op: args.backend for op in OPS} if args.backend else {}
+        for b in (v.strip() for v in args.backbones.split(",") if v.strip()):
+            profiles.append(DeployProfile(name=f"{b}-{args.size[0]}x{args.size[1]}-{args.precision}", backbone=b)
+                            .replace(geometry=args.geometry, parsing=args.parsing, num_classes=args.num_classes,
+                                     size=args.size, batch=args.batch, iters=args.iters, precision=args.precision,
+                                     backends=backends, fused_lookup=args.geometry == "flow",
+                                     cuda_graph=args.cuda_graph, device=device))
+    if not profiles:
+        raise SystemExit("twins-rt profile: give PROFILE files and/or --backbones")
+    # an fp32 eager profile is its own reference
+    eager_fp32 = all(p.precision == "fp32" and not p.cuda_graph and not p.compile for p in profiles)
+    results = profile_deployments(profiles, device=args.device, reference=not (args.no_reference or eager_fp32),
+                                  batches=args.batches, sizes=args.sizes, warmup=args.warmup, runs=args.runs)
+    paths = write_report(results, args.out, stem="profile")
+    print(paths[1].read_text())
+    print("wrote " + ", ".join(str(p) for p in paths))
+    return 1 if any(r.error for r in results) else 0

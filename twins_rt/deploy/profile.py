@@ -34,7 +34,8 @@ from typing import Any
 
 from twins_rt.ops import BACKENDS, OPS
 
-BACKBONES = ("tiny", "small", "base", "large")
+# The paper's four, then timm's small ConvNeXts (atto .. nano) for CPU smoke runs and tests.
+BACKBONES = ("tiny", "small", "base", "large", "atto", "femto", "pico", "nano")
 PRECISIONS = ("fp32", "fp16", "bf16")
 
 

@@ -45,6 +45,8 @@ class ProfileResult:
     fps: float
     peak_memory_mb: float | None
     runs: int
+    paper_params_m: float | None = None
+    paper_fps: float | None = None  # the paper's FPS at 640x320 on one RTX 4090 (its anchor)
     error: str = ""
 
 
@@ -61,16 +63,20 @@ def device_name(device: torch.device) -> str:
 
 
 def measure_profile(profile: DeployProfile, *, role: str = "profile", device: str | None = None, warmup: int = 5,
-                    runs: int = 30, max_seconds: float = 60.0) -> ProfileResult:
-    """Build the profile's engine and time it on random images."""
+                    runs: int = 30, max_seconds: float = 60.0, model_overrides: dict | None = None) -> ProfileResult:
+    """Build the profile's engine and time it on random images (random weights: latency does
+    not depend on them)."""
+    from twins_rt.models import PAPER_FPS, PAPER_PARAMS_M
+
     dev = torch.device(device or profile.device)
     common = dict(profile=profile.name, role=role, backbone=profile.backbone, geometry=profile.geometry,
                   parsing=profile.parsing, size=profile.size, batch=profile.batch, iters=profile.iters,
                   precision=profile.precision, cuda_graph=profile.cuda_graph, compile=profile.compile,
                   fused_lookup=profile.fused_lookup, channels_last=profile.channels_last,
-                  backends=dict(profile.backends), device=device_name(dev))
+                  backends=dict(profile.backends), device=device_name(dev),
+                  paper_params_m=PAPER_PARAMS_M.get(profile.backbone), paper_fps=PAPER_FPS.get(profile.backbone))
     try:
-        engine = InferenceEngine(profile, device=dev)
+        engine = InferenceEngine(profile, device=dev, model_overrides=model_overrides)
         params = sum(p.numel() for p in engine.model.parameters()) / 1e6
         t, s = engine.example_inputs()
         lat = measure_latency(lambda: engine(t, s), device=dev, warmup=warmup, runs=runs, max_seconds=max_seconds)
@@ -89,7 +95,8 @@ def measure_profile(profile: DeployProfile, *, role: str = "profile", device: st
 
 def profile_deployments(profiles: list[DeployProfile], *, device: str | None = None, reference: bool = True,
                         batches: tuple[int, ...] = (), sizes: tuple[tuple[int, int], ...] = (), warmup: int = 5,
-                        runs: int = 30, max_seconds: float = 60.0, progress: bool = True) -> list[ProfileResult]:
+                        runs: int = 30, max_seconds: float = 60.0, progress: bool = True,
+                        model_overrides: dict | None = None) -> list[ProfileResult]:
     """Measure each profile (plus its fp32 eager reference, batch and size sweeps)."""
     from tqdm import tqdm
 
@@ -103,27 +110,28 @@ def profile_deployments(profiles: list[DeployProfile], *, device: str | None = N
     results = []
     for prof, role in tqdm(jobs, desc="profile", unit="run", disable=not progress):
         results.append(measure_profile(prof, role=role, device=device, warmup=warmup, runs=runs,
-                                       max_seconds=max_seconds))
+                                       max_seconds=max_seconds, model_overrides=model_overrides))
     return results
 
 
 def to_markdown(results: list[ProfileResult]) -> str:
     head = ("| profile | role | backbone | size | batch | iters | precision | graph | backends | params M | "
-            "median ms | p90 ms | p99 ms | FPS | peak MB | speed-up vs fp32 eager |")
-    lines = [f"Device: {results[0].device}" if results else "", "", head, "|" + "---|" * 16]
+            "median ms | p90 ms | p99 ms | FPS | peak MB | speed-up vs fp32 eager | paper params M / FPS (RTX 4090) |")
+    lines = [f"Device: {results[0].device}" if results else "", "", head, "|" + "---|" * 17]
     refs = {(r.backbone, r.size, r.batch): r for r in results if r.role == "reference"}
     for r in results:
         ref = refs.get((r.backbone, r.size, r.batch))
         speed = f"{ref.median_ms / r.median_ms:.2f}x" if ref and not r.error and not ref.error else "-"
         peak = "-" if r.peak_memory_mb is None else f"{r.peak_memory_mb:.0f}"
+        paper = f"{r.paper_params_m} / {r.paper_fps}" if r.paper_params_m else "-"
         be = ",".join(f"{k.replace('corr_lookup_fused', 'lookup')}={v}" for k, v in sorted(r.backends.items())) or "auto"
         if r.error:
             lines.append(f"| {r.profile} | {r.role} | {r.backbone} | {r.size[0]}x{r.size[1]} | {r.batch} | {r.iters} | "
-                         f"{r.precision} | {r.cuda_graph} | {be} | - | - | - | - | - | - | ERROR {r.error} |")
+                         f"{r.precision} | {r.cuda_graph} | {be} | - | - | - | - | - | - | ERROR {r.error} | - |")
             continue
         lines.append(f"| {r.profile} | {r.role} | {r.backbone} | {r.size[0]}x{r.size[1]} | {r.batch} | {r.iters} | "
                      f"{r.precision} | {r.cuda_graph} | {be} | {r.params_m:.2f} | {r.median_ms:.2f} | {r.p90_ms:.2f} | "
-                     f"{r.p99_ms:.2f} | {r.fps:.1f} | {peak} | {speed} |")
+                     f"{r.p99_ms:.2f} | {r.fps:.1f} | {peak} | {speed} | {paper} |")
     return "\n".join(lines) + "\n"
 
 
