@@ -9,10 +9,16 @@ Only this module and the ``twins_rt/ops/*/warp.py`` launchers touch ``wp.from_to
   (``wp.stream_from_torch``) so CUDA-graph capture stays valid; nothing synchronises.
 - :func:`acc` gives the accumulator scalar of a dtype: float32 for float16/float32,
   float64 for float64 (see ``kernels/warp/common.py``).
+- ``tile_matmul`` on CUDA uses Warp's own shared-memory tile GEMM by default, not
+  libmathdx (cuBLASDx): the libmathdx LTO build took minutes per module on a fresh H100
+  machine (the whole first `twins-rt check` ran past 9 minutes there), which a kernel
+  cache that starts empty on every GPU lease cannot afford. ``TWINS_RT_WARP_MATHDX=1``
+  turns cuBLASDx back on (its builds are cached in ``~/.cache/warp`` like any other).
 """
 
 from __future__ import annotations
 
+import os
 from functools import cache
 from types import ModuleType
 from typing import Any, Sequence
@@ -33,6 +39,10 @@ def _init() -> str | None:
     # Warp 1.19 has no ``quiet``: a WARNING threshold drops the init banner and the
     # per-module compile/load lines; warnings and errors still print.
     wp.config.log_level = wp.LOG_WARNING
+    mathdx = os.environ.get("TWINS_RT_WARP_MATHDX", "0")
+    if mathdx not in ("0", "1"):
+        return f"TWINS_RT_WARP_MATHDX must be 0 or 1, got {mathdx!r}"
+    wp.config.enable_mathdx_gemm = mathdx == "1"
     try:
         wp.init()
     except Exception as exc:  # noqa: BLE001  (any native init failure: report it, do not crash dispatch)
