@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import torch
 
 from twins_rt import ops
+from twins_rt._numerics import strict_fp32
 
 # rtol on the max-normalised error, per dtype; float16 accumulates in float32 inside kernels.
 TOLERANCE = {
@@ -230,10 +231,11 @@ def compare(case: Case, backend: str, *, device: torch.device | str = "cpu", dty
     ref_dtype = torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
     ref_inputs = {n: t.to(ref_dtype) for n, t in inputs.items()}
     res = Result(case.op, case.id, backend, device.type, str(dtype).removeprefix("torch."))
-    ref_out, _ = run_case(case, ref_inputs, None, None, reference=True)
-    grad_out = _rand(gen, tuple(ref_out.shape), device, ref_dtype) if backward else None
-    ref_out, ref_grads = run_case(case, ref_inputs, None, grad_out, reference=True)
-    out, grads = run_case(case, inputs, backend, grad_out)
+    with strict_fp32():
+        ref_out, _ = run_case(case, ref_inputs, None, None, reference=True)
+        grad_out = _rand(gen, tuple(ref_out.shape), device, ref_dtype) if backward else None
+        ref_out, ref_grads = run_case(case, ref_inputs, None, grad_out, reference=True)
+        out, grads = run_case(case, inputs, backend, grad_out)
     if out.dtype != dtype:
         res.passed, res.message = False, f"output dtype {out.dtype}, expected {dtype}"
     res.errors["out"] = error(out, ref_out)

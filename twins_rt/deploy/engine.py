@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from twins_rt import ops
+from twins_rt._numerics import strict_fp32
 from twins_rt.deploy.profile import DeployProfile
 
 _DTYPES = {"fp32": None, "fp16": torch.float16, "bf16": torch.bfloat16}
@@ -114,9 +115,7 @@ class InferenceEngine:
         if self.dtype is not None:
             stack.enter_context(torch.autocast(self.device.type, dtype=self.dtype))
         elif self.device.type == "cuda":  # fp32 means fp32: no TF32 convolutions (cuDNN's default)
-            cudnn = torch.backends.cudnn
-            stack.enter_context(cudnn.flags(enabled=cudnn.enabled, benchmark=cudnn.benchmark,
-                                            deterministic=cudnn.deterministic, allow_tf32=False))
+            stack.enter_context(strict_fp32())
         return stack
 
     def _eager(self, target: torch.Tensor, source: torch.Tensor) -> dict:

@@ -99,7 +99,10 @@ class MSDeformAttn(nn.Module):
         off = self.sampling_offsets(query).view(n, lq, self.heads, self.levels, self.points, 2)
         attn = self.attention_weights(query).view(n, lq, self.heads, self.levels * self.points)
         attn = attn.softmax(-1).view(n, lq, self.heads, self.levels, self.points)
-        norm = torch.tensor([[w, h] for h, w in shapes], device=query.device, dtype=off.dtype)
+        # (levels, 2) of (w, h) built with on-device fills: no host-to-device copy, so the
+        # forward stays capturable in a CUDA graph
+        norm = torch.stack([torch.stack((off.new_full((), float(w)), off.new_full((), float(h))))
+                            for h, w in shapes])
         loc = reference[:, :, None, :, None, :] + off / norm[None, None, None, :, None, :]
         return self.output_proj(ms_deform_attn_core(value, shapes, loc, attn))
 
