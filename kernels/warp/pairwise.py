@@ -56,24 +56,63 @@ def sqdiff_bwd(x: wp.array4d(dtype=Any), g: wp.array4d(dtype=Any), gx: wp.array4
     gx[k, b, d, q] = gx.dtype(acc)
 
 
+@wp.func
+def _w(weight: wp.array2d(dtype=Any), r: int, col: int, s: Any):
+    return type(s)(weight[r, col])
+
+
 @wp.kernel(enable_backward=False)
 def lin_fwd(x: wp.array4d(dtype=Any), weight: wp.array2d(dtype=Any), bias: wp.array1d(dtype=Any),
             has_bias: int, out: wp.array3d(dtype=Any), scale: Any):
-    b, o, q = wp.tid()
+    """Thread per (b, block of 8 outputs, pixel): each squared difference is formed once and
+    feeds 8 accumulators (weight reads are uniform across a warp: pixels vary fastest).
+    Rows past O are clamped on read and skipped on write."""
+    b, ob, q = wp.tid()
     nk = x.shape[0]
     nd = x.shape[2]
-    acc = type(scale)(0.0)
-    if has_bias != 0:
-        acc = type(scale)(bias[o])
+    no = weight.shape[0]
+    o0 = ob * 8
+    r0 = wp.min(o0 + 0, no - 1)
+    r1 = wp.min(o0 + 1, no - 1)
+    r2 = wp.min(o0 + 2, no - 1)
+    r3 = wp.min(o0 + 3, no - 1)
+    r4 = wp.min(o0 + 4, no - 1)
+    r5 = wp.min(o0 + 5, no - 1)
+    r6 = wp.min(o0 + 6, no - 1)
+    r7 = wp.min(o0 + 7, no - 1)
+    a0 = type(scale)(0.0)  # one statement each: Warp's tuple assignment does not make 8 loop-carried values
+    a1 = type(scale)(0.0)
+    a2 = type(scale)(0.0)
+    a3 = type(scale)(0.0)
+    a4 = type(scale)(0.0)
+    a5 = type(scale)(0.0)
+    a6 = type(scale)(0.0)
+    a7 = type(scale)(0.0)
     for d in range(nd):
         p = int(0)
         for i in range(nk):
             xi = type(scale)(x[i, b, d, q])
             for j in range(i + 1, nk):
                 t = xi - type(scale)(x[j, b, d, q])
-                acc += type(scale)(weight[o, p * nd + d]) * t * t
+                t2 = t * t
+                col = p * nd + d
+                a0 += _w(weight, r0, col, scale) * t2
+                a1 += _w(weight, r1, col, scale) * t2
+                a2 += _w(weight, r2, col, scale) * t2
+                a3 += _w(weight, r3, col, scale) * t2
+                a4 += _w(weight, r4, col, scale) * t2
+                a5 += _w(weight, r5, col, scale) * t2
+                a6 += _w(weight, r6, col, scale) * t2
+                a7 += _w(weight, r7, col, scale) * t2
                 p += 1
-    out[b, o, q] = out.dtype(acc)
+    acc = wp.vector(a0, a1, a2, a3, a4, a5, a6, a7)
+    for u in range(8):
+        o = o0 + u
+        if o < no:
+            v = acc[u]
+            if has_bias != 0:
+                v += type(scale)(bias[o])
+            out[b, o, q] = out.dtype(v)
 
 
 @wp.kernel(enable_backward=False)

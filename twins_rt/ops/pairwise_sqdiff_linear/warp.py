@@ -1,7 +1,7 @@
 """Warp launchers of ``pairwise_sqdiff_linear`` (kernels: ``kernels/warp/pairwise.py``).
 
-Never allocates the ``P*D`` channels: ``lin_fwd`` recomputes each squared difference in
-registers; backward recomputes them for ``g_preds`` (``lin_bwd_preds``) and for the
+Never allocates the ``P*D`` channels: ``lin_fwd`` forms each squared difference in
+registers once per block of 8 outputs; backward recomputes them for ``g_preds`` (``lin_bwd_preds``) and for the
 weight / bias gradient (``lin_bwd_weight``: partial sums over pixel chunks, then one
 deterministic torch sum over the chunks; the bias is the extra column ``P*D``).
 """
@@ -22,7 +22,7 @@ def forward(preds: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None
     o = weight.shape[0]
     out = torch.empty((b, o, h, w), device=preds.device, dtype=preds.dtype)
     bias_arr = bias if bias is not None else weight.new_zeros(1)
-    rt.launch(k.lin_fwd, (b, o, h * w), [rt.arr(preds.reshape(nk, b, d, h * w)), rt.arr(weight), rt.arr(bias_arr),
+    rt.launch(k.lin_fwd, (b, rt.cdiv(o, 8), h * w), [rt.arr(preds.reshape(nk, b, d, h * w)), rt.arr(weight), rt.arr(bias_arr),
                                          int(bias is not None), rt.arr(out.view(b, o, h * w)),
                                          rt.acc(preds.dtype, 1.0)], preds.device)
     return out
