@@ -130,15 +130,16 @@ class InferenceEngine:
 
     # ------------------------------------------------------------------ graph
     def _capture(self, target: torch.Tensor, source: torch.Tensor) -> None:
+        """Warm up, then capture one forward on a dedicated stream (Warp told about it)."""
         static_t, static_s = target.clone(), source.clone()
-        side = torch.cuda.Stream()
-        side.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(side):
+        stream = torch.cuda.Stream(device=self.device)
+        stream.wait_stream(torch.cuda.current_stream(self.device))
+        with torch.cuda.stream(stream):
             for _ in range(2):  # warm-up: kernel builds, cuDNN / cuBLAS plans, allocator pools
                 self._forward(static_t, static_s)
-        torch.cuda.current_stream().wait_stream(side)
+        torch.cuda.current_stream(self.device).wait_stream(stream)
         graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph):
+        with torch.cuda.graph(graph, stream=stream), _warp_capture(stream):
             out = self._forward(static_t, static_s)
         self._graph, self._static_in, self._static_out = graph, (static_t, static_s), out
         self._graph_key = (tuple(target.shape), target.dtype)
@@ -162,6 +163,15 @@ class InferenceEngine:
         g = torch.Generator().manual_seed(seed)
         shape = (self.profile.batch, 3, self.profile.height, self.profile.width)
         return torch.rand(shape, generator=g).to(self.device), torch.rand(shape, generator=g).to(self.device)
+
+
+def _warp_capture(stream: torch.cuda.Stream):
+    """Warp's external-capture scope when the Warp backend is usable, else nothing."""
+    if ops.BACKENDS["warp"].unavailable_reason() is not None:
+        return contextlib.nullcontext()
+    from twins_rt.ops import _warp_runtime
+
+    return _warp_runtime.external_capture(stream)
 
 
 def _clone(out):

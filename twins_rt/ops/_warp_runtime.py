@@ -18,7 +18,9 @@ Only this module and the ``twins_rt/ops/*/warp.py`` launchers touch ``wp.from_to
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
 from functools import cache
 from types import ModuleType
 from typing import Any, Sequence
@@ -89,10 +91,40 @@ def iarr(t: torch.Tensor) -> wp.array:
     return wp.from_torch(t.detach(), dtype=wp.int32)
 
 
+_STREAMS: dict[int, wp.Stream] = {}
+
+
 def _stream(device: torch.device) -> wp.Stream | None:
-    if device.type == "cuda":
-        return wp.stream_from_torch(torch.cuda.current_stream(device))
-    return None
+    """The Warp view of torch's current stream on ``device``, cached per stream handle.
+
+    Cached because ``wp.stream_from_torch`` registers a new Warp stream object each call
+    and unregisters it when collected: per-launch churn that has no business inside a
+    CUDA-graph capture.
+    """
+    if device.type != "cuda":
+        return None
+    ts = torch.cuda.current_stream(device)
+    ws = _STREAMS.get(ts.cuda_stream)
+    if ws is None:
+        ws = _STREAMS[ts.cuda_stream] = wp.stream_from_torch(ts)
+    return ws
+
+
+@contextlib.contextmanager
+def external_capture(torch_stream: torch.cuda.Stream) -> Iterator[None]:
+    """Tell Warp that ``torch.cuda.graph`` is capturing on ``torch_stream`` (enter it INSIDE
+    the ``torch.cuda.graph`` block): Warp's own recipe for mixed torch / Warp graphs
+    (``wp.capture_begin(external=True)`` on the same stream, modules loaded beforehand)."""
+    _init()
+    ws = _STREAMS.get(torch_stream.cuda_stream)
+    if ws is None:
+        ws = _STREAMS[torch_stream.cuda_stream] = wp.stream_from_torch(torch_stream)
+    with wp.ScopedStream(ws):
+        wp.capture_begin(stream=ws, force_module_load=False, external=True)
+        try:
+            yield
+        finally:
+            wp.capture_end(stream=ws)
 
 
 def launch(kernel: wp.Kernel, dim: Sequence[int], inputs: Sequence[Any], device: torch.device) -> None:
