@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import statistics
 import sys
 import time
 from collections.abc import Callable
@@ -29,14 +28,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from twins_rt import ops  # noqa: E402
-
-
-@dataclass
-class Timing:
-    median_ms: float
-    p10_ms: float
-    p90_ms: float
-    runs: int
+from twins_rt.deploy.timing import Latency as Timing  # noqa: E402
+from twins_rt.deploy.timing import measure_latency  # noqa: E402
 
 
 @dataclass
@@ -57,24 +50,10 @@ class Row:
 
 
 def cuda_time(fn: Callable[[], object], *, warmup: int = 5, runs: int = 30, max_seconds: float = 8.0) -> Timing:
-    """Median of ``runs`` event-timed calls after ``warmup`` calls (fewer if it takes too long)."""
-    for _ in range(warmup):
-        fn()
-    torch.cuda.synchronize()
-    times = []
-    t0 = time.perf_counter()
-    for _ in range(runs):
-        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        start.record()
-        fn()
-        end.record()
-        end.synchronize()
-        times.append(start.elapsed_time(end))
-        if time.perf_counter() - t0 > max_seconds and len(times) >= 20:
-            break
-    times.sort()
-    q = lambda f: times[min(len(times) - 1, int(f * len(times)))]  # noqa: E731
-    return Timing(statistics.median(times), q(0.1), q(0.9), len(times))
+    """Median / p10 / p90 of CUDA-event-timed calls (``twins_rt.deploy.timing``), >= 20 runs
+    unless ``max_seconds`` runs out first."""
+    return measure_latency(fn, device=torch.device("cuda"), warmup=warmup, runs=runs, max_seconds=max_seconds,
+                           min_runs=20)
 
 
 def peak_mb(fn: Callable[[], object]) -> float:

@@ -8,8 +8,7 @@ set -uo pipefail
 out=${1:?usage: gpu_all.sh OUT_DIR}
 work=$out/r
 mkdir -p "$work"
-pack() { tar -C "$work" -czf "$out/results.tar.gz" . ; }
-step() { local t=$1; shift; echo "== [$(date +%T)] $* (limit ${t}s)"; timeout "$t" "$@"; echo "== rc=$? [$(date +%T)]"; pack; }
+. "$(dirname "$0")/gpu_lib.sh"
 { nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv; python3 -m twins_rt info; } > "$work/info.txt" 2>&1
 step ${T_COMPILE:-150} python3 benchmarks/warp_compile_times.py
 step ${T_CHECK:-150} python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"

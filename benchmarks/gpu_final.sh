@@ -7,8 +7,7 @@ set -uo pipefail
 out=${1:?usage: gpu_final.sh OUT_DIR}
 work=$out/r
 mkdir -p "$work"
-pack() { tar -C "$work" -czf "$out/results.tar.gz" . ; }
-step() { local t=$1; shift; echo "== [$(date +%T)] $* (limit ${t}s)"; timeout "$t" "$@"; echo "== rc=$? [$(date +%T)]"; pack; }
+. "$(dirname "$0")/gpu_lib.sh"
 P="python3 -m twins_rt profile --runs 20 --warmup 3"
 step 80 python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
 step 70 $P --backbones tiny,small,base,large --precision fp32 --out "$work/backbones-fp32"

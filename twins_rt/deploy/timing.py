@@ -20,6 +20,7 @@ import torch
 @dataclass(frozen=True)
 class Latency:
     median_ms: float
+    p10_ms: float
     p90_ms: float
     p99_ms: float
     mean_ms: float
@@ -35,8 +36,8 @@ def _quantile(sorted_ms: list[float], q: float) -> float:
 
 
 def measure_latency(fn: Callable[[], object], *, device: torch.device, warmup: int = 5, runs: int = 30,
-                    max_seconds: float = 60.0) -> Latency:
-    """Time ``fn()``; stops early (after at least 5 runs) once ``max_seconds`` have passed."""
+                    max_seconds: float = 60.0, min_runs: int = 5) -> Latency:
+    """Time ``fn()``; stops early (after at least ``min_runs``) once ``max_seconds`` have passed."""
     if warmup < 0 or runs < 1:
         raise ValueError(f"warmup must be >= 0 and runs >= 1, got warmup={warmup}, runs={runs}")
     for _ in range(warmup):
@@ -58,10 +59,11 @@ def measure_latency(fn: Callable[[], object], *, device: torch.device, warmup: i
             t0 = time.perf_counter()
             fn()
             times.append((time.perf_counter() - t0) * 1000.0)
-        if len(times) >= 5 and time.perf_counter() - t_start > max_seconds:
+        if len(times) >= min_runs and time.perf_counter() - t_start > max_seconds:
             break
     s = sorted(times)
-    return Latency(statistics.median(s), _quantile(s, 0.9), _quantile(s, 0.99), statistics.fmean(s), len(s))
+    return Latency(statistics.median(s), _quantile(s, 0.1), _quantile(s, 0.9), _quantile(s, 0.99),
+                   statistics.fmean(s), len(s))
 
 
 def peak_memory_mb(fn: Callable[[], object], *, device: torch.device) -> float | None:
