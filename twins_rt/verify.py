@@ -283,11 +283,18 @@ def _aggregate(results: list[Result]) -> Row:
     r0 = results[0]
     out = [r.errors.get("out", (math.nan, math.nan)) for r in results]
     grads = [v for r in results for k, v in r.errors.items() if k != "out"]
-    worst = lambda vals, i: max((v[i] for v in vals), default=0.0, key=lambda x: math.inf if x != x else x)  # noqa: E731
     failed = [r for r in results if not r.passed]
     msg = "; ".join(f"{r.case}: {r.message}" for r in failed[:3])
-    return Row(r0.op, r0.backend, r0.device, r0.dtype, len(results), worst(out, 0), worst(out, 1),
-               worst(grads, 0), worst(grads, 1), not failed, msg)
+    return Row(r0.op, r0.backend, r0.device, r0.dtype, len(results), _worst(out, 0), _worst(out, 1),
+               _worst(grads, 0), _worst(grads, 1), not failed, msg)
+
+
+def _worst(errors: list[tuple[float, float]], index: int) -> float:
+    """Largest error, NaN (a non-finite output) counting as the worst of all."""
+    values = [e[index] for e in errors]
+    if any(v != v for v in values):
+        return math.nan
+    return max(values, default=0.0)
 
 
 def run_matrix(*, devices: list[str], backends: list[str] | None = None,
