@@ -147,3 +147,10 @@ def test_linear_attention_reference_does_not_overflow_in_half():
     ref = ops.linear_attention(q.float(), k.float(), v.float(), backend="torch")
     assert out.dtype == torch.bfloat16 and torch.isfinite(out).all()
     torch.testing.assert_close(out.float(), ref, rtol=2e-2, atol=2e-1)
+
+
+def test_auto_priority_on_cuda_follows_the_measurements():
+    table = _registry._AUTO_PRIORITY["cuda"]
+    assert set(table) == set(ops.OPS)
+    assert table["corr_lookup_fused"][0] == "warp" and table["corr_volume"] == ("torch",)
+    assert all(order[-1] == "torch" for order in table.values())

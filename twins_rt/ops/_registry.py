@@ -12,9 +12,10 @@ Decisions where the spec is silent:
   strict: a profile that names a backend for an op gets that backend or an error.
 - ``TWINS_RT_BACKEND`` is a preference, not an order: if the named backend cannot run an
   input, auto selection warns once and falls back (an unknown name raises ``ValueError``).
-- Auto priority: CUDA tensors -> ``warp`` then ``torch``; CPU tensors -> ``torch``. Warp's
-  CPU backend is single-threaded and PoCL pays a buffer set-up per call, so on the CPU the
-  kernels are the correctness path, not the fast one (see ``benchmarks/results``).
+- Auto priority is per op and device, from measurements (``_AUTO_PRIORITY`` below): on
+  CUDA ``warp`` for the lookups, ``torch`` (cuBLAS / cuDNN) where it measured faster; on the
+  CPU ``torch`` everywhere (Warp's CPU backend is single-threaded and PoCL pays a buffer
+  set-up per call: there the kernels are the correctness path, not the fast one).
 """
 
 from __future__ import annotations
@@ -164,7 +165,24 @@ BACKENDS: dict[str, Backend] = {
     ),
 }
 
-_AUTO_PRIORITY = {"cuda": ("warp", "torch"), "cpu": ("torch",)}
+# Auto priority per (device type, op): the fastest backend measured at the model's shapes,
+# benchmarks/results/h100-2026-12-13-run1/ops.md (H100, forward, same run):
+#   corr_lookup_fused  warp 0.50-0.53 ms vs torch reference 1.03-1.13 ms (stereo), 1.42 vs 3.46 (flow)
+#   corr_volume        torch (cuBLAS) 0.042-0.058 ms vs warp 0.24-0.28 ms
+#   linear_attention   torch 0.22-0.28 ms vs warp 0.47-0.60 ms
+#   pairwise_sqdiff_linear  torch 0.20-1.58 ms vs warp 0.88-8.4 ms (warp uses 1/10 the memory)
+# corr_lookup and pairwise_sqdiff were not benchmarked alone: Warp's gather kernels stay first.
+# On the CPU the torch reference is first everywhere (Warp's CPU backend is single-threaded).
+_AUTO_PRIORITY: dict[str, dict[str, tuple[str, ...]]] = {
+    "cuda": {
+        "corr_volume": ("torch",),
+        "corr_lookup": ("warp", "torch"),
+        "corr_lookup_fused": ("warp", "torch"),
+        "linear_attention": ("torch",),
+        "pairwise_sqdiff": ("warp", "torch"),
+        "pairwise_sqdiff_linear": ("torch",),
+    },
+}
 
 
 @cache
@@ -217,7 +235,7 @@ def select_backend(op: str, backend: str | None, device: torch.device, dtype: to
             )
         return chosen
     env = os.environ.get(ENV_VAR, "").strip()
-    order: tuple[str, ...] = _AUTO_PRIORITY.get(device.type, ("torch",))
+    order: tuple[str, ...] = _AUTO_PRIORITY.get(device.type, {}).get(op, ("torch",))
     if env:
         if env not in BACKENDS:
             raise ValueError(f"{ENV_VAR} must be one of {sorted(BACKENDS)}, got {env!r}")
