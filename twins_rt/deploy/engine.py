@@ -113,7 +113,10 @@ class InferenceEngine:
         stack.enter_context(torch.inference_mode())
         stack.enter_context(ops.op_backends(self.profile.backends))
         if self.dtype is not None:
-            stack.enter_context(torch.autocast(self.device.type, dtype=self.dtype))
+            # no autocast weight cache under CUDA graphs: casts made during capture must be
+            # part of the graph, not cached tensors freed after it (PyTorch's graph notes)
+            stack.enter_context(torch.autocast(self.device.type, dtype=self.dtype,
+                                               cache_enabled=not self.profile.cuda_graph))
         elif self.device.type == "cuda":  # fp32 means fp32: no TF32 convolutions (cuDNN's default)
             stack.enter_context(strict_fp32())
         return stack
