@@ -54,12 +54,23 @@ def test_engine_fused_and_volume_lookups_agree():
     torch.testing.assert_close(a(t, s)["geometry"][-1], b(t, s)["geometry"][-1], rtol=1e-4, atol=1e-4)
 
 
-def test_engine_profile_backends_are_strict():
+def test_engine_profile_backends_are_strict(monkeypatch):
+    from twins_rt.ops import BackendError
+    from twins_rt.ops._registry import Backend
+
     eng = _engine(_profile(backends={"corr_lookup_fused": "warp"}))
     t, s = eng.example_inputs()
     eng(t, s)  # warp runs on the CPU
     with pytest.raises(ValueError, match="target must be a"):
         eng(t[:, :2], s)
+    # a backend the profile names but that cannot run: an error, where auto would fall back
+    real = Backend.unavailable_reason
+    monkeypatch.setattr(Backend, "unavailable_reason",
+                        lambda self: "pretend Warp is missing" if self.name == "warp" else real(self))
+    with pytest.raises(BackendError, match="pretend Warp is missing"):
+        eng(t, s)
+    auto = _engine(_profile(backends={"corr_lookup_fused": "auto"}))
+    assert auto(t, s)["geometry"][-1].shape == (1, 1, 64, 128)
 
 
 def test_engine_refuses_cuda_without_gpu_and_fp16_on_cpu():

@@ -47,11 +47,11 @@ def test_segmentation_metric():
     pred = torch.tensor([[0, 1, 1, 1, 0, 1]])
     m.update(pred[None], gt[None])
     # class 0: TP 1, FP 0, FN 1 -> IoU 1/2, F1 2/3; class 1: TP 2, FP 2, FN 0 -> 1/2, 2/3;
-    # class 2: TP 0, FN 1 -> 0, 0
+    # class 2: TP 0, FN 1 -> IoU 0, F1 NaN (P = 0/0, as mmsegmentation), left out of mFSc
     r = m.compute()
     assert r["iou"] == pytest.approx([50.0, 50.0, 0.0])
-    assert r["fsc"] == pytest.approx([200 / 3, 200 / 3, 0.0])
-    assert r["miou"] == pytest.approx(100 / 3) and r["mfsc"] == pytest.approx(400 / 9)
+    assert r["fsc"][:2] == pytest.approx([200 / 3, 200 / 3]) and math.isnan(r["fsc"][2])
+    assert r["miou"] == pytest.approx(100 / 3) and r["mfsc"] == pytest.approx(200 / 3)
     # accumulation over the split, and classes absent everywhere are left out (nanmean)
     m2 = SegmentationMetric(4)
     m2.update(torch.tensor([[[0, 1]]]), torch.tensor([[[0, 1]]]))
@@ -106,3 +106,26 @@ def test_pictures(tmp_path):
         "inst": viz.instance_overlay(img, torch.stack([d[0] > 5])), "flow": fc,
     }.items():
         assert viz.write_png(tmp_path / f"{name}.png", pic).stat().st_size > 0
+
+
+def test_mfsc_matches_mmsegmentation_formula():
+    # the reviewer's case: gt [0,0,1,1], pred [0,0,0,2]; mmseg: class 0 P 2/3 R 1 -> F1 0.8,
+    # class 1 never predicted -> NaN, class 2 never in gt -> P 0 R NaN -> NaN; mFSc 80
+    m = SegmentationMetric(3)
+    m.update(torch.tensor([[[0, 0, 0, 2]]]), torch.tensor([[[0, 0, 1, 1]]]))
+    r = m.compute()
+    assert r["mfsc"] == pytest.approx(80.0)
+    assert math.isnan(r["fsc"][1]) and math.isnan(r["fsc"][2])
+
+
+def test_mask_ap_and_threshold_edge_cases():
+    from twins_rt.eval import mask_ap
+    from twins_rt.train import quantile_threshold
+
+    empty = {"masks": [], "labels": [], "scores": []}
+    gt = {"masks": _box(2, 8, 2, 8)[None], "labels": torch.tensor([1])}
+    det = {"masks": _box(2, 8, 2, 8)[None], "labels": torch.tensor([1]), "scores": torch.tensor([0.9])}
+    r = mask_ap([empty, det], [{"masks": [], "labels": []}, gt])  # an image with nothing at all is skipped
+    assert r["map"] == pytest.approx(100.0)
+    with pytest.raises(ValueError, match="u: expected at least one pixel"):
+        quantile_threshold(torch.zeros(2, 1, 0, 4), 0.5)

@@ -98,9 +98,8 @@ def _forward_backward(model, t, s):
 @pytest.mark.parametrize("backend", sorted(BACKENDS))
 @pytest.mark.parametrize("geometry,corr_impl", [("stereo", "volume"), ("stereo", "fused"), ("flow", "fused")])
 def test_backends_agree(backend, geometry, corr_impl):
-    reason = BACKENDS[backend].unavailable_reason()
-    if reason is not None:
-        pytest.skip(f"backend {backend!r} unavailable here: {reason}")
+    # an unavailable backend fails here (never skipped): CI installs all three
+    assert BACKENDS[backend].unavailable_reason() is None, BACKENDS[backend].unavailable_reason()
     model = _model(geometry, corr_impl=corr_impl, uncertainty_detach=False)
     t, s = _images(seed=5)
     ref_out, ref_grads = _forward_backward(model.set_backend("torch"), t, s)

@@ -152,5 +152,41 @@ def test_linear_attention_reference_does_not_overflow_in_half():
 def test_auto_priority_on_cuda_follows_the_measurements():
     table = _registry._AUTO_PRIORITY["cuda"]
     assert set(table) == set(ops.OPS)
-    assert table["corr_lookup_fused"][0] == "warp" and table["corr_volume"] == ("torch",)
-    assert all(order[-1] == "torch" for order in table.values())
+    assert all("torch" in order for order in table.values())  # and torch is the final fallback anyway
+    # dispatch itself (host-side; no CUDA tensor needed): what auto picks for CUDA inputs
+    picked = {op: ops.select_backend(op, None, torch.device("cuda"), torch.float32).name for op in ops.OPS}
+    assert picked == {"corr_volume": "torch", "corr_lookup": "warp", "corr_lookup_fused": "warp",
+                      "linear_attention": "torch", "pairwise_sqdiff": "warp", "pairwise_sqdiff_linear": "torch"}
+    # the torch pairwise layer materialises P*D channels: auto moves to warp above the budget
+    big = dict(k=22, d=1, o=64, pixels=2048 * 1024, itemsize=4)  # 1.8 GiB of pair channels
+    small = dict(k=22, d=1, o=64, pixels=640 * 320, itemsize=4)  # 180 MiB
+    assert ops.select_backend("pairwise_sqdiff_linear", None, torch.device("cuda"), torch.float32, **big).name == "warp"
+    assert ops.select_backend("pairwise_sqdiff_linear", None, torch.device("cuda"), torch.float32,
+                              **small).name == "torch"
+    # bfloat16 is not a warp dtype: the lookups fall back to torch
+    assert ops.select_backend("corr_lookup_fused", None, torch.device("cuda"), torch.bfloat16).name == "torch"
+
+
+EMPTY_CALLS = [
+    ("linear_attention-M0", lambda be: ops.linear_attention(_feat(1, 5, 4), _feat(1, 0, 4), _feat(1, 0, 3), backend=be),
+     (1, 5, 3)),
+    ("linear_attention-N0", lambda be: ops.linear_attention(_feat(1, 0, 4), _feat(1, 3, 4), _feat(1, 3, 3), backend=be),
+     (1, 0, 3)),
+    ("pairwise_sqdiff-B0", lambda be: ops.pairwise_sqdiff(_feat(3, 0, 1, 4, 4), backend=be), (0, 3, 4, 4)),
+    ("pairwise_sqdiff_linear-B0", lambda be: ops.pairwise_sqdiff_linear(_feat(3, 0, 1, 4, 4), _feat(5, 3), backend=be),
+     (0, 5, 4, 4)),
+    ("corr_lookup_fused-B0", lambda be: ops.corr_lookup_fused(_feat(0, 4, 4, 8), _feat(0, 4, 4, 8),
+                                                               torch.zeros(0, 2, 4, 8), 2, 1, mode="flow", backend=be),
+     (0, 18, 4, 8)),
+    ("corr_volume-B0", lambda be: ops.corr_volume(_feat(0, 4, 4, 8), _feat(0, 4, 4, 8), mode="stereo", backend=be),
+     (0, 4, 8, 8)),
+]
+
+
+@pytest.mark.parametrize("backend", ["torch", "warp", "opencl"])
+@pytest.mark.parametrize("call,shape", [pytest.param(c, s, id=i) for i, c, s in EMPTY_CALLS])
+def test_empty_inputs_give_empty_or_exact_outputs(call, shape, backend):
+    out = call(backend)
+    assert tuple(out.shape) == shape and torch.isfinite(out).all()
+    if shape == (1, 5, 3):  # no keys: the numerator and normaliser are 0, the output is 0
+        assert (out == 0).all()

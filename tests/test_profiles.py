@@ -37,6 +37,7 @@ def test_shipped_profile_loads_and_round_trips(path, tmp_path):
     ({"name": "x", "backends": {"corr_volume": "cuda"}}, "backends.corr_volume"),
     ({"name": "x", "backends": {"conv": "warp"}}, "backends.conv"),
     ({"name": "x", "device": "cpu", "cuda_graph": True}, "cuda_graph"),
+    ({"name": "x", "cuda_graph": True, "backends": {"linear_attention": "opencl"}}, "backends.linear_attention"),
     ({"name": ""}, "name"),
 ])
 def test_bad_value_names_the_key(data, key):

@@ -71,8 +71,7 @@ def build_model(profile: DeployProfile, **overrides) -> nn.Module:
     from twins_rt import create_model
 
     kwargs = dict(backbone=profile.backbone, geometry=profile.geometry, parsing=profile.parsing,
-                  num_classes=profile.num_classes, backend=None,
-                  corr_impl="fused" if profile.fused_lookup else "volume")
+                  num_classes=profile.num_classes, backend=None)
     kwargs.update(overrides)  # e.g. small decoders in tests; the profile's corr_impl wins below
     kwargs["corr_impl"] = "fused" if profile.fused_lookup else "volume"
     return create_model(**kwargs)
@@ -102,10 +101,9 @@ class InferenceEngine:
         self.memory_format = torch.channels_last if profile.channels_last else torch.contiguous_format
         self.model.to(memory_format=self.memory_format)  # also undoes an earlier engine's channels-last
         self._forward = torch.compile(self._eager) if profile.compile else self._eager
-        self._graph: torch.cuda.CUDAGraph | None = None
-        self._graph_key: tuple | None = None
-        self._static_in: tuple[torch.Tensor, torch.Tensor] | None = None
-        self._static_out: dict | None = None
+        # one captured graph per (input shape, dtype): (graph, static inputs, static outputs)
+        self._graphs: dict[tuple, tuple[torch.cuda.CUDAGraph, tuple[torch.Tensor, torch.Tensor], dict]] = {}
+        self._capture_stream: torch.cuda.Stream | None = None
 
     # ------------------------------------------------------------------ eager
     def _context(self):
@@ -132,10 +130,12 @@ class InferenceEngine:
         return images.to(self.device, torch.float32).contiguous(memory_format=self.memory_format)
 
     # ------------------------------------------------------------------ graph
-    def _capture(self, target: torch.Tensor, source: torch.Tensor) -> None:
-        """Warm up, then capture one forward on a dedicated stream (Warp told about it)."""
+    def _capture(self, target: torch.Tensor, source: torch.Tensor) -> tuple:
+        """Warm up, then capture one forward on the engine's capture stream (Warp told about it)."""
         static_t, static_s = target.clone(), source.clone()
-        stream = torch.cuda.Stream(device=self.device)
+        if self._capture_stream is None:
+            self._capture_stream = torch.cuda.Stream(device=self.device)
+        stream = self._capture_stream
         stream.wait_stream(torch.cuda.current_stream(self.device))
         with torch.cuda.stream(stream):
             for _ in range(2):  # warm-up: kernel builds, cuDNN / cuBLAS plans, allocator pools
@@ -144,8 +144,7 @@ class InferenceEngine:
         graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(graph, stream=stream), _warp_capture(stream):
             out = self._forward(static_t, static_s)
-        self._graph, self._static_in, self._static_out = graph, (static_t, static_s), out
-        self._graph_key = (tuple(target.shape), target.dtype)
+        return graph, (static_t, static_s), out
 
     def __call__(self, target: torch.Tensor, source: torch.Tensor, *, clone: bool = False) -> dict:
         target, source = self._prepare(target, "target"), self._prepare(source, "source")
@@ -153,12 +152,13 @@ class InferenceEngine:
             raise ValueError(f"source must have the shape of target {tuple(target.shape)}, got {tuple(source.shape)}")
         if not self.profile.cuda_graph:
             return self._forward(target, source)
-        if self._graph_key != (tuple(target.shape), target.dtype):
-            self._capture(target, source)
-        self._static_in[0].copy_(target)
-        self._static_in[1].copy_(source)
-        self._graph.replay()
-        out = self._static_out
+        key = (tuple(target.shape), target.dtype)
+        if key not in self._graphs:
+            self._graphs[key] = self._capture(target, source)
+        graph, (static_t, static_s), out = self._graphs[key]
+        static_t.copy_(target)
+        static_s.copy_(source)
+        graph.replay()
         return _clone(out) if clone else out
 
     def example_inputs(self, *, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:

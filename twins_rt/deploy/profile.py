@@ -170,6 +170,10 @@ def profile_from_dict(data: dict[str, Any], *, source: str = "<profile>") -> Dep
     prof = DeployProfile(**kw)
     if prof.cuda_graph and prof.device != "cuda":
         raise ProfileError(f"{source}: key 'cuda_graph' = true needs device = 'cuda', got {prof.device!r}")
+    if prof.cuda_graph and "opencl" in prof.backends.values():
+        op = next(o for o, b in prof.backends.items() if b == "opencl")
+        raise ProfileError(f"{source}: key 'backends.{op}' = 'opencl' cannot run inside a CUDA graph "
+                           "(OpenCL stages CUDA tensors through host memory); use warp or torch, or cuda_graph = false")
     if prof.precision != "fp32" and prof.device == "cpu" and prof.precision == "fp16":
         raise ProfileError(f"{source}: key 'precision' = 'fp16' is not supported on device 'cpu' (use fp32 or bf16)")
     return prof

@@ -4,10 +4,10 @@ Decisions where the spec is silent:
 - EPE and D1 accumulated over a split (:class:`GeometryMetric`) are pixel-weighted: the sum
   over every valid pixel of every image divided by the number of valid pixels (KITTI's D1-all
   over a benchmark); ``epe_d1`` on one batch is the same over the batch.
-- F1 per class is computed as ``2 TP / (2 TP + FP + FN)``, which equals ``2PR / (P + R)``
-  wherever that is defined and is 0 (not NaN) for a class that is present but never hit;
-  a class absent from both prediction and ground truth is NaN and left out of the means,
-  as for IoU.
+- F1 per class is ``2PR / (P + R)`` with ``P = TP / predicted``, ``R = TP / ground truth``,
+  exactly as mmsegmentation's IoUMetric (data.md asks for it): NaN where ``P + R`` is 0 or
+  undefined, i.e. for a class never hit (present or not), and left out of mFSc by nanmean.
+  IoU is 0 for a present class never hit and NaN only for a class absent from both.
 """
 
 from __future__ import annotations
@@ -113,7 +113,12 @@ class SegmentationMetric:
         fn = cm.sum(1) - tp + self.out_of_range.double()
         with np.errstate(invalid="ignore", divide="ignore"):
             iou = (tp / (tp + fp + fn)).numpy()
-            fsc = (2 * tp / (2 * tp + fp + fn)).numpy()
+            # as mmsegmentation's IoUMetric: P = TP / predicted area, R = TP / gt area,
+            # F1 = 2PR / (P + R): NaN where P + R = 0 (e.g. a present class never hit), and
+            # nanmean leaves those out of mFSc
+            precision = tp / (tp + fp)
+            recall = tp / (tp + fn)
+            fsc = (2 * precision * recall / (precision + recall)).numpy()
         present = ~np.isnan(iou)
         miou = 100.0 * float(np.nanmean(iou)) if present.any() else math.nan
         mfsc = 100.0 * float(np.nanmean(fsc)) if present.any() else math.nan
@@ -153,7 +158,15 @@ def mask_ap(predictions: list[dict], targets: list[dict], *, max_dets: int = 100
     images, gt_anns, dt_anns, cats = [], [], [], set()
     for img_id, (pred, tgt) in enumerate(zip(predictions, targets), start=1):
         tmasks, tlabels = _as_np(tgt["masks"]).astype(bool), _as_np(tgt["labels"]).astype(np.int64)
-        h, w = tmasks.shape[-2:] if tmasks.ndim == 3 else _as_np(pred["masks"]).shape[-2:]
+        pm = _as_np(pred["masks"])
+        if tmasks.ndim == 3:
+            h, w = tmasks.shape[-2:]
+        elif pm.ndim == 3:
+            h, w = pm.shape[-2:]
+        elif len(tmasks) == 0 and len(pm) == 0:
+            continue  # an image with neither instances nor detections adds nothing to AP
+        else:
+            raise ValueError(f"targets[{img_id - 1}]['masks']: expected (N, H, W) masks, got shape {tmasks.shape}")
         images.append({"id": img_id, "height": int(h), "width": int(w)})
         for m, lab in zip(tmasks, tlabels):
             rle = _rle(m)

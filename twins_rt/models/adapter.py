@@ -110,13 +110,16 @@ class Fusion(nn.Module):
                  mlp_ratio: float = 4.0, groups: int = 8, fp32: bool = True) -> None:
         super().__init__()
         self.kind = kind
-        n = 0 if kind == "none" else stages
         if kind == "cta":
             self.stages = nn.ModuleList(CTAStage(d, hidden_dim, heads=heads, mlp_ratio=mlp_ratio, groups=groups,
                                                  fp32=fp32)
-                                        for d in dims[:n])
+                                        for d in dims[:stages])
+        elif kind == "ffm":
+            self.stages = nn.ModuleList(FFMStage(d, hidden_dim) for d in dims[:stages])
+        elif kind == "none":
+            self.stages = nn.ModuleList()
         else:
-            self.stages = nn.ModuleList(FFMStage(d, hidden_dim) for d in dims[:n])
+            raise ValueError(f"kind must be 'cta', 'ffm' or 'none', got {kind!r}")
 
     def forward(self, feats: list[torch.Tensor], hidden: list[torch.Tensor]) -> list[torch.Tensor]:
         out = list(feats)

@@ -253,8 +253,9 @@ class MaskedTransformerDecoder(nn.Module):
         all_logits, all_masks = [logits], [masks]
         for i in range(len(self.cross)):
             lvl = i % self.levels
-            attn = attn.clone()
-            attn[torch.where(attn.sum(-1) == attn.shape[-1])] = False
+            # a query whose mask blocks every position attends everywhere (Mask2Former); written
+            # without nonzero() so the forward never waits for the GPU (CUDA-graph capturable)
+            attn = attn & ~attn.all(-1, keepdim=True)
             output = self.cross[i](output, src[lvl], attn, pos[lvl], query_pos)
             output = self.self_attn[i](output, query_pos)
             output = self.ffn[i](output)

@@ -19,6 +19,7 @@ from twins_rt.ops.linear_attention import reference as _la_ref
 from twins_rt.ops.pairwise_sqdiff import pairwise_sqdiff
 from twins_rt.ops.pairwise_sqdiff import reference as _pw_ref
 from twins_rt.ops.pairwise_sqdiff_linear import pairwise_sqdiff_linear
+from twins_rt.ops.pairwise_sqdiff_linear import reference as _pwl_ref
 
 REFERENCES = {
     "corr_volume": _volume_ref.corr_volume,
@@ -26,7 +27,7 @@ REFERENCES = {
     "corr_lookup_fused": _fused_ref.corr_lookup_fused,
     "linear_attention": _la_ref.linear_attention,
     "pairwise_sqdiff": _pw_ref.pairwise_sqdiff,
-    "pairwise_sqdiff_linear": _pw_ref.pairwise_sqdiff_linear,
+    "pairwise_sqdiff_linear": _pwl_ref.pairwise_sqdiff_linear,
 }
 
 __all__ = [

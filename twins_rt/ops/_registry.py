@@ -44,16 +44,6 @@ OPS = (
     "pairwise_sqdiff_linear",
 )
 
-# op name -> folder under twins_rt/ops holding reference.py / warp.py / opencl.py
-_OP_FOLDER = {
-    "corr_volume": "corr_volume",
-    "corr_lookup": "corr_lookup",
-    "corr_lookup_fused": "corr_lookup_fused",
-    "linear_attention": "linear_attention",
-    "pairwise_sqdiff": "pairwise_sqdiff",
-    "pairwise_sqdiff_linear": "pairwise_sqdiff_linear",
-}
-
 ENV_VAR = "TWINS_RT_BACKEND"
 
 
@@ -84,9 +74,9 @@ class Backend:
 
     def module(self, op: str) -> ModuleType:
         """The launcher module of this backend for ``op`` (``twins_rt.ops.<folder>.<name>``)."""
-        if op not in _OP_FOLDER:
+        if op not in OPS:
             raise ValueError(f"op must be one of {OPS}, got {op!r}")
-        return importlib.import_module(f"twins_rt.ops.{_OP_FOLDER[op]}.{self.name}")
+        return importlib.import_module(f"twins_rt.ops.{op}.{self.name}")
 
     def not_supported_reasons(self, op: str, device: torch.device, dtype: torch.dtype,
                               **inputs: object) -> list[str]:
@@ -100,6 +90,10 @@ class Backend:
             names = [str(d).removeprefix("torch.") for d in self.dtypes[device.type]]
             reasons.append(f"dtype {str(dtype).removeprefix('torch.')} not supported on "
                            f"{device.type} (supports {names})")
+        if (self.name == "opencl" and device.type == "cuda" and torch.cuda.is_available()
+                and torch.cuda.is_current_stream_capturing()):
+            reasons.append("OpenCL stages CUDA tensors through host memory, which a CUDA-graph capture "
+                           "cannot record; use warp or torch inside graphs")
         if reasons or self.name == "torch":
             return reasons
         limits = getattr(self.module(op), "unsupported", None)
@@ -180,9 +174,22 @@ _AUTO_PRIORITY: dict[str, dict[str, tuple[str, ...]]] = {
         "corr_lookup_fused": ("warp", "torch"),
         "linear_attention": ("torch",),
         "pairwise_sqdiff": ("warp", "torch"),
-        "pairwise_sqdiff_linear": ("torch",),
+        "pairwise_sqdiff_linear": ("torch", "warp"),
     },
 }
+
+# Auto selection also keeps memory in check: the torch pairwise layer materialises the P*D
+# channels, so above this size auto takes the next backend (warp: no P*D tensor).
+AUTO_MATERIALISE_BUDGET_BYTES = 256 * 2**20
+
+
+def _auto_skip(op: str, backend: str, **inputs: object) -> str | None:
+    if op == "pairwise_sqdiff_linear" and backend == "torch" and "pixels" in inputs:
+        k, d, pixels, itemsize = (int(inputs[n]) for n in ("k", "d", "pixels", "itemsize"))
+        size = k * (k - 1) // 2 * d * pixels * itemsize
+        if size > AUTO_MATERIALISE_BUDGET_BYTES:
+            return f"would materialise {size / 2**20:.0f} MiB of pair channels"
+    return None
 
 
 @cache
@@ -241,8 +248,11 @@ def select_backend(op: str, backend: str | None, device: torch.device, dtype: to
             raise ValueError(f"{ENV_VAR} must be one of {sorted(BACKENDS)}, got {env!r}")
         order = (env,) + tuple(n for n in order if n != env)
     tried: list[str] = []
-    for name in order + ("torch",):
+    for idx, name in enumerate(order + ("torch",)):
         reasons = BACKENDS[name].not_supported_reasons(op, device, dtype, **inputs)
+        if not reasons and idx < len(order) and _auto_skip(op, name, **inputs):
+            log.debug("twins_rt: auto skips %s for %s: %s", name, op, _auto_skip(op, name, **inputs))
+            continue  # a size choice, not a fallback: no warning
         if not reasons:
             if tried:
                 _warn_once(f"twins_rt: {op} falls back to backend {name!r}: " + "; ".join(tried))

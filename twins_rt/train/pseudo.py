@@ -25,6 +25,8 @@ import torch
 def _check(u: torch.Tensor, alpha: float) -> None:
     if u.ndim != 4 or u.shape[1] != 1:
         raise ValueError(f"u: expected an uncertainty map (B,1,H,W), got {tuple(u.shape)}")
+    if u.shape[-2:].numel() == 0:
+        raise ValueError(f"u: expected at least one pixel per image, got {tuple(u.shape)}")
     if not 0.0 <= float(alpha) < 1.0:
         raise ValueError(f"alpha: expected a value in [0, 1), got {alpha}")
 

@@ -43,6 +43,9 @@ def linear_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, eps: 
     chosen = select_backend("linear_attention", backend, q.device, q.dtype, n=n, m=m, d=d, e=e)
     if chosen.name == "torch":
         return reference.linear_attention(q, k, v, eps=eps)
+    bh = batch.numel()
+    if bh == 0 or n == 0 or m == 0:  # nothing to launch: the reference handles empty inputs exactly
+        return reference.linear_attention(q, k, v, eps=eps)
     out = apply_kernel(chosen.module("linear_attention"), "linear_attention",
-                       (q.reshape(-1, n, d), k.reshape(-1, m, d), v.reshape(-1, m, e)), eps=float(eps))
+                       (q.reshape(bh, n, d), k.reshape(bh, m, d), v.reshape(bh, m, e)), eps=float(eps))
     return out.reshape(*batch, n, e)

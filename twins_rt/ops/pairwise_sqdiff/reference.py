@@ -17,7 +17,7 @@ def pairwise_sqdiff(preds: torch.Tensor, *, backend: str | None = None) -> torch
     k, b, d, h, w = preds.shape
     i, j = pair_indices(k, preds.device)
     diff = (preds[i] - preds[j]) ** 2  # (P, B, D, H, W)
-    return diff.permute(1, 0, 2, 3, 4).reshape(b, -1, h, w)
+    return diff.permute(1, 0, 2, 3, 4).reshape(b, i.numel() * d, h, w)
 
 
 def pairwise_sqdiff_linear(preds: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None,

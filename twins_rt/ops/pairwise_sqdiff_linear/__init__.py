@@ -38,7 +38,8 @@ def pairwise_sqdiff_linear(preds: torch.Tensor, weight: torch.Tensor, bias: torc
         _checks.same(("preds", "bias"), (preds, bias), shape=False)
         _checks.dim("bias", bias, 0, weight.shape[0], "O, the rows of weight")
     chosen = select_backend("pairwise_sqdiff_linear", backend, preds.device, preds.dtype,
-                            k=k, d=d, o=weight.shape[0])
+                            k=k, d=d, o=weight.shape[0], pixels=preds[0, :, 0].numel(),
+                            itemsize=preds.element_size())
     if chosen.name == "torch":
         # The torch backend is the materialising reference: the kernels are the fused path.
         return reference.pairwise_sqdiff_linear(preds, weight, bias)

@@ -76,7 +76,7 @@ def _check_kd(k: int, d: int) -> None:
                          f"got K={k}, D={d}")
 
 
-def unsupported(*, device: torch.device, dtype: torch.dtype, k: int, d: int, o: int) -> list[str]:
+def unsupported(*, device: torch.device, dtype: torch.dtype, k: int, d: int, o: int, **_: object) -> list[str]:
     """``K*D > MAX_KD`` (private-memory arrays) plus the device's limits."""
     reasons = rt.device_reasons(device, dtype)
     if k * d > MAX_KD:
