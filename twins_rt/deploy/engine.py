@@ -32,6 +32,7 @@ from torch import nn
 
 from twins_rt import ops
 from twins_rt._numerics import strict_fp32
+from twins_rt._state import read_state_dict
 from twins_rt.deploy.profile import DeployProfile
 
 _DTYPES = {"fp32": None, "fp16": torch.float16, "bf16": torch.bfloat16}
@@ -43,19 +44,7 @@ def load_weights(model: nn.Module, path: str | Path) -> None:
     A training checkpoint (a dict with a ``"model"`` entry) is accepted too. Missing or
     unexpected keys raise ``ValueError`` listing a few of them.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"weights file {path} does not exist")
-    if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
-        state = load_file(str(path))
-    else:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    if isinstance(state, dict) and "model" in state and isinstance(state["model"], dict):
-        state = state["model"]
-    if not isinstance(state, dict):
-        raise ValueError(f"{path}: expected a state dict, got {type(state).__name__}")
+    state = read_state_dict(path)
     result = model.load_state_dict(state, strict=False)
     if result.missing_keys or result.unexpected_keys:
         raise ValueError(f"{path}: weights do not match the model: missing {result.missing_keys[:5]}, "

@@ -16,6 +16,8 @@ import timm
 import torch
 from torch import nn
 
+from twins_rt._state import read_state_dict
+
 log = logging.getLogger("twins_rt.models")
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -68,22 +70,6 @@ class ConvNeXtEncoder(nn.Module):
         return EncoderFeatures(early=early, late=late, stages=outs)
 
 
-def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
-    if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
-        sd = load_file(str(path))
-    else:
-        sd = torch.load(str(path), map_location="cpu", weights_only=True)
-    for key in ("model", "state_dict", "model_ema"):
-        if isinstance(sd, dict) and key in sd and isinstance(sd[key], dict):
-            sd = sd[key]
-            break
-    if not isinstance(sd, dict):
-        raise ValueError(f"{path} does not hold a state dict (got {type(sd).__name__})")
-    return sd
-
-
 def load_convnext_weights(model: nn.Module, path: str | Path) -> None:
     """Load a local ImageNet checkpoint into a timm ConvNeXt (head weights are ignored).
 
@@ -97,7 +83,7 @@ def load_convnext_weights(model: nn.Module, path: str | Path) -> None:
     if not path.is_file():
         raise FileNotFoundError(f"pretrained backbone weights not found: {path} (nothing is downloaded; "
                                 f"pass a local .pth / .safetensors file or pretrained=None)")
-    sd = checkpoint_filter_fn(_read_state_dict(path), model)
+    sd = checkpoint_filter_fn(read_state_dict(path), model)
     sd = {k: v for k, v in sd.items() if not k.startswith("head.")}
     try:
         missing, unexpected = model.load_state_dict(sd, strict=False)
