@@ -57,12 +57,17 @@ def decode_instance_ids(inst: np.ndarray) -> tuple[np.ndarray, dict[int, int]]:
     instance classes are kept).
     """
     inst = inst.astype(np.int64)
-    ids = np.where(inst >= 1000, inst, 0)
+    return keep_instance_classes(np.where(inst >= 1000, inst, 0), 1000)
+
+
+def keep_instance_classes(ids: np.ndarray, divisor: int) -> tuple[np.ndarray, dict[int, int]]:
+    """``ids`` (0 = none, label id = ``id // divisor``) -> (ids with non-instance classes set
+    to 0, instance id -> train id). Shared by the Cityscapes and KITTI instance encodings."""
     labels = {}
     for v in np.unique(ids):
         if v == 0:
             continue
-        label_id = int(v) // 1000
+        label_id = int(v) // divisor
         if label_id in CITYSCAPES_INSTANCE_LABEL_IDS:
             labels[int(v)] = int(LABEL_TO_TRAIN[label_id])
         else:

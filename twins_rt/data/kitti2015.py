@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from twins_rt.data._io import check_task, instances_from_ids, read_indexed, read_rgb, read_unchanged, require_dir, split_indices
-from twins_rt.data.cityscapes import CITYSCAPES_CLASSES, CITYSCAPES_INSTANCE_LABEL_IDS, CITYSCAPES_THING_TRAIN_IDS, LABEL_TO_TRAIN
+from twins_rt.data.cityscapes import CITYSCAPES_CLASSES, CITYSCAPES_THING_TRAIN_IDS, LABEL_TO_TRAIN, keep_instance_classes
 
 
 def decode_disparity(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -39,17 +39,7 @@ def decode_flow(bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def decode_instance(v: np.ndarray) -> tuple[np.ndarray, dict[int, int]]:
     """KITTI ``instance`` map -> (id map with 0 for none, instance id -> train id of instance classes)."""
     v = v.astype(np.int64)
-    ids = np.where(v % 256 > 0, v, 0)
-    labels = {}
-    for k in np.unique(ids):
-        if k == 0:
-            continue
-        label_id = int(k) // 256
-        if label_id in CITYSCAPES_INSTANCE_LABEL_IDS:
-            labels[int(k)] = int(LABEL_TO_TRAIN[label_id])
-        else:
-            ids[ids == k] = 0
-    return ids, labels
+    return keep_instance_classes(np.where(v % 256 > 0, v, 0), 256)
 
 
 class KITTI2015(torch.utils.data.Dataset):
