@@ -190,3 +190,23 @@ def test_empty_inputs_give_empty_or_exact_outputs(call, shape, backend):
     assert tuple(out.shape) == shape and torch.isfinite(out).all()
     if shape == (1, 5, 3):  # no keys: the numerator and normaliser are 0, the output is 0
         assert (out == 0).all()
+
+
+@pytest.mark.parametrize("mode", ["stereo", "flow"])
+def test_float32_coords_with_half_features(mode):
+    """Half-precision features take float32 positions (sampled in float32); other mixes are refused."""
+    g = torch.Generator().manual_seed(3)
+    f1, f2 = torch.randn(1, 8, 4, 300, generator=g), torch.randn(1, 8, 4, 300, generator=g)
+    coords = torch.rand(1, 1 if mode == "stereo" else 2, 4, 300, generator=g) * 3 + 280.3  # x near 281..283
+    if mode == "flow":
+        coords[:, 1] = coords[:, 1] - 280.0  # y inside the 4 rows
+    ref = ops.REFERENCES["corr_lookup_fused"](f1, f2, coords, 2, 2, mode=mode)
+    half = ops.corr_lookup_fused(f1.bfloat16(), f2.bfloat16(), coords, 2, 2, mode=mode, backend="torch")
+    coarse = ops.corr_lookup_fused(f1.bfloat16(), f2.bfloat16(), coords.bfloat16(), 2, 2, mode=mode, backend="torch")
+    err_fp32_coords = (half.float() - ref).abs().max()
+    err_half_coords = (coarse.float() - ref).abs().max()
+    assert err_fp32_coords < err_half_coords  # bf16 positions are 2 px coarse at x = 281
+    pyr = ops.corr_pyramid(ops.corr_volume(f1.bfloat16(), f2.bfloat16(), mode=mode), 2, mode=mode)
+    ops.corr_lookup(pyr, coords, 2, mode=mode, backend="torch")  # accepted
+    with pytest.raises(TypeError, match="or float32 for half-precision"):
+        ops.corr_lookup_fused(f1.double(), f2.double(), coords, 2, 2, mode=mode)

@@ -239,20 +239,20 @@ def grad(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), gdots: wp.arr
 
 def _dots_types(io, acc):
     a = wp.array4d(dtype=io)
-    return {"f1": a, "coords": a, "f0": a, "fa": a, "fb": a, "fc": a, "dots": wp.array4d(dtype=acc),
+    return {"f1": a, "coords": wp.array4d(dtype=acc), "f0": a, "fa": a, "fb": a, "fc": a, "dots": wp.array4d(dtype=acc),
             "radius": int, "ch0": int, "s0": acc, "cscale": acc}
 
 
 def _interp_types(io, acc):
     a = wp.array4d(dtype=io)
     d = wp.array4d(dtype=acc)
-    return {"coords": a, "dots": d, "out": a, "grad": a, "gdots": d, "radius": int, "s0": acc}
+    return {"coords": wp.array4d(dtype=acc), "dots": d, "out": a, "grad": a, "gdots": d, "radius": int, "s0": acc}
 
 
 def _grad_types(io, acc):
     a = wp.array4d(dtype=io)
     g = wp.array4d(dtype=acc)
-    return {"f1": a, "coords": a, "gdots": wp.array4d(dtype=acc), "f0": a, "fa": a, "fb": a, "fc": a,
+    return {"f1": a, "coords": wp.array4d(dtype=acc), "gdots": wp.array4d(dtype=acc), "f0": a, "fa": a, "fb": a, "fc": a,
             "g0": g, "ga": g, "gb": g, "gc": g, "gf1": a, "s0": acc}
 
 

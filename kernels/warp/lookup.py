@@ -171,12 +171,13 @@ def flow_bwd(coords: wp.array4d(dtype=Any), grad: wp.array4d(dtype=Any), gv: wp.
 
 def _fwd_types(io, acc):
     a = wp.array4d(dtype=io)
-    return {"coords": a, "v0": a, "v1": a, "v2": a, "v3": a, "out": a, "radius": int, "ch0": int, "scale": acc}
+    return {"coords": wp.array4d(dtype=acc), "v0": a, "v1": a, "v2": a, "v3": a, "out": a, "radius": int, "ch0": int,
+            "scale": acc}
 
 
 def _bwd_types(io, acc):
     a = wp.array4d(dtype=io)
-    return {"coords": a, "grad": a, "gv": a, "scale": acc}
+    return {"coords": wp.array4d(dtype=acc), "grad": a, "gv": a, "scale": acc}
 
 
 for _k in (stereo_fwd, flow_fwd):

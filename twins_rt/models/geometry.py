@@ -53,6 +53,13 @@ def convex_upsample(x: torch.Tensor, mask: torch.Tensor, factor: int = 4) -> tor
     return up.reshape(b, d, factor * h, factor * w)
 
 
+def _coords_for(coords: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """Detached lookup positions: float32 for half-precision features (the ops sample in
+    float32 then; float16 positions would be 0.25 px coarse above x = 256), else ``dtype``."""
+    coords = coords.detach()
+    return coords.float() if dtype in (torch.float16, torch.bfloat16) else coords.to(dtype)
+
+
 class CorrBlock(nn.Module):
     """RAFT-Stereo's correlation protocol: ``prepare(f1, f2)`` once, then ``lookup(coords)``.
 
@@ -118,10 +125,10 @@ class CorrBlock(nn.Module):
             raise RuntimeError("CorrBlock.lookup called before prepare(f1, f2)")
         if self._state[0] == "volume":
             pyramid = self._state[1]
-            return ops.corr_lookup(pyramid, coords.detach().to(pyramid[0].dtype), self.radius,
+            return ops.corr_lookup(pyramid, _coords_for(coords, pyramid[0].dtype), self.radius,
                                    mode=self.mode, backend=self.backend)
         _, f1, f2 = self._state
-        return ops.corr_lookup_fused(f1, f2, coords.detach().to(f1.dtype), self.num_levels, self.radius,
+        return ops.corr_lookup_fused(f1, f2, _coords_for(coords, f1.dtype), self.num_levels, self.radius,
                                      mode=self.mode, backend=self.backend)
 
     def release(self) -> None:

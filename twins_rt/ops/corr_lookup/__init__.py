@@ -15,6 +15,19 @@ from twins_rt.ops._wiring import apply_kernel
 from twins_rt.ops.corr_lookup import reference
 
 
+def check_coords_dtype(coords: torch.Tensor, dtype: torch.dtype, what: str) -> None:
+    """``coords`` has ``dtype`` or, for half-precision features, float32.
+
+    Decision (the spec is silent): positions in float16 have a spacing of 0.25 px above 256
+    (KITTI's stride-4 width is 312), so float32 coordinates are accepted with float16 /
+    bfloat16 features and sampled in float32; any other mix is refused.
+    """
+    if coords.dtype == dtype or (coords.dtype == torch.float32 and dtype in (torch.float16, torch.bfloat16)):
+        return
+    raise TypeError(f"coords must have the dtype of {what} ({dtype}) or float32 for half-precision {what}, "
+                    f"got {coords.dtype}")
+
+
 def check_pyramid(pyramid: object, coords: torch.Tensor, mode: str) -> list[torch.Tensor]:
     """Validate a pyramid against ``coords``; returns the levels as a list."""
     if isinstance(pyramid, torch.Tensor) or not isinstance(pyramid, (list, tuple)) or not pyramid:
@@ -30,8 +43,7 @@ def check_pyramid(pyramid: object, coords: torch.Tensor, mode: str) -> list[torc
                              f"got shape {tuple(v.shape)}")
     if coords.device != levels[0].device:
         raise ValueError(f"coords must be on the device of the pyramid ({levels[0].device}), got {coords.device}")
-    if coords.dtype != levels[0].dtype:
-        raise TypeError(f"coords must have the dtype of the pyramid ({levels[0].dtype}), got {coords.dtype}")
+    check_coords_dtype(coords, levels[0].dtype, "the pyramid")
     return levels
 
 

@@ -28,6 +28,7 @@ def _level4(v: torch.Tensor, mode: str) -> torch.Tensor:
 def forward(coords: torch.Tensor, *levels: torch.Tensor, radius: int, mode: str) -> torch.Tensor:
     """stereo ``(B, L*(2r+1), H, W)``, flow ``(B, L*(2r+1)**2, H, W)``."""
     k = rt.kernels("lookup")
+    coords = coords.to(rt.acc_dtype(levels[0].dtype))  # positions in the accumulator dtype (float32 for half)
     b, _, h, w = coords.shape
     per = (2 * radius + 1) if mode == "stereo" else (2 * radius + 1) ** 2
     kernel = k.stereo_fwd if mode == "stereo" else k.flow_fwd
@@ -47,6 +48,7 @@ def backward(grad: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor, ne
              radius: int, mode: str) -> tuple[torch.Tensor | None, ...]:
     """``(None, g_level0, g_level1, ...)``; each level gradient is dense and deterministic."""
     k = rt.kernels("lookup")
+    coords = coords.to(rt.acc_dtype(levels[0].dtype))
     b, _, h, w = coords.shape
     per = (2 * radius + 1) if mode == "stereo" else (2 * radius + 1) ** 2
     c, g = rt.arr(coords), rt.arr(grad)

@@ -15,6 +15,7 @@ import torch
 from twins_rt.ops import _checks
 from twins_rt.ops._registry import select_backend
 from twins_rt.ops._wiring import apply_kernel
+from twins_rt.ops.corr_lookup import check_coords_dtype
 from twins_rt.ops.corr_lookup_fused import reference
 
 
@@ -37,7 +38,9 @@ def corr_lookup_fused(f1: torch.Tensor, f2: torch.Tensor, coords: torch.Tensor, 
     _checks.same(("f1", "f2"), (f1, f2))
     _checks.tensor("coords", coords, ndim=4)
     _checks.dim("coords", coords, 1, 1 if mode == "stereo" else 2, f"{mode} coordinates")
-    _checks.same(("f1", "coords"), (f1, coords), shape=False)
+    if coords.device != f1.device:
+        raise ValueError(f"coords must be on the device of f1 ({f1.device}), got {coords.device}")
+    check_coords_dtype(coords, f1.dtype, "f1")
     if coords.shape[0] != f1.shape[0] or coords.shape[2:] != f1.shape[2:]:
         raise ValueError(f"coords must be (B, {coords.shape[1]}, H, W) = "
                          f"{(f1.shape[0], coords.shape[1], *f1.shape[2:])} to match f1, got {tuple(coords.shape)}")

@@ -56,6 +56,7 @@ def _dots(f1: torch.Tensor, coords: torch.Tensor, levels: tuple[torch.Tensor, ..
 
 def forward(f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor, radius: int, mode: str) -> torch.Tensor:
     """``(B, L*(2r+1)[**2], H, W)``, equal to volume + pyramid + lookup."""
+    coords = coords.to(rt.acc_dtype(f1.dtype))  # positions in the accumulator dtype (float32 for half)
     k = rt.kernels("fused")
     b, c, h, w = f1.shape
     per = (2 * radius + 1) if mode == "stereo" else (2 * radius + 1) ** 2
@@ -69,6 +70,7 @@ def forward(f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor, radiu
 def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor,
              needs_grad: tuple[bool, ...], radius: int, mode: str) -> tuple[torch.Tensor | None, ...]:
     """``(g_f1, None, g_f2_0, g_f2_1, ...)``."""
+    coords = coords.to(rt.acc_dtype(f1.dtype))  # positions in the accumulator dtype (float32 for half)
     k = rt.kernels("fused")
     b, c, h, w = f1.shape
     taps = _taps(radius, mode)
