@@ -57,18 +57,23 @@ def _flow_chunks(launch: rt.Launch, pixels: int) -> int:
     return max(1, min(_FLOW_MAX_CHUNKS, -(-pixels // _FLOW_PIXELS_PER_CHUNK)))
 
 
+def _setup(f1: torch.Tensor, f2_levels: tuple[torch.Tensor, ...], radius: int, mode: str) -> tuple:
+    """Checks and the sizes both directions use: window ``n = 2r+1``, ``win`` outputs and
+    ``taps`` dot products per level (stereo ``n``, ``n+1``; flow ``n**2``, ``(n+1)**2``)."""
+    _check(f1, f2_levels, mode)
+    b, c, h, w = f1.shape
+    n = 2 * radius + 1
+    win, taps = (n, n + 1) if mode == "stereo" else (n * n, (n + 1) ** 2)
+    cscale = 1.0 / math.sqrt(c) if c else 0.0
+    return (b, c, h, w, radius, n, win, taps, len(f2_levels) * win, cscale,
+            rt.Launch(f1.device, f1.dtype, _PROGRAM))
+
+
 def forward(f1: torch.Tensor, coords: torch.Tensor, *f2_levels: torch.Tensor, radius: int,
             mode: str) -> torch.Tensor:
     """``f1`` ``(B,C,H,W)``, ``coords`` ``(B,1|2,H,W)``, ``f2_levels[l]`` ``(B,C,H_l,W_l)`` ->
     ``(B, L*(2r+1)[**2], H, W)``."""
-    _check(f1, f2_levels, mode)
-    b, c, h, w = f1.shape
-    r = radius
-    n = 2 * r + 1
-    win, taps = (n, n + 1) if mode == "stereo" else (n * n, (n + 1) ** 2)
-    ct = len(f2_levels) * win
-    cscale = 1.0 / math.sqrt(c) if c else 0.0
-    launch = rt.Launch(f1.device, f1.dtype, _PROGRAM)
+    b, c, h, w, r, n, win, taps, ct, cscale, launch = _setup(f1, f2_levels, radius, mode)
     out = launch.output((b, ct, h, w))
     f1b, cb = launch.input(f1), launch.input(coords)
     dots = launch.scratch(b * taps * h * w)
@@ -90,14 +95,7 @@ def forward(f1: torch.Tensor, coords: torch.Tensor, *f2_levels: torch.Tensor, ra
 def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *f2_levels: torch.Tensor,
              needs_grad: tuple[bool, ...], radius: int, mode: str) -> tuple[torch.Tensor | None, ...]:
     """-> ``(g_f1, None, g_f2_level_0, ..., g_f2_level_{L-1})``."""
-    _check(f1, f2_levels, mode)
-    b, c, h, w = f1.shape
-    r = radius
-    n = 2 * r + 1
-    win, taps = (n, n + 1) if mode == "stereo" else (n * n, (n + 1) ** 2)
-    ct = len(f2_levels) * win
-    cscale = 1.0 / math.sqrt(c) if c else 0.0
-    launch = rt.Launch(f1.device, f1.dtype, _PROGRAM)
+    b, c, h, w, r, n, win, taps, ct, cscale, launch = _setup(f1, f2_levels, radius, mode)
     gb, f1b, cb = launch.input(grad), launch.input(f1), launch.input(coords)
     gdots = launch.scratch(b * taps * h * w)
     g_f1 = launch.output(tuple(f1.shape), zero=True) if needs_grad[0] else None
