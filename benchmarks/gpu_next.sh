@@ -20,6 +20,6 @@ step 40 python3 benchmarks/profiler_breakdown.py profiles/large-640x320.toml --c
 step 90 python3 -m twins_rt tune profiles/tiny-640x320.toml --passes 1 --runs 10 --out "$work/tune"
 # 3. ops after the review fixes
 step 60 python3 benchmarks/bench_ops.py --out "$work/ops" --backends warp --runs 20
-ls -R "$work" | head -60
 # 4. libmathdx (cuBLASDx) tiles for the GEMM-shaped kernels: slow first build, maybe much faster kernels
 export TWINS_RT_WARP_MATHDX=1; step 240 python3 benchmarks/bench_ops.py --out "$work/ops-mathdx" --backends warp --runs 20 --groups corr,attention
+ls -R "$work" | head -60
