@@ -27,14 +27,18 @@ def _check_mode(mode: str) -> None:
         raise ValueError(f"mode must be 'stereo' or 'flow', got {mode!r}")
 
 
-def forward(coords: torch.Tensor, *levels: torch.Tensor, radius: int, mode: str) -> torch.Tensor:
-    """``coords`` ``(B, 1|2, H, W)``, levels ``(B, H, W, [Hl,] Wl)`` -> ``(B, L*win, H, W)``."""
+def _setup(coords: torch.Tensor, levels: tuple[torch.Tensor, ...], radius: int, mode: str) -> tuple:
+    """Sizes both directions use: ``win`` window taps per level, ``ct`` output channels."""
     _check_mode(mode)
     b, _, h, w = coords.shape
     n = 2 * radius + 1
     win = n if mode == "stereo" else n * n
-    ct = len(levels) * win
-    launch = rt.Launch(coords.device, coords.dtype, _PROGRAM)
+    return b, h, w, win, len(levels) * win, rt.Launch(coords.device, coords.dtype, _PROGRAM)
+
+
+def forward(coords: torch.Tensor, *levels: torch.Tensor, radius: int, mode: str) -> torch.Tensor:
+    """``coords`` ``(B, 1|2, H, W)``, levels ``(B, H, W, [Hl,] Wl)`` -> ``(B, L*win, H, W)``."""
+    b, h, w, win, ct, launch = _setup(coords, levels, radius, mode)
     out = launch.output((b, ct, h, w))
     cbuf = launch.input(coords)
     for lvl, v in enumerate(levels):
@@ -52,12 +56,7 @@ def forward(coords: torch.Tensor, *levels: torch.Tensor, radius: int, mode: str)
 def backward(grad: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor, needs_grad: tuple[bool, ...],
              radius: int, mode: str) -> tuple[torch.Tensor | None, ...]:
     """``grad`` ``(B, L*win, H, W)`` -> ``(None, g_level_0, ..., g_level_{L-1})``."""
-    _check_mode(mode)
-    b, _, h, w = coords.shape
-    n = 2 * radius + 1
-    win = n if mode == "stereo" else n * n
-    ct = len(levels) * win
-    launch = rt.Launch(coords.device, coords.dtype, _PROGRAM)
+    b, h, w, win, ct, launch = _setup(coords, levels, radius, mode)
     gbuf, cbuf = launch.input(grad), launch.input(coords)
     outs: list[rt.Output | None] = []
     for lvl, v in enumerate(levels):
