@@ -110,21 +110,39 @@ def _stream(device: torch.device) -> wp.Stream | None:
     return ws
 
 
+_CAPTURE_MODES = {"global": 0, "thread_local": 1, "relaxed": 2}  # cudaStreamCaptureMode
+
+
 @contextlib.contextmanager
-def external_capture(torch_stream: torch.cuda.Stream) -> Iterator[None]:
+def external_capture(torch_stream: torch.cuda.Stream, mode: str = "thread_local") -> Iterator[None]:
     """Tell Warp that ``torch.cuda.graph`` is capturing on ``torch_stream`` (enter it INSIDE
-    the ``torch.cuda.graph`` block): Warp's own recipe for mixed torch / Warp graphs
-    (``wp.capture_begin(external=True)`` on the same stream, modules loaded beforehand)."""
-    _init()
+    the ``torch.cuda.graph`` block, with the ``capture_error_mode`` torch was given): Warp's
+    own recipe for mixed torch / Warp graphs (``wp.capture_begin(external=True)`` on the same
+    stream, modules loaded beforehand by a warm-up run).
+
+    No ``wp.ScopedStream`` here: entering one makes the new stream wait on an event of
+    Warp's previous stream, a cross-stream dependency on work outside the capture. The
+    launches name their stream explicitly (:func:`launch`).
+    """
+    if mode not in _CAPTURE_MODES:
+        raise ValueError(f"mode must be one of {sorted(_CAPTURE_MODES)}, got {mode!r}")
+    reason = _init()
+    if reason is not None:
+        raise RuntimeError(reason)
     ws = _STREAMS.get(torch_stream.cuda_stream)
     if ws is None:
         ws = _STREAMS[torch_stream.cuda_stream] = wp.stream_from_torch(torch_stream)
-    with wp.ScopedStream(ws):
-        wp.capture_begin(stream=ws, force_module_load=False, external=True)
+    wp.capture_begin(stream=ws, force_module_load=False, external=True,
+                     capture_mode=wp.CaptureMode(_CAPTURE_MODES[mode]))
+    try:
+        yield
+    except BaseException as exc:  # keep the first error in front; a failed end is only a note
         try:
-            yield
-        finally:
             wp.capture_end(stream=ws)
+        except Exception as end_exc:  # noqa: BLE001
+            exc.add_note(f"Warp's capture_end failed as well: {end_exc}")
+        raise
+    wp.capture_end(stream=ws)
 
 
 def launch(kernel: wp.Kernel, dim: Sequence[int], inputs: Sequence[Any], device: torch.device) -> None:
