@@ -157,3 +157,15 @@ def test_profiles_load():
     semi = TrainConfig.from_toml(folder / "cityscapes_semi.toml")
     assert sup.mode == "supervised" and sup.crop == (256, 512) and sup.data.name == "vkitti2" and sup.lr == 1e-4
     assert semi.mode == "semi" and semi.crop == (512, 1024) and semi.model.num_classes == 19
+
+
+def test_max_minutes_stops_cleanly(tmp_path):
+    from twins_rt.train import train
+
+    # a budget of ~0 s: the run stops after its first step, as if steps were reached
+    out = train(tiny_config(tmp_path, "budget", steps=50, max_minutes=1e-9))
+    assert out.steps == 1 and out.checkpoint.exists() and out.curve.stat().st_size > 0
+    assert [r["step"] for r in read_jsonl(out.log)] == [1]
+    assert load_checkpoint(out.checkpoint)["step"] == 1
+    with pytest.raises(ValueError, match="max_minutes"):
+        TrainConfig(max_minutes=0)

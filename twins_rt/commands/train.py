@@ -93,7 +93,7 @@ _SCALARS = {
     "alpha": "alpha", "ema_decay": "ema_decay", "out": "out_dir", "resume": "resume", "init": "init",
     "log_interval": "log_interval", "checkpoint_interval": "checkpoint_interval", "keep_every": "keep_every",
     "seed": "seed", "workers": "num_workers", "device": "device", "grad_clip": "grad_clip", "schedule": "schedule",
-    "amp": "amp", "progress": "progress",
+    "amp": "amp", "progress": "progress", "max_minutes": "max_minutes",
 }
 
 
@@ -101,6 +101,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="TOML profile (TrainConfig fields, [model], [data] tables)")
     p.add_argument("--mode", choices=("supervised", "semi"))
     p.add_argument("--steps", type=int)
+    p.add_argument("--max-minutes", type=float, help="wall-clock budget: stop cleanly (checkpoint, curve) when spent")
     p.add_argument("--batch-size", type=int, help="per process")
     p.add_argument("--lr", type=float)
     p.add_argument("--weight-decay", type=float)

@@ -13,6 +13,10 @@ crops 512x256 (W x H), batch 2 in total. Decisions where the paper is silent:
 - Checkpoints: ``out_dir/checkpoint_last.pt`` every ``checkpoint_interval`` steps and at the
   end; with ``keep_every`` also ``out_dir/checkpoint_<step>.pt`` every ``keep_every`` steps.
 - ``loss_options`` go to ``TwinsLoss`` (e.g. ``{"num_points": 1024}`` for small crops).
+- ``max_minutes``: a wall-clock budget; when it is spent the run stops after the current
+  step exactly as if ``steps`` had been reached (final log record, checkpoint, curve), and
+  ``--resume`` continues it. ``None`` = no budget. Checked every step on one process; with
+  several processes rank 0 decides and the others follow (one broadcast per log interval).
 - ``amp`` applies on CUDA only, in bfloat16 unless ``amp_dtype = "float16"`` (then with a
   GradScaler); on CPU training runs in float32.
 """
@@ -51,6 +55,7 @@ class TrainConfig:
     data: DataConfig = field(default_factory=DataConfig)
     mode: str = "supervised"
     steps: int = 1000
+    max_minutes: float | None = None
     batch_size: int = 1
     lr: float = 1e-4
     weight_decay: float = 1e-5
@@ -94,6 +99,7 @@ class TrainConfig:
 
         need(self.mode in MODES, "mode", f"one of {MODES}", self.mode)
         need(self.steps >= 0, "steps", ">= 0", self.steps)
+        need(self.max_minutes is None or self.max_minutes > 0, "max_minutes", "None or > 0", self.max_minutes)
         need(self.batch_size >= 1, "batch_size", ">= 1", self.batch_size)
         need(self.lr > 0, "lr", "> 0", self.lr)
         need(self.schedule in ("constant", "onecycle"), "schedule", "'constant' or 'onecycle'", self.schedule)

@@ -304,6 +304,21 @@ class Trainer:
         return rec
 
     # -- the loop ---------------------------------------------------------------------------------
+    def _out_of_time(self, t0: float) -> bool:
+        """True once ``max_minutes`` is spent; every process gets rank 0's answer, checked at
+        log intervals when distributed (a broadcast per step would cost a sync per step)."""
+        budget = self.config.max_minutes
+        if budget is None:
+            return False
+        spent = time.perf_counter() - t0 >= 60.0 * budget
+        if self.dist.world == 1:
+            return spent
+        if self.step % self.config.log_interval != 0:
+            return False
+        flag = torch.tensor([float(spent)], device=self.device if dist.get_backend() == "nccl" else "cpu")
+        dist.broadcast(flag, src=0)
+        return bool(flag.item())
+
     def run(self) -> TrainResult:
         from tqdm import tqdm
 
@@ -331,7 +346,8 @@ class Trainer:
                     acc.setdefault(k, []).append(v)
             bar.update(1)
             bar.set_postfix(loss=f"{rec['loss']:.4f}")
-            if self.step % cfg.log_interval == 0 or self.step == cfg.steps:
+            out_of_time = self._out_of_time(t0)
+            if self.step % cfg.log_interval == 0 or self.step == cfg.steps or (out_of_time and acc):
                 last = {k: float(np.mean(v)) for k, v in acc.items()}
                 last.update(step=self.step, time=time.perf_counter() - t0)
                 if logger is not None:
@@ -343,6 +359,10 @@ class Trainer:
                     plot_loss_curve(log_path, curve_path)
             if cfg.keep_every and self.step % cfg.keep_every == 0:
                 self.save(self.out_dir / f"checkpoint_{self.step:07d}.pt")
+            if out_of_time:
+                if main:
+                    bar.write(f"train: max_minutes={cfg.max_minutes:g} spent after step {self.step} of {cfg.steps}")
+                break
         bar.close()
         saved = self.save(ckpt_path)
         if main:
