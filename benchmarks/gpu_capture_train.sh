@@ -17,12 +17,12 @@ step 150 python3 benchmarks/capture_probe.py --out "$work/capture_probe.json" --
 ckpt=/tmp/twins-train
 EVAL="python3 -m twins_rt eval --split val --max-samples ${EVAL_SAMPLES:-32} --pictures 4 --device cuda"
 (
-  timeout 60 $EVAL --backbone tiny --out "$work/eval-untrained"; echo "eval-untrained rc=$?"
-  timeout 330 python3 -m twins_rt train --backbone tiny --steps 20000 --max-minutes "${TRAIN_MINUTES:-5}" \
+  timeout 50 $EVAL --backbone tiny --out "$work/eval-untrained"; echo "eval-untrained rc=$?"
+  timeout 270 python3 -m twins_rt train --backbone tiny --steps 20000 --max-minutes "${TRAIN_MINUTES:-4}" \
     --batch-size "${BATCH:-4}" --log-interval 25 --checkpoint-interval 500 --no-progress --out "$ckpt"
   echo "train rc=$?"
   cp "$ckpt"/log.jsonl "$ckpt"/loss_curve.png "$work"/
-  timeout 60 $EVAL --checkpoint "$ckpt/checkpoint_last.pt" --out "$work/eval-trained"; echo "eval-trained rc=$?"
+  timeout 50 $EVAL --checkpoint "$ckpt/checkpoint_last.pt" --out "$work/eval-trained"; echo "eval-trained rc=$?"
 ) > "$work/train.log" 2>&1 &
 bg=$!
 step 170 python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"

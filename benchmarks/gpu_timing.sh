@@ -15,6 +15,6 @@ step 150 $P profiles/tiny-640x320.toml profiles/large-640x320.toml --batches 4,8
 step 80 $P --backbones tiny,small,base,large --precision fp16 --cuda-graph --no-reference --out "$work/backbones-fp16-graph"
 step 70 $P profiles/kitti-1248x384.toml profiles/cityscapes-2048x1024-instance-flow.toml --no-reference --out "$work/sizes"
 step 50 python3 benchmarks/profiler_breakdown.py profiles/large-640x320.toml --calls 3 --out "$work/breakdown-large.txt"
-step 120 python3 -m twins_rt tune profiles/tiny-640x320.toml --passes 1 --runs 10 --out "$work/tune"
-step 90 python3 benchmarks/bench_ops.py --out "$work/ops" --backends warp --runs 20
+step 100 python3 -m twins_rt tune profiles/tiny-640x320.toml --passes 1 --runs 10 --out "$work/tune"
+[ "${WITH_OPS:-0}" = 1 ] && step 90 python3 benchmarks/bench_ops.py --out "$work/ops" --backends warp --runs 20
 ls -R "$work" | head -60
