@@ -1,20 +1,24 @@
 #!/usr/bin/env bash
-# GPU call B of a session, on the machine call A warmed (Warp modules built); alone on the GPU:
+# GPU call A of a session (after gpu-setup.sh install, source /tmp/twins-env.sh), alone on the GPU:
 #   bash benchmarks/gpu_timing.sh "$OUT"          (about 9 minutes)
-# Issue 5's targets and issue 3's fp16 profile: the fast-path profiles (fp16 + CUDA graph) at
-# batch 1 / 4 / 8 against the fp32 eager reference of the same run, KITTI and Cityscapes
-# sizes, the four backbones in fp16, the profiler breakdown of the slowest profile, a
-# tuning pass, and the ops benchmark after the review fixes.
+# 1. capture_probe: every op alone and the Tiny profile under CUDA-graph capture (this also
+#    builds the Warp CUDA modules, so the timed steps start warm);
+# 2. issue 5's targets and issue 3's fp16 profile: the fast-path profiles (fp16 + CUDA graph)
+#    at batch 1 / 4 / 8 against the fp32 eager reference of the same run, the four backbones
+#    in fp16, the profiler breakdown of the slowest profile, a tuning pass, KITTI and
+#    Cityscapes sizes (WITH_OPS=1: also the ops benchmark).
 set -uo pipefail
 out=${1:?usage: gpu_timing.sh OUT_DIR}
 work=$out/r
 mkdir -p "$work"
 . "$(dirname "$0")/gpu_lib.sh"
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$work/device.txt"
 P="python3 -m twins_rt profile --runs 20 --warmup 3"
+step 120 python3 benchmarks/capture_probe.py --out "$work/capture_probe.json" --profiles profiles/tiny-640x320.toml
 step 150 $P profiles/tiny-640x320.toml profiles/large-640x320.toml --batches 4,8 --out "$work/profiles"
 step 80 $P --backbones tiny,small,base,large --precision fp16 --cuda-graph --no-reference --out "$work/backbones-fp16-graph"
-step 70 $P profiles/kitti-1248x384.toml profiles/cityscapes-2048x1024-instance-flow.toml --no-reference --out "$work/sizes"
 step 50 python3 benchmarks/profiler_breakdown.py profiles/large-640x320.toml --calls 3 --out "$work/breakdown-large.txt"
 step 100 python3 -m twins_rt tune profiles/tiny-640x320.toml --passes 1 --runs 10 --out "$work/tune"
+step 60 $P profiles/kitti-1248x384.toml profiles/cityscapes-2048x1024-instance-flow.toml --no-reference --runs 10 --out "$work/sizes"
 [ "${WITH_OPS:-0}" = 1 ] && step 90 python3 benchmarks/bench_ops.py --out "$work/ops" --backends warp --runs 20
 ls -R "$work" | head -60

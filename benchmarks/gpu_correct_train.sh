@@ -1,19 +1,15 @@
 #!/usr/bin/env bash
-# GPU call A of a session (about 9 minutes; after gpu-setup.sh install, source /tmp/twins-env.sh):
-#   bash benchmarks/gpu_capture_train.sh "$OUT"
-# 1. capture_probe: every op alone and the Tiny profile under CUDA-graph capture (this also
-#    builds the Warp CUDA modules, so the steps after it start warm);
-# 2. issue 4's training run in the background (untimed work: it may share the GPU), with
-#    held-out metrics before and after, while the foreground runs
-# 3. the CUDA correctness matrix and compute-sanitizer racecheck (correctness, not timing).
-# Timing belongs to gpu_timing.sh, which runs alone.
+# GPU call B of a session, right after gpu_timing.sh on the same warm machine (source
+# /tmp/twins-env.sh first):   bash benchmarks/gpu_correct_train.sh "$OUT"     (about 6 minutes)
+# Untimed work only, so it may share the GPU: issue 4's training run in the background (held-
+# out metrics before and after, the loss curve) while the foreground runs issue 2's CUDA
+# correctness matrix and compute-sanitizer racecheck.
 set -uo pipefail
-out=${1:?usage: gpu_capture_train.sh OUT_DIR}
+out=${1:?usage: gpu_correct_train.sh OUT_DIR}
 work=$out/r
 mkdir -p "$work"
 . "$(dirname "$0")/gpu_lib.sh"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$work/device.txt"
-step 150 python3 benchmarks/capture_probe.py --out "$work/capture_probe.json" --profiles profiles/tiny-640x320.toml
 ckpt=/tmp/twins-train
 EVAL="python3 -m twins_rt eval --split val --max-samples ${EVAL_SAMPLES:-32} --pictures 4 --device cuda"
 (
