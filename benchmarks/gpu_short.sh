@@ -26,20 +26,20 @@ bstep 70 $P --backbones tiny,small,base,large --precision fp16 --cuda-graph --no
 ckpt=/tmp/twins-train
 EVAL="python3 -m twins_rt eval --split val --max-samples ${EVAL_SAMPLES:-24} --pictures 4 --device cuda"
 train_s=$(( end - SECONDS - 120 )); [ "$train_s" -gt 150 ] && train_s=150  # 2 evals + start-up
-(
+[ "$train_s" -ge 30 ] && (
   timeout 40 $EVAL --backbone tiny --out "$work/eval-untrained"; echo "eval-untrained rc=$?"
-  [ "$train_s" -ge 30 ] && timeout $((train_s + 25)) python3 -m twins_rt train --backbone tiny --steps 20000 \
+  timeout $((train_s + 25)) python3 -m twins_rt train --backbone tiny --steps 20000 \
     --max-minutes "$(python3 -c "print(${TRAIN_MINUTES:-$train_s/60})")" \
     --batch-size "${BATCH:-4}" --log-interval 25 --checkpoint-interval 500 --no-progress --out "$ckpt"
   echo "train rc=$?"
   cp "$ckpt"/log.jsonl "$ckpt"/loss_curve.png "$work"/
   timeout 40 $EVAL --checkpoint "$ckpt/checkpoint_last.pt" --out "$work/eval-trained"; echo "eval-trained rc=$?"
 ) > "$work/train.log" 2>&1 &
-bg=$!
+bg=$!; [ "$train_s" -ge 30 ] || { bg=; echo "== training skipped (budget)"; }
 bstep 140 python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
 bstep 60 compute-sanitizer --tool racecheck --error-exitcode 3 python3 benchmarks/sanitize_warp.py > "$work/racecheck.txt" 2>&1
 tail -4 "$work/racecheck.txt"
-wait $bg
+[ -n "$bg" ] && wait $bg
 pack
 tail -20 "$work/train.log"
 ls -R "$work" | head -40
