@@ -3,6 +3,7 @@
 # gpu_correct_train.sh in one call (about 9 minutes), timed steps first and alone, then the
 # untimed ones side by side; a second short call (PART=2) does the breakdown and the tuning.
 #   bash benchmarks/gpu_short.sh "$OUT"            PART=2 bash benchmarks/gpu_short.sh "$OUT"
+# PART=min: only the capture probe and the Tiny profile (about 3 minutes).
 set -uo pipefail
 out=${1:?usage: gpu_short.sh OUT_DIR}
 work=$out/r
@@ -14,6 +15,12 @@ cap() { local want=$1 left=$((end - SECONDS - 5)); [ "$left" -lt 20 ] && { echo 
 bstep() { local t; t=$(cap "$1") || return 0; shift; step "$t" "$@"; }
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$work/device.txt"
 P="python3 -m twins_rt profile --runs 20 --warmup 3"
+if [ "${PART:-1}" = min ]; then  # ~3 minutes: does capture work, and Tiny's fast path against fp32 eager
+  bstep 100 python3 benchmarks/capture_probe.py --out "$work/capture_probe.json" --profiles profiles/tiny-640x320.toml
+  bstep 90 $P profiles/tiny-640x320.toml --out "$work/profiles"
+  ls -R "$work" | head -30
+  exit 0
+fi
 if [ "${PART:-1}" = 2 ]; then
   bstep 50 python3 benchmarks/profiler_breakdown.py profiles/large-640x320.toml --calls 3 --out "$work/breakdown-large.txt"
   bstep 100 python3 -m twins_rt tune profiles/tiny-640x320.toml --passes 1 --runs 10 --out "$work/tune"
