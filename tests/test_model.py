@@ -229,3 +229,29 @@ def test_instance_inference_with_every_detection_filtered_out():
     assert len(res) == 2
     for r in res:
         assert r["masks"].shape == (0, 8, 10) and r["labels"].numel() == 0 and r["scores"].numel() == 0
+
+
+def test_convgru_fused_gates_match_raft_stereo_layout():
+    """ConvGRU's stacked z/r convolution is RAFT-Stereo's GRU: old state dicts with separate
+    convz / convr load into it, and the output equals the textbook formula."""
+    from twins_rt.models.geometry import ConvGRU
+
+    torch.manual_seed(0)
+    gru = ConvGRU(4, 6).double()
+    h, x1, x2 = torch.rand(2, 4, 5, 7).double(), torch.rand(2, 2, 5, 7).double(), torch.rand(2, 4, 5, 7).double()
+    cz, cr, cq = (torch.rand(2, 4, 5, 7).double() for _ in range(3))
+    old = {k: v.clone() for k, v in gru.state_dict().items() if not k.startswith("convzr")}
+    for kind in ("weight", "bias"):
+        old[f"convz.{kind}"], old[f"convr.{kind}"] = gru.state_dict()[f"convzr.{kind}"].chunk(2)
+    loaded = ConvGRU(4, 6).double()
+    loaded.load_state_dict(old)
+    assert all(torch.equal(a, b) for a, b in zip(gru.state_dict().values(), loaded.state_dict().values()))
+    wz, wr = gru.convzr.weight.chunk(2)
+    bz, br = gru.convzr.bias.chunk(2)
+    hx = torch.cat([h, x1, x2], 1)
+    z = torch.sigmoid(torch.nn.functional.conv2d(hx, wz, bz, padding=1) + cz)
+    r = torch.sigmoid(torch.nn.functional.conv2d(hx, wr, br, padding=1) + cr)
+    q = torch.tanh(gru.convq(torch.cat([r * h, x1, x2], 1)) + cq)
+    expected = (1 - z) * h + z * q
+    torch.testing.assert_close(gru(h, (cz, cr, cq), x1, x2), expected)
+    torch.testing.assert_close(gru(h, (torch.cat([cz, cr], 1), cq), x1, x2), expected)

@@ -155,24 +155,45 @@ class MotionEncoder(nn.Module):
 
 
 class ConvGRU(nn.Module):
-    """RAFT-Stereo's ConvGRU with context biases ``cz, cr, cq``."""
+    """RAFT-Stereo's ConvGRU with context biases ``cz, cr, cq``.
+
+    The update and reset gates share one convolution (``convzr``, 2 x hidden outputs: the
+    weights of RAFT-Stereo's ``convz`` and ``convr`` stacked) and the blend is one
+    ``lerp``: the same function with 8 fewer ops per GRU call, which matters because the
+    eager forward is bound by launches (3 GRUs x 12 iterations). Old state dicts with
+    separate ``convz`` / ``convr`` still load (stacked on the fly).
+    """
 
     def __init__(self, hidden_dim: int, input_dim: int, kernel_size: int = 3) -> None:
         super().__init__()
         p = kernel_size // 2
-        self.convz = nn.Conv2d(hidden_dim + input_dim, hidden_dim, kernel_size, padding=p)
-        self.convr = nn.Conv2d(hidden_dim + input_dim, hidden_dim, kernel_size, padding=p)
+        self.hidden_dim = hidden_dim
+        self.convzr = nn.Conv2d(hidden_dim + input_dim, 2 * hidden_dim, kernel_size, padding=p)
         self.convq = nn.Conv2d(hidden_dim + input_dim, hidden_dim, kernel_size, padding=p)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        for kind in ("weight", "bias"):
+            z, r = state_dict.get(f"{prefix}convz.{kind}"), state_dict.get(f"{prefix}convr.{kind}")
+            if z is not None and r is not None and f"{prefix}convzr.{kind}" not in state_dict:
+                state_dict[f"{prefix}convzr.{kind}"] = torch.cat([state_dict.pop(f"{prefix}convz.{kind}"),
+                                                                   state_dict.pop(f"{prefix}convr.{kind}")])
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward(self, h: torch.Tensor, context: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
                 *inputs: torch.Tensor) -> torch.Tensor:
-        cz, cr, cq = context
-        x = torch.cat(inputs, dim=1)
-        hx = torch.cat([h, x], dim=1)
-        z = torch.sigmoid(self.convz(hx) + cz)
-        r = torch.sigmoid(self.convr(hx) + cr)
-        q = torch.tanh(self.convq(torch.cat([r * h, x], dim=1)) + cq)
-        return (1 - z) * h + z * q
+        """``context`` = (czr, cq): the z and r biases stacked along channels, then q's; a
+        3-tuple (cz, cr, cq) is accepted too."""
+        czr, cq = (torch.cat(context[:2], dim=1), context[2]) if len(context) == 3 else context
+        zr = torch.sigmoid(self.convzr(torch.cat([h, *inputs], dim=1)) + czr)
+        z, r = zr.split(self.hidden_dim, dim=1)
+        q = torch.tanh(self.convq(torch.cat([r * h, *inputs], dim=1)) + cq)
+        return torch.lerp(h, q, z)  # (1 - z) * h + z * q
+
+
+def _gate_biases(zqr: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Split a context conv's [z | r | q] output channels into the (czr, cq) views ConvGRU takes."""
+    h = zqr.shape[1] // 3
+    return zqr[:, : 2 * h], zqr[:, 2 * h:]
 
 
 def _pool2x(x: torch.Tensor) -> torch.Tensor:
@@ -294,26 +315,32 @@ class IterativeRefinement(nn.Module):
                                   hidden_dim=hidden_dim, wide_motion=mode == "flow")
         self.context_zqr = nn.ModuleList(nn.Conv2d(hidden_dim, 3 * hidden_dim, 3, padding=1) for _ in range(3))
 
-    def _coords(self, state: torch.Tensor) -> torch.Tensor:
+    def _grid(self, state: torch.Tensor) -> torch.Tensor:
+        """Pixel coordinates (x for stereo; x, y for flow), made once per forward."""
         b, _, h, w = state.shape
         xs = torch.arange(w, device=state.device, dtype=state.dtype).view(1, 1, 1, w).expand(b, 1, h, w)
         if self.mode == "stereo":
-            return xs - state
+            return xs
         ys = torch.arange(h, device=state.device, dtype=state.dtype).view(1, 1, h, 1).expand(b, 1, h, w)
-        return torch.cat([xs, ys], dim=1) + state
+        return torch.cat([xs, ys], dim=1)
+
+    def _coords(self, grid: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """Where each pixel's match is: x - disparity (stereo), (x, y) + flow."""
+        return grid - state if self.mode == "stereo" else grid + state
 
     def forward(self, f1: torch.Tensor, f2: torch.Tensor, hidden: list[torch.Tensor], context: list[torch.Tensor],
                 iters: int) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """Returns (full-resolution predictions, final hidden states [stride 4, 8, 16])."""
-        zqr = [tuple(conv(c).chunk(3, dim=1)) for conv, c in zip(self.context_zqr, context)]
+        zqr = [_gate_biases(conv(c)) for conv, c in zip(self.context_zqr, context)]
         b, _, h, w = hidden[0].shape
         state = hidden[0].new_zeros(b, self.state_dim, h, w, dtype=torch.float32)
         self.corr.prepare(f1, f2)
+        grid = self._grid(state)
         preds = []
         try:
             for _ in range(iters):
                 state = state.detach()
-                corr = self.corr.lookup(self._coords(state))
+                corr = self.corr.lookup(self._coords(grid, state))
                 hidden, delta, mask = self.update(hidden, zqr, corr.to(hidden[0].dtype), state.to(hidden[0].dtype))
                 state = state + delta.float()
                 if self.mode == "stereo":
