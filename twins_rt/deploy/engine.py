@@ -142,6 +142,8 @@ class InferenceEngine:
             try:
                 self._forward(static_t, static_s)
             except RuntimeError as exc:
+                if "synchroniz" not in str(exc):  # torch: "called a synchronizing CUDA operation"
+                    raise
                 raise RuntimeError(f"profile {self.profile.name!r}: the forward synchronises with the host, "
                                    f"so it cannot be captured as a CUDA graph (set cuda_graph = false): {exc}") from exc
             finally:
