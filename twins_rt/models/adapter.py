@@ -72,10 +72,11 @@ class CTAStage(nn.Module):
         self.kv2 = nn.Linear(dim, 2 * dim)
         self.proj = nn.Linear(dim, dim)
 
-    def _attend(self, q: torch.Tensor, kv: torch.Tensor) -> torch.Tensor:
+    def _attend(self, q: torch.Tensor, kv: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
+        """Linear attention over heads; the result in ``dtype`` (default: ``q``'s)."""
         k, v = kv.chunk(2, dim=-1)
         h = self.heads
-        dtype = q.dtype
+        dtype = dtype or q.dtype
         if self.fp32:
             q, k, v = q.float(), k.float(), v.float()
         with torch.autocast(device_type=q.device.type, enabled=not self.fp32):
@@ -87,7 +88,9 @@ class CTAStage(nn.Module):
         b, c, hh, ww = feat.shape
         geo = self.align(_match(hidden, feat)).flatten(2).transpose(1, 2)
         f = feat.flatten(2).transpose(1, 2)
-        g = self.mlp(self.norm(self._attend(self.q1(f), self.kv1(geo))))
+        # RMSNorm in float32 (its weight's dtype): under autocast a half input would miss the
+        # fused kernel (torch falls back to ~6 elementwise ops) and lose precision
+        g = self.mlp(self.norm(self._attend(self.q1(f), self.kv1(geo), torch.float32)))
         fused = f + self.proj(self._attend(self.q2(g), self.kv2(f)))
         return fused.transpose(1, 2).reshape(b, c, hh, ww)
 
