@@ -1,4 +1,50 @@
 # Shared by benchmarks/gpu_*.sh: $work holds the results, archived after every step into
 # $out/results.tar.gz, so whatever finished comes back even if the call is cut short.
 pack() { tar -C "$work" -czf "$out/results.tar.gz" . ; }
-step() { local t=$1; shift; echo "== [$(date +%T)] $* (limit ${t}s)"; timeout "$t" "$@"; echo "== rc=$? [$(date +%T)]"; pack; }
+# BUDGET (seconds, optional): the whole script's limit. Each step's limit is cut to what is
+# left of it, and a step with < 20 s left is skipped. Without BUDGET, limits are as written.
+end=$((SECONDS + ${BUDGET:-1000000}))
+cap() { local want=$1 left=$((end - SECONDS - 5)); [ "$left" -lt 20 ] && { echo "== skipped (budget): $*" >&2; return 1; }; echo $(( want < left ? want : left )); }
+step() { local t; t=$(cap "$@") || return 0; shift; echo "== [$(date +%T)] $* (limit ${t}s)"; timeout "$t" "$@"; echo "== rc=$? [$(date +%T)]"; pack; }
+
+# setup OUT: $out, $work (= OUT/r), the card's name in device.txt, $P (the profile command)
+setup() {
+  out=$1; work=$out/r; mkdir -p "$work"
+  nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$work/device.txt"
+  P="python3 -m twins_rt profile --runs 20 --warmup 3"
+}
+
+# train_bg SECONDS EVAL_LIMIT EVAL_SAMPLES: issue 4's run in the background (Tiny, stereo +
+# semantic, SyntheticScenes): held-out metrics before and after a SECONDS-long training run
+# (a --max-minutes budget, so it ends with a checkpoint and the curve); log in train.log.
+# Sets $bg to its pid, or to nothing when SECONDS < 30 (skipped).
+train_bg() {
+  local secs=$1 eval_limit=$2 ckpt=/tmp/twins-train
+  local eval="python3 -m twins_rt eval --split val --max-samples $3 --pictures 4 --device cuda"
+  bg=
+  if [ "$secs" -lt 30 ]; then echo "== training skipped (budget)"; return 0; fi
+  (
+    timeout "$eval_limit" $eval --backbone tiny --out "$work/eval-untrained"; echo "eval-untrained rc=$?"
+    timeout $((secs + 30)) python3 -m twins_rt train --backbone tiny --steps 20000 \
+      --max-minutes "$(awk "BEGIN { print $secs / 60 }")" \
+      --batch-size "${BATCH:-4}" --log-interval 25 --checkpoint-interval 500 --no-progress --out "$ckpt"
+    echo "train rc=$?"
+    cp "$ckpt"/log.jsonl "$ckpt"/loss_curve.png "$work"/
+    timeout "$eval_limit" $eval --checkpoint "$ckpt/checkpoint_last.pt" --out "$work/eval-trained"; echo "eval-trained rc=$?"
+  ) > "$work/train.log" 2>&1 &
+  bg=$!
+}
+
+# correctness CHECK_LIMIT RACE_LIMIT: issue 2's CUDA matrix, then racecheck over the Warp kernels
+correctness() {
+  step "$1" python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
+  step "$2" compute-sanitizer --tool racecheck --error-exitcode 3 python3 benchmarks/sanitize_warp.py > "$work/racecheck.txt" 2>&1
+  tail -4 "$work/racecheck.txt"
+}
+
+# finish: wait for train_bg, archive, show what came out
+finish() {
+  if [ -n "${bg:-}" ]; then wait "$bg"; tail -20 "$work/train.log"; fi
+  pack
+  ls -R "$work" | head -60
+}

@@ -8,12 +8,8 @@
 #    in fp16, the profiler breakdown of the slowest profile, a tuning pass, KITTI and
 #    Cityscapes sizes (WITH_OPS=1: also the ops benchmark).
 set -uo pipefail
-out=${1:?usage: gpu_timing.sh OUT_DIR}
-work=$out/r
-mkdir -p "$work"
 . "$(dirname "$0")/gpu_lib.sh"
-nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$work/device.txt"
-P="python3 -m twins_rt profile --runs 20 --warmup 3"
+setup "${1:?usage: gpu_timing.sh OUT_DIR}"
 step 120 python3 benchmarks/capture_probe.py --out "$work/capture_probe.json" --profiles profiles/tiny-640x320.toml
 step 150 $P profiles/tiny-640x320.toml profiles/large-640x320.toml --batches 4,8 --out "$work/profiles"
 step 80 $P --backbones tiny,small,base,large --precision fp16 --cuda-graph --no-reference --out "$work/backbones-fp16-graph"
@@ -21,4 +17,4 @@ step 50 python3 benchmarks/profiler_breakdown.py profiles/large-640x320.toml --c
 step 100 python3 -m twins_rt tune profiles/tiny-640x320.toml --passes 1 --runs 10 --out "$work/tune"
 step 60 $P profiles/kitti-1248x384.toml profiles/cityscapes-2048x1024-instance-flow.toml --no-reference --runs 10 --out "$work/sizes"
 [ "${WITH_OPS:-0}" = 1 ] && step 90 python3 benchmarks/bench_ops.py --out "$work/ops" --backends warp --runs 20
-ls -R "$work" | head -60
+finish
