@@ -57,9 +57,7 @@ def probe_case(case: verify.Case, backend: str, dtype: torch.dtype, device: torc
 
 
 def probe_profile(path: Path) -> dict:
-    prof = load_profile(path)
-    if not prof.cuda_graph:
-        prof = prof.replace(cuda_graph=True)
+    prof = load_profile(path).replace(cuda_graph=True)
     engine = InferenceEngine(prof)
     t, s = engine.example_inputs(seed=3)
     out = engine(t, s, clone=True)
@@ -85,40 +83,35 @@ def main(argv: list[str] | None = None) -> int:
         print("capture_probe: needs a CUDA device", file=sys.stderr)
         return 2
     device = torch.device("cuda")
-    rows, failed = [], 0
+    rows: list[dict] = []
+
+    def record(row: dict, label: str, probe) -> None:
+        """Run one probe into ``row``; a failure is recorded with its traceback tail, not raised."""
+        try:
+            row.update(probe())
+        except Exception as exc:  # noqa: BLE001  (a probe reports every failure and goes on)
+            row.update(passed=False, error=_short(exc))
+        shown = {k: v for k, v in row.items() if k not in ("error", "passed")}
+        print(f"{'ok  ' if row['passed'] else 'FAIL'} {label}: {shown}")
+        if "error" in row:
+            print(row["error"])
+        rows.append(row)
+
     seen = set()
     for case in verify.cases():
-        if (case.op, case.id.split("-")[0]) in seen:  # one case per op and mode is enough here
+        mode = (case.op, case.id.split("-")[0])
+        if mode in seen:  # one case per op and leading id field (the mode, for the correlation ops)
             continue
-        seen.add((case.op, case.id.split("-")[0]))
+        seen.add(mode)
         for backend in a.backends.split(","):
             if backend == "torch" and case.op != "corr_lookup_fused":
                 continue
             for dname in a.dtypes.split(","):
-                dtype = getattr(torch, dname)
-                row = {"op": case.op, "case": case.id, "backend": backend, "dtype": dname}
-                try:
-                    row.update(probe_case(case, backend, dtype, device))
-                except Exception as exc:  # noqa: BLE001  (a probe reports every failure and goes on)
-                    row.update(passed=False, error=_short(exc))
-                failed += not row["passed"]
-                print(f"{'ok  ' if row['passed'] else 'FAIL'} {case.op}[{case.id}] {backend} {dname} "
-                      f"{row.get('max_abs_diff', '')}")
-                if "error" in row:
-                    print(row["error"])
-                rows.append(row)
+                record({"op": case.op, "case": case.id, "backend": backend, "dtype": dname}, f"{case.op}[{case.id}]",
+                       lambda: probe_case(case, backend, getattr(torch, dname), device))
     for path in a.profiles:
-        row = {"profile": str(path)}
-        try:
-            row.update(probe_profile(path))
-        except Exception as exc:  # noqa: BLE001
-            row.update(passed=False, error=_short(exc))
-        failed += not row["passed"]
-        print(f"{'ok  ' if row['passed'] else 'FAIL'} profile {path}: "
-              f"{ {k: v for k, v in row.items() if k != 'error'} }")
-        if "error" in row:
-            print(row["error"])
-        rows.append(row)
+        record({"profile": str(path)}, f"profile {path}", lambda: probe_profile(path))
+    failed = sum(not r["passed"] for r in rows)
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps({"device": torch.cuda.get_device_name(), "rows": rows}, indent=1))
     print(f"capture_probe: {len(rows) - failed}/{len(rows)} passed -> {a.out}")
