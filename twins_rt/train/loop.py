@@ -347,7 +347,7 @@ class Trainer:
             bar.update(1)
             bar.set_postfix(loss=f"{rec['loss']:.4f}")
             out_of_time = self._out_of_time(t0)
-            if self.step % cfg.log_interval == 0 or self.step == cfg.steps or (out_of_time and acc):
+            if self.step % cfg.log_interval == 0 or self.step == cfg.steps or out_of_time:
                 last = {k: float(np.mean(v)) for k, v in acc.items()}
                 last.update(step=self.step, time=time.perf_counter() - t0)
                 if logger is not None:
