@@ -187,7 +187,10 @@ class ConvGRU(nn.Module):
         zr = torch.sigmoid(self.convzr(torch.cat([h, *inputs], dim=1)) + czr)
         z, r = zr.split(self.hidden_dim, dim=1)
         q = torch.tanh(self.convq(torch.cat([r * h, *inputs], dim=1)) + cq)
-        return torch.lerp(h, q, z)  # (1 - z) * h + z * q
+        # Under autocast the gates come out of the convolutions in half precision; the blend
+        # keeps the hidden state's dtype (no-op casts when the loop runs in one dtype, as
+        # IterativeRefinement arranges).
+        return torch.lerp(h, q.to(h.dtype), z.to(h.dtype))  # (1 - z) * h + z * q
 
 
 def _gate_biases(zqr: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -201,7 +204,19 @@ def _pool2x(x: torch.Tensor) -> torch.Tensor:
 
 
 def _interp(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-    return F.interpolate(x, like.shape[2:], mode="bilinear", align_corners=True)
+    """Bilinear resize in ``x``'s own dtype: CUDA autocast would run ``upsample_bilinear2d``
+    in float32 and return float32 (two casts per call, and a float32 input to the next
+    GRU's concatenation); hidden states are tanh-bounded, so half precision is exact enough."""
+    with torch.autocast(device_type=x.device.type, enabled=False):
+        return F.interpolate(x, like.shape[2:], mode="bilinear", align_corners=True)
+
+
+def loop_dtype(t: torch.Tensor) -> torch.dtype:
+    """The dtype the refinement loop runs in: autocast's lower-precision dtype when autocast
+    is on for ``t``'s device, else ``t``'s dtype."""
+    if torch.is_autocast_enabled(t.device.type):
+        return torch.get_autocast_dtype(t.device.type)
+    return t.dtype
 
 
 class UpdateBlock(nn.Module):
@@ -331,7 +346,13 @@ class IterativeRefinement(nn.Module):
     def forward(self, f1: torch.Tensor, f2: torch.Tensor, hidden: list[torch.Tensor], context: list[torch.Tensor],
                 iters: int) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """Returns (full-resolution predictions, final hidden states [stride 4, 8, 16])."""
-        zqr = [_gate_biases(conv(c)) for conv, c in zip(self.context_zqr, context)]
+        # One dtype for the whole loop (see loop_dtype): hidden states and gate biases are cast
+        # once here, not by every op of every iteration (under CUDA autocast the GroupNorm of
+        # the aligned features hands over float32 hidden states and the convolutions half).
+        dtype = loop_dtype(hidden[0])
+        hidden = [h.to(dtype) for h in hidden]
+        zqr = [tuple(z.to(dtype) for z in _gate_biases(conv(c.to(dtype))))
+               for conv, c in zip(self.context_zqr, context)]
         b, _, h, w = hidden[0].shape
         state = hidden[0].new_zeros(b, self.state_dim, h, w, dtype=torch.float32)
         self.corr.prepare(f1, f2)
