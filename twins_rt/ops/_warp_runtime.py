@@ -14,6 +14,13 @@ Only this module and the ``twins_rt/ops/*/warp.py`` launchers touch ``wp.from_to
   machine (the whole first `twins-rt check` ran past 9 minutes there), which a kernel
   cache that starts empty on every GPU lease cannot afford. ``TWINS_RT_WARP_MATHDX=1``
   turns cuBLASDx back on (its builds are cached in ``~/.cache/warp`` like any other).
+- One CUDA variant per kernel module: Warp hashes (and compiles) a module once per
+  ``block_dim``, so every launch into a module uses that module's own ``block_dim``
+  option, fixed in :func:`kernels` (:data:`TILE_BLOCK_DIM` for the tile modules in
+  :data:`TILED_MODULES`, Warp's 256 for the rest). That is also the variant
+  ``twins-rt build-kernels`` builds ahead of time; on the first CUDA launch into a module
+  the launch path loads it from a matching kernel bundle when there is one
+  (:mod:`twins_rt.ops._aot`), else Warp compiles it as before.
 """
 
 from __future__ import annotations
@@ -32,6 +39,16 @@ from twins_rt._kernel_loader import warp_module
 
 # Threads per block of tiled kernels on CUDA (tile ops run serially on the CPU).
 TILE_BLOCK_DIM = 128
+
+# Kernel modules with tile kernels: their module option ``block_dim`` is TILE_BLOCK_DIM, so
+# their plain launches (e.g. ``rowstats``) share the tile kernels' variant (one build, not two).
+TILED_MODULES = frozenset({"gemm", "linear_attention"})
+DEFAULT_BLOCK_DIM = 256  # Warp's own module default
+
+
+def module_block_dim(name: str) -> int:
+    """The CUDA ``block_dim`` of every launch into ``kernels/warp/<name>.py``."""
+    return TILE_BLOCK_DIM if name in TILED_MODULES else DEFAULT_BLOCK_DIM
 
 _WP_DTYPES = {torch.float16: wp.float16, torch.float32: wp.float32, torch.float64: wp.float64}
 
@@ -60,11 +77,34 @@ def unavailable_reason() -> str | None:
 
 
 def kernels(name: str) -> ModuleType:
-    """The Warp kernel module ``kernels/warp/<name>.py`` (after initialising Warp)."""
+    """The Warp kernel module ``kernels/warp/<name>.py`` (after initialising Warp), with its
+    module options fixed (``block_dim``: :func:`module_block_dim`)."""
     reason = _init()
     if reason is not None:
         raise RuntimeError(reason)
-    return warp_module(name)
+    module = warp_module(name)
+    if name not in _OPTIONS_SET:
+        wmod = wp.get_module(module.__name__)
+        if wmod.options["block_dim"] != module_block_dim(name):
+            wp.set_module_options({"block_dim": module_block_dim(name)}, module=module)
+        _OPTIONS_SET.add(name)
+    return module
+
+
+_OPTIONS_SET: set[str] = set()
+# (Warp module name, CUDA ordinal) pairs whose kernel-bundle lookup has been done.
+_BUNDLE_CHECKED: set[tuple[str, int]] = set()
+
+
+def _bundle_load(kernel: wp.Kernel, device: Any) -> None:
+    """Once per module and CUDA device: load the module from a matching kernel bundle."""
+    key = (kernel.module.name, device.ordinal)
+    if key in _BUNDLE_CHECKED:
+        return
+    _BUNDLE_CHECKED.add(key)
+    from twins_rt.ops import _aot
+
+    _aot.load_from_bundle(kernel.module, device)
 
 
 def wp_dtype(dtype: torch.dtype) -> Any:
@@ -149,18 +189,44 @@ def launch(kernel: wp.Kernel, dim: Sequence[int], inputs: Sequence[Any], device:
     """``wp.launch`` on the torch device's current stream; skips empty grids."""
     if any(int(d) == 0 for d in dim):
         return
+    wdev = wp.device_from_torch(device)
+    block_dim = None
+    if wdev.is_cuda:
+        _bundle_load(kernel, wdev)
+        block_dim = kernel.module.options["block_dim"]
     wp.launch(kernel, dim=tuple(int(d) for d in dim), inputs=list(inputs),
-              device=wp.device_from_torch(device), stream=_stream(device))
+              device=wdev, stream=_stream(device), block_dim=block_dim)
 
 
 def launch_tiled(kernel: wp.Kernel, dim: Sequence[int], inputs: Sequence[Any], device: torch.device) -> None:
     """``wp.launch_tiled`` with :data:`TILE_BLOCK_DIM` threads per block on CUDA."""
     if any(int(d) == 0 for d in dim):
         return
+    wdev = wp.device_from_torch(device)
+    if wdev.is_cuda:
+        if kernel.module.options["block_dim"] != TILE_BLOCK_DIM:
+            raise RuntimeError(
+                f"tile kernel {kernel.key!r} lives in Warp module {kernel.module.name!r}, whose block_dim is "
+                f"{kernel.module.options['block_dim']}, not TILE_BLOCK_DIM = {TILE_BLOCK_DIM}; add the module to "
+                f"_warp_runtime.TILED_MODULES and load it through kernels()")
+        _bundle_load(kernel, wdev)
     wp.launch_tiled(kernel, dim=tuple(int(d) for d in dim), inputs=list(inputs),
-                    device=wp.device_from_torch(device), stream=_stream(device),
-                    block_dim=TILE_BLOCK_DIM if device.type == "cuda" else 1)
+                    device=wdev, stream=_stream(device),
+                    block_dim=TILE_BLOCK_DIM if wdev.is_cuda else 1)
 
 
 def cdiv(a: int, b: int) -> int:
     return -(-a // b)
+
+
+def describe() -> str:
+    """One line for ``twins-rt info``: the kernel bundles this process would consider."""
+    from twins_rt.ops import _aot
+
+    found = _aot.bundles()
+    if not found:
+        where = os.environ.get(_aot.BUNDLE_ENV) or f"{_aot.default_bundle_root()}/kernel-bundle*"
+        return f"kernel bundles: none ({where}); CUDA modules compile on first use"
+    return "kernel bundles: " + "; ".join(
+        f"{b.path} (sm_{',sm_'.join(map(str, b.manifest.archs))}, Warp {b.manifest.warp_version}, "
+        f"mathdx {'on' if b.manifest.mathdx else 'off'}, {len(b.manifest.modules)} modules)" for b in found)

@@ -1,0 +1,201 @@
+"""Kernel bundles: ``twins-rt build-kernels`` (NVRTC, no GPU) and the run-time match logic.
+
+Only the small ``lookup`` module is built (a few seconds for sm_90); the tile modules take
+minutes and are built by hand (README, "Kernels built ahead of time").
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import torch
+
+wp = pytest.importorskip("warp")
+
+from twins_rt import cli  # noqa: E402
+from twins_rt.ops import _aot  # noqa: E402
+from twins_rt.ops import _warp_runtime as rt  # noqa: E402
+
+
+@dataclass(frozen=True)
+class FakeDevice:
+    """What the match logic reads of a ``wp.Device``: a simulated CUDA device."""
+
+    arch: int
+    ordinal: int = 0
+
+    def __str__(self) -> str:
+        return f"cuda:{self.ordinal}"
+
+
+def _nvrtc_or_skip() -> None:
+    try:
+        _aot.nvrtc_archs()
+    except _aot.NvrtcUnavailable as exc:
+        pytest.skip(f"no NVRTC here: {exc}")
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory) -> Path:
+    _nvrtc_or_skip()
+    out = tmp_path_factory.mktemp("aot") / "bundle-sm90"
+    assert cli.main(["build-kernels", "--arch", "90", "--modules", "lookup", "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture
+def use_bundles(monkeypatch):
+    """Point TWINS_RT_KERNEL_BUNDLE at the given folders (manifest cache cleared)."""
+
+    def use(*dirs: Path) -> None:
+        monkeypatch.setenv(_aot.BUNDLE_ENV, ":".join(str(d) for d in dirs))
+        _aot._read_bundle.cache_clear()
+
+    yield use
+    _aot._read_bundle.cache_clear()
+
+
+def _lookup_module():
+    return wp.get_module(rt.kernels("lookup").__name__)
+
+
+def _edited_copy(src: Path, dst: Path, **changes) -> Path:
+    shutil.copytree(src, dst)
+    m = json.loads((dst / _aot.MANIFEST).read_text())
+    for key, value in changes.items():
+        if key == "hash":
+            m["modules"]["lookup"]["hash"] = value
+        else:
+            m[key] = value
+    (dst / _aot.MANIFEST).write_text(json.dumps(m))
+    return dst
+
+
+def test_manifest(bundle: Path) -> None:
+    m = _aot.Manifest.from_json((bundle / _aot.MANIFEST).read_text())
+    assert m.format == _aot.FORMAT and m.warp_version == wp.config.version
+    assert m.archs == (90,) and m.mathdx is False
+    assert list(m.modules) == ["lookup"] and "common" in m.skipped
+    rec = m.modules["lookup"]
+    mod = _lookup_module()
+    assert rec.block_dim == rt.module_block_dim("lookup") == 256
+    assert rec.hash == mod.get_module_hash(rec.block_dim).hex()
+    assert rec.options["block_dim"] == 256 and rec.options["enable_mathdx_gemm"] is False
+    assert rec.kernels == 4 * 3  # 4 generic kernels x 3 dtype pairs
+    assert rec.binaries == {"sm90": f"{mod.get_module_identifier(256)}.sm90.cubin"}
+    on_disk = {p.name: p.stat().st_size for p in (bundle / "lookup").iterdir()}
+    assert rec.files == on_disk and rec.files[rec.binaries["sm90"]] > 10_000
+    assert m.total_bytes == sum(on_disk.values())
+    assert rec.build_s["sm90"] > 0 and m.build_s >= rec.build_s["sm90"]
+
+
+def test_match_picks_bundle_for_sm90(bundle: Path, use_bundles) -> None:
+    use_bundles(bundle)
+    found = _aot.find_bundle(_lookup_module(), FakeDevice(90))
+    assert found is not None and found.path == bundle
+
+
+@pytest.mark.parametrize("case", ["arch", "hash", "warp", "mathdx", "malformed", "missing-cubin"])
+def test_mismatch_is_ignored_with_one_debug_line(bundle: Path, use_bundles, tmp_path, caplog, case) -> None:
+    arch = 90
+    if case == "arch":
+        target, arch = bundle, 86
+    elif case == "hash":
+        target = _edited_copy(bundle, tmp_path / "b", hash="0" * 64)
+    elif case == "warp":
+        target = _edited_copy(bundle, tmp_path / "b", warp_version="1.18.0")
+    elif case == "mathdx":
+        target = _edited_copy(bundle, tmp_path / "b", mathdx=True)
+    elif case == "malformed":
+        target = tmp_path / "b"
+        target.mkdir()
+        (target / _aot.MANIFEST).write_text("{not json")
+    else:
+        target = _edited_copy(bundle, tmp_path / "b")
+        for cubin in (target / "lookup").glob("*.cubin"):
+            cubin.unlink()
+    use_bundles(target)
+    with caplog.at_level(logging.DEBUG, logger=_aot.__name__):
+        assert _aot.find_bundle(_lookup_module(), FakeDevice(arch)) is None
+        assert _aot.load_from_bundle(_lookup_module(), FakeDevice(arch)) is None  # never raises
+    lines = [r.getMessage() for r in caplog.records if r.name == _aot.__name__]
+    # one line per lookup; an unreadable manifest is read (and reported) once per process
+    assert len(lines) == (1 if case == "malformed" else 2) and len(set(lines)) == 1, lines
+    expect = {"arch": "no sm_86 build", "hash": "module hash", "warp": "Warp 1.18.0", "mathdx": "mathdx on",
+              "malformed": "cannot read", "missing-cubin": "is missing"}[case]
+    assert expect in lines[0] and str(target) in lines[0]
+
+
+def test_first_matching_bundle_wins(bundle: Path, use_bundles, tmp_path) -> None:
+    stale = _edited_copy(bundle, tmp_path / "stale", hash="f" * 64)
+    use_bundles(stale, bundle)
+    found = _aot.find_bundle(_lookup_module(), FakeDevice(90))
+    assert found is not None and found.path == bundle
+
+
+def test_bundle_locations(monkeypatch, tmp_path, bundle: Path) -> None:
+    monkeypatch.setenv(_aot.BUNDLE_ENV, "off")
+    assert _aot.bundle_dirs() == []
+    monkeypatch.delenv(_aot.BUNDLE_ENV)
+    root = tmp_path / ".device"
+    shutil.copytree(bundle, root / "kernel-bundle-sm90")
+    (root / "kernel-bundle-empty").mkdir()  # no manifest: not a bundle
+    monkeypatch.setattr(_aot, "default_bundle_root", lambda: root)
+    assert _aot.bundle_dirs() == [root / "kernel-bundle-sm90"]
+    assert _aot.default_bundle_dir((80, 90), True).name == "kernel-bundle-sm80-sm90-mathdx"
+
+
+def test_block_dim_fixed_per_module() -> None:
+    for name in ("lookup", "fused", "pairwise", "gemm", "linear_attention"):
+        assert wp.get_module(rt.kernels(name).__name__).options["block_dim"] == rt.module_block_dim(name)
+    assert rt.module_block_dim("gemm") == rt.module_block_dim("linear_attention") == rt.TILE_BLOCK_DIM
+
+
+def test_launches_use_the_built_overloads() -> None:
+    """A launch whose argument types matched no declared overload would add one, change the
+    module hash and miss the bundle: run the lookup op (forward and backward) and check that
+    nothing moved."""
+    from twins_rt import verify
+
+    mod = _lookup_module()
+    before = mod.get_module_hash(256).hex()
+    counts = {k: len(v.overloads) for k, v in mod.kernels.items()}
+    gen = torch.Generator().manual_seed(0)
+    for case in [c for c in verify.cases() if c.op == "corr_lookup"][:2]:
+        for dtype in (torch.float32, torch.float64):  # the CPU backend has no float16
+            x = {n: t.requires_grad_(n in case.differentiable) for n, t in case.build(gen, torch.device("cpu"), dtype).items()}
+            out = case.call(x, "warp")
+            out.sum().backward()
+    assert {k: len(v.overloads) for k, v in mod.kernels.items()} == counts
+    assert mod.get_module_hash(256).hex() == before
+
+
+@pytest.mark.parametrize("argv, expect", [
+    (["--arch", "9x"], "--arch: expected comma-separated CUDA architectures such as 80,86,89,90, got '9x'"),
+    (["--arch", ""], "--arch: expected"),
+    (["--arch", "91"], "got 91"),
+    (["--arch", "90", "--modules", "nope"], "--modules: expected names from"),
+    (["--arch", "90", "--modules", "common"], "'common' has no Warp kernels"),
+])
+def test_cli_bad_arguments_exit_2(argv, expect, capsys) -> None:
+    if argv[1] == "91":
+        _nvrtc_or_skip()
+    assert cli.main(["build-kernels", *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("twins-rt build-kernels: error: ") and expect in err[0], err
+
+
+def test_cli_out_must_be_a_bundle_folder(tmp_path, capsys) -> None:
+    _nvrtc_or_skip()
+    (tmp_path / "notes.txt").write_text("x")
+    assert cli.main(["build-kernels", "--arch", "90", "--modules", "lookup", "--out", str(tmp_path)]) == 2
+    assert "--out: expected" in capsys.readouterr().err
+
+
+def test_parse_archs() -> None:
+    assert _aot.parse_archs("80, 86,sm_90,sm89,90") == (80, 86, 90, 89)

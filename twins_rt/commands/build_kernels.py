@@ -1,0 +1,49 @@
+"""``twins-rt build-kernels``: compile the Warp kernel modules ahead of time into a bundle.
+
+See :mod:`twins_rt.ops._aot` for the bundle layout, what is built and how a GPU run finds
+and checks it (``TWINS_RT_KERNEL_BUNDLE``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+NAME = "build-kernels"
+HELP = "compile the Warp kernel modules for CUDA ahead of time (NVRTC, no GPU) into a kernel bundle"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--arch", default="80,86,89,90",
+                   help="comma-separated CUDA architectures (default 80,86,89,90)")
+    p.add_argument("--out", default=None,
+                   help="bundle folder (default <checkout>/.device/kernel-bundle-sm<archs>[-mathdx])")
+    p.add_argument("--modules", default=None,
+                   help="comma-separated kernels/warp modules (default: every module with kernels)")
+    p.add_argument("--mathdx", action="store_true",
+                   help="build tile_matmul with libmathdx (cuBLASDx): the bundle serves TWINS_RT_WARP_MATHDX=1 runs")
+
+
+def run(args: argparse.Namespace) -> int:
+    from twins_rt.ops import _aot
+
+    archs = _aot.parse_archs(args.arch)
+    try:
+        _aot.nvrtc_archs()
+    except _aot.NvrtcUnavailable as exc:
+        print(f"twins-rt {NAME}: error: {exc}", file=sys.stderr)
+        return 1
+    modules = _aot.parse_modules(args.modules)
+    out = Path(args.out) if args.out else _aot.default_bundle_dir(archs, args.mathdx)
+    print(f"building {','.join(modules)} for {','.join(f'sm_{a}' for a in archs)} "
+          f"(mathdx {'on' if args.mathdx else 'off'}) into {out}", flush=True)
+    m = _aot.build_bundle(out=out, archs=archs, modules=modules, mathdx=args.mathdx)
+    for name, rec in m.modules.items():
+        print(f"  {name:<17} {sum(rec.build_s.values()):8.1f} s  {sum(rec.files.values()) / 2**20:7.2f} MiB  "
+              f"hash {rec.hash[:12]}  block_dim {rec.block_dim}")
+    for name, why in m.skipped.items():
+        print(f"  {name:<17} skipped: {why}")
+    print(f"bundle {out}: {m.total_bytes / 2**20:.2f} MiB in {m.build_s:.1f} s; "
+          f"use it with {_aot.BUNDLE_ENV}={out.resolve()}")
+    return 0
