@@ -11,6 +11,10 @@ and runs ``model(target, source, iters)`` the way the profile asks:
 - ``backends``: per-op backend choices through :func:`twins_rt.ops.op_backends` (strict:
   a named backend that cannot run raises).
 - ``fused_lookup``: the model's ``corr_impl = "fused"`` (no volume) or ``"volume"``.
+- half precision also stores the convolution / linear weights in the autocast dtype once
+  (:func:`twins_rt.deploy.precision.precast_weights`, bit-identical to autocast's own
+  per-call casts, which a CUDA graph would otherwise replay at every layer call); a model
+  passed in is copied first, so the caller's float32 model is left as it was.
 - ``channels_last``: model and inputs in channels-last memory format.
 - ``compile``: ``torch.compile`` of the forward (``mode="max-autotune-no-cudagraphs"`` is
   not used: compile time must stay short; the default mode).
@@ -25,6 +29,7 @@ and runs ``model(target, source, iters)`` the way the profile asks:
 from __future__ import annotations
 
 import contextlib
+import copy
 from pathlib import Path
 
 import torch
@@ -33,6 +38,7 @@ from torch import nn
 from twins_rt import ops
 from twins_rt._numerics import strict_fp32
 from twins_rt._state import read_state_dict
+from twins_rt.deploy.precision import precast_weights
 from twins_rt.deploy.profile import DeployProfile
 
 _DTYPES = {"fp32": None, "fp16": torch.float16, "bf16": torch.bfloat16}
@@ -70,7 +76,8 @@ class InferenceEngine:
     """Runs one deployment profile on one device. Call with ``(target, source)`` batches."""
 
     def __init__(self, profile: DeployProfile, *, model: nn.Module | None = None, weights: str | Path | None = None,
-                 device: str | torch.device | None = None, model_overrides: dict | None = None) -> None:
+                 device: str | torch.device | None = None, model_overrides: dict | None = None,
+                 precast: bool = True) -> None:
         self.profile = profile
         self.device = torch.device(device or profile.device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
@@ -81,10 +88,16 @@ class InferenceEngine:
         self.dtype = _DTYPES[profile.precision]
         if self.dtype is torch.float16 and self.device.type == "cpu":
             raise ValueError(f"profile {profile.name!r}: precision fp16 is not supported on the CPU (use bf16)")
-        model = model if model is not None else build_model(profile, **(model_overrides or {}))
+        shared = model is not None
+        model = model if shared else build_model(profile, **(model_overrides or {}))
         if weights is not None:
             load_weights(model, weights)
+        self.precast = bool(precast and self.dtype is not None)
+        if self.precast and shared:
+            model = copy.deepcopy(model)  # the caller's model stays float32 (tune shares one model)
         self.model = model.eval().to(self.device)
+        if self.precast:
+            precast_weights(self.model, self.dtype)
         if hasattr(self.model, "set_backend"):
             self.model.set_backend(None)  # per-op choices come from the profile's [backends]
         self.memory_format = torch.channels_last if profile.channels_last else torch.contiguous_format

@@ -35,6 +35,7 @@ def select_iterations(iters: int, k: int) -> list[int]:
 
 class UncertaintyHead(nn.Module):
     backend: str | None = None
+    keep_fp32 = True  # runs outside autocast: twins_rt.deploy.precision leaves its weights float32
 
     def __init__(self, *, k: int, state_dim: int, hidden: int = 64, scale: float = 4.0, floor: float = 1e-2,
                  detach: bool = True) -> None:
