@@ -199,3 +199,17 @@ def test_cli_out_must_be_a_bundle_folder(tmp_path, capsys) -> None:
 
 def test_parse_archs() -> None:
     assert _aot.parse_archs("80, 86,sm_90,sm89,90") == (80, 86, 90, 89)
+
+
+def test_rebuild_keeps_other_modules(bundle: Path, tmp_path) -> None:
+    """Rebuilding one module into an earlier bundle keeps the others' records."""
+    target = tmp_path / "b"
+    shutil.copytree(bundle, target)
+    m = json.loads((target / _aot.MANIFEST).read_text())
+    m["modules"]["other"] = dict(m["modules"]["lookup"], name="other")
+    (target / _aot.MANIFEST).write_text(json.dumps(m))
+    (target / "other").mkdir()
+    (target / "lookup" / "stale.txt").write_text("x")
+    assert cli.main(["build-kernels", "--arch", "90", "--modules", "lookup", "--out", str(target)]) == 0
+    new = _aot.Manifest.from_json((target / _aot.MANIFEST).read_text())
+    assert set(new.modules) == {"lookup", "other"} and not (target / "lookup" / "stale.txt").exists()

@@ -229,6 +229,8 @@ def build_bundle(*, out: Path, archs: tuple[int, ...], modules: tuple[str, ...],
 
     ``out`` must be empty, missing, or an earlier bundle (its module folders and manifest are
     replaced; the manifest is written last, so an interrupted build leaves no usable bundle).
+    An earlier bundle built with the same Warp version, archs and mathdx setting keeps the
+    modules not named in ``modules``: rebuild only what changed.
     """
     supported = nvrtc_archs()
     bad = [a for a in archs if a not in supported]
@@ -248,12 +250,18 @@ def build_bundle(*, out: Path, archs: tuple[int, ...], modules: tuple[str, ...],
             raise ValueError(f"--out: expected a new or empty folder or an earlier kernel bundle, got {out} "
                              f"holding {', '.join(sorted(foreign)[:3])}")
     out.mkdir(parents=True, exist_ok=True)
+    # an earlier bundle of the same Warp / archs / mathdx keeps the modules not rebuilt now
+    kept: dict[str, ModuleRecord] = {}
+    earlier = _read_bundle.__wrapped__(str(out)) if (out / MANIFEST).is_file() else None
+    if earlier is not None and (earlier.manifest.warp_version, earlier.manifest.archs, earlier.manifest.mathdx) == (
+            wp.config.version, tuple(archs), mathdx):
+        kept = {n: r for n, r in earlier.manifest.modules.items() if n not in modules and (out / n).is_dir()}
     (out / MANIFEST).unlink(missing_ok=True)
     skipped = {n: why for n, why in names.items() if why is not None}
 
     saved = wp.config.enable_mathdx_gemm
     t_all = time.perf_counter()
-    records: dict[str, ModuleRecord] = {}
+    records: dict[str, ModuleRecord] = dict(kept)
     try:
         _set_mathdx(mathdx, modules)
         for name in modules:
