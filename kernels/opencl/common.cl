@@ -24,13 +24,18 @@
 
 /* floor(p) as an integer clamped to [lo, hi], and the fractional part p - floor(p).
    Callers pass bounds outside the valid index range, so a clamped (far-away or
-   non-finite) position still reads as outside and never overflows an int. */
+   non-finite) position still reads as outside and never overflows an int. This is the
+   only float -> int conversion of a position in the lookup kernels.
+   Non-finite policy (the torch reference's): NaN clamps to lo, +-Inf to hi / lo; the
+   fraction stays p - floor(p), NaN for NaN and +-Inf, so the sample is NaN * 0 = NaN.
+   NaN is tested explicitly rather than through fmin/fmax, whose NaN handling is lost
+   under -cl-finite-math-only / fast-relaxed-math. */
 long floor_clamped(REAL p, long lo, long hi, REAL *frac)
 {
-    REAL f = floor(p);
+    const REAL f = floor(p);
     *frac = p - f;
-    f = fmin(fmax(f, (REAL)lo), (REAL)hi);
-    return (long)f;
+    if (f >= (REAL)lo && f <= (REAL)hi) return (long)f;
+    return (f > (REAL)hi) ? hi : lo;  /* below lo, or NaN (every comparison is false) */
 }
 
 /* out[i] = sum_{c < nchunks} partial[c * n + i]: the deterministic second pass of every

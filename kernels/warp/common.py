@@ -25,6 +25,24 @@ def overload_all(kernel: wp.Kernel, types: Callable[[Any, Any], dict[str, Any]])
 
 
 @wp.func
+def floor_clamped(x: Any, far: int):
+    """``int(floor(x))`` clamped to ``[-far, far]``; NaN gives ``-far``.
+
+    The one float -> int conversion of every lookup kernel: a non-finite or huge position
+    (``int(3e9)`` overflows int32, ``int(nan)`` is undefined) never becomes an index.
+    Callers pass ``far = size + radius + 4`` so a clamped position's taps all fall outside
+    the level (they read 0 and take no gradient). The fractional weight stays
+    ``x - floor(x)``, NaN for a NaN or infinite ``x``, as in the torch reference.
+    """
+    f = wp.floor(x)
+    if f >= type(x)(-far) and f <= type(x)(far):
+        return int(f)
+    if f > type(x)(far):
+        return far
+    return -far  # below -far, or NaN (every comparison with NaN is false)
+
+
+@wp.func
 def phi(x: Any):
     """``elu(x) + 1``."""
     if x > type(x)(0.0):

@@ -15,6 +15,12 @@ memory), ``D = <f1, f2_l[pos]> / sqrt(C)``, 0 outside the level.
   taps (deterministic, written or added when ``accumulate``); ``g_f2_l`` is scattered
   with ``atomic_add`` into accumulator-dtype buffers (the targets of different pixels
   overlap in a data-dependent way; summation order is not deterministic on CUDA).
+
+Non-finite policy (the torch reference's, see ``corr_lookup``): ``floor(x)`` becomes an
+index only through ``common.floor_clamped`` (clamped to ``+-(W_0 + r + 4)`` of the group's
+widest level, NaN to the low end): a clamped position's taps are all outside, their D
+entries are 0 and they take no gradient. The interpolation weight ``x - floor(x)`` is NaN
+for a NaN or +-Inf ``x``, so the output is NaN there; a huge finite ``x`` gives 0.
 """
 
 from __future__ import annotations
@@ -55,7 +61,7 @@ def stereo_dots(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f0: wp
     l = ch // n
     t = ch - l * n
     x = type(s0)(coords[b, 0, h, w]) * _level_scale(s0, l)
-    xi = int(wp.floor(x)) - radius + t
+    xi = _c.floor_clamped(x, f0.shape[3] + radius + 4) - radius + t
     val = type(s0)(0.0)
     if l == 0:
         val = _dot(f1, f0, b, h, w, h, xi, cscale)
@@ -80,8 +86,8 @@ def flow_dots(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f0: wp.a
     ty = rem // n
     tx = rem - ty * n
     s = _level_scale(s0, l)
-    xi = int(wp.floor(type(s0)(coords[b, 0, h, w]) * s)) - radius + tx
-    yi = int(wp.floor(type(s0)(coords[b, 1, h, w]) * s)) - radius + ty
+    xi = _c.floor_clamped(type(s0)(coords[b, 0, h, w]) * s, f0.shape[3] + radius + 4) - radius + tx
+    yi = _c.floor_clamped(type(s0)(coords[b, 1, h, w]) * s, f0.shape[2] + radius + 4) - radius + ty
     val = type(s0)(0.0)
     if l == 0:
         val = _dot(f1, f0, b, h, w, yi, xi, cscale)
@@ -219,10 +225,10 @@ def grad(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), gdots: wp.arr
     acc = type(s0)(0.0)
     for l in range(nl):
         s = _level_scale(s0, l)
-        x0 = int(wp.floor(type(s0)(coords[b, 0, h, w]) * s)) - radius
+        x0 = _c.floor_clamped(type(s0)(coords[b, 0, h, w]) * s, f0.shape[3] + radius + 4) - radius
         y0 = h
         if flow != 0:
-            y0 = int(wp.floor(type(s0)(coords[b, 1, h, w]) * s)) - radius
+            y0 = _c.floor_clamped(type(s0)(coords[b, 1, h, w]) * s, f0.shape[2] + radius + 4) - radius
         base = (l0 + l) * nrow * n
         if l == 0:
             acc += _grad_level(f0, g0, gdots, b, c, h, w, f1v, x0, y0, nrow, base, radius)

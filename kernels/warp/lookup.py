@@ -11,6 +11,13 @@ spec's ``floor(x/2**l + k)`` up to rounding, and interpolation is continuous the
 - ``*_bwd``: one thread per element of ONE level's gradient, gathering the (at most 2 /
   4) window taps that read it: no atomics, deterministic, every element written.
 Accumulation in ``type(scale)`` where ``scale = 2**-level0``.
+
+Non-finite policy (the torch reference's, see ``corr_lookup``): ``floor(x)`` becomes an
+index only through ``common.floor_clamped`` (clamped to ``+-(W_l + r + 4)``, NaN to the
+low end), so no position can index out of bounds; a clamped position's taps are all
+outside the level. Outside taps read 0 and are still multiplied by their weight, so a
+NaN weight (``x`` NaN or +-Inf: ``a = x - floor(x)`` is NaN) gives NaN, and a huge finite
+``x`` gives 0. The backward finds no tap of a clamped position: it contributes 0.
 """
 
 from __future__ import annotations
@@ -26,16 +33,16 @@ _c = warp_module("common")
 
 @wp.func
 def _tap_stereo(v: wp.array4d(dtype=Any), b: int, h: int, w: int, i: int, wt: Any):
+    """``wt * v[b, h, w, i]``, ``wt * 0`` outside (a NaN weight stays NaN, as in the reference)."""
     if i >= 0 and i < v.shape[3]:
         return wt * type(wt)(v[b, h, w, i])
-    return type(wt)(0.0)
+    return wt * type(wt)(0.0)
 
 
 @wp.func
-def _sample_stereo(v: wp.array4d(dtype=Any), b: int, h: int, w: int, x: Any, k: int):
-    xf = wp.floor(x)
-    a = x - xf
-    i0 = int(xf) + k
+def _sample_stereo(v: wp.array4d(dtype=Any), b: int, h: int, w: int, x: Any, k: int, radius: int):
+    a = x - wp.floor(x)
+    i0 = _c.floor_clamped(x, v.shape[3] + radius + 4) + k
     one = type(x)(1.0)
     return _tap_stereo(v, b, h, w, i0, one - a) + _tap_stereo(v, b, h, w, i0 + 1, a)
 
@@ -55,13 +62,13 @@ def stereo_fwd(coords: wp.array4d(dtype=Any), v0: wp.array4d(dtype=Any), v1: wp.
     x = type(scale)(coords[b, 0, h, w]) * s
     val = type(scale)(0.0)
     if l == 0:
-        val = _sample_stereo(v0, b, h, w, x, k)
+        val = _sample_stereo(v0, b, h, w, x, k, radius)
     elif l == 1:
-        val = _sample_stereo(v1, b, h, w, x, k)
+        val = _sample_stereo(v1, b, h, w, x, k, radius)
     elif l == 2:
-        val = _sample_stereo(v2, b, h, w, x, k)
+        val = _sample_stereo(v2, b, h, w, x, k, radius)
     else:
-        val = _sample_stereo(v3, b, h, w, x, k)
+        val = _sample_stereo(v3, b, h, w, x, k, radius)
     out[b, ch0 + ch, h, w] = out.dtype(val)
 
 
@@ -71,9 +78,8 @@ def stereo_bwd(coords: wp.array4d(dtype=Any), grad: wp.array4d(dtype=Any), gv: w
     """gv[b,h,w,j] (one level, ``scale = 2**-l``) from grad channels ``ch0 .. ch0+2r``."""
     b, h, w, j = wp.tid()
     x = type(scale)(coords[b, 0, h, w]) * scale
-    xf = wp.floor(x)
-    a = x - xf
-    t = j - int(xf)
+    a = x - wp.floor(x)
+    t = j - _c.floor_clamped(x, gv.shape[3] + radius + 4)
     acc = type(scale)(0.0)
     if t >= -radius and t <= radius:
         acc += (type(scale)(1.0) - a) * type(scale)(grad[b, ch0 + t + radius, h, w])
@@ -86,17 +92,15 @@ def stereo_bwd(coords: wp.array4d(dtype=Any), grad: wp.array4d(dtype=Any), gv: w
 def _tap_flow(v: wp.array4d(dtype=Any), b: int, p: int, y: int, x: int, wt: Any):
     if x >= 0 and x < v.shape[3] and y >= 0 and y < v.shape[2]:
         return wt * type(wt)(v[b, p, y, x])
-    return type(wt)(0.0)
+    return wt * type(wt)(0.0)
 
 
 @wp.func
-def _sample_flow(v: wp.array4d(dtype=Any), b: int, p: int, x: Any, y: Any, dx: int, dy: int):
-    xf = wp.floor(x)
-    yf = wp.floor(y)
-    ax = x - xf
-    ay = y - yf
-    x0 = int(xf) + dx
-    y0 = int(yf) + dy
+def _sample_flow(v: wp.array4d(dtype=Any), b: int, p: int, x: Any, y: Any, dx: int, dy: int, radius: int):
+    ax = x - wp.floor(x)
+    ay = y - wp.floor(y)
+    x0 = _c.floor_clamped(x, v.shape[3] + radius + 4) + dx
+    y0 = _c.floor_clamped(y, v.shape[2] + radius + 4) + dy
     one = type(x)(1.0)
     top = _tap_flow(v, b, p, y0, x0, (one - ay) * (one - ax)) + _tap_flow(v, b, p, y0, x0 + 1, (one - ay) * ax)
     bot = _tap_flow(v, b, p, y0 + 1, x0, ay * (one - ax)) + _tap_flow(v, b, p, y0 + 1, x0 + 1, ay * ax)
@@ -122,13 +126,13 @@ def flow_fwd(coords: wp.array4d(dtype=Any), v0: wp.array4d(dtype=Any), v1: wp.ar
     p = h * out.shape[3] + w
     val = type(scale)(0.0)
     if l == 0:
-        val = _sample_flow(v0, b, p, x, y, dx, dy)
+        val = _sample_flow(v0, b, p, x, y, dx, dy, radius)
     elif l == 1:
-        val = _sample_flow(v1, b, p, x, y, dx, dy)
+        val = _sample_flow(v1, b, p, x, y, dx, dy, radius)
     elif l == 2:
-        val = _sample_flow(v2, b, p, x, y, dx, dy)
+        val = _sample_flow(v2, b, p, x, y, dx, dy, radius)
     else:
-        val = _sample_flow(v3, b, p, x, y, dx, dy)
+        val = _sample_flow(v3, b, p, x, y, dx, dy, radius)
     out[b, ch0 + ch, h, w] = out.dtype(val)
 
 
@@ -149,12 +153,10 @@ def flow_bwd(coords: wp.array4d(dtype=Any), grad: wp.array4d(dtype=Any), gv: wp.
     w = p - h * width
     x = type(scale)(coords[b, 0, h, w]) * scale
     y = type(scale)(coords[b, 1, h, w]) * scale
-    xf = wp.floor(x)
-    yf = wp.floor(y)
-    ax = x - xf
-    ay = y - yf
-    tx = xx - int(xf)
-    ty = yy - int(yf)
+    ax = x - wp.floor(x)
+    ay = y - wp.floor(y)
+    tx = xx - _c.floor_clamped(x, gv.shape[3] + radius + 4)
+    ty = yy - _c.floor_clamped(y, gv.shape[2] + radius + 4)
     n = 2 * radius + 1
     acc = type(scale)(0.0)
     for i in range(2):

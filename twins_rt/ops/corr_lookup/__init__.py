@@ -3,6 +3,21 @@
 See ``../shared/spec/ops.md`` section 3. ``coords`` is treated as a constant and gets no
 gradient: the refinement loop detaches the coordinates every iteration, as RAFT-Stereo
 does. Gradients flow to every pyramid level.
+
+Non-finite and huge coordinates (one policy for every lookup op, backend and direction;
+the torch reference defines it, ``tests/test_nonfinite.py`` checks it):
+
+- a finite position, however large (``3e9``, ``-3e9``, ``1e30``, the dtype's max), is
+  outside every level: its samples are 0 and it passes no gradient;
+- NaN or +-Inf in ``x`` (flow: in ``x`` or ``y``) makes every output channel of that pixel
+  NaN (the weight ``p - floor(p)`` is NaN and NaN * 0 = NaN), so a diverged model's NaN
+  shows rather than turning into plausible zeros; the pixel passes no gradient (0, not NaN)
+  to the levels (to ``f1`` / ``f2`` in the fused op);
+- ``floor(p)`` is clamped before any float -> int conversion in every kernel, so no
+  coordinate can index out of bounds.
+
+A level with an empty target dimension (``W_l = 0``, flow also ``H_l = 0``) is refused
+with ``ValueError`` by every backend, as ``corr_pyramid`` refuses to build one.
 """
 
 from __future__ import annotations

@@ -18,6 +18,7 @@ from __future__ import annotations
 import torch
 
 from twins_rt.ops import _opencl_runtime as rt
+from twins_rt.ops.corr_lookup.reference import check_levels
 
 _PROGRAM = "corr_lookup"
 
@@ -30,6 +31,7 @@ def _check_mode(mode: str) -> None:
 def _setup(coords: torch.Tensor, levels: tuple[torch.Tensor, ...], radius: int, mode: str) -> tuple:
     """Sizes both directions use: ``win`` window taps per level, ``ct`` output channels."""
     _check_mode(mode)
+    check_levels(levels, mode)
     b, _, h, w = coords.shape
     n = 2 * radius + 1
     win = n if mode == "stereo" else n * n

@@ -12,6 +12,7 @@ from __future__ import annotations
 import torch
 
 from twins_rt.ops import _warp_runtime as rt
+from twins_rt.ops.corr_lookup.reference import check_levels
 
 _GROUP = 4  # level slots per forward launch (v0..v3 in the kernel)
 
@@ -27,6 +28,7 @@ def _level4(v: torch.Tensor, mode: str) -> torch.Tensor:
 
 def forward(coords: torch.Tensor, *levels: torch.Tensor, radius: int, mode: str) -> torch.Tensor:
     """stereo ``(B, L*(2r+1), H, W)``, flow ``(B, L*(2r+1)**2, H, W)``."""
+    check_levels(levels, mode)
     k = rt.kernels("lookup")
     coords = coords.to(rt.acc_dtype(levels[0].dtype))  # positions in the accumulator dtype (float32 for half)
     b, _, h, w = coords.shape

@@ -6,6 +6,8 @@ float rounding, in O(B*C*H*W + output) memory. The target features are pooled in
 (one cheap pooling per level; autograd carries the pooled gradients back to ``f2``), the
 kernels correlate ``f1`` with the pooled levels only at the ``2r+2`` (stereo) or
 ``(2r+2)**2`` (flow) integer positions each window needs. ``coords`` gets no gradient.
+Non-finite / huge coordinates follow ``corr_lookup``'s policy (NaN or +-Inf: NaN output,
+no gradient; huge finite: 0). ``C = 0`` raises ``ValueError`` in every backend.
 """
 
 from __future__ import annotations

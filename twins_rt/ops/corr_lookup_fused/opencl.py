@@ -28,6 +28,7 @@ import math
 import torch
 
 from twins_rt.ops import _opencl_runtime as rt
+from twins_rt.ops.corr_volume.reference import check_channels
 
 _PROGRAM = "corr_lookup_fused"
 #: flow scatter of the f2 gradient: pixels per chunk and the most chunks (GPU devices);
@@ -41,6 +42,7 @@ _FORCE_FLOW_CHUNKS: int | None = None
 def _check(f1: torch.Tensor, levels: tuple[torch.Tensor, ...], mode: str) -> None:
     if mode not in ("stereo", "flow"):
         raise ValueError(f"mode must be 'stereo' or 'flow', got {mode!r}")
+    check_channels(f1)
     b, c, h, _ = f1.shape
     for i, f2l in enumerate(levels):
         if f2l.dim() != 4 or f2l.shape[:2] != (b, c) or (mode == "stereo" and f2l.shape[2] != h):
@@ -64,7 +66,7 @@ def _setup(f1: torch.Tensor, f2_levels: tuple[torch.Tensor, ...], radius: int, m
     b, c, h, w = f1.shape
     n = 2 * radius + 1
     win, taps = (n, n + 1) if mode == "stereo" else (n * n, (n + 1) ** 2)
-    cscale = 1.0 / math.sqrt(c) if c else 0.0
+    cscale = 1.0 / math.sqrt(c)  # c >= 1 (check_channels)
     return (b, c, h, w, radius, n, win, taps, len(f2_levels) * win, cscale,
             rt.Launch(f1.device, f1.dtype, _PROGRAM))
 

@@ -15,20 +15,22 @@ import math
 import torch
 import torch.nn.functional as F
 
-from twins_rt.ops.corr_lookup.reference import corr_lookup
+from twins_rt.ops.corr_lookup.reference import corr_lookup, floor_index
 from twins_rt.ops.corr_pyramid import corr_pyramid
-from twins_rt.ops.corr_volume.reference import corr_volume
+from twins_rt.ops.corr_volume.reference import check_channels, corr_volume
 
 
 def corr_lookup_fused(f1: torch.Tensor, f2: torch.Tensor, coords: torch.Tensor, num_levels: int,
                       radius: int, *, mode: str, backend: str | None = None) -> torch.Tensor:
     """Ground truth: ``corr_lookup(corr_pyramid(corr_volume(f1, f2)), coords)``."""
+    check_channels(f1)
     return corr_lookup(corr_pyramid(corr_volume(f1, f2, mode=mode), num_levels, mode=mode),
                        coords, radius, mode=mode)
 
 
 def pool_targets(f2: torch.Tensor, num_levels: int, *, mode: str) -> list[torch.Tensor]:
     """Target features pooled as the pyramid pools the volume (kernel 2, stride 2, floor)."""
+    check_channels(f2)
     levels = [f2]
     for _ in range(num_levels - 1):
         prev = levels[-1]
@@ -46,23 +48,24 @@ def pool_targets(f2: torch.Tensor, num_levels: int, *, mode: str) -> list[torch.
 def _dots_stereo(f1: torch.Tensor, f2l: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """``<f1[b,:,h,w], f2l[b,:,h,idx[b,h,w]]>``, 0 where idx is outside the row."""
     wl = f2l.shape[-1]
-    inside = ((idx >= 0) & (idx <= wl - 1)).to(f1.dtype)
+    inside = (idx >= 0) & (idx <= wl - 1)
     g = torch.gather(f2l, 3, idx.clamp(0, wl - 1).unsqueeze(1).expand(-1, f1.shape[1], -1, -1))
-    return (f1 * g).sum(1) * inside
+    return torch.where(inside, (f1 * g).sum(1), torch.zeros((), dtype=f1.dtype, device=f1.device))
 
 
 def _dots_flow(f1: torch.Tensor, f2l: torch.Tensor, yy: torch.Tensor, xx: torch.Tensor) -> torch.Tensor:
     b, c, h, w = f1.shape
     hl, wl = f2l.shape[-2:]
-    inside = ((xx >= 0) & (xx <= wl - 1) & (yy >= 0) & (yy <= hl - 1)).to(f1.dtype)
+    inside = (xx >= 0) & (xx <= wl - 1) & (yy >= 0) & (yy <= hl - 1)
     idx = (yy.clamp(0, hl - 1) * wl + xx.clamp(0, wl - 1)).reshape(b, 1, h * w).expand(-1, c, -1)
     g = torch.gather(f2l.reshape(b, c, hl * wl), 2, idx).reshape(b, c, h, w)
-    return (f1 * g).sum(1) * inside
+    return torch.where(inside, (f1 * g).sum(1), torch.zeros((), dtype=f1.dtype, device=f1.device))
 
 
 def fused_lookup_torch(f1: torch.Tensor, f2: torch.Tensor, coords: torch.Tensor, num_levels: int,
                        radius: int, *, mode: str) -> torch.Tensor:
     """No-volume lookup in plain torch (autograd by torch); same result as the reference."""
+    check_channels(f1)
     scale = 1.0 / math.sqrt(f1.shape[1])
     coords = coords.detach()
     outs = []
@@ -70,14 +73,16 @@ def fused_lookup_torch(f1: torch.Tensor, f2: torch.Tensor, coords: torch.Tensor,
         s = 1.0 / 2**level
         x = coords[:, 0] * s
         x0f = torch.floor(x)
-        ax, x0 = (x - x0f).to(f1.dtype), x0f.long()
+        # clamped to +-(W_l + r + 4): every tap x0 - r .. x0 + r + 1 of a clamped position is outside
+        ax, x0 = (x - x0f).to(f1.dtype), floor_index(x0f, -(f2l.shape[-1] + radius + 4), f2l.shape[-1] + radius + 4)
         if mode == "stereo":
             dots = [_dots_stereo(f1, f2l, x0 + t) for t in range(-radius, radius + 2)]
             outs.extend((1 - ax) * dots[k] + ax * dots[k + 1] for k in range(2 * radius + 1))
         else:
             y = coords[:, 1] * s
             y0f = torch.floor(y)
-            ay, y0 = (y - y0f).to(f1.dtype), y0f.long()
+            ay, y0 = (y - y0f).to(f1.dtype), floor_index(y0f, -(f2l.shape[-2] + radius + 4),
+                                                         f2l.shape[-2] + radius + 4)
             n = 2 * radius + 2
             dots = [[_dots_flow(f1, f2l, y0 + ty, x0 + tx) for tx in range(-radius, radius + 2)]
                     for ty in range(-radius, radius + 2)]

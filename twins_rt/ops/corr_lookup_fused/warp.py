@@ -16,6 +16,7 @@ import math
 import torch
 
 from twins_rt.ops import _warp_runtime as rt
+from twins_rt.ops.corr_volume.reference import check_channels
 
 _GROUP = 4
 
@@ -56,6 +57,7 @@ def _dots(f1: torch.Tensor, coords: torch.Tensor, levels: tuple[torch.Tensor, ..
 
 def forward(f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor, radius: int, mode: str) -> torch.Tensor:
     """``(B, L*(2r+1)[**2], H, W)``, equal to volume + pyramid + lookup."""
+    check_channels(f1)
     coords = coords.to(rt.acc_dtype(f1.dtype))  # positions in the accumulator dtype (float32 for half)
     k = rt.kernels("fused")
     b, c, h, w = f1.shape

@@ -15,6 +15,7 @@ import math
 import torch
 
 from twins_rt.ops import _opencl_runtime as rt
+from twins_rt.ops.corr_volume.reference import check_channels
 
 _PROGRAM = "corr_volume"
 _LOCAL = (16, 16, 1)
@@ -40,6 +41,7 @@ def _gemm(launch: rt.Launch, a, b, out, *, m: int, n: int, k: int, alpha: float,
 
 def forward(f1: torch.Tensor, f2: torch.Tensor, *, mode: str) -> torch.Tensor:
     """``f1, f2`` ``(B, C, H, W)`` -> stereo ``(B, H, W, W)`` / flow ``(B, H, W, H, W)``."""
+    check_channels(f1)
     bsz, c, h, w = f1.shape
     nz1, nz2, n = _geometry(tuple(f1.shape), mode)
     hw, chw = h * w, c * h * w

@@ -14,6 +14,7 @@ import math
 import torch
 
 from twins_rt.ops import _warp_runtime as rt
+from twins_rt.ops.corr_volume.reference import check_channels
 
 
 def _views(f: torch.Tensor, mode: str) -> torch.Tensor:
@@ -33,6 +34,7 @@ def _volume_view(v: torch.Tensor, mode: str, shape: tuple[int, ...]) -> torch.Te
 
 def forward(f1: torch.Tensor, f2: torch.Tensor, *, mode: str) -> torch.Tensor:
     """``(B,C,H,W) x 2`` -> stereo ``(B,H,W,W)`` / flow ``(B,H,W,H,W)``, times ``1/sqrt(C)``."""
+    check_channels(f1)
     g = rt.kernels("gemm")
     b, c, h, w = f1.shape
     out_shape = (b, h, w, w) if mode == "stereo" else (b, h, w, h, w)
