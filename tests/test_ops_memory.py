@@ -76,7 +76,7 @@ pytestmark = pytest.mark.skipif(not Path("/proc/self/clear_refs").exists(),
 # (op, shape, the materialised intermediate in bytes)
 CASES = [
     ("corr_lookup_fused", ["stereo", 1, 8, 48, 256], 48 * 256 * 256 * 4),      # volume 12.6 MB
-    ("corr_lookup_fused", ["flow", 1, 8, 32, 48], (32 * 48) ** 2 * 4),          # volume 9.4 MB
+    ("corr_lookup_fused", ["flow", 1, 8, 40, 64], (40 * 64) ** 2 * 4),          # volume 26 MB
     ("pairwise_sqdiff_linear", [22, 1, 1, 96, 128, 8], 231 * 96 * 128 * 4),   # P*D channels 11.4 MB
 ]
 

@@ -225,7 +225,26 @@ def op_backends(choices: Mapping[str, str]) -> Iterator[None]:
 
 def select_backend(op: str, backend: str | None, device: torch.device, dtype: torch.dtype,
                    **inputs: object) -> Backend:
-    """Resolve ``backend`` (a name or ``None`` for auto) for one op call."""
+    """Resolve ``backend`` (a name or ``None`` for auto) for one op call.
+
+    Under ``torch.compile`` the choice is made once, at trace time, in plain Python
+    (:func:`_select_at_trace_time`, a constant to the compiler): backend selection stays
+    outside the graph, the graph holds the chosen ``torch.ops.twins_rt`` call or the
+    reference's torch ops. A changed ``TWINS_RT_BACKEND`` or ``op_backends`` block after
+    compilation does not re-select (recompile, or call the op with ``backend=`` named).
+    """
+    if torch.compiler.is_compiling():
+        return BACKENDS[_select_at_trace_time(op, backend, device, dtype, tuple(sorted(inputs.items())))]
+    return _select(op, backend, device, dtype, **inputs)
+
+
+@torch.compiler.assume_constant_result
+def _select_at_trace_time(op: str, backend: str | None, device: torch.device, dtype: torch.dtype,
+                          inputs: tuple) -> str:
+    return _select(op, backend, device, dtype, **dict(inputs)).name
+
+
+def _select(op: str, backend: str | None, device: torch.device, dtype: torch.dtype, **inputs: object) -> Backend:
     if backend is None:
         backend = _OP_CHOICES.get().get(op)
     if backend is not None:

@@ -1,4 +1,4 @@
-"""Autograd wiring shared by every kernel backend.
+"""Autograd and ``torch.library`` wiring shared by every kernel backend.
 
 A backend's launcher module for an op exposes plain functions over torch tensors
 (contiguous, detached, on one device):
@@ -10,44 +10,207 @@ A backend's launcher module for an op exposes plain functions over torch tensors
 ``unsupported(*, device, dtype, **params) -> list[str]`` (optional)
     input-specific limits, read by the registry before dispatch.
 
-:func:`apply_kernel` wraps such a module in one ``torch.autograd.Function``. Tensors are
-detached before they reach a kernel (``wp.from_torch`` on a tensor that requires grad
-forces a device-wide sync) and made contiguous, so strided and channels-last inputs give
-the same results as contiguous ones. Double backward is not supported (``once_differentiable``).
+Every op is a ``torch.library`` custom op, ``torch.ops.twins_rt.<op>(backend, inputs,
+params)``, with a fake (meta) implementation, and its backward is a second custom op,
+``torch.ops.twins_rt.<op>_backward``, wired with ``register_autograd``. So
+``torch.compile(fullgraph=True)`` traces a model through the Warp and OpenCL kernels (the
+compiled graph holds them as opaque calls and fuses the elementwise work around them),
+AOTAutograd traces the backward, and ``torch.library.opcheck`` checks the registrations
+(``tests/test_custom_ops.py``).
+
+Decisions:
+
+- One generic signature for all six ops: ``(str backend, Tensor[] inputs, str params)``,
+  ``params`` being the op's keyword parameters as sorted JSON (``mode``, ``radius``,
+  ``eps``). An absent optional input (a bias of ``None``) is left out of ``inputs`` and
+  its position recorded in ``params`` under ``"_absent"``: autograd does not record a
+  custom op whose ``Tensor?[]`` holds a ``None`` (torch 2.14). Backend selection stays outside the graph: the public functions pick the
+  backend in Python (at trace time under ``torch.compile``) and pass its name as a
+  constant.
+- The backward op returns one tensor per input; an input that takes no gradient (or whose
+  gradient is not needed) gets a 0-element placeholder, turned into ``None`` by the
+  autograd formula. Double backward is not supported.
+- Inputs are detached and made contiguous inside the ops (``wp.from_torch`` on a tensor
+  that requires grad forces a device-wide sync), so strided and channels-last inputs give
+  the same results as contiguous ones. Outputs never alias inputs (a backend that would
+  return an input is given a copy), as custom ops require.
 """
 
 from __future__ import annotations
 
+import importlib
+import json
+from collections.abc import Callable, Sequence
 from types import ModuleType
-
 import torch
-from torch.autograd.function import once_differentiable
+
+_NAMESPACE = "twins_rt"
 
 
 def _prep(t: torch.Tensor | None) -> torch.Tensor | None:
     return None if t is None else t.detach().contiguous()
 
 
-class _KernelFunction(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, impl: ModuleType, op: str, params: dict, *inputs: torch.Tensor | None) -> torch.Tensor:
-        prepared = tuple(_prep(t) for t in inputs)
-        ctx.impl, ctx.op, ctx.params = impl, op, params
-        ctx.save_for_backward(*prepared)
-        return impl.forward(*prepared, **params)
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, grad_out: torch.Tensor):
-        inputs = ctx.saved_tensors
-        needs = tuple(ctx.needs_input_grad[3:])
-        grads = ctx.impl.backward(grad_out.contiguous(), *inputs, needs_grad=needs, **ctx.params)
-        if len(grads) != len(inputs):
-            raise RuntimeError(f"{ctx.impl.__name__}.backward returned {len(grads)} gradients "
-                               f"for {len(inputs)} inputs of {ctx.op}")
-        return (None, None, None) + tuple(g if n else None for g, n in zip(grads, needs))
+def _module(op: str, backend: str) -> ModuleType:
+    return importlib.import_module(f"twins_rt.ops.{op}.{backend}")
 
 
-def apply_kernel(impl: ModuleType, op: str, inputs: tuple[torch.Tensor | None, ...], **params) -> torch.Tensor:
-    """Run ``impl.forward`` on ``inputs`` with autograd through ``impl.backward``."""
-    return _KernelFunction.apply(impl, op, params, *inputs)
+def _win(params: dict) -> int:
+    return 2 * int(params["radius"]) + 1
+
+
+def _lookup_shape(coords: torch.Tensor, levels: int, params: dict) -> tuple[int, ...]:
+    b, _, h, w = coords.shape
+    per = _win(params) if params["mode"] == "stereo" else _win(params) ** 2
+    return (b, levels * per, h, w)
+
+
+def _fake_corr_volume(f1, f2, *, mode):
+    b, _, h, w = f1.shape
+    return f1.new_empty((b, h, w, w) if mode == "stereo" else (b, h, w, h, w))
+
+
+def _fake_corr_lookup(coords, *levels, **params):
+    return levels[0].new_empty(_lookup_shape(coords, len(levels), params))
+
+
+def _fake_corr_lookup_fused(f1, coords, *levels, **params):
+    return f1.new_empty(_lookup_shape(coords, len(levels), params))
+
+
+def _fake_linear_attention(q, k, v, *, eps):
+    return q.new_empty((q.shape[0], q.shape[1], v.shape[2]))
+
+
+def _fake_pairwise_sqdiff(preds):
+    k, b, d, h, w = preds.shape
+    return preds.new_empty((b, k * (k - 1) // 2 * d, h, w))
+
+
+def _fake_pairwise_sqdiff_linear(preds, weight, bias):
+    _, b, _, h, w = preds.shape
+    return preds.new_empty((b, weight.shape[0], h, w))
+
+
+# Output of each op from its inputs and params alone (the fake / meta implementations).
+FAKE_OUTPUTS: dict[str, Callable[..., torch.Tensor]] = {
+    "corr_volume": _fake_corr_volume,
+    "corr_lookup": _fake_corr_lookup,
+    "corr_lookup_fused": _fake_corr_lookup_fused,
+    "linear_attention": _fake_linear_attention,
+    "pairwise_sqdiff": _fake_pairwise_sqdiff,
+    "pairwise_sqdiff_linear": _fake_pairwise_sqdiff_linear,
+}
+
+
+def _placeholder(like: torch.Tensor | None, ref: torch.Tensor) -> torch.Tensor:
+    return (like if like is not None else ref).new_empty((0,))
+
+
+def _unpack(inputs: Sequence[torch.Tensor], params: str) -> tuple[list[torch.Tensor | None], dict]:
+    """The launcher's positional inputs (``None`` re-inserted) and keyword parameters."""
+    kw = json.loads(params)
+    absent = kw.pop("_absent", [])
+    full: list[torch.Tensor | None] = list(inputs)
+    for i in absent:
+        full.insert(i, None)
+    return full, kw
+
+
+def _define(op: str) -> object:
+    """Register ``twins_rt::<op>`` and ``twins_rt::<op>_backward`` with fake and autograd."""
+    fake_out = FAKE_OUTPUTS[op]
+
+    @torch.library.custom_op(f"{_NAMESPACE}::{op}", mutates_args=())
+    def forward(backend: str, inputs: Sequence[torch.Tensor], params: str) -> torch.Tensor:
+        full, kw = _unpack(inputs, params)
+        prepared = [_prep(t) for t in full]
+        out = _module(op, backend).forward(*prepared, **kw)
+        if any(t is not None and out.data_ptr() == t.data_ptr() for t in prepared):
+            out = out.clone()
+        return out
+
+    @forward.register_fake
+    def _(backend, inputs, params):
+        full, kw = _unpack(inputs, params)
+        return fake_out(*full, **kw)
+
+    @torch.library.custom_op(f"{_NAMESPACE}::{op}_backward", mutates_args=())
+    def backward(backend: str, grad: torch.Tensor, inputs: Sequence[torch.Tensor],
+                 needs_grad: Sequence[bool], params: str) -> list[torch.Tensor]:
+        full, kw = _unpack(inputs, params)
+        absent = set(json.loads(params).get("_absent", []))
+        needs_full = list(needs_grad)
+        for i in sorted(absent):
+            needs_full.insert(i, False)
+        prepared = [_prep(t) for t in full]
+        grads = _module(op, backend).backward(grad.contiguous(), *prepared, needs_grad=tuple(needs_full), **kw)
+        if len(grads) != len(prepared):
+            raise RuntimeError(f"twins_rt.ops.{op}.{backend}.backward returned {len(grads)} gradients "
+                               f"for {len(prepared)} inputs")
+        out = []
+        for i, (g, t, need) in enumerate(zip(grads, prepared, needs_full)):
+            if i in absent:
+                continue
+            if g is None or not need:
+                out.append(_placeholder(t, grad))
+            elif any(x is not None and g.data_ptr() == x.data_ptr() for x in (*prepared, grad)):
+                out.append(g.clone())
+            else:
+                out.append(g)
+        return out
+
+    @backward.register_fake
+    def _(backend, grad, inputs, needs_grad, params):
+        return [t.new_empty(t.shape) if need else _placeholder(t, grad) for t, need in zip(inputs, needs_grad)]
+
+    def setup_context(ctx, inputs, output):
+        backend, tensors, params = inputs
+        ctx.backend, ctx.params = backend, params
+        ctx.save_for_backward(*tensors)
+
+    def autograd_backward(ctx, grad):
+        tensors = list(ctx.saved_tensors)
+        needs = _needs_from_ctx(ctx, [bool(t.requires_grad) for t in tensors])
+        grads = backward(ctx.backend, grad, tensors, needs, ctx.params)
+        return None, [g if n else None for g, n in zip(grads, needs)], None
+
+    torch.library.register_autograd(f"{_NAMESPACE}::{op}", autograd_backward, setup_context=setup_context)
+    return forward
+
+
+def _needs_from_ctx(ctx, fallback: list[bool]) -> list[bool]:
+    """Per-tensor ``needs_input_grad`` of the list input (position 1 of the op)."""
+    flags = ctx.needs_input_grad[1] if len(ctx.needs_input_grad) > 1 else None
+    if isinstance(flags, (list, tuple)) and len(flags) == len(fallback):
+        return [bool(f) for f in flags]
+    return fallback
+
+
+_OPS = {op: _define(op) for op in FAKE_OUTPUTS}
+
+
+def custom_op(op: str) -> object:
+    """The ``torch.library`` custom op of ``op`` (``torch.ops.twins_rt.<op>``)."""
+    if op not in _OPS:
+        raise ValueError(f"op must be one of {sorted(_OPS)}, got {op!r}")
+    return _OPS[op]
+
+
+def apply_kernel(backend: str, op: str, inputs: tuple[torch.Tensor | None, ...], **params) -> torch.Tensor:
+    """Run ``twins_rt.ops.<op>.<backend>`` on ``inputs`` through ``torch.ops.twins_rt.<op>``,
+    autograd through the launcher's ``backward``. ``None`` inputs are optional ones left out."""
+    if op not in _OPS:
+        raise ValueError(f"op must be one of {sorted(_OPS)}, got {op!r}")
+    if not isinstance(backend, str) or backend == "torch":
+        raise ValueError(f"backend must name a kernel backend (warp, opencl), got {backend!r}")
+    absent = [i for i, t in enumerate(inputs) if t is None]
+    if absent:
+        params = {**params, "_absent": absent}
+    return _OPS[op](backend, [t for t in inputs if t is not None], _encode(tuple(sorted(params.items()))))
+
+
+@torch.compiler.assume_constant_result
+def _encode(items: tuple) -> str:
+    """``params`` as sorted JSON (a constant string to ``torch.compile``)."""
+    return json.dumps(dict(items), sort_keys=True)

@@ -87,5 +87,5 @@ def corr_lookup(pyramid: list[torch.Tensor], coords: torch.Tensor, radius: int, 
                             radius=radius, num_levels=len(levels))
     if chosen.name == "torch":
         return reference.corr_lookup(levels, coords, radius, mode=mode)
-    return apply_kernel(chosen.module("corr_lookup"), "corr_lookup", (coords.detach(), *levels),
+    return apply_kernel(chosen.name, "corr_lookup", (coords.detach(), *levels),
                         radius=radius, mode=mode)

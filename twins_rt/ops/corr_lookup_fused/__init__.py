@@ -53,5 +53,5 @@ def corr_lookup_fused(f1: torch.Tensor, f2: torch.Tensor, coords: torch.Tensor, 
     if chosen.name == "torch":
         return reference.fused_lookup_torch(f1, f2, coords, num_levels, radius, mode=mode)
     levels = reference.pool_targets(f2, num_levels, mode=mode)
-    return apply_kernel(chosen.module("corr_lookup_fused"), "corr_lookup_fused",
+    return apply_kernel(chosen.name, "corr_lookup_fused",
                         (f1, coords.detach(), *levels), radius=radius, mode=mode)

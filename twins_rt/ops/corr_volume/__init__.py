@@ -32,4 +32,4 @@ def corr_volume(f1: torch.Tensor, f2: torch.Tensor, *, mode: str, backend: str |
     chosen = select_backend("corr_volume", backend, f1.device, f1.dtype, mode=mode, shape=tuple(f1.shape))
     if chosen.name == "torch":
         return reference.corr_volume(f1, f2, mode=mode)
-    return apply_kernel(chosen.module("corr_volume"), "corr_volume", (f1, f2), mode=mode)
+    return apply_kernel(chosen.name, "corr_volume", (f1, f2), mode=mode)

@@ -46,6 +46,6 @@ def linear_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, eps: 
     bh = batch.numel()
     if bh == 0 or n == 0 or m == 0:  # nothing to launch: the reference handles empty inputs exactly
         return reference.linear_attention(q, k, v, eps=eps)
-    out = apply_kernel(chosen.module("linear_attention"), "linear_attention",
+    out = apply_kernel(chosen.name, "linear_attention",
                        (q.reshape(bh, n, d), k.reshape(bh, m, d), v.reshape(bh, m, e)), eps=float(eps))
     return out.reshape(*batch, n, e)

@@ -36,5 +36,5 @@ def pairwise_sqdiff(preds: torch.Tensor, *, backend: str | None = None) -> torch
     chosen = select_backend("pairwise_sqdiff", backend, preds.device, preds.dtype, k=k, d=preds.shape[2])
     if chosen.name == "torch":
         return reference.pairwise_sqdiff(preds)
-    return apply_kernel(chosen.module("pairwise_sqdiff"), "pairwise_sqdiff", (preds,))
+    return apply_kernel(chosen.name, "pairwise_sqdiff", (preds,))
 

@@ -43,5 +43,5 @@ def pairwise_sqdiff_linear(preds: torch.Tensor, weight: torch.Tensor, bias: torc
     if chosen.name == "torch":
         # The torch backend is the materialising reference: the kernels are the fused path.
         return reference.pairwise_sqdiff_linear(preds, weight, bias)
-    return apply_kernel(chosen.module("pairwise_sqdiff_linear"), "pairwise_sqdiff_linear",
+    return apply_kernel(chosen.name, "pairwise_sqdiff_linear",
                         (preds, weight, bias))

@@ -1,0 +1,130 @@
+"""The kernels as ``torch.library`` custom ops (``torch.ops.twins_rt.*``, ``twins_rt.ops._wiring``).
+
+``torch.library.opcheck`` checks each op's schema, fake (meta) implementation, autograd
+registration and AOT dispatch with the arguments the public functions really pass, for
+every op x kernel backend, on the small gradcheck cases of ``twins_rt.verify``. Then
+``torch.compile(fullgraph=True)`` traces a Warp-backed lookup + ConvGRU update without a
+graph break, forward and backward, and matches eager.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from twins_rt import ops, verify
+from twins_rt.models.geometry import ConvGRU
+from twins_rt.ops import _wiring
+
+CASES = [
+    pytest.param(case, backend, id=f"{case.op}-{case.id}-{backend}")
+    for case in verify.cases("gradcheck")
+    for backend in verify.backends_for(case.op)
+    if backend in ("warp", "opencl")  # the torch backends call torch ops, not twins_rt ones
+]
+
+
+def _captured_calls(case, backend, monkeypatch, dtype=torch.float64):
+    """The (op, args) the public function hands to ``torch.ops.twins_rt.<op>``."""
+    calls = []
+    real = dict(_wiring._OPS)
+
+    def recorder(op):
+        def call(*args):
+            calls.append((op, args))
+            return real[op](*args)
+        return call
+
+    for op in real:
+        monkeypatch.setitem(_wiring._OPS, op, recorder(op))
+    inputs = case.build(torch.Generator().manual_seed(0), torch.device("cpu"), dtype)
+    for n in case.differentiable:
+        inputs[n] = inputs[n].clone().requires_grad_(True)
+    case.call(inputs, backend)
+    monkeypatch.undo()
+    assert calls, f"{case.op} with backend {backend!r} never reached torch.ops.twins_rt"
+    return calls
+
+
+@pytest.mark.parametrize("case,backend", CASES)
+def test_opcheck(case, backend, monkeypatch):
+    for op, args in _captured_calls(case, backend, monkeypatch):
+        torch.library.opcheck(getattr(torch.ops.twins_rt, op).default, args)
+
+
+def test_every_op_is_registered_with_a_backward():
+    for op in ops.OPS:
+        assert hasattr(torch.ops.twins_rt, op) and hasattr(torch.ops.twins_rt, f"{op}_backward"), op
+    with pytest.raises(ValueError, match="backend must name a kernel backend"):
+        _wiring.apply_kernel("torch", "corr_volume", (torch.zeros(1, 1, 1, 1),) * 2, mode="stereo")
+    with pytest.raises(ValueError, match="op must be one of"):
+        _wiring.apply_kernel("warp", "corr_magic", ())
+
+
+class _Step(torch.nn.Module):
+    """One refinement step: fused lookup (a kernel backend) -> ConvGRU -> state update."""
+
+    def __init__(self, backend: str) -> None:
+        super().__init__()
+        self.backend = backend
+        self.gru = ConvGRU(8, 2 * 5)
+        self.head = torch.nn.Conv2d(8, 1, 3, padding=1)
+
+    def forward(self, f1, f2, h, disp, ctx):
+        coords = torch.arange(f1.shape[-1], dtype=f1.dtype).view(1, 1, 1, -1) - disp.detach()
+        corr = ops.corr_lookup_fused(f1, f2, coords, 2, 2, mode="stereo", backend=self.backend)
+        h = self.gru(h, ctx, corr)
+        return h, disp + self.head(h)
+
+
+def _inputs():
+    g = torch.Generator().manual_seed(3)
+    f1 = torch.randn(2, 6, 5, 24, generator=g, requires_grad=True)
+    f2 = torch.randn(2, 6, 5, 24, generator=g, requires_grad=True)
+    h = torch.tanh(torch.randn(2, 8, 5, 24, generator=g))
+    disp = torch.rand(2, 1, 5, 24, generator=g) * 6
+    ctx = (torch.randn(2, 16, 5, 24, generator=g), torch.randn(2, 8, 5, 24, generator=g))
+    return f1, f2, h, disp, ctx
+
+
+@pytest.mark.parametrize("backend", ["warp", "opencl"])
+def test_fullgraph_compile_traces_the_kernel_op(backend):
+    torch.manual_seed(0)
+    step = _Step(backend)
+    graphs = []
+
+    def record(gm, example_inputs):
+        graphs.append(gm)
+        return gm.forward
+
+    compiled = torch.compile(step, fullgraph=True, backend=record)
+    f1, f2, h, disp, ctx = _inputs()
+    h1, d1 = compiled(f1, f2, h, disp, ctx)
+    assert len(graphs) == 1
+    targets = [str(n.target) for n in graphs[0].graph.nodes if n.op == "call_function"]
+    assert any("twins_rt.corr_lookup_fused" in t for t in targets), targets
+    assert not any("pool_targets" in t or "select" in t for t in targets)  # selection stayed outside
+    h2, d2 = step(f1, f2, h, disp, ctx)
+    torch.testing.assert_close(h1, h2)
+    torch.testing.assert_close(d1, d2)
+
+
+def test_inductor_fullgraph_forward_and_backward_match_eager():
+    torch.manual_seed(0)
+    step = _Step("warp")
+    compiled = torch.compile(step, fullgraph=True)
+    a = _inputs()
+    b = tuple(t.detach().clone().requires_grad_(t.requires_grad) if isinstance(t, torch.Tensor) else t for t in a)
+    h1, d1 = compiled(*a)
+    (h1.square().sum() + d1.sum()).backward()
+    h2, d2 = step(*b)
+    torch.testing.assert_close(h1, h2, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(d1, d2, rtol=1e-5, atol=1e-5)
+    grads = {n: p.grad.clone() for n, p in step.named_parameters()}
+    g1 = (a[0].grad, a[1].grad)
+    step.zero_grad()
+    (h2.square().sum() + d2.sum()).backward()
+    torch.testing.assert_close(g1[0], b[0].grad, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(g1[1], b[1].grad, rtol=1e-4, atol=1e-5)
+    for n, p in step.named_parameters():
+        torch.testing.assert_close(grads[n], p.grad, rtol=1e-4, atol=1e-5, msg=lambda m: f"{n}: {m}")
