@@ -19,12 +19,19 @@ crops 512x256 (W x H), batch 2 in total. Decisions where the paper is silent:
   several processes rank 0 decides and the others follow (one broadcast per log interval).
 - ``amp`` applies on CUDA only, in bfloat16 unless ``amp_dtype = "float16"`` (then with a
   GradScaler); on CPU training runs in float32.
+- SyntheticScenes are rendered at the crop size unless ``data.options`` gives a ``size``
+  (issue 11: the paper's 256x512 crop is larger than the scenes' own 128x256 default, so
+  ``twins-rt train`` with default settings stopped in RandomCrop). Rendered scenes have no
+  natural size, the crop is the paper's for every dataset, so the scenes follow the crop
+  (the random crop is then the whole scene); the size is written into ``data.options``, so
+  checkpoints and ``twins-rt eval`` see it. An explicit ``size`` smaller than the crop is
+  refused by ``validate`` naming both.
 """
 
 from __future__ import annotations
 
 import tomllib
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 from twins_rt.data.registry import DataConfig
@@ -90,6 +97,9 @@ class TrainConfig:
             self.data = DataConfig(**self.data)
         if self.crop is not None:
             self.crop = (int(self.crop[0]), int(self.crop[1]))
+        if self.data.name == "synthetic" and self.crop is not None and "size" not in self.data.options:
+            # rendered scenes follow the crop (module docstring); a copy, the caller's DataConfig is untouched
+            self.data = replace(self.data, options={**self.data.options, "size": list(self.crop)})
         self.validate()
 
     def validate(self) -> None:
@@ -111,6 +121,10 @@ class TrainConfig:
         need(self.model.iters >= 2, "model.iters", ">= 2 (the uncertainty compares iterations)", self.model.iters)
         need(self.crop is None or (self.crop[0] % 32 == 0 and self.crop[1] % 32 == 0), "crop",
              "(H, W) multiples of 32 or None", self.crop)
+        if self.data.name == "synthetic" and self.crop is not None and "size" in self.data.options:
+            size = tuple(self.data.options["size"])
+            need(len(size) == 2 and self.crop[0] <= size[0] and self.crop[1] <= size[1], "crop",
+                 f"(H, W) at most the synthetic scene size data.options.size = {size}", self.crop)
         need(self.model.geometry == self.data.task, "model.geometry", f"the data task {self.data.task!r}", self.model.geometry)
 
     def to_dict(self) -> dict:
