@@ -128,3 +128,22 @@ def test_inductor_fullgraph_forward_and_backward_match_eager():
     torch.testing.assert_close(g1[1], b[1].grad, rtol=1e-4, atol=1e-5)
     for n, p in step.named_parameters():
         torch.testing.assert_close(grads[n], p.grad, rtol=1e-4, atol=1e-5, msg=lambda m: f"{n}: {m}")
+
+
+@pytest.mark.parametrize("geometry,parsing,corr_impl", [("stereo", "semantic", "fused"), ("flow", "instance", "volume")])
+def test_whole_model_traces_as_one_graph(geometry, parsing, corr_impl):
+    """No graph break anywhere in the forward (kernels included): what ``compile = true``
+    profiles get, and what fuses the refinement loop's elementwise work."""
+    import twins_rt
+
+    from test_deploy import SMALL
+
+    kw = {k: v for k, v in SMALL.items() if k != "backbone"}
+    torch.manual_seed(0)
+    model = twins_rt.create_model("atto", geometry=geometry, parsing=parsing, num_classes=4, backend="warp",
+                                  corr_impl=corr_impl, **kw).eval()
+    x = torch.rand(1, 3, 64, 96)
+    with torch.inference_mode():
+        explained = torch._dynamo.explain(model)(x, x.flip(-1), iters=2)
+    reasons = [b.reason for b in explained.break_reasons]
+    assert explained.graph_count == 1 and explained.graph_break_count == 0, reasons
