@@ -141,7 +141,7 @@ def test_training_steps_lower_every_loss(geometry, parsing):
     targets = semantic_to_targets(sem, NUM_CLASSES) if parsing == "semantic" else \
         [{"masks": torch.stack([sem[0] == 0, sem[0] == 2]), "labels": torch.tensor([1, 3])}]
     loss_fn = TwinsLoss(NUM_CLASSES, num_points=512)
-    opt = torch.optim.AdamW(model.parameters(), lr=5e-4, eps=1e-8, weight_decay=1e-5)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3, eps=1e-8, weight_decay=1e-5)
     history = []
     for _ in range(8):
         torch.manual_seed(11)  # same sampling points every step
@@ -196,6 +196,17 @@ def test_parameter_counts_without_forward():
     assert TwinsConfig().uncertainty_k == 12
 
 
+@pytest.mark.parametrize("backbone", ["tiny", "small", "base", "large"])
+def test_default_counts_within_5_percent_of_table_vii(backbone):
+    from twins_rt.models import PAPER_PARAMS_M
+
+    assert TwinsConfig().cta_stages == 4  # the spec: the adapter on stages 1-4
+    total = count_model_parameters(backbone)["total"] / 1e6
+    assert abs(total - PAPER_PARAMS_M[backbone]) / PAPER_PARAMS_M[backbone] < 0.05, total
+    ablation = count_model_parameters(backbone, cta_stages=3)["total"] / 1e6
+    assert ablation < total - 8  # stage 4 pass-through stays available, and is smaller
+
+
 def test_params_and_profile_commands(tmp_path, capsys, monkeypatch):
     import json
 
@@ -204,7 +215,8 @@ def test_params_and_profile_commands(tmp_path, capsys, monkeypatch):
 
     assert main(["params", "--backbones", "tiny,large"]) == 0
     text = capsys.readouterr().out
-    assert "| tiny | 56.61 | 27.82 |" in text and "67.77" in text and "275.89" in text
+    assert "| tiny | 65.57 | 27.82 |" in text and "| tiny | 56.61 | 27.82 |" in text  # 4 stages, then 3
+    assert "adapter on 4 stages" in text and "adapter on 3 stages" in text and "275.89" in text
     real = report.InferenceEngine
     monkeypatch.setattr(report, "InferenceEngine", lambda p, device=None, model_overrides=None: real(
         p, device=device, model_overrides={k: v for k, v in SMALL.items()}))

@@ -13,14 +13,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--geometry", choices=("stereo", "flow"), default="stereo")
     p.add_argument("--parsing", choices=("semantic", "instance"), default="semantic")
     p.add_argument("--num-classes", type=int, default=19)
-    p.add_argument("--cta-stages", type=int, choices=(3, 4), default=3, help="adapter stages (3 = spec)")
+    p.add_argument("--cta-stages", type=int, choices=(3, 4), default=None,
+                   help="adapter stages: 4 (the default model, the spec) or 3 (ablation); default: both tables")
     p.add_argument("--parts", action="store_true", help="also print the count of every part")
 
 
 def run(args: argparse.Namespace) -> int:
     from twins_rt.models.params import params_table
 
-    print(params_table([b.strip() for b in args.backbones.split(",") if b.strip()], geometry=args.geometry,
-                       parsing=args.parsing, num_classes=args.num_classes, cta_stages=args.cta_stages,
-                       parts=args.parts))
+    backbones = [b.strip() for b in args.backbones.split(",") if b.strip()]
+    for stages in ((args.cta_stages,) if args.cta_stages else (4, 3)):
+        print(params_table(backbones, geometry=args.geometry, parsing=args.parsing, num_classes=args.num_classes,
+                           cta_stages=stages, parts=args.parts))
     return 0

@@ -73,8 +73,9 @@ class TwinsConfig:
             ``corr_memory_budget_mb``), ``volume`` or ``fused``.
         corr_memory_budget_mb: * largest volume + pyramid (MiB) the stereo path materialises.
         corr_fp32: * run the correlation in float32 under autocast (RAFT-Stereo does so).
-        cta_stages: * stages the adapter fuses: 3 (spec: stage 4 passes through) or 4
-            (stage 4 attends to the stride-16 hidden state pooled x2; see docs/params.md).
+        cta_stages: stages the adapter fuses: 4 (the spec: stages 1-4; stage 4 attends to
+            the stride-16 hidden state pooled x2; the paper's Table VII counts fit it, see
+            docs/params.md) or 3 (the ablation: stage 4 passes through).
         cta_heads: * heads of the adapter's linear attentions (1 = the paper's formula).
         cta_mlp_ratio: * MLP expansion in the adapter (4).
         cta_fp32: * run the adapter's linear attentions in float32 under autocast (the fp16
@@ -110,7 +111,7 @@ class TwinsConfig:
     corr_impl: str = "auto"
     corr_memory_budget_mb: float = 1024.0
     corr_fp32: bool = True
-    cta_stages: int = 3
+    cta_stages: int = 4
     cta_heads: int = 1
     cta_mlp_ratio: float = 4.0
     cta_fp32: bool = True
