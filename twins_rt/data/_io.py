@@ -4,9 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import json
+import re
+
 import cv2
 import numpy as np
 import torch
+
+from twins_rt.errors import DataError, TwinsTypeError
 
 
 def require_dir(path: Path, what: str) -> Path:
@@ -30,7 +35,7 @@ def read_unchanged(path: Path, what: str, *, dtype: type | None = None, channels
     require_file(path, what)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise OSError(f"{what}: OpenCV could not decode {path}")
+        raise OSError(f"{what}: OpenCV could not decode {path} (not an image, or truncated)")
     if dtype is not None and img.dtype != dtype:
         raise ValueError(f"{what}: expected {np.dtype(dtype).name} pixels in {path}, got {img.dtype}")
     got = 1 if img.ndim == 2 else img.shape[2]
@@ -44,7 +49,7 @@ def read_rgb(path: Path, what: str = "image") -> torch.Tensor:
     require_file(path, what)
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
-        raise OSError(f"{what}: OpenCV could not decode {path}")
+        raise OSError(f"{what}: OpenCV could not decode {path} (not an image, or truncated)")
     img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float().div_(255.0)
 
@@ -57,9 +62,14 @@ def read_indexed(path: Path, what: str) -> np.ndarray:
     """
     from PIL import Image
 
+    from PIL import UnidentifiedImageError
+
     require_file(path, what)
-    with Image.open(path) as im:
-        arr = np.array(im)
+    try:
+        with Image.open(path) as im:
+            arr = np.array(im)
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:  # PIL: truncated / not an image
+        raise OSError(f"{what}: could not decode {path} (not an image, or truncated): {exc}") from exc
     if arr.ndim != 2:
         raise ValueError(f"{what}: expected a single-channel (or paletted) PNG at {path}, got shape {arr.shape}")
     return arr
@@ -93,6 +103,58 @@ def instances_from_ids(
     if masks:
         return {"masks": torch.from_numpy(np.stack(masks)), "labels": torch.tensor(out_labels, dtype=torch.int64)}
     return {"masks": torch.zeros(0, h, w, dtype=torch.bool), "labels": torch.zeros(0, dtype=torch.int64)}
+
+
+def same_size(what: str, ref: Path, ref_hw: tuple[int, int], path: Path, hw: tuple[int, int]) -> None:
+    """Raise DataError naming both files unless ``hw`` (H, W) equals the reference image's."""
+    if tuple(hw) != tuple(ref_hw):
+        raise DataError(f"{what}: {path} is {hw[1]}x{hw[0]} (WxH), but {ref} is {ref_hw[1]}x{ref_hw[0]}; "
+                        "every file of a sample must have one size")
+
+
+def label_ids(ids: np.ndarray, path: Path, what: str, *, limit: int = 255) -> np.ndarray:
+    """Check that a label-id map holds ids in [0, ``limit``] (the lookup tables' range), naming the file."""
+    if ids.size and (int(ids.max()) > limit or int(ids.min()) < 0):
+        raise DataError(f"{what}: expected label ids in [0, {limit}] in {path}, got ids in "
+                        f"[{int(ids.min())}, {int(ids.max())}] (a 16-bit or instance map in the label folder?)")
+    return ids.astype(np.int64)
+
+
+def frame_number(path: Path, pattern: str, what: str) -> int:
+    """The frame number a file name carries (``pattern``: a regex with one group), or DataError naming the file."""
+    m = re.fullmatch(pattern, path.name)
+    if m is None:
+        raise DataError(f"{what}: unexpected file name {path} (expected names matching {pattern!r}); "
+                        "move stray files out of the dataset folder")
+    return int(m.group(1))
+
+
+def read_json(path: Path, what: str, keys: tuple[tuple[str, ...], ...]) -> dict[str, float]:
+    """Read a JSON file and the numbers at ``keys`` (paths into nested objects), naming the file on failure."""
+    require_file(path, what)
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DataError(f"{what}: {path} is not valid JSON: {exc}") from exc
+    out = {}
+    for key in keys:
+        v = data
+        for k in key:
+            if not isinstance(v, dict) or k not in v:
+                raise DataError(f"{what}: {path} has no {'.'.join(key)}")
+            v = v[k]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+            raise DataError(f"{what}: {path}: {'.'.join(key)} must be a finite number, got {v!r}")
+        out[key[-1]] = float(v)
+    return out
+
+
+def names_tuple(value, name: str) -> tuple[str, ...]:
+    """A tuple of names (scenes, variations): a list or tuple of strings; a bare string is a TypeError."""
+    if isinstance(value, str) or not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+        hint = f" (write ({value!r},) for one)" if isinstance(value, str) else ""
+        raise TwinsTypeError(f"{name}: expected a tuple or list of names{hint}, got {value!r}")
+    return tuple(value)
 
 
 def split_indices(n: int, split: str, train_count: int) -> range:

@@ -18,13 +18,15 @@ Decisions where the spec is silent:
 
 from __future__ import annotations
 
-import json
+import re
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from twins_rt.data._io import check_task, instances_from_ids, read_indexed, read_rgb, read_unchanged, require_dir, require_file
+from twins_rt.data._io import (check_task, instances_from_ids, label_ids, read_indexed, read_json, read_rgb, read_unchanged,
+                               require_dir, same_size)
+from twins_rt.errors import DataError
 
 # (name, labelId, trainId) for the 19 evaluated classes; every other label id maps to 255.
 CITYSCAPES_CLASSES: tuple[str, ...] = (
@@ -116,6 +118,9 @@ class Cityscapes(torch.utils.data.Dataset):
         stems = []
         for f in sorted(left_dir.glob("*/*_leftImg8bit.png")):
             stem = f.name[: -len("_leftImg8bit.png")]
+            if re.fullmatch(r"[^_/]+_\d+_\d+", stem) is None:
+                raise DataError(f"Cityscapes left images: unexpected file name {f} (expected "
+                                "<city>_<seq>_<frame>_leftImg8bit.png); move stray files out of the dataset folder")
             if require_next or task == "flow":
                 if not self._path("leftImg8bit_sequence", self._next_stem(stem), "leftImg8bit.png").is_file():
                     continue
@@ -141,33 +146,47 @@ class Cityscapes(torch.utils.data.Dataset):
 
     def __getitem__(self, index: int) -> dict:
         stem = self.stems[index]
-        target = read_rgb(self._path("leftImg8bit", stem, "leftImg8bit.png"), "Cityscapes leftImg8bit")
+        ref = self._path("leftImg8bit", stem, "leftImg8bit.png")
+        target = read_rgb(ref, "Cityscapes leftImg8bit")
         if self.task == "stereo":
-            source = read_rgb(self._path("rightImg8bit", stem, "rightImg8bit.png"), "Cityscapes rightImg8bit")
+            src = self._path("rightImg8bit", stem, "rightImg8bit.png")
+            source = read_rgb(src, "Cityscapes rightImg8bit")
         else:
-            source = read_rgb(self._path("leftImg8bit_sequence", self._next_stem(stem), "leftImg8bit.png"), "Cityscapes next frame")
+            src = self._path("leftImg8bit_sequence", self._next_stem(stem), "leftImg8bit.png")
+            source = read_rgb(src, "Cityscapes next frame")
         _, h, w = target.shape
+
+        def check(path: Path, arr) -> None:
+            same_size("Cityscapes", ref, (h, w), path, tuple(arr.shape[-2:]) if torch.is_tensor(arr) else arr.shape[:2])
+
+        check(src, source)
         sample: dict = {"target": target, "source": source, "meta": {"dataset": "cityscapes", "name": stem}}
         key, dims = ("disparity", 1) if self.task == "stereo" else ("flow", 2)
         if self.geometry_labels:
-            p = read_unchanged(self._path("disparity", stem, "disparity.png"), "Cityscapes disparity", dtype=np.uint16, channels=1)
+            path = self._path("disparity", stem, "disparity.png")
+            p = read_unchanged(path, "Cityscapes disparity", dtype=np.uint16, channels=1)
+            check(path, p)
             p = p.astype(np.float32)
             sample["disparity"] = torch.from_numpy(np.where(p > 0, (p - 1.0) / 256.0, 0.0).astype(np.float32))[None]
             sample["valid"] = torch.from_numpy(p > 0)[None]
-            cam_path = require_file(self._path("camera", stem, "camera.json"), "Cityscapes camera")
-            cam = json.loads(cam_path.read_text())
-            sample["meta"].update(fx=float(cam["intrinsic"]["fx"]), baseline=float(cam["extrinsic"]["baseline"]))
+            cam = read_json(self._path("camera", stem, "camera.json"), "Cityscapes camera",
+                            (("intrinsic", "fx"), ("extrinsic", "baseline")))
+            sample["meta"].update(fx=cam["fx"], baseline=cam["baseline"])
         else:
             sample[key] = torch.zeros(dims, h, w)
             sample["valid"] = torch.zeros(1, h, w, dtype=torch.bool)
         sem = None
         if self.semantic or self.instances:
-            ids = read_indexed(self._path("gtFine", stem, "gtFine_labelIds.png"), "Cityscapes gtFine_labelIds")
-            sem = LABEL_TO_TRAIN[ids.astype(np.int64)]
+            path = self._path("gtFine", stem, "gtFine_labelIds.png")
+            ids = label_ids(read_indexed(path, "Cityscapes gtFine_labelIds"), path, "Cityscapes gtFine_labelIds")
+            check(path, ids)
+            sem = LABEL_TO_TRAIN[ids]
             if self.semantic:
                 sample["semantic"] = torch.from_numpy(sem.astype(np.int64))
         if self.instances:
-            raw = read_indexed(self._path("gtFine", stem, "gtFine_instanceIds.png"), "Cityscapes gtFine_instanceIds")
+            path = self._path("gtFine", stem, "gtFine_instanceIds.png")
+            raw = read_indexed(path, "Cityscapes gtFine_instanceIds")
+            check(path, raw)
             ids, labels = decode_instance_ids(raw)
             sample["instances"] = instances_from_ids(ids, sem, labels=labels)
         return sample

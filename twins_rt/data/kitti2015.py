@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from twins_rt.data._io import check_task, instances_from_ids, read_indexed, read_rgb, read_unchanged, require_dir, split_indices
+from twins_rt.data._io import (check_task, frame_number, instances_from_ids, label_ids, read_indexed, read_rgb,
+                               read_unchanged, require_dir, same_size, split_indices)
 from twins_rt.data.cityscapes import CITYSCAPES_CLASSES, CITYSCAPES_THING_TRAIN_IDS, LABEL_TO_TRAIN, keep_instance_classes
 
 
@@ -74,7 +75,7 @@ class KITTI2015(torch.utils.data.Dataset):
         self.task = check_task(task)
         self.geometry_labels = geometry_labels
         left = require_dir(self.root / "image_2", "KITTI2015 image_2")
-        frames = sorted(int(f.name[:6]) for f in left.glob("*_10.png"))
+        frames = sorted(frame_number(f, r"(\d{6})_10\.png", "KITTI2015 image_2") for f in left.glob("*_10.png"))
         if not frames:
             raise FileNotFoundError(f"KITTI2015: no *_10.png frames in {left}")
         self.frames = [frames[i] for i in split_indices(len(frames), split, num_train)][:max_samples]
@@ -87,21 +88,33 @@ class KITTI2015(torch.utils.data.Dataset):
     def __getitem__(self, index: int) -> dict:
         i = self.frames[index]
         name = f"{i:06d}_10.png"
-        target = read_rgb(self.root / "image_2" / name, "KITTI2015 image_2")
+        ref = self.root / "image_2" / name
+        target = read_rgb(ref, "KITTI2015 image_2")
         _, h, w = target.shape
+
+        def check(path: Path, arr) -> None:
+            same_size("KITTI2015", ref, (h, w), path, tuple(arr.shape[-2:]) if torch.is_tensor(arr) else arr.shape[:2])
         sample: dict = {"target": target, "meta": {"dataset": "kitti2015", "name": f"{i:06d}"}}
         if self.task == "stereo":
-            sample["source"] = read_rgb(self.root / "image_3" / name, "KITTI2015 image_3")
+            src = self.root / "image_3" / name
+            sample["source"] = read_rgb(src, "KITTI2015 image_3")
+            check(src, sample["source"])
             if self.geometry_labels:
-                img = read_unchanged(self.root / "disp_occ_0" / name, "KITTI2015 disp_occ_0", dtype=np.uint16, channels=1)
+                path = self.root / "disp_occ_0" / name
+                img = read_unchanged(path, "KITTI2015 disp_occ_0", dtype=np.uint16, channels=1)
+                check(path, img)
                 disp, valid = decode_disparity(img)
             else:
                 disp, valid = np.zeros((h, w), np.float32), np.zeros((h, w), bool)
             sample["disparity"] = torch.from_numpy(disp)[None]
         else:
-            sample["source"] = read_rgb(self.root / "image_2" / f"{i:06d}_11.png", "KITTI2015 image_2 (next frame)")
+            src = self.root / "image_2" / f"{i:06d}_11.png"
+            sample["source"] = read_rgb(src, "KITTI2015 image_2 (next frame)")
+            check(src, sample["source"])
             if self.geometry_labels:
-                img = read_unchanged(self.root / "flow_occ" / name, "KITTI2015 flow_occ", dtype=np.uint16, channels=3)
+                path = self.root / "flow_occ" / name
+                img = read_unchanged(path, "KITTI2015 flow_occ", dtype=np.uint16, channels=3)
+                check(path, img)
                 flow, valid = decode_flow(img)
             else:
                 flow, valid = np.zeros((2, h, w), np.float32), np.zeros((h, w), bool)
@@ -109,12 +122,16 @@ class KITTI2015(torch.utils.data.Dataset):
         sample["valid"] = torch.from_numpy(valid)[None]
         sem = None
         if self.semantic or self.instances:
-            ids = read_indexed(self.root / "semantic" / name, "KITTI2015 semantic")
-            sem = LABEL_TO_TRAIN[ids.astype(np.int64)].astype(np.int64)
+            path = self.root / "semantic" / name
+            ids = label_ids(read_indexed(path, "KITTI2015 semantic"), path, "KITTI2015 semantic")
+            check(path, ids)
+            sem = LABEL_TO_TRAIN[ids].astype(np.int64)
             if self.semantic:
                 sample["semantic"] = torch.from_numpy(sem)
         if self.instances:
-            raw = read_unchanged(self.root / "instance" / name, "KITTI2015 instance", dtype=np.uint16, channels=1)
+            path = self.root / "instance" / name
+            raw = read_unchanged(path, "KITTI2015 instance", dtype=np.uint16, channels=1)
+            check(path, raw)
             ids, labels = decode_instance(raw)
             sample["instances"] = instances_from_ids(ids, sem, labels=labels)
         return sample

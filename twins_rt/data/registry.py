@@ -37,10 +37,28 @@ def build_dataset(config: DataConfig) -> torch.utils.data.Dataset:
     from twins_rt.data.synthetic import SyntheticScenes
     from twins_rt.data.vkitti2 import VKITTI2
 
+    from twins_rt.data._io import names_tuple
+    from twins_rt.errors import ConfigError
+
     opts = dict(config.options)
     if "size" in opts:
-        opts["size"] = tuple(opts["size"])
+        size = opts["size"]
+        if not (isinstance(size, (list, tuple)) and len(size) == 2
+                and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)):
+            raise ConfigError(f"DataConfig.options.size: expected [H, W], two positive integers, got {size!r}")
+        opts["size"] = tuple(size)
     geo = {} if config.geometry_labels is None else {"geometry_labels": config.geometry_labels}
+    classes = {"synthetic": SyntheticScenes, "vkitti2": VKITTI2, "cityscapes": Cityscapes, "kitti2015": KITTI2015}
+    if config.name in classes:
+        import inspect
+
+        params = inspect.signature(classes[config.name].__init__).parameters
+        own = {"self", "root", "task", "split", "semantic", "instances", "geometry_labels"}
+        valid = sorted(k for k in params if k not in own)
+        unknown = sorted(k for k in opts if k not in valid and not (config.name == "synthetic" and k == "seed"))
+        if unknown:
+            raise ConfigError(f"DataConfig.options: unknown key(s) {unknown} for {config.name!r} (--data-opt); "
+                              f"valid: {valid}")
     if config.name == "synthetic":
         # the split only changes the seed so train and val scenes differ
         seed = opts.pop("seed", 0) + {"train": 0, "val": 1_000_003, "all": 0, "test": 2_000_003}.get(config.split, 0)
@@ -48,10 +66,9 @@ def build_dataset(config: DataConfig) -> torch.utils.data.Dataset:
     if config.root is None:
         raise ValueError(f"DataConfig.root: dataset {config.name!r} needs a root folder, got None")
     if config.name == "vkitti2":
-        if "scenes" in opts:
-            opts["scenes"] = tuple(opts["scenes"])
-        if "variations" in opts:
-            opts["variations"] = tuple(opts["variations"])
+        for key in ("scenes", "variations"):
+            if key in opts:
+                opts[key] = names_tuple(opts[key], f"DataConfig.options.{key}")
         if geo:
             raise ValueError("DataConfig.geometry_labels: vKITTI2 always has geometry labels; expected None")
         return VKITTI2(config.root, task=config.task, split=config.split, semantic=config.semantic, instances=config.instances, **opts)

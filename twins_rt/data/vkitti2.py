@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from twins_rt.data._io import check_task, instances_from_ids, read_indexed, read_rgb, read_unchanged, require_dir
+from twins_rt.data._io import (check_task, frame_number, instances_from_ids, names_tuple, read_indexed, read_rgb,
+                               read_unchanged, require_dir, same_size)
 
 VKITTI2_CLASSES: tuple[str, ...] = (
     "Terrain", "Sky", "Tree", "Vegetation", "Building", "Road", "GuardRail", "TrafficSign",
@@ -118,6 +119,8 @@ class VKITTI2(torch.utils.data.Dataset):
             raise ValueError(f"train_fraction: expected a value in [0, 1], got {train_fraction}")
         if frame_step < 1:
             raise ValueError(f"frame_step: expected >= 1, got {frame_step}")
+        scenes = names_tuple(scenes, "VKITTI2 scenes")
+        variations = names_tuple(variations, "VKITTI2 variations")
         self.semantic = semantic
         self.instances = instances
         self.items: list[tuple[Path, int]] = []
@@ -125,7 +128,7 @@ class VKITTI2(torch.utils.data.Dataset):
             for var in variations:
                 frames = require_dir(self.root / scene / var / "frames", "VKITTI2 frames")
                 rgb_dir = require_dir(frames / "rgb" / "Camera_0", "VKITTI2 rgb")
-                ids = sorted(int(f.stem.split("_")[1]) for f in rgb_dir.glob("rgb_*.jpg"))
+                ids = sorted(frame_number(f, r"rgb_(\d{5})\.jpg", "VKITTI2 rgb") for f in rgb_dir.glob("rgb_*.jpg"))
                 present = set(ids)
                 coll = [i for i in ids if i + 1 in present][::frame_step]
                 n_train = int(round(train_fraction * len(coll)))
@@ -143,26 +146,44 @@ class VKITTI2(torch.utils.data.Dataset):
     def __getitem__(self, index: int) -> dict:
         frames, i = self.items[index]
         cam0 = lambda mod, name: frames / mod / "Camera_0" / name  # noqa: E731
-        target = read_rgb(cam0("rgb", f"rgb_{i:05d}.jpg"), "VKITTI2 rgb")
+        ref = cam0("rgb", f"rgb_{i:05d}.jpg")
+        target = read_rgb(ref, "VKITTI2 rgb")
+        hw = tuple(target.shape[1:])
+
+        def check(path: Path, arr) -> None:
+            same_size("VKITTI2", ref, hw, path, tuple(arr.shape[-2:]) if torch.is_tensor(arr) else arr.shape[:2])
+
         sample: dict = {"target": target, "meta": {"dataset": "vkitti2", "name": f"{frames.parent}/{i:05d}"}}
         if self.task == "stereo":
-            sample["source"] = read_rgb(frames / "rgb" / "Camera_1" / f"rgb_{i:05d}.jpg", "VKITTI2 rgb (Camera_1)")
-            depth = read_unchanged(cam0("depth", f"depth_{i:05d}.png"), "VKITTI2 depth", dtype=np.uint16, channels=1)
+            src = frames / "rgb" / "Camera_1" / f"rgb_{i:05d}.jpg"
+            sample["source"] = read_rgb(src, "VKITTI2 rgb (Camera_1)")
+            check(src, sample["source"])
+            path = cam0("depth", f"depth_{i:05d}.png")
+            depth = read_unchanged(path, "VKITTI2 depth", dtype=np.uint16, channels=1)
+            check(path, depth)
             disp, valid = decode_depth(depth)
             sample["disparity"] = torch.from_numpy(disp)[None]
         else:
-            sample["source"] = read_rgb(cam0("rgb", f"rgb_{i + 1:05d}.jpg"), "VKITTI2 rgb (next frame)")
-            bgr = read_unchanged(cam0("forwardFlow", f"flow_{i:05d}.png"), "VKITTI2 forwardFlow", dtype=np.uint16, channels=3)
+            src = cam0("rgb", f"rgb_{i + 1:05d}.jpg")
+            sample["source"] = read_rgb(src, "VKITTI2 rgb (next frame)")
+            check(src, sample["source"])
+            path = cam0("forwardFlow", f"flow_{i:05d}.png")
+            bgr = read_unchanged(path, "VKITTI2 forwardFlow", dtype=np.uint16, channels=3)
+            check(path, bgr)
             flow, valid = decode_flow(bgr)
             sample["flow"] = torch.from_numpy(flow)
         sample["valid"] = torch.from_numpy(valid)[None]
         if self.semantic or self.instances:
-            bgr = read_unchanged(cam0("classSegmentation", f"classgt_{i:05d}.png"), "VKITTI2 classgt", dtype=np.uint8, channels=3)
+            path = cam0("classSegmentation", f"classgt_{i:05d}.png")
+            bgr = read_unchanged(path, "VKITTI2 classgt", dtype=np.uint8, channels=3)
+            check(path, bgr)
             sem = colors_to_train_ids(bgr[..., ::-1])
             if self.semantic:
                 sample["semantic"] = torch.from_numpy(sem)
             if self.instances:
-                ids = read_indexed(cam0("instanceSegmentation", f"instancegt_{i:05d}.png"), "VKITTI2 instancegt")
+                path = cam0("instanceSegmentation", f"instancegt_{i:05d}.png")
+                ids = read_indexed(path, "VKITTI2 instancegt")
+                check(path, ids)
                 inst = instances_from_ids(ids, sem)
                 keep = torch.tensor([int(l) in VKITTI2_THING_TRAIN_IDS for l in inst["labels"]], dtype=torch.bool)
                 sample["instances"] = {"masks": inst["masks"][keep], "labels": inst["labels"][keep]}
