@@ -62,7 +62,7 @@ def probe_profile(path: Path) -> dict:
     t, s = engine.example_inputs(seed=3)
     out = engine(t, s, clone=True)
     out2 = engine(t * 0.5 + 0.25, s, clone=True)  # replay with other inputs: not stale buffers
-    eager = engine._eager(engine._prepare(t, "target"), engine._prepare(s, "source"))
+    eager = engine.eager(t, s)
     key = "geometry"
     diff = (out[key][-1].float() - eager[key][-1].float()).abs().max().item()
     changed = (out2[key][-1].float() - out[key][-1].float()).abs().max().item()

@@ -150,3 +150,31 @@ def test_infer_command_writes_pngs_and_arrays(tmp_path, monkeypatch):
     assert (arrays["uncertainty"] > 0).all()
     img = cv2.imread(str(out / "disparity.png"))
     assert img.shape == (50, 100, 3)
+
+
+def test_compiled_engine_is_one_graph_and_matches_eager(monkeypatch):
+    """``compile = true``: the model call is compiled with the contexts entered outside it
+    (autocast inside a compiled function broke dynamo); with ``fullgraph=True`` any graph
+    break fails here. The ``eager`` dynamo backend keeps the test fast (inductor's own
+    compile of the same graph is exercised on the GPU by benchmarks/gpu_fastpath.sh)."""
+    import twins_rt.deploy.engine as engine_mod
+
+    calls = []
+    real_compile = torch.compile
+
+    def compile_fullgraph(model, **kw):
+        calls.append(model)
+        return real_compile(model, backend="eager", fullgraph=True, **kw)
+
+    monkeypatch.setattr(engine_mod.torch, "compile", compile_fullgraph)
+    torch.manual_seed(0)
+    prof = _profile(compile=True, precision="bf16", fused_lookup=True, backends={"corr_lookup_fused": "warp"})
+    model = build_model(prof, **SMALL)
+    eng = InferenceEngine(prof, model=model)
+    assert len(calls) == 1 and calls[0] is eng.model
+    t, s = eng.example_inputs()
+    out = eng(t, s)
+    ref = eng.eager(t, s)
+    for a, b in zip(out["geometry"], ref["geometry"]):
+        torch.testing.assert_close(a, b)
+    torch.testing.assert_close(out["pred_masks"], ref["pred_masks"])

@@ -102,7 +102,11 @@ class InferenceEngine:
             self.model.set_backend(None)  # per-op choices come from the profile's [backends]
         self.memory_format = torch.channels_last if profile.channels_last else torch.contiguous_format
         self.model.to(memory_format=self.memory_format)  # also undoes an earlier engine's channels-last
-        self._forward = torch.compile(self._eager) if profile.compile else self._eager
+        # torch.compile wraps the model call only: the contexts (inference mode, autocast, the
+        # per-op backend choices) are entered outside the compiled region, where dynamo reads
+        # them as guards (an autocast context entered inside a compiled function broke
+        # dynamo's tracing in torch 2.14); the kernels are custom ops, so the model is one graph.
+        self._model_call = torch.compile(self.model) if profile.compile else self.model
         # one captured graph per (input shape, dtype): (graph, static inputs, static outputs)
         self._graphs: dict[tuple, tuple[torch.cuda.CUDAGraph, tuple[torch.Tensor, torch.Tensor], dict]] = {}
         self._capture_stream: torch.cuda.Stream | None = None
@@ -121,9 +125,16 @@ class InferenceEngine:
             stack.enter_context(strict_fp32())
         return stack
 
-    def _eager(self, target: torch.Tensor, source: torch.Tensor) -> dict:
+    def eager(self, target: torch.Tensor, source: torch.Tensor) -> dict:
+        """One forward of the uncompiled model in the profile's contexts, no graph (a
+        reference for the compiled / captured paths)."""
         with self._context():
-            return self.model(target, source, iters=self.profile.iters)
+            return self.model(self._prepare(target, "target"), self._prepare(source, "source"),
+                              iters=self.profile.iters)
+
+    def _forward(self, target: torch.Tensor, source: torch.Tensor) -> dict:
+        with self._context():
+            return self._model_call(target, source, iters=self.profile.iters)
 
     def _prepare(self, images: torch.Tensor, name: str) -> torch.Tensor:
         if not isinstance(images, torch.Tensor) or images.dim() != 4 or images.shape[1] != 3:
