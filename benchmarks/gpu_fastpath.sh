@@ -18,16 +18,17 @@ fi
 [ -d .device/kernel-bundle-sm90 ] && export TWINS_RT_KERNEL_BUNDLE=$PWD/.device/kernel-bundle-sm90
 python3 -c "import torch; print('torch', torch.__version__, torch.cuda.get_device_name())" | tee -a "$work/device.txt"
 case "${PART:-1}" in
-  1)
+  1)  # in priority order: a short call still brings the essentials
     step 40 python3 benchmarks/autocast_parity.py --out "$work/autocast_parity.json"
-    step 110 python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
-    step 60 python3 benchmarks/capture_probe.py --out "$work/capture_probe.json" --profiles profiles/tiny-640x320.toml
-    step 120 $P profiles/tiny-640x320.toml profiles/large-640x320.toml --batches 8 --out "$work/profiles"
-    step 40 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320.toml --calls 3 --out "$work/bd-tiny-fp16.txt"
+    step 90 python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
+    step 150 $P profiles/tiny-640x320.toml profiles/large-640x320.toml --batches 8 --out "$work/profiles"
     step 150 $P profiles/tiny-640x320-compile.toml --no-reference --batches 8 --out "$work/profile-compile"
+    step 60 python3 benchmarks/cold_start.py --device cuda --bundle .device/kernel-bundle-sm90 --modules fused,linear_attention --out "$work/cold_start.json"
+    step 40 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320.toml --calls 3 --out "$work/bd-tiny-fp16.txt"
+    step 50 python3 benchmarks/capture_probe.py --out "$work/capture_probe.json" --profiles profiles/tiny-640x320.toml
     step 70 $P --backbones tiny,small,base,large --precision fp16 --cuda-graph --no-reference --out "$work/backbones-fp16-graph" ;;
   2)
-    step 150 python3 benchmarks/cold_start.py --device cuda --bundle .device/kernel-bundle-sm90 --out "$work/cold_start.json"
+    step 150 python3 benchmarks/cold_start.py --device cuda --bundle .device/kernel-bundle-sm90 --out "$work/cold_start_all.json"
     step 150 python3 -m twins_rt tune profiles/tiny-640x320.toml --passes 1 --runs 10 --out "$work/tune"
     step 120 python3 benchmarks/bench_ops.py --runs 20 --out "$work/ops"
     step 60 compute-sanitizer --tool memcheck --error-exitcode 3 python3 benchmarks/sanitize_warp.py > "$work/memcheck.txt" 2>&1
