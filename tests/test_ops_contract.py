@@ -210,3 +210,20 @@ def test_float32_coords_with_half_features(mode):
     ops.corr_lookup(pyr, coords, 2, mode=mode, backend="torch")  # accepted
     with pytest.raises(TypeError, match="or float32 for half-precision"):
         ops.corr_lookup_fused(f1.double(), f2.double(), coords, 2, 2, mode=mode)
+
+
+def test_backend_capabilities_are_fields_and_missing_ops_are_reasons():
+    import dataclasses
+
+    from twins_rt.ops._registry import BACKENDS, Backend
+
+    assert BACKENDS["warp"].graph_capturable and not BACKENDS["warp"].host_staged
+    assert not BACKENDS["opencl"].graph_capturable and BACKENDS["opencl"].host_staged
+    partial = dataclasses.replace(BACKENDS["warp"], name="warp", ops=("corr_volume",))
+    assert isinstance(partial, Backend)
+    reasons = partial.not_supported_reasons("linear_attention", torch.device("cpu"), torch.float32)
+    assert reasons == ["backend 'warp' does not implement linear_attention"]
+    with pytest.raises(ops.BackendError, match="does not implement linear_attention"):
+        partial.module("linear_attention")
+    assert partial.not_supported_reasons("corr_volume", torch.device("cpu"), torch.float32, mode="stereo",
+                                         shape=(1, 2, 3, 4)) == []

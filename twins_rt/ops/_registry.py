@@ -57,6 +57,10 @@ class Backend:
 
     ``probe`` returns ``None`` when the runtime is usable, else a reason with a fix.
     ``dtypes`` maps a device type (``"cpu"``, ``"cuda"``) to the dtypes accepted there.
+    ``ops`` are the ops this backend implements (a launcher module
+    ``twins_rt/ops/<op>/<name>.py`` each); an op outside it is a reason, not an import error.
+    ``graph_capturable``: its CUDA work can be recorded in a CUDA graph (no host round trip).
+    ``host_staged``: CUDA tensors are copied through host memory around each kernel.
     """
 
     name: str
@@ -64,6 +68,9 @@ class Backend:
     probe: Callable[[], str | None]
     description: str = ""
     tolerance: dict[torch.dtype, tuple[float, float]] = field(default_factory=dict)
+    ops: tuple[str, ...] = OPS
+    graph_capturable: bool = True
+    host_staged: bool = False
 
     @property
     def devices(self) -> tuple[str, ...]:
@@ -76,6 +83,8 @@ class Backend:
         """The launcher module of this backend for ``op`` (``twins_rt.ops.<folder>.<name>``)."""
         if op not in OPS:
             raise ValueError(f"op must be one of {OPS}, got {op!r}")
+        if op not in self.ops:
+            raise BackendError(f"backend {self.name!r} does not implement {op} (it implements {list(self.ops)})")
         return importlib.import_module(f"twins_rt.ops.{op}.{self.name}")
 
     def not_supported_reasons(self, op: str, device: torch.device, dtype: torch.dtype,
@@ -83,6 +92,8 @@ class Backend:
         reason = self.unavailable_reason()
         if reason is not None:
             return [reason]
+        if op not in self.ops:
+            return [f"backend {self.name!r} does not implement {op}"]
         reasons = []
         if device.type not in self.dtypes:
             reasons.append(f"device {device.type!r} not supported (supports {list(self.dtypes)})")
@@ -90,11 +101,12 @@ class Backend:
             names = [str(d).removeprefix("torch.") for d in self.dtypes[device.type]]
             reasons.append(f"dtype {str(dtype).removeprefix('torch.')} not supported on "
                            f"{device.type} (supports {names})")
-        if (self.name == "opencl" and device.type == "cuda" and torch.cuda.is_available()
+        if (not self.graph_capturable and device.type == "cuda" and torch.cuda.is_available()
                 and torch.cuda.is_current_stream_capturing()):
-            reasons.append("OpenCL stages CUDA tensors through host memory, which a CUDA-graph capture "
-                           "cannot record; use warp or torch inside graphs")
-        if reasons or self.name == "torch":
+            staged = " stages CUDA tensors through host memory, which" if self.host_staged else ""
+            reasons.append(f"backend {self.name!r}{staged} cannot be recorded by a CUDA-graph capture; "
+                           f"use {' or '.join(b for b, v in BACKENDS.items() if v.graph_capturable)} inside graphs")
+        if reasons or self.name == "torch":  # the reference has no launcher modules to ask
             return reasons
         limits = getattr(self.module(op), "unsupported", None)
         if limits is not None:
@@ -156,6 +168,8 @@ BACKENDS: dict[str, Backend] = {
         dtypes={"cpu": _F32_64, "cuda": (torch.float32,)},
         probe=_probe_opencl,
         description="OpenCL C kernels (PoCL on the CPU; the GPU's OpenCL via host copies)",
+        graph_capturable=False,
+        host_staged=True,
     ),
 }
 
