@@ -19,7 +19,8 @@ How each command is run (``RUNS`` below; a README command missing from it fails
   command gets the scale flags of ``tests/test_train.py`` appended (``SCALE``: timm's
   ConvNeXt-atto backbone, one-layer decoders, 2 iterations, 32x64 crop with 3 scenes of
   that size, 64 loss points). The max-minutes command is an alternative to the first one
-  (not a sequel: it writes the same ``runs/sup``), so it runs in its own folder.
+  and writes its own ``runs/sup-30min`` (``--out`` into a folder holding a run is refused
+  without ``--resume`` / ``--overwrite``, issue 11 item 2), so all run in one folder.
 - ``twins-rt eval`` runs exactly as written, on the checkpoint the (scaled) first command
   wrote (the model and scene size come from the checkpoint).
 - ``torchrun --nproc-per-node 2 -m twins_rt train ...`` (a template: ``...``) is not run
@@ -55,8 +56,8 @@ RUNS: dict[str, tuple[str, list[str] | None, str | None]] = {
     "twins-rt check": ("as written", ["check"], "main"),
     "twins-rt train --steps 200 --backbone tiny --out runs/sup":
         ("scaled", ["train", "--steps", "2", "--backbone", "tiny", "--out", "runs/sup", *SCALE], "main"),
-    "twins-rt train --steps 20000 --max-minutes 30 --out runs/sup":
-        ("scaled", ["train", "--steps", "20000", "--max-minutes", "0.05", "--out", "runs/sup", *SCALE], "budget"),
+    "twins-rt train --steps 20000 --max-minutes 30 --out runs/sup-30min":
+        ("scaled", ["train", "--steps", "20000", "--max-minutes", "0.05", "--out", "runs/sup-30min", *SCALE], "main"),
     "twins-rt train --mode semi --init runs/sup/checkpoint_last.pt --out runs/semi":
         ("scaled", ["train", "--mode", "semi", "--init", "runs/sup/checkpoint_last.pt", "--out", "runs/semi",
                     "--steps", "2", *SCALE], "main"),
@@ -120,8 +121,8 @@ def _log(path: Path) -> list[dict]:
 
 
 def test_readme_commands_in_order(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys) -> None:
-    """The README's sequence in one folder (the max-minutes alternative in its own); see the module docstring."""
-    folders = {"main": tmp_path / "main", "budget": tmp_path / "budget"}
+    """The README's sequence in one folder; see the module docstring."""
+    folders = {"main": tmp_path / "main"}
     for folder in folders.values():
         folder.mkdir()
     for cmd in readme_commands():
@@ -132,14 +133,14 @@ def test_readme_commands_in_order(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
         rc = cli.main(argv)
         assert rc == 0, f"{cmd!r} ({how}: twins-rt {' '.join(argv)}) exited with {rc}"
 
-    main, budget = folders["main"], folders["budget"]
+    main = folders["main"]
     sup = _log(main / "runs/sup/log.jsonl")
     assert (main / "runs/sup/checkpoint_last.pt").is_file() and max(r.get("step", 0) for r in sup) == 2
     semi = _log(main / "runs/semi/log.jsonl")
     assert (main / "runs/semi/checkpoint_last.pt").is_file() and max(r.get("step", 0) for r in semi) == 2
-    stopped = _log(budget / "runs/sup/log.jsonl")
+    stopped = _log(main / "runs/sup-30min/log.jsonl")
     last_step = max(r.get("step", 0) for r in stopped)
-    assert 1 <= last_step < 20000 and (budget / "runs/sup/checkpoint_last.pt").is_file()  # the budget stopped it
+    assert 1 <= last_step < 20000 and (main / "runs/sup-30min/checkpoint_last.pt").is_file()  # the budget stopped it
     metrics = json.loads((main / "runs/sup/eval/metrics.json").read_text())
     assert "epe" in {k.lower() for k in metrics}, sorted(metrics)
 

@@ -15,6 +15,25 @@ import sys
 from collections.abc import Sequence
 
 import twins_rt.commands as _commands
+from twins_rt.errors import TwinsError
+
+#: what the command line reports as one line (exit 2) instead of a traceback: the project's own
+#: errors (all ValueErrors; plain ValueErrors from argument checks elsewhere too) and OSError
+#: problems with the input or output files (undecodable image, read-only or full folder)
+EXPECTED = (TwinsError, ValueError, OSError)
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line ``twins-rt <command>: error: ...`` (exit 2), like every other error."""
+
+    def error(self, message: str):  # noqa: D102 (argparse API)
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def one_line(exc: BaseException) -> str:
+    """The message of ``exc`` on one line (tracebacks and multi-line messages folded)."""
+    text = " ".join(part.strip() for part in str(exc).splitlines() if part.strip())
+    return text or type(exc).__name__
 
 
 def _command_modules():
@@ -24,7 +43,7 @@ def _command_modules():
 
 
 def build_parser() -> tuple[argparse.ArgumentParser, dict]:
-    parser = argparse.ArgumentParser(prog="twins-rt", description="TwInS runtime: kernels, model, tools")
+    parser = _Parser(prog="twins-rt", description="TwInS runtime: kernels, model, tools")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     handlers = {}
@@ -37,18 +56,25 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser, handlers = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args, extra = parser.parse_known_args(argv)
+    except SystemExit as exc:  # --help (0) or a usage error (2, one line already printed)
+        return exc.code if isinstance(exc.code, int) else 2
+    if extra:  # reported by the command's name, like its other errors
+        prog = f"twins-rt {args.command}" if args.command else "twins-rt"
+        print(f"{prog}: error: unrecognized arguments: {' '.join(extra)} (see {prog} --help)", file=sys.stderr)
+        return 2
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s")
     if args.command is None:
         parser.print_help()
         return 2
     try:
         return int(handlers[args.command](args) or 0)
-    except (ValueError, FileNotFoundError) as exc:
-        # bad input (a profile key, a shape, a missing file): the message names it; -v for the traceback
+    except EXPECTED as exc:
+        # bad input (a profile key, a shape, a missing or unreadable file): the message names it; -v for the traceback
         if args.verbose:
             raise
-        print(f"twins-rt {args.command}: error: {exc}", file=sys.stderr)
+        print(f"twins-rt {args.command}: error: {one_line(exc)}", file=sys.stderr)
         return 2
 
 

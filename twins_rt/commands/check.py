@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from twins_rt.errors import ConfigError
 
 import torch
 
@@ -36,19 +37,19 @@ def run(args: argparse.Namespace) -> int:
     devices = _split(args.devices) or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
     for d in devices:
         if d not in ("cpu", "cuda"):
-            raise SystemExit(f"--devices: expected cpu and/or cuda, got {d!r}")
+            raise ConfigError(f"--devices: expected cpu and/or cuda, got {d!r}")
         if d == "cuda" and not torch.cuda.is_available():
-            raise SystemExit("--devices cuda: torch sees no CUDA device here")
+            raise ConfigError("--devices cuda: torch sees no CUDA device here")
     dtypes = None
     if args.dtypes:
         bad = [n for n in _split(args.dtypes) if n not in _DTYPES]
         if bad:
-            raise SystemExit(f"--dtypes: expected names from {sorted(_DTYPES)}, got {bad}")
+            raise ConfigError(f"--dtypes: expected names from {sorted(_DTYPES)}, got {bad}")
         dtypes = {d: tuple(_DTYPES[n] for n in _split(args.dtypes)) for d in devices}
     for name, valid in (("--backends", list(ops.BACKENDS)), ("--ops", list(ops.OPS))):
         given = _split(getattr(args, name[2:]))
         if given and any(g not in valid for g in given):
-            raise SystemExit(f"{name}: expected names from {valid}, got {given}")
+            raise ConfigError(f"{name}: expected names from {valid}, got {given}")
     rows = verify.run_matrix(devices=devices, backends=_split(args.backends), dtypes=dtypes,
                              ops_filter=_split(args.ops))
     table = verify.format_table(rows)

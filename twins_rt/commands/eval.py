@@ -13,6 +13,7 @@ import logging
 import math
 
 from twins_rt.commands.train import add_data_arguments, add_model_arguments, data_overrides, merge, model_overrides
+from twins_rt.errors import ConfigError
 
 NAME = "eval"
 HELP = "evaluate a checkpoint: EPE/D1, mIoU/mFSc, mAP/AP50 as JSON; colour maps, overlays, uncertainty and pseudo-label pictures"
@@ -21,7 +22,8 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", help="checkpoint written by `twins-rt train` (or a bare state dict)")
+    p.add_argument("--checkpoint", help="checkpoint written by `twins-rt train`, or a bare state dict "
+                   "(model.state_dict() saved with torch.save; the model settings then come from the flags)")
     p.add_argument("--teacher", action="store_true", help="evaluate the checkpoint's EMA teacher")
     p.add_argument("--out", help="folder for metrics.json and pictures/")
     p.add_argument("--pictures", type=int, default=4, help="number of images to draw (0: none)")
@@ -39,9 +41,19 @@ def run(args: argparse.Namespace) -> int:
 
     from twins_rt.data.registry import DataConfig, build_dataset
     from twins_rt.eval.runner import EvalConfig, evaluate
+    from twins_rt._state import load_state_checked
     from twins_rt.train.checkpoint import load_checkpoint, model_state
-    from twins_rt.train.config import ModelConfig
+    from twins_rt.train.config import ModelConfig, validate_data_config
     from twins_rt.train.loop import build_model
+
+    for name in ("batch_size", "pictures", "max_samples"):
+        v = getattr(args, name)
+        if v is not None and v < (0 if name == "pictures" else 1):
+            raise ConfigError(f"--{name.replace('_', '-')}: expected an integer >= {0 if name == 'pictures' else 1}, got {v}")
+    if not (math.isfinite(args.alpha) and 0.0 <= args.alpha < 1.0):
+        raise ConfigError(f"--alpha: expected a value in [0, 1), got {args.alpha}")
+    if args.device is not None and args.device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"--device {args.device}: torch sees no CUDA device here; use --device cpu")
 
     state, model_d, data_d = None, ModelConfig().__dict__.copy(), DataConfig(split="val").__dict__.copy()
     if args.checkpoint:
@@ -55,16 +67,22 @@ def run(args: argparse.Namespace) -> int:
         data_d["task"] = model_d["geometry"]
     if model_d["parsing"] == "instance":
         data_d["instances"] = True
+    for name, d, cls in (("model", model_d, ModelConfig), ("data", data_d, DataConfig)):
+        unknown = sorted(set(d) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise ConfigError(f"{name} settings{f' of {args.checkpoint}' if args.checkpoint else ''}: unknown key(s) {unknown}")
     mc, dc = ModelConfig(**model_d), DataConfig(**data_d)
+    mc.validate("model")
+    validate_data_config(dc, "data")
     dataset = build_dataset(dc)
     model = build_model(mc, dataset)
     if state is not None:
         if args.teacher:
             if state.get("teacher") is None:
-                raise SystemExit(f"--teacher: {args.checkpoint} has no EMA teacher (not a semi-supervised checkpoint)")
-            model.load_state_dict(state["teacher"])
+                raise ConfigError(f"--teacher: {args.checkpoint} has no EMA teacher (not a semi-supervised checkpoint)")
+            load_state_checked(model, state["teacher"], f"--checkpoint {args.checkpoint} (teacher)")
         else:
-            model.load_state_dict(model_state(state))
+            load_state_checked(model, model_state(state), f"--checkpoint {args.checkpoint}")
     else:
         log.warning("no --checkpoint: evaluating a randomly initialised model")
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")

@@ -16,6 +16,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from twins_rt.errors import ConfigError
+
 NAME = "profile"
 HELP = "time TwInS per deployment profile or per backbone; JSON + markdown table + PNG plot"
 
@@ -78,7 +80,11 @@ def run(args: argparse.Namespace) -> int:
                                      backends=backends, fused_lookup=args.geometry == "flow",
                                      cuda_graph=args.cuda_graph, device=device))
     if not profiles:
-        raise SystemExit("twins-rt profile: give PROFILE files and/or --backbones")
+        raise ConfigError("twins-rt profile: give PROFILE files and/or --backbones")
+    from twins_rt.deploy.infer import check_device
+
+    for prof in profiles:
+        check_device(prof, args.device)
     # an fp32 eager profile is its own reference
     eager_fp32 = all(p.precision == "fp32" and not p.cuda_graph and not p.compile for p in profiles)
     results = profile_deployments(profiles, device=args.device, reference=not (args.no_reference or eager_fp32),

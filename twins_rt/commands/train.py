@@ -10,6 +10,8 @@ import argparse
 import json
 import logging
 
+from twins_rt.errors import ConfigError
+
 NAME = "train"
 HELP = "train TwInS (supervised or semi-supervised with an EMA teacher); synthetic data by default"
 
@@ -23,7 +25,9 @@ def parse_kv(items: list[str] | None, flag: str) -> dict:
     out = {}
     for item in items or []:
         if "=" not in item:
-            raise SystemExit(f"{flag}: expected KEY=VALUE, got {item!r}")
+            raise ConfigError(f"{flag}: expected KEY=VALUE, got {item!r}")
+        if not item.split("=", 1)[0].strip():
+            raise ConfigError(f"{flag}: expected a KEY before '=', got {item!r}")
         k, v = item.split("=", 1)
         try:
             out[k] = json.loads(v)
@@ -93,7 +97,7 @@ _SCALARS = {
     "alpha": "alpha", "ema_decay": "ema_decay", "out": "out_dir", "resume": "resume", "init": "init",
     "log_interval": "log_interval", "checkpoint_interval": "checkpoint_interval", "keep_every": "keep_every",
     "seed": "seed", "workers": "num_workers", "device": "device", "grad_clip": "grad_clip", "schedule": "schedule",
-    "amp": "amp", "progress": "progress", "max_minutes": "max_minutes",
+    "amp": "amp", "progress": "progress", "max_minutes": "max_minutes", "overwrite": "overwrite",
 }
 
 
@@ -112,8 +116,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--alpha", type=float, help="pseudo-label confidence percentile (semi mode)")
     p.add_argument("--ema-decay", type=float)
     p.add_argument("--no-amp", dest="amp", action="store_false", default=None, help="float32 on GPU")
-    p.add_argument("--out", help="output folder (checkpoints, log.jsonl, loss_curve.png)")
-    p.add_argument("--resume", help="checkpoint to resume (same state: model, optimiser, scaler, teacher, step, RNG)")
+    p.add_argument("--out", help="output folder (checkpoints, log.jsonl, loss_curve.png); one that holds a run "
+                   "is refused unless --resume or --overwrite is given")
+    p.add_argument("--overwrite", action="store_true", default=None,
+                   help="replace the run in --out (its checkpoint_last.pt and log.jsonl) instead of refusing")
+    p.add_argument("--resume", help="checkpoint to resume (same state: model, optimiser, scaler, teacher, step, RNG); "
+                   "--lr / --weight-decay given with it win over the checkpoint's")
     p.add_argument("--init", help="weights to start from (e.g. the supervised teacher for --mode semi)")
     p.add_argument("--log-interval", type=int)
     p.add_argument("--checkpoint-interval", type=int)
@@ -134,9 +142,19 @@ def build_config(args: argparse.Namespace):
     from twins_rt.train.config import TrainConfig
 
     base = TrainConfig().to_dict()
+    # the scene size TrainConfig derives for its default synthetic data is not a setting: derived again below
+    # for the final crop (and a real dataset given by a flag or profile must not inherit it)
+    base["data"]["options"].pop("size", None)
     if args.config:
         with open(args.config, "rb") as f:
-            base = merge(base, tomllib.load(f))
+            try:
+                profile = tomllib.load(f)
+            except tomllib.TOMLDecodeError as exc:
+                raise ConfigError(f"--config {args.config}: not valid TOML: {exc}") from exc
+        for key in ("model", "data"):
+            if key in profile and not isinstance(profile[key], dict):
+                raise ConfigError(f"--config {args.config}: [{key}] must be a table, got {profile[key]!r}")
+        base = merge(base, profile)
     over = {field: getattr(args, attr) for attr, field in _SCALARS.items() if getattr(args, attr) is not None}
     if args.crop is not None:
         over["crop"] = list(args.crop)
@@ -150,7 +168,12 @@ def build_config(args: argparse.Namespace):
     d = merge(base, over)
     if "geometry" in d["model"] and "task" not in over["data"] and args.config is None:
         d["data"]["task"] = d["model"]["geometry"]
-    return TrainConfig.from_dict(d)
+    try:
+        return TrainConfig.from_dict(d)
+    except ConfigError as exc:
+        if args.config:  # the field may come from the profile or a flag: name both sources
+            raise ConfigError(f"{exc} (settings from --config {args.config} and the flags)") from exc
+        raise
 
 
 def run(args: argparse.Namespace) -> int:

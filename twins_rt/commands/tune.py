@@ -33,7 +33,12 @@ def run(args: argparse.Namespace) -> int:
 
     import torch
 
+    from twins_rt.deploy.infer import check_device, check_weights
+
     profile = load_profile(args.profile)
+    check_device(profile, args.device)
+    if args.weights is not None:
+        check_weights(profile, args.weights)
     tol = Tolerance(geometry_mean_px=args.geometry_mean_px, geometry_max_px=args.geometry_max_px,
                     segmentation_agreement=args.segmentation_agreement)
     result = tune(profile, device=args.device, weights=args.weights, tolerance=tol, try_compile=args.try_compile,

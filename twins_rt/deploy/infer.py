@@ -18,8 +18,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from twins_rt.deploy.engine import InferenceEngine
-from twins_rt.deploy.profile import DeployProfile
+from twins_rt._state import check_state_fits, read_state_dict
+from twins_rt.deploy.engine import InferenceEngine, build_model
+from twins_rt.deploy.profile import DeployProfile, ProfileError
 
 
 def read_image(path: str | Path) -> torch.Tensor:
@@ -29,10 +30,29 @@ def read_image(path: str | Path) -> torch.Tensor:
     return read_rgb(Path(path), "image")
 
 
+def check_device(profile: DeployProfile, device: str | None) -> None:
+    """ProfileError (one line) when the profile or ``--device`` asks for CUDA where torch sees none."""
+    dev = torch.device(device or profile.device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ProfileError(f"profile {profile.name!r}: device {str(dev)!r} (from "
+                           f"{'--device' if device else 'the profile key device'}), but torch sees no CUDA device "
+                           "here; use a CPU profile (profiles/cpu-tiny.toml) or --device cpu")
+
+
+def check_weights(profile: DeployProfile, weights: str | Path) -> None:
+    """CheckpointError naming ``weights`` and the first mismatching keys when the file does not fit the
+    profile's model (another backbone, class count or task); checked against the model built on the
+    meta device (no memory, no initialisation)."""
+    with torch.device("meta"):
+        shapes = build_model(profile)
+    check_state_fits(shapes, read_state_dict(weights), f"--weights {weights}")
+
+
 def infer_pair(profile: DeployProfile, target: str | Path, source: str | Path, out_dir: str | Path, *,
                weights: str | Path | None = None, device: str | None = None) -> dict[str, Path]:
     from twins_rt.eval import visualize as vis
 
+    check_device(profile, device)
     t_img, s_img = read_image(target), read_image(source)
     if t_img.shape != s_img.shape:
         raise ValueError(f"source {source} must have the size of target {target} {tuple(t_img.shape[1:])}, "
@@ -40,6 +60,8 @@ def infer_pair(profile: DeployProfile, target: str | Path, source: str | Path, o
     h0, w0 = t_img.shape[1:]
     size = (profile.height, profile.width)
     prof = profile.replace(batch=1)
+    if weights is not None:
+        check_weights(prof, weights)
     engine = InferenceEngine(prof, weights=weights, device=device)
     batch = [F.interpolate(x[None], size=size, mode="bilinear", align_corners=False) for x in (t_img, s_img)]
     out = engine(*batch, clone=True)

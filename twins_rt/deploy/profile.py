@@ -27,11 +27,13 @@ came. Example (``profiles/tiny-640x320.toml``)::
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from twins_rt.errors import TwinsError
 from twins_rt.ops import BACKENDS, OPS
 
 # The paper's four, then timm's small ConvNeXts (atto .. nano) for CPU smoke runs and tests.
@@ -39,7 +41,11 @@ BACKBONES = ("tiny", "small", "base", "large", "atto", "femto", "pico", "nano")
 PRECISIONS = ("fp32", "fp16", "bf16")
 
 
-class ProfileError(ValueError):
+#: the model compares refinement iterations (uncertainty head): ``forward`` needs iters >= 2
+MIN_ITERS = 2
+
+
+class ProfileError(TwinsError):
     """A deployment profile is malformed; the message names the key."""
 
 
@@ -62,6 +68,16 @@ class DeployProfile:
     compile: bool = False
     channels_last: bool = False
     device: str = "cuda"
+
+    def __post_init__(self) -> None:
+        # numeric fields of a profile built directly (load_profile / profile_from_dict check every key first)
+        src = f"DeployProfile {self.name!r}"
+        _int(src, "num_classes", self.num_classes, 1)
+        _int(src, "batch", self.batch, 1)
+        _int(src, "iters", self.iters, MIN_ITERS)
+        _expect(src, "size", self.size, isinstance(self.size, (list, tuple)) and len(self.size) == 2
+                and all(isinstance(v, int) and not isinstance(v, bool) and v >= 32 and v % 32 == 0 for v in self.size),
+                "(width, height), positive multiples of 32")
 
     @property
     def width(self) -> int:
@@ -86,17 +102,29 @@ class DeployProfile:
             lines.append(f"{f.name} = {_toml_value(getattr(self, f.name))}")
         lines.append("")
         lines.append("[backends]")
-        lines += [f"{op} = {_toml_value(b)}" for op, b in sorted(self.backends.items())]
+        lines += [f"{_toml_key(op)} = {_toml_value(b)}" for op, b in sorted(self.backends.items())]
         return "\n".join(lines) + "\n"
+
+
+#: TOML basic-string escapes; other control characters are written as \uXXXX
+_TOML_ESCAPES = {"\\": "\\\\", '"': '\\"', "\n": "\\n", "\t": "\\t", "\r": "\\r", "\b": "\\b", "\f": "\\f"}
+
+
+def _toml_key(k: str) -> str:
+    """A bare TOML key when it can be one, else a quoted key."""
+    return k if k and all(c.isascii() and (c.isalnum() or c in "_-") for c in k) else _toml_value(k)
 
 
 def _toml_value(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
+    if isinstance(v, float) and not math.isfinite(v):
+        return "nan" if v != v else ("inf" if v > 0 else "-inf")
     if isinstance(v, (int, float)):
         return repr(v)
     if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return '"' + "".join(_TOML_ESCAPES.get(c) or (f"\\u{ord(c):04x}" if ord(c) < 0x20 or ord(c) == 0x7F else c)
+                             for c in v) + '"'
     if isinstance(v, (tuple, list)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     raise TypeError(f"cannot write {type(v).__name__} to TOML")
@@ -149,7 +177,7 @@ def profile_from_dict(data: dict[str, Any], *, source: str = "<profile>") -> Dep
         w, h = (_int(source, "size", v, 32) for v in size)
         _expect(source, "size", size, w % 32 == 0 and h % 32 == 0, "[width, height] with multiples of 32")
         kw["size"] = (w, h)
-    for key, minimum in (("batch", 1), ("iters", 1)):
+    for key, minimum in (("batch", 1), ("iters", MIN_ITERS)):
         if key in data:
             kw[key] = _int(source, key, data[key], minimum)
     if "precision" in data:
