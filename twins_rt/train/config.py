@@ -26,17 +26,91 @@ crops 512x256 (W x H), batch 2 in total. Decisions where the paper is silent:
   (the random crop is then the whole scene); the size is written into ``data.options``, so
   checkpoints and ``twins-rt eval`` see it. An explicit ``size`` smaller than the crop is
   refused by ``validate`` naming both.
+- Every field is checked at construction (:meth:`TrainConfig.validate`): type, range and
+  finiteness, raising :class:`~twins_rt.errors.ConfigError` (a ``ValueError``) that names
+  the field, what was expected and what came. ``[model]`` / ``[data]`` tables and
+  ``model.options`` (TwinsConfig fields) with unknown keys or values of the wrong type are
+  refused the same way.
+- ``out_dir`` holding a run (``checkpoint_last.pt`` or a non-empty ``log.jsonl``) is refused
+  unless ``resume`` is given (continue it) or ``overwrite = True`` (replace it).
+- ``resume`` with a new ``lr`` / ``weight_decay`` / ``eps``: the config wins. The optimiser
+  moments, the step and the schedule position come from the checkpoint; the hyperparameters
+  are this config's (the schedule is applied to the new ``lr``), and the log records them.
 """
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
-from twins_rt.data.registry import DataConfig
+from twins_rt.data.registry import DATASETS, DataConfig
+from twins_rt.errors import ConfigError
 
 MODES = ("supervised", "semi")
+
+
+def _need(ok: bool, name: str, expected: str, got) -> None:
+    if not ok:
+        raise ConfigError(f"{name}: expected {expected}, got {got!r}")
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_real(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _finite(v) -> bool:
+    return _is_real(v) and math.isfinite(v)
+
+
+def _type_ok(value, hint: str) -> bool:
+    """Does ``value`` fit the (string) annotation ``hint`` of a TwinsConfig field?"""
+    alts = [a.strip() for a in hint.split("|")]
+    for a in alts:
+        if a == "None" and value is None:
+            return True
+        if a == "int" and _is_int(value):
+            return True
+        if a == "float" and _finite(value):
+            return True
+        if a == "bool" and isinstance(value, bool):
+            return True
+        if a == "str" and isinstance(value, str):
+            return True
+        if a.startswith("tuple[int") and isinstance(value, (list, tuple)) and all(_is_int(x) for x in value):
+            return True
+    return False
+
+
+def _table(value, cls, name: str):
+    """A ``[model]`` / ``[data]`` table (dict) -> ``cls``; unknown keys are refused by name."""
+    if isinstance(value, cls):
+        return value
+    _need(isinstance(value, dict), name, f"a {cls.__name__} or a table of its fields", value)
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(value) - known)
+    if unknown:
+        raise ConfigError(f"{name}: unknown key(s) {unknown}; valid: {sorted(known)}")
+    return cls(**value)
+
+
+def validate_data_config(d: DataConfig, p: str = "DataConfig") -> None:
+    """Types of every :class:`DataConfig` field (the dataset checks its own options)."""
+    _need(d.name in DATASETS, f"{p}.name", f"one of {DATASETS}", d.name)
+    _need(d.root is None or (isinstance(d.root, str) and d.root.strip() != ""), f"{p}.root",
+          "None or a folder path", d.root)
+    _need(isinstance(d.split, str), f"{p}.split", "'train', 'val', 'all' or 'test'", d.split)
+    _need(d.task in ("stereo", "flow"), f"{p}.task", "'stereo' or 'flow'", d.task)
+    for key in ("semantic", "instances"):
+        _need(isinstance(getattr(d, key), bool), f"{p}.{key}", "true or false", getattr(d, key))
+    _need(d.geometry_labels is None or isinstance(d.geometry_labels, bool), f"{p}.geometry_labels",
+          "None, true or false", d.geometry_labels)
+    _need(isinstance(d.options, dict), f"{p}.options", "a table of dataset arguments", d.options)
 
 
 @dataclass
@@ -52,6 +126,33 @@ class ModelConfig:
     backend: str | None = None
     iters: int = 12
     options: dict = field(default_factory=dict)
+
+    def validate(self, prefix: str = "ModelConfig") -> None:
+        """Types and ranges of every field; ``options`` keys and value types against TwinsConfig."""
+        from twins_rt.models.config import TwinsConfig
+
+        for key in ("backbone", "geometry", "parsing"):
+            _need(isinstance(getattr(self, key), str), f"{prefix}.{key}", "a string", getattr(self, key))
+        _need(self.geometry in ("stereo", "flow"), f"{prefix}.geometry", "'stereo' or 'flow'", self.geometry)
+        _need(self.parsing in ("semantic", "instance"), f"{prefix}.parsing", "'semantic' or 'instance'", self.parsing)
+        _need(self.num_classes is None or (_is_int(self.num_classes) and self.num_classes >= 1), f"{prefix}.num_classes",
+              "None or an integer >= 1", self.num_classes)
+        _need(self.backend is None or isinstance(self.backend, str), f"{prefix}.backend", "None or a backend name", self.backend)
+        _need(_is_int(self.iters) and self.iters >= 2, f"{prefix}.iters",
+              "an integer >= 2 (the uncertainty compares iterations)", self.iters)
+        _need(isinstance(self.options, dict), f"{prefix}.options", "a table of TwinsConfig fields", self.options)
+        hints = {f.name: f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+                 for f in fields(TwinsConfig)}
+        own = {"backbone", "geometry", "parsing", "num_classes", "backend"}
+        unknown = sorted(k for k in self.options if k not in hints or k in own)
+        if unknown:
+            raise ConfigError(f"{prefix}.options: unknown key(s) {unknown} (--model-opt); valid: "
+                              f"{sorted(set(hints) - own)}; backbone, geometry, parsing, num_classes and backend "
+                              "are fields of their own")
+        for k, v in self.options.items():
+            hint = hints[k]
+            what = "a path string or None" if k == "pretrained" else hint.replace("|", "or")
+            _need(_type_ok(v, hint), f"{prefix}.options.{k}", what, v)
 
 
 @dataclass
@@ -89,13 +190,14 @@ class TrainConfig:
     device: str | None = None
     progress: bool = True
     find_unused_parameters: bool = True
+    overwrite: bool = False
 
     def __post_init__(self) -> None:
-        if isinstance(self.model, dict):
-            self.model = ModelConfig(**self.model)
-        if isinstance(self.data, dict):
-            self.data = DataConfig(**self.data)
+        self.model = _table(self.model, ModelConfig, "TrainConfig.model")
+        self.data = _table(self.data, DataConfig, "TrainConfig.data")
         if self.crop is not None:
+            _need(isinstance(self.crop, (list, tuple)) and len(self.crop) == 2 and all(_is_int(c) for c in self.crop),
+                  "TrainConfig.crop", "None or (H, W), two integers", self.crop)
             self.crop = (int(self.crop[0]), int(self.crop[1]))
         if self.data.name == "synthetic" and self.crop is not None and "size" not in self.data.options:
             # rendered scenes follow the crop (module docstring); a copy, the caller's DataConfig is untouched
@@ -104,28 +206,77 @@ class TrainConfig:
 
     def validate(self) -> None:
         def need(ok: bool, name: str, expected: str, got) -> None:
-            if not ok:
-                raise ValueError(f"TrainConfig.{name}: expected {expected}, got {got!r}")
+            _need(ok, f"TrainConfig.{name}", expected, got)
+
+        def integer(name: str, minimum: int, *, optional: bool = False) -> None:
+            v = getattr(self, name)
+            need((optional and v is None) or (_is_int(v) and v >= minimum), name,
+                 ("None or " if optional else "") + f"an integer >= {minimum}", v)
+
+        def real(name: str, lo: float, *, lo_open: bool, hi: float | None = None, hi_open: bool = False,
+                 optional: bool = False) -> None:
+            v = getattr(self, name)
+            if optional and v is None:
+                return
+            ok = _finite(v) and (v > lo if lo_open else v >= lo)
+            if hi is not None:
+                ok = ok and (v < hi if hi_open else v <= hi)
+            rng = f"{'>' if lo_open else '>='} {lo:g}" if hi is None else \
+                f"in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+            need(ok, name, ("None or " if optional else "") + f"a finite number {rng}", v)
+
+        def flag(name: str) -> None:
+            need(isinstance(getattr(self, name), bool), name, "true or false", getattr(self, name))
+
+        def text(name: str, *, optional: bool = False) -> None:
+            v = getattr(self, name)
+            need((optional and v is None) or (isinstance(v, str) and v.strip() != ""), name,
+                 ("None or " if optional else "") + "a non-empty string", v)
 
         need(self.mode in MODES, "mode", f"one of {MODES}", self.mode)
-        need(self.steps >= 0, "steps", ">= 0", self.steps)
-        need(self.max_minutes is None or self.max_minutes > 0, "max_minutes", "None or > 0", self.max_minutes)
-        need(self.batch_size >= 1, "batch_size", ">= 1", self.batch_size)
-        need(self.lr > 0, "lr", "> 0", self.lr)
+        integer("steps", 0)
+        real("max_minutes", 0.0, lo_open=True, optional=True)
+        integer("batch_size", 1)
+        real("lr", 0.0, lo_open=True)
+        real("weight_decay", 0.0, lo_open=False)
+        real("eps", 0.0, lo_open=True)
         need(self.schedule in ("constant", "onecycle"), "schedule", "'constant' or 'onecycle'", self.schedule)
-        need(0.0 <= self.alpha < 1.0, "alpha", "a value in [0, 1)", self.alpha)
-        need(0.0 <= self.ema_decay <= 1.0, "ema_decay", "a value in [0, 1]", self.ema_decay)
+        real("grad_clip", 0.0, lo_open=True)
+        real("alpha", 0.0, lo_open=False, hi=1.0, hi_open=True)
+        real("ema_decay", 0.0, lo_open=False, hi=1.0)
+        flag("amp")
         need(self.amp_dtype in ("bfloat16", "float16"), "amp_dtype", "'bfloat16' or 'float16'", self.amp_dtype)
-        need(self.log_interval >= 1, "log_interval", ">= 1", self.log_interval)
-        need(self.checkpoint_interval >= 1, "checkpoint_interval", ">= 1", self.checkpoint_interval)
-        need(self.model.iters >= 2, "model.iters", ">= 2 (the uncertainty compares iterations)", self.model.iters)
-        need(self.crop is None or (self.crop[0] % 32 == 0 and self.crop[1] % 32 == 0), "crop",
-             "(H, W) multiples of 32 or None", self.crop)
+        for name in ("geometry_weight", "uncertainty_weight", "parsing_weight"):
+            real(name, 0.0, lo_open=False)
+        need(isinstance(self.loss_options, dict), "loss_options", "a table of TwinsLoss arguments", self.loss_options)
+        text("out_dir")
+        text("resume", optional=True)
+        text("init", optional=True)
+        integer("log_interval", 1)
+        integer("checkpoint_interval", 1)
+        integer("keep_every", 1, optional=True)
+        need(_is_int(self.seed) and 0 <= self.seed < 2**32, "seed", "an integer in [0, 2**32)", self.seed)
+        integer("num_workers", 0)
+        text("device", optional=True)
+        if self.device is not None:
+            dev = self.device.split(":", 1)
+            need(dev[0] in ("cpu", "cuda") and (len(dev) == 1 or dev[1].isdigit()), "device",
+                 "None, 'cpu', 'cuda' or 'cuda:N'", self.device)
+        for name in ("progress", "find_unused_parameters", "overwrite"):
+            flag(name)
+        self.model.validate("TrainConfig.model")
+        self._validate_data()
+        need(self.crop is None or (self.crop[0] > 0 and self.crop[1] > 0 and self.crop[0] % 32 == 0
+                                   and self.crop[1] % 32 == 0), "crop",
+             "None or (H, W), positive multiples of 32", self.crop)
         if self.data.name == "synthetic" and self.crop is not None and "size" in self.data.options:
             size = tuple(self.data.options["size"])
             need(len(size) == 2 and self.crop[0] <= size[0] and self.crop[1] <= size[1], "crop",
                  f"(H, W) at most the synthetic scene size data.options.size = {size}", self.crop)
         need(self.model.geometry == self.data.task, "model.geometry", f"the data task {self.data.task!r}", self.model.geometry)
+
+    def _validate_data(self) -> None:
+        validate_data_config(self.data, "TrainConfig.data")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -137,11 +288,18 @@ class TrainConfig:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
-            raise ValueError(f"TrainConfig: unknown fields {unknown}; valid: {sorted(known)}")
+            raise ConfigError(f"TrainConfig: unknown fields {unknown}; valid: {sorted(known)}")
         return cls(**d)
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "TrainConfig":
         """Load a profile: top-level fields plus ``[model]``, ``[model.options]``, ``[data]`` tables."""
         with open(path, "rb") as f:
-            return cls.from_dict(tomllib.load(f))
+            try:
+                d = tomllib.load(f)
+            except tomllib.TOMLDecodeError as exc:
+                raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+        try:
+            return cls.from_dict(d)
+        except ConfigError as exc:
+            raise ConfigError(f"{path}: {exc}") from exc

@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 from pathlib import Path
+
+from twins_rt.errors import TwinsError
+
+log = logging.getLogger(__name__)
 
 
 def _clean(v):
@@ -14,7 +19,11 @@ def _clean(v):
 
 
 class JsonlLog:
-    """Append one JSON object per line; on resume, lines past the resumed step are dropped."""
+    """Append one JSON object per line; on resume, lines past the resumed step are dropped.
+
+    A truncated last line (the run was killed while writing it) is dropped on resume with a
+    warning; an unreadable line before the last one raises naming the file and line.
+    """
 
     def __init__(self, path: str | Path, *, resume_step: int | None = None) -> None:
         self.path = Path(path)
@@ -22,7 +31,7 @@ class JsonlLog:
         if resume_step is None:
             self.path.write_text("")
         elif self.path.exists():
-            keep = [r for r in read_jsonl(self.path) if r.get("step", 0) <= resume_step]
+            keep = [r for r in read_jsonl(self.path, drop_truncated_last=True) if r.get("step", 0) <= resume_step]
             self.path.write_text("".join(json.dumps(r) + "\n" for r in keep))
 
     def write(self, record: dict) -> None:
@@ -30,8 +39,24 @@ class JsonlLog:
             f.write(json.dumps({k: _clean(v) for k, v in record.items()}) + "\n")
 
 
-def read_jsonl(path: str | Path) -> list[dict]:
-    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+def read_jsonl(path: str | Path, *, drop_truncated_last: bool = False) -> list[dict]:
+    """The records of a JSONL log. An unreadable line raises naming the file and line, except a
+    last line with ``drop_truncated_last`` (a write cut short), which is dropped with a warning."""
+    path = Path(path)
+    lines = [(n, line) for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1) if line.strip()]
+    out = []
+    for i, (n, line) in enumerate(lines):
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError as exc:
+            if drop_truncated_last and i == len(lines) - 1:
+                log.warning("%s: line %d is not valid JSON (a write cut short?), dropped: %s", path, n, exc)
+                continue
+            raise TwinsError(f"{path}: line {n} is not valid JSON: {exc}") from exc
+        if not isinstance(rec, dict):
+            raise TwinsError(f"{path}: line {n}: expected a JSON object, got {type(rec).__name__}")
+        out.append(rec)
+    return out
 
 
 def plot_loss_curve(log_path: str | Path, png_path: str | Path) -> Path:
@@ -41,7 +66,7 @@ def plot_loss_curve(log_path: str | Path, png_path: str | Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    records = [r for r in read_jsonl(log_path) if "step" in r]
+    records = [r for r in read_jsonl(log_path, drop_truncated_last=True) if "step" in r]
     keys = sorted({k for r in records for k in r if k.startswith("loss") and isinstance(r[k], (int, float))})
     fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
     positive = True

@@ -19,13 +19,21 @@ the parsing labels, wherever the data has them. The teacher is updated after eve
 optimiser step.
 
 A step whose gradient norm is not finite is skipped (no optimiser or EMA update, logged);
-the decision is the same on every rank because DDP all-reduces the gradients first.
+the decision is the same on every rank because DDP all-reduces the gradients first. Non-finite
+predictions reach the loss (the Hungarian matcher matches on a finite stand-in), give a
+non-finite gradient and are skipped the same way. Each log record counts the interval's
+skipped steps (``skipped``, ``skipped_steps``); its means are over the finite values.
+
+Seeds: ``torch``, ``numpy`` and Python's ``random`` are seeded with ``config.seed``.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
+import math
 import os
+import random
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,8 +43,10 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from twins_rt._state import check_state_fits, load_state_checked
 from twins_rt.data.augment import WeakStrongViews, collate, train_transform
 from twins_rt.data.registry import build_dataset
+from twins_rt.errors import ConfigError, OutputExistsError
 from twins_rt.train.checkpoint import load_checkpoint, model_state, rng_state, save_checkpoint, set_rng_state
 from twins_rt.train.config import ModelConfig, TrainConfig
 from twins_rt.train.ema import EMATeacher
@@ -167,6 +177,10 @@ class Trainer:
 
     def __init__(self, config: TrainConfig, *, model: nn.Module | None = None, objective: Objective | None = None) -> None:
         self.config = config
+        check_out_dir(config)
+        if config.device is not None and config.device.startswith("cuda") and not torch.cuda.is_available():
+            raise ConfigError(f"TrainConfig.device: {config.device!r} asks for CUDA, but torch sees no CUDA device "
+                              "here; use --device cpu")
         self.dist = setup_distributed(config.device)
         if config.device is not None:
             dev = torch.device(config.device)
@@ -178,6 +192,7 @@ class Trainer:
         self.device = dev
         torch.manual_seed(config.seed)
         np.random.seed(config.seed)
+        random.seed(config.seed)
         self.dataset = build_dataset(config.data)
         if len(self.dataset) == 0:
             raise ValueError(f"TrainConfig.data: the dataset {config.data.name!r} ({config.data.split}) is empty")
@@ -185,7 +200,7 @@ class Trainer:
             model = build_model(config.model, self.dataset)
         model = model.to(dev)
         if config.init is not None:
-            model.load_state_dict(model_state(load_checkpoint(config.init)))
+            load_state_checked(model, model_state(load_checkpoint(config.init)), f"--init {config.init}")
         self.model = model
         mcfg = getattr(model, "config", None)
         self.objective = objective if objective is not None else Objective(
@@ -234,10 +249,13 @@ class Trainer:
 
     def load(self, path: str | Path) -> None:
         """Resume: model, optimiser, scheduler, scaler, teacher, step and this rank's RNG states."""
-        state = load_checkpoint(path, map_location=self.device)
-        _unwrap(self.model).load_state_dict(state["model"])
+        state = load_checkpoint(path, map_location=self.device, require_training=True)
+        load_state_checked(_unwrap(self.model), state["model"], f"--resume {path}")
+        if self.teacher is not None and state.get("teacher") is not None:
+            check_state_fits(self.teacher.module, state["teacher"], f"--resume {path} (teacher)")
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
+        self._apply_config_hyperparameters(path)
         if state.get("scaler"):
             self.scaler.load_state_dict(state["scaler"])
         if self.teacher is not None:
@@ -252,6 +270,22 @@ class Trainer:
         else:
             log.warning("resume: checkpoint has RNG states of %d process(es), this run has %d; reseeding", len(rngs), self.dist.world)
             torch.manual_seed(self.config.seed + 1000 * self.step + self.dist.rank)
+
+    def _apply_config_hyperparameters(self, path) -> None:
+        """After a resume the config's lr / weight_decay / eps win over the checkpoint's (see
+        :mod:`twins_rt.train.config`); the schedule position (``last_epoch``) is kept."""
+        cfg = self.config
+        old = [(g.get("initial_lr", g["lr"]), g["weight_decay"], g["eps"]) for g in self.optimizer.param_groups]
+        for g in self.optimizer.param_groups:
+            g["initial_lr"], g["weight_decay"], g["eps"] = cfg.lr, cfg.weight_decay, cfg.eps
+        sched = self.scheduler
+        sched.base_lrs = [cfg.lr for _ in self.optimizer.param_groups]
+        for g, lmbda in zip(self.optimizer.param_groups, sched.lr_lambdas):
+            g["lr"] = cfg.lr * lmbda(sched.last_epoch)  # the formula LambdaLR itself applies
+        sched._last_lr = [g["lr"] for g in self.optimizer.param_groups]
+        new = (cfg.lr, cfg.weight_decay, cfg.eps)
+        if any(o != new for o in old):
+            log.info("resume %s: lr / weight_decay / eps %s from the config (the checkpoint had %s)", path, new, old[0])
 
     def save(self, path: str | Path) -> Path | None:
         state = self.state_dict()  # collective under DDP: every rank calls it
@@ -337,10 +371,13 @@ class Trainer:
         )
         bar = tqdm(total=cfg.steps, initial=self.step, disable=not (main and cfg.progress), desc=f"train ({cfg.mode})", dynamic_ncols=True)
         acc: dict[str, list[float]] = {}
+        skipped: list[int] = []
         last: dict = {}
         t0 = time.perf_counter()
         for batch in loader:
             rec = self.train_step(batch)
+            if rec["skipped"]:
+                skipped.append(self.step)
             for k, v in rec.items():
                 if isinstance(v, (int, float)) and not isinstance(v, bool):
                     acc.setdefault(k, []).append(v)
@@ -348,11 +385,13 @@ class Trainer:
             bar.set_postfix(loss=f"{rec['loss']:.4f}")
             out_of_time = self._out_of_time(t0)
             if self.step % cfg.log_interval == 0 or self.step == cfg.steps or out_of_time:
-                last = {k: float(np.mean(v)) for k, v in acc.items()}
-                last.update(step=self.step, time=time.perf_counter() - t0)
+                last = {k: _finite_mean(v) for k, v in acc.items()}
+                last.update(step=self.step, time=time.perf_counter() - t0, skipped=len(skipped))
+                if skipped:
+                    last["skipped_steps"] = list(skipped)
                 if logger is not None:
                     logger.write(last)
-                acc = {}
+                acc, skipped = {}, []
             if self.step % cfg.checkpoint_interval == 0 and self.step != cfg.steps:
                 self.save(ckpt_path)
                 if main:
@@ -371,6 +410,34 @@ class Trainer:
             dist.destroy_process_group()
         return TrainResult(steps=self.step, last=last, checkpoint=saved, log=log_path if main else None,
                            curve=curve_path if main else None)
+
+
+def _finite_mean(values: list[float]) -> float:
+    """Mean over the finite values (a skipped step's NaN loss does not hide the interval); NaN if none."""
+    finite = [v for v in values if math.isfinite(v)]
+    return float(np.mean(finite)) if finite else float("nan")
+
+
+RUN_FILES = ("checkpoint_last.pt", "log.jsonl")
+
+
+def check_out_dir(config: TrainConfig) -> None:
+    """Refuse an ``out_dir`` that holds a run unless resuming or ``overwrite``; refuse one that
+    cannot be written (a file in the way, a read-only folder), naming it."""
+    out = Path(config.out_dir)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"TrainConfig.out_dir: {out} exists and is not a folder")
+    held = [n for n in RUN_FILES if (out / n).is_file() and (out / n).stat().st_size > 0]
+    if held and config.resume is None and not config.overwrite:
+        raise OutputExistsError(
+            f"TrainConfig.out_dir: {out} already holds a run ({', '.join(held)}); pass --resume "
+            f"{out / 'checkpoint_last.pt'} to continue it, --overwrite to replace it, or another --out")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OSError(exc.errno, f"TrainConfig.out_dir: cannot create the folder {out}: {exc.strerror or exc}") from exc
+    if not os.access(out, os.W_OK):
+        raise PermissionError(errno.EACCES, f"TrainConfig.out_dir: the folder {out} is not writable")
 
 
 def train(config: TrainConfig, *, model: nn.Module | None = None, objective: Objective | None = None) -> TrainResult:

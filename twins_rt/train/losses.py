@@ -233,6 +233,9 @@ class HungarianMatcher(nn.Module):
                                  align_corners=False)[:, 0]
             c = (self.cost_mask * batch_sigmoid_ce(out_m, tgt_m) + self.cost_class * cost_class
                  + self.cost_dice * batch_dice(out_m, tgt_m))
+            # non-finite predictions (a diverged step) give a non-finite cost, which scipy refuses:
+            # match on a finite stand-in; the loss stays non-finite and the training loop skips the step
+            c = torch.nan_to_num(c, nan=1e8, posinf=1e8, neginf=-1e8)
             i, j = linear_sum_assignment(c.cpu().numpy())
             indices.append((torch.as_tensor(i, dtype=torch.int64), torch.as_tensor(j, dtype=torch.int64)))
         return indices
