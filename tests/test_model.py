@@ -267,3 +267,33 @@ def test_convgru_fused_gates_match_raft_stereo_layout():
     expected = (1 - z) * h + z * q
     torch.testing.assert_close(gru(h, (cz, cr, cq), x1, x2), expected)
     torch.testing.assert_close(gru(h, (torch.cat([cz, cr], 1), cq), x1, x2), expected)
+
+
+def test_initial_hidden_state_can_be_negative_and_old_state_dicts_load():
+    """Issue 13 item 3a: the GRU hidden state starts as tanh(GN(Conv1x1(F_e))) (RAFT-Stereo's
+    tanh, no ReLU), so it reaches (-1, 0); the parameter names are those of the ReLU version."""
+    from twins_rt.models.twins import hidden_init
+
+    model = _model().eval()
+    seen = {}
+
+    def grab(module, args):
+        seen["hidden"] = [h.detach().clone() for h in args[2]]
+
+    handle = model.refinement.register_forward_pre_hook(grab)
+    with torch.no_grad():
+        model(*_images(), iters=2)
+    handle.remove()
+    assert len(seen["hidden"]) == 3
+    for h in seen["hidden"]:
+        assert h.min() < -0.05 and h.max() > 0.05 and h.abs().max() < 1.0  # both signs, inside tanh's range
+    # exactly the alignment's conv and GroupNorm, then tanh (the ReLU is skipped)
+    align = model.align_early[0]
+    x = torch.randn(2, align[0].in_channels, 8, 8)
+    assert torch.allclose(hidden_init(align, x), torch.tanh(align[1](align[0](x))))
+    assert (hidden_init(align, x) < 0).any() and (align(x) >= 0).all()  # the context path keeps Eq. 2's ReLU
+    # a state dict of the earlier model (same modules: Conv1x1, GroupNorm, ReLU) loads strictly
+    keys = {k for k in model.state_dict() if k.startswith("align_early.0.")}
+    assert keys == {"align_early.0.0.weight", "align_early.0.0.bias", "align_early.0.1.weight", "align_early.0.1.bias"}
+    other = _model()
+    other.load_state_dict(model.state_dict(), strict=True)

@@ -9,10 +9,10 @@
     aux_outputs   list of {"pred_logits", "pred_masks"} from the earlier decoder layers
 
 Data flow (``context="parsing"``, the paper's model): target and source go through the
-ConvNeXt as one batch; stage-1 outputs of both build the correlation; aligned early
-features of the target's stages 1-3 initialise the three GRU levels, aligned late ones are
-the context; after the last iteration the final hidden states are fused into the target's
-stage features (CTA / FFM / none) that feed Mask2Former. With ``context="independent"``
+ConvNeXt as one batch; stage-1 outputs of both build the correlation; early features of
+the target's stages 1-3 initialise the three GRU levels (``tanh(GN(Conv1x1(.)))``, see
+:func:`hidden_init`), aligned late ones (Eq. 2, ``ReLU(GN(Conv1x1(.)))``) are the context;
+after the last iteration the final hidden states are fused into the target's stage features (CTA / FFM / none) that feed Mask2Former. With ``context="independent"``
 (RAFT-Stereo's baseline) the correlation comes from RAFT-Stereo's feature encoder and GRU
 init / context from its context encoder, and the ConvNeXt sees the target only.
 Parsing is predicted for the target image.
@@ -32,6 +32,24 @@ from twins_rt.models.uncertainty import UncertaintyHead
 
 # Every module that calls twins_rt.ops; each has a ``backend`` attribute set by set_backend.
 OPS_MODULES = (CorrBlock, CTAStage, UncertaintyHead)
+
+
+def hidden_init(align: ConvAlign, early: torch.Tensor) -> torch.Tensor:
+    """Initial GRU hidden state from an early feature: ``tanh(GroupNorm(Conv1x1(F_i^e)))``.
+
+    Eq. 2 aligns early and late features with ``ReLU(GroupNorm(Conv1x1(.)))``; the paper does
+    not say how the aligned early feature becomes a hidden state. RAFT-Stereo, whose GRUs these
+    are, initialises them with ``net = tanh(x)`` on its context encoder's output (no ReLU) and
+    applies ``relu`` to the context half only, so the state starts anywhere in (-1, 1), the range
+    the ConvGRU keeps it in. ``tanh(ReLU(.))`` (this model before issue 13) starts every state in
+    [0, 1): half of that range is unreachable at initialisation and the GRU has to learn its way
+    out. Decision: the hidden path uses the alignment's Conv1x1 and GroupNorm and replaces its
+    ReLU by tanh (RAFT-Stereo's hidden activation); the context path keeps Eq. 2's ReLU. The
+    parameters are the same ``align_early.{i}.0`` (conv) / ``.1`` (GroupNorm), so old state
+    dicts load unchanged (their hidden states differ wherever GroupNorm's output is negative).
+    """
+    conv, norm = align[0], align[1]
+    return torch.tanh(norm(conv(early)))
 
 
 class TwinsModel(nn.Module):
@@ -105,7 +123,7 @@ class TwinsModel(nn.Module):
         if cfg.context == "parsing":
             feats = self.encoder(torch.cat([target, source], 0))
             f1, f2 = feats.late[0][:b], feats.late[0][b:]
-            hidden = [torch.tanh(a(e[:b])) for a, e in zip(self.align_early, feats.early)]
+            hidden = [hidden_init(a, e[:b]) for a, e in zip(self.align_early, feats.early)]
             context = [a(l[:b]) for a, l in zip(self.align_late, feats.late)]
             stages = [s[:b] for s in feats.stages]
         else:
