@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from pathlib import Path
 
 import pytest
 import torch
@@ -17,6 +18,19 @@ from twins_rt.train.pseudo import selected_share
 # the smallest model the model code offers: timm's ConvNeXt atto and one-layer decoders
 TINY = dict(pixel_decoder_layers=1, decoder_layers=1, decoder_dim=32, num_queries=4, decoder_heads=2, pixel_decoder_ffn=32,
             decoder_ffn=32, hidden_dim=16, uncertainty_k=2, uncertainty_hidden=8, corr_levels=2, corr_radius=2)
+
+
+def tiny_init(tmp_path, name: str = "init.pt", *, seed: int = 0) -> str:
+    """A tiny model's weights (a bare state dict) to start a semi run from (``--init``)."""
+    from twins_rt.data.registry import build_dataset
+    from twins_rt.train.loop import build_model
+
+    path = tmp_path / name
+    if not path.exists():
+        cfg = tiny_config(tmp_path, "_init")
+        torch.manual_seed(seed)
+        torch.save(build_model(cfg.model, build_dataset(cfg.data)).state_dict(), path)
+    return str(path)
 
 
 def tiny_config(tmp_path, name: str, *, mode: str = "supervised", steps: int = 3, **kw) -> TrainConfig:
@@ -118,7 +132,8 @@ def _same(a, b) -> bool:
 def test_tiny_run_resumes_exactly(tmp_path, mode):
     from twins_rt.train import Trainer, train
 
-    full = train(tiny_config(tmp_path, "full", mode=mode, steps=3, keep_every=2))
+    init = tiny_init(tmp_path) if mode == "semi" else None
+    full = train(tiny_config(tmp_path, "full", mode=mode, steps=3, keep_every=2, init=init))
     assert full.steps == 3 and full.checkpoint.exists() and full.curve.stat().st_size > 0
     log_full = read_jsonl(full.log)
     assert [r["step"] for r in log_full] == [1, 2, 3] and all(math.isfinite(r["loss"]) for r in log_full)
@@ -127,6 +142,10 @@ def test_tiny_run_resumes_exactly(tmp_path, mode):
     ckpt = load_checkpoint(tmp_path / "full" / "checkpoint_0000002.pt")
     assert ckpt["step"] == 2 and (ckpt["teacher"] is not None) == (mode == "semi")
 
+    if mode == "semi":  # issue 13 item 3e: the student's uncertainty head stays as --init gave it
+        init_sd = torch.load(init, weights_only=True)
+        assert all(torch.equal(v, init_sd[k]) for k, v in ckpt["model"].items() if k.startswith("uncertainty."))
+        assert all("loss_nll" not in r and 0.0 < r["ema_momentum"] < 1.0 for r in log_full)
     resumed = Trainer(tiny_config(tmp_path, "resumed", mode=mode, steps=3, resume=str(tmp_path / "full" / "checkpoint_0000002.pt")))
     state = resumed.state_dict()
     assert state["step"] == 2
@@ -169,3 +188,133 @@ def test_max_minutes_stops_cleanly(tmp_path):
     assert load_checkpoint(out.checkpoint)["step"] == 1
     with pytest.raises(ValueError, match="max_minutes"):
         TrainConfig(max_minutes=0)
+
+
+# ----------------------------------------------------------------------------- issue 13 items 2, 3
+def test_semi_without_init_is_refused_naming_init(tmp_path, capsys):
+    from twins_rt import cli
+    from twins_rt.errors import ConfigError
+    from twins_rt.train import Trainer
+
+    with pytest.raises(ConfigError, match="--init"):
+        Trainer(tiny_config(tmp_path, "semi", mode="semi"))
+    assert not (tmp_path / "semi").exists()  # refused before anything is written
+    TrainConfig.from_toml(Path(__file__).resolve().parents[1] / "twins_rt/train/profiles/cityscapes_semi.toml")  # profiles still load
+    capsys.readouterr()
+    rc = cli.main(["train", "--mode", "semi", "--steps", "1", "--out", str(tmp_path / "cli"), "--no-progress"])
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert rc == 2 and len(err) == 1 and err[0].startswith("twins-rt train: error: TrainConfig.init:") and "--init" in err[0]
+    with pytest.raises(ValueError, match="TrainConfig.init_from"):
+        tiny_config(tmp_path, "x", init_from="ema")
+
+
+def _perturbed(state: dict, delta: float) -> dict:
+    return {k: (v + delta if v.is_floating_point() else v.clone()) for k, v in state.items()}
+
+
+def test_init_from_teacher_or_student(tmp_path):
+    from twins_rt.train import Trainer
+    from twins_rt.train.loop import load_init
+
+    base = torch.load(tiny_init(tmp_path), weights_only=True)
+    student, teacher = _perturbed(base, 0.25), _perturbed(base, -0.5)
+    semi_ckpt = save_checkpoint(tmp_path / "semi.pt", {"model": student, "teacher": teacher, "step": 7})
+    sup_ckpt = save_checkpoint(tmp_path / "sup.pt", {"model": student, "teacher": None, "step": 7})
+
+    def same(module, state):
+        sd = module.state_dict()
+        return all(torch.equal(sd[k], state[k]) for k in state)
+
+    for init, init_from, want in [(semi_ckpt, "teacher", teacher), (semi_ckpt, "student", student),
+                                  (sup_ckpt, "teacher", student), (sup_ckpt, "student", student)]:
+        tr = Trainer(tiny_config(tmp_path, f"i-{init.stem}-{init_from}", mode="semi", init=str(init), init_from=init_from))
+        assert tr.init_weights == ("teacher" if want is teacher else "model")
+        assert same(tr.model, want) and same(tr.teacher.module, want)  # student and teacher start alike
+    assert TrainConfig().init_from == "teacher"
+    model = Trainer(tiny_config(tmp_path, "plain")).model
+    assert load_init(model, semi_ckpt) == "teacher" and same(model, teacher)
+
+
+def test_kitti2015_profile_is_the_papers_last_stage():
+    import twins_rt.train
+
+    folder = Path(twins_rt.train.__file__).parent / "profiles"
+    k = TrainConfig.from_toml(folder / "kitti2015_semi.toml")
+    assert k.mode == "semi" and k.steps == 5000 and k.crop == (256, 512) and k.batch_size == 1
+    assert k.data.name == "kitti2015" and k.data.split == "train" and k.data.geometry_labels is False
+    assert k.model.num_classes == 19 and (k.lr, k.eps, k.weight_decay) == (1e-4, 1e-8, 1e-5) and k.init_from == "teacher"
+    with pytest.raises(ValueError, match="--init"):
+        k.check_semi_start()
+    from dataclasses import replace
+
+    replace(k, init="runs/cityscapes_semi/checkpoint_last.pt").check_semi_start()
+
+
+def test_ema_cosine_schedule():
+    from twins_rt.train.ema import ema_momentum
+
+    assert ema_momentum(5, 10, base=0.999) == 0.999  # constant
+    m = [ema_momentum(i, 100, base=0.992, final=1.0, schedule="cosine") for i in range(101)]
+    assert m[0] == pytest.approx(0.992) and m[50] == pytest.approx(0.996) and m[100] == pytest.approx(1.0)
+    assert all(a <= b for a, b in zip(m, m[1:]))
+    assert m[25] == pytest.approx(1.0 - 0.008 * (1 + math.cos(math.pi / 4)) / 2)
+    s = torch.nn.Linear(2, 2)
+    t = EMATeacher(s, decay=0.5)
+    w0 = t.module.weight.clone()
+    with torch.no_grad():
+        s.weight.add_(1.0)
+    t.update(s, decay=1.0)
+    assert torch.equal(t.module.weight, w0)  # momentum 1 freezes the teacher
+    with pytest.raises(ValueError, match="ema_schedule"):
+        TrainConfig(ema_schedule="linear")
+    with pytest.raises(ValueError, match="ema_decay_final"):
+        TrainConfig(ema_schedule="cosine", ema_decay=0.99, ema_decay_final=0.9)
+
+
+def test_semi_run_with_cosine_ema_and_uncertainty_on(tmp_path):
+    from twins_rt.train import train
+    from twins_rt.train.ema import ema_momentum
+
+    init = tiny_init(tmp_path)
+    out = train(tiny_config(tmp_path, "cos", mode="semi", steps=2, init=init, ema_schedule="cosine",
+                            ema_decay=0.9, semi_uncertainty=True))
+    log = read_jsonl(out.log)
+    assert [r["ema_momentum"] for r in log] == pytest.approx([ema_momentum(i, 2, base=0.9, schedule="cosine") for i in (0, 1)])
+    assert all(math.isfinite(r["loss_nll"]) for r in log)  # semi_uncertainty=True trains sigma on the pseudo labels
+    init_sd = torch.load(init, weights_only=True)
+    final = load_checkpoint(out.checkpoint)["model"]
+    assert any(not torch.equal(v, init_sd[k]) for k, v in final.items() if k.startswith("uncertainty."))
+
+
+def test_adjust_gamma_option():
+    from twins_rt.train.losses import TwinsLoss, sequence_weights
+    from twins_rt.train.objective import Objective
+
+    assert sequence_weights(16, 0.9, adjust_gamma=True) == pytest.approx(sequence_weights(16, 0.9))  # RAFT-Stereo's 16
+    assert sequence_weights(12, 0.9, adjust_gamma=True)[0] == pytest.approx(0.9 ** 15)
+    gt = torch.zeros(1, 1, 4, 4)
+    preds = [torch.full_like(gt, float(i + 1)) for i in range(4)]  # L1 error i + 1 at iteration i
+    out = {"geometry": preds, "uncertainty": torch.ones_like(gt), "pred_logits": torch.zeros(1, 2, 3)}
+    for adjust in (False, True):
+        w = sequence_weights(4, 0.9, adjust_gamma=adjust)
+        got = TwinsLoss(2, adjust_gamma=adjust)(out, geometry=gt, uncertainty=False)["geometry"]
+        assert float(got) == pytest.approx(sum(wi * (i + 1) for i, wi in enumerate(w)))
+    assert TwinsLoss(2).adjust_gamma is False  # the spec's plain gamma 0.9 by default
+    assert Objective(num_classes=2, loss_options={"adjust_gamma": True}).loss.adjust_gamma is True
+    with pytest.raises(TypeError, match="adjust_gamma"):
+        TwinsLoss(2, adjust_gamma="yes")
+
+
+def test_set_loss_num_masks_single_process():
+    from twins_rt.train.losses import SetCriterion
+
+    crit = SetCriterion(3, num_points=16)
+    g = torch.Generator().manual_seed(0)
+    out = {"pred_logits": torch.randn(2, 4, 4, generator=g), "pred_masks": torch.randn(2, 4, 8, 8, generator=g)}
+    sem = torch.zeros(2, 8, 8, dtype=torch.long)
+    sem[0, :4] = 1
+    sem[1] = 255  # no target in the second image
+    crit(out, sem)
+    assert crit.num_masks_local == 2.0 and crit.num_masks == 2.0
+    crit(out, torch.full((2, 8, 8), 255, dtype=torch.long))
+    assert crit.num_masks_local == 0.0 and crit.num_masks == 1.0  # clamped as Mask2Former

@@ -98,6 +98,8 @@ _SCALARS = {
     "log_interval": "log_interval", "checkpoint_interval": "checkpoint_interval", "keep_every": "keep_every",
     "seed": "seed", "workers": "num_workers", "device": "device", "grad_clip": "grad_clip", "schedule": "schedule",
     "amp": "amp", "progress": "progress", "max_minutes": "max_minutes", "overwrite": "overwrite",
+    "init_from": "init_from", "ema_schedule": "ema_schedule", "ema_decay_final": "ema_decay_final",
+    "semi_uncertainty": "semi_uncertainty",
 }
 
 
@@ -114,7 +116,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--crop", type=int, nargs=2, metavar=("H", "W"))
     p.add_argument("--no-crop", action="store_true", help="train on full images")
     p.add_argument("--alpha", type=float, help="pseudo-label confidence percentile (semi mode)")
-    p.add_argument("--ema-decay", type=float)
+    p.add_argument("--ema-decay", type=float, help="EMA teacher momentum (semi mode; the start value with --ema-schedule cosine)")
+    p.add_argument("--ema-schedule", choices=("constant", "cosine"),
+                   help="constant (default) or DINOv2's cosine from --ema-decay to --ema-decay-final over --steps")
+    p.add_argument("--ema-decay-final", type=float, help="the cosine schedule's last momentum (default 1.0)")
+    p.add_argument("--semi-uncertainty", action="store_true", default=None,
+                   help="semi mode: also train the student's uncertainty on the pseudo labels (default: frozen)")
     p.add_argument("--no-amp", dest="amp", action="store_false", default=None, help="float32 on GPU")
     p.add_argument("--out", help="output folder (checkpoints, log.jsonl, loss_curve.png); one that holds a run "
                    "is refused unless --resume or --overwrite is given")
@@ -122,7 +129,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="replace the run in --out (its checkpoint_last.pt and log.jsonl) instead of refusing")
     p.add_argument("--resume", help="checkpoint to resume (same state: model, optimiser, scaler, teacher, step, RNG); "
                    "--lr / --weight-decay given with it win over the checkpoint's")
-    p.add_argument("--init", help="weights to start from (e.g. the supervised teacher for --mode semi)")
+    p.add_argument("--init", help="weights to start from; --mode semi needs it (or --resume): the supervised "
+                   "run's checkpoint, whose weights start the teacher and the student")
+    p.add_argument("--init-from", choices=("teacher", "student"),
+                   help="an --init checkpoint written in semi mode holds an EMA teacher and a student: which one "
+                   "to start from (default teacher, e.g. Cityscapes -> KITTI 2015); others give their model")
     p.add_argument("--log-interval", type=int)
     p.add_argument("--checkpoint-interval", type=int)
     p.add_argument("--keep-every", type=int, help="also keep checkpoint_<step>.pt every N steps")
@@ -180,6 +191,7 @@ def run(args: argparse.Namespace) -> int:
     from twins_rt.train.loop import train
 
     config = build_config(args)
+    config.check_semi_start()  # before anything is logged or built (Trainer checks it again)
     log.info("training %s for %d steps on %s (%s) -> %s", config.mode, config.steps, config.data.name, config.data.task, config.out_dir)
     result = train(config)
     log.info("done: %d steps, last %s", result.steps, {k: round(v, 4) for k, v in result.last.items() if isinstance(v, float)})

@@ -7,7 +7,32 @@ crops 512x256 (W x H), batch 2 in total. Decisions where the paper is silent:
   loss weights gamma = 0.9 as RAFT-Stereo; ``grad_clip`` = 1.0 (RAFT-Stereo's clip).
 - ``schedule`` = ``"constant"`` (the paper fixes the learning rate); ``"onecycle"`` is
   RAFT-Stereo's linear one-cycle (1 % warm-up, linear decay) for comparison.
-- ``ema_decay`` = 0.999 for the EMA teacher (semi-supervised mode only).
+- ``ema_decay`` = 0.999 for the EMA teacher (semi-supervised mode only), fixed unless
+  ``ema_schedule = "cosine"``: DINOv2's schedule, momentum from ``ema_decay`` at the first
+  step along a half cosine to ``ema_decay_final`` (1.0) at ``steps`` (:mod:`twins_rt.train.ema`).
+  The default stays constant: the paper cites DINOv2 for the EMA without giving a value.
+- ``mode = "semi"`` needs ``init`` (the supervised teacher's weights) or ``resume``; without
+  either the teacher would be a randomly initialised network producing the pseudo labels, so
+  :class:`~twins_rt.train.loop.Trainer` refuses it (:meth:`TrainConfig.check_semi_start`) naming ``--init``.
+  (A profile may say ``mode = "semi"`` without ``init``: the flag supplies it.)
+- ``init_from`` = ``"teacher"``: which weights of an ``init`` checkpoint that holds an EMA
+  teacher (one written in semi mode) start the run; a checkpoint without a teacher (supervised,
+  or a bare state dict) gives its model either way. Teacher by default because of the paper's
+  chain vKITTI2 (supervised) -> Cityscapes (semi) -> KITTI 2015 (semi; Sect. IV, ablation of the
+  semi-supervised strategy, paradigm (iii)):
+  the Cityscapes stage's EMA teacher is what produced its pseudo labels and is the averaged,
+  better model (DINOv2 and mean-teacher methods evaluate the teacher); the KITTI 2015 stage's
+  teacher and student both start from it, so its pseudo labels start from the best labeller
+  the previous stage had. ``"student"`` restarts from the student's (last SGD) weights.
+- ``semi_uncertainty`` = False: in semi mode the student's uncertainty (NLL + KL) is NOT trained
+  against the pseudo labels. Its target would be the student-teacher disagreement on the
+  pixels the teacher already trusts (the rest are masked out), not the error against ground
+  truth that sigma is defined by (the Laplace scale of the residual, Sect. III-D); trained that way
+  the head would only ever see small residuals and drift toward calling everything certain,
+  and through the EMA that head becomes the teacher's, which selects the next pseudo labels.
+  Kept at its supervised state (the teacher's head then stays it too), sigma keeps the
+  ranking it learnt from real errors, which is all the per-image quantile threshold tau uses.
+  ``semi_uncertainty = True`` trains it on the pseudo labels (the earlier behaviour).
 - ``alpha`` = 0.5: tau is the median of each uncertainty map (half the pixels kept); the
   paper tunes alpha in its supplement without giving the value here.
 - Checkpoints: ``out_dir/checkpoint_last.pt`` every ``checkpoint_interval`` steps and at the
@@ -47,8 +72,10 @@ from pathlib import Path
 
 from twins_rt.data.registry import DATASETS, DataConfig
 from twins_rt.errors import ConfigError
+from twins_rt.train.ema import EMA_SCHEDULES
 
 MODES = ("supervised", "semi")
+INIT_FROM = ("teacher", "student")
 
 
 def _need(ok: bool, name: str, expected: str, got) -> None:
@@ -173,6 +200,9 @@ class TrainConfig:
     crop: tuple[int, int] | None = (256, 512)
     alpha: float = 0.5
     ema_decay: float = 0.999
+    ema_schedule: str = "constant"
+    ema_decay_final: float = 1.0
+    semi_uncertainty: bool = False
     amp: bool = True
     amp_dtype: str = "bfloat16"
     geometry_weight: float = 1.0
@@ -182,6 +212,7 @@ class TrainConfig:
     out_dir: str = "runs/train"
     resume: str | None = None
     init: str | None = None
+    init_from: str = "teacher"
     log_interval: int = 10
     checkpoint_interval: int = 500
     keep_every: int | None = None
@@ -244,6 +275,13 @@ class TrainConfig:
         real("grad_clip", 0.0, lo_open=True)
         real("alpha", 0.0, lo_open=False, hi=1.0, hi_open=True)
         real("ema_decay", 0.0, lo_open=False, hi=1.0)
+        need(self.ema_schedule in EMA_SCHEDULES, "ema_schedule", f"one of {EMA_SCHEDULES}", self.ema_schedule)
+        real("ema_decay_final", 0.0, lo_open=False, hi=1.0)
+        if self.ema_schedule == "cosine":
+            need(self.ema_decay_final >= self.ema_decay, "ema_decay_final",
+                 f"a value >= ema_decay = {self.ema_decay:g} (the cosine schedule rises from ema_decay to it)",
+                 self.ema_decay_final)
+        flag("semi_uncertainty")
         flag("amp")
         need(self.amp_dtype in ("bfloat16", "float16"), "amp_dtype", "'bfloat16' or 'float16'", self.amp_dtype)
         for name in ("geometry_weight", "uncertainty_weight", "parsing_weight"):
@@ -252,6 +290,7 @@ class TrainConfig:
         text("out_dir")
         text("resume", optional=True)
         text("init", optional=True)
+        need(self.init_from in INIT_FROM, "init_from", f"one of {INIT_FROM}", self.init_from)
         integer("log_interval", 1)
         integer("checkpoint_interval", 1)
         integer("keep_every", 1, optional=True)
@@ -274,6 +313,14 @@ class TrainConfig:
             need(len(size) == 2 and self.crop[0] <= size[0] and self.crop[1] <= size[1], "crop",
                  f"(H, W) at most the synthetic scene size data.options.size = {size}", self.crop)
         need(self.model.geometry == self.data.task, "model.geometry", f"the data task {self.data.task!r}", self.model.geometry)
+
+    def check_semi_start(self) -> None:
+        """Refuse ``mode = "semi"`` without ``init`` or ``resume`` (a random teacher); see the module docstring."""
+        if self.mode == "semi" and self.init is None and self.resume is None:
+            raise ConfigError(
+                "TrainConfig.init: --mode semi needs --init <checkpoint> (the supervised pre-training run whose "
+                "weights start the teacher and the student, e.g. runs/sup/checkpoint_last.pt) or --resume "
+                "<semi checkpoint>; got neither, which would train against a randomly initialised teacher")
 
     def _validate_data(self) -> None:
         validate_data_config(self.data, "TrainConfig.data")

@@ -16,7 +16,15 @@ uncertainty is below the per-image tau (:func:`pseudo_label_mask`); the student 
 on the strong view (same crop) with the geometry losses against the pseudo labels
 (geometry ground truth in the data is NOT used in this mode) and the parsing loss against
 the parsing labels, wherever the data has them. The teacher is updated after every
-optimiser step.
+optimiser step, with the momentum of ``TrainConfig.ema_schedule`` at that step (logged as
+``ema_momentum``).
+
+Semi-supervised start (issue 13): ``mode = "semi"`` without ``init`` or ``resume`` is refused
+(:meth:`TrainConfig.check_semi_start`, naming ``--init``). ``init`` from a checkpoint that holds
+an EMA teacher loads the teacher unless ``init_from = "student"``; the teacher and the student
+then both start as those weights. The student's uncertainty head is frozen
+(``requires_grad=False``, so neither the optimiser nor DDP sees it) and the NLL / KL terms are
+not computed, unless ``semi_uncertainty = True``: the reasons are in :mod:`twins_rt.train.config`.
 
 A step whose gradient norm is not finite is skipped (no optimiser or EMA update, logged);
 the decision is the same on every rank because DDP all-reduces the gradients first. Non-finite
@@ -49,7 +57,7 @@ from twins_rt.data.registry import build_dataset
 from twins_rt.errors import ConfigError, OutputExistsError
 from twins_rt.train.checkpoint import load_checkpoint, model_state, rng_state, save_checkpoint, set_rng_state
 from twins_rt.train.config import ModelConfig, TrainConfig
-from twins_rt.train.ema import EMATeacher
+from twins_rt.train.ema import EMATeacher, ema_momentum
 from twins_rt.train.logs import JsonlLog, plot_loss_curve
 from twins_rt.train.objective import Objective
 from twins_rt.train.pseudo import pseudo_label_mask
@@ -177,6 +185,7 @@ class Trainer:
 
     def __init__(self, config: TrainConfig, *, model: nn.Module | None = None, objective: Objective | None = None) -> None:
         self.config = config
+        config.check_semi_start()
         check_out_dir(config)
         if config.device is not None and config.device.startswith("cuda") and not torch.cuda.is_available():
             raise ConfigError(f"TrainConfig.device: {config.device!r} asks for CUDA, but torch sees no CUDA device "
@@ -199,8 +208,14 @@ class Trainer:
         if model is None:
             model = build_model(config.model, self.dataset)
         model = model.to(dev)
+        self.init_weights = None
         if config.init is not None:
-            load_state_checked(model, model_state(load_checkpoint(config.init)), f"--init {config.init}")
+            self.init_weights = load_init(model, config.init, init_from=config.init_from)
+        if config.mode == "semi" and not config.semi_uncertainty:
+            head = getattr(model, "uncertainty", None)
+            if isinstance(head, nn.Module):
+                for p in head.parameters():
+                    p.requires_grad_(False)
         self.model = model
         mcfg = getattr(model, "config", None)
         self.objective = objective if objective is not None else Objective(
@@ -317,7 +332,8 @@ class Trainer:
             geo_target, geo_valid = data[key], data["valid"]
         with self._autocast():
             out = self.model(data["target"], data["source"], iters=cfg.model.iters)
-        losses = self.objective(out, data, geometry_target=geo_target, geometry_valid=geo_valid)
+        losses = self.objective(out, data, geometry_target=geo_target, geometry_valid=geo_valid,
+                                uncertainty=cfg.mode != "semi" or cfg.semi_uncertainty)
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(losses["loss"]).backward()
         self.scaler.unscale_(self.optimizer)
@@ -328,7 +344,9 @@ class Trainer:
             self.scaler.update()
             self.scheduler.step()
             if self.teacher is not None:
-                self.teacher.update(_unwrap(self.model))
+                momentum = self.ema_momentum(self.step)
+                self.teacher.update(_unwrap(self.model), decay=momentum)
+                extra["ema_momentum"] = momentum
         else:
             log.warning("step %d: non-finite gradient norm, step skipped", self.step + 1)
             self.optimizer.zero_grad(set_to_none=True)
@@ -336,6 +354,12 @@ class Trainer:
         rec = {k: float(v.detach()) for k, v in losses.items()}
         rec.update(extra, grad_norm=float(gnorm), lr=self.scheduler.get_last_lr()[0], skipped=not finite)
         return rec
+
+    def ema_momentum(self, step: int) -> float:
+        """The teacher's momentum for the update after optimiser step ``step`` (0-based)."""
+        cfg = self.config
+        return ema_momentum(step, max(cfg.steps, 1), base=cfg.ema_decay, final=cfg.ema_decay_final,
+                            schedule=cfg.ema_schedule)
 
     # -- the loop ---------------------------------------------------------------------------------
     def _out_of_time(self, t0: float) -> bool:
@@ -416,6 +440,26 @@ def _finite_mean(values: list[float]) -> float:
     """Mean over the finite values (a skipped step's NaN loss does not hide the interval); NaN if none."""
     finite = [v for v in values if math.isfinite(v)]
     return float(np.mean(finite)) if finite else float("nan")
+
+
+def load_init(model: nn.Module, path: str | Path, *, init_from: str = "teacher") -> str:
+    """Load ``--init`` weights into ``model``; returns which entry was loaded (``"teacher"`` or ``"model"``).
+
+    ``init_from="teacher"`` takes the checkpoint's EMA teacher when it has one (a semi run),
+    else its model; ``"student"`` always its model (see :mod:`twins_rt.train.config`).
+    """
+    if init_from not in ("teacher", "student"):
+        raise ConfigError(f"TrainConfig.init_from: expected 'teacher' or 'student', got {init_from!r}")
+    state = load_checkpoint(path)
+    teacher = state.get("teacher")
+    if init_from == "teacher" and isinstance(teacher, dict) and teacher:
+        load_state_checked(model, teacher, f"--init {path} (its EMA teacher, --init-from teacher)")
+        which = "teacher"
+    else:
+        load_state_checked(model, model_state(state), f"--init {path}")
+        which = "model"
+    log.info("--init %s: loaded its %s weights (--init-from %s)", path, which, init_from)
+    return which
 
 
 RUN_FILES = ("checkpoint_last.pt", "log.jsonl")

@@ -36,8 +36,22 @@ Decisions where paper / spec are silent:
 - Set loss exactly as Mask2Former: matching costs ``2 * class + 5 * mask BCE + 5 * dice`` on
   12544 uniformly random points shared by predictions and targets; the losses use
   12544 importance-sampled points (oversample 3, importance 0.75, uncertainty ``-|logit|``)
-  with ``grid_sample(align_corners=False)``; ``num_masks`` = targets in the batch (>= 1).
+  with ``grid_sample(align_corners=False)``. ``num_masks`` as Mask2Former
+  (``SetCriterion.forward``): the targets in this process's batch, and when
+  ``torch.distributed`` is initialised, all-reduced (summed over the ranks) and divided by
+  the world size, then clamped to >= 1, so every rank normalises by the same count
+  (``sync_num_masks=False`` keeps the local count). Every rank must then call the criterion
+  the same number of times (the training loop does). ``criterion.num_masks_local`` /
+  ``criterion.num_masks`` hold the last call's counts (for logs and the DDP check).
   ``"loss"`` is the weighted sum over the final prediction and every aux output.
+- Sequence-loss gamma (issue 13): ``gamma = 0.9`` on the raw iteration index by default
+  (``TwinsLoss(adjust_gamma=False)``), as the spec says. RAFT-Stereo's ``train_stereo.py``
+  rescales ``gamma ** (15 / (n_predictions - 1))`` so that the first of n predictions keeps
+  the weight ``0.9 ** 15`` it has at RAFT-Stereo's 16 training iterations; at 16 the two
+  agree, at this model's 12 the rescaled gamma is 0.866. ``adjust_gamma=True`` (e.g.
+  ``--loss-opt adjust_gamma=true``) follows RAFT-Stereo. The paper gives neither.
+- ``TwinsLoss(..., uncertainty=False)`` skips the NLL and KL (the semi-supervised student,
+  see :mod:`twins_rt.train.loop`).
 """
 
 from __future__ import annotations
@@ -46,6 +60,7 @@ import math
 from collections.abc import Sequence
 
 import torch
+import torch.distributed as dist
 import torch.nn.functional as F
 from scipy.optimize import linear_sum_assignment
 from torch import nn
@@ -252,9 +267,12 @@ class SetCriterion(nn.Module):
     def __init__(self, num_classes: int, *, class_weight: float = 2.0, mask_weight: float = 5.0,
                  dice_weight: float = 5.0, no_object_weight: float = 0.1, num_points: int = 12544,
                  oversample_ratio: float = 3.0, importance_sample_ratio: float = 0.75,
-                 ignore_index: int = 255, deep_supervision: bool = True) -> None:
+                 ignore_index: int = 255, deep_supervision: bool = True, sync_num_masks: bool = True) -> None:
         super().__init__()
         self.num_classes = num_classes
+        self.sync_num_masks = sync_num_masks
+        self.num_masks_local: float | None = None
+        self.num_masks: float | None = None
         self.matcher = HungarianMatcher(class_weight, mask_weight, dice_weight, num_points)
         self.weights = {"loss_ce": class_weight, "loss_mask": mask_weight, "loss_dice": dice_weight}
         self.num_points, self.oversample_ratio, self.importance_sample_ratio = num_points, oversample_ratio, importance_sample_ratio
@@ -297,11 +315,24 @@ class SetCriterion(nn.Module):
         return {"loss_ce": loss_ce, "loss_mask": sigmoid_ce_loss(pts, labels, num_masks),
                 "loss_dice": dice_loss(pts, labels, num_masks)}
 
+    def _num_masks(self, targets: list[dict], device: torch.device) -> float:
+        """Mask2Former's normaliser: local target count, averaged over ranks when distributed, >= 1."""
+        local = float(sum(t["labels"].numel() for t in targets))
+        self.num_masks_local = local
+        count = local
+        if self.sync_num_masks and dist.is_available() and dist.is_initialized():
+            # on the loss's device: a CUDA tensor for NCCL, a CPU one for gloo on the CPU
+            t = torch.tensor([local], dtype=torch.float32, device=device)
+            dist.all_reduce(t)
+            count = float(t.item()) / dist.get_world_size()
+        self.num_masks = max(count, 1.0)
+        return self.num_masks
+
     def forward(self, outputs: dict, targets) -> dict[str, torch.Tensor]:
         targets = self._targets(targets)
         if len(targets) != outputs["pred_logits"].shape[0]:
             raise ValueError(f"got {len(targets)} targets for a batch of {outputs['pred_logits'].shape[0]}")
-        num_masks = max(float(sum(t["labels"].numel() for t in targets)), 1.0)
+        num_masks = self._num_masks(targets, outputs["pred_logits"].device)
         losses = self._single(outputs, targets, num_masks)
         if self.deep_supervision:
             for i, aux in enumerate(outputs.get("aux_outputs", [])):
@@ -314,29 +345,33 @@ class TwinsLoss(nn.Module):
     """The joint supervised loss: ``w_geo * sequence L1 + w_unc * (NLL + KL) + w_parse * set loss``.
 
     ``loss_fn(out, geometry=gt, valid=valid, parsing=targets)``; pass ``geometry=None`` to
-    skip the geometry and uncertainty terms (e.g. a batch without correspondence labels) or
+    skip the geometry and uncertainty terms, ``uncertainty=False`` to skip the uncertainty terms only (e.g. a batch without correspondence labels) or
     ``parsing=None`` to skip the set loss. Returns every term plus ``"loss"``.
     """
 
-    def __init__(self, num_classes: int, *, gamma: float = 0.9, geometry_weight: float = 1.0,
+    def __init__(self, num_classes: int, *, gamma: float = 0.9, adjust_gamma: bool = False, geometry_weight: float = 1.0,
                  uncertainty_weight: float = 1.0, kl_weight: float = 1.0, parsing_weight: float = 1.0,
                  max_magnitude: float | None = 700.0, **set_kwargs) -> None:
         super().__init__()
+        if not isinstance(adjust_gamma, bool):
+            raise TypeError(f"adjust_gamma: expected true or false, got {adjust_gamma!r}")
         self.criterion = SetCriterion(num_classes, **set_kwargs)
-        self.gamma, self.kl_weight, self.max_magnitude = gamma, kl_weight, max_magnitude
+        self.gamma, self.adjust_gamma, self.kl_weight, self.max_magnitude = gamma, adjust_gamma, kl_weight, max_magnitude
         self.geometry_weight, self.uncertainty_weight, self.parsing_weight = geometry_weight, uncertainty_weight, parsing_weight
 
     def forward(self, out: dict, *, geometry: torch.Tensor | None = None, valid: torch.Tensor | None = None,
-                parsing=None) -> dict[str, torch.Tensor]:
+                parsing=None, uncertainty: bool = True) -> dict[str, torch.Tensor]:
         losses: dict[str, torch.Tensor] = {}
         total = out["pred_logits"].new_zeros(())
         if geometry is not None:
             losses["geometry"] = sequence_l1_loss(out["geometry"], geometry, valid, self.gamma,
-                                                  max_magnitude=self.max_magnitude)
-            unc = uncertainty_loss(out["uncertainty"], out["geometry"][-1], geometry, valid, kl_weight=self.kl_weight,
-                                   max_magnitude=self.max_magnitude)
-            losses["nll"], losses["kl"] = unc["nll"], unc["kl"]
-            total = total + self.geometry_weight * losses["geometry"] + self.uncertainty_weight * unc["loss"]
+                                                  adjust_gamma=self.adjust_gamma, max_magnitude=self.max_magnitude)
+            total = total + self.geometry_weight * losses["geometry"]
+            if uncertainty:
+                unc = uncertainty_loss(out["uncertainty"], out["geometry"][-1], geometry, valid, kl_weight=self.kl_weight,
+                                       max_magnitude=self.max_magnitude)
+                losses["nll"], losses["kl"] = unc["nll"], unc["kl"]
+                total = total + self.uncertainty_weight * unc["loss"]
         if parsing is not None:
             set_losses = self.criterion(out, parsing)
             losses.update({k: v for k, v in set_losses.items() if k != "loss"})

@@ -5,7 +5,8 @@ what is back-propagated) plus ``loss_geometry``, ``loss_nll``, ``loss_kl``,
 ``loss_parsing``, ``loss_ce``, ``loss_mask``, ``loss_dice`` (final-layer terms) for the logs.
 Parsing targets are the batch's ``semantic`` map (semantic parsing) or ``instances`` list
 (instance parsing); a batch without them trains geometry only. ``geometry_target=None``
-skips the geometry and uncertainty terms.
+skips the geometry and uncertainty terms; ``uncertainty=False`` the uncertainty terms only
+(the semi-supervised student, :mod:`twins_rt.train.loop`).
 """
 
 from __future__ import annotations
@@ -29,13 +30,13 @@ class Objective:
                               parsing_weight=parsing_weight, **(loss_options or {}))
 
     def __call__(self, out: dict, batch: dict, *, geometry_target: torch.Tensor | None,
-                 geometry_valid: torch.Tensor | None) -> dict[str, torch.Tensor]:
+                 geometry_valid: torch.Tensor | None, uncertainty: bool = True) -> dict[str, torch.Tensor]:
         if self.parsing == "semantic":
             targets = batch.get("semantic")
         else:
             targets = batch.get("instances")
         self.loss.to(out["pred_logits"].device)
-        terms = self.loss(out, geometry=geometry_target, valid=geometry_valid, parsing=targets)
+        terms = self.loss(out, geometry=geometry_target, valid=geometry_valid, parsing=targets, uncertainty=uncertainty)
         logged = {"loss": terms["loss"]}
         for k in ("geometry", "nll", "kl", "parsing"):
             if k in terms:
