@@ -20,9 +20,11 @@ python3 -c "import torch; print('torch', torch.__version__, torch.cuda.get_devic
 case "${PART:-1}" in
   1)  # in priority order: a short call still brings the essentials
     step 40 python3 benchmarks/autocast_parity.py --out "$work/autocast_parity.json"
-    step 90 python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
-    step 150 $P profiles/tiny-640x320.toml profiles/large-640x320.toml --batches 8 --out "$work/profiles"
-    step 150 $P profiles/tiny-640x320-compile.toml --no-reference --batches 8 --out "$work/profile-compile"
+    step 100 $P profiles/tiny-640x320.toml --out "$work/profile-tiny"
+    step 80 python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
+    step 150 $P profiles/tiny-640x320-compile.toml --no-reference --out "$work/profile-compile"
+    step 100 $P profiles/large-640x320.toml --batches 8 --out "$work/profile-large"
+    step 60 $P profiles/tiny-640x320.toml --no-reference --batches 8 --out "$work/profile-tiny-b8"
     step 60 python3 benchmarks/cold_start.py --device cuda --bundle .device/kernel-bundle-sm90 --modules fused,linear_attention --out "$work/cold_start.json"
     step 40 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320.toml --calls 3 --out "$work/bd-tiny-fp16.txt"
     step 50 python3 benchmarks/capture_probe.py --out "$work/capture_probe.json" --profiles profiles/tiny-640x320.toml
