@@ -273,10 +273,16 @@ def _infer(files, capsys, *, profile="cpu_profile", target="good_png", source="g
     (dict(extra=("--weights", "missing.pt")), ["missing.pt"]),
     (dict(extra=("--weights", "TRUNC_PT")), ["truncated.pt", "not a readable torch file"]),
     (dict(extra=("--weights", "TRUNC_ST")), ["truncated.safetensors", "not a readable safetensors file"]),
-    (dict(extra=("--weights", "CKPT")), ["checkpoint_last.pt", "weights do not fit the model", "another shape"]),
+    # a `twins-rt train` checkpoint builds its own model now (tests/test_weights_infer.py); a bare state
+    # dict has no config and must fit the profile's architecture
+    (dict(extra=("--weights", "BARE")), ["bare.pt", "weights do not fit the model", "another shape"]),
 ])
 def test_infer_bad_inputs(files, kw, needles, capsys):
-    subst = {"TRUNC_PT": files["truncated_pt"], "TRUNC_ST": files["truncated_st"], "CKPT": files["ckpt"]}
+    from twins_rt.train.checkpoint import load_checkpoint
+
+    bare = files["dir"] / "bare.pt"
+    torch.save(load_checkpoint(files["ckpt"])["model"], bare)
+    subst = {"TRUNC_PT": files["truncated_pt"], "TRUNC_ST": files["truncated_st"], "BARE": bare}
     if "extra" in kw:
         kw = {**kw, "extra": [subst.get(a, a) for a in kw["extra"]]}
     rc, lines = _infer(files, capsys, **kw)

@@ -132,9 +132,8 @@ def test_tune_keeps_only_settings_within_tolerance(tmp_path):
 def test_infer_command_writes_pngs_and_arrays(tmp_path, monkeypatch):
     import twins_rt.deploy.infer as infer
 
-    real = infer.InferenceEngine
-    monkeypatch.setattr(infer, "InferenceEngine", lambda p, weights=None, device=None: real(
-        p, model=build_model(p, **SMALL), device=device))
+    real = infer.build_model
+    monkeypatch.setattr(infer, "build_model", lambda p, **kw: real(p, **{**SMALL, **kw}))
     rng = np.random.default_rng(0)
     for name in ("a.png", "b.png"):
         cv2.imwrite(str(tmp_path / name), rng.integers(0, 255, (50, 100, 3), dtype=np.uint8))
@@ -142,14 +141,16 @@ def test_infer_command_writes_pngs_and_arrays(tmp_path, monkeypatch):
     prof_path.write_text(_profile(name="p").to_toml())
     out = tmp_path / "out"
     assert main(["infer", "--profile", str(prof_path), "--target", str(tmp_path / "a.png"),
-                 "--source", str(tmp_path / "b.png"), "--out", str(out)]) == 0
-    for f in ("disparity.png", "uncertainty.png", "segmentation.png", "outputs.npz"):
+                 "--source", str(tmp_path / "b.png"), "--out", str(out), "--no-progress"]) == 0
+    for f in ("disparity.png", "uncertainty.png", "segmentation.png", "disparity.npy", "disparity.pfm",
+              "disparity_kitti.png", "uncertainty.npy", "semantic.png", "semantic.json"):
         assert (out / f).stat().st_size > 0, f
-    arrays = np.load(out / "outputs.npz")
-    assert arrays["geometry"].shape == (1, 50, 100) and arrays["semantic"].shape == (50, 100)
-    assert (arrays["uncertainty"] > 0).all()
+    assert np.load(out / "disparity.npy").shape == (50, 100)  # the input's own size (padded and cropped back)
+    assert (np.load(out / "uncertainty.npy") > 0).all()
+    assert cv2.imread(str(out / "semantic.png"), cv2.IMREAD_UNCHANGED).shape == (50, 100)
     img = cv2.imread(str(out / "disparity.png"))
-    assert img.shape == (50, 100, 3)
+    assert img.shape[0] == 50 and img.shape[1] > 100  # the picture, then its colour bar
+    assert json.loads((out / "infer.json").read_text())["trained"] is False
 
 
 def test_compiled_engine_is_one_graph_and_matches_eager(monkeypatch):

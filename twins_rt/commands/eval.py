@@ -1,8 +1,17 @@
 """``twins-rt eval``: metrics (EPE / D1, mIoU / mFSc, mAP / AP50) as JSON, plus pictures.
 
 With ``--checkpoint`` the model settings come from the checkpoint's training config (flags
-override them); without one a randomly initialised model is evaluated (a smoke test of the
-pipeline). ``--teacher`` evaluates the EMA teacher of a semi-supervised checkpoint.
+override them), or from the metadata of a ``twins-rt export`` safetensors file; without one
+a randomly initialised model is evaluated (a smoke test of the pipeline). ``--teacher``
+evaluates the EMA teacher of a semi-supervised checkpoint.
+
+Data: the checkpoint's training data (``split = val``) unless ``--data`` names another
+dataset (its options then start empty): the geometry benchmarks ``middlebury``,
+``eth3d``, ``flyingthings3d``, ``sintel`` and ``folder`` (pairs with optional ground truth)
+evaluate geometry only. A tqdm progress bar runs on stderr; the metrics are printed as JSON
+on stdout and as a markdown table (the dataset's headline metrics in bold: D1 for KITTI,
+bad-2.0 for Middlebury, bad-1.0 for ETH3D, Fl for flow) on stderr, and written to
+``--out`` as ``metrics.json`` and ``metrics.md``.
 """
 
 from __future__ import annotations
@@ -32,6 +41,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--alpha", type=float, default=0.5, help="alpha of the pseudo-label pictures")
     p.add_argument("--device", help="cpu | cuda (default: cuda when available)")
     p.add_argument("--amp", action="store_true", help="autocast on GPU")
+    p.add_argument("--score-threshold", type=float, default=0.5,
+                   help="instance pictures: draw instances scoring at least this (default: 0.5)")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar (default: shown)")
     add_model_arguments(p)
     add_data_arguments(p)
 
@@ -55,18 +67,38 @@ def run(args: argparse.Namespace) -> int:
     if args.device is not None and args.device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"--device {args.device}: torch sees no CUDA device here; use --device cpu")
 
+    from twins_rt._state import _num_classes_of, load_model_file
+    from twins_rt.data.registry import GEOMETRY_ONLY
+
     state, model_d, data_d = None, ModelConfig().__dict__.copy(), DataConfig(split="val").__dict__.copy()
-    if args.checkpoint:
+    exported = None
+    if args.checkpoint and str(args.checkpoint).endswith(".safetensors"):
+        exported = load_model_file(args.checkpoint, teacher=args.teacher)
+        if exported.spec is None:
+            raise ConfigError(f"--checkpoint {args.checkpoint}: safetensors without a twins-rt model config "
+                              "(write it with `twins-rt export`)")
+        c = exported.spec.config
+        model_d = merge(model_d, {k: c[k] for k in ("backbone", "geometry", "parsing", "num_classes")})
+        model_d["iters"] = exported.spec.iters
+        model_d["options"] = {k: v for k, v in c.items()
+                              if k not in ("backbone", "geometry", "parsing", "num_classes", "backend", "pretrained")}
+        state = {"model": exported.state, "teacher": exported.state if args.teacher else None}
+    elif args.checkpoint:
         state = load_checkpoint(args.checkpoint)
         saved = state.get("config") or {}
         model_d = merge(model_d, saved.get("model", {}))
-        data_d = merge(data_d, {k: v for k, v in saved.get("data", {}).items() if k != "split"})
+        saved_data = saved.get("data", {})
+        if args.data is None or args.data == saved_data.get("name"):
+            data_d = merge(data_d, {k: v for k, v in saved_data.items() if k != "split"})
+        model_d.get("options", {}).pop("pretrained", None)  # the weights come from the checkpoint
     model_d = merge(model_d, model_overrides(args))
     data_d = merge(data_d, data_overrides(args))
     if args.geometry is None:
         data_d["task"] = model_d["geometry"]
-    if model_d["parsing"] == "instance":
+    if model_d["parsing"] == "instance" and data_d["name"] not in GEOMETRY_ONLY:
         data_d["instances"] = True
+    if model_d.get("num_classes") is None and state is not None and data_d["name"] in GEOMETRY_ONLY:
+        model_d["num_classes"] = _num_classes_of(model_state(state), args.checkpoint)
     for name, d, cls in (("model", model_d, ModelConfig), ("data", data_d, DataConfig)):
         unknown = sorted(set(d) - set(cls.__dataclass_fields__))
         if unknown:
@@ -87,8 +119,14 @@ def run(args: argparse.Namespace) -> int:
         log.warning("no --checkpoint: evaluating a randomly initialised model")
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     cfg = EvalConfig(iters=mc.iters, batch_size=args.batch_size, device=device, amp=args.amp, out_dir=args.out,
-                     num_pictures=args.pictures, alpha=args.alpha, max_samples=args.max_samples)
+                     num_pictures=args.pictures, alpha=args.alpha, max_samples=args.max_samples,
+                     progress=args.progress, score_threshold=args.score_threshold)
     metrics = evaluate(model, dataset, cfg)
     clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in metrics.items() if k not in ("iou", "fsc")}
     print(json.dumps(clean, indent=2))
+    import sys
+
+    from twins_rt.eval.runner import metrics_table
+
+    print(metrics_table([metrics]), file=sys.stderr)
     return 0

@@ -1,4 +1,9 @@
-"""``twins-rt infer --profile P --target A.png --source B.png``: geometry, uncertainty, segmentation."""
+"""``twins-rt infer --target A --source B [--weights W] [--profile P]``: pairs at their own size, raw files + pictures.
+
+``--target`` / ``--source`` are files, folders (their images, sorted) or quoted globs,
+matched in sorted order; for a flow model ``--source`` may be left out, and consecutive
+frames of ``--target`` are the pairs. See :mod:`twins_rt.deploy.infer` for the outputs.
+"""
 
 from __future__ import annotations
 
@@ -6,24 +11,61 @@ import argparse
 from pathlib import Path
 
 NAME = "infer"
-HELP = "run one image pair through a deployment profile; write colour-mapped PNGs and raw arrays"
+HELP = ("run image pairs (files, folders or globs) through a model at their own size; write disparity / flow "
+        "(PFM, .flo, KITTI PNG, .npy), uncertainty, masks (PNG + JSON) and colour-barred pictures")
+
+
+def size_wxh(text: str) -> tuple[int, int]:
+    """``WIDTHxHEIGHT`` -> (width, height)."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, e.g. 640x320, got {text!r}") from exc
+    return w, h
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--profile", type=Path, required=True, help="deployment profile (TOML)")
-    p.add_argument("--target", type=Path, required=True, help="left image (stereo) or frame t (flow)")
-    p.add_argument("--source", type=Path, required=True, help="right image (stereo) or frame t+1 (flow)")
-    p.add_argument("--weights", type=Path, default=None, help="model weights (.pt/.pth/.safetensors)")
-    p.add_argument("--device", default=None, help="override the profile's device")
-    p.add_argument("--out", type=Path, default=Path("outputs/infer"))
+    p.add_argument("--target", required=True,
+                   help="left image(s) (stereo) or frame(s) t (flow): a file, a folder or a quoted glob")
+    p.add_argument("--source", default=None,
+                   help="right image(s) (stereo) or frame(s) t+1 (flow), matched to --target in sorted order; "
+                        "flow only: leave out to pair consecutive frames of --target (default: none)")
+    p.add_argument("--weights", type=Path, default=None,
+                   help="`twins-rt train` checkpoint, `twins-rt export` .safetensors (the model is built from the "
+                        "config they store) or a bare state dict (must fit the profile); default: none, random init")
+    p.add_argument("--teacher", action="store_true", help="use the EMA teacher of a semi-supervised checkpoint "
+                   "(default: the student)")
+    p.add_argument("--profile", type=Path, default=None,
+                   help="deployment profile (TOML) for the run-time knobs: precision, CUDA graph, backends, device, "
+                        "iters (default: fp32 eager on CUDA if available, else CPU)")
+    p.add_argument("--iters", type=int, default=None,
+                   help="refinement iterations (default: the profile's, else the checkpoint's)")
+    p.add_argument("--size", type=size_wxh, default=None,
+                   help="WIDTHxHEIGHT: resize to this size instead of running at the images' own size "
+                        "(padded to a multiple of 32 either way; default: own size)")
+    p.add_argument("--max-disp", type=float, default=None,
+                   help="disparity colour range [0, MAX] px (default: each map's maximum, written on its colour bar)")
+    p.add_argument("--score-threshold", type=float, default=0.5,
+                   help="instance models: keep instances scoring at least this (default: 0.5)")
+    p.add_argument("--device", default=None, help="override the profile's device, e.g. cpu (default: the profile's)")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar (default: shown)")
+    p.add_argument("--out", type=Path, default=Path("outputs/infer"), help="output folder (default: outputs/infer)")
 
 
 def run(args: argparse.Namespace) -> int:
+    from twins_rt.data.benchmarks import pair_paths
     from twins_rt.deploy import load_profile
-    from twins_rt.deploy.infer import infer_pair
+    from twins_rt.deploy.infer import InferOptions, infer_pairs
 
-    written = infer_pair(load_profile(args.profile), args.target, args.source, args.out, weights=args.weights,
-                         device=args.device)
-    for name, path in written.items():
-        print(f"{name:13s} {path}")
+    pairs = pair_paths(args.target, args.source, task="flow" if args.source is None else "stereo")
+    options = InferOptions(iters=args.iters, size=args.size, max_disp=args.max_disp,
+                           score_threshold=args.score_threshold, progress=args.progress, teacher=args.teacher)
+    profile = load_profile(args.profile) if args.profile is not None else None
+    written = infer_pairs(profile, pairs, args.out, weights=args.weights, device=args.device, options=options,
+                          require_geometry="flow" if args.source is None else None)
+    if len(written) == 1:
+        for name, path in written[0].items():
+            print(f"{name:16s} {path}")
+    else:
+        print(f"{len(written)} pairs written under {args.out} (one folder each; infer.json lists them)")
     return 0

@@ -59,6 +59,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-reference", action="store_true", help="skip the fp32 eager reference runs")
     p.add_argument("--warmup", type=int, default=5)
     p.add_argument("--runs", type=int, default=30)
+    p.add_argument("--weights", type=Path, default=None,
+                   help="`twins-rt train` checkpoint or `twins-rt export` file: every profile is built as the model "
+                        "it stores (architecture from the file; the profiles give precision, graphs, backends, size, "
+                        "iters); default: each profile's own architecture")
     p.add_argument("--out", type=Path, default=Path("outputs/profile"))
 
 
@@ -81,14 +85,26 @@ def run(args: argparse.Namespace) -> int:
                                      cuda_graph=args.cuda_graph, device=device))
     if not profiles:
         raise ConfigError("twins-rt profile: give PROFILE files and/or --backbones")
-    from twins_rt.deploy.infer import check_device
+    from twins_rt.deploy.infer import check_device, model_overrides_for, profile_for_weights
 
+    overrides = None
+    if args.weights is not None:
+        from twins_rt._state import load_model_file
+        from twins_rt.errors import CheckpointError
+
+        loaded = load_model_file(args.weights)
+        if loaded.spec is None:
+            raise CheckpointError(f"--weights {args.weights}: a bare state dict carries no model configuration; "
+                                  "use a `twins-rt train` checkpoint or a `twins-rt export` file")
+        profiles = [profile_for_weights(p, loaded) for p in profiles]
+        overrides = model_overrides_for(loaded)
     for prof in profiles:
         check_device(prof, args.device)
     # an fp32 eager profile is its own reference
     eager_fp32 = all(p.precision == "fp32" and not p.cuda_graph and not p.compile for p in profiles)
     results = profile_deployments(profiles, device=args.device, reference=not (args.no_reference or eager_fp32),
-                                  batches=args.batches, sizes=args.sizes, warmup=args.warmup, runs=args.runs)
+                                  batches=args.batches, sizes=args.sizes, warmup=args.warmup, runs=args.runs,
+                                  model_overrides=overrides)
     paths = write_report(results, args.out, stem="profile")
     print(paths[1].read_text())
     print("wrote " + ", ".join(str(p) for p in paths))

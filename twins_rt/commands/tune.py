@@ -13,7 +13,10 @@ HELP = ("search precision, CUDA graph, fused lookup, per-op backends, channels-l
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("profile", type=Path, help="deployment profile (TOML)")
     p.add_argument("--out", type=Path, default=Path("outputs/tune"), help="folder for the tuned profile and report")
-    p.add_argument("--weights", type=Path, default=None, help="model weights to tune with (recommended)")
+    p.add_argument("--weights", type=Path, default=None,
+                   help="model weights to tune with (recommended): a `twins-rt train` checkpoint or `twins-rt export` "
+                        "file builds the model it stores (the profile gives the run-time knobs); a bare state dict "
+                        "must fit the profile's architecture (default: random weights)")
     p.add_argument("--device", default=None, help="override the profile's device")
     p.add_argument("--geometry-mean-px", type=float, default=0.1)
     p.add_argument("--geometry-max-px", type=float, default=2.0)
@@ -35,14 +38,22 @@ def run(args: argparse.Namespace) -> int:
 
     from twins_rt.deploy.infer import check_device, check_weights
 
+    from twins_rt._state import load_model_file
+    from twins_rt.deploy.infer import model_overrides_for, profile_for_weights
+
     profile = load_profile(args.profile)
     check_device(profile, args.device)
+    overrides = None
     if args.weights is not None:
-        check_weights(profile, args.weights)
+        loaded = load_model_file(args.weights)
+        if loaded.spec is not None:
+            profile = profile_for_weights(profile, loaded)
+            overrides = model_overrides_for(loaded)
+        check_weights(profile, args.weights, model_overrides=overrides)
     tol = Tolerance(geometry_mean_px=args.geometry_mean_px, geometry_max_px=args.geometry_max_px,
                     segmentation_agreement=args.segmentation_agreement)
     result = tune(profile, device=args.device, weights=args.weights, tolerance=tol, try_compile=args.try_compile,
-                  runs=args.runs, passes=args.passes,
+                  runs=args.runs, passes=args.passes, model_overrides=overrides,
                   knobs=tuple(k.strip() for k in args.knobs.split(",")) if args.knobs else None)
     dev = torch.device(args.device or profile.device)
     paths = write_tune_report(result, args.out, device=device_name(dev))

@@ -6,7 +6,10 @@ from dataclasses import dataclass, field
 
 import torch
 
-DATASETS = ("synthetic", "vkitti2", "cityscapes", "kitti2015")
+#: the parsing + geometry datasets, then the geometry benchmarks of :mod:`twins_rt.data.benchmarks`
+DATASETS = ("synthetic", "vkitti2", "cityscapes", "kitti2015", "middlebury", "eth3d", "flyingthings3d", "sintel",
+            "folder")
+GEOMETRY_ONLY = ("middlebury", "eth3d", "flyingthings3d", "sintel", "folder")
 
 
 @dataclass
@@ -14,7 +17,10 @@ class DataConfig:
     """Which dataset to read.
 
     ``name`` is one of ``synthetic`` (the default; needs no files), ``vkitti2``,
-    ``cityscapes``, ``kitti2015``. ``root`` is required for the real datasets. ``options``
+    ``cityscapes``, ``kitti2015``, or a geometry benchmark without parsing labels:
+    ``middlebury``, ``eth3d``, ``flyingthings3d``, ``sintel``, ``folder`` (pairs in
+    ``root/left``, ``root/right``, optional ``root/disparity`` or ``root/flow``; options
+    ``left``, ``right``, ``gt`` take other folders or globs). ``root`` is required for the real datasets. ``options``
     are passed as keyword arguments to the dataset class (e.g. ``{"size": [64, 128],
     "num_samples": 8}`` for synthetic, ``{"variations": ["clone", "fog"]}`` for vKITTI2).
     ``geometry_labels=None`` keeps the dataset's default.
@@ -36,6 +42,7 @@ def build_dataset(config: DataConfig) -> torch.utils.data.Dataset:
     from twins_rt.data.kitti2015 import KITTI2015
     from twins_rt.data.synthetic import SyntheticScenes
     from twins_rt.data.vkitti2 import VKITTI2
+    from twins_rt.data.benchmarks import ETH3D, FlyingThings3D, Middlebury, PairFolder, Sintel
 
     from twins_rt.data._io import names_tuple
     from twins_rt.errors import ConfigError
@@ -48,7 +55,10 @@ def build_dataset(config: DataConfig) -> torch.utils.data.Dataset:
             raise ConfigError(f"DataConfig.options.size: expected [H, W], two positive integers, got {size!r}")
         opts["size"] = tuple(size)
     geo = {} if config.geometry_labels is None else {"geometry_labels": config.geometry_labels}
-    classes = {"synthetic": SyntheticScenes, "vkitti2": VKITTI2, "cityscapes": Cityscapes, "kitti2015": KITTI2015}
+    benchmarks = {"middlebury": Middlebury, "eth3d": ETH3D, "flyingthings3d": FlyingThings3D, "sintel": Sintel,
+                  "folder": PairFolder}
+    classes = {"synthetic": SyntheticScenes, "vkitti2": VKITTI2, "cityscapes": Cityscapes, "kitti2015": KITTI2015,
+               **benchmarks}
     if config.name in classes:
         import inspect
 
@@ -63,6 +73,12 @@ def build_dataset(config: DataConfig) -> torch.utils.data.Dataset:
         # the split only changes the seed so train and val scenes differ
         seed = opts.pop("seed", 0) + {"train": 0, "val": 1_000_003, "all": 0, "test": 2_000_003}.get(config.split, 0)
         return SyntheticScenes(task=config.task, seed=seed, instances=config.instances, **geo, **opts)
+    if config.name in benchmarks:
+        if config.instances:
+            raise ConfigError(f"DataConfig.instances: {config.name!r} is a geometry benchmark without instance labels")
+        if config.root is None and config.name != "folder":
+            raise ValueError(f"DataConfig.root: dataset {config.name!r} needs a root folder, got None")
+        return benchmarks[config.name](config.root, task=config.task, split=config.split, **geo, **opts)
     if config.root is None:
         raise ValueError(f"DataConfig.root: dataset {config.name!r} needs a root folder, got None")
     if config.name == "vkitti2":

@@ -51,23 +51,33 @@ def epe_d1(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> dict[st
 
 
 class GeometryMetric:
-    """Accumulate EPE / D1 over a split (pixel-weighted, see the module docstring)."""
+    """Accumulate EPE / D1 and bad-k over a split (pixel-weighted, see the module docstring).
 
-    def __init__(self) -> None:
+    ``bad{k}`` (e.g. ``bad2.0``, Middlebury's headline; ``bad1.0`` ETH3D's) is the percent of
+    valid pixels whose end-point error exceeds ``k`` px, for every ``k`` in ``thresholds``.
+    """
+
+    def __init__(self, thresholds: tuple[float, ...] = (1.0, 2.0, 3.0)) -> None:
+        self.thresholds = tuple(float(t) for t in thresholds)
         self.err_sum = 0.0
         self.out_sum = 0
+        self.bad_sum = [0] * len(self.thresholds)
         self.count = 0
 
     def update(self, pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> None:
         err, out = _geometry_errors(pred, gt, valid)
         self.err_sum += float(err.sum())
         self.out_sum += int(out.sum())
+        for i, t in enumerate(self.thresholds):
+            self.bad_sum[i] += int((err > t).sum())
         self.count += int(err.numel())
 
     def compute(self) -> dict[str, float]:
+        bad = {f"bad{t:.1f}": (100.0 * b / self.count if self.count else math.nan)
+               for t, b in zip(self.thresholds, self.bad_sum)}
         if self.count == 0:
-            return {"epe": math.nan, "d1": math.nan, "pixels": 0}
-        return {"epe": self.err_sum / self.count, "d1": 100.0 * self.out_sum / self.count, "pixels": self.count}
+            return {"epe": math.nan, "d1": math.nan, **bad, "pixels": 0}
+        return {"epe": self.err_sum / self.count, "d1": 100.0 * self.out_sum / self.count, **bad, "pixels": self.count}
 
 
 class SegmentationMetric:

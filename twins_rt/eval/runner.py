@@ -8,8 +8,16 @@ The model follows ``spec/model.md``: ``model(target, source, iters=K)`` returns
 Decisions: inputs are padded (replicate) on the right and bottom to multiples of 32 and
 every output is cropped back, so datasets of any size evaluate at full resolution; the
 geometry metric uses the LAST iteration; pictures (``num_pictures`` first images) are the
-target image, geometry prediction and ground truth (colour maps on a shared scale),
-uncertainty, the pseudo-label mask at ``alpha`` and the segmentation / instance overlay.
+target image, geometry prediction and ground truth (colour maps on a shared scale, with
+a colour bar), uncertainty (scaled by its own robust range, stated on its colour bar), the
+pseudo-label mask at ``alpha`` and the segmentation / instance overlay (instances above
+``score_threshold``, with a legend). A tqdm progress bar counts the samples (stderr;
+``progress=False`` turns it off).
+
+Headline metrics per dataset (:func:`headline_metrics`; the dataset's ``metrics``
+attribute wins): KITTI EPE / D1, Middlebury EPE / bad-2.0, ETH3D EPE / bad-1.0,
+FlyingThings3D EPE / D1, flow EPE / Fl (Fl is D1 on flow, the KITTI definition);
+:func:`metrics_table` formats them as a markdown table, one row per dataset.
 """
 
 from __future__ import annotations
@@ -44,6 +52,8 @@ class EvalConfig:
     alpha: float = 0.5
     max_samples: int | None = None
     multiple: int = 32
+    progress: bool = True
+    score_threshold: float = 0.5
 
 
 def _pad(x: torch.Tensor, multiple: int) -> torch.Tensor:
@@ -82,6 +92,11 @@ def evaluate(model: torch.nn.Module, dataset, config: EvalConfig = EvalConfig())
     pictures = 0
     t0 = time.perf_counter()
     has_sem = has_inst = False
+    from tqdm import tqdm
+
+    key = "flow" if getattr(dataset, "task", "stereo") == "flow" else "disparity"
+    bar = tqdm(total=n, desc=f"eval {dataset_name(dataset)}", unit="sample", disable=None if config.progress else True,  # None: only on a terminal
+               dynamic_ncols=True)
     for start in range(0, n, config.batch_size):
         batch = collate([dataset[i] for i in range(start, min(start + config.batch_size, n))])
         h, w = batch["target"].shape[-2:]
@@ -116,26 +131,36 @@ def evaluate(model: torch.nn.Module, dataset, config: EvalConfig = EvalConfig())
                 gt, valid = batch[key][b], batch["valid"][b]
                 if key == "disparity":
                     vmax = float(max(gt[valid].max() if valid.any() else 0.0, pred[b].max(), 1e-6))
-                    viz.write_png(pic / f"{name}_disparity.png", viz.disparity_to_color(pred[b], max_disp=vmax))
+                    viz.write_png(pic / f"{name}_disparity.png", viz.disparity_to_color(pred[b], max_disp=vmax, colorbar=True))
                     if valid.any():
-                        viz.write_png(pic / f"{name}_disparity_gt.png", viz.disparity_to_color(gt, max_disp=vmax, valid=valid))
+                        viz.write_png(pic / f"{name}_disparity_gt.png", viz.disparity_to_color(gt, max_disp=vmax, valid=valid, colorbar=True))
                 else:
                     fmax = float(max(gt.norm(dim=0)[valid[0]].max() if valid.any() else 0.0, pred[b].norm(dim=0).max(), 1e-6))
-                    viz.write_png(pic / f"{name}_flow.png", viz.flow_to_color(pred[b], max_flow=fmax))
+                    viz.write_png(pic / f"{name}_flow.png", viz.flow_to_color(pred[b], max_flow=fmax, legend=True))
                     if valid.any():
-                        viz.write_png(pic / f"{name}_flow_gt.png", viz.flow_to_color(gt, max_flow=fmax, valid=valid))
-                viz.write_png(pic / f"{name}_uncertainty.png", viz.uncertainty_to_color(unc[b]))
+                        viz.write_png(pic / f"{name}_flow_gt.png", viz.flow_to_color(gt, max_flow=fmax, valid=valid, legend=True))
+                viz.write_png(pic / f"{name}_uncertainty.png", viz.uncertainty_to_color(unc[b], colorbar=True))
                 viz.write_png(pic / f"{name}_pseudo_mask.png", viz.mask_to_image(mask[b], batch["target"][b]))
                 if sem_pred is not None:
-                    viz.write_png(pic / f"{name}_semantic.png", viz.segmentation_overlay(batch["target"][b], sem_pred[b], num_classes=num_classes))
+                    viz.write_png(pic / f"{name}_semantic.png", viz.segmentation_overlay(batch["target"][b], sem_pred[b], num_classes=num_classes,
+                                                                                            class_names=getattr(dataset, "class_names", None)))
                 if inst_pred is not None:
-                    keep = inst_pred[b]["scores"] > 0.5
-                    viz.write_png(pic / f"{name}_instances.png", viz.instance_overlay(batch["target"][b], inst_pred[b]["masks"][keep]))
+                    viz.write_png(pic / f"{name}_instances.png", viz.instance_overlay(
+                        batch["target"][b], inst_pred[b]["masks"], labels=inst_pred[b]["labels"],
+                        scores=inst_pred[b]["scores"], score_threshold=config.score_threshold,
+                        class_names=getattr(dataset, "class_names", None)))
                 pictures += 1
-    metrics: dict = {"num_samples": n}
+        bar.update(pred.shape[0])
+        if geo.count:
+            bar.set_postfix(epe=f"{geo.err_sum / geo.count:.3f}")
+    bar.close()
+    metrics: dict = {"dataset": dataset_name(dataset), "num_samples": n}
     g = geo.compute()
     if g["pixels"]:
-        metrics.update(epe=g["epe"], d1=g["d1"])
+        metrics.update({k: v for k, v in g.items() if k != "pixels"})
+        if key == "flow":
+            metrics["fl"] = g["d1"]
+    metrics["headline"] = list(headline_metrics(dataset, key))
     if has_sem:
         metrics.update(seg.compute())
     if has_inst:
@@ -144,4 +169,45 @@ def evaluate(model: torch.nn.Module, dataset, config: EvalConfig = EvalConfig())
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "metrics.json").write_text(json.dumps(_json_safe(metrics), indent=2) + "\n")
+        (out_dir / "metrics.md").write_text(metrics_table([metrics]) + "\n")
     return metrics
+
+
+def dataset_name(dataset) -> str:
+    """``dataset.dataset`` (the benchmarks), else the class name in lower case."""
+    return str(getattr(dataset, "dataset", None) or type(dataset).__name__.lower())
+
+
+def headline_metrics(dataset, key: str = "disparity") -> tuple[str, ...]:
+    """The metrics a dataset's community reports first (its ``metrics`` attribute, else EPE / D1 or EPE / Fl)."""
+    own = getattr(dataset, "metrics", None)
+    if own:
+        return tuple(own)
+    return ("epe", "fl") if key == "flow" else ("epe", "d1")
+
+
+_LABELS = {"epe": "EPE px", "d1": "D1 %", "fl": "Fl %", "bad1.0": "bad-1.0 %", "bad2.0": "bad-2.0 %",
+           "bad3.0": "bad-3.0 %", "miou": "mIoU %", "mfsc": "mFSc %", "map": "mAP %", "ap50": "AP50 %"}
+
+
+def metrics_table(results: list[dict]) -> str:
+    """Markdown table, one row per dataset: its headline metrics first, then the other metrics it has."""
+    order = []
+    for m in results:
+        for k in list(m.get("headline", [])) + [k for k in _LABELS if k in m]:
+            if k not in order and k in m:
+                order.append(k)
+    head = "| dataset | samples | " + " | ".join(_LABELS.get(k, k) for k in order) + " |"
+    sep = "|---|---:|" + "---:|" * len(order)
+    rows = []
+    for m in results:
+        cells = []
+        for k in order:
+            v = m.get(k)
+            if v is None or (isinstance(v, float) and not math.isfinite(v)):
+                cells.append("-")
+            else:
+                txt = f"{v:.3f}" if k == "epe" else f"{v:.2f}"
+                cells.append(f"**{txt}**" if k in m.get("headline", []) else txt)
+        rows.append(f"| {m.get('dataset', '?')} | {m.get('num_samples', '?')} | " + " | ".join(cells) + " |")
+    return "\n".join([head, sep, *rows])

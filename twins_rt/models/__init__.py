@@ -25,8 +25,11 @@ def create_model(backbone: str = "tiny", geometry: str = "stereo", parsing: str 
         parsing: ``semantic`` or ``instance``.
         num_classes: parsing classes (without no-object).
         backend: twins_rt.ops backend (``None`` = auto); change later with ``model.set_backend``.
-        **kwargs: any other :class:`TwinsConfig` field (e.g. ``pretrained="convnext_tiny.pth"``,
-            ``fusion="ffm"``, ``context="independent"``, ``decoder_layers=2``).
+        **kwargs: any other :class:`TwinsConfig` field (e.g. ``fusion="ffm"``,
+            ``context="independent"``, ``decoder_layers=2``). ``pretrained``: ``True`` or a timm
+            tag (``"fb_in1k"``) loads ImageNet weights through timm (Hugging Face hub or cache;
+            offline without the file: one CheckpointError saying what to download and where),
+            a path (``"convnext_tiny.pth"``) a local file, ``None`` random init.
     """
     unknown = sorted(set(kwargs) - set(TwinsConfig.field_names()))
     if unknown:

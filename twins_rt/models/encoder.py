@@ -1,6 +1,7 @@
 """ConvNeXt encoder (timm blocks) returning early / late features of stages 1-3.
 
-The timm model is built with ``pretrained=False`` and only its ``stem`` and ``stages`` are
+The timm model is built with ``pretrained=False`` (or through timm's own pretrained
+mechanism for ``pretrained=True`` / a timm tag) and only its ``stem`` and ``stages`` are
 kept (the classifier head is dropped), under the same names, so timm checkpoints load
 key for key. ``F_i^e`` is the output of the FIRST block of stage i, ``F_i^l`` the output of
 its LAST block (= the stage output); stage 4 contributes its output only.
@@ -39,15 +40,21 @@ class ConvNeXtEncoder(nn.Module):
     Args:
         timm_name: e.g. ``"convnext_tiny"``.
         drop_path_rate: stochastic depth.
-        pretrained: local checkpoint path or ``None`` (random init).
+        pretrained: ``None`` / ``False`` (random init); ``True`` (timm's default ImageNet tag for
+            this ConvNeXt) or a timm tag (``"fb_in1k"`` or ``"convnext_tiny.fb_in1k"``): through timm's
+            pretrained mechanism (Hugging Face hub / cache, see :func:`timm_pretrained`); a path
+            (an existing file, or a name with a folder or a weights suffix): that local file.
     Inputs are RGB in [0, 1]; ImageNet normalisation happens here.
     """
 
-    def __init__(self, timm_name: str, *, drop_path_rate: float = 0.0, pretrained: str | None = None) -> None:
+    def __init__(self, timm_name: str, *, drop_path_rate: float = 0.0, pretrained: bool | str | None = None) -> None:
         super().__init__()
-        full = timm.create_model(timm_name, pretrained=False, num_classes=0, drop_path_rate=drop_path_rate)
-        if pretrained is not None:
-            load_convnext_weights(full, pretrained)
+        if is_timm_tag(pretrained):
+            full = timm_pretrained(timm_name, pretrained, drop_path_rate=drop_path_rate)
+        else:
+            full = timm.create_model(timm_name, pretrained=False, num_classes=0, drop_path_rate=drop_path_rate)
+            if pretrained not in (None, False):
+                load_convnext_weights(full, pretrained)
         self.stem = full.stem
         self.stages = full.stages
         self.dims = tuple(int(d) for d in full.feature_info.channels()) if hasattr(full.feature_info, "channels") \
@@ -68,6 +75,55 @@ class ConvNeXtEncoder(nn.Module):
                 late.append(x)
             outs.append(x)
         return EncoderFeatures(early=early, late=late, stages=outs)
+
+
+_WEIGHT_SUFFIXES = (".pth", ".pt", ".bin", ".safetensors", ".npz", ".ckpt")
+
+
+def is_timm_tag(pretrained) -> bool:
+    """``True`` or a string that names no local file: a timm pretrained tag."""
+    if pretrained is True:
+        return True
+    if not isinstance(pretrained, str) or not pretrained:
+        return False
+    p = Path(pretrained)
+    return not (p.exists() or "/" in pretrained or "\\" in pretrained or p.suffix.lower() in _WEIGHT_SUFFIXES)
+
+
+def timm_pretrained(timm_name: str, tag: bool | str, *, drop_path_rate: float = 0.0) -> nn.Module:
+    """``timm.create_model(name.tag, pretrained=True)``: the Hugging Face hub, or its cache offline.
+
+    Offline without the file in the cache this raises ONE :class:`~twins_rt.errors.CheckpointError`
+    saying what to download and where to put it.
+    """
+    from twins_rt.errors import CheckpointError
+
+    if isinstance(tag, str) and "." in tag and not tag.startswith(timm_name + "."):
+        raise CheckpointError(f"pretrained={tag!r}: a tag of another model; expected a tag of {timm_name} "
+                              f"(one of {timm.list_pretrained(timm_name + '.*')[:4]}) or a local file path")
+    name = timm_name if tag is True else (tag if tag.startswith(timm_name + ".") else f"{timm_name}.{tag}")
+    try:
+        cfg = timm.models.get_pretrained_cfg(name)
+        problem = "" if cfg is not None else "no such tag"
+    except (RuntimeError, KeyError, ValueError) as exc:
+        cfg, problem = None, str(exc)
+    if cfg is None:
+        raise CheckpointError(f"pretrained={tag!r}: timm has no pretrained weights {name!r} ({problem}); "
+                              f"available: {timm.list_pretrained(timm_name + '.*')[:8]}")
+    try:
+        return timm.create_model(name, pretrained=True, num_classes=0, drop_path_rate=drop_path_rate)
+    except (OSError, RuntimeError, ValueError) as exc:  # LocalEntryNotFoundError / HTTP errors are OSErrors
+        import os
+
+        hub_id = getattr(cfg, "hf_hub_id", None) or f"timm/{name}"
+        cache = os.environ.get("HF_HUB_CACHE") or os.path.join(
+            os.environ.get("HF_HOME", os.path.join(os.path.expanduser("~"), ".cache", "huggingface")), "hub")
+        raise CheckpointError(
+            f"pretrained={tag!r}: timm could not get the {name} weights (offline or no access: "
+            f"{type(exc).__name__}); on a machine with network run `huggingface-cli download {hub_id}` "
+            f"(or open https://huggingface.co/{hub_id}) and copy its cache folder models--{hub_id.replace('/', '--')} "
+            f"into {cache} here (HF_HOME / HF_HUB_CACHE move it), or pass pretrained='/path/to/model.safetensors' "
+            "(a local file)") from exc
 
 
 def load_convnext_weights(model: nn.Module, path: str | Path) -> None:
