@@ -38,6 +38,14 @@ def _worker(rank: int, world: int, port: int, out_dir: str, init: str) -> None:
     # two images per process with 1-2 objects each: the local mask counts differ between the ranks
     base = tiny_config(Path(out_dir), "unused", mode="semi", device="cpu", init=init, batch_size=2)
     result = run_ddp_checks(base, out_dir=Path(out_dir) / "runs", steps=3, resume_at=2)
+    # and the plain path, as `torchrun ... -m twins_rt train` takes it: one DDP step
+    from dataclasses import replace
+
+    from twins_rt.train.loop import Trainer
+
+    trainer = Trainer(replace(base, steps=1, out_dir=str(Path(out_dir) / "direct")))
+    assert isinstance(trainer.model, torch.nn.parallel.DistributedDataParallel)
+    result["direct_steps"] = trainer.run().steps
     with open(f"{out_dir}/rank{rank}.json", "w") as f:
         json.dump(result, f)
     dist.destroy_process_group()
@@ -75,4 +83,4 @@ def test_ddp_two_gloo_processes(tmp_path):
     assert r0["checksums"]["teacher_resumed"] == r0["checksums"]["teacher_full"]
     assert [r["step"] for r in read_jsonl(runs / "part" / "log.jsonl")] == [1, 2, 3]
     assert load_checkpoint(runs / "part" / "checkpoint_last.pt")["step"] == 3
-    assert r0["ok"]
+    assert r0["ok"] and r0["direct_steps"] == 1 and (tmp_path / "direct" / "checkpoint_last.pt").exists()
