@@ -1,0 +1,132 @@
+"""Middlebury, ETH3D, FlyingThings3D, Sintel and folder-of-pairs loaders on small files written in the
+real formats; `twins-rt eval` on them (progress bar off, per-dataset table, bad-k)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from _tiny_run import textured_pair, train_tiny, write_image
+from twins_rt.cli import main
+from twins_rt.data import DataConfig, build_dataset
+from twins_rt.data.benchmarks import ETH3D, FlyingThings3D, Middlebury, PairFolder, Sintel, pair_paths
+from twins_rt.data.formats import write_flo, write_kitti_disparity, write_pfm
+from twins_rt.errors import DataError
+
+H, W = 40, 60  # padded to 64x64: the decoder's stride-32 level needs more than 1x1
+
+
+def _scene(folder, disp, *, seed=0, nocc=None, calib=None, gt_folder=None):
+    left, right = textured_pair(H, W, 3, seed)
+    write_image(folder / "im0.png", left)
+    write_image(folder / "im1.png", right)
+    gt = gt_folder or folder
+    write_pfm(gt / "disp0GT.pfm", disp)
+    if nocc is not None:
+        write_image(gt / "mask0nocc.png", np.where(nocc, 255, 128).astype(np.uint8))
+    if calib is not None:
+        (folder / "calib.txt").write_text(calib)
+
+
+def test_middlebury_pfm_calib_and_nocc(tmp_path):
+    disp = np.full((H, W), 3.0, np.float32)
+    disp[0, :5] = np.inf
+    disp[1, :] = 50.0  # >= ndisp: not evaluated
+    nocc = np.ones((H, W), bool)
+    nocc[2, :4] = False
+    root = tmp_path / "MiddEval3" / "trainingQ"
+    _scene(root / "Motorcycle", disp, nocc=nocc,
+           calib="cam0=[1 0 0; 0 1 0; 0 0 1]\ncam1=[1 0 0; 0 1 0; 0 0 1]\ndoffs=0\nbaseline=193\n"
+                 f"width={W}\nheight={H}\nndisp=40\nvmin=1\nvmax=30\n")
+    _scene(root / "Piano", disp, seed=1)
+    ds = Middlebury(tmp_path / "MiddEval3")  # scenes one level deeper are found too
+    assert len(ds) == 2 and ds.metrics == ("epe", "bad2.0")
+    s = ds[0]
+    assert s["target"].shape == (3, H, W) and s["disparity"].shape == (1, H, W)
+    assert s["meta"]["name"] == "Motorcycle" and s["meta"]["ndisp"] == 40
+    v = s["valid"][0].numpy()
+    assert not v[0, :5].any() and not v[1].any() and not v[2, :4].any() and v.sum() == H * W - 5 - W - 4
+    assert s["disparity"][0, 0, 0] == 0 and float(s["disparity"][0, 5, 5]) == 3.0
+    (root / "Piano" / "calib.txt").write_text("ndisp\n")
+    with pytest.raises(DataError, match="calib.txt.*key=value"):
+        ds[1]
+
+
+def test_eth3d_gt_in_the_download_layout(tmp_path):
+    disp = np.full((H, W), 2.0, np.float32)
+    nocc = np.ones((H, W), bool)
+    nocc[:, 0] = False
+    _scene(tmp_path / "two_view_training" / "delivery_area_1l", disp, nocc=nocc,
+           gt_folder=tmp_path / "two_view_training_gt" / "delivery_area_1l")
+    ds = ETH3D(tmp_path)
+    s = ds[0]
+    assert ds.metrics == ("epe", "bad1.0") and int(s["valid"].sum()) == H * (W - 1)
+
+
+def test_flyingthings3d_and_max_disp(tmp_path):
+    for split, seq in (("TEST", "0000"), ("TRAIN", "0001")):
+        left, right = textured_pair(H, W, 2)
+        base = tmp_path / "frames_cleanpass" / split / "A" / seq
+        write_image(base / "left" / "0006.png", left)
+        write_image(base / "right" / "0006.png", right)
+        d = np.full((H, W), 2.0, np.float32)
+        d[0, 0] = 300.0
+        write_pfm(tmp_path / "disparity" / split / "A" / seq / "left" / "0006.pfm", d, little_endian=False)
+    ds = FlyingThings3D(tmp_path)  # split val = TEST
+    assert len(ds) == 1 and ds[0]["meta"]["name"] == "TEST/A/0000/left/0006"
+    assert not ds[0]["valid"][0, 0, 0] and int(ds[0]["valid"].sum()) == H * W - 1
+    assert len(FlyingThings3D(tmp_path, split="all")) == 2
+
+
+def test_sintel_flo_pairs_and_invalid(tmp_path):
+    for i in range(1, 4):
+        write_image(tmp_path / "training" / "clean" / "alley_1" / f"frame_{i:04d}.png", textured_pair(H, W, 0, i)[0])
+    for i in range(1, 3):
+        f = np.full((2, H, W), float(i), np.float32)
+        write_flo(tmp_path / "training" / "flow" / "alley_1" / f"frame_{i:04d}.flo", f)
+    inv = np.zeros((H, W), np.uint8)
+    inv[0] = 255
+    write_image(tmp_path / "training" / "invalid" / "alley_1" / "frame_0001.png", inv)
+    ds = Sintel(tmp_path)
+    assert len(ds) == 2 and ds.metrics == ("epe", "fl")
+    s0, s1 = ds[0], ds[1]
+    assert s0["flow"].shape == (2, H, W) and float(s1["flow"][0, 0, 0]) == 2.0
+    assert int(s0["valid"].sum()) == (H - 1) * W and bool(s1["valid"].all())
+
+
+def test_pair_folder_with_and_without_ground_truth(tmp_path):
+    for i in range(2):
+        left, right = textured_pair(H, W, 2, i)
+        write_image(tmp_path / "left" / f"{i:03d}.png", left)
+        write_image(tmp_path / "right" / f"{i:03d}.png", right)
+        write_kitti_disparity(tmp_path / "disparity" / f"{i:03d}.png", np.full((H, W), 2.0))
+    ds = build_dataset(DataConfig(name="folder", root=str(tmp_path), split="all"))
+    assert isinstance(ds, PairFolder) and len(ds) == 2 and bool(ds[1]["valid"].all())
+    assert float(ds[0]["disparity"].mean()) == 2.0
+    bare = PairFolder(tmp_path, gt=None, geometry_labels=False)
+    assert not bare[0]["valid"].any()
+    with pytest.raises(DataError, match="counts must agree"):
+        pair_paths(str(tmp_path / "left" / "*.png"), str(tmp_path / "right" / "000.png"))
+    assert len(pair_paths(str(tmp_path / "left"), None, task="flow")) == 1  # consecutive frames
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    return train_tiny(tmp_path_factory.mktemp("bench_run") / "run")
+
+
+def test_eval_on_middlebury_prints_a_table(tmp_path, ckpt, capsys):
+    disp = np.full((H, W), 3.0, np.float32)
+    _scene(tmp_path / "mb" / "Adirondack", disp)
+    out = tmp_path / "ev"
+    assert main(["eval", "--checkpoint", str(ckpt), "--data", "middlebury", "--root", str(tmp_path / "mb"),
+                 "--out", str(out), "--pictures", "1", "--no-progress"]) == 0
+    cap = capsys.readouterr()
+    metrics = json.loads(cap.out)
+    assert metrics["dataset"] == "middlebury" and metrics["headline"] == ["epe", "bad2.0"]
+    assert {"epe", "bad1.0", "bad2.0", "d1"} <= set(metrics) and "miou" not in metrics
+    assert "| middlebury | 1 | **" in cap.err and "bad-2.0 %" in cap.err
+    assert "bad-2.0 %" in (out / "metrics.md").read_text()
+    assert (out / "pictures" / "00000_disparity.png").is_file()
