@@ -23,8 +23,8 @@ case "${PART:-1}" in
     step 100 $P profiles/tiny-640x320.toml --out "$work/profile-tiny"
     step 80 python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
     step 150 $P profiles/tiny-640x320-compile.toml --no-reference --out "$work/profile-compile"
-    step 100 $P profiles/large-640x320.toml --batches 8 --out "$work/profile-large"
-    step 60 $P profiles/tiny-640x320.toml --no-reference --batches 8 --out "$work/profile-tiny-b8"
+    step 100 $P profiles/large-640x320.toml --batch-sizes 8 --out "$work/profile-large"
+    step 60 $P profiles/tiny-640x320.toml --no-reference --batch-sizes 8 --out "$work/profile-tiny-b8"
     step 60 python3 benchmarks/cold_start.py --device cuda --bundle .device/kernel-bundle-sm90 --modules fused,linear_attention --out "$work/cold_start.json"
     step 40 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320.toml --calls 3 --out "$work/bd-tiny-fp16.txt"
     step 50 python3 benchmarks/capture_probe.py --out "$work/capture_probe.json" --profiles profiles/tiny-640x320.toml

@@ -12,7 +12,7 @@ P="python3 -m twins_rt profile --runs 20 --warmup 3"
 step 80 python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
 step 70 $P --backbones tiny,small,base,large --precision fp32 --out "$work/backbones-fp32"
 step 70 $P --backbones tiny,small,base,large --precision fp16 --cuda-graph --no-reference --out "$work/backbones-fp16-graph"
-step 60 $P profiles/tiny-640x320.toml profiles/large-640x320.toml --batches 4,8 --out "$work/profiles"
+step 60 $P profiles/tiny-640x320.toml profiles/large-640x320.toml --batch-sizes 4,8 --out "$work/profiles"
 step 25 python3 benchmarks/profiler_breakdown.py profiles/large-640x320.toml --calls 3 --out "$work/breakdown-large-fp16.txt"
 step 30 python3 benchmarks/bench_ops.py --out "$work/ops-pairwise" --backends warp --groups pairwise --runs 20
 step 60 python3 -m twins_rt tune profiles/tiny-640x320.toml --knobs precision,cuda_graph,fused_lookup,backends.linear_attention --passes 1 --runs 10 --out "$work/tune"

@@ -18,7 +18,7 @@ case "${PART:-1}" in
     step 100 python3 -m twins_rt tune profiles/tiny-640x320.toml --passes 1 --runs 10 --out "$work/tune" ;;
   1)
     step 100 python3 benchmarks/capture_probe.py --out "$work/capture_probe.json" --profiles profiles/tiny-640x320.toml
-    step 130 $P profiles/tiny-640x320.toml profiles/large-640x320.toml --batches 4,8 --out "$work/profiles"
+    step 130 $P profiles/tiny-640x320.toml profiles/large-640x320.toml --batch-sizes 4,8 --out "$work/profiles"
     step 70 $P --backbones tiny,small,base,large --precision fp16 --cuda-graph --no-reference --out "$work/backbones-fp16-graph"
     train_s=$(( end - SECONDS - 125 )); [ "$train_s" -gt 150 ] && train_s=150  # 2 evals + start-up
     train_bg "$train_s" 40 "${EVAL_SAMPLES:-24}"

@@ -11,7 +11,7 @@ set -uo pipefail
 . "$(dirname "$0")/gpu_lib.sh"
 setup "${1:?usage: gpu_timing.sh OUT_DIR}"
 step 120 python3 benchmarks/capture_probe.py --out "$work/capture_probe.json" --profiles profiles/tiny-640x320.toml
-step 150 $P profiles/tiny-640x320.toml profiles/large-640x320.toml --batches 4,8 --out "$work/profiles"
+step 150 $P profiles/tiny-640x320.toml profiles/large-640x320.toml --batch-sizes 4,8 --out "$work/profiles"
 step 80 $P --backbones tiny,small,base,large --precision fp16 --cuda-graph --no-reference --out "$work/backbones-fp16-graph"
 step 50 python3 benchmarks/profiler_breakdown.py profiles/large-640x320.toml --calls 3 --out "$work/breakdown-large.txt"
 step 100 python3 -m twins_rt tune profiles/tiny-640x320.toml --passes 1 --runs 10 --out "$work/tune"

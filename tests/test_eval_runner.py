@@ -18,7 +18,7 @@ def _model_flags() -> list[str]:
 
 def test_cli_train_then_eval(tmp_path, capsys):
     out = tmp_path / "run"
-    rc = main(["train", "--steps", "1", "--crop", "32", "64", "--out", str(out), "--no-progress", "--loss-opt", "num_points=64",
+    rc = main(["train", "--steps", "1", "--crop", "64x32", "--out", str(out), "--no-progress", "--loss-opt", "num_points=64",
                "--data-opt", "num_samples=2", "--data-opt", "size=[32, 64]", *_model_flags()])
     assert rc == 0 and (out / "checkpoint_last.pt").exists() and (out / "loss_curve.png").exists()
     assert json.loads((out / "log.jsonl").read_text().splitlines()[0])["step"] == 1

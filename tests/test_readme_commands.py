@@ -47,7 +47,7 @@ READMES = (ROOT / "README.md", ROOT / "benchmarks" / "README.md")
 _TINY_MODEL = dict(pixel_decoder_layers=1, decoder_layers=1, decoder_dim=32, num_queries=4, decoder_heads=2,
                    pixel_decoder_ffn=32, decoder_ffn=32, hidden_dim=16, uncertainty_k=2, uncertainty_hidden=8,
                    corr_levels=2, corr_radius=2)
-SCALE = ["--backbone", "atto", "--iters", "2", "--crop", "32", "64", "--data-opt", "num_samples=3",
+SCALE = ["--backbone", "atto", "--iters", "2", "--crop", "64x32", "--data-opt", "num_samples=3",
          "--data-opt", "num_objects=[1,2]", "--loss-opt", "num_points=64", "--backend", "torch", "--no-progress",
          *[a for k, v in _TINY_MODEL.items() for a in ("--model-opt", f"{k}={v}")]]
 

@@ -30,6 +30,17 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Every flag's help ends with its default: argparse's ``(default: X)`` is appended unless the help
+    already states it (``default`` in the text) or there is none to state (``None``, a switch's ``False``)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "default" in text or action.default is None or action.default is False or not action.option_strings:
+            return text
+        return super()._get_help_string(action)
+
+
 def one_line(exc: BaseException) -> str:
     """The message of ``exc`` on one line (tracebacks and multi-line messages folded)."""
     text = " ".join(part.strip() for part in str(exc).splitlines() if part.strip())
@@ -48,7 +59,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict]:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     handlers = {}
     for module in _command_modules():
-        p = sub.add_parser(module.NAME, help=module.HELP, description=module.HELP)
+        p = sub.add_parser(module.NAME, help=module.HELP, description=module.HELP, formatter_class=HelpFormatter)
         module.add_arguments(p)
         handlers[module.NAME] = module.run
     return parser, handlers

@@ -23,8 +23,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ops", default=None, help="comma-separated ops (default: all)")
     p.add_argument("--dtypes", default=None,
                    help="comma-separated dtypes for every device (default: cpu float32,float64; cuda float32,float16)")
-    p.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here")
-    p.add_argument("--markdown", type=Path, default=None, help="also write the table as markdown here")
+    p.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here (default: not written)")
+    p.add_argument("--markdown", type=Path, default=None, help="also write the table as markdown here (default: not written)")
 
 
 def _split(value: str | None) -> list[str] | None:

@@ -32,15 +32,16 @@ log = logging.getLogger(__name__)
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", help="checkpoint written by `twins-rt train`, or a bare state dict "
-                   "(model.state_dict() saved with torch.save; the model settings then come from the flags)")
-    p.add_argument("--teacher", action="store_true", help="evaluate the checkpoint's EMA teacher")
-    p.add_argument("--out", help="folder for metrics.json and pictures/")
+                   "(model.state_dict() saved with torch.save; the model settings then come from the flags), or a "
+                   "`twins-rt export` .safetensors (default: none, a random model: a smoke test)")
+    p.add_argument("--teacher", action="store_true", help="evaluate the checkpoint's EMA teacher (default: the student)")
+    p.add_argument("--out", help="folder for metrics.json, metrics.md and pictures/ (default: none, metrics printed only)")
     p.add_argument("--pictures", type=int, default=4, help="number of images to draw (0: none)")
-    p.add_argument("--batch-size", type=int, default=1)
-    p.add_argument("--max-samples", type=int, help="evaluate the first N samples only")
+    p.add_argument("--batch-size", type=int, default=1, metavar="N", help="images per forward")
+    p.add_argument("--max-samples", type=int, help="evaluate the first N samples only (default: all)")
     p.add_argument("--alpha", type=float, default=0.5, help="alpha of the pseudo-label pictures")
     p.add_argument("--device", help="cpu | cuda (default: cuda when available)")
-    p.add_argument("--amp", action="store_true", help="autocast on GPU")
+    p.add_argument("--amp", action="store_true", help="autocast on GPU (default: float32)")
     p.add_argument("--score-threshold", type=float, default=0.5,
                    help="instance pictures: draw instances scoring at least this (default: 0.5)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar (default: shown)")

@@ -10,18 +10,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from twins_rt.commands._args import wxh
+
 NAME = "infer"
 HELP = ("run image pairs (files, folders or globs) through a model at their own size; write disparity / flow "
         "(PFM, .flo, KITTI PNG, .npy), uncertainty, masks (PNG + JSON) and colour-barred pictures")
-
-
-def size_wxh(text: str) -> tuple[int, int]:
-    """``WIDTHxHEIGHT`` -> (width, height)."""
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, e.g. 640x320, got {text!r}") from exc
-    return w, h
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -40,7 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "iters (default: fp32 eager on CUDA if available, else CPU)")
     p.add_argument("--iters", type=int, default=None,
                    help="refinement iterations (default: the profile's, else the checkpoint's)")
-    p.add_argument("--size", type=size_wxh, default=None,
+    p.add_argument("--size", type=wxh("--size"), default=None, metavar="WxH",
                    help="WIDTHxHEIGHT: resize to this size instead of running at the images' own size "
                         "(padded to a multiple of 32 either way; default: own size)")
     p.add_argument("--max-disp", type=float, default=None,

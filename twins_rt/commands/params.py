@@ -9,10 +9,10 @@ HELP = "parameter counts per backbone (and per part) next to the paper's 67.77 /
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--backbones", default="tiny,small,base,large", help="comma-separated backbone names")
-    p.add_argument("--geometry", choices=("stereo", "flow"), default="stereo")
-    p.add_argument("--parsing", choices=("semantic", "instance"), default="semantic")
-    p.add_argument("--num-classes", type=int, default=19)
+    p.add_argument("--backbones", default="tiny,small,base,large", help="comma-separated backbone names (see `twins-rt models`)")
+    p.add_argument("--geometry", choices=("stereo", "flow"), default="stereo", help="geometry task")
+    p.add_argument("--parsing", choices=("semantic", "instance"), default="semantic", help="parsing task")
+    p.add_argument("--num-classes", type=int, default=19, help="parsing classes")
     p.add_argument("--cta-stages", type=int, choices=(3, 4), default=None,
                    help="adapter stages: 4 (the default model, the spec) or 3 (ablation); default: both tables")
     p.add_argument("--parts", action="store_true", help="also print the count of every part")

@@ -5,7 +5,8 @@ Two ways to say what to run (they combine):
 - ``twins-rt profile PROFILE.toml ...``: deployment profiles (each with its fp32 eager
   reference, measured in the same run);
 - ``twins-rt profile --backbones tiny,small,base,large --size 640x320 [--precision fp16]``:
-  one eager profile per backbone built from the flags.
+  one eager profile per backbone built from the flags (``--batch-size N``; ``--batch`` is a
+  hidden alias kept for old scripts, as ``--batches`` is of ``--batch-sizes``).
 
 Writes ``profile.json``, ``profile.md`` and ``profile.png`` (FPS per profile, FPS against
 input size) to ``--out``; the library side is :mod:`twins_rt.deploy.report`.
@@ -16,54 +17,44 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from twins_rt.commands._args import add_batch_size, int_list, wxh, wxh_list
 from twins_rt.errors import ConfigError
 
 NAME = "profile"
 HELP = "time TwInS per deployment profile or per backbone; JSON + markdown table + PNG plot"
 
 
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, e.g. 640x320, got {text!r}") from exc
-    return w, h
-
-
-def _ints(text: str) -> tuple[int, ...]:
-    try:
-        return tuple(int(v) for v in text.split(",") if v.strip())
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from exc
-
-
-def _sizes(text: str) -> tuple[tuple[int, int], ...]:
-    return tuple(_size(v) for v in text.split(",") if v.strip())
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("profiles", nargs="*", type=Path, help="deployment profiles (TOML)")
-    p.add_argument("--backbones", default=None, help="comma-separated backbones (tiny,small,base,large)")
-    p.add_argument("--size", type=_size, default=(640, 320), help="WIDTHxHEIGHT for --backbones (default 640x320)")
+    p.add_argument("profiles", nargs="*", type=Path, help="deployment profiles (TOML; their size = [W, H])")
+    p.add_argument("--backbones", default=None,
+                   help="comma-separated backbones (tiny,small,base,large; see `twins-rt models`), one eager profile "
+                        "each built from the flags below (default: none)")
+    p.add_argument("--size", type=wxh("--size"), default=(640, 320), metavar="WxH",
+                   help="WIDTHxHEIGHT for --backbones (default: 640x320)")
     p.add_argument("--iters", type=int, default=12, help="refinement iterations for --backbones")
-    p.add_argument("--precision", choices=("fp32", "fp16", "bf16"), default="fp32")
-    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--precision", choices=("fp32", "fp16", "bf16"), default="fp32", help="precision for --backbones")
+    add_batch_size(p, default=1, help="batch size for --backbones")
     p.add_argument("--backend", default=None, help="twins_rt.ops backend for every op (default: auto)")
     p.add_argument("--cuda-graph", action="store_true", help="for --backbones: capture the forward in a CUDA graph")
-    p.add_argument("--geometry", choices=("stereo", "flow"), default="stereo")
-    p.add_argument("--parsing", choices=("semantic", "instance"), default="semantic")
-    p.add_argument("--num-classes", type=int, default=19)
+    p.add_argument("--geometry", choices=("stereo", "flow"), default="stereo", help="geometry task for --backbones")
+    p.add_argument("--parsing", choices=("semantic", "instance"), default="semantic",
+                   help="parsing task for --backbones")
+    p.add_argument("--num-classes", type=int, default=19, help="parsing classes for --backbones")
     p.add_argument("--device", default=None, help="cuda | cpu (default: each profile's; cuda if available)")
-    p.add_argument("--batches", type=_ints, default=(), help="also run each profile at these batch sizes")
-    p.add_argument("--sizes", type=_sizes, default=(), help="also run each profile at these WxH sizes")
+    p.add_argument("--batch-sizes", type=int_list("--batch-sizes"), default=(), metavar="N,N",
+                   help="also run each profile at these comma-separated batch sizes (default: none)")
+    p.add_argument("--batches", dest="batch_sizes", type=int_list("--batches"), default=argparse.SUPPRESS,
+                   help=argparse.SUPPRESS)  # the old name, a hidden alias
+    p.add_argument("--sizes", type=wxh_list("--sizes"), default=(), metavar="WxH,WxH",
+                   help="also run each profile at these comma-separated WIDTHxHEIGHT sizes (default: none)")
     p.add_argument("--no-reference", action="store_true", help="skip the fp32 eager reference runs")
-    p.add_argument("--warmup", type=int, default=5)
-    p.add_argument("--runs", type=int, default=30)
+    p.add_argument("--warmup", type=int, default=5, help="untimed runs before timing")
+    p.add_argument("--runs", type=int, default=30, help="timed runs")
     p.add_argument("--weights", type=Path, default=None,
                    help="`twins-rt train` checkpoint or `twins-rt export` file: every profile is built as the model "
                         "it stores (architecture from the file; the profiles give precision, graphs, backends, size, "
                         "iters); default: each profile's own architecture")
-    p.add_argument("--out", type=Path, default=Path("outputs/profile"))
+    p.add_argument("--out", type=Path, default=Path("outputs/profile"), help="folder for profile.json / .md / .png")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -80,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
         for b in (v.strip() for v in args.backbones.split(",") if v.strip()):
             profiles.append(DeployProfile(name=f"{b}-{args.size[0]}x{args.size[1]}-{args.precision}", backbone=b)
                             .replace(geometry=args.geometry, parsing=args.parsing, num_classes=args.num_classes,
-                                     size=args.size, batch=args.batch, iters=args.iters, precision=args.precision,
+                                     size=args.size, batch=args.batch_size, iters=args.iters, precision=args.precision,
                                      backends=backends, fused_lookup=args.geometry == "flow",
                                      cuda_graph=args.cuda_graph, device=device))
     if not profiles:
@@ -103,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     # an fp32 eager profile is its own reference
     eager_fp32 = all(p.precision == "fp32" and not p.cuda_graph and not p.compile for p in profiles)
     results = profile_deployments(profiles, device=args.device, reference=not (args.no_reference or eager_fp32),
-                                  batches=args.batches, sizes=args.sizes, warmup=args.warmup, runs=args.runs,
+                                  batches=args.batch_sizes, sizes=args.sizes, warmup=args.warmup, runs=args.runs,
                                   model_overrides=overrides)
     paths = write_report(results, args.out, stem="profile")
     print(paths[1].read_text())

@@ -10,6 +10,7 @@ import argparse
 import json
 import logging
 
+from twins_rt.commands._args import CropAction
 from twins_rt.errors import ConfigError
 
 NAME = "train"
@@ -38,25 +39,33 @@ def parse_kv(items: list[str] | None, flag: str) -> dict:
 
 def add_model_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("model")
-    g.add_argument("--backbone", help="tiny | small | base | large (or atto | femto | pico | nano)")
-    g.add_argument("--geometry", choices=("stereo", "flow"), help="geometry task (also the data task)")
-    g.add_argument("--parsing", choices=("semantic", "instance"))
+    g.add_argument("--backbone", help="tiny | small | base | large (or atto | femto | pico | nano; see "
+                   "`twins-rt models`); default: the profile's or checkpoint's, else tiny")
+    g.add_argument("--geometry", choices=("stereo", "flow"),
+                   help="geometry task (also the data task); default: the profile's or checkpoint's, else stereo")
+    g.add_argument("--parsing", choices=("semantic", "instance"),
+                   help="parsing task; default: the profile's or checkpoint's, else semantic")
     g.add_argument("--num-classes", type=int, help="parsing classes (default: the dataset's)")
     g.add_argument("--backend", help="twins_rt.ops backend (default: auto)")
-    g.add_argument("--iters", type=int, help="refinement iterations")
-    g.add_argument("--model-opt", action="append", metavar="KEY=VALUE", help="any other create_model argument (repeatable)")
+    g.add_argument("--iters", type=int, help="refinement iterations (default: the profile's or checkpoint's, else 12)")
+    g.add_argument("--model-opt", action="append", metavar="KEY=VALUE",
+                   help="any other create_model argument (repeatable; default: none)")
 
 
 def add_data_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("data")
-    g.add_argument("--data", help="synthetic (default) | vkitti2 | cityscapes | kitti2015")
-    g.add_argument("--root", help="dataset root folder (real datasets)")
-    g.add_argument("--split", help="train | val | all (| test for Cityscapes)")
+    g.add_argument("--data", help="synthetic (default) | vkitti2 | cityscapes | kitti2015 (eval also: middlebury | "
+                   "eth3d | flyingthings3d | sintel | folder)")
+    g.add_argument("--root", help="dataset root folder (real datasets; default: none)")
+    g.add_argument("--split", help="train | val | all (| test for Cityscapes); default: train for train, val for eval")
     g.add_argument("--instances", action="store_true", default=None, help="read instance labels")
     g.add_argument("--geometry-labels", dest="geometry_labels", action="store_true", default=None,
                    help="read optional geometry labels (Cityscapes SGM disparity; KITTI reads them by default)")
-    g.add_argument("--no-geometry-labels", dest="geometry_labels", action="store_false")
-    g.add_argument("--data-opt", action="append", metavar="KEY=VALUE", help="dataset keyword argument (repeatable)")
+    g.add_argument("--no-geometry-labels", dest="geometry_labels", action="store_false",
+                   help="do not read optional geometry labels")
+    g.add_argument("--data-opt", action="append", metavar="KEY=VALUE",
+                   help="dataset keyword argument (repeatable; default: none), e.g. num_samples=8 or the "
+                        "synthetic scenes' size=[128,256] (H, W)")
 
 
 def model_overrides(args: argparse.Namespace) -> dict:
@@ -103,45 +112,59 @@ _SCALARS = {
 }
 
 
+def _d(value: str) -> str:
+    """Help suffix for a flag that a --config profile may also set."""
+    return f"default: the --config profile's, else {value}"
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", help="TOML profile (TrainConfig fields, [model], [data] tables)")
-    p.add_argument("--mode", choices=("supervised", "semi"))
-    p.add_argument("--steps", type=int)
-    p.add_argument("--max-minutes", type=float, help="wall-clock budget: stop cleanly (checkpoint, curve) when spent")
-    p.add_argument("--batch-size", type=int, help="per process")
-    p.add_argument("--lr", type=float)
-    p.add_argument("--weight-decay", type=float)
-    p.add_argument("--schedule", choices=("constant", "onecycle"))
-    p.add_argument("--grad-clip", type=float)
-    p.add_argument("--crop", type=int, nargs=2, metavar=("H", "W"))
+    p.add_argument("--config", help="TOML profile (TrainConfig fields, [model], [data] tables; its crop = [H, W]); "
+                   "flags win over it (default: none)")
+    p.add_argument("--mode", choices=("supervised", "semi"), help=f"training mode ({_d('supervised')})")
+    p.add_argument("--steps", type=int, help=f"optimiser steps ({_d('1000')})")
+    p.add_argument("--max-minutes", type=float,
+                   help=f"wall-clock budget: stop cleanly (checkpoint, curve) when spent ({_d('none')})")
+    p.add_argument("--batch-size", type=int, metavar="N", help=f"images per step per process ({_d('1')})")
+    p.add_argument("--lr", type=float, help=f"AdamW learning rate ({_d('1e-4')})")
+    p.add_argument("--weight-decay", type=float, help=f"AdamW weight decay ({_d('1e-5')})")
+    p.add_argument("--schedule", choices=("constant", "onecycle"), help=f"learning-rate schedule ({_d('constant')})")
+    p.add_argument("--grad-clip", type=float, help=f"gradient-norm clip ({_d('1.0')})")
+    p.add_argument("--crop", action=CropAction, metavar="WxH",
+                   help="random training crop WIDTHxHEIGHT, multiples of 32, e.g. 512x256 (the old form --crop H W "
+                        f"still works in this release, with a deprecation warning) ({_d('512x256, the paper')})")
     p.add_argument("--no-crop", action="store_true", help="train on full images")
-    p.add_argument("--alpha", type=float, help="pseudo-label confidence percentile (semi mode)")
-    p.add_argument("--ema-decay", type=float, help="EMA teacher momentum (semi mode; the start value with --ema-schedule cosine)")
+    p.add_argument("--alpha", type=float, help=f"pseudo-label confidence percentile (semi mode; {_d('0.5')})")
+    p.add_argument("--ema-decay", type=float,
+                   help=f"EMA teacher momentum (semi mode; the start value with --ema-schedule cosine; {_d('0.999')})")
     p.add_argument("--ema-schedule", choices=("constant", "cosine"),
-                   help="constant (default) or DINOv2's cosine from --ema-decay to --ema-decay-final over --steps")
-    p.add_argument("--ema-decay-final", type=float, help="the cosine schedule's last momentum (default 1.0)")
+                   help="constant or DINOv2's cosine from --ema-decay to --ema-decay-final over --steps "
+                        f"({_d('constant')})")
+    p.add_argument("--ema-decay-final", type=float, help=f"the cosine schedule's last momentum ({_d('1.0')})")
     p.add_argument("--semi-uncertainty", action="store_true", default=None,
                    help="semi mode: also train the student's uncertainty on the pseudo labels (default: frozen)")
-    p.add_argument("--no-amp", dest="amp", action="store_false", default=None, help="float32 on GPU")
+    p.add_argument("--no-amp", dest="amp", action="store_false", default=None,
+                   help="float32 on GPU (default: bfloat16 autocast on GPU)")
     p.add_argument("--out", help="output folder (checkpoints, log.jsonl, loss_curve.png); one that holds a run "
-                   "is refused unless --resume or --overwrite is given")
+                   f"is refused unless --resume or --overwrite is given ({_d('runs/train')})")
     p.add_argument("--overwrite", action="store_true", default=None,
                    help="replace the run in --out (its checkpoint_last.pt and log.jsonl) instead of refusing")
     p.add_argument("--resume", help="checkpoint to resume (same state: model, optimiser, scaler, teacher, step, RNG); "
-                   "--lr / --weight-decay given with it win over the checkpoint's")
+                   "--lr / --weight-decay given with it win over the checkpoint's (default: none, a fresh run)")
     p.add_argument("--init", help="weights to start from; --mode semi needs it (or --resume): the supervised "
-                   "run's checkpoint, whose weights start the teacher and the student")
+                   "run's checkpoint, whose weights start the teacher and the student (default: none)")
     p.add_argument("--init-from", choices=("teacher", "student"),
                    help="an --init checkpoint written in semi mode holds an EMA teacher and a student: which one "
                    "to start from (default teacher, e.g. Cityscapes -> KITTI 2015); others give their model")
-    p.add_argument("--log-interval", type=int)
-    p.add_argument("--checkpoint-interval", type=int)
-    p.add_argument("--keep-every", type=int, help="also keep checkpoint_<step>.pt every N steps")
-    p.add_argument("--seed", type=int)
-    p.add_argument("--workers", type=int, help="data-loader workers")
+    p.add_argument("--log-interval", type=int, help=f"steps between log.jsonl records ({_d('10')})")
+    p.add_argument("--checkpoint-interval", type=int, help=f"steps between checkpoint_last.pt saves ({_d('500')})")
+    p.add_argument("--keep-every", type=int, help=f"also keep checkpoint_<step>.pt every N steps ({_d('none')})")
+    p.add_argument("--seed", type=int, help=f"random seed ({_d('0')})")
+    p.add_argument("--workers", type=int, help=f"data-loader workers ({_d('0')})")
     p.add_argument("--device", help="cpu | cuda (default: cuda when available)")
-    p.add_argument("--no-progress", dest="progress", action="store_false", default=None)
-    p.add_argument("--loss-opt", action="append", metavar="KEY=VALUE", help="TwinsLoss keyword argument (repeatable)")
+    p.add_argument("--no-progress", dest="progress", action="store_false", default=None,
+                   help="no progress bar (default: shown)")
+    p.add_argument("--loss-opt", action="append", metavar="KEY=VALUE",
+                   help="TwinsLoss keyword argument (repeatable; default: none)")
     add_model_arguments(p)
     add_data_arguments(p)
 

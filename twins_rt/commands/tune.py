@@ -17,16 +17,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="model weights to tune with (recommended): a `twins-rt train` checkpoint or `twins-rt export` "
                         "file builds the model it stores (the profile gives the run-time knobs); a bare state dict "
                         "must fit the profile's architecture (default: random weights)")
-    p.add_argument("--device", default=None, help="override the profile's device")
-    p.add_argument("--geometry-mean-px", type=float, default=0.1)
-    p.add_argument("--geometry-max-px", type=float, default=2.0)
-    p.add_argument("--segmentation-agreement", type=float, default=0.99)
+    p.add_argument("--device", default=None, help="override the profile's device (default: the profile's)")
+    p.add_argument("--geometry-mean-px", type=float, default=0.1,
+                   help="tolerance: largest mean |disparity / flow difference| (px) to the fp32 eager model")
+    p.add_argument("--geometry-max-px", type=float, default=2.0,
+                   help="tolerance: largest max |disparity / flow difference| (px) to the fp32 eager model")
+    p.add_argument("--segmentation-agreement", type=float, default=0.99,
+                   help="tolerance: smallest fraction of pixels whose parsing label matches the fp32 eager model")
     p.add_argument("--try-compile", action="store_true", help="also try torch.compile (slow to build)")
     p.add_argument("--knobs", default=None,
                    help="comma-separated knobs to search (default: all): precision, cuda_graph, fused_lookup, "
                         "channels_last, compile, backends or backends.<op>")
-    p.add_argument("--runs", type=int, default=20)
-    p.add_argument("--passes", type=int, default=2)
+    p.add_argument("--runs", type=int, default=20, help="timed runs per candidate setting")
+    p.add_argument("--passes", type=int, default=2, help="search passes over the knobs")
 
 
 def run(args: argparse.Namespace) -> int:
