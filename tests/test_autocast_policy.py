@@ -122,3 +122,20 @@ def test_training_step_under_cuda_autocast_policy(geometry, parsing, corr_impl, 
     for name, g in grads.items():
         if g is not None:
             assert g.dtype == torch.float32 and torch.isfinite(g).all(), name
+
+
+def test_parity_tool_runs_its_cpu_half(tmp_path):
+    """``benchmarks/autocast_parity.py`` (run on the GPU machine against real CUDA autocast)
+    works here on its CPU half: the traces it compares against are produced."""
+    import json
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "parity.json"
+    proc = subprocess.run([sys.executable, str(root / "benchmarks" / "autocast_parity.py"), "--cpu-only",
+                           "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = json.loads(out.read_text())["rows"]
+    assert len(rows) == 3 and all(r["run"] == "cpu-emulated" for r in rows)
+    assert all(r["module_calls"] > 100 and r["float32_outputs"] > 0 for r in rows)
