@@ -1,0 +1,42 @@
+"""``twins-rt demo``: a real stereo pair (Middlebury's motorcycle, shipped with scikit-image)
+through ``infer`` at its own size, scored against its ground truth.
+
+The pair is ``skimage.data.stereo_motorcycle()`` (741 x 500, Middlebury 2014 at a quarter
+of full resolution, with its ground-truth disparity). It is written as ``left.png``,
+``right.png`` and ``disp0GT.pfm`` under ``--out``; ``infer`` runs on it exactly as on any
+pair (``--weights``: a ``twins-rt train`` checkpoint or an export) and ``demo.json`` holds
+EPE and bad-2.0 / bad-4.0 (Middlebury's measures, on the pixels with finite ground truth).
+Without scikit-image the command says how to get it (one line, exit 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+NAME = "demo"
+HELP = ("run the Middlebury motorcycle pair (from scikit-image) through infer at its own size and score it "
+        "against its ground truth")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--weights", type=Path, default=None,
+                   help="`twins-rt train` checkpoint or `twins-rt export` file (default: none, random init)")
+    p.add_argument("--profile", type=Path, default=None, help="deployment profile for the run-time knobs "
+                   "(default: fp32 eager on CUDA if available, else CPU)")
+    p.add_argument("--iters", type=int, default=None, help="refinement iterations (default: the checkpoint's)")
+    p.add_argument("--max-disp", type=float, default=None,
+                   help="disparity colour range [0, MAX] px (default: the ground truth's maximum)")
+    p.add_argument("--device", default=None, help="e.g. cpu (default: the profile's)")
+    p.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder (default: outputs/demo)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from twins_rt.deploy.demo import run_demo
+
+    result = run_demo(args.out, weights=args.weights, profile=args.profile, iters=args.iters,
+                      max_disp=args.max_disp, device=args.device)
+    for key in ("epe", "bad2", "bad4", "valid_share"):
+        print(f"{key:12s} {result[key]:.4g}")
+    print(f"wrote {args.out} (pictures, raw files, demo.json)")
+    return 0
