@@ -64,6 +64,8 @@ RUNS: dict[str, tuple[str, list[str] | None, str | None]] = {
     "twins-rt eval --checkpoint runs/sup/checkpoint_last.pt --out runs/sup/eval":
         ("as written", ["eval", "--checkpoint", "runs/sup/checkpoint_last.pt", "--out", "runs/sup/eval"], "main"),
     "torchrun --nproc-per-node 2 -m twins_rt train ...": ("ddp test", None, None),
+    "twins-rt demo --weights runs/sup/checkpoint_last.pt --out runs/sup/demo":
+        ("as written", ["demo", "--weights", "runs/sup/checkpoint_last.pt", "--out", "runs/sup/demo"], "main"),
 }
 
 
@@ -134,6 +136,8 @@ def test_readme_commands_in_order(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
         assert rc == 0, f"{cmd!r} ({how}: twins-rt {' '.join(argv)}) exited with {rc}"
 
     main = folders["main"]
+    demo = json.loads((main / "runs/sup/demo/demo.json").read_text())
+    assert demo["trained"] and demo["epe"] >= 0 and (main / "runs/sup/demo/disparity.png").is_file()
     sup = _log(main / "runs/sup/log.jsonl")
     assert (main / "runs/sup/checkpoint_last.pt").is_file() and max(r.get("step", 0) for r in sup) == 2
     semi = _log(main / "runs/semi/log.jsonl")
