@@ -103,18 +103,15 @@ FAKE_OUTPUTS: dict[str, Callable[..., torch.Tensor]] = {
 }
 
 
-def _placeholder(like: torch.Tensor | None, ref: torch.Tensor) -> torch.Tensor:
-    return (like if like is not None else ref).new_empty((0,))
-
-
-def _unpack(inputs: Sequence[torch.Tensor], params: str) -> tuple[list[torch.Tensor | None], dict]:
-    """The launcher's positional inputs (``None`` re-inserted) and keyword parameters."""
+def _unpack(inputs: Sequence[torch.Tensor], params: str) -> tuple[list[torch.Tensor | None], dict, list[int]]:
+    """The launcher's positional inputs (``None`` re-inserted), keyword parameters, and the
+    positions of the absent inputs."""
     kw = json.loads(params)
     absent = kw.pop("_absent", [])
     full: list[torch.Tensor | None] = list(inputs)
     for i in absent:
         full.insert(i, None)
-    return full, kw
+    return full, kw, absent
 
 
 def _define(op: str) -> object:
@@ -123,7 +120,7 @@ def _define(op: str) -> object:
 
     @torch.library.custom_op(f"{_NAMESPACE}::{op}", mutates_args=())
     def forward(backend: str, inputs: Sequence[torch.Tensor], params: str) -> torch.Tensor:
-        full, kw = _unpack(inputs, params)
+        full, kw, _ = _unpack(inputs, params)
         prepared = [_prep(t) for t in full]
         out = _module(op, backend).forward(*prepared, **kw)
         if any(t is not None and out.data_ptr() == t.data_ptr() for t in prepared):
@@ -132,16 +129,15 @@ def _define(op: str) -> object:
 
     @forward.register_fake
     def _(backend, inputs, params):
-        full, kw = _unpack(inputs, params)
+        full, kw, _ = _unpack(inputs, params)
         return fake_out(*full, **kw)
 
     @torch.library.custom_op(f"{_NAMESPACE}::{op}_backward", mutates_args=())
     def backward(backend: str, grad: torch.Tensor, inputs: Sequence[torch.Tensor],
                  needs_grad: Sequence[bool], params: str) -> list[torch.Tensor]:
-        full, kw = _unpack(inputs, params)
-        absent = set(json.loads(params).get("_absent", []))
+        full, kw, absent = _unpack(inputs, params)
         needs_full = list(needs_grad)
-        for i in sorted(absent):
+        for i in absent:  # ascending, as apply_kernel records them
             needs_full.insert(i, False)
         prepared = [_prep(t) for t in full]
         grads = _module(op, backend).backward(grad.contiguous(), *prepared, needs_grad=tuple(needs_full), **kw)
@@ -153,7 +149,7 @@ def _define(op: str) -> object:
             if i in absent:
                 continue
             if g is None or not need:
-                out.append(_placeholder(t, grad))
+                out.append(t.new_empty((0,)))  # no gradient: a 0-element placeholder
             elif any(x is not None and g.data_ptr() == x.data_ptr() for x in (*prepared, grad)):
                 out.append(g.clone())
             else:
@@ -162,7 +158,7 @@ def _define(op: str) -> object:
 
     @backward.register_fake
     def _(backend, grad, inputs, needs_grad, params):
-        return [t.new_empty(t.shape) if need else _placeholder(t, grad) for t, need in zip(inputs, needs_grad)]
+        return [t.new_empty(t.shape if need else (0,)) for t, need in zip(inputs, needs_grad)]
 
     def setup_context(ctx, inputs, output):
         backend, tensors, params = inputs
@@ -188,13 +184,6 @@ def _needs_from_ctx(ctx, fallback: list[bool]) -> list[bool]:
 
 
 _OPS = {op: _define(op) for op in FAKE_OUTPUTS}
-
-
-def custom_op(op: str) -> object:
-    """The ``torch.library`` custom op of ``op`` (``torch.ops.twins_rt.<op>``)."""
-    if op not in _OPS:
-        raise ValueError(f"op must be one of {sorted(_OPS)}, got {op!r}")
-    return _OPS[op]
 
 
 def apply_kernel(backend: str, op: str, inputs: tuple[torch.Tensor | None, ...], **params) -> torch.Tensor:
