@@ -37,6 +37,7 @@ Seeds: ``torch``, ``numpy`` and Python's ``random`` are seeded with ``config.see
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import logging
 import math
@@ -150,6 +151,46 @@ class TrainResult:
     curve: Path | None
 
 
+def cached_imagenet_weights(backbone: str) -> Path | None:
+    """The file of timm's default ImageNet weights for ``backbone`` if the Hugging Face cache
+    holds it, else ``None``. Looks in the cache only: never touches the network."""
+    import timm
+    from huggingface_hub import try_to_load_from_cache
+
+    from twins_rt.models.config import ALL_BACKBONES
+
+    if backbone not in ALL_BACKBONES:
+        return None
+    cfg = timm.models.get_pretrained_cfg(ALL_BACKBONES[backbone][0])
+    hub_id = getattr(cfg, "hf_hub_id", None) if cfg is not None else None
+    if not hub_id:
+        return None
+    for filename in ("model.safetensors", "pytorch_model.bin"):
+        found = try_to_load_from_cache(hub_id, filename)
+        if isinstance(found, str):
+            return Path(found)
+    return None
+
+
+def imagenet_init(mc: ModelConfig) -> ModelConfig:
+    """The paper's recipe starts from ImageNet weights: use timm's, when the Hugging Face
+    cache holds them, for a model config that names no ``pretrained`` option; else say once
+    that training starts from random init. Returns the config to build (``options`` gets the
+    cached file as ``pretrained``). Decision: the cache only, no download attempt, so training
+    never waits on a network that is not there; pass ``--model-opt pretrained=true`` to
+    download through timm where the hub is reachable."""
+    if "pretrained" in mc.options:
+        return mc
+    path = cached_imagenet_weights(mc.backbone)
+    if path is None:
+        log.warning("train: no ImageNet weights for backbone %r in the Hugging Face cache; the ConvNeXt starts "
+                    "from random init (the paper starts from ImageNet: --model-opt pretrained=true downloads "
+                    "them where the hub is reachable)", mc.backbone)
+        return mc
+    log.info("train: ConvNeXt initialised from ImageNet weights %s", path)
+    return dataclasses.replace(mc, options={**mc.options, "pretrained": str(path)})
+
+
 def build_model(mc: ModelConfig, dataset=None) -> nn.Module:
     """:func:`twins_rt.create_model` from a :class:`ModelConfig`; ``num_classes=None`` and, for
     instance parsing, ``thing_classes`` come from the dataset."""
@@ -206,7 +247,9 @@ class Trainer:
         if len(self.dataset) == 0:
             raise ValueError(f"TrainConfig.data: the dataset {config.data.name!r} ({config.data.split}) is empty")
         if model is None:
-            model = build_model(config.model, self.dataset)
+            # ImageNet weights when available, unless --init / --resume bring weights of their own
+            fresh = config.init is None and config.resume is None
+            model = build_model(imagenet_init(config.model) if fresh else config.model, self.dataset)
         model = model.to(dev)
         self.init_weights = None
         if config.init is not None:
