@@ -32,3 +32,18 @@ def textured_pair(h: int, w: int, shift: int, seed: int = 0) -> tuple[np.ndarray
     rng = np.random.default_rng(seed)
     left = cv2.GaussianBlur(rng.integers(0, 255, (h, w + shift, 3), dtype=np.uint8), (3, 3), 0)
     return left[:, shift:].copy(), left[:, :w].copy()
+
+
+# Script lines (run in a subprocess with HF_HOME set) that put timm's convnext_atto.d2_in1k
+# weights, every float set to 0.5, into the Hugging Face cache, as a download would.
+FAKE_ATTO_HF_CACHE = r"""
+import os, torch, timm
+from safetensors.torch import save_file
+hub = os.path.join(os.environ["HF_HOME"], "hub", "models--timm--convnext_atto.d2_in1k")
+os.makedirs(os.path.join(hub, "snapshots", "abc"), exist_ok=True)
+os.makedirs(os.path.join(hub, "refs"), exist_ok=True)
+open(os.path.join(hub, "refs", "main"), "w").write("abc")
+sd = {k: torch.full_like(v, 0.5) if v.is_floating_point() else v
+      for k, v in timm.create_model("convnext_atto").state_dict().items()}
+save_file(sd, os.path.join(hub, "snapshots", "abc", "model.safetensors"))
+"""

@@ -7,6 +7,8 @@ import os
 import subprocess
 import sys
 
+from _tiny_run import FAKE_ATTO_HF_CACHE
+
 SCRIPT = r"""
 import logging, os, torch, timm
 from safetensors.torch import save_file
@@ -15,13 +17,7 @@ from twins_rt.train.loop import build_model, imagenet_init
 logging.basicConfig(level=logging.INFO, format="LOG %(levelname)s %(message)s")
 mc = ModelConfig(backbone="atto", num_classes=3, options=dict(decoder_layers=1, pixel_decoder_layers=1))
 assert imagenet_init(mc) is mc                     # empty cache: random init, one warning
-hub = os.path.join(os.environ["HF_HOME"], "hub", "models--timm--convnext_atto.d2_in1k")
-os.makedirs(os.path.join(hub, "snapshots", "abc"), exist_ok=True)
-os.makedirs(os.path.join(hub, "refs"), exist_ok=True)
-open(os.path.join(hub, "refs", "main"), "w").write("abc")
-sd = {k: torch.full_like(v, 0.5) if v.is_floating_point() else v
-      for k, v in timm.create_model("convnext_atto").state_dict().items()}
-save_file(sd, os.path.join(hub, "snapshots", "abc", "model.safetensors"))
+""" + FAKE_ATTO_HF_CACHE + r"""
 chosen = imagenet_init(mc)
 assert chosen.options["pretrained"].endswith("model.safetensors") and "pretrained" not in mc.options
 model = build_model(chosen)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from _tiny_run import textured_pair, train_tiny, write_image
+from _tiny_run import FAKE_ATTO_HF_CACHE, textured_pair, train_tiny, write_image
 from twins_rt._state import load_model_file
 from twins_rt.cli import main
 from twins_rt.data.formats import read_flo, read_kitti_disparity, read_kitti_flow, read_pfm
@@ -162,13 +162,7 @@ try:
     twins_rt.create_model("atto", pretrained=True, **kw)
 except CheckpointError as e:
     print("ERR", e)
-hub = os.path.join(os.environ["HF_HOME"], "hub", "models--timm--convnext_atto.d2_in1k")
-os.makedirs(os.path.join(hub, "snapshots", "abc"), exist_ok=True)
-os.makedirs(os.path.join(hub, "refs"), exist_ok=True)
-open(os.path.join(hub, "refs", "main"), "w").write("abc")
-sd = {k: torch.full_like(v, 0.5) if v.is_floating_point() else v
-      for k, v in timm.create_model("convnext_atto").state_dict().items()}
-save_file(sd, os.path.join(hub, "snapshots", "abc", "model.safetensors"))
+""" + FAKE_ATTO_HF_CACHE + r"""
 m = twins_rt.create_model("atto", pretrained="d2_in1k", **kw)
 print("CACHE", bool((m.encoder.stem[0].weight == 0.5).all()))
 """
