@@ -198,10 +198,13 @@ def profile_from_dict(data: dict[str, Any], *, source: str = "<profile>") -> Dep
     prof = DeployProfile(**kw)
     if prof.cuda_graph and prof.device != "cuda":
         raise ProfileError(f"{source}: key 'cuda_graph' = true needs device = 'cuda', got {prof.device!r}")
-    if prof.cuda_graph and "opencl" in prof.backends.values():
-        op = next(o for o, b in prof.backends.items() if b == "opencl")
-        raise ProfileError(f"{source}: key 'backends.{op}' = 'opencl' cannot run inside a CUDA graph "
-                           "(OpenCL stages CUDA tensors through host memory); use warp or torch, or cuda_graph = false")
+    uncapturable = [(o, b) for o, b in prof.backends.items() if b in BACKENDS and not BACKENDS[b].graph_capturable]
+    if prof.cuda_graph and uncapturable:
+        op, b = uncapturable[0]
+        why = f" ({b} stages CUDA tensors through host memory)" if BACKENDS[b].host_staged else ""
+        ok = " or ".join(n for n, v in BACKENDS.items() if v.graph_capturable)
+        raise ProfileError(f"{source}: key 'backends.{op}' = '{b}' cannot run inside a CUDA graph{why}; "
+                           f"use {ok}, or cuda_graph = false")
     if prof.precision != "fp32" and prof.device == "cpu" and prof.precision == "fp16":
         raise ProfileError(f"{source}: key 'precision' = 'fp16' is not supported on device 'cpu' (use fp32 or bf16)")
     return prof

@@ -12,7 +12,8 @@ Data flow (``context="parsing"``, the paper's model): target and source go throu
 ConvNeXt as one batch; stage-1 outputs of both build the correlation; early features of
 the target's stages 1-3 initialise the three GRU levels (``tanh(GN(Conv1x1(.)))``, see
 :func:`hidden_init`), aligned late ones (Eq. 2, ``ReLU(GN(Conv1x1(.)))``) are the context;
-after the last iteration the final hidden states are fused into the target's stage features (CTA / FFM / none) that feed Mask2Former. With ``context="independent"``
+after the last iteration the final hidden states are fused into the target's stage
+features (CTA / FFM / none) that feed Mask2Former. With ``context="independent"``
 (RAFT-Stereo's baseline) the correlation comes from RAFT-Stereo's feature encoder and GRU
 init / context from its context encoder, and the ConvNeXt sees the target only.
 Parsing is predicted for the target image.
