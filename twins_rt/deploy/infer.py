@@ -52,6 +52,7 @@ from torch import nn
 from twins_rt._state import LoadedWeights, check_state_fits, load_model_file, read_state_dict
 from twins_rt.deploy.engine import InferenceEngine, build_model
 from twins_rt.deploy.profile import DeployProfile, ProfileError
+from twins_rt.eval.runner import pad_to_multiple
 
 log = logging.getLogger(__name__)
 
@@ -149,13 +150,6 @@ class InferOptions:
             raise ConfigError(f"--max-disp: expected a finite value > 0, got {self.max_disp}")
         if not (math.isfinite(self.score_threshold) and 0.0 <= self.score_threshold <= 1.0):
             raise ConfigError(f"--score-threshold: expected a value in [0, 1], got {self.score_threshold}")
-
-
-def pad_to_multiple(x: torch.Tensor, multiple: int) -> torch.Tensor:
-    """Replicate-pad ``(B, C, H, W)`` on the right and bottom to multiples of ``multiple``."""
-    h, w = x.shape[-2:]
-    ph, pw = (-h) % multiple, (-w) % multiple
-    return F.pad(x, (0, pw, 0, ph), mode="replicate") if ph or pw else x
 
 
 def _names(pairs: list[tuple[Path, Path]]) -> list[str]:

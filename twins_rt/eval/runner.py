@@ -56,7 +56,9 @@ class EvalConfig:
     score_threshold: float = 0.5
 
 
-def _pad(x: torch.Tensor, multiple: int) -> torch.Tensor:
+def pad_to_multiple(x: torch.Tensor, multiple: int) -> torch.Tensor:
+    """Replicate-pad ``(B, C, H, W)`` on the right and bottom to multiples of ``multiple``
+    (``eval`` and ``infer`` both run the model on inputs padded this way)."""
     h, w = x.shape[-2:]
     ph, pw = (-h) % multiple, (-w) % multiple
     return F.pad(x, (0, pw, 0, ph), mode="replicate") if ph or pw else x
@@ -100,8 +102,8 @@ def evaluate(model: torch.nn.Module, dataset, config: EvalConfig = EvalConfig())
     for start in range(0, n, config.batch_size):
         batch = collate([dataset[i] for i in range(start, min(start + config.batch_size, n))])
         h, w = batch["target"].shape[-2:]
-        tgt = _pad(batch["target"].to(device), config.multiple)
-        src = _pad(batch["source"].to(device), config.multiple)
+        tgt = pad_to_multiple(batch["target"].to(device), config.multiple)
+        src = pad_to_multiple(batch["source"].to(device), config.multiple)
         with torch.autocast(device_type=device.type, enabled=config.amp and device.type == "cuda"):
             out = model(tgt, src, iters=config.iters)
             post = model.postprocess(out)
