@@ -129,9 +129,9 @@ def write_kitti_disparity(path: str | Path, disparity: np.ndarray, valid: np.nda
 def read_kitti_disparity(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """uint16 KITTI disparity PNG -> (disparity px float32, valid bool)."""
     from twins_rt.data._io import read_unchanged
+    from twins_rt.data.kitti2015 import decode_disparity
 
-    img = read_unchanged(Path(path), "KITTI disparity PNG", dtype=np.uint16, channels=1)
-    return img.astype(np.float32) / 256.0, img > 0
+    return decode_disparity(read_unchanged(Path(path), "KITTI disparity PNG", dtype=np.uint16, channels=1))
 
 
 def write_kitti_flow(path: str | Path, flow: np.ndarray, valid: np.ndarray | None = None) -> Path:
