@@ -5,6 +5,7 @@
 #                                                   breakdown, backbones
 #   PART=2 bash benchmarks/gpu_fastpath.sh "$OUT"   cold start with / without the kernel bundle,
 #                                                   tuning, op benchmarks, sanitizers
+#   PART=3 bash benchmarks/gpu_fastpath.sh "$OUT"   training-step profile (issue 13), compile profile
 # Kernel bundle: .device/kernel-bundle-sm90.tar.xz (carried) is unpacked and used when present.
 # Every step is time-boxed (BUDGET, default 540 s per call) and results are packed after each,
 # so one failing step neither hides nor stops the others.
@@ -36,6 +37,12 @@ case "${PART:-1}" in
     step 60 compute-sanitizer --tool memcheck --error-exitcode 3 python3 benchmarks/sanitize_warp.py > "$work/memcheck.txt" 2>&1
     step 60 compute-sanitizer --tool racecheck --error-exitcode 3 python3 benchmarks/sanitize_warp.py > "$work/racecheck.txt" 2>&1
     tail -5 "$work/memcheck.txt" "$work/racecheck.txt" ;;
-  *) echo "gpu_fastpath.sh: PART must be 1 or 2, got ${PART}" >&2; exit 2 ;;
+  3)  # issue 13's training profile (Tiny, 512x256, bf16 autocast), then the compile profile that PART=1 cut
+    T="python3 benchmarks/train_profile.py --backbone tiny --crop 512x256 --warmup 3 --measure 10"
+    step 90 $T --batch-size 2 --workers 0 --json "$work/train-profile-b2-w0.json"
+    step 90 $T --batch-size 2 --json "$work/train-profile-b2.json" --torch-profile "$work/train-torch-b2.txt"
+    step 120 $T --batch-size 8 --json "$work/train-profile-b8.json"
+    step 300 $P profiles/tiny-640x320-compile.toml --no-reference --batch-sizes 8 --out "$work/profile-compile" ;;
+  *) echo "gpu_fastpath.sh: PART must be 1, 2 or 3, got ${PART}" >&2; exit 2 ;;
 esac
 finish

@@ -5,7 +5,13 @@ pack() { tar -C "$work" -czf "$out/results.tar.gz" . ; }
 # left of it, and a step with < 20 s left is skipped. Without BUDGET, limits are as written.
 end=$((SECONDS + ${BUDGET:-1000000}))
 cap() { local want=$1 left=$((end - SECONDS - 5)); [ "$left" -lt 20 ] && { echo "== skipped (budget): $*" >&2; return 1; }; echo $(( want < left ? want : left )); }
-step() { local t; t=$(cap "$@") || return 0; shift; echo "== [$(date +%T)] $* (limit ${t}s)"; timeout "$t" "$@"; echo "== rc=$? [$(date +%T)]"; pack; }
+# every step's output also goes to $work/steps.log, so it comes back even when the call's tail is cut
+step() {
+  local t rc; t=$(cap "$@") || return 0; shift
+  echo "== [$(date +%T)] $* (limit ${t}s)" | tee -a "$work/steps.log"
+  timeout "$t" "$@" 2>&1 | tee -a "$work/steps.log"; rc=${PIPESTATUS[0]}
+  echo "== rc=$rc [$(date +%T)]" | tee -a "$work/steps.log"; pack
+}
 
 # setup OUT: $out, $work (= OUT/r), the card's name in device.txt, $P (the profile command)
 setup() {

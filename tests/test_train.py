@@ -318,3 +318,45 @@ def test_set_loss_num_masks_single_process():
     assert crit.num_masks_local == 2.0 and crit.num_masks == 2.0
     crit(out, torch.full((2, 8, 8), 255, dtype=torch.long))
     assert crit.num_masks_local == 0.0 and crit.num_masks == 1.0  # clamped as Mask2Former
+
+
+# ----------------------------------------------------------------------------- training profile
+def test_resolve_workers_auto_and_explicit(monkeypatch):
+    from twins_rt.train.loop import resolve_workers
+
+    assert resolve_workers(None, torch.device("cpu")) == 0
+    assert resolve_workers(3, torch.device("cpu")) == 3
+    monkeypatch.setattr("os.cpu_count", lambda: 16)
+    assert resolve_workers(None, torch.device("cuda")) == 8
+    monkeypatch.setattr("os.cpu_count", lambda: 2)
+    assert resolve_workers(None, torch.device("cuda")) == 1
+    assert resolve_workers(0, torch.device("cuda")) == 0
+
+
+def test_train_profile_phases_add_up(tmp_path):
+    """``benchmarks/train_profile.py`` times the real train_step by phase: the phases (matcher
+    inside loss) account for the phased step, and its throughput follows the free-running step."""
+    import json
+    import subprocess
+    import sys
+
+    from _tiny_run import SCALE
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "tp.json"
+    table = tmp_path / "tp.txt"
+    proc = subprocess.run([sys.executable, str(root / "benchmarks" / "train_profile.py"), *SCALE, "--device", "cpu",
+                           "--warmup", "1", "--measure", "2", "--json", str(out), "--torch-profile", str(table)],
+                          capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    r = json.loads(out.read_text())
+    ph = r["phases_s"]
+    assert {"data", "to_device", "forward", "loss", "backward", "optimizer", "matcher"} <= set(ph)
+    assert all(v >= 0 for v in ph.values()) and ph["forward"] > 0 and ph["backward"] > 0
+    assert 0 < ph["matcher"] <= ph["loss"]
+    accounted = sum(v for k, v in ph.items() if k != "matcher")
+    assert accounted <= r["phased_step_s"] and r["unaccounted_s"] < 0.25 * r["phased_step_s"]
+    assert r["pairs_per_s"] == pytest.approx(r["batch_size"] / r["free_running_step_s"], rel=1e-2)
+    assert r["workers"] == 0 and r["amp"] is False
+    assert "Name" in table.read_text() and "phase" in proc.stdout
+    assert not (tmp_path / "runs").exists()  # its run folder is a temporary one

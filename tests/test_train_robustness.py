@@ -35,7 +35,7 @@ from twins_rt.train.loop import Trainer, train
     ("batch_size", True, "TrainConfig.batch_size: expected an integer >= 1, got True"),
     ("keep_every", 0, "TrainConfig.keep_every: expected None or an integer >= 1, got 0"),
     ("seed", -1, "TrainConfig.seed: expected an integer in [0, 2**32), got -1"),
-    ("num_workers", -1, "TrainConfig.num_workers: expected an integer >= 0"),
+    ("num_workers", -1, "TrainConfig.num_workers: expected None (auto) or an integer >= 0"),
     ("geometry_weight", float("nan"), "TrainConfig.geometry_weight: expected a finite number >= 0"),
     ("alpha", 1.0, "TrainConfig.alpha: expected a finite number in [0, 1)"),
     ("ema_decay", 1.5, "TrainConfig.ema_decay: expected a finite number in [0, 1]"),

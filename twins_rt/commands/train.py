@@ -159,7 +159,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint-interval", type=int, help=f"steps between checkpoint_last.pt saves ({_d('500')})")
     p.add_argument("--keep-every", type=int, help=f"also keep checkpoint_<step>.pt every N steps ({_d('none')})")
     p.add_argument("--seed", type=int, help=f"random seed ({_d('0')})")
-    p.add_argument("--workers", type=int, help=f"data-loader workers ({_d('0')})")
+    p.add_argument("--workers", type=int,
+                   help=f"data-loader workers ({_d('auto: 0 on the CPU, min(8, cores - 1) on CUDA')})")
     p.add_argument("--device", help="cpu | cuda (default: cuda when available)")
     p.add_argument("--no-progress", dest="progress", action="store_false", default=None,
                    help="no progress bar (default: shown)")

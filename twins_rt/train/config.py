@@ -37,6 +37,10 @@ crops 512x256 (W x H), batch 2 in total. Decisions where the paper is silent:
   paper tunes alpha in its supplement without giving the value here.
 - Checkpoints: ``out_dir/checkpoint_last.pt`` every ``checkpoint_interval`` steps and at the
   end; with ``keep_every`` also ``out_dir/checkpoint_<step>.pt`` every ``keep_every`` steps.
+- ``num_workers`` = None (auto, decision): 0 on the CPU (the tests, where workers only add
+  start-up time), ``min(8, cores - 1)`` on CUDA: rendering and augmenting a 512x256 pair
+  takes tens of ms of CPU, as long as a GPU step of Tiny, so the main process must not do
+  it (issue 13's training profile, ``benchmarks/train_profile.py``).
 - ``loss_options`` go to ``TwinsLoss`` (e.g. ``{"num_points": 1024}`` for small crops).
 - ``max_minutes``: a wall-clock budget; when it is spent the run stops after the current
   step exactly as if ``steps`` had been reached (final log record, checkpoint, curve), and
@@ -217,7 +221,7 @@ class TrainConfig:
     checkpoint_interval: int = 500
     keep_every: int | None = None
     seed: int = 0
-    num_workers: int = 0
+    num_workers: int | None = None
     device: str | None = None
     progress: bool = True
     find_unused_parameters: bool = True
@@ -295,7 +299,8 @@ class TrainConfig:
         integer("checkpoint_interval", 1)
         integer("keep_every", 1, optional=True)
         need(_is_int(self.seed) and 0 <= self.seed < 2**32, "seed", "an integer in [0, 2**32)", self.seed)
-        integer("num_workers", 0)
+        need(self.num_workers is None or (_is_int(self.num_workers) and self.num_workers >= 0), "num_workers",
+             "None (auto) or an integer >= 0", self.num_workers)
         text("device", optional=True)
         if self.device is not None:
             dev = self.device.split(":", 1)

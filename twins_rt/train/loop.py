@@ -37,6 +37,7 @@ Seeds: ``torch``, ``numpy`` and Python's ``random`` are seeded with ``config.see
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import errno
 import logging
@@ -206,6 +207,19 @@ def build_model(mc: ModelConfig, dataset=None) -> nn.Module:
                                  backend=mc.backend, **opts)
 
 
+def resolve_workers(num_workers: int | None, device: torch.device) -> int:
+    """``TrainConfig.num_workers``, with None (auto) as 0 on the CPU and ``min(8, cores - 1)`` on CUDA."""
+    if num_workers is not None:
+        return num_workers
+    if device.type != "cuda":
+        return 0
+    return max(0, min(8, (os.cpu_count() or 1) - 1))
+
+
+def _no_phase(name: str):
+    return contextlib.nullcontext()
+
+
 def _identity(batch):
     return batch
 
@@ -285,6 +299,8 @@ class Trainer:
             ids = [dev.index] if dev.type == "cuda" else None
             self.model = nn.parallel.DistributedDataParallel(model, device_ids=ids, find_unused_parameters=config.find_unused_parameters)
         self.out_dir = Path(config.out_dir)
+        self.phase = _no_phase  # see train_step
+        self.num_workers = resolve_workers(config.num_workers, dev)
 
     # -- state ------------------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -357,42 +373,53 @@ class Trainer:
         return torch.autocast(device_type=self.device.type, dtype=self.amp_dtype, enabled=self.amp)
 
     def train_step(self, batch) -> dict:
-        """One optimiser step on ``batch`` (a collated dict, or ``(weak, strong)`` in semi mode)."""
+        """One optimiser step on ``batch`` (a collated dict, or ``(weak, strong)`` in semi mode).
+
+        Its phases run inside ``self.phase(name)`` (``to_device``, ``teacher``, ``forward``,
+        ``loss``, ``backward``, ``optimizer``): a no-op by default; ``benchmarks/train_profile.py``
+        sets a timing one.
+        """
         cfg = self.config
+        phase = self.phase
         self.model.train()
         extra: dict = {}
         if cfg.mode == "semi":
-            weak, strong = (_to(b, self.device) for b in batch)
-            with torch.no_grad(), self._autocast():
+            with phase("to_device"):
+                weak, strong = (_to(b, self.device) for b in batch)
+            with phase("teacher"), torch.no_grad(), self._autocast():
                 tout = self.teacher.module(weak["target"], weak["source"], iters=cfg.model.iters)
-            pseudo = tout["geometry"][-1].float().detach()
-            mask = pseudo_label_mask(tout["uncertainty"].float(), cfg.alpha)
+                pseudo = tout["geometry"][-1].float().detach()
+                mask = pseudo_label_mask(tout["uncertainty"].float(), cfg.alpha)
             extra["pseudo_share"] = float(mask.float().mean())
             data, geo_target, geo_valid = strong, pseudo, mask
         else:
-            data = _to(batch, self.device)
+            with phase("to_device"):
+                data = _to(batch, self.device)
             key = "disparity" if "disparity" in data else "flow"
             geo_target, geo_valid = data[key], data["valid"]
-        with self._autocast():
+        with phase("forward"), self._autocast():
             out = self.model(data["target"], data["source"], iters=cfg.model.iters)
-        losses = self.objective(out, data, geometry_target=geo_target, geometry_valid=geo_valid,
-                                uncertainty=cfg.mode != "semi" or cfg.semi_uncertainty)
-        self.optimizer.zero_grad(set_to_none=True)
-        self.scaler.scale(losses["loss"]).backward()
-        self.scaler.unscale_(self.optimizer)
-        gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
-        finite = bool(torch.isfinite(gnorm))
-        if self.scaler.is_enabled() or finite:
-            self.scaler.step(self.optimizer)  # skips by itself on inf/nan when enabled
-            self.scaler.update()
-            self.scheduler.step()
-            if self.teacher is not None:
-                momentum = self.ema_momentum(self.step)
-                self.teacher.update(_unwrap(self.model), decay=momentum)
-                extra["ema_momentum"] = momentum
-        else:
-            log.warning("step %d: non-finite gradient norm, step skipped", self.step + 1)
+        with phase("loss"):
+            losses = self.objective(out, data, geometry_target=geo_target, geometry_valid=geo_valid,
+                                    uncertainty=cfg.mode != "semi" or cfg.semi_uncertainty)
+        with phase("backward"):
             self.optimizer.zero_grad(set_to_none=True)
+            self.scaler.scale(losses["loss"]).backward()
+        with phase("optimizer"):
+            self.scaler.unscale_(self.optimizer)
+            gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+            finite = bool(torch.isfinite(gnorm))
+            if self.scaler.is_enabled() or finite:
+                self.scaler.step(self.optimizer)  # skips by itself on inf/nan when enabled
+                self.scaler.update()
+                self.scheduler.step()
+                if self.teacher is not None:
+                    momentum = self.ema_momentum(self.step)
+                    self.teacher.update(_unwrap(self.model), decay=momentum)
+                    extra["ema_momentum"] = momentum
+            else:
+                log.warning("step %d: non-finite gradient norm, step skipped", self.step + 1)
+                self.optimizer.zero_grad(set_to_none=True)
         self.step += 1
         rec = {k: float(v.detach()) for k, v in losses.items()}
         rec.update(extra, grad_norm=float(gnorm), lr=self.scheduler.get_last_lr()[0], skipped=not finite)
@@ -420,6 +447,17 @@ class Trainer:
         dist.broadcast(flag, src=0)
         return bool(flag.item())
 
+    def loader(self) -> torch.utils.data.DataLoader:
+        """The batches of steps ``self.step .. config.steps - 1`` (see :class:`StepBatches`)."""
+        cfg = self.config
+        batches = StepBatches(self.dataset, batch_size=cfg.batch_size, seed=cfg.seed, rank=self.dist.rank,
+                              world=self.dist.world, crop=cfg.crop, mode=cfg.mode)
+        return torch.utils.data.DataLoader(
+            batches, batch_size=None, sampler=range(self.step, cfg.steps), num_workers=self.num_workers,
+            collate_fn=_identity, pin_memory=self.device.type == "cuda",
+            generator=torch.Generator(),  # a private generator: creating the iterator must not draw from the global RNG
+        )
+
     def run(self) -> TrainResult:
         from tqdm import tqdm
 
@@ -429,13 +467,7 @@ class Trainer:
         log_path = self.out_dir / "log.jsonl"
         curve_path = self.out_dir / "loss_curve.png"
         logger = JsonlLog(log_path, resume_step=self.step if cfg.resume else None) if main else None
-        batches = StepBatches(self.dataset, batch_size=cfg.batch_size, seed=cfg.seed, rank=self.dist.rank,
-                              world=self.dist.world, crop=cfg.crop, mode=cfg.mode)
-        loader = torch.utils.data.DataLoader(
-            batches, batch_size=None, sampler=range(self.step, cfg.steps), num_workers=cfg.num_workers,
-            collate_fn=_identity, pin_memory=self.device.type == "cuda",
-            generator=torch.Generator(),  # a private generator: creating the iterator must not draw from the global RNG
-        )
+        loader = self.loader()
         bar = tqdm(total=cfg.steps, initial=self.step, disable=not (main and cfg.progress), desc=f"train ({cfg.mode})", dynamic_ncols=True)
         acc: dict[str, list[float]] = {}
         skipped: list[int] = []
