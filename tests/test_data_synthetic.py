@@ -128,3 +128,16 @@ def test_weak_strong_views_share_geometry():
     assert weak["target"].shape == (3, 32, 64) and not torch.equal(weak["target"], strong["target"])
     batch = collate([weak, strong])
     assert batch["target"].shape == (2, 3, 32, 64) and len(batch["instances"]) == 2 and len(batch["meta"]) == 2
+
+
+def test_textures_are_rendered_only_where_the_layer_is():
+    """The renderer evaluates a layer's texture on its own pixels only: the values equal the
+    texture of the whole grid at those pixels, bit for bit."""
+    import numpy as np
+
+    ds = SyntheticScenes(2, size=(40, 72), seed=3)
+    h, w = ds.size
+    ys, xs = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij")
+    for layer in ds._layers(1):
+        m = layer.inside(xs, ys)
+        np.testing.assert_array_equal(layer.texture(xs[m], ys[m]), layer.texture(xs, ys)[:, m])

@@ -62,7 +62,7 @@ class _Layer:
         for fx, fy, ph, a in self.waves:
             p += a * np.sin(2 * np.pi * (fx * x + fy * y) + ph)
         p = 0.55 + 0.45 * np.tanh(p)
-        return np.clip(self.tint[:, None, None] * (0.35 + 0.9 * p[None]), 0.0, 1.0)
+        return np.clip(self.tint.reshape(3, *(1,) * p.ndim) * (0.35 + 0.9 * p[None]), 0.0, 1.0)
 
 
 class SyntheticScenes(torch.utils.data.Dataset):
@@ -191,7 +191,7 @@ class SyntheticScenes(torch.utils.data.Dataset):
         inst_cls = {}
         for layer in layers:
             m = layer.inside(xs, ys)
-            target[:, m] = layer.texture(xs, ys)[:, m]
+            target[:, m] = layer.texture(xs[m], ys[m])  # only where the layer is: same values, less work
             flow[0][m] = np.broadcast_to(layer.u[:, None], (h, w))[m]
             flow[1][m] = layer.v
             semantic[m] = layer.cls
@@ -200,7 +200,7 @@ class SyntheticScenes(torch.utils.data.Dataset):
                 inst_cls[layer.instance] = layer.cls
             lx, ly = xs - layer.u[:, None], ys - layer.v  # source pixel -> layer point
             ms = layer.inside(lx, ly)
-            source[:, ms] = layer.texture(lx, ly)[:, ms]
+            source[:, ms] = layer.texture(lx[ms], ly[ms])
         sample: dict = {
             "target": torch.from_numpy(target.astype(np.float32)),
             "source": torch.from_numpy(source.astype(np.float32)),
