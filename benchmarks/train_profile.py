@@ -64,15 +64,15 @@ class PhaseTimer:
 
 
 def _time_matcher(timer: PhaseTimer):
-    """Patch HungarianMatcher.forward to add its time to ``timer.totals['matcher']``; returns the undo."""
-    original = HungarianMatcher.forward
+    """Patch HungarianMatcher.match_layers to add its time to ``timer.totals['matcher']``; returns the undo."""
+    original = HungarianMatcher.match_layers
 
     def timed(self, *args, **kwargs):
         with timer.phase("matcher"):
             return original(self, *args, **kwargs)
 
-    HungarianMatcher.forward = timed
-    return lambda: setattr(HungarianMatcher, "forward", original)
+    HungarianMatcher.match_layers = timed
+    return lambda: setattr(HungarianMatcher, "match_layers", original)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -164,3 +164,27 @@ def test_kl_and_nll_are_trainable_on_their_own():
             opt.step()
             history.append(float(loss.detach()))
         assert history[-1] < 0.8 * history[0] if name == "kl" else history[-1] < history[0] - 0.3, (name, history[::10])
+
+
+def test_match_layers_equals_one_layer_at_a_time():
+    """Matching all decoder layers at once (one host transfer) gives, per layer, the matching of
+    that layer alone with the same random points; images without targets match nothing, and a
+    layer with non-finite predictions still gets a full matching."""
+    g = torch.Generator().manual_seed(0)
+    B, Q, K, H, W, L = 3, 7, 4, 12, 10, 4
+    sem = torch.randint(0, K, (B, H, W), generator=g)
+    targets = [{"masks": sem[b][None] == torch.arange(K)[:, None, None], "labels": torch.arange(K)} for b in range(B)]
+    targets[1] = {"masks": torch.zeros(0, H, W, dtype=torch.bool), "labels": torch.zeros(0, dtype=torch.int64)}
+    layers = [{"pred_logits": torch.randn(B, Q, K + 1, generator=g), "pred_masks": torch.randn(B, Q, H, W, generator=g)}
+              for _ in range(L)]
+    layers[2]["pred_masks"][0, 3] = float("nan")
+    matcher = HungarianMatcher(num_points=50)
+    torch.manual_seed(7)
+    together = matcher.match_layers(layers, targets)
+    assert len(together) == L and all(len(per) == B for per in together)
+    for layer, per in zip(layers, together):
+        torch.manual_seed(7)
+        alone = matcher(layer, targets)
+        for (s1, t1), (s2, t2) in zip(per, alone):
+            assert torch.equal(s1, s2) and torch.equal(t1, t2)
+        assert per[1][0].numel() == 0 and per[0][0].numel() == K

@@ -281,7 +281,11 @@ class Trainer:
             parsing_weight=config.parsing_weight, loss_options=config.loss_options,
         )
         self.teacher = EMATeacher(model, decay=config.ema_decay) if config.mode == "semi" else None
-        self.optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, eps=config.eps, weight_decay=config.weight_decay)
+        # fused AdamW on CUDA (decision): one kernel for the whole update instead of foreach's
+        # dozens of launches per step (AdamW was 10.8 ms of GPU time a Tiny step on the H100,
+        # benchmarks/results/h100-2026-12-16-session2); same update rule, CPU keeps foreach
+        self.optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, eps=config.eps, weight_decay=config.weight_decay,
+                                           fused=True if dev.type == "cuda" else None)
         steps = max(config.steps, 1)
         if config.schedule == "onecycle":
             warm = max(1, int(0.01 * steps))

@@ -218,12 +218,21 @@ def batch_sigmoid_ce(inputs: torch.Tensor, targets: torch.Tensor) -> torch.Tenso
 def batch_dice(inputs: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     p = inputs.sigmoid()
     num = 2 * p @ targets.T
-    den = p.sum(-1)[:, None] + targets.sum(-1)[None, :]
+    den = p.sum(-1)[..., :, None] + targets.sum(-1)[None, :]
     return 1 - (num + 1) / (den + 1)
 
 
 class HungarianMatcher(nn.Module):
-    """Mask2Former's matcher: ``C = w_class * (-p[class]) + w_mask * BCE + w_dice * dice`` on random points."""
+    """Mask2Former's matcher: ``C = w_class * (-p[class]) + w_mask * BCE + w_dice * dice`` on random points.
+
+    :meth:`match_layers` matches several decoder layers' outputs (deep supervision) at once
+    (decision, issue 13's training profile: the matcher was 16 % of a GPU step at batch 8,
+    one host sync per layer and image): per image one draw of ``num_points`` random points
+    serves every layer, the costs of all layers and images are computed on the device and
+    copied to the host in ONE transfer, then scipy solves each (layer, image) assignment.
+    Mask2Former draws new points per layer; the points are an estimate of the mask costs
+    either way. ``matcher(outputs, targets)`` is ``match_layers([outputs], targets)[0]``.
+    """
 
     def __init__(self, cost_class: float = 2.0, cost_mask: float = 5.0, cost_dice: float = 5.0,
                  num_points: int = 12544) -> None:
@@ -232,27 +241,48 @@ class HungarianMatcher(nn.Module):
 
     @torch.no_grad()
     def forward(self, outputs: dict, targets: list[dict]) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        indices = []
-        logits, masks = outputs["pred_logits"], outputs["pred_masks"]
+        return self.match_layers([outputs], targets)[0]
+
+    @torch.no_grad()
+    def match_layers(self, layers: list[dict], targets: list[dict]) -> list[list[tuple[torch.Tensor, torch.Tensor]]]:
+        """``layers[l]`` = one decoder layer's ``{"pred_logits", "pred_masks"}`` -> ``indices[l][b] = (src, tgt)``."""
+        empty = torch.empty(0, dtype=torch.int64)
+        costs, shapes = [], []
         for b, tgt in enumerate(targets):
             labels = tgt["labels"].long()
             if labels.numel() == 0:
-                empty = torch.empty(0, dtype=torch.int64)
-                indices.append((empty, empty))
+                shapes.append(None)
                 continue
-            prob = logits[b].float().softmax(-1)
-            cost_class = -prob[:, labels]
-            coords = torch.rand(1, self.num_points, 2, device=masks.device)
-            out_m = point_sample(masks[b][:, None].float(), coords.repeat(masks.shape[1], 1, 1), align_corners=False)[:, 0]
-            tgt_m = point_sample(tgt["masks"][:, None].to(out_m), coords.repeat(labels.numel(), 1, 1),
-                                 align_corners=False)[:, 0]
-            c = (self.cost_mask * batch_sigmoid_ce(out_m, tgt_m) + self.cost_class * cost_class
-                 + self.cost_dice * batch_dice(out_m, tgt_m))
+            masks0 = layers[0]["pred_masks"]
+            coords = torch.rand(1, self.num_points, 2, device=masks0.device)
+            tgt_m = point_sample(tgt["masks"][:, None].to(device=masks0.device, dtype=torch.float32),
+                                 coords.expand(labels.numel(), -1, -1), align_corners=False)[:, 0]
+            per_layer = []
+            for out in layers:
+                m = out["pred_masks"][b]
+                out_m = point_sample(m[:, None].float(), coords.expand(m.shape[0], -1, -1), align_corners=False)[:, 0]
+                cost_class = -out["pred_logits"][b].float().softmax(-1)[:, labels.to(m.device)]
+                per_layer.append(self.cost_mask * batch_sigmoid_ce(out_m, tgt_m) + self.cost_class * cost_class
+                                 + self.cost_dice * batch_dice(out_m, tgt_m))
+            c = torch.stack(per_layer)  # (L, Q, T)
             # non-finite predictions (a diverged step) give a non-finite cost, which scipy refuses:
             # match on a finite stand-in; the loss stays non-finite and the training loop skips the step
-            c = torch.nan_to_num(c, nan=1e8, posinf=1e8, neginf=-1e8)
-            i, j = linear_sum_assignment(c.cpu().numpy())
-            indices.append((torch.as_tensor(i, dtype=torch.int64), torch.as_tensor(j, dtype=torch.int64)))
+            costs.append(torch.nan_to_num(c, nan=1e8, posinf=1e8, neginf=-1e8).flatten())
+            shapes.append(c.shape)
+        host = torch.cat(costs).cpu().numpy() if costs else None  # the one device -> host copy
+        indices: list[list] = [[] for _ in layers]
+        offset = 0
+        for shape in shapes:
+            if shape is None:
+                for per in indices:
+                    per.append((empty, empty))
+                continue
+            n = shape[0] * shape[1] * shape[2]
+            block = host[offset:offset + n].reshape(shape)
+            offset += n
+            for layer, per in enumerate(indices):
+                i, j = linear_sum_assignment(block[layer])
+                per.append((torch.as_tensor(i, dtype=torch.int64), torch.as_tensor(j, dtype=torch.int64)))
         return indices
 
 
@@ -293,8 +323,7 @@ class SetCriterion(nn.Module):
                 raise ValueError(f"targets[{i}] labels must lie in [0, {self.num_classes}), got {t['labels'].tolist()}")
         return list(targets)
 
-    def _single(self, outputs: dict, targets: list[dict], num_masks: float) -> dict[str, torch.Tensor]:
-        indices = self.matcher(outputs, targets)
+    def _single(self, outputs: dict, targets: list[dict], num_masks: float, indices: list) -> dict[str, torch.Tensor]:
         logits = outputs["pred_logits"].float()
         b_idx = torch.cat([torch.full_like(src, i) for i, (src, _) in enumerate(indices)]).to(logits.device)
         s_idx = torch.cat([src for src, _ in indices]).to(logits.device)
@@ -333,10 +362,11 @@ class SetCriterion(nn.Module):
         if len(targets) != outputs["pred_logits"].shape[0]:
             raise ValueError(f"got {len(targets)} targets for a batch of {outputs['pred_logits'].shape[0]}")
         num_masks = self._num_masks(targets, outputs["pred_logits"].device)
-        losses = self._single(outputs, targets, num_masks)
-        if self.deep_supervision:
-            for i, aux in enumerate(outputs.get("aux_outputs", [])):
-                losses.update({f"{k}_{i}": v for k, v in self._single(aux, targets, num_masks).items()})
+        aux = list(outputs.get("aux_outputs", [])) if self.deep_supervision else []
+        indices = self.matcher.match_layers([outputs, *aux], targets)  # every layer in one host transfer
+        losses = self._single(outputs, targets, num_masks, indices[0])
+        for i, (layer, idx) in enumerate(zip(aux, indices[1:])):
+            losses.update({f"{k}_{i}": v for k, v in self._single(layer, targets, num_masks, idx).items()})
         losses["loss"] = sum(self.weights[k.rsplit("_", 1)[0] if k[-1].isdigit() else k] * v for k, v in losses.items())
         return losses
 
