@@ -95,8 +95,8 @@ def test_env_backend_is_used(monkeypatch):
         seen.append(chosen.name)
         return chosen
 
-    # the package attribute ``ops.pairwise_sqdiff`` is the function; patch its module
-    monkeypatch.setattr(sys.modules["twins_rt.ops.pairwise_sqdiff"], "select_backend", spy)
+    # every public op selects through _wiring.dispatch
+    monkeypatch.setattr(sys.modules["twins_rt.ops._wiring"], "select_backend", spy)
     monkeypatch.setenv("TWINS_RT_BACKEND", "opencl")
     ops.pairwise_sqdiff(_feat(2, 1, 1, 3, 3))
     assert seen == ["opencl"]
@@ -227,3 +227,31 @@ def test_backend_capabilities_are_fields_and_missing_ops_are_reasons():
         partial.module("linear_attention")
     assert partial.not_supported_reasons("corr_volume", torch.device("cpu"), torch.float32, mode="stereo",
                                          shape=(1, 2, 3, 4)) == []
+
+
+def test_dispatch_runs_the_reference_or_the_kernel_call_only():
+    """``_wiring.dispatch``: torch runs ``reference`` and never builds the kernel call; a kernel
+    backend builds and launches the KernelCall (post applied) and never runs the reference; a
+    tensor from ``kernel`` means nothing to launch."""
+    from twins_rt.ops._wiring import KernelCall, dispatch
+
+    preds = _feat(3, 2, 1, 4, 5)
+    calls = []
+
+    def ref():
+        calls.append("reference")
+        return ops.REFERENCES["pairwise_sqdiff"](preds)
+
+    def kernel():
+        calls.append("kernel")
+        return KernelCall((preds,), post=lambda out: out * 2)
+
+    common = dict(device=preds.device, dtype=preds.dtype, features=dict(k=3, d=1), reference=ref, kernel=kernel)
+    want = ops.REFERENCES["pairwise_sqdiff"](preds)
+    torch.testing.assert_close(dispatch("pairwise_sqdiff", "torch", **common), want)
+    assert calls == ["reference"]
+    calls.clear()
+    torch.testing.assert_close(dispatch("pairwise_sqdiff", "warp", **common), 2 * want)
+    assert calls == ["kernel"]
+    empty = torch.zeros(0)
+    assert dispatch("pairwise_sqdiff", "opencl", **{**common, "kernel": lambda: empty}) is empty

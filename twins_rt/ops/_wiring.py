@@ -34,6 +34,12 @@ Decisions:
   that requires grad forces a device-wide sync), so strided and channels-last inputs give
   the same results as contiguous ones. Outputs never alias inputs (a backend that would
   return an input is given a copy), as custom ops require.
+
+Every public op ends in :func:`dispatch`: it selects the backend (registry), runs the torch
+reference for ``torch`` and otherwise the op's :class:`KernelCall` through
+:func:`apply_kernel`. A new op adds its folder (reference, launchers, public function
+calling ``dispatch``) and one registry row; a new backend adds its launcher modules and its
+:class:`~twins_rt.ops._registry.Backend` row.
 """
 
 from __future__ import annotations
@@ -41,8 +47,12 @@ from __future__ import annotations
 import importlib
 import json
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from types import ModuleType
+
 import torch
+
+from twins_rt.ops._registry import select_backend
 
 _NAMESPACE = "twins_rt"
 
@@ -203,3 +213,40 @@ def apply_kernel(backend: str, op: str, inputs: tuple[torch.Tensor | None, ...],
 def _encode(items: tuple) -> str:
     """``params`` as sorted JSON (a constant string to ``torch.compile``)."""
     return json.dumps(dict(items), sort_keys=True)
+
+
+@dataclass(frozen=True)
+class KernelCall:
+    """What a kernel backend launches for one op call: ``inputs`` (``None`` = an absent optional
+    input), keyword ``params`` (JSON-able) and ``post``, applied to the output (e.g. unfolding
+    heads that were folded into the batch)."""
+
+    inputs: tuple[torch.Tensor | None, ...]
+    params: dict = field(default_factory=dict)
+    post: Callable[[torch.Tensor], torch.Tensor] | None = None
+
+
+def dispatch(op: str, backend: str | None, *, device: torch.device, dtype: torch.dtype,
+             features: dict[str, object], reference: Callable[[], torch.Tensor],
+             kernel: Callable[[], KernelCall | torch.Tensor]) -> torch.Tensor:
+    """Run one public op call on the backend the registry selects.
+
+    Args:
+        op: the op's name (a key of ``_registry.OPS``).
+        backend: the caller's ``backend=`` (a name, or ``None`` for the profile's choice /
+            ``TWINS_RT_BACKEND`` / auto priority, see :func:`~twins_rt.ops._registry.select_backend`).
+        device, dtype: of the op's inputs.
+        features: the input facts the backends' limits and auto selection read (``mode``,
+            ``radius``, sizes).
+        reference: the torch backend's computation.
+        kernel: builds the kernel backends' :class:`KernelCall` (only called for them); it may
+            return a tensor instead when nothing needs a launch (empty inputs).
+    """
+    chosen = select_backend(op, backend, device, dtype, **features)
+    if chosen.name == "torch":
+        return reference()
+    call = kernel()
+    if isinstance(call, torch.Tensor):
+        return call
+    out = apply_kernel(chosen.name, op, call.inputs, **call.params)
+    return call.post(out) if call.post is not None else out

@@ -25,8 +25,7 @@ from __future__ import annotations
 import torch
 
 from twins_rt.ops import _checks
-from twins_rt.ops._registry import select_backend
-from twins_rt.ops._wiring import apply_kernel
+from twins_rt.ops._wiring import KernelCall, dispatch
 from twins_rt.ops.corr_lookup import reference
 
 
@@ -83,9 +82,7 @@ def corr_lookup(pyramid: list[torch.Tensor], coords: torch.Tensor, radius: int, 
     _checks.dim("coords", coords, 1, 1 if mode == "stereo" else 2, f"{mode} coordinates")
     _checks.non_negative_int("radius", radius)
     levels = check_pyramid(pyramid, coords, mode)
-    chosen = select_backend("corr_lookup", backend, coords.device, coords.dtype, mode=mode,
-                            radius=radius, num_levels=len(levels))
-    if chosen.name == "torch":
-        return reference.corr_lookup(levels, coords, radius, mode=mode)
-    return apply_kernel(chosen.name, "corr_lookup", (coords.detach(), *levels),
-                        radius=radius, mode=mode)
+    return dispatch("corr_lookup", backend, device=coords.device, dtype=coords.dtype,
+                    features=dict(mode=mode, radius=radius, num_levels=len(levels)),
+                    reference=lambda: reference.corr_lookup(levels, coords, radius, mode=mode),
+                    kernel=lambda: KernelCall((coords.detach(), *levels), dict(radius=radius, mode=mode)))

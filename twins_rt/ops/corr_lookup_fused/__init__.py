@@ -15,8 +15,7 @@ from __future__ import annotations
 import torch
 
 from twins_rt.ops import _checks
-from twins_rt.ops._registry import select_backend
-from twins_rt.ops._wiring import apply_kernel
+from twins_rt.ops._wiring import KernelCall, dispatch
 from twins_rt.ops.corr_lookup import check_coords_dtype
 from twins_rt.ops.corr_lookup_fused import reference
 
@@ -48,10 +47,8 @@ def corr_lookup_fused(f1: torch.Tensor, f2: torch.Tensor, coords: torch.Tensor, 
                          f"{(f1.shape[0], coords.shape[1], *f1.shape[2:])} to match f1, got {tuple(coords.shape)}")
     _checks.non_negative_int("num_levels", num_levels, minimum=1)
     _checks.non_negative_int("radius", radius)
-    chosen = select_backend("corr_lookup_fused", backend, f1.device, f1.dtype, mode=mode, radius=radius,
-                            num_levels=num_levels, channels=f1.shape[1])
-    if chosen.name == "torch":
-        return reference.fused_lookup_torch(f1, f2, coords, num_levels, radius, mode=mode)
-    levels = reference.pool_targets(f2, num_levels, mode=mode)
-    return apply_kernel(chosen.name, "corr_lookup_fused",
-                        (f1, coords.detach(), *levels), radius=radius, mode=mode)
+    return dispatch("corr_lookup_fused", backend, device=f1.device, dtype=f1.dtype,
+                    features=dict(mode=mode, radius=radius, num_levels=num_levels, channels=f1.shape[1]),
+                    reference=lambda: reference.fused_lookup_torch(f1, f2, coords, num_levels, radius, mode=mode),
+                    kernel=lambda: KernelCall((f1, coords.detach(), *reference.pool_targets(f2, num_levels, mode=mode)),
+                                              dict(radius=radius, mode=mode)))

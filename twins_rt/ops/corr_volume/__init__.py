@@ -9,8 +9,7 @@ from __future__ import annotations
 import torch
 
 from twins_rt.ops import _checks
-from twins_rt.ops._registry import select_backend
-from twins_rt.ops._wiring import apply_kernel
+from twins_rt.ops._wiring import KernelCall, dispatch
 from twins_rt.ops.corr_volume import reference
 
 
@@ -29,7 +28,7 @@ def corr_volume(f1: torch.Tensor, f2: torch.Tensor, *, mode: str, backend: str |
     _checks.tensor("f2", f2, ndim=4)
     _checks.same(("f1", "f2"), (f1, f2))
     _checks.mode(mode)
-    chosen = select_backend("corr_volume", backend, f1.device, f1.dtype, mode=mode, shape=tuple(f1.shape))
-    if chosen.name == "torch":
-        return reference.corr_volume(f1, f2, mode=mode)
-    return apply_kernel(chosen.name, "corr_volume", (f1, f2), mode=mode)
+    return dispatch("corr_volume", backend, device=f1.device, dtype=f1.dtype,
+                    features=dict(mode=mode, shape=tuple(f1.shape)),
+                    reference=lambda: reference.corr_volume(f1, f2, mode=mode),
+                    kernel=lambda: KernelCall((f1, f2), dict(mode=mode)))

@@ -9,8 +9,7 @@ from __future__ import annotations
 import torch
 
 from twins_rt.ops import _checks
-from twins_rt.ops._registry import select_backend
-from twins_rt.ops._wiring import apply_kernel
+from twins_rt.ops._wiring import KernelCall, dispatch
 from twins_rt.ops.linear_attention import reference
 
 
@@ -40,12 +39,13 @@ def linear_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, eps: 
     if not isinstance(eps, (int, float)) or isinstance(eps, bool) or not eps > 0:
         raise ValueError(f"eps must be a positive float, got {eps!r}")
     n, d, m, e = q.shape[-2], q.shape[-1], k.shape[-2], v.shape[-1]
-    chosen = select_backend("linear_attention", backend, q.device, q.dtype, n=n, m=m, d=d, e=e)
-    if chosen.name == "torch":
-        return reference.linear_attention(q, k, v, eps=eps)
     bh = batch.numel()
-    if bh == 0 or n == 0 or m == 0:  # nothing to launch: the reference handles empty inputs exactly
-        return reference.linear_attention(q, k, v, eps=eps)
-    out = apply_kernel(chosen.name, "linear_attention",
-                       (q.reshape(bh, n, d), k.reshape(bh, m, d), v.reshape(bh, m, e)), eps=float(eps))
-    return out.reshape(*batch, n, e)
+
+    def kernel() -> KernelCall | torch.Tensor:
+        if bh == 0 or n == 0 or m == 0:  # nothing to launch: the reference handles empty inputs exactly
+            return reference.linear_attention(q, k, v, eps=eps)
+        return KernelCall((q.reshape(bh, n, d), k.reshape(bh, m, d), v.reshape(bh, m, e)), dict(eps=float(eps)),
+                          post=lambda out: out.reshape(*batch, n, e))
+
+    return dispatch("linear_attention", backend, device=q.device, dtype=q.dtype, features=dict(n=n, m=m, d=d, e=e),
+                    reference=lambda: reference.linear_attention(q, k, v, eps=eps), kernel=kernel)

@@ -9,8 +9,7 @@ from __future__ import annotations
 import torch
 
 from twins_rt.ops import _checks
-from twins_rt.ops._registry import select_backend
-from twins_rt.ops._wiring import apply_kernel
+from twins_rt.ops._wiring import KernelCall, dispatch
 from twins_rt.ops.pairwise_sqdiff import reference
 
 
@@ -33,8 +32,7 @@ def pairwise_sqdiff(preds: torch.Tensor, *, backend: str | None = None) -> torch
     ``(preds[i,b,d] - preds[j,b,d])**2`` for the p-th pair ``i < j`` in lexicographic order.
     """
     k = check_preds(preds)
-    chosen = select_backend("pairwise_sqdiff", backend, preds.device, preds.dtype, k=k, d=preds.shape[2])
-    if chosen.name == "torch":
-        return reference.pairwise_sqdiff(preds)
-    return apply_kernel(chosen.name, "pairwise_sqdiff", (preds,))
+    return dispatch("pairwise_sqdiff", backend, device=preds.device, dtype=preds.dtype,
+                    features=dict(k=k, d=preds.shape[2]),
+                    reference=lambda: reference.pairwise_sqdiff(preds), kernel=lambda: KernelCall((preds,)))
 

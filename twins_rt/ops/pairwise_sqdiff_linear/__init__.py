@@ -11,8 +11,7 @@ from __future__ import annotations
 import torch
 
 from twins_rt.ops import _checks
-from twins_rt.ops._registry import select_backend
-from twins_rt.ops._wiring import apply_kernel
+from twins_rt.ops._wiring import KernelCall, dispatch
 from twins_rt.ops.pairwise_sqdiff import check_preds
 from twins_rt.ops.pairwise_sqdiff_linear import reference
 
@@ -37,11 +36,9 @@ def pairwise_sqdiff_linear(preds: torch.Tensor, weight: torch.Tensor, bias: torc
         _checks.tensor("bias", bias, ndim=1)
         _checks.same(("preds", "bias"), (preds, bias), shape=False)
         _checks.dim("bias", bias, 0, weight.shape[0], "O, the rows of weight")
-    chosen = select_backend("pairwise_sqdiff_linear", backend, preds.device, preds.dtype,
-                            k=k, d=d, o=weight.shape[0], pixels=preds[0, :, 0].numel(),
-                            itemsize=preds.element_size())
-    if chosen.name == "torch":
-        # The torch backend is the materialising reference: the kernels are the fused path.
-        return reference.pairwise_sqdiff_linear(preds, weight, bias)
-    return apply_kernel(chosen.name, "pairwise_sqdiff_linear",
-                        (preds, weight, bias))
+    # the torch backend is the materialising reference: the kernels are the fused path
+    return dispatch("pairwise_sqdiff_linear", backend, device=preds.device, dtype=preds.dtype,
+                    features=dict(k=k, d=d, o=weight.shape[0], pixels=preds[0, :, 0].numel(),
+                                  itemsize=preds.element_size()),
+                    reference=lambda: reference.pairwise_sqdiff_linear(preds, weight, bias),
+                    kernel=lambda: KernelCall((preds, weight, bias)))
