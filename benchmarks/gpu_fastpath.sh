@@ -42,6 +42,7 @@ case "${PART:-1}" in
     step 90 $T --batch-size 2 --workers 0 --json "$work/train-profile-b2-w0.json"
     step 90 $T --batch-size 2 --json "$work/train-profile-b2.json" --torch-profile "$work/train-torch-b2.txt"
     step 120 $T --batch-size 8 --json "$work/train-profile-b8.json"
+    step 300 $T --batch-size 8 --compile --json "$work/train-profile-b8-compile.json"
     step 300 $P profiles/tiny-640x320-compile.toml --no-reference --batch-sizes 8 --out "$work/profile-compile" ;;
   *) echo "gpu_fastpath.sh: PART must be 1, 2 or 3, got ${PART}" >&2; exit 2 ;;
 esac

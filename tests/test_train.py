@@ -360,3 +360,38 @@ def test_train_profile_phases_add_up(tmp_path):
     assert r["workers"] == 0 and r["amp"] is False
     assert "Name" in table.read_text() and "phase" in proc.stdout
     assert not (tmp_path / "runs").exists()  # its run folder is a temporary one
+
+
+def test_compiled_training_step_matches_eager(tmp_path, monkeypatch):
+    """``TrainConfig.compile``: the student's forward and backward go through torch.compile
+    (here dynamo + AOTAutograd without inductor, ``aot_eager``, to keep the CPU test short): the
+    same step gives the same loss and the same (clipped) gradients as the eager step. (Not the
+    updated weights: Adam's first step moves each weight by about lr * sign(grad), so a
+    rounding-level difference in a near-zero gradient flips a whole step.)"""
+    import torch._dynamo
+
+    from twins_rt.train.loop import Trainer
+
+    real = torch.compile
+    compiled = []
+
+    def aot_eager(model, **kw):
+        compiled.append(model)
+        return real(model, backend="aot_eager", fullgraph=True)
+
+    results = {}
+    for name, flag in (("eager", False), ("compiled", True)):
+        monkeypatch.setattr(torch, "compile", aot_eager)
+        torch._dynamo.reset()
+        tr = Trainer(tiny_config(tmp_path, name, steps=1, compile=flag))
+        batch = next(iter(tr.loader()))
+        torch.manual_seed(0)
+        rec = tr.train_step(batch)
+        results[name] = (rec["loss"], {k: p.grad.clone() for k, p in tr.model.named_parameters() if p.grad is not None})
+    assert len(compiled) == 1  # only the compile=True trainer compiled
+    assert results["compiled"][0] == pytest.approx(results["eager"][0], rel=1e-4)
+    grads_e, grads_c = results["eager"][1], results["compiled"][1]
+    assert grads_e.keys() == grads_c.keys() and len(grads_e) > 50
+    for k, g in grads_e.items():
+        scale = float(g.abs().max()) + 1e-12
+        assert float((grads_c[k] - g).abs().max()) <= 1e-3 * scale + 1e-7, k

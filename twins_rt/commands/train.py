@@ -108,7 +108,7 @@ _SCALARS = {
     "seed": "seed", "workers": "num_workers", "device": "device", "grad_clip": "grad_clip", "schedule": "schedule",
     "amp": "amp", "progress": "progress", "max_minutes": "max_minutes", "overwrite": "overwrite",
     "init_from": "init_from", "ema_schedule": "ema_schedule", "ema_decay_final": "ema_decay_final",
-    "semi_uncertainty": "semi_uncertainty",
+    "semi_uncertainty": "semi_uncertainty", "compile": "compile",
 }
 
 
@@ -142,6 +142,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ema-decay-final", type=float, help=f"the cosine schedule's last momentum ({_d('1.0')})")
     p.add_argument("--semi-uncertainty", action="store_true", default=None,
                    help="semi mode: also train the student's uncertainty on the pseudo labels (default: frozen)")
+    p.add_argument("--compile", action="store_true", default=None,
+                   help="torch.compile the student's forward and backward; the first step compiles (default: eager)")
     p.add_argument("--no-amp", dest="amp", action="store_false", default=None,
                    help="float32 on GPU (default: bfloat16 autocast on GPU)")
     p.add_argument("--out", help="output folder (checkpoints, log.jsonl, loss_curve.png); one that holds a run "

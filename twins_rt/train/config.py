@@ -41,6 +41,12 @@ crops 512x256 (W x H), batch 2 in total. Decisions where the paper is silent:
   start-up time), ``min(8, cores - 1)`` on CUDA: rendering and augmenting a 512x256 pair
   takes tens of ms of CPU, as long as a GPU step of Tiny, so the main process must not do
   it (issue 13's training profile, ``benchmarks/train_profile.py``).
+- ``compile`` = False: True runs the student's forward (and through AOTAutograd its
+  backward) through ``torch.compile``; the kernels are ``torch.library`` custom ops, so the
+  model traces as one graph. The loss (Hungarian matching on the host) and the teacher stay
+  eager. For the host-bound step that issue 13's profile found (the GPU busy about a quarter
+  of a Tiny step); the first step pays the compile (about 2 minutes for the inference
+  forward on the H100 machine). Checkpoints hold the uncompiled module's state either way.
 - ``loss_options`` go to ``TwinsLoss`` (e.g. ``{"num_points": 1024}`` for small crops).
 - ``max_minutes``: a wall-clock budget; when it is spent the run stops after the current
   step exactly as if ``steps`` had been reached (final log record, checkpoint, curve), and
@@ -224,6 +230,7 @@ class TrainConfig:
     num_workers: int | None = None
     device: str | None = None
     progress: bool = True
+    compile: bool = False
     find_unused_parameters: bool = True
     overwrite: bool = False
 
@@ -306,7 +313,7 @@ class TrainConfig:
             dev = self.device.split(":", 1)
             need(dev[0] in ("cpu", "cuda") and (len(dev) == 1 or dev[1].isdigit()), "device",
                  "None, 'cpu', 'cuda' or 'cuda:N'", self.device)
-        for name in ("progress", "find_unused_parameters", "overwrite"):
+        for name in ("progress", "find_unused_parameters", "overwrite", "compile"):
             flag(name)
         self.model.validate("TrainConfig.model")
         self._validate_data()

@@ -303,6 +303,8 @@ class Trainer:
             ids = [dev.index] if dev.type == "cuda" else None
             self.model = nn.parallel.DistributedDataParallel(model, device_ids=ids, find_unused_parameters=config.find_unused_parameters)
         self.out_dir = Path(config.out_dir)
+        # the compiled call shares the module's parameters; state_dict / save use self.model
+        self.model_call = torch.compile(self.model) if config.compile else self.model
         self.phase = _no_phase  # see train_step
         self.num_workers = resolve_workers(config.num_workers, dev)
 
@@ -402,7 +404,7 @@ class Trainer:
             key = "disparity" if "disparity" in data else "flow"
             geo_target, geo_valid = data[key], data["valid"]
         with phase("forward"), self._autocast():
-            out = self.model(data["target"], data["source"], iters=cfg.model.iters)
+            out = self.model_call(data["target"], data["source"], iters=cfg.model.iters)
         with phase("loss"):
             losses = self.objective(out, data, geometry_target=geo_target, geometry_valid=geo_valid,
                                     uncertainty=cfg.mode != "semi" or cfg.semi_uncertainty)
