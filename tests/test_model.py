@@ -120,7 +120,7 @@ def test_set_backend_reaches_every_op_module():
     from twins_rt.models.twins import OPS_MODULES
 
     mods = [m for m in model.modules() if isinstance(m, OPS_MODULES)]
-    assert len(mods) >= 5 and all(m.backend == "warp" for m in mods)
+    assert len(mods) >= 5 and all(m.backend_for(op) == "warp" for m in mods for op in twins_rt.ops.OPS)
     with pytest.raises(ValueError, match="backend must be one of"):
         model.set_backend("cuda-magic")
 
@@ -297,3 +297,37 @@ def test_initial_hidden_state_can_be_negative_and_old_state_dicts_load():
     assert keys == {"align_early.0.0.weight", "align_early.0.0.bias", "align_early.0.1.weight", "align_early.0.1.bias"}
     other = _model()
     other.load_state_dict(model.state_dict(), strict=True)
+
+
+def test_op_backends_table_is_the_one_channel(monkeypatch):
+    """``set_op_backends`` and ``set_backend`` write one per-op table into every op module;
+    each op call passes its entry as ``backend=`` (strict); ``auto`` rows are dropped and bad
+    tables are refused naming the key."""
+    from twins_rt.models.twins import OPS_MODULES
+
+    model = _model()
+    model.set_op_backends({"corr_lookup_fused": "warp", "linear_attention": "auto", "corr_lookup": "opencl"})
+    assert model.op_backends == {"corr_lookup_fused": "warp", "corr_lookup": "opencl"} and model.backend is None
+    mods = [m for m in model.modules() if isinstance(m, OPS_MODULES)]
+    assert all(m.backend_for("corr_lookup_fused") == "warp" and m.backend_for("linear_attention") is None for m in mods)
+    model.set_backend("torch")
+    assert set(model.op_backends) == set(twins_rt.ops.OPS) and set(model.op_backends.values()) == {"torch"}
+    with pytest.raises(ValueError, match=r"set_op_backends: unknown op 'corr_magic'"):
+        model.set_op_backends({"corr_magic": "warp"})
+    with pytest.raises(ValueError, match=r"set_op_backends\['corr_lookup'\] must be 'auto' or one of"):
+        model.set_op_backends({"corr_lookup": "cuda-magic"})
+    # a forward hands each op its entry as the explicit backend= (what makes it strict)
+    from twins_rt.ops import _wiring
+
+    seen = {}
+    real = _wiring.select_backend
+
+    def spy(op, backend, *args, **kwargs):
+        seen.setdefault(op, set()).add(backend)
+        return real(op, backend, *args, **kwargs)
+
+    monkeypatch.setattr(_wiring, "select_backend", spy)
+    model.set_op_backends({"pairwise_sqdiff_linear": "opencl", "linear_attention": "torch"})
+    model(*_images(), iters=3)
+    assert seen["pairwise_sqdiff_linear"] == {"opencl"} and seen["linear_attention"] == {"torch"}
+    assert all(v == {None} for op, v in seen.items() if op not in ("pairwise_sqdiff_linear", "linear_attention"))

@@ -8,8 +8,10 @@ and runs ``model(target, source, iters)`` the way the profile asks:
   numerically delicate parts stay float32 (the correlation and its coordinates when the
   model's ``corr_fp32`` is on, normalisations, softmax); ``fp32`` runs without autocast
   and with TF32 off, the reference.
-- ``backends``: per-op backend choices through :func:`twins_rt.ops.op_backends` (strict:
-  a named backend that cannot run raises).
+- ``backends``: per-op backend choices, written into the model's per-op table
+  (``TwinsModel.set_op_backends``; strict: a named backend that cannot run raises). This
+  replaces a ``set_backend`` made on a model passed in (the profile decides); a model
+  without that method gets them through :func:`twins_rt.ops.op_backends`.
 - ``fused_lookup``: the model's ``corr_impl = "fused"`` (no volume) or ``"volume"``.
 - half precision also stores the convolution / linear weights in the autocast dtype once
   (:func:`twins_rt.deploy.precision.precast_weights`, bit-identical to autocast's own
@@ -98,8 +100,12 @@ class InferenceEngine:
         self.model = model.eval().to(self.device)
         if self.precast:
             precast_weights(self.model, self.dtype)
-        if hasattr(self.model, "set_backend"):
-            self.model.set_backend(None)  # per-op choices come from the profile's [backends]
+        # the profile's [backends] reach the ops through the model's own per-op table (one
+        # channel, models/_backends.py); a model without one gets them from ops.op_backends
+        self._backend_scope = profile.backends
+        if hasattr(self.model, "set_op_backends"):
+            self.model.set_op_backends(profile.backends)
+            self._backend_scope = {}
         self.memory_format = torch.channels_last if profile.channels_last else torch.contiguous_format
         self.model.to(memory_format=self.memory_format)  # also undoes an earlier engine's channels-last
         # torch.compile wraps the model call only: the contexts (inference mode, autocast, the
@@ -115,7 +121,7 @@ class InferenceEngine:
     def _context(self):
         stack = contextlib.ExitStack()
         stack.enter_context(torch.inference_mode())
-        stack.enter_context(ops.op_backends(self.profile.backends))
+        stack.enter_context(ops.op_backends(self._backend_scope))
         if self.dtype is not None:
             # no autocast weight cache under CUDA graphs: casts made during capture must be
             # part of the graph, not cached tensors freed after it (PyTorch's graph notes)

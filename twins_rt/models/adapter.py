@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from twins_rt import ops
+from twins_rt.models._backends import OpsModule
 from twins_rt.models.geometry import ConvAlign
 
 
@@ -50,10 +51,8 @@ def _match(hidden: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     return F.interpolate(hidden, like.shape[-2:], mode="bilinear", align_corners=False)
 
 
-class CTAStage(nn.Module):
+class CTAStage(OpsModule, nn.Module):
     """One stage of the cross-task adapter."""
-
-    backend: str | None = None
 
     def __init__(self, dim: int, hidden_dim: int, *, heads: int = 1, mlp_ratio: float = 4.0, groups: int = 8,
                  fp32: bool = True) -> None:
@@ -81,7 +80,7 @@ class CTAStage(nn.Module):
             q, k, v = q.float(), k.float(), v.float()
         with torch.autocast(device_type=q.device.type, enabled=not self.fp32):
             out = ops.linear_attention(_split_heads(q, h), _split_heads(k.contiguous(), h),
-                                       _split_heads(v.contiguous(), h), backend=self.backend)
+                                       _split_heads(v.contiguous(), h), backend=self.backend_for("linear_attention"))
         return _merge_heads(out).to(dtype)
 
     def forward(self, feat: torch.Tensor, hidden: torch.Tensor) -> torch.Tensor:

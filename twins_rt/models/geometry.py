@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from twins_rt import ops
+from twins_rt.models._backends import OpsModule
 
 
 class ConvAlign(nn.Sequential):
@@ -60,16 +61,14 @@ def _coords_for(coords: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     return coords.float() if dtype in (torch.float16, torch.bfloat16) else coords.to(dtype)
 
 
-class CorrBlock(nn.Module):
+class CorrBlock(OpsModule, nn.Module):
     """RAFT-Stereo's correlation protocol: ``prepare(f1, f2)`` once, then ``lookup(coords)``.
 
     ``impl="volume"`` builds ``corr_volume`` + ``corr_pyramid`` once and calls
     ``corr_lookup`` per iteration; ``impl="fused"`` calls ``corr_lookup_fused`` per iteration
     (no volume). ``auto`` picks fused for flow, and for stereo whenever volume + pyramid
-    would exceed ``memory_budget_mb``. Every op call uses ``self.backend``.
+    would exceed ``memory_budget_mb``. Every op call uses ``self.backend_for(op)``.
     """
-
-    backend: str | None = None
 
     def __init__(self, *, mode: str, num_levels: int, radius: int, impl: str = "auto",
                  memory_budget_mb: float = 1024.0, fp32: bool = True) -> None:
@@ -114,7 +113,7 @@ class CorrBlock(nn.Module):
             f1, f2 = f1.float(), f2.float()
         impl = self.choose_impl(f1)
         if impl == "volume":
-            volume = ops.corr_volume(f1, f2, mode=self.mode, backend=self.backend)
+            volume = ops.corr_volume(f1, f2, mode=self.mode, backend=self.backend_for("corr_volume"))
             self._state = ("volume", ops.corr_pyramid(volume, self.num_levels, mode=self.mode))
         else:
             self._state = ("fused", f1, f2)
@@ -126,10 +125,10 @@ class CorrBlock(nn.Module):
         if self._state[0] == "volume":
             pyramid = self._state[1]
             return ops.corr_lookup(pyramid, _coords_for(coords, pyramid[0].dtype), self.radius,
-                                   mode=self.mode, backend=self.backend)
+                                   mode=self.mode, backend=self.backend_for("corr_lookup"))
         _, f1, f2 = self._state
         return ops.corr_lookup_fused(f1, f2, _coords_for(coords, f1.dtype), self.num_levels, self.radius,
-                                     mode=self.mode, backend=self.backend)
+                                     mode=self.mode, backend=self.backend_for("corr_lookup_fused"))
 
     def release(self) -> None:
         self._state = None

@@ -31,7 +31,7 @@ from twins_rt.models.geometry import ContextEncoder, ConvAlign, CorrBlock, Featu
 from twins_rt.models.mask2former import MaskedTransformerDecoder, PixelDecoder, instance_inference, semantic_inference
 from twins_rt.models.uncertainty import UncertaintyHead
 
-# Every module that calls twins_rt.ops; each has a ``backend`` attribute set by set_backend.
+# Every module that calls twins_rt.ops: OpsModules, whose per-op table set_backend / set_op_backends write
 OPS_MODULES = (CorrBlock, CTAStage, UncertaintyHead)
 
 
@@ -90,16 +90,37 @@ class TwinsModel(nn.Module):
         return self.config.backend
 
     def set_backend(self, name: str | None) -> "TwinsModel":
-        """Every twins_rt.ops call inside the model uses ``name`` from now on (``None`` = auto)."""
-        from twins_rt.ops import BACKENDS
+        """Every twins_rt.ops call inside the model uses ``name`` from now on (``None`` = auto).
+
+        Writes the same per-op table as :meth:`set_op_backends` (see ``models/_backends.py``)."""
+        from twins_rt.ops import BACKENDS, OPS
 
         if name is not None and name not in BACKENDS:
             raise ValueError(f"backend must be one of {sorted(BACKENDS)} or None, got {name!r}")
         self.config.backend = name
+        self._write_backends({op: name for op in OPS} if name is not None else {})
+        return self
+
+    def set_op_backends(self, choices: dict[str, str]) -> "TwinsModel":
+        """Per-op choices (a deployment profile's ``[backends]``: op -> ``auto`` | backend name),
+        strict like ``set_backend``; ops not named, or ``auto``, choose automatically. Replaces
+        any earlier ``set_backend`` / ``set_op_backends`` (``config.backend`` becomes None)."""
+        from twins_rt.ops._registry import check_op_choices
+
+        table = check_op_choices(choices, "set_op_backends")
+        self.config.backend = None
+        self._write_backends(table)
+        return self
+
+    @property
+    def op_backends(self) -> dict[str, str]:
+        """The per-op table every op call inside the model reads (absent op = auto)."""
+        return dict(next((m.backends for m in self.modules() if isinstance(m, OPS_MODULES)), {}))
+
+    def _write_backends(self, table: dict[str, str]) -> None:
         for module in self.modules():
             if isinstance(module, OPS_MODULES):
-                module.backend = name
-        return self
+                module.backends = dict(table)
 
     # ------------------------------------------------------------------ forward
     def _check_inputs(self, target: torch.Tensor, source: torch.Tensor, iters: int) -> None:

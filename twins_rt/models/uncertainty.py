@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from twins_rt import ops
+from twins_rt.models._backends import OpsModule
 
 
 def select_iterations(iters: int, k: int) -> list[int]:
@@ -33,8 +34,7 @@ def select_iterations(iters: int, k: int) -> list[int]:
     return [round(i * (iters - 1) / (k - 1)) for i in range(k)]
 
 
-class UncertaintyHead(nn.Module):
-    backend: str | None = None
+class UncertaintyHead(OpsModule, nn.Module):
     keep_fp32 = True  # runs outside autocast: twins_rt.deploy.precision leaves its weights float32
 
     def __init__(self, *, k: int, state_dim: int, hidden: int = 64, scale: float = 4.0, floor: float = 1e-2,
@@ -53,6 +53,6 @@ class UncertaintyHead(nn.Module):
         if self.detach:
             x = x.detach()
         with torch.autocast(device_type=x.device.type, enabled=False):
-            h = ops.pairwise_sqdiff_linear(x, self.weight.float(), self.bias.float(), backend=self.backend)
+            h = ops.pairwise_sqdiff_linear(x, self.weight.float(), self.bias.float(), backend=self.backend_for("pairwise_sqdiff_linear"))
             sigma = F.softplus(self.mlp(torch.asinh(h))) + self.floor
         return sigma

@@ -215,6 +215,20 @@ _OP_CHOICES: contextvars.ContextVar[Mapping[str, str]] = contextvars.ContextVar(
                                                                                   default={})
 
 
+def check_op_choices(choices: Mapping[str, str], what: str) -> dict[str, str]:
+    """Validate an op -> backend table (``"auto"`` allowed); returns it without the ``auto`` rows.
+    Unknown ops or backends raise ``ValueError`` naming ``what[op]``."""
+    clean = {}
+    for op, name in choices.items():
+        if op not in OPS:
+            raise ValueError(f"{what}: unknown op {op!r}, expected one of {OPS}")
+        if name != "auto" and name not in BACKENDS:
+            raise ValueError(f"{what}[{op!r}] must be 'auto' or one of {sorted(BACKENDS)}, got {name!r}")
+        if name != "auto":
+            clean[op] = name
+    return clean
+
+
 @contextlib.contextmanager
 def op_backends(choices: Mapping[str, str]) -> Iterator[None]:
     """Within the block, ops called with ``backend=None`` use ``choices[op]`` (strictly).
@@ -222,15 +236,7 @@ def op_backends(choices: Mapping[str, str]) -> Iterator[None]:
     ``choices`` maps op names to backend names; ``"auto"`` (or an absent op) keeps
     automatic selection. Unknown ops or backends raise ``ValueError`` naming the key.
     """
-    clean = {}
-    for op, name in choices.items():
-        if op not in OPS:
-            raise ValueError(f"op_backends: unknown op {op!r}, expected one of {OPS}")
-        if name != "auto" and name not in BACKENDS:
-            raise ValueError(f"op_backends[{op!r}] must be 'auto' or one of {sorted(BACKENDS)}, got {name!r}")
-        if name != "auto":
-            clean[op] = name
-    token = _OP_CHOICES.set(clean)
+    token = _OP_CHOICES.set(check_op_choices(choices, "op_backends"))
     try:
         yield
     finally:
