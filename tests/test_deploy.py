@@ -179,3 +179,34 @@ def test_compiled_engine_is_one_graph_and_matches_eager(monkeypatch):
     for a, b in zip(out["geometry"], ref["geometry"]):
         torch.testing.assert_close(a, b)
     torch.testing.assert_close(out["pred_masks"], ref["pred_masks"])
+
+
+def test_compiled_engine_compiles_each_batch_size_statically(monkeypatch):
+    """The engine compiles with ``dynamic=False``: a second batch size is a second static
+    compile (plain integer shapes), not a recompile of the model with a symbolic batch."""
+    import twins_rt.deploy.engine as engine_mod
+
+    graphs = []
+
+    def counting_backend(gm, example_inputs):
+        # a dynamic compile takes the symbolic sizes as extra non-tensor graph inputs
+        graphs.append([x for x in example_inputs if not isinstance(x, torch.Tensor)])
+        return gm.forward
+
+    real_compile = torch.compile
+    seen_kw = {}
+
+    def compile_counting(model, **kw):
+        seen_kw.update(kw)
+        return real_compile(model, backend=counting_backend, **kw)
+
+    monkeypatch.setattr(engine_mod.torch, "compile", compile_counting)
+    torch._dynamo.reset()
+    prof = _profile(compile=True, precision="fp32", fused_lookup=True)
+    eng = InferenceEngine(prof, model=build_model(prof, **SMALL))
+    t, s = eng.example_inputs()
+    eng(t, s)
+    eng(torch.cat([t, t]), torch.cat([s, s]))
+    assert seen_kw.get("dynamic") is False
+    assert len(graphs) >= 2  # one per batch size
+    assert all(extra == [] for extra in graphs), graphs

@@ -19,7 +19,8 @@ and runs ``model(target, source, iters)`` the way the profile asks:
   passed in is copied first, so the caller's float32 model is left as it was.
 - ``channels_last``: model and inputs in channels-last memory format.
 - ``compile``: ``torch.compile`` of the forward (``mode="max-autotune-no-cudagraphs"`` is
-  not used: compile time must stay short; the default mode).
+  not used: compile time must stay short; the default mode), static shapes (``dynamic=False``):
+  one compile per input shape.
 - ``cuda_graph``: the whole forward, refinement loop included, captured once per input
   shape into a CUDA graph with static input buffers; a call copies the inputs in and
   replays. Warp kernels launch on torch's current stream, so they are captured with the
@@ -112,7 +113,11 @@ class InferenceEngine:
         # per-op backend choices) are entered outside the compiled region, where dynamo reads
         # them as guards (an autocast context entered inside a compiled function broke
         # dynamo's tracing in torch 2.14); the kernels are custom ops, so the model is one graph.
-        self._model_call = torch.compile(self.model) if profile.compile else self.model
+        # dynamic=False (decision): a deployment runs fixed shapes, and each shape gets its own
+        # static compile (and CUDA graph); dynamo's automatic dynamic shapes would recompile the
+        # whole model with a symbolic batch at the second batch size (on the H100 the batch-8
+        # compile after batch 1 did not finish in 300 s; batch 1 alone took about 2 minutes)
+        self._model_call = torch.compile(self.model, dynamic=False) if profile.compile else self.model
         # one captured graph per (input shape, dtype): (graph, static inputs, static outputs)
         self._graphs: dict[tuple, tuple[torch.cuda.CUDAGraph, tuple[torch.Tensor, torch.Tensor], dict]] = {}
         self._capture_stream: torch.cuda.Stream | None = None

@@ -304,7 +304,7 @@ class Trainer:
             self.model = nn.parallel.DistributedDataParallel(model, device_ids=ids, find_unused_parameters=config.find_unused_parameters)
         self.out_dir = Path(config.out_dir)
         # the compiled call shares the module's parameters; state_dict / save use self.model
-        self.model_call = torch.compile(self.model) if config.compile else self.model
+        self.model_call = torch.compile(self.model, dynamic=False) if config.compile else self.model  # fixed crops
         self.phase = _no_phase  # see train_step
         self.num_workers = resolve_workers(config.num_workers, dev)
 
