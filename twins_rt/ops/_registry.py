@@ -180,6 +180,10 @@ BACKENDS: dict[str, Backend] = {
 #   linear_attention   torch 0.22-0.28 ms vs warp 0.47-0.60 ms
 #   pairwise_sqdiff_linear  torch 0.20-1.58 ms vs warp 0.88-8.4 ms (warp uses 1/10 the memory)
 # corr_lookup and pairwise_sqdiff were not benchmarked alone: Warp's gather kernels stay first.
+# Confirmed on 2026-12-16 (benchmarks/results/h100-2026-12-16-session2/part2/ops/ops.md, H100): fused
+# stereo lookup warp 0.562 vs 1.148 ms, corr_volume matmul 0.040 vs warp 0.257 ms, linear_attention
+# torch 0.199 vs warp 0.523 ms, pairwise_sqdiff_linear K22 torch 0.777 vs warp 1.566 ms; in the whole
+# Tiny model (tune, same lease) corr_lookup warp 18.43 ms vs torch 20.48 ms.
 # On the CPU the torch reference is first everywhere (Warp's CPU backend is single-threaded).
 _AUTO_PRIORITY: dict[str, dict[str, tuple[str, ...]]] = {
     "cuda": {
