@@ -7,11 +7,8 @@
 - ``sqdiff_bwd``: thread per ``(k, b, d, pixel)``: ``g_k = sum_o 2 (x_k - x_o) g[p(k,o)]``.
 - ``lin_fwd``: thread per ``(b, o, pixel)``: ``bias[o] + sum_p,d W[o, pD+d] (x_i - x_j)^2``;
   the ``P*D`` values are recomputed in registers, never stored (W reads are warp-uniform).
-- ``lin_bwd_preds``: thread per ``(k, b, d, pixel)``; ``gsq_p = sum_o W[o, pD+d] g[o]``
-  recomputed for the K-1 pairs of ``k``.
-- ``lin_bwd_weight``: thread per ``(chunk, o, pd)`` with ``pd`` in ``[0, P*D]`` (``pd = P*D``
-  is the bias, value 1): partial sums over a chunk of ``B*HW`` pixels; the launcher sums
-  the chunks (deterministic).
+- the fused layer's backward is ``sqdiff_fwd`` / ``sqdiff_bwd`` on pixel chunks around two
+  GEMMs (``twins_rt/ops/pairwise_sqdiff_linear/warp.py``).
 """
 
 from __future__ import annotations
@@ -115,59 +112,6 @@ def lin_fwd(x: wp.array4d(dtype=Any), weight: wp.array2d(dtype=Any), bias: wp.ar
             out[b, o, q] = out.dtype(v)
 
 
-@wp.kernel(enable_backward=False)
-def lin_bwd_preds(x: wp.array4d(dtype=Any), weight: wp.array2d(dtype=Any), g: wp.array3d(dtype=Any),
-                  gx: wp.array4d(dtype=Any), scale: Any):
-    k, b, d, q = wp.tid()
-    nk = x.shape[0]
-    nd = x.shape[2]
-    xk = type(scale)(x[k, b, d, q])
-    acc = type(scale)(0.0)
-    for o in range(nk):
-        if o != k:
-            col = pair_index(wp.min(k, o), wp.max(k, o), nk) * nd + d
-            gsq = type(scale)(0.0)
-            for r in range(weight.shape[0]):
-                gsq += type(scale)(weight[r, col]) * type(scale)(g[b, r, q])
-            acc += type(scale)(2.0) * (xk - type(scale)(x[o, b, d, q])) * gsq
-    gx[k, b, d, q] = gx.dtype(acc)
-
-
-@wp.kernel(enable_backward=False)
-def lin_bwd_weight(x: wp.array4d(dtype=Any), g: wp.array3d(dtype=Any), part: wp.array3d(dtype=Any),
-                   chunk: int, scale: Any):
-    c, o, pd = wp.tid()
-    nk = x.shape[0]
-    nd = x.shape[2]
-    hw = x.shape[3]
-    total = x.shape[1] * hw
-    npd = part.shape[2] - 1
-    i = int(0)
-    j = int(0)
-    d = int(0)
-    if pd < npd:
-        p = pd // nd
-        d = pd - p * nd
-        # decode pair p -> (i, j)
-        rem = int(p)
-        while rem >= nk - 1 - i:
-            rem -= nk - 1 - i
-            i += 1
-        j = i + 1 + rem
-    acc = type(scale)(0.0)
-    start = c * chunk
-    stop = wp.min(start + chunk, total)
-    for t in range(start, stop):
-        b = t // hw
-        q = t - b * hw
-        v = type(scale)(1.0)
-        if pd < npd:
-            diff = type(scale)(x[i, b, d, q]) - type(scale)(x[j, b, d, q])
-            v = diff * diff
-        acc += type(scale)(g[b, o, q]) * v
-    part[c, o, pd] = acc
-
-
 def _a(n, t):
     return wp.array(dtype=t, ndim=n)
 
@@ -176,6 +120,3 @@ _c.overload_all(sqdiff_fwd, lambda io, acc: {"x": _a(4, io), "out": _a(4, io), "
 _c.overload_all(sqdiff_bwd, lambda io, acc: {"x": _a(4, io), "g": _a(4, io), "gx": _a(4, io), "scale": acc})
 _c.overload_all(lin_fwd, lambda io, acc: {"x": _a(4, io), "weight": _a(2, io), "bias": _a(1, io),
                                           "out": _a(3, io), "scale": acc})
-_c.overload_all(lin_bwd_preds, lambda io, acc: {"x": _a(4, io), "weight": _a(2, io), "g": _a(3, io),
-                                                "gx": _a(4, io), "scale": acc})
-_c.overload_all(lin_bwd_weight, lambda io, acc: {"x": _a(4, io), "g": _a(3, io), "part": _a(3, acc), "scale": acc})
