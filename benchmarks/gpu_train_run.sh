@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# Issue 13's GPU training run (>= 20 minutes, held-out metrics before and after, the loss curve,
+# then a semi-supervised continuation) in three calls on ONE warm machine, each under the
+# 600 s call limit; the run continues with --resume from the checkpoint the previous call left
+# in $RUN (the machine's /tmp lives as long as it stays warm: issue the next call within 30 s).
+#   STAGE=1 bash benchmarks/gpu_train_run.sh "$OUT"   eval untrained, train MIN1 minutes (fresh)
+#   STAGE=2 bash benchmarks/gpu_train_run.sh "$OUT"   train MIN2 more minutes (--resume)
+#   STAGE=3 bash benchmarks/gpu_train_run.sh "$OUT"   train MIN3 more, eval trained, semi SEMI_MIN, eval semi
+# Defaults: Tiny, stereo + semantic, SyntheticScenes at the paper's 512x256 crops, batch 8, bf16
+# autocast, workers auto; MIN1=8.5 MIN2=9 MIN3=3.5 SEMI_MIN=2.5 (21 minutes supervised).
+# DEVICE, SCALE (train-only flags), MODEL (model flags of train and the untrained eval) and
+# EVAL_SCALE (data flags of every eval) let the same script run small on the CPU.
+set -uo pipefail
+BUDGET=${BUDGET:-590}
+. "$(dirname "$0")/gpu_lib.sh"
+setup "${1:?usage: STAGE=1|2|3 gpu_train_run.sh OUT_DIR}"
+RUN=${RUN:-/tmp/twins-train-run}
+SEMI=${SEMI:-/tmp/twins-train-semi}
+DEVICE=${DEVICE:-cuda}
+EVAL_N=${EVAL_N:-32}
+read -r -a SCALE <<< "${SCALE:---batch-size 8 --crop 512x256}"
+read -r -a MODEL <<< "${MODEL:---backbone tiny}"
+read -r -a EVAL_SCALE <<< "${EVAL_SCALE:---data-opt size=[256,512]}"
+TRAIN=(python3 -m twins_rt train "${MODEL[@]}" "${SCALE[@]}" --device "$DEVICE" --steps 1000000 --log-interval 25
+       --checkpoint-interval 200 --no-progress)
+EVAL=(python3 -m twins_rt eval --split val --max-samples "$EVAL_N" --pictures 4 --device "$DEVICE" --no-progress
+      "${EVAL_SCALE[@]}")
+lim() { awk "BEGIN { print int($1 * 60) + $2 }"; }  # a step's limit: MINUTES plus slack seconds
+keep() { cp "$RUN"/log.jsonl "$RUN"/loss_curve.png "$work"/ 2>/dev/null; [ -d "$SEMI" ] && mkdir -p "$work/semi" &&
+         cp "$SEMI"/log.jsonl "$SEMI"/loss_curve.png "$work"/semi/ 2>/dev/null; pack; }
+case "${STAGE:-1}" in
+  1)
+    step 90 "${EVAL[@]}" "${MODEL[@]}" --out "$work/eval-untrained"
+    step "$(lim "${MIN1:-8.5}" 90)" "${TRAIN[@]}" --max-minutes "${MIN1:-8.5}" --overwrite --out "$RUN"
+    keep ;;
+  2)
+    step "$(lim "${MIN2:-9}" 60)" "${TRAIN[@]}" --max-minutes "${MIN2:-9}" --resume "$RUN/checkpoint_last.pt" --out "$RUN"
+    keep ;;
+  3)
+    step "$(lim "${MIN3:-3.5}" 60)" "${TRAIN[@]}" --max-minutes "${MIN3:-3.5}" --resume "$RUN/checkpoint_last.pt" --out "$RUN"
+    keep
+    step 90 "${EVAL[@]}" --checkpoint "$RUN/checkpoint_last.pt" --out "$work/eval-trained"
+    step "$(lim "${SEMI_MIN:-2.5}" 60)" "${TRAIN[@]}" --mode semi --init "$RUN/checkpoint_last.pt" --no-geometry-labels \
+      --max-minutes "${SEMI_MIN:-2.5}" --overwrite --out "$SEMI"
+    keep
+    step 60 "${EVAL[@]}" --checkpoint "$SEMI/checkpoint_last.pt" --geometry-labels --out "$work/eval-semi-student"
+    step 60 "${EVAL[@]}" --checkpoint "$SEMI/checkpoint_last.pt" --teacher --geometry-labels --out "$work/eval-semi-teacher" ;;
+  *) echo "gpu_train_run.sh: STAGE must be 1, 2 or 3, got ${STAGE}" >&2; exit 2 ;;
+esac
+finish
