@@ -188,3 +188,41 @@ def test_match_layers_equals_one_layer_at_a_time():
         for (s1, t1), (s2, t2) in zip(per, alone):
             assert torch.equal(s1, s2) and torch.equal(t1, t2)
         assert per[1][0].numel() == 0 and per[0][0].numel() == K
+
+
+def test_geometry_losses_issue_no_host_sync():
+    """The sequence L1 and the Laplace NLL make no device -> host round trip (traced on the CPU:
+    no ``_local_scalar_dense`` from ``.any()`` / ``float()`` and no ``nonzero`` from boolean
+    indexing), and give the masked means; an empty mask gives 0 with a zero gradient."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from twins_rt.train.losses import masked_mean, sequence_l1_loss
+
+    class Syncs(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.seen = []
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if str(func.overloadpacket) in ("aten._local_scalar_dense", "aten.nonzero", "aten.masked_select"):
+                self.seen.append(str(func))
+            return func(*args, **(kwargs or {}))
+
+    g = torch.Generator().manual_seed(0)
+    gt = torch.rand(2, 1, 6, 7, generator=g) * 10
+    valid = torch.rand(2, 1, 6, 7, generator=g) > 0.3
+    preds = [torch.rand(2, 1, 6, 7, generator=g, requires_grad=True) * 10 for _ in range(3)]
+    sigma = torch.rand(2, 1, 6, 7, generator=g) + 0.5
+    with Syncs() as mode:
+        seq = sequence_l1_loss(preds, gt, valid)
+        nll = laplace_nll(sigma, preds[-1], gt, valid)
+    assert mode.seen == []
+    m = valid[:, 0]
+    want = sum(0.9 ** (2 - i) * (p[:, 0] - gt[:, 0]).abs()[m].mean() for i, p in enumerate(preds))
+    torch.testing.assert_close(seq, want)
+    torch.testing.assert_close(nll, ((preds[-1][:, 0] - gt[:, 0]).abs() / sigma[:, 0] + sigma[:, 0].log())[m].mean())
+    x = torch.tensor([1.0, float("nan"), 3.0], requires_grad=True)
+    torch.testing.assert_close(masked_mean(x, torch.tensor([True, False, True])), torch.tensor(2.0))
+    empty = masked_mean(x, torch.zeros(3, dtype=torch.bool))
+    empty.backward()
+    assert float(empty) == 0.0 and torch.equal(x.grad, torch.zeros(3))

@@ -427,8 +427,13 @@ class Trainer:
                 log.warning("step %d: non-finite gradient norm, step skipped", self.step + 1)
                 self.optimizer.zero_grad(set_to_none=True)
         self.step += 1
-        rec = {k: float(v.detach()) for k, v in losses.items()}
-        rec.update(extra, grad_norm=float(gnorm), lr=self.scheduler.get_last_lr()[0], skipped=not finite)
+        # every logged value in ONE device -> host copy (a float() per loss term was a sync
+        # each, about 30 a step with deep supervision, in a step that is host-bound on the GPU)
+        keys = list(losses)
+        values = torch.stack([losses[k].detach().float().reshape(()) for k in keys]
+                             + [torch.as_tensor(gnorm).detach().float().reshape(()).to(losses[keys[0]].device)]).tolist()
+        rec = dict(zip(keys, values[:-1]))
+        rec.update(extra, grad_norm=values[-1], lr=self.scheduler.get_last_lr()[0], skipped=not finite)
         return rec
 
     def ema_momentum(self, step: int) -> float:

@@ -100,6 +100,14 @@ def sequence_weights(n: int, gamma: float = 0.9, *, adjust_gamma: bool = False) 
     return [gamma ** (n - 1 - i) for i in range(n)]
 
 
+def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of ``x`` over ``mask`` without a host sync (no ``mask.any()``, no boolean indexing:
+    each was a device -> host round trip per call, 24 a step for the 12-iteration sequence loss);
+    values outside the mask, NaN included, do not count; 0 (with a zero gradient) if the mask is
+    empty."""
+    return torch.where(mask, x, x.new_zeros(())).sum() / mask.sum().clamp(min=1)
+
+
 def sequence_l1_loss(preds: Sequence[torch.Tensor], gt: torch.Tensor, valid: torch.Tensor | None = None,
                      gamma: float = 0.9, *, adjust_gamma: bool = False,
                      max_magnitude: float | None = 700.0) -> torch.Tensor:
@@ -110,7 +118,7 @@ def sequence_l1_loss(preds: Sequence[torch.Tensor], gt: torch.Tensor, valid: tor
     total = preds[0].new_zeros(())
     for w, pred in zip(sequence_weights(len(preds), gamma, adjust_gamma=adjust_gamma), preds):
         err = _l1_error(pred, gt)
-        total = total + w * (err[mask].mean() if mask.any() else err.sum() * 0.0)
+        total = total + w * masked_mean(err, mask)
     return total
 
 
@@ -123,7 +131,7 @@ def laplace_nll(sigma: torch.Tensor, pred: torch.Tensor, gt: torch.Tensor, valid
     err = _l1_error(pred.detach() if detach_pred else pred, gt)
     s = sigma[:, 0]
     nll = err / s + torch.log(s)
-    return nll[mask].mean() if mask.any() else nll.sum() * 0.0
+    return masked_mean(nll, mask)
 
 
 def soft_histogram(x: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
