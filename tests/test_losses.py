@@ -225,4 +225,4 @@ def test_geometry_losses_issue_no_host_sync():
     torch.testing.assert_close(masked_mean(x, torch.tensor([True, False, True])), torch.tensor(2.0))
     empty = masked_mean(x, torch.zeros(3, dtype=torch.bool))
     empty.backward()
-    assert float(empty) == 0.0 and torch.equal(x.grad, torch.zeros(3))
+    assert float(empty.detach()) == 0.0 and torch.equal(x.grad, torch.zeros(3))
