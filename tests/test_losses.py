@@ -191,7 +191,7 @@ def test_match_layers_equals_one_layer_at_a_time():
 
 
 def test_geometry_losses_issue_no_host_sync():
-    """The sequence L1 and the Laplace NLL make no device -> host round trip (traced on the CPU:
+    """The sequence L1, the Laplace NLL and the KL term make no device -> host round trip (traced on the CPU:
     no ``_local_scalar_dense`` from ``.any()`` / ``float()`` and no ``nonzero`` from boolean
     indexing), and give the masked means; an empty mask gives 0 with a zero gradient."""
     from torch.utils._python_dispatch import TorchDispatchMode
@@ -216,7 +216,21 @@ def test_geometry_losses_issue_no_host_sync():
     with Syncs() as mode:
         seq = sequence_l1_loss(preds, gt, valid)
         nll = laplace_nll(sigma, preds[-1], gt, valid)
+        kl = uncertainty_kl(sigma, preds[-1], gt, valid)
     assert mode.seen == []
+    # the KL equals SEDNet's formulation over the boolean-indexed valid pixels
+    from twins_rt.train.losses import soft_histogram
+
+    err = (preds[-1][:, 0] - gt[:, 0]).abs().detach()[valid[:, 0]]
+    centres = err.mean() + (torch.logspace(0, math.log10(6), 11) - 1) * err.std()
+    p, q = soft_histogram(err, centres), soft_histogram(sigma[:, 0][valid[:, 0]], centres)
+    torch.testing.assert_close(kl, torch.sum(p * (p.log() - q.log())), rtol=1e-5, atol=1e-6)
+    one = torch.zeros_like(valid)
+    one[0, 0, 0, 0] = True
+    s1 = sigma.clone().requires_grad_()
+    k1 = uncertainty_kl(s1, preds[-1], gt, one)  # fewer than 2 valid pixels: 0, zero gradient
+    k1.backward()
+    assert float(k1.detach()) == 0.0 and torch.equal(s1.grad, torch.zeros_like(s1))
     m = valid[:, 0]
     want = sum(0.9 ** (2 - i) * (p[:, 0] - gt[:, 0]).abs()[m].mean() for i, p in enumerate(preds))
     torch.testing.assert_close(seq, want)

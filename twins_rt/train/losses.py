@@ -134,25 +134,38 @@ def laplace_nll(sigma: torch.Tensor, pred: torch.Tensor, gt: torch.Tensor, valid
     return masked_mean(nll, mask)
 
 
-def soft_histogram(x: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
-    """SEDNet's soft assignment: mean over samples of ``softmax_k(10 exp(-(c_k - x)^2 / 5))``."""
+def soft_histogram(x: torch.Tensor, centres: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """SEDNet's soft assignment: mean over samples of ``softmax_k(10 exp(-(c_k - x)^2 / 5))``,
+    weighted by ``weights`` (0 / 1: the samples that count) when given."""
     logits = 10.0 * torch.exp(-((centres[None, :] - x[:, None]) ** 2) / 5.0)
-    return torch.softmax(logits, dim=1).mean(0)
+    soft = torch.softmax(logits, dim=1)
+    if weights is None:
+        return soft.mean(0)
+    return (soft * weights[:, None]).sum(0) / weights.sum().clamp(min=1)
 
 
 def uncertainty_kl(sigma: torch.Tensor, pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor | None = None, *,
                    n_bins: int = 11, max_magnitude: float | None = 700.0) -> torch.Tensor:
-    """SEDNet's ``KL(P_err || Q_sigma)`` of soft histograms over valid pixels (see module docstring)."""
-    mask = _valid_mask(valid, gt, max_magnitude)
-    if mask.sum() < 2:
-        return sigma.sum() * 0.0
-    err = _l1_error(pred.detach(), gt)[mask]
-    s = sigma[:, 0][mask]
+    """SEDNet's ``KL(P_err || Q_sigma)`` of soft histograms over valid pixels (see module docstring).
+
+    Without a host sync: the valid pixels are weights (not a boolean index), the statistics
+    are weighted, and fewer than 2 valid pixels give 0 (with a zero gradient) through
+    ``torch.where`` instead of an ``if`` on ``mask.sum()``. Logs are taken of the histograms
+    clamped at 1e-30, which only matters for the empty case (a soft histogram of valid
+    samples has no zero bin)."""
+    mask = _valid_mask(valid, gt, max_magnitude).flatten()
+    w = mask.to(sigma.dtype)
+    n = w.sum()
+    err = torch.where(mask, _l1_error(pred.detach(), gt).flatten(), 0.0)
+    s = torch.where(mask, sigma[:, 0].flatten(), 1.0)
+    mean = (w * err).sum() / n.clamp(min=1)
+    std = ((w * (err - mean) ** 2).sum() / (n - 1).clamp(min=1)).sqrt()  # torch.std's unbiased estimate
     offsets = torch.logspace(0, math.log10(6), n_bins, device=err.device, dtype=err.dtype) - 1
-    centres = err.mean() + offsets * err.std()
-    p = soft_histogram(err, centres)
-    q = soft_histogram(s, centres)
-    return torch.sum(p * (torch.log(p) - torch.log(q)))
+    centres = mean + offsets * std
+    p = soft_histogram(err, centres, w)
+    q = soft_histogram(s, centres, w)
+    kl = torch.sum(p * (torch.log(p.clamp(min=1e-30)) - torch.log(q.clamp(min=1e-30))))
+    return torch.where(n >= 2, kl, sigma.sum() * 0.0)
 
 
 def uncertainty_loss(sigma: torch.Tensor, pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor | None = None, *,
