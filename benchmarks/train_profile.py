@@ -106,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     timer.sync()
 
     undo = _time_matcher(timer)
-    trainer.phase = timer.phase
+    untimed, trainer.phase = trainer.phase, timer.phase
     t0 = time.perf_counter()
     try:
         for _ in range(args.measure):
@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
             trainer.train_step(batch)
     finally:
         undo()
-        trainer.phase = lambda name: contextlib.nullcontext()
+        trainer.phase = untimed
     phased_s = (time.perf_counter() - t0) / args.measure
 
     t1 = time.perf_counter()

@@ -216,10 +216,6 @@ def resolve_workers(num_workers: int | None, device: torch.device) -> int:
     return max(0, min(8, (os.cpu_count() or 1) - 1))
 
 
-def _no_phase(name: str):
-    return contextlib.nullcontext()
-
-
 def _identity(batch):
     return batch
 
@@ -305,7 +301,7 @@ class Trainer:
         self.out_dir = Path(config.out_dir)
         # the compiled call shares the module's parameters; state_dict / save use self.model
         self.model_call = torch.compile(self.model, dynamic=False) if config.compile else self.model  # fixed crops
-        self.phase = _no_phase  # see train_step
+        self.phase = contextlib.nullcontext  # phase(name): a no-op context by default, see train_step
         self.num_workers = resolve_workers(config.num_workers, dev)
 
     # -- state ------------------------------------------------------------------------------------
@@ -430,8 +426,7 @@ class Trainer:
         # every logged value in ONE device -> host copy (a float() per loss term was a sync
         # each, about 30 a step with deep supervision, in a step that is host-bound on the GPU)
         keys = list(losses)
-        values = torch.stack([losses[k].detach().float().reshape(()) for k in keys]
-                             + [torch.as_tensor(gnorm).detach().float().reshape(()).to(losses[keys[0]].device)]).tolist()
+        values = torch.stack([*(losses[k].detach().float() for k in keys), gnorm.detach().float()]).tolist()
         rec = dict(zip(keys, values[:-1]))
         rec.update(extra, grad_norm=values[-1], lr=self.scheduler.get_last_lr()[0], skipped=not finite)
         return rec

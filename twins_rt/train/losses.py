@@ -158,7 +158,7 @@ def uncertainty_kl(sigma: torch.Tensor, pred: torch.Tensor, gt: torch.Tensor, va
     n = w.sum()
     err = torch.where(mask, _l1_error(pred.detach(), gt).flatten(), 0.0)
     s = torch.where(mask, sigma[:, 0].flatten(), 1.0)
-    mean = (w * err).sum() / n.clamp(min=1)
+    mean = masked_mean(err, mask)
     std = ((w * (err - mean) ** 2).sum() / (n - 1).clamp(min=1)).sqrt()  # torch.std's unbiased estimate
     offsets = torch.logspace(0, math.log10(6), n_bins, device=err.device, dtype=err.dtype) - 1
     centres = mean + offsets * std
@@ -268,21 +268,21 @@ class HungarianMatcher(nn.Module):
     def match_layers(self, layers: list[dict], targets: list[dict]) -> list[list[tuple[torch.Tensor, torch.Tensor]]]:
         """``layers[l]`` = one decoder layer's ``{"pred_logits", "pred_masks"}`` -> ``indices[l][b] = (src, tgt)``."""
         empty = torch.empty(0, dtype=torch.int64)
+        device = layers[0]["pred_masks"].device
         costs, shapes = [], []
         for b, tgt in enumerate(targets):
-            labels = tgt["labels"].long()
+            labels = tgt["labels"].long().to(device)
             if labels.numel() == 0:
                 shapes.append(None)
                 continue
-            masks0 = layers[0]["pred_masks"]
-            coords = torch.rand(1, self.num_points, 2, device=masks0.device)
-            tgt_m = point_sample(tgt["masks"][:, None].to(device=masks0.device, dtype=torch.float32),
+            coords = torch.rand(1, self.num_points, 2, device=device)
+            tgt_m = point_sample(tgt["masks"][:, None].to(device=device, dtype=torch.float32),
                                  coords.expand(labels.numel(), -1, -1), align_corners=False)[:, 0]
             per_layer = []
             for out in layers:
                 m = out["pred_masks"][b]
                 out_m = point_sample(m[:, None].float(), coords.expand(m.shape[0], -1, -1), align_corners=False)[:, 0]
-                cost_class = -out["pred_logits"][b].float().softmax(-1)[:, labels.to(m.device)]
+                cost_class = -out["pred_logits"][b].float().softmax(-1)[:, labels]
                 per_layer.append(self.cost_mask * batch_sigmoid_ce(out_m, tgt_m) + self.cost_class * cost_class
                                  + self.cost_dice * batch_dice(out_m, tgt_m))
             c = torch.stack(per_layer)  # (L, Q, T)

@@ -65,6 +65,7 @@ def backward(grad: torch.Tensor, preds: torch.Tensor, weight: torch.Tensor, bias
         m = _chunk_pixels(n, pd, torch.finfo(acc).bits // 8)
         x4 = preds.reshape(nk, b, d, n)
         g3 = grad.reshape(b, o, n)
+        gp4 = gp.view(nk, b, d, n) if want_p else None
         w_acc_t = weight.to(acc).T
         bufs: dict[int, tuple[torch.Tensor, ...]] = {}  # per chunk length: reused, nothing grows per chunk
         for bi in range(b):
@@ -82,5 +83,5 @@ def backward(grad: torch.Tensor, preds: torch.Tensor, weight: torch.Tensor, bias
                 if want_p:
                     torch.mm(w_acc_t, gs, out=sq.view(pd, e - s))  # d loss / d squared differences
                     rt.launch(k.sqdiff_bwd, xs.shape, [rt.arr(xs), rt.arr(sq), rt.arr(gx), one], preds.device)
-                    gp[:, bi, :, :].view(nk, d, n)[:, :, s:e] = gx[:, 0]
+                    gp4[:, bi, :, s:e] = gx[:, 0]
     return gp, (gw.to(preds.dtype) if gw is not None else None), gb
