@@ -6,11 +6,11 @@ pack() { tar -C "$work" -czf "$out/results.tar.gz" . ; }
 end=$((SECONDS + ${BUDGET:-1000000}))
 cap() { local want=$1 left=$((end - SECONDS - 5)); [ "$left" -lt 20 ] && { echo "== skipped (budget): $*" >&2; return 1; }; echo $(( want < left ? want : left )); }
 # every step's output also goes to $work/steps.log, so it comes back even when the call's tail is cut
-step() {
-  local t rc; t=$(cap "$@") || return 0; shift
+step() {  # sets $last_rc (0 for a step skipped for budget)
+  local t rc; last_rc=0; t=$(cap "$@") || return 0; shift
   echo "== [$(date +%T)] $* (limit ${t}s)" | tee -a "$work/steps.log"
   timeout "$t" "$@" 2>&1 | tee -a "$work/steps.log"; rc=${PIPESTATUS[0]}
-  echo "== rc=$rc [$(date +%T)]" | tee -a "$work/steps.log"; pack
+  echo "== rc=$rc [$(date +%T)]" | tee -a "$work/steps.log"; last_rc=$rc; pack
 }
 
 # setup OUT: $out, $work (= OUT/r), the card's name in device.txt, $P (the profile command)

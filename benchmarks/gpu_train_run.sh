@@ -7,7 +7,11 @@
 #   STAGE=2 bash benchmarks/gpu_train_run.sh "$OUT"   train MIN2 more minutes (--resume)
 #   STAGE=3 bash benchmarks/gpu_train_run.sh "$OUT"   train MIN3 more, eval trained, semi SEMI_MIN, eval semi
 # Defaults: Tiny, stereo + semantic, SyntheticScenes at the paper's 512x256 crops, batch 8, bf16
-# autocast, workers auto; MIN1=8.5 MIN2=9 MIN3=3.5 SEMI_MIN=2.5 (21 minutes supervised).
+# autocast, workers auto, COMPILE_ARGS=--compile (the student through torch.compile; empty:
+# eager); MIN1=8 MIN2=9 MIN3=3.5 SEMI_MIN=2.5 (20.5 minutes supervised).
+# A compiled run that fails falls back to eager for the minutes left of its step, and every
+# later step of the run stays eager (marker $RUN-eager); it resumes from the last checkpoint
+# when there is one.
 # DEVICE, SCALE (train-only flags), MODEL (model flags of train and the untrained eval) and
 # EVAL_SCALE (data flags of every eval) let the same script run small on the CPU.
 set -uo pipefail
@@ -17,6 +21,7 @@ setup "${1:?usage: STAGE=1|2|3 gpu_train_run.sh OUT_DIR}"
 RUN=${RUN:-/tmp/twins-train-run}
 SEMI=${SEMI:-/tmp/twins-train-semi}
 DEVICE=${DEVICE:-cuda}
+COMPILE_ARGS=${COMPILE_ARGS---compile}
 EVAL_N=${EVAL_N:-32}
 read -r -a SCALE <<< "${SCALE:---batch-size 8 --crop 512x256}"
 read -r -a MODEL <<< "${MODEL:---backbone tiny}"
@@ -28,20 +33,39 @@ EVAL=(python3 -m twins_rt eval --split val --max-samples "$EVAL_N" --pictures 4 
 lim() { awk "BEGIN { print int($1 * 60) + $2 }"; }  # a step's limit: MINUTES plus slack seconds
 keep() { cp "$RUN"/log.jsonl "$RUN"/loss_curve.png "$work"/ 2>/dev/null; [ -d "$SEMI" ] && mkdir -p "$work/semi" &&
          cp "$SEMI"/log.jsonl "$SEMI"/loss_curve.png "$work"/semi/ 2>/dev/null; pack; }
+# train_for DIR MINUTES FRESH...: DIR's run for MINUTES, resumed from DIR's checkpoint when it
+# has one, else started with FRESH; compiled unless the run fell back to eager before
+train_for() {
+  local dir=$1 minutes=$2 start=$SECONDS left; shift 2
+  local c=(); [ -n "${COMPILE_ARGS:-}" ] && [ ! -e "$dir-eager" ] && read -r -a c <<< "$COMPILE_ARGS"
+  _train_once "$dir" "$minutes" "$@" "${c[@]}"
+  if [ "$last_rc" != 0 ] && [ ${#c[@]} -gt 0 ]; then
+    echo "== compiled training failed (rc=$last_rc): eager from here on" | tee -a "$work/steps.log"
+    touch "$dir-eager"
+    left=$(awk "BEGIN { print $minutes - ($SECONDS - $start) / 60 }")
+    if awk "BEGIN { exit !($left >= 0.5) }"; then _train_once "$dir" "$left" "$@"; fi
+  fi
+}
+_train_once() {
+  local dir=$1 minutes=$2; shift 2
+  local start=("$@"); [ -f "$dir/checkpoint_last.pt" ] && start=(--resume "$dir/checkpoint_last.pt")
+  [ "$dir" = "$SEMI" ] && [ -f "$dir/checkpoint_last.pt" ] && start=(--mode semi --no-geometry-labels "${start[@]}")
+  step "$(lim "$minutes" 120)" "${TRAIN[@]}" --max-minutes "$minutes" "${start[@]}" --out "$dir"
+}
 case "${STAGE:-1}" in
   1)
+    rm -rf "$RUN" "$RUN-eager" "$SEMI" "$SEMI-eager"
     step 90 "${EVAL[@]}" "${MODEL[@]}" --out "$work/eval-untrained"
-    step "$(lim "${MIN1:-8.5}" 90)" "${TRAIN[@]}" --max-minutes "${MIN1:-8.5}" --overwrite --out "$RUN"
+    train_for "$RUN" "${MIN1:-8}" --overwrite
     keep ;;
   2)
-    step "$(lim "${MIN2:-9}" 60)" "${TRAIN[@]}" --max-minutes "${MIN2:-9}" --resume "$RUN/checkpoint_last.pt" --out "$RUN"
+    train_for "$RUN" "${MIN2:-9}"
     keep ;;
   3)
-    step "$(lim "${MIN3:-3.5}" 60)" "${TRAIN[@]}" --max-minutes "${MIN3:-3.5}" --resume "$RUN/checkpoint_last.pt" --out "$RUN"
+    train_for "$RUN" "${MIN3:-3.5}"
     keep
     step 90 "${EVAL[@]}" --checkpoint "$RUN/checkpoint_last.pt" --out "$work/eval-trained"
-    step "$(lim "${SEMI_MIN:-2.5}" 60)" "${TRAIN[@]}" --mode semi --init "$RUN/checkpoint_last.pt" --no-geometry-labels \
-      --max-minutes "${SEMI_MIN:-2.5}" --overwrite --out "$SEMI"
+    train_for "$SEMI" "${SEMI_MIN:-2.5}" --mode semi --init "$RUN/checkpoint_last.pt" --no-geometry-labels --overwrite
     keep
     step 60 "${EVAL[@]}" --checkpoint "$SEMI/checkpoint_last.pt" --geometry-labels --out "$work/eval-semi-student"
     step 60 "${EVAL[@]}" --checkpoint "$SEMI/checkpoint_last.pt" --teacher --geometry-labels --out "$work/eval-semi-teacher" ;;

@@ -190,6 +190,96 @@ def test_match_layers_equals_one_layer_at_a_time():
         assert per[1][0].numel() == 0 and per[0][0].numel() == K
 
 
+def _naive_match(matcher, layer: dict, targets: list[dict], coords: list) -> list:
+    """Mask2Former's matcher written out per image (the reference for the batched one)."""
+    from scipy.optimize import linear_sum_assignment
+
+    from twins_rt.train.losses import batch_dice, batch_sigmoid_ce, point_sample
+    out = []
+    for b, tgt in enumerate(targets):
+        if tgt["labels"].numel() == 0:
+            out.append((torch.empty(0, dtype=torch.int64),) * 2)
+            continue
+        c = coords[b][None]
+        tgt_m = point_sample(tgt["masks"][:, None].float(), c.expand(len(tgt["labels"]), -1, -1), align_corners=False)[:, 0]
+        out_m = point_sample(layer["pred_masks"][b][:, None].float(), c.expand(layer["pred_masks"].shape[1], -1, -1),
+                             align_corners=False)[:, 0]
+        cost = (matcher.cost_mask * batch_sigmoid_ce(out_m, tgt_m) + matcher.cost_dice * batch_dice(out_m, tgt_m)
+                - matcher.cost_class * layer["pred_logits"][b].softmax(-1)[:, tgt["labels"]])
+        i, j = linear_sum_assignment(torch.nan_to_num(cost, nan=1e8, posinf=1e8, neginf=-1e8).numpy())
+        out.append((torch.as_tensor(i), torch.as_tensor(j)))
+    return out
+
+
+def test_batched_matcher_equals_per_image_reference():
+    """The batched matcher (every layer and image in one grid_sample) gives the assignment of the
+    per-(layer, image) formulation on the same points: batch 3 with different target counts, an
+    image without targets in the middle, Q != T, predictions at another resolution than the masks."""
+    g = torch.Generator().manual_seed(3)
+    B, Q, K, L = 3, 9, 5, 3
+    counts = [3, 0, 5]
+    targets = []
+    for n in counts:
+        sem = torch.randint(0, n or 1, (17, 13), generator=g)
+        targets.append({"masks": sem[None] == torch.arange(n)[:, None, None], "labels": torch.randperm(K, generator=g)[:n]})
+    layers = [{"pred_logits": torch.randn(B, Q, K + 1, generator=g), "pred_masks": torch.randn(B, Q, 9, 7, generator=g)}
+              for _ in range(L)]
+    matcher = HungarianMatcher(num_points=40)
+    torch.manual_seed(11)
+    together = matcher.match_layers(layers, targets)
+    torch.manual_seed(11)
+    draws = torch.rand(2, 40, 2)  # one draw per image with targets, in image order
+    coords = [draws[0], None, draws[1]]
+    for layer, per in zip(layers, together):
+        for (s1, t1), (s2, t2), n in zip(per, _naive_match(matcher, layer, targets, coords), counts):
+            assert torch.equal(s1, s2) and torch.equal(t1, t2) and len(s1) == min(n, Q)
+
+
+def test_set_loss_of_all_layers_equals_the_per_layer_loss(monkeypatch):
+    """The set loss computed for every decoder layer at once equals Mask2Former's per-layer
+    ``loss_labels`` + ``loss_masks`` on the same matching and points, values and gradients:
+    images with 3, 0 and 6 targets for 4 queries (one image has more targets than queries)."""
+    import torch.nn.functional as F
+
+    from twins_rt.train import losses as L
+    grid = torch.stack(torch.meshgrid(torch.linspace(0.05, 0.95, 6), torch.linspace(0.1, 0.9, 5), indexing="ij"), -1)
+    fixed = grid.reshape(1, -1, 2).double()  # the same 30 points for every mask, no randomness
+    monkeypatch.setattr(L, "uncertain_point_coords", lambda logits, *a: fixed.to(logits).expand(logits.shape[0], -1, -1))
+    g = torch.Generator().manual_seed(5)
+    B, Q, K, n_layers = 3, 4, 6, 3
+    targets = []
+    for n in (3, 0, 6):
+        sem = torch.randint(0, max(n, 1), (11, 9), generator=g)
+        targets.append({"masks": (sem[None] == torch.arange(n)[:, None, None]).double(),
+                        "labels": torch.randperm(K, generator=g)[:n]})
+    layers = [{"pred_logits": torch.randn(B, Q, K + 1, generator=g, dtype=torch.float64, requires_grad=True),
+               "pred_masks": torch.randn(B, Q, 7, 5, generator=g, dtype=torch.float64, requires_grad=True)}
+              for _ in range(n_layers)]
+    crit = L.SetCriterion(K, num_points=30)
+    indices = crit.matcher.match_layers(layers, targets)
+    got = crit._layers(layers, targets, 9.0, indices)
+    for layer, per, out in zip(layers, indices, got):
+        tc = torch.full((B, Q), K, dtype=torch.int64)
+        for b, (src, j) in enumerate(per):
+            tc[b, src] = targets[b]["labels"][j]
+        ce = F.cross_entropy(layer["pred_logits"].transpose(1, 2), tc, crit.empty_weight.double())
+        src = torch.cat([layer["pred_masks"][b, s] for b, (s, _) in enumerate(per)])[:, None]
+        tgt = torch.cat([targets[b]["masks"][j] for b, (_, j) in enumerate(per)])[:, None]
+        coords = fixed.expand(src.shape[0], -1, -1)
+        pts, lab = (L.point_sample(x, coords, align_corners=False)[:, 0] for x in (src, tgt))
+        want = {"loss_ce": ce, "loss_mask": L.sigmoid_ce_loss(pts, lab, 9.0), "loss_dice": L.dice_loss(pts, lab, 9.0)}
+        for k, v in want.items():
+            grads = torch.autograd.grad(v, [layer["pred_logits"], layer["pred_masks"]], allow_unused=True, retain_graph=True)
+            grads_got = torch.autograd.grad(out[k], [layer["pred_logits"], layer["pred_masks"]], allow_unused=True,
+                                            retain_graph=True)
+            torch.testing.assert_close(out[k].double(), v, rtol=1e-5, atol=1e-7, msg=k)  # float32 inside
+            for a, b in zip(grads_got, grads):
+                assert (a is None) == (b is None), k
+                if a is not None:
+                    torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-7, msg=k)
+        assert len(src) == 3 + 4  # min(Q, T) per image
+
+
 def test_geometry_losses_issue_no_host_sync():
     """The sequence L1, the Laplace NLL and the KL term make no device -> host round trip (traced on the CPU:
     no ``_local_scalar_dense`` from ``.any()`` / ``float()`` and no ``nonzero`` from boolean

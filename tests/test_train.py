@@ -392,6 +392,9 @@ def test_compiled_training_step_matches_eager(tmp_path, monkeypatch):
     assert results["compiled"][0] == pytest.approx(results["eager"][0], rel=1e-4)
     grads_e, grads_c = results["eager"][1], results["compiled"][1]
     assert grads_e.keys() == grads_c.keys() and len(grads_e) > 50
+    # per tensor relative, plus float32 noise of the largest gradient for tensors whose gradient
+    # cancels to ~0 (a bias before GroupNorm: 3e-7 noise beside a 0.2 gradient elsewhere)
+    noise = 1e-5 * max(float(g.abs().max()) for g in grads_e.values())
     for k, g in grads_e.items():
         scale = float(g.abs().max()) + 1e-12
-        assert float((grads_c[k] - g).abs().max()) <= 1e-3 * scale + 1e-7, k
+        assert float((grads_c[k] - g).abs().max()) <= 1e-3 * scale + noise, k

@@ -266,44 +266,46 @@ class HungarianMatcher(nn.Module):
 
     @torch.no_grad()
     def match_layers(self, layers: list[dict], targets: list[dict]) -> list[list[tuple[torch.Tensor, torch.Tensor]]]:
-        """``layers[l]`` = one decoder layer's ``{"pred_logits", "pred_masks"}`` -> ``indices[l][b] = (src, tgt)``."""
+        """``layers[l]`` = one decoder layer's ``{"pred_logits", "pred_masks"}`` -> ``indices[l][b] = (src, tgt)``.
+
+        The predictions of every layer and image are sampled in ONE ``grid_sample`` (images as
+        the batch, layers x queries as channels) and the targets of every image in one more, so
+        the device work is a few kernels per image instead of several per (layer, image).
+        """
         empty = torch.empty(0, dtype=torch.int64)
         device = layers[0]["pred_masks"].device
-        costs, shapes = [], []
-        for b, tgt in enumerate(targets):
-            labels = tgt["labels"].long().to(device)
-            if labels.numel() == 0:
-                shapes.append(None)
-                continue
-            coords = torch.rand(1, self.num_points, 2, device=device)
-            tgt_m = point_sample(tgt["masks"][:, None].to(device=device, dtype=torch.float32),
-                                 coords.expand(labels.numel(), -1, -1), align_corners=False)[:, 0]
-            per_layer = []
-            for out in layers:
-                m = out["pred_masks"][b]
-                out_m = point_sample(m[:, None].float(), coords.expand(m.shape[0], -1, -1), align_corners=False)[:, 0]
-                cost_class = -out["pred_logits"][b].float().softmax(-1)[:, labels]
-                per_layer.append(self.cost_mask * batch_sigmoid_ce(out_m, tgt_m) + self.cost_class * cost_class
-                                 + self.cost_dice * batch_dice(out_m, tgt_m))
-            c = torch.stack(per_layer)  # (L, Q, T)
+        num_layers, num_queries = len(layers), layers[0]["pred_masks"].shape[1]
+        keep = [b for b, tgt in enumerate(targets) if tgt["labels"].numel()]
+        indices: list[list] = [[(empty, empty)] * len(targets) for _ in layers]
+        if not keep:
+            return indices
+        # one draw per image with targets, in image order (the same stream as a draw per image)
+        coords = torch.rand(len(keep), self.num_points, 2, device=device)
+        rows = keep if len(keep) < len(targets) else slice(None)
+        masks = torch.stack([out["pred_masks"][rows] for out in layers], 1).flatten(1, 2)  # (K, L*Q, h, w)
+        out_m = point_sample(masks.float(), coords, align_corners=False)  # (K, L*Q, P)
+        probs = torch.stack([out["pred_logits"][rows] for out in layers], 1).float().softmax(-1)  # (K, L, Q, C+1)
+        labels = [targets[b]["labels"].long().to(device) for b in keep]
+        counts = [int(t.numel()) for t in labels]
+        tgt_masks = torch.cat([targets[b]["masks"].to(device=device, dtype=torch.float32) for b in keep])
+        owner = torch.repeat_interleave(torch.arange(len(keep), device=device), torch.tensor(counts, device=device))
+        tgt_m = point_sample(tgt_masks[:, None], coords[owner], align_corners=False)[:, 0]  # (sum T, P)
+        costs = []
+        for k, (lab, tgt) in enumerate(zip(labels, tgt_m.split(counts))):
+            c = (self.cost_mask * batch_sigmoid_ce(out_m[k], tgt) + self.cost_dice * batch_dice(out_m[k], tgt))
+            c = c.view(num_layers, num_queries, -1) - self.cost_class * probs[k][..., lab]  # (L, Q, T)
             # non-finite predictions (a diverged step) give a non-finite cost, which scipy refuses:
             # match on a finite stand-in; the loss stays non-finite and the training loop skips the step
             costs.append(torch.nan_to_num(c, nan=1e8, posinf=1e8, neginf=-1e8).flatten())
-            shapes.append(c.shape)
-        host = torch.cat(costs).cpu().numpy() if costs else None  # the one device -> host copy
-        indices: list[list] = [[] for _ in layers]
+        host = torch.cat(costs).cpu().numpy()  # the one device -> host copy
         offset = 0
-        for shape in shapes:
-            if shape is None:
-                for per in indices:
-                    per.append((empty, empty))
-                continue
-            n = shape[0] * shape[1] * shape[2]
-            block = host[offset:offset + n].reshape(shape)
+        for b, t in zip(keep, counts):
+            n = num_layers * num_queries * t
+            block = host[offset:offset + n].reshape(num_layers, num_queries, t)
             offset += n
             for layer, per in enumerate(indices):
                 i, j = linear_sum_assignment(block[layer])
-                per.append((torch.as_tensor(i, dtype=torch.int64), torch.as_tensor(j, dtype=torch.int64)))
+                per[b] = (torch.as_tensor(i, dtype=torch.int64), torch.as_tensor(j, dtype=torch.int64))
         return indices
 
 
@@ -344,26 +346,58 @@ class SetCriterion(nn.Module):
                 raise ValueError(f"targets[{i}] labels must lie in [0, {self.num_classes}), got {t['labels'].tolist()}")
         return list(targets)
 
-    def _single(self, outputs: dict, targets: list[dict], num_masks: float, indices: list) -> dict[str, torch.Tensor]:
-        logits = outputs["pred_logits"].float()
-        b_idx = torch.cat([torch.full_like(src, i) for i, (src, _) in enumerate(indices)]).to(logits.device)
-        s_idx = torch.cat([src for src, _ in indices]).to(logits.device)
-        target_classes = torch.full(logits.shape[:2], self.num_classes, dtype=torch.int64, device=logits.device)
-        target_classes[b_idx, s_idx] = torch.cat([t["labels"][j.to(t["labels"].device)].long()
-                                                  for t, (_, j) in zip(targets, indices)]).to(logits.device)
-        loss_ce = F.cross_entropy(logits.transpose(1, 2), target_classes, self.empty_weight.to(logits))
-        if s_idx.numel() == 0:
-            zero = outputs["pred_masks"].sum() * 0.0
-            return {"loss_ce": loss_ce, "loss_mask": zero, "loss_dice": zero}
-        src = outputs["pred_masks"][b_idx, s_idx][:, None].float()
-        tgt = torch.cat([t["masks"][j.to(t["masks"].device)] for t, (_, j) in zip(targets, indices)])
-        tgt = tgt[:, None].to(src)
+    def _layers(self, layers: list[dict], targets: list[dict], num_masks: float,
+                indices: list[list]) -> list[dict[str, torch.Tensor]]:
+        """The set loss of every decoder layer at once: ``[{"loss_ce", "loss_mask", "loss_dice"}]`` per layer.
+
+        Decision (issue 13's training profile: the per-layer loop was ~25 small kernels a layer):
+        the classification term of all layers is one weighted cross-entropy, and the matched
+        masks of all layers go through ONE importance sampling and one pair of point samples.
+        Every layer matches min(Q, T_b) queries of image b, so all layers hold the same number
+        M of matched masks. The values are those of Mask2Former's per-layer ``loss_labels`` /
+        ``loss_masks``; only the random points are drawn for all layers in one call.
+        """
+        num_layers = len(layers)
+        logits = torch.stack([out["pred_logits"] for out in layers]).float()  # (L, B, Q, C+1)
+        device, (_, batch, queries, _) = logits.device, logits.shape
+        offsets, total = [], 0
+        for t in targets:
+            offsets.append(total)
+            total += t["labels"].shape[0]
+        # host-side index tables from the matcher's (host) indices: image, query and target per match
+        b_idx, s_idx, g_idx = [], [], []
+        for per in indices:
+            b_idx.append(torch.cat([torch.full_like(src, i) for i, (src, _) in enumerate(per)]))
+            s_idx.append(torch.cat([src for src, _ in per]))
+            g_idx.append(torch.cat([tgt.cpu() + off for (_, tgt), off in zip(per, offsets)]))
+        matched = {len(x) for x in s_idx}
+        if len(matched) != 1:
+            raise RuntimeError(f"matched masks differ between decoder layers: {sorted(matched)} (expected min(Q, T) per image)")
+        m = matched.pop()
+        table = torch.stack([torch.stack(b_idx), torch.stack(s_idx), torch.stack(g_idx)]).to(device)  # (3, L, M), one copy
+        layer_idx = torch.arange(num_layers, device=device)[:, None].expand(-1, m)
+        target_classes = torch.full((num_layers, batch, queries), self.num_classes, dtype=torch.int64, device=device)
+        if total:
+            all_labels = torch.cat([t["labels"].to(device) for t in targets]).long()
+            target_classes[layer_idx, table[0], table[1]] = all_labels[table[2]]
+        weight = self.empty_weight.to(logits)
+        ce = F.cross_entropy(logits.flatten(0, 1).transpose(1, 2), target_classes.flatten(0, 1), weight, reduction="none")
+        loss_ce = ce.view(num_layers, -1).sum(1) / weight[target_classes].view(num_layers, -1).sum(1)  # weighted means
+        if m == 0:
+            zeros = [out["pred_masks"].sum() * 0.0 for out in layers]
+            return [{"loss_ce": loss_ce[i], "loss_mask": zeros[i], "loss_dice": zeros[i]} for i in range(num_layers)]
+        src = torch.cat([out["pred_masks"][table[0, i], table[1, i]] for i, out in enumerate(layers)])[:, None].float()
+        all_masks = torch.cat([t["masks"].to(device) for t in targets])
+        tgt = all_masks[table[2].flatten()][:, None].to(src)  # (L*M, 1, H, W)
         with torch.no_grad():
             coords = uncertain_point_coords(src, self.num_points, self.oversample_ratio, self.importance_sample_ratio)
             labels = point_sample(tgt, coords, align_corners=False)[:, 0]
-        pts = point_sample(src, coords, align_corners=False)[:, 0]
-        return {"loss_ce": loss_ce, "loss_mask": sigmoid_ce_loss(pts, labels, num_masks),
-                "loss_dice": dice_loss(pts, labels, num_masks)}
+        pts = point_sample(src, coords, align_corners=False)[:, 0]  # (L*M, P)
+        bce = F.binary_cross_entropy_with_logits(pts, labels, reduction="none").mean(1).view(num_layers, m).sum(1) / num_masks
+        p = pts.sigmoid()
+        dice = 1 - (2 * (p * labels).sum(-1) + 1) / (p.sum(-1) + labels.sum(-1) + 1)
+        dice = dice.view(num_layers, m).sum(1) / num_masks
+        return [{"loss_ce": loss_ce[i], "loss_mask": bce[i], "loss_dice": dice[i]} for i in range(num_layers)]
 
     def _num_masks(self, targets: list[dict], device: torch.device) -> float:
         """Mask2Former's normaliser: local target count, averaged over ranks when distributed, >= 1."""
@@ -385,9 +419,10 @@ class SetCriterion(nn.Module):
         num_masks = self._num_masks(targets, outputs["pred_logits"].device)
         aux = list(outputs.get("aux_outputs", [])) if self.deep_supervision else []
         indices = self.matcher.match_layers([outputs, *aux], targets)  # every layer in one host transfer
-        losses = self._single(outputs, targets, num_masks, indices[0])
-        for i, (layer, idx) in enumerate(zip(aux, indices[1:])):
-            losses.update({f"{k}_{i}": v for k, v in self._single(layer, targets, num_masks, idx).items()})
+        per_layer = self._layers([outputs, *aux], targets, num_masks, indices)
+        losses = dict(per_layer[0])
+        for i, layer_losses in enumerate(per_layer[1:]):
+            losses.update({f"{k}_{i}": v for k, v in layer_losses.items()})
         losses["loss"] = sum(self.weights[k.rsplit("_", 1)[0] if k[-1].isdigit() else k] * v for k, v in losses.items())
         return losses
 
