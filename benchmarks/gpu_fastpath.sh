@@ -13,10 +13,7 @@ set -uo pipefail
 BUDGET=${BUDGET:-540}
 . "$(dirname "$0")/gpu_lib.sh"
 setup "${1:?usage: gpu_fastpath.sh OUT_DIR}"
-if [ -f .device/kernel-bundle-sm90.tar.xz ] && [ ! -d .device/kernel-bundle-sm90 ]; then
-  tar -C .device -xJf .device/kernel-bundle-sm90.tar.xz
-fi
-[ -d .device/kernel-bundle-sm90 ] && export TWINS_RT_KERNEL_BUNDLE=$PWD/.device/kernel-bundle-sm90
+use_bundle
 python3 -c "import torch; print('torch', torch.__version__, torch.cuda.get_device_name())" | tee -a "$work/device.txt"
 case "${PART:-1}" in
   1)  # in priority order: a short call still brings the essentials

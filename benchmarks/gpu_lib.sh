@@ -20,6 +20,14 @@ setup() {
   P="python3 -m twins_rt profile --runs 20 --warmup 3"
 }
 
+# use_bundle: unpack the carried .device/kernel-bundle-sm90.tar.xz (once) and use it
+use_bundle() {
+  if [ -f .device/kernel-bundle-sm90.tar.xz ] && [ ! -d .device/kernel-bundle-sm90 ]; then
+    tar -C .device -xJf .device/kernel-bundle-sm90.tar.xz
+  fi
+  if [ -d .device/kernel-bundle-sm90 ]; then export TWINS_RT_KERNEL_BUNDLE=$PWD/.device/kernel-bundle-sm90; fi
+}
+
 # train_bg SECONDS EVAL_LIMIT EVAL_SAMPLES: issue 4's run in the background (Tiny, stereo +
 # semantic, SyntheticScenes): held-out metrics before and after a SECONDS-long training run
 # (a --max-minutes budget, so it ends with a checkpoint and the curve); log in train.log.

@@ -18,6 +18,7 @@ set -uo pipefail
 BUDGET=${BUDGET:-590}
 . "$(dirname "$0")/gpu_lib.sh"
 setup "${1:?usage: STAGE=1|2|3 gpu_train_run.sh OUT_DIR}"
+use_bundle
 RUN=${RUN:-/tmp/twins-train-run}
 SEMI=${SEMI:-/tmp/twins-train-semi}
 DEVICE=${DEVICE:-cuda}

@@ -47,6 +47,9 @@ crops 512x256 (W x H), batch 2 in total. Decisions where the paper is silent:
   eager. For the host-bound step that issue 13's profile found (the GPU busy about a quarter
   of a Tiny step); the first step pays the compile (about 2 minutes for the inference
   forward on the H100 machine). Checkpoints hold the uncompiled module's state either way.
+- ``cudnn_benchmark`` = True: on CUDA the trainer sets ``torch.backends.cudnn.benchmark``
+  (decision: the crops are fixed, so cuDNN times its algorithms once per shape on the first
+  step and keeps the fastest; training is not bitwise deterministic on CUDA either way).
 - ``loss_options`` go to ``TwinsLoss`` (e.g. ``{"num_points": 1024}`` for small crops).
 - ``max_minutes``: a wall-clock budget; when it is spent the run stops after the current
   step exactly as if ``steps`` had been reached (final log record, checkpoint, curve), and
@@ -231,6 +234,7 @@ class TrainConfig:
     device: str | None = None
     progress: bool = True
     compile: bool = False
+    cudnn_benchmark: bool = True
     find_unused_parameters: bool = True
     overwrite: bool = False
 
@@ -313,7 +317,7 @@ class TrainConfig:
             dev = self.device.split(":", 1)
             need(dev[0] in ("cpu", "cuda") and (len(dev) == 1 or dev[1].isdigit()), "device",
                  "None, 'cpu', 'cuda' or 'cuda:N'", self.device)
-        for name in ("progress", "find_unused_parameters", "overwrite", "compile"):
+        for name in ("progress", "find_unused_parameters", "overwrite", "compile", "cudnn_benchmark"):
             flag(name)
         self.model.validate("TrainConfig.model")
         self._validate_data()

@@ -290,6 +290,8 @@ class Trainer:
             fn = lambda s: 1.0  # noqa: E731
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, fn)
         self.amp = config.amp and dev.type == "cuda"
+        if dev.type == "cuda" and config.cudnn_benchmark:
+            torch.backends.cudnn.benchmark = True  # fixed crops: see TrainConfig
         self.amp_dtype = torch.bfloat16 if config.amp_dtype == "bfloat16" else torch.float16
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp and self.amp_dtype == torch.float16)
         self.step = 0
