@@ -9,7 +9,7 @@
 # Defaults: Tiny, stereo + semantic, SyntheticScenes at the paper's 512x256 crops, batch 8, bf16
 # autocast, workers auto, COMPILE_ARGS=--compile (the student through torch.compile; empty:
 # eager); MIN1=8 MIN2=9 MIN3=3.5 SEMI_MIN=2.5 (20.5 minutes supervised).
-# A compiled run that fails falls back to eager for the minutes left of its step, and every
+# A compiled run that fails (not a timeout) falls back to eager for the minutes left of its step, and every
 # later step of the run stays eager (marker $RUN-eager); it resumes from the last checkpoint
 # when there is one.
 # DEVICE, SCALE (train-only flags), MODEL (model flags of train and the untrained eval) and
@@ -40,7 +40,8 @@ train_for() {
   local dir=$1 minutes=$2 start=$SECONDS left; shift 2
   local c=(); [ -n "${COMPILE_ARGS:-}" ] && [ ! -e "$dir-eager" ] && read -r -a c <<< "$COMPILE_ARGS"
   _train_once "$dir" "$minutes" "$@" "${c[@]}"
-  if [ "$last_rc" != 0 ] && [ ${#c[@]} -gt 0 ]; then
+  # a timeout (124, 137: the step's limit) is not a compile failure: the next stage resumes compiled
+  if [ "$last_rc" != 0 ] && [ "$last_rc" != 124 ] && [ "$last_rc" != 137 ] && [ ${#c[@]} -gt 0 ]; then
     echo "== compiled training failed (rc=$last_rc): eager from here on" | tee -a "$work/steps.log"
     touch "$dir-eager"
     left=$(awk "BEGIN { print $minutes - ($SECONDS - $start) / 60 }")
