@@ -6,6 +6,7 @@
 #   PART=2 bash benchmarks/gpu_fastpath.sh "$OUT"   cold start with / without the kernel bundle,
 #                                                   tuning, op benchmarks, sanitizers
 #   PART=3 bash benchmarks/gpu_fastpath.sh "$OUT"   training-step profile (issue 13), compile profile
+#   PART=4 bash benchmarks/gpu_fastpath.sh "$OUT"   one short call: pairwise ops, eager training step, compiled batch 8
 # Kernel bundle: .device/kernel-bundle-sm90.tar.xz (carried) is unpacked and used when present.
 # Every step is time-boxed (BUDGET, default 540 s per call) and results are packed after each,
 # so one failing step neither hides nor stops the others.
@@ -41,6 +42,11 @@ case "${PART:-1}" in
     step 120 $T --batch-size 8 --json "$work/train-profile-b8.json"
     step 300 $T --batch-size 8 --compile --json "$work/train-profile-b8-compile.json"
     step 300 $P profiles/tiny-640x320-compile.toml --no-reference --batch-sizes 8 --out "$work/profile-compile" ;;
-  *) echo "gpu_fastpath.sh: PART must be 1, 2 or 3, got ${PART}" >&2; exit 2 ;;
+  4)  # a short lease: pairwise v2 timing, the eager training step with the batched set loss, compiled batch 8
+    step 90 python3 benchmarks/bench_ops.py --runs 20 --groups pairwise --out "$work/ops-pairwise"
+    step 90 python3 benchmarks/train_profile.py --backbone tiny --crop 512x256 --warmup 3 --measure 10 --batch-size 8 \
+      --json "$work/train-profile-b8.json"
+    step 330 $P profiles/tiny-640x320-compile.toml --no-reference --batch-sizes 8 --out "$work/profile-compile" ;;
+  *) echo "gpu_fastpath.sh: PART must be 1, 2, 3 or 4, got ${PART}" >&2; exit 2 ;;
 esac
 finish

@@ -38,21 +38,26 @@ keep() { cp "$RUN"/log.jsonl "$RUN"/loss_curve.png "$work"/ 2>/dev/null; [ -d "$
 # has one, else started with FRESH; compiled unless the run fell back to eager before
 train_for() {
   local dir=$1 minutes=$2 start=$SECONDS left; shift 2
-  local c=(); [ -n "${COMPILE_ARGS:-}" ] && [ ! -e "$dir-eager" ] && read -r -a c <<< "$COMPILE_ARGS"
-  _train_once "$dir" "$minutes" "$@" "${c[@]}"
+  compile=(); [ -n "${COMPILE_ARGS:-}" ] && [ ! -e "$dir-eager" ] && read -r -a compile <<< "$COMPILE_ARGS"
+  _train_once "$dir" "$minutes" "$@"
   # a timeout (124, 137: the step's limit) is not a compile failure: the next stage resumes compiled
-  if [ "$last_rc" != 0 ] && [ "$last_rc" != 124 ] && [ "$last_rc" != 137 ] && [ ${#c[@]} -gt 0 ]; then
+  if [ "$last_rc" != 0 ] && [ "$last_rc" != 124 ] && [ "$last_rc" != 137 ] && [ ${#compile[@]} -gt 0 ]; then
     echo "== compiled training failed (rc=$last_rc): eager from here on" | tee -a "$work/steps.log"
     touch "$dir-eager"
+    compile=()
     left=$(awk "BEGIN { print $minutes - ($SECONDS - $start) / 60 }")
     if awk "BEGIN { exit !($left >= 0.5) }"; then _train_once "$dir" "$left" "$@"; fi
   fi
 }
+# _train_once DIR MINUTES FRESH...: one train process (with $compile), resuming when DIR has a checkpoint
 _train_once() {
   local dir=$1 minutes=$2; shift 2
-  local start=("$@"); [ -f "$dir/checkpoint_last.pt" ] && start=(--resume "$dir/checkpoint_last.pt")
-  [ "$dir" = "$SEMI" ] && [ -f "$dir/checkpoint_last.pt" ] && start=(--mode semi --no-geometry-labels "${start[@]}")
-  step "$(lim "$minutes" 120)" "${TRAIN[@]}" --max-minutes "$minutes" "${start[@]}" --out "$dir"
+  local start=("$@")
+  if [ -f "$dir/checkpoint_last.pt" ]; then
+    start=(--resume "$dir/checkpoint_last.pt")
+    [ "$dir" = "$SEMI" ] && start=(--mode semi --no-geometry-labels "${start[@]}")
+  fi
+  step "$(lim "$minutes" 120)" "${TRAIN[@]}" --max-minutes "$minutes" "${start[@]}" "${compile[@]}" --out "$dir"
 }
 case "${STAGE:-1}" in
   1)

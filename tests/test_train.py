@@ -398,3 +398,25 @@ def test_compiled_training_step_matches_eager(tmp_path, monkeypatch):
     for k, g in grads_e.items():
         scale = float(g.abs().max()) + 1e-12
         assert float((grads_c[k] - g).abs().max()) <= 1e-3 * scale + noise, k
+
+
+def test_rng_state_restores_from_a_device_mapped_checkpoint():
+    """``Trainer.load`` reads a checkpoint with ``map_location=<training device>``, which moves the
+    saved RNG states to CUDA on a GPU; ``torch.set_rng_state`` takes only CPU byte tensors
+    ("RNG state must be a torch.ByteTensor" on the first GPU resume). Every state goes through
+    ``.cpu()``: emulated with tensors that only become valid states there."""
+    from twins_rt.train.checkpoint import rng_state, set_rng_state
+
+    class OnDevice:  # stands for a CUDA tensor: unusable until moved to the CPU
+        def __init__(self, t):
+            self.t = t
+
+        def cpu(self):
+            return self.t
+
+    state = rng_state()
+    want = torch.rand(3)
+    moved = {**state, "torch": OnDevice(state["torch"]),
+             "numpy": {**state["numpy"], "keys": OnDevice(state["numpy"]["keys"])}}
+    set_rng_state(moved)
+    assert torch.equal(torch.rand(3), want)
