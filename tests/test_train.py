@@ -362,6 +362,31 @@ def test_train_profile_phases_add_up(tmp_path):
     assert not (tmp_path / "runs").exists()  # its run folder is a temporary one
 
 
+def test_train_throughput_splits_a_resumed_log(tmp_path):
+    """``benchmarks/train_throughput.py``: a log continued with --resume (its ``time`` restarts)
+    gives one segment per process, with the steady rate after each segment's first record."""
+    import importlib.util
+    import json
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("train_throughput", root / "benchmarks" / "train_throughput.py")
+    tt = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tt)
+    # process 1: a 100 s first record (the compile), then 25 steps per 5 s; process 2: 25 steps per 10 s
+    recs = [{"step": 25, "time": 100.0}, {"step": 50, "time": 105.0}, {"step": 75, "time": 110.0},
+            {"step": 100, "time": 20.0}, {"step": 125, "time": 30.0}, {"step": 150, "time": 40.0}]
+    log = tmp_path / "log.jsonl"
+    log.write_text("\n".join(json.dumps(r) for r in recs) + "\n")
+    out = tmp_path / "rate.json"
+    tt.main([str(log), "--batch-size", "8", "--labels", "compiled,eager", "--json", str(out)])
+    rows = json.loads(out.read_text())
+    assert [r["label"] for r in rows] == ["compiled", "eager"]
+    assert rows[0]["steady_pairs_per_s"] == pytest.approx(40.0) and rows[0]["first_record_s"] == 100.0
+    assert rows[1]["steady_pairs_per_s"] == pytest.approx(20.0) and rows[1]["median_interval_pairs_per_s"] == pytest.approx(20.0)
+    with pytest.raises(SystemExit):
+        tt.main([str(log), "--batch-size", "0"])
+
+
 def test_compiled_training_step_matches_eager(tmp_path, monkeypatch):
     """``TrainConfig.compile``: the student's forward and backward go through torch.compile
     (here dynamo + AOTAutograd without inductor, ``aot_eager``, to keep the CPU test short): the
