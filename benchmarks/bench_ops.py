@@ -9,12 +9,15 @@ own limits measured in the same run (device-to-device copy bandwidth, matmul rat
 
 Runs on CUDA. The OpenCL backend on a CUDA tensor stages data through host memory (there
 is no zero-copy between torch CUDA tensors and OpenCL buffers): its rows include those
-transfers and are labelled so.
+transfers and are labelled so. Each OpenCL row is also timed from OpenCL's own profiling
+events (:func:`opencl_split`): the kernels' device time beside the staging copies' time, so
+the same op's Warp and OpenCL kernels compare on one GPU (the second table of ``ops.md``).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -110,10 +113,38 @@ def measure(row: Row, make: Callable[[], tuple[Callable, tuple[torch.Tensor, ...
 
             row.fwd_bwd = cuda_time(step, runs=runs)
             row.peak_fwd_bwd_mb = peak_mb(step)
+        if row.variant == "opencl":
+            try:
+                row.extra.update(opencl_split(fwd, step if backward and leaves else None))
+            except Exception as exc:  # noqa: BLE001 (pyopencl's errors are not RuntimeErrors): keep the row
+                row.extra["opencl_split_error"] = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
     except (torch.cuda.OutOfMemoryError, RuntimeError, ValueError, ops.BackendError) as exc:
         row.error = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
         torch.cuda.empty_cache()
     return row
+
+
+def opencl_split(fwd: Callable[[], object], step: Callable[[], object] | None = None, *,
+                 repeat: int = 10) -> dict[str, float]:
+    """Device time of an OpenCL op call's kernels beside its host<->device staging copies, in ms.
+
+    From ``CL_PROFILING_COMMAND_START/END`` of every launch and copy
+    (``_opencl_runtime.time_launches``, median over ``repeat``): ``fwd_kernel_ms``,
+    ``fwd_transfer_ms``, ``fwd_wall_ms`` and, with ``step`` (forward + backward), the same
+    with ``fwd_bwd_``. The kernel time is what the kernels would take on buffers already
+    resident on the device; on a zero-copy device (PoCL on the CPU) the transfers are 0.
+    """
+    from twins_rt.ops import _opencl_runtime as clrt
+
+    out: dict[str, float] = {}
+    for prefix, fn in (("fwd", fwd), ("fwd_bwd", step)):
+        if fn is None:
+            continue
+        with torch.no_grad() if prefix == "fwd" else contextlib.nullcontext():
+            t = clrt.time_launches(fn, repeat=repeat, warmup=2)
+        out.update({f"{prefix}_kernel_ms": 1e3 * t["kernel_s"], f"{prefix}_transfer_ms": 1e3 * t["transfer_s"],
+                    f"{prefix}_wall_ms": 1e3 * t["wall_s"]})
+    return out
 
 
 def _leaf(*shape, dtype=torch.float32, scale=1.0):
@@ -256,7 +287,30 @@ def to_markdown(rows: list[Row], meta: dict) -> str:
         note = r.error or ("includes host<->device transfers" if r.variant == "opencl" else "")
         lines.append(f"| {r.group} | {r.case} | {r.variant} | {_ms(r.fwd)} | {_ms(r.fwd_bwd)} | {pk(r.peak_fwd_mb)} | "
                      f"{pk(r.peak_fwd_bwd_mb)} | {speed} | {mem} | {r.achieved} | {frac} | {note} |")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + opencl_table(rows)) + "\n"
+
+
+def opencl_table(rows: list[Row]) -> list[str]:
+    """Markdown lines: each OpenCL row's kernel time beside its staging time, and the kernels'
+    forward speed-up over the reference and the Warp row of the same case (CUDA-event times)."""
+    cl_rows = [r for r in rows if r.variant == "opencl" and "fwd_kernel_ms" in r.extra]
+    if not cl_rows:
+        return []
+    by = {(r.group, r.case, r.variant): r for r in rows}
+    lines = ["", "## OpenCL: kernel time beside the host staging (OpenCL profiling events, median ms)", "",
+             "| op | case | fwd kernels | fwd transfers | fwd wall | fwd+bwd kernels | fwd+bwd transfers | "
+             "kernels vs reference fwd | kernels vs warp fwd |", "|" + "---|" * 9]
+    f = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+    for r in cl_rows:
+        k = r.extra["fwd_kernel_ms"]
+        ratios = []
+        for other in ("reference", "warp"):
+            o = by.get((r.group, r.case, other))
+            ratios.append(f"{o.fwd.median_ms / k:.2f}x" if o and o.fwd and k > 0 else "-")
+        lines.append(f"| {r.group} | {r.case} | {f(k)} | {f(r.extra.get('fwd_transfer_ms'))} | "
+                     f"{f(r.extra.get('fwd_wall_ms'))} | {f(r.extra.get('fwd_bwd_kernel_ms'))} | "
+                     f"{f(r.extra.get('fwd_bwd_transfer_ms'))} | {ratios[0]} | {ratios[1]} |")
+    return lines
 
 
 def plot(rows: list[Row], path: Path, device: str) -> None:

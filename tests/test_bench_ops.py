@@ -1,0 +1,65 @@
+"""``benchmarks/bench_ops.py`` pieces that run without CUDA: the OpenCL kernel / staging split
+and its table (the benchmark itself needs a GPU)."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from twins_rt import ops
+from twins_rt.deploy.timing import Latency
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _bench_ops():
+    spec = importlib.util.spec_from_file_location("bench_ops", ROOT / "benchmarks" / "bench_ops.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses resolve the module's annotations through sys.modules
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def bench():
+    return _bench_ops()
+
+
+def _lat(ms: float) -> Latency:
+    return Latency(median_ms=ms, p10_ms=ms, p90_ms=ms, p99_ms=ms, mean_ms=ms, runs=20)
+
+
+def test_opencl_split_times_kernels_and_staging(bench):
+    if ops.BACKENDS["opencl"].unavailable_reason():
+        pytest.fail(f"OpenCL must be available in the test environment: {ops.BACKENDS['opencl'].unavailable_reason()}")
+    f1 = torch.randn(1, 8, 5, 7, requires_grad=True)
+    f2 = torch.randn(1, 8, 5, 7, requires_grad=True)
+    fwd = lambda: ops.corr_volume(f1, f2, mode="stereo", backend="opencl")  # noqa: E731
+    grad = torch.randn_like(fwd())
+
+    def step():
+        torch.autograd.backward(fwd(), grad)
+
+    t = bench.opencl_split(fwd, step, repeat=2)
+    assert set(t) == {f"{p}_{k}_ms" for p in ("fwd", "fwd_bwd") for k in ("kernel", "transfer", "wall")}
+    assert 0 < t["fwd_kernel_ms"] <= t["fwd_wall_ms"] and t["fwd_bwd_kernel_ms"] > t["fwd_kernel_ms"]
+    assert t["fwd_transfer_ms"] == 0 and t["fwd_bwd_transfer_ms"] == 0  # PoCL on the CPU: zero-copy
+    assert "fwd_bwd_kernel_ms" not in bench.opencl_split(fwd, repeat=1)
+
+
+def test_opencl_table_compares_kernel_time_with_reference_and_warp(bench):
+    rows = [bench.Row("corr_volume", "c1", "reference", fwd=_lat(1.0)),
+            bench.Row("corr_volume", "c1", "warp", fwd=_lat(0.5)),
+            bench.Row("corr_volume", "c1", "opencl", fwd=_lat(4.0),
+                      extra={"fwd_kernel_ms": 0.25, "fwd_transfer_ms": 3.5, "fwd_wall_ms": 4.1})]
+    md = bench.to_markdown(rows, {"device": "test", "torch": torch.__version__, "limits": {}})
+    line = next(x for x in md.splitlines() if x.startswith("| corr_volume | c1 | 0.250"))
+    cells = [c.strip() for c in line.strip("|").split("|")]
+    assert cells[3] == "3.500" and cells[4] == "4.100" and cells[5] == "-"
+    assert cells[7] == "4.00x" and cells[8] == "2.00x"  # 1.0 / 0.25 and 0.5 / 0.25
+    assert "kernel time beside the host staging" in md
+    assert "kernel time beside" not in bench.to_markdown(rows[:2], {"device": "t", "torch": "-", "limits": {}})
