@@ -8,7 +8,11 @@
 #   STAGE=3 bash benchmarks/gpu_train_run.sh "$OUT"   train MIN3 more, eval trained, semi SEMI_MIN, eval semi
 # Defaults: Tiny, stereo + semantic, SyntheticScenes at the paper's 512x256 crops, batch 8, bf16
 # autocast, workers auto, COMPILE_ARGS=--compile (the student through torch.compile; empty:
-# eager); MIN1=8 MIN2=9 MIN3=3.5 SEMI_MIN=2.5 (20.5 minutes supervised).
+# eager); MIN1=7 MIN2=8.5 MIN3=4.5 SEMI_MIN=2 (20 minutes supervised, the first ~5 of them the
+# first-step compile; later stages hit the inductor cache: on the CPU a second process compiled
+# the same training graph in 14 s instead of 218 s). Each call stays under ~575 s after install.
+# Stages 1 and 2 end with held-out metrics of their checkpoint: the machine's /tmp (and the
+# checkpoint) is lost when it is taken back, as it was in session 3 before stage 3.
 # A compiled run that fails (not a timeout) falls back to eager for the minutes left of its step, and every
 # later step of the run stays eager (marker $RUN-eager); it resumes from the last checkpoint
 # when there is one.
@@ -63,16 +67,18 @@ case "${STAGE:-1}" in
   1)
     rm -rf "$RUN" "$RUN-eager" "$SEMI" "$SEMI-eager"
     step 90 "${EVAL[@]}" "${MODEL[@]}" --out "$work/eval-untrained"
-    train_for "$RUN" "${MIN1:-8}" --overwrite
-    keep ;;
+    train_for "$RUN" "${MIN1:-7}" --overwrite
+    keep
+    step 90 "${EVAL[@]}" --checkpoint "$RUN/checkpoint_last.pt" --out "$work/eval-after-stage1" ;;
   2)
-    train_for "$RUN" "${MIN2:-9}"
-    keep ;;
+    train_for "$RUN" "${MIN2:-8.5}"
+    keep
+    step 90 "${EVAL[@]}" --checkpoint "$RUN/checkpoint_last.pt" --out "$work/eval-after-stage2" ;;
   3)
-    train_for "$RUN" "${MIN3:-3.5}"
+    train_for "$RUN" "${MIN3:-4.5}"
     keep
     step 90 "${EVAL[@]}" --checkpoint "$RUN/checkpoint_last.pt" --out "$work/eval-trained"
-    train_for "$SEMI" "${SEMI_MIN:-2.5}" --mode semi --init "$RUN/checkpoint_last.pt" --no-geometry-labels --overwrite
+    train_for "$SEMI" "${SEMI_MIN:-2}" --mode semi --init "$RUN/checkpoint_last.pt" --no-geometry-labels --overwrite
     keep
     step 60 "${EVAL[@]}" --checkpoint "$SEMI/checkpoint_last.pt" --geometry-labels --out "$work/eval-semi-student"
     step 60 "${EVAL[@]}" --checkpoint "$SEMI/checkpoint_last.pt" --teacher --geometry-labels --out "$work/eval-semi-teacher" ;;
