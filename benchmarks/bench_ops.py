@@ -287,17 +287,20 @@ def to_markdown(rows: list[Row], meta: dict) -> str:
         note = r.error or ("includes host<->device transfers" if r.variant == "opencl" else "")
         lines.append(f"| {r.group} | {r.case} | {r.variant} | {_ms(r.fwd)} | {_ms(r.fwd_bwd)} | {pk(r.peak_fwd_mb)} | "
                      f"{pk(r.peak_fwd_bwd_mb)} | {speed} | {mem} | {r.achieved} | {frac} | {note} |")
-    return "\n".join(lines + opencl_table(rows)) + "\n"
+    return "\n".join(lines + opencl_table(rows, meta.get("opencl_device", "?"))) + "\n"
 
 
-def opencl_table(rows: list[Row]) -> list[str]:
+def opencl_table(rows: list[Row], device: str) -> list[str]:
     """Markdown lines: each OpenCL row's kernel time beside its staging time, and the kernels'
-    forward speed-up over the reference and the Warp row of the same case (CUDA-event times)."""
+    forward speed-up over the reference and the Warp row of the same case (CUDA-event times).
+    The ratios compare kernels on one GPU only when ``device`` (the OpenCL device) is that GPU."""
     cl_rows = [r for r in rows if r.variant == "opencl" and "fwd_kernel_ms" in r.extra]
     if not cl_rows:
         return []
     by = {(r.group, r.case, r.variant): r for r in rows}
     lines = ["", "## OpenCL: kernel time beside the host staging (OpenCL profiling events, median ms)", "",
+             f"OpenCL device: {device}. Transfers are OpenCL's host<->device copies; torch's CUDA<->host "
+             "copies around them count in the wall time only.", "",
              "| op | case | fwd kernels | fwd transfers | fwd wall | fwd+bwd kernels | fwd+bwd transfers | "
              "kernels vs reference fwd | kernels vs warp fwd |", "|" + "---|" * 9]
     f = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
@@ -371,6 +374,11 @@ def main(argv: list[str] | None = None) -> int:
         meta["warp"] = warp.__version__
     except ImportError as exc:
         meta["warp"] = f"not importable: {exc}"
+    if "opencl" in backends:
+        from twins_rt.ops import _opencl_runtime as clrt
+
+        dev = clrt.select_device("cuda")
+        meta["opencl_device"] = f"{dev.name.strip()} ({dev.platform.name.strip()})"
     print(json.dumps(meta))
     rows: list[Row] = []
     benches = {"corr": bench_corr, "attention": bench_attention, "pairwise": bench_pairwise}

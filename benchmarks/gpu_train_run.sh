@@ -14,8 +14,9 @@
 # Stages 1 and 2 end with held-out metrics of their checkpoint: the machine's /tmp (and the
 # checkpoint) is lost when it is taken back, as it was in session 3 before stage 3.
 # A compiled run that fails (not a timeout) falls back to eager for the minutes left of its step, and every
-# later step of the run stays eager (marker $RUN-eager); it resumes from the last checkpoint
-# when there is one.
+# later step of the run, the semi continuation included, stays eager (marker $RUN-eager); it
+# resumes from the last checkpoint when there is one. Stages 2 and 3 stop when $RUN has no
+# checkpoint (a fresh machine): they never start a new model in its place.
 # DEVICE, SCALE (train-only flags), MODEL (model flags of train and the untrained eval) and
 # EVAL_SCALE (data flags of every eval) let the same script run small on the CPU.
 set -uo pipefail
@@ -42,12 +43,12 @@ keep() { cp "$RUN"/log.jsonl "$RUN"/loss_curve.png "$work"/ 2>/dev/null; [ -d "$
 # has one, else started with FRESH; compiled unless the run fell back to eager before
 train_for() {
   local dir=$1 minutes=$2 start=$SECONDS left; shift 2
-  compile=(); [ -n "${COMPILE_ARGS:-}" ] && [ ! -e "$dir-eager" ] && read -r -a compile <<< "$COMPILE_ARGS"
+  compile=(); [ -n "${COMPILE_ARGS:-}" ] && [ ! -e "$RUN-eager" ] && read -r -a compile <<< "$COMPILE_ARGS"
   _train_once "$dir" "$minutes" "$@"
-  # a timeout (124, 137: the step's limit) is not a compile failure: the next stage resumes compiled
-  if [ "$last_rc" != 0 ] && [ "$last_rc" != 124 ] && [ "$last_rc" != 137 ] && [ ${#compile[@]} -gt 0 ]; then
-    echo "== compiled training failed (rc=$last_rc): eager from here on" | tee -a "$work/steps.log"
-    touch "$dir-eager"
+  # a timeout (124: the step's limit) is not a compile failure: the next stage resumes compiled
+  if [ "$last_rc" != 0 ] && [ "$last_rc" != 124 ] && [ ${#compile[@]} -gt 0 ]; then
+    echo "== compiled training failed (rc=$last_rc): eager from here on, semi included" | tee -a "$work/steps.log"
+    touch "$RUN-eager"
     compile=()
     left=$(awk "BEGIN { print $minutes - ($SECONDS - $start) / 60 }")
     if awk "BEGIN { exit !($left >= 0.5) }"; then _train_once "$dir" "$left" "$@"; fi
@@ -63,6 +64,12 @@ _train_once() {
   fi
   step "$(lim "$minutes" 120)" "${TRAIN[@]}" --max-minutes "$minutes" "${start[@]}" "${compile[@]}" --out "$dir"
 }
+need_checkpoint() {
+  if [ ! -f "$RUN/checkpoint_last.pt" ]; then
+    echo "gpu_train_run.sh: STAGE=${STAGE} needs $RUN/checkpoint_last.pt from the stage before; this machine has none (a fresh machine?): run STAGE=1" | tee -a "$work/steps.log" >&2
+    pack; exit 3
+  fi
+}
 case "${STAGE:-1}" in
   1)
     rm -rf "$RUN" "$RUN-eager" "$SEMI" "$SEMI-eager"
@@ -71,10 +78,12 @@ case "${STAGE:-1}" in
     keep
     step 90 "${EVAL[@]}" --checkpoint "$RUN/checkpoint_last.pt" --out "$work/eval-after-stage1" ;;
   2)
+    need_checkpoint
     train_for "$RUN" "${MIN2:-8.5}"
     keep
     step 90 "${EVAL[@]}" --checkpoint "$RUN/checkpoint_last.pt" --out "$work/eval-after-stage2" ;;
   3)
+    need_checkpoint
     train_for "$RUN" "${MIN3:-4.5}"
     keep
     step 90 "${EVAL[@]}" --checkpoint "$RUN/checkpoint_last.pt" --out "$work/eval-trained"

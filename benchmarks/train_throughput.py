@@ -2,8 +2,8 @@
 
 ``python3 benchmarks/train_throughput.py RUN/log.jsonl --batch-size 8 [--labels compiled,eager] [--json OUT]``
 
-A log continued with ``--resume`` restarts its ``time`` field, so each drop in ``time`` starts
-a segment (one process). Per segment: the first record (which includes start-up and, with
+A log continued with ``--resume`` holds one segment per process: each record's ``start_step``
+names its process (older logs: a drop in ``time``, which restarts per process). Per segment: the first record (which includes start-up and, with
 ``--compile``, the compile), then the steady rate over the records after it, median and
 mean of the per-interval rates.
 """
@@ -17,10 +17,18 @@ from pathlib import Path
 
 
 def segments(records: list[dict]) -> list[list[dict]]:
+    """One list per process: records carry ``start_step`` (the step the process started from);
+    logs written before that field split where ``time`` (seconds since the process's loop
+    began) goes down, which misses a resume whose first record comes later than the previous
+    process's last one."""
     out: list[list[dict]] = []
     for r in records:
-        if not out or r["time"] < out[-1][-1]["time"]:
+        if not out:
             out.append([])
+        else:
+            prev = out[-1][-1]
+            if ("start_step" in r and r.get("start_step") != prev.get("start_step")) or r["time"] < prev["time"]:
+                out.append([])
         out[-1].append(r)
     return out
 

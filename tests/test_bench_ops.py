@@ -56,7 +56,8 @@ def test_opencl_table_compares_kernel_time_with_reference_and_warp(bench):
             bench.Row("corr_volume", "c1", "warp", fwd=_lat(0.5)),
             bench.Row("corr_volume", "c1", "opencl", fwd=_lat(4.0),
                       extra={"fwd_kernel_ms": 0.25, "fwd_transfer_ms": 3.5, "fwd_wall_ms": 4.1})]
-    md = bench.to_markdown(rows, {"device": "test", "torch": torch.__version__, "limits": {}})
+    md = bench.to_markdown(rows, {"device": "test", "torch": torch.__version__, "limits": {}, "opencl_device": "GPU-X"})
+    assert "OpenCL device: GPU-X." in md
     line = next(x for x in md.splitlines() if x.startswith("| corr_volume | c1 | 0.250"))
     cells = [c.strip() for c in line.strip("|").split("|")]
     assert cells[3] == "3.500" and cells[4] == "4.100" and cells[5] == "-"

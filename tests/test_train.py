@@ -159,6 +159,8 @@ def test_tiny_run_resumes_exactly(tmp_path, mode):
     out = resumed.run()
     log_res = read_jsonl(out.log)
     assert [r["step"] for r in log_res] == [3]
+    # each record names the step its process started from (benchmarks/train_throughput.py splits on it)
+    assert [r["start_step"] for r in log_full] == [0, 0, 0] and log_res[0]["start_step"] == 2
     for k in ("loss", "loss_geometry", "loss_parsing"):
         assert log_res[0][k] == pytest.approx(log_full[-1][k], rel=1e-5, abs=1e-6), k
     final_a = load_checkpoint(full.checkpoint)["model"]
@@ -385,6 +387,15 @@ def test_train_throughput_splits_a_resumed_log(tmp_path):
     assert rows[1]["steady_pairs_per_s"] == pytest.approx(20.0) and rows[1]["median_interval_pairs_per_s"] == pytest.approx(20.0)
     with pytest.raises(SystemExit):
         tt.main([str(log), "--batch-size", "0"])
+    # a resumed process whose first record (a 200 s compile) comes later than the last one of the
+    # process before: only start_step tells them apart
+    recs = [{"step": 25, "time": 5.0, "start_step": 0}, {"step": 50, "time": 10.0, "start_step": 0},
+            {"step": 75, "time": 200.0, "start_step": 50}, {"step": 100, "time": 205.0, "start_step": 50}]
+    log.write_text("\n".join(json.dumps(r) for r in recs) + "\n")
+    tt.main([str(log), "--batch-size", "8", "--json", str(out)])
+    rows = json.loads(out.read_text())
+    assert [(r["first_step"], r["last_step"]) for r in rows] == [(25, 50), (75, 100)]
+    assert rows[1]["first_record_s"] == 200.0 and rows[1]["steady_pairs_per_s"] == pytest.approx(40.0)
 
 
 def test_compiled_training_step_matches_eager(tmp_path, monkeypatch):

@@ -480,7 +480,7 @@ class Trainer:
         acc: dict[str, list[float]] = {}
         skipped: list[int] = []
         last: dict = {}
-        t0 = time.perf_counter()
+        t0, start_step = time.perf_counter(), self.step  # time and start_step: this process's (see logs)
         for batch in loader:
             rec = self.train_step(batch)
             if rec["skipped"]:
@@ -493,7 +493,7 @@ class Trainer:
             out_of_time = self._out_of_time(t0)
             if self.step % cfg.log_interval == 0 or self.step == cfg.steps or out_of_time:
                 last = {k: _finite_mean(v) for k, v in acc.items()}
-                last.update(step=self.step, time=time.perf_counter() - t0, skipped=len(skipped))
+                last.update(step=self.step, time=time.perf_counter() - t0, start_step=start_step, skipped=len(skipped))
                 if skipped:
                     last["skipped_steps"] = list(skipped)
                 if logger is not None:

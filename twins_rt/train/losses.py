@@ -268,9 +268,10 @@ class HungarianMatcher(nn.Module):
     def match_layers(self, layers: list[dict], targets: list[dict]) -> list[list[tuple[torch.Tensor, torch.Tensor]]]:
         """``layers[l]`` = one decoder layer's ``{"pred_logits", "pred_masks"}`` -> ``indices[l][b] = (src, tgt)``.
 
-        The predictions of every layer and image are sampled in ONE ``grid_sample`` (images as
-        the batch, layers x queries as channels) and the targets of every image in one more, so
-        the device work is a few kernels per image instead of several per (layer, image).
+        Per image, the predictions of every layer are sampled in one ``grid_sample`` (layers x
+        queries as channels) and the targets of every image in one more, so the device work is
+        a few kernels per image instead of several per (layer, image); one image at a time
+        keeps the (L*Q, P) samples small (all images at once: 0.4 GB at batch 8).
         """
         empty = torch.empty(0, dtype=torch.int64)
         device = layers[0]["pred_masks"].device
@@ -279,21 +280,21 @@ class HungarianMatcher(nn.Module):
         indices: list[list] = [[(empty, empty)] * len(targets) for _ in layers]
         if not keep:
             return indices
-        # one draw per image with targets, in image order (the same stream as a draw per image)
+        # one draw per image with targets, in image order (on the CPU the same stream as a draw per image)
         coords = torch.rand(len(keep), self.num_points, 2, device=device)
-        rows = keep if len(keep) < len(targets) else slice(None)
-        masks = torch.stack([out["pred_masks"][rows] for out in layers], 1).flatten(1, 2)  # (K, L*Q, h, w)
-        out_m = point_sample(masks.float(), coords, align_corners=False)  # (K, L*Q, P)
-        probs = torch.stack([out["pred_logits"][rows] for out in layers], 1).float().softmax(-1)  # (K, L, Q, C+1)
         labels = [targets[b]["labels"].long().to(device) for b in keep]
         counts = [int(t.numel()) for t in labels]
         tgt_masks = torch.cat([targets[b]["masks"].to(device=device, dtype=torch.float32) for b in keep])
         owner = torch.repeat_interleave(torch.arange(len(keep), device=device), torch.tensor(counts, device=device))
         tgt_m = point_sample(tgt_masks[:, None], coords[owner], align_corners=False)[:, 0]  # (sum T, P)
         costs = []
-        for k, (lab, tgt) in enumerate(zip(labels, tgt_m.split(counts))):
-            c = (self.cost_mask * batch_sigmoid_ce(out_m[k], tgt) + self.cost_dice * batch_dice(out_m[k], tgt))
-            c = c.view(num_layers, num_queries, -1) - self.cost_class * probs[k][..., lab]  # (L, Q, T)
+        for k, (b, lab, tgt) in enumerate(zip(keep, labels, tgt_m.split(counts))):
+            # image b's predictions of every layer: one sample of (L*Q) channels, (L*Q, P) floats
+            masks = torch.stack([out["pred_masks"][b] for out in layers]).flatten(0, 1)[None].float()
+            out_m = point_sample(masks, coords[k:k + 1], align_corners=False)[0]
+            probs = torch.stack([out["pred_logits"][b] for out in layers]).float().softmax(-1)  # (L, Q, C+1)
+            c = (self.cost_mask * batch_sigmoid_ce(out_m, tgt) + self.cost_dice * batch_dice(out_m, tgt))
+            c = c.view(num_layers, num_queries, -1) - self.cost_class * probs[..., lab]  # (L, Q, T)
             # non-finite predictions (a diverged step) give a non-finite cost, which scipy refuses:
             # match on a finite stand-in; the loss stays non-finite and the training loop skips the step
             costs.append(torch.nan_to_num(c, nan=1e8, posinf=1e8, neginf=-1e8).flatten())
@@ -352,10 +353,12 @@ class SetCriterion(nn.Module):
 
         Decision (issue 13's training profile: the per-layer loop was ~25 small kernels a layer):
         the classification term of all layers is one weighted cross-entropy, and the matched
-        masks of all layers go through ONE importance sampling and one pair of point samples.
+        masks of all layers go through one point sample and one BCE / dice (the importance
+        sampling and the target labels, without gradient, go a layer at a time to keep the
+        full-resolution target masks of one layer in memory, not L).
         Every layer matches min(Q, T_b) queries of image b, so all layers hold the same number
         M of matched masks. The values are those of Mask2Former's per-layer ``loss_labels`` /
-        ``loss_masks``; only the random points are drawn for all layers in one call.
+        ``loss_masks``.
         """
         num_layers = len(layers)
         logits = torch.stack([out["pred_logits"] for out in layers]).float()  # (L, B, Q, C+1)
@@ -388,11 +391,16 @@ class SetCriterion(nn.Module):
             return [{"loss_ce": loss_ce[i], "loss_mask": zeros[i], "loss_dice": zeros[i]} for i in range(num_layers)]
         src = torch.cat([out["pred_masks"][table[0, i], table[1, i]] for i, out in enumerate(layers)])[:, None].float()
         all_masks = torch.cat([t["masks"].to(device) for t in targets])
-        tgt = all_masks[table[2].flatten()][:, None].to(src)  # (L*M, 1, H, W)
-        with torch.no_grad():
-            coords = uncertain_point_coords(src, self.num_points, self.oversample_ratio, self.importance_sample_ratio)
-            labels = point_sample(tgt, coords, align_corners=False)[:, 0]
-        pts = point_sample(src, coords, align_corners=False)[:, 0]  # (L*M, P)
+        with torch.no_grad():  # the points and their labels a layer at a time: full-resolution targets of one layer
+            coords, labels = [], []
+            for i in range(num_layers):
+                c = uncertain_point_coords(src[i * m:(i + 1) * m], self.num_points, self.oversample_ratio,
+                                           self.importance_sample_ratio)
+                tgt = all_masks[table[2, i]][:, None].to(src)  # (M, 1, H, W)
+                labels.append(point_sample(tgt, c, align_corners=False)[:, 0])
+                coords.append(c)
+            coords, labels = torch.cat(coords), torch.cat(labels)
+        pts = point_sample(src, coords, align_corners=False)[:, 0]  # (L*M, P), one sample for every layer
         bce = F.binary_cross_entropy_with_logits(pts, labels, reduction="none").mean(1).view(num_layers, m).sum(1) / num_masks
         p = pts.sigmoid()
         dice = 1 - (2 * (p * labels).sum(-1) + 1) / (p.sum(-1) + labels.sum(-1) + 1)
