@@ -456,3 +456,17 @@ def test_rng_state_restores_from_a_device_mapped_checkpoint():
              "numpy": {**state["numpy"], "keys": OnDevice(state["numpy"]["keys"])}}
     set_rng_state(moved)
     assert torch.equal(torch.rand(3), want)
+
+
+def test_cuda_rng_states_restore_on_a_machine_with_fewer_gpus(monkeypatch):
+    """A checkpoint saved where 4 GPUs were visible resumes on a 1-GPU machine: the states of
+    the GPUs it has are restored (to the CPU first), the others ignored (emulated CUDA calls)."""
+    from twins_rt.train.checkpoint import rng_state, set_rng_state
+
+    calls = []
+    state = rng_state()  # before CUDA is emulated
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    monkeypatch.setattr(torch.cuda, "set_rng_state", lambda s, i: calls.append((s.device.type, i)))
+    set_rng_state({**state, "cuda": [torch.zeros(16, dtype=torch.uint8)] * 4})
+    assert calls == [("cpu", 0)]
