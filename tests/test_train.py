@@ -161,6 +161,9 @@ def test_tiny_run_resumes_exactly(tmp_path, mode):
     assert [r["step"] for r in log_res] == [3]
     # each record names the step its process started from (benchmarks/train_throughput.py splits on it)
     assert [r["start_step"] for r in log_full] == [0, 0, 0] and log_res[0]["start_step"] == 2
+    assert all(r["pairs_per_s"] > 0 for r in log_full + log_res)
+    gaps = [b["time"] - a["time"] for a, b in zip(log_full, log_full[1:])]  # batch 1, one step per record
+    assert [r["pairs_per_s"] for r in log_full[1:]] == pytest.approx([1 / g for g in gaps], rel=1e-6)
     for k in ("loss", "loss_geometry", "loss_parsing"):
         assert log_res[0][k] == pytest.approx(log_full[-1][k], rel=1e-5, abs=1e-6), k
     final_a = load_checkpoint(full.checkpoint)["model"]

@@ -30,7 +30,11 @@ A step whose gradient norm is not finite is skipped (no optimiser or EMA update,
 the decision is the same on every rank because DDP all-reduces the gradients first. Non-finite
 predictions reach the loss (the Hungarian matcher matches on a finite stand-in), give a
 non-finite gradient and are skipped the same way. Each log record counts the interval's
-skipped steps (``skipped``, ``skipped_steps``); its means are over the finite values.
+skipped steps (``skipped``, ``skipped_steps``); its means are over the finite values. It also
+holds ``step``, ``time`` (seconds since this process's loop began), ``start_step`` (the step
+this process started from: a resumed run's log has one value per process) and ``pairs_per_s``
+(training pairs over the interval, every process together; the first interval of a process
+includes its start-up and, with ``compile``, the compile).
 
 Seeds: ``torch``, ``numpy`` and Python's ``random`` are seeded with ``config.seed``.
 """
@@ -481,6 +485,7 @@ class Trainer:
         skipped: list[int] = []
         last: dict = {}
         t0, start_step = time.perf_counter(), self.step  # time and start_step: this process's (see logs)
+        mark = (t0, self.step)  # pairs_per_s: over each log interval, all processes together
         for batch in loader:
             rec = self.train_step(batch)
             if rec["skipped"]:
@@ -493,7 +498,11 @@ class Trainer:
             out_of_time = self._out_of_time(t0)
             if self.step % cfg.log_interval == 0 or self.step == cfg.steps or out_of_time:
                 last = {k: _finite_mean(v) for k, v in acc.items()}
-                last.update(step=self.step, time=time.perf_counter() - t0, start_step=start_step, skipped=len(skipped))
+                now = time.perf_counter()
+                pairs = (self.step - mark[1]) * cfg.batch_size * self.dist.world
+                last.update(step=self.step, time=now - t0, start_step=start_step, skipped=len(skipped),
+                            pairs_per_s=pairs / max(now - mark[0], 1e-9))
+                mark = (now, self.step)
                 if skipped:
                     last["skipped_steps"] = list(skipped)
                 if logger is not None:
