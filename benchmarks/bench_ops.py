@@ -117,11 +117,16 @@ def measure(row: Row, make: Callable[[], tuple[Callable, tuple[torch.Tensor, ...
             try:
                 row.extra.update(opencl_split(fwd, step if backward and leaves else None))
             except Exception as exc:  # noqa: BLE001 (pyopencl's errors are not RuntimeErrors): keep the row
-                row.extra["opencl_split_error"] = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
+                row.extra["opencl_split_error"] = _short(exc)
     except (torch.cuda.OutOfMemoryError, RuntimeError, ValueError, ops.BackendError) as exc:
-        row.error = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
+        row.error = _short(exc)
         torch.cuda.empty_cache()
     return row
+
+
+def _short(exc: BaseException) -> str:
+    """An error for a table cell: its type and the first line of its message."""
+    return f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
 
 
 def opencl_split(fwd: Callable[[], object], step: Callable[[], object] | None = None, *,

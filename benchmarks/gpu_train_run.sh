@@ -72,7 +72,7 @@ need_checkpoint() {
 }
 case "${STAGE:-1}" in
   1)
-    rm -rf "$RUN" "$RUN-eager" "$SEMI" "$SEMI-eager"
+    rm -rf "$RUN" "$RUN-eager" "$SEMI"
     step 90 "${EVAL[@]}" "${MODEL[@]}" --out "$work/eval-untrained"
     train_for "$RUN" "${MIN1:-7}" --overwrite
     keep

@@ -3,9 +3,9 @@
 ``python3 benchmarks/train_throughput.py RUN/log.jsonl --batch-size 8 [--labels compiled,eager] [--json OUT]``
 
 A log continued with ``--resume`` holds one segment per process: each record's ``start_step``
-names its process (older logs: a drop in ``time``, which restarts per process). Per segment: the first record (which includes start-up and, with
-``--compile``, the compile), then the steady rate over the records after it, median and
-mean of the per-interval rates.
+names its process (older logs: a drop in ``time``, which restarts per process). Per segment:
+the time of the first record (which includes start-up and, with ``--compile``, the compile),
+then the steady rate over the records after it and the median of the per-interval rates.
 """
 
 from __future__ import annotations

@@ -485,7 +485,6 @@ class Trainer:
         skipped: list[int] = []
         last: dict = {}
         t0, start_step = time.perf_counter(), self.step  # time and start_step: this process's (see logs)
-        mark = (t0, self.step)  # pairs_per_s: over each log interval, all processes together
         for batch in loader:
             rec = self.train_step(batch)
             if rec["skipped"]:
@@ -497,12 +496,13 @@ class Trainer:
             bar.set_postfix(loss=f"{rec['loss']:.4f}")
             out_of_time = self._out_of_time(t0)
             if self.step % cfg.log_interval == 0 or self.step == cfg.steps or out_of_time:
+                # pairs_per_s over the interval since the previous record (or since the loop began)
+                since_step, since_time = last.get("step", start_step), last.get("time", 0.0)
                 last = {k: _finite_mean(v) for k, v in acc.items()}
-                now = time.perf_counter()
-                pairs = (self.step - mark[1]) * cfg.batch_size * self.dist.world
-                last.update(step=self.step, time=now - t0, start_step=start_step, skipped=len(skipped),
-                            pairs_per_s=pairs / max(now - mark[0], 1e-9))
-                mark = (now, self.step)
+                now = time.perf_counter() - t0
+                pairs = (self.step - since_step) * cfg.batch_size * self.dist.world
+                last.update(step=self.step, time=now, start_step=start_step, skipped=len(skipped),
+                            pairs_per_s=pairs / max(now - since_time, 1e-9))
                 if skipped:
                     last["skipped_steps"] = list(skipped)
                 if logger is not None:

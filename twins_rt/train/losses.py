@@ -218,15 +218,25 @@ def uncertain_point_coords(logits: torch.Tensor, num_points: int, oversample_rat
     return coords
 
 
-def sigmoid_ce_loss(inputs: torch.Tensor, targets: torch.Tensor, num_masks: float) -> torch.Tensor:
-    return F.binary_cross_entropy_with_logits(inputs, targets, reduction="none").mean(1).sum() / num_masks
+def sigmoid_ce_rows(inputs: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """Mean BCE over the points of each mask: inputs (R, P) logits, targets (R, P) -> (R,)."""
+    return F.binary_cross_entropy_with_logits(inputs, targets, reduction="none").mean(1)
 
 
-def dice_loss(inputs: torch.Tensor, targets: torch.Tensor, num_masks: float) -> torch.Tensor:
+def dice_rows(inputs: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """Dice loss of each mask over its points: inputs (R, P) logits, targets (R, P) -> (R,)."""
     p = inputs.sigmoid()
     num = 2 * (p * targets).sum(-1)
     den = p.sum(-1) + targets.sum(-1)
-    return (1 - (num + 1) / (den + 1)).sum() / num_masks
+    return 1 - (num + 1) / (den + 1)
+
+
+def sigmoid_ce_loss(inputs: torch.Tensor, targets: torch.Tensor, num_masks: float) -> torch.Tensor:
+    return sigmoid_ce_rows(inputs, targets).sum() / num_masks
+
+
+def dice_loss(inputs: torch.Tensor, targets: torch.Tensor, num_masks: float) -> torch.Tensor:
+    return dice_rows(inputs, targets).sum() / num_masks
 
 
 def batch_sigmoid_ce(inputs: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
@@ -401,10 +411,8 @@ class SetCriterion(nn.Module):
                 coords.append(c)
             coords, labels = torch.cat(coords), torch.cat(labels)
         pts = point_sample(src, coords, align_corners=False)[:, 0]  # (L*M, P), one sample for every layer
-        bce = F.binary_cross_entropy_with_logits(pts, labels, reduction="none").mean(1).view(num_layers, m).sum(1) / num_masks
-        p = pts.sigmoid()
-        dice = 1 - (2 * (p * labels).sum(-1) + 1) / (p.sum(-1) + labels.sum(-1) + 1)
-        dice = dice.view(num_layers, m).sum(1) / num_masks
+        bce = sigmoid_ce_rows(pts, labels).view(num_layers, m).sum(1) / num_masks
+        dice = dice_rows(pts, labels).view(num_layers, m).sum(1) / num_masks
         return [{"loss_ce": loss_ce[i], "loss_mask": bce[i], "loss_dice": dice[i]} for i in range(num_layers)]
 
     def _num_masks(self, targets: list[dict], device: torch.device) -> float:
