@@ -75,7 +75,7 @@ case "${PART:-1}" in
     step 300 $P profiles/large-640x320-compile.toml --no-reference --out "$work/profile-large-compile"
     step 70 $P --backbones tiny,small,base,large --precision fp16 --cuda-graph --no-reference --out "$work/backbones-fp16-graph"
     step 60 compute-sanitizer --tool memcheck --error-exitcode 3 python3 benchmarks/sanitize_warp.py > "$work/memcheck.txt" 2>&1
-    step 60 compute-sanitizer --tool racecheck --error-exitcode 3 python3 benchmarks/sanitize_warp.py > "$work/racecheck.txt" 2>&1
+    racecheck 60
     step 150 python3 -m twins_rt tune profiles/tiny-640x320.toml --passes 1 --runs 10 --out "$work/tune" ;;
   session)  # in priority order: BUDGET skips from the end
     step 90 python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
@@ -96,8 +96,8 @@ case "${PART:-1}" in
     step 70 $P --backbones tiny,small,base,large --precision fp16 --cuda-graph --no-reference --out "$work/backbones-fp16-graph"
     step 150 python3 -m twins_rt tune profiles/tiny-640x320.toml --passes 1 --runs 10 --out "$work/tune"
     step 60 compute-sanitizer --tool memcheck --error-exitcode 3 python3 benchmarks/sanitize_warp.py > "$work/memcheck.txt" 2>&1
-    step 60 compute-sanitizer --tool racecheck --error-exitcode 3 python3 benchmarks/sanitize_warp.py > "$work/racecheck.txt" 2>&1
-    tail -5 "$work/memcheck.txt" "$work/racecheck.txt" ;;
+    racecheck 60
+    tail -5 "$work/memcheck.txt" ;;
   *) echo "gpu_fastpath.sh: PART must be 1, 2, 3, 4, s1, s2 or session, got ${PART}" >&2; exit 2 ;;
 esac
 finish

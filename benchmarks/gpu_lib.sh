@@ -62,6 +62,21 @@ correctness() {
   tail -4 "$work/racecheck.txt"
 }
 
+# racecheck LIMIT: compute-sanitizer racecheck over benchmarks/sanitize_warp.py (racecheck.txt). The
+# whole-process run aborted on the H100 (rc 134, "terminate called without an active exception",
+# inside the tool while it also instrumented torch's own kernels), so an abort is followed by a
+# run restricted to Warp's kernels (their CUDA names contain "cuda_kernel_": --kernel-name kns=),
+# written to racecheck-warp.txt.
+racecheck() {
+  compute-sanitizer --version > "$work/sanitizer-version.txt" 2>&1
+  step "$1" compute-sanitizer --tool racecheck --error-exitcode 3 python3 benchmarks/sanitize_warp.py > "$work/racecheck.txt" 2>&1
+  if [ "$last_rc" -ne 0 ] && [ "$last_rc" -ne 3 ]; then
+    step "$1" compute-sanitizer --tool racecheck --error-exitcode 3 --kernel-name kns=cuda_kernel_ \
+      python3 benchmarks/sanitize_warp.py > "$work/racecheck-warp.txt" 2>&1
+  fi
+  tail -n 4 "$work"/racecheck*.txt
+}
+
 # finish: wait for train_bg, archive, show what came out
 finish() {
   if [ -n "${bg:-}" ]; then wait "$bg"; tail -20 "$work/train.log"; fi
