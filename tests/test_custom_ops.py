@@ -147,3 +147,30 @@ def test_whole_model_traces_as_one_graph(geometry, parsing, corr_impl):
         explained = torch._dynamo.explain(model)(x, x.flip(-1), iters=2)
     reasons = [b.reason for b in explained.break_reasons]
     assert explained.graph_count == 1 and explained.graph_break_count == 0, reasons
+
+
+def test_a_backward_that_uses_the_output_gets_the_saved_one_and_does_not_recompute_it(monkeypatch):
+    """``BACKWARD_USES_OUTPUT`` (Warp linear attention): the forward's output reaches ``backward``
+    as ``output=``; ``attend`` runs once (forward), not again in backward; gradients match the
+    reference."""
+    pytest.importorskip("warp")
+    from twins_rt.ops.linear_attention import warp as la_warp
+    assert la_warp.BACKWARD_USES_OUTPUT
+    calls = []
+    real_attend = la_warp._attend
+    monkeypatch.setattr(la_warp, "_attend", lambda *a, **kw: calls.append(1) or real_attend(*a, **kw))
+    seen = []
+    real_backward = la_warp.backward
+    monkeypatch.setattr(la_warp, "backward", lambda *a, **kw: seen.append(kw.get("output")) or real_backward(*a, **kw))
+    gen = torch.Generator().manual_seed(3)
+    q, k, v = (torch.randn(s, generator=gen, dtype=torch.float64) for s in ((2, 37, 5), (2, 29, 5), (2, 29, 7)))
+    leaves = [t.clone().requires_grad_() for t in (q, k, v)]
+    out = ops.linear_attention(*leaves, backend="warp")
+    g = torch.randn(out.shape, generator=gen, dtype=torch.float64)
+    grads = torch.autograd.grad(out, leaves, g)
+    assert len(calls) == 1 and len(seen) == 1 and seen[0] is not None
+    torch.testing.assert_close(seen[0], out.detach())
+    ref_leaves = [t.clone().requires_grad_() for t in (q, k, v)]
+    ref = ops.linear_attention(*ref_leaves, backend="torch")
+    for got, want in zip(grads, torch.autograd.grad(ref, ref_leaves, g)):
+        torch.testing.assert_close(got, want)

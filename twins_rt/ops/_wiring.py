@@ -9,6 +9,9 @@ A backend's launcher module for an op exposes plain functions over torch tensors
     one gradient per input, ``None`` where an input takes none or ``needs_grad`` is False.
 ``unsupported(*, device, dtype, **params) -> list[str]`` (optional)
     input-specific limits, read by the registry before dispatch.
+``BACKWARD_USES_OUTPUT = True`` (optional module constant)
+    the forward's output is saved for backward and passed as ``backward(..., output=out)``,
+    so a backward that needs it (linear attention's row statistics) does not recompute it.
 
 Every op is a ``torch.library`` custom op, ``torch.ops.twins_rt.<op>(backend, inputs,
 params)``, with a fake (meta) implementation, and its backward is a second custom op,
@@ -146,11 +149,14 @@ def _define(op: str) -> object:
     def backward(backend: str, grad: torch.Tensor, inputs: Sequence[torch.Tensor],
                  needs_grad: Sequence[bool], params: str) -> list[torch.Tensor]:
         full, kw, absent = _unpack(inputs, params)
+        module = _module(op, backend)
+        if _uses_output(module):  # the saved forward output rides last in ``inputs``
+            kw["output"] = full.pop().contiguous()
         needs_full = list(needs_grad)
         for i in absent:  # ascending, as apply_kernel records them
             needs_full.insert(i, False)
         prepared = [_prep(t) for t in full]
-        grads = _module(op, backend).backward(grad.contiguous(), *prepared, needs_grad=tuple(needs_full), **kw)
+        grads = module.backward(grad.contiguous(), *prepared, needs_grad=tuple(needs_full), **kw)
         if len(grads) != len(prepared):
             raise RuntimeError(f"twins_rt.ops.{op}.{backend}.backward returned {len(grads)} gradients "
                                f"for {len(prepared)} inputs")
@@ -168,21 +174,28 @@ def _define(op: str) -> object:
 
     @backward.register_fake
     def _(backend, grad, inputs, needs_grad, params):
+        # zip stops at needs_grad: a saved output riding last in ``inputs`` takes no gradient
         return [t.new_empty(t.shape if need else (0,)) for t, need in zip(inputs, needs_grad)]
 
     def setup_context(ctx, inputs, output):
         backend, tensors, params = inputs
-        ctx.backend, ctx.params = backend, params
-        ctx.save_for_backward(*tensors)
+        ctx.backend, ctx.params, ctx.n_inputs = backend, params, len(tensors)
+        extra = [output] if _uses_output(_module(op, backend)) else []
+        ctx.save_for_backward(*tensors, *extra)
 
     def autograd_backward(ctx, grad):
-        tensors = list(ctx.saved_tensors)
+        saved = list(ctx.saved_tensors)
+        tensors = saved[:ctx.n_inputs]
         needs = _needs_from_ctx(ctx, [bool(t.requires_grad) for t in tensors])
-        grads = backward(ctx.backend, grad, tensors, needs, ctx.params)
+        grads = backward(ctx.backend, grad, saved, needs, ctx.params)
         return None, [g if n else None for g, n in zip(grads, needs)], None
 
     torch.library.register_autograd(f"{_NAMESPACE}::{op}", autograd_backward, setup_context=setup_context)
     return forward
+
+
+def _uses_output(module: ModuleType) -> bool:
+    return bool(getattr(module, "BACKWARD_USES_OUTPUT", False))
 
 
 def _needs_from_ctx(ctx, fallback: list[bool]) -> list[bool]:

@@ -1,9 +1,10 @@
 """Warp launchers of linear attention (kernels: ``kernels/warp/linear_attention.py``).
 
 Forward: 2 kernel launches + 1 torch sum (split-K partials of ``SZ = phi(K)^T [V | 1]``,
-reduced deterministically) + ``attend``. Backward recomputes ``SZ`` and ``out`` and runs
-``rowstats``, ``state`` (``gSZ = phi(Q)^T Gext``), ``gemm_nt_dphi`` twice (gq, gk) and
-``gemm_phi_nn`` (gv). float16 I/O: state, partials and ``Gext`` scaling accumulate in
+reduced deterministically) + ``attend``. Backward gets the forward's output (saved for it,
+``BACKWARD_USES_OUTPUT``), recomputes only ``SZ`` (``(B, D, E+1)``, too small to be worth a
+second output of the op) and runs ``rowstats``, ``state`` (``gSZ = phi(Q)^T Gext``),
+``gemm_nt_dphi`` twice (gq, gk) and ``gemm_phi_nn`` (gv). float16 I/O: state, partials and ``Gext`` scaling accumulate in
 float32 (``Gext`` itself is stored in the I/O dtype).
 """
 
@@ -12,6 +13,8 @@ from __future__ import annotations
 import torch
 
 from twins_rt.ops import _warp_runtime as rt
+
+BACKWARD_USES_OUTPUT = True
 
 def _sz(a: torch.Tensor, b1: torch.Tensor) -> torch.Tensor:
     """``phi(a)^T b1`` per batch, ``(B, D, E1)`` in the accumulator dtype."""
@@ -46,15 +49,16 @@ def forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, eps: float) ->
 
 
 def backward(grad: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *,
-             needs_grad: tuple[bool, ...], eps: float) -> tuple[torch.Tensor | None, ...]:
-    """``(gq, gk, gv)``."""
+             needs_grad: tuple[bool, ...], eps: float, output: torch.Tensor | None = None
+             ) -> tuple[torch.Tensor | None, ...]:
+    """``(gq, gk, gv)``; ``output`` is the forward's (recomputed when not given)."""
     kk = rt.kernels("linear_attention")
     b, n, d = q.shape
     e = v.shape[2]
     dev = q.device
     vext = _ones_col(v)
     sz = _sz(k, vext)
-    out = _attend(q, sz, e, eps)
+    out = _attend(q, sz, e, eps) if output is None else output
     gext = torch.empty((b, n, e + 1), device=dev, dtype=q.dtype)
     rt.launch(kk.rowstats, (b, n), [rt.arr(q), rt.arr(sz), rt.arr(out), rt.arr(grad), rt.arr(gext),
                                    rt.acc(q.dtype, eps)], dev)
