@@ -10,7 +10,7 @@ memory), ``D = <f1, f2_l[pos]> / sqrt(C)``, 0 outside the level.
   coalesced over w), launch ``(B, nl*n[*n], H, W)``.
 - ``*_interp``: thread per output ``(b, channel, h, w)``; linear / bilinear in D.
 - ``*_interp_bwd``: thread per D entry gathering the (<= 2 / 4) outputs that read it:
-  ``gD`` (already times ``1/sqrt(C)``), deterministic.
+  ``gD``, times ``gscale`` (the launcher's ``1/sqrt(C)``), deterministic.
 - ``*_grad``: thread per ``(b, c, h, w)``: ``g_f1`` is a register sum over levels and
   taps (deterministic, written or added when ``accumulate``); ``g_f2_l`` is scattered
   with ``atomic_add`` into accumulator-dtype buffers (the targets of different pixels
@@ -122,8 +122,8 @@ def stereo_interp(coords: wp.array4d(dtype=Any), dots: wp.array4d(dtype=Any), ou
 
 @wp.kernel(enable_backward=False)
 def stereo_interp_bwd(coords: wp.array4d(dtype=Any), grad: wp.array4d(dtype=Any), gdots: wp.array4d(dtype=Any),
-                      radius: int, s0: Any):
-    """gD[b, l*n + t] = (1-a) g[l*m + t] (t <= 2r) + a g[l*m + t-1] (t >= 1), m = 2r+1."""
+                      radius: int, s0: Any, gscale: Any):
+    """gD[b, l*n + t] = ((1-a) g[l*m + t] (t <= 2r) + a g[l*m + t-1] (t >= 1)) * gscale, m = 2r+1."""
     b, ch, h, w = wp.tid()
     n = 2 * radius + 2
     l = ch // n
@@ -134,7 +134,7 @@ def stereo_interp_bwd(coords: wp.array4d(dtype=Any), grad: wp.array4d(dtype=Any)
         acc += (type(s0)(1.0) - a) * type(s0)(grad[b, l * (n - 1) + t, h, w])
     if t >= 1:
         acc += a * type(s0)(grad[b, l * (n - 1) + t - 1, h, w])
-    gdots[b, ch, h, w] = gdots.dtype(acc)
+    gdots[b, ch, h, w] = gdots.dtype(acc * gscale)
 
 
 @wp.kernel(enable_backward=False)
@@ -160,8 +160,8 @@ def flow_interp(coords: wp.array4d(dtype=Any), dots: wp.array4d(dtype=Any), out:
 
 @wp.kernel(enable_backward=False)
 def flow_interp_bwd(coords: wp.array4d(dtype=Any), grad: wp.array4d(dtype=Any), gdots: wp.array4d(dtype=Any),
-                    radius: int, s0: Any):
-    """gD[b, (l*n + ty)*n + tx] from the <= 4 window outputs whose corners include it."""
+                    radius: int, s0: Any, gscale: Any):
+    """gD[b, (l*n + ty)*n + tx] from the <= 4 window outputs whose corners include it, times gscale."""
     b, ch, h, w = wp.tid()
     m = 2 * radius + 1
     n = m + 1
@@ -187,7 +187,7 @@ def flow_interp_bwd(coords: wp.array4d(dtype=Any), grad: wp.array4d(dtype=Any), 
                     if j == 1:
                         wx = ax
                     acc += wy * wx * type(s0)(grad[b, l * m * m + iy * m + ix, h, w])
-    gdots[b, ch, h, w] = gdots.dtype(acc)
+    gdots[b, ch, h, w] = gdots.dtype(acc * gscale)
 
 
 @wp.func
@@ -252,7 +252,8 @@ def _dots_types(io, acc):
 def _interp_types(io, acc):
     a = wp.array4d(dtype=io)
     d = wp.array4d(dtype=acc)
-    return {"coords": wp.array4d(dtype=acc), "dots": d, "out": a, "grad": a, "gdots": d, "radius": int, "s0": acc}
+    return {"coords": wp.array4d(dtype=acc), "dots": d, "out": a, "grad": a, "gdots": d, "radius": int, "s0": acc,
+            "gscale": acc}
 
 
 def _grad_types(io, acc):
@@ -265,7 +266,8 @@ def _grad_types(io, acc):
 for _k in (stereo_dots, flow_dots):
     _c.overload_all(_k, _dots_types)
 for _k in (stereo_interp, flow_interp):
-    _c.overload_all(_k, lambda io, acc: {k: v for k, v in _interp_types(io, acc).items() if k not in ("grad", "gdots")})
+    _c.overload_all(_k, lambda io, acc: {k: v for k, v in _interp_types(io, acc).items()
+                                         if k not in ("grad", "gdots", "gscale")})
 for _k in (stereo_interp_bwd, flow_interp_bwd):
     _c.overload_all(_k, lambda io, acc: {k: v for k, v in _interp_types(io, acc).items() if k not in ("dots", "out")})
 _c.overload_all(grad, _grad_types)

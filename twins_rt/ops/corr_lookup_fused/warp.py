@@ -3,9 +3,9 @@
 Forward, two passes: ``*_dots`` fills ``D`` (the ``2r+2`` / ``(2r+2)**2`` dot products per
 pixel and level, accumulator dtype, O(output) memory; one launch per group of four
 levels), then ``*_interp`` interpolates ``D`` into the output (one launch). Backward:
-``*_interp_bwd`` (deterministic gather into ``gD``), then ``grad`` (per group of four
-levels): ``g_f1`` deterministic, ``g_f2_l`` by float32/float64 ``atomic_add`` (float16
-inputs get float32 buffers, cast at the end). ``coords`` gets no gradient. The volume is
+``*_interp_bwd`` (deterministic gather into ``gD``, the ``1/sqrt(C)`` applied inside), then
+``grad`` (per group of four levels): ``g_f1`` deterministic, ``g_f2_l`` by float32/float64
+``atomic_add`` (float16 inputs get float32 buffers, cast at the end). ``coords`` gets no gradient. The volume is
 never allocated.
 """
 
@@ -79,13 +79,11 @@ def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels
     acc_dt = rt.acc_dtype(f1.dtype)
     gdots = torch.empty((b, len(levels) * taps, h, w), device=f1.device, dtype=acc_dt)
     kernel = k.stereo_interp_bwd if mode == "stereo" else k.flow_interp_bwd
-    cs = 1.0 / math.sqrt(c)
-    # gD carries the 1/sqrt(C) of D = <f1, f2> / sqrt(C).
-    rt.launch(kernel, gdots.shape, [rt.arr(coords), rt.arr(grad), rt.arr(gdots), radius, rt.acc(f1.dtype, 1.0)],
-              f1.device)
-    gdots.mul_(cs)
+    # gD carries the 1/sqrt(C) of D = <f1, f2> / sqrt(C) (applied inside the kernel).
+    rt.launch(kernel, gdots.shape, [rt.arr(coords), rt.arr(grad), rt.arr(gdots), radius, rt.acc(f1.dtype, 1.0),
+                                    rt.acc(f1.dtype, 1.0 / math.sqrt(c))], f1.device)
     gf1 = torch.empty_like(f1)
-    g2 = [torch.zeros(v.shape, device=v.device, dtype=acc_dt) for v in levels]
+    g2 = [torch.zeros(v.shape, device=v.device, dtype=acc_dt) for v in levels]  # (separate: outputs of a custom op may not alias)
     for l0, group in _groups(levels):
         nl = min(_GROUP, len(levels) - l0)
         gg = g2[l0:l0 + _GROUP]
