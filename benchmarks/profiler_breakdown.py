@@ -25,8 +25,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("profile", type=Path)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--calls", type=int, default=5)
+    p.add_argument("--batch", type=int, default=None, help="batch size (default: the profile's)")
     a = p.parse_args(argv)
     prof = load_profile(a.profile).replace(cuda_graph=False)
+    if a.batch is not None:
+        if a.batch < 1:
+            p.error(f"--batch must be >= 1, got {a.batch}")
+        prof = prof.replace(batch=a.batch)
     engine = InferenceEngine(prof)
     t, s = engine.example_inputs()
     for _ in range(3):
@@ -42,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
             torch.cuda.synchronize()
     key = "self_cuda_time_total" if engine.device.type == "cuda" else "self_cpu_time_total"
     table = profiler.key_averages().table(sort_by=key, row_limit=40)
-    header = (f"profile {prof.name} (cuda_graph off for the breakdown), {a.calls} calls, device "
+    header = (f"profile {prof.name} batch {prof.batch} (cuda_graph off for the breakdown), {a.calls} calls, device "
               f"{torch.cuda.get_device_name() if engine.device.type == 'cuda' else 'cpu'}\n")
     a.out.write_text(header + table)
     print(header + table[:6000])

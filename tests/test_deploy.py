@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -210,3 +211,22 @@ def test_compiled_engine_compiles_each_batch_size_statically(monkeypatch):
     assert seen_kw.get("dynamic") is False
     assert len(graphs) >= 2  # one per batch size
     assert all(extra == [] for extra in graphs), graphs
+
+
+def test_profiler_breakdown_runs_a_profile_at_another_batch(tmp_path):
+    """benchmarks/profiler_breakdown.py (a step of benchmarks/gpu_fastpath.sh): the table comes
+    out, at the batch asked for; a bad --batch is refused."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("profiler_breakdown", Path(__file__).parents[1] / "benchmarks" /
+                                                  "profiler_breakdown.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    toml = tmp_path / "p.toml"
+    toml.write_text('name = "bd"\nbackbone = "tiny"\nsize = [64, 32]\niters = 2\nprecision = "fp32"\n'
+                    'device = "cpu"\nnum_classes = 3\n')
+    out = tmp_path / "bd.txt"
+    assert mod.main([str(toml), "--calls", "1", "--batch", "2", "--out", str(out)]) == 0
+    text = out.read_text()
+    assert text.startswith("profile bd batch 2 ") and "Self CPU" in text
+    with pytest.raises(SystemExit):
+        mod.main([str(toml), "--batch", "0", "--out", str(out)])
