@@ -242,8 +242,8 @@ def test_dispatch_runs_the_reference_or_the_kernel_call_only():
         calls.append("reference")
         return ops.REFERENCES["pairwise_sqdiff"](preds)
 
-    def kernel():
-        calls.append("kernel")
+    def kernel(chosen):
+        calls.append(f"kernel {chosen}")
         return KernelCall((preds,), post=lambda out: out * 2)
 
     common = dict(device=preds.device, dtype=preds.dtype, features=dict(k=3, d=1), reference=ref, kernel=kernel)
@@ -252,6 +252,6 @@ def test_dispatch_runs_the_reference_or_the_kernel_call_only():
     assert calls == ["reference"]
     calls.clear()
     torch.testing.assert_close(dispatch("pairwise_sqdiff", "warp", **common), 2 * want)
-    assert calls == ["kernel"]
+    assert calls == ["kernel warp"]  # the kernel call is built for the chosen backend
     empty = torch.zeros(0)
-    assert dispatch("pairwise_sqdiff", "opencl", **{**common, "kernel": lambda: empty}) is empty
+    assert dispatch("pairwise_sqdiff", "opencl", **{**common, "kernel": lambda _chosen: empty}) is empty

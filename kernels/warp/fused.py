@@ -16,6 +16,13 @@ memory), ``D = <f1, f2_l[pos]> / sqrt(C)``, 0 outside the level.
   with ``atomic_add`` into accumulator-dtype buffers (the targets of different pixels
   overlap in a data-dependent way; summation order is not deterministic on CUDA).
 
+Stereo pools in the kernels (``stereo_dots_pooled``, ``grad_pooled``): they take the level-0
+``f2`` alone. Level ``l``'s pooled feature at ``x`` is the mean of ``f2`` at the ``2**l``
+level-0 positions ``x*2**l ..`` (nested floor pooling equals one floor pooling by ``2**l``),
+summed on the fly from cache, so the pooled copies are never made; every level goes in one
+launch (no groups of four), and ``g_f2`` (level 0, accumulator dtype) takes the ``2**l``
+spread of each level-``l`` tap gradient with ``atomic_add``.
+
 Non-finite policy (the torch reference's, see ``corr_lookup``): ``floor(x)`` becomes an
 index only through ``common.floor_clamped`` (clamped to ``+-(W_0 + r + 4)`` of the group's
 widest level, NaN to the low end): a clamped position's taps are all outside, their D
@@ -98,6 +105,72 @@ def flow_dots(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f0: wp.a
     else:
         val = _dot(f1, fc, b, h, w, yi, xi, cscale)
     dots[b, ch0 + ch, h, w] = dots.dtype(val)
+
+
+@wp.func
+def _span(l: int):
+    """``2**l``."""
+    span = int(1)
+    for _ in range(l):
+        span = span * 2
+    return span
+
+
+@wp.func
+def _pooled_dot(f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), b: int, h: int, w: int, xl: int, span: int,
+                s: Any):
+    """``<f1[b,:,h,w], mean(f2[b,:,h,xl*span .. xl*span+span-1])> * s``, 0 outside level ``W0 // span``."""
+    acc = type(s)(0.0)
+    if xl >= 0 and xl < f2.shape[3] // span:
+        x0 = xl * span
+        for c in range(f1.shape[1]):
+            t = type(s)(0.0)
+            for j in range(span):
+                t += type(s)(f2[b, c, h, x0 + j])
+            acc += type(s)(f1[b, c, h, w]) * t
+        acc = acc / type(s)(span)
+    return acc * s
+
+
+@wp.kernel(enable_backward=False)
+def stereo_dots_pooled(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any),
+                       dots: wp.array4d(dtype=Any), radius: int, s0: Any, cscale: Any):
+    """dots[b, l*n + t, h, w] = <f1, pool_l(f2)[b,:,h,x0-r+t]> * cscale for every level at once."""
+    b, ch, h, w = wp.tid()
+    n = 2 * radius + 2
+    l = ch // n
+    t = ch - l * n
+    x = type(s0)(coords[b, 0, h, w]) * _level_scale(s0, l)
+    xi = _c.floor_clamped(x, f2.shape[3] + radius + 4) - radius + t
+    dots[b, ch, h, w] = dots.dtype(_pooled_dot(f1, f2, b, h, w, xi, _span(l), cscale))
+
+
+@wp.kernel(enable_backward=False)
+def grad_pooled(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), gdots: wp.array4d(dtype=Any),
+                f2: wp.array4d(dtype=Any), g2: wp.array4d(dtype=Any), gf1: wp.array4d(dtype=Any),
+                radius: int, nl: int, s0: Any):
+    """Stereo gradients of all ``nl`` levels from the level-0 ``f2``: ``gf1`` written (a register
+    sum), ``g2`` (level 0) scattered: a level-``l`` tap's ``gD * f1 / 2**l`` to its ``2**l`` positions."""
+    b, c, h, w = wp.tid()
+    n = 2 * radius + 2
+    f1v = type(s0)(f1[b, c, h, w])
+    acc = type(s0)(0.0)
+    for l in range(nl):
+        span = _span(l)
+        wl = f2.shape[3] // span
+        inv = type(s0)(1.0) / type(s0)(span)
+        x0 = _c.floor_clamped(type(s0)(coords[b, 0, h, w]) * _level_scale(s0, l), f2.shape[3] + radius + 4) - radius
+        for t in range(n):
+            xl = x0 + t
+            if xl >= 0 and xl < wl:
+                gd = type(s0)(gdots[b, l * n + t, h, w]) * inv
+                p = xl * span
+                sv = type(s0)(0.0)
+                for j in range(span):
+                    sv += type(s0)(f2[b, c, h, p + j])
+                    wp.atomic_add(g2, b, c, h, p + j, g2.dtype(gd * f1v))
+                acc += gd * sv
+    gf1[b, c, h, w] = gf1.dtype(acc)
 
 
 @wp.func
@@ -263,6 +336,12 @@ def _grad_types(io, acc):
             "g0": g, "ga": g, "gb": g, "gc": g, "gf1": a, "s0": acc}
 
 
+_c.overload_all(stereo_dots_pooled, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
+                                                     "f2": wp.array4d(dtype=io), "dots": wp.array4d(dtype=acc),
+                                                     "s0": acc, "cscale": acc})
+_c.overload_all(grad_pooled, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
+                                              "gdots": wp.array4d(dtype=acc), "f2": wp.array4d(dtype=io),
+                                              "g2": wp.array4d(dtype=acc), "gf1": wp.array4d(dtype=io), "s0": acc})
 for _k in (stereo_dots, flow_dots):
     _c.overload_all(_k, _dots_types)
 for _k in (stereo_interp, flow_interp):

@@ -61,6 +61,8 @@ class Backend:
     ``twins_rt/ops/<op>/<name>.py`` each); an op outside it is a reason, not an import error.
     ``graph_capturable``: its CUDA work can be recorded in a CUDA graph (no host round trip).
     ``host_staged``: CUDA tensors are copied through host memory around each kernel.
+    ``pooled_fused_modes``: modes in which its ``corr_lookup_fused`` kernels pool the level-0
+    ``f2`` themselves (they get ``(f1, coords, f2)`` and ``num_levels``, not the pooled levels).
     """
 
     name: str
@@ -71,6 +73,7 @@ class Backend:
     ops: tuple[str, ...] = OPS
     graph_capturable: bool = True
     host_staged: bool = False
+    pooled_fused_modes: tuple[str, ...] = ()
 
     @property
     def devices(self) -> tuple[str, ...]:
@@ -162,6 +165,7 @@ BACKENDS: dict[str, Backend] = {
         dtypes={"cpu": _F32_64, "cuda": (torch.float32, torch.float16, torch.float64)},
         probe=_probe_warp,
         description="NVIDIA Warp kernels on the tensor's device, hand-written backward",
+        pooled_fused_modes=("stereo",),
     ),
     "opencl": Backend(
         name="opencl",

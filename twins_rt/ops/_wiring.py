@@ -87,8 +87,9 @@ def _fake_corr_lookup(coords, *levels, **params):
     return levels[0].new_empty(_lookup_shape(coords, len(levels), params))
 
 
-def _fake_corr_lookup_fused(f1, coords, *levels, **params):
-    return f1.new_empty(_lookup_shape(coords, len(levels), params))
+def _fake_corr_lookup_fused(f1, coords, *levels, num_levels=None, **params):
+    # num_levels: the launcher pools the level-0 f2 itself (levels = (f2,))
+    return f1.new_empty(_lookup_shape(coords, len(levels) if num_levels is None else num_levels, params))
 
 
 def _fake_linear_attention(q, k, v, *, eps):
@@ -241,7 +242,7 @@ class KernelCall:
 
 def dispatch(op: str, backend: str | None, *, device: torch.device, dtype: torch.dtype,
              features: dict[str, object], reference: Callable[[], torch.Tensor],
-             kernel: Callable[[], KernelCall | torch.Tensor]) -> torch.Tensor:
+             kernel: Callable[[str], KernelCall | torch.Tensor]) -> torch.Tensor:
     """Run one public op call on the backend the registry selects.
 
     Args:
@@ -252,13 +253,14 @@ def dispatch(op: str, backend: str | None, *, device: torch.device, dtype: torch
         features: the input facts the backends' limits and auto selection read (``mode``,
             ``radius``, sizes).
         reference: the torch backend's computation.
-        kernel: builds the kernel backends' :class:`KernelCall` (only called for them); it may
-            return a tensor instead when nothing needs a launch (empty inputs).
+        kernel: builds the kernel backends' :class:`KernelCall` from the chosen backend's name
+            (only called for them: inputs may differ per backend, as ``corr_lookup_fused``'s
+            do); it may return a tensor instead when nothing needs a launch (empty inputs).
     """
     chosen = select_backend(op, backend, device, dtype, **features)
     if chosen.name == "torch":
         return reference()
-    call = kernel()
+    call = kernel(chosen.name)
     if isinstance(call, torch.Tensor):
         return call
     out = apply_kernel(chosen.name, op, call.inputs, **call.params)

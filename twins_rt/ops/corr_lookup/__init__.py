@@ -85,4 +85,4 @@ def corr_lookup(pyramid: list[torch.Tensor], coords: torch.Tensor, radius: int, 
     return dispatch("corr_lookup", backend, device=coords.device, dtype=coords.dtype,
                     features=dict(mode=mode, radius=radius, num_levels=len(levels)),
                     reference=lambda: reference.corr_lookup(levels, coords, radius, mode=mode),
-                    kernel=lambda: KernelCall((coords.detach(), *levels), dict(radius=radius, mode=mode)))
+                    kernel=lambda _backend: KernelCall((coords.detach(), *levels), dict(radius=radius, mode=mode)))

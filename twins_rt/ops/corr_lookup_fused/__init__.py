@@ -3,8 +3,9 @@
 ``corr_lookup_fused(f1, f2, coords, num_levels, radius, *, mode, backend=None)`` returns
 ``corr_lookup(corr_pyramid(corr_volume(f1, f2, mode), L, mode), coords, r, mode)`` up to
 float rounding, in O(B*C*H*W + output) memory. The target features are pooled in torch
-(one cheap pooling per level; autograd carries the pooled gradients back to ``f2``), the
-kernels correlate ``f1`` with the pooled levels only at the ``2r+2`` (stereo) or
+(one cheap pooling per level; autograd carries the pooled gradients back to ``f2``), unless
+the backend's kernels pool for this mode (``Backend.pooled_fused_modes``: Warp stereo,
+which then gets ``f2`` itself and ``num_levels``); the kernels correlate ``f1`` with the pooled levels only at the ``2r+2`` (stereo) or
 ``(2r+2)**2`` (flow) integer positions each window needs. ``coords`` gets no gradient.
 Non-finite / huge coordinates follow ``corr_lookup``'s policy (NaN or +-Inf: NaN output,
 no gradient; huge finite: 0). ``C = 0`` raises ``ValueError`` in every backend.
@@ -15,6 +16,7 @@ from __future__ import annotations
 import torch
 
 from twins_rt.ops import _checks
+from twins_rt.ops._registry import BACKENDS
 from twins_rt.ops._wiring import KernelCall, dispatch
 from twins_rt.ops.corr_lookup import check_coords_dtype
 from twins_rt.ops.corr_lookup_fused import reference
@@ -47,8 +49,14 @@ def corr_lookup_fused(f1: torch.Tensor, f2: torch.Tensor, coords: torch.Tensor, 
                          f"{(f1.shape[0], coords.shape[1], *f1.shape[2:])} to match f1, got {tuple(coords.shape)}")
     _checks.non_negative_int("num_levels", num_levels, minimum=1)
     _checks.non_negative_int("radius", radius)
+    def kernel(chosen: str) -> KernelCall:
+        if mode in BACKENDS[chosen].pooled_fused_modes:
+            reference.check_pool_size(f2, num_levels, mode=mode)
+            return KernelCall((f1, coords.detach(), f2), dict(radius=radius, mode=mode, num_levels=num_levels))
+        return KernelCall((f1, coords.detach(), *reference.pool_targets(f2, num_levels, mode=mode)),
+                          dict(radius=radius, mode=mode))
+
     return dispatch("corr_lookup_fused", backend, device=f1.device, dtype=f1.dtype,
                     features=dict(mode=mode, radius=radius, num_levels=num_levels, channels=f1.shape[1]),
                     reference=lambda: reference.fused_lookup_torch(f1, f2, coords, num_levels, radius, mode=mode),
-                    kernel=lambda: KernelCall((f1, coords.detach(), *reference.pool_targets(f2, num_levels, mode=mode)),
-                                              dict(radius=radius, mode=mode)))
+                    kernel=kernel)

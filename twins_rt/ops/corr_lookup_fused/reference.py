@@ -28,20 +28,29 @@ def corr_lookup_fused(f1: torch.Tensor, f2: torch.Tensor, coords: torch.Tensor, 
                        coords, radius, mode=mode)
 
 
+def check_pool_size(f2: torch.Tensor, num_levels: int, *, mode: str) -> None:
+    """``ValueError`` unless every level of ``f2``'s pyramid keeps at least one position (the
+    check of :func:`pool_targets`, for backends that pool in their kernels)."""
+    check_channels(f2)
+    w, h = f2.shape[-1], f2.shape[-2]
+    for _ in range(num_levels - 1):
+        if mode == "stereo":
+            if w < 2:
+                raise ValueError(f"f2 width {f2.shape[-1]} is too small for num_levels={num_levels}")
+        elif w < 2 or h < 2:
+            raise ValueError(f"f2 size {tuple(f2.shape[-2:])} is too small for num_levels={num_levels}")
+        w, h = w // 2, h // 2
+
+
 def pool_targets(f2: torch.Tensor, num_levels: int, *, mode: str) -> list[torch.Tensor]:
     """Target features pooled as the pyramid pools the volume (kernel 2, stride 2, floor)."""
-    check_channels(f2)
+    check_pool_size(f2, num_levels, mode=mode)
     levels = [f2]
     for _ in range(num_levels - 1):
-        prev = levels[-1]
         if mode == "stereo":
-            if prev.shape[-1] < 2:
-                raise ValueError(f"f2 width {f2.shape[-1]} is too small for num_levels={num_levels}")
-            levels.append(F.avg_pool2d(prev, (1, 2), (1, 2)))
+            levels.append(F.avg_pool2d(levels[-1], (1, 2), (1, 2)))
         else:
-            if prev.shape[-1] < 2 or prev.shape[-2] < 2:
-                raise ValueError(f"f2 size {tuple(f2.shape[-2:])} is too small for num_levels={num_levels}")
-            levels.append(F.avg_pool2d(prev, 2, 2))
+            levels.append(F.avg_pool2d(levels[-1], 2, 2))
     return levels
 
 

@@ -1,5 +1,12 @@
 """Warp launchers of the fused (no-volume) lookup (kernels: ``kernels/warp/fused.py``).
 
+Stereo takes the level-0 ``f2`` alone and pools inside its kernels (``POOLS_IN_KERNEL``, from
+the registry's ``pooled_fused_modes``: the public function passes ``(f1, coords, f2)`` and
+``num_levels``): ``stereo_dots_pooled`` fills ``D`` for every level in one launch, and ``grad_pooled`` writes ``g_f1`` and scatters ``g_f2``
+(level 0) in one launch, so no pooled copy of ``f2``, no pooling launch and no per-level
+gradient buffer exist. Flow keeps the pooled levels as inputs (a level-``l`` flow tap would
+sum ``4**l`` features). Otherwise as follows.
+
 Forward, two passes: ``*_dots`` fills ``D`` (the ``2r+2`` / ``(2r+2)**2`` dot products per
 pixel and level, accumulator dtype, O(output) memory; one launch per group of four
 levels), then ``*_interp`` interpolates ``D`` into the output (one launch). Backward:
@@ -16,9 +23,13 @@ import math
 import torch
 
 from twins_rt.ops import _warp_runtime as rt
+from twins_rt.ops._registry import BACKENDS
 from twins_rt.ops.corr_volume.reference import check_channels
 
 _GROUP = 4
+
+# modes whose kernels pool f2 themselves (see the module docstring; the registry row says so)
+POOLS_IN_KERNEL = frozenset(BACKENDS["warp"].pooled_fused_modes)
 
 
 def _taps(radius: int, mode: str) -> int:
@@ -38,15 +49,31 @@ def _groups(levels: tuple[torch.Tensor, ...]) -> list[tuple[int, list[torch.Tens
     return out
 
 
+def _num_levels(levels: tuple[torch.Tensor, ...], num_levels: int | None, mode: str) -> int:
+    """Pyramid levels of this call: ``num_levels`` when the kernels pool (then ``levels`` is
+    ``(f2,)``), else ``len(levels)``."""
+    if num_levels is None:
+        return len(levels)
+    if mode not in POOLS_IN_KERNEL or len(levels) != 1:
+        raise ValueError(f"num_levels is for the level-0 f2 alone in modes {sorted(POOLS_IN_KERNEL)}, "
+                         f"got mode {mode!r} with {len(levels)} target tensors")
+    return num_levels
+
+
 def _dots(f1: torch.Tensor, coords: torch.Tensor, levels: tuple[torch.Tensor, ...], radius: int,
-          mode: str) -> torch.Tensor:
+          mode: str, num_levels: int | None) -> torch.Tensor:
     k = rt.kernels("fused")
     b, c, h, w = f1.shape
     taps = _taps(radius, mode)
-    dots = torch.empty((b, len(levels) * taps, h, w), device=f1.device, dtype=rt.acc_dtype(f1.dtype))
-    kernel = k.stereo_dots if mode == "stereo" else k.flow_dots
+    nl_all = _num_levels(levels, num_levels, mode)
+    dots = torch.empty((b, nl_all * taps, h, w), device=f1.device, dtype=rt.acc_dtype(f1.dtype))
     cscale = rt.acc(f1.dtype, 1.0 / math.sqrt(c))
     fa, ca, da = rt.arr(f1), rt.arr(coords), rt.arr(dots)
+    if num_levels is not None:
+        rt.launch(k.stereo_dots_pooled, dots.shape, [fa, ca, rt.arr(levels[0]), da, radius, rt.acc(f1.dtype, 1.0),
+                                                      cscale], f1.device)
+        return dots
+    kernel = k.stereo_dots if mode == "stereo" else k.flow_dots
     for l0, group in _groups(levels):
         nl = min(_GROUP, len(levels) - l0)
         rt.launch(kernel, (b, nl * taps, h, w),
@@ -55,34 +82,44 @@ def _dots(f1: torch.Tensor, coords: torch.Tensor, levels: tuple[torch.Tensor, ..
     return dots
 
 
-def forward(f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor, radius: int, mode: str) -> torch.Tensor:
-    """``(B, L*(2r+1)[**2], H, W)``, equal to volume + pyramid + lookup."""
+def forward(f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor, radius: int, mode: str,
+            num_levels: int | None = None) -> torch.Tensor:
+    """``(B, L*(2r+1)[**2], H, W)``, equal to volume + pyramid + lookup. ``levels``: the pooled
+    target levels, or ``(f2,)`` with ``num_levels`` (modes in ``POOLS_IN_KERNEL``)."""
     check_channels(f1)
     coords = coords.to(rt.acc_dtype(f1.dtype))  # positions in the accumulator dtype (float32 for half)
     k = rt.kernels("fused")
     b, c, h, w = f1.shape
     per = (2 * radius + 1) if mode == "stereo" else (2 * radius + 1) ** 2
-    dots = _dots(f1, coords, levels, radius, mode)
-    out = torch.empty((b, len(levels) * per, h, w), device=f1.device, dtype=f1.dtype)
+    dots = _dots(f1, coords, levels, radius, mode, num_levels)
+    out = torch.empty((b, _num_levels(levels, num_levels, mode) * per, h, w), device=f1.device, dtype=f1.dtype)
     kernel = k.stereo_interp if mode == "stereo" else k.flow_interp
     rt.launch(kernel, out.shape, [rt.arr(coords), rt.arr(dots), rt.arr(out), radius, rt.acc(f1.dtype, 1.0)], f1.device)
     return out
 
 
 def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor,
-             needs_grad: tuple[bool, ...], radius: int, mode: str) -> tuple[torch.Tensor | None, ...]:
-    """``(g_f1, None, g_f2_0, g_f2_1, ...)``."""
+             needs_grad: tuple[bool, ...], radius: int, mode: str,
+             num_levels: int | None = None) -> tuple[torch.Tensor | None, ...]:
+    """``(g_f1, None, g_f2_0, g_f2_1, ...)`` (with ``num_levels``: ``(g_f1, None, g_f2)``)."""
     coords = coords.to(rt.acc_dtype(f1.dtype))  # positions in the accumulator dtype (float32 for half)
     k = rt.kernels("fused")
     b, c, h, w = f1.shape
     taps = _taps(radius, mode)
     acc_dt = rt.acc_dtype(f1.dtype)
-    gdots = torch.empty((b, len(levels) * taps, h, w), device=f1.device, dtype=acc_dt)
+    nl_all = _num_levels(levels, num_levels, mode)
+    gdots = torch.empty((b, nl_all * taps, h, w), device=f1.device, dtype=acc_dt)
     kernel = k.stereo_interp_bwd if mode == "stereo" else k.flow_interp_bwd
     # gD carries the 1/sqrt(C) of D = <f1, f2> / sqrt(C) (applied inside the kernel).
     rt.launch(kernel, gdots.shape, [rt.arr(coords), rt.arr(grad), rt.arr(gdots), radius, rt.acc(f1.dtype, 1.0),
                                     rt.acc(f1.dtype, 1.0 / math.sqrt(c))], f1.device)
     gf1 = torch.empty_like(f1)
+    if num_levels is not None:
+        g2p = torch.zeros(levels[0].shape, device=f1.device, dtype=acc_dt)
+        rt.launch(k.grad_pooled, f1.shape, [rt.arr(f1), rt.arr(coords), rt.arr(gdots), rt.arr(levels[0]), rt.arr(g2p),
+                                            rt.arr(gf1), radius, nl_all, rt.acc(f1.dtype, 1.0)], f1.device)
+        return (gf1 if needs_grad[0] else None, None,
+                (g2p.to(f1.dtype) if g2p.dtype != f1.dtype else g2p) if needs_grad[2] else None)
     g2 = [torch.zeros(v.shape, device=v.device, dtype=acc_dt) for v in levels]  # (separate: outputs of a custom op may not alias)
     for l0, group in _groups(levels):
         nl = min(_GROUP, len(levels) - l0)

@@ -31,4 +31,4 @@ def corr_volume(f1: torch.Tensor, f2: torch.Tensor, *, mode: str, backend: str |
     return dispatch("corr_volume", backend, device=f1.device, dtype=f1.dtype,
                     features=dict(mode=mode, shape=tuple(f1.shape)),
                     reference=lambda: reference.corr_volume(f1, f2, mode=mode),
-                    kernel=lambda: KernelCall((f1, f2), dict(mode=mode)))
+                    kernel=lambda _backend: KernelCall((f1, f2), dict(mode=mode)))

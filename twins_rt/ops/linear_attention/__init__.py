@@ -41,7 +41,7 @@ def linear_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, eps: 
     n, d, m, e = q.shape[-2], q.shape[-1], k.shape[-2], v.shape[-1]
     bh = batch.numel()
 
-    def kernel() -> KernelCall | torch.Tensor:
+    def kernel(_backend: str) -> KernelCall | torch.Tensor:
         if bh == 0 or n == 0 or m == 0:  # nothing to launch: the reference handles empty inputs exactly
             return reference.linear_attention(q, k, v, eps=eps)
         return KernelCall((q.reshape(bh, n, d), k.reshape(bh, m, d), v.reshape(bh, m, e)), dict(eps=float(eps)),

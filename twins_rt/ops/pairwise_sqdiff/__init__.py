@@ -34,5 +34,5 @@ def pairwise_sqdiff(preds: torch.Tensor, *, backend: str | None = None) -> torch
     k = check_preds(preds)
     return dispatch("pairwise_sqdiff", backend, device=preds.device, dtype=preds.dtype,
                     features=dict(k=k, d=preds.shape[2]),
-                    reference=lambda: reference.pairwise_sqdiff(preds), kernel=lambda: KernelCall((preds,)))
+                    reference=lambda: reference.pairwise_sqdiff(preds), kernel=lambda _backend: KernelCall((preds,)))
 

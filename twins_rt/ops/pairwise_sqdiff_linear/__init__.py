@@ -41,4 +41,4 @@ def pairwise_sqdiff_linear(preds: torch.Tensor, weight: torch.Tensor, bias: torc
                     features=dict(k=k, d=d, o=weight.shape[0], pixels=preds[0, :, 0].numel(),
                                   itemsize=preds.element_size()),
                     reference=lambda: reference.pairwise_sqdiff_linear(preds, weight, bias),
-                    kernel=lambda: KernelCall((preds, weight, bias)))
+                    kernel=lambda _backend: KernelCall((preds, weight, bias)))
