@@ -85,7 +85,9 @@ case "${PART:-1}" in
     step 200 python3 benchmarks/bench_ops.py --runs 20 --out "$work/ops"
     step 100 $P profiles/tiny-640x320.toml --out "$work/profile-tiny"
     step 330 $P profiles/tiny-640x320-compile.toml --no-reference --batch-sizes 8 --out "$work/profile-compile"
+    step 150 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320-compile.toml --calls 3 --out "$work/bd-tiny-compile.txt"
     step 300 $P profiles/large-640x320-compile.toml --no-reference --out "$work/profile-large-compile"
+    step 150 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320-compile.toml --batch 8 --calls 2 --out "$work/bd-tiny-compile-b8.txt"
     step 60 env TWINS_RT_WARP_RECORDED_LAUNCH=0 python3 benchmarks/bench_ops.py --runs 20 --quick --groups corr,attention \
       --backends warp --out "$work/ops-plain-launch"
     step 60 env TWINS_RT_PAIRWISE_FORWARD=simt python3 benchmarks/bench_ops.py --runs 20 --quick --groups pairwise \
