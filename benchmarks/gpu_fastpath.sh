@@ -7,6 +7,7 @@
 #                                                   tuning, op benchmarks, sanitizers
 #   PART=3 bash benchmarks/gpu_fastpath.sh "$OUT"   training-step profile (issue 13), compile profile
 #   PART=4 bash benchmarks/gpu_fastpath.sh "$OUT"   one short call: pairwise ops, eager training step, compiled batch 8
+#   PART=s0 (BUDGET=450): one short lease: check, op tables, compiled Tiny batch 1
 #   PART=s1 / PART=s2 (background jobs like session, BUDGET=760 each): one lease's half each:
 #                                                   s1 measures before code changes (correctness, capture,
 #                                                   op benchmarks, ncu, cuBLASDx, Tiny FPS, breakdown), s2
@@ -59,6 +60,11 @@ case "${PART:-1}" in
     step 90 python3 benchmarks/train_profile.py --backbone tiny --crop 512x256 --warmup 3 --measure 10 --batch-size 8 \
       --json "$work/train-profile-b8.json"
     step 330 $P profiles/tiny-640x320-compile.toml --no-reference --batch-sizes 8 --out "$work/profile-compile" ;;
+  s0)  # one short lease (~450 s of job): CUDA correctness of the kernels, the op tables (eager and
+      # CUDA-graph), compiled Tiny FPS at batch 1
+    step 80 python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
+    step 180 python3 benchmarks/bench_ops.py --runs 20 --out "$work/ops"
+    step 240 $P profiles/tiny-640x320-compile.toml --no-reference --out "$work/profile-compile" ;;
   s1)  # the first of two leases: what session 4 built, measured before anything changes
     step 90 python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
     step 60 python3 benchmarks/capture_probe.py --out "$work/capture_probe.json" --profiles profiles/tiny-640x320.toml
@@ -102,6 +108,6 @@ case "${PART:-1}" in
     step 60 compute-sanitizer --tool memcheck --error-exitcode 3 python3 benchmarks/sanitize_warp.py > "$work/memcheck.txt" 2>&1
     racecheck 60
     tail -5 "$work/memcheck.txt" ;;
-  *) echo "gpu_fastpath.sh: PART must be 1, 2, 3, 4, s1, s2 or session, got ${PART}" >&2; exit 2 ;;
+  *) echo "gpu_fastpath.sh: PART must be 1, 2, 3, 4, s0, s1, s2 or session, got ${PART}" >&2; exit 2 ;;
 esac
 finish
