@@ -63,7 +63,7 @@ case "${PART:-1}" in
   s0)  # one short lease (~450 s of job): CUDA correctness of the kernels, the op tables (eager and
       # CUDA-graph), compiled Tiny FPS at batch 1
     step 80 python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
-    step 180 python3 benchmarks/bench_ops.py --runs 20 --out "$work/ops"
+    step 180 python3 benchmarks/bench_ops.py --runs 20 --backends warp --out "$work/ops"
     step 240 $P profiles/tiny-640x320-compile.toml --no-reference --out "$work/profile-compile" ;;
   s1)  # the first of two leases: what session 4 built, measured before anything changes
     step 90 python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
