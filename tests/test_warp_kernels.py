@@ -205,3 +205,35 @@ def test_warp_float16_matrix_on_the_cpu(monkeypatch):
     assert len(results) >= 20
     failed = [f"{r.op}/{r.case}: {r.message or r.worst_rel}" for r in results if not r.passed]
     assert not failed, failed
+
+
+@pytest.mark.parametrize("row_max", [1024, 8])
+def test_fused_stereo_backward_row_tiles_and_atomic_fallback(monkeypatch, row_max):
+    """The stereo fused lookup's backward: a block per target row (``fused_tile.grad_rows``) up
+    to ``ROW_TILE_MAX`` positions, global atomics (``fused.grad_pooled``) above; both match the
+    reference's gradients, with NaN / huge coordinates and 5 levels (one launch for all)."""
+    import torch
+
+    from twins_rt import ops
+    from twins_rt.ops import _warp_runtime as rt
+    from twins_rt.ops.corr_lookup_fused import warp as impl
+
+    monkeypatch.setattr(impl, "ROW_TILE_MAX", row_max)
+    taken = []
+    for name in ("launch", "launch_tiled"):
+        real = getattr(rt, name)
+        monkeypatch.setattr(rt, name, lambda k, *a, _real=real, **kw: taken.append(k.key) or _real(k, *a, **kw))
+    gen = torch.Generator().manual_seed(5)
+    b, c, h, w, levels, radius = 2, 6, 3, 37, 5, 2
+    f1, f2 = (torch.randn((b, c, h, w), generator=gen, dtype=torch.float64) for _ in range(2))
+    x = torch.rand((b, 1, h, w), generator=gen, dtype=torch.float64) * (w + 8) - 4
+    x[0, 0, 0, 3], x[1, 0, 2, 5], x[1, 0, 0, 0] = float("nan"), 1e30, -3e9
+    grads = {}
+    for backend in ("warp", "torch"):
+        leaves = [f1.clone().requires_grad_(), f2.clone().requires_grad_()]
+        out = ops.corr_lookup_fused(*leaves, x, levels, radius, mode="stereo", backend=backend)
+        grads[backend] = torch.autograd.grad(out, leaves, torch.ones_like(out))
+    assert ("grad_rows" in taken) == (w <= row_max) and ("grad_pooled" in taken) == (w > row_max)
+    for got, want in zip(grads["warp"], grads["torch"]):
+        assert torch.isfinite(got).all()
+        torch.testing.assert_close(got, want)

@@ -46,7 +46,7 @@ TILE_BLOCK_DIM = 128
 
 # Kernel modules with tile kernels: their module option ``block_dim`` is TILE_BLOCK_DIM, so
 # their plain launches (e.g. ``rowstats``) share the tile kernels' variant (one build, not two).
-TILED_MODULES = frozenset({"gemm", "linear_attention", "pairwise_tile"})
+TILED_MODULES = frozenset({"fused_tile", "gemm", "linear_attention", "pairwise_tile"})
 DEFAULT_BLOCK_DIM = 256  # Warp's own module default
 
 

@@ -2,9 +2,12 @@
 
 Stereo takes the level-0 ``f2`` alone and pools inside its kernels (``POOLS_IN_KERNEL``, from
 the registry's ``pooled_fused_modes``: the public function passes ``(f1, coords, f2)`` and
-``num_levels``): ``stereo_dots_pooled`` fills ``D`` for every level in one launch, and ``grad_pooled`` writes ``g_f1`` and scatters ``g_f2``
-(level 0) in one launch, so no pooled copy of ``f2``, no pooling launch and no per-level
-gradient buffer exist. Flow keeps the pooled levels as inputs (a level-``l`` flow tap would
+``num_levels``): ``stereo_dots_pooled`` fills ``D`` for every level in one launch; backward
+is ``stereo_interp_bwd`` then one ``fused_tile.grad_rows`` launch (a block per target row
+reduces that row's ``g_f2`` in shared memory and stores it once, no global atomics; each
+thread writes its pixels' ``g_f1``), or ``fused.grad_pooled`` (global atomics) for rows
+wider than ``ROW_TILE_MAX``. So no pooled copy of ``f2``, no pooling launch and no
+per-level gradient buffer exist. Flow keeps the pooled levels as inputs (a level-``l`` flow tap would
 sum ``4**l`` features). Otherwise as follows.
 
 Forward, two passes: ``*_dots`` fills ``D`` (the ``2r+2`` / ``(2r+2)**2`` dot products per
@@ -27,6 +30,10 @@ from twins_rt.ops._registry import BACKENDS
 from twins_rt.ops.corr_volume.reference import check_channels
 
 _GROUP = 4
+
+# widest level-0 target row whose stereo g_f2 one block reduces (kernels/warp/fused_tile.py's WMAX;
+# a module-level name, so tests can force the atomic fallback)
+ROW_TILE_MAX = 1024
 
 # modes whose kernels pool f2 themselves (see the module docstring; the registry row says so)
 POOLS_IN_KERNEL = frozenset(BACKENDS["warp"].pooled_fused_modes)
@@ -115,11 +122,18 @@ def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels
                                     rt.acc(f1.dtype, 1.0 / math.sqrt(c))], f1.device)
     gf1 = torch.empty_like(f1)
     if num_levels is not None:
-        g2p = torch.zeros(levels[0].shape, device=f1.device, dtype=acc_dt)
-        rt.launch(k.grad_pooled, f1.shape, [rt.arr(f1), rt.arr(coords), rt.arr(gdots), rt.arr(levels[0]), rt.arr(g2p),
-                                            rt.arr(gf1), radius, nl_all, rt.acc(f1.dtype, 1.0)], f1.device)
-        return (gf1 if needs_grad[0] else None, None,
-                (g2p.to(f1.dtype) if g2p.dtype != f1.dtype else g2p) if needs_grad[2] else None)
+        f2 = levels[0]
+        args = [rt.arr(f1), rt.arr(coords), rt.arr(gdots), rt.arr(f2)]
+        if f2.shape[3] <= ROW_TILE_MAX:  # a block per target row, g_f2 stored once in the I/O dtype
+            g2p = torch.empty_like(f2)
+            rt.launch_tiled(rt.kernels("fused_tile").grad_rows, (b, c, h),
+                            [*args, rt.arr(g2p), rt.arr(gf1), radius, nl_all, rt.acc(f1.dtype, 1.0)], f1.device)
+        else:  # wider rows: global atomics into an accumulator-dtype buffer
+            g2p = torch.zeros(f2.shape, device=f1.device, dtype=acc_dt)
+            rt.launch(k.grad_pooled, f1.shape, [*args, rt.arr(g2p), rt.arr(gf1), radius, nl_all,
+                                                rt.acc(f1.dtype, 1.0)], f1.device)
+            g2p = g2p.to(f1.dtype) if g2p.dtype != f1.dtype else g2p
+        return gf1 if needs_grad[0] else None, None, g2p if needs_grad[2] else None
     g2 = [torch.zeros(v.shape, device=v.device, dtype=acc_dt) for v in levels]  # (separate: outputs of a custom op may not alias)
     for l0, group in _groups(levels):
         nl = min(_GROUP, len(levels) - l0)
