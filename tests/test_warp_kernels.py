@@ -237,3 +237,25 @@ def test_fused_stereo_backward_row_tiles_and_atomic_fallback(monkeypatch, row_ma
     for got, want in zip(grads["warp"], grads["torch"]):
         assert torch.isfinite(got).all()
         torch.testing.assert_close(got, want)
+
+
+def test_tile_kernels_with_cooperative_cpu_lanes(monkeypatch):
+    """The tile kernels' lane logic as CUDA runs it: with ``wp.config.enable_cpu_blocks`` Warp's
+    CPU backend runs 8 cooperative lanes per block (fibers) instead of one, so per-lane work
+    splits, partial last passes and every thread reaching the cooperative calls
+    (``tile_scatter_add``, ``tile_matmul``) are exercised here. Every case of the ops with
+    tiled Warp kernels passes against the reference, forward and every gradient."""
+    import torch
+    import warp as wp
+
+    from twins_rt import verify
+    from twins_rt.ops import _warp_runtime as rt
+
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+    monkeypatch.setattr(rt, "CPU_TILE_BLOCK_DIM", 8)
+    tiled = ("corr_volume", "corr_lookup_fused", "linear_attention", "pairwise_sqdiff_linear")
+    results = [verify.compare(case, "warp", device="cpu", dtype=torch.float32)
+               for case in verify.cases("test") if case.op in tiled]
+    assert len(results) == 20
+    failed = [f"{r.op}/{r.case}: {r.message or r.worst_rel}" for r in results if not r.passed]
+    assert not failed, failed

@@ -43,6 +43,9 @@ from twins_rt._kernel_loader import warp_module
 
 # Threads per block of tiled kernels on CUDA (tile ops run serially on the CPU).
 TILE_BLOCK_DIM = 128
+# Lanes per block of a tiled launch on the CPU: Warp runs one unless ``wp.config.enable_cpu_blocks``
+# is on (cooperative fibers); tests raise both to run the CUDA lane logic of tile kernels here.
+CPU_TILE_BLOCK_DIM = 1
 
 # Kernel modules with tile kernels: their module option ``block_dim`` is TILE_BLOCK_DIM, so
 # their plain launches (e.g. ``rowstats``) share the tile kernels' variant (one build, not two).
@@ -252,7 +255,7 @@ def launch_tiled(kernel: wp.Kernel, dim: Sequence[int], inputs: Sequence[Any], d
         _bundle_load(kernel, wdev)
     if len(dim) > 3:
         raise ValueError(f"a tiled launch takes a grid of at most 3 dimensions, got {tuple(dim)}")
-    block_dim = TILE_BLOCK_DIM if wdev.is_cuda else 1
+    block_dim = TILE_BLOCK_DIM if wdev.is_cuda else CPU_TILE_BLOCK_DIM
     _launch(kernel, (*(int(d) for d in dim), block_dim), inputs, wdev, _stream(device), block_dim)
 
 
