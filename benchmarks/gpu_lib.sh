@@ -70,11 +70,12 @@ correctness() {
 racecheck() {
   compute-sanitizer --version > "$work/sanitizer-version.txt" 2>&1
   step "$1" compute-sanitizer --tool racecheck --error-exitcode 3 python3 benchmarks/sanitize_warp.py > "$work/racecheck.txt" 2>&1
-  if [ "$last_rc" -ne 0 ] && [ "$last_rc" -ne 3 ]; then
+  # a crash of the tool (signal exit >= 128; not 124 / 137, the step's own timeout), not a finding (3)
+  if [ "$last_rc" -ge 128 ] && [ "$last_rc" -ne 137 ]; then
     step "$1" compute-sanitizer --tool racecheck --error-exitcode 3 --kernel-name kns=cuda_kernel_ \
       python3 benchmarks/sanitize_warp.py > "$work/racecheck-warp.txt" 2>&1
   fi
-  tail -n 4 "$work"/racecheck*.txt
+  grep -h "SUMMARY\|hazard\|rc=" "$work"/racecheck*.txt | tail -n 6
 }
 
 # finish: wait for train_bg, archive, show what came out

@@ -256,6 +256,6 @@ def test_tile_kernels_with_cooperative_cpu_lanes(monkeypatch):
     tiled = ("corr_volume", "corr_lookup_fused", "linear_attention", "pairwise_sqdiff_linear")
     results = [verify.compare(case, "warp", device="cpu", dtype=torch.float32)
                for case in verify.cases("test") if case.op in tiled]
-    assert len(results) == 20
+    assert len(results) == 22
     failed = [f"{r.op}/{r.case}: {r.message or r.worst_rel}" for r in results if not r.passed]
     assert not failed, failed

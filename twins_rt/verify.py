@@ -186,6 +186,7 @@ def cases(size: str = "test") -> list[Case]:
         _lookup_case("flow", 1, 6, 9, 3, 4), _lookup_case("flow", 2, 8, 8, 2, 2),
         _fused_case("stereo", 2, 8, 3, 13, 3, 4), _fused_case("stereo", 1, 5, 4, 7, 1, 0),
         _fused_case("stereo", 2, 33, 5, 17, 3, 1), _fused_case("stereo", 1, 4, 2, 37, 5, 2),
+        _fused_case("stereo", 1, 3, 2, 203, 3, 4), _fused_case("stereo", 1, 2, 1, 1100, 2, 1),
         _fused_case("flow", 2, 4, 5, 7, 1, 0),
         _fused_case("flow", 1, 8, 6, 9, 3, 4), _fused_case("flow", 2, 5, 8, 8, 2, 2),
         _attention_case((1,), 7, 5, 3, 4), _attention_case((2,), 33, 17, 8, 8),

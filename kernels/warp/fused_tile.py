@@ -3,9 +3,11 @@
 ``grad_rows``: one block per ``(b, c, h)`` target row (launch ``(B, C, H)`` x block). The
 block's threads take the row's pixels ``w`` in turn (stride ``block_dim``); each pixel spreads
 ``gD * f1 / 2**l`` of every level-``l`` tap to the ``2**l`` level-0 positions the tap pools.
-Those positions all lie in ``lo .. lo + (n+1)*S`` (``lo = floor(x) - (r+1)*S``, ``S =
-2**(L-1)``, ``n = 2r+2``): a tap of level ``l`` covers ``[(floor(x/2**l) - r + t) * 2**l,
-+ 2**l)`` and ``x/2**l - 1 < floor(x/2**l) <= x/2**l``. So each pixel walks that window once,
+Those positions all lie in ``lo + 1 .. lo + (n+1)*S - 1`` (``lo = floor(x) - (r+1)*S``,
+``S = 2**(L-1)``, ``n = 2r+2``): a tap of level ``l`` covers ``[(floor(x/2**l) - r + t) *
+2**l, + 2**l)`` and ``floor(x/2**l) * 2**l`` lies in ``[floor(x) - 2**l + 1, floor(x)]``, so
+level ``l``'s taps span ``[floor(x) - (r+1)*2**l + 1, floor(x) + (r+2)*2**l - 1]``. So each
+pixel walks that window (``(n+1)*S - 1`` positions) once,
 sums the coefficient ``c(p)`` of position ``p`` over the levels and
 
 - adds ``c(p) * f1`` to the row's gradient, a ``WMAX``-wide shared-memory tile
@@ -30,7 +32,8 @@ from twins_rt._kernel_loader import warp_module
 _c = warp_module("common")
 _f = warp_module("fused")
 
-WMAX = wp.constant(1024)  # widest target row (level 0) a block holds: 4 KB of float32
+WMAX = wp.constant(1024)  # widest target row (level 0) a block holds: 4 KB of float32 (the launcher
+# checks rows against this value before it launches)
 
 
 @wp.kernel(enable_backward=False)
@@ -44,7 +47,7 @@ def grad_rows(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), gdots: w
     w2 = f2.shape[3]
     far = w2 + radius + 4
     big = _f._span(nl - 1)
-    count = (n + 1) * big + 1
+    count = (n + 1) * big - 1
     row = wp.tile_zeros(shape=WMAX, dtype=type(s0), storage="shared")
     for it in range((width + threads - 1) // threads):  # the same trip counts in every thread
         w = it * threads + lane
@@ -52,7 +55,7 @@ def grad_rows(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), gdots: w
         wc = wp.min(w, width - 1)
         f1v = type(s0)(f1[b, c, h, wc])
         x = type(s0)(coords[b, 0, h, wc])
-        lo = _c.floor_clamped(x, far) - (radius + 1) * big
+        lo = _c.floor_clamped(x, far) - (radius + 1) * big + 1  # the window's first position
         acc = type(s0)(0.0)
         for k in range(count):
             p = lo + k

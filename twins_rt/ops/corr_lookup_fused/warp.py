@@ -6,7 +6,7 @@ the registry's ``pooled_fused_modes``: the public function passes ``(f1, coords,
 is ``stereo_interp_bwd`` then one ``fused_tile.grad_rows`` launch (a block per target row
 reduces that row's ``g_f2`` in shared memory and stores it once, no global atomics; each
 thread writes its pixels' ``g_f1``), or ``fused.grad_pooled`` (global atomics) for rows
-wider than ``ROW_TILE_MAX``. So no pooled copy of ``f2``, no pooling launch and no
+wider than the row tile (``WMAX``, 1024). So no pooled copy of ``f2``, no pooling launch and no
 per-level gradient buffer exist. Flow keeps the pooled levels as inputs (a level-``l`` flow tap would
 sum ``4**l`` features). Otherwise as follows.
 
@@ -31,9 +31,9 @@ from twins_rt.ops.corr_volume.reference import check_channels
 
 _GROUP = 4
 
-# widest level-0 target row whose stereo g_f2 one block reduces (kernels/warp/fused_tile.py's WMAX;
-# a module-level name, so tests can force the atomic fallback)
-ROW_TILE_MAX = 1024
+# widest level-0 target row whose stereo g_f2 one block reduces: None = kernels/warp/fused_tile.py's
+# WMAX (its shared tile); tests set a smaller value to force the atomic fallback
+ROW_TILE_MAX: int | None = None
 
 # modes whose kernels pool f2 themselves (see the module docstring; the registry row says so)
 POOLS_IN_KERNEL = frozenset(BACKENDS["warp"].pooled_fused_modes)
@@ -61,7 +61,7 @@ def _num_levels(levels: tuple[torch.Tensor, ...], num_levels: int | None, mode: 
     ``(f2,)``), else ``len(levels)``."""
     if num_levels is None:
         return len(levels)
-    if mode not in POOLS_IN_KERNEL or len(levels) != 1:
+    if mode != "stereo" or mode not in POOLS_IN_KERNEL or len(levels) != 1:  # the kernels are stereo's
         raise ValueError(f"num_levels is for the level-0 f2 alone in modes {sorted(POOLS_IN_KERNEL)}, "
                          f"got mode {mode!r} with {len(levels)} target tensors")
     return num_levels
@@ -124,9 +124,11 @@ def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels
     if num_levels is not None:
         f2 = levels[0]
         args = [rt.arr(f1), rt.arr(coords), rt.arr(gdots), rt.arr(f2)]
-        if f2.shape[3] <= ROW_TILE_MAX:  # a block per target row, g_f2 stored once in the I/O dtype
+        kt = rt.kernels("fused_tile")
+        row_max = kt.WMAX if ROW_TILE_MAX is None else min(ROW_TILE_MAX, kt.WMAX)
+        if f2.shape[3] <= row_max:  # a block per target row, g_f2 stored once in the I/O dtype
             g2p = torch.empty_like(f2)
-            rt.launch_tiled(rt.kernels("fused_tile").grad_rows, (b, c, h),
+            rt.launch_tiled(kt.grad_rows, (b, c, h),
                             [*args, rt.arr(g2p), rt.arr(gf1), radius, nl_all, rt.acc(f1.dtype, 1.0)], f1.device)
         else:  # wider rows: global atomics into an accumulator-dtype buffer
             g2p = torch.zeros(f2.shape, device=f1.device, dtype=acc_dt)

@@ -23,6 +23,8 @@ def linear_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, eps: 
         eps: added to the normaliser, ``> 0``.
 
     Returns ``(B, N, E)`` (or ``(B, H, N, E)``); gradients flow to ``q``, ``k`` and ``v``.
+    The Warp backend saves the output for its backward (as ``torch.sigmoid`` or ``torch.exp``
+    do): modifying it in place before ``backward`` raises autograd's in-place error there.
     """
     _checks.tensor("q", q, ndim=(3, 4))
     _checks.tensor("k", k, ndim=q.dim())
