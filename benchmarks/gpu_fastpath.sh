@@ -75,13 +75,13 @@ case "${PART:-1}" in
     step 100 $P profiles/tiny-640x320.toml --out "$work/profile-tiny"
     step 40 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320.toml --calls 3 --out "$work/bd-tiny-fp16.txt"
     step 120 "${MATHDX_ENV[@]}" python3 benchmarks/bench_ops.py --runs 20 --quick --backends warp --out "$work/ops-mathdx" ;;
-  s2)  # the second lease: compiled FPS, backbones, tune, sanitizers
+  s2)  # the second lease: compiled FPS, backbones, breakdowns, sanitizers, tune (BUDGET cuts from the end)
     step 90 python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
     step 330 $P profiles/tiny-640x320-compile.toml --no-reference --batch-sizes 8 --out "$work/profile-compile"
-    step 200 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320-compile.toml --calls 3 --out "$work/bd-tiny-compile.txt"
-    step 200 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320-compile.toml --batch 8 --calls 2 --out "$work/bd-tiny-compile-b8.txt"
-    step 300 $P profiles/large-640x320-compile.toml --no-reference --out "$work/profile-large-compile"
+    step 240 $P profiles/large-640x320-compile.toml --no-reference --out "$work/profile-large-compile"
     step 70 $P --backbones tiny,small,base,large --precision fp16 --cuda-graph --no-reference --out "$work/backbones-fp16-graph"
+    step 120 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320-compile.toml --calls 3 --out "$work/bd-tiny-compile.txt"
+    step 120 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320-compile.toml --batch 8 --calls 2 --out "$work/bd-tiny-compile-b8.txt"
     step 60 compute-sanitizer --tool memcheck --error-exitcode 3 python3 benchmarks/sanitize_warp.py > "$work/memcheck.txt" 2>&1
     racecheck 60
     step 150 python3 -m twins_rt tune profiles/tiny-640x320.toml --passes 1 --runs 10 --out "$work/tune" ;;
