@@ -7,7 +7,7 @@
 #                                                   tuning, op benchmarks, sanitizers
 #   PART=3 bash benchmarks/gpu_fastpath.sh "$OUT"   training-step profile (issue 13), compile profile
 #   PART=4 bash benchmarks/gpu_fastpath.sh "$OUT"   one short call: pairwise ops, eager training step, compiled batch 8
-#   PART=s0 (BUDGET=450): one short lease: check, op tables, compiled Tiny batch 1
+#   PART=s0 (BUDGET=200-600): one short lease: check, quick then full op tables, compiled Tiny batch 1
 #   PART=s1 / PART=s2 (background jobs like session, BUDGET=760 each): one lease's half each:
 #                                                   s1 measures before code changes (correctness, capture,
 #                                                   op benchmarks, ncu, cuBLASDx, Tiny FPS, breakdown), s2
@@ -63,6 +63,7 @@ case "${PART:-1}" in
   s0)  # one short lease (~450 s of job): CUDA correctness of the kernels, the op tables (eager and
       # CUDA-graph), compiled Tiny FPS at batch 1
     step 80 python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
+    step 100 python3 benchmarks/bench_ops.py --runs 20 --quick --backends warp --out "$work/ops-quick"
     step 180 python3 benchmarks/bench_ops.py --runs 20 --backends warp --out "$work/ops"
     step 240 $P profiles/tiny-640x320-compile.toml --no-reference --out "$work/profile-compile" ;;
   s1)  # the first of two leases: what session 4 built, measured before anything changes
