@@ -6,8 +6,10 @@ products at the ``n = 2r+2`` integer positions ``x0-r .. x0+r+1`` (flow: ``n x n
 are held in a buffer ``D`` (stereo ``(B, L*n, H, W)``, flow ``(B, L*n*n, H, W)``, O(output)
 memory), ``D = <f1, f2_l[pos]> / sqrt(C)``, 0 outside the level.
 
-- ``*_dots``: thread per D entry of a group of up to four levels, loop over C (f1 reads
-  coalesced over w), launch ``(B, nl*n[*n], H, W)``.
+- ``*_dots``: thread per four consecutive D entries (taps of one row of a level; register
+  blocking: ``f1`` read once per channel for four taps, the taps' target features contiguous),
+  loop over C (f1 reads coalesced over w); flow per group of up to four levels, launch
+  ``(B, nl*n*ceil(n/4), H, W)``; stereo every level at once, ``(B, L*ceil(n/4), H, W)``.
 - ``*_interp``: thread per output ``(b, channel, h, w)``; linear / bilinear in D.
 - ``*_interp_bwd``: thread per D entry gathering the (<= 2 / 4) outputs that read it:
   ``gD``, times ``gscale`` (the launcher's ``1/sqrt(C)``), deterministic.
@@ -42,15 +44,6 @@ _c = warp_module("common")
 
 
 @wp.func
-def _dot(f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), b: int, h: int, w: int, y: int, x: int, s: Any):
-    acc = type(s)(0.0)
-    if x >= 0 and x < f2.shape[3] and y >= 0 and y < f2.shape[2]:
-        for c in range(f1.shape[1]):
-            acc += type(s)(f1[b, c, h, w]) * type(s)(f2[b, c, y, x])
-    return acc * s
-
-
-@wp.func
 def _level_scale(s0: Any, l: int):
     s = s0
     for _ in range(l):
@@ -58,53 +51,89 @@ def _level_scale(s0: Any, l: int):
     return s
 
 
-@wp.kernel(enable_backward=False)
-def stereo_dots(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f0: wp.array4d(dtype=Any),
-                fa: wp.array4d(dtype=Any), fb: wp.array4d(dtype=Any), fc: wp.array4d(dtype=Any),
-                dots: wp.array4d(dtype=Any), radius: int, ch0: int, s0: Any, cscale: Any):
-    """dots[b, ch0 + l*n + t, h, w] = <f1, f2_l[b,:,h,x0-r+t]> * cscale (l within the group)."""
-    b, ch, h, w = wp.tid()
-    n = 2 * radius + 2
-    l = ch // n
-    t = ch - l * n
-    x = type(s0)(coords[b, 0, h, w]) * _level_scale(s0, l)
-    xi = _c.floor_clamped(x, f0.shape[3] + radius + 4) - radius + t
-    val = type(s0)(0.0)
-    if l == 0:
-        val = _dot(f1, f0, b, h, w, h, xi, cscale)
-    elif l == 1:
-        val = _dot(f1, fa, b, h, w, h, xi, cscale)
-    elif l == 2:
-        val = _dot(f1, fb, b, h, w, h, xi, cscale)
-    else:
-        val = _dot(f1, fc, b, h, w, h, xi, cscale)
-    dots[b, ch0 + ch, h, w] = dots.dtype(val)
+@wp.func
+def _dots4(f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), dots: wp.array4d(dtype=Any), b: int, h: int,
+           w: int, y: int, x: int, span: int, nvalid: int, ch: int, s: Any):
+    """``dots[b, ch + j, h, w] = <f1[b,:,h,w], mean(f2[b,:,y, (x+j)*span .. +span])> * s`` for the
+    ``nvalid <= 4`` taps ``j`` (0 outside level ``W // span`` or row ``y``). Register blocking:
+    ``f1`` is read once per channel for four taps; each tap's ``span`` features are contiguous."""
+    wl = f2.shape[3] // span
+    # every accumulator its own initial value: names bound to one variable would share
+    # the loop-carried updates of Warp's dynamic loops
+    zero = type(s)(0.0)
+    a0 = type(s)(0.0)
+    a1 = type(s)(0.0)
+    a2 = type(s)(0.0)
+    a3 = type(s)(0.0)
+    m0 = type(s)(0.0)
+    m1 = type(s)(0.0)
+    m2 = type(s)(0.0)
+    m3 = type(s)(0.0)
+    if x >= 0 and x < wl:
+        m0 = type(s)(1.0)
+    if x + 1 >= 0 and x + 1 < wl and nvalid > 1:
+        m1 = type(s)(1.0)
+    if x + 2 >= 0 and x + 2 < wl and nvalid > 2:
+        m2 = type(s)(1.0)
+    if x + 3 >= 0 and x + 3 < wl and nvalid > 3:
+        m3 = type(s)(1.0)
+    if y >= 0 and y < f2.shape[2] and (m0 + m1 + m2 + m3) > zero:
+        # clamped positions keep every read in bounds; their mask is 0
+        p0 = wp.clamp(x, 0, wl - 1) * span
+        p1 = wp.clamp(x + 1, 0, wl - 1) * span
+        p2 = wp.clamp(x + 2, 0, wl - 1) * span
+        p3 = wp.clamp(x + 3, 0, wl - 1) * span
+        for c in range(f1.shape[1]):
+            f = type(s)(f1[b, c, h, w])
+            t0 = type(s)(0.0)
+            t1 = type(s)(0.0)
+            t2 = type(s)(0.0)
+            t3 = type(s)(0.0)
+            for k in range(span):
+                t0 += type(s)(f2[b, c, y, p0 + k])
+                t1 += type(s)(f2[b, c, y, p1 + k])
+                t2 += type(s)(f2[b, c, y, p2 + k])
+                t3 += type(s)(f2[b, c, y, p3 + k])
+            a0 += f * t0
+            a1 += f * t1
+            a2 += f * t2
+            a3 += f * t3
+    scale = s / type(s)(span)
+    dots[b, ch, h, w] = dots.dtype(a0 * m0 * scale)
+    if nvalid > 1:
+        dots[b, ch + 1, h, w] = dots.dtype(a1 * m1 * scale)
+    if nvalid > 2:
+        dots[b, ch + 2, h, w] = dots.dtype(a2 * m2 * scale)
+    if nvalid > 3:
+        dots[b, ch + 3, h, w] = dots.dtype(a3 * m3 * scale)
 
 
 @wp.kernel(enable_backward=False)
 def flow_dots(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f0: wp.array4d(dtype=Any),
               fa: wp.array4d(dtype=Any), fb: wp.array4d(dtype=Any), fc: wp.array4d(dtype=Any),
               dots: wp.array4d(dtype=Any), radius: int, ch0: int, s0: Any, cscale: Any):
-    """dots[b, ch0 + (l*n + ty)*n + tx, h, w] at (y0-r+ty, x0-r+tx) of level l."""
+    """dots[b, ch0 + (l*n + ty)*n + tx, h, w] at (y0-r+ty, x0-r+tx) of (pooled) level l, four
+    taps ``tx = 4q .. 4q+3`` of a row per thread: launch ``(B, nl*n*nq, H, W)``, ``nq = ceil(n/4)``."""
     b, ch, h, w = wp.tid()
     n = 2 * radius + 2
-    l = ch // (n * n)
-    rem = ch - l * n * n
-    ty = rem // n
-    tx = rem - ty * n
+    nq = (n + 3) // 4
+    l = ch // (n * nq)
+    rem = ch - l * n * nq
+    ty = rem // nq
+    tx = (rem - ty * nq) * 4
     s = _level_scale(s0, l)
     xi = _c.floor_clamped(type(s0)(coords[b, 0, h, w]) * s, f0.shape[3] + radius + 4) - radius + tx
     yi = _c.floor_clamped(type(s0)(coords[b, 1, h, w]) * s, f0.shape[2] + radius + 4) - radius + ty
-    val = type(s0)(0.0)
+    nvalid = wp.min(4, n - tx)
+    out = ch0 + (l * n + ty) * n + tx
     if l == 0:
-        val = _dot(f1, f0, b, h, w, yi, xi, cscale)
+        _dots4(f1, f0, dots, b, h, w, yi, xi, 1, nvalid, out, cscale)
     elif l == 1:
-        val = _dot(f1, fa, b, h, w, yi, xi, cscale)
+        _dots4(f1, fa, dots, b, h, w, yi, xi, 1, nvalid, out, cscale)
     elif l == 2:
-        val = _dot(f1, fb, b, h, w, yi, xi, cscale)
+        _dots4(f1, fb, dots, b, h, w, yi, xi, 1, nvalid, out, cscale)
     else:
-        val = _dot(f1, fc, b, h, w, yi, xi, cscale)
-    dots[b, ch0 + ch, h, w] = dots.dtype(val)
+        _dots4(f1, fc, dots, b, h, w, yi, xi, 1, nvalid, out, cscale)
 
 
 @wp.func
@@ -116,33 +145,19 @@ def _span(l: int):
     return span
 
 
-@wp.func
-def _pooled_dot(f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), b: int, h: int, w: int, xl: int, span: int,
-                s: Any):
-    """``<f1[b,:,h,w], mean(f2[b,:,h,xl*span .. xl*span+span-1])> * s``, 0 outside level ``W0 // span``."""
-    acc = type(s)(0.0)
-    if xl >= 0 and xl < f2.shape[3] // span:
-        x0 = xl * span
-        for c in range(f1.shape[1]):
-            t = type(s)(0.0)
-            for j in range(span):
-                t += type(s)(f2[b, c, h, x0 + j])
-            acc += type(s)(f1[b, c, h, w]) * t
-        acc = acc / type(s)(span)
-    return acc * s
-
-
 @wp.kernel(enable_backward=False)
 def stereo_dots_pooled(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any),
                        dots: wp.array4d(dtype=Any), radius: int, s0: Any, cscale: Any):
-    """dots[b, l*n + t, h, w] = <f1, pool_l(f2)[b,:,h,x0-r+t]> * cscale for every level at once."""
+    """dots[b, l*n + t, h, w] = <f1, pool_l(f2)[b,:,h,x0-r+t]> * cscale for every level at once,
+    four taps ``t = 4q .. 4q+3`` per thread: launch ``(B, L*nq, H, W)``, ``nq = ceil(n/4)``."""
     b, ch, h, w = wp.tid()
     n = 2 * radius + 2
-    l = ch // n
-    t = ch - l * n
+    nq = (n + 3) // 4
+    l = ch // nq
+    t = (ch - l * nq) * 4
     x = type(s0)(coords[b, 0, h, w]) * _level_scale(s0, l)
     xi = _c.floor_clamped(x, f2.shape[3] + radius + 4) - radius + t
-    dots[b, ch, h, w] = dots.dtype(_pooled_dot(f1, f2, b, h, w, xi, _span(l), cscale))
+    _dots4(f1, f2, dots, b, h, w, h, xi, _span(l), wp.min(4, n - t), l * n + t, cscale)
 
 
 @wp.kernel(enable_backward=False)
@@ -342,8 +357,7 @@ _c.overload_all(stereo_dots_pooled, lambda io, acc: {"f1": wp.array4d(dtype=io),
 _c.overload_all(grad_pooled, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
                                               "gdots": wp.array4d(dtype=acc), "f2": wp.array4d(dtype=io),
                                               "g2": wp.array4d(dtype=acc), "gf1": wp.array4d(dtype=io), "s0": acc})
-for _k in (stereo_dots, flow_dots):
-    _c.overload_all(_k, _dots_types)
+_c.overload_all(flow_dots, _dots_types)
 for _k in (stereo_interp, flow_interp):
     _c.overload_all(_k, lambda io, acc: {k: v for k, v in _interp_types(io, acc).items()
                                          if k not in ("grad", "gdots", "gscale")})

@@ -76,14 +76,16 @@ def _dots(f1: torch.Tensor, coords: torch.Tensor, levels: tuple[torch.Tensor, ..
     dots = torch.empty((b, nl_all * taps, h, w), device=f1.device, dtype=rt.acc_dtype(f1.dtype))
     cscale = rt.acc(f1.dtype, 1.0 / math.sqrt(c))
     fa, ca, da = rt.arr(f1), rt.arr(coords), rt.arr(dots)
+    quads = (2 * radius + 2 + 3) // 4  # four taps of a row per thread
     if num_levels is not None:
-        rt.launch(k.stereo_dots_pooled, dots.shape, [fa, ca, rt.arr(levels[0]), da, radius, rt.acc(f1.dtype, 1.0),
-                                                      cscale], f1.device)
+        rt.launch(k.stereo_dots_pooled, (b, nl_all * quads, h, w),
+                  [fa, ca, rt.arr(levels[0]), da, radius, rt.acc(f1.dtype, 1.0), cscale], f1.device)
         return dots
-    kernel = k.stereo_dots if mode == "stereo" else k.flow_dots
+    if mode != "flow":
+        raise ValueError(f"stereo takes the level-0 f2 and num_levels (the kernels pool), got {len(levels)} levels")
     for l0, group in _groups(levels):
         nl = min(_GROUP, len(levels) - l0)
-        rt.launch(kernel, (b, nl * taps, h, w),
+        rt.launch(k.flow_dots, (b, nl * (2 * radius + 2) * quads, h, w),
                   [fa, ca, *[rt.arr(g) for g in group], da, radius, l0 * taps, rt.acc(f1.dtype, 2.0 ** -l0), cscale],
                   f1.device)
     return dots
