@@ -163,6 +163,9 @@ def test_auto_priority_on_cuda_follows_the_measurements():
     assert ops.select_backend("pairwise_sqdiff_linear", None, torch.device("cuda"), torch.float32, **big).name == "warp"
     assert ops.select_backend("pairwise_sqdiff_linear", None, torch.device("cuda"), torch.float32,
                               **small).name == "torch"
+    # without autograd the torch layer materialises in bounded row chunks: it stays the choice
+    assert ops.select_backend("pairwise_sqdiff_linear", None, torch.device("cuda"), torch.float32,
+                              **big, needs_grad=False).name == "torch"
     # bfloat16 is not a warp dtype: the lookups fall back to torch
     assert ops.select_backend("corr_lookup_fused", None, torch.device("cuda"), torch.bfloat16).name == "torch"
 
@@ -255,3 +258,33 @@ def test_dispatch_runs_the_reference_or_the_kernel_call_only():
     assert calls == ["kernel warp"]  # the kernel call is built for the chosen backend
     empty = torch.zeros(0)
     assert dispatch("pairwise_sqdiff", "opencl", **{**common, "kernel": lambda _chosen: empty}) is empty
+
+
+def test_pairwise_linear_torch_path_chunks_rows_without_autograd(monkeypatch):
+    """Over the materialisation budget and without autograd, the torch pairwise layer runs in
+    row chunks (each within the budget) and gives the whole-image result; with autograd it
+    materialises once and its gradients are the reference's."""
+    from twins_rt.ops.pairwise_sqdiff_linear import reference as pref
+
+    gen = torch.Generator().manual_seed(2)
+    preds = torch.randn((5, 2, 1, 7, 6), generator=gen, dtype=torch.float64)
+    weight = torch.randn((4, 10), generator=gen, dtype=torch.float64)
+    bias = torch.randn((4,), generator=gen, dtype=torch.float64)
+    want = pref.pairwise_sqdiff_linear(preds, weight, bias)
+    row_bytes = 10 * 2 * 6 * 8  # P*D channels of one image row, both images, float64
+    monkeypatch.setattr(_registry, "AUTO_MATERIALISE_BUDGET_BYTES", 3 * row_bytes)
+    shapes = []
+    real = pref.pairwise_sqdiff_linear
+    monkeypatch.setattr(pref, "pairwise_sqdiff_linear", lambda p, *a: shapes.append(p.shape[3]) or real(p, *a))
+    with torch.no_grad():
+        got = ops.pairwise_sqdiff_linear(preds, weight, bias, backend="torch")
+    assert shapes == [3, 3, 1]  # 7 rows in chunks of 3
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    shapes.clear()
+    w = weight.clone().requires_grad_()
+    out = ops.pairwise_sqdiff_linear(preds, w, bias, backend="torch")
+    assert shapes == [7]
+    (g,) = torch.autograd.grad(out.sum(), [w])
+    w2 = weight.clone().requires_grad_()
+    (g2,) = torch.autograd.grad(real(preds, w2, bias).sum(), [w2])
+    torch.testing.assert_close(g, g2)

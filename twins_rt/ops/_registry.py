@@ -201,12 +201,15 @@ _AUTO_PRIORITY: dict[str, dict[str, tuple[str, ...]]] = {
 }
 
 # Auto selection also keeps memory in check: the torch pairwise layer materialises the P*D
-# channels, so above this size auto takes the next backend (warp: no P*D tensor).
+# channels. Without autograd (inference) it does so in row chunks of at most this size
+# (twins_rt.ops.pairwise_sqdiff_linear), so it stays the choice at any size; with autograd
+# every chunk would be saved for backward, so above this size auto takes the next backend
+# (warp: no P*D tensor).
 AUTO_MATERIALISE_BUDGET_BYTES = 256 * 2**20
 
 
 def _auto_skip(op: str, backend: str, **inputs: object) -> str | None:
-    if op == "pairwise_sqdiff_linear" and backend == "torch" and "pixels" in inputs:
+    if op == "pairwise_sqdiff_linear" and backend == "torch" and "pixels" in inputs and inputs.get("needs_grad", True):
         k, d, pixels, itemsize = (int(inputs[n]) for n in ("k", "d", "pixels", "itemsize"))
         size = k * (k - 1) // 2 * d * pixels * itemsize
         if size > AUTO_MATERIALISE_BUDGET_BYTES:
