@@ -150,3 +150,52 @@ def test_threads_record_their_own_commands(monkeypatch, restore_recording) -> No
         t.join()
     assert not errors, errors[0]
     assert len(set(tables)) == 4 and id(rt._recorded()) not in tables
+
+
+# aten ops that launch no kernel (views, metadata, allocation without a fill)
+_NO_KERNEL = {"aten::view", "aten::reshape", "aten::detach", "aten::alias", "aten::as_strided", "aten::_reshape_alias",
+              "aten::expand", "aten::t", "aten::unsqueeze", "aten::squeeze", "aten::contiguous", "aten::empty_like",
+              "aten::empty", "aten::empty_strided", "aten::new_empty", "aten::lift_fresh", "aten::result_type",
+              "aten::to", "aten::_to_copy", "aten::split", "aten::narrow", "aten::slice", "aten::select",
+              "aten::transpose", "aten::permute", "aten::resolve_conj", "aten::resolve_neg"}
+
+
+def _launches(fn) -> tuple[int, dict[str, int]]:
+    """(Warp launches, {aten op: count} of the ops that launch kernels) of one call of ``fn``."""
+    n = [0]
+    real = rt._launch
+
+    def spy(*a, **kw):
+        n[0] += 1
+        return real(*a, **kw)
+
+    rt._launch = spy
+    try:
+        with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+            fn()
+    finally:
+        rt._launch = real
+    return n[0], {e.key: e.count for e in prof.key_averages() if e.key.startswith("aten::") and e.key not in _NO_KERNEL}
+
+
+def test_fused_stereo_lookup_is_two_kernels_forward_and_four_with_backward():
+    """The launch structure of the Warp stereo fused lookup (issue 10's "one pass where the
+    reference makes several"): forward = dots + interp, backward = interp_bwd + grad_rows,
+    and no torch kernel in between (no pooling of f2, no zero fill, no scale, no cast)."""
+    gen = torch.Generator().manual_seed(0)
+    f1, f2 = (torch.randn((1, 16, 6, 24), generator=gen).requires_grad_() for _ in range(2))
+    x = torch.rand((1, 1, 6, 24), generator=gen) * 24
+    g = torch.randn((1, 27, 6, 24), generator=gen)
+
+    def fwd():
+        with torch.no_grad():
+            ops.corr_lookup_fused(f1, f2, x, 3, 4, mode="stereo", backend="warp")
+
+    def fwd_bwd():
+        out = ops.corr_lookup_fused(f1, f2, x, 3, 4, mode="stereo", backend="warp")
+        torch.autograd.grad(out, [f1, f2], g)
+
+    fwd_bwd()  # kernel modules loaded, launches recorded
+    assert _launches(fwd) == (2, {})
+    warp_n, torch_ops = _launches(fwd_bwd)
+    assert warp_n == 4 and not torch_ops, torch_ops
