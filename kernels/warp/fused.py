@@ -22,8 +22,10 @@ Stereo pools in the kernels (``stereo_dots_pooled``, ``grad_pooled``): they take
 ``f2`` alone. Level ``l``'s pooled feature at ``x`` is the mean of ``f2`` at the ``2**l``
 level-0 positions ``x*2**l ..`` (nested floor pooling equals one floor pooling by ``2**l``),
 summed on the fly from cache, so the pooled copies are never made; every level goes in one
-launch (no groups of four), and ``g_f2`` (level 0, accumulator dtype) takes the ``2**l``
-spread of each level-``l`` tap gradient with ``atomic_add``.
+launch (no groups of four). Backward: ``fused_tile.grad_rows`` (a block per target row, no
+global atomics) for rows of up to 1024 positions; above that ``grad_pooled`` here, where
+``g_f2`` (level 0, accumulator dtype) takes the ``2**l`` spread of each level-``l`` tap
+gradient with ``atomic_add``.
 
 Non-finite policy (the torch reference's, see ``corr_lookup``): ``floor(x)`` becomes an
 index only through ``common.floor_clamped`` (clamped to ``+-(W_0 + r + 4)`` of the group's
