@@ -174,3 +174,32 @@ def test_a_backward_that_uses_the_output_gets_the_saved_one_and_does_not_recompu
     ref = ops.linear_attention(*ref_leaves, backend="torch")
     for got, want in zip(grads, torch.autograd.grad(ref, ref_leaves, g)):
         torch.testing.assert_close(got, want)
+
+
+def test_whole_model_gradients_with_warp_kernels_match_torch():
+    """The Warp kernels inside the full model (stereo + semantic, fused lookup, linear attention,
+    pairwise layer): forward and every parameter gradient agree with the torch backends."""
+    pytest.importorskip("warp")
+    import twins_rt
+
+    from test_deploy import SMALL
+
+    kw = {k: v for k, v in SMALL.items() if k != "backbone"}
+    x = torch.rand((1, 3, 64, 96), generator=torch.Generator().manual_seed(3))
+    runs = {}
+    for backend in ("warp", "torch"):
+        torch.manual_seed(0)
+        model = twins_rt.create_model("atto", geometry="stereo", parsing="semantic", num_classes=4, backend=backend,
+                                      corr_impl="fused", **kw)
+        out = model(x, x.flip(-1), iters=3)
+        loss = sum(p.abs().mean() for p in out["geometry"]) + out["uncertainty"].mean() + out["pred_logits"].abs().mean()
+        loss.backward()
+        runs[backend] = (out["geometry"][-1].detach(), {n: p.grad for n, p in model.named_parameters()})
+    torch.testing.assert_close(runs["warp"][0], runs["torch"][0], rtol=1e-5, atol=1e-5)
+    got, want = runs["warp"][1], runs["torch"][1]
+    assert set(got) == set(want)
+    scale = max(g.abs().max().item() for g in want.values() if g is not None)
+    for name, g in want.items():
+        assert (got[name] is None) == (g is None), name
+        if g is not None:  # relative to the largest gradient: some biases feed a normalisation (gradient ~0)
+            assert (got[name] - g).abs().max().item() <= 1e-5 * scale, name
