@@ -13,7 +13,7 @@ memory), ``D = <f1, f2_l[pos]> / sqrt(C)``, 0 outside the level.
 - ``*_interp``: thread per output ``(b, channel, h, w)``; linear / bilinear in D.
 - ``*_interp_bwd``: thread per D entry gathering the (<= 2 / 4) outputs that read it:
   ``gD``, times ``gscale`` (the launcher's ``1/sqrt(C)``), deterministic.
-- ``*_grad``: thread per ``(b, c, h, w)``: ``g_f1`` is a register sum over levels and
+- ``grad`` (flow): thread per ``(b, c, h, w)``: ``g_f1`` is a register sum over levels and
   taps (deterministic, written or added when ``accumulate``); ``g_f2_l`` is scattered
   with ``atomic_add`` into accumulator-dtype buffers (the targets of different pixels
   overlap in a data-dependent way; summation order is not deterministic on CUDA).
@@ -282,13 +282,13 @@ def flow_interp_bwd(coords: wp.array4d(dtype=Any), grad: wp.array4d(dtype=Any), 
 
 @wp.func
 def _grad_level(f2: wp.array4d(dtype=Any), g2: wp.array4d(dtype=Any), gdots: wp.array4d(dtype=Any),
-                b: int, c: int, h: int, w: int, f1v: Any, x0: int, y0: int, nrow: int, base: int, radius: int):
+                b: int, c: int, h: int, w: int, f1v: Any, x0: int, y0: int, base: int, radius: int):
     """Scatter ``gD * f1`` into ``g2`` and return ``sum gD * f2`` over this level's taps.
 
-    ``nrow`` rows of ``n = 2r+2`` taps starting at ``(y0, x0)`` (stereo: ``nrow = 1``)."""
+    ``n x n`` taps (``n = 2r+2``) starting at ``(y0, x0)``."""
     n = 2 * radius + 2
     acc = type(f1v)(0.0)
-    for ty in range(nrow):
+    for ty in range(n):
         y = y0 + ty
         if y >= 0 and y < f2.shape[2]:
             for tx in range(n):
@@ -304,30 +304,26 @@ def _grad_level(f2: wp.array4d(dtype=Any), g2: wp.array4d(dtype=Any), gdots: wp.
 def grad(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), gdots: wp.array4d(dtype=Any),
          f0: wp.array4d(dtype=Any), fa: wp.array4d(dtype=Any), fb: wp.array4d(dtype=Any), fc: wp.array4d(dtype=Any),
          g0: wp.array4d(dtype=Any), ga: wp.array4d(dtype=Any), gb: wp.array4d(dtype=Any), gc: wp.array4d(dtype=Any),
-         gf1: wp.array4d(dtype=Any), radius: int, l0: int, nl: int, flow: int, accumulate: int, s0: Any):
-    """Gradients of a group of ``nl <= 4`` levels starting at level ``l0`` (``s0 = 2**-l0``)."""
+         gf1: wp.array4d(dtype=Any), radius: int, l0: int, nl: int, accumulate: int, s0: Any):
+    """Flow gradients of a group of ``nl <= 4`` pooled levels starting at level ``l0`` (``s0 =
+    2**-l0``); stereo has ``grad_pooled`` / ``fused_tile.grad_rows``."""
     b, c, h, w = wp.tid()
     n = 2 * radius + 2
-    nrow = 1
-    if flow != 0:
-        nrow = n
     f1v = type(s0)(f1[b, c, h, w])
     acc = type(s0)(0.0)
     for l in range(nl):
         s = _level_scale(s0, l)
         x0 = _c.floor_clamped(type(s0)(coords[b, 0, h, w]) * s, f0.shape[3] + radius + 4) - radius
-        y0 = h
-        if flow != 0:
-            y0 = _c.floor_clamped(type(s0)(coords[b, 1, h, w]) * s, f0.shape[2] + radius + 4) - radius
-        base = (l0 + l) * nrow * n
+        y0 = _c.floor_clamped(type(s0)(coords[b, 1, h, w]) * s, f0.shape[2] + radius + 4) - radius
+        base = (l0 + l) * n * n
         if l == 0:
-            acc += _grad_level(f0, g0, gdots, b, c, h, w, f1v, x0, y0, nrow, base, radius)
+            acc += _grad_level(f0, g0, gdots, b, c, h, w, f1v, x0, y0, base, radius)
         elif l == 1:
-            acc += _grad_level(fa, ga, gdots, b, c, h, w, f1v, x0, y0, nrow, base, radius)
+            acc += _grad_level(fa, ga, gdots, b, c, h, w, f1v, x0, y0, base, radius)
         elif l == 2:
-            acc += _grad_level(fb, gb, gdots, b, c, h, w, f1v, x0, y0, nrow, base, radius)
+            acc += _grad_level(fb, gb, gdots, b, c, h, w, f1v, x0, y0, base, radius)
         else:
-            acc += _grad_level(fc, gc, gdots, b, c, h, w, f1v, x0, y0, nrow, base, radius)
+            acc += _grad_level(fc, gc, gdots, b, c, h, w, f1v, x0, y0, base, radius)
     if accumulate != 0:
         acc += type(s0)(gf1[b, c, h, w])
     gf1[b, c, h, w] = gf1.dtype(acc)

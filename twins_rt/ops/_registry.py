@@ -208,10 +208,15 @@ _AUTO_PRIORITY: dict[str, dict[str, tuple[str, ...]]] = {
 AUTO_MATERIALISE_BUDGET_BYTES = 256 * 2**20
 
 
+def pair_channel_bytes(k: int, d: int, pixels: int, itemsize: int) -> int:
+    """Bytes of the ``P*D`` pair channels (``P = K(K-1)/2``) the torch pairwise layer
+    materialises over ``pixels`` (batch x height x width)."""
+    return k * (k - 1) // 2 * d * pixels * itemsize
+
+
 def _auto_skip(op: str, backend: str, **inputs: object) -> str | None:
     if op == "pairwise_sqdiff_linear" and backend == "torch" and "pixels" in inputs and inputs.get("needs_grad", True):
-        k, d, pixels, itemsize = (int(inputs[n]) for n in ("k", "d", "pixels", "itemsize"))
-        size = k * (k - 1) // 2 * d * pixels * itemsize
+        size = pair_channel_bytes(*(int(inputs[n]) for n in ("k", "d", "pixels", "itemsize")))
         if size > AUTO_MATERIALISE_BUDGET_BYTES:
             return f"would materialise {size / 2**20:.0f} MiB of pair channels"
     return None

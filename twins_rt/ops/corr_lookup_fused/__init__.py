@@ -4,9 +4,10 @@
 ``corr_lookup(corr_pyramid(corr_volume(f1, f2, mode), L, mode), coords, r, mode)`` up to
 float rounding, in O(B*C*H*W + output) memory. The target features are pooled in torch
 (one cheap pooling per level; autograd carries the pooled gradients back to ``f2``), unless
-the backend's kernels pool for this mode (``Backend.pooled_fused_modes``: Warp stereo,
-which then gets ``f2`` itself and ``num_levels``); the kernels correlate ``f1`` with the pooled levels only at the ``2r+2`` (stereo) or
-``(2r+2)**2`` (flow) integer positions each window needs. ``coords`` gets no gradient.
+the backend's kernels pool for this mode (``Backend.pooled_fused_modes``: Warp stereo, which
+then gets ``f2`` itself and ``num_levels``); the kernels correlate ``f1`` with the pooled
+levels only at the ``2r+2`` (stereo) or ``(2r+2)**2`` (flow) integer positions each window
+needs. ``coords`` gets no gradient.
 Non-finite / huge coordinates follow ``corr_lookup``'s policy (NaN or +-Inf: NaN output,
 no gradient; huge finite: 0). ``C = 0`` raises ``ValueError`` in every backend.
 """
@@ -49,6 +50,7 @@ def corr_lookup_fused(f1: torch.Tensor, f2: torch.Tensor, coords: torch.Tensor, 
                          f"{(f1.shape[0], coords.shape[1], *f1.shape[2:])} to match f1, got {tuple(coords.shape)}")
     _checks.non_negative_int("num_levels", num_levels, minimum=1)
     _checks.non_negative_int("radius", radius)
+
     def kernel(chosen: str) -> KernelCall:
         if mode in BACKENDS[chosen].pooled_fused_modes:
             reference.check_pool_size(f2, num_levels, mode=mode)

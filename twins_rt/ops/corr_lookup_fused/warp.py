@@ -1,22 +1,22 @@
 """Warp launchers of the fused (no-volume) lookup (kernels: ``kernels/warp/fused.py``).
 
-Stereo takes the level-0 ``f2`` alone and pools inside its kernels (``POOLS_IN_KERNEL``, from
-the registry's ``pooled_fused_modes``: the public function passes ``(f1, coords, f2)`` and
-``num_levels``): ``stereo_dots_pooled`` fills ``D`` for every level in one launch; backward
-is ``stereo_interp_bwd`` then one ``fused_tile.grad_rows`` launch (a block per target row
-reduces that row's ``g_f2`` in shared memory and stores it once, no global atomics; each
-thread writes its pixels' ``g_f1``), or ``fused.grad_pooled`` (global atomics) for rows
-wider than the row tile (``WMAX``, 1024). So no pooled copy of ``f2``, no pooling launch and no
-per-level gradient buffer exist. Flow keeps the pooled levels as inputs (a level-``l`` flow tap would
-sum ``4**l`` features). Otherwise as follows.
+Stereo takes the level-0 ``f2`` alone and pools inside its kernels (the registry's
+``pooled_fused_modes``: the public function passes ``(f1, coords, f2)`` and ``num_levels``):
+``stereo_dots_pooled`` fills ``D`` for every level in one launch; backward is
+``stereo_interp_bwd`` then one ``fused_tile.grad_rows`` launch (a block per target row reduces
+that row's ``g_f2`` in shared memory and stores it once, no global atomics; each thread writes
+its pixels' ``g_f1``), or ``fused.grad_pooled`` (global atomics) for rows wider than the row
+tile (``WMAX``, 1024). So no pooled copy of ``f2``, no pooling launch and no per-level
+gradient buffer exist.
 
-Forward, two passes: ``*_dots`` fills ``D`` (the ``2r+2`` / ``(2r+2)**2`` dot products per
-pixel and level, accumulator dtype, O(output) memory; one launch per group of four
-levels), then ``*_interp`` interpolates ``D`` into the output (one launch). Backward:
-``*_interp_bwd`` (deterministic gather into ``gD``, the ``1/sqrt(C)`` applied inside), then
-``grad`` (per group of four levels): ``g_f1`` deterministic, ``g_f2_l`` by float32/float64
-``atomic_add`` (float16 inputs get float32 buffers, cast at the end). ``coords`` gets no gradient. The volume is
-never allocated.
+Flow keeps the pooled levels as inputs (a level-``l`` flow tap would sum ``4**l``
+features). Forward, two passes: ``flow_dots`` fills ``D`` (the ``(2r+2)**2`` dot products
+per pixel and level, accumulator dtype, O(output) memory; one launch per group of four
+levels), then ``flow_interp`` interpolates ``D`` into the output (one launch). Backward:
+``flow_interp_bwd`` (deterministic gather into ``gD``, the ``1/sqrt(C)`` applied inside),
+then ``grad`` (per group of four levels): ``g_f1`` deterministic, ``g_f2_l`` by
+float32/float64 ``atomic_add`` (float16 inputs get float32 buffers, cast at the end).
+``coords`` gets no gradient. The volume is never allocated.
 """
 
 from __future__ import annotations
@@ -26,7 +26,6 @@ import math
 import torch
 
 from twins_rt.ops import _warp_runtime as rt
-from twins_rt.ops._registry import BACKENDS
 from twins_rt.ops.corr_volume.reference import check_channels
 
 _GROUP = 4
@@ -34,9 +33,6 @@ _GROUP = 4
 # widest level-0 target row whose stereo g_f2 one block reduces: None = kernels/warp/fused_tile.py's
 # WMAX (its shared tile); tests set a smaller value to force the atomic fallback
 ROW_TILE_MAX: int | None = None
-
-# modes whose kernels pool f2 themselves (see the module docstring; the registry row says so)
-POOLS_IN_KERNEL = frozenset(BACKENDS["warp"].pooled_fused_modes)
 
 
 def _taps(radius: int, mode: str) -> int:
@@ -57,32 +53,32 @@ def _groups(levels: tuple[torch.Tensor, ...]) -> list[tuple[int, list[torch.Tens
 
 
 def _num_levels(levels: tuple[torch.Tensor, ...], num_levels: int | None, mode: str) -> int:
-    """Pyramid levels of this call: ``num_levels`` when the kernels pool (then ``levels`` is
-    ``(f2,)``), else ``len(levels)``."""
-    if num_levels is None:
-        return len(levels)
-    if mode != "stereo" or mode not in POOLS_IN_KERNEL or len(levels) != 1:  # the kernels are stereo's
-        raise ValueError(f"num_levels is for the level-0 f2 alone in modes {sorted(POOLS_IN_KERNEL)}, "
-                         f"got mode {mode!r} with {len(levels)} target tensors")
-    return num_levels
+    """Pyramid levels of this call. Stereo: ``levels`` is ``(f2,)`` and ``num_levels`` given
+    (the kernels pool; ``pooled_fused_modes = ("stereo",)`` in the registry); flow: the pooled
+    levels, no ``num_levels``."""
+    if mode == "stereo":
+        if num_levels is None or len(levels) != 1:
+            raise ValueError(f"stereo takes the level-0 f2 alone and num_levels (the kernels pool), "
+                             f"got {len(levels)} target tensors and num_levels={num_levels!r}")
+        return num_levels
+    if num_levels is not None:
+        raise ValueError(f"num_levels is for stereo's level-0 f2, got mode {mode!r}")
+    return len(levels)
 
 
 def _dots(f1: torch.Tensor, coords: torch.Tensor, levels: tuple[torch.Tensor, ...], radius: int,
-          mode: str, num_levels: int | None) -> torch.Tensor:
+          mode: str, nl_all: int) -> torch.Tensor:
     k = rt.kernels("fused")
     b, c, h, w = f1.shape
     taps = _taps(radius, mode)
-    nl_all = _num_levels(levels, num_levels, mode)
     dots = torch.empty((b, nl_all * taps, h, w), device=f1.device, dtype=rt.acc_dtype(f1.dtype))
     cscale = rt.acc(f1.dtype, 1.0 / math.sqrt(c))
     fa, ca, da = rt.arr(f1), rt.arr(coords), rt.arr(dots)
     quads = (2 * radius + 2 + 3) // 4  # four taps of a row per thread
-    if num_levels is not None:
+    if mode == "stereo":
         rt.launch(k.stereo_dots_pooled, (b, nl_all * quads, h, w),
                   [fa, ca, rt.arr(levels[0]), da, radius, rt.acc(f1.dtype, 1.0), cscale], f1.device)
         return dots
-    if mode != "flow":
-        raise ValueError(f"stereo takes the level-0 f2 and num_levels (the kernels pool), got {len(levels)} levels")
     for l0, group in _groups(levels):
         nl = min(_GROUP, len(levels) - l0)
         rt.launch(k.flow_dots, (b, nl * (2 * radius + 2) * quads, h, w),
@@ -93,15 +89,16 @@ def _dots(f1: torch.Tensor, coords: torch.Tensor, levels: tuple[torch.Tensor, ..
 
 def forward(f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor, radius: int, mode: str,
             num_levels: int | None = None) -> torch.Tensor:
-    """``(B, L*(2r+1)[**2], H, W)``, equal to volume + pyramid + lookup. ``levels``: the pooled
-    target levels, or ``(f2,)`` with ``num_levels`` (modes in ``POOLS_IN_KERNEL``)."""
+    """``(B, L*(2r+1)[**2], H, W)``, equal to volume + pyramid + lookup. ``levels``: stereo
+    ``(f2,)`` with ``num_levels``, flow the pooled target levels."""
     check_channels(f1)
     coords = coords.to(rt.acc_dtype(f1.dtype))  # positions in the accumulator dtype (float32 for half)
     k = rt.kernels("fused")
     b, c, h, w = f1.shape
     per = (2 * radius + 1) if mode == "stereo" else (2 * radius + 1) ** 2
-    dots = _dots(f1, coords, levels, radius, mode, num_levels)
-    out = torch.empty((b, _num_levels(levels, num_levels, mode) * per, h, w), device=f1.device, dtype=f1.dtype)
+    nl_all = _num_levels(levels, num_levels, mode)
+    dots = _dots(f1, coords, levels, radius, mode, nl_all)
+    out = torch.empty((b, nl_all * per, h, w), device=f1.device, dtype=f1.dtype)
     kernel = k.stereo_interp if mode == "stereo" else k.flow_interp
     rt.launch(kernel, out.shape, [rt.arr(coords), rt.arr(dots), rt.arr(out), radius, rt.acc(f1.dtype, 1.0)], f1.device)
     return out
@@ -110,7 +107,7 @@ def forward(f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor, radiu
 def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor,
              needs_grad: tuple[bool, ...], radius: int, mode: str,
              num_levels: int | None = None) -> tuple[torch.Tensor | None, ...]:
-    """``(g_f1, None, g_f2_0, g_f2_1, ...)`` (with ``num_levels``: ``(g_f1, None, g_f2)``)."""
+    """Stereo ``(g_f1, None, g_f2)``; flow ``(g_f1, None, g_f2_0, g_f2_1, ...)``."""
     coords = coords.to(rt.acc_dtype(f1.dtype))  # positions in the accumulator dtype (float32 for half)
     k = rt.kernels("fused")
     b, c, h, w = f1.shape
@@ -123,7 +120,7 @@ def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels
     rt.launch(kernel, gdots.shape, [rt.arr(coords), rt.arr(grad), rt.arr(gdots), radius, rt.acc(f1.dtype, 1.0),
                                     rt.acc(f1.dtype, 1.0 / math.sqrt(c))], f1.device)
     gf1 = torch.empty_like(f1)
-    if num_levels is not None:
+    if mode == "stereo":
         f2 = levels[0]
         args = [rt.arr(f1), rt.arr(coords), rt.arr(gdots), rt.arr(f2)]
         kt = rt.kernels("fused_tile")
@@ -138,14 +135,15 @@ def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels
                                                 rt.acc(f1.dtype, 1.0)], f1.device)
             g2p = g2p.to(f1.dtype) if g2p.dtype != f1.dtype else g2p
         return gf1 if needs_grad[0] else None, None, g2p if needs_grad[2] else None
-    g2 = [torch.zeros(v.shape, device=v.device, dtype=acc_dt) for v in levels]  # (separate: outputs of a custom op may not alias)
+    # one buffer per level: outputs of a custom op may not alias each other
+    g2 = [torch.zeros(v.shape, device=v.device, dtype=acc_dt) for v in levels]
     for l0, group in _groups(levels):
         nl = min(_GROUP, len(levels) - l0)
         gg = g2[l0:l0 + _GROUP]
         gg = gg + [gg[0]] * (_GROUP - len(gg))
         rt.launch(k.grad, f1.shape,
                   [rt.arr(f1), rt.arr(coords), rt.arr(gdots), *[rt.arr(v) for v in group], *[rt.arr(v) for v in gg],
-                   rt.arr(gf1), radius, l0, nl, int(mode == "flow"), int(l0 > 0), rt.acc(f1.dtype, 2.0 ** -l0)],
+                   rt.arr(gf1), radius, l0, nl, int(l0 > 0), rt.acc(f1.dtype, 2.0 ** -l0)],
                   f1.device)
     g2_out = [g.to(f1.dtype) if g.dtype != f1.dtype else g for g in g2]
     return (gf1 if needs_grad[0] else None, None,

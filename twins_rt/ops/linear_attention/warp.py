@@ -4,8 +4,8 @@ Forward: 2 kernel launches + 1 torch sum (split-K partials of ``SZ = phi(K)^T [V
 reduced deterministically) + ``attend``. Backward gets the forward's output (saved for it,
 ``BACKWARD_USES_OUTPUT``), recomputes only ``SZ`` (``(B, D, E+1)``, too small to be worth a
 second output of the op) and runs ``rowstats``, ``state`` (``gSZ = phi(Q)^T Gext``),
-``gemm_nt_dphi`` twice (gq, gk) and ``gemm_phi_nn`` (gv). float16 I/O: state, partials and ``Gext`` scaling accumulate in
-float32 (``Gext`` itself is stored in the I/O dtype).
+``gemm_nt_dphi`` twice (gq, gk) and ``gemm_phi_nn`` (gv). float16 I/O: state, partials and
+``Gext`` scaling accumulate in float32 (``Gext`` itself is stored in the I/O dtype).
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import torch
 from twins_rt.ops import _warp_runtime as rt
 
 BACKWARD_USES_OUTPUT = True
+
 
 def _sz(a: torch.Tensor, b1: torch.Tensor) -> torch.Tensor:
     """``phi(a)^T b1`` per batch, ``(B, D, E1)`` in the accumulator dtype."""

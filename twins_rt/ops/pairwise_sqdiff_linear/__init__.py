@@ -57,7 +57,7 @@ def _materialised(preds: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor 
     would otherwise materialise 432 MB). With autograd the whole tensor is materialised (the
     chunks would all be saved for backward anyway)."""
     k, b, d, h, w = preds.shape
-    row_bytes = k * (k - 1) // 2 * d * b * w * preds.element_size()
+    row_bytes = _registry.pair_channel_bytes(k, d, b * w, preds.element_size())
     rows = max(1, _registry.AUTO_MATERIALISE_BUDGET_BYTES // max(row_bytes, 1))
     if not chunked or rows >= h:
         return reference.pairwise_sqdiff_linear(preds, weight, bias)
