@@ -65,22 +65,17 @@ def cuda_time(fn: Callable[[], object], *, warmup: int = 5, runs: int = 30, max_
 
 def graph_time(fwd: Callable[[], object], *, runs: int, calls: int = 10) -> Timing:
     """Forward time per call replayed from a CUDA graph of ``calls`` back-to-back forwards
-    (no grad), captured as the engine captures (``torch.cuda.graph`` on a side stream with
-    Warp's external capture): the kernels' GPU time without the host's per-launch work. The
+    (no grad), captured as the engine captures (``twins_rt.deploy.capture.capture_graph``: a side
+    stream, Warp's external capture): the kernels' GPU time without the host's per-launch work. The
     graph's own launch is spread over ``calls``; the Latency fields are per call."""
-    from twins_rt.deploy.engine import _CAPTURE_MODE, _warp_capture
+    from twins_rt.deploy.capture import capture_graph
 
-    stream = torch.cuda.Stream()
-    stream.wait_stream(torch.cuda.current_stream())
-    with torch.no_grad(), torch.cuda.stream(stream):
-        for _ in range(3):  # warm-up on the capture stream: modules loaded, launches recorded
-            fwd()
-    torch.cuda.current_stream().wait_stream(stream)
-    graph = torch.cuda.CUDAGraph()
-    with torch.no_grad(), torch.cuda.graph(graph, stream=stream, capture_error_mode=_CAPTURE_MODE), \
-            _warp_capture(stream):
+    def calls_in_a_row():
         for _ in range(calls):
             fwd()
+
+    with torch.no_grad():  # warm-up on the capture stream: modules loaded, launches recorded
+        graph = capture_graph(calls_in_a_row, warmup=1, what=f"{calls} forwards").graph
     t = cuda_time(graph.replay, runs=runs)
     del graph
     return Timing(median_ms=t.median_ms / calls, p10_ms=t.p10_ms / calls, p90_ms=t.p90_ms / calls,

@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from twins_rt import ops, verify  # noqa: E402
 from twins_rt.deploy import InferenceEngine, load_profile  # noqa: E402
-from twins_rt.deploy.engine import _CAPTURE_MODE, _warp_capture  # noqa: E402
+from twins_rt.deploy.capture import capture_graph  # noqa: E402
 
 
 def _short(exc: BaseException) -> str:
@@ -38,19 +38,13 @@ def probe_case(case: verify.Case, backend: str, dtype: torch.dtype, device: torc
     a = case.build(torch.Generator().manual_seed(1), device, dtype)
     b = case.build(torch.Generator().manual_seed(2), device, dtype)
     static = {n: t.clone() for n, t in a.items()}
-    stream = torch.cuda.Stream(device=device)
     with torch.inference_mode():
-        stream.wait_stream(torch.cuda.current_stream(device))
-        with torch.cuda.stream(stream):
-            case.call(static, backend)  # warm-up: module loads on this stream
-        torch.cuda.current_stream(device).wait_stream(stream)
         expected = case.call(b, backend).clone()
-        graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph, stream=stream, capture_error_mode=_CAPTURE_MODE), _warp_capture(stream):
-            out = case.call(static, backend)
+        cap = capture_graph(lambda: case.call(static, backend), device=device, warmup=1,
+                            what=f"{case.op} {case.id} on {backend}")
         for n, t in b.items():
             static[n].copy_(t)
-        graph.replay()
+        out = cap.replay()
         torch.cuda.synchronize(device)
     diff = (out.double() - expected.double()).abs().max().item() if out.numel() else 0.0
     return {"max_abs_diff": diff, "passed": diff == 0.0}

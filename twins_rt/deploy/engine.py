@@ -41,6 +41,7 @@ from torch import nn
 from twins_rt import ops
 from twins_rt._numerics import strict_fp32
 from twins_rt._state import read_state_dict
+from twins_rt.deploy.capture import capture_graph
 from twins_rt.deploy.precision import precast_weights
 from twins_rt.deploy.profile import DeployProfile
 
@@ -155,43 +156,17 @@ class InferenceEngine:
 
     # ------------------------------------------------------------------ graph
     def _capture(self, target: torch.Tensor, source: torch.Tensor) -> tuple:
-        """Warm up, then capture one forward on the engine's capture stream (Warp told about it).
-
-        The second warm-up pass runs under ``torch.cuda.set_sync_debug_mode("error")``: an op
-        that would wait for the GPU (``.item()``, ``nonzero()``, a pageable host copy) raises
-        there with its own traceback instead of invalidating the capture later with CUDA's
-        "operation failed due to a previous error during capture". The capture itself uses
-        ``capture_error_mode="thread_local"`` (torch's default ``"global"`` also refuses
-        unsafe CUDA calls from other threads, such as a data loader's) and Warp is told the
-        same mode.
-        """
+        """Warm up, then capture one forward on the engine's capture stream
+        (:func:`twins_rt.deploy.capture.capture_graph`: one plain warm-up pass, one under
+        ``torch.cuda.set_sync_debug_mode("error")`` so a forward that synchronises with the
+        host fails there with its own traceback, Warp told about the capture)."""
         static_t, static_s = target.clone(), source.clone()
         if self._capture_stream is None:
             self._capture_stream = torch.cuda.Stream(device=self.device)
-        stream = self._capture_stream
-        stream.wait_stream(torch.cuda.current_stream(self.device))
-        with torch.cuda.stream(stream):
-            self._forward(static_t, static_s)  # kernel builds, cuDNN / cuBLAS plans, allocator pools
-            previous = torch.cuda.get_sync_debug_mode()
-            torch.cuda.set_sync_debug_mode("error")
-            try:
-                self._forward(static_t, static_s)
-            except RuntimeError as exc:
-                if "synchroniz" not in str(exc):  # torch: "called a synchronizing CUDA operation"
-                    raise
-                raise RuntimeError(f"profile {self.profile.name!r}: the forward synchronises with the host, "
-                                   f"so it cannot be captured as a CUDA graph (set cuda_graph = false): {exc}") from exc
-            finally:
-                torch.cuda.set_sync_debug_mode(previous)
-        torch.cuda.current_stream(self.device).wait_stream(stream)
-        graph = torch.cuda.CUDAGraph()
-        try:
-            with torch.cuda.graph(graph, stream=stream, capture_error_mode=_CAPTURE_MODE), _warp_capture(stream):
-                out = self._forward(static_t, static_s)
-        except RuntimeError as exc:
-            raise RuntimeError(f"profile {self.profile.name!r}: CUDA-graph capture failed "
-                               f"({type(exc).__name__}: {exc}); Warp or CUDA may have printed the first error above") from exc
-        return graph, (static_t, static_s), out
+        cap = capture_graph(lambda: self._forward(static_t, static_s), device=self.device, warmup=1,
+                            sync_check=True, stream=self._capture_stream,
+                            what=f"profile {self.profile.name!r} (cuda_graph = true)")
+        return cap.graph, (static_t, static_s), cap.output
 
     def __call__(self, target: torch.Tensor, source: torch.Tensor, *, clone: bool = False) -> dict:
         target, source = self._prepare(target, "target"), self._prepare(source, "source")
@@ -213,18 +188,6 @@ class InferenceEngine:
         g = torch.Generator().manual_seed(seed)
         shape = (self.profile.batch, 3, self.profile.height, self.profile.width)
         return torch.rand(shape, generator=g).to(self.device), torch.rand(shape, generator=g).to(self.device)
-
-
-_CAPTURE_MODE = "thread_local"
-
-
-def _warp_capture(stream: torch.cuda.Stream):
-    """Warp's external-capture scope when the Warp backend is usable, else nothing."""
-    if ops.BACKENDS["warp"].unavailable_reason() is not None:
-        return contextlib.nullcontext()
-    from twins_rt.ops import _warp_runtime
-
-    return _warp_runtime.external_capture(stream, mode=_CAPTURE_MODE)
 
 
 def _clone(out):
