@@ -88,6 +88,33 @@ def test_profiling_reports_kernels_and_no_transfers_for_zero_copy():
     assert timing["kernel_s"] > 0 and timing["transfer_s"] == 0
 
 
+@pytest.mark.parametrize("levels", [1, 4])
+def test_fused_stereo_lookup_pools_in_its_kernels(levels):
+    """Stereo pools f2 inside the OpenCL kernels: 2 launches forward and 3 backward whatever
+    the number of levels, no torch pooling of f2 (its autograd would add AvgPool backward
+    nodes), and the gradient still reaches f2."""
+    gen = torch.Generator().manual_seed(0)
+    f1, f2 = (torch.randn((2, 3, 4, 19), generator=gen).requires_grad_() for _ in range(2))
+    x = torch.rand((2, 1, 4, 19), generator=gen) * 23 - 2
+    with rt.profiling() as log:
+        out = ops.corr_lookup_fused(f1, f2, x, levels, 2, mode="stereo", backend="opencl")
+    assert [name for name, _ in log.kernels] == ["fused_stereo_dots_pooled", "fused_stereo_interp_pooled"]
+    nodes, stack = set(), [out.grad_fn]
+    while stack:
+        node = stack.pop()
+        if node is not None and node not in nodes:
+            nodes.add(node)
+            stack.extend(n for n, _ in node.next_functions)
+    assert not any("Pool" in type(n).__name__ for n in nodes), sorted(type(n).__name__ for n in nodes)
+    with rt.profiling() as log:
+        g1, g2 = torch.autograd.grad(out, [f1, f2], torch.ones_like(out))
+    assert [name for name, _ in log.kernels] == ["fused_stereo_adjoint_pooled", "fused_stereo_grad_f1_pooled",
+                                                 "fused_stereo_grad_f2_pooled"]
+    r1, r2 = torch.autograd.grad(ops.REFERENCES["corr_lookup_fused"](f1, f2, x, levels, 2, mode="stereo"),
+                                 [f1, f2], torch.ones_like(out))
+    torch.testing.assert_close((g1, g2), (r1, r2), rtol=1e-4, atol=1e-5)
+
+
 def _check_all_ops(gen: torch.Generator) -> None:
     """Forward + every gradient of each op vs the reference on tiny float32 inputs."""
     def close(got, want):

@@ -1,5 +1,6 @@
 /* Fused correlation lookup: correlate f1 with pooled target features only at the taps
-   each window needs; the volume is never allocated. One set of launches per level.
+   each window needs; the volume is never allocated. Stereo: every level in one set of
+   launches, pooled from the level-0 f2 inside the kernels; flow: one set per level.
 
    Layouts: f1 (B, C, H, W); f2l = f2 pooled to level l: stereo (B, C, H, Wl), flow
    (B, C, Hl, Wl); coords (B, 1|2, H, W); out / G (B, CT, H, W), level channels from ch0.
@@ -18,104 +19,138 @@ long tap_x0(REAL x, long Wl, long r, REAL *ax)
     return floor_clamped(x, -far, far, ax);
 }
 
-/* ---- stereo --------------------------------------------------------------------------- */
+/* ---- stereo: pooled in the kernels -------------------------------------------------------
+   These take the level-0 f2 (B, C, H, W0) alone. Level l's pooled feature at x is the mean
+   of f2 at the S = 2^l level-0 positions x*S .. x*S+S-1 (nested floor pooling equals one
+   floor pooling by 2^l), x < Wl = W0 / S; it is summed on the fly, so no pooled copy, no
+   pooling launch and no per-level gradient buffer exists. Every level goes in one launch:
+   D (B, L*T, H, W), level l's taps at channels l*T .. l*T+T-1. */
 
-/* D[b, t, h, w]: one work-item per (b, t, h, w), a dot product over C */
-KERNEL_1D void fused_stereo_dots(__global const REAL *f1, __global const REAL *f2l, __global const REAL *coords,
-                                __global REAL *D, long B, long C, long H, long W, long Wl, long r,
-                                REAL lscale, REAL cscale)
+long pow2(long l) { return ((long)1) << l; }
+
+/* D[b, l*T + t, h, w]: one work-item per (b, l, t, h, w) */
+KERNEL_1D void fused_stereo_dots_pooled(__global const REAL *f1, __global const REAL *f2, __global const REAL *coords,
+                                       __global REAL *D, long B, long C, long H, long W, long W0, long L, long r,
+                                       REAL cscale)
 {
     const long T = 2 * r + 2;
     const long gid = get_global_id(0);
-    if (gid >= B * T * H * W) return;
-    const long w = gid % W, h = (gid / W) % H, t = (gid / (W * H)) % T, b = gid / (W * H * T);
+    if (gid >= B * L * T * H * W) return;
+    const long w = gid % W, h = (gid / W) % H, lt = (gid / (W * H)) % (L * T), b = gid / (W * H * L * T);
+    const long l = lt / T, t = lt % T, S = pow2(l), Wl = W0 / S;
     REAL ax;
+    const REAL lscale = (REAL)1 / (REAL)S;
     const long j = tap_x0(coords[(b * H + h) * W + w] * lscale, Wl, r, &ax) - r + t;
     REAL acc = 0;
     if (j >= 0 && j < Wl) {
         __global const REAL *p1 = f1 + (b * C * H + h) * W + w;
-        __global const REAL *p2 = f2l + (b * C * H + h) * Wl + j;
-        for (long c = 0; c < C; ++c) acc += p1[c * H * W] * p2[c * H * Wl];
+        __global const REAL *p2 = f2 + (b * C * H + h) * W0 + j * S;
+        for (long c = 0; c < C; ++c) {
+            REAL pooled = 0;
+            for (long k = 0; k < S; ++k) pooled += p2[c * H * W0 + k];
+            acc += p1[c * H * W] * pooled;
+        }
     }
-    D[gid] = acc * cscale;
+    D[gid] = acc * cscale * lscale;
 }
 
-/* out[b, ch0 + k, h, w] = (1 - ax) D[k] + ax D[k+1]; one work-item per pixel */
-KERNEL_1D void fused_stereo_interp(__global const REAL *D, __global const REAL *coords, __global REAL *out,
-                                  long B, long H, long W, long Wl, long r, long ch0, long CT, REAL lscale)
+/* out[b, l*(2r+1) + k, h, w] = (1 - ax_l) D[l*T + k] + ax_l D[l*T + k + 1], every level;
+   one work-item per pixel */
+KERNEL_1D void fused_stereo_interp_pooled(__global const REAL *D, __global const REAL *coords, __global REAL *out,
+                                         long B, long H, long W, long W0, long L, long r)
 {
     const long gid = get_global_id(0);
     if (gid >= B * H * W) return;
-    const long hw = gid % (H * W), b = gid / (H * W), T = 2 * r + 2;
-    REAL ax;
-    tap_x0(coords[gid] * lscale, Wl, r, &ax);
-    __global const REAL *d = D + b * T * H * W + hw;
-    for (long k = 0; k <= 2 * r; ++k)
-        out[(b * CT + ch0 + k) * H * W + hw] = ((REAL)1 - ax) * d[k * H * W] + ax * d[(k + 1) * H * W];
+    const long hw = gid % (H * W), b = gid / (H * W), T = 2 * r + 2, win = 2 * r + 1;
+    const REAL x = coords[gid];
+    for (long l = 0; l < L; ++l) {
+        const long S = pow2(l);
+        REAL ax;
+        tap_x0(x * ((REAL)1 / (REAL)S), W0 / S, r, &ax);
+        __global const REAL *d = D + (b * L * T + l * T) * H * W + hw;
+        for (long k = 0; k < win; ++k)
+            out[(b * L * win + l * win + k) * H * W + hw] = ((REAL)1 - ax) * d[k * H * W] + ax * d[(k + 1) * H * W];
+    }
 }
 
-/* gD[b, t, h, w] = cscale * adjoint of the interpolation (0 for taps outside the level) */
-KERNEL_1D void fused_stereo_adjoint(__global const REAL *G, __global const REAL *coords, __global REAL *gD,
-                                   long B, long H, long W, long Wl, long r, long ch0, long CT,
-                                   REAL lscale, REAL cscale)
+/* gD[b, l*T + t, h, w] = cscale / 2^l * adjoint of level l's interpolation (0 outside the
+   level): the pooling's 1/2^l is folded in, so the gradient kernels only sum. */
+KERNEL_1D void fused_stereo_adjoint_pooled(__global const REAL *G, __global const REAL *coords, __global REAL *gD,
+                                          long B, long H, long W, long W0, long L, long r, REAL cscale)
 {
-    const long T = 2 * r + 2;
+    const long T = 2 * r + 2, win = 2 * r + 1;
     const long gid = get_global_id(0);
-    if (gid >= B * T * H * W) return;
-    const long hw = gid % (H * W), t = (gid / (H * W)) % T, b = gid / (H * W * T);
+    if (gid >= B * L * T * H * W) return;
+    const long hw = gid % (H * W), lt = (gid / (H * W)) % (L * T), b = gid / (H * W * L * T);
+    const long l = lt / T, t = lt % T, S = pow2(l), Wl = W0 / S;
     REAL ax;
+    const REAL lscale = (REAL)1 / (REAL)S;
     const long j = tap_x0(coords[b * H * W + hw] * lscale, Wl, r, &ax) - r + t;
     REAL acc = 0;
     if (j >= 0 && j < Wl) {
-        __global const REAL *g = G + (b * CT + ch0) * H * W + hw;
+        __global const REAL *g = G + (b * L * win + l * win) * H * W + hw;
         if (t <= 2 * r) acc += ((REAL)1 - ax) * g[t * H * W];
         if (t >= 1) acc += ax * g[(t - 1) * H * W];
     }
-    gD[gid] = acc * cscale;
+    gD[gid] = acc * cscale * lscale;
 }
 
-/* gf1[b, c, h, w] (+)= sum_t gD[b, t, h, w] f2l[b, c, h, tap t]; one work-item per element */
-KERNEL_1D void fused_stereo_grad_f1(__global const REAL *gD, __global const REAL *f2l, __global const REAL *coords,
-                                   __global REAL *gf1, long B, long C, long H, long W, long Wl, long r,
-                                   REAL lscale, long accumulate)
+/* gf1[b, c, h, w] = sum_{l, t} gD[b, l*T + t, h, w] * sum_k f2[b, c, h, j_lt*2^l + k];
+   one work-item per element, written once */
+KERNEL_1D void fused_stereo_grad_f1_pooled(__global const REAL *gD, __global const REAL *f2, __global const REAL *coords,
+                                          __global REAL *gf1, long B, long C, long H, long W, long W0, long L, long r)
 {
     const long gid = get_global_id(0);
     if (gid >= B * C * H * W) return;
     const long w = gid % W, h = (gid / W) % H, c = (gid / (W * H)) % C, b = gid / (W * H * C);
     const long T = 2 * r + 2;
-    REAL ax;
-    const long x0 = tap_x0(coords[(b * H + h) * W + w] * lscale, Wl, r, &ax) - r;
-    __global const REAL *row = f2l + ((b * C + c) * H + h) * Wl;
-    __global const REAL *d = gD + (b * T * H + h) * W + w;
+    const REAL x = coords[(b * H + h) * W + w];
+    __global const REAL *row = f2 + ((b * C + c) * H + h) * W0;
     REAL acc = 0;
-    for (long t = 0; t < T; ++t) {
-        const long j = x0 + t;
-        if (j >= 0 && j < Wl) acc += d[t * H * W] * row[j];
+    for (long l = 0; l < L; ++l) {
+        const long S = pow2(l), Wl = W0 / S;
+        REAL ax;
+        const long x0 = tap_x0(x * ((REAL)1 / (REAL)S), Wl, r, &ax) - r;
+        __global const REAL *d = gD + ((b * L * T + l * T) * H + h) * W + w;
+        for (long t = 0; t < T; ++t) {
+            const long j = x0 + t;
+            if (j >= 0 && j < Wl) {
+                REAL pooled = 0;
+                for (long k = 0; k < S; ++k) pooled += row[j * S + k];
+                acc += d[t * H * W] * pooled;
+            }
+        }
     }
-    gf1[gid] = accumulate ? gf1[gid] + acc : acc;
+    gf1[gid] = acc;
 }
 
-/* gf2l[b, c, h, :] += scatter of gD[b, t, h, w] f1[b, c, h, w] onto the taps of every
-   pixel of row h. One work-item owns the row (b, c, h): sequential, deterministic, no
-   atomics. gf2l must be zero on entry. */
-KERNEL_1D void fused_stereo_grad_f2(__global const REAL *gD, __global const REAL *f1, __global const REAL *coords,
-                                   __global REAL *gf2l, long B, long C, long H, long W, long Wl, long r,
-                                   REAL lscale)
+/* gf2[b, c, h, :] = scatter of gD[b, l*T + t, h, w] f1[b, c, h, w] onto the 2^l level-0
+   positions of every tap of every pixel of row h, all levels. One work-item owns the row
+   (b, c, h): sequential, deterministic, no atomics; the row is zeroed here (no fill launch). */
+KERNEL_1D void fused_stereo_grad_f2_pooled(__global const REAL *gD, __global const REAL *f1, __global const REAL *coords,
+                                          __global REAL *gf2, long B, long C, long H, long W, long W0, long L, long r)
 {
     const long gid = get_global_id(0);
     if (gid >= B * C * H) return;
     const long h = gid % H, c = (gid / H) % C, b = gid / (H * C);
     const long T = 2 * r + 2;
-    __global REAL *row = gf2l + ((b * C + c) * H + h) * Wl;
+    __global REAL *row = gf2 + ((b * C + c) * H + h) * W0;
+    for (long p = 0; p < W0; ++p) row[p] = 0;
     __global const REAL *f = f1 + ((b * C + c) * H + h) * W;
     for (long w = 0; w < W; ++w) {
-        REAL ax;
-        const long x0 = tap_x0(coords[(b * H + h) * W + w] * lscale, Wl, r, &ax) - r;
-        const REAL fv = f[w];
-        __global const REAL *d = gD + (b * T * H + h) * W + w;
-        for (long t = 0; t < T; ++t) {
-            const long j = x0 + t;
-            if (j >= 0 && j < Wl) row[j] += d[t * H * W] * fv;
+        const REAL fv = f[w], x = coords[(b * H + h) * W + w];
+        for (long l = 0; l < L; ++l) {
+            const long S = pow2(l), Wl = W0 / S;
+            REAL ax;
+            const long x0 = tap_x0(x * ((REAL)1 / (REAL)S), Wl, r, &ax) - r;
+            __global const REAL *d = gD + ((b * L * T + l * T) * H + h) * W + w;
+            for (long t = 0; t < T; ++t) {
+                const long j = x0 + t;
+                if (j >= 0 && j < Wl) {
+                    const REAL v = d[t * H * W] * fv;
+                    for (long k = 0; k < S; ++k) row[j * S + k] += v;
+                }
+            }
         }
     }
 }

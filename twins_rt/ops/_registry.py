@@ -174,6 +174,7 @@ BACKENDS: dict[str, Backend] = {
         description="OpenCL C kernels (PoCL on the CPU; the GPU's OpenCL via host copies)",
         graph_capturable=False,
         host_staged=True,
+        pooled_fused_modes=("stereo",),
     ),
 }
 

@@ -4,8 +4,8 @@
 ``corr_lookup(corr_pyramid(corr_volume(f1, f2, mode), L, mode), coords, r, mode)`` up to
 float rounding, in O(B*C*H*W + output) memory. The target features are pooled in torch
 (one cheap pooling per level; autograd carries the pooled gradients back to ``f2``), unless
-the backend's kernels pool for this mode (``Backend.pooled_fused_modes``: Warp stereo, which
-then gets ``f2`` itself and ``num_levels``); the kernels correlate ``f1`` with the pooled
+the backend's kernels pool for this mode (``Backend.pooled_fused_modes``: Warp and OpenCL
+stereo, which then get ``f2`` itself and ``num_levels``); the kernels correlate ``f1`` with the pooled
 levels only at the ``2r+2`` (stereo) or ``(2r+2)**2`` (flow) integer positions each window
 needs. ``coords`` gets no gradient.
 Non-finite / huge coordinates follow ``corr_lookup``'s policy (NaN or +-Inf: NaN output,

@@ -42,6 +42,24 @@ def check_pool_size(f2: torch.Tensor, num_levels: int, *, mode: str) -> None:
         w, h = w // 2, h // 2
 
 
+def launcher_levels(levels: tuple[torch.Tensor, ...], num_levels: int | None, mode: str) -> int:
+    """Pyramid levels of a kernel launcher's call, and the one input rule of every backend's
+    launchers: in a mode the backend pools itself (``Backend.pooled_fused_modes``) ``levels`` is
+    the level-0 ``(f2,)`` and ``num_levels`` is given; otherwise ``levels`` are the pooled
+    levels and ``num_levels`` is None. (Both backends with kernels pool stereo and not flow:
+    a level-``l`` flow tap would sum ``4**l`` features.)"""
+    if mode not in ("stereo", "flow"):
+        raise ValueError(f"mode must be 'stereo' or 'flow', got {mode!r}")
+    if mode == "stereo":
+        if num_levels is None or len(levels) != 1:
+            raise ValueError(f"stereo takes the level-0 f2 alone and num_levels (the kernels pool), "
+                             f"got {len(levels)} target tensors and num_levels={num_levels!r}")
+        return num_levels
+    if num_levels is not None:
+        raise ValueError(f"num_levels is for stereo's level-0 f2, got mode {mode!r}")
+    return len(levels)
+
+
 def pool_targets(f2: torch.Tensor, num_levels: int, *, mode: str) -> list[torch.Tensor]:
     """Target features pooled as the pyramid pools the volume (kernel 2, stride 2, floor)."""
     check_pool_size(f2, num_levels, mode=mode)

@@ -26,6 +26,7 @@ import math
 import torch
 
 from twins_rt.ops import _warp_runtime as rt
+from twins_rt.ops.corr_lookup_fused.reference import launcher_levels
 from twins_rt.ops.corr_volume.reference import check_channels
 
 _GROUP = 4
@@ -50,20 +51,6 @@ def _groups(levels: tuple[torch.Tensor, ...]) -> list[tuple[int, list[torch.Tens
         group = list(levels[l0:l0 + _GROUP])
         out.append((l0, group + [group[0]] * (_GROUP - len(group))))
     return out
-
-
-def _num_levels(levels: tuple[torch.Tensor, ...], num_levels: int | None, mode: str) -> int:
-    """Pyramid levels of this call. Stereo: ``levels`` is ``(f2,)`` and ``num_levels`` given
-    (the kernels pool; ``pooled_fused_modes = ("stereo",)`` in the registry); flow: the pooled
-    levels, no ``num_levels``."""
-    if mode == "stereo":
-        if num_levels is None or len(levels) != 1:
-            raise ValueError(f"stereo takes the level-0 f2 alone and num_levels (the kernels pool), "
-                             f"got {len(levels)} target tensors and num_levels={num_levels!r}")
-        return num_levels
-    if num_levels is not None:
-        raise ValueError(f"num_levels is for stereo's level-0 f2, got mode {mode!r}")
-    return len(levels)
 
 
 def _dots(f1: torch.Tensor, coords: torch.Tensor, levels: tuple[torch.Tensor, ...], radius: int,
@@ -96,7 +83,7 @@ def forward(f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor, radiu
     k = rt.kernels("fused")
     b, c, h, w = f1.shape
     per = (2 * radius + 1) if mode == "stereo" else (2 * radius + 1) ** 2
-    nl_all = _num_levels(levels, num_levels, mode)
+    nl_all = launcher_levels(levels, num_levels, mode)
     dots = _dots(f1, coords, levels, radius, mode, nl_all)
     out = torch.empty((b, nl_all * per, h, w), device=f1.device, dtype=f1.dtype)
     kernel = k.stereo_interp if mode == "stereo" else k.flow_interp
@@ -113,7 +100,7 @@ def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels
     b, c, h, w = f1.shape
     taps = _taps(radius, mode)
     acc_dt = rt.acc_dtype(f1.dtype)
-    nl_all = _num_levels(levels, num_levels, mode)
+    nl_all = launcher_levels(levels, num_levels, mode)
     gdots = torch.empty((b, nl_all * taps, h, w), device=f1.device, dtype=acc_dt)
     kernel = k.stereo_interp_bwd if mode == "stereo" else k.flow_interp_bwd
     # gD carries the 1/sqrt(C) of D = <f1, f2> / sqrt(C) (applied inside the kernel).
