@@ -178,10 +178,11 @@ def _launches(fn) -> tuple[int, dict[str, int]]:
     return n[0], {e.key: e.count for e in prof.key_averages() if e.key.startswith("aten::") and e.key not in _NO_KERNEL}
 
 
-def test_fused_stereo_lookup_is_two_kernels_forward_and_four_with_backward():
+def test_fused_stereo_lookup_is_one_kernel_forward_and_three_with_backward():
     """The launch structure of the Warp stereo fused lookup (issue 10's "one pass where the
-    reference makes several"): forward = dots + interp, backward = interp_bwd + grad_rows,
-    and no torch kernel in between (no pooling of f2, no zero fill, no scale, no cast)."""
+    reference makes several"): forward = stereo_lookup_pooled alone (dots and interpolation
+    in one pass), backward = interp_bwd + grad_rows, and no torch kernel in between (no
+    pooling of f2, no D buffer pass, no zero fill, no scale, no cast)."""
     gen = torch.Generator().manual_seed(0)
     f1, f2 = (torch.randn((1, 16, 6, 24), generator=gen).requires_grad_() for _ in range(2))
     x = torch.rand((1, 1, 6, 24), generator=gen) * 24
@@ -196,6 +197,22 @@ def test_fused_stereo_lookup_is_two_kernels_forward_and_four_with_backward():
         torch.autograd.grad(out, [f1, f2], g)
 
     fwd_bwd()  # kernel modules loaded, launches recorded
-    assert _launches(fwd) == (2, {})
+    assert _launches(fwd) == (1, {})
     warp_n, torch_ops = _launches(fwd_bwd)
-    assert warp_n == 4 and not torch_ops, torch_ops
+    assert warp_n == 3 and not torch_ops, torch_ops
+
+
+def test_fused_stereo_forward_allocates_only_its_output():
+    """No ``D`` buffer: the one-pass stereo forward's only allocation is the output (torch's
+    CPU memory profiler; the two-pass kernels also allocated ``(B, L*(2r+2), H, W)``)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    gen = torch.Generator().manual_seed(0)
+    f1, f2 = (torch.randn((2, 8, 5, 21), generator=gen) for _ in range(2))
+    x = torch.rand((2, 1, 5, 21), generator=gen) * 21
+    with torch.no_grad():
+        ops.corr_lookup_fused(f1, f2, x, 3, 4, mode="stereo", backend="warp")  # kernels loaded
+        with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
+            out = ops.corr_lookup_fused(f1, f2, x, 3, 4, mode="stereo", backend="warp")
+    allocated = {e.key: (e.count, e.self_cpu_memory_usage) for e in prof.key_averages() if e.self_cpu_memory_usage > 0}
+    assert allocated == {"aten::empty": (1, out.numel() * out.element_size())}, allocated

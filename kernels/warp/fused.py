@@ -2,15 +2,16 @@
 
 ``f1`` ``(B, C, H, W)``; pooled target levels ``f2_l`` ``(B, C, H_l, W_l)``; ``coords``
 ``(B, 1|2, H, W)``. With ``x0 = floor(x/2**l)``, the window of level ``l`` needs the dot
-products at the ``n = 2r+2`` integer positions ``x0-r .. x0+r+1`` (flow: ``n x n``). They
-are held in a buffer ``D`` (stereo ``(B, L*n, H, W)``, flow ``(B, L*n*n, H, W)``, O(output)
-memory), ``D = <f1, f2_l[pos]> / sqrt(C)``, 0 outside the level.
+products at the ``n = 2r+2`` integer positions ``x0-r .. x0+r+1`` (flow: ``n x n``),
+``D = <f1, f2_l[pos]> / sqrt(C)``, 0 outside the level.
 
-- ``*_dots``: thread per four consecutive D entries (taps of one row of a level; register
-  blocking: ``f1`` read once per channel for four taps, the taps' target features contiguous),
-  loop over C (f1 reads coalesced over w); flow per group of up to four levels, launch
-  ``(B, nl*n*ceil(n/4), H, W)``; stereo every level at once, ``(B, L*ceil(n/4), H, W)``.
-- ``*_interp``: thread per output ``(b, channel, h, w)``; linear / bilinear in D.
+Flow holds them in a buffer ``D`` ``(B, L*n*n, H, W)`` (O(output) memory):
+
+- ``flow_dots``: thread per four consecutive D entries (taps of one row of a level; register
+  blocking, :func:`_taps5`: ``f1`` read once per channel for four taps, the taps' target
+  features contiguous), loop over C (f1 reads coalesced over w); per group of up to four
+  levels, launch ``(B, nl*n*ceil(n/4), H, W)``.
+- ``flow_interp``: thread per output ``(b, channel, h, w)``; bilinear in D.
 - ``*_interp_bwd``: thread per D entry gathering the (<= 2 / 4) outputs that read it:
   ``gD``, times ``gscale`` (the launcher's ``1/sqrt(C)``), deterministic.
 - ``grad`` (flow): thread per ``(b, c, h, w)``: ``g_f1`` is a register sum over levels and
@@ -18,14 +19,17 @@ memory), ``D = <f1, f2_l[pos]> / sqrt(C)``, 0 outside the level.
   with ``atomic_add`` into accumulator-dtype buffers (the targets of different pixels
   overlap in a data-dependent way; summation order is not deterministic on CUDA).
 
-Stereo pools in the kernels (``stereo_dots_pooled``, ``grad_pooled``): they take the level-0
-``f2`` alone. Level ``l``'s pooled feature at ``x`` is the mean of ``f2`` at the ``2**l``
-level-0 positions ``x*2**l ..`` (nested floor pooling equals one floor pooling by ``2**l``),
-summed on the fly from cache, so the pooled copies are never made; every level goes in one
-launch (no groups of four). Backward: ``fused_tile.grad_rows`` (a block per target row, no
-global atomics) for rows of up to 1024 positions; above that ``grad_pooled`` here, where
-``g_f2`` (level 0, accumulator dtype) takes the ``2**l`` spread of each level-``l`` tap
-gradient with ``atomic_add``.
+Stereo pools in the kernels (``stereo_lookup_pooled``, ``grad_pooled``): they take the
+level-0 ``f2`` alone. Level ``l``'s pooled feature at ``x`` is the mean of ``f2`` at the
+``2**l`` level-0 positions ``x*2**l ..`` (nested floor pooling equals one floor pooling by
+``2**l``), summed on the fly from cache, so the pooled copies are never made. The forward
+is one launch over every level with no ``D`` buffer: a thread computes five dot products
+(:func:`_taps5`) and interpolates four outputs from them in registers (one dot in five is
+computed twice, by two neighbouring threads). Backward: ``stereo_interp_bwd`` into ``gD``
+``(B, L*n, H, W)``, then ``fused_tile.grad_rows`` (a block per target row, no global
+atomics) for rows of up to 1024 positions; above that ``grad_pooled`` here, where ``g_f2``
+(level 0, accumulator dtype) takes the ``2**l`` spread of each level-``l`` tap gradient
+with ``atomic_add``.
 
 Non-finite policy (the torch reference's, see ``corr_lookup``): ``floor(x)`` becomes an
 index only through ``common.floor_clamped`` (clamped to ``+-(W_0 + r + 4)`` of the group's
@@ -54,11 +58,13 @@ def _level_scale(s0: Any, l: int):
 
 
 @wp.func
-def _dots4(f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), dots: wp.array4d(dtype=Any), b: int, h: int,
-           w: int, y: int, x: int, span: int, nvalid: int, ch: int, s: Any):
-    """``dots[b, ch + j, h, w] = <f1[b,:,h,w], mean(f2[b,:,y, (x+j)*span .. +span])> * s`` for the
-    ``nvalid <= 4`` taps ``j`` (0 outside level ``W // span`` or row ``y``). Register blocking:
-    ``f1`` is read once per channel for four taps; each tap's ``span`` features are contiguous."""
+def _taps5(f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), b: int, h: int, w: int, y: int, x: int,
+           span: int, nvalid: int, s: Any):
+    """``<f1[b,:,h,w], mean(f2[b,:,y, (x+j)*span .. +span])> * s`` for the ``nvalid <= 5`` taps
+    ``j = 0 .. nvalid-1`` (0 outside level ``W // span`` or row ``y``; taps past ``nvalid`` 0):
+    ``(vec4 of taps 0..3, tap 4)``. Register blocking: ``f1`` is read once per channel for
+    all taps; each tap's ``span`` features are contiguous; the fifth tap's reads sit behind a
+    branch that is uniform for the four-tap callers."""
     wl = f2.shape[3] // span
     # every accumulator its own initial value: names bound to one variable would share
     # the loop-carried updates of Warp's dynamic loops
@@ -67,10 +73,12 @@ def _dots4(f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), dots: wp.array4
     a1 = type(s)(0.0)
     a2 = type(s)(0.0)
     a3 = type(s)(0.0)
+    a4 = type(s)(0.0)
     m0 = type(s)(0.0)
     m1 = type(s)(0.0)
     m2 = type(s)(0.0)
     m3 = type(s)(0.0)
+    m4 = type(s)(0.0)
     if x >= 0 and x < wl:
         m0 = type(s)(1.0)
     if x + 1 >= 0 and x + 1 < wl and nvalid > 1:
@@ -79,35 +87,51 @@ def _dots4(f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), dots: wp.array4
         m2 = type(s)(1.0)
     if x + 3 >= 0 and x + 3 < wl and nvalid > 3:
         m3 = type(s)(1.0)
-    if y >= 0 and y < f2.shape[2] and (m0 + m1 + m2 + m3) > zero:
+    if x + 4 >= 0 and x + 4 < wl and nvalid > 4:
+        m4 = type(s)(1.0)
+    if y >= 0 and y < f2.shape[2] and (m0 + m1 + m2 + m3 + m4) > zero:
         # clamped positions keep every read in bounds; their mask is 0
         p0 = wp.clamp(x, 0, wl - 1) * span
         p1 = wp.clamp(x + 1, 0, wl - 1) * span
         p2 = wp.clamp(x + 2, 0, wl - 1) * span
         p3 = wp.clamp(x + 3, 0, wl - 1) * span
+        p4 = wp.clamp(x + 4, 0, wl - 1) * span
+        five = nvalid > 4
         for c in range(f1.shape[1]):
             f = type(s)(f1[b, c, h, w])
             t0 = type(s)(0.0)
             t1 = type(s)(0.0)
             t2 = type(s)(0.0)
             t3 = type(s)(0.0)
+            t4 = type(s)(0.0)
             for k in range(span):
                 t0 += type(s)(f2[b, c, y, p0 + k])
                 t1 += type(s)(f2[b, c, y, p1 + k])
                 t2 += type(s)(f2[b, c, y, p2 + k])
                 t3 += type(s)(f2[b, c, y, p3 + k])
+                if five:
+                    t4 += type(s)(f2[b, c, y, p4 + k])
             a0 += f * t0
             a1 += f * t1
             a2 += f * t2
             a3 += f * t3
+            a4 += f * t4
     scale = s / type(s)(span)
-    dots[b, ch, h, w] = dots.dtype(a0 * m0 * scale)
+    return wp.vector(a0 * m0 * scale, a1 * m1 * scale, a2 * m2 * scale, a3 * m3 * scale), a4 * m4 * scale
+
+
+@wp.func
+def _dots4(f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), dots: wp.array4d(dtype=Any), b: int, h: int,
+           w: int, y: int, x: int, span: int, nvalid: int, ch: int, s: Any):
+    """``dots[b, ch + j, h, w]`` = :func:`_taps5` tap ``j`` for the ``nvalid <= 4`` taps ``j``."""
+    d, d4 = _taps5(f1, f2, b, h, w, y, x, span, nvalid, s)
+    dots[b, ch, h, w] = dots.dtype(d[0])
     if nvalid > 1:
-        dots[b, ch + 1, h, w] = dots.dtype(a1 * m1 * scale)
+        dots[b, ch + 1, h, w] = dots.dtype(d[1])
     if nvalid > 2:
-        dots[b, ch + 2, h, w] = dots.dtype(a2 * m2 * scale)
+        dots[b, ch + 2, h, w] = dots.dtype(d[2])
     if nvalid > 3:
-        dots[b, ch + 3, h, w] = dots.dtype(a3 * m3 * scale)
+        dots[b, ch + 3, h, w] = dots.dtype(d[3])
 
 
 @wp.kernel(enable_backward=False)
@@ -148,18 +172,32 @@ def _span(l: int):
 
 
 @wp.kernel(enable_backward=False)
-def stereo_dots_pooled(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any),
-                       dots: wp.array4d(dtype=Any), radius: int, s0: Any, cscale: Any):
-    """dots[b, l*n + t, h, w] = <f1, pool_l(f2)[b,:,h,x0-r+t]> * cscale for every level at once,
-    four taps ``t = 4q .. 4q+3`` per thread: launch ``(B, L*nq, H, W)``, ``nq = ceil(n/4)``."""
+def stereo_lookup_pooled(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any),
+                         out: wp.array4d(dtype=Any), radius: int, s0: Any, cscale: Any):
+    """The whole stereo forward in one pass, every level, no ``D`` buffer: outputs
+    ``out[b, l*m + k .. +3, h, w]`` (``m = 2r+1``, ``k = 4q``) of level ``l`` from the five pooled
+    dot products at taps ``x0-r+k .. x0-r+k+4``, interpolated in registers
+    (``(1-a) D[k] + a D[k+1]``, ``a = x/2**l - x0``): launch ``(B, L*ceil(m/4), H, W)``.
+    The arithmetic is the two-pass dots + interp's (``D`` was kept in the accumulator dtype)."""
     b, ch, h, w = wp.tid()
-    n = 2 * radius + 2
-    nq = (n + 3) // 4
+    m = 2 * radius + 1
+    nq = (m + 3) // 4
     l = ch // nq
-    t = (ch - l * nq) * 4
+    k = (ch - l * nq) * 4
+    nout = wp.min(4, m - k)
     x = type(s0)(coords[b, 0, h, w]) * _level_scale(s0, l)
-    xi = _c.floor_clamped(x, f2.shape[3] + radius + 4) - radius + t
-    _dots4(f1, f2, dots, b, h, w, h, xi, _span(l), wp.min(4, n - t), l * n + t, cscale)
+    a = x - wp.floor(x)
+    xi = _c.floor_clamped(x, f2.shape[3] + radius + 4) - radius + k
+    d, d4 = _taps5(f1, f2, b, h, w, h, xi, _span(l), nout + 1, cscale)
+    one = type(s0)(1.0)
+    base = l * m + k
+    out[b, base, h, w] = out.dtype((one - a) * d[0] + a * d[1])
+    if nout > 1:
+        out[b, base + 1, h, w] = out.dtype((one - a) * d[1] + a * d[2])
+    if nout > 2:
+        out[b, base + 2, h, w] = out.dtype((one - a) * d[2] + a * d[3])
+    if nout > 3:
+        out[b, base + 3, h, w] = out.dtype((one - a) * d[3] + a * d4)
 
 
 @wp.kernel(enable_backward=False)
@@ -194,20 +232,6 @@ def grad_pooled(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), gdots:
 def _frac(c: Any, s: Any):
     x = type(s)(c) * s
     return x - wp.floor(x)
-
-
-@wp.kernel(enable_backward=False)
-def stereo_interp(coords: wp.array4d(dtype=Any), dots: wp.array4d(dtype=Any), out: wp.array4d(dtype=Any),
-                  radius: int, s0: Any):
-    """out[b, l*(2r+1) + k + r] = (1-a) D[l*n + k+r] + a D[l*n + k+r+1]."""
-    b, ch, h, w = wp.tid()
-    m = 2 * radius + 1
-    l = ch // m
-    t = ch - l * m
-    a = _frac(coords[b, 0, h, w], _level_scale(s0, l))
-    base = l * (m + 1) + t
-    val = (type(s0)(1.0) - a) * type(s0)(dots[b, base, h, w]) + a * type(s0)(dots[b, base + 1, h, w])
-    out[b, ch, h, w] = out.dtype(val)
 
 
 @wp.kernel(enable_backward=False)
@@ -349,16 +373,15 @@ def _grad_types(io, acc):
             "g0": g, "ga": g, "gb": g, "gc": g, "gf1": a, "s0": acc}
 
 
-_c.overload_all(stereo_dots_pooled, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
-                                                     "f2": wp.array4d(dtype=io), "dots": wp.array4d(dtype=acc),
-                                                     "s0": acc, "cscale": acc})
+_c.overload_all(stereo_lookup_pooled, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
+                                                       "f2": wp.array4d(dtype=io), "out": wp.array4d(dtype=io),
+                                                       "s0": acc, "cscale": acc})
 _c.overload_all(grad_pooled, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
                                               "gdots": wp.array4d(dtype=acc), "f2": wp.array4d(dtype=io),
                                               "g2": wp.array4d(dtype=acc), "gf1": wp.array4d(dtype=io), "s0": acc})
 _c.overload_all(flow_dots, _dots_types)
-for _k in (stereo_interp, flow_interp):
-    _c.overload_all(_k, lambda io, acc: {k: v for k, v in _interp_types(io, acc).items()
-                                         if k not in ("grad", "gdots", "gscale")})
+_c.overload_all(flow_interp, lambda io, acc: {k: v for k, v in _interp_types(io, acc).items()
+                                              if k not in ("grad", "gdots", "gscale")})
 for _k in (stereo_interp_bwd, flow_interp_bwd):
     _c.overload_all(_k, lambda io, acc: {k: v for k, v in _interp_types(io, acc).items() if k not in ("dots", "out")})
 _c.overload_all(grad, _grad_types)

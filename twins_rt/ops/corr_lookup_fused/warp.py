@@ -1,8 +1,10 @@
 """Warp launchers of the fused (no-volume) lookup (kernels: ``kernels/warp/fused.py``).
 
 Stereo takes the level-0 ``f2`` alone and pools inside its kernels (the registry's
-``pooled_fused_modes``: the public function passes ``(f1, coords, f2)`` and ``num_levels``):
-``stereo_dots_pooled`` fills ``D`` for every level in one launch; backward is
+``pooled_fused_modes``: the public function passes ``(f1, coords, f2)`` and ``num_levels``).
+Forward is one launch, ``stereo_lookup_pooled``: each thread computes five pooled dot
+products of one level and interpolates four outputs from them in registers, so no ``D``
+buffer exists and the forward's memory is its output; backward is
 ``stereo_interp_bwd`` then one ``fused_tile.grad_rows`` launch (a block per target row reduces
 that row's ``g_f2`` in shared memory and stores it once, no global atomics; each thread writes
 its pixels' ``g_f1``), or ``fused.grad_pooled`` (global atomics) for rows wider than the row
@@ -53,19 +55,14 @@ def _groups(levels: tuple[torch.Tensor, ...]) -> list[tuple[int, list[torch.Tens
     return out
 
 
-def _dots(f1: torch.Tensor, coords: torch.Tensor, levels: tuple[torch.Tensor, ...], radius: int,
-          mode: str, nl_all: int) -> torch.Tensor:
+def _flow_dots(f1: torch.Tensor, coords: torch.Tensor, levels: tuple[torch.Tensor, ...], radius: int) -> torch.Tensor:
     k = rt.kernels("fused")
     b, c, h, w = f1.shape
-    taps = _taps(radius, mode)
-    dots = torch.empty((b, nl_all * taps, h, w), device=f1.device, dtype=rt.acc_dtype(f1.dtype))
+    taps = _taps(radius, "flow")
+    dots = torch.empty((b, len(levels) * taps, h, w), device=f1.device, dtype=rt.acc_dtype(f1.dtype))
     cscale = rt.acc(f1.dtype, 1.0 / math.sqrt(c))
     fa, ca, da = rt.arr(f1), rt.arr(coords), rt.arr(dots)
     quads = (2 * radius + 2 + 3) // 4  # four taps of a row per thread
-    if mode == "stereo":
-        rt.launch(k.stereo_dots_pooled, (b, nl_all * quads, h, w),
-                  [fa, ca, rt.arr(levels[0]), da, radius, rt.acc(f1.dtype, 1.0), cscale], f1.device)
-        return dots
     for l0, group in _groups(levels):
         nl = min(_GROUP, len(levels) - l0)
         rt.launch(k.flow_dots, (b, nl * (2 * radius + 2) * quads, h, w),
@@ -84,10 +81,15 @@ def forward(f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor, radiu
     b, c, h, w = f1.shape
     per = (2 * radius + 1) if mode == "stereo" else (2 * radius + 1) ** 2
     nl_all = launcher_levels(levels, num_levels, mode)
-    dots = _dots(f1, coords, levels, radius, mode, nl_all)
     out = torch.empty((b, nl_all * per, h, w), device=f1.device, dtype=f1.dtype)
-    kernel = k.stereo_interp if mode == "stereo" else k.flow_interp
-    rt.launch(kernel, out.shape, [rt.arr(coords), rt.arr(dots), rt.arr(out), radius, rt.acc(f1.dtype, 1.0)], f1.device)
+    if mode == "stereo":  # one pass: dots and interpolation in registers, no D buffer
+        rt.launch(k.stereo_lookup_pooled, (b, nl_all * ((per + 3) // 4), h, w),
+                  [rt.arr(f1), rt.arr(coords), rt.arr(levels[0]), rt.arr(out), radius, rt.acc(f1.dtype, 1.0),
+                   rt.acc(f1.dtype, 1.0 / math.sqrt(c))], f1.device)
+        return out
+    dots = _flow_dots(f1, coords, levels, radius)
+    rt.launch(k.flow_interp, out.shape, [rt.arr(coords), rt.arr(dots), rt.arr(out), radius, rt.acc(f1.dtype, 1.0)],
+              f1.device)
     return out
 
 
