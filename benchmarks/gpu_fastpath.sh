@@ -92,23 +92,23 @@ case "${PART:-1}" in
     step 200 python3 benchmarks/bench_ops.py --runs 20 --out "$work/ops"
     step 100 $P profiles/tiny-640x320.toml --out "$work/profile-tiny"
     step 330 $P profiles/tiny-640x320-compile.toml --no-reference --batch-sizes 8 --out "$work/profile-compile"
+    step 120 ncu --clock-control none --profile-from-start off --section SpeedOfLight --section MemoryWorkloadAnalysis \
+      --csv --log-file "$work/ncu.csv" python3 benchmarks/ncu_ops.py
+    step 10 python3 benchmarks/ncu_ops.py --summarise "$work/ncu.csv" --out "$work/ncu.md"
     step 150 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320-compile.toml --calls 3 --out "$work/bd-tiny-compile.txt"
+    step 60 compute-sanitizer --tool memcheck --error-exitcode 3 python3 benchmarks/sanitize_warp.py > "$work/memcheck.txt" 2>&1
+    racecheck 60
+    step 120 "${MATHDX_ENV[@]}" python3 benchmarks/bench_ops.py --runs 20 --quick --backends warp --out "$work/ops-mathdx"
     step 300 $P profiles/large-640x320-compile.toml --no-reference --out "$work/profile-large-compile"
     step 150 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320-compile.toml --batch 8 --calls 2 --out "$work/bd-tiny-compile-b8.txt"
     step 60 env TWINS_RT_WARP_RECORDED_LAUNCH=0 python3 benchmarks/bench_ops.py --runs 20 --quick --groups corr,attention \
       --backends warp --out "$work/ops-plain-launch"
     step 60 env TWINS_RT_PAIRWISE_FORWARD=simt python3 benchmarks/bench_ops.py --runs 20 --quick --groups pairwise \
       --backends warp --out "$work/ops-pairwise-simt"
-    step 120 ncu --clock-control none --profile-from-start off --section SpeedOfLight --section MemoryWorkloadAnalysis \
-      --csv --log-file "$work/ncu.csv" python3 benchmarks/ncu_ops.py
-    step 10 python3 benchmarks/ncu_ops.py --summarise "$work/ncu.csv" --out "$work/ncu.md"
-    step 120 "${MATHDX_ENV[@]}" python3 benchmarks/bench_ops.py --runs 20 --quick --backends warp --out "$work/ops-mathdx"
     step 40 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320.toml --calls 3 --out "$work/bd-tiny-fp16.txt"
     step 70 $P --backbones tiny,small,base,large --precision fp16 --cuda-graph --no-reference --out "$work/backbones-fp16-graph"
     step 150 python3 -m twins_rt tune profiles/tiny-640x320.toml --passes 1 --runs 10 --out "$work/tune"
-    step 60 compute-sanitizer --tool memcheck --error-exitcode 3 python3 benchmarks/sanitize_warp.py > "$work/memcheck.txt" 2>&1
-    racecheck 60
-    tail -5 "$work/memcheck.txt" ;;
+    [ -f "$work/memcheck.txt" ] && tail -5 "$work/memcheck.txt" ;;
   *) echo "gpu_fastpath.sh: PART must be 1, 2, 3, 4, s0, s1, s2 or session, got ${PART}" >&2; exit 2 ;;
 esac
 finish
