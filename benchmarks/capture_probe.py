@@ -39,9 +39,9 @@ def probe_case(case: verify.Case, backend: str, dtype: torch.dtype, device: torc
     b = case.build(torch.Generator().manual_seed(2), device, dtype)
     static = {n: t.clone() for n, t in a.items()}
     with torch.inference_mode():
-        expected = case.call(b, backend).clone()
         cap = capture_graph(lambda: case.call(static, backend), device=device, warmup=1,
                             what=f"{case.op} {case.id} on {backend}")
+        expected = case.call(b, backend).clone()  # eager, after the warm-up on the capture stream
         for n, t in b.items():
             static[n].copy_(t)
         out = cap.replay()

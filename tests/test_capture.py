@@ -108,8 +108,9 @@ def test_sync_check_names_the_call_and_restores_the_mode(fake_cuda):
         if rec.sync_mode == "error":
             raise RuntimeError("called a synchronizing CUDA operation")
 
-    with pytest.raises(RuntimeError, match=r"^profile 'x': the call synchronises with the host"):
-        cap_mod.capture_graph(fn, device="cpu", sync_check=True, what="profile 'x'")
+    with pytest.raises(RuntimeError, match=r"^profile 'x': the call synchronises with the host, so it cannot be "
+                                           r"captured as a CUDA graph \(set cuda_graph = false\): called a"):
+        cap_mod.capture_graph(fn, device="cpu", sync_check=True, what="profile 'x'", remedy="set cuda_graph = false")
     assert rec.sync_mode == 0
     assert not any(e.startswith("capture begin") for e in rec.events)
 
@@ -136,9 +137,36 @@ def test_existing_stream_is_reused_and_warmup_validated(fake_cuda):
     rec = fake_cuda
     mine = torch.cuda.Stream(name="mine")
     got = cap_mod.capture_graph(lambda: rec.events.append(f"call on {rec.current}"), device="cpu",
-                                warmup=0, stream=mine)
+                                warmup=1, stream=mine)
     assert got.stream is mine
-    assert rec.events[:2] == ["mine waits caller", "caller waits mine"]
-    for bad in (-1, 1.5, True):
-        with pytest.raises(ValueError, match=r"warmup must be an int >= 0, got"):
+    assert rec.events[:3] == ["mine waits caller", "call on mine", "caller waits mine"]
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match=r"warmup must be an int >= 1 \(the first call may not run inside"):
             cap_mod.capture_graph(lambda: None, device="cpu", warmup=bad)
+
+
+def test_engine_captures_its_forward_with_the_checked_pass(monkeypatch):
+    """The engine's wiring: its own capture stream (kept across shapes), one plain warm-up
+    pass plus the sync-debug checked pass, its profile named with the remedy, and the
+    captured function is its forward on the static input copies."""
+    from tests.test_deploy import _engine, _profile
+    from twins_rt.deploy import engine as engine_mod
+
+    calls = []
+
+    def fake_capture(fn, **kw):
+        calls.append(kw)
+        out = fn()
+        return cap_mod.CapturedGraph(graph="graph", output=out, stream=kw["stream"])
+
+    monkeypatch.setattr(engine_mod, "capture_graph", fake_capture)
+    monkeypatch.setattr(torch.cuda, "Stream", lambda device=None: ("stream", str(device)))
+    eng = _engine(_profile(backends={"corr_volume": "torch", "corr_lookup": "torch"}, fused_lookup=False))
+    t, s = eng.example_inputs()
+    graph, (st, ss), out = eng._capture(t, s)
+    eng._capture(t * 0.5, s)
+    assert calls[0] == dict(device=eng.device, warmup=1, sync_check=True, stream=("stream", "cpu"),
+                            what="profile 't'", remedy="set cuda_graph = false")
+    assert calls[1]["stream"] is calls[0]["stream"]
+    assert graph == "graph" and st is not t and torch.equal(st, t) and torch.equal(ss, s)
+    torch.testing.assert_close(out["geometry"][-1], eng.eager(t, s)["geometry"][-1])

@@ -64,16 +64,19 @@ class CapturedGraph:
 
 def capture_graph(fn: Callable[[], Any], *, device: torch.device | str | None = None, warmup: int = 1,
                   sync_check: bool = False, stream: torch.cuda.Stream | None = None,
-                  what: str = "the call") -> CapturedGraph:
+                  what: str = "the call", remedy: str = "") -> CapturedGraph:
     """Warm ``fn`` up ``warmup`` times on a side stream (plus one checked pass with
-    ``sync_check``), then capture one call of it; ``what`` names it in errors.
+    ``sync_check``), then capture one call of it; ``what`` names it in errors and ``remedy``
+    (e.g. ``"set cuda_graph = false"``) is added to the synchronisation error.
 
-    ``stream``: the side stream to use (a new one on ``device`` when None; the engine keeps
-    one for all its captures). Raises ``ValueError`` for ``warmup < 0`` and ``RuntimeError``
-    naming ``what`` when the call synchronises (``sync_check``) or the capture fails.
+    ``warmup >= 1`` (decision): the first call loads Warp modules and records launches, which
+    must not happen inside a capture. ``stream``: the side stream to use (a new one on
+    ``device`` when None; the engine keeps one for all its captures). Raises ``ValueError``
+    for ``warmup < 1`` and ``RuntimeError`` naming ``what`` when the call synchronises
+    (``sync_check``) or the capture fails.
     """
-    if not isinstance(warmup, int) or isinstance(warmup, bool) or warmup < 0:
-        raise ValueError(f"warmup must be an int >= 0, got {warmup!r}")
+    if not isinstance(warmup, int) or isinstance(warmup, bool) or warmup < 1:
+        raise ValueError(f"warmup must be an int >= 1 (the first call may not run inside a capture), got {warmup!r}")
     device = torch.device("cuda") if device is None else torch.device(device)
     stream = torch.cuda.Stream(device=device) if stream is None else stream
     caller = torch.cuda.current_stream(device)
@@ -89,8 +92,9 @@ def capture_graph(fn: Callable[[], Any], *, device: torch.device | str | None = 
             except RuntimeError as exc:
                 if "synchroniz" not in str(exc):  # torch: "called a synchronizing CUDA operation"
                     raise
+                hint = f" ({remedy})" if remedy else ""
                 raise RuntimeError(f"{what}: the call synchronises with the host, so it cannot be captured "
-                                   f"as a CUDA graph: {exc}") from exc
+                                   f"as a CUDA graph{hint}: {exc}") from exc
             finally:
                 torch.cuda.set_sync_debug_mode(previous)
     caller.wait_stream(stream)

@@ -165,7 +165,7 @@ class InferenceEngine:
             self._capture_stream = torch.cuda.Stream(device=self.device)
         cap = capture_graph(lambda: self._forward(static_t, static_s), device=self.device, warmup=1,
                             sync_check=True, stream=self._capture_stream,
-                            what=f"profile {self.profile.name!r} (cuda_graph = true)")
+                            what=f"profile {self.profile.name!r}", remedy="set cuda_graph = false")
         return cap.graph, (static_t, static_s), cap.output
 
     def __call__(self, target: torch.Tensor, source: torch.Tensor, *, clone: bool = False) -> dict:

@@ -9,7 +9,10 @@ pooling's ``1/2**l`` and the ``1/sqrt(C)`` folded in), ``*_grad_f1_pooled`` (one
 element of ``f1``, written once) and ``*_grad_f2_pooled`` (one work-item owns a level-0 target
 row and spreads every level's tap gradient onto its ``2**l`` positions: deterministic, no
 atomics, the row zeroed in the kernel): 3 launches. No pooled copy of ``f2``, no torch pooling
-and no per-level gradient buffer exist.
+and no per-level gradient buffer exist. The trade (decision, not timed on a GPU yet): a level-``l``
+tap reads (and its gradient writes) ``2**l`` level-0 features, ``(2**L - 1) / L`` times the
+per-level path's target traffic (2.3x at L = 3, from cache: the row is contiguous), and ``D``
+holds every level at once ``(B, L*T, H, W)``.
 
 Flow, per level ``l`` (pooled targets ``f2_l`` come from the op's torch pooling):
 
