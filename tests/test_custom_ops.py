@@ -37,6 +37,7 @@ def _captured_calls(case, backend, monkeypatch, dtype=torch.float64):
 
     for op in real:
         monkeypatch.setitem(_wiring._OPS, op, recorder(op))
+    monkeypatch.setattr(_wiring, "_eager_via_custom_op", lambda: True)  # eager calls skip them otherwise
     inputs = case.build(torch.Generator().manual_seed(0), torch.device("cpu"), dtype)
     for n in case.differentiable:
         inputs[n] = inputs[n].clone().requires_grad_(True)
@@ -149,11 +150,13 @@ def test_whole_model_traces_as_one_graph(geometry, parsing, corr_impl):
     assert explained.graph_count == 1 and explained.graph_break_count == 0, reasons
 
 
-def test_a_backward_that_uses_the_output_gets_the_saved_one_and_does_not_recompute_it(monkeypatch):
+@pytest.mark.parametrize("via_custom_op", [False, True], ids=["eager-function", "custom-op"])
+def test_a_backward_that_uses_the_output_gets_the_saved_one_and_does_not_recompute_it(monkeypatch, via_custom_op):
     """``BACKWARD_USES_OUTPUT`` (Warp linear attention): the forward's output reaches ``backward``
     as ``output=``; ``attend`` runs once (forward), not again in backward; gradients match the
-    reference."""
+    reference. On both eager paths (``_EagerKernel`` and the custom op)."""
     pytest.importorskip("warp")
+    monkeypatch.setattr(_wiring, "_eager_via_custom_op", lambda: via_custom_op)
     from twins_rt.ops.linear_attention import warp as la_warp
     assert la_warp.BACKWARD_USES_OUTPUT
     calls = []
@@ -203,3 +206,32 @@ def test_whole_model_gradients_with_warp_kernels_match_torch():
         assert (got[name] is None) == (g is None), name
         if g is not None:  # relative to the largest gradient: some biases feed a normalisation (gradient ~0)
             assert (got[name] - g).abs().max().item() <= 1e-5 * scale, name
+
+
+@pytest.mark.parametrize("case,backend", CASES)
+def test_eager_function_path_equals_the_custom_op_path(case, backend, monkeypatch):
+    """``_EagerKernel`` (eager calls) and ``torch.ops.twins_rt`` (compiled calls, or
+    ``TWINS_RT_EAGER_CUSTOM_OP=1``) run the same launchers: bitwise equal outputs and
+    gradients, the same ``None`` gradients, and no double backward on either."""
+    def run(via_custom_op):
+        monkeypatch.setattr(_wiring, "_eager_via_custom_op", lambda: via_custom_op)
+        inputs = case.build(torch.Generator().manual_seed(0), torch.device("cpu"), torch.float64)
+        leaves = [n for n in case.differentiable]
+        for n in leaves:
+            inputs[n] = inputs[n].clone().requires_grad_(True)
+        out = case.call(inputs, backend)
+        g = torch.randn(out.shape, generator=torch.Generator().manual_seed(1), dtype=out.dtype)
+        grads = torch.autograd.grad(out, [inputs[n] for n in leaves], g, allow_unused=True, create_graph=True)
+        for gr in grads:
+            if gr is not None and gr.requires_grad:
+                with pytest.raises(RuntimeError):
+                    torch.autograd.grad(gr.sum(), [inputs[n] for n in leaves], allow_unused=True)
+        return out.detach(), [None if gr is None else gr.detach() for gr in grads]
+
+    out_f, grads_f = run(False)
+    out_c, grads_c = run(True)
+    assert torch.equal(out_f, out_c)
+    for a, b in zip(grads_f, grads_c):
+        assert (a is None) == (b is None)
+        if a is not None:
+            assert torch.equal(a, b)

@@ -40,6 +40,7 @@ import torch
 import warp as wp  # ImportError here marks the backend unavailable (see _registry._probe_warp)
 
 from twins_rt._kernel_loader import warp_module
+from twins_rt.ops._checks import env_choice  # noqa: F401  (re-exported: launchers call rt.env_choice)
 
 # Threads per block of tiled kernels on CUDA (tile ops run serially on the CPU).
 TILE_BLOCK_DIM = 128
@@ -58,15 +59,6 @@ def module_block_dim(name: str) -> int:
     return TILE_BLOCK_DIM if name in TILED_MODULES else DEFAULT_BLOCK_DIM
 
 _WP_DTYPES = {torch.float16: wp.float16, torch.float32: wp.float32, torch.float64: wp.float64}
-
-
-def env_choice(name: str, choices: tuple[str, ...], default: str) -> str:
-    """Environment switch ``name``: one of ``choices``, ``default`` when unset; anything else
-    raises ``ValueError`` naming the variable, what it takes and what it holds."""
-    value = os.environ.get(name, default)
-    if value not in choices:
-        raise ValueError(f"{name} must be {' or '.join(repr(c) for c in choices)}, got {value!r}")
-    return value
 
 
 @cache

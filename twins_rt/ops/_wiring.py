@@ -19,7 +19,10 @@ params)``, with a fake (meta) implementation, and its backward is a second custo
 ``torch.compile(fullgraph=True)`` traces a model through the Warp and OpenCL kernels (the
 compiled graph holds them as opaque calls and fuses the elementwise work around them),
 AOTAutograd traces the backward, and ``torch.library.opcheck`` checks the registrations
-(``tests/test_custom_ops.py``).
+(``tests/test_custom_ops.py``). Eager calls (not under ``torch.compile``) run the same
+launcher bodies through one ``autograd.Function`` (:class:`_EagerKernel`), which skips
+``torch.library``'s Python dispatch layers; ``TWINS_RT_EAGER_CUSTOM_OP=1`` sends them through
+the custom ops as well.
 
 Decisions:
 
@@ -51,10 +54,12 @@ import importlib
 import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import cache
 from types import ModuleType
 
 import torch
 
+from twins_rt.ops._checks import env_choice
 from twins_rt.ops._registry import select_backend
 
 _NAMESPACE = "twins_rt"
@@ -128,6 +133,46 @@ def _unpack(inputs: Sequence[torch.Tensor], params: str) -> tuple[list[torch.Ten
     return full, kw, absent
 
 
+def _run_forward(op: str, backend: str, full: list[torch.Tensor | None], kw: dict) -> torch.Tensor:
+    """The launcher's forward on detached contiguous inputs; an output aliasing an input is copied."""
+    prepared = [_prep(t) for t in full]
+    out = _module(op, backend).forward(*prepared, **kw)
+    if any(t is not None and out.data_ptr() == t.data_ptr() for t in prepared):
+        out = out.clone()
+    return out
+
+
+def _run_backward(op: str, backend: str, grad: torch.Tensor, full: list[torch.Tensor | None], kw: dict,
+                  absent: Sequence[int], needs_grad: Sequence[bool]) -> list[torch.Tensor | None]:
+    """The launcher's backward: one gradient (or None) per present input, in order.
+
+    ``full``: the inputs with ``None`` at the ``absent`` positions, and the saved forward
+    output last when the launcher's ``BACKWARD_USES_OUTPUT``; ``needs_grad``: one flag per
+    present input. A gradient aliasing an input or ``grad`` is copied."""
+    module = _module(op, backend)
+    if _uses_output(module):  # the saved forward output rides last in ``inputs``
+        kw = {**kw, "output": full.pop().contiguous()}
+    needs_full = list(needs_grad)
+    for i in absent:  # ascending, as apply_kernel records them
+        needs_full.insert(i, False)
+    prepared = [_prep(t) for t in full]
+    grads = module.backward(grad.contiguous(), *prepared, needs_grad=tuple(needs_full), **kw)
+    if len(grads) != len(prepared):
+        raise RuntimeError(f"twins_rt.ops.{op}.{backend}.backward returned {len(grads)} gradients "
+                           f"for {len(prepared)} inputs")
+    out: list[torch.Tensor | None] = []
+    for i, (g, need) in enumerate(zip(grads, needs_full)):
+        if i in absent:
+            continue
+        if g is None or not need:
+            out.append(None)
+        elif any(x is not None and g.data_ptr() == x.data_ptr() for x in (*prepared, grad)):
+            out.append(g.clone())
+        else:
+            out.append(g)
+    return out
+
+
 def _define(op: str) -> object:
     """Register ``twins_rt::<op>`` and ``twins_rt::<op>_backward`` with fake and autograd."""
     fake_out = FAKE_OUTPUTS[op]
@@ -135,11 +180,7 @@ def _define(op: str) -> object:
     @torch.library.custom_op(f"{_NAMESPACE}::{op}", mutates_args=())
     def forward(backend: str, inputs: Sequence[torch.Tensor], params: str) -> torch.Tensor:
         full, kw, _ = _unpack(inputs, params)
-        prepared = [_prep(t) for t in full]
-        out = _module(op, backend).forward(*prepared, **kw)
-        if any(t is not None and out.data_ptr() == t.data_ptr() for t in prepared):
-            out = out.clone()
-        return out
+        return _run_forward(op, backend, full, kw)
 
     @forward.register_fake
     def _(backend, inputs, params):
@@ -150,28 +191,9 @@ def _define(op: str) -> object:
     def backward(backend: str, grad: torch.Tensor, inputs: Sequence[torch.Tensor],
                  needs_grad: Sequence[bool], params: str) -> list[torch.Tensor]:
         full, kw, absent = _unpack(inputs, params)
-        module = _module(op, backend)
-        if _uses_output(module):  # the saved forward output rides last in ``inputs``
-            kw["output"] = full.pop().contiguous()
-        needs_full = list(needs_grad)
-        for i in absent:  # ascending, as apply_kernel records them
-            needs_full.insert(i, False)
-        prepared = [_prep(t) for t in full]
-        grads = module.backward(grad.contiguous(), *prepared, needs_grad=tuple(needs_full), **kw)
-        if len(grads) != len(prepared):
-            raise RuntimeError(f"twins_rt.ops.{op}.{backend}.backward returned {len(grads)} gradients "
-                               f"for {len(prepared)} inputs")
-        out = []
-        for i, (g, t, need) in enumerate(zip(grads, prepared, needs_full)):
-            if i in absent:
-                continue
-            if g is None or not need:
-                out.append(t.new_empty((0,)))  # no gradient: a 0-element placeholder
-            elif any(x is not None and g.data_ptr() == x.data_ptr() for x in (*prepared, grad)):
-                out.append(g.clone())
-            else:
-                out.append(g)
-        return out
+        grads = _run_backward(op, backend, grad, full, kw, absent, needs_grad)
+        # no gradient: a 0-element placeholder (a custom op returns tensors)
+        return [t.new_empty((0,)) if g is None else g for g, t in zip(grads, inputs)]
 
     @backward.register_fake
     def _(backend, grad, inputs, needs_grad, params):
@@ -218,9 +240,60 @@ def apply_kernel(backend: str, op: str, inputs: tuple[torch.Tensor | None, ...],
     if not isinstance(backend, str) or backend == "torch":
         raise ValueError(f"backend must name a kernel backend (warp, opencl), got {backend!r}")
     absent = [i for i, t in enumerate(inputs) if t is None]
-    if absent:
-        params = {**params, "_absent": absent}
-    return _OPS[op](backend, [t for t in inputs if t is not None], _encode(tuple(sorted(params.items()))))
+    present = [t for t in inputs if t is not None]
+    if torch.compiler.is_compiling() or _eager_via_custom_op():
+        if absent:
+            params = {**params, "_absent": absent}
+        return _OPS[op](backend, present, _encode(tuple(sorted(params.items()))))
+    return _EagerKernel.apply(op, backend, params, tuple(absent), *present)
+
+
+@cache
+def _eager_via_custom_op() -> bool:
+    """``TWINS_RT_EAGER_CUSTOM_OP=1``: eager calls go through ``torch.ops.twins_rt`` too (A/B,
+    tests); read once per process (``cache_clear()`` re-reads)."""
+    return env_choice("TWINS_RT_EAGER_CUSTOM_OP", ("0", "1"), "0") == "1"
+
+
+class _EagerKernel(torch.autograd.Function):
+    """The eager path of :func:`apply_kernel` (decision): outside ``torch.compile`` a call runs
+    the same launcher bodies (:func:`_run_forward` / :func:`_run_backward`) through this one
+    ``autograd.Function`` instead of ``torch.library``'s Python dispatch layers (custom op ->
+    autograd kernel -> redispatch -> backend impl -> dynamo-disabled wrapper), which cost more
+    host time than a small launch itself: on the 2-core CPU machine a tiny stereo fused
+    lookup took 146 us per call through the custom op against 46 us in its launcher. Same
+    semantics: inputs detached and contiguous, outputs never aliasing inputs, the forward
+    output saved for ``BACKWARD_USES_OUTPUT`` launchers, no double backward
+    (a second derivative raises)."""
+
+    @staticmethod
+    def forward(ctx, op: str, backend: str, params: dict, absent: tuple[int, ...], *tensors: torch.Tensor):
+        full: list[torch.Tensor | None] = list(tensors)
+        for i in absent:
+            full.insert(i, None)
+        out = _run_forward(op, backend, full, params)
+        ctx.op, ctx.backend, ctx.params, ctx.absent = op, backend, params, absent
+        extra = [out] if _uses_output(_module(op, backend)) else []
+        ctx.save_for_backward(*tensors, *extra)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        saved = list(ctx.saved_tensors)
+        needs = list(ctx.needs_input_grad[4:])
+        if torch.is_grad_enabled():
+            # create_graph=True: through the backward custom op, which has no autograd formula,
+            # so a second derivative raises (torch's "no autograd kernel" error) instead of
+            # silently being 0 (an autograd.Function's plain tensors would be)
+            params = {**ctx.params, "_absent": list(ctx.absent)} if ctx.absent else ctx.params
+            op_backward = getattr(torch.ops.twins_rt, f"{ctx.op}_backward")
+            grads = op_backward(ctx.backend, grad, saved, needs, _encode(tuple(sorted(params.items()))))
+        else:
+            full: list[torch.Tensor | None] = saved
+            for i in ctx.absent:
+                full.insert(i, None)
+            grads = _run_backward(ctx.op, ctx.backend, grad, full, ctx.params, ctx.absent, needs)
+        return (None, None, None, None, *[g if n else None for g, n in zip(grads, needs)])
 
 
 @torch.compiler.assume_constant_result
