@@ -8,6 +8,8 @@ FAILS these tests (it is never skipped): CI must have every backend.
 
 from __future__ import annotations
 
+import zlib
+
 import pytest
 import torch
 
@@ -25,7 +27,8 @@ MATRIX = [
 
 @pytest.mark.parametrize("case,backend,dtype", MATRIX)
 def test_matches_reference(case, backend, dtype):
-    res = verify.compare(case, backend, device="cpu", dtype=dtype, seed=hash(case.id) % 1000)
+    # a stable seed per case (str hash() changes with every process's PYTHONHASHSEED)
+    res = verify.compare(case, backend, device="cpu", dtype=dtype, seed=zlib.crc32(case.id.encode()) % 1000)
     assert res.passed, f"{res.message}: {res.errors}"
     assert set(res.errors) == {"out"} | {f"d{n}" for n in case.differentiable}
 

@@ -226,16 +226,23 @@ def error(got: torch.Tensor, ref: torch.Tensor) -> tuple[float, float]:
 
 def compare(case: Case, backend: str, *, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32,
             seed: int = 0, backward: bool = True) -> Result:
-    """Run ``case`` through ``backend`` and the reference on the same random inputs."""
+    """Run ``case`` through ``backend`` and the reference on the same random inputs.
+
+    The reference runs in float64 on the inputs' own values (upcast exactly) whatever
+    ``dtype`` is (decision), so an error is the backend's against the exact result, not
+    against the rounding of a float32 reference: at ``W = 1100`` the float32 volume +
+    pyramid + lookup reference is off by up to 5.3e-5 relative (its interpolation weights
+    come from positions near 1100, where float32 steps 1.2e-4), the float32 kernels by 1e-7,
+    so a float32 reference failed correct kernels at some seeds. ``grad_out`` is drawn in
+    ``dtype`` (the reference gets the same values)."""
     device = torch.device(device)
     gen = torch.Generator().manual_seed(seed)
     inputs = case.build(gen, device, dtype)
-    ref_dtype = torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
-    ref_inputs = {n: t.to(ref_dtype) for n, t in inputs.items()}
+    ref_inputs = {n: t.to(torch.float64) for n, t in inputs.items()}
     res = Result(case.op, case.id, backend, device.type, str(dtype).removeprefix("torch."))
     with strict_fp32():
         ref_out, _ = run_case(case, ref_inputs, None, None, reference=True)
-        grad_out = _rand(gen, tuple(ref_out.shape), device, ref_dtype) if backward else None
+        grad_out = _rand(gen, tuple(ref_out.shape), device, dtype) if backward else None
         ref_out, ref_grads = run_case(case, ref_inputs, None, grad_out, reference=True)
         out, grads = run_case(case, inputs, backend, grad_out)
     if out.dtype != dtype:
