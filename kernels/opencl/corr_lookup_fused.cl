@@ -28,6 +28,22 @@ long tap_x0(REAL x, long Wl, long r, REAL *ax)
 
 long pow2(long l) { return ((long)1) << l; }
 
+/* Level l (S = 2^l) of a pixel at level-0 position x: the window's first tap floor(x / S) - r
+   (tap_x0's clamping), *Wl = W0 / S, *ax = x / S - floor(x / S). */
+long level_first_tap(REAL x, long W0, long l, long r, long *Wl, REAL *ax)
+{
+    *Wl = W0 / pow2(l);
+    return tap_x0(x * ((REAL)1 / (REAL)pow2(l)), *Wl, r, ax) - r;
+}
+
+/* The sum of the S level-0 features that level tap j pools: row[j*S .. j*S+S-1]. */
+REAL pooled_sum(__global const REAL *row, long j, long S)
+{
+    REAL acc = 0;
+    for (long k = 0; k < S; ++k) acc += row[j * S + k];
+    return acc;
+}
+
 /* D[b, l*T + t, h, w]: one work-item per (b, l, t, h, w) */
 KERNEL_1D void fused_stereo_dots_pooled(__global const REAL *f1, __global const REAL *f2, __global const REAL *coords,
                                        __global REAL *D, long B, long C, long H, long W, long W0, long L, long r,
@@ -37,21 +53,17 @@ KERNEL_1D void fused_stereo_dots_pooled(__global const REAL *f1, __global const 
     const long gid = get_global_id(0);
     if (gid >= B * L * T * H * W) return;
     const long w = gid % W, h = (gid / W) % H, lt = (gid / (W * H)) % (L * T), b = gid / (W * H * L * T);
-    const long l = lt / T, t = lt % T, S = pow2(l), Wl = W0 / S;
+    const long l = lt / T, S = pow2(l);
+    long Wl;
     REAL ax;
-    const REAL lscale = (REAL)1 / (REAL)S;
-    const long j = tap_x0(coords[(b * H + h) * W + w] * lscale, Wl, r, &ax) - r + t;
+    const long j = level_first_tap(coords[(b * H + h) * W + w], W0, l, r, &Wl, &ax) + lt % T;
     REAL acc = 0;
     if (j >= 0 && j < Wl) {
         __global const REAL *p1 = f1 + (b * C * H + h) * W + w;
-        __global const REAL *p2 = f2 + (b * C * H + h) * W0 + j * S;
-        for (long c = 0; c < C; ++c) {
-            REAL pooled = 0;
-            for (long k = 0; k < S; ++k) pooled += p2[c * H * W0 + k];
-            acc += p1[c * H * W] * pooled;
-        }
+        __global const REAL *p2 = f2 + (b * C * H + h) * W0;
+        for (long c = 0; c < C; ++c) acc += p1[c * H * W] * pooled_sum(p2 + c * H * W0, j, S);
     }
-    D[gid] = acc * cscale * lscale;
+    D[gid] = acc * cscale * ((REAL)1 / (REAL)S);
 }
 
 /* out[b, l*(2r+1) + k, h, w] = (1 - ax_l) D[l*T + k] + ax_l D[l*T + k + 1], every level;
@@ -62,11 +74,10 @@ KERNEL_1D void fused_stereo_interp_pooled(__global const REAL *D, __global const
     const long gid = get_global_id(0);
     if (gid >= B * H * W) return;
     const long hw = gid % (H * W), b = gid / (H * W), T = 2 * r + 2, win = 2 * r + 1;
-    const REAL x = coords[gid];
     for (long l = 0; l < L; ++l) {
-        const long S = pow2(l);
+        long Wl;
         REAL ax;
-        tap_x0(x * ((REAL)1 / (REAL)S), W0 / S, r, &ax);
+        level_first_tap(coords[gid], W0, l, r, &Wl, &ax);
         __global const REAL *d = D + (b * L * T + l * T) * H * W + hw;
         for (long k = 0; k < win; ++k)
             out[(b * L * win + l * win + k) * H * W + hw] = ((REAL)1 - ax) * d[k * H * W] + ax * d[(k + 1) * H * W];
@@ -82,17 +93,17 @@ KERNEL_1D void fused_stereo_adjoint_pooled(__global const REAL *G, __global cons
     const long gid = get_global_id(0);
     if (gid >= B * L * T * H * W) return;
     const long hw = gid % (H * W), lt = (gid / (H * W)) % (L * T), b = gid / (H * W * L * T);
-    const long l = lt / T, t = lt % T, S = pow2(l), Wl = W0 / S;
+    const long l = lt / T, t = lt % T;
+    long Wl;
     REAL ax;
-    const REAL lscale = (REAL)1 / (REAL)S;
-    const long j = tap_x0(coords[b * H * W + hw] * lscale, Wl, r, &ax) - r + t;
+    const long j = level_first_tap(coords[b * H * W + hw], W0, l, r, &Wl, &ax) + t;
     REAL acc = 0;
     if (j >= 0 && j < Wl) {
         __global const REAL *g = G + (b * L * win + l * win) * H * W + hw;
         if (t <= 2 * r) acc += ((REAL)1 - ax) * g[t * H * W];
         if (t >= 1) acc += ax * g[(t - 1) * H * W];
     }
-    gD[gid] = acc * cscale * lscale;
+    gD[gid] = acc * cscale * ((REAL)1 / (REAL)pow2(l));
 }
 
 /* gf1[b, c, h, w] = sum_{l, t} gD[b, l*T + t, h, w] * sum_k f2[b, c, h, j_lt*2^l + k];
@@ -108,17 +119,13 @@ KERNEL_1D void fused_stereo_grad_f1_pooled(__global const REAL *gD, __global con
     __global const REAL *row = f2 + ((b * C + c) * H + h) * W0;
     REAL acc = 0;
     for (long l = 0; l < L; ++l) {
-        const long S = pow2(l), Wl = W0 / S;
+        long Wl;
         REAL ax;
-        const long x0 = tap_x0(x * ((REAL)1 / (REAL)S), Wl, r, &ax) - r;
+        const long x0 = level_first_tap(x, W0, l, r, &Wl, &ax);
         __global const REAL *d = gD + ((b * L * T + l * T) * H + h) * W + w;
         for (long t = 0; t < T; ++t) {
             const long j = x0 + t;
-            if (j >= 0 && j < Wl) {
-                REAL pooled = 0;
-                for (long k = 0; k < S; ++k) pooled += row[j * S + k];
-                acc += d[t * H * W] * pooled;
-            }
+            if (j >= 0 && j < Wl) acc += d[t * H * W] * pooled_sum(row, j, pow2(l));
         }
     }
     gf1[gid] = acc;
@@ -140,9 +147,10 @@ KERNEL_1D void fused_stereo_grad_f2_pooled(__global const REAL *gD, __global con
     for (long w = 0; w < W; ++w) {
         const REAL fv = f[w], x = coords[(b * H + h) * W + w];
         for (long l = 0; l < L; ++l) {
-            const long S = pow2(l), Wl = W0 / S;
+            const long S = pow2(l);
+            long Wl;
             REAL ax;
-            const long x0 = tap_x0(x * ((REAL)1 / (REAL)S), Wl, r, &ax) - r;
+            const long x0 = level_first_tap(x, W0, l, r, &Wl, &ax);
             __global const REAL *d = gD + ((b * L * T + l * T) * H + h) * W + w;
             for (long t = 0; t < T; ++t) {
                 const long j = x0 + t;
