@@ -69,7 +69,9 @@ def _prep(t: torch.Tensor | None) -> torch.Tensor | None:
     return None if t is None else t.detach().contiguous()
 
 
+@cache
 def _module(op: str, backend: str) -> ModuleType:
+    """The launcher module (looked up once per op and backend: it is on every call's path)."""
     return importlib.import_module(f"twins_rt.ops.{op}.{backend}")
 
 
@@ -122,15 +124,28 @@ FAKE_OUTPUTS: dict[str, Callable[..., torch.Tensor]] = {
 }
 
 
+def _with_absent(tensors: Sequence[torch.Tensor], absent: Sequence[int]) -> list[torch.Tensor | None]:
+    """The launcher's positional inputs: ``tensors`` with ``None`` re-inserted at ``absent``
+    (ascending, as :func:`apply_kernel` records them)."""
+    full: list[torch.Tensor | None] = list(tensors)
+    for i in absent:
+        full.insert(i, None)
+    return full
+
+
+def _encoded(params: dict, absent: Sequence[int]) -> str:
+    """The custom ops' ``params`` string: the keyword parameters plus ``_absent`` when any."""
+    if absent:
+        params = {**params, "_absent": list(absent)}
+    return _encode(tuple(sorted(params.items())))
+
+
 def _unpack(inputs: Sequence[torch.Tensor], params: str) -> tuple[list[torch.Tensor | None], dict, list[int]]:
     """The launcher's positional inputs (``None`` re-inserted), keyword parameters, and the
     positions of the absent inputs."""
     kw = json.loads(params)
     absent = kw.pop("_absent", [])
-    full: list[torch.Tensor | None] = list(inputs)
-    for i in absent:
-        full.insert(i, None)
-    return full, kw, absent
+    return _with_absent(inputs, absent), kw, absent
 
 
 def _run_forward(op: str, backend: str, full: list[torch.Tensor | None], kw: dict) -> torch.Tensor:
@@ -242,9 +257,7 @@ def apply_kernel(backend: str, op: str, inputs: tuple[torch.Tensor | None, ...],
     absent = [i for i, t in enumerate(inputs) if t is None]
     present = [t for t in inputs if t is not None]
     if torch.compiler.is_compiling() or _eager_via_custom_op():
-        if absent:
-            params = {**params, "_absent": absent}
-        return _OPS[op](backend, present, _encode(tuple(sorted(params.items()))))
+        return _OPS[op](backend, present, _encoded(params, absent))
     return _EagerKernel.apply(op, backend, params, tuple(absent), *present)
 
 
@@ -268,10 +281,7 @@ class _EagerKernel(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, op: str, backend: str, params: dict, absent: tuple[int, ...], *tensors: torch.Tensor):
-        full: list[torch.Tensor | None] = list(tensors)
-        for i in absent:
-            full.insert(i, None)
-        out = _run_forward(op, backend, full, params)
+        out = _run_forward(op, backend, _with_absent(tensors, absent), params)
         ctx.op, ctx.backend, ctx.params, ctx.absent = op, backend, params, absent
         extra = [out] if _uses_output(_module(op, backend)) else []
         ctx.save_for_backward(*tensors, *extra)
@@ -285,14 +295,11 @@ class _EagerKernel(torch.autograd.Function):
             # create_graph=True: through the backward custom op, which has no autograd formula,
             # so a second derivative raises (torch's "no autograd kernel" error) instead of
             # silently being 0 (an autograd.Function's plain tensors would be)
-            params = {**ctx.params, "_absent": list(ctx.absent)} if ctx.absent else ctx.params
             op_backward = getattr(torch.ops.twins_rt, f"{ctx.op}_backward")
-            grads = op_backward(ctx.backend, grad, saved, needs, _encode(tuple(sorted(params.items()))))
+            grads = op_backward(ctx.backend, grad, saved, needs, _encoded(ctx.params, ctx.absent))
         else:
-            full: list[torch.Tensor | None] = saved
-            for i in ctx.absent:
-                full.insert(i, None)
-            grads = _run_backward(ctx.op, ctx.backend, grad, full, ctx.params, ctx.absent, needs)
+            grads = _run_backward(ctx.op, ctx.backend, grad, _with_absent(saved, ctx.absent), ctx.params,
+                                  ctx.absent, needs)
         return (None, None, None, None, *[g if n else None for g, n in zip(grads, needs)])
 
 
