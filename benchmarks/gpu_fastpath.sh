@@ -95,6 +95,10 @@ case "${PART:-1}" in
     step 120 ncu --clock-control none --profile-from-start off --section SpeedOfLight --section MemoryWorkloadAnalysis \
       --csv --log-file "$work/ncu.csv" python3 benchmarks/ncu_ops.py
     step 10 python3 benchmarks/ncu_ops.py --summarise "$work/ncu.csv" --out "$work/ncu.md"
+    # the compiled Tiny profile again with inductor's freezing (compile_freezing = true)
+    sed -e 's/^compile = true$/compile = true\ncompile_freezing = true/' -e 's/^name = .*/name = "tiny-640x320-compile-freeze"/' \
+      profiles/tiny-640x320-compile.toml > "$work/tiny-640x320-compile-freeze.toml"
+    step 240 $P "$work/tiny-640x320-compile-freeze.toml" --no-reference --out "$work/profile-compile-freeze"
     step 150 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320-compile.toml --calls 3 --out "$work/bd-tiny-compile.txt"
     step 60 compute-sanitizer --tool memcheck --error-exitcode 3 python3 benchmarks/sanitize_warp.py > "$work/memcheck.txt" 2>&1
     racecheck 60

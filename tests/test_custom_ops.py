@@ -131,6 +131,20 @@ def test_inductor_fullgraph_forward_and_backward_match_eager():
         torch.testing.assert_close(grads[n], p.grad, rtol=1e-4, atol=1e-5, msg=lambda m: f"{n}: {m}")
 
 
+def test_inductor_freezing_keeps_the_kernels_and_matches_eager():
+    """``compile_freezing = true`` (deployment profiles): inductor's freezing pass folds the
+    parameters into the inference graph as constants; the Warp custom op stays in it and the
+    output equals eager's."""
+    torch.manual_seed(0)
+    step = _Step("warp").eval()
+    a = tuple(t.detach() if isinstance(t, torch.Tensor) else t for t in _inputs())
+    with torch.inference_mode():
+        ref = step(*a)
+        out = torch.compile(step, fullgraph=True, dynamic=False, options={"freezing": True})(*a)
+    for x, y in zip(out, ref):
+        torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-5)
+
+
 @pytest.mark.parametrize("geometry,parsing,corr_impl", [("stereo", "semantic", "fused"), ("flow", "instance", "volume")])
 def test_whole_model_traces_as_one_graph(geometry, parsing, corr_impl):
     """No graph break anywhere in the forward (kernels included): what ``compile = true``

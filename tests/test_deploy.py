@@ -213,6 +213,25 @@ def test_compiled_engine_compiles_each_batch_size_statically(monkeypatch):
     assert all(extra == [] for extra in graphs), graphs
 
 
+@pytest.mark.parametrize("freezing", [False, True])
+def test_compile_freezing_reaches_inductor_options(monkeypatch, freezing):
+    """``compile_freezing`` is inductor's ``freezing`` option (and no options without it); its
+    real inductor compile is tests/test_custom_ops.py's freezing test."""
+    import twins_rt.deploy.engine as engine_mod
+
+    seen = {}
+    monkeypatch.setattr(engine_mod.torch, "compile", lambda model, **kw: seen.update(kw) or model)
+    prof = _profile(compile=True, compile_freezing=freezing)
+    InferenceEngine(prof, model=build_model(prof, **SMALL))
+    assert seen["options"] == ({"freezing": True} if freezing else None) and seen["dynamic"] is False
+    # tune's knob: freezing on turns compile on, compile off turns freezing off
+    from twins_rt.deploy.tune import _apply
+
+    off = _profile(compile=False)
+    assert _apply(off, "compile_freezing", True).compile is True
+    assert _apply(_profile(compile=True, compile_freezing=True), "compile", False).compile_freezing is False
+
+
 def test_profiler_breakdown_runs_a_profile_at_another_batch(tmp_path):
     """benchmarks/profiler_breakdown.py (a step of benchmarks/gpu_fastpath.sh): the table comes
     out, at the batch asked for; a bad --batch is refused."""

@@ -20,7 +20,8 @@ and runs ``model(target, source, iters)`` the way the profile asks:
 - ``channels_last``: model and inputs in channels-last memory format.
 - ``compile``: ``torch.compile`` of the forward (``mode="max-autotune-no-cudagraphs"`` is
   not used: compile time must stay short; the default mode), static shapes (``dynamic=False``):
-  one compile per input shape.
+  one compile per input shape. ``compile_freezing`` adds inductor's ``freezing`` option
+  (weights folded into the graph as constants; inference only).
 - ``cuda_graph``: the whole forward, refinement loop included, captured once per input
   shape into a CUDA graph with static input buffers; a call copies the inputs in and
   replays. Warp kernels launch on torch's current stream, so they are captured with the
@@ -118,7 +119,12 @@ class InferenceEngine:
         # static compile (and CUDA graph); dynamo's automatic dynamic shapes would recompile the
         # whole model with a symbolic batch at the second batch size (on the H100 the batch-8
         # compile after batch 1 did not finish in 300 s; batch 1 alone took about 2 minutes)
-        self._model_call = torch.compile(self.model, dynamic=False) if profile.compile else self.model
+        self._model_call = self.model
+        if profile.compile:
+            # compile_freezing: inductor's freezing pass (parameters become graph constants;
+            # the model is inference-only here and its weights are not changed after this)
+            options = {"freezing": True} if profile.compile_freezing else None
+            self._model_call = torch.compile(self.model, dynamic=False, options=options)
         # one captured graph per (input shape, dtype): (graph, static inputs, static outputs)
         self._graphs: dict[tuple, tuple[torch.cuda.CUDAGraph, tuple[torch.Tensor, torch.Tensor], dict]] = {}
         self._capture_stream: torch.cuda.Stream | None = None

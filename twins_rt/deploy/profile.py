@@ -17,6 +17,7 @@ came. Example (``profiles/tiny-640x320.toml``)::
     fused_lookup = true
     cuda_graph = true
     compile = false
+    compile_freezing = false    # with compile: weights become constants of the compiled graph
     channels_last = false
     device = "cuda"             # cuda | cpu
 
@@ -66,6 +67,10 @@ class DeployProfile:
     fused_lookup: bool = True
     cuda_graph: bool = False
     compile: bool = False
+    #: inductor's ``freezing`` (inference only): parameters are folded into the compiled graph
+    #: as constants, so convolution weights are laid out once at compile time and constant
+    #: subexpressions are folded. Needs ``compile = true`` (decision: an error, not ignored).
+    compile_freezing: bool = False
     channels_last: bool = False
     device: str = "cuda"
 
@@ -184,7 +189,7 @@ def profile_from_dict(data: dict[str, Any], *, source: str = "<profile>") -> Dep
         kw["precision"] = _choice(source, "precision", data["precision"], PRECISIONS)
     if "device" in data:
         kw["device"] = _choice(source, "device", data["device"], ("cuda", "cpu"))
-    for key in ("fused_lookup", "cuda_graph", "compile", "channels_last"):
+    for key in ("fused_lookup", "cuda_graph", "compile", "compile_freezing", "channels_last"):
         if key in data:
             kw[key] = _bool(source, key, data[key])
     if "backends" in data:
@@ -196,6 +201,8 @@ def profile_from_dict(data: dict[str, Any], *, source: str = "<profile>") -> Dep
             _choice(source, f"backends.{op}", b, ("auto",) + tuple(BACKENDS))
         kw["backends"] = dict(table)
     prof = DeployProfile(**kw)
+    if prof.compile_freezing and not prof.compile:
+        raise ProfileError(f"{source}: key 'compile_freezing' = true needs compile = true, got compile = false")
     if prof.cuda_graph and prof.device != "cuda":
         raise ProfileError(f"{source}: key 'cuda_graph' = true needs device = 'cuda', got {prof.device!r}")
     uncapturable = [(o, b) for o, b in prof.backends.items() if b in BACKENDS and not BACKENDS[b].graph_capturable]

@@ -34,6 +34,7 @@ class ProfileResult:
     precision: str
     cuda_graph: bool
     compile: bool
+    compile_freezing: bool
     fused_lookup: bool
     channels_last: bool
     backends: dict
@@ -53,7 +54,8 @@ class ProfileResult:
 def reference_of(profile: DeployProfile) -> DeployProfile:
     """The fp32 eager model of the same backbone, size and batch."""
     return profile.replace(name=f"{profile.name}@fp32-eager", precision="fp32", cuda_graph=False, compile=False,
-                           channels_last=False, backends={}, fused_lookup=profile.geometry == "flow")
+                           compile_freezing=False, channels_last=False, backends={},
+                           fused_lookup=profile.geometry == "flow")
 
 
 def device_name(device: torch.device) -> str:
@@ -72,7 +74,8 @@ def measure_profile(profile: DeployProfile, *, role: str = "profile", device: st
     common = dict(profile=profile.name, role=role, backbone=profile.backbone, geometry=profile.geometry,
                   parsing=profile.parsing, size=profile.size, batch=profile.batch, iters=profile.iters,
                   precision=profile.precision, cuda_graph=profile.cuda_graph, compile=profile.compile,
-                  fused_lookup=profile.fused_lookup, channels_last=profile.channels_last,
+                  compile_freezing=profile.compile_freezing, fused_lookup=profile.fused_lookup,
+                  channels_last=profile.channels_last,
                   backends=dict(profile.backends), device=device_name(dev),
                   paper_params_m=PAPER_PARAMS_M.get(profile.backbone), paper_fps=PAPER_FPS.get(profile.backbone))
     try:

@@ -85,7 +85,7 @@ def knob_space(profile: DeployProfile, *, device: torch.device, try_compile: boo
         space.append((f"backends.{op}", ["auto"] + available))
     space.append(("channels_last", [False, True]))
     if try_compile:
-        space.append(("compile", [False, True]))
+        space += [("compile", [False, True]), ("compile_freezing", [False, True])]
     return space
 
 
@@ -94,6 +94,11 @@ def _apply(profile: DeployProfile, knob: str, value) -> DeployProfile:
         backends = dict(profile.backends)
         backends[knob.split(".", 1)[1]] = value
         return profile.replace(backends=backends)
+    # compile_freezing needs compile: freezing on turns compile on, compile off turns freezing off
+    if knob == "compile_freezing" and value:
+        return profile.replace(compile=True, compile_freezing=True)
+    if knob == "compile" and not value:
+        return profile.replace(compile=False, compile_freezing=False)
     return profile.replace(**{knob: value})
 
 
@@ -121,14 +126,15 @@ def tune(profile: DeployProfile, *, device: str | None = None, weights: str | Pa
     """Search the knobs of ``profile``; returns the fastest accepted profile and every trial.
 
     ``knobs`` restricts the search to those names (``precision``, ``cuda_graph``,
-    ``fused_lookup``, ``channels_last``, ``compile``, ``backends`` or ``backends.<op>``).
+    ``fused_lookup``, ``channels_last``, ``compile``, ``compile_freezing``, ``backends`` or
+    ``backends.<op>``).
     """
     from tqdm import tqdm
 
     dev = torch.device(device or profile.device)
     space = knob_space(profile, device=dev, try_compile=try_compile)
     if knobs is not None:
-        names = {k for k, _ in space} | {"backends", "compile", "cuda_graph"}
+        names = {k for k, _ in space} | {"backends", "compile", "compile_freezing", "cuda_graph"}
         bad = [k for k in knobs if k not in names]
         if bad:
             raise ValueError(f"knobs: unknown {bad}; expected names from {sorted(names)}")
