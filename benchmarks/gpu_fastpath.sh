@@ -89,6 +89,14 @@ case "${PART:-1}" in
   session)  # in priority order: BUDGET skips from the end
     step 90 python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
     step 60 python3 benchmarks/capture_probe.py --out "$work/capture_probe.json" --profiles profiles/tiny-640x320.toml
+    # session 6's eager path (one autograd.Function) has not run on CUDA before: when the
+    # capture probe fails, probe the custom-op path and, if it passes, keep it for the rest
+    if [ "$last_rc" -ne 0 ]; then
+      export TWINS_RT_EAGER_CUSTOM_OP=1
+      step 60 python3 benchmarks/capture_probe.py --out "$work/capture_probe-custom-op.json" --profiles profiles/tiny-640x320.toml
+      if [ "$last_rc" -ne 0 ]; then unset TWINS_RT_EAGER_CUSTOM_OP; fi
+      echo "== TWINS_RT_EAGER_CUSTOM_OP=${TWINS_RT_EAGER_CUSTOM_OP:-unset} for the remaining steps" | tee -a "$work/steps.log"
+    fi
     step 200 python3 benchmarks/bench_ops.py --runs 20 --out "$work/ops"
     step 100 $P profiles/tiny-640x320.toml --out "$work/profile-tiny"
     step 330 $P profiles/tiny-640x320-compile.toml --no-reference --batch-sizes 8 --out "$work/profile-compile"

@@ -1,0 +1,67 @@
+"""``benchmarks/gpu_fastpath.sh PART=session`` (the device session's one job) run here with stub
+commands standing in for python3, nvidia-smi, ncu and compute-sanitizer: every step runs in
+its order, a failing step does not stop the ones after it, a failing capture probe switches
+the rest of the job to the custom-op eager path, and the freezing profile it writes loads."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import tarfile
+from pathlib import Path
+
+from twins_rt.deploy import load_profile
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# each stub call logs "<name> <TWINS_RT_EAGER_CUSTOM_OP> <args>"; the first capture probe (the
+# eager autograd.Function path) fails, every run with TWINS_RT_EAGER_CUSTOM_OP=1 passes, and
+# `twins-rt check` fails to show that a failing step does not stop the job
+STUB = """#!/usr/bin/env bash
+echo "$(basename "$0") ${TWINS_RT_EAGER_CUSTOM_OP:-0} $*" >> "$STUB_LOG"
+case "$*" in
+  *capture_probe.py*) [ "${TWINS_RT_EAGER_CUSTOM_OP:-0}" = 1 ] || exit 1 ;;
+  *"twins_rt check"*) exit 5 ;;
+esac
+exit 0
+"""
+
+
+def _run(tmp_path: Path) -> tuple[subprocess.CompletedProcess, list[str], Path]:
+    bin_dir, cwd, out = tmp_path / "bin", tmp_path / "tree", tmp_path / "out"
+    bin_dir.mkdir()
+    for name in ("python3", "nvidia-smi", "ncu", "compute-sanitizer"):
+        (bin_dir / name).write_text(STUB)
+        (bin_dir / name).chmod(0o755)
+    cwd.mkdir()
+    for name in ("benchmarks", "profiles"):  # no .device/: no kernel bundle to unpack
+        (cwd / name).symlink_to(ROOT / name)
+    log = tmp_path / "calls.log"
+    env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "STUB_LOG": str(log), "PART": "session",
+           "BUDGET": "100000"}
+    env.pop("TWINS_RT_EAGER_CUSTOM_OP", None)
+    proc = subprocess.run(["bash", "benchmarks/gpu_fastpath.sh", str(out)], cwd=cwd, env=env, capture_output=True,
+                          text=True, timeout=300)
+    return proc, log.read_text().splitlines(), out
+
+
+def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_path):
+    proc, calls, out = _run(tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    steps = (out / "r" / "steps.log").read_text()
+    assert "== rc=5" in steps  # the failing check was reported, and the job went on
+    probes = [c for c in calls if "capture_probe.py" in c]
+    assert probes[0].startswith("python3 0 ") and probes[1].startswith("python3 1 ")
+    assert "capture_probe-custom-op.json" in probes[1]
+    after = calls[calls.index(probes[1]) + 1:]
+    assert after and all(c.split()[1] == "1" for c in after), after  # the rest ran on the custom-op path
+    ran = "\n".join(calls)
+    for what in ("bench_ops.py --runs 20 --out", "profiles/tiny-640x320-compile.toml --no-reference --batch-sizes 8",
+                 "ncu_ops.py --summarise", "tiny-640x320-compile-freeze.toml", "profiler_breakdown.py",
+                 "--tool memcheck", "--tool racecheck", "--backbones tiny,small,base,large", "twins_rt tune"):
+        assert what in ran, what
+    freeze = load_profile(out / "r" / "tiny-640x320-compile-freeze.toml")
+    base = load_profile(ROOT / "profiles" / "tiny-640x320-compile.toml")
+    assert freeze.compile_freezing and freeze.replace(name=base.name, compile_freezing=False) == base
+    with tarfile.open(out / "results.tar.gz") as tar:
+        assert "./steps.log" in tar.getnames()
