@@ -108,11 +108,11 @@ case "${PART:-1}" in
       profiles/tiny-640x320-compile.toml > "$work/tiny-640x320-compile-freeze.toml"
     step 240 $P "$work/tiny-640x320-compile-freeze.toml" --no-reference --out "$work/profile-compile-freeze"
     step 150 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320-compile.toml --calls 3 --out "$work/bd-tiny-compile.txt"
+    step 150 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320-compile.toml --batch 8 --calls 2 --out "$work/bd-tiny-compile-b8.txt"
     step 60 compute-sanitizer --tool memcheck --error-exitcode 3 python3 benchmarks/sanitize_warp.py > "$work/memcheck.txt" 2>&1
     racecheck 60
     step 120 "${MATHDX_ENV[@]}" python3 benchmarks/bench_ops.py --runs 20 --quick --backends warp --out "$work/ops-mathdx"
     step 300 $P profiles/large-640x320-compile.toml --no-reference --out "$work/profile-large-compile"
-    step 150 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320-compile.toml --batch 8 --calls 2 --out "$work/bd-tiny-compile-b8.txt"
     step 60 env TWINS_RT_WARP_RECORDED_LAUNCH=0 python3 benchmarks/bench_ops.py --runs 20 --quick --groups corr,attention \
       --backends warp --out "$work/ops-plain-launch"
     step 60 env TWINS_RT_PAIRWISE_FORWARD=simt python3 benchmarks/bench_ops.py --runs 20 --quick --groups pairwise \
