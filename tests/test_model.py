@@ -269,6 +269,31 @@ def test_convgru_fused_gates_match_raft_stereo_layout():
     torch.testing.assert_close(gru(h, (torch.cat([cz, cr], 1), cq), x1, x2), expected)
 
 
+def test_update_block_stacked_heads_are_raft_stereos_two_heads():
+    """The delta and mask heads' first convolutions are one (``heads``): RAFT-Stereo's
+    ``delta_head`` / ``mask_head`` state dicts load into it, and the outputs equal the two
+    separate sequentials."""
+    from torch import nn
+
+    from twins_rt.models.geometry import UpdateBlock
+
+    torch.manual_seed(0)
+    hd, d = 8, 1
+    block = UpdateBlock(corr_channels=9, state_dim=d, hidden_dim=hd).double()
+    delta = nn.Sequential(nn.Conv2d(hd, 256, 3, padding=1), nn.ReLU(), nn.Conv2d(256, d, 3, padding=1)).double()
+    mask = nn.Sequential(nn.Conv2d(hd, 256, 3, padding=1), nn.ReLU(), nn.Conv2d(256, 144, 1)).double()
+    old = {k: v.clone() for k, v in block.state_dict().items() if not k.startswith(("heads", "delta_out", "mask_out"))}
+    old.update({f"delta_head.{k}": v for k, v in delta.state_dict().items()})
+    old.update({f"mask_head.{k}": v for k, v in mask.state_dict().items()})
+    block.load_state_dict(old)  # strict: every old key is consumed, every new one filled
+    hidden = [torch.rand(2, hd, 8, 12).double(), torch.rand(2, hd, 4, 6).double(), torch.rand(2, hd, 2, 3).double()]
+    context = [tuple(torch.rand(2, k * hd, *h.shape[2:]).double() for k in (2, 1)) for h in hidden]
+    corr, state = torch.rand(2, 9, 8, 12).double(), torch.rand(2, d, 8, 12).double()
+    new_hidden, dl, mk = block(hidden, context, corr, state)
+    torch.testing.assert_close(dl, delta(new_hidden[0]))
+    torch.testing.assert_close(mk, 0.25 * mask(new_hidden[0]))
+
+
 def test_initial_hidden_state_can_be_negative_and_old_state_dicts_load():
     """Issue 13 item 3a: the GRU hidden state starts as tanh(GN(Conv1x1(F_e))) (RAFT-Stereo's
     tanh, no ReLU), so it reaches (-1, 0); the parameter names are those of the ReLU version."""

@@ -219,7 +219,18 @@ def loop_dtype(t: torch.Tensor) -> torch.dtype:
 
 
 class UpdateBlock(nn.Module):
-    """RAFT-Stereo's ``BasicMultiUpdateBlock`` for 3 levels: GRUs, delta head, mask head."""
+    """RAFT-Stereo's ``BasicMultiUpdateBlock`` for 3 levels: GRUs, delta head, mask head.
+
+    The delta and mask heads both start with a 3x3 convolution of ``h04`` to 256 channels;
+    those two are one convolution here (``heads``, 512 outputs: the delta head's 256, then
+    the mask head's), followed by ``delta_out`` and ``mask_out``: the same function with one
+    convolution fewer per iteration, and a wider one (a GEMM with N = 512) that fills a GPU
+    better at batch 1. State dicts with RAFT-Stereo's ``delta_head`` / ``mask_head``
+    sequentials still load (stacked on the fly, as :class:`ConvGRU` does).
+    """
+
+    #: RAFT-Stereo's layout (old key prefix) -> this one, for the second convolutions
+    _OLD_OUT = {"delta_head.2.": "delta_out.", "mask_head.2.": "mask_out."}
 
     def __init__(self, *, corr_channels: int, state_dim: int, hidden_dim: int = 128, wide_motion: bool = False,
                  factor: int = 4) -> None:
@@ -228,10 +239,20 @@ class UpdateBlock(nn.Module):
         self.gru04 = ConvGRU(hidden_dim, hidden_dim + hidden_dim)
         self.gru08 = ConvGRU(hidden_dim, hidden_dim + hidden_dim)
         self.gru16 = ConvGRU(hidden_dim, hidden_dim)
-        self.delta_head = nn.Sequential(nn.Conv2d(hidden_dim, 256, 3, padding=1), nn.ReLU(inplace=True),
-                                        nn.Conv2d(256, state_dim, 3, padding=1))
-        self.mask_head = nn.Sequential(nn.Conv2d(hidden_dim, 256, 3, padding=1), nn.ReLU(inplace=True),
-                                       nn.Conv2d(256, factor * factor * 9, 1))
+        self.heads = nn.Conv2d(hidden_dim, 2 * 256, 3, padding=1)
+        self.delta_out = nn.Conv2d(256, state_dim, 3, padding=1)
+        self.mask_out = nn.Conv2d(256, factor * factor * 9, 1)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        for kind in ("weight", "bias"):
+            d, m = state_dict.get(f"{prefix}delta_head.0.{kind}"), state_dict.get(f"{prefix}mask_head.0.{kind}")
+            if d is not None and m is not None and f"{prefix}heads.{kind}" not in state_dict:
+                state_dict[f"{prefix}heads.{kind}"] = torch.cat([state_dict.pop(f"{prefix}delta_head.0.{kind}"),
+                                                                  state_dict.pop(f"{prefix}mask_head.0.{kind}")])
+            for old, new in self._OLD_OUT.items():
+                if f"{prefix}{old}{kind}" in state_dict and f"{prefix}{new}{kind}" not in state_dict:
+                    state_dict[f"{prefix}{new}{kind}"] = state_dict.pop(f"{prefix}{old}{kind}")
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward(self, hidden: list[torch.Tensor], context: list[tuple], corr: torch.Tensor, state: torch.Tensor
                 ) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
@@ -239,7 +260,8 @@ class UpdateBlock(nn.Module):
         h16 = self.gru16(h16, context[2], _pool2x(h08))
         h08 = self.gru08(h08, context[1], _pool2x(h04), _interp(h16, h08))
         h04 = self.gru04(h04, context[0], self.encoder(state, corr), _interp(h08, h04))
-        return [h04, h08, h16], self.delta_head(h04), 0.25 * self.mask_head(h04)
+        d, m = F.relu(self.heads(h04)).split(256, dim=1)
+        return [h04, h08, h16], self.delta_out(d), 0.25 * self.mask_out(m)
 
 
 # ---------------------------------------------------------------- RAFT-Stereo's own encoders
