@@ -180,8 +180,13 @@ def opencl_split(fwd: Callable[[], object], step: Callable[[], object] | None = 
     return out
 
 
+def _leaf_on(*shape, device="cuda", dtype=torch.float32, scale=1.0):
+    return (torch.randn(*shape, device=device, dtype=dtype) * scale).requires_grad_(True)
+
+
 def _leaf(*shape, dtype=torch.float32, scale=1.0):
-    return (torch.randn(*shape, device="cuda", dtype=dtype) * scale).requires_grad_(True)
+    """A CUDA leaf tensor that takes gradients (tests build the same on the CPU: ``_leaf_on``)."""
+    return _leaf_on(*shape, dtype=dtype, scale=scale)
 
 
 # ----------------------------------------------------------------------------- groups
@@ -215,30 +220,40 @@ def bench_corr(limits, *, runs, backends, quick) -> list[Row]:
                 row.achieved, row.fraction_of_limit = f"{gbs:.0f} GB/s (min bytes)", gbs / limits["copy_GBps"]
             rows.append(row)
         if mode == "stereo" and name == "640x320":
-            # corr_volume against a bare batched torch.matmul of the same shape
+            # corr_volume against a bare batched torch.matmul of the same shape; at C96 also in
+            # float16 (issue 10: >= 50 % of cuBLAS float16 at the same shape)
             flops = 2 * h * w * w * c
+            for dt in (torch.float32, torch.float16) if c == 96 else (torch.float32,):
+                rows += _bench_volume(limits, h=h, w=w, c=c, dtype=dt, flops=flops, runs=runs, backends=backends)
+    return rows
 
-            def mm(h=h, w=w, c=c):
-                f1, f2 = _leaf(1, c, h, w), _leaf(1, c, h, w)
-                a = f1.detach().permute(0, 2, 3, 1).reshape(h, w, c).contiguous()
-                b = f2.detach().permute(0, 2, 1, 3).reshape(h, c, w).contiguous()
-                return (lambda: torch.matmul(a, b)), ()
 
-            variants = {"torch.matmul": mm}
-            for v in ["reference"] + backends:
-                def mk(v=v, h=h, w=w, c=c):
-                    f1, f2 = _leaf(1, c, h, w), _leaf(1, c, h, w)
-                    if v == "reference":
-                        return (lambda: ops.REFERENCES["corr_volume"](f1, f2, mode="stereo")), (f1, f2)
-                    return (lambda: ops.corr_volume(f1, f2, mode="stereo", backend=v)), (f1, f2)
-                variants[v] = mk
-            for v, mk in variants.items():
-                row = measure(Row("corr_volume", f"stereo-640x320-C{c}", v, flops=flops), mk,
-                              backward=v != "torch.matmul", runs=runs)
-                if row.fwd:
-                    tf = flops / (row.fwd.median_ms * 1e-3) / 1e12
-                    row.achieved, row.fraction_of_limit = f"{tf:.1f} TFLOP/s", tf / limits["matmul_fp32_TFLOPs"]
-                rows.append(row)
+def _bench_volume(limits, *, h, w, c, dtype, flops, runs, backends) -> list[Row]:
+    half = dtype == torch.float16
+    case = f"stereo-640x320-C{c}" + ("-fp16" if half else "")
+    limit = limits["matmul_fp16_TFLOPs" if half else "matmul_fp32_TFLOPs"]
+
+    def mm():
+        f1, f2 = _leaf(1, c, h, w, dtype=dtype), _leaf(1, c, h, w, dtype=dtype)
+        a = f1.detach().permute(0, 2, 3, 1).reshape(h, w, c).contiguous()
+        b = f2.detach().permute(0, 2, 1, 3).reshape(h, c, w).contiguous()
+        return (lambda: torch.matmul(a, b)), ()
+
+    variants = {"torch.matmul": mm}
+    for v in ["reference"] + backends:
+        def mk(v=v):
+            f1, f2 = _leaf(1, c, h, w, dtype=dtype), _leaf(1, c, h, w, dtype=dtype)
+            if v == "reference":
+                return (lambda: ops.REFERENCES["corr_volume"](f1, f2, mode="stereo")), (f1, f2)
+            return (lambda: ops.corr_volume(f1, f2, mode="stereo", backend=v)), (f1, f2)
+        variants[v] = mk
+    rows = []
+    for v, mk in variants.items():
+        row = measure(Row("corr_volume", case, v, flops=flops), mk, backward=v != "torch.matmul", runs=runs)
+        if row.fwd:
+            tf = flops / (row.fwd.median_ms * 1e-3) / 1e12
+            row.achieved, row.fraction_of_limit = f"{tf:.1f} TFLOP/s", tf / limit
+        rows.append(row)
     return rows
 
 
@@ -271,24 +286,28 @@ def bench_attention(limits, *, runs, backends, quick) -> list[Row]:
 def bench_pairwise(limits, *, runs, backends, quick) -> list[Row]:
     rows = []
     h, w, o = 320, 640, 64
-    for k in ((22,) if quick else (8, 22, 32)):
+    # K22 also in float16 (issue 10: >= 5x the reference in float16)
+    for k, dtype in [(k, torch.float32) for k in ((22,) if quick else (8, 22, 32))] + [(22, torch.float16)]:
         p = k * (k - 1) // 2
-        min_bytes = (k * h * w + o * h * w) * 4
+        elem = torch.finfo(dtype).bits // 8
+        min_bytes = (k * h * w + o * h * w) * elem
         flops = 3 * p * h * w + 2 * p * o * h * w
+        case = f"K{k}-O{o}-640x320" + ("-fp16" if dtype == torch.float16 else "")
 
-        def make(variant, k=k, p=p):
-            preds = _leaf(k, 1, 1, h, w, scale=3.0)
-            weight, bias = _leaf(o, p, scale=1 / math.sqrt(p)), _leaf(o)
+        def make(variant, k=k, p=p, dtype=dtype):
+            preds = _leaf(k, 1, 1, h, w, dtype=dtype, scale=3.0)
+            weight, bias = _leaf(o, p, dtype=dtype, scale=1 / math.sqrt(p)), _leaf(o, dtype=dtype)
             if variant == "reference":
                 return (lambda: ops.REFERENCES["pairwise_sqdiff_linear"](preds, weight, bias)), (preds, weight, bias)
             return (lambda: ops.pairwise_sqdiff_linear(preds, weight, bias, backend=variant)), (preds, weight, bias)
 
         for variant in ["reference"] + backends:
-            row = measure(Row("pairwise_sqdiff_linear", f"K{k}-O{o}-640x320", variant, bytes_min=min_bytes,
+            row = measure(Row("pairwise_sqdiff_linear", case, variant, bytes_min=min_bytes,
                               flops=flops), lambda: make(variant), backward=True, runs=runs)
             if row.fwd:
                 tf = flops / (row.fwd.median_ms * 1e-3) / 1e12
-                row.achieved, row.fraction_of_limit = f"{tf:.2f} TFLOP/s", tf / limits["matmul_fp32_TFLOPs"]
+                limit = limits["matmul_fp16_TFLOPs" if dtype == torch.float16 else "matmul_fp32_TFLOPs"]
+                row.achieved, row.fraction_of_limit = f"{tf:.2f} TFLOP/s", tf / limit
             rows.append(row)
     return rows
 

@@ -119,3 +119,31 @@ def test_ncu_summary_reads_the_details_csv(tmp_path):
     res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "ncu_ops.py"), "--summarise", str(bad)],
                          capture_output=True, text=True)
     assert res.returncode != 0 and "no ncu CSV header" in res.stderr
+
+
+def test_float16_cases_build_float16_inputs_and_use_the_float16_limit(bench, monkeypatch):
+    """issue 10's float16 targets: ``corr_volume`` at C96 and ``pairwise_sqdiff_linear`` K22
+    get float16 rows (inputs float16, the fraction taken of the float16 matmul rate)."""
+    monkeypatch.setattr(bench, "_leaf", lambda *shape, **kw: bench._leaf_on(*shape, device="cpu", **kw))
+    built = []
+
+    def fake_measure(row, make, *, backward, runs):
+        fwd, leaves = make()
+        assert callable(fwd)
+        built.append((row.group, row.case, row.variant, {t.dtype for t in leaves}))
+        row.fwd = _lat(1.0)
+        return row
+
+    monkeypatch.setattr(bench, "measure", fake_measure)
+    limits = {"matmul_fp32_TFLOPs": 50.0, "matmul_fp16_TFLOPs": 800.0, "copy_GBps": 3000.0}
+    rows = bench._bench_volume(limits, h=8, w=16, c=4, dtype=torch.float16, flops=2e9, runs=1, backends=["warp"])
+    assert [r.case for r in rows] == ["stereo-640x320-C4-fp16"] * 3
+    assert [r.variant for r in rows] == ["torch.matmul", "reference", "warp"]
+    assert rows[0].fraction_of_limit == pytest.approx(2e9 / 1e-3 / 1e12 / 800.0)
+    rows = bench.bench_pairwise(limits, runs=1, backends=["warp"], quick=True)
+    half = [r for r in rows if r.case.endswith("-fp16")]
+    assert [r.case for r in half] == ["K22-O64-640x320-fp16"] * 2 and [r.variant for r in half] == ["reference", "warp"]
+    assert all(dts == {torch.float16} for g, c, v, dts in built if c.endswith("-fp16") and v != "torch.matmul")
+    assert all(dts == {torch.float32} for g, c, v, dts in built if not c.endswith("-fp16") and dts)
+    full = next(r for r in rows if r.case == "K22-O64-640x320")
+    assert half[0].fraction_of_limit == pytest.approx(full.fraction_of_limit * 50.0 / 800.0)
