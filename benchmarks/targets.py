@@ -1,0 +1,182 @@
+"""Issues 9 and 10's targets against one device run's results: met or missed, and by how much.
+
+    python benchmarks/targets.py RESULTS_DIR [--out RESULTS_DIR/targets.md]
+
+Reads what the GPU scripts write under ``RESULTS_DIR`` (searched recursively):
+``ops/ops.json`` (``bench_ops.py``), every ``profile.json`` (``twins-rt profile``) and
+``tune-*.json`` (``twins-rt tune``). Writes one markdown table: each target, the measured
+value, whether it is met, and the row it came from. A target whose rows are absent reads
+"not measured". Op speed-ups are given twice: from eager calls (host launch work included)
+and from CUDA-graph replays (kernel time; ``bench_ops.py``'s third table), because an op that
+is fast on the GPU can still lose an eager race to the host.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+STEREO = ("corr_lookup_fused", "stereo-640x320-C96-L3-r4")
+FLOW = ("corr_lookup_fused", "flow-640x320/s4-C96-L3-r4")
+VOLUME = ("corr_volume", "stereo-640x320-C96")
+VOLUME16 = ("corr_volume", "stereo-640x320-C96-fp16")
+ATTENTION = ("linear_attention", "N12800-C96")
+PAIRWISE = ("pairwise_sqdiff_linear", "K22-O64-640x320")
+PAIRWISE16 = ("pairwise_sqdiff_linear", "K22-O64-640x320-fp16")
+
+
+@dataclass
+class Target:
+    issue: int
+    what: str
+    goal: str  # ">= 4" or "<= 0.25"
+    value: float | None = None
+    source: str = ""
+
+    @property
+    def met(self) -> bool | None:
+        if self.value is None or math.isnan(self.value):
+            return None
+        op, bound = self.goal.split()
+        return self.value >= float(bound) if op == ">=" else self.value <= float(bound)
+
+    def row(self) -> str:
+        value = "not measured" if self.met is None else f"{self.value:.3g}"
+        met = {True: "met", False: "missed", None: "-"}[self.met]
+        if self.met is False:
+            op, bound = self.goal.split()
+            ratio = self.value / float(bound) if op == ">=" else float(bound) / self.value
+            met += f" ({ratio:.0%} of the target)"
+        return f"| {self.issue} | {self.what} | {self.goal} | {value} | {met} | {self.source} |"
+
+
+class Ops:
+    """``ops.json`` rows by (group, case, variant)."""
+
+    def __init__(self, rows: list[dict], source: str) -> None:
+        self.rows = {(r["group"], r["case"], r["variant"]): r for r in rows}
+        self.source = source
+
+    def ms(self, key: tuple[str, str], variant: str, field: str) -> float | None:
+        r = self.rows.get((*key, variant))
+        if r is None or r.get("error"):
+            return None
+        if field == "fwd_graph":
+            t = r.get("extra", {}).get("fwd_graph")
+        elif field == "bwd":  # backward alone: forward + backward less the forward
+            fb, f = self.ms(key, variant, "fwd_bwd"), self.ms(key, variant, "fwd")
+            return None if fb is None or f is None else fb - f
+        else:
+            t = r.get(field)
+        return None if not t else t["median_ms"]
+
+    def value(self, key: tuple[str, str], variant: str, field: str) -> float | None:
+        r = self.rows.get((*key, variant))
+        return None if r is None or r.get("error") else r.get(field)
+
+    def ratio(self, key, num: tuple[str, str], den: tuple[str, str]) -> float | None:
+        """``num`` / ``den``, each a (variant, field) of the same case."""
+        a, b = self.ms(key, *num), self.ms(key, *den)
+        return None if a is None or b is None or b <= 0 else a / b
+
+    def mem_ratio(self, key, variant: str) -> float | None:
+        a, b = self.value(key, variant, "peak_fwd_mb"), self.value(key, "reference", "peak_fwd_mb")
+        return None if a is None or b is None or b <= 0 else a / b
+
+
+def op_targets(ops: Ops, backend: str = "warp") -> list[Target]:
+    t: list[Target] = []
+    src = ops.source
+
+    def speedups(key, what, goal, *, bwd_goal=None):
+        t.append(Target(10, f"{what} fwd, eager", goal, ops.ratio(key, ("reference", "fwd"), (backend, "fwd")), src))
+        t.append(Target(10, f"{what} fwd, graph replay", goal,
+                        ops.ratio(key, ("reference", "fwd_graph"), (backend, "fwd_graph")), src))
+        if bwd_goal:
+            t.append(Target(10, f"{what} fwd+bwd, eager", bwd_goal,
+                            ops.ratio(key, ("reference", "fwd_bwd"), (backend, "fwd_bwd")), src))
+
+    speedups(STEREO, "fused stereo lookup speed-up", ">= 4", bwd_goal=">= 2")
+    t.append(Target(10, "fused stereo lookup peak memory / reference", "<= 0.25", ops.mem_ratio(STEREO, backend), src))
+    speedups(FLOW, "fused flow lookup (stride 4) speed-up", ">= 4")
+    t.append(Target(10, "fused flow lookup peak memory / reference", "<= 0.05", ops.mem_ratio(FLOW, backend), src))
+    t.append(Target(10, "corr_volume float32 time / torch.matmul", "<= 1.5",
+                    ops.ratio(VOLUME, (backend, "fwd"), ("torch.matmul", "fwd")), src))
+    t.append(Target(10, "corr_volume float16 rate / cuBLAS float16", ">= 0.5",
+                    ops.ratio(VOLUME16, ("torch.matmul", "fwd"), (backend, "fwd")), src))
+    speedups(ATTENTION, "linear_attention N12800 C96 speed-up", ">= 2", bwd_goal=">= 2")
+    t.append(Target(10, "linear_attention share of copy bandwidth", ">= 0.3",
+                    ops.value(ATTENTION, backend, "fraction_of_limit"), src))
+    speedups(PAIRWISE, "pairwise_sqdiff_linear K22 float32 speed-up", ">= 3", bwd_goal=">= 2")
+    speedups(PAIRWISE16, "pairwise_sqdiff_linear K22 float16 speed-up", ">= 5")
+    t.append(Target(10, "pairwise_sqdiff_linear peak memory / reference", "<= 0.1", ops.mem_ratio(PAIRWISE, backend), src))
+    for key, name in ((STEREO, "fused stereo lookup"), (FLOW, "fused flow lookup"), (VOLUME, "corr_volume"),
+                      (ATTENTION, "linear_attention"), (PAIRWISE, "pairwise_sqdiff_linear")):
+        t.append(Target(10, f"{name} backward / reference backward", "<= 1.5",
+                        ops.ratio(key, (backend, "bwd"), ("reference", "bwd")), src))
+    return t
+
+
+def _best(profiles: list[tuple[dict, str]], pred) -> tuple[float | None, str]:
+    hits = [(r["fps"], f"{src}: {r['profile']} batch {r['batch']}") for r, src in profiles
+            if pred(r) and not r.get("error") and r.get("fps") is not None and not math.isnan(r["fps"])]
+    return max(hits) if hits else (None, "")
+
+
+def fps_targets(profiles: list[tuple[dict, str]], tunes: list[tuple[dict, str]]) -> list[Target]:
+    def is_(backbone, batch):
+        return lambda r: r["backbone"] == backbone and r["batch"] == batch and r.get("role") != "reference"
+
+    t = []
+    for what, pred, goal in (("TwInS-Tiny 640x320 batch 1, FPS", is_("tiny", 1), ">= 110"),
+                             ("TwInS-Large 640x320 batch 1, FPS", is_("large", 1), ">= 90"),
+                             ("TwInS-Tiny 640x320 batch 8, img/s", is_("tiny", 8), ">= 300")):
+        value, src = _best(profiles, pred)
+        t.append(Target(9, what, goal, value, src))
+    best = max(((d["speedup"], src) for d, src in tunes if "speedup" in d), default=(None, ""))
+    t.append(Target(9, "tuned profile over fp32 eager", ">= 4", best[0], best[1]))
+    return t
+
+
+def collect(root: Path) -> tuple[list[Ops], list[tuple[dict, str]], list[tuple[dict, str]]]:
+    ops = [Ops(json.loads(p.read_text())["rows"], str(p.relative_to(root))) for p in sorted(root.rglob("ops.json"))]
+    profiles = [(r, str(p.relative_to(root))) for p in sorted(root.rglob("profile.json"))
+                for r in json.loads(p.read_text())]
+    tunes = [(json.loads(p.read_text()), str(p.relative_to(root))) for p in sorted(root.rglob("tune-*.json"))]
+    return ops, profiles, tunes
+
+
+def report(root: Path) -> str:
+    ops, profiles, tunes = collect(root)
+    targets = fps_targets(profiles, tunes)
+    main_ops = next((o for o in ops if Path(o.source).parent.name == "ops"), ops[0] if ops else Ops([], "-"))
+    targets += op_targets(main_ops)
+    lines = [f"# Issue 9 and 10 targets: {root}", "",
+             "| issue | target | goal | measured | result | source |", "|---|---|---|---|---|---|"]
+    lines += [x.row() for x in targets]
+    met = sum(x.met is True for x in targets)
+    missed = sum(x.met is False for x in targets)
+    lines += ["", f"{met} met, {missed} missed, {len(targets) - met - missed} not measured."]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("results", type=Path, help="a device run's results folder")
+    p.add_argument("--out", type=Path, default=None, help="markdown file (default: RESULTS/targets.md)")
+    a = p.parse_args(argv)
+    if not a.results.is_dir():
+        p.error(f"results must be a folder, got {str(a.results)!r}")
+    text = report(a.results)
+    out = a.out or a.results / "targets.md"
+    out.write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

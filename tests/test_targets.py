@@ -1,0 +1,69 @@
+"""benchmarks/targets.py: issues 9 and 10's targets read from a results folder (written here in
+the formats bench_ops.py, twins-rt profile and twins-rt tune write)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+_spec = importlib.util.spec_from_file_location("targets", Path(__file__).parents[1] / "benchmarks" / "targets.py")
+targets = importlib.util.module_from_spec(_spec)
+sys.modules[_spec.name] = targets  # dataclasses resolve the module's annotations through sys.modules
+_spec.loader.exec_module(targets)
+
+
+def _t(ms):
+    return {"median_ms": ms, "p10_ms": ms, "p90_ms": ms, "p99_ms": ms, "mean_ms": ms, "runs": 20}
+
+
+def _row(group, case, variant, fwd, fwd_bwd=None, graph=None, peak=None, fraction=None, error=""):
+    return {"group": group, "case": case, "variant": variant, "fwd": _t(fwd), "fwd_bwd": fwd_bwd and _t(fwd_bwd),
+            "peak_fwd_mb": peak, "fraction_of_limit": fraction, "error": error,
+            "extra": {"fwd_graph": _t(graph)} if graph else {}}
+
+
+def _profile(name, backbone, batch, fps, role="profile", error=""):
+    return {"profile": name, "role": role, "backbone": backbone, "batch": batch, "fps": fps, "error": error}
+
+
+def test_targets_read_every_result_kind(tmp_path):
+    s = ("corr_lookup_fused", "stereo-640x320-C96-L3-r4")
+    rows = [_row(*s, "reference", 1.0, 3.0, graph=0.8, peak=20.0), _row(*s, "warp", 0.2, 1.0, graph=0.1, peak=4.0),
+            _row("corr_volume", "stereo-640x320-C96", "torch.matmul", 0.04),
+            _row("corr_volume", "stereo-640x320-C96", "warp", 0.25),
+            _row("linear_attention", "N12800-C96", "reference", 0.2, error=""),
+            _row("linear_attention", "N12800-C96", "warp", 0.1, fraction=0.31, error="RuntimeError: x")]
+    (tmp_path / "ops").mkdir()
+    (tmp_path / "ops" / "ops.json").write_text(json.dumps({"meta": {}, "rows": rows}))
+    (tmp_path / "p1").mkdir()
+    (tmp_path / "p1" / "profile.json").write_text(json.dumps([
+        _profile("tiny-compile", "tiny", 1, 104.0), _profile("tiny@fp32", "tiny", 1, 200.0, role="reference"),
+        _profile("tiny-compile@b8", "tiny", 8, 310.0), _profile("large", "large", 1, float("nan"), error="OOM")]))
+    (tmp_path / "tune-x.json").write_text(json.dumps({"speedup": 4.2}))
+    text = targets.report(tmp_path)
+    line = {ln.split(" | ")[1]: ln for ln in text.splitlines() if ln.startswith("| 9 ") or ln.startswith("| 10 ")}
+    assert "| 104 | missed (95% of the target) |" in line["TwInS-Tiny 640x320 batch 1, FPS"]  # not the reference row
+    assert "| 310 | met |" in line["TwInS-Tiny 640x320 batch 8, img/s"]
+    assert "not measured" in line["TwInS-Large 640x320 batch 1, FPS"]  # its only row failed
+    assert "| 4.2 | met |" in line["tuned profile over fp32 eager"]
+    assert "| 5 | met |" in line["fused stereo lookup speed-up fwd, eager"]
+    assert "| 8 | met |" in line["fused stereo lookup speed-up fwd, graph replay"]
+    assert "| 3 | met |" in line["fused stereo lookup speed-up fwd+bwd, eager"]
+    assert "| 0.2 | met |" in line["fused stereo lookup peak memory / reference"]
+    assert "| 0.4 | met |" in line["fused stereo lookup backward / reference backward"]  # (1.0-0.2)/(3.0-1.0)
+    assert "| 6.25 | missed (24% of the target) |" in line["corr_volume float32 time / torch.matmul"]
+    assert "not measured" in line["linear_attention N12800 C96 speed-up fwd, eager"]  # the Warp row failed
+    assert text.rstrip().endswith("not measured.")
+
+
+def test_main_writes_targets_md_and_refuses_a_file(tmp_path):
+    (tmp_path / "ops").mkdir()
+    (tmp_path / "ops" / "ops.json").write_text(json.dumps({"meta": {}, "rows": []}))
+    assert targets.main([str(tmp_path)]) == 0
+    assert (tmp_path / "targets.md").read_text().startswith("# Issue 9 and 10 targets")
+    with pytest.raises(SystemExit):
+        targets.main([str(tmp_path / "ops" / "ops.json")])
