@@ -24,6 +24,7 @@ import argparse
 import contextlib
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -424,6 +425,16 @@ def plot(rows: list[Row], path: Path, device: str) -> None:
     fig.savefig(path, dpi=110)
 
 
+def write_tables(rows: list[Row], meta: dict, out: Path) -> None:
+    """``ops.json`` and ``ops.md`` of the rows so far (each written whole, then renamed)."""
+    out.mkdir(parents=True, exist_ok=True)
+    for name, text in (("ops.json", json.dumps({"meta": meta, "rows": [asdict(r) for r in rows]}, indent=1)),
+                       ("ops.md", to_markdown(rows, meta))):
+        tmp = out / f"{name}.part"
+        tmp.write_text(text)
+        os.replace(tmp, out / name)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, required=True)
@@ -459,14 +470,14 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps(meta))
     rows: list[Row] = []
     benches = {"corr": bench_corr, "attention": bench_attention, "pairwise": bench_pairwise}
-    for g in a.groups.split(","):
-        if g not in benches:
-            raise SystemExit(f"--groups: expected names from {sorted(benches)}, got {g!r}")
+    groups = a.groups.split(",")
+    bad = [g for g in groups if g not in benches]
+    if bad:
+        raise SystemExit(f"--groups: expected names from {sorted(benches)}, got {bad}")
+    for g in groups:
         rows += benches[g](limits, runs=a.runs, backends=backends, quick=a.quick)
         print(to_markdown([r for r in rows if r.group.startswith(g[:4])], meta).split("\n", 6)[-1][:6000])
-    a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / "ops.json").write_text(json.dumps({"meta": meta, "rows": [asdict(r) for r in rows]}, indent=1))
-    (a.out / "ops.md").write_text(to_markdown(rows, meta))
+        write_tables(rows, meta, a.out)  # after every group: a run cut short keeps the groups it finished
     plot(rows, a.out / "ops.png", meta["device"])
     print(to_markdown(rows, meta))
     return 0

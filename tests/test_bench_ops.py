@@ -147,3 +147,18 @@ def test_float16_cases_build_float16_inputs_and_use_the_float16_limit(bench, mon
     assert all(dts == {torch.float32} for g, c, v, dts in built if not c.endswith("-fp16") and dts)
     full = next(r for r in rows if r.case == "K22-O64-640x320")
     assert half[0].fraction_of_limit == pytest.approx(full.fraction_of_limit * 50.0 / 800.0)
+
+
+def test_tables_are_written_whole_after_each_group(bench, tmp_path):
+    """``write_tables`` (called after every op group): a bench_ops run cut short keeps the
+    groups it finished; no half-written file is left."""
+    import json
+
+    rows = [bench.Row("corr_volume", "c1", "reference", fwd=_lat(1.0))]
+    bench.write_tables(rows, {"device": "t", "torch": "-", "limits": {}}, tmp_path / "o")
+    rows.append(bench.Row("linear_attention", "c2", "warp", fwd=_lat(0.5)))
+    bench.write_tables(rows, {"device": "t", "torch": "-", "limits": {}}, tmp_path / "o")
+    data = json.loads((tmp_path / "o" / "ops.json").read_text())
+    assert [r["group"] for r in data["rows"]] == ["corr_volume", "linear_attention"]
+    assert "| linear_attention | c2 | warp |" in (tmp_path / "o" / "ops.md").read_text()
+    assert not list((tmp_path / "o").glob("*.part"))

@@ -232,6 +232,33 @@ def test_compile_freezing_reaches_inductor_options(monkeypatch, freezing):
     assert _apply(_profile(compile=True, compile_freezing=True), "compile", False).compile_freezing is False
 
 
+def test_profile_command_keeps_the_rows_it_finished_when_cut_short(tmp_path, monkeypatch):
+    """``twins-rt profile`` rewrites its report after every row: a run stopped part-way (the
+    device scripts' time limits; a compiled shape takes minutes) keeps what it measured."""
+    import twins_rt.deploy.report as report
+
+    real = report.measure_profile
+    calls = []
+
+    def measure_then_stop(prof, **kw):
+        calls.append(prof.name)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # what a timeout's SIGINT / a taken-back machine looks like here
+        return real(prof, model_overrides=SMALL_OVERRIDES, **{k: v for k, v in kw.items() if k != "model_overrides"})
+
+    SMALL_OVERRIDES = {k: v for k, v in SMALL.items() if k != "backbone"} | {"backbone": "atto"}
+    monkeypatch.setattr(report, "measure_profile", measure_then_stop)
+    toml = tmp_path / "p.toml"
+    toml.write_text('name = "cut"\nbackbone = "tiny"\nsize = [128, 64]\niters = 2\nprecision = "fp32"\n'
+                    'device = "cpu"\nnum_classes = 3\n')
+    with pytest.raises(KeyboardInterrupt):
+        main(["profile", str(toml), "--batch-sizes", "2", "--warmup", "0", "--runs", "2", "--out", str(tmp_path / "o")])
+    rows = json.loads((tmp_path / "o" / "profile.json").read_text())
+    assert [r["profile"] for r in rows] == ["cut"] and rows[0]["fps"] > 0 and not rows[0]["error"]
+    assert "| cut |" in (tmp_path / "o" / "profile.md").read_text()
+    assert not list((tmp_path / "o").glob("*.part*"))
+
+
 def test_profiler_breakdown_runs_a_profile_at_another_batch(tmp_path):
     """benchmarks/profiler_breakdown.py (a step of benchmarks/gpu_fastpath.sh): the table comes
     out, at the batch asked for; a bad --batch is refused."""

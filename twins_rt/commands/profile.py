@@ -95,7 +95,9 @@ def run(args: argparse.Namespace) -> int:
     eager_fp32 = all(p.precision == "fp32" and not p.cuda_graph and not p.compile for p in profiles)
     results = profile_deployments(profiles, device=args.device, reference=not (args.no_reference or eager_fp32),
                                   batches=args.batch_sizes, sizes=args.sizes, warmup=args.warmup, runs=args.runs,
-                                  model_overrides=overrides)
+                                  model_overrides=overrides,
+                                  # the report so far after every row: a run cut short keeps what it measured
+                                  on_result=lambda rows: write_report(rows, args.out, stem="profile", with_plot=False))
     paths = write_report(results, args.out, stem="profile")
     print(paths[1].read_text())
     print("wrote " + ", ".join(str(p) for p in paths))

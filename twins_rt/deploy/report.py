@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import platform
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -99,8 +101,13 @@ def measure_profile(profile: DeployProfile, *, role: str = "profile", device: st
 def profile_deployments(profiles: list[DeployProfile], *, device: str | None = None, reference: bool = True,
                         batches: tuple[int, ...] = (), sizes: tuple[tuple[int, int], ...] = (), warmup: int = 5,
                         runs: int = 30, max_seconds: float = 60.0, progress: bool = True,
-                        model_overrides: dict | None = None) -> list[ProfileResult]:
-    """Measure each profile (plus its fp32 eager reference, batch and size sweeps)."""
+                        model_overrides: dict | None = None,
+                        on_result: Callable[[list[ProfileResult]], None] | None = None) -> list[ProfileResult]:
+    """Measure each profile (plus its fp32 eager reference, batch and size sweeps).
+
+    ``on_result(results so far)`` runs after each measurement: ``twins-rt profile`` writes its
+    report there, so a run stopped part-way (a time limit, a machine taken back) keeps the
+    rows it finished (a compiled profile takes minutes per shape)."""
     from tqdm import tqdm
 
     jobs: list[tuple[DeployProfile, str]] = []
@@ -114,6 +121,8 @@ def profile_deployments(profiles: list[DeployProfile], *, device: str | None = N
     for prof, role in tqdm(jobs, desc="profile", unit="run", disable=not progress):
         results.append(measure_profile(prof, role=role, device=device, warmup=warmup, runs=runs,
                                        max_seconds=max_seconds, model_overrides=model_overrides))
+        if on_result is not None:
+            on_result(list(results))
     return results
 
 
@@ -176,10 +185,22 @@ def plot(results: list[ProfileResult], path: Path) -> None:
     plt.close(fig)
 
 
-def write_report(results: list[ProfileResult], out_dir: Path, *, stem: str = "profiles") -> list[Path]:
+def write_report(results: list[ProfileResult], out_dir: Path, *, stem: str = "profiles",
+                 with_plot: bool = True) -> list[Path]:
+    """``<stem>.json``, ``<stem>.md`` and (``with_plot``) ``<stem>.png``; each file is written
+    to a temporary name and renamed, so a reader never sees half a report."""
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = [out_dir / f"{stem}.json", out_dir / f"{stem}.md", out_dir / f"{stem}.png"]
-    paths[0].write_text(json.dumps([dataclasses.asdict(r) for r in results], indent=1))
-    paths[1].write_text(to_markdown(results))
-    plot(results, paths[2])
+    _write_atomic(paths[0], json.dumps([dataclasses.asdict(r) for r in results], indent=1))
+    _write_atomic(paths[1], to_markdown(results))
+    if with_plot:
+        tmp = paths[2].with_name(paths[2].name + ".part.png")
+        plot(results, tmp)
+        os.replace(tmp, paths[2])
     return paths
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_text(text)
+    os.replace(tmp, path)
