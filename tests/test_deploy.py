@@ -107,10 +107,13 @@ def test_reference_is_fp32_eager():
 
 def test_tune_keeps_only_settings_within_tolerance(tmp_path):
     prof = _profile()
+    snapshots = []
     result = tune(prof, device="cpu", tolerance=Tolerance(), passes=1, warmup=0, runs=1, progress=False,
                   model_overrides=SMALL, knobs=("precision", "fused_lookup", "channels_last",
-                                                "backends.linear_attention"))
+                                                "backends.linear_attention"), on_trial=snapshots.append)
     assert result.trials[0].knob == "start" and result.trials[0].accepted
+    # every trial reached on_trial as it finished (twins-rt tune keeps them on disk)
+    assert [len(s) for s in snapshots] == list(range(1, len(result.trials) + 1)) and snapshots[-1] == result.trials
     chosen = [t for t in result.trials if t.chosen]
     assert all(t.accepted for t in chosen)
     # bf16 drifts far more than 0.1 px mean on a random network: it must not be accepted blindly
@@ -128,6 +131,19 @@ def test_tune_keeps_only_settings_within_tolerance(tmp_path):
     strict = tune(prof, device="cpu", tolerance=Tolerance(geometry_mean_px=-1.0), passes=1, warmup=0, runs=1,
                   progress=False, model_overrides=SMALL, knobs=("precision",))
     assert not any(t.accepted for t in strict.trials)  # nothing can meet a negative tolerance
+
+
+def test_tune_command_keeps_every_trial_on_disk(tmp_path):
+    """``twins-rt tune`` writes ``tune-<name>-trials.json`` after every trial (a search cut
+    short keeps them); at the end it holds the report's trials."""
+    toml = tmp_path / "cli.toml"
+    toml.write_text('name = "cli"\nbackbone = "atto"\nsize = [128, 64]\niters = 2\nprecision = "fp32"\n'
+                    'device = "cpu"\nnum_classes = 3\n')
+    assert main(["tune", str(toml), "--knobs", "precision", "--runs", "1", "--passes", "1",
+                 "--out", str(tmp_path / "o")]) == 0
+    kept = json.loads((tmp_path / "o" / "tune-cli-trials.json").read_text())
+    report = json.loads((tmp_path / "o" / "tune-cli-tuned.json").read_text())
+    assert [t["knob"] for t in kept] == [t["knob"] for t in report["trials"]] == ["start", "precision"]
 
 
 def test_infer_command_writes_pngs_and_arrays(tmp_path, monkeypatch):

@@ -55,9 +55,21 @@ def run(args: argparse.Namespace) -> int:
         check_weights(profile, args.weights, model_overrides=overrides)
     tol = Tolerance(geometry_mean_px=args.geometry_mean_px, geometry_max_px=args.geometry_max_px,
                     segmentation_agreement=args.segmentation_agreement)
+    import dataclasses
+    import json
+    import os
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    partial = args.out / f"tune-{profile.name}-trials.json"
+
+    def keep(trials) -> None:  # every trial so far, written whole: a search cut short keeps them
+        tmp = partial.with_name(partial.name + ".part")
+        tmp.write_text(json.dumps([dataclasses.asdict(t) for t in trials], indent=1, default=str))
+        os.replace(tmp, partial)
+
     result = tune(profile, device=args.device, weights=args.weights, tolerance=tol, try_compile=args.try_compile,
                   runs=args.runs, passes=args.passes, model_overrides=overrides,
-                  knobs=tuple(k.strip() for k in args.knobs.split(",")) if args.knobs else None)
+                  knobs=tuple(k.strip() for k in args.knobs.split(",")) if args.knobs else None, on_trial=keep)
     dev = torch.device(args.device or profile.device)
     paths = write_tune_report(result, args.out, device=device_name(dev))
     print(paths[2].read_text())

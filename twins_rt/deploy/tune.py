@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -122,9 +123,12 @@ def compare_outputs(out: dict, ref: dict, model) -> dict[str, float]:
 def tune(profile: DeployProfile, *, device: str | None = None, weights: str | Path | None = None,
          tolerance: Tolerance = Tolerance(), try_compile: bool = False, passes: int = 2, min_gain: float = 0.02,
          warmup: int = 3, runs: int = 20, seed: int = 0, progress: bool = True,
-         model_overrides: dict | None = None, knobs: tuple[str, ...] | None = None) -> TuneResult:
+         model_overrides: dict | None = None, knobs: tuple[str, ...] | None = None,
+         on_trial: Callable[[list[Trial]], None] | None = None) -> TuneResult:
     """Search the knobs of ``profile``; returns the fastest accepted profile and every trial.
 
+    ``on_trial(trials so far)`` runs after every trial (``twins-rt tune`` writes them to
+    ``tune-<name>-trials.json``, so a search stopped part-way keeps the trials it ran).
     ``knobs`` restricts the search to those names (``precision``, ``cuda_graph``,
     ``fused_lookup``, ``channels_last``, ``compile``, ``compile_freezing``, ``backends`` or
     ``backends.<op>``).
@@ -189,6 +193,8 @@ def tune(profile: DeployProfile, *, device: str | None = None, weights: str | Pa
         trials.append(start)
     best_ms = start.median_ms if start.accepted else float("inf")
     start.chosen = start.accepted
+    if on_trial is not None:
+        on_trial(list(trials))
     steps = [(k, v) for _ in range(passes) for k, vals in space for v in vals]
     for knob, value in tqdm(steps, desc="tune", unit="trial", disable=not progress):
         current = best.backends.get(knob.split(".", 1)[1], "auto") if knob.startswith("backends.") \
@@ -199,11 +205,15 @@ def tune(profile: DeployProfile, *, device: str | None = None, weights: str | Pa
             candidate = _apply(best, knob, value)
         except ValueError as exc:
             trials.append(Trial(knob=knob, value=value, settings=_settings(best), error=str(exc)))
+            if on_trial is not None:
+                on_trial(list(trials))
             continue
         trial = evaluate(candidate, knob, value)
         trials.append(trial)
         if trial.accepted and trial.median_ms < best_ms * (1 - min_gain):
             best, best_ms, trial.chosen = candidate, trial.median_ms, True
+        if on_trial is not None:
+            on_trial(list(trials))
     tuned = best.replace(name=f"{profile.name}-tuned")
     return TuneResult(base=profile, tuned=tuned, reference_ms=ref_ms, tuned_ms=best_ms, tolerance=tolerance,
                       trials=trials)
