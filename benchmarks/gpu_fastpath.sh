@@ -99,6 +99,10 @@ case "${PART:-1}" in
     fi
     step 200 python3 benchmarks/bench_ops.py --runs 20 --out "$work/ops"
     step 100 $P profiles/tiny-640x320.toml --out "$work/profile-tiny"
+    # A/B of the engine's cudnn_benchmark default (on since session 7): the same profile with it off
+    printf 'cudnn_benchmark = false\n' | cat - profiles/tiny-640x320.toml \
+      | sed 's/^name = .*/name = "tiny-640x320-no-cudnn-benchmark"/' > "$work/tiny-640x320-no-cudnn-benchmark.toml"
+    step 60 $P "$work/tiny-640x320-no-cudnn-benchmark.toml" --no-reference --out "$work/profile-tiny-no-cudnn-benchmark"
     step 330 $P profiles/tiny-640x320-compile.toml --no-reference --batch-sizes 8 --out "$work/profile-compile"
     step 120 ncu --clock-control none --profile-from-start off --section SpeedOfLight --section MemoryWorkloadAnalysis \
       --csv --log-file "$work/ncu.csv" python3 benchmarks/ncu_ops.py

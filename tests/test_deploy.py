@@ -275,6 +275,25 @@ def test_profile_command_keeps_the_rows_it_finished_when_cut_short(tmp_path, mon
     assert not list((tmp_path / "o").glob("*.part*"))
 
 
+@pytest.mark.parametrize("flag", [True, False])
+def test_cudnn_benchmark_is_scoped_to_the_engines_cuda_calls(flag):
+    """``cudnn_benchmark`` sets ``torch.backends.cudnn.benchmark`` inside a CUDA engine's
+    contexts and restores it after (the flag is process-wide); the fp32 reference's strict
+    fp32 context keeps it. The context is entered with the device switched to CUDA by hand
+    (no GPU here: these contexts only set flags)."""
+    prof = _profile(cudnn_benchmark=flag)
+    eng = _engine(prof)
+    before = torch.backends.cudnn.benchmark
+    eng.device = torch.device("cuda")
+    with eng._context():
+        assert torch.backends.cudnn.benchmark is flag
+        assert torch.backends.cudnn.allow_tf32 is False  # fp32: strict, with the benchmark flag kept
+    assert torch.backends.cudnn.benchmark is before
+    eng.device = torch.device("cpu")
+    with eng._context():
+        assert torch.backends.cudnn.benchmark is before  # no effect on the CPU
+
+
 def test_profiler_breakdown_runs_a_profile_at_another_batch(tmp_path):
     """benchmarks/profiler_breakdown.py (a step of benchmarks/gpu_fastpath.sh): the table comes
     out, at the batch asked for; a bad --batch is refused."""

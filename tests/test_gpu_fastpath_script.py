@@ -60,6 +60,10 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
                  "ncu_ops.py --summarise", "tiny-640x320-compile-freeze.toml", "profiler_breakdown.py",
                  "--tool memcheck", "--tool racecheck", "--backbones tiny,small,base,large", "twins_rt tune"):
         assert what in ran, what
+    off = load_profile(out / "r" / "tiny-640x320-no-cudnn-benchmark.toml")
+    assert off.cudnn_benchmark is False and off.replace(name="tiny-640x320", cudnn_benchmark=True) == \
+        load_profile(ROOT / "profiles" / "tiny-640x320.toml")
+    assert "tiny-640x320-no-cudnn-benchmark.toml --no-reference" in ran
     freeze = load_profile(out / "r" / "tiny-640x320-compile-freeze.toml")
     base = load_profile(ROOT / "profiles" / "tiny-640x320-compile.toml")
     assert freeze.compile_freezing and freeze.replace(name=base.name, compile_freezing=False) == base

@@ -18,6 +18,8 @@ and runs ``model(target, source, iters)`` the way the profile asks:
   per-call casts, which a CUDA graph would otherwise replay at every layer call); a model
   passed in is copied first, so the caller's float32 model is left as it was.
 - ``channels_last``: model and inputs in channels-last memory format.
+- ``cudnn_benchmark`` (default on): ``torch.backends.cudnn.benchmark`` inside the engine's
+  calls only (entered with the other contexts, restored after), CUDA only.
 - ``compile``: ``torch.compile`` of the forward (``mode="max-autotune-no-cudagraphs"`` is
   not used: compile time must stay short; the default mode), static shapes (``dynamic=False``):
   one compile per input shape. ``compile_freezing`` adds inductor's ``freezing`` option
@@ -134,6 +136,10 @@ class InferenceEngine:
         stack = contextlib.ExitStack()
         stack.enter_context(torch.inference_mode())
         stack.enter_context(ops.op_backends(self._backend_scope))
+        if self.device.type == "cuda":  # scoped to the engine's calls (the flag is process-wide)
+            cudnn = torch.backends.cudnn
+            stack.enter_context(cudnn.flags(enabled=cudnn.enabled, benchmark=self.profile.cudnn_benchmark,
+                                            deterministic=cudnn.deterministic, allow_tf32=cudnn.allow_tf32))
         if self.dtype is not None:
             # no autocast weight cache under CUDA graphs: casts made during capture must be
             # part of the graph, not cached tensors freed after it (PyTorch's graph notes)

@@ -19,6 +19,7 @@ came. Example (``profiles/tiny-640x320.toml``)::
     compile = false
     compile_freezing = false    # with compile: weights become constants of the compiled graph
     channels_last = false
+    cudnn_benchmark = true      # cuDNN times its convolution algorithms once per shape (CUDA)
     device = "cuda"             # cuda | cpu
 
     [backends]                  # per op: auto | torch | warp | opencl
@@ -72,6 +73,12 @@ class DeployProfile:
     #: subexpressions are folded. Needs ``compile = true`` (decision: an error, not ignored).
     compile_freezing: bool = False
     channels_last: bool = False
+    #: ``torch.backends.cudnn.benchmark`` inside the engine's calls: on the first call of each
+    #: input shape cuDNN times its convolution algorithms and keeps the fastest (a deployment
+    #: runs fixed shapes, so that first call is paid once, before any CUDA-graph capture).
+    #: Decision: on by default (without it cuDNN's heuristics picked float16 kernels that
+    #: transpose NCHW <-> NHWC around every convolution on the H100). No effect on the CPU.
+    cudnn_benchmark: bool = True
     device: str = "cuda"
 
     def __post_init__(self) -> None:
@@ -189,7 +196,8 @@ def profile_from_dict(data: dict[str, Any], *, source: str = "<profile>") -> Dep
         kw["precision"] = _choice(source, "precision", data["precision"], PRECISIONS)
     if "device" in data:
         kw["device"] = _choice(source, "device", data["device"], ("cuda", "cpu"))
-    for key in ("fused_lookup", "cuda_graph", "compile", "compile_freezing", "channels_last"):
+    for key in ("fused_lookup", "cuda_graph", "compile", "compile_freezing", "channels_last",
+                "cudnn_benchmark"):
         if key in data:
             kw[key] = _bool(source, key, data[key])
     if "backends" in data:

@@ -39,6 +39,7 @@ class ProfileResult:
     compile_freezing: bool
     fused_lookup: bool
     channels_last: bool
+    cudnn_benchmark: bool
     backends: dict
     device: str
     params_m: float
@@ -77,7 +78,7 @@ def measure_profile(profile: DeployProfile, *, role: str = "profile", device: st
                   parsing=profile.parsing, size=profile.size, batch=profile.batch, iters=profile.iters,
                   precision=profile.precision, cuda_graph=profile.cuda_graph, compile=profile.compile,
                   compile_freezing=profile.compile_freezing, fused_lookup=profile.fused_lookup,
-                  channels_last=profile.channels_last,
+                  channels_last=profile.channels_last, cudnn_benchmark=profile.cudnn_benchmark,
                   backends=dict(profile.backends), device=device_name(dev),
                   paper_params_m=PAPER_PARAMS_M.get(profile.backbone), paper_fps=PAPER_FPS.get(profile.backbone))
     try:

@@ -79,7 +79,7 @@ def knob_space(profile: DeployProfile, *, device: torch.device, try_compile: boo
     cuda = device.type == "cuda"
     space: list[tuple[str, list]] = [("precision", ["fp32", "bf16", "fp16"] if cuda else ["fp32", "bf16"])]
     if cuda:
-        space.append(("cuda_graph", [False, True]))
+        space += [("cuda_graph", [False, True]), ("cudnn_benchmark", [True, False])]
     space.append(("fused_lookup", [True, False] if profile.geometry == "stereo" else [True]))
     available = [n for n, b in ops.BACKENDS.items() if b.unavailable_reason() is None and device.type in b.dtypes]
     for op in OPS_IN_MODEL:
@@ -130,8 +130,8 @@ def tune(profile: DeployProfile, *, device: str | None = None, weights: str | Pa
     ``on_trial(trials so far)`` runs after every trial (``twins-rt tune`` writes them to
     ``tune-<name>-trials.json``, so a search stopped part-way keeps the trials it ran).
     ``knobs`` restricts the search to those names (``precision``, ``cuda_graph``,
-    ``fused_lookup``, ``channels_last``, ``compile``, ``compile_freezing``, ``backends`` or
-    ``backends.<op>``).
+    ``fused_lookup``, ``channels_last``, ``cudnn_benchmark``, ``compile``, ``compile_freezing``,
+    ``backends`` or ``backends.<op>``).
     """
     from tqdm import tqdm
 
