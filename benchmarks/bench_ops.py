@@ -287,8 +287,9 @@ def bench_attention(limits, *, runs, backends, quick) -> list[Row]:
 def bench_pairwise(limits, *, runs, backends, quick) -> list[Row]:
     rows = []
     h, w, o = 320, 640, 64
-    # K22 also in float16 (issue 10: >= 5x the reference in float16)
-    for k, dtype in [(k, torch.float32) for k in ((22,) if quick else (8, 22, 32))] + [(22, torch.float16)]:
+    # K22 also in float16 (issue 10: >= 5x the reference in float16), not with --quick
+    for k, dtype in [(k, torch.float32) for k in ((22,) if quick else (8, 22, 32))] + \
+            ([] if quick else [(22, torch.float16)]):
         p = k * (k - 1) // 2
         elem = torch.finfo(dtype).bits // 8
         min_bytes = (k * h * w + o * h * w) * elem

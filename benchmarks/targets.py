@@ -67,9 +67,9 @@ class Ops:
             return None
         if field == "fwd_graph":
             t = r.get("extra", {}).get("fwd_graph")
-        elif field == "bwd":  # backward alone: forward + backward less the forward
+        elif field == "bwd":  # backward alone: forward + backward less the forward (noise can make it <= 0)
             fb, f = self.ms(key, variant, "fwd_bwd"), self.ms(key, variant, "fwd")
-            return None if fb is None or f is None else fb - f
+            return None if fb is None or f is None or fb <= f else fb - f
         else:
             t = r.get(field)
         return None if not t else t["median_ms"]
@@ -128,8 +128,10 @@ def _best(profiles: list[tuple[dict, str]], pred) -> tuple[float | None, str]:
 
 
 def fps_targets(profiles: list[tuple[dict, str]], tunes: list[tuple[dict, str]]) -> list[Target]:
-    def is_(backbone, batch):
-        return lambda r: r["backbone"] == backbone and r["batch"] == batch and r.get("role") != "reference"
+    def is_(backbone, batch):  # the set-up: 640x320 stereo + semantic, 12 iterations
+        return lambda r: (r["backbone"] == backbone and r["batch"] == batch and r.get("role") != "reference"
+                          and list(r.get("size", ())) == [640, 320] and r.get("iters") == 12
+                          and r.get("geometry") == "stereo" and r.get("parsing") == "semantic")
 
     t = []
     for what, pred, goal in (("TwInS-Tiny 640x320 batch 1, FPS", is_("tiny", 1), ">= 110"),
@@ -146,7 +148,8 @@ def collect(root: Path) -> tuple[list[Ops], list[tuple[dict, str]], list[tuple[d
     ops = [Ops(json.loads(p.read_text())["rows"], str(p.relative_to(root))) for p in sorted(root.rglob("ops.json"))]
     profiles = [(r, str(p.relative_to(root))) for p in sorted(root.rglob("profile.json"))
                 for r in json.loads(p.read_text())]
-    tunes = [(json.loads(p.read_text()), str(p.relative_to(root))) for p in sorted(root.rglob("tune-*.json"))]
+    tunes = [(json.loads(p.read_text()), str(p.relative_to(root))) for p in sorted(root.rglob("tune-*.json"))
+             if not p.name.endswith("-trials.json")]  # the trials kept as the search ran: a list, no speed-up
     return ops, profiles, tunes
 
 

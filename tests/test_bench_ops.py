@@ -140,7 +140,8 @@ def test_float16_cases_build_float16_inputs_and_use_the_float16_limit(bench, mon
     assert [r.case for r in rows] == ["stereo-640x320-C4-fp16"] * 3
     assert [r.variant for r in rows] == ["torch.matmul", "reference", "warp"]
     assert rows[0].fraction_of_limit == pytest.approx(2e9 / 1e-3 / 1e12 / 800.0)
-    rows = bench.bench_pairwise(limits, runs=1, backends=["warp"], quick=True)
+    assert not any(r.case.endswith("-fp16") for r in bench.bench_pairwise(limits, runs=1, backends=["warp"], quick=True))
+    rows = bench.bench_pairwise(limits, runs=1, backends=["warp"], quick=False)
     half = [r for r in rows if r.case.endswith("-fp16")]
     assert [r.case for r in half] == ["K22-O64-640x320-fp16"] * 2 and [r.variant for r in half] == ["reference", "warp"]
     assert all(dts == {torch.float16} for g, c, v, dts in built if c.endswith("-fp16") and v != "torch.matmul")

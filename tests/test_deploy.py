@@ -281,17 +281,22 @@ def test_cudnn_benchmark_is_scoped_to_the_engines_cuda_calls(flag):
     contexts and restores it after (the flag is process-wide); the fp32 reference's strict
     fp32 context keeps it. The context is entered with the device switched to CUDA by hand
     (no GPU here: these contexts only set flags)."""
+    cudnn = torch.backends.cudnn
     prof = _profile(cudnn_benchmark=flag)
     eng = _engine(prof)
-    before = torch.backends.cudnn.benchmark
-    eng.device = torch.device("cuda")
-    with eng._context():
-        assert torch.backends.cudnn.benchmark is flag
-        assert torch.backends.cudnn.allow_tf32 is False  # fp32: strict, with the benchmark flag kept
-    assert torch.backends.cudnn.benchmark is before
-    eng.device = torch.device("cpu")
-    with eng._context():
-        assert torch.backends.cudnn.benchmark is before  # no effect on the CPU
+    saved = cudnn.benchmark, cudnn.benchmark_limit
+    try:
+        cudnn.benchmark, cudnn.benchmark_limit = not flag, 3  # the opposite, and a non-default limit
+        eng.device = torch.device("cuda")
+        with eng._context():
+            assert cudnn.benchmark is flag and cudnn.benchmark_limit == 3  # nothing else reset
+            assert cudnn.allow_tf32 is False  # fp32: strict, with the benchmark flag kept
+        assert cudnn.benchmark is (not flag)
+        eng.device = torch.device("cpu")
+        with eng._context():
+            assert cudnn.benchmark is (not flag)  # no effect on the CPU
+    finally:
+        cudnn.benchmark, cudnn.benchmark_limit = saved
 
 
 def test_profiler_breakdown_runs_a_profile_at_another_batch(tmp_path):

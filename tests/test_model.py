@@ -294,6 +294,42 @@ def test_update_block_stacked_heads_are_raft_stereos_two_heads():
     torch.testing.assert_close(mk, 0.25 * mask(new_hidden[0]))
 
 
+def test_whole_model_state_dicts_of_the_old_layouts_pass_the_checkpoint_check_and_load():
+    """A whole-model state dict with RAFT-Stereo's ``convz`` / ``convr`` and ``delta_head`` /
+    ``mask_head`` keys passes ``_state.check_state_fits`` (the CLI's infer / eval / resume
+    check, which compares key names) and loads to the same weights."""
+    from twins_rt._state import check_state_fits, load_state_checked
+    from twins_rt.errors import CheckpointError
+
+    model = _model()
+    new = model.state_dict()
+    old = {}
+    for k, v in new.items():
+        head, _, tail = k.rpartition(".")
+        if head.endswith("convzr"):
+            z, r = v.chunk(2)
+            old[f"{head[:-2]}z.{tail}"], old[f"{head[:-2]}r.{tail}"] = z.clone(), r.clone()
+        elif head.endswith("update.heads"):
+            d, m = v.chunk(2)
+            base = head[: -len("heads")]
+            old[f"{base}delta_head.0.{tail}"], old[f"{base}mask_head.0.{tail}"] = d.clone(), m.clone()
+        elif head.endswith(("update.delta_out", "update.mask_out")):
+            base, name = head.rsplit(".", 1)
+            old[f"{base}.{name.replace('_out', '_head')}.2.{tail}"] = v.clone()
+        else:
+            old[k] = v.clone()
+    assert any(".convz." in k for k in old) and any("delta_head.0." in k for k in old)
+    fresh = _model()
+    with torch.no_grad():
+        for t in fresh.parameters():
+            t.zero_()
+    load_state_checked(fresh, old, "old.pt")
+    assert all(torch.equal(fresh.state_dict()[k], v) for k, v in new.items())
+    del old[next(k for k in old if "mask_head.2." in k)]
+    with pytest.raises(CheckpointError, match="missing"):
+        check_state_fits(fresh, old, "partial.pt")
+
+
 def test_initial_hidden_state_can_be_negative_and_old_state_dicts_load():
     """Issue 13 item 3a: the GRU hidden state starts as tanh(GN(Conv1x1(F_e))) (RAFT-Stereo's
     tanh, no ReLU), so it reaches (-1, 0); the parameter names are those of the ReLU version."""

@@ -64,6 +64,8 @@ def test_invalid_toml_and_missing_file(tmp_path):
 
 
 def test_replace_validates():
+    with pytest.raises(ProfileError, match="'compile_freezing'"):
+        DeployProfile(name="x", compile_freezing=True)  # built directly: the same rule as from a file
     prof = DeployProfile(name="x")
     assert prof.replace(precision="bf16").precision == "bf16"
     with pytest.raises(ProfileError, match="precision"):

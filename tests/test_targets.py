@@ -26,8 +26,9 @@ def _row(group, case, variant, fwd, fwd_bwd=None, graph=None, peak=None, fractio
             "extra": {"fwd_graph": _t(graph)} if graph else {}}
 
 
-def _profile(name, backbone, batch, fps, role="profile", error=""):
-    return {"profile": name, "role": role, "backbone": backbone, "batch": batch, "fps": fps, "error": error}
+def _profile(name, backbone, batch, fps, role="profile", error="", size=(640, 320), iters=12):
+    return {"profile": name, "role": role, "backbone": backbone, "batch": batch, "fps": fps, "error": error,
+            "size": list(size), "iters": iters, "geometry": "stereo", "parsing": "semantic"}
 
 
 def test_targets_read_every_result_kind(tmp_path):
@@ -36,14 +37,21 @@ def test_targets_read_every_result_kind(tmp_path):
             _row("corr_volume", "stereo-640x320-C96", "torch.matmul", 0.04),
             _row("corr_volume", "stereo-640x320-C96", "warp", 0.25),
             _row("linear_attention", "N12800-C96", "reference", 0.2, error=""),
-            _row("linear_attention", "N12800-C96", "warp", 0.1, fraction=0.31, error="RuntimeError: x")]
+            _row("linear_attention", "N12800-C96", "warp", 0.1, fraction=0.31, error="RuntimeError: x"),
+            _row("corr_volume", "stereo-640x320-C96-fp16", "torch.matmul", 0.02),
+            _row("corr_volume", "stereo-640x320-C96-fp16", "warp", 0.05),
+            _row("pairwise_sqdiff_linear", "K22-O64-640x320-fp16", "reference", 1.2, 2.0),
+            _row("pairwise_sqdiff_linear", "K22-O64-640x320-fp16", "warp", 0.2, 0.1)]
     (tmp_path / "ops").mkdir()
     (tmp_path / "ops" / "ops.json").write_text(json.dumps({"meta": {}, "rows": rows}))
     (tmp_path / "p1").mkdir()
     (tmp_path / "p1" / "profile.json").write_text(json.dumps([
         _profile("tiny-compile", "tiny", 1, 104.0), _profile("tiny@fp32", "tiny", 1, 200.0, role="reference"),
+        _profile("tiny@320x160", "tiny", 1, 180.0, role="sweep", size=(320, 160)),
+        _profile("tiny@6it", "tiny", 1, 190.0, iters=6),
         _profile("tiny-compile@b8", "tiny", 8, 310.0), _profile("large", "large", 1, float("nan"), error="OOM")]))
-    (tmp_path / "tune-x.json").write_text(json.dumps({"speedup": 4.2}))
+    (tmp_path / "tune-x-tuned.json").write_text(json.dumps({"speedup": 4.2}))
+    (tmp_path / "tune-x-trials.json").write_text(json.dumps([{"knob": "start"}]))
     text = targets.report(tmp_path)
     line = {ln.split(" | ")[1]: ln for ln in text.splitlines() if ln.startswith("| 9 ") or ln.startswith("| 10 ")}
     assert "| 104 | missed (95% of the target) |" in line["TwInS-Tiny 640x320 batch 1, FPS"]  # not the reference row
@@ -57,6 +65,10 @@ def test_targets_read_every_result_kind(tmp_path):
     assert "| 0.4 | met |" in line["fused stereo lookup backward / reference backward"]  # (1.0-0.2)/(3.0-1.0)
     assert "| 6.25 | missed (24% of the target) |" in line["corr_volume float32 time / torch.matmul"]
     assert "not measured" in line["linear_attention N12800 C96 speed-up fwd, eager"]  # the Warp row failed
+    assert "| 0.4 | missed (80% of the target) |" in line["corr_volume float16 rate / cuBLAS float16"]  # 0.02/0.05
+    assert "| 6 | met |" in line["pairwise_sqdiff_linear K22 float16 speed-up fwd, eager"]
+    # a backward timed below zero (fwd+bwd under fwd: noise) is not a measurement
+    assert targets.Ops([_row("g", "c", "warp", 0.3, 0.2)], "-").ms(("g", "c"), "warp", "bwd") is None
     assert text.rstrip().endswith("not measured.")
 
 

@@ -12,12 +12,12 @@ import torch
 def strict_fp32() -> Iterator[None]:
     """No TF32 in cuBLAS / cuDNN inside the block (cuDNN convolutions default to TF32, which
     put the conv1x1 of the pairwise reference 3e-4 away from float32 on an H100)."""
+    # the two flags alone, saved and restored: ``cudnn.flags(...)`` would also reset every cuDNN
+    # setting not passed to it (benchmark_limit, ...)
     cudnn, matmul = torch.backends.cudnn, torch.backends.cuda.matmul
-    saved = matmul.allow_tf32
-    matmul.allow_tf32 = False
+    saved = matmul.allow_tf32, cudnn.allow_tf32
+    matmul.allow_tf32 = cudnn.allow_tf32 = False
     try:
-        with cudnn.flags(enabled=cudnn.enabled, benchmark=cudnn.benchmark, deterministic=cudnn.deterministic,
-                         allow_tf32=False):
-            yield
+        yield
     finally:
-        matmul.allow_tf32 = saved
+        matmul.allow_tf32, cudnn.allow_tf32 = saved

@@ -80,9 +80,12 @@ def check_state_fits(model: nn.Module, state: dict, source: str | Path, *, limit
     """Raise CheckpointError naming ``source`` and the first mismatching keys when ``state`` does
     not fit ``model`` (missing / unexpected keys, other shapes: weights of another backbone,
     class count or task); one line instead of torch's per-key listing."""
+    from twins_rt.models.geometry import upgrade_state_dict
+
     own = model.state_dict()
     if not isinstance(state, dict) or not all(isinstance(k, str) for k in state):
         raise CheckpointError(f"{source}: expected a state dict (name -> tensor), got {type(state).__name__}")
+    state = upgrade_state_dict(state)  # layouts the modules' load hooks convert (ConvGRU, UpdateBlock)
     shapes = [f"{k} {tuple(v.shape)} in the file vs {tuple(own[k].shape)} in the model"
               for k, v in state.items() if k in own and torch.is_tensor(v) and tuple(v.shape) != tuple(own[k].shape)]
     missing = [k for k in own if k not in state]

@@ -137,9 +137,7 @@ class InferenceEngine:
         stack.enter_context(torch.inference_mode())
         stack.enter_context(ops.op_backends(self._backend_scope))
         if self.device.type == "cuda":  # scoped to the engine's calls (the flag is process-wide)
-            cudnn = torch.backends.cudnn
-            stack.enter_context(cudnn.flags(enabled=cudnn.enabled, benchmark=self.profile.cudnn_benchmark,
-                                            deterministic=cudnn.deterministic, allow_tf32=cudnn.allow_tf32))
+            stack.enter_context(_cudnn_benchmark(self.profile.cudnn_benchmark))
         if self.dtype is not None:
             # no autocast weight cache under CUDA graphs: casts made during capture must be
             # part of the graph, not cached tensors freed after it (PyTorch's graph notes)
@@ -200,6 +198,20 @@ class InferenceEngine:
         g = torch.Generator().manual_seed(seed)
         shape = (self.profile.batch, 3, self.profile.height, self.profile.width)
         return torch.rand(shape, generator=g).to(self.device), torch.rand(shape, generator=g).to(self.device)
+
+
+@contextlib.contextmanager
+def _cudnn_benchmark(on: bool):
+    """``torch.backends.cudnn.benchmark = on`` inside the block, restored after. Only that flag:
+    ``cudnn.flags(...)`` would reset every cuDNN setting it is not given (benchmark_limit,
+    fp32_precision, ...) and reading ``cudnn.allow_tf32`` to pass it on raises once the new
+    ``fp32_precision`` API has been used."""
+    saved = torch.backends.cudnn.benchmark
+    torch.backends.cudnn.benchmark = on
+    try:
+        yield
+    finally:
+        torch.backends.cudnn.benchmark = saved
 
 
 def _clone(out):

@@ -83,8 +83,11 @@ def check_weights(profile: DeployProfile, weights: str | Path, *, model_override
 
 
 def default_profile(device: str | None = None) -> DeployProfile:
-    """The profile of ``infer`` / ``eval`` without ``--profile``: fp32 eager on CUDA when available."""
-    return DeployProfile(name="default", device=device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    """The profile of ``infer`` / ``eval`` without ``--profile``: fp32 eager on CUDA when available,
+    without cuDNN's algorithm search (decision: their pairs come at their own sizes, and the
+    search would run again for every new size; a deployment profile turns it on)."""
+    return DeployProfile(name="default", device=device or ("cuda" if torch.cuda.is_available() else "cpu"),
+                         cudnn_benchmark=False)
 
 
 def profile_for_weights(profile: DeployProfile, loaded: LoadedWeights | None) -> DeployProfile:

@@ -90,6 +90,8 @@ class DeployProfile:
         _expect(src, "size", self.size, isinstance(self.size, (list, tuple)) and len(self.size) == 2
                 and all(isinstance(v, int) and not isinstance(v, bool) and v >= 32 and v % 32 == 0 for v in self.size),
                 "(width, height), positive multiples of 32")
+        if self.compile_freezing and not self.compile:
+            raise ProfileError(f"{src}: key 'compile_freezing' = true needs compile = true, got compile = false")
 
     @property
     def width(self) -> int:
@@ -208,9 +210,9 @@ def profile_from_dict(data: dict[str, Any], *, source: str = "<profile>") -> Dep
                 raise ProfileError(f"{source}: key 'backends.{op}' is not an op; valid ops are {list(OPS)}")
             _choice(source, f"backends.{op}", b, ("auto",) + tuple(BACKENDS))
         kw["backends"] = dict(table)
-    prof = DeployProfile(**kw)
-    if prof.compile_freezing and not prof.compile:
+    if kw.get("compile_freezing") and not kw.get("compile"):  # here, so that the message names the file
         raise ProfileError(f"{source}: key 'compile_freezing' = true needs compile = true, got compile = false")
+    prof = DeployProfile(**kw)
     if prof.cuda_graph and prof.device != "cuda":
         raise ProfileError(f"{source}: key 'cuda_graph' = true needs device = 'cuda', got {prof.device!r}")
     uncapturable = [(o, b) for o, b in prof.backends.items() if b in BACKENDS and not BACKENDS[b].graph_capturable]

@@ -171,11 +171,7 @@ class ConvGRU(nn.Module):
         self.convq = nn.Conv2d(hidden_dim + input_dim, hidden_dim, kernel_size, padding=p)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        for kind in ("weight", "bias"):
-            z, r = state_dict.get(f"{prefix}convz.{kind}"), state_dict.get(f"{prefix}convr.{kind}")
-            if z is not None and r is not None and f"{prefix}convzr.{kind}" not in state_dict:
-                state_dict[f"{prefix}convzr.{kind}"] = torch.cat([state_dict.pop(f"{prefix}convz.{kind}"),
-                                                                   state_dict.pop(f"{prefix}convr.{kind}")])
+        _upgrade_gru(state_dict, prefix)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward(self, h: torch.Tensor, context: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
@@ -190,6 +186,47 @@ class ConvGRU(nn.Module):
         # keeps the hidden state's dtype (no-op casts when the loop runs in one dtype, as
         # IterativeRefinement arranges).
         return torch.lerp(h, q.to(h.dtype), z.to(h.dtype))  # (1 - z) * h + z * q
+
+
+def _stack_old(state: dict, prefix: str, parts: tuple[str, ...], new: str) -> None:
+    """In place: ``prefix + part + kind`` tensors of every part, stacked along dim 0 into
+    ``prefix + new + kind`` (kind = weight, bias), when all parts are there and ``new`` is not."""
+    for kind in ("weight", "bias"):
+        keys = [f"{prefix}{part}{kind}" for part in parts]
+        if all(k in state for k in keys) and f"{prefix}{new}{kind}" not in state:
+            state[f"{prefix}{new}{kind}"] = torch.cat([state.pop(k) for k in keys])
+
+
+def _upgrade_gru(state: dict, prefix: str) -> None:
+    """In place: RAFT-Stereo's ``convz`` / ``convr`` keys under ``prefix`` -> ``convzr``."""
+    _stack_old(state, prefix, ("convz.", "convr."), "convzr.")
+
+
+#: RAFT-Stereo's update-block layout (old key part) -> :class:`UpdateBlock`'s second convolutions
+_OLD_HEAD_OUT = {"delta_head.2.": "delta_out.", "mask_head.2.": "mask_out."}
+
+
+def _upgrade_heads(state: dict, prefix: str) -> None:
+    """In place: RAFT-Stereo's ``delta_head`` / ``mask_head`` keys under ``prefix`` -> ``heads``,
+    ``delta_out``, ``mask_out``."""
+    _stack_old(state, prefix, ("delta_head.0.", "mask_head.0."), "heads.")
+    for old, new in _OLD_HEAD_OUT.items():
+        for kind in ("weight", "bias"):
+            if f"{prefix}{old}{kind}" in state and f"{prefix}{new}{kind}" not in state:
+                state[f"{prefix}{new}{kind}"] = state.pop(f"{prefix}{old}{kind}")
+
+
+def upgrade_state_dict(state: dict) -> dict:
+    """A copy of ``state`` with the layouts this module replaced converted, wherever they sit
+    (RAFT-Stereo's separate ``convz`` / ``convr`` and ``delta_head`` / ``mask_head``); the
+    modules' load hooks do the same, and checkpoint checks (``_state.check_state_fits``)
+    compare key names after this."""
+    out = dict(state)
+    for key in list(state):
+        for marker, upgrade in (("convz.weight", _upgrade_gru), ("delta_head.0.weight", _upgrade_heads)):
+            if isinstance(key, str) and key.endswith(marker) and (key == marker or key[-len(marker) - 1] == "."):
+                upgrade(out, key[: -len(marker)])
+    return out
 
 
 def _gate_biases(zqr: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -225,12 +262,12 @@ class UpdateBlock(nn.Module):
     those two are one convolution here (``heads``, 512 outputs: the delta head's 256, then
     the mask head's), followed by ``delta_out`` and ``mask_out``: the same function with one
     convolution fewer per iteration, and a wider one (a GEMM with N = 512) that fills a GPU
-    better at batch 1. State dicts with RAFT-Stereo's ``delta_head`` / ``mask_head``
-    sequentials still load (stacked on the fly, as :class:`ConvGRU` does).
+    better at batch 1. Trade-off: at batch > 1 (NCHW) or in channels-last the two halves are
+    strided views, so each second convolution copies its half first; under torch.compile the
+    ReLU that precedes them is that copy. State dicts with RAFT-Stereo's ``delta_head`` /
+    ``mask_head`` sequentials still load (:func:`upgrade_state_dict`); an optimizer state saved
+    before this change no longer matches the parameter list.
     """
-
-    #: RAFT-Stereo's layout (old key prefix) -> this one, for the second convolutions
-    _OLD_OUT = {"delta_head.2.": "delta_out.", "mask_head.2.": "mask_out."}
 
     def __init__(self, *, corr_channels: int, state_dim: int, hidden_dim: int = 128, wide_motion: bool = False,
                  factor: int = 4) -> None:
@@ -244,14 +281,7 @@ class UpdateBlock(nn.Module):
         self.mask_out = nn.Conv2d(256, factor * factor * 9, 1)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        for kind in ("weight", "bias"):
-            d, m = state_dict.get(f"{prefix}delta_head.0.{kind}"), state_dict.get(f"{prefix}mask_head.0.{kind}")
-            if d is not None and m is not None and f"{prefix}heads.{kind}" not in state_dict:
-                state_dict[f"{prefix}heads.{kind}"] = torch.cat([state_dict.pop(f"{prefix}delta_head.0.{kind}"),
-                                                                  state_dict.pop(f"{prefix}mask_head.0.{kind}")])
-            for old, new in self._OLD_OUT.items():
-                if f"{prefix}{old}{kind}" in state_dict and f"{prefix}{new}{kind}" not in state_dict:
-                    state_dict[f"{prefix}{new}{kind}"] = state_dict.pop(f"{prefix}{old}{kind}")
+        _upgrade_heads(state_dict, prefix)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward(self, hidden: list[torch.Tensor], context: list[tuple], corr: torch.Tensor, state: torch.Tensor
