@@ -24,7 +24,6 @@ import argparse
 import contextlib
 import json
 import math
-import os
 import sys
 import time
 from collections.abc import Callable
@@ -36,6 +35,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from twins_rt import ops  # noqa: E402
+from twins_rt._files import write_text_atomic  # noqa: E402
 from twins_rt.deploy.timing import Latency as Timing  # noqa: E402
 from twins_rt.deploy.timing import measure_latency  # noqa: E402
 
@@ -229,10 +229,15 @@ def bench_corr(limits, *, runs, backends, quick) -> list[Row]:
     return rows
 
 
+def _matmul_limit(limits: dict, dtype: torch.dtype) -> float:
+    """This device's matmul rate (TFLOP/s, measured in the run) for ``dtype`` inputs."""
+    return limits["matmul_fp16_TFLOPs" if dtype == torch.float16 else "matmul_fp32_TFLOPs"]
+
+
 def _bench_volume(limits, *, h, w, c, dtype, flops, runs, backends) -> list[Row]:
     half = dtype == torch.float16
     case = f"stereo-640x320-C{c}" + ("-fp16" if half else "")
-    limit = limits["matmul_fp16_TFLOPs" if half else "matmul_fp32_TFLOPs"]
+    limit = _matmul_limit(limits, dtype)
 
     def mm():
         f1, f2 = _leaf(1, c, h, w, dtype=dtype), _leaf(1, c, h, w, dtype=dtype)
@@ -308,8 +313,7 @@ def bench_pairwise(limits, *, runs, backends, quick) -> list[Row]:
                               flops=flops), lambda: make(variant), backward=True, runs=runs)
             if row.fwd:
                 tf = flops / (row.fwd.median_ms * 1e-3) / 1e12
-                limit = limits["matmul_fp16_TFLOPs" if dtype == torch.float16 else "matmul_fp32_TFLOPs"]
-                row.achieved, row.fraction_of_limit = f"{tf:.2f} TFLOP/s", tf / limit
+                row.achieved, row.fraction_of_limit = f"{tf:.2f} TFLOP/s", tf / _matmul_limit(limits, dtype)
             rows.append(row)
     return rows
 
@@ -429,11 +433,8 @@ def plot(rows: list[Row], path: Path, device: str) -> None:
 def write_tables(rows: list[Row], meta: dict, out: Path) -> None:
     """``ops.json`` and ``ops.md`` of the rows so far (each written whole, then renamed)."""
     out.mkdir(parents=True, exist_ok=True)
-    for name, text in (("ops.json", json.dumps({"meta": meta, "rows": [asdict(r) for r in rows]}, indent=1)),
-                       ("ops.md", to_markdown(rows, meta))):
-        tmp = out / f"{name}.part"
-        tmp.write_text(text)
-        os.replace(tmp, out / name)
+    write_text_atomic(out / "ops.json", json.dumps({"meta": meta, "rows": [asdict(r) for r in rows]}, indent=1))
+    write_text_atomic(out / "ops.md", to_markdown(rows, meta))
 
 
 def main(argv: list[str] | None = None) -> int:

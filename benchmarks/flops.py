@@ -21,6 +21,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from twins_rt.commands._args import wxh  # noqa: E402
+
 #: the parts reported, by their path in the model (``TwinsModel.<part>``)
 PARTS = ("encoder", "refinement", "fusion", "pixel_decoder", "decoder", "uncertainty")
 
@@ -47,16 +49,6 @@ def count(backbone: str, *, size: tuple[int, int], iters: int, geometry: str = "
             "parts": {p: per_module.get(f"TwinsModel.{p}", 0.0) for p in PARTS}}
 
 
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 640x320, got {text!r}") from None
-    if w < 32 or h < 32 or w % 32 or h % 32:
-        raise argparse.ArgumentTypeError(f"width and height must be positive multiples of 32, got {text!r}")
-    return w, h
-
-
 def _fps(text: str) -> dict[str, float]:
     out = {}
     for item in filter(None, text.split(",")):
@@ -73,7 +65,8 @@ def _fps(text: str) -> dict[str, float]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--backbones", default="tiny,small,base,large", help="comma-separated backbones")
-    p.add_argument("--size", type=_size, default=(640, 320), help="WIDTHxHEIGHT (default 640x320)")
+    p.add_argument("--size", type=wxh("--size", multiple_of=32), default=(640, 320),
+                   help="WIDTHxHEIGHT (default 640x320)")
     p.add_argument("--iters", type=int, default=12, help="refinement iterations (default 12)")
     p.add_argument("--fps", type=_fps, default={}, help="measured FPS per backbone (tiny=96.0,...): adds TFLOP/s")
     p.add_argument("--out", type=Path, required=True, help="output folder (flops.json, flops.md)")

@@ -57,15 +57,14 @@ def run(args: argparse.Namespace) -> int:
                     segmentation_agreement=args.segmentation_agreement)
     import dataclasses
     import json
-    import os
+
+    from twins_rt._files import write_text_atomic
 
     args.out.mkdir(parents=True, exist_ok=True)
     partial = args.out / f"tune-{profile.name}-trials.json"
 
     def keep(trials) -> None:  # every trial so far, written whole: a search cut short keeps them
-        tmp = partial.with_name(partial.name + ".part")
-        tmp.write_text(json.dumps([dataclasses.asdict(t) for t in trials], indent=1, default=str))
-        os.replace(tmp, partial)
+        write_text_atomic(partial, json.dumps([dataclasses.asdict(t) for t in trials], indent=1, default=str))
 
     result = tune(profile, device=args.device, weights=args.weights, tolerance=tol, try_compile=args.try_compile,
                   runs=args.runs, passes=args.passes, model_overrides=overrides,

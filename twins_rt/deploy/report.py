@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import platform
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -18,6 +17,7 @@ from pathlib import Path
 
 import torch
 
+from twins_rt._files import write_atomic, write_text_atomic
 from twins_rt.deploy.engine import InferenceEngine
 from twins_rt.deploy.profile import DeployProfile
 from twins_rt.deploy.timing import measure_latency, peak_memory_mb
@@ -192,16 +192,8 @@ def write_report(results: list[ProfileResult], out_dir: Path, *, stem: str = "pr
     to a temporary name and renamed, so a reader never sees half a report."""
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = [out_dir / f"{stem}.json", out_dir / f"{stem}.md", out_dir / f"{stem}.png"]
-    _write_atomic(paths[0], json.dumps([dataclasses.asdict(r) for r in results], indent=1))
-    _write_atomic(paths[1], to_markdown(results))
+    write_text_atomic(paths[0], json.dumps([dataclasses.asdict(r) for r in results], indent=1))
+    write_text_atomic(paths[1], to_markdown(results))
     if with_plot:
-        tmp = paths[2].with_name(paths[2].name + ".part.png")
-        plot(results, tmp)
-        os.replace(tmp, paths[2])
+        write_atomic(paths[2], lambda tmp: plot(results, tmp))
     return paths
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_text(text)
-    os.replace(tmp, path)

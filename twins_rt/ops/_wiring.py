@@ -124,12 +124,13 @@ FAKE_OUTPUTS: dict[str, Callable[..., torch.Tensor]] = {
 }
 
 
-def _with_absent(tensors: Sequence[torch.Tensor], absent: Sequence[int]) -> list[torch.Tensor | None]:
-    """The launcher's positional inputs: ``tensors`` with ``None`` re-inserted at ``absent``
-    (ascending, as :func:`apply_kernel` records them)."""
-    full: list[torch.Tensor | None] = list(tensors)
+def _with_absent(items: Sequence, absent: Sequence[int], fill=None) -> list:
+    """The launcher's positional inputs: ``items`` (the present inputs, or one flag per present
+    input) with ``fill`` re-inserted at ``absent`` (ascending, as :func:`apply_kernel` records
+    them)."""
+    full = list(items)
     for i in absent:
-        full.insert(i, None)
+        full.insert(i, fill)
     return full
 
 
@@ -167,9 +168,7 @@ def _run_backward(op: str, backend: str, grad: torch.Tensor, full: list[torch.Te
     module = _module(op, backend)
     if _uses_output(module):  # the saved forward output rides last in ``inputs``
         kw = {**kw, "output": full.pop().contiguous()}
-    needs_full = list(needs_grad)
-    for i in absent:  # ascending, as apply_kernel records them
-        needs_full.insert(i, False)
+    needs_full = _with_absent(needs_grad, absent, fill=False)
     prepared = [_prep(t) for t in full]
     grads = module.backward(grad.contiguous(), *prepared, needs_grad=tuple(needs_full), **kw)
     if len(grads) != len(prepared):

@@ -1,0 +1,23 @@
+"""twins_rt/_files.py: result files written whole (profile reports, op tables, tune trials)."""
+
+from __future__ import annotations
+
+import pytest
+
+from twins_rt._files import write_atomic, write_text_atomic
+
+
+def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
+    path = tmp_path / "profile.json"
+    write_text_atomic(path, "old")
+
+    def fail(tmp):
+        tmp.write_text("half")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        write_atomic(path, fail)
+    assert path.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["profile.json"]
+    seen = []
+    write_atomic(tmp_path / "plot.png", lambda tmp: seen.append(tmp.suffix) or tmp.write_bytes(b"png"))
+    assert seen == [".png"] and (tmp_path / "plot.png").read_bytes() == b"png"  # the writer sees the suffix
