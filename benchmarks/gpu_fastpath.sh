@@ -123,6 +123,10 @@ case "${PART:-1}" in
       --backends warp --out "$work/ops-pairwise-simt"
     step 40 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320.toml --calls 3 --out "$work/bd-tiny-fp16.txt"
     step 70 $P --backbones tiny,small,base,large --precision fp16 --cuda-graph --no-reference --out "$work/backbones-fp16-graph"
+    # issue 9's "tuned >= 4x over fp32 eager": tune from the compiled profile (the eager one
+    # reached 3.3x in session 2); the inductor cache is warm from the compile steps above
+    step 300 python3 -m twins_rt tune profiles/tiny-640x320-compile.toml --try-compile \
+      --knobs cudnn_benchmark,compile_freezing,fused_lookup --passes 1 --runs 10 --out "$work/tune-compile"
     step 150 python3 -m twins_rt tune profiles/tiny-640x320.toml --passes 1 --runs 10 --out "$work/tune"
     [ -f "$work/memcheck.txt" ] && tail -5 "$work/memcheck.txt" ;;
   *) echo "gpu_fastpath.sh: PART must be 1, 2, 3, 4, s0, s1, s2 or session, got ${PART}" >&2; exit 2 ;;

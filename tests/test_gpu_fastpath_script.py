@@ -58,7 +58,8 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     ran = "\n".join(calls)
     for what in ("bench_ops.py --runs 20 --out", "profiles/tiny-640x320-compile.toml --no-reference --batch-sizes 8",
                  "ncu_ops.py --summarise", "tiny-640x320-compile-freeze.toml", "profiler_breakdown.py",
-                 "--tool memcheck", "--tool racecheck", "--backbones tiny,small,base,large", "twins_rt tune"):
+                 "--tool memcheck", "--tool racecheck", "--backbones tiny,small,base,large", "twins_rt tune",
+                 "tune profiles/tiny-640x320-compile.toml --try-compile"):
         assert what in ran, what
     off = load_profile(out / "r" / "tiny-640x320-no-cudnn-benchmark.toml")
     assert off.cudnn_benchmark is False and off.replace(name="tiny-640x320", cudnn_benchmark=True) == \
