@@ -17,9 +17,11 @@
 #                                                   BUDGET=1500 bash benchmarks/gpu_fastpath.sh), in priority
 #                                                   order: CUDA correctness and capture of the recorded Warp
 #                                                   launches first, op benchmarks (eager + CUDA graph), FPS
-#                                                   (Tiny fp32 vs fp16 graph, compiled Tiny b1/b8, compiled
-#                                                   Large), then A/B (plain launches, scalar pairwise,
-#                                                   cuBLASDx), ncu, breakdown, backbones, tune, sanitizers
+#                                                   (Tiny fp32 vs fp16 graph, compiled Tiny b1/b8), tune of
+#                                                   the compiled profile (fused lookup, channels-last, cuDNN
+#                                                   search, freezing) and its pick at b1/b8, ncu, compiled
+#                                                   breakdowns, sanitizers, cuBLASDx, compiled Large, A/B
+#                                                   (plain launches, scalar pairwise), backbones, eager tune
 # Kernel bundle: .device/kernel-bundle-sm90.tar.xz (carried) is unpacked and used when present.
 # Every step is time-boxed (BUDGET, default 540 s per call) and results are packed after each,
 # so one failing step neither hides nor stops the others.
@@ -99,20 +101,26 @@ case "${PART:-1}" in
     fi
     step 200 python3 benchmarks/bench_ops.py --runs 20 --out "$work/ops"
     step 100 $P profiles/tiny-640x320.toml --out "$work/profile-tiny"
-    # A/B of the engine's cudnn_benchmark default (on since session 7): the same profile with it off
-    printf 'cudnn_benchmark = false\n' | cat - profiles/tiny-640x320.toml \
-      | sed 's/^name = .*/name = "tiny-640x320-no-cudnn-benchmark"/' > "$work/tiny-640x320-no-cudnn-benchmark.toml"
-    step 60 $P "$work/tiny-640x320-no-cudnn-benchmark.toml" --no-reference --out "$work/profile-tiny-no-cudnn-benchmark"
     step 330 $P profiles/tiny-640x320-compile.toml --no-reference --batch-sizes 8 --out "$work/profile-compile"
+    # issue 9's "tuned >= 4x over fp32 eager", from the compiled profile (the eager tune reached
+    # 3.3x in session 2): the fused lookup off (the eager tune's pick), channels-last (never
+    # compiled before; cuDNN's NCHW<->NHWC transposes were 1.6 ms of the eager forward), cuDNN's
+    # search, inductor's freezing. Trials are written as they finish (a cut step keeps them)
+    step 540 python3 -m twins_rt tune profiles/tiny-640x320-compile.toml --try-compile \
+      --knobs cudnn_benchmark,fused_lookup,channels_last,compile_freezing --passes 1 --runs 10 --out "$work/tune-compile"
+    tuned="$work/tune-compile/tiny-640x320-compile-tuned.toml"
+    if [ -f "$tuned" ]; then
+      step 300 $P "$tuned" --no-reference --batch-sizes 8 --out "$work/profile-compile-tuned"
+    fi
     step 120 ncu --clock-control none --profile-from-start off --section SpeedOfLight --section MemoryWorkloadAnalysis \
       --csv --log-file "$work/ncu.csv" python3 benchmarks/ncu_ops.py
     step 10 python3 benchmarks/ncu_ops.py --summarise "$work/ncu.csv" --out "$work/ncu.md"
-    # the compiled Tiny profile again with inductor's freezing (compile_freezing = true)
-    sed -e 's/^compile = true$/compile = true\ncompile_freezing = true/' -e 's/^name = .*/name = "tiny-640x320-compile-freeze"/' \
-      profiles/tiny-640x320-compile.toml > "$work/tiny-640x320-compile-freeze.toml"
-    step 240 $P "$work/tiny-640x320-compile-freeze.toml" --no-reference --out "$work/profile-compile-freeze"
     step 150 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320-compile.toml --calls 3 --out "$work/bd-tiny-compile.txt"
     step 150 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320-compile.toml --batch 8 --calls 2 --out "$work/bd-tiny-compile-b8.txt"
+    # A/B of the engine's cudnn_benchmark default (on since session 7): the eager profile with it off
+    printf 'cudnn_benchmark = false\n' | cat - profiles/tiny-640x320.toml \
+      | sed 's/^name = .*/name = "tiny-640x320-no-cudnn-benchmark"/' > "$work/tiny-640x320-no-cudnn-benchmark.toml"
+    step 60 $P "$work/tiny-640x320-no-cudnn-benchmark.toml" --no-reference --out "$work/profile-tiny-no-cudnn-benchmark"
     step 60 compute-sanitizer --tool memcheck --error-exitcode 3 python3 benchmarks/sanitize_warp.py > "$work/memcheck.txt" 2>&1
     racecheck 60
     step 120 "${MATHDX_ENV[@]}" python3 benchmarks/bench_ops.py --runs 20 --quick --backends warp --out "$work/ops-mathdx"
@@ -123,10 +131,6 @@ case "${PART:-1}" in
       --backends warp --out "$work/ops-pairwise-simt"
     step 40 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320.toml --calls 3 --out "$work/bd-tiny-fp16.txt"
     step 70 $P --backbones tiny,small,base,large --precision fp16 --cuda-graph --no-reference --out "$work/backbones-fp16-graph"
-    # issue 9's "tuned >= 4x over fp32 eager": tune from the compiled profile (the eager one
-    # reached 3.3x in session 2); the inductor cache is warm from the compile steps above
-    step 300 python3 -m twins_rt tune profiles/tiny-640x320-compile.toml --try-compile \
-      --knobs cudnn_benchmark,compile_freezing,fused_lookup --passes 1 --runs 10 --out "$work/tune-compile"
     step 150 python3 -m twins_rt tune profiles/tiny-640x320.toml --passes 1 --runs 10 --out "$work/tune"
     [ -f "$work/memcheck.txt" ] && tail -5 "$work/memcheck.txt" ;;
   *) echo "gpu_fastpath.sh: PART must be 1, 2, 3, 4, s0, s1, s2 or session, got ${PART}" >&2; exit 2 ;;

@@ -170,11 +170,13 @@ def test_infer_command_writes_pngs_and_arrays(tmp_path, monkeypatch):
     assert json.loads((out / "infer.json").read_text())["trained"] is False
 
 
-def test_compiled_engine_is_one_graph_and_matches_eager(monkeypatch):
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_compiled_engine_is_one_graph_and_matches_eager(monkeypatch, channels_last):
     """``compile = true``: the model call is compiled with the contexts entered outside it
     (autocast inside a compiled function broke dynamo); with ``fullgraph=True`` any graph
-    break fails here. The ``eager`` dynamo backend keeps the test fast (inductor's own
-    compile of the same graph is exercised on the GPU by benchmarks/gpu_fastpath.sh)."""
+    break fails here, also in channels-last (the session job's compiled tune tries it). The
+    ``eager`` dynamo backend keeps the test fast (inductor's own compile of the same graph is
+    exercised on the GPU by benchmarks/gpu_fastpath.sh)."""
     import twins_rt.deploy.engine as engine_mod
 
     calls = []
@@ -186,7 +188,8 @@ def test_compiled_engine_is_one_graph_and_matches_eager(monkeypatch):
 
     monkeypatch.setattr(engine_mod.torch, "compile", compile_fullgraph)
     torch.manual_seed(0)
-    prof = _profile(compile=True, precision="bf16", fused_lookup=True, backends={"corr_lookup_fused": "warp"})
+    prof = _profile(compile=True, precision="bf16", fused_lookup=True, backends={"corr_lookup_fused": "warp"},
+                    channels_last=channels_last)
     model = build_model(prof, **SMALL)
     eng = InferenceEngine(prof, model=model)
     assert len(calls) == 1 and calls[0] is eng.model

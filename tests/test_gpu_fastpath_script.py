@@ -16,12 +16,17 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # each stub call logs "<name> <TWINS_RT_EAGER_CUSTOM_OP> <args>"; the first capture probe (the
 # eager autograd.Function path) fails, every run with TWINS_RT_EAGER_CUSTOM_OP=1 passes, and
-# `twins-rt check` fails to show that a failing step does not stop the job
+# `twins-rt check` fails to show that a failing step does not stop the job; the compiled tune
+# writes its tuned profile
 STUB = """#!/usr/bin/env bash
 echo "$(basename "$0") ${TWINS_RT_EAGER_CUSTOM_OP:-0} $*" >> "$STUB_LOG"
 case "$*" in
   *capture_probe.py*) [ "${TWINS_RT_EAGER_CUSTOM_OP:-0}" = 1 ] || exit 1 ;;
   *"twins_rt check"*) exit 5 ;;
+  *"twins_rt tune"*--try-compile*)  # writes its tuned profile, as the real tune does
+    while [ $# -gt 0 ]; do [ "$1" = --out ] && out=$2; shift; done
+    mkdir -p "$out" && sed 's/^name = .*/name = "tiny-640x320-compile-tuned"/' profiles/tiny-640x320-compile.toml \
+      > "$out/tiny-640x320-compile-tuned.toml" ;;
 esac
 exit 0
 """
@@ -57,16 +62,18 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     assert after and all(c.split()[1] == "1" for c in after), after  # the rest ran on the custom-op path
     ran = "\n".join(calls)
     for what in ("bench_ops.py --runs 20 --out", "profiles/tiny-640x320-compile.toml --no-reference --batch-sizes 8",
-                 "ncu_ops.py --summarise", "tiny-640x320-compile-freeze.toml", "profiler_breakdown.py",
+                 "ncu_ops.py --summarise", "profiler_breakdown.py",
                  "--tool memcheck", "--tool racecheck", "--backbones tiny,small,base,large", "twins_rt tune",
-                 "tune profiles/tiny-640x320-compile.toml --try-compile"):
+                 "tune profiles/tiny-640x320-compile.toml --try-compile",
+                 "--knobs cudnn_benchmark,fused_lookup,channels_last,compile_freezing"):
         assert what in ran, what
     off = load_profile(out / "r" / "tiny-640x320-no-cudnn-benchmark.toml")
     assert off.cudnn_benchmark is False and off.replace(name="tiny-640x320", cudnn_benchmark=True) == \
         load_profile(ROOT / "profiles" / "tiny-640x320.toml")
     assert "tiny-640x320-no-cudnn-benchmark.toml --no-reference" in ran
-    freeze = load_profile(out / "r" / "tiny-640x320-compile-freeze.toml")
-    base = load_profile(ROOT / "profiles" / "tiny-640x320-compile.toml")
-    assert freeze.compile_freezing and freeze.replace(name=base.name, compile_freezing=False) == base
+    # the profile the compiled tune wrote is profiled at batch 1 and 8 right after it
+    tuned = [c for c in calls if "tiny-640x320-compile-tuned.toml --no-reference --batch-sizes 8" in c]
+    assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
+        i for i, c in enumerate(calls) if "--try-compile" in c)
     with tarfile.open(out / "results.tar.gz") as tar:
         assert "./steps.log" in tar.getnames()
