@@ -422,3 +422,51 @@ def test_inference_shortcut_keeps_the_outputs():
     with torch.no_grad():
         out = model(*_images(b=2), iters=3)
     assert out["aux_outputs"] == [] and out["pred_masks"].shape == (2, SMALL["num_queries"], H // 4, W // 4)
+
+
+def _naive_ms_deform_attn(value, shapes, locations, weights):
+    """Multi-scale deformable attention written out point by point: bilinear sampling with
+    zero padding, ``align_corners=False`` (pixel x = loc_x * W - 0.5), weighted sum."""
+    n, _, m, d = value.shape
+    _, lq, _, nl, p, _ = locations.shape
+    out = value.new_zeros(n, lq, m, d)
+    start = 0
+    for lid, (h, w) in enumerate(shapes):
+        v = value[:, start:start + h * w].reshape(n, h, w, m, d)
+        start += h * w
+        x = locations[:, :, :, lid, :, 0] * w - 0.5  # (n, lq, m, p)
+        y = locations[:, :, :, lid, :, 1] * h - 0.5
+        x0, y0 = x.floor(), y.floor()
+        for dx in (0, 1):
+            for dy in (0, 1):
+                xi, yi = x0 + dx, y0 + dy
+                wt = (1 - (x - xi).abs()) * (1 - (y - yi).abs())
+                inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+                xc, yc = xi.clamp(0, w - 1).long(), yi.clamp(0, h - 1).long()
+                bi = torch.arange(n).view(n, 1, 1, 1).expand_as(xc)
+                mi = torch.arange(m).view(1, 1, m, 1).expand_as(xc)
+                sample = v[bi, yc, xc, mi]  # (n, lq, m, p, d)
+                coef = (wt * inside * weights[:, :, :, lid]).unsqueeze(-1)
+                out = out + (coef * sample).sum(3)
+    return out.reshape(n, lq, m * d)
+
+
+def test_ms_deform_attn_core_matches_a_point_by_point_sum():
+    """The per-level weighted sum equals the deformable attention written out point by point,
+    forward and every gradient, with sampling points outside the maps (zero padding)."""
+    from twins_rt.models.mask2former import ms_deform_attn_core
+
+    torch.manual_seed(0)
+    shapes = [(3, 5), (2, 3)]
+    n, m, d, lq, p = 2, 2, 3, 7, 3
+    value = torch.randn(n, sum(h * w for h, w in shapes), m, d, dtype=torch.float64, requires_grad=True)
+    locations = (torch.rand(n, lq, m, len(shapes), p, 2, dtype=torch.float64) * 1.4 - 0.2).requires_grad_()
+    weights = torch.rand(n, lq, m, len(shapes), p, dtype=torch.float64, requires_grad=True)
+    out = ms_deform_attn_core(value, shapes, locations, weights)
+    ref = _naive_ms_deform_attn(value, shapes, locations, weights)
+    torch.testing.assert_close(out, ref)
+    g = torch.randn_like(out)
+    grads = torch.autograd.grad(out, (value, locations, weights), g)
+    grads_ref = torch.autograd.grad(ref, (value, locations, weights), g)
+    for a, b in zip(grads, grads_ref):
+        torch.testing.assert_close(a, b)

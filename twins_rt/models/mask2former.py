@@ -54,19 +54,29 @@ class PositionEmbeddingSine(nn.Module):
 
 def ms_deform_attn_core(value: torch.Tensor, shapes: list[tuple[int, int]], locations: torch.Tensor,
                         weights: torch.Tensor) -> torch.Tensor:
-    """value (N, S, M, D), locations (N, Lq, M, L, P, 2) in [0, 1], weights (N, Lq, M, L, P) -> (N, Lq, M*D)."""
+    """value (N, S, M, D), locations (N, Lq, M, L, P, 2) in [0, 1], weights (N, Lq, M, L, P) -> (N, Lq, M*D).
+
+    Each level's samples are weighted and summed over its points as they come, and the levels
+    are added: the same sum as Mask2Former's ``ms_deform_attn_core_pytorch``, which stacks the
+    L levels' samples into one ``(N*M, D, Lq, L*P)`` tensor first. That stack was the largest
+    single kernel of the eager fp16 forward on an H100 (``CatArrayBatched``, 104 us per
+    pixel-decoder layer at 640x320, 6 per forward: benchmarks/results/h100-2026-12-16-session2/
+    part1/bd-tiny-fp16.txt); per level there is no such copy. Under ``torch.compile`` both
+    forms fuse into the decomposed ``grid_sample``.
+    """
     n, _, m, d = value.shape
     _, lq, _, nl, p, _ = locations.shape
     values = value.split([h * w for h, w in shapes], dim=1)
     grids = 2 * locations - 1
-    sampled = []
+    w_ = weights.transpose(1, 2).reshape(n * m, 1, lq, nl, p).to(value.dtype)
+    out = None
     for lid, (h, w) in enumerate(shapes):
         v = values[lid].flatten(2).transpose(1, 2).reshape(n * m, d, h, w)
         g = grids[:, :, :, lid].transpose(1, 2).flatten(0, 1).to(v.dtype)
-        sampled.append(F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False))
-    w_ = weights.transpose(1, 2).reshape(n * m, 1, lq, nl * p).to(value.dtype)
-    out = (torch.stack(sampled, dim=-2).flatten(-2) * w_).sum(-1).view(n, m * d, lq)
-    return out.transpose(1, 2).contiguous()
+        level = (F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False)
+                 * w_[..., lid, :]).sum(-1)
+        out = level if out is None else out + level
+    return out.view(n, m * d, lq).transpose(1, 2).contiguous()
 
 
 class MSDeformAttn(nn.Module):
