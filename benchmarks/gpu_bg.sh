@@ -7,7 +7,8 @@
 #                                then wait as below
 #   gpu_bg.sh wait OUT           wait until the job ends or WAIT seconds pass (default 560)
 # Both leave in OUT the job's $BG/out/results.tar.gz (refreshed every 15 s, so a call cut short
-# still returns it), the tail of its log (bg.log) and, once it has ended, its exit status (rc).
+# still returns it), the tail of its log (bg.log), the job's compile-cache.tar.xz when it wrote one
+# (compile_cache.sh) and, once it has ended, its exit status (rc).
 # Exit status: the job's once it has ended; 75 while it still runs; 3 when there is no job (or
 # it vanished without a status); 2 for bad arguments or a job already running at `start`.
 # The job runs from a copy of the tree, so a later call's re-sent working tree cannot change
@@ -21,6 +22,7 @@ mkdir -p "$out" && out=$(cd "$out" && pwd)
 bring() {
   [ -f "$BG/out/results.tar.gz" ] && cp "$BG/out/results.tar.gz" "$out/"
   [ -f "$BG/log" ] && tail -c 200000 "$BG/log" > "$out/bg.log"
+  [ -f "$BG/out/compile-cache.tar.xz" ] && cp "$BG/out/compile-cache.tar.xz" "$out/"
   [ -f "$BG/rc" ] && cp "$BG/rc" "$out/rc"
   return 0
 }

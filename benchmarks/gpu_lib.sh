@@ -18,6 +18,8 @@ setup() {
   out=$1; work=$out/r; mkdir -p "$work"
   nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$work/device.txt"
   P="python3 -m twins_rt profile --runs 20 --warmup 3"
+  # torch.compile's cache in a known place, restored from / saved for other leases (compile_cache.sh)
+  export TORCHINDUCTOR_CACHE_DIR=${TORCHINDUCTOR_CACHE_DIR:-/tmp/twins-inductor}
 }
 
 # use_bundle: unpack the carried .device/kernel-bundle-sm90[-mathdx].tar.xz (once each) and use the
@@ -28,6 +30,10 @@ use_bundle() {
     if [ -f ".device/$b.tar.xz" ] && [ ! -d ".device/$b" ]; then tar -C .device -xJf ".device/$b.tar.xz"; fi
   done
   if [ -d .device/kernel-bundle-sm90 ]; then export TWINS_RT_KERNEL_BUNDLE=$PWD/.device/kernel-bundle-sm90; fi
+  # a carried compile cache (an earlier lease's $OUT/compile-cache.tar.xz) is unpacked once
+  if [ -f .device/compile-cache.tar.xz ]; then
+    bash "$(dirname "${BASH_SOURCE[0]}")/compile_cache.sh" restore .device/compile-cache.tar.xz 2>&1 | tee -a "$work/steps.log"
+  fi
   MATHDX_ENV=(env TWINS_RT_WARP_MATHDX=1)
   if [ -d .device/kernel-bundle-sm90-mathdx ]; then
     MATHDX_ENV+=("TWINS_RT_KERNEL_BUNDLE=$PWD/.device/kernel-bundle-sm90-mathdx:${TWINS_RT_KERNEL_BUNDLE:-}")
@@ -82,5 +88,10 @@ racecheck() {
 finish() {
   if [ -n "${bg:-}" ]; then wait "$bg"; tail -20 "$work/train.log"; fi
   pack
+  # this run's compile cache for the next lease ($OUT/compile-cache.tar.xz, when it packs small enough)
+  if [ -d "$TORCHINDUCTOR_CACHE_DIR" ]; then
+    bash "$(dirname "${BASH_SOURCE[0]}")/compile_cache.sh" save "$out/compile-cache.tar.xz" 2>&1 | tee -a "$work/steps.log"
+    pack
+  fi
   ls -R "$work" | head -60
 }
