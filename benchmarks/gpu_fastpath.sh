@@ -62,12 +62,12 @@ case "${PART:-1}" in
     step 90 python3 benchmarks/train_profile.py --backbone tiny --crop 512x256 --warmup 3 --measure 10 --batch-size 8 \
       --json "$work/train-profile-b8.json"
     step 330 $P profiles/tiny-640x320-compile.toml --no-reference --batch-sizes 8 --out "$work/profile-compile" ;;
-  s0)  # one short lease (~450 s of job): CUDA correctness of the kernels, the op tables (eager and
-      # CUDA-graph), compiled Tiny FPS at batch 1
+  s0)  # one short lease (~450-520 s of job): CUDA correctness of the kernels, the op tables (eager and
+      # CUDA-graph), compiled Tiny FPS at batch 1 against fp32 eager
     step 80 python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
-    step 100 python3 benchmarks/bench_ops.py --runs 20 --quick --backends warp --out "$work/ops-quick"
-    step 180 python3 benchmarks/bench_ops.py --runs 20 --backends warp --out "$work/ops"
-    step 240 $P profiles/tiny-640x320-compile.toml --no-reference --out "$work/profile-compile" ;;
+    # (no --quick pass first: bench_ops writes its tables after every op group, so a cut run keeps them)
+    step 200 python3 benchmarks/bench_ops.py --runs 20 --backends warp --out "$work/ops"
+    step 240 $P profiles/tiny-640x320-compile.toml --out "$work/profile-compile" ;;
   s1)  # the first of two leases: what session 4 built, measured before anything changes
     step 90 python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
     step 60 python3 benchmarks/capture_probe.py --out "$work/capture_probe.json" --profiles profiles/tiny-640x320.toml
