@@ -124,6 +124,9 @@ case "${PART:-1}" in
     step 60 compute-sanitizer --tool memcheck --error-exitcode 3 python3 benchmarks/sanitize_warp.py > "$work/memcheck.txt" 2>&1
     racecheck 60
     step 120 "${MATHDX_ENV[@]}" python3 benchmarks/bench_ops.py --runs 20 --quick --backends warp --out "$work/ops-mathdx"
+    # the tile kernels at 256 threads a block: no register spills there (kernel_resources.py)
+    step 90 "${TILE256_ENV[@]}" python3 benchmarks/bench_ops.py --runs 20 --quick --groups corr,attention,pairwise \
+      --backends warp --out "$work/ops-tile256"
     step 300 $P profiles/large-640x320-compile.toml --no-reference --out "$work/profile-large-compile"
     step 60 env TWINS_RT_WARP_RECORDED_LAUNCH=0 python3 benchmarks/bench_ops.py --runs 20 --quick --groups corr,attention \
       --backends warp --out "$work/ops-plain-launch"

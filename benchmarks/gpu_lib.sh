@@ -26,13 +26,18 @@ setup() {
 # plain one (TWINS_RT_KERNEL_BUNDLE); a step runs with the mathdx one through $MATHDX_ENV
 use_bundle() {
   local b
-  for b in kernel-bundle-sm90 kernel-bundle-sm90-mathdx; do
+  for b in kernel-bundle-sm90 kernel-bundle-sm90-mathdx kernel-bundle-sm90-b256; do
     if [ -f ".device/$b.tar.xz" ] && [ ! -d ".device/$b" ]; then tar -C .device -xJf ".device/$b.tar.xz"; fi
   done
   if [ -d .device/kernel-bundle-sm90 ]; then export TWINS_RT_KERNEL_BUNDLE=$PWD/.device/kernel-bundle-sm90; fi
   # a carried compile cache (an earlier lease's $OUT/compile-cache.tar.xz) is unpacked once
   if [ -f .device/compile-cache.tar.xz ]; then
     bash "$(dirname "${BASH_SOURCE[0]}")/compile_cache.sh" restore .device/compile-cache.tar.xz 2>&1 | tee -a "$work/steps.log"
+  fi
+  # the tile modules at 256 threads a block (TWINS_RT_TILE_BLOCK_DIM; their own bundle)
+  TILE256_ENV=(env TWINS_RT_TILE_BLOCK_DIM=256)
+  if [ -d .device/kernel-bundle-sm90-b256 ]; then
+    TILE256_ENV+=("TWINS_RT_KERNEL_BUNDLE=$PWD/.device/kernel-bundle-sm90-b256:${TWINS_RT_KERNEL_BUNDLE:-}")
   fi
   MATHDX_ENV=(env TWINS_RT_WARP_MATHDX=1)
   if [ -d .device/kernel-bundle-sm90-mathdx ]; then

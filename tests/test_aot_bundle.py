@@ -213,3 +213,29 @@ def test_rebuild_keeps_other_modules(bundle: Path, tmp_path) -> None:
     assert cli.main(["build-kernels", "--arch", "90", "--modules", "lookup", "--out", str(target)]) == 0
     new = _aot.Manifest.from_json((target / _aot.MANIFEST).read_text())
     assert set(new.modules) == {"lookup", "other"} and not (target / "lookup" / "stale.txt").exists()
+
+
+def test_kernel_resources_of_a_built_bundle(bundle: Path, tmp_path: Path) -> None:
+    """benchmarks/kernel_resources.py reads registers, local-memory frame and shared memory of
+    every kernel in the bundle's sm_90 cubin, and each kernel's overload from the .cu."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    try:
+        import kernel_resources as kr
+    finally:
+        sys.path.pop(0)
+    rows = kr.bundle_resources(bundle)
+    m = _aot.Manifest.from_json((bundle / _aot.MANIFEST).read_text())
+    cu = next((bundle / "lookup").glob("*.cu")).read_text()
+    assert len(rows) == cu.count('extern "C" __global__ void') > 0
+    assert {r.module for r in rows} == {"lookup"} and all(r.block == m.modules["lookup"].block_dim for r in rows)
+    for r in rows:
+        assert 0 < r.registers <= 255 and r.frame_bytes >= 0 and 0 < r.occupancy <= 1, r
+        assert r.overload in ("float32", "float64", "float16+float32"), r
+    assert {r.kernel.split(" ")[0] for r in rows} >= {"stereo_fwd", "stereo_bwd", "flow_fwd", "flow_bwd"}
+    assert kr.main([str(bundle), "--out", str(tmp_path)]) == 0
+    md = (tmp_path / "kernel-resources.md").read_text()
+    assert md.count("| lookup |") == len(rows)
+    with pytest.raises(ValueError, match="not a 64-bit little-endian ELF"):
+        kr.read_cubin(b"not an elf file at all")

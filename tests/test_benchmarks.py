@@ -130,3 +130,25 @@ def test_eval_on_middlebury_prints_a_table(tmp_path, ckpt, capsys):
     assert "| middlebury | 1 | **" in cap.err and "bad-2.0 %" in cap.err
     assert "bad-2.0 %" in (out / "metrics.md").read_text()
     assert (out / "pictures" / "00000_disparity.png").is_file()
+
+
+def test_kernel_resources_occupancy_model():
+    """The sm_90 occupancy model of benchmarks/kernel_resources.py on cases worked by hand."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    try:
+        import kernel_resources as kr
+    finally:
+        sys.path.pop(0)
+    # 256 threads, 32 registers: 8 warps a block, 8 blocks fill the 64 warps (2048 threads)
+    assert kr.occupancy(block=256, registers=32, shared_bytes=0) == (1.0, 8, "threads")
+    # 76 registers -> 2,560 a warp (76 * 32 = 2,432 rounded up to 256s), 20,480 a 256-thread block: 3 blocks
+    assert kr.occupancy(block=256, registers=76, shared_bytes=0) == (24 / 64, 3, "registers")
+    # 255 registers at 128 threads: 8,192 a warp, 32,768 a block -> 2 blocks, 8 of 64 warps
+    assert kr.occupancy(block=128, registers=255, shared_bytes=32768) == (8 / 64, 2, "registers")
+    # 144 KiB of shared memory (+1 KiB reserved) leaves room for one block of 228 KiB
+    assert kr.occupancy(block=128, registers=40, shared_bytes=147456)[1:] == (1, "shared memory")
+    with pytest.raises(ValueError, match="registers must be in 0..255"):
+        kr.occupancy(block=128, registers=300, shared_bytes=0)

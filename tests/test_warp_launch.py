@@ -216,3 +216,23 @@ def test_fused_stereo_forward_allocates_only_its_output():
             out = ops.corr_lookup_fused(f1, f2, x, 3, 4, mode="stereo", backend="warp")
     allocated = {e.key: (e.count, e.self_cpu_memory_usage) for e in prof.key_averages() if e.self_cpu_memory_usage > 0}
     assert allocated == {"aten::empty": (1, out.numel() * out.element_size())}, allocated
+
+
+def test_tile_block_dim_comes_from_the_environment():
+    """``TWINS_RT_TILE_BLOCK_DIM`` (read at import) sets the tile modules' CUDA block size; any
+    value but 128 / 256 is refused, naming the variable."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("from twins_rt.ops import _warp_runtime as rt; "
+            "print(rt.TILE_BLOCK_DIM, rt.module_block_dim('gemm'), rt.module_block_dim('lookup'))")
+    env = {k: v for k, v in os.environ.items() if k != "TWINS_RT_TILE_BLOCK_DIM"}
+    default = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert default.stdout.split() == ["128", "128", "256"], default.stderr[-2000:]
+    wide = subprocess.run([sys.executable, "-c", code], env={**env, "TWINS_RT_TILE_BLOCK_DIM": "256"},
+                          capture_output=True, text=True, timeout=120)
+    assert wide.stdout.split() == ["256", "256", "256"], wide.stderr[-2000:]
+    bad = subprocess.run([sys.executable, "-c", code], env={**env, "TWINS_RT_TILE_BLOCK_DIM": "200"},
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "TWINS_RT_TILE_BLOCK_DIM must be '128' or '256', got '200'" in bad.stderr
