@@ -43,7 +43,7 @@ def _run(tmp_path: Path) -> tuple[subprocess.CompletedProcess, list[str], Path]:
         (cwd / name).symlink_to(ROOT / name)
     log = tmp_path / "calls.log"
     env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "STUB_LOG": str(log), "PART": "session",
-           "BUDGET": "100000"}
+           "BUDGET": "100000", "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "no-compile-cache")}
     env.pop("TWINS_RT_EAGER_CUSTOM_OP", None)
     proc = subprocess.run(["bash", "benchmarks/gpu_fastpath.sh", str(out)], cwd=cwd, env=env, capture_output=True,
                           text=True, timeout=300)
