@@ -239,3 +239,18 @@ def test_kernel_resources_of_a_built_bundle(bundle: Path, tmp_path: Path) -> Non
     assert md.count("| lookup |") == len(rows)
     with pytest.raises(ValueError, match="not a 64-bit little-endian ELF"):
         kr.read_cubin(b"not an elf file at all")
+
+
+def test_check_says_whether_a_bundle_still_matches(bundle: Path, tmp_path: Path, capsys) -> None:
+    """``build-kernels --check``: a fresh bundle matches (exit 0); one whose recorded hash no
+    longer matches the source is named stale with the reason (exit 1); no manifest: exit 2."""
+    assert cli.main(["build-kernels", "--arch", "90", "--check", str(bundle)]) == 0
+    assert "all 1 modules match" in capsys.readouterr().out
+    stale = _edited_copy(bundle, tmp_path / "stale", hash="0" * 64)
+    assert cli.main(["build-kernels", "--arch", "90", "--check", str(stale)]) == 1
+    out = capsys.readouterr().out
+    assert "lookup" in out and "STALE: module hash 000000000000" in out and "rebuild it" in out
+    assert cli.main(["build-kernels", "--arch", "80", "--check", str(bundle)]) == 1
+    assert "no sm_80 build" in capsys.readouterr().out
+    assert cli.main(["build-kernels", "--check", str(tmp_path)]) == 2
+    assert "readable manifest.json" in capsys.readouterr().err

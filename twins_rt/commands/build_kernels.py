@@ -23,12 +23,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="comma-separated kernels/warp modules (default: every module with kernels)")
     p.add_argument("--mathdx", action="store_true",
                    help="build tile_matmul with libmathdx (cuBLASDx): the bundle serves TWINS_RT_WARP_MATHDX=1 runs")
+    p.add_argument("--check", default=None, metavar="BUNDLE",
+                   help="build nothing: say whether each module of an existing bundle still matches this checkout "
+                        "for the first --arch (exit 1 when one does not)")
 
 
 def run(args: argparse.Namespace) -> int:
     from twins_rt.ops import _aot
 
     archs = _aot.parse_archs(args.arch)
+    if args.check is not None:
+        return _check(Path(args.check), archs[0])
     try:
         _aot.nvrtc_archs()
     except _aot.NvrtcUnavailable as exc:
@@ -47,3 +52,19 @@ def run(args: argparse.Namespace) -> int:
     print(f"bundle {out}: {m.total_bytes / 2**20:.2f} MiB in {m.build_s:.1f} s; "
           f"use it with {_aot.BUNDLE_ENV}={out.resolve()}")
     return 0
+
+
+def _check(bundle: Path, arch: int) -> int:
+    from twins_rt.ops import _aot
+
+    try:
+        result = _aot.check_bundle(bundle, arch=arch)
+    except ValueError as exc:
+        print(f"twins-rt {NAME}: error: --check: {exc}", file=sys.stderr)
+        return 2
+    for name, why in result.items():
+        print(f"  {name:<17} {'matches' if why is None else 'STALE: ' + why}")
+    stale = [n for n, why in result.items() if why is not None]
+    print(f"bundle {bundle} for sm_{arch}: " + (f"{len(stale)} of {len(result)} modules do not match ({', '.join(stale)}): "
+                                                 f"rebuild it" if stale else f"all {len(result)} modules match"))
+    return 1 if stale else 0

@@ -340,6 +340,37 @@ def mismatch(bundle: Bundle, name: str, *, warp_version: str, mathdx: bool, arch
     return None
 
 
+def check_bundle(path: Path, *, arch: int) -> dict[str, str | None]:
+    """Each module of the bundle at ``path`` -> why this checkout could not load it for
+    ``sm_<arch>`` (``None``: it would): the same test a GPU run applies (:func:`mismatch`),
+    on this machine, with the bundle's own mathdx setting and this process's block sizes
+    (``TWINS_RT_TILE_BLOCK_DIM``). A stale bundle found here costs no device time.
+    Raises ``ValueError`` when ``path`` holds no readable manifest."""
+    try:
+        manifest = Manifest.from_json((Path(path) / MANIFEST).read_text())
+    except (OSError, ValueError, TypeError, KeyError) as exc:
+        raise ValueError(f"bundle must be a build-kernels folder with a readable {MANIFEST}, got {path} "
+                         f"({type(exc).__name__}: {exc})") from exc
+    bundle = Bundle(Path(path), manifest)
+    names = tuple(manifest.modules)
+    known = kernel_module_names()  # first: it initialises Warp, which sets mathdx from the environment
+    before = wp.config.enable_mathdx_gemm
+    _set_mathdx(manifest.mathdx, names)
+    try:
+        result = {}
+        for name in names:
+            if name not in known:
+                result[name] = f"no kernels/warp/{name}.py in this checkout"
+                continue
+            wmod = wp.get_module(rt.kernels(name).__name__)
+            block_dim = rt.module_block_dim(name)
+            result[name] = mismatch(bundle, name, warp_version=wp.config.version, mathdx=manifest.mathdx, arch=arch,
+                                    block_dim=block_dim, module_hash=wmod.get_module_hash(block_dim).hex())
+        return result
+    finally:
+        _set_mathdx(before, names)
+
+
 # (Warp module name, CUDA ordinal) -> bundle folder it was loaded from
 LOADED: dict[tuple[str, int], Path] = {}
 
