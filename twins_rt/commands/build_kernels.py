@@ -25,7 +25,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="build tile_matmul with libmathdx (cuBLASDx): the bundle serves TWINS_RT_WARP_MATHDX=1 runs")
     p.add_argument("--check", default=None, metavar="BUNDLE",
                    help="build nothing: say whether each module of an existing bundle still matches this checkout "
-                        "for the first --arch (exit 1 when one does not)")
+                        "for the first --arch (exit 1 when one does not; default: build)")
 
 
 def run(args: argparse.Namespace) -> int:
