@@ -10,6 +10,8 @@
 #                                          (default 15: one file back from a device call is at
 #                                          most 16 MiB); else no FILE, exit 4
 #   compile_cache.sh restore FILE          unpack FILE into the cache dir (once per dir)
+# Each lease saves the restored entries plus its new ones, so the archive grows; once it is over
+# MAX_MIB nothing is saved (the job's steps.log says so) and the next lease starts cold.
 # Trust: the cache holds Python that inductor runs; restore only archives this job saved.
 set -uo pipefail
 dir=${TORCHINDUCTOR_CACHE_DIR:-/tmp/twins-inductor}
@@ -20,7 +22,15 @@ case "$cmd" in
     [ -d "$dir" ] || { echo "compile_cache.sh: no cache dir $dir to save" >&2; exit 3; }
     python3 -c "import torch; print('torch', torch.__version__, torch.cuda.get_device_name() if torch.cuda.is_available() else 'cpu')" \
       > "$dir/twins-cache-info.txt" 2>/dev/null
-    tar -C "$dir" -cf - . | xz -T0 -6 > "$file.part" || { rm -f "$file.part"; exit 1; }
+    # a cache far beyond what xz could pack small enough is not compressed at all (xz packs the
+    # text-heavy cache ~5-8x; 12x the limit is out of reach), and packing is time-boxed (PACK_S)
+    raw=$(du -sk "$dir" | cut -f1)
+    if [ "$raw" -gt $((max * 1024 * 12)) ]; then
+      echo "compile_cache.sh: the cache holds $((raw / 1024)) MiB, too much to pack into $max MiB: not saved" >&2; exit 4
+    fi
+    if ! timeout "${PACK_S:-180}" bash -c 'tar -C "$0" -cf - . | xz -T0 -6 > "$1"' "$dir" "$file.part"; then
+      rm -f "$file.part"; echo "compile_cache.sh: packing failed or ran past ${PACK_S:-180} s: not saved" >&2; exit 1
+    fi
     size=$(stat -c %s "$file.part")
     if [ "$size" -gt $((max * 1024 * 1024)) ]; then
       rm -f "$file.part"

@@ -7,7 +7,7 @@
 #                                                   tuning, op benchmarks, sanitizers
 #   PART=3 bash benchmarks/gpu_fastpath.sh "$OUT"   training-step profile (issue 13), compile profile
 #   PART=4 bash benchmarks/gpu_fastpath.sh "$OUT"   one short call: pairwise ops, eager training step, compiled batch 8
-#   PART=s0 (BUDGET=200-600): one short lease: check, quick then full op tables, compiled Tiny batch 1
+#   PART=s0 (BUDGET=300-520): one short lease: check, the Warp op tables, compiled Tiny batch 1 vs fp32 eager
 #   PART=s1 / PART=s2 (background jobs like session, BUDGET=760 each): one lease's half each:
 #                                                   s1 measures before code changes (correctness, capture,
 #                                                   op benchmarks, ncu, cuBLASDx, Tiny FPS, breakdown), s2
@@ -16,12 +16,13 @@
 #                                                   (benchmarks/gpu_bg.sh start $OUT env PART=session
 #                                                   BUDGET=1500 bash benchmarks/gpu_fastpath.sh), in priority
 #                                                   order: CUDA correctness and capture of the recorded Warp
-#                                                   launches first, op benchmarks (eager + CUDA graph), FPS
-#                                                   (Tiny fp32 vs fp16 graph, compiled Tiny b1/b8), tune of
-#                                                   the compiled profile (fused lookup, channels-last, cuDNN
-#                                                   search, freezing) and its pick at b1/b8, ncu, compiled
-#                                                   breakdowns, sanitizers, cuBLASDx, compiled Large, A/B
-#                                                   (plain launches, scalar pairwise), backbones, eager tune
+#                                                   launches first, op benchmarks (eager + CUDA graph; the
+#                                                   tile kernels also at 256 threads), FPS (Tiny fp32 vs fp16
+#                                                   graph, compiled Tiny b1/b8), tune of the compiled profile
+#                                                   (fused lookup, channels-last, cuDNN search, freezing) and
+#                                                   its pick at b1/b8, ncu, compiled breakdowns, cuDNN search
+#                                                   A/B, sanitizers, cuBLASDx, compiled Large, A/B (plain
+#                                                   launches, scalar pairwise), backbones, eager tune
 # Kernel bundle: .device/kernel-bundle-sm90.tar.xz (carried) is unpacked and used when present.
 # Every step is time-boxed (BUDGET, default 540 s per call) and results are packed after each,
 # so one failing step neither hides nor stops the others.
@@ -100,6 +101,10 @@ case "${PART:-1}" in
       echo "== TWINS_RT_EAGER_CUSTOM_OP=${TWINS_RT_EAGER_CUSTOM_OP:-unset} for the remaining steps" | tee -a "$work/steps.log"
     fi
     step 200 python3 benchmarks/bench_ops.py --runs 20 --out "$work/ops"
+    # the tile kernels at 256 threads a block (TWINS_RT_TILE_BLOCK_DIM): no register spills there
+    # (kernel_resources.py), against the default 128 of the step above
+    step 90 "${TILE256_ENV[@]}" python3 benchmarks/bench_ops.py --runs 20 --quick --groups corr,attention,pairwise \
+      --backends warp --out "$work/ops-tile256"
     step 100 $P profiles/tiny-640x320.toml --out "$work/profile-tiny"
     step 330 $P profiles/tiny-640x320-compile.toml --no-reference --batch-sizes 8 --out "$work/profile-compile"
     # issue 9's "tuned >= 4x over fp32 eager", from the compiled profile (the eager tune reached
@@ -124,9 +129,6 @@ case "${PART:-1}" in
     step 60 compute-sanitizer --tool memcheck --error-exitcode 3 python3 benchmarks/sanitize_warp.py > "$work/memcheck.txt" 2>&1
     racecheck 60
     step 120 "${MATHDX_ENV[@]}" python3 benchmarks/bench_ops.py --runs 20 --quick --backends warp --out "$work/ops-mathdx"
-    # the tile kernels at 256 threads a block: no register spills there (kernel_resources.py)
-    step 90 "${TILE256_ENV[@]}" python3 benchmarks/bench_ops.py --runs 20 --quick --groups corr,attention,pairwise \
-      --backends warp --out "$work/ops-tile256"
     step 300 $P profiles/large-640x320-compile.toml --no-reference --out "$work/profile-large-compile"
     step 60 env TWINS_RT_WARP_RECORDED_LAUNCH=0 python3 benchmarks/bench_ops.py --runs 20 --quick --groups corr,attention \
       --backends warp --out "$work/ops-plain-launch"

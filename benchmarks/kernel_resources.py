@@ -16,8 +16,10 @@ CUDA toolkit is installed; this reads the ELF sections itself:
   launches a tile kernel with.
 
 Occupancy model (CUDA occupancy calculator, compute capability 9.0, the H100 and H200): 2048
-threads, 32 blocks, 64 warps, 65,536 registers (allocated per warp in units of 256) and
-233,472 bytes of shared memory per SM, 1 KiB of it reserved per block.
+threads, 32 blocks, 64 warps, 65,536 registers in 4 sub-partitions (allocated per warp in units
+of 256; a warp's registers lie in one sub-partition) and 233,472 bytes of shared memory per SM
+(allocated in units of 128 bytes, 1 KiB reserved per block). The local-memory frame is what the
+compiler could not keep in registers (spills) or put there (indexed stack arrays).
 """
 
 from __future__ import annotations
@@ -43,7 +45,9 @@ class SmLimits:
     blocks: int = 32
     warps: int = 64
     registers: int = 65536
+    sub_partitions: int = 4   # the register file is split over 4 schedulers; a warp lives in one
     register_unit: int = 256  # registers are allocated per warp in units of this many
+    shared_unit: int = 128    # shared memory is allocated per block in units of this many bytes
     max_registers_per_thread: int = 255
     shared_bytes: int = 233472
     shared_reserved_per_block: int = 1024
@@ -62,9 +66,11 @@ def occupancy(*, block: int, registers: int, shared_bytes: int, sm: SmLimits = S
     warps = -(-block // 32)
     limits = {"threads": sm.threads // (warps * 32), "blocks": sm.blocks, "warps": sm.warps // warps}
     if registers:
+        # warps that fit each sub-partition's share of the register file, times the sub-partitions
         per_warp = -(-registers * 32 // sm.register_unit) * sm.register_unit
-        limits["registers"] = sm.registers // (per_warp * warps)
-    per_block_smem = shared_bytes + sm.shared_reserved_per_block
+        fit = sm.registers // sm.sub_partitions // per_warp * sm.sub_partitions
+        limits["registers"] = fit // warps
+    per_block_smem = -(-shared_bytes // sm.shared_unit) * sm.shared_unit + sm.shared_reserved_per_block
     limits["shared memory"] = sm.shared_bytes // per_block_smem
     limiter = min(limits, key=lambda k: limits[k])
     blocks = limits[limiter]

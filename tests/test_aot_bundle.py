@@ -244,13 +244,23 @@ def test_kernel_resources_of_a_built_bundle(bundle: Path, tmp_path: Path) -> Non
 def test_check_says_whether_a_bundle_still_matches(bundle: Path, tmp_path: Path, capsys) -> None:
     """``build-kernels --check``: a fresh bundle matches (exit 0); one whose recorded hash no
     longer matches the source is named stale with the reason (exit 1); no manifest: exit 2."""
-    assert cli.main(["build-kernels", "--arch", "90", "--check", str(bundle)]) == 0
-    assert "all 1 modules match" in capsys.readouterr().out
-    stale = _edited_copy(bundle, tmp_path / "stale", hash="0" * 64)
-    assert cli.main(["build-kernels", "--arch", "90", "--check", str(stale)]) == 1
+    assert cli.main(["build-kernels", "--check", str(bundle)]) == 0  # the bundle's own arch (sm_90)
     out = capsys.readouterr().out
-    assert "lookup" in out and "STALE: module hash 000000000000" in out and "rebuild it" in out
+    assert "bundle" in out and "for sm_90: all 1 match" in out
+    assert "sm_90 fused" in out and "not in the bundle" in out  # the modules it does not hold are named
+    stale = _edited_copy(bundle, tmp_path / "stale", hash="0" * 64)
+    assert cli.main(["build-kernels", "--check", str(stale)]) == 1
+    out = capsys.readouterr().out
+    assert "sm_90 lookup" in out and "STALE: module hash 000000000000" in out and "rebuild it" in out
     assert cli.main(["build-kernels", "--arch", "80", "--check", str(bundle)]) == 1
     assert "no sm_80 build" in capsys.readouterr().out
+    # the mathdx flag is the bundle's for the check and this process's again afterwards
+    before = wp.config.enable_mathdx_gemm
+    lookup_hash = _lookup_module().get_module_hash(rt.module_block_dim("lookup")).hex()
+    mathdx = _edited_copy(bundle, tmp_path / "mathdx", mathdx=True)
+    assert cli.main(["build-kernels", "--check", str(mathdx)]) == 1  # built without it: the hash differs
+    assert "STALE: module hash" in capsys.readouterr().out
+    assert wp.config.enable_mathdx_gemm == before
+    assert _lookup_module().get_module_hash(rt.module_block_dim("lookup")).hex() == lookup_hash
     assert cli.main(["build-kernels", "--check", str(tmp_path)]) == 2
     assert "readable manifest.json" in capsys.readouterr().err

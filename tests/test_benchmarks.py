@@ -150,5 +150,11 @@ def test_kernel_resources_occupancy_model():
     assert kr.occupancy(block=128, registers=255, shared_bytes=32768) == (8 / 64, 2, "registers")
     # 144 KiB of shared memory (+1 KiB reserved) leaves room for one block of 228 KiB
     assert kr.occupancy(block=128, registers=40, shared_bytes=147456)[1:] == (1, "shared memory")
+    # 96 threads (3 warps) at 96 registers: 3,072 a warp, 5 warps per 16,384-register sub-partition,
+    # 20 warps an SM -> 6 blocks (not 65,536 / 9,216 = 7: a warp cannot straddle sub-partitions)
+    assert kr.occupancy(block=96, registers=96, shared_bytes=0) == (18 / 64, 6, "registers")
+    # shared memory in 128-byte units: 100 bytes take 128 (+1 KiB reserved): 233,472 // 1,152 = 202 -> 32 blocks
+    assert kr.occupancy(block=32, registers=16, shared_bytes=100)[1:] == (32, "blocks")
+    assert kr.occupancy(block=32, registers=16, shared_bytes=46 * 1024)[1] == 233472 // (46 * 1024 + 1024)
     with pytest.raises(ValueError, match="registers must be in 0..255"):
         kr.occupancy(block=128, registers=300, shared_bytes=0)

@@ -47,8 +47,13 @@ def test_save_then_restore_round_trips_the_cache(tmp_path):
 def test_save_refuses_an_archive_over_the_limit(tmp_path):
     src, archive = tmp_path / "src", tmp_path / "cc.tar.xz"
     _fake_cache(src)
+    (src / "triton/0/xyz/big.cubin").write_bytes(os.urandom(2 * 2**20))  # incompressible
+    res = _run("save", str(archive), "1", cache=src)  # packs to > 1 MiB
+    assert res.returncode == 4 and "over 1 MiB" in res.stderr, res.stderr
+    assert not archive.exists() and not Path(f"{archive}.part").exists()
+    # far more than xz could bring under the limit: refused before packing
     res = _run("save", str(archive), "0", cache=src)
-    assert res.returncode == 4 and "over 0 MiB" in res.stderr
+    assert res.returncode == 4 and "too much to pack into 0 MiB" in res.stderr, res.stderr
     assert not archive.exists() and not Path(f"{archive}.part").exists()
 
 

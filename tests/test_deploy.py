@@ -146,6 +146,36 @@ def test_tune_command_keeps_every_trial_on_disk(tmp_path):
     assert [t["knob"] for t in kept] == [t["knob"] for t in report["trials"]] == ["start", "precision"]
 
 
+def test_tune_command_keeps_the_profile_chosen_so_far(tmp_path, monkeypatch):
+    """A search cut short (here: stopped after its second trial) leaves ``<name>-tuned.toml``
+    with the settings chosen so far, loadable, beside the trials: the file name the
+    session job (benchmarks/gpu_fastpath.sh) profiles next."""
+    import twins_rt.deploy.tune as tune_mod
+
+    real = tune_mod.tune
+
+    def cut_short(*a, on_trial=None, **kw):
+        def stop_after_two(trials):
+            on_trial(trials)
+            if len(trials) == 2:
+                raise KeyboardInterrupt
+        return real(*a, on_trial=stop_after_two, **kw)
+
+    monkeypatch.setattr(tune_mod, "tune", cut_short)
+    toml = tmp_path / "cli.toml"
+    toml.write_text('name = "cli"\nbackbone = "atto"\nsize = [128, 64]\niters = 2\nprecision = "fp32"\n'
+                    'device = "cpu"\nnum_classes = 3\n')
+    with pytest.raises(KeyboardInterrupt):
+        main(["tune", str(toml), "--knobs", "precision", "--runs", "1", "--passes", "1", "--out", str(tmp_path / "o")])
+    kept = json.loads((tmp_path / "o" / "tune-cli-trials.json").read_text())
+    assert len(kept) == 2 and kept[0]["chosen"]
+    best = load_profile(tmp_path / "o" / "cli-tuned.toml")
+    last_chosen = [t for t in kept if t["chosen"]][-1]
+    assert best.name == "cli-tuned" and best.precision == last_chosen["settings"]["precision"]
+    assert "search not finished" in (tmp_path / "o" / "cli-tuned.toml").read_text()
+    assert not (tmp_path / "o" / "tune-cli-tuned.json").exists()  # the final report never ran
+
+
 def test_infer_command_writes_pngs_and_arrays(tmp_path, monkeypatch):
     import twins_rt.deploy.infer as infer
 

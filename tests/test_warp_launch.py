@@ -220,7 +220,7 @@ def test_fused_stereo_forward_allocates_only_its_output():
 
 def test_tile_block_dim_comes_from_the_environment():
     """``TWINS_RT_TILE_BLOCK_DIM`` (read at import) sets the tile modules' CUDA block size; any
-    value but 128 / 256 is refused, naming the variable."""
+    value but 128 / 256 makes the Warp backend unavailable, with a reason naming the variable."""
     import os
     import subprocess
     import sys
@@ -233,6 +233,10 @@ def test_tile_block_dim_comes_from_the_environment():
     wide = subprocess.run([sys.executable, "-c", code], env={**env, "TWINS_RT_TILE_BLOCK_DIM": "256"},
                           capture_output=True, text=True, timeout=120)
     assert wide.stdout.split() == ["256", "256", "256"], wide.stderr[-2000:]
-    bad = subprocess.run([sys.executable, "-c", code], env={**env, "TWINS_RT_TILE_BLOCK_DIM": "200"},
+    # a bad value marks Warp unavailable with the reason (as a bad TWINS_RT_WARP_MATHDX does)
+    probe = ("from twins_rt.ops import _warp_runtime as rt; from twins_rt import ops; "
+             "print(rt.unavailable_reason()); print(ops.BACKENDS['warp'].unavailable_reason())")
+    bad = subprocess.run([sys.executable, "-c", probe], env={**env, "TWINS_RT_TILE_BLOCK_DIM": "200"},
                          capture_output=True, text=True, timeout=120)
-    assert bad.returncode != 0 and "TWINS_RT_TILE_BLOCK_DIM must be '128' or '256', got '200'" in bad.stderr
+    want = "TWINS_RT_TILE_BLOCK_DIM must be '128' or '256', got '200'"
+    assert bad.returncode == 0 and bad.stdout.count(want) == 2, (bad.stdout, bad.stderr[-2000:])

@@ -15,8 +15,8 @@ HELP = "compile the Warp kernel modules for CUDA ahead of time (NVRTC, no GPU) i
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--arch", default="80,86,89,90",
-                   help="comma-separated CUDA architectures (default 80,86,89,90)")
+    p.add_argument("--arch", default=None,
+                   help="comma-separated CUDA architectures (default 80,86,89,90; with --check: the bundle's own)")
     p.add_argument("--out", default=None,
                    help="bundle folder (default <checkout>/.device/kernel-bundle-sm<archs>[-mathdx])")
     p.add_argument("--modules", default=None,
@@ -25,15 +25,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="build tile_matmul with libmathdx (cuBLASDx): the bundle serves TWINS_RT_WARP_MATHDX=1 runs")
     p.add_argument("--check", default=None, metavar="BUNDLE",
                    help="build nothing: say whether each module of an existing bundle still matches this checkout "
-                        "for the first --arch (exit 1 when one does not; default: build)")
+                        "for each --arch (exit 1 when one does not; default: build)")
 
 
 def run(args: argparse.Namespace) -> int:
     from twins_rt.ops import _aot
 
-    archs = _aot.parse_archs(args.arch)
     if args.check is not None:
-        return _check(Path(args.check), archs[0])
+        return _check(Path(args.check), None if args.arch is None else _aot.parse_archs(args.arch))
+    archs = _aot.parse_archs("80,86,89,90" if args.arch is None else args.arch)
     try:
         _aot.nvrtc_archs()
     except _aot.NvrtcUnavailable as exc:
@@ -54,17 +54,25 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check(bundle: Path, arch: int) -> int:
+def _check(bundle: Path, archs: tuple[int, ...] | None) -> int:
     from twins_rt.ops import _aot
 
     try:
-        result = _aot.check_bundle(bundle, arch=arch)
+        results = _aot.check_bundle(bundle, archs=archs)
     except ValueError as exc:
         print(f"twins-rt {NAME}: error: --check: {exc}", file=sys.stderr)
         return 2
-    for name, why in result.items():
-        print(f"  {name:<17} {'matches' if why is None else 'STALE: ' + why}")
-    stale = [n for n, why in result.items() if why is not None]
-    print(f"bundle {bundle} for sm_{arch}: " + (f"{len(stale)} of {len(result)} modules do not match ({', '.join(stale)}): "
-                                                 f"rebuild it" if stale else f"all {len(result)} modules match"))
+    stale = []
+    for arch, result in results.items():
+        for name, why in result.modules.items():
+            print(f"  sm_{arch} {name:<17} {'matches' if why is None else 'STALE: ' + why}")
+            if why is not None:
+                stale.append(f"sm_{arch} {name}")
+        for name in result.absent:
+            print(f"  sm_{arch} {name:<17} not in the bundle: Warp compiles it on its first launch")
+        if result.hint:
+            print(f"  note: {result.hint}")
+    n = sum(len(r.modules) for r in results.values())
+    print(f"bundle {bundle} for {','.join(f'sm_{a}' for a in results)}: "
+          + (f"{len(stale)} of {n} do not match ({', '.join(stale)}): rebuild it" if stale else f"all {n} match"))
     return 1 if stale else 0

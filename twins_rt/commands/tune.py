@@ -35,7 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from twins_rt.deploy import load_profile
     from twins_rt.deploy.report import device_name
-    from twins_rt.deploy.tune import Tolerance, tune, write_tune_report
+    from twins_rt.deploy.tune import Tolerance, best_so_far, tune, write_tune_report
 
     import torch
 
@@ -63,8 +63,15 @@ def run(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     partial = args.out / f"tune-{profile.name}-trials.json"
 
-    def keep(trials) -> None:  # every trial so far, written whole: a search cut short keeps them
+    def keep(trials) -> None:
+        """Every trial so far, written whole, and the profile chosen so far as ``<name>-tuned.toml``
+        (the final report rewrites it): a search cut short keeps both."""
         write_text_atomic(partial, json.dumps([dataclasses.asdict(t) for t in trials], indent=1, default=str))
+        best = best_so_far(profile, trials)
+        if best is not None:
+            write_text_atomic(args.out / f"{best.name}.toml",
+                              f"# chosen so far by `twins-rt tune` after {len(trials)} trials (search not finished)\n"
+                              + best.to_toml())
 
     result = tune(profile, device=args.device, weights=args.weights, tolerance=tol, try_compile=args.try_compile,
                   runs=args.runs, passes=args.passes, model_overrides=overrides,

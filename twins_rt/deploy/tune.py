@@ -103,6 +103,15 @@ def _apply(profile: DeployProfile, knob: str, value) -> DeployProfile:
     return profile.replace(**{knob: value})
 
 
+def best_so_far(base: DeployProfile, trials: list[Trial]) -> DeployProfile | None:
+    """The profile the search has chosen so far (the last chosen trial's settings, named
+    ``<base>-tuned`` like the final one); ``None`` before any trial was accepted."""
+    chosen = [t for t in trials if t.chosen]
+    if not chosen:
+        return None
+    return base.replace(**chosen[-1].settings).replace(name=f"{base.name}-tuned")
+
+
 def _settings(p: DeployProfile) -> dict:
     return {k: v for k, v in dataclasses.asdict(p).items() if k not in ("name",)}
 

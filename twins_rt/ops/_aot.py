@@ -340,35 +340,56 @@ def mismatch(bundle: Bundle, name: str, *, warp_version: str, mathdx: bool, arch
     return None
 
 
-def check_bundle(path: Path, *, arch: int) -> dict[str, str | None]:
-    """Each module of the bundle at ``path`` -> why this checkout could not load it for
-    ``sm_<arch>`` (``None``: it would): the same test a GPU run applies (:func:`mismatch`),
-    on this machine, with the bundle's own mathdx setting and this process's block sizes
-    (``TWINS_RT_TILE_BLOCK_DIM``). A stale bundle found here costs no device time.
-    Raises ``ValueError`` when ``path`` holds no readable manifest."""
+@dataclass(frozen=True)
+class BundleCheck:
+    """:func:`check_bundle`'s answer for one architecture."""
+
+    modules: dict[str, str | None]  # bundle module -> why it cannot be loaded here (None: it can)
+    absent: tuple[str, ...]         # kernel modules of this checkout the bundle does not hold
+    hint: str | None = None         # what to change when only the block size differs
+
+
+def check_bundle(path: Path, *, archs: tuple[int, ...] | None = None) -> dict[int, BundleCheck]:
+    """For each architecture (default: those the bundle was built for), each module of the
+    bundle at ``path`` -> why this checkout could not load it (``None``: it would): the same
+    test a GPU run applies (:func:`mismatch`), on this machine, with the bundle's own mathdx
+    setting and this process's block sizes (``TWINS_RT_TILE_BLOCK_DIM``). A stale bundle
+    found here costs no device time. Raises ``ValueError`` when ``path`` holds no readable
+    manifest."""
     try:
         manifest = Manifest.from_json((Path(path) / MANIFEST).read_text())
     except (OSError, ValueError, TypeError, KeyError) as exc:
         raise ValueError(f"bundle must be a build-kernels folder with a readable {MANIFEST}, got {path} "
                          f"({type(exc).__name__}: {exc})") from exc
     bundle = Bundle(Path(path), manifest)
-    names = tuple(manifest.modules)
     known = kernel_module_names()  # first: it initialises Warp, which sets mathdx from the environment
+    buildable = [n for n, why in known.items() if why is None]
+    present = tuple(n for n in manifest.modules if n in known)
     before = wp.config.enable_mathdx_gemm
-    _set_mathdx(manifest.mathdx, names)
+    _set_mathdx(manifest.mathdx, present)
     try:
-        result = {}
-        for name in names:
-            if name not in known:
-                result[name] = f"no kernels/warp/{name}.py in this checkout"
-                continue
-            wmod = wp.get_module(rt.kernels(name).__name__)
-            block_dim = rt.module_block_dim(name)
-            result[name] = mismatch(bundle, name, warp_version=wp.config.version, mathdx=manifest.mathdx, arch=arch,
-                                    block_dim=block_dim, module_hash=wmod.get_module_hash(block_dim).hex())
-        return result
+        hashes = {n: wp.get_module(rt.kernels(n).__name__).get_module_hash(rt.module_block_dim(n)).hex()
+                  for n in present}
     finally:
-        _set_mathdx(before, names)
+        _set_mathdx(before, present)
+    out = {}
+    for arch in archs or tuple(manifest.archs):
+        modules = {}
+        for name in manifest.modules:
+            if name not in known:
+                modules[name] = f"no kernels/warp/{name}.py in this checkout"
+                continue
+            modules[name] = mismatch(bundle, name, warp_version=wp.config.version, mathdx=manifest.mathdx,
+                                     arch=arch, block_dim=rt.module_block_dim(name), module_hash=hashes[name])
+        only_block = [n for n, why in modules.items() if why and why.startswith("block_dim ")]
+        hint = None
+        if only_block and any(manifest.modules[n].block_dim != rt.module_block_dim(n) for n in only_block):
+            size = manifest.modules[only_block[0]].block_dim
+            hint = (f"{', '.join(only_block)} were built at block_dim {size}: check (and run) with "
+                    f"TWINS_RT_TILE_BLOCK_DIM={size}")
+        absent = tuple(n for n in buildable if n not in manifest.modules)
+        out[arch] = BundleCheck(modules=modules, absent=absent, hint=hint)
+    return out
 
 
 # (Warp module name, CUDA ordinal) -> bundle folder it was loaded from

@@ -50,7 +50,16 @@ from twins_rt.ops._checks import env_choice  # (also re-exported: launchers call
 # resident (benchmarks/kernel_resources.py on the sm_90 bundles,
 # benchmarks/results/kernel-resources-sm90/). Which is faster is for a GPU to tell: the session
 # job times both (a second bundle, built with the variable set, holds the 256 variants).
-TILE_BLOCK_DIM = int(env_choice("TWINS_RT_TILE_BLOCK_DIM", ("128", "256"), "128"))
+def _tile_block_dim() -> tuple[int, str | None]:
+    """``(block size, None)``, or ``(128, reason)`` for a bad value: the reason then marks the
+    Warp backend unavailable (:func:`unavailable_reason`) instead of breaking every import."""
+    try:
+        return int(env_choice("TWINS_RT_TILE_BLOCK_DIM", ("128", "256"), "128")), None
+    except ValueError as exc:
+        return 128, str(exc)
+
+
+TILE_BLOCK_DIM, _TILE_BLOCK_DIM_ERROR = _tile_block_dim()
 # Lanes per block of a tiled launch on the CPU: Warp runs one unless ``wp.config.enable_cpu_blocks``
 # is on (cooperative fibers); tests raise both to run the CUDA lane logic of tile kernels here.
 CPU_TILE_BLOCK_DIM = 1
@@ -73,6 +82,8 @@ def _init() -> str | None:
     # Warp 1.19 has no ``quiet``: a WARNING threshold drops the init banner and the
     # per-module compile/load lines; warnings and errors still print.
     wp.config.log_level = wp.LOG_WARNING
+    if _TILE_BLOCK_DIM_ERROR is not None:
+        return _TILE_BLOCK_DIM_ERROR
     try:  # a bad value makes Warp unavailable, with the reason (not an exception in dispatch)
         mathdx = env_choice("TWINS_RT_WARP_MATHDX", ("0", "1"), "0")
     except ValueError as exc:
