@@ -71,9 +71,34 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     assert off.cudnn_benchmark is False and off.replace(name="tiny-640x320", cudnn_benchmark=True) == \
         load_profile(ROOT / "profiles" / "tiny-640x320.toml")
     assert "tiny-640x320-no-cudnn-benchmark.toml --no-reference" in ran
+    # the 256-thread tile ops run right after the default op tables
+    tile256 = next(i for i, c in enumerate(calls) if "ops-tile256" in c)
+    assert "bench_ops.py --runs 20 --out" in calls[tile256 - 1]
     # the profile the compiled tune wrote is profiled at batch 1 and 8 right after it
     tuned = [c for c in calls if "tiny-640x320-compile-tuned.toml --no-reference --batch-sizes 8" in c]
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
     with tarfile.open(out / "results.tar.gz") as tar:
         assert "./steps.log" in tar.getnames()
+
+
+def test_use_bundle_puts_each_variant_bundle_first(tmp_path):
+    """gpu_lib.sh's use_bundle: the plain bundle for every step, the cuBLASDx and 256-thread
+    bundles ahead of it in the env prefixes of their A/B steps."""
+    for name in ("kernel-bundle-sm90", "kernel-bundle-sm90-mathdx", "kernel-bundle-sm90-b256"):
+        (tmp_path / ".device" / name).mkdir(parents=True)
+    script = (f'. "{ROOT}/benchmarks/gpu_lib.sh"; nvidia-smi() {{ echo card; }}; setup "{tmp_path}/out"; '
+              'use_bundle; echo "plain=$TWINS_RT_KERNEL_BUNDLE"; echo "tile=${TILE256_ENV[*]}"; '
+              'echo "mathdx=${MATHDX_ENV[*]}"')
+    env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "no-cache")}
+    env.pop("TWINS_RT_KERNEL_BUNDLE", None)
+    res = subprocess.run(["bash", "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    lines = dict(line.split("=", 1) for line in res.stdout.splitlines() if line.split("=", 1)[0] in
+                 ("plain", "tile", "mathdx"))
+    dev = tmp_path / ".device"
+    assert lines["plain"] == str(dev / "kernel-bundle-sm90")
+    assert lines["tile"] == (f"env TWINS_RT_TILE_BLOCK_DIM=256 "
+                             f"TWINS_RT_KERNEL_BUNDLE={dev / 'kernel-bundle-sm90-b256'}:{dev / 'kernel-bundle-sm90'}")
+    assert lines["mathdx"] == (f"env TWINS_RT_WARP_MATHDX=1 "
+                               f"TWINS_RT_KERNEL_BUNDLE={dev / 'kernel-bundle-sm90-mathdx'}:{dev / 'kernel-bundle-sm90'}")
