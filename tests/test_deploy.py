@@ -137,8 +137,7 @@ def test_tune_command_keeps_every_trial_on_disk(tmp_path):
     """``twins-rt tune`` writes ``tune-<name>-trials.json`` after every trial (a search cut
     short keeps them); at the end it holds the report's trials."""
     toml = tmp_path / "cli.toml"
-    toml.write_text('name = "cli"\nbackbone = "atto"\nsize = [128, 64]\niters = 2\nprecision = "fp32"\n'
-                    'device = "cpu"\nnum_classes = 3\n')
+    toml.write_text(_profile(name="cli", backbone="atto").to_toml())
     assert main(["tune", str(toml), "--knobs", "precision", "--runs", "1", "--passes", "1",
                  "--out", str(tmp_path / "o")]) == 0
     kept = json.loads((tmp_path / "o" / "tune-cli-trials.json").read_text())
@@ -163,8 +162,7 @@ def test_tune_command_keeps_the_profile_chosen_so_far(tmp_path, monkeypatch):
 
     monkeypatch.setattr(tune_mod, "tune", cut_short)
     toml = tmp_path / "cli.toml"
-    toml.write_text('name = "cli"\nbackbone = "atto"\nsize = [128, 64]\niters = 2\nprecision = "fp32"\n'
-                    'device = "cpu"\nnum_classes = 3\n')
+    toml.write_text(_profile(name="cli", backbone="atto").to_toml())
     with pytest.raises(KeyboardInterrupt):
         main(["tune", str(toml), "--knobs", "precision", "--runs", "1", "--passes", "1", "--out", str(tmp_path / "o")])
     kept = json.loads((tmp_path / "o" / "tune-cli-trials.json").read_text())
@@ -298,8 +296,7 @@ def test_profile_command_keeps_the_rows_it_finished_when_cut_short(tmp_path, mon
     SMALL_OVERRIDES = {k: v for k, v in SMALL.items() if k != "backbone"} | {"backbone": "atto"}
     monkeypatch.setattr(report, "measure_profile", measure_then_stop)
     toml = tmp_path / "p.toml"
-    toml.write_text('name = "cut"\nbackbone = "tiny"\nsize = [128, 64]\niters = 2\nprecision = "fp32"\n'
-                    'device = "cpu"\nnum_classes = 3\n')
+    toml.write_text(_profile(name="cut").to_toml())
     with pytest.raises(KeyboardInterrupt):
         main(["profile", str(toml), "--batch-sizes", "2", "--warmup", "0", "--runs", "2", "--out", str(tmp_path / "o")])
     rows = json.loads((tmp_path / "o" / "profile.json").read_text())
@@ -341,8 +338,7 @@ def test_profiler_breakdown_runs_a_profile_at_another_batch(tmp_path):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     toml = tmp_path / "p.toml"
-    toml.write_text('name = "bd"\nbackbone = "tiny"\nsize = [64, 32]\niters = 2\nprecision = "fp32"\n'
-                    'device = "cpu"\nnum_classes = 3\n')
+    toml.write_text(_profile(name="bd", size=(64, 32)).to_toml())
     out = tmp_path / "bd.txt"
     assert mod.main([str(toml), "--calls", "1", "--batch", "2", "--out", str(out)]) == 0
     text = out.read_text()
