@@ -180,7 +180,7 @@ def bundle_resources(bundle: Path, *, sm: SmLimits = SM90) -> list[KernelRow]:
             meta_path, cu_path = folder / f"{stem}.meta", folder / f"{stem}.cu"
             meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
             labels = overload_labels(cu_path.read_text()) if cu_path.is_file() else {}
-            block = int(entry.get("block_dim") or entry.get("options", {}).get("block_dim", 256))
+            block = int(entry["block_dim"])  # every manifest module records the block size it was built for
             for name, r in sorted(read_cubin(data).items()):
                 dynamic = int(meta.get(f"{name}_smem_bytes", 0))
                 occ, blocks, limiter = occupancy(block=block, registers=r["registers"],

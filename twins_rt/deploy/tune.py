@@ -109,7 +109,7 @@ def best_so_far(base: DeployProfile, trials: list[Trial]) -> DeployProfile | Non
     chosen = [t for t in trials if t.chosen]
     if not chosen:
         return None
-    return base.replace(**chosen[-1].settings).replace(name=f"{base.name}-tuned")
+    return base.replace(**chosen[-1].settings, name=f"{base.name}-tuned")
 
 
 def _settings(p: DeployProfile) -> dict:

@@ -383,7 +383,7 @@ def check_bundle(path: Path, *, archs: tuple[int, ...] | None = None) -> dict[in
                                      arch=arch, block_dim=rt.module_block_dim(name), module_hash=hashes[name])
         only_block = [n for n, why in modules.items() if why and why.startswith("block_dim ")]
         hint = None
-        if only_block and any(manifest.modules[n].block_dim != rt.module_block_dim(n) for n in only_block):
+        if only_block:
             size = manifest.modules[only_block[0]].block_dim
             hint = (f"{', '.join(only_block)} were built at block_dim {size}: check (and run) with "
                     f"TWINS_RT_TILE_BLOCK_DIM={size}")

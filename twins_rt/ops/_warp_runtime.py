@@ -42,14 +42,7 @@ import warp as wp  # ImportError here marks the backend unavailable (see _regist
 from twins_rt._kernel_loader import warp_module
 from twins_rt.ops._checks import env_choice  # (also re-exported: launchers call rt.env_choice)
 
-# Threads per block of tiled kernels on CUDA (tile ops run serially on the CPU), read once at
-# import: ``TWINS_RT_TILE_BLOCK_DIM`` = 128 (default) or 256. At 128 every float32 / float16 tile
-# kernel of linear_attention and pairwise_tile needs 255 registers per thread and spills (16-256
-# bytes of local memory per thread); at 256 none spills (the 64x64 register tiles spread over
-# twice the threads) at the same 8 resident warps per SM, and gemm / fused_tile keep more warps
-# resident (benchmarks/kernel_resources.py on the sm_90 bundles,
-# benchmarks/results/kernel-resources-sm90/). Which is faster is for a GPU to tell: the session
-# job times both (a second bundle, built with the variable set, holds the 256 variants).
+
 def _tile_block_dim() -> tuple[int, str | None]:
     """``(block size, None)``, or ``(128, reason)`` for a bad value: the reason then marks the
     Warp backend unavailable (:func:`unavailable_reason`) instead of breaking every import."""
@@ -59,7 +52,16 @@ def _tile_block_dim() -> tuple[int, str | None]:
         return 128, str(exc)
 
 
+# Threads per block of tiled kernels on CUDA (tile ops run serially on the CPU), read once at
+# import: ``TWINS_RT_TILE_BLOCK_DIM`` = 128 (default) or 256. At 128 every float32 / float16 tile
+# kernel of linear_attention and pairwise_tile needs 255 registers per thread and spills (16-256
+# bytes of local memory per thread); at 256 none spills (the 64x64 register tiles spread over
+# twice the threads) at the same 8 resident warps per SM, and gemm / fused_tile keep more warps
+# resident (benchmarks/kernel_resources.py on the sm_90 bundles,
+# benchmarks/results/kernel-resources-sm90/). Which is faster is for a GPU to tell: the session
+# job times both (a second bundle, built with the variable set, holds the 256 variants).
 TILE_BLOCK_DIM, _TILE_BLOCK_DIM_ERROR = _tile_block_dim()
+
 # Lanes per block of a tiled launch on the CPU: Warp runs one unless ``wp.config.enable_cpu_blocks``
 # is on (cooperative fibers); tests raise both to run the CUDA lane logic of tile kernels here.
 CPU_TILE_BLOCK_DIM = 1
