@@ -68,8 +68,8 @@ def _edited_copy(src: Path, dst: Path, **changes) -> Path:
     shutil.copytree(src, dst)
     m = json.loads((dst / _aot.MANIFEST).read_text())
     for key, value in changes.items():
-        if key == "hash":
-            m["modules"]["lookup"]["hash"] = value
+        if key in ("hash", "block_dim"):
+            m["modules"]["lookup"][key] = value
         else:
             m[key] = value
     (dst / _aot.MANIFEST).write_text(json.dumps(m))
@@ -239,6 +239,31 @@ def test_kernel_resources_of_a_built_bundle(bundle: Path, tmp_path: Path) -> Non
     assert md.count("| lookup |") == len(rows)
     with pytest.raises(ValueError, match="not a 64-bit little-endian ELF"):
         kr.read_cubin(b"not an elf file at all")
+
+
+def test_check_block_size_hint(bundle: Path, tmp_path: Path, capsys, monkeypatch) -> None:
+    """A bundle whose only mismatch is a tile module's block size: ``--check`` names
+    TWINS_RT_TILE_BLOCK_DIM with the size it was built at instead of asking for a rebuild; a
+    plain module's block size (fixed at 256) or a size the variable cannot select still
+    needs a rebuild. ``lookup`` stands in for a tile module (building one takes minutes)."""
+    built_256 = _edited_copy(bundle, tmp_path / "b256")  # lookup's real block size is 256
+    rt.kernels("lookup")  # its module options fixed (256) before the patches below
+    monkeypatch.setattr(rt, "TILED_MODULES", frozenset({"lookup"}))  # launches now use TILE_BLOCK_DIM
+    monkeypatch.setattr(rt, "TILE_BLOCK_DIM", 128)
+    assert cli.main(["build-kernels", "--check", str(built_256)]) == 1
+    out = capsys.readouterr().out
+    assert "STALE: block_dim 256, launches use 128" in out
+    assert "note: lookup were built at block_dim 256: check (and run) with TWINS_RT_TILE_BLOCK_DIM=256" in out
+    assert "differ only in block size" in out and "rebuild it" not in out
+    odd = _edited_copy(bundle, tmp_path / "b64", block_dim=64)  # not a size the variable selects
+    assert cli.main(["build-kernels", "--check", str(odd)]) == 1
+    out = capsys.readouterr().out
+    assert "STALE: block_dim 64" in out and "note:" not in out and "rebuild it" in out
+    monkeypatch.setattr(rt, "TILED_MODULES", frozenset())  # a plain module: its 256 is fixed
+    plain = _edited_copy(bundle, tmp_path / "b128", block_dim=128)
+    assert cli.main(["build-kernels", "--check", str(plain)]) == 1
+    out = capsys.readouterr().out
+    assert "STALE: block_dim 128, launches use 256" in out and "note:" not in out and "rebuild it" in out
 
 
 def test_check_says_whether_a_bundle_still_matches(bundle: Path, tmp_path: Path, capsys) -> None:

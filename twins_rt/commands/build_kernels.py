@@ -62,17 +62,20 @@ def _check(bundle: Path, archs: tuple[int, ...] | None) -> int:
     except ValueError as exc:
         print(f"twins-rt {NAME}: error: --check: {exc}", file=sys.stderr)
         return 2
-    stale = []
+    stale, rebuild = [], False
     for arch, result in results.items():
         for name, why in result.modules.items():
             print(f"  sm_{arch} {name:<17} {'matches' if why is None else 'STALE: ' + why}")
             if why is not None:
                 stale.append(f"sm_{arch} {name}")
+                rebuild = rebuild or name not in result.hinted
         for name in result.absent:
             print(f"  sm_{arch} {name:<17} not in the bundle: Warp compiles it on its first launch")
         if result.hint:
             print(f"  note: {result.hint}")
     n = sum(len(r.modules) for r in results.values())
     print(f"bundle {bundle} for {','.join(f'sm_{a}' for a in results)}: "
-          + (f"{len(stale)} of {n} do not match ({', '.join(stale)}): rebuild it" if stale else f"all {n} match"))
+          + (f"{len(stale)} of {n} do not match ({', '.join(stale)}): "
+             + ("rebuild it" if rebuild else "they differ only in block size: see the note above")
+             if stale else f"all {n} match"))
     return 1 if stale else 0

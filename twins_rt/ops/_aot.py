@@ -347,6 +347,22 @@ class BundleCheck:
     modules: dict[str, str | None]  # bundle module -> why it cannot be loaded here (None: it can)
     absent: tuple[str, ...]         # kernel modules of this checkout the bundle does not hold
     hint: str | None = None         # what to change when only the block size differs
+    hinted: tuple[str, ...] = ()    # the stale modules that ``hint`` alone would make match
+
+
+def _block_hint(modules: dict[str, str | None], manifest: Manifest) -> tuple[str | None, tuple[str, ...]]:
+    """``(hint, modules it covers)``: what to set when the only mismatch of some tile modules is
+    their block size and the size they were built at is one ``TWINS_RT_TILE_BLOCK_DIM`` can
+    select; ``(None, ())`` otherwise (a plain module's block size is fixed, so a mismatch there
+    needs a rebuild; so do tile modules built at two different sizes)."""
+    names = [n for n, why in modules.items() if why and why.startswith("block_dim ") and n in rt.TILED_MODULES
+             and manifest.modules[n].block_dim in rt.TILE_BLOCK_DIM_CHOICES]
+    sizes = {manifest.modules[n].block_dim for n in names}
+    if len(sizes) != 1:
+        return None, ()
+    size = sizes.pop()
+    return (f"{', '.join(names)} were built at block_dim {size}: check (and run) with "
+            f"TWINS_RT_TILE_BLOCK_DIM={size}"), tuple(names)
 
 
 def check_bundle(path: Path, *, archs: tuple[int, ...] | None = None) -> dict[int, BundleCheck]:
@@ -381,14 +397,9 @@ def check_bundle(path: Path, *, archs: tuple[int, ...] | None = None) -> dict[in
                 continue
             modules[name] = mismatch(bundle, name, warp_version=wp.config.version, mathdx=manifest.mathdx,
                                      arch=arch, block_dim=rt.module_block_dim(name), module_hash=hashes[name])
-        only_block = [n for n, why in modules.items() if why and why.startswith("block_dim ")]
-        hint = None
-        if only_block:
-            size = manifest.modules[only_block[0]].block_dim
-            hint = (f"{', '.join(only_block)} were built at block_dim {size}: check (and run) with "
-                    f"TWINS_RT_TILE_BLOCK_DIM={size}")
         absent = tuple(n for n in buildable if n not in manifest.modules)
-        out[arch] = BundleCheck(modules=modules, absent=absent, hint=hint)
+        hint, hinted = _block_hint(modules, manifest)
+        out[arch] = BundleCheck(modules=modules, absent=absent, hint=hint, hinted=hinted)
     return out
 
 

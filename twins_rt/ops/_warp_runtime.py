@@ -43,11 +43,15 @@ from twins_rt._kernel_loader import warp_module
 from twins_rt.ops._checks import env_choice  # (also re-exported: launchers call rt.env_choice)
 
 
+#: the block sizes ``TWINS_RT_TILE_BLOCK_DIM`` may select for the tile modules
+TILE_BLOCK_DIM_CHOICES = (128, 256)
+
+
 def _tile_block_dim() -> tuple[int, str | None]:
     """``(block size, None)``, or ``(128, reason)`` for a bad value: the reason then marks the
     Warp backend unavailable (:func:`unavailable_reason`) instead of breaking every import."""
     try:
-        return int(env_choice("TWINS_RT_TILE_BLOCK_DIM", ("128", "256"), "128")), None
+        return int(env_choice("TWINS_RT_TILE_BLOCK_DIM", tuple(map(str, TILE_BLOCK_DIM_CHOICES)), "128")), None
     except ValueError as exc:
         return 128, str(exc)
 
