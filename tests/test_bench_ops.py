@@ -4,13 +4,13 @@ benchmarks themselves need a GPU)."""
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 from pathlib import Path
 
 import pytest
 import torch
 
+from _bench import load_benchmark
 from twins_rt import ops
 from twins_rt.deploy.timing import Latency
 
@@ -18,11 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _bench_ops():
-    spec = importlib.util.spec_from_file_location("bench_ops", ROOT / "benchmarks" / "bench_ops.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses resolve the module's annotations through sys.modules
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("bench_ops")
 
 
 @pytest.fixture(scope="module")

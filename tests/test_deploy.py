@@ -332,11 +332,9 @@ def test_cudnn_benchmark_is_scoped_to_the_engines_cuda_calls(flag):
 def test_profiler_breakdown_runs_a_profile_at_another_batch(tmp_path):
     """benchmarks/profiler_breakdown.py (a step of benchmarks/gpu_fastpath.sh): the table comes
     out, at the batch asked for; a bad --batch is refused."""
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("profiler_breakdown", Path(__file__).parents[1] / "benchmarks" /
-                                                  "profiler_breakdown.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    from _bench import load_benchmark
+
+    mod = load_benchmark("profiler_breakdown")
     toml = tmp_path / "p.toml"
     toml.write_text(_profile(name="bd", size=(64, 32)).to_toml())
     out = tmp_path / "bd.txt"

@@ -2,17 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
+from _bench import load_benchmark
 from test_deploy import SMALL
 
-_spec = importlib.util.spec_from_file_location("flops", Path(__file__).parents[1] / "benchmarks" / "flops.py")
-flops = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(flops)
+flops = load_benchmark("flops")
 
 OVERRIDES = {k: v for k, v in SMALL.items() if k != "backbone"}
 

@@ -16,6 +16,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -70,8 +71,8 @@ def peak_bytes(op: str, backend: str, shape: list) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-pytestmark = pytest.mark.skipif(not Path("/proc/self/clear_refs").exists(),
-                                reason="peak-RSS reset needs Linux /proc/self/clear_refs")
+needs_clear_refs = pytest.mark.skipif(not Path("/proc/self/clear_refs").exists(),
+                                      reason="peak-RSS reset needs Linux /proc/self/clear_refs")
 
 # (op, shape, the materialised intermediate in bytes)
 CASES = [
@@ -81,6 +82,7 @@ CASES = [
 ]
 
 
+@needs_clear_refs
 @pytest.mark.parametrize("backend", ["warp", "opencl"])
 @pytest.mark.parametrize("op,shape,intermediate", CASES, ids=[f"{c[0]}-{c[1][0]}" for c in CASES])
 def test_fused_peak_memory_stays_below_the_intermediate(op, shape, intermediate, backend):
@@ -91,3 +93,48 @@ def test_fused_peak_memory_stays_below_the_intermediate(op, shape, intermediate,
     # ... and the fused path stays far below it: inputs, output, gradients and slack only.
     assert fused["peak"] < intermediate / 2, (fused, intermediate)
     assert fused["peak"] < ref["peak"] / 4, (fused, ref)
+
+
+# ------------------------------------------------- benchmarks/op_memory.py (allocation peaks)
+def _op_memory():
+    from _bench import load_benchmark
+
+    return load_benchmark("op_memory")
+
+
+def test_op_memory_peak_is_the_running_sum_of_allocations():
+    """4 MiB + 1 MiB live, the 4 MiB freed, 2 MiB more: the peak is 5 MiB above the start,
+    whatever was allocated before the call."""
+    om = _op_memory()
+    before = torch.empty(1 << 22)  # allocated before the call: not counted
+
+    def fn():
+        a, b = torch.empty(1 << 20), torch.empty(1 << 18)
+        del a
+        c = torch.empty(1 << 19)
+        return b, c
+
+    assert om.peak_bytes(fn) == (4 << 20) + (1 << 20)
+    assert before.numel() == 1 << 22
+
+
+def test_op_memory_report(tmp_path):
+    """The script at 4x smaller shapes: every row measured, the reference's ratio 1, the Warp
+    stereo and pairwise forward under their targets (no volume, no P*D channels), and the
+    table names each target and result."""
+    om = _op_memory()
+    assert om.main(["--small", "--backends", "warp", "--out", str(tmp_path)]) == 0
+    rows = json.loads((tmp_path / "op_memory.json").read_text())["rows"]
+    assert {(r["op"], r["variant"]) for r in rows} == {(op, v) for op in om.TARGETS for v in ("reference", "warp")}
+    peak = {(r["op"], r["variant"]): r["peak_fwd_mb"] for r in rows}
+    assert all(v and v > 0 for v in peak.values()), peak
+    for op in ("corr_lookup_fused/stereo", "pairwise_sqdiff_linear"):
+        assert peak[op, "warp"] / peak[op, "reference"] <= om.TARGETS[op], peak
+    md = (tmp_path / "op_memory.md").read_text()
+    assert md.count("| met |") >= 2 and "<= 0.25" in md
+
+
+def test_op_memory_rejects_opencl(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        _op_memory().main(["--backends", "opencl", "--out", str(tmp_path)])
+    assert "--backends: expected names from" in capsys.readouterr().err

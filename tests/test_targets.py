@@ -3,17 +3,13 @@ the formats bench_ops.py, twins-rt profile and twins-rt tune write)."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
-_spec = importlib.util.spec_from_file_location("targets", Path(__file__).parents[1] / "benchmarks" / "targets.py")
-targets = importlib.util.module_from_spec(_spec)
-sys.modules[_spec.name] = targets  # dataclasses resolve the module's annotations through sys.modules
-_spec.loader.exec_module(targets)
+from _bench import load_benchmark
+
+targets = load_benchmark("targets")
 
 
 def _t(ms):

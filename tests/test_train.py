@@ -370,13 +370,11 @@ def test_train_profile_phases_add_up(tmp_path):
 def test_train_throughput_splits_a_resumed_log(tmp_path):
     """``benchmarks/train_throughput.py``: a log continued with --resume (its ``time`` restarts)
     gives one segment per process, with the steady rate after each segment's first record."""
-    import importlib.util
     import json
 
-    root = Path(__file__).resolve().parents[1]
-    spec = importlib.util.spec_from_file_location("train_throughput", root / "benchmarks" / "train_throughput.py")
-    tt = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tt)
+    from _bench import load_benchmark
+
+    tt = load_benchmark("train_throughput")
     # process 1: a 100 s first record (the compile), then 25 steps per 5 s; process 2: 25 steps per 10 s
     recs = [{"step": 25, "time": 100.0}, {"step": 50, "time": 105.0}, {"step": 75, "time": 110.0},
             {"step": 100, "time": 20.0}, {"step": 125, "time": 30.0}, {"step": 150, "time": 40.0}]

@@ -1,0 +1,177 @@
+"""Peak memory of the fused ops against their references, measured on the CPU.
+
+Issue 10's memory targets (fused stereo lookup <= 1/4 of the reference volume + pyramid +
+lookup, fused flow lookup <= 1/20, ``pairwise_sqdiff_linear`` <= 1/10) are about what the
+ops allocate. Every backend measured here allocates its outputs and temporaries through
+torch, so the allocations are the same on the CPU as on CUDA; this script replays them on
+the CPU, at the benchmark shapes of ``bench_ops.py``, and takes the peak from torch's
+profiler (the raw ``[memory]`` records, +bytes at each allocation and -bytes at each free,
+in time order): the peak of the running sum during the call, above what was allocated
+before it, which is what ``bench_ops.peak_mb`` reads from the CUDA allocator.
+
+    python benchmarks/op_memory.py --out benchmarks/results/cpu-<date>-op-memory
+
+What it cannot see, so a GPU run stays the measurement of record: the CUDA caching
+allocator's rounding (blocks of 512 bytes), cuDNN / cuBLAS workspaces the reference's
+convolution or matmul takes on CUDA, and float16 cases (CPU kernels run float32 here).
+OpenCL is left out: its scratch buffers are pyopencl allocations, invisible to torch
+(``tests/test_ops_memory.py`` bounds its resident memory instead).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import sys
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from torch.profiler import ProfilerActivity, profile
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from twins_rt import ops  # noqa: E402
+from twins_rt._files import write_text_atomic  # noqa: E402
+
+#: issue 10's bound on (op's forward peak) / (reference's forward peak), per op
+TARGETS = {"corr_lookup_fused/stereo": 0.25, "corr_lookup_fused/flow": 1 / 20, "pairwise_sqdiff_linear": 0.1}
+
+
+@dataclass
+class Row:
+    op: str
+    case: str
+    variant: str
+    peak_fwd_mb: float | None = None
+    peak_fwd_bwd_mb: float | None = None
+    error: str = ""
+
+
+def peak_bytes(fn: Callable[[], object]) -> int:
+    """Peak of torch's allocations during ``fn()`` above what was allocated before it (CPU)."""
+    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
+        out = fn()
+        del out  # freed inside the profiled region: a later call's peak starts from the same base
+    records = sorted((e.start_ns(), e.nbytes()) for e in prof.profiler.kineto_results.events()
+                     if e.name() == "[memory]" and e.device_type() == torch.autograd.DeviceType.CPU)
+    level = peak = 0
+    for _, nbytes in records:
+        level += nbytes
+        peak = max(peak, level)
+    return peak
+
+
+def _leaf(*shape: int, scale: float = 1.0, gen: torch.Generator) -> torch.Tensor:
+    return (torch.randn(*shape, generator=gen) * scale).requires_grad_(True)
+
+
+def cases(*, small: bool) -> list[tuple[str, str, Callable[[str], tuple[Callable, tuple]]]]:
+    """``(op, case, make)``: ``make(variant)`` -> (forward closure, leaves). ``small`` shrinks
+    every shape 4x per side (for tests); the default is bench_ops' 640x320 cases."""
+    div = 4 if small else 1
+    out = []
+    for mode, h, w in (("stereo", 80, 160), ("flow", 80, 160)):
+        h, w, c = h // div, w // div, 96 // div
+
+        def make(variant, mode=mode, h=h, w=w, c=c):
+            gen = torch.Generator().manual_seed(0)
+            f1, f2 = _leaf(1, c, h, w, gen=gen), _leaf(1, c, h, w, gen=gen)
+            coords = torch.rand(1, 1 if mode == "stereo" else 2, h, w, generator=gen) * w
+            if variant == "reference":
+                return (lambda: ops.REFERENCES["corr_lookup_fused"](f1, f2, coords, 3, 4, mode=mode)), (f1, f2)
+            return (lambda: ops.corr_lookup_fused(f1, f2, coords, 3, 4, mode=mode, backend=variant)), (f1, f2)
+
+        label = "640x320" if mode == "stereo" else "640x320/s4"
+        out.append((f"corr_lookup_fused/{mode}", f"{mode}-{label}-C{c}-L3-r4" if not small else f"{mode}-{h}x{w}-C{c}",
+                    make))
+    k, o, h, w = 22, 64, 320 // div, 640 // div
+    p = k * (k - 1) // 2
+
+    def make_pairwise(variant):
+        gen = torch.Generator().manual_seed(0)
+        preds = _leaf(k, 1, 1, h, w, scale=3.0, gen=gen)
+        weight, bias = _leaf(o, p, scale=1 / math.sqrt(p), gen=gen), _leaf(o, gen=gen)
+        if variant == "reference":
+            return (lambda: ops.REFERENCES["pairwise_sqdiff_linear"](preds, weight, bias)), (preds, weight, bias)
+        return (lambda: ops.pairwise_sqdiff_linear(preds, weight, bias, backend=variant)), (preds, weight, bias)
+
+    out.append(("pairwise_sqdiff_linear", f"K{k}-O{o}-{w}x{h}", make_pairwise))
+    return out
+
+
+def measure(op: str, case: str, variant: str, make: Callable) -> Row:
+    row = Row(op, case, variant)
+    try:
+        fwd, leaves = make(variant)
+        with torch.no_grad():
+            fwd()  # warm-up: kernel modules loaded, launches recorded
+            row.peak_fwd_mb = peak_bytes(fwd) / 2**20
+        out = fwd()
+        grad = torch.randn_like(out)
+        del out
+
+        def step():
+            torch.autograd.backward(fwd(), grad)
+            for t in leaves:
+                t.grad = None
+
+        step()
+        row.peak_fwd_bwd_mb = peak_bytes(step) / 2**20
+    except (RuntimeError, ValueError, ops.BackendError) as exc:  # keep the row; say why
+        row.error = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"
+    return row
+
+
+def to_markdown(rows: list[Row], meta: dict) -> str:
+    lines = [f"# Peak memory of the fused ops on the CPU ({meta['machine']})", "",
+             f"torch {meta['torch']}; `benchmarks/op_memory.py` (torch profiler allocation records, peak above "
+             "the inputs). Ratio = forward peak / the reference's forward peak; the target is issue 10's. "
+             "Same allocations as on CUDA except the caching allocator's 512-byte rounding and library "
+             "workspaces: a GPU run (`bench_ops.py`) is the measurement of record.", "",
+             "| op | case | variant | peak fwd MB | peak fwd+bwd MB | fwd ratio | fwd+bwd ratio | target | result |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        ref = next((x for x in rows if x.op == r.op and x.variant == "reference"), None)
+        f = (lambda v: "-" if v is None else f"{v:.2f}")
+
+        def ratio(a, b):
+            return None if a is None or not b else a / b
+
+        fr = ratio(r.peak_fwd_mb, ref and ref.peak_fwd_mb)
+        br = ratio(r.peak_fwd_bwd_mb, ref and ref.peak_fwd_bwd_mb)
+        target = TARGETS[r.op]
+        result = "-" if r.variant == "reference" or fr is None else ("met" if fr <= target else "missed")
+        lines.append(f"| {r.op} | {r.case} | {r.variant} | {f(r.peak_fwd_mb)} | {f(r.peak_fwd_bwd_mb)} | "
+                     f"{'-' if fr is None else f'{fr:.3f}'} | {'-' if br is None else f'{br:.3f}'} | "
+                     f"<= {target:.3g} | {result if not r.error else r.error} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, required=True, help="folder for op_memory.json and op_memory.md")
+    p.add_argument("--backends", default="torch,warp", help="comma-separated, besides the reference")
+    p.add_argument("--small", action="store_true", help="shapes 4x smaller per side (tests)")
+    args = p.parse_args(argv)
+    variants = ["reference"] + [b for b in args.backends.split(",") if b]
+    unknown = [b for b in variants[1:] if b not in ops.BACKENDS or b == "opencl"]
+    if unknown:
+        p.error(f"--backends: expected names from {sorted(set(ops.BACKENDS) - {'opencl'})}, got {unknown}")
+    rows = [measure(op, case, v, make) for op, case, make in cases(small=args.small) for v in variants]
+    meta = {"machine": f"{platform.machine()}, {torch.get_num_threads()} threads", "torch": torch.__version__,
+            "device": "cpu"}
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(args.out / "op_memory.json", json.dumps({"meta": meta, "rows": [asdict(r) for r in rows]},
+                                                              indent=1))
+    md = to_markdown(rows, meta)
+    write_text_atomic(args.out / "op_memory.md", md)
+    print(md)
+    return 0 if not any(r.error for r in rows) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
