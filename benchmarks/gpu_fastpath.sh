@@ -7,7 +7,8 @@
 #                                                   tuning, op benchmarks, sanitizers
 #   PART=3 bash benchmarks/gpu_fastpath.sh "$OUT"   training-step profile (issue 13), compile profile
 #   PART=4 bash benchmarks/gpu_fastpath.sh "$OUT"   one short call: pairwise ops, eager training step, compiled batch 8
-#   PART=s0 (BUDGET=300-520): one short lease: check, the Warp op tables, compiled Tiny batch 1 vs fp32 eager
+#   PART=s0 (BUDGET=300-670): one short lease: check, the Warp op tables, compiled Tiny batch 1 vs fp32 eager,
+#                                                   then compiled in regions
 #   PART=s1 / PART=s2 (background jobs like session, BUDGET=760 each): one lease's half each:
 #                                                   s1 measures before code changes (correctness, capture,
 #                                                   op benchmarks, ncu, cuBLASDx, Tiny FPS, breakdown), s2
@@ -18,11 +19,13 @@
 #                                                   order: CUDA correctness and capture of the recorded Warp
 #                                                   launches first, op benchmarks (eager + CUDA graph; the
 #                                                   tile kernels also at 256 threads), FPS (Tiny fp32 vs fp16
-#                                                   graph, compiled Tiny b1/b8), tune of the compiled profile
-#                                                   (fused lookup, channels-last, cuDNN search, freezing) and
+#                                                   graph, compiled Tiny b1/b8 whole and in regions), tune of
+#                                                   the compiled profile (fused lookup, channels-last, cuDNN
+#                                                   search, regions, freezing) and
 #                                                   its pick at b1/b8, ncu, compiled breakdowns, cuDNN search
 #                                                   A/B, sanitizers, cuBLASDx, compiled Large, A/B (plain
-#                                                   launches, scalar pairwise), backbones, eager tune
+#                                                   launches, scalar pairwise), backbones, eager tune, cold
+#                                                   compile time (whole forward vs regions)
 # Kernel bundle: .device/kernel-bundle-sm90.tar.xz (carried) is unpacked and used when present.
 # Every step is time-boxed (BUDGET, default 540 s per call) and results are packed after each,
 # so one failing step neither hides nor stops the others.
@@ -68,7 +71,8 @@ case "${PART:-1}" in
     step 80 python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
     # (no --quick pass first: bench_ops writes its tables after every op group, so a cut run keeps them)
     step 200 python3 benchmarks/bench_ops.py --runs 20 --backends warp --out "$work/ops"
-    step 240 $P profiles/tiny-640x320-compile.toml --out "$work/profile-compile" ;;
+    step 240 $P profiles/tiny-640x320-compile.toml --out "$work/profile-compile"
+    step 150 $P profiles/tiny-640x320-compile-regions.toml --no-reference --out "$work/profile-compile-regions" ;;
   s1)  # the first of two leases: what session 4 built, measured before anything changes
     step 90 python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
     step 60 python3 benchmarks/capture_probe.py --out "$work/capture_probe.json" --profiles profiles/tiny-640x320.toml
@@ -107,12 +111,16 @@ case "${PART:-1}" in
       --backends warp --out "$work/ops-tile256"
     step 100 $P profiles/tiny-640x320.toml --out "$work/profile-tiny"
     step 330 $P profiles/tiny-640x320-compile.toml --no-reference --batch-sizes 8 --out "$work/profile-compile"
+    # compiled regions (one refinement iteration compiled once): run time beside the whole-forward
+    # compile above, and its shorter first call (steps.log times both steps)
+    step 240 $P profiles/tiny-640x320-compile-regions.toml --no-reference --batch-sizes 8 --out "$work/profile-compile-regions"
     # issue 9's "tuned >= 4x over fp32 eager", from the compiled profile (the eager tune reached
     # 3.3x in session 2): the fused lookup off (the eager tune's pick), channels-last (never
     # compiled before; cuDNN's NCHW<->NHWC transposes were 1.6 ms of the eager forward), cuDNN's
-    # search, inductor's freezing. Trials are written as they finish (a cut step keeps them)
+    # search, compiled regions, inductor's freezing. Trials are written as they finish (a cut step keeps them)
     step 540 python3 -m twins_rt tune profiles/tiny-640x320-compile.toml --try-compile \
-      --knobs cudnn_benchmark,fused_lookup,channels_last,compile_freezing --passes 1 --runs 10 --out "$work/tune-compile"
+      --knobs cudnn_benchmark,fused_lookup,channels_last,compile_regions,compile_freezing --passes 1 --runs 10 \
+      --out "$work/tune-compile"
     tuned="$work/tune-compile/tiny-640x320-compile-tuned.toml"
     if [ -f "$tuned" ]; then
       step 300 $P "$tuned" --no-reference --batch-sizes 8 --out "$work/profile-compile-tuned"
@@ -137,6 +145,9 @@ case "${PART:-1}" in
     step 40 python3 benchmarks/profiler_breakdown.py profiles/tiny-640x320.toml --calls 3 --out "$work/bd-tiny-fp16.txt"
     step 70 $P --backbones tiny,small,base,large --precision fp16 --cuda-graph --no-reference --out "$work/backbones-fp16-graph"
     step 150 python3 -m twins_rt tune profiles/tiny-640x320.toml --passes 1 --runs 10 --out "$work/tune"
+    # cold compile (empty inductor cache per process) of the whole forward against the regions
+    step 300 python3 benchmarks/compile_time.py profiles/tiny-640x320-compile.toml --runs 20 --timeout 280 \
+      --out "$work/compile-time"
     [ -f "$work/memcheck.txt" ] && tail -5 "$work/memcheck.txt" ;;
   *) echo "gpu_fastpath.sh: PART must be 1, 2, 3, 4, s0, s1, s2 or session, got ${PART}" >&2; exit 2 ;;
 esac

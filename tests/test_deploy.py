@@ -279,6 +279,91 @@ def test_compile_freezing_reaches_inductor_options(monkeypatch, freezing):
     assert _apply(_profile(compile=True, compile_freezing=True), "compile", False).compile_freezing is False
 
 
+@pytest.mark.parametrize("case", ["fused", "volume-channels-last", "flow-instance"])
+def test_compiled_regions_compile_each_region_once_and_match_eager(monkeypatch, case):
+    """``compile_regions = true``: three fullgraph regions (encode, ONE refinement step,
+    decode), each compiled once and reused by every iteration and every later forward; the
+    outputs match the eager model, and the engine's own model stays uncompiled (its
+    ``eager`` reference, its state dict). ``eager`` dynamo backend as in the test above."""
+    import twins_rt.deploy.engine as engine_mod
+
+    graphs = []
+    real_compile = torch.compile
+
+    def record(gm, example_inputs):
+        graphs.append(gm)
+        return gm.forward
+
+    monkeypatch.setattr(engine_mod.torch, "compile",
+                        lambda fn, **kw: real_compile(fn, backend=record, fullgraph=True, **kw))
+    torch._dynamo.reset()
+    torch.manual_seed(0)
+    kw = dict(compile=True, compile_regions=True, iters=3)
+    if case == "fused":
+        kw.update(precision="bf16", fused_lookup=True, backends={"corr_lookup_fused": "warp"})
+    elif case == "volume-channels-last":
+        kw.update(fused_lookup=False, channels_last=True)
+    else:
+        kw.update(geometry="flow", parsing="instance", fused_lookup=True)
+    prof = _profile(**kw)
+    model = build_model(prof, **SMALL)
+    keys = set(model.state_dict())
+    eng = InferenceEngine(prof, model=model)
+    t, s = eng.example_inputs()
+    out = eng(t, s)
+    assert len(graphs) == 3, [g.code[:200] for g in graphs]  # encode, step (once for 3 iterations), decode
+    eng(t, s)
+    assert len(graphs) == 3  # no recompile on the next forward
+    assert eng.model._regions == {} and eng.model.refinement._compiled_step is None
+    assert set(eng.model.state_dict()) == keys
+    ref = eng.eager(t, s)
+    for a, b in zip(out["geometry"], ref["geometry"], strict=True):
+        torch.testing.assert_close(a, b)
+    torch.testing.assert_close(out["uncertainty"], ref["uncertainty"])
+    torch.testing.assert_close(out["pred_masks"], ref["pred_masks"])
+    # tune's knob: regions on turns compile on, compile off turns regions off
+    from twins_rt.deploy.tune import _apply
+
+    assert _apply(_profile(), "compile_regions", True).compile is True
+    assert _apply(_profile(compile=True, compile_regions=True), "compile", False).compile_regions is False
+
+
+def test_compiled_step_sees_one_layout_whatever_the_encoder_hands_over():
+    """Inductor's encoder region returned channels-last hidden states to a model with
+    contiguous weights; the inductor-compiled step returns them contiguous, so the step
+    recompiled for iteration 2. The loop hands iteration 1 its hidden states in the weights'
+    format: one compile (a real inductor compile of a tiny step: about 30 s here)."""
+    from torch._inductor.compile_fx import compile_fx
+
+    from twins_rt.models.geometry import CorrBlock, IterativeRefinement
+
+    torch.manual_seed(0)
+    ref = IterativeRefinement(mode="stereo", hidden_dim=8,
+                              corr=CorrBlock(mode="stereo", num_levels=2, radius=1, impl="fused")).eval()
+    frames = []
+
+    def inductor_counted(gm, example_inputs):  # inductor: its output strides are the point here
+        frames.append(gm)
+        return compile_fx(gm, example_inputs)
+
+    twin = ref.with_compiled_step(backend=inductor_counted, fullgraph=True, dynamic=False)
+    hidden = [torch.randn(1, 8, 8 // 2**i, 16 // 2**i).contiguous(memory_format=torch.channels_last) for i in range(3)]
+    context = [torch.randn(1, 8, 8 // 2**i, 16 // 2**i) for i in range(3)]
+    f1, f2 = torch.randn(1, 4, 8, 16), torch.randn(1, 4, 8, 16)
+    with torch.no_grad():
+        preds, _ = twin(f1, f2, hidden, context, 3)
+        expected, _ = ref(f1, f2, hidden, context, 3)
+    assert len(frames) == 1
+    for a, b in zip(preds, expected, strict=True):
+        torch.testing.assert_close(a, b)
+
+
+def test_compile_regions_needs_a_twins_model():
+    prof = _profile(compile=True, compile_regions=True)
+    with pytest.raises(ValueError, match="compile_regions = true needs a model with with_compiled_regions"):
+        InferenceEngine(prof, model=torch.nn.Conv2d(3, 3, 1))
+
+
 def test_profile_command_keeps_the_rows_it_finished_when_cut_short(tmp_path, monkeypatch):
     """``twins-rt profile`` rewrites its report after every row: a run stopped part-way (the
     device scripts' time limits; a compiled shape takes minutes) keeps what it measured."""
@@ -343,3 +428,38 @@ def test_profiler_breakdown_runs_a_profile_at_another_batch(tmp_path):
     assert text.startswith("profile bd batch 2 ") and "Self CPU" in text
     with pytest.raises(SystemExit):
         mod.main([str(toml), "--batch", "0", "--out", str(out)])
+
+
+def test_compile_time_script(tmp_path, monkeypatch, capsys):
+    """``benchmarks/compile_time.py``: the measured child (in-process here, dynamo's ``eager``
+    backend for speed) reports the first call, the steady time, the graph count and the
+    difference against eager for each scope; a failing child is a row with its error, and the
+    table shows both."""
+    from _bench import load_benchmark
+
+    ct = load_benchmark("compile_time")
+    toml = tmp_path / "p.toml"
+    toml.write_text(_profile(name="ct", iters=3).to_toml())
+    real_compile = torch.compile
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: real_compile(fn, backend="eager", **kw))
+    import twins_rt.deploy as deploy
+
+    real_build = deploy.InferenceEngine
+    monkeypatch.setattr(deploy, "InferenceEngine", lambda prof: real_build(prof, model_overrides=SMALL))
+    rows = []
+    for scope in ct.SCOPES:
+        torch._dynamo.reset()
+        torch._dynamo.utils.counters.clear()  # (a fresh process in the script)
+        assert ct.child(str(toml), scope, {}, 2) == 0
+        line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith(ct.RESULT))
+        rows.append(dict(json.loads(line[len(ct.RESULT):]), process_s=1.0))
+    model, regions = rows
+    assert model["graphs"] == 1 and regions["graphs"] == 3  # encode, one step for 3 iterations, decode
+    assert all(r["max_abs_diff"] < 1e-4 and r["first_call_s"] > 0 and r["steady_ms"] > 0 for r in rows), rows
+    failed = ct.measure(str(tmp_path / "missing.toml"), "model", {}, 1, 120)
+    assert "error" in failed and failed["error"].startswith("rc 1")
+    md = ct.to_markdown(rows + [failed])
+    assert "| model | " in md and "| regions | " in md and "does not exist" in md
+    with pytest.raises(SystemExit):
+        ct.main([str(toml), "--scopes", "all"])
+    assert "--scopes: expected names from" in capsys.readouterr().err

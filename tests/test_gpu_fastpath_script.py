@@ -65,7 +65,9 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
                  "ncu_ops.py --summarise", "profiler_breakdown.py",
                  "--tool memcheck", "--tool racecheck", "--backbones tiny,small,base,large", "twins_rt tune",
                  "tune profiles/tiny-640x320-compile.toml --try-compile",
-                 "--knobs cudnn_benchmark,fused_lookup,channels_last,compile_freezing"):
+                 "--knobs cudnn_benchmark,fused_lookup,channels_last,compile_regions,compile_freezing",
+                 "profiles/tiny-640x320-compile-regions.toml --no-reference --batch-sizes 8",
+                 "compile_time.py profiles/tiny-640x320-compile.toml"):
         assert what in ran, what
     off = load_profile(out / "r" / "tiny-640x320-no-cudnn-benchmark.toml")
     assert off.cudnn_benchmark is False and off.replace(name="tiny-640x320", cudnn_benchmark=True) == \

@@ -36,6 +36,8 @@ def test_shipped_profile_loads_and_round_trips(path, tmp_path):
     ({"name": "x", "cuda_graph": "yes"}, "cuda_graph"),
     ({"name": "x", "compile_freezing": 1}, "compile_freezing"),
     ({"name": "x", "compile_freezing": True}, "compile_freezing"),  # needs compile = true
+    ({"name": "x", "compile_regions": "no"}, "compile_regions"),
+    ({"name": "x", "compile_regions": True}, "compile_regions"),  # needs compile = true
     ({"name": "x", "backends": {"corr_volume": "cuda"}}, "backends.corr_volume"),
     ({"name": "x", "backends": {"conv": "warp"}}, "backends.conv"),
     ({"name": "x", "device": "cpu", "cuda_graph": True}, "cuda_graph"),

@@ -27,7 +27,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--try-compile", action="store_true", help="also try torch.compile (slow to build)")
     p.add_argument("--knobs", default=None,
                    help="comma-separated knobs to search (default: all): precision, cuda_graph, fused_lookup, "
-                        "channels_last, cudnn_benchmark, compile, compile_freezing, backends or backends.<op>")
+                        "channels_last, cudnn_benchmark, compile, compile_regions, compile_freezing, backends or backends.<op>")
     p.add_argument("--runs", type=int, default=20, help="timed runs per candidate setting")
     p.add_argument("--passes", type=int, default=2, help="search passes over the knobs")
 

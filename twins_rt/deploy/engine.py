@@ -126,7 +126,13 @@ class InferenceEngine:
             # compile_freezing: inductor's freezing pass (parameters become graph constants;
             # the model is inference-only here and its weights are not changed after this)
             options = {"freezing": True} if profile.compile_freezing else None
-            self._model_call = torch.compile(self.model, dynamic=False, options=options)
+            if not profile.compile_regions:
+                self._model_call = torch.compile(self.model, dynamic=False, options=options)
+            elif hasattr(self.model, "with_compiled_regions"):
+                self._model_call = self.model.with_compiled_regions(dynamic=False, options=options)
+            else:
+                raise ValueError(f"profile {profile.name!r}: compile_regions = true needs a model with "
+                                 f"with_compiled_regions (a TwinsModel), got {type(self.model).__name__}")
         # one captured graph per (input shape, dtype): (graph, static inputs, static outputs)
         self._graphs: dict[tuple, tuple[torch.cuda.CUDAGraph, tuple[torch.Tensor, torch.Tensor], dict]] = {}
         self._capture_stream: torch.cuda.Stream | None = None

@@ -18,6 +18,7 @@ came. Example (``profiles/tiny-640x320.toml``)::
     cuda_graph = true
     compile = false
     compile_freezing = false    # with compile: weights become constants of the compiled graph
+    compile_regions = false     # with compile: encoders, one iteration and heads compiled apart
     channels_last = false
     cudnn_benchmark = true      # cuDNN times its convolution algorithms once per shape (CUDA)
     device = "cuda"             # cuda | cpu
@@ -72,6 +73,12 @@ class DeployProfile:
     #: as constants, so convolution weights are laid out once at compile time and constant
     #: subexpressions are folded. Needs ``compile = true`` (decision: an error, not ignored).
     compile_freezing: bool = False
+    #: with ``compile``: compile three regions (encoders, ONE refinement iteration, heads; see
+    #: ``TwinsModel.with_compiled_regions``) instead of the whole forward with its iterations
+    #: unrolled. Compile time falls with the iteration count; whether the run time matches
+    #: the whole-forward compile is for the device to tell (``tune`` tries it). Needs
+    #: ``compile = true`` (an error, not ignored, like ``compile_freezing``).
+    compile_regions: bool = False
     channels_last: bool = False
     #: ``torch.backends.cudnn.benchmark`` inside the engine's calls: on the first call of each
     #: input shape cuDNN times its convolution algorithms and keeps the fastest (a deployment
@@ -90,8 +97,9 @@ class DeployProfile:
         _expect(src, "size", self.size, isinstance(self.size, (list, tuple)) and len(self.size) == 2
                 and all(isinstance(v, int) and not isinstance(v, bool) and v >= 32 and v % 32 == 0 for v in self.size),
                 "(width, height), positive multiples of 32")
-        if self.compile_freezing and not self.compile:
-            raise ProfileError(f"{src}: key 'compile_freezing' = true needs compile = true, got compile = false")
+        for key in ("compile_freezing", "compile_regions"):
+            if getattr(self, key) and not self.compile:
+                raise ProfileError(f"{src}: key '{key}' = true needs compile = true, got compile = false")
 
     @property
     def width(self) -> int:
@@ -198,7 +206,7 @@ def profile_from_dict(data: dict[str, Any], *, source: str = "<profile>") -> Dep
         kw["precision"] = _choice(source, "precision", data["precision"], PRECISIONS)
     if "device" in data:
         kw["device"] = _choice(source, "device", data["device"], ("cuda", "cpu"))
-    for key in ("fused_lookup", "cuda_graph", "compile", "compile_freezing", "channels_last",
+    for key in ("fused_lookup", "cuda_graph", "compile", "compile_freezing", "compile_regions", "channels_last",
                 "cudnn_benchmark"):
         if key in data:
             kw[key] = _bool(source, key, data[key])
@@ -210,8 +218,9 @@ def profile_from_dict(data: dict[str, Any], *, source: str = "<profile>") -> Dep
                 raise ProfileError(f"{source}: key 'backends.{op}' is not an op; valid ops are {list(OPS)}")
             _choice(source, f"backends.{op}", b, ("auto",) + tuple(BACKENDS))
         kw["backends"] = dict(table)
-    if kw.get("compile_freezing") and not kw.get("compile"):  # here, so that the message names the file
-        raise ProfileError(f"{source}: key 'compile_freezing' = true needs compile = true, got compile = false")
+    for key in ("compile_freezing", "compile_regions"):  # here, so that the message names the file
+        if kw.get(key) and not kw.get("compile"):
+            raise ProfileError(f"{source}: key '{key}' = true needs compile = true, got compile = false")
     prof = DeployProfile(**kw)
     if prof.cuda_graph and prof.device != "cuda":
         raise ProfileError(f"{source}: key 'cuda_graph' = true needs device = 'cuda', got {prof.device!r}")

@@ -37,6 +37,7 @@ class ProfileResult:
     cuda_graph: bool
     compile: bool
     compile_freezing: bool
+    compile_regions: bool
     fused_lookup: bool
     channels_last: bool
     cudnn_benchmark: bool
@@ -57,7 +58,7 @@ class ProfileResult:
 def reference_of(profile: DeployProfile) -> DeployProfile:
     """The fp32 eager model of the same backbone, size and batch."""
     return profile.replace(name=f"{profile.name}@fp32-eager", precision="fp32", cuda_graph=False, compile=False,
-                           compile_freezing=False, channels_last=False, backends={},
+                           compile_freezing=False, compile_regions=False, channels_last=False, backends={},
                            fused_lookup=profile.geometry == "flow")
 
 
@@ -77,7 +78,8 @@ def measure_profile(profile: DeployProfile, *, role: str = "profile", device: st
     common = dict(profile=profile.name, role=role, backbone=profile.backbone, geometry=profile.geometry,
                   parsing=profile.parsing, size=profile.size, batch=profile.batch, iters=profile.iters,
                   precision=profile.precision, cuda_graph=profile.cuda_graph, compile=profile.compile,
-                  compile_freezing=profile.compile_freezing, fused_lookup=profile.fused_lookup,
+                  compile_freezing=profile.compile_freezing, compile_regions=profile.compile_regions,
+                  fused_lookup=profile.fused_lookup,
                   channels_last=profile.channels_last, cudnn_benchmark=profile.cudnn_benchmark,
                   backends=dict(profile.backends), device=device_name(dev),
                   paper_params_m=PAPER_PARAMS_M.get(profile.backbone), paper_fps=PAPER_FPS.get(profile.backbone))

@@ -86,7 +86,7 @@ def knob_space(profile: DeployProfile, *, device: torch.device, try_compile: boo
         space.append((f"backends.{op}", ["auto"] + available))
     space.append(("channels_last", [False, True]))
     if try_compile:
-        space += [("compile", [False, True]), ("compile_freezing", [False, True])]
+        space += [("compile", [False, True]), ("compile_regions", [False, True]), ("compile_freezing", [False, True])]
     return space
 
 
@@ -95,11 +95,12 @@ def _apply(profile: DeployProfile, knob: str, value) -> DeployProfile:
         backends = dict(profile.backends)
         backends[knob.split(".", 1)[1]] = value
         return profile.replace(backends=backends)
-    # compile_freezing needs compile: freezing on turns compile on, compile off turns freezing off
-    if knob == "compile_freezing" and value:
-        return profile.replace(compile=True, compile_freezing=True)
+    # compile_freezing / compile_regions need compile: turning one on turns compile on,
+    # compile off turns both off
+    if knob in ("compile_freezing", "compile_regions") and value:
+        return profile.replace(compile=True, **{knob: True})
     if knob == "compile" and not value:
-        return profile.replace(compile=False, compile_freezing=False)
+        return profile.replace(compile=False, compile_freezing=False, compile_regions=False)
     return profile.replace(**{knob: value})
 
 
@@ -139,7 +140,7 @@ def tune(profile: DeployProfile, *, device: str | None = None, weights: str | Pa
     ``on_trial(trials so far)`` runs after every trial (``twins-rt tune`` writes them to
     ``tune-<name>-trials.json``, so a search stopped part-way keeps the trials it ran).
     ``knobs`` restricts the search to those names (``precision``, ``cuda_graph``,
-    ``fused_lookup``, ``channels_last``, ``cudnn_benchmark``, ``compile``, ``compile_freezing``,
+    ``fused_lookup``, ``channels_last``, ``cudnn_benchmark``, ``compile``, ``compile_regions``, ``compile_freezing``,
     ``backends`` or ``backends.<op>``).
     """
     from tqdm import tqdm
@@ -147,7 +148,7 @@ def tune(profile: DeployProfile, *, device: str | None = None, weights: str | Pa
     dev = torch.device(device or profile.device)
     space = knob_space(profile, device=dev, try_compile=try_compile)
     if knobs is not None:
-        names = {k for k, _ in space} | {"backends", "compile", "compile_freezing", "cuda_graph"}
+        names = {k for k, _ in space} | {"backends", "compile", "compile_freezing", "compile_regions", "cuda_graph"}
         bad = [k for k in knobs if k not in names]
         if bad:
             raise ValueError(f"knobs: unknown {bad}; expected names from {sorted(names)}")

@@ -25,6 +25,8 @@ Decisions where paper / spec are silent (RAFT-Stereo defaults unless said otherw
 
 from __future__ import annotations
 
+import copy
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -119,14 +121,28 @@ class CorrBlock(OpsModule, nn.Module):
             self._state = ("fused", f1, f2)
         return impl
 
-    def _lookup(self, coords: torch.Tensor) -> torch.Tensor:
+    @property
+    def prepared(self) -> tuple:
+        """What :meth:`prepare` made: ``("volume", pyramid)`` or ``("fused", f1, f2)``, for
+        :meth:`lookup_from` (a compiled refinement step takes it as an explicit input)."""
         if self._state is None:
             raise RuntimeError("CorrBlock.lookup called before prepare(f1, f2)")
-        if self._state[0] == "volume":
-            pyramid = self._state[1]
+        return self._state
+
+    def lookup_from(self, prepared: tuple, coords: torch.Tensor) -> torch.Tensor:
+        """:meth:`lookup` on an explicit :attr:`prepared` state."""
+        with self._autocast_off(coords):
+            return self._lookup_from(prepared, coords)
+
+    def _lookup(self, coords: torch.Tensor) -> torch.Tensor:
+        return self._lookup_from(self.prepared, coords)
+
+    def _lookup_from(self, prepared: tuple, coords: torch.Tensor) -> torch.Tensor:
+        if prepared[0] == "volume":
+            pyramid = prepared[1]
             return ops.corr_lookup(pyramid, _coords_for(coords, pyramid[0].dtype), self.radius,
                                    mode=self.mode, backend=self.backend_for("corr_lookup"))
-        _, f1, f2 = self._state
+        _, f1, f2 = prepared
         return ops.corr_lookup_fused(f1, f2, _coords_for(coords, f1.dtype), self.num_levels, self.radius,
                                      mode=self.mode, backend=self.backend_for("corr_lookup_fused"))
 
@@ -245,6 +261,14 @@ def _interp(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     GRU's concatenation); hidden states are tanh-bounded, so half precision is exact enough."""
     with torch.autocast(device_type=x.device.type, enabled=False):
         return F.interpolate(x, like.shape[2:], mode="bilinear", align_corners=True)
+
+
+def _conv_format(weight: torch.Tensor) -> torch.memory_format:
+    """The memory format a convolution with this 4-D weight returns (channels-last weights give
+    channels-last outputs, as ``model.to(memory_format=torch.channels_last)`` arranges)."""
+    if weight.is_contiguous() or not weight.is_contiguous(memory_format=torch.channels_last):
+        return torch.contiguous_format
+    return torch.channels_last
 
 
 def loop_dtype(t: torch.Tensor) -> torch.dtype:
@@ -401,23 +425,55 @@ class IterativeRefinement(nn.Module):
         # once here, not by every op of every iteration (under CUDA autocast the GroupNorm of
         # the aligned features hands over float32 hidden states and the convolutions half).
         dtype = loop_dtype(hidden[0])
-        hidden = [h.to(dtype) for h in hidden]
+        # ... and one memory format: the one the GRUs' convolutions return (their weights'), so
+        # iteration 1 sees the strides every later iteration sees (a compiled step recompiled
+        # for iteration 2 when inductor's encoder handed over channels-last hidden states)
+        fmt = _conv_format(self.update.heads.weight)
+        hidden = [h.to(dtype).contiguous(memory_format=fmt) for h in hidden]
         zqr = [tuple(z.to(dtype) for z in _gate_biases(conv(c.to(dtype))))
                for conv, c in zip(self.context_zqr, context)]
         b, _, h, w = hidden[0].shape
         state = hidden[0].new_zeros(b, self.state_dim, h, w, dtype=torch.float32)
         self.corr.prepare(f1, f2)
         grid = self._grid(state)
+        step = self._compiled_step or self.step
         preds = []
         try:
+            prepared = self.corr.prepared
             for _ in range(iters):
-                state = state.detach()
-                corr = self.corr.lookup(self._coords(grid, state))
-                hidden, delta, mask = self.update(hidden, zqr, corr.to(hidden[0].dtype), state.to(hidden[0].dtype))
-                state = state + delta.float()
-                if self.mode == "stereo":
-                    state = straight_through_clamp_min0(state)
-                preds.append(convex_upsample(state, mask.float(), 4))
+                state, hidden, pred = step(prepared, grid, state, hidden, zqr)
+                preds.append(pred)
         finally:
             self.corr.release()
         return preds, hidden
+
+    #: a compiled :meth:`step` (:meth:`with_compiled_step`); ``None``: the loop calls ``step``
+    _compiled_step = None
+
+    def step(self, prepared: tuple, grid: torch.Tensor, state: torch.Tensor, hidden: list[torch.Tensor],
+             zqr: list[tuple]) -> tuple[torch.Tensor, list[torch.Tensor], torch.Tensor]:
+        """One refinement iteration: lookup, update, state, full-resolution prediction. Every
+        tensor it reads is an argument (``prepared``: :attr:`CorrBlock.prepared`), so one
+        compiled step serves all iterations and every forward of the same shapes."""
+        state = state.detach()
+        corr = self.corr.lookup_from(prepared, self._coords(grid, state))
+        hidden, delta, mask = self.update(hidden, zqr, corr.to(hidden[0].dtype), state.to(hidden[0].dtype))
+        state = state + delta.float()
+        if self.mode == "stereo":
+            state = straight_through_clamp_min0(state)
+        return state, hidden, convex_upsample(state, mask.float(), 4)
+
+    def with_compiled_step(self, **compile_kwargs) -> "IterativeRefinement":
+        """A shallow copy (same submodules and parameters) whose loop calls
+        ``torch.compile(step, **compile_kwargs)``; this module stays uncompiled."""
+        twin = shallow_copy(self)
+        twin._compiled_step = torch.compile(twin.step, **compile_kwargs)
+        return twin
+
+
+def shallow_copy(module: nn.Module) -> nn.Module:
+    """A copy of ``module`` that shares its parameters, buffers and submodules, with its own
+    submodule table (so a submodule can be swapped in the copy alone)."""
+    twin = copy.copy(module)
+    twin._modules = dict(module._modules)
+    return twin

@@ -28,7 +28,8 @@ from torch import nn
 from twins_rt.models.adapter import CTAStage, Fusion
 from twins_rt.models.config import TwinsConfig
 from twins_rt.models.encoder import ConvNeXtEncoder
-from twins_rt.models.geometry import ContextEncoder, ConvAlign, CorrBlock, FeatureEncoder, IterativeRefinement
+from twins_rt.models.geometry import (ContextEncoder, ConvAlign, CorrBlock, FeatureEncoder, IterativeRefinement,
+                                      shallow_copy)
 from twins_rt.models.mask2former import MaskedTransformerDecoder, PixelDecoder, instance_inference, semantic_inference
 from twins_rt.models.uncertainty import UncertaintyHead
 
@@ -141,6 +142,12 @@ class TwinsModel(nn.Module):
 
     def forward(self, target: torch.Tensor, source: torch.Tensor, iters: int = 12) -> dict:
         self._check_inputs(target, source, iters)
+        f1, f2, hidden, context, stages = self._regions.get("encode", self.encode)(target, source)
+        preds, hidden = self.refinement(f1, f2, hidden, context, iters)
+        return self._regions.get("decode", self.decode)(stages, hidden, preds)
+
+    def encode(self, target: torch.Tensor, source: torch.Tensor) -> tuple:
+        """Encoders: ``(f1, f2, hidden, context, stages)`` for the refinement and the heads."""
         cfg = self.config
         b = target.shape[0]
         if cfg.context == "parsing":
@@ -148,20 +155,42 @@ class TwinsModel(nn.Module):
             f1, f2 = feats.late[0][:b], feats.late[0][b:]
             hidden = [hidden_init(a, e[:b]) for a, e in zip(self.align_early, feats.early)]
             context = [a(l[:b]) for a, l in zip(self.align_late, feats.late)]
-            stages = [s[:b] for s in feats.stages]
-        else:
-            feats = self.encoder(target)
-            fmaps = self.feature_encoder(torch.cat([target, source], 0))
-            f1, f2 = fmaps[:b], fmaps[b:]
-            hidden, context = self.context_encoder(target)
-            stages = feats.stages
-        preds, hidden = self.refinement(f1, f2, hidden, context, iters)
+            return f1, f2, hidden, context, [s[:b] for s in feats.stages]
+        feats = self.encoder(target)
+        fmaps = self.feature_encoder(torch.cat([target, source], 0))
+        hidden, context = self.context_encoder(target)
+        return fmaps[:b], fmaps[b:], hidden, context, feats.stages
+
+    def decode(self, stages: list[torch.Tensor], hidden: list[torch.Tensor], preds: list[torch.Tensor]) -> dict:
+        """Fusion, Mask2Former and the uncertainty head: the output dict."""
         fused = self.fusion(stages, hidden)
         mask_features, multi_scale = self.pixel_decoder(fused)
         out = self.decoder(multi_scale, mask_features)
         out["geometry"] = preds
         out["uncertainty"] = self.uncertainty(preds)
         return out
+
+    # ------------------------------------------------------------------ compiled regions
+    #: compiled ``encode`` / ``decode`` of a :meth:`with_compiled_regions` copy (absent: eager)
+    _regions: dict = {}
+
+    def with_compiled_regions(self, **compile_kwargs) -> "TwinsModel":
+        """A copy that shares this model's parameters and submodules and runs three compiled
+        regions: :meth:`encode`, one refinement iteration
+        (:meth:`~twins_rt.models.geometry.IterativeRefinement.step`, compiled once and called
+        ``iters`` times) and :meth:`decode`; input checks and the loop itself stay eager.
+        ``compile_kwargs`` go to each ``torch.compile``. This model stays uncompiled.
+
+        Against ``torch.compile(model)``, which unrolls the ``iters`` iterations into one
+        graph, inductor sees each iteration once: compile time falls with the iteration count
+        (Tiny 128x64, 12 iterations, on the 2-core CPU machine: see
+        ``benchmarks/results/cpu-2026-12-16-compile-regions``); fusion across a region's edge
+        is what it gives up."""
+        twin = shallow_copy(self)
+        twin._modules["refinement"] = self.refinement.with_compiled_step(**compile_kwargs)
+        twin._regions = {"encode": torch.compile(twin.encode, **compile_kwargs),
+                         "decode": torch.compile(twin.decode, **compile_kwargs)}
+        return twin
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
