@@ -113,7 +113,8 @@ TRAIN_VALUES = [
     (["--crop", "64x32", "--data-opt", "size=[16,16]"], "TrainConfig.crop"),
     (["--steps", "-1"], "TrainConfig.steps"),
     (["--batch-size", "0"], "TrainConfig.batch_size"),
-    (["--iters", "1"], "TrainConfig.model.iters"),
+    (["--iters", "1"], "argument --iters: expected an integer >= 2, got 1"),
+    (["--backend", "cuda_fast"], "argument --backend: expected auto or one of opencl, torch, warp, got 'cuda_fast'"),
     (["--seed", "-1"], "TrainConfig.seed"),
     (["--max-minutes", "0"], "TrainConfig.max_minutes"),
     (["--weight-decay", "inf"], "TrainConfig.weight_decay"),
@@ -177,6 +178,23 @@ def test_train_unknown_data_opt(tmp_path, capsys):
 def test_train_device_cuda_without_cuda(tmp_path, capsys):
     rc, lines = _run(["train", "--device", "cuda", "--out", tmp_path / "o", *SCALE], capsys)
     _check(rc, lines, "train", "TrainConfig.device", "no CUDA device")
+
+
+def test_flag_errors_name_the_flag_before_any_work(tmp_path, capsys):
+    """``--backend`` and ``--iters`` are checked by the parser, so the message names the flag
+    (not a profile key or a config field) and nothing is built or written first."""
+    from twins_rt.commands import _args
+    from twins_rt.deploy.profile import MIN_ITERS
+
+    assert _args.MIN_ITERS == MIN_ITERS
+    for argv, needle in [
+        (["profile", "--backbones", "atto", "--iters", "1"], "argument --iters: expected an integer >= 2, got 1"),
+        (["profile", "--backbones", "atto", "--backend", "cuda_fast"], "argument --backend: expected auto or one of"),
+        (["train", "--backend", "fast", "--out", tmp_path / "o"], "argument --backend: expected auto or one of"),
+    ]:
+        rc, lines = _run(argv, capsys)
+        _check(rc, lines, argv[0], needle)
+    assert not (tmp_path / "o").exists()
 
 
 # -------------------------------------------------------------------- train: files and folders
@@ -247,7 +265,7 @@ EVAL_SMALL = ["--max-samples", "1", "--pictures", "0"]
     ("ckpt", ["--batch-size", "0"], ["--batch-size"]),
     ("ckpt", ["--alpha", "2"], ["--alpha"]),
     ("ckpt", ["--model-opt", "pretrained=true"], ["model.options.pretrained"]),
-    ("ckpt", ["--iters", "1"], ["model.iters"]),
+    ("ckpt", ["--iters", "1"], ["argument --iters: expected an integer >= 2, got 1"]),
     ("bare_pt", ["--backbone", "femto"], ["bare.pt", "weights do not fit the model"]),
 ])
 def test_eval_bad_inputs(files, key, extra, needles, capsys):
@@ -289,6 +307,21 @@ def test_infer_bad_inputs(files, kw, needles, capsys):
         kw = {**kw, "extra": [subst.get(a, a) for a in kw["extra"]]}
     rc, lines = _infer(files, capsys, **kw)
     _check(rc, lines, "infer", *needles)
+
+
+def test_infer_undecodable_image_leaves_no_folder_and_no_opencv_lines(files, tmp_path, capfd):
+    """One line, ours: OpenCV's own ``[ WARN ...]`` / ``[ERROR ...]`` lines (written to the
+    process's stderr, not Python's) stay off, and the output folder made for the run is
+    removed when its first pair fails."""
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"\x89PNG\r\n\x1a\n" + b"garbage" * 10)  # a PNG signature, then no IHDR
+    out = tmp_path / "never"
+    capfd.readouterr()
+    rc = cli.main(["infer", "--profile", str(files["cpu_profile"]), "--target", str(bad),
+                   "--source", str(files["good_png"]), "--out", str(out)])
+    lines = [ln for ln in capfd.readouterr().err.splitlines() if ln.strip() and "Warp CUDA warning" not in ln]
+    _check(rc, lines, "infer", "bad.png", "could not decode")
+    assert not out.exists()
 
 
 @NO_CUDA

@@ -74,6 +74,39 @@ def int_list(flag: str):
     return _type
 
 
+def min_int(minimum: int):
+    """An argparse ``type=`` for an integer ``>= minimum`` (the error is argparse's one line)."""
+
+    def _type(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}") from exc
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value}")
+        return value
+
+    _type.__name__ = f"integer >= {minimum}"
+    return _type
+
+
+def backend_name(text: str) -> str | None:
+    """An argparse ``type=`` for ``--backend``: a ``twins_rt.ops`` backend name, or ``auto``
+    (returned as ``None``: each op chooses). Names come from the op registry at parse time."""
+    from twins_rt.ops import BACKENDS
+
+    if text == "auto":
+        return None
+    if text not in BACKENDS:
+        raise argparse.ArgumentTypeError(f"expected auto or one of {', '.join(sorted(BACKENDS))}, got {text!r}")
+    return text
+
+
+#: ``--iters``' minimum: the model compares iterations (``twins_rt.deploy.profile.MIN_ITERS``,
+#: not imported here: that module imports the ops; a test keeps the two equal)
+MIN_ITERS = 2
+
+
 class CropAction(argparse.Action):
     """``--crop WxH`` -> ``(H, W)`` for :class:`TrainConfig` (whose ``crop`` is ``(H, W)``).
 
@@ -109,4 +142,4 @@ def add_batch_size(p: argparse.ArgumentParser, *, default: int | None, help: str
     p.add_argument("--batch", dest="batch_size", type=int, default=argparse.SUPPRESS, help=argparse.SUPPRESS)
 
 
-__all__ = ["parse_wxh", "wxh", "wxh_list", "int_list", "CropAction", "add_batch_size"]
+__all__ = ["parse_wxh", "wxh", "wxh_list", "int_list", "min_int", "backend_name", "CropAction", "add_batch_size"]

@@ -14,6 +14,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from twins_rt.commands._args import MIN_ITERS, min_int
+
 NAME = "demo"
 HELP = ("run the Middlebury motorcycle pair (from scikit-image) through infer at its own size and score it "
         "against its ground truth")
@@ -24,7 +26,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="`twins-rt train` checkpoint or `twins-rt export` file (default: none, random init)")
     p.add_argument("--profile", type=Path, default=None, help="deployment profile for the run-time knobs "
                    "(default: fp32 eager on CUDA if available, else CPU)")
-    p.add_argument("--iters", type=int, default=None, help="refinement iterations (default: the checkpoint's)")
+    p.add_argument("--iters", type=min_int(MIN_ITERS), default=None, help="refinement iterations (default: the checkpoint's)")
     p.add_argument("--max-disp", type=float, default=None,
                    help="disparity colour range [0, MAX] px (default: the ground truth's maximum)")
     p.add_argument("--device", default=None, help="e.g. cpu (default: the profile's)")

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from twins_rt.commands._args import wxh
+from twins_rt.commands._args import MIN_ITERS, min_int, wxh
 
 NAME = "infer"
 HELP = ("run image pairs (files, folders or globs) through a model at their own size; write disparity / flow "
@@ -31,7 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", type=Path, default=None,
                    help="deployment profile (TOML) for the run-time knobs: precision, CUDA graph, backends, device, "
                         "iters (default: fp32 eager on CUDA if available, else CPU)")
-    p.add_argument("--iters", type=int, default=None,
+    p.add_argument("--iters", type=min_int(MIN_ITERS), default=None,
                    help="refinement iterations (default: the profile's, else the checkpoint's)")
     p.add_argument("--size", type=wxh("--size"), default=None, metavar="WxH",
                    help="WIDTHxHEIGHT: resize to this size instead of running at the images' own size "

@@ -17,7 +17,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from twins_rt.commands._args import add_batch_size, int_list, wxh, wxh_list
+from twins_rt.commands._args import MIN_ITERS, add_batch_size, backend_name, int_list, min_int, wxh, wxh_list
 from twins_rt.errors import ConfigError
 
 NAME = "profile"
@@ -31,10 +31,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "each built from the flags below (default: none)")
     p.add_argument("--size", type=wxh("--size"), default=(640, 320), metavar="WxH",
                    help="WIDTHxHEIGHT for --backbones (default: 640x320)")
-    p.add_argument("--iters", type=int, default=12, help="refinement iterations for --backbones")
+    p.add_argument("--iters", type=min_int(MIN_ITERS), default=12, help="refinement iterations for --backbones")
     p.add_argument("--precision", choices=("fp32", "fp16", "bf16"), default="fp32", help="precision for --backbones")
     add_batch_size(p, default=1, help="batch size for --backbones")
-    p.add_argument("--backend", default=None, help="twins_rt.ops backend for every op (default: auto)")
+    p.add_argument("--backend", type=backend_name, default=None,
+                   help="twins_rt.ops backend for every op: auto, torch, warp or opencl (default: auto)")
     p.add_argument("--cuda-graph", action="store_true", help="for --backbones: capture the forward in a CUDA graph")
     p.add_argument("--geometry", choices=("stereo", "flow"), default="stereo", help="geometry task for --backbones")
     p.add_argument("--parsing", choices=("semantic", "instance"), default="semantic",

@@ -10,7 +10,7 @@ import argparse
 import json
 import logging
 
-from twins_rt.commands._args import CropAction
+from twins_rt.commands._args import MIN_ITERS, CropAction, backend_name, min_int
 from twins_rt.errors import ConfigError
 
 NAME = "train"
@@ -46,8 +46,8 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--parsing", choices=("semantic", "instance"),
                    help="parsing task; default: the profile's or checkpoint's, else semantic")
     g.add_argument("--num-classes", type=int, help="parsing classes (default: the dataset's)")
-    g.add_argument("--backend", help="twins_rt.ops backend (default: auto)")
-    g.add_argument("--iters", type=int, help="refinement iterations (default: the profile's or checkpoint's, else 12)")
+    g.add_argument("--backend", type=backend_name, help="twins_rt.ops backend: auto, torch, warp or opencl (default: auto)")
+    g.add_argument("--iters", type=min_int(MIN_ITERS), help="refinement iterations (default: the profile's or checkpoint's, else 12)")
     g.add_argument("--model-opt", action="append", metavar="KEY=VALUE",
                    help="any other create_model argument (repeatable; default: none)")
 

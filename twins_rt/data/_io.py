@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
+import contextlib
 import json
 import re
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -27,13 +27,31 @@ def require_file(path: Path, what: str) -> Path:
     return path
 
 
+@contextlib.contextmanager
+def _opencv_quiet():
+    """OpenCV's own log lines (``[ WARN:0@...] read_chunk ...``, ``[ERROR:0@...] ...``) off while
+    it decodes: a file it cannot decode is reported once, by the reader's own error."""
+    before = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    try:
+        yield
+    finally:
+        cv2.utils.logging.setLogLevel(before)
+
+
+def imread(path: Path, flags: int) -> np.ndarray | None:
+    """``cv2.imread`` without OpenCV's log lines (``None`` when it cannot decode the file)."""
+    with _opencv_quiet():
+        return cv2.imread(str(path), flags)
+
+
 def read_unchanged(path: Path, what: str, *, dtype: type | None = None, channels: int | None = None) -> np.ndarray:
     """``cv2.imread(path, IMREAD_UNCHANGED)`` with checks on dtype and channel count.
 
     OpenCV keeps 16-bit PNGs 16-bit only with ``IMREAD_UNCHANGED``; colour images come back BGR.
     """
     require_file(path, what)
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    img = imread(path, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise OSError(f"{what}: OpenCV could not decode {path} (not an image, or truncated)")
     if dtype is not None and img.dtype != dtype:
@@ -47,7 +65,7 @@ def read_unchanged(path: Path, what: str, *, dtype: type | None = None, channels
 def read_rgb(path: Path, what: str = "image") -> torch.Tensor:
     """Read an 8-bit colour image (PNG or JPG) as float32 ``(3,H,W)`` RGB in [0, 1]."""
     require_file(path, what)
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    img = imread(path, cv2.IMREAD_COLOR)
     if img is None:
         raise OSError(f"{what}: OpenCV could not decode {path} (not an image, or truncated)")
     img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)

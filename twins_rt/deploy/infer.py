@@ -191,16 +191,22 @@ def infer_pairs(profile: DeployProfile | None, pairs: list[tuple[str | Path, str
     prof = prof.replace(batch=1, iters=iters)
     engine = InferenceEngine(prof, model=model, device=device)
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    created = not out_dir.exists()
+    out_dir.mkdir(parents=True, exist_ok=True)  # here: a folder that cannot be made fails before any work
     names = _names([(Path(a), Path(b)) for a, b in pairs])
     written, summary = [], []
     bar = tqdm(list(zip(pairs, names)), desc="infer", unit="pair", disable=None if options.progress else True, dynamic_ncols=True)  # None: only on a terminal
-    for (target, source), name in bar:
-        folder = out_dir if len(pairs) == 1 else out_dir / name
-        files, info = _infer_one(engine, prof, Path(target), Path(source), folder, options)
-        written.append(files)
-        summary.append({"name": name, "target": str(target), "source": str(source), **info,
-                        "files": {k: str(v) for k, v in files.items()}})
+    try:
+        for (target, source), name in bar:
+            folder = out_dir if len(pairs) == 1 else out_dir / name
+            files, info = _infer_one(engine, prof, Path(target), Path(source), folder, options)
+            written.append(files)
+            summary.append({"name": name, "target": str(target), "source": str(source), **info,
+                            "files": {k: str(v) for k, v in files.items()}})
+    except BaseException:
+        if created and not any(out_dir.iterdir()):  # a failed first pair leaves no empty folder behind
+            out_dir.rmdir()
+        raise
     (out_dir / "infer.json").write_text(json.dumps({
         "model": str(weights) if weights is not None else None, "trained": weights is not None,
         "model_kind": loaded.kind if loaded is not None else "random init",
