@@ -21,3 +21,21 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
     seen = []
     write_atomic(tmp_path / "plot.png", lambda tmp: seen.append(tmp.suffix) or tmp.write_bytes(b"png"))
     assert seen == [".png"] and (tmp_path / "plot.png").read_bytes() == b"png"  # the writer sees the suffix
+
+
+def test_written_files_get_a_plain_files_permissions(tmp_path):
+    """A writer that creates its file 0o600 (safetensors does) still yields a file with the
+    permissions of a plain write (0o666 less the umask), as ``twins-rt export`` writes it."""
+    import os
+    import stat
+
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+
+    def private(tmp):
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT, 0o600)
+        os.close(fd)
+
+    write_atomic(tmp_path / "w.safetensors", private)
+    mode = stat.S_IMODE((tmp_path / "w.safetensors").stat().st_mode)
+    assert mode == stat.S_IMODE(plain.stat().st_mode), oct(mode)

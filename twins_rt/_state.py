@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +21,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from twins_rt._files import write_atomic
 from twins_rt.errors import CheckpointError
 
 #: what torch.load raises on a truncated / corrupt / foreign file (a zip error, an empty file,
@@ -306,10 +306,5 @@ def export_weights(checkpoint: str | Path, out: str | Path, *, fp16: bool = Fals
             "weights": "teacher" if teacher else "model", "dtype": "float16" if fp16 else "float32",
             "source": Path(checkpoint).name, **({"step": loaded.meta["step"]} if loaded.meta.get("step") else {})}
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    try:
-        save_file(tensors, str(tmp), metadata=meta)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
+    write_atomic(out, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
     return out
