@@ -386,7 +386,9 @@ def test_profile_command_keeps_the_rows_it_finished_when_cut_short(tmp_path, mon
         main(["profile", str(toml), "--batch-sizes", "2", "--warmup", "0", "--runs", "2", "--out", str(tmp_path / "o")])
     rows = json.loads((tmp_path / "o" / "profile.json").read_text())
     assert [r["profile"] for r in rows] == ["cut"] and rows[0]["fps"] > 0 and not rows[0]["error"]
-    assert "| cut |" in (tmp_path / "o" / "profile.md").read_text()
+    assert rows[0]["first_call_s"] > 0  # the untimed first call (compile / capture on a GPU) is reported
+    md = (tmp_path / "o" / "profile.md").read_text()
+    assert "| cut |" in md and "| first call s |" in md
     assert not list((tmp_path / "o").glob("*.part*"))
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import platform
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -52,6 +53,9 @@ class ProfileResult:
     runs: int
     paper_params_m: float | None = None
     paper_fps: float | None = None  # the paper's FPS at 640x320 on one RTX 4090 (its anchor)
+    #: the first call, synchronised, in seconds: what a deployment pays once per shape before
+    #: the timed runs (torch.compile's trace and compile, cuDNN's search, the CUDA-graph capture)
+    first_call_s: float | None = None
     error: str = ""
 
 
@@ -87,10 +91,16 @@ def measure_profile(profile: DeployProfile, *, role: str = "profile", device: st
         engine = InferenceEngine(profile, device=dev, model_overrides=model_overrides)
         params = sum(p.numel() for p in engine.model.parameters()) / 1e6
         t, s = engine.example_inputs()
+        t0 = time.perf_counter()
+        engine(t, s)
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+        first = time.perf_counter() - t0
         lat = measure_latency(lambda: engine(t, s), device=dev, warmup=warmup, runs=runs, max_seconds=max_seconds)
         peak = peak_memory_mb(lambda: engine(t, s), device=dev)
         result = ProfileResult(**common, params_m=params, median_ms=lat.median_ms, p90_ms=lat.p90_ms,
-                               p99_ms=lat.p99_ms, fps=lat.fps(profile.batch), peak_memory_mb=peak, runs=lat.runs)
+                               p99_ms=lat.p99_ms, fps=lat.fps(profile.batch), peak_memory_mb=peak, runs=lat.runs,
+                               first_call_s=first)
     except (RuntimeError, ValueError, torch.cuda.OutOfMemoryError) as exc:
         result = ProfileResult(**common, params_m=float("nan"), median_ms=float("nan"), p90_ms=float("nan"),
                                p99_ms=float("nan"), fps=float("nan"), peak_memory_mb=None, runs=0,
@@ -131,22 +141,24 @@ def profile_deployments(profiles: list[DeployProfile], *, device: str | None = N
 
 def to_markdown(results: list[ProfileResult]) -> str:
     head = ("| profile | role | backbone | size | batch | iters | precision | graph | backends | params M | "
-            "median ms | p90 ms | p99 ms | FPS | peak MB | speed-up vs fp32 eager | paper params M / FPS (RTX 4090) |")
-    lines = [f"Device: {results[0].device}" if results else "", "", head, "|" + "---|" * 17]
+            "median ms | p90 ms | p99 ms | FPS | peak MB | first call s | speed-up vs fp32 eager | "
+            "paper params M / FPS (RTX 4090) |")
+    lines = [f"Device: {results[0].device}" if results else "", "", head, "|" + "---|" * 18]
     refs = {(r.backbone, r.size, r.batch): r for r in results if r.role == "reference"}
     for r in results:
         ref = refs.get((r.backbone, r.size, r.batch))
         speed = f"{ref.median_ms / r.median_ms:.2f}x" if ref and not r.error and not ref.error else "-"
         peak = "-" if r.peak_memory_mb is None else f"{r.peak_memory_mb:.0f}"
+        first = "-" if r.first_call_s is None else f"{r.first_call_s:.1f}"
         paper = f"{r.paper_params_m} / {r.paper_fps}" if r.paper_params_m else "-"
         be = ",".join(f"{k.replace('corr_lookup_fused', 'lookup')}={v}" for k, v in sorted(r.backends.items())) or "auto"
         if r.error:
             lines.append(f"| {r.profile} | {r.role} | {r.backbone} | {r.size[0]}x{r.size[1]} | {r.batch} | {r.iters} | "
-                         f"{r.precision} | {r.cuda_graph} | {be} | - | - | - | - | - | - | ERROR {r.error} | - |")
+                         f"{r.precision} | {r.cuda_graph} | {be} | - | - | - | - | - | - | - | ERROR {r.error} | - |")
             continue
         lines.append(f"| {r.profile} | {r.role} | {r.backbone} | {r.size[0]}x{r.size[1]} | {r.batch} | {r.iters} | "
                      f"{r.precision} | {r.cuda_graph} | {be} | {r.params_m:.2f} | {r.median_ms:.2f} | {r.p90_ms:.2f} | "
-                     f"{r.p99_ms:.2f} | {r.fps:.1f} | {peak} | {speed} | {paper} |")
+                     f"{r.p99_ms:.2f} | {r.fps:.1f} | {peak} | {first} | {speed} | {paper} |")
     return "\n".join(lines) + "\n"
 
 
