@@ -142,13 +142,14 @@ def main(argv: list[str] | None = None) -> int:
     for key in ("iters", "batch"):
         if getattr(args, key) is not None:
             overrides[key] = getattr(args, key)
-    rows = [measure(args.profile, s, overrides, args.runs, args.timeout) for s in scopes]
-    md = to_markdown(rows)
-    print(md)
-    if args.out:
-        args.out.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(args.out / "compile_time.json", json.dumps(rows, indent=1))
-        write_text_atomic(args.out / "compile_time.md", md)
+    rows: list[dict] = []
+    for scope in scopes:  # the tables after every scope: a run cut by its time limit keeps the first
+        rows.append(measure(args.profile, scope, overrides, args.runs, args.timeout))
+        if args.out:
+            args.out.mkdir(parents=True, exist_ok=True)
+            write_text_atomic(args.out / "compile_time.json", json.dumps(rows, indent=1))
+            write_text_atomic(args.out / "compile_time.md", to_markdown(rows))
+    print(to_markdown(rows))
     return 0 if all("error" not in r for r in rows) else 1
 
 

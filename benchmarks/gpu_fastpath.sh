@@ -146,8 +146,9 @@ case "${PART:-1}" in
     step 70 $P --backbones tiny,small,base,large --precision fp16 --cuda-graph --no-reference --out "$work/backbones-fp16-graph"
     step 150 python3 -m twins_rt tune profiles/tiny-640x320.toml --passes 1 --runs 10 --out "$work/tune"
     # cold compile (empty inductor cache per process) of the whole forward against the regions
-    step 300 python3 benchmarks/compile_time.py profiles/tiny-640x320-compile.toml --runs 20 --timeout 280 \
-      --out "$work/compile-time"
+    # (regions first: the shorter one; each scope's row is written as it finishes)
+    step 480 python3 benchmarks/compile_time.py profiles/tiny-640x320-compile.toml --scopes regions,model --runs 20 \
+      --timeout 230 --out "$work/compile-time"
     [ -f "$work/memcheck.txt" ] && tail -5 "$work/memcheck.txt" ;;
   *) echo "gpu_fastpath.sh: PART must be 1, 2, 3, 4, s0, s1, s2 or session, got ${PART}" >&2; exit 2 ;;
 esac

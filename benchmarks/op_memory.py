@@ -2,8 +2,10 @@
 
 Issue 10's memory targets (fused stereo lookup <= 1/4 of the reference volume + pyramid +
 lookup, fused flow lookup <= 1/20, ``pairwise_sqdiff_linear`` <= 1/10) are about what the
-ops allocate. Every backend measured here allocates its outputs and temporaries through
-torch, so the allocations are the same on the CPU as on CUDA; this script replays them on
+ops' forwards allocate. Every backend measured here allocates its outputs and temporaries
+through torch, and the forwards allocate the same on the CPU as on CUDA (backward passes
+can differ: Warp's pairwise weight gradient allocates split partials on CUDA only); this
+script replays them on
 the CPU, at the benchmark shapes of ``bench_ops.py``, and takes the peak from torch's
 profiler (the raw ``[memory]`` records, +bytes at each allocation and -bytes at each free,
 in time order): the peak of the running sum during the call, above what was allocated

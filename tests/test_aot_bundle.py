@@ -255,6 +255,10 @@ def test_check_block_size_hint(bundle: Path, tmp_path: Path, capsys, monkeypatch
     assert "STALE: block_dim 256, launches use 128" in out
     assert "note: lookup were built at block_dim 256: check (and run) with TWINS_RT_TILE_BLOCK_DIM=256" in out
     assert "differ only in block size" in out and "rebuild it" not in out
+    both = _edited_copy(bundle, tmp_path / "b256-stale", hash="0" * 64)  # block size AND source differ
+    assert cli.main(["build-kernels", "--check", str(both)]) == 1
+    out = capsys.readouterr().out
+    assert "STALE: block_dim 256, launches use 128" in out and "note:" not in out and "rebuild it" in out
     odd = _edited_copy(bundle, tmp_path / "b64", block_dim=64)  # not a size the variable selects
     assert cli.main(["build-kernels", "--check", str(odd)]) == 1
     out = capsys.readouterr().out

@@ -197,6 +197,21 @@ def test_flag_errors_name_the_flag_before_any_work(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
+def test_backend_auto_overrides_a_saved_backend():
+    """``--backend auto`` is a choice, not an absent flag: merged over a checkpoint's or
+    config's saved backend it gives ``None`` (each op chooses); no flag keeps the saved one."""
+    import argparse
+
+    from twins_rt.commands.train import add_model_arguments, merge, model_overrides
+
+    p = argparse.ArgumentParser()
+    add_model_arguments(p)
+    saved = {"backend": "warp", "backbone": "atto"}
+    assert merge(saved, model_overrides(p.parse_args(["--backend", "auto"])))["backend"] is None
+    assert merge(saved, model_overrides(p.parse_args([])))["backend"] == "warp"
+    assert merge(saved, model_overrides(p.parse_args(["--backend", "torch"])))["backend"] == "torch"
+
+
 # -------------------------------------------------------------------- train: files and folders
 def test_train_out_holding_a_run(files, capsys):
     log_before = (files["run"] / "log.jsonl").read_text()

@@ -314,8 +314,13 @@ def test_compiled_regions_compile_each_region_once_and_match_eager(monkeypatch, 
     assert len(graphs) == 3, [g.code[:200] for g in graphs]  # encode, step (once for 3 iterations), decode
     eng(t, s)
     assert len(graphs) == 3  # no recompile on the next forward
-    assert eng.model._regions == {} and eng.model.refinement._compiled_step is None
+    assert not eng.model._regions and eng.model.refinement._compiled_step is None
     assert set(eng.model.state_dict()) == keys
+    import copy
+
+    copy.deepcopy(eng.model)  # the original still copies; the compiled copy refuses (it would mix weights)
+    with pytest.raises(TypeError, match="cannot be deep-copied or pickled"):
+        copy.deepcopy(eng._model_call)
     ref = eng.eager(t, s)
     for a, b in zip(out["geometry"], ref["geometry"], strict=True):
         torch.testing.assert_close(a, b)

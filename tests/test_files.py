@@ -23,19 +23,30 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
     assert seen == [".png"] and (tmp_path / "plot.png").read_bytes() == b"png"  # the writer sees the suffix
 
 
-def test_written_files_get_a_plain_files_permissions(tmp_path):
+@pytest.mark.parametrize("umask", [0o022, 0o027])
+def test_written_files_get_a_plain_files_permissions(tmp_path, umask):
     """A writer that creates its file 0o600 (safetensors does) still yields a file with the
-    permissions of a plain write (0o666 less the umask), as ``twins-rt export`` writes it."""
+    permissions of a plain write: 0o666 less the umask for a new file (as ``twins-rt export``
+    writes it), the file's own mode when it is replaced."""
     import os
     import stat
 
-    plain = tmp_path / "plain.txt"
-    plain.write_text("x")
+    from twins_rt._files import _umask
 
     def private(tmp):
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT, 0o600)
         os.close(fd)
 
-    write_atomic(tmp_path / "w.safetensors", private)
-    mode = stat.S_IMODE((tmp_path / "w.safetensors").stat().st_mode)
-    assert mode == stat.S_IMODE(plain.stat().st_mode), oct(mode)
+    before = os.umask(umask)
+    try:
+        assert _umask() == umask
+        plain = tmp_path / "plain.txt"
+        plain.write_text("x")
+        write_atomic(tmp_path / "w.safetensors", private)
+        mode = stat.S_IMODE((tmp_path / "w.safetensors").stat().st_mode)
+        assert mode == stat.S_IMODE(plain.stat().st_mode) == 0o666 & ~umask, oct(mode)
+        os.chmod(plain, 0o640)
+        write_text_atomic(plain, "y")
+        assert stat.S_IMODE(plain.stat().st_mode) == 0o640 and plain.read_text() == "y"
+    finally:
+        os.umask(before)

@@ -3,12 +3,20 @@
 from __future__ import annotations
 
 import os
+import re
+import stat
 from collections.abc import Callable
 from pathlib import Path
 
 
 def _umask() -> int:
-    mask = os.umask(0)
+    """This process's umask, read without changing it (``/proc/self/status``, Linux >= 4.7);
+    elsewhere by setting and restoring it (process-wide for that instant)."""
+    status = Path("/proc/self/status")
+    found = re.search(r"^Umask:\s*([0-7]+)$", status.read_text(), re.M) if status.is_file() else None
+    if found:
+        return int(found.group(1), 8)
+    mask = os.umask(0o022)
     os.umask(mask)
     return mask
 
@@ -17,12 +25,14 @@ def write_atomic(path: Path, write: Callable[[Path], None]) -> None:
     """``write(tmp)`` to ``<stem>.part<suffix>`` beside ``path`` (the suffix kept, so writers
     that pick a format from it still can), then rename it onto ``path``; the temporary file
     is removed if ``write`` fails. The file gets the permissions a plain ``open(path, "w")``
-    would give it (``0o666`` less the umask): some writers (safetensors) create theirs
-    ``0o600``, which left exported weights unreadable to anyone else."""
+    would give it: an existing file's own, else ``0o666`` less the umask (some writers,
+    safetensors among them, create theirs ``0o600``, which left exported weights unreadable
+    to anyone else)."""
     tmp = path.with_name(f"{path.stem}.part{path.suffix}")
     try:
+        mode = stat.S_IMODE(path.stat().st_mode) if path.exists() else 0o666 & ~_umask()
         write(tmp)
-        os.chmod(tmp, 0o666 & ~_umask())
+        os.chmod(tmp, mode)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

@@ -90,13 +90,15 @@ def min_int(minimum: int):
     return _type
 
 
-def backend_name(text: str) -> str | None:
+def backend_name(text: str) -> str:
     """An argparse ``type=`` for ``--backend``: a ``twins_rt.ops`` backend name, or ``auto``
-    (returned as ``None``: each op chooses). Names come from the op registry at parse time."""
+    (each op chooses; kept as the string so that it overrides a backend a checkpoint or config
+    saved: the commands turn it into ``None`` after merging). Names come from the op registry
+    at parse time."""
     from twins_rt.ops import BACKENDS
 
     if text == "auto":
-        return None
+        return text
     if text not in BACKENDS:
         raise argparse.ArgumentTypeError(f"expected auto or one of {', '.join(sorted(BACKENDS))}, got {text!r}")
     return text

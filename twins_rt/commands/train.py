@@ -71,6 +71,8 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
 def model_overrides(args: argparse.Namespace) -> dict:
     d = {k: getattr(args, k) for k in ("backbone", "geometry", "parsing", "num_classes", "backend", "iters")
          if getattr(args, k) is not None}
+    if d.get("backend") == "auto":  # explicit auto: overrides a saved backend (None = each op chooses)
+        d["backend"] = None
     opts = parse_kv(args.model_opt, "--model-opt")
     if opts:
         d["options"] = opts

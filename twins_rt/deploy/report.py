@@ -54,7 +54,9 @@ class ProfileResult:
     paper_params_m: float | None = None
     paper_fps: float | None = None  # the paper's FPS at 640x320 on one RTX 4090 (its anchor)
     #: the first call, synchronised, in seconds: what a deployment pays once per shape before
-    #: the timed runs (torch.compile's trace and compile, cuDNN's search, the CUDA-graph capture)
+    #: the timed runs (torch.compile's trace and compile, cuDNN's search, the CUDA-graph capture).
+    #: Not a cold compile when inductor's cache already holds parts of it (an earlier row or run
+    #: of the same process or TORCHINDUCTOR_CACHE_DIR); benchmarks/compile_time.py times cold ones
     first_call_s: float | None = None
     error: str = ""
 

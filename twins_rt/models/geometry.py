@@ -463,9 +463,16 @@ class IterativeRefinement(nn.Module):
             state = straight_through_clamp_min0(state)
         return state, hidden, convex_upsample(state, mask.float(), 4)
 
+    def __reduce_ex__(self, protocol):
+        if self._compiled_step is not None:  # bound to this copy: see TwinsModel.__reduce_ex__
+            raise TypeError("a with_compiled_step copy cannot be deep-copied or pickled: copy the original "
+                            "module and call with_compiled_step on the copy")
+        return super().__reduce_ex__(protocol)
+
     def with_compiled_step(self, **compile_kwargs) -> "IterativeRefinement":
-        """A shallow copy (same submodules and parameters) whose loop calls
-        ``torch.compile(step, **compile_kwargs)``; this module stays uncompiled."""
+        """A shallow copy (same submodules and parameters: see ``TwinsModel.with_compiled_regions``
+        for what is shared) whose loop calls ``torch.compile(step, **compile_kwargs)``; this
+        module stays uncompiled. The copy cannot be deep-copied or pickled."""
         twin = shallow_copy(self)
         twin._compiled_step = torch.compile(twin.step, **compile_kwargs)
         return twin

@@ -22,6 +22,9 @@ Parsing is predicted for the target image.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from types import MappingProxyType
+
 import torch
 from torch import nn
 
@@ -172,7 +175,15 @@ class TwinsModel(nn.Module):
 
     # ------------------------------------------------------------------ compiled regions
     #: compiled ``encode`` / ``decode`` of a :meth:`with_compiled_regions` copy (absent: eager)
-    _regions: dict = {}
+    _regions: Mapping = MappingProxyType({})
+
+    def __reduce_ex__(self, protocol):
+        # copy.deepcopy and pickle go through here: the compiled regions are bound to this copy,
+        # so a deep copy would run the old copy's regions on the new one's loop (mixed weights)
+        if self._regions:
+            raise TypeError("a with_compiled_regions copy cannot be deep-copied or pickled: copy the original "
+                            "model and call with_compiled_regions on the copy")
+        return super().__reduce_ex__(protocol)
 
     def with_compiled_regions(self, **compile_kwargs) -> "TwinsModel":
         """A copy that shares this model's parameters and submodules and runs three compiled
@@ -180,6 +191,11 @@ class TwinsModel(nn.Module):
         (:meth:`~twins_rt.models.geometry.IterativeRefinement.step`, compiled once and called
         ``iters`` times) and :meth:`decode`; input checks and the loop itself stay eager.
         ``compile_kwargs`` go to each ``torch.compile``. This model stays uncompiled.
+
+        The copy shares everything but its own submodule table and compiled regions: the
+        parameters and buffers, every submodule (so ``.train()`` / ``.eval()``, ``.to()`` and
+        hooks on the copy's submodules act on the original's), ``config`` and the correlation
+        state. Deep copies and pickles of the copy are refused (copy the original instead).
 
         Against ``torch.compile(model)``, which unrolls the ``iters`` iterations into one
         graph, inductor sees each iteration once: compile time falls with the iteration count

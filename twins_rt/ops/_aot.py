@@ -350,13 +350,15 @@ class BundleCheck:
     hinted: tuple[str, ...] = ()    # the stale modules that ``hint`` alone would make match
 
 
-def _block_hint(modules: dict[str, str | None], manifest: Manifest) -> tuple[str | None, tuple[str, ...]]:
+def _block_hint(modules: dict[str, str | None], manifest: Manifest,
+                matches_at_built_size: dict[str, bool]) -> tuple[str | None, tuple[str, ...]]:
     """``(hint, modules it covers)``: what to set when the only mismatch of some tile modules is
-    their block size and the size they were built at is one ``TWINS_RT_TILE_BLOCK_DIM`` can
-    select; ``(None, ())`` otherwise (a plain module's block size is fixed, so a mismatch there
-    needs a rebuild; so do tile modules built at two different sizes)."""
+    their block size (at the size they were built at they match: ``matches_at_built_size``)
+    and that size is one ``TWINS_RT_TILE_BLOCK_DIM`` can select; ``(None, ())`` otherwise (a
+    plain module's block size is fixed, so a mismatch there needs a rebuild; so do tile
+    modules built at two different sizes, or whose source changed too)."""
     names = [n for n, why in modules.items() if why and why.startswith("block_dim ") and n in rt.TILED_MODULES
-             and manifest.modules[n].block_dim in rt.TILE_BLOCK_DIM_CHOICES]
+             and manifest.modules[n].block_dim in rt.TILE_BLOCK_DIM_CHOICES and matches_at_built_size.get(n)]
     sizes = {manifest.modules[n].block_dim for n in names}
     if len(sizes) != 1:
         return None, ()
@@ -386,6 +388,10 @@ def check_bundle(path: Path, *, archs: tuple[int, ...] | None = None) -> dict[in
     try:
         hashes = {n: wp.get_module(rt.kernels(n).__name__).get_module_hash(rt.module_block_dim(n)).hex()
                   for n in present}
+        # each module's hash at the block size it was built at: a block-size hint only where
+        # the build would match at that size (its source unchanged)
+        built = {n: wp.get_module(rt.kernels(n).__name__).get_module_hash(manifest.modules[n].block_dim).hex()
+                 for n in present}
     finally:
         _set_mathdx(before, present)
     out = {}
@@ -398,7 +404,10 @@ def check_bundle(path: Path, *, archs: tuple[int, ...] | None = None) -> dict[in
             modules[name] = mismatch(bundle, name, warp_version=wp.config.version, mathdx=manifest.mathdx,
                                      arch=arch, block_dim=rt.module_block_dim(name), module_hash=hashes[name])
         absent = tuple(n for n in buildable if n not in manifest.modules)
-        hint, hinted = _block_hint(modules, manifest)
+        at_built_size = {n: mismatch(bundle, n, warp_version=wp.config.version, mathdx=manifest.mathdx, arch=arch,
+                                     block_dim=manifest.modules[n].block_dim, module_hash=built[n]) is None
+                         for n in present}
+        hint, hinted = _block_hint(modules, manifest, at_built_size)
         out[arch] = BundleCheck(modules=modules, absent=absent, hint=hint, hinted=hinted)
     return out
 
