@@ -363,6 +363,20 @@ def test_compiled_step_sees_one_layout_whatever_the_encoder_hands_over():
         torch.testing.assert_close(a, b)
 
 
+def test_compile_regions_pass_freezing_to_every_region(monkeypatch):
+    """``compile_regions`` with ``compile_freezing``: each of the three regions' compiles gets
+    inductor's freezing option and static shapes (the real inductor compile of a frozen graph
+    is tests/test_custom_ops.py's freezing test)."""
+    import twins_rt.deploy.engine as engine_mod
+
+    seen = []
+    monkeypatch.setattr(engine_mod.torch, "compile", lambda fn, **kw: seen.append((fn.__name__, kw)) or fn)
+    prof = _profile(compile=True, compile_regions=True, compile_freezing=True)
+    InferenceEngine(prof, model=build_model(prof, **SMALL))
+    assert sorted(name for name, _ in seen) == ["decode", "encode", "step"]
+    assert all(kw == {"dynamic": False, "options": {"freezing": True}} for _, kw in seen), seen
+
+
 def test_compile_regions_needs_a_twins_model():
     prof = _profile(compile=True, compile_regions=True)
     with pytest.raises(ValueError, match="compile_regions = true needs a model with with_compiled_regions"):
