@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import re
 from pathlib import Path
@@ -27,22 +26,16 @@ def require_file(path: Path, what: str) -> Path:
     return path
 
 
-@contextlib.contextmanager
-def _opencv_quiet():
-    """OpenCV's own log lines (``[ WARN:0@...] read_chunk ...``, ``[ERROR:0@...] ...``) off while
-    it decodes: a file it cannot decode is reported once, by the reader's own error."""
+def imread(path: Path, flags: int) -> np.ndarray | None:
+    """``cv2.imread`` without OpenCV's own log lines (``[ WARN:0@...] read_chunk ...``,
+    ``[ERROR:0@...] ...``): a file it cannot decode (``None``) is reported once, by the
+    reader's own error."""
     before = cv2.utils.logging.getLogLevel()
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
     try:
-        yield
+        return cv2.imread(str(path), flags)
     finally:
         cv2.utils.logging.setLogLevel(before)
-
-
-def imread(path: Path, flags: int) -> np.ndarray | None:
-    """``cv2.imread`` without OpenCV's log lines (``None`` when it cannot decode the file)."""
-    with _opencv_quiet():
-        return cv2.imread(str(path), flags)
 
 
 def read_unchanged(path: Path, what: str, *, dtype: type | None = None, channels: int | None = None) -> np.ndarray:

@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -48,8 +49,20 @@ PRECISIONS = ("fp32", "fp16", "bf16")
 MIN_ITERS = 2
 
 
+#: keys that only mean something with ``compile = true`` (setting one without it is an error)
+NEEDS_COMPILE = ("compile_freezing", "compile_regions")
+
+
 class ProfileError(TwinsError):
     """A deployment profile is malformed; the message names the key."""
+
+
+def _check_needs_compile(source: str, value_of: Callable[[str], Any]) -> None:
+    """ProfileError naming the first :data:`NEEDS_COMPILE` key that is on while ``compile`` is off
+    (``value_of(key)``: the value in whatever holds them, a profile or the dict being read)."""
+    for key in NEEDS_COMPILE:
+        if value_of(key) and not value_of("compile"):
+            raise ProfileError(f"{source}: key '{key}' = true needs compile = true, got compile = false")
 
 
 @dataclass(frozen=True)
@@ -97,9 +110,7 @@ class DeployProfile:
         _expect(src, "size", self.size, isinstance(self.size, (list, tuple)) and len(self.size) == 2
                 and all(isinstance(v, int) and not isinstance(v, bool) and v >= 32 and v % 32 == 0 for v in self.size),
                 "(width, height), positive multiples of 32")
-        for key in ("compile_freezing", "compile_regions"):
-            if getattr(self, key) and not self.compile:
-                raise ProfileError(f"{src}: key '{key}' = true needs compile = true, got compile = false")
+        _check_needs_compile(src, lambda key: getattr(self, key))
 
     @property
     def width(self) -> int:
@@ -218,9 +229,7 @@ def profile_from_dict(data: dict[str, Any], *, source: str = "<profile>") -> Dep
                 raise ProfileError(f"{source}: key 'backends.{op}' is not an op; valid ops are {list(OPS)}")
             _choice(source, f"backends.{op}", b, ("auto",) + tuple(BACKENDS))
         kw["backends"] = dict(table)
-    for key in ("compile_freezing", "compile_regions"):  # here, so that the message names the file
-        if kw.get(key) and not kw.get("compile"):
-            raise ProfileError(f"{source}: key '{key}' = true needs compile = true, got compile = false")
+    _check_needs_compile(source, kw.get)  # here, so that the message names the file
     prof = DeployProfile(**kw)
     if prof.cuda_graph and prof.device != "cuda":
         raise ProfileError(f"{source}: key 'cuda_graph' = true needs device = 'cuda', got {prof.device!r}")

@@ -27,7 +27,7 @@ from pathlib import Path
 import torch
 
 from twins_rt.deploy.engine import InferenceEngine, build_model, load_weights
-from twins_rt.deploy.profile import DeployProfile
+from twins_rt.deploy.profile import NEEDS_COMPILE, DeployProfile
 from twins_rt.deploy.report import reference_of
 from twins_rt.deploy.timing import measure_latency
 
@@ -97,10 +97,10 @@ def _apply(profile: DeployProfile, knob: str, value) -> DeployProfile:
         return profile.replace(backends=backends)
     # compile_freezing / compile_regions need compile: turning one on turns compile on,
     # compile off turns both off
-    if knob in ("compile_freezing", "compile_regions") and value:
+    if knob in NEEDS_COMPILE and value:
         return profile.replace(compile=True, **{knob: True})
     if knob == "compile" and not value:
-        return profile.replace(compile=False, compile_freezing=False, compile_regions=False)
+        return profile.replace(compile=False, **dict.fromkeys(NEEDS_COMPILE, False))
     return profile.replace(**{knob: value})
 
 

@@ -388,10 +388,10 @@ def check_bundle(path: Path, *, archs: tuple[int, ...] | None = None) -> dict[in
     try:
         hashes = {n: wp.get_module(rt.kernels(n).__name__).get_module_hash(rt.module_block_dim(n)).hex()
                   for n in present}
-        # each module's hash at the block size it was built at: a block-size hint only where
-        # the build would match at that size (its source unchanged)
+        # the hash at the block size it was built at, for modules built at another size than
+        # the launches use: a block-size hint only where the build matches at its own size
         built = {n: wp.get_module(rt.kernels(n).__name__).get_module_hash(manifest.modules[n].block_dim).hex()
-                 for n in present}
+                 for n in present if manifest.modules[n].block_dim != rt.module_block_dim(n)}
     finally:
         _set_mathdx(before, present)
     out = {}
@@ -406,7 +406,7 @@ def check_bundle(path: Path, *, archs: tuple[int, ...] | None = None) -> dict[in
         absent = tuple(n for n in buildable if n not in manifest.modules)
         at_built_size = {n: mismatch(bundle, n, warp_version=wp.config.version, mathdx=manifest.mathdx, arch=arch,
                                      block_dim=manifest.modules[n].block_dim, module_hash=built[n]) is None
-                         for n in present}
+                         for n in built}
         hint, hinted = _block_hint(modules, manifest, at_built_size)
         out[arch] = BundleCheck(modules=modules, absent=absent, hint=hint, hinted=hinted)
     return out
