@@ -12,6 +12,8 @@ scale flags of ``tests/test_readme_commands.py``.
 from __future__ import annotations
 
 import errno
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -183,10 +185,6 @@ def test_train_device_cuda_without_cuda(tmp_path, capsys):
 def test_flag_errors_name_the_flag_before_any_work(tmp_path, capsys):
     """``--backend`` and ``--iters`` are checked by the parser, so the message names the flag
     (not a profile key or a config field) and nothing is built or written first."""
-    from twins_rt.commands import _args
-    from twins_rt.deploy.profile import MIN_ITERS
-
-    assert _args.MIN_ITERS == MIN_ITERS
     for argv, needle in [
         (["profile", "--backbones", "atto", "--iters", "1"], "argument --iters: expected an integer >= 2, got 1"),
         (["profile", "--backbones", "atto", "--backend", "cuda_fast"], "argument --backend: expected auto or one of"),
@@ -361,3 +359,14 @@ def test_verbose_shows_the_traceback(tmp_path):
 
     with pytest.raises(ConfigError, match="TrainConfig.lr"):
         cli.main(["-v", "train", "--lr", "inf", "--out", str(tmp_path / "o")])
+
+
+def test_the_cli_parser_imports_neither_torch_nor_the_ops():
+    """``twins-rt --help`` and flag errors stay instant: building the whole parser (every
+    command module, and ``_args``, which shares ``MIN_ITERS`` with the model through
+    ``twins_rt._limits``) must not pull in torch; each command imports it when it runs."""
+    code = ("import sys; import twins_rt.cli as c; c.build_parser(); "
+            "bad = [m for m in ('torch', 'twins_rt.ops', 'twins_rt.models') if m in sys.modules]; "
+            "print(bad); raise SystemExit(1 if bad else 0)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr

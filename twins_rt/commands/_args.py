@@ -16,6 +16,8 @@ import argparse
 import re
 import sys
 
+from twins_rt._limits import MIN_ITERS  # noqa: F401  (re-exported for the command modules)
+
 _WXH = re.compile(r"^\s*(-?\d+)\s*[xX]\s*(-?\d+)\s*$")
 
 
@@ -104,9 +106,6 @@ def backend_name(text: str) -> str:
     return text
 
 
-#: ``--iters``' minimum: the model compares iterations (``twins_rt.deploy.profile.MIN_ITERS``,
-#: not imported here: that module imports the ops; a test keeps the two equal)
-MIN_ITERS = 2
 
 
 class CropAction(argparse.Action):

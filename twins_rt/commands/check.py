@@ -5,15 +5,15 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from twins_rt.errors import ConfigError
 
-import torch
+from twins_rt.errors import ConfigError
 
 NAME = "check"
 HELP = ("run every op x backend x dtype against the torch reference (forward and gradients) "
         "on this machine's devices; exit code 1 on any failure")
 
-_DTYPES = {"float32": torch.float32, "float64": torch.float64, "float16": torch.float16, "bfloat16": torch.bfloat16}
+#: ``--dtypes`` names (torch attributes; torch itself is imported only when the command runs)
+_DTYPES = ("float32", "float64", "float16", "bfloat16")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -32,6 +32,8 @@ def _split(value: str | None) -> list[str] | None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import torch
+
     from twins_rt import ops, verify
 
     devices = _split(args.devices) or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
@@ -45,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
         bad = [n for n in _split(args.dtypes) if n not in _DTYPES]
         if bad:
             raise ConfigError(f"--dtypes: expected names from {sorted(_DTYPES)}, got {bad}")
-        dtypes = {d: tuple(_DTYPES[n] for n in _split(args.dtypes)) for d in devices}
+        dtypes = {d: tuple(getattr(torch, n) for n in _split(args.dtypes)) for d in devices}
     for name, valid in (("--backends", list(ops.BACKENDS)), ("--ops", list(ops.OPS))):
         given = _split(getattr(args, name[2:]))
         if given and any(g not in valid for g in given):

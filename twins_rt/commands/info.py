@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 import platform
 
-import torch
-
 NAME = "info"
 HELP = "list the op backends available on this machine and why any is missing"
 
@@ -16,7 +14,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import importlib
     import json
+
+    import torch
 
     from twins_rt import __version__, ops
 
@@ -25,8 +26,6 @@ def run(args: argparse.Namespace) -> int:
     for name, mod in (("warp", "twins_rt.ops._warp_runtime"), ("opencl", "twins_rt.ops._opencl_runtime")):
         row = next(r for r in rows if r["backend"] == name)
         if row["available"]:
-            import importlib
-
             describe = getattr(importlib.import_module(mod), "describe", None)
             extra[name] = describe() if describe else ""
             row["details"] = extra[name]

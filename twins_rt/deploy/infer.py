@@ -49,6 +49,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from twins_rt._limits import MIN_ITERS
 from twins_rt._state import LoadedWeights, check_state_fits, load_model_file, read_state_dict
 from twins_rt.deploy.engine import InferenceEngine, build_model
 from twins_rt.deploy.profile import DeployProfile, ProfileError
@@ -145,8 +146,8 @@ class InferOptions:
     def validate(self) -> None:
         from twins_rt.errors import ConfigError
 
-        if self.iters is not None and (not isinstance(self.iters, int) or self.iters < 2):
-            raise ConfigError(f"--iters: expected an integer >= 2 (the uncertainty compares iterations), got {self.iters}")
+        if self.iters is not None and (not isinstance(self.iters, int) or self.iters < MIN_ITERS):
+            raise ConfigError(f"--iters: expected an integer >= {MIN_ITERS} (the uncertainty compares iterations), got {self.iters}")
         if self.size is not None and not (len(self.size) == 2 and all(isinstance(v, int) and v >= 32 for v in self.size)):
             raise ConfigError(f"--size: expected WIDTHxHEIGHT with both >= 32, got {self.size}")
         if self.max_disp is not None and not (math.isfinite(self.max_disp) and self.max_disp > 0):

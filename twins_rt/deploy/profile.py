@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from twins_rt._limits import MIN_ITERS
 from twins_rt.errors import TwinsError
 from twins_rt.ops import BACKENDS, OPS
 
@@ -45,8 +46,6 @@ BACKBONES = ("tiny", "small", "base", "large", "atto", "femto", "pico", "nano")
 PRECISIONS = ("fp32", "fp16", "bf16")
 
 
-#: the model compares refinement iterations (uncertainty head): ``forward`` needs iters >= 2
-MIN_ITERS = 2
 
 
 #: keys that only mean something with ``compile = true`` (setting one without it is an error)

@@ -28,6 +28,7 @@ from types import MappingProxyType
 import torch
 from torch import nn
 
+from twins_rt._limits import MIN_ITERS
 from twins_rt.models.adapter import CTAStage, Fusion
 from twins_rt.models.config import TwinsConfig
 from twins_rt.models.encoder import ConvNeXtEncoder
@@ -140,8 +141,8 @@ class TwinsModel(nn.Module):
         h, w = target.shape[-2:]
         if h % 32 or w % 32:
             raise ValueError(f"H and W must be multiples of 32, got {h}x{w} (pad or resize the images)")
-        if isinstance(iters, bool) or not isinstance(iters, int) or iters < 2:
-            raise ValueError(f"iters must be an int >= 2 (the uncertainty head compares iterations), got {iters!r}")
+        if isinstance(iters, bool) or not isinstance(iters, int) or iters < MIN_ITERS:
+            raise ValueError(f"iters must be an int >= {MIN_ITERS} (the uncertainty head compares iterations), got {iters!r}")
 
     def forward(self, target: torch.Tensor, source: torch.Tensor, iters: int = 12) -> dict:
         self._check_inputs(target, source, iters)

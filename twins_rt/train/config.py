@@ -83,6 +83,7 @@ import tomllib
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
+from twins_rt._limits import MIN_ITERS
 from twins_rt.data.registry import DATASETS, DataConfig
 from twins_rt.errors import ConfigError
 from twins_rt.train.ema import EMA_SCHEDULES
@@ -178,8 +179,8 @@ class ModelConfig:
         _need(self.num_classes is None or (_is_int(self.num_classes) and self.num_classes >= 1), f"{prefix}.num_classes",
               "None or an integer >= 1", self.num_classes)
         _need(self.backend is None or isinstance(self.backend, str), f"{prefix}.backend", "None or a backend name", self.backend)
-        _need(_is_int(self.iters) and self.iters >= 2, f"{prefix}.iters",
-              "an integer >= 2 (the uncertainty compares iterations)", self.iters)
+        _need(_is_int(self.iters) and self.iters >= MIN_ITERS, f"{prefix}.iters",
+              f"an integer >= {MIN_ITERS} (the uncertainty compares iterations)", self.iters)
         _need(isinstance(self.options, dict), f"{prefix}.options", "a table of TwinsConfig fields", self.options)
         hints = {f.name: f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
                  for f in fields(TwinsConfig)}
