@@ -325,16 +325,16 @@ def test_infer_bad_inputs(files, kw, needles, capsys):
 def test_infer_undecodable_image_leaves_no_folder_and_no_opencv_lines(files, tmp_path, capfd):
     """One line, ours: OpenCV's own ``[ WARN ...]`` / ``[ERROR ...]`` lines (written to the
     process's stderr, not Python's) stay off, and the output folder made for the run is
-    removed when its first pair fails."""
+    removed when its first pair fails, with the parent folders the run made for it."""
     bad = tmp_path / "bad.png"
     bad.write_bytes(b"\x89PNG\r\n\x1a\n" + b"garbage" * 10)  # a PNG signature, then no IHDR
-    out = tmp_path / "never"
+    out = tmp_path / "never" / "made" / "out"
     capfd.readouterr()
     rc = cli.main(["infer", "--profile", str(files["cpu_profile"]), "--target", str(bad),
                    "--source", str(files["good_png"]), "--out", str(out)])
     lines = [ln for ln in capfd.readouterr().err.splitlines() if ln.strip() and "Warp CUDA warning" not in ln]
     _check(rc, lines, "infer", "bad.png", "could not decode")
-    assert not out.exists()
+    assert not (tmp_path / "never").exists()
 
 
 @NO_CUDA

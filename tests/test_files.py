@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from twins_rt._files import write_atomic, write_text_atomic
+from twins_rt._files import make_dirs, remove_empty_dirs, write_atomic, write_text_atomic
 
 
 def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
@@ -50,3 +50,17 @@ def test_written_files_get_a_plain_files_permissions(tmp_path, umask):
         assert stat.S_IMODE(plain.stat().st_mode) == 0o640 and plain.read_text() == "y"
     finally:
         os.umask(before)
+
+
+def test_make_dirs_undone_only_where_empty(tmp_path):
+    """``remove_empty_dirs`` removes what ``make_dirs`` made, deepest first, and stops at a
+    folder that holds a file (nothing written is lost); an existing folder is never touched."""
+    assert make_dirs(tmp_path) == []
+    made = make_dirs(tmp_path / "a" / "b" / "c")
+    assert made == [tmp_path / "a" / "b" / "c", tmp_path / "a" / "b", tmp_path / "a"]
+    (tmp_path / "a" / "keep.txt").write_text("x")
+    remove_empty_dirs(made)
+    assert not (tmp_path / "a" / "b").exists() and (tmp_path / "a" / "keep.txt").exists()
+    made = make_dirs(tmp_path / "x" / "y")
+    remove_empty_dirs(made)
+    assert not (tmp_path / "x").exists() and tmp_path.exists()

@@ -41,3 +41,25 @@ def write_atomic(path: Path, write: Callable[[Path], None]) -> None:
 def write_text_atomic(path: Path, text: str) -> None:
     """``path.write_text(text)``, written whole (:func:`write_atomic`)."""
     write_atomic(path, lambda tmp: tmp.write_text(text))
+
+
+def make_dirs(path: Path) -> list[Path]:
+    """``path.mkdir(parents=True, exist_ok=True)``, returning the folders it created, deepest
+    first (``[]`` when ``path`` existed), for :func:`remove_empty_dirs` to undo on failure."""
+    path = Path(path)
+    missing = []
+    p = path
+    while not p.exists() and p != p.parent:
+        missing.append(p)
+        p = p.parent
+    path.mkdir(parents=True, exist_ok=True)
+    return missing
+
+
+def remove_empty_dirs(created: list[Path]) -> None:
+    """Remove the folders :func:`make_dirs` created (deepest first) that are still empty; stop
+    at the first one that holds anything, so nothing written is removed."""
+    for p in created:
+        if any(p.iterdir()):
+            return
+        p.rmdir()

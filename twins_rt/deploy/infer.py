@@ -49,6 +49,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from twins_rt._files import make_dirs, remove_empty_dirs
 from twins_rt._limits import MIN_ITERS
 from twins_rt._state import LoadedWeights, check_state_fits, load_model_file, read_state_dict
 from twins_rt.deploy.engine import InferenceEngine, build_model
@@ -192,8 +193,7 @@ def infer_pairs(profile: DeployProfile | None, pairs: list[tuple[str | Path, str
     prof = prof.replace(batch=1, iters=iters)
     engine = InferenceEngine(prof, model=model, device=device)
     out_dir = Path(out_dir)
-    created = not out_dir.exists()
-    out_dir.mkdir(parents=True, exist_ok=True)  # here: a folder that cannot be made fails before any work
+    created = make_dirs(out_dir)  # here: a folder that cannot be made fails before any work
     names = _names([(Path(a), Path(b)) for a, b in pairs])
     written, summary = [], []
     bar = tqdm(list(zip(pairs, names)), desc="infer", unit="pair", disable=None if options.progress else True, dynamic_ncols=True)  # None: only on a terminal
@@ -205,8 +205,7 @@ def infer_pairs(profile: DeployProfile | None, pairs: list[tuple[str | Path, str
             summary.append({"name": name, "target": str(target), "source": str(source), **info,
                             "files": {k: str(v) for k, v in files.items()}})
     except BaseException:
-        if created and not any(out_dir.iterdir()):  # a failed first pair leaves no empty folder behind
-            out_dir.rmdir()
+        remove_empty_dirs(created)  # a failed first pair leaves none of the folders it made behind
         raise
     (out_dir / "infer.json").write_text(json.dumps({
         "model": str(weights) if weights is not None else None, "trained": weights is not None,
