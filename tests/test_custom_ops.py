@@ -133,12 +133,15 @@ def test_inductor_fullgraph_forward_and_backward_match_eager():
 
 def test_inductor_freezing_keeps_the_kernels_and_matches_eager():
     """``compile_freezing = true`` (deployment profiles): inductor's freezing pass folds the
-    parameters into the inference graph as constants; the Warp custom op stays in it and the
-    output equals eager's."""
+    parameters into the inference graph as constants (under inductor's global flag, as the
+    engine sets it); the Warp custom op stays in the frozen graph (fullgraph) and the output
+    equals eager's."""
+    import torch._inductor.config as inductor_config
+
     torch.manual_seed(0)
     step = _Step("warp").eval()
     a = tuple(t.detach() if isinstance(t, torch.Tensor) else t for t in _inputs())
-    with torch.inference_mode():
+    with torch.inference_mode(), inductor_config.patch(freezing=True):
         ref = step(*a)
         out = torch.compile(step, fullgraph=True, dynamic=False, options={"freezing": True})(*a)
     for x, y in zip(out, ref):

@@ -133,6 +133,32 @@ def test_tune_keeps_only_settings_within_tolerance(tmp_path):
     assert not any(t.accepted for t in strict.trials)  # nothing can meet a negative tolerance
 
 
+def test_tune_and_profile_forget_each_compiled_engine_they_are_done_with(monkeypatch):
+    """A compiled trial's (or profile row's) compiled versions are dropped when it ends
+    (``reset_compiled``), so a search's compiled trials never add up to the recompile limit;
+    eager trials leave dynamo alone."""
+    import twins_rt.deploy.engine as engine_mod
+    import twins_rt.deploy.report as report_mod
+    import twins_rt.deploy.tune as tune_mod
+
+    real = torch.compile
+    monkeypatch.setattr(engine_mod.torch, "compile", lambda m, **kw: real(m, backend="eager", dynamic=False))
+    resets = []
+    monkeypatch.setattr(tune_mod, "reset_compiled", lambda: resets.append("tune"))
+    monkeypatch.setattr(report_mod, "reset_compiled", lambda: resets.append("profile"))
+    result = tune(_profile(), device="cpu", passes=1, warmup=0, runs=1, progress=False, model_overrides=SMALL,
+                  try_compile=True, knobs=("compile",))
+    compiled = [t for t in result.trials if t.settings.get("compile")]
+    assert compiled and not any(t.error for t in result.trials), [t.error for t in result.trials]
+    assert resets == ["tune"] * len(compiled)
+    resets.clear()
+    report_mod.measure_profile(_profile(compile=True), device="cpu", warmup=0, runs=1,
+                               model_overrides=SMALL)
+    report_mod.measure_profile(_profile(), device="cpu", warmup=0, runs=1, model_overrides=SMALL)
+    assert resets == ["profile"]
+    torch._dynamo.reset()
+
+
 def test_tune_command_keeps_every_trial_on_disk(tmp_path):
     """``twins-rt tune`` writes ``tune-<name>-trials.json`` after every trial (a search cut
     short keeps them); at the end it holds the report's trials."""
@@ -262,8 +288,8 @@ def test_compiled_engine_compiles_each_batch_size_statically(monkeypatch):
 
 @pytest.mark.parametrize("freezing", [False, True])
 def test_compile_freezing_reaches_inductor_options(monkeypatch, freezing):
-    """``compile_freezing`` is inductor's ``freezing`` option (and no options without it); its
-    real inductor compile is tests/test_custom_ops.py's freezing test."""
+    """``compile_freezing`` is inductor's ``freezing`` option (and no options without it); that
+    the weights really become constants is the next test's, with inductor."""
     import twins_rt.deploy.engine as engine_mod
 
     seen = {}
@@ -277,6 +303,61 @@ def test_compile_freezing_reaches_inductor_options(monkeypatch, freezing):
     off = _profile(compile=False)
     assert _apply(off, "compile_freezing", True).compile is True
     assert _apply(_profile(compile=True, compile_freezing=True), "compile", False).compile_freezing is False
+
+
+class _Tiny(torch.nn.Module):
+    """An engine-shaped model (``(target, source, iters=) -> dict``) that inductor compiles in
+    seconds: what the compile settings do, without the TwInS model's minutes of compile."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv = torch.nn.Conv2d(6, 4, 3, padding=1)
+
+    def forward(self, target, source, iters=2):
+        return {"y": self.conv(torch.cat([target, source], 1)) * iters}
+
+
+@pytest.mark.parametrize("freezing", [False, True])
+def test_compile_freezing_folds_the_weights_into_the_compiled_graph(freezing):
+    """Real inductor: with ``compile_freezing`` the weights are constants of the compiled
+    graph, so changing one after the first call leaves the output as it was; without it the
+    output follows the weight (the control: this test can fail). The ``freezing`` option
+    alone did not freeze (dynamo lifts parameters as constants only under inductor's global
+    flag), which the test before this one could not see."""
+    torch._dynamo.reset()
+    prof = _profile(compile=True, compile_freezing=freezing)
+    eng = InferenceEngine(prof, model=_Tiny().eval())
+    t, s = eng.example_inputs()
+    first = eng(t, s)["y"].clone()
+    with torch.no_grad():
+        eng.model.conv.weight.mul_(2.0)
+    changed = (eng(t, s)["y"] - first).abs().max().item()
+    assert (changed == 0.0) if freezing else (changed > 1e-3), changed
+    import torch._inductor.config as inductor_config
+
+    assert inductor_config.freezing is False  # the engine's setting ends with its call
+    torch._dynamo.reset()
+
+
+def test_a_hit_recompile_limit_is_an_error_not_a_silent_eager_run(monkeypatch):
+    """dynamo counts compiled versions per function across every engine of a process; past
+    the limit it would run the model eagerly under a row labelled compiled. The engine makes
+    that an error that names the profile (the eager backend: no inductor time)."""
+    import twins_rt.deploy.engine as engine_mod
+
+    real = torch.compile
+    monkeypatch.setattr(engine_mod.torch, "compile", lambda m, **kw: real(m, backend="eager", dynamic=False))
+    monkeypatch.setattr(engine_mod, "RECOMPILE_LIMIT", 2)
+    torch._dynamo.reset()
+    # three engines, three sizes: three versions of the one forward's code
+    engines = [InferenceEngine(_profile(name=f"p{i}", compile=True, size=(64 + 32 * i, 64)), model=_Tiny().eval())
+               for i in range(3)]
+    for eng in engines[:2]:
+        eng(*eng.example_inputs())
+    with pytest.raises(engine_mod.RecompileLimitError, match="profile 'p2'.*2 compiled versions"):
+        engines[2](*engines[2].example_inputs())
+    torch._dynamo.reset()
+    engines[2](*engines[2].example_inputs())  # after a reset the same engine compiles again
 
 
 @pytest.mark.parametrize("case", ["fused", "volume-channels-last", "flow-instance"])

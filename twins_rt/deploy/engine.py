@@ -22,8 +22,17 @@ and runs ``model(target, source, iters)`` the way the profile asks:
   calls only (entered with the other contexts, restored after), CUDA only.
 - ``compile``: ``torch.compile`` of the forward (``mode="max-autotune-no-cudagraphs"`` is
   not used: compile time must stay short; the default mode), static shapes (``dynamic=False``):
-  one compile per input shape. ``compile_freezing`` adds inductor's ``freezing`` option
-  (weights folded into the graph as constants; inference only).
+  one compile per input shape. ``compile_freezing`` turns on inductor's freezing (weights
+  folded into the graph as constants; inference only). Decision: the engine sets
+  ``torch._inductor.config.freezing`` around its own calls (:func:`_compile_config`), as
+  well as passing the option: dynamo lifts parameters as constants only when that global
+  flag is on when it traces (the first call), and ``options={"freezing": True}`` alone
+  left them graph inputs (measured on torch 2.14: a weight changed after the first call
+  changed the compiled output). Around its calls the engine also raises dynamo's
+  recompile limit to :data:`RECOMPILE_LIMIT` and makes hitting it an error: dynamo counts
+  compiled entries per function, not per model, so a process's engines (``tune``'s trials,
+  a profile run's shapes) add up, and past the default 8 it would run the function eagerly
+  without a word, under a row labelled compiled.
 - ``cuda_graph``: the whole forward, refinement loop included, captured once per input
   shape into a CUDA graph with static input buffers; a call copies the inputs in and
   replays. Warp kernels launch on torch's current stream, so they are captured with the
@@ -161,8 +170,18 @@ class InferenceEngine:
                               iters=self.profile.iters)
 
     def _forward(self, target: torch.Tensor, source: torch.Tensor) -> dict:
-        with self._context():
-            return self._model_call(target, source, iters=self.profile.iters)
+        if not self.profile.compile:
+            with self._context():
+                return self._model_call(target, source, iters=self.profile.iters)
+        try:
+            with self._context(), _compile_config(freezing=self.profile.compile_freezing):
+                return self._model_call(target, source, iters=self.profile.iters)
+        except _limit_hit_types() as e:
+            raise RecompileLimitError(
+                f"profile {self.profile.name!r}: a compiled function of this process reached "
+                f"{RECOMPILE_LIMIT} compiled versions (every engine's shapes, precisions and options "
+                f"count); run fewer compiled configurations per process, or call "
+                f"twins_rt.deploy.engine.reset_compiled() between them") from e
 
     def _prepare(self, images: torch.Tensor, name: str) -> torch.Tensor:
         if not isinstance(images, torch.Tensor) or images.dim() != 4 or images.shape[1] != 3:
@@ -204,6 +223,46 @@ class InferenceEngine:
         g = torch.Generator().manual_seed(seed)
         shape = (self.profile.batch, 3, self.profile.height, self.profile.width)
         return torch.rand(shape, generator=g).to(self.device), torch.rand(shape, generator=g).to(self.device)
+
+
+#: compiled entries one function (the forward, or a region) may hold across every engine of a
+#: process before the engine's call fails (see the module docstring; dynamo's default is 8)
+RECOMPILE_LIMIT = 64
+
+
+def reset_compiled() -> None:
+    """Forget every compiled function of this process (``torch._dynamo.reset()``). ``tune``
+    and ``profile`` call it when they are done with a compiled engine, so their trials and
+    rows do not add up to :data:`RECOMPILE_LIMIT`, and each compiled row's first call is a
+    compile. An engine still in use recompiles at its next call."""
+    torch._dynamo.reset()
+
+
+class RecompileLimitError(RuntimeError):
+    """A compiled engine's function reached :data:`RECOMPILE_LIMIT` compiled entries; dynamo
+    would have run it eagerly from here on."""
+
+
+def _limit_hit_types() -> tuple[type, ...]:
+    """dynamo's exception for a hit recompile limit (its name has changed across releases)."""
+    import torch._dynamo.exc as dexc
+
+    found = (getattr(dexc, n, None) for n in ("FailOnRecompileLimitHit", "FailOnCacheLimitHit"))
+    return tuple(t for t in found if isinstance(t, type))
+
+
+def _compile_config(*, freezing: bool) -> contextlib.ExitStack:
+    """The compiler settings of a compiled engine's calls, restored after: dynamo's
+    recompile limit at :data:`RECOMPILE_LIMIT` with a hard failure past it, and inductor's
+    global ``freezing`` flag when ``freezing`` (it must be on when dynamo traces)."""
+    import torch._dynamo.config as dynamo_config
+    import torch._inductor.config as inductor_config
+
+    stack = contextlib.ExitStack()
+    stack.enter_context(dynamo_config.patch(recompile_limit=RECOMPILE_LIMIT, fail_on_recompile_limit_hit=True))
+    if freezing:
+        stack.enter_context(inductor_config.patch(freezing=True))
+    return stack
 
 
 @contextlib.contextmanager

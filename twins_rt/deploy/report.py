@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 
 from twins_rt._files import write_atomic, write_text_atomic
-from twins_rt.deploy.engine import InferenceEngine
+from twins_rt.deploy.engine import InferenceEngine, reset_compiled
 from twins_rt.deploy.profile import DeployProfile
 from twins_rt.deploy.timing import measure_latency, peak_memory_mb
 
@@ -108,6 +108,8 @@ def measure_profile(profile: DeployProfile, *, role: str = "profile", device: st
                                p99_ms=float("nan"), fps=float("nan"), peak_memory_mb=None, runs=0,
                                error=f"{type(exc).__name__}: {str(exc).splitlines()[0][:300]}")
     finally:
+        if profile.compile:  # this row's engine is done (see reset_compiled)
+            reset_compiled()
         if dev.type == "cuda":
             torch.cuda.empty_cache()
     return result

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import torch
 
-from twins_rt.deploy.engine import InferenceEngine, build_model, load_weights
+from twins_rt.deploy.engine import InferenceEngine, build_model, load_weights, reset_compiled
 from twins_rt.deploy.profile import NEEDS_COMPILE, DeployProfile
 from twins_rt.deploy.report import reference_of
 from twins_rt.deploy.timing import measure_latency
@@ -189,6 +189,8 @@ def tune(profile: DeployProfile, *, device: str | None = None, weights: str | Pa
         except (RuntimeError, ValueError, torch.cuda.OutOfMemoryError) as exc:
             trial.error = f"{type(exc).__name__}: {str(exc).splitlines()[0][:300]}"
         finally:
+            if p.compile:  # the trial's engine is done: its compiled versions must not count against the next
+                reset_compiled()
             if dev.type == "cuda":
                 torch.cuda.empty_cache()
         return trial
