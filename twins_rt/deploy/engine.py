@@ -259,7 +259,11 @@ def _compile_config(*, freezing: bool) -> contextlib.ExitStack:
     import torch._inductor.config as inductor_config
 
     stack = contextlib.ExitStack()
-    stack.enter_context(dynamo_config.patch(recompile_limit=RECOMPILE_LIMIT, fail_on_recompile_limit_hit=True))
+    # the names since torch 2.6; the old ones before (the device machine runs another release)
+    limit = "recompile_limit" if hasattr(dynamo_config, "recompile_limit") else "cache_size_limit"
+    fail = "fail_on_recompile_limit_hit" if hasattr(dynamo_config, "fail_on_recompile_limit_hit") \
+        else "fail_on_cache_limit_hit"
+    stack.enter_context(dynamo_config.patch({limit: RECOMPILE_LIMIT, fail: True}))
     if freezing:
         stack.enter_context(inductor_config.patch(freezing=True))
     return stack
