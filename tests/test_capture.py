@@ -62,10 +62,15 @@ def fake_cuda(monkeypatch):
     def set_sync_debug_mode(mode):
         rec.sync_mode = mode
 
-    @contextlib.contextmanager
-    def warp_capture(s):
-        rec.events.append(f"warp scope on {s.name}")
-        yield
+    def warp_capture(s):  # the call prepares Warp (must come before the capture), entering scopes it
+        rec.events.append(f"warp prepared for {s.name} on {rec.current}")
+
+        @contextlib.contextmanager
+        def scope():
+            rec.events.append(f"warp scope on {s.name}")
+            yield
+
+        return scope()
 
     monkeypatch.setattr(torch.cuda, "Stream", Stream)
     monkeypatch.setattr(torch.cuda, "current_stream", lambda device=None: caller)
@@ -92,6 +97,7 @@ def test_warmup_then_checked_pass_then_capture_in_order(fake_cuda):
         "call on side sync=0", "call on side sync=0",
         "call on side sync=error",
         "caller waits side",
+        "warp prepared for side on caller",  # Warp's init and stream view: never inside the capture
         "capture begin on side mode=thread_local", "warp scope on side",
         "call on capture:side sync=0",
         "capture end",

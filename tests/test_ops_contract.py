@@ -288,3 +288,20 @@ def test_pairwise_linear_torch_path_chunks_rows_without_autograd(monkeypatch):
     w2 = weight.clone().requires_grad_()
     (g2,) = torch.autograd.grad(real(preds, w2, bias).sum(), [w2])
     torch.testing.assert_close(g, g2)
+
+
+def test_a_volume_past_warps_32_bit_offsets_is_a_reason_for_warp():
+    """Warp's kernels index with 32-bit byte offsets: a flow volume of 2**29 float32 entries
+    (2 GiB, under the old entry-count limit of 2**31) is a reason for Warp, so auto selection
+    takes the next backend and never launches a GEMM that would wrap around; float16 halves
+    the bytes and fits."""
+    pytest.importorskip("warp")
+    warp = ops.BACKENDS["warp"]
+    cpu = torch.device("cpu")
+    shape = (1, 8, 128, 128)  # flow: HW = 16384 -> 2**28 entries, 1 GiB float32
+    assert warp.not_supported_reasons("corr_volume", cpu, torch.float32, mode="flow", shape=shape) == []
+    big = (2, 8, 128, 128)  # two images: 2**29 entries, 2 GiB float32
+    (reason,) = warp.not_supported_reasons("corr_volume", cpu, torch.float32, mode="flow", shape=big)
+    assert "2.0 GiB" in reason and "32-bit offsets" in reason
+    cuda = torch.device("cuda")  # where Warp takes float16 (only the reasons are asked: no device needed)
+    assert warp.not_supported_reasons("corr_volume", cuda, torch.float16, mode="flow", shape=big) == []

@@ -240,3 +240,31 @@ def test_tile_block_dim_comes_from_the_environment():
                          capture_output=True, text=True, timeout=120)
     want = "TWINS_RT_TILE_BLOCK_DIM must be '128' or '256', got '200'"
     assert bad.returncode == 0 and bad.stdout.count(want) == 2, (bad.stdout, bad.stderr[-2000:])
+
+
+def test_a_tensor_past_warps_32_bit_offsets_is_refused_by_name():
+    """Warp forms ``i * stride`` in 32-bit ints: a dimension spanning >= 2 GiB would wrap
+    and read or write elsewhere. ``arr`` refuses it (meta tensors: the shapes without the
+    memory); a size-1 dimension's stride is never used and does not count."""
+    big = torch.empty((2, 2**29), device="meta")  # dim 0 spans 2**29 * 4 bytes = 2 GiB
+    assert "dimension 0" in rt.int32_offset_problem(big)
+    with pytest.raises(ValueError, match=r"dimension 0 of a \(2, 536870912\) float32 tensor.*backend='torch'"):
+        rt.arr(big)
+    assert rt.int32_offset_problem(torch.empty((1, 2**29), device="meta")) is None
+    assert rt.int32_offset_problem(torch.empty((2, 2**29 - 1), device="meta")) is None
+    assert "dimension 1" in rt.int32_offset_problem(torch.empty((3, 2**27), dtype=torch.float64,
+                                                                device="meta").t())
+
+
+def test_warp_stream_views_are_per_device_and_made_once(monkeypatch):
+    """Every CUDA device's default stream has the handle 0: the cache of Warp stream views
+    is keyed by (device, handle), so cuda:1's launches never go to cuda:0's stream (traced
+    with fake torch streams; a Warp stream belongs to one device)."""
+    from types import SimpleNamespace
+
+    made = []
+    monkeypatch.setattr(rt.wp, "stream_from_torch", lambda ts: made.append(ts) or ("warp", ts.device.index, ts.cuda_stream))
+    monkeypatch.setattr(rt, "_STREAMS", {})
+    s0, s1 = (SimpleNamespace(device=torch.device("cuda", i), cuda_stream=0) for i in (0, 1))
+    assert rt.warp_stream(s0) == ("warp", 0, 0) and rt.warp_stream(s1) == ("warp", 1, 0)
+    assert rt.warp_stream(s0) == ("warp", 0, 0) and len(made) == 2  # cached: no second view of one stream

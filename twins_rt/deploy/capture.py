@@ -41,11 +41,18 @@ CAPTURE_MODE = "thread_local"
 
 
 def warp_capture(stream: torch.cuda.Stream):
-    """Warp's external-capture scope on ``stream`` when the Warp backend is usable, else nothing."""
+    """Warp's external-capture scope on ``stream`` when the Warp backend is usable, else nothing.
+
+    Call it BEFORE ``torch.cuda.graph`` begins (then enter the returned scope inside it):
+    the call initialises Warp and makes its view of ``stream``, and Warp's first
+    initialisation creates streams and memory pools, which a capture does not allow (a
+    captured call that never used Warp, a torch-only profile, would otherwise initialise
+    it there)."""
     if ops.BACKENDS["warp"].unavailable_reason() is not None:
         return contextlib.nullcontext()
     from twins_rt.ops import _warp_runtime
 
+    _warp_runtime.prepare_capture(stream)
     return _warp_runtime.external_capture(stream, mode=CAPTURE_MODE)
 
 
@@ -99,8 +106,9 @@ def capture_graph(fn: Callable[[], Any], *, device: torch.device | str | None = 
                 torch.cuda.set_sync_debug_mode(previous)
     caller.wait_stream(stream)
     graph = torch.cuda.CUDAGraph()
+    warp_scope = warp_capture(stream)  # before the capture begins (see warp_capture)
     try:
-        with torch.cuda.graph(graph, stream=stream, capture_error_mode=CAPTURE_MODE), warp_capture(stream):
+        with torch.cuda.graph(graph, stream=stream, capture_error_mode=CAPTURE_MODE), warp_scope:
             output = fn()
     except RuntimeError as exc:
         raise RuntimeError(f"{what}: CUDA-graph capture failed ({type(exc).__name__}: {exc}); "

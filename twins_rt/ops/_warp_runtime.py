@@ -127,17 +127,26 @@ def kernels(name: str) -> ModuleType:
 _OPTIONS_SET: set[str] = set()
 # (Warp module name, CUDA ordinal) pairs whose kernel-bundle lookup has been done.
 _BUNDLE_CHECKED: set[tuple[str, int]] = set()
+_BUNDLE_LOCK = threading.Lock()
 
 
 def _bundle_load(kernel: wp.Kernel, device: Any) -> None:
-    """Once per module and CUDA device: load the module from a matching kernel bundle."""
+    """Once per module and CUDA device: load the module from a matching kernel bundle.
+    Marked done only after the load, under a lock: a second thread (autograd's backward
+    thread) arriving meanwhile waits instead of launching, which would JIT-compile the
+    module beside the bundle load."""
     key = (kernel.module.name, device.ordinal)
     if key in _BUNDLE_CHECKED:
         return
-    _BUNDLE_CHECKED.add(key)
     from twins_rt.ops import _aot
 
-    _aot.load_from_bundle(kernel.module, device)
+    with _BUNDLE_LOCK:
+        if key in _BUNDLE_CHECKED:
+            return
+        try:
+            _aot.load_from_bundle(kernel.module, device)
+        finally:  # a failed lookup is not retried at every launch (load_from_bundle logs why)
+            _BUNDLE_CHECKED.add(key)
 
 
 def wp_dtype(dtype: torch.dtype) -> Any:
@@ -185,28 +194,73 @@ def _array_t() -> type:
     return type(wp.from_torch(torch.empty(0)).__ctype__())
 
 
+#: Warp's array descriptor holds 32-bit shapes and byte strides, and its kernels form each
+#: index term ``i * stride`` in 32-bit ``int`` arithmetic (``native/array.h``: ``byte_offset``)
+INT32_LIMIT = 2**31
+
+
+def int32_offset_problem(t: torch.Tensor) -> str | None:
+    """Why a Warp kernel cannot index ``t`` (a dimension whose last index times its byte
+    stride reaches 2**31: the offset would wrap and read or write elsewhere), else ``None``.
+    Dimensions of size 1 are never indexed past 0 and do not count."""
+    size = t.element_size()
+    for d, (n, st) in enumerate(zip(t.shape, t.stride())):
+        if n > 1 and (n - 1) * st * size >= INT32_LIMIT:
+            return (f"dimension {d} of a {tuple(t.shape)} {str(t.dtype).removeprefix('torch.')} tensor spans "
+                    f"{(n - 1) * st * size / 2**30:.1f} GiB; Warp indexes arrays with 32-bit byte offsets "
+                    f"(< 2 GiB per dimension)")
+    return None
+
+
 def arr(t: torch.Tensor) -> TensorArg:
-    """Launch argument: a zero-copy Warp view of the tensor, detached (strides kept)."""
+    """Launch argument: a zero-copy Warp view of the tensor, detached (strides kept).
+    Raises ``ValueError`` for a tensor Warp's 32-bit offsets cannot index
+    (:func:`int32_offset_problem`) instead of letting a kernel wrap around."""
+    problem = int32_offset_problem(t)
+    if problem is not None:
+        raise ValueError(f"{problem}; use backend='torch' at this size")
     return TensorArg(t.detach(), wp_dtype(t.dtype))
 
 
-_STREAMS: dict[int, wp.Stream] = {}
+# (CUDA ordinal, raw stream handle) -> Warp stream. The ordinal is part of the key: every
+# device's default stream has the handle 0, and a Warp stream belongs to one device.
+_STREAMS: dict[tuple[int, int], wp.Stream] = {}
+_STREAMS_LOCK = threading.Lock()
 
 
-def _stream(device: torch.device) -> wp.Stream | None:
-    """The Warp view of torch's current stream on ``device``, cached per stream handle.
+def warp_stream(ts: torch.cuda.Stream) -> wp.Stream:
+    """The Warp view of the torch stream ``ts``, made once per (device, stream).
 
     Cached because ``wp.stream_from_torch`` registers a new Warp stream object each call
     and unregisters it when collected: per-launch churn that has no business inside a
-    CUDA-graph capture.
+    CUDA-graph capture. Made under a lock: two wrappers of one stream (two threads' first
+    launches) would leave Warp's registration to whichever is collected first.
     """
+    key = (ts.device.index, ts.cuda_stream)
+    ws = _STREAMS.get(key)
+    if ws is None:
+        with _STREAMS_LOCK:
+            ws = _STREAMS.get(key)
+            if ws is None:
+                ws = _STREAMS[key] = wp.stream_from_torch(ts)
+    return ws
+
+
+def _stream(device: torch.device) -> wp.Stream | None:
+    """The Warp view of torch's current stream on ``device`` (``None`` on the CPU)."""
     if device.type != "cuda":
         return None
-    ts = torch.cuda.current_stream(device)
-    ws = _STREAMS.get(ts.cuda_stream)
-    if ws is None:
-        ws = _STREAMS[ts.cuda_stream] = wp.stream_from_torch(ts)
-    return ws
+    return warp_stream(torch.cuda.current_stream(device))
+
+
+def prepare_capture(torch_stream: torch.cuda.Stream) -> None:
+    """What :func:`external_capture` needs made before ``torch.cuda.graph`` starts capturing:
+    Warp initialised (``wp.init`` creates streams and memory pools, which a capture forbids)
+    and the Warp view of ``torch_stream``. Raises ``RuntimeError`` when Warp does not initialise."""
+    reason = _init()
+    if reason is not None:
+        raise RuntimeError(reason)
+    warp_stream(torch_stream)
 
 
 _CAPTURE_MODES = {"global": 0, "thread_local": 1, "relaxed": 2}  # cudaStreamCaptureMode
@@ -225,12 +279,8 @@ def external_capture(torch_stream: torch.cuda.Stream, mode: str = "thread_local"
     """
     if mode not in _CAPTURE_MODES:
         raise ValueError(f"mode must be one of {sorted(_CAPTURE_MODES)}, got {mode!r}")
-    reason = _init()
-    if reason is not None:
-        raise RuntimeError(reason)
-    ws = _STREAMS.get(torch_stream.cuda_stream)
-    if ws is None:
-        ws = _STREAMS[torch_stream.cuda_stream] = wp.stream_from_torch(torch_stream)
+    prepare_capture(torch_stream)  # a no-op when done before the capture began, as it should be
+    ws = warp_stream(torch_stream)
     wp.capture_begin(stream=ws, force_module_load=False, external=True,
                      capture_mode=wp.CaptureMode(_CAPTURE_MODES[mode]))
     try:

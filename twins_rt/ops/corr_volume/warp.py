@@ -68,9 +68,16 @@ def backward(grad: torch.Tensor, f1: torch.Tensor, f2: torch.Tensor, *, needs_gr
 
 
 def unsupported(*, device: torch.device, dtype: torch.dtype, mode: str, shape: tuple[int, ...]) -> list[str]:
-    """Grid limits: Warp launch dimensions are int32."""
+    """Warp's 32-bit indexing: launch dimensions are int32, and each index term ``i * stride``
+    is formed in 32-bit bytes (``_warp_runtime.int32_offset_problem``), so the volume views
+    the GEMMs write (stereo ``(B, H, W, W)``, flow ``(B, 1, HW, HW)``) must span < 2 GiB in
+    every dimension. Decision: checked on the whole volume's bytes (a bound on every
+    dimension's span), so auto selection takes torch before any launch would be refused."""
     b, c, h, w = shape
     rows = w if mode == "stereo" else h * w
-    if rows * rows * (b * h if mode == "stereo" else b) >= 2**31:
-        return [f"the volume of {shape} has >= 2**31 entries (int32 indexing); use corr_lookup_fused"]
+    entries = rows * rows * (b * h if mode == "stereo" else b)
+    nbytes = entries * torch.empty((), dtype=dtype).element_size()
+    if entries >= rt.INT32_LIMIT or nbytes >= rt.INT32_LIMIT:
+        return [f"the volume of {shape} is {nbytes / 2**30:.1f} GiB, past Warp's 32-bit offsets (< 2 GiB); "
+                f"use corr_lookup_fused"]
     return []
