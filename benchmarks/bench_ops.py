@@ -190,9 +190,30 @@ def _leaf(*shape, dtype=torch.float32, scale=1.0):
     return _leaf_on(*shape, dtype=dtype, scale=scale)
 
 
+class RowSink(list):
+    """The run's rows; every row added rewrites the tables (``write_tables``), so a run cut
+    short inside a group (the device scripts' time limits) keeps every row it finished."""
+
+    def __init__(self, meta: dict, out: Path):
+        super().__init__()
+        self.meta, self.out = meta, out
+
+    def append(self, row: Row) -> None:
+        super().append(row)
+        write_tables(self, self.meta, self.out)
+
+    def extend(self, rows) -> None:
+        super().extend(rows)
+        write_tables(self, self.meta, self.out)
+
+    def __iadd__(self, rows):
+        self.extend(rows)
+        return self
+
+
 # ----------------------------------------------------------------------------- groups
-def bench_corr(limits, *, runs, backends, quick) -> list[Row]:
-    rows = []
+def bench_corr(limits, *, runs, backends, quick, rows: list[Row] | None = None) -> list[Row]:
+    rows = [] if rows is None else rows  # main's RowSink: the tables are rewritten after every row
     shapes = [("stereo", "640x320", 80, 160, c) for c in ((96,) if quick else (96, 128, 192))]
     shapes += [("stereo", "KITTI1248x384", 96, 312, 96), ("flow", "640x320/s8", 40, 80, 96),
                ("flow", "640x320/s4", 80, 160, 96)]
@@ -263,8 +284,8 @@ def _bench_volume(limits, *, h, w, c, dtype, flops, runs, backends) -> list[Row]
     return rows
 
 
-def bench_attention(limits, *, runs, backends, quick) -> list[Row]:
-    rows = []
+def bench_attention(limits, *, runs, backends, quick, rows: list[Row] | None = None) -> list[Row]:
+    rows = [] if rows is None else rows  # main's RowSink: the tables are rewritten after every row
     grid = [(12800, 96), (12800, 192), (3200, 192), (3200, 384), (800, 384), (800, 768)]
     if quick:
         grid = grid[:1]
@@ -289,8 +310,8 @@ def bench_attention(limits, *, runs, backends, quick) -> list[Row]:
     return rows
 
 
-def bench_pairwise(limits, *, runs, backends, quick) -> list[Row]:
-    rows = []
+def bench_pairwise(limits, *, runs, backends, quick, rows: list[Row] | None = None) -> list[Row]:
+    rows = [] if rows is None else rows  # main's RowSink: the tables are rewritten after every row
     h, w, o = 320, 640, 64
     # K22 also in float16 (issue 10: >= 5x the reference in float16), not with --quick
     for k, dtype in [(k, torch.float32) for k in ((22,) if quick else (8, 22, 32))] + \
@@ -470,16 +491,15 @@ def main(argv: list[str] | None = None) -> int:
         dev = clrt.select_device("cuda")
         meta["opencl_device"] = f"{dev.name.strip()} ({dev.platform.name.strip()})"
     print(json.dumps(meta))
-    rows: list[Row] = []
+    rows = RowSink(meta, a.out)
     benches = {"corr": bench_corr, "attention": bench_attention, "pairwise": bench_pairwise}
     groups = a.groups.split(",")
     bad = [g for g in groups if g not in benches]
     if bad:
         raise SystemExit(f"--groups: expected names from {sorted(benches)}, got {bad}")
     for g in groups:
-        rows += benches[g](limits, runs=a.runs, backends=backends, quick=a.quick)
+        benches[g](limits, runs=a.runs, backends=backends, quick=a.quick, rows=rows)  # tables written per row
         print(to_markdown([r for r in rows if r.group.startswith(g[:4])], meta).split("\n", 6)[-1][:6000])
-        write_tables(rows, meta, a.out)  # after every group: a run cut short keeps the groups it finished
     plot(rows, a.out / "ops.png", meta["device"])
     print(to_markdown(rows, meta))
     return 0

@@ -9,7 +9,8 @@ cap() { local want=$1 left=$((end - SECONDS - 5)); [ "$left" -lt 20 ] && { echo 
 step() {  # sets $last_rc (0 for a step skipped for budget)
   local t rc; last_rc=0; t=$(cap "$@") || return 0; shift
   echo "== [$(date +%T)] $* (limit ${t}s)" | tee -a "$work/steps.log"
-  timeout "$t" "$@" 2>&1 | tee -a "$work/steps.log"; rc=${PIPESTATUS[0]}
+  # -k: a tool that defers SIGTERM (compute-sanitizer, ncu) is killed 15 s past its limit
+  timeout -k 15 "$t" "$@" 2>&1 | tee -a "$work/steps.log"; rc=${PIPESTATUS[0]}
   echo "== rc=$rc [$(date +%T)]" | tee -a "$work/steps.log"; last_rc=$rc; pack
 }
 
@@ -94,8 +95,10 @@ finish() {
   if [ -n "${bg:-}" ]; then wait "$bg"; tail -20 "$work/train.log"; fi
   pack
   # this run's compile cache for the next lease ($OUT/compile-cache.tar.xz, when it packs small enough)
-  if [ -d "$TORCHINDUCTOR_CACHE_DIR" ]; then
-    bash "$(dirname "${BASH_SOURCE[0]}")/compile_cache.sh" save "$out/compile-cache.tar.xz" 2>&1 | tee -a "$work/steps.log"
+  # packing is time-boxed to what is left of BUDGET (skipped under 20 s): the results are already packed
+  local pack_s
+  if [ -d "$TORCHINDUCTOR_CACHE_DIR" ] && pack_s=$(cap 180 compile-cache save); then
+    PACK_S=$pack_s bash "$(dirname "${BASH_SOURCE[0]}")/compile_cache.sh" save "$out/compile-cache.tar.xz" 2>&1 | tee -a "$work/steps.log"
     pack
   fi
   ls -R "$work" | head -60

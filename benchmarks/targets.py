@@ -104,10 +104,13 @@ def op_targets(ops: Ops, backend: str = "warp") -> list[Target]:
     t.append(Target(10, "fused stereo lookup peak memory / reference", "<= 0.25", ops.mem_ratio(STEREO, backend), src))
     speedups(FLOW, "fused flow lookup (stride 4) speed-up", ">= 4")
     t.append(Target(10, "fused flow lookup peak memory / reference", "<= 0.05", ops.mem_ratio(FLOW, backend), src))
-    t.append(Target(10, "corr_volume float32 time / torch.matmul", "<= 1.5",
-                    ops.ratio(VOLUME, (backend, "fwd"), ("torch.matmul", "fwd")), src))
-    t.append(Target(10, "corr_volume float16 rate / cuBLAS float16", ">= 0.5",
-                    ops.ratio(VOLUME16, ("torch.matmul", "fwd"), (backend, "fwd")), src))
+    # corr_volume is a ~40 us op: eager times are mostly launch overhead on the host, so the
+    # graph-replay ratio (kernels alone) stands beside the eager one
+    for field, how in (("fwd", "eager"), ("fwd_graph", "graph replay")):
+        t.append(Target(10, f"corr_volume float32 time / torch.matmul, {how}", "<= 1.5",
+                        ops.ratio(VOLUME, (backend, field), ("torch.matmul", field)), src))
+        t.append(Target(10, f"corr_volume float16 rate / cuBLAS float16, {how}", ">= 0.5",
+                        ops.ratio(VOLUME16, ("torch.matmul", field), (backend, field)), src))
     speedups(ATTENTION, "linear_attention N12800 C96 speed-up", ">= 2", bwd_goal=">= 2")
     t.append(Target(10, "linear_attention share of copy bandwidth", ">= 0.3",
                     ops.value(ATTENTION, backend, "fraction_of_limit"), src))

@@ -147,8 +147,8 @@ def test_float16_cases_build_float16_inputs_and_use_the_float16_limit(bench, mon
 
 
 def test_tables_are_written_whole_after_each_group(bench, tmp_path):
-    """``write_tables`` (called after every op group): a bench_ops run cut short keeps the
-    groups it finished; no half-written file is left."""
+    """``write_tables`` (called after every row, by ``RowSink``): a bench_ops run cut short
+    keeps the rows it finished; no half-written file is left."""
     import json
 
     rows = [bench.Row("corr_volume", "c1", "reference", fwd=_lat(1.0))]
@@ -159,3 +159,27 @@ def test_tables_are_written_whole_after_each_group(bench, tmp_path):
     assert [r["group"] for r in data["rows"]] == ["corr_volume", "linear_attention"]
     assert "| linear_attention | c2 | warp |" in (tmp_path / "o" / "ops.md").read_text()
     assert not list((tmp_path / "o").glob("*.part"))
+
+
+def test_a_group_cut_part_way_keeps_every_row_it_finished(bench, monkeypatch, tmp_path):
+    """main's ``RowSink`` rewrites the tables after every row, so a step cut inside a group (the
+    third measurement raises here, as a timeout's SIGINT would) leaves the first two on disk."""
+    import json
+
+    monkeypatch.setattr(bench, "_leaf", lambda *shape, **kw: bench._leaf_on(*shape, device="cpu", **kw))
+    done = []
+
+    def fake_measure(row, make, *, backward, runs):
+        if len(done) == 2:
+            raise KeyboardInterrupt
+        done.append(row.variant)
+        row.fwd = _lat(1.0)
+        return row
+
+    monkeypatch.setattr(bench, "measure", fake_measure)
+    sink = bench.RowSink({"device": "t", "torch": "-", "limits": {}}, tmp_path / "o")
+    limits = {"matmul_fp32_TFLOPs": 50.0, "matmul_fp16_TFLOPs": 800.0, "copy_GBps": 3000.0}
+    with pytest.raises(KeyboardInterrupt):
+        bench.bench_attention(limits, runs=1, backends=["warp", "opencl"], quick=True, rows=sink)
+    data = json.loads((tmp_path / "o" / "ops.json").read_text())
+    assert [r["variant"] for r in data["rows"]] == done == ["reference", "warp"]

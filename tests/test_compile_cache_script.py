@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import subprocess
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,3 +76,28 @@ def test_finish_saves_the_cache_beside_the_results(tmp_path):
     assert res.returncode == 0, res.stderr
     assert (out / "compile-cache.tar.xz").is_file() and (out / "results.tar.gz").is_file()
     assert "compile_cache.sh: saved" in (out / "r" / "steps.log").read_text()
+
+
+def test_finish_skips_the_cache_save_when_the_budget_is_spent(tmp_path):
+    """The save is time-boxed to what is left of BUDGET: with none left, finish packs the
+    results and saves no cache (a lease ending mid-save would lose the call's tail)."""
+    cache, out = tmp_path / "cache", tmp_path / "out"
+    _fake_cache(cache)
+    script = (f'. "{ROOT}/benchmarks/gpu_lib.sh"; nvidia-smi() {{ echo card; }}; setup "{out}"; '
+              f'step 10 true; finish')
+    env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(cache), "BUDGET": "10"}
+    res = subprocess.run(["bash", "-c", script], env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert (out / "results.tar.gz").is_file() and not (out / "compile-cache.tar.xz").exists()
+    assert "skipped (budget): 180 compile-cache save" in res.stderr
+
+
+def test_a_step_that_ignores_sigterm_is_killed_past_its_limit(tmp_path):
+    """``timeout -k``: a tool that traps SIGTERM (compute-sanitizer and ncu defer it) is killed
+    15 s after its limit instead of running on into the next steps' budget."""
+    out = tmp_path / "out"
+    script = (f'. "{ROOT}/benchmarks/gpu_lib.sh"; nvidia-smi() {{ echo card; }}; setup "{out}"; '
+              "step 1 bash -c 'trap \"\" TERM; sleep 60'; echo \"rc=$last_rc\"")
+    t0 = time.monotonic()
+    res = subprocess.run(["bash", "-c", script], capture_output=True, text=True, timeout=120)
+    assert time.monotonic() - t0 < 45 and "rc=137" in res.stdout, (res.stdout, res.stderr)

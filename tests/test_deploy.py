@@ -565,3 +565,29 @@ def test_compile_time_script(tmp_path, monkeypatch, capsys):
     with pytest.raises(SystemExit):
         ct.main([str(toml), "--scopes", "all"])
     assert "--scopes: expected names from" in capsys.readouterr().err
+
+
+def test_profile_peak_memory_window_holds_the_first_call(monkeypatch):
+    """A CUDA graph allocates its buffers at capture (the first call) and a replay allocates
+    nothing, so ``measure_profile``'s peak window opens before the first call and closes after
+    the timed runs (traced with a fake engine; on the CPU the peak itself is None)."""
+    import twins_rt.deploy.report as report_mod
+
+    events = []
+
+    class Engine:
+        def __init__(self, profile, **kw):
+            self.model = torch.nn.Linear(2, 2)
+
+        def example_inputs(self):
+            return torch.zeros(1), torch.zeros(1)
+
+        def __call__(self, t, s):
+            events.append("call")
+
+    monkeypatch.setattr(report_mod, "InferenceEngine", Engine)
+    monkeypatch.setattr(report_mod, "reset_peak", lambda dev: events.append("reset"))
+    monkeypatch.setattr(report_mod, "read_peak_mb", lambda dev: events.append("read") or 123.0)
+    row = report_mod.measure_profile(_profile(), device="cpu", warmup=1, runs=2, max_seconds=0.0)
+    assert events[:2] == ["reset", "call"] and events[-1] == "read" and events.count("call") >= 4, events
+    assert row.peak_memory_mb == 123.0 and not row.error

@@ -30,8 +30,8 @@ def _profile(name, backbone, batch, fps, role="profile", error="", size=(640, 32
 def test_targets_read_every_result_kind(tmp_path):
     s = ("corr_lookup_fused", "stereo-640x320-C96-L3-r4")
     rows = [_row(*s, "reference", 1.0, 3.0, graph=0.8, peak=20.0), _row(*s, "warp", 0.2, 1.0, graph=0.1, peak=4.0),
-            _row("corr_volume", "stereo-640x320-C96", "torch.matmul", 0.04),
-            _row("corr_volume", "stereo-640x320-C96", "warp", 0.25),
+            _row("corr_volume", "stereo-640x320-C96", "torch.matmul", 0.04, graph=0.03),
+            _row("corr_volume", "stereo-640x320-C96", "warp", 0.25, graph=0.036),
             _row("linear_attention", "N12800-C96", "reference", 0.2, error=""),
             _row("linear_attention", "N12800-C96", "warp", 0.1, fraction=0.31, error="RuntimeError: x"),
             _row("corr_volume", "stereo-640x320-C96-fp16", "torch.matmul", 0.02),
@@ -59,9 +59,11 @@ def test_targets_read_every_result_kind(tmp_path):
     assert "| 3 | met |" in line["fused stereo lookup speed-up fwd+bwd, eager"]
     assert "| 0.2 | met |" in line["fused stereo lookup peak memory / reference"]
     assert "| 0.4 | met |" in line["fused stereo lookup backward / reference backward"]  # (1.0-0.2)/(3.0-1.0)
-    assert "| 6.25 | missed (24% of the target) |" in line["corr_volume float32 time / torch.matmul"]
+    assert "| 6.25 | missed (24% of the target) |" in line["corr_volume float32 time / torch.matmul, eager"]
+    assert "| 1.2 | met |" in line["corr_volume float32 time / torch.matmul, graph replay"]  # 0.036/0.03
     assert "not measured" in line["linear_attention N12800 C96 speed-up fwd, eager"]  # the Warp row failed
-    assert "| 0.4 | missed (80% of the target) |" in line["corr_volume float16 rate / cuBLAS float16"]  # 0.02/0.05
+    assert "| 0.4 | missed (80% of the target) |" in line["corr_volume float16 rate / cuBLAS float16, eager"]  # 0.02/0.05
+    assert "not measured" in line["corr_volume float16 rate / cuBLAS float16, graph replay"]  # no graph rows
     assert "| 6 | met |" in line["pairwise_sqdiff_linear K22 float16 speed-up fwd, eager"]
     # a backward timed below zero (fwd+bwd under fwd: noise) is not a measurement
     assert targets.Ops([_row("g", "c", "warp", 0.3, 0.2)], "-").ms(("g", "c"), "warp", "bwd") is None

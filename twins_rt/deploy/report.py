@@ -21,7 +21,7 @@ import torch
 from twins_rt._files import write_atomic, write_text_atomic
 from twins_rt.deploy.engine import InferenceEngine, reset_compiled
 from twins_rt.deploy.profile import DeployProfile
-from twins_rt.deploy.timing import measure_latency, peak_memory_mb
+from twins_rt.deploy.timing import measure_latency, read_peak_mb, reset_peak
 
 
 @dataclass
@@ -49,6 +49,11 @@ class ProfileResult:
     p90_ms: float
     p99_ms: float
     fps: float
+    #: peak CUDA memory allocated through torch over the first call (warm-up passes, compile,
+    #: CUDA-graph capture) and the timed runs, MB (None on the CPU). Decision: the first call
+    #: is inside the window because a CUDA graph allocates its buffers at capture, in a private
+    #: pool that stays reserved, so replays alone allocate nothing (until session 10 the window
+    #: held one replay only, and graph rows showed little more than the weights)
     peak_memory_mb: float | None
     runs: int
     paper_params_m: float | None = None
@@ -93,13 +98,14 @@ def measure_profile(profile: DeployProfile, *, role: str = "profile", device: st
         engine = InferenceEngine(profile, device=dev, model_overrides=model_overrides)
         params = sum(p.numel() for p in engine.model.parameters()) / 1e6
         t, s = engine.example_inputs()
+        reset_peak(dev)  # the window holds the first call: a CUDA graph's buffers are allocated at capture
         t0 = time.perf_counter()
         engine(t, s)
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
         first = time.perf_counter() - t0
         lat = measure_latency(lambda: engine(t, s), device=dev, warmup=warmup, runs=runs, max_seconds=max_seconds)
-        peak = peak_memory_mb(lambda: engine(t, s), device=dev)
+        peak = read_peak_mb(dev)
         result = ProfileResult(**common, params_m=params, median_ms=lat.median_ms, p90_ms=lat.p90_ms,
                                p99_ms=lat.p99_ms, fps=lat.fps(profile.batch), peak_memory_mb=peak, runs=lat.runs,
                                first_call_s=first)

@@ -66,12 +66,16 @@ def measure_latency(fn: Callable[[], object], *, device: torch.device, warmup: i
                    statistics.fmean(s), len(s))
 
 
-def peak_memory_mb(fn: Callable[[], object], *, device: torch.device) -> float | None:
-    """Peak CUDA memory allocated through torch during ``fn()`` (MB); ``None`` on the CPU."""
+def reset_peak(device: torch.device) -> None:
+    """Start a peak-memory window (CUDA; nothing on the CPU): see :func:`read_peak_mb`."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+        torch.cuda.reset_peak_memory_stats(device)
+
+
+def read_peak_mb(device: torch.device) -> float | None:
+    """Peak CUDA memory allocated through torch since :func:`reset_peak` (MB); ``None`` on the CPU."""
     if device.type != "cuda":
         return None
-    torch.cuda.synchronize(device)
-    torch.cuda.reset_peak_memory_stats(device)
-    fn()
     torch.cuda.synchronize(device)
     return torch.cuda.max_memory_allocated(device) / 2**20
