@@ -268,3 +268,31 @@ def test_warp_stream_views_are_per_device_and_made_once(monkeypatch):
     s0, s1 = (SimpleNamespace(device=torch.device("cuda", i), cuda_stream=0) for i in (0, 1))
     assert rt.warp_stream(s0) == ("warp", 0, 0) and rt.warp_stream(s1) == ("warp", 1, 0)
     assert rt.warp_stream(s0) == ("warp", 0, 0) and len(made) == 2  # cached: no second view of one stream
+
+
+def test_a_bundle_lookup_is_marked_done_only_after_its_load(monkeypatch):
+    """A second thread reaching a module while its bundle loads must not skip the lookup and
+    launch (Warp would JIT-compile the module meanwhile): the module is marked done after the
+    load, and a failed load is not retried at every launch (fakes: no GPU needed)."""
+    from types import SimpleNamespace
+
+    from twins_rt.ops import _aot
+
+    seen = []
+
+    def load(module, device):
+        seen.append((module.name, device.ordinal) in rt._BUNDLE_CHECKED)
+        if module.name == "bad":
+            raise RuntimeError("no bundle")
+
+    monkeypatch.setattr(_aot, "load_from_bundle", load)
+    monkeypatch.setattr(rt, "_BUNDLE_CHECKED", set())
+    kernel, dev = SimpleNamespace(module=SimpleNamespace(name="m")), SimpleNamespace(ordinal=1)
+    rt._bundle_load(kernel, dev)
+    rt._bundle_load(kernel, dev)
+    assert seen == [False] and ("m", 1) in rt._BUNDLE_CHECKED  # not yet marked while loading; loaded once
+    bad = SimpleNamespace(module=SimpleNamespace(name="bad"))
+    with pytest.raises(RuntimeError, match="no bundle"):
+        rt._bundle_load(bad, dev)
+    rt._bundle_load(bad, dev)  # not retried
+    assert seen == [False, False]
