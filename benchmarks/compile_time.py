@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -51,6 +50,7 @@ def child(profile_path: str, scope: str, overrides: dict, runs: int) -> int:
     import torch._dynamo
 
     from twins_rt.deploy import InferenceEngine, load_profile
+    from twins_rt.deploy.timing import measure_latency
 
     prof = load_profile(profile_path).replace(compile=True, compile_regions=scope == "regions", **overrides)
     engine = InferenceEngine(prof)
@@ -60,17 +60,13 @@ def child(profile_path: str, scope: str, overrides: dict, runs: int) -> int:
     out = engine(t, s, clone=True)
     sync()
     first = time.perf_counter() - t0
-    times = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        engine(t, s)
-        sync()
-        times.append(1e3 * (time.perf_counter() - t0))
+    steady = measure_latency(lambda: engine(t, s), device=engine.device, warmup=0, runs=runs,
+                             max_seconds=float("inf"))
     ref = engine.eager(t, s)
     diff = (out["geometry"][-1].float() - ref["geometry"][-1].float()).abs().max().item()
     result = dict(scope=scope, profile=prof.name, device=str(engine.device), size=list(prof.size), batch=prof.batch,
                   iters=prof.iters, precision=prof.precision, cuda_graph=prof.cuda_graph, first_call_s=first,
-                  steady_ms=statistics.median(times), graphs=torch._dynamo.utils.counters["stats"]["unique_graphs"],
+                  steady_ms=steady.median_ms, graphs=torch._dynamo.utils.counters["stats"]["unique_graphs"],
                   max_abs_diff=diff)
     print(RESULT + json.dumps(result), flush=True)
     return 0

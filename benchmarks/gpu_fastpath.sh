@@ -69,7 +69,7 @@ case "${PART:-1}" in
   s0)  # one short lease (~450-520 s of job): CUDA correctness of the kernels, the op tables (eager and
       # CUDA-graph), compiled Tiny FPS at batch 1 against fp32 eager
     step 80 python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
-    # (no --quick pass first: bench_ops writes its tables after every op group, so a cut run keeps them)
+    # (no --quick pass first: bench_ops writes its tables after every row, so a cut run keeps them)
     step 200 python3 benchmarks/bench_ops.py --runs 20 --backends warp --out "$work/ops"
     step 240 $P profiles/tiny-640x320-compile.toml --out "$work/profile-compile"
     step 150 $P profiles/tiny-640x320-compile-regions.toml --no-reference --out "$work/profile-compile-regions" ;;

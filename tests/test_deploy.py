@@ -31,6 +31,16 @@ def _profile(**kw) -> DeployProfile:
     return DeployProfile(**base)
 
 
+@pytest.fixture()
+def eager_compile(monkeypatch):
+    """The engine's ``torch.compile`` with dynamo's eager backend (static shapes): dynamo's
+    tracing, guards and recompile counting without inductor's compile time."""
+    import twins_rt.deploy.engine as engine_mod
+
+    real = torch.compile
+    monkeypatch.setattr(engine_mod.torch, "compile", lambda m, **kw: real(m, backend="eager", dynamic=False))
+
+
 def _engine(profile: DeployProfile, seed: int = 0) -> InferenceEngine:
     torch.manual_seed(seed)
     return InferenceEngine(profile, model=build_model(profile, **SMALL))
@@ -133,16 +143,13 @@ def test_tune_keeps_only_settings_within_tolerance(tmp_path):
     assert not any(t.accepted for t in strict.trials)  # nothing can meet a negative tolerance
 
 
-def test_tune_and_profile_forget_each_compiled_engine_they_are_done_with(monkeypatch):
+def test_tune_and_profile_forget_each_compiled_engine_they_are_done_with(monkeypatch, eager_compile):
     """A compiled trial's (or profile row's) compiled versions are dropped when it ends
     (``reset_compiled``), so a search's compiled trials never add up to the recompile limit;
     eager trials leave dynamo alone."""
-    import twins_rt.deploy.engine as engine_mod
     import twins_rt.deploy.report as report_mod
     import twins_rt.deploy.tune as tune_mod
 
-    real = torch.compile
-    monkeypatch.setattr(engine_mod.torch, "compile", lambda m, **kw: real(m, backend="eager", dynamic=False))
     resets = []
     monkeypatch.setattr(tune_mod, "reset_compiled", lambda: resets.append("tune"))
     monkeypatch.setattr(report_mod, "reset_compiled", lambda: resets.append("profile"))
@@ -339,14 +346,12 @@ def test_compile_freezing_folds_the_weights_into_the_compiled_graph(freezing):
     torch._dynamo.reset()
 
 
-def test_a_hit_recompile_limit_is_an_error_not_a_silent_eager_run(monkeypatch):
+def test_a_hit_recompile_limit_is_an_error_not_a_silent_eager_run(monkeypatch, eager_compile):
     """dynamo counts compiled versions per function across every engine of a process; past
     the limit it would run the model eagerly under a row labelled compiled. The engine makes
     that an error that names the profile (the eager backend: no inductor time)."""
     import twins_rt.deploy.engine as engine_mod
 
-    real = torch.compile
-    monkeypatch.setattr(engine_mod.torch, "compile", lambda m, **kw: real(m, backend="eager", dynamic=False))
     monkeypatch.setattr(engine_mod, "RECOMPILE_LIMIT", 2)
     torch._dynamo.reset()
     # three engines, three sizes: three versions of the one forward's code

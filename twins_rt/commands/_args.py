@@ -106,8 +106,6 @@ def backend_name(text: str) -> str:
     return text
 
 
-
-
 class CropAction(argparse.Action):
     """``--crop WxH`` -> ``(H, W)`` for :class:`TrainConfig` (whose ``crop`` is ``(H, W)``).
 

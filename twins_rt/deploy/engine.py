@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
 from pathlib import Path
 
 import torch
@@ -170,13 +171,12 @@ class InferenceEngine:
                               iters=self.profile.iters)
 
     def _forward(self, target: torch.Tensor, source: torch.Tensor) -> dict:
-        if not self.profile.compile:
-            with self._context():
-                return self._model_call(target, source, iters=self.profile.iters)
+        compiler = (_compile_config(freezing=self.profile.compile_freezing) if self.profile.compile
+                    else contextlib.nullcontext())
         try:
-            with self._context(), _compile_config(freezing=self.profile.compile_freezing):
+            with self._context(), compiler:
                 return self._model_call(target, source, iters=self.profile.iters)
-        except _limit_hit_types() as e:
+        except _limit_hit_types() as e:  # only a compiled call raises these
             raise RecompileLimitError(
                 f"profile {self.profile.name!r}: a compiled function of this process reached "
                 f"{RECOMPILE_LIMIT} compiled versions (every engine's shapes, precisions and options "
@@ -251,6 +251,18 @@ def _limit_hit_types() -> tuple[type, ...]:
     return tuple(t for t in found if isinstance(t, type))
 
 
+@functools.cache
+def _recompile_limit_names() -> tuple[str, str]:
+    """dynamo's names for the recompile limit and for failing at it, as the running torch has
+    them: those since torch 2.6, the old ones before (the device machine runs another release)."""
+    import torch._dynamo.config as dynamo_config
+
+    limit = "recompile_limit" if hasattr(dynamo_config, "recompile_limit") else "cache_size_limit"
+    fail = "fail_on_recompile_limit_hit" if hasattr(dynamo_config, "fail_on_recompile_limit_hit") \
+        else "fail_on_cache_limit_hit"
+    return limit, fail
+
+
 def _compile_config(*, freezing: bool) -> contextlib.ExitStack:
     """The compiler settings of a compiled engine's calls, restored after: dynamo's
     recompile limit at :data:`RECOMPILE_LIMIT` with a hard failure past it, and inductor's
@@ -259,10 +271,7 @@ def _compile_config(*, freezing: bool) -> contextlib.ExitStack:
     import torch._inductor.config as inductor_config
 
     stack = contextlib.ExitStack()
-    # the names since torch 2.6; the old ones before (the device machine runs another release)
-    limit = "recompile_limit" if hasattr(dynamo_config, "recompile_limit") else "cache_size_limit"
-    fail = "fail_on_recompile_limit_hit" if hasattr(dynamo_config, "fail_on_recompile_limit_hit") \
-        else "fail_on_cache_limit_hit"
+    limit, fail = _recompile_limit_names()
     stack.enter_context(dynamo_config.patch({limit: RECOMPILE_LIMIT, fail: True}))
     if freezing:
         stack.enter_context(inductor_config.patch(freezing=True))

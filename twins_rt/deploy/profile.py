@@ -45,9 +45,6 @@ from twins_rt.ops import BACKENDS, OPS
 BACKBONES = ("tiny", "small", "base", "large", "atto", "femto", "pico", "nano")
 PRECISIONS = ("fp32", "fp16", "bf16")
 
-
-
-
 #: keys that only mean something with ``compile = true`` (setting one without it is an error)
 NEEDS_COMPILE = ("compile_freezing", "compile_regions")
 

@@ -202,8 +202,12 @@ INT32_LIMIT = 2**31
 def int32_offset_problem(t: torch.Tensor) -> str | None:
     """Why a Warp kernel cannot index ``t`` (a dimension whose last index times its byte
     stride reaches 2**31: the offset would wrap and read or write elsewhere), else ``None``.
-    Dimensions of size 1 are never indexed past 0 and do not count."""
+    Dimensions of size 1 are never indexed past 0 and do not count. A launch runs this for
+    every argument, so the common case (contiguous and under 2 GiB in all: no dimension can
+    span more) is answered first, without the loop."""
     size = t.element_size()
+    if t.numel() * size < INT32_LIMIT and t.is_contiguous():
+        return None
     for d, (n, st) in enumerate(zip(t.shape, t.stride())):
         if n > 1 and (n - 1) * st * size >= INT32_LIMIT:
             return (f"dimension {d} of a {tuple(t.shape)} {str(t.dtype).removeprefix('torch.')} tensor spans "
@@ -253,14 +257,15 @@ def _stream(device: torch.device) -> wp.Stream | None:
     return warp_stream(torch.cuda.current_stream(device))
 
 
-def prepare_capture(torch_stream: torch.cuda.Stream) -> None:
+def prepare_capture(torch_stream: torch.cuda.Stream) -> wp.Stream:
     """What :func:`external_capture` needs made before ``torch.cuda.graph`` starts capturing:
     Warp initialised (``wp.init`` creates streams and memory pools, which a capture forbids)
-    and the Warp view of ``torch_stream``. Raises ``RuntimeError`` when Warp does not initialise."""
+    and the Warp view of ``torch_stream``, which it returns. Raises ``RuntimeError`` when
+    Warp does not initialise."""
     reason = _init()
     if reason is not None:
         raise RuntimeError(reason)
-    warp_stream(torch_stream)
+    return warp_stream(torch_stream)
 
 
 _CAPTURE_MODES = {"global": 0, "thread_local": 1, "relaxed": 2}  # cudaStreamCaptureMode
@@ -279,8 +284,7 @@ def external_capture(torch_stream: torch.cuda.Stream, mode: str = "thread_local"
     """
     if mode not in _CAPTURE_MODES:
         raise ValueError(f"mode must be one of {sorted(_CAPTURE_MODES)}, got {mode!r}")
-    prepare_capture(torch_stream)  # a no-op when done before the capture began, as it should be
-    ws = warp_stream(torch_stream)
+    ws = prepare_capture(torch_stream)  # a lookup when done before the capture began, as it should be
     wp.capture_begin(stream=ws, force_module_load=False, external=True,
                      capture_mode=wp.CaptureMode(_CAPTURE_MODES[mode]))
     try:
