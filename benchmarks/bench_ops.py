@@ -35,6 +35,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from twins_rt import ops  # noqa: E402
+from twins_rt.ops._cases import lookup_centres  # noqa: E402
 from twins_rt._files import write_text_atomic  # noqa: E402
 from twins_rt.deploy.timing import Latency as Timing  # noqa: E402
 from twins_rt.deploy.timing import measure_latency  # noqa: E402
@@ -77,6 +78,26 @@ def graph_time(fwd: Callable[[], object], *, runs: int, calls: int = 10) -> Timi
 
     with torch.no_grad():  # warm-up on the capture stream: modules loaded, launches recorded
         graph = capture_graph(calls_in_a_row, warmup=1, what=f"{calls} forwards").graph
+    t = cuda_time(graph.replay, runs=runs)
+    del graph
+    return Timing(median_ms=t.median_ms / calls, p10_ms=t.p10_ms / calls, p90_ms=t.p90_ms / calls,
+                  p99_ms=t.p99_ms / calls, mean_ms=t.mean_ms / calls, runs=t.runs)
+
+
+def graph_step_time(fwd: Callable[[], object], leaves: tuple[torch.Tensor, ...], grad: torch.Tensor, *,
+                    runs: int, calls: int = 10) -> Timing:
+    """Forward + backward time per call replayed from a CUDA graph of ``calls`` back-to-back
+    steps (``torch.autograd.grad`` of the forward against ``grad``, so no ``.grad`` is
+    accumulated): the backward's kernels without the host's launch work."""
+    from twins_rt.deploy.capture import capture_graph
+
+    def steps_in_a_row():
+        out = None
+        for _ in range(calls):
+            out = torch.autograd.grad(fwd(), leaves, grad)
+        return out
+
+    graph = capture_graph(steps_in_a_row, warmup=1, what=f"{calls} forward + backward steps").graph
     t = cuda_time(graph.replay, runs=runs)
     del graph
     return Timing(median_ms=t.median_ms / calls, p10_ms=t.p10_ms / calls, p90_ms=t.p90_ms / calls,
@@ -147,6 +168,11 @@ def measure(row: Row, make: Callable[[], tuple[Callable, tuple[torch.Tensor, ...
                 row.extra["fwd_graph"] = asdict(graph_time(fwd, runs=runs))
             except (RuntimeError, ValueError, ops.BackendError) as exc:  # keep the row; say why
                 row.extra["fwd_graph_error"] = _short(exc)
+            if backward and leaves:
+                try:
+                    row.extra["fwd_bwd_graph"] = asdict(graph_step_time(fwd, leaves, grad, runs=runs))
+                except (RuntimeError, ValueError, ops.BackendError) as exc:
+                    row.extra["fwd_bwd_graph_error"] = _short(exc)
     except (torch.cuda.OutOfMemoryError, RuntimeError, ValueError, ops.BackendError) as exc:
         row.error = _short(exc)
         torch.cuda.empty_cache()
@@ -226,7 +252,7 @@ def bench_corr(limits, *, runs, backends, quick, rows: list[Row] | None = None) 
 
         def make(variant, mode=mode, h=h, w=w, c=c, cdim=cdim):
             f1, f2 = _leaf(1, c, h, w), _leaf(1, c, h, w)
-            coords = torch.rand(1, cdim, h, w, device="cuda") * w
+            coords = lookup_centres(cdim, h, w, device="cuda")
             if variant == "reference":
                 fn = lambda: ops.REFERENCES["corr_lookup_fused"](f1, f2, coords, 3, 4, mode=mode)  # noqa: E731
             else:
@@ -406,18 +432,34 @@ def graph_table(rows: list[Row]) -> list[str]:
     lines = ["", "## CUDA-graph replay: kernel time without the host's launch work (median ms per forward)", "",
              "Each forward captured 10 times back to back in one CUDA graph (no grad), replayed; per-call time. "
              "Host share = 1 - graph / eager: the part of the eager time the GPU spent waiting for launches.", "",
-             "| op | case | variant | fwd graph ms | fwd eager ms | host share | graph speed-up vs reference graph |",
-             "|" + "---|" * 7]
+             "Forward + backward: 10 steps (forward, then `torch.autograd.grad` against a fixed output "
+             "gradient) captured and replayed the same way.", "",
+             "| op | case | variant | fwd graph ms | fwd eager ms | host share | graph speed-up vs reference graph "
+             "| fwd+bwd graph ms | fwd+bwd eager ms | fwd+bwd graph speed-up vs reference graph |",
+             "|" + "---|" * 10]
     for r in g_rows:
+        bwd_cells = _graph_cells(r, refs.get((r.group, r.case)), "fwd_bwd_graph", r.fwd_bwd)
         if "fwd_graph" not in r.extra:
-            lines.append(f"| {r.group} | {r.case} | {r.variant} | - | {_ms(r.fwd)} | - | {r.extra['fwd_graph_error']} |")
+            lines.append(f"| {r.group} | {r.case} | {r.variant} | - | {_ms(r.fwd)} | - | {r.extra['fwd_graph_error']} "
+                         f"| {bwd_cells} |")
             continue
         g = r.extra["fwd_graph"]["median_ms"]
         share = f"{100 * max(0.0, 1 - g / r.fwd.median_ms):.0f} %" if r.fwd else "-"
         ref = refs.get((r.group, r.case))
         speed = f"{ref.extra['fwd_graph']['median_ms'] / g:.2f}x" if ref and g > 0 else "-"
-        lines.append(f"| {r.group} | {r.case} | {r.variant} | {g:.3f} | {_ms(r.fwd)} | {share} | {speed} |")
+        lines.append(f"| {r.group} | {r.case} | {r.variant} | {g:.3f} | {_ms(r.fwd)} | {share} | {speed} | {bwd_cells} |")
     return lines
+
+
+def _graph_cells(row: Row, ref: Row | None, key: str, eager: Timing | None) -> str:
+    """Three table cells for one graph-replayed timing ``key``: graph ms, eager ms, speed-up over
+    the reference's graph replay (or the capture's error)."""
+    if key not in row.extra:
+        err = row.extra.get(f"{key}_error", "-")
+        return f"- | {_ms(eager)} | {err}"
+    g = row.extra[key]["median_ms"]
+    speed = f"{ref.extra[key]['median_ms'] / g:.2f}x" if ref is not None and key in ref.extra and g > 0 else "-"
+    return f"{g:.3f} | {_ms(eager)} | {speed}"
 
 
 def plot(rows: list[Row], path: Path, device: str) -> None:

@@ -111,6 +111,8 @@ case "${PART:-1}" in
       --backends warp --out "$work/ops-tile256"
     step 100 $P profiles/tiny-640x320.toml --out "$work/profile-tiny"
     step 330 $P profiles/tiny-640x320-compile.toml --no-reference --batch-sizes 8 --out "$work/profile-compile"
+    # the bar: the same model with every op on torch, compiled and CUDA-graphed, in the same job
+    step 330 $P profiles/tiny-640x320-compile-torch.toml --no-reference --batch-sizes 8 --out "$work/profile-compile-torch"
     # compiled regions (one refinement iteration compiled once): run time beside the whole-forward
     # compile above, and its shorter first call (steps.log times both steps)
     step 240 $P profiles/tiny-640x320-compile-regions.toml --no-reference --batch-sizes 8 --out "$work/profile-compile-regions"

@@ -29,6 +29,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from twins_rt import ops  # noqa: E402
+from twins_rt.ops._cases import lookup_centres  # noqa: E402
 
 
 def _leaf(*shape: int, device: torch.device, scale: float = 1.0) -> torch.Tensor:
@@ -47,7 +48,7 @@ def cases(device: torch.device) -> dict[str, Callable[[], None]]:
 
     def lookup(mode: str, h: int, w: int) -> Callable[[], None]:
         f1, f2 = _leaf(1, 96, h, w, device=device), _leaf(1, 96, h, w, device=device)
-        coords = torch.rand(1, 1 if mode == "stereo" else 2, h, w, device=device) * w
+        coords = lookup_centres(1 if mode == "stereo" else 2, h, w, device=device)
         return step(lambda: ops.corr_lookup_fused(f1, f2, coords, 3, 4, mode=mode, backend="warp"), f1, f2)
 
     f1, f2 = _leaf(1, 96, 80, 160, device=device), _leaf(1, 96, 80, 160, device=device)

@@ -37,6 +37,7 @@ from torch.profiler import ProfilerActivity, profile
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from twins_rt import ops  # noqa: E402
+from twins_rt.ops._cases import lookup_centres  # noqa: E402
 from twins_rt._files import write_text_atomic  # noqa: E402
 
 #: issue 10's bound on (op's forward peak) / (reference's forward peak), per op
@@ -82,7 +83,7 @@ def cases(*, small: bool) -> list[tuple[str, str, Callable[[str], tuple[Callable
         def make(variant, mode=mode, h=h, w=w, c=c):
             gen = torch.Generator().manual_seed(0)
             f1, f2 = _leaf(1, c, h, w, gen=gen), _leaf(1, c, h, w, gen=gen)
-            coords = torch.rand(1, 1 if mode == "stereo" else 2, h, w, generator=gen) * w
+            coords = lookup_centres(1 if mode == "stereo" else 2, h, w, generator=gen)
             if variant == "reference":
                 return (lambda: ops.REFERENCES["corr_lookup_fused"](f1, f2, coords, 3, 4, mode=mode)), (f1, f2)
             return (lambda: ops.corr_lookup_fused(f1, f2, coords, 3, 4, mode=mode, backend=variant)), (f1, f2)

@@ -74,11 +74,48 @@ def test_graph_table_gives_host_share_and_speed_up_over_the_reference_graph(benc
     md = bench.to_markdown(rows, {"device": "test", "torch": torch.__version__, "limits": {}})
     table = md.split("## CUDA-graph replay", 1)[1]
     lines = [ln for ln in table.splitlines() if ln.startswith("| corr_lookup_fused")]
-    assert lines[0] == "| corr_lookup_fused | c1 | reference | 0.800 | 1.000 (1.000-1.000) | 20 % | 1.00x |"
-    assert lines[1] == "| corr_lookup_fused | c1 | warp | 0.100 | 0.500 (0.500-0.500) | 80 % | 8.00x |"
-    assert lines[2].endswith("| - | RuntimeError: capture failed |")
+    assert lines[0].startswith("| corr_lookup_fused | c1 | reference | 0.800 | 1.000 (1.000-1.000) | 20 % | 1.00x |")
+    assert lines[1].startswith("| corr_lookup_fused | c1 | warp | 0.100 | 0.500 (0.500-0.500) | 80 % | 8.00x |")
+    assert "| - | RuntimeError: capture failed |" in lines[2]
     assert len(lines) == 3  # the host-staged OpenCL row has no graph time
     assert "## CUDA-graph replay" not in bench.to_markdown(rows[3:], {"device": "t", "torch": "", "limits": {}})
+
+
+def test_graph_table_gives_forward_backward_replay_beside_eager(bench):
+    from dataclasses import asdict
+
+    rows = [bench.Row("linear_attention", "c1", "reference", fwd=_lat(1.0), fwd_bwd=_lat(3.0),
+                      extra={"fwd_graph": asdict(_lat(0.8)), "fwd_bwd_graph": asdict(_lat(2.0))}),
+            bench.Row("linear_attention", "c1", "warp", fwd=_lat(0.5), fwd_bwd=_lat(2.5),
+                      extra={"fwd_graph": asdict(_lat(0.4)), "fwd_bwd_graph": asdict(_lat(0.5))}),
+            bench.Row("linear_attention", "c1", "torch", fwd=_lat(1.0), fwd_bwd=_lat(3.0),
+                      extra={"fwd_graph": asdict(_lat(0.8)), "fwd_bwd_graph_error": "RuntimeError: no"})]
+    md = bench.to_markdown(rows, {"device": "test", "torch": torch.__version__, "limits": {}})
+    lines = [ln for ln in md.split("## CUDA-graph replay", 1)[1].splitlines() if ln.startswith("| linear_attention")]
+    assert lines[0].endswith("| 2.000 | 3.000 (3.000-3.000) | 1.00x |")
+    assert lines[1].endswith("| 0.500 | 2.500 (2.500-2.500) | 4.00x |")  # 2.0 / 0.5
+    assert lines[2].endswith("| - | 3.000 (3.000-3.000) | RuntimeError: no |")
+
+
+@pytest.mark.parametrize("script", ["bench_ops", "op_memory", "ncu_ops"])
+def test_benchmark_lookup_centres_cover_the_image_as_the_models_do(script):
+    """Every lookup benchmark draws its centres from ``lookup_centres``, whose range per axis is the
+    model's pixel grid (x over the width, y over the height), not x's range for both."""
+    from twins_rt.models.geometry import IterativeRefinement
+    from twins_rt.ops._cases import lookup_centres
+
+    src = (ROOT / "benchmarks" / f"{script}.py").read_text()
+    assert "lookup_centres(" in src
+    assert "torch.rand(1, 1 if mode" not in src and "torch.rand(1, cdim" not in src
+    h, w = 40, 96
+    grid = IterativeRefinement._grid(type("R", (), {"mode": "flow"})(), torch.zeros(1, 2, h, w))
+    c = lookup_centres(2, h, w, generator=torch.Generator().manual_seed(0))
+    for axis in (0, 1):
+        lo, hi = grid[:, axis].min().item(), grid[:, axis].max().item() + 1
+        assert lo <= c[:, axis].min().item() and c[:, axis].max().item() < hi
+        assert abs(c[:, axis].mean().item() - (lo + hi) / 2) < 0.05 * (hi - lo)
+    with pytest.raises(ValueError, match="cdim"):
+        lookup_centres(3, h, w)
 
 
 def test_ncu_summary_reads_the_details_csv(tmp_path):
