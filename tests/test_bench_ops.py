@@ -195,7 +195,7 @@ def test_tables_are_written_whole_after_each_group(bench, tmp_path):
     data = json.loads((tmp_path / "o" / "ops.json").read_text())
     assert [r["group"] for r in data["rows"]] == ["corr_volume", "linear_attention"]
     assert "| linear_attention | c2 | warp |" in (tmp_path / "o" / "ops.md").read_text()
-    assert not list((tmp_path / "o").glob("*.part"))
+    assert not list((tmp_path / "o").glob("*.part*"))
 
 
 def test_a_group_cut_part_way_keeps_every_row_it_finished(bench, monkeypatch, tmp_path):

@@ -243,7 +243,7 @@ def test_train_out_disk_full(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(checkpoint, "_raw_write", full)
     rc, lines = _run(["train", "--steps", "1", "--out", tmp_path / "full", *SCALE], capsys)
     _check(rc, lines, "train", "disk full", str(tmp_path / "full" / "checkpoint_last.pt"))
-    assert not (tmp_path / "full" / "checkpoint_last.pt.tmp").exists()
+    assert not list((tmp_path / "full").glob("*.tmp"))
 
 
 @pytest.mark.parametrize("key, needles", [

@@ -91,7 +91,7 @@ def test_ema_update():
 
 def test_checkpoint_atomic_and_safe(tmp_path):
     path = save_checkpoint(tmp_path / "c.pt", {"model": {"w": torch.ones(2)}, "step": 3})
-    assert path.exists() and not (tmp_path / "c.pt.tmp").exists()
+    assert path.exists() and not list(tmp_path.glob("*.tmp"))
     assert load_checkpoint(path)["step"] == 3
     torch.save({"model": {}, "evil": os.system}, tmp_path / "bad.pt")
     with pytest.raises(Exception):

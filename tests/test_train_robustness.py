@@ -194,7 +194,7 @@ def test_save_on_a_full_disk_cleans_up_and_says_disk_full(tmp_path, monkeypatch)
     with pytest.raises(OSError, match=rf"disk full: could not write checkpoint {path}") as info:
         save_checkpoint(path, {"model": {"w": torch.zeros(1000)}, "step": 2})
     assert info.value.errno == errno.ENOSPC
-    assert not (tmp_path / "c.pt.tmp").exists() and path.read_bytes() == good  # the old checkpoint is intact
+    assert not list(tmp_path.glob("*.tmp")) and path.read_bytes() == good  # the old checkpoint is intact
     synced = []
     monkeypatch.setattr(ckpt, "_raw_write", real_write)
     real_fsync = ckpt.os.fsync

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import re
+import secrets
 import stat
 from collections.abc import Callable
 from pathlib import Path
@@ -21,19 +22,39 @@ def _umask() -> int:
     return mask
 
 
+def temp_name(path: Path) -> Path:
+    """A temporary name beside ``path``, unique to this writer: ``<stem>.part-<pid>-<random><suffix>``
+    (the suffix kept, so writers that pick a format from it still can). Decision: two processes
+    writing the same file at once each write their own temporary file, so neither renames the
+    other's half-written one into place."""
+    return path.with_name(f"{path.stem}.part-{os.getpid()}-{secrets.token_hex(4)}{path.suffix}")
+
+
+def fsync_path(path: Path) -> None:
+    """Flush a file (or a folder's entries) to the disk."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def write_atomic(path: Path, write: Callable[[Path], None]) -> None:
-    """``write(tmp)`` to ``<stem>.part<suffix>`` beside ``path`` (the suffix kept, so writers
-    that pick a format from it still can), then rename it onto ``path``; the temporary file
-    is removed if ``write`` fails. The file gets the permissions a plain ``open(path, "w")``
-    would give it: an existing file's own, else ``0o666`` less the umask (some writers,
-    safetensors among them, create theirs ``0o600``, which left exported weights unreadable
-    to anyone else)."""
-    tmp = path.with_name(f"{path.stem}.part{path.suffix}")
+    """``write(tmp)`` to a temporary file beside ``path`` (:func:`temp_name`), fsynced, then
+    renamed onto ``path`` (and the folder fsynced); the temporary file is removed if anything
+    fails, so a reader never sees half a file and a failed write leaves none. The file gets the
+    permissions a plain ``open(path, "w")`` would give it: an existing file's own, else
+    ``0o666`` less the umask (some writers, safetensors among them, create theirs ``0o600``,
+    which left exported weights unreadable to anyone else)."""
+    path = Path(path)
+    tmp = temp_name(path)
     try:
         mode = stat.S_IMODE(path.stat().st_mode) if path.exists() else 0o666 & ~_umask()
         write(tmp)
         os.chmod(tmp, mode)
+        fsync_path(tmp)
         os.replace(tmp, path)
+        fsync_path(path.parent)
     finally:
         tmp.unlink(missing_ok=True)
 

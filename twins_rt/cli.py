@@ -87,6 +87,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"twins-rt {args.command}: error: {one_line(exc)}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C where a command does not handle it (train does: it keeps a checkpoint)
+        if args.verbose:
+            raise
+        print(f"twins-rt {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -92,6 +92,18 @@ def min_int(minimum: int):
     return _type
 
 
+_DEVICE = re.compile(r"^(cpu|cuda)(:\d+)?$")
+
+
+def device_flag(text: str) -> str:
+    """An argparse ``type=`` for ``--device``: ``cpu``, ``cuda`` or ``cuda:N`` (checked by the
+    parser, so a name torch does not know, or one no command runs on such as ``meta``, is one
+    line before anything is built; whether CUDA is there is the command's check)."""
+    if not isinstance(text, str) or not _DEVICE.match(text.strip()):
+        raise argparse.ArgumentTypeError(f"expected cpu, cuda or cuda:N, got {text!r}")
+    return text.strip()
+
+
 def backend_name(text: str) -> str:
     """An argparse ``type=`` for ``--backend``: a ``twins_rt.ops`` backend name, or ``auto``
     (each op chooses; kept as the string so that it overrides a backend a checkpoint or config
@@ -141,4 +153,4 @@ def add_batch_size(p: argparse.ArgumentParser, *, default: int | None, help: str
     p.add_argument("--batch", dest="batch_size", type=int, default=argparse.SUPPRESS, help=argparse.SUPPRESS)
 
 
-__all__ = ["parse_wxh", "wxh", "wxh_list", "int_list", "min_int", "backend_name", "CropAction", "add_batch_size"]
+__all__ = ["parse_wxh", "wxh", "wxh_list", "int_list", "min_int", "device_flag", "backend_name", "CropAction", "add_batch_size"]

@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from twins_rt.commands._args import MIN_ITERS, min_int
+from twins_rt.commands._args import MIN_ITERS, device_flag, min_int
 
 NAME = "demo"
 HELP = ("run the Middlebury motorcycle pair (from scikit-image) through infer at its own size and score it "
@@ -29,7 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--iters", type=min_int(MIN_ITERS), default=None, help="refinement iterations (default: the checkpoint's)")
     p.add_argument("--max-disp", type=float, default=None,
                    help="disparity colour range [0, MAX] px (default: the ground truth's maximum)")
-    p.add_argument("--device", default=None, help="e.g. cpu (default: the profile's)")
+    p.add_argument("--device", type=device_flag, default=None, help="e.g. cpu (default: the profile's)")
     p.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder (default: outputs/demo)")
 
 

@@ -21,6 +21,7 @@ import json
 import logging
 import math
 
+from twins_rt.commands._args import device_flag
 from twins_rt.commands.train import add_data_arguments, add_model_arguments, data_overrides, merge, model_overrides
 from twins_rt.errors import ConfigError
 
@@ -31,7 +32,7 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", help="checkpoint written by `twins-rt train`, or a bare state dict "
+    p.add_argument("--weights", "--checkpoint", dest="checkpoint", help="checkpoint written by `twins-rt train`, or a bare state dict "
                    "(model.state_dict() saved with torch.save; the model settings then come from the flags), or a "
                    "`twins-rt export` .safetensors (default: none, a random model: a smoke test)")
     p.add_argument("--teacher", action="store_true", help="evaluate the checkpoint's EMA teacher (default: the student)")
@@ -40,7 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=1, metavar="N", help="images per forward")
     p.add_argument("--max-samples", type=int, help="evaluate the first N samples only (default: all)")
     p.add_argument("--alpha", type=float, default=0.5, help="alpha of the pseudo-label pictures")
-    p.add_argument("--device", help="cpu | cuda (default: cuda when available)")
+    p.add_argument("--device", type=device_flag, help="cpu | cuda (default: cuda when available)")
     p.add_argument("--amp", action="store_true", help="autocast on GPU (default: float32)")
     p.add_argument("--score-threshold", type=float, default=0.5,
                    help="instance pictures: draw instances scoring at least this (default: 0.5)")

@@ -1,8 +1,10 @@
-"""``twins-rt infer --target A --source B [--weights W] [--profile P]``: pairs at their own size, raw files + pictures.
+"""``twins-rt infer --left A --right B [--weights W] [--profile P]``: pairs at their own size, raw files + pictures.
 
-``--target`` / ``--source`` are files, folders (their images, sorted) or quoted globs,
-matched in sorted order; for a flow model ``--source`` may be left out, and consecutive
-frames of ``--target`` are the pairs. See :mod:`twins_rt.deploy.infer` for the outputs.
+``--left`` / ``--right`` (stereo; ``-l`` / ``-r``) are ``--target`` / ``--source`` (flow's names,
+also accepted for stereo): files, folders (their images, sorted) or globs, quoted or expanded
+by the shell into several paths, matched in sorted order; for a flow model ``--source`` may be
+left out, and consecutive frames of ``--target`` are the pairs. See
+:mod:`twins_rt.deploy.infer` for the outputs.
 """
 
 from __future__ import annotations
@@ -10,7 +12,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from twins_rt.commands._args import MIN_ITERS, min_int, wxh
+from twins_rt.commands._args import MIN_ITERS, device_flag, min_int, wxh
+from twins_rt.errors import ConfigError
 
 NAME = "infer"
 HELP = ("run image pairs (files, folders or globs) through a model at their own size; write disparity / flow "
@@ -18,11 +21,12 @@ HELP = ("run image pairs (files, folders or globs) through a model at their own 
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--target", required=True,
-                   help="left image(s) (stereo) or frame(s) t (flow): a file, a folder or a quoted glob")
-    p.add_argument("--source", default=None,
-                   help="right image(s) (stereo) or frame(s) t+1 (flow), matched to --target in sorted order; "
-                        "flow only: leave out to pair consecutive frames of --target (default: none)")
+    p.add_argument("--left", "-l", "--target", dest="target", nargs="+", required=True, metavar="PATH",
+                   help="the reference image(s): left (stereo; disparity is given for its pixels) or frame t (flow, "
+                        "where it is --target): files, folders or globs (several paths, or a glob the shell expanded)")
+    p.add_argument("--right", "-r", "--source", dest="source", nargs="+", default=None, metavar="PATH",
+                   help="the right image(s) (stereo) or frame(s) t+1 (flow: --source), matched to --left in sorted "
+                        "order; flow only: leave out to pair consecutive frames of --target (default: none)")
     p.add_argument("--weights", type=Path, default=None,
                    help="`twins-rt train` checkpoint, `twins-rt export` .safetensors (the model is built from the "
                         "config they store) or a bare state dict (must fit the profile); default: none, random init")
@@ -40,7 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="disparity colour range [0, MAX] px (default: each map's maximum, written on its colour bar)")
     p.add_argument("--score-threshold", type=float, default=0.5,
                    help="instance models: keep instances scoring at least this (default: 0.5)")
-    p.add_argument("--device", default=None, help="override the profile's device, e.g. cpu (default: the profile's)")
+    p.add_argument("--device", type=device_flag, default=None, help="override the profile's device, e.g. cpu (default: the profile's)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar (default: shown)")
     p.add_argument("--out", type=Path, default=Path("outputs/infer"), help="output folder (default: outputs/infer)")
 
@@ -50,7 +54,10 @@ def run(args: argparse.Namespace) -> int:
     from twins_rt.deploy import load_profile
     from twins_rt.deploy.infer import InferOptions, infer_pairs
 
+    if args.out.exists() and not args.out.is_dir():
+        raise ConfigError(f"--out {args.out}: exists and is not a folder; give a folder for the outputs")
     pairs = pair_paths(args.target, args.source, task="flow" if args.source is None else "stereo")
+    print(f"found {len(pairs)} pair(s)")
     options = InferOptions(iters=args.iters, size=args.size, max_disp=args.max_disp,
                            score_threshold=args.score_threshold, progress=args.progress, teacher=args.teacher)
     profile = load_profile(args.profile) if args.profile is not None else None

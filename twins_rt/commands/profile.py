@@ -17,7 +17,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from twins_rt.commands._args import MIN_ITERS, add_batch_size, backend_name, int_list, min_int, wxh, wxh_list
+from twins_rt.commands._args import MIN_ITERS, add_batch_size, backend_name, device_flag, int_list, min_int, wxh, wxh_list
 from twins_rt.errors import ConfigError
 
 NAME = "profile"
@@ -41,7 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--parsing", choices=("semantic", "instance"), default="semantic",
                    help="parsing task for --backbones")
     p.add_argument("--num-classes", type=int, default=19, help="parsing classes for --backbones")
-    p.add_argument("--device", default=None, help="cuda | cpu (default: each profile's; cuda if available)")
+    p.add_argument("--device", type=device_flag, default=None, help="cuda | cpu (default: each profile's; cuda if available)")
     p.add_argument("--batch-sizes", type=int_list("--batch-sizes"), default=(), metavar="N,N",
                    help="also run each profile at these comma-separated batch sizes (default: none)")
     p.add_argument("--batches", dest="batch_sizes", type=int_list("--batches"), default=argparse.SUPPRESS,

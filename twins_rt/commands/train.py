@@ -2,6 +2,12 @@
 
 Settings come from an optional TOML profile (``--config``) and the flags, which win. Multi-GPU:
 ``torchrun --nproc_per_node N -m twins_rt.cli train ...`` (one process per GPU, DDP).
+
+Resume (decision): ``--resume CKPT`` starts from the configuration stored in the checkpoint,
+not from the defaults: the architecture (backbone, geometry, parsing, classes, model options)
+is the checkpoint's, and a flag or ``--config`` value that disagrees with it is one error
+naming the flag and both values. Everything else (steps, lr, crop, data, intervals, workers,
+device, ...) may be given again and wins; ``--out`` defaults to the checkpoint's folder.
 """
 
 from __future__ import annotations
@@ -10,7 +16,7 @@ import argparse
 import json
 import logging
 
-from twins_rt.commands._args import MIN_ITERS, CropAction, backend_name, min_int
+from twins_rt.commands._args import MIN_ITERS, CropAction, backend_name, device_flag, min_int
 from twins_rt.errors import ConfigError
 
 NAME = "train"
@@ -165,7 +171,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, help=f"random seed ({_d('0')})")
     p.add_argument("--workers", type=int,
                    help=f"data-loader workers ({_d('auto: 0 on the CPU, min(8, cores - 1) on CUDA')})")
-    p.add_argument("--device", help="cpu | cuda (default: cuda when available)")
+    p.add_argument("--device", type=device_flag, help="cpu | cuda | cuda:N (default: cuda when available)")
     p.add_argument("--no-progress", dest="progress", action="store_false", default=None,
                    help="no progress bar (default: shown)")
     p.add_argument("--loss-opt", action="append", metavar="KEY=VALUE",
@@ -180,16 +186,22 @@ def build_config(args: argparse.Namespace):
 
     from twins_rt.train.config import TrainConfig
 
-    base = TrainConfig().to_dict()
+    saved = _resume_base(args.resume) if args.resume else None
+    base = TrainConfig().to_dict() if saved is None else saved
     # the scene size TrainConfig derives for its default synthetic data is not a setting: derived again below
     # for the final crop (and a real dataset given by a flag or profile must not inherit it)
-    base["data"]["options"].pop("size", None)
+    # (a resumed run's saved size is kept only where it was not the one derived from its crop)
+    if saved is None or list(base["data"]["options"].get("size") or []) == list(base.get("crop") or []):
+        base["data"]["options"].pop("size", None)
     if args.config:
         with open(args.config, "rb") as f:
             try:
                 profile = tomllib.load(f)
             except tomllib.TOMLDecodeError as exc:
                 raise ConfigError(f"--config {args.config}: not valid TOML: {exc}") from exc
+            except UnicodeDecodeError as exc:  # TOML is UTF-8: name the file and the byte
+                raise ConfigError(f"--config {args.config}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at "
+                                  f"offset {exc.start}); TOML files are UTF-8") from exc
         for key in ("model", "data"):
             if key in profile and not isinstance(profile[key], dict):
                 raise ConfigError(f"--config {args.config}: [{key}] must be a table, got {profile[key]!r}")
@@ -207,12 +219,51 @@ def build_config(args: argparse.Namespace):
     d = merge(base, over)
     if "geometry" in d["model"] and "task" not in over["data"] and args.config is None:
         d["data"]["task"] = d["model"]["geometry"]
+    if saved is not None:
+        _check_architecture(saved["model"], d["model"], args.resume)
     try:
         return TrainConfig.from_dict(d)
     except ConfigError as exc:
         if args.config:  # the field may come from the profile or a flag: name both sources
             raise ConfigError(f"{exc} (settings from --config {args.config} and the flags)") from exc
         raise
+
+
+#: model fields a resumed run takes from its checkpoint (a change would not fit the saved weights)
+ARCHITECTURE = {"backbone": "--backbone", "geometry": "--geometry", "parsing": "--parsing",
+                "num_classes": "--num-classes"}
+
+
+def _resume_base(path: str) -> dict:
+    """The TrainConfig dict a ``--resume`` run starts from: the checkpoint's own, with the run
+    folder defaulting to the checkpoint's and nothing of its start (``init``, ``overwrite``) kept."""
+    from pathlib import Path
+
+    from twins_rt.train.checkpoint import load_checkpoint
+
+    state = load_checkpoint(path, require_training=True)
+    cfg = state.get("config")
+    if not isinstance(cfg, dict) or not isinstance(cfg.get("model"), dict) or not isinstance(cfg.get("data"), dict):
+        raise ConfigError(f"--resume {path}: the checkpoint holds no training configuration (written by an "
+                          "older release?); start a new run with --init " f"{path} instead")
+    cfg = merge({}, cfg)  # a copy
+    cfg.update(resume=str(path), init=None, overwrite=False, out_dir=str(Path(path).parent))
+    return cfg
+
+
+def _check_architecture(saved: dict, wanted: dict, path: str) -> None:
+    """One error naming the flag when a resumed run's model differs from its checkpoint's."""
+    for key, flag in ARCHITECTURE.items():
+        if saved.get(key) != wanted.get(key):
+            raise ConfigError(f"{flag}: --resume {path} was trained with {key} = {saved.get(key)!r}, got "
+                              f"{wanted.get(key)!r}; resume takes the checkpoint's architecture (drop {flag}), "
+                              f"or start a new run from its weights with --init {path}")
+    old, new = saved.get("options") or {}, wanted.get("options") or {}
+    for key in sorted(set(old) | set(new)):
+        if old.get(key) != new.get(key):
+            raise ConfigError(f"--model-opt {key}: --resume {path} was trained with {key} = {old.get(key)!r}, got "
+                              f"{new.get(key)!r}; resume takes the checkpoint's architecture, or start a new run "
+                              f"from its weights with --init {path}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -225,6 +276,10 @@ def run(args: argparse.Namespace) -> int:
     log.info("done: %d steps, last %s", result.steps, {k: round(v, 4) for k, v in result.last.items() if isinstance(v, float)})
     if result.checkpoint is not None:
         log.info("checkpoint %s, log %s, curve %s", result.checkpoint, result.log, result.curve)
+    if result.interrupted is not None:  # the shell's convention: 128 + the signal's number
+        import signal
+
+        return 128 + int(signal.Signals[result.interrupted])
     return 0
 
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from twins_rt.commands._args import device_flag
+
 NAME = "tune"
 HELP = ("search precision, CUDA graph, fused lookup, per-op backends, channels-last (and compile) "
         "for PROFILE on this device; keep settings within tolerance of the fp32 eager model")
@@ -17,7 +19,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="model weights to tune with (recommended): a `twins-rt train` checkpoint or `twins-rt export` "
                         "file builds the model it stores (the profile gives the run-time knobs); a bare state dict "
                         "must fit the profile's architecture (default: random weights)")
-    p.add_argument("--device", default=None, help="override the profile's device (default: the profile's)")
+    p.add_argument("--device", type=device_flag, default=None, help="override the profile's device (default: the profile's)")
     p.add_argument("--geometry-mean-px", type=float, default=0.1,
                    help="tolerance: largest mean |disparity / flow difference| (px) to the fp32 eager model")
     p.add_argument("--geometry-max-px", type=float, default=2.0,

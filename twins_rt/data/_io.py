@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import re
 from pathlib import Path
 
@@ -11,6 +12,8 @@ import numpy as np
 import torch
 
 from twins_rt.errors import DataError, TwinsTypeError
+
+log = logging.getLogger(__name__)
 
 
 def require_dir(path: Path, what: str) -> Path:
@@ -55,10 +58,32 @@ def read_unchanged(path: Path, what: str, *, dtype: type | None = None, channels
     return img
 
 
+def exif_orientation(path: Path) -> int:
+    """The EXIF orientation tag of an image file (1 = stored upright; 1 when it has none or
+    the file has no EXIF block that Pillow can read)."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            return int(im.getexif().get(0x0112, 1) or 1)
+    except (OSError, UnidentifiedImageError, ValueError):
+        return 1
+
+
 def read_rgb(path: Path, what: str = "image") -> torch.Tensor:
-    """Read an 8-bit colour image (PNG or JPG) as float32 ``(3,H,W)`` RGB in [0, 1]."""
+    """Read an 8-bit colour image (PNG or JPG) as float32 ``(3,H,W)`` RGB in [0, 1].
+
+    Decision: images are read as stored (``IMREAD_IGNORE_ORIENTATION``). Stereo and flow pairs
+    are rectified / registered as stored, and rotating one image by its EXIF tag (OpenCV's
+    default) would break the geometry and swap the size reported in errors; a file whose EXIF
+    orientation is not upright gets one warning naming it."""
     require_file(path, what)
-    img = imread(path, cv2.IMREAD_COLOR)
+    img = imread(path, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    if img is not None and path.suffix.lower() in (".jpg", ".jpeg", ".tif", ".tiff", ".webp", ".png"):
+        tag = exif_orientation(path)
+        if tag != 1:
+            log.warning("%s: %s carries EXIF orientation %d; read as stored (not rotated): pairs must be "
+                        "rectified as stored", what, path, tag)
     if img is None:
         raise OSError(f"{what}: OpenCV could not decode {path} (not an image, or truncated)")
     img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)

@@ -45,6 +45,20 @@ from twins_rt.errors import DataError
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff", ".webp")
 
 
+def _unique_files(files: list[Path]) -> list[Path]:
+    """One path per real file, the first in sorted order (decision): ``**`` follows symbolic
+    links, so a link back to a parent folder matches the same image under every depth until
+    the path gets too long (41 copies of one pair were seen); a file linked twice is one pair."""
+    seen: set[Path] = set()
+    out = []
+    for f in files:
+        real = f.resolve()
+        if real not in seen:
+            seen.add(real)
+            out.append(f)
+    return out
+
+
 def expand_images(spec: str | Path, what: str) -> list[Path]:
     """A file, a folder (its images, sorted) or a glob pattern -> sorted image paths; error naming ``spec``."""
     text = str(spec)
@@ -57,7 +71,7 @@ def expand_images(spec: str | Path, what: str) -> list[Path]:
             raise FileNotFoundError(f"{what}: no images ({', '.join(IMAGE_EXTS)}) in folder {p}")
         return files
     if glob.has_magic(text):
-        files = sorted(Path(f) for f in glob.glob(text, recursive=True) if Path(f).is_file())
+        files = _unique_files(sorted(Path(f) for f in glob.glob(text, recursive=True) if Path(f).is_file()))
         if not files:
             raise FileNotFoundError(f"{what}: no file matches {text!r}")
         return files
@@ -75,21 +89,37 @@ def expand_files(spec: str | Path, what: str) -> list[Path]:
     return expand_images(spec, what)
 
 
-def pair_paths(target: str | Path, source: str | Path | None, *, task: str = "stereo") -> list[tuple[Path, Path]]:
-    """Pairs from two files / folders / globs matched in sorted order, or consecutive frames of one (flow)."""
-    left = expand_images(target, "target")
+def _expand_all(specs, what: str) -> list[Path]:
+    """One spec or several (a shell-expanded glob gives several files): their images in order,
+    each real file once."""
+    if isinstance(specs, (str, Path)):
+        return expand_images(specs, what)
+    return _unique_files([f for spec in specs for f in expand_images(spec, what)])
+
+
+def pair_paths(target, source, *, task: str = "stereo") -> list[tuple[Path, Path]]:
+    """Pairs from two files / folders / globs (or lists of them) matched in sorted order, or
+    consecutive frames of one (flow)."""
+    left = _expand_all(target, "target")
     if source is None:
         if task != "flow":
             raise ValueError("source: expected the right images (a file, folder or glob) for stereo, got none; "
                              "only flow pairs consecutive frames of one sequence")
         if len(left) < 2:
-            raise DataError(f"target {target}: consecutive-frame pairs need at least 2 frames, got {len(left)}")
+            raise DataError(f"target {_show(target)}: consecutive-frame pairs (flow) need at least 2 frames, got "
+                            f"{len(left)}; for stereo, give the right image(s) with --right / --source")
         return list(zip(left[:-1], left[1:]))
-    right = expand_images(source, "source")
+    right = _expand_all(source, "source")
     if len(left) != len(right):
-        raise DataError(f"target {target} gives {len(left)} image(s) but source {source} gives {len(right)}; "
-                        "pairs are matched in sorted order, so the counts must agree")
+        raise DataError(f"target {_show(target)} gives {len(left)} image(s) but source {_show(source)} gives "
+                        f"{len(right)}; pairs are matched in sorted order, so the counts must agree")
     return list(zip(left, right))
+
+
+def _show(specs) -> str:
+    if isinstance(specs, (str, Path)):
+        return str(specs)
+    return " ".join(map(str, specs)) if len(specs) <= 3 else f"{specs[0]} ... ({len(specs)} paths)"
 
 
 def _sample(name: str, dataset: str, target: torch.Tensor, source: torch.Tensor, key: str,

@@ -6,9 +6,9 @@ loads with ``torch.load(..., weights_only=True)``): ``model``, ``optimizer``, ``
 and CUDA generator states, numpy and Python ``random`` states), ``config`` (the TrainConfig
 as a dict), ``format`` (version) and ``checksum``.
 
-Writing: to ``<path>.tmp``, flushed and fsynced, then moved into place with ``os.replace``
+Writing: to ``<path>.<pid>-<random>.tmp`` (a name unique to the writer), flushed and fsynced, then moved into place with ``os.replace``
 (and the folder fsynced), so a crash never leaves a half-written file under the final name.
-A failed write (a full disk, a read-only folder) removes the ``.tmp`` and raises ``OSError``
+A failed write (a full disk, a read-only folder) removes the temporary file and raises ``OSError``
 naming the path ("disk full" for ENOSPC).
 
 ``checksum`` (format 2) is the SHA-256 of every other entry, walked in a canonical order
@@ -25,6 +25,7 @@ import errno
 import hashlib
 import logging
 import os
+import secrets
 import random
 from pathlib import Path
 
@@ -127,7 +128,7 @@ def save_checkpoint(path: str | Path, state: dict) -> Path:
     """Write ``state`` (plus ``format`` and ``checksum``) to ``path`` atomically (see the module docstring)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")  # unique per writer
     full = {"format": FORMAT, **state}
     full["checksum"] = state_checksum(full)
     done = False

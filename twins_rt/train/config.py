@@ -303,6 +303,9 @@ class TrainConfig:
         for name in ("geometry_weight", "uncertainty_weight", "parsing_weight"):
             real(name, 0.0, lo_open=False)
         need(isinstance(self.loss_options, dict), "loss_options", "a table of TwinsLoss arguments", self.loss_options)
+        from twins_rt.train.losses import check_loss_options  # imports torch: only once the types are right
+
+        check_loss_options(self.loss_options)
         text("out_dir")
         text("resume", optional=True)
         text("init", optional=True)
@@ -363,6 +366,9 @@ class TrainConfig:
                 d = tomllib.load(f)
             except tomllib.TOMLDecodeError as exc:
                 raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+            except UnicodeDecodeError as exc:
+                raise ConfigError(f"{path}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset "
+                                  f"{exc.start}); TOML files are UTF-8") from exc
         try:
             return cls.from_dict(d)
         except ConfigError as exc:

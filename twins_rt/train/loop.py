@@ -26,7 +26,7 @@ then both start as those weights. The student's uncertainty head is frozen
 (``requires_grad=False``, so neither the optimiser nor DDP sees it) and the NLL / KL terms are
 not computed, unless ``semi_uncertainty = True``: the reasons are in :mod:`twins_rt.train.config`.
 
-A step whose gradient norm is not finite is skipped (no optimiser or EMA update, logged);
+A step whose loss or gradient norm is not finite is skipped (no optimiser or EMA update, logged);
 the decision is the same on every rank because DDP all-reduces the gradients first. Non-finite
 predictions reach the loss (the Hungarian matcher matches on a finite stand-in), give a
 non-finite gradient and are skipped the same way. Each log record counts the interval's
@@ -37,6 +37,19 @@ this process started from: a resumed run's log has one value per process) and ``
 includes its start-up and, with ``compile``, the compile).
 
 Seeds: ``torch``, ``numpy`` and Python's ``random`` are seeded with ``config.seed``.
+
+One run per folder: the Trainer holds ``out_dir``'s run lock (:class:`twins_rt._runlock.RunLock`,
+rank 0 only) from its construction to the end of :meth:`Trainer.run`; a second run into the
+same folder is refused naming the holder's pid. Folders the Trainer created are removed again
+when its construction fails (a resume with nothing left to do leaves no new folder).
+
+Interruption (decision): the first SIGINT (Ctrl-C) or SIGTERM asks the loop to stop after the
+step in progress; the run then writes its log record and its checkpoint as at the end of a
+run, prints one line saying where the checkpoint is and how to resume, and
+:attr:`TrainResult.interrupted` names the signal. A second signal stops at once (the last
+checkpoint written stays intact: checkpoints are written atomically). Under DDP every process
+follows rank 0's decision, checked at log intervals like ``max_minutes``. Data-loader workers
+ignore SIGINT, so Ctrl-C in a terminal does not kill them under the main process.
 """
 
 from __future__ import annotations
@@ -48,6 +61,8 @@ import logging
 import math
 import os
 import random
+import signal
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,6 +72,8 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from twins_rt._files import make_dirs, remove_empty_dirs
+from twins_rt._runlock import RunLock
 from twins_rt._state import check_state_fits, load_state_checked
 from twins_rt.data.augment import WeakStrongViews, collate, train_transform
 from twins_rt.data.registry import build_dataset
@@ -154,6 +171,7 @@ class TrainResult:
     checkpoint: Path | None
     log: Path | None
     curve: Path | None
+    interrupted: str | None = None  # the signal that stopped the run early ("SIGINT", "SIGTERM"), else None
 
 
 def cached_imagenet_weights(backbone: str) -> Path | None:
@@ -241,7 +259,21 @@ class Trainer:
     def __init__(self, config: TrainConfig, *, model: nn.Module | None = None, objective: Objective | None = None) -> None:
         self.config = config
         config.check_semi_start()
-        check_out_dir(config)
+        self._stop: str | None = None  # the signal that asked the loop to stop
+        self._created, self._lock = check_out_dir(config)
+        try:
+            self._build(config, model=model, objective=objective)
+        except BaseException:
+            self.close()
+            remove_empty_dirs(self._created)
+            raise
+
+    def close(self) -> None:
+        """Release the run folder's lock (idempotent; :meth:`run` calls it when it ends)."""
+        if self._lock is not None:
+            self._lock.release()
+
+    def _build(self, config: TrainConfig, *, model: nn.Module | None, objective: Objective | None) -> None:
         if config.device is not None and config.device.startswith("cuda") and not torch.cuda.is_available():
             raise ConfigError(f"TrainConfig.device: {config.device!r} asks for CUDA, but torch sees no CUDA device "
                               "here; use --device cpu")
@@ -301,6 +333,9 @@ class Trainer:
         self.step = 0
         if config.resume is not None:
             self.load(config.resume)
+            if self.step >= config.steps:
+                raise ConfigError(f"TrainConfig.steps: --resume {config.resume} is at step {self.step} and steps = "
+                                  f"{config.steps}: nothing left to train; pass --steps with a larger number")
         if self.dist.world > 1:
             ids = [dev.index] if dev.type == "cuda" else None
             self.model = nn.parallel.DistributedDataParallel(model, device_ids=ids, find_unused_parameters=config.find_unused_parameters)
@@ -416,8 +451,11 @@ class Trainer:
         with phase("optimizer"):
             self.scaler.unscale_(self.optimizer)
             gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
-            finite = bool(torch.isfinite(gnorm))
-            if self.scaler.is_enabled() or finite:
+            # one host sync for both (decision): a non-finite loss with finite gradients (a loss
+            # term over an empty set) is skipped too, instead of logging null losses as steps
+            finite_loss, finite = (bool(v) for v in torch.stack(
+                [torch.isfinite(losses["loss"].detach()).all(), torch.isfinite(gnorm)]).tolist())
+            if finite_loss and (self.scaler.is_enabled() or finite):
                 self.scaler.step(self.optimizer)  # skips by itself on inf/nan when enabled
                 self.scaler.update()
                 self.scheduler.step()
@@ -426,8 +464,12 @@ class Trainer:
                     self.teacher.update(_unwrap(self.model), decay=momentum)
                     extra["ema_momentum"] = momentum
             else:
-                log.warning("step %d: non-finite gradient norm, step skipped", self.step + 1)
+                what = "loss" if not finite_loss else "gradient norm"
+                log.warning("step %d: non-finite %s, step skipped", self.step + 1, what)
                 self.optimizer.zero_grad(set_to_none=True)
+                if self.scaler.is_enabled():
+                    self.scaler.update()  # unscale_ ran: the scaler must close this step
+            finite = finite and finite_loss
         self.step += 1
         # every logged value in ONE device -> host copy (a float() per loss term was a sync
         # each, about 30 a step with deep supervision, in a step that is host-bound on the GPU)
@@ -445,12 +487,13 @@ class Trainer:
 
     # -- the loop ---------------------------------------------------------------------------------
     def _out_of_time(self, t0: float) -> bool:
-        """True once ``max_minutes`` is spent; every process gets rank 0's answer, checked at
-        log intervals when distributed (a broadcast per step would cost a sync per step)."""
+        """True once ``max_minutes`` is spent or a signal asked to stop; every process gets rank
+        0's answer, checked at log intervals when distributed (a broadcast per step would cost a
+        sync per step)."""
         budget = self.config.max_minutes
-        if budget is None:
-            return False
-        spent = time.perf_counter() - t0 >= 60.0 * budget
+        if budget is None and self.dist.world == 1:
+            return self._stop is not None
+        spent = self._stop is not None or (budget is not None and time.perf_counter() - t0 >= 60.0 * budget)
         if self.dist.world == 1:
             return spent
         if self.step % self.config.log_interval != 0:
@@ -459,6 +502,32 @@ class Trainer:
         dist.broadcast(flag, src=0)
         return bool(flag.item())
 
+    @contextlib.contextmanager
+    def _stop_on_signals(self):
+        """SIGINT / SIGTERM ask the loop to stop after the current step (see the module docstring);
+        a second one gets the handler that was there before. Only in the main thread (Python's rule)."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+        def ask(signum, frame):
+            name = signal.Signals(signum).name
+            for s, h in previous.items():
+                signal.signal(s, h)
+            self._stop = name
+            if self.dist.main:
+                print(f"twins-rt train: {name}: stopping after step {self.step + 1} to write a checkpoint "
+                      f"(send it again to stop at once, keeping the last checkpoint written)", flush=True)
+
+        for s in previous:
+            signal.signal(s, ask)
+        try:
+            yield
+        finally:
+            for s, h in previous.items():
+                signal.signal(s, h)
+
     def loader(self) -> torch.utils.data.DataLoader:
         """The batches of steps ``self.step .. config.steps - 1`` (see :class:`StepBatches`)."""
         cfg = self.config
@@ -466,11 +535,20 @@ class Trainer:
                               world=self.dist.world, crop=cfg.crop, mode=cfg.mode)
         return torch.utils.data.DataLoader(
             batches, batch_size=None, sampler=range(self.step, cfg.steps), num_workers=self.num_workers,
-            collate_fn=_identity, pin_memory=self.device.type == "cuda",
+            collate_fn=_identity, pin_memory=self.device.type == "cuda", worker_init_fn=_ignore_sigint,
             generator=torch.Generator(),  # a private generator: creating the iterator must not draw from the global RNG
         )
 
     def run(self) -> TrainResult:
+        """The loop from ``self.step`` to ``config.steps`` (or until ``max_minutes`` or a signal);
+        releases the run folder's lock when it ends."""
+        try:
+            with self._stop_on_signals():
+                return self._run()
+        finally:
+            self.close()
+
+    def _run(self) -> TrainResult:
         from tqdm import tqdm
 
         cfg = self.config
@@ -515,17 +593,25 @@ class Trainer:
             if cfg.keep_every and self.step % cfg.keep_every == 0:
                 self.save(self.out_dir / f"checkpoint_{self.step:07d}.pt")
             if out_of_time:
-                if main:
+                if main and self._stop is None:
                     bar.write(f"train: max_minutes={cfg.max_minutes:g} spent after step {self.step} of {cfg.steps}")
                 break
         bar.close()
         saved = self.save(ckpt_path)
         if main:
             plot_loss_curve(log_path, curve_path)
+            if self._stop is not None:
+                print(f"twins-rt train: stopped by {self._stop} at step {self.step} of {cfg.steps}; checkpoint "
+                      f"{ckpt_path}; resume with: twins-rt train --resume {ckpt_path}", flush=True)
         if self.dist.created:
             dist.destroy_process_group()
         return TrainResult(steps=self.step, last=last, checkpoint=saved, log=log_path if main else None,
-                           curve=curve_path if main else None)
+                           curve=curve_path if main else None, interrupted=self._stop)
+
+
+def _ignore_sigint(worker_id: int) -> None:
+    """Data-loader workers leave SIGINT to the main process (see the module docstring)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _finite_mean(values: list[float]) -> float:
@@ -557,9 +643,10 @@ def load_init(model: nn.Module, path: str | Path, *, init_from: str = "teacher")
 RUN_FILES = ("checkpoint_last.pt", "log.jsonl")
 
 
-def check_out_dir(config: TrainConfig) -> None:
+def check_out_dir(config: TrainConfig) -> tuple[list[Path], RunLock | None]:
     """Refuse an ``out_dir`` that holds a run unless resuming or ``overwrite``; refuse one that
-    cannot be written (a file in the way, a read-only folder), naming it."""
+    cannot be written (a file in the way, a read-only folder), naming it. Creates it and takes
+    its run lock (rank 0; others get ``None``); returns the folders it created and the lock."""
     out = Path(config.out_dir)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"TrainConfig.out_dir: {out} exists and is not a folder")
@@ -569,11 +656,19 @@ def check_out_dir(config: TrainConfig) -> None:
             f"TrainConfig.out_dir: {out} already holds a run ({', '.join(held)}); pass --resume "
             f"{out / 'checkpoint_last.pt'} to continue it, --overwrite to replace it, or another --out")
     try:
-        out.mkdir(parents=True, exist_ok=True)
+        created = make_dirs(out)
     except OSError as exc:
         raise OSError(exc.errno, f"TrainConfig.out_dir: cannot create the folder {out}: {exc.strerror or exc}") from exc
     if not os.access(out, os.W_OK):
+        remove_empty_dirs(created)
         raise PermissionError(errno.EACCES, f"TrainConfig.out_dir: the folder {out} is not writable")
+    if int(os.environ.get("RANK", "0")) != 0:
+        return created, None
+    try:
+        return created, RunLock(out, what="TrainConfig.out_dir")
+    except OutputExistsError:
+        remove_empty_dirs(created)
+        raise
 
 
 def train(config: TrainConfig, *, model: nn.Module | None = None, objective: Objective | None = None) -> TrainResult:

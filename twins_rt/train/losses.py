@@ -481,3 +481,52 @@ class TwinsLoss(nn.Module):
             total = total + self.parsing_weight * set_losses["loss"]
         losses["loss"] = total
         return losses
+
+
+# TrainConfig fields TwinsLoss also takes: they are set by their own flags, not --loss-opt
+_OWN_FIELDS = ("num_classes", "geometry_weight", "uncertainty_weight", "parsing_weight")
+# ranges of the numeric options (a bad one trained with a NaN loss every step before it was checked)
+_RANGES: dict[str, tuple[str, float, float]] = {
+    "gamma": ("number", 0.0, 1.0), "kl_weight": ("number", 0.0, math.inf),
+    "class_weight": ("number", 0.0, math.inf), "mask_weight": ("number", 0.0, math.inf),
+    "dice_weight": ("number", 0.0, math.inf), "no_object_weight": ("number", 0.0, math.inf),
+    "num_points": ("integer", 1, math.inf), "oversample_ratio": ("number", 1.0, math.inf),
+    "importance_sample_ratio": ("number", 0.0, 1.0), "max_magnitude": ("number", 0.0, math.inf),
+}
+
+
+def loss_option_names() -> list[str]:
+    """The keys ``TrainConfig.loss_options`` (``--loss-opt``) accepts: TwinsLoss's and
+    SetCriterion's keyword arguments, less the ones TrainConfig sets itself."""
+    import inspect
+
+    names = set()
+    for fn in (TwinsLoss.__init__, SetCriterion.__init__):
+        for name, par in inspect.signature(fn).parameters.items():
+            if par.kind in (par.KEYWORD_ONLY, par.POSITIONAL_OR_KEYWORD) and name != "self":
+                names.add(name)
+    return sorted(names - set(_OWN_FIELDS))
+
+
+def check_loss_options(options: dict, *, where: str = "TrainConfig.loss_options") -> None:
+    """Raise :class:`~twins_rt.errors.ConfigError` for an unknown key (naming the valid ones) or
+    a value of the wrong type or out of its range (``num_points = 0`` among them)."""
+    from twins_rt.errors import ConfigError
+
+    valid = loss_option_names()
+    unknown = sorted(k for k in options if k not in valid)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown} (--loss-opt); valid: {valid}")
+    for key, value in options.items():
+        if key in ("adjust_gamma", "deep_supervision", "sync_num_masks"):
+            if not isinstance(value, bool):
+                raise ConfigError(f"{where}.{key}: expected true or false, got {value!r}")
+            continue
+        if key == "max_magnitude" and value is None:
+            continue
+        kind, lo, hi = _RANGES.get(key, ("integer" if key == "ignore_index" else "number", -math.inf, math.inf))
+        is_int = isinstance(value, int) and not isinstance(value, bool)
+        ok = is_int if kind == "integer" else (is_int or isinstance(value, float))
+        if not ok or not math.isfinite(value) or not lo <= value <= hi:
+            rng = f" in [{lo:g}, {hi:g}]" if math.isfinite(hi) else (f" >= {lo:g}" if math.isfinite(lo) else "")
+            raise ConfigError(f"{where}.{key}: expected a finite {kind}{rng}, got {value!r}")
