@@ -12,6 +12,12 @@ evaluate geometry only. A tqdm progress bar runs on stderr; the metrics are prin
 on stdout and as a markdown table (the dataset's headline metrics in bold: D1 for KITTI,
 bad-2.0 for Middlebury, bad-1.0 for ETH3D, Fl for flow) on stderr, and written to
 ``--out`` as ``metrics.json`` and ``metrics.md``.
+
+``--baseline sgbm`` (stereo data) runs OpenCV's StereoSGBM with its documented settings on
+the same pairs at their native size and puts it in the table beside the model (holes
+counted as errors; :mod:`twins_rt.eval.sgbm`). ``--data motorcycle`` is the Middlebury pair
+that scikit-image ships (no ``--root``): ``twins-rt eval --checkpoint RUN/checkpoint_last.pt
+--data motorcycle --baseline sgbm`` is the check a user makes on a real photograph.
 """
 
 from __future__ import annotations
@@ -45,6 +51,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--score-threshold", type=float, default=0.5,
                    help="instance pictures: draw instances scoring at least this (default: 0.5)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar (default: shown)")
+    p.add_argument("--baseline", choices=("sgbm",), default=None,
+                   help="stereo data: also score OpenCV StereoSGBM on the same pairs, a row beside the model "
+                        "(default: none)")
     add_model_arguments(p)
     add_data_arguments(p)
 
@@ -107,6 +116,8 @@ def run(args: argparse.Namespace) -> int:
     mc, dc = ModelConfig(**model_d), DataConfig(**data_d)
     mc.validate("model")
     validate_data_config(dc, "data")
+    if args.baseline is not None and dc.task != "stereo":
+        raise ConfigError(f"--baseline {args.baseline}: a stereo baseline; the data task is {dc.task!r}")
     dataset = build_dataset(dc)
     model = build_model(mc, dataset)
     if state is not None:
@@ -121,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     cfg = EvalConfig(iters=mc.iters, batch_size=args.batch_size, device=device, amp=args.amp, out_dir=args.out,
                      num_pictures=args.pictures, alpha=args.alpha, max_samples=args.max_samples,
-                     progress=args.progress, score_threshold=args.score_threshold)
+                     progress=args.progress, score_threshold=args.score_threshold, baseline=args.baseline)
     metrics = evaluate(model, dataset, cfg)
     clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in metrics.items() if k not in ("iou", "fsc")}
     print(json.dumps(clean, indent=2))

@@ -19,12 +19,15 @@ from twins_rt.data.augment import (
 )
 from twins_rt.data.cityscapes import CITYSCAPES_CLASSES, Cityscapes
 from twins_rt.data.kitti2015 import KITTI2015
+from twins_rt.data.motorcycle import Motorcycle
 from twins_rt.data.registry import DATASETS, DataConfig, build_dataset
+from twins_rt.data.scenes3d import FLYING_SHAPES_CLASSES, FlyingShapes
 from twins_rt.data.synthetic import SYNTHETIC_CLASSES, SyntheticScenes
 from twins_rt.data.vkitti2 import VKITTI2, VKITTI2_CLASSES
 
 __all__ = [
-    "VKITTI2", "Cityscapes", "KITTI2015", "SyntheticScenes", "DataConfig", "build_dataset", "DATASETS",
+    "VKITTI2", "Cityscapes", "KITTI2015", "SyntheticScenes", "FlyingShapes", "Motorcycle", "DataConfig", "build_dataset", "DATASETS",
     "RandomCrop", "ColorJitter", "AsymmetricOcclusion", "GaussianNoise", "Compose", "WeakStrongViews",
     "train_transform", "collate", "crop", "CITYSCAPES_CLASSES", "VKITTI2_CLASSES", "SYNTHETIC_CLASSES",
+    "FLYING_SHAPES_CLASSES",
 ]

@@ -7,18 +7,23 @@ from dataclasses import dataclass, field
 import torch
 
 #: the parsing + geometry datasets, then the geometry benchmarks of :mod:`twins_rt.data.benchmarks`
-DATASETS = ("synthetic", "vkitti2", "cityscapes", "kitti2015", "middlebury", "eth3d", "flyingthings3d", "sintel",
-            "folder")
-GEOMETRY_ONLY = ("middlebury", "eth3d", "flyingthings3d", "sintel", "folder")
+DATASETS = ("synthetic", "flyingshapes", "vkitti2", "cityscapes", "kitti2015", "middlebury", "eth3d", "flyingthings3d",
+            "sintel", "folder", "motorcycle")
+GEOMETRY_ONLY = ("middlebury", "eth3d", "flyingthings3d", "sintel", "folder", "motorcycle")
+#: the split only changes the seed of the procedural scenes, so train and val scenes differ
+_SPLIT_SEED = {"train": 0, "val": 1_000_003, "all": 0, "test": 2_000_003}
 
 
 @dataclass
 class DataConfig:
     """Which dataset to read.
 
-    ``name`` is one of ``synthetic`` (the default; needs no files), ``vkitti2``,
+    ``name`` is one of ``synthetic`` (the default; needs no files), ``flyingshapes``
+    (:class:`~twins_rt.data.scenes3d.FlyingShapes`: FlyingThings-style 3D scenes with photo
+    textures; needs no files), ``vkitti2``,
     ``cityscapes``, ``kitti2015``, or a geometry benchmark without parsing labels:
-    ``middlebury``, ``eth3d``, ``flyingthings3d``, ``sintel``, ``folder`` (pairs in
+    ``middlebury``, ``eth3d``, ``flyingthings3d``, ``sintel``, ``motorcycle`` (the
+    Middlebury pair scikit-image ships; no root), ``folder`` (pairs in
     ``root/left``, ``root/right``, optional ``root/disparity`` or ``root/flow``; options
     ``left``, ``right``, ``gt`` take other folders or globs). ``root`` is required for the real datasets. ``options``
     are passed as keyword arguments to the dataset class (e.g. ``{"size": [64, 128],
@@ -43,6 +48,8 @@ def build_dataset(config: DataConfig) -> torch.utils.data.Dataset:
     from twins_rt.data.synthetic import SyntheticScenes
     from twins_rt.data.vkitti2 import VKITTI2
     from twins_rt.data.benchmarks import ETH3D, FlyingThings3D, Middlebury, PairFolder, Sintel
+    from twins_rt.data.motorcycle import Motorcycle
+    from twins_rt.data.scenes3d import FlyingShapes
 
     from twins_rt.data._io import names_tuple
     from twins_rt.errors import ConfigError
@@ -56,8 +63,8 @@ def build_dataset(config: DataConfig) -> torch.utils.data.Dataset:
         opts["size"] = tuple(size)
     geo = {} if config.geometry_labels is None else {"geometry_labels": config.geometry_labels}
     benchmarks = {"middlebury": Middlebury, "eth3d": ETH3D, "flyingthings3d": FlyingThings3D, "sintel": Sintel,
-                  "folder": PairFolder}
-    classes = {"synthetic": SyntheticScenes, "vkitti2": VKITTI2, "cityscapes": Cityscapes, "kitti2015": KITTI2015,
+                  "folder": PairFolder, "motorcycle": Motorcycle}
+    classes = {"synthetic": SyntheticScenes, "flyingshapes": FlyingShapes, "vkitti2": VKITTI2, "cityscapes": Cityscapes, "kitti2015": KITTI2015,
                **benchmarks}
     if config.name in classes:
         import inspect
@@ -71,12 +78,15 @@ def build_dataset(config: DataConfig) -> torch.utils.data.Dataset:
                               f"valid: {valid}")
     if config.name == "synthetic":
         # the split only changes the seed so train and val scenes differ
-        seed = opts.pop("seed", 0) + {"train": 0, "val": 1_000_003, "all": 0, "test": 2_000_003}.get(config.split, 0)
+        seed = opts.pop("seed", 0) + _SPLIT_SEED.get(config.split, 0)
         return SyntheticScenes(task=config.task, seed=seed, instances=config.instances, **geo, **opts)
+    if config.name == "flyingshapes":
+        seed = opts.pop("seed", 0) + _SPLIT_SEED.get(config.split, 0)
+        return FlyingShapes(task=config.task, seed=seed, instances=config.instances, **geo, **opts)
     if config.name in benchmarks:
         if config.instances:
             raise ConfigError(f"DataConfig.instances: {config.name!r} is a geometry benchmark without instance labels")
-        if config.root is None and config.name != "folder":
+        if config.root is None and config.name not in ("folder", "motorcycle"):
             raise ValueError(f"DataConfig.root: dataset {config.name!r} needs a root folder, got None")
         return benchmarks[config.name](config.root, task=config.task, split=config.split, **geo, **opts)
     if config.root is None:

@@ -18,6 +18,11 @@ Headline metrics per dataset (:func:`headline_metrics`; the dataset's ``metrics`
 attribute wins): KITTI EPE / D1, Middlebury EPE / bad-2.0, ETH3D EPE / bad-1.0,
 FlyingThings3D EPE / D1, flow EPE / Fl (Fl is D1 on flow, the KITTI definition);
 :func:`metrics_table` formats them as a markdown table, one row per dataset.
+
+``baseline = "sgbm"``: OpenCV's StereoSGBM (:mod:`twins_rt.eval.sgbm`) runs on the same
+unpadded pairs and is scored by the same metric code; its numbers go under
+``metrics["baselines"]["sgbm"]``, a row beside the model's in the table and
+``<name>_disparity_sgbm.png`` beside the model's picture.
 """
 
 from __future__ import annotations
@@ -54,6 +59,7 @@ class EvalConfig:
     multiple: int = 32
     progress: bool = True
     score_threshold: float = 0.5
+    baseline: str | None = None  # "sgbm": OpenCV StereoSGBM on the same pairs (twins_rt.eval.sgbm)
 
 
 def pad_to_multiple(x: torch.Tensor, multiple: int) -> torch.Tensor:
@@ -97,6 +103,11 @@ def evaluate(model: torch.nn.Module, dataset, config: EvalConfig = EvalConfig())
     from tqdm import tqdm
 
     key = "flow" if getattr(dataset, "task", "stereo") == "flow" else "disparity"
+    from twins_rt.eval.sgbm import make_baseline
+
+    base = make_baseline(config.baseline)
+    if base is not None and key != "disparity":
+        raise ValueError(f"EvalConfig.baseline: {config.baseline!r} is a stereo baseline; {dataset_name(dataset)} is a flow dataset")
     bar = tqdm(total=n, desc=f"eval {dataset_name(dataset)}", unit="sample", disable=None if config.progress else True,  # None: only on a terminal
                dynamic_ncols=True)
     for start in range(0, n, config.batch_size):
@@ -111,6 +122,7 @@ def evaluate(model: torch.nn.Module, dataset, config: EvalConfig = EvalConfig())
         unc = out["uncertainty"][..., :h, :w].float().cpu()
         key = "disparity" if "disparity" in batch else "flow"
         geo.update(pred, batch[key], batch["valid"])
+        base_pred = base.update(batch) if base is not None else None  # native size, unpadded pair
         sem_pred = None
         if "semantic" in post and "semantic" in batch and seg is not None:
             has_sem = True
@@ -136,6 +148,8 @@ def evaluate(model: torch.nn.Module, dataset, config: EvalConfig = EvalConfig())
                     viz.write_png(pic / f"{name}_disparity.png", viz.disparity_to_color(pred[b], max_disp=vmax, colorbar=True))
                     if valid.any():
                         viz.write_png(pic / f"{name}_disparity_gt.png", viz.disparity_to_color(gt, max_disp=vmax, valid=valid, colorbar=True))
+                    if base_pred is not None:  # same colour scale as the model's; holes (0 px) dark
+                        viz.write_png(pic / f"{name}_disparity_{base.name}.png", viz.disparity_to_color(base_pred[b], max_disp=vmax, colorbar=True))
                 else:
                     fmax = float(max(gt.norm(dim=0)[valid[0]].max() if valid.any() else 0.0, pred[b].norm(dim=0).max(), 1e-6))
                     viz.write_png(pic / f"{name}_flow.png", viz.flow_to_color(pred[b], max_flow=fmax, legend=True))
@@ -163,6 +177,8 @@ def evaluate(model: torch.nn.Module, dataset, config: EvalConfig = EvalConfig())
         if key == "flow":
             metrics["fl"] = g["d1"]
     metrics["headline"] = list(headline_metrics(dataset, key))
+    if base is not None:
+        metrics["baselines"] = {base.name: base.compute()}
     if has_sem:
         metrics.update(seg.compute())
     if has_inst:
@@ -189,11 +205,32 @@ def headline_metrics(dataset, key: str = "disparity") -> tuple[str, ...]:
 
 
 _LABELS = {"epe": "EPE px", "d1": "D1 %", "fl": "Fl %", "bad1.0": "bad-1.0 %", "bad2.0": "bad-2.0 %",
-           "bad3.0": "bad-3.0 %", "miou": "mIoU %", "mfsc": "mFSc %", "map": "mAP %", "ap50": "AP50 %"}
+           "bad3.0": "bad-3.0 %", "miou": "mIoU %", "mfsc": "mFSc %", "map": "mAP %", "ap50": "AP50 %",
+           "holes": "holes %"}
 
 
 def metrics_table(results: list[dict]) -> str:
-    """Markdown table, one row per dataset: its headline metrics first, then the other metrics it has."""
+    """Markdown table, one row per dataset: its headline metrics first, then the other metrics it has.
+
+    A result with ``baselines`` (``--baseline sgbm``) gets one more row per baseline right
+    below it, and the table a ``method`` column (``model`` / the baseline's name)."""
+    if any(m.get("baselines") for m in results):
+        rows_in = []
+        for m in results:
+            rows_in.append({**m, "method": "model"})
+            for bname, b in (m.get("baselines") or {}).items():
+                rows_in.append({**b, "method": bname, "dataset": m.get("dataset"), "num_samples": m.get("num_samples"),
+                                "headline": m.get("headline", [])})
+        body = _table(rows_in).split("\n")
+        head = body[0].replace("| dataset |", "| dataset | method |", 1)
+        sep = body[1].replace("|---|", "|---|---|", 1)
+        rows = [r.replace(f"| {m.get('dataset', '?')} |", f"| {m.get('dataset', '?')} | {m['method']} |", 1)
+                for r, m in zip(body[2:], rows_in)]
+        return "\n".join([head, sep, *rows])
+    return _table(results)
+
+
+def _table(results: list[dict]) -> str:
     order = []
     for m in results:
         for k in list(m.get("headline", [])) + [k for k in _LABELS if k in m]:
