@@ -640,8 +640,12 @@ class FlyingShapes(torch.utils.data.Dataset):
 
     def render(self, index: int) -> dict:
         """Everything of sample ``index`` as numpy (linear images before the camera response, depth, ...)."""
+        return self.render_scene(*self.scene(index))
+
+    def render_scene(self, scene: Scene, cam_t: Camera, cam_s: Camera) -> dict:
+        """Render ``scene`` from the target and source cameras (flow: ``scene.moved()`` for the source) at
+        ``self.size``: linear images ``(H, W, 3)``, geometry ``(D, H, W)``, ``visible``, depth and object maps."""
         h, w = self.size
-        scene, cam_t, cam_s = self.scene(index)
         tgt_hits, target = self._view(scene, cam_t)
         src_scene = scene if self.task == "stereo" else scene.moved()
         _, source = self._view(src_scene, cam_s)
@@ -650,7 +654,7 @@ class FlyingShapes(torch.utils.data.Dataset):
         z = tgt_hits.t
         tgt_obj = tgt_hits.objects(scene)
         if not np.isfinite(z).all():
-            raise RuntimeError(f"FlyingShapes: sample {index}: a target ray hit nothing (the background should cover)")
+            raise RuntimeError("FlyingShapes: a target ray hit nothing (the background plane should cover the view)")
         pts = np.stack([(xs - cam_t.cx) / cam_t.fx * z, (ys - cam_t.cy) / cam_t.fy * z, z], axis=1)
         if self.task == "stereo":
             geo = (cam_t.fx * 1.0 / z)[None]  # d = fx * B / Z, B = 1
