@@ -155,6 +155,9 @@ class Surface:
     ``axes`` rows are the local frame (patch: in-plane a1, a2, normal); ``size`` the half
     extents (patch: 2, ellipsoid: 3 radii); ``uv0`` offsets the surface coordinates so the
     faces of one box get different parts of its texture; ``obj`` indexes the scene's objects.
+    ``closed``: a face of a closed box, whose normal points out; a camera behind it (the face
+    turned away) can only see it through the box's front faces, so :func:`cast` skips it
+    (an exact saving: a back face is never a first hit).
     """
 
     kind: str
@@ -164,6 +167,7 @@ class Surface:
     size: np.ndarray
     shape: str = "rect"
     uv0: tuple[float, float] = (0.0, 0.0)
+    closed: bool = False
 
     def radius(self) -> float:
         return math.inf if self.shape == "infinite" else float(np.linalg.norm(self.size))
@@ -171,7 +175,11 @@ class Surface:
     def moved(self, rot: np.ndarray, pivot: np.ndarray, shift: np.ndarray) -> "Surface":
         """The surface after ``X -> rot @ (X - pivot) + pivot + shift``."""
         return Surface(self.kind, self.obj, rot @ (self.center - pivot) + pivot + shift, self.axes @ rot.T, self.size,
-                       self.shape, self.uv0)
+                       self.shape, self.uv0, self.closed)
+
+    def faces_away(self, origin: np.ndarray) -> bool:
+        """A closed-box face whose outward normal points away from ``origin`` (not visible from there)."""
+        return self.closed and float(self.axes[2] @ (origin - self.center)) <= 0.0
 
     def intersect(self, origin: np.ndarray, dx: np.ndarray, dy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Hits of the rays ``origin + t * (dx, dy, 1)`` (so t = Z): ``t`` (inf = miss) and surface coordinates u, v."""
@@ -293,6 +301,8 @@ def cast(scene: Scene, cam: Camera, xs: np.ndarray, ys: np.ndarray, *, grid: tup
     order = np.argsort(ys, kind="stable")
     ys_sorted = ys[order]
     for si, s in enumerate(scene.surfaces):
+        if s.faces_away(origin):
+            continue
         box = _screen_box(s, cam)
         if box is None:
             idx = np.arange(n)
@@ -331,6 +341,8 @@ def _cast_grid(scene: Scene, cam: Camera, grid: tuple[int, int]) -> Hits:
     bt, bu, bv = np.full((h, w), np.inf), np.zeros((h, w)), np.zeros((h, w))
     bs = np.full((h, w), -1, np.int64)
     for si, s in enumerate(scene.surfaces):
+        if s.faces_away(origin):
+            continue
         box = _screen_box(s, cam)
         if box is None:
             c0, c1, r0, r1 = 0, w, 0, h
@@ -550,7 +562,7 @@ class FlyingShapes(torch.utils.data.Dataset):
                         axes = np.stack([rot[a], rot[b], sgn * rot[k]])
                         surfaces.append(Surface("patch", obj, center + sgn * half[k] * rot[k], axes,
                                                 np.array([half[a], half[b]]), "rect",
-                                                (float(4 * k * extent), float((sgn + 1) * 2 * extent))))
+                                                (float(4 * k * extent), float((sgn + 1) * 2 * extent)), closed=True))
         else:  # ellipsoid
             surfaces.append(Surface("ellipsoid", obj, center, rot, extent * rng.uniform(0.35, 0.9, 3)))
         return self._look(rng, cls, instance, extent)
