@@ -195,3 +195,21 @@ def test_the_motorcycle_pair_is_never_a_texture():
     from twins_rt.data.scenes3d import photo_bank
 
     assert len(photo_bank()) >= 10
+
+
+@pytest.mark.parametrize("name", ["flyingshapes_stereo", "flyingshapes_stereo_cpu", "synthetic_stereo_cpu"])
+def test_shipped_recipes_load_and_differ_only_where_they_say(name):
+    from pathlib import Path
+
+    from twins_rt.train.config import TrainConfig
+
+    folder = Path(__file__).resolve().parents[1] / "twins_rt/train/profiles"
+    c = TrainConfig.from_toml(folder / f"{name}.toml")
+    ds = build_dataset(c.data)
+    assert tuple(ds.size) == c.crop and c.schedule == "onecycle" and c.lr == 2e-4 and c.mode == "supervised"
+    if name == "synthetic_stereo_cpu":  # the control: the CPU recipe with other data
+        cpu = TrainConfig.from_toml(folder / "flyingshapes_stereo_cpu.toml")
+        same = {k: v for k, v in cpu.to_dict().items() if k not in ("data", "out_dir")}
+        assert {k: v for k, v in c.to_dict().items() if k not in ("data", "out_dir")} == same
+    else:
+        assert isinstance(ds, FlyingShapes) and ds.valid_occluded
