@@ -19,18 +19,14 @@ import numpy as np
 import torch
 
 from twins_rt.data._io import check_task
-from twins_rt.errors import ConfigError
 
 
 def load_motorcycle() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Left, right ``(H, W, 3)`` uint8 RGB and disparity ``(H, W)`` float32 (inf = unknown)."""
-    try:
-        from skimage import data
-    except ImportError as exc:
-        raise ConfigError("dataset 'motorcycle' needs scikit-image, whose data holds the Middlebury motorcycle pair: "
-                          "pip install scikit-image") from exc
-    left, right, disp = data.stereo_motorcycle()
-    return np.asarray(left), np.asarray(right), np.asarray(disp, dtype=np.float32)
+    """Left, right ``(H, W, 3)`` uint8 RGB and disparity ``(H, W)`` float32 (inf = unknown): the loader
+    ``twins-rt demo`` uses (one place that reads the pair; it names scikit-image when it is missing)."""
+    from twins_rt.deploy.demo import motorcycle
+
+    return motorcycle()
 
 
 class Motorcycle(torch.utils.data.Dataset):

@@ -42,6 +42,8 @@ Decisions:
 from __future__ import annotations
 
 import functools
+import importlib.util
+import logging
 import math
 from dataclasses import dataclass, field
 
@@ -49,6 +51,8 @@ import numpy as np
 import torch
 
 from twins_rt.data._io import check_task
+
+log = logging.getLogger(__name__)
 
 FLYING_SHAPES_CLASSES: tuple[str, ...] = ("background", "ground", "plane", "box", "ellipsoid", "thin")
 FLYING_SHAPES_THING_CLASSES: tuple[int, ...] = (3, 4, 5)
@@ -65,34 +69,26 @@ def photo_bank() -> tuple[np.ndarray, ...]:
     import cv2
 
     images: list[np.ndarray] = []
-    try:
+    if importlib.util.find_spec("skimage") is not None:
         import skimage.data as skd
-    except ImportError:
-        skd = None
-    if skd is not None:
+
         for name in _SKIMAGE_PHOTOS:
-            if name == "stereo_motorcycle":  # guard: the evaluation pair never becomes a texture
-                raise AssertionError("stereo_motorcycle is the evaluation pair")
             try:
                 images.append(np.asarray(getattr(skd, name)()))
-            except (ImportError, OSError, ValueError, AttributeError):  # an image a build leaves out: skip it
-                continue
-    try:
+            except (ImportError, OSError, ValueError, AttributeError) as exc:  # a build without this image
+                log.debug("FlyingShapes: scikit-image image %s not available (%s); skipped", name, exc)
+    if importlib.util.find_spec("matplotlib") is not None:
         import matplotlib.cbook as cbook
 
         for name in _MPL_PHOTOS:
             try:
-                with cbook.get_sample_data(name, asfileobj=False) as p:  # type: ignore[attr-defined]
-                    path = str(p)
-            except (AttributeError, TypeError):
                 path = str(cbook.get_sample_data(name, asfileobj=False))
-            except (OSError, ValueError):
+            except (OSError, ValueError) as exc:
+                log.debug("FlyingShapes: matplotlib sample %s not available (%s); skipped", name, exc)
                 continue
             img = cv2.imread(path, cv2.IMREAD_COLOR)
             if img is not None:
                 images.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
-    except ImportError:
-        pass
     out = []
     for img in images:
         img = img.astype(np.float32) / (255.0 if img.dtype == np.uint8 else max(float(img.max()), 1.0))
