@@ -1,6 +1,7 @@
 """Cold start of each Warp kernel module: process start -> first output of one op call.
 
-For every module (``lookup``, ``fused``, ``pairwise``, ``linear_attention``, ``gemm``) and
+For every module (``corr_lookup``, ``corr_lookup_fused``, ``pairwise_sqdiff``, ``linear_attention``,
+``corr_volume``; the old names ``lookup``, ``fused``, ``pairwise``, ``gemm`` are aliases) and
 mode, a fresh Python process imports twins_rt and calls one op through the Warp backend
 (forward, float32, the first shape of ``twins_rt.verify``), synchronises, and reports. The
 parent times from just before spawning the process to the child's result line.
@@ -17,7 +18,7 @@ parent times from just before spawning the process to the child's result line.
 
     python benchmarks/cold_start.py --device cuda --bundle .device/kernel-bundle-sm90 \\
         --out benchmarks/results/cold_start.json
-    python benchmarks/cold_start.py --device cpu --modules lookup,pairwise
+    python benchmarks/cold_start.py --device cpu --modules corr_lookup,pairwise_sqdiff
 """
 
 from __future__ import annotations
@@ -32,8 +33,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-OPS = {"lookup": "corr_lookup", "fused": "corr_lookup_fused", "pairwise": "pairwise_sqdiff",
-       "linear_attention": "linear_attention", "gemm": "corr_volume"}
+OPS = {"corr_lookup": "corr_lookup", "corr_lookup_fused": "corr_lookup_fused", "pairwise_sqdiff": "pairwise_sqdiff",
+       "linear_attention": "linear_attention", "corr_volume": "corr_volume"}  # kernel module -> the op it serves
 RESULT = "COLD_START_RESULT "
 
 
@@ -122,7 +123,10 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.child:
         return child(a.child, a.device)
-    modules = [m.strip() for m in a.modules.split(",") if m.strip()]
+    sys.path.insert(0, str(ROOT))
+    from twins_rt._kernel_loader import WARP_MODULE_ALIASES
+
+    modules = [WARP_MODULE_ALIASES.get(m.strip(), m.strip()) for m in a.modules.split(",") if m.strip()]
     bad = [m for m in modules if m not in OPS]
     if bad:
         p.error(f"--modules: expected names from {','.join(OPS)}, got {','.join(bad)}")

@@ -1,6 +1,6 @@
 """Kernel bundles: ``twins-rt build-kernels`` (NVRTC, no GPU) and the run-time match logic.
 
-Only the small ``lookup`` module is built (a few seconds for sm_90); the tile modules take
+Only the small ``corr_lookup`` module is built (a few seconds for sm_90); the tile modules take
 minutes and are built by hand (README, "Kernels built ahead of time").
 """
 
@@ -19,6 +19,7 @@ wp = pytest.importorskip("warp")
 
 from twins_rt import cli  # noqa: E402
 from twins_rt.ops import _aot  # noqa: E402
+from twins_rt.ops import _warp_modules as wm  # noqa: E402
 from twins_rt.ops import _warp_runtime as rt  # noqa: E402
 
 
@@ -44,7 +45,7 @@ def _nvrtc_or_skip() -> None:
 def bundle(tmp_path_factory) -> Path:
     _nvrtc_or_skip()
     out = tmp_path_factory.mktemp("aot") / "bundle-sm90"
-    assert cli.main(["build-kernels", "--arch", "90", "--modules", "lookup", "--out", str(out)]) == 0
+    assert cli.main(["build-kernels", "--arch", "90", "--modules", "corr_lookup", "--out", str(out)]) == 0
     return out
 
 
@@ -61,7 +62,7 @@ def use_bundles(monkeypatch):
 
 
 def _lookup_module():
-    return wp.get_module(rt.kernels("lookup").__name__)
+    return wp.get_module(rt.kernels("corr_lookup").__name__)
 
 
 def _edited_copy(src: Path, dst: Path, **changes) -> Path:
@@ -69,7 +70,7 @@ def _edited_copy(src: Path, dst: Path, **changes) -> Path:
     m = json.loads((dst / _aot.MANIFEST).read_text())
     for key, value in changes.items():
         if key in ("hash", "block_dim"):
-            m["modules"]["lookup"][key] = value
+            m["modules"]["corr_lookup"][key] = value
         else:
             m[key] = value
     (dst / _aot.MANIFEST).write_text(json.dumps(m))
@@ -80,15 +81,15 @@ def test_manifest(bundle: Path) -> None:
     m = _aot.Manifest.from_json((bundle / _aot.MANIFEST).read_text())
     assert m.format == _aot.FORMAT and m.warp_version == wp.config.version
     assert m.archs == (90,) and m.mathdx is False
-    assert list(m.modules) == ["lookup"] and "common" in m.skipped
-    rec = m.modules["lookup"]
+    assert list(m.modules) == ["corr_lookup"] and "common" in m.skipped
+    rec = m.modules["corr_lookup"]
     mod = _lookup_module()
-    assert rec.block_dim == rt.module_block_dim("lookup") == 256
+    assert rec.block_dim == rt.module_block_dim("corr_lookup") == 256
     assert rec.hash == mod.get_module_hash(rec.block_dim).hex()
     assert rec.options["block_dim"] == 256 and rec.options["enable_mathdx_gemm"] is False
     assert rec.kernels == 4 * 3  # 4 generic kernels x 3 dtype pairs
     assert rec.binaries == {"sm90": f"{mod.get_module_identifier(256)}.sm90.cubin"}
-    on_disk = {p.name: p.stat().st_size for p in (bundle / "lookup").iterdir()}
+    on_disk = {p.name: p.stat().st_size for p in (bundle / "corr_lookup").iterdir()}
     assert rec.files == on_disk and rec.files[rec.binaries["sm90"]] > 10_000
     assert m.total_bytes == sum(on_disk.values())
     assert rec.build_s["sm90"] > 0 and m.build_s >= rec.build_s["sm90"]
@@ -117,7 +118,7 @@ def test_mismatch_is_ignored_with_one_debug_line(bundle: Path, use_bundles, tmp_
         (target / _aot.MANIFEST).write_text("{not json")
     else:
         target = _edited_copy(bundle, tmp_path / "b")
-        for cubin in (target / "lookup").glob("*.cubin"):
+        for cubin in (target / "corr_lookup").glob("*.cubin"):
             cubin.unlink()
     use_bundles(target)
     with caplog.at_level(logging.DEBUG, logger=_aot.__name__):
@@ -151,9 +152,10 @@ def test_bundle_locations(monkeypatch, tmp_path, bundle: Path) -> None:
 
 
 def test_block_dim_fixed_per_module() -> None:
-    for name in ("lookup", "fused", "pairwise", "gemm", "linear_attention"):
+    for name in ("corr_lookup", "corr_lookup_fused", "pairwise_sqdiff", "corr_volume", "linear_attention"):
         assert wp.get_module(rt.kernels(name).__name__).options["block_dim"] == rt.module_block_dim(name)
-    assert rt.module_block_dim("gemm") == rt.module_block_dim("linear_attention") == rt.TILE_BLOCK_DIM
+    assert rt.module_block_dim("corr_volume") == rt.module_block_dim("linear_attention") == rt.tile_block_dim()
+    assert rt.module_block_dim("corr_lookup") == 256
 
 
 def test_launches_use_the_built_overloads() -> None:
@@ -193,7 +195,7 @@ def test_cli_bad_arguments_exit_2(argv, expect, capsys) -> None:
 def test_cli_out_must_be_a_bundle_folder(tmp_path, capsys) -> None:
     _nvrtc_or_skip()
     (tmp_path / "notes.txt").write_text("x")
-    assert cli.main(["build-kernels", "--arch", "90", "--modules", "lookup", "--out", str(tmp_path)]) == 2
+    assert cli.main(["build-kernels", "--arch", "90", "--modules", "corr_lookup", "--out", str(tmp_path)]) == 2
     assert "--out: expected" in capsys.readouterr().err
 
 
@@ -202,17 +204,18 @@ def test_parse_archs() -> None:
 
 
 def test_rebuild_keeps_other_modules(bundle: Path, tmp_path) -> None:
-    """Rebuilding one module into an earlier bundle keeps the others' records."""
+    """Rebuilding one module into an earlier bundle keeps the others' records; the module is
+    named by its old name (``lookup``), an alias of ``corr_lookup``."""
     target = tmp_path / "b"
     shutil.copytree(bundle, target)
     m = json.loads((target / _aot.MANIFEST).read_text())
-    m["modules"]["other"] = dict(m["modules"]["lookup"], name="other")
+    m["modules"]["other"] = dict(m["modules"]["corr_lookup"], name="other")
     (target / _aot.MANIFEST).write_text(json.dumps(m))
     (target / "other").mkdir()
-    (target / "lookup" / "stale.txt").write_text("x")
+    (target / "corr_lookup" / "stale.txt").write_text("x")
     assert cli.main(["build-kernels", "--arch", "90", "--modules", "lookup", "--out", str(target)]) == 0
     new = _aot.Manifest.from_json((target / _aot.MANIFEST).read_text())
-    assert set(new.modules) == {"lookup", "other"} and not (target / "lookup" / "stale.txt").exists()
+    assert set(new.modules) == {"corr_lookup", "other"} and not (target / "corr_lookup" / "stale.txt").exists()
 
 
 def test_kernel_resources_of_a_built_bundle(bundle: Path, tmp_path: Path) -> None:
@@ -227,16 +230,16 @@ def test_kernel_resources_of_a_built_bundle(bundle: Path, tmp_path: Path) -> Non
         sys.path.pop(0)
     rows = kr.bundle_resources(bundle)
     m = _aot.Manifest.from_json((bundle / _aot.MANIFEST).read_text())
-    cu = next((bundle / "lookup").glob("*.cu")).read_text()
+    cu = next((bundle / "corr_lookup").glob("*.cu")).read_text()
     assert len(rows) == cu.count('extern "C" __global__ void') > 0
-    assert {r.module for r in rows} == {"lookup"} and all(r.block == m.modules["lookup"].block_dim for r in rows)
+    assert {r.module for r in rows} == {"corr_lookup"} and all(r.block == m.modules["corr_lookup"].block_dim for r in rows)
     for r in rows:
         assert 0 < r.registers <= 255 and r.frame_bytes >= 0 and 0 < r.occupancy <= 1, r
         assert r.overload in ("float32", "float64", "float16+float32"), r
     assert {r.kernel.split(" ")[0] for r in rows} >= {"stereo_fwd", "stereo_bwd", "flow_fwd", "flow_bwd"}
     assert kr.main([str(bundle), "--out", str(tmp_path)]) == 0
     md = (tmp_path / "kernel-resources.md").read_text()
-    assert md.count("| lookup |") == len(rows)
+    assert md.count("| corr_lookup |") == len(rows)
     with pytest.raises(ValueError, match="not a 64-bit little-endian ELF"):
         kr.read_cubin(b"not an elf file at all")
 
@@ -245,15 +248,15 @@ def test_check_block_size_hint(bundle: Path, tmp_path: Path, capsys, monkeypatch
     """A bundle whose only mismatch is a tile module's block size: ``--check`` names
     TWINS_RT_TILE_BLOCK_DIM with the size it was built at instead of asking for a rebuild; a
     plain module's block size (fixed at 256) or a size the variable cannot select still
-    needs a rebuild. ``lookup`` stands in for a tile module (building one takes minutes)."""
-    built_256 = _edited_copy(bundle, tmp_path / "b256")  # lookup's real block size is 256
-    rt.kernels("lookup")  # its module options fixed (256) before the patches below
-    monkeypatch.setattr(rt, "TILED_MODULES", frozenset({"lookup"}))  # launches now use TILE_BLOCK_DIM
-    monkeypatch.setattr(rt, "TILE_BLOCK_DIM", 128)
+    needs a rebuild. ``corr_lookup`` stands in for a tile module (building one takes minutes)."""
+    built_256 = _edited_copy(bundle, tmp_path / "b256")  # corr_lookup's real block size is 256
+    rt.kernels("corr_lookup")  # its module options fixed (256) before the patches below
+    monkeypatch.setattr(wm, "TILED_MODULES", frozenset({"corr_lookup"}))  # launches now use the tile block size
+    monkeypatch.setattr(wm, "tile_block_dim", lambda: 128)
     assert cli.main(["build-kernels", "--check", str(built_256)]) == 1
     out = capsys.readouterr().out
     assert "STALE: block_dim 256, launches use 128" in out
-    assert "note: lookup were built at block_dim 256: check (and run) with TWINS_RT_TILE_BLOCK_DIM=256" in out
+    assert "note: corr_lookup were built at block_dim 256: check (and run) with TWINS_RT_TILE_BLOCK_DIM=256" in out
     assert "differ only in block size" in out and "rebuild it" not in out
     both = _edited_copy(bundle, tmp_path / "b256-stale", hash="0" * 64)  # block size AND source differ
     assert cli.main(["build-kernels", "--check", str(both)]) == 1
@@ -263,7 +266,7 @@ def test_check_block_size_hint(bundle: Path, tmp_path: Path, capsys, monkeypatch
     assert cli.main(["build-kernels", "--check", str(odd)]) == 1
     out = capsys.readouterr().out
     assert "STALE: block_dim 64" in out and "note:" not in out and "rebuild it" in out
-    monkeypatch.setattr(rt, "TILED_MODULES", frozenset())  # a plain module: its 256 is fixed
+    monkeypatch.setattr(wm, "TILED_MODULES", frozenset())  # a plain module: its 256 is fixed
     plain = _edited_copy(bundle, tmp_path / "b128", block_dim=128)
     assert cli.main(["build-kernels", "--check", str(plain)]) == 1
     out = capsys.readouterr().out
@@ -276,20 +279,26 @@ def test_check_says_whether_a_bundle_still_matches(bundle: Path, tmp_path: Path,
     assert cli.main(["build-kernels", "--check", str(bundle)]) == 0  # the bundle's own arch (sm_90)
     out = capsys.readouterr().out
     assert "bundle" in out and "for sm_90: all 1 match" in out
-    assert "sm_90 fused" in out and "not in the bundle" in out  # the modules it does not hold are named
+    assert "sm_90 corr_lookup_fused" in out and "not in the bundle" in out  # the modules it does not hold are named
     stale = _edited_copy(bundle, tmp_path / "stale", hash="0" * 64)
     assert cli.main(["build-kernels", "--check", str(stale)]) == 1
     out = capsys.readouterr().out
-    assert "sm_90 lookup" in out and "STALE: module hash 000000000000" in out and "rebuild it" in out
+    assert f"sm_90 {'corr_lookup':<27} STALE: module hash 000000000000" in out and "rebuild it" in out
+    renamed = _edited_copy(bundle, tmp_path / "renamed")  # a bundle from before the modules were named by op
+    m = json.loads((renamed / _aot.MANIFEST).read_text())
+    m["modules"]["lookup"] = dict(m["modules"].pop("corr_lookup"), name="lookup")
+    (renamed / _aot.MANIFEST).write_text(json.dumps(m))
+    assert cli.main(["build-kernels", "--check", str(renamed)]) == 1
+    assert "no kernels/warp/lookup.py in this checkout (now corr_lookup: rebuild the bundle)" in capsys.readouterr().out
     assert cli.main(["build-kernels", "--arch", "80", "--check", str(bundle)]) == 1
     assert "no sm_80 build" in capsys.readouterr().out
     # the mathdx flag is the bundle's for the check and this process's again afterwards
     before = wp.config.enable_mathdx_gemm
-    lookup_hash = _lookup_module().get_module_hash(rt.module_block_dim("lookup")).hex()
+    lookup_hash = _lookup_module().get_module_hash(rt.module_block_dim("corr_lookup")).hex()
     mathdx = _edited_copy(bundle, tmp_path / "mathdx", mathdx=True)
     assert cli.main(["build-kernels", "--check", str(mathdx)]) == 1  # built without it: the hash differs
     assert "STALE: module hash" in capsys.readouterr().out
     assert wp.config.enable_mathdx_gemm == before
-    assert _lookup_module().get_module_hash(rt.module_block_dim("lookup")).hex() == lookup_hash
+    assert _lookup_module().get_module_hash(rt.module_block_dim("corr_lookup")).hex() == lookup_hash
     assert cli.main(["build-kernels", "--check", str(tmp_path)]) == 2
     assert "readable manifest.json" in capsys.readouterr().err

@@ -2,7 +2,7 @@
 
 The correctness matrix of the op kernels is ``tests/test_ops.py``; this file covers what
 only the OpenCL backend has: environment overrides, clear errors for bad values, the copy
-path CUDA tensors take (exercised on the CPU through ``STAGE_CPU_TENSORS``), profiling
+path CUDA tensors take (exercised on the CPU through the ``opencl_stage_cpu_tensors`` switch), profiling
 events and the multi-chunk reductions that small test shapes would not reach.
 """
 
@@ -154,12 +154,14 @@ def _check_all_ops(gen: torch.Generator) -> None:
 
 def test_host_staging_path_matches_reference(monkeypatch):
     """The copy-in / copy-out path (what CUDA tensors take) gives the zero-copy results."""
-    monkeypatch.setattr(rt, "STAGE_CPU_TENSORS", True)
+    from twins_rt.kernel_config import kernel_config
+
     f = torch.randn(1, 4, 3, 5)
-    with rt.profiling() as log:
-        ops.corr_volume(f, f, mode="stereo", backend="opencl")
-    assert {d for d, _, _ in log.transfers} == {"host_to_device", "device_to_host"}
-    _check_all_ops(torch.Generator().manual_seed(0))
+    with kernel_config(opencl_stage_cpu_tensors=True):
+        with rt.profiling() as log:
+            ops.corr_volume(f, f, mode="stereo", backend="opencl")
+        assert {d for d, _, _ in log.transfers} == {"host_to_device", "device_to_host"}
+        _check_all_ops(torch.Generator().manual_seed(0))
 
 
 def test_multi_chunk_reductions_match_reference(monkeypatch):

@@ -119,14 +119,19 @@ def test_pair_matrix_gives_the_differences_in_weight_order():
 def test_pairwise_forward_switch_is_validated(monkeypatch):
     from twins_rt.ops.pairwise_sqdiff_linear import warp as impl
 
+    from twins_rt import kernel_config
+
     monkeypatch.setenv("TWINS_RT_PAIRWISE_FORWARD", "fast")
-    impl.forward_kernel.cache_clear()
+    kernel_config.reload()
     try:
         with pytest.raises(ValueError, match="TWINS_RT_PAIRWISE_FORWARD must be 'tile' or 'simt', got 'fast'"):
             impl.forward_kernel()
+        with kernel_config.kernel_config(pairwise_forward="simt"):  # an override wins over the environment
+            assert impl.forward_kernel() == "simt"
     finally:
         monkeypatch.delenv("TWINS_RT_PAIRWISE_FORWARD")
-        impl.forward_kernel.cache_clear()
+        kernel_config.reload()
+    assert impl.forward_kernel() == "tile"
 
 
 def test_split_reductions_match_reference_on_the_cpu(monkeypatch):
@@ -249,13 +254,13 @@ def test_tile_kernels_with_cooperative_cpu_lanes(monkeypatch):
     import warp as wp
 
     from twins_rt import verify
-    from twins_rt.ops import _warp_runtime as rt
+    from twins_rt.kernel_config import kernel_config
 
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
-    monkeypatch.setattr(rt, "CPU_TILE_BLOCK_DIM", 8)
     tiled = ("corr_volume", "corr_lookup_fused", "linear_attention", "pairwise_sqdiff_linear")
-    results = [verify.compare(case, "warp", device="cpu", dtype=torch.float32)
-               for case in verify.cases("test") if case.op in tiled]
+    with kernel_config(cpu_tile_block_dim=8):
+        results = [verify.compare(case, "warp", device="cpu", dtype=torch.float32)
+                   for case in verify.cases("test") if case.op in tiled]
     assert len(results) == 22
     failed = [f"{r.op}/{r.case}: {r.message or r.worst_rel}" for r in results if not r.passed]
     assert not failed, failed

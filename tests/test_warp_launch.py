@@ -9,7 +9,7 @@ import torch
 
 wp = pytest.importorskip("warp")
 
-from twins_rt import ops  # noqa: E402
+from twins_rt import kernel_config, ops  # noqa: E402
 from twins_rt.ops import _warp_runtime as rt  # noqa: E402
 
 
@@ -40,14 +40,14 @@ def _fresh(monkeypatch, value: str | None) -> None:
         monkeypatch.delenv("TWINS_RT_WARP_RECORDED_LAUNCH", raising=False)
     else:
         monkeypatch.setenv("TWINS_RT_WARP_RECORDED_LAUNCH", value)
-    rt._recording_on.cache_clear()
+    kernel_config.reload()
     rt._recorded().clear()
 
 
 @pytest.fixture
 def restore_recording():
     yield
-    rt._recording_on.cache_clear()
+    kernel_config.reload()
 
 
 def test_replays_match_fresh_launches_across_shapes(monkeypatch, restore_recording) -> None:
@@ -219,14 +219,14 @@ def test_fused_stereo_forward_allocates_only_its_output():
 
 
 def test_tile_block_dim_comes_from_the_environment():
-    """``TWINS_RT_TILE_BLOCK_DIM`` (read at import) sets the tile modules' CUDA block size; any
+    """``TWINS_RT_TILE_BLOCK_DIM`` (fixed at the first module load) sets the tile modules' CUDA block size; any
     value but 128 / 256 makes the Warp backend unavailable, with a reason naming the variable."""
     import os
     import subprocess
     import sys
 
     code = ("from twins_rt.ops import _warp_runtime as rt; "
-            "print(rt.TILE_BLOCK_DIM, rt.module_block_dim('gemm'), rt.module_block_dim('lookup'))")
+            "print(rt.tile_block_dim(), rt.module_block_dim('corr_volume'), rt.module_block_dim('corr_lookup'))")
     env = {k: v for k, v in os.environ.items() if k != "TWINS_RT_TILE_BLOCK_DIM"}
     default = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert default.stdout.split() == ["128", "128", "256"], default.stderr[-2000:]

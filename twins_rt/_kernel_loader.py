@@ -19,6 +19,13 @@ from types import ModuleType
 
 _PACKAGE = "twins_rt.kernels"
 
+#: the Warp kernel modules' names from before they were named by the op they serve: old name
+#: -> new (``build-kernels --modules`` and ``benchmarks/cold_start.py`` take the old names as
+#: aliases with the same meaning; loading goes by the new names only)
+WARP_MODULE_ALIASES = {"gemm": "corr_volume", "lookup": "corr_lookup", "fused": "corr_lookup_fused",
+                       "fused_tile": "corr_lookup_fused_tile", "pairwise": "pairwise_sqdiff",
+                       "pairwise_tile": "pairwise_sqdiff_linear_tile"}
+
 
 @cache
 def kernel_root() -> Path:

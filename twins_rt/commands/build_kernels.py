@@ -45,10 +45,10 @@ def run(args: argparse.Namespace) -> int:
           f"(mathdx {'on' if args.mathdx else 'off'}) into {out}", flush=True)
     m = _aot.build_bundle(out=out, archs=archs, modules=modules, mathdx=args.mathdx)
     for name, rec in m.modules.items():
-        print(f"  {name:<17} {sum(rec.build_s.values()):8.1f} s  {sum(rec.files.values()) / 2**20:7.2f} MiB  "
+        print(f"  {name:<27} {sum(rec.build_s.values()):8.1f} s  {sum(rec.files.values()) / 2**20:7.2f} MiB  "
               f"hash {rec.hash[:12]}  block_dim {rec.block_dim}")
     for name, why in m.skipped.items():
-        print(f"  {name:<17} skipped: {why}")
+        print(f"  {name:<27} skipped: {why}")
     print(f"bundle {out}: {m.total_bytes / 2**20:.2f} MiB in {m.build_s:.1f} s; "
           f"use it with {_aot.BUNDLE_ENV}={out.resolve()}")
     return 0
@@ -65,12 +65,12 @@ def _check(bundle: Path, archs: tuple[int, ...] | None) -> int:
     stale, rebuild = [], False
     for arch, result in results.items():
         for name, why in result.modules.items():
-            print(f"  sm_{arch} {name:<17} {'matches' if why is None else 'STALE: ' + why}")
+            print(f"  sm_{arch} {name:<27} {'matches' if why is None else 'STALE: ' + why}")
             if why is not None:
                 stale.append(f"sm_{arch} {name}")
                 rebuild = rebuild or name not in result.hinted
         for name in result.absent:
-            print(f"  sm_{arch} {name:<17} not in the bundle: Warp compiles it on its first launch")
+            print(f"  sm_{arch} {name:<27} not in the bundle: Warp compiles it on its first launch")
         if result.hint:
             print(f"  note: {result.hint}")
     n = sum(len(r.modules) for r in results.values())

@@ -19,7 +19,7 @@ def run(args: argparse.Namespace) -> int:
 
     import torch
 
-    from twins_rt import __version__, ops
+    from twins_rt import __version__, kernel_config, ops
 
     rows = ops.backend_report()
     extra = {}
@@ -31,8 +31,8 @@ def run(args: argparse.Namespace) -> int:
             row["details"] = extra[name]
     cuda = torch.cuda.get_device_name() if torch.cuda.is_available() else "none"
     if args.json:
-        print(json.dumps({"twins_rt": __version__, "torch": torch.__version__, "cuda": cuda, "backends": rows},
-                         indent=1, default=str))
+        print(json.dumps({"twins_rt": __version__, "torch": torch.__version__, "cuda": cuda, "backends": rows,
+                          "kernel_config": kernel_config.describe()}, indent=1, default=str))
         return 0
     print(f"twins_rt {__version__}  python {platform.python_version()}  torch {torch.__version__}  cuda: {cuda}")
     for r in rows:
@@ -44,4 +44,5 @@ def run(args: argparse.Namespace) -> int:
             print(f"          {r['details']}")
         if not r["available"]:
             print(f"          why: {r['reason']}")
+    print(f"  {kernel_config.describe()}")
     return 0

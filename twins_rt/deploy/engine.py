@@ -18,6 +18,10 @@ and runs ``model(target, source, iters)`` the way the profile asks:
   per-call casts, which a CUDA graph would otherwise replay at every layer call); a model
   passed in is copied first, so the caller's float32 model is left as it was.
 - ``channels_last``: model and inputs in channels-last memory format.
+- ``kernels``: the profile's ``[kernels]`` switches (:mod:`twins_rt.kernel_config`),
+  overriding their ``TWINS_RT_*`` variables inside the engine's calls (entered with the
+  other contexts, restored after). A ``tile_block_dim`` / ``warp_mathdx`` that differs from
+  what this process's Warp modules were loaded with is refused when the engine is built.
 - ``cudnn_benchmark`` (default on): ``torch.backends.cudnn.benchmark`` inside the engine's
   calls only (entered with the other contexts, restored after), CUDA only.
 - ``compile``: ``torch.compile`` of the forward (``mode="max-autotune-no-cudagraphs"`` is
@@ -51,7 +55,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from twins_rt import ops
+from twins_rt import kernel_config, ops
 from twins_rt._numerics import strict_fp32
 from twins_rt._state import read_state_dict
 from twins_rt.deploy.capture import capture_graph
@@ -102,6 +106,11 @@ class InferenceEngine:
                                "use a CPU profile (profiles/cpu-tiny.toml) or --device cpu")
         if profile.cuda_graph and self.device.type != "cuda":
             raise ValueError(f"profile {profile.name!r}: cuda_graph needs a CUDA device, got {self.device}")
+        try:  # a [kernels] switch this process can no longer change fails here, not at the first call
+            with kernel_config.kernel_config(**profile.kernels):
+                pass
+        except kernel_config.KernelConfigError as exc:
+            raise ValueError(f"profile {profile.name!r}: [kernels] {exc}") from None
         self.dtype = _DTYPES[profile.precision]
         if self.dtype is torch.float16 and self.device.type == "cpu":
             raise ValueError(f"profile {profile.name!r}: precision fp16 is not supported on the CPU (use bf16)")
@@ -152,6 +161,8 @@ class InferenceEngine:
         stack = contextlib.ExitStack()
         stack.enter_context(torch.inference_mode())
         stack.enter_context(ops.op_backends(self._backend_scope))
+        if self.profile.kernels:
+            stack.enter_context(kernel_config.kernel_config(**self.profile.kernels))
         if self.device.type == "cuda":  # scoped to the engine's calls (the flag is process-wide)
             stack.enter_context(_cudnn_benchmark(self.profile.cudnn_benchmark))
         if self.dtype is not None:

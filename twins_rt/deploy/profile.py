@@ -25,6 +25,18 @@ came. Example (``profiles/tiny-640x320.toml``)::
 
     [backends]                  # per op: auto | torch | warp | opencl
     corr_lookup_fused = "warp"
+
+    [kernels]                   # optional: kernel switches (twins_rt.kernel_config)
+    tile_block_dim = 256        # 128 | 256: CUDA threads per block of the tile modules
+    warp_mathdx = false         # tile_matmul through libmathdx (cuBLASDx)
+    recorded_launches = true    # Warp launches replay recorded commands
+    pairwise_forward = "tile"   # tile | simt
+
+A ``[kernels]`` key overrides its ``TWINS_RT_*`` variable inside the engine's calls.
+``tile_block_dim`` and ``warp_mathdx`` are fixed for the process when Warp loads its first
+kernel module: a profile that asks for another value than the process already runs with
+is refused when the engine is built (run it in its own process, with a kernel bundle built
+for that setting: ``TWINS_RT_TILE_BLOCK_DIM=256 twins-rt build-kernels``, ``--mathdx``).
 """
 
 from __future__ import annotations
@@ -37,6 +49,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from twins_rt import kernel_config
 from twins_rt._limits import MIN_ITERS
 from twins_rt.errors import TwinsError
 from twins_rt.ops import BACKENDS, OPS
@@ -96,6 +109,9 @@ class DeployProfile:
     #: transpose NCHW <-> NHWC around every convolution on the H100). No effect on the CPU.
     cudnn_benchmark: bool = True
     device: str = "cuda"
+    #: the ``[kernels]`` table: kernel switches (:data:`twins_rt.kernel_config.PROFILE_KEYS`)
+    #: the engine applies around its calls; a switch not named keeps the process's value
+    kernels: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         # numeric fields of a profile built directly (load_profile / profile_from_dict check every key first)
@@ -107,6 +123,7 @@ class DeployProfile:
                 and all(isinstance(v, int) and not isinstance(v, bool) and v >= 32 and v % 32 == 0 for v in self.size),
                 "(width, height), positive multiples of 32")
         _check_needs_compile(src, lambda key: getattr(self, key))
+        _kernels(src, self.kernels)
 
     @property
     def width(self) -> int:
@@ -126,13 +143,20 @@ class DeployProfile:
         """TOML text that :func:`load_profile` reads back into an equal profile."""
         lines = []
         for f in dataclasses.fields(self):
-            if f.name == "backends":
+            if f.name in _TABLES:
                 continue
             lines.append(f"{f.name} = {_toml_value(getattr(self, f.name))}")
         lines.append("")
         lines.append("[backends]")
         lines += [f"{_toml_key(op)} = {_toml_value(b)}" for op, b in sorted(self.backends.items())]
+        if self.kernels:  # optional: profiles without it read (and write) as before
+            lines += ["", "[kernels]"]
+            lines += [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in sorted(self.kernels.items())]
         return "\n".join(lines) + "\n"
+
+
+#: the fields written as TOML tables after the plain keys
+_TABLES = ("backends", "kernels")
 
 
 #: TOML basic-string escapes; other control characters are written as \uXXXX
@@ -180,6 +204,21 @@ def _choice(source: str, key: str, value: Any, choices: tuple[str, ...]) -> str:
     return value
 
 
+def _kernels(source: str, table: Any) -> dict[str, Any]:
+    """The ``[kernels]`` table, checked key by key (ProfileError naming ``kernels.<key>``)."""
+    _expect(source, "kernels", table, isinstance(table, dict), "a table of kernel switch = value")
+    for key, value in table.items():
+        if key not in kernel_config.PROFILE_KEYS:
+            raise ProfileError(f"{source}: key 'kernels.{key}' is not a kernel switch; valid keys are "
+                               f"{list(kernel_config.PROFILE_KEYS)}")
+        try:
+            kernel_config.SWITCHES[key].check(value)
+        except kernel_config.KernelConfigError:
+            raise ProfileError(f"{source}: key 'kernels.{key}' must be {kernel_config.SWITCHES[key].expected}, "
+                               f"got {value!r}") from None
+    return dict(table)
+
+
 def profile_from_dict(data: dict[str, Any], *, source: str = "<profile>") -> DeployProfile:
     """Validate a parsed profile. Raises :class:`ProfileError` naming the offending key."""
     known = {f.name for f in dataclasses.fields(DeployProfile)}
@@ -225,6 +264,8 @@ def profile_from_dict(data: dict[str, Any], *, source: str = "<profile>") -> Dep
                 raise ProfileError(f"{source}: key 'backends.{op}' is not an op; valid ops are {list(OPS)}")
             _choice(source, f"backends.{op}", b, ("auto",) + tuple(BACKENDS))
         kw["backends"] = dict(table)
+    if "kernels" in data:
+        kw["kernels"] = _kernels(source, data["kernels"])
     _check_needs_compile(source, kw.get)  # here, so that the message names the file
     prof = DeployProfile(**kw)
     if prof.cuda_graph and prof.device != "cuda":

@@ -1,7 +1,8 @@
 """``twins-rt tune``: search a profile's knobs on this device, keep only accurate settings.
 
 Coordinate search. The starting point is the given profile; every knob (precision, CUDA
-graph, fused lookup, per-op backends, channels-last, optionally torch.compile) is tried in
+graph, fused lookup, per-op backends, channels-last, the run-time kernel switches of the
+profile's ``[kernels]`` table, optionally torch.compile) is tried in
 turn at each of its values with the others held at the best setting so far. A trial is
 **accepted** only if its outputs stay within :class:`Tolerance` of the fp32 eager
 reference model (same weights, same inputs), and it **wins** if it is also faster
@@ -26,6 +27,7 @@ from pathlib import Path
 
 import torch
 
+from twins_rt import kernel_config
 from twins_rt.deploy.engine import InferenceEngine, build_model, load_weights, reset_compiled
 from twins_rt.deploy.profile import NEEDS_COMPILE, DeployProfile
 from twins_rt.deploy.report import reference_of
@@ -71,20 +73,44 @@ class TuneResult:
 
 OPS_IN_MODEL = ("corr_lookup_fused", "corr_volume", "corr_lookup", "linear_attention", "pairwise_sqdiff_linear")
 
+#: ``[kernels]`` switches tune tries, with their values: they act at run time, and only on
+#: the Warp kernels (searched where the Warp backend is available)
+KERNEL_KNOBS: dict[str, list] = {"kernels.recorded_launches": [True, False],
+                                 "kernels.pairwise_forward": ["tile", "simt"]}
+
+#: ``[kernels]`` switches tune does not try, and why (each is reported as a trial with this error)
+SKIPPED_KNOBS: dict[str, str] = {
+    f"kernels.{name}": (f"fixed once Warp loads its kernel modules, and tune runs every trial in one process; "
+                        f"time it as its own profile ([kernels] {name} = ...) in a new process, with a kernel "
+                        f"bundle built for it ({how})")
+    for name, how in (("tile_block_dim", "TWINS_RT_TILE_BLOCK_DIM=256 twins-rt build-kernels"),
+                      ("warp_mathdx", "twins-rt build-kernels --mathdx"))}
+
+
+def _available_backends(device: torch.device) -> list[str]:
+    from twins_rt import ops
+
+    return [n for n, b in ops.BACKENDS.items() if b.unavailable_reason() is None and device.type in b.dtypes]
+
+
+def skipped_knobs(device: torch.device) -> dict[str, str]:
+    """The :data:`SKIPPED_KNOBS` that would matter on ``device`` (the Warp ones where Warp runs)."""
+    return dict(SKIPPED_KNOBS) if "warp" in _available_backends(device) else {}
+
 
 def knob_space(profile: DeployProfile, *, device: torch.device, try_compile: bool) -> list[tuple[str, list]]:
     """The knobs and values worth trying on ``device``."""
-    from twins_rt import ops
-
     cuda = device.type == "cuda"
     space: list[tuple[str, list]] = [("precision", ["fp32", "bf16", "fp16"] if cuda else ["fp32", "bf16"])]
     if cuda:
         space += [("cuda_graph", [False, True]), ("cudnn_benchmark", [True, False])]
     space.append(("fused_lookup", [True, False] if profile.geometry == "stereo" else [True]))
-    available = [n for n, b in ops.BACKENDS.items() if b.unavailable_reason() is None and device.type in b.dtypes]
+    available = _available_backends(device)
     for op in OPS_IN_MODEL:
         space.append((f"backends.{op}", ["auto"] + available))
     space.append(("channels_last", [False, True]))
+    if "warp" in available:
+        space += list(KERNEL_KNOBS.items())
     if try_compile:
         space += [("compile", [False, True]), ("compile_regions", [False, True]), ("compile_freezing", [False, True])]
     return space
@@ -95,6 +121,8 @@ def _apply(profile: DeployProfile, knob: str, value) -> DeployProfile:
         backends = dict(profile.backends)
         backends[knob.split(".", 1)[1]] = value
         return profile.replace(backends=backends)
+    if knob.startswith("kernels."):
+        return profile.replace(kernels={**profile.kernels, knob.split(".", 1)[1]: value})
     # compile_freezing / compile_regions need compile: turning one on turns compile on,
     # compile off turns both off
     if knob in NEEDS_COMPILE and value:
@@ -102,6 +130,16 @@ def _apply(profile: DeployProfile, knob: str, value) -> DeployProfile:
     if knob == "compile" and not value:
         return profile.replace(compile=False, **dict.fromkeys(NEEDS_COMPILE, False))
     return profile.replace(**{knob: value})
+
+
+def _current(profile: DeployProfile, knob: str) -> object:
+    """The value ``knob`` has in ``profile`` (an unnamed ``[kernels]`` switch: the process's own)."""
+    group, _, name = knob.partition(".")
+    if group == "backends":
+        return profile.backends.get(name, "auto")
+    if group == "kernels":
+        return profile.kernels.get(name, kernel_config.get(name))
+    return getattr(profile, knob)
 
 
 def best_so_far(base: DeployProfile, trials: list[Trial]) -> DeployProfile | None:
@@ -141,18 +179,25 @@ def tune(profile: DeployProfile, *, device: str | None = None, weights: str | Pa
     ``tune-<name>-trials.json``, so a search stopped part-way keeps the trials it ran).
     ``knobs`` restricts the search to those names (``precision``, ``cuda_graph``,
     ``fused_lookup``, ``channels_last``, ``cudnn_benchmark``, ``compile``, ``compile_regions``, ``compile_freezing``,
-    ``backends`` or ``backends.<op>``).
+    ``backends`` or ``backends.<op>``, ``kernels`` or ``kernels.<switch>``); a knob of
+    :data:`SKIPPED_KNOBS` in the search is reported as a trial that says why it was not tried.
     """
     from tqdm import tqdm
 
     dev = torch.device(device or profile.device)
     space = knob_space(profile, device=dev, try_compile=try_compile)
+    skipped = skipped_knobs(dev)
     if knobs is not None:
-        names = {k for k, _ in space} | {"backends", "compile", "compile_freezing", "compile_regions", "cuda_graph"}
+        names = {k for k, _ in space} | {"backends", "kernels", "compile", "compile_freezing", "compile_regions",
+                                         "cuda_graph"} | set(KERNEL_KNOBS) | set(SKIPPED_KNOBS)
         bad = [k for k in knobs if k not in names]
         if bad:
             raise ValueError(f"knobs: unknown {bad}; expected names from {sorted(names)}")
-        space = [(k, v) for k, v in space if k in knobs or (k.startswith("backends.") and "backends" in knobs)]
+
+        def wanted(k: str) -> bool:
+            return k in knobs or any(k.startswith(f"{group}.") and group in knobs for group in ("backends", "kernels"))
+        space = [(k, v) for k, v in space if wanted(k)]
+        skipped = {k: why for k, why in skipped.items() if wanted(k)}
     torch.manual_seed(seed)
     overrides = model_overrides or {}
     base_model = build_model(profile, **overrides)
@@ -205,12 +250,12 @@ def tune(profile: DeployProfile, *, device: str | None = None, weights: str | Pa
         trials.append(start)
     best_ms = start.median_ms if start.accepted else float("inf")
     start.chosen = start.accepted
+    trials += [Trial(knob=k, value="not tried", settings=_settings(best), error=why) for k, why in skipped.items()]
     if on_trial is not None:
         on_trial(list(trials))
     steps = [(k, v) for _ in range(passes) for k, vals in space for v in vals]
     for knob, value in tqdm(steps, desc="tune", unit="trial", disable=not progress):
-        current = best.backends.get(knob.split(".", 1)[1], "auto") if knob.startswith("backends.") \
-            else getattr(best, knob)
+        current = _current(best, knob)
         if value == current:
             continue
         try:

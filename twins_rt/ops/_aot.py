@@ -9,7 +9,7 @@ GPU or driver) for a list of CUDA architectures and writes a **bundle** folder::
 
 Each module is built exactly as the launchers use it: all its dtype overloads (declared
 at import by ``common.overload_all``, so a launch never adds one) in the single
-``block_dim`` variant that :func:`twins_rt.ops._warp_runtime.module_block_dim` fixes,
+``block_dim`` variant that :func:`twins_rt.ops._warp_modules.module_block_dim` fixes,
 with the module options Warp resolves at the time (``enable_mathdx_gemm`` included:
 ``--mathdx`` makes a separate bundle). Warp's module hash covers the kernel sources,
 the dtype overloads and all those options, so the hash recorded in the manifest is the
@@ -53,8 +53,8 @@ from typing import Any
 
 import warp as wp
 
-from twins_rt import _kernel_loader
-from twins_rt.ops import _warp_runtime as rt
+from twins_rt import _kernel_loader, kernel_config
+from twins_rt.ops import _warp_modules as wm
 
 log = logging.getLogger(__name__)
 
@@ -63,6 +63,7 @@ MANIFEST = "manifest.json"
 FORMAT = 1
 DEFAULT_ARCHS = (80, 86, 89, 90)
 _PREFIX = "twins_rt.kernels.warp."
+MODULE_ALIASES = _kernel_loader.WARP_MODULE_ALIASES
 
 
 class NvrtcUnavailable(RuntimeError):
@@ -112,7 +113,7 @@ class Manifest:
 # ---------------------------------------------------------------------------- parsing
 def nvrtc_archs() -> tuple[int, ...]:
     """The CUDA architectures Warp's NVRTC can build here; raises :class:`NvrtcUnavailable`."""
-    reason = rt.unavailable_reason()
+    reason = wm.unavailable_reason()
     if reason is not None:
         raise NvrtcUnavailable(reason)
     runtime = wp._src.context.runtime
@@ -144,19 +145,20 @@ def kernel_module_names() -> dict[str, str | None]:
     for path in sorted((_kernel_loader.kernel_root() / "warp").glob("*.py")):
         if path.stem.startswith("_"):
             continue
-        module = rt.kernels(path.stem)
+        module = wm.kernels(path.stem)
         wmod = wp.get_module(module.__name__)
         out[path.stem] = None if wmod.kernels else "no Warp kernels (only functions), nothing to compile"
     return out
 
 
 def parse_modules(text: str | None) -> tuple[str, ...]:
-    """``None`` -> every module with kernels; else the named ones (ValueError names ``--modules``)."""
+    """``None`` -> every module with kernels; else the named ones, an old name
+    (:data:`MODULE_ALIASES`) as its new one (ValueError names ``--modules``)."""
     names = kernel_module_names()
     buildable = tuple(n for n, why in names.items() if why is None)
     if text is None:
         return buildable
-    wanted = tuple(dict.fromkeys(p.strip() for p in text.split(",") if p.strip()))
+    wanted = tuple(dict.fromkeys(MODULE_ALIASES.get(p.strip(), p.strip()) for p in text.split(",") if p.strip()))
     for n in wanted:
         if n not in names:
             raise ValueError(f"--modules: expected names from {','.join(buildable)}, got {n!r}")
@@ -189,7 +191,10 @@ def _jsonable(value: Any) -> Any:
 
 
 def _set_mathdx(mathdx: bool, modules: tuple[str, ...]) -> None:
-    """Set Warp's global ``enable_mathdx_gemm`` and drop cached module hashes (they include it)."""
+    """Set Warp's global ``enable_mathdx_gemm`` and drop cached module hashes (they include it).
+    The process's own setting is fixed first, so that a first module load afterwards does not
+    put it back in the middle of a build or check."""
+    wm.fix_module_settings()
     wp.config.enable_mathdx_gemm = mathdx
     for n in modules:
         wp.get_module(_PREFIX + n).mark_modified()
@@ -197,9 +202,9 @@ def _set_mathdx(mathdx: bool, modules: tuple[str, ...]) -> None:
 
 def build_module(name: str, *, out: Path, archs: tuple[int, ...]) -> ModuleRecord:
     """Compile ``kernels/warp/<name>.py`` for ``archs`` into ``out/<name>/`` (replacing it)."""
-    module = rt.kernels(name)
+    module = wm.kernels(name)
     wmod = wp.get_module(module.__name__)
-    block_dim = rt.module_block_dim(name)
+    block_dim = wm.module_block_dim(name)
     if wmod.options["block_dim"] != block_dim:
         raise RuntimeError(f"module {name}: block_dim option {wmod.options['block_dim']} != {block_dim}")
     module_dir = out / name
@@ -301,11 +306,9 @@ def _read_bundle(path: str) -> Bundle | None:
 
 def bundle_dirs() -> list[Path]:
     """The bundle folders this process considers, in order (see the module docstring)."""
-    env = os.environ.get(BUNDLE_ENV)
-    if env is not None:
-        if env.strip().lower() in ("off", "0", "none"):
-            return []
-        return [Path(p).expanduser() for p in env.split(os.pathsep) if p.strip()]
+    dirs = kernel_config.get("kernel_bundle")  # TWINS_RT_KERNEL_BUNDLE, read at every call
+    if dirs is not None:
+        return list(dirs)
     root = default_bundle_root()
     if not root.is_dir():
         return []
@@ -354,24 +357,24 @@ def _block_hint(modules: dict[str, str | None], manifest: Manifest,
                 matches_at_built_size: dict[str, bool]) -> tuple[str | None, tuple[str, ...]]:
     """``(hint, modules it covers)``: what to set when the only mismatch of some tile modules is
     their block size (at the size they were built at they match: ``matches_at_built_size``)
-    and that size is one ``TWINS_RT_TILE_BLOCK_DIM`` can select; ``(None, ())`` otherwise (a
+    and that size is one the ``tile_block_dim`` switch can select; ``(None, ())`` otherwise (a
     plain module's block size is fixed, so a mismatch there needs a rebuild; so do tile
     modules built at two different sizes, or whose source changed too)."""
-    names = [n for n, why in modules.items() if why and why.startswith("block_dim ") and n in rt.TILED_MODULES
-             and manifest.modules[n].block_dim in rt.TILE_BLOCK_DIM_CHOICES and matches_at_built_size.get(n)]
+    names = [n for n, why in modules.items() if why and why.startswith("block_dim ") and n in wm.TILED_MODULES
+             and manifest.modules[n].block_dim in wm.TILE_BLOCK_DIM_CHOICES and matches_at_built_size.get(n)]
     sizes = {manifest.modules[n].block_dim for n in names}
     if len(sizes) != 1:
         return None, ()
     size = sizes.pop()
     return (f"{', '.join(names)} were built at block_dim {size}: check (and run) with "
-            f"TWINS_RT_TILE_BLOCK_DIM={size}"), tuple(names)
+            f"TWINS_RT_TILE_BLOCK_DIM={size} (or a profile's [kernels] tile_block_dim = {size})"), tuple(names)
 
 
 def check_bundle(path: Path, *, archs: tuple[int, ...] | None = None) -> dict[int, BundleCheck]:
     """For each architecture (default: those the bundle was built for), each module of the
     bundle at ``path`` -> why this checkout could not load it (``None``: it would): the same
     test a GPU run applies (:func:`mismatch`), on this machine, with the bundle's own mathdx
-    setting and this process's block sizes (``TWINS_RT_TILE_BLOCK_DIM``). A stale bundle
+    setting and this process's block sizes (the ``tile_block_dim`` switch). A stale bundle
     found here costs no device time. Raises ``ValueError`` when ``path`` holds no readable
     manifest."""
     try:
@@ -386,12 +389,12 @@ def check_bundle(path: Path, *, archs: tuple[int, ...] | None = None) -> dict[in
     before = wp.config.enable_mathdx_gemm
     _set_mathdx(manifest.mathdx, present)
     try:
-        hashes = {n: wp.get_module(rt.kernels(n).__name__).get_module_hash(rt.module_block_dim(n)).hex()
+        hashes = {n: wp.get_module(wm.kernels(n).__name__).get_module_hash(wm.module_block_dim(n)).hex()
                   for n in present}
         # the hash at the block size it was built at, for modules built at another size than
         # the launches use: a block-size hint only where the build matches at its own size
-        built = {n: wp.get_module(rt.kernels(n).__name__).get_module_hash(manifest.modules[n].block_dim).hex()
-                 for n in present if manifest.modules[n].block_dim != rt.module_block_dim(n)}
+        built = {n: wp.get_module(wm.kernels(n).__name__).get_module_hash(manifest.modules[n].block_dim).hex()
+                 for n in present if manifest.modules[n].block_dim != wm.module_block_dim(n)}
     finally:
         _set_mathdx(before, present)
     out = {}
@@ -399,10 +402,11 @@ def check_bundle(path: Path, *, archs: tuple[int, ...] | None = None) -> dict[in
         modules = {}
         for name in manifest.modules:
             if name not in known:
-                modules[name] = f"no kernels/warp/{name}.py in this checkout"
+                renamed = f" (now {MODULE_ALIASES[name]}: rebuild the bundle)" if name in MODULE_ALIASES else ""
+                modules[name] = f"no kernels/warp/{name}.py in this checkout{renamed}"
                 continue
             modules[name] = mismatch(bundle, name, warp_version=wp.config.version, mathdx=manifest.mathdx,
-                                     arch=arch, block_dim=rt.module_block_dim(name), module_hash=hashes[name])
+                                     arch=arch, block_dim=wm.module_block_dim(name), module_hash=hashes[name])
         absent = tuple(n for n in buildable if n not in manifest.modules)
         at_built_size = {n: mismatch(bundle, n, warp_version=wp.config.version, mathdx=manifest.mathdx, arch=arch,
                                      block_dim=manifest.modules[n].block_dim, module_hash=built[n]) is None

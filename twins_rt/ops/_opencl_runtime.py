@@ -41,25 +41,32 @@ import numpy as np
 import pyopencl as cl  # ImportError here marks the backend unavailable (see _registry)
 import torch
 
+from twins_rt import kernel_config
 from twins_rt._kernel_loader import opencl_source
 
-# PoCL compiles a kernel per launch "specialization" (local size, zero global offset,
-# small grid or not), so the first launch of a kernel at a larger grid than before
-# runs LLVM again mid-run (seconds, and ~20 MB of peak memory). Every kernel here declares
-# reqd_work_group_size, so the generic build already knows its local size: build that one
-# only. A value the user set is kept. The variable is read when PoCL compiles a kernel.
-os.environ.setdefault("POCL_WORK_GROUP_SPECIALIZATION", "0")
-
-PLATFORM_ENV = "TWINS_RT_OPENCL_PLATFORM"
-DEVICE_ENV = "TWINS_RT_OPENCL_DEVICE"
+PLATFORM_ENV = kernel_config.SWITCHES["opencl_platform"].env
+DEVICE_ENV = kernel_config.SWITCHES["opencl_device"].env
 POCL_PLATFORM = "Portable Computing Language"
 
 #: Work-group size of every 1-D kernel (global sizes are rounded up to a multiple).
 WORK_GROUP_1D = 64
 
-#: Tests set this to run CPU tensors through the host-staging path that CUDA tensors take
-#: (copies instead of ``USE_HOST_PTR``), so that path is exercised without a GPU.
-STAGE_CPU_TENSORS = False
+
+@cache
+def _pocl_defaults() -> None:
+    """Before the first OpenCL call: PoCL compiles a kernel per launch "specialization" (local
+    size, zero global offset, small grid or not), so the first launch of a kernel at a larger
+    grid than before runs LLVM again mid-run (seconds, and ~20 MB of peak memory). Every
+    kernel here declares reqd_work_group_size, so the generic build already knows its local
+    size: build that one only. A value the user set is kept. PoCL reads the variable when it
+    compiles a kernel, so setting it here (not at import) is early enough."""
+    os.environ.setdefault("POCL_WORK_GROUP_SPECIALIZATION", "0")
+
+
+def _stage_cpu_tensors() -> bool:
+    """The ``opencl_stage_cpu_tensors`` switch: tests run CPU tensors through the host-staging
+    path that CUDA tensors take (copies instead of ``USE_HOST_PTR``), without a GPU."""
+    return kernel_config.get("opencl_stage_cpu_tensors")
 
 _NP_DTYPE = {torch.float32: np.float32, torch.float64: np.float64}
 _CL_REAL = {torch.float32: "float", torch.float64: "double"}
@@ -87,6 +94,7 @@ def _is_gpu(dev: cl.Device) -> bool:
 
 
 def _platforms() -> list[cl.Platform]:
+    _pocl_defaults()
     try:
         return list(cl.get_platforms())
     except cl.Error as exc:  # e.g. CL_PLATFORM_NOT_FOUND_KHR when no ICD is installed
@@ -100,19 +108,6 @@ def _devices(p: cl.Platform) -> list[cl.Device]:
         return list(p.get_devices())
     except cl.Error:  # a platform without devices raises CL_DEVICE_NOT_FOUND
         return []
-
-
-def _env_device_index(raw: str) -> int | None:
-    if not raw:
-        return None
-    try:
-        index = int(raw)
-    except ValueError:
-        raise OpenCLSelectionError(f"{DEVICE_ENV} must be a non-negative integer device index, "
-                                   f"got {raw!r}") from None
-    if index < 0:
-        raise OpenCLSelectionError(f"{DEVICE_ENV} must be a non-negative integer device index, got {index}")
-    return index
 
 
 def _listing(platforms: Sequence[cl.Platform]) -> str:
@@ -129,12 +124,15 @@ def select_device(tensor_device: str) -> cl.Device:
 
     Raises :class:`OpenCLSelectionError` naming the platforms seen and the fix.
     """
-    return _select_cached(tensor_device, os.environ.get(PLATFORM_ENV, "").strip(),
-                          os.environ.get(DEVICE_ENV, "").strip())
+    try:  # both read at every call (the ``call`` policy of kernel_config)
+        platform, index = kernel_config.get("opencl_platform"), kernel_config.get("opencl_device")
+    except kernel_config.KernelConfigError as exc:
+        raise OpenCLSelectionError(str(exc)) from None
+    return _select_cached(tensor_device, platform, index)
 
 
 @cache
-def _select_cached(tensor_device: str, env_platform: str, env_device: str) -> cl.Device:
+def _select_cached(tensor_device: str, env_platform: str, index: int | None) -> cl.Device:
     if tensor_device == "cpu":
         wanted, want_name = _is_cpu, "CPU"
     elif tensor_device == "cuda":
@@ -142,7 +140,6 @@ def _select_cached(tensor_device: str, env_platform: str, env_device: str) -> cl
     else:
         raise OpenCLSelectionError(f"the OpenCL backend runs tensors on 'cpu' or 'cuda', got {tensor_device!r}")
     platforms = _platforms()
-    index = _env_device_index(env_device)
     if env_platform:
         matches = [p for p in platforms if env_platform.lower() in p.name.lower()]
         if not matches:
@@ -237,7 +234,7 @@ def describe_rows() -> list[dict[str, object]]:
             "tensors": kind, "available": True, "platform": dev.platform.name.strip(),
             "device": dev.name.strip(), "type": _device_types(dev), "version": dev.version.strip(),
             "fp64": has_fp64(dev), "compute_units": dev.max_compute_units,
-            "zero_copy": kind == "cpu" and _is_cpu(dev) and not STAGE_CPU_TENSORS,
+            "zero_copy": kind == "cpu" and _is_cpu(dev) and not _stage_cpu_tensors(),
         })
     return rows
 
@@ -386,7 +383,7 @@ class Launch:
         self.context, self.queue = st.context, st.queue
         self.kernels = kernels(program, self.cl_device, dtype)
         self.cpu_device = _is_cpu(self.cl_device)
-        self.zero_copy = device.type == "cpu" and self.cpu_device and not STAGE_CPU_TENSORS
+        self.zero_copy = device.type == "cpu" and self.cpu_device and not _stage_cpu_tensors()
         self._lock = st.lock
         self._keep: list[object] = []  # tensors and buffers that must outlive the launches
         self._outputs: list[Output] = []

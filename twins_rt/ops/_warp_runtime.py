@@ -16,14 +16,13 @@ Only this module and the ``twins_rt/ops/*/warp.py`` launchers touch ``wp.from_to
   libmathdx (cuBLASDx): the libmathdx LTO build took minutes per module on a fresh H100
   machine (the whole first `twins-rt check` ran past 9 minutes there), which a kernel
   cache that starts empty on every GPU lease cannot afford. ``TWINS_RT_WARP_MATHDX=1``
-  turns cuBLASDx back on (its builds are cached in ``~/.cache/warp`` like any other).
-- One CUDA variant per kernel module: Warp hashes (and compiles) a module once per
-  ``block_dim``, so every launch into a module uses that module's own ``block_dim``
-  option, fixed in :func:`kernels` (:data:`TILE_BLOCK_DIM` for the tile modules in
-  :data:`TILED_MODULES`, Warp's 256 for the rest). That is also the variant
-  ``twins-rt build-kernels`` builds ahead of time; on the first CUDA launch into a module
-  the launch path loads it from a matching kernel bundle when there is one
-  (:mod:`twins_rt.ops._aot`), else Warp compiles it as before.
+  (the ``warp_mathdx`` switch of :mod:`twins_rt.kernel_config`) turns cuBLASDx back on
+  (its builds are cached in ``~/.cache/warp`` like any other).
+- Kernel modules come from :func:`kernels` with their ``block_dim`` fixed, one CUDA
+  variant per module (:mod:`twins_rt.ops._warp_modules`); on the first CUDA launch into
+  a module the launch path loads it from a matching kernel bundle when there is one
+  (:mod:`twins_rt.ops._aot`), else Warp compiles it as before. Imports run one way:
+  this module -> ``_aot`` -> ``_warp_modules``.
 """
 
 from __future__ import annotations
@@ -33,98 +32,25 @@ import os
 import threading
 from collections.abc import Iterator
 from functools import cache
-from types import ModuleType
 from typing import Any, Sequence
 
 import torch
 import warp as wp  # ImportError here marks the backend unavailable (see _registry._probe_warp)
 
-from twins_rt._kernel_loader import warp_module
-from twins_rt.ops._checks import env_choice  # (also re-exported: launchers call rt.env_choice)
+from twins_rt import kernel_config
+from twins_rt.ops import _aot, _warp_modules
 
 
-#: the block sizes ``TWINS_RT_TILE_BLOCK_DIM`` may select for the tile modules
-TILE_BLOCK_DIM_CHOICES = (128, 256)
-
-
-def _tile_block_dim() -> tuple[int, str | None]:
-    """``(block size, None)``, or ``(128, reason)`` for a bad value: the reason then marks the
-    Warp backend unavailable (:func:`unavailable_reason`) instead of breaking every import."""
-    try:
-        return int(env_choice("TWINS_RT_TILE_BLOCK_DIM", tuple(map(str, TILE_BLOCK_DIM_CHOICES)), "128")), None
-    except ValueError as exc:
-        return 128, str(exc)
-
-
-# Threads per block of tiled kernels on CUDA (tile ops run serially on the CPU), read once at
-# import: ``TWINS_RT_TILE_BLOCK_DIM`` = 128 (default) or 256. At 128 every float32 / float16 tile
-# kernel of linear_attention and pairwise_tile needs 255 registers per thread and spills (16-256
-# bytes of local memory per thread); at 256 none spills (the 64x64 register tiles spread over
-# twice the threads) at the same 8 resident warps per SM, and gemm / fused_tile keep more warps
-# resident (benchmarks/kernel_resources.py on the sm_90 bundles,
-# benchmarks/results/kernel-resources-sm90/). Which is faster is for a GPU to tell: the session
-# job times both (a second bundle, built with the variable set, holds the 256 variants).
-TILE_BLOCK_DIM, _TILE_BLOCK_DIM_ERROR = _tile_block_dim()
-
-# Lanes per block of a tiled launch on the CPU: Warp runs one unless ``wp.config.enable_cpu_blocks``
-# is on (cooperative fibers); tests raise both to run the CUDA lane logic of tile kernels here.
-CPU_TILE_BLOCK_DIM = 1
-
-# Kernel modules with tile kernels: their module option ``block_dim`` is TILE_BLOCK_DIM, so
-# their plain launches (e.g. ``rowstats``) share the tile kernels' variant (one build, not two).
-TILED_MODULES = frozenset({"fused_tile", "gemm", "linear_attention", "pairwise_tile"})
-DEFAULT_BLOCK_DIM = 256  # Warp's own module default
-
-
-def module_block_dim(name: str) -> int:
-    """The CUDA ``block_dim`` of every launch into ``kernels/warp/<name>.py``."""
-    return TILE_BLOCK_DIM if name in TILED_MODULES else DEFAULT_BLOCK_DIM
+# Kernel modules and Warp's initialisation live one layer down (_warp_modules, which the
+# bundle code _aot imports too); re-exported here for the launchers (``rt.kernels(...)``).
+kernels = _warp_modules.kernels
+unavailable_reason = _warp_modules.unavailable_reason
+module_block_dim = _warp_modules.module_block_dim
+tile_block_dim = _warp_modules.tile_block_dim
 
 _WP_DTYPES = {torch.float16: wp.float16, torch.float32: wp.float32, torch.float64: wp.float64}
 
 
-@cache
-def _init() -> str | None:
-    # Warp 1.19 has no ``quiet``: a WARNING threshold drops the init banner and the
-    # per-module compile/load lines; warnings and errors still print.
-    wp.config.log_level = wp.LOG_WARNING
-    if _TILE_BLOCK_DIM_ERROR is not None:
-        return _TILE_BLOCK_DIM_ERROR
-    try:  # a bad value makes Warp unavailable, with the reason (not an exception in dispatch)
-        mathdx = env_choice("TWINS_RT_WARP_MATHDX", ("0", "1"), "0")
-    except ValueError as exc:
-        return str(exc)
-    wp.config.enable_mathdx_gemm = mathdx == "1"
-    try:
-        wp.init()
-    except Exception as exc:  # noqa: BLE001  (any native init failure: report it, do not crash dispatch)
-        return f"Warp failed to initialise ({type(exc).__name__}: {exc}); fix: reinstall warp-lang==1.19.0"
-    if wp.get_device("cpu") is None:
-        return "Warp found no CPU device; fix: reinstall warp-lang==1.19.0"
-    return None
-
-
-def unavailable_reason() -> str | None:
-    """``None`` when Warp initialises, else a reason with a fix."""
-    return _init()
-
-
-def kernels(name: str) -> ModuleType:
-    """The Warp kernel module ``kernels/warp/<name>.py`` (after initialising Warp), with its
-    module options fixed (``block_dim``: :func:`module_block_dim`)."""
-    reason = _init()
-    if reason is not None:
-        raise RuntimeError(reason)
-    module = warp_module(name)
-    if name not in _OPTIONS_SET:
-        wmod = wp.get_module(module.__name__)
-        if wmod.options["block_dim"] != module_block_dim(name):
-            wp.set_module_options({"block_dim": module_block_dim(name)}, module=module)
-        _OPTIONS_SET.add(name)
-    return module
-
-
-_OPTIONS_SET: set[str] = set()
 # (Warp module name, CUDA ordinal) pairs whose kernel-bundle lookup has been done.
 _BUNDLE_CHECKED: set[tuple[str, int]] = set()
 _BUNDLE_LOCK = threading.Lock()
@@ -138,8 +64,6 @@ def _bundle_load(kernel: wp.Kernel, device: Any) -> None:
     key = (kernel.module.name, device.ordinal)
     if key in _BUNDLE_CHECKED:
         return
-    from twins_rt.ops import _aot
-
     with _BUNDLE_LOCK:
         if key in _BUNDLE_CHECKED:
             return
@@ -262,7 +186,7 @@ def prepare_capture(torch_stream: torch.cuda.Stream) -> wp.Stream:
     Warp initialised (``wp.init`` creates streams and memory pools, which a capture forbids)
     and the Warp view of ``torch_stream``, which it returns. Raises ``RuntimeError`` when
     Warp does not initialise."""
-    reason = _init()
+    reason = unavailable_reason()
     if reason is not None:
         raise RuntimeError(reason)
     return warp_stream(torch_stream)
@@ -311,21 +235,25 @@ def launch(kernel: wp.Kernel, dim: Sequence[int], inputs: Sequence[Any], device:
 
 
 def launch_tiled(kernel: wp.Kernel, dim: Sequence[int], inputs: Sequence[Any], device: torch.device) -> None:
-    """``wp.launch_tiled`` with :data:`TILE_BLOCK_DIM` threads per block on CUDA (1 on the CPU):
-    the grid ``dim`` plus the trailing thread dimension, as ``wp.launch_tiled`` does."""
+    """``wp.launch_tiled`` with :func:`tile_block_dim` threads per block on CUDA (the
+    ``cpu_tile_block_dim`` switch, 1, on the CPU): the grid ``dim`` plus the trailing thread
+    dimension, as ``wp.launch_tiled`` does."""
     if any(int(d) == 0 for d in dim):
         return
     wdev = wp.device_from_torch(device)
     if wdev.is_cuda:
-        if kernel.module.options["block_dim"] != TILE_BLOCK_DIM:
+        block = tile_block_dim()
+        if kernel.module.options["block_dim"] != block:
             raise RuntimeError(
                 f"tile kernel {kernel.key!r} lives in Warp module {kernel.module.name!r}, whose block_dim is "
-                f"{kernel.module.options['block_dim']}, not TILE_BLOCK_DIM = {TILE_BLOCK_DIM}; add the module to "
-                f"_warp_runtime.TILED_MODULES and load it through kernels()")
+                f"{kernel.module.options['block_dim']}, not the tile block size {block}; add the module to "
+                f"_warp_modules.TILED_MODULES and load it through kernels()")
         _bundle_load(kernel, wdev)
     if len(dim) > 3:
         raise ValueError(f"a tiled launch takes a grid of at most 3 dimensions, got {tuple(dim)}")
-    block_dim = TILE_BLOCK_DIM if wdev.is_cuda else CPU_TILE_BLOCK_DIM
+    # Lanes per block on the CPU: Warp runs one unless ``wp.config.enable_cpu_blocks`` is on
+    # (cooperative fibers); tests raise both to run the CUDA lane logic of tile kernels here.
+    block_dim = block if wdev.is_cuda else kernel_config.get("cpu_tile_block_dim")
     _launch(kernel, (*(int(d) for d in dim), block_dim), inputs, wdev, _stream(device), block_dim)
 
 
@@ -346,8 +274,9 @@ def launch_tiled(kernel: wp.Kernel, dim: Sequence[int], inputs: Sequence[Any], d
 # mode), and any launch while Warp's own API capture (APIC) is active, which needs the
 # ``wp.array`` objects. Replays skip ``wp.launch``'s per-launch extras: ``print_launches``,
 # ``verify_cuda``, the CHECKED / STRICT ``launch_array_access_mode`` checks and ``wp.Tape``
-# recording (none of which twins_rt uses); ``TWINS_RT_WARP_RECORDED_LAUNCH=0`` turns recording
-# off for them, and for A/B timing. Kernel parameters are copied at launch
+# recording (none of which twins_rt uses); ``TWINS_RT_WARP_RECORDED_LAUNCH=0`` (the
+# ``recorded_launches`` switch, also a profile's [kernels] key) turns recording off for them,
+# and for A/B timing. Kernel parameters are copied at launch
 # (``cuLaunchKernel``), so reusing one parameter block is also valid inside a CUDA-graph
 # capture. The recorded commands are per thread (``threading.local``): autograd runs CUDA
 # backward functions on its own device threads while other threads may run forwards, and a
@@ -364,10 +293,9 @@ def _recorded() -> dict[tuple, list]:
     return table
 
 
-@cache
 def _recording_on() -> bool:
-    """``TWINS_RT_WARP_RECORDED_LAUNCH``, read once per process (``cache_clear()`` re-reads)."""
-    return env_choice("TWINS_RT_WARP_RECORDED_LAUNCH", ("0", "1"), "1") == "1"
+    """The ``recorded_launches`` switch (``TWINS_RT_WARP_RECORDED_LAUNCH``, or an override)."""
+    return kernel_config.get("recorded_launches")
 
 
 def _apic_active() -> bool:
@@ -467,11 +395,11 @@ def split_reduction(steps_total: int, blocks: int, device: torch.device) -> tupl
 
 def describe() -> str:
     """One line for ``twins-rt info``: the kernel bundles this process would consider."""
-    from twins_rt.ops import _aot
-
     found = _aot.bundles()
     if not found:
-        where = os.environ.get(_aot.BUNDLE_ENV) or f"{_aot.default_bundle_root()}/kernel-bundle*"
+        dirs = kernel_config.get("kernel_bundle")
+        where = (f"{_aot.BUNDLE_ENV}=off" if dirs == () else os.pathsep.join(map(str, dirs)) if dirs
+                 else f"{_aot.default_bundle_root()}/kernel-bundle*")
         return f"kernel bundles: none ({where}); CUDA modules compile on first use"
     return "kernel bundles: " + "; ".join(
         f"{b.path} (sm_{',sm_'.join(map(str, b.manifest.archs))}, Warp {b.manifest.warp_version}, "

@@ -1,4 +1,4 @@
-"""Warp launchers of the pyramid lookup (kernels: ``kernels/warp/lookup.py``).
+"""Warp launchers of the pyramid lookup (kernels: ``kernels/warp/corr_lookup.py``).
 
 Forward: one launch per group of up to four levels (one launch for the usual L <= 4),
 one thread per output element. Backward: one launch per level, one thread per gradient
@@ -29,7 +29,7 @@ def _level4(v: torch.Tensor, mode: str) -> torch.Tensor:
 def forward(coords: torch.Tensor, *levels: torch.Tensor, radius: int, mode: str) -> torch.Tensor:
     """stereo ``(B, L*(2r+1), H, W)``, flow ``(B, L*(2r+1)**2, H, W)``."""
     check_levels(levels, mode)
-    k = rt.kernels("lookup")
+    k = rt.kernels("corr_lookup")
     coords = coords.to(rt.acc_dtype(levels[0].dtype))  # positions in the accumulator dtype (float32 for half)
     b, _, h, w = coords.shape
     per = (2 * radius + 1) if mode == "stereo" else (2 * radius + 1) ** 2
@@ -49,7 +49,7 @@ def forward(coords: torch.Tensor, *levels: torch.Tensor, radius: int, mode: str)
 def backward(grad: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor, needs_grad: tuple[bool, ...],
              radius: int, mode: str) -> tuple[torch.Tensor | None, ...]:
     """``(None, g_level0, g_level1, ...)``; each level gradient is dense and deterministic."""
-    k = rt.kernels("lookup")
+    k = rt.kernels("corr_lookup")
     coords = coords.to(rt.acc_dtype(levels[0].dtype))
     b, _, h, w = coords.shape
     per = (2 * radius + 1) if mode == "stereo" else (2 * radius + 1) ** 2

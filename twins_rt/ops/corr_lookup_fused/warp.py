@@ -1,11 +1,11 @@
-"""Warp launchers of the fused (no-volume) lookup (kernels: ``kernels/warp/fused.py``).
+"""Warp launchers of the fused (no-volume) lookup (kernels: ``kernels/warp/corr_lookup_fused.py``).
 
 Stereo takes the level-0 ``f2`` alone and pools inside its kernels (the registry's
 ``pooled_fused_modes``: the public function passes ``(f1, coords, f2)`` and ``num_levels``).
 Forward is one launch, ``stereo_lookup_pooled``: each thread computes five pooled dot
 products of one level and interpolates four outputs from them in registers, so no ``D``
 buffer exists and the forward's memory is its output; backward is
-``stereo_interp_bwd`` then one ``fused_tile.grad_rows`` launch (a block per target row reduces
+``stereo_interp_bwd`` then one ``corr_lookup_fused_tile.grad_rows`` launch (a block per target row reduces
 that row's ``g_f2`` in shared memory and stores it once, no global atomics; each thread writes
 its pixels' ``g_f1``), or ``fused.grad_pooled`` (global atomics) for rows wider than the row
 tile (``WMAX``, 1024). So no pooled copy of ``f2``, no pooling launch and no per-level
@@ -33,7 +33,7 @@ from twins_rt.ops.corr_volume.reference import check_channels
 
 _GROUP = 4
 
-# widest level-0 target row whose stereo g_f2 one block reduces: None = kernels/warp/fused_tile.py's
+# widest level-0 target row whose stereo g_f2 one block reduces: None = kernels/warp/corr_lookup_fused_tile.py's
 # WMAX (its shared tile); tests set a smaller value to force the atomic fallback
 ROW_TILE_MAX: int | None = None
 
@@ -56,7 +56,7 @@ def _groups(levels: tuple[torch.Tensor, ...]) -> list[tuple[int, list[torch.Tens
 
 
 def _flow_dots(f1: torch.Tensor, coords: torch.Tensor, levels: tuple[torch.Tensor, ...], radius: int) -> torch.Tensor:
-    k = rt.kernels("fused")
+    k = rt.kernels("corr_lookup_fused")
     b, c, h, w = f1.shape
     taps = _taps(radius, "flow")
     dots = torch.empty((b, len(levels) * taps, h, w), device=f1.device, dtype=rt.acc_dtype(f1.dtype))
@@ -77,7 +77,7 @@ def forward(f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor, radiu
     ``(f2,)`` with ``num_levels``, flow the pooled target levels."""
     check_channels(f1)
     coords = coords.to(rt.acc_dtype(f1.dtype))  # positions in the accumulator dtype (float32 for half)
-    k = rt.kernels("fused")
+    k = rt.kernels("corr_lookup_fused")
     b, c, h, w = f1.shape
     per = (2 * radius + 1) if mode == "stereo" else (2 * radius + 1) ** 2
     nl_all = launcher_levels(levels, num_levels, mode)
@@ -98,7 +98,7 @@ def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels
              num_levels: int | None = None) -> tuple[torch.Tensor | None, ...]:
     """Stereo ``(g_f1, None, g_f2)``; flow ``(g_f1, None, g_f2_0, g_f2_1, ...)``."""
     coords = coords.to(rt.acc_dtype(f1.dtype))  # positions in the accumulator dtype (float32 for half)
-    k = rt.kernels("fused")
+    k = rt.kernels("corr_lookup_fused")
     b, c, h, w = f1.shape
     taps = _taps(radius, mode)
     acc_dt = rt.acc_dtype(f1.dtype)
@@ -112,7 +112,7 @@ def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels
     if mode == "stereo":
         f2 = levels[0]
         args = [rt.arr(f1), rt.arr(coords), rt.arr(gdots), rt.arr(f2)]
-        kt = rt.kernels("fused_tile")
+        kt = rt.kernels("corr_lookup_fused_tile")
         row_max = kt.WMAX if ROW_TILE_MAX is None else min(ROW_TILE_MAX, kt.WMAX)
         if f2.shape[3] <= row_max:  # a block per target row, g_f2 stored once in the I/O dtype
             g2p = torch.empty_like(f2)

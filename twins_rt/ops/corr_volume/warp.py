@@ -1,4 +1,4 @@
-"""Warp launchers of the correlation volume (kernels: ``kernels/warp/gemm.py``).
+"""Warp launchers of the correlation volume (kernels: ``kernels/warp/corr_volume.py``).
 
 Both modes are batched GEMMs on 4-D ``(B, H, rows, cols)`` views of the NCHW tensors:
 stereo multiplies, per image row ``(b, h)``, ``f1[b,:,h,:]^T (W x C)`` by
@@ -35,7 +35,7 @@ def _volume_view(v: torch.Tensor, mode: str, shape: tuple[int, ...]) -> torch.Te
 def forward(f1: torch.Tensor, f2: torch.Tensor, *, mode: str) -> torch.Tensor:
     """``(B,C,H,W) x 2`` -> stereo ``(B,H,W,W)`` / flow ``(B,H,W,H,W)``, times ``1/sqrt(C)``."""
     check_channels(f1)
-    g = rt.kernels("gemm")
+    g = rt.kernels("corr_volume")
     b, c, h, w = f1.shape
     out_shape = (b, h, w, w) if mode == "stereo" else (b, h, w, h, w)
     out = torch.empty(out_shape, device=f1.device, dtype=f1.dtype)
@@ -48,7 +48,7 @@ def forward(f1: torch.Tensor, f2: torch.Tensor, *, mode: str) -> torch.Tensor:
 def backward(grad: torch.Tensor, f1: torch.Tensor, f2: torch.Tensor, *, needs_grad: tuple[bool, ...],
              mode: str) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     """``(g1, g2)`` with ``g1 = s * f2 @ G^T``, ``g2 = s * f1 @ G`` per row / image."""
-    g = rt.kernels("gemm")
+    g = rt.kernels("corr_volume")
     b, c, h, w = f1.shape
     scale = rt.acc(f1.dtype, 1.0 / math.sqrt(c))
     g4 = _volume_view(grad, mode, f1.shape)

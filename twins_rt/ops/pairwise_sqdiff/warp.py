@@ -1,4 +1,4 @@
-"""Warp launchers of ``pairwise_sqdiff`` (kernels: ``kernels/warp/pairwise.py``).
+"""Warp launchers of ``pairwise_sqdiff`` (kernels: ``kernels/warp/pairwise_sqdiff.py``).
 
 ``preds`` ``(K, B, D, H, W)`` is viewed as ``(K, B, D, HW)`` and the output
 ``(B, P*D, H, W)`` as ``(B, P, D, HW)``. One launch forward, one backward (deterministic).
@@ -13,7 +13,7 @@ from twins_rt.ops import _warp_runtime as rt
 
 def forward(preds: torch.Tensor) -> torch.Tensor:
     """``(K, B, D, H, W) -> (B, P*D, H, W)``."""
-    k = rt.kernels("pairwise")
+    k = rt.kernels("pairwise_sqdiff")
     nk, b, d, h, w = preds.shape
     p = nk * (nk - 1) // 2
     out = torch.empty((b, p * d, h, w), device=preds.device, dtype=preds.dtype)
@@ -26,7 +26,7 @@ def backward(grad: torch.Tensor, preds: torch.Tensor, *, needs_grad: tuple[bool,
     """``(g_preds,)``."""
     if not needs_grad[0]:
         return (None,)
-    k = rt.kernels("pairwise")
+    k = rt.kernels("pairwise_sqdiff")
     nk, b, d, h, w = preds.shape
     p = nk * (nk - 1) // 2
     gp = torch.empty_like(preds)

@@ -1,18 +1,18 @@
-"""Warp launchers of ``pairwise_sqdiff_linear`` (kernels: ``kernels/warp/pairwise_tile.py``,
-``kernels/warp/pairwise.py``).
+"""Warp launchers of ``pairwise_sqdiff_linear`` (kernels: ``kernels/warp/pairwise_sqdiff_linear_tile.py``,
+``kernels/warp/pairwise_sqdiff.py``).
 
 Never allocates the ``P*D`` channels of a whole image. Forward (decision): where
 ``K*D <= 32`` (every model configuration: K = 12, D = 1 or 2; the benchmark's K = 22 and 32
-stereo), the tiled kernel ``pairwise_tile.lin_fwd`` forms the differences of a pixel tile
+stereo), the tiled kernel ``pairwise_sqdiff_linear_tile.lin_fwd`` forms the differences of a pixel tile
 as one GEMM with the constant pair matrix ``E`` and feeds their squares to a second GEMM
 with ``W`` (the ``O*P*D`` multiply-adds on ``tile_matmul``). Larger ``K*D``, or
-``TWINS_RT_PAIRWISE_FORWARD=simt``, use the scalar kernel ``pairwise.lin_fwd`` (each squared
+``TWINS_RT_PAIRWISE_FORWARD=simt``, use the scalar kernel ``pairwise_sqdiff.lin_fwd`` (each squared
 difference formed in registers once per block of 8 outputs; 1.57 ms at K22 O64 640x320 on
 an H100 against the reference's 0.78 ms, ``benchmarks/results/h100-2026-12-16-session4``).
 The tiled kernel's GPU time has not been measured yet.
 
-Backward on the tiled path: ``pairwise_tile.grad_x`` (per pixel tile, the squares recomputed)
-and ``pairwise_tile.grad_w`` (split-pixel partials summed by torch in a fixed order), no
+Backward on the tiled path: ``pairwise_sqdiff_linear_tile.grad_x`` (per pixel tile, the squares recomputed)
+and ``pairwise_sqdiff_linear_tile.grad_w`` (split-pixel partials summed by torch in a fixed order), no
 atomics; ``g_bias`` is one torch sum of ``grad``. Not yet timed on a GPU.
 
 Backward on the scalar path (v2, decision): chunk by chunk of ``m`` pixels of one image (at most 16 MB and 1/8
@@ -34,19 +34,18 @@ at K22 O64 640x320 on an H100 against the reference's 2.81 ms (session 4, with `
 
 from __future__ import annotations
 
-from functools import cache
-
 import torch
 
+from twins_rt import kernel_config
 from twins_rt.ops import _warp_runtime as rt
 
 _CHUNK_BYTES = 16 * 2**20  # per (P*D, m) buffer of a backward chunk
 
 
-@cache
 def forward_kernel() -> str:
-    """``TWINS_RT_PAIRWISE_FORWARD``: ``tile`` (default) or ``simt``, read once per process."""
-    return rt.env_choice("TWINS_RT_PAIRWISE_FORWARD", ("tile", "simt"), "tile")
+    """The ``pairwise_forward`` switch (``TWINS_RT_PAIRWISE_FORWARD``, a profile's [kernels]
+    key or an override): ``tile`` (default) or ``simt``."""
+    return kernel_config.get("pairwise_forward")
 
 
 _PAIR_MATRICES: dict[tuple, torch.Tensor] = {}
@@ -82,7 +81,7 @@ def forward(preds: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None
     """``(K,B,D,H,W), (O, P*D), (O,) | None -> (B, O, H, W)``."""
     if _tile_path(preds):
         return _forward_tile(preds, weight, bias)
-    k = rt.kernels("pairwise")
+    k = rt.kernels("pairwise_sqdiff")
     nk, b, d, h, w = preds.shape
     o = weight.shape[0]
     out = torch.empty((b, o, h, w), device=preds.device, dtype=preds.dtype)
@@ -94,7 +93,7 @@ def forward(preds: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None
 
 
 def _forward_tile(preds: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
-    kt = rt.kernels("pairwise_tile")
+    kt = rt.kernels("pairwise_sqdiff_linear_tile")
     nk, b, d, h, w = preds.shape
     o = weight.shape[0]
     x = _rows(preds)
@@ -116,13 +115,13 @@ def _chunk_pixels(n: int, pd: int, itemsize: int) -> int:
 def _tile_path(preds: torch.Tensor) -> bool:
     """The tiled kernels serve this call: ``tile`` selected and ``K*D <= KP`` (32)."""
     nk, _, d = preds.shape[:3]
-    return forward_kernel() == "tile" and nk * d <= rt.kernels("pairwise_tile").KP
+    return forward_kernel() == "tile" and nk * d <= rt.kernels("pairwise_sqdiff_linear_tile").KP
 
 
 def _backward_tile(grad: torch.Tensor, preds: torch.Tensor, weight: torch.Tensor, *,
                    needs_grad: tuple[bool, ...]) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     """``(g_preds, g_weight)`` by the tiled kernels."""
-    kt = rt.kernels("pairwise_tile")
+    kt = rt.kernels("pairwise_sqdiff_linear_tile")
     nk, b, d, h, w = preds.shape
     o, pd = weight.shape
     n = h * w
@@ -156,7 +155,7 @@ def backward(grad: torch.Tensor, preds: torch.Tensor, weight: torch.Tensor, bias
     gb = grad.to(acc).sum((0, 2, 3)).to(preds.dtype) if bias is not None and needs_grad[2] else None
     if _tile_path(preds):
         return (*_backward_tile(grad, preds, weight, needs_grad=needs_grad), gb)
-    k = rt.kernels("pairwise")
+    k = rt.kernels("pairwise_sqdiff")
     nk, b, d, h, w = preds.shape
     o, pd = weight.shape
     n = h * w

@@ -26,7 +26,7 @@ level-0 ``f2`` alone. Level ``l``'s pooled feature at ``x`` is the mean of ``f2`
 is one launch over every level with no ``D`` buffer: a thread computes five dot products
 (:func:`_taps5`) and interpolates four outputs from them in registers (one dot in five is
 computed twice, by two neighbouring threads). Backward: ``stereo_interp_bwd`` into ``gD``
-``(B, L*n, H, W)``, then ``fused_tile.grad_rows`` (a block per target row, no global
+``(B, L*n, H, W)``, then ``corr_lookup_fused_tile.grad_rows`` (a block per target row, no global
 atomics) for rows of up to 1024 positions; above that ``grad_pooled`` here, where ``g_f2``
 (level 0, accumulator dtype) takes the ``2**l`` spread of each level-``l`` tap gradient
 with ``atomic_add``.
@@ -330,7 +330,7 @@ def grad(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), gdots: wp.arr
          g0: wp.array4d(dtype=Any), ga: wp.array4d(dtype=Any), gb: wp.array4d(dtype=Any), gc: wp.array4d(dtype=Any),
          gf1: wp.array4d(dtype=Any), radius: int, l0: int, nl: int, accumulate: int, s0: Any):
     """Flow gradients of a group of ``nl <= 4`` pooled levels starting at level ``l0`` (``s0 =
-    2**-l0``); stereo has ``grad_pooled`` / ``fused_tile.grad_rows``."""
+    2**-l0``); stereo has ``grad_pooled`` / ``corr_lookup_fused_tile.grad_rows``."""
     b, c, h, w = wp.tid()
     n = 2 * radius + 2
     f1v = type(s0)(f1[b, c, h, w])

@@ -16,9 +16,9 @@ sums the coefficient ``c(p)`` of position ``p`` over the levels and
 - adds ``c(p) * f2[p]`` to its own ``g_f1`` (a register sum, written once).
 
 Non-finite / huge ``x`` clamp (``common.floor_clamped``) far outside the row: no position is
-touched, as in ``fused.grad``. Shared atomics make the rounding order of ``g_f2`` unspecified
+touched, as in ``corr_lookup_fused.grad``. Shared atomics make the rounding order of ``g_f2`` unspecified
 (each row is reduced within one block, never across blocks). The launcher uses this kernel
-for target rows of at most ``WMAX`` positions and ``fused.grad_pooled`` above that.
+for target rows of at most ``WMAX`` positions and ``corr_lookup_fused.grad_pooled`` above that.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ import warp as wp
 from twins_rt._kernel_loader import warp_module
 
 _c = warp_module("common")
-_f = warp_module("fused")
+_f = warp_module("corr_lookup_fused")
 
 WMAX = wp.constant(1024)  # widest target row (level 0) a block holds: 4 KB of float32 (the launcher
 # checks rows against this value before it launches)
