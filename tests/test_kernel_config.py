@@ -277,3 +277,28 @@ def test_the_bundle_code_and_the_launch_path_import_one_way():
     assert not {"twins_rt.ops._aot", "twins_rt.ops._warp_runtime"} & modules
     config = _imports(ROOT / "twins_rt" / "kernel_config.py")
     assert not any(m.startswith("twins_rt.") for m in config), config  # the lowest layer: no twins_rt imports
+
+
+def test_tune_searches_the_kernel_knobs():
+    """``knobs=("kernels",)``: the run-time switches are tried (both kernels agree with the
+    reference), the fixed ones are reported as not tried with the reason, and the process's
+    own switches are as before afterwards."""
+    from twins_rt.deploy.tune import tune
+
+    small = dict(backbone="atto", pixel_decoder_layers=1, decoder_layers=1, decoder_dim=32, num_queries=4,
+                 decoder_heads=2, pixel_decoder_ffn=64, decoder_ffn=64, uncertainty_k=2, hidden_dim=16,
+                 uncertainty_hidden=8)  # test_deploy.py's small model
+    prof = DeployProfile(name="k", backbone="tiny", size=(128, 64), iters=2, device="cpu", num_classes=3,
+                         backends={"pairwise_sqdiff_linear": "warp"})
+    before = kc.current()
+    result = tune(prof, device="cpu", passes=1, warmup=0, runs=1, progress=False, model_overrides=small,
+                  knobs=("kernels",))
+    by_knob = {t.knob: t for t in result.trials}
+    assert set(by_knob) == {"start", "kernels.recorded_launches", "kernels.pairwise_forward",
+                            "kernels.tile_block_dim", "kernels.warp_mathdx"}
+    for knob in ("kernels.recorded_launches", "kernels.pairwise_forward"):
+        t = by_knob[knob]
+        assert not t.error and t.accepted and t.settings["kernels"][knob.split(".")[1]] == t.value, t
+    for knob in ("kernels.tile_block_dim", "kernels.warp_mathdx"):
+        assert by_knob[knob].value == "not tried" and "fixed once Warp loads" in by_knob[knob].error
+    assert kc.current() == before

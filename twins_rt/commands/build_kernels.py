@@ -20,7 +20,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None,
                    help="bundle folder (default <checkout>/.device/kernel-bundle-sm<archs>[-mathdx])")
     p.add_argument("--modules", default=None,
-                   help="comma-separated kernels/warp modules (default: every module with kernels)")
+                   help="comma-separated kernels/warp modules, named by op (default: every module with kernels); "
+                        "the old names gemm, lookup, fused, fused_tile, pairwise, pairwise_tile still work")
     p.add_argument("--mathdx", action="store_true",
                    help="build tile_matmul with libmathdx (cuBLASDx): the bundle serves TWINS_RT_WARP_MATHDX=1 runs")
     p.add_argument("--check", default=None, metavar="BUNDLE",
