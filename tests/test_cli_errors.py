@@ -125,7 +125,7 @@ TRAIN_VALUES = [
     (["--log-interval", "0"], "TrainConfig.log_interval"),
     (["--keep-every", "0"], "TrainConfig.keep_every"),
     (["--workers", "-1"], "TrainConfig.num_workers"),
-    (["--device", "gpu"], "TrainConfig.device"),
+    (["--device", "gpu"], "--device: expected cpu, cuda or cuda:N, got 'gpu'"),
     (["--num-classes", "0"], "TrainConfig.model.num_classes"),
     (["--model-opt", "pretrained=true"], "TrainConfig.model.options.pretrained"),
     (["--model-opt", "nope=1"], "TrainConfig.model.options: unknown key(s) ['nope']"),
