@@ -20,10 +20,8 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-import twins_rt  # noqa: E402
-from twins_rt._amp_emulation import emulate_cuda_autocast  # noqa: E402
+import twins_rt
+from twins_rt._amp_emulation import emulate_cuda_autocast
 
 SMALL = dict(pixel_decoder_layers=1, decoder_layers=2, decoder_dim=64, num_queries=6, decoder_heads=4,
              pixel_decoder_ffn=128, decoder_ffn=128, uncertainty_k=3, hidden_dim=32, uncertainty_hidden=16)

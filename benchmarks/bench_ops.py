@@ -32,13 +32,11 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from twins_rt import ops  # noqa: E402
-from twins_rt.ops._cases import lookup_centres  # noqa: E402
-from twins_rt._files import write_text_atomic  # noqa: E402
-from twins_rt.deploy.timing import Latency as Timing  # noqa: E402
-from twins_rt.deploy.timing import measure_latency  # noqa: E402
+from twins_rt import ops
+from twins_rt.ops._cases import lookup_centres
+from twins_rt._files import write_text_atomic
+from twins_rt.deploy.timing import Latency as Timing
+from twins_rt.deploy.timing import measure_latency
 
 
 @dataclass

@@ -22,11 +22,9 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from twins_rt import ops, verify  # noqa: E402
-from twins_rt.deploy import InferenceEngine, load_profile  # noqa: E402
-from twins_rt.deploy.capture import capture_graph  # noqa: E402
+from twins_rt import ops, verify
+from twins_rt.deploy import InferenceEngine, load_profile
+from twins_rt.deploy.capture import capture_graph
 
 
 def _short(exc: BaseException) -> str:

@@ -42,7 +42,6 @@ def child(module: str, device: str) -> int:
     t0 = time.perf_counter()
     import torch
 
-    sys.path.insert(0, str(ROOT))
     from twins_rt import verify
     from twins_rt.ops import _aot
 

@@ -34,11 +34,10 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from twins_rt._files import write_text_atomic
+from twins_rt.commands._args import wxh
 
-from twins_rt._files import write_text_atomic  # noqa: E402
-from twins_rt.commands._args import wxh  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 RESULT = "COMPILE_TIME_RESULT "
 SCOPES = ("model", "regions")

@@ -14,14 +14,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from twins_rt.commands._args import wxh  # noqa: E402
+from twins_rt.commands._args import wxh
 
 #: the parts reported, by their path in the model (``TwinsModel.<part>``)
 PARTS = ("encoder", "refinement", "fusion", "pixel_decoder", "decoder", "uncertainty")

@@ -1,5 +1,7 @@
-# Shared by benchmarks/gpu_*.sh: $work holds the results, archived after every step into
-# $out/results.tar.gz, so whatever finished comes back even if the call is cut short.
+# For benchmarks/gpu_train_run.sh (a staged run with its own control flow, not a plan; the plans in
+# benchmarks/plans/ run through run_plan.py, which does the same in Python): $work holds the
+# results, archived after every step into $out/results.tar.gz, so whatever finished comes back
+# even if the call is cut short.
 pack() { tar -C "$work" -czf "$out/results.tar.gz.part" . && mv -f "$out/results.tar.gz.part" "$out/results.tar.gz"; }  # whole or not at all
 # BUDGET (seconds, optional): the whole script's limit. Each step's limit is cut to what is
 # left of it, and a step with < 20 s left is skipped. Without BUDGET, limits are as written.
@@ -23,8 +25,8 @@ setup() {
   export TORCHINDUCTOR_CACHE_DIR=${TORCHINDUCTOR_CACHE_DIR:-/tmp/twins-inductor}
 }
 
-# use_bundle: unpack the carried .device/kernel-bundle-sm90[-mathdx].tar.xz (once each) and use the
-# plain one (TWINS_RT_KERNEL_BUNDLE); a step runs with the mathdx one through $MATHDX_ENV
+# use_bundle: unpack the carried .device/kernel-bundle-sm90[-mathdx|-b256].tar.xz (once each) and use
+# the plain one (TWINS_RT_KERNEL_BUNDLE)
 use_bundle() {
   local b
   for b in kernel-bundle-sm90 kernel-bundle-sm90-mathdx kernel-bundle-sm90-b256; do
@@ -35,64 +37,10 @@ use_bundle() {
   if [ -f .device/compile-cache.tar.xz ]; then
     bash "$(dirname "${BASH_SOURCE[0]}")/compile_cache.sh" restore .device/compile-cache.tar.xz 2>&1 | tee -a "$work/steps.log"
   fi
-  # the tile modules at 256 threads a block (TWINS_RT_TILE_BLOCK_DIM; their own bundle)
-  TILE256_ENV=(env TWINS_RT_TILE_BLOCK_DIM=256)
-  if [ -d .device/kernel-bundle-sm90-b256 ]; then
-    TILE256_ENV+=("TWINS_RT_KERNEL_BUNDLE=$PWD/.device/kernel-bundle-sm90-b256:${TWINS_RT_KERNEL_BUNDLE:-}")
-  fi
-  MATHDX_ENV=(env TWINS_RT_WARP_MATHDX=1)
-  if [ -d .device/kernel-bundle-sm90-mathdx ]; then
-    MATHDX_ENV+=("TWINS_RT_KERNEL_BUNDLE=$PWD/.device/kernel-bundle-sm90-mathdx:${TWINS_RT_KERNEL_BUNDLE:-}")
-  fi
 }
 
-# train_bg SECONDS EVAL_LIMIT EVAL_SAMPLES: issue 4's run in the background (Tiny, stereo +
-# semantic, SyntheticScenes): held-out metrics before and after a SECONDS-long training run
-# (a --max-minutes budget, so it ends with a checkpoint and the curve); log in train.log.
-# Sets $bg to its pid, or to nothing when SECONDS < 30 (skipped).
-train_bg() {
-  local secs=$1 eval_limit=$2 ckpt=/tmp/twins-train
-  local eval="python3 -m twins_rt eval --split val --max-samples $3 --pictures 4 --device cuda"
-  bg=
-  if [ "$secs" -lt 30 ]; then echo "== training skipped (budget)"; return 0; fi
-  (
-    timeout "$eval_limit" $eval --backbone tiny --out "$work/eval-untrained"; echo "eval-untrained rc=$?"
-    timeout $((secs + 30)) python3 -m twins_rt train --backbone tiny --steps 20000 \
-      --max-minutes "$(awk "BEGIN { print $secs / 60 }")" \
-      --batch-size "${BATCH:-4}" --log-interval 25 --checkpoint-interval 500 --no-progress --out "$ckpt"
-    echo "train rc=$?"
-    cp "$ckpt"/log.jsonl "$ckpt"/loss_curve.png "$work"/
-    timeout "$eval_limit" $eval --checkpoint "$ckpt/checkpoint_last.pt" --out "$work/eval-trained"; echo "eval-trained rc=$?"
-  ) > "$work/train.log" 2>&1 &
-  bg=$!
-}
-
-# correctness CHECK_LIMIT RACE_LIMIT: issue 2's CUDA matrix, then racecheck over the Warp kernels
-correctness() {
-  step "$1" python3 -m twins_rt check --devices cuda --json "$work/check_cuda.json" --markdown "$work/check_cuda.md"
-  step "$2" compute-sanitizer --tool racecheck --error-exitcode 3 python3 benchmarks/sanitize_warp.py > "$work/racecheck.txt" 2>&1
-  tail -4 "$work/racecheck.txt"
-}
-
-# racecheck LIMIT: compute-sanitizer racecheck over benchmarks/sanitize_warp.py (racecheck.txt). The
-# whole-process run aborted on the H100 (rc 134, "terminate called without an active exception",
-# inside the tool while it also instrumented torch's own kernels), so an abort is followed by a
-# run restricted to Warp's kernels (their CUDA names contain "cuda_kernel_": --kernel-name kns=),
-# written to racecheck-warp.txt.
-racecheck() {
-  compute-sanitizer --version > "$work/sanitizer-version.txt" 2>&1
-  step "$1" compute-sanitizer --tool racecheck --error-exitcode 3 python3 benchmarks/sanitize_warp.py > "$work/racecheck.txt" 2>&1
-  # a crash of the tool (signal exit >= 128; not 124 / 137, the step's own timeout), not a finding (3)
-  if [ "$last_rc" -ge 128 ] && [ "$last_rc" -ne 137 ]; then
-    step "$1" compute-sanitizer --tool racecheck --error-exitcode 3 --kernel-name kns=cuda_kernel_ \
-      python3 benchmarks/sanitize_warp.py > "$work/racecheck-warp.txt" 2>&1
-  fi
-  grep -h "SUMMARY\|hazard\|rc=" "$work"/racecheck*.txt | tail -n 6
-}
-
-# finish: wait for train_bg, archive, show what came out
+# finish: archive, show what came out
 finish() {
-  if [ -n "${bg:-}" ]; then wait "$bg"; tail -20 "$work/train.log"; fi
   pack
   # this run's compile cache for the next lease ($OUT/compile-cache.tar.xz, when it packs small enough)
   # packing is time-boxed to what is left of BUDGET (skipped under 20 s): the results are already packed

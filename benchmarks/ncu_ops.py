@@ -26,10 +26,8 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from twins_rt import ops  # noqa: E402
-from twins_rt.ops._cases import lookup_centres  # noqa: E402
+from twins_rt import ops
+from twins_rt.ops._cases import lookup_centres
 
 
 def _leaf(*shape: int, device: torch.device, scale: float = 1.0) -> torch.Tensor:

@@ -26,7 +26,6 @@ import argparse
 import json
 import math
 import platform
-import sys
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -34,11 +33,9 @@ from pathlib import Path
 import torch
 from torch.profiler import ProfilerActivity, profile
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from twins_rt import ops  # noqa: E402
-from twins_rt.ops._cases import lookup_centres  # noqa: E402
-from twins_rt._files import write_text_atomic  # noqa: E402
+from twins_rt import ops
+from twins_rt.ops._cases import lookup_centres
+from twins_rt._files import write_text_atomic
 
 #: issue 10's bound on (op's forward peak) / (reference's forward peak), per op
 TARGETS = {"corr_lookup_fused/stereo": 0.25, "corr_lookup_fused/flow": 1 / 20, "pairwise_sqdiff_linear": 0.1}

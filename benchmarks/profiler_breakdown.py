@@ -15,9 +15,7 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from twins_rt.deploy import InferenceEngine, load_profile  # noqa: E402
+from twins_rt.deploy import InferenceEngine, load_profile
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -15,13 +15,10 @@ huge ones, finite gradients (``tests/test_nonfinite.py`` is the CPU version).
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from twins_rt import ops, verify  # noqa: E402
+from twins_rt import ops, verify
 
 _BAD = (float("nan"), float("inf"), float("-inf"), 3e9, -3e9, 1e30, 3.4028234e38, -3.4028234e38)
 

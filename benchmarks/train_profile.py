@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import sys
 import tempfile
 import time
 from collections import defaultdict
@@ -33,10 +32,8 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from twins_rt.commands import train as train_cmd  # noqa: E402
-from twins_rt.train.losses import HungarianMatcher  # noqa: E402
+from twins_rt.commands import train as train_cmd
+from twins_rt.train.losses import HungarianMatcher
 
 PHASES = ("data", "to_device", "teacher", "forward", "loss", "backward", "optimizer")
 

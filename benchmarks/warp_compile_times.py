@@ -7,13 +7,10 @@ from __future__ import annotations
 
 import sys
 import time
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from twins_rt import verify  # noqa: E402
+from twins_rt import verify
 
 
 def main() -> int:

@@ -1,13 +1,16 @@
-"""Loading a ``benchmarks/*.py`` script as a module in tests (the scripts are not a package)."""
+"""Loading a ``benchmarks/*.py`` script as a module in tests (the scripts are not a package), and
+the environment a script run as ``python3 benchmarks/x.py`` needs to import this tree's package."""
 
 from __future__ import annotations
 
 import importlib.util
+import os
 import sys
 from pathlib import Path
 from types import ModuleType
 
-BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+ROOT = Path(__file__).resolve().parents[1]
+BENCHMARKS = ROOT / "benchmarks"
 
 
 def load_benchmark(name: str) -> ModuleType:
@@ -18,3 +21,10 @@ def load_benchmark(name: str) -> ModuleType:
     sys.modules[name] = mod
     spec.loader.exec_module(mod)
     return mod
+
+
+def script_env(**extra: str) -> dict[str, str]:
+    """This process's environment with this tree first on PYTHONPATH: the scripts import the
+    package instead of editing ``sys.path``, and an installed copy elsewhere must not answer."""
+    path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)
+    return {**os.environ, "PYTHONPATH": path, **extra}

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from _bench import load_benchmark
+from _bench import load_benchmark, script_env
 from twins_rt import ops
 from twins_rt.deploy.timing import Latency
 
@@ -142,7 +142,7 @@ def test_ncu_summary_reads_the_details_csv(tmp_path):
     path.write_text(csv + "\n")
     out = tmp_path / "ncu.md"
     subprocess.run([sys.executable, str(ROOT / "benchmarks" / "ncu_ops.py"), "--summarise", str(path), "--out", str(out)],
-                   check=True, capture_output=True)
+                   check=True, capture_output=True, env=script_env())
     lines = out.read_text().splitlines()
     assert lines[0] == "| # | kernel | duration | compute % | memory % | DRAM % |"
     assert lines[2] == "| 0 | `stereo_dots_1a2b_cuda_kernel_forward` | 61.25 us | 48.10 % | 12.40 % | - |"
@@ -150,7 +150,7 @@ def test_ncu_summary_reads_the_details_csv(tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("no header here\n")
     res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "ncu_ops.py"), "--summarise", str(bad)],
-                         capture_output=True, text=True)
+                         capture_output=True, text=True, env=script_env())
     assert res.returncode != 0 and "no ncu CSV header" in res.stderr
 
 

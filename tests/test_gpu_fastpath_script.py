@@ -1,18 +1,19 @@
-"""``benchmarks/gpu_fastpath.sh PART=session`` (the device session's one job) run here with stub
-commands standing in for python3, nvidia-smi, ncu and compute-sanitizer: every step runs in
-its order, a failing step does not stop the ones after it, a failing capture probe switches
-the rest of the job to the custom-op eager path, and the freezing profile it writes loads."""
+"""``PART=session bash benchmarks/gpu_fastpath.sh OUT`` (the device session's one job: the wrapper
+running ``benchmarks/plans/session.toml`` through ``run_plan.py``) here with stub commands
+standing in for python3, nvidia-smi, ncu and compute-sanitizer: every step runs in its order, a
+failing step does not stop the ones after it, a failing capture probe switches the rest of the
+job to the custom-op eager path, and the profile it derives loads."""
 
 from __future__ import annotations
 
-import os
+import json
 import subprocess
+import sys
 import tarfile
 from pathlib import Path
 
+from _bench import ROOT, script_env
 from twins_rt.deploy import load_profile
-
-ROOT = Path(__file__).resolve().parents[1]
 
 # each stub call logs "<name> <TWINS_RT_EAGER_CUSTOM_OP> <args>"; the first capture probe (the
 # eager autograd.Function path) fails, every run with TWINS_RT_EAGER_CUSTOM_OP=1 passes, and
@@ -42,8 +43,10 @@ def _run(tmp_path: Path) -> tuple[subprocess.CompletedProcess, list[str], Path]:
     for name in ("benchmarks", "profiles"):  # no .device/: no kernel bundle to unpack
         (cwd / name).symlink_to(ROOT / name)
     log = tmp_path / "calls.log"
-    env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "STUB_LOG": str(log), "PART": "session",
-           "BUDGET": "100000", "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "no-compile-cache")}
+    # the runner itself on this interpreter (RUNNER_PYTHON): python3 on PATH is the steps' stub
+    env = script_env(STUB_LOG=str(log), PART="session", BUDGET="100000", RUNNER_PYTHON=sys.executable,
+                     TORCHINDUCTOR_CACHE_DIR=str(tmp_path / "no-compile-cache"))
+    env["PATH"] = f"{bin_dir}:{env['PATH']}"
     env.pop("TWINS_RT_EAGER_CUSTOM_OP", None)
     proc = subprocess.run(["bash", "benchmarks/gpu_fastpath.sh", str(out)], cwd=cwd, env=env, capture_output=True,
                           text=True, timeout=300)
@@ -80,27 +83,23 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     tuned = [c for c in calls if "tiny-640x320-compile-tuned.toml --no-reference --batch-sizes 8" in c]
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
+    # the torch-only compiled twin right after the compiled profile
+    compiled = next(i for i, c in enumerate(calls) if "profiles/tiny-640x320-compile.toml --no-reference" in c)
+    assert "profiles/tiny-640x320-compile-torch.toml --no-reference --batch-sizes 8" in calls[compiled + 1]
+    # the racecheck did not crash (stub rc 0): no Warp-only rerun
+    assert "kns=cuda_kernel_" not in ran
+    rows = json.loads((out / "r" / "steps.json").read_text())
+    assert [r["name"] for r in rows if r["skipped"] == "when"] == ["racecheck-warp"]
+    assert next(r for r in rows if r["name"] == "check")["rc"] == 5
     with tarfile.open(out / "results.tar.gz") as tar:
-        assert "./steps.log" in tar.getnames()
+        assert {"./steps.log", "./steps.json", "./device.txt"} <= set(tar.getnames())
 
 
-def test_use_bundle_puts_each_variant_bundle_first(tmp_path):
-    """gpu_lib.sh's use_bundle: the plain bundle for every step, the cuBLASDx and 256-thread
-    bundles ahead of it in the env prefixes of their A/B steps."""
-    for name in ("kernel-bundle-sm90", "kernel-bundle-sm90-mathdx", "kernel-bundle-sm90-b256"):
-        (tmp_path / ".device" / name).mkdir(parents=True)
-    script = (f'. "{ROOT}/benchmarks/gpu_lib.sh"; nvidia-smi() {{ echo card; }}; setup "{tmp_path}/out"; '
-              'use_bundle; echo "plain=$TWINS_RT_KERNEL_BUNDLE"; echo "tile=${TILE256_ENV[*]}"; '
-              'echo "mathdx=${MATHDX_ENV[*]}"')
-    env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "no-cache")}
-    env.pop("TWINS_RT_KERNEL_BUNDLE", None)
-    res = subprocess.run(["bash", "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
-    assert res.returncode == 0, res.stderr
-    lines = dict(line.split("=", 1) for line in res.stdout.splitlines() if line.split("=", 1)[0] in
-                 ("plain", "tile", "mathdx"))
-    dev = tmp_path / ".device"
-    assert lines["plain"] == str(dev / "kernel-bundle-sm90")
-    assert lines["tile"] == (f"env TWINS_RT_TILE_BLOCK_DIM=256 "
-                             f"TWINS_RT_KERNEL_BUNDLE={dev / 'kernel-bundle-sm90-b256'}:{dev / 'kernel-bundle-sm90'}")
-    assert lines["mathdx"] == (f"env TWINS_RT_WARP_MATHDX=1 "
-                               f"TWINS_RT_KERNEL_BUNDLE={dev / 'kernel-bundle-sm90-mathdx'}:{dev / 'kernel-bundle-sm90'}")
+def test_the_wrapper_refuses_a_part_without_a_plan(tmp_path):
+    """PART=1-4, s1, s2 were shell plans; they are history now, and naming one says so."""
+    for part in ("", "1", "s2"):
+        res = subprocess.run(["bash", str(ROOT / "benchmarks" / "gpu_fastpath.sh"), str(tmp_path / "out")],
+                             env=script_env(PART=part), capture_output=True, text=True, timeout=60)
+        assert res.returncode == 2 and "PART must name a plan" in res.stderr and "session" in res.stderr, res.stderr
+    assert not (tmp_path / "out").exists()
+

@@ -1,4 +1,5 @@
 #!/usr/bin/env bash
+# Kept as the record of an earlier plan; not run any more. The current plans: benchmarks/plans/*.toml.
 # For a session left with ~15 minutes of device time: the essentials of gpu_timing.sh and
 # gpu_correct_train.sh in one call (about 9 minutes), timed steps first and alone, then the
 # untimed ones side by side; a second short call (PART=2) does the breakdown and the tuning.

@@ -1,4 +1,5 @@
 #!/usr/bin/env bash
+# Kept as the record of an earlier plan; not run any more. The current plans: benchmarks/plans/*.toml.
 # GPU call A of a session (after gpu-setup.sh install, source /tmp/twins-env.sh), alone on the GPU:
 #   bash benchmarks/gpu_timing.sh "$OUT"          (about 9 minutes)
 # 1. capture_probe: every op alone and the Tiny profile under CUDA-graph capture (this also

@@ -1,4 +1,5 @@
 #!/usr/bin/env bash
+# Kept as the record of an earlier plan; not run any more. The current plans: benchmarks/plans/*.toml.
 # GPU call B of a session, right after gpu_timing.sh on the same warm machine (source
 # /tmp/twins-env.sh first):   bash benchmarks/gpu_correct_train.sh "$OUT"     (about 6 minutes)
 # Untimed work only, so it may share the GPU: issue 4's training run in the background (held-
