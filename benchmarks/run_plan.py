@@ -223,7 +223,7 @@ class Job:
             rc = self._stop(proc)
         # a child that left the group may hold the pipe: the step is over regardless
         pump.join(timeout=5)
-        return rc
+        return 128 - rc if rc < 0 else rc  # a signal's death as the shell reports it (134: SIGABRT)
 
     def _pump(self, pipe: IO[bytes], to: IO[bytes]) -> None:
         for chunk in iter(lambda: pipe.read1(65536), b""):

@@ -1,6 +1,7 @@
 """``benchmarks/compile_cache.sh``: torch.compile's cache dir saved as one xz archive and
-restored into a fresh dir (once), an archive over the size limit refused, and the session
-job's ``finish`` leaving it beside ``results.tar.gz`` for ``gpu_bg.sh`` to bring back."""
+restored into a fresh dir (once), an archive over the size limit refused, and ``gpu_lib.sh``'s
+``finish`` (gpu_train_run.sh's end) leaving it beside ``results.tar.gz`` for ``gpu_bg.sh`` to
+bring back; the plans' runner does the same (tests/test_run_plan.py)."""
 
 from __future__ import annotations
 
@@ -66,7 +67,7 @@ def test_bad_arguments_name_what_was_expected(tmp_path):
 
 
 def test_finish_saves_the_cache_beside_the_results(tmp_path):
-    """gpu_lib.sh's finish (every gpu_*.sh job ends in it) writes $out/compile-cache.tar.xz."""
+    """gpu_lib.sh's finish (gpu_train_run.sh ends in it) writes $out/compile-cache.tar.xz."""
     cache, out = tmp_path / "cache", tmp_path / "out"
     _fake_cache(cache)
     script = (f'. "{ROOT}/benchmarks/gpu_lib.sh"; nvidia-smi() {{ echo card; }}; setup "{out}"; '
