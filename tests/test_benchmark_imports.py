@@ -33,7 +33,7 @@ def test_no_benchmark_script_edits_sys_path():
 
 def test_a_script_runs_from_elsewhere_with_the_package_on_pythonpath(tmp_path):
     """``python3 benchmarks/x.py`` puts benchmarks/ first on sys.path, not the tree: the package
-    comes from PYTHONPATH (or the install). flops.py imports it at the top."""
-    res = subprocess.run([sys.executable, str(BENCHMARKS / "flops.py"), "--help"], cwd=tmp_path,
+    comes from PYTHONPATH (or the install). compile_time.py imports it at the top, without torch."""
+    res = subprocess.run([sys.executable, str(BENCHMARKS / "compile_time.py"), "--help"], cwd=tmp_path,
                          env=script_env(), capture_output=True, text=True, timeout=300)
     assert res.returncode == 0 and "usage" in res.stdout, res.stderr

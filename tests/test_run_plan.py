@@ -2,7 +2,9 @@
 SIGKILL 15 s later, to the whole process group), the budget skipping from the end, a step's
 env kept for the rest only when it passes, ``when`` conditions, ``results.tar.gz`` rewritten
 after every step, the carried kernel bundles put in front of the plain one, and plans that do
-not say what to run refused. Small plans of shell commands; the shipped plans are checked too."""
+not say what to run refused. Small plans of shell commands; the shipped plans are checked too.
+A derived profile (``profile = {...}``) is checked by the session job's test
+(tests/test_gpu_fastpath_script.py), whose plan derives one."""
 
 from __future__ import annotations
 
@@ -139,13 +141,16 @@ def test_a_step_is_stopped_at_its_limit_with_its_whole_process_group(tmp_path):
     assert state in ("gone", "Z"), "the step's child outlived its limit"
 
 
-def test_a_step_that_ignores_sigterm_is_killed_past_its_limit(tmp_path):
-    """compute-sanitizer and ncu defer SIGTERM: the step is killed 15 s after its limit (rc 137)
-    instead of running on into the next steps' budget."""
+def test_a_step_that_ignores_sigterm_is_killed_past_its_limit(tmp_path, monkeypatch):
+    """compute-sanitizer and ncu defer SIGTERM: the step is killed KILL_AFTER_S (15) after its
+    limit (rc 137) instead of running on into the next steps' budget; 1 s here."""
+    monkeypatch.setattr(run_plan, "KILL_AFTER_S", 1)
+    plan = run_plan.load_plan(_plan(tmp_path, _sh("stubborn", "trap '' TERM; sleep 60", limit=1)))
+    job = run_plan.Job(plan, tmp_path / "out", run_plan.Budget(None), tmp_path / ".device")
     t0 = time.monotonic()
-    proc, out = _run(tmp_path, _sh("stubborn", "trap '' TERM; sleep 60", limit=1))
-    assert proc.returncode == 0, proc.stderr
-    assert time.monotonic() - t0 < 45 and _steps(out)["stubborn"]["rc"] == 137
+    with (tmp_path / "out.txt").open("wb") as sink:
+        rc = job.tool(list(plan.steps[0].run), 1, sink)
+    assert rc == 137 and time.monotonic() - t0 < 10
 
 
 def test_a_missing_command_is_rc_127_and_the_job_goes_on(tmp_path):
@@ -192,17 +197,6 @@ def test_carried_bundle_archives_are_unpacked_once(tmp_path):
     proc, out = _run(tmp_path, _sh("a", "true"))
     assert proc.returncode == 0, proc.stderr
     assert (dev / "kernel-bundle-sm90-mathdx" / "manifest.json").is_file()
-
-
-def test_a_derived_profile_is_written_before_its_step(tmp_path):
-    plan = _sh("ab", "cat {work}/off.toml > {work}/seen.toml", extra=(
-        f'profile = {{ from = "{ROOT}/profiles/tiny-640x320.toml", to = "{{work}}/off.toml", '
-        'set = { name = "off", cudnn_benchmark = false } }'))
-    proc, out = _run(tmp_path, plan)
-    assert proc.returncode == 0, proc.stderr
-    from twins_rt.deploy import load_profile
-    seen = load_profile(out / "r" / "seen.toml")
-    assert seen == load_profile(ROOT / "profiles" / "tiny-640x320.toml").replace(name="off", cudnn_benchmark=False)
 
 
 @pytest.mark.parametrize("text, says", [
