@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Kept as the record of what produced this folder; not run from here (gpu_lib.sh as it was then:
-# benchmarks/results/plans-history/gpu_lib.sh). The current plans: benchmarks/plans/*.toml.
+# Kept as the record of what produced this folder; not run from here (it sourced gpu_lib.sh as it was then:
+# git show bb86864:benchmarks/gpu_lib.sh). The current plans: benchmarks/plans/*.toml.
 # One GPU call for everything, each step time-boxed, results archived after EVERY step so
 # whatever finished comes back even if the call is cut short (the device returns <= 8 files):
 #   bash benchmarks/gpu_all.sh "$OUT"    (after gpu-setup.sh install; source /tmp/twins-env.sh)

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # PARTs 1-3 of benchmarks/gpu_fastpath.sh: what produced part1/, part2/ and part3/ here.
-# Kept as the record of what ran; not run from here (it sources gpu_lib.sh as it was then:
-# benchmarks/results/plans-history/gpu_lib.sh). The current plans: benchmarks/plans/*.toml.
+# Kept as the record of what ran; not run from here (it sourced gpu_lib.sh as it was then:
+# git show bb86864:benchmarks/gpu_lib.sh). The current plans: benchmarks/plans/*.toml.
 # The fast-path issue's GPU measurements, each PART one time-boxed call:
 #   PART=1 bash benchmarks/gpu_fastpath.sh "$OUT"   autocast parity, CUDA correctness, capture,
 #                                                   Tiny / Large fast path vs fp32 eager, compile,

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Kept as the record of what produced this folder; not run from here (gpu_lib.sh as it was then:
-# benchmarks/results/plans-history/gpu_lib.sh). The current plans: benchmarks/plans/*.toml.
+# Kept as the record of what produced this folder; not run from here (it sourced gpu_lib.sh as it was then:
+# git show bb86864:benchmarks/gpu_lib.sh). The current plans: benchmarks/plans/*.toml.
 # Second GPU call of 2026-12-13 (after gpu_all.sh): correctness matrix again (strict-fp32
 # references), the new pairwise kernel, the model per backbone (fp32 eager; fp16 + CUDA
 # graph), the deployment profiles with batch 4 / 8, a profiler breakdown, tuning, the

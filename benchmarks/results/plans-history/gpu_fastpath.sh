@@ -1,22 +1,15 @@
 #!/usr/bin/env bash
 # PARTs 4, s1 and s2 of benchmarks/gpu_fastpath.sh (no committed results folder holds their output).
-# Kept as the record of what ran; not run from here (it sources gpu_lib.sh as it was then:
-# benchmarks/results/plans-history/gpu_lib.sh). The current plans: benchmarks/plans/*.toml.
+# Kept as the record of what ran; not run from here (it sourced gpu_lib.sh as it was then:
+# git show bb86864:benchmarks/gpu_lib.sh). The current plans: benchmarks/plans/*.toml.
 # The fast-path issue's GPU measurements, each PART one time-boxed call:
 #   PART=4 bash benchmarks/gpu_fastpath.sh "$OUT"   one short call: pairwise ops, eager training step, compiled batch 8
 #   PART=s1 / PART=s2 (background jobs like session, BUDGET=760 each): one lease's half each:
 #                                                   s1 measures before code changes (correctness, capture,
 #                                                   op benchmarks, ncu, cuBLASDx, Tiny FPS, breakdown), s2
 #                                                   after them (compiled FPS, backbones, tune, sanitizers)
-# Kernel bundle: .device/kernel-bundle-sm90.tar.xz (carried) is unpacked and used when present.
-# Every step is time-boxed (BUDGET, default 540 s per call) and results are packed after each,
-# so one failing step neither hides nor stops the others.
-set -uo pipefail
-BUDGET=${BUDGET:-540}
-. "$(dirname "$0")/gpu_lib.sh"
-setup "${1:?usage: gpu_fastpath.sh OUT_DIR}"
-use_bundle
-python3 -c "import torch; print('torch', torch.__version__, torch.cuda.get_device_name())" | tee -a "$work/device.txt"
+# The preamble (setup, use_bundle, the device.txt torch line) was that of
+# ../h100-2026-12-16-session2/gpu_fastpath.sh.
 case "${PART:-1}" in
   4)  # a short lease: pairwise v2 timing, the eager training step with the batched set loss, compiled batch 8
     step 90 python3 benchmarks/bench_ops.py --runs 20 --groups pairwise --out "$work/ops-pairwise"
