@@ -9,7 +9,8 @@ command, limit, output, rc and seconds; ``OUT_DIR/r/steps.json`` the same per st
 Each step runs with its limit cut to what is left of ``--budget`` (a step with under 20 s left
 is skipped: the budget skips from the end of the plan); at its limit the step's process group
 gets SIGTERM, and SIGKILL 15 s later (compute-sanitizer and ncu defer SIGTERM). Its rc is then
-124, or 137 when it had to be killed, as with ``timeout -k 15``.
+124, or 137 when it had to be killed, as with ``timeout -k 15``. SIGTERM to the runner stops the
+running step the same way, packs what finished and exits 143.
 
 A plan (TOML):
 
@@ -182,6 +183,7 @@ class Job:
         self.device_dir = device_dir.resolve()
         self.env = dict(os.environ)
         self.outcomes: dict[str, Outcome] = {}
+        self.current: subprocess.Popen | None = None  # the step running now
         self.work.mkdir(parents=True, exist_ok=True)
         self.log = (self.work / "steps.log").open("ab", buffering=0)
 
@@ -217,10 +219,13 @@ class Job:
         to = sink if sink is not None else sys.stdout.buffer
         pump = threading.Thread(target=self._pump, args=(proc.stdout, to), daemon=True)
         pump.start()
+        self.current = proc
         try:
             rc = proc.wait(timeout=limit)
         except subprocess.TimeoutExpired:
             rc = self._stop(proc)
+        finally:
+            self.current = None
         # a child that left the group may hold the pipe: the step is over regardless
         pump.join(timeout=5)
         return 128 - rc if rc < 0 else rc  # a signal's death as the shell reports it (134: SIGABRT)
@@ -329,7 +334,17 @@ class Job:
         for p in sorted(self.work.rglob("*"))[:60]:
             print(p.relative_to(self.work))
 
+    def _terminated(self, signum: int, frame: object) -> None:
+        """The job itself told to stop: its step's group goes too (each step leads its own
+        session, which would outlive the job), and what finished is packed."""
+        if self.current is not None:
+            self._stop(self.current)
+        self.say(f"== job stopped by signal {signum}", stream=sys.stderr)
+        self.pack()
+        raise SystemExit(128 + signum)
+
     def run(self) -> None:
+        signal.signal(signal.SIGTERM, self._terminated)
         self.setup()
         for step in self.plan.steps:
             self.outcomes[step.name] = self.run_step(step)

@@ -30,17 +30,23 @@ def _plan(tmp_path: Path, text: str) -> Path:
     return path
 
 
-def _run(tmp_path: Path, text: str, *args: str, **env: str) -> tuple[subprocess.CompletedProcess, Path]:
-    out, stubs = tmp_path / "out", tmp_path / "stubs"
+def _env(tmp_path: Path, **env: str) -> dict[str, str]:
+    """The runner's environment: device.txt's card and torch lines from stubs (no torch import)."""
+    stubs = tmp_path / "stubs"
     stubs.mkdir(exist_ok=True)
-    for name in ("python3", "nvidia-smi"):  # device.txt's card and torch lines, without a torch import
+    for name in ("python3", "nvidia-smi"):
         (stubs / name).write_text(f"#!/bin/sh\necho {name}\n")
         (stubs / name).chmod(0o755)
     e = script_env(**{"TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "no-cache"), **env})
     e["PATH"] = f"{stubs}:{e['PATH']}"
     e.pop("TWINS_RT_KERNEL_BUNDLE", None)
+    return e
+
+
+def _run(tmp_path: Path, text: str, *args: str, **env: str) -> tuple[subprocess.CompletedProcess, Path]:
+    out = tmp_path / "out"
     proc = subprocess.run([sys.executable, str(BENCHMARKS / "run_plan.py"), str(_plan(tmp_path, text)), str(out), *args],
-                          cwd=tmp_path, env=e, capture_output=True, text=True, timeout=120)
+                          cwd=tmp_path, env=_env(tmp_path, **env), capture_output=True, text=True, timeout=120)
     return proc, out
 
 
@@ -151,6 +157,27 @@ def test_a_step_that_ignores_sigterm_is_killed_past_its_limit(tmp_path, monkeypa
     with (tmp_path / "out.txt").open("wb") as sink:
         rc = job.tool(list(plan.steps[0].run), 1, sink)
     assert rc == 137 and time.monotonic() - t0 < 10
+
+
+def test_a_stopped_job_stops_its_step_and_keeps_what_finished(tmp_path):
+    """SIGTERM to the runner (a job cut short): the running step's group goes too, no orphan
+    holds the GPU, and the archive has the steps before it."""
+    plan = _plan(tmp_path, _sh("one", "echo hi > {work}/one.txt") + _sh("long", "echo $$ > {work}/pid; sleep 60"))
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, str(BENCHMARKS / "run_plan.py"), str(plan), str(out)], cwd=tmp_path, env=_env(tmp_path),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    pid_file = out / "r" / "pid"
+    for _ in range(300):
+        if pid_file.is_file() and pid_file.read_text().strip():
+            break
+        time.sleep(0.1)
+    step_pid = int(pid_file.read_text())
+    proc.terminate()
+    assert proc.wait(timeout=30) == 128 + 15
+    time.sleep(0.5)
+    assert not Path(f"/proc/{step_pid}").exists() or "Z" in Path(f"/proc/{step_pid}/stat").read_text().rsplit(")", 1)[1][:3]
+    with tarfile.open(out / "results.tar.gz") as tar:
+        assert "./one.txt" in tar.getnames()
 
 
 def test_a_missing_command_is_rc_127_and_the_job_goes_on(tmp_path):
