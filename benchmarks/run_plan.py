@@ -145,7 +145,9 @@ def _step(raw: Any, i: int, commands: Mapping[str, list[str]], earlier: list[str
 def load_plan(path: Path) -> Plan:
     """The plan at ``path``, every step checked (PlanError names the first bad one)."""
     data = tomllib.loads(Path(path).read_text())
-    _need(set(data) <= {"description", "bundle", "commands", "step"}, str(path), f"unknown keys {sorted(data)}")
+    known = {"description", "bundle", "commands", "step"}
+    _need(set(data) <= known, str(path), f"unknown keys {sorted(set(data) - known)}")
+    _need(isinstance(data.get("bundle", ""), str), str(path), "bundle: a folder name under .device/")
     commands = data.get("commands", {})
     _need(isinstance(commands, dict) and all(isinstance(v, list) and all(isinstance(a, str) for a in v)
                                              for v in commands.values()), str(path), "[commands]: argv lists")
@@ -298,10 +300,16 @@ class Job:
             self.say(f"== skipped (budget): {step.limit} {command}", stream=sys.stderr)
             return Outcome(step.name, command, None, None, 0.0, skipped="budget")
         if step.profile is not None:
-            from twins_rt.deploy import load_profile  # torch: only for plans that derive a profile
+            # torch comes with it: imported only for plans that derive a profile
+            from twins_rt.deploy import load_profile
+            from twins_rt.errors import TwinsError
 
-            prof = load_profile(self.fill(step.profile["from"])).replace(**step.profile.get("set", {}))
-            write_text_atomic(Path(self.fill(step.profile["to"])), prof.to_toml())
+            try:
+                prof = load_profile(self.fill(step.profile["from"])).replace(**step.profile.get("set", {}))
+                write_text_atomic(Path(self.fill(step.profile["to"])), prof.to_toml())
+            except (TwinsError, OSError, TypeError) as e:  # a bad derived profile fails its step, not the job
+                self.say(f"== {step.name}: cannot derive {step.profile['to']}: {e}", stream=sys.stderr)
+                return Outcome(step.name, command, limit, 2, 0.0)
         env = self.step_env(step)
         self.say(f"== [{time.strftime('%H:%M:%S')}] {step.name}: {command} (limit {limit}s)")
         t0 = time.monotonic()

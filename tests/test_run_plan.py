@@ -180,6 +180,15 @@ def test_a_stopped_job_stops_its_step_and_keeps_what_finished(tmp_path):
         assert "./one.txt" in tar.getnames()
 
 
+def test_a_profile_that_cannot_be_derived_fails_its_step_not_the_job(tmp_path):
+    plan = run_plan.load_plan(_plan(tmp_path, _sh("ab", "touch {work}/ran", extra=(
+        f'profile = {{ from = "{ROOT}/profiles/tiny-640x320.toml", to = "{{work}}/off.toml", set = {{ bogus = 1 }} }}'))))
+    job = run_plan.Job(plan, tmp_path / "out", run_plan.Budget(None), tmp_path / ".device")
+    outcome = job.run_step(plan.steps[0])
+    assert outcome.rc == 2 and not (tmp_path / "out" / "r" / "ran").exists()
+    assert "cannot derive" in (tmp_path / "out" / "r" / "steps.log").read_text()
+
+
 def test_a_missing_command_is_rc_127_and_the_job_goes_on(tmp_path):
     plan = '[[step]]\nname = "x"\nlimit = 5\nrun = ["no-such-tool-here"]\n' + _sh("after", "true")
     proc, out = _run(tmp_path, plan)
