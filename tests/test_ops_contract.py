@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import logging
 import sys
 
@@ -232,32 +233,35 @@ def test_backend_capabilities_are_fields_and_missing_ops_are_reasons():
                                          shape=(1, 2, 3, 4)) == []
 
 
-def test_dispatch_runs_the_reference_or_the_kernel_call_only():
-    """``_wiring.dispatch``: torch runs ``reference`` and never builds the kernel call; a kernel
-    backend builds and launches the KernelCall (post applied) and never runs the reference; a
-    tensor from ``kernel`` means nothing to launch."""
+def test_dispatch_runs_every_backend_through_its_module(monkeypatch):
+    """``_wiring.dispatch`` treats the backends alike: it builds the KernelCall for the chosen
+    backend (post applied) and runs that backend's module on it, ``torch`` (directly, autograd
+    by torch) as well as a kernel backend (through ``torch.ops.twins_rt``); a tensor from
+    ``call`` means nothing to launch."""
     from twins_rt.ops._wiring import KernelCall, dispatch
 
     preds = _feat(3, 2, 1, 4, 5)
     calls = []
+    torch_module = _registry.backend_module("pairwise_sqdiff", "torch")
+    real_forward = torch_module.forward
+    monkeypatch.setattr(torch_module, "forward", lambda *a, **k: calls.append("torch module") or real_forward(*a, **k))
 
-    def ref():
-        calls.append("reference")
-        return ops.REFERENCES["pairwise_sqdiff"](preds)
-
-    def kernel(chosen):
-        calls.append(f"kernel {chosen}")
+    def call(chosen):
+        calls.append(f"call {chosen}")
         return KernelCall((preds,), post=lambda out: out * 2)
 
-    common = dict(device=preds.device, dtype=preds.dtype, features=dict(k=3, d=1), reference=ref, kernel=kernel)
+    common = dict(device=preds.device, dtype=preds.dtype, features=dict(k=3, d=1), call=call)
     want = ops.REFERENCES["pairwise_sqdiff"](preds)
-    torch.testing.assert_close(dispatch("pairwise_sqdiff", "torch", **common), want)
-    assert calls == ["reference"]
+    torch.testing.assert_close(dispatch("pairwise_sqdiff", "torch", **common), 2 * want)
+    assert calls == ["call torch", "torch module"]
     calls.clear()
     torch.testing.assert_close(dispatch("pairwise_sqdiff", "warp", **common), 2 * want)
-    assert calls == ["kernel warp"]  # the kernel call is built for the chosen backend
+    assert calls == ["call warp"]  # the kernel call is built for the chosen backend, the torch module idle
     empty = torch.zeros(0)
-    assert dispatch("pairwise_sqdiff", "opencl", **{**common, "kernel": lambda _chosen: empty}) is empty
+    assert dispatch("pairwise_sqdiff", "opencl", **{**common, "call": lambda _chosen: empty}) is empty
+    # no backend is special in dispatch: torch runs a module like the others
+    src = inspect.getsource(dispatch)
+    assert '"torch"' not in src and "'torch'" not in src
 
 
 def test_pairwise_linear_torch_path_chunks_rows_without_autograd(monkeypatch):
@@ -265,6 +269,7 @@ def test_pairwise_linear_torch_path_chunks_rows_without_autograd(monkeypatch):
     row chunks (each within the budget) and gives the whole-image result; with autograd it
     materialises once and its gradients are the reference's."""
     from twins_rt.ops.pairwise_sqdiff_linear import reference as pref
+    from twins_rt.ops.pairwise_sqdiff_linear import torch as torch_backend
 
     gen = torch.Generator().manual_seed(2)
     preds = torch.randn((5, 2, 1, 7, 6), generator=gen, dtype=torch.float64)
@@ -272,7 +277,7 @@ def test_pairwise_linear_torch_path_chunks_rows_without_autograd(monkeypatch):
     bias = torch.randn((4,), generator=gen, dtype=torch.float64)
     want = pref.pairwise_sqdiff_linear(preds, weight, bias)
     row_bytes = 10 * 2 * 6 * 8  # P*D channels of one image row, both images, float64
-    monkeypatch.setattr(_registry, "AUTO_MATERIALISE_BUDGET_BYTES", 3 * row_bytes)
+    monkeypatch.setattr(torch_backend, "AUTO_MATERIALISE_BUDGET_BYTES", 3 * row_bytes)
     shapes = []
     real = pref.pairwise_sqdiff_linear
     monkeypatch.setattr(pref, "pairwise_sqdiff_linear", lambda p, *a: shapes.append(p.shape[3]) or real(p, *a))

@@ -30,6 +30,7 @@ from twins_rt.deploy.engine import InferenceEngine, build_model, load_weights, r
 from twins_rt.deploy.profile import NEEDS_COMPILE, DeployProfile
 from twins_rt.deploy.report import reference_of
 from twins_rt.deploy.timing import measure_latency
+from twins_rt.ops import _spec
 
 
 @dataclass(frozen=True)
@@ -69,7 +70,10 @@ class TuneResult:
         return self.reference_ms / self.tuned_ms
 
 
-OPS_IN_MODEL = ("corr_lookup_fused", "corr_volume", "corr_lookup", "linear_attention", "pairwise_sqdiff_linear")
+# The ops the model calls, in the order tune searches their backend knob: a view of the
+# registered specs' ``tune_rank``.
+OPS_IN_MODEL = _spec.name_view(lambda specs: [s.name for s in sorted((s for s in specs if s.tune_rank is not None),
+                                                                     key=lambda s: s.tune_rank)])
 
 
 def knob_space(profile: DeployProfile, *, device: torch.device, try_compile: bool) -> list[tuple[str, list]]:

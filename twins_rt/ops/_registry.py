@@ -12,10 +12,14 @@ Decisions where the spec is silent:
   strict: a profile that names a backend for an op gets that backend or an error.
 - ``TWINS_RT_BACKEND`` is a preference, not an order: if the named backend cannot run an
   input, auto selection warns once and falls back (an unknown name raises ``ValueError``).
-- Auto priority is per op and device, from measurements (``_AUTO_PRIORITY`` below): on
-  CUDA ``warp`` for the lookups, ``torch`` (cuBLAS / cuDNN) where it measured faster; on the
-  CPU ``torch`` everywhere (Warp's CPU backend is single-threaded and PoCL pays a buffer
-  set-up per call: there the kernels are the correctness path, not the fast one).
+- Auto priority is per op and device, from measurements (each op's ``OpSpec.auto_priority``,
+  viewed as ``_AUTO_PRIORITY`` below): on CUDA ``warp`` for the lookups, ``torch`` (cuBLAS /
+  cuDNN) where it measured faster; on the CPU ``torch`` everywhere (Warp's CPU backend is
+  single-threaded and PoCL pays a buffer set-up per call: there the kernels are the
+  correctness path, not the fast one).
+- Every backend, ``torch`` included, runs an op through its module ``<op folder>.<backend>``
+  and is asked the same questions (``unsupported``, ``auto_skip``); ``torch`` is special only
+  as the contract's last resort of auto selection (:data:`FALLBACK`).
 """
 
 from __future__ import annotations
@@ -23,9 +27,10 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import importlib
+import importlib.util
 import logging
 import os
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cache
 from types import ModuleType
@@ -33,18 +38,16 @@ from typing import Callable
 
 import torch
 
+from twins_rt.ops import _spec
+
 log = logging.getLogger("twins_rt.ops")
 
-OPS = (
-    "corr_volume",
-    "corr_lookup",
-    "corr_lookup_fused",
-    "linear_attention",
-    "pairwise_sqdiff",
-    "pairwise_sqdiff_linear",
-)
+# The registered ops' names in registration order (a live view of the specs).
+OPS = _spec.name_view()
 
 ENV_VAR = "TWINS_RT_BACKEND"
+# The contract's "else torch": the backend auto selection ends with whatever the priority says.
+FALLBACK = "torch"
 
 
 class BackendError(RuntimeError):
@@ -57,8 +60,12 @@ class Backend:
 
     ``probe`` returns ``None`` when the runtime is usable, else a reason with a fix.
     ``dtypes`` maps a device type (``"cpu"``, ``"cuda"``) to the dtypes accepted there.
-    ``ops`` are the ops this backend implements (a launcher module
-    ``twins_rt/ops/<op>/<name>.py`` each); an op outside it is a reason, not an import error.
+    ``ops`` are the ops this backend may implement (default: every registered op); it
+    implements those whose folder has its module ``<op folder>/<name>.py``. An op it does not
+    implement is a reason, not an import error.
+    ``torch_autograd``: its modules' ``forward`` is differentiable torch code, called directly
+    (autograd and ``torch.compile`` see torch ops); otherwise ``forward`` / ``backward`` are
+    wired through ``torch.ops.twins_rt.<op>`` (:mod:`twins_rt.ops._wiring`).
     ``graph_capturable``: its CUDA work can be recorded in a CUDA graph (no host round trip).
     ``host_staged``: CUDA tensors are copied through host memory around each kernel.
     ``pooled_fused_modes``: modes in which its ``corr_lookup_fused`` kernels pool the level-0
@@ -70,7 +77,8 @@ class Backend:
     probe: Callable[[], str | None]
     description: str = ""
     tolerance: dict[torch.dtype, tuple[float, float]] = field(default_factory=dict)
-    ops: tuple[str, ...] = OPS
+    ops: Sequence[str] = OPS
+    torch_autograd: bool = False
     graph_capturable: bool = True
     host_staged: bool = False
     pooled_fused_modes: tuple[str, ...] = ()
@@ -82,20 +90,24 @@ class Backend:
     def unavailable_reason(self) -> str | None:
         return _cached_probe(self.name, self.probe)
 
+    def implements(self, op: str) -> bool:
+        return op in self.ops and _has_module(op, self.name)
+
     def module(self, op: str) -> ModuleType:
-        """The launcher module of this backend for ``op`` (``twins_rt.ops.<folder>.<name>``)."""
+        """This backend's module for ``op`` (``<op folder>.<name>``, imported once)."""
         if op not in OPS:
             raise ValueError(f"op must be one of {OPS}, got {op!r}")
-        if op not in self.ops:
-            raise BackendError(f"backend {self.name!r} does not implement {op} (it implements {list(self.ops)})")
-        return importlib.import_module(f"twins_rt.ops.{op}.{self.name}")
+        if not self.implements(op):
+            have = [o for o in OPS if self.implements(o)]
+            raise BackendError(f"backend {self.name!r} does not implement {op} (it implements {have})")
+        return backend_module(op, self.name)
 
     def not_supported_reasons(self, op: str, device: torch.device, dtype: torch.dtype,
                               **inputs: object) -> list[str]:
         reason = self.unavailable_reason()
         if reason is not None:
             return [reason]
-        if op not in self.ops:
+        if not self.implements(op):
             return [f"backend {self.name!r} does not implement {op}"]
         reasons = []
         if device.type not in self.dtypes:
@@ -109,12 +121,45 @@ class Backend:
             staged = " stages CUDA tensors through host memory, which" if self.host_staged else ""
             reasons.append(f"backend {self.name!r}{staged} cannot be recorded by a CUDA-graph capture; "
                            f"use {' or '.join(b for b, v in BACKENDS.items() if v.graph_capturable)} inside graphs")
-        if reasons or self.name == "torch":  # the reference has no launcher modules to ask
+        if reasons:
             return reasons
         limits = getattr(self.module(op), "unsupported", None)
         if limits is not None:
             reasons.extend(limits(device=device, dtype=dtype, **inputs))
         return reasons
+
+
+# (op, backend) -> module: a plain dict (not functools.cache), filled by selection, so that
+# under torch.compile the lookup after selection is a dict hit dynamo can trace (it refuses
+# to trace importlib).
+_MODULES: dict[tuple[str, str], ModuleType] = {}
+
+
+def backend_module(op: str, backend: str) -> ModuleType:
+    """The module of ``backend`` for ``op``, imported on first use (on every call's path)."""
+    module = _MODULES.get((op, backend))
+    if module is None:
+        module = _MODULES[(op, backend)] = importlib.import_module(_spec.get(op).backend_module(backend))
+    return module
+
+
+@cache
+def _has_module(op: str, backend: str) -> bool:
+    return importlib.util.find_spec(_spec.get(op).backend_module(backend)) is not None
+
+
+def _on_spec(event: str, spec: _spec.OpSpec) -> None:
+    """Check a new spec's backend names; forget an unregistered op's modules."""
+    if event == "register":
+        for device, order in spec.auto_priority.items():
+            unknown = [b for b in order if b not in BACKENDS]
+            if unknown:
+                raise ValueError(f"OpSpec({spec.name!r}).auto_priority[{device!r}] names unknown backends "
+                                 f"{unknown}; backends are {sorted(BACKENDS)}")
+        return
+    for key in [k for k in _MODULES if k[0] == spec.name]:
+        del _MODULES[key]
+    _has_module.cache_clear()
 
 
 _PROBES: dict[tuple, str | None] = {}
@@ -159,6 +204,7 @@ BACKENDS: dict[str, Backend] = {
         dtypes={"cpu": _F32_64 + (torch.bfloat16,), "cuda": _CUDA + (torch.float64,)},
         probe=_probe_torch,
         description="pure-PyTorch reference (the ground truth), autograd by torch",
+        torch_autograd=True,
     ),
     "warp": Backend(
         name="warp",
@@ -178,49 +224,22 @@ BACKENDS: dict[str, Backend] = {
     ),
 }
 
-# Auto priority per (device type, op): the fastest backend measured at the model's shapes,
-# benchmarks/results/h100-2026-12-13-run1/ops.md (H100, forward, same run):
-#   corr_lookup_fused  warp 0.50-0.53 ms vs torch reference 1.03-1.13 ms (stereo), 1.42 vs 3.46 (flow)
-#   corr_volume        torch (cuBLAS) 0.042-0.058 ms vs warp 0.24-0.28 ms
-#   linear_attention   torch 0.22-0.28 ms vs warp 0.47-0.60 ms
-#   pairwise_sqdiff_linear  torch 0.20-1.58 ms vs warp 0.88-8.4 ms (warp uses 1/10 the memory)
-# corr_lookup and pairwise_sqdiff were not benchmarked alone: Warp's gather kernels stay first.
-# Confirmed on 2026-12-16 (benchmarks/results/h100-2026-12-16-session2/part2/ops/ops.md, H100): fused
-# stereo lookup warp 0.562 vs 1.148 ms, corr_volume matmul 0.040 vs warp 0.257 ms, linear_attention
-# torch 0.199 vs warp 0.523 ms, pairwise_sqdiff_linear K22 torch 0.777 vs warp 1.566 ms; in the whole
-# Tiny model (tune, same lease) corr_lookup warp 18.43 ms vs torch 20.48 ms.
-# On the CPU the torch reference is first everywhere (Warp's CPU backend is single-threaded).
-_AUTO_PRIORITY: dict[str, dict[str, tuple[str, ...]]] = {
-    "cuda": {
-        "corr_volume": ("torch",),
-        "corr_lookup": ("warp", "torch"),
-        "corr_lookup_fused": ("warp", "torch"),
-        "linear_attention": ("torch",),
-        "pairwise_sqdiff": ("warp", "torch"),
-        "pairwise_sqdiff_linear": ("torch", "warp"),
-    },
-}
+_spec.subscribe(_on_spec)
 
-# Auto selection also keeps memory in check: the torch pairwise layer materialises the P*D
-# channels. Without autograd (inference) it does so in row chunks of at most this size
-# (twins_rt.ops.pairwise_sqdiff_linear), so it stays the choice at any size; with autograd
-# every chunk would be saved for backward, so above this size auto takes the next backend
-# (warp: no P*D tensor).
-AUTO_MATERIALISE_BUDGET_BYTES = 256 * 2**20
-
-
-def pair_channel_bytes(k: int, d: int, pixels: int, itemsize: int) -> int:
-    """Bytes of the ``P*D`` pair channels (``P = K(K-1)/2``) the torch pairwise layer
-    materialises over ``pixels`` (batch x height x width)."""
-    return k * (k - 1) // 2 * d * pixels * itemsize
+# device type -> op -> auto order: a view of each op's ``OpSpec.auto_priority`` (each spec
+# cites its measurements). No op lists the CPU: there the torch fallback is first everywhere
+# (Warp's CPU backend is single-threaded).
+_AUTO_PRIORITY = _spec.TableView(lambda: {
+    device: {s.name: s.auto_priority[device] for s in _spec.specs() if device in s.auto_priority}
+    for device in dict.fromkeys(d for s in _spec.specs() for d in s.auto_priority)
+})
 
 
 def _auto_skip(op: str, backend: str, **inputs: object) -> str | None:
-    if op == "pairwise_sqdiff_linear" and backend == "torch" and "pixels" in inputs and inputs.get("needs_grad", True):
-        size = pair_channel_bytes(*(int(inputs[n]) for n in ("k", "d", "pixels", "itemsize")))
-        if size > AUTO_MATERIALISE_BUDGET_BYTES:
-            return f"would materialise {size / 2**20:.0f} MiB of pair channels"
-    return None
+    """The backend module's ``auto_skip(**features)``: a size choice (not a fallback) that makes
+    auto selection take the next backend, with the reason."""
+    skip = getattr(BACKENDS[backend].module(op), "auto_skip", None)
+    return None if skip is None else skip(**inputs)
 
 
 @cache
@@ -298,16 +317,17 @@ def _select(op: str, backend: str | None, device: torch.device, dtype: torch.dty
             )
         return chosen
     env = os.environ.get(ENV_VAR, "").strip()
-    order: tuple[str, ...] = _AUTO_PRIORITY.get(device.type, {}).get(op, ("torch",))
+    order: tuple[str, ...] = _spec.get(op).auto_priority.get(device.type, (FALLBACK,))
     if env:
         if env not in BACKENDS:
             raise ValueError(f"{ENV_VAR} must be one of {sorted(BACKENDS)}, got {env!r}")
         order = (env,) + tuple(n for n in order if n != env)
     tried: list[str] = []
-    for idx, name in enumerate(order + ("torch",)):
+    for idx, name in enumerate(order + (FALLBACK,)):
         reasons = BACKENDS[name].not_supported_reasons(op, device, dtype, **inputs)
-        if not reasons and idx < len(order) and _auto_skip(op, name, **inputs):
-            log.debug("twins_rt: auto skips %s for %s: %s", name, op, _auto_skip(op, name, **inputs))
+        skip = _auto_skip(op, name, **inputs) if not reasons and idx < len(order) else None
+        if skip:
+            log.debug("twins_rt: auto skips %s for %s: %s", name, op, skip)
             continue  # a size choice, not a fallback: no warning
         if not reasons:
             if tried:

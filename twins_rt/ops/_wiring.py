@@ -9,6 +9,8 @@ A backend's launcher module for an op exposes plain functions over torch tensors
     one gradient per input, ``None`` where an input takes none or ``needs_grad`` is False.
 ``unsupported(*, device, dtype, **params) -> list[str]`` (optional)
     input-specific limits, read by the registry before dispatch.
+``auto_skip(**features) -> str | None`` (optional)
+    a size choice: auto selection takes the next backend, for the reason returned.
 ``BACKWARD_USES_OUTPUT = True`` (optional module constant)
     the forward's output is saved for backward and passed as ``backward(..., output=out)``,
     so a backward that needs it (linear attention's row statistics) does not recompute it.
@@ -41,16 +43,17 @@ Decisions:
   the same results as contiguous ones. Outputs never alias inputs (a backend that would
   return an input is given a copy), as custom ops require.
 
-Every public op ends in :func:`dispatch`: it selects the backend (registry), runs the torch
-reference for ``torch`` and otherwise the op's :class:`KernelCall` through
-:func:`apply_kernel`. A new op adds its folder (reference, launchers, public function
-calling ``dispatch``) and one registry row; a new backend adds its launcher modules and its
-:class:`~twins_rt.ops._registry.Backend` row.
+Every public op ends in :func:`dispatch`: it selects the backend (registry), builds the op's
+:class:`KernelCall` for it and runs the backend's module on it, the same way for every
+backend: a ``torch_autograd`` backend (``torch``) is called directly, a kernel backend through
+:func:`apply_kernel`. The custom ops are defined for each registered
+:class:`~twins_rt.ops._spec.OpSpec` (its ``fake``) when it registers, and removed when it
+unregisters. A new op adds its folder (see ``docs/adding-an-op.md``); a new backend adds its
+modules and its :class:`~twins_rt.ops._registry.Backend` row.
 """
 
 from __future__ import annotations
 
-import importlib
 import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -58,9 +61,11 @@ from functools import cache
 from types import ModuleType
 
 import torch
+from torch._library import custom_ops as _custom_ops
 
+from twins_rt.ops import _spec
 from twins_rt.ops._checks import env_choice
-from twins_rt.ops._registry import select_backend
+from twins_rt.ops._registry import BACKENDS, backend_module, select_backend
 
 _NAMESPACE = "twins_rt"
 
@@ -69,59 +74,9 @@ def _prep(t: torch.Tensor | None) -> torch.Tensor | None:
     return None if t is None else t.detach().contiguous()
 
 
-@cache
-def _module(op: str, backend: str) -> ModuleType:
-    """The launcher module (looked up once per op and backend: it is on every call's path)."""
-    return importlib.import_module(f"twins_rt.ops.{op}.{backend}")
-
-
-def _win(params: dict) -> int:
-    return 2 * int(params["radius"]) + 1
-
-
-def _lookup_shape(coords: torch.Tensor, levels: int, params: dict) -> tuple[int, ...]:
-    b, _, h, w = coords.shape
-    per = _win(params) if params["mode"] == "stereo" else _win(params) ** 2
-    return (b, levels * per, h, w)
-
-
-def _fake_corr_volume(f1, f2, *, mode):
-    b, _, h, w = f1.shape
-    return f1.new_empty((b, h, w, w) if mode == "stereo" else (b, h, w, h, w))
-
-
-def _fake_corr_lookup(coords, *levels, **params):
-    return levels[0].new_empty(_lookup_shape(coords, len(levels), params))
-
-
-def _fake_corr_lookup_fused(f1, coords, *levels, num_levels=None, **params):
-    # num_levels: the launcher pools the level-0 f2 itself (levels = (f2,))
-    return f1.new_empty(_lookup_shape(coords, len(levels) if num_levels is None else num_levels, params))
-
-
-def _fake_linear_attention(q, k, v, *, eps):
-    return q.new_empty((q.shape[0], q.shape[1], v.shape[2]))
-
-
-def _fake_pairwise_sqdiff(preds):
-    k, b, d, h, w = preds.shape
-    return preds.new_empty((b, k * (k - 1) // 2 * d, h, w))
-
-
-def _fake_pairwise_sqdiff_linear(preds, weight, bias):
-    _, b, _, h, w = preds.shape
-    return preds.new_empty((b, weight.shape[0], h, w))
-
-
-# Output of each op from its inputs and params alone (the fake / meta implementations).
-FAKE_OUTPUTS: dict[str, Callable[..., torch.Tensor]] = {
-    "corr_volume": _fake_corr_volume,
-    "corr_lookup": _fake_corr_lookup,
-    "corr_lookup_fused": _fake_corr_lookup_fused,
-    "linear_attention": _fake_linear_attention,
-    "pairwise_sqdiff": _fake_pairwise_sqdiff,
-    "pairwise_sqdiff_linear": _fake_pairwise_sqdiff_linear,
-}
+# Output of each op from its inputs and params alone (the fake / meta implementations): a
+# view of the registered specs' ``fake``.
+FAKE_OUTPUTS = _spec.table_view(lambda s: s.fake)
 
 
 def _with_absent(items: Sequence, absent: Sequence[int], fill=None) -> list:
@@ -152,7 +107,7 @@ def _unpack(inputs: Sequence[torch.Tensor], params: str) -> tuple[list[torch.Ten
 def _run_forward(op: str, backend: str, full: list[torch.Tensor | None], kw: dict) -> torch.Tensor:
     """The launcher's forward on detached contiguous inputs; an output aliasing an input is copied."""
     prepared = [_prep(t) for t in full]
-    out = _module(op, backend).forward(*prepared, **kw)
+    out = backend_module(op, backend).forward(*prepared, **kw)
     if any(t is not None and out.data_ptr() == t.data_ptr() for t in prepared):
         out = out.clone()
     return out
@@ -165,7 +120,7 @@ def _run_backward(op: str, backend: str, grad: torch.Tensor, full: list[torch.Te
     ``full``: the inputs with ``None`` at the ``absent`` positions, and the saved forward
     output last when the launcher's ``BACKWARD_USES_OUTPUT``; ``needs_grad``: one flag per
     present input. A gradient aliasing an input or ``grad`` is copied."""
-    module = _module(op, backend)
+    module = backend_module(op, backend)
     if _uses_output(module):  # the saved forward output rides last in ``inputs``
         kw = {**kw, "output": full.pop().contiguous()}
     needs_full = _with_absent(needs_grad, absent, fill=False)
@@ -187,9 +142,8 @@ def _run_backward(op: str, backend: str, grad: torch.Tensor, full: list[torch.Te
     return out
 
 
-def _define(op: str) -> object:
+def _define(op: str, fake_out: Callable[..., torch.Tensor]) -> object:
     """Register ``twins_rt::<op>`` and ``twins_rt::<op>_backward`` with fake and autograd."""
-    fake_out = FAKE_OUTPUTS[op]
 
     @torch.library.custom_op(f"{_NAMESPACE}::{op}", mutates_args=())
     def forward(backend: str, inputs: Sequence[torch.Tensor], params: str) -> torch.Tensor:
@@ -217,7 +171,7 @@ def _define(op: str) -> object:
     def setup_context(ctx, inputs, output):
         backend, tensors, params = inputs
         ctx.backend, ctx.params, ctx.n_inputs = backend, params, len(tensors)
-        extra = [output] if _uses_output(_module(op, backend)) else []
+        extra = [output] if _uses_output(backend_module(op, backend)) else []
         ctx.save_for_backward(*tensors, *extra)
 
     def autograd_backward(ctx, grad):
@@ -243,7 +197,33 @@ def _needs_from_ctx(ctx, fallback: list[bool]) -> list[bool]:
     return fallback
 
 
-_OPS = {op: _define(op) for op in FAKE_OUTPUTS}
+def _undefine(op: str) -> None:
+    """Remove ``twins_rt::<op>`` and ``twins_rt::<op>_backward`` (an unregistered spec).
+
+    Decision: torch 2.14 has no public way to delete a custom op; this drops the library
+    fragment ``torch.library.custom_op`` keeps per op (``OPDEF_TO_LIB``, what a redefinition
+    replaces), its definition and ``torch.ops``' cached packet, so the name is free again."""
+    for name in (op, f"{op}_backward"):
+        qualname = f"{_NAMESPACE}::{name}"
+        lib = _custom_ops.OPDEF_TO_LIB.pop(qualname, None)
+        if lib is not None:
+            lib._destroy()
+        _custom_ops.OPDEFS.pop(qualname, None)
+        namespace = getattr(torch.ops, _NAMESPACE)
+        if name in namespace.__dict__:
+            delattr(namespace, name)
+
+
+def _on_spec(event: str, spec: _spec.OpSpec) -> None:
+    if event == "register":
+        _OPS[spec.name] = _define(spec.name, spec.fake)
+    else:
+        _OPS.pop(spec.name, None)
+        _undefine(spec.name)
+
+
+_OPS: dict[str, object] = {}
+_spec.subscribe(_on_spec)
 
 
 def apply_kernel(backend: str, op: str, inputs: tuple[torch.Tensor | None, ...], **params) -> torch.Tensor:
@@ -251,8 +231,9 @@ def apply_kernel(backend: str, op: str, inputs: tuple[torch.Tensor | None, ...],
     autograd through the launcher's ``backward``. ``None`` inputs are optional ones left out."""
     if op not in _OPS:
         raise ValueError(f"op must be one of {sorted(_OPS)}, got {op!r}")
-    if not isinstance(backend, str) or backend == "torch":
-        raise ValueError(f"backend must name a kernel backend (warp, opencl), got {backend!r}")
+    if not isinstance(backend, str) or backend not in BACKENDS or BACKENDS[backend].torch_autograd:
+        kernels = ", ".join(n for n, b in BACKENDS.items() if not b.torch_autograd)
+        raise ValueError(f"backend must name a kernel backend ({kernels}), got {backend!r}")
     absent = [i for i, t in enumerate(inputs) if t is None]
     present = [t for t in inputs if t is not None]
     if torch.compiler.is_compiling() or _eager_via_custom_op():
@@ -282,7 +263,7 @@ class _EagerKernel(torch.autograd.Function):
     def forward(ctx, op: str, backend: str, params: dict, absent: tuple[int, ...], *tensors: torch.Tensor):
         out = _run_forward(op, backend, _with_absent(tensors, absent), params)
         ctx.op, ctx.backend, ctx.params, ctx.absent = op, backend, params, absent
-        extra = [out] if _uses_output(_module(op, backend)) else []
+        extra = [out] if _uses_output(backend_module(op, backend)) else []
         ctx.save_for_backward(*tensors, *extra)
         return out
 
@@ -310,9 +291,9 @@ def _encode(items: tuple) -> str:
 
 @dataclass(frozen=True)
 class KernelCall:
-    """What a kernel backend launches for one op call: ``inputs`` (``None`` = an absent optional
-    input), keyword ``params`` (JSON-able) and ``post``, applied to the output (e.g. unfolding
-    heads that were folded into the batch)."""
+    """What a backend runs for one op call: ``inputs`` (``None`` = an absent optional input),
+    keyword ``params`` (JSON-able) and ``post``, applied to the output (e.g. unfolding heads
+    that were folded into the batch)."""
 
     inputs: tuple[torch.Tensor | None, ...]
     params: dict = field(default_factory=dict)
@@ -320,27 +301,29 @@ class KernelCall:
 
 
 def dispatch(op: str, backend: str | None, *, device: torch.device, dtype: torch.dtype,
-             features: dict[str, object], reference: Callable[[], torch.Tensor],
-             kernel: Callable[[str], KernelCall | torch.Tensor]) -> torch.Tensor:
+             features: dict[str, object], call: Callable[[str], KernelCall | torch.Tensor]) -> torch.Tensor:
     """Run one public op call on the backend the registry selects.
 
     Args:
-        op: the op's name (a key of ``_registry.OPS``).
+        op: the op's name (a registered :class:`~twins_rt.ops._spec.OpSpec`).
         backend: the caller's ``backend=`` (a name, or ``None`` for the profile's choice /
             ``TWINS_RT_BACKEND`` / auto priority, see :func:`~twins_rt.ops._registry.select_backend`).
         device, dtype: of the op's inputs.
         features: the input facts the backends' limits and auto selection read (``mode``,
             ``radius``, sizes).
-        reference: the torch backend's computation.
-        kernel: builds the kernel backends' :class:`KernelCall` from the chosen backend's name
-            (only called for them: inputs may differ per backend, as ``corr_lookup_fused``'s
-            do); it may return a tensor instead when nothing needs a launch (empty inputs).
+        call: builds the :class:`KernelCall` from the chosen backend's name (inputs may differ
+            per backend, as ``corr_lookup_fused``'s do); it may return a tensor instead when
+            nothing needs a launch (empty inputs).
+
+    Every backend runs its module's ``forward`` on the call: a ``torch_autograd`` backend
+    directly (autograd by torch), a kernel backend through :func:`apply_kernel`.
     """
     chosen = select_backend(op, backend, device, dtype, **features)
-    if chosen.name == "torch":
-        return reference()
-    call = kernel(chosen.name)
-    if isinstance(call, torch.Tensor):
-        return call
-    out = apply_kernel(chosen.name, op, call.inputs, **call.params)
-    return call.post(out) if call.post is not None else out
+    built = call(chosen.name)
+    if isinstance(built, torch.Tensor):
+        return built
+    if chosen.torch_autograd:
+        out = backend_module(op, chosen.name).forward(*built.inputs, **built.params)
+    else:
+        out = apply_kernel(chosen.name, op, built.inputs, **built.params)
+    return built.post(out) if built.post is not None else out

@@ -18,33 +18,38 @@ the torch reference defines it, ``tests/test_nonfinite.py`` checks it):
 
 A level with an empty target dimension (``W_l = 0``, flow also ``H_l = 0``) is refused
 with ``ValueError`` by every backend, as ``corr_pyramid`` refuses to build one.
+
+This file never names the library ``torch``: the package's ``torch`` attribute is its torch
+backend module once that is imported (see ``corr_volume``).
 """
 
 from __future__ import annotations
 
-import torch
+from torch import Tensor, float16, float32, bfloat16
+from torch import dtype as DType
 
-from twins_rt.ops import _checks
+from twins_rt.ops import _cases, _checks
+from twins_rt.ops._spec import Case, OpSpec, register
 from twins_rt.ops._wiring import KernelCall, dispatch
 from twins_rt.ops.corr_lookup import reference
 
 
-def check_coords_dtype(coords: torch.Tensor, dtype: torch.dtype, what: str) -> None:
+def check_coords_dtype(coords: Tensor, dtype: DType, what: str) -> None:
     """``coords`` has ``dtype`` or, for half-precision features, float32.
 
     Decision (the spec is silent): positions in float16 have a spacing of 0.25 px above 256
     (KITTI's stride-4 width is 312), so float32 coordinates are accepted with float16 /
     bfloat16 features and sampled in float32; any other mix is refused.
     """
-    if coords.dtype == dtype or (coords.dtype == torch.float32 and dtype in (torch.float16, torch.bfloat16)):
+    if coords.dtype == dtype or (coords.dtype == float32 and dtype in (float16, bfloat16)):
         return
     raise TypeError(f"coords must have the dtype of {what} ({dtype}) or float32 for half-precision {what}, "
                     f"got {coords.dtype}")
 
 
-def check_pyramid(pyramid: object, coords: torch.Tensor, mode: str) -> list[torch.Tensor]:
+def check_pyramid(pyramid: object, coords: Tensor, mode: str) -> list[Tensor]:
     """Validate a pyramid against ``coords``; returns the levels as a list."""
-    if isinstance(pyramid, torch.Tensor) or not isinstance(pyramid, (list, tuple)) or not pyramid:
+    if isinstance(pyramid, Tensor) or not isinstance(pyramid, (list, tuple)) or not pyramid:
         raise TypeError(f"pyramid must be a non-empty list of tensors, got {type(pyramid).__name__}")
     levels = list(pyramid)
     ndim = 4 if mode == "stereo" else 5
@@ -61,8 +66,8 @@ def check_pyramid(pyramid: object, coords: torch.Tensor, mode: str) -> list[torc
     return levels
 
 
-def corr_lookup(pyramid: list[torch.Tensor], coords: torch.Tensor, radius: int, *, mode: str,
-                backend: str | None = None) -> torch.Tensor:
+def corr_lookup(pyramid: list[Tensor], coords: Tensor, radius: int, *, mode: str,
+                backend: str | None = None) -> Tensor:
     """Sample every pyramid level around ``coords``.
 
     Args:
@@ -84,5 +89,53 @@ def corr_lookup(pyramid: list[torch.Tensor], coords: torch.Tensor, radius: int, 
     levels = check_pyramid(pyramid, coords, mode)
     return dispatch("corr_lookup", backend, device=coords.device, dtype=coords.dtype,
                     features=dict(mode=mode, radius=radius, num_levels=len(levels)),
-                    reference=lambda: reference.corr_lookup(levels, coords, radius, mode=mode),
-                    kernel=lambda _backend: KernelCall((coords.detach(), *levels), dict(radius=radius, mode=mode)))
+                    call=lambda _backend: KernelCall((coords.detach(), *levels), dict(radius=radius, mode=mode)))
+
+
+def lookup_shape(coords: Tensor, levels: int, *, radius: int, mode: str) -> tuple[int, ...]:
+    """The output shape of a lookup of ``levels`` levels around ``coords``."""
+    b, _, h, w = coords.shape
+    win = 2 * radius + 1
+    return (b, levels * (win if mode == "stereo" else win ** 2), h, w)
+
+
+def _fake(coords: Tensor, *levels: Tensor, radius: int, mode: str) -> Tensor:
+    return levels[0].new_empty(lookup_shape(coords, len(levels), radius=radius, mode=mode))
+
+
+def _level_shapes(mode: str, h: int, w: int, levels: int) -> list[tuple[int, ...]]:
+    out, hh, ww = [], h, w
+    for _ in range(levels):
+        out.append((ww,) if mode == "stereo" else (hh, ww))
+        hh, ww = hh // 2, ww // 2
+    return out
+
+
+def _case(mode: str, b: int, h: int, w: int, levels: int, radius: int) -> Case:
+    def build(gen, device, dtype):
+        inputs = {f"level{i}": _cases.rand(gen, (b, h, w, *s), device, dtype)
+                  for i, s in enumerate(_level_shapes(mode, h, w, levels))}
+        inputs["coords"] = _cases.make_coords(gen, b, h, w, mode=mode, radius=radius, device=device, dtype=dtype)
+        return inputs
+
+    def call(x, be, fn=corr_lookup):
+        pyramid = [x[f"level{i}"] for i in range(levels)]
+        return fn(pyramid, x["coords"], radius, mode=mode, backend=be)
+
+    return Case("corr_lookup", f"{mode}-B{b}-H{h}-W{w}-L{levels}-r{radius}", build, call,
+                tuple(f"level{i}" for i in range(levels)), lambda x: call(x, None, reference.corr_lookup))
+
+
+SPEC = register(OpSpec(
+    name="corr_lookup", package=__name__, function=corr_lookup, reference=reference.corr_lookup, fake=_fake,
+    cases={
+        "gradcheck": lambda: [_case("stereo", 2, 2, 7, 2, 1), _case("flow", 1, 3, 5, 2, 1)],
+        "test": lambda: [_case("stereo", 2, 3, 13, 3, 4), _case("stereo", 1, 4, 7, 1, 0),
+                         _case("stereo", 2, 5, 16, 3, 1), _case("flow", 2, 5, 7, 1, 0),
+                         _case("flow", 1, 6, 9, 3, 4), _case("flow", 2, 8, 8, 2, 2)],
+    },
+    # not benchmarked alone, so Warp's gather kernels stay first; in the whole Tiny model (tune,
+    # H100, benchmarks/results/h100-2026-12-16-session2/part2) warp 18.43 ms vs torch 20.48 ms
+    auto_priority={"cuda": ("warp", "torch")},
+    tune_rank=2,
+))

@@ -10,21 +10,27 @@ levels only at the ``2r+2`` (stereo) or ``(2r+2)**2`` (flow) integer positions e
 needs. ``coords`` gets no gradient.
 Non-finite / huge coordinates follow ``corr_lookup``'s policy (NaN or +-Inf: NaN output,
 no gradient; huge finite: 0). ``C = 0`` raises ``ValueError`` in every backend.
+
+This file never names the library ``torch``: the package's ``torch`` attribute is its torch
+backend module once that is imported (see ``corr_volume``).
 """
 
 from __future__ import annotations
 
-import torch
+import torch.nn.functional as F
+from torch import Tensor
 
-from twins_rt.ops import _checks
+from twins_rt.ops import _cases, _checks
 from twins_rt.ops._registry import BACKENDS
+from twins_rt.ops._spec import Case, OpSpec, register
 from twins_rt.ops._wiring import KernelCall, dispatch
-from twins_rt.ops.corr_lookup import check_coords_dtype
+from twins_rt.ops.corr_lookup import check_coords_dtype, lookup_shape
 from twins_rt.ops.corr_lookup_fused import reference
+from twins_rt.ops.corr_volume.reference import check_channels
 
 
-def corr_lookup_fused(f1: torch.Tensor, f2: torch.Tensor, coords: torch.Tensor, num_levels: int,
-                      radius: int, *, mode: str, backend: str | None = None) -> torch.Tensor:
+def corr_lookup_fused(f1: Tensor, f2: Tensor, coords: Tensor, num_levels: int,
+                      radius: int, *, mode: str, backend: str | None = None) -> Tensor:
     """Correlation-pyramid lookup computed straight from features.
 
     Args:
@@ -51,14 +57,96 @@ def corr_lookup_fused(f1: torch.Tensor, f2: torch.Tensor, coords: torch.Tensor, 
     _checks.non_negative_int("num_levels", num_levels, minimum=1)
     _checks.non_negative_int("radius", radius)
 
-    def kernel(chosen: str) -> KernelCall:
+    def call(chosen: str) -> KernelCall:
         if mode in BACKENDS[chosen].pooled_fused_modes:
-            reference.check_pool_size(f2, num_levels, mode=mode)
+            check_pool_size(f2, num_levels, mode=mode)
             return KernelCall((f1, coords.detach(), f2), dict(radius=radius, mode=mode, num_levels=num_levels))
-        return KernelCall((f1, coords.detach(), *reference.pool_targets(f2, num_levels, mode=mode)),
+        return KernelCall((f1, coords.detach(), *pool_targets(f2, num_levels, mode=mode)),
                           dict(radius=radius, mode=mode))
 
     return dispatch("corr_lookup_fused", backend, device=f1.device, dtype=f1.dtype,
-                    features=dict(mode=mode, radius=radius, num_levels=num_levels, channels=f1.shape[1]),
-                    reference=lambda: reference.fused_lookup_torch(f1, f2, coords, num_levels, radius, mode=mode),
-                    kernel=kernel)
+                    features=dict(mode=mode, radius=radius, num_levels=num_levels, channels=f1.shape[1]), call=call)
+
+
+def check_pool_size(f2: Tensor, num_levels: int, *, mode: str) -> None:
+    """``ValueError`` unless every level of ``f2``'s pyramid keeps at least one position (the
+    check of :func:`pool_targets`, for backends that pool in their kernels)."""
+    check_channels(f2)
+    w, h = f2.shape[-1], f2.shape[-2]
+    for _ in range(num_levels - 1):
+        if mode == "stereo":
+            if w < 2:
+                raise ValueError(f"f2 width {f2.shape[-1]} is too small for num_levels={num_levels}")
+        elif w < 2 or h < 2:
+            raise ValueError(f"f2 size {tuple(f2.shape[-2:])} is too small for num_levels={num_levels}")
+        w, h = w // 2, h // 2
+
+
+def pool_targets(f2: Tensor, num_levels: int, *, mode: str) -> list[Tensor]:
+    """Target features pooled as the pyramid pools the volume (kernel 2, stride 2, floor): the
+    levels every backend that does not pool in its kernels gets (torch always)."""
+    check_pool_size(f2, num_levels, mode=mode)
+    levels = [f2]
+    for _ in range(num_levels - 1):
+        if mode == "stereo":
+            levels.append(F.avg_pool2d(levels[-1], (1, 2), (1, 2)))
+        else:
+            levels.append(F.avg_pool2d(levels[-1], 2, 2))
+    return levels
+
+
+def launcher_levels(levels: tuple[Tensor, ...], num_levels: int | None, mode: str) -> int:
+    """Pyramid levels of a kernel launcher's call, and the one input rule of every backend's
+    launchers: in a mode the backend pools itself (``Backend.pooled_fused_modes``) ``levels`` is
+    the level-0 ``(f2,)`` and ``num_levels`` is given; otherwise ``levels`` are the pooled
+    levels and ``num_levels`` is None. (Both backends with kernels pool stereo and not flow:
+    a level-``l`` flow tap would sum ``4**l`` features.)"""
+    if mode not in ("stereo", "flow"):
+        raise ValueError(f"mode must be 'stereo' or 'flow', got {mode!r}")
+    if mode == "stereo":
+        if num_levels is None or len(levels) != 1:
+            raise ValueError(f"stereo takes the level-0 f2 alone and num_levels (the kernels pool), "
+                             f"got {len(levels)} target tensors and num_levels={num_levels!r}")
+        return num_levels
+    if num_levels is not None:
+        raise ValueError(f"num_levels is for stereo's level-0 f2, got mode {mode!r}")
+    return len(levels)
+
+
+def _fake(f1: Tensor, coords: Tensor, *levels: Tensor, radius: int, mode: str, num_levels: int | None = None) -> Tensor:
+    # num_levels: the launcher pools the level-0 f2 itself (levels = (f2,))
+    count = len(levels) if num_levels is None else num_levels
+    return f1.new_empty(lookup_shape(coords, count, radius=radius, mode=mode))
+
+
+def _case(mode: str, b: int, c: int, h: int, w: int, levels: int, radius: int) -> Case:
+    def build(gen, device, dtype):
+        return {"f1": _cases.rand(gen, (b, c, h, w), device, dtype), "f2": _cases.rand(gen, (b, c, h, w), device, dtype),
+                "coords": _cases.make_coords(gen, b, h, w, mode=mode, radius=radius, device=device, dtype=dtype)}
+
+    return Case("corr_lookup_fused", f"{mode}-B{b}-C{c}-H{h}-W{w}-L{levels}-r{radius}", build,
+                lambda x, be: corr_lookup_fused(x["f1"], x["f2"], x["coords"], levels, radius, mode=mode, backend=be),
+                ("f1", "f2"),
+                lambda x: reference.corr_lookup_fused(x["f1"], x["f2"], x["coords"], levels, radius, mode=mode))
+
+
+SPEC = register(OpSpec(
+    name="corr_lookup_fused", package=__name__, function=corr_lookup_fused, reference=reference.corr_lookup_fused,
+    fake=_fake,
+    cases={
+        "gradcheck": lambda: [_case("stereo", 1, 3, 2, 7, 2, 1), _case("flow", 1, 2, 4, 5, 2, 1)],
+        "test": lambda: [
+            _case("stereo", 2, 8, 3, 13, 3, 4), _case("stereo", 1, 5, 4, 7, 1, 0),
+            _case("stereo", 2, 33, 5, 17, 3, 1), _case("stereo", 1, 4, 2, 37, 5, 2),
+            _case("stereo", 1, 3, 2, 203, 3, 4), _case("stereo", 1, 2, 1, 1100, 2, 1),
+            _case("flow", 2, 4, 5, 7, 1, 0),
+            _case("flow", 1, 8, 6, 9, 3, 4), _case("flow", 2, 5, 8, 8, 2, 2),
+        ],
+    },
+    # H100 forward at the model's shapes: warp 0.50-0.53 ms vs torch 1.03-1.13 ms (stereo), 1.42 vs
+    # 3.46 ms (flow) (benchmarks/results/h100-2026-12-13-run1/ops.md); confirmed stereo 0.562 vs
+    # 1.148 ms (benchmarks/results/h100-2026-12-16-session2/part2/ops/ops.md)
+    auto_priority={"cuda": ("warp", "torch")},
+    verify_torch=True,  # torch's no-volume path is not the reference's volume + pyramid + lookup
+    tune_rank=0,
+))

@@ -2,18 +2,23 @@
 
 See ``../shared/spec/ops.md`` section 1. Backends: ``torch`` (einsum / cuBLAS),
 ``warp`` and ``opencl`` (tiled kernels, hand-written backward).
+
+Decision (every op folder): this package has a ``torch`` submodule (its torch backend); once
+imported it is the package's attribute ``torch``, so this file never names the library
+``torch`` (it imports what it needs from it).
 """
 
 from __future__ import annotations
 
-import torch
+from torch import Tensor
 
-from twins_rt.ops import _checks
+from twins_rt.ops import _cases, _checks
+from twins_rt.ops._spec import Case, OpSpec, register
 from twins_rt.ops._wiring import KernelCall, dispatch
 from twins_rt.ops.corr_volume import reference
 
 
-def corr_volume(f1: torch.Tensor, f2: torch.Tensor, *, mode: str, backend: str | None = None) -> torch.Tensor:
+def corr_volume(f1: Tensor, f2: Tensor, *, mode: str, backend: str | None = None) -> Tensor:
     """All-pairs correlation of two feature maps.
 
     Args:
@@ -30,5 +35,33 @@ def corr_volume(f1: torch.Tensor, f2: torch.Tensor, *, mode: str, backend: str |
     _checks.mode(mode)
     return dispatch("corr_volume", backend, device=f1.device, dtype=f1.dtype,
                     features=dict(mode=mode, shape=tuple(f1.shape)),
-                    reference=lambda: reference.corr_volume(f1, f2, mode=mode),
-                    kernel=lambda _backend: KernelCall((f1, f2), dict(mode=mode)))
+                    call=lambda _backend: KernelCall((f1, f2), dict(mode=mode)))
+
+
+def _fake(f1: Tensor, f2: Tensor, *, mode: str) -> Tensor:
+    b, _, h, w = f1.shape
+    return f1.new_empty((b, h, w, w) if mode == "stereo" else (b, h, w, h, w))
+
+
+def _case(mode: str, b: int, c: int, h: int, w: int) -> Case:
+    def build(gen, device, dtype):
+        return {"f1": _cases.rand(gen, (b, c, h, w), device, dtype), "f2": _cases.rand(gen, (b, c, h, w), device, dtype)}
+
+    return Case("corr_volume", f"{mode}-B{b}-C{c}-H{h}-W{w}", build,
+                lambda x, be: corr_volume(x["f1"], x["f2"], mode=mode, backend=be), ("f1", "f2"),
+                lambda x: reference.corr_volume(x["f1"], x["f2"], mode=mode))
+
+
+SPEC = register(OpSpec(
+    name="corr_volume", package=__name__, function=corr_volume, reference=reference.corr_volume, fake=_fake,
+    cases={
+        "gradcheck": lambda: [_case("stereo", 2, 3, 2, 5), _case("flow", 1, 3, 3, 4)],
+        "test": lambda: [_case("stereo", 1, 4, 3, 5), _case("stereo", 2, 16, 5, 7), _case("stereo", 2, 33, 4, 70),
+                         _case("flow", 2, 8, 5, 7), _case("flow", 1, 33, 4, 9)],
+    },
+    # H100 forward at the model's shapes, torch (cuBLAS) 0.042-0.058 ms vs warp 0.24-0.28 ms
+    # (benchmarks/results/h100-2026-12-13-run1/ops.md); confirmed 0.040 vs 0.257 ms
+    # (benchmarks/results/h100-2026-12-16-session2/part2/ops/ops.md)
+    auto_priority={"cuda": ("torch",)},
+    tune_rank=1,
+))

@@ -1,20 +1,26 @@
 """Linear attention: ``linear_attention(q, k, v, *, eps=1e-6, backend=None)``.
 
 See ``../shared/spec/ops.md`` section 5. Kernel backends see 3-D ``(B', N, D)`` inputs:
-a heads dimension is folded into the batch before the launch and unfolded after.
+a heads dimension is folded into the batch before the launch and unfolded after (the torch
+backend gets the same 3-D call: the reference's einsums batch over the leading dimensions
+either way).
+
+This file never names the library ``torch``: the package's ``torch`` attribute is its torch
+backend module once that is imported (see ``corr_volume``).
 """
 
 from __future__ import annotations
 
-import torch
+from torch import Tensor
 
-from twins_rt.ops import _checks
+from twins_rt.ops import _cases, _checks
+from twins_rt.ops._spec import Case, OpSpec, register
 from twins_rt.ops._wiring import KernelCall, dispatch
 from twins_rt.ops.linear_attention import reference
 
 
-def linear_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, eps: float = 1e-6,
-                     backend: str | None = None) -> torch.Tensor:
+def linear_attention(q: Tensor, k: Tensor, v: Tensor, *, eps: float = 1e-6,
+                     backend: str | None = None) -> Tensor:
     """Non-causal linear attention with ``phi(x) = elu(x) + 1``.
 
     Args:
@@ -43,11 +49,42 @@ def linear_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, eps: 
     n, d, m, e = q.shape[-2], q.shape[-1], k.shape[-2], v.shape[-1]
     bh = batch.numel()
 
-    def kernel(_backend: str) -> KernelCall | torch.Tensor:
+    def call(_backend: str) -> KernelCall | Tensor:
         if bh == 0 or n == 0 or m == 0:  # nothing to launch: the reference handles empty inputs exactly
             return reference.linear_attention(q, k, v, eps=eps)
         return KernelCall((q.reshape(bh, n, d), k.reshape(bh, m, d), v.reshape(bh, m, e)), dict(eps=float(eps)),
                           post=lambda out: out.reshape(*batch, n, e))
 
     return dispatch("linear_attention", backend, device=q.device, dtype=q.dtype, features=dict(n=n, m=m, d=d, e=e),
-                    reference=lambda: reference.linear_attention(q, k, v, eps=eps), kernel=kernel)
+                    call=call)
+
+
+def _fake(q: Tensor, k: Tensor, v: Tensor, *, eps: float) -> Tensor:
+    return q.new_empty((q.shape[0], q.shape[1], v.shape[2]))
+
+
+def _case(lead: tuple[int, ...], n: int, m: int, d: int, e: int) -> Case:
+    def build(gen, device, dtype):
+        return {"q": _cases.rand(gen, (*lead, n, d), device, dtype), "k": _cases.rand(gen, (*lead, m, d), device, dtype),
+                "v": _cases.rand(gen, (*lead, m, e), device, dtype)}
+
+    name = "-".join(f"{a}{s}" for a, s in zip(("B", "H"), lead))
+    return Case("linear_attention", f"{name}-N{n}-M{m}-D{d}-E{e}", build,
+                lambda x, be: linear_attention(x["q"], x["k"], x["v"], backend=be), ("q", "k", "v"),
+                lambda x: reference.linear_attention(x["q"], x["k"], x["v"]))
+
+
+SPEC = register(OpSpec(
+    name="linear_attention", package=__name__, function=linear_attention, reference=reference.linear_attention,
+    fake=_fake,
+    cases={
+        "gradcheck": lambda: [_case((2,), 5, 4, 3, 2), _case((1, 2), 3, 4, 2, 3)],
+        "test": lambda: [_case((1,), 7, 5, 3, 4), _case((2,), 33, 17, 8, 8), _case((2, 3), 11, 9, 4, 6),
+                         _case((1,), 40, 37, 64, 48)],
+    },
+    # H100 forward at the model's shapes: torch 0.22-0.28 ms vs warp 0.47-0.60 ms
+    # (benchmarks/results/h100-2026-12-13-run1/ops.md); confirmed 0.199 vs 0.523 ms
+    # (benchmarks/results/h100-2026-12-16-session2/part2/ops/ops.md)
+    auto_priority={"cuda": ("torch",)},
+    tune_rank=3,
+))

@@ -4,23 +4,29 @@
 ``conv1x1(pairwise_sqdiff(preds), weight, bias)``; the kernel backends never allocate the
 ``P*D`` channels (K = 22 gives 231 pairs): each pixel's K values stay in registers and the
 pairs are accumulated straight into the O outputs. See ``../shared/spec/ops.md`` 6. The torch
-backend materialises them, in row chunks within ``AUTO_MATERIALISE_BUDGET_BYTES`` when no
-gradient is needed (so auto keeps cuDNN's 1x1 convolution for inference at any batch size;
-with autograd, auto moves to the kernels above that size).
+backend (``torch.py``) materialises them, in row chunks within ``AUTO_MATERIALISE_BUDGET_BYTES``
+when no gradient is needed (so auto keeps cuDNN's 1x1 convolution for inference at any batch
+size; with autograd, auto moves to the kernels above that size).
+
+This file never names the library ``torch``: the package's ``torch`` attribute is its torch
+backend module once that is imported (see ``corr_volume``).
 """
 
 from __future__ import annotations
 
-import torch
+import math
 
-from twins_rt.ops import _checks, _registry
+from torch import Tensor, is_grad_enabled
+
+from twins_rt.ops import _cases, _checks
+from twins_rt.ops._spec import Case, OpSpec, register
 from twins_rt.ops._wiring import KernelCall, dispatch
 from twins_rt.ops.pairwise_sqdiff import check_preds
 from twins_rt.ops.pairwise_sqdiff_linear import reference
 
 
-def pairwise_sqdiff_linear(preds: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None,
-                           *, backend: str | None = None) -> torch.Tensor:
+def pairwise_sqdiff_linear(preds: Tensor, weight: Tensor, bias: Tensor | None = None,
+                           *, backend: str | None = None) -> Tensor:
     """``conv1x1(pairwise_sqdiff(preds), weight, bias)`` without the ``P*D`` channels.
 
     Args:
@@ -40,28 +46,46 @@ def pairwise_sqdiff_linear(preds: torch.Tensor, weight: torch.Tensor, bias: torc
         _checks.same(("preds", "bias"), (preds, bias), shape=False)
         _checks.dim("bias", bias, 0, weight.shape[0], "O, the rows of weight")
     # the torch backend is the materialising reference: the kernels are the fused path
-    needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (preds, weight, bias))
+    needs_grad = is_grad_enabled() and any(t is not None and t.requires_grad for t in (preds, weight, bias))
     return dispatch("pairwise_sqdiff_linear", backend, device=preds.device, dtype=preds.dtype,
                     features=dict(k=k, d=d, o=weight.shape[0], pixels=preds[0, :, 0].numel(),
                                   itemsize=preds.element_size(), needs_grad=needs_grad),
-                    reference=lambda: _materialised(preds, weight, bias, chunked=not needs_grad),
-                    kernel=lambda _backend: KernelCall((preds, weight, bias)))
+                    call=lambda _backend: KernelCall((preds, weight, bias)))
 
 
-def _materialised(preds: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, *,
-                  chunked: bool) -> torch.Tensor:
-    """The torch backend: materialise the ``P*D`` channels and convolve. Without autograd
-    (``chunked``) rows of the image go in chunks whose channels stay within
-    ``AUTO_MATERIALISE_BUDGET_BYTES``: each output pixel depends on its own pixel only, so the
-    result is the same and the memory is bounded (inference at batch 8, 640x320, K = 12
-    would otherwise materialise 432 MB). With autograd the whole tensor is materialised (the
-    chunks would all be saved for backward anyway)."""
-    k, b, d, h, w = preds.shape
-    row_bytes = _registry.pair_channel_bytes(k, d, b * w, preds.element_size())
-    rows = max(1, _registry.AUTO_MATERIALISE_BUDGET_BYTES // max(row_bytes, 1))
-    if not chunked or rows >= h:
-        return reference.pairwise_sqdiff_linear(preds, weight, bias)
-    out = preds.new_empty((b, weight.shape[0], h, w))
-    for r0 in range(0, h, rows):
-        out[:, :, r0:r0 + rows] = reference.pairwise_sqdiff_linear(preds[..., r0:r0 + rows, :], weight, bias)
-    return out
+def _fake(preds: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+    _, b, _, h, w = preds.shape
+    return preds.new_empty((b, weight.shape[0], h, w))
+
+
+def _case(k: int, b: int, d: int, h: int, w: int, o: int, bias: bool) -> Case:
+    p = k * (k - 1) // 2
+
+    def build(gen, device, dtype):
+        x = {"preds": _cases.rand(gen, (k, b, d, h, w), device, dtype, scale=3.0),
+             "weight": _cases.rand(gen, (o, p * d), device, dtype, scale=1.0 / math.sqrt(p * d))}
+        if bias:
+            x["bias"] = _cases.rand(gen, (o,), device, dtype)
+        return x
+
+    return Case("pairwise_sqdiff_linear", f"K{k}-B{b}-D{d}-H{h}-W{w}-O{o}-{'bias' if bias else 'nobias'}",
+                build, lambda x, be: pairwise_sqdiff_linear(x["preds"], x["weight"], x.get("bias"), backend=be),
+                ("preds", "weight", "bias") if bias else ("preds", "weight"),
+                lambda x: reference.pairwise_sqdiff_linear(x["preds"], x["weight"], x.get("bias")))
+
+
+SPEC = register(OpSpec(
+    name="pairwise_sqdiff_linear", package=__name__, function=pairwise_sqdiff_linear,
+    reference=reference.pairwise_sqdiff_linear, fake=_fake,
+    cases={
+        "gradcheck": lambda: [_case(4, 1, 2, 2, 3, 3, True)],
+        "test": lambda: [_case(2, 1, 1, 3, 5, 1, False), _case(3, 2, 2, 5, 7, 7, True),
+                         _case(22, 1, 1, 4, 6, 64, True), _case(5, 2, 2, 9, 9, 16, False)],
+    },
+    # H100 forward at the model's shapes: torch 0.20-1.58 ms vs warp 0.88-8.4 ms, warp using 1/10 the
+    # memory (benchmarks/results/h100-2026-12-13-run1/ops.md); confirmed K22 0.777 vs 1.566 ms
+    # (benchmarks/results/h100-2026-12-16-session2/part2/ops/ops.md). Above the materialisation
+    # budget with autograd, the torch module's auto_skip moves auto to warp.
+    auto_priority={"cuda": ("torch", "warp")},
+    tune_rank=4,
+))
