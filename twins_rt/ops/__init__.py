@@ -34,11 +34,11 @@ __all__ = [
 ]
 
 
-def _import_op_folders(path: list[str] = __path__) -> list[str]:
-    """Import every op folder under ``path`` not imported yet (sorted by name) and export the
-    public function of each spec it registers; returns the new ops' names."""
+def _import_op_folders() -> list[str]:
+    """Import every op folder on this package's path not imported yet (sorted by name) and
+    export the public function of each spec it registers; returns the new ops' names."""
     known = set(OPS)
-    for info in sorted(pkgutil.iter_modules(path), key=lambda i: i.name):
+    for info in sorted(pkgutil.iter_modules(__path__), key=lambda i: i.name):
         if info.ispkg and not info.name.startswith("_"):
             importlib.import_module(f"{__name__}.{info.name}")
     new = [name for name in OPS if name not in known]
