@@ -252,3 +252,30 @@ def test_eager_function_path_equals_the_custom_op_path(case, backend, monkeypatc
         assert (a is None) == (b is None)
         if a is not None:
             assert torch.equal(a, b)
+
+
+def test_fullgraph_compile_traces_the_torch_backend_as_torch_ops():
+    """The torch backend runs its module like any backend, and under ``torch.compile`` the graph
+    holds that module's torch ops (no ``torch.ops.twins_rt`` call, no graph break), for an
+    explicit ``backend="torch"`` and for auto on the CPU, and matches eager."""
+    g = torch.Generator().manual_seed(4)
+    f1, f2 = torch.randn(1, 4, 5, 8, generator=g), torch.randn(1, 4, 5, 8, generator=g)
+    coords = torch.rand(1, 2, 5, 8, generator=g) * 6
+    q, k, v = (torch.randn(1, 2, n, 4, generator=g) for n in (6, 7, 7))
+
+    def fn(f1, f2, coords, q, k, v):
+        fused = ops.corr_lookup_fused(f1, f2, coords, 2, 1, mode="flow", backend="torch")
+        return fused.sum() + ops.linear_attention(q, k, v).sum()
+
+    graphs = []
+
+    def record(gm, example_inputs):
+        graphs.append(gm)
+        return gm.forward
+
+    out = torch.compile(fn, fullgraph=True, backend=record)(f1, f2, coords, q, k, v)
+    assert len(graphs) == 1
+    targets = [str(n.target) for n in graphs[0].graph.nodes if n.op == "call_function"]
+    assert not any("twins_rt" in t for t in targets), targets
+    assert any("gather" in t for t in targets) and any("einsum" in t for t in targets), targets
+    torch.testing.assert_close(out, fn(f1, f2, coords, q, k, v))

@@ -129,18 +129,27 @@ class Backend:
         return reasons
 
 
-# (op, backend) -> module: a plain dict (not functools.cache), filled by selection, so that
-# under torch.compile the lookup after selection is a dict hit dynamo can trace (it refuses
-# to trace importlib).
+# (op, backend) -> module, imported on first use (the kernel backends' modules import their
+# runtimes, so not before).
 _MODULES: dict[tuple[str, str], ModuleType] = {}
+# (op, backend) -> module of every ``torch_autograd`` backend, imported at registration.
+# Decision: ``dispatch`` calls these modules inside torch.compile's trace, where dynamo cannot
+# trace an import and reads a global dict as it was when the trace began (guarding on its
+# keys): so this table is filled before any trace and changes only when an op (un)registers.
+_DIRECT: dict[tuple[str, str], ModuleType] = {}
 
 
 def backend_module(op: str, backend: str) -> ModuleType:
-    """The module of ``backend`` for ``op``, imported on first use (on every call's path)."""
+    """The module of ``backend`` for ``op``, imported on first use."""
     module = _MODULES.get((op, backend))
     if module is None:
         module = _MODULES[(op, backend)] = importlib.import_module(_spec.get(op).backend_module(backend))
     return module
+
+
+def direct_module(op: str, backend: str) -> ModuleType:
+    """The module of the ``torch_autograd`` backend ``backend`` for ``op`` (a traceable lookup)."""
+    return _DIRECT[(op, backend)]
 
 
 @cache
@@ -156,9 +165,13 @@ def _on_spec(event: str, spec: _spec.OpSpec) -> None:
             if unknown:
                 raise ValueError(f"OpSpec({spec.name!r}).auto_priority[{device!r}] names unknown backends "
                                  f"{unknown}; backends are {sorted(BACKENDS)}")
+        for name, backend in BACKENDS.items():
+            if backend.torch_autograd and backend.implements(spec.name):
+                _DIRECT[(spec.name, name)] = backend_module(spec.name, name)
         return
-    for key in [k for k in _MODULES if k[0] == spec.name]:
-        del _MODULES[key]
+    for table in (_MODULES, _DIRECT):
+        for key in [k for k in table if k[0] == spec.name]:
+            del table[key]
     _has_module.cache_clear()
 
 

@@ -65,7 +65,7 @@ from torch._library import custom_ops as _custom_ops
 
 from twins_rt.ops import _spec
 from twins_rt.ops._checks import env_choice
-from twins_rt.ops._registry import BACKENDS, backend_module, select_backend
+from twins_rt.ops._registry import BACKENDS, backend_module, direct_module, select_backend
 
 _NAMESPACE = "twins_rt"
 
@@ -323,7 +323,7 @@ def dispatch(op: str, backend: str | None, *, device: torch.device, dtype: torch
     if isinstance(built, torch.Tensor):
         return built
     if chosen.torch_autograd:
-        out = backend_module(op, chosen.name).forward(*built.inputs, **built.params)
+        out = direct_module(op, chosen.name).forward(*built.inputs, **built.params)
     else:
         out = apply_kernel(chosen.name, op, built.inputs, **built.params)
     return built.post(out) if built.post is not None else out
