@@ -46,7 +46,7 @@ log = logging.getLogger("twins_rt.ops")
 OPS = _spec.name_view()
 
 ENV_VAR = "TWINS_RT_BACKEND"
-# The contract's "else torch": the backend auto selection ends with whatever the priority says.
+# The contract's "else torch": auto selection tries it after the op's priority list.
 FALLBACK = "torch"
 
 
@@ -148,8 +148,12 @@ def backend_module(op: str, backend: str) -> ModuleType:
 
 
 def direct_module(op: str, backend: str) -> ModuleType:
-    """The module of the ``torch_autograd`` backend ``backend`` for ``op`` (a traceable lookup)."""
-    return _DIRECT[(op, backend)]
+    """The module of the ``torch_autograd`` backend ``backend`` for ``op`` (a traceable lookup;
+    a backend added to ``BACKENDS`` after the op registered joins the table on first use)."""
+    module = _DIRECT.get((op, backend))
+    if module is None:
+        module = _DIRECT[(op, backend)] = backend_module(op, backend)
+    return module
 
 
 @cache
