@@ -1,9 +1,10 @@
 """The correctness matrix: every op x backend x dtype against the torch reference.
 
 Shared by the test suite (``tests/test_ops.py``) and ``twins-rt check``. The cases are the
-registered ops' own (``OpSpec.cases``, in each op's folder). A :class:`Case` builds fresh random inputs (never zeros) on a device in a dtype and calls one op through
-any backend; :func:`compare` runs the backend and the reference on the same inputs and
-reports the largest absolute and relative error of the output and of every gradient.
+registered ops' own (``OpSpec.cases``, in each op's folder). A :class:`Case` builds fresh
+random inputs (never zeros) on a device in a dtype and calls one op through any backend;
+:func:`compare` runs the backend and the reference on the same inputs and reports the
+largest absolute and relative error of the output and of every gradient.
 
 The reference runs in float32 for float16/bfloat16 inputs (upcast from the same rounded
 values), so half-precision backends are judged against what their inputs allow.

@@ -121,7 +121,8 @@ def _fake(f1: Tensor, coords: Tensor, *levels: Tensor, radius: int, mode: str, n
 
 def _case(mode: str, b: int, c: int, h: int, w: int, levels: int, radius: int) -> Case:
     def build(gen, device, dtype):
-        return {"f1": _cases.rand(gen, (b, c, h, w), device, dtype), "f2": _cases.rand(gen, (b, c, h, w), device, dtype),
+        return {"f1": _cases.rand(gen, (b, c, h, w), device, dtype),
+                "f2": _cases.rand(gen, (b, c, h, w), device, dtype),
                 "coords": _cases.make_coords(gen, b, h, w, mode=mode, radius=radius, device=device, dtype=dtype)}
 
     return Case("corr_lookup_fused", f"{mode}-B{b}-C{c}-H{h}-W{w}-L{levels}-r{radius}", build,

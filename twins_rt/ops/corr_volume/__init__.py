@@ -45,7 +45,8 @@ def _fake(f1: Tensor, f2: Tensor, *, mode: str) -> Tensor:
 
 def _case(mode: str, b: int, c: int, h: int, w: int) -> Case:
     def build(gen, device, dtype):
-        return {"f1": _cases.rand(gen, (b, c, h, w), device, dtype), "f2": _cases.rand(gen, (b, c, h, w), device, dtype)}
+        return {"f1": _cases.rand(gen, (b, c, h, w), device, dtype),
+                "f2": _cases.rand(gen, (b, c, h, w), device, dtype)}
 
     return Case("corr_volume", f"{mode}-B{b}-C{c}-H{h}-W{w}", build,
                 lambda x, be: corr_volume(x["f1"], x["f2"], mode=mode, backend=be), ("f1", "f2"),

@@ -65,7 +65,8 @@ def _fake(q: Tensor, k: Tensor, v: Tensor, *, eps: float) -> Tensor:
 
 def _case(lead: tuple[int, ...], n: int, m: int, d: int, e: int) -> Case:
     def build(gen, device, dtype):
-        return {"q": _cases.rand(gen, (*lead, n, d), device, dtype), "k": _cases.rand(gen, (*lead, m, d), device, dtype),
+        return {"q": _cases.rand(gen, (*lead, n, d), device, dtype),
+                "k": _cases.rand(gen, (*lead, m, d), device, dtype),
                 "v": _cases.rand(gen, (*lead, m, e), device, dtype)}
 
     name = "-".join(f"{a}{s}" for a, s in zip(("B", "H"), lead))
