@@ -17,8 +17,8 @@ HELP = "write a checkpoint's weights as safetensors (optionally fp16) with its m
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("checkpoint", type=Path, nargs="?", default=None,
                    help="checkpoint written by `twins-rt train` (or an earlier export); or give it as --weights")
-    p.add_argument("--weights", type=Path, default=None, help="the checkpoint, as the other commands name it "
-                   "(instead of the positional CHECKPOINT)")
+    p.add_argument("--weights", type=Path, default=None, help="the checkpoint, as the other commands name it, instead of the positional CHECKPOINT "
+                   "(default: none: the positional one)")
     p.add_argument("--out", type=Path, required=True, help="output file, FILE.safetensors")
     p.add_argument("--fp16", action="store_true", help="store floating-point weights as float16 (half the size; "
                    "loaded back into a float32 model; default: float32)")

@@ -42,7 +42,7 @@ import math
 import torch
 
 from twins_rt.ops import _opencl_runtime as rt
-from twins_rt.ops.corr_lookup_fused.reference import launcher_levels
+from twins_rt.ops.corr_lookup_fused import launcher_levels
 from twins_rt.ops.corr_volume.reference import check_channels
 
 _PROGRAM = "corr_lookup_fused"

@@ -18,12 +18,3 @@ def corr_lookup_fused(f1: torch.Tensor, f2: torch.Tensor, coords: torch.Tensor, 
     return corr_lookup(corr_pyramid(corr_volume(f1, f2, mode=mode), num_levels, mode=mode),
                        coords, radius, mode=mode)
 
-
-def __getattr__(name: str) -> object:
-    """``launcher_levels`` moved to the op's package (it is the kernel launchers' input rule,
-    not ground truth); the Warp and OpenCL launchers still import it from here."""
-    if name == "launcher_levels":
-        from twins_rt.ops.corr_lookup_fused import launcher_levels
-
-        return launcher_levels
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

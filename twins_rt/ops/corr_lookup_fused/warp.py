@@ -28,7 +28,7 @@ import math
 import torch
 
 from twins_rt.ops import _warp_runtime as rt
-from twins_rt.ops.corr_lookup_fused.reference import launcher_levels
+from twins_rt.ops.corr_lookup_fused import launcher_levels
 from twins_rt.ops.corr_volume.reference import check_channels
 
 _GROUP = 4
