@@ -126,7 +126,8 @@ def _d(value: str) -> str:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", help="TOML profile (TrainConfig fields, [model], [data] tables; its crop = [H, W]); "
+    p.add_argument("--config", help="TOML profile (TrainConfig fields, [model], [data] tables; its crop = [H, W]), "
+                   "a path or the name of a shipped one (quickstart_cpu, flyingshapes_stereo_cpu, ...); "
                    "flags win over it (default: none)")
     p.add_argument("--mode", choices=("supervised", "semi"), help=f"training mode ({_d('supervised')})")
     p.add_argument("--steps", type=int, help=f"optimiser steps ({_d('1000')})")
@@ -194,6 +195,9 @@ def build_config(args: argparse.Namespace):
     if saved is None or list(base["data"]["options"].get("size") or []) == list(base.get("crop") or []):
         base["data"]["options"].pop("size", None)
     if args.config:
+        from twins_rt.train.config import resolve_train_profile
+
+        args.config = str(resolve_train_profile(args.config))
         with open(args.config, "rb") as f:
             try:
                 profile = tomllib.load(f)

@@ -360,6 +360,7 @@ class TrainConfig:
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "TrainConfig":
+        path = resolve_train_profile(path)
         """Load a profile: top-level fields plus ``[model]``, ``[model.options]``, ``[data]`` tables."""
         with open(path, "rb") as f:
             try:
@@ -373,3 +374,26 @@ class TrainConfig:
             return cls.from_dict(d)
         except ConfigError as exc:
             raise ConfigError(f"{path}: {exc}") from exc
+
+
+#: the training profiles that ship with the package (``twins_rt/train/profiles/*.toml``)
+PROFILES_DIR = Path(__file__).resolve().parent / "profiles"
+
+
+def shipped_train_profiles() -> list[str]:
+    """Names of the shipped training profiles (``--config NAME``)."""
+    return sorted(p.stem for p in PROFILES_DIR.glob("*.toml"))
+
+
+def resolve_train_profile(name_or_path: str | Path) -> Path:
+    """A training profile by path, or by the name of a shipped one (``quickstart_cpu``, with or
+    without ``.toml``). Decision: a path that exists wins; a bare name (no folder) is looked up
+    among the shipped profiles; anything else is one error listing the shipped names."""
+    path = Path(name_or_path)
+    if path.exists() or len(path.parts) > 1:
+        return path
+    shipped = PROFILES_DIR / (path.name if path.suffix == ".toml" else f"{path.name}.toml")
+    if shipped.is_file():
+        return shipped
+    raise ConfigError(f"--config {name_or_path}: no such file, nor a shipped training profile; shipped: "
+                      f"{', '.join(shipped_train_profiles())}")
