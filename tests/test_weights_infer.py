@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from _tiny_run import FAKE_ATTO_HF_CACHE, textured_pair, train_tiny, write_image
-from twins_rt._state import load_model_file
+from twins_rt.weights import load_model_file
 from twins_rt.cli import main
 from twins_rt.data.formats import read_flo, read_kitti_disparity, read_kitti_flow, read_pfm
 from twins_rt.errors import CheckpointError

@@ -1,27 +1,29 @@
-"""Reading weights from untrusted files: safetensors, or ``torch.load(weights_only=True)``.
+"""Reading weights and checkpoint files, which may be untrusted: the one module that does.
 
-Also the model a weights file describes (:class:`ModelSpec`, :func:`load_model_file`):
-a ``twins-rt train`` checkpoint stores its TrainConfig, a ``twins-rt export`` safetensors
-file stores the resolved TwinsConfig in its metadata, so the commands that run a model
-(infer, eval, profile, tune) build the architecture the weights were trained as, and a
-deployment profile only adds run-time knobs (precision, graphs, backends, size, iters).
+- :func:`torch_load`: ``torch.load(weights_only=True)`` (no code runs), errors naming the file;
+- :func:`read_state_dict`: a state dict from ``.safetensors`` or a torch file;
+- :func:`load_checkpoint`: a ``twins-rt train`` checkpoint (written by
+  :func:`twins_rt.train.checkpoint.save_checkpoint`), its :func:`state_checksum` verified;
+- :func:`upgrade_state_dict`: the older key layouts a file may hold, converted (the model's
+  load hooks use the same functions);
+- :func:`check_state_fits` / :func:`load_state_checked`: weights against a model, in one line.
 
-Every failure that comes from the file (truncated, not a torch / safetensors file, weights
-of another model) raises :class:`~twins_rt.errors.CheckpointError` naming the file.
+Every failure that comes from the file (truncated, not a torch / safetensors file, flipped
+bytes, weights of another model) raises :class:`~twins_rt.errors.CheckpointError` naming the
+file. Decision: this module sits below ``models`` and ``train`` and imports neither: writing
+checkpoints (``train.checkpoint``), exporting and building the model a file describes
+(``twins_rt.weights``) import from here, never the other way.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
+import hashlib
 import pickle
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 from torch import nn
 
-from twins_rt._files import write_atomic
 from twins_rt.errors import CheckpointError
 
 #: what torch.load raises on a truncated / corrupt / foreign file (a zip error, an empty file,
@@ -76,12 +78,116 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     return sd
 
 
+# ----------------------------------------------------------------------------- checksum
+def _digest(h, obj) -> None:
+    if torch.is_tensor(obj):
+        t = obj.detach().cpu().contiguous()
+        h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
+        if t.numel():
+            h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    elif isinstance(obj, dict):
+        h.update(f"D{len(obj)}".encode())
+        for k in sorted(obj, key=repr):
+            h.update(repr(k).encode())
+            _digest(h, obj[k])
+    elif isinstance(obj, (list, tuple)):  # a saved tuple may load as a list: the same digest
+        h.update(f"L{len(obj)}".encode())
+        for v in obj:
+            _digest(h, v)
+    else:
+        h.update(f"V{type(obj).__name__}{obj!r}".encode())
+
+
+def state_checksum(state: dict) -> str:
+    """SHA-256 (hex) of every entry of ``state`` except ``checksum``."""
+    h = hashlib.sha256()
+    _digest(h, {k: v for k, v in state.items() if k != "checksum"})
+    return h.hexdigest()
+
+
+# ----------------------------------------------------------------------------- checkpoints
+def load_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu", require_training: bool = False) -> dict:
+    """Load a checkpoint written by :func:`twins_rt.train.checkpoint.save_checkpoint` (``weights_only=True``: untrusted files are safe).
+
+    A bare state dict (name -> tensor, e.g. ``model.state_dict()``) is accepted and returned
+    as ``{"model": state}``, unless ``require_training`` (``--resume`` needs the optimiser,
+    step and RNG states). The checksum, when present, is verified.
+    """
+    path = Path(path)
+    state = torch_load(path, map_location=map_location, what="checkpoint")
+    if not isinstance(state, dict):
+        raise CheckpointError(f"checkpoint {path}: expected a dict, got {type(state).__name__}")
+    if "model" not in state:
+        if state and all(isinstance(k, str) and torch.is_tensor(v) for k, v in state.items()):
+            if require_training:
+                raise CheckpointError(f"checkpoint {path}: a bare state dict (weights only) cannot be resumed; "
+                                      "expected a checkpoint written by `twins-rt train` (use --init for weights)")
+            return {"model": state}
+        raise CheckpointError(f"checkpoint {path}: expected a training checkpoint (a dict with a 'model' entry) or "
+                              f"a bare state dict, got a dict with keys {sorted(map(str, state))[:5]}")
+    if "checksum" in state:
+        if state_checksum(state) != state["checksum"]:
+            raise CheckpointError(f"checkpoint {path}: checksum mismatch, the file is corrupt "
+                                  "(flipped bytes or a partial copy); use another checkpoint")
+    if require_training:
+        missing = [k for k in ("optimizer", "scheduler", "step", "rng") if k not in state]
+        if missing:
+            raise CheckpointError(f"checkpoint {path}: cannot resume, entries {missing} are missing")
+    return state
+
+
+def model_state(state: dict) -> dict:
+    """The model weights of a loaded checkpoint (a training checkpoint or a bare state dict)."""
+    return state["model"] if "model" in state and isinstance(state["model"], dict) else state
+
+
+# ----------------------------------------------------------------------------- layouts older files hold
+def _stack_old(state: dict, prefix: str, parts: tuple[str, ...], new: str) -> None:
+    """In place: ``prefix + part + kind`` tensors of every part, stacked along dim 0 into
+    ``prefix + new + kind`` (kind = weight, bias), when all parts are there and ``new`` is not."""
+    for kind in ("weight", "bias"):
+        keys = [f"{prefix}{part}{kind}" for part in parts]
+        if all(k in state for k in keys) and f"{prefix}{new}{kind}" not in state:
+            state[f"{prefix}{new}{kind}"] = torch.cat([state.pop(k) for k in keys])
+
+
+def upgrade_gru_keys(state: dict, prefix: str) -> None:
+    """In place: RAFT-Stereo's ``convz`` / ``convr`` keys under ``prefix`` -> ``convzr``."""
+    _stack_old(state, prefix, ("convz.", "convr."), "convzr.")
+
+
+#: RAFT-Stereo's update-block layout (old key part) -> :class:`~twins_rt.models.update.UpdateBlock`'s second convolutions
+_OLD_HEAD_OUT = {"delta_head.2.": "delta_out.", "mask_head.2.": "mask_out."}
+
+
+def upgrade_update_block_keys(state: dict, prefix: str) -> None:
+    """In place: RAFT-Stereo's ``delta_head`` / ``mask_head`` keys under ``prefix`` -> ``heads``,
+    ``delta_out``, ``mask_out``."""
+    _stack_old(state, prefix, ("delta_head.0.", "mask_head.0."), "heads.")
+    for old, new in _OLD_HEAD_OUT.items():
+        for kind in ("weight", "bias"):
+            if f"{prefix}{old}{kind}" in state and f"{prefix}{new}{kind}" not in state:
+                state[f"{prefix}{new}{kind}"] = state.pop(f"{prefix}{old}{kind}")
+
+
+def upgrade_state_dict(state: dict) -> dict:
+    """A copy of ``state`` with the older layouts converted, wherever they sit (RAFT-Stereo's
+    separate ``convz`` / ``convr`` and ``delta_head`` / ``mask_head``); the modules' load hooks
+    (``ConvGRU``, ``UpdateBlock``) do the same, and :func:`check_state_fits` compares key names
+    after this."""
+    out = dict(state)
+    for key in list(state):
+        for marker, upgrade in (("convz.weight", upgrade_gru_keys), ("delta_head.0.weight", upgrade_update_block_keys)):
+            if isinstance(key, str) and key.endswith(marker) and (key == marker or key[-len(marker) - 1] == "."):
+                upgrade(out, key[: -len(marker)])
+    return out
+
+
+# ----------------------------------------------------------------------------- weights against a model
 def check_state_fits(model: nn.Module, state: dict, source: str | Path, *, limit: int = 3) -> None:
     """Raise CheckpointError naming ``source`` and the first mismatching keys when ``state`` does
     not fit ``model`` (missing / unexpected keys, other shapes: weights of another backbone,
     class count or task); one line instead of torch's per-key listing."""
-    from twins_rt.models.geometry import upgrade_state_dict
-
     own = model.state_dict()
     if not isinstance(state, dict) or not all(isinstance(k, str) for k in state):
         raise CheckpointError(f"{source}: expected a state dict (name -> tensor), got {type(state).__name__}")
@@ -107,204 +213,3 @@ def load_state_checked(model: nn.Module, state: dict, source: str | Path) -> Non
     """``model.load_state_dict(state)`` after :func:`check_state_fits` (strict)."""
     check_state_fits(model, state, source)
     model.load_state_dict(state)
-
-
-# ----------------------------------------------------------------------------- model + its config
-#: safetensors metadata key holding the model's configuration (JSON), written by ``twins-rt export``
-MODEL_META_KEY = "twins_rt.model"
-EXPORT_FORMAT = "twins-rt-weights/1"
-_RUNTIME_FIELDS = ("backend", "pretrained")  # chosen where the model runs, not part of what the weights are
-
-
-@dataclass(frozen=True)
-class ModelSpec:
-    """What a weights file says the model is: the :class:`~twins_rt.models.TwinsConfig` fields
-    (``config``, without ``backend`` / ``pretrained``: run-time choices) and the refinement
-    iterations it was trained with (``iters``). ``source`` names the file it came from."""
-
-    config: dict
-    iters: int = 12
-    source: str = ""
-
-    def create_kwargs(self, **runtime) -> dict:
-        """Keyword arguments of :func:`twins_rt.create_model` (``runtime``: e.g. ``corr_impl``, ``backend``)."""
-        kw = {k: v for k, v in self.config.items() if k not in _RUNTIME_FIELDS}
-        kw.update(runtime)
-        return kw
-
-    def build(self, **runtime) -> nn.Module:
-        from twins_rt import create_model
-
-        return create_model(**self.create_kwargs(**runtime))
-
-    def to_json(self) -> str:
-        return json.dumps({"config": self.config, "iters": self.iters}, sort_keys=True)
-
-
-@dataclass
-class LoadedWeights:
-    """A weights file read by :func:`load_model_file`: the state dict, and the model spec when the
-    file carries one (a ``twins-rt train`` checkpoint or a ``twins-rt export`` file)."""
-
-    state: dict
-    spec: ModelSpec | None
-    path: Path
-    kind: str  # "training checkpoint" | "export" | "state dict"
-    meta: dict = field(default_factory=dict)
-
-    def build_model(self, **runtime) -> nn.Module:
-        """The model of ``spec`` with these weights loaded (strict, mismatches named in one line)."""
-        if self.spec is None:
-            raise CheckpointError(f"{self.path}: a bare state dict carries no model configuration; use a checkpoint "
-                                  "written by `twins-rt train` or a file written by `twins-rt export` (or give the "
-                                  "architecture in a profile)")
-        model = self.spec.build(**runtime)
-        load_state_checked(model, self.state, str(self.path))
-        return model
-
-
-def _num_classes_of(state: dict, source: Path) -> int:
-    w = state.get("decoder.class_embed.bias")
-    if not torch.is_tensor(w) or w.ndim != 1 or w.shape[0] < 2:
-        raise CheckpointError(f"{source}: config has num_classes = None (the dataset's) and the weights have no "
-                              "decoder.class_embed.bias to read it from")
-    return int(w.shape[0]) - 1
-
-
-def spec_from_train_config(saved: dict, state: dict, source: str | Path) -> ModelSpec:
-    """The model spec of a ``twins-rt train`` checkpoint's ``config`` (a TrainConfig as a dict).
-
-    ``num_classes = None`` (the dataset's) is read from the class head's shape; instance models
-    without explicit ``thing_classes`` get the training dataset's (what training built).
-    """
-    from twins_rt.models.config import TwinsConfig
-
-    source = Path(source)
-    model = saved.get("model") if isinstance(saved, dict) else None
-    if not isinstance(model, dict):
-        raise CheckpointError(f"{source}: expected a training config with a 'model' table, got {type(model).__name__}")
-    fields_ = set(TwinsConfig.field_names())
-    cfg = {k: model[k] for k in ("backbone", "geometry", "parsing", "num_classes") if k in model}
-    opts = model.get("options") or {}
-    if not isinstance(opts, dict):
-        raise CheckpointError(f"{source}: config model.options: expected a table, got {type(opts).__name__}")
-    unknown = sorted(set(opts) - fields_)
-    if unknown:
-        raise CheckpointError(f"{source}: config model.options: unknown create_model argument(s) {unknown}")
-    cfg.update(opts)
-    if cfg.get("num_classes") is None:
-        cfg["num_classes"] = _num_classes_of(state, source)
-    if cfg.get("parsing") == "instance" and cfg.get("thing_classes") is None:
-        data_name = (saved.get("data") or {}).get("name", "synthetic")
-        cfg["thing_classes"] = _dataset_thing_classes(data_name)
-    full = TwinsConfig(**{k: v for k, v in cfg.items() if k not in _RUNTIME_FIELDS})
-    resolved = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(full).items()
-                if k not in _RUNTIME_FIELDS}
-    iters = model.get("iters", 12)
-    return ModelSpec(config=resolved, iters=int(iters) if isinstance(iters, int) else 12, source=str(source))
-
-
-def _dataset_thing_classes(name: str):
-    from twins_rt.data import Cityscapes, KITTI2015, SyntheticScenes, VKITTI2
-
-    cls = {"synthetic": SyntheticScenes, "vkitti2": VKITTI2, "cityscapes": Cityscapes, "kitti2015": KITTI2015}.get(name)
-    tc = getattr(cls, "thing_classes", None)
-    return [int(c) for c in tc] if tc is not None else None
-
-
-def spec_from_metadata(meta: dict, source: str | Path) -> ModelSpec | None:
-    """The spec a ``twins-rt export`` safetensors file stores in its metadata (None when absent)."""
-    from twins_rt.models.config import TwinsConfig
-
-    text = (meta or {}).get(MODEL_META_KEY)
-    if text is None:
-        return None
-    try:
-        d = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise CheckpointError(f"{source}: metadata {MODEL_META_KEY}: not valid JSON: {exc}") from exc
-    cfg = d.get("config") if isinstance(d, dict) else None
-    if not isinstance(cfg, dict):
-        raise CheckpointError(f"{source}: metadata {MODEL_META_KEY}: expected {{'config': {{...}}, 'iters': N}}, got {text[:80]!r}")
-    unknown = sorted(set(cfg) - set(TwinsConfig.field_names()))
-    if unknown:
-        raise CheckpointError(f"{source}: metadata {MODEL_META_KEY}.config: unknown TwinsConfig field(s) {unknown} "
-                              "(written by a newer twins_rt?)")
-    iters = d.get("iters", 12)
-    return ModelSpec(config=cfg, iters=iters if isinstance(iters, int) and not isinstance(iters, bool) else 12,
-                     source=str(source))
-
-
-def load_model_file(path: str | Path, *, teacher: bool = False) -> LoadedWeights:
-    """Read weights and, where the file has it, the model's configuration.
-
-    - ``.safetensors`` from ``twins-rt export``: the spec from its metadata; other
-      safetensors files: a bare state dict (``spec = None``).
-    - a ``twins-rt train`` checkpoint: ``model`` (or the EMA ``teacher`` with ``teacher=True``)
-      and the spec from its ``config``; checksum verified.
-    - a bare torch state dict (``weights_only=True``): ``spec = None``.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"weights file {path} does not exist")
-    if path.suffix == ".safetensors":
-        from safetensors import SafetensorError, safe_open
-
-        try:
-            with safe_open(str(path), framework="pt") as f:
-                meta = dict(f.metadata() or {})
-        except (SafetensorError, OSError) as exc:
-            raise CheckpointError(f"weights {path}: not a readable safetensors file (truncated or corrupt?): "
-                                  f"{_first_line(exc)}") from exc
-        if teacher and meta.get("weights") not in (None, "teacher"):
-            raise CheckpointError(f"--teacher: {path} holds the {meta.get('weights')!r} weights; export with --teacher")
-        state = read_state_dict(path)
-        spec = spec_from_metadata(meta, path)
-        return LoadedWeights(state, spec, path, "export" if spec is not None else "state dict", meta)
-    from twins_rt.train.checkpoint import load_checkpoint
-
-    ckpt = load_checkpoint(path)
-    if teacher:
-        if ckpt.get("teacher") is None:
-            raise CheckpointError(f"--teacher: {path} has no EMA teacher (not a semi-supervised checkpoint)")
-        state = ckpt["teacher"]
-    else:
-        state = ckpt["model"]
-    saved = ckpt.get("config")
-    if not saved:
-        return LoadedWeights(state, None, path, "state dict")
-    meta = {"step": str(ckpt.get("step", "")), "weights": "teacher" if teacher else "model"}
-    return LoadedWeights(state, spec_from_train_config(saved, state, path), path, "training checkpoint", meta)
-
-
-def export_weights(checkpoint: str | Path, out: str | Path, *, fp16: bool = False, teacher: bool = False) -> Path:
-    """Write the weights of ``checkpoint`` (a ``twins-rt train`` checkpoint or export) as safetensors,
-    the model spec in its metadata (``twins_rt.model``); floating tensors in fp16 with ``fp16``.
-
-    No optimiser, scheduler, RNG or teacher state: a fraction of the training checkpoint.
-    The model is built from the spec and the weights checked against it before writing.
-    """
-    from safetensors.torch import save_file
-
-    out = Path(out)
-    if out.suffix != ".safetensors":
-        raise ValueError(f"--out {out}: expected a .safetensors file name")
-    loaded = load_model_file(checkpoint, teacher=teacher)
-    if loaded.spec is None:
-        raise CheckpointError(f"{checkpoint}: a bare state dict has no model configuration to export; expected a "
-                              "checkpoint written by `twins-rt train`")
-    with torch.device("meta"):
-        shapes = loaded.spec.build()
-    check_state_fits(shapes, loaded.state, str(checkpoint))
-    tensors = {}
-    for k, v in loaded.state.items():
-        v = v.detach().cpu()
-        if fp16 and v.is_floating_point():
-            v = v.to(torch.float16)
-        tensors[k] = v.contiguous().clone()  # safetensors refuses shared storage
-    meta = {MODEL_META_KEY: loaded.spec.to_json(), "format": EXPORT_FORMAT,
-            "weights": "teacher" if teacher else "model", "dtype": "float16" if fp16 else "float32",
-            "source": Path(checkpoint).name, **({"step": loaded.meta["step"]} if loaded.meta.get("step") else {})}
-    out.parent.mkdir(parents=True, exist_ok=True)
-    write_atomic(out, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
-    return out

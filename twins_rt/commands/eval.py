@@ -52,10 +52,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
+    from twins_rt._state import load_checkpoint, load_state_checked, model_state
     from twins_rt.data.registry import DataConfig, build_dataset
     from twins_rt.eval.runner import EvalConfig, evaluate
-    from twins_rt._state import load_state_checked
-    from twins_rt.train.checkpoint import load_checkpoint, model_state
     from twins_rt.train.config import ModelConfig, validate_data_config
     from twins_rt.train.loop import build_model
 
@@ -68,8 +67,8 @@ def run(args: argparse.Namespace) -> int:
     if args.device is not None and args.device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"--device {args.device}: torch sees no CUDA device here; use --device cpu")
 
-    from twins_rt._state import _num_classes_of, load_model_file
     from twins_rt.data.registry import GEOMETRY_ONLY
+    from twins_rt.weights import _num_classes_of, load_model_file
 
     state, model_d, data_d = None, ModelConfig().__dict__.copy(), DataConfig(split="val").__dict__.copy()
     exported = None

@@ -24,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from twins_rt._state import export_weights
+    from twins_rt.weights import export_weights
 
     out = export_weights(args.checkpoint, args.out, fp16=args.fp16, teacher=args.teacher)
     src, dst = args.checkpoint.stat().st_size, out.stat().st_size

@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
 
     overrides = None
     if args.weights is not None:
-        from twins_rt._state import load_model_file
+        from twins_rt.weights import load_model_file
         from twins_rt.errors import CheckpointError
 
         loaded = load_model_file(args.weights)

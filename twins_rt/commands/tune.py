@@ -41,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
 
     from twins_rt.deploy.infer import check_device, check_weights
 
-    from twins_rt._state import load_model_file
+    from twins_rt.weights import load_model_file
     from twins_rt.deploy.infer import model_overrides_for, profile_for_weights
 
     profile = load_profile(args.profile)

@@ -51,10 +51,11 @@ from torch import nn
 
 from twins_rt._files import make_dirs, remove_empty_dirs
 from twins_rt._limits import MIN_ITERS
-from twins_rt._state import LoadedWeights, check_state_fits, load_model_file, read_state_dict
+from twins_rt._state import check_state_fits, read_state_dict
 from twins_rt.deploy.engine import InferenceEngine, build_model
 from twins_rt.deploy.profile import DeployProfile, ProfileError
 from twins_rt.eval.runner import pad_to_multiple
+from twins_rt.weights import LoadedWeights, load_model_file
 
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,8 @@
 """TwInS model: :func:`create_model`, :class:`TwinsConfig`, :class:`TwinsModel`, parameter counting.
 
 See ``../shared/spec/model.md`` for the contract and the module docstrings of
-``encoder``, ``geometry``, ``adapter``, ``mask2former``, ``uncertainty`` for the decisions
+``encoder``, ``extractor``, ``corr``, ``update``, ``refinement`` (the geometric stream,
+re-exported by ``geometry``), ``adapter``, ``mask2former``, ``uncertainty`` for the decisions
 taken where the paper is silent.
 """
 

@@ -30,7 +30,7 @@ from torch import nn
 
 from twins_rt import ops
 from twins_rt.models._backends import OpsModule
-from twins_rt.models.geometry import ConvAlign
+from twins_rt.models.extractor import ConvAlign
 
 
 def _split_heads(x: torch.Tensor, heads: int) -> torch.Tensor:

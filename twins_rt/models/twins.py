@@ -31,10 +31,11 @@ from torch import nn
 from twins_rt._limits import MIN_ITERS
 from twins_rt.models.adapter import CTAStage, Fusion
 from twins_rt.models.config import TwinsConfig
+from twins_rt.models.corr import CorrBlock
 from twins_rt.models.encoder import ConvNeXtEncoder
-from twins_rt.models.geometry import (ContextEncoder, ConvAlign, CorrBlock, FeatureEncoder, IterativeRefinement,
-                                      shallow_copy)
+from twins_rt.models.extractor import ContextEncoder, ConvAlign, FeatureEncoder
 from twins_rt.models.mask2former import MaskedTransformerDecoder, PixelDecoder, instance_inference, semantic_inference
+from twins_rt.models.refinement import IterativeRefinement, shallow_copy
 from twins_rt.models.uncertainty import UncertaintyHead
 
 # Every module that calls twins_rt.ops: OpsModules, whose per-op table set_backend / set_op_backends write
@@ -189,7 +190,7 @@ class TwinsModel(nn.Module):
     def with_compiled_regions(self, **compile_kwargs) -> "TwinsModel":
         """A copy that shares this model's parameters and submodules and runs three compiled
         regions: :meth:`encode`, one refinement iteration
-        (:meth:`~twins_rt.models.geometry.IterativeRefinement.step`, compiled once and called
+        (:meth:`~twins_rt.models.refinement.IterativeRefinement.step`, compiled once and called
         ``iters`` times) and :meth:`decode`; input checks and the loop itself stay eager.
         ``compile_kwargs`` go to each ``torch.compile``. This model stays uncompiled.
 

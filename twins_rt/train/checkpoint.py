@@ -17,12 +17,15 @@ verifies it, so flipped bytes in a tensor are reported instead of training on th
 file whose zip structure is damaged already fails in ``torch.load`` and is reported the
 same way (:class:`~twins_rt.errors.CheckpointError`). Files without a checksum (format 1,
 bare state dicts) load unverified.
+
+This module writes; reading (:func:`load_checkpoint`, :func:`state_checksum`,
+:func:`model_state`) lives in :mod:`twins_rt._state` with every other reader of weights
+files, and is re-exported here for the callers that import it from ``train``.
 """
 
 from __future__ import annotations
 
 import errno
-import hashlib
 import logging
 import os
 import random
@@ -31,12 +34,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from twins_rt._state import torch_load
-from twins_rt.errors import CheckpointError
+from twins_rt._state import load_checkpoint, model_state, state_checksum
 
 FORMAT = 2
 
 log = logging.getLogger(__name__)
+
+__all__ = ["FORMAT", "load_checkpoint", "model_state", "rng_state", "save_checkpoint", "set_rng_state",
+           "state_checksum"]
 
 
 def rng_state() -> dict:
@@ -62,33 +67,6 @@ def set_rng_state(state: dict) -> None:
     np.random.set_state(("MT19937", n["keys"].cpu().numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached"]))
     py = state["python"]
     random.setstate((py[0], tuple(py[1]), py[2]))
-
-
-# ----------------------------------------------------------------------------- checksum
-def _digest(h, obj) -> None:
-    if torch.is_tensor(obj):
-        t = obj.detach().cpu().contiguous()
-        h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
-        if t.numel():
-            h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
-    elif isinstance(obj, dict):
-        h.update(f"D{len(obj)}".encode())
-        for k in sorted(obj, key=repr):
-            h.update(repr(k).encode())
-            _digest(h, obj[k])
-    elif isinstance(obj, (list, tuple)):  # a saved tuple may load as a list: the same digest
-        h.update(f"L{len(obj)}".encode())
-        for v in obj:
-            _digest(h, v)
-    else:
-        h.update(f"V{type(obj).__name__}{obj!r}".encode())
-
-
-def state_checksum(state: dict) -> str:
-    """SHA-256 (hex) of every entry of ``state`` except ``checksum``."""
-    h = hashlib.sha256()
-    _digest(h, {k: v for k, v in state.items() if k != "checksum"})
-    return h.hexdigest()
 
 
 # ----------------------------------------------------------------------------- writing
@@ -154,39 +132,3 @@ def save_checkpoint(path: str | Path, state: dict) -> Path:
             tmp.unlink(missing_ok=True)
     _fsync_dir(path.parent)
     return path
-
-
-# ----------------------------------------------------------------------------- reading
-def load_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu", require_training: bool = False) -> dict:
-    """Load a checkpoint written by :func:`save_checkpoint` (``weights_only=True``: untrusted files are safe).
-
-    A bare state dict (name -> tensor, e.g. ``model.state_dict()``) is accepted and returned
-    as ``{"model": state}``, unless ``require_training`` (``--resume`` needs the optimiser,
-    step and RNG states). The checksum, when present, is verified.
-    """
-    path = Path(path)
-    state = torch_load(path, map_location=map_location, what="checkpoint")
-    if not isinstance(state, dict):
-        raise CheckpointError(f"checkpoint {path}: expected a dict, got {type(state).__name__}")
-    if "model" not in state:
-        if state and all(isinstance(k, str) and torch.is_tensor(v) for k, v in state.items()):
-            if require_training:
-                raise CheckpointError(f"checkpoint {path}: a bare state dict (weights only) cannot be resumed; "
-                                      "expected a checkpoint written by `twins-rt train` (use --init for weights)")
-            return {"model": state}
-        raise CheckpointError(f"checkpoint {path}: expected a training checkpoint (a dict with a 'model' entry) or "
-                              f"a bare state dict, got a dict with keys {sorted(map(str, state))[:5]}")
-    if "checksum" in state:
-        if state_checksum(state) != state["checksum"]:
-            raise CheckpointError(f"checkpoint {path}: checksum mismatch, the file is corrupt "
-                                  "(flipped bytes or a partial copy); use another checkpoint")
-    if require_training:
-        missing = [k for k in ("optimizer", "scheduler", "step", "rng") if k not in state]
-        if missing:
-            raise CheckpointError(f"checkpoint {path}: cannot resume, entries {missing} are missing")
-    return state
-
-
-def model_state(state: dict) -> dict:
-    """The model weights of a loaded checkpoint (a training checkpoint or a bare state dict)."""
-    return state["model"] if "model" in state and isinstance(state["model"], dict) else state
