@@ -130,7 +130,7 @@ def test_flow_instance_folder_of_frames(runs, tmp_path):
 
 
 def test_pictures_colour_bars_and_constant_uncertainty():
-    from twins_rt.eval import visualize as viz
+    from twins_rt import imaging as viz
 
     flat = np.full((40, 50), 0.7, np.float32)
     flat[0, 0] = 0.7000001

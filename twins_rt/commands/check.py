@@ -6,14 +6,15 @@ import argparse
 import json
 from pathlib import Path
 
+from twins_rt._names import TORCH_DTYPE_NAMES, canonical_precision
 from twins_rt.errors import ConfigError
 
 NAME = "check"
 HELP = ("run every op x backend x dtype against the torch reference (forward and gradients) "
         "on this machine's devices; exit code 1 on any failure")
 
-#: ``--dtypes`` names (torch attributes; torch itself is imported only when the command runs)
-_DTYPES = ("float32", "float64", "float16", "bfloat16")
+#: ``--precisions`` names (canonical spelling, torch's names accepted too: ``twins_rt._names``)
+_PRECISIONS = ("fp32", "fp64", "fp16", "bf16")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -21,8 +22,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="comma-separated devices (default: cpu, plus cuda when available)")
     p.add_argument("--backends", default=None, help="comma-separated backends (default: all)")
     p.add_argument("--ops", default=None, help="comma-separated ops (default: all)")
-    p.add_argument("--dtypes", default=None,
-                   help="comma-separated dtypes for every device (default: cpu float32,float64; cuda float32,float16)")
+    p.add_argument("--precisions", "--dtypes", dest="precisions", default=None,
+                   help="comma-separated precisions for every device: fp32, fp64, fp16, bf16 (torch's float32, ... "
+                        "too; --dtypes is the old name) (default: cpu fp32,fp64; cuda fp32,fp16)")
     p.add_argument("--json", type=Path, default=None, help="also write the rows as JSON here (default: not written)")
     p.add_argument("--markdown", type=Path, default=None, help="also write the table as markdown here (default: not written)")
 
@@ -43,11 +45,12 @@ def run(args: argparse.Namespace) -> int:
         if d == "cuda" and not torch.cuda.is_available():
             raise ConfigError("--devices cuda: torch sees no CUDA device here")
     dtypes = None
-    if args.dtypes:
-        bad = [n for n in _split(args.dtypes) if n not in _DTYPES]
-        if bad:
-            raise ConfigError(f"--dtypes: expected names from {sorted(_DTYPES)}, got {bad}")
-        dtypes = {d: tuple(getattr(torch, n) for n in _split(args.dtypes)) for d in devices}
+    if args.precisions:
+        try:
+            names = [canonical_precision(n, what="--precisions", allowed=_PRECISIONS) for n in _split(args.precisions)]
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from exc
+        dtypes = {d: tuple(getattr(torch, TORCH_DTYPE_NAMES[n]) for n in names) for d in devices}
     for name, valid in (("--backends", list(ops.BACKENDS)), ("--ops", list(ops.OPS))):
         given = _split(getattr(args, name[2:]))
         if given and any(g not in valid for g in given):

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import argparse
 
+from twins_rt._names import GEOMETRIES
+
 NAME = "params"
 HELP = "parameter counts per backbone (and per part) next to the paper's 67.77 / 89.40 / 137.97 / 275.89 M"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backbones", default="tiny,small,base,large", help="comma-separated backbone names (see `twins-rt models`)")
-    p.add_argument("--geometry", choices=("stereo", "flow"), default="stereo", help="geometry task")
+    p.add_argument("--geometry", choices=GEOMETRIES, default="stereo", help="geometry task")
     p.add_argument("--parsing", choices=("semantic", "instance"), default="semantic", help="parsing task")
     p.add_argument("--num-classes", type=int, default=19, help="parsing classes")
     p.add_argument("--cta-stages", type=int, choices=(3, 4), default=None,

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from twins_rt._names import GEOMETRIES, PRECISIONS
 from twins_rt.commands._args import MIN_ITERS, add_batch_size, backend_name, int_list, min_int, wxh, wxh_list
 from twins_rt.errors import ConfigError
 
@@ -32,12 +33,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--size", type=wxh("--size"), default=(640, 320), metavar="WxH",
                    help="WIDTHxHEIGHT for --backbones (default: 640x320)")
     p.add_argument("--iters", type=min_int(MIN_ITERS), default=12, help="refinement iterations for --backbones")
-    p.add_argument("--precision", choices=("fp32", "fp16", "bf16"), default="fp32", help="precision for --backbones")
+    p.add_argument("--precision", choices=PRECISIONS, default="fp32", help="precision for --backbones")
     add_batch_size(p, default=1, help="batch size for --backbones")
     p.add_argument("--backend", type=backend_name, default=None,
                    help="twins_rt.ops backend for every op: auto, torch, warp or opencl (default: auto)")
     p.add_argument("--cuda-graph", action="store_true", help="for --backbones: capture the forward in a CUDA graph")
-    p.add_argument("--geometry", choices=("stereo", "flow"), default="stereo", help="geometry task for --backbones")
+    p.add_argument("--geometry", choices=GEOMETRIES, default="stereo", help="geometry task for --backbones")
     p.add_argument("--parsing", choices=("semantic", "instance"), default="semantic",
                    help="parsing task for --backbones")
     p.add_argument("--num-classes", type=int, default=19, help="parsing classes for --backbones")

@@ -10,6 +10,7 @@ import argparse
 import json
 import logging
 
+from twins_rt._names import GEOMETRIES
 from twins_rt.commands._args import MIN_ITERS, CropAction, backend_name, min_int
 from twins_rt.errors import ConfigError
 
@@ -41,7 +42,7 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("model")
     g.add_argument("--backbone", help="tiny | small | base | large (or atto | femto | pico | nano; see "
                    "`twins-rt models`); default: the profile's or checkpoint's, else tiny")
-    g.add_argument("--geometry", choices=("stereo", "flow"),
+    g.add_argument("--geometry", choices=GEOMETRIES,
                    help="geometry task (also the data task); default: the profile's or checkpoint's, else stereo")
     g.add_argument("--parsing", choices=("semantic", "instance"),
                    help="parsing task; default: the profile's or checkpoint's, else semantic")

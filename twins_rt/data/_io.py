@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import torch
 
+from twins_rt._names import GEOMETRIES
 from twins_rt.errors import DataError, TwinsTypeError
 
 
@@ -180,6 +181,6 @@ def split_indices(n: int, split: str, train_count: int) -> range:
 
 
 def check_task(task: str) -> str:
-    if task not in ("stereo", "flow"):
-        raise ValueError(f"task: expected 'stereo' or 'flow', got {task!r}")
+    if task not in GEOMETRIES:
+        raise ValueError(f"task: expected {' or '.join(map(repr, GEOMETRIES))}, got {task!r}")
     return task

@@ -54,7 +54,7 @@ from twins_rt._limits import MIN_ITERS
 from twins_rt._state import check_state_fits, read_state_dict
 from twins_rt.deploy.engine import InferenceEngine, build_model
 from twins_rt.deploy.profile import DeployProfile, ProfileError
-from twins_rt.eval.runner import pad_to_multiple
+from twins_rt.imaging import pad_to_multiple
 from twins_rt.weights import LoadedWeights, load_model_file
 
 log = logging.getLogger(__name__)
@@ -228,7 +228,7 @@ def infer_pair(profile: DeployProfile | None, target: str | Path, source: str | 
 def _infer_one(engine: InferenceEngine, prof: DeployProfile, target: Path, source: Path, folder: Path,
                options: InferOptions) -> tuple[dict[str, Path], dict]:
     from twins_rt.data import formats
-    from twins_rt.eval import visualize as vis
+    from twins_rt import imaging as vis
 
     t_img, s_img = read_image(target), read_image(source)
     if t_img.shape != s_img.shape:

@@ -39,10 +39,12 @@ from typing import Any
 
 from twins_rt._limits import MIN_ITERS
 from twins_rt.errors import TwinsError
+from twins_rt.models.config import ALL_BACKBONES
 from twins_rt.ops import BACKENDS, OPS
 
-# The paper's four, then timm's small ConvNeXts (atto .. nano) for CPU smoke runs and tests.
-BACKBONES = ("tiny", "small", "base", "large", "atto", "femto", "pico", "nano")
+#: the backbone names a profile accepts: every one create_model builds (the paper's four, then
+#: timm's small ConvNeXts for CPU smoke runs and tests), from the one table in models/config.py
+BACKBONES = tuple(ALL_BACKBONES)
 PRECISIONS = ("fp32", "fp16", "bf16")
 
 #: keys that only mean something with ``compile = true`` (setting one without it is an error)

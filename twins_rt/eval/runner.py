@@ -30,11 +30,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 
+from twins_rt import imaging as viz
 from twins_rt.data.augment import collate
-from twins_rt.eval import visualize as viz
 from twins_rt.eval.metrics import GeometryMetric, SegmentationMetric, mask_ap
+from twins_rt.imaging import pad_to_multiple  # also importable from here, the name's old home
 
 log = logging.getLogger(__name__)
 
@@ -54,14 +54,6 @@ class EvalConfig:
     multiple: int = 32
     progress: bool = True
     score_threshold: float = 0.5
-
-
-def pad_to_multiple(x: torch.Tensor, multiple: int) -> torch.Tensor:
-    """Replicate-pad ``(B, C, H, W)`` on the right and bottom to multiples of ``multiple``
-    (``eval`` and ``infer`` both run the model on inputs padded this way)."""
-    h, w = x.shape[-2:]
-    ph, pw = (-h) % multiple, (-w) % multiple
-    return F.pad(x, (0, pw, 0, ph), mode="replicate") if ph or pw else x
 
 
 def _json_safe(obj):

@@ -11,7 +11,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
-# name -> (timm model name, stage channels, blocks per stage)
+from twins_rt._names import GEOMETRIES
+
+# The one backbone table: name -> (timm model name, stage channels, blocks per stage).
+# BACKBONES: the paper's four; EXTRA_BACKBONES: timm's small ones; ALL_BACKBONES: every name
+# create_model builds, whose keys are the names profiles (deploy.profile.BACKBONES) and the CLI accept.
 BACKBONES: dict[str, tuple[str, tuple[int, int, int, int], tuple[int, int, int, int]]] = {
     "tiny": ("convnext_tiny", (96, 192, 384, 768), (3, 3, 9, 3)),
     "small": ("convnext_small", (96, 192, 384, 768), (3, 3, 27, 3)),
@@ -31,7 +35,6 @@ ALL_BACKBONES = {**BACKBONES, **EXTRA_BACKBONES}
 PAPER_PARAMS_M = {"tiny": 67.77, "small": 89.40, "base": 137.97, "large": 275.89}
 PAPER_FPS = {"tiny": 22, "small": 21, "base": 20, "large": 18}
 
-GEOMETRIES = ("stereo", "flow")
 PARSINGS = ("semantic", "instance")
 FUSIONS = ("cta", "ffm", "none")
 CONTEXTS = ("parsing", "independent")
