@@ -197,7 +197,8 @@ def test_the_circles_this_renovation_removed_stay_removed(graph):
     """Checkpoint reading lives in _state alone; deploy reaches padding and pictures without eval."""
     assert "twins_rt.train.checkpoint" not in graph["twins_rt._state"]
     assert graph["twins_rt._state"] <= {"twins_rt.errors"}
-    assert not any(t.startswith("twins_rt.eval") for m, ts in graph.items() if m.startswith("twins_rt.deploy") for t in ts)
+    from_deploy = {t for m, ts in graph.items() if m.startswith("twins_rt.deploy.") for t in ts}
+    assert "twins_rt.imaging" in from_deploy and not any(t.startswith("twins_rt.eval") for t in from_deploy)
 
 
 # ----------------------------------------------------------------------------- the checks themselves

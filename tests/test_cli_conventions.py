@@ -147,3 +147,48 @@ def test_models_all_names_without_counts(capsys) -> None:
     assert capsys.readouterr().out.split() == list(ALL_BACKBONES)
     rc, lines = _err(["models", "--backbones", "huge"], capsys)
     assert rc == 2 and len(lines) == 1 and "--backbones: unknown backbone(s) ['huge']" in lines[0], lines
+
+
+# ----------------------------------------------------------------------------- one spelling per name
+def test_check_takes_canonical_precisions_and_the_torch_names(monkeypatch, capsys) -> None:
+    """``check --precisions fp16,bf16`` (canonical), the old ``--dtypes`` and torch's names all
+    ask verify for the same dtypes; anything else is a one-line error naming the accepted ones."""
+    import torch
+
+    from twins_rt import verify
+
+    asked = []
+    monkeypatch.setattr(verify, "run_matrix", lambda **kw: asked.append(kw["dtypes"]) or [])
+    monkeypatch.setattr(verify, "format_table", lambda rows: "")
+    for flags in (["--precisions", "fp16,bf16"], ["--dtypes", "float16,bfloat16"], ["--precisions", "fp16,bfloat16"]):
+        assert cli.main(["check", "--devices", "cpu", *flags]) == 1  # no rows (run_matrix stubbed): exit 1
+    assert asked == [{"cpu": (torch.float16, torch.bfloat16)}] * 3
+    rc, lines = _err(["check", "--devices", "cpu", "--dtypes", "half"], capsys)
+    assert rc == 2 and len(lines) == 1 and "--precisions: expected one of fp32, fp64, fp16, bf16" in lines[0], lines
+
+
+def test_canonical_precision_maps_torch_names_and_refuses_others() -> None:
+    from twins_rt._names import PRECISIONS, canonical_precision
+
+    assert [canonical_precision(n, what="x") for n in ("float32", "fp16", "bfloat16", "float64")] == \
+        ["fp32", "fp16", "bf16", "fp64"]
+    assert canonical_precision("float16", what="x", allowed=PRECISIONS) == "fp16"
+    with pytest.raises(ValueError, match=r"^precision: expected one of fp32, fp16, bf16 \(or torch's float32"):
+        canonical_precision("fp64", what="precision", allowed=PRECISIONS)
+
+
+def test_geometry_kinds_and_backbones_come_from_one_place() -> None:
+    from twins_rt._names import GEOMETRIES, PRECISIONS
+    from twins_rt.data._io import check_task
+    from twins_rt.deploy import profile
+    from twins_rt.models import config
+
+    assert config.GEOMETRIES is GEOMETRIES == ("stereo", "flow")
+    assert profile.BACKBONES == tuple(config.ALL_BACKBONES) and set(config.BACKBONES) < set(profile.BACKBONES)
+    subs = _subparsers()
+    for command, flag, want in (("train", "--geometry", GEOMETRIES), ("params", "--geometry", GEOMETRIES),
+                                ("profile", "--geometry", GEOMETRIES), ("profile", "--precision", PRECISIONS)):
+        action = next(a for a in subs[command]._actions if flag in a.option_strings)
+        assert tuple(action.choices) == want, (command, flag)
+    with pytest.raises(ValueError, match="task: expected 'stereo' or 'flow', got 'depth'"):
+        check_task("depth")

@@ -107,7 +107,8 @@ def state_checksum(state: dict) -> str:
 
 # ----------------------------------------------------------------------------- checkpoints
 def load_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu", require_training: bool = False) -> dict:
-    """Load a checkpoint written by :func:`twins_rt.train.checkpoint.save_checkpoint` (``weights_only=True``: untrusted files are safe).
+    """Load a checkpoint written by :func:`twins_rt.train.checkpoint.save_checkpoint`
+    (``weights_only=True``: untrusted files are safe).
 
     A bare state dict (name -> tensor, e.g. ``model.state_dict()``) is accepted and returned
     as ``{"model": state}``, unless ``require_training`` (``--resume`` needs the optimiser,
@@ -156,7 +157,8 @@ def upgrade_gru_keys(state: dict, prefix: str) -> None:
     _stack_old(state, prefix, ("convz.", "convr."), "convzr.")
 
 
-#: RAFT-Stereo's update-block layout (old key part) -> :class:`~twins_rt.models.update.UpdateBlock`'s second convolutions
+#: RAFT-Stereo's update-block layout (old key part) -> the second convolutions of
+#: :class:`~twins_rt.models.update.UpdateBlock`
 _OLD_HEAD_OUT = {"delta_head.2.": "delta_out.", "mask_head.2.": "mask_out."}
 
 
