@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from _tiny_run import FAKE_ATTO_HF_CACHE, textured_pair, train_tiny, write_image
-from twins_rt._state import load_model_file
+from twins_rt.weights import load_model_file
 from twins_rt.cli import main
 from twins_rt.data.formats import read_flo, read_kitti_disparity, read_kitti_flow, read_pfm
 from twins_rt.errors import CheckpointError
@@ -130,7 +130,7 @@ def test_flow_instance_folder_of_frames(runs, tmp_path):
 
 
 def test_pictures_colour_bars_and_constant_uncertainty():
-    from twins_rt.eval import visualize as viz
+    from twins_rt import imaging as viz
 
     flat = np.full((40, 50), 0.7, np.float32)
     flat[0, 0] = 0.7000001

@@ -27,8 +27,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from twins_rt._state import export_weights
     from twins_rt.errors import ConfigError
+    from twins_rt.weights import export_weights
 
     if args.checkpoint is not None and args.weights is not None and args.checkpoint != args.weights:
         raise ConfigError(f"--weights {args.weights} and CHECKPOINT {args.checkpoint}: give the checkpoint once")

@@ -16,6 +16,7 @@ import argparse
 import json
 import logging
 
+from twins_rt._names import GEOMETRIES
 from twins_rt.commands._args import MIN_ITERS, CropAction, backend_name, device_flag, min_int
 from twins_rt.errors import ConfigError
 
@@ -47,7 +48,7 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("model")
     g.add_argument("--backbone", help="tiny | small | base | large (or atto | femto | pico | nano; see "
                    "`twins-rt models`); default: the profile's or checkpoint's, else tiny")
-    g.add_argument("--geometry", choices=("stereo", "flow"),
+    g.add_argument("--geometry", choices=GEOMETRIES,
                    help="geometry task (also the data task); default: the profile's or checkpoint's, else stereo")
     g.add_argument("--parsing", choices=("semantic", "instance"),
                    help="parsing task; default: the profile's or checkpoint's, else semantic")
@@ -243,7 +244,7 @@ def _resume_base(path: str) -> dict:
     folder defaulting to the checkpoint's and nothing of its start (``init``, ``overwrite``) kept."""
     from pathlib import Path
 
-    from twins_rt.train.checkpoint import load_checkpoint
+    from twins_rt._state import load_checkpoint
 
     state = load_checkpoint(path, require_training=True)
     cfg = state.get("config")

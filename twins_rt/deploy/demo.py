@@ -11,14 +11,10 @@ from twins_rt.errors import ConfigError
 
 
 def motorcycle() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Middlebury's motorcycle pair from scikit-image: left, right (H, W, 3 uint8 RGB), disparity (H, W)."""
-    try:
-        from skimage import data
-    except ImportError as exc:
-        raise ConfigError("twins-rt demo needs scikit-image, whose data holds the Middlebury motorcycle pair: "
-                          "pip install scikit-image") from exc
-    left, right, disp = data.stereo_motorcycle()
-    return np.asarray(left), np.asarray(right), np.asarray(disp, dtype=np.float32)
+    """Middlebury's motorcycle pair (:func:`twins_rt.data.motorcycle.load_motorcycle`)."""
+    from twins_rt.data.motorcycle import load_motorcycle
+
+    return load_motorcycle()
 
 
 def run_demo(out_dir: str | Path, *, weights: str | Path | None = None, profile: str | Path | None = None,
