@@ -267,7 +267,7 @@ def bench_corr(limits, *, runs, backends, quick, rows: list[Row] | None = None) 
             rows.append(row)
         if mode == "stereo" and name == "640x320":
             # corr_volume against a bare batched torch.matmul of the same shape; at C96 also in
-            # float16 (issue 10: >= 50 % of cuBLAS float16 at the same shape)
+            # float16 (target: >= 50 % of cuBLAS float16 at the same shape)
             flops = 2 * h * w * w * c
             for dt in (torch.float32, torch.float16) if c == 96 else (torch.float32,):
                 rows += _bench_volume(limits, h=h, w=w, c=c, dtype=dt, flops=flops, runs=runs, backends=backends)
@@ -337,7 +337,7 @@ def bench_attention(limits, *, runs, backends, quick, rows: list[Row] | None = N
 def bench_pairwise(limits, *, runs, backends, quick, rows: list[Row] | None = None) -> list[Row]:
     rows = [] if rows is None else rows  # main's RowSink: the tables are rewritten after every row
     h, w, o = 320, 640, 64
-    # K22 also in float16 (issue 10: >= 5x the reference in float16), not with --quick
+    # K22 also in float16 (target: >= 5x the reference in float16), not with --quick
     for k, dtype in [(k, torch.float32) for k in ((22,) if quick else (8, 22, 32))] + \
             ([] if quick else [(22, torch.float16)]):
         p = k * (k - 1) // 2

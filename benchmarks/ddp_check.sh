@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 14 on a 2-GPU machine: twins_rt.train.ddp_check.run_ddp_checks (the checks of
+# The multi-process checks (decision D-38) on a 2-GPU machine: twins_rt.train.ddp_check.run_ddp_checks (the checks of
 # tests/test_train_ddp.py, there on the CPU with gloo) under torchrun + NCCL, TwInS-Tiny on
 # SyntheticScenes at the paper's 256x512 crop, batch 1 per GPU (the paper: 2 GPUs x 1).
 #   1 GPU  (torchrun --nproc-per-node 1): pairs/s, checksums

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 13's GPU training run (>= 20 minutes, held-out metrics before and after, the loss curve,
+# The GPU training run (>= 20 minutes, held-out metrics before and after, the loss curve,
 # then a semi-supervised continuation) in three calls on ONE warm machine, each under the
 # 600 s call limit; the run continues with --resume from the checkpoint the previous call left
 # in $RUN (the machine's /tmp lives as long as it stays warm: issue the next call within 30 s).
@@ -15,7 +15,7 @@
 # first-step compile; later stages hit the inductor cache: on the CPU a second process compiled
 # the same training graph in 14 s instead of 218 s). Each call stays under ~575 s after install.
 # Stages 1 and 2 end with held-out metrics of their checkpoint: the machine's /tmp (and the
-# checkpoint) is lost when it is taken back, as it was in session 3 before stage 3.
+# checkpoint) is lost when it is taken back, as happened once before stage 3 (results/h100-2026-12-16-session3).
 # A compiled run that fails (not a timeout) falls back to eager for the minutes left of its step, and every
 # later step of the run, the semi continuation included, stays eager (marker $RUN-eager); it
 # resumes from the last checkpoint when there is one. Stages 2 and 3 stop when $RUN has no

@@ -1,4 +1,4 @@
-"""Drive the Warp kernels of issue 10's cases once each, between profiler start / stop, for Nsight Compute:
+"""Drive the Warp kernels of the kernel targets' cases once each, between profiler start / stop, for Nsight Compute:
 
     ncu --clock-control none --profile-from-start off --section SpeedOfLight \\
         --section MemoryWorkloadAnalysis --csv --log-file ncu.csv python3 benchmarks/ncu_ops.py

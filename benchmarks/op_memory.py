@@ -1,6 +1,6 @@
 """Peak memory of the fused ops against their references, measured on the CPU.
 
-Issue 10's memory targets (fused stereo lookup <= 1/4 of the reference volume + pyramid +
+The kernels' memory targets (fused stereo lookup <= 1/4 of the reference volume + pyramid +
 lookup, fused flow lookup <= 1/20, ``pairwise_sqdiff_linear`` <= 1/10) are about what the
 ops' forwards allocate. Every backend measured here allocates its outputs and temporaries
 through torch, and the forwards allocate the same on the CPU as on CUDA (backward passes
@@ -37,7 +37,7 @@ from twins_rt import ops
 from twins_rt.ops._cases import lookup_centres
 from twins_rt._files import write_text_atomic
 
-#: issue 10's bound on (op's forward peak) / (reference's forward peak), per op
+#: the target bound on (op's forward peak) / (reference's forward peak), per op
 TARGETS = {"corr_lookup_fused/stereo": 0.25, "corr_lookup_fused/flow": 1 / 20, "pairwise_sqdiff_linear": 0.1}
 
 
@@ -129,7 +129,7 @@ def measure(op: str, case: str, variant: str, make: Callable) -> Row:
 def to_markdown(rows: list[Row], meta: dict) -> str:
     lines = [f"# Peak memory of the fused ops on the CPU ({meta['machine']})", "",
              f"torch {meta['torch']}; `benchmarks/op_memory.py` (torch profiler allocation records, peak above "
-             "the inputs). Ratio = forward peak / the reference's forward peak; the target is issue 10's. "
+             "the inputs). Ratio = forward peak / the reference's forward peak; the target is the kernels' memory target. "
              "Same allocations as on CUDA except the caching allocator's 512-byte rounding and library "
              "workspaces: a GPU run (`bench_ops.py`) is the measurement of record.", "",
              "| op | case | variant | peak fwd MB | peak fwd+bwd MB | fwd ratio | fwd+bwd ratio | target | result |",

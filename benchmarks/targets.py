@@ -1,4 +1,4 @@
-"""Issues 9 and 10's targets against one device run's results: met or missed, and by how much.
+"""The fast-path and kernel targets against one device run's results: met or missed, and by how much.
 
     python benchmarks/targets.py RESULTS_DIR [--out RESULTS_DIR/targets.md]
 
@@ -161,7 +161,7 @@ def report(root: Path) -> str:
     targets = fps_targets(profiles, tunes)
     main_ops = next((o for o in ops if Path(o.source).parent.name == "ops"), ops[0] if ops else Ops([], "-"))
     targets += op_targets(main_ops)
-    lines = [f"# Issue 9 and 10 targets: {root}", "",
+    lines = [f"# Fast-path and kernel targets: {root}", "",
              "| issue | target | goal | measured | result | source |", "|---|---|---|---|---|---|"]
     lines += [x.row() for x in targets]
     met = sum(x.met is True for x in targets)

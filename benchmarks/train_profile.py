@@ -11,7 +11,7 @@ queue's (the synchronisations cost a little: ``step_s`` without them is reported
   augmented in the main process; with workers, the wait that remains).
 - ``matcher`` is the Hungarian matcher inside ``loss`` (every decoder layer's call, summed).
 - ``pairs_per_s`` = batch / free-running step time: the number to hold against a target
-  such as issue 13's >= 30 pairs/s at 512x256 for Tiny on one H100.
+  such as the training target of >= 30 pairs/s at 512x256 for Tiny on one H100.
 
 ``--torch-profile FILE`` writes torch.profiler's table (sorted by device time) of two
 more steps.

@@ -1,4 +1,4 @@
-"""A one-step `twins-rt train` run of the tiny test model (shared by the issue-12 tests)."""
+"""A one-step `twins-rt train` run of the tiny test model (shared by the command tests)."""
 
 from __future__ import annotations
 

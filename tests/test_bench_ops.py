@@ -155,7 +155,7 @@ def test_ncu_summary_reads_the_details_csv(tmp_path):
 
 
 def test_float16_cases_build_float16_inputs_and_use_the_float16_limit(bench, monkeypatch):
-    """issue 10's float16 targets: ``corr_volume`` at C96 and ``pairwise_sqdiff_linear`` K22
+    """The kernel targets in float16: ``corr_volume`` at C96 and ``pairwise_sqdiff_linear`` K22
     get float16 rows (inputs float16, the fraction taken of the float16 matmul rate)."""
     monkeypatch.setattr(bench, "_leaf", lambda *shape, **kw: bench._leaf_on(*shape, device="cpu", **kw))
     built = []

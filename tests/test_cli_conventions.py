@@ -1,4 +1,4 @@
-"""Issue 12, item 4: one set of conventions across the ``twins-rt`` commands.
+"""Decision D-43: one set of conventions across the ``twins-rt`` commands.
 
 - every flag of every command has a help string, and it states the default (argparse's
   ``(default: X)`` or the text's own "default ..."), switches and required flags aside;

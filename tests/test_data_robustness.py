@@ -1,4 +1,4 @@
-"""Loaders refuse misaligned or malformed files, naming them (issue 11 item 6)."""
+"""Loaders refuse misaligned or malformed files, naming them (every error names its input)."""
 
 from __future__ import annotations
 

@@ -331,7 +331,7 @@ def test_whole_model_state_dicts_of_the_old_layouts_pass_the_checkpoint_check_an
 
 
 def test_initial_hidden_state_can_be_negative_and_old_state_dicts_load():
-    """Issue 13 item 3a: the GRU hidden state starts as tanh(GN(Conv1x1(F_e))) (RAFT-Stereo's
+    """Decision D-10: the GRU hidden state starts as tanh(GN(Conv1x1(F_e))) (RAFT-Stereo's
     tanh, no ReLU), so it reaches (-1, 0); the parameter names are those of the ReLU version."""
     from twins_rt.models.twins import hidden_init
 

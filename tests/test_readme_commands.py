@@ -1,28 +1,19 @@
-"""Every ``twins-rt`` command in the code blocks of README.md and benchmarks/README.md runs
-(issue 11, item 5: ``twins-rt train --steps 200 --backbone tiny --out runs/sup`` stopped in
-RandomCrop because the default crop, 256x512, was larger than the default SyntheticScenes,
-128x256; SyntheticScenes now follow the crop, see ``twins_rt.train.config``).
+"""Every ``twins-rt`` command in the code blocks of README.md and benchmarks/README.md runs.
 
 How each command is run (``RUNS`` below; a README command missing from it fails
 ``test_every_readme_command_has_a_run``):
 
-- ``twins-rt check`` runs exactly as written (about 10 s on 2 cores).
-- The ``twins-rt train`` commands are long runs (200 / 20000 / 1000 steps of the Tiny model
-  at 256x512: about 80 s a step on 2 cores). ``test_train_commands_as_written_build_their_data``
-  parses each one exactly as written with the real CLI parser and fetches its first
-  training batch through the loop's own data pipeline, with the default crop and scene size
-  (that is where the RandomCrop error was raised). ``test_readme_commands_in_order`` then
-  runs them end to end at tiny scale, in the README's order in one folder, with only
-  these changes, each stated in ``RUNS``: ``--steps 200`` -> ``2``; ``--max-minutes 30`` ->
-  ``0.05`` (``--steps 20000`` kept: the budget must stop the run, which is what the
-  command shows); the semi run (default 1000 steps) gets ``--steps 2``; and every train
-  command gets the scale flags of ``tests/test_train.py`` appended (``SCALE``: timm's
-  ConvNeXt-atto backbone, one-layer decoders, 2 iterations, 32x64 crop with 3 scenes of
-  that size, 64 loss points). The max-minutes command is an alternative to the first one
-  and writes its own ``runs/sup-30min`` (``--out`` into a folder holding a run is refused
-  without ``--resume`` / ``--overwrite``, issue 11 item 2), so all run in one folder.
-- ``twins-rt eval`` runs exactly as written, on the checkpoint the (scaled) first command
-  wrote (the model and scene size come from the checkpoint).
+- The quick start runs exactly as written, in the README's order, in one folder: ``info``,
+  ``train --config quickstart_cpu`` (the shipped quick-start profile, a few minutes on 2 cores),
+  ``eval``, ``demo`` and ``infer`` on the pair the demo wrote, and the motorcycle ``eval`` with
+  the SGBM baseline.
+- The long training commands (45 minutes on the CPU, 20 on a GPU) are parsed exactly as written
+  by the real CLI parser and build their first training batch through the loop's own data
+  pipeline (``test_train_commands_as_written_build_their_data``); ``test_readme_commands_in_order``
+  then runs them for 2 steps at tiny scale (``SCALE`` appended: timm's ConvNeXt-atto, one-layer
+  decoders, 2 iterations, 32x64 crops), as ``RUNS`` states. The semi-supervised line keeps the
+  quick-start profile (its ``--init`` must fit it) and runs 2 steps.
+- ``twins-rt check`` runs exactly as written.
 - ``torchrun --nproc-per-node 2 -m twins_rt train ...`` (a template: ``...``) is not run
   here: ``tests/test_train_ddp.py::test_ddp_two_gloo_processes`` trains through DDP with two
   gloo processes; ``test_torchrun_line_is_covered_by_the_ddp_test`` checks that test exists.
@@ -48,25 +39,40 @@ _TINY_MODEL = dict(pixel_decoder_layers=1, decoder_layers=1, decoder_dim=32, num
                    pixel_decoder_ffn=32, decoder_ffn=32, hidden_dim=16, uncertainty_k=2, uncertainty_hidden=8,
                    corr_levels=2, corr_radius=2)
 SCALE = ["--backbone", "atto", "--iters", "2", "--crop", "64x32", "--data-opt", "num_samples=3",
-         "--data-opt", "num_objects=[1,2]", "--loss-opt", "num_points=64", "--backend", "torch", "--no-progress",
+         "--data-opt", "size=[32,64]", "--loss-opt", "num_points=64", "--backend", "torch", "--no-progress",
          *[a for k, v in _TINY_MODEL.items() for a in ("--model-opt", f"{k}={v}")]]
+
+QUICK = "runs/quick/checkpoint_last.pt"
+
+
+def _as_written(cmd: str) -> tuple[str, list[str], str]:
+    return ("as written", shlex.split(cmd)[1:], "main")
+
 
 # README command -> how it runs: ("as written" | "scaled", argv, folder) or ("ddp test", None, None)
 RUNS: dict[str, tuple[str, list[str] | None, str | None]] = {
-    "twins-rt check": ("as written", ["check"], "main"),
-    "twins-rt train --steps 200 --backbone tiny --out runs/sup":
-        ("scaled", ["train", "--steps", "2", "--backbone", "tiny", "--out", "runs/sup", *SCALE], "main"),
-    "twins-rt train --steps 20000 --max-minutes 30 --out runs/sup-30min":
-        ("scaled", ["train", "--steps", "20000", "--max-minutes", "0.05", "--out", "runs/sup-30min", *SCALE], "main"),
-    "twins-rt train --mode semi --init runs/sup/checkpoint_last.pt --out runs/semi":
-        ("scaled", ["train", "--mode", "semi", "--init", "runs/sup/checkpoint_last.pt", "--out", "runs/semi",
-                    "--steps", "2", *SCALE], "main"),
-    "twins-rt eval --checkpoint runs/sup/checkpoint_last.pt --out runs/sup/eval":
-        ("as written", ["eval", "--checkpoint", "runs/sup/checkpoint_last.pt", "--out", "runs/sup/eval"], "main"),
-    "torchrun --nproc-per-node 2 -m twins_rt train ...": ("ddp test", None, None),
-    "twins-rt demo --weights runs/sup/checkpoint_last.pt --out runs/sup/demo":
-        ("as written", ["demo", "--weights", "runs/sup/checkpoint_last.pt", "--out", "runs/sup/demo"], "main"),
+    c: _as_written(c) for c in (
+        "twins-rt check",
+        "twins-rt info",
+        "twins-rt train --config quickstart_cpu --out runs/quick",
+        f"twins-rt eval --weights {QUICK} --max-samples 8 --out runs/quick/eval",
+        f"twins-rt demo --weights {QUICK} --out runs/quick/demo",
+        f"twins-rt infer --weights {QUICK} --left runs/quick/demo/input/left.png "
+        "--right runs/quick/demo/input/right.png --out runs/quick/mine",
+        f"twins-rt eval --weights {QUICK} --data motorcycle --baseline sgbm --out runs/quick/motorcycle",
+    )
 }
+RUNS.update({
+    "twins-rt train --config flyingshapes_stereo_cpu --out runs/fs":
+        ("scaled", ["train", "--config", "flyingshapes_stereo_cpu", "--out", "runs/fs", "--steps", "2", *SCALE], "main"),
+    "twins-rt train --config flyingshapes_stereo --out runs/fs-gpu":
+        ("scaled", ["train", "--config", "flyingshapes_stereo", "--out", "runs/fs-gpu", "--steps", "2",
+                    "--device", "cpu", "--batch-size", "1", *SCALE], "main"),
+    f"twins-rt train --mode semi --config quickstart_cpu --init {QUICK} --out runs/quick-semi":
+        ("scaled", ["train", "--mode", "semi", "--config", "quickstart_cpu", "--init", QUICK, "--out",
+                    "runs/quick-semi", "--steps", "2", "--no-progress"], "main"),
+    "torchrun --nproc-per-node 2 -m twins_rt train ...": ("ddp test", None, None),
+})
 
 
 def readme_commands() -> list[str]:
@@ -86,7 +92,7 @@ def readme_commands() -> list[str]:
 
 def test_every_readme_command_has_a_run() -> None:
     found = readme_commands()
-    assert "twins-rt train --steps 200 --backbone tiny --out runs/sup" in found  # the extraction works
+    assert "twins-rt train --config quickstart_cpu --out runs/quick" in found  # the extraction works
     missing = [c for c in found if c not in RUNS]
     assert not missing, f"README commands without a run in tests/test_readme_commands.py RUNS: {missing}"
     stale = [c for c in RUNS if c not in found]
@@ -98,7 +104,7 @@ def test_every_readme_command_has_a_run() -> None:
 
 @pytest.mark.parametrize("cmd", [c for c in RUNS if c.startswith("twins-rt train")])
 def test_train_commands_as_written_build_their_data(cmd: str) -> None:
-    """The command exactly as written, defaults included, up to its first training batch."""
+    """The command exactly as written, defaults and profile included, up to its first training batch."""
     from twins_rt.commands.train import build_config
     from twins_rt.data.registry import build_dataset
     from twins_rt.train.loop import StepBatches
@@ -109,13 +115,12 @@ def test_train_commands_as_written_build_their_data(cmd: str) -> None:
     dataset = build_dataset(config.data)
     batches = StepBatches(dataset, batch_size=config.batch_size, seed=config.seed, rank=0, world=1,
                           crop=config.crop, mode=config.mode)
-    batch = batches[0]  # raised "RandomCrop.size: expected at most the image size" before the fix
-    assert config.crop == (256, 512)  # the paper's crop stays the default
-    assert config.data.name == "synthetic" and tuple(config.data.options["size"]) == config.crop
+    batch = batches[0]
+    assert tuple(config.data.options["size"]) == config.crop
     views = batch if config.mode == "semi" else (batch,)
     for view in views:
         img = next(v for k, v in view.items() if torch.is_tensor(v) and v.dim() == 4)
-        assert tuple(img.shape[-2:]) == config.crop
+        assert tuple(img.shape[-2:]) == config.crop and img.shape[0] == config.batch_size
 
 
 def _log(path: Path) -> list[dict]:
@@ -136,17 +141,18 @@ def test_readme_commands_in_order(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
         assert rc == 0, f"{cmd!r} ({how}: twins-rt {' '.join(argv)}) exited with {rc}"
 
     main = folders["main"]
-    demo = json.loads((main / "runs/sup/demo/demo.json").read_text())
-    assert demo["trained"] and demo["epe"] >= 0 and (main / "runs/sup/demo/disparity.png").is_file()
-    sup = _log(main / "runs/sup/log.jsonl")
-    assert (main / "runs/sup/checkpoint_last.pt").is_file() and max(r.get("step", 0) for r in sup) == 2
-    semi = _log(main / "runs/semi/log.jsonl")
-    assert (main / "runs/semi/checkpoint_last.pt").is_file() and max(r.get("step", 0) for r in semi) == 2
-    stopped = _log(main / "runs/sup-30min/log.jsonl")
-    last_step = max(r.get("step", 0) for r in stopped)
-    assert 1 <= last_step < 20000 and (main / "runs/sup-30min/checkpoint_last.pt").is_file()  # the budget stopped it
-    metrics = json.loads((main / "runs/sup/eval/metrics.json").read_text())
+    quick = _log(main / "runs/quick/log.jsonl")
+    assert max(r.get("step", 0) for r in quick) == 30 and (main / QUICK).is_file()
+    metrics = json.loads((main / "runs/quick/eval/metrics.json").read_text())
     assert "epe" in {k.lower() for k in metrics}, sorted(metrics)
+    demo = json.loads((main / "runs/quick/demo/demo.json").read_text())
+    assert demo["trained"] and demo["epe"] >= 0
+    assert (main / "runs/quick/mine/disparity.pfm").is_file()
+    motorcycle = (main / "runs/quick/motorcycle/metrics.md").read_text()
+    assert "sgbm" in motorcycle.lower()
+    for run in ("fs", "fs-gpu", "quick-semi"):
+        log = _log(main / "runs" / run / "log.jsonl")
+        assert max(r.get("step", 0) for r in log) == 2 and (main / "runs" / run / "checkpoint_last.pt").is_file()
 
 
 def test_torchrun_line_is_covered_by_the_ddp_test() -> None:

@@ -1,4 +1,4 @@
-"""benchmarks/targets.py: issues 9 and 10's targets read from a results folder (written here in
+"""benchmarks/targets.py: the fast-path and kernel targets read from a results folder (written here in
 the formats bench_ops.py, twins-rt profile and twins-rt tune write)."""
 
 from __future__ import annotations
@@ -74,6 +74,6 @@ def test_main_writes_targets_md_and_refuses_a_file(tmp_path):
     (tmp_path / "ops").mkdir()
     (tmp_path / "ops" / "ops.json").write_text(json.dumps({"meta": {}, "rows": []}))
     assert targets.main([str(tmp_path)]) == 0
-    assert (tmp_path / "targets.md").read_text().startswith("# Issue 9 and 10 targets")
+    assert (tmp_path / "targets.md").read_text().startswith("# Fast-path and kernel targets")
     with pytest.raises(SystemExit):
         targets.main([str(tmp_path / "ops" / "ops.json")])

@@ -142,7 +142,7 @@ def test_tiny_run_resumes_exactly(tmp_path, mode):
     ckpt = load_checkpoint(tmp_path / "full" / "checkpoint_0000002.pt")
     assert ckpt["step"] == 2 and (ckpt["teacher"] is not None) == (mode == "semi")
 
-    if mode == "semi":  # issue 13 item 3e: the student's uncertainty head stays as --init gave it
+    if mode == "semi":  # the student's uncertainty head stays as --init gave it (train/config.py)
         init_sd = torch.load(init, weights_only=True)
         assert all(torch.equal(v, init_sd[k]) for k, v in ckpt["model"].items() if k.startswith("uncertainty."))
         assert all("loss_nll" not in r and 0.0 < r["ema_momentum"] < 1.0 for r in log_full)
@@ -195,7 +195,7 @@ def test_max_minutes_stops_cleanly(tmp_path):
         TrainConfig(max_minutes=0)
 
 
-# ----------------------------------------------------------------------------- issue 13 items 2, 3
+# ----------------------------------------------------------------------------- semi start, EMA schedule
 def test_semi_without_init_is_refused_naming_init(tmp_path, capsys):
     from twins_rt import cli
     from twins_rt.errors import ConfigError

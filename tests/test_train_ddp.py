@@ -1,4 +1,4 @@
-"""Two CPU processes (gloo) train the same tiny model through DDP (issue 14, the CPU part).
+"""Two CPU processes (gloo) train the same tiny model through DDP (decision D-38, the CPU part).
 
 :func:`twins_rt.train.ddp_check.run_ddp_checks` on each process, semi-supervised (teacher,
 pseudo labels, set loss): the ranks stay in step (identical parameter and teacher checksums

@@ -1,4 +1,4 @@
-"""Training faults and values that cannot work (issue 11 items 2, 3, 7, 8): each test failed before its fix."""
+"""Training faults and values that cannot work: each test failed before its fix."""
 
 from __future__ import annotations
 

@@ -179,7 +179,7 @@ def _launches(fn) -> tuple[int, dict[str, int]]:
 
 
 def test_fused_stereo_lookup_is_one_kernel_forward_and_three_with_backward():
-    """The launch structure of the Warp stereo fused lookup (issue 10's "one pass where the
+    """The launch structure of the Warp stereo fused lookup (the kernel targets' "one pass where the
     reference makes several"): forward = stereo_lookup_pooled alone (dots and interpolation
     in one pass), backward = interp_bwd + grad_rows, and no torch kernel in between (no
     pooling of f2, no D buffer pass, no zero fill, no scale, no cast)."""

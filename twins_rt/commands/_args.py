@@ -1,4 +1,4 @@
-"""Argument conventions shared by the ``twins-rt`` commands (issue 12, item 4).
+"""Argument conventions shared by the ``twins-rt`` commands (decision D-43).
 
 - Every size on the command line is ``WIDTHxHEIGHT`` (``640x320``), parsed here by
   :func:`parse_wxh`, whatever the flag (``infer --size``, ``profile --size`` / ``--sizes``,

@@ -49,9 +49,9 @@ def hidden_init(align: ConvAlign, early: torch.Tensor) -> torch.Tensor:
     not say how the aligned early feature becomes a hidden state. RAFT-Stereo, whose GRUs these
     are, initialises them with ``net = tanh(x)`` on its context encoder's output (no ReLU) and
     applies ``relu`` to the context half only, so the state starts anywhere in (-1, 1), the range
-    the ConvGRU keeps it in. ``tanh(ReLU(.))`` (this model before issue 13) starts every state in
+    the ConvGRU keeps it in. ``tanh(ReLU(.))`` (this model's earlier choice) starts every state in
     [0, 1): half of that range is unreachable at initialisation and the GRU has to learn its way
-    out. Decision: the hidden path uses the alignment's Conv1x1 and GroupNorm and replaces its
+    out. Decision D-10: the hidden path uses the alignment's Conv1x1 and GroupNorm and replaces its
     ReLU by tanh (RAFT-Stereo's hidden activation); the context path keeps Eq. 2's ReLU. The
     parameters are the same ``align_early.{i}.0`` (conv) / ``.1`` (GroupNorm), so old state
     dicts load unchanged (their hidden states differ wherever GroupNorm's output is negative).

@@ -40,11 +40,11 @@ crops 512x256 (W x H), batch 2 in total. Decisions where the paper is silent:
 - ``num_workers`` = None (auto, decision): 0 on the CPU (the tests, where workers only add
   start-up time), ``min(8, cores - 1)`` on CUDA: rendering and augmenting a 512x256 pair
   takes tens of ms of CPU, as long as a GPU step of Tiny, so the main process must not do
-  it (issue 13's training profile, ``benchmarks/train_profile.py``).
+  it (decision D-33; ``benchmarks/train_profile.py``).
 - ``compile`` = False: True runs the student's forward (and through AOTAutograd its
   backward) through ``torch.compile``; the kernels are ``torch.library`` custom ops, so the
   model traces as one graph. The loss (Hungarian matching on the host) and the teacher stay
-  eager. For the host-bound step that issue 13's profile found (the GPU busy about a quarter
+  eager. For the host-bound step that the training profile found (the GPU busy about a quarter
   of a Tiny step); the first step pays the compile (about 2 minutes for the inference
   forward on the H100 machine). Checkpoints hold the uncompiled module's state either way.
 - ``cudnn_benchmark`` = True: on CUDA the trainer sets ``torch.backends.cudnn.benchmark``
@@ -58,7 +58,7 @@ crops 512x256 (W x H), batch 2 in total. Decisions where the paper is silent:
 - ``amp`` applies on CUDA only, in bfloat16 unless ``amp_dtype = "float16"`` (then with a
   GradScaler); on CPU training runs in float32.
 - SyntheticScenes are rendered at the crop size unless ``data.options`` gives a ``size``
-  (issue 11: the paper's 256x512 crop is larger than the scenes' own 128x256 default, so
+  (decision D-20: the paper's 256x512 crop is larger than the scenes' own 128x256 default, so
   ``twins-rt train`` with default settings stopped in RandomCrop). Rendered scenes have no
   natural size, the crop is the paper's for every dataset, so the scenes follow the crop
   (the random crop is then the whole scene); the size is written into ``data.options``, so

@@ -1,4 +1,4 @@
-"""Multi-process training checks (issue 14): ranks in step, mask count all-reduced, rank-0 checkpoints, resume.
+"""Multi-process training checks (decision D-38): ranks in step, mask count all-reduced, rank-0 checkpoints, resume.
 
 :func:`run_ddp_checks` is called on every process of a job (``torchrun``, or the
 ``torch.multiprocessing`` workers of ``tests/test_train_ddp.py``), with the same

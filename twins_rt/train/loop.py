@@ -19,7 +19,7 @@ the parsing labels, wherever the data has them. The teacher is updated after eve
 optimiser step, with the momentum of ``TrainConfig.ema_schedule`` at that step (logged as
 ``ema_momentum``).
 
-Semi-supervised start (issue 13): ``mode = "semi"`` without ``init`` or ``resume`` is refused
+Semi-supervised start (decision D-30): ``mode = "semi"`` without ``init`` or ``resume`` is refused
 (:meth:`TrainConfig.check_semi_start`, naming ``--init``). ``init`` from a checkpoint that holds
 an EMA teacher loads the teacher unless ``init_from = "student"``; the teacher and the student
 then both start as those weights. The student's uncertainty head is frozen

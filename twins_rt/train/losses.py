@@ -44,7 +44,7 @@ Decisions where paper / spec are silent:
   the same number of times (the training loop does). ``criterion.num_masks_local`` /
   ``criterion.num_masks`` hold the last call's counts (for logs and the DDP check).
   ``"loss"`` is the weighted sum over the final prediction and every aux output.
-- Sequence-loss gamma (issue 13): ``gamma = 0.9`` on the raw iteration index by default
+- Sequence-loss gamma (decision D-31): ``gamma = 0.9`` on the raw iteration index by default
   (``TwinsLoss(adjust_gamma=False)``), as the spec says. RAFT-Stereo's ``train_stereo.py``
   rescales ``gamma ** (15 / (n_predictions - 1))`` so that the first of n predictions keeps
   the weight ``0.9 ** 15`` it has at RAFT-Stereo's 16 training iterations; at 16 the two
@@ -257,7 +257,7 @@ class HungarianMatcher(nn.Module):
     """Mask2Former's matcher: ``C = w_class * (-p[class]) + w_mask * BCE + w_dice * dice`` on random points.
 
     :meth:`match_layers` matches several decoder layers' outputs (deep supervision) at once
-    (decision, issue 13's training profile: the matcher was 16 % of a GPU step at batch 8,
+    (decision D-32: in a training profile the matcher was 16 % of a GPU step at batch 8,
     one host sync per layer and image): per image one draw of ``num_points`` random points
     serves every layer, the costs of all layers and images are computed on the device and
     copied to the host in ONE transfer, then scipy solves each (layer, image) assignment.
@@ -361,7 +361,7 @@ class SetCriterion(nn.Module):
                 indices: list[list]) -> list[dict[str, torch.Tensor]]:
         """The set loss of every decoder layer at once: ``[{"loss_ce", "loss_mask", "loss_dice"}]`` per layer.
 
-        Decision (issue 13's training profile: the per-layer loop was ~25 small kernels a layer):
+        Decision D-32 (a training profile found the per-layer loop to be ~25 small kernels a layer):
         the classification term of all layers is one weighted cross-entropy, and the matched
         masks of all layers go through one point sample and one BCE / dice (the importance
         sampling and the target labels, without gradient, go a layer at a time to keep the
