@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from twins_rt._files import fsync_path
 from twins_rt._state import load_checkpoint, model_state, state_checksum
 
 FORMAT = 2
@@ -94,14 +95,6 @@ class _File:
         self.f.flush()
 
 
-def _fsync_dir(folder: Path) -> None:
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def save_checkpoint(path: str | Path, state: dict) -> Path:
     """Write ``state`` (plus ``format`` and ``checksum``) to ``path`` atomically (see the module docstring)."""
     path = Path(path)
@@ -131,5 +124,5 @@ def save_checkpoint(path: str | Path, state: dict) -> Path:
     finally:
         if not done:
             tmp.unlink(missing_ok=True)
-    _fsync_dir(path.parent)
+    fsync_path(path.parent)
     return path
