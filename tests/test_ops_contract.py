@@ -284,7 +284,10 @@ def test_pairwise_linear_torch_path_chunks_rows_without_autograd(monkeypatch):
     with torch.no_grad():
         got = ops.pairwise_sqdiff_linear(preds, weight, bias, backend="torch")
     assert shapes == [3, 3, 1]  # 7 rows in chunks of 3
-    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    # Not bit equality: a chunk is another matmul size, and BLAS may sum the P*D = 10 products
+    # in another order for it (3.6e-15 apart on an AMD EPYC). Ten float64 products of O(10)
+    # values round to within ~1e-14; 1e-12 leaves room and still catches a wrong chunk.
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
     shapes.clear()
     w = weight.clone().requires_grad_()
     out = ops.pairwise_sqdiff_linear(preds, w, bias, backend="torch")
