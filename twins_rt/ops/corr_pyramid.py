@@ -18,10 +18,15 @@ def corr_pyramid(volume: torch.Tensor, num_levels: int, *, mode: str) -> list[to
     Stereo ``(B, H, W, W_l)``: pooled over the last axis ``j``. Flow
     ``(B, H, W, H_l, W_l)``: pooled over the last two axes ``(h2, w2)``.
     Gradients flow back to ``volume``.
+
+    ``num_levels`` is at most ``1 + floor(log2(min target size))``: a deeper level would be
+    empty (``ValueError`` naming ``num_levels`` and that limit).
     """
     _checks.mode(mode)
     _checks.non_negative_int("num_levels", num_levels, minimum=1)
     _checks.tensor("volume", volume, ndim=4 if mode == "stereo" else 5)
+    # bounded by the volume's target size before any pooling runs (see _checks.num_levels)
+    _checks.num_levels(num_levels, sizes=volume.shape[3:], what="volume target size")
     levels = [volume]
     for _ in range(num_levels - 1):
         v = levels[-1]

@@ -75,7 +75,10 @@ def corr_lookup(pyramid: list[Tensor], coords: Tensor, radius: int, *, mode: str
             ``(B, H, W, H_l, W_l)``.
         coords: stereo ``(B, 1, H, W)`` target x at level 0; flow ``(B, 2, H, W)`` target
             ``(x, y)``. A constant: no gradient flows to it.
-        radius: window half-size ``r >= 0``.
+        radius: window half-size ``0 <= r <= max(level-0 target size, 4)`` (stereo ``W_0``,
+            flow ``max(H_0, W_0)``): a farther tap reads 0 on every level for a coordinate
+            inside level 0, and the output grows with ``r``; 4 (RAFT's radius) is always
+            accepted. A larger radius raises ``ValueError`` naming the limit.
         mode: ``"stereo"`` or ``"flow"``.
 
     Returns ``(B, L*(2r+1), H, W)`` (stereo) or ``(B, L*(2r+1)**2, H, W)`` (flow); channel
@@ -87,6 +90,7 @@ def corr_lookup(pyramid: list[Tensor], coords: Tensor, radius: int, *, mode: str
     _checks.dim("coords", coords, 1, 1 if mode == "stereo" else 2, f"{mode} coordinates")
     _checks.non_negative_int("radius", radius)
     levels = check_pyramid(pyramid, coords, mode)
+    _checks.radius(radius, extent=max(levels[0].shape[3:]), what="level-0 target size")
     return dispatch("corr_lookup", backend, device=coords.device, dtype=coords.dtype,
                     features=dict(mode=mode, radius=radius, num_levels=len(levels)),
                     call=lambda _backend: KernelCall((coords.detach(), *levels), dict(radius=radius, mode=mode)))

@@ -37,8 +37,13 @@ def corr_lookup_fused(f1: Tensor, f2: Tensor, coords: Tensor, num_levels: int,
         f1, f2: ``(B, C, H, W)`` target / source features (same shape, dtype, device).
         coords: stereo ``(B, 1, H, W)`` / flow ``(B, 2, H, W)`` level-0 target positions
             (a constant: no gradient).
-        num_levels: pyramid levels ``L >= 1``.
-        radius: window half-size ``r >= 0``.
+        num_levels: pyramid levels ``1 <= L <= 1 + floor(log2(s))``, ``s`` the smallest
+            target size of ``f2`` (stereo ``W``, flow ``min(H, W)``): a deeper level is empty.
+        radius: window half-size ``0 <= r <= max(t, 4)``, ``t`` the largest target size
+            (stereo ``W``, flow ``max(H, W)``): a farther tap reads 0 on every level for a
+            coordinate inside the image, and the output grows as ``(2r+1)`` (flow
+            ``(2r+1)**2``); 4 (RAFT's radius) is always accepted. Beyond either limit:
+            ``ValueError`` naming the argument and the limit.
 
     Returns the tensor :func:`corr_lookup` would return. Gradients flow to ``f1``, ``f2``.
     """
@@ -56,6 +61,10 @@ def corr_lookup_fused(f1: Tensor, f2: Tensor, coords: Tensor, num_levels: int,
                          f"{(f1.shape[0], coords.shape[1], *f1.shape[2:])} to match f1, got {tuple(coords.shape)}")
     _checks.non_negative_int("num_levels", num_levels, minimum=1)
     _checks.non_negative_int("radius", radius)
+    # the size-driving arguments, bounded by the input before anything is allocated
+    target = f2.shape[3:] if mode == "stereo" else f2.shape[2:]
+    _checks.num_levels(num_levels, sizes=target, what="f2 target size")
+    _checks.radius(radius, extent=max(target), what="f2 target size")
 
     def call(chosen: str) -> KernelCall:
         if mode in BACKENDS[chosen].pooled_fused_modes:
