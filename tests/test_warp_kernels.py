@@ -264,3 +264,29 @@ def test_tile_kernels_with_cooperative_cpu_lanes(monkeypatch):
     assert len(results) == 22
     failed = [f"{r.op}/{r.case}: {r.message or r.worst_rel}" for r in results if not r.passed]
     assert not failed, failed
+
+
+def test_linear_attention_fp16_backward_keeps_gext_in_float32() -> None:
+    """float16 I/O at N = M = 12800 rows: ``g / den`` is about 1e-6, subnormal in float16. The
+    Warp backward (CPU backend, float16 kernels) must match a float64 reference to float16's
+    precision; with ``Gext`` stored in float16 the gradients lost most of their bits."""
+    import torch
+    import torch.nn.functional as F
+
+    from twins_rt.ops.linear_attention import reference as lref
+    from twins_rt.ops.linear_attention import warp as lwarp
+
+    g = torch.Generator().manual_seed(0)
+    n, d, e = 12800, 8, 8
+    q, k, v = (torch.randn((1, n, d), generator=g) * 0.5 for _ in range(3))
+    grad = torch.randn((1, n, e), generator=g)
+    q16, k16, v16, g16 = (t.half() for t in (q, k, v, grad))
+    leaves = [t.double().requires_grad_() for t in (q16, k16, v16)]
+    want = torch.autograd.grad(lref.linear_attention(*leaves, eps=1e-6), leaves, g16.double())
+    den = (F.elu(q16.double()) + 1) @ (F.elu(k16.double()) + 1).sum(1).unsqueeze(-1)
+    assert (g16.double().abs() / den).median() < 6.1e-5  # g / den is subnormal in float16
+    got = lwarp.backward(g16, q16, k16, v16, needs_grad=(True, True, True), eps=1e-6)
+    for name, a, b in zip("qkv", got, want):
+        assert a.dtype == torch.float16
+        err = ((a.double() - b).norm() / b.norm()).item()
+        assert err < 5e-3, f"g{name}: relative error {err:.2e} against the float64 reference"

@@ -11,7 +11,7 @@ Shapes are 3-D ``(B, rows, cols)``. The state is kept as ``SZ = [S | z]`` ``(B, 
 - ``rowstats`` (thread per row): ``den_n``, ``c_n = g_n . out_n / den_n``, writes
   ``Gext = [g / den | -c]`` ``(B, N, E+1)``.
 - ``gemm_nt_dphi``: ``out = (X @ Y^T) * phi'(Z)`` (``gq`` from ``Gext, SZ, q``; ``gk`` from
-  ``Vext, gSZ, k``). ``gemm_phi_nn``: ``out = phi(A) @ Y[:, :E]`` (``gv = phi(K) @ gS``).
+  ``Vext, gSZ, k``; ``Gext`` in the accumulator dtype). ``gemm_phi_nn``: ``out = phi(A) @ Y[:, :E]`` (``gv = phi(K) @ gS``).
 """
 
 from __future__ import annotations
@@ -109,7 +109,13 @@ def _a3(t):
 
 _c.overload_all(state, lambda io, acc: {"a": _a3(io), "b": _a3(io), "part": wp.array4d(dtype=acc), "scale": acc})
 _c.overload_all(attend, lambda io, acc: {"q": _a3(io), "sz": _a3(acc), "out": _a3(io), "eps": acc})
+# ``Gext = [g / den | -c]`` is kept in the accumulator dtype: at N = 12800 rows ``g / den`` is about
+# 1e-6, in float16's subnormal range (below 6.1e-5), where float16 keeps 1-2 significant bits.
 _c.overload_all(rowstats, lambda io, acc: {"q": _a3(io), "sz": _a3(acc), "out": _a3(io), "g": _a3(io),
-                                           "gext": _a3(io), "eps": acc})
+                                           "gext": _a3(acc), "eps": acc})
 _c.overload_all(gemm_nt_dphi, lambda io, acc: {"x": _a3(io), "y": _a3(acc), "z": _a3(io), "out": _a3(io), "scale": acc})
+for _io, _acc in _c.DTYPE_PAIRS:
+    if _io != _acc:  # the float32 Gext of a float16 call: gq = (Gext @ SZ^T) * phi'(q), gSZ = phi(q)^T Gext
+        wp.overload(gemm_nt_dphi, {"x": _a3(_acc), "y": _a3(_acc), "z": _a3(_io), "out": _a3(_io), "scale": _acc})
+        wp.overload(state, {"a": _a3(_io), "b": _a3(_acc), "part": wp.array4d(dtype=_acc), "scale": _acc})
 _c.overload_all(gemm_phi_nn, lambda io, acc: {"a": _a3(io), "y": _a3(acc), "out": _a3(io), "scale": acc})

@@ -5,7 +5,8 @@ reduced deterministically) + ``attend``. Backward gets the forward's output (sav
 ``BACKWARD_USES_OUTPUT``), recomputes only ``SZ`` (``(B, D, E+1)``, too small to be worth a
 second output of the op) and runs ``rowstats``, ``state`` (``gSZ = phi(Q)^T Gext``),
 ``gemm_nt_dphi`` twice (gq, gk) and ``gemm_phi_nn`` (gv). float16 I/O: state, partials and
-``Gext`` scaling accumulate in float32 (``Gext`` itself is stored in the I/O dtype).
+``Gext`` accumulate in float32, and ``Gext`` is stored in float32 too (``g / den`` is about
+1e-6 at N = 12800, subnormal in float16).
 """
 
 from __future__ import annotations
@@ -60,7 +61,9 @@ def backward(grad: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tens
     vext = _ones_col(v)
     sz = _sz(k, vext)
     out = _attend(q, sz, e, eps) if output is None else output
-    gext = torch.empty((b, n, e + 1), device=dev, dtype=q.dtype)
+    # Gext in the accumulator dtype (float32 for float16 I/O): g / den is about 1e-6 at N = 12800,
+    # subnormal in float16 (kernels/warp/linear_attention.py)
+    gext = torch.empty((b, n, e + 1), device=dev, dtype=rt.acc_dtype(q.dtype))
     rt.launch(kk.rowstats, (b, n), [rt.arr(q), rt.arr(sz), rt.arr(out), rt.arr(grad), rt.arr(gext),
                                    rt.acc(q.dtype, eps)], dev)
     one = rt.acc(q.dtype, 1.0)
