@@ -240,3 +240,157 @@ def test_empty_image_still_gives_an_empty_output(backend: str) -> None:
     """W = 0 means nothing is sampled: an empty result, not the empty-level error."""
     out = ops.corr_lookup([torch.randn(1, 2, 0, 0)], torch.zeros(1, 1, 2, 0), 1, mode="stereo", backend=backend)
     assert tuple(out.shape) == (1, 3, 2, 0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Non-finite and overflowing FEATURES / PREDICTIONS (not coordinates), every backend, forward
+# and backward, against the reference.
+#
+# The policy is the reference's, with one rule made explicit: where a float32 sum holds
+# products that overflow with both signs, +Inf + -Inf (NaN) or an Inf that a fused multiply-add
+# rounded an overflowing product into (+-Inf) depends on the summation's contraction, and the
+# reference itself gives either (torch's stereo and flow volumes take different BLAS paths:
+# NaN for one, Inf for the other on this CPU). So a value is compared as: finite where the
+# reference is finite (and close to it), non-finite where the reference is non-finite, the same
+# sign where both are infinite, and NaN wherever the reference is NaN because an input was NaN.
+# Features at 1e30 overflow to Inf in float32: that overflow is the policy, never a finite value.
+# ---------------------------------------------------------------------------------------------
+
+
+def assert_policy(got: torch.Tensor, ref: torch.Tensor, what: str, *, nan_exact: bool = False,
+                  **tol: float) -> None:
+    assert got.shape == ref.shape and got.dtype == ref.dtype, what
+    fin_r, fin_g = torch.isfinite(ref), torch.isfinite(got)
+    assert torch.equal(fin_g, fin_r), (f"{what}: non-finite at {int((~fin_g).sum())} entries, the reference at "
+                                       f"{int((~fin_r).sum())}; differing at {(fin_g != fin_r).nonzero()[:5].tolist()}")
+    both_inf = got.isinf() & ref.isinf()
+    assert torch.equal(got[both_inf], ref[both_inf]), f"{what}: an infinity has the wrong sign"
+    if nan_exact:
+        assert torch.equal(got.isnan(), ref.isnan()), f"{what}: NaN where the reference is not (or not NaN where it is)"
+    torch.testing.assert_close(got[fin_r], ref[fin_r], **tol, msg=lambda m: f"{what}: {m}")
+
+
+def _grads(fn, inputs: dict, diff: tuple[str, ...], grad_out: torch.Tensor | None = None):
+    leaves = {k: (v.detach().clone().requires_grad_(k in diff) if isinstance(v, torch.Tensor) else v)
+              for k, v in inputs.items()}
+    out = fn(**leaves)
+    if grad_out is None:
+        grad_out = torch.randn(out.shape, generator=torch.Generator().manual_seed(3), dtype=torch.float64).to(out.dtype)
+    return out, dict(zip(diff, torch.autograd.grad(out, [leaves[k] for k in diff], grad_out))), grad_out
+
+
+def _feature_pair(dtype: torch.dtype, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn((B, C, H, W), generator=g, dtype=torch.float64).to(dtype),
+            torch.randn((B, C, H, W), generator=g, dtype=torch.float64).to(dtype))
+
+
+def _huge_features(dtype: torch.dtype) -> list[tuple[str, torch.Tensor, torch.Tensor]]:
+    """Features at 1e30: products 1e60 overflow float32 (finite in float64)."""
+    f1, f2 = _feature_pair(dtype)
+    one1, one2 = f1.clone(), f2.clone()
+    one1[0, :, 1, 2] = 1e30
+    one2[0, :, 1, 3], one2[1, 0, 2, 1] = 1e30, -1e30
+    return [("1e30 everywhere, mixed signs", torch.full_like(f1, 1e30), f2 * 1e30), ("1e30 at a few pixels", one1, one2)]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: str(d)[6:])
+@pytest.mark.parametrize("mode", MODES)
+def test_corr_volume_with_features_at_1e30(mode: str, dtype: torch.dtype, backend: str) -> None:
+    """Before: the Warp and OpenCL volumes gave +-Inf where the stereo reference gives NaN
+    (+Inf + -Inf of two overflowing products; their GEMMs fuse the multiply-add)."""
+    for what, f1, f2 in _huge_features(dtype):
+        x = {"f1": f1, "f2": f2}
+        ref, ref_g, go = _grads(lambda **a: ops.REFERENCES["corr_volume"](a["f1"], a["f2"], mode=mode), x, ("f1", "f2"))
+        out, got_g, _ = _grads(lambda **a: ops.corr_volume(a["f1"], a["f2"], mode=mode, backend=backend), x,
+                               ("f1", "f2"), go)
+        if dtype == torch.float32:
+            assert not torch.isfinite(ref).all()  # the overflow is the policy
+        assert_policy(out, ref, f"{backend} {what} forward", **tolerance(dtype))
+        for name in ref_g:
+            assert_policy(got_g[name], ref_g[name], f"{backend} {what} gradient of {name}", **tolerance(dtype))
+
+
+def _lookup_inputs(mode: str, dtype: torch.dtype) -> dict:
+    g = torch.Generator().manual_seed(4)
+    nc = 1 if mode == "stereo" else 2
+    coords = (torch.rand((B, nc, H, W), generator=g, dtype=torch.float64) * (W - 1)).to(dtype)
+    if mode == "flow":
+        coords[:, 1] = (torch.rand((B, H, W), generator=g, dtype=torch.float64) * (H - 1)).to(dtype)
+    coords[0, 0, 0, :] = W - 1.5  # windows that run off the right edge: outside taps clamp-read column W-1
+    f1, f2 = _feature_pair(dtype, seed=5)
+    return {"f1": f1, "f2": f2, "coords": coords}
+
+
+def _bad_features(mode: str, dtype: torch.dtype) -> list[tuple[str, dict]]:
+    cases = []
+    for what, name, where, val in (("NaN in f1", "f1", (0, 1, 1, 2), math.nan),
+                                   ("NaN in f2", "f2", (1, 2, 2, 4), math.nan),
+                                   ("Inf in f2's last column (outside taps read it clamped)", "f2", (0, 0, 0, W - 1),
+                                    math.inf),
+                                   ("-Inf in f2's last column", "f2", (0, 3, 0, W - 1), -math.inf)):
+        x = _lookup_inputs(mode, dtype)
+        x[name][where] = val
+        cases.append((what, x))
+    return cases
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: str(d)[6:])
+@pytest.mark.parametrize("mode", MODES)
+def test_fused_lookup_with_nonfinite_features(mode: str, dtype: torch.dtype, backend: str) -> None:
+    """Forward: exactly the reference, NaN where NaN (before: the Warp kernels multiplied
+    outside taps by a 0 mask, so a NaN or Inf feature read by a clamped outside tap gave NaN
+    where the reference's zero padding gives 0).
+
+    Backward: the reference differentiates through the dense volume, so ``0 * Inf`` at every
+    volume entry the window never samples makes whole gradient rows NaN; a fused backend
+    touches only the sampled positions (the volume's zero gradients are not multiplied out).
+    So: a backend's gradient is non-finite only where the reference's is, and equal wherever
+    the reference's is finite."""
+    ref_fn = ops.REFERENCES["corr_lookup_fused"]
+    for what, x in _bad_features(mode, dtype):
+        def call(fn, **kw):
+            return lambda **a: fn(a["f1"], a["f2"], a["coords"], 2, 1, mode=mode, **kw)
+        ref, ref_g, go = _grads(call(ref_fn), x, ("f1", "f2"))
+        out, got_g, _ = _grads(call(ops.corr_lookup_fused, backend=backend), x, ("f1", "f2"), go)
+        assert out.isnan().any() or "Inf" in what
+        torch.testing.assert_close(out, ref, equal_nan=True, **tolerance(dtype),
+                                   msg=lambda m, w=what: f"{backend} {w} forward: {m}")
+        for name in ref_g:
+            bad = ~torch.isfinite(got_g[name])
+            assert not (bad & torch.isfinite(ref_g[name])).any(), (
+                f"{backend} {what}: gradient of {name} non-finite where the reference's is finite")
+            fin = torch.isfinite(ref_g[name])
+            torch.testing.assert_close(got_g[name][fin], ref_g[name][fin], **tolerance(dtype),
+                                       msg=lambda m, w=what, n=name: f"{backend} {w} gradient of {n}: {m}")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("dtype", DTYPES, ids=lambda d: str(d)[6:])
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf, 1e30], ids=["nan", "inf", "-inf", "1e30"])
+@pytest.mark.parametrize("nk,d", [(3, 1), (5, 2)])
+def test_pairwise_linear_with_nonfinite_predictions(nk: int, d: int, value: float, dtype: torch.dtype,
+                                                    backend: str) -> None:
+    """One bad prediction touches only its own pairs, as in the reference. Before: the Warp
+    tiled kernels formed the differences as ``E @ X``, whose 0 entries times a NaN / Inf
+    prediction made every pair of that pixel (and, for D = 2, the other channel) NaN: the
+    weight gradient's columns of untouched pairs and the Inf forward disagreed."""
+    g = torch.Generator().manual_seed(6)
+    p = nk * (nk - 1) // 2 * d
+    preds = torch.randn((nk, B, d, H, W), generator=g, dtype=torch.float64).to(dtype)
+    preds[1, 0, d - 1, 1, 2] = value
+    x = {"preds": preds, "weight": torch.randn((4, p), generator=g, dtype=torch.float64).to(dtype),
+         "bias": torch.randn((4,), generator=g, dtype=torch.float64).to(dtype)}
+    diff = ("preds", "weight", "bias")
+    ref, ref_g, go = _grads(lambda **a: ops.REFERENCES["pairwise_sqdiff_linear"](a["preds"], a["weight"], a["bias"]),
+                            x, diff)
+    out, got_g, _ = _grads(lambda **a: ops.pairwise_sqdiff_linear(a["preds"], a["weight"], a["bias"],
+                                                                  backend=backend), x, diff, go)
+    nan_in = math.isnan(value)
+    assert not torch.isfinite(ref).all() or dtype == torch.float64
+    assert_policy(out, ref, f"{backend} forward", nan_exact=nan_in, **tolerance(dtype))
+    for name in diff:
+        assert_policy(got_g[name], ref_g[name], f"{backend} gradient of {name}", **tolerance(dtype))
+    assert torch.isfinite(got_g["weight"]).any()  # the untouched pairs' columns stay finite

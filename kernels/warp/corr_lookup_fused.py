@@ -117,7 +117,11 @@ def _taps5(f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), b: int, h: int,
             a3 += f * t3
             a4 += f * t4
     scale = s / type(s)(span)
-    return wp.vector(a0 * m0 * scale, a1 * m1 * scale, a2 * m2 * scale, a3 * m3 * scale), a4 * m4 * scale
+    # select, not multiply by the mask: an outside tap's clamped read may hold Inf or NaN, and
+    # Inf * 0 is NaN where the reference's zero padding reads 0
+    return (wp.vector(wp.where(m0 > zero, a0 * scale, zero), wp.where(m1 > zero, a1 * scale, zero),
+                      wp.where(m2 > zero, a2 * scale, zero), wp.where(m3 > zero, a3 * scale, zero)),
+            wp.where(m4 > zero, a4 * scale, zero))
 
 
 @wp.func

@@ -147,7 +147,8 @@ def arr(t: torch.Tensor) -> TensorArg:
     problem = int32_offset_problem(t)
     if problem is not None:
         raise ValueError(f"{problem}; use backend='torch' at this size")
-    return TensorArg(t.detach(), wp_dtype(t.dtype))
+    # int32: index tables the launchers build themselves (never an op's input)
+    return TensorArg(t.detach(), wp.int32 if t.dtype == torch.int32 else wp_dtype(t.dtype))
 
 
 # (CUDA ordinal, raw stream handle) -> Warp stream. The ordinal is part of the key: every

@@ -3,6 +3,14 @@
 See ``../shared/spec/ops.md`` section 1. Backends: ``torch`` (einsum / cuBLAS),
 ``warp`` and ``opencl`` (tiled kernels, hand-written backward).
 
+Non-finite and overflowing features (``tests/test_nonfinite.py``): every backend is finite
+exactly where the reference is, non-finite exactly where it is (features at 1e30 overflow to
+Inf in float32: that overflow is the policy), with the same sign where both are infinite.
+Where one sum holds products that overflow with both signs, NaN (+Inf + -Inf) or +-Inf (a
+fused multiply-add rounds an overflowing product into an infinite accumulator) depends on the
+GEMM's contraction: the reference itself gives NaN for stereo and Inf for flow on the CPU
+(two BLAS paths), and cuBLAS fuses. That one choice is left to the implementation.
+
 Decision (every op folder): this package has a ``torch`` submodule (its torch backend); once
 imported it is the package's attribute ``torch``, so this file never names the library
 ``torch`` (it imports what it needs from it).

@@ -71,6 +71,27 @@ def pair_matrix(nk: int, d: int, dtype: torch.dtype, device: torch.device) -> to
     return e
 
 
+_PAIR_ROWS: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
+
+
+def pair_rows(nk: int, d: int, chunk: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(pi, pj)`` int32 ``(ceil(P*D/chunk)*chunk,)``: the ``X`` rows ``i*D + c`` and ``j*D + c``
+    whose difference is pair row ``p*D + c`` (the nonzero columns of :func:`pair_matrix`'s row),
+    -1 past ``P*D`` (the tiled kernels' gather reads 0 there). Cached like :func:`pair_matrix`
+    (the first call of a shape copies host to device)."""
+    key = (nk, d, chunk, device)
+    rows = _PAIR_ROWS.get(key)
+    if rows is None:
+        i, j = torch.triu_indices(nk, nk, offset=1)
+        c = torch.arange(d)
+        pi = (i[:, None] * d + c).reshape(-1)
+        pj = (j[:, None] * d + c).reshape(-1)
+        pad = -(-pi.numel() // chunk) * chunk - pi.numel()
+        rows = _PAIR_ROWS[key] = tuple(torch.cat([r, r.new_full((pad,), -1)]).to(torch.int32).to(device)
+                                       for r in (pi, pj))
+    return rows
+
+
 def _rows(preds: torch.Tensor) -> torch.Tensor:
     """The tiled kernels' ``X``: ``(K, B, D, H, W)`` -> ``(B, K*D, H*W)``, row ``k*D + d`` (a copy)."""
     nk, b, d, h, w = preds.shape
@@ -97,11 +118,11 @@ def _forward_tile(preds: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor 
     nk, b, d, h, w = preds.shape
     o = weight.shape[0]
     x = _rows(preds)
-    e = pair_matrix(nk, d, rt.acc_dtype(preds.dtype), preds.device)
+    pi, pj = pair_rows(nk, d, kt.PC, preds.device)
     bias2 = (bias if bias is not None else weight.new_zeros(o)).reshape(o, 1)
     out = torch.empty((b, o, h, w), device=preds.device, dtype=preds.dtype)
     rt.launch_tiled(kt.lin_fwd, (b, rt.cdiv(o, kt.OT), rt.cdiv(h * w, kt.M)),
-                    [rt.arr(x), rt.arr(e), rt.arr(weight), rt.arr(bias2), rt.arr(out.view(b, o, h * w)),
+                    [rt.arr(x), rt.arr(pi), rt.arr(pj), rt.arr(weight), rt.arr(bias2), rt.arr(out.view(b, o, h * w)),
                      rt.acc(preds.dtype, 1.0)], preds.device)
     return out
 
@@ -128,21 +149,22 @@ def _backward_tile(grad: torch.Tensor, preds: torch.Tensor, weight: torch.Tensor
     acc = rt.acc_dtype(preds.dtype)
     one = rt.acc(preds.dtype, 1.0)
     x = _rows(preds)
-    e = pair_matrix(nk, d, acc, preds.device)
+    pi, pj = pair_rows(nk, d, kt.PC, preds.device)
     g3 = grad.reshape(b, o, n)
     gp = gw = None
     if needs_grad[0]:
         gx = torch.empty((b, nk * d, n), device=preds.device, dtype=preds.dtype)
+        e_t = pair_matrix(nk, d, acc, preds.device).t()
         rt.launch_tiled(kt.grad_x, (b, rt.cdiv(n, kt.M)),
-                        [rt.arr(x), rt.arr(e), rt.arr(e.t()), rt.arr(weight.t().contiguous()), rt.arr(g3), rt.arr(gx), one],
-                        preds.device)
+                        [rt.arr(x), rt.arr(pi), rt.arr(pj), rt.arr(e_t), rt.arr(e_t.abs()),
+                         rt.arr(weight.t().contiguous()), rt.arr(g3), rt.arr(gx), one], preds.device)
         gp = gx.view(b, nk, d, h, w).permute(1, 0, 2, 3, 4).contiguous()
     if needs_grad[1]:
         grid = (rt.cdiv(o, kt.OT), rt.cdiv(pd, kt.PC))
         splits, steps = rt.split_reduction(rt.cdiv(n, kt.M), b * grid[0] * grid[1], preds.device)
         part = torch.empty((b * splits, o, pd), device=preds.device, dtype=acc)
-        rt.launch_tiled(kt.grad_w, (*grid, b * splits), [rt.arr(x), rt.arr(e), rt.arr(g3), rt.arr(part), steps, one],
-                        preds.device)
+        rt.launch_tiled(kt.grad_w, (*grid, b * splits),
+                        [rt.arr(x), rt.arr(pi), rt.arr(pj), rt.arr(g3), rt.arr(part), steps, one], preds.device)
         gw = part.sum(0).to(preds.dtype)
     return gp, gw
 
