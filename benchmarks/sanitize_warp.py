@@ -10,6 +10,14 @@ backward) run on coordinates holding NaN, +-Inf, +-3e9, 1e30 and float32's +-max
 11: these once reached ``int(floor(x))`` unclamped and indexed out of bounds). Their
 outputs are checked against the policy: NaN exactly at the non-finite pixels, 0 at the
 huge ones, finite gradients (``tests/test_nonfinite.py`` is the CPU version).
+
+Last, non-finite DATA (``bad_features``): the fused lookup with NaN / +-Inf features (an Inf
+in the last column, read clamped by outside taps), the tiled pairwise layer with NaN / +-Inf
+predictions (its gathered differences), the volume with features at 1e30, and the float16
+linear-attention backward at N = 12800 (its float32 ``Gext``). Each is compared with the
+reference on the same device: finite where it is finite (and close), non-finite where it is
+(the rule of ``tests/test_nonfinite.py``; the lookup's gradients: non-finite only where the
+reference's are).
 """
 
 from __future__ import annotations
@@ -65,6 +73,75 @@ def bad_coordinates(device: torch.device, dtype: torch.dtype) -> int:
     return failures
 
 
+def _agrees(got: torch.Tensor, ref: torch.Tensor, *, loose_nonfinite: bool = False) -> bool:
+    """Finite where ``ref`` is (close to it there) and non-finite where it is; with
+    ``loose_nonfinite`` only "never non-finite where ``ref`` is finite"."""
+    fin = torch.isfinite(ref)
+    if loose_nonfinite:
+        mask_ok = not bool((~torch.isfinite(got) & fin).any())
+    else:
+        mask_ok = torch.equal(torch.isfinite(got), fin)
+    return mask_ok and torch.allclose(got[fin].float(), ref[fin].float(), rtol=2e-2, atol=2e-2)
+
+
+def bad_features(device: torch.device) -> int:
+    """The non-finite data cases on CUDA (float32; float16 for linear attention); returns the
+    number of failures."""
+    gen = torch.Generator().manual_seed(2)
+    b, c, h, w = 2, 8, 4, 16
+    failures = 0
+
+    def report(name: str, ok: bool) -> None:
+        nonlocal failures
+        print(f"{name:60s} {'ok' if ok else 'POLICY VIOLATED'}")
+        failures += not ok
+
+    def both(fn_ref, fn_warp, inputs: list[torch.Tensor]) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        res = []
+        up = None
+        for fn in (fn_ref, fn_warp):
+            leaves = [t.detach().clone().requires_grad_() for t in inputs]
+            out = fn(*leaves)
+            up = torch.randn_like(out) if up is None else up
+            res.append([out, *torch.autograd.grad(out, leaves, up)])
+        torch.cuda.synchronize()
+        return res[0], res[1]
+
+    for mode in ("stereo", "flow"):
+        nc = 1 if mode == "stereo" else 2
+        coords = torch.rand((b, nc, h, w), generator=gen) * (w - 1)
+        coords[0, 0, 0] = w - 1.5  # windows off the right edge
+        coords = coords.to(device)
+        for what, idx, val in (("nan-f1", (0, 0, 1, 1, 2), float("nan")), ("inf-f2-edge", (1, 0, 0, 0, w - 1),
+                                                                          float("inf"))):
+            f = [torch.randn((b, c, h, w), generator=gen).to(device) for _ in range(2)]
+            f[idx[0]][idx[1:]] = val
+            ref, got = both(lambda a, z: ops.REFERENCES["corr_lookup_fused"](a, z, coords, 2, 2, mode=mode),
+                            lambda a, z: ops.corr_lookup_fused(a, z, coords, 2, 2, mode=mode, backend="warp"), f)
+            ok = _agrees(got[0], ref[0]) and all(_agrees(g, r, loose_nonfinite=True) for g, r in zip(got[1:], ref[1:]))
+            report(f"corr_lookup_fused {mode} {what}", ok)
+        big = [torch.full((b, c, h, w), 1e30), torch.randn((b, c, h, w), generator=gen) * 1e30]
+        ref, got = both(lambda a, z: ops.REFERENCES["corr_volume"](a, z, mode=mode),
+                        lambda a, z: ops.corr_volume(a, z, mode=mode, backend="warp"), [t.to(device) for t in big])
+        report(f"corr_volume {mode} features-at-1e30", all(_agrees(g, r) for g, r in zip(got, ref)))
+    for nk, d in ((3, 1), (5, 2), (22, 1)):
+        p = nk * (nk - 1) // 2 * d
+        for val in (float("nan"), float("inf"), float("-inf")):
+            preds = torch.randn((nk, b, d, h, w), generator=gen)
+            preds[1, 0, d - 1, 1, 2] = val
+            args = [preds.to(device), torch.randn((64, p), generator=gen).to(device),
+                    torch.randn((64,), generator=gen).to(device)]
+            ref, got = both(ops.REFERENCES["pairwise_sqdiff_linear"],
+                            lambda *a: ops.pairwise_sqdiff_linear(*a, backend="warp"), args)
+            report(f"pairwise_sqdiff_linear K{nk} D{d} pred={val}", all(_agrees(g, r) for g, r in zip(got, ref)))
+    q, k, v = (torch.randn((1, 12800, 32), generator=gen).mul(0.5).to(device).half() for _ in range(3))
+    ref, got = both(lambda *a: ops.REFERENCES["linear_attention"](*(t.double() for t in a)).half(),
+                    lambda *a: ops.linear_attention(*a, backend="warp"), [q, k, v])
+    rel = [((g.double() - r.double()).norm() / r.double().norm()).item() for g, r in zip(got[1:], ref[1:])]
+    report(f"linear_attention float16 backward N=12800 rel.err {max(rel):.1e}", max(rel) < 5e-3)
+    return failures
+
+
 def main() -> int:
     device = torch.device("cuda")
     gen = torch.Generator().manual_seed(0)
@@ -82,7 +159,7 @@ def main() -> int:
     for dtype in (torch.float32, torch.float16):
         if bad_coordinates(device, dtype):
             return 1
-    return 0
+    return 1 if bad_features(device) else 0
 
 
 if __name__ == "__main__":
