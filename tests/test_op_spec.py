@@ -104,11 +104,10 @@ def test_reference_modules_hold_ground_truth_only():
         assert getattr(module, name) is ops.REFERENCES[name]
         assert not set(vars(module)) & {"launcher_levels", "pool_targets", "fused_lookup_torch", "check_pool_size",
                                         "AUTO_MATERIALISE_BUDGET_BYTES"}, name
-    # the launchers' old import path still answers (they import launcher_levels from there)
-    from twins_rt.ops.corr_lookup_fused import launcher_levels
-    from twins_rt.ops.corr_lookup_fused.reference import launcher_levels as old_path
-
-    assert old_path is launcher_levels
+    # the launchers take their input rule from the op's package, not from the reference
+    for backend in ("warp", "opencl"):
+        src = (Path(ops.__file__).parent / "corr_lookup_fused" / f"{backend}.py").read_text()
+        assert "from twins_rt.ops.corr_lookup_fused import launcher_levels" in src, backend
 
 
 def test_a_toy_op_folder_shows_in_every_view_and_leaves_none(tmp_path, monkeypatch):
