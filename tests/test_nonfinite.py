@@ -1,5 +1,5 @@
-"""Non-finite and huge coordinates in every lookup kernel (issue 11, item 1), and the
-empty-size inputs of item 8.
+"""Non-finite and huge coordinates in every lookup kernel, and the
+empty-size inputs (decision D-01).
 
 The policy (``twins_rt.ops.corr_lookup`` docstring; the torch reference defines it):
 

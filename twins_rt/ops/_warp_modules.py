@@ -40,7 +40,7 @@ TILE_BLOCK_DIM_CHOICES = (128, 256)
 # spread over twice the threads) at the same 8 resident warps per SM, and corr_volume /
 # corr_lookup_fused_tile keep more warps resident (benchmarks/kernel_resources.py on the
 # sm_90 bundles, benchmarks/results/kernel-resources-sm90/). Which is faster is for a GPU to
-# tell: the session job times both (a second bundle, built at 256, holds the 256 variants).
+# tell: the device plan (``benchmarks/plans/session.toml``) times both (a second bundle, built at 256, holds the 256 variants).
 
 # Kernel modules with tile kernels: their module option ``block_dim`` is the tile block size,
 # so their plain launches (e.g. ``rowstats``) share the tile kernels' variant (one build, not two).

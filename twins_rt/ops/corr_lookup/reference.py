@@ -30,7 +30,7 @@ def floor_index(f: torch.Tensor, lo: int, hi: int) -> torch.Tensor:
 def check_levels(levels: list[torch.Tensor] | tuple[torch.Tensor, ...], mode: str) -> None:
     """Every backend's check: no level may have an empty target dimension.
 
-    Decision (issue 11): a level with ``W_l = 0`` (flow: or ``H_l = 0``) has no element to
+    Decision D-01: a level with ``W_l = 0`` (flow: or ``H_l = 0``) has no element to
     interpolate, so every sample would be padding; rather than return zeros, every backend
     raises this ``ValueError`` (``corr_pyramid`` already refuses to build such a level).
     An empty image (``B*H*W = 0``: nothing is sampled) stays accepted and gives an empty output.

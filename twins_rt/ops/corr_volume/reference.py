@@ -10,7 +10,7 @@ import torch
 def check_channels(f1: torch.Tensor) -> None:
     """Every backend's check (correlation volume and fused lookup): ``C >= 1``.
 
-    Decision (issue 11): with ``C = 0`` the ``1/sqrt(C)`` scale is undefined (``0/0``); the
+    Decision D-01: with ``C = 0`` the ``1/sqrt(C)`` scale is undefined (``0/0``); the
     backends used to raise ``ZeroDivisionError``, a pooling ``RuntimeError`` or return
     zeros. All of them now raise this ``ValueError``.
     """

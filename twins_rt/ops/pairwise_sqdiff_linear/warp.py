@@ -29,7 +29,7 @@ prediction and pixel; ``lin_bwd_weight``: per-chunk partial sums): 15.3 ms of ba
 K22 O64 640x320 on the H100 against the reference's 2.1 ms
 (``benchmarks/results/h100-2026-12-16-session2``). v2 puts the O*P*D work of both gradients on
 the GEMM library; the accumulation order is fixed (deterministic): 6.10 ms forward + backward
-at K22 O64 640x320 on an H100 against the reference's 2.81 ms (session 4, with ``lin_fwd``).
+at K22 O64 640x320 on an H100 against the reference's 2.81 ms (``benchmarks/results/h100-2026-12-16-session4``, with ``lin_fwd``).
 """
 
 from __future__ import annotations
