@@ -24,6 +24,7 @@ ENV_CASES = [
     ("recorded_launches", "TWINS_RT_WARP_RECORDED_LAUNCH", "0", False, "off"),
     ("pairwise_forward", "TWINS_RT_PAIRWISE_FORWARD", "simt", "simt", "fast"),
     ("opencl_device", "TWINS_RT_OPENCL_DEVICE", "2", 2, "-1"),
+    ("eager_custom_op", "TWINS_RT_EAGER_CUSTOM_OP", "1", True, "yes"),
 ]
 
 
@@ -302,3 +303,25 @@ def test_tune_searches_the_kernel_knobs():
     for knob in ("kernels.tile_block_dim", "kernels.warp_mathdx"):
         assert by_knob[knob].value == "not tried" and "fixed once Warp loads" in by_knob[knob].error
     assert kc.current() == before
+
+
+def test_the_backend_preference_and_the_eager_custom_op_switch_are_read_here(fresh):
+    """Every ``TWINS_RT_*`` switch the ops read goes through the config: the auto selection's
+    preference (its names are the registry's to check) and the eager custom-op path."""
+    from twins_rt.ops import _registry, _wiring
+
+    assert kc.get("backend_preference") is None
+    fresh.setenv("TWINS_RT_BACKEND", " opencl ")
+    assert kc.get("backend_preference") == "opencl"  # read at every dispatch
+    fresh.setenv("TWINS_RT_BACKEND", "nope")
+    with pytest.raises(ValueError, match="TWINS_RT_BACKEND must be one of"):
+        _registry.select_backend("corr_volume", None, torch.device("cpu"), torch.float32)
+    fresh.delenv("TWINS_RT_BACKEND")
+    with kc.kernel_config(backend_preference="torch"):
+        assert _registry.select_backend("corr_volume", None, torch.device("cpu"), torch.float32).name == "torch"
+    assert _wiring._eager_via_custom_op() is False
+    with kc.kernel_config(eager_custom_op=True):
+        assert _wiring._eager_via_custom_op() is True
+    for path in ("ops/_registry.py", "ops/_wiring.py"):
+        src = (ROOT / "twins_rt" / path).read_text()
+        assert 'os.environ.get(ENV_VAR' not in src and "env_choice(" not in src, path

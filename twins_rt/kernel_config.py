@@ -25,6 +25,9 @@ When a value is read (decision; each switch's ``policy`` in :data:`SWITCHES`):
   ``opencl_device`` (``TWINS_RT_OPENCL_PLATFORM`` / ``_DEVICE``) are read from the
   environment at every lookup, as before (each is looked up once per module load or
   device selection, not per launch).
+- ``eager_custom_op`` (``TWINS_RT_EAGER_CUSTOM_OP``) is read once per process (``process``);
+  ``backend_preference`` (``TWINS_RT_BACKEND``, auto selection's first choice) at every
+  dispatch (``call``), as before.
 - ``cpu_tile_block_dim`` (lanes of a tiled launch on the CPU) and
   ``opencl_stage_cpu_tensors`` (CPU tensors through the host-staging path CUDA tensors
   take) have no variable: tests set them with :func:`kernel_config` to run GPU code paths
@@ -78,6 +81,11 @@ class KernelConfig:
     cpu_tile_block_dim: int = 1
     #: CPU tensors take the OpenCL host-staging path of CUDA tensors (tests)
     opencl_stage_cpu_tensors: bool = False
+    #: eager op calls go through ``torch.ops.twins_rt`` too, not only compiled ones (A/B, tests)
+    eager_custom_op: bool = False
+    #: the backend auto selection tries first where it can run the input (``None``: none);
+    #: the names are checked by the op registry, which this module does not import
+    backend_preference: str | None = None
 
 
 def _choices(*pairs: tuple[str, Any]) -> Callable[[str, str], Any]:
@@ -170,6 +178,9 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
            "None or a non-negative integer"),
     Switch("cpu_tile_block_dim", None, PROCESS, None, lambda v: type(v) is int and v >= 1, "an integer >= 1"),
     Switch("opencl_stage_cpu_tensors", None, PROCESS, None, _one_of(False, True), "true or false"),
+    Switch("eager_custom_op", "TWINS_RT_EAGER_CUSTOM_OP", PROCESS, _BOOL_01, _one_of(False, True), "true or false"),
+    Switch("backend_preference", "TWINS_RT_BACKEND", CALL, lambda env, raw: raw.strip() or None,
+           lambda v: v is None or (isinstance(v, str) and v.strip() != ""), "None or a backend name"),
 )}
 
 #: the switches a deployment profile's ``[kernels]`` table may set

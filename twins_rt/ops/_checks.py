@@ -7,7 +7,6 @@ values). Nothing is broadcast silently.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 
 import torch
@@ -56,15 +55,6 @@ def dim(name: str, t: torch.Tensor, axis: int, expected: int, what: str) -> None
     if t.shape[axis] != expected:
         raise ValueError(f"{name} must have size {expected} ({what}) in dimension {axis}, "
                          f"got shape {tuple(t.shape)}")
-
-
-def env_choice(name: str, choices: tuple[str, ...], default: str) -> str:
-    """Environment switch ``name``: one of ``choices``, ``default`` when unset; anything else
-    raises ``ValueError`` naming the variable, what it takes and what it holds."""
-    value = os.environ.get(name, default)
-    if value not in choices:
-        raise ValueError(f"{name} must be {' or '.join(repr(c) for c in choices)}, got {value!r}")
-    return value
 
 
 # Size-driving arguments. Of the seven public ops only two scalar arguments decide an output's

@@ -38,6 +38,8 @@ from typing import Callable
 
 import torch
 
+from twins_rt import kernel_config
+
 from twins_rt.ops import _spec
 
 log = logging.getLogger("twins_rt.ops")
@@ -182,6 +184,8 @@ def _on_spec(event: str, spec: _spec.OpSpec) -> None:
 _PROBES: dict[tuple, str | None] = {}
 # Environment variables a probe's answer depends on: part of the cache key, so changing
 # one (tests do, users may) re-probes instead of reusing a stale answer.
+# a probe's cache key: the raw text of the variables it depends on (decision: not the parsed
+# kernel_config values, so that a bad value is the probe's to report as the reason it fails)
 _PROBE_ENV = ("TWINS_RT_OPENCL_PLATFORM", "TWINS_RT_OPENCL_DEVICE")
 
 
@@ -333,7 +337,7 @@ def _select(op: str, backend: str | None, device: torch.device, dtype: torch.dty
                 "to choose automatically)"
             )
         return chosen
-    env = os.environ.get(ENV_VAR, "").strip()
+    env = kernel_config.get("backend_preference") or ""
     order: tuple[str, ...] = _spec.get(op).auto_priority.get(device.type, (FALLBACK,))
     if env:
         if env not in BACKENDS:

@@ -63,8 +63,8 @@ from types import ModuleType
 import torch
 from torch._library import custom_ops as _custom_ops
 
+from twins_rt import kernel_config
 from twins_rt.ops import _spec
-from twins_rt.ops._checks import env_choice
 from twins_rt.ops._registry import BACKENDS, backend_module, direct_module, select_backend
 
 _NAMESPACE = "twins_rt"
@@ -241,11 +241,10 @@ def apply_kernel(backend: str, op: str, inputs: tuple[torch.Tensor | None, ...],
     return _EagerKernel.apply(op, backend, params, tuple(absent), *present)
 
 
-@cache
 def _eager_via_custom_op() -> bool:
-    """``TWINS_RT_EAGER_CUSTOM_OP=1``: eager calls go through ``torch.ops.twins_rt`` too (A/B,
-    tests); read once per process (``cache_clear()`` re-reads)."""
-    return env_choice("TWINS_RT_EAGER_CUSTOM_OP", ("0", "1"), "0") == "1"
+    """``TWINS_RT_EAGER_CUSTOM_OP=1`` (or the kernel config's ``eager_custom_op``): eager calls go
+    through ``torch.ops.twins_rt`` too (A/B, tests); the variable is read once per process."""
+    return bool(kernel_config.get("eager_custom_op"))
 
 
 class _EagerKernel(torch.autograd.Function):
