@@ -115,7 +115,10 @@ def test_reference_is_fp32_eager():
     assert (ref.precision, ref.cuda_graph, ref.channels_last, ref.backends) == ("fp32", False, False, {})
 
 
-def test_tune_keeps_only_settings_within_tolerance(tmp_path):
+def test_tune_keeps_only_settings_within_tolerance(tmp_path, monkeypatch):
+    import twins_rt.deploy.tune as tune_mod
+
+    monkeypatch.setattr(tune_mod, "probe_precision", lambda device, precision: 1.0)  # bf16 is tried here
     prof = _profile()
     snapshots = []
     result = tune(prof, device="cpu", tolerance=Tolerance(), passes=1, warmup=0, runs=1, progress=False,
@@ -194,10 +197,12 @@ def test_tune_command_keeps_the_profile_chosen_so_far(tmp_path, monkeypatch):
         return real(*a, on_trial=stop_after_two, **kw)
 
     monkeypatch.setattr(tune_mod, "tune", cut_short)
+    monkeypatch.setattr(tune_mod, "probe_precision", lambda device, precision: 1.0)  # bf16 is the second trial
     toml = tmp_path / "cli.toml"
     toml.write_text(_profile(name="cli", backbone="atto").to_toml())
-    with pytest.raises(KeyboardInterrupt):
-        main(["tune", str(toml), "--knobs", "precision", "--runs", "1", "--passes", "1", "--out", str(tmp_path / "o")])
+    # the CLI answers Ctrl-C with one line and exit code 130
+    assert main(["tune", str(toml), "--knobs", "precision", "--runs", "1", "--passes", "1",
+                 "--out", str(tmp_path / "o")]) == 130
     kept = json.loads((tmp_path / "o" / "tune-cli-trials.json").read_text())
     assert len(kept) == 2 and kept[0]["chosen"]
     best = load_profile(tmp_path / "o" / "cli-tuned.toml")

@@ -13,7 +13,8 @@ HELP = ("search precision, CUDA graph, fused lookup, per-op backends, channels-l
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("profile", type=Path, help="deployment profile (TOML)")
+    p.add_argument("profile", help="deployment profile: a TOML path, or the name of a shipped profile "
+                                   "(e.g. cpu-tiny; `twins-rt profile --list` shows them)")
     p.add_argument("--out", type=Path, default=Path("outputs/tune"), help="folder for the tuned profile and report")
     p.add_argument("--weights", type=Path, default=None,
                    help="model weights to tune with (recommended): a `twins-rt train` checkpoint or `twins-rt export` "
@@ -29,8 +30,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--try-compile", action="store_true", help="also try torch.compile (slow to build)")
     p.add_argument("--knobs", default=None,
                    help="comma-separated knobs to search (default: all): precision, cuda_graph, fused_lookup, "
-                        "channels_last, cudnn_benchmark, compile, compile_regions, compile_freezing, backends or backends.<op>")
-    p.add_argument("--runs", type=int, default=20, help="timed runs per candidate setting")
+                        "channels_last, cudnn_benchmark, compile, compile_regions, compile_freezing, backends or "
+                        "backends.<op>, kernels or kernels.<switch> (recorded_launches, pairwise_forward; "
+                        "tile_block_dim and warp_mathdx are reported as not tried: they are fixed per process)")
+    p.add_argument("--runs", type=int, default=5,
+                   help="timed runs per round of a candidate; rounds repeat (up to --max-rounds) until the "
+                        "p90-p10 spread is within 10%% of the median")
+    p.add_argument("--max-rounds", type=int, default=3, help="most rounds of --runs timed runs per candidate")
+    p.add_argument("--trial-limit", type=float, default=120.0, metavar="SECONDS",
+                   help="time limit per trial (first forward and timed runs); a trial past it is reported "
+                        "'over the limit' (default: 120)")
+    p.add_argument("--budget", type=float, default=None, metavar="SECONDS",
+                   help="time budget for the whole search: trials not started within it are reported as not "
+                        "tried (default: none)")
+    p.add_argument("--isolate", action="store_true",
+                   help="run each trial in its own process, killed at --trial-limit (stops a forward that never "
+                        "returns; costs a fresh import, model build and kernel set-up per trial)")
     p.add_argument("--passes", type=int, default=2, help="search passes over the knobs")
 
 
@@ -76,10 +91,11 @@ def run(args: argparse.Namespace) -> int:
                               + best.to_toml())
 
     result = tune(profile, device=args.device, weights=args.weights, tolerance=tol, try_compile=args.try_compile,
-                  runs=args.runs, passes=args.passes, model_overrides=overrides,
+                  runs=args.runs, max_rounds=args.max_rounds, passes=args.passes, model_overrides=overrides,
+                  trial_limit_s=args.trial_limit, budget_s=args.budget, isolate=args.isolate,
                   knobs=tuple(k.strip() for k in args.knobs.split(",")) if args.knobs else None, on_trial=keep)
     dev = torch.device(args.device or profile.device)
     paths = write_tune_report(result, args.out, device=device_name(dev))
     print(paths[2].read_text())
-    print(f"tuned profile: {paths[0]}  ({result.speedup:.2f}x faster than fp32 eager)")
+    print(f"tuned profile: {paths[0]}  ({result.speedup:.2f}x faster than fp32 eager; search {result.seconds:.0f} s)")
     return 0

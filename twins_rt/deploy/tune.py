@@ -15,12 +15,43 @@ pixels of ``model.postprocess``) for semantic models and the sign agreement of t
 logits for instance models. Weights are random unless ``weights`` is given: tune on the
 trained checkpoint you deploy, since tolerances of random networks are not meaningful for
 accuracy, only for numerical drift.
+
+Slow and loaded machines (decisions):
+
+- **Knob space fits the device.** Before the search, half precision on the CPU is timed on
+  one small convolution against fp32 (:func:`probe_precision`); a precision more than
+  ``max_half_slowdown`` times slower is not tried, and the report says why (a bf16
+  convolution ran 165x slower than fp32 on a 2-core CPU without bf16 units, and one bf16
+  forward of ``cpu-tiny`` did not return in 300 s). Backends of ops the current lookup does
+  not call (the volume ops with ``fused_lookup = true``, the fused lookup without) are not
+  tried either: they cannot change the timing.
+- **A time limit per trial** (``trial_limit_s``). In-process (the default: a fresh process
+  per trial costs its own import, model build and first-call kernel set-up, about 20 s a
+  trial on a 2-core machine) a trial first runs the candidate on a small input
+  (:func:`_small_profile`) and extrapolates its full-size time from the fp32 reference's
+  ratio; a prediction over the limit stops the trial before its first full forward. The
+  full-size first forward is checked against the limit, and the timed runs stop at it.
+  What in-process cannot do is stop one forward that never returns: ``isolate=True`` runs
+  each trial in a spawned process killed at the limit
+  (:func:`twins_rt.deploy.timing.call_with_deadline`). Either way the trial is reported
+  "over the limit".
+- **A time budget for the whole search** (``budget_s``): trials not started in it are
+  reported as not tried, so ``tune`` ends with a report.
+- **Decisions outside the noise.** Each trial repeats rounds of timed runs until its
+  spread (p90 - p10) is within ``target_spread`` of the median or ``max_rounds`` ran
+  (:func:`twins_rt.deploy.timing.measure_stable`), and a candidate wins only if its median
+  beats the incumbent's by more than the larger of both spreads and ``min_gain`` of the
+  incumbent (:func:`beats`).
+- **Progress**: one line per trial as it starts and as it ends (stderr).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,7 +62,9 @@ from twins_rt import kernel_config
 from twins_rt.deploy.engine import InferenceEngine, build_model, load_weights, reset_compiled
 from twins_rt.deploy.profile import NEEDS_COMPILE, DeployProfile
 from twins_rt.deploy.report import reference_of
-from twins_rt.deploy.timing import measure_latency
+from twins_rt._files import write_text_atomic
+from twins_rt._limits import MIN_ITERS
+from twins_rt.deploy.timing import DeadlineExceeded, Latency, call_with_deadline, measure_stable
 from twins_rt.ops import _spec
 
 
@@ -50,12 +83,56 @@ class Trial:
     value: object
     settings: dict
     median_ms: float = float("nan")
+    p10_ms: float = float("nan")
+    p90_ms: float = float("nan")
+    runs: int = 0
     geometry_mean_px: float = float("nan")
     geometry_max_px: float = float("nan")
     segmentation_agreement: float = float("nan")
     accepted: bool = False
     chosen: bool = False
+    #: stopped at the trial time limit (or predicted over it from the small-input probe)
+    over_limit: bool = False
+    #: wall time the trial took, first call and timed runs, seconds
+    seconds: float = float("nan")
     error: str = ""
+
+    @property
+    def spread_ms(self) -> float:
+        return self.p90_ms - self.p10_ms
+
+
+def beats(candidate: Trial, incumbent: Trial, *, min_gain: float) -> bool:
+    """Whether ``candidate`` is faster than ``incumbent`` by more than the noise: its median
+    below the incumbent's by more than ``max(both p90 - p10 spreads, min_gain * incumbent
+    median)``. A difference inside either trial's spread decides nothing."""
+    if not (math.isfinite(candidate.median_ms) and math.isfinite(incumbent.median_ms)):
+        return math.isfinite(candidate.median_ms)
+    margin = max(candidate.spread_ms, incumbent.spread_ms, min_gain * incumbent.median_ms)
+    return candidate.median_ms < incumbent.median_ms - margin
+
+
+def probe_precision(device: torch.device, precision: str, *, repeats: int = 3) -> float:
+    """How many times slower one small convolution (1x32x64x128, 3x3, 32 channels) runs in
+    ``precision`` (under autocast, as the engine runs it) than in fp32 on ``device``: the
+    best of ``repeats`` calls each, after one warm-up. A few seconds at worst."""
+    dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}[precision]
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand((1, 32, 64, 128), generator=g).to(device)
+    w = torch.rand((32, 32, 3, 3), generator=g).to(device)
+
+    def best(half: bool) -> float:
+        times = []
+        for _ in range(repeats + 1):
+            with torch.inference_mode(), torch.autocast(device.type, dtype=dtype, enabled=half):
+                t0 = time.perf_counter()
+                torch.nn.functional.conv2d(x, w, padding=1)
+                if device.type == "cuda":
+                    torch.cuda.synchronize(device)
+                times.append(time.perf_counter() - t0)
+        return min(times[1:])
+
+    return best(True) / best(False)
 
 
 @dataclass
@@ -66,6 +143,10 @@ class TuneResult:
     tuned_ms: float
     tolerance: Tolerance
     trials: list[Trial] = field(default_factory=list)
+    reference_p10_ms: float = float("nan")
+    reference_p90_ms: float = float("nan")
+    #: the whole search, wall clock, seconds
+    seconds: float = float("nan")
 
     @property
     def speedup(self) -> float:
@@ -89,6 +170,14 @@ SKIPPED_KNOBS: dict[str, str] = {
                         f"bundle built for it ({how})")
     for name, how in (("tile_block_dim", "TWINS_RT_TILE_BLOCK_DIM=256 twins-rt build-kernels"),
                       ("warp_mathdx", "twins-rt build-kernels --mathdx"))}
+
+
+def _unused_op_knobs(profile: DeployProfile) -> dict[str, str]:
+    """Backend knobs of ops ``profile``'s lookup does not call, with why (trying them would
+    time the same forward again)."""
+    unused = ("corr_volume", "corr_lookup") if profile.fused_lookup else ("corr_lookup_fused",)
+    why = f"not called with fused_lookup = {str(profile.fused_lookup).lower()}"
+    return {f"backends.{op}": why for op in unused}
 
 
 def _available_backends(device: torch.device) -> list[str]:
@@ -172,10 +261,111 @@ def compare_outputs(out: dict, ref: dict, model) -> dict[str, float]:
     return result
 
 
+@dataclass(frozen=True)
+class TrialJob:
+    """Everything one trial needs, picklable (``isolate`` sends it to a spawned process)."""
+
+    profile: DeployProfile
+    state: dict
+    overrides: dict
+    device: str
+    inputs: tuple
+    ref_out: dict
+    tolerance: Tolerance
+    warmup: int
+    runs: int
+    max_rounds: int
+    target_spread: float
+    limit_s: float
+    #: (reference full-size ms, reference small-input ms, small profile) for the
+    #: extrapolation probe; None skips it (compiled or graph-captured trials, isolated runs)
+    extrapolate: tuple[float, float, DeployProfile] | None = None
+
+
+class OverLimit(RuntimeError):
+    """A trial passed (or was predicted to pass) its time limit."""
+
+
+def _engine(job: TrialJob, profile: DeployProfile) -> InferenceEngine:
+    model = build_model(profile, **job.overrides)
+    model.load_state_dict(job.state)
+    return InferenceEngine(profile, model=model, device=torch.device(job.device))
+
+
+def _small_profile(profile: DeployProfile) -> DeployProfile:
+    """``profile`` at a quarter of each side (multiples of 32, at least 64x32) and
+    :data:`~twins_rt._limits.MIN_ITERS` iterations: the extrapolation probe's input."""
+    w, h = (max(floor, side // 4 // 32 * 32) for side, floor in zip(profile.size, (64, 32)))
+    return profile.replace(size=(w, h), iters=MIN_ITERS, batch=1)
+
+
+def _small_inputs(profile: DeployProfile, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(1)
+    shape = (1, 3, profile.height, profile.width)
+    return torch.rand(shape, generator=g).to(device), torch.rand(shape, generator=g).to(device)
+
+
+def _timed_call(fn: Callable[[], object], device: torch.device) -> float:
+    t0 = time.perf_counter()
+    fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return time.perf_counter() - t0
+
+
+def run_trial(job: TrialJob) -> dict:
+    """One trial: the fields of :class:`Trial` it measured (raises :class:`OverLimit` past
+    the limit). Module level, so that a spawned process can run it."""
+    dev = torch.device(job.device)
+    t_start = time.perf_counter()
+    eng = _engine(job, job.profile)
+    if job.extrapolate is not None:
+        ref_ms, ref_small_ms, small = job.extrapolate
+        eng_small = _engine(job, small)
+        small_in = _small_inputs(small, dev)
+        small_s = _timed_call(lambda: eng_small(*small_in), dev)
+        if ref_ms * small_s * 1000 / ref_small_ms / 1000 > job.limit_s:  # the first call may hold one-time set-up
+            small_s = _timed_call(lambda: eng_small(*small_in), dev)
+        predicted_s = ref_ms * small_s * 1000 / ref_small_ms / 1000
+        del eng_small
+        if predicted_s > job.limit_s:
+            raise OverLimit(f"over the limit: predicted {predicted_s:.0f} s a forward from a "
+                            f"{small.width}x{small.height} probe (limit {job.limit_s:.0f} s)")
+    t_forward = time.perf_counter()
+    out = eng(*job.inputs, clone=True)
+    forward_s = time.perf_counter() - t_forward
+    first_s = time.perf_counter() - t_start
+    if first_s > job.limit_s:
+        raise OverLimit(f"over the limit: the first forward ended after {first_s:.0f} s (limit {job.limit_s:.0f} s)")
+    fields = compare_outputs(out, job.ref_out, eng.model)
+    left = job.limit_s - (time.perf_counter() - t_start)
+    if left < forward_s:  # not even one timed run fits (the first forward's time as the estimate)
+        raise OverLimit(f"over the limit: {first_s:.0f} s to build and run the first forward leaves no time "
+                        f"for a timed run (limit {job.limit_s:.0f} s)")
+    # the limit holds the timed runs too: warm-up calls only where they fit beside one timed run
+    # (the first forward already paid the one-time set-up), and at least one timed run
+    warmup = job.warmup if left > forward_s * (job.warmup + 1) else 0
+    lat = measure_stable(lambda: eng(*job.inputs), device=dev, warmup=warmup, runs=job.runs,
+                         max_rounds=job.max_rounds, target_spread=job.target_spread, max_seconds=left, min_runs=1)
+    seg = fields.get("segmentation_agreement", float("nan"))
+    accepted = (fields["geometry_mean_px"] <= job.tolerance.geometry_mean_px
+                and fields["geometry_max_px"] <= job.tolerance.geometry_max_px
+                and (seg != seg or seg >= job.tolerance.segmentation_agreement))
+    return {**fields, "median_ms": lat.median_ms, "p10_ms": lat.p10_ms, "p90_ms": lat.p90_ms, "runs": lat.runs,
+            "accepted": accepted}
+
+
+def _say(line: str, progress: bool) -> None:
+    if progress:
+        print(line, file=sys.stderr, flush=True)
+
+
 def tune(profile: DeployProfile, *, device: str | None = None, weights: str | Path | None = None,
          tolerance: Tolerance = Tolerance(), try_compile: bool = False, passes: int = 2, min_gain: float = 0.02,
-         warmup: int = 3, runs: int = 20, seed: int = 0, progress: bool = True,
-         model_overrides: dict | None = None, knobs: tuple[str, ...] | None = None,
+         warmup: int = 1, runs: int = 5, max_rounds: int = 3, target_spread: float = 0.1, seed: int = 0,
+         progress: bool = True, model_overrides: dict | None = None, knobs: tuple[str, ...] | None = None,
+         trial_limit_s: float = 120.0, budget_s: float | None = None, isolate: bool = False,
+         max_half_slowdown: float = 1.5,
          on_trial: Callable[[list[Trial]], None] | None = None) -> TuneResult:
     """Search the knobs of ``profile``; returns the fastest accepted profile and every trial.
 
@@ -185,9 +375,12 @@ def tune(profile: DeployProfile, *, device: str | None = None, weights: str | Pa
     ``fused_lookup``, ``channels_last``, ``cudnn_benchmark``, ``compile``, ``compile_regions``, ``compile_freezing``,
     ``backends`` or ``backends.<op>``, ``kernels`` or ``kernels.<switch>``); a knob of
     :data:`SKIPPED_KNOBS` in the search is reported as a trial that says why it was not tried.
+    ``trial_limit_s``, ``budget_s``, ``isolate``, ``max_half_slowdown``, ``max_rounds`` and
+    ``target_spread``: see the module docstring.
     """
-    from tqdm import tqdm
-
+    t_begin = time.perf_counter()
+    if trial_limit_s <= 0:
+        raise ValueError(f"trial_limit_s must be > 0, got {trial_limit_s}")
     dev = torch.device(device or profile.device)
     space = knob_space(profile, device=dev, try_compile=try_compile)
     skipped = skipped_knobs(dev)
@@ -202,6 +395,26 @@ def tune(profile: DeployProfile, *, device: str | None = None, weights: str | Pa
             return k in knobs or any(k.startswith(f"{group}.") and group in knobs for group in ("backends", "kernels"))
         space = [(k, v) for k, v in space if wanted(k)]
         skipped = {k: why for k, why in skipped.items() if wanted(k)}
+    # half precision only where a convolution in it is not much slower than fp32 (probed)
+    not_tried: list[Trial] = []
+    if dev.type == "cpu":
+        for i, (knob, values) in enumerate(space):
+            if knob != "precision":
+                continue
+            keep = []
+            for v in values:
+                if v == "fp32" or v == profile.precision:
+                    keep.append(v)
+                    continue
+                ratio = probe_precision(dev, v)
+                if ratio > max_half_slowdown:
+                    not_tried.append(Trial(knob=knob, value=v, settings={}, error=(
+                        f"skipped: a {v} convolution ran {ratio:.1f}x slower than fp32 on this CPU "
+                        f"(limit {max_half_slowdown}x)")))
+                    _say(f"tune: {v} skipped: a small convolution ran {ratio:.1f}x slower than fp32", progress)
+                else:
+                    keep.append(v)
+            space[i] = (knob, keep)
     torch.manual_seed(seed)
     overrides = model_overrides or {}
     base_model = build_model(profile, **overrides)
@@ -210,39 +423,64 @@ def tune(profile: DeployProfile, *, device: str | None = None, weights: str | Pa
     state = {k: v.detach().clone() for k, v in base_model.state_dict().items()}
     del base_model
 
-    def engine_for(p: DeployProfile) -> InferenceEngine:
-        model = build_model(p, **overrides)
-        model.load_state_dict(state)
-        return InferenceEngine(p, model=model, device=dev)
-
     ref_profile = reference_of(profile)
-    ref_engine = engine_for(ref_profile)
+    _say(f"tune: timing the fp32 eager reference {ref_profile.name} ...", progress)
+    ref_job = TrialJob(profile=ref_profile, state=state, overrides=overrides, device=str(dev), inputs=(),
+                       ref_out={}, tolerance=tolerance, warmup=warmup, runs=runs, max_rounds=max_rounds,
+                       target_spread=target_spread, limit_s=trial_limit_s)
+    ref_engine = _engine(ref_job, ref_profile)
     inputs = ref_engine.example_inputs(seed=seed)
     ref_out = ref_engine(*inputs, clone=True)
-    ref_ms = measure_latency(lambda: ref_engine(*inputs), device=dev, warmup=warmup, runs=runs).median_ms
-    ref_model = ref_engine.model
-    del ref_engine
+    ref_lat: Latency = measure_stable(lambda: ref_engine(*inputs), device=dev, warmup=warmup, runs=runs,
+                                      max_rounds=max_rounds, target_spread=target_spread, max_seconds=trial_limit_s,
+                                      min_runs=min(3, runs))
+    ref_ms = ref_lat.median_ms
+    small = _small_profile(ref_profile)
+    small_engine = _engine(ref_job, small)
+    small_in = _small_inputs(small, dev)
+    _timed_call(lambda: small_engine(*small_in), dev)
+    ref_small_ms = min(_timed_call(lambda: small_engine(*small_in), dev) for _ in range(2)) * 1000
+    del ref_engine, small_engine
+    _say(f"tune: reference {ref_ms:.1f} ms (p10-p90 {ref_lat.p10_ms:.1f}-{ref_lat.p90_ms:.1f}, {ref_lat.runs} runs)",
+         progress)
+
+    job = dataclasses.replace(ref_job, inputs=inputs, ref_out=ref_out)
+    counter = {"n": 0}
 
     def evaluate(p: DeployProfile, knob: str, value) -> Trial:
+        counter["n"] += 1
         trial = Trial(knob=knob, value=value, settings=_settings(p))
+        _say(f"tune: trial {counter['n']} {knob} = {value} ...", progress)
+        extrapolate = None if (isolate or p.compile or p.cuda_graph) else (ref_ms, ref_small_ms, _small_profile(p))
+        trial_job = dataclasses.replace(job, profile=p, extrapolate=extrapolate)
+        t0 = time.perf_counter()
         try:
-            eng = engine_for(p)
-            out = eng(*inputs, clone=True)
-            for k, v in compare_outputs(out, ref_out, ref_model).items():
+            if isolate:
+                fields = call_with_deadline(run_trial, limit_s=trial_limit_s, kwargs={"job": trial_job})
+            else:
+                fields = run_trial(trial_job)
+            for k, v in fields.items():
                 setattr(trial, k, v)
-            trial.median_ms = measure_latency(lambda: eng(*inputs), device=dev, warmup=warmup, runs=runs).median_ms
-            seg_ok = trial.segmentation_agreement != trial.segmentation_agreement or \
-                trial.segmentation_agreement >= tolerance.segmentation_agreement
-            trial.accepted = (trial.geometry_mean_px <= tolerance.geometry_mean_px
-                              and trial.geometry_max_px <= tolerance.geometry_max_px and seg_ok)
+        except (OverLimit, DeadlineExceeded) as exc:
+            trial.over_limit = True
+            msg = str(exc)
+            trial.error = msg if msg.startswith("over the limit") else f"over the limit: {msg}"
         except (RuntimeError, ValueError, torch.cuda.OutOfMemoryError) as exc:
             trial.error = f"{type(exc).__name__}: {str(exc).splitlines()[0][:300]}"
         finally:
-            if p.compile:  # the trial's engine is done: its compiled versions must not count against the next
+            if p.compile and not isolate:  # the trial's engine is done: its compiled versions must not count
                 reset_compiled()
             if dev.type == "cuda":
                 torch.cuda.empty_cache()
+        trial.seconds = time.perf_counter() - t0
+        verdict = trial.error or (f"{trial.median_ms:.1f} ms (p10-p90 {trial.p10_ms:.1f}-{trial.p90_ms:.1f}), "
+                                  f"{'within' if trial.accepted else 'outside'} tolerance")
+        _say(f"tune: trial {counter['n']} {knob} = {value}: {verdict} [{trial.seconds:.0f} s]", progress)
         return trial
+
+    def emit(trials: list[Trial]) -> None:
+        if on_trial is not None:
+            on_trial(list(trials))
 
     trials: list[Trial] = []
     best = profile
@@ -252,54 +490,75 @@ def tune(profile: DeployProfile, *, device: str | None = None, weights: str | Pa
         best = ref_profile.replace(name=profile.name)
         start = evaluate(best, "start", "fp32 eager")
         trials.append(start)
-    best_ms = start.median_ms if start.accepted else float("inf")
+    incumbent = start
     start.chosen = start.accepted
     trials += [Trial(knob=k, value="not tried", settings=_settings(best), error=why) for k, why in skipped.items()]
-    if on_trial is not None:
-        on_trial(list(trials))
+    for t in not_tried:
+        t.settings = _settings(best)
+    trials += not_tried
+    emit(trials)
     steps = [(k, v) for _ in range(passes) for k, vals in space for v in vals]
-    for knob, value in tqdm(steps, desc="tune", unit="trial", disable=not progress):
+    reported_unused: set[tuple[str, object]] = set()
+    for knob, value in steps:
         current = _current(best, knob)
         if value == current:
+            continue
+        unused = _unused_op_knobs(best).get(knob)
+        if unused:
+            if (knob, value) not in reported_unused:
+                reported_unused.add((knob, value))
+                trials.append(Trial(knob=knob, value=value, settings=_settings(best), error=f"not tried: {unused}"))
+                emit(trials)
+            continue
+        if budget_s is not None and time.perf_counter() - t_begin > budget_s:
+            trials.append(Trial(knob=knob, value=value, settings=_settings(best),
+                                error=f"not tried: the search's time budget ({budget_s:.0f} s) was spent"))
+            emit(trials)
             continue
         try:
             candidate = _apply(best, knob, value)
         except ValueError as exc:
             trials.append(Trial(knob=knob, value=value, settings=_settings(best), error=str(exc)))
-            if on_trial is not None:
-                on_trial(list(trials))
+            emit(trials)
             continue
         trial = evaluate(candidate, knob, value)
         trials.append(trial)
-        if trial.accepted and trial.median_ms < best_ms * (1 - min_gain):
-            best, best_ms, trial.chosen = candidate, trial.median_ms, True
-        if on_trial is not None:
-            on_trial(list(trials))
+        if trial.accepted and (not incumbent.accepted or beats(trial, incumbent, min_gain=min_gain)):
+            best, incumbent, trial.chosen = candidate, trial, True
+        emit(trials)
     tuned = best.replace(name=f"{profile.name}-tuned")
+    best_ms = incumbent.median_ms if incumbent.accepted else float("inf")
     return TuneResult(base=profile, tuned=tuned, reference_ms=ref_ms, tuned_ms=best_ms, tolerance=tolerance,
-                      trials=trials)
+                      trials=trials, reference_p10_ms=ref_lat.p10_ms, reference_p90_ms=ref_lat.p90_ms,
+                      seconds=time.perf_counter() - t_begin)
 
 
 def write_tune_report(result: TuneResult, out_dir: Path, *, device: str) -> list[Path]:
-    """``<name>.toml`` (the tuned profile), ``tune-<name>.json`` and ``tune-<name>.md``."""
+    """``<name>.toml`` (the tuned profile), ``tune-<name>.json`` and ``tune-<name>.md``, each written whole."""
     out_dir.mkdir(parents=True, exist_ok=True)
     name = result.tuned.name
     toml_path, json_path, md_path = out_dir / f"{name}.toml", out_dir / f"tune-{name}.json", out_dir / f"tune-{name}.md"
     header = (f"# tuned by `twins-rt tune` on {device}: {result.tuned_ms:.2f} ms vs {result.reference_ms:.2f} ms "
               f"fp32 eager ({result.speedup:.2f}x), tolerance {dataclasses.asdict(result.tolerance)}\n")
-    toml_path.write_text(header + result.tuned.to_toml())
-    json_path.write_text(json.dumps({
+    write_text_atomic(toml_path, header + result.tuned.to_toml())
+    write_text_atomic(json_path, json.dumps({
         "device": device, "base": dataclasses.asdict(result.base), "tuned": dataclasses.asdict(result.tuned),
-        "reference_ms": result.reference_ms, "tuned_ms": result.tuned_ms, "speedup": result.speedup,
-        "tolerance": dataclasses.asdict(result.tolerance),
+        "reference_ms": result.reference_ms, "reference_p10_ms": result.reference_p10_ms,
+        "reference_p90_ms": result.reference_p90_ms, "tuned_ms": result.tuned_ms, "speedup": result.speedup,
+        "seconds": result.seconds, "tolerance": dataclasses.asdict(result.tolerance),
         "trials": [dataclasses.asdict(t) for t in result.trials]}, indent=1, default=str))
     lines = [f"# twins-rt tune: {result.base.name} on {device}", "",
-             f"fp32 eager reference {result.reference_ms:.2f} ms; tuned {result.tuned_ms:.2f} ms "
-             f"(**{result.speedup:.2f}x**); tolerance {dataclasses.asdict(result.tolerance)}", "",
-             "| knob | value | median ms | geo mean px | geo max px | seg agreement | accepted | chosen | error |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             f"fp32 eager reference {result.reference_ms:.2f} ms (p10-p90 {result.reference_p10_ms:.2f}-"
+             f"{result.reference_p90_ms:.2f}); tuned {result.tuned_ms:.2f} ms (**{result.speedup:.2f}x**); "
+             f"search {result.seconds:.0f} s; tolerance {dataclasses.asdict(result.tolerance)}", "",
+             "A trial is chosen only if its median beats the chosen one's by more than both p90-p10 spreads "
+             "and the minimum gain.", "",
+             "| knob | value | median ms | p10-p90 ms | runs | geo mean px | geo max px | seg agreement | accepted | "
+             "chosen | s | error |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for t in result.trials:
-        lines.append(f"| {t.knob} | {t.value} | {t.median_ms:.2f} | {t.geometry_mean_px:.4f} | {t.geometry_max_px:.3f} | "
-                     f"{t.segmentation_agreement:.4f} | {t.accepted} | {t.chosen} | {t.error} |")
-    md_path.write_text("\n".join(lines) + "\n")
+        lines.append(f"| {t.knob} | {t.value} | {t.median_ms:.2f} | {t.p10_ms:.2f}-{t.p90_ms:.2f} | {t.runs} | "
+                     f"{t.geometry_mean_px:.4f} | {t.geometry_max_px:.3f} | {t.segmentation_agreement:.4f} | "
+                     f"{t.accepted} | {t.chosen} | {t.seconds:.0f} | {t.error} |")
+    write_text_atomic(md_path, "\n".join(lines) + "\n")
     return [toml_path, json_path, md_path]
