@@ -72,3 +72,58 @@ def test_replace_validates():
     assert prof.replace(precision="bf16").precision == "bf16"
     with pytest.raises(ProfileError, match="precision"):
         prof.replace(precision="fp8")
+
+
+# ------------------------------------------------------------------ shipped profiles by name
+
+def test_a_shipped_profile_resolves_by_name_and_a_path_wins(tmp_path, monkeypatch):
+    from twins_rt.deploy.profile import resolve_profile, shipped_profiles
+
+    shipped = shipped_profiles()
+    assert resolve_profile("tiny-640x320") == shipped["tiny-640x320"]
+    assert resolve_profile("cpu-tiny.toml") == shipped["cpu-tiny"]
+    assert load_profile("cpu-tiny").device == "cpu"
+    local = tmp_path / "cpu-tiny"  # a file of that name in the working folder is what the user means
+    local.write_text(DeployProfile(name="mine", size=(128, 64), device="cpu").to_toml())
+    monkeypatch.chdir(tmp_path)
+    assert load_profile("cpu-tiny").name == "mine"
+
+
+def test_an_unknown_profile_name_is_one_line_listing_the_shipped_names(capsys):
+    from twins_rt.cli import main
+    from twins_rt.deploy.profile import resolve_profile, shipped_profiles
+
+    with pytest.raises(FileNotFoundError) as info:
+        resolve_profile("tiny-64x32")
+    msg = str(info.value)
+    assert "\n" not in msg and "'tiny-64x32'" in msg and all(name in msg for name in shipped_profiles())
+    with pytest.raises(FileNotFoundError, match="neither a file"):
+        resolve_profile("profiles/tiny-640x320-missing.toml")
+    assert main(["profile", "tiny-64x32"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "shipped profiles: base-640x320" in err[0]
+
+
+def test_profile_list_names_the_shipped_profiles(capsys):
+    from twins_rt.cli import main
+
+    assert main(["profile", "--list"]) == 0
+    names = [line.split("\t")[0] for line in capsys.readouterr().out.splitlines()]
+    assert names == [p.stem for p in PROFILES]
+
+
+def test_the_package_ships_the_top_level_profiles_folder():
+    """pyproject.toml maps ``twins_rt.profiles`` to ``profiles/`` with every ``*.toml`` as its
+    data, and setup.py lists the package, so an install holds the same files the clone
+    does; from the clone, the shipped profiles are the top-level folder's."""
+    import tomllib
+
+    from twins_rt.deploy.profile import shipped_profiles
+
+    root = Path(__file__).resolve().parents[1]
+    config = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert config["package-dir"]["twins_rt.profiles"] == "profiles"
+    assert config["package-data"]["twins_rt.profiles"] == ["*.toml"]
+    assert '"twins_rt.profiles"' in (root / "setup.py").read_text()
+    assert {n: p.read_bytes() for n, p in shipped_profiles().items()} == {p.stem: p.read_bytes() for p in PROFILES}
+    assert not list((root / "profiles").glob("*/")), "profiles/ sub-folders would not ship with *.toml"

@@ -103,7 +103,7 @@ class InferenceEngine:
         self.device = torch.device(device or profile.device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise RuntimeError(f"profile {profile.name!r} asks for device 'cuda', but torch sees no CUDA device; "
-                               "use a CPU profile (profiles/cpu-tiny.toml) or --device cpu")
+                               "use a CPU profile (the shipped one by name: cpu-tiny) or --device cpu")
         if profile.cuda_graph and self.device.type != "cuda":
             raise ValueError(f"profile {profile.name!r}: cuda_graph needs a CUDA device, got {self.device}")
         try:  # a [kernels] switch this process can no longer change fails here, not at the first call

@@ -37,6 +37,13 @@ A ``[kernels]`` key overrides its ``TWINS_RT_*`` variable inside the engine's ca
 kernel module: a profile that asks for another value than the process already runs with
 is refused when the engine is built (run it in its own process, with a kernel bundle built
 for that setting: ``TWINS_RT_TILE_BLOCK_DIM=256 twins-rt build-kernels``, ``--mathdx``).
+
+Shipped profiles and names: the top-level ``profiles/*.toml`` ship inside the package as
+``twins_rt.profiles`` (pyproject.toml's package-dir, as ``kernels/`` ships as
+``twins_rt.kernels``); :func:`resolve_profile` turns a bare name (``tiny-640x320``, with or
+without ``.toml``) into the shipped file, so ``twins-rt profile tiny-640x320`` works in an
+install as well as in a clone. Decision: a path that exists wins over a shipped name, and
+an unknown name is one line listing the shipped names.
 """
 
 from __future__ import annotations
@@ -282,11 +289,43 @@ def profile_from_dict(data: dict[str, Any], *, source: str = "<profile>") -> Dep
     return prof
 
 
+def shipped_profiles_dir() -> Path:
+    """The folder of the shipped profiles: the installed package ``twins_rt.profiles``, or
+    the top-level ``profiles/`` of a source tree (the same files)."""
+    pkg = Path(__file__).resolve().parents[1]
+    installed = pkg / "profiles"
+    if installed.is_dir() and any(installed.glob("*.toml")):
+        return installed
+    return pkg.parent / "profiles"
+
+
+def shipped_profiles() -> dict[str, Path]:
+    """Shipped profile name (file stem) -> its file, sorted by name."""
+    folder = shipped_profiles_dir()
+    return {p.stem: p for p in sorted(folder.glob("*.toml"))} if folder.is_dir() else {}
+
+
+def resolve_profile(name_or_path: str | Path) -> Path:
+    """The TOML file ``name_or_path`` means: an existing path as it is, else the shipped
+    profile of that name (``tiny-640x320`` or ``tiny-640x320.toml``). Raises
+    ``FileNotFoundError`` (one line, listing the shipped names) for neither."""
+    path = Path(name_or_path)
+    if path.is_file():
+        return path
+    shipped = shipped_profiles()
+    stem = path.name[:-5] if path.name.endswith(".toml") else path.name
+    # a bare name only: "profiles/x.toml" that does not exist is a missing path, not a name
+    if len(path.parts) == 1 and stem in shipped:
+        return shipped[stem]
+    names = ", ".join(shipped) or "none found"
+    raise FileNotFoundError(f"deployment profile {str(name_or_path)!r} is neither a file nor a shipped profile "
+                            f"name; shipped profiles: {names}")
+
+
 def load_profile(path: str | Path) -> DeployProfile:
-    """Read and validate a TOML deployment profile."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"deployment profile {path} does not exist")
+    """Read and validate a TOML deployment profile: a path, or a shipped profile's name
+    (:func:`resolve_profile`)."""
+    path = resolve_profile(path)
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
