@@ -2,19 +2,23 @@
 
 Two ways to say what to run (they combine):
 
-- ``twins-rt profile PROFILE.toml ...``: deployment profiles (each with its fp32 eager
-  reference, measured in the same run);
+- ``twins-rt profile PROFILE ...``: deployment profiles, each a TOML path or the name of a
+  shipped profile (``tiny-640x320``; ``--list`` shows them), each with its fp32 eager
+  reference, measured in the same run;
 - ``twins-rt profile --backbones tiny,small,base,large --size 640x320 [--precision fp16]``:
   one eager profile per backbone built from the flags (``--batch-size N``; ``--batch`` is a
   hidden alias kept for old scripts, as ``--batches`` is of ``--batch-sizes``).
 
 Writes ``profile.json``, ``profile.md`` and ``profile.png`` (FPS per profile, FPS against
-input size) to ``--out``; the library side is :mod:`twins_rt.deploy.report`.
+input size) to ``--out``; the library side is :mod:`twins_rt.deploy.report`. When a row's
+runs disagree widely (p90 / median above ``report.NOISY_P90_OVER_MEDIAN``) it warns that the
+machine looks loaded.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from twins_rt.commands._args import MIN_ITERS, add_batch_size, backend_name, device_flag, int_list, min_int, wxh, wxh_list
@@ -25,7 +29,10 @@ HELP = "time TwInS per deployment profile or per backbone; JSON + markdown table
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("profiles", nargs="*", type=Path, help="deployment profiles (TOML; their size = [W, H])")
+    p.add_argument("profiles", nargs="*", type=Path,
+                   help="deployment profiles: TOML paths or names of shipped profiles (e.g. tiny-640x320, cpu-tiny; "
+                        "see --list)")
+    p.add_argument("--list", action="store_true", help="list the shipped profiles' names and exit")
     p.add_argument("--backbones", default=None,
                    help="comma-separated backbones (tiny,small,base,large; see `twins-rt models`), one eager profile "
                         "each built from the flags below (default: none)")
@@ -62,9 +69,14 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from twins_rt.deploy import DeployProfile, load_profile
-    from twins_rt.deploy.report import profile_deployments, write_report
+    from twins_rt.deploy.profile import shipped_profiles
+    from twins_rt.deploy.report import noise_warning, profile_deployments, write_report
     from twins_rt.ops import OPS
 
+    if args.list:
+        for name, path in shipped_profiles().items():
+            print(f"{name}\t{path}")
+        return 0
     profiles = [load_profile(p) for p in args.profiles]
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     if args.backbones:
@@ -102,4 +114,7 @@ def run(args: argparse.Namespace) -> int:
     paths = write_report(results, args.out, stem="profile")
     print(paths[1].read_text())
     print("wrote " + ", ".join(str(p) for p in paths))
+    warning = noise_warning(results)
+    if warning:
+        print(f"twins-rt profile: {warning}", file=sys.stderr)
     return 1 if any(r.error for r in results) else 0

@@ -4,6 +4,12 @@ Every profile is measured next to the fp32 eager reference model of the same bac
 input size and batch (``precision="fp32"``, no CUDA graph, no compile, automatic
 backends, volume or fused lookup as the model picks), in the same process, so speed-ups
 compare numbers from the same run on the same device.
+
+Report decisions: the paper's FPS is one RTX 4090's, so a CPU row shows "-" in that column
+(a number beside it would read as this device's target); a row shows its profile's
+``[kernels]`` switches, so two profiles that differ only there (an A/B run) are told apart;
+:func:`noisy_rows` flags rows whose runs disagree widely (p90 / median above
+:data:`NOISY_P90_OVER_MEDIAN`), which ``twins-rt profile`` prints as a loaded-machine warning.
 """
 
 from __future__ import annotations
@@ -64,6 +70,29 @@ class ProfileResult:
     #: of the same process or TORCHINDUCTOR_CACHE_DIR); benchmarks/compile_time.py times cold ones
     first_call_s: float | None = None
     error: str = ""
+    #: the profile's ``[kernels]`` switches (empty: the process's own values)
+    kernels: dict = dataclasses.field(default_factory=dict)
+    #: p10 latency, ms (with p90: the spread of the runs)
+    p10_ms: float = float("nan")
+
+
+#: p90 / median above which a row's runs are called too far apart to trust (a loaded machine)
+NOISY_P90_OVER_MEDIAN = 1.5
+
+
+def noisy_rows(results: list["ProfileResult"], *, threshold: float = NOISY_P90_OVER_MEDIAN) -> list["ProfileResult"]:
+    """Rows whose p90 / median is above ``threshold`` (measured rows only)."""
+    return [r for r in results if not r.error and r.median_ms > 0 and r.p90_ms / r.median_ms > threshold]
+
+
+def noise_warning(results: list["ProfileResult"], *, threshold: float = NOISY_P90_OVER_MEDIAN) -> str:
+    """One line naming the rows whose runs disagree widely, or ``""``."""
+    rows = noisy_rows(results, threshold=threshold)
+    if not rows:
+        return ""
+    worst = ", ".join(f"{r.profile} p90/median {r.p90_ms / r.median_ms:.1f}" for r in rows)
+    return (f"warning: runs disagree widely ({worst}; threshold {threshold}): the machine looks loaded, "
+            f"these numbers are not reliable; rerun on an idle machine or with more --runs")
 
 
 def reference_of(profile: DeployProfile) -> DeployProfile:
@@ -92,7 +121,7 @@ def measure_profile(profile: DeployProfile, *, role: str = "profile", device: st
                   compile_freezing=profile.compile_freezing, compile_regions=profile.compile_regions,
                   fused_lookup=profile.fused_lookup,
                   channels_last=profile.channels_last, cudnn_benchmark=profile.cudnn_benchmark,
-                  backends=dict(profile.backends), device=device_name(dev),
+                  backends=dict(profile.backends), device=device_name(dev), kernels=dict(profile.kernels),
                   paper_params_m=PAPER_PARAMS_M.get(profile.backbone), paper_fps=PAPER_FPS.get(profile.backbone))
     try:
         engine = InferenceEngine(profile, device=dev, model_overrides=model_overrides)
@@ -108,7 +137,7 @@ def measure_profile(profile: DeployProfile, *, role: str = "profile", device: st
         peak = read_peak_mb(dev)
         result = ProfileResult(**common, params_m=params, median_ms=lat.median_ms, p90_ms=lat.p90_ms,
                                p99_ms=lat.p99_ms, fps=lat.fps(profile.batch), peak_memory_mb=peak, runs=lat.runs,
-                               first_call_s=first)
+                               first_call_s=first, p10_ms=lat.p10_ms)
     except (RuntimeError, ValueError, torch.cuda.OutOfMemoryError) as exc:
         result = ProfileResult(**common, params_m=float("nan"), median_ms=float("nan"), p90_ms=float("nan"),
                                p99_ms=float("nan"), fps=float("nan"), peak_memory_mb=None, runs=0,
@@ -149,26 +178,43 @@ def profile_deployments(profiles: list[DeployProfile], *, device: str | None = N
     return results
 
 
+def _is_cpu(row: ProfileResult) -> bool:
+    return row.device.startswith("cpu")
+
+
+def _kernels_cell(row: ProfileResult) -> str:
+    return ",".join(f"{k}={_cell_value(v)}" for k, v in sorted(row.kernels.items())) or "-"
+
+
+def _cell_value(v) -> str:
+    return str(v).lower() if isinstance(v, bool) else str(v)
+
+
 def to_markdown(results: list[ProfileResult]) -> str:
-    head = ("| profile | role | backbone | size | batch | iters | precision | graph | backends | params M | "
+    """The report table. CPU rows leave the paper's (RTX 4090) FPS out; see the module docstring."""
+    head = ("| profile | role | backbone | size | batch | iters | precision | graph | backends | kernels | params M | "
             "median ms | p90 ms | p99 ms | FPS | peak MB | first call s | speed-up vs fp32 eager | "
-            "paper params M / FPS (RTX 4090) |")
-    lines = [f"Device: {results[0].device}" if results else "", "", head, "|" + "---|" * 18]
+            "paper params M / FPS (RTX 4090, GPU rows only) |")
+    lines = [f"Device: {results[0].device}" if results else "", "", head, "|" + "---|" * 19]
     refs = {(r.backbone, r.size, r.batch): r for r in results if r.role == "reference"}
     for r in results:
         ref = refs.get((r.backbone, r.size, r.batch))
         speed = f"{ref.median_ms / r.median_ms:.2f}x" if ref and not r.error and not ref.error else "-"
         peak = "-" if r.peak_memory_mb is None else f"{r.peak_memory_mb:.0f}"
         first = "-" if r.first_call_s is None else f"{r.first_call_s:.1f}"
-        paper = f"{r.paper_params_m} / {r.paper_fps}" if r.paper_params_m else "-"
+        paper = f"{r.paper_params_m} / {r.paper_fps}" if r.paper_params_m and not _is_cpu(r) else "-"
+        kern = _kernels_cell(r)
         be = ",".join(f"{k.replace('corr_lookup_fused', 'lookup')}={v}" for k, v in sorted(r.backends.items())) or "auto"
         if r.error:
             lines.append(f"| {r.profile} | {r.role} | {r.backbone} | {r.size[0]}x{r.size[1]} | {r.batch} | {r.iters} | "
-                         f"{r.precision} | {r.cuda_graph} | {be} | - | - | - | - | - | - | - | ERROR {r.error} | - |")
+                         f"{r.precision} | {r.cuda_graph} | {be} | {kern} | - | - | - | - | - | - | - | ERROR {r.error} | - |")
             continue
         lines.append(f"| {r.profile} | {r.role} | {r.backbone} | {r.size[0]}x{r.size[1]} | {r.batch} | {r.iters} | "
-                     f"{r.precision} | {r.cuda_graph} | {be} | {r.params_m:.2f} | {r.median_ms:.2f} | {r.p90_ms:.2f} | "
+                     f"{r.precision} | {r.cuda_graph} | {be} | {kern} | {r.params_m:.2f} | {r.median_ms:.2f} | {r.p90_ms:.2f} | "
                      f"{r.p99_ms:.2f} | {r.fps:.1f} | {peak} | {first} | {speed} | {paper} |")
+    warning = noise_warning(results)
+    if warning:
+        lines += ["", warning]
     return "\n".join(lines) + "\n"
 
 
@@ -180,7 +226,17 @@ def plot(results: list[ProfileResult], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     ok = [r for r in results if not r.error]
-    fig, axes = plt.subplots(1, 2, figsize=(13, 4.5))
+    by_backbone: dict[str, list[ProfileResult]] = {}
+    for r in ok:
+        if r.role in ("profile", "sweep") and r.batch == 1:
+            by_backbone.setdefault(f"{r.backbone} {r.precision}{' graph' if r.cuda_graph else ''}", []).append(r)
+    curves = {label: sorted({r.size: r for r in rs}.values(), key=lambda r: r.size[0] * r.size[1])
+              for label, rs in by_backbone.items()}
+    curves = {label: rs for label, rs in curves.items() if len(rs) > 1}
+    # decision: the FPS-against-size panel only when some profile was run at two sizes or
+    # more (one profile at one size left it empty beside the bars)
+    fig, axes = plt.subplots(1, 2 if curves else 1, figsize=(13 if curves else 7, 4.5), squeeze=False)
+    axes = axes[0]
     mains = [r for r in ok if r.role == "profile"]
     refs = {(r.backbone, r.size, r.batch): r for r in ok if r.role == "reference"}
     xs = range(len(mains))
@@ -191,18 +247,12 @@ def plot(results: list[ProfileResult], path: Path) -> None:
     axes[0].set_ylabel("FPS (images / s)")
     axes[0].set_title("FPS per profile")
     axes[0].legend(fontsize=8)
-    by_backbone: dict[str, list[ProfileResult]] = {}
-    for r in ok:
-        if r.role in ("profile", "sweep") and r.batch == 1:
-            by_backbone.setdefault(f"{r.backbone} {r.precision}{' graph' if r.cuda_graph else ''}", []).append(r)
-    for label, rs in by_backbone.items():
-        rs = sorted({r.size: r for r in rs}.values(), key=lambda r: r.size[0] * r.size[1])
-        if len(rs) > 1:
+    if curves:
+        for label, rs in curves.items():
             axes[1].plot([r.size[0] * r.size[1] / 1e6 for r in rs], [r.fps for r in rs], "o-", label=label)
-    axes[1].set_xlabel("input megapixels")
-    axes[1].set_ylabel("FPS")
-    axes[1].set_title("FPS against input size")
-    if axes[1].lines:
+        axes[1].set_xlabel("input megapixels")
+        axes[1].set_ylabel("FPS")
+        axes[1].set_title("FPS against input size")
         axes[1].legend(fontsize=8)
     fig.suptitle(f"twins_rt deployment profiles on {results[0].device if results else '?'}")
     fig.tight_layout()
