@@ -14,20 +14,11 @@ import pytest
 import torch
 
 import twins_rt.deploy.tune as tune_mod
-from twins_rt.deploy.profile import DeployProfile
 from twins_rt.deploy.report import ProfileResult, noise_warning, plot, to_markdown
 from twins_rt.deploy.timing import DeadlineExceeded, call_with_deadline
 from twins_rt.deploy.tune import OverLimit, Tolerance, Trial, TrialJob, beats, run_trial, tune, write_tune_report
 
-SMALL = dict(backbone="atto", pixel_decoder_layers=1, decoder_layers=1, decoder_dim=32, num_queries=4,
-             decoder_heads=2, pixel_decoder_ffn=64, decoder_ffn=64, uncertainty_k=2, hidden_dim=16,
-             uncertainty_hidden=8)
-
-
-def _profile(**kw) -> DeployProfile:
-    base = dict(name="t", backbone="tiny", size=(128, 64), iters=2, device="cpu", precision="fp32", num_classes=3)
-    base.update(kw)
-    return DeployProfile(**base)
+from test_deploy import SMALL, _profile  # the tiny model and CPU profile the deploy tests use
 
 
 # ------------------------------------------------------------------ the time limit

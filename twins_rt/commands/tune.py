@@ -12,6 +12,12 @@ HELP = ("search precision, CUDA graph, fused lookup, per-op backends, channels-l
         "for PROFILE on this device; keep settings within tolerance of the fp32 eager model")
 
 
+#: the default search budget on the CPU, seconds. Decision: on a loaded 2-core machine one
+#: cpu-tiny trial took about 70 s and the probe and reference about 140 s, so 360 s of
+#: trials keep a plain `twins-rt tune cpu-tiny` under 10 minutes; CUDA trials take seconds
+CPU_BUDGET_S = 360.0
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("profile", help="deployment profile: a TOML path, or the name of a shipped profile "
                                    "(e.g. cpu-tiny; `twins-rt profile --list` shows them)")
@@ -37,12 +43,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="timed runs per round of a candidate; rounds repeat (up to --max-rounds) until the "
                         "p90-p10 spread is within 10%% of the median")
     p.add_argument("--max-rounds", type=int, default=3, help="most rounds of --runs timed runs per candidate")
-    p.add_argument("--trial-limit", type=float, default=120.0, metavar="SECONDS",
-                   help="time limit per trial (first forward and timed runs); a trial past it is reported "
-                        "'over the limit' (default: 120)")
+    p.add_argument("--trial-limit", type=float, default=60.0, metavar="SECONDS",
+                   help="time limit per trial (build, first forward and timed runs); a trial past it is reported "
+                        "'over the limit' (default: 60)")
     p.add_argument("--budget", type=float, default=None, metavar="SECONDS",
-                   help="time budget for the whole search: trials not started within it are reported as not "
-                        "tried (default: none)")
+                   help="time budget for the search: trials not started within it are reported as not tried "
+                        f"(default: {CPU_BUDGET_S:.0f} on the CPU, so that a first run ends with a report in about "
+                        "10 minutes on 2 cores; none on CUDA)")
     p.add_argument("--isolate", action="store_true",
                    help="run each trial in its own process, killed at --trial-limit (stops a forward that never "
                         "returns; costs a fresh import, model build and kernel set-up per trial)")
@@ -92,7 +99,9 @@ def run(args: argparse.Namespace) -> int:
 
     result = tune(profile, device=args.device, weights=args.weights, tolerance=tol, try_compile=args.try_compile,
                   runs=args.runs, max_rounds=args.max_rounds, passes=args.passes, model_overrides=overrides,
-                  trial_limit_s=args.trial_limit, budget_s=args.budget, isolate=args.isolate,
+                  trial_limit_s=args.trial_limit, isolate=args.isolate,
+                  budget_s=args.budget if args.budget is not None else
+                  (CPU_BUDGET_S if (args.device or profile.device) == "cpu" else None),
                   knobs=tuple(k.strip() for k in args.knobs.split(",")) if args.knobs else None, on_trial=keep)
     dev = torch.device(args.device or profile.device)
     paths = write_tune_report(result, args.out, device=device_name(dev))

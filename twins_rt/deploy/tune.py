@@ -323,13 +323,17 @@ def run_trial(job: TrialJob) -> dict:
         ref_ms, ref_small_ms, small = job.extrapolate
         eng_small = _engine(job, small)
         small_in = _small_inputs(small, dev)
-        small_s = _timed_call(lambda: eng_small(*small_in), dev)
-        if ref_ms * small_s * 1000 / ref_small_ms / 1000 > job.limit_s:  # the first call may hold one-time set-up
-            small_s = _timed_call(lambda: eng_small(*small_in), dev)
-        predicted_s = ref_ms * small_s * 1000 / ref_small_ms / 1000
+
+        def predicted_s() -> float:  # the reference's full-size time, scaled by the small inputs' ratio
+            small_ms = _timed_call(lambda: eng_small(*small_in), dev) * 1000
+            return ref_ms / 1000 * small_ms / ref_small_ms
+
+        predicted = predicted_s()
+        if predicted > job.limit_s:  # the first call may hold one-time set-up (kernel builds): once more
+            predicted = predicted_s()
         del eng_small
-        if predicted_s > job.limit_s:
-            raise OverLimit(f"over the limit: predicted {predicted_s:.0f} s a forward from a "
+        if predicted > job.limit_s:
+            raise OverLimit(f"over the limit: predicted {predicted:.0f} s a forward from a "
                             f"{small.width}x{small.height} probe (limit {job.limit_s:.0f} s)")
     t_forward = time.perf_counter()
     out = eng(*job.inputs, clone=True)
@@ -339,14 +343,12 @@ def run_trial(job: TrialJob) -> dict:
         raise OverLimit(f"over the limit: the first forward ended after {first_s:.0f} s (limit {job.limit_s:.0f} s)")
     fields = compare_outputs(out, job.ref_out, eng.model)
     left = job.limit_s - (time.perf_counter() - t_start)
-    if left < forward_s:  # not even one timed run fits (the first forward's time as the estimate)
-        raise OverLimit(f"over the limit: {first_s:.0f} s to build and run the first forward leaves no time "
-                        f"for a timed run (limit {job.limit_s:.0f} s)")
     # the limit holds the timed runs too: warm-up calls only where they fit beside one timed run
-    # (the first forward already paid the one-time set-up), and at least one timed run
+    # (the first forward, an upper bound that holds the one-time set-up and any compile, already
+    # warmed the engine), and at least one timed run (it may end past the limit by one forward)
     warmup = job.warmup if left > forward_s * (job.warmup + 1) else 0
     lat = measure_stable(lambda: eng(*job.inputs), device=dev, warmup=warmup, runs=job.runs,
-                         max_rounds=job.max_rounds, target_spread=job.target_spread, max_seconds=left, min_runs=1)
+                         max_rounds=job.max_rounds, target_spread=job.target_spread, max_seconds=max(left, 0.0), min_runs=1)
     seg = fields.get("segmentation_agreement", float("nan"))
     accepted = (fields["geometry_mean_px"] <= job.tolerance.geometry_mean_px
                 and fields["geometry_max_px"] <= job.tolerance.geometry_max_px
@@ -364,7 +366,7 @@ def tune(profile: DeployProfile, *, device: str | None = None, weights: str | Pa
          tolerance: Tolerance = Tolerance(), try_compile: bool = False, passes: int = 2, min_gain: float = 0.02,
          warmup: int = 1, runs: int = 5, max_rounds: int = 3, target_spread: float = 0.1, seed: int = 0,
          progress: bool = True, model_overrides: dict | None = None, knobs: tuple[str, ...] | None = None,
-         trial_limit_s: float = 120.0, budget_s: float | None = None, isolate: bool = False,
+         trial_limit_s: float = 60.0, budget_s: float | None = None, isolate: bool = False,
          max_half_slowdown: float = 1.5,
          on_trial: Callable[[list[Trial]], None] | None = None) -> TuneResult:
     """Search the knobs of ``profile``; returns the fastest accepted profile and every trial.
@@ -533,6 +535,19 @@ def tune(profile: DeployProfile, *, device: str | None = None, weights: str | Pa
                       seconds=time.perf_counter() - t_begin)
 
 
+def _speedup_note(result: TuneResult) -> str:
+    """A line saying whether the speed-up over the reference is outside both spreads."""
+    chosen = [t for t in result.trials if t.chosen]
+    if not chosen or not math.isfinite(result.tuned_ms):
+        return ""
+    ref = Trial(knob="reference", value="", settings={}, median_ms=result.reference_ms,
+                p10_ms=result.reference_p10_ms, p90_ms=result.reference_p90_ms)
+    if beats(chosen[-1], ref, min_gain=0.0):
+        return "The speed-up over the reference is outside both spreads.\n"
+    return ("**The speed-up over the reference is inside the noise** (the two p10-p90 ranges overlap past the "
+            "difference): rerun on an idle machine before trusting it.\n")
+
+
 def write_tune_report(result: TuneResult, out_dir: Path, *, device: str) -> list[Path]:
     """``<name>.toml`` (the tuned profile), ``tune-<name>.json`` and ``tune-<name>.md``, each written whole."""
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -551,6 +566,7 @@ def write_tune_report(result: TuneResult, out_dir: Path, *, device: str) -> list
              f"fp32 eager reference {result.reference_ms:.2f} ms (p10-p90 {result.reference_p10_ms:.2f}-"
              f"{result.reference_p90_ms:.2f}); tuned {result.tuned_ms:.2f} ms (**{result.speedup:.2f}x**); "
              f"search {result.seconds:.0f} s; tolerance {dataclasses.asdict(result.tolerance)}", "",
+             _speedup_note(result),
              "A trial is chosen only if its median beats the chosen one's by more than both p90-p10 spreads "
              "and the minimum gain.", "",
              "| knob | value | median ms | p10-p90 ms | runs | geo mean px | geo max px | seg agreement | accepted | "
