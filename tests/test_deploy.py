@@ -492,8 +492,9 @@ def test_profile_command_keeps_the_rows_it_finished_when_cut_short(tmp_path, mon
     monkeypatch.setattr(report, "measure_profile", measure_then_stop)
     toml = tmp_path / "p.toml"
     toml.write_text(_profile(name="cut").to_toml())
-    with pytest.raises(KeyboardInterrupt):
-        main(["profile", str(toml), "--batch-sizes", "2", "--warmup", "0", "--runs", "2", "--out", str(tmp_path / "o")])
+    # the CLI answers Ctrl-C with one line and exit code 130
+    assert main(["profile", str(toml), "--batch-sizes", "2", "--warmup", "0", "--runs", "2",
+                 "--out", str(tmp_path / "o")]) == 130
     rows = json.loads((tmp_path / "o" / "profile.json").read_text())
     assert [r["profile"] for r in rows] == ["cut"] and rows[0]["fps"] > 0 and not rows[0]["error"]
     assert rows[0]["first_call_s"] > 0  # the untimed first call (compile / capture on a GPU) is reported
