@@ -318,8 +318,8 @@ def resolve_profile(name_or_path: str | Path) -> Path:
     if len(path.parts) == 1 and stem in shipped:
         return shipped[stem]
     names = ", ".join(shipped) or "none found"
-    raise FileNotFoundError(f"deployment profile {str(name_or_path)!r} is neither a file nor a shipped profile "
-                            f"name; shipped profiles: {names}")
+    raise FileNotFoundError(f"deployment profile {str(name_or_path)!r} does not exist (neither a file nor a "
+                            f"shipped profile name); shipped profiles: {names}")
 
 
 def load_profile(path: str | Path) -> DeployProfile:
