@@ -115,11 +115,14 @@ def test_reference_is_fp32_eager():
     assert (ref.precision, ref.cuda_graph, ref.channels_last, ref.backends) == ("fp32", False, False, {})
 
 
-def test_tune_keeps_only_settings_within_tolerance(tmp_path):
+def test_tune_keeps_only_settings_within_tolerance(tmp_path, monkeypatch):
+    import twins_rt.deploy.tune as tune_mod
+
+    monkeypatch.setattr(tune_mod, "probe_precision", lambda device, precision: 1.0)  # bf16 is tried here
     prof = _profile()
     snapshots = []
-    result = tune(prof, device="cpu", tolerance=Tolerance(), passes=1, warmup=0, runs=1, progress=False,
-                  model_overrides=SMALL, knobs=("precision", "fused_lookup", "channels_last",
+    result = tune(prof, device="cpu", trial_limit_s=600, tolerance=Tolerance(), passes=1, warmup=0, runs=1,
+                  progress=False, model_overrides=SMALL, knobs=("precision", "fused_lookup", "channels_last",
                                                 "backends.linear_attention"), on_trial=snapshots.append)
     assert result.trials[0].knob == "start" and result.trials[0].accepted
     # every trial reached on_trial as it finished (twins-rt tune keeps them on disk)
@@ -133,13 +136,13 @@ def test_tune_keeps_only_settings_within_tolerance(tmp_path):
     knobs = {t.knob for t in result.trials}
     assert knobs == {"start", "precision", "fused_lookup", "channels_last", "backends.linear_attention"}
     with pytest.raises(ValueError, match="knobs: unknown"):
-        tune(prof, device="cpu", knobs=("turbo",), model_overrides=SMALL, progress=False)
+        tune(prof, device="cpu", trial_limit_s=600, knobs=("turbo",), model_overrides=SMALL, progress=False)
     paths = write_tune_report(result, tmp_path, device="cpu")
     tuned = load_profile(paths[0])
     assert tuned.name == "t-tuned" and tuned.device == "cpu"
     assert "| knob |" in paths[2].read_text()
-    strict = tune(prof, device="cpu", tolerance=Tolerance(geometry_mean_px=-1.0), passes=1, warmup=0, runs=1,
-                  progress=False, model_overrides=SMALL, knobs=("precision",))
+    strict = tune(prof, device="cpu", trial_limit_s=600, tolerance=Tolerance(geometry_mean_px=-1.0), passes=1,
+                  warmup=0, runs=1, progress=False, model_overrides=SMALL, knobs=("precision",))
     assert not any(t.accepted for t in strict.trials)  # nothing can meet a negative tolerance
 
 
@@ -153,8 +156,8 @@ def test_tune_and_profile_forget_each_compiled_engine_they_are_done_with(monkeyp
     resets = []
     monkeypatch.setattr(tune_mod, "reset_compiled", lambda: resets.append("tune"))
     monkeypatch.setattr(report_mod, "reset_compiled", lambda: resets.append("profile"))
-    result = tune(_profile(), device="cpu", passes=1, warmup=0, runs=1, progress=False, model_overrides=SMALL,
-                  try_compile=True, knobs=("compile",))
+    result = tune(_profile(), device="cpu", trial_limit_s=600, passes=1, warmup=0, runs=1, progress=False,
+                  model_overrides=SMALL, try_compile=True, knobs=("compile",))
     compiled = [t for t in result.trials if t.settings.get("compile")]
     assert compiled and not any(t.error for t in result.trials), [t.error for t in result.trials]
     assert resets == ["tune"] * len(compiled)
@@ -171,7 +174,7 @@ def test_tune_command_keeps_every_trial_on_disk(tmp_path):
     short keeps them); at the end it holds the report's trials."""
     toml = tmp_path / "cli.toml"
     toml.write_text(_profile(name="cli", backbone="atto").to_toml())
-    assert main(["tune", str(toml), "--knobs", "precision", "--runs", "1", "--passes", "1",
+    assert main(["tune", str(toml), "--knobs", "precision", "--runs", "1", "--passes", "1", "--trial-limit", "600",
                  "--out", str(tmp_path / "o")]) == 0
     kept = json.loads((tmp_path / "o" / "tune-cli-trials.json").read_text())
     report = json.loads((tmp_path / "o" / "tune-cli-tuned.json").read_text())
@@ -194,10 +197,12 @@ def test_tune_command_keeps_the_profile_chosen_so_far(tmp_path, monkeypatch):
         return real(*a, on_trial=stop_after_two, **kw)
 
     monkeypatch.setattr(tune_mod, "tune", cut_short)
+    monkeypatch.setattr(tune_mod, "probe_precision", lambda device, precision: 1.0)  # bf16 is the second trial
     toml = tmp_path / "cli.toml"
     toml.write_text(_profile(name="cli", backbone="atto").to_toml())
-    with pytest.raises(KeyboardInterrupt):
-        main(["tune", str(toml), "--knobs", "precision", "--runs", "1", "--passes", "1", "--out", str(tmp_path / "o")])
+    # the CLI answers Ctrl-C with one line and exit code 130
+    assert main(["tune", str(toml), "--knobs", "precision", "--runs", "1", "--passes", "1", "--trial-limit", "600",
+                 "--out", str(tmp_path / "o")]) == 130
     kept = json.loads((tmp_path / "o" / "tune-cli-trials.json").read_text())
     assert len(kept) == 2 and kept[0]["chosen"]
     best = load_profile(tmp_path / "o" / "cli-tuned.toml")
@@ -487,8 +492,9 @@ def test_profile_command_keeps_the_rows_it_finished_when_cut_short(tmp_path, mon
     monkeypatch.setattr(report, "measure_profile", measure_then_stop)
     toml = tmp_path / "p.toml"
     toml.write_text(_profile(name="cut").to_toml())
-    with pytest.raises(KeyboardInterrupt):
-        main(["profile", str(toml), "--batch-sizes", "2", "--warmup", "0", "--runs", "2", "--out", str(tmp_path / "o")])
+    # the CLI answers Ctrl-C with one line and exit code 130
+    assert main(["profile", str(toml), "--batch-sizes", "2", "--warmup", "0", "--runs", "2",
+                 "--out", str(tmp_path / "o")]) == 130
     rows = json.loads((tmp_path / "o" / "profile.json").read_text())
     assert [r["profile"] for r in rows] == ["cut"] and rows[0]["fps"] > 0 and not rows[0]["error"]
     assert rows[0]["first_call_s"] > 0  # the untimed first call (compile / capture on a GPU) is reported
