@@ -56,10 +56,10 @@ class ProfileResult:
     p99_ms: float
     fps: float
     #: peak CUDA memory allocated through torch over the first call (warm-up passes, compile,
-    #: CUDA-graph capture) and the timed runs, MB (None on the CPU). Decision: the first call
-    #: is inside the window because a CUDA graph allocates its buffers at capture, in a private
-    #: pool that stays reserved, so replays alone allocate nothing (until session 10 the window
-    #: held one replay only, and graph rows showed little more than the weights)
+    #: CUDA-graph capture) and the timed runs, MB (None on the CPU). Decision D-40: the first
+    #: call is inside the window because a CUDA graph allocates its buffers at capture, in a
+    #: private pool that stays reserved, so replays alone allocate nothing (a window over one
+    #: replay showed little more than the weights)
     peak_memory_mb: float | None
     runs: int
     paper_params_m: float | None = None
