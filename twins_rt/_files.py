@@ -84,3 +84,71 @@ def remove_empty_dirs(created: list[Path]) -> None:
         if any(p.iterdir()):
             return
         p.rmdir()
+
+
+def write_bytes_atomic(path: Path, data: bytes) -> Path:
+    """``data`` written whole to ``path`` (:func:`write_atomic`); every output writer of the
+    package (PFM, .flo, KITTI PNG, .npy, PNG pictures, JSON) goes through here, so a full disk
+    or a failed encode leaves no partial file. An OSError names ``path`` (decision: the bare
+    ``[Errno 28] No space left on device`` said nothing about which file)."""
+    path = Path(path)
+    try:
+        write_atomic(path, lambda tmp: _write_bytes(tmp, data))
+    except OSError as exc:
+        if exc.filename is not None or str(path) in str(exc):
+            raise
+        raise OSError(exc.errno, f"could not write {path}: {exc.strerror or exc}", str(path)) from exc
+    return path
+
+
+def _write_bytes(tmp: Path, data: bytes) -> None:
+    """The low-level write of :func:`write_bytes_atomic` (tests replace it to simulate a full disk)."""
+    with open(tmp, "wb") as f:
+        f.write(data)
+
+
+# ----------------------------------------------------------------------------- names from input data
+#: longest name :func:`safe_name` returns, in UTF-8 bytes (NAME_MAX is 255 on Linux and macOS;
+#: the margin leaves room for :func:`temp_name`'s ``.part-<pid>-<random>`` and a suffix)
+SAFE_NAME_BYTES = 120
+
+
+def _name_ok(name: str, reserved: frozenset[str]) -> bool:
+    if name in ("", ".", "..") or name in reserved or name.startswith(".") or name != name.strip():
+        return False
+    if len(name.encode("utf-8", "surrogatepass")) > SAFE_NAME_BYTES:
+        return False
+    return all(ch.isprintable() and ch not in "/\\\x00:" and not 0xD800 <= ord(ch) <= 0xDFFF for ch in name)
+
+
+def safe_name(name: str, *, reserved: frozenset[str] = frozenset()) -> str:
+    """``name`` (taken from input data, e.g. an image's stem) as one safe path component.
+
+    A name that is fine (printable, no separator ``/`` ``\\`` or ``:``, no NUL, not ``.`` / ``..``
+    / empty, no leading dot or surrounding blanks, at most :data:`SAFE_NAME_BYTES` UTF-8 bytes,
+    not in ``reserved``) is returned as it is, unicode included. Otherwise (decision) every
+    offending character becomes ``_``, leading dots and blanks go, the rest is cut to fit, and
+    ``-`` plus the first 8 hex digits of the SHA-256 of the original name is appended: the
+    result can never leave the folder it is joined to, and two different hostile names still
+    get different results (``a/b`` and ``a\\b`` both read ``a_b`` but differ in the hash)."""
+    import hashlib
+
+    if _name_ok(name, reserved):
+        return name
+    digest = hashlib.sha256(name.encode("utf-8", "surrogatepass")).hexdigest()[:8]
+    clean = "".join(ch if ch.isprintable() and ch not in "/\\\x00:" and not 0xD800 <= ord(ch) <= 0xDFFF else "_"
+                    for ch in name).strip().lstrip(".").strip()
+    while len(clean.encode("utf-8")) > SAFE_NAME_BYTES - 9:
+        clean = clean[:-1]
+    return f"{clean}-{digest}" if clean else digest
+
+
+def inside(folder: Path, path: Path) -> Path:
+    """``path``, after checking that it resolves (symlinks followed) to somewhere inside
+    ``folder``; a ValueError naming both otherwise. The last check before writing a file whose
+    name came from input data."""
+    root = Path(folder).resolve()
+    real = Path(path).resolve()
+    if real != root and root not in real.parents:
+        raise ValueError(f"refusing to write {path}: it resolves to {real}, outside the output folder {folder}")
+    return Path(path)

@@ -25,6 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from twins_rt._files import write_bytes_atomic
 from twins_rt.errors import DataError
 
 FLO_MAGIC = 202021.25
@@ -60,18 +61,23 @@ def read_pfm(path: str | Path) -> np.ndarray:
     return np.ascontiguousarray(np.flipud(arr)).astype(np.float32)
 
 
-def write_pfm(path: str | Path, array: np.ndarray, *, little_endian: bool = True) -> Path:
-    """Write ``(H, W)`` or ``(H, W, 3)`` float32 as PFM (rows bottom to top; scale -1 = little endian)."""
-    path = Path(path)
+def encode_pfm(array: np.ndarray, *, little_endian: bool = True, path: str | Path = "PFM") -> bytes:
+    """``(H, W)`` or ``(H, W, 3)`` float32 as PFM bytes (rows bottom to top; scale -1 = little endian)."""
     a = np.asarray(array, dtype=np.float32)
     if not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] == 3)):
         raise ValueError(f"write_pfm {path}: expected an (H, W) or (H, W, 3) array, got shape {a.shape}")
-    path.parent.mkdir(parents=True, exist_ok=True)
     kind = "PF" if a.ndim == 3 else "Pf"
     scale = -1.0 if little_endian else 1.0
     body = np.flipud(a).astype("<f4" if little_endian else ">f4").tobytes()
-    path.write_bytes(f"{kind}\n{a.shape[1]} {a.shape[0]}\n{scale}\n".encode("ascii") + body)
-    return path
+    return f"{kind}\n{a.shape[1]} {a.shape[0]}\n{scale}\n".encode("ascii") + body
+
+
+def write_pfm(path: str | Path, array: np.ndarray, *, little_endian: bool = True) -> Path:
+    """Write ``(H, W)`` or ``(H, W, 3)`` float32 as PFM (:func:`encode_pfm`), whole."""
+    path = Path(path)
+    data = encode_pfm(array, little_endian=little_endian, path=path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return write_bytes_atomic(path, data)
 
 
 # ----------------------------------------------------------------------------- .flo
@@ -96,34 +102,95 @@ def read_flo(path: str | Path) -> np.ndarray:
     return np.ascontiguousarray(flow.transpose(2, 0, 1)).astype(np.float32)
 
 
-def write_flo(path: str | Path, flow: np.ndarray) -> Path:
-    """Write ``(2, H, W)`` float32 flow as a Middlebury ``.flo`` file."""
-    path = Path(path)
+def encode_flo(flow: np.ndarray, *, path: str | Path = ".flo") -> bytes:
+    """``(2, H, W)`` float32 flow as Middlebury ``.flo`` bytes."""
     f = np.asarray(flow, dtype=np.float32)
     if f.ndim != 3 or f.shape[0] != 2:
         raise ValueError(f"write_flo {path}: expected a (2, H, W) array, got shape {f.shape}")
-    path.parent.mkdir(parents=True, exist_ok=True)
     h, w = f.shape[1:]
     header = np.array([FLO_MAGIC], "<f4").tobytes() + np.array([w, h], "<i4").tobytes()
-    path.write_bytes(header + f.transpose(1, 2, 0).astype("<f4").tobytes())
-    return path
+    return header + f.transpose(1, 2, 0).astype("<f4").tobytes()
+
+
+def write_flo(path: str | Path, flow: np.ndarray) -> Path:
+    """Write ``(2, H, W)`` float32 flow as a Middlebury ``.flo`` file (:func:`encode_flo`), whole."""
+    path = Path(path)
+    data = encode_flo(flow, path=path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return write_bytes_atomic(path, data)
 
 
 # ----------------------------------------------------------------------------- KITTI PNGs
-def _imwrite(path: Path, img: np.ndarray) -> Path:
+def encode_png(path: Path, img: np.ndarray) -> bytes:
+    """``img`` (OpenCV's channel order) encoded as PNG bytes; ``path`` only names it in the error."""
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise ValueError(f"OpenCV could not encode {path} as PNG (array {img.dtype} {img.shape})")
+    return buf.tobytes()
+
+
+def write_png_array(path: str | Path, img: np.ndarray) -> Path:
+    """``img`` (OpenCV's channel order: uint8 / uint16, 1 or 3 channels) as a PNG, written whole
+    (:func:`~twins_rt._files.write_bytes_atomic`), parent folders created."""
+    path = Path(path)
+    data = encode_png(path, img)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), img):
-        raise OSError(f"OpenCV could not write {path}")
-    return path
+    return write_bytes_atomic(path, data)
+
+
+def encode_npy(array: np.ndarray) -> bytes:
+    """``array`` as ``.npy`` bytes (``allow_pickle=False``)."""
+    import io
+
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(array), allow_pickle=False)
+    return buf.getvalue()
+
+
+def encode_json(obj) -> bytes:
+    """``obj`` as indented JSON bytes (decision: non-finite floats as ``null``: strict JSON has no NaN)."""
+    import json
+
+    return (json.dumps(_json_finite(obj), indent=2, allow_nan=False) + "\n").encode("utf-8")
+
+
+def write_npy(path: str | Path, array: np.ndarray) -> Path:
+    """``array`` as ``.npy`` (:func:`encode_npy`), written whole."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return write_bytes_atomic(path, encode_npy(array))
+
+
+def write_json(path: str | Path, obj) -> Path:
+    """``obj`` as indented JSON (:func:`encode_json`), written whole."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return write_bytes_atomic(path, encode_json(obj))
+
+
+def _json_finite(obj):
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _json_finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_finite(v) for v in obj]
+    return obj
+
 
 
 def write_kitti_disparity(path: str | Path, disparity: np.ndarray, valid: np.ndarray | None = None) -> Path:
     """``(H, W)`` disparity px -> uint16 PNG ``round(d * 256)``, 0 where invalid (or not finite)."""
+    return write_png_array(path, kitti_disparity_array(disparity, valid))
+
+
+def kitti_disparity_array(disparity: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """The uint16 array of :func:`write_kitti_disparity`."""
     d = np.asarray(disparity, dtype=np.float64)
     ok = np.isfinite(d) & (d >= 0) if valid is None else (np.asarray(valid, bool) & np.isfinite(d))
     q = np.clip(np.round(np.where(ok, d, 0) * 256.0), 1, 65535).astype(np.uint16)
     q[~ok] = 0
-    return _imwrite(Path(path), q)
+    return q
 
 
 def read_kitti_disparity(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -136,11 +203,16 @@ def read_kitti_disparity(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 def write_kitti_flow(path: str | Path, flow: np.ndarray, valid: np.ndarray | None = None) -> Path:
     """``(2, H, W)`` flow px -> uint16 RGB PNG (u * 64 + 2**15, v * 64 + 2**15, valid)."""
+    return write_png_array(path, kitti_flow_array(flow, valid))
+
+
+def kitti_flow_array(flow: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """The uint16 array of :func:`write_kitti_flow`, in OpenCV's (B, G, R) order."""
     f = np.asarray(flow, dtype=np.float64)
     ok = np.isfinite(f).all(0) if valid is None else (np.asarray(valid, bool) & np.isfinite(f).all(0))
     q = np.clip(np.round(np.where(ok, f, 0) * 64.0 + 2.0**15), 0, 65535).astype(np.uint16)
     rgb = np.stack([q[0], q[1], ok.astype(np.uint16)], axis=-1)
-    return _imwrite(Path(path), np.ascontiguousarray(rgb[..., ::-1]))
+    return np.ascontiguousarray(rgb[..., ::-1])
 
 
 def read_kitti_flow(path: str | Path) -> tuple[np.ndarray, np.ndarray]:

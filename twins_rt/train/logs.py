@@ -59,32 +59,64 @@ def read_jsonl(path: str | Path, *, drop_truncated_last: bool = False) -> list[d
     return out
 
 
+#: what each logged loss term is, for the loss curve's legend (unknown ``loss*`` keys keep their name)
+LOSS_LABELS = {
+    "loss": "total (weighted sum)",
+    "loss_geometry": "geometry (disparity / flow)",
+    "loss_nll": "uncertainty NLL",
+    "loss_kl": "uncertainty KL",
+    "loss_parsing": "parsing (segmentation)",
+    "loss_ce": "parsing: class CE",
+    "loss_mask": "parsing: mask BCE",
+    "loss_dice": "parsing: mask Dice",
+}
+
+
 def plot_loss_curve(log_path: str | Path, png_path: str | Path) -> Path:
-    """Plot every ``loss*`` field of a JSONL log against ``step`` (log scale when all positive)."""
+    """Plot every ``loss*`` field of a JSONL log against ``step`` (log scale when all positive).
+
+    Decision (readability): the total is drawn thick and black, the terms thinner in distinct
+    colours and line styles; the legend sits outside the axes on the right (it never hides a
+    curve), names what each term is (:data:`LOSS_LABELS`) and its last value, at a size that
+    reads at the picture's own resolution. Written whole (temporary name, then rename)."""
+    import io
+
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from twins_rt._files import write_bytes_atomic
+
     records = [r for r in read_jsonl(log_path, drop_truncated_last=True) if "step" in r]
-    keys = sorted({k for r in records for k in r if k.startswith("loss") and isinstance(r[k], (int, float))})
-    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
+    keys = sorted({k for r in records for k in r if k.startswith("loss") and isinstance(r[k], (int, float))},
+                  key=lambda k: (k != "loss", k))
+    fig, ax = plt.subplots(figsize=(9, 4.5), dpi=110)
     positive = True
-    for k in keys:
-        pts = [(r["step"], r[k]) for r in records if isinstance(r.get(k), (int, float))]
+    styles = ("-", "--", "-.", ":")
+    for i, k in enumerate(keys):
+        pts = [(r["step"], r[k]) for r in records if isinstance(r.get(k), (int, float)) and math.isfinite(r[k])]
         if pts:
             xs, ys = zip(*pts)
             positive &= min(ys) > 0
-            ax.plot(xs, ys, label=k, lw=1.5 if k == "loss" else 1.0)
+            label = f"{LOSS_LABELS.get(k, k)}: {ys[-1]:.3g}"
+            if k == "loss":
+                ax.plot(xs, ys, label=label, color="black", lw=2.4, zorder=3)
+            else:
+                ax.plot(xs, ys, label=label, lw=1.4, ls=styles[i % len(styles)], color=f"C{i % 10}")
     if keys and positive:
         ax.set_yscale("log")
-    ax.set_xlabel("step")
-    ax.set_ylabel("loss")
-    ax.grid(alpha=0.3)
+    ax.set_xlabel("step", fontsize=11)
+    ax.set_ylabel("loss" + (" (log scale)" if keys and positive else ""), fontsize=11)
+    ax.set_title(f"training loss, {len(records)} logged step(s)", fontsize=12)
+    ax.tick_params(labelsize=10)
+    ax.grid(alpha=0.3, which="both")
     if keys:
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=10, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0,
+                  title="term: last value", title_fontsize=10, frameon=True)
     fig.tight_layout()
     png_path = Path(png_path)
-    fig.savefig(png_path)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", bbox_inches="tight")
     plt.close(fig)
-    return png_path
+    return write_bytes_atomic(png_path, buf.getvalue())
