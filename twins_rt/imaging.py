@@ -50,11 +50,28 @@ def _np(x) -> np.ndarray:
     return x.detach().float().cpu().numpy() if torch.is_tensor(x) else np.asarray(x)
 
 
+#: the colour of pixels whose value is NaN or infinite, in every colour map (decision: a model
+#: with broken weights predicts NaN; the picture shows where, in a colour none of the maps
+#: used here (magma, inferno, the flow wheel) contains, instead of crashing on ``int(nan)``)
+NONFINITE_RGB = (0, 200, 255)
+
+
+def finite_max(a, default: float = 0.0) -> float:
+    """The largest finite value of ``a`` (``default`` when there is none)."""
+    a = np.asarray(a, np.float64)
+    a = a[np.isfinite(a)]
+    return float(a.max()) if a.size else default
+
+
 def _cmap(values: np.ndarray, name: str) -> np.ndarray:
     import matplotlib
 
     matplotlib.use("Agg")
-    return (matplotlib.colormaps[name](np.clip(values, 0.0, 1.0))[..., :3] * 255).astype(np.uint8)
+    values = np.asarray(values, np.float64)
+    bad = ~np.isfinite(values)
+    out = (matplotlib.colormaps[name](np.clip(np.where(bad, 0.0, values), 0.0, 1.0))[..., :3] * 255).astype(np.uint8)
+    out[bad] = NONFINITE_RGB
+    return out
 
 
 def image_to_uint8(img) -> np.ndarray:
@@ -68,7 +85,7 @@ def disparity_to_color(disp, *, max_disp: float | None = None, valid=None, cmap:
     """``(1,H,W)`` or ``(H,W)`` disparity -> colour map on ``[0, max_disp]`` (default: the map's
     maximum), black where ``valid`` is False; ``colorbar`` adds the bar with that range."""
     d = _np(disp).reshape(_np(disp).shape[-2:])
-    vmax = max_disp if max_disp is not None else max(float(np.nanmax(d)) if d.size else 0.0, 1e-6)
+    vmax = max_disp if max_disp is not None else max(finite_max(d), 1e-6)
     out = _cmap(d / vmax, cmap)
     if valid is not None:
         out[~_np(valid).reshape(d.shape).astype(bool)] = 0
@@ -116,7 +133,7 @@ def colorbar_panel(height: int, vmin: float, vmax: float, *, cmap: str, label: s
     top = 12 * len(lines) + 4
     bar_h = max(h - top - 10, 16)
     span = abs(vmax - vmin)
-    digits = 3 if span <= 0 else max(3, int(math.ceil(math.log10(max(abs(vmax), abs(vmin), 1e-12) / span))) + 2)
+    digits = 3 if not span > 0 or not math.isfinite(span) else max(3, int(math.ceil(math.log10(max(abs(vmax), abs(vmin), 1e-12) / span))) + 2)
     ticks = [_fmt(v, digits) for v in (vmax, (vmin + vmax) / 2, vmin)]
     w = max(16 + 4 + max(_text_width(t) for t in ticks), max(_text_width(t) for t in lines)) + 6
     panel = np.full((h, w, 3), 255, np.uint8)
@@ -134,20 +151,26 @@ def add_colorbar(rgb: np.ndarray, vmin: float, vmax: float, *, cmap: str, label:
     return attach_panel(rgb, colorbar_panel(rgb.shape[0], vmin, vmax, cmap=cmap, label=label))
 
 
+#: legend text size (OpenCV font scale): 0.42 is about 10 px tall, readable at 1:1
+_LEGEND_SCALE = 0.42
+
+
 def legend_panel(entries: list[tuple[str, tuple[int, int, int]]], height: int, *, title: str = "") -> np.ndarray:
-    """One colour swatch and name per entry, one column (the panel grows taller than ``height`` if needed)."""
-    row = 13
+    """One colour swatch (outlined, so white or black swatches show) and name per entry, one
+    column, the title above; the panel grows taller than ``height`` if needed."""
+    row = 16
     rows = ([title] if title else []) + [name for name, _ in entries]
-    h = max(int(height), row * len(rows) + 4)
-    w = max([_text_width(t) for t in rows] + [0]) + 20
+    h = max(int(height), row * len(rows) + 6)
+    w = max([_text_width(t, _LEGEND_SCALE) for t in rows] + [0]) + 24
     panel = np.full((h, w, 3), 255, np.uint8)
-    y = 2
+    y = 3
     if title:
-        _text(panel, title, (1, y + 9))
+        _text(panel, title, (2, y + 11), _LEGEND_SCALE)
         y += row
     for name, col in entries:
-        panel[y:y + 10, 1:11] = np.asarray(col, np.uint8)
-        _text(panel, name, (14, y + 9))
+        panel[y:y + 12, 2:14] = 0
+        panel[y + 1:y + 11, 3:13] = np.asarray(col, np.uint8)
+        _text(panel, name, (18, y + 11), _LEGEND_SCALE)
         y += row
     return panel
 
@@ -204,15 +227,19 @@ def flow_to_color(flow, *, max_flow: float | None = None, valid=None, legend: bo
     (torchvision's ``flow_to_image``); ``legend`` adds the colour wheel and that magnitude.
     """
     f = _np(flow)
+    bad = ~np.isfinite(f).all(0)
+    f = np.where(bad[None], 0.0, f)
     if max_flow is None:
         from torchvision.utils import flow_to_image
 
         out = flow_to_image(torch.from_numpy(np.ascontiguousarray(f, np.float32))).permute(1, 2, 0).numpy().copy()
         top = float(np.sqrt((f.astype(np.float64) ** 2).sum(0)).max()) if f.size else 0.0
+        out[bad] = NONFINITE_RGB
         if valid is not None:
             out[~_np(valid).reshape(f.shape[1:]).astype(bool)] = 0
         return attach_panel(out, flow_legend(out.shape[0], top)) if legend else out
     out = _flow_wheel(f, max_flow)
+    out[bad] = NONFINITE_RGB
     if valid is not None:
         out[~_np(valid).reshape(f.shape[1:]).astype(bool)] = 0
     return attach_panel(out, flow_legend(out.shape[0], max_flow)) if legend else out
@@ -341,20 +368,68 @@ def uncertainty_to_color(u, *, vmax: float | None = None, vmin: float | None = N
     return out
 
 
-def mask_to_image(mask, image=None) -> np.ndarray:
-    """Pseudo-label mask: white where selected on black, or the image dimmed where not selected."""
+#: the tint of the pixels a pseudo-label mask leaves out (decision: a colour, not only darker, so
+#: "not selected" reads at a glance on dark images too, and the legend can show its swatch)
+UNSELECTED_RGB = (255, 0, 160)
+
+
+def mask_to_image(mask, image=None, *, legend: bool = True, alpha: float | None = None) -> np.ndarray:
+    """Pseudo-label mask: white where selected on black, or the image where selected and dimmed,
+    tinted :data:`UNSELECTED_RGB`, where not. ``legend`` adds a panel: a swatch for each of
+    "selected" / "not selected" with its share of the pixels, and the threshold ``alpha``."""
     m = _np(mask).reshape(_np(mask).shape[-2:]).astype(bool)
     if image is None:
-        return np.repeat((m * 255).astype(np.uint8)[..., None], 3, axis=2)
-    img = image_to_uint8(image).astype(np.float32)
-    img[~m] *= 0.25
-    return img.astype(np.uint8)
+        out = np.repeat((m * 255).astype(np.uint8)[..., None], 3, axis=2)
+        sel, unsel = (255, 255, 255), (0, 0, 0)
+    else:
+        img = image_to_uint8(image).astype(np.float32)
+        img[~m] = img[~m] * 0.35 + np.asarray(UNSELECTED_RGB, np.float32) * 0.4
+        out = np.clip(img, 0, 255).astype(np.uint8)
+        sel, unsel = (200, 200, 200), tuple(int(0.35 * 128 + 0.4 * c) for c in UNSELECTED_RGB)
+    if not legend:
+        return out
+    share = 100.0 * float(m.mean()) if m.size else 0.0
+    entries = [(f"selected {share:.0f}%", sel), (f"not selected {100 - share:.0f}%", unsel)]
+    title = "pseudo labels" + (f" (alpha {alpha:g})" if alpha is not None else "")
+    return attach_panel(out, legend_panel(entries, out.shape[0], title=title))
+
+
+def error_to_color(err, *, valid=None, vmax: float = 8.0, cmap: str = "inferno") -> np.ndarray:
+    """``(H,W)`` absolute error -> colour map on ``[0, vmax]`` (brighter = worse, saturated above
+    ``vmax``), black where ``valid`` is False (no ground truth), non-finite errors in
+    :data:`NONFINITE_RGB`."""
+    e = _np(err).reshape(_np(err).shape[-2:])
+    out = _cmap(e / max(float(vmax), 1e-12), cmap)
+    if valid is not None:
+        out[~_np(valid).reshape(e.shape).astype(bool)] = 0
+    return out
+
+
+def titled_row(panels: list[tuple[str, np.ndarray]], *, gap: int = 4) -> np.ndarray:
+    """Pictures of one height side by side, each with its title written above it on white."""
+    h = max(p.shape[0] for _, p in panels)
+    scale = 0.5
+    title_h = 20
+    cols = []
+    for title, pic in panels:
+        pic = np.pad(pic, ((0, h - pic.shape[0]), (0, 0), (0, 0)), constant_values=255)
+        head = np.full((title_h, pic.shape[1], 3), 255, np.uint8)
+        _text(head, title, (3, title_h - 6), scale)
+        cols.append(np.concatenate([head, pic], axis=0))
+        cols.append(np.full((h + title_h, gap, 3), 255, np.uint8))
+    return np.concatenate(cols[:-1], axis=1)
+
+
+def encode_png(path: str | Path, rgb: np.ndarray) -> bytes:
+    """An ``(H,W,3)`` uint8 RGB array as PNG bytes (``path`` names it in an error)."""
+    from twins_rt.data.formats import encode_png as encode
+
+    return encode(Path(path), np.ascontiguousarray(rgb[..., ::-1]))
 
 
 def write_png(path: str | Path, rgb: np.ndarray) -> Path:
-    """Write an ``(H,W,3)`` uint8 RGB array as PNG (creating parent folders)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), np.ascontiguousarray(rgb[..., ::-1])):
-        raise OSError(f"write_png: OpenCV could not write {path}")
-    return path
+    """Write an ``(H,W,3)`` uint8 RGB array as PNG, whole (temporary name, fsync, rename;
+    parent folders created)."""
+    from twins_rt.data.formats import write_png_array
+
+    return write_png_array(path, np.ascontiguousarray(rgb[..., ::-1]))

@@ -148,7 +148,7 @@ def evaluate(model: torch.nn.Module, dataset, config: EvalConfig = EvalConfig())
                     if valid.any():
                         viz.write_png(pic / f"{name}_flow_gt.png", viz.flow_to_color(gt, max_flow=fmax, valid=valid, legend=True))
                 viz.write_png(pic / f"{name}_uncertainty.png", viz.uncertainty_to_color(unc[b], colorbar=True))
-                viz.write_png(pic / f"{name}_pseudo_mask.png", viz.mask_to_image(mask[b], batch["target"][b]))
+                viz.write_png(pic / f"{name}_pseudo_mask.png", viz.mask_to_image(mask[b], batch["target"][b], alpha=config.alpha))
                 if sem_pred is not None:
                     viz.write_png(pic / f"{name}_semantic.png", viz.segmentation_overlay(batch["target"][b], sem_pred[b], num_classes=num_classes,
                                                                                             class_names=getattr(dataset, "class_names", None)))
@@ -197,7 +197,7 @@ def headline_metrics(dataset, key: str = "disparity") -> tuple[str, ...]:
 
 
 _LABELS = {"epe": "EPE px", "d1": "D1 %", "fl": "Fl %", "bad1.0": "bad-1.0 %", "bad2.0": "bad-2.0 %",
-           "bad3.0": "bad-3.0 %", "miou": "mIoU %", "mfsc": "mFSc %", "map": "mAP %", "ap50": "AP50 %",
+           "bad3.0": "bad-3.0 %", "bad4.0": "bad-4.0 %", "miou": "mIoU %", "mfsc": "mFSc %", "map": "mAP %", "ap50": "AP50 %",
            "holes": "holes %"}
 
 
