@@ -219,7 +219,7 @@ def test_infer_command_writes_pngs_and_arrays(tmp_path, monkeypatch):
     prof_path.write_text(_profile(name="p").to_toml())
     out = tmp_path / "out"
     assert main(["infer", "--profile", str(prof_path), "--target", str(tmp_path / "a.png"),
-                 "--source", str(tmp_path / "b.png"), "--out", str(out), "--no-progress"]) == 0
+                 "--source", str(tmp_path / "b.png"), "--out", str(out), "--no-progress", "--outputs", "all"]) == 0
     for f in ("disparity.png", "uncertainty.png", "segmentation.png", "disparity.npy", "disparity.pfm",
               "disparity_kitti.png", "uncertainty.npy", "semantic.png", "semantic.json"):
         assert (out / f).stat().st_size > 0, f

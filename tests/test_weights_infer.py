@@ -39,7 +39,7 @@ def test_train_checkpoint_runs_in_infer_at_its_own_size(runs, pair, tmp_path, ca
     out = tmp_path / "o"
     with caplog.at_level(logging.WARNING):
         assert main(["infer", "--weights", str(runs["stereo"]), "--target", str(pair[0]), "--source", str(pair[1]),
-                     "--out", str(out), "--device", "cpu", "--no-progress", "--max-disp", "8"]) == 0
+                     "--out", str(out), "--device", "cpu", "--no-progress", "--max-disp", "8", "--outputs", "all"]) == 0
     assert not [r for r in caplog.records if "untrained" in r.getMessage()]
     d = read_pfm(out / "disparity.pfm")
     assert d.shape == (50, 75) and np.array_equal(d, np.load(out / "disparity.npy"))
@@ -70,7 +70,7 @@ def test_export_is_small_and_loads_back(runs, pair, tmp_path, capsys):
     out_a, out_b = tmp_path / "a", tmp_path / "b"
     for w, o in ((runs["stereo"], out_a), (st, out_b)):
         assert main(["infer", "--weights", str(w), "--target", str(pair[0]), "--source", str(pair[1]),
-                     "--out", str(o), "--device", "cpu", "--no-progress"]) == 0
+                     "--out", str(o), "--device", "cpu", "--no-progress", "--outputs", "npy"]) == 0
     assert np.array_equal(np.load(out_a / "disparity.npy"), np.load(out_b / "disparity.npy"))
     with pytest.raises(CheckpointError, match="no EMA teacher"):
         load_model_file(runs["stereo"], teacher=True)
@@ -107,7 +107,7 @@ def test_flow_instance_folder_of_frames(runs, tmp_path):
         write_image(frames / f"f{i}.png", textured_pair(40, 60, 0, i)[0])
     out = tmp_path / "o"
     assert main(["infer", "--weights", str(runs["flow"]), "--target", str(frames), "--out", str(out), "--device", "cpu",
-                 "--no-progress", "--iters", "3", "--size", "64x64", "--score-threshold", "0.0"]) == 0
+                 "--no-progress", "--iters", "3", "--size", "64x64", "--score-threshold", "0.0", "--outputs", "all"]) == 0
     assert sorted(p.name for p in out.iterdir() if p.is_dir()) == ["f0", "f1"]  # consecutive pairs
     f = read_flo(out / "f0" / "flow.flo")
     assert f.shape == (2, 40, 60) and np.array_equal(f, np.load(out / "f0" / "flow.npy"))
@@ -122,7 +122,7 @@ def test_flow_instance_folder_of_frames(runs, tmp_path):
     out2 = tmp_path / "o2"
     assert main(["infer", "--weights", str(runs["flow"]), "--target", str(frames / "f0.png"),
                  "--source", str(frames / "f1.png"), "--out", str(out2), "--device", "cpu", "--no-progress",
-                 "--score-threshold", "1.0"]) == 0
+                 "--score-threshold", "1.0", "--outputs", "seg"]) == 0
     assert json.loads((out2 / "instances.json").read_text())["instances"] == []
     # a stereo model cannot pair consecutive frames
     assert main(["infer", "--weights", str(runs["stereo"]), "--target", str(frames), "--out", str(tmp_path / "x"),

@@ -15,6 +15,15 @@ from pathlib import Path
 from twins_rt.commands._args import MIN_ITERS, device_flag, min_int, wxh
 from twins_rt.errors import ConfigError
 
+def _outputs(text: str) -> frozenset[str]:
+    from twins_rt.deploy.infer import parse_outputs
+
+    try:
+        return parse_outputs(text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--outputs ")) from exc
+
+
 NAME = "infer"
 HELP = ("run image pairs (files, folders or globs) through a model at their own size; write disparity / flow "
         "(PFM, .flo, KITTI PNG, .npy), uncertainty, masks (PNG + JSON) and colour-barred pictures")
@@ -44,6 +53,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="disparity colour range [0, MAX] px (default: each map's maximum, written on its colour bar)")
     p.add_argument("--score-threshold", type=float, default=0.5,
                    help="instance models: keep instances scoring at least this (default: 0.5)")
+    p.add_argument("--outputs", type=_outputs, default=None, metavar="KINDS",
+                   help="comma-separated kinds of file per pair: pfm (disparity.pfm / flow.flo), png (the colour "
+                        "picture), kitti (KITTI uint16 PNG), npy (float32 array), uncertainty (.npy + .png), seg "
+                        "(masks PNG + JSON, overlay); or all (default: pfm,png)")
     p.add_argument("--device", type=device_flag, default=None, help="override the profile's device, e.g. cpu (default: the profile's)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar (default: shown)")
     p.add_argument("--out", type=Path, default=Path("outputs/infer"), help="output folder (default: outputs/infer)")
@@ -52,6 +65,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from twins_rt.data.benchmarks import pair_paths
     from twins_rt.deploy import load_profile
+    from tqdm import tqdm
+
     from twins_rt.deploy.infer import InferOptions, infer_pairs
 
     if args.out.exists() and not args.out.is_dir():
@@ -59,10 +74,11 @@ def run(args: argparse.Namespace) -> int:
     pairs = pair_paths(args.target, args.source, task="flow" if args.source is None else "stereo")
     print(f"found {len(pairs)} pair(s)")
     options = InferOptions(iters=args.iters, size=args.size, max_disp=args.max_disp,
-                           score_threshold=args.score_threshold, progress=args.progress, teacher=args.teacher)
+                           score_threshold=args.score_threshold, progress=args.progress, teacher=args.teacher,
+                           **({"outputs": args.outputs} if args.outputs is not None else {}))
     profile = load_profile(args.profile) if args.profile is not None else None
     written = infer_pairs(profile, pairs, args.out, weights=args.weights, device=args.device, options=options,
-                          require_geometry="flow" if args.source is None else None)
+                          require_geometry="flow" if args.source is None else None, report=tqdm.write)
     if len(written) == 1:
         for name, path in written[0].items():
             print(f"{name:16s} {path}")

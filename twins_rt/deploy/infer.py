@@ -16,7 +16,12 @@ the input's size), for speed. Iterations: ``iters`` if given, else the profile's
 
 **Outputs** (``out_dir`` for one pair; ``out_dir/<name>/`` per pair for several, ``name``
 the target's file stem, or its folder and stem where stems repeat, e.g. Middlebury's
-``im0``), in the field's formats:
+``im0``; a stem that is ``.`` / ``..``, empty, too long or holds a separator is made safe by
+:func:`twins_rt._files.safe_name`, and every path is checked to lie inside ``out_dir``),
+in the field's formats, the kinds chosen by ``options.outputs`` (``--outputs``, see
+:data:`OUTPUT_KINDS`; default PFM / .flo + the PNG picture). Every file is written whole
+(temporary name, fsync, rename) after all of the pair's files are encoded; a pair that
+fails leaves none of its files (nor a folder made for it):
 
 - stereo: ``disparity.pfm`` (Middlebury / SceneFlow, little endian), ``disparity_kitti.png``
   (KITTI uint16, ``d * 256``), ``disparity.npy`` (H, W) float32, ``disparity.png`` (colour
@@ -38,9 +43,10 @@ the target's file stem, or its folder and stem where stems repeat, e.g. Middlebu
 
 from __future__ import annotations
 
-import json
 import logging
 import math
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -49,9 +55,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from twins_rt._files import make_dirs, remove_empty_dirs
+from twins_rt._files import inside, make_dirs, remove_empty_dirs, safe_name, write_bytes_atomic
 from twins_rt._limits import MIN_ITERS
 from twins_rt._state import check_state_fits, read_state_dict
+from twins_rt.data import formats
 from twins_rt.deploy.engine import InferenceEngine, build_model
 from twins_rt.deploy.profile import DeployProfile, ProfileError
 from twins_rt.imaging import pad_to_multiple
@@ -133,6 +140,35 @@ def resolve_model(profile: DeployProfile, weights: str | Path | None, *, teacher
     return prof, model, loaded
 
 
+#: the kinds of file ``infer`` can write per pair (``--outputs``), and what each holds
+OUTPUT_KINDS: dict[str, str] = {
+    "pfm": "disparity.pfm (stereo) / flow.flo (flow): the field's float format",
+    "png": "disparity.png / flow.png: the colour picture with its colour bar / wheel",
+    "kitti": "disparity_kitti.png / flow_kitti.png: KITTI's uint16 PNG",
+    "npy": "disparity.npy / flow.npy: float32 arrays",
+    "uncertainty": "uncertainty.npy and uncertainty.png",
+    "seg": "semantic.png + semantic.json or instances.png + instances.json, and segmentation.png",
+}
+#: Decision: the default is the raw result in the field's format and one picture of it (2 files,
+#: about 1/6 of the 11 files of every kind); ``--outputs all`` writes every kind.
+DEFAULT_OUTPUTS = ("pfm", "png")
+
+
+def parse_outputs(text: str) -> frozenset[str]:
+    """``--outputs``: comma-separated kinds of :data:`OUTPUT_KINDS` (``flo`` = ``pfm``), or ``all``."""
+    from twins_rt.errors import ConfigError
+
+    kinds = {k.strip().lower() for k in text.split(",") if k.strip()}
+    if "all" in kinds:
+        return frozenset(OUTPUT_KINDS)
+    kinds = {"pfm" if k == "flo" else k for k in kinds}
+    unknown = sorted(kinds - set(OUTPUT_KINDS))
+    if unknown or not kinds:
+        raise ConfigError(f"--outputs {text!r}: expected a comma-separated list of {', '.join(OUTPUT_KINDS)} "
+                          f"(or all), got {', '.join(unknown) or 'nothing'}")
+    return frozenset(kinds)
+
+
 @dataclass
 class InferOptions:
     """Run-time choices of :func:`infer_pairs` (see the module docstring)."""
@@ -144,6 +180,7 @@ class InferOptions:
     multiple: int = 32
     progress: bool = True
     teacher: bool = False
+    outputs: frozenset[str] = frozenset(DEFAULT_OUTPUTS)  # kinds of file per pair (OUTPUT_KINDS)
 
     def validate(self) -> None:
         from twins_rt.errors import ConfigError
@@ -154,25 +191,41 @@ class InferOptions:
             raise ConfigError(f"--size: expected WIDTHxHEIGHT with both >= 32, got {self.size}")
         if self.max_disp is not None and not (math.isfinite(self.max_disp) and self.max_disp > 0):
             raise ConfigError(f"--max-disp: expected a finite value > 0, got {self.max_disp}")
+        unknown = sorted(set(self.outputs) - set(OUTPUT_KINDS))
+        if unknown or not self.outputs:
+            raise ConfigError(f"--outputs: expected some of {', '.join(OUTPUT_KINDS)} (or all), got "
+                              f"{', '.join(sorted(self.outputs)) or 'none'}")
         if not (math.isfinite(self.score_threshold) and 0.0 <= self.score_threshold <= 1.0):
             raise ConfigError(f"--score-threshold: expected a value in [0, 1], got {self.score_threshold}")
 
 
+#: names a pair's folder may not take: the run's own files in ``out_dir``
+_RESERVED = frozenset({"infer.json"})
+
+
 def _names(pairs: list[tuple[Path, Path]]) -> list[str]:
-    stems = [p[0].stem for p in pairs]
+    """One folder name per pair, from the target's stem (its folder and stem where stems
+    repeat, an index in front where those repeat too), each through :func:`safe_name`: an
+    image called ``...png`` (stem ``..``) or a stem with a separator never names a folder
+    outside ``out_dir``."""
+    def safe(names: list[str]) -> list[str]:
+        return [safe_name(n, reserved=_RESERVED) for n in names]
+
+    stems = safe([p[0].stem for p in pairs])
     if len(set(stems)) == len(stems):
         return stems
-    names = [f"{p[0].parent.name}_{p[0].stem}" for p in pairs]
-    return names if len(set(names)) == len(names) else [f"{i:05d}_{s}" for i, s in enumerate(stems)]
+    names = safe([f"{p[0].resolve().parent.name}_{p[0].stem}" for p in pairs])
+    return names if len(set(names)) == len(names) else safe([f"{i:05d}_{p[0].stem}" for i, p in enumerate(pairs)])
 
 
 def infer_pairs(profile: DeployProfile | None, pairs: list[tuple[str | Path, str | Path]], out_dir: str | Path, *,
                 weights: str | Path | None = None, device: str | None = None,
                 options: InferOptions | None = None, model_overrides: dict | None = None,
-                require_geometry: str | None = None) -> list[dict[str, Path]]:
+                require_geometry: str | None = None, report: Callable[[str], None] | None = None) -> list[dict[str, Path]]:
     """Run every ``(target, source)`` pair; returns, per pair, the files written (see the module docstring).
 
     ``require_geometry``: refuse a model of the other task (consecutive frames need a flow model).
+    ``report``: called with one line per pair (its name and seconds) and one for the total.
     """
     from tqdm import tqdm
 
@@ -198,22 +251,32 @@ def infer_pairs(profile: DeployProfile | None, pairs: list[tuple[str | Path, str
     names = _names([(Path(a), Path(b)) for a, b in pairs])
     written, summary = [], []
     bar = tqdm(list(zip(pairs, names)), desc="infer", unit="pair", disable=None if options.progress else True, dynamic_ncols=True)  # None: only on a terminal
+    t_start = time.perf_counter()
     try:
-        for (target, source), name in bar:
+        for index, ((target, source), name) in enumerate(bar, start=1):
+            t0 = time.perf_counter()
             folder = out_dir if len(pairs) == 1 else out_dir / name
-            files, info = _infer_one(engine, prof, Path(target), Path(source), folder, options)
+            pending, info = _infer_one(engine, prof, Path(target), Path(source), folder, options)
+            files = _write_pair(pending, out_dir, folder)
+            seconds = time.perf_counter() - t0
             written.append(files)
             summary.append({"name": name, "target": str(target), "source": str(source), **info,
-                            "files": {k: str(v) for k, v in files.items()}})
+                            "seconds": round(seconds, 4), "files": {k: str(v) for k, v in files.items()}})
+            if report is not None:
+                report(f"pair {index}/{len(pairs)} {name}: {seconds:.2f} s")
     except BaseException:
         remove_empty_dirs(created)  # a failed first pair leaves none of the folders it made behind
         raise
-    (out_dir / "infer.json").write_text(json.dumps({
+    total = time.perf_counter() - t_start
+    if report is not None:
+        report(f"total: {total:.2f} s for {len(pairs)} pair(s) ({total / len(pairs):.2f} s a pair, model load excluded)")
+    formats.write_json(out_dir / "infer.json", {
         "model": str(weights) if weights is not None else None, "trained": weights is not None,
         "model_kind": loaded.kind if loaded is not None else "random init",
         "backbone": prof.backbone, "geometry": prof.geometry, "parsing": prof.parsing,
         "num_classes": prof.num_classes, "iters": iters, "precision": prof.precision,
-        "padding": f"replicate, right/bottom, to a multiple of {options.multiple}", "pairs": summary}, indent=2) + "\n")
+        "padding": f"replicate, right/bottom, to a multiple of {options.multiple}",
+        "outputs": sorted(options.outputs), "seconds": round(total, 4), "pairs": summary})
     return written
 
 
@@ -226,8 +289,7 @@ def infer_pair(profile: DeployProfile | None, target: str | Path, source: str | 
 
 @torch.no_grad()
 def _infer_one(engine: InferenceEngine, prof: DeployProfile, target: Path, source: Path, folder: Path,
-               options: InferOptions) -> tuple[dict[str, Path], dict]:
-    from twins_rt.data import formats
+               options: InferOptions) -> tuple[dict[str, tuple[Path, bytes]], dict]:
     from twins_rt import imaging as vis
 
     t_img, s_img = read_image(target), read_image(source)
@@ -262,45 +324,68 @@ def _infer_one(engine: InferenceEngine, prof: DeployProfile, target: Path, sourc
             maps = F.interpolate(maps[:, None], size=(h0, w0), mode="nearest")[:, 0]
         return maps
 
-    folder.mkdir(parents=True, exist_ok=True)
-    files: dict[str, Path] = {}
+    # Decision: every file of the pair is encoded in memory first and written only once all
+    # encoded, each whole (temporary name, fsync, rename); so an encoding failure writes nothing,
+    # and a write failure removes what this pair wrote (see _write_pair).
+    outputs = options.outputs
+    pending: dict[str, tuple[Path, bytes]] = {}
+
+    def add(key: str, name: str, data: bytes) -> None:
+        pending[key] = (folder / name, data)
+
     geo_np = geo[0].cpu().numpy().astype(np.float32)
     info: dict = {"size": [int(w0), int(h0)], "run_size": [int(w), int(h)], "padded_size": [int(wp), int(hp)]}
+    bad = int((~np.isfinite(geo_np)).any(0).sum())
+    if bad:
+        # Decision: non-finite predictions (NaN weights, overflow) are written as the formats
+        # allow (PFM / .flo / .npy keep NaN, the KITTI PNGs mark those pixels invalid), drawn in
+        # imaging.NONFINITE_RGB, counted in infer.json, and warned about; not a crash.
+        log.warning("warning: %s: %d of %d predicted pixels are not finite (NaN / inf): written as such, "
+                    "drawn in cyan; are the weights broken?", target, bad, h0 * w0)
+    info["non_finite_pixels"] = bad
     if geo_np.shape[0] == 1:
         d = geo_np[0]
-        files["disparity_pfm"] = formats.write_pfm(folder / "disparity.pfm", d)
-        files["disparity_kitti"] = formats.write_kitti_disparity(folder / "disparity_kitti.png", d)
-        np.save(folder / "disparity.npy", d)
-        files["disparity_npy"] = folder / "disparity.npy"
-        vmax = options.max_disp if options.max_disp is not None else max(float(d.max()), 1e-6)
-        label = "disparity px" if options.max_disp is not None else "disparity px (0-max)"
-        files["disparity"] = vis.write_png(folder / "disparity.png",
-                                           vis.disparity_to_color(d, max_disp=vmax, colorbar=True, label=label))
+        if "pfm" in outputs:
+            add("disparity_pfm", "disparity.pfm", formats.encode_pfm(d))
+        if "kitti" in outputs:
+            add("disparity_kitti", "disparity_kitti.png", formats.encode_png(folder / "disparity_kitti.png",
+                                                                             formats.kitti_disparity_array(d)))
+        if "npy" in outputs:
+            add("disparity_npy", "disparity.npy", formats.encode_npy(d))
+        vmax = options.max_disp if options.max_disp is not None else max(vis.finite_max(d), 1e-6)
+        if "png" in outputs:
+            label = "disparity px" if options.max_disp is not None else "disparity px (0-max)"
+            add("disparity", "disparity.png", vis.encode_png(folder / "disparity.png", vis.disparity_to_color(
+                d, max_disp=vmax, colorbar=True, label=label)))
         info["disparity_range"] = [0.0, vmax]
     else:
-        files["flow_flo"] = formats.write_flo(folder / "flow.flo", geo_np)
-        files["flow_kitti"] = formats.write_kitti_flow(folder / "flow_kitti.png", geo_np)
-        np.save(folder / "flow.npy", geo_np)
-        files["flow_npy"] = folder / "flow.npy"
-        files["flow"] = vis.write_png(folder / "flow.png", vis.flow_to_color(geo_np, legend=True))
+        if "pfm" in outputs:
+            add("flow_flo", "flow.flo", formats.encode_flo(geo_np))
+        if "kitti" in outputs:
+            add("flow_kitti", "flow_kitti.png", formats.encode_png(folder / "flow_kitti.png",
+                                                                   formats.kitti_flow_array(geo_np)))
+        if "npy" in outputs:
+            add("flow_npy", "flow.npy", formats.encode_npy(geo_np))
+        if "png" in outputs:
+            add("flow", "flow.png", vis.encode_png(folder / "flow.png", vis.flow_to_color(geo_np, legend=True)))
     unc_np = unc[0, 0].cpu().numpy().astype(np.float32)
-    np.save(folder / "uncertainty.npy", unc_np)
-    files["uncertainty_npy"] = folder / "uncertainty.npy"
-    files["uncertainty"] = vis.write_png(folder / "uncertainty.png", vis.uncertainty_to_color(unc_np, colorbar=True))
+    if "uncertainty" in outputs:
+        add("uncertainty_npy", "uncertainty.npy", formats.encode_npy(unc_np))
+        add("uncertainty", "uncertainty.png", vis.encode_png(folder / "uncertainty.png",
+                                                             vis.uncertainty_to_color(unc_np, colorbar=True)))
     info["uncertainty_range_p2_p98"] = list(vis.robust_range(unc_np))
     names = vis.default_class_names(prof.num_classes)
-    if "semantic" in post:
+    if "seg" in outputs and "semantic" in post:
         sem = to_input_size(post["semantic"][:1])[0].long().cpu().numpy()
         dtype = np.uint8 if prof.num_classes <= 255 else np.uint16
-        files["semantic"] = _write_labels(folder / "semantic.png", sem.astype(dtype))
+        add("semantic", "semantic.png", formats.encode_png(folder / "semantic.png", sem.astype(dtype)))
         present = sorted(int(k) for k in np.unique(sem))
-        (folder / "semantic.json").write_text(json.dumps({
+        add("semantic_json", "semantic.json", formats.encode_json({
             "num_classes": prof.num_classes, "present": present,
-            "classes": {str(k): vis.class_name(names, k) for k in range(prof.num_classes)}}, indent=2) + "\n")
-        files["semantic_json"] = folder / "semantic.json"
-        files["segmentation"] = vis.write_png(folder / "segmentation.png", vis.segmentation_overlay(
-            t_img, sem, num_classes=prof.num_classes, class_names=names or tuple(f"class {k}" for k in range(prof.num_classes))))
-    else:
+            "classes": {str(k): vis.class_name(names, k) for k in range(prof.num_classes)}}))
+        add("segmentation", "segmentation.png", vis.encode_png(folder / "segmentation.png", vis.segmentation_overlay(
+            t_img, sem, num_classes=prof.num_classes, class_names=names or tuple(f"class {k}" for k in range(prof.num_classes)))))
+    elif "seg" in outputs:
         inst = post["instances"][0]
         masks = to_input_size(inst["masks"]) > 0.5
         labels = inst["labels"].cpu().numpy().astype(np.int64)
@@ -309,23 +394,31 @@ def _infer_one(engine: InferenceEngine, prof: DeployProfile, target: Path, sourc
         ids = np.zeros((h0, w0), np.uint16)
         for rank, i in reversed(list(enumerate(keep, start=1))):  # the best instance wins where masks overlap
             ids[masks[i].cpu().numpy()] = rank
-        files["instances"] = _write_labels(folder / "instances.png", ids)
-        (folder / "instances.json").write_text(json.dumps({
+        add("instances", "instances.png", formats.encode_png(folder / "instances.png", ids))
+        add("instances_json", "instances.json", formats.encode_json({
             "score_threshold": options.score_threshold, "detections": len(scores),
             "instances": [{"id": r, "label": int(labels[i]), "name": vis.class_name(names, int(labels[i])),
-                           "score": float(scores[i]), "pixels": int(masks[i].sum())} for r, i in enumerate(keep, start=1)]},
-            indent=2) + "\n")
-        files["instances_json"] = folder / "instances.json"
-        files["segmentation"] = vis.write_png(folder / "segmentation.png", vis.instance_overlay(
+                           "score": float(scores[i]), "pixels": int(masks[i].sum())} for r, i in enumerate(keep, start=1)]}))
+        add("segmentation", "segmentation.png", vis.encode_png(folder / "segmentation.png", vis.instance_overlay(
             t_img, masks.cpu().numpy(), labels=labels, scores=scores, score_threshold=options.score_threshold,
-            class_names=names))
+            class_names=names)))
         info["instances_kept"] = len(keep)
-    return files, info
+    return pending, info
 
 
-def _write_labels(path: Path, ids: np.ndarray) -> Path:
-    import cv2
-
-    if not cv2.imwrite(str(path), ids):
-        raise OSError(f"OpenCV could not write {path}")
-    return path
+def _write_pair(pending: dict[str, tuple[Path, bytes]], out_dir: Path, folder: Path) -> dict[str, Path]:
+    """Write one pair's encoded files, each whole, every path checked to lie inside ``out_dir``;
+    on any failure the files written so far and the folders made for them are removed (a
+    folder that held something before stays), and the error names the file."""
+    created = make_dirs(inside(out_dir, folder))
+    done: list[Path] = []
+    try:
+        for path, data in pending.values():
+            write_bytes_atomic(inside(out_dir, path), data)
+            done.append(path)
+    except BaseException:
+        for path in done:
+            path.unlink(missing_ok=True)
+        remove_empty_dirs(created)
+        raise
+    return {key: path for key, (path, _) in pending.items()}
