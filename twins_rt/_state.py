@@ -17,6 +17,7 @@ checkpoints (``train.checkpoint``), exporting and building the model a file desc
 
 from __future__ import annotations
 
+import codecs
 import hashlib
 import pickle
 from pathlib import Path
@@ -37,16 +38,62 @@ def _first_line(exc: BaseException) -> str:
     return text[0] if text else type(exc).__name__
 
 
+#: what the readers accept, for the messages of files that are none of it
+EXPECTED_WEIGHTS = ("expected a `twins-rt train` checkpoint (.pt), a `twins-rt export` .safetensors file "
+                    "or a torch state dict")
+
+#: leading bytes -> what the file is, for a file torch cannot read
+_MAGIC = ((b"\x89PNG", "a PNG image"), (b"\xff\xd8\xff", "a JPEG image"), (b"PK\x03\x04", "a zip archive"),
+          (b"\x80", "a Python pickle"), (b"\x1f\x8b", "a gzip file"), (b"%PDF", "a PDF document"))
+
+
+def describe_file(path: Path) -> str:
+    """What ``path`` looks like from its first bytes ("an empty file", "a PNG image", "a text
+    file", ...), for a message about a file that is not what was expected."""
+    with open(path, "rb") as f:
+        head = f.read(512)
+    if not head:
+        return "an empty file"
+    for magic, kind in _MAGIC:
+        if head.startswith(magic):
+            return kind
+    try:
+        codecs.getincrementaldecoder("utf-8")().decode(head, final=False)  # a character cut at byte 512 is fine
+    except UnicodeDecodeError:
+        return f"a binary file of {path.stat().st_size} bytes"
+    return "a text file"
+
+
 def torch_load(path: str | Path, *, map_location: str | torch.device = "cpu", what: str = "checkpoint"):
-    """``torch.load(path, weights_only=True)``; a file it cannot read raises CheckpointError naming it."""
+    """``torch.load(path, weights_only=True)``; a file it cannot read raises CheckpointError naming it.
+
+    Decision: a pickle that ``weights_only`` refuses gets our own message, not PyTorch's
+    paragraph, which suggests ``weights_only=False``: running the file's code is never the fix
+    for an untrusted file."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{what}: file not found: {path}")
     try:
         return torch.load(str(path), map_location=map_location, weights_only=True)
     except _TORCH_LOAD_ERRORS as exc:
-        raise CheckpointError(f"{what} {path}: not a readable torch file (truncated or corrupt?): "
-                              f"{type(exc).__name__}: {_first_line(exc)}") from exc
+        detail = _unpickler_detail(exc)
+        if detail.startswith("Unsupported global"):
+            raise CheckpointError(f"{what} {path}: holds Python objects besides tensors ({detail}), refused: loading "
+                                  f"it would run its code; {EXPECTED_WEIGHTS}") from exc
+        raise CheckpointError(f"{what} {path}: not a readable torch file ({describe_file(path)}; truncated or "
+                              f"corrupt?): {detail}; {EXPECTED_WEIGHTS}") from exc
+
+
+def _unpickler_detail(exc: BaseException) -> str:
+    """The reason inside PyTorch's ``Weights only load failed`` paragraph (its line after
+    ``WeightsUnpickler error:``, e.g. ``Unsupported global: GLOBAL x.Y``), else the first line."""
+    text = str(exc)
+    marker = "WeightsUnpickler error:"
+    if marker in text:
+        rest = [line.strip() for line in text.split(marker, 1)[1].splitlines() if line.strip()]
+        if rest:
+            return rest[0]
+    return f"{type(exc).__name__}: {_first_line(exc)}"
 
 
 def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
@@ -59,14 +106,7 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     if not path.is_file():
         raise FileNotFoundError(f"weights file {path} does not exist")
     if path.suffix == ".safetensors":
-        from safetensors import SafetensorError
-        from safetensors.torch import load_file
-
-        try:
-            sd = load_file(str(path))
-        except SafetensorError as exc:
-            raise CheckpointError(f"weights {path}: not a readable safetensors file (truncated or corrupt?): "
-                                  f"{_first_line(exc)}") from exc
+        sd = read_safetensors(path)
     else:
         sd = torch_load(path, what="weights")
     for key in ("model", "state_dict", "model_ema"):
@@ -75,6 +115,42 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
             break
     if not isinstance(sd, dict):
         raise CheckpointError(f"{path} does not hold a state dict (got {type(sd).__name__})")
+    return sd
+
+
+#: safetensors metadata key holding :func:`tensors_checksum` of the file's tensors (``twins-rt export``)
+SHA256_META_KEY = "twins_rt.sha256"
+#: exports whose missing checksum was already warned about (one warning per file and process)
+_WARNED_NO_CHECKSUM: set[str] = set()
+
+
+def read_safetensors(path: Path) -> dict[str, torch.Tensor]:
+    """The tensors of a ``.safetensors`` file; the checksum of a ``twins-rt export`` verified.
+
+    Decision: a file with :data:`SHA256_META_KEY` must match it (CheckpointError naming the file
+    otherwise: a flipped byte of a weight); a ``twins-rt export`` without one (written before
+    exports carried it) loads with one warning; other safetensors files (no twins_rt metadata)
+    carry no checksum to verify and load silently."""
+    import logging
+
+    from safetensors import SafetensorError, safe_open
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = dict(f.metadata() or {})
+            sd = {k: f.get_tensor(k) for k in f.keys()}
+    except (SafetensorError, OSError) as exc:
+        raise CheckpointError(f"weights {path}: not a readable safetensors file ({describe_file(path)}; truncated "
+                              f"or corrupt?): {_first_line(exc)}; {EXPECTED_WEIGHTS}") from exc
+    want = meta.get(SHA256_META_KEY)
+    if want is not None:
+        if state_checksum(sd) != want:
+            raise CheckpointError(f"weights {path}: checksum mismatch (metadata {SHA256_META_KEY}), the file is "
+                                  "corrupt (flipped bytes or a partial copy); export it again")
+    elif meta.get("format", "").startswith("twins-rt-weights") and str(path) not in _WARNED_NO_CHECKSUM:
+        _WARNED_NO_CHECKSUM.add(str(path))
+        logging.getLogger(__name__).warning("warning: weights %s: an export without a checksum (written by an "
+                                            "older twins_rt); loaded unverified, export it again to add one", path)
     return sd
 
 

@@ -22,7 +22,8 @@ import torch
 from torch import nn
 
 from twins_rt._files import write_atomic
-from twins_rt._state import _first_line, check_state_fits, load_checkpoint, load_state_checked, read_state_dict
+from twins_rt._state import (SHA256_META_KEY, _first_line, check_state_fits, load_checkpoint, load_state_checked,
+                             read_state_dict, state_checksum)
 from twins_rt.errors import CheckpointError
 from twins_rt.models import create_model
 from twins_rt.models.config import TwinsConfig
@@ -141,9 +142,46 @@ def spec_from_metadata(meta: dict, source: str | Path) -> ModelSpec | None:
     if unknown:
         raise CheckpointError(f"{source}: metadata {MODEL_META_KEY}.config: unknown TwinsConfig field(s) {unknown} "
                               "(written by a newer twins_rt?)")
+    _check_config_fields(cfg, f"{source}: metadata {MODEL_META_KEY}.config")
     iters = d.get("iters", 12)
-    return ModelSpec(config=cfg, iters=iters if isinstance(iters, int) and not isinstance(iters, bool) else 12,
-                     source=str(source))
+    if isinstance(iters, bool) or not isinstance(iters, int) or iters < 1:
+        raise CheckpointError(f"{source}: metadata {MODEL_META_KEY}.iters: expected an integer >= 1, got {iters!r}")
+    for key, allowed in (("weights", ("model", "teacher")), ("dtype", ("float32", "float16"))):
+        if key in meta and meta[key] not in allowed:
+            raise CheckpointError(f"{source}: metadata {key}: expected one of {list(allowed)}, got {meta[key]!r}")
+    if "step" in meta and not str(meta["step"]).isdigit():
+        raise CheckpointError(f"{source}: metadata step: expected a non-negative integer, got {meta['step']!r}")
+    return ModelSpec(config=cfg, iters=iters, source=str(source))
+
+
+def _check_config_fields(cfg: dict, where: str) -> None:
+    """CheckpointError naming ``where`` and the field when a stored TwinsConfig field has the wrong
+    type (each field's type is its default's: an int field holds an int, not ``"abc"``) or a value
+    TwinsConfig refuses. Decision: checked here, before anything uses the value, so a tampered
+    file gives this line, not ``invalid literal for int()`` from deep inside."""
+    defaults = {f.name: f.default for f in dataclasses.fields(TwinsConfig)}
+    for key, value in cfg.items():
+        default = defaults.get(key)
+        if isinstance(default, bool):
+            ok = isinstance(value, bool)
+        elif isinstance(default, int):
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif isinstance(default, float):
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        elif isinstance(default, str):
+            ok = isinstance(value, str)
+        elif key == "thing_classes":
+            ok = value is None or (isinstance(value, list) and all(isinstance(v, int) and not isinstance(v, bool)
+                                                                    for v in value))
+        else:
+            ok = value is None or isinstance(value, str)
+        if not ok:
+            raise CheckpointError(f"{where}.{key}: expected {type(default).__name__ if default is not None else 'a value'}"
+                                  f" like the default {default!r}, got {value!r}")
+    try:
+        TwinsConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items() if k not in _RUNTIME_FIELDS})
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{where}: {_first_line(exc)}") from exc
 
 
 def load_model_file(path: str | Path, *, teacher: bool = False) -> LoadedWeights:
@@ -193,6 +231,7 @@ def export_weights(checkpoint: str | Path, out: str | Path, *, fp16: bool = Fals
     No optimiser, scheduler, RNG or teacher state: a fraction of the training checkpoint.
     The model is built from the spec and the weights checked against it before writing.
     """
+    from safetensors import SafetensorError
     from safetensors.torch import save_file
 
     out = Path(out)
@@ -211,9 +250,12 @@ def export_weights(checkpoint: str | Path, out: str | Path, *, fp16: bool = Fals
         if fp16 and v.is_floating_point():
             v = v.to(torch.float16)
         tensors[k] = v.contiguous().clone()  # safetensors refuses shared storage
-    meta = {MODEL_META_KEY: loaded.spec.to_json(), "format": EXPORT_FORMAT,
+    meta = {MODEL_META_KEY: loaded.spec.to_json(), "format": EXPORT_FORMAT, SHA256_META_KEY: state_checksum(tensors),
             "weights": "teacher" if teacher else "model", "dtype": "float16" if fp16 else "float32",
             "source": Path(checkpoint).name, **({"step": loaded.meta["step"]} if loaded.meta.get("step") else {})}
     out.parent.mkdir(parents=True, exist_ok=True)
-    write_atomic(out, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
+    try:
+        write_atomic(out, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
+    except SafetensorError as exc:  # safetensors' own error for a failed write (a full disk among them)
+        raise OSError(f"could not write {out}: {_first_line(exc)}") from exc
     return out
