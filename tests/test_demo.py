@@ -22,15 +22,24 @@ def test_demo_on_the_motorcycle_pair(tmp_path, capsys):
     assert main(["demo", "--weights", str(ckpt), "--device", "cpu", "--out", str(out)]) == 0
     result = json.loads((out / "demo.json").read_text())
     assert result["trained"] and 0 < result["valid_share"] <= 1 and np.isfinite(result["epe"])
-    assert 0 <= result["bad4"] <= result["bad2"] <= 1
+    assert 0 <= result["bad4.0"] <= result["bad2.0"] <= 100  # percent, as eval reports bad-k
+    sgbm = result["baselines"]["sgbm"]
+    assert 0 <= sgbm["bad2.0"] <= 100 and sgbm["epe"] < result["gt_max_disparity"]
     from twins_rt.data import formats
 
     disp = formats.read_pfm(out / "disparity.pfm")
     gt = formats.read_pfm(out / "input" / "disp0GT.pfm")
     assert disp.shape == gt.shape == (500, 741)  # the input's own size, not the profile's
-    for name in ("disparity.png", "uncertainty.png", "disparity_kitti.png", "infer.json"):
+    for name in ("disparity.png", "uncertainty.png", "disparity_kitti.png", "infer.json", "comparison.png"):
         assert (out / name).is_file(), name
-    assert "epe" in capsys.readouterr().out
+    import cv2
+
+    pic = cv2.imread(str(out / "comparison.png"))
+    assert pic.shape[0] >= 500 and pic.shape[1] > 5 * 741  # image, prediction, ground truth, error, SGBM
+    text = capsys.readouterr().out
+    assert "bad-2.0 %" in text and "bad-4.0 %" in text and "EPE px" in text and "| sgbm |" in text
+    row = next(line for line in text.splitlines() if "| model |" in line)
+    assert f"{result['bad2.0']:.2f}" in row
 
 
 def test_demo_without_scikit_image_says_how_to_get_it(tmp_path, capsys, monkeypatch):
