@@ -109,3 +109,18 @@ def test_weights_that_are_no_checkpoint_say_what_they_are(tmp_path):
         msg = str(e.value)
         assert str(path) in msg and kind in msg and "expected a `twins-rt train` checkpoint" in msg, msg
         assert "weights_only" not in msg and "\n" not in msg
+
+
+def test_export_onto_a_full_disk_is_one_line_naming_the_file(export, tmp_path, monkeypatch, capsys):
+    import safetensors.torch
+    from safetensors import SafetensorError
+
+    def full(*args, **kwargs):
+        raise SafetensorError("Error while serializing: IoError(Os { code: 28, kind: StorageFull })")
+
+    monkeypatch.setattr(safetensors.torch, "save_file", full)
+    out = tmp_path / "o.safetensors"
+    assert main(["export", str(export), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(out) in err[0] and "StorageFull" in err[0]
+    assert list(tmp_path.iterdir()) == []  # no partial or temporary file

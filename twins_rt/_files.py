@@ -95,9 +95,10 @@ def write_bytes_atomic(path: Path, data: bytes) -> Path:
     try:
         write_atomic(path, lambda tmp: _write_bytes(tmp, data))
     except OSError as exc:
-        if exc.filename is not None or str(path) in str(exc):
+        if str(path) in str(exc):
             raise
-        raise OSError(exc.errno, f"could not write {path}: {exc.strerror or exc}", str(path)) from exc
+        # the temporary file's name (if the error has one) is gone by now: name the file asked for
+        raise OSError(exc.errno, f"could not write {path}: {exc.strerror or exc}") from exc
     return path
 
 

@@ -355,6 +355,7 @@ def _infer_one(engine: InferenceEngine, prof: DeployProfile, target: Path, sourc
         vmax = options.max_disp if options.max_disp is not None else max(vis.finite_max(d), 1e-6)
         if "png" in outputs:
             label = "disparity px" if options.max_disp is not None else "disparity px (0-max)"
+            label += ", cyan: NaN" if bad else ""
             add("disparity", "disparity.png", vis.encode_png(folder / "disparity.png", vis.disparity_to_color(
                 d, max_disp=vmax, colorbar=True, label=label)))
         info["disparity_range"] = [0.0, vmax]
