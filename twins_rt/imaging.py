@@ -122,7 +122,6 @@ def attach_panel(rgb: np.ndarray, panel: np.ndarray) -> np.ndarray:
 
 def colorbar_panel(height: int, vmin: float, vmax: float, *, cmap: str, label: str) -> np.ndarray:
     """A vertical colour bar (top = ``vmax``), its two ends written next to it, ``label`` above."""
-    h = max(int(height), 48)
     lines: list[str] = []
     for word in label.split():
         if lines and len(lines[-1]) + 1 + len(word) <= 14:
@@ -131,6 +130,7 @@ def colorbar_panel(height: int, vmin: float, vmax: float, *, cmap: str, label: s
             lines.append(word)
     lines = lines or [""]
     top = 12 * len(lines) + 4
+    h = max(int(height), 48, top + 26)  # a long label on a short picture: the panel grows, the bar keeps 16 px
     bar_h = max(h - top - 10, 16)
     span = abs(vmax - vmin)
     digits = 3 if not span > 0 or not math.isfinite(span) else max(3, int(math.ceil(math.log10(max(abs(vmax), abs(vmin), 1e-12) / span))) + 2)
