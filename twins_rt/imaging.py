@@ -130,7 +130,7 @@ def colorbar_panel(height: int, vmin: float, vmax: float, *, cmap: str, label: s
             lines.append(word)
     lines = lines or [""]
     top = 12 * len(lines) + 4
-    h = max(int(height), 48, top + 26)  # a long label on a short picture: the panel grows, the bar keeps 16 px
+    h = max(int(height), 48, top + 18)  # a long label on a short picture: the panel grows, the bar keeps 16 px
     bar_h = max(h - top - 10, 16)
     span = abs(vmax - vmin)
     digits = 3 if not span > 0 or not math.isfinite(span) else max(3, int(math.ceil(math.log10(max(abs(vmax), abs(vmin), 1e-12) / span))) + 2)
