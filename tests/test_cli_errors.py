@@ -1,4 +1,4 @@
-"""Tripwire (issue 11 item 4): every expected failure of the ``twins-rt`` commands is one stderr
+"""Tripwire (decision D-43): every expected failure of the ``twins-rt`` commands is one stderr
 line ``twins-rt <command>: error: ...`` naming the file or field, with exit status 2.
 
 Each case drives the CLI in-process (``twins_rt.cli.main``) with one bad input; the cases

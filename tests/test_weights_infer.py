@@ -1,4 +1,4 @@
-"""Issue 12 items 1-2: models built from the checkpoint's config, `twins-rt export`, `create_model(pretrained=)`,
+"""Models built from the checkpoint's config, `twins-rt export`, `create_model(pretrained=)`,
 inference at the images' own size with raw outputs in the field's formats."""
 
 from __future__ import annotations

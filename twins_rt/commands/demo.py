@@ -26,7 +26,7 @@ HELP = ("run the Middlebury motorcycle pair (from scikit-image) through infer at
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", type=Path, default=None,
                    help="`twins-rt train` checkpoint or `twins-rt export` file (default: none, random init)")
-    p.add_argument("--profile", type=Path, default=None, help="deployment profile for the run-time knobs "
+    p.add_argument("--profile", type=Path, default=None, help="deployment profile (a file or a shipped name, e.g. cpu-tiny) for the run-time knobs "
                    "(default: fp32 eager on CUDA if available, else CPU)")
     p.add_argument("--iters", type=min_int(MIN_ITERS), default=None, help="refinement iterations (default: the checkpoint's)")
     p.add_argument("--max-disp", type=float, default=None,

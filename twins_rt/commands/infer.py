@@ -42,7 +42,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--teacher", action="store_true", help="use the EMA teacher of a semi-supervised checkpoint "
                    "(default: the student)")
     p.add_argument("--profile", type=Path, default=None,
-                   help="deployment profile (TOML) for the run-time knobs: precision, CUDA graph, backends, device, "
+                   help="deployment profile (a TOML file or a shipped profile's name, e.g. cpu-tiny) for the run-time knobs: precision, CUDA graph, backends, device, "
                         "iters (default: fp32 eager on CUDA if available, else CPU)")
     p.add_argument("--iters", type=min_int(MIN_ITERS), default=None,
                    help="refinement iterations (default: the profile's, else the checkpoint's)")

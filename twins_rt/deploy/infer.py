@@ -80,7 +80,7 @@ def check_device(profile: DeployProfile, device: str | None) -> None:
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ProfileError(f"profile {profile.name!r}: device {str(dev)!r} (from "
                            f"{'--device' if device else 'the profile key device'}), but torch sees no CUDA device "
-                           "here; use a CPU profile (profiles/cpu-tiny.toml) or --device cpu")
+                           "here; use a CPU profile (the shipped one by name: cpu-tiny) or --device cpu")
 
 
 def check_weights(profile: DeployProfile, weights: str | Path, *, model_overrides: dict | None = None) -> None:
