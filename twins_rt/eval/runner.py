@@ -37,6 +37,7 @@ from pathlib import Path
 import torch
 
 from twins_rt import imaging as viz
+from twins_rt._files import write_text_atomic
 from twins_rt.data.augment import collate
 from twins_rt.eval.metrics import GeometryMetric, SegmentationMetric, mask_ap
 from twins_rt.imaging import pad_to_multiple  # also importable from here, the name's old home
@@ -178,8 +179,8 @@ def evaluate(model: torch.nn.Module, dataset, config: EvalConfig = EvalConfig())
     metrics["seconds"] = time.perf_counter() - t0
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / "metrics.json").write_text(json.dumps(_json_safe(metrics), indent=2) + "\n")
-        (out_dir / "metrics.md").write_text(metrics_table([metrics]) + "\n")
+        write_text_atomic(out_dir / "metrics.json", json.dumps(_json_safe(metrics), indent=2) + "\n")
+        write_text_atomic(out_dir / "metrics.md", metrics_table([metrics]) + "\n")
     return metrics
 
 
