@@ -122,7 +122,6 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.child:
         return child(a.child, a.device)
-    sys.path.insert(0, str(ROOT))
     from twins_rt._kernel_loader import WARP_MODULE_ALIASES
 
     modules = [WARP_MODULE_ALIASES.get(m.strip(), m.strip()) for m in a.modules.split(",") if m.strip()]

@@ -10,7 +10,7 @@ import torch
 
 from twins_rt.eval import SegmentationMetric, epe_d1, mask_ap
 from twins_rt.eval import visualize as viz
-from twins_rt.eval.metrics import GeometryMetric
+from twins_rt.metrics import GeometryMetric
 
 
 def test_epe_d1_disparity():

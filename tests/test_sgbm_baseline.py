@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from twins_rt.eval.metrics import GeometryMetric
+from twins_rt.metrics import GeometryMetric
 from twins_rt.eval.runner import metrics_table
-from twins_rt.eval.sgbm import SGBMBaseline, num_disparities_for, sgbm_disparity
+from twins_rt.sgbm import SGBMBaseline, num_disparities_for, sgbm_disparity
 
 D = 8  # the pair's true disparity (px), above D1's 3 px so that every hole is an outlier
 

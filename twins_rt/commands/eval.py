@@ -15,7 +15,7 @@ bad-2.0 for Middlebury, bad-1.0 for ETH3D, Fl for flow) on stderr, and written t
 
 ``--baseline sgbm`` (stereo data) runs OpenCV's StereoSGBM with its documented settings on
 the same pairs at their native size and puts it in the table beside the model (holes
-counted as errors; :mod:`twins_rt.eval.sgbm`). ``--data motorcycle`` is the Middlebury pair
+counted as errors; :mod:`twins_rt.sgbm`). ``--data motorcycle`` is the Middlebury pair
 that scikit-image ships (no ``--root``): ``twins-rt eval --checkpoint RUN/checkpoint_last.pt
 --data motorcycle --baseline sgbm`` is the check a user makes on a real photograph.
 """

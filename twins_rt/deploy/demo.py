@@ -20,7 +20,7 @@ def run_demo(out_dir: str | Path, *, weights: str | Path | None = None, profile:
              iters: int | None = None, max_disp: float | None = None, device: str | None = None,
              sgbm: bool = True) -> dict:
     """Write the pair, run :func:`twins_rt.deploy.infer.infer_pair` on it (every output kind), score it
-    as ``eval`` does (:class:`~twins_rt.eval.metrics.GeometryMetric`: EPE px, bad-k in percent),
+    as ``eval`` does (:class:`~twins_rt.metrics.GeometryMetric`: EPE px, bad-k in percent),
     SGBM beside it (``sgbm``; about a second on the CPU), and draw ``comparison.png``: the left
     image, the prediction, the ground truth, the error map and SGBM's disparity side by side, the
     disparities on one colour scale. Returns ``demo.json``'s dict."""
@@ -30,7 +30,7 @@ def run_demo(out_dir: str | Path, *, weights: str | Path | None = None, profile:
     from twins_rt.data import formats
     from twins_rt.deploy import load_profile
     from twins_rt.deploy.infer import OUTPUT_KINDS, InferOptions, infer_pair
-    from twins_rt.eval.metrics import GeometryMetric
+    from twins_rt.metrics import GeometryMetric
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -69,7 +69,7 @@ def run_demo(out_dir: str | Path, *, weights: str | Path | None = None, profile:
     err_max = 2.0 * DEMO_THRESHOLDS[-1]
     panels.append((f"|error| 0-{err_max:g} px", vis.error_to_color(err, valid=valid, vmax=err_max)))
     if sgbm:
-        from twins_rt.eval.sgbm import num_disparities_for, sgbm_disparity
+        from twins_rt.sgbm import num_disparities_for, sgbm_disparity
 
         def to_t(a: np.ndarray) -> torch.Tensor:
             return torch.from_numpy(a).permute(2, 0, 1).float() / 255.0

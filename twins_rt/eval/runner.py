@@ -19,7 +19,7 @@ attribute wins): KITTI EPE / D1, Middlebury EPE / bad-2.0, ETH3D EPE / bad-1.0,
 FlyingThings3D EPE / D1, flow EPE / Fl (Fl is D1 on flow, the KITTI definition);
 :func:`metrics_table` formats them as a markdown table, one row per dataset.
 
-``baseline = "sgbm"``: OpenCV's StereoSGBM (:mod:`twins_rt.eval.sgbm`) runs on the same
+``baseline = "sgbm"``: OpenCV's StereoSGBM (:mod:`twins_rt.sgbm`) runs on the same
 unpadded pairs and is scored by the same metric code; its numbers go under
 ``metrics["baselines"]["sgbm"]``, a row beside the model's in the table and
 ``<name>_disparity_sgbm.png`` beside the model's picture.
@@ -39,7 +39,7 @@ import torch
 from twins_rt import imaging as viz
 from twins_rt._files import write_text_atomic
 from twins_rt.data.augment import collate
-from twins_rt.eval.metrics import GeometryMetric, SegmentationMetric, mask_ap
+from twins_rt.metrics import GeometryMetric, SegmentationMetric, mask_ap
 from twins_rt.imaging import pad_to_multiple  # also importable from here, the name's old home
 
 log = logging.getLogger(__name__)
@@ -60,7 +60,7 @@ class EvalConfig:
     multiple: int = 32
     progress: bool = True
     score_threshold: float = 0.5
-    baseline: str | None = None  # "sgbm": OpenCV StereoSGBM on the same pairs (twins_rt.eval.sgbm)
+    baseline: str | None = None  # "sgbm": OpenCV StereoSGBM on the same pairs (twins_rt.sgbm)
 
 
 def _json_safe(obj):
@@ -96,7 +96,7 @@ def evaluate(model: torch.nn.Module, dataset, config: EvalConfig = EvalConfig())
     from tqdm import tqdm
 
     key = "flow" if getattr(dataset, "task", "stereo") == "flow" else "disparity"
-    from twins_rt.eval.sgbm import make_baseline
+    from twins_rt.sgbm import make_baseline
 
     base = make_baseline(config.baseline)
     if base is not None and key != "disparity":

@@ -22,7 +22,7 @@ Decisions:
   without a disparity; padded, those columns get SGBM's own estimate instead of a band of holes.
 - Holes (pixels SGBM marks invalid: uniqueness, left-right check, speckle filter) count as
   errors: they are scored as a prediction of 0 px ("no disparity"), so their error is the
-  ground-truth disparity itself, through the same :class:`~twins_rt.eval.metrics.GeometryMetric`
+  ground-truth disparity itself, through the same :class:`~twins_rt.metrics.GeometryMetric`
   as the model (EPE, D1, bad-k). Where the ground truth exceeds 3 px (every valid pixel of
   the motorcycle pair: 7.2-59.9 px) a hole is an outlier of D1 and of bad-2.0 by construction.
   ``holes`` reports their share of the valid pixels (percent).
@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from twins_rt.eval.metrics import GeometryMetric
+from twins_rt.metrics import GeometryMetric
 
 BASELINES = ("sgbm",)
 
