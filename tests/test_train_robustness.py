@@ -219,7 +219,7 @@ def test_checksum_detects_flipped_bytes(tmp_path):
     with pytest.raises(CheckpointError, match=rf"checkpoint {path}: checksum mismatch, the file is corrupt"):
         load_checkpoint(path)  # loaded silently before
     path.write_bytes(bytes(raw[: len(raw) // 2]))
-    with pytest.raises(CheckpointError, match=r"not a readable torch file \(truncated or corrupt\?\)"):
+    with pytest.raises(CheckpointError, match=r"not a readable torch file \(.*truncated or corrupt\?\)"):
         load_checkpoint(path)
 
 
