@@ -1,7 +1,7 @@
 """``twins-rt demo``: the Middlebury motorcycle pair (scikit-image) through infer at its own
 size, scored against its ground truth, with a model from ``twins-rt train``.
 
-scikit-image is a test dependency (``pyproject.toml``'s ``[test]`` extra), so this runs in CI.
+scikit-image is a dependency (``pyproject.toml``), so this runs in CI.
 """
 
 from __future__ import annotations
