@@ -68,18 +68,8 @@ def graph_time(fwd: Callable[[], object], *, runs: int, calls: int = 10) -> Timi
     (no grad), captured as the engine captures (``twins_rt.deploy.capture.capture_graph``: a side
     stream, Warp's external capture): the kernels' GPU time without the host's per-launch work. The
     graph's own launch is spread over ``calls``; the Latency fields are per call."""
-    from twins_rt.deploy.capture import capture_graph
-
-    def calls_in_a_row():
-        for _ in range(calls):
-            fwd()
-
     with torch.no_grad():  # warm-up on the capture stream: modules loaded, launches recorded
-        graph = capture_graph(calls_in_a_row, warmup=1, what=f"{calls} forwards").graph
-    t = cuda_time(graph.replay, runs=runs)
-    del graph
-    return Timing(median_ms=t.median_ms / calls, p10_ms=t.p10_ms / calls, p90_ms=t.p90_ms / calls,
-                  p99_ms=t.p99_ms / calls, mean_ms=t.mean_ms / calls, runs=t.runs)
+        return _replay_time(fwd, runs=runs, calls=calls, what=f"{calls} forwards")
 
 
 def graph_step_time(fwd: Callable[[], object], leaves: tuple[torch.Tensor, ...], grad: torch.Tensor, *,
@@ -87,15 +77,19 @@ def graph_step_time(fwd: Callable[[], object], leaves: tuple[torch.Tensor, ...],
     """Forward + backward time per call replayed from a CUDA graph of ``calls`` back-to-back
     steps (``torch.autograd.grad`` of the forward against ``grad``, so no ``.grad`` is
     accumulated): the backward's kernels without the host's launch work."""
+    return _replay_time(lambda: torch.autograd.grad(fwd(), leaves, grad), runs=runs, calls=calls,
+                        what=f"{calls} forward + backward steps")
+
+
+def _replay_time(call: Callable[[], object], *, runs: int, calls: int, what: str) -> Timing:
+    """Per-call time of ``call`` run ``calls`` times in a row inside one captured CUDA graph."""
     from twins_rt.deploy.capture import capture_graph
 
-    def steps_in_a_row():
-        out = None
+    def calls_in_a_row():
         for _ in range(calls):
-            out = torch.autograd.grad(fwd(), leaves, grad)
-        return out
+            call()
 
-    graph = capture_graph(steps_in_a_row, warmup=1, what=f"{calls} forward + backward steps").graph
+    graph = capture_graph(calls_in_a_row, warmup=1, what=what).graph
     t = cuda_time(graph.replay, runs=runs)
     del graph
     return Timing(median_ms=t.median_ms / calls, p10_ms=t.p10_ms / calls, p90_ms=t.p90_ms / calls,

@@ -27,7 +27,6 @@ unpadded pairs and is scored by the same metric code; its numbers go under
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
@@ -38,6 +37,7 @@ import torch
 
 from twins_rt import imaging as viz
 from twins_rt._files import write_text_atomic
+from twins_rt.data import formats
 from twins_rt.data.augment import collate
 from twins_rt.metrics import GeometryMetric, SegmentationMetric, mask_ap
 from twins_rt.imaging import pad_to_multiple  # also importable from here, the name's old home
@@ -61,16 +61,6 @@ class EvalConfig:
     progress: bool = True
     score_threshold: float = 0.5
     baseline: str | None = None  # "sgbm": OpenCV StereoSGBM on the same pairs (twins_rt.sgbm)
-
-
-def _json_safe(obj):
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    return obj
 
 
 @torch.no_grad()
@@ -179,7 +169,7 @@ def evaluate(model: torch.nn.Module, dataset, config: EvalConfig = EvalConfig())
     metrics["seconds"] = time.perf_counter() - t0
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(out_dir / "metrics.json", json.dumps(_json_safe(metrics), indent=2) + "\n")
+        formats.write_json(out_dir / "metrics.json", metrics)  # non-finite values as null
         write_text_atomic(out_dir / "metrics.md", metrics_table([metrics]) + "\n")
     return metrics
 

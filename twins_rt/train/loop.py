@@ -486,13 +486,11 @@ class Trainer:
                             schedule=cfg.ema_schedule)
 
     # -- the loop ---------------------------------------------------------------------------------
-    def _out_of_time(self, t0: float) -> bool:
+    def _should_stop(self, t0: float) -> bool:
         """True once ``max_minutes`` is spent or a signal asked to stop; every process gets rank
         0's answer, checked at log intervals when distributed (a broadcast per step would cost a
         sync per step)."""
         budget = self.config.max_minutes
-        if budget is None and self.dist.world == 1:
-            return self._stop is not None
         spent = self._stop is not None or (budget is not None and time.perf_counter() - t0 >= 60.0 * budget)
         if self.dist.world == 1:
             return spent
@@ -572,8 +570,8 @@ class Trainer:
                     acc.setdefault(k, []).append(v)
             bar.update(1)
             bar.set_postfix(loss=f"{rec['loss']:.4f}")
-            out_of_time = self._out_of_time(t0)
-            if self.step % cfg.log_interval == 0 or self.step == cfg.steps or out_of_time:
+            stop = self._should_stop(t0)
+            if self.step % cfg.log_interval == 0 or self.step == cfg.steps or stop:
                 # pairs_per_s over the interval since the previous record (or since the loop began)
                 since_step, since_time = last.get("step", start_step), last.get("time", 0.0)
                 last = {k: _finite_mean(v) for k, v in acc.items()}
@@ -592,7 +590,7 @@ class Trainer:
                     plot_loss_curve(log_path, curve_path)
             if cfg.keep_every and self.step % cfg.keep_every == 0:
                 self.save(self.out_dir / f"checkpoint_{self.step:07d}.pt")
-            if out_of_time:
+            if stop:
                 if main and self._stop is None:
                     bar.write(f"train: max_minutes={cfg.max_minutes:g} spent after step {self.step} of {cfg.steps}")
                 break
