@@ -2,9 +2,10 @@
 
     python benchmarks/profiler_breakdown.py profiles/large-640x320.toml --out breakdown.txt
 
-Prints the top operators by device time (self and total) and, for CUDA, the share of
-each kernel family; with a CUDA graph the replay hides the kernels, so the breakdown is
-taken with ``cuda_graph`` off (the same kernels run, only the launches differ).
+Writes (and prints) the time per forward by kernel family and the largest kernels (CUDA) or
+operators (CPU), through :mod:`twins_rt.deploy.breakdown` (``twins-rt profile`` writes the same
+tables beside each profile's torch-only twin). The CUDA graph is off for the breakdown
+(decision D-44: the same kernels run, only the launches differ).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 import torch
 
 from twins_rt.deploy import InferenceEngine, load_profile
+from twins_rt.deploy.breakdown import profile_calls, side_by_side, top_table
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -24,6 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--calls", type=int, default=5)
     p.add_argument("--batch", type=int, default=None, help="batch size (default: the profile's)")
+    p.add_argument("--top", type=int, default=40, help="largest kernels / operators listed")
     a = p.parse_args(argv)
     prof = load_profile(a.profile).replace(cuda_graph=False)
     if a.batch is not None:
@@ -34,21 +37,13 @@ def main(argv: list[str] | None = None) -> int:
     t, s = engine.example_inputs()
     for _ in range(3):
         engine(t, s)
-    acts = [torch.profiler.ProfilerActivity.CPU]
-    if engine.device.type == "cuda":
-        acts.append(torch.profiler.ProfilerActivity.CUDA)
-        torch.cuda.synchronize()
-    with torch.profiler.profile(activities=acts) as profiler:
-        for _ in range(a.calls):
-            engine(t, s)
-        if engine.device.type == "cuda":
-            torch.cuda.synchronize()
-    key = "self_cuda_time_total" if engine.device.type == "cuda" else "self_cpu_time_total"
-    table = profiler.key_averages().table(sort_by=key, row_limit=40)
+    split = profile_calls(lambda: engine(t, s), device=engine.device, calls=a.calls, top=a.top).to_dict()
     header = (f"profile {prof.name} batch {prof.batch} (cuda_graph off for the breakdown), {a.calls} calls, device "
-              f"{torch.cuda.get_device_name() if engine.device.type == 'cuda' else 'cpu'}\n")
-    a.out.write_text(header + table)
-    print(header + table[:6000])
+              f"{torch.cuda.get_device_name() if engine.device.type == 'cuda' else 'cpu'}; {split['what']}, "
+              f"ms per forward\n\n")
+    text = header + side_by_side({prof.name: split}) + "\n" + top_table(split)
+    a.out.write_text(text)
+    print(text[:6000])
     return 0
 
 

@@ -538,7 +538,8 @@ def test_profiler_breakdown_runs_a_profile_at_another_batch(tmp_path):
     out = tmp_path / "bd.txt"
     assert mod.main([str(toml), "--calls", "1", "--batch", "2", "--out", str(out)]) == 0
     text = out.read_text()
-    assert text.startswith("profile bd batch 2 ") and "Self CPU" in text
+    assert text.startswith("profile bd batch 2 ") and "CPU operators, self time" in text
+    assert "| convolutions | " in text and "`aten::" in text  # the families and the largest operators
     with pytest.raises(SystemExit):
         mod.main([str(toml), "--batch", "0", "--out", str(out)])
 

@@ -64,7 +64,8 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     after = calls[calls.index(probes[1]) + 1:]
     assert after and all(c.split()[1] == "1" for c in after), after  # the rest ran on the custom-op path
     ran = "\n".join(calls)
-    for what in ("bench_ops.py --runs 20 --out", "profiles/tiny-640x320-compile.toml --no-reference --batch-sizes 8",
+    for what in ("bench_ops.py --runs 20 --out",
+                 "profiles/tiny-640x320-compile.toml --no-reference --twin compiled --batch-sizes 8",
                  "ncu_ops.py --summarise", "profiler_breakdown.py",
                  "--tool memcheck", "--tool racecheck", "--backbones tiny,small,base,large", "twins_rt tune",
                  "tune profiles/tiny-640x320-compile.toml --try-compile",
@@ -83,9 +84,9 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     tuned = [c for c in calls if "tiny-640x320-compile-tuned.toml --no-reference --batch-sizes 8" in c]
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
-    # the torch-only compiled twin right after the compiled profile
-    compiled = next(i for i, c in enumerate(calls) if "profiles/tiny-640x320-compile.toml --no-reference" in c)
-    assert "profiles/tiny-640x320-compile-torch.toml --no-reference --batch-sizes 8" in calls[compiled + 1]
+    # the torch-only compiled twin in the compiled profile's own step; no other step compiles one
+    assert [c for c in calls if "--twin compiled" in c] == [c for c in calls if "--twin compiled" in c][:1]
+    assert all("--twin" in c for c in calls if "twins_rt profile" in c)
     # the racecheck did not crash (stub rc 0): no Warp-only rerun
     assert "kns=cuda_kernel_" not in ran
     rows = json.loads((out / "r" / "steps.json").read_text())

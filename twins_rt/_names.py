@@ -37,3 +37,6 @@ def canonical_precision(name: str, *, what: str, allowed: tuple[str, ...] = tupl
         aliases = ", ".join(TORCH_DTYPE_NAMES[a] for a in allowed)
         raise ValueError(f"{what}: expected one of {', '.join(allowed)} (or torch's {aliases}), got {name!r}")
     return short
+
+#: ``twins-rt profile --twin``: how each profile's torch-only twin runs (decision D-41)
+TWIN_MODES = ("off", "compiled", "eager")

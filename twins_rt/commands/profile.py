@@ -9,6 +9,12 @@ Two ways to say what to run (they combine):
   one eager profile per backbone built from the flags (``--batch-size N``; ``--batch`` is a
   hidden alias kept for old scripts, as ``--batches`` is of ``--batch-sizes``).
 
+Each profile runs beside its torch-only twin (``--twin``: every op on ``torch``, same precision,
+``torch.compile`` and, on CUDA, a CUDA graph: what a user who skips the runtime's kernels would
+run), with the ratio, the outputs' largest differences and where each one's time goes
+(``profile-breakdown.md``). Default: the compiled twin on CUDA, none on the CPU (a CPU compile of
+the whole model takes minutes; ``--twin eager`` is the quick check there).
+
 Writes ``profile.json``, ``profile.md`` and ``profile.png`` (FPS per profile, FPS against
 input size) to ``--out``; the library side is :mod:`twins_rt.deploy.report`. When a row's
 runs disagree widely (p90 / median above ``report.NOISY_P90_OVER_MEDIAN``) it warns that the
@@ -21,7 +27,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from twins_rt._names import GEOMETRIES, PRECISIONS
+from twins_rt._names import GEOMETRIES, PRECISIONS, TWIN_MODES
 from twins_rt.commands._args import MIN_ITERS, add_batch_size, backend_name, device_flag, int_list, min_int, wxh, wxh_list
 from twins_rt.errors import ConfigError
 
@@ -57,6 +63,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sizes", type=wxh_list("--sizes"), default=(), metavar="WxH,WxH",
                    help="also run each profile at these comma-separated WIDTHxHEIGHT sizes (default: none)")
     p.add_argument("--no-reference", action="store_true", help="skip the fp32 eager reference runs")
+    p.add_argument("--twin", choices=TWIN_MODES, default=None,
+                   help="also time each profile as its torch-only twin: compiled (every op on torch, torch.compile, "
+                        "a CUDA graph on CUDA), eager (torch ops, no compile) or off (default: compiled on CUDA, "
+                        "off on the CPU)")
+    p.add_argument("--breakdown-calls", type=min_int(0), default=None, metavar="N",
+                   help="profile N forwards of each profile and twin and write where the time goes to "
+                        "profile-breakdown.md (default: 3 with a twin, else 0: none)")
     p.add_argument("--warmup", type=int, default=5, help="untimed runs before timing")
     p.add_argument("--runs", type=int, default=30, help="timed runs")
     p.add_argument("--weights", type=Path, default=None,
@@ -107,9 +120,11 @@ def run(args: argparse.Namespace) -> int:
         check_device(prof, args.device)
     # an fp32 eager profile is its own reference
     eager_fp32 = all(p.precision == "fp32" and not p.cuda_graph and not p.compile for p in profiles)
+    twin = args.twin or ("compiled" if device == "cuda" else "off")
+    breakdown_calls = args.breakdown_calls if args.breakdown_calls is not None else (3 if twin != "off" else 0)
     results = profile_deployments(profiles, device=args.device, reference=not (args.no_reference or eager_fp32),
                                   batches=args.batch_sizes, sizes=args.sizes, warmup=args.warmup, runs=args.runs,
-                                  model_overrides=overrides,
+                                  model_overrides=overrides, twin=twin, breakdown_calls=breakdown_calls,
                                   # the report so far after every row: a run cut short keeps what it measured
                                   on_result=lambda rows: write_report(rows, args.out, stem="profile", with_plot=False))
     paths = write_report(results, args.out, stem="profile")

@@ -181,6 +181,11 @@ class InferenceEngine:
             return self.model(self._prepare(target, "target"), self._prepare(source, "source"),
                               iters=self.profile.iters)
 
+    def forward_uncaptured(self, target: torch.Tensor, source: torch.Tensor) -> dict:
+        """One forward as the profile runs it (compiled when it compiles), without the CUDA
+        graph: the same kernels a replay runs, launched one by one (what a profiler can see)."""
+        return self._forward(self._prepare(target, "target"), self._prepare(source, "source"))
+
     def _forward(self, target: torch.Tensor, source: torch.Tensor) -> dict:
         compiler = (_compile_config(freezing=self.profile.compile_freezing) if self.profile.compile
                     else contextlib.nullcontext())

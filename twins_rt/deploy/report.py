@@ -5,6 +5,13 @@ input size and batch (``precision="fp32"``, no CUDA graph, no compile, automatic
 backends, volume or fused lookup as the model picks), in the same process, so speed-ups
 compare numbers from the same run on the same device.
 
+The torch-only compiled twin (decision D-41): with ``twin`` on, each profile is also timed as
+:func:`twin_of` makes it (every op on ``torch``, compiled, CUDA-graphed on CUDA, same precision,
+size, batch and lookup), with the same random weights and inputs, so the report gives both
+latencies, their ratio (:data:`TWIN_TARGET` is the bar to clear) and the largest difference of
+each output; with ``breakdown_calls`` it also says where each one's time goes
+(:mod:`twins_rt.deploy.breakdown`).
+
 Report decisions: the paper's FPS is one RTX 4090's, so a CPU row shows "-" in that column
 (a number beside it would read as this device's target); a row shows its profile's
 ``[kernels]`` switches, so two profiles that differ only there (an A/B run) are told apart;
@@ -24,6 +31,7 @@ from pathlib import Path
 
 import torch
 
+from twins_rt._names import TWIN_MODES
 from twins_rt._files import write_atomic, write_text_atomic
 from twins_rt.deploy.engine import InferenceEngine, reset_compiled
 from twins_rt.deploy.profile import DeployProfile
@@ -33,7 +41,7 @@ from twins_rt.deploy.timing import measure_latency, read_peak_mb, reset_peak
 @dataclass
 class ProfileResult:
     profile: str
-    role: str  # "profile" | "reference" | "sweep"
+    role: str  # "profile" | "reference" | "twin" | "sweep"
     backbone: str
     geometry: str
     parsing: str
@@ -74,6 +82,13 @@ class ProfileResult:
     kernels: dict = dataclasses.field(default_factory=dict)
     #: p10 latency, ms (with p90: the spread of the runs)
     p10_ms: float = float("nan")
+    #: a "twin" row: the profile it is the torch-only compiled twin of
+    twin_of: str = ""
+    #: a "twin" row: the largest |profile - twin| of each output on the same weights and inputs
+    #: (:func:`compare_outputs`; integer outputs: the fraction of elements that differ)
+    max_abs_diff: dict = dataclasses.field(default_factory=dict)
+    #: where the time goes (:meth:`twins_rt.deploy.breakdown.Breakdown.to_dict`), when asked for
+    breakdown: dict | None = None
 
 
 #: p90 / median above which a row's runs are called too far apart to trust (a loaded machine)
@@ -102,6 +117,72 @@ def reference_of(profile: DeployProfile) -> DeployProfile:
                            fused_lookup=profile.geometry == "flow")
 
 
+#: the bar a profile's kernels must clear against its torch-only compiled twin (twin / profile)
+TWIN_TARGET = 1.2
+
+
+def twin_of(profile: DeployProfile, *, device_type: str, compiled: bool = True) -> DeployProfile:
+    """The profile's torch-only twin: every op on ``torch``, ``torch.compile`` of the whole
+    forward (``compiled``) and a CUDA graph on CUDA; precision, size, batch, iterations,
+    lookup, memory format and cuDNN search as the profile has them; no ``[kernels]``."""
+    from twins_rt.ops import OPS
+
+    return profile.replace(name=f"{profile.name}@torch-{'compiled' if compiled else 'eager'}",
+                           backends={op: "torch" for op in OPS}, compile=compiled, compile_regions=False,
+                           compile_freezing=False, cuda_graph=device_type == "cuda", kernels={}, device=device_type)
+
+
+def compare_outputs(a: dict, b: dict) -> dict[str, float]:
+    """The largest difference of each output of two forwards of one model: ``max |a - b|`` for
+    floating tensors (positions non-finite in both count as equal; one side alone non-finite
+    gives ``inf``), the fraction of elements that differ for integer ones. Keys are the
+    outputs' top-level names (the maximum over a list's entries), plus ``<name>[final]`` for
+    a list (the geometry's last iteration)."""
+    out: dict[str, float] = {}
+    for key in a.keys() & b.keys():
+        pairs = list(zip(_tensors(a[key]), _tensors(b[key])))
+        if not pairs:
+            continue
+        diffs = [_difference(x, y, f"{key}") for x, y in pairs]
+        out[key] = max(diffs)
+        if isinstance(a[key], (list, tuple)) and len(pairs) > 1:
+            out[f"{key}[final]"] = diffs[-1]
+    return dict(sorted(out.items()))
+
+
+def _tensors(v) -> list[torch.Tensor]:
+    if isinstance(v, torch.Tensor):
+        return [v]
+    if isinstance(v, (list, tuple)):
+        return [t for x in v for t in _tensors(x)]
+    if isinstance(v, dict):
+        return [t for x in v.values() for t in _tensors(x)]
+    return []
+
+
+def _difference(x: torch.Tensor, y: torch.Tensor, name: str) -> float:
+    if x.shape != y.shape:
+        raise ValueError(f"output {name!r}: shapes differ, {tuple(x.shape)} and {tuple(y.shape)}")
+    if x.numel() == 0:
+        return 0.0
+    if not (x.is_floating_point() or y.is_floating_point()):
+        return float((x != y).double().mean())
+    x, y = x.double(), y.double()
+    both = ~torch.isfinite(x) & ~torch.isfinite(y) & ((x == y) | (x.isnan() & y.isnan()))
+    d = (x - y).abs().masked_fill(both, 0.0)
+    return float(torch.where(d.isnan(), float("inf"), d).max())
+
+
+def _detach_to_cpu(v):
+    if isinstance(v, torch.Tensor):
+        return v.detach().to("cpu", copy=True)
+    if isinstance(v, dict):
+        return {k: _detach_to_cpu(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_detach_to_cpu(x) for x in v]
+    return v
+
+
 def device_name(device: torch.device) -> str:
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
@@ -109,9 +190,12 @@ def device_name(device: torch.device) -> str:
 
 
 def measure_profile(profile: DeployProfile, *, role: str = "profile", device: str | None = None, warmup: int = 5,
-                    runs: int = 30, max_seconds: float = 60.0, model_overrides: dict | None = None) -> ProfileResult:
+                    runs: int = 30, max_seconds: float = 60.0, model_overrides: dict | None = None,
+                    breakdown_calls: int = 0, outputs: list | None = None, seed: int = 0) -> ProfileResult:
     """Build the profile's engine and time it on random images (random weights: latency does
-    not depend on them)."""
+    not depend on them). The weights are drawn from ``seed`` (the process's RNG is left as it
+    was), so two profiles of one architecture get the same ones; ``outputs``, a list, receives
+    the first call's outputs on the CPU; ``breakdown_calls`` > 0 adds where the time goes."""
     from twins_rt.models import PAPER_FPS, PAPER_PARAMS_M
 
     dev = torch.device(device or profile.device)
@@ -124,20 +208,30 @@ def measure_profile(profile: DeployProfile, *, role: str = "profile", device: st
                   backends=dict(profile.backends), device=device_name(dev), kernels=dict(profile.kernels),
                   paper_params_m=PAPER_PARAMS_M.get(profile.backbone), paper_fps=PAPER_FPS.get(profile.backbone))
     try:
-        engine = InferenceEngine(profile, device=dev, model_overrides=model_overrides)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            engine = InferenceEngine(profile, device=dev, model_overrides=model_overrides)
         params = sum(p.numel() for p in engine.model.parameters()) / 1e6
         t, s = engine.example_inputs()
         reset_peak(dev)  # the window holds the first call: a CUDA graph's buffers are allocated at capture
         t0 = time.perf_counter()
-        engine(t, s)
+        first_out = engine(t, s)
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
         first = time.perf_counter() - t0
+        if outputs is not None:
+            outputs.append(_detach_to_cpu(first_out))
+        del first_out
         lat = measure_latency(lambda: engine(t, s), device=dev, warmup=warmup, runs=runs, max_seconds=max_seconds)
         peak = read_peak_mb(dev)
+        split = None
+        if breakdown_calls > 0:
+            from twins_rt.deploy.breakdown import profile_calls
+
+            split = profile_calls(lambda: engine.forward_uncaptured(t, s), device=dev, calls=breakdown_calls).to_dict()
         result = ProfileResult(**common, params_m=params, median_ms=lat.median_ms, p90_ms=lat.p90_ms,
                                p99_ms=lat.p99_ms, fps=lat.fps(profile.batch), peak_memory_mb=peak, runs=lat.runs,
-                               first_call_s=first, p10_ms=lat.p10_ms)
+                               first_call_s=first, p10_ms=lat.p10_ms, breakdown=split)
     except (RuntimeError, ValueError, torch.cuda.OutOfMemoryError) as exc:
         result = ProfileResult(**common, params_m=float("nan"), median_ms=float("nan"), p90_ms=float("nan"),
                                p99_ms=float("nan"), fps=float("nan"), peak_memory_mb=None, runs=0,
@@ -153,26 +247,48 @@ def measure_profile(profile: DeployProfile, *, role: str = "profile", device: st
 def profile_deployments(profiles: list[DeployProfile], *, device: str | None = None, reference: bool = True,
                         batches: tuple[int, ...] = (), sizes: tuple[tuple[int, int], ...] = (), warmup: int = 5,
                         runs: int = 30, max_seconds: float = 60.0, progress: bool = True,
-                        model_overrides: dict | None = None,
+                        model_overrides: dict | None = None, twin: str = "off", breakdown_calls: int = 0,
                         on_result: Callable[[list[ProfileResult]], None] | None = None) -> list[ProfileResult]:
-    """Measure each profile (plus its fp32 eager reference, batch and size sweeps).
+    """Measure each profile (plus its fp32 eager reference, its torch-only twin, batch and
+    size sweeps).
 
+    ``twin``: ``"compiled"`` (the bar, decision D-41), ``"eager"`` (torch backends without
+    compile: quick, for the CPU) or ``"off"``; a profile that is its own twin gets none.
+    ``breakdown_calls`` > 0: each profile and twin row says where its time goes.
     ``on_result(results so far)`` runs after each measurement: ``twins-rt profile`` writes its
     report there, so a run stopped part-way (a time limit, a machine taken back) keeps the
     rows it finished (a compiled profile takes minutes per shape)."""
     from tqdm import tqdm
 
+    if twin not in TWIN_MODES:
+        raise ValueError(f"twin must be one of {', '.join(TWIN_MODES)}, got {twin!r}")
     jobs: list[tuple[DeployProfile, str]] = []
     for p in profiles:
-        jobs.append((p, "profile"))
-        if reference:
-            jobs.append((reference_of(p), "reference"))
-        jobs += [(p.replace(name=f"{p.name}@b{b}", batch=b), "sweep") for b in batches if b != p.batch]
-        jobs += [(p.replace(name=f"{p.name}@{w}x{h}", size=(w, h)), "sweep") for w, h in sizes if (w, h) != p.size]
-    results = []
+        variants = [(p, "profile")]
+        variants += [(p.replace(name=f"{p.name}@b{b}", batch=b), "sweep") for b in batches if b != p.batch]
+        variants += [(p.replace(name=f"{p.name}@{w}x{h}", size=(w, h)), "sweep") for w, h in sizes if (w, h) != p.size]
+        for v, role in variants:
+            jobs.append((v, role))
+            if twin != "off":
+                t = twin_of(v, device_type=torch.device(device or v.device).type, compiled=twin == "compiled")
+                if t.replace(name=v.name) != v:
+                    jobs.append((t, "twin"))
+            if role == "profile" and reference:
+                jobs.append((reference_of(p), "reference"))
+    results: list[ProfileResult] = []
+    last: dict | None = None  # the first outputs of the row a twin follows
+    timed = ("profile", "sweep", "twin")
     for prof, role in tqdm(jobs, desc="profile", unit="run", disable=not progress):
-        results.append(measure_profile(prof, role=role, device=device, warmup=warmup, runs=runs,
-                                       max_seconds=max_seconds, model_overrides=model_overrides))
+        keep = [] if twin != "off" and role in timed else None
+        row = measure_profile(prof, role=role, device=device, warmup=warmup, runs=runs, max_seconds=max_seconds,
+                              model_overrides=model_overrides, outputs=keep,
+                              breakdown_calls=breakdown_calls if role in timed else 0)
+        if role == "twin":
+            diff = compare_outputs(last, keep[0]) if last is not None and keep else {}
+            row = dataclasses.replace(row, twin_of=results[-1].profile, max_abs_diff=diff)
+        elif role in timed:
+            last = keep[0] if keep else None
+        results.append(row)
         if on_result is not None:
             on_result(list(results))
     return results
@@ -184,6 +300,14 @@ def _is_cpu(row: ProfileResult) -> bool:
 
 def _kernels_cell(row: ProfileResult) -> str:
     return ",".join(f"{k}={_cell_value(v)}" for k, v in sorted(row.kernels.items())) or "-"
+
+
+def _backends_cell(backends: dict) -> str:
+    from twins_rt.ops import OPS
+
+    if len(set(backends.values())) == 1 and set(backends) >= set(OPS):
+        return f"all={next(iter(backends.values()))}"
+    return ",".join(f"{k.replace('corr_lookup_fused', 'lookup')}={v}" for k, v in sorted(backends.items())) or "auto"
 
 
 def _cell_value(v) -> str:
@@ -204,7 +328,7 @@ def to_markdown(results: list[ProfileResult]) -> str:
         first = "-" if r.first_call_s is None else f"{r.first_call_s:.1f}"
         paper = f"{r.paper_params_m} / {r.paper_fps}" if r.paper_params_m and not _is_cpu(r) else "-"
         kern = _kernels_cell(r)
-        be = ",".join(f"{k.replace('corr_lookup_fused', 'lookup')}={v}" for k, v in sorted(r.backends.items())) or "auto"
+        be = _backends_cell(r.backends)
         if r.error:
             lines.append(f"| {r.profile} | {r.role} | {r.backbone} | {r.size[0]}x{r.size[1]} | {r.batch} | {r.iters} | "
                          f"{r.precision} | {r.cuda_graph} | {be} | {kern} | - | - | - | - | - | - | - | ERROR {r.error} | - |")
@@ -212,10 +336,66 @@ def to_markdown(results: list[ProfileResult]) -> str:
         lines.append(f"| {r.profile} | {r.role} | {r.backbone} | {r.size[0]}x{r.size[1]} | {r.batch} | {r.iters} | "
                      f"{r.precision} | {r.cuda_graph} | {be} | {kern} | {r.params_m:.2f} | {r.median_ms:.2f} | {r.p90_ms:.2f} | "
                      f"{r.p99_ms:.2f} | {r.fps:.1f} | {peak} | {first} | {speed} | {paper} |")
+    twins = twin_table(results)
+    if twins:
+        lines += ["", twins.rstrip("\n")]
     warning = noise_warning(results)
     if warning:
         lines += ["", warning]
     return "\n".join(lines) + "\n"
+
+
+def _format_diff(diff: dict) -> str:
+    return ", ".join(f"{k} {v:.2g}" for k, v in diff.items()) or "-"
+
+
+def twin_table(results: list[ProfileResult]) -> str:
+    """Each profile (and sweep) row against its torch-only twin: both medians, the ratio
+    (twin / profile: above 1 the profile is faster; :data:`TWIN_TARGET` is the bar) and the
+    outputs' largest differences. ``""`` when no row has a twin."""
+    by_name = {r.profile: r for r in results if r.role != "twin"}
+    pairs = [(by_name[t.twin_of], t) for t in results if t.role == "twin" and t.twin_of in by_name]
+    if not pairs:
+        return ""
+    lines = [f"Against the torch-only twin (every op on torch, same precision; target: the profile "
+             f"{TWIN_TARGET}x faster or more):", "",
+             "| profile | batch | twin | profile ms | twin ms | twin / profile | target | outputs' max diff |",
+             "|---|---|---|---|---|---|---|---|"]
+    for p, t in pairs:
+        if p.error or t.error:
+            lines.append(f"| {p.profile} | {p.batch} | {t.profile} | - | - | - | - | "
+                         f"ERROR {(p.error or t.error)[:120]} |")
+            continue
+        ratio = t.median_ms / p.median_ms
+        met = "met" if ratio >= TWIN_TARGET else "missed"
+        lines.append(f"| {p.profile} | {p.batch} | {t.profile} | {p.median_ms:.2f} | {t.median_ms:.2f} | "
+                     f"{ratio:.2f}x | {met} | {_format_diff(t.max_abs_diff)} |")
+    return "\n".join(lines) + "\n"
+
+
+def breakdown_markdown(results: list[ProfileResult]) -> str:
+    """Where each row's time goes (rows with a breakdown): a family table of each profile
+    beside its twin, then each one's largest kernels / operators. ``""`` when none has one."""
+    from twins_rt.deploy.breakdown import side_by_side, top_table
+
+    rows = [r for r in results if r.breakdown]
+    if not rows:
+        return ""
+    groups: list[list[ProfileResult]] = []
+    for r in rows:  # a twin row follows the row it is the twin of
+        if r.role == "twin" and groups and groups[-1][0].profile == r.twin_of:
+            groups[-1].append(r)
+        else:
+            groups.append([r])
+    out = [f"# Where the time goes ({rows[0].device})", "",
+           "Per forward, with the CUDA graph off (the same kernels; decision D-44).", ""]
+    for group in groups:
+        first = group[0].breakdown
+        out += [f"## {' vs '.join(r.profile for r in group)}", "", f"{first['what']}, {first['calls']} forwards.", "",
+                side_by_side({r.profile: r.breakdown for r in group})]
+        for r in group:
+            out += [f"### {r.profile}: largest", "", top_table(r.breakdown)]
+    return "\n".join(out)
 
 
 def plot(results: list[ProfileResult], path: Path) -> None:
@@ -239,10 +419,16 @@ def plot(results: list[ProfileResult], path: Path) -> None:
     axes = axes[0]
     mains = [r for r in ok if r.role == "profile"]
     refs = {(r.backbone, r.size, r.batch): r for r in ok if r.role == "reference"}
+    twins = {r.twin_of: r for r in ok if r.role == "twin"}
     xs = range(len(mains))
-    axes[0].bar([x - 0.2 for x in xs], [r.fps for r in mains], 0.4, label="profile")
-    axes[0].bar([x + 0.2 for x in xs], [refs[(r.backbone, r.size, r.batch)].fps if (r.backbone, r.size, r.batch) in refs
-                                         else 0 for r in mains], 0.4, label="fp32 eager reference")
+    bars = [("profile", [r.fps for r in mains]),
+            ("fp32 eager reference", [refs[(r.backbone, r.size, r.batch)].fps if (r.backbone, r.size, r.batch) in refs
+                                      else 0 for r in mains])]
+    if any(r.profile in twins for r in mains):
+        bars.append(("torch-only twin", [twins[r.profile].fps if r.profile in twins else 0 for r in mains]))
+    width = 0.8 / len(bars)
+    for i, (label, fps) in enumerate(bars):
+        axes[0].bar([x + (i - (len(bars) - 1) / 2) * width for x in xs], fps, width, label=label)
     axes[0].set_xticks(list(xs), [r.profile for r in mains], rotation=20, fontsize=7)
     axes[0].set_ylabel("FPS (images / s)")
     axes[0].set_title("FPS per profile")
@@ -270,4 +456,8 @@ def write_report(results: list[ProfileResult], out_dir: Path, *, stem: str = "pr
     write_text_atomic(paths[1], to_markdown(results))
     if with_plot:
         write_atomic(paths[2], lambda tmp: plot(results, tmp))
+    split = breakdown_markdown(results)
+    if split:
+        paths.append(out_dir / f"{stem}-breakdown.md")
+        write_text_atomic(paths[-1], split)
     return paths

@@ -260,7 +260,11 @@ class _EagerKernel(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, op: str, backend: str, params: dict, absent: tuple[int, ...], *tensors: torch.Tensor):
-        out = _run_forward(op, backend, _with_absent(tensors, absent), params)
+        if torch.autograd._profiler_enabled():  # a profiler's row named by op and backend
+            with torch.profiler.record_function(f"twins_rt::{op}[{backend}]"):
+                out = _run_forward(op, backend, _with_absent(tensors, absent), params)
+        else:
+            out = _run_forward(op, backend, _with_absent(tensors, absent), params)
         ctx.op, ctx.backend, ctx.params, ctx.absent = op, backend, params, absent
         extra = [out] if _uses_output(backend_module(op, backend)) else []
         ctx.save_for_backward(*tensors, *extra)
