@@ -4,6 +4,7 @@ compared on the same weights and inputs; the breakdown groups what ran by family
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -152,3 +153,52 @@ def test_profile_without_a_twin_on_the_cpu_by_default(tmp_path):
     rows = json.loads((out / "profile.json").read_text())
     assert [r["role"] for r in rows] == ["profile"] and rows[0]["breakdown"] is None
     assert not (out / "profile-breakdown.md").exists()
+
+
+def test_throughput_mode_reports_images_per_second_per_batch(tmp_path):
+    """--throughput 1,3: each profile and its twin at both batch sizes, in a table and a plot."""
+    out = tmp_path / "prof"
+    assert main(["profile", "--backbones", "atto", "--size", "64x32", "--iters", "2", "--device", "cpu",
+                 "--runs", "1", "--warmup", "0", "--twin", "eager", "--breakdown-calls", "0", "--throughput", "1,3",
+                 "--out", str(out)]) == 0
+    rows = json.loads((out / "profile.json").read_text())
+    assert [(r["role"], r["batch"]) for r in rows] == [("profile", 1), ("twin", 1), ("sweep", 3), ("twin", 3)]
+    assert rows[3]["twin_of"] == rows[2]["profile"] and all(r["breakdown"] is None for r in rows)
+    md = (out / "profile.md").read_text()
+    table = md[md.index("Throughput against batch size:"):]
+    for r in rows:
+        label = "atto-64x32-fp32" + ("@torch-eager" if r["role"] == "twin" else "")
+        assert f"| {label} 64x32 | {r['batch']} | {r['median_ms']:.2f} | {r['fps']:.1f} | - |" in table, table
+    assert (out / "profile.png").stat().st_size > 0
+
+
+def test_plot_panels_follow_the_rows(tmp_path, monkeypatch):
+    """The backbones panel takes GPU rows at 640x320 against the paper's FPS; the throughput
+    panel a profile at two batch sizes or more; neither appears without its rows."""
+    from twins_rt.deploy import report
+    from twins_rt.deploy.report import ProfileResult
+
+    def row(name, role, backbone="tiny", batch=1, device="NVIDIA H100 80GB HBM3", **kw):
+        return ProfileResult(profile=name, role=role, backbone=backbone, geometry="stereo", parsing="semantic",
+                             size=(640, 320), batch=batch, iters=12, precision="fp16", cuda_graph=True, compile=False,
+                             compile_freezing=False, compile_regions=False, fused_lookup=False, channels_last=False,
+                             cudnn_benchmark=True, backends={}, device=device, params_m=1.0, median_ms=10.0 * batch,
+                             p90_ms=10.0, p99_ms=10.0, fps=100.0, peak_memory_mb=500.0, runs=3, paper_fps=22.0, **kw)
+
+    gpu = [row("t", "profile"), row("s", "profile", backbone="small"), row("t@b4", "sweep", batch=4),
+           row("t@torch-compiled", "twin", twin_of="t"), row("t@b4@torch-compiled", "twin", batch=4, twin_of="t@b4")]
+    assert [r.backbone for r in report._paper_rows(gpu)] == ["tiny", "small"]
+    curves = report._batch_curves(gpu)
+    assert {k: [r.batch for r in v] for k, v in curves.items()} == {"t 640x320": [1, 4],
+                                                                   "t@torch-compiled 640x320": [1, 4]}
+    cpu = [dataclasses.replace(r, device="cpu (x86_64, 2 threads)") for r in gpu[:2]]
+    assert report._paper_rows(cpu) == [] and report._batch_curves(cpu) == {}
+    assert report._paper_rows(gpu[:1]) == []  # one backbone: nothing to set beside the paper
+    panels = []
+    import matplotlib.pyplot as plt
+
+    real = plt.subplots
+    monkeypatch.setattr(plt, "subplots", lambda rows, cols, **kw: (panels.append(cols), real(rows, cols, **kw))[1])
+    report.plot(gpu, tmp_path / "gpu.png")
+    report.plot(cpu, tmp_path / "cpu.png")
+    assert panels == [3, 1] and (tmp_path / "gpu.png").stat().st_size > 0

@@ -32,6 +32,8 @@ from twins_rt.commands._args import MIN_ITERS, add_batch_size, backend_name, dev
 from twins_rt.errors import ConfigError
 
 NAME = "profile"
+#: ``--throughput``'s batch sizes when none are given
+THROUGHPUT_BATCHES = (1, 2, 4, 8, 16)
 HELP = "time TwInS per deployment profile or per backbone; JSON + markdown table + PNG plot"
 
 
@@ -60,6 +62,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="also run each profile at these comma-separated batch sizes (default: none)")
     p.add_argument("--batches", dest="batch_sizes", type=int_list("--batches"), default=argparse.SUPPRESS,
                    help=argparse.SUPPRESS)  # the old name, a hidden alias
+    p.add_argument("--throughput", type=int_list("--throughput"), nargs="?", const=THROUGHPUT_BATCHES, default=(),
+                   metavar="N,N",
+                   help="throughput mode: run each profile (and twin) at these batch sizes (default "
+                        f"{','.join(map(str, THROUGHPUT_BATCHES))}) and report images / s and peak memory per batch "
+                        "size, as a table and a plot")
     p.add_argument("--sizes", type=wxh_list("--sizes"), default=(), metavar="WxH,WxH",
                    help="also run each profile at these comma-separated WIDTHxHEIGHT sizes (default: none)")
     p.add_argument("--no-reference", action="store_true", help="skip the fp32 eager reference runs")
@@ -123,7 +130,8 @@ def run(args: argparse.Namespace) -> int:
     twin = args.twin or ("compiled" if device == "cuda" else "off")
     breakdown_calls = args.breakdown_calls if args.breakdown_calls is not None else (3 if twin != "off" else 0)
     results = profile_deployments(profiles, device=args.device, reference=not (args.no_reference or eager_fp32),
-                                  batches=args.batch_sizes, sizes=args.sizes, warmup=args.warmup, runs=args.runs,
+                                  batches=tuple(dict.fromkeys((*args.batch_sizes, *args.throughput))),
+                                  sizes=args.sizes, warmup=args.warmup, runs=args.runs,
                                   model_overrides=overrides, twin=twin, breakdown_calls=breakdown_calls,
                                   # the report so far after every row: a run cut short keeps what it measured
                                   on_result=lambda rows: write_report(rows, args.out, stem="profile", with_plot=False))

@@ -336,9 +336,9 @@ def to_markdown(results: list[ProfileResult]) -> str:
         lines.append(f"| {r.profile} | {r.role} | {r.backbone} | {r.size[0]}x{r.size[1]} | {r.batch} | {r.iters} | "
                      f"{r.precision} | {r.cuda_graph} | {be} | {kern} | {r.params_m:.2f} | {r.median_ms:.2f} | {r.p90_ms:.2f} | "
                      f"{r.p99_ms:.2f} | {r.fps:.1f} | {peak} | {first} | {speed} | {paper} |")
-    twins = twin_table(results)
-    if twins:
-        lines += ["", twins.rstrip("\n")]
+    for extra in (twin_table(results), throughput_table(results)):
+        if extra:
+            lines += ["", extra.rstrip("\n")]
     warning = noise_warning(results)
     if warning:
         lines += ["", warning]
@@ -398,25 +398,56 @@ def breakdown_markdown(results: list[ProfileResult]) -> str:
     return "\n".join(out)
 
 
+def _size_curves(ok: list[ProfileResult]) -> dict[str, list[ProfileResult]]:
+    """batch-1 rows of one setup at two sizes or more, by setup, smallest first."""
+    by_setup: dict[str, list[ProfileResult]] = {}
+    for r in ok:
+        if r.role in ("profile", "sweep") and r.batch == 1:
+            by_setup.setdefault(f"{r.backbone} {r.precision}{' graph' if r.cuda_graph else ''}", []).append(r)
+    curves = {label: sorted({r.size: r for r in rs}.values(), key=lambda r: r.size[0] * r.size[1])
+              for label, rs in by_setup.items()}
+    return {label: rs for label, rs in curves.items() if len(rs) > 1}
+
+
+def _batch_curves(ok: list[ProfileResult]) -> dict[str, list[ProfileResult]]:
+    """rows of one profile (or its twin) at one size and two batch sizes or more, by profile."""
+    by_profile: dict[str, list[ProfileResult]] = {}
+    for r in ok:
+        if r.role in ("profile", "sweep", "twin"):
+            base = r.profile.split("@b")[0] if r.role == "sweep" else r.profile
+            if r.role == "twin":
+                base = r.profile.replace(r.twin_of, r.twin_of.split("@b")[0], 1)
+            by_profile.setdefault((base, r.size), []).append(r)
+    curves = {f"{base} {w}x{h}": sorted({r.batch: r for r in rs}.values(), key=lambda r: r.batch)
+              for (base, (w, h)), rs in by_profile.items()}
+    return {label: rs for label, rs in curves.items() if len(rs) > 1}
+
+
+def _paper_rows(ok: list[ProfileResult]) -> list[ProfileResult]:
+    """GPU profile rows at 640x320, batch 1, one per backbone with a paper FPS (its Table VII)."""
+    rows = {r.backbone: r for r in ok if r.role == "profile" and r.paper_fps and not _is_cpu(r)
+            and r.size == (640, 320) and r.batch == 1}
+    return list(rows.values()) if len(rows) > 1 else []
+
+
 def plot(results: list[ProfileResult], path: Path) -> None:
-    """FPS per profile (with its fp32 eager reference) and FPS against input size."""
+    """FPS per profile (beside its fp32 eager reference and torch-only twin), and the panels the
+    rows allow: FPS against input size, images per second against batch size, FPS per backbone
+    against the paper's (GPU rows at 640x320).
+
+    Decision: a panel only when its rows exist (some profile at two sizes or batch sizes, two
+    backbones or more with the paper's FPS): an empty panel beside the bars said nothing."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     ok = [r for r in results if not r.error]
-    by_backbone: dict[str, list[ProfileResult]] = {}
-    for r in ok:
-        if r.role in ("profile", "sweep") and r.batch == 1:
-            by_backbone.setdefault(f"{r.backbone} {r.precision}{' graph' if r.cuda_graph else ''}", []).append(r)
-    curves = {label: sorted({r.size: r for r in rs}.values(), key=lambda r: r.size[0] * r.size[1])
-              for label, rs in by_backbone.items()}
-    curves = {label: rs for label, rs in curves.items() if len(rs) > 1}
-    # decision: the FPS-against-size panel only when some profile was run at two sizes or
-    # more (one profile at one size left it empty beside the bars)
-    fig, axes = plt.subplots(1, 2 if curves else 1, figsize=(13 if curves else 7, 4.5), squeeze=False)
-    axes = axes[0]
+    sizes, batches, paper = _size_curves(ok), _batch_curves(ok), _paper_rows(ok)
+    panels = 1 + bool(sizes) + bool(batches) + bool(paper)
+    fig, axes = plt.subplots(1, panels, figsize=(6.5 * panels, 4.5), squeeze=False)
+    axes = list(axes[0])
+    ax = axes.pop(0)
     mains = [r for r in ok if r.role == "profile"]
     refs = {(r.backbone, r.size, r.batch): r for r in ok if r.role == "reference"}
     twins = {r.twin_of: r for r in ok if r.role == "twin"}
@@ -428,22 +459,59 @@ def plot(results: list[ProfileResult], path: Path) -> None:
         bars.append(("torch-only twin", [twins[r.profile].fps if r.profile in twins else 0 for r in mains]))
     width = 0.8 / len(bars)
     for i, (label, fps) in enumerate(bars):
-        axes[0].bar([x + (i - (len(bars) - 1) / 2) * width for x in xs], fps, width, label=label)
-    axes[0].set_xticks(list(xs), [r.profile for r in mains], rotation=20, fontsize=7)
-    axes[0].set_ylabel("FPS (images / s)")
-    axes[0].set_title("FPS per profile")
-    axes[0].legend(fontsize=8)
-    if curves:
-        for label, rs in curves.items():
-            axes[1].plot([r.size[0] * r.size[1] / 1e6 for r in rs], [r.fps for r in rs], "o-", label=label)
-        axes[1].set_xlabel("input megapixels")
-        axes[1].set_ylabel("FPS")
-        axes[1].set_title("FPS against input size")
-        axes[1].legend(fontsize=8)
+        ax.bar([x + (i - (len(bars) - 1) / 2) * width for x in xs], fps, width, label=label)
+    ax.set_xticks(list(xs), [r.profile for r in mains], rotation=20, fontsize=7)
+    ax.set_ylabel("FPS (images / s)")
+    ax.set_title("FPS per profile")
+    ax.legend(fontsize=8)
+    if sizes:
+        ax = axes.pop(0)
+        for label, rs in sizes.items():
+            ax.plot([r.size[0] * r.size[1] / 1e6 for r in rs], [r.fps for r in rs], "o-", label=label)
+        ax.set_xlabel("input megapixels")
+        ax.set_ylabel("FPS")
+        ax.set_title("FPS against input size")
+        ax.legend(fontsize=8)
+    if batches:
+        ax = axes.pop(0)
+        for label, rs in batches.items():
+            ax.plot([r.batch for r in rs], [r.fps for r in rs], "o-", label=label)
+        ax.set_xscale("log", base=2)
+        ticks = sorted({r.batch for rs in batches.values() for r in rs})
+        ax.set_xticks(ticks, [str(t) for t in ticks])
+        ax.minorticks_off()
+        ax.set_xlabel("batch size")
+        ax.set_ylabel("images / s")
+        ax.set_title("throughput against batch size")
+        ax.legend(fontsize=7)
+    if paper:
+        ax = axes.pop(0)
+        xs = range(len(paper))
+        ax.bar([x - 0.2 for x in xs], [r.fps for r in paper], 0.4, label=f"this run ({paper[0].precision})")
+        ax.bar([x + 0.2 for x in xs], [r.paper_fps for r in paper], 0.4, label="paper, Table VII (RTX 4090)")
+        ax.set_xticks(list(xs), [r.backbone for r in paper])
+        ax.set_ylabel("FPS at 640x320")
+        ax.set_title("FPS per backbone against the paper")
+        ax.legend(fontsize=8)
     fig.suptitle(f"twins_rt deployment profiles on {results[0].device if results else '?'}")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def throughput_table(results: list[ProfileResult]) -> str:
+    """Images per second, latency per batch and peak memory of each profile (and twin) at every
+    batch size it ran at; ``""`` when none ran at two batch sizes."""
+    curves = _batch_curves([r for r in results if not r.error])
+    if not curves:
+        return ""
+    lines = ["Throughput against batch size:", "", "| profile | batch | ms per batch | images / s | peak MB |",
+             "|---|---|---|---|---|"]
+    for label, rs in curves.items():
+        for r in rs:
+            peak = "-" if r.peak_memory_mb is None else f"{r.peak_memory_mb:.0f}"
+            lines.append(f"| {label} | {r.batch} | {r.median_ms:.2f} | {r.fps:.1f} | {peak} |")
+    return "\n".join(lines) + "\n"
 
 
 def write_report(results: list[ProfileResult], out_dir: Path, *, stem: str = "profiles",
