@@ -58,6 +58,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "picture), kitti (KITTI uint16 PNG), npy (float32 array), uncertainty (.npy + .png), seg "
                         "(masks PNG + JSON, overlay); or all (default: pfm,png)")
     p.add_argument("--device", type=device_flag, default=None, help="override the profile's device, e.g. cpu (default: the profile's)")
+    p.add_argument("--compile-cache", type=Path, default=None, metavar="DIR",
+                   help="with a compiled --profile: load its torch.compile artefacts for this card from DIR and save "
+                        "what is compiled there, so the next start skips the cold compile (default: none)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar (default: shown)")
     p.add_argument("--out", type=Path, default=Path("outputs/infer"), help="output folder (default: outputs/infer)")
 
@@ -77,8 +80,11 @@ def run(args: argparse.Namespace) -> int:
                            score_threshold=args.score_threshold, progress=args.progress, teacher=args.teacher,
                            **({"outputs": args.outputs} if args.outputs is not None else {}))
     profile = load_profile(args.profile) if args.profile is not None else None
+    if args.compile_cache is not None and (profile is None or not profile.compile):
+        raise ConfigError(f"--compile-cache {args.compile_cache}: needs a --profile with compile = true "
+                          f"({'none given' if profile is None else f'{profile.name!r} does not compile'})")
     written = infer_pairs(profile, pairs, args.out, weights=args.weights, device=args.device, options=options,
-                          require_geometry="flow" if args.source is None else None, report=tqdm.write)
+                          compile_cache=args.compile_cache, require_geometry="flow" if args.source is None else None, report=tqdm.write)
     if len(written) == 1:
         for name, path in written[0].items():
             print(f"{name:16s} {path}")

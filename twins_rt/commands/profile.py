@@ -77,6 +77,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--breakdown-calls", type=min_int(0), default=None, metavar="N",
                    help="profile N forwards of each profile and twin and write where the time goes to "
                         "profile-breakdown.md (default: 3 with a twin, else 0: none)")
+    p.add_argument("--compile-cache", type=Path, default=None, metavar="DIR",
+                   help="compiled profiles load their torch.compile artefacts from DIR (per profile and card) and "
+                        "save what they compile there: the first call of a later run is a cache hit, not a cold "
+                        "compile (the report's first call column says which; default: none)")
     p.add_argument("--warmup", type=int, default=5, help="untimed runs before timing")
     p.add_argument("--runs", type=int, default=30, help="timed runs")
     p.add_argument("--weights", type=Path, default=None,
@@ -133,6 +137,7 @@ def run(args: argparse.Namespace) -> int:
                                   batches=tuple(dict.fromkeys((*args.batch_sizes, *args.throughput))),
                                   sizes=args.sizes, warmup=args.warmup, runs=args.runs,
                                   model_overrides=overrides, twin=twin, breakdown_calls=breakdown_calls,
+                                  compile_cache=args.compile_cache,
                                   # the report so far after every row: a run cut short keeps what it measured
                                   on_result=lambda rows: write_report(rows, args.out, stem="profile", with_plot=False))
     paths = write_report(results, args.out, stem="profile")

@@ -37,6 +37,9 @@ and runs ``model(target, source, iters)`` the way the profile asks:
   compiled entries per function, not per model, so a process's engines (``tune``'s trials,
   a profile run's shapes) add up, and past the default 8 it would run the function eagerly
   without a word, under a row labelled compiled.
+- ``compile_cache``: a folder of compile artefacts per profile and card
+  (:mod:`twins_rt.deploy.compile_cache`), loaded before the first compile and saved after the
+  first call of each input shape, so a deployment's next start skips the cold compile.
 - ``cuda_graph``: the whole forward, refinement loop included, captured once per input
   shape into a CUDA graph with static input buffers; a call copies the inputs in and
   replays. Warp kernels launch on torch's current stream, so they are captured with the
@@ -98,7 +101,7 @@ class InferenceEngine:
 
     def __init__(self, profile: DeployProfile, *, model: nn.Module | None = None, weights: str | Path | None = None,
                  device: str | torch.device | None = None, model_overrides: dict | None = None,
-                 precast: bool = True) -> None:
+                 precast: bool = True, compile_cache: str | Path | None = None) -> None:
         self.profile = profile
         self.device = torch.device(device or profile.device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
@@ -152,6 +155,19 @@ class InferenceEngine:
             else:
                 raise ValueError(f"profile {profile.name!r}: compile_regions = true needs a model with "
                                  f"with_compiled_regions (a TwinsModel), got {type(self.model).__name__}")
+        # compile_cache (twins_rt.deploy.compile_cache): the artefacts of this profile on this
+        # card loaded before the first compile; what this process compiles saved after each
+        # call that met a new input shape (a save holds the loaded pieces too: torch records hits)
+        self.compile_cache = None
+        self._cache_shapes: set[tuple] = set()
+        self.cache_restored, self.cache_saved = False, None  # whether artefacts were loaded; the last file saved
+        if compile_cache is not None:
+            if not profile.compile:
+                raise ValueError(f"profile {profile.name!r}: a compile cache needs compile = true (nothing to cache)")
+            from twins_rt.deploy.compile_cache import CompileCache, cache_key
+
+            self.compile_cache = CompileCache(Path(compile_cache), cache_key(profile, self.device, model=model_overrides))
+            self.cache_restored = self.compile_cache.restore()
         # one captured graph per (input shape, dtype): (graph, static inputs, static outputs)
         self._graphs: dict[tuple, tuple[torch.cuda.CUDAGraph, tuple[torch.Tensor, torch.Tensor], dict]] = {}
         self._capture_stream: torch.cuda.Stream | None = None
@@ -224,15 +240,20 @@ class InferenceEngine:
         if target.shape != source.shape:
             raise ValueError(f"source must have the shape of target {tuple(target.shape)}, got {tuple(source.shape)}")
         if not self.profile.cuda_graph:
-            return self._forward(target, source)
-        key = (tuple(target.shape), target.dtype)
-        if key not in self._graphs:
-            self._graphs[key] = self._capture(target, source)
-        graph, (static_t, static_s), out = self._graphs[key]
-        static_t.copy_(target)
-        static_s.copy_(source)
-        graph.replay()
-        return _clone(out) if clone else out
+            out = self._forward(target, source)
+        else:
+            key = (tuple(target.shape), target.dtype)
+            if key not in self._graphs:
+                self._graphs[key] = self._capture(target, source)
+            graph, (static_t, static_s), out = self._graphs[key]
+            static_t.copy_(target)
+            static_s.copy_(source)
+            graph.replay()
+            out = _clone(out) if clone else out
+        if self.compile_cache is not None and tuple(target.shape) not in self._cache_shapes:
+            self._cache_shapes.add(tuple(target.shape))
+            self.cache_saved = self.compile_cache.save()
+        return out
 
     def example_inputs(self, *, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
         """Random images of the profile's batch and size (not zeros: those can run faster)."""

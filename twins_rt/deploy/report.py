@@ -89,6 +89,9 @@ class ProfileResult:
     max_abs_diff: dict = dataclasses.field(default_factory=dict)
     #: where the time goes (:meth:`twins_rt.deploy.breakdown.Breakdown.to_dict`), when asked for
     breakdown: dict | None = None
+    #: with a compile cache: whether the first call found this row's artefacts there (a warm
+    #: first call) or compiled them (and saved them); None without one
+    compile_cache_loaded: bool | None = None
 
 
 #: p90 / median above which a row's runs are called too far apart to trust (a loaded machine)
@@ -191,11 +194,14 @@ def device_name(device: torch.device) -> str:
 
 def measure_profile(profile: DeployProfile, *, role: str = "profile", device: str | None = None, warmup: int = 5,
                     runs: int = 30, max_seconds: float = 60.0, model_overrides: dict | None = None,
-                    breakdown_calls: int = 0, outputs: list | None = None, seed: int = 0) -> ProfileResult:
+                    breakdown_calls: int = 0, outputs: list | None = None, seed: int = 0,
+                    compile_cache: Path | None = None) -> ProfileResult:
     """Build the profile's engine and time it on random images (random weights: latency does
     not depend on them). The weights are drawn from ``seed`` (the process's RNG is left as it
     was), so two profiles of one architecture get the same ones; ``outputs``, a list, receives
-    the first call's outputs on the CPU; ``breakdown_calls`` > 0 adds where the time goes."""
+    the first call's outputs on the CPU; ``breakdown_calls`` > 0 adds where the time goes;
+    ``compile_cache``, a folder, is given to a compiled profile's engine
+    (:mod:`twins_rt.deploy.compile_cache`)."""
     from twins_rt.models import PAPER_FPS, PAPER_PARAMS_M
 
     dev = torch.device(device or profile.device)
@@ -210,7 +216,8 @@ def measure_profile(profile: DeployProfile, *, role: str = "profile", device: st
     try:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            engine = InferenceEngine(profile, device=dev, model_overrides=model_overrides)
+            engine = InferenceEngine(profile, device=dev, model_overrides=model_overrides,
+                                     compile_cache=compile_cache if profile.compile else None)
         params = sum(p.numel() for p in engine.model.parameters()) / 1e6
         t, s = engine.example_inputs()
         reset_peak(dev)  # the window holds the first call: a CUDA graph's buffers are allocated at capture
@@ -231,7 +238,8 @@ def measure_profile(profile: DeployProfile, *, role: str = "profile", device: st
             split = profile_calls(lambda: engine.forward_uncaptured(t, s), device=dev, calls=breakdown_calls).to_dict()
         result = ProfileResult(**common, params_m=params, median_ms=lat.median_ms, p90_ms=lat.p90_ms,
                                p99_ms=lat.p99_ms, fps=lat.fps(profile.batch), peak_memory_mb=peak, runs=lat.runs,
-                               first_call_s=first, p10_ms=lat.p10_ms, breakdown=split)
+                               first_call_s=first, p10_ms=lat.p10_ms, breakdown=split,
+                               compile_cache_loaded=engine.cache_restored if engine.compile_cache is not None else None)
     except (RuntimeError, ValueError, torch.cuda.OutOfMemoryError) as exc:
         result = ProfileResult(**common, params_m=float("nan"), median_ms=float("nan"), p90_ms=float("nan"),
                                p99_ms=float("nan"), fps=float("nan"), peak_memory_mb=None, runs=0,
@@ -248,6 +256,7 @@ def profile_deployments(profiles: list[DeployProfile], *, device: str | None = N
                         batches: tuple[int, ...] = (), sizes: tuple[tuple[int, int], ...] = (), warmup: int = 5,
                         runs: int = 30, max_seconds: float = 60.0, progress: bool = True,
                         model_overrides: dict | None = None, twin: str = "off", breakdown_calls: int = 0,
+                        compile_cache: Path | None = None,
                         on_result: Callable[[list[ProfileResult]], None] | None = None) -> list[ProfileResult]:
     """Measure each profile (plus its fp32 eager reference, its torch-only twin, batch and
     size sweeps).
@@ -281,7 +290,7 @@ def profile_deployments(profiles: list[DeployProfile], *, device: str | None = N
     for prof, role in tqdm(jobs, desc="profile", unit="run", disable=not progress):
         keep = [] if twin != "off" and role in timed else None
         row = measure_profile(prof, role=role, device=device, warmup=warmup, runs=runs, max_seconds=max_seconds,
-                              model_overrides=model_overrides, outputs=keep,
+                              model_overrides=model_overrides, outputs=keep, compile_cache=compile_cache,
                               breakdown_calls=breakdown_calls if role in timed else 0)
         if role == "twin":
             diff = compare_outputs(last, keep[0]) if last is not None and keep else {}
@@ -326,6 +335,8 @@ def to_markdown(results: list[ProfileResult]) -> str:
         speed = f"{ref.median_ms / r.median_ms:.2f}x" if ref and not r.error and not ref.error else "-"
         peak = "-" if r.peak_memory_mb is None else f"{r.peak_memory_mb:.0f}"
         first = "-" if r.first_call_s is None else f"{r.first_call_s:.1f}"
+        if r.compile_cache_loaded is not None:
+            first += " (cache hit)" if r.compile_cache_loaded else " (cold, cached)"
         paper = f"{r.paper_params_m} / {r.paper_fps}" if r.paper_params_m and not _is_cpu(r) else "-"
         kern = _kernels_cell(r)
         be = _backends_cell(r.backends)
