@@ -77,9 +77,11 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     assert off.cudnn_benchmark is False and off.replace(name="tiny-640x320", cudnn_benchmark=True) == \
         load_profile(ROOT / "profiles" / "tiny-640x320.toml")
     assert "tiny-640x320-no-cudnn-benchmark.toml --no-reference" in ran
-    # the 256-thread tile ops run right after the default op tables
-    tile256 = next(i for i, c in enumerate(calls) if "ops-tile256" in c)
-    assert "bench_ops.py --runs 20 --out" in calls[tile256 - 1]
+    # the op tables, the compiled profile beside its twin and the first output lead the job
+    # (a short lease gets them); the 256-thread tile ops come next
+    lead = [next(i for i, c in enumerate(calls) if what in c) for what in (
+        "bench_ops.py --runs 20 --out", "--twin compiled --batch-sizes 8", "first_output.py", "ops-tile256")]
+    assert lead == sorted(lead) and lead[1:] == [lead[0] + 1, lead[0] + 2, lead[0] + 3], lead
     # the profile the compiled tune wrote is profiled at batch 1 and 8 right after it
     tuned = [c for c in calls if "tiny-640x320-compile-tuned.toml --no-reference --batch-sizes 8" in c]
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(

@@ -1,0 +1,114 @@
+"""Process start -> first output of a deployment: ``twins-rt infer`` on one pair, in fresh processes.
+
+    python benchmarks/first_output.py profiles/tiny-640x320-compile.toml --out first-output
+
+Three rows, each a new process with an EMPTY inductor cache (``TORCHINDUCTOR_CACHE_DIR``) and an
+empty Warp kernel cache (``WARP_CACHE_PATH``), as on a fresh machine; the Warp kernels come from
+``TWINS_RT_KERNEL_BUNDLE`` when it is set (a bundle's cubins: nothing compiled):
+
+- ``cold``: the compiled profile with an empty ``--compile-cache`` folder: a cold compile, whose
+  artefacts are saved there;
+- ``warm``: the same, with the folder the cold row filled: what a deployment's later starts pay;
+- ``eager``: the profile with ``compile = false`` (no compile at all), for scale.
+
+The parent times from just before spawning to the process's exit (the outputs written); the
+row also gives the pair's own seconds as ``infer`` reports them. Writes ``first_output.json``
+and ``first_output.md``; the target is a warm start of at most :data:`TARGET_S` seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+TARGET_S = 15.0
+PAIR_LINE = re.compile(r"pair 1/1 .*: ([0-9.]+) s")
+
+
+def write_pair(folder: Path, width: int, height: int) -> tuple[Path, Path]:
+    """A random stereo pair (the second image the first shifted by 4 px) as PNG files."""
+    import cv2
+    import numpy as np
+
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(0)
+    left = (rng.random((height, width + 4, 3)) * 255).astype(np.uint8)
+    paths = (folder / "left.png", folder / "right.png")
+    cv2.imwrite(str(paths[0]), left[:, 4:])
+    cv2.imwrite(str(paths[1]), left[:, :-4])
+    return paths
+
+
+def measure(argv: list[str], env: dict, *, timeout_s: float) -> dict:
+    """Run ``argv`` once; wall seconds from spawn to exit, the pair's seconds, rc, the tail of stderr."""
+    t0 = time.perf_counter()
+    try:
+        res = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return {"rc": None, "wall_s": time.perf_counter() - t0, "pair_s": None, "error": f"timed out after {timeout_s} s"}
+    wall = time.perf_counter() - t0
+    found = PAIR_LINE.search(res.stdout + res.stderr)
+    return {"rc": res.returncode, "wall_s": wall, "pair_s": float(found.group(1)) if found else None,
+            "error": "" if res.returncode == 0 else (res.stderr.strip().splitlines() or ["?"])[-1][:300]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("profile", type=Path, help="a compiled deployment profile (compile = true)")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--python", default=sys.executable, help="the interpreter the measured processes run")
+    p.add_argument("--timeout", type=float, default=900.0, help="seconds a row may take")
+    a = p.parse_args(argv)
+
+    from twins_rt.deploy import load_profile
+
+    prof = load_profile(a.profile)
+    if not prof.compile:
+        p.error(f"{a.profile}: not a compiled profile (compile = false): nothing to cache")
+    a.out.mkdir(parents=True, exist_ok=True)
+    left, right = write_pair(a.out / "pair", prof.width, prof.height)
+    eager = a.out / f"{prof.name}-eager.toml"
+    eager.write_text(prof.replace(name=f"{prof.name}-eager", compile=False, compile_freezing=False,
+                                  compile_regions=False).to_toml())
+    cache = a.out / "compile-cache"
+    rows = []
+    for mode, profile_path, with_cache in (("cold", a.profile, True), ("warm", a.profile, True), ("eager", eager, False)):
+        scratch = Path(tempfile.mkdtemp(prefix=f"first-output-{mode}-"))
+        env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=str(scratch / "inductor"), WARP_CACHE_PATH=str(scratch / "warp"),
+                   PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
+        cmd = [a.python, "-m", "twins_rt", "infer", "--profile", str(profile_path), "--left", str(left), "--right",
+               str(right), "--no-progress", "--out", str(a.out / f"out-{mode}")]
+        if with_cache:
+            cmd += ["--compile-cache", str(cache)]
+        row = {"mode": mode, "profile": str(profile_path), **measure(cmd, env, timeout_s=a.timeout)}
+        rows.append(row)
+        print(f"{mode}: {row}", flush=True)
+        write_report(rows, a.out, bundle=os.environ.get("TWINS_RT_KERNEL_BUNDLE", ""))
+    return 0 if all(r["rc"] == 0 for r in rows) else 1
+
+
+def write_report(rows: list[dict], out: Path, *, bundle: str) -> None:
+    (out / "first_output.json").write_text(json.dumps({"target_s": TARGET_S, "kernel_bundle": bundle, "rows": rows},
+                                                      indent=1))
+    lines = [f"Process start -> first output (`twins-rt infer`, one pair; empty inductor and Warp caches; Warp "
+             f"kernels from {'the bundle ' + bundle if bundle else 'a JIT compile'}). Target: warm <= {TARGET_S:g} s.",
+             "", "| start | wall s | pair s (infer's) | rc | note |", "|---|---|---|---|---|"]
+    for r in rows:
+        pair = "-" if r["pair_s"] is None else f"{r['pair_s']:.2f}"
+        note = r["error"] or ("target met" if r["mode"] == "warm" and r["wall_s"] <= TARGET_S else
+                              "target missed" if r["mode"] == "warm" else "")
+        lines.append(f"| {r['mode']} | {r['wall_s']:.1f} | {pair} | {r['rc']} | {note} |")
+    (out / "first_output.md").write_text("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

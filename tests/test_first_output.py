@@ -1,0 +1,67 @@
+"""benchmarks/first_output.py: three fresh processes (cold compile into an empty compile cache,
+warm from it, eager), each with empty inductor and Warp caches of its own; the report names
+the warm row against the target. A stub interpreter stands in for the real, minutes-long
+CPU compile (the cache itself is tested end to end in test_compile_cache.py)."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import pytest
+
+from _bench import load_benchmark
+from twins_rt.deploy import DeployProfile
+
+STUB = '''
+import json, os, sys
+from pathlib import Path
+args = sys.argv[1:]
+log = Path(os.environ["STUB_LOG"])
+inductor = Path(os.environ["TORCHINDUCTOR_CACHE_DIR"])
+record = {"args": args, "inductor": str(inductor), "inductor_existed": inductor.exists(),
+          "warp": os.environ["WARP_CACHE_PATH"]}
+with log.open("a") as f:
+    f.write(json.dumps(record) + "\\n")
+if "--compile-cache" in args:
+    cache = Path(args[args.index("--compile-cache") + 1])
+    cache.mkdir(parents=True, exist_ok=True)
+    (cache / "entry.bin").write_bytes(b"x")
+print("pair 1/1 left: 0.25 s")
+'''
+
+
+def test_cold_warm_and_eager_rows_in_fresh_processes(tmp_path, monkeypatch):
+    mod = load_benchmark("first_output")
+    stub = tmp_path / "stub.py"
+    stub.write_text(STUB)
+    launcher = tmp_path / "python"
+    launcher.write_text(f"#!/bin/sh\nexec {sys.executable} {stub} \"$@\"\n")
+    launcher.chmod(0o755)
+    toml = tmp_path / "c.toml"
+    toml.write_text(DeployProfile(name="c", device="cpu", compile=True, size=(64, 32)).to_toml())
+    monkeypatch.setenv("STUB_LOG", str(tmp_path / "log.jsonl"))
+    assert mod.main([str(toml), "--out", str(tmp_path / "out"), "--python", str(launcher)]) == 0
+    calls = [json.loads(ln) for ln in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert len(calls) == 3 and len({c["inductor"] for c in calls}) == 3 and len({c["warp"] for c in calls}) == 3
+    assert not any(c["inductor_existed"] for c in calls)  # every process starts with an empty inductor cache
+    cold, warm, eager = (c["args"] for c in calls)
+    out_flag = cold.index("--out")
+    assert cold[:out_flag] == warm[:out_flag] and "--compile-cache" in cold and "--compile-cache" not in eager
+    assert cold[:4] == ["-m", "twins_rt", "infer", "--profile"]
+    from twins_rt.deploy import load_profile
+
+    assert load_profile(eager[eager.index("--profile") + 1]).compile is False
+    report = json.loads((tmp_path / "out" / "first_output.json").read_text())
+    assert [r["mode"] for r in report["rows"]] == ["cold", "warm", "eager"]
+    assert all(r["rc"] == 0 and r["pair_s"] == 0.25 and r["wall_s"] > 0 for r in report["rows"])
+    md = (tmp_path / "out" / "first_output.md").read_text()
+    assert "| warm | " in md and ("target met" in md or "target missed" in md)
+
+
+def test_an_eager_profile_is_refused(tmp_path):
+    mod = load_benchmark("first_output")
+    toml = tmp_path / "e.toml"
+    toml.write_text(DeployProfile(name="e", device="cpu").to_toml())
+    with pytest.raises(SystemExit):
+        mod.main([str(toml), "--out", str(tmp_path / "out")])
