@@ -143,3 +143,10 @@ def test_infer_refuses_a_compile_cache_without_a_compiled_profile(tmp_path, caps
     assert err == [f"twins-rt infer: error: --compile-cache {tmp_path / 'c'}: needs a --profile with compile = true "
                    "(none given)"], err
     assert not (tmp_path / "out").exists() and not (tmp_path / "c").exists()
+
+
+def test_a_cache_path_that_is_a_file_is_refused_before_any_work(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    with pytest.raises(ValueError, match=f"compile cache {f}: exists and is not a folder"):
+        CompileCache(f, {})

@@ -74,6 +74,10 @@ class CompileCache:
     folder: Path
     key: dict
 
+    def __post_init__(self) -> None:
+        if self.folder.exists() and not self.folder.is_dir():
+            raise ValueError(f"compile cache {self.folder}: exists and is not a folder; give a folder")
+
     @property
     def stem(self) -> Path:
         return self.folder / _digest(self.key)
