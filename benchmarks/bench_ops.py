@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import math
 import sys
 import time
 from collections.abc import Callable
@@ -33,7 +32,8 @@ from pathlib import Path
 import torch
 
 from twins_rt import ops
-from twins_rt.ops._cases import lookup_centres
+from twins_rt.ops._spec import BenchCase, BenchInputs, bench_cases
+from twins_rt.ops._spec import get as op_spec
 from twins_rt._files import write_text_atomic
 from twins_rt.deploy.timing import Latency as Timing
 from twins_rt.deploy.timing import measure_latency
@@ -199,15 +199,6 @@ def opencl_split(fwd: Callable[[], object], step: Callable[[], object] | None = 
     return out
 
 
-def _leaf_on(*shape, device="cuda", dtype=torch.float32, scale=1.0):
-    return (torch.randn(*shape, device=device, dtype=dtype) * scale).requires_grad_(True)
-
-
-def _leaf(*shape, dtype=torch.float32, scale=1.0):
-    """A CUDA leaf tensor that takes gradients (tests build the same on the CPU: ``_leaf_on``)."""
-    return _leaf_on(*shape, dtype=dtype, scale=scale)
-
-
 class RowSink(list):
     """The run's rows; every row added rewrites the tables (``write_tables``), so a run cut
     short inside a group (the device scripts' time limits) keeps every row it finished."""
@@ -230,42 +221,74 @@ class RowSink(list):
 
 
 # ----------------------------------------------------------------------------- groups
-def bench_corr(limits, *, runs, backends, quick, rows: list[Row] | None = None) -> list[Row]:
-    rows = [] if rows is None else rows  # main's RowSink: the tables are rewritten after every row
-    shapes = [("stereo", "640x320", 80, 160, c) for c in ((96,) if quick else (96, 128, 192))]
-    shapes += [("stereo", "KITTI1248x384", 96, 312, 96), ("flow", "640x320/s8", 40, 80, 96),
-               ("flow", "640x320/s4", 80, 160, 96)]
-    for mode, name, h, w, c in shapes:
-        case = f"{mode}-{name}-C{c}-L3-r4"
-        cdim = 1 if mode == "stereo" else 2
-        vol_elems = h * w * w if mode == "stereo" else (h * w) ** 2
-        out_ch = 3 * 9 if mode == "stereo" else 3 * 81
-        min_bytes = (2 * c * h * w + cdim * h * w + out_ch * h * w) * 4
+#: ``--groups`` names -> the ops each one benchmarks. Decision: the shapes are the specs' bench
+#: cases (``twins_rt.ops._spec.bench_cases``), not a table here; an op with bench cases outside
+#: these groups is a group of its own, named after the op.
+GROUPS = {"corr": ("corr_lookup_fused", "corr_volume"), "attention": ("linear_attention",),
+          "pairwise": ("pairwise_sqdiff_linear",)}
 
-        def make(variant, mode=mode, h=h, w=w, c=c, cdim=cdim):
-            f1, f2 = _leaf(1, c, h, w), _leaf(1, c, h, w)
-            coords = lookup_centres(cdim, h, w, device="cuda")
-            if variant == "reference":
-                fn = lambda: ops.REFERENCES["corr_lookup_fused"](f1, f2, coords, 3, 4, mode=mode)  # noqa: E731
-            else:
-                fn = lambda: ops.corr_lookup_fused(f1, f2, coords, 3, 4, mode=mode, backend=variant)  # noqa: E731
-            return fn, (f1, f2)
 
-        for variant in ["reference", "torch"] + backends:
-            row = measure(Row("corr_lookup_fused", case, variant, bytes_min=min_bytes,
-                              extra={"volume_MB": vol_elems * 4 / 2**20}),
-                          lambda: make(variant), backward=True, runs=runs)
-            if row.fwd:
-                gbs = min_bytes / (row.fwd.median_ms * 1e-3) / 1e9
-                row.achieved, row.fraction_of_limit = f"{gbs:.0f} GB/s (min bytes)", gbs / limits["copy_GBps"]
-            rows.append(row)
-        if mode == "stereo" and name == "640x320":
-            # corr_volume against a bare batched torch.matmul of the same shape; at C96 also in
-            # float16 (target: >= 50 % of cuBLAS float16 at the same shape)
-            flops = 2 * h * w * w * c
-            for dt in (torch.float32, torch.float16) if c == 96 else (torch.float32,):
-                rows += _bench_volume(limits, h=h, w=w, c=c, dtype=dt, flops=flops, runs=runs, backends=backends)
-    return rows
+def groups() -> dict[str, tuple[str, ...]]:
+    """Every group: :data:`GROUPS`, then one per other op that has bench cases."""
+    out = dict(GROUPS)
+    grouped = {op for members in GROUPS.values() for op in members}
+    for case in bench_cases(benchmark="ops"):
+        if case.op not in grouped:
+            out.setdefault(case.op, (case.op,))
+    return out
+
+
+def cases(group: str | None = None, *, quick: bool = False) -> list[BenchCase]:
+    """The cases of ``group`` (``None``: every group, in order) in the order of their rows: the
+    group's ops in turn, each op's cases in its spec's order, and a case with ``beside`` right
+    after the case it names (a volume after the lookup of its shape)."""
+    table = groups()
+    if group is not None and group not in table:
+        raise ValueError(f"group must be one of {sorted(table)}, got {group!r}")
+    out: list[BenchCase] = []
+    for g in [group] if group is not None else list(table):
+        members = [c for op in table[g] for c in bench_cases(op, quick=quick, benchmark="ops")]
+        names = {c.name for c in members}
+        anchored = [c for c in members if c.beside in names]
+        for c in members:
+            if c not in anchored:
+                out.append(c)
+                out += [b for b in anchored if b.beside == c.name]
+    return out
+
+
+def _inputs(case: BenchCase, device: torch.device) -> BenchInputs:
+    # every variant of a case gets the same inputs
+    return case.build(device, generator=torch.Generator().manual_seed(0))
+
+
+def _op_variant(case: BenchCase, variant: str, device: torch.device) -> Callable[[], tuple[Callable, tuple]]:
+    """``make`` for :func:`measure`: the op's reference or its public function on ``variant``."""
+    spec = op_spec(case.op)
+
+    def make():
+        x = _inputs(case, device)
+        if variant == "reference":
+            return (lambda: spec.reference(*x.args, **x.kwargs)), x.leaves
+        return (lambda: spec.function(*x.args, **x.kwargs, backend=variant)), x.leaves
+    return make
+
+
+def _matmul_baseline(case: BenchCase, device: torch.device) -> Callable[[], tuple[Callable, tuple]]:
+    """corr_volume's bar: a bare batched ``torch.matmul`` of the same shape (cuBLAS)."""
+    def make():
+        f1, f2 = _inputs(case, device).args[:2]
+        _, c, h, w = f1.shape
+        a = f1.detach().permute(0, 2, 3, 1).reshape(h, w, c).contiguous()
+        b = f2.detach().permute(0, 2, 1, 3).reshape(h, c, w).contiguous()
+        return (lambda: torch.matmul(a, b)), ()
+    return make
+
+
+#: op -> baseline variant -> its ``make``: rows timed beside the op's variants, without backward
+BASELINES: dict[str, dict[str, Callable[[BenchCase, torch.device], Callable]]] = {
+    "corr_volume": {"torch.matmul": _matmul_baseline},
+}
 
 
 def _matmul_limit(limits: dict, dtype: torch.dtype) -> float:
@@ -273,88 +296,62 @@ def _matmul_limit(limits: dict, dtype: torch.dtype) -> float:
     return limits["matmul_fp16_TFLOPs" if dtype == torch.float16 else "matmul_fp32_TFLOPs"]
 
 
-def _bench_volume(limits, *, h, w, c, dtype, flops, runs, backends) -> list[Row]:
-    half = dtype == torch.float16
-    case = f"stereo-640x320-C{c}" + ("-fp16" if half else "")
-    limit = _matmul_limit(limits, dtype)
+def _achieved(row: Row, case: BenchCase, limits: dict) -> None:
+    """``row.achieved`` and ``row.fraction_of_limit`` from its forward time: the lookups and
+    attention are bound by memory (GB/s of the least bytes, against the copy bandwidth), the
+    volume and the pairwise layer by arithmetic (TFLOP/s, against the matmul rate)."""
+    s = row.fwd.median_ms * 1e-3
+    gbs = None if case.bytes_min is None else case.bytes_min / s / 1e9
+    tf = None if case.flops is None else case.flops / s / 1e12
+    if case.op == "corr_lookup_fused":
+        row.achieved, row.fraction_of_limit = f"{gbs:.0f} GB/s (min bytes)", gbs / limits["copy_GBps"]
+    elif case.op == "corr_volume":
+        row.achieved, row.fraction_of_limit = f"{tf:.1f} TFLOP/s", tf / _matmul_limit(limits, case.dtype)
+    elif case.op == "pairwise_sqdiff_linear":
+        row.achieved, row.fraction_of_limit = f"{tf:.2f} TFLOP/s", tf / _matmul_limit(limits, case.dtype)
+    elif gbs is not None:  # linear_attention, and any op that gives its bytes
+        row.achieved = f"{gbs:.0f} GB/s" + ("" if tf is None else f", {tf:.1f} TFLOP/s")
+        row.fraction_of_limit = gbs / limits["copy_GBps"]
+    elif tf is not None:
+        row.achieved, row.fraction_of_limit = f"{tf:.1f} TFLOP/s", tf / _matmul_limit(limits, case.dtype)
 
-    def mm():
-        f1, f2 = _leaf(1, c, h, w, dtype=dtype), _leaf(1, c, h, w, dtype=dtype)
-        a = f1.detach().permute(0, 2, 3, 1).reshape(h, w, c).contiguous()
-        b = f2.detach().permute(0, 2, 1, 3).reshape(h, c, w).contiguous()
-        return (lambda: torch.matmul(a, b)), ()
 
-    variants = {"torch.matmul": mm}
-    for v in ["reference"] + backends:
-        def mk(v=v):
-            f1, f2 = _leaf(1, c, h, w, dtype=dtype), _leaf(1, c, h, w, dtype=dtype)
-            if v == "reference":
-                return (lambda: ops.REFERENCES["corr_volume"](f1, f2, mode="stereo")), (f1, f2)
-            return (lambda: ops.corr_volume(f1, f2, mode="stereo", backend=v)), (f1, f2)
-        variants[v] = mk
-    rows = []
-    for v, mk in variants.items():
-        row = measure(Row("corr_volume", case, v, flops=flops), mk, backward=v != "torch.matmul", runs=runs)
+def bench_case(case: BenchCase, limits: dict, *, runs: int, backends: list[str], rows: list[Row] | None = None,
+               device: torch.device = torch.device("cuda")) -> list[Row]:
+    """One row per variant of ``case``: its baselines, the reference, torch when it computes
+    something other than the reference (``OpSpec.verify_torch``), then ``backends``."""
+    rows = [] if rows is None else rows
+    variants = {v: mk(case, device) for v, mk in BASELINES.get(case.op, {}).items()}
+    extra_torch = ["torch"] if op_spec(case.op).verify_torch else []
+    for v in ["reference"] + extra_torch + backends:
+        variants[v] = _op_variant(case, v, device)
+    for v, make in variants.items():
+        row = measure(Row(case.op, case.name, v, bytes_min=case.bytes_min, flops=case.flops, extra=dict(case.notes)),
+                      make, backward=v not in BASELINES.get(case.op, {}), runs=runs)
         if row.fwd:
-            tf = flops / (row.fwd.median_ms * 1e-3) / 1e12
-            row.achieved, row.fraction_of_limit = f"{tf:.1f} TFLOP/s", tf / limit
+            _achieved(row, case, limits)
         rows.append(row)
     return rows
 
 
-def bench_attention(limits, *, runs, backends, quick, rows: list[Row] | None = None) -> list[Row]:
+def bench_group(group: str, limits: dict, *, runs: int, backends: list[str], quick: bool,
+                rows: list[Row] | None = None, device: torch.device = torch.device("cuda")) -> list[Row]:
     rows = [] if rows is None else rows  # main's RowSink: the tables are rewritten after every row
-    grid = [(12800, 96), (12800, 192), (3200, 192), (3200, 384), (800, 384), (800, 768)]
-    if quick:
-        grid = grid[:1]
-    for n, c in grid:
-        min_bytes = 4 * n * c * 4  # q, k, v read once, out written once
-        flops = 4 * n * c * c
-
-        def make(variant, n=n, c=c):
-            q, k, v = _leaf(1, n, c, scale=0.5), _leaf(1, n, c, scale=0.5), _leaf(1, n, c)
-            if variant == "reference":
-                return (lambda: ops.REFERENCES["linear_attention"](q, k, v)), (q, k, v)
-            return (lambda: ops.linear_attention(q, k, v, backend=variant)), (q, k, v)
-
-        for variant in ["reference"] + backends:
-            row = measure(Row("linear_attention", f"N{n}-C{c}", variant, bytes_min=min_bytes, flops=flops),
-                          lambda: make(variant), backward=True, runs=runs)
-            if row.fwd:
-                gbs = min_bytes / (row.fwd.median_ms * 1e-3) / 1e9
-                row.achieved = f"{gbs:.0f} GB/s, {flops / (row.fwd.median_ms * 1e-3) / 1e12:.1f} TFLOP/s"
-                row.fraction_of_limit = gbs / limits["copy_GBps"]
-            rows.append(row)
+    for case in cases(group, quick=quick):
+        bench_case(case, limits, runs=runs, backends=backends, rows=rows, device=device)
     return rows
 
 
-def bench_pairwise(limits, *, runs, backends, quick, rows: list[Row] | None = None) -> list[Row]:
-    rows = [] if rows is None else rows  # main's RowSink: the tables are rewritten after every row
-    h, w, o = 320, 640, 64
-    # K22 also in float16 (target: >= 5x the reference in float16), not with --quick
-    for k, dtype in [(k, torch.float32) for k in ((22,) if quick else (8, 22, 32))] + \
-            ([] if quick else [(22, torch.float16)]):
-        p = k * (k - 1) // 2
-        elem = torch.finfo(dtype).bits // 8
-        min_bytes = (k * h * w + o * h * w) * elem
-        flops = 3 * p * h * w + 2 * p * o * h * w
-        case = f"K{k}-O{o}-640x320" + ("-fp16" if dtype == torch.float16 else "")
+def bench_corr(limits, *, runs, backends, quick, rows=None, device=torch.device("cuda")) -> list[Row]:
+    return bench_group("corr", limits, runs=runs, backends=backends, quick=quick, rows=rows, device=device)
 
-        def make(variant, k=k, p=p, dtype=dtype):
-            preds = _leaf(k, 1, 1, h, w, dtype=dtype, scale=3.0)
-            weight, bias = _leaf(o, p, dtype=dtype, scale=1 / math.sqrt(p)), _leaf(o, dtype=dtype)
-            if variant == "reference":
-                return (lambda: ops.REFERENCES["pairwise_sqdiff_linear"](preds, weight, bias)), (preds, weight, bias)
-            return (lambda: ops.pairwise_sqdiff_linear(preds, weight, bias, backend=variant)), (preds, weight, bias)
 
-        for variant in ["reference"] + backends:
-            row = measure(Row("pairwise_sqdiff_linear", case, variant, bytes_min=min_bytes,
-                              flops=flops), lambda: make(variant), backward=True, runs=runs)
-            if row.fwd:
-                tf = flops / (row.fwd.median_ms * 1e-3) / 1e12
-                row.achieved, row.fraction_of_limit = f"{tf:.2f} TFLOP/s", tf / _matmul_limit(limits, dtype)
-            rows.append(row)
-    return rows
+def bench_attention(limits, *, runs, backends, quick, rows=None, device=torch.device("cuda")) -> list[Row]:
+    return bench_group("attention", limits, runs=runs, backends=backends, quick=quick, rows=rows, device=device)
+
+
+def bench_pairwise(limits, *, runs, backends, quick, rows=None, device=torch.device("cuda")) -> list[Row]:
+    return bench_group("pairwise", limits, runs=runs, backends=backends, quick=quick, rows=rows, device=device)
 
 
 # ----------------------------------------------------------------------------- report
@@ -497,7 +494,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--runs", type=int, default=30)
     p.add_argument("--backends", default="warp,opencl")
-    p.add_argument("--groups", default="corr,attention,pairwise")
+    p.add_argument("--groups", default=None,
+                   help="comma-separated (default: all: corr, attention, pairwise and any other op's own)")
     p.add_argument("--quick", action="store_true", help="one case per group")
     a = p.parse_args(argv)
     if not torch.cuda.is_available():
@@ -526,14 +524,14 @@ def main(argv: list[str] | None = None) -> int:
         meta["opencl_device"] = f"{dev.name.strip()} ({dev.platform.name.strip()})"
     print(json.dumps(meta))
     rows = RowSink(meta, a.out)
-    benches = {"corr": bench_corr, "attention": bench_attention, "pairwise": bench_pairwise}
-    groups = a.groups.split(",")
-    bad = [g for g in groups if g not in benches]
+    table = groups()
+    chosen = a.groups.split(",") if a.groups else list(table)
+    bad = [g for g in chosen if g not in table]
     if bad:
-        raise SystemExit(f"--groups: expected names from {sorted(benches)}, got {bad}")
-    for g in groups:
-        benches[g](limits, runs=a.runs, backends=backends, quick=a.quick, rows=rows)  # tables written per row
-        print(to_markdown([r for r in rows if r.group.startswith(g[:4])], meta).split("\n", 6)[-1][:6000])
+        raise SystemExit(f"--groups: expected names from {sorted(table)}, got {bad}")
+    for g in chosen:
+        bench_group(g, limits, runs=a.runs, backends=backends, quick=a.quick, rows=rows)  # tables written per row
+        print(to_markdown([r for r in rows if r.group in table[g]], meta).split("\n", 6)[-1][:6000])
     plot(rows, a.out / "ops.png", meta["device"])
     print(to_markdown(rows, meta))
     return 0

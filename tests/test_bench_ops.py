@@ -99,14 +99,17 @@ def test_graph_table_gives_forward_backward_replay_beside_eager(bench):
 
 @pytest.mark.parametrize("script", ["bench_ops", "op_memory", "ncu_ops"])
 def test_benchmark_lookup_centres_cover_the_image_as_the_models_do(script):
-    """Every lookup benchmark draws its centres from ``lookup_centres``, whose range per axis is the
-    model's pixel grid (x over the width, y over the height), not x's range for both."""
+    """Every lookup benchmark draws its centres from ``lookup_centres`` (through the fused
+    lookup's bench cases, which every script reads), whose range per axis is the model's pixel
+    grid (x over the width, y over the height), not x's range for both."""
     from twins_rt.models.geometry import IterativeRefinement
     from twins_rt.ops._cases import lookup_centres
+    from twins_rt.ops._spec import bench_cases
 
     src = (ROOT / "benchmarks" / f"{script}.py").read_text()
-    assert "lookup_centres(" in src
-    assert "torch.rand(1, 1 if mode" not in src and "torch.rand(1, cdim" not in src
+    assert "torch.rand(" not in src and "torch.randn(1" not in src  # no inputs drawn by the script itself
+    spec_src = (ROOT / "twins_rt" / "ops" / "corr_lookup_fused" / "__init__.py").read_text()
+    assert "_cases.lookup_centres(" in spec_src
     h, w = 40, 96
     grid = IterativeRefinement._grid(type("R", (), {"mode": "flow"})(), torch.zeros(1, 2, h, w))
     c = lookup_centres(2, h, w, generator=torch.Generator().manual_seed(0))
@@ -116,6 +119,11 @@ def test_benchmark_lookup_centres_cover_the_image_as_the_models_do(script):
         assert abs(c[:, axis].mean().item() - (lo + hi) / 2) < 0.05 * (hi - lo)
     with pytest.raises(ValueError, match="cdim"):
         lookup_centres(3, h, w)
+    # the bench cases' centres are those: inside the image on both axes
+    case = next(x for x in bench_cases("corr_lookup_fused") if x.params["mode"] == "flow")
+    coords = case.build("cpu", generator=torch.Generator().manual_seed(0)).args[2]
+    hh, ww = case.params["h"], case.params["w"]
+    assert 0 <= coords[:, 0].min() and coords[:, 0].max() < ww and 0 <= coords[:, 1].min() and coords[:, 1].max() < hh
 
 
 def test_ncu_summary_reads_the_details_csv(tmp_path):
@@ -157,7 +165,6 @@ def test_ncu_summary_reads_the_details_csv(tmp_path):
 def test_float16_cases_build_float16_inputs_and_use_the_float16_limit(bench, monkeypatch):
     """The kernel targets in float16: ``corr_volume`` at C96 and ``pairwise_sqdiff_linear`` K22
     get float16 rows (inputs float16, the fraction taken of the float16 matmul rate)."""
-    monkeypatch.setattr(bench, "_leaf", lambda *shape, **kw: bench._leaf_on(*shape, device="cpu", **kw))
     built = []
 
     def fake_measure(row, make, *, backward, runs):
@@ -168,19 +175,56 @@ def test_float16_cases_build_float16_inputs_and_use_the_float16_limit(bench, mon
         return row
 
     monkeypatch.setattr(bench, "measure", fake_measure)
+    cpu = torch.device("cpu")
     limits = {"matmul_fp32_TFLOPs": 50.0, "matmul_fp16_TFLOPs": 800.0, "copy_GBps": 3000.0}
-    rows = bench._bench_volume(limits, h=8, w=16, c=4, dtype=torch.float16, flops=2e9, runs=1, backends=["warp"])
-    assert [r.case for r in rows] == ["stereo-640x320-C4-fp16"] * 3
+    case = next(c for c in bench.cases("corr") if c.name == "stereo-640x320-C96-fp16")
+    rows = bench.bench_case(case, limits, runs=1, backends=["warp"], device=cpu)
+    assert [r.case for r in rows] == ["stereo-640x320-C96-fp16"] * 3
     assert [r.variant for r in rows] == ["torch.matmul", "reference", "warp"]
-    assert rows[0].fraction_of_limit == pytest.approx(2e9 / 1e-3 / 1e12 / 800.0)
-    assert not any(r.case.endswith("-fp16") for r in bench.bench_pairwise(limits, runs=1, backends=["warp"], quick=True))
-    rows = bench.bench_pairwise(limits, runs=1, backends=["warp"], quick=False)
+    assert rows[0].fraction_of_limit == pytest.approx(2 * 80 * 160 * 160 * 96 / 1e-3 / 1e12 / 800.0)
+    assert not any(r.case.endswith("-fp16")
+                   for r in bench.bench_pairwise(limits, runs=1, backends=["warp"], quick=True, device=cpu))
+    rows = bench.bench_pairwise(limits, runs=1, backends=["warp"], quick=False, device=cpu)
     half = [r for r in rows if r.case.endswith("-fp16")]
     assert [r.case for r in half] == ["K22-O64-640x320-fp16"] * 2 and [r.variant for r in half] == ["reference", "warp"]
     assert all(dts == {torch.float16} for g, c, v, dts in built if c.endswith("-fp16") and v != "torch.matmul")
     assert all(dts == {torch.float32} for g, c, v, dts in built if not c.endswith("-fp16") and dts)
     full = next(r for r in rows if r.case == "K22-O64-640x320")
     assert half[0].fraction_of_limit == pytest.approx(full.fraction_of_limit * 50.0 / 800.0)
+
+
+def test_bench_rows_keep_their_cases_order_and_variants(bench, monkeypatch):
+    """The rows the groups produce: every case name and variant of the tables, in table order
+    (the volume beside the lookup of its shape), from the specs' bench cases."""
+    def fake_measure(row, make, *, backward, runs):
+        row.fwd = _lat(1.0)
+        return row
+
+    monkeypatch.setattr(bench, "measure", fake_measure)
+    limits = {"matmul_fp32_TFLOPs": 50.0, "matmul_fp16_TFLOPs": 800.0, "copy_GBps": 3000.0}
+    rows = bench.bench_corr(limits, runs=1, backends=["warp"], quick=False)
+    lookup = ["reference", "torch", "warp"]
+    volume = ["torch.matmul", "reference", "warp"]
+    expected = [("corr_lookup_fused", "stereo-640x320-C96-L3-r4", v) for v in lookup]
+    expected += [("corr_volume", "stereo-640x320-C96", v) for v in volume]
+    expected += [("corr_volume", "stereo-640x320-C96-fp16", v) for v in volume]
+    for c in (128, 192):
+        expected += [("corr_lookup_fused", f"stereo-640x320-C{c}-L3-r4", v) for v in lookup]
+        expected += [("corr_volume", f"stereo-640x320-C{c}", v) for v in volume]
+    for name in ("stereo-KITTI1248x384-C96-L3-r4", "flow-640x320/s8-C96-L3-r4", "flow-640x320/s4-C96-L3-r4"):
+        expected += [("corr_lookup_fused", name, v) for v in lookup]
+    assert [(r.group, r.case, r.variant) for r in rows] == expected
+    assert [r.case for r in bench.bench_corr(limits, runs=1, backends=[], quick=True)][::2] == [
+        "stereo-640x320-C96-L3-r4", "stereo-640x320-C96", "stereo-640x320-C96-fp16", "stereo-KITTI1248x384-C96-L3-r4",
+        "flow-640x320/s8-C96-L3-r4", "flow-640x320/s4-C96-L3-r4"]
+    assert [r.case for r in bench.bench_attention(limits, runs=1, backends=[], quick=False)] == [
+        "N12800-C96", "N12800-C192", "N3200-C192", "N3200-C384", "N800-C384", "N800-C768"]
+    assert [r.case for r in bench.bench_pairwise(limits, runs=1, backends=[], quick=False)] == [
+        "K8-O64-640x320", "K22-O64-640x320", "K32-O64-640x320", "K22-O64-640x320-fp16"]
+    fused = rows[0]
+    assert fused.bytes_min == (2 * 96 * 80 * 160 + 80 * 160 + 27 * 80 * 160) * 4 and fused.flops is None
+    assert fused.extra["volume_MB"] == 80 * 160 * 160 * 4 / 2**20
+    assert fused.achieved.endswith("GB/s (min bytes)")
 
 
 def test_tables_are_written_whole_after_each_group(bench, tmp_path):
@@ -203,7 +247,6 @@ def test_a_group_cut_part_way_keeps_every_row_it_finished(bench, monkeypatch, tm
     third measurement raises here, as a timeout's SIGINT would) leaves the first two on disk."""
     import json
 
-    monkeypatch.setattr(bench, "_leaf", lambda *shape, **kw: bench._leaf_on(*shape, device="cpu", **kw))
     done = []
 
     def fake_measure(row, make, *, backward, runs):
@@ -217,6 +260,7 @@ def test_a_group_cut_part_way_keeps_every_row_it_finished(bench, monkeypatch, tm
     sink = bench.RowSink({"device": "t", "torch": "-", "limits": {}}, tmp_path / "o")
     limits = {"matmul_fp32_TFLOPs": 50.0, "matmul_fp16_TFLOPs": 800.0, "copy_GBps": 3000.0}
     with pytest.raises(KeyboardInterrupt):
-        bench.bench_attention(limits, runs=1, backends=["warp", "opencl"], quick=True, rows=sink)
+        bench.bench_attention(limits, runs=1, backends=["warp", "opencl"], quick=True, rows=sink,
+                              device=torch.device("cpu"))
     data = json.loads((tmp_path / "o" / "ops.json").read_text())
     assert [r["variant"] for r in data["rows"]] == done == ["reference", "warp"]

@@ -15,6 +15,10 @@ Decisions:
   so a name imported once (``from twins_rt.ops import OPS``) stays current.
 - Registration order is the order of every view (the check table, ``OPS``): ``twins_rt.ops``
   imports the contract's ops in the contract's order.
+- Benchmark cases (:class:`BenchCase`) live in the specs too, and every benchmark script
+  (``bench_ops.py``, ``op_memory.py``, ``ncu_ops.py``, ``targets.py``) reads them through
+  :func:`bench_cases`: one case table, so a shape or name changes in one place and a new op's
+  cases reach every benchmark. Each script keeps its own timing or measuring logic.
 """
 
 from __future__ import annotations
@@ -43,6 +47,79 @@ class Case:
     reference: Callable[[dict[str, torch.Tensor]], torch.Tensor]
 
 
+# The benchmark scripts that read :func:`bench_cases`: ``ops`` = bench_ops.py (and targets.py,
+# which reads its results), ``memory`` = op_memory.py, ``ncu`` = ncu_ops.py.
+BENCHMARKS = ("ops", "memory", "ncu")
+
+
+@dataclass(frozen=True)
+class BenchInputs:
+    """One benchmark call's inputs: ``function(*args, **kwargs, backend=b)`` or
+    ``reference(*args, **kwargs)``; the tensor arguments that require grad are its leaves."""
+
+    args: tuple[object, ...]
+    kwargs: Mapping[str, object] = field(default_factory=dict)
+
+    @property
+    def leaves(self) -> tuple[torch.Tensor, ...]:
+        return tuple(a for a in self.args if isinstance(a, torch.Tensor) and a.requires_grad)
+
+
+@dataclass(frozen=True)
+class BenchCase:
+    """One benchmark shape of an op, shared by every benchmark script.
+
+    Attributes:
+        op: the op it calls (the spec's name).
+        name: the stable case name (``bench_ops``' and ``targets``' case column).
+        params: the shape parameters, passed to ``make`` as keywords.
+        make: ``make(*, device, dtype, generator, **params) -> BenchInputs``; draws its inputs
+            through ``twins_rt.ops._cases``.
+        dtype: the inputs' dtype.
+        quick: in ``bench_ops.py --quick`` runs.
+        bytes_min / flops: the least bytes moved and the arithmetic of one forward (``None``:
+            not given); ``bench_ops`` turns them into achieved rates.
+        notes: further numbers recorded with the case's rows (``bench_ops``' ``extra``).
+        benchmarks: the scripts of :data:`BENCHMARKS` that run it (default: all of them).
+        labels: benchmark -> the name it lists the case under where that is not the default
+            (``ncu``: ``<op>-<name>``; ``memory``: ``<op>``, the key of its memory target).
+        memory_target: the bound on the forward peak / the reference's forward peak
+            (``op_memory``'s target column); ``None``: no target.
+        small: the shrunken case ``op_memory.py --small`` runs in its place (tests); ``None``:
+            the case itself.
+        beside: the name of a case (of the same bench_ops group) whose rows this case's rows
+            follow, so a volume is listed beside the lookup of its shape.
+    """
+
+    op: str
+    name: str
+    params: Mapping[str, object]
+    make: Callable[..., BenchInputs]
+    dtype: torch.dtype = torch.float32
+    quick: bool = False
+    bytes_min: float | None = None
+    flops: float | None = None
+    notes: Mapping[str, float] = field(default_factory=dict)
+    benchmarks: frozenset[str] = frozenset(BENCHMARKS)
+    labels: Mapping[str, str] = field(default_factory=dict)
+    memory_target: float | None = None
+    small: BenchCase | None = None
+    beside: str | None = None
+
+    def build(self, device: str | torch.device, *, dtype: torch.dtype | None = None,
+              generator: torch.Generator | None = None) -> BenchInputs:
+        """The case's inputs on ``device`` (in ``dtype``, by default the case's own)."""
+        return self.make(device=torch.device(device), dtype=self.dtype if dtype is None else dtype,
+                         generator=generator, **self.params)
+
+    def label(self, benchmark: str) -> str:
+        """The name ``benchmark`` lists this case under."""
+        if benchmark not in BENCHMARKS:
+            raise ValueError(f"benchmark must be one of {BENCHMARKS}, got {benchmark!r}")
+        default = {"ops": self.name, "memory": self.op, "ncu": f"{self.op}-{self.name}"}[benchmark]
+        return self.labels.get(benchmark, default)
+
+
 @dataclass(frozen=True)
 class OpSpec:
     """Everything about one op that lives outside its backends' launcher modules.
@@ -65,6 +142,8 @@ class OpSpec:
             verify cases, so the correctness matrix checks it too.
         tune_rank: position of the op's ``backends.<op>`` knob in ``twins-rt tune``'s search
             (lower first); ``None`` when the model never calls the op.
+        bench_cases: the op's benchmark shapes (:class:`BenchCase`), in the order the
+            benchmarks list them; read through :func:`bench_cases`.
     """
 
     name: str
@@ -76,6 +155,7 @@ class OpSpec:
     auto_priority: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
     verify_torch: bool = False
     tune_rank: int | None = None
+    bench_cases: tuple[BenchCase, ...] = ()
 
     def backend_module(self, backend: str) -> str:
         """The module path of ``backend``'s implementation of this op."""
@@ -97,6 +177,7 @@ def register(spec: OpSpec) -> OpSpec:
     unknown = sorted(set(spec.cases) - set(CASE_SIZES))
     if unknown:
         raise ValueError(f"OpSpec({spec.name!r}).cases: unknown sizes {unknown}, expected some of {CASE_SIZES}")
+    _check_bench_cases(spec)
     _SPECS[spec.name] = spec
     _VERSION[0] += 1
     try:
@@ -106,6 +187,22 @@ def register(spec: OpSpec) -> OpSpec:
         unregister(spec.name)  # a listener refused the spec: leave no half-registered op behind
         raise
     return spec
+
+
+def _check_bench_cases(spec: OpSpec) -> None:
+    """``ValueError`` unless every bench case calls ``spec``'s op under a name of its own and
+    names known benchmarks."""
+    names = [c.name for c in spec.bench_cases]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ValueError(f"OpSpec({spec.name!r}).bench_cases: repeated names {dup}")
+    for case in spec.bench_cases:
+        if case.op != spec.name:
+            raise ValueError(f"OpSpec({spec.name!r}).bench_cases: case {case.name!r} is for op {case.op!r}")
+        unknown = sorted((set(case.benchmarks) | set(case.labels)) - set(BENCHMARKS))
+        if unknown:
+            raise ValueError(f"OpSpec({spec.name!r}).bench_cases: case {case.name!r} names unknown benchmarks "
+                             f"{unknown}, expected some of {BENCHMARKS}")
 
 
 def unregister(name: str) -> OpSpec:
@@ -146,6 +243,26 @@ def get(name: str) -> OpSpec:
 def specs() -> tuple[OpSpec, ...]:
     """The registered specs in registration order."""
     return tuple(_SPECS.values())
+
+
+def bench_cases(op: str | None = None, *, quick: bool = False,
+                benchmark: str | None = None) -> tuple[BenchCase, ...]:
+    """The registered ops' benchmark cases in registration order: of op ``op`` only (``None``:
+    every op), only those of ``--quick`` runs (``quick``), only those ``benchmark`` runs."""
+    if op is not None:
+        get(op)
+    if benchmark is not None and benchmark not in BENCHMARKS:
+        raise ValueError(f"benchmark must be one of {BENCHMARKS}, got {benchmark!r}")
+    return tuple(c for s in specs() if op is None or s.name == op for c in s.bench_cases
+                 if (c.quick or not quick) and (benchmark is None or benchmark in c.benchmarks))
+
+
+def bench_case(op: str, name: str) -> BenchCase:
+    """The bench case ``name`` of op ``op``; ``ValueError`` naming the known ones otherwise."""
+    found = [c for c in bench_cases(op) if c.name == name]
+    if not found:
+        raise ValueError(f"op {op!r} has no bench case {name!r}; it has {[c.name for c in bench_cases(op)]}")
+    return found[0]
 
 
 T = TypeVar("T")

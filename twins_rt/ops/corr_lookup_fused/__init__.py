@@ -22,7 +22,7 @@ from torch import Tensor
 
 from twins_rt.ops import _cases, _checks
 from twins_rt.ops._registry import BACKENDS
-from twins_rt.ops._spec import Case, OpSpec, register
+from twins_rt.ops._spec import BenchCase, BenchInputs, Case, OpSpec, register
 from twins_rt.ops._wiring import KernelCall, dispatch
 from twins_rt.ops.corr_lookup import check_coords_dtype, lookup_shape
 from twins_rt.ops.corr_lookup_fused import reference
@@ -140,6 +140,47 @@ def _case(mode: str, b: int, c: int, h: int, w: int, levels: int, radius: int) -
                 lambda x: reference.corr_lookup_fused(x["f1"], x["f2"], x["coords"], levels, radius, mode=mode))
 
 
+def _bench_inputs(*, device, dtype, generator, mode: str, h: int, w: int, c: int, levels: int,
+                  radius: int) -> BenchInputs:
+    f1 = _cases.rand(generator, (1, c, h, w), device, dtype).requires_grad_(True)
+    f2 = _cases.rand(generator, (1, c, h, w), device, dtype).requires_grad_(True)
+    coords = _cases.lookup_centres(1 if mode == "stereo" else 2, h, w, device=device,
+                                   generator=generator).to(dtype)
+    return BenchInputs((f1, f2, coords, levels, radius), {"mode": mode})
+
+
+def _bench(mode: str, label: str, h: int, w: int, c: int, *, quick: bool, **more) -> BenchCase:
+    """The lookup at the model's feature size ``h x w`` (1/4 of the image ``label``; flow ``/s8``
+    at 1/8), 3 levels, radius 4."""
+    cdim, out_ch = (1, 3 * 9) if mode == "stereo" else (2, 3 * 81)
+    volume = h * w * w if mode == "stereo" else (h * w) ** 2
+    return BenchCase("corr_lookup_fused", f"{mode}-{label}-C{c}-L3-r4",
+                     dict(mode=mode, h=h, w=w, c=c, levels=3, radius=4), _bench_inputs, quick=quick,
+                     bytes_min=(2 * c * h * w + cdim * h * w + out_ch * h * w) * 4,
+                     notes={"volume_MB": volume * 4 / 2**20}, **more)
+
+
+def _bench_small(mode: str, h: int, w: int, c: int) -> BenchCase:
+    return BenchCase("corr_lookup_fused", f"{mode}-{h}x{w}-C{c}",
+                     dict(mode=mode, h=h, w=w, c=c, levels=3, radius=4), _bench_inputs)
+
+
+# The model's shapes at 640x320 (C96 the Tiny backbone's channels, 128 / 192 the larger ones'),
+# KITTI's 1248x384 and flow at strides 8 and 4. Memory targets: the stereo lookup within 1/4
+# of the reference's volume + pyramid + lookup, the flow lookup within 1/20.
+BENCH_CASES = (
+    _bench("stereo", "640x320", 80, 160, 96, quick=True, labels={"memory": "corr_lookup_fused/stereo",
+                                                                  "ncu": "fused-stereo-640x320-C96"},
+           memory_target=0.25, small=_bench_small("stereo", 20, 40, 24)),
+    _bench("stereo", "640x320", 80, 160, 128, quick=False, benchmarks=frozenset({"ops"})),
+    _bench("stereo", "640x320", 80, 160, 192, quick=False, benchmarks=frozenset({"ops"})),
+    _bench("stereo", "KITTI1248x384", 96, 312, 96, quick=True, benchmarks=frozenset({"ops"})),
+    _bench("flow", "640x320/s8", 40, 80, 96, quick=True, benchmarks=frozenset({"ops"})),
+    _bench("flow", "640x320/s4", 80, 160, 96, quick=True, labels={"memory": "corr_lookup_fused/flow",
+                                                                   "ncu": "fused-flow-s4-C96"},
+           memory_target=1 / 20, small=_bench_small("flow", 20, 40, 24)),
+)
+
 SPEC = register(OpSpec(
     name="corr_lookup_fused", package=__name__, function=corr_lookup_fused, reference=reference.corr_lookup_fused,
     fake=_fake,
@@ -159,4 +200,5 @@ SPEC = register(OpSpec(
     auto_priority={"cuda": ("warp", "torch")},
     verify_torch=True,  # torch's no-volume path is not the reference's volume + pyramid + lookup
     tune_rank=0,
+    bench_cases=BENCH_CASES,
 ))

@@ -18,10 +18,10 @@ imported it is the package's attribute ``torch``, so this file never names the l
 
 from __future__ import annotations
 
-from torch import Tensor
+from torch import Tensor, float16, float32
 
 from twins_rt.ops import _cases, _checks
-from twins_rt.ops._spec import Case, OpSpec, register
+from twins_rt.ops._spec import BenchCase, BenchInputs, Case, OpSpec, register
 from twins_rt.ops._wiring import KernelCall, dispatch
 from twins_rt.ops.corr_volume import reference
 
@@ -61,6 +61,25 @@ def _case(mode: str, b: int, c: int, h: int, w: int) -> Case:
                 lambda x: reference.corr_volume(x["f1"], x["f2"], mode=mode))
 
 
+def _bench_inputs(*, device, dtype, generator, mode: str, h: int, w: int, c: int) -> BenchInputs:
+    f1 = _cases.rand(generator, (1, c, h, w), device, dtype).requires_grad_(True)
+    f2 = _cases.rand(generator, (1, c, h, w), device, dtype).requires_grad_(True)
+    return BenchInputs((f1, f2), {"mode": mode})
+
+
+def _bench(c: int, *, half: bool = False, quick: bool) -> BenchCase:
+    """The stereo volume at 640x320 (features 80 x 160), listed beside the fused lookup of the
+    same shape; at C96 also in float16 (its target is a share of cuBLAS float16)."""
+    h, w = 80, 160
+    return BenchCase("corr_volume", f"stereo-640x320-C{c}" + ("-fp16" if half else ""),
+                     dict(mode="stereo", h=h, w=w, c=c), _bench_inputs, dtype=float16 if half else float32,
+                     quick=quick, flops=2 * h * w * w * c, beside=f"stereo-640x320-C{c}-L3-r4",
+                     benchmarks=frozenset({"ops", "ncu"} if c == 96 and not half else {"ops"}))
+
+
+BENCH_CASES = (_bench(96, quick=True), _bench(96, half=True, quick=True), _bench(128, quick=False),
+               _bench(192, quick=False))
+
 SPEC = register(OpSpec(
     name="corr_volume", package=__name__, function=corr_volume, reference=reference.corr_volume, fake=_fake,
     cases={
@@ -73,4 +92,5 @@ SPEC = register(OpSpec(
     # (benchmarks/results/h100-2026-12-16-session2/part2/ops/ops.md)
     auto_priority={"cuda": ("torch",)},
     tune_rank=1,
+    bench_cases=BENCH_CASES,
 ))

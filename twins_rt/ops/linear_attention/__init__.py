@@ -14,7 +14,7 @@ from __future__ import annotations
 from torch import Tensor
 
 from twins_rt.ops import _cases, _checks
-from twins_rt.ops._spec import Case, OpSpec, register
+from twins_rt.ops._spec import BenchCase, BenchInputs, Case, OpSpec, register
 from twins_rt.ops._wiring import KernelCall, dispatch
 from twins_rt.ops.linear_attention import reference
 
@@ -75,6 +75,25 @@ def _case(lead: tuple[int, ...], n: int, m: int, d: int, e: int) -> Case:
                 lambda x: reference.linear_attention(x["q"], x["k"], x["v"]))
 
 
+def _bench_inputs(*, device, dtype, generator, n: int, c: int) -> BenchInputs:
+    q, k = (_cases.rand(generator, (1, n, c), device, dtype, scale=0.5).requires_grad_(True) for _ in range(2))
+    v = _cases.rand(generator, (1, n, c), device, dtype).requires_grad_(True)
+    return BenchInputs((q, k, v))
+
+
+def _bench(n: int, c: int, **more) -> BenchCase:
+    return BenchCase("linear_attention", f"N{n}-C{c}", dict(n=n, c=c), _bench_inputs,
+                     bytes_min=4 * n * c * 4,  # q, k, v read once, out written once
+                     flops=4 * n * c * c, **more)
+
+
+# The backbone's attention stages at 640x320: tokens and channels per stage.
+BENCH_CASES = (
+    _bench(12800, 96, quick=True, benchmarks=frozenset({"ops", "ncu"})), _bench(12800, 192, benchmarks=frozenset({"ops"})),
+    _bench(3200, 192, benchmarks=frozenset({"ops"})), _bench(3200, 384, benchmarks=frozenset({"ops"})),
+    _bench(800, 384, benchmarks=frozenset({"ops"})), _bench(800, 768, benchmarks=frozenset({"ops"})),
+)
+
 SPEC = register(OpSpec(
     name="linear_attention", package=__name__, function=linear_attention, reference=reference.linear_attention,
     fake=_fake,
@@ -88,4 +107,5 @@ SPEC = register(OpSpec(
     # (benchmarks/results/h100-2026-12-16-session2/part2/ops/ops.md)
     auto_priority={"cuda": ("torch",)},
     tune_rank=3,
+    bench_cases=BENCH_CASES,
 ))

@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import math
 
-from torch import Tensor, is_grad_enabled
+from torch import Tensor, float16, float32, is_grad_enabled
 
 from twins_rt.ops import _cases, _checks
-from twins_rt.ops._spec import Case, OpSpec, register
+from twins_rt.ops._spec import BenchCase, BenchInputs, Case, OpSpec, register
 from twins_rt.ops._wiring import KernelCall, dispatch
 from twins_rt.ops.pairwise_sqdiff import check_preds
 from twins_rt.ops.pairwise_sqdiff_linear import reference
@@ -74,6 +74,33 @@ def _case(k: int, b: int, d: int, h: int, w: int, o: int, bias: bool) -> Case:
                 lambda x: reference.pairwise_sqdiff_linear(x["preds"], x["weight"], x.get("bias")))
 
 
+def _bench_inputs(*, device, dtype, generator, k: int, o: int, h: int, w: int) -> BenchInputs:
+    p = k * (k - 1) // 2
+    preds = _cases.rand(generator, (k, 1, 1, h, w), device, dtype, scale=3.0).requires_grad_(True)
+    weight = _cases.rand(generator, (o, p), device, dtype, scale=1 / math.sqrt(p)).requires_grad_(True)
+    bias = _cases.rand(generator, (o,), device, dtype).requires_grad_(True)
+    return BenchInputs((preds, weight, bias))
+
+
+def _bench(k: int, *, h: int = 320, w: int = 640, half: bool = False, **more) -> BenchCase:
+    """K predictions of one channel at full resolution into the uncertainty MLP's 64 outputs."""
+    o, p = 64, k * (k - 1) // 2
+    elem = 2 if half else 4
+    return BenchCase("pairwise_sqdiff_linear", f"K{k}-O{o}-{w}x{h}" + ("-fp16" if half else ""),
+                     dict(k=k, o=o, h=h, w=w), _bench_inputs, dtype=float16 if half else float32,
+                     bytes_min=(k * h * w + o * h * w) * elem, flops=3 * p * h * w + 2 * p * o * h * w, **more)
+
+
+# K22 is the model's ensemble size (8 and 32 around it); K22 also in float16 (target: >= 5x
+# the reference). Memory target: the forward within 1/10 of the reference's (no P*D channels).
+BENCH_CASES = (
+    _bench(8, benchmarks=frozenset({"ops"})),
+    _bench(22, quick=True, labels={"ncu": "pairwise_sqdiff_linear-K22-O64"}, memory_target=0.1,
+           small=_bench(22, h=80, w=160)),
+    _bench(32, benchmarks=frozenset({"ops"})),
+    _bench(22, half=True, benchmarks=frozenset({"ops"})),
+)
+
 SPEC = register(OpSpec(
     name="pairwise_sqdiff_linear", package=__name__, function=pairwise_sqdiff_linear,
     reference=reference.pairwise_sqdiff_linear, fake=_fake,
@@ -88,4 +115,5 @@ SPEC = register(OpSpec(
     # budget with autograd, the torch module's auto_skip moves auto to warp.
     auto_priority={"cuda": ("torch", "warp")},
     tune_rank=4,
+    bench_cases=BENCH_CASES,
 ))
