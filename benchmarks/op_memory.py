@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import platform
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -34,11 +33,19 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 from twins_rt import ops
-from twins_rt.ops._cases import lookup_centres
 from twins_rt._files import write_text_atomic
+from twins_rt.ops._spec import BenchCase, bench_cases
+from twins_rt.ops._spec import get as op_spec
 
-#: the target bound on (op's forward peak) / (reference's forward peak), per op
-TARGETS = {"corr_lookup_fused/stereo": 0.25, "corr_lookup_fused/flow": 1 / 20, "pairwise_sqdiff_linear": 0.1}
+
+def targets() -> dict[str, float | None]:
+    """The target bound on (op's forward peak) / (reference's forward peak), per row key (the
+    bench cases' ``memory`` label); ``None`` where a case has no target."""
+    return {c.label("memory"): c.memory_target for c in bench_cases(benchmark="memory")}
+
+
+#: :func:`targets` of the ops registered when this script was imported
+TARGETS = targets()
 
 
 @dataclass
@@ -65,42 +72,26 @@ def peak_bytes(fn: Callable[[], object]) -> int:
     return peak
 
 
-def _leaf(*shape: int, scale: float = 1.0, gen: torch.Generator) -> torch.Tensor:
-    return (torch.randn(*shape, generator=gen) * scale).requires_grad_(True)
-
-
 def cases(*, small: bool) -> list[tuple[str, str, Callable[[str], tuple[Callable, tuple]]]]:
-    """``(op, case, make)``: ``make(variant)`` -> (forward closure, leaves). ``small`` shrinks
-    every shape 4x per side (for tests); the default is bench_ops' 640x320 cases."""
-    div = 4 if small else 1
+    """``(op, case, make)`` of the bench cases this script runs (``benchmark="memory"``):
+    ``make(variant)`` -> (forward closure, leaves). ``small`` takes each case's shrunken
+    ``small`` case (shapes 4x smaller per side, for tests); the default is bench_ops' cases."""
     out = []
-    for mode, h, w in (("stereo", 80, 160), ("flow", 80, 160)):
-        h, w, c = h // div, w // div, 96 // div
-
-        def make(variant, mode=mode, h=h, w=w, c=c):
-            gen = torch.Generator().manual_seed(0)
-            f1, f2 = _leaf(1, c, h, w, gen=gen), _leaf(1, c, h, w, gen=gen)
-            coords = lookup_centres(1 if mode == "stereo" else 2, h, w, generator=gen)
-            if variant == "reference":
-                return (lambda: ops.REFERENCES["corr_lookup_fused"](f1, f2, coords, 3, 4, mode=mode)), (f1, f2)
-            return (lambda: ops.corr_lookup_fused(f1, f2, coords, 3, 4, mode=mode, backend=variant)), (f1, f2)
-
-        label = "640x320" if mode == "stereo" else "640x320/s4"
-        out.append((f"corr_lookup_fused/{mode}", f"{mode}-{label}-C{c}-L3-r4" if not small else f"{mode}-{h}x{w}-C{c}",
-                    make))
-    k, o, h, w = 22, 64, 320 // div, 640 // div
-    p = k * (k - 1) // 2
-
-    def make_pairwise(variant):
-        gen = torch.Generator().manual_seed(0)
-        preds = _leaf(k, 1, 1, h, w, scale=3.0, gen=gen)
-        weight, bias = _leaf(o, p, scale=1 / math.sqrt(p), gen=gen), _leaf(o, gen=gen)
-        if variant == "reference":
-            return (lambda: ops.REFERENCES["pairwise_sqdiff_linear"](preds, weight, bias)), (preds, weight, bias)
-        return (lambda: ops.pairwise_sqdiff_linear(preds, weight, bias, backend=variant)), (preds, weight, bias)
-
-    out.append(("pairwise_sqdiff_linear", f"K{k}-O{o}-{w}x{h}", make_pairwise))
+    for case in bench_cases(benchmark="memory"):
+        run = case.small if small and case.small is not None else case
+        out.append((case.label("memory"), run.name, _maker(run)))
     return out
+
+
+def _maker(case: BenchCase) -> Callable[[str], tuple[Callable, tuple]]:
+    spec = op_spec(case.op)
+
+    def make(variant: str) -> tuple[Callable, tuple]:
+        x = case.build("cpu", generator=torch.Generator().manual_seed(0))
+        if variant == "reference":
+            return (lambda: spec.reference(*x.args, **x.kwargs)), x.leaves
+        return (lambda: spec.function(*x.args, **x.kwargs, backend=variant)), x.leaves
+    return make
 
 
 def measure(op: str, case: str, variant: str, make: Callable) -> Row:
@@ -134,6 +125,7 @@ def to_markdown(rows: list[Row], meta: dict) -> str:
              "workspaces: a GPU run (`bench_ops.py`) is the measurement of record.", "",
              "| op | case | variant | peak fwd MB | peak fwd+bwd MB | fwd ratio | fwd+bwd ratio | target | result |",
              "|---|---|---|---|---|---|---|---|---|"]
+    bounds = targets()
     for r in rows:
         ref = next((x for x in rows if x.op == r.op and x.variant == "reference"), None)
         f = (lambda v: "-" if v is None else f"{v:.2f}")
@@ -143,11 +135,14 @@ def to_markdown(rows: list[Row], meta: dict) -> str:
 
         fr = ratio(r.peak_fwd_mb, ref and ref.peak_fwd_mb)
         br = ratio(r.peak_fwd_bwd_mb, ref and ref.peak_fwd_bwd_mb)
-        target = TARGETS[r.op]
-        result = "-" if r.variant == "reference" or fr is None else ("met" if fr <= target else "missed")
+        target = bounds.get(r.op)
+        if target is None:
+            result = "-"
+        else:
+            result = "-" if r.variant == "reference" or fr is None else ("met" if fr <= target else "missed")
         lines.append(f"| {r.op} | {r.case} | {r.variant} | {f(r.peak_fwd_mb)} | {f(r.peak_fwd_bwd_mb)} | "
                      f"{'-' if fr is None else f'{fr:.3f}'} | {'-' if br is None else f'{br:.3f}'} | "
-                     f"<= {target:.3g} | {result if not r.error else r.error} |")
+                     f"{'-' if target is None else f'<= {target:.3g}'} | {result if not r.error else r.error} |")
     return "\n".join(lines) + "\n"
 
 
