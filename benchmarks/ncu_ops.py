@@ -4,7 +4,8 @@
         --section MemoryWorkloadAnalysis --csv --log-file ncu.csv python3 benchmarks/ncu_ops.py
     python3 benchmarks/ncu_ops.py --summarise ncu.csv --out ncu.md
 
-Cases (bench_ops.py's shapes): the fused stereo lookup at 640x320 (C96, 3 levels, r 4), the
+Cases: the specs' bench cases marked for ncu (``twins_rt.ops._spec.bench_cases(benchmark="ncu")``,
+bench_ops.py's shapes): the fused stereo lookup at 640x320 (C96, 3 levels, r 4), the
 flow lookup at stride 4, ``corr_volume`` stereo 640x320 C96, ``linear_attention`` N12800 C96
 and ``pairwise_sqdiff_linear`` K22 O64 at 640x320, forward and backward, float32. Each case
 runs twice first (module load, recorded launches, allocator), then once between
@@ -26,41 +27,41 @@ from pathlib import Path
 
 import torch
 
-from twins_rt import ops
-from twins_rt.ops._cases import lookup_centres
+from twins_rt.ops._spec import BenchCase, bench_cases
+from twins_rt.ops._spec import get as op_spec
 
 
-def _leaf(*shape: int, device: torch.device, scale: float = 1.0) -> torch.Tensor:
-    return (torch.randn(*shape, device=device) * scale).requires_grad_(True)
+#: Decision: the lookups are driven first, then the volume, as bench_ops' corr group lists them
+#: (ncu numbers the launches in this order); any other op follows in registration order.
+_OP_ORDER = ("corr_lookup_fused", "corr_volume", "linear_attention", "pairwise_sqdiff_linear")
+
+
+def _ncu_cases() -> list[BenchCase]:
+    """The bench cases this script drives (``benchmark="ncu"``), in :data:`_OP_ORDER`."""
+    rank = {op: i for i, op in enumerate(_OP_ORDER)}
+    return sorted(bench_cases(benchmark="ncu"), key=lambda c: rank.get(c.op, len(rank)))
+
+
+def case_names() -> list[str]:
+    """The names :func:`cases` drives, in order (the bench cases' ``ncu`` labels)."""
+    return [c.label("ncu") for c in _ncu_cases()]
+
+
+def _step(case: BenchCase, device: torch.device) -> Callable[[], None]:
+    x = case.build(device, generator=torch.Generator().manual_seed(0))
+    fn = op_spec(case.op).function
+
+    def run() -> None:
+        for t in x.leaves:
+            t.grad = None
+        fn(*x.args, **x.kwargs, backend="warp").sum().backward()
+    return run
 
 
 def cases(device: torch.device) -> dict[str, Callable[[], None]]:
     """Name -> one forward + backward call of the Warp backend (the leaves' gradients are reset
     first, so no gradient-accumulation kernels join the profiled ones)."""
-    def step(out: Callable[[], torch.Tensor], *leaves: torch.Tensor) -> Callable[[], None]:
-        def run() -> None:
-            for t in leaves:
-                t.grad = None
-            out().sum().backward()
-        return run
-
-    def lookup(mode: str, h: int, w: int) -> Callable[[], None]:
-        f1, f2 = _leaf(1, 96, h, w, device=device), _leaf(1, 96, h, w, device=device)
-        coords = lookup_centres(1 if mode == "stereo" else 2, h, w, device=device)
-        return step(lambda: ops.corr_lookup_fused(f1, f2, coords, 3, 4, mode=mode, backend="warp"), f1, f2)
-
-    f1, f2 = _leaf(1, 96, 80, 160, device=device), _leaf(1, 96, 80, 160, device=device)
-    q, k, v = (_leaf(1, 12800, 96, device=device, scale=0.5) for _ in range(3))
-    preds = _leaf(22, 1, 1, 320, 640, device=device, scale=3.0)
-    weight, bias = _leaf(64, 231, device=device, scale=231 ** -0.5), _leaf(64, device=device)
-    return {
-        "fused-stereo-640x320-C96": lookup("stereo", 80, 160),
-        "fused-flow-s4-C96": lookup("flow", 80, 160),
-        "corr_volume-stereo-640x320-C96": step(lambda: ops.corr_volume(f1, f2, mode="stereo", backend="warp"), f1, f2),
-        "linear_attention-N12800-C96": step(lambda: ops.linear_attention(q, k, v, backend="warp"), q, k, v),
-        "pairwise_sqdiff_linear-K22-O64":
-            step(lambda: ops.pairwise_sqdiff_linear(preds, weight, bias, backend="warp"), preds, weight, bias),
-    }
+    return {c.label("ncu"): _step(c, device) for c in _ncu_cases()}
 
 
 def drive(only: list[str] | None) -> None:

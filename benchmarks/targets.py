@@ -20,13 +20,28 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-STEREO = ("corr_lookup_fused", "stereo-640x320-C96-L3-r4")
-FLOW = ("corr_lookup_fused", "flow-640x320/s4-C96-L3-r4")
-VOLUME = ("corr_volume", "stereo-640x320-C96")
-VOLUME16 = ("corr_volume", "stereo-640x320-C96-fp16")
-ATTENTION = ("linear_attention", "N12800-C96")
-PAIRWISE = ("pairwise_sqdiff_linear", "K22-O64-640x320")
-PAIRWISE16 = ("pairwise_sqdiff_linear", "K22-O64-640x320-fp16")
+from twins_rt.ops._spec import bench_case
+
+
+def _key(op: str, name: str) -> tuple[str, str]:
+    """``(group, case)`` of ``ops.json`` rows for the bench case ``name`` of ``op``. Decision:
+    each target names a case of the specs' table (``twins_rt.ops._spec.bench_cases``), so a
+    renamed or removed case fails here instead of reading "not measured" for ever."""
+    case = bench_case(op, name)
+    if "ops" not in case.benchmarks:
+        raise ValueError(f"bench case {op}/{name} is not run by bench_ops.py: no target can read it")
+    return case.op, case.label("ops")
+
+
+STEREO = _key("corr_lookup_fused", "stereo-640x320-C96-L3-r4")
+FLOW = _key("corr_lookup_fused", "flow-640x320/s4-C96-L3-r4")
+VOLUME = _key("corr_volume", "stereo-640x320-C96")
+VOLUME16 = _key("corr_volume", "stereo-640x320-C96-fp16")
+ATTENTION = _key("linear_attention", "N12800-C96")
+PAIRWISE = _key("pairwise_sqdiff_linear", "K22-O64-640x320")
+PAIRWISE16 = _key("pairwise_sqdiff_linear", "K22-O64-640x320-fp16")
+#: every case the targets read
+CASES = (STEREO, FLOW, VOLUME, VOLUME16, ATTENTION, PAIRWISE, PAIRWISE16)
 
 
 @dataclass
