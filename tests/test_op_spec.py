@@ -21,6 +21,8 @@ from twins_rt import ops, verify
 from twins_rt.deploy import tune
 from twins_rt.ops import _registry, _spec, _wiring
 
+from _bench import load_benchmark
+
 DOC = Path(__file__).resolve().parents[1] / "docs" / "adding-an-op.md"
 TOY = "toy_scale"
 
@@ -44,7 +46,14 @@ def _views() -> dict[str, bool]:
         "gradcheck cases": any(c.op == TOY for c in verify.cases("gradcheck")),
         "tune": TOY in tune.OPS_IN_MODEL,
         "export": hasattr(ops, TOY),
+        "bench cases": any(c.op == TOY for c in _spec.bench_cases()),
+        "bench_ops": any(c.op == TOY for c in _BENCH["bench_ops"].cases()),
+        "op_memory": any(op == TOY for op, _, _ in _BENCH["op_memory"].cases(small=True)),
+        "ncu_ops": any(n.startswith(f"{TOY}-") for n in _BENCH["ncu_ops"].case_names()),
     }
+
+
+_BENCH = {name: load_benchmark(name) for name in ("bench_ops", "op_memory", "ncu_ops")}
 
 
 @contextlib.contextmanager
@@ -120,6 +129,12 @@ def test_a_toy_op_folder_shows_in_every_view_and_leaves_none(tmp_path, monkeypat
         assert tune.OPS_IN_MODEL[-1] == TOY  # tune_rank 99: searched last
         assert _registry._AUTO_PRIORITY["cuda"][TOY] == ("warp", "torch")
         assert [c.id for c in verify.cases() if c.op == TOY] == ["N5", "N17"]
+        # its bench case: in the view (quick too), a bench_ops group of its own, every script's list
+        assert [c.name for c in _spec.bench_cases(TOY, quick=True)] == ["N1M"]
+        assert _BENCH["bench_ops"].groups()[TOY] == (TOY,)
+        assert f"{TOY}-N1M" in _BENCH["ncu_ops"].case_names() and _BENCH["op_memory"].targets()[TOY] is None
+        x1m = _spec.bench_case(TOY, "N1M").build("cpu")
+        assert x1m.leaves == x1m.args and torch.equal(ops.toy_scale(*x1m.args, **x1m.kwargs), 3 * x1m.args[0])
         # dispatch: auto by device, explicit backends, and a backend without a module
         x = torch.arange(4.0, requires_grad=True)
         assert ops.select_backend(TOY, None, torch.device("cpu"), torch.float32).name == "torch"
