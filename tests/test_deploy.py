@@ -121,7 +121,8 @@ def test_tune_keeps_only_settings_within_tolerance(tmp_path, monkeypatch):
     monkeypatch.setattr(tune_mod, "probe_precision", lambda device, precision: 1.0)  # bf16 is tried here
     prof = _profile()
     snapshots = []
-    result = tune(prof, device="cpu", trial_limit_s=600, tolerance=Tolerance(), passes=1, warmup=0, runs=1,
+    # max_rounds=1: one timing round a trial (the noise rule has its own tests, test_tune_limits.py)
+    result = tune(prof, device="cpu", trial_limit_s=600, tolerance=Tolerance(), passes=1, warmup=0, runs=1, max_rounds=1,
                   progress=False, model_overrides=SMALL, knobs=("precision", "fused_lookup", "channels_last",
                                                 "backends.linear_attention"), on_trial=snapshots.append)
     assert result.trials[0].knob == "start" and result.trials[0].accepted
@@ -141,7 +142,7 @@ def test_tune_keeps_only_settings_within_tolerance(tmp_path, monkeypatch):
     tuned = load_profile(paths[0])
     assert tuned.name == "t-tuned" and tuned.device == "cpu"
     assert "| knob |" in paths[2].read_text()
-    strict = tune(prof, device="cpu", trial_limit_s=600, tolerance=Tolerance(geometry_mean_px=-1.0), passes=1,
+    strict = tune(prof, device="cpu", trial_limit_s=600, tolerance=Tolerance(geometry_mean_px=-1.0), passes=1, max_rounds=1,
                   warmup=0, runs=1, progress=False, model_overrides=SMALL, knobs=("precision",))
     assert not any(t.accepted for t in strict.trials)  # nothing can meet a negative tolerance
 
@@ -156,7 +157,7 @@ def test_tune_and_profile_forget_each_compiled_engine_they_are_done_with(monkeyp
     resets = []
     monkeypatch.setattr(tune_mod, "reset_compiled", lambda: resets.append("tune"))
     monkeypatch.setattr(report_mod, "reset_compiled", lambda: resets.append("profile"))
-    result = tune(_profile(), device="cpu", trial_limit_s=600, passes=1, warmup=0, runs=1, progress=False,
+    result = tune(_profile(), device="cpu", trial_limit_s=600, passes=1, warmup=0, runs=1, max_rounds=1, progress=False,
                   model_overrides=SMALL, try_compile=True, knobs=("compile",))
     compiled = [t for t in result.trials if t.settings.get("compile")]
     assert compiled and not any(t.error for t in result.trials), [t.error for t in result.trials]
@@ -174,7 +175,7 @@ def test_tune_command_keeps_every_trial_on_disk(tmp_path):
     short keeps them); at the end it holds the report's trials."""
     toml = tmp_path / "cli.toml"
     toml.write_text(_profile(name="cli", backbone="atto").to_toml())
-    assert main(["tune", str(toml), "--knobs", "precision", "--runs", "1", "--passes", "1", "--trial-limit", "600",
+    assert main(["tune", str(toml), "--knobs", "precision", "--runs", "1", "--max-rounds", "1", "--passes", "1", "--trial-limit", "600",
                  "--out", str(tmp_path / "o")]) == 0
     kept = json.loads((tmp_path / "o" / "tune-cli-trials.json").read_text())
     report = json.loads((tmp_path / "o" / "tune-cli-tuned.json").read_text())
@@ -201,7 +202,7 @@ def test_tune_command_keeps_the_profile_chosen_so_far(tmp_path, monkeypatch):
     toml = tmp_path / "cli.toml"
     toml.write_text(_profile(name="cli", backbone="atto").to_toml())
     # the CLI answers Ctrl-C with one line and exit code 130
-    assert main(["tune", str(toml), "--knobs", "precision", "--runs", "1", "--passes", "1", "--trial-limit", "600",
+    assert main(["tune", str(toml), "--knobs", "precision", "--runs", "1", "--max-rounds", "1", "--passes", "1", "--trial-limit", "600",
                  "--out", str(tmp_path / "o")]) == 130
     kept = json.loads((tmp_path / "o" / "tune-cli-trials.json").read_text())
     assert len(kept) == 2 and kept[0]["chosen"]

@@ -8,6 +8,7 @@ around forward + backward of the real input.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import subprocess
@@ -62,6 +63,11 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
+@functools.cache  # the reference's peak is the same for both backends' cases: measured once
+def _peak_bytes(op: str, backend: str, shape: str) -> dict:
+    return peak_bytes(op, backend, json.loads(shape))
+
+
 def peak_bytes(op: str, backend: str, shape: list) -> dict:
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     env.pop("TWINS_RT_BACKEND", None)
@@ -86,7 +92,7 @@ CASES = [
 @pytest.mark.parametrize("backend", ["warp", "opencl"])
 @pytest.mark.parametrize("op,shape,intermediate", CASES, ids=[f"{c[0]}-{c[1][0]}" for c in CASES])
 def test_fused_peak_memory_stays_below_the_intermediate(op, shape, intermediate, backend):
-    ref = peak_bytes(op, "reference", shape)
+    ref = _peak_bytes(op, "reference", json.dumps(shape))
     fused = peak_bytes(op, backend, shape)
     # The reference really allocates the intermediate (else this test proves nothing) ...
     assert ref["peak"] > intermediate, ref
