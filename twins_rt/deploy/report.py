@@ -476,25 +476,16 @@ def plot(results: list[ProfileResult], path: Path) -> None:
     ax.set_title("FPS per profile")
     ax.legend(fontsize=8)
     if sizes:
-        ax = axes.pop(0)
-        for label, rs in sizes.items():
-            ax.plot([r.size[0] * r.size[1] / 1e6 for r in rs], [r.fps for r in rs], "o-", label=label)
-        ax.set_xlabel("input megapixels")
-        ax.set_ylabel("FPS")
-        ax.set_title("FPS against input size")
-        ax.legend(fontsize=8)
+        _curves(axes.pop(0), sizes, x=lambda r: r.size[0] * r.size[1] / 1e6, xlabel="input megapixels",
+                ylabel="FPS", title="FPS against input size")
     if batches:
         ax = axes.pop(0)
-        for label, rs in batches.items():
-            ax.plot([r.batch for r in rs], [r.fps for r in rs], "o-", label=label)
+        _curves(ax, batches, x=lambda r: r.batch, xlabel="batch size", ylabel="images / s",
+                title="throughput against batch size")
         ax.set_xscale("log", base=2)
         ticks = sorted({r.batch for rs in batches.values() for r in rs})
         ax.set_xticks(ticks, [str(t) for t in ticks])
         ax.minorticks_off()
-        ax.set_xlabel("batch size")
-        ax.set_ylabel("images / s")
-        ax.set_title("throughput against batch size")
-        ax.legend(fontsize=7)
     if paper:
         ax = axes.pop(0)
         xs = range(len(paper))
@@ -508,6 +499,17 @@ def plot(results: list[ProfileResult], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _curves(ax, curves: dict[str, list[ProfileResult]], *, x: Callable[[ProfileResult], float], xlabel: str,
+            ylabel: str, title: str) -> None:
+    """One line per setup: its rows' FPS against ``x``."""
+    for label, rs in curves.items():
+        ax.plot([x(r) for r in rs], [r.fps for r in rs], "o-", label=label)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend(fontsize=7)
 
 
 def throughput_table(results: list[ProfileResult]) -> str:
