@@ -98,8 +98,8 @@ def test_profile_report_writes_json_markdown_plot(tmp_path, monkeypatch):
 
     real = report.InferenceEngine
     monkeypatch.setattr(report, "InferenceEngine",
-                        lambda p, device=None, model_overrides=None: real(p, model=build_model(p, **SMALL),
-                                                                         device=device))
+                        lambda p, device=None, model_overrides=None, **kw: real(p, model=build_model(p, **SMALL),
+                                                                               device=device, **kw))
     results = profile_deployments([_profile(name="a")], sizes=((64, 64),), warmup=0, runs=2, progress=False)
     assert [r.role for r in results] == ["profile", "reference", "sweep"]
     assert all(not r.error and r.fps > 0 and r.p99_ms >= r.median_ms for r in results)

@@ -218,7 +218,7 @@ def test_params_and_profile_commands(tmp_path, capsys, monkeypatch):
     assert "| tiny | 65.57 | 27.82 |" in text and "| tiny | 56.61 | 27.82 |" in text  # 4 stages, then 3
     assert "adapter on 4 stages" in text and "adapter on 3 stages" in text and "275.89" in text
     real = report.InferenceEngine
-    monkeypatch.setattr(report, "InferenceEngine", lambda p, device=None, model_overrides=None: real(
+    monkeypatch.setattr(report, "InferenceEngine", lambda p, device=None, model_overrides=None, **kw: real(
         p, device=device, model_overrides={k: v for k, v in SMALL.items()}))
     assert main(["profile", "--backbones", "atto", "--size", f"{W}x{H}", "--iters", "2", "--device", "cpu",
                  "--warmup", "0", "--runs", "2", "--backend", "torch", "--out", str(tmp_path)]) == 0

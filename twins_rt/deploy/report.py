@@ -239,7 +239,8 @@ def measure_profile(profile: DeployProfile, *, role: str = "profile", device: st
         result = ProfileResult(**common, params_m=params, median_ms=lat.median_ms, p90_ms=lat.p90_ms,
                                p99_ms=lat.p99_ms, fps=lat.fps(profile.batch), peak_memory_mb=peak, runs=lat.runs,
                                first_call_s=first, p10_ms=lat.p10_ms, breakdown=split,
-                               compile_cache_loaded=engine.cache_restored if engine.compile_cache is not None else None)
+                               compile_cache_loaded=(engine.cache_restored if compile_cache is not None and profile.compile
+                                                     else None))
     except (RuntimeError, ValueError, torch.cuda.OutOfMemoryError) as exc:
         result = ProfileResult(**common, params_m=float("nan"), median_ms=float("nan"), p90_ms=float("nan"),
                                p99_ms=float("nan"), fps=float("nan"), peak_memory_mb=None, runs=0,
