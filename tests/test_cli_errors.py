@@ -189,10 +189,36 @@ def test_flag_errors_name_the_flag_before_any_work(tmp_path, capsys):
         (["profile", "--backbones", "atto", "--iters", "1"], "argument --iters: expected an integer >= 2, got 1"),
         (["profile", "--backbones", "atto", "--backend", "cuda_fast"], "argument --backend: expected auto or one of"),
         (["train", "--backend", "fast", "--out", tmp_path / "o"], "argument --backend: expected auto or one of"),
+        (["profile", "--backbones", "atto", "--runs", "0"], "argument --runs: expected an integer >= 1, got 0"),
+        (["profile", "--backbones", "atto", "--warmup", "-1"], "argument --warmup: expected an integer >= 0"),
+        (["profile", "--backbones", "atto", "--twin", "fast"], "argument --twin: invalid choice: 'fast'"),
+        (["profile", "--backbones", "atto", "--throughput", "0"], "argument --throughput: expected positive"),
+        (["tune", "cpu-tiny", "--runs", "0", "--out", tmp_path / "o"], "argument --runs: expected an integer >= 1"),
+        (["tune", "cpu-tiny", "--passes", "0", "--out", tmp_path / "o"], "argument --passes: expected an integer >= 1"),
     ]:
         rc, lines = _run(argv, capsys)
         _check(rc, lines, argv[0], needle)
     assert not (tmp_path / "o").exists()
+
+
+def test_profile_compile_cache_needs_something_that_compiles(tmp_path, capsys):
+    """--compile-cache with nothing compiled (an eager profile, no compiled twin) or on a file is
+    one line before any work, not a flag silently ignored."""
+    rc, lines = _run(["profile", "cpu-tiny", "--compile-cache", tmp_path / "cc", "--out", tmp_path / "o"], capsys)
+    _check(rc, lines, "profile", f"--compile-cache {tmp_path / 'cc'}: nothing here compiles")
+    f = tmp_path / "file"
+    f.write_text("x")
+    rc, lines = _run(["profile", "cpu-tiny", "--twin", "compiled", "--compile-cache", f, "--out", tmp_path / "o"],
+                     capsys)
+    _check(rc, lines, "profile", f"--compile-cache {f}: exists and is not a folder")
+    assert not (tmp_path / "o").exists() and not (tmp_path / "cc").exists()
+
+
+def test_a_profile_that_is_not_utf8_is_named(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_bytes(b'name = "caf\xe9"\n')
+    rc, lines = _run(["profile", bad, "--out", tmp_path / "o"], capsys)
+    _check(rc, lines, "profile", f"{bad}: not UTF-8 text (byte 0xe9 at offset 11); TOML files are UTF-8")
 
 
 def test_backend_auto_overrides_a_saved_backend():

@@ -153,3 +153,18 @@ def inside(folder: Path, path: Path) -> Path:
     if real != root and root not in real.parents:
         raise ValueError(f"refusing to write {path}: it resolves to {real}, outside the output folder {folder}")
     return Path(path)
+
+
+def read_toml(path: str | Path, *, label: str, error: type[Exception]) -> dict:
+    """A TOML file as a dict; a file that is not UTF-8 or not valid TOML raises ``error`` with
+    one line that starts with ``label`` (the file or the flag that named it) and says where."""
+    import tomllib
+
+    with open(path, "rb") as f:
+        try:
+            return tomllib.load(f)
+        except tomllib.TOMLDecodeError as exc:
+            raise error(f"{label}: not valid TOML: {exc}") from exc
+        except UnicodeDecodeError as exc:  # TOML is UTF-8: name the file and the byte
+            raise error(f"{label}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset {exc.start}); "
+                        "TOML files are UTF-8") from exc

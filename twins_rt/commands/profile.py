@@ -81,8 +81,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="compiled profiles load their torch.compile artefacts from DIR (per profile and card) and "
                         "save what they compile there: the first call of a later run is a cache hit, not a cold "
                         "compile (the report's first call column says which; default: none)")
-    p.add_argument("--warmup", type=int, default=5, help="untimed runs before timing")
-    p.add_argument("--runs", type=int, default=30, help="timed runs")
+    p.add_argument("--warmup", type=min_int(0), default=5, help="untimed runs before timing")
+    p.add_argument("--runs", type=min_int(1), default=30, help="timed runs")
     p.add_argument("--weights", type=Path, default=None,
                    help="`twins-rt train` checkpoint or `twins-rt export` file: every profile is built as the model "
                         "it stores (architecture from the file; the profiles give precision, graphs, backends, size, "
@@ -133,6 +133,11 @@ def run(args: argparse.Namespace) -> int:
     eager_fp32 = all(p.precision == "fp32" and not p.cuda_graph and not p.compile for p in profiles)
     twin = args.twin or ("compiled" if device == "cuda" else "off")
     breakdown_calls = args.breakdown_calls if args.breakdown_calls is not None else (3 if twin != "off" else 0)
+    if args.compile_cache is not None and twin != "compiled" and not any(p.compile for p in profiles):
+        raise ConfigError(f"--compile-cache {args.compile_cache}: nothing here compiles (no profile with "
+                          f"compile = true, and --twin {twin}); give a compiled profile or --twin compiled")
+    if args.compile_cache is not None and args.compile_cache.exists() and not args.compile_cache.is_dir():
+        raise ConfigError(f"--compile-cache {args.compile_cache}: exists and is not a folder; give a folder")
     results = profile_deployments(profiles, device=args.device, reference=not (args.no_reference or eager_fp32),
                                   batches=tuple(dict.fromkeys((*args.batch_sizes, *args.throughput))),
                                   sizes=args.sizes, warmup=args.warmup, runs=args.runs,

@@ -16,6 +16,7 @@ import argparse
 import json
 import logging
 
+from twins_rt._files import read_toml
 from twins_rt._names import GEOMETRIES
 from twins_rt.commands._args import MIN_ITERS, CropAction, backend_name, device_flag, min_int
 from twins_rt.errors import ConfigError
@@ -184,8 +185,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def build_config(args: argparse.Namespace):
     """Turn the namespace into a :class:`TrainConfig` (profile first, flags on top)."""
-    import tomllib
-
     from twins_rt.train.config import TrainConfig
 
     saved = _resume_base(args.resume) if args.resume else None
@@ -199,14 +198,7 @@ def build_config(args: argparse.Namespace):
         from twins_rt.train.config import resolve_train_profile
 
         args.config = str(resolve_train_profile(args.config))
-        with open(args.config, "rb") as f:
-            try:
-                profile = tomllib.load(f)
-            except tomllib.TOMLDecodeError as exc:
-                raise ConfigError(f"--config {args.config}: not valid TOML: {exc}") from exc
-            except UnicodeDecodeError as exc:  # TOML is UTF-8: name the file and the byte
-                raise ConfigError(f"--config {args.config}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at "
-                                  f"offset {exc.start}); TOML files are UTF-8") from exc
+        profile = read_toml(args.config, label=f"--config {args.config}", error=ConfigError)
         for key in ("model", "data"):
             if key in profile and not isinstance(profile[key], dict):
                 raise ConfigError(f"--config {args.config}: [{key}] must be a table, got {profile[key]!r}")

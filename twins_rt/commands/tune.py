@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from twins_rt.commands._args import device_flag
+from twins_rt.commands._args import device_flag, min_int
 
 NAME = "tune"
 HELP = ("search precision, CUDA graph, fused lookup, per-op backends, channels-last (and compile) "
@@ -39,10 +39,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "channels_last, cudnn_benchmark, compile, compile_regions, compile_freezing, backends or "
                         "backends.<op>, kernels or kernels.<switch> (recorded_launches, pairwise_forward; "
                         "tile_block_dim and warp_mathdx are reported as not tried: they are fixed per process)")
-    p.add_argument("--runs", type=int, default=5,
+    p.add_argument("--runs", type=min_int(1), default=5,
                    help="timed runs per round of a candidate; rounds repeat (up to --max-rounds) until the "
                         "p90-p10 spread is within 10%% of the median")
-    p.add_argument("--max-rounds", type=int, default=3, help="most rounds of --runs timed runs per candidate")
+    p.add_argument("--max-rounds", type=min_int(1), default=3, help="most rounds of --runs timed runs per candidate")
     p.add_argument("--trial-limit", type=float, default=60.0, metavar="SECONDS",
                    help="time limit per trial (build, first forward and timed runs); a trial past it is reported "
                         "'over the limit' (default: 60)")
@@ -53,7 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--isolate", action="store_true",
                    help="run each trial in its own process, killed at --trial-limit (stops a forward that never "
                         "returns; costs a fresh import, model build and kernel set-up per trial)")
-    p.add_argument("--passes", type=int, default=2, help="search passes over the knobs")
+    p.add_argument("--passes", type=min_int(1), default=2, help="search passes over the knobs")
 
 
 def run(args: argparse.Namespace) -> int:

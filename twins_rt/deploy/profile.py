@@ -50,13 +50,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from twins_rt import kernel_config
+from twins_rt._files import read_toml
 from twins_rt._limits import MIN_ITERS
 from twins_rt.errors import TwinsError
 from twins_rt.models.config import ALL_BACKBONES
@@ -328,8 +328,4 @@ def load_profile(path: str | Path) -> DeployProfile:
     """Read and validate a TOML deployment profile: a path, or a shipped profile's name
     (:func:`resolve_profile`)."""
     path = resolve_profile(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ProfileError(f"{path}: not valid TOML: {exc}") from exc
-    return profile_from_dict(data, source=str(path))
+    return profile_from_dict(read_toml(path, label=str(path), error=ProfileError), source=str(path))

@@ -79,10 +79,10 @@ crops 512x256 (W x H), batch 2 in total. Decisions where the paper is silent:
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
+from twins_rt._files import read_toml
 from twins_rt._limits import MIN_ITERS
 from twins_rt.data.registry import DATASETS, DataConfig
 from twins_rt.errors import ConfigError
@@ -362,14 +362,7 @@ class TrainConfig:
     def from_toml(cls, path: str | Path) -> "TrainConfig":
         path = resolve_train_profile(path)
         """Load a profile: top-level fields plus ``[model]``, ``[model.options]``, ``[data]`` tables."""
-        with open(path, "rb") as f:
-            try:
-                d = tomllib.load(f)
-            except tomllib.TOMLDecodeError as exc:
-                raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
-            except UnicodeDecodeError as exc:
-                raise ConfigError(f"{path}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset "
-                                  f"{exc.start}); TOML files are UTF-8") from exc
+        d = read_toml(path, label=str(path), error=ConfigError)
         try:
             return cls.from_dict(d)
         except ConfigError as exc:
