@@ -185,7 +185,7 @@ def test_plot_panels_follow_the_rows(tmp_path, monkeypatch):
                              cudnn_benchmark=True, backends={}, device=device, params_m=1.0, median_ms=10.0 * batch,
                              p90_ms=10.0, p99_ms=10.0, fps=100.0, peak_memory_mb=500.0, runs=3, paper_fps=22.0, **kw)
 
-    gpu = [row("t", "profile"), row("s", "profile", backbone="small"), row("t@b4", "sweep", batch=4),
+    gpu = [row("t", "profile"), row("s", "profile", backbone="small"), row("t@b4", "sweep", batch=4, sweep_of="t"),
            row("t@torch-compiled", "twin", twin_of="t"), row("t@b4@torch-compiled", "twin", batch=4, twin_of="t@b4")]
     assert [r.backbone for r in report._paper_rows(gpu)] == ["tiny", "small"]
     curves = report._batch_curves(gpu)

@@ -136,8 +136,10 @@ def run(args: argparse.Namespace) -> int:
     if args.compile_cache is not None and twin != "compiled" and not any(p.compile for p in profiles):
         raise ConfigError(f"--compile-cache {args.compile_cache}: nothing here compiles (no profile with "
                           f"compile = true, and --twin {twin}); give a compiled profile or --twin compiled")
-    if args.compile_cache is not None and args.compile_cache.exists() and not args.compile_cache.is_dir():
-        raise ConfigError(f"--compile-cache {args.compile_cache}: exists and is not a folder; give a folder")
+    if args.compile_cache is not None:  # here, not at the first compiled row's engine: before any work
+        from twins_rt.deploy.compile_cache import check_folder
+
+        check_folder(args.compile_cache, label="--compile-cache")
     results = profile_deployments(profiles, device=args.device, reference=not (args.no_reference or eager_fp32),
                                   batches=tuple(dict.fromkeys((*args.batch_sizes, *args.throughput))),
                                   sizes=args.sizes, warmup=args.warmup, runs=args.runs,

@@ -63,6 +63,13 @@ def cache_key(profile: DeployProfile, device: torch.device, *, model: dict | Non
     return {"format": FORMAT, "profile": fields, "model": dict(sorted((model or {}).items())), **_versions(device)}
 
 
+def check_folder(folder: Path, *, label: str = "compile cache") -> None:
+    """``ValueError`` naming ``folder`` (after ``label``: the flag that gave it) when it exists
+    and is not a folder (before any work)."""
+    if folder.exists() and not folder.is_dir():
+        raise ValueError(f"{label} {folder}: exists and is not a folder; give a folder")
+
+
 def _digest(key: dict) -> str:
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:32]
 
@@ -75,8 +82,7 @@ class CompileCache:
     key: dict
 
     def __post_init__(self) -> None:
-        if self.folder.exists() and not self.folder.is_dir():
-            raise ValueError(f"compile cache {self.folder}: exists and is not a folder; give a folder")
+        check_folder(self.folder)
 
     @property
     def stem(self) -> Path:

@@ -329,11 +329,17 @@ def _cudnn_benchmark(on: bool):
         torch.backends.cudnn.benchmark = saved
 
 
-def _clone(out):
+def map_tensors(fn, out):
+    """``out`` (a tensor, or dicts / lists / tuples of them) with ``fn`` applied to every tensor,
+    the containers rebuilt as they were; anything else is kept as it is."""
     if isinstance(out, torch.Tensor):
-        return out.clone()
+        return fn(out)
     if isinstance(out, dict):
-        return {k: _clone(v) for k, v in out.items()}
+        return {k: map_tensors(fn, v) for k, v in out.items()}
     if isinstance(out, (list, tuple)):
-        return type(out)(_clone(v) for v in out)
+        return type(out)(map_tensors(fn, v) for v in out)
     return out
+
+
+def _clone(out):
+    return map_tensors(torch.Tensor.clone, out)

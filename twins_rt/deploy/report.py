@@ -31,9 +31,9 @@ from pathlib import Path
 
 import torch
 
-from twins_rt._names import TWIN_MODES
 from twins_rt._files import write_atomic, write_text_atomic
-from twins_rt.deploy.engine import InferenceEngine, reset_compiled
+from twins_rt._names import TWIN_MODES
+from twins_rt.deploy.engine import InferenceEngine, map_tensors, reset_compiled
 from twins_rt.deploy.profile import DeployProfile
 from twins_rt.deploy.timing import measure_latency, read_peak_mb, reset_peak
 
@@ -84,6 +84,8 @@ class ProfileResult:
     p10_ms: float = float("nan")
     #: a "twin" row: the profile it is the torch-only compiled twin of
     twin_of: str = ""
+    #: a "sweep" row: the profile it runs at another batch size or input size
+    sweep_of: str = ""
     #: a "twin" row: the largest |profile - twin| of each output on the same weights and inputs
     #: (:func:`compare_outputs`; integer outputs: the fraction of elements that differ)
     max_abs_diff: dict = dataclasses.field(default_factory=dict)
@@ -176,16 +178,6 @@ def _difference(x: torch.Tensor, y: torch.Tensor, name: str) -> float:
     return float(torch.where(d.isnan(), float("inf"), d).max())
 
 
-def _detach_to_cpu(v):
-    if isinstance(v, torch.Tensor):
-        return v.detach().to("cpu", copy=True)
-    if isinstance(v, dict):
-        return {k: _detach_to_cpu(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_detach_to_cpu(x) for x in v]
-    return v
-
-
 def device_name(device: torch.device) -> str:
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
@@ -213,11 +205,11 @@ def measure_profile(profile: DeployProfile, *, role: str = "profile", device: st
                   channels_last=profile.channels_last, cudnn_benchmark=profile.cudnn_benchmark,
                   backends=dict(profile.backends), device=device_name(dev), kernels=dict(profile.kernels),
                   paper_params_m=PAPER_PARAMS_M.get(profile.backbone), paper_fps=PAPER_FPS.get(profile.backbone))
+    cache = compile_cache if profile.compile else None  # an eager row has nothing to cache
     try:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            engine = InferenceEngine(profile, device=dev, model_overrides=model_overrides,
-                                     compile_cache=compile_cache if profile.compile else None)
+            engine = InferenceEngine(profile, device=dev, model_overrides=model_overrides, compile_cache=cache)
         params = sum(p.numel() for p in engine.model.parameters()) / 1e6
         t, s = engine.example_inputs()
         reset_peak(dev)  # the window holds the first call: a CUDA graph's buffers are allocated at capture
@@ -227,7 +219,7 @@ def measure_profile(profile: DeployProfile, *, role: str = "profile", device: st
             torch.cuda.synchronize(dev)
         first = time.perf_counter() - t0
         if outputs is not None:
-            outputs.append(_detach_to_cpu(first_out))
+            outputs.append(map_tensors(lambda t: t.detach().to("cpu", copy=True), first_out))
         del first_out
         lat = measure_latency(lambda: engine(t, s), device=dev, warmup=warmup, runs=runs, max_seconds=max_seconds)
         peak = read_peak_mb(dev)
@@ -239,8 +231,7 @@ def measure_profile(profile: DeployProfile, *, role: str = "profile", device: st
         result = ProfileResult(**common, params_m=params, median_ms=lat.median_ms, p90_ms=lat.p90_ms,
                                p99_ms=lat.p99_ms, fps=lat.fps(profile.batch), peak_memory_mb=peak, runs=lat.runs,
                                first_call_s=first, p10_ms=lat.p10_ms, breakdown=split,
-                               compile_cache_loaded=(engine.cache_restored if compile_cache is not None and profile.compile
-                                                     else None))
+                               compile_cache_loaded=engine.cache_restored if cache is not None else None)
     except (RuntimeError, ValueError, torch.cuda.OutOfMemoryError) as exc:
         result = ProfileResult(**common, params_m=float("nan"), median_ms=float("nan"), p90_ms=float("nan"),
                                p99_ms=float("nan"), fps=float("nan"), peak_memory_mb=None, runs=0,
@@ -272,27 +263,29 @@ def profile_deployments(profiles: list[DeployProfile], *, device: str | None = N
 
     if twin not in TWIN_MODES:
         raise ValueError(f"twin must be one of {', '.join(TWIN_MODES)}, got {twin!r}")
-    jobs: list[tuple[DeployProfile, str]] = []
+    jobs: list[tuple[DeployProfile, str, str]] = []  # (profile, role, the profile it varies)
     for p in profiles:
         variants = [(p, "profile")]
         variants += [(p.replace(name=f"{p.name}@b{b}", batch=b), "sweep") for b in batches if b != p.batch]
         variants += [(p.replace(name=f"{p.name}@{w}x{h}", size=(w, h)), "sweep") for w, h in sizes if (w, h) != p.size]
         for v, role in variants:
-            jobs.append((v, role))
+            jobs.append((v, role, p.name))
             if twin != "off":
                 t = twin_of(v, device_type=torch.device(device or v.device).type, compiled=twin == "compiled")
                 if t.replace(name=v.name) != v:
-                    jobs.append((t, "twin"))
+                    jobs.append((t, "twin", p.name))
             if role == "profile" and reference:
-                jobs.append((reference_of(p), "reference"))
+                jobs.append((reference_of(p), "reference", p.name))
     results: list[ProfileResult] = []
     last: dict | None = None  # the first outputs of the row a twin follows
     timed = ("profile", "sweep", "twin")
-    for prof, role in tqdm(jobs, desc="profile", unit="run", disable=not progress):
+    for prof, role, of in tqdm(jobs, desc="profile", unit="run", disable=not progress):
         keep = [] if twin != "off" and role in timed else None
         row = measure_profile(prof, role=role, device=device, warmup=warmup, runs=runs, max_seconds=max_seconds,
                               model_overrides=model_overrides, outputs=keep, compile_cache=compile_cache,
                               breakdown_calls=breakdown_calls if role in timed else 0)
+        if role == "sweep":
+            row = dataclasses.replace(row, sweep_of=of)
         if role == "twin":
             diff = compare_outputs(last, keep[0]) if last is not None and keep else {}
             row = dataclasses.replace(row, twin_of=results[-1].profile, max_abs_diff=diff)
@@ -423,13 +416,13 @@ def _size_curves(ok: list[ProfileResult]) -> dict[str, list[ProfileResult]]:
 
 def _batch_curves(ok: list[ProfileResult]) -> dict[str, list[ProfileResult]]:
     """rows of one profile (or its twin) at one size and two batch sizes or more, by profile."""
-    by_profile: dict[str, list[ProfileResult]] = {}
+    root = {r.profile: r.sweep_of or r.profile for r in ok if r.role in ("profile", "sweep")}
+    by_profile: dict[tuple[str, tuple[int, int]], list[ProfileResult]] = {}
     for r in ok:
-        if r.role in ("profile", "sweep", "twin"):
-            base = r.profile.split("@b")[0] if r.role == "sweep" else r.profile
-            if r.role == "twin":
-                base = r.profile.replace(r.twin_of, r.twin_of.split("@b")[0], 1)
-            by_profile.setdefault((base, r.size), []).append(r)
+        if r.role in ("profile", "sweep"):
+            by_profile.setdefault((root[r.profile], r.size), []).append(r)
+        elif r.role == "twin" and r.twin_of in root:  # the twin's own suffix on its profile's root
+            by_profile.setdefault((root[r.twin_of] + r.profile[len(r.twin_of):], r.size), []).append(r)
     curves = {f"{base} {w}x{h}": sorted({r.batch: r for r in rs}.values(), key=lambda r: r.batch)
               for (base, (w, h)), rs in by_profile.items()}
     return {label: rs for label, rs in curves.items() if len(rs) > 1}
