@@ -59,6 +59,7 @@ from twins_rt._files import write_atomic, write_text_atomic
 
 HERE = Path(__file__).resolve().parent
 KILL_AFTER_S = 15  # SIGKILL this long after a step's SIGTERM
+POLL_S = 0.5  # how often a running step's wait looks at the job's stop flag
 MIN_STEP_S = 20  # a step with less of the budget left is skipped
 BUDGET_MARGIN_S = 5  # kept back from every step's share, for packing
 CACHE_SAVE_S = 180  # the most the compile-cache save at the end may take
@@ -186,6 +187,7 @@ class Job:
         self.env = dict(os.environ)
         self.outcomes: dict[str, Outcome] = {}
         self.current: subprocess.Popen | None = None  # the step running now
+        self.stop_signal: int | None = None  # set by SIGTERM; the job stops at the next check
         self.work.mkdir(parents=True, exist_ok=True)
         self.log = (self.work / "steps.log").open("ab", buffering=0)
 
@@ -211,7 +213,9 @@ class Job:
     def tool(self, argv: list[str], limit: int, sink: IO[bytes] | None, env: Mapping[str, str] | None = None) -> int:
         """``argv`` in its own process group, its output to steps.log and ``sink`` (the console
         when None), with ``env`` (the job's when None), stopped at ``limit``: 124 after SIGTERM,
-        137 when it had to be killed."""
+        137 when it had to be killed. Nothing starts once the job is told to stop."""
+        if self.stop_signal is not None:
+            return 128 + self.stop_signal
         try:
             proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                     env=self.env if env is None else env, start_new_session=True)
@@ -223,9 +227,7 @@ class Job:
         pump.start()
         self.current = proc
         try:
-            rc = proc.wait(timeout=limit)
-        except subprocess.TimeoutExpired:
-            rc = self._stop(proc)
+            rc = self._wait(proc, limit)
         finally:
             self.current = None
         # a child that left the group may hold the pipe: the step is over regardless
@@ -238,19 +240,32 @@ class Job:
             to.write(chunk)
             to.flush()
 
-    @staticmethod
-    def _stop(proc: subprocess.Popen) -> int:
-        def signal_group(sig: int) -> None:
+    def _wait(self, proc: subprocess.Popen, limit: int) -> int:
+        """``proc``'s exit status, or ``_stop``'s once ``limit`` passes or the job is told to stop.
+        Polled in slices, so a signal that came between Popen and ``self.current`` still stops it."""
+        deadline = time.monotonic() + limit
+        while True:
             try:
-                os.killpg(proc.pid, sig)
-            except ProcessLookupError:  # the group ended on its own meanwhile
-                return
-        signal_group(signal.SIGTERM)
+                return proc.wait(timeout=max(0.0, min(POLL_S, deadline - time.monotonic())))
+            except subprocess.TimeoutExpired:
+                if self.stop_signal is not None or time.monotonic() >= deadline:
+                    return self._stop(proc)
+
+    @staticmethod
+    def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:  # the group ended on its own meanwhile
+            return
+
+    @classmethod
+    def _stop(cls, proc: subprocess.Popen) -> int:
+        cls._signal_group(proc, signal.SIGTERM)
         try:
             proc.wait(timeout=KILL_AFTER_S)
             return 124
         except subprocess.TimeoutExpired:
-            signal_group(signal.SIGKILL)
+            cls._signal_group(proc, signal.SIGKILL)
             proc.wait()
             return 137
 
@@ -343,13 +358,19 @@ class Job:
             print(p.relative_to(self.work))
 
     def _terminated(self, signum: int, frame: object) -> None:
-        """The job itself told to stop: its step's group goes too (each step leads its own
-        session, which would outlive the job), and what finished is packed."""
+        """The job itself told to stop. Only a flag and a SIGTERM to the running step's group
+        here (each step leads its own session, which would outlive the job): waiting inside a
+        signal handler could deadlock on Popen's wait lock. ``tool`` finishes stopping the
+        step, and ``run`` packs what finished and exits 128 + signum."""
+        self.stop_signal = signum
         if self.current is not None:
-            self._stop(self.current)
-        self.say(f"== job stopped by signal {signum}", stream=sys.stderr)
-        self.pack()
-        raise SystemExit(128 + signum)
+            self._signal_group(self.current, signal.SIGTERM)
+
+    def _exit_if_stopped(self) -> None:
+        if self.stop_signal is not None:
+            self.say(f"== job stopped by signal {self.stop_signal}", stream=sys.stderr)
+            self.pack()
+            raise SystemExit(128 + self.stop_signal)
 
     def run(self) -> None:
         signal.signal(signal.SIGTERM, self._terminated)
@@ -358,7 +379,9 @@ class Job:
             self.outcomes[step.name] = self.run_step(step)
             self.record()
             self.pack()
+            self._exit_if_stopped()
         self.finish()
+        self._exit_if_stopped()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -180,6 +180,30 @@ def test_a_stopped_job_stops_its_step_and_keeps_what_finished(tmp_path):
         assert "./one.txt" in tar.getnames()
 
 
+def test_a_stop_between_popen_and_its_bookkeeping_still_stops_the_step(tmp_path, monkeypatch):
+    """SIGTERM can land after the step's process exists but before the job knows it (a loaded
+    CI machine hit that window): the handler only sets the flag, and the step's wait sees it,
+    stops the group, and nothing starts after it."""
+    plan = run_plan.load_plan(_plan(tmp_path, _sh("long", "echo $$ > {work}/pid; sleep 60")))
+    job = run_plan.Job(plan, tmp_path / "out", run_plan.Budget(None), tmp_path / ".device")
+    real_popen = run_plan.subprocess.Popen
+
+    def popen_then_signal(*args, **kwargs):
+        proc = real_popen(*args, **kwargs)
+        job._terminated(15, None)  # as if delivered here: job.current is still None
+        return proc
+
+    monkeypatch.setattr(run_plan.subprocess, "Popen", popen_then_signal)
+    t0 = time.monotonic()
+    with (tmp_path / "out.txt").open("wb") as sink:
+        rc = job.tool(["bash", "-c", "sleep 60"], 60, sink)
+    assert rc == 124 and time.monotonic() - t0 < 10
+    assert job.tool(["touch", str(tmp_path / "ran")], 60, None) == 128 + 15 and not (tmp_path / "ran").exists()
+    with pytest.raises(SystemExit) as stopped:
+        job._exit_if_stopped()
+    assert stopped.value.code == 128 + 15
+
+
 def test_a_profile_that_cannot_be_derived_fails_its_step_not_the_job(tmp_path):
     plan = run_plan.load_plan(_plan(tmp_path, _sh("ab", "touch {work}/ran", extra=(
         f'profile = {{ from = "{ROOT}/profiles/tiny-640x320.toml", to = "{{work}}/off.toml", set = {{ bogus = 1 }} }}'))))
