@@ -59,6 +59,7 @@ from twins_rt._files import write_atomic, write_text_atomic
 
 HERE = Path(__file__).resolve().parent
 KILL_AFTER_S = 15  # SIGKILL this long after a step's SIGTERM
+PACK_FILE_MAX = 4 * 2**20  # bytes; larger files are listed in left-out.txt, not packed
 POLL_S = 0.5  # how often a running step's wait looks at the job's stop flag
 MIN_STEP_S = 20  # a step with less of the budget left is skipped
 BUDGET_MARGIN_S = 5  # kept back from every step's share, for packing
@@ -200,10 +201,20 @@ class Job:
         return text.replace("{work}", str(self.work)).replace("{out}", str(self.out))
 
     def pack(self) -> None:
-        """``out/results.tar.gz`` of everything in ``out/r``, whole or not at all."""
+        """``out/results.tar.gz`` of ``out/r``, whole or not at all. A file over PACK_FILE_MAX
+        (a saved compile cache is ~90 MB) stays on the machine, named in ``left-out.txt``: one
+        such file made the archive too large to come back from the device (16 MiB a file)."""
+        big = sorted(p for p in self.work.rglob("*") if p.is_file() and p.stat().st_size > PACK_FILE_MAX)
+        listing = self.work / "left-out.txt"
+        if big:
+            write_text_atomic(listing, "".join(f"{p.relative_to(self.work)}\t{p.stat().st_size}\n" for p in big))
+
+        def keep(info: tarfile.TarInfo) -> tarfile.TarInfo | None:
+            return None if info.isfile() and info.size > PACK_FILE_MAX else info
+
         def write(tmp: Path) -> None:
             with tarfile.open(tmp, "w:gz") as tar:
-                tar.add(self.work, arcname=".")
+                tar.add(self.work, arcname=".", filter=keep)
         write_atomic(self.out / "results.tar.gz", write)
 
     def record(self) -> None:

@@ -159,6 +159,22 @@ def test_a_step_that_ignores_sigterm_is_killed_past_its_limit(tmp_path, monkeypa
     assert rc == 137 and time.monotonic() - t0 < 10
 
 
+def test_a_file_too_large_to_come_back_is_listed_not_packed(tmp_path, monkeypatch):
+    """A results file over PACK_FILE_MAX (a saved compile cache) stays out of results.tar.gz,
+    which has to come back from the device (16 MiB a file); left-out.txt names it and its size."""
+    monkeypatch.setattr(run_plan, "PACK_FILE_MAX", 1000)
+    plan = run_plan.load_plan(_plan(tmp_path, _sh("one", "echo hi > {work}/one.txt")))
+    job = run_plan.Job(plan, tmp_path / "out", run_plan.Budget(None), tmp_path / ".device")
+    (job.work / "cache").mkdir()
+    (job.work / "cache" / "big.bin").write_bytes(b"x" * 1001)
+    (job.work / "small.txt").write_bytes(b"y" * 1000)
+    job.pack()
+    with tarfile.open(tmp_path / "out" / "results.tar.gz") as tar:
+        names = tar.getnames()
+        assert "./small.txt" in names and "./cache/big.bin" not in names
+        assert tar.extractfile("./left-out.txt").read().decode() == "cache/big.bin\t1001\n"
+
+
 def test_a_stopped_job_stops_its_step_and_keeps_what_finished(tmp_path):
     """SIGTERM to the runner (a job cut short): the running step's group goes too, no orphan
     holds the GPU, and the archive has the steps before it."""
