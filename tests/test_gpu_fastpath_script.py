@@ -65,7 +65,9 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     assert after and all(c.split()[1] == "1" for c in after), after  # the rest ran on the custom-op path
     ran = "\n".join(calls)
     for what in ("bench_ops.py --runs 20 --out",
-                 "profiles/tiny-640x320-compile.toml --no-reference --twin compiled --batch-sizes 8",
+                 "profiles/tiny-640x320-compile.toml --no-reference --twin compiled --out",
+                 "tiny-640x320-compile-b8.toml --no-reference --twin compiled",
+                 "--groups corr --backends warp --out",
                  "ncu_ops.py --summarise", "profiler_breakdown.py",
                  "--tool memcheck", "--tool racecheck", "--backbones tiny,small,base,large", "twins_rt tune",
                  "tune profiles/tiny-640x320-compile.toml --try-compile",
@@ -77,17 +79,19 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     assert off.cudnn_benchmark is False and off.replace(name="tiny-640x320", cudnn_benchmark=True) == \
         load_profile(ROOT / "profiles" / "tiny-640x320.toml")
     assert "tiny-640x320-no-cudnn-benchmark.toml --no-reference" in ran
-    # the op tables, the compiled profile beside its twin and the first output lead the job
-    # (a short lease gets them); the 256-thread tile ops come next
+    # the op tables (with the stereo lookup's previous kernels), the compiled profile beside its
+    # twin at batch 1, the first output and batch 8 lead the job (a short lease gets them); the
+    # 256-thread tile ops come next
     lead = [next(i for i, c in enumerate(calls) if what in c) for what in (
-        "bench_ops.py --runs 20 --out", "--twin compiled --batch-sizes 8", "first_output.py", "ops-tile256")]
-    assert lead == sorted(lead) and lead[1:] == [lead[0] + 1, lead[0] + 2, lead[0] + 3], lead
+        "bench_ops.py --runs 20 --out", "ops-stereo-previous", "compile.toml --no-reference --twin compiled",
+        "first_output.py", "compile-b8.toml --no-reference --twin compiled", "ops-tile256")]
+    assert lead == list(range(lead[0], lead[0] + 6)), lead
     # the profile the compiled tune wrote is profiled at batch 1 and 8 right after it
     tuned = [c for c in calls if "tiny-640x320-compile-tuned.toml --no-reference --batch-sizes 8" in c]
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
-    # the torch-only compiled twin in the compiled profile's own step; no other step compiles one
-    assert [c for c in calls if "--twin compiled" in c] == [c for c in calls if "--twin compiled" in c][:1]
+    # the torch-only compiled twin only in the two compiled profile steps (batch 1, batch 8)
+    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[2]], calls[lead[4]]]
     assert all("--twin" in c for c in calls if "twins_rt profile" in c)
     # the racecheck did not crash (stub rc 0): no Warp-only rerun
     assert "kns=cuda_kernel_" not in ran

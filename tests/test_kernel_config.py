@@ -23,6 +23,8 @@ ENV_CASES = [
     ("warp_mathdx", "TWINS_RT_WARP_MATHDX", "1", True, "yes"),
     ("recorded_launches", "TWINS_RT_WARP_RECORDED_LAUNCH", "0", False, "off"),
     ("pairwise_forward", "TWINS_RT_PAIRWISE_FORWARD", "simt", "simt", "fast"),
+    ("stereo_forward", "TWINS_RT_STEREO_FORWARD", "pooled", "pooled", "tiled"),
+    ("stereo_backward", "TWINS_RT_STEREO_BACKWARD", "rows", "rows", "atomic"),
     ("opencl_device", "TWINS_RT_OPENCL_DEVICE", "2", 2, "-1"),
     ("eager_custom_op", "TWINS_RT_EAGER_CUSTOM_OP", "1", True, "yes"),
 ]
@@ -43,7 +45,8 @@ def fresh(monkeypatch):
 def test_defaults_are_the_documented_ones(fresh):
     assert kc.current() == kc.KernelConfig()
     assert kc.current() == kc.KernelConfig(tile_block_dim=128, warp_mathdx=False, recorded_launches=True,
-                                           pairwise_forward="tile", kernel_bundle=None, opencl_platform="",
+                                           pairwise_forward="tile", stereo_forward="rows",
+                                           stereo_backward="strips", kernel_bundle=None, opencl_platform="",
                                            opencl_device=None)
 
 
@@ -290,14 +293,15 @@ def test_tune_searches_the_kernel_knobs():
                  decoder_heads=2, pixel_decoder_ffn=64, decoder_ffn=64, uncertainty_k=2, hidden_dim=16,
                  uncertainty_hidden=8)  # test_deploy.py's small model
     prof = DeployProfile(name="k", backbone="tiny", size=(128, 64), iters=2, device="cpu", num_classes=3,
-                         backends={"pairwise_sqdiff_linear": "warp"})
+                         backends={"pairwise_sqdiff_linear": "warp", "corr_lookup_fused": "warp"})
     before = kc.current()
     result = tune(prof, device="cpu", passes=1, warmup=0, runs=1, progress=False, model_overrides=small,
                   knobs=("kernels",))
     by_knob = {t.knob: t for t in result.trials}
-    assert set(by_knob) == {"start", "kernels.recorded_launches", "kernels.pairwise_forward",
-                            "kernels.tile_block_dim", "kernels.warp_mathdx"}
-    for knob in ("kernels.recorded_launches", "kernels.pairwise_forward"):
+    run_time = ("kernels.recorded_launches", "kernels.pairwise_forward", "kernels.stereo_forward",
+                "kernels.stereo_backward")
+    assert set(by_knob) == {"start", *run_time, "kernels.tile_block_dim", "kernels.warp_mathdx"}
+    for knob in run_time:
         t = by_knob[knob]
         assert not t.error and t.accepted and t.settings["kernels"][knob.split(".")[1]] == t.value, t
     for knob in ("kernels.tile_block_dim", "kernels.warp_mathdx"):

@@ -290,3 +290,51 @@ def test_linear_attention_fp16_backward_keeps_gext_in_float32() -> None:
         assert a.dtype == torch.float16
         err = ((a.double() - b).norm() / b.norm()).item()
         assert err < 5e-3, f"g{name}: relative error {err:.2e} against the float64 reference"
+
+
+@pytest.mark.parametrize("lanes", [1, 8])
+def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes):
+    """The fused stereo lookup's forward (``stereo_forward``: ``rows``, the default, or ``pooled``)
+    and backward (``stereo_backward``: ``strips``, the default, or ``rows``) kernels: each pair
+    passes every stereo case of the op's table against the reference, forward and gradients,
+    with one lane per block and with 8 cooperative CPU lanes (partial strips, every thread at
+    every barrier). Each choice launches the kernel it names where the case fits its limits."""
+    import torch
+    import warp as wp
+
+    from twins_rt import verify
+    from twins_rt.kernel_config import kernel_config
+    from twins_rt.ops import _warp_runtime as rt
+
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", lanes > 1)
+    taken = []
+    for name in ("launch", "launch_tiled"):
+        real = getattr(rt, name)
+        monkeypatch.setattr(rt, name, lambda k, *a, _real=real, **kw: taken.append(k.key) or _real(k, *a, **kw))
+    cases = [c for c in verify.cases("test") if c.op == "corr_lookup_fused" and c.id.startswith("stereo")]
+    expect = {("rows", "strips"): {"stereo_lookup_rows", "stereo_grad_strips"},
+              ("pooled", "rows"): {"stereo_lookup_pooled", "grad_rows"}}
+    for (fwd, bwd), kernels in expect.items():
+        taken.clear()
+        with kernel_config(cpu_tile_block_dim=lanes, stereo_forward=fwd, stereo_backward=bwd):
+            results = [verify.compare(case, "warp", device="cpu", dtype=torch.float32) for case in cases]
+        failed = [f"{r.case}: {r.message or r.worst_rel}" for r in results if not r.passed]
+        assert not failed and len(results) == len(cases) >= 5, (fwd, bwd, failed)
+        assert kernels <= set(taken), (fwd, bwd, sorted(set(taken)))
+        if fwd == "pooled":
+            assert "stereo_lookup_rows" not in taken and "stereo_grad_strips" not in taken
+
+
+def test_stereo_row_kernels_gradcheck_in_float64():
+    """float64 gradcheck of the default stereo kernels (``stereo_lookup_rows`` forward,
+    ``stereo_grad_strips`` backward) at an odd width with coordinates past both ends."""
+    import torch
+
+    from twins_rt import ops
+
+    gen = torch.Generator().manual_seed(3)
+    f1, f2 = (torch.randn((2, 5, 2, 11), generator=gen, dtype=torch.float64).requires_grad_() for _ in range(2))
+    x = (torch.rand((2, 1, 2, 11), generator=gen, dtype=torch.float64) * 17 - 3).requires_grad_(False)
+    x = x + 0.37  # away from integer positions, where the interpolation has a kink
+    assert torch.autograd.gradcheck(lambda a, b: ops.corr_lookup_fused(a, b, x, 3, 2, mode="stereo", backend="warp"),
+                                    (f1, f2), eps=1e-6, atol=1e-7)

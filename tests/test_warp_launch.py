@@ -180,9 +180,10 @@ def _launches(fn) -> tuple[int, dict[str, int]]:
 
 def test_fused_stereo_lookup_is_one_kernel_forward_and_three_with_backward():
     """The launch structure of the Warp stereo fused lookup (the kernel targets' "one pass where the
-    reference makes several"): forward = stereo_lookup_pooled alone (dots and interpolation
-    in one pass), backward = interp_bwd + grad_rows, and no torch kernel in between (no
-    pooling of f2, no D buffer pass, no zero fill, no scale, no cast)."""
+    reference makes several"): forward = stereo_lookup_rows alone (pooling, dots and
+    interpolation in one pass), backward = interp_bwd + stereo_grad_strips (which zeroes its own
+    rows of g_f2), and no torch kernel in between (no pooling of f2, no D buffer pass, no zero
+    fill, no scale, no cast)."""
     gen = torch.Generator().manual_seed(0)
     f1, f2 = (torch.randn((1, 16, 6, 24), generator=gen).requires_grad_() for _ in range(2))
     x = torch.rand((1, 1, 6, 24), generator=gen) * 24

@@ -18,7 +18,8 @@ When a value is read (decision; each switch's ``policy`` in :data:`SWITCHES`):
   fixed; after it, an override asking for another value raises :class:`KernelConfigError`
   (run that setting in its own process, with a kernel bundle built for it).
 - ``process``: ``recorded_launches`` (``TWINS_RT_WARP_RECORDED_LAUNCH``) and
-  ``pairwise_forward`` (``TWINS_RT_PAIRWISE_FORWARD``) pick between launch paths or
+  ``pairwise_forward`` (``TWINS_RT_PAIRWISE_FORWARD``), ``stereo_forward`` and
+  ``stereo_backward`` (``TWINS_RT_STEREO_FORWARD`` / ``_BACKWARD``) pick between launch paths or
   kernels that are all loaded, so an override changes them at run time; the environment
   is read once per process (:func:`reload` reads it again).
 - ``call``: ``kernel_bundle`` (``TWINS_RT_KERNEL_BUNDLE``), ``opencl_platform`` and
@@ -71,6 +72,12 @@ class KernelConfig:
     recorded_launches: bool = True
     #: the pairwise layer's forward kernel where K*D <= 32: ``"tile"`` or ``"simt"``
     pairwise_forward: str = "tile"
+    #: the fused stereo lookup's forward kernel: ``"rows"`` (a block per row strip, pooled
+    #: rows in shared memory) or ``"pooled"`` (a thread per four outputs, global gathers)
+    stereo_forward: str = "rows"
+    #: its backward: ``"strips"`` (a block per row, coefficients once per pixel, no atomics)
+    #: or ``"rows"`` (a block per channel row, ``grad_rows`` / ``grad_pooled``)
+    stereo_backward: str = "strips"
     #: kernel bundle folders: ``None`` searches the default place, ``()`` uses none
     kernel_bundle: tuple[Path, ...] | None = None
     #: case-insensitive substring of the OpenCL platform name ("": the default choice)
@@ -170,6 +177,10 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
            "true or false", profile=True),
     Switch("pairwise_forward", "TWINS_RT_PAIRWISE_FORWARD", PROCESS, _choices(("tile", "tile"), ("simt", "simt")),
            _one_of("tile", "simt"), "'tile' or 'simt'", profile=True),
+    Switch("stereo_forward", "TWINS_RT_STEREO_FORWARD", PROCESS, _choices(("rows", "rows"), ("pooled", "pooled")),
+           _one_of("rows", "pooled"), "'rows' or 'pooled'", profile=True),
+    Switch("stereo_backward", "TWINS_RT_STEREO_BACKWARD", PROCESS, _choices(("strips", "strips"), ("rows", "rows")),
+           _one_of("strips", "rows"), "'strips' or 'rows'", profile=True),
     Switch("kernel_bundle", "TWINS_RT_KERNEL_BUNDLE", CALL, _bundle_dirs, _paths_or_none,
            "None or a list of folders"),
     Switch("opencl_platform", "TWINS_RT_OPENCL_PLATFORM", CALL, lambda env, raw: raw.strip(),

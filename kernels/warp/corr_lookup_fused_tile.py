@@ -15,6 +15,38 @@ sums the coefficient ``c(p)`` of position ``p`` over the levels and
   row is stored once, in the I/O dtype, with no zero fill, no global atomic and no cast pass);
 - adds ``c(p) * f2[p]`` to its own ``g_f1`` (a register sum, written once).
 
+``stereo_lookup_rows`` (forward): one block per ``(b, h, strip)`` (launch ``(B, H, strips)``
+x block). Per chunk of ``CC`` channels the block loads the level-0 ``f2`` row once
+(``tile_load``, zero past the row) and pools every level from it into a shared tile ``P``
+``(CC, PMAX)`` (level ``l`` at ``2*WROW - (2*WROW >> l)``, one floor pooling by ``2**l``, equal
+to the reference's nested pooling up to rounding), in the accumulator dtype. Each thread owns
+one (pixel, level) slot: ``strip`` pixels times the levels, ``strip`` a multiple of 32 where the
+block allows it so every warp reads one level (no divergence), and keeps the level's
+``n = 2r+2`` tap sums in registers (``TAPS`` unrolled) over all chunks: per channel one ``f1``
+read (coalesced over the strip's pixels) and ``n`` shared reads, no global gather and no
+pooling sum per tap, where ``stereo_lookup_pooled`` reads ``2**l`` values of ``f2`` per tap from
+global memory for each of its four-output threads. Taps outside the level read a clamped
+position and are zeroed by a select (so a non-finite value there cannot leak in); the outputs
+are interpolated from the registers. Limits: ``r <= 4`` (``TAPS``), at most ``LMAX`` levels,
+target rows of at most ``WROW`` positions; the launcher falls back to ``stereo_lookup_pooled``
+beyond them.
+
+``stereo_grad_strips`` (backward, from ``gD``): one block per target row ``(b, h)`` (launch
+``(B, H)`` x block) walks the row in strips of ``SPB`` pixels. Per strip it builds the
+coefficient matrix ``A[k, j]``: pixel ``j``'s summed level coefficient at window position
+``lo_j + k`` (the window of ``grad_rows``, ``count = (n+1)*2**(L-1) - 1 <= KMAX`` positions), read
+from ``gD`` once per pixel instead of once per channel. Then, with no atomics and no barrier
+inside the channel loops:
+
+- ``g_f1[c, j] = sum_k A[k, j] * f2[c, lo_j + k]``, a thread per ``(c, j)``;
+- ``g_f2[c, p] += sum_j A[p - lo_j, j] * f1[c, j]``, a thread per ``(c, p)`` over the positions
+  the strip's windows cover. The block owns its row, so this read-modify-write is race-free
+  and in strip order: ``g_f2`` is deterministic. The buffer is in the accumulator dtype; the
+  block zeroes its row first (no fill launch).
+
+``grad_rows`` instead walks the window for every channel, reading ``gD`` for each position and
+level, and pays a block barrier per position (``tile_scatter_add``).
+
 Non-finite / huge ``x`` clamp (``common.floor_clamped``) far outside the row: no position is
 touched, as in ``corr_lookup_fused.grad``. Shared atomics make the rounding order of ``g_f2`` unspecified
 (each row is reduced within one block, never across blocks). The launcher uses this kernel
@@ -32,6 +64,18 @@ from twins_rt._kernel_loader import warp_module
 _c = warp_module("common")
 _f = warp_module("corr_lookup_fused")
 
+TAPS = wp.constant(10)  # tap sums per thread of stereo_lookup_rows: n = 2r+2 for r <= 4
+LMAX = wp.constant(4)  # levels stereo_lookup_rows pools
+WROW = wp.constant(384)  # widest level-0 target row stereo_lookup_rows holds (KITTI's 1248 / 4 = 312)
+CC = wp.constant(8)  # channels per shared chunk of stereo_lookup_rows
+WROW2 = wp.constant(192)  # WROW / 2, / 4, / 8: the pooled rows (tile shapes are literal constants)
+WROW4 = wp.constant(96)
+WROW8 = wp.constant(48)
+PMAX = wp.constant(720)  # WROW * (1 + 1/2 + 1/4 + 1/8): the pooled levels side by side
+OFF2 = wp.constant(576)  # level 2's offset in the pooled tile (level 1's is WROW, level 3's OFF3)
+OFF3 = wp.constant(672)
+SPB = wp.constant(32)  # pixels per strip of stereo_grad_strips
+KMAX = wp.constant(88)  # window positions stereo_grad_strips holds per pixel: (2r+3) * 2**(L-1) - 1 for r <= 4, L <= 4
 WMAX = wp.constant(1024)  # widest target row (level 0) a block holds: 4 KB of float32 (the launcher
 # checks rows against this value before it launches)
 
@@ -77,3 +121,162 @@ def grad_rows(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), gdots: w
 _c.overload_all(grad_rows, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
                                             "gdots": wp.array4d(dtype=acc), "f2": wp.array4d(dtype=io),
                                             "g2": wp.array4d(dtype=io), "gf1": wp.array4d(dtype=io), "s0": acc})
+
+
+@wp.kernel(enable_backward=False)
+def stereo_lookup_rows(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any),
+                       out: wp.array4d(dtype=Any), radius: int, nl: int, strip: int, s0: Any, cscale: Any):
+    b, h, sidx, lane = wp.tid()
+    threads = wp.block_dim()
+    n = 2 * radius + 2
+    m = n - 1
+    width = f1.shape[3]
+    chans = f1.shape[1]
+    w2 = f2.shape[3]
+    far = w2 + radius + 4
+    slots = strip * nl
+    one = type(s0)(1.0)
+    zero = type(s0)(0.0)
+    pooled = wp.tile_zeros(shape=(CC, PMAX), dtype=type(s0), storage="shared")
+    level0 = wp.tile_zeros(shape=(CC, WROW), dtype=type(s0), storage="shared")
+    for it in range((slots + threads - 1) // threads):  # the same trip counts in every thread
+        slot = it * threads + lane
+        l = wp.min(slot // strip, nl - 1)
+        w = sidx * strip + slot - (slot // strip) * strip
+        active = slot < slots and w < width
+        wc = wp.min(w, width - 1)
+        span = _f._span(l)
+        wl = w2 // span
+        off = 2 * WROW - (2 * WROW) // span
+        x = type(s0)(coords[b, 0, h, wc]) * _f._level_scale(s0, l)
+        a = x - wp.floor(x)
+        x0 = _c.floor_clamped(x, far) - radius
+        acc = wp.vector(dtype=type(s0), length=TAPS)
+        for c0 in range(0, chans, CC):
+            row = wp.tile_load(f2, shape=(1, CC, 1, WROW), offset=(b, c0, h, 0), storage="shared")
+            # one conversion to the accumulator dtype, into a shared tile the pooling sums read as
+            # views (an astype per level allocated a shared copy each: 72 KB a block at fp32)
+            wp.tile_assign(level0, wp.tile_astype(wp.tile_reshape(row, shape=(CC, WROW)), type(s0)))
+            wp.tile_assign(pooled, level0, offset=(0, 0))
+            if nl > 1:
+                p1 = wp.tile_sum(wp.tile_reshape(level0, shape=(CC, WROW2, 2)), axis=2)
+                wp.tile_assign(pooled, p1 * type(s0)(0.5), offset=(0, WROW))
+            if nl > 2:
+                p2 = wp.tile_sum(wp.tile_reshape(level0, shape=(CC, WROW4, 4)), axis=2)
+                wp.tile_assign(pooled, p2 * type(s0)(0.25), offset=(0, OFF2))
+            if nl > 3:
+                p3 = wp.tile_sum(wp.tile_reshape(level0, shape=(CC, WROW8, 8)), axis=2)
+                wp.tile_assign(pooled, p3 * type(s0)(0.125), offset=(0, OFF3))
+            if active:
+                for c in range(CC):
+                    ch = c0 + c
+                    f1v = zero
+                    if ch < chans:
+                        f1v = type(s0)(f1[b, ch, h, wc])
+                    for t in range(TAPS):
+                        p = wp.clamp(x0 + t, 0, wp.max(wl - 1, 0))
+                        acc[t] = acc[t] + f1v * pooled[c, off + p]
+        if active:
+            d = wp.vector(dtype=type(s0), length=TAPS)
+            for t in range(TAPS):
+                inside = x0 + t >= 0 and x0 + t < wl
+                d[t] = wp.where(inside, acc[t] * cscale, zero)
+            base = l * m
+            for k in range(TAPS - 1):
+                if k < m:
+                    out[b, base + k, h, w] = out.dtype((one - a) * d[k] + a * d[k + 1])
+
+
+_c.overload_all(stereo_lookup_rows, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
+                                                     "f2": wp.array4d(dtype=io), "out": wp.array4d(dtype=io),
+                                                     "s0": acc, "cscale": acc})
+
+
+@wp.kernel(enable_backward=False)
+def stereo_grad_strips(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), gdots: wp.array4d(dtype=Any),
+                       f2: wp.array4d(dtype=Any), g2: wp.array4d(dtype=Any), gf1: wp.array4d(dtype=Any),
+                       radius: int, nl: int, s0: Any):
+    b, h, lane = wp.tid()
+    threads = wp.block_dim()
+    n = 2 * radius + 2
+    width = f1.shape[3]
+    chans = f1.shape[1]
+    w2 = f2.shape[3]
+    far = w2 + radius + 4
+    big = _f._span(nl - 1)
+    count = (n + 1) * big - 1
+    zero = type(s0)(0.0)
+    coef_tile = wp.tile_zeros(shape=(KMAX, SPB), dtype=type(s0), storage="shared")
+    lo_tile = wp.tile_zeros(shape=SPB, dtype=int, storage="shared")
+    for it in range((chans * w2 + threads - 1) // threads):  # the block's row of g2 zeroed (no fill launch)
+        item = it * threads + lane
+        if item < chans * w2:
+            c = item // w2
+            g2[b, c, h, item - c * w2] = g2.dtype(0.0)
+    for s in range((width + SPB - 1) // SPB):  # the same trip counts in every thread
+        base = s * SPB
+        ncols = wp.min(SPB, width - base)
+        # a block barrier (a scatter that writes nothing): the last strip's reads of lo_tile end
+        # before this strip's writes, which land before the scatter's own barrier
+        wp.tile_scatter_masked(lo_tile, 0, 0, False)
+        for it in range((SPB + threads - 1) // threads):  # each column's window start
+            j = it * threads + lane
+            wc = wp.min(base + wp.min(j, ncols - 1), width - 1)
+            lo = _c.floor_clamped(type(s0)(coords[b, 0, h, wc]), far) - (radius + 1) * big + 1
+            wp.tile_scatter_masked(lo_tile, wp.min(j, SPB - 1), lo, j < ncols)
+        for it in range((count * SPB + threads - 1) // threads):  # A[k, j], one writer per entry
+            item = it * threads + lane
+            k = item // SPB
+            j = item - k * SPB
+            has = k < count and j < ncols
+            wc = wp.min(base + wp.min(j, ncols - 1), width - 1)
+            p = lo_tile[j] + k
+            coef = zero
+            if has and p >= 0 and p < w2:
+                x = type(s0)(coords[b, 0, h, wc])
+                for l in range(nl):
+                    span = _f._span(l)
+                    q = p // span - (_c.floor_clamped(x * _f._level_scale(s0, l), far) - radius)
+                    if q >= 0 and q < n and p // span < w2 // span:
+                        coef += type(s0)(gdots[b, l * n + q, h, wc]) / type(s0)(span)
+            wp.tile_scatter_masked(coef_tile, wp.min(k, KMAX - 1), j, coef, has)
+        # g_f1 of the strip's pixels: a thread per (channel, pixel)
+        for it in range((chans * SPB + threads - 1) // threads):
+            item = it * threads + lane
+            c = item // SPB
+            j = item - c * SPB
+            if c < chans and j < ncols:
+                lo = lo_tile[j]
+                acc = zero
+                for k in range(count):
+                    p = lo + k
+                    if p >= 0 and p < w2:
+                        acc += coef_tile[k, j] * type(s0)(f2[b, c, h, p])
+                gf1[b, c, h, base + j] = gf1.dtype(acc)
+        # g_f2 over the positions the strip's windows cover: a thread per (channel, position)
+        pmin = w2
+        pmax = int(-1)
+        for j in range(ncols):
+            pmin = wp.min(pmin, lo_tile[j])
+            pmax = wp.max(pmax, lo_tile[j] + count - 1)
+        pmin = wp.max(pmin, 0)
+        pmax = wp.min(pmax, w2 - 1)
+        span_p = wp.max(pmax - pmin + 1, 0)
+        for it in range((chans * span_p + threads - 1) // threads):
+            item = it * threads + lane
+            c = item // wp.max(span_p, 1)
+            p = pmin + item - c * span_p
+            if c < chans:
+                acc = zero
+                for j in range(ncols):
+                    k = p - lo_tile[j]
+                    if k >= 0 and k < count:
+                        acc += coef_tile[k, j] * type(s0)(f1[b, c, h, base + j])
+                g2[b, c, h, p] = g2[b, c, h, p] + g2.dtype(acc)
+        # the next strip's first barrier orders this strip's tile reads and g2 writes before its own
+
+
+_c.overload_all(stereo_grad_strips, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
+                                                     "gdots": wp.array4d(dtype=acc), "f2": wp.array4d(dtype=io),
+                                                     "g2": wp.array4d(dtype=acc), "gf1": wp.array4d(dtype=io),
+                                                     "s0": acc})

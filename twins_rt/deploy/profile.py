@@ -31,6 +31,8 @@ came. Example (``profiles/tiny-640x320.toml``)::
     warp_mathdx = false         # tile_matmul through libmathdx (cuBLASDx)
     recorded_launches = true    # Warp launches replay recorded commands
     pairwise_forward = "tile"   # tile | simt
+    stereo_forward = "rows"     # rows | pooled: the fused stereo lookup's forward kernel
+    stereo_backward = "strips"  # strips | rows: its backward
 
 A ``[kernels]`` key overrides its ``TWINS_RT_*`` variable inside the engine's calls.
 ``tile_block_dim`` and ``warp_mathdx`` are fixed for the process when Warp loads its first

@@ -235,6 +235,12 @@ def launch(kernel: wp.Kernel, dim: Sequence[int], inputs: Sequence[Any], device:
     _launch(kernel, tuple(int(d) for d in dim), inputs, wdev, _stream(device), block_dim)
 
 
+def tiled_block_dim(device: torch.device) -> int:
+    """Threads per block of a tiled launch on ``device``: :func:`tile_block_dim` on CUDA, the
+    ``cpu_tile_block_dim`` switch (1 unless a test raises it) on the CPU."""
+    return tile_block_dim() if device.type == "cuda" else kernel_config.get("cpu_tile_block_dim")
+
+
 def launch_tiled(kernel: wp.Kernel, dim: Sequence[int], inputs: Sequence[Any], device: torch.device) -> None:
     """``wp.launch_tiled`` with :func:`tile_block_dim` threads per block on CUDA (the
     ``cpu_tile_block_dim`` switch, 1, on the CPU): the grid ``dim`` plus the trailing thread
@@ -254,7 +260,7 @@ def launch_tiled(kernel: wp.Kernel, dim: Sequence[int], inputs: Sequence[Any], d
         raise ValueError(f"a tiled launch takes a grid of at most 3 dimensions, got {tuple(dim)}")
     # Lanes per block on the CPU: Warp runs one unless ``wp.config.enable_cpu_blocks`` is on
     # (cooperative fibers); tests raise both to run the CUDA lane logic of tile kernels here.
-    block_dim = block if wdev.is_cuda else kernel_config.get("cpu_tile_block_dim")
+    block_dim = tiled_block_dim(device)
     _launch(kernel, (*(int(d) for d in dim), block_dim), inputs, wdev, _stream(device), block_dim)
 
 

@@ -2,14 +2,22 @@
 
 Stereo takes the level-0 ``f2`` alone and pools inside its kernels (the registry's
 ``pooled_fused_modes``: the public function passes ``(f1, coords, f2)`` and ``num_levels``).
-Forward is one launch, ``stereo_lookup_pooled``: each thread computes five pooled dot
-products of one level and interpolates four outputs from them in registers, so no ``D``
-buffer exists and the forward's memory is its output; backward is
-``stereo_interp_bwd`` then one ``corr_lookup_fused_tile.grad_rows`` launch (a block per target row reduces
-that row's ``g_f2`` in shared memory and stores it once, no global atomics; each thread writes
-its pixels' ``g_f1``), or ``fused.grad_pooled`` (global atomics) for rows wider than the row
-tile (``WMAX``, 1024). So no pooled copy of ``f2``, no pooling launch and no per-level
-gradient buffer exist.
+Forward is one launch and no ``D`` buffer, so the forward's memory is its output:
+``corr_lookup_fused_tile.stereo_lookup_rows`` (a block per row strip: the pooled target row
+in shared memory, a thread per (pixel, level) with its tap sums in registers) where
+``r <= 4``, ``L <= 4`` and the target row has at most ``WROW`` positions, else
+``stereo_lookup_pooled`` (a thread per four outputs, pooling from global memory). Backward is
+``stereo_interp_bwd`` into ``gD``, then one of:
+
+- ``corr_lookup_fused_tile.stereo_grad_strips`` (a block per target row, coefficients once
+  per pixel, no atomics, deterministic) where the window fits ``KMAX``;
+- ``corr_lookup_fused_tile.grad_rows`` (a block per channel row, ``g_f2`` reduced in shared
+  memory, no global atomics) for rows of up to ``WMAX`` (1024) positions;
+- ``grad_pooled`` (global atomics) above that.
+
+The ``stereo_forward`` / ``stereo_backward`` switches (``[kernels]``, ``TWINS_RT_STEREO_*``)
+select the older kernels for A/B timing. No pooled copy of ``f2``, no pooling launch and no
+per-level gradient buffer exist.
 
 Flow keeps the pooled levels as inputs (a level-``l`` flow tap would sum ``4**l``
 features). Forward, two passes: ``flow_dots`` fills ``D`` (the ``(2r+2)**2`` dot products
@@ -27,6 +35,7 @@ import math
 
 import torch
 
+from twins_rt import kernel_config
 from twins_rt.ops import _warp_runtime as rt
 from twins_rt.ops.corr_lookup_fused import launcher_levels
 from twins_rt.ops.corr_volume.reference import check_channels
@@ -53,6 +62,36 @@ def _groups(levels: tuple[torch.Tensor, ...]) -> list[tuple[int, list[torch.Tens
         group = list(levels[l0:l0 + _GROUP])
         out.append((l0, group + [group[0]] * (_GROUP - len(group))))
     return out
+
+
+def stereo_rows_fit(radius: int, num_levels: int, target_width: int, tile_module) -> bool:
+    """Whether ``stereo_lookup_rows`` runs this stereo forward (the ``stereo_forward`` switch,
+    and its limits: ``2r+2 <= TAPS``, ``LMAX`` levels, target rows of ``WROW`` positions)."""
+    choice = kernel_config.get("stereo_forward")
+    if choice == "pooled":
+        return False
+    if choice != "rows":
+        raise ValueError(f"stereo_forward must be 'rows' or 'pooled', got {choice!r}")
+    return (2 * radius + 2 <= tile_module.TAPS and num_levels <= tile_module.LMAX
+            and target_width <= tile_module.WROW)
+
+
+def stereo_strips_fit(radius: int, num_levels: int, tile_module) -> bool:
+    """Whether ``stereo_grad_strips`` runs this stereo backward (the ``stereo_backward`` switch,
+    and its window limit: ``(2r+3) * 2**(L-1) - 1 <= KMAX`` positions per pixel)."""
+    choice = kernel_config.get("stereo_backward")
+    if choice == "rows":
+        return False
+    if choice != "strips":
+        raise ValueError(f"stereo_backward must be 'strips' or 'rows', got {choice!r}")
+    return (2 * radius + 3) * 2 ** (num_levels - 1) - 1 <= tile_module.KMAX
+
+
+def rows_strip(threads: int, num_levels: int) -> int:
+    """Pixels per block of ``stereo_lookup_rows``: the block's threads split over the levels,
+    cut to a multiple of 32 where that leaves one, so every warp reads a single level."""
+    strip = max(threads // num_levels, 1)
+    return strip // 32 * 32 if strip >= 32 else strip
 
 
 def _flow_dots(f1: torch.Tensor, coords: torch.Tensor, levels: tuple[torch.Tensor, ...], radius: int) -> torch.Tensor:
@@ -83,9 +122,14 @@ def forward(f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor, radiu
     nl_all = launcher_levels(levels, num_levels, mode)
     out = torch.empty((b, nl_all * per, h, w), device=f1.device, dtype=f1.dtype)
     if mode == "stereo":  # one pass: dots and interpolation in registers, no D buffer
-        rt.launch(k.stereo_lookup_pooled, (b, nl_all * ((per + 3) // 4), h, w),
-                  [rt.arr(f1), rt.arr(coords), rt.arr(levels[0]), rt.arr(out), radius, rt.acc(f1.dtype, 1.0),
-                   rt.acc(f1.dtype, 1.0 / math.sqrt(c))], f1.device)
+        args = [rt.arr(f1), rt.arr(coords), rt.arr(levels[0]), rt.arr(out), radius]
+        scales = [rt.acc(f1.dtype, 1.0), rt.acc(f1.dtype, 1.0 / math.sqrt(c))]
+        kt = rt.kernels("corr_lookup_fused_tile")
+        if stereo_rows_fit(radius, nl_all, levels[0].shape[3], kt):
+            strip = rows_strip(rt.tiled_block_dim(f1.device), nl_all)
+            rt.launch_tiled(kt.stereo_lookup_rows, (b, h, -(-w // strip)), [*args, nl_all, strip, *scales], f1.device)
+        else:
+            rt.launch(k.stereo_lookup_pooled, (b, nl_all * ((per + 3) // 4), h, w), [*args, *scales], f1.device)
         return out
     dots = _flow_dots(f1, coords, levels, radius)
     rt.launch(k.flow_interp, out.shape, [rt.arr(coords), rt.arr(dots), rt.arr(out), radius, rt.acc(f1.dtype, 1.0)],
@@ -114,7 +158,12 @@ def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels
         args = [rt.arr(f1), rt.arr(coords), rt.arr(gdots), rt.arr(f2)]
         kt = rt.kernels("corr_lookup_fused_tile")
         row_max = kt.WMAX if ROW_TILE_MAX is None else min(ROW_TILE_MAX, kt.WMAX)
-        if f2.shape[3] <= row_max:  # a block per target row, g_f2 stored once in the I/O dtype
+        if stereo_strips_fit(radius, nl_all, kt):  # coefficients once per pixel, no atomics
+            g2p = torch.empty(f2.shape, device=f1.device, dtype=acc_dt)  # each block zeroes its row
+            rt.launch_tiled(kt.stereo_grad_strips, (b, h),
+                            [*args, rt.arr(g2p), rt.arr(gf1), radius, nl_all, rt.acc(f1.dtype, 1.0)], f1.device)
+            g2p = g2p.to(f1.dtype) if g2p.dtype != f1.dtype else g2p
+        elif f2.shape[3] <= row_max:  # a block per target row, g_f2 stored once in the I/O dtype
             g2p = torch.empty_like(f2)
             rt.launch_tiled(kt.grad_rows, (b, c, h),
                             [*args, rt.arr(g2p), rt.arr(gf1), radius, nl_all, rt.acc(f1.dtype, 1.0)], f1.device)
