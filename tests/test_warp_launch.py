@@ -297,3 +297,30 @@ def test_a_bundle_lookup_is_marked_done_only_after_its_load(monkeypatch):
         rt._bundle_load(bad, dev)
     rt._bundle_load(bad, dev)  # not retried
     assert seen == [False, False]
+
+
+def test_fused_corr_block_copies_strided_features_once_not_per_lookup():
+    """The model's features reach the correlation block as strided views (channel slices here).
+    The op makes its inputs contiguous at every call, so ``prepare`` does it once: lookups
+    then launch the kernel and copy nothing (the H200 breakdown of the compiled Tiny forward
+    showed two copies per iteration before)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from twins_rt.models.corr import CorrBlock
+
+    gen = torch.Generator().manual_seed(0)
+    feats = torch.randn((1, 24, 6, 20), generator=gen)
+    f1, f2 = feats[:, :12], feats[:, 12:]
+    f1, f2 = f1.transpose(2, 3).contiguous().transpose(2, 3), f2  # one NCHW view with W-stride 6, one slice
+    assert not f1.is_contiguous()
+    block = CorrBlock(mode="stereo", num_levels=2, radius=2, impl="fused")
+    block.backends = {"corr_lookup_fused": "warp"}
+    block.prepare(f1, f2)
+    coords = torch.rand((1, 1, 6, 20), generator=gen) * 20
+    want = block.lookup(coords)  # kernels loaded
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(3):
+            got = block.lookup(coords)
+    copies = {e.key: e.count for e in prof.key_averages() if e.key in ("aten::clone", "aten::copy_", "aten::contiguous")}
+    assert not copies, copies
+    torch.testing.assert_close(got, want)

@@ -79,7 +79,10 @@ class CorrBlock(OpsModule, nn.Module):
             volume = ops.corr_volume(f1, f2, mode=self.mode, backend=self.backend_for("corr_volume"))
             self._state = ("volume", ops.corr_pyramid(volume, self.num_levels, mode=self.mode))
         else:
-            self._state = ("fused", f1, f2)
+            # contiguous once here: the op makes its inputs contiguous at every call, and the
+            # features arrive as strided views, so each iteration copied both (two copies per
+            # iteration in the H200 breakdown of the compiled Tiny forward)
+            self._state = ("fused", f1.contiguous(), f2.contiguous())
         return impl
 
     @property
