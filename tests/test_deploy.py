@@ -500,7 +500,7 @@ def test_profile_command_keeps_the_rows_it_finished_when_cut_short(tmp_path, mon
     assert [r["profile"] for r in rows] == ["cut"] and rows[0]["fps"] > 0 and not rows[0]["error"]
     assert rows[0]["first_call_s"] > 0  # the untimed first call (compile / capture on a GPU) is reported
     md = (tmp_path / "o" / "profile.md").read_text()
-    assert "| cut |" in md and "| first call s |" in md
+    assert "| cut |" in md and "| first call s (peak MB) |" in md
     assert not list((tmp_path / "o").glob("*.part*"))
 
 
@@ -580,10 +580,11 @@ def test_compile_time_script(tmp_path, monkeypatch, capsys):
     assert "--scopes: expected names from" in capsys.readouterr().err
 
 
-def test_profile_peak_memory_window_holds_the_first_call(monkeypatch):
-    """A CUDA graph allocates its buffers at capture (the first call) and a replay allocates
-    nothing, so ``measure_profile``'s peak window opens before the first call and closes after
-    the timed runs (traced with a fake engine; on the CPU the peak itself is None)."""
+def test_profile_memory_is_the_footprint_after_the_runs_and_the_first_calls_peak_beside_it(monkeypatch):
+    """Decision D-40, traced with a fake engine (on the CPU both numbers are None): the first
+    call's peak (compile, cuDNN's search, the capture) is read right after it, its spare cache
+    is released, and the footprint (what torch holds, the graph's pool included) is read after
+    the timed runs."""
     import twins_rt.deploy.report as report_mod
 
     events = []
@@ -600,7 +601,10 @@ def test_profile_peak_memory_window_holds_the_first_call(monkeypatch):
 
     monkeypatch.setattr(report_mod, "InferenceEngine", Engine)
     monkeypatch.setattr(report_mod, "reset_peak", lambda dev: events.append("reset"))
-    monkeypatch.setattr(report_mod, "read_peak_mb", lambda dev: events.append("read") or 123.0)
+    monkeypatch.setattr(report_mod, "read_peak_mb", lambda dev: events.append("peak") or 456.0)
+    monkeypatch.setattr(report_mod, "release_spare", lambda dev: events.append("release"))
+    monkeypatch.setattr(report_mod, "read_footprint_mb", lambda dev: events.append("footprint") or 123.0)
     row = report_mod.measure_profile(_profile(), device="cpu", warmup=1, runs=2, max_seconds=0.0)
-    assert events[:2] == ["reset", "call"] and events[-1] == "read" and events.count("call") >= 4, events
-    assert row.peak_memory_mb == 123.0 and not row.error
+    assert events[:4] == ["reset", "call", "peak", "release"] and events[-1] == "footprint", events
+    assert events.count("call") >= 4 and "call" not in events[events.index("footprint"):], events
+    assert row.peak_memory_mb == 123.0 and row.first_call_peak_mb == 456.0 and not row.error

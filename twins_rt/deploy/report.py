@@ -35,7 +35,7 @@ from twins_rt._files import write_atomic, write_text_atomic
 from twins_rt._names import TWIN_MODES
 from twins_rt.deploy.engine import InferenceEngine, map_tensors, reset_compiled
 from twins_rt.deploy.profile import DeployProfile
-from twins_rt.deploy.timing import measure_latency, read_peak_mb, reset_peak
+from twins_rt.deploy.timing import measure_latency, read_footprint_mb, read_peak_mb, release_spare, reset_peak
 
 
 @dataclass
@@ -63,11 +63,12 @@ class ProfileResult:
     p90_ms: float
     p99_ms: float
     fps: float
-    #: peak CUDA memory allocated through torch over the first call (warm-up passes, compile,
-    #: CUDA-graph capture) and the timed runs, MB (None on the CPU). Decision D-40: the first
-    #: call is inside the window because a CUDA graph allocates its buffers at capture, in a
-    #: private pool that stays reserved, so replays alone allocate nothing (a window over one
-    #: replay showed little more than the weights)
+    #: the footprint, MB (None on the CPU): CUDA memory torch holds after the timed runs, once
+    #: the first call's spare cache went back to the driver: weights, inputs, the CUDA graph's
+    #: private pool (allocated at capture, it stays reserved: replays allocate nothing) and the
+    #: runs' buffers. Decision D-40: not the allocator's peak over the first call, which holds
+    #: cuDNN's algorithm-search workspaces and so depends on what ran before in the process
+    #: (19.2 GB for the first compiled Tiny row of an H200 run, 0.64 GB for its twin after it)
     peak_memory_mb: float | None
     runs: int
     paper_params_m: float | None = None
@@ -77,6 +78,8 @@ class ProfileResult:
     #: Not a cold compile when inductor's cache already holds parts of it (an earlier row or run
     #: of the same process or TORCHINDUCTOR_CACHE_DIR); benchmarks/compile_time.py times cold ones
     first_call_s: float | None = None
+    #: peak CUDA memory allocated through torch during the first call, MB (None on the CPU)
+    first_call_peak_mb: float | None = None
     error: str = ""
     #: the profile's ``[kernels]`` switches (empty: the process's own values)
     kernels: dict = dataclasses.field(default_factory=dict)
@@ -212,17 +215,19 @@ def measure_profile(profile: DeployProfile, *, role: str = "profile", device: st
             engine = InferenceEngine(profile, device=dev, model_overrides=model_overrides, compile_cache=cache)
         params = sum(p.numel() for p in engine.model.parameters()) / 1e6
         t, s = engine.example_inputs()
-        reset_peak(dev)  # the window holds the first call: a CUDA graph's buffers are allocated at capture
+        reset_peak(dev)
         t0 = time.perf_counter()
         first_out = engine(t, s)
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
         first = time.perf_counter() - t0
+        first_peak = read_peak_mb(dev)  # compile, cuDNN's search and the CUDA-graph capture
         if outputs is not None:
             outputs.append(map_tensors(lambda t: t.detach().to("cpu", copy=True), first_out))
         del first_out
+        release_spare(dev)  # decision D-40: what the first call only needed goes back
         lat = measure_latency(lambda: engine(t, s), device=dev, warmup=warmup, runs=runs, max_seconds=max_seconds)
-        peak = read_peak_mb(dev)
+        peak = read_footprint_mb(dev)
         split = None
         if breakdown_calls > 0:
             from twins_rt.deploy.breakdown import profile_calls
@@ -230,7 +235,7 @@ def measure_profile(profile: DeployProfile, *, role: str = "profile", device: st
             split = profile_calls(lambda: engine.forward_uncaptured(t, s), device=dev, calls=breakdown_calls).to_dict()
         result = ProfileResult(**common, params_m=params, median_ms=lat.median_ms, p90_ms=lat.p90_ms,
                                p99_ms=lat.p99_ms, fps=lat.fps(profile.batch), peak_memory_mb=peak, runs=lat.runs,
-                               first_call_s=first, p10_ms=lat.p10_ms, breakdown=split,
+                               first_call_s=first, first_call_peak_mb=first_peak, p10_ms=lat.p10_ms, breakdown=split,
                                compile_cache_loaded=engine.cache_restored if cache is not None else None)
     except (RuntimeError, ValueError, torch.cuda.OutOfMemoryError) as exc:
         result = ProfileResult(**common, params_m=float("nan"), median_ms=float("nan"), p90_ms=float("nan"),
@@ -320,7 +325,7 @@ def _cell_value(v) -> str:
 def to_markdown(results: list[ProfileResult]) -> str:
     """The report table. CPU rows leave the paper's (RTX 4090) FPS out; see the module docstring."""
     head = ("| profile | role | backbone | size | batch | iters | precision | graph | backends | kernels | params M | "
-            "median ms | p90 ms | p99 ms | FPS | peak MB | first call s | speed-up vs fp32 eager | "
+            "median ms | p90 ms | p99 ms | FPS | memory MB | first call s (peak MB) | speed-up vs fp32 eager | "
             "paper params M / FPS (RTX 4090, GPU rows only) |")
     lines = [f"Device: {results[0].device}" if results else "", "", head, "|" + "---|" * 19]
     refs = {(r.backbone, r.size, r.batch): r for r in results if r.role == "reference"}
@@ -329,6 +334,8 @@ def to_markdown(results: list[ProfileResult]) -> str:
         speed = f"{ref.median_ms / r.median_ms:.2f}x" if ref and not r.error and not ref.error else "-"
         peak = "-" if r.peak_memory_mb is None else f"{r.peak_memory_mb:.0f}"
         first = "-" if r.first_call_s is None else f"{r.first_call_s:.1f}"
+        if r.first_call_peak_mb is not None:
+            first += f" ({r.first_call_peak_mb:.0f})"
         if r.compile_cache_loaded is not None:
             first += " (cache hit)" if r.compile_cache_loaded else " (cold, cached)"
         paper = f"{r.paper_params_m} / {r.paper_fps}" if r.paper_params_m and not _is_cpu(r) else "-"
@@ -512,7 +519,7 @@ def throughput_table(results: list[ProfileResult]) -> str:
     curves = _batch_curves([r for r in results if not r.error])
     if not curves:
         return ""
-    lines = ["Throughput against batch size:", "", "| profile | batch | ms per batch | images / s | peak MB |",
+    lines = ["Throughput against batch size:", "", "| profile | batch | ms per batch | images / s | memory MB |",
              "|---|---|---|---|---|"]
     for label, rs in curves.items():
         for r in rs:

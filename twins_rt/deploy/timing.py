@@ -176,6 +176,25 @@ def reset_peak(device: torch.device) -> None:
         torch.cuda.reset_peak_memory_stats(device)
 
 
+def release_spare(device: torch.device) -> None:
+    """Hand torch's unused cached CUDA blocks back to the driver (nothing on the CPU): what a
+    first call left behind (cuDNN's algorithm-search workspaces, compile temporaries), so that
+    :func:`read_footprint_mb` afterwards sees what the runs hold. A live CUDA graph's private
+    pool is not released."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+        torch.cuda.empty_cache()
+
+
+def read_footprint_mb(device: torch.device) -> float | None:
+    """CUDA memory torch holds now (reserved, MB): weights, inputs, a CUDA graph's pool and the
+    blocks the runs since :func:`release_spare` used; ``None`` on the CPU."""
+    if device.type != "cuda":
+        return None
+    torch.cuda.synchronize(device)
+    return torch.cuda.memory_reserved(device) / 2**20
+
+
 def read_peak_mb(device: torch.device) -> float | None:
     """Peak CUDA memory allocated through torch since :func:`reset_peak` (MB); ``None`` on the CPU."""
     if device.type != "cuda":
