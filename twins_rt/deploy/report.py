@@ -66,9 +66,9 @@ class ProfileResult:
     #: the footprint, MB (None on the CPU): CUDA memory torch holds after the timed runs, once
     #: the first call's spare cache went back to the driver: weights, inputs, the CUDA graph's
     #: private pool (allocated at capture, it stays reserved: replays allocate nothing) and the
-    #: runs' buffers. Decision D-40: not the allocator's peak over the first call, which holds
-    #: cuDNN's algorithm-search workspaces and so depends on what ran before in the process
-    #: (19.2 GB for the first compiled Tiny row of an H200 run, 0.64 GB for its twin after it)
+    #: runs' buffers. Decision D-40: not the allocator's peak over the first call, which depends
+    #: on what ran before in the process (cuDNN's search and inductor's autotuning are done once
+    #: per shape): 19.2 GB for the first compiled Tiny row of an H200 run, 0.64 GB for its twin after it
     peak_memory_mb: float | None
     runs: int
     paper_params_m: float | None = None
