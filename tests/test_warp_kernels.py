@@ -124,14 +124,14 @@ def test_pairwise_forward_switch_is_validated(monkeypatch):
     monkeypatch.setenv("TWINS_RT_PAIRWISE_FORWARD", "fast")
     kernel_config.reload()
     try:
-        with pytest.raises(ValueError, match="TWINS_RT_PAIRWISE_FORWARD must be 'tile' or 'simt', got 'fast'"):
+        with pytest.raises(ValueError, match="TWINS_RT_PAIRWISE_FORWARD must be 'wide', 'tile' or 'simt', got 'fast'"):
             impl.forward_kernel()
         with kernel_config.kernel_config(pairwise_forward="simt"):  # an override wins over the environment
             assert impl.forward_kernel() == "simt"
     finally:
         monkeypatch.delenv("TWINS_RT_PAIRWISE_FORWARD")
         kernel_config.reload()
-    assert impl.forward_kernel() == "tile"
+    assert impl.forward_kernel() == "wide"
 
 
 def test_split_reductions_match_reference_on_the_cpu(monkeypatch):
@@ -338,3 +338,49 @@ def test_stereo_row_kernels_gradcheck_in_float64():
     x = x + 0.37  # away from integer positions, where the interpolation has a kink
     assert torch.autograd.gradcheck(lambda a, b: ops.corr_lookup_fused(a, b, x, 3, 2, mode="stereo", backend="warp"),
                                     (f1, f2), eps=1e-6, atol=1e-7)
+
+
+def test_every_pairwise_forward_choice_matches_the_reference(monkeypatch):
+    """``pairwise_forward``: ``wide`` (the default: 64 register accumulators a thread, vec4
+    weights), ``tile`` and ``simt`` each pass every case of the op's table against the
+    reference (forward and gradients), and each launches the kernel it names where it fits."""
+    import torch
+
+    from twins_rt import verify
+    from twins_rt.kernel_config import kernel_config
+    from twins_rt.ops import _warp_runtime as rt
+
+    taken = []
+    for name in ("launch", "launch_tiled"):
+        real = getattr(rt, name)
+        monkeypatch.setattr(rt, name, lambda k, *a, _real=real, **kw: taken.append(k.key) or _real(k, *a, **kw))
+    cases = [c for c in verify.cases("test") if c.op == "pairwise_sqdiff_linear"]
+    for choice, kernel in (("wide", "lin_fwd_wide"), ("tile", None), ("simt", "lin_fwd")):
+        taken.clear()
+        with kernel_config(pairwise_forward=choice):
+            results = [verify.compare(case, "warp", device="cpu", dtype=torch.float32) for case in cases]
+        failed = [f"{r.case}: {r.message or r.worst_rel}" for r in results if not r.passed]
+        assert not failed and len(results) == len(cases) >= 3, (choice, failed)
+        if kernel:
+            assert kernel in taken, (choice, sorted(set(taken)))
+        assert ("lin_fwd_wide" in taken) == (choice == "wide"), (choice, sorted(set(taken)))
+
+
+def test_wide_pairwise_forward_at_many_outputs_and_non_finite_predictions():
+    """``lin_fwd_wide`` past one block of 64 outputs (O = 70: a padded second block) and with a
+    NaN and an Inf prediction, against the float64 reference (NaN where the reference has NaN)."""
+    import torch
+
+    from twins_rt import ops
+    from twins_rt.ops.pairwise_sqdiff_linear import reference
+
+    gen = torch.Generator().manual_seed(1)
+    k, b, d, h, w, o = 5, 2, 2, 3, 7, 70
+    preds = torch.randn((k, b, d, h, w), generator=gen)
+    preds[1, 0, 0, 1, 2], preds[3, 1, 1, 2, 6] = float("nan"), float("inf")
+    weight = torch.randn((o, k * (k - 1) // 2 * d), generator=gen)
+    bias = torch.randn(o, generator=gen)
+    got = ops.pairwise_sqdiff_linear(preds, weight, bias, backend="warp")
+    want = reference.pairwise_sqdiff_linear(preds.double(), weight.double(), bias.double())
+    assert torch.equal(got.isnan(), want.isnan()) and got.isnan().any()
+    torch.testing.assert_close(got.double().nan_to_num(0), want.nan_to_num(0), rtol=1e-5, atol=1e-4)

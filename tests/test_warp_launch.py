@@ -35,6 +35,23 @@ def test_descriptor_equals_warps_own(make) -> None:
     assert _fields(arg.ctype()) == _fields(arg.warp().__ctype__())
 
 
+@pytest.mark.parametrize("make", [lambda: torch.randn(3, 5, 4), lambda: torch.randn(2, 6, 4, dtype=torch.float64),
+                                  lambda: torch.randn(5, 3, 4).transpose(0, 1)], ids=["f32", "f64", "strided"])
+def test_vec4_descriptor_equals_warps_own(make) -> None:
+    """``arr_vec4``: the last dimension becomes the vector (shape and strides without it)."""
+    rt.unavailable_reason()
+    arg = rt.arr_vec4(make())
+    assert _fields(arg.ctype()) == _fields(arg.warp().__ctype__())
+    assert arg.warp().shape == tuple(arg.tensor.shape[:-1])
+
+
+def test_vec4_argument_refuses_what_a_vector_load_cannot_read() -> None:
+    with pytest.raises(ValueError, match="contiguous last"):
+        rt.arr_vec4(torch.randn(3, 4, 5).transpose(1, 2))
+    with pytest.raises(ValueError, match=r"\(\.\.\., 4\)"):
+        rt.arr_vec4(torch.randn(3, 5))
+
+
 def _fresh(monkeypatch, value: str | None) -> None:
     if value is None:
         monkeypatch.delenv("TWINS_RT_WARP_RECORDED_LAUNCH", raising=False)

@@ -70,8 +70,9 @@ class KernelConfig:
     warp_mathdx: bool = False
     #: Warp launches replay a recorded command per kernel and argument signature
     recorded_launches: bool = True
-    #: the pairwise layer's forward kernel where K*D <= 32: ``"tile"`` or ``"simt"``
-    pairwise_forward: str = "tile"
+    #: the pairwise layer's forward kernel: ``"wide"`` (register-blocked, any size), ``"tile"``
+    #: (tile GEMMs where K*D <= 32) or ``"simt"`` (8 outputs a thread)
+    pairwise_forward: str = "wide"
     #: the fused stereo lookup's forward kernel: ``"rows"`` (a block per row strip, pooled
     #: rows in shared memory) or ``"pooled"`` (a thread per four outputs, global gathers)
     stereo_forward: str = "rows"
@@ -98,10 +99,12 @@ class KernelConfig:
 def _choices(*pairs: tuple[str, Any]) -> Callable[[str, str], Any]:
     """Parser of a variable that takes one of a few spellings (``"0"`` / ``"1"``, ...)."""
     table = dict(pairs)
+    *first, last = [repr(s) for s in table]
+    spelled = f"{', '.join(first)} or {last}" if first else last
 
     def parse(env: str, raw: str) -> Any:
         if raw not in table:
-            raise KernelConfigError(f"{env} must be {' or '.join(repr(s) for s in table)}, got {raw!r}")
+            raise KernelConfigError(f"{env} must be {spelled}, got {raw!r}")
         return table[raw]
     return parse
 
@@ -175,8 +178,9 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
            profile=True),
     Switch("recorded_launches", "TWINS_RT_WARP_RECORDED_LAUNCH", PROCESS, _BOOL_01, _one_of(False, True),
            "true or false", profile=True),
-    Switch("pairwise_forward", "TWINS_RT_PAIRWISE_FORWARD", PROCESS, _choices(("tile", "tile"), ("simt", "simt")),
-           _one_of("tile", "simt"), "'tile' or 'simt'", profile=True),
+    Switch("pairwise_forward", "TWINS_RT_PAIRWISE_FORWARD", PROCESS,
+           _choices(("wide", "wide"), ("tile", "tile"), ("simt", "simt")),
+           _one_of("wide", "tile", "simt"), "'wide', 'tile' or 'simt'", profile=True),
     Switch("stereo_forward", "TWINS_RT_STEREO_FORWARD", PROCESS, _choices(("rows", "rows"), ("pooled", "pooled")),
            _one_of("rows", "pooled"), "'rows' or 'pooled'", profile=True),
     Switch("stereo_backward", "TWINS_RT_STEREO_BACKWARD", PROCESS, _choices(("strips", "strips"), ("rows", "rows")),

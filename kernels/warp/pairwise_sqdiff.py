@@ -112,6 +112,47 @@ def lin_fwd(x: wp.array4d(dtype=Any), weight: wp.array2d(dtype=Any), bias: wp.ar
             out[b, o, q] = out.dtype(v)
 
 
+OW = wp.constant(64)  # outputs per thread of lin_fwd_wide
+OW4 = wp.constant(16)  # OW / 4: its vec4 weight loads per pair (a literal for the unrolled loop)
+
+
+@wp.kernel(enable_backward=False)
+def lin_fwd_wide(x: wp.array4d(dtype=Any), wt: wp.array3d(dtype=Any), bias: wp.array1d(dtype=Any),
+                 has_bias: int, out: wp.array3d(dtype=Any), scale: Any):
+    """Thread per (b, block of ``OW`` outputs, pixel): every squared difference is formed once
+    per pixel and feeds ``OW`` register accumulators. ``wt`` ``(blocks, P*D, OW/4)`` of vec4
+    holds the weight transposed and zero-padded past O (the launcher's), so one 128-bit load
+    serves four multiply-adds and the loads are uniform across a warp (pixels vary fastest).
+    ``lin_fwd`` reads one weight per multiply-add and forms each difference once per 8 outputs."""
+    b, ob, q = wp.tid()
+    nk = x.shape[0]
+    nd = x.shape[2]
+    no = out.shape[1]
+    acc = wp.vector(dtype=type(scale), length=OW)
+    for d in range(nd):
+        p = int(0)
+        for i in range(nk):
+            xi = type(scale)(x[i, b, d, q])
+            for j in range(i + 1, nk):
+                t = xi - type(scale)(x[j, b, d, q])
+                t2 = t * t
+                col = p * nd + d
+                for g in range(OW4):
+                    wv = wt[ob, col, g]
+                    acc[4 * g + 0] += wv[0] * t2
+                    acc[4 * g + 1] += wv[1] * t2
+                    acc[4 * g + 2] += wv[2] * t2
+                    acc[4 * g + 3] += wv[3] * t2
+                p += 1
+    for u in range(OW):
+        o = ob * OW + u
+        if o < no:
+            v = acc[u]
+            if has_bias != 0:
+                v += type(scale)(bias[o])
+            out[b, o, q] = out.dtype(v)
+
+
 def _a(n, t):
     return wp.array(dtype=t, ndim=n)
 
@@ -120,3 +161,5 @@ _c.overload_all(sqdiff_fwd, lambda io, acc: {"x": _a(4, io), "out": _a(4, io), "
 _c.overload_all(sqdiff_bwd, lambda io, acc: {"x": _a(4, io), "g": _a(4, io), "gx": _a(4, io), "scale": acc})
 _c.overload_all(lin_fwd, lambda io, acc: {"x": _a(4, io), "weight": _a(2, io), "bias": _a(1, io),
                                           "out": _a(3, io), "scale": acc})
+_c.overload_all(lin_fwd_wide, lambda io, acc: {"x": _a(4, io), "wt": wp.array3d(dtype=wp.types.vector(length=4, dtype=acc)),
+                                               "bias": _a(1, io), "out": _a(3, io), "scale": acc})

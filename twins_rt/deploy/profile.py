@@ -30,7 +30,7 @@ came. Example (``profiles/tiny-640x320.toml``)::
     tile_block_dim = 256        # 128 | 256: CUDA threads per block of the tile modules
     warp_mathdx = false         # tile_matmul through libmathdx (cuBLASDx)
     recorded_launches = true    # Warp launches replay recorded commands
-    pairwise_forward = "tile"   # tile | simt
+    pairwise_forward = "wide"   # wide | tile | simt
     stereo_forward = "rows"     # rows | pooled: the fused stereo lookup's forward kernel
     stereo_backward = "strips"  # strips | rows: its backward
 

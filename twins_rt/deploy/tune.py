@@ -161,7 +161,7 @@ OPS_IN_MODEL = _spec.name_view(lambda specs: [s.name for s in sorted((s for s in
 #: ``[kernels]`` switches tune tries, with their values: they act at run time, and only on
 #: the Warp kernels (searched where the Warp backend is available)
 KERNEL_KNOBS: dict[str, list] = {"kernels.recorded_launches": [True, False],
-                                 "kernels.pairwise_forward": ["tile", "simt"],
+                                 "kernels.pairwise_forward": ["wide", "tile", "simt"],
                                  "kernels.stereo_forward": ["rows", "pooled"],
                                  "kernels.stereo_backward": ["strips", "rows"]}
 

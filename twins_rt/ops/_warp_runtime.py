@@ -108,8 +108,10 @@ class TensorArg:
         ``self.warp().__ctype__()`` (tested), at a fraction of the cost."""
         t = self.tensor
         size = t.element_size()
-        return _array_t()(data=t.data_ptr(), grad=0, ndim=t.dim(), shape=t.shape,
-                          strides=tuple(st * size for st in t.stride()))
+        # a vector dtype (arr_vec4) takes the last dimension as its elements
+        lead = t.dim() - (1 if wp.types.type_is_vector(self.dtype) else 0)
+        return _array_t()(data=t.data_ptr(), grad=0, ndim=lead, shape=t.shape[:lead],
+                          strides=tuple(st * size for st in t.stride()[:lead]))
 
 
 @cache
@@ -149,6 +151,19 @@ def arr(t: torch.Tensor) -> TensorArg:
         raise ValueError(f"{problem}; use backend='torch' at this size")
     # int32: index tables the launchers build themselves (never an op's input)
     return TensorArg(t.detach(), wp.int32 if t.dtype == torch.int32 else wp_dtype(t.dtype))
+
+
+def arr_vec4(t: torch.Tensor) -> TensorArg:
+    """Launch argument: a zero-copy Warp view of ``(..., 4)`` ``t`` as an array of ``vec4`` of
+    its float dtype (one 128-bit load per element in a kernel). The last dimension must be
+    contiguous and the tensor 16-byte aligned, as Warp's vector loads need."""
+    if t.dim() < 2 or t.shape[-1] != 4 or t.stride(-1) != 1 or t.data_ptr() % (4 * t.element_size()):
+        raise ValueError(f"arr_vec4 needs a 16-byte aligned (..., 4) tensor with a contiguous last "
+                         f"dimension, got shape {tuple(t.shape)}, strides {t.stride()}")
+    problem = int32_offset_problem(t)
+    if problem is not None:
+        raise ValueError(f"{problem}; use backend='torch' at this size")
+    return TensorArg(t.detach(), wp.types.vector(length=4, dtype=wp_dtype(t.dtype)))
 
 
 # (CUDA ordinal, raw stream handle) -> Warp stream. The ordinal is part of the key: every

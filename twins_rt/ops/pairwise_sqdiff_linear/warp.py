@@ -1,7 +1,11 @@
 """Warp launchers of ``pairwise_sqdiff_linear`` (kernels: ``kernels/warp/pairwise_sqdiff_linear_tile.py``,
 ``kernels/warp/pairwise_sqdiff.py``).
 
-Never allocates the ``P*D`` channels of a whole image. Forward (decision): where
+Never allocates the ``P*D`` channels of a whole image. Forward (decision D-47): by default
+``pairwise_sqdiff.lin_fwd_wide``, any ``K``, ``D`` and ``O``: a thread per pixel and block of 64
+outputs forms each squared difference once and feeds 64 register accumulators, the weight
+read as vec4 from a transposed, padded copy (``wide_weight``: four multiply-adds per load, the
+loads uniform across a warp). With ``pairwise_forward = "tile"``, where
 ``K*D <= 32`` (every model configuration: K = 12, D = 1 or 2; the benchmark's K = 22 and 32
 stereo), the tiled kernel ``pairwise_sqdiff_linear_tile.lin_fwd`` forms the differences of a pixel tile
 as one GEMM with the constant pair matrix ``E`` and feeds their squares to a second GEMM
@@ -44,7 +48,7 @@ _CHUNK_BYTES = 16 * 2**20  # per (P*D, m) buffer of a backward chunk
 
 def forward_kernel() -> str:
     """The ``pairwise_forward`` switch (``TWINS_RT_PAIRWISE_FORWARD``, a profile's [kernels]
-    key or an override): ``tile`` (default) or ``simt``."""
+    key or an override): ``wide`` (default), ``tile`` or ``simt``."""
     return kernel_config.get("pairwise_forward")
 
 
@@ -100,6 +104,11 @@ def _rows(preds: torch.Tensor) -> torch.Tensor:
 
 def forward(preds: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
     """``(K,B,D,H,W), (O, P*D), (O,) | None -> (B, O, H, W)``."""
+    choice = forward_kernel()
+    if choice == "wide":
+        return _forward_wide(preds, weight, bias)
+    if choice not in ("tile", "simt"):
+        raise ValueError(f"pairwise_forward must be 'wide', 'tile' or 'simt', got {choice!r}")
     if _tile_path(preds):
         return _forward_tile(preds, weight, bias)
     k = rt.kernels("pairwise_sqdiff")
@@ -110,6 +119,30 @@ def forward(preds: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None
     rt.launch(k.lin_fwd, (b, rt.cdiv(o, 8), h * w), [rt.arr(preds.reshape(nk, b, d, h * w)), rt.arr(weight), rt.arr(bias_arr),
                                          int(bias is not None), rt.arr(out.view(b, o, h * w)),
                                          rt.acc(preds.dtype, 1.0)], preds.device)
+    return out
+
+
+def wide_weight(weight: torch.Tensor, block: int) -> torch.Tensor:
+    """``(blocks, P*D, block/4, 4)`` in the accumulator dtype: ``weight`` ``(O, P*D)`` zero-padded to
+    a multiple of ``block`` rows and transposed so that each pair column's ``block`` outputs
+    are ``block/4`` consecutive vec4 (``lin_fwd_wide``'s operand; one small copy per call)."""
+    o, pd = weight.shape
+    blocks = -(-o // block)
+    padded = weight.new_zeros((blocks * block, pd), dtype=rt.acc_dtype(weight.dtype))
+    padded[:o] = weight
+    return padded.view(blocks, block // 4, 4, pd).permute(0, 3, 1, 2).contiguous()
+
+
+def _forward_wide(preds: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    k = rt.kernels("pairwise_sqdiff")
+    nk, b, d, h, w = preds.shape
+    o = weight.shape[0]
+    wt = wide_weight(weight, k.OW)
+    out = torch.empty((b, o, h, w), device=preds.device, dtype=preds.dtype)
+    bias_arr = bias if bias is not None else weight.new_zeros(1)
+    rt.launch(k.lin_fwd_wide, (b, wt.shape[0], h * w),
+              [rt.arr(preds.reshape(nk, b, d, h * w)), rt.arr_vec4(wt), rt.arr(bias_arr), int(bias is not None),
+               rt.arr(out.view(b, o, h * w)), rt.acc(preds.dtype, 1.0)], preds.device)
     return out
 
 
@@ -135,8 +168,12 @@ def _chunk_pixels(n: int, pd: int, itemsize: int) -> int:
 
 def _tile_path(preds: torch.Tensor) -> bool:
     """The tiled kernels serve this call: ``tile`` selected and ``K*D <= KP`` (32)."""
+    return forward_kernel() == "tile" and _tiles_fit(preds)
+
+
+def _tiles_fit(preds: torch.Tensor) -> bool:
     nk, _, d = preds.shape[:3]
-    return forward_kernel() == "tile" and nk * d <= rt.kernels("pairwise_sqdiff_linear_tile").KP
+    return nk * d <= rt.kernels("pairwise_sqdiff_linear_tile").KP
 
 
 def _backward_tile(grad: torch.Tensor, preds: torch.Tensor, weight: torch.Tensor, *,
@@ -175,7 +212,7 @@ def backward(grad: torch.Tensor, preds: torch.Tensor, weight: torch.Tensor, bias
     else chunk by chunk of pixels around two GEMMs (see the module docstring)."""
     acc = rt.acc_dtype(preds.dtype)
     gb = grad.to(acc).sum((0, 2, 3)).to(preds.dtype) if bias is not None and needs_grad[2] else None
-    if _tile_path(preds):
+    if forward_kernel() != "simt" and _tiles_fit(preds):  # the tiled backward beside either kernel forward
         return (*_backward_tile(grad, preds, weight, needs_grad=needs_grad), gb)
     k = rt.kernels("pairwise_sqdiff")
     nk, b, d, h, w = preds.shape
