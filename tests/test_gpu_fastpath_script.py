@@ -67,7 +67,7 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     for what in ("bench_ops.py --runs 20 --out",
                  "profiles/tiny-640x320-compile.toml --no-reference --twin compiled --out",
                  "tiny-640x320-compile-b8.toml --no-reference --twin compiled",
-                 "--groups corr --backends warp --out",
+                 "--groups corr,pairwise --backends warp --out",
                  "ncu_ops.py --summarise", "profiler_breakdown.py",
                  "--tool memcheck", "--tool racecheck", "--backbones tiny,small,base,large", "twins_rt tune",
                  "tune profiles/tiny-640x320-compile.toml --try-compile",
@@ -83,7 +83,7 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     # twin at batch 1, the first output and batch 8 lead the job (a short lease gets them); the
     # 256-thread tile ops come next
     lead = [next(i for i, c in enumerate(calls) if what in c) for what in (
-        "bench_ops.py --runs 20 --out", "ops-stereo-previous", "compile.toml --no-reference --twin compiled",
+        "bench_ops.py --runs 20 --out", "ops-previous-kernels", "compile.toml --no-reference --twin compiled",
         "first_output.py", "compile-b8.toml --no-reference --twin compiled", "ops-tile256")]
     assert lead == list(range(lead[0], lead[0] + 6)), lead
     # the profile the compiled tune wrote is profiled at batch 1 and 8 right after it
