@@ -31,8 +31,9 @@ are interpolated from the registers. Limits: ``r <= 4`` (``TAPS``), at most ``LM
 target rows of at most ``WROW`` positions; the launcher falls back to ``stereo_lookup_pooled``
 beyond them.
 
-``stereo_grad_strips`` (backward, from ``gD``): one block per target row ``(b, h)`` (launch
-``(B, H)`` x block) walks the row in strips of ``SPB`` pixels. Per strip it builds the
+``stereo_grad_strips`` (backward, from ``gD``): one block per target row and group of
+channels ``(b, h, channel group)`` (launch ``(B, H, ceil(C / group))`` x block: the groups give
+the GPU enough blocks at batch 1) walks the row in strips of ``SPB`` pixels. Per strip it builds the
 coefficient matrix ``A[k, j]``: pixel ``j``'s summed level coefficient at window position
 ``lo_j + k`` (the window of ``grad_rows``, ``count = (n+1)*2**(L-1) - 1 <= KMAX`` positions), read
 from ``gD`` once per pixel instead of once per channel. Then, with no atomics and no barrier
@@ -40,7 +41,7 @@ inside the channel loops:
 
 - ``g_f1[c, j] = sum_k A[k, j] * f2[c, lo_j + k]``, a thread per ``(c, j)``;
 - ``g_f2[c, p] += sum_j A[p - lo_j, j] * f1[c, j]``, a thread per ``(c, p)`` over the positions
-  the strip's windows cover. The block owns its row, so this read-modify-write is race-free
+  the strip's windows cover. The block owns its row's channels, so this read-modify-write is race-free
   and in strip order: ``g_f2`` is deterministic. The buffer is in the accumulator dtype; the
   block zeroes its row first (no fill launch).
 
@@ -195,12 +196,13 @@ _c.overload_all(stereo_lookup_rows, lambda io, acc: {"f1": wp.array4d(dtype=io),
 @wp.kernel(enable_backward=False)
 def stereo_grad_strips(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), gdots: wp.array4d(dtype=Any),
                        f2: wp.array4d(dtype=Any), g2: wp.array4d(dtype=Any), gf1: wp.array4d(dtype=Any),
-                       radius: int, nl: int, s0: Any):
-    b, h, lane = wp.tid()
+                       radius: int, nl: int, group: int, s0: Any):
+    b, h, cg, lane = wp.tid()
     threads = wp.block_dim()
     n = 2 * radius + 2
     width = f1.shape[3]
-    chans = f1.shape[1]
+    c_lo = cg * group  # this block's channels: c_lo .. c_lo + chans - 1
+    chans = wp.min(group, f1.shape[1] - c_lo)
     w2 = f2.shape[3]
     far = w2 + radius + 4
     big = _f._span(nl - 1)
@@ -212,7 +214,7 @@ def stereo_grad_strips(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any),
         item = it * threads + lane
         if item < chans * w2:
             c = item // w2
-            g2[b, c, h, item - c * w2] = g2.dtype(0.0)
+            g2[b, c_lo + c, h, item - c * w2] = g2.dtype(0.0)
     for s in range((width + SPB - 1) // SPB):  # the same trip counts in every thread
         base = s * SPB
         ncols = wp.min(SPB, width - base)
@@ -251,8 +253,8 @@ def stereo_grad_strips(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any),
                 for k in range(count):
                     p = lo + k
                     if p >= 0 and p < w2:
-                        acc += coef_tile[k, j] * type(s0)(f2[b, c, h, p])
-                gf1[b, c, h, base + j] = gf1.dtype(acc)
+                        acc += coef_tile[k, j] * type(s0)(f2[b, c_lo + c, h, p])
+                gf1[b, c_lo + c, h, base + j] = gf1.dtype(acc)
         # g_f2 over the positions the strip's windows cover: a thread per (channel, position)
         pmin = w2
         pmax = int(-1)
@@ -271,8 +273,8 @@ def stereo_grad_strips(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any),
                 for j in range(ncols):
                     k = p - lo_tile[j]
                     if k >= 0 and k < count:
-                        acc += coef_tile[k, j] * type(s0)(f1[b, c, h, base + j])
-                g2[b, c, h, p] = g2[b, c, h, p] + g2.dtype(acc)
+                        acc += coef_tile[k, j] * type(s0)(f1[b, c_lo + c, h, base + j])
+                g2[b, c_lo + c, h, p] = g2[b, c_lo + c, h, p] + g2.dtype(acc)
         # the next strip's first barrier orders this strip's tile reads and g2 writes before its own
 
 

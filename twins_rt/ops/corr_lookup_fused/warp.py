@@ -42,6 +42,10 @@ from twins_rt.ops.corr_volume.reference import check_channels
 
 _GROUP = 4
 
+# channels per block of stereo_grad_strips: C = 96 at batch 1 and H = 80 gives 480 blocks, not
+# 80 (each group rebuilds the strip's coefficients: a few syncs and (2r+3) * 2**(L-1) reads a pixel)
+STRIPS_CHANNELS = 16
+
 # widest level-0 target row whose stereo g_f2 one block reduces: None = kernels/warp/corr_lookup_fused_tile.py's
 # WMAX (its shared tile); tests set a smaller value to force the atomic fallback
 ROW_TILE_MAX: int | None = None
@@ -160,8 +164,9 @@ def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels
         row_max = kt.WMAX if ROW_TILE_MAX is None else min(ROW_TILE_MAX, kt.WMAX)
         if stereo_strips_fit(radius, nl_all, kt):  # coefficients once per pixel, no atomics
             g2p = torch.empty(f2.shape, device=f1.device, dtype=acc_dt)  # each block zeroes its row
-            rt.launch_tiled(kt.stereo_grad_strips, (b, h),
-                            [*args, rt.arr(g2p), rt.arr(gf1), radius, nl_all, rt.acc(f1.dtype, 1.0)], f1.device)
+            rt.launch_tiled(kt.stereo_grad_strips, (b, h, -(-c // STRIPS_CHANNELS)),
+                            [*args, rt.arr(g2p), rt.arr(gf1), radius, nl_all, STRIPS_CHANNELS, rt.acc(f1.dtype, 1.0)],
+                            f1.device)
             g2p = g2p.to(f1.dtype) if g2p.dtype != f1.dtype else g2p
         elif f2.shape[3] <= row_max:  # a block per target row, g_f2 stored once in the I/O dtype
             g2p = torch.empty_like(f2)
