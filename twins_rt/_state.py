@@ -125,7 +125,12 @@ _WARNED_NO_CHECKSUM: set[str] = set()
 
 
 def read_safetensors(path: Path) -> dict[str, torch.Tensor]:
-    """The tensors of a ``.safetensors`` file; the checksum of a ``twins-rt export`` verified.
+    """The tensors of a ``.safetensors`` file (:func:`read_safetensors_with_meta` without the metadata)."""
+    return read_safetensors_with_meta(path)[0]
+
+
+def read_safetensors_with_meta(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """The tensors and metadata of a ``.safetensors`` file; the checksum of a ``twins-rt export`` verified.
 
     Decision: a file with :data:`SHA256_META_KEY` must match it (CheckpointError naming the file
     otherwise: a flipped byte of a weight); a ``twins-rt export`` without one (written before
@@ -151,7 +156,7 @@ def read_safetensors(path: Path) -> dict[str, torch.Tensor]:
         _WARNED_NO_CHECKSUM.add(str(path))
         logging.getLogger(__name__).warning("warning: weights %s: an export without a checksum (written by an "
                                             "older twins_rt); loaded unverified, export it again to add one", path)
-    return sd
+    return sd, meta
 
 
 # ----------------------------------------------------------------------------- checksum

@@ -16,7 +16,7 @@ import argparse
 import re
 import sys
 
-from twins_rt._limits import MIN_ITERS  # noqa: F401  (re-exported for the command modules)
+from twins_rt._limits import MAX_BATCH, MAX_ITERS, MAX_SIDE, MIN_ITERS  # noqa: F401  (re-exported for the commands)
 
 _WXH = re.compile(r"^\s*(-?\d+)\s*[xX]\s*(-?\d+)\s*$")
 
@@ -33,6 +33,8 @@ def parse_wxh(text: str, *, flag: str = "--size", multiple_of: int = 1) -> tuple
     if w <= 0 or h <= 0 or w % multiple_of or h % multiple_of:
         what = "positive integers" if multiple_of == 1 else f"positive multiples of {multiple_of}"
         raise ValueError(f"{flag}: expected WIDTHxHEIGHT, {what}, such as 640x320, got {text!r}")
+    if max(w, h) > MAX_SIDE:
+        raise ValueError(f"{flag}: expected WIDTHxHEIGHT with sides of at most {MAX_SIDE} pixels, got {text!r}")
     return w, h
 
 
@@ -76,16 +78,39 @@ def int_list(flag: str):
     return _type
 
 
-def min_int(minimum: int):
-    """An argparse ``type=`` for an integer ``>= minimum`` (the error is argparse's one line)."""
+def real(lo: float, hi: float | None = None, *, lo_open: bool = True):
+    """An argparse ``type=`` for a finite number ``> lo`` (``>= lo`` with ``lo_open=False``) and
+    ``<= hi`` when given: NaN and infinities are refused (the error is argparse's one line)."""
+    import math
+
+    want = (f"a finite number {'>' if lo_open else '>='} {lo:g}" if hi is None
+            else f"a finite number in {'(' if lo_open else '['}{lo:g}, {hi:g}]")
+
+    def _type(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"expected {want}, got {text!r}") from exc
+        if not math.isfinite(value) or (value <= lo if lo_open else value < lo) or (hi is not None and value > hi):
+            raise argparse.ArgumentTypeError(f"expected {want}, got {text!r}")
+        return value
+
+    _type.__name__ = "number"
+    return _type
+
+
+def min_int(minimum: int, maximum: int | None = None):
+    """An argparse ``type=`` for an integer ``>= minimum`` (and ``<= maximum`` when given; the
+    error is argparse's one line)."""
+    want = f"an integer >= {minimum}" if maximum is None else f"an integer in [{minimum}, {maximum}]"
 
     def _type(text: str) -> int:
         try:
             value = int(text)
         except ValueError as exc:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}") from exc
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value}")
+            raise argparse.ArgumentTypeError(f"expected {want}, got {text!r}") from exc
+        if value < minimum or (maximum is not None and value > maximum):
+            raise argparse.ArgumentTypeError(f"expected {want}, got {value}")
         return value
 
     _type.__name__ = f"integer >= {minimum}"
@@ -149,8 +174,8 @@ class CropAction(argparse.Action):
 
 def add_batch_size(p: argparse.ArgumentParser, *, default: int | None, help: str) -> None:
     """``--batch-size N`` with ``--batch`` as a hidden alias (same destination)."""
-    p.add_argument("--batch-size", type=int, default=default, metavar="N", help=help)
-    p.add_argument("--batch", dest="batch_size", type=int, default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+    p.add_argument("--batch-size", type=min_int(1, MAX_BATCH), default=default, metavar="N", help=help)
+    p.add_argument("--batch", dest="batch_size", type=min_int(1, MAX_BATCH), default=argparse.SUPPRESS, help=argparse.SUPPRESS)
 
 
 __all__ = ["parse_wxh", "wxh", "wxh_list", "int_list", "min_int", "device_flag", "backend_name", "CropAction", "add_batch_size"]

@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from twins_rt.commands._args import MIN_ITERS, device_flag, min_int
+from twins_rt.commands._args import MAX_ITERS, MIN_ITERS, device_flag, min_int
 
 NAME = "demo"
 HELP = ("run the Middlebury motorcycle pair (from scikit-image) through infer at its own size and score it "
@@ -28,7 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="`twins-rt train` checkpoint or `twins-rt export` file (default: none, random init)")
     p.add_argument("--profile", type=Path, default=None, help="deployment profile (a file or a shipped name, e.g. cpu-tiny) for the run-time knobs "
                    "(default: fp32 eager on CUDA if available, else CPU)")
-    p.add_argument("--iters", type=min_int(MIN_ITERS), default=None, help="refinement iterations (default: the checkpoint's)")
+    p.add_argument("--iters", type=min_int(MIN_ITERS, MAX_ITERS), default=None, help="refinement iterations (default: the checkpoint's)")
     p.add_argument("--max-disp", type=float, default=None,
                    help="disparity colour range [0, MAX] px (default: the ground truth's maximum)")
     p.add_argument("--device", type=device_flag, default=None, help="e.g. cpu (default: the profile's)")

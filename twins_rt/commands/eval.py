@@ -27,7 +27,7 @@ import json
 import logging
 import math
 
-from twins_rt.commands._args import device_flag
+from twins_rt.commands._args import MAX_BATCH, device_flag, min_int
 from twins_rt.commands.train import add_data_arguments, add_model_arguments, data_overrides, merge, model_overrides
 from twins_rt.errors import ConfigError
 
@@ -44,7 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--teacher", action="store_true", help="evaluate the checkpoint's EMA teacher (default: the student)")
     p.add_argument("--out", help="folder for metrics.json, metrics.md and pictures/ (default: none, metrics printed only)")
     p.add_argument("--pictures", type=int, default=4, help="number of images to draw (0: none)")
-    p.add_argument("--batch-size", type=int, default=1, metavar="N", help="images per forward")
+    p.add_argument("--batch-size", type=min_int(1, MAX_BATCH), default=1, metavar="N", help="images per forward")
     p.add_argument("--max-samples", type=int, help="evaluate the first N samples only (default: all)")
     p.add_argument("--alpha", type=float, default=0.5, help="alpha of the pseudo-label pictures")
     p.add_argument("--device", type=device_flag, help="cpu | cuda (default: cuda when available)")

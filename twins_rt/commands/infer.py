@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from twins_rt.commands._args import MIN_ITERS, device_flag, min_int, wxh
+from twins_rt.commands._args import MAX_ITERS, MIN_ITERS, device_flag, min_int, wxh
 from twins_rt.errors import ConfigError
 
 def _outputs(text: str) -> frozenset[str]:
@@ -44,7 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", type=Path, default=None,
                    help="deployment profile (a TOML file or a shipped profile's name, e.g. cpu-tiny) for the run-time knobs: precision, CUDA graph, backends, device, "
                         "iters (default: fp32 eager on CUDA if available, else CPU)")
-    p.add_argument("--iters", type=min_int(MIN_ITERS), default=None,
+    p.add_argument("--iters", type=min_int(MIN_ITERS, MAX_ITERS), default=None,
                    help="refinement iterations (default: the profile's, else the checkpoint's)")
     p.add_argument("--size", type=wxh("--size"), default=None, metavar="WxH",
                    help="WIDTHxHEIGHT: resize to this size instead of running at the images' own size "

@@ -28,7 +28,7 @@ import sys
 from pathlib import Path
 
 from twins_rt._names import GEOMETRIES, PRECISIONS, TWIN_MODES
-from twins_rt.commands._args import MIN_ITERS, add_batch_size, backend_name, device_flag, int_list, min_int, wxh, wxh_list
+from twins_rt.commands._args import MAX_ITERS, MIN_ITERS, add_batch_size, backend_name, device_flag, int_list, min_int, wxh, wxh_list
 from twins_rt.errors import ConfigError
 
 NAME = "profile"
@@ -47,7 +47,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "each built from the flags below (default: none)")
     p.add_argument("--size", type=wxh("--size"), default=(640, 320), metavar="WxH",
                    help="WIDTHxHEIGHT for --backbones (default: 640x320)")
-    p.add_argument("--iters", type=min_int(MIN_ITERS), default=12, help="refinement iterations for --backbones")
+    p.add_argument("--iters", type=min_int(MIN_ITERS, MAX_ITERS), default=12, help="refinement iterations for --backbones")
     p.add_argument("--precision", choices=PRECISIONS, default="fp32", help="precision for --backbones")
     add_batch_size(p, default=1, help="batch size for --backbones")
     p.add_argument("--backend", type=backend_name, default=None,

@@ -18,7 +18,7 @@ import logging
 
 from twins_rt._files import read_toml
 from twins_rt._names import GEOMETRIES
-from twins_rt.commands._args import MIN_ITERS, CropAction, backend_name, device_flag, min_int
+from twins_rt.commands._args import MAX_BATCH, MAX_ITERS, MIN_ITERS, CropAction, backend_name, device_flag, min_int
 from twins_rt.errors import ConfigError
 
 NAME = "train"
@@ -55,7 +55,7 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
                    help="parsing task; default: the profile's or checkpoint's, else semantic")
     g.add_argument("--num-classes", type=int, help="parsing classes (default: the dataset's)")
     g.add_argument("--backend", type=backend_name, help="twins_rt.ops backend: auto, torch, warp or opencl (default: auto)")
-    g.add_argument("--iters", type=min_int(MIN_ITERS), help="refinement iterations (default: the profile's or checkpoint's, else 12)")
+    g.add_argument("--iters", type=min_int(MIN_ITERS, MAX_ITERS), help="refinement iterations (default: the profile's or checkpoint's, else 12)")
     g.add_argument("--model-opt", action="append", metavar="KEY=VALUE",
                    help="any other create_model argument (repeatable; default: none)")
 
@@ -135,7 +135,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, help=f"optimiser steps ({_d('1000')})")
     p.add_argument("--max-minutes", type=float,
                    help=f"wall-clock budget: stop cleanly (checkpoint, curve) when spent ({_d('none')})")
-    p.add_argument("--batch-size", type=int, metavar="N", help=f"images per step per process ({_d('1')})")
+    p.add_argument("--batch-size", type=min_int(1, MAX_BATCH), metavar="N", help=f"images per step per process ({_d('1')})")
     p.add_argument("--lr", type=float, help=f"AdamW learning rate ({_d('1e-4')})")
     p.add_argument("--weight-decay", type=float, help=f"AdamW weight decay ({_d('1e-5')})")
     p.add_argument("--schedule", choices=("constant", "onecycle"), help=f"learning-rate schedule ({_d('constant')})")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from twins_rt.commands._args import device_flag, min_int
+from twins_rt.commands._args import device_flag, min_int, real
 
 NAME = "tune"
 HELP = ("search precision, CUDA graph, fused lookup, per-op backends, channels-last (and compile) "
@@ -27,11 +27,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "file builds the model it stores (the profile gives the run-time knobs); a bare state dict "
                         "must fit the profile's architecture (default: random weights)")
     p.add_argument("--device", type=device_flag, default=None, help="override the profile's device (default: the profile's)")
-    p.add_argument("--geometry-mean-px", type=float, default=0.1,
+    p.add_argument("--geometry-mean-px", type=real(0.0, lo_open=False), default=0.1,
                    help="tolerance: largest mean |disparity / flow difference| (px) to the fp32 eager model")
-    p.add_argument("--geometry-max-px", type=float, default=2.0,
+    p.add_argument("--geometry-max-px", type=real(0.0, lo_open=False), default=2.0,
                    help="tolerance: largest max |disparity / flow difference| (px) to the fp32 eager model")
-    p.add_argument("--segmentation-agreement", type=float, default=0.99,
+    p.add_argument("--segmentation-agreement", type=real(0.0, 1.0, lo_open=False), default=0.99,
                    help="tolerance: smallest fraction of pixels whose parsing label matches the fp32 eager model")
     p.add_argument("--try-compile", action="store_true", help="also try torch.compile (slow to build)")
     p.add_argument("--knobs", default=None,
@@ -43,10 +43,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="timed runs per round of a candidate; rounds repeat (up to --max-rounds) until the "
                         "p90-p10 spread is within 10%% of the median")
     p.add_argument("--max-rounds", type=min_int(1), default=3, help="most rounds of --runs timed runs per candidate")
-    p.add_argument("--trial-limit", type=float, default=60.0, metavar="SECONDS",
+    p.add_argument("--trial-limit", type=real(0.0), default=60.0, metavar="SECONDS",
                    help="time limit per trial (build, first forward and timed runs); a trial past it is reported "
                         "'over the limit' (default: 60)")
-    p.add_argument("--budget", type=float, default=None, metavar="SECONDS",
+    p.add_argument("--budget", type=real(0.0), default=None, metavar="SECONDS",
                    help="time budget for the search: trials not started within it are reported as not tried "
                         f"(default: {CPU_BUDGET_S:.0f} on the CPU, so that a first run ends with a report in about "
                         "10 minutes on 2 cores; none on CUDA)")

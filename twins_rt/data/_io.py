@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import torch
 
+from twins_rt._limits import MAX_IMAGE_PIXELS
 from twins_rt._names import GEOMETRIES
 from twins_rt.errors import DataError, TwinsTypeError
 
@@ -33,13 +34,30 @@ def require_file(path: Path, what: str) -> Path:
 def imread(path: Path, flags: int) -> np.ndarray | None:
     """``cv2.imread`` without OpenCV's own log lines (``[ WARN:0@...] read_chunk ...``,
     ``[ERROR:0@...] ...``): a file it cannot decode (``None``) is reported once, by the
-    reader's own error."""
+    reader's own error.
+
+    The bytes are read by Python and decoded from memory (``cv2.imdecode``): ``cv2.imread``
+    of a name that is not UTF-8 crashed the process (a segmentation fault in OpenCV). A file
+    whose header asks for more pixels than OpenCV decodes, or that decodes to more than
+    :data:`~twins_rt._limits.MAX_IMAGE_PIXELS`, raises :class:`DataError` naming it."""
+    data = np.frombuffer(Path(path).read_bytes(), dtype=np.uint8)
     before = cv2.utils.logging.getLogLevel()
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
     try:
-        return cv2.imread(str(path), flags)
+        img = cv2.imdecode(data, flags) if data.size else None
+    except cv2.error as exc:  # the header's size is over OpenCV's own decoding limit
+        raise DataError(f"{_shown(path)}: not decoded: {str(exc).strip().splitlines()[-1][:200]}") from None
     finally:
         cv2.utils.logging.setLogLevel(before)
+    if img is not None and img.shape[0] * img.shape[1] > MAX_IMAGE_PIXELS:
+        raise DataError(f"{_shown(path)}: {img.shape[1]}x{img.shape[0]} pixels, more than the "
+                         f"{MAX_IMAGE_PIXELS} an image may have")
+    return img
+
+
+def _shown(path: Path) -> str:
+    """``path`` printable on one line (a name that is not UTF-8, or holds a newline, escaped)."""
+    return ascii(str(path))[1:-1] if not str(path).isprintable() else str(path)
 
 
 def read_unchanged(path: Path, what: str, *, dtype: type | None = None, channels: int | None = None) -> np.ndarray:
@@ -50,7 +68,7 @@ def read_unchanged(path: Path, what: str, *, dtype: type | None = None, channels
     require_file(path, what)
     img = imread(path, cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise OSError(f"{what}: OpenCV could not decode {path} (not an image, or truncated)")
+        raise OSError(f"{what}: OpenCV could not decode {_shown(path)} (not an image, or truncated)")
     if dtype is not None and img.dtype != dtype:
         raise ValueError(f"{what}: expected {np.dtype(dtype).name} pixels in {path}, got {img.dtype}")
     got = 1 if img.ndim == 2 else img.shape[2]
@@ -67,8 +85,8 @@ def exif_orientation(path: Path) -> int:
     try:
         with Image.open(path) as im:
             return int(im.getexif().get(0x0112, 1) or 1)
-    except (OSError, UnidentifiedImageError, ValueError):
-        return 1
+    except (OSError, UnidentifiedImageError, ValueError, Image.DecompressionBombError):
+        return 1  # the size itself is checked by imread
 
 
 def read_rgb(path: Path, what: str = "image") -> torch.Tensor:
@@ -86,7 +104,7 @@ def read_rgb(path: Path, what: str = "image") -> torch.Tensor:
             log.warning("%s: %s carries EXIF orientation %d; read as stored (not rotated): pairs must be "
                         "rectified as stored", what, path, tag)
     if img is None:
-        raise OSError(f"{what}: OpenCV could not decode {path} (not an image, or truncated)")
+        raise OSError(f"{what}: OpenCV could not decode {_shown(path)} (not an image, or truncated)")
     img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float().div_(255.0)
 

@@ -56,7 +56,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from twins_rt._files import inside, make_dirs, remove_empty_dirs, safe_name, write_bytes_atomic
-from twins_rt._limits import MIN_ITERS
+from twins_rt._limits import MAX_ITERS, MIN_ITERS
 from twins_rt._state import check_state_fits, read_state_dict
 from twins_rt.data import formats
 from twins_rt.deploy.engine import InferenceEngine, build_model
@@ -185,8 +185,9 @@ class InferOptions:
     def validate(self) -> None:
         from twins_rt.errors import ConfigError
 
-        if self.iters is not None and (not isinstance(self.iters, int) or self.iters < MIN_ITERS):
-            raise ConfigError(f"--iters: expected an integer >= {MIN_ITERS} (the uncertainty compares iterations), got {self.iters}")
+        if self.iters is not None and (not isinstance(self.iters, int) or not MIN_ITERS <= self.iters <= MAX_ITERS):
+            raise ConfigError(f"--iters: expected an integer in [{MIN_ITERS}, {MAX_ITERS}] (the uncertainty compares "
+                              f"iterations), got {self.iters}")
         if self.size is not None and not (len(self.size) == 2 and all(isinstance(v, int) and v >= 32 for v in self.size)):
             raise ConfigError(f"--size: expected WIDTHxHEIGHT with both >= 32, got {self.size}")
         if self.max_disp is not None and not (math.isfinite(self.max_disp) and self.max_disp > 0):

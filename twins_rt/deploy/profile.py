@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,7 +60,7 @@ from typing import Any
 
 from twins_rt import kernel_config
 from twins_rt._files import read_toml
-from twins_rt._limits import MIN_ITERS
+from twins_rt._limits import MAX_BATCH, MAX_ITERS, MAX_SIDE, MIN_ITERS
 from twins_rt.errors import TwinsError
 from twins_rt.models.config import ALL_BACKBONES
 from twins_rt.ops import BACKENDS, OPS
@@ -127,12 +128,15 @@ class DeployProfile:
     def __post_init__(self) -> None:
         # numeric fields of a profile built directly (load_profile / profile_from_dict check every key first)
         src = f"DeployProfile {self.name!r}"
+        _expect(src, "name", self.name, isinstance(self.name, str) and _NAME.fullmatch(self.name) is not None,
+                "a name of letters, digits and . _ - @ + (not starting with '.'), at most 120 characters")
         _int(src, "num_classes", self.num_classes, 1)
-        _int(src, "batch", self.batch, 1)
-        _int(src, "iters", self.iters, MIN_ITERS)
+        _int(src, "batch", self.batch, 1, MAX_BATCH)
+        _int(src, "iters", self.iters, MIN_ITERS, MAX_ITERS)
         _expect(src, "size", self.size, isinstance(self.size, (list, tuple)) and len(self.size) == 2
-                and all(isinstance(v, int) and not isinstance(v, bool) and v >= 32 and v % 32 == 0 for v in self.size),
-                "(width, height), positive multiples of 32")
+                and all(isinstance(v, int) and not isinstance(v, bool) and 32 <= v <= MAX_SIDE and v % 32 == 0
+                        for v in self.size),
+                f"(width, height), multiples of 32 of at most {MAX_SIDE}")
         _check_needs_compile(src, lambda key: getattr(self, key))
         _kernels(src, self.kernels)
 
@@ -199,9 +203,16 @@ def _expect(source: str, key: str, value: Any, ok: bool, what: str) -> None:
         raise ProfileError(f"{source}: key {key!r} must be {what}, got {value!r}")
 
 
-def _int(source: str, key: str, value: Any, minimum: int) -> int:
-    _expect(source, key, value, isinstance(value, int) and not isinstance(value, bool) and value >= minimum,
-            f"an integer >= {minimum}")
+#: a profile name (decision D-48): output files are named after it, so no separator, no '..'
+_NAME = re.compile(r"[A-Za-z0-9_@+-][A-Za-z0-9._@+-]{0,119}")
+
+
+def _int(source: str, key: str, value: Any, minimum: int, maximum: int | None = None) -> int:
+    ok = isinstance(value, int) and not isinstance(value, bool) and value >= minimum
+    if maximum is None:
+        _expect(source, key, value, ok, f"an integer >= {minimum}")
+    else:
+        _expect(source, key, value, ok and value <= maximum, f"an integer in [{minimum}, {maximum}]")
     return value
 
 
@@ -239,7 +250,9 @@ def profile_from_dict(data: dict[str, Any], *, source: str = "<profile>") -> Dep
     if "name" not in data:
         raise ProfileError(f"{source}: key 'name' is required")
     name = data["name"]
-    _expect(source, "name", name, isinstance(name, str) and name.strip() != "", "a non-empty string")
+    _expect(source, "name", name, isinstance(name, str) and _NAME.fullmatch(name) is not None,
+            "a name of letters, digits and . _ - @ + (not starting with '.'), at most 120 characters: "
+            "reports and tuned profiles are files named after it")
     kw: dict[str, Any] = {"name": name}
     if "backbone" in data:
         kw["backbone"] = _choice(source, "backbone", data["backbone"], BACKBONES)
@@ -253,12 +266,12 @@ def profile_from_dict(data: dict[str, Any], *, source: str = "<profile>") -> Dep
         size = data["size"]
         _expect(source, "size", size, isinstance(size, (list, tuple)) and len(size) == 2,
                 "[width, height], two integers")
-        w, h = (_int(source, "size", v, 32) for v in size)
+        w, h = (_int(source, "size", v, 32, MAX_SIDE) for v in size)
         _expect(source, "size", size, w % 32 == 0 and h % 32 == 0, "[width, height] with multiples of 32")
         kw["size"] = (w, h)
-    for key, minimum in (("batch", 1), ("iters", MIN_ITERS)):
+    for key, minimum, maximum in (("batch", 1, MAX_BATCH), ("iters", MIN_ITERS, MAX_ITERS)):
         if key in data:
-            kw[key] = _int(source, key, data[key], minimum)
+            kw[key] = _int(source, key, data[key], minimum, maximum)
     if "precision" in data:
         kw["precision"] = _choice(source, "precision", data["precision"], PRECISIONS)
     if "device" in data:

@@ -83,7 +83,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 from twins_rt._files import read_toml
-from twins_rt._limits import MIN_ITERS
+from twins_rt._limits import MAX_BATCH, MAX_ITERS, MAX_SIDE, MIN_ITERS
 from twins_rt.data.registry import DATASETS, DataConfig
 from twins_rt.errors import ConfigError
 from twins_rt.train.ema import EMA_SCHEDULES
@@ -179,8 +179,8 @@ class ModelConfig:
         _need(self.num_classes is None or (_is_int(self.num_classes) and self.num_classes >= 1), f"{prefix}.num_classes",
               "None or an integer >= 1", self.num_classes)
         _need(self.backend is None or isinstance(self.backend, str), f"{prefix}.backend", "None or a backend name", self.backend)
-        _need(_is_int(self.iters) and self.iters >= MIN_ITERS, f"{prefix}.iters",
-              f"an integer >= {MIN_ITERS} (the uncertainty compares iterations)", self.iters)
+        _need(_is_int(self.iters) and MIN_ITERS <= self.iters <= MAX_ITERS, f"{prefix}.iters",
+              f"an integer in [{MIN_ITERS}, {MAX_ITERS}] (the uncertainty compares iterations)", self.iters)
         _need(isinstance(self.options, dict), f"{prefix}.options", "a table of TwinsConfig fields", self.options)
         hints = {f.name: f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
                  for f in fields(TwinsConfig)}
@@ -246,6 +246,7 @@ class TrainConfig:
             _need(isinstance(self.crop, (list, tuple)) and len(self.crop) == 2 and all(_is_int(c) for c in self.crop),
                   "TrainConfig.crop", "None or (H, W), two integers", self.crop)
             self.crop = (int(self.crop[0]), int(self.crop[1]))
+            _need(max(self.crop) <= MAX_SIDE, "TrainConfig.crop", f"(H, W) with sides of at most {MAX_SIDE}", self.crop)
         if self.data.name == "synthetic" and self.crop is not None and "size" not in self.data.options:
             # rendered scenes follow the crop (module docstring); a copy, the caller's DataConfig is untouched
             self.data = replace(self.data, options={**self.data.options, "size": list(self.crop)})
@@ -281,9 +282,10 @@ class TrainConfig:
                  ("None or " if optional else "") + "a non-empty string", v)
 
         need(self.mode in MODES, "mode", f"one of {MODES}", self.mode)
-        integer("steps", 0)
+        integer("steps", 1)  # a run of 0 steps would train nothing and still write a checkpoint
         real("max_minutes", 0.0, lo_open=True, optional=True)
         integer("batch_size", 1)
+        need(self.batch_size <= MAX_BATCH, "batch_size", f"an integer in [1, {MAX_BATCH}]", self.batch_size)
         real("lr", 0.0, lo_open=True)
         real("weight_decay", 0.0, lo_open=False)
         real("eps", 0.0, lo_open=True)

@@ -74,10 +74,10 @@ from torch import nn
 
 from twins_rt._files import make_dirs, remove_empty_dirs
 from twins_rt._runlock import RunLock
-from twins_rt._state import check_state_fits, load_state_checked
+from twins_rt._state import check_state_fits, load_state_checked, read_safetensors_with_meta
 from twins_rt.data.augment import WeakStrongViews, collate, train_transform
 from twins_rt.data.registry import build_dataset
-from twins_rt.errors import ConfigError, OutputExistsError
+from twins_rt.errors import CheckpointError, ConfigError, OutputExistsError
 from twins_rt.train.checkpoint import load_checkpoint, model_state, rng_state, save_checkpoint, set_rng_state
 from twins_rt.train.config import ModelConfig, TrainConfig
 from twins_rt.train.ema import EMATeacher, ema_momentum
@@ -626,7 +626,19 @@ def load_init(model: nn.Module, path: str | Path, *, init_from: str = "teacher")
     """
     if init_from not in ("teacher", "student"):
         raise ConfigError(f"TrainConfig.init_from: expected 'teacher' or 'student', got {init_from!r}")
-    state = load_checkpoint(path)
+    if Path(path).suffix == ".safetensors":
+        # an export: its checksum and metadata checked as eval checks them (torch.load reads
+        # safetensors files too, and would take a flipped byte or a tampered config silently)
+        from twins_rt.weights import spec_from_metadata
+
+        tensors, meta = read_safetensors_with_meta(Path(path))
+        spec_from_metadata(meta, path)
+        state = {"model": tensors}
+    else:
+        state = load_checkpoint(path)
+    for name, t in model_state(state).items():
+        if torch.is_tensor(t) and t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise CheckpointError(f"--init {path}: weight {name!r} holds NaN or Inf values; refused")
     teacher = state.get("teacher")
     if init_from == "teacher" and isinstance(teacher, dict) and teacher:
         load_state_checked(model, teacher, f"--init {path} (its EMA teacher, --init-from teacher)")

@@ -1,0 +1,136 @@
+"""A probe pass over every command (decision D-48): the inputs that crashed, leaked a traceback
+or were silently accepted, each checked here on small inputs.
+
+- An image whose file name is not UTF-8 is read (``cv2.imread`` of such a name crashed the
+  process); a header asking for more pixels than OpenCV decodes is one ``DataError`` naming it.
+- Sizes, crops, iterations and batch sizes have stated upper bounds (``twins_rt._limits``)
+  in the CLI, in deployment profiles and in training configs; ``steps = 0`` is refused.
+- ``train --init`` checks an export's checksum and metadata as ``eval`` does, and refuses
+  weights holding NaN or Inf.
+- A profile name becomes file names, so it may not hold separators or start with '.'.
+- ``tune``'s tolerances and time limits refuse NaN and out-of-range values in the parser.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import struct
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from twins_rt._limits import MAX_BATCH, MAX_ITERS, MAX_SIDE
+from twins_rt.errors import CheckpointError, DataError
+
+
+def _png(path: Path) -> None:
+    ok, buf = cv2.imencode(".png", np.full((8, 16, 3), 90, np.uint8))
+    assert ok
+    with open(path, "wb") as f:
+        f.write(buf.tobytes())
+
+
+def test_an_image_whose_name_is_not_utf8_is_read(tmp_path):
+    from twins_rt.data._io import read_rgb
+
+    raw = os.path.join(os.fsencode(tmp_path), b"\xff\xfe.png")
+    _png(Path(os.fsdecode(raw)))
+    img = read_rgb(Path(os.fsdecode(raw)))
+    assert tuple(img.shape) == (3, 8, 16)
+
+
+def test_an_image_header_over_the_decoder_limit_is_one_error_naming_the_file(tmp_path):
+    from twins_rt.data._io import read_rgb
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    path = tmp_path / "huge.png"
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", 100000, 100000, 8, 2, 0, 0, 0))
+                     + chunk(b"IDAT", zlib.compress(b"\0" * 10)) + chunk(b"IEND", b""))
+    with pytest.raises(DataError, match="huge.png"):
+        read_rgb(path)
+
+
+def test_sizes_iterations_and_batches_have_upper_bounds_on_the_command_line():
+    from twins_rt.commands._args import min_int, parse_wxh
+
+    assert parse_wxh(f"{MAX_SIDE}x32") == (MAX_SIDE, 32)
+    with pytest.raises(ValueError, match=f"at most {MAX_SIDE}"):
+        parse_wxh(f"{MAX_SIDE + 1}x32", flag="--size")
+    with pytest.raises(argparse.ArgumentTypeError, match=rf"\[2, {MAX_ITERS}\]"):
+        min_int(2, MAX_ITERS)(str(10**8))
+    assert min_int(1, MAX_BATCH)(str(MAX_BATCH)) == MAX_BATCH
+
+
+@pytest.mark.parametrize("key,value", [("iters", 10**9), ("batch", 10**5), ("size", [10**6, 10**6])])
+def test_a_profile_past_the_limits_is_refused_by_key(key, value):
+    from twins_rt.deploy import ProfileError, profile_from_dict
+
+    with pytest.raises(ProfileError, match=f"key '{key}'"):
+        profile_from_dict({"name": "p", "device": "cpu", key: value})
+
+
+@pytest.mark.parametrize("kw,field", [({"steps": 0}, "steps"), ({"crop": (65536, 65536)}, "crop"),
+                                      ({"batch_size": MAX_BATCH + 1}, "batch_size")])
+def test_a_training_config_past_the_limits_is_refused_by_field(kw, field):
+    from twins_rt.errors import ConfigError
+    from twins_rt.train.config import TrainConfig
+
+    with pytest.raises(ConfigError, match=f"TrainConfig.{field}"):
+        TrainConfig(**kw)
+
+
+def _export(path: Path, tensors: dict) -> None:
+    from safetensors.torch import save_file
+
+    from twins_rt._state import SHA256_META_KEY, state_checksum
+
+    save_file(tensors, str(path), metadata={SHA256_META_KEY: state_checksum(tensors)})
+
+
+def test_init_checks_an_exports_checksum(tmp_path):
+    from twins_rt.train.loop import load_init
+
+    model = torch.nn.Linear(3, 2)
+    path = tmp_path / "w.safetensors"
+    _export(path, {k: v.detach().clone() for k, v in model.state_dict().items()})
+    assert load_init(model, path) == "model"
+    data = bytearray(path.read_bytes())
+    data[-3] ^= 0x10  # a bit of the last tensor
+    path.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="checksum mismatch"):
+        load_init(model, path)
+
+
+def test_init_refuses_weights_holding_nan(tmp_path):
+    from twins_rt.train.loop import load_init
+
+    model = torch.nn.Linear(3, 2)
+    state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    state["weight"][0, 1] = float("nan")
+    torch.save(state, tmp_path / "nan.pt")
+    with pytest.raises(CheckpointError, match="'weight' holds NaN"):
+        load_init(model, tmp_path / "nan.pt")
+
+
+@pytest.mark.parametrize("name", ["../../escape", "a/b", ".hidden", "x" * 121])
+def test_a_profile_name_that_would_leave_its_folder_is_refused(name):
+    from twins_rt.deploy import ProfileError, profile_from_dict
+
+    with pytest.raises(ProfileError, match="key 'name'"):
+        profile_from_dict({"name": name, "device": "cpu"})
+
+
+@pytest.mark.parametrize("flag,value", [("--budget", "nan"), ("--geometry-mean-px", "nan"),
+                                        ("--segmentation-agreement", "2"), ("--trial-limit", "0")])
+def test_tune_refuses_nan_and_out_of_range_tolerances_in_the_parser(flag, value, capsys):
+    from twins_rt.cli import main
+
+    assert main(["tune", "cpu-tiny", flag, value]) == 2
+    assert f"argument {flag}" in capsys.readouterr().err
