@@ -114,8 +114,8 @@ TRAIN_VALUES = [
     (["--crop", "64,32"], "argument --crop: expected WIDTHxHEIGHT such as 640x320, got '64,32'"),
     (["--crop", "64x32", "--data-opt", "size=[16,16]"], "TrainConfig.crop"),
     (["--steps", "-1"], "TrainConfig.steps"),
-    (["--batch-size", "0"], "TrainConfig.batch_size"),
-    (["--iters", "1"], "argument --iters: expected an integer >= 2, got 1"),
+    (["--batch-size", "0"], "argument --batch-size: expected an integer in [1, 1024], got 0"),
+    (["--iters", "1"], "argument --iters: expected an integer in [2, 1000], got 1"),
     (["--backend", "cuda_fast"], "argument --backend: expected auto or one of opencl, torch, warp, got 'cuda_fast'"),
     (["--seed", "-1"], "TrainConfig.seed"),
     (["--max-minutes", "0"], "TrainConfig.max_minutes"),
@@ -186,7 +186,7 @@ def test_flag_errors_name_the_flag_before_any_work(tmp_path, capsys):
     """``--backend`` and ``--iters`` are checked by the parser, so the message names the flag
     (not a profile key or a config field) and nothing is built or written first."""
     for argv, needle in [
-        (["profile", "--backbones", "atto", "--iters", "1"], "argument --iters: expected an integer >= 2, got 1"),
+        (["profile", "--backbones", "atto", "--iters", "1"], "argument --iters: expected an integer in [2, 1000], got 1"),
         (["profile", "--backbones", "atto", "--backend", "cuda_fast"], "argument --backend: expected auto or one of"),
         (["train", "--backend", "fast", "--out", tmp_path / "o"], "argument --backend: expected auto or one of"),
         (["profile", "--backbones", "atto", "--runs", "0"], "argument --runs: expected an integer >= 1, got 0"),
@@ -304,7 +304,7 @@ EVAL_SMALL = ["--max-samples", "1", "--pictures", "0"]
     ("ckpt", ["--batch-size", "0"], ["--batch-size"]),
     ("ckpt", ["--alpha", "2"], ["--alpha"]),
     ("ckpt", ["--model-opt", "pretrained=true"], ["model.options.pretrained"]),
-    ("ckpt", ["--iters", "1"], ["argument --iters: expected an integer >= 2, got 1"]),
+    ("ckpt", ["--iters", "1"], ["argument --iters: expected an integer in [2, 1000], got 1"]),
     ("bare_pt", ["--backbone", "femto"], ["bare.pt", "weights do not fit the model"]),
 ])
 def test_eval_bad_inputs(files, key, extra, needles, capsys):
@@ -327,7 +327,7 @@ def _infer(files, capsys, *, profile="cpu_profile", target="good_png", source="g
 @pytest.mark.parametrize("kw, needles", [
     (dict(target="garbage_png"), ["garbage.png", "could not decode"]),
     (dict(source="truncated_png"), ["truncated.png", "could not decode"]),
-    (dict(profile="iters1_profile"), ["iters1.toml", "'iters' must be an integer >= 2, got 1"]),
+    (dict(profile="iters1_profile"), ["iters1.toml", "'iters' must be an integer in [2, 1000], got 1"]),
     (dict(profile="unknown_profile"), ["unknown.toml", "unknown key(s) ['iterations']"]),
     (dict(extra=("--weights", "missing.pt")), ["missing.pt"]),
     (dict(extra=("--weights", "TRUNC_PT")), ["truncated.pt", "not a readable torch file"]),

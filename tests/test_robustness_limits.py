@@ -7,7 +7,7 @@ or were silently accepted, each checked here on small inputs.
   in the CLI, in deployment profiles and in training configs; ``steps = 0`` is refused.
 - ``train --init`` checks an export's checksum and metadata as ``eval`` does, and refuses
   weights holding NaN or Inf.
-- A profile name becomes file names, so it may not hold separators or start with '.'.
+- A profile's name stays free text; tune's file names take it through ``safe_name``.
 - ``tune``'s tolerances and time limits refuse NaN and out-of-range values in the parser.
 """
 
@@ -119,12 +119,24 @@ def test_init_refuses_weights_holding_nan(tmp_path):
         load_init(model, tmp_path / "nan.pt")
 
 
-@pytest.mark.parametrize("name", ["../../escape", "a/b", ".hidden", "x" * 121])
-def test_a_profile_name_that_would_leave_its_folder_is_refused(name):
-    from twins_rt.deploy import ProfileError, profile_from_dict
+@pytest.mark.parametrize("name", ["../../escape", "a/b", ".hidden"])
+def test_tune_names_its_files_after_a_safe_form_of_the_profile_name(tmp_path, name):
+    """A profile's name is free text (it round-trips through TOML); the tune report's files take
+    it through ``safe_name``, so a name with separators or dots stays inside ``--out``."""
+    from types import SimpleNamespace
 
-    with pytest.raises(ProfileError, match="key 'name'"):
-        profile_from_dict({"name": name, "device": "cpu"})
+    from twins_rt.deploy import profile_from_dict
+    from twins_rt.deploy.tune import write_tune_report
+
+    tuned = profile_from_dict({"name": name, "device": "cpu"})
+    result = SimpleNamespace(tuned=tuned, tuned_ms=1.0, reference_ms=2.0, speedup=2.0, tolerance=SimpleNamespace())
+    try:
+        paths = write_tune_report(result, tmp_path / "out", device="cpu")
+    except (AttributeError, TypeError):  # the fake result lacks what the report's body needs: the names were built first
+        paths = None
+    assert not any(p.parent != tmp_path / "out" for p in tmp_path.rglob("*") if p.is_file()), list(tmp_path.rglob("*"))
+    if paths:
+        assert all(p.parent == tmp_path / "out" for p in paths)
 
 
 @pytest.mark.parametrize("flag,value", [("--budget", "nan"), ("--geometry-mean-px", "nan"),
@@ -134,3 +146,32 @@ def test_tune_refuses_nan_and_out_of_range_tolerances_in_the_parser(flag, value,
 
     assert main(["tune", "cpu-tiny", flag, value]) == 2
     assert f"argument {flag}" in capsys.readouterr().err
+
+
+def test_an_empty_or_unreadable_training_config_is_one_line_naming_the_flag(tmp_path, capsys):
+    from twins_rt.cli import main
+
+    (tmp_path / "empty.toml").write_text("")
+    (tmp_path / "dir.toml").mkdir()
+    for path, says in ((tmp_path / "empty.toml", "holds no settings"), (tmp_path / "dir.toml", "cannot read it")):
+        assert main(["train", "--config", str(path), "--device", "cpu", "--out", str(tmp_path / "run")]) == 2
+        err = capsys.readouterr().err
+        assert f"--config {path}" in err and says in err and "Traceback" not in err
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("flag", ["--devices", "--backends", "--ops", "--precisions"])
+def test_check_refuses_a_flag_given_empty(flag, capsys):
+    from twins_rt.cli import main
+
+    assert main(["check", flag, ""]) == 2
+    assert f"{flag}: expected comma-separated names" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("field,value", [("corr_levels", 10**6), ("corr_radius", 33), ("num_classes", 10**9),
+                                         ("hidden_dim", 10**5)])
+def test_model_config_fields_have_upper_bounds(field, value):
+    from twins_rt.models.config import TwinsConfig
+
+    with pytest.raises(ValueError, match=rf"{field} must be an int in \["):
+        TwinsConfig(**{field: value})

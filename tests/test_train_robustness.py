@@ -31,7 +31,7 @@ from twins_rt.train.loop import Trainer, train
     ("weight_decay", -1e-5, "TrainConfig.weight_decay: expected a finite number >= 0"),
     ("eps", 0.0, "TrainConfig.eps: expected a finite number > 0"),
     ("max_minutes", float("inf"), "TrainConfig.max_minutes: expected None or a finite number > 0"),
-    ("steps", 1.5, "TrainConfig.steps: expected an integer >= 0, got 1.5"),
+    ("steps", 1.5, "TrainConfig.steps: expected an integer >= 1, got 1.5"),
     ("batch_size", True, "TrainConfig.batch_size: expected an integer >= 1, got True"),
     ("keep_every", 0, "TrainConfig.keep_every: expected None or an integer >= 1, got 0"),
     ("seed", -1, "TrainConfig.seed: expected an integer in [0, 2**32), got -1"),
@@ -41,7 +41,7 @@ from twins_rt.train.loop import Trainer, train
     ("ema_decay", 1.5, "TrainConfig.ema_decay: expected a finite number in [0, 1]"),
     ("device", "gpu", "TrainConfig.device: expected None, 'cpu', 'cuda' or 'cuda:N', got 'gpu'"),
     ("amp", "yes", "TrainConfig.amp: expected true or false, got 'yes'"),
-    ("model", {"iters": 1}, "TrainConfig.model.iters: expected an integer >= 2"),
+    ("model", {"iters": 1}, "TrainConfig.model.iters: expected an integer in [2, 1000]"),
     ("model", {"depth": 3}, "TrainConfig.model: unknown key(s) ['depth']"),
     ("model", {"options": {"pretrained": True}}, "TrainConfig.model.options.pretrained: expected a path string or None, got True"),
     ("model", {"options": {"layers": 3}}, "TrainConfig.model.options: unknown key(s) ['layers']"),
@@ -66,11 +66,11 @@ def test_train_toml_profile_names_the_file(tmp_path):
 
 
 def test_deploy_profile_iters_needs_two_and_direct_construction_is_checked():
-    with pytest.raises(ProfileError, match=r"<profile>: key 'iters' must be an integer >= 2, got 1"):
+    with pytest.raises(ProfileError, match=r"<profile>: key 'iters' must be an integer in \[2, 1000\], got 1"):
         profile_from_dict({"name": "p", "iters": 1})  # passed before, failed later in the model
-    with pytest.raises(ProfileError, match=r"DeployProfile 'p': key 'batch' must be an integer >= 1, got 0"):
+    with pytest.raises(ProfileError, match=r"DeployProfile 'p': key 'batch' must be an integer in \[1, 1024\], got 0"):
         DeployProfile(name="p", batch=0)
-    with pytest.raises(ProfileError, match=r"key 'size' must be \(width, height\), positive multiples of 32"):
+    with pytest.raises(ProfileError, match=r"key 'size' must be \(width, height\), multiples of 32 of at most 8192"):
         DeployProfile(name="p", size=(0, 320))
 
 

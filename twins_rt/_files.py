@@ -160,7 +160,11 @@ def read_toml(path: str | Path, *, label: str, error: type[Exception]) -> dict:
     one line that starts with ``label`` (the file or the flag that named it) and says where."""
     import tomllib
 
-    with open(path, "rb") as f:
+    try:
+        f = open(path, "rb")
+    except OSError as exc:  # missing, a folder, unreadable: name the flag or file, not only the errno
+        raise error(f"{label}: cannot read it: {exc.strerror or exc}") from exc
+    with f:
         try:
             return tomllib.load(f)
         except tomllib.TOMLDecodeError as exc:

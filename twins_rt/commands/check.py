@@ -29,8 +29,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--markdown", type=Path, default=None, help="also write the table as markdown here (default: not written)")
 
 
-def _split(value: str | None) -> list[str] | None:
-    return [v.strip() for v in value.split(",") if v.strip()] if value else None
+def _split(value: str | None, flag: str) -> list[str] | None:
+    """Comma-separated names; ``None`` when the flag was not given, an error when it was given empty."""
+    if value is None:
+        return None
+    names = [v.strip() for v in value.split(",") if v.strip()]
+    if not names:
+        raise ConfigError(f"{flag}: expected comma-separated names, got {value!r}")
+    return names
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,25 +44,29 @@ def run(args: argparse.Namespace) -> int:
 
     from twins_rt import ops, verify
 
-    devices = _split(args.devices) or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
+    devices = _split(args.devices, "--devices") or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
     for d in devices:
         if d not in ("cpu", "cuda"):
             raise ConfigError(f"--devices: expected cpu and/or cuda, got {d!r}")
         if d == "cuda" and not torch.cuda.is_available():
             raise ConfigError("--devices cuda: torch sees no CUDA device here")
     dtypes = None
-    if args.precisions:
+    if args.precisions is not None:
         try:
-            names = [canonical_precision(n, what="--precisions", allowed=_PRECISIONS) for n in _split(args.precisions)]
+            names = [canonical_precision(n, what="--precisions", allowed=_PRECISIONS) for n in _split(args.precisions, "--precisions")]
         except ValueError as exc:
             raise ConfigError(str(exc)) from exc
         dtypes = {d: tuple(getattr(torch, TORCH_DTYPE_NAMES[n]) for n in names) for d in devices}
     for name, valid in (("--backends", list(ops.BACKENDS)), ("--ops", list(ops.OPS))):
-        given = _split(getattr(args, name[2:]))
+        given = _split(getattr(args, name[2:]), name)
         if given and any(g not in valid for g in given):
             raise ConfigError(f"{name}: expected names from {valid}, got {given}")
-    rows = verify.run_matrix(devices=devices, backends=_split(args.backends), dtypes=dtypes,
-                             ops_filter=_split(args.ops))
+    rows = verify.run_matrix(devices=devices, backends=_split(args.backends, "--backends"), dtypes=dtypes,
+                             ops_filter=_split(args.ops, "--ops"))
+    if not rows:  # e.g. --backends torch: the kernel backends are what check compares with the reference
+        raise ConfigError(f"the selection (--devices {','.join(devices)}, --backends {args.backends or 'all'}, "
+                          f"--ops {args.ops or 'all'}) has no op x backend rows to check; the rows compare the "
+                          f"kernel backends (warp, opencl) and the torch backend's own paths with the reference")
     table = verify.format_table(rows)
     if torch.cuda.is_available() and "cuda" in devices:
         header = f"device: cuda = {torch.cuda.get_device_name()}, torch {torch.__version__}"

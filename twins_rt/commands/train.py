@@ -199,6 +199,9 @@ def build_config(args: argparse.Namespace):
 
         args.config = str(resolve_train_profile(args.config))
         profile = read_toml(args.config, label=f"--config {args.config}", error=ConfigError)
+        if not profile:  # an empty file would silently train the defaults (a Tiny model, 1000 steps)
+            raise ConfigError(f"--config {args.config}: the file holds no settings; name a training profile "
+                              "(twins_rt/train/profiles) or write the keys to change")
         for key in ("model", "data"):
             if key in profile and not isinstance(profile[key], dict):
                 raise ConfigError(f"--config {args.config}: [{key}] must be a table, got {profile[key]!r}")

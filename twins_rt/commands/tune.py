@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from twins_rt._files import safe_name
 from twins_rt.commands._args import device_flag, min_int, real
 
 NAME = "tune"
@@ -85,7 +86,8 @@ def run(args: argparse.Namespace) -> int:
     from twins_rt._files import write_text_atomic
 
     args.out.mkdir(parents=True, exist_ok=True)
-    partial = args.out / f"tune-{profile.name}-trials.json"
+    # a profile's name is free text: the file names take it through safe_name (no separator, no '..')
+    partial = args.out / f"tune-{safe_name(profile.name)}-trials.json"
 
     def keep(trials) -> None:
         """Every trial so far, written whole, and the profile chosen so far as ``<name>-tuned.toml``
@@ -93,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
         write_text_atomic(partial, json.dumps([dataclasses.asdict(t) for t in trials], indent=1, default=str))
         best = best_so_far(profile, trials)
         if best is not None:
-            write_text_atomic(args.out / f"{best.name}.toml",
+            write_text_atomic(args.out / f"{safe_name(best.name)}.toml",
                               f"# chosen so far by `twins-rt tune` after {len(trials)} trials (search not finished)\n"
                               + best.to_toml())
 

@@ -52,7 +52,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -128,8 +127,6 @@ class DeployProfile:
     def __post_init__(self) -> None:
         # numeric fields of a profile built directly (load_profile / profile_from_dict check every key first)
         src = f"DeployProfile {self.name!r}"
-        _expect(src, "name", self.name, isinstance(self.name, str) and _NAME.fullmatch(self.name) is not None,
-                "a name of letters, digits and . _ - @ + (not starting with '.'), at most 120 characters")
         _int(src, "num_classes", self.num_classes, 1)
         _int(src, "batch", self.batch, 1, MAX_BATCH)
         _int(src, "iters", self.iters, MIN_ITERS, MAX_ITERS)
@@ -203,10 +200,6 @@ def _expect(source: str, key: str, value: Any, ok: bool, what: str) -> None:
         raise ProfileError(f"{source}: key {key!r} must be {what}, got {value!r}")
 
 
-#: a profile name (decision D-48): output files are named after it, so no separator, no '..'
-_NAME = re.compile(r"[A-Za-z0-9_@+-][A-Za-z0-9._@+-]{0,119}")
-
-
 def _int(source: str, key: str, value: Any, minimum: int, maximum: int | None = None) -> int:
     ok = isinstance(value, int) and not isinstance(value, bool) and value >= minimum
     if maximum is None:
@@ -250,9 +243,7 @@ def profile_from_dict(data: dict[str, Any], *, source: str = "<profile>") -> Dep
     if "name" not in data:
         raise ProfileError(f"{source}: key 'name' is required")
     name = data["name"]
-    _expect(source, "name", name, isinstance(name, str) and _NAME.fullmatch(name) is not None,
-            "a name of letters, digits and . _ - @ + (not starting with '.'), at most 120 characters: "
-            "reports and tuned profiles are files named after it")
+    _expect(source, "name", name, isinstance(name, str) and name.strip() != "", "a non-empty string")
     kw: dict[str, Any] = {"name": name}
     if "backbone" in data:
         kw["backbone"] = _choice(source, "backbone", data["backbone"], BACKBONES)

@@ -62,7 +62,7 @@ from twins_rt import kernel_config
 from twins_rt.deploy.engine import InferenceEngine, build_model, load_weights, reset_compiled
 from twins_rt.deploy.profile import NEEDS_COMPILE, DeployProfile
 from twins_rt.deploy.report import reference_of
-from twins_rt._files import write_text_atomic
+from twins_rt._files import safe_name, write_text_atomic
 from twins_rt._limits import MIN_ITERS
 from twins_rt.deploy.timing import DeadlineExceeded, Latency, call_with_deadline, measure_stable
 from twins_rt.ops import _spec
@@ -553,7 +553,7 @@ def _speedup_note(result: TuneResult) -> str:
 def write_tune_report(result: TuneResult, out_dir: Path, *, device: str) -> list[Path]:
     """``<name>.toml`` (the tuned profile), ``tune-<name>.json`` and ``tune-<name>.md``, each written whole."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    name = result.tuned.name
+    name = safe_name(result.tuned.name)  # a profile's name is free text (decision D-48)
     toml_path, json_path, md_path = out_dir / f"{name}.toml", out_dir / f"tune-{name}.json", out_dir / f"tune-{name}.md"
     header = (f"# tuned by `twins-rt tune` on {device}: {result.tuned_ms:.2f} ms vs {result.reference_ms:.2f} ms "
               f"fp32 eager ({result.speedup:.2f}x), tolerance {dataclasses.asdict(result.tolerance)}\n")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
+from twins_rt._limits import MAX_ITERS
 from twins_rt._names import GEOMETRIES
 
 # The one backbone table: name -> (timm model name, stage channels, blocks per stage).
@@ -47,9 +48,11 @@ def _choice(name: str, value: object, options: tuple[str, ...] | dict) -> None:
         raise ValueError(f"{name} must be one of {valid}, got {value!r}")
 
 
-def _positive_int(name: str, value: object, minimum: int = 1) -> None:
+def _positive_int(name: str, value: object, minimum: int = 1, maximum: int | None = None) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
+    if maximum is not None and value > maximum:
+        raise ValueError(f"{name} must be an int in [{minimum}, {maximum}], got {value!r}")
 
 
 @dataclass
@@ -145,14 +148,16 @@ class TwinsConfig:
             from twins_rt.ops import BACKENDS
 
             _choice("backend", self.backend, BACKENDS)
-        _positive_int("num_classes", self.num_classes)
-        _positive_int("hidden_dim", self.hidden_dim)
-        _positive_int("corr_levels", self.corr_levels)
-        _positive_int("corr_radius", self.corr_radius, minimum=0)
-        _positive_int("pixel_decoder_layers", self.pixel_decoder_layers, minimum=0)
-        _positive_int("decoder_layers", self.decoder_layers, minimum=0)
-        _positive_int("num_queries", self.num_queries)
-        _positive_int("uncertainty_k", self.uncertainty_k, minimum=2)
+        # upper bounds (decision D-48): far above any model, so a tampered export or a typo is one
+        # line, not a (64, 9000000, 1, 1) convolution built before a shape check refuses it
+        _positive_int("num_classes", self.num_classes, maximum=65536)  # label PNGs are 16-bit
+        _positive_int("hidden_dim", self.hidden_dim, maximum=4096)
+        _positive_int("corr_levels", self.corr_levels, maximum=8)
+        _positive_int("corr_radius", self.corr_radius, minimum=0, maximum=32)
+        _positive_int("pixel_decoder_layers", self.pixel_decoder_layers, minimum=0, maximum=64)
+        _positive_int("decoder_layers", self.decoder_layers, minimum=0, maximum=64)
+        _positive_int("num_queries", self.num_queries, maximum=4096)
+        _positive_int("uncertainty_k", self.uncertainty_k, minimum=2, maximum=MAX_ITERS)
         _positive_int("instance_topk", self.instance_topk)
         if self.cta_stages not in (3, 4):
             raise ValueError(f"cta_stages must be 3 or 4, got {self.cta_stages!r}")
