@@ -161,7 +161,7 @@ def test_check_takes_canonical_precisions_and_the_torch_names(monkeypatch, capsy
     monkeypatch.setattr(verify, "run_matrix", lambda **kw: asked.append(kw["dtypes"]) or [])
     monkeypatch.setattr(verify, "format_table", lambda rows: "")
     for flags in (["--precisions", "fp16,bf16"], ["--dtypes", "float16,bfloat16"], ["--precisions", "fp16,bfloat16"]):
-        assert cli.main(["check", "--devices", "cpu", *flags]) == 1  # no rows (run_matrix stubbed): exit 1
+        assert cli.main(["check", "--devices", "cpu", *flags]) == 2  # no rows (run_matrix stubbed): the empty-selection error
     assert asked == [{"cpu": (torch.float16, torch.bfloat16)}] * 3
     rc, lines = _err(["check", "--devices", "cpu", "--dtypes", "half"], capsys)
     assert rc == 2 and len(lines) == 1 and "--precisions: expected one of fp32, fp64, fp16, bf16" in lines[0], lines

@@ -189,11 +189,11 @@ def test_flag_errors_name_the_flag_before_any_work(tmp_path, capsys):
         (["profile", "--backbones", "atto", "--iters", "1"], "argument --iters: expected an integer in [2, 1000], got 1"),
         (["profile", "--backbones", "atto", "--backend", "cuda_fast"], "argument --backend: expected auto or one of"),
         (["train", "--backend", "fast", "--out", tmp_path / "o"], "argument --backend: expected auto or one of"),
-        (["profile", "--backbones", "atto", "--runs", "0"], "argument --runs: expected an integer >= 1, got 0"),
-        (["profile", "--backbones", "atto", "--warmup", "-1"], "argument --warmup: expected an integer >= 0"),
+        (["profile", "--backbones", "atto", "--runs", "0"], "argument --runs: expected an integer in [1, 100000], got 0"),
+        (["profile", "--backbones", "atto", "--warmup", "-1"], "argument --warmup: expected an integer in [0, 100000]"),
         (["profile", "--backbones", "atto", "--twin", "fast"], "argument --twin: invalid choice: 'fast'"),
         (["profile", "--backbones", "atto", "--throughput", "0"], "argument --throughput: expected positive"),
-        (["tune", "cpu-tiny", "--runs", "0", "--out", tmp_path / "o"], "argument --runs: expected an integer >= 1"),
+        (["tune", "cpu-tiny", "--runs", "0", "--out", tmp_path / "o"], "argument --runs: expected an integer in [1, 100000]"),
         (["tune", "cpu-tiny", "--passes", "0", "--out", tmp_path / "o"], "argument --passes: expected an integer >= 1"),
     ]:
         rc, lines = _run(argv, capsys)

@@ -175,3 +175,12 @@ def test_model_config_fields_have_upper_bounds(field, value):
 
     with pytest.raises(ValueError, match=rf"{field} must be an int in \["):
         TwinsConfig(**{field: value})
+
+
+@pytest.mark.parametrize("args,flag", [(["--runs", "1000000000"], "--runs"), (["--throughput", "100000"], "--throughput"),
+                                       (["--batch-sizes", "4,5000"], "--batch-sizes")])
+def test_profile_run_counts_and_batch_lists_have_upper_bounds(args, flag, capsys):
+    from twins_rt.cli import main
+
+    assert main(["profile", "cpu-tiny", *args]) == 2
+    assert f"argument {flag}" in capsys.readouterr().err

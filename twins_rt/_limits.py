@@ -18,5 +18,7 @@ MAX_ITERS = 1000
 MAX_SIDE = 8192
 #: largest batch of a profile or a training run
 MAX_BATCH = 1024
+#: most timed runs (or warm-up runs) a measurement takes
+MAX_RUNS = 100_000
 #: most pixels an image file may decode to (16384 x 8192)
 MAX_IMAGE_PIXELS = 2**27

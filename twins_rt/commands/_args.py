@@ -16,7 +16,7 @@ import argparse
 import re
 import sys
 
-from twins_rt._limits import MAX_BATCH, MAX_ITERS, MAX_SIDE, MIN_ITERS  # noqa: F401  (re-exported for the commands)
+from twins_rt._limits import MAX_BATCH, MAX_ITERS, MAX_RUNS, MAX_SIDE, MIN_ITERS  # noqa: F401  (re-exported for the commands)
 
 _WXH = re.compile(r"^\s*(-?\d+)\s*[xX]\s*(-?\d+)\s*$")
 
@@ -62,8 +62,9 @@ def wxh_list(flag: str):
     return _type
 
 
-def int_list(flag: str):
-    """An argparse ``type=`` for comma-separated positive integers: ``4,8``."""
+def int_list(flag: str, maximum: int | None = None):
+    """An argparse ``type=`` for comma-separated positive integers: ``4,8`` (each ``<= maximum``
+    when given)."""
 
     def _type(text: str) -> tuple[int, ...]:
         try:
@@ -72,6 +73,8 @@ def int_list(flag: str):
             raise argparse.ArgumentTypeError(f"expected comma-separated integers such as 4,8, got {text!r}") from exc
         if any(v < 1 for v in values):
             raise argparse.ArgumentTypeError(f"expected positive integers such as 4,8, got {text!r}")
+        if maximum is not None and any(v > maximum for v in values):
+            raise argparse.ArgumentTypeError(f"expected integers of at most {maximum} such as 4,8, got {text!r}")
         return values
 
     _type.__name__ = "integer list"

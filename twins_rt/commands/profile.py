@@ -28,7 +28,7 @@ import sys
 from pathlib import Path
 
 from twins_rt._names import GEOMETRIES, PRECISIONS, TWIN_MODES
-from twins_rt.commands._args import MAX_ITERS, MIN_ITERS, add_batch_size, backend_name, device_flag, int_list, min_int, wxh, wxh_list
+from twins_rt.commands._args import MAX_BATCH, MAX_ITERS, MAX_RUNS, MIN_ITERS, add_batch_size, backend_name, device_flag, int_list, min_int, wxh, wxh_list
 from twins_rt.errors import ConfigError
 
 NAME = "profile"
@@ -58,11 +58,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="parsing task for --backbones")
     p.add_argument("--num-classes", type=int, default=19, help="parsing classes for --backbones")
     p.add_argument("--device", type=device_flag, default=None, help="cuda | cpu (default: each profile's; cuda if available)")
-    p.add_argument("--batch-sizes", type=int_list("--batch-sizes"), default=(), metavar="N,N",
+    p.add_argument("--batch-sizes", type=int_list("--batch-sizes", MAX_BATCH), default=(), metavar="N,N",
                    help="also run each profile at these comma-separated batch sizes (default: none)")
-    p.add_argument("--batches", dest="batch_sizes", type=int_list("--batches"), default=argparse.SUPPRESS,
+    p.add_argument("--batches", dest="batch_sizes", type=int_list("--batches", MAX_BATCH), default=argparse.SUPPRESS,
                    help=argparse.SUPPRESS)  # the old name, a hidden alias
-    p.add_argument("--throughput", type=int_list("--throughput"), nargs="?", const=THROUGHPUT_BATCHES, default=(),
+    p.add_argument("--throughput", type=int_list("--throughput", MAX_BATCH), nargs="?", const=THROUGHPUT_BATCHES, default=(),
                    metavar="N,N",
                    help="throughput mode: run each profile (and twin) at these batch sizes (default "
                         f"{','.join(map(str, THROUGHPUT_BATCHES))}) and report images / s and peak memory per batch "
@@ -81,8 +81,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="compiled profiles load their torch.compile artefacts from DIR (per profile and card) and "
                         "save what they compile there: the first call of a later run is a cache hit, not a cold "
                         "compile (the report's first call column says which; default: none)")
-    p.add_argument("--warmup", type=min_int(0), default=5, help="untimed runs before timing")
-    p.add_argument("--runs", type=min_int(1), default=30, help="timed runs")
+    p.add_argument("--warmup", type=min_int(0, MAX_RUNS), default=5, help="untimed runs before timing")
+    p.add_argument("--runs", type=min_int(1, MAX_RUNS), default=30, help="timed runs")
     p.add_argument("--weights", type=Path, default=None,
                    help="`twins-rt train` checkpoint or `twins-rt export` file: every profile is built as the model "
                         "it stores (architecture from the file; the profiles give precision, graphs, backends, size, "

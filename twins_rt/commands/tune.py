@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from twins_rt._files import safe_name
-from twins_rt.commands._args import device_flag, min_int, real
+from twins_rt.commands._args import MAX_RUNS, device_flag, min_int, real
 
 NAME = "tune"
 HELP = ("search precision, CUDA graph, fused lookup, per-op backends, channels-last (and compile) "
@@ -40,7 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "channels_last, cudnn_benchmark, compile, compile_regions, compile_freezing, backends or "
                         "backends.<op>, kernels or kernels.<switch> (recorded_launches, pairwise_forward; "
                         "tile_block_dim and warp_mathdx are reported as not tried: they are fixed per process)")
-    p.add_argument("--runs", type=min_int(1), default=5,
+    p.add_argument("--runs", type=min_int(1, MAX_RUNS), default=5,
                    help="timed runs per round of a candidate; rounds repeat (up to --max-rounds) until the "
                         "p90-p10 spread is within 10%% of the median")
     p.add_argument("--max-rounds", type=min_int(1), default=3, help="most rounds of --runs timed runs per candidate")
