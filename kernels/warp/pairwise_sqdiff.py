@@ -58,6 +58,14 @@ def _w(weight: wp.array2d(dtype=Any), r: int, col: int, s: Any):
     return type(s)(weight[r, col])
 
 
+@wp.func
+def _store_output(out: Any, bias: Any, has_bias: int, b: int, o: int, q: int, v: Any):
+    """``out[b, o, q] = v (+ bias[o])``: the write of both pairwise forward kernels."""
+    if has_bias != 0:
+        v += type(v)(bias[o])
+    out[b, o, q] = out.dtype(v)
+
+
 @wp.kernel(enable_backward=False)
 def lin_fwd(x: wp.array4d(dtype=Any), weight: wp.array2d(dtype=Any), bias: wp.array1d(dtype=Any),
             has_bias: int, out: wp.array3d(dtype=Any), scale: Any):
@@ -104,12 +112,8 @@ def lin_fwd(x: wp.array4d(dtype=Any), weight: wp.array2d(dtype=Any), bias: wp.ar
                 p += 1
     acc = wp.vector(a0, a1, a2, a3, a4, a5, a6, a7)
     for u in range(8):
-        o = o0 + u
-        if o < no:
-            v = acc[u]
-            if has_bias != 0:
-                v += type(scale)(bias[o])
-            out[b, o, q] = out.dtype(v)
+        if o0 + u < no:
+            _store_output(out, bias, has_bias, b, o0 + u, q, acc[u])
 
 
 OW = wp.constant(64)  # outputs per thread of lin_fwd_wide
@@ -145,12 +149,8 @@ def lin_fwd_wide(x: wp.array4d(dtype=Any), wt: wp.array3d(dtype=Any), bias: wp.a
                     acc[4 * g + 3] += wv[3] * t2
                 p += 1
     for u in range(OW):
-        o = ob * OW + u
-        if o < no:
-            v = acc[u]
-            if has_bias != 0:
-                v += type(scale)(bias[o])
-            out[b, o, q] = out.dtype(v)
+        if ob * OW + u < no:
+            _store_output(out, bias, has_bias, b, ob * OW + u, q, acc[u])
 
 
 def _a(n, t):

@@ -116,7 +116,7 @@ def min_int(minimum: int, maximum: int | None = None):
             raise argparse.ArgumentTypeError(f"expected {want}, got {value}")
         return value
 
-    _type.__name__ = f"integer >= {minimum}"
+    _type.__name__ = want.removeprefix("an ")
     return _type
 
 
@@ -181,4 +181,4 @@ def add_batch_size(p: argparse.ArgumentParser, *, default: int | None, help: str
     p.add_argument("--batch", dest="batch_size", type=min_int(1, MAX_BATCH), default=argparse.SUPPRESS, help=argparse.SUPPRESS)
 
 
-__all__ = ["parse_wxh", "wxh", "wxh_list", "int_list", "min_int", "device_flag", "backend_name", "CropAction", "add_batch_size"]
+__all__ = ["parse_wxh", "wxh", "wxh_list", "int_list", "real", "min_int", "device_flag", "backend_name", "CropAction", "add_batch_size"]

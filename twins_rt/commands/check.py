@@ -57,12 +57,12 @@ def run(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise ConfigError(str(exc)) from exc
         dtypes = {d: tuple(getattr(torch, TORCH_DTYPE_NAMES[n]) for n in names) for d in devices}
+    chosen = {}
     for name, valid in (("--backends", list(ops.BACKENDS)), ("--ops", list(ops.OPS))):
-        given = _split(getattr(args, name[2:]), name)
+        given = chosen[name] = _split(getattr(args, name[2:]), name)
         if given and any(g not in valid for g in given):
             raise ConfigError(f"{name}: expected names from {valid}, got {given}")
-    rows = verify.run_matrix(devices=devices, backends=_split(args.backends, "--backends"), dtypes=dtypes,
-                             ops_filter=_split(args.ops, "--ops"))
+    rows = verify.run_matrix(devices=devices, backends=chosen["--backends"], dtypes=dtypes, ops_filter=chosen["--ops"])
     if not rows:  # e.g. --backends torch: the kernel backends are what check compares with the reference
         raise ConfigError(f"the selection (--devices {','.join(devices)}, --backends {args.backends or 'all'}, "
                           f"--ops {args.ops or 'all'}) has no op x backend rows to check; the rows compare the "

@@ -68,27 +68,26 @@ def _groups(levels: tuple[torch.Tensor, ...]) -> list[tuple[int, list[torch.Tens
     return out
 
 
+def _switch_picks(switch: str, new: str, previous: str) -> bool:
+    """Whether the kernel switch ``switch`` selects its ``new`` kernel (``previous``: the older one)."""
+    choice = kernel_config.get(switch)
+    if choice not in (new, previous):
+        raise ValueError(f"{switch} must be {new!r} or {previous!r}, got {choice!r}")
+    return choice == new
+
+
 def stereo_rows_fit(radius: int, num_levels: int, target_width: int, tile_module) -> bool:
     """Whether ``stereo_lookup_rows`` runs this stereo forward (the ``stereo_forward`` switch,
     and its limits: ``2r+2 <= TAPS``, ``LMAX`` levels, target rows of ``WROW`` positions)."""
-    choice = kernel_config.get("stereo_forward")
-    if choice == "pooled":
-        return False
-    if choice != "rows":
-        raise ValueError(f"stereo_forward must be 'rows' or 'pooled', got {choice!r}")
-    return (2 * radius + 2 <= tile_module.TAPS and num_levels <= tile_module.LMAX
-            and target_width <= tile_module.WROW)
+    return (_switch_picks("stereo_forward", "rows", "pooled") and 2 * radius + 2 <= tile_module.TAPS
+            and num_levels <= tile_module.LMAX and target_width <= tile_module.WROW)
 
 
 def stereo_strips_fit(radius: int, num_levels: int, tile_module) -> bool:
     """Whether ``stereo_grad_strips`` runs this stereo backward (the ``stereo_backward`` switch,
     and its window limit: ``(2r+3) * 2**(L-1) - 1 <= KMAX`` positions per pixel)."""
-    choice = kernel_config.get("stereo_backward")
-    if choice == "rows":
-        return False
-    if choice != "strips":
-        raise ValueError(f"stereo_backward must be 'strips' or 'rows', got {choice!r}")
-    return (2 * radius + 3) * 2 ** (num_levels - 1) - 1 <= tile_module.KMAX
+    return (_switch_picks("stereo_backward", "strips", "rows")
+            and (2 * radius + 3) * 2 ** (num_levels - 1) - 1 <= tile_module.KMAX)
 
 
 def rows_strip(threads: int, num_levels: int) -> int:
