@@ -15,7 +15,9 @@ Last, non-finite DATA (``bad_features``): the fused lookup with NaN / +-Inf feat
 in the last column, read clamped by outside taps), the tiled pairwise layer with NaN / +-Inf
 predictions (its gathered differences), the volume with features at 1e30, and the float16
 linear-attention backward at N = 12800 (its float32 ``Gext``). Each is compared with the
-reference on the same device: finite where it is finite (and close), non-finite where it is
+reference run on the CPU (the device's reference runs beside it and only informs: cuDNN's
+algorithms need not put NaN where the CPU's loops do): finite where it is finite (and close),
+non-finite where it is
 (the rule of ``tests/test_nonfinite.py``; the lookup's gradients: non-finite only where the
 reference's are).
 """
@@ -27,6 +29,7 @@ import sys
 import torch
 
 from twins_rt import ops, verify
+from twins_rt._numerics import strict_fp32
 
 _BAD = (float("nan"), float("inf"), float("-inf"), 3e9, -3e9, 1e30, 3.4028234e38, -3.4028234e38)
 
@@ -84,28 +87,61 @@ def _agrees(got: torch.Tensor, ref: torch.Tensor, *, loose_nonfinite: bool = Fal
     return mask_ok and torch.allclose(got[fin].float(), ref[fin].float(), rtol=2e-2, atol=2e-2)
 
 
+def _disagreement(got: torch.Tensor, ref: torch.Tensor) -> str:
+    """What differs: the count of finiteness mismatches and the largest difference where both
+    are finite (printed beside a violation, so a GPU log says which tensor and by how much)."""
+    fin = torch.isfinite(ref) & torch.isfinite(got)
+    worst = (got[fin].double() - ref[fin].double()).abs().max().item() if fin.any() else 0.0
+    return f"{int((torch.isfinite(got) != torch.isfinite(ref)).sum())} finiteness mismatches, max |diff| {worst:.2e}"
+
+
 def bad_features(device: torch.device) -> int:
-    """The non-finite data cases on CUDA (float32; float16 for linear attention); returns the
-    number of failures."""
+    """The non-finite data cases (float32; on CUDA also the float16 linear-attention backward);
+    returns the number of failures. Each kernel is judged against the reference on the CPU
+    (``both``); the reference on the device runs beside it without TF32 (``strict_fp32``)
+    and only informs. A violation prints, per tensor, the finiteness mismatches and the largest
+    difference."""
+    with strict_fp32():
+        return _bad_features(device)
+
+
+def _bad_features(device: torch.device) -> int:
     gen = torch.Generator().manual_seed(2)
     b, c, h, w = 2, 8, 4, 16
     failures = 0
 
-    def report(name: str, ok: bool) -> None:
+    def report(name: str, ok: bool, pairs: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> None:
         nonlocal failures
         print(f"{name:60s} {'ok' if ok else 'POLICY VIOLATED'}")
+        for i, (g, r) in enumerate(pairs if not ok and pairs else []):
+            print(f"    tensor {i} (0: output, then the gradients in argument order): {_disagreement(g, r)}")
         failures += not ok
 
-    def both(fn_ref, fn_warp, inputs: list[torch.Tensor]) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-        res = []
-        up = None
-        for fn in (fn_ref, fn_warp):
-            leaves = [t.detach().clone().requires_grad_() for t in inputs]
-            out = fn(*leaves)
+    def both(fn_ref, fn_warp, inputs: list[torch.Tensor], fixed: tuple[torch.Tensor, ...] = ()
+             ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """(truth, warp): output and input gradients of ``fn(*inputs, *fixed)``, one upstream
+        gradient. The truth is the reference on the CPU in the inputs' dtype (an overflow is
+        part of the policy); the reference on ``device`` runs too, and where its finiteness
+        differs from the truth's the log says so (cuDNN's algorithms are not the CPU's loops)."""
+        res, up = [], None
+        runs = ((fn_warp, device), (fn_warp, device), (fn_ref, device), (fn_ref, device), (fn_ref, torch.device("cpu")))
+        for fn, dev in runs:
+            leaves = [t.detach().to(dev).clone().requires_grad_() for t in inputs]
+            out = fn(*leaves, *(t.to(dev) for t in fixed))
             up = torch.randn_like(out) if up is None else up
-            res.append([out, *torch.autograd.grad(out, leaves, up)])
-        torch.cuda.synchronize()
-        return res[0], res[1]
+            res.append([out, *torch.autograd.grad(out, leaves, up.to(dev, out.dtype))])
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        got, got2, ref_dev, ref_dev2, truth = ([x.detach().cpu().double() for x in r] for r in res)
+        for i in range(len(truth)):
+            # run to run: a difference in finiteness is a read of memory nothing wrote, or a race
+            for who, a, b in (("warp", got[i], got2[i]), (f"{device.type} reference", ref_dev[i], ref_dev2[i])):
+                if not torch.equal(torch.isfinite(a), torch.isfinite(b)):
+                    print(f"    note: {who} tensor {i} changed between two identical runs: {_disagreement(a, b)}")
+            if not torch.equal(torch.isfinite(ref_dev[i]), torch.isfinite(truth[i])):
+                print(f"    note: the {device.type} reference's tensor {i} is non-finite elsewhere than the CPU"
+                      f" one: {_disagreement(ref_dev[i], truth[i])}")
+        return truth, got
 
     for mode in ("stereo", "flow"):
         nc = 1 if mode == "stereo" else 2
@@ -116,14 +152,15 @@ def bad_features(device: torch.device) -> int:
                                                                           float("inf"))):
             f = [torch.randn((b, c, h, w), generator=gen).to(device) for _ in range(2)]
             f[idx[0]][idx[1:]] = val
-            ref, got = both(lambda a, z: ops.REFERENCES["corr_lookup_fused"](a, z, coords, 2, 2, mode=mode),
-                            lambda a, z: ops.corr_lookup_fused(a, z, coords, 2, 2, mode=mode, backend="warp"), f)
+            ref, got = both(lambda a, z, xy: ops.REFERENCES["corr_lookup_fused"](a, z, xy, 2, 2, mode=mode),
+                            lambda a, z, xy: ops.corr_lookup_fused(a, z, xy, 2, 2, mode=mode, backend="warp"), f,
+                            fixed=(coords,))
             ok = _agrees(got[0], ref[0]) and all(_agrees(g, r, loose_nonfinite=True) for g, r in zip(got[1:], ref[1:]))
-            report(f"corr_lookup_fused {mode} {what}", ok)
+            report(f"corr_lookup_fused {mode} {what}", ok, list(zip(got, ref)))
         big = [torch.full((b, c, h, w), 1e30), torch.randn((b, c, h, w), generator=gen) * 1e30]
         ref, got = both(lambda a, z: ops.REFERENCES["corr_volume"](a, z, mode=mode),
                         lambda a, z: ops.corr_volume(a, z, mode=mode, backend="warp"), [t.to(device) for t in big])
-        report(f"corr_volume {mode} features-at-1e30", all(_agrees(g, r) for g, r in zip(got, ref)))
+        report(f"corr_volume {mode} features-at-1e30", all(_agrees(g, r) for g, r in zip(got, ref)), list(zip(got, ref)))
     for nk, d in ((3, 1), (5, 2), (22, 1)):
         p = nk * (nk - 1) // 2 * d
         for val in (float("nan"), float("inf"), float("-inf")):
@@ -133,7 +170,10 @@ def bad_features(device: torch.device) -> int:
                     torch.randn((64,), generator=gen).to(device)]
             ref, got = both(ops.REFERENCES["pairwise_sqdiff_linear"],
                             lambda *a: ops.pairwise_sqdiff_linear(*a, backend="warp"), args)
-            report(f"pairwise_sqdiff_linear K{nk} D{d} pred={val}", all(_agrees(g, r) for g, r in zip(got, ref)))
+            report(f"pairwise_sqdiff_linear K{nk} D{d} pred={val}", all(_agrees(g, r) for g, r in zip(got, ref)),
+                   list(zip(got, ref)))
+    if device.type != "cuda":  # Warp's CPU backend has no float16 linear attention
+        return failures
     q, k, v = (torch.randn((1, 12800, 32), generator=gen).mul(0.5).to(device).half() for _ in range(3))
     ref, got = both(lambda *a: ops.REFERENCES["linear_attention"](*(t.double() for t in a)).half(),
                     lambda *a: ops.linear_attention(*a, backend="warp"), [q, k, v])

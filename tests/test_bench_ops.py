@@ -30,9 +30,8 @@ def _lat(ms: float) -> Latency:
     return Latency(median_ms=ms, p10_ms=ms, p90_ms=ms, p99_ms=ms, mean_ms=ms, runs=20)
 
 
+@pytest.mark.opencl
 def test_opencl_split_times_kernels_and_staging(bench):
-    if ops.BACKENDS["opencl"].unavailable_reason():
-        pytest.fail(f"OpenCL must be available in the test environment: {ops.BACKENDS['opencl'].unavailable_reason()}")
     f1 = torch.randn(1, 8, 5, 7, requires_grad=True)
     f2 = torch.randn(1, 8, 5, 7, requires_grad=True)
     fwd = lambda: ops.corr_volume(f1, f2, mode="stereo", backend="opencl")  # noqa: E731
@@ -208,6 +207,7 @@ def test_bench_rows_keep_their_cases_order_and_variants(bench, monkeypatch):
     expected = [("corr_lookup_fused", "stereo-640x320-C96-L3-r4", v) for v in lookup]
     expected += [("corr_volume", "stereo-640x320-C96", v) for v in volume]
     expected += [("corr_volume", "stereo-640x320-C96-fp16", v) for v in volume]
+    expected += [("corr_lookup_fused", "stereo-640x320-C96-L3-r4-fp16", v) for v in lookup]
     for c in (128, 192):
         expected += [("corr_lookup_fused", f"stereo-640x320-C{c}-L3-r4", v) for v in lookup]
         expected += [("corr_volume", f"stereo-640x320-C{c}", v) for v in volume]
@@ -215,7 +215,8 @@ def test_bench_rows_keep_their_cases_order_and_variants(bench, monkeypatch):
         expected += [("corr_lookup_fused", name, v) for v in lookup]
     assert [(r.group, r.case, r.variant) for r in rows] == expected
     assert [r.case for r in bench.bench_corr(limits, runs=1, backends=[], quick=True)][::2] == [
-        "stereo-640x320-C96-L3-r4", "stereo-640x320-C96", "stereo-640x320-C96-fp16", "stereo-KITTI1248x384-C96-L3-r4",
+        "stereo-640x320-C96-L3-r4", "stereo-640x320-C96", "stereo-640x320-C96-fp16", "stereo-640x320-C96-L3-r4-fp16",
+        "stereo-KITTI1248x384-C96-L3-r4",
         "flow-640x320/s8-C96-L3-r4", "flow-640x320/s4-C96-L3-r4"]
     assert [r.case for r in bench.bench_attention(limits, runs=1, backends=[], quick=False)] == [
         "N12800-C96", "N12800-C192", "N3200-C192", "N3200-C384", "N800-C384", "N800-C768"]

@@ -158,3 +158,39 @@ def test_kernel_resources_occupancy_model():
     assert kr.occupancy(block=32, registers=16, shared_bytes=46 * 1024)[1] == 233472 // (46 * 1024 + 1024)
     with pytest.raises(ValueError, match="registers must be in 0..255"):
         kr.occupancy(block=128, registers=300, shared_bytes=0)
+
+
+def _sanitize_warp():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "sanitize_warp.py"
+    spec = importlib.util.spec_from_file_location("sanitize_warp_under_test", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_sanitize_warp_non_finite_cases_pass_on_the_cpu_and_name_a_wrong_tensor(monkeypatch, capsys):
+    """The GPU job's non-finite data check (compute-sanitizer drives it) on Warp's CPU backend:
+    every case holds, and a kernel that puts NaN where the reference is finite is a violation
+    whose log line names the tensor (output or gradient) and counts the mismatches."""
+    pytest.importorskip("warp")
+    import torch
+
+    from twins_rt import ops
+
+    sw = _sanitize_warp()
+    assert sw.bad_features(torch.device("cpu")) == 0
+    real = ops.pairwise_sqdiff_linear
+
+    def nan_at_first_output(*a, **k):
+        out = real(*a, **k)
+        return out.index_fill(1, torch.tensor([0]), float("nan"))
+
+    monkeypatch.setattr(ops, "pairwise_sqdiff_linear", nan_at_first_output)
+    capsys.readouterr()
+    assert sw.bad_features(torch.device("cpu")) == 9  # the three shapes x three bad values
+    log = capsys.readouterr().out
+    assert "pairwise_sqdiff_linear K22 D1 pred=inf" in log and "POLICY VIOLATED" in log
+    assert "tensor 0 (0: output" in log and "finiteness mismatches" in log

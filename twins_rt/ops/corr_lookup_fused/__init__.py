@@ -18,7 +18,7 @@ backend module once that is imported (see ``corr_volume``).
 from __future__ import annotations
 
 import torch.nn.functional as F
-from torch import Tensor
+from torch import Tensor, bfloat16, float16, float32
 
 from twins_rt.ops import _cases, _checks
 from twins_rt.ops._registry import BACKENDS
@@ -145,18 +145,24 @@ def _bench_inputs(*, device, dtype, generator, mode: str, h: int, w: int, c: int
     f1 = _cases.rand(generator, (1, c, h, w), device, dtype).requires_grad_(True)
     f2 = _cases.rand(generator, (1, c, h, w), device, dtype).requires_grad_(True)
     coords = _cases.lookup_centres(1 if mode == "stereo" else 2, h, w, device=device,
-                                   generator=generator).to(dtype)
+                                   generator=generator)
+    # float32 positions beside half features, as the model passes them (check_coords_dtype)
+    coords = coords.to(float32 if dtype in (float16, bfloat16) else dtype)
     return BenchInputs((f1, f2, coords, levels, radius), {"mode": mode})
 
 
-def _bench(mode: str, label: str, h: int, w: int, c: int, *, quick: bool, **more) -> BenchCase:
+def _bench(mode: str, label: str, h: int, w: int, c: int, *, quick: bool, half: bool = False,
+           **more) -> BenchCase:
     """The lookup at the model's feature size ``h x w`` (1/4 of the image ``label``; flow ``/s8``
-    at 1/8), 3 levels, radius 4."""
+    at 1/8), 3 levels, radius 4; ``half``: float16 features, the dtype of a deployed fp16
+    profile (coordinates stay float32)."""
     cdim, out_ch = (1, 3 * 9) if mode == "stereo" else (2, 3 * 81)
     volume = h * w * w if mode == "stereo" else (h * w) ** 2
-    return BenchCase("corr_lookup_fused", f"{mode}-{label}-C{c}-L3-r4",
+    size = 2 if half else 4
+    return BenchCase("corr_lookup_fused", f"{mode}-{label}-C{c}-L3-r4" + ("-fp16" if half else ""),
                      dict(mode=mode, h=h, w=w, c=c, levels=3, radius=4), _bench_inputs, quick=quick,
-                     bytes_min=(2 * c * h * w + cdim * h * w + out_ch * h * w) * 4,
+                     dtype=float16 if half else float32,
+                     bytes_min=(2 * c * h * w + out_ch * h * w) * size + cdim * h * w * 4,
                      notes={"volume_MB": volume * 4 / 2**20}, **more)
 
 
@@ -172,6 +178,9 @@ BENCH_CASES = (
     _bench("stereo", "640x320", 80, 160, 96, quick=True, labels={"memory": "corr_lookup_fused/stereo",
                                                                   "ncu": "fused-stereo-640x320-C96"},
            memory_target=0.25, small=_bench_small("stereo", 20, 40, 24)),
+    # the dtype the fp16 profiles run it in: on the H100 the row kernel took 0.178 ms a call in
+    # the compiled fp16 model against 0.126 ms for this float32 case
+    _bench("stereo", "640x320", 80, 160, 96, quick=True, half=True, benchmarks=frozenset({"ops"})),
     _bench("stereo", "640x320", 80, 160, 128, quick=False, benchmarks=frozenset({"ops"})),
     _bench("stereo", "640x320", 80, 160, 192, quick=False, benchmarks=frozenset({"ops"})),
     _bench("stereo", "KITTI1248x384", 96, 312, 96, quick=True, benchmarks=frozenset({"ops"})),
