@@ -17,3 +17,39 @@ torch.set_num_threads(_threads)
 def _no_backend_env(monkeypatch):
     """Tests choose backends explicitly; a developer's TWINS_RT_BACKEND must not leak in."""
     monkeypatch.delenv("TWINS_RT_BACKEND", raising=False)
+
+
+def _opencl_unusable() -> str | None:
+    """Why no OpenCL device can run the kernels on this machine (None when one can): the
+    runtime's own probe, which builds a kernel (PyPI's PoCL 3.0 lists a device on an AMD Zen 5
+    CPU and then fails every build)."""
+    try:
+        from twins_rt.ops import _opencl_runtime
+    except ImportError as exc:
+        return f"pyopencl does not import ({exc})"
+    try:
+        _opencl_runtime.select_device("cpu")
+    except _opencl_runtime.OpenCLSelectionError as exc:
+        return str(exc)
+    return None
+
+
+def _needs_opencl(item: pytest.Item) -> bool:
+    """A test of the OpenCL backend: parametrised with it, in its own file, or marked."""
+    callspec = getattr(item, "callspec", None)
+    if callspec is not None and "opencl" in [v for v in callspec.params.values() if isinstance(v, str)]:
+        return True
+    return item.get_closest_marker("opencl") is not None or item.path.name == "test_opencl_runtime.py"
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "opencl: needs a usable OpenCL device (skipped, with the reason, without one)")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    wanted = [item for item in items if _needs_opencl(item)]
+    reason = _opencl_unusable() if wanted else None
+    if reason is not None:
+        skip = pytest.mark.skip(reason=f"no usable OpenCL device here: {reason}")
+        for item in wanted:
+            item.add_marker(skip)

@@ -192,3 +192,23 @@ def test_geometry_kinds_and_backbones_come_from_one_place() -> None:
         assert tuple(action.choices) == want, (command, flag)
     with pytest.raises(ValueError, match="task: expected 'stereo' or 'flow', got 'depth'"):
         check_task("depth")
+
+
+def test_check_lists_an_unusable_backend_and_fails_it_only_when_named(monkeypatch, capsys, tmp_path):
+    """Decision D-49: a backend this machine cannot run is left out of the default matrix
+    with its reason (exit 0 when the rest pass); named in --backends, its rows fail (exit 1)."""
+    from twins_rt import cli
+    from twins_rt.ops import _registry
+
+    real = _registry._cached_probe
+    monkeypatch.setattr(_registry, "_cached_probe",
+                        lambda name, probe: "no usable OpenCL device: test machine" if name == "opencl"
+                        else real(name, probe))
+    out = tmp_path / "check.json"
+    assert cli.main(["check", "--devices", "cpu", "--ops", "pairwise_sqdiff", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "not checked: backend 'opencl' is unavailable here: no usable OpenCL device: test machine" in text
+    assert "| opencl |" not in text and "| warp |" in text
+    assert json.loads(out.read_text())["unavailable"] == {"opencl": "no usable OpenCL device: test machine"}
+    assert cli.main(["check", "--devices", "cpu", "--ops", "pairwise_sqdiff", "--backends", "opencl"]) == 1
+    assert "FAIL: " in capsys.readouterr().out

@@ -388,9 +388,9 @@ def test_op_backends_table_is_the_one_channel(monkeypatch):
         return real(op, backend, *args, **kwargs)
 
     monkeypatch.setattr(_wiring, "select_backend", spy)
-    model.set_op_backends({"pairwise_sqdiff_linear": "opencl", "linear_attention": "torch"})
+    model.set_op_backends({"pairwise_sqdiff_linear": "warp", "linear_attention": "torch"})
     model(*_images(), iters=3)
-    assert seen["pairwise_sqdiff_linear"] == {"opencl"} and seen["linear_attention"] == {"torch"}
+    assert seen["pairwise_sqdiff_linear"] == {"warp"} and seen["linear_attention"] == {"torch"}
     assert all(v == {None} for op, v in seen.items() if op not in ("pairwise_sqdiff_linear", "linear_attention"))
 
 

@@ -29,6 +29,9 @@ import torch
 from twins_rt import ops
 
 BACKENDS = ("torch", "warp", "opencl")
+# the loops below run the backends this machine can run (the parametrised tests skip the
+# others with the reason, tests/conftest.py)
+USABLE = tuple(b for b in BACKENDS if ops.BACKENDS[b].unavailable_reason() is None)
 MODES = ("stereo", "flow")
 DTYPES = (torch.float32, torch.float64)
 OPS = ("corr_lookup", "corr_lookup_fused")
@@ -115,7 +118,7 @@ _CHILD = textwrap.dedent("""
     import torch
     for op in t.OPS:
         for mode in t.MODES:
-            for backend in t.BACKENDS:
+            for backend in t.USABLE:
                 for dtype in t.DTYPES:
                     x, _, _ = t.make_inputs(op, mode, dtype)
                     out, grads, _ = t.run(op, mode, x, backend, None)
@@ -192,7 +195,7 @@ def test_far_coordinates_in_every_level_group() -> None:
     pyr = ops.corr_pyramid(ops.corr_volume(f1, f2, mode="stereo"), 6, mode="stereo")
     ref = ops.REFERENCES["corr_lookup"](pyr, coords, 0, mode="stereo")
     ref_f = ops.REFERENCES["corr_lookup_fused"](f1, f2, coords, 6, 0, mode="stereo")
-    for backend in BACKENDS:
+    for backend in USABLE:
         torch.testing.assert_close(ops.corr_lookup(pyr, coords, 0, mode="stereo", backend=backend), ref,
                                    equal_nan=True)
         torch.testing.assert_close(ops.corr_lookup_fused(f1, f2, coords, 6, 0, mode="stereo", backend=backend),

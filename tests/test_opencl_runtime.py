@@ -188,3 +188,10 @@ def test_far_coordinates_read_zero_in_every_lookup():
         assert (out == 0).all()
         pyr = ops.corr_pyramid(ops.corr_volume(f, f, mode=mode), 2, mode=mode)
         assert (ops.corr_lookup(pyr, coords.neg(), 1, mode=mode, backend="opencl") == 0).all()
+
+
+@pytest.mark.opencl
+def test_the_compile_probe_builds_on_the_selected_device():
+    """The device selection returns has passed the probe build (``None``: no problem)."""
+    dev = rt.select_device("cpu")
+    assert rt._COMPILE_PROBES[dev.int_ptr] is None

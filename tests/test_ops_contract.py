@@ -98,9 +98,9 @@ def test_env_backend_is_used(monkeypatch):
 
     # every public op selects through _wiring.dispatch
     monkeypatch.setattr(sys.modules["twins_rt.ops._wiring"], "select_backend", spy)
-    monkeypatch.setenv("TWINS_RT_BACKEND", "opencl")
+    monkeypatch.setenv("TWINS_RT_BACKEND", "warp")  # auto picks torch for it on the CPU
     ops.pairwise_sqdiff(_feat(2, 1, 1, 3, 3))
-    assert seen == ["opencl"]
+    assert seen == ["warp"]
 
 
 def test_env_backend_unknown_raises(monkeypatch):
@@ -258,7 +258,7 @@ def test_dispatch_runs_every_backend_through_its_module(monkeypatch):
     torch.testing.assert_close(dispatch("pairwise_sqdiff", "warp", **common), 2 * want)
     assert calls == ["call warp"]  # the kernel call is built for the chosen backend, the torch module idle
     empty = torch.zeros(0)
-    assert dispatch("pairwise_sqdiff", "opencl", **{**common, "call": lambda _chosen: empty}) is empty
+    assert dispatch("pairwise_sqdiff", "warp", **{**common, "call": lambda _chosen: empty}) is empty
     # no backend is special in dispatch: torch runs a module like the others
     src = inspect.getsource(dispatch)
     assert '"torch"' not in src and "'torch'" not in src

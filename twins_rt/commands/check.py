@@ -6,6 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
+from twins_rt._files import write_text_atomic
 from twins_rt._names import TORCH_DTYPE_NAMES, canonical_precision
 from twins_rt.errors import ConfigError
 
@@ -62,7 +63,13 @@ def run(args: argparse.Namespace) -> int:
         given = chosen[name] = _split(getattr(args, name[2:]), name)
         if given and any(g not in valid for g in given):
             raise ConfigError(f"{name}: expected names from {valid}, got {given}")
-    rows = verify.run_matrix(devices=devices, backends=chosen["--backends"], dtypes=dtypes, ops_filter=chosen["--ops"])
+    # Decision D-49: a backend this machine cannot run at all (not installed, no usable device)
+    # is listed with its reason and left out when --backends did not name it: check then says
+    # what it could not check instead of failing every row of it. Named, its rows run and fail.
+    unusable = {} if chosen["--backends"] else {
+        b: why for b in ops.BACKENDS if (why := ops.BACKENDS[b].unavailable_reason()) is not None}
+    backends = chosen["--backends"] or ([b for b in ops.BACKENDS if b not in unusable] if unusable else None)
+    rows = verify.run_matrix(devices=devices, backends=backends, dtypes=dtypes, ops_filter=chosen["--ops"])
     if not rows:  # e.g. --backends torch: the kernel backends are what check compares with the reference
         raise ConfigError(f"the selection (--devices {','.join(devices)}, --backends {args.backends or 'all'}, "
                           f"--ops {args.ops or 'all'}) has no op x backend rows to check; the rows compare the "
@@ -76,10 +83,14 @@ def run(args: argparse.Namespace) -> int:
     print(table)
     failed = [r for r in rows if not r.passed]
     print(f"\n{len(rows) - len(failed)} of {len(rows)} rows pass" + (f"; {len(failed)} FAIL" if failed else ""))
+    notes = [f"not checked: backend {b!r} is unavailable here: {why}" for b, why in unusable.items()]
+    for note in notes:
+        print(note)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"header": header, "rows": [r.as_dict() for r in rows]}, indent=1))
+        write_text_atomic(args.json, json.dumps({"header": header, "rows": [r.as_dict() for r in rows],
+                                                 "unavailable": unusable}, indent=1))
     if args.markdown:
         args.markdown.parent.mkdir(parents=True, exist_ok=True)
-        args.markdown.write_text(f"{header}\n\n{table}\n")
+        write_text_atomic(args.markdown, f"{header}\n\n{table}\n" + "".join(f"\n{n}\n" for n in notes))
     return 1 if failed or not rows else 0

@@ -4,12 +4,14 @@ Device selection (decided here; the spec leaves it open):
 
 - CPU tensors: by default the first platform named ``"Portable Computing Language"``
   (PoCL) that has a CPU device, and its first CPU device. With both Debian's and PyPI's
-  PoCL installed there are two such platforms; the first one listed is taken.
+  PoCL installed there are two such platforms; the first one listed whose compiler builds a
+  one-line probe kernel is taken (a device that cannot compile is not usable: the reason
+  names the compiler's error).
 - CUDA tensors: the first platform with a GPU device (NVIDIA lists its platform twice: the
   first is taken) and its first GPU device. There is no zero-copy between torch CUDA
   memory and OpenCL buffers, so data are staged through host memory.
 - ``TWINS_RT_OPENCL_PLATFORM``: a case-insensitive substring of the platform name; the
-  first matching platform is used for every tensor device (it must have a device of the
+  first matching platform (that compiles) is used for every tensor device (it must have a device of the
   wanted type unless ``TWINS_RT_OPENCL_DEVICE`` picks one).
 - ``TWINS_RT_OPENCL_DEVICE``: an index into ALL devices of the selected platform, in the
   order ``clinfo`` lists them (any device type).
@@ -133,6 +135,47 @@ def select_device(tensor_device: str) -> cl.Device:
 
 @cache
 def _select_cached(tensor_device: str, env_platform: str, index: int | None) -> cl.Device:
+    problems = []
+    for dev in _candidates(tensor_device, env_platform, index):
+        problem = _compile_problem_cached(dev)
+        if problem is None:
+            return dev
+        problems.append(problem)
+    raise OpenCLSelectionError(" | ".join(problems))
+
+
+_PROBE_SOURCE = "__kernel void twins_rt_probe(__global float *x) { x[get_global_id(0)] *= 2.0f; }"
+
+
+def _compile_problem_cached(dev: cl.Device) -> str | None:
+    """``None`` when the device's compiler builds a one-line kernel, else why, with the
+    compiler's first error; one build per device and process. A device can be listed and
+    still unable to compile: the PoCL of pocl-binary-distribution 3.0 (LLVM 14) asks for
+    ``-target-cpu generic`` on CPUs its LLVM predates (AMD Zen 5, family 26, seen here), which
+    x86 rejects, so every build fails; Debian's PoCL 3.1 (LLVM 15) builds there."""
+    key = dev.int_ptr
+    if key not in _COMPILE_PROBES:
+        _COMPILE_PROBES[key] = _compile_problem(dev)
+    return _COMPILE_PROBES[key]
+
+
+_COMPILE_PROBES: dict[int, str | None] = {}
+
+
+def _compile_problem(dev: cl.Device) -> str | None:
+    try:
+        cl.Program(cl.Context([dev]), _PROBE_SOURCE).build()
+    except (cl.RuntimeError, cl.Error) as exc:
+        log = str(exc)
+        first = next((ln.strip() for ln in log.splitlines() if "error" in ln.lower() and ":" in ln
+                      and "clBuildProgram" not in ln), log.splitlines()[0] if log else type(exc).__name__)
+        return (f"OpenCL device {dev.name.strip()!r} ({dev.platform.name.strip()}) cannot compile a kernel "
+                f"({first}); fix: a PoCL whose LLVM knows this CPU (set {PLATFORM_ENV} to its platform), "
+                f"or another backend (warp, torch)")
+    return None
+
+
+def _candidates(tensor_device: str, env_platform: str, index: int | None) -> list[cl.Device]:
     if tensor_device == "cpu":
         wanted, want_name = _is_cpu, "CPU"
     elif tensor_device == "cuda":
@@ -162,18 +205,21 @@ def _select_cached(tensor_device: str, env_platform: str, index: int | None) -> 
                 f"no OpenCL platform with a GPU device for CUDA tensors (platforms: "
                 f"{_listing(platforms)}); fix: install the GPU vendor's OpenCL ICD, or set "
                 f"{PLATFORM_ENV} to a platform to stage through")
-    platform = matches[0]
-    devices = _devices(platform)
-    if index is not None:
+    if index is not None:  # the user's one device
+        platform = matches[0]
+        devices = _devices(platform)
         if index >= len(devices):
             raise OpenCLSelectionError(f"{DEVICE_ENV}={index} is out of range: platform "
                                        f"{platform.name!r} has {len(devices)} device(s) ({_listing([platform])})")
-        return devices[index]
-    for d in devices:
-        if wanted(d):
-            return d
-    raise OpenCLSelectionError(f"platform {platform.name!r} has no {want_name} device for {tensor_device} "
-                               f"tensors ({_listing([platform])}); set {DEVICE_ENV} to pick one")
+        return [devices[index]]
+    # in listing order, the first device of the wanted type of each matching platform: the
+    # first that compiles is used (two PoCL installs list two platforms of one name)
+    found = [next(d for d in _devices(p) if wanted(d)) for p in matches if any(wanted(d) for d in _devices(p))]
+    if not found:
+        platform = matches[0]
+        raise OpenCLSelectionError(f"platform {platform.name!r} has no {want_name} device for {tensor_device} "
+                                   f"tensors ({_listing([platform])}); set {DEVICE_ENV} to pick one")
+    return found
 
 
 def has_fp64(dev: cl.Device) -> bool:

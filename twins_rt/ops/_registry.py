@@ -106,11 +106,11 @@ class Backend:
 
     def not_supported_reasons(self, op: str, device: torch.device, dtype: torch.dtype,
                               **inputs: object) -> list[str]:
+        if not self.implements(op):  # a fact of the source tree: said first, on any machine
+            return [f"backend {self.name!r} does not implement {op}"]
         reason = self.unavailable_reason()
         if reason is not None:
             return [reason]
-        if not self.implements(op):
-            return [f"backend {self.name!r} does not implement {op}"]
         reasons = []
         if device.type not in self.dtypes:
             reasons.append(f"device {device.type!r} not supported (supports {list(self.dtypes)})")
