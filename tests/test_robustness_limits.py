@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import struct
 import zlib
 from pathlib import Path
@@ -119,24 +120,27 @@ def test_init_refuses_weights_holding_nan(tmp_path):
         load_init(model, tmp_path / "nan.pt")
 
 
-@pytest.mark.parametrize("name", ["../../escape", "a/b", ".hidden"])
+@pytest.mark.parametrize("name", ["../../escape", "a/b", ".hidden", "/abs/path", "..", "a\\b"])
 def test_tune_names_its_files_after_a_safe_form_of_the_profile_name(tmp_path, name):
-    """A profile's name is free text (it round-trips through TOML); the tune report's files take
-    it through ``safe_name``, so a name with separators or dots stays inside ``--out``."""
-    from types import SimpleNamespace
+    """A profile's name is free text (it round-trips through TOML); the tune report's three
+    files take it through ``safe_name``: written whole, inside ``--out``, none elsewhere, and
+    the tuned profile inside keeps the name as it was."""
+    from twins_rt._files import safe_name
+    from twins_rt.deploy import load_profile, profile_from_dict
+    from twins_rt.deploy.tune import Tolerance, TuneResult, write_tune_report
 
-    from twins_rt.deploy import profile_from_dict
-    from twins_rt.deploy.tune import write_tune_report
-
+    base = profile_from_dict({"name": "base", "device": "cpu"})
     tuned = profile_from_dict({"name": name, "device": "cpu"})
-    result = SimpleNamespace(tuned=tuned, tuned_ms=1.0, reference_ms=2.0, speedup=2.0, tolerance=SimpleNamespace())
-    try:
-        paths = write_tune_report(result, tmp_path / "out", device="cpu")
-    except (AttributeError, TypeError):  # the fake result lacks what the report's body needs: the names were built first
-        paths = None
-    assert not any(p.parent != tmp_path / "out" for p in tmp_path.rglob("*") if p.is_file()), list(tmp_path.rglob("*"))
-    if paths:
-        assert all(p.parent == tmp_path / "out" for p in paths)
+    result = TuneResult(base=base, tuned=tuned, reference_ms=2.0, tuned_ms=1.0, tolerance=Tolerance(),
+                        reference_p10_ms=1.9, reference_p90_ms=2.1, seconds=3.0)
+    out = tmp_path / "deep" / "out"
+    paths = write_tune_report(result, out, device="cpu")
+    stem = safe_name(name)
+    assert stem != name and "/" not in stem and not stem.startswith(".")
+    assert [p.name for p in paths] == [f"{stem}.toml", f"tune-{stem}.json", f"tune-{stem}.md"]
+    written = sorted(p for p in tmp_path.rglob("*") if p.is_file())
+    assert written == sorted(paths) and all(p.parent == out for p in written)
+    assert load_profile(paths[0]).name == name
 
 
 @pytest.mark.parametrize("flag,value", [("--budget", "nan"), ("--geometry-mean-px", "nan"),
@@ -184,3 +188,40 @@ def test_profile_run_counts_and_batch_lists_have_upper_bounds(args, flag, capsys
 
     assert main(["profile", "cpu-tiny", *args]) == 2
     assert f"argument {flag}" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", ["models", "params", "profile", "train"])
+@pytest.mark.parametrize("value", ["0", "65537", "1000000000"])
+def test_num_classes_is_bounded_on_every_command(command, value, capsys):
+    """``--num-classes`` is refused by the parser, naming the flag and the range, on every
+    command that takes it (``models`` once accepted 10**9 and built the heads)."""
+    from twins_rt.cli import main
+
+    assert main([command, "--num-classes", value]) == 2
+    assert "argument --num-classes: expected an integer in [1, 65536]" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("opt,match", [
+    ("num_samples=abc", r"DataConfig.options.num_samples \(--data-opt\): expected int for 'synthetic', got 'abc'"),
+    ("max_disparity=nan", r"DataConfig.options.max_disparity \(--data-opt\): expected float"),
+    ("size=5", r"DataConfig.options.size: expected \[H, W\], two positive integers, got 5"),
+    ("num_samples=-3", r"DataConfig.options.num_samples: expected >= 1, got -3 \(--data-opt\)"),
+])
+def test_data_opt_values_are_checked_and_name_the_flag(opt, match, tmp_path, capsys):
+    """A ``--data-opt`` value of the wrong type or range is one line naming the key and the
+    flag (these were tracebacks: ``'<' not supported between 'str' and 'int'``), and no run
+    folder is left behind."""
+    from twins_rt.cli import main
+
+    out = tmp_path / "run"
+    assert main(["train", "--data-opt", opt, "--steps", "1", "--device", "cpu", "--out", str(out)]) == 2
+    assert re.search(match, capsys.readouterr().err)
+    assert not out.exists()
+
+
+def test_model_opt_type_errors_name_the_flag(tmp_path, capsys):
+    from twins_rt.cli import main
+
+    assert main(["train", "--model-opt", "hidden_dim=abc", "--steps", "1", "--device", "cpu",
+                 "--out", str(tmp_path / "run")]) == 2
+    assert "TrainConfig.model.options.hidden_dim (--model-opt): expected int, got 'abc'" in capsys.readouterr().err

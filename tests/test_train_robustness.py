@@ -43,9 +43,9 @@ from twins_rt.train.loop import Trainer, train
     ("amp", "yes", "TrainConfig.amp: expected true or false, got 'yes'"),
     ("model", {"iters": 1}, "TrainConfig.model.iters: expected an integer in [2, 1000]"),
     ("model", {"depth": 3}, "TrainConfig.model: unknown key(s) ['depth']"),
-    ("model", {"options": {"pretrained": True}}, "TrainConfig.model.options.pretrained: expected a path string or None, got True"),
+    ("model", {"options": {"pretrained": True}}, "TrainConfig.model.options.pretrained (--model-opt): expected a path string or None, got True"),
     ("model", {"options": {"layers": 3}}, "TrainConfig.model.options: unknown key(s) ['layers']"),
-    ("model", {"options": {"hidden_dim": "big"}}, "TrainConfig.model.options.hidden_dim: expected int, got 'big'"),
+    ("model", {"options": {"hidden_dim": "big"}}, "TrainConfig.model.options.hidden_dim (--model-opt): expected int, got 'big'"),
     ("data", {"folder": "x"}, "TrainConfig.data: unknown key(s) ['folder']"),
     ("data", {"semantic": "yes"}, "TrainConfig.data.semantic: expected true or false, got 'yes'"),
 ])

@@ -59,6 +59,25 @@ def test_a_second_trainer_into_a_held_folder_is_refused(tmp_path):
     train(tiny_config(tmp_path, "run", steps=1, overwrite=True))
 
 
+def test_a_plain_second_train_into_a_running_folder_names_the_holder(tmp_path):
+    """A folder that holds a run's files AND a live lock: the refusal names the running pid
+    (not "already holds a run", whose --overwrite advice would then hit the lock anyway);
+    once the holder is gone the files are the reason again."""
+    from twins_rt._runlock import holder
+
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "log.jsonl").write_text('{"step": 1}\n')
+    assert holder(out) is None and holder(tmp_path / "missing") is None
+    with RunLock(out, what="out"):
+        assert holder(out) == str(os.getpid())
+        with pytest.raises(OutputExistsError, match=rf"is in use by another run \(pid {os.getpid()}\)"):
+            Trainer(tiny_config(tmp_path, "run", steps=1))
+    assert holder(out) is None
+    with pytest.raises(OutputExistsError, match="already holds a run"):
+        Trainer(tiny_config(tmp_path, "run", steps=1))
+
+
 def test_temporary_names_are_unique_per_writer_and_a_failed_write_leaves_nothing(tmp_path):
     target = tmp_path / "a.json"
     assert temp_name(target) != temp_name(target) and temp_name(target).suffix == ".json"

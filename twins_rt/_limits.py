@@ -22,3 +22,5 @@ MAX_BATCH = 1024
 MAX_RUNS = 100_000
 #: most pixels an image file may decode to (16384 x 8192)
 MAX_IMAGE_PIXELS = 2**27
+#: most parsing classes (label PNGs are 16-bit: no class id past 65535)
+MAX_NUM_CLASSES = 65536

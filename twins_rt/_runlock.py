@@ -22,6 +22,24 @@ from twins_rt.errors import OutputExistsError
 LOCK_NAME = ".twins-rt.lock"
 
 
+def holder(folder: str | Path) -> str | None:
+    """The pid (as the holder wrote it, ``"unknown"`` before it has) of the live run holding
+    ``folder``'s lock, or ``None`` when no run holds it. Takes no lock: a shared, non-blocking
+    probe that is dropped at once, so a refusal can name the running process before any
+    other check on the folder's contents."""
+    try:
+        fd = os.open(Path(folder) / LOCK_NAME, os.O_RDONLY)
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return os.pread(fd, 64, 0).decode("ascii", "replace").strip() or "unknown"
+    finally:
+        os.close(fd)  # closing drops a shared lock taken above
+    return None
+
+
 class RunLock:
     """Hold the run lock of ``folder`` (which must exist) until :meth:`release`.
 

@@ -8,6 +8,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from twins_rt._limits import MAX_NUM_CLASSES
+from twins_rt.commands._args import min_int
 from twins_rt.errors import ConfigError
 
 NAME = "models"
@@ -18,7 +20,7 @@ HELP = ("list the backbones (with their timm model names and parameter counts) a
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backbones", default=None,
                    help="comma-separated backbones to describe (default: all, the paper's four first)")
-    p.add_argument("--num-classes", type=int, default=19, help="parsing classes for the parameter counts")
+    p.add_argument("--num-classes", type=min_int(1, MAX_NUM_CLASSES), default=19, help="parsing classes for the parameter counts")
     p.add_argument("--json", action="store_true", help="print JSON instead of a markdown table (default: table)")
     p.add_argument("--names", action="store_true",
                    help="print only the backbone names, one a line, what --backbone accepts (default: the table)")
@@ -32,8 +34,6 @@ def run(args: argparse.Namespace) -> int:
     if args.names:
         print("\n".join(list_models()))
         return 0
-    if args.num_classes < 1:
-        raise ConfigError(f"--num-classes: expected an integer >= 1, got {args.num_classes}")
     backbones = None
     if args.backbones is not None:
         backbones = [b.strip() for b in args.backbones.split(",") if b.strip()]

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from twins_rt._limits import MAX_NUM_CLASSES
+from twins_rt.commands._args import min_int
 from twins_rt._names import GEOMETRIES
 
 NAME = "params"
@@ -14,7 +16,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backbones", default="tiny,small,base,large", help="comma-separated backbone names (see `twins-rt models`)")
     p.add_argument("--geometry", choices=GEOMETRIES, default="stereo", help="geometry task")
     p.add_argument("--parsing", choices=("semantic", "instance"), default="semantic", help="parsing task")
-    p.add_argument("--num-classes", type=int, default=19, help="parsing classes")
+    p.add_argument("--num-classes", type=min_int(1, MAX_NUM_CLASSES), default=19, help="parsing classes")
     p.add_argument("--cta-stages", type=int, choices=(3, 4), default=None,
                    help="adapter stages: 4 (the default model, the spec) or 3 (ablation); default: both tables")
     p.add_argument("--parts", action="store_true", help="also print the count of every part")

@@ -27,6 +27,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from twins_rt._limits import MAX_NUM_CLASSES
 from twins_rt._names import GEOMETRIES, PRECISIONS, TWIN_MODES
 from twins_rt.commands._args import MAX_BATCH, MAX_ITERS, MAX_RUNS, MIN_ITERS, add_batch_size, backend_name, device_flag, int_list, min_int, wxh, wxh_list
 from twins_rt.errors import ConfigError
@@ -56,7 +57,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--geometry", choices=GEOMETRIES, default="stereo", help="geometry task for --backbones")
     p.add_argument("--parsing", choices=("semantic", "instance"), default="semantic",
                    help="parsing task for --backbones")
-    p.add_argument("--num-classes", type=int, default=19, help="parsing classes for --backbones")
+    p.add_argument("--num-classes", type=min_int(1, MAX_NUM_CLASSES), default=19, help="parsing classes for --backbones")
     p.add_argument("--device", type=device_flag, default=None, help="cuda | cpu (default: each profile's; cuda if available)")
     p.add_argument("--batch-sizes", type=int_list("--batch-sizes", MAX_BATCH), default=(), metavar="N,N",
                    help="also run each profile at these comma-separated batch sizes (default: none)")

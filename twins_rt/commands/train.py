@@ -16,6 +16,7 @@ import argparse
 import json
 import logging
 
+from twins_rt._limits import MAX_NUM_CLASSES
 from twins_rt._files import read_toml
 from twins_rt._names import GEOMETRIES
 from twins_rt.commands._args import MAX_BATCH, MAX_ITERS, MIN_ITERS, CropAction, backend_name, device_flag, min_int
@@ -53,7 +54,7 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
                    help="geometry task (also the data task); default: the profile's or checkpoint's, else stereo")
     g.add_argument("--parsing", choices=("semantic", "instance"),
                    help="parsing task; default: the profile's or checkpoint's, else semantic")
-    g.add_argument("--num-classes", type=int, help="parsing classes (default: the dataset's)")
+    g.add_argument("--num-classes", type=min_int(1, MAX_NUM_CLASSES), help="parsing classes (default: the dataset's)")
     g.add_argument("--backend", type=backend_name, help="twins_rt.ops backend: auto, torch, warp or opencl (default: auto)")
     g.add_argument("--iters", type=min_int(MIN_ITERS, MAX_ITERS), help="refinement iterations (default: the profile's or checkpoint's, else 12)")
     g.add_argument("--model-opt", action="append", metavar="KEY=VALUE",

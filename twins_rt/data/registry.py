@@ -42,7 +42,20 @@ class DataConfig:
 
 
 def build_dataset(config: DataConfig) -> torch.utils.data.Dataset:
-    """Instantiate the dataset ``config`` names; errors name the offending field."""
+    """Instantiate the dataset ``config`` names; errors name the offending field (an option's
+    error, raised by the dataset itself as ``key: ...``, also the ``--data-opt`` flag)."""
+    from twins_rt.errors import ConfigError
+
+    try:
+        return _build_dataset(config)
+    except (ConfigError, ValueError) as exc:
+        key = str(exc).split(":", 1)[0]
+        if key in config.options and not str(exc).startswith("DataConfig."):
+            raise ConfigError(f"DataConfig.options.{exc} (--data-opt)") from exc
+        raise
+
+
+def _build_dataset(config: DataConfig) -> torch.utils.data.Dataset:
     from twins_rt.data.cityscapes import Cityscapes
     from twins_rt.data.kitti2015 import KITTI2015
     from twins_rt.data.synthetic import SyntheticScenes
@@ -52,6 +65,7 @@ def build_dataset(config: DataConfig) -> torch.utils.data.Dataset:
     from twins_rt.data.scenes3d import FlyingShapes
 
     from twins_rt.data._io import names_tuple
+    from twins_rt._hints import checkable, describe_hint, fits_hint
     from twins_rt.errors import ConfigError
 
     opts = dict(config.options)
@@ -76,6 +90,11 @@ def build_dataset(config: DataConfig) -> torch.utils.data.Dataset:
         if unknown:
             raise ConfigError(f"DataConfig.options: unknown key(s) {unknown} for {config.name!r} (--data-opt); "
                               f"valid: {valid}")
+        for key, value in opts.items():  # each value against the constructor's annotation
+            hint = params[key].annotation if key in params else "int"  # synthetic's seed
+            if isinstance(hint, str) and checkable(hint) and not fits_hint(value, hint):
+                raise ConfigError(f"DataConfig.options.{key} (--data-opt): expected {describe_hint(hint)} for "
+                                  f"{config.name!r}, got {value!r}")
     if config.name == "synthetic":
         # the split only changes the seed so train and val scenes differ
         seed = opts.pop("seed", 0) + _SPLIT_SEED.get(config.split, 0)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
-from twins_rt._limits import MAX_ITERS
+from twins_rt._limits import MAX_ITERS, MAX_NUM_CLASSES
 from twins_rt._names import GEOMETRIES
 
 # The one backbone table: name -> (timm model name, stage channels, blocks per stage).
@@ -150,7 +150,7 @@ class TwinsConfig:
             _choice("backend", self.backend, BACKENDS)
         # upper bounds (decision D-48): far above any model, so a tampered export or a typo is one
         # line, not a (64, 9000000, 1, 1) convolution built before a shape check refuses it
-        _positive_int("num_classes", self.num_classes, maximum=65536)  # label PNGs are 16-bit
+        _positive_int("num_classes", self.num_classes, maximum=MAX_NUM_CLASSES)
         _positive_int("hidden_dim", self.hidden_dim, maximum=4096)
         _positive_int("corr_levels", self.corr_levels, maximum=8)
         _positive_int("corr_radius", self.corr_radius, minimum=0, maximum=32)

@@ -78,11 +78,13 @@ crops 512x256 (W x H), batch 2 in total. Decisions where the paper is silent:
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 from twins_rt._files import read_toml
+from twins_rt._hints import fits_hint
+from twins_rt._hints import is_finite_real as _finite
+from twins_rt._hints import is_int as _is_int
 from twins_rt._limits import MAX_BATCH, MAX_ITERS, MAX_SIDE, MIN_ITERS
 from twins_rt.data.registry import DATASETS, DataConfig
 from twins_rt.errors import ConfigError
@@ -97,35 +99,8 @@ def _need(ok: bool, name: str, expected: str, got) -> None:
         raise ConfigError(f"{name}: expected {expected}, got {got!r}")
 
 
-def _is_int(v) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
 def _is_real(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
-def _finite(v) -> bool:
-    return _is_real(v) and math.isfinite(v)
-
-
-def _type_ok(value, hint: str) -> bool:
-    """Does ``value`` fit the (string) annotation ``hint`` of a TwinsConfig field?"""
-    alts = [a.strip() for a in hint.split("|")]
-    for a in alts:
-        if a == "None" and value is None:
-            return True
-        if a == "int" and _is_int(value):
-            return True
-        if a == "float" and _finite(value):
-            return True
-        if a == "bool" and isinstance(value, bool):
-            return True
-        if a == "str" and isinstance(value, str):
-            return True
-        if a.startswith("tuple[int") and isinstance(value, (list, tuple)) and all(_is_int(x) for x in value):
-            return True
-    return False
 
 
 def _table(value, cls, name: str):
@@ -193,7 +168,7 @@ class ModelConfig:
         for k, v in self.options.items():
             hint = hints[k]
             what = "a path string or None" if k == "pretrained" else hint.replace("|", "or")
-            _need(_type_ok(v, hint), f"{prefix}.options.{k}", what, v)
+            _need(fits_hint(v, hint), f"{prefix}.options.{k} (--model-opt)", what, v)
 
 
 @dataclass
@@ -330,8 +305,10 @@ class TrainConfig:
         need(self.crop is None or (self.crop[0] > 0 and self.crop[1] > 0 and self.crop[0] % 32 == 0
                                    and self.crop[1] % 32 == 0), "crop",
              "None or (H, W), positive multiples of 32", self.crop)
-        if self.data.name == "synthetic" and self.crop is not None and "size" in self.data.options:
-            size = tuple(self.data.options["size"])
+        size = self.data.options.get("size") if self.data.name == "synthetic" else None
+        if self.crop is not None and isinstance(size, (list, tuple)) and all(_is_int(v) for v in size):
+            # a malformed size is the dataset's own one-line error (data.registry.build)
+            size = tuple(size)
             need(len(size) == 2 and self.crop[0] <= size[0] and self.crop[1] <= size[1], "crop",
                  f"(H, W) at most the synthetic scene size data.options.size = {size}", self.crop)
         need(self.model.geometry == self.data.task, "model.geometry", f"the data task {self.data.task!r}", self.model.geometry)

@@ -73,7 +73,7 @@ import torch.distributed as dist
 from torch import nn
 
 from twins_rt._files import make_dirs, remove_empty_dirs
-from twins_rt._runlock import RunLock
+from twins_rt._runlock import RunLock, holder
 from twins_rt._state import check_state_fits, load_state_checked, read_safetensors_with_meta
 from twins_rt.data.augment import WeakStrongViews, collate, train_transform
 from twins_rt.data.registry import build_dataset
@@ -660,6 +660,10 @@ def check_out_dir(config: TrainConfig) -> tuple[list[Path], RunLock | None]:
     out = Path(config.out_dir)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"TrainConfig.out_dir: {out} exists and is not a folder")
+    running = holder(out) if out.is_dir() else None
+    if running is not None:  # before the contents: a live run is the reason, not its files
+        raise OutputExistsError(f"TrainConfig.out_dir: {out} is in use by another run (pid {running}); "
+                                f"wait for it to end or choose another --out")
     held = [n for n in RUN_FILES if (out / n).is_file() and (out / n).stat().st_size > 0]
     if held and config.resume is None and not config.overwrite:
         raise OutputExistsError(
