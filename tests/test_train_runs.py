@@ -74,8 +74,40 @@ def test_a_plain_second_train_into_a_running_folder_names_the_holder(tmp_path):
         with pytest.raises(OutputExistsError, match=rf"is in use by another run \(pid {os.getpid()}\)"):
             Trainer(tiny_config(tmp_path, "run", steps=1))
     assert holder(out) is None
-    with pytest.raises(OutputExistsError, match="already holds a run"):
+    # a log without a checkpoint (a run a full disk stopped early): nothing to resume, say so
+    with pytest.raises(OutputExistsError, match=r"saved no checkpoint \(log\.jsonl\), so there is nothing to resume; "
+                                                r"pass --overwrite"):
         Trainer(tiny_config(tmp_path, "run", steps=1))
+
+
+def test_the_train_log_names_itself_on_a_full_disk_and_a_resume_keeps_it_whole(tmp_path, monkeypatch):
+    """An append that fails (ENOSPC) names the log; the resume rewrite (dropping records past
+    the resumed step) goes through a temporary file, so a failure leaves the old log intact."""
+    import errno
+
+    from twins_rt import _files
+    from twins_rt.train.logs import JsonlLog
+
+    path = tmp_path / "log.jsonl"
+    log = JsonlLog(path)
+    for step in (1, 2, 3):
+        log.write({"step": step, "loss": 1.0 / step})
+    before = path.read_text()
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Path, "open", full)
+    with pytest.raises(OSError, match=rf"train log {path}: No space left on device"):
+        log.write({"step": 4})
+    monkeypatch.undo()
+    monkeypatch.setattr(_files.os, "replace", full)
+    with pytest.raises(OSError, match=rf"train log {path}: No space left on device"):
+        JsonlLog(path, resume_step=2)
+    monkeypatch.undo()
+    assert path.read_text() == before and [p.name for p in tmp_path.iterdir()] == ["log.jsonl"]
+    JsonlLog(path, resume_step=2)
+    assert path.read_text().count("\n") == 2
 
 
 def test_temporary_names_are_unique_per_writer_and_a_failed_write_leaves_nothing(tmp_path):

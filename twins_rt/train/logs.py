@@ -7,6 +7,7 @@ import logging
 import math
 from pathlib import Path
 
+from twins_rt._files import write_text_atomic
 from twins_rt.errors import TwinsError
 
 log = logging.getLogger(__name__)
@@ -28,15 +29,22 @@ class JsonlLog:
     def __init__(self, path: str | Path, *, resume_step: int | None = None) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        if resume_step is None:
-            self.path.write_text("")
-        elif self.path.exists():
-            keep = [r for r in read_jsonl(self.path, drop_truncated_last=True) if r.get("step", 0) <= resume_step]
-            self.path.write_text("".join(json.dumps(r) + "\n" for r in keep))
+        try:
+            if resume_step is None:
+                write_text_atomic(self.path, "")
+            elif self.path.exists():
+                keep = [r for r in read_jsonl(self.path, drop_truncated_last=True) if r.get("step", 0) <= resume_step]
+                # whole or not at all: a full disk must not cut the resumed run's history short
+                write_text_atomic(self.path, "".join(json.dumps(r) + "\n" for r in keep))
+        except OSError as exc:
+            raise OSError(exc.errno, f"train log {self.path}: {exc.strerror or exc}") from exc
 
     def write(self, record: dict) -> None:
-        with self.path.open("a") as f:
-            f.write(json.dumps({k: _clean(v) for k, v in record.items()}) + "\n")
+        try:
+            with self.path.open("a") as f:
+                f.write(json.dumps({k: _clean(v) for k, v in record.items()}) + "\n")
+        except OSError as exc:  # e.g. a full disk: the message names the log
+            raise OSError(exc.errno, f"train log {self.path}: {exc.strerror or exc}") from exc
 
 
 def read_jsonl(path: str | Path, *, drop_truncated_last: bool = False) -> list[dict]:

@@ -660,12 +660,18 @@ def check_out_dir(config: TrainConfig) -> tuple[list[Path], RunLock | None]:
     out = Path(config.out_dir)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"TrainConfig.out_dir: {out} exists and is not a folder")
-    running = holder(out) if out.is_dir() else None
+    rank = int(os.environ.get("RANK", "0"))
+    # rank 0 holds the lock of a DDP run's folder, and the other ranks write into it too
+    running = holder(out) if rank == 0 and out.is_dir() else None
     if running is not None:  # before the contents: a live run is the reason, not its files
         raise OutputExistsError(f"TrainConfig.out_dir: {out} is in use by another run (pid {running}); "
                                 f"wait for it to end or choose another --out")
     held = [n for n in RUN_FILES if (out / n).is_file() and (out / n).stat().st_size > 0]
     if held and config.resume is None and not config.overwrite:
+        if "checkpoint_last.pt" not in held:  # e.g. stopped by a full disk before its first checkpoint
+            raise OutputExistsError(
+                f"TrainConfig.out_dir: {out} holds the log of a run that saved no checkpoint (log.jsonl), so "
+                f"there is nothing to resume; pass --overwrite to start again there, or another --out")
         raise OutputExistsError(
             f"TrainConfig.out_dir: {out} already holds a run ({', '.join(held)}); pass --resume "
             f"{out / 'checkpoint_last.pt'} to continue it, --overwrite to replace it, or another --out")
@@ -676,7 +682,7 @@ def check_out_dir(config: TrainConfig) -> tuple[list[Path], RunLock | None]:
     if not os.access(out, os.W_OK):
         remove_empty_dirs(created)
         raise PermissionError(errno.EACCES, f"TrainConfig.out_dir: the folder {out} is not writable")
-    if int(os.environ.get("RANK", "0")) != 0:
+    if rank != 0:
         return created, None
     try:
         return created, RunLock(out, what="TrainConfig.out_dir")
