@@ -15,6 +15,12 @@ profiles exactly one call's kernels.
 ``--summarise`` turns ncu's CSV into a markdown table: per kernel, its duration and its
 compute and memory throughput as a share of the GPU's peak (SpeedOfLight), which says
 what bounds it.
+
+``--breakdown OUT.md`` needs no ncu: each case's forward + backward runs 5 times under
+``torch.profiler`` (after the same two warm-up calls) and OUT.md lists, per case, every kernel
+with its time and calls per forward + backward (``twins_rt.deploy.breakdown``), so the
+backward's kernels (the interpolation gradient, the row gradient, the dtype casts) are timed
+one by one. On a machine without CUDA it runs on the CPU (operators, not kernels).
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ from pathlib import Path
 
 import torch
 
+from twins_rt._files import write_text_atomic
 from twins_rt.ops._spec import BenchCase, bench_cases
 from twins_rt.ops._spec import get as op_spec
 
@@ -125,9 +132,31 @@ def summarise(csv_path: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+def breakdown(only: list[str] | None, *, calls: int = 5) -> str:
+    """Markdown: per case, the largest kernels (CUDA) or operators (CPU) of one forward + backward."""
+    from twins_rt.deploy.breakdown import profile_calls, top_table
+
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    table = cases(device)
+    unknown = sorted(set(only or []) - set(table))
+    if unknown:
+        raise SystemExit(f"--cases: unknown {unknown}; expected names from {sorted(table)}")
+    name_of = torch.cuda.get_device_name() if device.type == "cuda" else "cpu"
+    parts = [f"# Kernels of one forward + backward, Warp backend, float32 ({name_of}, {calls} calls)\n"]
+    for name, fn in table.items():
+        if only and name not in only:
+            continue
+        for _ in range(2):
+            fn()
+        split = profile_calls(fn, device=device, calls=calls, top=20).to_dict()
+        parts.append(f"## {name}\n\n{split['what']}, ms per forward + backward\n\n{top_table(split)}")
+    return "\n".join(parts)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--cases", help="comma-separated case names (default: all)")
+    p.add_argument("--breakdown", type=Path, help="write the torch.profiler kernel table of each case here (no ncu)")
     p.add_argument("--summarise", type=Path, help="ncu --csv output to turn into a markdown table (no GPU needed)")
     p.add_argument("--out", type=Path, help="with --summarise: write the table here (default: print)")
     a = p.parse_args(argv)
@@ -136,6 +165,11 @@ def main(argv: list[str] | None = None) -> int:
         if a.out:
             a.out.write_text(md)
         print(md)
+        return 0
+    if a.breakdown:
+        md = breakdown(a.cases.split(",") if a.cases else None)
+        write_text_atomic(a.breakdown, md)
+        print(md[:6000])
         return 0
     drive(a.cases.split(",") if a.cases else None)
     return 0

@@ -265,3 +265,23 @@ def test_a_group_cut_part_way_keeps_every_row_it_finished(bench, monkeypatch, tm
                               device=torch.device("cpu"))
     data = json.loads((tmp_path / "o" / "ops.json").read_text())
     assert [r["variant"] for r in data["rows"]] == done == ["reference", "warp"]
+
+
+def test_ncu_ops_breakdown_lists_each_cases_kernels(monkeypatch, tmp_path):
+    """``ncu_ops.py --breakdown`` (no ncu): per case, a table of what one forward + backward ran,
+    written whole; an unknown case is refused naming the valid ones."""
+    ncu = load_benchmark("ncu_ops")
+    x = torch.randn(64, requires_grad=True)
+
+    def step() -> None:
+        x.grad = None
+        (x.exp() * 2).sum().backward()
+
+    monkeypatch.setattr(ncu, "cases", lambda device: {"toy-case": step})
+    out = tmp_path / "op-kernels.md"
+    assert ncu.main(["--breakdown", str(out)]) == 0
+    text = out.read_text()
+    assert text.startswith("# Kernels of one forward + backward") and "## toy-case" in text
+    assert "| kernel / operator | family | ms per forward | calls per forward |" in text and "aten::exp" in text
+    with pytest.raises(SystemExit, match=r"unknown \['nope'\]; expected names from \['toy-case'\]"):
+        ncu.main(["--breakdown", str(out), "--cases", "nope"])
