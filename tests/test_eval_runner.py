@@ -52,3 +52,47 @@ def test_eval_instances_flow(tmp_path):
     m = evaluate(model, ds, EvalConfig(iters=2, out_dir=str(tmp_path), num_pictures=1))
     assert {"epe", "d1", "map", "ap50"} <= set(m) and 0.0 <= m["map"] <= 100.0
     assert (tmp_path / "pictures" / "00000_flow.png").exists() and (tmp_path / "pictures" / "00000_instances.png").exists()
+
+
+class _NoGroundTruth:
+    """A stereo dataset whose first ``bad`` samples' ground truth has no valid pixel (a
+    disparity PFM of only inf reads as all invalid)."""
+
+    def __init__(self, base, bad: int) -> None:
+        self.base, self.bad, self.num_classes = base, bad, base.num_classes
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, i: int) -> dict:
+        s = dict(self.base[i])
+        if i < self.bad:
+            s["valid"] = s["valid"] & False
+        return s
+
+
+def test_eval_warns_when_ground_truth_has_no_valid_pixel(caplog):
+    """Samples without one valid ground-truth pixel are counted and warned about: with none
+    valid there is no EPE / D1 (as before) but a line says why instead of a silent gap."""
+    import logging
+
+    import torch
+
+    from twins_rt.data import SyntheticScenes
+    from twins_rt.eval import EvalConfig, evaluate
+    from twins_rt.train import ModelConfig, build_model
+
+    base = SyntheticScenes(2, size=(32, 64), task="stereo", seed=1)
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(backbone="atto", geometry="stereo", backend="torch", iters=2, options=TINY), base)
+    with caplog.at_level(logging.WARNING, logger="twins_rt.eval.runner"):
+        m = evaluate(model, _NoGroundTruth(base, 2), EvalConfig(iters=2, progress=False))
+    assert "epe" not in m and m["samples_without_valid_ground_truth"] == 2
+    assert "2 of 2 samples have no valid ground-truth pixel" in caplog.text and "no geometry metric" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="twins_rt.eval.runner"):
+        m = evaluate(model, _NoGroundTruth(base, 1), EvalConfig(iters=2, progress=False))
+    assert "epe" in m and m["samples_without_valid_ground_truth"] == 1 and "1 of 2 samples" in caplog.text
+    caplog.clear()
+    m = evaluate(model, base, EvalConfig(iters=2, progress=False))
+    assert "samples_without_valid_ground_truth" not in m and "ground-truth" not in caplog.text

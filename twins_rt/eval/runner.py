@@ -93,6 +93,7 @@ def evaluate(model: torch.nn.Module, dataset, config: EvalConfig = EvalConfig())
         raise ValueError(f"EvalConfig.baseline: {config.baseline!r} is a stereo baseline; {dataset_name(dataset)} is a flow dataset")
     bar = tqdm(total=n, desc=f"eval {dataset_name(dataset)}", unit="sample", disable=None if config.progress else True,  # None: only on a terminal
                dynamic_ncols=True)
+    no_gt = 0
     for start in range(0, n, config.batch_size):
         batch = collate([dataset[i] for i in range(start, min(start + config.batch_size, n))])
         h, w = batch["target"].shape[-2:]
@@ -105,6 +106,7 @@ def evaluate(model: torch.nn.Module, dataset, config: EvalConfig = EvalConfig())
         unc = out["uncertainty"][..., :h, :w].float().cpu()
         key = "disparity" if "disparity" in batch else "flow"
         geo.update(pred, batch[key], batch["valid"])
+        no_gt += int((~(batch["valid"].flatten(1) != 0).any(1)).sum())  # samples without one valid pixel
         base_pred = base.update(batch) if base is not None else None  # native size, unpadded pair
         sem_pred = None
         if "semantic" in post and "semantic" in batch and seg is not None:
@@ -155,6 +157,11 @@ def evaluate(model: torch.nn.Module, dataset, config: EvalConfig = EvalConfig())
     bar.close()
     metrics: dict = {"dataset": dataset_name(dataset), "num_samples": n}
     g = geo.compute()
+    if no_gt:  # e.g. a disparity PFM holding only inf (Middlebury's "unknown"): say so, not a silent gap
+        log.warning("warning: %d of %d samples have no valid ground-truth pixel (all NaN / inf / masked)%s",
+                    no_gt, n, "; no geometry metric is reported" if not g["pixels"] else
+                    "; the geometry metrics cover the others")
+        metrics["samples_without_valid_ground_truth"] = no_gt
     if g["pixels"]:
         metrics.update({k: v for k, v in g.items() if k != "pixels"})
         if key == "flow":
