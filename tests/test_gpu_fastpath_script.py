@@ -64,7 +64,7 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     after = calls[calls.index(probes[1]) + 1:]
     assert after and all(c.split()[1] == "1" for c in after), after  # the rest ran on the custom-op path
     ran = "\n".join(calls)
-    for what in ("bench_ops.py --runs 20 --out",
+    for what in ("bench_ops.py --runs 20 --backends warp --out", "--backends opencl --out",
                  "profiles/tiny-640x320-compile.toml --no-reference --twin compiled --out",
                  "tiny-640x320-compile-b8.toml --no-reference --twin compiled",
                  "--groups corr,pairwise --backends warp --out",
@@ -83,7 +83,7 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     # stereo lookup A/B (breakdowns) lead the job, then the compiled profile beside its twin at batch 1, the 256-thread tile ops, batch 8 and
     # the first output, one after the other (a short lease gets the first of them)
     lead = [next(i for i, c in enumerate(calls) if what in c) for what in (
-        "bench_ops.py --runs 20 --out", "ops-previous-kernels", "ncu_ops.py --breakdown", "--tool memcheck", " --version",
+        "bench_ops.py --runs 20 --backends warp --out", "ops-previous-kernels", "ncu_ops.py --breakdown", "--tool memcheck", " --version",
         "--tool racecheck", "bd-tiny-fp16.txt", "bd-tiny-fp16-stereo-pooled.txt", "bd-tiny-fp16-tile256.txt",
         "compile.toml --no-reference --twin compiled", "ops-tile256",
         "compile-b8.toml --no-reference --twin compiled", "first_output.py")]
