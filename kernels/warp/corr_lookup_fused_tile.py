@@ -17,9 +17,10 @@ sums the coefficient ``c(p)`` of position ``p`` over the levels and
 
 ``stereo_lookup_rows`` (forward): one block per ``(b, h, strip)`` (launch ``(B, H, strips)``
 x block). Per chunk of ``CC`` channels the block loads the level-0 ``f2`` row once
-(``tile_load``, zero past the row) and pools every level from it into a shared tile ``P``
-``(CC, PMAX)`` (level ``l`` at ``2*WROW - (2*WROW >> l)``, one floor pooling by ``2**l``, equal
-to the reference's nested pooling up to rounding), in the accumulator dtype. Each thread owns
+(``tile_load``, zero past the row) into a shared tile in the accumulator dtype, which level 0's
+taps read directly, and pools levels 1 .. 3 from it into a shared tile ``P`` ``(CC, PMAX)``
+(level ``l`` at ``WROW - (2*WROW >> l)``, one floor pooling by ``2**l``, equal to the
+reference's nested pooling up to rounding): no copy of level 0 into ``P``. Each thread owns
 one (pixel, level) slot: ``strip`` pixels times the levels, ``strip`` a multiple of 32 where the
 block allows it so every warp reads one level (no divergence), and keeps the level's
 ``n = 2r+2`` tap sums in registers (``TAPS`` unrolled) over all chunks: per channel one ``f1``
@@ -72,9 +73,9 @@ CC = wp.constant(8)  # channels per shared chunk of stereo_lookup_rows
 WROW2 = wp.constant(192)  # WROW / 2, / 4, / 8: the pooled rows (tile shapes are literal constants)
 WROW4 = wp.constant(96)
 WROW8 = wp.constant(48)
-PMAX = wp.constant(720)  # WROW * (1 + 1/2 + 1/4 + 1/8): the pooled levels side by side
-OFF2 = wp.constant(576)  # level 2's offset in the pooled tile (level 1's is WROW, level 3's OFF3)
-OFF3 = wp.constant(672)
+PMAX = wp.constant(336)  # WROW * (1/2 + 1/4 + 1/8): levels 1 .. 3 side by side (level 0 has its own tile)
+OFF2 = wp.constant(192)  # level 2's offset in the pooled tile (level 1's is 0, level 3's OFF3)
+OFF3 = wp.constant(288)
 SPB = wp.constant(32)  # pixels per strip of stereo_grad_strips
 KMAX = wp.constant(88)  # window positions stereo_grad_strips holds per pixel: (2r+3) * 2**(L-1) - 1 for r <= 4, L <= 4
 WMAX = wp.constant(1024)  # widest target row (level 0) a block holds: 4 KB of float32 (the launcher
@@ -148,7 +149,7 @@ def stereo_lookup_rows(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any),
         wc = wp.min(w, width - 1)
         span = _f._span(l)
         wl = w2 // span
-        off = 2 * WROW - (2 * WROW) // span
+        off = WROW - (2 * WROW) // span  # in the pooled tile; level 0 reads level0
         x = type(s0)(coords[b, 0, h, wc]) * _f._level_scale(s0, l)
         a = x - wp.floor(x)
         x0 = _c.floor_clamped(x, far) - radius
@@ -158,10 +159,9 @@ def stereo_lookup_rows(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any),
             # one conversion to the accumulator dtype, into a shared tile the pooling sums read as
             # views (an astype per level allocated a shared copy each: 72 KB a block at fp32)
             wp.tile_assign(level0, wp.tile_astype(wp.tile_reshape(row, shape=(CC, WROW)), type(s0)))
-            wp.tile_assign(pooled, level0, offset=(0, 0))
             if nl > 1:
                 p1 = wp.tile_sum(wp.tile_reshape(level0, shape=(CC, WROW2, 2)), axis=2)
-                wp.tile_assign(pooled, p1 * type(s0)(0.5), offset=(0, WROW))
+                wp.tile_assign(pooled, p1 * type(s0)(0.5), offset=(0, 0))
             if nl > 2:
                 p2 = wp.tile_sum(wp.tile_reshape(level0, shape=(CC, WROW4, 4)), axis=2)
                 wp.tile_assign(pooled, p2 * type(s0)(0.25), offset=(0, OFF2))
@@ -174,9 +174,14 @@ def stereo_lookup_rows(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any),
                     f1v = zero
                     if ch < chans:
                         f1v = type(s0)(f1[b, ch, h, wc])
-                    for t in range(TAPS):
-                        p = wp.clamp(x0 + t, 0, wp.max(wl - 1, 0))
-                        acc[t] = acc[t] + f1v * pooled[c, off + p]
+                    if l == 0:  # warp-uniform: a strip of 32 pixels per level (rows_strip)
+                        for t in range(TAPS):
+                            p = wp.clamp(x0 + t, 0, wp.max(wl - 1, 0))
+                            acc[t] = acc[t] + f1v * level0[c, p]
+                    else:
+                        for t in range(TAPS):
+                            p = wp.clamp(x0 + t, 0, wp.max(wl - 1, 0))
+                            acc[t] = acc[t] + f1v * pooled[c, off + p]
         if active:
             d = wp.vector(dtype=type(s0), length=TAPS)
             for t in range(TAPS):
