@@ -71,17 +71,19 @@ def cases(device: torch.device) -> dict[str, Callable[[], None]]:
     return {c.label("ncu"): _step(c, device) for c in _ncu_cases()}
 
 
-def drive(only: list[str] | None) -> None:
-    if not torch.cuda.is_available():
-        raise SystemExit("ncu_ops.py drives CUDA kernels: it needs a CUDA device")
-    device = torch.device("cuda")
+def _selected(device: torch.device, only: list[str] | None) -> dict[str, Callable[[], None]]:
+    """:func:`cases` on ``device``, cut to ``only`` (refusing an unknown name), in their order."""
     table = cases(device)
     unknown = sorted(set(only or []) - set(table))
     if unknown:
         raise SystemExit(f"--cases: unknown {unknown}; expected names from {sorted(table)}")
-    for name, fn in table.items():
-        if only and name not in only:
-            continue
+    return {name: fn for name, fn in table.items() if not only or name in only}
+
+
+def drive(only: list[str] | None) -> None:
+    if not torch.cuda.is_available():
+        raise SystemExit("ncu_ops.py drives CUDA kernels: it needs a CUDA device")
+    for name, fn in _selected(torch.device("cuda"), only).items():
         for _ in range(2):
             fn()
         torch.cuda.synchronize()
@@ -137,15 +139,9 @@ def breakdown(only: list[str] | None, *, calls: int = 5) -> str:
     from twins_rt.deploy.breakdown import profile_calls, top_table
 
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    table = cases(device)
-    unknown = sorted(set(only or []) - set(table))
-    if unknown:
-        raise SystemExit(f"--cases: unknown {unknown}; expected names from {sorted(table)}")
     name_of = torch.cuda.get_device_name() if device.type == "cuda" else "cpu"
     parts = [f"# Kernels of one forward + backward, Warp backend, float32 ({name_of}, {calls} calls)\n"]
-    for name, fn in table.items():
-        if only and name not in only:
-            continue
+    for name, fn in _selected(device, only).items():
         for _ in range(2):
             fn()
         split = profile_calls(fn, device=device, calls=calls, top=20).to_dict()

@@ -174,6 +174,8 @@ def stereo_lookup_rows(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any),
                     f1v = zero
                     if ch < chans:
                         f1v = type(s0)(f1[b, ch, h, wc])
+                    # two loops, not one with the tile chosen per tap: that form (a select inside the
+                    # unrolled taps) built at 255 registers with a 280 B spill frame on sm_90
                     if l == 0:  # warp-uniform: a strip of 32 pixels per level (rows_strip)
                         for t in range(TAPS):
                             p = wp.clamp(x0 + t, 0, wp.max(wl - 1, 0))

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 
 from twins_rt._limits import MAX_NUM_CLASSES
-from twins_rt.commands._args import min_int
 from twins_rt._names import GEOMETRIES
+from twins_rt.commands._args import min_int
 
 NAME = "params"
 HELP = "parameter counts per backbone (and per part) next to the paper's 67.77 / 89.40 / 137.97 / 275.89 M"

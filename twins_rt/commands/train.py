@@ -16,8 +16,8 @@ import argparse
 import json
 import logging
 
-from twins_rt._limits import MAX_NUM_CLASSES
 from twins_rt._files import read_toml
+from twins_rt._limits import MAX_NUM_CLASSES
 from twins_rt._names import GEOMETRIES
 from twins_rt.commands._args import MAX_BATCH, MAX_ITERS, MIN_ITERS, CropAction, backend_name, device_flag, min_int
 from twins_rt.errors import ConfigError

@@ -214,7 +214,7 @@ def _candidates(tensor_device: str, env_platform: str, index: int | None) -> lis
         return [devices[index]]
     # in listing order, the first device of the wanted type of each matching platform: the
     # first that compiles is used (two PoCL installs list two platforms of one name)
-    found = [next(d for d in _devices(p) if wanted(d)) for p in matches if any(wanted(d) for d in _devices(p))]
+    found = [d for d in (next((d for d in _devices(p) if wanted(d)), None) for p in matches) if d is not None]
     if not found:
         platform = matches[0]
         raise OpenCLSelectionError(f"platform {platform.name!r} has no {want_name} device for {tensor_device} "

@@ -82,7 +82,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 from twins_rt._files import read_toml
-from twins_rt._hints import fits_hint
+from twins_rt._hints import describe_hint, fits_hint
 from twins_rt._hints import is_finite_real as _finite
 from twins_rt._hints import is_int as _is_int
 from twins_rt._limits import MAX_BATCH, MAX_ITERS, MAX_SIDE, MIN_ITERS
@@ -167,7 +167,7 @@ class ModelConfig:
                               "are fields of their own")
         for k, v in self.options.items():
             hint = hints[k]
-            what = "a path string or None" if k == "pretrained" else hint.replace("|", "or")
+            what = "a path string or None" if k == "pretrained" else describe_hint(hint)
             _need(fits_hint(v, hint), f"{prefix}.options.{k} (--model-opt)", what, v)
 
 
