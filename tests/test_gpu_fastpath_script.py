@@ -72,29 +72,30 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
                  "--tool memcheck", "--tool racecheck", "--backbones tiny,small,base,large", "twins_rt tune",
                  "tune profiles/tiny-640x320-compile.toml --try-compile",
                  "--knobs cudnn_benchmark,fused_lookup,channels_last,compile_regions,compile_freezing",
-                 "profiles/tiny-640x320-compile-regions.toml --no-reference --batch-sizes 8",
+                 "profiles/tiny-640x320-compile-regions.toml --no-reference --twin compiled",
                  "compile_time.py profiles/tiny-640x320-compile.toml"):
         assert what in ran, what
     off = load_profile(out / "r" / "tiny-640x320-no-cudnn-benchmark.toml")
     assert off.cudnn_benchmark is False and off.replace(name="tiny-640x320", cudnn_benchmark=True) == \
         load_profile(ROOT / "profiles" / "tiny-640x320.toml")
     assert "tiny-640x320-no-cudnn-benchmark.toml --no-reference" in ran
-    # the op tables (with the stereo lookup's previous kernels and each kernel's time) lead the
-    # job, then the compiled profile beside its twin at batch 1, the sanitizers, the in-model
-    # stereo lookup A/B (breakdowns), the 256-thread tile ops, batch 8 and the first output, one
-    # after the other (a short lease gets the first of them)
+    # the op tables and each kernel's time lead the job, then the compiled-regions profile beside
+    # its twin, the sanitizers, the in-model stereo lookup A/B (breakdowns), the previous kernels,
+    # the 256-thread tile ops, the whole-forward compile and batch 8 beside their twins, and the
+    # first output, one after the other (a short lease gets the first of them)
     lead = [next(i for i, c in enumerate(calls) if what in c) for what in (
-        "bench_ops.py --runs 20 --backends warp --out", "ops-previous-kernels", "ncu_ops.py --breakdown",
-        "compile.toml --no-reference --twin compiled", "--tool memcheck", " --version",
-        "--tool racecheck", "bd-tiny-fp16.txt", "bd-tiny-fp16-stereo-pooled.txt", "bd-tiny-fp16-tile256.txt", "ops-tile256",
+        "bench_ops.py --runs 20 --backends warp --out", "ncu_ops.py --breakdown",
+        "compile-regions.toml --no-reference --twin compiled", "--tool memcheck", " --version",
+        "--tool racecheck", "bd-tiny-fp16.txt", "bd-tiny-fp16-stereo-pooled.txt", "bd-tiny-fp16-tile256.txt",
+        "ops-previous-kernels", "ops-tile256", "compile.toml --no-reference --twin compiled",
         "compile-b8.toml --no-reference --twin compiled", "first_output.py")]
-    assert lead == list(range(lead[0], lead[0] + 13)), lead
+    assert lead == list(range(lead[0], lead[0] + 14)), lead
     # the profile the compiled tune wrote is profiled at batch 1 and 8 right after it
     tuned = [c for c in calls if "tiny-640x320-compile-tuned.toml --no-reference --batch-sizes 8" in c]
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
-    # the torch-only compiled twin only in the two compiled profile steps (batch 1, batch 8)
-    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[3]], calls[lead[11]]]
+    # the torch-only compiled twin only in the three compiled profile steps (regions, whole, batch 8)
+    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[2]], calls[lead[11]], calls[lead[12]]]
     assert all("--twin" in c for c in calls if "twins_rt profile" in c)
     # the racecheck did not crash (stub rc 0): no Warp-only rerun
     assert "kns=cuda_kernel_" not in ran

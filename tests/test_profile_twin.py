@@ -32,7 +32,11 @@ def test_twin_is_the_profile_on_torch_compiled(device_type, compiled):
     p = _profile()
     t = twin_of(p, device_type=device_type, compiled=compiled)
     assert t.backends == {op: "torch" for op in OPS}
-    assert t.compile is compiled and not t.compile_regions and not t.compile_freezing
+    # the profile compiles regions: so does its twin (when compiled); freezing is never the twin's
+    assert t.compile is compiled and t.compile_regions is compiled and not t.compile_freezing
+    whole = twin_of(p.replace(compile_regions=False, compile_freezing=True), device_type=device_type,
+                    compiled=compiled)
+    assert whole.compile is compiled and not whole.compile_regions and not whole.compile_freezing
     assert t.cuda_graph is (device_type == "cuda") and t.kernels == {}
     # everything that is the model's or the input's stays as the profile has it
     for field in ("backbone", "size", "batch", "iters", "precision", "fused_lookup", "channels_last",

@@ -77,6 +77,7 @@ PMAX = wp.constant(336)  # WROW * (1/2 + 1/4 + 1/8): levels 1 .. 3 side by side 
 OFF2 = wp.constant(192)  # level 2's offset in the pooled tile (level 1's is 0, level 3's OFF3)
 OFF3 = wp.constant(288)
 SPB = wp.constant(32)  # pixels per strip of stereo_grad_strips
+SPBP = wp.constant(33)  # the row pitch of its coefficient tile: SPB + 1 (see stereo_grad_strips)
 KMAX = wp.constant(88)  # window positions stereo_grad_strips holds per pixel: (2r+3) * 2**(L-1) - 1 for r <= 4, L <= 4
 WMAX = wp.constant(1024)  # widest target row (level 0) a block holds: 4 KB of float32 (the launcher
 # checks rows against this value before it launches)
@@ -215,7 +216,11 @@ def stereo_grad_strips(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any),
     big = _f._span(nl - 1)
     count = (n + 1) * big - 1
     zero = type(s0)(0.0)
-    coef_tile = wp.tile_zeros(shape=(KMAX, SPB), dtype=type(s0), storage="shared")
+    # A[k, j] with a row pitch of SPB + 1 words: g_f2's lanes read A[p - lo_j, j] for consecutive
+    # p at one j, a column; with a pitch of 32 every lane of a warp hits one bank (a 32-way
+    # conflict, 32 shared wavefronts per read), with 33 each lane its own. g_f1's and A's own
+    # row-wise accesses (consecutive j) stay conflict-free
+    coef_tile = wp.tile_zeros(shape=(KMAX, SPBP), dtype=type(s0), storage="shared")
     lo_tile = wp.tile_zeros(shape=SPB, dtype=int, storage="shared")
     for it in range((chans * w2 + threads - 1) // threads):  # the block's row of g2 zeroed (no fill launch)
         item = it * threads + lane

@@ -130,13 +130,20 @@ TWIN_TARGET = 1.2
 
 
 def twin_of(profile: DeployProfile, *, device_type: str, compiled: bool = True) -> DeployProfile:
-    """The profile's torch-only twin: every op on ``torch``, ``torch.compile`` of the whole
-    forward (``compiled``) and a CUDA graph on CUDA; precision, size, batch, iterations,
-    lookup, memory format and cuDNN search as the profile has them; no ``[kernels]``."""
+    """The profile's torch-only twin: every op on ``torch``, ``torch.compile`` (``compiled``) and
+    a CUDA graph on CUDA; precision, size, batch, iterations, lookup, memory format, cuDNN
+    search and the compile's scope (the whole forward, or ``compile_regions``) as the profile
+    has them; no ``[kernels]``, no freezing.
+
+    Decision: the twin compiles what the profile compiles. A user who skips the runtime can
+    compile regions as well as the whole forward, and the twin's whole-forward compile (all
+    iterations unrolled with the torch lookup, pyramid and pairwise layer in the graph) ran past
+    600 s on an H100, so a regions profile gets a regions twin whose compile finishes."""
     from twins_rt.ops import OPS
 
     return profile.replace(name=f"{profile.name}@torch-{'compiled' if compiled else 'eager'}",
-                           backends={op: "torch" for op in OPS}, compile=compiled, compile_regions=False,
+                           backends={op: "torch" for op in OPS}, compile=compiled,
+                           compile_regions=compiled and profile.compile_regions,
                            compile_freezing=False, cuda_graph=device_type == "cuda", kernels={}, device=device_type)
 
 
