@@ -79,23 +79,24 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     assert off.cudnn_benchmark is False and off.replace(name="tiny-640x320", cudnn_benchmark=True) == \
         load_profile(ROOT / "profiles" / "tiny-640x320.toml")
     assert "tiny-640x320-no-cudnn-benchmark.toml --no-reference" in ran
-    # the op tables and each kernel's time lead the job, then the compiled-regions profile beside
-    # its twin, the sanitizers, the in-model stereo lookup A/B (breakdowns), the previous kernels,
-    # the 256-thread tile ops, the whole-forward compile and batch 8 beside their twins, and the
-    # first output, one after the other (a short lease gets the first of them)
+    # the op tables and each kernel's time lead the job, then the compiled profile beside its twin,
+    # the sanitizers, the in-model stereo lookup A/B (breakdowns), the previous kernels, the
+    # 256-thread tile ops, compiled regions and batch 8 beside their twins, and the first output,
+    # one after the other (a short lease gets the first of them)
     lead = [next(i for i, c in enumerate(calls) if what in c) for what in (
         "bench_ops.py --runs 20 --backends warp --out", "ncu_ops.py --breakdown",
-        "compile-regions.toml --no-reference --twin compiled", "--tool memcheck", " --version",
-        "--tool racecheck", "bd-tiny-fp16.txt", "bd-tiny-fp16-stereo-pooled.txt", "bd-tiny-fp16-tile256.txt",
-        "ops-previous-kernels", "ops-tile256", "compile.toml --no-reference --twin compiled",
-        "compile-b8.toml --no-reference --twin compiled", "first_output.py")]
-    assert lead == list(range(lead[0], lead[0] + 14)), lead
+        "compile.toml --no-reference --twin compiled", "--tool memcheck", " --version",
+        "--tool racecheck", "bd-tiny-fp16.txt", "bd-tiny-fp16-stereo-pooled.txt", "bd-tiny-fp16-stereo-rows.txt",
+        "bd-tiny-fp16-tile256.txt", "ops-previous-kernels", "ops-tile256",
+        "compile-regions.toml --no-reference --twin compiled", "compile-b8.toml --no-reference --twin compiled",
+        "first_output.py")]
+    assert lead == list(range(lead[0], lead[0] + 15)), lead
     # the profile the compiled tune wrote is profiled at batch 1 and 8 right after it
     tuned = [c for c in calls if "tiny-640x320-compile-tuned.toml --no-reference --batch-sizes 8" in c]
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
-    # the torch-only compiled twin only in the three compiled profile steps (regions, whole, batch 8)
-    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[2]], calls[lead[11]], calls[lead[12]]]
+    # the torch-only compiled twin only in the three compiled profile steps (whole, regions, batch 8)
+    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[2]], calls[lead[12]], calls[lead[13]]]
     assert all("--twin" in c for c in calls if "twins_rt profile" in c)
     # the racecheck did not crash (stub rc 0): no Warp-only rerun
     assert "kns=cuda_kernel_" not in ran

@@ -195,45 +195,51 @@ def _launches(fn) -> tuple[int, dict[str, int]]:
     return n[0], {e.key: e.count for e in prof.key_averages() if e.key.startswith("aten::") and e.key not in _NO_KERNEL}
 
 
-def test_fused_stereo_lookup_is_one_kernel_forward_and_three_with_backward():
+def test_fused_stereo_lookup_launches_two_kernels_forward_and_four_with_backward():
     """The launch structure of the Warp stereo fused lookup (the kernel targets' "one pass where the
-    reference makes several"): forward = stereo_lookup_rows alone (pooling, dots and
-    interpolation in one pass), backward = interp_bwd + stereo_grad_strips (which zeroes its own
-    rows of g_f2), and no torch kernel in between (no pooling of f2, no D buffer pass, no zero
+    reference makes several"): forward = stereo_pool_levels (levels 2 .. packed) +
+    stereo_lookup_levels (dots and interpolation in one pass; with fewer than 3 levels the
+    lookup alone), backward = interp_bwd + stereo_grad_strips (which zeroes its own rows of
+    g_f2), and no torch kernel in between (no pooling of f2 in torch, no D buffer pass, no zero
     fill, no scale, no cast)."""
     gen = torch.Generator().manual_seed(0)
     f1, f2 = (torch.randn((1, 16, 6, 24), generator=gen).requires_grad_() for _ in range(2))
     x = torch.rand((1, 1, 6, 24), generator=gen) * 24
     g = torch.randn((1, 27, 6, 24), generator=gen)
 
-    def fwd():
+    def fwd(levels=3):
         with torch.no_grad():
-            ops.corr_lookup_fused(f1, f2, x, 3, 4, mode="stereo", backend="warp")
+            ops.corr_lookup_fused(f1, f2, x, levels, 4, mode="stereo", backend="warp")
 
     def fwd_bwd():
         out = ops.corr_lookup_fused(f1, f2, x, 3, 4, mode="stereo", backend="warp")
         torch.autograd.grad(out, [f1, f2], g)
 
     fwd_bwd()  # kernel modules loaded, launches recorded
-    assert _launches(fwd) == (1, {})
+    fwd(2)
+    assert _launches(fwd) == (2, {})
+    assert _launches(lambda: fwd(2)) == (1, {})
     warp_n, torch_ops = _launches(fwd_bwd)
-    assert warp_n == 3 and not torch_ops, torch_ops
+    assert warp_n == 4 and not torch_ops, torch_ops
 
 
-def test_fused_stereo_forward_allocates_only_its_output():
-    """No ``D`` buffer: the one-pass stereo forward's only allocation is the output (torch's
-    CPU memory profiler; the two-pass kernels also allocated ``(B, L*(2r+2), H, W)``)."""
+def test_fused_stereo_forward_allocates_its_output_and_the_packed_levels():
+    """No ``D`` buffer: the stereo forward allocates the output and the packed levels 2 ..
+    (accumulator dtype, ``W/4 + W/8`` positions a row: under half of ``f2``; torch's CPU
+    memory profiler; the two-pass kernels also allocated ``(B, L*(2r+2), H, W)``)."""
     from torch.profiler import ProfilerActivity, profile
 
     gen = torch.Generator().manual_seed(0)
     f1, f2 = (torch.randn((2, 8, 5, 21), generator=gen) for _ in range(2))
     x = torch.rand((2, 1, 5, 21), generator=gen) * 21
     with torch.no_grad():
-        ops.corr_lookup_fused(f1, f2, x, 3, 4, mode="stereo", backend="warp")  # kernels loaded
+        ops.corr_lookup_fused(f1, f2, x, 4, 4, mode="stereo", backend="warp")  # kernels loaded
         with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
-            out = ops.corr_lookup_fused(f1, f2, x, 3, 4, mode="stereo", backend="warp")
+            out = ops.corr_lookup_fused(f1, f2, x, 4, 4, mode="stereo", backend="warp")
     allocated = {e.key: (e.count, e.self_cpu_memory_usage) for e in prof.key_averages() if e.self_cpu_memory_usage > 0}
-    assert allocated == {"aten::empty": (1, out.numel() * out.element_size())}, allocated
+    packed = 2 * 8 * 5 * (21 // 4 + 21 // 8) * 4
+    assert allocated == {"aten::empty": (2, out.numel() * out.element_size() + packed)}, allocated
+    assert packed < f2.numel() * f2.element_size() / 2
 
 
 def test_tile_block_dim_comes_from_the_environment():

@@ -19,8 +19,10 @@ Flow holds them in a buffer ``D`` ``(B, L*n*n, H, W)`` (O(output) memory):
   with ``atomic_add`` into accumulator-dtype buffers (the targets of different pixels
   overlap in a data-dependent way; summation order is not deterministic on CUDA).
 
-Stereo pools in the kernels (``stereo_lookup_pooled``, ``grad_pooled``): they take the
-level-0 ``f2`` alone. Level ``l``'s pooled feature at ``x`` is the mean of ``f2`` at the
+Stereo's default forward (decision D-50) is ``stereo_pool_levels`` (levels 2 .. of the
+level-0 ``f2`` packed into one accumulator-dtype buffer) and ``stereo_lookup_levels`` (a thread
+per pixel and level, its ``2r+2`` dot products in registers, level 1 pooled on the fly).
+``stereo_lookup_pooled`` and ``grad_pooled`` take the level-0 ``f2`` alone. Level ``l``'s pooled feature at ``x`` is the mean of ``f2`` at the
 ``2**l`` level-0 positions ``x*2**l ..`` (nested floor pooling equals one floor pooling by
 ``2**l``), summed on the fly from cache, so the pooled copies are never made. The forward
 is one launch over every level with no ``D`` buffer: a thread computes five dot products
@@ -204,6 +206,97 @@ def stereo_lookup_pooled(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any
         out[b, base + 3, h, w] = out.dtype((one - a) * d[3] + a * d4)
 
 
+TAPS = wp.constant(10)  # tap sums a thread of the stereo gather kernels holds: n = 2r+2 for r <= 4
+PACK0 = wp.constant(2)  # the first stereo level stereo_pool_levels packs (level 1 is pooled on the fly)
+
+
+@wp.kernel(enable_backward=False)
+def stereo_pool_levels(f2: wp.array4d(dtype=Any), pooled: wp.array4d(dtype=Any), nl: int, s0: Any):
+    """Levels ``PACK0 .. nl-1`` of the stereo target pyramid side by side along the last axis of
+    ``pooled`` ``(B, C, H, W_2 + .. + W_{nl-1})``, ``W_l = W >> l`` (level ``l`` at
+    ``W_2 + .. + W_{l-1}``), in the accumulator dtype: the mean of the ``2**l`` level-0
+    values a level-``l`` position pools (one floor pooling by ``2**l``, equal to the
+    reference's nested pooling up to rounding). Launch ``(B, C, H, W_2 + .. + W_{nl-1})``."""
+    b, c, h, q = wp.tid()
+    w2 = f2.shape[3]
+    l = int(PACK0)
+    off = int(0)
+    found = bool(False)
+    for k in range(PACK0, nl):  # the level of packed position q
+        wk = w2 // _span(k)
+        if not found:
+            if q < off + wk:
+                l = k
+                found = True
+            else:
+                off += wk
+    span = _span(l)
+    base = (q - off) * span
+    s = type(s0)(0.0)
+    for j in range(span):
+        s += type(s0)(f2[b, c, h, base + j])
+    pooled[b, c, h, q] = pooled.dtype(s / type(s0)(span))
+
+
+@wp.kernel(enable_backward=False)
+def stereo_lookup_levels(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any),
+                         pooled: wp.array4d(dtype=Any), out: wp.array4d(dtype=Any), radius: int, s0: Any,
+                         cscale: Any):
+    """The stereo forward from the level-0 ``f2`` and the levels ``PACK0 ..`` that
+    :func:`stereo_pool_levels` packed: a thread per ``(b, level, h, w)`` (launch ``(B, L, H, W)``:
+    the pixels of a warp share a level) keeps the level's ``n = 2r+2`` dot products in registers
+    over all channels, one ``f1`` read and ``n`` target reads per channel (consecutive pixels
+    read neighbouring target positions: coalesced), no shared memory, no barrier, then
+    interpolates its ``2r+1`` outputs. Level 0 reads ``f2``; level 1 pools its two level-0
+    values on the fly (a packed level 1 would be half of ``f2`` again in memory); deeper
+    levels read ``pooled``. Taps outside the level read a clamped position and are zeroed by
+    a select, so a non-finite value there cannot leak in. ``r <= 4`` (``TAPS``)."""
+    b, l, h, w = wp.tid()
+    n = 2 * radius + 2
+    m = n - 1
+    chans = f1.shape[1]
+    w2 = f2.shape[3]
+    wl = w2 // _span(l)
+    off = int(0)
+    for k in range(PACK0, l):
+        off += w2 // _span(k)
+    x = type(s0)(coords[b, 0, h, w]) * _level_scale(s0, l)
+    a = x - wp.floor(x)
+    x0 = _c.floor_clamped(x, w2 + radius + 4) - radius
+    hi = wp.max(wl - 1, 0)
+    zero = type(s0)(0.0)
+    acc = wp.vector(dtype=type(s0), length=TAPS)
+    if l == 0:
+        for c in range(chans):
+            f1v = type(s0)(f1[b, c, h, w])
+            for t in range(TAPS):
+                if t < n:
+                    acc[t] = acc[t] + f1v * type(s0)(f2[b, c, h, wp.clamp(x0 + t, 0, hi)])
+    elif l == 1:
+        half = type(s0)(0.5)
+        for c in range(chans):
+            f1v = type(s0)(f1[b, c, h, w]) * half
+            for t in range(TAPS):
+                if t < n:
+                    p = 2 * wp.clamp(x0 + t, 0, hi)
+                    acc[t] = acc[t] + f1v * (type(s0)(f2[b, c, h, p]) + type(s0)(f2[b, c, h, p + 1]))
+    else:
+        for c in range(chans):
+            f1v = type(s0)(f1[b, c, h, w])
+            for t in range(TAPS):
+                if t < n:
+                    acc[t] = acc[t] + f1v * pooled[b, c, h, off + wp.clamp(x0 + t, 0, hi)]
+    d = wp.vector(dtype=type(s0), length=TAPS)
+    for t in range(TAPS):
+        inside = x0 + t >= 0 and x0 + t < wl
+        d[t] = wp.where(inside, acc[t] * cscale, zero)
+    one = type(s0)(1.0)
+    base = l * m
+    for k in range(TAPS - 1):
+        if k < m:
+            out[b, base + k, h, w] = out.dtype((one - a) * d[k] + a * d[k + 1])
+
+
 @wp.kernel(enable_backward=False)
 def grad_pooled(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), gdots: wp.array4d(dtype=Any),
                 f2: wp.array4d(dtype=Any), g2: wp.array4d(dtype=Any), gf1: wp.array4d(dtype=Any),
@@ -380,6 +473,11 @@ def _grad_types(io, acc):
 _c.overload_all(stereo_lookup_pooled, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
                                                        "f2": wp.array4d(dtype=io), "out": wp.array4d(dtype=io),
                                                        "s0": acc, "cscale": acc})
+_c.overload_all(stereo_pool_levels, lambda io, acc: {"f2": wp.array4d(dtype=io), "pooled": wp.array4d(dtype=acc),
+                                                     "s0": acc})
+_c.overload_all(stereo_lookup_levels, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
+                                                       "f2": wp.array4d(dtype=io), "pooled": wp.array4d(dtype=acc),
+                                                       "out": wp.array4d(dtype=io), "s0": acc, "cscale": acc})
 _c.overload_all(grad_pooled, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
                                               "gdots": wp.array4d(dtype=acc), "f2": wp.array4d(dtype=io),
                                               "g2": wp.array4d(dtype=acc), "gf1": wp.array4d(dtype=io), "s0": acc})

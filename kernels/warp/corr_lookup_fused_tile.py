@@ -66,7 +66,7 @@ from twins_rt._kernel_loader import warp_module
 _c = warp_module("common")
 _f = warp_module("corr_lookup_fused")
 
-TAPS = wp.constant(10)  # tap sums per thread of stereo_lookup_rows: n = 2r+2 for r <= 4
+TAPS = _f.TAPS  # tap sums per thread of stereo_lookup_rows: n = 2r+2 for r <= 4 (the gather kernel's limit)
 LMAX = wp.constant(4)  # levels stereo_lookup_rows pools
 WROW = wp.constant(384)  # widest level-0 target row stereo_lookup_rows holds (KITTI's 1248 / 4 = 312)
 CC = wp.constant(8)  # channels per shared chunk of stereo_lookup_rows

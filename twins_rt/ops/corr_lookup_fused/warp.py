@@ -2,11 +2,20 @@
 
 Stereo takes the level-0 ``f2`` alone and pools inside its kernels (the registry's
 ``pooled_fused_modes``: the public function passes ``(f1, coords, f2)`` and ``num_levels``).
-Forward is one launch and no ``D`` buffer, so the forward's memory is its output:
-``corr_lookup_fused_tile.stereo_lookup_rows`` (a block per row strip: the pooled target row
-in shared memory, a thread per (pixel, level) with its tap sums in registers) where
-``r <= 4``, ``L <= 4`` and the target row has at most ``WROW`` positions, else
-``stereo_lookup_pooled`` (a thread per four outputs, pooling from global memory). Backward is
+Forward, the ``stereo_forward`` switch (decision D-50):
+
+- ``gather`` (the default, ``r <= 4``): ``stereo_pool_levels`` packs levels 2 .. into one
+  accumulator-dtype buffer (``W/4 + W/8 + ..`` positions a row; no launch for fewer than 3
+  levels), then ``stereo_lookup_levels``: a thread per (pixel, level) with its ``2r+2`` dot
+  products in registers, level 0 from ``f2``, level 1 pooled on the fly, deeper levels from
+  the packed buffer;
+- ``rows``: ``corr_lookup_fused_tile.stereo_lookup_rows`` (a block per row strip: the pooled
+  target row in shared memory) where ``r <= 4``, ``L <= 4`` and the target row has at most
+  ``WROW`` positions;
+- ``pooled``, and every case the others' limits leave: ``stereo_lookup_pooled`` (a thread per
+  four outputs, pooling from global memory).
+
+No ``D`` buffer. Backward is
 ``stereo_interp_bwd`` into ``gD``, then one of:
 
 - ``corr_lookup_fused_tile.stereo_grad_strips`` (a block per target row, coefficients once
@@ -16,8 +25,7 @@ in shared memory, a thread per (pixel, level) with its tap sums in registers) wh
 - ``grad_pooled`` (global atomics) above that.
 
 The ``stereo_forward`` / ``stereo_backward`` switches (``[kernels]``, ``TWINS_RT_STEREO_*``)
-select the older kernels for A/B timing. No pooled copy of ``f2``, no pooling launch and no
-per-level gradient buffer exist.
+select the other kernels for A/B timing. No per-level gradient buffer exists.
 
 Flow keeps the pooled levels as inputs (a level-``l`` flow tap would sum ``4**l``
 features). Forward, two passes: ``flow_dots`` fills ``D`` (the ``(2r+2)**2`` dot products
@@ -76,11 +84,36 @@ def _switch_picks(switch: str, new: str, previous: str) -> bool:
     return choice == new
 
 
-def stereo_rows_fit(radius: int, num_levels: int, target_width: int, tile_module) -> bool:
-    """Whether ``stereo_lookup_rows`` runs this stereo forward (the ``stereo_forward`` switch,
-    and its limits: ``2r+2 <= TAPS``, ``LMAX`` levels, target rows of ``WROW`` positions)."""
-    return (_switch_picks("stereo_forward", "rows", "pooled") and 2 * radius + 2 <= tile_module.TAPS
-            and num_levels <= tile_module.LMAX and target_width <= tile_module.WROW)
+def stereo_forward_kernel(radius: int, num_levels: int, target_width: int, module, tile_module) -> str:
+    """The kernel this stereo forward runs: the ``stereo_forward`` switch's choice where the
+    case fits its limits (``gather`` and ``rows``: ``2r+2 <= TAPS``; ``rows`` also ``LMAX``
+    levels and target rows of ``WROW`` positions), else ``pooled`` (any size)."""
+    choice = kernel_config.get("stereo_forward")
+    if choice == "gather":
+        fits = 2 * radius + 2 <= module.TAPS
+    elif choice == "rows":
+        fits = (2 * radius + 2 <= tile_module.TAPS and num_levels <= tile_module.LMAX
+                and target_width <= tile_module.WROW)
+    elif choice == "pooled":
+        fits = True
+    else:
+        raise ValueError(f"stereo_forward must be 'gather', 'rows' or 'pooled', got {choice!r}")
+    return choice if fits else "pooled"
+
+
+def _stereo_gather(f1: torch.Tensor, coords: torch.Tensor, f2: torch.Tensor, out: torch.Tensor, radius: int,
+                   num_levels: int, scales: list) -> None:
+    """``stereo_pool_levels`` (levels ``PACK0 ..`` packed, accumulator dtype; no launch for fewer
+    levels), then ``stereo_lookup_levels``."""
+    k = rt.kernels("corr_lookup_fused")
+    b, c, h, w = f1.shape
+    packed = sum(f2.shape[3] >> l for l in range(k.PACK0, num_levels))
+    pooled = torch.empty((b, c, f2.shape[2], max(packed, 1)), device=f1.device, dtype=rt.acc_dtype(f1.dtype))
+    if packed:
+        rt.launch(k.stereo_pool_levels, (b, c, f2.shape[2], packed), [rt.arr(f2), rt.arr(pooled), num_levels,
+                                                                       scales[0]], f1.device)
+    rt.launch(k.stereo_lookup_levels, (b, num_levels, h, w),
+              [rt.arr(f1), rt.arr(coords), rt.arr(f2), rt.arr(pooled), rt.arr(out), radius, *scales], f1.device)
 
 
 def stereo_strips_fit(radius: int, num_levels: int, tile_module) -> bool:
@@ -128,7 +161,10 @@ def forward(f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor, radiu
         args = [rt.arr(f1), rt.arr(coords), rt.arr(levels[0]), rt.arr(out), radius]
         scales = [rt.acc(f1.dtype, 1.0), rt.acc(f1.dtype, 1.0 / math.sqrt(c))]
         kt = rt.kernels("corr_lookup_fused_tile")
-        if stereo_rows_fit(radius, nl_all, levels[0].shape[3], kt):
+        kernel = stereo_forward_kernel(radius, nl_all, levels[0].shape[3], k, kt)
+        if kernel == "gather":
+            _stereo_gather(f1, coords, levels[0], out, radius, nl_all, scales)
+        elif kernel == "rows":
             strip = rows_strip(rt.tiled_block_dim(f1.device), nl_all)
             rt.launch_tiled(kt.stereo_lookup_rows, (b, h, -(-w // strip)), [*args, nl_all, strip, *scales], f1.device)
         else:
