@@ -5,6 +5,8 @@ Each op of the correctness matrix runs on a few small shapes through ``backend="
 the sanitizer reports any out-of-bounds access or shared-memory race. The script itself
 also checks the outputs are finite, so a silent failure is visible too.
 
+The fused stereo lookup's other kernels (:data:`STEREO_CHOICES`) run its stereo cases too.
+
 Then the lookups (``corr_lookup``, ``corr_lookup_fused``, stereo and flow, forward and
 backward) run on coordinates holding NaN, +-Inf, +-3e9, 1e30 and float32's +-max (issue
 11: these once reached ``int(floor(x))`` unclamped and indexed out of bounds). Their
@@ -182,19 +184,38 @@ def _bad_features(device: torch.device) -> int:
     return failures
 
 
+#: the stereo lookup's other kernel pairs (``stereo_forward``, ``stereo_backward``), driven on the
+#: op's stereo cases beside the defaults
+STEREO_CHOICES = (("rows", "strips"), ("gather", "gather"), ("pooled", "rows"))
+
+
+def _drive(case, gen: torch.Generator, device: torch.device, label: str = "") -> bool:
+    """One case forward and backward in float32 and float16; False at a non-finite result."""
+    for dtype in (torch.float32, torch.float16):
+        inputs = case.build(gen, device, dtype)
+        leaves = {n: t.detach().requires_grad_(n in case.differentiable) for n, t in inputs.items()}
+        out = case.call(leaves, "warp")
+        grads = torch.autograd.grad(out, [leaves[n] for n in case.differentiable], torch.randn_like(out))
+        torch.cuda.synchronize()
+        ok = torch.isfinite(out).all() and all(torch.isfinite(g).all() for g in grads)
+        print(f"{case.op:24s} {case.id + label:36s} {str(dtype)[6:]:8s} {'ok' if ok else 'NON-FINITE'}")
+        if not ok:
+            return False
+    return True
+
+
 def main() -> int:
+    from twins_rt.kernel_config import kernel_config
+
     device = torch.device("cuda")
     gen = torch.Generator().manual_seed(0)
     for case in verify.cases()[::2]:  # ordered by op, >= 2 cases each: every op is covered
-        for dtype in (torch.float32, torch.float16):
-            inputs = case.build(gen, device, dtype)
-            leaves = {n: t.detach().requires_grad_(n in case.differentiable) for n, t in inputs.items()}
-            out = case.call(leaves, "warp")
-            grads = torch.autograd.grad(out, [leaves[n] for n in case.differentiable], torch.randn_like(out))
-            torch.cuda.synchronize()
-            ok = torch.isfinite(out).all() and all(torch.isfinite(g).all() for g in grads)
-            print(f"{case.op:24s} {case.id:36s} {str(dtype)[6:]:8s} {'ok' if ok else 'NON-FINITE'}")
-            if not ok:
+        if not _drive(case, gen, device):
+            return 1
+    stereo = [c for c in verify.cases() if c.op == "corr_lookup_fused" and c.id.startswith("stereo")]
+    for fwd, bwd in STEREO_CHOICES:
+        with kernel_config(stereo_forward=fwd, stereo_backward=bwd):
+            if not all(_drive(case, gen, device, f" {fwd}/{bwd}") for case in stereo):
                 return 1
     for dtype in (torch.float32, torch.float16):
         if bad_coordinates(device, dtype):

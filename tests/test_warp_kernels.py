@@ -295,7 +295,7 @@ def test_linear_attention_fp16_backward_keeps_gext_in_float32() -> None:
 @pytest.mark.parametrize("lanes", [1, 8])
 def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes):
     """The fused stereo lookup's forward (``stereo_forward``: ``gather``, the default, ``rows`` or
-    ``pooled``) and backward (``stereo_backward``: ``strips``, the default, or ``rows``) kernels: each pair
+    ``pooled``) and backward (``stereo_backward``: ``strips``, the default, ``gather`` or ``rows``) kernels: each pair
     passes every stereo case of the op's table against the reference, forward and gradients,
     with one lane per block and with 8 cooperative CPU lanes (partial strips, every thread at
     every barrier). Each choice launches the kernel it names where the case fits its limits."""
@@ -313,6 +313,7 @@ def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes):
         monkeypatch.setattr(rt, name, lambda k, *a, _real=real, **kw: taken.append(k.key) or _real(k, *a, **kw))
     cases = [c for c in verify.cases("test") if c.op == "corr_lookup_fused" and c.id.startswith("stereo")]
     expect = {("gather", "strips"): {"stereo_pool_levels", "stereo_lookup_levels", "stereo_grad_strips"},
+              ("gather", "gather"): {"stereo_lookup_levels", "stereo_grad_f1_levels", "stereo_grad_f2_rows"},
               ("rows", "strips"): {"stereo_lookup_rows", "stereo_grad_strips"},
               ("pooled", "rows"): {"stereo_lookup_pooled", "grad_rows"}}
     for (fwd, bwd), kernels in expect.items():
@@ -325,14 +326,17 @@ def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes):
         others = {"gather": ("stereo_lookup_rows", "stereo_lookup_pooled"),
                   "rows": ("stereo_lookup_levels",),  # rows past WROW run pooled
                   "pooled": ("stereo_lookup_rows", "stereo_lookup_levels", "stereo_grad_strips")}[fwd]
-        assert not set(others) & set(taken), (fwd, sorted(set(taken)))
+        # a gather backward past its limits runs the next kernel that fits (strips, then rows)
+        others += {"gather": (), "strips": ("stereo_grad_f2_rows",), "rows": ("stereo_grad_f2_rows",)}[bwd]
+        assert not set(others) & set(taken), (fwd, bwd, sorted(set(taken)))
 
 
-@pytest.mark.parametrize("fwd", ["gather", "rows"])
-def test_stereo_kernels_gradcheck_in_float64(fwd):
+@pytest.mark.parametrize("fwd,bwd", [("gather", "strips"), ("rows", "strips"), ("gather", "gather")])
+def test_stereo_kernels_gradcheck_in_float64(fwd, bwd):
     """float64 gradcheck of the stereo kernels (the ``gather`` forward, the default, or
-    ``stereo_lookup_rows``; the ``stereo_grad_strips`` backward) at an odd width with
-    coordinates past both ends, 3 levels (one of them packed by ``stereo_pool_levels``)."""
+    ``stereo_lookup_rows``; the ``stereo_grad_strips`` backward, the default, or the ``gather``
+    one) at an odd width with coordinates past both ends, 3 levels (one of them packed by
+    ``stereo_pool_levels``)."""
     import torch
 
     from twins_rt import ops
@@ -342,7 +346,7 @@ def test_stereo_kernels_gradcheck_in_float64(fwd):
     f1, f2 = (torch.randn((2, 5, 2, 11), generator=gen, dtype=torch.float64).requires_grad_() for _ in range(2))
     x = (torch.rand((2, 1, 2, 11), generator=gen, dtype=torch.float64) * 17 - 3).requires_grad_(False)
     x = x + 0.37  # away from integer positions, where the interpolation has a kink
-    with kernel_config(stereo_forward=fwd):
+    with kernel_config(stereo_forward=fwd, stereo_backward=bwd):
         assert torch.autograd.gradcheck(
             lambda a, b: ops.corr_lookup_fused(a, b, x, 3, 2, mode="stereo", backend="warp"), (f1, f2),
             eps=1e-6, atol=1e-7)

@@ -298,6 +298,40 @@ def stereo_lookup_levels(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any
 
 
 @wp.kernel(enable_backward=False)
+def stereo_grad_f1_levels(gdots: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any),
+                          pooled: wp.array4d(dtype=Any), gf1: wp.array4d(dtype=Any), radius: int, nl: int, s0: Any):
+    """``g_f1`` of the stereo lookup from ``gD`` ``(B, L*n, H, W)`` and the target levels read as
+    :func:`stereo_lookup_levels` reads them (level 0 ``f2``, level 1 pooled on the fly, levels
+    ``PACK0 ..`` from ``pooled``): ``g_f1[b, c, h, w] = sum_l sum_t gD[l*n + t] * f2_l[x0_l + t]``
+    over the taps inside each level, a register sum written once (deterministic, no atomics).
+    Launch ``(B, C, H, W)``."""
+    b, c, h, w = wp.tid()
+    n = 2 * radius + 2
+    w2 = f2.shape[3]
+    far = w2 + radius + 4
+    x = type(s0)(coords[b, 0, h, w])
+    acc = type(s0)(0.0)
+    off = int(0)
+    for l in range(nl):
+        wl = w2 // _span(l)
+        x0 = _c.floor_clamped(x * _level_scale(s0, l), far) - radius
+        for t in range(TAPS):
+            p = x0 + t
+            if t < n and p >= 0 and p < wl:
+                v = type(s0)(0.0)
+                if l == 0:
+                    v = type(s0)(f2[b, c, h, p])
+                elif l == 1:
+                    v = (type(s0)(f2[b, c, h, 2 * p]) + type(s0)(f2[b, c, h, 2 * p + 1])) * type(s0)(0.5)
+                else:
+                    v = pooled[b, c, h, off + p]
+                acc += type(s0)(gdots[b, l * n + t, h, w]) * v
+        if l >= PACK0:
+            off += wl
+    gf1[b, c, h, w] = gf1.dtype(acc)
+
+
+@wp.kernel(enable_backward=False)
 def grad_pooled(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), gdots: wp.array4d(dtype=Any),
                 f2: wp.array4d(dtype=Any), g2: wp.array4d(dtype=Any), gf1: wp.array4d(dtype=Any),
                 radius: int, nl: int, s0: Any):
@@ -478,6 +512,9 @@ _c.overload_all(stereo_pool_levels, lambda io, acc: {"f2": wp.array4d(dtype=io),
 _c.overload_all(stereo_lookup_levels, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
                                                        "f2": wp.array4d(dtype=io), "pooled": wp.array4d(dtype=acc),
                                                        "out": wp.array4d(dtype=io), "s0": acc, "cscale": acc})
+_c.overload_all(stereo_grad_f1_levels, lambda io, acc: {"gdots": wp.array4d(dtype=acc), "coords": wp.array4d(dtype=acc),
+                                                        "f2": wp.array4d(dtype=io), "pooled": wp.array4d(dtype=acc),
+                                                        "gf1": wp.array4d(dtype=io), "s0": acc})
 _c.overload_all(grad_pooled, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
                                               "gdots": wp.array4d(dtype=acc), "f2": wp.array4d(dtype=io),
                                               "g2": wp.array4d(dtype=acc), "gf1": wp.array4d(dtype=io), "s0": acc})

@@ -46,6 +46,18 @@ inside the channel loops:
   and in strip order: ``g_f2`` is deterministic. The buffer is in the accumulator dtype; the
   block zeroes its row first (no fill launch).
 
+``stereo_grad_f2_rows`` (the ``gather`` backward's ``g_f2``, with
+``corr_lookup_fused.stereo_grad_f1_levels`` for ``g_f1``): one block per target row and group of
+``GCH`` channels (launch ``(B, H, ceil(C / GCH))`` x block). Each thread takes a (pixel, level)
+slot (level-major, so a warp's pixels share a level) and adds ``gD * f1`` of its ``2r+2`` taps
+into the level's row of a shared tile holding levels 0 .. 3 side by side (``tile_scatter_add``:
+shared float atomics, a block barrier per call). Then each (channel, position) ``p`` sums
+``G_l[p >> l] / 2**l`` over the levels (the pooling's adjoint) and stores ``g_f2`` once in the
+I/O dtype: no global atomics, no zero fill, no cast pass, ``2r+2`` products a tap instead of
+the strips kernel's window of ``(2r+3) * 2**(L-1) - 1`` positions. Limits: ``r <= 4``, at most
+``LMAX`` levels, target rows of at most ``WROW`` positions (the launcher takes the strips
+kernel beyond them). The rounding order of ``g_f2`` is unspecified, as with ``grad_rows``.
+
 ``grad_rows`` instead walks the window for every channel, reading ``gD`` for each position and
 level, and pays a block barrier per position (``tile_scatter_add``).
 
@@ -79,6 +91,8 @@ OFF3 = wp.constant(288)
 SPB = wp.constant(32)  # pixels per strip of stereo_grad_strips
 SPBP = wp.constant(33)  # the row pitch of its coefficient tile: SPB + 1 (see stereo_grad_strips)
 KMAX = wp.constant(88)  # window positions stereo_grad_strips holds per pixel: (2r+3) * 2**(L-1) - 1 for r <= 4, L <= 4
+GCH = wp.constant(8)  # channels per block of stereo_grad_f2_rows
+PTOT = wp.constant(720)  # WROW * (1 + 1/2 + 1/4 + 1/8): its levels 0 .. 3 side by side (level l at 2*WROW - 2*WROW / 2**l)
 WMAX = wp.constant(1024)  # widest target row (level 0) a block holds: 4 KB of float32 (the launcher
 # checks rows against this value before it launches)
 
@@ -294,3 +308,58 @@ _c.overload_all(stereo_grad_strips, lambda io, acc: {"f1": wp.array4d(dtype=io),
                                                      "gdots": wp.array4d(dtype=acc), "f2": wp.array4d(dtype=io),
                                                      "g2": wp.array4d(dtype=acc), "gf1": wp.array4d(dtype=io),
                                                      "s0": acc})
+
+
+@wp.kernel(enable_backward=False)
+def stereo_grad_f2_rows(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), gdots: wp.array4d(dtype=Any),
+                        g2: wp.array4d(dtype=Any), radius: int, nl: int, s0: Any):
+    b, h, cg, lane = wp.tid()
+    threads = wp.block_dim()
+    n = 2 * radius + 2
+    width = f1.shape[3]
+    w2 = g2.shape[3]
+    far = w2 + radius + 4
+    c_lo = cg * GCH  # this block's channels: c_lo .. c_lo + chans - 1
+    chans = wp.min(GCH, f1.shape[1] - c_lo)
+    zero = type(s0)(0.0)
+    # the level-l gradients of the block's channels, levels side by side (shared float atomics)
+    gt = wp.tile_zeros(shape=(GCH, PTOT), dtype=type(s0), storage="shared")
+    slots = width * nl
+    for it in range((slots + threads - 1) // threads):  # the same trip counts in every thread
+        slot = it * threads + lane
+        active = slot < slots
+        l = wp.min(slot // width, nl - 1)  # level-major: the pixels of a warp share a level
+        j = wp.min(slot - (slot // width) * width, width - 1)
+        span = _f._span(l)
+        wl = w2 // span
+        off = 2 * WROW - (2 * WROW) // span
+        x0 = _c.floor_clamped(type(s0)(coords[b, 0, h, j]) * _f._level_scale(s0, l), far) - radius
+        gd = wp.vector(dtype=type(s0), length=TAPS)
+        for t in range(TAPS):
+            if active and t < n and x0 + t >= 0 and x0 + t < wl:
+                gd[t] = type(s0)(gdots[b, l * n + t, h, j])
+        for c in range(GCH):
+            f1v = zero
+            if active and c < chans:
+                f1v = type(s0)(f1[b, c_lo + c, h, j])
+            for t in range(TAPS):
+                has = active and c < chans and t < n and x0 + t >= 0 and x0 + t < wl
+                wp.tile_scatter_add(gt, c, off + wp.clamp(x0 + t, 0, wp.max(wl - 1, 0)), gd[t] * f1v, has)
+    # the last scatter's barrier orders every add before these reads
+    for it in range((chans * w2 + threads - 1) // threads):
+        item = it * threads + lane
+        if item < chans * w2:
+            c = item // w2
+            p = item - c * w2
+            v = zero
+            for l in range(nl):
+                span = _f._span(l)
+                q = p // span
+                if q < w2 // span:
+                    v += gt[c, 2 * WROW - (2 * WROW) // span + q] / type(s0)(span)
+            g2[b, c_lo + c, h, p] = g2.dtype(v)
+
+
+_c.overload_all(stereo_grad_f2_rows, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
+                                                      "gdots": wp.array4d(dtype=acc), "g2": wp.array4d(dtype=io),
+                                                      "s0": acc})

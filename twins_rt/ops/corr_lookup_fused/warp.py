@@ -76,14 +76,6 @@ def _groups(levels: tuple[torch.Tensor, ...]) -> list[tuple[int, list[torch.Tens
     return out
 
 
-def _switch_picks(switch: str, new: str, previous: str) -> bool:
-    """Whether the kernel switch ``switch`` selects its ``new`` kernel (``previous``: the older one)."""
-    choice = kernel_config.get(switch)
-    if choice not in (new, previous):
-        raise ValueError(f"{switch} must be {new!r} or {previous!r}, got {choice!r}")
-    return choice == new
-
-
 def stereo_forward_kernel(radius: int, num_levels: int, target_width: int, module, tile_module) -> str:
     """The kernel this stereo forward runs: the ``stereo_forward`` switch's choice where the
     case fits its limits (``gather`` and ``rows``: ``2r+2 <= TAPS``; ``rows`` also ``LMAX``
@@ -101,26 +93,48 @@ def stereo_forward_kernel(radius: int, num_levels: int, target_width: int, modul
     return choice if fits else "pooled"
 
 
+def _packed_levels(f2: torch.Tensor, num_levels: int) -> torch.Tensor:
+    """Levels ``PACK0 ..`` of ``f2`` packed by ``stereo_pool_levels`` (accumulator dtype; a
+    one-position placeholder and no launch for fewer levels)."""
+    k = rt.kernels("corr_lookup_fused")
+    b, c, h, w2 = f2.shape
+    packed = sum(w2 >> l for l in range(k.PACK0, num_levels))
+    pooled = torch.empty((b, c, h, max(packed, 1)), device=f2.device, dtype=rt.acc_dtype(f2.dtype))
+    if packed:
+        rt.launch(k.stereo_pool_levels, (b, c, h, packed), [rt.arr(f2), rt.arr(pooled), num_levels,
+                                                             rt.acc(f2.dtype, 1.0)], f2.device)
+    return pooled
+
+
 def _stereo_gather(f1: torch.Tensor, coords: torch.Tensor, f2: torch.Tensor, out: torch.Tensor, radius: int,
                    num_levels: int, scales: list) -> None:
-    """``stereo_pool_levels`` (levels ``PACK0 ..`` packed, accumulator dtype; no launch for fewer
-    levels), then ``stereo_lookup_levels``."""
+    """The ``gather`` forward: the packed levels, then ``stereo_lookup_levels``."""
     k = rt.kernels("corr_lookup_fused")
-    b, c, h, w = f1.shape
-    packed = sum(f2.shape[3] >> l for l in range(k.PACK0, num_levels))
-    pooled = torch.empty((b, c, f2.shape[2], max(packed, 1)), device=f1.device, dtype=rt.acc_dtype(f1.dtype))
-    if packed:
-        rt.launch(k.stereo_pool_levels, (b, c, f2.shape[2], packed), [rt.arr(f2), rt.arr(pooled), num_levels,
-                                                                       scales[0]], f1.device)
+    b, _, h, w = f1.shape
+    pooled = _packed_levels(f2, num_levels)
     rt.launch(k.stereo_lookup_levels, (b, num_levels, h, w),
               [rt.arr(f1), rt.arr(coords), rt.arr(f2), rt.arr(pooled), rt.arr(out), radius, *scales], f1.device)
 
 
-def stereo_strips_fit(radius: int, num_levels: int, tile_module) -> bool:
-    """Whether ``stereo_grad_strips`` runs this stereo backward (the ``stereo_backward`` switch,
-    and its window limit: ``(2r+3) * 2**(L-1) - 1 <= KMAX`` positions per pixel)."""
-    return (_switch_picks("stereo_backward", "strips", "rows")
-            and (2 * radius + 3) * 2 ** (num_levels - 1) - 1 <= tile_module.KMAX)
+def stereo_backward_kernel(radius: int, num_levels: int, target_width: int, tile_module) -> str:
+    """The kernel this stereo backward runs after ``stereo_interp_bwd``: the ``stereo_backward``
+    switch's choice where the case fits its limits, else the next one that fits:
+    ``gather`` (``2r+2 <= TAPS``, ``LMAX`` levels, target rows of ``WROW`` positions), ``strips``
+    (a window of at most ``KMAX`` positions a pixel), ``rows`` (target rows of ``WMAX``
+    positions, or :data:`ROW_TILE_MAX`), ``atomic`` (any size)."""
+    choice = kernel_config.get("stereo_backward")
+    if choice not in ("gather", "strips", "rows"):
+        raise ValueError(f"stereo_backward must be 'gather', 'strips' or 'rows', got {choice!r}")
+    row_max = tile_module.WMAX if ROW_TILE_MAX is None else min(ROW_TILE_MAX, tile_module.WMAX)
+    fits = {"gather": (2 * radius + 2 <= tile_module.TAPS and num_levels <= tile_module.LMAX
+                       and target_width <= tile_module.WROW),
+            "strips": (2 * radius + 3) * 2 ** (num_levels - 1) - 1 <= tile_module.KMAX,
+            "rows": target_width <= row_max}
+    order = ("gather", "strips", "rows")
+    for kernel in order[order.index(choice):]:
+        if fits[kernel]:
+            return kernel
+    return "atomic"
 
 
 def rows_strip(threads: int, num_levels: int) -> int:
@@ -196,22 +210,37 @@ def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels
         f2 = levels[0]
         args = [rt.arr(f1), rt.arr(coords), rt.arr(gdots), rt.arr(f2)]
         kt = rt.kernels("corr_lookup_fused_tile")
-        row_max = kt.WMAX if ROW_TILE_MAX is None else min(ROW_TILE_MAX, kt.WMAX)
-        if stereo_strips_fit(radius, nl_all, kt):  # coefficients once per pixel, no atomics
+        kernel = stereo_backward_kernel(radius, nl_all, f2.shape[3], kt)
+        if kernel == "gather":  # g_f1 gathered per pixel; g_f2 a block per target row, levels in shared memory
+            gf1_out = g2_out = None
+            if needs_grad[0]:
+                gf1_out = gf1
+                rt.launch(k.stereo_grad_f1_levels, f1.shape,
+                          [rt.arr(gdots), rt.arr(coords), rt.arr(f2), rt.arr(_packed_levels(f2, nl_all)), rt.arr(gf1),
+                           radius, nl_all, rt.acc(f1.dtype, 1.0)], f1.device)
+            if needs_grad[2]:
+                g2_out = torch.empty_like(f2)  # every position written once, in the I/O dtype
+                rt.launch_tiled(kt.stereo_grad_f2_rows, (b, h, -(-c // kt.GCH)),
+                                [rt.arr(f1), rt.arr(coords), rt.arr(gdots), rt.arr(g2_out), radius, nl_all,
+                                 rt.acc(f1.dtype, 1.0)], f1.device)
+            return gf1_out, None, g2_out
+        if kernel == "strips":  # coefficients once per pixel, no atomics
             g2p = torch.empty(f2.shape, device=f1.device, dtype=acc_dt)  # each block zeroes its row
             rt.launch_tiled(kt.stereo_grad_strips, (b, h, -(-c // STRIPS_CHANNELS)),
                             [*args, rt.arr(g2p), rt.arr(gf1), radius, nl_all, STRIPS_CHANNELS, rt.acc(f1.dtype, 1.0)],
                             f1.device)
             g2p = g2p.to(f1.dtype) if g2p.dtype != f1.dtype else g2p
-        elif f2.shape[3] <= row_max:  # a block per target row, g_f2 stored once in the I/O dtype
+        elif kernel == "rows":  # a block per target row, g_f2 stored once in the I/O dtype
             g2p = torch.empty_like(f2)
             rt.launch_tiled(kt.grad_rows, (b, c, h),
                             [*args, rt.arr(g2p), rt.arr(gf1), radius, nl_all, rt.acc(f1.dtype, 1.0)], f1.device)
-        else:  # wider rows: global atomics into an accumulator-dtype buffer
+        elif kernel == "atomic":  # wider rows: global atomics into an accumulator-dtype buffer
             g2p = torch.zeros(f2.shape, device=f1.device, dtype=acc_dt)
             rt.launch(k.grad_pooled, f1.shape, [*args, rt.arr(g2p), rt.arr(gf1), radius, nl_all,
                                                 rt.acc(f1.dtype, 1.0)], f1.device)
             g2p = g2p.to(f1.dtype) if g2p.dtype != f1.dtype else g2p
+        else:
+            raise ValueError(f"unknown stereo backward kernel {kernel!r}")
         return gf1 if needs_grad[0] else None, None, g2p if needs_grad[2] else None
     # one buffer per level: outputs of a custom op may not alias each other
     g2 = [torch.zeros(v.shape, device=v.device, dtype=acc_dt) for v in levels]
