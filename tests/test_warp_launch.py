@@ -195,19 +195,23 @@ def _launches(fn) -> tuple[int, dict[str, int]]:
     return n[0], {e.key: e.count for e in prof.key_averages() if e.key.startswith("aten::") and e.key not in _NO_KERNEL}
 
 
-def test_fused_stereo_lookup_launches_two_kernels_forward_and_four_with_backward():
+@pytest.mark.parametrize("fwd,forward_launches", [("rows", (1, 1)), ("gather", (2, 1))])
+def test_fused_stereo_lookup_launches(fwd, forward_launches):
     """The launch structure of the Warp stereo fused lookup (the kernel targets' "one pass where the
-    reference makes several"): forward = stereo_pool_levels (levels 2 .. packed) +
-    stereo_lookup_levels (dots and interpolation in one pass; with fewer than 3 levels the
-    lookup alone), backward = interp_bwd + stereo_grad_strips (which zeroes its own rows of
-    g_f2), and no torch kernel in between (no pooling of f2 in torch, no D buffer pass, no zero
-    fill, no scale, no cast)."""
+    reference makes several"): forward = stereo_lookup_rows alone (the default: pooling, dots
+    and interpolation in one pass), or, with stereo_forward = "gather", stereo_pool_levels
+    (levels 2 .. packed; not launched for fewer than 3 levels) + stereo_lookup_levels;
+    backward = interp_bwd + stereo_grad_strips (which zeroes its own rows of g_f2); and no
+    torch kernel in between (no pooling of f2 in torch, no D buffer pass, no zero fill, no
+    scale, no cast)."""
+    from twins_rt.kernel_config import kernel_config
+
     gen = torch.Generator().manual_seed(0)
     f1, f2 = (torch.randn((1, 16, 6, 24), generator=gen).requires_grad_() for _ in range(2))
     x = torch.rand((1, 1, 6, 24), generator=gen) * 24
     g = torch.randn((1, 27, 6, 24), generator=gen)
 
-    def fwd(levels=3):
+    def fwd_only(levels=3):
         with torch.no_grad():
             ops.corr_lookup_fused(f1, f2, x, levels, 4, mode="stereo", backend="warp")
 
@@ -215,30 +219,35 @@ def test_fused_stereo_lookup_launches_two_kernels_forward_and_four_with_backward
         out = ops.corr_lookup_fused(f1, f2, x, 3, 4, mode="stereo", backend="warp")
         torch.autograd.grad(out, [f1, f2], g)
 
-    fwd_bwd()  # kernel modules loaded, launches recorded
-    fwd(2)
-    assert _launches(fwd) == (2, {})
-    assert _launches(lambda: fwd(2)) == (1, {})
-    warp_n, torch_ops = _launches(fwd_bwd)
-    assert warp_n == 4 and not torch_ops, torch_ops
+    with kernel_config(stereo_forward=fwd):
+        fwd_bwd()  # kernel modules loaded, launches recorded
+        fwd_only(2)
+        assert _launches(fwd_only) == (forward_launches[0], {})
+        assert _launches(lambda: fwd_only(2)) == (forward_launches[1], {})
+        warp_n, torch_ops = _launches(fwd_bwd)
+    assert warp_n == forward_launches[0] + 2 and not torch_ops, torch_ops
 
 
-def test_fused_stereo_forward_allocates_its_output_and_the_packed_levels():
-    """No ``D`` buffer: the stereo forward allocates the output and the packed levels 2 ..
-    (accumulator dtype, ``W/4 + W/8`` positions a row: under half of ``f2``; torch's CPU
-    memory profiler; the two-pass kernels also allocated ``(B, L*(2r+2), H, W)``)."""
+@pytest.mark.parametrize("fwd", ["rows", "gather"])
+def test_fused_stereo_forward_allocates_its_output_and_at_most_the_packed_levels(fwd):
+    """No ``D`` buffer: the stereo forward allocates its output and, with ``gather``, the packed
+    levels 2 .. (accumulator dtype, ``W/4 + W/8`` positions a row: under half of ``f2``; torch's
+    CPU memory profiler; the two-pass kernels also allocated ``(B, L*(2r+2), H, W)``)."""
     from torch.profiler import ProfilerActivity, profile
+
+    from twins_rt.kernel_config import kernel_config
 
     gen = torch.Generator().manual_seed(0)
     f1, f2 = (torch.randn((2, 8, 5, 21), generator=gen) for _ in range(2))
     x = torch.rand((2, 1, 5, 21), generator=gen) * 21
-    with torch.no_grad():
+    with torch.no_grad(), kernel_config(stereo_forward=fwd):
         ops.corr_lookup_fused(f1, f2, x, 4, 4, mode="stereo", backend="warp")  # kernels loaded
         with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
             out = ops.corr_lookup_fused(f1, f2, x, 4, 4, mode="stereo", backend="warp")
     allocated = {e.key: (e.count, e.self_cpu_memory_usage) for e in prof.key_averages() if e.self_cpu_memory_usage > 0}
     packed = 2 * 8 * 5 * (21 // 4 + 21 // 8) * 4
-    assert allocated == {"aten::empty": (2, out.numel() * out.element_size() + packed)}, allocated
+    expect = (1, out.numel() * out.element_size()) if fwd == "rows" else (2, out.numel() * out.element_size() + packed)
+    assert allocated == {"aten::empty": expect}, allocated
     assert packed < f2.numel() * f2.element_size() / 2
 
 

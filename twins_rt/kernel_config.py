@@ -75,7 +75,7 @@ class KernelConfig:
     pairwise_forward: str = "wide"
     #: the fused stereo lookup's forward kernel: ``"rows"`` (a block per row strip, pooled
     #: rows in shared memory) or ``"pooled"`` (a thread per four outputs, global gathers)
-    stereo_forward: str = "gather"
+    stereo_forward: str = "rows"
     #: its backward: ``"strips"`` (a block per row, coefficients once per pixel, no atomics)
     #: or ``"rows"`` (a block per channel row, ``grad_rows`` / ``grad_pooled``)
     stereo_backward: str = "strips"
@@ -182,8 +182,8 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
            _choices(("wide", "wide"), ("tile", "tile"), ("simt", "simt")),
            _one_of("wide", "tile", "simt"), "'wide', 'tile' or 'simt'", profile=True),
     Switch("stereo_forward", "TWINS_RT_STEREO_FORWARD", PROCESS,
-           _choices(("gather", "gather"), ("rows", "rows"), ("pooled", "pooled")),
-           _one_of("gather", "rows", "pooled"), "'gather', 'rows' or 'pooled'", profile=True),
+           _choices(("rows", "rows"), ("gather", "gather"), ("pooled", "pooled")),
+           _one_of("rows", "gather", "pooled"), "'rows', 'gather' or 'pooled'", profile=True),
     Switch("stereo_backward", "TWINS_RT_STEREO_BACKWARD", PROCESS,
            _choices(("strips", "strips"), ("gather", "gather"), ("rows", "rows")),
            _one_of("strips", "gather", "rows"), "'strips', 'gather' or 'rows'", profile=True),

@@ -19,9 +19,10 @@ Flow holds them in a buffer ``D`` ``(B, L*n*n, H, W)`` (O(output) memory):
   with ``atomic_add`` into accumulator-dtype buffers (the targets of different pixels
   overlap in a data-dependent way; summation order is not deterministic on CUDA).
 
-Stereo's default forward (decision D-50) is ``stereo_pool_levels`` (levels 2 .. of the
-level-0 ``f2`` packed into one accumulator-dtype buffer) and ``stereo_lookup_levels`` (a thread
-per pixel and level, its ``2r+2`` dot products in registers, level 1 pooled on the fly).
+Stereo's gather kernels (decision D-50, opt-in): ``stereo_pool_levels`` (levels 2 .. of the
+level-0 ``f2`` packed into one accumulator-dtype buffer), ``stereo_lookup_levels`` (forward: a
+thread per pixel and level, its ``2r+2`` dot products in registers, level 1 pooled on the fly)
+and ``stereo_grad_f1_levels`` (``g_f1`` of the backward, gathered the same way).
 ``stereo_lookup_pooled`` and ``grad_pooled`` take the level-0 ``f2`` alone. Level ``l``'s pooled feature at ``x`` is the mean of ``f2`` at the
 ``2**l`` level-0 positions ``x*2**l ..`` (nested floor pooling equals one floor pooling by
 ``2**l``), summed on the fly from cache, so the pooled copies are never made. The forward
