@@ -145,18 +145,50 @@ def _best(profiles: list[tuple[dict, str]], pred) -> tuple[float | None, str]:
     return max(hits) if hits else (None, "")
 
 
+#: rows that time something other than the runtime's own profile: the fp32 eager reference and
+#: the torch-only twin (decision D-41) never count towards an FPS target
+NOT_THE_RUNTIME = ("reference", "twin")
+
+
+def _setup(backbone: str, batch: int):
+    """The issues' set-up: 640x320 stereo + semantic, 12 iterations, this backbone and batch."""
+    return lambda r: (r["backbone"] == backbone and r["batch"] == batch
+                      and list(r.get("size", ())) == [640, 320] and r.get("iters") == 12
+                      and r.get("geometry") == "stereo" and r.get("parsing") == "semantic")
+
+
+def twin_ratio(profiles: list[tuple[dict, str]], pred) -> tuple[float | None, str]:
+    """``profile FPS / its twin's FPS`` of the FASTEST profile row ``pred`` takes whose twin
+    (``twin_of``, same batch) was timed in the same file (not the best ratio: a slow profile
+    beside a slow twin is not what a user would deploy)."""
+    hits = []
+    for r, src in profiles:
+        if r.get("role") != "twin" or not pred(r) or r.get("error") or not r.get("fps"):
+            continue
+        own = [p for p, s in profiles if s == src and p.get("profile") == r.get("twin_of")
+               and p.get("batch") == r["batch"] and not p.get("error") and p.get("fps")]
+        hits += [(p["fps"], p["fps"] / r["fps"], f"{src}: {p['profile']} / {r['profile']} batch {r['batch']}")
+                 for p in own if not math.isnan(p["fps"]) and not math.isnan(r["fps"])]
+    if not hits:
+        return None, ""
+    _, ratio, src = max(hits)
+    return ratio, src
+
+
 def fps_targets(profiles: list[tuple[dict, str]], tunes: list[tuple[dict, str]]) -> list[Target]:
-    def is_(backbone, batch):  # the issue's set-up: 640x320 stereo + semantic, 12 iterations
-        return lambda r: (r["backbone"] == backbone and r["batch"] == batch and r.get("role") != "reference"
-                          and list(r.get("size", ())) == [640, 320] and r.get("iters") == 12
-                          and r.get("geometry") == "stereo" and r.get("parsing") == "semantic")
+    def own(backbone, batch):
+        setup = _setup(backbone, batch)
+        return lambda r: setup(r) and r.get("role") not in NOT_THE_RUNTIME
 
     t = []
-    for what, pred, goal in (("TwInS-Tiny 640x320 batch 1, FPS", is_("tiny", 1), ">= 110"),
-                             ("TwInS-Large 640x320 batch 1, FPS", is_("large", 1), ">= 90"),
-                             ("TwInS-Tiny 640x320 batch 8, img/s", is_("tiny", 8), ">= 300")):
+    for what, pred, goal in (("TwInS-Tiny 640x320 batch 1, FPS", own("tiny", 1), ">= 150"),
+                             ("TwInS-Large 640x320 batch 1, FPS", own("large", 1), ">= 110"),
+                             ("TwInS-Tiny 640x320 batch 8, img/s", own("tiny", 8), ">= 300")):
         value, src = _best(profiles, pred)
-        t.append(Target(9, what, goal, value, src))
+        t.append(Target(29, what, goal, value, src))
+    for batch in (1, 8):
+        value, src = twin_ratio(profiles, _setup("tiny", batch))
+        t.append(Target(29, f"TwInS-Tiny batch {batch} / its torch-only compiled twin, FPS ratio", ">= 1.2", value, src))
     best = max(((d["speedup"], src) for d, src in tunes if "speedup" in d), default=(None, ""))
     t.append(Target(9, "tuned profile over fp32 eager", ">= 4", best[0], best[1]))
     return t

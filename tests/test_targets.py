@@ -22,9 +22,9 @@ def _row(group, case, variant, fwd, fwd_bwd=None, graph=None, peak=None, fractio
             "extra": {"fwd_graph": _t(graph)} if graph else {}}
 
 
-def _profile(name, backbone, batch, fps, role="profile", error="", size=(640, 320), iters=12):
+def _profile(name, backbone, batch, fps, role="profile", error="", size=(640, 320), iters=12, twin_of=""):
     return {"profile": name, "role": role, "backbone": backbone, "batch": batch, "fps": fps, "error": error,
-            "size": list(size), "iters": iters, "geometry": "stereo", "parsing": "semantic"}
+            "size": list(size), "iters": iters, "geometry": "stereo", "parsing": "semantic", "twin_of": twin_of}
 
 
 def test_targets_read_every_result_kind(tmp_path):
@@ -45,12 +45,20 @@ def test_targets_read_every_result_kind(tmp_path):
         _profile("tiny-compile", "tiny", 1, 104.0), _profile("tiny@fp32", "tiny", 1, 200.0, role="reference"),
         _profile("tiny@320x160", "tiny", 1, 180.0, role="sweep", size=(320, 160)),
         _profile("tiny@6it", "tiny", 1, 190.0, iters=6),
-        _profile("tiny-compile@b8", "tiny", 8, 310.0), _profile("large", "large", 1, float("nan"), error="OOM")]))
+        _profile("tiny-compile@b8", "tiny", 8, 310.0), _profile("large", "large", 1, float("nan"), error="OOM"),
+        # the torch-only twin is faster here: its FPS is not the runtime's, only the ratio's
+        _profile("tiny-compile@torch-compiled", "tiny", 1, 130.0, role="twin", twin_of="tiny-compile"),
+        # a slower profile nearer its (slower) twin: the fastest profile's ratio is the one reported
+        _profile("tiny-regions", "tiny", 1, 60.0), _profile("tiny-regions@torch-compiled", "tiny", 1, 61.0, role="twin",
+                                                           twin_of="tiny-regions")]))
     (tmp_path / "tune-x-tuned.json").write_text(json.dumps({"speedup": 4.2}))
     (tmp_path / "tune-x-trials.json").write_text(json.dumps([{"knob": "start"}]))
     text = targets.report(tmp_path)
-    line = {ln.split(" | ")[1]: ln for ln in text.splitlines() if ln.startswith("| 9 ") or ln.startswith("| 10 ")}
-    assert "| 104 | missed (95% of the target) |" in line["TwInS-Tiny 640x320 batch 1, FPS"]  # not the reference row
+    line = {ln.split(" | ")[1]: ln for ln in text.splitlines() if ln.startswith(("| 9 ", "| 10 ", "| 29 "))}
+    # neither the reference row nor the twin's
+    assert "| 104 | missed (69% of the target) |" in line["TwInS-Tiny 640x320 batch 1, FPS"]
+    assert "| 0.8 | missed (67% of the target) |" in line["TwInS-Tiny batch 1 / its torch-only compiled twin, FPS ratio"]
+    assert "not measured" in line["TwInS-Tiny batch 8 / its torch-only compiled twin, FPS ratio"]
     assert "| 310 | met |" in line["TwInS-Tiny 640x320 batch 8, img/s"]
     assert "not measured" in line["TwInS-Large 640x320 batch 1, FPS"]  # its only row failed
     assert "| 4.2 | met |" in line["tuned profile over fp32 eager"]
