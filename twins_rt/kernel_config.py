@@ -74,10 +74,12 @@ class KernelConfig:
     #: (tile GEMMs where K*D <= 32) or ``"simt"`` (8 outputs a thread)
     pairwise_forward: str = "wide"
     #: the fused stereo lookup's forward kernel: ``"rows"`` (a block per row strip, pooled
-    #: rows in shared memory) or ``"pooled"`` (a thread per four outputs, global gathers)
+    #: rows in shared memory), ``"gather"`` (a thread per pixel and level, packed levels;
+    #: decision D-50) or ``"pooled"`` (a thread per four outputs, global gathers)
     stereo_forward: str = "rows"
-    #: its backward: ``"strips"`` (a block per row, coefficients once per pixel, no atomics)
-    #: or ``"rows"`` (a block per channel row, ``grad_rows`` / ``grad_pooled``)
+    #: its backward: ``"strips"`` (a block per row, coefficients once per pixel, no atomics),
+    #: ``"gather"`` (``g_f1`` a thread per element, ``g_f2`` a block per row with the levels in
+    #: shared memory; D-50) or ``"rows"`` (a block per channel row, ``grad_rows`` / ``grad_pooled``)
     stereo_backward: str = "strips"
     #: kernel bundle folders: ``None`` searches the default place, ``()`` uses none
     kernel_bundle: tuple[Path, ...] | None = None

@@ -29,10 +29,12 @@ and ``stereo_grad_f1_levels`` (``g_f1`` of the backward, gathered the same way).
 is one launch over every level with no ``D`` buffer: a thread computes five dot products
 (:func:`_taps5`) and interpolates four outputs from them in registers (one dot in five is
 computed twice, by two neighbouring threads). Backward: ``stereo_interp_bwd`` into ``gD``
-``(B, L*n, H, W)``, then ``corr_lookup_fused_tile.grad_rows`` (a block per target row, no global
-atomics) for rows of up to 1024 positions; above that ``grad_pooled`` here, where ``g_f2``
-(level 0, accumulator dtype) takes the ``2**l`` spread of each level-``l`` tap gradient
-with ``atomic_add``.
+``(B, L*n, H, W)``, then (``ops/corr_lookup_fused/warp.py`` chooses) the gather pair
+(``stereo_grad_f1_levels`` here, ``corr_lookup_fused_tile.stereo_grad_f2_rows``),
+``corr_lookup_fused_tile.stereo_grad_strips``, ``corr_lookup_fused_tile.grad_rows`` (a block per
+target row, no global atomics) for rows of up to 1024 positions, or above that ``grad_pooled``
+here, where ``g_f2`` (level 0, accumulator dtype) takes the ``2**l`` spread of each level-``l``
+tap gradient with ``atomic_add``.
 
 Non-finite policy (the torch reference's, see ``corr_lookup``): ``floor(x)`` becomes an
 index only through ``common.floor_clamped`` (clamped to ``+-(W_0 + r + 4)`` of the group's
@@ -267,13 +269,14 @@ def stereo_lookup_levels(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any
     hi = wp.max(wl - 1, 0)
     zero = type(s0)(0.0)
     acc = wp.vector(dtype=type(s0), length=TAPS)
-    if l == 0:
+    # an empty level (wl == 0; the public function refuses such pyramids) reads nothing
+    if wl > 0 and l == 0:
         for c in range(chans):
             f1v = type(s0)(f1[b, c, h, w])
             for t in range(TAPS):
                 if t < n:
                     acc[t] = acc[t] + f1v * type(s0)(f2[b, c, h, wp.clamp(x0 + t, 0, hi)])
-    elif l == 1:
+    elif wl > 0 and l == 1:
         half = type(s0)(0.5)
         for c in range(chans):
             f1v = type(s0)(f1[b, c, h, w]) * half
@@ -281,7 +284,7 @@ def stereo_lookup_levels(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any
                 if t < n:
                     p = 2 * wp.clamp(x0 + t, 0, hi)
                     acc[t] = acc[t] + f1v * (type(s0)(f2[b, c, h, p]) + type(s0)(f2[b, c, h, p + 1]))
-    else:
+    elif wl > 0:
         for c in range(chans):
             f1v = type(s0)(f1[b, c, h, w])
             for t in range(TAPS):

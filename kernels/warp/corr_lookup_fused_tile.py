@@ -342,9 +342,11 @@ def stereo_grad_f2_rows(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any)
             f1v = zero
             if active and c < chans:
                 f1v = type(s0)(f1[b, c_lo + c, h, j])
-            for t in range(TAPS):
-                has = active and c < chans and t < n and x0 + t >= 0 and x0 + t < wl
-                wp.tile_scatter_add(gt, c, off + wp.clamp(x0 + t, 0, wp.max(wl - 1, 0)), gd[t] * f1v, has)
+            if c < chans:  # block-uniform (chans is the block's), so every thread meets the same barriers
+                for t in range(TAPS):
+                    if t < n:  # block-uniform too: no barrier for the taps a radius below 4 leaves unused
+                        has = active and x0 + t >= 0 and x0 + t < wl
+                        wp.tile_scatter_add(gt, c, off + wp.clamp(x0 + t, 0, wp.max(wl - 1, 0)), gd[t] * f1v, has)
     # the last scatter's barrier orders every add before these reads
     for it in range((chans * w2 + threads - 1) // threads):
         item = it * threads + lane

@@ -15,11 +15,15 @@ Forward, the ``stereo_forward`` switch (decision D-50):
 - ``pooled``, and every case the others' limits leave: ``stereo_lookup_pooled`` (a thread per
   four outputs, pooling from global memory).
 
-No ``D`` buffer. Backward is
-``stereo_interp_bwd`` into ``gD``, then one of:
+No ``D`` buffer. Backward is ``stereo_interp_bwd`` into ``gD``, then the ``stereo_backward``
+switch's choice, or past its limits the next of these that fits (:func:`stereo_backward_kernel`):
 
-- ``corr_lookup_fused_tile.stereo_grad_strips`` (a block per target row, coefficients once
-  per pixel, no atomics, deterministic) where the window fits ``KMAX``;
+- ``gather`` (``r <= 4``, ``L <= 4``, rows of at most ``WROW`` positions; D-50):
+  ``stereo_grad_f1_levels`` (``g_f1`` a thread per element from the levels the gather forward
+  reads; the packed levels are made again) and ``corr_lookup_fused_tile.stereo_grad_f2_rows``
+  (a block per row and ``GCH`` channels, levels in shared memory, ``g_f2`` stored once);
+- ``corr_lookup_fused_tile.stereo_grad_strips`` (the default: a block per target row,
+  coefficients once per pixel, no atomics, deterministic) where the window fits ``KMAX``;
 - ``corr_lookup_fused_tile.grad_rows`` (a block per channel row, ``g_f2`` reduced in shared
   memory, no global atomics) for rows of up to ``WMAX`` (1024) positions;
 - ``grad_pooled`` (global atomics) above that.
@@ -205,7 +209,6 @@ def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels
     # gD carries the 1/sqrt(C) of D = <f1, f2> / sqrt(C) (applied inside the kernel).
     rt.launch(kernel, gdots.shape, [rt.arr(coords), rt.arr(grad), rt.arr(gdots), radius, rt.acc(f1.dtype, 1.0),
                                     rt.acc(f1.dtype, 1.0 / math.sqrt(c))], f1.device)
-    gf1 = torch.empty_like(f1)
     if mode == "stereo":
         f2 = levels[0]
         args = [rt.arr(f1), rt.arr(coords), rt.arr(gdots), rt.arr(f2)]
@@ -214,7 +217,7 @@ def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels
         if kernel == "gather":  # g_f1 gathered per pixel; g_f2 a block per target row, levels in shared memory
             gf1_out = g2_out = None
             if needs_grad[0]:
-                gf1_out = gf1
+                gf1_out = gf1 = torch.empty_like(f1)
                 rt.launch(k.stereo_grad_f1_levels, f1.shape,
                           [rt.arr(gdots), rt.arr(coords), rt.arr(f2), rt.arr(_packed_levels(f2, nl_all)), rt.arr(gf1),
                            radius, nl_all, rt.acc(f1.dtype, 1.0)], f1.device)
@@ -224,6 +227,7 @@ def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels
                                 [rt.arr(f1), rt.arr(coords), rt.arr(gdots), rt.arr(g2_out), radius, nl_all,
                                  rt.acc(f1.dtype, 1.0)], f1.device)
             return gf1_out, None, g2_out
+        gf1 = torch.empty_like(f1)
         if kernel == "strips":  # coefficients once per pixel, no atomics
             g2p = torch.empty(f2.shape, device=f1.device, dtype=acc_dt)  # each block zeroes its row
             rt.launch_tiled(kt.stereo_grad_strips, (b, h, -(-c // STRIPS_CHANNELS)),
@@ -242,6 +246,7 @@ def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels
         else:
             raise ValueError(f"unknown stereo backward kernel {kernel!r}")
         return gf1 if needs_grad[0] else None, None, g2p if needs_grad[2] else None
+    gf1 = torch.empty_like(f1)
     # one buffer per level: outputs of a custom op may not alias each other
     g2 = [torch.zeros(v.shape, device=v.device, dtype=acc_dt) for v in levels]
     for l0, group in _groups(levels):
