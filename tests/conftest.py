@@ -2,6 +2,7 @@ import os
 
 import pytest
 import torch
+from _opencl_probe import opencl_cpu_unusable
 
 # Tests run on a slow, shared 2-core machine: keep torch from oversubscribing it. Under
 # pytest-xdist (``-n N``) the cores are shared among the workers, and the processes the tests
@@ -19,21 +20,6 @@ def _no_backend_env(monkeypatch):
     monkeypatch.delenv("TWINS_RT_BACKEND", raising=False)
 
 
-def _opencl_unusable() -> str | None:
-    """Why no OpenCL device can run the kernels on this machine (None when one can): the
-    runtime's own probe, which builds a kernel (PyPI's PoCL 3.0 lists a device on an AMD Zen 5
-    CPU and then fails every build)."""
-    try:
-        from twins_rt.ops import _opencl_runtime
-    except ImportError as exc:
-        return f"pyopencl does not import ({exc})"
-    try:
-        _opencl_runtime.select_device("cpu")
-    except _opencl_runtime.OpenCLSelectionError as exc:
-        return str(exc)
-    return None
-
-
 def _needs_opencl(item: pytest.Item) -> bool:
     """A test of the OpenCL backend: parametrised with it, in its own file, or marked."""
     callspec = getattr(item, "callspec", None)
@@ -48,7 +34,7 @@ def pytest_configure(config: pytest.Config) -> None:
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     wanted = [item for item in items if _needs_opencl(item)]
-    reason = _opencl_unusable() if wanted else None
+    reason = opencl_cpu_unusable() if wanted else None
     if reason is not None:
         skip = pytest.mark.skip(reason=f"no usable OpenCL device here: {reason}")
         for item in wanted:

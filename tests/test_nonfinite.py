@@ -25,13 +25,15 @@ import textwrap
 
 import pytest
 import torch
+from _opencl_probe import opencl_cpu_unusable
 
 from twins_rt import ops
 
 BACKENDS = ("torch", "warp", "opencl")
 # the loops below run the backends this machine can run (the parametrised tests skip the
 # others with the reason, tests/conftest.py)
-USABLE = tuple(b for b in BACKENDS if ops.BACKENDS[b].unavailable_reason() is None)
+USABLE = tuple(b for b in BACKENDS if (opencl_cpu_unusable() if b == "opencl" else ops.BACKENDS[b].unavailable_reason())
+               is None)
 MODES = ("stereo", "flow")
 DTYPES = (torch.float32, torch.float64)
 OPS = ("corr_lookup", "corr_lookup_fused")
