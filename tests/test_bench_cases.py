@@ -50,7 +50,8 @@ def test_the_tables_keep_their_names_and_shapes(scripts):
     assert memory.TARGETS == {"corr_lookup_fused/stereo": 0.25, "corr_lookup_fused/flow": 1 / 20,
                               "pairwise_sqdiff_linear": 0.1}
     assert ncu.case_names() == ["fused-stereo-640x320-C96", "fused-flow-s4-C96", "corr_volume-stereo-640x320-C96",
-                                "linear_attention-N12800-C96", "pairwise_sqdiff_linear-K22-O64"]
+                                "linear_attention-N12800-C96", "pairwise_sqdiff_linear-K22-O64",
+                                "ms_deform_attn-640x320-N1"]
     shapes = {(c.op, c.name): tuple(t.shape for t in c.build("cpu").args if isinstance(t, torch.Tensor))
               for c in bench.cases()}
     assert shapes["corr_lookup_fused", "stereo-KITTI1248x384-C96-L3-r4"] == ((1, 96, 96, 312),) * 2 + ((1, 1, 96, 312),)
@@ -58,6 +59,8 @@ def test_the_tables_keep_their_names_and_shapes(scripts):
     assert shapes["linear_attention", "N3200-C384"] == ((1, 3200, 384),) * 3
     assert shapes["pairwise_sqdiff_linear", "K32-O64-640x320"] == ((32, 1, 1, 320, 640), (64, 496), (64,))
     assert shapes["corr_volume", "stereo-640x320-C192"] == ((1, 192, 80, 160),) * 2
+    # the pixel decoder at 640x320: 3 levels (strides 8, 16, 32), every position a query
+    assert shapes["ms_deform_attn", "640x320-N8"] == ((8, 4200, 8, 32), (8, 4200, 8, 3, 4, 2), (8, 4200, 8, 3, 4))
     half = next(c for c in bench.cases() if c.name == "K22-O64-640x320-fp16")
     assert {t.dtype for t in half.build("cpu").args} == {torch.float16}
 

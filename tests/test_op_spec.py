@@ -82,8 +82,11 @@ def _toy_op_folder(root: Path, monkeypatch: pytest.MonkeyPatch):
 def test_contract_ops_are_the_registered_specs_in_order():
     names = ("corr_volume", "corr_lookup", "corr_lookup_fused", "linear_attention", "pairwise_sqdiff",
              "pairwise_sqdiff_linear")
-    assert ops.OPS == names and tuple(ops.OPS) == names and repr(ops.OPS) == repr(names)
-    assert list(ops.REFERENCES) == list(names)
+    # the contract's ops first, in its order, then the runtime's own (decision D-51: torch and warp)
+    own = ("ms_deform_attn",)
+    assert ops.OPS == names + own and repr(ops.OPS) == repr(names + own)
+    assert list(ops.REFERENCES) == list(names + own)
+    assert [b for b in ops.BACKENDS if ops.BACKENDS[b].implements("ms_deform_attn")] == ["torch", "warp"]
     for name in names:
         spec = _spec.get(name)
         assert spec.function is getattr(ops, name) and spec.reference is ops.REFERENCES[name]
@@ -92,7 +95,8 @@ def test_contract_ops_are_the_registered_specs_in_order():
         # every backend, torch included, has a module in the op's folder
         assert [b for b in ops.BACKENDS if ops.BACKENDS[b].implements(name)] == ["torch", "warp", "opencl"]
     assert tune.OPS_IN_MODEL == ("corr_lookup_fused", "corr_volume", "corr_lookup", "linear_attention",
-                                 "pairwise_sqdiff_linear")
+                                 "pairwise_sqdiff_linear", "ms_deform_attn")
+    assert verify.backends_for("ms_deform_attn") == ["warp"]
     assert [verify.backends_for(n) for n in names] == [["warp", "opencl"]] * 2 + [["torch", "warp", "opencl"]] + \
         [["warp", "opencl"]] * 3
 

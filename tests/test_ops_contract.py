@@ -157,7 +157,8 @@ def test_auto_priority_on_cuda_follows_the_measurements():
     # dispatch itself (host-side; no CUDA tensor needed): what auto picks for CUDA inputs
     picked = {op: ops.select_backend(op, None, torch.device("cuda"), torch.float32).name for op in ops.OPS}
     assert picked == {"corr_volume": "torch", "corr_lookup": "warp", "corr_lookup_fused": "warp",
-                      "linear_attention": "torch", "pairwise_sqdiff": "warp", "pairwise_sqdiff_linear": "torch"}
+                      "linear_attention": "torch", "pairwise_sqdiff": "warp", "pairwise_sqdiff_linear": "torch",
+                      "ms_deform_attn": "torch"}  # untimed Warp kernels stay behind torch
     # the torch pairwise layer materialises P*D channels: auto moves to warp above the budget
     big = dict(k=22, d=1, o=64, pixels=2048 * 1024, itemsize=4)  # 1.8 GiB of pair channels
     small = dict(k=22, d=1, o=64, pixels=640 * 320, itemsize=4)  # 180 MiB

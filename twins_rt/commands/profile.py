@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
     from twins_rt.deploy import DeployProfile, load_profile
     from twins_rt.deploy.profile import shipped_profiles
     from twins_rt.deploy.report import noise_warning, profile_deployments, write_report
-    from twins_rt.ops import OPS
+    from twins_rt.ops._registry import every_op_on
 
     if args.list:
         for name, path in shipped_profiles().items():
@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     profiles = [load_profile(p) for p in args.profiles]
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     if args.backbones:
-        backends = {op: args.backend for op in OPS} if args.backend else {}
+        backends = every_op_on(args.backend) if args.backend else {}
         for b in (v.strip() for v in args.backbones.split(",") if v.strip()):
             profiles.append(DeployProfile(name=f"{b}-{args.size[0]}x{args.size[1]}-{args.precision}", backbone=b)
                             .replace(geometry=args.geometry, parsing=args.parsing, num_classes=args.num_classes,

@@ -194,7 +194,10 @@ def skipped_knobs(device: torch.device) -> dict[str, str]:
 
 
 def knob_space(profile: DeployProfile, *, device: torch.device, try_compile: bool) -> list[tuple[str, list]]:
-    """The knobs and values worth trying on ``device``."""
+    """The knobs and values worth trying on ``device`` (an op's backend knob: the backends
+    available here that implement it)."""
+    from twins_rt import ops
+
     cuda = device.type == "cuda"
     space: list[tuple[str, list]] = [("precision", ["fp32", "bf16", "fp16"] if cuda else ["fp32", "bf16"])]
     if cuda:
@@ -202,7 +205,7 @@ def knob_space(profile: DeployProfile, *, device: torch.device, try_compile: boo
     space.append(("fused_lookup", [True, False] if profile.geometry == "stereo" else [True]))
     available = _available_backends(device)
     for op in OPS_IN_MODEL:
-        space.append((f"backends.{op}", ["auto"] + available))
+        space.append((f"backends.{op}", ["auto"] + [b for b in available if ops.BACKENDS[b].implements(op)]))
     space.append(("channels_last", [False, True]))
     if "warp" in available:
         space += list(KERNEL_KNOBS.items())

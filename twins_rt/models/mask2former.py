@@ -7,8 +7,9 @@ Follows facebookresearch/Mask2Former (``MSDeformAttnPixelDecoder``,
   level embeddings, ``pixel_decoder_layers`` deformable-attention encoder layers (8 heads,
   4 points per level, FFN 1024, post-norm), then an FPN step adding the stride-4 features
   (lateral Conv1x1 + GN, output Conv3x3 + GN + ReLU) and a Conv1x1 to the mask features.
-  Deformable sampling is ``grid_sample(align_corners=False, padding_mode="zeros")``
-  (``ms_deform_attn_core_pytorch``), so no CUDA extension is needed.
+  Deformable sampling is the ``twins_rt.ops.ms_deform_attn`` op (decision D-51): its
+  reference is ``grid_sample(align_corners=False, padding_mode="zeros")`` per level
+  (``ms_deform_attn_core_pytorch``), its Warp backend a kernel.
 - Transformer decoder: learnable query features + query positions, ``decoder_layers``
   layers of masked cross-attention -> self-attention -> FFN (2048), round robin over the
   strides 32, 16, 8; predictions (class + mask) before the first layer and after each layer:
@@ -26,6 +27,10 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from twins_rt import ops
+from twins_rt.models._backends import OpsModule
+from twins_rt.ops.ms_deform_attn.reference import ms_deform_attn as ms_deform_attn_reference
 
 
 class PositionEmbeddingSine(nn.Module):
@@ -54,32 +59,15 @@ class PositionEmbeddingSine(nn.Module):
 
 def ms_deform_attn_core(value: torch.Tensor, shapes: list[tuple[int, int]], locations: torch.Tensor,
                         weights: torch.Tensor) -> torch.Tensor:
-    """value (N, S, M, D), locations (N, Lq, M, L, P, 2) in [0, 1], weights (N, Lq, M, L, P) -> (N, Lq, M*D).
-
-    Each level's samples are weighted and summed over its points as they come, and the levels
-    are added: the same sum as Mask2Former's ``ms_deform_attn_core_pytorch``, which stacks the
-    L levels' samples into one ``(N*M, D, Lq, L*P)`` tensor first. That stack was the largest
-    single kernel of the eager fp16 forward on an H100 (``CatArrayBatched``, 104 us per
-    pixel-decoder layer at 640x320, 6 per forward: benchmarks/results/h100-2026-12-16-session2/
-    part1/bd-tiny-fp16.txt); per level there is no such copy. Under ``torch.compile`` both
-    forms fuse into the decomposed ``grid_sample``.
-    """
-    n, _, m, d = value.shape
-    _, lq, _, nl, p, _ = locations.shape
-    values = value.split([h * w for h, w in shapes], dim=1)
-    grids = 2 * locations - 1
-    w_ = weights.transpose(1, 2).reshape(n * m, 1, lq, nl, p).to(value.dtype)
-    out = None
-    for lid, (h, w) in enumerate(shapes):
-        v = values[lid].flatten(2).transpose(1, 2).reshape(n * m, d, h, w)
-        g = grids[:, :, :, lid].transpose(1, 2).flatten(0, 1).to(v.dtype)
-        level = (F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False)
-                 * w_[..., lid, :]).sum(-1)
-        out = level if out is None else out + level
-    return out.view(n, m * d, lq).transpose(1, 2).contiguous()
+    """value (N, S, M, D), locations (N, Lq, M, L, P, 2) in [0, 1], weights (N, Lq, M, L, P) -> (N, Lq, M*D):
+    the ``ms_deform_attn`` op's reference (``twins_rt/ops/ms_deform_attn/reference.py``), the
+    sum Mask2Former's ``ms_deform_attn_core_pytorch`` makes."""
+    return ms_deform_attn_reference(value, locations, weights, shapes=tuple(shapes))
 
 
-class MSDeformAttn(nn.Module):
+class MSDeformAttn(OpsModule, nn.Module):
+    """Multi-scale deformable attention; the sampling runs as ``twins_rt.ops.ms_deform_attn``."""
+
     def __init__(self, dim: int = 256, levels: int = 3, heads: int = 8, points: int = 4) -> None:
         super().__init__()
         self.dim, self.levels, self.heads, self.points = dim, levels, heads, points
@@ -117,7 +105,17 @@ class MSDeformAttn(nn.Module):
         norm = torch.stack([torch.stack((off.new_full((), float(w)), off.new_full((), float(h))))
                             for h, w in shapes])
         loc = reference[:, :, None, :, None, :] + off / norm[None, None, None, :, None, :]
-        return self.output_proj(ms_deform_attn_core(value, shapes, loc, attn))
+        # positions in float32 beside half-precision values (the op samples them so; its reference
+        # rounds them to the values' dtype, as this module did before it called the op). Decision:
+        # bfloat16 values are sampled in float32 and the result cast back (no kernel of the
+        # runtime takes bfloat16; float16, the deployed precision, runs as it is)
+        dtype = value.dtype
+        if dtype == torch.bfloat16:
+            value = value.float()
+        half = value.dtype == torch.float16
+        sampled = ops.ms_deform_attn(value, loc.to(torch.float32 if half else value.dtype), attn.to(value.dtype),
+                                     shapes=tuple(shapes), backend=self.backend_for("ms_deform_attn")).to(dtype)
+        return self.output_proj(sampled)
 
 
 class DeformEncoderLayer(nn.Module):

@@ -34,12 +34,13 @@ from twins_rt.models.config import TwinsConfig
 from twins_rt.models.corr import CorrBlock
 from twins_rt.models.encoder import ConvNeXtEncoder
 from twins_rt.models.extractor import ContextEncoder, ConvAlign, FeatureEncoder
-from twins_rt.models.mask2former import MaskedTransformerDecoder, PixelDecoder, instance_inference, semantic_inference
+from twins_rt.models.mask2former import (MaskedTransformerDecoder, MSDeformAttn, PixelDecoder, instance_inference,
+                                         semantic_inference)
 from twins_rt.models.refinement import IterativeRefinement, shallow_copy
 from twins_rt.models.uncertainty import UncertaintyHead
 
 # Every module that calls twins_rt.ops: OpsModules, whose per-op table set_backend / set_op_backends write
-OPS_MODULES = (CorrBlock, CTAStage, UncertaintyHead)
+OPS_MODULES = (CorrBlock, CTAStage, UncertaintyHead, MSDeformAttn)
 
 
 def hidden_init(align: ConvAlign, early: torch.Tensor) -> torch.Tensor:
@@ -97,15 +98,17 @@ class TwinsModel(nn.Module):
         return self.config.backend
 
     def set_backend(self, name: str | None) -> "TwinsModel":
-        """Every twins_rt.ops call inside the model uses ``name`` from now on (``None`` = auto).
+        """Every twins_rt.ops call inside the model that the backend ``name`` implements uses it
+        from now on; the others, and all with ``None``, choose automatically.
 
         Writes the same per-op table as :meth:`set_op_backends` (see ``models/_backends.py``)."""
-        from twins_rt.ops import BACKENDS, OPS
+        from twins_rt.ops import BACKENDS
+        from twins_rt.ops._registry import every_op_on
 
         if name is not None and name not in BACKENDS:
             raise ValueError(f"backend must be one of {sorted(BACKENDS)} or None, got {name!r}")
         self.config.backend = name
-        self._write_backends({op: name for op in OPS} if name is not None else {})
+        self._write_backends(every_op_on(name) if name is not None else {})
         return self
 
     def set_op_backends(self, choices: dict[str, str]) -> "TwinsModel":

@@ -272,6 +272,15 @@ _OP_CHOICES: contextvars.ContextVar[Mapping[str, str]] = contextvars.ContextVar(
                                                                                   default={})
 
 
+def every_op_on(name: str) -> dict[str, str]:
+    """``{op: name}`` for every op the backend ``name`` implements: "this backend everywhere"
+    (``TwinsModel.set_backend``, ``profile --backend``). An op it does not implement is left
+    out, so it chooses automatically (``ms_deform_attn`` has no OpenCL module)."""
+    if name not in BACKENDS:
+        raise ValueError(f"backend must be one of {sorted(BACKENDS)}, got {name!r}")
+    return {op: name for op in OPS if BACKENDS[name].implements(op)}
+
+
 def check_op_choices(choices: Mapping[str, str], what: str) -> dict[str, str]:
     """Validate an op -> backend table (``"auto"`` allowed); returns it without the ``auto`` rows.
     Unknown ops or backends raise ``ValueError`` naming ``what[op]``."""

@@ -34,8 +34,9 @@ from twins_rt.ops._wiring import KernelCall, dispatch
 from twins_rt.ops.corr_lookup import reference
 
 
-def check_coords_dtype(coords: Tensor, dtype: DType, what: str) -> None:
-    """``coords`` has ``dtype`` or, for half-precision features, float32.
+def check_coords_dtype(coords: Tensor, dtype: DType, what: str, *, name: str = "coords") -> None:
+    """``coords`` (called ``name`` in the message) has ``dtype`` or, for half-precision
+    features, float32.
 
     Decision (the spec is silent): positions in float16 have a spacing of 0.25 px above 256
     (KITTI's stride-4 width is 312), so float32 coordinates are accepted with float16 /
@@ -43,7 +44,7 @@ def check_coords_dtype(coords: Tensor, dtype: DType, what: str) -> None:
     """
     if coords.dtype == dtype or (coords.dtype == float32 and dtype in (float16, bfloat16)):
         return
-    raise TypeError(f"coords must have the dtype of {what} ({dtype}) or float32 for half-precision {what}, "
+    raise TypeError(f"{name} must have the dtype of {what} ({dtype}) or float32 for half-precision {what}, "
                     f"got {coords.dtype}")
 
 

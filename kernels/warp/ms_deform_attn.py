@@ -1,0 +1,164 @@
+"""Multi-scale deformable attention sampling kernels (plain Warp): Deformable DETR's
+``ms_deform_attn`` core, as Mask2Former's pixel decoder calls it.
+
+``value`` ``(N, S, M, D)`` holds every level's map flattened (level ``l`` at rows
+``start_l .. start_l + H_l*W_l - 1``, row-major ``y*W_l + x``); ``loc`` ``(N, Q*M, L*P, 2)`` the
+sampling positions ``(x, y)`` in ``[0, 1]`` of each (query, head) and (level, point), in the
+accumulator dtype (float32 for half-precision values); ``wgt``
+``(N, Q*M, L*P)`` their attention weights (Warp arrays have at most 4 dimensions: the launcher
+views the op's ``(N, Q, M, L, P[, 2])`` tensors so, without a copy). The output ``(N, Q, M*D)`` is ``sum_{l,p} wgt * bilinear(value_l, loc)`` with
+``grid_sample``'s conventions (``align_corners=False``: pixel ``x*W - 0.5``, computed as
+``grid_sample`` computes it; corners outside the map read 0).
+
+- ``forward``: a thread per ``(n, q, m, d)`` (launch ``(N, Q, M, D)``): the lanes of a warp are
+  consecutive channels ``d`` of one (query, head), so every corner read of ``value`` is one
+  coalesced row segment and the positions and weights are warp-uniform loads. Accumulates in
+  the accumulator dtype.
+- ``backward``: the same threads. ``g_value`` by ``atomic_add`` (coalesced over ``d``: the
+  queries that sample one corner overlap in a data-dependent way); ``g_loc`` and ``g_wgt``, a
+  sum over the ``D`` channels of the head, by ``atomic_add`` into accumulator-dtype buffers.
+
+Levels are passed as scalars (``h0, w0, .. h3, w3``, starts ``s0 .. s3``): at most ``LMAX``
+levels, no device array built from host data, so a call is CUDA-graph capturable.
+
+Non-finite positions: ``floor`` becomes an index only through ``common.floor_clamped``
+(clamped far outside the map), so a NaN or infinite position reads no value and gives
+``value`` no gradient; its sample is NaN, as ``grid_sample``'s is, so the (query, head)'s
+output is NaN. A huge finite position samples 0 (zero padding).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from twins_rt._kernel_loader import warp_module
+
+_c = warp_module("common")
+
+LMAX = wp.constant(4)  # levels a launch takes (Mask2Former's pixel decoder uses 3)
+
+
+@wp.func
+def _level(l: int, h0: int, w0: int, h1: int, w1: int, h2: int, w2: int, h3: int, w3: int,
+           s0: int, s1: int, s2: int, s3: int):
+    """``(H_l, W_l, start_l)`` of level ``l``."""
+    if l == 0:
+        return wp.vec3i(h0, w0, s0)
+    if l == 1:
+        return wp.vec3i(h1, w1, s1)
+    if l == 2:
+        return wp.vec3i(h2, w2, s2)
+    return wp.vec3i(h3, w3, s3)
+
+
+@wp.func
+def _nonfinite(x: Any, y: Any):
+    """0 for a finite position, NaN for a NaN or infinite one: ``grid_sample``'s sample there
+    is NaN (its interpolation weights are), so the output is NaN, and its weight's gradient too."""
+    return (x - x) + (y - y)
+
+
+@wp.func
+def _pixel(u: Any, size: int):
+    """``grid_sample``'s pixel of position ``u`` in ``[0, 1]`` (``align_corners=False``), in its
+    own order of operations: ``g = 2u - 1``, ``((g + 1) * size - 1) / 2``. The same rounding
+    matters: the model's initial sampling points lie exactly on pixel centres, where the
+    bilinear weights' slope changes, and a last-bit difference would pick the other side."""
+    one = type(u)(1.0)
+    g = type(u)(2.0) * u - one
+    return ((g + one) * type(u)(size) - one) * type(u)(0.5)
+
+
+@wp.kernel(enable_backward=False)
+def forward(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wgt: wp.array3d(dtype=Any),
+            out: wp.array3d(dtype=Any), nl: int, npts: int, h0: int, w0: int, h1: int, w1: int, h2: int, w2: int,
+            h3: int, w3: int, s0: int, s1: int, s2: int, s3: int, z: Any):
+    n, q, m, d = wp.tid()
+    dd = value.shape[3]
+    qm = q * value.shape[2] + m
+    one = type(z)(1.0)
+    acc = type(z)(0.0)
+    for l in range(nl):
+        hws = _level(l, h0, w0, h1, w1, h2, w2, h3, w3, s0, s1, s2, s3)
+        hh = hws[0]
+        ww = hws[1]
+        start = hws[2]
+        for p in range(npts):
+            x = _pixel(type(z)(loc[n, qm, l * npts + p, 0]), ww)
+            y = _pixel(type(z)(loc[n, qm, l * npts + p, 1]), hh)
+            a = type(z)(wgt[n, qm, l * npts + p])
+            x0 = _c.floor_clamped(x, ww + 2)
+            y0 = _c.floor_clamped(y, hh + 2)
+            fx = x - type(z)(x0)
+            fy = y - type(z)(y0)
+            sample = _nonfinite(x, y)
+            for c in range(4):
+                xi = x0 + c % 2
+                yi = y0 + c // 2
+                if xi >= 0 and xi < ww and yi >= 0 and yi < hh:
+                    bx = wp.where(c % 2 == 1, fx, one - fx)
+                    by = wp.where(c // 2 == 1, fy, one - fy)
+                    sample += bx * by * type(z)(value[n, start + yi * ww + xi, m, d])
+            acc += a * sample
+    out[n, q, m * dd + d] = out.dtype(acc)
+
+
+@wp.kernel(enable_backward=False)
+def backward(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wgt: wp.array3d(dtype=Any),
+             grad: wp.array3d(dtype=Any), g_value: wp.array4d(dtype=Any), g_loc: wp.array4d(dtype=Any),
+             g_wgt: wp.array3d(dtype=Any), nl: int, npts: int, h0: int, w0: int, h1: int, w1: int, h2: int, w2: int,
+             h3: int, w3: int, s0: int, s1: int, s2: int, s3: int, z: Any):
+    n, q, m, d = wp.tid()
+    dd = value.shape[3]
+    qm = q * value.shape[2] + m
+    one = type(z)(1.0)
+    g = type(z)(grad[n, q, m * dd + d])
+    for l in range(nl):
+        hws = _level(l, h0, w0, h1, w1, h2, w2, h3, w3, s0, s1, s2, s3)
+        hh = hws[0]
+        ww = hws[1]
+        start = hws[2]
+        for p in range(npts):
+            x = _pixel(type(z)(loc[n, qm, l * npts + p, 0]), ww)
+            y = _pixel(type(z)(loc[n, qm, l * npts + p, 1]), hh)
+            a = type(z)(wgt[n, qm, l * npts + p])
+            x0 = _c.floor_clamped(x, ww + 2)
+            y0 = _c.floor_clamped(y, hh + 2)
+            fx = x - type(z)(x0)
+            fy = y - type(z)(y0)
+            sample = _nonfinite(x, y)
+            # d sample / d x and d y (pixels). At a non-finite position grid_sample's gradient is
+            # NaN for the OTHER coordinate (its weights along the bad one are NaN) and 0 for the bad one
+            dx = y - y
+            dy = x - x
+            for c in range(4):
+                xi = x0 + c % 2
+                yi = y0 + c // 2
+                if xi >= 0 and xi < ww and yi >= 0 and yi < hh:
+                    bx = wp.where(c % 2 == 1, fx, one - fx)
+                    by = wp.where(c // 2 == 1, fy, one - fy)
+                    sx = wp.where(c % 2 == 1, one, -one)
+                    sy = wp.where(c // 2 == 1, one, -one)
+                    row = start + yi * ww + xi
+                    v = type(z)(value[n, row, m, d])
+                    sample += bx * by * v
+                    dx += sx * by * v
+                    dy += bx * sy * v
+                    wp.atomic_add(g_value, n, row, m, d, g_value.dtype(g * a * bx * by))
+            wp.atomic_add(g_wgt, n, qm, l * npts + p, g_wgt.dtype(g * sample))
+            # x = loc_x * W - 0.5: d x / d loc_x = W
+            wp.atomic_add(g_loc, n, qm, l * npts + p, 0, g_loc.dtype(g * a * dx * type(z)(ww)))
+            wp.atomic_add(g_loc, n, qm, l * npts + p, 1, g_loc.dtype(g * a * dy * type(z)(hh)))
+
+
+def _types(io, acc):
+    return {"value": wp.array4d(dtype=io), "loc": wp.array4d(dtype=acc), "wgt": wp.array3d(dtype=io),
+            "out": wp.array3d(dtype=io), "grad": wp.array3d(dtype=io), "g_value": wp.array4d(dtype=acc),
+            "g_loc": wp.array4d(dtype=acc), "g_wgt": wp.array3d(dtype=acc), "z": acc}
+
+
+_c.overload_all(forward, lambda io, acc: {k: v for k, v in _types(io, acc).items()
+                                          if k not in ("grad", "g_value", "g_loc", "g_wgt")})
+_c.overload_all(backward, lambda io, acc: {k: v for k, v in _types(io, acc).items() if k != "out"})

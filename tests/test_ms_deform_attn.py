@@ -1,0 +1,138 @@
+"""ms_deform_attn (decision D-51): the Warp kernels against the grid_sample reference, forward and
+every gradient, on shape tables (odd sizes, batch > 1, 1 to 4 levels, positions outside the
+maps, positions exactly on pixel centres, non-finite positions), float64 gradcheck, the
+argument checks, and the backends that do not implement it."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from twins_rt import ops, verify
+from twins_rt.ops._registry import BackendError, every_op_on
+
+REF = ops.REFERENCES["ms_deform_attn"]
+CASES = [c for c in verify.cases("test") if c.op == "ms_deform_attn"]
+GRADCHECK = [c for c in verify.cases("gradcheck") if c.op == "ms_deform_attn"]
+
+
+def _warp(*args, **kwargs):
+    return ops.ms_deform_attn(*args, **kwargs, backend="warp")
+
+
+def _run(fn, value, locations, weights, shapes):
+    leaves = [t.detach().clone().requires_grad_() for t in (value, locations, weights)]
+    out = fn(*leaves, shapes=shapes)
+    grads = torch.autograd.grad(out, leaves, torch.ones_like(out) + torch.arange(out.numel()).reshape(out.shape) % 3)
+    return [out, *grads]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
+def test_warp_matches_the_reference_forward_and_every_gradient(case, dtype):
+    gen = torch.Generator().manual_seed(0)
+    x = case.build(gen, torch.device("cpu"), dtype)
+    leaves = {k: v.detach().requires_grad_() for k, v in x.items()}
+    got, want = case.call(leaves, "warp"), case.reference(leaves)
+    g = torch.randn(want.shape, generator=gen, dtype=dtype)
+    tol = dict(atol=1e-10, rtol=1e-10) if dtype == torch.float64 else dict(atol=2e-5, rtol=2e-5)
+    torch.testing.assert_close(got, want, **tol)
+    names = case.differentiable
+    for name, a, b in zip(names, torch.autograd.grad(got, [leaves[n] for n in names], g),
+                          torch.autograd.grad(want, [leaves[n] for n in names], g)):
+        torch.testing.assert_close(a, b, **tol, msg=lambda m, name=name: f"g_{name}: {m}")
+
+
+@pytest.mark.parametrize("case", GRADCHECK, ids=[c.id for c in GRADCHECK])
+def test_warp_gradcheck_in_float64(case):
+    x = case.build(torch.Generator().manual_seed(1), torch.device("cpu"), torch.float64)
+    names = list(case.differentiable)
+    leaves = [x[n].detach().requires_grad_() for n in names]
+    assert torch.autograd.gradcheck(lambda *t: case.call(dict(zip(names, t)), "warp"), leaves, eps=1e-6, atol=1e-7)
+
+
+def test_positions_on_pixel_centres_give_the_reference_gradient():
+    """Mask2Former's initial sampling points lie exactly on pixel centres plus whole pixels,
+    where the bilinear weights' slope changes: the kernel computes the pixel as grid_sample does,
+    so it takes the same side and the position gradient is the reference's (not 0.1 apart)."""
+    shapes = ((4, 6), (2, 3))
+    gen = torch.Generator().manual_seed(2)
+    value = torch.randn((1, 30, 2, 3), generator=gen)
+    cols = torch.arange(6, dtype=torch.float32)
+    x = ((cols[None, :, None, None, None] + 0.5) / 6 + torch.tensor([-1.0, 2.0])[None, None, None, None, :] / 6)
+    locations = torch.stack(torch.broadcast_tensors(x.expand(1, 6, 2, 2, 2), torch.full((1, 6, 2, 2, 2), 0.375)), -1)
+    weights = torch.rand((1, 6, 2, 2, 2), generator=gen)
+    for a, b in zip(_run(_warp, value, locations, weights, shapes), _run(REF, value, locations, weights, shapes)):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf"), 1e30, -3e9])
+def test_non_finite_and_huge_positions_follow_the_reference(bad):
+    """NaN / +-Inf positions: NaN where grid_sample gives NaN (the (query, head)'s output, its
+    weight's gradient, the other coordinate's gradient), finite and equal elsewhere; huge finite
+    positions sample 0 (zero padding)."""
+    shapes = ((4, 5), (2, 3))
+    gen = torch.Generator().manual_seed(3)
+    value = torch.randn((2, 26, 2, 3), generator=gen, dtype=torch.float64)
+    locations = torch.rand((2, 4, 2, 2, 2, 2), generator=gen, dtype=torch.float64)
+    locations[0, 1, 0, 0, 0, 0] = bad
+    locations[1, 2, 1, 1, 1, 1] = bad
+    weights = torch.rand((2, 4, 2, 2, 2), generator=gen, dtype=torch.float64)
+    for i, (a, b) in enumerate(zip(_run(_warp, value, locations, weights, shapes),
+                                   _run(REF, value, locations, weights, shapes))):
+        assert torch.equal(torch.isfinite(a), torch.isfinite(b)), i
+        both = torch.isfinite(a) & torch.isfinite(b)
+        torch.testing.assert_close(a[both], b[both], atol=1e-12, rtol=1e-12)
+
+
+def test_half_values_take_float32_positions_and_other_mixes_are_refused():
+    value = torch.randn((1, 6, 1, 2))
+    loc = torch.rand((1, 2, 1, 1, 2, 2))
+    w = torch.rand((1, 2, 1, 1, 2))
+    with pytest.raises(TypeError, match=r"^locations must have the dtype of value \(torch.float32\) or float32"):
+        ops.ms_deform_attn(value, loc.double(), w, shapes=[(2, 3)])
+    with pytest.raises(TypeError, match="weights must have the dtype of value"):
+        ops.ms_deform_attn(value, loc, w.double(), shapes=[(2, 3)])
+    out = ops.ms_deform_attn(value.bfloat16(), loc, w.bfloat16(), shapes=[(2, 3)], backend="torch")
+    assert out.dtype == torch.bfloat16 and out.shape == (1, 2, 2)
+
+
+@pytest.mark.parametrize("shapes,loc_shape,match", [
+    ([(2, 3)], (1, 2, 1, 1, 2, 2), None),
+    ([(2, 2)], (1, 2, 1, 1, 2, 2), r"^value has S = 6 positions, but shapes \[\(2, 2\)\] hold 4$"),
+    ([(2, 3), (0, 1)], (1, 2, 1, 2, 2, 2), r"^shapes must hold at least one \(H, W\) with H, W >= 1"),
+    ([2, 3], (1, 2, 1, 1, 2, 2), r"^shapes must be a sequence of \(H, W\) pairs"),
+    ([(2, 3)], (1, 2, 1, 2, 2, 2), r"^locations must be \(N, Q, M, L, P, 2\) = \(N=1, Q, M=1, L=1, P, 2\)"),
+])
+def test_argument_errors_name_the_argument(shapes, loc_shape, match):
+    value = torch.randn((1, 6, 1, 2))
+    loc = torch.rand(loc_shape)
+    w = torch.rand(loc_shape[:5])
+    if match is None:
+        assert ops.ms_deform_attn(value, loc, w, shapes=shapes).shape == (1, 2, 2)
+    else:
+        with pytest.raises(ValueError, match=match):
+            ops.ms_deform_attn(value, loc, w, shapes=shapes)
+
+
+def test_more_levels_than_the_kernels_take_fall_back_to_torch_under_auto():
+    shapes = [(1, 1)] * 5
+    value = torch.randn((1, 5, 1, 2))
+    loc, w = torch.rand((1, 2, 1, 5, 1, 2)), torch.rand((1, 2, 1, 5, 1))
+    with pytest.raises(BackendError, match="at most 4 levels"):
+        _warp(value, loc, w, shapes=shapes)
+    torch.testing.assert_close(ops.ms_deform_attn(value, loc, w, shapes=shapes), REF(value, loc, w, shapes=shapes))
+
+
+def test_opencl_does_not_implement_it_so_one_backend_everywhere_leaves_it_auto():
+    """``set_backend("opencl")`` and ``profile --backend opencl`` mean every op OpenCL
+    implements: ms_deform_attn is left to auto selection, not refused."""
+    import twins_rt
+
+    assert "ms_deform_attn" not in every_op_on("opencl") and every_op_on("torch")["ms_deform_attn"] == "torch"
+    with pytest.raises(BackendError, match="does not implement ms_deform_attn"):
+        ops.ms_deform_attn(torch.randn((1, 1, 1, 1)), torch.rand((1, 1, 1, 1, 1, 2)), torch.rand((1, 1, 1, 1, 1)),
+                           shapes=[(1, 1)], backend="opencl")
+    model = twins_rt.create_model("tiny", geometry="stereo", parsing="semantic", num_classes=3)
+    model.set_backend("opencl")
+    assert "ms_deform_attn" not in model.op_backends and model.op_backends["corr_volume"] == "opencl"

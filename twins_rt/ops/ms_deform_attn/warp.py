@@ -1,0 +1,69 @@
+"""Warp launchers of deformable attention sampling (kernels: ``kernels/warp/ms_deform_attn.py``).
+
+Forward: one launch, a thread per ``(n, q, m, d)``. Backward: one launch into
+accumulator-dtype buffers (``g_value``, ``g_loc``, ``g_wgt`` by ``atomic_add``: float16 inputs
+get float32 buffers, cast at the end), zero-filled first. At most ``LMAX`` levels (``unsupported``
+says so; auto takes the next backend).
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import torch
+
+from twins_rt.ops import _warp_runtime as rt
+
+LMAX = 4  # kernels/warp/ms_deform_attn.py's LMAX (levels are scalar kernel arguments)
+
+
+def unsupported(*, levels: int | None = None, **_features: object) -> list[str]:
+    """Input limits of the kernels, asked before dispatch."""
+    if levels is not None and levels > LMAX:
+        return [f"at most {LMAX} levels (got {levels})"]
+    return []
+
+
+def _level_args(shapes: list[list[int]]) -> list[int]:
+    """``h0, w0, .. h3, w3, s0 .. s3``: each level's size and first row of ``value`` (unused
+    levels 0)."""
+    hw = [list(s) for s in shapes] + [[0, 0]] * (LMAX - len(shapes))
+    starts = list(itertools.accumulate([h * w for h, w in shapes], initial=0))[:len(shapes)]
+    return [x for pair in hw for x in pair] + starts + [0] * (LMAX - len(shapes))
+
+
+def _views(locations: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    n, q, m, nl, p, _ = locations.shape
+    return locations.reshape(n, q * m, nl * p, 2), weights.reshape(n, q * m, nl * p)
+
+
+def forward(value: torch.Tensor, locations: torch.Tensor, weights: torch.Tensor, *,
+            shapes: list[list[int]]) -> torch.Tensor:
+    k = rt.kernels("ms_deform_attn")
+    n, _, m, d = value.shape
+    q, p = locations.shape[1], locations.shape[4]
+    out = torch.empty((n, q, m * d), device=value.device, dtype=value.dtype)
+    loc, wgt = _views(locations.to(rt.acc_dtype(value.dtype)), weights)
+    rt.launch(k.forward, (n, q, m, d), [rt.arr(value), rt.arr(loc), rt.arr(wgt), rt.arr(out), len(shapes), p,
+                                        *_level_args(shapes), rt.acc(value.dtype, 0.0)], value.device)
+    return out
+
+
+def backward(grad: torch.Tensor, value: torch.Tensor, locations: torch.Tensor, weights: torch.Tensor, *,
+             needs_grad: tuple[bool, ...], shapes: list[list[int]]) -> tuple[torch.Tensor | None, ...]:
+    """``(g_value, g_locations, g_weights)``."""
+    k = rt.kernels("ms_deform_attn")
+    n, _, m, d = value.shape
+    q, p = locations.shape[1], locations.shape[4]
+    acc = rt.acc_dtype(value.dtype)
+    g_value = torch.zeros(value.shape, device=value.device, dtype=acc)
+    g_loc = torch.zeros(locations.shape, device=value.device, dtype=acc)
+    g_wgt = torch.zeros(weights.shape, device=value.device, dtype=acc)
+    loc, wgt = _views(locations.to(acc), weights)
+    gl, gw = _views(g_loc, g_wgt)
+    rt.launch(k.backward, (n, q, m, d), [rt.arr(value), rt.arr(loc), rt.arr(wgt), rt.arr(grad.contiguous()),
+                                         rt.arr(g_value), rt.arr(gl), rt.arr(gw), len(shapes), p,
+                                         *_level_args(shapes), rt.acc(value.dtype, 0.0)], value.device)
+    outs = [g.to(x.dtype) if g.dtype != x.dtype else g for g, x in ((g_value, value), (g_loc, locations),
+                                                                    (g_wgt, weights))]
+    return tuple(g if need else None for g, need in zip(outs, needs_grad))
