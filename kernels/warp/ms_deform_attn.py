@@ -54,6 +54,15 @@ def _level(l: int, h0: int, w0: int, h1: int, w1: int, h2: int, w2: int, h3: int
 
 
 @wp.func
+def _point(loc: wp.array4d(dtype=Any), wgt: wp.array3d(dtype=Any), n: int, qm: int, i: int, ww: int, hh: int,
+           z: Any):
+    """Sample ``i`` of (query, head) ``qm``: its pixel ``(x, y)`` on a ``ww x hh`` map and its weight."""
+    x = _pixel(type(z)(loc[n, qm, i, 0]), ww)
+    y = _pixel(type(z)(loc[n, qm, i, 1]), hh)
+    return x, y, type(z)(wgt[n, qm, i])
+
+
+@wp.func
 def _nonfinite(x: Any, y: Any):
     """0 for a finite position, NaN for a NaN or infinite one: ``grid_sample``'s sample there
     is NaN (its interpolation weights are), so the output is NaN, and its weight's gradient too."""
@@ -86,9 +95,7 @@ def forward(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wgt: wp.ar
         ww = hws[1]
         start = hws[2]
         for p in range(npts):
-            x = _pixel(type(z)(loc[n, qm, l * npts + p, 0]), ww)
-            y = _pixel(type(z)(loc[n, qm, l * npts + p, 1]), hh)
-            a = type(z)(wgt[n, qm, l * npts + p])
+            x, y, a = _point(loc, wgt, n, qm, l * npts + p, ww, hh, z)
             x0 = _c.floor_clamped(x, ww + 2)
             y0 = _c.floor_clamped(y, hh + 2)
             fx = x - type(z)(x0)
@@ -121,9 +128,7 @@ def backward(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wgt: wp.a
         ww = hws[1]
         start = hws[2]
         for p in range(npts):
-            x = _pixel(type(z)(loc[n, qm, l * npts + p, 0]), ww)
-            y = _pixel(type(z)(loc[n, qm, l * npts + p, 1]), hh)
-            a = type(z)(wgt[n, qm, l * npts + p])
+            x, y, a = _point(loc, wgt, n, qm, l * npts + p, ww, hh, z)
             x0 = _c.floor_clamped(x, ww + 2)
             y0 = _c.floor_clamped(y, hh + 2)
             fx = x - type(z)(x0)
