@@ -82,7 +82,9 @@ needs_clear_refs = pytest.mark.skipif(not Path("/proc/self/clear_refs").exists()
 
 # (op, shape, the materialised intermediate in bytes)
 CASES = [
-    ("corr_lookup_fused", ["stereo", 1, 8, 48, 256], 48 * 256 * 256 * 4),      # volume 12.6 MB
+    # volume 50 MB: at 12.6 MB (W = 256) the fused OpenCL peak (1.3 MB of output, the rest the
+    # PoCL runtime's resident memory) once passed half the volume, by 2 %, on a loaded machine
+    ("corr_lookup_fused", ["stereo", 1, 8, 48, 512], 48 * 512 * 512 * 4),
     ("corr_lookup_fused", ["flow", 1, 8, 40, 64], (40 * 64) ** 2 * 4),          # volume 26 MB
     ("pairwise_sqdiff_linear", [22, 1, 1, 96, 128, 8], 231 * 96 * 128 * 4),   # P*D channels 11.4 MB
 ]
