@@ -102,6 +102,7 @@ def test_half_values_take_float32_positions_and_other_mixes_are_refused():
     ([(2, 2)], (1, 2, 1, 1, 2, 2), r"^value has S = 6 positions, but shapes \[\(2, 2\)\] hold 4$"),
     ([(2, 3), (0, 1)], (1, 2, 1, 2, 2, 2), r"^shapes must hold at least one \(H, W\) with H, W >= 1"),
     ([2, 3], (1, 2, 1, 1, 2, 2), r"^shapes must be a sequence of \(H, W\) pairs"),
+    ([(2, 3.0)], (1, 2, 1, 1, 2, 2), r"^shapes must be a sequence of \(H, W\) pairs of ints"),
     ([(2, 3)], (1, 2, 1, 2, 2, 2), r"^locations must be \(N, Q, M, L, P, 2\) = \(N=1, Q, M=1, L=1, P, 2\)"),
 ])
 def test_argument_errors_name_the_argument(shapes, loc_shape, match):
@@ -136,3 +137,35 @@ def test_opencl_does_not_implement_it_so_one_backend_everywhere_leaves_it_auto()
     model = twins_rt.create_model("tiny", geometry="stereo", parsing="semantic", num_classes=3)
     model.set_backend("opencl")
     assert "ms_deform_attn" not in model.op_backends and model.op_backends["corr_volume"] == "opencl"
+
+
+@pytest.mark.parametrize("backend", [None, "warp"])
+def test_the_model_samples_as_before_on_torch_and_bfloat16_in_float32_on_warp(backend):
+    """MSDeformAttn under bfloat16 autocast (value bfloat16, positions float32): with the torch
+    backend (auto on the CPU) the op gets what the grid_sample core got before the op existed
+    (bfloat16 values, float32 positions, which its reference rounds); on Warp (no bfloat16
+    kernel) float32 values and weights, the result cast back to bfloat16."""
+    from twins_rt.models.mask2former import MSDeformAttn
+
+    torch.manual_seed(0)
+    attn = MSDeformAttn(dim=16, levels=2, heads=2, points=2).eval()
+    attn.backends = {} if backend is None else {"ms_deform_attn": backend}
+    shapes = [(3, 4), (2, 2)]
+    src = torch.randn(1, 16, 16)
+    query = torch.randn(1, 16, 16)
+    reference = torch.rand(1, 16, 2, 2)
+    captured = {}
+    real = ops.ms_deform_attn
+
+    def spy(value, loc, weights, **kw):
+        captured.update(value=value, loc=loc, weights=weights)
+        return real(value, loc, weights, **kw)
+
+    with pytest.MonkeyPatch.context() as mp, torch.autocast("cpu", dtype=torch.bfloat16):
+        mp.setattr(ops, "ms_deform_attn", spy)
+        out = attn(query, reference, src, shapes)
+    assert out.dtype == torch.bfloat16 and captured["loc"].dtype == torch.float32
+    if backend is None:
+        assert captured["value"].dtype == captured["weights"].dtype == torch.bfloat16
+    else:
+        assert captured["value"].dtype == torch.float32 and captured["weights"].dtype == torch.float32

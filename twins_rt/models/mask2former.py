@@ -105,16 +105,19 @@ class MSDeformAttn(OpsModule, nn.Module):
         norm = torch.stack([torch.stack((off.new_full((), float(w)), off.new_full((), float(h))))
                             for h, w in shapes])
         loc = reference[:, :, None, :, None, :] + off / norm[None, None, None, :, None, :]
-        # positions in float32 beside half-precision values (the op samples them so; its reference
-        # rounds them to the values' dtype, as this module did before it called the op). Decision:
-        # bfloat16 values are sampled in float32 and the result cast back (no kernel of the
-        # runtime takes bfloat16; float16, the deployed precision, runs as it is)
+        # the positions go in as they are where the op takes them (the values' dtype, or float32
+        # beside half-precision values: its reference then rounds them to the values' dtype, as
+        # this module did before it called the op, so the torch path computes what it did).
+        # Decision: on the Warp backend, which has no bfloat16 kernel (none of the runtime's
+        # kernels does), bfloat16 values are sampled in float32 and the result cast back
+        backend = self.backend_for("ms_deform_attn")
         dtype = value.dtype
-        if dtype == torch.bfloat16:
+        if dtype == torch.bfloat16 and backend == "warp":
             value = value.float()
-        half = value.dtype == torch.float16
-        sampled = ops.ms_deform_attn(value, loc.to(torch.float32 if half else value.dtype), attn.to(value.dtype),
-                                     shapes=tuple(shapes), backend=self.backend_for("ms_deform_attn")).to(dtype)
+        if loc.dtype not in (value.dtype, torch.float32):
+            loc = loc.to(value.dtype)
+        sampled = ops.ms_deform_attn(value, loc, attn.to(value.dtype), shapes=tuple(shapes), backend=backend)
+        return self.output_proj(sampled.to(dtype))
         return self.output_proj(sampled)
 
 

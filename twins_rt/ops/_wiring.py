@@ -28,7 +28,7 @@ the custom ops as well.
 
 Decisions:
 
-- One generic signature for all six ops: ``(str backend, Tensor[] inputs, str params)``,
+- One generic signature for every op: ``(str backend, Tensor[] inputs, str params)``,
   ``params`` being the op's keyword parameters as sorted JSON (``mode``, ``radius``,
   ``eps``). An absent optional input (a bias of ``None``) is left out of ``inputs`` and
   its position recorded in ``params`` under ``"_absent"``: autograd does not record a

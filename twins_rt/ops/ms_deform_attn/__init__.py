@@ -15,6 +15,8 @@ backend module once that is imported (see ``corr_volume``).
 
 from __future__ import annotations
 
+import operator
+
 from torch import Tensor, float64, rand
 
 from twins_rt.ops import _cases, _checks
@@ -47,10 +49,10 @@ def ms_deform_attn(value: Tensor, locations: Tensor, weights: Tensor, *, shapes,
     if locations.device != value.device:
         raise ValueError(f"locations must be on the device of value ({value.device}), got {locations.device}")
     check_coords_dtype(locations, value.dtype, "value", name="locations")
-    try:
-        levels = tuple((int(h), int(w)) for h, w in shapes)
+    try:  # operator.index: ints only (a float would be truncated; a tensor's int() syncs the device)
+        levels = tuple((operator.index(h), operator.index(w)) for h, w in shapes)
     except (TypeError, ValueError):
-        raise ValueError(f"shapes must be a sequence of (H, W) pairs, got {shapes!r}") from None
+        raise ValueError(f"shapes must be a sequence of (H, W) pairs of ints, got {shapes!r}") from None
     if not levels or any(h < 1 or w < 1 for h, w in levels):
         raise ValueError(f"shapes must hold at least one (H, W) with H, W >= 1, got {shapes!r}")
     n, s, m, _ = value.shape
@@ -125,6 +127,7 @@ SPEC = register(OpSpec(
     cases={
         "gradcheck": lambda: [_case(1, 3, 2, 2, ((3, 4), (2, 2)), 2), _case(2, 2, 1, 3, ((2, 3),), 3)],
         "test": lambda: [_case(1, 7, 2, 4, ((5, 7), (3, 4), (2, 2)), 4), _case(2, 11, 3, 8, ((6, 5), (3, 3)), 2),
+                         _case(2, 3, 2, 1, ((1, 6),), 1),
                          _case(1, 5, 8, 32, ((4, 9), (2, 5), (1, 3)), 4, spread=2.0),
                          _case(2, 4, 1, 5, ((1, 1), (7, 2), (2, 7), (3, 3)), 3)],
     },
