@@ -451,10 +451,11 @@ def _naive_ms_deform_attn(value, shapes, locations, weights):
     return out.reshape(n, lq, m * d)
 
 
-def test_ms_deform_attn_core_matches_a_point_by_point_sum():
-    """The per-level weighted sum equals the deformable attention written out point by point,
-    forward and every gradient, with sampling points outside the maps (zero padding)."""
-    from twins_rt.models.mask2former import ms_deform_attn_core
+def test_ms_deform_attn_reference_matches_a_point_by_point_sum():
+    """The per-level weighted sum (the ms_deform_attn op's reference, which the model's torch path
+    runs) equals the deformable attention written out point by point, forward and every
+    gradient, with sampling points outside the maps (zero padding)."""
+    from twins_rt.ops import REFERENCES
 
     torch.manual_seed(0)
     shapes = [(3, 5), (2, 3)]
@@ -462,7 +463,7 @@ def test_ms_deform_attn_core_matches_a_point_by_point_sum():
     value = torch.randn(n, sum(h * w for h, w in shapes), m, d, dtype=torch.float64, requires_grad=True)
     locations = (torch.rand(n, lq, m, len(shapes), p, 2, dtype=torch.float64) * 1.4 - 0.2).requires_grad_()
     weights = torch.rand(n, lq, m, len(shapes), p, dtype=torch.float64, requires_grad=True)
-    out = ms_deform_attn_core(value, shapes, locations, weights)
+    out = REFERENCES["ms_deform_attn"](value, locations, weights, shapes=tuple(shapes))
     ref = _naive_ms_deform_attn(value, shapes, locations, weights)
     torch.testing.assert_close(out, ref)
     g = torch.randn_like(out)

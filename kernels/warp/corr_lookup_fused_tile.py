@@ -310,6 +310,12 @@ _c.overload_all(stereo_grad_strips, lambda io, acc: {"f1": wp.array4d(dtype=io),
                                                      "s0": acc})
 
 
+@wp.func
+def _level_row(span: int):
+    """Where level ``log2(span)`` starts in ``stereo_grad_f2_rows``' tile (levels 0 .. 3 side by side)."""
+    return 2 * WROW - (2 * WROW) // span
+
+
 @wp.kernel(enable_backward=False)
 def stereo_grad_f2_rows(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), gdots: wp.array4d(dtype=Any),
                         g2: wp.array4d(dtype=Any), radius: int, nl: int, s0: Any):
@@ -332,17 +338,17 @@ def stereo_grad_f2_rows(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any)
         j = wp.min(slot - (slot // width) * width, width - 1)
         span = _f._span(l)
         wl = w2 // span
-        off = 2 * WROW - (2 * WROW) // span
+        off = _level_row(span)
         x0 = _c.floor_clamped(type(s0)(coords[b, 0, h, j]) * _f._level_scale(s0, l), far) - radius
         gd = wp.vector(dtype=type(s0), length=TAPS)
         for t in range(TAPS):
             if active and t < n and x0 + t >= 0 and x0 + t < wl:
                 gd[t] = type(s0)(gdots[b, l * n + t, h, j])
         for c in range(GCH):
-            f1v = zero
-            if active and c < chans:
-                f1v = type(s0)(f1[b, c_lo + c, h, j])
             if c < chans:  # block-uniform (chans is the block's), so every thread meets the same barriers
+                f1v = zero
+                if active:
+                    f1v = type(s0)(f1[b, c_lo + c, h, j])
                 for t in range(TAPS):
                     if t < n:  # block-uniform too: no barrier for the taps a radius below 4 leaves unused
                         has = active and x0 + t >= 0 and x0 + t < wl
@@ -358,7 +364,7 @@ def stereo_grad_f2_rows(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any)
                 span = _f._span(l)
                 q = p // span
                 if q < w2 // span:
-                    v += gt[c, 2 * WROW - (2 * WROW) // span + q] / type(s0)(span)
+                    v += gt[c, _level_row(span) + q] / type(s0)(span)
             g2[b, c_lo + c, h, p] = g2.dtype(v)
 
 

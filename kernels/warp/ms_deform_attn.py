@@ -43,23 +43,39 @@ LMAX = wp.constant(4)  # levels a launch takes (Mask2Former's pixel decoder uses
 @wp.func
 def _level(l: int, h0: int, w0: int, h1: int, w1: int, h2: int, w2: int, h3: int, w3: int,
            s0: int, s1: int, s2: int, s3: int):
-    """``(H_l, W_l, start_l)`` of level ``l``."""
+    """``H_l, W_l, start_l`` of level ``l``."""
+    v = wp.vec3i(h3, w3, s3)
     if l == 0:
-        return wp.vec3i(h0, w0, s0)
-    if l == 1:
-        return wp.vec3i(h1, w1, s1)
-    if l == 2:
-        return wp.vec3i(h2, w2, s2)
-    return wp.vec3i(h3, w3, s3)
+        v = wp.vec3i(h0, w0, s0)
+    elif l == 1:
+        v = wp.vec3i(h1, w1, s1)
+    elif l == 2:
+        v = wp.vec3i(h2, w2, s2)
+    return v[0], v[1], v[2]
 
 
 @wp.func
 def _point(loc: wp.array4d(dtype=Any), wgt: wp.array3d(dtype=Any), n: int, qm: int, i: int, ww: int, hh: int,
            z: Any):
-    """Sample ``i`` of (query, head) ``qm``: its pixel ``(x, y)`` on a ``ww x hh`` map and its weight."""
+    """Sample ``i`` of (query, head) ``qm`` on a ``ww x hh`` map: its pixel ``(x, y)``, its weight,
+    the cell's corner ``(x0, y0)`` (clamped far outside for a non-finite or huge position) and
+    the fractions ``(fx, fy)`` within the cell."""
     x = _pixel(type(z)(loc[n, qm, i, 0]), ww)
     y = _pixel(type(z)(loc[n, qm, i, 1]), hh)
-    return x, y, type(z)(wgt[n, qm, i])
+    x0 = _c.floor_clamped(x, ww + 2)
+    y0 = _c.floor_clamped(y, hh + 2)
+    return x, y, type(z)(wgt[n, qm, i]), x0, y0, x - type(z)(x0), y - type(z)(y0)
+
+
+@wp.func
+def _corner(x0: int, y0: int, fx: Any, fy: Any, c: int, ww: int, hh: int):
+    """Corner ``c`` (0 .. 3: x + 2y) of the cell: its row in the level (-1 outside the map) and
+    its bilinear factors along x and y."""
+    one = type(fx)(1.0)
+    xi = x0 + c % 2
+    yi = y0 + c // 2
+    inside = xi >= 0 and xi < ww and yi >= 0 and yi < hh
+    return wp.where(inside, yi * ww + xi, -1), wp.where(c % 2 == 1, fx, one - fx), wp.where(c // 2 == 1, fy, one - fy)
 
 
 @wp.func
@@ -87,26 +103,20 @@ def forward(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wgt: wp.ar
     n, q, m, d = wp.tid()
     dd = value.shape[3]
     qm = q * value.shape[2] + m
-    one = type(z)(1.0)
     acc = type(z)(0.0)
     for l in range(nl):
-        hws = _level(l, h0, w0, h1, w1, h2, w2, h3, w3, s0, s1, s2, s3)
-        hh = hws[0]
-        ww = hws[1]
-        start = hws[2]
+        hh, ww, start = _level(l, h0, w0, h1, w1, h2, w2, h3, w3, s0, s1, s2, s3)
         for p in range(npts):
-            x, y, a = _point(loc, wgt, n, qm, l * npts + p, ww, hh, z)
-            x0 = _c.floor_clamped(x, ww + 2)
-            y0 = _c.floor_clamped(y, hh + 2)
-            fx = x - type(z)(x0)
-            fy = y - type(z)(y0)
+            x, y, a, x0, y0, fx, fy = _point(loc, wgt, n, qm, l * npts + p, ww, hh, z)
             sample = _nonfinite(x, y)
+            # the corners inline, not through _corner: that form built at 54 registers on sm_90
+            # (44-48 inline), a resident block an SM fewer for the model's hot path
             for c in range(4):
                 xi = x0 + c % 2
                 yi = y0 + c // 2
                 if xi >= 0 and xi < ww and yi >= 0 and yi < hh:
-                    bx = wp.where(c % 2 == 1, fx, one - fx)
-                    by = wp.where(c // 2 == 1, fy, one - fy)
+                    bx = wp.where(c % 2 == 1, fx, type(z)(1.0) - fx)
+                    by = wp.where(c // 2 == 1, fy, type(z)(1.0) - fy)
                     sample += bx * by * type(z)(value[n, start + yi * ww + xi, m, d])
             acc += a * sample
     out[n, q, m * dd + d] = out.dtype(acc)
@@ -123,30 +133,20 @@ def backward(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wgt: wp.a
     one = type(z)(1.0)
     g = type(z)(grad[n, q, m * dd + d])
     for l in range(nl):
-        hws = _level(l, h0, w0, h1, w1, h2, w2, h3, w3, s0, s1, s2, s3)
-        hh = hws[0]
-        ww = hws[1]
-        start = hws[2]
+        hh, ww, start = _level(l, h0, w0, h1, w1, h2, w2, h3, w3, s0, s1, s2, s3)
         for p in range(npts):
-            x, y, a = _point(loc, wgt, n, qm, l * npts + p, ww, hh, z)
-            x0 = _c.floor_clamped(x, ww + 2)
-            y0 = _c.floor_clamped(y, hh + 2)
-            fx = x - type(z)(x0)
-            fy = y - type(z)(y0)
+            x, y, a, x0, y0, fx, fy = _point(loc, wgt, n, qm, l * npts + p, ww, hh, z)
             sample = _nonfinite(x, y)
             # d sample / d x and d y (pixels). At a non-finite position grid_sample's gradient is
             # NaN for the OTHER coordinate (its weights along the bad one are NaN) and 0 for the bad one
             dx = y - y
             dy = x - x
             for c in range(4):
-                xi = x0 + c % 2
-                yi = y0 + c // 2
-                if xi >= 0 and xi < ww and yi >= 0 and yi < hh:
-                    bx = wp.where(c % 2 == 1, fx, one - fx)
-                    by = wp.where(c // 2 == 1, fy, one - fy)
+                cell, bx, by = _corner(x0, y0, fx, fy, c, ww, hh)
+                if cell >= 0:
                     sx = wp.where(c % 2 == 1, one, -one)
                     sy = wp.where(c // 2 == 1, one, -one)
-                    row = start + yi * ww + xi
+                    row = start + cell
                     v = type(z)(value[n, row, m, d])
                     sample += bx * by * v
                     dx += sx * by * v

@@ -30,7 +30,6 @@ from torch import nn
 
 from twins_rt import ops
 from twins_rt.models._backends import OpsModule
-from twins_rt.ops.ms_deform_attn.reference import ms_deform_attn as ms_deform_attn_reference
 
 
 class PositionEmbeddingSine(nn.Module):
@@ -55,14 +54,6 @@ class PositionEmbeddingSine(nn.Module):
         px = torch.stack((px[..., 0::2].sin(), px[..., 1::2].cos()), dim=4).flatten(3)
         py = torch.stack((py[..., 0::2].sin(), py[..., 1::2].cos()), dim=4).flatten(3)
         return torch.cat((py, px), dim=3).permute(0, 3, 1, 2).to(x.dtype)
-
-
-def ms_deform_attn_core(value: torch.Tensor, shapes: list[tuple[int, int]], locations: torch.Tensor,
-                        weights: torch.Tensor) -> torch.Tensor:
-    """value (N, S, M, D), locations (N, Lq, M, L, P, 2) in [0, 1], weights (N, Lq, M, L, P) -> (N, Lq, M*D):
-    the ``ms_deform_attn`` op's reference (``twins_rt/ops/ms_deform_attn/reference.py``), the
-    sum Mask2Former's ``ms_deform_attn_core_pytorch`` makes."""
-    return ms_deform_attn_reference(value, locations, weights, shapes=tuple(shapes))
 
 
 class MSDeformAttn(OpsModule, nn.Module):
@@ -118,7 +109,6 @@ class MSDeformAttn(OpsModule, nn.Module):
             loc = loc.to(value.dtype)
         sampled = ops.ms_deform_attn(value, loc, attn.to(value.dtype), shapes=tuple(shapes), backend=backend)
         return self.output_proj(sampled.to(dtype))
-        return self.output_proj(sampled)
 
 
 class DeformEncoderLayer(nn.Module):

@@ -80,6 +80,13 @@ def _groups(levels: tuple[torch.Tensor, ...]) -> list[tuple[int, list[torch.Tens
     return out
 
 
+def _row_tiles_fit(radius: int, num_levels: int, target_width: int, tile_module) -> bool:
+    """The limits of the row-tiled stereo kernels (``stereo_lookup_rows``, ``stereo_grad_f2_rows``):
+    ``2r+2 <= TAPS`` taps, ``LMAX`` levels, target rows of ``WROW`` positions."""
+    return (2 * radius + 2 <= tile_module.TAPS and num_levels <= tile_module.LMAX
+            and target_width <= tile_module.WROW)
+
+
 def stereo_forward_kernel(radius: int, num_levels: int, target_width: int, module, tile_module) -> str:
     """The kernel this stereo forward runs: the ``stereo_forward`` switch's choice where the
     case fits its limits (``gather`` and ``rows``: ``2r+2 <= TAPS``; ``rows`` also ``LMAX``
@@ -88,8 +95,7 @@ def stereo_forward_kernel(radius: int, num_levels: int, target_width: int, modul
     if choice == "gather":
         fits = 2 * radius + 2 <= module.TAPS
     elif choice == "rows":
-        fits = (2 * radius + 2 <= tile_module.TAPS and num_levels <= tile_module.LMAX
-                and target_width <= tile_module.WROW)
+        fits = _row_tiles_fit(radius, num_levels, target_width, tile_module)
     elif choice == "pooled":
         fits = True
     else:
@@ -130,8 +136,7 @@ def stereo_backward_kernel(radius: int, num_levels: int, target_width: int, tile
     if choice not in ("gather", "strips", "rows"):
         raise ValueError(f"stereo_backward must be 'gather', 'strips' or 'rows', got {choice!r}")
     row_max = tile_module.WMAX if ROW_TILE_MAX is None else min(ROW_TILE_MAX, tile_module.WMAX)
-    fits = {"gather": (2 * radius + 2 <= tile_module.TAPS and num_levels <= tile_module.LMAX
-                       and target_width <= tile_module.WROW),
+    fits = {"gather": _row_tiles_fit(radius, num_levels, target_width, tile_module),
             "strips": (2 * radius + 3) * 2 ** (num_levels - 1) - 1 <= tile_module.KMAX,
             "rows": target_width <= row_max}
     order = ("gather", "strips", "rows")

@@ -14,22 +14,26 @@ import torch
 
 from twins_rt.ops import _warp_runtime as rt
 
-LMAX = 4  # kernels/warp/ms_deform_attn.py's LMAX (levels are scalar kernel arguments)
+def _lmax() -> int:
+    """The levels a launch takes (``kernels/warp/ms_deform_attn.py``'s ``LMAX``: levels are
+    scalar kernel arguments)."""
+    return rt.kernels("ms_deform_attn").LMAX
 
 
 def unsupported(*, levels: int | None = None, **_features: object) -> list[str]:
     """Input limits of the kernels, asked before dispatch."""
-    if levels is not None and levels > LMAX:
-        return [f"at most {LMAX} levels (got {levels})"]
+    if levels is not None and levels > _lmax():
+        return [f"at most {_lmax()} levels (got {levels})"]
     return []
 
 
 def _level_args(shapes: list[list[int]]) -> list[int]:
     """``h0, w0, .. h3, w3, s0 .. s3``: each level's size and first row of ``value`` (unused
     levels 0)."""
-    hw = [list(s) for s in shapes] + [[0, 0]] * (LMAX - len(shapes))
+    unused = _lmax() - len(shapes)
+    hw = [list(s) for s in shapes] + [[0, 0]] * unused
     starts = list(itertools.accumulate([h * w for h, w in shapes], initial=0))[:len(shapes)]
-    return [x for pair in hw for x in pair] + starts + [0] * (LMAX - len(shapes))
+    return [x for pair in hw for x in pair] + starts + [0] * unused
 
 
 def _views(locations: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
