@@ -294,7 +294,7 @@ def test_linear_attention_fp16_backward_keeps_gext_in_float32() -> None:
 
 @pytest.mark.parametrize("lanes", [1, 8])
 def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes):
-    """The fused stereo lookup's forward (``stereo_forward``: ``rows``, the default, ``gather`` or
+    """The fused stereo lookup's forward (``stereo_forward``: ``gather``, the default, ``rows`` or
     ``pooled``) and backward (``stereo_backward``: ``strips``, the default, ``gather`` or ``rows``) kernels: each pair
     passes every stereo case of the op's table against the reference, forward and gradients,
     with one lane per block and with 8 cooperative CPU lanes (partial strips, every thread at
@@ -333,8 +333,8 @@ def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes):
 
 @pytest.mark.parametrize("fwd,bwd", [("gather", "strips"), ("rows", "strips"), ("gather", "gather")])
 def test_stereo_kernels_gradcheck_in_float64(fwd, bwd):
-    """float64 gradcheck of the stereo kernels (``stereo_lookup_rows``, the default, or the
-    ``gather`` forward; the ``stereo_grad_strips`` backward, the default, or the ``gather``
+    """float64 gradcheck of the stereo kernels (the ``gather`` forward, the default, or
+    ``stereo_lookup_rows``; the ``stereo_grad_strips`` backward, the default, or the ``gather``
     one) at an odd width with coordinates past both ends, 3 levels (one of them packed by
     ``stereo_pool_levels``)."""
     import torch

@@ -73,10 +73,10 @@ class KernelConfig:
     #: the pairwise layer's forward kernel: ``"wide"`` (register-blocked, any size), ``"tile"``
     #: (tile GEMMs where K*D <= 32) or ``"simt"`` (8 outputs a thread)
     pairwise_forward: str = "wide"
-    #: the fused stereo lookup's forward kernel: ``"rows"`` (a block per row strip, pooled
-    #: rows in shared memory), ``"gather"`` (a thread per pixel and level, packed levels;
-    #: decision D-50) or ``"pooled"`` (a thread per four outputs, global gathers)
-    stereo_forward: str = "rows"
+    #: the fused stereo lookup's forward kernel: ``"gather"`` (a thread per pixel and level,
+    #: packed levels; decision D-50, the fastest on the H100), ``"rows"`` (a block per row
+    #: strip, pooled rows in shared memory) or ``"pooled"`` (a thread per four outputs)
+    stereo_forward: str = "gather"
     #: its backward: ``"strips"`` (a block per row, coefficients once per pixel, no atomics),
     #: ``"gather"`` (``g_f1`` a thread per element, ``g_f2`` a block per row with the levels in
     #: shared memory; D-50) or ``"rows"`` (a block per channel row, ``grad_rows`` / ``grad_pooled``)
@@ -184,8 +184,8 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
            _choices(("wide", "wide"), ("tile", "tile"), ("simt", "simt")),
            _one_of("wide", "tile", "simt"), "'wide', 'tile' or 'simt'", profile=True),
     Switch("stereo_forward", "TWINS_RT_STEREO_FORWARD", PROCESS,
-           _choices(("rows", "rows"), ("gather", "gather"), ("pooled", "pooled")),
-           _one_of("rows", "gather", "pooled"), "'rows', 'gather' or 'pooled'", profile=True),
+           _choices(("gather", "gather"), ("rows", "rows"), ("pooled", "pooled")),
+           _one_of("gather", "rows", "pooled"), "'gather', 'rows' or 'pooled'", profile=True),
     Switch("stereo_backward", "TWINS_RT_STEREO_BACKWARD", PROCESS,
            _choices(("strips", "strips"), ("gather", "gather"), ("rows", "rows")),
            _one_of("strips", "gather", "rows"), "'strips', 'gather' or 'rows'", profile=True),

@@ -19,7 +19,7 @@ Flow holds them in a buffer ``D`` ``(B, L*n*n, H, W)`` (O(output) memory):
   with ``atomic_add`` into accumulator-dtype buffers (the targets of different pixels
   overlap in a data-dependent way; summation order is not deterministic on CUDA).
 
-Stereo's gather kernels (decision D-50, opt-in): ``stereo_pool_levels`` (levels 2 .. of the
+Stereo's gather kernels (decision D-50; the forward is the default): ``stereo_pool_levels`` (levels 2 .. of the
 level-0 ``f2`` packed into one accumulator-dtype buffer), ``stereo_lookup_levels`` (forward: a
 thread per pixel and level, its ``2r+2`` dot products in registers, level 1 pooled on the fly)
 and ``stereo_grad_f1_levels`` (``g_f1`` of the backward, gathered the same way).

@@ -4,14 +4,14 @@ Stereo takes the level-0 ``f2`` alone and pools inside its kernels (the registry
 ``pooled_fused_modes``: the public function passes ``(f1, coords, f2)`` and ``num_levels``).
 Forward, the ``stereo_forward`` switch (decision D-50):
 
-- ``rows`` (the default): ``corr_lookup_fused_tile.stereo_lookup_rows`` (a block per row strip:
-  the pooled target row in shared memory) where ``r <= 4``, ``L <= 4`` and the target row has
-  at most ``WROW`` positions;
-- ``gather`` (``r <= 4``): ``stereo_pool_levels`` packs levels 2 .. into one
+- ``gather`` (the default, ``r <= 4``): ``stereo_pool_levels`` packs levels 2 .. into one
   accumulator-dtype buffer (``W/4 + W/8 + ..`` positions a row; no launch for fewer than 3
   levels), then ``stereo_lookup_levels``: a thread per (pixel, level) with its ``2r+2`` dot
   products in registers, level 0 from ``f2``, level 1 pooled on the fly, deeper levels from
   the packed buffer;
+- ``rows``: ``corr_lookup_fused_tile.stereo_lookup_rows`` (a block per row strip:
+  the pooled target row in shared memory) where ``r <= 4``, ``L <= 4`` and the target row has
+  at most ``WROW`` positions;
 - ``pooled``, and every case the others' limits leave: ``stereo_lookup_pooled`` (a thread per
   four outputs, pooling from global memory).
 

@@ -131,9 +131,9 @@ SPEC = register(OpSpec(
                          _case(1, 5, 8, 32, ((4, 9), (2, 5), (1, 3)), 4, spread=2.0),
                          _case(2, 4, 1, 5, ((1, 1), (7, 2), (2, 7), (3, 3)), 3)],
     },
-    # untimed on a GPU: auto keeps torch (inductor fuses grid_sample under compile) until a run
-    # times the Warp kernels (benchmarks/plans/session.toml: ops, the in-model A/B)
-    auto_priority={"cuda": ("torch", "warp")},
+    # Warp first on CUDA: on the H100 it beat the reference 3.6x in graph replay and inductor's
+    # fused grid_sample kernels inside the compiled model (D-51)
+    auto_priority={"cuda": ("warp", "torch")},
     tune_rank=5,
     bench_cases=BENCH_CASES,
 ))
