@@ -253,7 +253,11 @@ def stereo_lookup_levels(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any
     interpolates its ``2r+1`` outputs. Level 0 reads ``f2``; level 1 pools its two level-0
     values on the fly (a packed level 1 would be half of ``f2`` again in memory); deeper
     levels read ``pooled``. Taps outside the level read a clamped position and are zeroed by
-    a select, so a non-finite value there cannot leak in. ``r <= 4`` (``TAPS``)."""
+    a select, so a non-finite value there cannot leak in. ``r <= 4`` (``TAPS``).
+
+    Every channel reads all ``TAPS`` taps, also those past ``n`` (clamped, never used): a
+    ``t < n`` guard put a branch between the reads, so each channel waited for its loads in
+    pairs instead of once (PTX for sm_90). The model's ``r = 4`` uses them all."""
     b, l, h, w = wp.tid()
     n = 2 * radius + 2
     m = n - 1
@@ -274,22 +278,19 @@ def stereo_lookup_levels(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any
         for c in range(chans):
             f1v = type(s0)(f1[b, c, h, w])
             for t in range(TAPS):
-                if t < n:
-                    acc[t] = acc[t] + f1v * type(s0)(f2[b, c, h, wp.clamp(x0 + t, 0, hi)])
+                acc[t] = acc[t] + f1v * type(s0)(f2[b, c, h, wp.clamp(x0 + t, 0, hi)])
     elif wl > 0 and l == 1:
         half = type(s0)(0.5)
         for c in range(chans):
             f1v = type(s0)(f1[b, c, h, w]) * half
             for t in range(TAPS):
-                if t < n:
-                    p = 2 * wp.clamp(x0 + t, 0, hi)
-                    acc[t] = acc[t] + f1v * (type(s0)(f2[b, c, h, p]) + type(s0)(f2[b, c, h, p + 1]))
+                p = 2 * wp.clamp(x0 + t, 0, hi)
+                acc[t] = acc[t] + f1v * (type(s0)(f2[b, c, h, p]) + type(s0)(f2[b, c, h, p + 1]))
     elif wl > 0:
         for c in range(chans):
             f1v = type(s0)(f1[b, c, h, w])
             for t in range(TAPS):
-                if t < n:
-                    acc[t] = acc[t] + f1v * pooled[b, c, h, off + wp.clamp(x0 + t, 0, hi)]
+                acc[t] = acc[t] + f1v * pooled[b, c, h, off + wp.clamp(x0 + t, 0, hi)]
     d = wp.vector(dtype=type(s0), length=TAPS)
     for t in range(TAPS):
         inside = x0 + t >= 0 and x0 + t < wl
@@ -308,28 +309,37 @@ def stereo_grad_f1_levels(gdots: wp.array4d(dtype=Any), coords: wp.array4d(dtype
     :func:`stereo_lookup_levels` reads them (level 0 ``f2``, level 1 pooled on the fly, levels
     ``PACK0 ..`` from ``pooled``): ``g_f1[b, c, h, w] = sum_l sum_t gD[l*n + t] * f2_l[x0_l + t]``
     over the taps inside each level, a register sum written once (deterministic, no atomics).
+    As in the forward, every tap reads a clamped position (the ``gD`` row too) and a select
+    drops the taps outside the level or past ``n``: no branch between the reads.
     Launch ``(B, C, H, W)``."""
     b, c, h, w = wp.tid()
     n = 2 * radius + 2
     w2 = f2.shape[3]
     far = w2 + radius + 4
+    last = gdots.shape[1] - 1
     x = type(s0)(coords[b, 0, h, w])
-    acc = type(s0)(0.0)
+    zero = type(s0)(0.0)
+    acc = zero
     off = int(0)
     for l in range(nl):
         wl = w2 // _span(l)
+        hi = wp.max(wl - 1, 0)
         x0 = _c.floor_clamped(x * _level_scale(s0, l), far) - radius
+        v = wp.vector(dtype=type(s0), length=TAPS)
+        if l == 0:
+            for t in range(TAPS):
+                v[t] = type(s0)(f2[b, c, h, wp.clamp(x0 + t, 0, hi)])
+        elif l == 1:
+            for t in range(TAPS):
+                q = 2 * wp.clamp(x0 + t, 0, hi)
+                v[t] = (type(s0)(f2[b, c, h, q]) + type(s0)(f2[b, c, h, q + 1])) * type(s0)(0.5)
+        else:
+            for t in range(TAPS):
+                v[t] = pooled[b, c, h, off + wp.clamp(x0 + t, 0, hi)]
         for t in range(TAPS):
-            p = x0 + t
-            if t < n and p >= 0 and p < wl:
-                v = type(s0)(0.0)
-                if l == 0:
-                    v = type(s0)(f2[b, c, h, p])
-                elif l == 1:
-                    v = (type(s0)(f2[b, c, h, 2 * p]) + type(s0)(f2[b, c, h, 2 * p + 1])) * type(s0)(0.5)
-                else:
-                    v = pooled[b, c, h, off + p]
-                acc += type(s0)(gdots[b, l * n + t, h, w]) * v
+            g = type(s0)(gdots[b, wp.min(l * n + t, last), h, w])
+            inside = t < n and x0 + t >= 0 and x0 + t < wl
+            acc += wp.where(inside, g * v[t], zero)
         if l >= PACK0:
             off += wl
     gf1[b, c, h, w] = gf1.dtype(acc)

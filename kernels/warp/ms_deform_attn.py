@@ -13,7 +13,8 @@ views the op's ``(N, Q, M, L, P[, 2])`` tensors so, without a copy). The output 
 - ``forward``: a thread per ``(n, q, m, d)`` (launch ``(N, Q, M, D)``): the lanes of a warp are
   consecutive channels ``d`` of one (query, head), so every corner read of ``value`` is one
   coalesced row segment and the positions and weights are warp-uniform loads. Accumulates in
-  the accumulator dtype.
+  the accumulator dtype. Corners read clamped positions, selected (no branch between reads),
+  two samples a step.
 - ``backward``: the same threads. ``g_value`` by ``atomic_add`` (coalesced over ``d``: the
   queries that sample one corner overlap in a data-dependent way); ``g_loc`` and ``g_wgt``, a
   sum over the ``D`` channels of the head, by ``atomic_add`` into accumulator-dtype buffers.
@@ -96,29 +97,57 @@ def _pixel(u: Any, size: int):
     return ((g + one) * type(u)(size) - one) * type(u)(0.5)
 
 
+@wp.func
+def _sample(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wgt: wp.array3d(dtype=Any), n: int, qm: int,
+            m: int, d: int, i: int, ww: int, hh: int, start: int, z: Any):
+    """Weight times bilinear sample of channel ``d`` at sample ``i`` of (query, head) ``qm``.
+    The four corners read clamped positions (no branch between the reads, so they are in
+    flight together) and a select drops those outside the map: the sum is the one the
+    guarded form makes, term for term, and a non-finite value at a clamped corner cannot leak
+    in. Maps are at least 1 x 1 (the public function checks)."""
+    x, y, a, x0, y0, fx, fy = _point(loc, wgt, n, qm, i, ww, hh, z)
+    one = type(z)(1.0)
+    zero = type(z)(0.0)
+    xa = wp.clamp(x0, 0, ww - 1)
+    xb = wp.clamp(x0 + 1, 0, ww - 1)
+    ya = start + wp.clamp(y0, 0, hh - 1) * ww
+    yb = start + wp.clamp(y0 + 1, 0, hh - 1) * ww
+    v00 = type(z)(value[n, ya + xa, m, d])
+    v01 = type(z)(value[n, ya + xb, m, d])
+    v10 = type(z)(value[n, yb + xa, m, d])
+    v11 = type(z)(value[n, yb + xb, m, d])
+    in_x0 = x0 >= 0 and x0 < ww
+    in_x1 = x0 + 1 >= 0 and x0 + 1 < ww
+    in_y0 = y0 >= 0 and y0 < hh
+    in_y1 = y0 + 1 >= 0 and y0 + 1 < hh
+    sample = _nonfinite(x, y)
+    sample += wp.where(in_x0 and in_y0, (one - fx) * (one - fy) * v00, zero)
+    sample += wp.where(in_x1 and in_y0, fx * (one - fy) * v01, zero)
+    sample += wp.where(in_x0 and in_y1, (one - fx) * fy * v10, zero)
+    sample += wp.where(in_x1 and in_y1, fx * fy * v11, zero)
+    return a * sample
+
+
 @wp.kernel(enable_backward=False)
 def forward(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wgt: wp.array3d(dtype=Any),
             out: wp.array3d(dtype=Any), nl: int, npts: int, h0: int, w0: int, h1: int, w1: int, h2: int, w2: int,
             h3: int, w3: int, s0: int, s1: int, s2: int, s3: int, z: Any):
+    """Two samples a step (:func:`_sample` twice, independent until they are added), so a
+    thread has eight corner reads in flight; added in sample order."""
     n, q, m, d = wp.tid()
     dd = value.shape[3]
     qm = q * value.shape[2] + m
     acc = type(z)(0.0)
     for l in range(nl):
         hh, ww, start = _level(l, h0, w0, h1, w1, h2, w2, h3, w3, s0, s1, s2, s3)
-        for p in range(npts):
-            x, y, a, x0, y0, fx, fy = _point(loc, wgt, n, qm, l * npts + p, ww, hh, z)
-            sample = _nonfinite(x, y)
-            # the corners inline, not through _corner: that form built at 54 registers on sm_90
-            # (44-48 inline), a resident block an SM fewer for the model's hot path
-            for c in range(4):
-                xi = x0 + c % 2
-                yi = y0 + c // 2
-                if xi >= 0 and xi < ww and yi >= 0 and yi < hh:
-                    bx = wp.where(c % 2 == 1, fx, type(z)(1.0) - fx)
-                    by = wp.where(c // 2 == 1, fy, type(z)(1.0) - fy)
-                    sample += bx * by * type(z)(value[n, start + yi * ww + xi, m, d])
-            acc += a * sample
+        i0 = l * npts
+        for p in range(0, npts - 1, 2):
+            s_a = _sample(value, loc, wgt, n, qm, m, d, i0 + p, ww, hh, start, z)
+            s_b = _sample(value, loc, wgt, n, qm, m, d, i0 + p + 1, ww, hh, start, z)
+            acc += s_a
+            acc += s_b
+        if npts % 2 == 1:
+            acc += _sample(value, loc, wgt, n, qm, m, d, i0 + npts - 1, ww, hh, start, z)
     out[n, q, m * dd + d] = out.dtype(acc)
 
 
