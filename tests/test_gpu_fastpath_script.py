@@ -65,45 +65,44 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     assert after and all(c.split()[1] == "1" for c in after), after  # the rest ran on the custom-op path
     ran = "\n".join(calls)
     for what in ("bench_ops.py --runs 20 --backends warp --out", "--backends opencl --out",
-                 "tiny-640x320-compile-new.toml --no-reference --twin compiled --out",
+                 "profiles/tiny-640x320-compile.toml --no-reference --twin compiled --out",
                  "tiny-640x320-compile-b8.toml --no-reference --twin compiled",
-                 "--groups corr,pairwise --backends warp --out",
+                 "--groups corr,ms_deform_attn --backends warp --out", "--groups corr,pairwise --backends warp --out",
                  "ncu_ops.py --summarise", "profiler_breakdown.py",
                  "--tool memcheck", "--tool racecheck", "--backbones tiny,small,base,large", "twins_rt tune",
                  "tune profiles/tiny-640x320-compile.toml --try-compile",
                  "--knobs cudnn_benchmark,fused_lookup,channels_last,compile_regions,compile_freezing",
                  "profiles/tiny-640x320-compile-regions.toml --no-reference --twin compiled",
+                 "profiles/large-640x320-compile.toml --no-reference", "first_output.py",
                  "compile_time.py profiles/tiny-640x320-compile.toml"):
         assert what in ran, what
-    # the compiled steps' written profiles: the gather forward and the Warp deformable sampling, at
-    # batch 1 and 8; the in-model A/B of the sampling alone
-    for written, batch in (("tiny-640x320-compile-new.toml", 1), ("tiny-640x320-compile-b8.toml", 8)):
-        p = load_profile(out / "r" / written)
-        assert p.kernels == {"stereo_forward": "gather"} and p.batch == batch, p
-        assert p.backends["ms_deform_attn"] == "warp", p
-    assert load_profile(out / "r" / "tiny-640x320-msdeform-warp.toml").backends["ms_deform_attn"] == "warp"
+    # batch 8's written profile is the compiled Tiny profile at batch 8, nothing else changed
+    b8 = load_profile(out / "r" / "tiny-640x320-compile-b8.toml")
+    assert b8 == load_profile(ROOT / "profiles" / "tiny-640x320-compile.toml").replace(
+        name="tiny-640x320-compile-b8", batch=8), b8
     off = load_profile(out / "r" / "tiny-640x320-no-cudnn-benchmark.toml")
     assert off.cudnn_benchmark is False and off.replace(name="tiny-640x320", cudnn_benchmark=True) == \
         load_profile(ROOT / "profiles" / "tiny-640x320.toml")
     assert "tiny-640x320-no-cudnn-benchmark.toml --no-reference" in ran
-    # the op tables and each kernel's time lead the job, then the compiled profile beside its twin,
-    # the sanitizers, the in-model stereo lookup A/B (breakdowns), the previous kernels, the
-    # 256-thread tile ops, compiled regions and batch 8 beside their twins, and the first output,
-    # one after the other (a short lease gets the first of them)
+    # the changed kernels against the reference and each kernel's time lead the job, then the
+    # sanitizers, the compiled profile beside its twin, the never-measured backbones table, first
+    # output and compiled Large, the full op table, the in-model breakdowns, the gather backward,
+    # the earlier kernels, the 256-thread tile ops, compiled regions and batch 8 beside their
+    # twins, one after the other (a short lease gets the first of them)
     lead = [next(i for i, c in enumerate(calls) if what in c) for what in (
-        "bench_ops.py --runs 20 --backends warp --out", "/op-kernels.md", "ops-stereo-gather",
-        "op-kernels-stereo-gather", "compile-new.toml --no-reference --twin compiled", "--tool memcheck",
-        " --version", "--tool racecheck", "bd-tiny-fp16.txt", "bd-tiny-fp16-stereo-gather.txt",
-        "bd-tiny-fp16-msdeform-warp.txt", "bd-tiny-fp16-stereo-pooled.txt", "bd-tiny-fp16-tile256.txt", "ops-previous-kernels", "ops-tile256",
-        "compile-regions.toml --no-reference --twin compiled", "compile-b8.toml --no-reference --twin compiled",
-        "first_output.py")]
+        "--groups corr,ms_deform_attn", "/op-kernels.md", "op-kernels-stereo-gather", "--tool memcheck",
+        " --version", "--tool racecheck", "compile.toml --no-reference --twin compiled", "--backbones",
+        "first_output.py", "large-640x320-compile.toml", "bench_ops.py --runs 20 --backends warp --out",
+        "bd-tiny-fp16.txt", "bd-tiny-fp16-stereo-rows.txt", "ops-stereo-gather", "ops-previous-kernels",
+        "ops-tile256", "compile-regions.toml --no-reference --twin compiled",
+        "compile-b8.toml --no-reference --twin compiled")]
     assert lead == list(range(lead[0], lead[0] + 18)), lead
     # the profile the compiled tune wrote is profiled at batch 1 and 8 right after it
     tuned = [c for c in calls if "tiny-640x320-compile-tuned.toml --no-reference --batch-sizes 8" in c]
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
     # the torch-only compiled twin only in the three compiled profile steps (whole, regions, batch 8)
-    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[4]], calls[lead[15]], calls[lead[16]]]
+    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[6]], calls[lead[16]], calls[lead[17]]]
     assert all("--twin" in c for c in calls if "twins_rt profile" in c)
     # the racecheck did not crash (stub rc 0): no Warp-only rerun
     assert "kns=cuda_kernel_" not in ran
