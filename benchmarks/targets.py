@@ -80,10 +80,12 @@ class Ops:
         r = self.rows.get((*key, variant))
         if r is None or r.get("error"):
             return None
-        if field == "fwd_graph":
-            t = r.get("extra", {}).get("fwd_graph")
-        elif field == "bwd":  # backward alone: forward + backward less the forward (noise can make it <= 0)
-            fb, f = self.ms(key, variant, "fwd_bwd"), self.ms(key, variant, "fwd")
+        if field in ("fwd_graph", "fwd_bwd_graph"):
+            t = r.get("extra", {}).get(field)
+        elif field in ("bwd", "bwd_graph"):  # backward alone: forward + backward less the forward
+            # (noise can make it <= 0)
+            graph = "_graph" if field == "bwd_graph" else ""
+            fb, f = self.ms(key, variant, "fwd_bwd" + graph), self.ms(key, variant, "fwd" + graph)
             return None if fb is None or f is None or fb <= f else fb - f
         else:
             t = r.get(field)
@@ -114,6 +116,8 @@ def op_targets(ops: Ops, backend: str = "warp") -> list[Target]:
         if bwd_goal:
             t.append(Target(10, f"{what} fwd+bwd, eager", bwd_goal,
                             ops.ratio(key, ("reference", "fwd_bwd"), (backend, "fwd_bwd")), src))
+            t.append(Target(10, f"{what} fwd+bwd, graph replay", bwd_goal,
+                            ops.ratio(key, ("reference", "fwd_bwd_graph"), (backend, "fwd_bwd_graph")), src))
 
     speedups(STEREO, "fused stereo lookup speed-up", ">= 4", bwd_goal=">= 2")
     t.append(Target(10, "fused stereo lookup peak memory / reference", "<= 0.25", ops.mem_ratio(STEREO, backend), src))
@@ -134,8 +138,9 @@ def op_targets(ops: Ops, backend: str = "warp") -> list[Target]:
     t.append(Target(10, "pairwise_sqdiff_linear peak memory / reference", "<= 0.1", ops.mem_ratio(PAIRWISE, backend), src))
     for key, name in ((STEREO, "fused stereo lookup"), (FLOW, "fused flow lookup"), (VOLUME, "corr_volume"),
                       (ATTENTION, "linear_attention"), (PAIRWISE, "pairwise_sqdiff_linear")):
-        t.append(Target(10, f"{name} backward / reference backward", "<= 1.5",
-                        ops.ratio(key, (backend, "bwd"), ("reference", "bwd")), src))
+        for field, how in (("bwd", "eager"), ("bwd_graph", "graph replay")):
+            t.append(Target(10, f"{name} backward / reference backward, {how}", "<= 1.5",
+                            ops.ratio(key, (backend, field), ("reference", field)), src))
     return t
 
 

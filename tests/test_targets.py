@@ -16,10 +16,12 @@ def _t(ms):
     return {"median_ms": ms, "p10_ms": ms, "p90_ms": ms, "p99_ms": ms, "mean_ms": ms, "runs": 20}
 
 
-def _row(group, case, variant, fwd, fwd_bwd=None, graph=None, peak=None, fraction=None, error=""):
+def _row(group, case, variant, fwd, fwd_bwd=None, graph=None, peak=None, fraction=None, error="", graph_bwd=None):
+    extra = {"fwd_graph": _t(graph)} if graph else {}
+    if graph_bwd:
+        extra["fwd_bwd_graph"] = _t(graph_bwd)
     return {"group": group, "case": case, "variant": variant, "fwd": _t(fwd), "fwd_bwd": fwd_bwd and _t(fwd_bwd),
-            "peak_fwd_mb": peak, "fraction_of_limit": fraction, "error": error,
-            "extra": {"fwd_graph": _t(graph)} if graph else {}}
+            "peak_fwd_mb": peak, "fraction_of_limit": fraction, "error": error, "extra": extra}
 
 
 def _profile(name, backbone, batch, fps, role="profile", error="", size=(640, 320), iters=12, twin_of=""):
@@ -29,7 +31,8 @@ def _profile(name, backbone, batch, fps, role="profile", error="", size=(640, 32
 
 def test_targets_read_every_result_kind(tmp_path):
     s = ("corr_lookup_fused", "stereo-640x320-C96-L3-r4")
-    rows = [_row(*s, "reference", 1.0, 3.0, graph=0.8, peak=20.0), _row(*s, "warp", 0.2, 1.0, graph=0.1, peak=4.0),
+    rows = [_row(*s, "reference", 1.0, 3.0, graph=0.8, peak=20.0, graph_bwd=1.6),
+            _row(*s, "warp", 0.2, 1.0, graph=0.1, peak=4.0, graph_bwd=1.3),
             _row("corr_volume", "stereo-640x320-C96", "torch.matmul", 0.04, graph=0.03),
             _row("corr_volume", "stereo-640x320-C96", "warp", 0.25, graph=0.036),
             _row("linear_attention", "N12800-C96", "reference", 0.2, error=""),
@@ -66,7 +69,11 @@ def test_targets_read_every_result_kind(tmp_path):
     assert "| 8 | met |" in line["fused stereo lookup speed-up fwd, graph replay"]
     assert "| 3 | met |" in line["fused stereo lookup speed-up fwd+bwd, eager"]
     assert "| 0.2 | met |" in line["fused stereo lookup peak memory / reference"]
-    assert "| 0.4 | met |" in line["fused stereo lookup backward / reference backward"]  # (1.0-0.2)/(3.0-1.0)
+    assert "| 0.4 | met |" in line["fused stereo lookup backward / reference backward, eager"]  # (1.0-0.2)/(3.0-1.0)
+    # graph replay: forward + backward 1.6 / 1.3, the backward alone (1.3-0.1)/(1.6-0.8)
+    assert "| 1.23 | missed (62% of the target) |" in line["fused stereo lookup speed-up fwd+bwd, graph replay"]
+    assert "| 1.5 | met |" in line["fused stereo lookup backward / reference backward, graph replay"]
+    assert "not measured" in line["corr_volume backward / reference backward, graph replay"]
     assert "| 6.25 | missed (24% of the target) |" in line["corr_volume float32 time / torch.matmul, eager"]
     assert "| 1.2 | met |" in line["corr_volume float32 time / torch.matmul, graph replay"]  # 0.036/0.03
     assert "not measured" in line["linear_attention N12800 C96 speed-up fwd, eager"]  # the Warp row failed
