@@ -73,7 +73,7 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
                  "tune profiles/tiny-640x320-compile.toml --try-compile",
                  "--knobs cudnn_benchmark,fused_lookup,channels_last,compile_regions,compile_freezing",
                  "profiles/tiny-640x320-compile-regions.toml --no-reference --twin compiled",
-                 "profiles/large-640x320-compile.toml --no-reference", "first_output.py",
+                 "--backbones large,small,base,tiny --precision fp16 --cuda-graph --compile", "first_output.py",
                  "compile_time.py profiles/tiny-640x320-compile.toml"):
         assert what in ran, what
     # batch 8's written profile is the compiled Tiny profile at batch 8, nothing else changed
@@ -86,13 +86,13 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     assert "tiny-640x320-no-cudnn-benchmark.toml --no-reference" in ran
     # the changed kernels against the reference and each kernel's time lead the job, then the
     # sanitizers, the compiled profile beside its twin, the never-measured backbones table, first
-    # output and compiled Large, the full op table, the in-model breakdowns, the gather backward,
+    # output and the compiled backbones table, the full op table, the in-model breakdowns, the gather backward,
     # the earlier kernels, the 256-thread tile ops, compiled regions and batch 8 beside their
     # twins, one after the other (a short lease gets the first of them)
     lead = [next(i for i, c in enumerate(calls) if what in c) for what in (
         "--groups corr,ms_deform_attn", "/op-kernels.md", "op-kernels-stereo-gather", "--tool memcheck",
         " --version", "--tool racecheck", "compile.toml --no-reference --twin compiled", "--backbones",
-        "first_output.py", "large-640x320-compile.toml", "bench_ops.py --runs 20 --backends warp --out",
+        "first_output.py", "--backbones large,small,base,tiny", "bench_ops.py --runs 20 --backends warp --out",
         "bd-tiny-fp16.txt", "bd-tiny-fp16-stereo-rows.txt", "ops-stereo-gather", "ops-previous-kernels",
         "ops-tile256", "compile-regions.toml --no-reference --twin compiled",
         "compile-b8.toml --no-reference --twin compiled")]

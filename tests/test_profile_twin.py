@@ -206,3 +206,22 @@ def test_plot_panels_follow_the_rows(tmp_path, monkeypatch):
     report.plot(gpu, tmp_path / "gpu.png")
     report.plot(cpu, tmp_path / "cpu.png")
     assert panels == [3, 1] and (tmp_path / "gpu.png").stat().st_size > 0
+
+
+def test_backbones_can_be_compiled(monkeypatch, tmp_path):
+    """--compile (with --cuda-graph: the fast path the backbones table is about) reaches every
+    backbone's profile; the run itself is stopped before it compiles anything on the CPU."""
+    from twins_rt.deploy import report
+
+    seen = []
+
+    def stop(profiles, **kwargs):
+        seen.extend(profiles)
+        raise SystemExit(0)
+
+    monkeypatch.setattr(report, "profile_deployments", stop)
+    with pytest.raises(SystemExit):
+        main(["profile", "--backbones", "atto,femto", "--size", "64x32", "--iters", "2", "--device", "cpu",
+              "--compile", "--precision", "bf16", "--no-reference", "--out", str(tmp_path)])
+    assert [(p.name, p.compile, p.precision) for p in seen] == [("atto-64x32-bf16-compile", True, "bf16"),
+                                                                ("femto-64x32-bf16-compile", True, "bf16")]

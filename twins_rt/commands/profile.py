@@ -6,8 +6,9 @@ Two ways to say what to run (they combine):
   shipped profile (``tiny-640x320``; ``--list`` shows them), each with its fp32 eager
   reference, measured in the same run;
 - ``twins-rt profile --backbones tiny,small,base,large --size 640x320 [--precision fp16]``:
-  one eager profile per backbone built from the flags (``--batch-size N``; ``--batch`` is a
-  hidden alias kept for old scripts, as ``--batches`` is of ``--batch-sizes``).
+  one profile per backbone built from the flags (eager, or with ``--cuda-graph`` and
+  ``--compile`` the fast path; ``--batch-size N``; ``--batch`` is a hidden alias kept for old
+  scripts, as ``--batches`` is of ``--batch-sizes``).
 
 Each profile runs beside its torch-only twin (``--twin``: every op on ``torch``, same precision,
 ``torch.compile`` and, on CUDA, a CUDA graph: what a user who skips the runtime's kernels would
@@ -44,7 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "see --list)")
     p.add_argument("--list", action="store_true", help="list the shipped profiles' names and exit")
     p.add_argument("--backbones", default=None,
-                   help="comma-separated backbones (tiny,small,base,large; see `twins-rt models`), one eager profile "
+                   help="comma-separated backbones (tiny,small,base,large; see `twins-rt models`), one profile "
                         "each built from the flags below (default: none)")
     p.add_argument("--size", type=wxh("--size"), default=(640, 320), metavar="WxH",
                    help="WIDTHxHEIGHT for --backbones (default: 640x320)")
@@ -54,6 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", type=backend_name, default=None,
                    help="twins_rt.ops backend for every op: auto, torch, warp or opencl (default: auto)")
     p.add_argument("--cuda-graph", action="store_true", help="for --backbones: capture the forward in a CUDA graph")
+    p.add_argument("--compile", action="store_true",
+                   help="for --backbones: torch.compile the whole forward (with --cuda-graph: the deployment fast "
+                        "path; each backbone is a cold compile unless --compile-cache holds it)")
     p.add_argument("--geometry", choices=GEOMETRIES, default="stereo", help="geometry task for --backbones")
     p.add_argument("--parsing", choices=("semantic", "instance"), default="semantic",
                    help="parsing task for --backbones")
@@ -108,11 +112,12 @@ def run(args: argparse.Namespace) -> int:
     if args.backbones:
         backends = every_op_on(args.backend) if args.backend else {}
         for b in (v.strip() for v in args.backbones.split(",") if v.strip()):
-            profiles.append(DeployProfile(name=f"{b}-{args.size[0]}x{args.size[1]}-{args.precision}", backbone=b)
+            name = f"{b}-{args.size[0]}x{args.size[1]}-{args.precision}" + ("-compile" if args.compile else "")
+            profiles.append(DeployProfile(name=name, backbone=b)
                             .replace(geometry=args.geometry, parsing=args.parsing, num_classes=args.num_classes,
                                      size=args.size, batch=args.batch_size, iters=args.iters, precision=args.precision,
                                      backends=backends, fused_lookup=args.geometry == "flow",
-                                     cuda_graph=args.cuda_graph, device=device))
+                                     cuda_graph=args.cuda_graph, compile=args.compile, device=device))
     if not profiles:
         raise ConfigError("twins-rt profile: give PROFILE files and/or --backbones")
     from twins_rt.deploy.infer import check_device, model_overrides_for, profile_for_weights
