@@ -80,29 +80,36 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     b8 = load_profile(out / "r" / "tiny-640x320-compile-b8.toml")
     assert b8 == load_profile(ROOT / "profiles" / "tiny-640x320-compile.toml").replace(
         name="tiny-640x320-compile-b8", batch=8), b8
+    for written, base in (("tiny-640x320-volume.toml", "tiny-640x320.toml"),
+                          ("tiny-640x320-compile-volume.toml", "tiny-640x320-compile.toml")):
+        vol = load_profile(out / "r" / written)
+        assert vol.fused_lookup is False and vol.replace(name=base[:-5], fused_lookup=True) == \
+            load_profile(ROOT / "profiles" / base), vol
     off = load_profile(out / "r" / "tiny-640x320-no-cudnn-benchmark.toml")
     assert off.cudnn_benchmark is False and off.replace(name="tiny-640x320", cudnn_benchmark=True) == \
         load_profile(ROOT / "profiles" / "tiny-640x320.toml")
     assert "tiny-640x320-no-cudnn-benchmark.toml --no-reference" in ran
-    # the changed kernels against the reference and each kernel's time lead the job, then the
-    # sanitizers, the compiled profile beside its twin, the never-measured backbones table, first
-    # output and the compiled backbones table, the full op table, the in-model breakdowns, the gather backward,
-    # the earlier kernels, the 256-thread tile ops, compiled regions and batch 8 beside their
-    # twins, one after the other (a short lease gets the first of them)
+    # the changed kernels against the reference and each kernel's time lead the job, with the volume
+    # path's breakdown; then the sanitizers, the compiled profile beside its twin and on the volume
+    # path, the never-measured backbones table, first output and the compiled backbones table, the
+    # full op table, the in-model breakdowns, the gather backward, the earlier kernels, the
+    # 256-thread tile ops, compiled regions and batch 8 beside their twins, one after the other (a
+    # short lease gets the first of them)
     lead = [next(i for i, c in enumerate(calls) if what in c) for what in (
-        "--groups corr,ms_deform_attn", "/op-kernels.md", "op-kernels-stereo-gather", "--tool memcheck",
-        " --version", "--tool racecheck", "compile.toml --no-reference --twin compiled", "--backbones",
+        "--groups corr,ms_deform_attn", "/op-kernels.md", "op-kernels-stereo-gather", "bd-tiny-fp16-volume.txt",
+        "--tool memcheck", " --version", "--tool racecheck", "compile.toml --no-reference --twin compiled",
+        "compile-volume.toml --no-reference --out", "--backbones",
         "first_output.py", "--backbones large,small,base,tiny", "bench_ops.py --runs 20 --backends warp --out",
         "bd-tiny-fp16.txt", "bd-tiny-fp16-stereo-rows.txt", "ops-stereo-gather", "ops-previous-kernels",
         "ops-tile256", "compile-regions.toml --no-reference --twin compiled",
         "compile-b8.toml --no-reference --twin compiled")]
-    assert lead == list(range(lead[0], lead[0] + 18)), lead
+    assert lead == list(range(lead[0], lead[0] + 20)), lead
     # the profile the compiled tune wrote is profiled at batch 1 and 8 right after it
     tuned = [c for c in calls if "tiny-640x320-compile-tuned.toml --no-reference --batch-sizes 8" in c]
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
     # the torch-only compiled twin only in the three compiled profile steps (whole, regions, batch 8)
-    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[6]], calls[lead[16]], calls[lead[17]]]
+    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[7]], calls[lead[18]], calls[lead[19]]]
     assert all("--twin" in c for c in calls if "twins_rt profile" in c)
     # the racecheck did not crash (stub rc 0): no Warp-only rerun
     assert "kns=cuda_kernel_" not in ran
