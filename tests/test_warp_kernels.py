@@ -295,7 +295,7 @@ def test_linear_attention_fp16_backward_keeps_gext_in_float32() -> None:
 @pytest.mark.parametrize("lanes", [1, 8])
 def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes):
     """The fused stereo lookup's forward (``stereo_forward``: ``gather``, the default, ``rows`` or
-    ``pooled``) and backward (``stereo_backward``: ``strips``, the default, ``gather`` or ``rows``) kernels: each pair
+    ``pooled``) and backward (``stereo_backward``: ``strips``, the default, ``levels``, ``gather`` or ``rows``) kernels: each pair
     passes every stereo case of the op's table against the reference, forward and gradients,
     with one lane per block and with 8 cooperative CPU lanes (partial strips, every thread at
     every barrier). Each choice launches the kernel it names where the case fits its limits."""
@@ -313,7 +313,8 @@ def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes):
         monkeypatch.setattr(rt, name, lambda k, *a, _real=real, **kw: taken.append(k.key) or _real(k, *a, **kw))
     cases = [c for c in verify.cases("test") if c.op == "corr_lookup_fused" and c.id.startswith("stereo")]
     expect = {("gather", "strips"): {"stereo_pool_levels", "stereo_lookup_levels", "stereo_grad_strips"},
-              ("gather", "gather"): {"stereo_lookup_levels", "stereo_grad_f1_levels", "stereo_grad_f2_rows"},
+              ("gather", "gather"): {"stereo_lookup_levels", "stereo_grad_levels", "stereo_grad_f2_rows"},
+              ("gather", "levels"): {"stereo_lookup_levels", "stereo_grad_levels", "stereo_unpool_grad"},
               ("rows", "strips"): {"stereo_lookup_rows", "stereo_grad_strips"},
               ("pooled", "rows"): {"stereo_lookup_pooled", "grad_rows"}}
     for (fwd, bwd), kernels in expect.items():
@@ -327,15 +328,17 @@ def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes):
                   "rows": ("stereo_lookup_levels",),  # rows past WROW run pooled
                   "pooled": ("stereo_lookup_rows", "stereo_lookup_levels", "stereo_grad_strips")}[fwd]
         # a gather backward past its limits runs the next kernel that fits (strips, then rows)
-        others += {"gather": (), "strips": ("stereo_grad_f2_rows",), "rows": ("stereo_grad_f2_rows",)}[bwd]
+        others += {"gather": ("stereo_unpool_grad",), "levels": ("stereo_grad_f2_rows", "stereo_grad_strips"),
+                   "strips": ("stereo_grad_f2_rows", "stereo_unpool_grad"),
+                   "rows": ("stereo_grad_f2_rows", "stereo_unpool_grad")}[bwd]
         assert not set(others) & set(taken), (fwd, bwd, sorted(set(taken)))
 
 
-@pytest.mark.parametrize("fwd,bwd", [("gather", "strips"), ("rows", "strips"), ("gather", "gather")])
+@pytest.mark.parametrize("fwd,bwd", [("gather", "strips"), ("rows", "strips"), ("gather", "gather"), ("gather", "levels")])
 def test_stereo_kernels_gradcheck_in_float64(fwd, bwd):
     """float64 gradcheck of the stereo kernels (the ``gather`` forward, the default, or
-    ``stereo_lookup_rows``; the ``stereo_grad_strips`` backward, the default, or the ``gather``
-    one) at an odd width with coordinates past both ends, 3 levels (one of them packed by
+    ``stereo_lookup_rows``; the ``stereo_grad_strips`` backward, the default, the ``gather`` or the
+    ``levels`` one) at an odd width with coordinates past both ends, 3 levels (one of them packed by
     ``stereo_pool_levels``)."""
     import torch
 

@@ -22,7 +22,9 @@ Flow holds them in a buffer ``D`` ``(B, L*n*n, H, W)`` (O(output) memory):
 Stereo's gather kernels (decision D-50; the forward is the default): ``stereo_pool_levels`` (levels 2 .. of the
 level-0 ``f2`` packed into one accumulator-dtype buffer), ``stereo_lookup_levels`` (forward: a
 thread per pixel and level, its ``2r+2`` dot products in registers, level 1 pooled on the fly)
-and ``stereo_grad_f1_levels`` (``g_f1`` of the backward, gathered the same way).
+and ``stereo_grad_levels`` (the backward's ``g_f1``, gathered the same way, and, for the
+``levels`` backward, ``g_f2`` by coalesced atomics into per-level rows that
+``stereo_unpool_grad`` takes through the pooling's adjoint).
 ``stereo_lookup_pooled`` and ``grad_pooled`` take the level-0 ``f2`` alone. Level ``l``'s pooled feature at ``x`` is the mean of ``f2`` at the
 ``2**l`` level-0 positions ``x*2**l ..`` (nested floor pooling equals one floor pooling by
 ``2**l``), summed on the fly from cache, so the pooled copies are never made. The forward
@@ -30,7 +32,8 @@ is one launch over every level with no ``D`` buffer: a thread computes five dot 
 (:func:`_taps5`) and interpolates four outputs from them in registers (one dot in five is
 computed twice, by two neighbouring threads). Backward: ``stereo_interp_bwd`` into ``gD``
 ``(B, L*n, H, W)``, then (``ops/corr_lookup_fused/warp.py`` chooses) the gather pair
-(``stereo_grad_f1_levels`` here, ``corr_lookup_fused_tile.stereo_grad_f2_rows``),
+(``stereo_grad_levels`` here, ``corr_lookup_fused_tile.stereo_grad_f2_rows``), the levels pair
+(``stereo_grad_levels``, ``stereo_unpool_grad``),
 ``corr_lookup_fused_tile.stereo_grad_strips``, ``corr_lookup_fused_tile.grad_rows`` (a block per
 target row, no global atomics) for rows of up to 1024 positions, or above that ``grad_pooled``
 here, where ``g_f2`` (level 0, accumulator dtype) takes the ``2**l`` spread of each level-``l``
@@ -303,46 +306,83 @@ def stereo_lookup_levels(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any
 
 
 @wp.kernel(enable_backward=False)
-def stereo_grad_f1_levels(gdots: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any),
-                          pooled: wp.array4d(dtype=Any), gf1: wp.array4d(dtype=Any), radius: int, nl: int, s0: Any):
-    """``g_f1`` of the stereo lookup from ``gD`` ``(B, L*n, H, W)`` and the target levels read as
-    :func:`stereo_lookup_levels` reads them (level 0 ``f2``, level 1 pooled on the fly, levels
-    ``PACK0 ..`` from ``pooled``): ``g_f1[b, c, h, w] = sum_l sum_t gD[l*n + t] * f2_l[x0_l + t]``
-    over the taps inside each level, a register sum written once (deterministic, no atomics).
-    As in the forward, every tap reads a clamped position (the ``gD`` row too) and a select
-    drops the taps outside the level or past ``n``: no branch between the reads.
-    Launch ``(B, C, H, W)``."""
+def stereo_grad_levels(gdots: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f1: wp.array4d(dtype=Any),
+                       f2: wp.array4d(dtype=Any), pooled: wp.array4d(dtype=Any), gf1: wp.array4d(dtype=Any),
+                       gl: wp.array4d(dtype=Any), radius: int, nl: int, write_f1: int, add_f2: int, s0: Any):
+    """The stereo gradients from ``gD`` ``(B, L*n, H, W)``, a thread per ``(b, c, h, w)`` (launch
+    ``(B, C, H, W)``), reading the target levels as :func:`stereo_lookup_levels` reads them
+    (level 0 ``f2``, level 1 pooled on the fly, levels ``PACK0 ..`` from ``pooled``).
+
+    ``write_f1``: ``g_f1[b, c, h, w] = sum_l sum_t gD[l*n + t] * f2_l[x0_l + t]`` over the taps
+    inside each level, a register sum written once (deterministic, no atomics). As in the
+    forward, every tap reads a clamped position (the ``gD`` row too) and a select drops the
+    taps outside the level or past ``n``: no branch between the reads.
+
+    ``add_f2``: each tap's ``gD * f1`` added with ``atomic_add`` to its level's gradient in ``gl``
+    ``(B, C, H, W_0 + .. + W_{nl-1})`` (accumulator dtype, zeroed; level ``l`` at
+    ``W_0 + .. + W_{l-1}``): one add a tap, where ``grad_pooled`` spreads it over ``2**l``
+    level-0 positions. The lanes of a warp are neighbouring pixels of one row and channel, so
+    their adds of one tap land on neighbouring positions. :func:`stereo_unpool_grad` then
+    applies the pooling's adjoint. Summation order of ``g_f2`` is not deterministic on CUDA."""
     b, c, h, w = wp.tid()
     n = 2 * radius + 2
     w2 = f2.shape[3]
     far = w2 + radius + 4
     last = gdots.shape[1] - 1
     x = type(s0)(coords[b, 0, h, w])
+    f1v = type(s0)(0.0)
+    if add_f2 != 0:
+        f1v = type(s0)(f1[b, c, h, w])
     zero = type(s0)(0.0)
     acc = zero
     off = int(0)
+    goff = int(0)
     for l in range(nl):
         wl = w2 // _span(l)
         hi = wp.max(wl - 1, 0)
         x0 = _c.floor_clamped(x * _level_scale(s0, l), far) - radius
         v = wp.vector(dtype=type(s0), length=TAPS)
-        if l == 0:
-            for t in range(TAPS):
-                v[t] = type(s0)(f2[b, c, h, wp.clamp(x0 + t, 0, hi)])
-        elif l == 1:
-            for t in range(TAPS):
-                q = 2 * wp.clamp(x0 + t, 0, hi)
-                v[t] = (type(s0)(f2[b, c, h, q]) + type(s0)(f2[b, c, h, q + 1])) * type(s0)(0.5)
-        else:
-            for t in range(TAPS):
-                v[t] = pooled[b, c, h, off + wp.clamp(x0 + t, 0, hi)]
+        if write_f1 != 0:
+            if l == 0:
+                for t in range(TAPS):
+                    v[t] = type(s0)(f2[b, c, h, wp.clamp(x0 + t, 0, hi)])
+            elif l == 1:
+                for t in range(TAPS):
+                    q = 2 * wp.clamp(x0 + t, 0, hi)
+                    v[t] = (type(s0)(f2[b, c, h, q]) + type(s0)(f2[b, c, h, q + 1])) * type(s0)(0.5)
+            else:
+                for t in range(TAPS):
+                    v[t] = pooled[b, c, h, off + wp.clamp(x0 + t, 0, hi)]
         for t in range(TAPS):
             g = type(s0)(gdots[b, wp.min(l * n + t, last), h, w])
             inside = t < n and x0 + t >= 0 and x0 + t < wl
             acc += wp.where(inside, g * v[t], zero)
+            if add_f2 != 0 and inside:
+                wp.atomic_add(gl, b, c, h, goff + x0 + t, gl.dtype(g * f1v))
         if l >= PACK0:
             off += wl
-    gf1[b, c, h, w] = gf1.dtype(acc)
+        goff += wl
+    if write_f1 != 0:
+        gf1[b, c, h, w] = gf1.dtype(acc)
+
+
+@wp.kernel(enable_backward=False)
+def stereo_unpool_grad(gl: wp.array4d(dtype=Any), g2: wp.array4d(dtype=Any), nl: int, s0: Any):
+    """``g2[b, c, h, p]`` = the sum over levels ``l`` (level 0 first) of ``gl``'s level-``l``
+    gradient at ``p // 2**l`` (where it is inside ``W_l``) over ``2**l``: the adjoint of the
+    levels' floor pooling, every position written once in the I/O dtype. Launch ``(B, C, H, W)``."""
+    b, c, h, p = wp.tid()
+    w2 = g2.shape[3]
+    v = type(s0)(0.0)
+    goff = int(0)
+    for l in range(nl):
+        span = _span(l)
+        wl = w2 // span
+        q = p // span
+        if q < wl:
+            v += gl[b, c, h, goff + q] / type(s0)(span)
+        goff += wl
+    g2[b, c, h, p] = g2.dtype(v)
 
 
 @wp.kernel(enable_backward=False)
@@ -526,9 +566,12 @@ _c.overload_all(stereo_pool_levels, lambda io, acc: {"f2": wp.array4d(dtype=io),
 _c.overload_all(stereo_lookup_levels, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
                                                        "f2": wp.array4d(dtype=io), "pooled": wp.array4d(dtype=acc),
                                                        "out": wp.array4d(dtype=io), "s0": acc, "cscale": acc})
-_c.overload_all(stereo_grad_f1_levels, lambda io, acc: {"gdots": wp.array4d(dtype=acc), "coords": wp.array4d(dtype=acc),
-                                                        "f2": wp.array4d(dtype=io), "pooled": wp.array4d(dtype=acc),
-                                                        "gf1": wp.array4d(dtype=io), "s0": acc})
+_c.overload_all(stereo_grad_levels, lambda io, acc: {"gdots": wp.array4d(dtype=acc), "coords": wp.array4d(dtype=acc),
+                                                     "f1": wp.array4d(dtype=io), "f2": wp.array4d(dtype=io),
+                                                     "pooled": wp.array4d(dtype=acc), "gf1": wp.array4d(dtype=io),
+                                                     "gl": wp.array4d(dtype=acc), "s0": acc})
+_c.overload_all(stereo_unpool_grad, lambda io, acc: {"gl": wp.array4d(dtype=acc), "g2": wp.array4d(dtype=io),
+                                                     "s0": acc})
 _c.overload_all(grad_pooled, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
                                               "gdots": wp.array4d(dtype=acc), "f2": wp.array4d(dtype=io),
                                               "g2": wp.array4d(dtype=acc), "gf1": wp.array4d(dtype=io), "s0": acc})

@@ -47,7 +47,7 @@ inside the channel loops:
   block zeroes its row first (no fill launch).
 
 ``stereo_grad_f2_rows`` (the ``gather`` backward's ``g_f2``, with
-``corr_lookup_fused.stereo_grad_f1_levels`` for ``g_f1``): one block per target row and group of
+``corr_lookup_fused.stereo_grad_levels`` for ``g_f1``): one block per target row and group of
 ``GCH`` channels (launch ``(B, H, ceil(C / GCH))`` x block). Each thread takes a (pixel, level)
 slot (level-major, so a warp's pixels share a level) and adds ``gD * f1`` of its ``2r+2`` taps
 into the level's row of a shared tile holding levels 0 .. 3 side by side (``tile_scatter_add``:

@@ -18,9 +18,12 @@ Forward, the ``stereo_forward`` switch (decision D-50):
 No ``D`` buffer. Backward is ``stereo_interp_bwd`` into ``gD``, then the ``stereo_backward``
 switch's choice, or past its limits the next of these that fits (:func:`stereo_backward_kernel`):
 
+- ``levels`` (``r <= 4``): ``stereo_grad_levels`` (a thread per element: ``g_f1`` gathered from
+  the levels the gather forward reads, the packed levels made again; each tap's ``gD * f1``
+  added with coalesced ``atomic_add`` to its level's row of a zeroed accumulator buffer), then
+  ``stereo_unpool_grad`` (the pooling's adjoint, ``g_f2`` written once);
 - ``gather`` (``r <= 4``, ``L <= 4``, rows of at most ``WROW`` positions; D-50):
-  ``stereo_grad_f1_levels`` (``g_f1`` a thread per element from the levels the gather forward
-  reads; the packed levels are made again) and ``corr_lookup_fused_tile.stereo_grad_f2_rows``
+  ``stereo_grad_levels`` for ``g_f1`` alone and ``corr_lookup_fused_tile.stereo_grad_f2_rows``
   (a block per row and ``GCH`` channels, levels in shared memory, ``g_f2`` stored once);
 - ``corr_lookup_fused_tile.stereo_grad_strips`` (the default: a block per target row,
   coefficients once per pixel, no atomics, deterministic) where the window fits ``KMAX``;
@@ -128,18 +131,19 @@ def _stereo_gather(f1: torch.Tensor, coords: torch.Tensor, f2: torch.Tensor, out
 
 def stereo_backward_kernel(radius: int, num_levels: int, target_width: int, tile_module) -> str:
     """The kernel this stereo backward runs after ``stereo_interp_bwd``: the ``stereo_backward``
-    switch's choice where the case fits its limits, else the next one that fits:
-    ``gather`` (``2r+2 <= TAPS``, ``LMAX`` levels, target rows of ``WROW`` positions), ``strips``
-    (a window of at most ``KMAX`` positions a pixel), ``rows`` (target rows of ``WMAX``
-    positions, or :data:`ROW_TILE_MAX`), ``atomic`` (any size)."""
+    switch's choice where the case fits its limits, else the next one that fits: ``levels``
+    (``2r+2 <= TAPS``), ``gather`` (that, ``LMAX`` levels and target rows of ``WROW``
+    positions), ``strips`` (a window of at most ``KMAX`` positions a pixel), ``rows`` (target
+    rows of ``WMAX`` positions, or :data:`ROW_TILE_MAX`), ``atomic`` (any size)."""
     choice = kernel_config.get("stereo_backward")
-    if choice not in ("gather", "strips", "rows"):
-        raise ValueError(f"stereo_backward must be 'gather', 'strips' or 'rows', got {choice!r}")
+    order = ("levels", "gather", "strips", "rows")
+    if choice not in order:
+        raise ValueError(f"stereo_backward must be 'levels', 'gather', 'strips' or 'rows', got {choice!r}")
     row_max = tile_module.WMAX if ROW_TILE_MAX is None else min(ROW_TILE_MAX, tile_module.WMAX)
-    fits = {"gather": _row_tiles_fit(radius, num_levels, target_width, tile_module),
+    fits = {"levels": 2 * radius + 2 <= tile_module.TAPS,
+            "gather": _row_tiles_fit(radius, num_levels, target_width, tile_module),
             "strips": (2 * radius + 3) * 2 ** (num_levels - 1) - 1 <= tile_module.KMAX,
             "rows": target_width <= row_max}
-    order = ("gather", "strips", "rows")
     for kernel in order[order.index(choice):]:
         if fits[kernel]:
             return kernel
@@ -219,14 +223,24 @@ def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels
         args = [rt.arr(f1), rt.arr(coords), rt.arr(gdots), rt.arr(f2)]
         kt = rt.kernels("corr_lookup_fused_tile")
         kernel = stereo_backward_kernel(radius, nl_all, f2.shape[3], kt)
-        if kernel == "gather":  # g_f1 gathered per pixel; g_f2 a block per target row, levels in shared memory
+        if kernel in ("levels", "gather"):  # g_f1 gathered per element (levels: g_f2's level sums too)
+            add_f2 = kernel == "levels" and needs_grad[2]
             gf1_out = g2_out = None
-            if needs_grad[0]:
-                gf1_out = gf1 = torch.empty_like(f1)
-                rt.launch(k.stereo_grad_f1_levels, f1.shape,
-                          [rt.arr(gdots), rt.arr(coords), rt.arr(f2), rt.arr(_packed_levels(f2, nl_all)), rt.arr(gf1),
-                           radius, nl_all, rt.acc(f1.dtype, 1.0)], f1.device)
-            if needs_grad[2]:
+            if needs_grad[0] or add_f2:
+                gf1_out = torch.empty_like(f1) if needs_grad[0] else None
+                # g_f2 per level (levels 0 .. side by side), zeroed for the atomics; placeholders where unused
+                gl = torch.zeros((b, c, h, sum(f2.shape[3] >> l for l in range(nl_all))) if add_f2 else (1, 1, 1, 1),
+                                 device=f1.device, dtype=acc_dt)
+                pooled = _packed_levels(f2, nl_all) if needs_grad[0] else gl
+                rt.launch(k.stereo_grad_levels, f1.shape,
+                          [rt.arr(gdots), rt.arr(coords), rt.arr(f1), rt.arr(f2), rt.arr(pooled),
+                           rt.arr(gf1_out if gf1_out is not None else f1[:1, :1, :1, :1]), rt.arr(gl), radius, nl_all,
+                           int(needs_grad[0]), int(add_f2), rt.acc(f1.dtype, 1.0)], f1.device)
+                if add_f2:
+                    g2_out = torch.empty_like(f2)  # every position written once, in the I/O dtype
+                    rt.launch(k.stereo_unpool_grad, f2.shape, [rt.arr(gl), rt.arr(g2_out), nl_all,
+                                                               rt.acc(f1.dtype, 1.0)], f1.device)
+            if kernel == "gather" and needs_grad[2]:
                 g2_out = torch.empty_like(f2)  # every position written once, in the I/O dtype
                 rt.launch_tiled(kt.stereo_grad_f2_rows, (b, h, -(-c // kt.GCH)),
                                 [rt.arr(f1), rt.arr(coords), rt.arr(gdots), rt.arr(g2_out), radius, nl_all,
