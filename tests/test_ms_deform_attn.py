@@ -169,3 +169,27 @@ def test_the_model_samples_as_before_on_torch_and_bfloat16_in_float32_on_warp(ba
         assert captured["value"].dtype == captured["weights"].dtype == torch.bfloat16
     else:
         assert captured["value"].dtype == torch.float32 and captured["weights"].dtype == torch.float32
+
+
+@pytest.mark.parametrize("need", [(True, False, False), (False, True, False), (False, False, True),
+                                  (False, True, True)], ids=["value", "locations", "weights", "locations+weights"])
+def test_the_backward_computes_and_launches_only_what_is_asked(monkeypatch, need):
+    """Each gradient alone matches the reference; ``backward_value`` runs only for ``value``'s
+    gradient and ``backward_points`` only for the positions' or the weights'."""
+    from twins_rt.ops import _warp_runtime as rt
+
+    taken = []
+    real = rt.launch
+    monkeypatch.setattr(rt, "launch", lambda k, *a, **kw: taken.append(k.key) or real(k, *a, **kw))
+    case = CASES[0]
+    x = case.build(torch.Generator().manual_seed(4), torch.device("cpu"), torch.float64)
+    names = case.differentiable
+    assert len(names) == len(need) == 3, names
+    want_grads, got_grads = [], []
+    for fn, sink in ((case.reference, want_grads), (lambda leaves: case.call(leaves, "warp"), got_grads)):
+        leaves = {n: x[n].detach().clone().requires_grad_(k) for n, k in zip(names, need)}
+        out = fn(leaves)
+        sink.extend(torch.autograd.grad(out, [t for t in leaves.values() if t.requires_grad], torch.ones_like(out)))
+    for got, want in zip(got_grads, want_grads, strict=True):
+        torch.testing.assert_close(got, want, atol=1e-10, rtol=1e-10)
+    assert ("backward_value" in taken) == need[0] and ("backward_points" in taken) == (need[1] or need[2]), taken

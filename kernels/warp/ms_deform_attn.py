@@ -15,9 +15,11 @@ views the op's ``(N, Q, M, L, P[, 2])`` tensors so, without a copy). The output 
   coalesced row segment and the positions and weights are warp-uniform loads. Accumulates in
   the accumulator dtype. Corners read clamped positions, selected (no branch between reads),
   two samples a step.
-- ``backward``: the same threads. ``g_value`` by ``atomic_add`` (coalesced over ``d``: the
-  queries that sample one corner overlap in a data-dependent way); ``g_loc`` and ``g_wgt``, a
-  sum over the ``D`` channels of the head, by ``atomic_add`` into accumulator-dtype buffers.
+- ``backward_value``: the same threads; ``g_value`` by ``atomic_add`` (coalesced over ``d``: the
+  queries that sample one corner overlap in a data-dependent way) into an accumulator-dtype buffer.
+- ``backward_points``: a thread per sample; ``g_loc`` and ``g_wgt``, sums over the head's ``D``
+  channels, in registers, each written once (deterministic). Before, the ``D`` threads of a head
+  added them with ``atomic_add`` to one address each, which serialises.
 
 Levels are passed as scalars (``h0, w0, .. h3, w3``, starts ``s0 .. s3``): at most ``LMAX``
 levels, no device array built from host data, so a call is CUDA-graph capturable.
@@ -98,6 +100,23 @@ def _pixel(u: Any, size: int):
 
 
 @wp.func
+def _cell_rows(x0: int, y0: int, ww: int, hh: int, start: int):
+    """Rows of ``value`` of the cell's four corners (x0, y0), (x0+1, y0), (x0, y0+1), (x0+1, y0+1),
+    each clamped into the map: every read is in bounds, and :func:`_cell_inside` says which count."""
+    xa = wp.clamp(x0, 0, ww - 1)
+    xb = wp.clamp(x0 + 1, 0, ww - 1)
+    ya = start + wp.clamp(y0, 0, hh - 1) * ww
+    yb = start + wp.clamp(y0 + 1, 0, hh - 1) * ww
+    return ya + xa, ya + xb, yb + xa, yb + xb
+
+
+@wp.func
+def _cell_inside(x0: int, y0: int, ww: int, hh: int):
+    """Whether the cell's columns ``x0``, ``x0+1`` and rows ``y0``, ``y0+1`` lie inside the map."""
+    return x0 >= 0 and x0 < ww, x0 + 1 >= 0 and x0 + 1 < ww, y0 >= 0 and y0 < hh, y0 + 1 >= 0 and y0 + 1 < hh
+
+
+@wp.func
 def _sample(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wgt: wp.array3d(dtype=Any), n: int, qm: int,
             m: int, d: int, i: int, ww: int, hh: int, start: int, z: Any):
     """Weight times bilinear sample of channel ``d`` at sample ``i`` of (query, head) ``qm``.
@@ -108,18 +127,12 @@ def _sample(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wgt: wp.ar
     x, y, a, x0, y0, fx, fy = _point(loc, wgt, n, qm, i, ww, hh, z)
     one = type(z)(1.0)
     zero = type(z)(0.0)
-    xa = wp.clamp(x0, 0, ww - 1)
-    xb = wp.clamp(x0 + 1, 0, ww - 1)
-    ya = start + wp.clamp(y0, 0, hh - 1) * ww
-    yb = start + wp.clamp(y0 + 1, 0, hh - 1) * ww
-    v00 = type(z)(value[n, ya + xa, m, d])
-    v01 = type(z)(value[n, ya + xb, m, d])
-    v10 = type(z)(value[n, yb + xa, m, d])
-    v11 = type(z)(value[n, yb + xb, m, d])
-    in_x0 = x0 >= 0 and x0 < ww
-    in_x1 = x0 + 1 >= 0 and x0 + 1 < ww
-    in_y0 = y0 >= 0 and y0 < hh
-    in_y1 = y0 + 1 >= 0 and y0 + 1 < hh
+    r00, r01, r10, r11 = _cell_rows(x0, y0, ww, hh, start)
+    in_x0, in_x1, in_y0, in_y1 = _cell_inside(x0, y0, ww, hh)
+    v00 = type(z)(value[n, r00, m, d])
+    v01 = type(z)(value[n, r01, m, d])
+    v10 = type(z)(value[n, r10, m, d])
+    v11 = type(z)(value[n, r11, m, d])
     sample = _nonfinite(x, y)
     sample += wp.where(in_x0 and in_y0, (one - fx) * (one - fy) * v00, zero)
     sample += wp.where(in_x1 and in_y0, fx * (one - fy) * v01, zero)
@@ -152,39 +165,84 @@ def forward(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wgt: wp.ar
 
 
 @wp.kernel(enable_backward=False)
-def backward(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wgt: wp.array3d(dtype=Any),
-             grad: wp.array3d(dtype=Any), g_value: wp.array4d(dtype=Any), g_loc: wp.array4d(dtype=Any),
-             g_wgt: wp.array3d(dtype=Any), nl: int, npts: int, h0: int, w0: int, h1: int, w1: int, h2: int, w2: int,
-             h3: int, w3: int, s0: int, s1: int, s2: int, s3: int, z: Any):
+def backward_value(loc: wp.array4d(dtype=Any), wgt: wp.array3d(dtype=Any), grad: wp.array3d(dtype=Any),
+                   g_value: wp.array4d(dtype=Any), nl: int, npts: int, h0: int, w0: int, h1: int, w1: int,
+                   h2: int, w2: int, h3: int, w3: int, s0: int, s1: int, s2: int, s3: int, z: Any):
+    """``g_value``: a thread per ``(n, q, m, d)`` (launch ``(N, Q, M, D)``) adds ``grad * weight *
+    bilinear factor`` to each corner inside the map with ``atomic_add`` (coalesced over ``d``; the
+    queries that sample one corner overlap in a data-dependent way)."""
     n, q, m, d = wp.tid()
-    dd = value.shape[3]
-    qm = q * value.shape[2] + m
-    one = type(z)(1.0)
+    dd = g_value.shape[3]
+    qm = q * g_value.shape[2] + m
     g = type(z)(grad[n, q, m * dd + d])
     for l in range(nl):
         hh, ww, start = _level(l, h0, w0, h1, w1, h2, w2, h3, w3, s0, s1, s2, s3)
         for p in range(npts):
             x, y, a, x0, y0, fx, fy = _point(loc, wgt, n, qm, l * npts + p, ww, hh, z)
-            sample = _nonfinite(x, y)
-            # d sample / d x and d y (pixels). At a non-finite position grid_sample's gradient is
-            # NaN for the OTHER coordinate (its weights along the bad one are NaN) and 0 for the bad one
-            dx = y - y
-            dy = x - x
             for c in range(4):
                 cell, bx, by = _corner(x0, y0, fx, fy, c, ww, hh)
                 if cell >= 0:
-                    sx = wp.where(c % 2 == 1, one, -one)
-                    sy = wp.where(c // 2 == 1, one, -one)
-                    row = start + cell
-                    v = type(z)(value[n, row, m, d])
-                    sample += bx * by * v
-                    dx += sx * by * v
-                    dy += bx * sy * v
-                    wp.atomic_add(g_value, n, row, m, d, g_value.dtype(g * a * bx * by))
-            wp.atomic_add(g_wgt, n, qm, l * npts + p, g_wgt.dtype(g * sample))
-            # x = loc_x * W - 0.5: d x / d loc_x = W
-            wp.atomic_add(g_loc, n, qm, l * npts + p, 0, g_loc.dtype(g * a * dx * type(z)(ww)))
-            wp.atomic_add(g_loc, n, qm, l * npts + p, 1, g_loc.dtype(g * a * dy * type(z)(hh)))
+                    wp.atomic_add(g_value, n, start + cell, m, d, g_value.dtype(g * a * bx * by))
+
+
+@wp.kernel(enable_backward=False)
+def backward_points(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wgt: wp.array3d(dtype=Any),
+                    grad: wp.array3d(dtype=Any), g_loc: wp.array4d(dtype=Any), g_wgt: wp.array3d(dtype=Any),
+                    nl: int, npts: int, h0: int, w0: int, h1: int, w1: int, h2: int, w2: int, h3: int, w3: int,
+                    s0: int, s1: int, s2: int, s3: int, z: Any):
+    """``g_loc`` and ``g_wgt`` of one sample: a thread per ``(n, query*head, level*point)`` (launch
+    ``(N, Q*M, L*P)``) sums the head's ``D`` channels in registers and writes each once (no
+    atomics, deterministic). The cell's corners read clamped rows and a select drops those
+    outside the map (no branch between the reads). At a non-finite position ``grid_sample``'s
+    gradient is NaN for the OTHER coordinate (its weights along the bad one are NaN) and 0 for
+    the bad one, and the weight's gradient is NaN (the sample is)."""
+    n, qm, i = wp.tid()
+    mm = value.shape[2]
+    dd = value.shape[3]
+    q = qm // mm
+    m = qm - q * mm
+    hh, ww, start = _level(i // npts, h0, w0, h1, w1, h2, w2, h3, w3, s0, s1, s2, s3)
+    x, y, a, x0, y0, fx, fy = _point(loc, wgt, n, qm, i, ww, hh, z)
+    one = type(z)(1.0)
+    zero = type(z)(0.0)
+    r00, r01, r10, r11 = _cell_rows(x0, y0, ww, hh, start)
+    in_x0, in_x1, in_y0, in_y1 = _cell_inside(x0, y0, ww, hh)
+    k00 = in_x0 and in_y0
+    k01 = in_x1 and in_y0
+    k10 = in_x0 and in_y1
+    k11 = in_x1 and in_y1
+    gw = zero
+    gx = zero
+    gy = zero
+    for d in range(dd):
+        g = type(z)(grad[n, q, m * dd + d])
+        v00 = type(z)(value[n, r00, m, d])
+        v01 = type(z)(value[n, r01, m, d])
+        v10 = type(z)(value[n, r10, m, d])
+        v11 = type(z)(value[n, r11, m, d])
+        sample = _nonfinite(x, y)
+        sample += wp.where(k00, (one - fx) * (one - fy) * v00, zero)
+        sample += wp.where(k01, fx * (one - fy) * v01, zero)
+        sample += wp.where(k10, (one - fx) * fy * v10, zero)
+        sample += wp.where(k11, fx * fy * v11, zero)
+        # d sample / d x and d y (pixels), corner by corner as the forward adds them
+        dx = y - y
+        dx += wp.where(k00, -(one - fy) * v00, zero)
+        dx += wp.where(k01, (one - fy) * v01, zero)
+        dx += wp.where(k10, -fy * v10, zero)
+        dx += wp.where(k11, fy * v11, zero)
+        dy = x - x
+        dy += wp.where(k00, -(one - fx) * v00, zero)
+        dy += wp.where(k01, -fx * v01, zero)
+        dy += wp.where(k10, (one - fx) * v10, zero)
+        dy += wp.where(k11, fx * v11, zero)
+        gw += g * sample
+        gx += g * a * dx
+        gy += g * a * dy
+    g_wgt[n, qm, i] = g_wgt.dtype(gw)
+    # x = loc_x * W - 0.5: d x / d loc_x = W
+    g_loc[n, qm, i, 0] = g_loc.dtype(gx * type(z)(ww))
+    g_loc[n, qm, i, 1] = g_loc.dtype(gy * type(z)(hh))
 
 
 def _types(io, acc):
@@ -195,4 +253,7 @@ def _types(io, acc):
 
 _c.overload_all(forward, lambda io, acc: {k: v for k, v in _types(io, acc).items()
                                           if k not in ("grad", "g_value", "g_loc", "g_wgt")})
-_c.overload_all(backward, lambda io, acc: {k: v for k, v in _types(io, acc).items() if k != "out"})
+_c.overload_all(backward_value, lambda io, acc: {k: v for k, v in _types(io, acc).items()
+                                                 if k in ("loc", "wgt", "grad", "g_value", "z")})
+_c.overload_all(backward_points, lambda io, acc: {k: v for k, v in _types(io, acc).items()
+                                                  if k not in ("out", "g_value")})

@@ -1,8 +1,10 @@
 """Warp launchers of deformable attention sampling (kernels: ``kernels/warp/ms_deform_attn.py``).
 
-Forward: one launch, a thread per ``(n, q, m, d)``. Backward: one launch into
-accumulator-dtype buffers (``g_value``, ``g_loc``, ``g_wgt`` by ``atomic_add``: float16 inputs
-get float32 buffers, cast at the end), zero-filled first. At most ``LMAX`` levels (``unsupported``
+Forward: one launch, a thread per ``(n, q, m, d)``. Backward, each launch only where its
+gradient is needed: ``backward_value`` (a thread per ``(n, q, m, d)``, ``g_value`` by
+``atomic_add`` into a zeroed accumulator-dtype buffer), ``backward_points`` (a thread per
+sample, ``g_loc`` and ``g_wgt`` written once, deterministic); float16 inputs get float32
+buffers, cast at the end. At most ``LMAX`` levels (``unsupported``
 says so; auto takes the next backend).
 """
 
@@ -55,19 +57,26 @@ def forward(value: torch.Tensor, locations: torch.Tensor, weights: torch.Tensor,
 
 def backward(grad: torch.Tensor, value: torch.Tensor, locations: torch.Tensor, weights: torch.Tensor, *,
              needs_grad: tuple[bool, ...], shapes: list[list[int]]) -> tuple[torch.Tensor | None, ...]:
-    """``(g_value, g_locations, g_weights)``."""
+    """``(g_value, g_locations, g_weights)``, each only where ``needs_grad`` asks for it."""
     k = rt.kernels("ms_deform_attn")
     n, _, m, d = value.shape
-    q, p = locations.shape[1], locations.shape[4]
+    q, nl, p = locations.shape[1], locations.shape[3], locations.shape[4]
     acc = rt.acc_dtype(value.dtype)
-    g_value = torch.zeros(value.shape, device=value.device, dtype=acc)
-    g_loc = torch.zeros(locations.shape, device=value.device, dtype=acc)
-    g_wgt = torch.zeros(weights.shape, device=value.device, dtype=acc)
     loc, wgt = _views(locations.to(acc), weights)
-    gl, gw = _views(g_loc, g_wgt)
-    rt.launch(k.backward, (n, q, m, d), [rt.arr(value), rt.arr(loc), rt.arr(wgt), rt.arr(grad.contiguous()),
-                                         rt.arr(g_value), rt.arr(gl), rt.arr(gw), len(shapes), p,
-                                         *_level_args(shapes), rt.acc(value.dtype, 0.0)], value.device)
-    outs = [g.to(x.dtype) if g.dtype != x.dtype else g for g, x in ((g_value, value), (g_loc, locations),
-                                                                    (g_wgt, weights))]
-    return tuple(g if need else None for g, need in zip(outs, needs_grad))
+    grad = grad.contiguous()
+    levels = [len(shapes), p, *_level_args(shapes), rt.acc(value.dtype, 0.0)]
+    g_value = g_loc = g_wgt = None
+    if needs_grad[0]:
+        g_value = torch.zeros(value.shape, device=value.device, dtype=acc)  # atomic_add target
+        rt.launch(k.backward_value, (n, q, m, d), [rt.arr(loc), rt.arr(wgt), rt.arr(grad), rt.arr(g_value), *levels],
+                  value.device)
+        g_value = g_value.to(value.dtype) if g_value.dtype != value.dtype else g_value
+    if needs_grad[1] or needs_grad[2]:
+        g_loc = torch.empty(locations.shape, device=value.device, dtype=acc)  # every element written once
+        g_wgt = torch.empty(weights.shape, device=value.device, dtype=acc)
+        gl, gw = _views(g_loc, g_wgt)
+        rt.launch(k.backward_points, (n, q * m, nl * p), [rt.arr(value), rt.arr(loc), rt.arr(wgt), rt.arr(grad),
+                                                         rt.arr(gl), rt.arr(gw), *levels], value.device)
+        g_loc = g_loc.to(locations.dtype) if g_loc.dtype != locations.dtype else g_loc
+        g_wgt = g_wgt.to(weights.dtype) if g_wgt.dtype != weights.dtype else g_wgt
+    return (g_value, g_loc if needs_grad[1] else None, g_wgt if needs_grad[2] else None)
