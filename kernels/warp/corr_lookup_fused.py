@@ -244,6 +244,32 @@ def stereo_pool_levels(f2: wp.array4d(dtype=Any), pooled: wp.array4d(dtype=Any),
     pooled[b, c, h, q] = pooled.dtype(s / type(s0)(span))
 
 
+CUNROLL = wp.constant(4)  # channels a step of stereo_lookup_levels' channel loop
+
+
+@wp.func
+def _levels_step(acc: Any, f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), pooled: wp.array4d(dtype=Any),
+                 b: int, c: int, h: int, w: int, kind: int, off: int, x0: int, hi: int, s0: Any):
+    """``acc[t] + f1[b, c, h, w] * tap t`` of channel ``c`` for every ``t < TAPS`` (clamped
+    positions): ``kind`` 0 reads level 0 from ``f2``, 1 pools level 1's two values on the fly,
+    2 reads the packed ``pooled`` level at ``off``. The callers pass ``kind`` as a literal, so
+    each loop keeps only its own branch."""
+    out = acc
+    f1v = type(s0)(f1[b, c, h, w])
+    if kind == 0:
+        for t in range(TAPS):
+            out[t] = out[t] + f1v * type(s0)(f2[b, c, h, wp.clamp(x0 + t, 0, hi)])
+    elif kind == 1:
+        f1h = f1v * type(s0)(0.5)
+        for t in range(TAPS):
+            p = 2 * wp.clamp(x0 + t, 0, hi)
+            out[t] = out[t] + f1h * (type(s0)(f2[b, c, h, p]) + type(s0)(f2[b, c, h, p + 1]))
+    else:
+        for t in range(TAPS):
+            out[t] = out[t] + f1v * pooled[b, c, h, off + wp.clamp(x0 + t, 0, hi)]
+    return out
+
+
 @wp.kernel(enable_backward=False)
 def stereo_lookup_levels(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any),
                          pooled: wp.array4d(dtype=Any), out: wp.array4d(dtype=Any), radius: int, s0: Any,
@@ -251,10 +277,10 @@ def stereo_lookup_levels(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any
     """The stereo forward from the level-0 ``f2`` and the levels ``PACK0 ..`` that
     :func:`stereo_pool_levels` packed: a thread per ``(b, level, h, w)`` (launch ``(B, L, H, W)``:
     the pixels of a warp share a level) keeps the level's ``n = 2r+2`` dot products in registers
-    over all channels, one ``f1`` read and ``n`` target reads per channel (consecutive pixels
-    read neighbouring target positions: coalesced), no shared memory, no barrier, then
-    interpolates its ``2r+1`` outputs. Level 0 reads ``f2``; level 1 pools its two level-0
-    values on the fly (a packed level 1 would be half of ``f2`` again in memory); deeper
+    over all channels, ``CUNROLL`` channels a step, one ``f1`` read and ``n`` target reads per
+    channel (consecutive pixels read neighbouring target positions: coalesced), no shared
+    memory, no barrier, then interpolates its ``2r+1`` outputs. Level 0 reads ``f2``; level 1
+    pools its two level-0 values on the fly (a packed level 1 would be half of ``f2`` again in memory); deeper
     levels read ``pooled``. Taps outside the level read a clamped position and are zeroed by
     a select, so a non-finite value there cannot leak in. ``r <= 4`` (``TAPS``).
 
@@ -277,23 +303,27 @@ def stereo_lookup_levels(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any
     zero = type(s0)(0.0)
     acc = wp.vector(dtype=type(s0), length=TAPS)
     # an empty level (wl == 0; the public function refuses such pyramids) reads nothing
+    # CUNROLL channels a step (their reads in flight together), then the rest one by one; the
+    # taps add the channels in order either way
+    tail = chans - chans % CUNROLL
     if wl > 0 and l == 0:
-        for c in range(chans):
-            f1v = type(s0)(f1[b, c, h, w])
-            for t in range(TAPS):
-                acc[t] = acc[t] + f1v * type(s0)(f2[b, c, h, wp.clamp(x0 + t, 0, hi)])
+        for c4 in range(0, tail, CUNROLL):
+            for u in range(CUNROLL):
+                acc = _levels_step(acc, f1, f2, pooled, b, c4 + u, h, w, 0, off, x0, hi, s0)
+        for c in range(tail, chans):
+            acc = _levels_step(acc, f1, f2, pooled, b, c, h, w, 0, off, x0, hi, s0)
     elif wl > 0 and l == 1:
-        half = type(s0)(0.5)
-        for c in range(chans):
-            f1v = type(s0)(f1[b, c, h, w]) * half
-            for t in range(TAPS):
-                p = 2 * wp.clamp(x0 + t, 0, hi)
-                acc[t] = acc[t] + f1v * (type(s0)(f2[b, c, h, p]) + type(s0)(f2[b, c, h, p + 1]))
+        for c4 in range(0, tail, CUNROLL):
+            for u in range(CUNROLL):
+                acc = _levels_step(acc, f1, f2, pooled, b, c4 + u, h, w, 1, off, x0, hi, s0)
+        for c in range(tail, chans):
+            acc = _levels_step(acc, f1, f2, pooled, b, c, h, w, 1, off, x0, hi, s0)
     elif wl > 0:
-        for c in range(chans):
-            f1v = type(s0)(f1[b, c, h, w])
-            for t in range(TAPS):
-                acc[t] = acc[t] + f1v * pooled[b, c, h, off + wp.clamp(x0 + t, 0, hi)]
+        for c4 in range(0, tail, CUNROLL):
+            for u in range(CUNROLL):
+                acc = _levels_step(acc, f1, f2, pooled, b, c4 + u, h, w, 2, off, x0, hi, s0)
+        for c in range(tail, chans):
+            acc = _levels_step(acc, f1, f2, pooled, b, c, h, w, 2, off, x0, hi, s0)
     d = wp.vector(dtype=type(s0), length=TAPS)
     for t in range(TAPS):
         inside = x0 + t >= 0 and x0 + t < wl
