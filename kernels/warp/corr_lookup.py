@@ -33,10 +33,12 @@ _c = warp_module("common")
 
 @wp.func
 def _tap_stereo(v: wp.array4d(dtype=Any), b: int, h: int, w: int, i: int, wt: Any):
-    """``wt * v[b, h, w, i]``, ``wt * 0`` outside (a NaN weight stays NaN, as in the reference)."""
-    if i >= 0 and i < v.shape[3]:
-        return wt * type(wt)(v[b, h, w, i])
-    return wt * type(wt)(0.0)
+    """``wt * v[b, h, w, i]``, ``wt * 0`` outside (a NaN weight stays NaN, as in the reference).
+    The read is at a clamped position and a select drops it outside: no branch between a
+    sample's reads, so they are in flight together (``corr_lookup`` refuses empty levels)."""
+    inside = i >= 0 and i < v.shape[3]
+    x = type(wt)(v[b, h, w, wp.clamp(i, 0, v.shape[3] - 1)])
+    return wt * wp.where(inside, x, type(wt)(0.0))
 
 
 @wp.func
@@ -90,9 +92,10 @@ def stereo_bwd(coords: wp.array4d(dtype=Any), grad: wp.array4d(dtype=Any), gv: w
 
 @wp.func
 def _tap_flow(v: wp.array4d(dtype=Any), b: int, p: int, y: int, x: int, wt: Any):
-    if x >= 0 and x < v.shape[3] and y >= 0 and y < v.shape[2]:
-        return wt * type(wt)(v[b, p, y, x])
-    return wt * type(wt)(0.0)
+    """As :func:`_tap_stereo`, at ``(y, x)`` of level map ``p``."""
+    inside = x >= 0 and x < v.shape[3] and y >= 0 and y < v.shape[2]
+    val = type(wt)(v[b, p, wp.clamp(y, 0, v.shape[2] - 1), wp.clamp(x, 0, v.shape[3] - 1)])
+    return wt * wp.where(inside, val, type(wt)(0.0))
 
 
 @wp.func
