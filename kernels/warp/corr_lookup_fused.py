@@ -7,10 +7,10 @@ products at the ``n = 2r+2`` integer positions ``x0-r .. x0+r+1`` (flow: ``n x n
 
 Flow holds them in a buffer ``D`` ``(B, L*n*n, H, W)`` (O(output) memory):
 
-- ``flow_dots``: thread per four consecutive D entries (taps of one row of a level; register
-  blocking, :func:`_taps5`: ``f1`` read once per channel for four taps, the taps' target
+- ``flow_dots``: thread per five consecutive D entries (taps of one row of a level; register
+  blocking, :func:`_taps5`: ``f1`` read once per channel for five taps, the taps' target
   features contiguous), loop over C (f1 reads coalesced over w); per group of up to four
-  levels, launch ``(B, nl*n*ceil(n/4), H, W)``.
+  levels, launch ``(B, nl*n*ceil(n/5), H, W)``.
 - ``flow_interp``: thread per output ``(b, channel, h, w)``; bilinear in D.
 - ``*_interp_bwd``: thread per D entry gathering the (<= 2 / 4) outputs that read it:
   ``gD``, times ``gscale`` (the launcher's ``1/sqrt(C)``), deterministic.
@@ -71,8 +71,8 @@ def _taps5(f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), b: int, h: int,
     """``<f1[b,:,h,w], mean(f2[b,:,y, (x+j)*span .. +span])> * s`` for the ``nvalid <= 5`` taps
     ``j = 0 .. nvalid-1`` (0 outside level ``W // span`` or row ``y``; taps past ``nvalid`` 0):
     ``(vec4 of taps 0..3, tap 4)``. Register blocking: ``f1`` is read once per channel for
-    all taps; each tap's ``span`` features are contiguous; the fifth tap's reads sit behind a
-    branch that is uniform for the four-tap callers."""
+    all taps; each tap's ``span`` features are contiguous. All five taps are read (clamped) for
+    every caller: no branch between a channel's reads."""
     wl = f2.shape[3] // span
     # every accumulator its own initial value: names bound to one variable would share
     # the loop-carried updates of Warp's dynamic loops
@@ -104,7 +104,6 @@ def _taps5(f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), b: int, h: int,
         p2 = wp.clamp(x + 2, 0, wl - 1) * span
         p3 = wp.clamp(x + 3, 0, wl - 1) * span
         p4 = wp.clamp(x + 4, 0, wl - 1) * span
-        five = nvalid > 4
         for c in range(f1.shape[1]):
             f = type(s)(f1[b, c, h, w])
             t0 = type(s)(0.0)
@@ -117,8 +116,7 @@ def _taps5(f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), b: int, h: int,
                 t1 += type(s)(f2[b, c, y, p1 + k])
                 t2 += type(s)(f2[b, c, y, p2 + k])
                 t3 += type(s)(f2[b, c, y, p3 + k])
-                if five:
-                    t4 += type(s)(f2[b, c, y, p4 + k])
+                t4 += type(s)(f2[b, c, y, p4 + k])
             a0 += f * t0
             a1 += f * t1
             a2 += f * t2
@@ -133,9 +131,9 @@ def _taps5(f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), b: int, h: int,
 
 
 @wp.func
-def _dots4(f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), dots: wp.array4d(dtype=Any), b: int, h: int,
+def _dots5(f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), dots: wp.array4d(dtype=Any), b: int, h: int,
            w: int, y: int, x: int, span: int, nvalid: int, ch: int, s: Any):
-    """``dots[b, ch + j, h, w]`` = :func:`_taps5` tap ``j`` for the ``nvalid <= 4`` taps ``j``."""
+    """``dots[b, ch + j, h, w]`` = :func:`_taps5` tap ``j`` for the ``nvalid <= 5`` taps ``j``."""
     d, d4 = _taps5(f1, f2, b, h, w, y, x, span, nvalid, s)
     dots[b, ch, h, w] = dots.dtype(d[0])
     if nvalid > 1:
@@ -144,34 +142,38 @@ def _dots4(f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), dots: wp.array4
         dots[b, ch + 2, h, w] = dots.dtype(d[2])
     if nvalid > 3:
         dots[b, ch + 3, h, w] = dots.dtype(d[3])
+    if nvalid > 4:
+        dots[b, ch + 4, h, w] = dots.dtype(d4)
 
 
 @wp.kernel(enable_backward=False)
 def flow_dots(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f0: wp.array4d(dtype=Any),
               fa: wp.array4d(dtype=Any), fb: wp.array4d(dtype=Any), fc: wp.array4d(dtype=Any),
               dots: wp.array4d(dtype=Any), radius: int, ch0: int, s0: Any, cscale: Any):
-    """dots[b, ch0 + (l*n + ty)*n + tx, h, w] at (y0-r+ty, x0-r+tx) of (pooled) level l, four
-    taps ``tx = 4q .. 4q+3`` of a row per thread: launch ``(B, nl*n*nq, H, W)``, ``nq = ceil(n/4)``."""
+    """dots[b, ch0 + (l*n + ty)*n + tx, h, w] at (y0-r+ty, x0-r+tx) of (pooled) level l, five
+    taps ``tx = 5q .. 5q+4`` of a row per thread: launch ``(B, nl*n*nq, H, W)``, ``nq = ceil(n/5)``
+    (the model's ``r = 4`` rows of ten taps are two full groups; four a thread made the third
+    group of each row half idle and read ``f1`` once more)."""
     b, ch, h, w = wp.tid()
     n = 2 * radius + 2
-    nq = (n + 3) // 4
+    nq = (n + 4) // 5
     l = ch // (n * nq)
     rem = ch - l * n * nq
     ty = rem // nq
-    tx = (rem - ty * nq) * 4
+    tx = (rem - ty * nq) * 5
     s = _level_scale(s0, l)
     xi = _c.floor_clamped(type(s0)(coords[b, 0, h, w]) * s, f0.shape[3] + radius + 4) - radius + tx
     yi = _c.floor_clamped(type(s0)(coords[b, 1, h, w]) * s, f0.shape[2] + radius + 4) - radius + ty
-    nvalid = wp.min(4, n - tx)
+    nvalid = wp.min(5, n - tx)
     out = ch0 + (l * n + ty) * n + tx
     if l == 0:
-        _dots4(f1, f0, dots, b, h, w, yi, xi, 1, nvalid, out, cscale)
+        _dots5(f1, f0, dots, b, h, w, yi, xi, 1, nvalid, out, cscale)
     elif l == 1:
-        _dots4(f1, fa, dots, b, h, w, yi, xi, 1, nvalid, out, cscale)
+        _dots5(f1, fa, dots, b, h, w, yi, xi, 1, nvalid, out, cscale)
     elif l == 2:
-        _dots4(f1, fb, dots, b, h, w, yi, xi, 1, nvalid, out, cscale)
+        _dots5(f1, fb, dots, b, h, w, yi, xi, 1, nvalid, out, cscale)
     else:
-        _dots4(f1, fc, dots, b, h, w, yi, xi, 1, nvalid, out, cscale)
+        _dots5(f1, fc, dots, b, h, w, yi, xi, 1, nvalid, out, cscale)
 
 
 @wp.func

@@ -164,10 +164,10 @@ def _flow_dots(f1: torch.Tensor, coords: torch.Tensor, levels: tuple[torch.Tenso
     dots = torch.empty((b, len(levels) * taps, h, w), device=f1.device, dtype=rt.acc_dtype(f1.dtype))
     cscale = rt.acc(f1.dtype, 1.0 / math.sqrt(c))
     fa, ca, da = rt.arr(f1), rt.arr(coords), rt.arr(dots)
-    quads = (2 * radius + 2 + 3) // 4  # four taps of a row per thread
+    groups = (2 * radius + 2 + 4) // 5  # five taps of a row per thread
     for l0, group in _groups(levels):
         nl = min(_GROUP, len(levels) - l0)
-        rt.launch(k.flow_dots, (b, nl * (2 * radius + 2) * quads, h, w),
+        rt.launch(k.flow_dots, (b, nl * (2 * radius + 2) * groups, h, w),
                   [fa, ca, *[rt.arr(g) for g in group], da, radius, l0 * taps, rt.acc(f1.dtype, 2.0 ** -l0), cscale],
                   f1.device)
     return dots
