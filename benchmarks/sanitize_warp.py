@@ -8,8 +8,8 @@ also checks the outputs are finite, so a silent failure is visible too.
 The fused stereo lookup's other kernels (:data:`STEREO_CHOICES`) run its stereo cases too.
 
 Then the lookups (``corr_lookup``, ``corr_lookup_fused``, stereo and flow, forward and
-backward) run on coordinates holding NaN, +-Inf, +-3e9, 1e30 and float32's +-max (issue
-11: these once reached ``int(floor(x))`` unclamped and indexed out of bounds). Their
+backward) run on coordinates holding NaN, +-Inf, +-3e9, 1e30 and float32's +-max (these
+once reached ``int(floor(x))`` unclamped and indexed out of bounds). Their
 outputs are checked against the policy: NaN exactly at the non-finite pixels, 0 at the
 huge ones, finite gradients (``tests/test_nonfinite.py`` is the CPU version).
 

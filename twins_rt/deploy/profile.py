@@ -60,6 +60,7 @@ from typing import Any
 from twins_rt import kernel_config
 from twins_rt._files import read_toml
 from twins_rt._limits import MAX_BATCH, MAX_ITERS, MAX_SIDE, MIN_ITERS
+from twins_rt._names import GEOMETRIES, PRECISIONS
 from twins_rt.errors import TwinsError
 from twins_rt.models.config import ALL_BACKBONES
 from twins_rt.ops import BACKENDS, OPS
@@ -67,7 +68,6 @@ from twins_rt.ops import BACKENDS, OPS
 #: the backbone names a profile accepts: every one create_model builds (the paper's four, then
 #: timm's small ConvNeXts for CPU smoke runs and tests), from the one table in models/config.py
 BACKBONES = tuple(ALL_BACKBONES)
-PRECISIONS = ("fp32", "fp16", "bf16")
 
 #: keys that only mean something with ``compile = true`` (setting one without it is an error)
 NEEDS_COMPILE = ("compile_freezing", "compile_regions")
@@ -248,7 +248,7 @@ def profile_from_dict(data: dict[str, Any], *, source: str = "<profile>") -> Dep
     if "backbone" in data:
         kw["backbone"] = _choice(source, "backbone", data["backbone"], BACKBONES)
     if "geometry" in data:
-        kw["geometry"] = _choice(source, "geometry", data["geometry"], ("stereo", "flow"))
+        kw["geometry"] = _choice(source, "geometry", data["geometry"], GEOMETRIES)
     if "parsing" in data:
         kw["parsing"] = _choice(source, "parsing", data["parsing"], ("semantic", "instance"))
     if "num_classes" in data:

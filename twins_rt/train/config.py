@@ -86,6 +86,7 @@ from twins_rt._hints import describe_hint, fits_hint
 from twins_rt._hints import is_finite_real as _finite
 from twins_rt._hints import is_int as _is_int
 from twins_rt._limits import MAX_BATCH, MAX_ITERS, MAX_SIDE, MIN_ITERS
+from twins_rt._names import GEOMETRIES
 from twins_rt.data.registry import DATASETS, DataConfig
 from twins_rt.errors import ConfigError
 from twins_rt.train.ema import EMA_SCHEDULES
@@ -121,7 +122,7 @@ def validate_data_config(d: DataConfig, p: str = "DataConfig") -> None:
     _need(d.root is None or (isinstance(d.root, str) and d.root.strip() != ""), f"{p}.root",
           "None or a folder path", d.root)
     _need(isinstance(d.split, str), f"{p}.split", "'train', 'val', 'all' or 'test'", d.split)
-    _need(d.task in ("stereo", "flow"), f"{p}.task", "'stereo' or 'flow'", d.task)
+    _need(d.task in GEOMETRIES, f"{p}.task", "'stereo' or 'flow'", d.task)
     for key in ("semantic", "instances"):
         _need(isinstance(getattr(d, key), bool), f"{p}.{key}", "true or false", getattr(d, key))
     _need(d.geometry_labels is None or isinstance(d.geometry_labels, bool), f"{p}.geometry_labels",
@@ -149,7 +150,7 @@ class ModelConfig:
 
         for key in ("backbone", "geometry", "parsing"):
             _need(isinstance(getattr(self, key), str), f"{prefix}.{key}", "a string", getattr(self, key))
-        _need(self.geometry in ("stereo", "flow"), f"{prefix}.geometry", "'stereo' or 'flow'", self.geometry)
+        _need(self.geometry in GEOMETRIES, f"{prefix}.geometry", "'stereo' or 'flow'", self.geometry)
         _need(self.parsing in ("semantic", "instance"), f"{prefix}.parsing", "'semantic' or 'instance'", self.parsing)
         _need(self.num_classes is None or (_is_int(self.num_classes) and self.num_classes >= 1), f"{prefix}.num_classes",
               "None or an integer >= 1", self.num_classes)
