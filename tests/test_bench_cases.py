@@ -51,7 +51,7 @@ def test_the_tables_keep_their_names_and_shapes(scripts):
                               "pairwise_sqdiff_linear": 0.1}
     assert ncu.case_names() == ["fused-stereo-640x320-C96", "fused-flow-s4-C96", "corr_volume-stereo-640x320-C96",
                                 "linear_attention-N12800-C96", "pairwise_sqdiff_linear-K22-O64",
-                                "ms_deform_attn-640x320-N1"]
+                                "depthwise_conv2d-convnext-t-s1-640x320-N2", "ms_deform_attn-640x320-N1"]
     shapes = {(c.op, c.name): tuple(t.shape for t in c.build("cpu").args if isinstance(t, torch.Tensor))
               for c in bench.cases()}
     assert shapes["corr_lookup_fused", "stereo-KITTI1248x384-C96-L3-r4"] == ((1, 96, 96, 312),) * 2 + ((1, 1, 96, 312),)

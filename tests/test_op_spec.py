@@ -82,11 +82,12 @@ def _toy_op_folder(root: Path, monkeypatch: pytest.MonkeyPatch):
 def test_contract_ops_are_the_registered_specs_in_order():
     names = ("corr_volume", "corr_lookup", "corr_lookup_fused", "linear_attention", "pairwise_sqdiff",
              "pairwise_sqdiff_linear")
-    # the contract's ops first, in its order, then the runtime's own (decision D-51: torch and warp)
-    own = ("ms_deform_attn",)
+    # the contract's ops first, in its order, then the runtime's own (decisions D-53, D-51: torch and warp)
+    own = ("depthwise_conv2d", "ms_deform_attn")
     assert ops.OPS == names + own and repr(ops.OPS) == repr(names + own)
     assert list(ops.REFERENCES) == list(names + own)
-    assert [b for b in ops.BACKENDS if ops.BACKENDS[b].implements("ms_deform_attn")] == ["torch", "warp"]
+    for name in own:
+        assert [b for b in ops.BACKENDS if ops.BACKENDS[b].implements(name)] == ["torch", "warp"]
     for name in names:
         spec = _spec.get(name)
         assert spec.function is getattr(ops, name) and spec.reference is ops.REFERENCES[name]
@@ -95,8 +96,8 @@ def test_contract_ops_are_the_registered_specs_in_order():
         # every backend, torch included, has a module in the op's folder
         assert [b for b in ops.BACKENDS if ops.BACKENDS[b].implements(name)] == ["torch", "warp", "opencl"]
     assert tune.OPS_IN_MODEL == ("corr_lookup_fused", "corr_volume", "corr_lookup", "linear_attention",
-                                 "pairwise_sqdiff_linear", "ms_deform_attn")
-    assert verify.backends_for("ms_deform_attn") == ["warp"]
+                                 "pairwise_sqdiff_linear", "ms_deform_attn", "depthwise_conv2d")
+    assert verify.backends_for("ms_deform_attn") == verify.backends_for("depthwise_conv2d") == ["warp"]
     assert [verify.backends_for(n) for n in names] == [["warp", "opencl"]] * 2 + [["torch", "warp", "opencl"]] + \
         [["warp", "opencl"]] * 3
 

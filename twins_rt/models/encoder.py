@@ -17,7 +17,9 @@ import timm
 import torch
 from torch import nn
 
+from twins_rt import ops
 from twins_rt._state import read_state_dict
+from twins_rt.models._backends import OpsModule
 
 log = logging.getLogger("twins_rt.models")
 
@@ -57,6 +59,9 @@ class ConvNeXtEncoder(nn.Module):
                 load_convnext_weights(full, pretrained)
         self.stem = full.stem
         self.stages = full.stages
+        for stage in self.stages:
+            for block in stage.blocks:
+                block.conv_dw = DepthwiseConv.of(block.conv_dw)
         self.dims = tuple(int(d) for d in full.feature_info.channels()) if hasattr(full.feature_info, "channels") \
             else tuple(int(f["num_chs"]) for f in full.feature_info)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
@@ -75,6 +80,51 @@ class ConvNeXtEncoder(nn.Module):
                 late.append(x)
             outs.append(x)
         return EncoderFeatures(early=early, late=late, stages=outs)
+
+
+class DepthwiseConv(OpsModule, nn.Conv2d):
+    """A ConvNeXt block's ``conv_dw`` (``nn.Conv2d(C, C, K, padding=K // 2, groups=C)``) run as
+    the ``twins_rt.ops.depthwise_conv2d`` op (decision D-53), with the same parameters under the
+    same names (timm checkpoints load key for key).
+
+    The op is channels-last: the input's ``permute(0, 2, 3, 1)`` goes in and the output comes
+    back as the NCHW view of the op's ``(N, H, W, C)`` result, which is what the block's next
+    step, ``permute(0, 2, 3, 1)`` before its LayerNorm, reads without a copy. On the torch
+    backend the two permutes cancel and the call is ``F.conv2d`` on the original tensor.
+    Under autocast the inputs take the autocast dtype first, as ``conv2d``'s autocast policy
+    casts them (the op itself is not on autocast's lists). On the Warp backend, which has no
+    bfloat16 kernel, bfloat16 inputs are convolved in float32 and the result cast back, as
+    the deformable sampling does (decision D-51).
+    """
+
+    @classmethod
+    def of(cls, conv: nn.Conv2d) -> "DepthwiseConv":
+        c, k = conv.in_channels, conv.kernel_size[0]
+        if (conv.out_channels != c or conv.groups != c or conv.kernel_size != (k, k) or k % 2 == 0
+                or conv.stride != (1, 1) or conv.padding != (k // 2, k // 2) or conv.dilation != (1, 1)
+                or conv.padding_mode != "zeros"):
+            raise ValueError(f"not a depthwise same-size convolution: {conv}")
+        new = cls(c, c, k, padding=k // 2, groups=c, bias=conv.bias is not None, device="meta")
+        new.weight = conv.weight
+        new.bias = conv.bias
+        return new
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        w, b = self.weight, self.bias
+        if torch.is_autocast_enabled(x.device.type):
+            dtype = torch.get_autocast_dtype(x.device.type)
+            x, w, b = (None if t is None else _autocast_cast(t, dtype) for t in (x, w, b))
+        backend = self.backend_for("depthwise_conv2d")
+        dtype = x.dtype
+        if dtype == torch.bfloat16 and backend == "warp":  # no bfloat16 kernel: float32, cast back (D-51's rule)
+            x, w, b = (None if t is None else t.float() for t in (x, w, b))
+        out = ops.depthwise_conv2d(x.permute(0, 2, 3, 1), w, b, backend=backend)
+        return out.permute(0, 3, 1, 2).to(dtype)
+
+
+def _autocast_cast(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """Autocast's cast of an op input: floating point other than float64 takes ``dtype``."""
+    return t.to(dtype) if t.is_floating_point() and t.dtype != torch.float64 else t
 
 
 _WEIGHT_SUFFIXES = (".pth", ".pt", ".bin", ".safetensors", ".npz", ".ckpt")

@@ -32,7 +32,7 @@ from twins_rt._limits import MIN_ITERS
 from twins_rt.models.adapter import CTAStage, Fusion
 from twins_rt.models.config import TwinsConfig
 from twins_rt.models.corr import CorrBlock
-from twins_rt.models.encoder import ConvNeXtEncoder
+from twins_rt.models.encoder import ConvNeXtEncoder, DepthwiseConv
 from twins_rt.models.extractor import ContextEncoder, ConvAlign, FeatureEncoder
 from twins_rt.models.mask2former import (MaskedTransformerDecoder, MSDeformAttn, PixelDecoder, instance_inference,
                                          semantic_inference)
@@ -40,7 +40,7 @@ from twins_rt.models.refinement import IterativeRefinement, shallow_copy
 from twins_rt.models.uncertainty import UncertaintyHead
 
 # Every module that calls twins_rt.ops: OpsModules, whose per-op table set_backend / set_op_backends write
-OPS_MODULES = (CorrBlock, CTAStage, UncertaintyHead, MSDeformAttn)
+OPS_MODULES = (CorrBlock, CTAStage, UncertaintyHead, MSDeformAttn, DepthwiseConv)
 
 
 def hidden_init(align: ConvAlign, early: torch.Tensor) -> torch.Tensor:

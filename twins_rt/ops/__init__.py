@@ -1,4 +1,5 @@
-"""The four TwInS hot operations, each with a torch reference and Warp / OpenCL kernels.
+"""The runtime's ops: the contract's six (the TwInS hot operations) and its own (deformable
+sampling, the depthwise convolution), each with a torch reference and Warp kernels (OpenCL kernels for the six).
 
 Contract: ``../shared/spec/ops.md``. Every public function takes ``backend=None``
 (auto: ``TWINS_RT_BACKEND``, else the fastest for the device, else ``"torch"``) or an

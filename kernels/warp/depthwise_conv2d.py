@@ -1,0 +1,108 @@
+"""Depthwise 7x7 convolution kernels (plain Warp), channels-last: ConvNeXt's ``conv_dw``.
+
+``x`` and ``out`` are ``(N, H, W, C)``; the weight comes transposed, ``wt`` ``(K*K, C)`` (tap
+``ky*K + kx`` a row), so the lanes of a warp, which are consecutive channels, read one
+contiguous segment of it; ``b`` ``(C,)``. Stride 1, zero padding ``K // 2`` (the output has
+the input's size), ``K = KS = 7``: the loops over the taps are unrolled and the taps, the input
+columns and the outputs of a thread live in registers (Warp vectors with constant indices).
+
+- ``forward``: a thread per ``(n*H + y, strip, c)`` (launch ``(N*H, ceil(W / XT), C)``) computes
+  the ``XT`` outputs ``x0 .. x0+XT-1`` of its row strip: per kernel row it reads the
+  ``XT + KS - 1`` input columns the strip needs (clamped positions, a select for the zero
+  padding: no branch between the reads, and a non-finite value outside the window cannot
+  leak in) and the row's ``KS`` taps, then adds ``XT * KS`` products: 14 input reads and 7 tap
+  reads for 56 multiply-adds, against 2 reads per multiply-add one output a thread would
+  need. Accumulates in the accumulator dtype, adds the bias last. With ``flip = 1`` it reads
+  the taps in reverse order, which is the input gradient (the correlation with the flipped
+  kernel), so ``g_x`` is this kernel on ``grad`` (``use_bias = 0``).
+- ``backward_weight``: a thread per ``(chunk, tap, c)`` (launch ``(CH, KS*KS + 1, C)``; tap
+  ``KS*KS`` is the bias) sums ``grad * x[shifted]`` (``grad`` for the bias) over the chunk's
+  ``rows`` image rows in registers and writes its partial once; the launcher adds the ``CH``
+  partials (deterministic, no atomics).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from twins_rt._kernel_loader import warp_module
+
+_c = warp_module("common")
+
+KS = wp.constant(7)  # kernel size: ConvNeXt's depthwise convolution
+PAD = wp.constant(3)  # KS // 2
+XT = wp.constant(8)  # outputs along x a thread
+XIN = wp.constant(14)  # XT + KS - 1 input columns a kernel row
+
+
+@wp.kernel(enable_backward=False)
+def forward(x: wp.array4d(dtype=Any), wt: wp.array2d(dtype=Any), b: wp.array1d(dtype=Any),
+            out: wp.array4d(dtype=Any), use_bias: int, flip: int, z: Any):
+    ny, s, c = wp.tid()
+    hh = x.shape[1]
+    ww = x.shape[2]
+    n = ny // hh
+    y = ny - n * hh
+    x0 = s * XT
+    zero = type(z)(0.0)
+    acc = wp.vector(z, z, z, z, z, z, z, z)
+    # the kernel rows inside the image only (a runtime trip count: this loop is not unrolled,
+    # which keeps a thread at about 100 registers instead of 255)
+    for ky in range(wp.max(0, PAD - y), wp.min(KS, hh + PAD - y)):
+        yy = y + ky - PAD
+        cols = wp.vector(z, z, z, z, z, z, z, z, z, z, z, z, z, z)
+        for j in range(XIN):
+            xx = x0 + j - PAD
+            v = type(z)(x[n, yy, wp.clamp(xx, 0, ww - 1), c])
+            cols[j] = wp.where(xx >= 0 and xx < ww, v, zero)
+        for kx in range(KS):
+            tap = ky * KS + kx
+            w = type(z)(wt[wp.where(flip != 0, KS * KS - 1 - tap, tap), c])
+            for t in range(XT):
+                acc[t] += w * cols[t + kx]
+    bias = wp.where(use_bias != 0, type(z)(b[c]), zero)
+    for t in range(XT):
+        if x0 + t < ww:
+            out[n, y, x0 + t, c] = out.dtype(acc[t] + bias)
+
+
+@wp.kernel(enable_backward=False)
+def backward_weight(x: wp.array4d(dtype=Any), grad: wp.array4d(dtype=Any), part: wp.array3d(dtype=Any),
+                    rows: int, z: Any):
+    """``part[chunk, tap, c]``: ``sum grad[n, y, x, c] * x[n, y + ky - PAD, x + kx - PAD, c]``
+    over the chunk's rows ``chunk*rows ..`` (zero padding), or ``sum grad`` for ``tap = KS*KS``."""
+    chunk, tap, c = wp.tid()
+    hh = x.shape[1]
+    ww = x.shape[2]
+    ky = tap // KS
+    kx = tap - ky * KS
+    is_bias = tap == KS * KS
+    one = type(z)(1.0)
+    zero = type(z)(0.0)
+    r0 = chunk * rows
+    r1 = wp.min(r0 + rows, x.shape[0] * hh)
+    s = zero
+    for r in range(r0, r1):
+        n = r // hh
+        y = r - n * hh
+        yy = y + ky - PAD
+        row_in = yy >= 0 and yy < hh
+        yc = wp.clamp(yy, 0, hh - 1)
+        for xo in range(ww):
+            xx = xo + kx - PAD
+            v = type(z)(x[n, yc, wp.clamp(xx, 0, ww - 1), c])
+            v = wp.where(row_in and xx >= 0 and xx < ww, v, zero)
+            s += type(z)(grad[n, y, xo, c]) * wp.where(is_bias, one, v)
+    part[chunk, tap, c] = part.dtype(s)
+
+
+def _types(io, acc):
+    return {"x": wp.array4d(dtype=io), "wt": wp.array2d(dtype=io), "b": wp.array1d(dtype=io),
+            "out": wp.array4d(dtype=io), "grad": wp.array4d(dtype=io), "part": wp.array3d(dtype=acc), "z": acc}
+
+
+_c.overload_all(forward, lambda io, acc: {k: v for k, v in _types(io, acc).items() if k not in ("grad", "part")})
+_c.overload_all(backward_weight, lambda io, acc: {k: v for k, v in _types(io, acc).items()
+                                                  if k in ("x", "grad", "part", "z")})

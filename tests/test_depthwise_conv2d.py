@@ -1,0 +1,201 @@
+"""depthwise_conv2d (decision D-53): the Warp kernels against the F.conv2d reference, forward and
+every gradient, on shape tables (odd sizes, images smaller than the kernel, batch > 1, with and
+without a bias), float64 gradcheck, non-finite inputs, half precision, the argument checks, the
+backends that do not implement it, and the encoder's DepthwiseConv module."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from twins_rt import ops, verify
+from twins_rt.models.encoder import DepthwiseConv
+from twins_rt.ops._registry import BackendError, every_op_on
+
+REF = ops.REFERENCES["depthwise_conv2d"]
+CASES = [c for c in verify.cases("test") if c.op == "depthwise_conv2d"]
+GRADCHECK = [c for c in verify.cases("gradcheck") if c.op == "depthwise_conv2d"]
+
+
+def _grads(out, leaves, gen):
+    g = torch.randn(out.shape, generator=gen, dtype=out.dtype)
+    return torch.autograd.grad(out, leaves, g)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
+def test_warp_matches_the_reference_forward_and_every_gradient(case, dtype):
+    gen = torch.Generator().manual_seed(0)
+    x = case.build(gen, torch.device("cpu"), dtype)
+    leaves = {k: v.detach().requires_grad_() for k, v in x.items()}
+    got, want = case.call(leaves, "warp"), case.reference(leaves)
+    tol = dict(atol=1e-10, rtol=1e-10) if dtype == torch.float64 else dict(atol=2e-5, rtol=2e-5)
+    torch.testing.assert_close(got, want, **tol)
+    names = case.differentiable
+    seed = torch.Generator().manual_seed(1)
+    ga = _grads(got, [leaves[n] for n in names], seed)
+    seed = torch.Generator().manual_seed(1)
+    gb = _grads(want, [leaves[n] for n in names], seed)
+    for name, a, b in zip(names, ga, gb):
+        torch.testing.assert_close(a, b, **tol, msg=lambda m, name=name: f"g_{name}: {m}")
+
+
+@pytest.mark.parametrize("case", GRADCHECK, ids=[c.id for c in GRADCHECK])
+def test_warp_gradcheck_in_float64(case):
+    x = case.build(torch.Generator().manual_seed(1), torch.device("cpu"), torch.float64)
+    names = list(case.differentiable)
+    leaves = [x[n].detach().requires_grad_() for n in names]
+    assert torch.autograd.gradcheck(lambda *t: case.call(dict(zip(names, t)), "warp"), leaves, eps=1e-6, atol=1e-7)
+
+
+def test_only_the_touched_gradients_are_computed():
+    """A frozen weight and bias: only g_x; a frozen input: only g_weight and g_bias."""
+    gen = torch.Generator().manual_seed(2)
+    x, w, b = torch.randn((2, 5, 6, 3), generator=gen), torch.randn((3, 1, 7, 7), generator=gen), torch.randn(3)
+    xg = x.clone().requires_grad_()
+    (gx,) = torch.autograd.grad(ops.depthwise_conv2d(xg, w, b, backend="warp").sum(), [xg])
+    (rx,) = torch.autograd.grad(REF(xg, w, b).sum(), [xg])
+    torch.testing.assert_close(gx, rx, atol=2e-5, rtol=2e-5)
+    wg, bg = w.clone().requires_grad_(), b.clone().requires_grad_()
+    got = torch.autograd.grad(ops.depthwise_conv2d(x, wg, bg, backend="warp").sum(), [wg, bg])
+    want = torch.autograd.grad(REF(x, wg, bg).sum(), [wg, bg])
+    for a, c in zip(got, want):
+        torch.testing.assert_close(a, c, atol=2e-5, rtol=2e-5)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_non_finite_inputs_spread_as_the_reference_spreads_them(bad):
+    """A non-finite pixel reaches exactly the outputs whose window holds it (NaN or +-Inf as the
+    reference gives them); the zero padding never reads a clamped non-finite neighbour."""
+    gen = torch.Generator().manual_seed(3)
+    x = torch.randn((2, 9, 11, 4), generator=gen, dtype=torch.float64)
+    x[0, 0, 0, 1] = bad  # a corner: the clamped reads of the padding land on it
+    x[1, 4, 10, 2] = bad
+    w = torch.randn((4, 1, 7, 7), generator=gen, dtype=torch.float64)
+    b = torch.randn(4, generator=gen, dtype=torch.float64)
+    leaves = [t.clone().requires_grad_() for t in (x, w, b)]
+    got = ops.depthwise_conv2d(*leaves, backend="warp")
+    want = REF(*[t.detach() for t in leaves])
+    assert not torch.isfinite(want).all() and torch.isfinite(want).any()
+    torch.testing.assert_close(got, want, equal_nan=True)
+    # gradients: finite exactly where the reference's are
+    ref_leaves = [t.detach().clone().requires_grad_() for t in (x, w, b)]
+    g = torch.randn(want.shape, generator=gen, dtype=torch.float64)
+    for a, c in zip(torch.autograd.grad(got, leaves, g), torch.autograd.grad(REF(*ref_leaves), ref_leaves, g)):
+        torch.testing.assert_close(a, c, equal_nan=True)
+
+
+@pytest.fixture
+def warp_float16_on_cpu(monkeypatch):
+    """The registry keeps float16 off Warp's CPU backend; the float16 overloads and the
+    launcher are the code CUDA runs (as ``test_warp_kernels``' float16 matrix allows it)."""
+    from twins_rt.ops import _registry
+
+    monkeypatch.setitem(_registry.BACKENDS["warp"].dtypes, "cpu", (torch.float32, torch.float64, torch.float16))
+
+
+def test_float16_is_accumulated_in_float32(warp_float16_on_cpu):
+    gen = torch.Generator().manual_seed(4)
+    x = torch.randn((1, 12, 19, 40), generator=gen)
+    w = torch.randn((40, 1, 7, 7), generator=gen) / 7
+    b = torch.randn(40, generator=gen)
+    got = ops.depthwise_conv2d(x.half(), w.half(), b.half(), backend="warp")
+    assert got.dtype == torch.float16
+    want = REF(x.half().double(), w.half().double(), b.half().double())
+    # one rounding of the float32 sum to float16
+    torch.testing.assert_close(got.double(), want, atol=2e-3, rtol=1e-3)
+
+
+def test_a_channels_last_view_is_the_input_without_a_copy():
+    """The encoder passes ``x.permute(0, 2, 3, 1)`` of a channels-last NCHW tensor: contiguous
+    already, and the result equals the one of a contiguous copy."""
+    gen = torch.Generator().manual_seed(5)
+    nchw = torch.randn((2, 6, 9, 10), generator=gen).contiguous(memory_format=torch.channels_last)
+    view = nchw.permute(0, 2, 3, 1)
+    assert view.is_contiguous()
+    w, b = torch.randn((6, 1, 7, 7), generator=gen), torch.randn(6, generator=gen)
+    torch.testing.assert_close(ops.depthwise_conv2d(view, w, b, backend="warp"),
+                               ops.depthwise_conv2d(view.contiguous(), w, b, backend="warp"), atol=0, rtol=0)
+    torch.testing.assert_close(ops.depthwise_conv2d(view, w, b, backend="warp"), REF(view, w, b), atol=2e-5, rtol=2e-5)
+
+
+def test_argument_checks_name_the_input():
+    x = torch.randn((1, 4, 4, 3))
+    with pytest.raises(ValueError, match=r"weight must be \(C, 1, K, K\)"):
+        ops.depthwise_conv2d(x, torch.randn((3, 1, 6, 6)))
+    with pytest.raises(ValueError, match=r"weight must be \(C, 1, K, K\)"):
+        ops.depthwise_conv2d(x, torch.randn((4, 1, 7, 7)))
+    with pytest.raises(ValueError, match=r"bias must be \(C,\)"):
+        ops.depthwise_conv2d(x, torch.randn((3, 1, 7, 7)), torch.randn(4))
+    with pytest.raises(TypeError, match="weight must have the dtype of x"):
+        ops.depthwise_conv2d(x, torch.randn((3, 1, 7, 7), dtype=torch.float64))
+    with pytest.raises(ValueError, match="x must have 4 dimensions"):
+        ops.depthwise_conv2d(x[0], torch.randn((3, 1, 7, 7)))
+
+
+def test_other_kernel_sizes_run_on_torch_and_warp_says_why_not():
+    x, w = torch.randn((1, 5, 5, 2)), torch.randn((2, 1, 3, 3))
+    torch.testing.assert_close(ops.depthwise_conv2d(x, w), REF(x, w))
+    with pytest.raises(BackendError, match="kernel size 7 only"):
+        ops.depthwise_conv2d(x, w, backend="warp")
+
+
+def test_backends_that_do_not_implement_it_leave_it_to_auto():
+    assert "depthwise_conv2d" not in every_op_on("opencl")
+    assert every_op_on("warp")["depthwise_conv2d"] == "warp"
+    with pytest.raises(BackendError, match="does not implement depthwise_conv2d"):
+        ops.depthwise_conv2d(torch.randn((1, 3, 3, 1)), torch.randn((1, 1, 7, 7)), backend="opencl")
+
+
+def test_auto_keeps_torch_while_the_kernel_is_untimed():
+    for device in ("cpu", "cuda"):
+        assert ops.select_backend("depthwise_conv2d", None, torch.device(device), torch.float32, kernel=7,
+                                  channels=96).name == "torch"
+
+
+def _conv(c: int = 5, k: int = 7) -> nn.Conv2d:
+    torch.manual_seed(6)
+    return nn.Conv2d(c, c, k, padding=k // 2, groups=c)
+
+
+def test_depthwise_conv_module_keeps_the_parameters_and_the_result():
+    conv = _conv()
+    mod = DepthwiseConv.of(conv)
+    assert mod.weight is conv.weight and mod.bias is conv.bias
+    assert list(mod.state_dict()) == list(conv.state_dict())
+    x = torch.randn((2, 5, 9, 12))
+    torch.testing.assert_close(mod(x), conv(x), atol=0, rtol=0)  # torch backend: the same F.conv2d call
+    mod.backends = {"depthwise_conv2d": "warp"}
+    out = mod(x)
+    assert out.shape == x.shape and out.permute(0, 2, 3, 1).is_contiguous()
+    torch.testing.assert_close(out, conv(x), atol=2e-5, rtol=2e-5)
+
+
+def test_depthwise_conv_module_follows_conv2d_autocast_policy(warp_float16_on_cpu):
+    conv = _conv()
+    mod = DepthwiseConv.of(conv)
+    x = torch.randn((1, 5, 8, 8))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        want = conv(x)
+        got = mod(x)
+    assert got.dtype == want.dtype == torch.bfloat16
+    torch.testing.assert_close(got, want, atol=0, rtol=0)
+    mod.backends = {"depthwise_conv2d": "warp"}
+    with torch.autocast("cpu", dtype=torch.float16):
+        got = mod(x)
+    assert got.dtype == torch.float16
+    torch.testing.assert_close(got.float(), conv(x), atol=3e-2, rtol=3e-2)
+    # bfloat16 on Warp (no bfloat16 kernel): convolved in float32, the result cast back
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = mod(x)
+    assert got.dtype == torch.bfloat16
+    torch.testing.assert_close(got, DepthwiseConv.of(conv)(x.bfloat16().float()).bfloat16(), atol=1e-2, rtol=1e-2)
+
+
+@pytest.mark.parametrize("conv", [nn.Conv2d(4, 4, 7, padding=3), nn.Conv2d(4, 4, 7, padding=2, groups=4),
+                                  nn.Conv2d(4, 4, 7, padding=3, groups=4, stride=2),
+                                  nn.Conv2d(4, 4, (7, 5), padding=3, groups=4)])
+def test_depthwise_conv_refuses_other_convolutions(conv):
+    with pytest.raises(ValueError, match="not a depthwise same-size convolution"):
+        DepthwiseConv.of(conv)

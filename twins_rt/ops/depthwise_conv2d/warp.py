@@ -1,0 +1,74 @@
+"""Warp launchers of the depthwise 7x7 convolution (kernels: ``kernels/warp/depthwise_conv2d.py``).
+
+Forward: the weight transposed to ``(K*K, C)`` (one small copy, so a warp's tap reads are one
+contiguous segment), then one launch, a thread per ``XT`` outputs of a row. Backward, each
+launch only where its gradient is needed: ``g_x`` is the forward kernel on ``grad`` with the
+taps reversed; ``g_weight`` and ``g_bias`` come from one ``backward_weight`` launch (partials
+per chunk of rows, in the accumulator dtype, added here: deterministic). Kernel size 7 only
+(``unsupported`` says so; auto takes the next backend).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from twins_rt.ops import _warp_runtime as rt
+
+# threads the weight-gradient launch aims at (chunks x taps x channels), enough to fill a GPU
+_WEIGHT_GRAD_THREADS = 131072
+
+
+def _ks() -> int:
+    return rt.kernels("depthwise_conv2d").KS
+
+
+def unsupported(*, kernel: int | None = None, **_features: object) -> list[str]:
+    """Input limits of the kernels, asked before dispatch."""
+    if kernel is not None and kernel != _ks():
+        return [f"kernel size {_ks()} only (ConvNeXt's; got {kernel})"]
+    return []
+
+
+def _taps(weight: torch.Tensor) -> torch.Tensor:
+    """``(C, 1, K, K)`` -> ``(K*K, C)``, contiguous."""
+    return weight.reshape(weight.shape[0], -1).t().contiguous()
+
+
+def _conv(x: torch.Tensor, wt: torch.Tensor, bias: torch.Tensor | None, *, flip: int) -> torch.Tensor:
+    k = rt.kernels("depthwise_conv2d")
+    n, h, w, c = x.shape
+    out = torch.empty_like(x)
+    strips = -(-w // k.XT)
+    # without a bias the kernel reads none (use_bias = 0); ``wt`` stands in for the argument
+    b = bias if bias is not None else wt.reshape(-1)
+    rt.launch(k.forward, (n * h, strips, c), [rt.arr(x), rt.arr(wt), rt.arr(b), rt.arr(out), int(bias is not None),
+                                              flip, rt.acc(x.dtype, 0.0)], x.device)
+    return out
+
+
+def forward(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    return _conv(x, _taps(weight), bias, flip=0)
+
+
+def backward(grad: torch.Tensor, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, *,
+             needs_grad: tuple[bool, ...]) -> tuple[torch.Tensor | None, ...]:
+    """``(g_x, g_weight, g_bias)``, each only where ``needs_grad`` asks for it."""
+    g_x = g_w = g_b = None
+    if needs_grad[0]:
+        g_x = _conv(grad, _taps(weight), None, flip=1)
+    if needs_grad[1] or (bias is not None and needs_grad[2]):
+        k = rt.kernels("depthwise_conv2d")
+        n, h, w, c = x.shape
+        taps = k.KS * k.KS
+        chunks = max(1, min(n * h, -(-_WEIGHT_GRAD_THREADS // ((taps + 1) * c))))
+        rows = -(-(n * h) // chunks)
+        chunks = -(-(n * h) // rows)
+        part = torch.empty((chunks, taps + 1, c), device=x.device, dtype=rt.acc_dtype(x.dtype))
+        rt.launch(k.backward_weight, (chunks, taps + 1, c), [rt.arr(x), rt.arr(grad), rt.arr(part), rows,
+                                                            rt.acc(x.dtype, 0.0)], x.device)
+        total = part.sum(0)
+        if needs_grad[1]:
+            g_w = total[:taps].t().contiguous().reshape(weight.shape).to(weight.dtype)  # not a view of g_b's
+        if bias is not None and needs_grad[2]:
+            g_b = total[taps].to(bias.dtype)
+    return g_x, g_w, g_b
