@@ -67,7 +67,7 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     for what in ("bench_ops.py --runs 20 --backends warp --out", "--backends opencl --out",
                  "profiles/tiny-640x320-compile.toml --no-reference --twin compiled --out",
                  "tiny-640x320-compile-b8.toml --no-reference --twin compiled",
-                 "--groups corr,ms_deform_attn --backends warp --out", "--groups corr,pairwise --backends warp --out",
+                 "--groups corr,ms_deform_attn,depthwise_conv2d --backends warp --out", "--groups corr,pairwise --backends warp --out",
                  "ncu_ops.py --summarise", "profiler_breakdown.py",
                  "--tool memcheck", "--tool racecheck", "--backbones tiny,small,base,large", "twins_rt tune",
                  "tune profiles/tiny-640x320-compile.toml --try-compile",
@@ -89,28 +89,36 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     assert off.cudnn_benchmark is False and off.replace(name="tiny-640x320", cudnn_benchmark=True) == \
         load_profile(ROOT / "profiles" / "tiny-640x320.toml")
     assert "tiny-640x320-no-cudnn-benchmark.toml --no-reference" in ran
+    # the depthwise-convolution A/B profiles: the base profile with only that op on Warp (D-53)
+    for written, base in (("tiny-640x320-dwconv.toml", "tiny-640x320.toml"),
+                          ("tiny-640x320-compile-dwconv.toml", "tiny-640x320-compile.toml")):
+        dw = load_profile(out / "r" / written)
+        shipped = load_profile(ROOT / "profiles" / base)
+        assert dw.backends == {"depthwise_conv2d": "warp"}
+        assert all(v == "auto" for v in shipped.backends.values())  # so nothing else changed
+        assert dw.replace(name=shipped.name, backends=shipped.backends) == shipped, dw
     # the changed kernels against the reference and each kernel's time lead the job, with the volume
-    # path's breakdown; then the sanitizers, the compiled profile beside its twin and on the volume
-    # path, the never-measured backbones table, first output, ncu and the compiled backbones table, the
+    # path's and the Warp depthwise convolution's breakdowns; then the sanitizers, the compiled
+    # profile beside its twin, with the Warp depthwise convolution and on the volume path, the never-measured backbones table, first output, ncu and the compiled backbones table, the
     # full op table, the in-model breakdowns, the levels and gather backwards, the earlier kernels, the
     # 256-thread tile ops, compiled regions and batch 8 beside their twins, one after the other (a
     # short lease gets the first of them)
     lead = [next(i for i, c in enumerate(calls) if what in c) for what in (
-        "--groups corr,ms_deform_attn", "/op-kernels.md", "op-kernels-stereo-gather", "op-kernels-stereo-levels",
-        "bd-tiny-fp16-volume.txt",
+        "--groups corr,ms_deform_attn,depthwise_conv2d", "/op-kernels.md", "op-kernels-stereo-gather",
+        "op-kernels-stereo-levels", "bd-tiny-fp16-volume.txt", "bd-tiny-fp16-dwconv.txt",
         "--tool memcheck", " --version", "--tool racecheck", "compile.toml --no-reference --twin compiled",
-        "compile-volume.toml --no-reference --out", "--backbones",
+        "compile-dwconv.toml --no-reference --out", "compile-volume.toml --no-reference --out", "--backbones",
         "first_output.py", "--clock-control none", "ncu_ops.py --summarise", "--backbones large,small,base,tiny", "bench_ops.py --runs 20 --backends warp --out",
         "bd-tiny-fp16.txt", "bd-tiny-fp16-stereo-rows.txt", "ops-stereo-levels", "ops-stereo-gather", "ops-previous-kernels",
         "ops-tile256", "compile-regions.toml --no-reference --twin compiled",
         "compile-b8.toml --no-reference --twin compiled")]
-    assert lead == list(range(lead[0], lead[0] + 24)), lead
+    assert lead == list(range(lead[0], lead[0] + 26)), lead
     # the profile the compiled tune wrote is profiled at batch 1 and 8 right after it
     tuned = [c for c in calls if "tiny-640x320-compile-tuned.toml --no-reference --batch-sizes 8" in c]
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
     # the torch-only compiled twin only in the three compiled profile steps (whole, regions, batch 8)
-    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[8]], calls[lead[22]], calls[lead[23]]]
+    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[9]], calls[lead[24]], calls[lead[25]]]
     assert all("--twin" in c for c in calls if "twins_rt profile" in c)
     # the racecheck did not crash (stub rc 0): no Warp-only rerun
     assert "kns=cuda_kernel_" not in ran
