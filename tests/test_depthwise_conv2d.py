@@ -1,7 +1,8 @@
-"""depthwise_conv2d (decision D-53): the Warp kernels against the F.conv2d reference, forward and
-every gradient, on shape tables (odd sizes, images smaller than the kernel, batch > 1, with and
-without a bias), float64 gradcheck, non-finite inputs, half precision, the argument checks, the
-backends that do not implement it, and the encoder's DepthwiseConv module."""
+"""depthwise_conv2d (decision D-53) beyond the generic op matrix: the op's verify cases (odd
+sizes, images smaller than the kernel, batch > 1, with and without a bias) already run forward,
+every gradient and float64 gradcheck for Warp in ``test_ops.py``; here: the gradients asked for
+alone, non-finite inputs, half precision, channels-last views, the argument checks, the other
+kernel sizes, the backends that do not implement it, and the encoder's DepthwiseConv module."""
 
 from __future__ import annotations
 
@@ -14,39 +15,13 @@ from twins_rt.models.encoder import DepthwiseConv
 from twins_rt.ops._registry import BackendError, every_op_on
 
 REF = ops.REFERENCES["depthwise_conv2d"]
-CASES = [c for c in verify.cases("test") if c.op == "depthwise_conv2d"]
-GRADCHECK = [c for c in verify.cases("gradcheck") if c.op == "depthwise_conv2d"]
 
 
-def _grads(out, leaves, gen):
-    g = torch.randn(out.shape, generator=gen, dtype=out.dtype)
-    return torch.autograd.grad(out, leaves, g)
-
-
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
-def test_warp_matches_the_reference_forward_and_every_gradient(case, dtype):
-    gen = torch.Generator().manual_seed(0)
-    x = case.build(gen, torch.device("cpu"), dtype)
-    leaves = {k: v.detach().requires_grad_() for k, v in x.items()}
-    got, want = case.call(leaves, "warp"), case.reference(leaves)
-    tol = dict(atol=1e-10, rtol=1e-10) if dtype == torch.float64 else dict(atol=2e-5, rtol=2e-5)
-    torch.testing.assert_close(got, want, **tol)
-    names = case.differentiable
-    seed = torch.Generator().manual_seed(1)
-    ga = _grads(got, [leaves[n] for n in names], seed)
-    seed = torch.Generator().manual_seed(1)
-    gb = _grads(want, [leaves[n] for n in names], seed)
-    for name, a, b in zip(names, ga, gb):
-        torch.testing.assert_close(a, b, **tol, msg=lambda m, name=name: f"g_{name}: {m}")
-
-
-@pytest.mark.parametrize("case", GRADCHECK, ids=[c.id for c in GRADCHECK])
-def test_warp_gradcheck_in_float64(case):
-    x = case.build(torch.Generator().manual_seed(1), torch.device("cpu"), torch.float64)
-    names = list(case.differentiable)
-    leaves = [x[n].detach().requires_grad_() for n in names]
-    assert torch.autograd.gradcheck(lambda *t: case.call(dict(zip(names, t)), "warp"), leaves, eps=1e-6, atol=1e-7)
+def test_the_generic_matrix_holds_its_cases():
+    assert {c.id for c in verify.cases("test") if c.op == "depthwise_conv2d"} >= {"N2-11x10-C33-K7",
+                                                                                "N1-1x17-C7-K7-nobias"}
+    assert verify.backends_for("depthwise_conv2d") == ["warp"]
+    assert len([c for c in verify.cases("gradcheck") if c.op == "depthwise_conv2d"]) == 2
 
 
 def test_only_the_touched_gradients_are_computed():

@@ -100,6 +100,8 @@ def test_summarise_per_forward_by_family_and_name():
     d = b.to_dict()
     assert "| convolutions | 1.200 | 1.200 |" in side_by_side({"a": d, "b": d})
     assert "| `aten::addmm` | matmul / GEMM | 0.500 | 10 |" in top_table(d)
+    shown = top_table(d, rows=1)  # the report keeps more rows than its table shows
+    assert "mkldnn_convolution" in shown and "aten::addmm" not in shown
     with pytest.raises(ValueError, match="calls must be >= 1"):
         summarise(rows, calls=0, what="x")
 

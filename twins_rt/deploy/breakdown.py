@@ -139,10 +139,10 @@ def side_by_side(named: dict[str, dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def top_table(b: dict, *, width: int = 90) -> str:
-    """A markdown table of one breakdown's largest rows."""
+def top_table(b: dict, *, width: int = 90, rows: int | None = None) -> str:
+    """A markdown table of one breakdown's largest rows (the first ``rows`` of them; ``None``: all)."""
     lines = ["| kernel / operator | family | ms per forward | calls per forward |", "|---|---|---|---|"]
-    for r in b["top"]:
+    for r in b["top"][:rows]:
         name = r["name"] if len(r["name"]) <= width else r["name"][:width - 3] + "..."
         lines.append(f"| `{name.replace('|', '/')}` | {r['family']} | {r['ms']:.3f} | {r['count']:g} |")
     return "\n".join(lines) + "\n"

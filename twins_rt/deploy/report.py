@@ -128,6 +128,11 @@ def reference_of(profile: DeployProfile) -> DeployProfile:
 #: the bar a profile's kernels must clear against its torch-only compiled twin (twin / profile)
 TWIN_TARGET = 1.2
 
+# The breakdown's kernels: profile.json keeps the largest 40 (the Triton kernels past the first
+# dozen are where a profile and its twin differ), profile-breakdown.md shows 12
+BREAKDOWN_ROWS_KEPT = 40
+BREAKDOWN_ROWS_SHOWN = 12
+
 
 def twin_of(profile: DeployProfile, *, device_type: str, compiled: bool = True) -> DeployProfile:
     """The profile's torch-only twin: every op on ``torch``, ``torch.compile`` (``compiled``) and
@@ -239,7 +244,8 @@ def measure_profile(profile: DeployProfile, *, role: str = "profile", device: st
         if breakdown_calls > 0:
             from twins_rt.deploy.breakdown import profile_calls
 
-            split = profile_calls(lambda: engine.forward_uncaptured(t, s), device=dev, calls=breakdown_calls).to_dict()
+            split = profile_calls(lambda: engine.forward_uncaptured(t, s), device=dev, calls=breakdown_calls,
+                                  top=BREAKDOWN_ROWS_KEPT).to_dict()
         result = ProfileResult(**common, params_m=params, median_ms=lat.median_ms, p90_ms=lat.p90_ms,
                                p99_ms=lat.p99_ms, fps=lat.fps(profile.batch), peak_memory_mb=peak, runs=lat.runs,
                                first_call_s=first, first_call_peak_mb=first_peak, p10_ms=lat.p10_ms, breakdown=split,
@@ -413,7 +419,7 @@ def breakdown_markdown(results: list[ProfileResult]) -> str:
         out += [f"## {' vs '.join(r.profile for r in group)}", "", f"{first['what']}, {first['calls']} forwards.", "",
                 side_by_side({r.profile: r.breakdown for r in group})]
         for r in group:
-            out += [f"### {r.profile}: largest", "", top_table(r.breakdown)]
+            out += [f"### {r.profile}: largest", "", top_table(r.breakdown, rows=BREAKDOWN_ROWS_SHOWN)]
     return "\n".join(out)
 
 
