@@ -21,7 +21,9 @@ def test_the_generic_matrix_holds_its_cases():
     assert {c.id for c in verify.cases("test") if c.op == "depthwise_conv2d"} >= {"N2-11x10-C33-K7",
                                                                                 "N1-1x17-C7-K7-nobias"}
     assert verify.backends_for("depthwise_conv2d") == ["warp"]
-    assert len([c for c in verify.cases("gradcheck") if c.op == "depthwise_conv2d"]) == 2
+    # C = 1 with a bias: the weight and bias gradients once shared a storage there
+    assert "N2-5x6-C1-K7" in {c.id for c in verify.cases("test") if c.op == "depthwise_conv2d"}
+    assert len([c for c in verify.cases("gradcheck") if c.op == "depthwise_conv2d"]) == 3
 
 
 def test_only_the_touched_gradients_are_computed():
@@ -174,3 +176,18 @@ def test_depthwise_conv_module_follows_conv2d_autocast_policy(warp_float16_on_cp
 def test_depthwise_conv_refuses_other_convolutions(conv):
     with pytest.raises(ValueError, match="not a depthwise same-size convolution"):
         DepthwiseConv.of(conv)
+
+
+def test_one_channel_gradients_do_not_share_storage():
+    """C = 1: the weight gradient's transpose is contiguous already; it must still be a copy, or
+    g_weight and g_bias share one storage (the custom op path, as under create_graph, refuses that)."""
+    gen = torch.Generator().manual_seed(7)
+    x = torch.randn((1, 4, 5, 1), generator=gen, dtype=torch.float64)
+    w = torch.randn((1, 1, 7, 7), generator=gen, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(1, generator=gen, dtype=torch.float64, requires_grad=True)
+    g = torch.randn((1, 4, 5, 1), generator=gen, dtype=torch.float64)
+    gw, gb = torch.autograd.grad(ops.depthwise_conv2d(x, w, b, backend="warp"), (w, b), g, create_graph=True)
+    assert gw.untyped_storage().data_ptr() != gb.untyped_storage().data_ptr()
+    rw, rb = torch.autograd.grad(REF(x, w, b), (w, b), g)
+    torch.testing.assert_close(gw, rw)
+    torch.testing.assert_close(gb, rb)

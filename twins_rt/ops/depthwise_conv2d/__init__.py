@@ -37,6 +37,8 @@ def depthwise_conv2d(x: Tensor, weight: Tensor, bias: Tensor | None = None, *,
 
     Returns ``(N, H, W, C)``: ``out[n, y, x, c] = bias[c] + sum_{i,j} weight[c, 0, i, j] *
     x[n, y + i - K//2, x + j - K//2, c]`` (outside the image: 0). Gradients flow to every input.
+    Non-finite values of ``x``, ``bias`` and the upstream gradient spread as the reference spreads
+    them; with a non-finite ``weight`` the borders may differ from it (decision D-53).
     """
     _checks.tensor("x", x, ndim=4)
     _checks.tensor("weight", weight, ndim=4)
@@ -104,9 +106,9 @@ SPEC = register(OpSpec(
     name="depthwise_conv2d", package=__name__, function=depthwise_conv2d, reference=reference.depthwise_conv2d,
     fake=_fake,
     cases={
-        "gradcheck": lambda: [_case(1, 3, 5, 2), _case(2, 4, 2, 1, bias=False)],
+        "gradcheck": lambda: [_case(1, 3, 5, 2), _case(2, 4, 2, 1, bias=False), _case(1, 2, 3, 1)],
         "test": lambda: [_case(1, 9, 13, 5), _case(2, 11, 10, 33), _case(3, 2, 3, 4),
-                         _case(1, 1, 17, 7, bias=False), _case(2, 16, 9, 64)],
+                         _case(1, 1, 17, 7, bias=False), _case(2, 16, 9, 64), _case(2, 5, 6, 1)],
     },
     # torch (cuDNN) first: the Warp kernel is untimed on a GPU (D-53); a profile opts in
     auto_priority={"cuda": ("torch", "warp")},

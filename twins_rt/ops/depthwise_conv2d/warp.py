@@ -68,7 +68,9 @@ def backward(grad: torch.Tensor, x: torch.Tensor, weight: torch.Tensor, bias: to
                                                             rt.acc(x.dtype, 0.0)], x.device)
         total = part.sum(0)
         if needs_grad[1]:
-            g_w = total[:taps].t().contiguous().reshape(weight.shape).to(weight.dtype)  # not a view of g_b's
+            # a copy (C = 1 makes the transpose contiguous already, where .contiguous() would
+            # return a view sharing total's storage with g_b: custom ops refuse aliased outputs)
+            g_w = total[:taps].t().clone(memory_format=torch.contiguous_format).reshape(weight.shape).to(weight.dtype)
         if bias is not None and needs_grad[2]:
             g_b = total[taps].to(bias.dtype)
     return g_x, g_w, g_b
