@@ -99,7 +99,8 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
         assert dw.replace(name=shipped.name, backends=shipped.backends) == shipped, dw
     # the changed kernels against the reference and each kernel's time lead the job, with the volume
     # path's and the Warp depthwise convolution's breakdowns; then the sanitizers, the compiled
-    # profile beside its twin, with the Warp depthwise convolution and on the volume path, the never-measured backbones table, first output, ncu and the compiled backbones table, the
+    # profile beside its twin and with the Warp depthwise convolution, ncu, the compiled profile on
+    # the volume path, the never-measured backbones table, first output and the compiled backbones table, the
     # full op table, the in-model breakdowns, the levels and gather backwards, the earlier kernels, the
     # 256-thread tile ops, compiled regions and batch 8 beside their twins, one after the other (a
     # short lease gets the first of them)
@@ -107,8 +108,8 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
         "--groups corr,ms_deform_attn,depthwise_conv2d", "/op-kernels.md", "op-kernels-stereo-gather",
         "op-kernels-stereo-levels", "bd-tiny-fp16-volume.txt", "bd-tiny-fp16-dwconv.txt",
         "--tool memcheck", " --version", "--tool racecheck", "compile.toml --no-reference --twin compiled",
-        "compile-dwconv.toml --no-reference --out", "compile-volume.toml --no-reference --out", "--backbones",
-        "first_output.py", "--clock-control none", "ncu_ops.py --summarise", "--backbones large,small,base,tiny", "bench_ops.py --runs 20 --backends warp --out",
+        "compile-dwconv.toml --no-reference --out", "--clock-control none", "ncu_ops.py --summarise",
+        "compile-volume.toml --no-reference --out", "--backbones", "first_output.py", "--backbones large,small,base,tiny", "bench_ops.py --runs 20 --backends warp --out",
         "bd-tiny-fp16.txt", "bd-tiny-fp16-stereo-rows.txt", "ops-stereo-levels", "ops-stereo-gather", "ops-previous-kernels",
         "ops-tile256", "compile-regions.toml --no-reference --twin compiled",
         "compile-b8.toml --no-reference --twin compiled")]
