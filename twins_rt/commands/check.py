@@ -15,7 +15,7 @@ HELP = ("run every op x backend x dtype against the torch reference (forward and
         "on this machine's devices; exit code 1 on any failure")
 
 #: ``--precisions`` names (canonical spelling, torch's names accepted too: ``twins_rt._names``)
-_PRECISIONS = ("fp32", "fp64", "fp16", "bf16")
+_PRECISIONS = tuple(TORCH_DTYPE_NAMES)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

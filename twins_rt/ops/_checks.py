@@ -11,6 +11,8 @@ from collections.abc import Sequence
 
 import torch
 
+from twins_rt._names import GEOMETRIES
+
 FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
 
 
@@ -38,7 +40,7 @@ def same(names: Sequence[str], tensors: Sequence[torch.Tensor], *, shape: bool =
 
 
 def mode(value: object) -> str:
-    if value not in ("stereo", "flow"):
+    if value not in GEOMETRIES:
         raise ValueError(f"mode must be 'stereo' or 'flow', got {value!r}")
     return value  # type: ignore[return-value]
 

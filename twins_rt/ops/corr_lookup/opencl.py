@@ -17,20 +17,16 @@ from __future__ import annotations
 
 import torch
 
+from twins_rt.ops import _checks
 from twins_rt.ops import _opencl_runtime as rt
 from twins_rt.ops.corr_lookup.reference import check_levels
 
 _PROGRAM = "corr_lookup"
 
 
-def _check_mode(mode: str) -> None:
-    if mode not in ("stereo", "flow"):
-        raise ValueError(f"mode must be 'stereo' or 'flow', got {mode!r}")
-
-
 def _setup(coords: torch.Tensor, levels: tuple[torch.Tensor, ...], radius: int, mode: str) -> tuple:
     """Sizes both directions use: ``win`` window taps per level, ``ct`` output channels."""
-    _check_mode(mode)
+    _checks.mode(mode)
     check_levels(levels, mode)
     b, _, h, w = coords.shape
     n = 2 * radius + 1

@@ -110,8 +110,7 @@ def launcher_levels(levels: tuple[Tensor, ...], num_levels: int | None, mode: st
     the level-0 ``(f2,)`` and ``num_levels`` is given; otherwise ``levels`` are the pooled
     levels and ``num_levels`` is None. (Both backends with kernels pool stereo and not flow:
     a level-``l`` flow tap would sum ``4**l`` features.)"""
-    if mode not in ("stereo", "flow"):
-        raise ValueError(f"mode must be 'stereo' or 'flow', got {mode!r}")
+    _checks.mode(mode)
     if mode == "stereo":
         if num_levels is None or len(levels) != 1:
             raise ValueError(f"stereo takes the level-0 f2 alone and num_levels (the kernels pool), "
