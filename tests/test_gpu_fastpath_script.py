@@ -100,7 +100,8 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     # the changed kernels against the reference and each kernel's time lead the job, with the volume
     # path's and the Warp depthwise convolution's breakdowns; then the sanitizers, the compiled
     # profile beside its twin and with the Warp depthwise convolution, ncu, the compiled profile on
-    # the volume path, the never-measured backbones table, first output and the compiled backbones table, the
+    # the volume path, the never-measured backbones table, the AOTInductor probe, first output and the
+    # compiled backbones table, the
     # full op table, the in-model breakdowns, the levels and gather backwards, the earlier kernels, the
     # 256-thread tile ops, compiled regions and batch 8 beside their twins, one after the other (a
     # short lease gets the first of them)
@@ -109,17 +110,18 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
         "op-kernels-stereo-levels", "bd-tiny-fp16-volume.txt", "bd-tiny-fp16-dwconv.txt",
         "--tool memcheck", " --version", "--tool racecheck", "compile.toml --no-reference --twin compiled",
         "compile-dwconv.toml --no-reference --out", "--clock-control none", "ncu_ops.py --summarise",
-        "compile-volume.toml --no-reference --out", "--backbones", "first_output.py", "--backbones large,small,base,tiny", "bench_ops.py --runs 20 --backends warp --out",
+        "compile-volume.toml --no-reference --out", "--backbones", "aoti_probe.py", "first_output.py",
+        "--backbones large,small,base,tiny", "bench_ops.py --runs 20 --backends warp --out",
         "bd-tiny-fp16.txt", "bd-tiny-fp16-stereo-rows.txt", "ops-stereo-levels", "ops-stereo-gather", "ops-previous-kernels",
         "ops-tile256", "compile-regions.toml --no-reference --twin compiled",
         "compile-b8.toml --no-reference --twin compiled")]
-    assert lead == list(range(lead[0], lead[0] + 26)), lead
+    assert lead == list(range(lead[0], lead[0] + 27)), lead
     # the profile the compiled tune wrote is profiled at batch 1 and 8 right after it
     tuned = [c for c in calls if "tiny-640x320-compile-tuned.toml --no-reference --batch-sizes 8" in c]
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
     # the torch-only compiled twin only in the three compiled profile steps (whole, regions, batch 8)
-    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[9]], calls[lead[24]], calls[lead[25]]]
+    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[9]], calls[lead[25]], calls[lead[26]]]
     assert all("--twin" in c for c in calls if "twins_rt profile" in c)
     # the racecheck did not crash (stub rc 0): no Warp-only rerun
     assert "kns=cuda_kernel_" not in ran

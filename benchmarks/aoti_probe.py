@@ -1,0 +1,217 @@
+"""torch.export + AOTInductor of a deployment profile's model: whether it exports with the
+runtime's custom ops, what the package costs to build, and process start -> first output of a
+fresh process that loads it (the ahead-of-time alternative to the compile cache, decision D-54).
+
+    python benchmarks/aoti_probe.py profiles/tiny-640x320-compile.toml --out aoti
+
+The model is the profile's engine without compile and CUDA graph (its backends, precision,
+precast weights, memory format and ``[kernels]`` switches kept), wrapped so the profile's
+autocast is entered inside the exported forward (an autocast entered around ``export`` is not
+captured: the program would run the half-precision model's casts without it). ``iters`` is
+fixed in the package, as a compiled profile fixes it. Steps, each timed:
+
+- ``export``: ``torch.export.export``; the ``torch.ops.twins_rt`` custom ops it holds (at any
+  depth of the exported program) are listed;
+- ``package``: ``torch._inductor.aoti_compile_and_package``; its size;
+- ``in-process``: the loaded package's outputs against the eager model's (max abs difference);
+- ``fresh process``: a new interpreter imports torch and ``twins_rt.ops`` (which registers the
+  custom ops the package calls back into), loads the package and runs one forward; the
+  parent times spawn to exit, the child reports its import, load and first-forward seconds.
+
+Writes ``aoti.json`` and ``aoti.md``; exit 1 when a step failed (the report says which and why).
+The target is issue 29's: process start -> first output of at most :data:`TARGET_S` seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from twins_rt._files import write_text_atomic
+
+ROOT = Path(__file__).resolve().parents[1]
+TARGET_S = 15.0
+
+# The fresh process: import, load, one forward on random inputs of the package's shapes; one
+# JSON line on stdout. Arguments: package path, device, the inputs' shapes (JSON).
+_CHILD = """
+import json, sys, time
+t0 = time.perf_counter()
+import torch
+import twins_rt.ops  # registers torch.ops.twins_rt.*, which the package calls
+t1 = time.perf_counter()
+runner = torch._inductor.aoti_load_package(sys.argv[1])
+t2 = time.perf_counter()
+dev = torch.device(sys.argv[2])
+with torch.no_grad():
+    out = runner(*[torch.rand(shape, device=dev) for shape in json.loads(sys.argv[3])])
+if dev.type == "cuda":
+    torch.cuda.synchronize(dev)
+t3 = time.perf_counter()
+print(json.dumps({"import_s": t1 - t0, "load_s": t2 - t1, "first_forward_s": t3 - t2}))
+"""
+
+
+class ExportedForward(nn.Module):
+    """``model(target, source, iters=iters)`` under the profile's autocast, entered inside the
+    forward so that ``torch.export`` captures it."""
+
+    def __init__(self, model: nn.Module, *, device_type: str, dtype: torch.dtype | None, iters: int) -> None:
+        super().__init__()
+        self.model, self.device_type, self.dtype, self.iters = model, device_type, dtype, iters
+
+    def forward(self, target: torch.Tensor, source: torch.Tensor):
+        ctx = (torch.autocast(self.device_type, dtype=self.dtype) if self.dtype is not None
+               else contextlib.nullcontext())
+        with ctx:
+            return self.model(target, source, iters=self.iters)
+
+
+def custom_ops(program: torch.export.ExportedProgram) -> list[str]:
+    """The ``torch.ops.twins_rt`` ops an exported program calls, in every nested graph."""
+    found = set()
+    for module in program.graph_module.modules():
+        graph = getattr(module, "graph", None)
+        for node in graph.nodes if isinstance(graph, torch.fx.Graph) else ():
+            name = str(node.target)
+            if name.startswith("twins_rt."):
+                found.add(name)
+    return sorted(found)
+
+
+def max_abs_diff(a, b) -> float:
+    fa, _ = torch.utils._pytree.tree_flatten(a)
+    fb, _ = torch.utils._pytree.tree_flatten(b)
+    if len(fa) != len(fb):
+        raise ValueError(f"the package returned {len(fa)} tensors, the model {len(fb)}")
+    return max(((x.float() - y.float()).abs().max().item() for x, y in zip(fa, fb)), default=0.0)
+
+
+def probe(profile_path: Path, out: Path, *, device: str | None, python: str, timeout_s: float) -> dict:
+    """The report of one profile: its engine's model (no compile, no graph) exported, packaged
+    and loaded by a fresh process (:func:`probe_module`)."""
+    from twins_rt.deploy import load_profile
+    from twins_rt.deploy.engine import InferenceEngine
+
+    prof = load_profile(profile_path)
+    plain = prof.replace(compile=False, compile_freezing=False, compile_regions=False, cuda_graph=False)
+    engine = InferenceEngine(plain, device=device)
+    inputs = tuple(engine._prepare(t, n) for t, n in zip(engine.example_inputs(), ("target", "source")))
+    wrapped = ExportedForward(engine.model, device_type=engine.device.type, dtype=engine.dtype, iters=prof.iters)
+    report: dict = {"profile": prof.name, "device": str(engine.device), "batch": prof.batch, "size": [prof.width, prof.height],
+                    "precision": prof.precision, "iters": prof.iters, "backends": dict(prof.backends),
+                    "kernels": dict(prof.kernels), "target_s": TARGET_S, "torch": torch.__version__}
+    if engine.device.type == "cuda":
+        report["card"] = torch.cuda.get_device_name(engine.device)
+    report.update(probe_module(wrapped, inputs, out / f"{prof.name}.pt2", kernels=prof.kernels, python=python,
+                               timeout_s=timeout_s))
+    return report
+
+
+def probe_module(module: nn.Module, inputs: tuple[torch.Tensor, ...], package: Path, *, kernels: dict,
+                 python: str, timeout_s: float) -> dict:
+    """Export ``module(*inputs)``, package it with AOTInductor at ``package``, compare the loaded
+    package's outputs with the module's, then time a fresh process that loads it and runs it on
+    random inputs of the same shapes. Returns the timings; ``failed`` / ``error`` name the step
+    that failed and why."""
+    from twins_rt import kernel_config
+
+    report: dict = {}
+    with torch.no_grad(), kernel_config.kernel_config(**kernels):
+        reference = module(*inputs)
+        step = "export"
+        try:
+            t0 = time.perf_counter()
+            program = torch.export.export(module, inputs)
+            report["export_s"] = time.perf_counter() - t0
+            report["custom_ops"] = custom_ops(program)
+            step = "package"
+            t0 = time.perf_counter()
+            built = torch._inductor.aoti_compile_and_package(program, package_path=str(package))
+            report["package_s"] = time.perf_counter() - t0
+            report["package_mb"] = Path(built).stat().st_size / 2**20
+            step = "in-process"
+            runner = torch._inductor.aoti_load_package(built)
+            report["max_abs_diff"] = max_abs_diff(runner(*inputs), reference)
+        except Exception as exc:  # noqa: BLE001  (any failure of a torch step is the probe's finding)
+            text = str(exc).strip()
+            report["failed"] = step
+            report["error"] = f"{type(exc).__name__}: {text.splitlines()[0][:400] if text else ''}"
+            return report
+    step = "fresh process"
+    shapes = json.dumps([list(t.shape) for t in inputs])
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
+    t0 = time.perf_counter()
+    try:
+        res = subprocess.run([python, "-c", _CHILD, str(package), str(inputs[0].device), shapes], env=env,
+                             capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        report["failed"], report["error"] = step, f"timed out after {timeout_s} s"
+        return report
+    report["fresh_wall_s"] = time.perf_counter() - t0
+    if res.returncode != 0:
+        report["failed"] = step
+        report["error"] = (res.stderr.strip().splitlines() or ["?"])[-1][:400]
+        return report
+    report.update(json.loads(res.stdout.strip().splitlines()[-1]))
+    return report
+
+
+def write_report(report: dict, out: Path) -> None:
+    write_text_atomic(out / "aoti.json", json.dumps(report, indent=1) + "\n")
+    lines = [f"torch.export + AOTInductor of `{report['profile']}` on {report.get('card', report['device'])} "
+             f"(batch {report['batch']}, {report['size'][0]}x{report['size'][1]}, {report['precision']}, "
+             f"{report['iters']} iterations; torch {report['torch']}). Target: process start -> first output "
+             f"<= {report['target_s']:g} s.", ""]
+    if "failed" in report:
+        lines += [f"**Failed at {report['failed']}:** {report['error']}", ""]
+    rows = [("export", "export_s", "s"), ("package (AOTInductor compile)", "package_s", "s"),
+            ("package size", "package_mb", "MiB"), ("outputs vs eager, max abs diff", "max_abs_diff", ""),
+            ("fresh process: spawn to exit", "fresh_wall_s", "s"), ("  of which import torch + twins_rt", "import_s", "s"),
+            ("  load the package", "load_s", "s"), ("  first forward", "first_forward_s", "s")]
+    lines += ["| step | value |", "|---|---|"]
+    for label, key, unit in rows:
+        if key in report:
+            v = report[key]
+            lines.append(f"| {label} | {v:.3g} {unit} |".replace("  |", " |"))
+    if report.get("custom_ops") is not None:
+        lines += ["", "Custom ops in the package: " + (", ".join(f"`{o}`" for o in report["custom_ops"]) or "none")]
+    if "fresh_wall_s" in report:
+        met = report["fresh_wall_s"] <= report["target_s"]
+        lines += ["", f"First output of a fresh process: {report['fresh_wall_s']:.1f} s ({'met' if met else 'missed'})."]
+    write_text_atomic(out / "aoti.md", "\n".join(lines) + "\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("profile", help="a deployment profile (a TOML path or a shipped profile's name)")
+    p.add_argument("--out", type=Path, required=True, help="folder for the package, aoti.json and aoti.md")
+    p.add_argument("--device", default=None, help="device (default: the profile's)")
+    p.add_argument("--python", default=sys.executable, help="the interpreter of the fresh process")
+    p.add_argument("--timeout", type=float, default=600.0, help="seconds the fresh process may take")
+    a = p.parse_args(argv)
+
+    from twins_rt.deploy.profile import resolve_profile
+
+    try:
+        path = resolve_profile(a.profile)
+    except FileNotFoundError as exc:
+        p.error(str(exc))
+    a.out.mkdir(parents=True, exist_ok=True)
+    report = probe(path, a.out, device=a.device, python=a.python, timeout_s=a.timeout)
+    write_report(report, a.out)
+    print((a.out / "aoti.md").read_text(), end="")
+    return 1 if "failed" in report else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
