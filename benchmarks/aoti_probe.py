@@ -25,7 +25,6 @@ The target is issue 29's: process start -> first output of at most :data:`TARGET
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import subprocess
@@ -37,6 +36,7 @@ import torch
 from torch import nn
 
 from twins_rt._files import write_text_atomic
+from twins_rt.deploy.aot_package import ExportedForward
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_S = 15.0
@@ -59,21 +59,6 @@ if dev.type == "cuda":
 t3 = time.perf_counter()
 print(json.dumps({"import_s": t1 - t0, "load_s": t2 - t1, "first_forward_s": t3 - t2}))
 """
-
-
-class ExportedForward(nn.Module):
-    """``model(target, source, iters=iters)`` under the profile's autocast, entered inside the
-    forward so that ``torch.export`` captures it."""
-
-    def __init__(self, model: nn.Module, *, device_type: str, dtype: torch.dtype | None, iters: int) -> None:
-        super().__init__()
-        self.model, self.device_type, self.dtype, self.iters = model, device_type, dtype, iters
-
-    def forward(self, target: torch.Tensor, source: torch.Tensor):
-        ctx = (torch.autocast(self.device_type, dtype=self.dtype) if self.dtype is not None
-               else contextlib.nullcontext())
-        with ctx:
-            return self.model(target, source, iters=self.iters)
 
 
 def custom_ops(program: torch.export.ExportedProgram) -> list[str]:

@@ -9,7 +9,12 @@ empty Warp kernel cache (``WARP_CACHE_PATH``), as on a fresh machine; the Warp k
 - ``cold``: the compiled profile with an empty ``--compile-cache`` folder: a cold compile, whose
   artefacts are saved there;
 - ``warm``: the same, with the folder the cold row filled: what a deployment's later starts pay;
-- ``eager``: the profile with ``compile = false`` (no compile at all), for scale.
+- ``eager``: the profile with ``compile = false`` (no compile at all), for scale;
+- ``aot-cold`` / ``aot-warm``: the compiled profile with an ``--aot-package`` folder (decision
+  D-54), empty (the package is built: an export and an AOTInductor compile), then filled (the
+  package is loaded: no compile). A package holds the weights, so these two rows share one
+  weights file, a seeded initialisation written once (``weights-seed0.pt``); the rows above
+  keep ``infer``'s own random initialisation.
 
 The parent times from just before spawning to the process's exit (the outputs written); the
 row also gives the pair's own seconds as ``infer`` reports them. Writes ``first_output.json``
@@ -80,15 +85,17 @@ def main(argv: list[str] | None = None) -> int:
     eager.write_text(prof.replace(name=f"{prof.name}-eager", compile=False, compile_freezing=False,
                                   compile_regions=False).to_toml())
     cache = a.out / "compile-cache"
+    weights = seeded_weights(prof, a.out / "weights-seed0.pt")
+    package_flags = ["--aot-package", str(a.out / "aot-package"), "--weights", str(weights)]
     rows = []
-    for mode, profile_path, with_cache in (("cold", a.profile, True), ("warm", a.profile, True), ("eager", eager, False)):
+    for mode, profile_path, flags in (("cold", a.profile, ["--compile-cache", str(cache)]),
+                                      ("warm", a.profile, ["--compile-cache", str(cache)]), ("eager", eager, []),
+                                      ("aot-cold", a.profile, package_flags), ("aot-warm", a.profile, package_flags)):
         scratch = Path(tempfile.mkdtemp(prefix=f"first-output-{mode}-"))
         env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=str(scratch / "inductor"), WARP_CACHE_PATH=str(scratch / "warp"),
                    PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
         cmd = [a.python, "-m", "twins_rt", "infer", "--profile", str(profile_path), "--left", str(left), "--right",
-               str(right), "--no-progress", "--out", str(a.out / f"out-{mode}")]
-        if with_cache:
-            cmd += ["--compile-cache", str(cache)]
+               str(right), "--no-progress", "--out", str(a.out / f"out-{mode}"), *flags]
         row = {"mode": mode, "profile": str(profile_path), **measure(cmd, env, timeout_s=a.timeout)}
         rows.append(row)
         print(f"{mode}: {row}", flush=True)
@@ -96,16 +103,32 @@ def main(argv: list[str] | None = None) -> int:
     return 0 if all(r["rc"] == 0 for r in rows) else 1
 
 
+def seeded_weights(prof, path: Path) -> Path:
+    """The profile's model, initialised from seed 0, as a bare state dict at ``path`` (kept when
+    it is there already): the package rows' one set of weights."""
+    if not path.exists():
+        import torch
+
+        from twins_rt._files import write_atomic
+        from twins_rt.deploy.engine import build_model
+
+        torch.manual_seed(0)
+        state = build_model(prof).state_dict()
+        write_atomic(path, lambda tmp: torch.save(state, tmp))
+    return path
+
+
 def write_report(rows: list[dict], out: Path, *, bundle: str) -> None:
     (out / "first_output.json").write_text(json.dumps({"target_s": TARGET_S, "kernel_bundle": bundle, "rows": rows},
                                                       indent=1))
     lines = [f"Process start -> first output (`twins-rt infer`, one pair; empty inductor and Warp caches; Warp "
-             f"kernels from {'the bundle ' + bundle if bundle else 'a JIT compile'}). Target: warm <= {TARGET_S:g} s.",
+             f"kernels from {'the bundle ' + bundle if bundle else 'a JIT compile'}). Target: warm (compile cache or "
+             f"AOT package) <= {TARGET_S:g} s.",
              "", "| start | wall s | pair s (infer's) | rc | note |", "|---|---|---|---|---|"]
     for r in rows:
         pair = "-" if r["pair_s"] is None else f"{r['pair_s']:.2f}"
-        note = r["error"] or ("target met" if r["mode"] == "warm" and r["wall_s"] <= TARGET_S else
-                              "target missed" if r["mode"] == "warm" else "")
+        warm = r["mode"] in ("warm", "aot-warm")
+        note = r["error"] or ("target met" if warm and r["wall_s"] <= TARGET_S else "target missed" if warm else "")
         lines.append(f"| {r['mode']} | {r['wall_s']:.1f} | {pair} | {r['rc']} | {note} |")
     (out / "first_output.md").write_text("\n".join(lines) + "\n")
 

@@ -8,7 +8,10 @@ from __future__ import annotations
 import json
 import sys
 
+from pathlib import Path
+
 import pytest
+import torch
 
 from _bench import load_benchmark
 from twins_rt.deploy import DeployProfile
@@ -43,9 +46,14 @@ def test_cold_warm_and_eager_rows_in_fresh_processes(tmp_path, monkeypatch):
     monkeypatch.setenv("STUB_LOG", str(tmp_path / "log.jsonl"))
     assert mod.main([str(toml), "--out", str(tmp_path / "out"), "--python", str(launcher)]) == 0
     calls = [json.loads(ln) for ln in (tmp_path / "log.jsonl").read_text().splitlines()]
-    assert len(calls) == 3 and len({c["inductor"] for c in calls}) == 3 and len({c["warp"] for c in calls}) == 3
+    assert len(calls) == 5 and len({c["inductor"] for c in calls}) == 5 and len({c["warp"] for c in calls}) == 5
     assert not any(c["inductor_existed"] for c in calls)  # every process starts with an empty inductor cache
-    cold, warm, eager = (c["args"] for c in calls)
+    cold, warm, eager, aot_cold, aot_warm = (c["args"] for c in calls)
+    # the package rows: one folder and one seeded weights file for both (a package holds weights)
+    assert aot_cold[aot_cold.index("--out") + 2:] == aot_warm[aot_warm.index("--out") + 2:]
+    weights = Path(aot_cold[aot_cold.index("--weights") + 1])
+    assert "--aot-package" in aot_cold and "--compile-cache" not in aot_cold and weights.is_file()
+    assert set(torch.load(weights, weights_only=True)) >= {"encoder.stem.0.weight"}
     out_flag = cold.index("--out")
     assert cold[:out_flag] == warm[:out_flag] and "--compile-cache" in cold and "--compile-cache" not in eager
     assert cold[:4] == ["-m", "twins_rt", "infer", "--profile"]
@@ -53,10 +61,10 @@ def test_cold_warm_and_eager_rows_in_fresh_processes(tmp_path, monkeypatch):
 
     assert load_profile(eager[eager.index("--profile") + 1]).compile is False
     report = json.loads((tmp_path / "out" / "first_output.json").read_text())
-    assert [r["mode"] for r in report["rows"]] == ["cold", "warm", "eager"]
+    assert [r["mode"] for r in report["rows"]] == ["cold", "warm", "eager", "aot-cold", "aot-warm"]
     assert all(r["rc"] == 0 and r["pair_s"] == 0.25 and r["wall_s"] > 0 for r in report["rows"])
     md = (tmp_path / "out" / "first_output.md").read_text()
-    assert "| warm | " in md and ("target met" in md or "target missed" in md)
+    assert "| warm | " in md and "| aot-warm | " in md and ("target met" in md or "target missed" in md)
 
 
 def test_an_eager_profile_is_refused(tmp_path):

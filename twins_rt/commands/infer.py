@@ -61,6 +61,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compile-cache", type=Path, default=None, metavar="DIR",
                    help="with a compiled --profile: load its torch.compile artefacts for this card from DIR and save "
                         "what is compiled there, so the next start skips the cold compile (default: none)")
+    p.add_argument("--aot-package", type=Path, default=None, metavar="DIR",
+                   help="with a compiled --profile (compile = true, compile_regions = false): run its forward as "
+                        "the AOTInductor package for this card, weights and input size in DIR, building it there "
+                        "when missing, instead of compiling (not with --compile-cache; default: none)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar (default: shown)")
     p.add_argument("--out", type=Path, default=Path("outputs/infer"), help="output folder (default: outputs/infer)")
 
@@ -83,8 +87,16 @@ def run(args: argparse.Namespace) -> int:
     if args.compile_cache is not None and (profile is None or not profile.compile):
         raise ConfigError(f"--compile-cache {args.compile_cache}: needs a --profile with compile = true "
                           f"({'none given' if profile is None else f'{profile.name!r} does not compile'})")
+    if args.aot_package is not None:
+        if profile is None or not profile.compile or profile.compile_regions:
+            raise ConfigError(f"--aot-package {args.aot_package}: needs a --profile with compile = true and "
+                              f"compile_regions = false ({'none given' if profile is None else repr(profile.name)})")
+        if args.compile_cache is not None:
+            raise ConfigError("--aot-package and --compile-cache: give one (the package is the compiled forward)")
+        if args.aot_package.exists() and not args.aot_package.is_dir():
+            raise ConfigError(f"--aot-package {args.aot_package}: exists and is not a folder; give a folder")
     written = infer_pairs(profile, pairs, args.out, weights=args.weights, device=args.device, options=options,
-                          compile_cache=args.compile_cache, require_geometry="flow" if args.source is None else None, report=tqdm.write)
+                          compile_cache=args.compile_cache, aot_package=args.aot_package, require_geometry="flow" if args.source is None else None, report=tqdm.write)
     if len(written) == 1:
         for name, path in written[0].items():
             print(f"{name:16s} {path}")

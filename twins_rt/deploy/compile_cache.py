@@ -70,8 +70,45 @@ def check_folder(folder: Path, *, label: str = "compile cache") -> None:
         raise ValueError(f"{label} {folder}: exists and is not a folder; give a folder")
 
 
-def _digest(key: dict) -> str:
+def digest(key: dict) -> str:
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:32]
+
+
+def check_entry(meta_path: Path, data_path: Path, key: dict) -> str:
+    """Why the entry ``meta_path`` (its key, SHA-256 and size) with artefact ``data_path`` may not
+    be loaded for ``key``; ``""`` when it may (decision D-45: key field by field, then the
+    artefact's SHA-256)."""
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        return f"unreadable ({type(exc).__name__}: {exc})"
+    if not isinstance(meta, dict) or not isinstance(meta.get("key"), dict):
+        return "no key in it"
+    theirs = json.loads(json.dumps(meta["key"], default=str))
+    ours = json.loads(json.dumps(key, default=str))
+    differ = sorted(k for k in ours.keys() | theirs.keys() if ours.get(k) != theirs.get(k))
+    if differ:
+        return f"made for another setup ({', '.join(f'{k}: {theirs.get(k)!r}, here {ours.get(k)!r}' for k in differ)})"
+    if not data_path.exists():
+        return f"its artefacts {data_path.name} are missing"
+    if data_path.stat().st_size != meta.get("size") or sha256_file(data_path) != meta.get("sha256"):
+        return f"{data_path.name} does not match its SHA-256 (changed or cut short)"
+    return ""
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_meta(meta_path: Path, key: dict, data_path: Path) -> None:
+    """The entry's JSON: ``key``, the artefact's SHA-256 and size (written atomically)."""
+    meta = {"key": key, "sha256": sha256_file(data_path), "size": data_path.stat().st_size,
+            "made_by": f"twins_rt on python {sys.version.split()[0]}"}
+    write_bytes_atomic(meta_path, (json.dumps(meta, indent=1, default=str) + "\n").encode())
 
 
 @dataclass
@@ -86,7 +123,7 @@ class CompileCache:
 
     @property
     def stem(self) -> Path:
-        return self.folder / _digest(self.key)
+        return self.folder / digest(self.key)
 
     def restore(self) -> bool:
         """Load the entry's artefacts into inductor's caches; ``False`` (with a warning when a
@@ -102,23 +139,7 @@ class CompileCache:
         return True
 
     def _check(self, meta_path: Path, bin_path: Path) -> str:
-        try:
-            meta = json.loads(meta_path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            return f"unreadable ({type(exc).__name__}: {exc})"
-        if not isinstance(meta, dict) or not isinstance(meta.get("key"), dict):
-            return "no key in it"
-        theirs = json.loads(json.dumps(meta["key"], default=str))
-        ours = json.loads(json.dumps(self.key, default=str))
-        differ = sorted(k for k in ours.keys() | theirs.keys() if ours.get(k) != theirs.get(k))
-        if differ:
-            return f"made for another setup ({', '.join(f'{k}: {theirs.get(k)!r}, here {ours.get(k)!r}' for k in differ)})"
-        if not bin_path.exists():
-            return f"its artefacts {bin_path.name} are missing"
-        data = bin_path.read_bytes()
-        if len(data) != meta.get("size") or hashlib.sha256(data).hexdigest() != meta.get("sha256"):
-            return f"{bin_path.name} does not match its SHA-256 (changed or cut short)"
-        return ""
+        return check_entry(meta_path, bin_path, self.key)
 
     def save(self) -> Path | None:
         """Write what this process compiled (``None`` when torch has nothing to save)."""
@@ -128,7 +149,5 @@ class CompileCache:
         data, _info = saved
         self.folder.mkdir(parents=True, exist_ok=True)
         write_bytes_atomic(self.stem.with_suffix(".bin"), data)
-        meta = {"key": self.key, "sha256": hashlib.sha256(data).hexdigest(), "size": len(data),
-                "made_by": f"twins_rt on python {sys.version.split()[0]}"}
-        write_bytes_atomic(self.stem.with_suffix(".json"), (json.dumps(meta, indent=1, default=str) + "\n").encode())
+        write_meta(self.stem.with_suffix(".json"), self.key, self.stem.with_suffix(".bin"))
         return self.stem.with_suffix(".bin")

@@ -40,6 +40,10 @@ and runs ``model(target, source, iters)`` the way the profile asks:
 - ``compile_cache``: a folder of compile artefacts per profile and card
   (:mod:`twins_rt.deploy.compile_cache`), loaded before the first compile and saved after the
   first call of each input shape, so a deployment's next start skips the cold compile.
+- ``aot_package``: a folder of AOTInductor packages of the compiled forward
+  (:mod:`twins_rt.deploy.aot_package`, decision D-54), one per input shape, loaded instead of
+  compiling, or built at a shape's first call when the folder has none; it replaces
+  ``torch.compile`` (whole-forward profiles only) and cannot be combined with a compile cache.
 - ``cuda_graph``: the whole forward, refinement loop included, captured once per input
   shape into a CUDA graph with static input buffers; a call copies the inputs in and
   replays. Warp kernels launch on torch's current stream, so they are captured with the
@@ -101,7 +105,8 @@ class InferenceEngine:
 
     def __init__(self, profile: DeployProfile, *, model: nn.Module | None = None, weights: str | Path | None = None,
                  device: str | torch.device | None = None, model_overrides: dict | None = None,
-                 precast: bool = True, compile_cache: str | Path | None = None) -> None:
+                 precast: bool = True, compile_cache: str | Path | None = None,
+                 aot_package: str | Path | None = None) -> None:
         self.profile = profile
         self.device = torch.device(device or profile.device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
@@ -144,7 +149,27 @@ class InferenceEngine:
         # whole model with a symbolic batch at the second batch size (on the H100 the batch-8
         # compile after batch 1 did not finish in 300 s; batch 1 alone took about 2 minutes)
         self._model_call = self.model
-        if profile.compile:
+        # aot_package (twins_rt.deploy.aot_package, decision D-54): the compiled forward as an
+        # AOTInductor package per input shape, loaded from the folder or built at the shape's
+        # first call, in place of torch.compile
+        self.aot = None
+        self._aot_runners: dict[tuple, object] = {}
+        self.aot_loaded: dict[tuple, bool] = {}  # input shape -> loaded (True) or built (False)
+        if aot_package is not None:
+            if not profile.compile or profile.compile_regions:
+                raise ValueError(f"profile {profile.name!r}: an AOT package replaces the whole-forward compile; "
+                                 "it needs compile = true and compile_regions = false")
+            if compile_cache is not None:
+                raise ValueError("give a compile cache or an AOT package, not both (the package is the compiled forward)")
+            from twins_rt._state import state_checksum
+            from twins_rt.deploy.aot_package import AotPackage
+            from twins_rt.deploy.compile_cache import cache_key
+
+            # a package holds the weights as constants: their checksum is part of its key
+            key = {**cache_key(profile, self.device, model=model_overrides),
+                   "weights": state_checksum(self.model.state_dict())}
+            self.aot = AotPackage(Path(aot_package), key)
+        elif profile.compile:
             # compile_freezing: inductor's freezing pass (parameters become graph constants;
             # the model is inference-only here and its weights are not changed after this)
             options = {"freezing": True} if profile.compile_freezing else None
@@ -203,6 +228,10 @@ class InferenceEngine:
         return self._forward(self._prepare(target, "target"), self._prepare(source, "source"))
 
     def _forward(self, target: torch.Tensor, source: torch.Tensor) -> dict:
+        if self.aot is not None:
+            runner = self._aot_runner(target, source)
+            with self._context():
+                return runner(target, source)
         compiler = (_compile_config(freezing=self.profile.compile_freezing) if self.profile.compile
                     else contextlib.nullcontext())
         try:
@@ -214,6 +243,30 @@ class InferenceEngine:
                 f"{RECOMPILE_LIMIT} compiled versions (every engine's shapes, precisions and options "
                 f"count); run fewer compiled configurations per process, or call "
                 f"twins_rt.deploy.engine.reset_compiled() between them") from e
+
+    def _aot_runner(self, target: torch.Tensor, source: torch.Tensor):
+        """The package for this input shape: loaded from the folder, else exported and built
+        (under no_grad, not inference mode: export traces the model; the profile's backends,
+        kernel switches and autocast as the compiled forward has them)."""
+        shape = tuple(target.shape)
+        if shape not in self._aot_runners:
+            runner = self.aot.load(shape)
+            self.aot_loaded[shape] = runner is not None
+            if runner is None:
+                from twins_rt.deploy.aot_package import ExportedForward
+
+                wrapped = ExportedForward(self.model, device_type=self.device.type, dtype=self.dtype,
+                                          iters=self.profile.iters)
+                with contextlib.ExitStack() as stack:
+                    stack.enter_context(torch.no_grad())
+                    stack.enter_context(ops.op_backends(self._backend_scope))
+                    if self.profile.kernels:
+                        stack.enter_context(kernel_config.kernel_config(**self.profile.kernels))
+                    if self.dtype is None and self.device.type == "cuda":
+                        stack.enter_context(strict_fp32())
+                    runner = self.aot.build(wrapped, (target, source))
+            self._aot_runners[shape] = runner
+        return self._aot_runners[shape]
 
     def _prepare(self, images: torch.Tensor, name: str) -> torch.Tensor:
         if not isinstance(images, torch.Tensor) or images.dim() != 4 or images.shape[1] != 3:

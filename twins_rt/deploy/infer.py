@@ -223,10 +223,12 @@ def infer_pairs(profile: DeployProfile | None, pairs: list[tuple[str | Path, str
                 weights: str | Path | None = None, device: str | None = None,
                 options: InferOptions | None = None, model_overrides: dict | None = None,
                 require_geometry: str | None = None, report: Callable[[str], None] | None = None,
-                compile_cache: str | Path | None = None) -> list[dict[str, Path]]:
+                compile_cache: str | Path | None = None,
+                aot_package: str | Path | None = None) -> list[dict[str, Path]]:
     """Run every ``(target, source)`` pair; returns, per pair, the files written (see the module docstring).
 
     ``compile_cache``: a compiled profile's artefact folder (:mod:`twins_rt.deploy.compile_cache`).
+    ``aot_package``: a compiled profile's AOTInductor package folder (:mod:`twins_rt.deploy.aot_package`).
     ``require_geometry``: refuse a model of the other task (consecutive frames need a flow model).
     ``report``: called with one line per pair (its name and seconds) and one for the total.
     """
@@ -248,7 +250,7 @@ def infer_pairs(profile: DeployProfile | None, pairs: list[tuple[str | Path, str
     iters = options.iters or (prof.iters if explicit_profile or loaded is None or loaded.spec is None
                               else loaded.spec.iters)
     prof = prof.replace(batch=1, iters=iters)
-    engine = InferenceEngine(prof, model=model, device=device, compile_cache=compile_cache)
+    engine = InferenceEngine(prof, model=model, device=device, compile_cache=compile_cache, aot_package=aot_package)
     out_dir = Path(out_dir)
     created = make_dirs(out_dir)  # here: a folder that cannot be made fails before any work
     names = _names([(Path(a), Path(b)) for a, b in pairs])

@@ -1,0 +1,128 @@
+"""The engine's AOTInductor packages (decision D-54): built at a shape's first call when the
+folder has none, loaded by the next engine of the same profile, weights and card, rebuilt for
+other weights (a package holds them as constants) and for a file that fails its SHA-256, and
+refused where it cannot stand for the compiled forward. AOTInductor's own compile (minutes for
+a whole model on the CPU) is stood in for by ``torch.export.save`` / ``load``: the packaging
+itself is tested end to end on a small module in ``test_aoti_probe.py``."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from twins_rt.deploy import DeployProfile, InferenceEngine
+from twins_rt.deploy import aot_package
+from twins_rt.models.encoder import DepthwiseConv
+
+
+class _Toy(nn.Module):
+    """A model with the engine's call, ``(target, source, iters) -> dict``, and ConvNeXt's
+    depthwise convolution on Warp (a custom op in the package), seeded."""
+
+    def __init__(self, seed: int) -> None:
+        super().__init__()
+        torch.manual_seed(seed)
+        self.pw = nn.Conv2d(3, 8, 1)
+        self.dw = DepthwiseConv.of(nn.Conv2d(8, 8, 7, padding=3, groups=8))
+        self.dw.backends = {"depthwise_conv2d": "warp"}
+
+    def forward(self, target: torch.Tensor, source: torch.Tensor, iters: int = 1) -> dict:
+        x = self.pw(target - source)
+        steps = []
+        for _ in range(iters):
+            x = x + self.dw(x)
+            steps.append(x.mean(1, keepdim=True))
+        return {"geometry": steps, "features": x}
+
+
+@pytest.fixture
+def fast_packaging(monkeypatch):
+    """An exported program saved and loaded as it is (what AOTInductor would compile), and a
+    count of the packages built."""
+    built = []
+
+    def package(program, package_path):
+        built.append(package_path)
+        torch.export.save(program, package_path)
+        return package_path
+
+    monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", package)
+    monkeypatch.setattr(aot_package, "load_package", lambda path: torch.export.load(str(path)).module())
+    return built
+
+
+def _profile(**kw) -> DeployProfile:
+    return DeployProfile(**{**dict(name="aot-toy", size=(64, 32), iters=2, device="cpu", compile=True), **kw})
+
+
+def _flat(out) -> list[torch.Tensor]:
+    return torch.utils._pytree.tree_flatten(out)[0]
+
+
+def test_a_package_is_built_once_then_loaded_and_gives_the_eager_outputs(tmp_path, fast_packaging):
+    folder = tmp_path / "pk"
+    first = InferenceEngine(_profile(), model=_Toy(0), aot_package=folder)
+    t, s = first.example_inputs()
+    out = first(t, s)
+    shape = (1, 3, 32, 64)
+    assert first.aot_loaded == {shape: False} and len(fast_packaging) == 1
+    assert sorted(p.suffix for p in folder.iterdir()) == [".json", ".pt2"]  # no temporary file left
+    for a, b in zip(_flat(out), _flat(first.eager(t, s)), strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    # the same model (weights) in a new engine: loaded, nothing built
+    again = InferenceEngine(_profile(), model=first.model, aot_package=folder)
+    out2 = again(t, s)
+    assert again.aot_loaded == {shape: True} and len(fast_packaging) == 1
+    for a, b in zip(_flat(out2), _flat(out), strict=True):
+        torch.testing.assert_close(a, b, atol=0, rtol=0)
+    # another model (other weights): its own package, the first one left alone
+    other = InferenceEngine(_profile(), model=_Toy(1), aot_package=folder)
+    other(t, s)
+    assert other.aot_loaded == {shape: False} and len(fast_packaging) == 2
+    assert len(list(folder.glob("*.json"))) == 2
+
+
+def test_a_package_that_fails_its_checksum_is_rebuilt_with_a_warning(tmp_path, fast_packaging):
+    folder = tmp_path / "pk"
+    first = InferenceEngine(_profile(), model=_Toy(0), aot_package=folder)
+    t, s = first.example_inputs()
+    first(t, s)
+    pt2 = next(folder.glob("*.pt2"))
+    data = bytearray(pt2.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    pt2.write_bytes(bytes(data))
+    again = InferenceEngine(_profile(), model=first.model, aot_package=folder)
+    with pytest.warns(UserWarning, match="does not match its SHA-256"):
+        again(t, s)
+    assert again.aot_loaded == {(1, 3, 32, 64): False} and len(fast_packaging) == 2
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(compile=False), "needs compile = true and compile_regions = false"),
+    (dict(compile_regions=True), "needs compile = true and compile_regions = false"),
+])
+def test_profiles_a_package_cannot_stand_for_are_refused(tmp_path, kw, match):
+    with pytest.raises(ValueError, match=match):
+        InferenceEngine(_profile(**kw), model=torch.nn.Identity(), aot_package=tmp_path)
+
+
+def test_a_package_and_a_compile_cache_together_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="not both"):
+        InferenceEngine(_profile(), model=torch.nn.Identity(), aot_package=tmp_path / "a", compile_cache=tmp_path / "c")
+
+
+def test_infer_refuses_a_package_without_a_compiled_profile(tmp_path, capsys):
+    import cv2
+    import numpy as np
+
+    from twins_rt.cli import main
+
+    img = tmp_path / "a.png"
+    cv2.imwrite(str(img), np.zeros((32, 64, 3), np.uint8))
+    assert main(["infer", "--left", str(img), "--right", str(img), "--aot-package", str(tmp_path / "p"),
+                 "--device", "cpu", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"twins-rt infer: error: --aot-package {tmp_path / 'p'}: needs a --profile with compile = true "
+                   "and compile_regions = false (none given)"], err
+    assert not (tmp_path / "out").exists() and not (tmp_path / "p").exists()
