@@ -12,9 +12,12 @@ empty Warp kernel cache (``WARP_CACHE_PATH``), as on a fresh machine; the Warp k
 - ``eager``: the profile with ``compile = false`` (no compile at all), for scale;
 - ``aot-cold`` / ``aot-warm``: the compiled profile with an ``--aot-package`` folder (decision
   D-54), empty (the package is built: an export and an AOTInductor compile), then filled (the
-  package is loaded: no compile). A package holds the weights, so these two rows share one
-  weights file, a seeded initialisation written once (``weights-seed0.pt``); the rows above
-  keep ``infer``'s own random initialisation.
+  package is loaded: no compile).
+
+A package holds the weights, so every row reads one weights file, a seeded initialisation
+written once (``weights-seed0.pt``): the rows load the same model the same way. The compile
+cache and package folders under ``--out`` must start empty (a rerun into the same ``--out``
+is refused: its cold rows would not be cold).
 
 The parent times from just before spawning to the process's exit (the outputs written); the
 row also gives the pair's own seconds as ``infer`` reports them. Writes ``first_output.json``
@@ -84,13 +87,17 @@ def main(argv: list[str] | None = None) -> int:
     eager = a.out / f"{prof.name}-eager.toml"
     eager.write_text(prof.replace(name=f"{prof.name}-eager", compile=False, compile_freezing=False,
                                   compile_regions=False).to_toml())
-    cache = a.out / "compile-cache"
-    weights = seeded_weights(prof, a.out / "weights-seed0.pt")
-    package_flags = ["--aot-package", str(a.out / "aot-package"), "--weights", str(weights)]
+    cache, packages = a.out / "compile-cache", a.out / "aot-package"
+    for folder in (cache, packages):  # a cold row must start cold
+        if folder.exists() and any(folder.iterdir()):
+            p.error(f"--out {a.out}: {folder.name}/ is not empty (an earlier run's); give a new --out")
+    weights = ["--weights", str(seeded_weights(prof, a.out / "weights-seed0.pt"))]
     rows = []
     for mode, profile_path, flags in (("cold", a.profile, ["--compile-cache", str(cache)]),
                                       ("warm", a.profile, ["--compile-cache", str(cache)]), ("eager", eager, []),
-                                      ("aot-cold", a.profile, package_flags), ("aot-warm", a.profile, package_flags)):
+                                      ("aot-cold", a.profile, ["--aot-package", str(packages)]),
+                                      ("aot-warm", a.profile, ["--aot-package", str(packages)])):
+        flags = [*flags, *weights]
         scratch = Path(tempfile.mkdtemp(prefix=f"first-output-{mode}-"))
         env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=str(scratch / "inductor"), WARP_CACHE_PATH=str(scratch / "warp"),
                    PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))

@@ -11,6 +11,7 @@ import pytest
 import torch
 from torch import nn
 
+from twins_rt import kernel_config
 from twins_rt.deploy import DeployProfile, InferenceEngine
 from twins_rt.deploy import aot_package
 from twins_rt.models.encoder import DepthwiseConv
@@ -48,7 +49,7 @@ def fast_packaging(monkeypatch):
         return package_path
 
     monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", package)
-    monkeypatch.setattr(aot_package, "load_package", lambda path: torch.export.load(str(path)).module())
+    monkeypatch.setattr(aot_package, "load_package", lambda path, device: torch.export.load(str(path)).module())
     return built
 
 
@@ -81,6 +82,11 @@ def test_a_package_is_built_once_then_loaded_and_gives_the_eager_outputs(tmp_pat
     other(t, s)
     assert other.aot_loaded == {shape: False} and len(fast_packaging) == 2
     assert len(list(folder.glob("*.json"))) == 2
+    # other trace-time kernel switches (the backend preference): another package too
+    with kernel_config.kernel_config(backend_preference="torch"):
+        switched = InferenceEngine(_profile(), model=first.model, aot_package=folder)
+    switched(t, s)
+    assert switched.aot_loaded == {shape: False} and len(fast_packaging) == 3
 
 
 def test_a_package_that_fails_its_checksum_is_rebuilt_with_a_warning(tmp_path, fast_packaging):
@@ -125,4 +131,11 @@ def test_infer_refuses_a_package_without_a_compiled_profile(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"twins-rt infer: error: --aot-package {tmp_path / 'p'}: needs a --profile with compile = true "
                    "and compile_regions = false (none given)"], err
+    assert not (tmp_path / "out").exists() and not (tmp_path / "p").exists()
+    # a compiled profile, but no weights: every start would build a new package
+    toml = tmp_path / "c.toml"
+    toml.write_text(_profile().to_toml())
+    assert main(["infer", "--profile", str(toml), "--left", str(img), "--right", str(img), "--aot-package",
+                 str(tmp_path / "p"), "--out", str(tmp_path / "out")]) == 2
+    assert "needs --weights (a package holds the weights" in capsys.readouterr().err
     assert not (tmp_path / "out").exists() and not (tmp_path / "p").exists()

@@ -49,10 +49,12 @@ def test_cold_warm_and_eager_rows_in_fresh_processes(tmp_path, monkeypatch):
     assert len(calls) == 5 and len({c["inductor"] for c in calls}) == 5 and len({c["warp"] for c in calls}) == 5
     assert not any(c["inductor_existed"] for c in calls)  # every process starts with an empty inductor cache
     cold, warm, eager, aot_cold, aot_warm = (c["args"] for c in calls)
-    # the package rows: one folder and one seeded weights file for both (a package holds weights)
+    # the package rows: one folder for both; every row reads one seeded weights file (a package
+    # holds the weights, and the rows load the same model the same way)
     assert aot_cold[aot_cold.index("--out") + 2:] == aot_warm[aot_warm.index("--out") + 2:]
     weights = Path(aot_cold[aot_cold.index("--weights") + 1])
     assert "--aot-package" in aot_cold and "--compile-cache" not in aot_cold and weights.is_file()
+    assert all(c[c.index("--weights") + 1] == str(weights) for c in (cold, warm, eager, aot_warm))
     assert set(torch.load(weights, weights_only=True)) >= {"encoder.stem.0.weight"}
     out_flag = cold.index("--out")
     assert cold[:out_flag] == warm[:out_flag] and "--compile-cache" in cold and "--compile-cache" not in eager
@@ -65,6 +67,17 @@ def test_cold_warm_and_eager_rows_in_fresh_processes(tmp_path, monkeypatch):
     assert all(r["rc"] == 0 and r["pair_s"] == 0.25 and r["wall_s"] > 0 for r in report["rows"])
     md = (tmp_path / "out" / "first_output.md").read_text()
     assert "| warm | " in md and "| aot-warm | " in md and ("target met" in md or "target missed" in md)
+
+
+def test_a_rerun_into_the_same_out_is_refused(tmp_path):
+    """Its cold rows would load what the first run left: not cold."""
+    mod = load_benchmark("first_output")
+    toml = tmp_path / "c.toml"
+    toml.write_text(DeployProfile(name="c", device="cpu", compile=True, size=(64, 32)).to_toml())
+    (tmp_path / "out" / "aot-package").mkdir(parents=True)
+    (tmp_path / "out" / "aot-package" / "x.json").write_text("{}")
+    with pytest.raises(SystemExit):
+        mod.main([str(toml), "--out", str(tmp_path / "out")])
 
 
 def test_an_eager_profile_is_refused(tmp_path):

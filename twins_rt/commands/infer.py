@@ -93,6 +93,9 @@ def run(args: argparse.Namespace) -> int:
                               f"compile_regions = false ({'none given' if profile is None else repr(profile.name)})")
         if args.compile_cache is not None:
             raise ConfigError("--aot-package and --compile-cache: give one (the package is the compiled forward)")
+        if args.weights is None:
+            raise ConfigError(f"--aot-package {args.aot_package}: needs --weights (a package holds the weights; "
+                              "without them every start is a new random model and builds a new package)")
         if args.aot_package.exists() and not args.aot_package.is_dir():
             raise ConfigError(f"--aot-package {args.aot_package}: exists and is not a folder; give a folder")
     written = infer_pairs(profile, pairs, args.out, weights=args.weights, device=args.device, options=options,

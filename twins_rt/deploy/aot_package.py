@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import platform
 import tempfile
 import warnings
 from collections.abc import Callable
@@ -52,8 +53,24 @@ class ExportedForward(nn.Module):
 
 
 def package_key(base: dict, shape: tuple[int, ...]) -> dict:
-    """A package's key: the compile cache's ``base`` key, the input shape, the artefact kind."""
-    return {**base, "artefact": "aoti", "aoti_format": FORMAT, "input": list(shape)}
+    """A package's key: the engine's ``base`` key (the compile cache's, the weights, the model's
+    configuration, the kernel switches), the input shape, the artefact kind and the host CPU's
+    vector ISA (AOTInductor builds the package's C++ for the host it runs on, ``-march=native``:
+    a package from another CPU could stop at an illegal instruction)."""
+    return {**base, "artefact": "aoti", "aoti_format": FORMAT, "input": list(shape), "host": host_cpu()}
+
+
+def host_cpu() -> str:
+    """The host's vector ISA as inductor picks it, and its CPU model where the OS says."""
+    from torch._inductor.cpu_vec_isa import pick_vec_isa
+
+    model = ""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    return f"{pick_vec_isa()} | {model or platform.processor() or platform.machine()}"
 
 
 def build_package(module: nn.Module, inputs: tuple[torch.Tensor, ...], path: Path) -> Path:
@@ -74,8 +91,13 @@ def build_package(module: nn.Module, inputs: tuple[torch.Tensor, ...], path: Pat
     return path
 
 
-def load_package(path: Path) -> Callable:
-    return torch._inductor.aoti_load_package(str(path))
+def load_package(path: Path, device: torch.device) -> Callable:
+    """The package's runner on ``device``. Single-threaded: the multi-threaded runner queries a
+    CUDA event of the previous run at every call, which a CUDA-graph capture refuses."""
+    index = device.index if device.type == "cuda" and device.index is not None else -1
+    if device.type == "cuda" and index < 0:
+        index = torch.cuda.current_device()
+    return torch._inductor.aoti_load_package(str(path), run_single_threaded=True, device_index=index)
 
 
 @dataclass
@@ -84,6 +106,7 @@ class AotPackage:
 
     folder: Path
     base_key: dict
+    device: torch.device
 
     def __post_init__(self) -> None:
         check_folder(self.folder, label="AOT package folder")
@@ -102,7 +125,13 @@ class AotPackage:
         if problem:
             warnings.warn(f"AOT package {meta}: {problem}; not loaded, building it afresh", stacklevel=2)
             return None
-        return load_package(pt2)
+        try:
+            return load_package(pt2, self.device)
+        except (RuntimeError, OSError, ValueError) as exc:  # torch's loader: a torch or CUDA of another build
+            warnings.warn(f"AOT package {pt2}: torch could not load it ({type(exc).__name__}: "
+                          f"{str(exc).strip().splitlines()[0][:200] if str(exc).strip() else ''}); building it afresh",
+                          stacklevel=2)
+            return None
 
     def build(self, module: nn.Module, inputs: tuple[torch.Tensor, ...]) -> Callable:
         """Export and package ``module(*inputs)`` for the first input's shape, record it, load it."""
@@ -111,4 +140,4 @@ class AotPackage:
         self.folder.mkdir(parents=True, exist_ok=True)
         pt2 = build_package(module, inputs, stem.with_suffix(".pt2"))
         write_meta(stem.with_suffix(".json"), package_key(self.base_key, shape), pt2)
-        return load_package(pt2)
+        return load_package(pt2, self.device)

@@ -56,7 +56,9 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import functools
+import json
 from pathlib import Path
 
 import torch
@@ -165,10 +167,16 @@ class InferenceEngine:
             from twins_rt.deploy.aot_package import AotPackage
             from twins_rt.deploy.compile_cache import cache_key
 
-            # a package holds the weights as constants: their checksum is part of its key
+            # a package holds the weights as constants and the model's configuration and the
+            # trace-time backend choices baked in: all of them are part of its key
+            config = getattr(self.model, "config", None)
+            arch = ({k: v for k, v in dataclasses.asdict(config).items() if k != "backend"}
+                    if dataclasses.is_dataclass(config) else {})
+            with kernel_config.kernel_config(**profile.kernels):
+                switches = dataclasses.asdict(kernel_config.current())
             key = {**cache_key(profile, self.device, model=model_overrides),
-                   "weights": state_checksum(self.model.state_dict())}
-            self.aot = AotPackage(Path(aot_package), key)
+                   "weights": state_checksum(self.model.state_dict()), "config": arch, "switches": switches}
+            self.aot = AotPackage(Path(aot_package), json.loads(json.dumps(key, default=str)), self.device)
         elif profile.compile:
             # compile_freezing: inductor's freezing pass (parameters become graph constants;
             # the model is inference-only here and its weights are not changed after this)
@@ -247,7 +255,9 @@ class InferenceEngine:
     def _aot_runner(self, target: torch.Tensor, source: torch.Tensor):
         """The package for this input shape: loaded from the folder, else exported and built
         (under no_grad, not inference mode: export traces the model; the profile's backends,
-        kernel switches and autocast as the compiled forward has them)."""
+        kernel switches and autocast as the compiled forward has them; inductor's freezing
+        pass, ``compile_freezing``, is not applied: a package holds the weights as constants
+        whatever it says)."""
         shape = tuple(target.shape)
         if shape not in self._aot_runners:
             runner = self.aot.load(shape)
