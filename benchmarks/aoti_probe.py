@@ -13,7 +13,9 @@ fixed in the package, as a compiled profile fixes it. Steps, each timed:
 - ``export``: ``torch.export.export``; the ``torch.ops.twins_rt`` custom ops it holds (at any
   depth of the exported program) are listed;
 - ``package``: ``torch._inductor.aoti_compile_and_package``; its size;
-- ``in-process``: the loaded package's outputs against the eager model's (max abs difference);
+- ``in-process``: the loaded package's outputs against the eager model's (max abs difference),
+  its latency (median of plain calls) and, on CUDA, of CUDA-graph replays of it (or why the
+  capture failed);
 - ``fresh process``: a new interpreter imports torch and ``twins_rt.ops`` (which registers the
   custom ops the package calls back into), loads the package and runs one forward; the
   parent times spawn to exit, the child reports its import, load and first-forward seconds.
@@ -36,7 +38,7 @@ import torch
 from torch import nn
 
 from twins_rt._files import write_text_atomic
-from twins_rt.deploy.aot_package import ExportedForward
+from twins_rt.deploy.aot_package import ExportedForward, load_package
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_S = 15.0
@@ -71,6 +73,28 @@ def custom_ops(program: torch.export.ExportedProgram) -> list[str]:
             if name.startswith("twins_rt."):
                 found.add(name)
     return sorted(found)
+
+
+def time_runner(runner, inputs: tuple[torch.Tensor, ...]) -> dict:
+    """The loaded package's latency: median ms of plain calls, and on CUDA of CUDA-graph
+    replays (``graph_error`` instead when the capture fails: the engine's ``cuda_graph``
+    profiles replay the package in a graph)."""
+    from twins_rt.deploy.capture import capture_graph
+    from twins_rt.deploy.timing import measure_latency
+
+    device = inputs[0].device
+    out = {"run_ms": measure_latency(lambda: runner(*inputs), device=device, warmup=2, runs=10,
+                                     max_seconds=60.0).median_ms}
+    if device.type == "cuda":
+        try:
+            cap = capture_graph(lambda: runner(*inputs), device=device, warmup=1, sync_check=True,
+                                what="the AOT package's forward")
+            out["graph_replay_ms"] = measure_latency(cap.graph.replay, device=device, warmup=3, runs=20,
+                                                     max_seconds=60.0).median_ms
+        except RuntimeError as exc:
+            text = str(exc).strip()
+            out["graph_error"] = f"{type(exc).__name__}: {text.splitlines()[0][:300] if text else ''}"
+    return out
 
 
 def max_abs_diff(a, b) -> float:
@@ -125,8 +149,9 @@ def probe_module(module: nn.Module, inputs: tuple[torch.Tensor, ...], package: P
             report["package_s"] = time.perf_counter() - t0
             report["package_mb"] = Path(built).stat().st_size / 2**20
             step = "in-process"
-            runner = torch._inductor.aoti_load_package(built)
+            runner = load_package(Path(built), inputs[0].device)
             report["max_abs_diff"] = max_abs_diff(runner(*inputs), reference)
+            report.update(time_runner(runner, inputs))
         except Exception as exc:  # noqa: BLE001  (any failure of a torch step is the probe's finding)
             text = str(exc).strip()
             report["failed"] = step
@@ -161,6 +186,8 @@ def write_report(report: dict, out: Path) -> None:
         lines += [f"**Failed at {report['failed']}:** {report['error']}", ""]
     rows = [("export", "export_s", "s"), ("package (AOTInductor compile)", "package_s", "s"),
             ("package size", "package_mb", "MiB"), ("outputs vs eager, max abs diff", "max_abs_diff", ""),
+            ("a call of the loaded package (median)", "run_ms", "ms"),
+            ("a CUDA-graph replay of it (median)", "graph_replay_ms", "ms"),
             ("fresh process: spawn to exit", "fresh_wall_s", "s"), ("  of which import torch + twins_rt", "import_s", "s"),
             ("  load the package", "load_s", "s"), ("  first forward", "first_forward_s", "s")]
     lines += ["| step | value |", "|---|---|"]
@@ -168,6 +195,8 @@ def write_report(report: dict, out: Path) -> None:
         if key in report:
             v = report[key]
             lines.append(f"| {label} | {v:.3g} {unit} |".replace("  |", " |"))
+    if "graph_error" in report:
+        lines += ["", f"**The package did not capture in a CUDA graph:** {report['graph_error']}"]
     if report.get("custom_ops") is not None:
         lines += ["", "Custom ops in the package: " + (", ".join(f"`{o}`" for o in report["custom_ops"]) or "none")]
     if "fresh_wall_s" in report:

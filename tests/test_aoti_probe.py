@@ -48,13 +48,14 @@ def test_a_module_with_the_warp_op_exports_packages_and_runs_in_a_fresh_process(
     # largest value (inductor's fused kernels may round an intermediate differently)
     assert report["max_abs_diff"] <= 2 * 2**-7 * out["out"].float().abs().max().item()
     assert (tmp_path / "toy.pt2").stat().st_size > 0 and report["package_mb"] > 0
+    assert report["run_ms"] > 0 and "graph_replay_ms" not in report and "graph_error" not in report  # CPU: no graph
     assert report["fresh_wall_s"] >= report["import_s"] + report["load_s"] + report["first_forward_s"] > 0
 
     report.update(profile="toy", device="cpu", batch=1, size=[12, 9], precision="bf16", iters=2, target_s=15.0,
                   torch=torch.__version__)
     mod.write_report(report, tmp_path)
     text = (tmp_path / "aoti.md").read_text()
-    assert "`twins_rt.depthwise_conv2d.default`" in text and "(met)" in text
+    assert "`twins_rt.depthwise_conv2d.default`" in text and "(met)" in text and "a call of the loaded package" in text
     assert json.loads((tmp_path / "aoti.json").read_text())["custom_ops"] == report["custom_ops"]
 
 
