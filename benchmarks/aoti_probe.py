@@ -16,9 +16,10 @@ fixed in the package, as a compiled profile fixes it. Steps, each timed:
 - ``in-process``: the loaded package's outputs against the eager model's (max abs difference),
   its latency (median of plain calls) and, on CUDA, of CUDA-graph replays of it (or why the
   capture failed);
-- ``fresh process``: a new interpreter imports torch and ``twins_rt.ops`` (which registers the
-  custom ops the package calls back into), loads the package and runs one forward; the
-  parent times spawn to exit, the child reports its import, load and first-forward seconds.
+- ``fresh process``: a new interpreter imports torch and the package loader
+  (``twins_rt.deploy.aot_package``, which registers the custom ops the package calls back
+  into), loads the package as a deployment does and runs one forward; the parent times spawn
+  to exit, the child reports its import, load and first-forward seconds.
 
 Writes ``aoti.json`` and ``aoti.md``; exit 1 when a step failed (the report says which and why).
 The target is issue 29's: process start -> first output of at most :data:`TARGET_S` seconds.
@@ -38,7 +39,7 @@ import torch
 from torch import nn
 
 from twins_rt._files import write_text_atomic
-from twins_rt.deploy.aot_package import ExportedForward, load_package
+from twins_rt.deploy.aot_package import ExportedForward, load_package, package_program
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_S = 15.0
@@ -49,11 +50,12 @@ _CHILD = """
 import json, sys, time
 t0 = time.perf_counter()
 import torch
-import twins_rt.ops  # registers torch.ops.twins_rt.*, which the package calls
+from pathlib import Path
+from twins_rt.deploy.aot_package import load_package  # registers torch.ops.twins_rt.*, which the package calls
 t1 = time.perf_counter()
-runner = torch._inductor.aoti_load_package(sys.argv[1])
-t2 = time.perf_counter()
 dev = torch.device(sys.argv[2])
+runner = load_package(Path(sys.argv[1]), dev)
+t2 = time.perf_counter()
 with torch.no_grad():
     out = runner(*[torch.rand(shape, device=dev) for shape in json.loads(sys.argv[3])])
 if dev.type == "cuda":
@@ -145,7 +147,7 @@ def probe_module(module: nn.Module, inputs: tuple[torch.Tensor, ...], package: P
             report["custom_ops"] = custom_ops(program)
             step = "package"
             t0 = time.perf_counter()
-            built = torch._inductor.aoti_compile_and_package(program, package_path=str(package))
+            built = package_program(program, package)
             report["package_s"] = time.perf_counter() - t0
             report["package_mb"] = Path(built).stat().st_size / 2**20
             step = "in-process"

@@ -54,14 +54,15 @@ class ExportedForward(nn.Module):
 
 def package_key(base: dict, shape: tuple[int, ...]) -> dict:
     """A package's key: the engine's ``base`` key (the compile cache's, the weights, the model's
-    configuration, the kernel switches), the input shape, the artefact kind and the host CPU's
-    vector ISA (AOTInductor builds the package's C++ for the host it runs on, ``-march=native``:
-    a package from another CPU could stop at an illegal instruction)."""
-    return {**base, "artefact": "aoti", "aoti_format": FORMAT, "input": list(shape), "host": host_cpu()}
+    configuration, the kernel switches, the host CPU: :class:`AotPackage` adds it), the input
+    shape and the artefact kind."""
+    return {**base, "artefact": "aoti", "aoti_format": FORMAT, "input": list(shape)}
 
 
 def host_cpu() -> str:
-    """The host's vector ISA as inductor picks it, and its CPU model where the OS says."""
+    """The host's vector ISA as inductor picks it, and its CPU model where the OS says
+    (AOTInductor builds a package's C++ for the host it runs on, ``-march=native``: a package
+    from another CPU could stop at an illegal instruction)."""
     from torch._inductor.cpu_vec_isa import pick_vec_isa
 
     model = ""
@@ -74,9 +75,13 @@ def host_cpu() -> str:
 
 
 def build_package(module: nn.Module, inputs: tuple[torch.Tensor, ...], path: Path) -> Path:
-    """``torch.export`` of ``module(*inputs)`` packaged with AOTInductor at ``path`` (the package
-    is written beside it and renamed into place: a cut build leaves no half file)."""
-    program = torch.export.export(module, inputs)
+    """``torch.export`` of ``module(*inputs)`` packaged with AOTInductor at ``path``."""
+    return package_program(torch.export.export(module, inputs), path)
+
+
+def package_program(program: torch.export.ExportedProgram, path: Path) -> Path:
+    """An exported program packaged with AOTInductor at ``path`` (written beside it and renamed
+    into place: a cut build leaves no half file)."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}-", suffix=".pt2")
     os.close(fd)
     try:
@@ -110,18 +115,21 @@ class AotPackage:
 
     def __post_init__(self) -> None:
         check_folder(self.folder, label="AOT package folder")
+        self.base_key = {**self.base_key, "host": host_cpu()}
 
-    def stem(self, shape: tuple[int, ...]) -> Path:
-        return self.folder / digest(package_key(self.base_key, shape))
+    def entry(self, shape: tuple[int, ...]) -> tuple[dict, Path]:
+        """The key of the package for inputs of ``shape`` and its files' stem."""
+        key = package_key(self.base_key, shape)
+        return key, self.folder / digest(key)
 
     def load(self, shape: tuple[int, ...]) -> Callable | None:
         """The package for inputs of ``shape``, loaded; ``None`` (with a warning when a file is
         there but refused) when there is none to load."""
-        stem = self.stem(shape)
+        key, stem = self.entry(shape)
         meta, pt2 = stem.with_suffix(".json"), stem.with_suffix(".pt2")
         if not meta.exists():
             return None
-        problem = check_entry(meta, pt2, package_key(self.base_key, shape))
+        problem = check_entry(meta, pt2, key)
         if problem:
             warnings.warn(f"AOT package {meta}: {problem}; not loaded, building it afresh", stacklevel=2)
             return None
@@ -135,9 +143,8 @@ class AotPackage:
 
     def build(self, module: nn.Module, inputs: tuple[torch.Tensor, ...]) -> Callable:
         """Export and package ``module(*inputs)`` for the first input's shape, record it, load it."""
-        shape = tuple(inputs[0].shape)
-        stem = self.stem(shape)
+        key, stem = self.entry(tuple(inputs[0].shape))
         self.folder.mkdir(parents=True, exist_ok=True)
         pt2 = build_package(module, inputs, stem.with_suffix(".pt2"))
-        write_meta(stem.with_suffix(".json"), package_key(self.base_key, shape), pt2)
+        write_meta(stem.with_suffix(".json"), key, pt2)
         return load_package(pt2, self.device)

@@ -206,20 +206,24 @@ class InferenceEngine:
         self._capture_stream: torch.cuda.Stream | None = None
 
     # ------------------------------------------------------------------ eager
-    def _context(self):
+    def _context(self, *, exporting: bool = False):
+        """The profile's contexts around a call. ``exporting`` (an AOT package's build):
+        ``no_grad`` instead of inference mode, which ``torch.export`` cannot trace through, and
+        no autocast, which :class:`~twins_rt.deploy.aot_package.ExportedForward` enters inside
+        the exported forward."""
         stack = contextlib.ExitStack()
-        stack.enter_context(torch.inference_mode())
+        stack.enter_context(torch.no_grad() if exporting else torch.inference_mode())
         stack.enter_context(ops.op_backends(self._backend_scope))
         if self.profile.kernels:
             stack.enter_context(kernel_config.kernel_config(**self.profile.kernels))
         if self.device.type == "cuda":  # scoped to the engine's calls (the flag is process-wide)
             stack.enter_context(_cudnn_benchmark(self.profile.cudnn_benchmark))
-        if self.dtype is not None:
+        if self.dtype is not None and not exporting:
             # no autocast weight cache under CUDA graphs: casts made during capture must be
             # part of the graph, not cached tensors freed after it (PyTorch's graph notes)
             stack.enter_context(torch.autocast(self.device.type, dtype=self.dtype,
                                                cache_enabled=not self.profile.cuda_graph))
-        elif self.device.type == "cuda":  # fp32 means fp32: no TF32 convolutions (cuDNN's default)
+        elif self.dtype is None and self.device.type == "cuda":  # fp32 means fp32: no TF32 convolutions
             stack.enter_context(strict_fp32())
         return stack
 
@@ -254,8 +258,8 @@ class InferenceEngine:
 
     def _aot_runner(self, target: torch.Tensor, source: torch.Tensor):
         """The package for this input shape: loaded from the folder, else exported and built
-        (under no_grad, not inference mode: export traces the model; the profile's backends,
-        kernel switches and autocast as the compiled forward has them; inductor's freezing
+        (in :meth:`_context`'s export form: the profile's backends, kernel switches, cuDNN
+        setting and autocast as the compiled forward has them; inductor's freezing
         pass, ``compile_freezing``, is not applied: a package holds the weights as constants
         whatever it says)."""
         shape = tuple(target.shape)
@@ -267,13 +271,7 @@ class InferenceEngine:
 
                 wrapped = ExportedForward(self.model, device_type=self.device.type, dtype=self.dtype,
                                           iters=self.profile.iters)
-                with contextlib.ExitStack() as stack:
-                    stack.enter_context(torch.no_grad())
-                    stack.enter_context(ops.op_backends(self._backend_scope))
-                    if self.profile.kernels:
-                        stack.enter_context(kernel_config.kernel_config(**self.profile.kernels))
-                    if self.dtype is None and self.device.type == "cuda":
-                        stack.enter_context(strict_fp32())
+                with self._context(exporting=True):
                     runner = self.aot.build(wrapped, (target, source))
             self._aot_runners[shape] = runner
         return self._aot_runners[shape]
