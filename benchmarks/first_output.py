@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def seeded_weights(prof, path: Path) -> Path:
     """The profile's model, initialised from seed 0, as a bare state dict at ``path`` (kept when
-    it is there already): the package rows' one set of weights."""
+    it is there already): the one set of weights every row reads."""
     if not path.exists():
         import torch
 
