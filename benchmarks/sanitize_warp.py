@@ -186,7 +186,7 @@ def _bad_features(device: torch.device) -> int:
 
 #: the stereo lookup's other kernel pairs (``stereo_forward``, ``stereo_backward``), driven on the
 #: op's stereo cases beside the defaults
-STEREO_CHOICES = (("rows", "strips"), ("gather", "gather"), ("gather", "levels"), ("pooled", "rows"))
+STEREO_CHOICES = (("rows", "strips"), ("gather", "gather"), ("gather", "strips"), ("pooled", "rows"))
 
 
 def _drive(case, gen: torch.Generator, device: torch.device, label: str = "") -> bool:

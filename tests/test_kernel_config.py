@@ -46,7 +46,7 @@ def test_defaults_are_the_documented_ones(fresh):
     assert kc.current() == kc.KernelConfig()
     assert kc.current() == kc.KernelConfig(tile_block_dim=128, warp_mathdx=False, recorded_launches=True,
                                            pairwise_forward="wide", stereo_forward="gather",
-                                           stereo_backward="strips", kernel_bundle=None, opencl_platform="",
+                                           stereo_backward="auto", kernel_bundle=None, opencl_platform="",
                                            opencl_device=None)
 
 

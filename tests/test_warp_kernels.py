@@ -216,10 +216,12 @@ def test_warp_float16_matrix_on_the_cpu(monkeypatch):
 def test_fused_stereo_backward_row_tiles_and_atomic_fallback(monkeypatch, row_max):
     """The stereo fused lookup's backward: a block per target row (``fused_tile.grad_rows``) up
     to ``ROW_TILE_MAX`` positions, global atomics (``fused.grad_pooled``) above; both match the
-    reference's gradients, with NaN / huge coordinates and 5 levels (one launch for all)."""
+    reference's gradients, with NaN / huge coordinates and 5 levels (one launch for all). The
+    switch asks for ``strips``, whose window 5 levels overflow (``auto`` would take ``levels``)."""
     import torch
 
     from twins_rt import ops
+    from twins_rt.kernel_config import kernel_config
     from twins_rt.ops import _warp_runtime as rt
     from twins_rt.ops.corr_lookup_fused import warp as impl
 
@@ -236,8 +238,9 @@ def test_fused_stereo_backward_row_tiles_and_atomic_fallback(monkeypatch, row_ma
     grads = {}
     for backend in ("warp", "torch"):
         leaves = [f1.clone().requires_grad_(), f2.clone().requires_grad_()]
-        out = ops.corr_lookup_fused(*leaves, x, levels, radius, mode="stereo", backend=backend)
-        grads[backend] = torch.autograd.grad(out, leaves, torch.ones_like(out))
+        with kernel_config(stereo_backward="strips"):
+            out = ops.corr_lookup_fused(*leaves, x, levels, radius, mode="stereo", backend=backend)
+            grads[backend] = torch.autograd.grad(out, leaves, torch.ones_like(out))
     assert ("grad_rows" in taken) == (w <= row_max) and ("grad_pooled" in taken) == (w > row_max)
     for got, want in zip(grads["warp"], grads["torch"]):
         assert torch.isfinite(got).all()
@@ -295,7 +298,7 @@ def test_linear_attention_fp16_backward_keeps_gext_in_float32() -> None:
 @pytest.mark.parametrize("lanes", [1, 8])
 def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes):
     """The fused stereo lookup's forward (``stereo_forward``: ``gather``, the default, ``rows`` or
-    ``pooled``) and backward (``stereo_backward``: ``strips``, the default, ``levels``, ``gather`` or ``rows``) kernels: each pair
+    ``pooled``) and backward (``stereo_backward``: ``auto``, the default, ``strips``, ``levels``, ``gather`` or ``rows``) kernels: each pair
     passes every stereo case of the op's table against the reference, forward and gradients,
     with one lane per block and with 8 cooperative CPU lanes (partial strips, every thread at
     every barrier). Each choice launches the kernel it names where the case fits its limits."""
@@ -312,7 +315,8 @@ def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes):
         real = getattr(rt, name)
         monkeypatch.setattr(rt, name, lambda k, *a, _real=real, **kw: taken.append(k.key) or _real(k, *a, **kw))
     cases = [c for c in verify.cases("test") if c.op == "corr_lookup_fused" and c.id.startswith("stereo")]
-    expect = {("gather", "strips"): {"stereo_pool_levels", "stereo_lookup_levels", "stereo_grad_strips"},
+    expect = {("gather", "auto"): {"stereo_lookup_levels", "stereo_grad_levels", "stereo_unpool_grad"},
+              ("gather", "strips"): {"stereo_pool_levels", "stereo_lookup_levels", "stereo_grad_strips"},
               ("gather", "gather"): {"stereo_lookup_levels", "stereo_grad_levels", "stereo_grad_f2_rows"},
               ("gather", "levels"): {"stereo_lookup_levels", "stereo_grad_levels", "stereo_unpool_grad"},
               ("rows", "strips"): {"stereo_lookup_rows", "stereo_grad_strips"},
@@ -329,6 +333,7 @@ def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes):
                   "pooled": ("stereo_lookup_rows", "stereo_lookup_levels", "stereo_grad_strips")}[fwd]
         # a gather backward past its limits runs the next kernel that fits (strips, then rows)
         others += {"gather": ("stereo_unpool_grad",), "levels": ("stereo_grad_f2_rows", "stereo_grad_strips"),
+                   "auto": ("stereo_grad_f2_rows", "stereo_grad_strips"),
                    "strips": ("stereo_grad_f2_rows", "stereo_unpool_grad"),
                    "rows": ("stereo_grad_f2_rows", "stereo_unpool_grad")}[bwd]
         assert not set(others) & set(taken), (fwd, bwd, sorted(set(taken)))
@@ -399,3 +404,31 @@ def test_wide_pairwise_forward_at_many_outputs_and_non_finite_predictions():
     want = reference.pairwise_sqdiff_linear(preds.double(), weight.double(), bias.double())
     assert torch.equal(got.isnan(), want.isnan()) and got.isnan().any()
     torch.testing.assert_close(got.double().nan_to_num(0), want.nan_to_num(0), rtol=1e-5, atol=1e-4)
+
+
+def test_stereo_backward_auto_is_levels_unless_torch_is_asked_for_determinism():
+    """``stereo_backward = "auto"`` (the default) takes ``levels``, whose ``g_f2`` atomics add in no
+    fixed order on CUDA, and ``strips`` (no atomics) while ``torch.use_deterministic_algorithms``
+    is on; an explicit choice is kept either way, and past ``levels``' limits the next kernel
+    that fits runs (decision D-55)."""
+    import torch
+
+    from twins_rt.kernel_config import kernel_config
+    from twins_rt.ops.corr_lookup_fused import warp as impl
+
+    tile = impl.rt.kernels("corr_lookup_fused_tile")
+    was = torch.are_deterministic_algorithms_enabled()
+    try:
+        for deterministic, want in ((False, "levels"), (True, "strips")):
+            torch.use_deterministic_algorithms(deterministic)
+            assert impl.stereo_backward_kernel(4, 4, 160, tile) == want
+            with kernel_config(stereo_backward="levels"):
+                assert impl.stereo_backward_kernel(4, 4, 160, tile) == "levels"
+        torch.use_deterministic_algorithms(False)
+        # a radius past levels' (and gather's) taps: strips where its window fits, else rows
+        big = tile.TAPS // 2
+        assert impl.stereo_backward_kernel(big, 1, 160, tile) in ("strips", "rows")
+        with pytest.raises(Exception, match="stereo_backward"), kernel_config(stereo_backward="bogus"):
+            impl.stereo_backward_kernel(4, 4, 160, tile)
+    finally:
+        torch.use_deterministic_algorithms(was)

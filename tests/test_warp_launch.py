@@ -201,9 +201,9 @@ def test_fused_stereo_lookup_launches(fwd, forward_launches):
     reference makes several"): forward = stereo_lookup_rows alone (the default: pooling, dots
     and interpolation in one pass), or, with stereo_forward = "gather", stereo_pool_levels
     (levels 2 .. packed; not launched for fewer than 3 levels) + stereo_lookup_levels;
-    backward = interp_bwd + stereo_grad_strips (which zeroes its own rows of g_f2); and no
-    torch kernel in between (no pooling of f2 in torch, no D buffer pass, no zero fill, no
-    scale, no cast)."""
+    backward, with stereo_backward = "strips" = interp_bwd + stereo_grad_strips (which zeroes its
+    own rows of g_f2); and no torch kernel in between (no pooling of f2 in torch, no D buffer
+    pass, no zero fill, no scale, no cast)."""
     from twins_rt.kernel_config import kernel_config
 
     gen = torch.Generator().manual_seed(0)
@@ -219,7 +219,7 @@ def test_fused_stereo_lookup_launches(fwd, forward_launches):
         out = ops.corr_lookup_fused(f1, f2, x, 3, 4, mode="stereo", backend="warp")
         torch.autograd.grad(out, [f1, f2], g)
 
-    with kernel_config(stereo_forward=fwd):
+    with kernel_config(stereo_forward=fwd, stereo_backward="strips"):
         fwd_bwd()  # kernel modules loaded, launches recorded
         fwd_only(2)
         assert _launches(fwd_only) == (forward_launches[0], {})

@@ -77,11 +77,14 @@ class KernelConfig:
     #: packed levels; decision D-50, the fastest on the H100), ``"rows"`` (a block per row
     #: strip, pooled rows in shared memory) or ``"pooled"`` (a thread per four outputs)
     stereo_forward: str = "gather"
-    #: its backward: ``"strips"`` (a block per row, coefficients once per pixel, no atomics),
-    #: ``"levels"`` (a thread per element: ``g_f1`` gathered, ``g_f2`` by coalesced atomics into
-    #: per-level rows, then the pooling's adjoint; D-50), ``"gather"`` (``g_f1`` a thread per element, ``g_f2`` a block per row with the levels in
-    #: shared memory; D-50) or ``"rows"`` (a block per channel row, ``grad_rows`` / ``grad_pooled``)
-    stereo_backward: str = "strips"
+    #: its backward: ``"auto"`` (``levels``, or ``strips`` while
+    #: ``torch.use_deterministic_algorithms`` is on; D-55), ``"strips"`` (a block per row,
+    #: coefficients once per pixel, no atomics, deterministic), ``"levels"`` (a thread per
+    #: element: ``g_f1`` gathered, ``g_f2`` by coalesced atomics into per-level rows, then the
+    #: pooling's adjoint; D-50), ``"gather"`` (``g_f1`` a thread per element, ``g_f2`` a block
+    #: per row with the levels in shared memory; D-50) or ``"rows"`` (a block per channel row,
+    #: ``grad_rows`` / ``grad_pooled``)
+    stereo_backward: str = "auto"
     #: kernel bundle folders: ``None`` searches the default place, ``()`` uses none
     kernel_bundle: tuple[Path, ...] | None = None
     #: case-insensitive substring of the OpenCL platform name ("": the default choice)
@@ -188,8 +191,10 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
            _choices(("gather", "gather"), ("rows", "rows"), ("pooled", "pooled")),
            _one_of("gather", "rows", "pooled"), "'gather', 'rows' or 'pooled'", profile=True),
     Switch("stereo_backward", "TWINS_RT_STEREO_BACKWARD", PROCESS,
-           _choices(("strips", "strips"), ("levels", "levels"), ("gather", "gather"), ("rows", "rows")),
-           _one_of("strips", "levels", "gather", "rows"), "'strips', 'levels', 'gather' or 'rows'", profile=True),
+           _choices(("auto", "auto"), ("strips", "strips"), ("levels", "levels"), ("gather", "gather"),
+                    ("rows", "rows")),
+           _one_of("auto", "strips", "levels", "gather", "rows"), "'auto', 'strips', 'levels', 'gather' or 'rows'",
+           profile=True),
     Switch("kernel_bundle", "TWINS_RT_KERNEL_BUNDLE", CALL, _bundle_dirs, _paths_or_none,
            "None or a list of folders"),
     Switch("opencl_platform", "TWINS_RT_OPENCL_PLATFORM", CALL, lambda env, raw: raw.strip(),

@@ -16,7 +16,8 @@ Forward, the ``stereo_forward`` switch (decision D-50):
   four outputs, pooling from global memory).
 
 No ``D`` buffer. Backward is ``stereo_interp_bwd`` into ``gD``, then the ``stereo_backward``
-switch's choice, or past its limits the next of these that fits (:func:`stereo_backward_kernel`):
+switch's choice, or past its limits the next of these that fits (:func:`stereo_backward_kernel`;
+``auto``, the default, is ``levels``, or ``strips`` under ``torch.use_deterministic_algorithms``):
 
 - ``levels`` (``r <= 4``): ``stereo_grad_levels`` (a thread per element: ``g_f1`` gathered from
   the levels the gather forward reads, the packed levels made again; each tap's ``gD * f1``
@@ -25,8 +26,8 @@ switch's choice, or past its limits the next of these that fits (:func:`stereo_b
 - ``gather`` (``r <= 4``, ``L <= 4``, rows of at most ``WROW`` positions; D-50):
   ``stereo_grad_levels`` for ``g_f1`` alone and ``corr_lookup_fused_tile.stereo_grad_f2_rows``
   (a block per row and ``GCH`` channels, levels in shared memory, ``g_f2`` stored once);
-- ``corr_lookup_fused_tile.stereo_grad_strips`` (the default: a block per target row,
-  coefficients once per pixel, no atomics, deterministic) where the window fits ``KMAX``;
+- ``corr_lookup_fused_tile.stereo_grad_strips`` (a block per target row, coefficients once
+  per pixel, no atomics, deterministic) where the window fits ``KMAX``;
 - ``corr_lookup_fused_tile.grad_rows`` (a block per channel row, ``g_f2`` reduced in shared
   memory, no global atomics) for rows of up to ``WMAX`` (1024) positions;
 - ``grad_pooled`` (global atomics) above that.
@@ -137,8 +138,12 @@ def stereo_backward_kernel(radius: int, num_levels: int, target_width: int, tile
     rows of ``WMAX`` positions, or :data:`ROW_TILE_MAX`), ``atomic`` (any size)."""
     choice = kernel_config.get("stereo_backward")
     order = ("levels", "gather", "strips", "rows")
-    if choice not in order:
-        raise ValueError(f"stereo_backward must be 'levels', 'gather', 'strips' or 'rows', got {choice!r}")
+    if choice == "auto":
+        # D-55: levels is the fastest measured; its g_f2 sums by atomics in no fixed order on
+        # CUDA, so a process that asked torch for deterministic algorithms gets strips
+        choice = "strips" if torch.are_deterministic_algorithms_enabled() else "levels"
+    elif choice not in order:
+        raise ValueError(f"stereo_backward must be 'auto', 'levels', 'gather', 'strips' or 'rows', got {choice!r}")
     row_max = tile_module.WMAX if ROW_TILE_MAX is None else min(ROW_TILE_MAX, tile_module.WMAX)
     fits = {"levels": 2 * radius + 2 <= tile_module.TAPS,
             "gather": _row_tiles_fit(radius, num_levels, target_width, tile_module),
