@@ -18,8 +18,10 @@ fixed in the package, as a compiled profile fixes it. Steps, each timed:
   capture failed);
 - ``fresh process``: a new interpreter imports torch and the package loader
   (``twins_rt.deploy.aot_package``, which registers the custom ops the package calls back
-  into), loads the package as a deployment does and runs one forward; the parent times spawn
-  to exit, the child reports its import, load and first-forward seconds.
+  into), makes its device context, loads the package as a deployment does and runs one
+  forward; the parent times spawn to exit, the child reports each of those steps' seconds and
+  its stderr tail (with ``AOTI_LOG_LOADING=1``: the loader's own timings where torch has them).
+  The package's contents by kind and size are listed too.
 
 Writes ``aoti.json`` and ``aoti.md``; exit 1 when a step failed (the report says which and why).
 The target is issue 29's: process start -> first output of at most :data:`TARGET_S` seconds.
@@ -54,15 +56,40 @@ from pathlib import Path
 from twins_rt.deploy.aot_package import load_package  # registers torch.ops.twins_rt.*, which the package calls
 t1 = time.perf_counter()
 dev = torch.device(sys.argv[2])
-runner = load_package(Path(sys.argv[1]), dev)
+if dev.type == "cuda":  # the context apart from the package's own load
+    torch.empty(1, device=dev)
+    torch.cuda.synchronize(dev)
 t2 = time.perf_counter()
+runner = load_package(Path(sys.argv[1]), dev)
+t3 = time.perf_counter()
 with torch.no_grad():
     out = runner(*[torch.rand(shape, device=dev) for shape in json.loads(sys.argv[3])])
 if dev.type == "cuda":
     torch.cuda.synchronize(dev)
-t3 = time.perf_counter()
-print(json.dumps({"import_s": t1 - t0, "load_s": t2 - t1, "first_forward_s": t3 - t2}))
+t4 = time.perf_counter()
+print(json.dumps({"import_s": t1 - t0, "device_init_s": t2 - t1, "load_s": t3 - t2, "first_forward_s": t4 - t3}))
 """
+
+#: the loader's own timing lines (torch builds that have them print them with this variable set)
+CHILD_ENV = {"AOTI_LOG_LOADING": "1"}
+#: stderr lines of the fresh process kept in aoti.json
+LOG_LINES = 60
+
+
+def package_contents(package: Path) -> dict[str, list]:
+    """What the package holds: ``{kind: [files, MiB]}`` by file suffix (``so``, ``cubin``, ``cpp``,
+    ``json``, ...), so a slow load can be told apart from a big one."""
+    import zipfile
+
+    kinds: dict[str, list] = {}
+    with zipfile.ZipFile(package) as z:
+        for info in z.infolist():
+            name = info.filename.rsplit("/", 1)[-1]
+            kind = name.rsplit(".", 1)[-1] if "." in name.lstrip(".") else "other"
+            entry = kinds.setdefault(kind, [0, 0.0])
+            entry[0] += 1
+            entry[1] += info.file_size / 2**20
+    return {k: [n, round(mb, 2)] for k, (n, mb) in sorted(kinds.items())}
 
 
 def custom_ops(program: torch.export.ExportedProgram) -> list[str]:
@@ -150,6 +177,7 @@ def probe_module(module: nn.Module, inputs: tuple[torch.Tensor, ...], package: P
             built = package_program(program, package)
             report["package_s"] = time.perf_counter() - t0
             report["package_mb"] = Path(built).stat().st_size / 2**20
+            report["package_contents"] = package_contents(Path(built))
             step = "in-process"
             runner = load_package(Path(built), inputs[0].device)
             report["max_abs_diff"] = max_abs_diff(runner(*inputs), reference)
@@ -161,7 +189,8 @@ def probe_module(module: nn.Module, inputs: tuple[torch.Tensor, ...], package: P
             return report
     step = "fresh process"
     shapes = json.dumps([list(t.shape) for t in inputs])
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
+    env = dict(os.environ, **CHILD_ENV,
+               PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
     t0 = time.perf_counter()
     try:
         res = subprocess.run([python, "-c", _CHILD, str(package), str(inputs[0].device), shapes], env=env,
@@ -175,6 +204,7 @@ def probe_module(module: nn.Module, inputs: tuple[torch.Tensor, ...], package: P
         report["error"] = (res.stderr.strip().splitlines() or ["?"])[-1][:400]
         return report
     report.update(json.loads(res.stdout.strip().splitlines()[-1]))
+    report["fresh_log"] = res.stderr.strip().splitlines()[-LOG_LINES:]
     return report
 
 
@@ -191,12 +221,16 @@ def write_report(report: dict, out: Path) -> None:
             ("a call of the loaded package (median)", "run_ms", "ms"),
             ("a CUDA-graph replay of it (median)", "graph_replay_ms", "ms"),
             ("fresh process: spawn to exit", "fresh_wall_s", "s"), ("  of which import torch + twins_rt", "import_s", "s"),
-            ("  load the package", "load_s", "s"), ("  first forward", "first_forward_s", "s")]
+            ("  device context", "device_init_s", "s"), ("  load the package", "load_s", "s"),
+            ("  first forward", "first_forward_s", "s")]
     lines += ["| step | value |", "|---|---|"]
     for label, key, unit in rows:
         if key in report:
             v = report[key]
             lines.append(f"| {label} | {v:.3g} {unit} |".replace("  |", " |"))
+    if report.get("package_contents"):
+        lines += ["", "Package contents: " + ", ".join(f"{n} {kind} ({mb:g} MiB)" for kind, (n, mb)
+                                                      in report["package_contents"].items())]
     if "graph_error" in report:
         lines += ["", f"**The package did not capture in a CUDA graph:** {report['graph_error']}"]
     if report.get("custom_ops") is not None:

@@ -139,3 +139,55 @@ def test_infer_refuses_a_package_without_a_compiled_profile(tmp_path, capsys):
                  str(tmp_path / "p"), "--out", str(tmp_path / "out")]) == 2
     assert "needs --weights (a package holds the weights" in capsys.readouterr().err
     assert not (tmp_path / "out").exists() and not (tmp_path / "p").exists()
+
+
+def test_the_host_key_reads_the_cpu_without_compiling(monkeypatch):
+    """The host part of a package's key comes from ``/proc/cpuinfo`` (model and a digest of the
+    feature flags), not from inductor's ISA probe, which compiles test programs at every start
+    on a fresh cache; the same host gives the same key."""
+    import torch._inductor.cpu_vec_isa as isa
+
+    monkeypatch.setattr(isa, "pick_vec_isa", lambda: pytest.fail("the ISA probe ran"))
+    first = aot_package.host_cpu()
+    assert first == aot_package.host_cpu() and " | flags " in first
+
+
+class _FakeLoader:
+    """torch's package loader class with a package's metadata and a record of its construction."""
+
+    made: list = []
+
+    def __init__(self, *args) -> None:
+        _FakeLoader.made.append(args)
+
+    @staticmethod
+    def load_metadata_from_package(path, model):
+        return dict(_FakeLoader.meta)
+
+    def run(self, *args):
+        raise AssertionError("not run here")
+
+
+@pytest.mark.parametrize("meta,match", [({"AOTI_DEVICE_KEY": "cuda", "AOTI_COMPUTE_CAPABILITY": "90"},
+                                         "built for 'cuda', not 'cpu'"),
+                                        ({}, "built for 'an unnamed device'")])
+def test_a_package_for_another_device_is_refused_naming_the_file(tmp_path, monkeypatch, meta, match):
+    monkeypatch.setattr(_FakeLoader, "meta", meta, raising=False)
+    monkeypatch.setattr(torch._C._aoti, "AOTIModelPackageLoader", _FakeLoader)
+    _FakeLoader.made = []
+    with pytest.raises(ValueError, match=match) as err:
+        aot_package.load_package(tmp_path / "x.pt2", torch.device("cpu"))
+    assert "x.pt2" in str(err.value) and not _FakeLoader.made  # refused before the library is loaded
+
+
+def test_a_package_loads_through_the_loader_class_single_threaded(tmp_path, monkeypatch):
+    """The runner wraps torch's loader class made for the package, model ``model``, single-threaded
+    (a CUDA-graph capture refuses the threaded runner's event queries), CPU index -1; the
+    public ``aoti_load_package`` (whose ISA probe compiles) is not called."""
+    monkeypatch.setattr(_FakeLoader, "meta", {"AOTI_DEVICE_KEY": "cpu"}, raising=False)
+    monkeypatch.setattr(torch._C._aoti, "AOTIModelPackageLoader", _FakeLoader)
+    monkeypatch.setattr(torch._inductor, "aoti_load_package", lambda *a, **k: pytest.fail("public loader used"))
+    _FakeLoader.made = []
+    runner = aot_package.load_package(tmp_path / "x.pt2", torch.device("cpu"))
+    assert _FakeLoader.made == [(str(tmp_path / "x.pt2"), "model", True, 1, -1)]
+    assert callable(runner)

@@ -49,7 +49,11 @@ def test_a_module_with_the_warp_op_exports_packages_and_runs_in_a_fresh_process(
     assert report["max_abs_diff"] <= 2 * 2**-7 * out["out"].float().abs().max().item()
     assert (tmp_path / "toy.pt2").stat().st_size > 0 and report["package_mb"] > 0
     assert report["run_ms"] > 0 and "graph_replay_ms" not in report and "graph_error" not in report  # CPU: no graph
-    assert report["fresh_wall_s"] >= report["import_s"] + report["load_s"] + report["first_forward_s"] > 0
+    steps = ("import_s", "device_init_s", "load_s", "first_forward_s")
+    assert report["fresh_wall_s"] >= sum(report[k] for k in steps) > 0
+    # the package's contents by kind: the wrapper's shared library holds the compiled code
+    assert report["package_contents"]["so"][0] == 1 and report["package_contents"]["so"][1] > 0
+    assert isinstance(report["fresh_log"], list)
 
     report.update(profile="toy", device="cpu", batch=1, size=[12, 9], precision="bf16", iters=2, target_s=15.0,
                   torch=torch.__version__)

@@ -20,6 +20,9 @@ warning and rebuilt.
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import importlib
+import importlib.util
 import os
 import platform
 import tempfile
@@ -60,18 +63,24 @@ def package_key(base: dict, shape: tuple[int, ...]) -> dict:
 
 
 def host_cpu() -> str:
-    """The host's vector ISA as inductor picks it, and its CPU model where the OS says
-    (AOTInductor builds a package's C++ for the host it runs on, ``-march=native``: a package
-    from another CPU could stop at an illegal instruction)."""
-    from torch._inductor.cpu_vec_isa import pick_vec_isa
-
-    model = ""
+    """The host's CPU model and a digest of its feature flags, where the OS says (AOTInductor builds
+    a package's C++ for the host it runs on, ``-march=native``: a package from another CPU could
+    stop at an illegal instruction). Read from ``/proc/cpuinfo``, not inductor's ``pick_vec_isa``,
+    which compiles test programs: seconds at every start on a fresh inductor cache, the very
+    start a package is there to shorten."""
+    model, flags = "", ""
     with contextlib.suppress(OSError):
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
+            name, _, value = line.partition(":")
+            name = name.strip()
+            if name == "model name" and not model:
+                model = value.strip()
+            elif name in ("flags", "Features") and not flags:  # x86 / ARM spelling
+                flags = " ".join(sorted(value.split()))
+            if model and flags:
                 break
-    return f"{pick_vec_isa()} | {model or platform.processor() or platform.machine()}"
+    features = hashlib.sha256(flags.encode()).hexdigest()[:16] if flags else "unknown"
+    return f"{model or platform.processor() or platform.machine()} | {platform.machine()} | flags {features}"
 
 
 def build_package(module: nn.Module, inputs: tuple[torch.Tensor, ...], path: Path) -> Path:
@@ -98,11 +107,43 @@ def package_program(program: torch.export.ExportedProgram, path: Path) -> Path:
 
 def load_package(path: Path, device: torch.device) -> Callable:
     """The package's runner on ``device``. Single-threaded: the multi-threaded runner queries a
-    CUDA event of the previous run at every call, which a CUDA-graph capture refuses."""
+    CUDA event of the previous run at every call, which a CUDA-graph capture refuses.
+
+    Built from torch's loader class rather than ``torch._inductor.aoti_load_package``, which
+    after loading also asks ``pick_vec_isa`` for the host's ISA (test programs compiled: seconds
+    on a fresh inductor cache) only to warn when it differs from the package's; the key of
+    :class:`AotPackage` names the host already. The package's own device kind and compute
+    capability are checked here instead, naming the file."""
     index = device.index if device.type == "cuda" and device.index is not None else -1
     if device.type == "cuda" and index < 0:
         index = torch.cuda.current_device()
-    return torch._inductor.aoti_load_package(str(path), run_single_threaded=True, device_index=index)
+    loader_cls = torch._C._aoti.AOTIModelPackageLoader
+    meta = loader_cls.load_metadata_from_package(str(path), "model")
+    built_for = meta.get("AOTI_DEVICE_KEY", "")
+    if built_for != device.type:
+        raise ValueError(f"AOT package {path} was built for {built_for or 'an unnamed device'!r}, not {device.type!r}")
+    if device.type == "cuda":
+        major, minor = torch.cuda.get_device_capability(index)
+        have, want = str(major * 10 + minor), meta.get("AOTI_COMPUTE_CAPABILITY", "")
+        if want and want != have:
+            raise ValueError(f"AOT package {path} was built for compute capability {want}, "
+                             f"the device {index} has {have}")
+    compiled_model = _compiled_model_class()
+    if compiled_model is None:  # a torch without the wrapper class: its public loader, ISA probe and all
+        return torch._inductor.aoti_load_package(str(path), run_single_threaded=True, device_index=index)
+    return compiled_model(loader_cls(str(path), "model", True, 1, index))
+
+
+def _compiled_model_class() -> type | None:
+    """torch's callable wrapper of a package loader (``AOTICompiledModel``), where this torch has
+    it: ``torch.export.pt2_archive._package`` (2.8 and later), else ``torch._inductor.package``."""
+    for module in ("torch.export.pt2_archive._package", "torch._inductor.package.package"):
+        if importlib.util.find_spec(module) is None:
+            continue
+        found = getattr(importlib.import_module(module), "AOTICompiledModel", None)
+        if found is not None:
+            return found
+    return None
 
 
 @dataclass
