@@ -60,14 +60,16 @@ if dev.type == "cuda":  # the context apart from the package's own load
     torch.empty(1, device=dev)
     torch.cuda.synchronize(dev)
 t2 = time.perf_counter()
-runner = load_package(Path(sys.argv[1]), dev)
+steps = {}
+runner = load_package(Path(sys.argv[1]), dev, timings=steps)
 t3 = time.perf_counter()
 with torch.no_grad():
     out = runner(*[torch.rand(shape, device=dev) for shape in json.loads(sys.argv[3])])
 if dev.type == "cuda":
     torch.cuda.synchronize(dev)
 t4 = time.perf_counter()
-print(json.dumps({"import_s": t1 - t0, "device_init_s": t2 - t1, "load_s": t3 - t2, "first_forward_s": t4 - t3}))
+print(json.dumps({"import_s": t1 - t0, "device_init_s": t2 - t1, "load_s": t3 - t2, "first_forward_s": t4 - t3,
+                  **{f"load_{k}": v for k, v in steps.items()}}))
 """
 
 #: the loader's own timing lines (torch builds that have them print them with this variable set)
@@ -222,6 +224,7 @@ def write_report(report: dict, out: Path) -> None:
             ("a CUDA-graph replay of it (median)", "graph_replay_ms", "ms"),
             ("fresh process: spawn to exit", "fresh_wall_s", "s"), ("  of which import torch + twins_rt", "import_s", "s"),
             ("  device context", "device_init_s", "s"), ("  load the package", "load_s", "s"),
+            ("    its metadata", "load_metadata_s", "s"), ("    torch's loader", "load_loader_s", "s"),
             ("  first forward", "first_forward_s", "s")]
     lines += ["| step | value |", "|---|---|"]
     for label, key, unit in rows:

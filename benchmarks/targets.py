@@ -3,8 +3,9 @@
     python benchmarks/targets.py RESULTS_DIR [--out RESULTS_DIR/targets.md]
 
 Reads what the GPU scripts write under ``RESULTS_DIR`` (searched recursively):
-``ops/ops.json`` (``bench_ops.py``), every ``profile.json`` (``twins-rt profile``) and
-``tune-*.json`` (``twins-rt tune``). Writes one markdown table: each target, the measured
+``ops/ops.json`` (``bench_ops.py``), every ``profile.json`` (``twins-rt profile``),
+``tune-*.json`` (``twins-rt tune``), ``first_output.json`` (``first_output.py``) and
+``aoti.json`` (``aoti_probe.py``). Writes one markdown table: each target, the measured
 value, whether it is met, and the row it came from. A target whose rows are absent reads
 "not measured". Op speed-ups are given twice: from eager calls (host launch work included)
 and from CUDA-graph replays (kernel time; ``bench_ops.py``'s third table), because an op that
@@ -40,8 +41,15 @@ VOLUME16 = _key("corr_volume", "stereo-640x320-C96-fp16")
 ATTENTION = _key("linear_attention", "N12800-C96")
 PAIRWISE = _key("pairwise_sqdiff_linear", "K22-O64-640x320")
 PAIRWISE16 = _key("pairwise_sqdiff_linear", "K22-O64-640x320-fp16")
+DEFORM = _key("ms_deform_attn", "640x320-N1")
+DWCONV = _key("depthwise_conv2d", "convnext-t-s1-640x320-N2")
+DWCONV16 = _key("depthwise_conv2d", "convnext-t-s1-640x320-N2-fp16")
 #: every case the targets read
-CASES = (STEREO, FLOW, VOLUME, VOLUME16, ATTENTION, PAIRWISE, PAIRWISE16)
+CASES = (STEREO, FLOW, VOLUME, VOLUME16, ATTENTION, PAIRWISE, PAIRWISE16, DEFORM, DWCONV, DWCONV16)
+#: issue 29's first-output target, seconds from process start
+FIRST_OUTPUT_S = 15.0
+#: first_output.py's rows that start from saved artefacts (the target's case), by mode
+WARM_MODES = {"warm": "compile cache", "aot-warm": "AOT package"}
 
 
 @dataclass
@@ -136,8 +144,11 @@ def op_targets(ops: Ops, backend: str = "warp") -> list[Target]:
     speedups(PAIRWISE, "pairwise_sqdiff_linear K22 float32 speed-up", ">= 3", bwd_goal=">= 2")
     speedups(PAIRWISE16, "pairwise_sqdiff_linear K22 float16 speed-up", ">= 5")
     t.append(Target(10, "pairwise_sqdiff_linear peak memory / reference", "<= 0.1", ops.mem_ratio(PAIRWISE, backend), src))
+    # the runtime's own ops beyond the contract (D-51, D-53): every backward within 1.5x too
     for key, name in ((STEREO, "fused stereo lookup"), (FLOW, "fused flow lookup"), (VOLUME, "corr_volume"),
-                      (ATTENTION, "linear_attention"), (PAIRWISE, "pairwise_sqdiff_linear")):
+                      (ATTENTION, "linear_attention"), (PAIRWISE, "pairwise_sqdiff_linear"),
+                      (DEFORM, "ms_deform_attn"), (DWCONV, "depthwise_conv2d float32"),
+                      (DWCONV16, "depthwise_conv2d float16")):
         for field, how in (("bwd", "eager"), ("bwd_graph", "graph replay")):
             t.append(Target(10, f"{name} backward / reference backward, {how}", "<= 1.5",
                             ops.ratio(key, (backend, field), ("reference", field)), src))
@@ -199,6 +210,26 @@ def fps_targets(profiles: list[tuple[dict, str]], tunes: list[tuple[dict, str]])
     return t
 
 
+def first_output_targets(root: Path) -> list[Target]:
+    """Process start -> first output from saved artefacts: the fastest successful row of each
+    warm mode of every ``first_output.json`` (``infer`` in a fresh process), and the fresh
+    process of every ``aoti.json`` (``aoti_probe.py``: load the package, one forward)."""
+    best: dict[str, tuple[float, str]] = {}
+    for path in sorted(root.rglob("first_output.json")):
+        for r in json.loads(path.read_text()).get("rows", []):
+            mode, wall = r.get("mode"), r.get("wall_s")
+            if mode in WARM_MODES and r.get("rc") == 0 and wall is not None and wall < best.get(mode, (math.inf,))[0]:
+                best[mode] = (wall, f"{path.relative_to(root)}: {mode}")
+    for path in sorted(root.rglob("aoti.json")):
+        r = json.loads(path.read_text())
+        wall = r.get("fresh_wall_s")
+        if "failed" not in r and wall is not None and wall < best.get("aoti", (math.inf,))[0]:
+            best["aoti"] = (wall, f"{path.relative_to(root)}: fresh process")
+    whats = {**{m: f"process start -> first output, {how} (`infer`), s" for m, how in WARM_MODES.items()},
+             "aoti": "process start -> first output, AOT package (a fresh process loading it), s"}
+    return [Target(29, what, f"<= {FIRST_OUTPUT_S:g}", *best.get(mode, (None, ""))) for mode, what in whats.items()]
+
+
 def collect(root: Path) -> tuple[list[Ops], list[tuple[dict, str]], list[tuple[dict, str]]]:
     ops = [Ops(json.loads(p.read_text())["rows"], str(p.relative_to(root))) for p in sorted(root.rglob("ops.json"))]
     profiles = [(r, str(p.relative_to(root))) for p in sorted(root.rglob("profile.json"))
@@ -210,7 +241,7 @@ def collect(root: Path) -> tuple[list[Ops], list[tuple[dict, str]], list[tuple[d
 
 def report(root: Path) -> str:
     ops, profiles, tunes = collect(root)
-    targets = fps_targets(profiles, tunes)
+    targets = fps_targets(profiles, tunes) + first_output_targets(root)
     main_ops = next((o for o in ops if Path(o.source).parent.name == "ops"), ops[0] if ops else Ops([], "-"))
     targets += op_targets(main_ops)
     lines = [f"# Fast-path and kernel targets: {root}", "",

@@ -54,6 +54,7 @@ def test_a_module_with_the_warp_op_exports_packages_and_runs_in_a_fresh_process(
     # the package's contents by kind: the wrapper's shared library holds the compiled code
     assert report["package_contents"]["so"][0] == 1 and report["package_contents"]["so"][1] > 0
     assert isinstance(report["fresh_log"], list)
+    assert report["load_s"] >= report["load_metadata_s"] + report["load_loader_s"] > 0
 
     report.update(profile="toy", device="cpu", batch=1, size=[12, 9], precision="bf16", iters=2, target_s=15.0,
                   torch=torch.__version__)

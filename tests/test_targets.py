@@ -92,3 +92,26 @@ def test_main_writes_targets_md_and_refuses_a_file(tmp_path):
     assert (tmp_path / "targets.md").read_text().startswith("# Fast-path and kernel targets")
     with pytest.raises(SystemExit):
         targets.main([str(tmp_path / "ops" / "ops.json")])
+
+
+def test_first_output_targets_take_each_warm_modes_fastest_successful_row(tmp_path):
+    """Issue 29's first-output target (<= 15 s from process start) per way of starting from saved
+    artefacts: the compile cache's and the AOT package's ``infer`` rows of every
+    ``first_output.json`` (failed rows and cold starts left out), and the fresh process of an
+    ``aoti.json`` that did not fail."""
+    for name, rows in (("a", [{"mode": "cold", "rc": 0, "wall_s": 9.0}, {"mode": "warm", "rc": 0, "wall_s": 31.3},
+                              {"mode": "aot-warm", "rc": 1, "wall_s": 2.0}]),
+                       ("b", [{"mode": "warm", "rc": 0, "wall_s": 20.0}, {"mode": "aot-warm", "rc": 0, "wall_s": 12.5}])):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "first_output.json").write_text(json.dumps({"target_s": 15.0, "rows": rows}))
+    (tmp_path / "aoti").mkdir()
+    (tmp_path / "aoti" / "aoti.json").write_text(json.dumps({"fresh_wall_s": 51.0}))
+    (tmp_path / "aoti2").mkdir()
+    (tmp_path / "aoti2" / "aoti.json").write_text(json.dumps({"fresh_wall_s": 1.0, "failed": "fresh process"}))
+    got = {t.what: t for t in targets.first_output_targets(tmp_path)}
+    warm, aot, fresh = (got[f"process start -> first output, {how}, s"] for how in (
+        "compile cache (`infer`)", "AOT package (`infer`)", "AOT package (a fresh process loading it)"))
+    assert (warm.value, warm.met, warm.source) == (20.0, False, "b/first_output.json: warm")
+    assert (aot.value, aot.met, aot.source) == (12.5, True, "b/first_output.json: aot-warm")
+    assert (fresh.value, fresh.met) == (51.0, False)
+    assert all(t.value is None for t in targets.first_output_targets(tmp_path / "a" / "nothing-here"))

@@ -26,6 +26,7 @@ import importlib.util
 import os
 import platform
 import tempfile
+import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -105,7 +106,7 @@ def package_program(program: torch.export.ExportedProgram, path: Path) -> Path:
     return path
 
 
-def load_package(path: Path, device: torch.device) -> Callable:
+def load_package(path: Path, device: torch.device, *, timings: dict | None = None) -> Callable:
     """The package's runner on ``device``. Single-threaded: the multi-threaded runner queries a
     CUDA event of the previous run at every call, which a CUDA-graph capture refuses.
 
@@ -113,12 +114,15 @@ def load_package(path: Path, device: torch.device) -> Callable:
     after loading also asks ``pick_vec_isa`` for the host's ISA (test programs compiled: seconds
     on a fresh inductor cache) only to warn when it differs from the package's; the key of
     :class:`AotPackage` names the host already. The package's own device kind and compute
-    capability are checked here instead, naming the file."""
+    capability are checked here instead, naming the file. ``timings``, when given, gets the
+    seconds of reading the metadata (``metadata_s``) and of torch's loader (``loader_s``)."""
     index = device.index if device.type == "cuda" and device.index is not None else -1
     if device.type == "cuda" and index < 0:
         index = torch.cuda.current_device()
     loader_cls = torch._C._aoti.AOTIModelPackageLoader
+    t0 = time.perf_counter()
     meta = loader_cls.load_metadata_from_package(str(path), "model")
+    t1 = time.perf_counter()
     built_for = meta.get("AOTI_DEVICE_KEY", "")
     if built_for != device.type:
         raise ValueError(f"AOT package {path} was built for {built_for or 'an unnamed device'!r}, not {device.type!r}")
@@ -131,7 +135,10 @@ def load_package(path: Path, device: torch.device) -> Callable:
     compiled_model = _compiled_model_class()
     if compiled_model is None:  # a torch without the wrapper class: its public loader, ISA probe and all
         return torch._inductor.aoti_load_package(str(path), run_single_threaded=True, device_index=index)
-    return compiled_model(loader_cls(str(path), "model", True, 1, index))
+    runner = compiled_model(loader_cls(str(path), "model", True, 1, index))
+    if timings is not None:
+        timings.update(metadata_s=t1 - t0, loader_s=time.perf_counter() - t1)
+    return runner
 
 
 def _compiled_model_class() -> type | None:
