@@ -19,7 +19,7 @@ written once (``weights-seed0.pt``): the rows load the same model the same way. 
 cache and package folders under ``--out`` must start empty (a rerun into the same ``--out``
 is refused: its cold rows would not be cold).
 
-The parent times from just before spawning to the process's exit (the outputs written); the
+``--modes`` runs some of the rows (a warm row with its cold one). The parent times from just before spawning to the process's exit (the outputs written); the
 row also gives the pair's own seconds as ``infer`` reports them. Writes ``first_output.json``
 and ``first_output.md``; the target is a warm start of at most :data:`TARGET_S` seconds.
 """
@@ -39,6 +39,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 TARGET_S = 15.0
+#: the rows, in the order they run
+MODES = ("cold", "warm", "eager", "aot-cold", "aot-warm")
 PAIR_LINE = re.compile(r"pair 1/1 .*: ([0-9.]+) s")
 
 
@@ -75,7 +77,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--python", default=sys.executable, help="the interpreter the measured processes run")
     p.add_argument("--timeout", type=float, default=900.0, help="seconds a row may take")
+    p.add_argument("--modes", default=",".join(MODES),
+                   help=f"comma-separated rows to run, in this order: {', '.join(MODES)} (default: all; "
+                        "a warm row needs its cold row, which fills its folder)")
     a = p.parse_args(argv)
+    modes = [m.strip() for m in a.modes.split(",") if m.strip()]
+    unknown = [m for m in modes if m not in MODES]
+    if unknown or not modes:
+        p.error(f"--modes: {', '.join(map(repr, unknown)) or 'none given'}; the rows are {', '.join(MODES)}")
+    for warm, cold in (("warm", "cold"), ("aot-warm", "aot-cold")):
+        if warm in modes and cold not in modes:
+            p.error(f"--modes: {warm} needs {cold} (the cold row fills the folder the warm row reads)")
 
     from twins_rt.deploy import load_profile
 
@@ -97,6 +109,8 @@ def main(argv: list[str] | None = None) -> int:
                                       ("warm", a.profile, ["--compile-cache", str(cache)]), ("eager", eager, []),
                                       ("aot-cold", a.profile, ["--aot-package", str(packages)]),
                                       ("aot-warm", a.profile, ["--aot-package", str(packages)])):
+        if mode not in modes:
+            continue
         flags = [*flags, *weights]
         scratch = Path(tempfile.mkdtemp(prefix=f"first-output-{mode}-"))
         env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=str(scratch / "inductor"), WARP_CACHE_PATH=str(scratch / "warp"),

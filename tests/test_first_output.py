@@ -69,6 +69,26 @@ def test_cold_warm_and_eager_rows_in_fresh_processes(tmp_path, monkeypatch):
     assert "| warm | " in md and "| aot-warm | " in md and ("target met" in md or "target missed" in md)
 
 
+def test_modes_run_some_rows_in_order_and_a_warm_row_needs_its_cold_one(tmp_path, monkeypatch):
+    mod = load_benchmark("first_output")
+    stub = tmp_path / "stub.py"
+    stub.write_text(STUB)
+    launcher = tmp_path / "python"
+    launcher.write_text(f"#!/bin/sh\nexec {sys.executable} {stub} \"$@\"\n")
+    launcher.chmod(0o755)
+    toml = tmp_path / "c.toml"
+    toml.write_text(DeployProfile(name="c", device="cpu", compile=True, size=(64, 32)).to_toml())
+    monkeypatch.setenv("STUB_LOG", str(tmp_path / "log.jsonl"))
+    assert mod.main([str(toml), "--out", str(tmp_path / "out"), "--python", str(launcher),
+                     "--modes", "aot-warm,eager,aot-cold"]) == 0
+    report = json.loads((tmp_path / "out" / "first_output.json").read_text())
+    assert [r["mode"] for r in report["rows"]] == ["eager", "aot-cold", "aot-warm"]  # the canonical order
+    assert len((tmp_path / "log.jsonl").read_text().splitlines()) == 3
+    for bad in ("warm", "aot-warm", "eager,tepid", ""):
+        with pytest.raises(SystemExit):
+            mod.main([str(toml), "--out", str(tmp_path / f"out-{bad or 'none'}"), "--modes", bad])
+
+
 def test_a_rerun_into_the_same_out_is_refused(tmp_path):
     """Its cold rows would load what the first run left: not cold."""
     mod = load_benchmark("first_output")

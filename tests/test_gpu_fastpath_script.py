@@ -67,7 +67,7 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     for what in ("bench_ops.py --runs 20 --backends warp --out", "--backends opencl --out",
                  "profiles/tiny-640x320-compile.toml --no-reference --twin compiled --out",
                  "tiny-640x320-compile-b8.toml --no-reference --twin compiled",
-                 "--groups corr,ms_deform_attn,depthwise_conv2d --backends warp --out", "--groups corr,pairwise --backends warp --out",
+                 "--groups corr --backends warp --out", "--groups corr,pairwise --backends warp --out",
                  "ncu_ops.py --summarise", "profiler_breakdown.py",
                  "--tool memcheck", "--tool racecheck", "--backbones tiny,small,base,large", "twins_rt tune",
                  "tune profiles/tiny-640x320-compile.toml --try-compile",
@@ -97,31 +97,30 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
         assert dw.backends == {"depthwise_conv2d": "warp"}
         assert all(v == "auto" for v in shipped.backends.values())  # so nothing else changed
         assert dw.replace(name=shipped.name, backends=shipped.backends) == shipped, dw
-    # the changed kernels against the reference and each kernel's time lead the job, with the volume
-    # path's and the Warp depthwise convolution's breakdowns; then the sanitizers, the compiled
-    # profile beside its twin and with the Warp depthwise convolution, ncu, the compiled profile on
-    # the volume path, the never-measured backbones table, the AOTInductor probe, first output and the
-    # compiled backbones table, the
-    # full op table, the in-model breakdowns, the levels and gather backwards, the earlier kernels, the
-    # 256-thread tile ops, compiled regions and batch 8 beside their twins, one after the other (a
+    # CUDA correctness, the stereo lookup with its new backward, the sanitizers, then what the last
+    # run left open (the AOT package's load and first output, the compiled volume path beside its
+    # twin, the compiled Warp depthwise convolution's breakdown), the never-measured full op table,
+    # compiled backbones and batch 8 beside its twin, the compiled profile beside its twin, the
+    # in-model breakdowns, the other backwards, the earlier kernels, the 256-thread tile ops,
+    # compiled regions beside their twin, then what the last run measured, one after the other (a
     # short lease gets the first of them)
     lead = [next(i for i, c in enumerate(calls) if what in c) for what in (
-        "--groups corr,ms_deform_attn,depthwise_conv2d", "/op-kernels.md", "op-kernels-stereo-gather",
-        "op-kernels-stereo-levels", "bd-tiny-fp16-volume.txt", "bd-tiny-fp16-dwconv.txt",
-        "--tool memcheck", " --version", "--tool racecheck", "compile.toml --no-reference --twin compiled",
-        "compile-dwconv.toml --no-reference --out", "--clock-control none", "ncu_ops.py --summarise",
-        "compile-volume.toml --no-reference --out", "--backbones", "aoti_probe.py", "first_output.py",
-        "--backbones large,small,base,tiny", "bench_ops.py --runs 20 --backends warp --out",
-        "bd-tiny-fp16.txt", "bd-tiny-fp16-stereo-rows.txt", "ops-stereo-levels", "ops-stereo-gather", "ops-previous-kernels",
-        "ops-tile256", "compile-regions.toml --no-reference --twin compiled",
-        "compile-b8.toml --no-reference --twin compiled")]
-    assert lead == list(range(lead[0], lead[0] + 27)), lead
+        "--groups corr --backends warp --out", "--tool memcheck", " --version", "--tool racecheck",
+        "aoti_probe.py", "--modes eager,aot-cold,aot-warm", "compile-volume.toml --no-reference --twin compiled",
+        "compile-dwconv.toml --no-reference --breakdown-calls 3", "bench_ops.py --runs 20 --backends warp --out",
+        "--backbones large,small,base,tiny", "compile.toml --no-reference --twin compiled",
+        "compile-b8.toml --no-reference --twin compiled", "bd-tiny-fp16.txt", "bd-tiny-fp16-stereo-rows.txt",
+        "ops-stereo-strips", "ops-stereo-gather", "ops-previous-kernels", "ops-tile256",
+        "compile-regions.toml --no-reference --twin compiled", "/op-kernels.md", "op-kernels-stereo-gather",
+        "op-kernels-stereo-strips", "bd-tiny-fp16-volume.txt", "bd-tiny-fp16-dwconv.txt", "--clock-control none",
+        "ncu_ops.py --summarise", "--backbones tiny,small,base,large", "first_output.py profiles/tiny-640x320-compile.toml --out")]
+    assert lead == list(range(lead[0], lead[0] + 28)), lead
     # the profile the compiled tune wrote is profiled at batch 1 and 8 right after it
     tuned = [c for c in calls if "tiny-640x320-compile-tuned.toml --no-reference --batch-sizes 8" in c]
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
-    # the torch-only compiled twin only in the three compiled profile steps (whole, regions, batch 8)
-    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[9]], calls[lead[25]], calls[lead[26]]]
+    # the torch-only compiled twin only in the compiled profile steps (volume, whole, batch 8, regions)
+    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (6, 10, 11, 18)]
     assert all("--twin" in c for c in calls if "twins_rt profile" in c)
     # the racecheck did not crash (stub rc 0): no Warp-only rerun
     assert "kns=cuda_kernel_" not in ran
