@@ -69,6 +69,9 @@ def test_a_fresh_process_loads_the_artefacts_and_its_compile_hits(tmp_path):
     meta = json.loads(metas[0].read_text())
     assert meta["sha256"] == hashlib.sha256(bins[0].read_bytes()).hexdigest()
     assert meta["key"]["profile"]["size"] == [32, 32] and meta["key"]["torch"] == torch.__version__
+    from twins_rt.deploy.compile_cache import runtime_digest
+
+    assert meta["key"]["twins_rt"] == runtime_digest()  # another runtime version's artefact is another key
     # another process, inductor's own cache empty: only the saved artefacts can make it a hit
     second = _run_child(tmp_path, cache, tmp_path / "inductor-b")
     assert second["restored"] is True and second["hits"] >= 1 and second["misses"] == 0, second
@@ -150,3 +153,21 @@ def test_a_cache_path_that_is_a_file_is_refused_before_any_work(tmp_path):
     f.write_text("x")
     with pytest.raises(ValueError, match=f"compile cache {f}: exists and is not a folder"):
         CompileCache(f, {})
+
+
+def test_the_runtime_digest_follows_the_sources(tmp_path, monkeypatch):
+    """The key's ``twins_rt`` field is a digest of the runtime's Python sources: a changed file
+    (the ops' registration, the model) is another key, the same tree the same one."""
+    from twins_rt.deploy import compile_cache
+
+    tree = tmp_path / "twins_rt" / "deploy"
+    tree.mkdir(parents=True)
+    (tmp_path / "twins_rt" / "a.py").write_text("x = 1\n")
+    monkeypatch.setattr(compile_cache, "__file__", str(tree / "compile_cache.py"))
+    digests = []
+    for text in ("x = 1\n", "x = 1\n", "x = 2\n"):
+        (tmp_path / "twins_rt" / "a.py").write_text(text)
+        compile_cache.runtime_digest.cache_clear()
+        digests.append(compile_cache.runtime_digest())
+    compile_cache.runtime_digest.cache_clear()
+    assert digests[0] == digests[1] != digests[2]

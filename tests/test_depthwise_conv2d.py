@@ -191,3 +191,52 @@ def test_one_channel_gradients_do_not_share_storage():
     rw, rb = torch.autograd.grad(REF(x, w, b), (w, b), g)
     torch.testing.assert_close(gw, rw)
     torch.testing.assert_close(gb, rb)
+
+
+class _Block(nn.Module):
+    """A ConvNeXt block's shape: a convolution, the Warp depthwise convolution, the permute to
+    channels-last, LayerNorm and a linear layer, the permute back and the residual."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        torch.manual_seed(0)
+        self.pw = nn.Conv2d(16, 32, 1)
+        self.dw = DepthwiseConv.of(nn.Conv2d(32, 32, 7, padding=3, groups=32))
+        self.dw.backends = {"depthwise_conv2d": "warp"}
+        self.ln, self.fc = nn.LayerNorm(32), nn.Linear(32, 32)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.pw(x)
+        y = self.fc(self.ln(self.dw(x).permute(0, 2, 3, 1))).permute(0, 3, 1, 2)
+        return x + y
+
+
+def test_compiled_the_op_reads_a_channels_last_convolution_output_without_a_copy(monkeypatch):
+    """Under inductor's layout optimisation (always on for CPU convolutions with mkldnn, on CUDA
+    where inductor's heuristic picks it; forced here) a convolution's output is channels-last, so
+    the block's ``permute(0, 2, 3, 1)`` of it is already the op's contiguous (N, H, W, C) input.
+    The ops' input layout tag (D-56) lets the compiled graph hand that view to the op as it is:
+    with inductor's default for custom ops (the strides eager tracing saw) it copied the view
+    into NCHW order first, and the launcher then copied it back."""
+    import re
+
+    import torch._inductor.config as inductor_config
+    from torch._inductor.utils import run_and_get_code
+
+    from twins_rt.ops import _wiring
+
+    assert _wiring.INPUT_LAYOUT in torch.ops.twins_rt.depthwise_conv2d.default.tags
+    monkeypatch.setattr(inductor_config, "force_layout_optimization", True)
+    monkeypatch.setattr(inductor_config, "fx_graph_cache", False)  # its key does not hold the ops' tags
+    torch._dynamo.reset()
+    block, x = _Block().eval(), torch.randn(2, 16, 20, 24)
+    with torch.no_grad():
+        want = block(x)
+        got, codes = run_and_get_code(torch.compile(block, fullgraph=True), x)
+    torch._dynamo.reset()
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    code = "\n".join(codes)
+    conv = re.search(r"(buf\d+) = extern_kernels\.convolution\(", code)
+    call = re.search(r"torch\.ops\.twins_rt\.depthwise_conv2d\.default\('warp', \[([^,]+)", code)
+    assert conv and call, code[-3000:]
+    assert call.group(1) == f"reinterpret_tensor({conv.group(1)}", call.group(0)  # a view of it, no copy

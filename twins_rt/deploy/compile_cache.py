@@ -23,6 +23,7 @@ compiles cold (a deployment still starts; nothing is loaded from it).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import platform
@@ -52,7 +53,19 @@ def _versions(device: torch.device) -> dict:
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu {platform.machine()}"
     cap = list(torch.cuda.get_device_capability(device)) if device.type == "cuda" else None
     return {"card": card, "capability": cap, "torch": torch.__version__, "triton": triton_version,
-            "cuda": torch.version.cuda, "python": platform.python_version()}
+            "cuda": torch.version.cuda, "python": platform.python_version(), "twins_rt": runtime_digest()}
+
+
+@functools.cache
+def runtime_digest() -> str:
+    """A digest of this runtime's Python sources. What a compiled artefact holds around the custom
+    ops (their schemas, the layout inductor gives their inputs, the model's graph) comes from
+    them, so an artefact another version compiled is not this one's, even with the same torch."""
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
 
 
 def cache_key(profile: DeployProfile, device: torch.device, *, model: dict | None = None) -> dict:

@@ -68,6 +68,13 @@ from twins_rt.ops import _spec
 from twins_rt.ops._registry import BACKENDS, backend_module, direct_module, select_backend
 
 _NAMESPACE = "twins_rt"
+#: the layout inductor gives the custom ops' tensor inputs (decision D-56): contiguous, as every
+#: launcher makes its inputs anyway (:func:`_prep`), so a view that is contiguous in the compiled
+#: graph's own layout goes in as it is (ConvNeXt's ``permute(0, 2, 3, 1)`` of a channels-last
+#: convolution output, for ``depthwise_conv2d``). Inductor's default for custom ops, the strides
+#: eager tracing saw, copied such a view back into NCHW order, and the launcher copied it again.
+#: A torch without the tag lets inductor pass any strides (the launcher copies where it must).
+INPUT_LAYOUT = getattr(torch.Tag, "needs_contiguous_strides", torch.Tag.flexible_layout)
 
 
 def _prep(t: torch.Tensor | None) -> torch.Tensor | None:
@@ -145,7 +152,7 @@ def _run_backward(op: str, backend: str, grad: torch.Tensor, full: list[torch.Te
 def _define(op: str, fake_out: Callable[..., torch.Tensor]) -> object:
     """Register ``twins_rt::<op>`` and ``twins_rt::<op>_backward`` with fake and autograd."""
 
-    @torch.library.custom_op(f"{_NAMESPACE}::{op}", mutates_args=())
+    @torch.library.custom_op(f"{_NAMESPACE}::{op}", mutates_args=(), tags=(INPUT_LAYOUT,))
     def forward(backend: str, inputs: Sequence[torch.Tensor], params: str) -> torch.Tensor:
         full, kw, _ = _unpack(inputs, params)
         return _run_forward(op, backend, full, kw)
@@ -155,7 +162,7 @@ def _define(op: str, fake_out: Callable[..., torch.Tensor]) -> object:
         full, kw, _ = _unpack(inputs, params)
         return fake_out(*full, **kw)
 
-    @torch.library.custom_op(f"{_NAMESPACE}::{op}_backward", mutates_args=())
+    @torch.library.custom_op(f"{_NAMESPACE}::{op}_backward", mutates_args=(), tags=(INPUT_LAYOUT,))
     def backward(backend: str, grad: torch.Tensor, inputs: Sequence[torch.Tensor],
                  needs_grad: Sequence[bool], params: str) -> list[torch.Tensor]:
         full, kw, absent = _unpack(inputs, params)
