@@ -67,7 +67,7 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     for what in ("bench_ops.py --runs 20 --backends warp --out", "--backends opencl --out",
                  "profiles/tiny-640x320-compile.toml --no-reference --twin compiled --out",
                  "tiny-640x320-compile-b8.toml --no-reference --twin compiled",
-                 "--groups corr --backends warp --out", "--groups corr,pairwise --backends warp --out",
+                 "--groups corr,depthwise_conv2d --backends warp --out", "--groups corr,pairwise --backends warp --out",
                  "ncu_ops.py --summarise", "profiler_breakdown.py",
                  "--tool memcheck", "--tool racecheck", "--backbones tiny,small,base,large", "twins_rt tune",
                  "tune profiles/tiny-640x320-compile.toml --try-compile",
@@ -105,7 +105,7 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     # compiled regions beside their twin, then what the last run measured, one after the other (a
     # short lease gets the first of them)
     lead = [next(i for i, c in enumerate(calls) if what in c) for what in (
-        "--groups corr --backends warp --out", "--tool memcheck", " --version", "--tool racecheck",
+        "--groups corr,depthwise_conv2d --backends warp --out", "--tool memcheck", " --version", "--tool racecheck",
         "aoti_probe.py", "--modes eager,aot-cold,aot-warm", "compile-volume.toml --no-reference --twin compiled",
         "compile-dwconv.toml --no-reference --breakdown-calls 3", "bench_ops.py --runs 20 --backends warp --out",
         "--backbones large,small,base,tiny", "compile.toml --no-reference --twin compiled",

@@ -15,10 +15,15 @@ columns and the outputs of a thread live in registers (Warp vectors with constan
   need. Accumulates in the accumulator dtype, adds the bias last. With ``flip = 1`` it reads
   the taps in reverse order, which is the input gradient (the correlation with the flipped
   kernel), so ``g_x`` is this kernel on ``grad`` (``use_bias = 0``).
-- ``backward_weight``: a thread per ``(chunk, tap, c)`` (launch ``(CH, KS*KS + 1, C)``; tap
-  ``KS*KS`` is the bias) sums ``grad * x[shifted]`` (``grad`` for the bias) over the chunk's
-  ``rows`` image rows in registers and writes its partial once; the launcher adds the ``CH``
-  partials (deterministic, no atomics).
+- ``backward_weight``: a thread per ``(chunk, ky, c)`` (launch ``(CH, KS, C)``) sums the ``KS``
+  taps ``grad * x[shifted]`` of its kernel row over the chunk's ``rows`` image rows, strip by
+  strip as the forward reads: per ``XT`` outputs, ``XT`` gradient reads and the ``XIN`` input
+  columns of the shifted row for ``XT * KS`` multiply-adds, all in registers. The ``ky = PAD``
+  thread also sums ``grad`` (the bias). Each thread writes its partials once; the launcher adds
+  the ``CH`` partials (deterministic, no atomics). A thread per tap read the gradient once per
+  tap (50 times in all) and the input 49 times: on the H100 of 2026-12-25 it took 0.169 ms at
+  ConvNeXt-T stage 1 (N 2, 160x80, C 96), where those reads alone at DRAM speed take about as
+  long.
 """
 
 from __future__ import annotations
@@ -71,31 +76,42 @@ def forward(x: wp.array4d(dtype=Any), wt: wp.array2d(dtype=Any), b: wp.array1d(d
 @wp.kernel(enable_backward=False)
 def backward_weight(x: wp.array4d(dtype=Any), grad: wp.array4d(dtype=Any), part: wp.array3d(dtype=Any),
                     rows: int, z: Any):
-    """``part[chunk, tap, c]``: ``sum grad[n, y, x, c] * x[n, y + ky - PAD, x + kx - PAD, c]``
-    over the chunk's rows ``chunk*rows ..`` (zero padding), or ``sum grad`` for ``tap = KS*KS``."""
-    chunk, tap, c = wp.tid()
+    """``part[chunk, ky*KS + kx, c]``: ``sum grad[n, y, x, c] * x[n, y + ky - PAD, x + kx - PAD, c]``
+    over the chunk's rows ``chunk*rows ..`` (zero padding), and from the ``ky = PAD`` thread
+    (whose input row is every output row) ``part[chunk, KS*KS, c] = sum grad``."""
+    chunk, ky, c = wp.tid()
     hh = x.shape[1]
     ww = x.shape[2]
-    ky = tap // KS
-    kx = tap - ky * KS
-    is_bias = tap == KS * KS
-    one = type(z)(1.0)
     zero = type(z)(0.0)
+    acc = wp.vector(z, z, z, z, z, z, z)
+    sb = zero
     r0 = chunk * rows
     r1 = wp.min(r0 + rows, x.shape[0] * hh)
-    s = zero
     for r in range(r0, r1):
         n = r // hh
         y = r - n * hh
         yy = y + ky - PAD
-        row_in = yy >= 0 and yy < hh
-        yc = wp.clamp(yy, 0, hh - 1)
-        for xo in range(ww):
-            xx = xo + kx - PAD
-            v = type(z)(x[n, yc, wp.clamp(xx, 0, ww - 1), c])
-            v = wp.where(row_in and xx >= 0 and xx < ww, v, zero)
-            s += type(z)(grad[n, y, xo, c]) * wp.where(is_bias, one, v)
-    part[chunk, tap, c] = part.dtype(s)
+        if yy >= 0 and yy < hh:  # the same for every lane of a warp (they differ in c only)
+            for s in range((ww + XT - 1) // XT):
+                x0 = s * XT
+                cols = wp.vector(z, z, z, z, z, z, z, z, z, z, z, z, z, z)
+                for j in range(XIN):
+                    xx = x0 + j - PAD
+                    v = type(z)(x[n, yy, wp.clamp(xx, 0, ww - 1), c])
+                    cols[j] = wp.where(xx >= 0 and xx < ww, v, zero)
+                for t in range(XT):
+                    xo = x0 + t
+                    # past the row's end a branch, not a zero gradient: 0 * a non-finite input
+                    # column would be NaN (uniform across the warp, and only in the last strip)
+                    if xo < ww:
+                        g = type(z)(grad[n, y, xo, c])
+                        sb += g
+                        for kx in range(KS):
+                            acc[kx] += g * cols[t + kx]
+    for kx in range(KS):
+        part[chunk, ky * KS + kx, c] = part.dtype(acc[kx])
+    if ky == PAD:
+        part[chunk, KS * KS, c] = part.dtype(sb)
 
 
 def _types(io, acc):

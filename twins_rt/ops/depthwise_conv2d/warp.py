@@ -3,8 +3,9 @@
 Forward: the weight transposed to ``(K*K, C)`` (one small copy, so a warp's tap reads are one
 contiguous segment), then one launch, a thread per ``XT`` outputs of a row. Backward, each
 launch only where its gradient is needed: ``g_x`` is the forward kernel on ``grad`` with the
-taps reversed; ``g_weight`` and ``g_bias`` come from one ``backward_weight`` launch (partials
-per chunk of rows, in the accumulator dtype, added here: deterministic). Kernel size 7 only
+taps reversed; ``g_weight`` and ``g_bias`` come from one ``backward_weight`` launch (a thread per
+chunk of rows, kernel row and channel; partials per chunk, in the accumulator dtype, added here:
+deterministic). Kernel size 7 only
 (``unsupported`` says so; auto takes the next backend).
 """
 
@@ -14,8 +15,10 @@ import torch
 
 from twins_rt.ops import _warp_runtime as rt
 
-# threads the weight-gradient launch aims at (chunks x taps x channels), enough to fill a GPU
-_WEIGHT_GRAD_THREADS = 131072
+# chunks of image rows of the weight-gradient launch at most: one row a chunk up to here (ConvNeXt-T
+# stage 1 at batch 2, 640x320: 320 chunks x 7 kernel rows x 96 channels, 215,040 threads), and the
+# partials the launcher adds stay at most 1024 x (K*K + 1) x C accumulators
+_WEIGHT_GRAD_CHUNKS = 1024
 
 
 def _ks() -> int:
@@ -60,12 +63,12 @@ def backward(grad: torch.Tensor, x: torch.Tensor, weight: torch.Tensor, bias: to
         k = rt.kernels("depthwise_conv2d")
         n, h, w, c = x.shape
         taps = k.KS * k.KS
-        chunks = max(1, min(n * h, -(-_WEIGHT_GRAD_THREADS // ((taps + 1) * c))))
+        chunks = min(n * h, _WEIGHT_GRAD_CHUNKS)
         rows = -(-(n * h) // chunks)
         chunks = -(-(n * h) // rows)
         part = torch.empty((chunks, taps + 1, c), device=x.device, dtype=rt.acc_dtype(x.dtype))
-        rt.launch(k.backward_weight, (chunks, taps + 1, c), [rt.arr(x), rt.arr(grad), rt.arr(part), rows,
-                                                            rt.acc(x.dtype, 0.0)], x.device)
+        rt.launch(k.backward_weight, (chunks, k.KS, c), [rt.arr(x), rt.arr(grad), rt.arr(part), rows,
+                                                        rt.acc(x.dtype, 0.0)], x.device)
         total = part.sum(0)
         if needs_grad[1]:
             # a copy (C = 1 makes the transpose contiguous already, where .contiguous() would
