@@ -131,7 +131,8 @@ class SegmentationMetric:
             fsc = (2 * precision * recall / (precision + recall)).numpy()
         present = ~np.isnan(iou)
         miou = 100.0 * float(np.nanmean(iou)) if present.any() else math.nan
-        mfsc = 100.0 * float(np.nanmean(fsc)) if present.any() else math.nan
+        # NaN (no warning) when every present class has P + R = 0: no F1 is defined
+        mfsc = 100.0 * float(np.nanmean(fsc)) if (~np.isnan(fsc)).any() else math.nan
         return {
             "miou": miou,
             "mfsc": mfsc,
