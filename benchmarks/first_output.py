@@ -117,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
                    PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
         cmd = [a.python, "-m", "twins_rt", "infer", "--profile", str(profile_path), "--left", str(left), "--right",
                str(right), "--no-progress", "--out", str(a.out / f"out-{mode}"), *flags]
-        row = {"mode": mode, "profile": str(profile_path), **measure(cmd, env, timeout_s=a.timeout)}
+        row = {"mode": mode, "profile": str(profile_path), **measure(cmd, env, timeout_s=a.timeout),
+               **startup_of(a.out / f"out-{mode}" / "infer.json")}
         rows.append(row)
         print(f"{mode}: {row}", flush=True)
         write_report(rows, a.out, bundle=os.environ.get("TWINS_RT_KERNEL_BUNDLE", ""))
@@ -139,18 +140,35 @@ def seeded_weights(prof, path: Path) -> Path:
     return path
 
 
+def startup_of(infer_json: Path) -> dict:
+    """``infer.json``'s ``startup`` seconds (the process's start to the infer call, the model, the
+    engine) as ``before_s`` / ``model_s`` / ``engine_s``; nothing for a row that wrote none."""
+    if not infer_json.is_file():
+        return {}
+    startup = json.loads(infer_json.read_text()).get("startup") or {}
+    return {k: startup[k] for k in ("before_s", "model_s", "engine_s") if startup.get(k) is not None}
+
+
+def _s(row: dict, key: str) -> str:
+    return "-" if row.get(key) is None else f"{row[key]:.2f}"
+
+
 def write_report(rows: list[dict], out: Path, *, bundle: str) -> None:
     (out / "first_output.json").write_text(json.dumps({"target_s": TARGET_S, "kernel_bundle": bundle, "rows": rows},
                                                       indent=1))
     lines = [f"Process start -> first output (`twins-rt infer`, one pair; empty inductor and Warp caches; Warp "
              f"kernels from {'the bundle ' + bundle if bundle else 'a JIT compile'}). Target: warm (compile cache or "
              f"AOT package) <= {TARGET_S:g} s.",
-             "", "| start | wall s | pair s (infer's) | rc | note |", "|---|---|---|---|---|"]
+             "", "Where the wall time went, as infer reports it: its start (interpreter and imports), the weights "
+             "and model, the engine, the pair (the first call's compile, cache load or package load, the forward, "
+             "the files); the rest is the process's exit and the parent's spawn.",
+             "", "| start | wall s | imports s | model s | engine s | pair s | rc | note |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        pair = "-" if r["pair_s"] is None else f"{r['pair_s']:.2f}"
         warm = r["mode"] in ("warm", "aot-warm")
         note = r["error"] or ("target met" if warm and r["wall_s"] <= TARGET_S else "target missed" if warm else "")
-        lines.append(f"| {r['mode']} | {r['wall_s']:.1f} | {pair} | {r['rc']} | {note} |")
+        lines.append(f"| {r['mode']} | {r['wall_s']:.1f} | {_s(r, 'before_s')} | {_s(r, 'model_s')} | "
+                     f"{_s(r, 'engine_s')} | {_s(r, 'pair_s')} | {r['rc']} | {note} |")
     (out / "first_output.md").write_text("\n".join(lines) + "\n")
 
 

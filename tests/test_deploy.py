@@ -234,7 +234,12 @@ def test_infer_command_writes_pngs_and_arrays(tmp_path, monkeypatch):
     assert cv2.imread(str(out / "semantic.png"), cv2.IMREAD_UNCHANGED).shape == (50, 100)
     img = cv2.imread(str(out / "disparity.png"))
     assert img.shape[0] == 50 and img.shape[1] > 100  # the picture, then its colour bar
-    assert json.loads((out / "infer.json").read_text())["trained"] is False
+    info = json.loads((out / "infer.json").read_text())
+    assert info["trained"] is False
+    # where a start's seconds went before the first pair: this process's age at the call (pytest's,
+    # here: more than the weights and the engine), the model, the engine
+    startup = info["startup"]
+    assert startup["model_s"] > 0 and startup["engine_s"] > 0 and startup["before_s"] > startup["engine_s"]
 
 
 @pytest.mark.parametrize("channels_last", [False, True])

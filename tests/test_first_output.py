@@ -31,6 +31,9 @@ if "--compile-cache" in args:
     cache.mkdir(parents=True, exist_ok=True)
     (cache / "entry.bin").write_bytes(b"x")
 print("pair 1/1 left: 0.25 s")
+out = Path(args[args.index("--out") + 1])
+out.mkdir(parents=True, exist_ok=True)
+(out / "infer.json").write_text(json.dumps({"startup": {"before_s": 3.5, "model_s": 1.25, "engine_s": 0.5}}))
 '''
 
 
@@ -65,8 +68,11 @@ def test_cold_warm_and_eager_rows_in_fresh_processes(tmp_path, monkeypatch):
     report = json.loads((tmp_path / "out" / "first_output.json").read_text())
     assert [r["mode"] for r in report["rows"]] == ["cold", "warm", "eager", "aot-cold", "aot-warm"]
     assert all(r["rc"] == 0 and r["pair_s"] == 0.25 and r["wall_s"] > 0 for r in report["rows"])
+    # infer.json's startup seconds ride along in each row and the table
+    assert all((r["before_s"], r["model_s"], r["engine_s"]) == (3.5, 1.25, 0.5) for r in report["rows"])
     md = (tmp_path / "out" / "first_output.md").read_text()
     assert "| warm | " in md and "| aot-warm | " in md and ("target met" in md or "target missed" in md)
+    assert "| 3.50 | 1.25 | 0.50 | 0.25 | 0 |" in md
 
 
 def test_modes_run_some_rows_in_order_and_a_warm_row_needs_its_cold_one(tmp_path, monkeypatch):

@@ -37,8 +37,11 @@ fails leaves none of its files (nor a folder made for it):
   instances scoring at least ``score_threshold``, best first);
 - ``segmentation.png``: overlay on the target image with a legend (class names, or
   instance class and score);
-- ``infer.json`` in ``out_dir``: the pairs, their sizes, the model's source and whether it
-  was trained.
+- ``infer.json`` in ``out_dir``: the pairs, their sizes and seconds, the model's source and
+  whether it was trained, and ``startup``: the seconds from the process's start to this call
+  (``before_s``: interpreter and imports; Linux), of reading the weights and building the model
+  (``model_s``) and of making the engine (``engine_s``); the first pair's seconds hold the
+  first call's compile, cache load or package load.
 """
 
 from __future__ import annotations
@@ -204,6 +207,23 @@ class InferOptions:
 _RESERVED = frozenset({"infer.json"})
 
 
+def process_age() -> float | None:
+    """Seconds since this process started (``/proc/self/stat``'s start time against
+    ``/proc/uptime``, 10 ms steps; ``None`` off Linux): what came before :func:`infer_pairs` of a
+    start (the interpreter, the imports) in ``infer.json``'s ``startup``."""
+    import os
+
+    try:
+        stat = Path("/proc/self/stat").read_text()
+        uptime = float(Path("/proc/uptime").read_text().split()[0])
+    except OSError:
+        return None
+    # the fields after the command name (which may hold spaces, in parentheses); start time is
+    # field 22 of the whole line, so the 20th after it
+    start_ticks = int(stat.rsplit(")", 1)[1].split()[19])
+    return max(0.0, uptime - start_ticks / os.sysconf("SC_CLK_TCK"))
+
+
 def _names(pairs: list[tuple[Path, Path]]) -> list[str]:
     """One folder name per pair, from the target's stem (its folder and stem where stems
     repeat, an index in front where those repeat too), each through :func:`safe_name`: an
@@ -234,6 +254,8 @@ def infer_pairs(profile: DeployProfile | None, pairs: list[tuple[str | Path, str
     """
     from tqdm import tqdm
 
+    startup = {"before_s": process_age()}  # this process's start to here (interpreter, imports)
+    t_call = time.perf_counter()
     options = options or InferOptions()
     options.validate()
     explicit_profile = profile is not None
@@ -242,6 +264,7 @@ def infer_pairs(profile: DeployProfile | None, pairs: list[tuple[str | Path, str
     if not pairs:
         raise ValueError("infer: no image pairs to run")
     prof, model, loaded = resolve_model(profile, weights, teacher=options.teacher, model_overrides=model_overrides)
+    startup["model_s"] = time.perf_counter() - t_call  # the weights read and the model built
     if require_geometry is not None and prof.geometry != require_geometry:
         from twins_rt.errors import ConfigError
 
@@ -250,7 +273,9 @@ def infer_pairs(profile: DeployProfile | None, pairs: list[tuple[str | Path, str
     iters = options.iters or (prof.iters if explicit_profile or loaded is None or loaded.spec is None
                               else loaded.spec.iters)
     prof = prof.replace(batch=1, iters=iters)
+    t_engine = time.perf_counter()
     engine = InferenceEngine(prof, model=model, device=device, compile_cache=compile_cache, aot_package=aot_package)
+    startup["engine_s"] = time.perf_counter() - t_engine  # on the device, cast, a compile cache or package key
     out_dir = Path(out_dir)
     created = make_dirs(out_dir)  # here: a folder that cannot be made fails before any work
     names = _names([(Path(a), Path(b)) for a, b in pairs])
@@ -281,7 +306,8 @@ def infer_pairs(profile: DeployProfile | None, pairs: list[tuple[str | Path, str
         "backbone": prof.backbone, "geometry": prof.geometry, "parsing": prof.parsing,
         "num_classes": prof.num_classes, "iters": iters, "precision": prof.precision,
         "padding": f"replicate, right/bottom, to a multiple of {options.multiple}",
-        "outputs": sorted(options.outputs), "seconds": round(total, 4), "pairs": summary})
+        "outputs": sorted(options.outputs), "seconds": round(total, 4),
+        "startup": {k: None if v is None else round(v, 4) for k, v in startup.items()}, "pairs": summary})
     return written
 
 
