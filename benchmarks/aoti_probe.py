@@ -3,6 +3,11 @@ runtime's custom ops, what the package costs to build, and process start -> firs
 fresh process that loads it (the ahead-of-time alternative to the compile cache, decision D-54).
 
     python benchmarks/aoti_probe.py profiles/tiny-640x320-compile.toml --out aoti
+    python benchmarks/aoti_probe.py PROFILE --weights W.pt --package ENGINE_AOT_FOLDER --out aoti
+
+The second form times a package an engine built already (``infer --aot-package``, as
+``first_output.py``'s ``aot-cold`` row does) instead of building another: export and
+packaging are skipped, the rest is the same.
 
 The model is the profile's engine without compile and CUDA graph (its backends, precision,
 precast weights, memory format and ``[kernels]`` switches kept), wrapped so the profile's
@@ -136,15 +141,31 @@ def max_abs_diff(a, b) -> float:
     return max(((x.float() - y.float()).abs().max().item() for x, y in zip(fa, fb)), default=0.0)
 
 
-def probe(profile_path: Path, out: Path, *, device: str | None, python: str, timeout_s: float) -> dict:
-    """The report of one profile: its engine's model (no compile, no graph) exported, packaged
-    and loaded by a fresh process (:func:`probe_module`)."""
+def find_package(path: Path) -> Path:
+    """``path`` itself (a ``.pt2`` file) or the one package in the folder ``path`` (an engine's
+    ``--aot-package`` folder; a build's hidden temporary files are not packages)."""
+    if path.is_file() and path.suffix == ".pt2":
+        return path
+    if not path.is_dir():
+        raise ValueError(f"--package {path}: neither a .pt2 file nor a folder")
+    found = sorted(f for f in path.glob("*.pt2") if not f.name.startswith("."))
+    if len(found) != 1:
+        raise ValueError(f"--package {path}: {len(found)} packages in the folder ({', '.join(f.name for f in found) or 'none'}); "
+                         "name the file")
+    return found[0]
+
+
+def probe(profile_path: Path, out: Path, *, device: str | None, python: str, timeout_s: float,
+          weights: Path | None = None, package: Path | None = None) -> dict:
+    """The report of one profile: its engine's model (no compile, no graph; ``weights`` loaded
+    where given) exported, packaged and loaded by a fresh process (:func:`probe_module`), or an
+    existing ``package`` of it (built with the same weights) loaded and compared."""
     from twins_rt.deploy import load_profile
     from twins_rt.deploy.engine import InferenceEngine
 
     prof = load_profile(profile_path)
     plain = prof.replace(compile=False, compile_freezing=False, compile_regions=False, cuda_graph=False)
-    engine = InferenceEngine(plain, device=device)
+    engine = InferenceEngine(plain, device=device, weights=weights)
     inputs = tuple(engine._prepare(t, n) for t, n in zip(engine.example_inputs(), ("target", "source")))
     wrapped = ExportedForward(engine.model, device_type=engine.device.type, dtype=engine.dtype, iters=prof.iters)
     report: dict = {"profile": prof.name, "device": str(engine.device), "batch": prof.batch, "size": [prof.width, prof.height],
@@ -152,17 +173,21 @@ def probe(profile_path: Path, out: Path, *, device: str | None, python: str, tim
                     "kernels": dict(prof.kernels), "target_s": TARGET_S, "torch": torch.__version__}
     if engine.device.type == "cuda":
         report["card"] = torch.cuda.get_device_name(engine.device)
-    report.update(probe_module(wrapped, inputs, out / f"{prof.name}.pt2", kernels=prof.kernels, python=python,
-                               timeout_s=timeout_s))
+    if weights is not None:
+        report["weights"] = str(weights)
+    given = package is not None
+    report.update(probe_module(wrapped, inputs, package if given else out / f"{prof.name}.pt2", kernels=prof.kernels,
+                               python=python, timeout_s=timeout_s, existing=given))
     return report
 
 
 def probe_module(module: nn.Module, inputs: tuple[torch.Tensor, ...], package: Path, *, kernels: dict,
-                 python: str, timeout_s: float) -> dict:
+                 python: str, timeout_s: float, existing: bool = False) -> dict:
     """Export ``module(*inputs)``, package it with AOTInductor at ``package``, compare the loaded
     package's outputs with the module's, then time a fresh process that loads it and runs it on
-    random inputs of the same shapes. Returns the timings; ``failed`` / ``error`` name the step
-    that failed and why."""
+    random inputs of the same shapes. ``existing``: ``package`` is there already (built from this
+    module), so export and packaging are skipped. Returns the timings; ``failed`` / ``error``
+    name the step that failed and why."""
     from twins_rt import kernel_config
 
     report: dict = {}
@@ -170,14 +195,18 @@ def probe_module(module: nn.Module, inputs: tuple[torch.Tensor, ...], package: P
         reference = module(*inputs)
         step = "export"
         try:
-            t0 = time.perf_counter()
-            program = torch.export.export(module, inputs)
-            report["export_s"] = time.perf_counter() - t0
-            report["custom_ops"] = custom_ops(program)
-            step = "package"
-            t0 = time.perf_counter()
-            built = package_program(program, package)
-            report["package_s"] = time.perf_counter() - t0
+            if existing:
+                built = package
+                report["package_from"] = str(package)
+            else:
+                t0 = time.perf_counter()
+                program = torch.export.export(module, inputs)
+                report["export_s"] = time.perf_counter() - t0
+                report["custom_ops"] = custom_ops(program)
+                step = "package"
+                t0 = time.perf_counter()
+                built = package_program(program, package)
+                report["package_s"] = time.perf_counter() - t0
             report["package_mb"] = Path(built).stat().st_size / 2**20
             report["package_contents"] = package_contents(Path(built))
             step = "in-process"
@@ -216,6 +245,9 @@ def write_report(report: dict, out: Path) -> None:
              f"(batch {report['batch']}, {report['size'][0]}x{report['size'][1]}, {report['precision']}, "
              f"{report['iters']} iterations; torch {report['torch']}). Target: process start -> first output "
              f"<= {report['target_s']:g} s.", ""]
+    if "package_from" in report:
+        lines += [f"The package is {report['package_from']}, built before this probe (its export and "
+                  "packaging not timed here).", ""]
     if "failed" in report:
         lines += [f"**Failed at {report['failed']}:** {report['error']}", ""]
     rows = [("export", "export_s", "s"), ("package (AOTInductor compile)", "package_s", "s"),
@@ -251,6 +283,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default=None, help="device (default: the profile's)")
     p.add_argument("--python", default=sys.executable, help="the interpreter of the fresh process")
     p.add_argument("--timeout", type=float, default=600.0, help="seconds the fresh process may take")
+    p.add_argument("--weights", type=Path, default=None, help="the model's weights (default: a random initialisation)")
+    p.add_argument("--package", type=Path, default=None,
+                   help="an existing package of this profile's model with these --weights (a .pt2, or an engine's "
+                        "--aot-package folder holding one): loaded and timed, not built")
     a = p.parse_args(argv)
 
     from twins_rt.deploy.profile import resolve_profile
@@ -259,8 +295,17 @@ def main(argv: list[str] | None = None) -> int:
         path = resolve_profile(a.profile)
     except FileNotFoundError as exc:
         p.error(str(exc))
+    package = None
+    if a.package is not None:
+        try:
+            package = find_package(a.package)
+        except ValueError as exc:
+            p.error(str(exc))
+    if a.weights is not None and not a.weights.is_file():
+        p.error(f"--weights {a.weights}: no such file")
     a.out.mkdir(parents=True, exist_ok=True)
-    report = probe(path, a.out, device=a.device, python=a.python, timeout_s=a.timeout)
+    report = probe(path, a.out, device=a.device, python=a.python, timeout_s=a.timeout, weights=a.weights,
+                   package=package)
     write_report(report, a.out)
     print((a.out / "aoti.md").read_text(), end="")
     return 1 if "failed" in report else 0

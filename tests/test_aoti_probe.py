@@ -56,6 +56,13 @@ def test_a_module_with_the_warp_op_exports_packages_and_runs_in_a_fresh_process(
     assert isinstance(report["fresh_log"], list)
     assert report["load_s"] >= report["load_metadata_s"] + report["load_loader_s"] > 0
 
+    # the same package given instead of built: loaded, compared and timed, no export or packaging
+    again = mod.probe_module(wrapped, inputs, tmp_path / "toy.pt2", kernels={}, python=__import__("sys").executable,
+                             timeout_s=300, existing=True)
+    assert "failed" not in again and "export_s" not in again and "package_s" not in again, again
+    assert again["package_from"] == str(tmp_path / "toy.pt2") and again["max_abs_diff"] == report["max_abs_diff"]
+    assert again["fresh_wall_s"] > 0
+
     report.update(profile="toy", device="cpu", batch=1, size=[12, 9], precision="bf16", iters=2, target_s=15.0,
                   torch=torch.__version__)
     mod.write_report(report, tmp_path)
@@ -81,3 +88,22 @@ def test_a_failing_step_is_named_in_the_report(tmp_path, monkeypatch):
                   torch=torch.__version__)
     mod.write_report(report, tmp_path)
     assert "**Failed at package:** RuntimeError: no C++ compiler" in (tmp_path / "aoti.md").read_text()
+
+
+def test_a_given_package_is_the_file_or_the_one_in_an_engine_folder(tmp_path):
+    import pytest
+
+    mod = load_benchmark("aoti_probe")
+    folder = tmp_path / "aot-package"
+    folder.mkdir()
+    (folder / "abc.json").write_text("{}")
+    (folder / ".abc-tmp.pt2").write_bytes(b"")  # a build cut short: not a package
+    with pytest.raises(ValueError, match="0 packages"):
+        mod.find_package(folder)
+    (folder / "abc.pt2").write_bytes(b"x")
+    assert mod.find_package(folder) == folder / "abc.pt2" == mod.find_package(folder / "abc.pt2")
+    (folder / "def.pt2").write_bytes(b"y")
+    with pytest.raises(ValueError, match="2 packages"):
+        mod.find_package(folder)
+    with pytest.raises(ValueError, match="neither"):
+        mod.find_package(tmp_path / "missing")
