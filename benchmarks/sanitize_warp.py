@@ -5,7 +5,8 @@ Each op of the correctness matrix runs on a few small shapes through ``backend="
 the sanitizer reports any out-of-bounds access or shared-memory race. The script itself
 also checks the outputs are finite, so a silent failure is visible too.
 
-The fused stereo lookup's other kernels (:data:`STEREO_CHOICES`) run its stereo cases too.
+The fused stereo lookup's other kernels (:data:`STEREO_CHOICES`) run its stereo cases too, and
+the deformable sampling's other forward (:data:`DEFORM_CHOICES`) all of its cases.
 
 Then the lookups (``corr_lookup``, ``corr_lookup_fused``, stereo and flow, forward and
 backward) run on coordinates holding NaN, +-Inf, +-3e9, 1e30 and float32's +-max (these
@@ -187,6 +188,8 @@ def _bad_features(device: torch.device) -> int:
 #: the stereo lookup's other kernel pairs (``stereo_forward``, ``stereo_backward``), driven on the
 #: op's stereo cases beside the defaults
 STEREO_CHOICES = (("rows", "strips"), ("gather", "gather"), ("gather", "strips"), ("pooled", "rows"))
+#: the deformable sampling's other forward kernels (``deform_forward``), on all of its cases
+DEFORM_CHOICES = ("channels",)
 
 
 def _drive(case, gen: torch.Generator, device: torch.device, label: str = "") -> bool:
@@ -216,6 +219,11 @@ def main() -> int:
     for fwd, bwd in STEREO_CHOICES:
         with kernel_config(stereo_forward=fwd, stereo_backward=bwd):
             if not all(_drive(case, gen, device, f" {fwd}/{bwd}") for case in stereo):
+                return 1
+    deform = [c for c in verify.cases() if c.op == "ms_deform_attn"]
+    for fwd in DEFORM_CHOICES:
+        with kernel_config(deform_forward=fwd):
+            if not all(_drive(case, gen, device, f" {fwd}") for case in deform):
                 return 1
     for dtype in (torch.float32, torch.float16):
         if bad_coordinates(device, dtype):

@@ -193,3 +193,55 @@ def test_the_backward_computes_and_launches_only_what_is_asked(monkeypatch, need
     for got, want in zip(got_grads, want_grads, strict=True):
         torch.testing.assert_close(got, want, atol=1e-10, rtol=1e-10)
     assert ("backward_value" in taken) == need[0] and ("backward_points" in taken) == (need[1] or need[2]), taken
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16])
+def test_the_channel_group_forward_matches_the_reference_and_the_lane_forward(dtype, monkeypatch):
+    """``deform_forward = "channels"`` (a thread per 8 channels, opt-in): every case of the table
+    (channel counts below, at and past 8: the last group reads channel D-1 and writes nothing
+    past D) against the reference, and against the default ``lanes`` kernel, which computes the
+    same sums term for term; float16 as CUDA runs it (the registry keeps float16 off Warp's CPU
+    backend; allowed here), against the float32 reference."""
+    from twins_rt.kernel_config import kernel_config
+    from twins_rt.ops import _registry, _warp_runtime as rt
+
+    if dtype == torch.float16:
+        monkeypatch.setitem(_registry.BACKENDS["warp"].dtypes, "cpu", (torch.float32, torch.float64, torch.float16))
+    launched = []
+    real = rt.launch
+    monkeypatch.setattr(rt, "launch", lambda k, *a, **kw: launched.append(k.key) or real(k, *a, **kw))
+    channels = {c.build(torch.Generator().manual_seed(0), torch.device("cpu"), torch.float32)["value"].shape[3]
+                for c in CASES}
+    assert {d % 8 == 0 for d in channels} == {True, False} and max(channels) > 8  # partial and several groups
+    for case in CASES:
+        x = case.build(torch.Generator().manual_seed(0), torch.device("cpu"), dtype)
+        with torch.no_grad():
+            with kernel_config(deform_forward="lanes"):
+                lanes = case.call(x, "warp")
+            with kernel_config(deform_forward="channels"):
+                got = case.call(x, "warp")
+            want = case.reference({k: v.float() if v.is_floating_point() else v for k, v in x.items()})
+        tol = {torch.float64: 1e-12, torch.float32: 1e-6, torch.float16: 2e-3}[dtype]
+        torch.testing.assert_close(got, lanes, atol=tol, rtol=tol, msg=lambda m, c=case.id: f"{c}: {m}")
+        torch.testing.assert_close(got.float(), want.float(), atol=max(tol, 2e-5) * 5, rtol=max(tol, 2e-5) * 5,
+                                   msg=lambda m, c=case.id: f"{c}: {m}")
+    assert "forward_channels" in launched and "forward" in launched
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), 1e30])
+def test_the_channel_group_forward_spreads_non_finite_positions_as_the_reference(bad):
+    from twins_rt.kernel_config import kernel_config
+
+    shapes = ((4, 5), (2, 3))
+    gen = torch.Generator().manual_seed(3)
+    value = torch.randn((2, 26, 2, 11), generator=gen, dtype=torch.float64)  # 11 channels: a partial group
+    value[1, 3, 0, 4] = float("nan")  # a non-finite value at a clamped corner stays out where unsampled
+    locations = torch.rand((2, 4, 2, 2, 2, 2), generator=gen, dtype=torch.float64)
+    locations[0, 1, 0, 0, 0, 0] = bad
+    weights = torch.rand((2, 4, 2, 2, 2), generator=gen, dtype=torch.float64)
+    with kernel_config(deform_forward="channels"):
+        got = _warp(value, locations, weights, shapes=shapes)
+    want = REF(value, locations, weights, shapes=shapes)
+    assert torch.equal(torch.isfinite(got), torch.isfinite(want))
+    both = torch.isfinite(got)
+    torch.testing.assert_close(got[both], want[both], atol=1e-12, rtol=1e-12)

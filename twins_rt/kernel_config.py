@@ -19,7 +19,8 @@ When a value is read (decision; each switch's ``policy`` in :data:`SWITCHES`):
   (run that setting in its own process, with a kernel bundle built for it).
 - ``process``: ``recorded_launches`` (``TWINS_RT_WARP_RECORDED_LAUNCH``) and
   ``pairwise_forward`` (``TWINS_RT_PAIRWISE_FORWARD``), ``stereo_forward`` and
-  ``stereo_backward`` (``TWINS_RT_STEREO_FORWARD`` / ``_BACKWARD``) pick between launch paths or
+  ``stereo_backward`` (``TWINS_RT_STEREO_FORWARD`` / ``_BACKWARD``) and ``deform_forward``
+  (``TWINS_RT_DEFORM_FORWARD``) pick between launch paths or
   kernels that are all loaded, so an override changes them at run time; the environment
   is read once per process (:func:`reload` reads it again).
 - ``call``: ``kernel_bundle`` (``TWINS_RT_KERNEL_BUNDLE``), ``opencl_platform`` and
@@ -85,6 +86,9 @@ class KernelConfig:
     #: per row with the levels in shared memory; D-50) or ``"rows"`` (a block per channel row,
     #: ``grad_rows`` / ``grad_pooled``)
     stereo_backward: str = "auto"
+    #: the deformable sampling's forward kernel: ``"lanes"`` (a thread per channel, the measured
+    #: one) or ``"channels"`` (a thread per 8 channels: each sample's arithmetic once for them)
+    deform_forward: str = "lanes"
     #: kernel bundle folders: ``None`` searches the default place, ``()`` uses none
     kernel_bundle: tuple[Path, ...] | None = None
     #: case-insensitive substring of the OpenCL platform name ("": the default choice)
@@ -195,6 +199,8 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
                     ("rows", "rows")),
            _one_of("auto", "strips", "levels", "gather", "rows"), "'auto', 'strips', 'levels', 'gather' or 'rows'",
            profile=True),
+    Switch("deform_forward", "TWINS_RT_DEFORM_FORWARD", PROCESS, _choices(("lanes", "lanes"), ("channels", "channels")),
+           _one_of("lanes", "channels"), "'lanes' or 'channels'", profile=True),
     Switch("kernel_bundle", "TWINS_RT_KERNEL_BUNDLE", CALL, _bundle_dirs, _paths_or_none,
            "None or a list of folders"),
     Switch("opencl_platform", "TWINS_RT_OPENCL_PLATFORM", CALL, lambda env, raw: raw.strip(),

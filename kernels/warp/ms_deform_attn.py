@@ -15,6 +15,11 @@ views the op's ``(N, Q, M, L, P[, 2])`` tensors so, without a copy). The output 
   coalesced row segment and the positions and weights are warp-uniform loads. Accumulates in
   the accumulator dtype. Corners read clamped positions, selected (no branch between reads),
   two samples a step.
+- ``forward_channels`` (``deform_forward = "channels"``): a thread per ``DG`` channels of one
+  (query, head): the position, weight, cell and bilinear factors of a sample once for them,
+  where ``forward`` computes them in each of its ``D`` lanes (on the H100 of 2026-12-25
+  ``forward`` ran at 76 % of the SMs' issue rate and 3 % of DRAM: the per-lane arithmetic, not
+  the reads, bounds it), then ``4 * DG`` independent corner reads.
 - ``backward_value``: the same threads; ``g_value`` by ``atomic_add`` (coalesced over ``d``: the
   queries that sample one corner overlap in a data-dependent way) into an accumulator-dtype buffer.
 - ``backward_points``: a thread per sample; ``g_loc`` and ``g_wgt``, sums over the head's ``D``
@@ -41,6 +46,7 @@ from twins_rt._kernel_loader import warp_module
 _c = warp_module("common")
 
 LMAX = wp.constant(4)  # levels a launch takes (Mask2Former's pixel decoder uses 3)
+DG = wp.constant(8)  # channels a thread of forward_channels
 
 
 @wp.func
@@ -165,6 +171,53 @@ def forward(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wgt: wp.ar
 
 
 @wp.kernel(enable_backward=False)
+def forward_channels(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wgt: wp.array3d(dtype=Any),
+                     out: wp.array3d(dtype=Any), nl: int, npts: int, h0: int, w0: int, h1: int, w1: int, h2: int,
+                     w2: int, h3: int, w3: int, s0: int, s1: int, s2: int, s3: int, z: Any):
+    """A thread per ``(n, q, m, group of DG channels)`` (launch ``(N, Q, M, ceil(D / DG))``): each
+    sample's position, weight, cell and bilinear factors once for its ``DG`` channels, then their
+    ``4 * DG`` corner reads, all independent. Channels past ``D`` read channel ``D - 1`` and are
+    not written. The same sums as :func:`forward`, term for term and in sample order."""
+    n, q, m, g = wp.tid()
+    dd = value.shape[3]
+    d0 = g * DG
+    qm = q * value.shape[2] + m
+    one = type(z)(1.0)
+    zero = type(z)(0.0)
+    acc = wp.vector(z, z, z, z, z, z, z, z)
+    for l in range(nl):
+        hh, ww, start = _level(l, h0, w0, h1, w1, h2, w2, h3, w3, s0, s1, s2, s3)
+        for p in range(npts):
+            x, y, a, x0, y0, fx, fy = _point(loc, wgt, n, qm, l * npts + p, ww, hh, z)
+            r00, r01, r10, r11 = _cell_rows(x0, y0, ww, hh, start)
+            in_x0, in_x1, in_y0, in_y1 = _cell_inside(x0, y0, ww, hh)
+            k00 = in_x0 and in_y0
+            k01 = in_x1 and in_y0
+            k10 = in_x0 and in_y1
+            k11 = in_x1 and in_y1
+            c00 = (one - fx) * (one - fy)
+            c01 = fx * (one - fy)
+            c10 = (one - fx) * fy
+            c11 = fx * fy
+            bad = _nonfinite(x, y)
+            for j in range(DG):
+                dj = wp.min(d0 + j, dd - 1)
+                v00 = type(z)(value[n, r00, m, dj])
+                v01 = type(z)(value[n, r01, m, dj])
+                v10 = type(z)(value[n, r10, m, dj])
+                v11 = type(z)(value[n, r11, m, dj])
+                sample = bad
+                sample += wp.where(k00, c00 * v00, zero)
+                sample += wp.where(k01, c01 * v01, zero)
+                sample += wp.where(k10, c10 * v10, zero)
+                sample += wp.where(k11, c11 * v11, zero)
+                acc[j] += a * sample
+    for j in range(DG):
+        if d0 + j < dd:
+            out[n, q, m * dd + d0 + j] = out.dtype(acc[j])
+
+
+@wp.kernel(enable_backward=False)
 def backward_value(loc: wp.array4d(dtype=Any), wgt: wp.array3d(dtype=Any), grad: wp.array3d(dtype=Any),
                    g_value: wp.array4d(dtype=Any), nl: int, npts: int, h0: int, w0: int, h1: int, w1: int,
                    h2: int, w2: int, h3: int, w3: int, s0: int, s1: int, s2: int, s3: int, z: Any):
@@ -253,6 +306,8 @@ def _types(io, acc):
 
 _c.overload_all(forward, lambda io, acc: {k: v for k, v in _types(io, acc).items()
                                           if k not in ("grad", "g_value", "g_loc", "g_wgt")})
+_c.overload_all(forward_channels, lambda io, acc: {k: v for k, v in _types(io, acc).items()
+                                                   if k not in ("grad", "g_value", "g_loc", "g_wgt")})
 _c.overload_all(backward_value, lambda io, acc: {k: v for k, v in _types(io, acc).items()
                                                  if k in ("loc", "wgt", "grad", "g_value", "z")})
 _c.overload_all(backward_points, lambda io, acc: {k: v for k, v in _types(io, acc).items()

@@ -14,6 +14,7 @@ import itertools
 
 import torch
 
+from twins_rt import kernel_config
 from twins_rt.ops import _warp_runtime as rt
 
 def _lmax() -> int:
@@ -50,8 +51,15 @@ def forward(value: torch.Tensor, locations: torch.Tensor, weights: torch.Tensor,
     q, p = locations.shape[1], locations.shape[4]
     out = torch.empty((n, q, m * d), device=value.device, dtype=value.dtype)
     loc, wgt = _views(locations.to(rt.acc_dtype(value.dtype)), weights)
-    rt.launch(k.forward, (n, q, m, d), [rt.arr(value), rt.arr(loc), rt.arr(wgt), rt.arr(out), len(shapes), p,
-                                        *_level_args(shapes), rt.acc(value.dtype, 0.0)], value.device)
+    choice = kernel_config.get("deform_forward")
+    if choice == "lanes":
+        kernel, dims = k.forward, (n, q, m, d)
+    elif choice == "channels":
+        kernel, dims = k.forward_channels, (n, q, m, -(-d // k.DG))
+    else:
+        raise ValueError(f"deform_forward must be 'lanes' or 'channels', got {choice!r}")
+    rt.launch(kernel, dims, [rt.arr(value), rt.arr(loc), rt.arr(wgt), rt.arr(out), len(shapes), p,
+                             *_level_args(shapes), rt.acc(value.dtype, 0.0)], value.device)
     return out
 
 
