@@ -37,8 +37,9 @@ out.mkdir(parents=True, exist_ok=True)
 '''
 
 
-def test_cold_warm_and_eager_rows_in_fresh_processes(tmp_path, monkeypatch):
-    mod = load_benchmark("first_output")
+def _stub_interpreter(tmp_path: Path, monkeypatch) -> tuple[Path, Path]:
+    """An interpreter that runs :data:`STUB` (logging each call to ``STUB_LOG``) and a compiled
+    CPU profile for it."""
     stub = tmp_path / "stub.py"
     stub.write_text(STUB)
     launcher = tmp_path / "python"
@@ -47,6 +48,12 @@ def test_cold_warm_and_eager_rows_in_fresh_processes(tmp_path, monkeypatch):
     toml = tmp_path / "c.toml"
     toml.write_text(DeployProfile(name="c", device="cpu", compile=True, size=(64, 32)).to_toml())
     monkeypatch.setenv("STUB_LOG", str(tmp_path / "log.jsonl"))
+    return launcher, toml
+
+
+def test_cold_warm_and_eager_rows_in_fresh_processes(tmp_path, monkeypatch):
+    mod = load_benchmark("first_output")
+    launcher, toml = _stub_interpreter(tmp_path, monkeypatch)
     assert mod.main([str(toml), "--out", str(tmp_path / "out"), "--python", str(launcher)]) == 0
     calls = [json.loads(ln) for ln in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert len(calls) == 5 and len({c["inductor"] for c in calls}) == 5 and len({c["warp"] for c in calls}) == 5
@@ -77,14 +84,7 @@ def test_cold_warm_and_eager_rows_in_fresh_processes(tmp_path, monkeypatch):
 
 def test_modes_run_some_rows_in_order_and_a_warm_row_needs_its_cold_one(tmp_path, monkeypatch):
     mod = load_benchmark("first_output")
-    stub = tmp_path / "stub.py"
-    stub.write_text(STUB)
-    launcher = tmp_path / "python"
-    launcher.write_text(f"#!/bin/sh\nexec {sys.executable} {stub} \"$@\"\n")
-    launcher.chmod(0o755)
-    toml = tmp_path / "c.toml"
-    toml.write_text(DeployProfile(name="c", device="cpu", compile=True, size=(64, 32)).to_toml())
-    monkeypatch.setenv("STUB_LOG", str(tmp_path / "log.jsonl"))
+    launcher, toml = _stub_interpreter(tmp_path, monkeypatch)
     assert mod.main([str(toml), "--out", str(tmp_path / "out"), "--python", str(launcher),
                      "--modes", "aot-warm,eager,aot-cold"]) == 0
     report = json.loads((tmp_path / "out" / "first_output.json").read_text())

@@ -42,6 +42,21 @@ XT = wp.constant(8)  # outputs along x a thread
 XIN = wp.constant(14)  # XT + KS - 1 input columns a kernel row
 
 
+@wp.func
+def _row_cols(x: wp.array4d(dtype=Any), n: int, yy: int, x0: int, c: int, z: Any):
+    """The ``XIN`` input columns ``x0 - PAD ..`` of row ``yy`` that a strip of ``XT`` outputs
+    starting at ``x0`` reads, in the accumulator dtype: clamped positions, a select for the zero
+    padding (no branch between the reads; a non-finite value outside the row cannot leak in)."""
+    ww = x.shape[2]
+    zero = type(z)(0.0)
+    cols = wp.vector(z, z, z, z, z, z, z, z, z, z, z, z, z, z)
+    for j in range(XIN):
+        xx = x0 + j - PAD
+        v = type(z)(x[n, yy, wp.clamp(xx, 0, ww - 1), c])
+        cols[j] = wp.where(xx >= 0 and xx < ww, v, zero)
+    return cols
+
+
 @wp.kernel(enable_backward=False)
 def forward(x: wp.array4d(dtype=Any), wt: wp.array2d(dtype=Any), b: wp.array1d(dtype=Any),
             out: wp.array4d(dtype=Any), use_bias: int, flip: int, z: Any):
@@ -57,11 +72,7 @@ def forward(x: wp.array4d(dtype=Any), wt: wp.array2d(dtype=Any), b: wp.array1d(d
     # which keeps a thread at about 100 registers instead of 255)
     for ky in range(wp.max(0, PAD - y), wp.min(KS, hh + PAD - y)):
         yy = y + ky - PAD
-        cols = wp.vector(z, z, z, z, z, z, z, z, z, z, z, z, z, z)
-        for j in range(XIN):
-            xx = x0 + j - PAD
-            v = type(z)(x[n, yy, wp.clamp(xx, 0, ww - 1), c])
-            cols[j] = wp.where(xx >= 0 and xx < ww, v, zero)
+        cols = _row_cols(x, n, yy, x0, c, z)
         for kx in range(KS):
             tap = ky * KS + kx
             w = type(z)(wt[wp.where(flip != 0, KS * KS - 1 - tap, tap), c])
@@ -94,11 +105,7 @@ def backward_weight(x: wp.array4d(dtype=Any), grad: wp.array4d(dtype=Any), part:
         if yy >= 0 and yy < hh:  # the same for every lane of a warp (they differ in c only)
             for s in range((ww + XT - 1) // XT):
                 x0 = s * XT
-                cols = wp.vector(z, z, z, z, z, z, z, z, z, z, z, z, z, z)
-                for j in range(XIN):
-                    xx = x0 + j - PAD
-                    v = type(z)(x[n, yy, wp.clamp(xx, 0, ww - 1), c])
-                    cols[j] = wp.where(xx >= 0 and xx < ww, v, zero)
+                cols = _row_cols(x, n, yy, x0, c, z)
                 for t in range(XT):
                     xo = x0 + t
                     # past the row's end a branch, not a zero gradient: 0 * a non-finite input

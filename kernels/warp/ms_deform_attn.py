@@ -118,8 +118,13 @@ def _cell_rows(x0: int, y0: int, ww: int, hh: int, start: int):
 
 @wp.func
 def _cell_inside(x0: int, y0: int, ww: int, hh: int):
-    """Whether the cell's columns ``x0``, ``x0+1`` and rows ``y0``, ``y0+1`` lie inside the map."""
-    return x0 >= 0 and x0 < ww, x0 + 1 >= 0 and x0 + 1 < ww, y0 >= 0 and y0 < hh, y0 + 1 >= 0 and y0 + 1 < hh
+    """Whether each of the cell's corners (x0, y0), (x0+1, y0), (x0, y0+1), (x0+1, y0+1) lies inside
+    the map (the order of :func:`_cell_rows`)."""
+    in_x0 = x0 >= 0 and x0 < ww
+    in_x1 = x0 + 1 >= 0 and x0 + 1 < ww
+    in_y0 = y0 >= 0 and y0 < hh
+    in_y1 = y0 + 1 >= 0 and y0 + 1 < hh
+    return in_x0 and in_y0, in_x1 and in_y0, in_x0 and in_y1, in_x1 and in_y1
 
 
 @wp.func
@@ -134,16 +139,16 @@ def _sample(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wgt: wp.ar
     one = type(z)(1.0)
     zero = type(z)(0.0)
     r00, r01, r10, r11 = _cell_rows(x0, y0, ww, hh, start)
-    in_x0, in_x1, in_y0, in_y1 = _cell_inside(x0, y0, ww, hh)
+    k00, k01, k10, k11 = _cell_inside(x0, y0, ww, hh)
     v00 = type(z)(value[n, r00, m, d])
     v01 = type(z)(value[n, r01, m, d])
     v10 = type(z)(value[n, r10, m, d])
     v11 = type(z)(value[n, r11, m, d])
     sample = _nonfinite(x, y)
-    sample += wp.where(in_x0 and in_y0, (one - fx) * (one - fy) * v00, zero)
-    sample += wp.where(in_x1 and in_y0, fx * (one - fy) * v01, zero)
-    sample += wp.where(in_x0 and in_y1, (one - fx) * fy * v10, zero)
-    sample += wp.where(in_x1 and in_y1, fx * fy * v11, zero)
+    sample += wp.where(k00, (one - fx) * (one - fy) * v00, zero)
+    sample += wp.where(k01, fx * (one - fy) * v01, zero)
+    sample += wp.where(k10, (one - fx) * fy * v10, zero)
+    sample += wp.where(k11, fx * fy * v11, zero)
     return a * sample
 
 
@@ -190,11 +195,7 @@ def forward_channels(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), w
         for p in range(npts):
             x, y, a, x0, y0, fx, fy = _point(loc, wgt, n, qm, l * npts + p, ww, hh, z)
             r00, r01, r10, r11 = _cell_rows(x0, y0, ww, hh, start)
-            in_x0, in_x1, in_y0, in_y1 = _cell_inside(x0, y0, ww, hh)
-            k00 = in_x0 and in_y0
-            k01 = in_x1 and in_y0
-            k10 = in_x0 and in_y1
-            k11 = in_x1 and in_y1
+            k00, k01, k10, k11 = _cell_inside(x0, y0, ww, hh)
             c00 = (one - fx) * (one - fy)
             c01 = fx * (one - fy)
             c10 = (one - fx) * fy
@@ -259,11 +260,7 @@ def backward_points(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wg
     one = type(z)(1.0)
     zero = type(z)(0.0)
     r00, r01, r10, r11 = _cell_rows(x0, y0, ww, hh, start)
-    in_x0, in_x1, in_y0, in_y1 = _cell_inside(x0, y0, ww, hh)
-    k00 = in_x0 and in_y0
-    k01 = in_x1 and in_y0
-    k10 = in_x0 and in_y1
-    k11 = in_x1 and in_y1
+    k00, k01, k10, k11 = _cell_inside(x0, y0, ww, hh)
     gw = zero
     gx = zero
     gy = zero
