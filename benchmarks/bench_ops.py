@@ -330,8 +330,23 @@ def bench_case(case: BenchCase, limits: dict, *, runs: int, backends: list[str],
                       make, backward=v not in BASELINES.get(case.op, {}), runs=runs)
         if row.fwd:
             _achieved(row, case, limits)
+        floor = floor_ms(case, limits)
+        if floor is not None:
+            row.extra["floor_ms"] = floor
         rows.append(row)
     return rows
+
+
+def floor_ms(case: BenchCase, limits: dict) -> float | None:
+    """The forward's roofline on this device: its least bytes at the measured copy bandwidth or
+    its FLOPs at the measured matmul rate of its dtype, whichever takes longer (``None`` when
+    the case gives neither)."""
+    parts = []
+    if case.bytes_min is not None and limits.get("copy_GBps"):
+        parts.append(case.bytes_min / (limits["copy_GBps"] * 1e9) * 1e3)
+    if case.flops is not None:
+        parts.append(case.flops / (_matmul_limit(limits, case.dtype) * 1e12) * 1e3)
+    return max(parts) if parts else None
 
 
 def bench_group(group: str, limits: dict, *, runs: int, backends: list[str], quick: bool,
@@ -381,7 +396,8 @@ def to_markdown(rows: list[Row], meta: dict) -> str:
         note = r.error or ("includes host<->device transfers" if r.variant == "opencl" else "")
         lines.append(f"| {r.group} | {r.case} | {r.variant} | {_ms(r.fwd)} | {_ms(r.fwd_bwd)} | {pk(r.peak_fwd_mb)} | "
                      f"{pk(r.peak_fwd_bwd_mb)} | {speed} | {mem} | {r.achieved} | {frac} | {note} |")
-    return "\n".join(lines + opencl_table(rows, meta.get("opencl_device", "?")) + graph_table(rows)) + "\n"
+    return "\n".join(lines + opencl_table(rows, meta.get("opencl_device", "?")) + graph_table(rows)
+                     + roofline_table(rows)) + "\n"
 
 
 def opencl_table(rows: list[Row], device: str) -> list[str]:
@@ -437,6 +453,23 @@ def graph_table(rows: list[Row]) -> list[str]:
         ref = refs.get((r.group, r.case))
         speed = f"{ref.extra['fwd_graph']['median_ms'] / g:.2f}x" if ref and g > 0 else "-"
         lines.append(f"| {r.group} | {r.case} | {r.variant} | {g:.3f} | {_ms(r.fwd)} | {share} | {speed} | {bwd_cells} |")
+    return lines
+
+
+def roofline_table(rows: list[Row]) -> list[str]:
+    """Markdown lines: each graph-replayed forward beside its roofline (:func:`floor_ms`) and how
+    many times the floor it takes: the distance a kernel has left, where the speed-up column
+    only compares it with the reference."""
+    r_rows = [r for r in rows if "fwd_graph" in r.extra and r.extra.get("floor_ms")]
+    if not r_rows:
+        return []
+    lines = ["", "## Against the roofline (graph replay)", "",
+             "Floor = the forward's least bytes at this run's copy bandwidth, or its FLOPs at this run's matmul rate "
+             "for its dtype (tensor cores for float16), whichever is longer.", "",
+             "| op | case | variant | floor ms | fwd graph ms | x floor |", "|---|---|---|---|---|---|"]
+    for r in r_rows:
+        floor, g = r.extra["floor_ms"], r.extra["fwd_graph"]["median_ms"]
+        lines.append(f"| {r.group} | {r.case} | {r.variant} | {floor:.4f} | {g:.3f} | {g / floor:.1f}x |")
     return lines
 
 

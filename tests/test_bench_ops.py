@@ -190,6 +190,26 @@ def test_float16_cases_build_float16_inputs_and_use_the_float16_limit(bench, mon
     assert all(dts == {torch.float32} for g, c, v, dts in built if not c.endswith("-fp16") and dts)
     full = next(r for r in rows if r.case == "K22-O64-640x320")
     assert half[0].fraction_of_limit == pytest.approx(full.fraction_of_limit * 50.0 / 800.0)
+    # the roofline: FLOPs at the dtype's matmul rate (or bytes at copy speed, if longer)
+    assert half[0].extra["floor_ms"] == pytest.approx(max(half[0].flops / 800e12, (half[0].bytes_min or 0) / 3000e9) * 1e3)
+    assert full.extra["floor_ms"] == pytest.approx(max(full.flops / 50e12, (full.bytes_min or 0) / 3000e9) * 1e3)
+
+
+def test_roofline_table_gives_each_graph_replay_against_its_floor(bench):
+    from dataclasses import asdict
+
+    case = next(c for c in bench.cases("corr") if c.name == "stereo-640x320-C96-L3-r4")
+    limits = {"copy_GBps": 2000.0, "matmul_fp32_TFLOPs": 50.0, "matmul_fp16_TFLOPs": 700.0}
+    floor = bench.floor_ms(case, limits)
+    assert floor == pytest.approx(case.bytes_min / 2000e9 * 1e3)  # a lookup: bytes, no FLOPs given
+    rows = [bench.Row("corr_lookup_fused", case.name, "warp", fwd=_lat(0.5),
+                      extra={"fwd_graph": asdict(_lat(10 * floor)), "floor_ms": floor}),
+            bench.Row("corr_lookup_fused", case.name, "opencl", fwd=_lat(6.0), extra={"floor_ms": floor})]
+    md = bench.to_markdown(rows, {"device": "test", "torch": torch.__version__, "limits": limits})
+    table = md.split("## Against the roofline (graph replay)", 1)[1]
+    lines = [ln for ln in table.splitlines() if ln.startswith("| corr_lookup_fused")]
+    assert len(lines) == 1 and lines[0].endswith(" | 10.0x |")  # the row without a graph replay has none
+    assert bench.floor_ms(bench.BenchCase("x", "y", {}, None, torch.float32), limits) is None
 
 
 def test_bench_rows_keep_their_cases_order_and_variants(bench, monkeypatch):
