@@ -195,12 +195,14 @@ def test_the_backward_computes_and_launches_only_what_is_asked(monkeypatch, need
     assert ("backward_value" in taken) == need[0] and ("backward_points" in taken) == (need[1] or need[2]), taken
 
 
+@pytest.mark.parametrize("choice,kernel", [("channels", "forward_channels"), ("split", "forward_split")])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16])
-def test_the_channel_group_forward_matches_the_reference_and_the_lane_forward(dtype, monkeypatch):
-    """``deform_forward = "channels"`` (a thread per 8 channels, opt-in): every case of the table
-    (channel counts below, at and past 8: the last group reads channel D-1 and writes nothing
-    past D) against the reference, and against the default ``lanes`` kernel, which computes the
-    same sums term for term; float16 as CUDA runs it (the registry keeps float16 off Warp's CPU
+def test_the_other_forwards_match_the_reference_and_the_lane_forward(dtype, choice, kernel, monkeypatch):
+    """``deform_forward = "channels"`` (a thread per 8 channels) and ``"split"`` (a pass per sample,
+    then a thread per channel), both opt-in: every case of the table (channel counts below, at
+    and past 8: the last group of ``channels`` reads channel D-1 and writes nothing past D)
+    against the reference, and against the default ``lanes`` kernel, which computes the same
+    sums term for term; float16 as CUDA runs it (the registry keeps float16 off Warp's CPU
     backend; allowed here), against the float32 reference."""
     from twins_rt.kernel_config import kernel_config
     from twins_rt.ops import _registry, _warp_runtime as rt
@@ -218,18 +220,19 @@ def test_the_channel_group_forward_matches_the_reference_and_the_lane_forward(dt
         with torch.no_grad():
             with kernel_config(deform_forward="lanes"):
                 lanes = case.call(x, "warp")
-            with kernel_config(deform_forward="channels"):
+            with kernel_config(deform_forward=choice):
                 got = case.call(x, "warp")
             want = case.reference({k: v.float() if v.is_floating_point() else v for k, v in x.items()})
         tol = {torch.float64: 1e-12, torch.float32: 1e-6, torch.float16: 2e-3}[dtype]
         torch.testing.assert_close(got, lanes, atol=tol, rtol=tol, msg=lambda m, c=case.id: f"{c}: {m}")
         torch.testing.assert_close(got.float(), want.float(), atol=max(tol, 2e-5) * 5, rtol=max(tol, 2e-5) * 5,
                                    msg=lambda m, c=case.id: f"{c}: {m}")
-    assert "forward_channels" in launched and "forward" in launched
+    assert kernel in launched and "forward" in launched
 
 
+@pytest.mark.parametrize("choice", ["channels", "split"])
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), 1e30])
-def test_the_channel_group_forward_spreads_non_finite_positions_as_the_reference(bad):
+def test_the_other_forwards_spread_non_finite_positions_as_the_reference(bad, choice):
     from twins_rt.kernel_config import kernel_config
 
     shapes = ((4, 5), (2, 3))
@@ -239,7 +242,7 @@ def test_the_channel_group_forward_spreads_non_finite_positions_as_the_reference
     locations = torch.rand((2, 4, 2, 2, 2, 2), generator=gen, dtype=torch.float64)
     locations[0, 1, 0, 0, 0, 0] = bad
     weights = torch.rand((2, 4, 2, 2, 2), generator=gen, dtype=torch.float64)
-    with kernel_config(deform_forward="channels"):
+    with kernel_config(deform_forward=choice):
         got = _warp(value, locations, weights, shapes=shapes)
     want = REF(value, locations, weights, shapes=shapes)
     assert torch.equal(torch.isfinite(got), torch.isfinite(want))

@@ -87,7 +87,8 @@ class KernelConfig:
     #: ``grad_rows`` / ``grad_pooled``)
     stereo_backward: str = "auto"
     #: the deformable sampling's forward kernel: ``"lanes"`` (a thread per channel, the measured
-    #: one) or ``"channels"`` (a thread per 8 channels: each sample's arithmetic once for them)
+    #: one), ``"channels"`` (a thread per 8 channels: each sample's arithmetic once for them) or
+    #: ``"split"`` (each sample's arithmetic in a first pass, then a thread per channel)
     deform_forward: str = "lanes"
     #: kernel bundle folders: ``None`` searches the default place, ``()`` uses none
     kernel_bundle: tuple[Path, ...] | None = None
@@ -199,8 +200,9 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
                     ("rows", "rows")),
            _one_of("auto", "strips", "levels", "gather", "rows"), "'auto', 'strips', 'levels', 'gather' or 'rows'",
            profile=True),
-    Switch("deform_forward", "TWINS_RT_DEFORM_FORWARD", PROCESS, _choices(("lanes", "lanes"), ("channels", "channels")),
-           _one_of("lanes", "channels"), "'lanes' or 'channels'", profile=True),
+    Switch("deform_forward", "TWINS_RT_DEFORM_FORWARD", PROCESS,
+           _choices(("lanes", "lanes"), ("channels", "channels"), ("split", "split")),
+           _one_of("lanes", "channels", "split"), "'lanes', 'channels' or 'split'", profile=True),
     Switch("kernel_bundle", "TWINS_RT_KERNEL_BUNDLE", CALL, _bundle_dirs, _paths_or_none,
            "None or a list of folders"),
     Switch("opencl_platform", "TWINS_RT_OPENCL_PLATFORM", CALL, lambda env, raw: raw.strip(),

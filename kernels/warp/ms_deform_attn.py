@@ -20,6 +20,12 @@ views the op's ``(N, Q, M, L, P[, 2])`` tensors so, without a copy). The output 
   where ``forward`` computes them in each of its ``D`` lanes (on the H100 of 2026-12-25
   ``forward`` ran at 76 % of the SMs' issue rate and 3 % of DRAM: the per-lane arithmetic, not
   the reads, bounds it), then ``4 * DG`` independent corner reads.
+- ``sample_cells`` + ``forward_split`` (``deform_forward = "split"``): the arithmetic of each
+  sample once, in a thread per sample that writes its corner factors, weight and rows (the
+  accumulator dtype, 6 + 4 values a sample); then a thread per channel as in ``forward``, whose
+  reads of them are the same in every lane of a warp, and whose corner reads stay one
+  coalesced segment each (``forward_channels`` gives that up: a warp spans 8 heads, so one
+  corner read touches 8 rows).
 - ``backward_value``: the same threads; ``g_value`` by ``atomic_add`` (coalesced over ``d``: the
   queries that sample one corner overlap in a data-dependent way) into an accumulator-dtype buffer.
 - ``backward_points``: a thread per sample; ``g_loc`` and ``g_wgt``, sums over the head's ``D``
@@ -219,6 +225,64 @@ def forward_channels(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), w
 
 
 @wp.kernel(enable_backward=False)
+def sample_cells(loc: wp.array4d(dtype=Any), wgt: wp.array3d(dtype=Any), cw: wp.array4d(dtype=Any),
+                 cr: wp.array4d(dtype=wp.int32), npts: int, h0: int, w0: int, h1: int, w1: int,
+                 h2: int, w2: int, h3: int, w3: int, s0: int, s1: int, s2: int, s3: int, z: Any):
+    """The first pass of the ``split`` forward: a thread per sample (launch ``(N, Q*M, L*P)``)
+    writes what every channel of it needs: ``cw[n, qm, i]`` = the four corners' bilinear factors
+    (``(1-fx)(1-fy), fx(1-fy), (1-fx)fy, fx fy``), the weight and the non-finite term (0, or NaN
+    for a NaN / infinite position), ``cr[n, qm, i]`` = the corners' rows of ``value`` (``-1``
+    outside the map)."""
+    n, qm, i = wp.tid()
+    hh, ww, start = _level(i // npts, h0, w0, h1, w1, h2, w2, h3, w3, s0, s1, s2, s3)
+    x, y, a, x0, y0, fx, fy = _point(loc, wgt, n, qm, i, ww, hh, z)
+    one = type(z)(1.0)
+    r00, r01, r10, r11 = _cell_rows(x0, y0, ww, hh, start)
+    k00, k01, k10, k11 = _cell_inside(x0, y0, ww, hh)
+    cw[n, qm, i, 0] = cw.dtype((one - fx) * (one - fy))
+    cw[n, qm, i, 1] = cw.dtype(fx * (one - fy))
+    cw[n, qm, i, 2] = cw.dtype((one - fx) * fy)
+    cw[n, qm, i, 3] = cw.dtype(fx * fy)
+    cw[n, qm, i, 4] = cw.dtype(a)
+    cw[n, qm, i, 5] = cw.dtype(_nonfinite(x, y))
+    cr[n, qm, i, 0] = wp.where(k00, r00, -1)
+    cr[n, qm, i, 1] = wp.where(k01, r01, -1)
+    cr[n, qm, i, 2] = wp.where(k10, r10, -1)
+    cr[n, qm, i, 3] = wp.where(k11, r11, -1)
+
+
+@wp.func
+def _split_term(value: wp.array4d(dtype=Any), cw: wp.array4d(dtype=Any), cr: wp.array4d(dtype=wp.int32), n: int,
+                qm: int, i: int, m: int, d: int, k: int, z: Any):
+    """Corner ``k``'s term of sample ``i``: its factor times ``value`` there, 0 outside the map
+    (the read clamped to row 0, a select after it: a non-finite value there cannot leak in)."""
+    r = cr[n, qm, i, k]
+    v = type(z)(value[n, wp.max(r, 0), m, d])
+    return wp.where(r >= 0, type(z)(cw[n, qm, i, k]) * v, type(z)(0.0))
+
+
+@wp.kernel(enable_backward=False)
+def forward_split(value: wp.array4d(dtype=Any), cw: wp.array4d(dtype=Any), cr: wp.array4d(dtype=wp.int32),
+                  out: wp.array3d(dtype=Any), z: Any):
+    """The second pass of the ``split`` forward: a thread per ``(n, q, m, d)`` (launch
+    ``(N, Q, M, D)``, as :func:`forward`) reads each sample's factors, weight and rows (the same
+    addresses in every lane of a warp: one broadcast read each) and its four corners (one
+    coalesced row segment each), and adds the sums :func:`forward` adds, in its order."""
+    n, q, m, d = wp.tid()
+    dd = value.shape[3]
+    qm = q * value.shape[2] + m
+    acc = type(z)(0.0)
+    for i in range(cw.shape[2]):
+        sample = type(z)(cw[n, qm, i, 5])
+        sample += _split_term(value, cw, cr, n, qm, i, m, d, 0, z)
+        sample += _split_term(value, cw, cr, n, qm, i, m, d, 1, z)
+        sample += _split_term(value, cw, cr, n, qm, i, m, d, 2, z)
+        sample += _split_term(value, cw, cr, n, qm, i, m, d, 3, z)
+        acc += type(z)(cw[n, qm, i, 4]) * sample
+    out[n, q, m * dd + d] = out.dtype(acc)
+
+
+@wp.kernel(enable_backward=False)
 def backward_value(loc: wp.array4d(dtype=Any), wgt: wp.array3d(dtype=Any), grad: wp.array3d(dtype=Any),
                    g_value: wp.array4d(dtype=Any), nl: int, npts: int, h0: int, w0: int, h1: int, w1: int,
                    h2: int, w2: int, h3: int, w3: int, s0: int, s1: int, s2: int, s3: int, z: Any):
@@ -305,6 +369,11 @@ _c.overload_all(forward, lambda io, acc: {k: v for k, v in _types(io, acc).items
                                           if k not in ("grad", "g_value", "g_loc", "g_wgt")})
 _c.overload_all(forward_channels, lambda io, acc: {k: v for k, v in _types(io, acc).items()
                                                    if k not in ("grad", "g_value", "g_loc", "g_wgt")})
+_c.overload_all(sample_cells, lambda io, acc: {"loc": wp.array4d(dtype=acc), "wgt": wp.array3d(dtype=io),
+                                               "cw": wp.array4d(dtype=acc), "cr": wp.array4d(dtype=wp.int32), "z": acc})
+_c.overload_all(forward_split, lambda io, acc: {"value": wp.array4d(dtype=io), "cw": wp.array4d(dtype=acc),
+                                                "cr": wp.array4d(dtype=wp.int32), "out": wp.array3d(dtype=io),
+                                                "z": acc})
 _c.overload_all(backward_value, lambda io, acc: {k: v for k, v in _types(io, acc).items()
                                                  if k in ("loc", "wgt", "grad", "g_value", "z")})
 _c.overload_all(backward_points, lambda io, acc: {k: v for k, v in _types(io, acc).items()

@@ -17,6 +17,7 @@ import torch
 from twins_rt import kernel_config
 from twins_rt.ops import _warp_runtime as rt
 
+
 def _lmax() -> int:
     """The levels a launch takes (``kernels/warp/ms_deform_attn.py``'s ``LMAX``: levels are
     scalar kernel arguments)."""
@@ -51,15 +52,24 @@ def forward(value: torch.Tensor, locations: torch.Tensor, weights: torch.Tensor,
     q, p = locations.shape[1], locations.shape[4]
     out = torch.empty((n, q, m * d), device=value.device, dtype=value.dtype)
     loc, wgt = _views(locations.to(rt.acc_dtype(value.dtype)), weights)
+    levels = [len(shapes), p, *_level_args(shapes), rt.acc(value.dtype, 0.0)]
     choice = kernel_config.get("deform_forward")
     if choice == "lanes":
-        kernel, dims = k.forward, (n, q, m, d)
+        rt.launch(k.forward, (n, q, m, d), [rt.arr(value), rt.arr(loc), rt.arr(wgt), rt.arr(out), *levels],
+                  value.device)
     elif choice == "channels":
-        kernel, dims = k.forward_channels, (n, q, m, -(-d // k.DG))
+        rt.launch(k.forward_channels, (n, q, m, -(-d // k.DG)),
+                  [rt.arr(value), rt.arr(loc), rt.arr(wgt), rt.arr(out), *levels], value.device)
+    elif choice == "split":
+        samples = loc.shape[2]
+        cw = torch.empty((n, q * m, samples, 6), device=value.device, dtype=loc.dtype)
+        cr = torch.empty((n, q * m, samples, 4), device=value.device, dtype=torch.int32)
+        rt.launch(k.sample_cells, (n, q * m, samples), [rt.arr(loc), rt.arr(wgt), rt.arr(cw), rt.arr(cr), *levels[1:]],
+                  value.device)
+        rt.launch(k.forward_split, (n, q, m, d), [rt.arr(value), rt.arr(cw), rt.arr(cr), rt.arr(out),
+                                                  rt.acc(value.dtype, 0.0)], value.device)
     else:
-        raise ValueError(f"deform_forward must be 'lanes' or 'channels', got {choice!r}")
-    rt.launch(kernel, dims, [rt.arr(value), rt.arr(loc), rt.arr(wgt), rt.arr(out), len(shapes), p,
-                             *_level_args(shapes), rt.acc(value.dtype, 0.0)], value.device)
+        raise ValueError(f"deform_forward must be 'lanes', 'channels' or 'split', got {choice!r}")
     return out
 
 
