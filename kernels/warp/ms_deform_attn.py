@@ -134,6 +134,14 @@ def _cell_inside(x0: int, y0: int, ww: int, hh: int):
 
 
 @wp.func
+def _corner_factors(fx: Any, fy: Any):
+    """The bilinear factors of the cell's corners, in :func:`_cell_rows`' order: ``(1-fx)(1-fy)``,
+    ``fx(1-fy)``, ``(1-fx)fy``, ``fx fy``."""
+    one = type(fx)(1.0)
+    return (one - fx) * (one - fy), fx * (one - fy), (one - fx) * fy, fx * fy
+
+
+@wp.func
 def _sample(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wgt: wp.array3d(dtype=Any), n: int, qm: int,
             m: int, d: int, i: int, ww: int, hh: int, start: int, z: Any):
     """Weight times bilinear sample of channel ``d`` at sample ``i`` of (query, head) ``qm``.
@@ -142,19 +150,19 @@ def _sample(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wgt: wp.ar
     guarded form makes, term for term, and a non-finite value at a clamped corner cannot leak
     in. Maps are at least 1 x 1 (the public function checks)."""
     x, y, a, x0, y0, fx, fy = _point(loc, wgt, n, qm, i, ww, hh, z)
-    one = type(z)(1.0)
     zero = type(z)(0.0)
     r00, r01, r10, r11 = _cell_rows(x0, y0, ww, hh, start)
     k00, k01, k10, k11 = _cell_inside(x0, y0, ww, hh)
+    c00, c01, c10, c11 = _corner_factors(fx, fy)
     v00 = type(z)(value[n, r00, m, d])
     v01 = type(z)(value[n, r01, m, d])
     v10 = type(z)(value[n, r10, m, d])
     v11 = type(z)(value[n, r11, m, d])
     sample = _nonfinite(x, y)
-    sample += wp.where(k00, (one - fx) * (one - fy) * v00, zero)
-    sample += wp.where(k01, fx * (one - fy) * v01, zero)
-    sample += wp.where(k10, (one - fx) * fy * v10, zero)
-    sample += wp.where(k11, fx * fy * v11, zero)
+    sample += wp.where(k00, c00 * v00, zero)
+    sample += wp.where(k01, c01 * v01, zero)
+    sample += wp.where(k10, c10 * v10, zero)
+    sample += wp.where(k11, c11 * v11, zero)
     return a * sample
 
 
@@ -193,7 +201,6 @@ def forward_channels(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), w
     dd = value.shape[3]
     d0 = g * DG
     qm = q * value.shape[2] + m
-    one = type(z)(1.0)
     zero = type(z)(0.0)
     acc = wp.vector(z, z, z, z, z, z, z, z)
     for l in range(nl):
@@ -202,10 +209,7 @@ def forward_channels(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), w
             x, y, a, x0, y0, fx, fy = _point(loc, wgt, n, qm, l * npts + p, ww, hh, z)
             r00, r01, r10, r11 = _cell_rows(x0, y0, ww, hh, start)
             k00, k01, k10, k11 = _cell_inside(x0, y0, ww, hh)
-            c00 = (one - fx) * (one - fy)
-            c01 = fx * (one - fy)
-            c10 = (one - fx) * fy
-            c11 = fx * fy
+            c00, c01, c10, c11 = _corner_factors(fx, fy)
             bad = _nonfinite(x, y)
             for j in range(DG):
                 dj = wp.min(d0 + j, dd - 1)
@@ -236,13 +240,13 @@ def sample_cells(loc: wp.array4d(dtype=Any), wgt: wp.array3d(dtype=Any), cw: wp.
     n, qm, i = wp.tid()
     hh, ww, start = _level(i // npts, h0, w0, h1, w1, h2, w2, h3, w3, s0, s1, s2, s3)
     x, y, a, x0, y0, fx, fy = _point(loc, wgt, n, qm, i, ww, hh, z)
-    one = type(z)(1.0)
     r00, r01, r10, r11 = _cell_rows(x0, y0, ww, hh, start)
     k00, k01, k10, k11 = _cell_inside(x0, y0, ww, hh)
-    cw[n, qm, i, 0] = cw.dtype((one - fx) * (one - fy))
-    cw[n, qm, i, 1] = cw.dtype(fx * (one - fy))
-    cw[n, qm, i, 2] = cw.dtype((one - fx) * fy)
-    cw[n, qm, i, 3] = cw.dtype(fx * fy)
+    c00, c01, c10, c11 = _corner_factors(fx, fy)
+    cw[n, qm, i, 0] = cw.dtype(c00)
+    cw[n, qm, i, 1] = cw.dtype(c01)
+    cw[n, qm, i, 2] = cw.dtype(c10)
+    cw[n, qm, i, 3] = cw.dtype(c11)
     cw[n, qm, i, 4] = cw.dtype(a)
     cw[n, qm, i, 5] = cw.dtype(_nonfinite(x, y))
     cr[n, qm, i, 0] = wp.where(k00, r00, -1)
@@ -325,6 +329,7 @@ def backward_points(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wg
     zero = type(z)(0.0)
     r00, r01, r10, r11 = _cell_rows(x0, y0, ww, hh, start)
     k00, k01, k10, k11 = _cell_inside(x0, y0, ww, hh)
+    c00, c01, c10, c11 = _corner_factors(fx, fy)
     gw = zero
     gx = zero
     gy = zero
@@ -335,10 +340,10 @@ def backward_points(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wg
         v10 = type(z)(value[n, r10, m, d])
         v11 = type(z)(value[n, r11, m, d])
         sample = _nonfinite(x, y)
-        sample += wp.where(k00, (one - fx) * (one - fy) * v00, zero)
-        sample += wp.where(k01, fx * (one - fy) * v01, zero)
-        sample += wp.where(k10, (one - fx) * fy * v10, zero)
-        sample += wp.where(k11, fx * fy * v11, zero)
+        sample += wp.where(k00, c00 * v00, zero)
+        sample += wp.where(k01, c01 * v01, zero)
+        sample += wp.where(k10, c10 * v10, zero)
+        sample += wp.where(k11, c11 * v11, zero)
         # d sample / d x and d y (pixels), corner by corner as the forward adds them
         dx = y - y
         dx += wp.where(k00, -(one - fy) * v00, zero)
@@ -365,10 +370,12 @@ def _types(io, acc):
             "g_loc": wp.array4d(dtype=acc), "g_wgt": wp.array3d(dtype=acc), "z": acc}
 
 
-_c.overload_all(forward, lambda io, acc: {k: v for k, v in _types(io, acc).items()
-                                          if k not in ("grad", "g_value", "g_loc", "g_wgt")})
-_c.overload_all(forward_channels, lambda io, acc: {k: v for k, v in _types(io, acc).items()
-                                                   if k not in ("grad", "g_value", "g_loc", "g_wgt")})
+def _forward_types(io, acc):
+    return {k: v for k, v in _types(io, acc).items() if k not in ("grad", "g_value", "g_loc", "g_wgt")}
+
+
+_c.overload_all(forward, _forward_types)
+_c.overload_all(forward_channels, _forward_types)
 _c.overload_all(sample_cells, lambda io, acc: {"loc": wp.array4d(dtype=acc), "wgt": wp.array3d(dtype=io),
                                                "cw": wp.array4d(dtype=acc), "cr": wp.array4d(dtype=wp.int32), "z": acc})
 _c.overload_all(forward_split, lambda io, acc: {"value": wp.array4d(dtype=io), "cw": wp.array4d(dtype=acc),

@@ -40,6 +40,12 @@ def _level_args(shapes: list[list[int]]) -> list[int]:
     return [x for pair in hw for x in pair] + starts + [0] * unused
 
 
+def _scalars(shapes: list[list[int]], npts: int, dtype: torch.dtype) -> list:
+    """The kernels' trailing arguments: the level count, the points per level, each level's size
+    and start (:func:`_level_args`) and the accumulator dtype's zero."""
+    return [len(shapes), npts, *_level_args(shapes), rt.acc(dtype, 0.0)]
+
+
 def _views(locations: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     n, q, m, nl, p, _ = locations.shape
     return locations.reshape(n, q * m, nl * p, 2), weights.reshape(n, q * m, nl * p)
@@ -52,7 +58,7 @@ def forward(value: torch.Tensor, locations: torch.Tensor, weights: torch.Tensor,
     q, p = locations.shape[1], locations.shape[4]
     out = torch.empty((n, q, m * d), device=value.device, dtype=value.dtype)
     loc, wgt = _views(locations.to(rt.acc_dtype(value.dtype)), weights)
-    levels = [len(shapes), p, *_level_args(shapes), rt.acc(value.dtype, 0.0)]
+    levels = _scalars(shapes, p, value.dtype)
     choice = kernel_config.get("deform_forward")
     if choice == "lanes":
         rt.launch(k.forward, (n, q, m, d), [rt.arr(value), rt.arr(loc), rt.arr(wgt), rt.arr(out), *levels],
@@ -64,6 +70,7 @@ def forward(value: torch.Tensor, locations: torch.Tensor, weights: torch.Tensor,
         samples = loc.shape[2]
         cw = torch.empty((n, q * m, samples, 6), device=value.device, dtype=loc.dtype)
         cr = torch.empty((n, q * m, samples, 4), device=value.device, dtype=torch.int32)
+        # sample_cells takes no level count: a sample's level is its index // points per level
         rt.launch(k.sample_cells, (n, q * m, samples), [rt.arr(loc), rt.arr(wgt), rt.arr(cw), rt.arr(cr), *levels[1:]],
                   value.device)
         rt.launch(k.forward_split, (n, q, m, d), [rt.arr(value), rt.arr(cw), rt.arr(cr), rt.arr(out),
@@ -82,7 +89,7 @@ def backward(grad: torch.Tensor, value: torch.Tensor, locations: torch.Tensor, w
     acc = rt.acc_dtype(value.dtype)
     loc, wgt = _views(locations.to(acc), weights)
     grad = grad.contiguous()
-    levels = [len(shapes), p, *_level_args(shapes), rt.acc(value.dtype, 0.0)]
+    levels = _scalars(shapes, p, value.dtype)
     g_value = g_loc = g_wgt = None
     if needs_grad[0]:
         g_value = torch.zeros(value.shape, device=value.device, dtype=acc)  # atomic_add target
