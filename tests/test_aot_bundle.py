@@ -158,6 +158,23 @@ def test_block_dim_fixed_per_module() -> None:
     assert rt.module_block_dim("corr_lookup") == 256
 
 
+def test_every_generic_kernel_declares_its_overloads() -> None:
+    """Ahead-of-time builds skip a generic kernel without overloads (Warp only warns) while the
+    CPU backend compiles it at its first launch: such a kernel passes every CPU test and is
+    missing from the bundle a GPU runs. Every generic kernel of every kernel module declares
+    overloads."""
+    from twins_rt._kernel_loader import warp_module
+    from twins_rt.ops._aot import kernel_module_names
+
+    bare = {}
+    for name, why in kernel_module_names().items():
+        if why is not None:
+            continue
+        mod = wp.get_module(warp_module(name).__name__)
+        bare[name] = sorted(k.key for k in mod.kernels.values() if k.is_generic and not k.overloads)
+    assert len(bare) >= 8 and not any(bare.values()), bare
+
+
 def test_launches_use_the_built_overloads() -> None:
     """A launch whose argument types matched no declared overload would add one, change the
     module hash and miss the bundle: run the lookup op (forward and backward) and check that

@@ -67,7 +67,7 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     for what in ("bench_ops.py --runs 20 --backends warp --out", "--backends opencl --out",
                  "profiles/tiny-640x320-compile.toml --no-reference --twin compiled --out",
                  "tiny-640x320-compile-b8.toml --no-reference --twin compiled",
-                 "--groups corr,depthwise_conv2d --backends warp --out", "--groups corr,pairwise --backends warp --out",
+                 "--groups corr,depthwise_conv2d,ms_deform_attn --backends warp --out", "--groups corr,pairwise --backends warp --out",
                  "ncu_ops.py --summarise", "profiler_breakdown.py",
                  "--tool memcheck", "--tool racecheck", "--backbones tiny,small,base,large", "twins_rt tune",
                  "tune profiles/tiny-640x320-compile.toml --try-compile",
@@ -90,13 +90,17 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
         load_profile(ROOT / "profiles" / "tiny-640x320.toml")
     assert "tiny-640x320-no-cudnn-benchmark.toml --no-reference" in ran
     # the depthwise-convolution A/B profiles: the base profile with only that op on Warp (D-53)
-    for written, base in (("tiny-640x320-dwconv.toml", "tiny-640x320.toml"),
-                          ("tiny-640x320-compile-dwconv.toml", "tiny-640x320-compile.toml")):
-        dw = load_profile(out / "r" / written)
-        shipped = load_profile(ROOT / "profiles" / base)
-        assert dw.backends == {"depthwise_conv2d": "warp"}
-        assert all(v == "auto" for v in shipped.backends.values())  # so nothing else changed
-        assert dw.replace(name=shipped.name, backends=shipped.backends) == shipped, dw
+    dw = load_profile(out / "r" / "tiny-640x320-dwconv.toml")
+    shipped = load_profile(ROOT / "profiles" / "tiny-640x320.toml")
+    assert dw.backends == {"depthwise_conv2d": "warp"}
+    assert all(v == "auto" for v in shipped.backends.values())  # so nothing else changed
+    assert dw.replace(name=shipped.name, backends=shipped.backends) == shipped, dw
+    # the compiled profile with the new kernels: the shipped one with only those three choices changed
+    new = load_profile(out / "r" / "tiny-640x320-compile-new.toml")
+    shipped = load_profile(ROOT / "profiles" / "tiny-640x320-compile.toml")
+    assert new.backends == {"depthwise_conv2d": "warp"}
+    assert new.kernels == {**shipped.kernels, "deform_forward": "split", "stereo_forward": "taps"}, new.kernels
+    assert new.replace(name=shipped.name, backends=shipped.backends, kernels=shipped.kernels) == shipped, new
     # CUDA correctness, the stereo lookup with its new backward, the sanitizers, then what the last
     # run left open (the AOT package's load and first output, the compiled volume path beside its
     # twin, the compiled Warp depthwise convolution's breakdown), the never-measured full op table,
@@ -105,10 +109,10 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     # compiled regions beside their twin, then what the last run measured, one after the other (a
     # short lease gets the first of them)
     lead = [next(i for i, c in enumerate(calls) if what in c) for what in (
-        "--groups corr,depthwise_conv2d --backends warp --out", "ops-deform-split", "ops-deform-channels",
-        "--tool memcheck", " --version", "--tool racecheck",
+        "--groups corr,depthwise_conv2d,ms_deform_attn --backends warp --out", "ops-stereo-taps", "ops-deform-split",
+        "ops-deform-channels", "--tool memcheck", " --version", "--tool racecheck",
+        "compile-new.toml --no-reference --twin compiled --breakdown-calls 3",
         "--modes eager,aot-cold,aot-warm", "aoti_probe.py", "compile-volume.toml --no-reference --twin compiled",
-        "compile-dwconv.toml --no-reference --breakdown-calls 3", "compile-deform-split.toml --no-reference --out",
         "compile-b8.toml --no-reference --out", "bench_ops.py --runs 20 --backends warp --out",
         "--backbones large,small,base,tiny",
         "compile.toml --no-reference --twin compiled",
@@ -119,14 +123,14 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
         "ncu_ops.py --summarise", "--backbones tiny,small,base,large", "first_output.py profiles/tiny-640x320-compile.toml --out")]
     assert lead == list(range(lead[0], lead[0] + 32)), lead
     # the probe times the package the aot-cold row built (its weights and folder), not a new build
-    probe = calls[lead[7]]
+    probe = calls[lead[9]]
     assert "--package" in probe and "first-output-aot/aot-package" in probe and "weights-seed0.pt" in probe
     # the profile the compiled tune wrote is profiled at batch 1 and 8 right after it
     tuned = [c for c in calls if "tiny-640x320-compile-tuned.toml --no-reference --batch-sizes 8" in c]
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
-    # the torch-only compiled twin only in the compiled profile steps (volume, whole, batch 8, regions)
-    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (8, 14, 15, 22)]
+    # the torch-only compiled twin only in the compiled profile steps (new kernels, volume, whole, batch 8, regions)
+    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (7, 10, 14, 15, 22)]
     assert all("--twin" in c for c in calls if "twins_rt profile" in c)
     # the racecheck did not crash (stub rc 0): no Warp-only rerun
     assert "kns=cuda_kernel_" not in ran

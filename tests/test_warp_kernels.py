@@ -297,8 +297,8 @@ def test_linear_attention_fp16_backward_keeps_gext_in_float32() -> None:
 
 @pytest.mark.parametrize("lanes", [1, 8])
 def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes):
-    """The fused stereo lookup's forward (``stereo_forward``: ``gather``, the default, ``rows`` or
-    ``pooled``) and backward (``stereo_backward``: ``auto``, the default, ``strips``, ``levels``, ``gather`` or ``rows``) kernels: each pair
+    """The fused stereo lookup's forward (``stereo_forward``: ``gather``, the default, ``taps``,
+    ``rows`` or ``pooled``) and backward (``stereo_backward``: ``auto``, the default, ``strips``, ``levels``, ``gather`` or ``rows``) kernels: each pair
     passes every stereo case of the op's table against the reference, forward and gradients,
     with one lane per block and with 8 cooperative CPU lanes (partial strips, every thread at
     every barrier). Each choice launches the kernel it names where the case fits its limits."""
@@ -319,6 +319,7 @@ def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes):
               ("gather", "strips"): {"stereo_pool_levels", "stereo_lookup_levels", "stereo_grad_strips"},
               ("gather", "gather"): {"stereo_lookup_levels", "stereo_grad_levels", "stereo_grad_f2_rows"},
               ("gather", "levels"): {"stereo_lookup_levels", "stereo_grad_levels", "stereo_unpool_grad"},
+              ("taps", "levels"): {"stereo_pool_levels", "stereo_lookup_taps", "stereo_grad_levels"},
               ("rows", "strips"): {"stereo_lookup_rows", "stereo_grad_strips"},
               ("pooled", "rows"): {"stereo_lookup_pooled", "grad_rows"}}
     for (fwd, bwd), kernels in expect.items():
@@ -328,9 +329,11 @@ def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes):
         failed = [f"{r.case}: {r.message or r.worst_rel}" for r in results if not r.passed]
         assert not failed and len(results) == len(cases) >= 5, (fwd, bwd, failed)
         assert kernels <= set(taken), (fwd, bwd, sorted(set(taken)))
-        others = {"gather": ("stereo_lookup_rows", "stereo_lookup_pooled"),
-                  "rows": ("stereo_lookup_levels",),  # rows past WROW run pooled
-                  "pooled": ("stereo_lookup_rows", "stereo_lookup_levels", "stereo_grad_strips")}[fwd]
+        others = {"gather": ("stereo_lookup_rows", "stereo_lookup_pooled", "stereo_lookup_taps"),
+                  "taps": ("stereo_lookup_rows", "stereo_lookup_pooled", "stereo_lookup_levels"),
+                  "rows": ("stereo_lookup_levels", "stereo_lookup_taps"),  # rows past WROW run pooled
+                  "pooled": ("stereo_lookup_rows", "stereo_lookup_levels", "stereo_lookup_taps",
+                             "stereo_grad_strips")}[fwd]
         # a gather backward past its limits runs the next kernel that fits (strips, then rows)
         others += {"gather": ("stereo_unpool_grad",), "levels": ("stereo_grad_f2_rows", "stereo_grad_strips"),
                    "auto": ("stereo_grad_f2_rows", "stereo_grad_strips"),
@@ -339,9 +342,10 @@ def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes):
         assert not set(others) & set(taken), (fwd, bwd, sorted(set(taken)))
 
 
-@pytest.mark.parametrize("fwd,bwd", [("gather", "strips"), ("rows", "strips"), ("gather", "gather"), ("gather", "levels")])
+@pytest.mark.parametrize("fwd,bwd", [("gather", "strips"), ("rows", "strips"), ("gather", "gather"), ("gather", "levels"),
+                                     ("taps", "levels")])
 def test_stereo_kernels_gradcheck_in_float64(fwd, bwd):
-    """float64 gradcheck of the stereo kernels (the ``gather`` forward, the default, or
+    """float64 gradcheck of the stereo kernels (the ``gather`` forward, the default, ``taps`` or
     ``stereo_lookup_rows``; the ``stereo_grad_strips`` backward, the default, the ``gather`` or the
     ``levels`` one) at an odd width with coordinates past both ends, 3 levels (one of them packed by
     ``stereo_pool_levels``)."""

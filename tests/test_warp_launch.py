@@ -195,7 +195,7 @@ def _launches(fn) -> tuple[int, dict[str, int]]:
     return n[0], {e.key: e.count for e in prof.key_averages() if e.key.startswith("aten::") and e.key not in _NO_KERNEL}
 
 
-@pytest.mark.parametrize("fwd,forward_launches", [("rows", (1, 1)), ("gather", (2, 1))])
+@pytest.mark.parametrize("fwd,forward_launches", [("rows", (1, 1)), ("gather", (2, 1)), ("taps", (2, 1))])
 def test_fused_stereo_lookup_launches(fwd, forward_launches):
     """The launch structure of the Warp stereo fused lookup (the kernel targets' "one pass where the
     reference makes several"): forward = stereo_lookup_rows alone (the default: pooling, dots
@@ -228,7 +228,7 @@ def test_fused_stereo_lookup_launches(fwd, forward_launches):
     assert warp_n == forward_launches[0] + 2 and not torch_ops, torch_ops
 
 
-@pytest.mark.parametrize("fwd", ["rows", "gather"])
+@pytest.mark.parametrize("fwd", ["rows", "gather", "taps"])
 def test_fused_stereo_forward_allocates_its_output_and_at_most_the_packed_levels(fwd):
     """No ``D`` buffer: the stereo forward allocates its output and, with ``gather``, the packed
     levels 2 .. (accumulator dtype, ``W/4 + W/8`` positions a row: under half of ``f2``; torch's

@@ -75,8 +75,10 @@ class KernelConfig:
     #: (tile GEMMs where K*D <= 32) or ``"simt"`` (8 outputs a thread)
     pairwise_forward: str = "wide"
     #: the fused stereo lookup's forward kernel: ``"gather"`` (a thread per pixel and level,
-    #: packed levels; decision D-50, the fastest on the H100), ``"rows"`` (a block per row
-    #: strip, pooled rows in shared memory) or ``"pooled"`` (a thread per four outputs)
+    #: packed levels; decision D-50, the fastest on the H100), ``"taps"`` (gather's work over
+    #: three threads a pixel and level, a third of its outputs each; D-58, opt-in), ``"rows"``
+    #: (a block per row strip, pooled rows in shared memory) or ``"pooled"`` (a thread per four
+    #: outputs)
     stereo_forward: str = "gather"
     #: its backward: ``"auto"`` (``levels``, or ``strips`` while
     #: ``torch.use_deterministic_algorithms`` is on; D-55), ``"strips"`` (a block per row,
@@ -193,8 +195,8 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
            _choices(("wide", "wide"), ("tile", "tile"), ("simt", "simt")),
            _one_of("wide", "tile", "simt"), "'wide', 'tile' or 'simt'", profile=True),
     Switch("stereo_forward", "TWINS_RT_STEREO_FORWARD", PROCESS,
-           _choices(("gather", "gather"), ("rows", "rows"), ("pooled", "pooled")),
-           _one_of("gather", "rows", "pooled"), "'gather', 'rows' or 'pooled'", profile=True),
+           _choices(("gather", "gather"), ("taps", "taps"), ("rows", "rows"), ("pooled", "pooled")),
+           _one_of("gather", "taps", "rows", "pooled"), "'gather', 'taps', 'rows' or 'pooled'", profile=True),
     Switch("stereo_backward", "TWINS_RT_STEREO_BACKWARD", PROCESS,
            _choices(("auto", "auto"), ("strips", "strips"), ("levels", "levels"), ("gather", "gather"),
                     ("rows", "rows")),

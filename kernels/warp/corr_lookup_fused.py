@@ -22,7 +22,8 @@ Flow holds them in a buffer ``D`` ``(B, L*n*n, H, W)`` (O(output) memory):
 Stereo's gather kernels (decision D-50; the forward is the default): ``stereo_pool_levels`` (levels 2 .. of the
 level-0 ``f2`` packed into one accumulator-dtype buffer), ``stereo_lookup_levels`` (forward: a
 thread per pixel and level, its ``2r+2`` dot products in registers, level 1 pooled on the fly)
-and ``stereo_grad_levels`` (the backward's ``g_f1``, gathered the same way, and, for the
+``stereo_lookup_taps`` (the same forward over ``PARTS`` threads a pixel and level, the
+``stereo_forward = "taps"`` switch, D-58) and ``stereo_grad_levels`` (the backward's ``g_f1``, gathered the same way, and, for the
 ``levels`` backward, ``g_f2`` by coalesced atomics into per-level rows that
 ``stereo_unpool_grad`` takes through the pooling's adjoint).
 ``stereo_lookup_pooled`` and ``grad_pooled`` take the level-0 ``f2`` alone. Level ``l``'s pooled feature at ``x`` is the mean of ``f2`` at the
@@ -337,6 +338,92 @@ def stereo_lookup_levels(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any
             out[b, base + k, h, w] = out.dtype((one - a) * d[k] + a * d[k + 1])
 
 
+PARTS = wp.constant(3)  # threads a (pixel, level) of stereo_lookup_taps: its 2r+1 outputs in thirds
+PTAPS = wp.constant(4)  # tap sums a thread of stereo_lookup_taps holds: ceil((2r+1) / PARTS) + 1 for r <= 4
+
+
+@wp.func
+def _part_step(acc: Any, f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), pooled: wp.array4d(dtype=Any),
+               b: int, c: int, h: int, w: int, kind: int, off: int, x0: int, hi: int, s0: Any):
+    """:func:`_levels_step` for the ``PTAPS`` taps of one part (``x0`` is the part's first tap)."""
+    out = acc
+    f1v = type(s0)(f1[b, c, h, w])
+    if kind == 0:
+        for t in range(PTAPS):
+            out[t] = out[t] + f1v * type(s0)(f2[b, c, h, wp.clamp(x0 + t, 0, hi)])
+    elif kind == 1:
+        f1h = f1v * type(s0)(0.5)
+        for t in range(PTAPS):
+            p = 2 * wp.clamp(x0 + t, 0, hi)
+            out[t] = out[t] + f1h * (type(s0)(f2[b, c, h, p]) + type(s0)(f2[b, c, h, p + 1]))
+    else:
+        for t in range(PTAPS):
+            out[t] = out[t] + f1v * pooled[b, c, h, off + wp.clamp(x0 + t, 0, hi)]
+    return out
+
+
+@wp.kernel(enable_backward=False)
+def stereo_lookup_taps(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any),
+                       pooled: wp.array4d(dtype=Any), out: wp.array4d(dtype=Any), radius: int, s0: Any,
+                       cscale: Any):
+    """:func:`stereo_lookup_levels` with each (pixel, level) split over ``PARTS`` threads (launch
+    ``(B, L * PARTS, H, W)``; the pixels of a warp share a level and a part): part ``p`` writes
+    outputs ``p*q .. p*q + q - 1`` of the level's ``m = 2r+1`` (``q = ceil(m / PARTS)``) from
+    the ``q + 1`` dot products they interpolate, ``PTAPS`` in registers (the taps at the parts'
+    seams are computed by both neighbours). The gather forward has a thread per (pixel, level):
+    51,200 threads at 640x320 / 4 with 4 levels, a fifth of an H100's resident warps, each a
+    chain of ``C`` channels; this launches three times as many with less than half the reads
+    and registers each. Same levels, same clamped reads and selects, same channel order."""
+    b, lp, h, w = wp.tid()
+    l = lp // PARTS
+    part = lp - l * PARTS
+    m = 2 * radius + 1
+    q = (m + PARTS - 1) // PARTS
+    k0 = part * q
+    if k0 >= m:
+        return
+    chans = f1.shape[1]
+    w2 = f2.shape[3]
+    wl = w2 // _span(l)
+    off = int(0)
+    for k in range(PACK0, l):
+        off += w2 // _span(k)
+    x = type(s0)(coords[b, 0, h, w]) * _level_scale(s0, l)
+    a = x - wp.floor(x)
+    x0 = _c.floor_clamped(x, w2 + radius + 4) - radius + k0
+    hi = wp.max(wl - 1, 0)
+    zero = type(s0)(0.0)
+    acc = wp.vector(dtype=type(s0), length=PTAPS)
+    tail = chans - chans % CUNROLL
+    if wl > 0 and l == 0:
+        for c4 in range(0, tail, CUNROLL):
+            for u in range(CUNROLL):
+                acc = _part_step(acc, f1, f2, pooled, b, c4 + u, h, w, 0, off, x0, hi, s0)
+        for c in range(tail, chans):
+            acc = _part_step(acc, f1, f2, pooled, b, c, h, w, 0, off, x0, hi, s0)
+    elif wl > 0 and l == 1:
+        for c4 in range(0, tail, CUNROLL):
+            for u in range(CUNROLL):
+                acc = _part_step(acc, f1, f2, pooled, b, c4 + u, h, w, 1, off, x0, hi, s0)
+        for c in range(tail, chans):
+            acc = _part_step(acc, f1, f2, pooled, b, c, h, w, 1, off, x0, hi, s0)
+    elif wl > 0:
+        for c4 in range(0, tail, CUNROLL):
+            for u in range(CUNROLL):
+                acc = _part_step(acc, f1, f2, pooled, b, c4 + u, h, w, 2, off, x0, hi, s0)
+        for c in range(tail, chans):
+            acc = _part_step(acc, f1, f2, pooled, b, c, h, w, 2, off, x0, hi, s0)
+    d = wp.vector(dtype=type(s0), length=PTAPS)
+    for t in range(PTAPS):
+        inside = x0 + t >= 0 and x0 + t < wl
+        d[t] = wp.where(inside, acc[t] * cscale, zero)
+    one = type(s0)(1.0)
+    base = l * m + k0
+    for k in range(PTAPS - 1):
+        if k < q and k0 + k < m:
+            out[b, base + k, h, w] = out.dtype((one - a) * d[k] + a * d[k + 1])
+
+
 @wp.kernel(enable_backward=False)
 def stereo_grad_levels(gdots: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f1: wp.array4d(dtype=Any),
                        f2: wp.array4d(dtype=Any), pooled: wp.array4d(dtype=Any), gf1: wp.array4d(dtype=Any),
@@ -595,9 +682,10 @@ _c.overload_all(stereo_lookup_pooled, lambda io, acc: {"f1": wp.array4d(dtype=io
                                                        "s0": acc, "cscale": acc})
 _c.overload_all(stereo_pool_levels, lambda io, acc: {"f2": wp.array4d(dtype=io), "pooled": wp.array4d(dtype=acc),
                                                      "s0": acc})
-_c.overload_all(stereo_lookup_levels, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
-                                                       "f2": wp.array4d(dtype=io), "pooled": wp.array4d(dtype=acc),
-                                                       "out": wp.array4d(dtype=io), "s0": acc, "cscale": acc})
+for _k in (stereo_lookup_levels, stereo_lookup_taps):
+    _c.overload_all(_k, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
+                                         "f2": wp.array4d(dtype=io), "pooled": wp.array4d(dtype=acc),
+                                         "out": wp.array4d(dtype=io), "s0": acc, "cscale": acc})
 _c.overload_all(stereo_grad_levels, lambda io, acc: {"gdots": wp.array4d(dtype=acc), "coords": wp.array4d(dtype=acc),
                                                      "f1": wp.array4d(dtype=io), "f2": wp.array4d(dtype=io),
                                                      "pooled": wp.array4d(dtype=acc), "gf1": wp.array4d(dtype=io),

@@ -31,7 +31,7 @@ came. Example (``profiles/tiny-640x320.toml``)::
     warp_mathdx = false         # tile_matmul through libmathdx (cuBLASDx)
     recorded_launches = true    # Warp launches replay recorded commands
     pairwise_forward = "wide"   # wide | tile | simt
-    stereo_forward = "gather"   # gather | rows | pooled: the fused stereo lookup's forward kernel
+    stereo_forward = "gather"   # gather | taps | rows | pooled: the fused stereo lookup's forward kernel
     stereo_backward = "auto"    # auto | strips | levels | gather | rows: its backward
     deform_forward = "lanes"    # lanes | channels | split: the deformable sampling's forward kernel
 

@@ -162,7 +162,7 @@ OPS_IN_MODEL = _spec.name_view(lambda specs: [s.name for s in sorted((s for s in
 #: the Warp kernels (searched where the Warp backend is available)
 KERNEL_KNOBS: dict[str, list] = {"kernels.recorded_launches": [True, False],
                                  "kernels.pairwise_forward": ["wide", "tile", "simt"],
-                                 "kernels.stereo_forward": ["gather", "rows", "pooled"],
+                                 "kernels.stereo_forward": ["gather", "taps", "rows", "pooled"],
                                  "kernels.stereo_backward": ["levels", "strips", "gather", "rows"],
                                  "kernels.deform_forward": ["lanes", "channels", "split"]}
 

@@ -9,6 +9,10 @@ Forward, the ``stereo_forward`` switch (decision D-50):
   levels), then ``stereo_lookup_levels``: a thread per (pixel, level) with its ``2r+2`` dot
   products in registers, level 0 from ``f2``, level 1 pooled on the fly, deeper levels from
   the packed buffer;
+- ``taps`` (opt-in, ``r <= 4``): the same packed levels, then ``stereo_lookup_taps``: the
+  gather forward with each (pixel, level) split over ``PARTS`` threads, a third of its
+  outputs each (the gather kernel's 51,200 threads at 640x320 / 4 leave an H100 latency-bound:
+  16 % of its issue rate, 7 % of DRAM in ncu);
 - ``rows``: ``corr_lookup_fused_tile.stereo_lookup_rows`` (a block per row strip:
   the pooled target row in shared memory) where ``r <= 4``, ``L <= 4`` and the target row has
   at most ``WROW`` positions;
@@ -98,12 +102,14 @@ def stereo_forward_kernel(radius: int, num_levels: int, target_width: int, modul
     choice = kernel_config.get("stereo_forward")
     if choice == "gather":
         fits = 2 * radius + 2 <= module.TAPS
+    elif choice == "taps":
+        fits = -(-(2 * radius + 1) // module.PARTS) + 1 <= module.PTAPS
     elif choice == "rows":
         fits = _row_tiles_fit(radius, num_levels, target_width, tile_module)
     elif choice == "pooled":
         fits = True
     else:
-        raise ValueError(f"stereo_forward must be 'gather', 'rows' or 'pooled', got {choice!r}")
+        raise ValueError(f"stereo_forward must be 'gather', 'taps', 'rows' or 'pooled', got {choice!r}")
     return choice if fits else "pooled"
 
 
@@ -121,12 +127,14 @@ def _packed_levels(f2: torch.Tensor, num_levels: int) -> torch.Tensor:
 
 
 def _stereo_gather(f1: torch.Tensor, coords: torch.Tensor, f2: torch.Tensor, out: torch.Tensor, radius: int,
-                   num_levels: int, scales: list) -> None:
-    """The ``gather`` forward: the packed levels, then ``stereo_lookup_levels``."""
+                   num_levels: int, scales: list, *, parts: bool) -> None:
+    """The ``gather`` forward (the packed levels, then ``stereo_lookup_levels``), or with
+    ``parts`` the ``taps`` forward (``stereo_lookup_taps``: ``PARTS`` threads a pixel and level)."""
     k = rt.kernels("corr_lookup_fused")
     b, _, h, w = f1.shape
     pooled = _packed_levels(f2, num_levels)
-    rt.launch(k.stereo_lookup_levels, (b, num_levels, h, w),
+    kernel, rows = (k.stereo_lookup_taps, num_levels * k.PARTS) if parts else (k.stereo_lookup_levels, num_levels)
+    rt.launch(kernel, (b, rows, h, w),
               [rt.arr(f1), rt.arr(coords), rt.arr(f2), rt.arr(pooled), rt.arr(out), radius, *scales], f1.device)
 
 
@@ -194,8 +202,8 @@ def forward(f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor, radiu
         scales = [rt.acc(f1.dtype, 1.0), rt.acc(f1.dtype, 1.0 / math.sqrt(c))]
         kt = rt.kernels("corr_lookup_fused_tile")
         kernel = stereo_forward_kernel(radius, nl_all, levels[0].shape[3], k, kt)
-        if kernel == "gather":
-            _stereo_gather(f1, coords, levels[0], out, radius, nl_all, scales)
+        if kernel in ("gather", "taps"):
+            _stereo_gather(f1, coords, levels[0], out, radius, nl_all, scales, parts=kernel == "taps")
         elif kernel == "rows":
             strip = rows_strip(rt.tiled_block_dim(f1.device), nl_all)
             rt.launch_tiled(kt.stereo_lookup_rows, (b, h, -(-w // strip)), [*args, nl_all, strip, *scales], f1.device)
