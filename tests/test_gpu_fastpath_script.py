@@ -110,8 +110,8 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     # short lease gets the first of them)
     lead = [next(i for i, c in enumerate(calls) if what in c) for what in (
         "--groups corr,depthwise_conv2d,ms_deform_attn --backends warp --out", "ops-stereo-taps", "ops-deform-split",
-        "ops-deform-channels", "--tool memcheck", " --version", "--tool racecheck",
         "compile-new.toml --no-reference --twin compiled --breakdown-calls 3",
+        "--tool memcheck", " --version", "--tool racecheck", "ops-deform-channels",
         "--modes eager,aot-cold,aot-warm", "aoti_probe.py", "compile-volume.toml --no-reference --twin compiled",
         "compile-b8.toml --no-reference --out", "bench_ops.py --runs 20 --backends warp --out",
         "--backbones large,small,base,tiny",
@@ -130,7 +130,7 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
     # the torch-only compiled twin only in the compiled profile steps (new kernels, volume, whole, batch 8, regions)
-    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (7, 10, 14, 15, 22)]
+    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (3, 10, 14, 15, 22)]
     assert all("--twin" in c for c in calls if "twins_rt profile" in c)
     # the racecheck did not crash (stub rc 0): no Warp-only rerun
     assert "kns=cuda_kernel_" not in ran
