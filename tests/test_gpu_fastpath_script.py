@@ -65,9 +65,9 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     assert after and all(c.split()[1] == "1" for c in after), after  # the rest ran on the custom-op path
     ran = "\n".join(calls)
     for what in ("bench_ops.py --runs 20 --backends warp --out", "--backends opencl --out",
-                 "profiles/tiny-640x320-compile.toml --no-reference --twin compiled --out",
+                 "profiles/tiny-640x320-compile.toml --no-reference --twin compiled --breakdown-calls 3 --out",
                  "tiny-640x320-compile-b8.toml --no-reference --twin compiled",
-                 "--groups corr,depthwise_conv2d,ms_deform_attn --backends warp --out", "--groups corr,pairwise --backends warp --out",
+                 "--groups corr,pairwise --backends warp --out",
                  "ncu_ops.py --summarise", "profiler_breakdown.py",
                  "--tool memcheck", "--tool racecheck", "--backbones tiny,small,base,large", "twins_rt tune",
                  "tune profiles/tiny-640x320-compile.toml --try-compile",
@@ -89,48 +89,46 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     assert off.cudnn_benchmark is False and off.replace(name="tiny-640x320", cudnn_benchmark=True) == \
         load_profile(ROOT / "profiles" / "tiny-640x320.toml")
     assert "tiny-640x320-no-cudnn-benchmark.toml --no-reference" in ran
-    # the depthwise-convolution A/B profiles: the base profile with only that op on Warp (D-53)
-    dw = load_profile(out / "r" / "tiny-640x320-dwconv.toml")
-    shipped = load_profile(ROOT / "profiles" / "tiny-640x320.toml")
-    assert dw.backends == {"depthwise_conv2d": "warp"}
-    assert all(v == "auto" for v in shipped.backends.values())  # so nothing else changed
-    assert dw.replace(name=shipped.name, backends=shipped.backends) == shipped, dw
-    # the compiled profile with the new kernels: the shipped one with only those three choices changed
-    new = load_profile(out / "r" / "tiny-640x320-compile-new.toml")
-    shipped = load_profile(ROOT / "profiles" / "tiny-640x320-compile.toml")
-    assert new.backends == {"depthwise_conv2d": "warp"}
-    assert new.kernels == {**shipped.kernels, "deform_forward": "split", "stereo_forward": "taps"}, new.kernels
-    assert new.replace(name=shipped.name, backends=shipped.backends, kernels=shipped.kernels) == shipped, new
-    # CUDA correctness, the stereo lookup with its new backward, the sanitizers, then what the last
-    # run left open (the AOT package's load and first output, the compiled volume path beside its
-    # twin, the compiled Warp depthwise convolution's breakdown), the never-measured full op table,
-    # compiled backbones and batch 8 beside its twin, the compiled profile beside its twin, the
-    # in-model breakdowns, the other backwards, the earlier kernels, the 256-thread tile ops,
+    # the one-change A/B profiles: the base profile with only that choice changed
+    for written, base, change in (
+            ("tiny-640x320-dwconv-cudnn.toml", "tiny-640x320.toml", {"backends": {"depthwise_conv2d": "torch"}}),
+            ("tiny-640x320-compile-gather.toml", "tiny-640x320-compile.toml", {"kernels": {"stereo_forward": "gather"}})):
+        ab = load_profile(out / "r" / written)
+        shipped = load_profile(ROOT / "profiles" / base)
+        for field, values in change.items():  # a plan's set replaces a table; "auto" is a backend's absence
+            def chosen(table):
+                return {k: v for k, v in table.items() if v != "auto"}
+            assert chosen(getattr(ab, field)) == chosen({**getattr(shipped, field), **values}), (written, getattr(ab, field))
+            assert any(getattr(shipped, field).get(k, "auto") != v for k, v in values.items())  # it does change
+        assert ab.replace(name=shipped.name, backends=shipped.backends, kernels=shipped.kernels) == shipped, ab
+    # CUDA correctness, the sanitizers, the shipped compiled profile beside its twin and with the
+    # gather stereo forward, then what the last runs left open (the AOT package's load and first
+    # output, the compiled volume path beside its twin), the never-measured full op table,
+    # compiled backbones and batch 8 beside its twin, the in-model breakdowns, the other backwards, the earlier kernels, the 256-thread tile ops,
     # compiled regions beside their twin, then what the last run measured, one after the other (a
     # short lease gets the first of them)
     lead = [next(i for i, c in enumerate(calls) if what in c) for what in (
-        "--groups corr,depthwise_conv2d,ms_deform_attn --backends warp --out", "ops-stereo-taps", "ops-deform-split",
-        "compile-new.toml --no-reference --twin compiled --breakdown-calls 3",
-        "--tool memcheck", " --version", "--tool racecheck", "ops-deform-channels",
+        "--tool memcheck", " --version", "--tool racecheck",
+        "profiles/tiny-640x320-compile.toml --no-reference --twin compiled --breakdown-calls 3",
+        "compile-gather.toml --no-reference --breakdown-calls 3",
         "--modes eager,aot-cold,aot-warm", "aoti_probe.py", "compile-volume.toml --no-reference --twin compiled",
         "compile-b8.toml --no-reference --out", "bench_ops.py --runs 20 --backends warp --out",
-        "--backbones large,small,base,tiny",
-        "compile.toml --no-reference --twin compiled",
+        "--backbones large,small,base,tiny", "ops-deform-channels",
         "compile-b8.toml --no-reference --twin compiled", "bd-tiny-fp16.txt", "bd-tiny-fp16-stereo-rows.txt",
         "ops-stereo-strips", "ops-stereo-gather", "ops-previous-kernels", "ops-tile256",
         "compile-regions.toml --no-reference --twin compiled", "/op-kernels.md", "op-kernels-stereo-gather",
-        "op-kernels-stereo-strips", "bd-tiny-fp16-volume.txt", "bd-tiny-fp16-dwconv.txt", "--clock-control none",
+        "op-kernels-stereo-strips", "bd-tiny-fp16-volume.txt", "bd-tiny-fp16-dwconv-cudnn.txt", "--clock-control none",
         "ncu_ops.py --summarise", "--backbones tiny,small,base,large", "first_output.py profiles/tiny-640x320-compile.toml --out")]
-    assert lead == list(range(lead[0], lead[0] + 32)), lead
+    assert lead == list(range(lead[0], lead[0] + 29)), lead
     # the probe times the package the aot-cold row built (its weights and folder), not a new build
-    probe = calls[lead[9]]
+    probe = calls[lead[6]]
     assert "--package" in probe and "first-output-aot/aot-package" in probe and "weights-seed0.pt" in probe
     # the profile the compiled tune wrote is profiled at batch 1 and 8 right after it
     tuned = [c for c in calls if "tiny-640x320-compile-tuned.toml --no-reference --batch-sizes 8" in c]
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
-    # the torch-only compiled twin only in the compiled profile steps (new kernels, volume, whole, batch 8, regions)
-    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (3, 10, 14, 15, 22)]
+    # the torch-only compiled twin only in the compiled profile steps (whole, volume, batch 8, regions)
+    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (3, 7, 12, 19)]
     assert all("--twin" in c for c in calls if "twins_rt profile" in c)
     # the racecheck did not crash (stub rc 0): no Warp-only rerun
     assert "kns=cuda_kernel_" not in ran

@@ -47,7 +47,7 @@ def test_defaults_are_the_documented_ones(fresh):
     assert kc.current() == kc.KernelConfig()
     assert kc.current() == kc.KernelConfig(tile_block_dim=128, warp_mathdx=False, recorded_launches=True,
                                            pairwise_forward="wide", stereo_forward="gather",
-                                           stereo_backward="auto", deform_forward="lanes", kernel_bundle=None, opencl_platform="",
+                                           stereo_backward="auto", deform_forward="split", kernel_bundle=None, opencl_platform="",
                                            opencl_device=None)
 
 

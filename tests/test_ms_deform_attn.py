@@ -198,8 +198,8 @@ def test_the_backward_computes_and_launches_only_what_is_asked(monkeypatch, need
 @pytest.mark.parametrize("choice,kernel", [("channels", "forward_channels"), ("split", "forward_split")])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16])
 def test_the_other_forwards_match_the_reference_and_the_lane_forward(dtype, choice, kernel, monkeypatch):
-    """``deform_forward = "channels"`` (a thread per 8 channels) and ``"split"`` (a pass per sample,
-    then a thread per channel), both opt-in: every case of the table (channel counts below, at
+    """``deform_forward = "channels"`` (a thread per 8 channels, opt-in) and ``"split"`` (a pass
+    per sample, then a thread per channel; the default): every case of the table (channel counts below, at
     and past 8: the last group of ``channels`` reads channel D-1 and writes nothing past D)
     against the reference, and against the default ``lanes`` kernel, which computes the same
     sums term for term; float16 as CUDA runs it (the registry keeps float16 off Warp's CPU
@@ -230,7 +230,7 @@ def test_the_other_forwards_match_the_reference_and_the_lane_forward(dtype, choi
     assert kernel in launched and "forward" in launched
 
 
-@pytest.mark.parametrize("choice", ["channels", "split"])
+@pytest.mark.parametrize("choice", ["channels", "split", "lanes"])
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), 1e30])
 def test_the_other_forwards_spread_non_finite_positions_as_the_reference(bad, choice):
     from twins_rt.kernel_config import kernel_config

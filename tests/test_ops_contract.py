@@ -159,7 +159,9 @@ def test_auto_priority_on_cuda_follows_the_measurements():
     assert picked == {"corr_volume": "torch", "corr_lookup": "warp", "corr_lookup_fused": "warp",
                       "linear_attention": "torch", "pairwise_sqdiff": "warp", "pairwise_sqdiff_linear": "torch",
                       "ms_deform_attn": "warp",  # as timed on the H100 (D-51)
-                      "depthwise_conv2d": "torch"}  # untimed kernel (D-53)
+                      "depthwise_conv2d": "warp"}  # as timed on the H100 (D-53)
+    # a kernel size the Warp depthwise convolution does not take falls back to torch (cuDNN)
+    assert ops.select_backend("depthwise_conv2d", None, torch.device("cuda"), torch.float16, kernel=5).name == "torch"
     # the torch pairwise layer materialises P*D channels: auto moves to warp above the budget
     big = dict(k=22, d=1, o=64, pixels=2048 * 1024, itemsize=4)  # 1.8 GiB of pair channels
     small = dict(k=22, d=1, o=64, pixels=640 * 320, itemsize=4)  # 180 MiB

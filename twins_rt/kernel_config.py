@@ -88,10 +88,11 @@ class KernelConfig:
     #: per row with the levels in shared memory; D-50) or ``"rows"`` (a block per channel row,
     #: ``grad_rows`` / ``grad_pooled``)
     stereo_backward: str = "auto"
-    #: the deformable sampling's forward kernel: ``"lanes"`` (a thread per channel, the measured
-    #: one), ``"channels"`` (a thread per 8 channels: each sample's arithmetic once for them) or
-    #: ``"split"`` (each sample's arithmetic in a first pass, then a thread per channel)
-    deform_forward: str = "lanes"
+    #: the deformable sampling's forward kernel: ``"split"`` (each sample's arithmetic in a
+    #: first pass, then a thread per channel; the fastest measured, D-57), ``"lanes"`` (a thread
+    #: per channel, each lane repeating its head's arithmetic) or ``"channels"`` (a thread per 8
+    #: channels: each sample's arithmetic once for them)
+    deform_forward: str = "split"
     #: kernel bundle folders: ``None`` searches the default place, ``()`` uses none
     kernel_bundle: tuple[Path, ...] | None = None
     #: case-insensitive substring of the OpenCL platform name ("": the default choice)
@@ -203,8 +204,8 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
            _one_of("auto", "strips", "levels", "gather", "rows"), "'auto', 'strips', 'levels', 'gather' or 'rows'",
            profile=True),
     Switch("deform_forward", "TWINS_RT_DEFORM_FORWARD", PROCESS,
-           _choices(("lanes", "lanes"), ("channels", "channels"), ("split", "split")),
-           _one_of("lanes", "channels", "split"), "'lanes', 'channels' or 'split'", profile=True),
+           _choices(("split", "split"), ("lanes", "lanes"), ("channels", "channels")),
+           _one_of("split", "lanes", "channels"), "'split', 'lanes' or 'channels'", profile=True),
     Switch("kernel_bundle", "TWINS_RT_KERNEL_BUNDLE", CALL, _bundle_dirs, _paths_or_none,
            "None or a list of folders"),
     Switch("opencl_platform", "TWINS_RT_OPENCL_PLATFORM", CALL, lambda env, raw: raw.strip(),

@@ -10,7 +10,7 @@ views the op's ``(N, Q, M, L, P[, 2])`` tensors so, without a copy). The output 
 ``grid_sample``'s conventions (``align_corners=False``: pixel ``x*W - 0.5``, computed as
 ``grid_sample`` computes it; corners outside the map read 0).
 
-- ``forward``: a thread per ``(n, q, m, d)`` (launch ``(N, Q, M, D)``): the lanes of a warp are
+- ``forward`` (``deform_forward = "lanes"``): a thread per ``(n, q, m, d)`` (launch ``(N, Q, M, D)``): the lanes of a warp are
   consecutive channels ``d`` of one (query, head), so every corner read of ``value`` is one
   coalesced row segment and the positions and weights are warp-uniform loads. Accumulates in
   the accumulator dtype. Corners read clamped positions, selected (no branch between reads),
@@ -20,7 +20,9 @@ views the op's ``(N, Q, M, L, P[, 2])`` tensors so, without a copy). The output 
   where ``forward`` computes them in each of its ``D`` lanes (on the H100 of 2026-12-25
   ``forward`` ran at 76 % of the SMs' issue rate and 3 % of DRAM: the per-lane arithmetic, not
   the reads, bounds it), then ``4 * DG`` independent corner reads.
-- ``sample_cells`` + ``forward_split`` (``deform_forward = "split"``): the arithmetic of each
+- ``sample_cells`` + ``forward_split`` (``deform_forward = "split"``, the default since the
+  H100 run of 2026-12-25, session 19: 0.082 against ``forward``'s 0.096 ms in graph replay at
+  640x320, same call; D-57): the arithmetic of each
   sample once, in a thread per sample that writes its corner factors, weight and rows (the
   accumulator dtype, 6 + 4 values a sample); then a thread per channel as in ``forward``, whose
   reads of them are the same in every lane of a warp, and whose corner reads stay one

@@ -8,8 +8,10 @@ calls, in the profile and its torch-only twin alike, about ten times the memory 
 work. The layout is channels-last, ``(N, H, W, C)``, the one ConvNeXt's LayerNorm and MLP
 read next, so neither side of the call needs a transpose. The torch backend is the
 reference; the Warp backend has a forward and a backward kernel (kernel size 7 only);
-OpenCL does not implement it. Untimed on a GPU, so auto selection keeps torch everywhere
-(a profile's ``[backends] depthwise_conv2d = "warp"`` opts in).
+OpenCL does not implement it. Auto selection takes Warp first on CUDA (measured on the H100 of
+2026-12-25, session 19, in one call: graph replay 0.037 against cuDNN's 0.056 ms forward, fp16
+forward + backward 0.144 against 0.156 ms; in the compiled Tiny forward its 18 calls took 0.324
+against cuDNN's 0.531 ms), torch elsewhere and for other kernel sizes.
 
 This file never names the library ``torch``: the package's ``torch`` attribute is its torch
 backend module once that is imported (see ``corr_volume``).
@@ -110,8 +112,8 @@ SPEC = register(OpSpec(
         "test": lambda: [_case(1, 9, 13, 5), _case(2, 11, 10, 33), _case(3, 2, 3, 4),
                          _case(1, 1, 17, 7, bias=False), _case(2, 16, 9, 64), _case(2, 5, 6, 1)],
     },
-    # torch (cuDNN) first: the Warp kernel is untimed on a GPU (D-53); a profile opts in
-    auto_priority={"cuda": ("torch", "warp")},
+    # Warp first on CUDA: faster than cuDNN forward and backward, alone and in the compiled model (D-53)
+    auto_priority={"cuda": ("warp", "torch")},
     tune_rank=6,
     bench_cases=BENCH_CASES,
 ))

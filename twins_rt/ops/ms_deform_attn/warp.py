@@ -1,6 +1,9 @@
 """Warp launchers of deformable attention sampling (kernels: ``kernels/warp/ms_deform_attn.py``).
 
-Forward: one launch, a thread per ``(n, q, m, d)``. Backward, each launch only where its
+Forward, the ``deform_forward`` switch: ``split`` (the default, D-57: ``sample_cells``, a thread
+per sample writing its corner factors, weight and rows, then ``forward_split``, a thread per
+``(n, q, m, d)``), ``lanes`` (one launch, a thread per ``(n, q, m, d)``) or ``channels`` (a
+thread per ``DG`` channels). Backward, each launch only where its
 gradient is needed: ``backward_value`` (a thread per ``(n, q, m, d)``, ``g_value`` by
 ``atomic_add`` into a zeroed accumulator-dtype buffer), ``backward_points`` (a thread per
 sample, ``g_loc`` and ``g_wgt`` written once, deterministic); float16 inputs get float32
@@ -76,7 +79,7 @@ def forward(value: torch.Tensor, locations: torch.Tensor, weights: torch.Tensor,
         rt.launch(k.forward_split, (n, q, m, d), [rt.arr(value), rt.arr(cw), rt.arr(cr), rt.arr(out),
                                                   rt.acc(value.dtype, 0.0)], value.device)
     else:
-        raise ValueError(f"deform_forward must be 'lanes', 'channels' or 'split', got {choice!r}")
+        raise ValueError(f"deform_forward must be 'split', 'lanes' or 'channels', got {choice!r}")
     return out
 
 
