@@ -25,7 +25,9 @@ fixed in the package, as a compiled profile fixes it. Steps, each timed:
   (``twins_rt.deploy.aot_package``, which registers the custom ops the package calls back
   into), makes its device context, loads the package as a deployment does and runs one
   forward; the parent times spawn to exit, the child reports each of those steps' seconds and
-  its stderr tail (with ``AOTI_LOG_LOADING=1``: the loader's own timings where torch has them).
+  its stderr tail (with ``AOTI_LOG_LOADING=1``: the loader's own timings where the package was
+  built by a torch whose ``aoti_runtime/model_base.h`` has that macro; torch 2.11's has not,
+  so a package built by it prints none).
   The package's contents by kind and size are listed too.
 
 Writes ``aoti.json`` and ``aoti.md``; exit 1 when a step failed (the report says which and why).
@@ -77,7 +79,8 @@ print(json.dumps({"import_s": t1 - t0, "device_init_s": t2 - t1, "load_s": t3 - 
                   **{f"load_{k}": v for k, v in steps.items()}}))
 """
 
-#: the loader's own timing lines (torch builds that have them print them with this variable set)
+#: the loader's own timing lines: compiled into the package from the building torch's runtime
+#: headers (2.14's have them, 2.11's not), printed with this variable set
 CHILD_ENV = {"AOTI_LOG_LOADING": "1"}
 #: stderr lines of the fresh process kept in aoti.json
 LOG_LINES = 60
