@@ -320,6 +320,7 @@ def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes):
               ("gather", "gather"): {"stereo_lookup_levels", "stereo_grad_levels", "stereo_grad_f2_rows"},
               ("gather", "levels"): {"stereo_lookup_levels", "stereo_grad_levels", "stereo_unpool_grad"},
               ("taps", "levels"): {"stereo_pool_levels", "stereo_lookup_taps", "stereo_grad_levels"},
+              ("gather", "chunks"): {"stereo_lookup_levels", "stereo_grad_chunks", "stereo_unpool_grad"},
               ("rows", "strips"): {"stereo_lookup_rows", "stereo_grad_strips"},
               ("pooled", "rows"): {"stereo_lookup_pooled", "grad_rows"}}
     for (fwd, bwd), kernels in expect.items():
@@ -335,15 +336,46 @@ def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes):
                   "pooled": ("stereo_lookup_rows", "stereo_lookup_levels", "stereo_lookup_taps",
                              "stereo_grad_strips")}[fwd]
         # a gather backward past its limits runs the next kernel that fits (strips, then rows)
-        others += {"gather": ("stereo_unpool_grad",), "levels": ("stereo_grad_f2_rows", "stereo_grad_strips"),
-                   "auto": ("stereo_grad_f2_rows", "stereo_grad_strips"),
-                   "strips": ("stereo_grad_f2_rows", "stereo_unpool_grad"),
-                   "rows": ("stereo_grad_f2_rows", "stereo_unpool_grad")}[bwd]
+        others += {"gather": ("stereo_unpool_grad", "stereo_grad_chunks"),
+                   "levels": ("stereo_grad_f2_rows", "stereo_grad_strips", "stereo_grad_chunks"),
+                   "chunks": ("stereo_grad_f2_rows", "stereo_grad_strips", "stereo_grad_levels"),
+                   "auto": ("stereo_grad_f2_rows", "stereo_grad_strips", "stereo_grad_chunks"),
+                   "strips": ("stereo_grad_f2_rows", "stereo_unpool_grad", "stereo_grad_chunks"),
+                   "rows": ("stereo_grad_f2_rows", "stereo_unpool_grad", "stereo_grad_chunks")}[bwd]
         assert not set(others) & set(taken), (fwd, bwd, sorted(set(taken)))
 
 
+@pytest.mark.parametrize("dtype_name", ["float32", "float64"])
+def test_stereo_chunks_backward_sums_as_the_levels_backward(dtype_name):
+    """``stereo_backward = "chunks"`` (a thread per 8 channels) adds the same terms in the same
+    order as ``levels`` (a thread per channel): 11 channels (a partial chunk), batch 2, 4 levels
+    (two packed), coordinates past both ends, NaN and infinite ones (their taps fall outside
+    every level: no gradient) and a non-finite feature outside every window."""
+    import torch
+
+    from twins_rt import ops
+    from twins_rt.kernel_config import kernel_config
+
+    dtype = getattr(torch, dtype_name)
+    gen = torch.Generator().manual_seed(5)
+    f1, f2 = (torch.randn((2, 11, 3, 37), generator=gen, dtype=dtype) for _ in range(2))
+    x = torch.rand((2, 1, 3, 37), generator=gen, dtype=dtype) * 50 - 8
+    x[0, 0, 1, 3], x[1, 0, 2, 30] = float("nan"), float("inf")
+    g = torch.randn((2, 4 * 7, 3, 37), generator=gen, dtype=dtype)
+    grads = {}
+    for bwd in ("levels", "chunks"):
+        a, b = f1.clone().requires_grad_(), f2.clone().requires_grad_()
+        with kernel_config(stereo_backward=bwd):
+            out = ops.corr_lookup_fused(a, b, x, 4, 3, mode="stereo", backend="warp")
+            grads[bwd] = torch.autograd.grad(out, [a, b], torch.where(torch.isfinite(out), g, torch.zeros_like(g)))
+    tol = {torch.float32: 1e-5, torch.float64: 1e-12}[dtype]
+    for want, got in zip(grads["levels"], grads["chunks"]):
+        assert torch.isfinite(got).all()
+        torch.testing.assert_close(got, want, atol=tol, rtol=tol)
+
+
 @pytest.mark.parametrize("fwd,bwd", [("gather", "strips"), ("rows", "strips"), ("gather", "gather"), ("gather", "levels"),
-                                     ("taps", "levels")])
+                                     ("taps", "levels"), ("gather", "chunks")])
 def test_stereo_kernels_gradcheck_in_float64(fwd, bwd):
     """float64 gradcheck of the stereo kernels (the ``gather`` forward, the default, ``taps`` or
     ``stereo_lookup_rows``; the ``stereo_grad_strips`` backward, the default, the ``gather`` or the

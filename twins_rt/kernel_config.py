@@ -84,9 +84,10 @@ class KernelConfig:
     #: ``torch.use_deterministic_algorithms`` is on; D-55), ``"strips"`` (a block per row,
     #: coefficients once per pixel, no atomics, deterministic), ``"levels"`` (a thread per
     #: element: ``g_f1`` gathered, ``g_f2`` by coalesced atomics into per-level rows, then the
-    #: pooling's adjoint; D-50), ``"gather"`` (``g_f1`` a thread per element, ``g_f2`` a block
-    #: per row with the levels in shared memory; D-50) or ``"rows"`` (a block per channel row,
-    #: ``grad_rows`` / ``grad_pooled``)
+    #: pooling's adjoint; D-50), ``"chunks"`` (``levels`` with a thread per 8 channels of a
+    #: pixel: its ``gD`` reads and positions once for them; D-59, opt-in), ``"gather"``
+    #: (``g_f1`` a thread per element, ``g_f2`` a block per row with the levels in shared
+    #: memory; D-50) or ``"rows"`` (a block per channel row, ``grad_rows`` / ``grad_pooled``)
     stereo_backward: str = "auto"
     #: the deformable sampling's forward kernel: ``"split"`` (each sample's arithmetic in a
     #: first pass, then a thread per channel; the fastest measured, D-57), ``"lanes"`` (a thread
@@ -199,9 +200,10 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
            _choices(("gather", "gather"), ("taps", "taps"), ("rows", "rows"), ("pooled", "pooled")),
            _one_of("gather", "taps", "rows", "pooled"), "'gather', 'taps', 'rows' or 'pooled'", profile=True),
     Switch("stereo_backward", "TWINS_RT_STEREO_BACKWARD", PROCESS,
-           _choices(("auto", "auto"), ("strips", "strips"), ("levels", "levels"), ("gather", "gather"),
-                    ("rows", "rows")),
-           _one_of("auto", "strips", "levels", "gather", "rows"), "'auto', 'strips', 'levels', 'gather' or 'rows'",
+           _choices(("auto", "auto"), ("strips", "strips"), ("levels", "levels"), ("chunks", "chunks"),
+                    ("gather", "gather"), ("rows", "rows")),
+           _one_of("auto", "strips", "levels", "chunks", "gather", "rows"),
+           "'auto', 'strips', 'levels', 'chunks', 'gather' or 'rows'",
            profile=True),
     Switch("deform_forward", "TWINS_RT_DEFORM_FORWARD", PROCESS,
            _choices(("split", "split"), ("lanes", "lanes"), ("channels", "channels")),

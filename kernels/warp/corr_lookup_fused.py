@@ -485,6 +485,78 @@ def stereo_grad_levels(gdots: wp.array4d(dtype=Any), coords: wp.array4d(dtype=An
         gf1[b, c, h, w] = gf1.dtype(acc)
 
 
+GCPT = wp.constant(8)  # channels a thread of stereo_grad_chunks
+GLMAX = wp.constant(4)  # levels whose gD rows a thread of stereo_grad_chunks holds
+
+
+@wp.func
+def _tap_value(f2: wp.array4d(dtype=Any), pooled: wp.array4d(dtype=Any), b: int, c: int, h: int, kind: int,
+               off: int, p: int, s0: Any):
+    """Level ``kind``'s target feature at (clamped) position ``p``, as :func:`stereo_grad_levels`
+    reads it: 0 level 0 of ``f2``, 1 level 1 pooled on the fly, 2 the packed ``pooled`` at ``off``."""
+    v = type(s0)(0.0)
+    if kind == 0:
+        v = type(s0)(f2[b, c, h, p])
+    elif kind == 1:
+        v = (type(s0)(f2[b, c, h, 2 * p]) + type(s0)(f2[b, c, h, 2 * p + 1])) * type(s0)(0.5)
+    else:
+        v = pooled[b, c, h, off + p]
+    return v
+
+
+@wp.kernel(enable_backward=False)
+def stereo_grad_chunks(gdots: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f1: wp.array4d(dtype=Any),
+                       f2: wp.array4d(dtype=Any), pooled: wp.array4d(dtype=Any), gf1: wp.array4d(dtype=Any),
+                       gl: wp.array4d(dtype=Any), radius: int, nl: int, write_f1: int, add_f2: int, s0: Any):
+    """:func:`stereo_grad_levels` with a thread per ``GCPT`` channels of a pixel (launch ``(B,
+    ceil(C / GCPT), H, W)``, ``nl <= GLMAX``): the levels' ``gD`` rows, positions and bounds are
+    read and computed once, held in registers, then the thread's channels run one after the
+    other, where ``stereo_grad_levels`` reads them again in every channel's thread (``gD`` is as
+    many reads as the target taps). The same taps, selects, atomics and summation order as
+    ``stereo_grad_levels``."""
+    b, cg, h, w = wp.tid()
+    chans = f1.shape[1]
+    c0 = cg * GCPT
+    n = 2 * radius + 2
+    w2 = f2.shape[3]
+    far = w2 + radius + 4
+    last = gdots.shape[1] - 1
+    x = type(s0)(coords[b, 0, h, w])
+    zero = type(s0)(0.0)
+    gd = wp.matrix(dtype=type(s0), shape=(GLMAX, TAPS))
+    x0s = wp.vector(dtype=int, length=GLMAX)
+    for l in range(GLMAX):
+        if l < nl:
+            x0s[l] = _c.floor_clamped(x * _level_scale(s0, l), far) - radius
+            for t in range(TAPS):
+                gd[l, t] = type(s0)(gdots[b, wp.min(l * n + t, last), h, w])
+    for c in range(c0, wp.min(c0 + GCPT, chans)):
+        f1v = zero
+        if add_f2 != 0:
+            f1v = type(s0)(f1[b, c, h, w])
+        acc = zero
+        off = int(0)
+        goff = int(0)
+        for l in range(GLMAX):
+            if l < nl:
+                wl = w2 // _span(l)
+                hi = wp.max(wl - 1, 0)
+                x0 = x0s[l]
+                kind = wp.min(l, 2)
+                for t in range(TAPS):
+                    inside = t < n and x0 + t >= 0 and x0 + t < wl
+                    if write_f1 != 0:
+                        acc += wp.where(inside, gd[l, t] * _tap_value(f2, pooled, b, c, h, kind, off,
+                                                                     wp.clamp(x0 + t, 0, hi), s0), zero)
+                    if add_f2 != 0 and inside:
+                        wp.atomic_add(gl, b, c, h, goff + x0 + t, gl.dtype(gd[l, t] * f1v))
+                if l >= PACK0:
+                    off += wl
+                goff += wl
+        if write_f1 != 0:
+            gf1[b, c, h, w] = gf1.dtype(acc)
+
+
 @wp.kernel(enable_backward=False)
 def stereo_unpool_grad(gl: wp.array4d(dtype=Any), g2: wp.array4d(dtype=Any), nl: int, s0: Any):
     """``g2[b, c, h, p]`` = the sum over levels ``l`` (level 0 first) of ``gl``'s level-``l``
@@ -686,10 +758,11 @@ for _k in (stereo_lookup_levels, stereo_lookup_taps):
     _c.overload_all(_k, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
                                          "f2": wp.array4d(dtype=io), "pooled": wp.array4d(dtype=acc),
                                          "out": wp.array4d(dtype=io), "s0": acc, "cscale": acc})
-_c.overload_all(stereo_grad_levels, lambda io, acc: {"gdots": wp.array4d(dtype=acc), "coords": wp.array4d(dtype=acc),
-                                                     "f1": wp.array4d(dtype=io), "f2": wp.array4d(dtype=io),
-                                                     "pooled": wp.array4d(dtype=acc), "gf1": wp.array4d(dtype=io),
-                                                     "gl": wp.array4d(dtype=acc), "s0": acc})
+for _k in (stereo_grad_levels, stereo_grad_chunks):
+    _c.overload_all(_k, lambda io, acc: {"gdots": wp.array4d(dtype=acc), "coords": wp.array4d(dtype=acc),
+                                         "f1": wp.array4d(dtype=io), "f2": wp.array4d(dtype=io),
+                                         "pooled": wp.array4d(dtype=acc), "gf1": wp.array4d(dtype=io),
+                                         "gl": wp.array4d(dtype=acc), "s0": acc})
 _c.overload_all(stereo_unpool_grad, lambda io, acc: {"gl": wp.array4d(dtype=acc), "g2": wp.array4d(dtype=io),
                                                      "s0": acc})
 _c.overload_all(grad_pooled, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),

@@ -32,7 +32,7 @@ came. Example (``profiles/tiny-640x320.toml``)::
     recorded_launches = true    # Warp launches replay recorded commands
     pairwise_forward = "wide"   # wide | tile | simt
     stereo_forward = "gather"   # gather | taps | rows | pooled: the fused stereo lookup's forward kernel
-    stereo_backward = "auto"    # auto | strips | levels | gather | rows: its backward
+    stereo_backward = "auto"    # auto | strips | levels | chunks | gather | rows: its backward
     deform_forward = "split"    # split | lanes | channels: the deformable sampling's forward kernel
 
 A ``[kernels]`` key overrides its ``TWINS_RT_*`` variable inside the engine's calls.

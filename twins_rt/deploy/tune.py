@@ -163,7 +163,7 @@ OPS_IN_MODEL = _spec.name_view(lambda specs: [s.name for s in sorted((s for s in
 KERNEL_KNOBS: dict[str, list] = {"kernels.recorded_launches": [True, False],
                                  "kernels.pairwise_forward": ["wide", "tile", "simt"],
                                  "kernels.stereo_forward": ["gather", "taps", "rows", "pooled"],
-                                 "kernels.stereo_backward": ["levels", "strips", "gather", "rows"],
+                                 "kernels.stereo_backward": ["levels", "chunks", "strips", "gather", "rows"],
                                  "kernels.deform_forward": ["split", "lanes", "channels"]}
 
 #: ``[kernels]`` switches tune does not try, and why (each is reported as a trial with this error)

@@ -23,6 +23,9 @@ No ``D`` buffer. Backward is ``stereo_interp_bwd`` into ``gD``, then the ``stere
 switch's choice, or past its limits the next of these that fits (:func:`stereo_backward_kernel`;
 ``auto``, the default, is ``levels``, or ``strips`` under ``torch.use_deterministic_algorithms``):
 
+- ``chunks`` (opt-in, ``r <= 4``): ``levels`` with ``stereo_grad_chunks``, a thread per ``GCPT``
+  channels of a pixel, which reads each level's ``gD`` row and computes its position once for
+  them (D-59);
 - ``levels`` (``r <= 4``): ``stereo_grad_levels`` (a thread per element: ``g_f1`` gathered from
   the levels the gather forward reads, the packed levels made again; each tap's ``gD * f1``
   added with coalesced ``atomic_add`` to its level's row of a zeroed accumulator buffer), then
@@ -140,20 +143,22 @@ def _stereo_gather(f1: torch.Tensor, coords: torch.Tensor, f2: torch.Tensor, out
 
 def stereo_backward_kernel(radius: int, num_levels: int, target_width: int, tile_module) -> str:
     """The kernel this stereo backward runs after ``stereo_interp_bwd``: the ``stereo_backward``
-    switch's choice where the case fits its limits, else the next one that fits: ``levels``
-    (``2r+2 <= TAPS``), ``gather`` (that, ``LMAX`` levels and target rows of ``WROW``
+    switch's choice where the case fits its limits, else the next one that fits: ``chunks`` and
+    ``levels`` (``2r+2 <= TAPS``), ``gather`` (that, ``LMAX`` levels and target rows of ``WROW``
     positions), ``strips`` (a window of at most ``KMAX`` positions a pixel), ``rows`` (target
     rows of ``WMAX`` positions, or :data:`ROW_TILE_MAX`), ``atomic`` (any size)."""
     choice = kernel_config.get("stereo_backward")
-    order = ("levels", "gather", "strips", "rows")
+    order = ("chunks", "levels", "gather", "strips", "rows")
     if choice == "auto":
         # D-55: levels is the fastest measured; its g_f2 sums by atomics in no fixed order on
         # CUDA, so a process that asked torch for deterministic algorithms gets strips
         choice = "strips" if torch.are_deterministic_algorithms_enabled() else "levels"
     elif choice not in order:
-        raise ValueError(f"stereo_backward must be 'auto', 'levels', 'gather', 'strips' or 'rows', got {choice!r}")
+        raise ValueError(f"stereo_backward must be 'auto', 'chunks', 'levels', 'gather', 'strips' or 'rows', "
+                         f"got {choice!r}")
     row_max = tile_module.WMAX if ROW_TILE_MAX is None else min(ROW_TILE_MAX, tile_module.WMAX)
-    fits = {"levels": 2 * radius + 2 <= tile_module.TAPS,
+    fits = {"chunks": 2 * radius + 2 <= tile_module.TAPS and num_levels <= rt.kernels("corr_lookup_fused").GLMAX,
+            "levels": 2 * radius + 2 <= tile_module.TAPS,
             "gather": _row_tiles_fit(radius, num_levels, target_width, tile_module),
             "strips": (2 * radius + 3) * 2 ** (num_levels - 1) - 1 <= tile_module.KMAX,
             "rows": target_width <= row_max}
@@ -236,8 +241,8 @@ def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels
         args = [rt.arr(f1), rt.arr(coords), rt.arr(gdots), rt.arr(f2)]
         kt = rt.kernels("corr_lookup_fused_tile")
         kernel = stereo_backward_kernel(radius, nl_all, f2.shape[3], kt)
-        if kernel in ("levels", "gather"):  # g_f1 gathered per element (levels: g_f2's level sums too)
-            add_f2 = kernel == "levels" and needs_grad[2]
+        if kernel in ("chunks", "levels", "gather"):  # g_f1 gathered (levels, chunks: g_f2's level sums too)
+            add_f2 = kernel in ("chunks", "levels") and needs_grad[2]
             gf1_out = g2_out = None
             if needs_grad[0] or add_f2:
                 gf1_out = torch.empty_like(f1) if needs_grad[0] else None
@@ -245,7 +250,9 @@ def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels
                 gl = torch.zeros((b, c, h, sum(f2.shape[3] >> l for l in range(nl_all))) if add_f2 else (1, 1, 1, 1),
                                  device=f1.device, dtype=acc_dt)
                 pooled = _packed_levels(f2, nl_all) if needs_grad[0] else gl
-                rt.launch(k.stereo_grad_levels, f1.shape,
+                grad_kernel, shape = ((k.stereo_grad_chunks, (b, -(-c // k.GCPT), h, w)) if kernel == "chunks"
+                                      else (k.stereo_grad_levels, f1.shape))
+                rt.launch(grad_kernel, shape,
                           [rt.arr(gdots), rt.arr(coords), rt.arr(f1), rt.arr(f2), rt.arr(pooled),
                            rt.arr(gf1_out if gf1_out is not None else f1[:1, :1, :1, :1]), rt.arr(gl), radius, nl_all,
                            int(needs_grad[0]), int(add_f2), rt.acc(f1.dtype, 1.0)], f1.device)
