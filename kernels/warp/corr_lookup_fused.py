@@ -247,37 +247,11 @@ def stereo_pool_levels(f2: wp.array4d(dtype=Any), pooled: wp.array4d(dtype=Any),
     pooled[b, c, h, q] = pooled.dtype(s / type(s0)(span))
 
 
-CUNROLL = wp.constant(4)  # channels a step of stereo_lookup_levels' channel loop
+CUNROLL = wp.constant(4)  # channels a step of the stereo gather forwards' channel loop
+PARTS = wp.constant(3)  # threads a (pixel, level) of stereo_lookup_taps: its 2r+1 outputs in thirds
+PTAPS = wp.constant(4)  # tap sums a thread of stereo_lookup_taps holds: ceil((2r+1) / PARTS) + 1 for r <= 4
 
-
-@wp.func
-def _levels_step(acc: Any, f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), pooled: wp.array4d(dtype=Any),
-                 b: int, c: int, h: int, w: int, kind: int, off: int, x0: int, hi: int, s0: Any):
-    """``acc[t] + f1[b, c, h, w] * tap t`` of channel ``c`` for every ``t < TAPS`` (clamped
-    positions): ``kind`` 0 reads level 0 from ``f2``, 1 pools level 1's two values on the fly,
-    2 reads the packed ``pooled`` level at ``off``. The callers pass ``kind`` as a literal, so
-    each loop keeps only its own branch."""
-    out = acc
-    f1v = type(s0)(f1[b, c, h, w])
-    if kind == 0:
-        for t in range(TAPS):
-            out[t] = out[t] + f1v * type(s0)(f2[b, c, h, wp.clamp(x0 + t, 0, hi)])
-    elif kind == 1:
-        f1h = f1v * type(s0)(0.5)
-        for t in range(TAPS):
-            p = 2 * wp.clamp(x0 + t, 0, hi)
-            out[t] = out[t] + f1h * (type(s0)(f2[b, c, h, p]) + type(s0)(f2[b, c, h, p + 1]))
-    else:
-        for t in range(TAPS):
-            out[t] = out[t] + f1v * pooled[b, c, h, off + wp.clamp(x0 + t, 0, hi)]
-    return out
-
-
-@wp.kernel(enable_backward=False)
-def stereo_lookup_levels(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any),
-                         pooled: wp.array4d(dtype=Any), out: wp.array4d(dtype=Any), radius: int, s0: Any,
-                         cscale: Any):
-    """The stereo forward from the level-0 ``f2`` and the levels ``PACK0 ..`` that
+_LEVELS_DOC = """The stereo forward from the level-0 ``f2`` and the levels ``PACK0 ..`` that
     :func:`stereo_pool_levels` packed: a thread per ``(b, level, h, w)`` (launch ``(B, L, H, W)``:
     the pixels of a warp share a level) keeps the level's ``n = 2r+2`` dot products in registers
     over all channels, ``CUNROLL`` channels a step, one ``f1`` read and ``n`` target reads per
@@ -290,138 +264,106 @@ def stereo_lookup_levels(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any
     Every channel reads all ``TAPS`` taps, also those past ``n`` (clamped, never used): a
     ``t < n`` guard put a branch between the reads, so each channel waited for its loads in
     pairs instead of once (PTX for sm_90). The model's ``r = 4`` uses them all."""
-    b, l, h, w = wp.tid()
-    n = 2 * radius + 2
-    m = n - 1
-    chans = f1.shape[1]
-    w2 = f2.shape[3]
-    wl = w2 // _span(l)
-    off = int(0)
-    for k in range(PACK0, l):
-        off += w2 // _span(k)
-    x = type(s0)(coords[b, 0, h, w]) * _level_scale(s0, l)
-    a = x - wp.floor(x)
-    x0 = _c.floor_clamped(x, w2 + radius + 4) - radius
-    hi = wp.max(wl - 1, 0)
-    zero = type(s0)(0.0)
-    acc = wp.vector(dtype=type(s0), length=TAPS)
-    # an empty level (wl == 0; the public function refuses such pyramids) reads nothing
-    # CUNROLL channels a step (their reads in flight together), then the rest one by one; the
-    # taps add the channels in order either way
-    tail = chans - chans % CUNROLL
-    if wl > 0 and l == 0:
-        for c4 in range(0, tail, CUNROLL):
-            for u in range(CUNROLL):
-                acc = _levels_step(acc, f1, f2, pooled, b, c4 + u, h, w, 0, off, x0, hi, s0)
-        for c in range(tail, chans):
-            acc = _levels_step(acc, f1, f2, pooled, b, c, h, w, 0, off, x0, hi, s0)
-    elif wl > 0 and l == 1:
-        for c4 in range(0, tail, CUNROLL):
-            for u in range(CUNROLL):
-                acc = _levels_step(acc, f1, f2, pooled, b, c4 + u, h, w, 1, off, x0, hi, s0)
-        for c in range(tail, chans):
-            acc = _levels_step(acc, f1, f2, pooled, b, c, h, w, 1, off, x0, hi, s0)
-    elif wl > 0:
-        for c4 in range(0, tail, CUNROLL):
-            for u in range(CUNROLL):
-                acc = _levels_step(acc, f1, f2, pooled, b, c4 + u, h, w, 2, off, x0, hi, s0)
-        for c in range(tail, chans):
-            acc = _levels_step(acc, f1, f2, pooled, b, c, h, w, 2, off, x0, hi, s0)
-    d = wp.vector(dtype=type(s0), length=TAPS)
-    for t in range(TAPS):
-        inside = x0 + t >= 0 and x0 + t < wl
-        d[t] = wp.where(inside, acc[t] * cscale, zero)
-    one = type(s0)(1.0)
-    base = l * m
-    for k in range(TAPS - 1):
-        if k < m:
-            out[b, base + k, h, w] = out.dtype((one - a) * d[k] + a * d[k + 1])
+
+_TAPS_DOC = """The gather forward (``stereo_lookup_levels``) with each (pixel, level) split over
+    ``PARTS`` threads (launch ``(B, L * PARTS, H, W)``; the pixels of a warp share a level and a
+    part): part ``p`` writes outputs ``p*q .. p*q + q - 1`` of the level's ``m = 2r+1`` (``q =
+    ceil(m / PARTS)``) from the ``q + 1`` dot products they interpolate, ``PTAPS`` in registers
+    (the taps at the parts' seams are computed by both neighbours). The gather forward has a
+    thread per (pixel, level): 51,200 threads at 640x320 / 4 with 4 levels, a fifth of an H100's
+    resident warps, each a chain of ``C`` channels; this launches three times as many with less
+    than half the reads and registers each. Same levels, same clamped reads and selects, same
+    channel order."""
 
 
-PARTS = wp.constant(3)  # threads a (pixel, level) of stereo_lookup_taps: its 2r+1 outputs in thirds
-PTAPS = wp.constant(4)  # tap sums a thread of stereo_lookup_taps holds: ceil((2r+1) / PARTS) + 1 for r <= 4
+def _stereo_lookup_kernel(parts: int, taps: int, name: str, doc: str):
+    """A stereo gather forward with ``parts`` threads a (pixel, level), each holding ``taps``
+    dot products: ``stereo_lookup_levels`` (1, ``TAPS``) and ``stereo_lookup_taps`` (``PARTS``,
+    ``PTAPS``), the one code of both (the captured constants are the kernels' loop bounds)."""
+    nparts = wp.constant(parts)
+    ntaps = wp.constant(taps)
 
+    @wp.func
+    def step(acc: Any, f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), pooled: wp.array4d(dtype=Any),
+             b: int, c: int, h: int, w: int, kind: int, off: int, x0: int, hi: int, s0: Any):
+        # acc[t] + f1[b, c, h, w] * tap t of channel c for every t < ntaps (clamped positions):
+        # kind 0 reads level 0 from f2, 1 pools level 1's two values on the fly, 2 reads the packed
+        # pooled level at off; the callers pass kind as a literal, so each loop keeps its own branch
+        out = acc
+        f1v = type(s0)(f1[b, c, h, w])
+        if kind == 0:
+            for t in range(ntaps):
+                out[t] = out[t] + f1v * type(s0)(f2[b, c, h, wp.clamp(x0 + t, 0, hi)])
+        elif kind == 1:
+            f1h = f1v * type(s0)(0.5)
+            for t in range(ntaps):
+                p = 2 * wp.clamp(x0 + t, 0, hi)
+                out[t] = out[t] + f1h * (type(s0)(f2[b, c, h, p]) + type(s0)(f2[b, c, h, p + 1]))
+        else:
+            for t in range(ntaps):
+                out[t] = out[t] + f1v * pooled[b, c, h, off + wp.clamp(x0 + t, 0, hi)]
+        return out
 
-@wp.func
-def _part_step(acc: Any, f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), pooled: wp.array4d(dtype=Any),
-               b: int, c: int, h: int, w: int, kind: int, off: int, x0: int, hi: int, s0: Any):
-    """:func:`_levels_step` for the ``PTAPS`` taps of one part (``x0`` is the part's first tap)."""
-    out = acc
-    f1v = type(s0)(f1[b, c, h, w])
-    if kind == 0:
-        for t in range(PTAPS):
-            out[t] = out[t] + f1v * type(s0)(f2[b, c, h, wp.clamp(x0 + t, 0, hi)])
-    elif kind == 1:
-        f1h = f1v * type(s0)(0.5)
-        for t in range(PTAPS):
-            p = 2 * wp.clamp(x0 + t, 0, hi)
-            out[t] = out[t] + f1h * (type(s0)(f2[b, c, h, p]) + type(s0)(f2[b, c, h, p + 1]))
-    else:
-        for t in range(PTAPS):
-            out[t] = out[t] + f1v * pooled[b, c, h, off + wp.clamp(x0 + t, 0, hi)]
-    return out
-
-
-@wp.kernel(enable_backward=False)
-def stereo_lookup_taps(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any),
-                       pooled: wp.array4d(dtype=Any), out: wp.array4d(dtype=Any), radius: int, s0: Any,
-                       cscale: Any):
-    """:func:`stereo_lookup_levels` with each (pixel, level) split over ``PARTS`` threads (launch
-    ``(B, L * PARTS, H, W)``; the pixels of a warp share a level and a part): part ``p`` writes
-    outputs ``p*q .. p*q + q - 1`` of the level's ``m = 2r+1`` (``q = ceil(m / PARTS)``) from
-    the ``q + 1`` dot products they interpolate, ``PTAPS`` in registers (the taps at the parts'
-    seams are computed by both neighbours). The gather forward has a thread per (pixel, level):
-    51,200 threads at 640x320 / 4 with 4 levels, a fifth of an H100's resident warps, each a
-    chain of ``C`` channels; this launches three times as many with less than half the reads
-    and registers each. Same levels, same clamped reads and selects, same channel order."""
-    b, lp, h, w = wp.tid()
-    l = lp // PARTS
-    part = lp - l * PARTS
-    m = 2 * radius + 1
-    q = (m + PARTS - 1) // PARTS
-    k0 = part * q
-    if k0 >= m:
-        return
-    chans = f1.shape[1]
-    w2 = f2.shape[3]
-    wl = w2 // _span(l)
-    off = int(0)
-    for k in range(PACK0, l):
-        off += w2 // _span(k)
-    x = type(s0)(coords[b, 0, h, w]) * _level_scale(s0, l)
-    a = x - wp.floor(x)
-    x0 = _c.floor_clamped(x, w2 + radius + 4) - radius + k0
-    hi = wp.max(wl - 1, 0)
-    zero = type(s0)(0.0)
-    acc = wp.vector(dtype=type(s0), length=PTAPS)
-    tail = chans - chans % CUNROLL
-    if wl > 0 and l == 0:
+    @wp.func
+    def channels(acc: Any, f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), pooled: wp.array4d(dtype=Any),
+                 b: int, h: int, w: int, kind: int, off: int, x0: int, hi: int, s0: Any):
+        # every channel's step: CUNROLL channels a step (their reads in flight together), then
+        # the rest one by one; the taps add the channels in order either way
+        out = acc
+        chans = f1.shape[1]
+        tail = chans - chans % CUNROLL
         for c4 in range(0, tail, CUNROLL):
             for u in range(CUNROLL):
-                acc = _part_step(acc, f1, f2, pooled, b, c4 + u, h, w, 0, off, x0, hi, s0)
+                out = step(out, f1, f2, pooled, b, c4 + u, h, w, kind, off, x0, hi, s0)
         for c in range(tail, chans):
-            acc = _part_step(acc, f1, f2, pooled, b, c, h, w, 0, off, x0, hi, s0)
-    elif wl > 0 and l == 1:
-        for c4 in range(0, tail, CUNROLL):
-            for u in range(CUNROLL):
-                acc = _part_step(acc, f1, f2, pooled, b, c4 + u, h, w, 1, off, x0, hi, s0)
-        for c in range(tail, chans):
-            acc = _part_step(acc, f1, f2, pooled, b, c, h, w, 1, off, x0, hi, s0)
-    elif wl > 0:
-        for c4 in range(0, tail, CUNROLL):
-            for u in range(CUNROLL):
-                acc = _part_step(acc, f1, f2, pooled, b, c4 + u, h, w, 2, off, x0, hi, s0)
-        for c in range(tail, chans):
-            acc = _part_step(acc, f1, f2, pooled, b, c, h, w, 2, off, x0, hi, s0)
-    d = wp.vector(dtype=type(s0), length=PTAPS)
-    for t in range(PTAPS):
-        inside = x0 + t >= 0 and x0 + t < wl
-        d[t] = wp.where(inside, acc[t] * cscale, zero)
-    one = type(s0)(1.0)
-    base = l * m + k0
-    for k in range(PTAPS - 1):
-        if k < q and k0 + k < m:
-            out[b, base + k, h, w] = out.dtype((one - a) * d[k] + a * d[k + 1])
+            out = step(out, f1, f2, pooled, b, c, h, w, kind, off, x0, hi, s0)
+        return out
+
+    def kernel(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any),
+               pooled: wp.array4d(dtype=Any), out: wp.array4d(dtype=Any), radius: int, s0: Any, cscale: Any):
+        b, lp, h, w = wp.tid()
+        l = lp // nparts
+        part = lp - l * nparts
+        m = 2 * radius + 1
+        q = (m + nparts - 1) // nparts
+        k0 = part * q
+        if k0 >= m:
+            return
+        w2 = f2.shape[3]
+        wl = w2 // _span(l)
+        off = int(0)
+        for k in range(PACK0, l):
+            off += w2 // _span(k)
+        x = type(s0)(coords[b, 0, h, w]) * _level_scale(s0, l)
+        a = x - wp.floor(x)
+        x0 = _c.floor_clamped(x, w2 + radius + 4) - radius + k0
+        hi = wp.max(wl - 1, 0)
+        zero = type(s0)(0.0)
+        acc = wp.vector(dtype=type(s0), length=ntaps)
+        # an empty level (wl == 0; the public function refuses such pyramids) reads nothing
+        if wl > 0 and l == 0:
+            acc = channels(acc, f1, f2, pooled, b, h, w, 0, off, x0, hi, s0)
+        elif wl > 0 and l == 1:
+            acc = channels(acc, f1, f2, pooled, b, h, w, 1, off, x0, hi, s0)
+        elif wl > 0:
+            acc = channels(acc, f1, f2, pooled, b, h, w, 2, off, x0, hi, s0)
+        d = wp.vector(dtype=type(s0), length=ntaps)
+        for t in range(ntaps):
+            inside = x0 + t >= 0 and x0 + t < wl
+            d[t] = wp.where(inside, acc[t] * cscale, zero)
+        one = type(s0)(1.0)
+        base = l * m + k0
+        for k in range(ntaps - 1):
+            if k < q and k0 + k < m:
+                out[b, base + k, h, w] = out.dtype((one - a) * d[k] + a * d[k + 1])
+
+    kernel.__name__ = kernel.__qualname__ = name
+    kernel.__doc__ = doc
+    return wp.kernel(enable_backward=False)(kernel)
+
+
+stereo_lookup_levels = _stereo_lookup_kernel(1, TAPS, "stereo_lookup_levels", _LEVELS_DOC)
+stereo_lookup_taps = _stereo_lookup_kernel(PARTS, PTAPS, "stereo_lookup_taps", _TAPS_DOC)
 
 
 @wp.kernel(enable_backward=False)
