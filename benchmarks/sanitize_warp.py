@@ -189,7 +189,7 @@ def _bad_features(device: torch.device) -> int:
 #: op's stereo cases beside the defaults
 STEREO_CHOICES = (("rows", "strips"), ("gather", "gather"), ("gather", "strips"), ("taps", "levels"), ("gather", "chunks"), ("pooled", "rows"))
 #: the deformable sampling's other forward kernels (``deform_forward``), on all of its cases
-DEFORM_CHOICES = ("channels", "split")
+DEFORM_CHOICES = ("channels", "lanes", "split4")
 
 
 def _drive(case, gen: torch.Generator, device: torch.device, label: str = "") -> bool:

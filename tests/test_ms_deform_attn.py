@@ -195,7 +195,8 @@ def test_the_backward_computes_and_launches_only_what_is_asked(monkeypatch, need
     assert ("backward_value" in taken) == need[0] and ("backward_points" in taken) == (need[1] or need[2]), taken
 
 
-@pytest.mark.parametrize("choice,kernel", [("channels", "forward_channels"), ("split", "forward_split")])
+@pytest.mark.parametrize("choice,kernel", [("channels", "forward_channels"), ("split", "forward_split"),
+                                           ("split4", "forward_split4")])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16])
 def test_the_other_forwards_match_the_reference_and_the_lane_forward(dtype, choice, kernel, monkeypatch):
     """``deform_forward = "channels"`` (a thread per 8 channels, opt-in) and ``"split"`` (a pass
@@ -230,7 +231,7 @@ def test_the_other_forwards_match_the_reference_and_the_lane_forward(dtype, choi
     assert kernel in launched and "forward" in launched
 
 
-@pytest.mark.parametrize("choice", ["channels", "split", "lanes"])
+@pytest.mark.parametrize("choice", ["channels", "split", "split4", "lanes"])
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), 1e30])
 def test_the_other_forwards_spread_non_finite_positions_as_the_reference(bad, choice):
     from twins_rt.kernel_config import kernel_config
@@ -248,3 +249,23 @@ def test_the_other_forwards_spread_non_finite_positions_as_the_reference(bad, ch
     assert torch.equal(torch.isfinite(got), torch.isfinite(want))
     both = torch.isfinite(got)
     torch.testing.assert_close(got[both], want[both], atol=1e-12, rtol=1e-12)
+
+
+@pytest.mark.parametrize("levels,points", [(1, 7), (2, 3), (3, 2), (1, 2)])
+def test_split4_steps_and_tail_add_the_samples_in_order(levels, points):
+    """``deform_forward = "split4"``: four samples a step, then the rest one by one (7, 6, 6 and 2
+    samples: a step and a tail, a tail alone); float64 against the ``split`` forward, whose sums
+    it adds in the same order, and against the reference."""
+    from twins_rt.kernel_config import kernel_config
+
+    sizes = ((5, 6), (3, 4), (2, 1))[:levels]
+    gen = torch.Generator().manual_seed(levels * 10 + points)
+    value = torch.randn((2, sum(h * w for h, w in sizes), 3, 5), generator=gen, dtype=torch.float64)
+    locations = torch.rand((2, 4, 3, levels, points, 2), generator=gen, dtype=torch.float64) * 1.2 - 0.1
+    weights = torch.rand((2, 4, 3, levels, points), generator=gen, dtype=torch.float64)
+    with kernel_config(deform_forward="split4"):
+        got = _warp(value, locations, weights, shapes=sizes)
+    with kernel_config(deform_forward="split"):
+        split = _warp(value, locations, weights, shapes=sizes)
+    torch.testing.assert_close(got, split, atol=1e-12, rtol=1e-12)
+    torch.testing.assert_close(got, REF(value, locations, weights, shapes=sizes), atol=1e-10, rtol=1e-10)

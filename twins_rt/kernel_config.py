@@ -90,7 +90,8 @@ class KernelConfig:
     #: memory; D-50) or ``"rows"`` (a block per channel row, ``grad_rows`` / ``grad_pooled``)
     stereo_backward: str = "auto"
     #: the deformable sampling's forward kernel: ``"split"`` (each sample's arithmetic in a
-    #: first pass, then a thread per channel; the fastest measured, D-57), ``"lanes"`` (a thread
+    #: first pass, then a thread per channel; the fastest measured, D-57), ``"split4"`` (its
+    #: second pass four samples a step; D-60, opt-in), ``"lanes"`` (a thread
     #: per channel, each lane repeating its head's arithmetic) or ``"channels"`` (a thread per 8
     #: channels: each sample's arithmetic once for them)
     deform_forward: str = "split"
@@ -206,8 +207,8 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
            "'auto', 'strips', 'levels', 'chunks', 'gather' or 'rows'",
            profile=True),
     Switch("deform_forward", "TWINS_RT_DEFORM_FORWARD", PROCESS,
-           _choices(("split", "split"), ("lanes", "lanes"), ("channels", "channels")),
-           _one_of("split", "lanes", "channels"), "'split', 'lanes' or 'channels'", profile=True),
+           _choices(("split", "split"), ("split4", "split4"), ("lanes", "lanes"), ("channels", "channels")),
+           _one_of("split", "split4", "lanes", "channels"), "'split', 'split4', 'lanes' or 'channels'", profile=True),
     Switch("kernel_bundle", "TWINS_RT_KERNEL_BUNDLE", CALL, _bundle_dirs, _paths_or_none,
            "None or a list of folders"),
     Switch("opencl_platform", "TWINS_RT_OPENCL_PLATFORM", CALL, lambda env, raw: raw.strip(),

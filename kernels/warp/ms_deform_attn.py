@@ -28,6 +28,8 @@ views the op's ``(N, Q, M, L, P[, 2])`` tensors so, without a copy). The output 
   reads of them are the same in every lane of a warp, and whose corner reads stay one
   coalesced segment each (``forward_channels`` gives that up: a warp spans 8 heads, so one
   corner read touches 8 rows).
+- ``forward_split4`` (``deform_forward = "split4"``, opt-in, D-60): ``forward_split`` four
+  samples a step, their reads in flight together.
 - ``backward_value``: the same threads; ``g_value`` by ``atomic_add`` (coalesced over ``d``: the
   queries that sample one corner overlap in a data-dependent way) into an accumulator-dtype buffer.
 - ``backward_points``: a thread per sample; ``g_loc`` and ``g_wgt``, sums over the head's ``D``
@@ -267,25 +269,60 @@ def _split_term(value: wp.array4d(dtype=Any), cw: wp.array4d(dtype=Any), cr: wp.
     return wp.where(r >= 0, type(z)(cw[n, qm, i, k]) * v, type(z)(0.0))
 
 
-@wp.kernel(enable_backward=False)
-def forward_split(value: wp.array4d(dtype=Any), cw: wp.array4d(dtype=Any), cr: wp.array4d(dtype=wp.int32),
-                  out: wp.array3d(dtype=Any), z: Any):
-    """The second pass of the ``split`` forward: a thread per ``(n, q, m, d)`` (launch
+@wp.func
+def _split_sample(value: wp.array4d(dtype=Any), cw: wp.array4d(dtype=Any), cr: wp.array4d(dtype=wp.int32), n: int,
+                  qm: int, i: int, m: int, d: int, z: Any):
+    """Weight times bilinear sample ``i`` of channel ``d`` from what :func:`sample_cells` wrote,
+    the sums of :func:`_sample` in its order."""
+    sample = type(z)(cw[n, qm, i, 5])
+    sample += _split_term(value, cw, cr, n, qm, i, m, d, 0, z)
+    sample += _split_term(value, cw, cr, n, qm, i, m, d, 1, z)
+    sample += _split_term(value, cw, cr, n, qm, i, m, d, 2, z)
+    sample += _split_term(value, cw, cr, n, qm, i, m, d, 3, z)
+    return type(z)(cw[n, qm, i, 4]) * sample
+
+
+_SPLIT_DOC = """The second pass of the ``split`` forward: a thread per ``(n, q, m, d)`` (launch
     ``(N, Q, M, D)``, as :func:`forward`) reads each sample's factors, weight and rows (the same
     addresses in every lane of a warp: one broadcast read each) and its four corners (one
     coalesced row segment each), and adds the sums :func:`forward` adds, in its order."""
-    n, q, m, d = wp.tid()
-    dd = value.shape[3]
-    qm = q * value.shape[2] + m
-    acc = type(z)(0.0)
-    for i in range(cw.shape[2]):
-        sample = type(z)(cw[n, qm, i, 5])
-        sample += _split_term(value, cw, cr, n, qm, i, m, d, 0, z)
-        sample += _split_term(value, cw, cr, n, qm, i, m, d, 1, z)
-        sample += _split_term(value, cw, cr, n, qm, i, m, d, 2, z)
-        sample += _split_term(value, cw, cr, n, qm, i, m, d, 3, z)
-        acc += type(z)(cw[n, qm, i, 4]) * sample
-    out[n, q, m * dd + d] = out.dtype(acc)
+
+_SPLIT4_DOC = """``forward_split`` four samples a step (``deform_forward = "split4"``, D-60): the
+    four samples' factor and row reads, then their sixteen corner reads, are in flight
+    together, where ``forward_split`` waits for two dependent L2 round trips (a row, then the
+    corner it names) per sample, 24 for the model's 12 samples; added in sample order."""
+
+
+def _forward_split_kernel(unroll: int, name: str, doc: str):
+    """The split forward's second pass with ``unroll`` samples a step (a captured loop bound):
+    ``forward_split`` (1) and ``forward_split4`` (4), the one code of both."""
+    k_unroll = wp.constant(unroll)
+
+    def kernel(value: wp.array4d(dtype=Any), cw: wp.array4d(dtype=Any), cr: wp.array4d(dtype=wp.int32),
+               out: wp.array3d(dtype=Any), z: Any):
+        n, q, m, d = wp.tid()
+        dd = value.shape[3]
+        qm = q * value.shape[2] + m
+        acc = type(z)(0.0)
+        samples = cw.shape[2]
+        body = samples - samples % k_unroll
+        for i0 in range(0, body, k_unroll):
+            s = wp.vector(dtype=type(z), length=k_unroll)
+            for u in range(k_unroll):  # independent until they are added
+                s[u] = _split_sample(value, cw, cr, n, qm, i0 + u, m, d, z)
+            for u in range(k_unroll):
+                acc += s[u]
+        for i in range(body, samples):
+            acc += _split_sample(value, cw, cr, n, qm, i, m, d, z)
+        out[n, q, m * dd + d] = out.dtype(acc)
+
+    kernel.__name__ = kernel.__qualname__ = name
+    kernel.__doc__ = doc
+    return wp.kernel(enable_backward=False)(kernel)
+
+
+forward_split = _forward_split_kernel(1, "forward_split", _SPLIT_DOC)
+forward_split4 = _forward_split_kernel(4, "forward_split4", _SPLIT4_DOC)
 
 
 @wp.kernel(enable_backward=False)
@@ -380,9 +417,9 @@ _c.overload_all(forward, _forward_types)
 _c.overload_all(forward_channels, _forward_types)
 _c.overload_all(sample_cells, lambda io, acc: {"loc": wp.array4d(dtype=acc), "wgt": wp.array3d(dtype=io),
                                                "cw": wp.array4d(dtype=acc), "cr": wp.array4d(dtype=wp.int32), "z": acc})
-_c.overload_all(forward_split, lambda io, acc: {"value": wp.array4d(dtype=io), "cw": wp.array4d(dtype=acc),
-                                                "cr": wp.array4d(dtype=wp.int32), "out": wp.array3d(dtype=io),
-                                                "z": acc})
+for _k in (forward_split, forward_split4):
+    _c.overload_all(_k, lambda io, acc: {"value": wp.array4d(dtype=io), "cw": wp.array4d(dtype=acc),
+                                         "cr": wp.array4d(dtype=wp.int32), "out": wp.array3d(dtype=io), "z": acc})
 _c.overload_all(backward_value, lambda io, acc: {k: v for k, v in _types(io, acc).items()
                                                  if k in ("loc", "wgt", "grad", "g_value", "z")})
 _c.overload_all(backward_points, lambda io, acc: {k: v for k, v in _types(io, acc).items()

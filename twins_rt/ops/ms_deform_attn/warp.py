@@ -2,7 +2,8 @@
 
 Forward, the ``deform_forward`` switch: ``split`` (the default, D-57: ``sample_cells``, a thread
 per sample writing its corner factors, weight and rows, then ``forward_split``, a thread per
-``(n, q, m, d)``), ``lanes`` (one launch, a thread per ``(n, q, m, d)``) or ``channels`` (a
+``(n, q, m, d)``), ``split4`` (the same, its second pass four samples a step; opt-in, D-60),
+``lanes`` (one launch, a thread per ``(n, q, m, d)``) or ``channels`` (a
 thread per ``DG`` channels). Backward, each launch only where its
 gradient is needed: ``backward_value`` (a thread per ``(n, q, m, d)``, ``g_value`` by
 ``atomic_add`` into a zeroed accumulator-dtype buffer), ``backward_points`` (a thread per
@@ -69,17 +70,18 @@ def forward(value: torch.Tensor, locations: torch.Tensor, weights: torch.Tensor,
     elif choice == "channels":
         rt.launch(k.forward_channels, (n, q, m, -(-d // k.DG)),
                   [rt.arr(value), rt.arr(loc), rt.arr(wgt), rt.arr(out), *levels], value.device)
-    elif choice == "split":
+    elif choice in ("split", "split4"):
         samples = loc.shape[2]
         cw = torch.empty((n, q * m, samples, 6), device=value.device, dtype=loc.dtype)
         cr = torch.empty((n, q * m, samples, 4), device=value.device, dtype=torch.int32)
         # sample_cells takes no level count: a sample's level is its index // points per level
         rt.launch(k.sample_cells, (n, q * m, samples), [rt.arr(loc), rt.arr(wgt), rt.arr(cw), rt.arr(cr), *levels[1:]],
                   value.device)
-        rt.launch(k.forward_split, (n, q, m, d), [rt.arr(value), rt.arr(cw), rt.arr(cr), rt.arr(out),
-                                                  rt.acc(value.dtype, 0.0)], value.device)
+        second = k.forward_split4 if choice == "split4" else k.forward_split
+        rt.launch(second, (n, q, m, d), [rt.arr(value), rt.arr(cw), rt.arr(cr), rt.arr(out), rt.acc(value.dtype, 0.0)],
+                  value.device)
     else:
-        raise ValueError(f"deform_forward must be 'split', 'lanes' or 'channels', got {choice!r}")
+        raise ValueError(f"deform_forward must be 'split', 'split4', 'lanes' or 'channels', got {choice!r}")
     return out
 
 
