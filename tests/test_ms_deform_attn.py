@@ -252,12 +252,16 @@ def test_the_other_forwards_spread_non_finite_positions_as_the_reference(bad, ch
 
 
 @pytest.mark.parametrize("levels,points", [(1, 7), (2, 3), (3, 2), (1, 2)])
-def test_split4_steps_and_tail_add_the_samples_in_order(levels, points):
+def test_split4_steps_and_tail_add_the_samples_in_order(levels, points, monkeypatch):
     """``deform_forward = "split4"``: four samples a step, then the rest one by one (7, 6, 6 and 2
     samples: a step and a tail, a tail alone); float64 against the ``split`` forward, whose sums
     it adds in the same order, and against the reference."""
     from twins_rt.kernel_config import kernel_config
+    from twins_rt.ops import _warp_runtime as rt
 
+    launched = []
+    real = rt.launch
+    monkeypatch.setattr(rt, "launch", lambda k, *a, **kw: launched.append(k.key) or real(k, *a, **kw))
     sizes = ((5, 6), (3, 4), (2, 1))[:levels]
     gen = torch.Generator().manual_seed(levels * 10 + points)
     value = torch.randn((2, sum(h * w for h, w in sizes), 3, 5), generator=gen, dtype=torch.float64)
@@ -268,4 +272,5 @@ def test_split4_steps_and_tail_add_the_samples_in_order(levels, points):
     with kernel_config(deform_forward="split"):
         split = _warp(value, locations, weights, shapes=sizes)
     torch.testing.assert_close(got, split, atol=1e-12, rtol=1e-12)
+    assert launched == ["sample_cells_t", "forward_split4", "sample_cells", "forward_split"], launched
     torch.testing.assert_close(got, REF(value, locations, weights, shapes=sizes), atol=1e-10, rtol=1e-10)

@@ -28,8 +28,9 @@ views the op's ``(N, Q, M, L, P[, 2])`` tensors so, without a copy). The output 
   reads of them are the same in every lane of a warp, and whose corner reads stay one
   coalesced segment each (``forward_channels`` gives that up: a warp spans 8 heads, so one
   corner read touches 8 rows).
-- ``forward_split4`` (``deform_forward = "split4"``, opt-in, D-60): ``forward_split`` four
-  samples a step, their reads in flight together.
+- ``sample_cells_t`` + ``forward_split4`` (``deform_forward = "split4"``, opt-in, D-60): the
+  first pass into ``[n, qm, k, i]`` buffers (coalesced stores), the second four samples a
+  step, their reads in flight together.
 - ``backward_value``: the same threads; ``g_value`` by ``atomic_add`` (coalesced over ``d``: the
   queries that sample one corner overlap in a data-dependent way) into an accumulator-dtype buffer.
 - ``backward_points``: a thread per sample; ``g_loc`` and ``g_wgt``, sums over the head's ``D``
@@ -232,54 +233,88 @@ def forward_channels(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), w
             out[n, q, m * dd + d0 + j] = out.dtype(acc[j])
 
 
-@wp.kernel(enable_backward=False)
-def sample_cells(loc: wp.array4d(dtype=Any), wgt: wp.array3d(dtype=Any), cw: wp.array4d(dtype=Any),
-                 cr: wp.array4d(dtype=wp.int32), npts: int, h0: int, w0: int, h1: int, w1: int,
-                 h2: int, w2: int, h3: int, w3: int, s0: int, s1: int, s2: int, s3: int, z: Any):
-    """The first pass of the ``split`` forward: a thread per sample (launch ``(N, Q*M, L*P)``)
+_CELLS_DOC = """The first pass of the ``split`` forward: a thread per sample (launch ``(N, Q*M, L*P)``)
     writes what every channel of it needs: ``cw[n, qm, i]`` = the four corners' bilinear factors
     (``(1-fx)(1-fy), fx(1-fy), (1-fx)fy, fx fy``), the weight and the non-finite term (0, or NaN
     for a NaN / infinite position), ``cr[n, qm, i]`` = the corners' rows of ``value`` (``-1``
     outside the map)."""
-    n, qm, i = wp.tid()
-    hh, ww, start = _level(i // npts, h0, w0, h1, w1, h2, w2, h3, w3, s0, s1, s2, s3)
-    x, y, a, x0, y0, fx, fy = _point(loc, wgt, n, qm, i, ww, hh, z)
-    r00, r01, r10, r11 = _cell_rows(x0, y0, ww, hh, start)
-    k00, k01, k10, k11 = _cell_inside(x0, y0, ww, hh)
-    c00, c01, c10, c11 = _corner_factors(fx, fy)
-    cw[n, qm, i, 0] = cw.dtype(c00)
-    cw[n, qm, i, 1] = cw.dtype(c01)
-    cw[n, qm, i, 2] = cw.dtype(c10)
-    cw[n, qm, i, 3] = cw.dtype(c11)
-    cw[n, qm, i, 4] = cw.dtype(a)
-    cw[n, qm, i, 5] = cw.dtype(_nonfinite(x, y))
-    cr[n, qm, i, 0] = wp.where(k00, r00, -1)
-    cr[n, qm, i, 1] = wp.where(k01, r01, -1)
-    cr[n, qm, i, 2] = wp.where(k10, r10, -1)
-    cr[n, qm, i, 3] = wp.where(k11, r11, -1)
+
+_CELLS_T_DOC = """``sample_cells`` for ``split4``, into ``cw[n, qm, k, i]`` and ``cr[n, qm, k, i]``: the
+    lanes of a warp, consecutive samples, write each value to consecutive addresses (one
+    segment a store), where ``sample_cells``' ``[n, qm, i, k]`` spreads a store over 24 or 16
+    bytes a lane (six and four times the L2 sectors)."""
+
+
+@wp.func
+def _at(a: wp.array4d(dtype=Any), n: int, qm: int, i: int, k: int, tr: int):
+    """``a[n, qm, i, k]``, or ``a[n, qm, k, i]`` for the transposed buffers (``tr``, a literal)."""
+    if tr != 0:
+        return a[n, qm, k, i]
+    return a[n, qm, i, k]
+
+
+def _sample_cells_kernel(transposed: int, name: str, doc: str):
+    """The split forward's first pass, writing ``[n, qm, i, k]`` (``sample_cells``) or
+    ``[n, qm, k, i]`` (``sample_cells_t``); one code (the layout a captured constant)."""
+    tr = wp.constant(transposed)
+
+    @wp.func
+    def put(a: wp.array4d(dtype=Any), n: int, qm: int, i: int, k: int, v: Any):
+        if tr != 0:
+            a[n, qm, k, i] = v
+        else:
+            a[n, qm, i, k] = v
+
+    def kernel(loc: wp.array4d(dtype=Any), wgt: wp.array3d(dtype=Any), cw: wp.array4d(dtype=Any),
+               cr: wp.array4d(dtype=wp.int32), npts: int, h0: int, w0: int, h1: int, w1: int,
+               h2: int, w2: int, h3: int, w3: int, s0: int, s1: int, s2: int, s3: int, z: Any):
+        n, qm, i = wp.tid()
+        hh, ww, start = _level(i // npts, h0, w0, h1, w1, h2, w2, h3, w3, s0, s1, s2, s3)
+        x, y, a, x0, y0, fx, fy = _point(loc, wgt, n, qm, i, ww, hh, z)
+        r00, r01, r10, r11 = _cell_rows(x0, y0, ww, hh, start)
+        k00, k01, k10, k11 = _cell_inside(x0, y0, ww, hh)
+        c00, c01, c10, c11 = _corner_factors(fx, fy)
+        put(cw, n, qm, i, 0, cw.dtype(c00))
+        put(cw, n, qm, i, 1, cw.dtype(c01))
+        put(cw, n, qm, i, 2, cw.dtype(c10))
+        put(cw, n, qm, i, 3, cw.dtype(c11))
+        put(cw, n, qm, i, 4, cw.dtype(a))
+        put(cw, n, qm, i, 5, cw.dtype(_nonfinite(x, y)))
+        put(cr, n, qm, i, 0, wp.where(k00, r00, -1))
+        put(cr, n, qm, i, 1, wp.where(k01, r01, -1))
+        put(cr, n, qm, i, 2, wp.where(k10, r10, -1))
+        put(cr, n, qm, i, 3, wp.where(k11, r11, -1))
+
+    kernel.__name__ = kernel.__qualname__ = name
+    kernel.__doc__ = doc
+    return wp.kernel(enable_backward=False)(kernel)
+
+
+sample_cells = _sample_cells_kernel(0, "sample_cells", _CELLS_DOC)
+sample_cells_t = _sample_cells_kernel(1, "sample_cells_t", _CELLS_T_DOC)
 
 
 @wp.func
 def _split_term(value: wp.array4d(dtype=Any), cw: wp.array4d(dtype=Any), cr: wp.array4d(dtype=wp.int32), n: int,
-                qm: int, i: int, m: int, d: int, k: int, z: Any):
+                qm: int, i: int, m: int, d: int, k: int, tr: int, z: Any):
     """Corner ``k``'s term of sample ``i``: its factor times ``value`` there, 0 outside the map
     (the read clamped to row 0, a select after it: a non-finite value there cannot leak in)."""
-    r = cr[n, qm, i, k]
+    r = _at(cr, n, qm, i, k, tr)
     v = type(z)(value[n, wp.max(r, 0), m, d])
-    return wp.where(r >= 0, type(z)(cw[n, qm, i, k]) * v, type(z)(0.0))
+    return wp.where(r >= 0, type(z)(_at(cw, n, qm, i, k, tr)) * v, type(z)(0.0))
 
 
 @wp.func
 def _split_sample(value: wp.array4d(dtype=Any), cw: wp.array4d(dtype=Any), cr: wp.array4d(dtype=wp.int32), n: int,
-                  qm: int, i: int, m: int, d: int, z: Any):
+                  qm: int, i: int, m: int, d: int, tr: int, z: Any):
     """Weight times bilinear sample ``i`` of channel ``d`` from what :func:`sample_cells` wrote,
     the sums of :func:`_sample` in its order."""
-    sample = type(z)(cw[n, qm, i, 5])
-    sample += _split_term(value, cw, cr, n, qm, i, m, d, 0, z)
-    sample += _split_term(value, cw, cr, n, qm, i, m, d, 1, z)
-    sample += _split_term(value, cw, cr, n, qm, i, m, d, 2, z)
-    sample += _split_term(value, cw, cr, n, qm, i, m, d, 3, z)
-    return type(z)(cw[n, qm, i, 4]) * sample
+    sample = type(z)(_at(cw, n, qm, i, 5, tr))
+    sample += _split_term(value, cw, cr, n, qm, i, m, d, 0, tr, z)
+    sample += _split_term(value, cw, cr, n, qm, i, m, d, 1, tr, z)
+    sample += _split_term(value, cw, cr, n, qm, i, m, d, 2, tr, z)
+    sample += _split_term(value, cw, cr, n, qm, i, m, d, 3, tr, z)
+    return type(z)(_at(cw, n, qm, i, 4, tr)) * sample
 
 
 _SPLIT_DOC = """The second pass of the ``split`` forward: a thread per ``(n, q, m, d)`` (launch
@@ -287,16 +322,19 @@ _SPLIT_DOC = """The second pass of the ``split`` forward: a thread per ``(n, q, 
     addresses in every lane of a warp: one broadcast read each) and its four corners (one
     coalesced row segment each), and adds the sums :func:`forward` adds, in its order."""
 
-_SPLIT4_DOC = """``forward_split`` four samples a step (``deform_forward = "split4"``, D-60): the
-    four samples' factor and row reads, then their sixteen corner reads, are in flight
-    together, where ``forward_split`` waits for two dependent L2 round trips (a row, then the
-    corner it names) per sample, 24 for the model's 12 samples; added in sample order."""
+_SPLIT4_DOC = """``forward_split`` four samples a step, from ``sample_cells_t``'s buffers
+    (``deform_forward = "split4"``, D-60): the four samples' factor and row reads, then their
+    sixteen corner reads, are in flight together, where ``forward_split`` waits for two
+    dependent L2 round trips (a row, then the corner it names) per sample, 24 for the model's
+    12 samples; added in sample order."""
 
 
-def _forward_split_kernel(unroll: int, name: str, doc: str):
-    """The split forward's second pass with ``unroll`` samples a step (a captured loop bound):
-    ``forward_split`` (1) and ``forward_split4`` (4), the one code of both."""
+def _forward_split_kernel(unroll: int, transposed: int, name: str, doc: str):
+    """The split forward's second pass with ``unroll`` samples a step from ``[n, qm, i, k]`` or
+    (``transposed``) ``[n, qm, k, i]`` buffers (captured constants): ``forward_split`` (1, plain)
+    and ``forward_split4`` (4, transposed), the one code of both."""
     k_unroll = wp.constant(unroll)
+    tr = wp.constant(transposed)
 
     def kernel(value: wp.array4d(dtype=Any), cw: wp.array4d(dtype=Any), cr: wp.array4d(dtype=wp.int32),
                out: wp.array3d(dtype=Any), z: Any):
@@ -305,15 +343,17 @@ def _forward_split_kernel(unroll: int, name: str, doc: str):
         qm = q * value.shape[2] + m
         acc = type(z)(0.0)
         samples = cw.shape[2]
+        if tr != 0:
+            samples = cw.shape[3]
         body = samples - samples % k_unroll
         for i0 in range(0, body, k_unroll):
             s = wp.vector(dtype=type(z), length=k_unroll)
             for u in range(k_unroll):  # independent until they are added
-                s[u] = _split_sample(value, cw, cr, n, qm, i0 + u, m, d, z)
+                s[u] = _split_sample(value, cw, cr, n, qm, i0 + u, m, d, tr, z)
             for u in range(k_unroll):
                 acc += s[u]
         for i in range(body, samples):
-            acc += _split_sample(value, cw, cr, n, qm, i, m, d, z)
+            acc += _split_sample(value, cw, cr, n, qm, i, m, d, tr, z)
         out[n, q, m * dd + d] = out.dtype(acc)
 
     kernel.__name__ = kernel.__qualname__ = name
@@ -321,8 +361,8 @@ def _forward_split_kernel(unroll: int, name: str, doc: str):
     return wp.kernel(enable_backward=False)(kernel)
 
 
-forward_split = _forward_split_kernel(1, "forward_split", _SPLIT_DOC)
-forward_split4 = _forward_split_kernel(4, "forward_split4", _SPLIT4_DOC)
+forward_split = _forward_split_kernel(1, 0, "forward_split", _SPLIT_DOC)
+forward_split4 = _forward_split_kernel(4, 1, "forward_split4", _SPLIT4_DOC)
 
 
 @wp.kernel(enable_backward=False)
@@ -415,8 +455,9 @@ def _forward_types(io, acc):
 
 _c.overload_all(forward, _forward_types)
 _c.overload_all(forward_channels, _forward_types)
-_c.overload_all(sample_cells, lambda io, acc: {"loc": wp.array4d(dtype=acc), "wgt": wp.array3d(dtype=io),
-                                               "cw": wp.array4d(dtype=acc), "cr": wp.array4d(dtype=wp.int32), "z": acc})
+for _k in (sample_cells, sample_cells_t):
+    _c.overload_all(_k, lambda io, acc: {"loc": wp.array4d(dtype=acc), "wgt": wp.array3d(dtype=io),
+                                         "cw": wp.array4d(dtype=acc), "cr": wp.array4d(dtype=wp.int32), "z": acc})
 for _k in (forward_split, forward_split4):
     _c.overload_all(_k, lambda io, acc: {"value": wp.array4d(dtype=io), "cw": wp.array4d(dtype=acc),
                                          "cr": wp.array4d(dtype=wp.int32), "out": wp.array3d(dtype=io), "z": acc})

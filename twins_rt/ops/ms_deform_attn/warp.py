@@ -72,12 +72,15 @@ def forward(value: torch.Tensor, locations: torch.Tensor, weights: torch.Tensor,
                   [rt.arr(value), rt.arr(loc), rt.arr(wgt), rt.arr(out), *levels], value.device)
     elif choice in ("split", "split4"):
         samples = loc.shape[2]
-        cw = torch.empty((n, q * m, samples, 6), device=value.device, dtype=loc.dtype)
-        cr = torch.empty((n, q * m, samples, 4), device=value.device, dtype=torch.int32)
-        # sample_cells takes no level count: a sample's level is its index // points per level
-        rt.launch(k.sample_cells, (n, q * m, samples), [rt.arr(loc), rt.arr(wgt), rt.arr(cw), rt.arr(cr), *levels[1:]],
+        # split4's buffers are [n, qm, k, i] (a sample's values apart, the samples' together: its
+        # first pass writes coalesced), split's [n, qm, i, k]
+        first, second, per = ((k.sample_cells_t, k.forward_split4, lambda j: (j, samples)) if choice == "split4"
+                              else (k.sample_cells, k.forward_split, lambda j: (samples, j)))
+        cw = torch.empty((n, q * m, *per(6)), device=value.device, dtype=loc.dtype)
+        cr = torch.empty((n, q * m, *per(4)), device=value.device, dtype=torch.int32)
+        # the first pass takes no level count: a sample's level is its index // points per level
+        rt.launch(first, (n, q * m, samples), [rt.arr(loc), rt.arr(wgt), rt.arr(cw), rt.arr(cr), *levels[1:]],
                   value.device)
-        second = k.forward_split4 if choice == "split4" else k.forward_split
         rt.launch(second, (n, q, m, d), [rt.arr(value), rt.arr(cw), rt.arr(cr), rt.arr(out), rt.acc(value.dtype, 0.0)],
                   value.device)
     else:
