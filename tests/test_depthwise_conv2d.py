@@ -127,13 +127,17 @@ def test_backends_that_do_not_implement_it_leave_it_to_auto():
 
 def test_auto_takes_warp_on_cuda_for_the_kernel_size_it_has():
     """Measured faster than cuDNN on the H100 (D-53): auto takes Warp on CUDA at kernel size 7 in
-    float32 and float16, torch (cuDNN) for other sizes, and torch on the CPU (the reference)."""
+    float32 and float16, torch (cuDNN) for other sizes and bfloat16, and torch on the CPU (the
+    reference)."""
     for dtype in (torch.float32, torch.float16):
         assert ops.select_backend("depthwise_conv2d", None, torch.device("cuda"), dtype, kernel=7,
                                   channels=96).name == "warp"
         assert ops.select_backend("depthwise_conv2d", None, torch.device("cuda"), dtype, kernel=3,
                                   channels=96).name == "torch"
     assert ops.select_backend("depthwise_conv2d", None, torch.device("cpu"), torch.float32, kernel=7,
+                              channels=96).name == "torch"
+    # bfloat16 is not a Warp dtype: cuDNN keeps it
+    assert ops.select_backend("depthwise_conv2d", None, torch.device("cuda"), torch.bfloat16, kernel=7,
                               channels=96).name == "torch"
 
 
