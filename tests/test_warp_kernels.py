@@ -471,3 +471,69 @@ def test_stereo_backward_auto_is_levels_unless_torch_is_asked_for_determinism():
             impl.stereo_backward_kernel(4, 4, 160, tile)
     finally:
         torch.use_deterministic_algorithms(was)
+
+
+@pytest.mark.parametrize("rows", [None, 4])
+def test_simt_linear_attention_forward_matches_the_reference(monkeypatch, rows):
+    """``attention_forward = "simt"`` (D-61): every case of the op's table (odd sizes, batch > 1,
+    heads) against the reference, forward and gradients (the backward is the tile one), with
+    one row chunk and with chunks of 4 rows (several partials summed); it launches
+    ``state_simt`` and ``attend_simt`` and no concatenated ``[V | 1]``."""
+    import torch
+
+    from twins_rt import verify
+    from twins_rt.kernel_config import kernel_config
+    from twins_rt.ops import _warp_runtime as rt
+    from twins_rt.ops.linear_attention import warp as impl
+
+    monkeypatch.setattr(impl, "SIMT_ROWS", rows)
+    taken, cats = [], []
+    for name in ("launch", "launch_tiled"):
+        real = getattr(rt, name)
+        monkeypatch.setattr(rt, name, lambda k, *a, _real=real, **kw: taken.append(k.key) or _real(k, *a, **kw))
+    real_cat = impl._ones_col
+    monkeypatch.setattr(impl, "_ones_col", lambda v: cats.append(v.shape) or real_cat(v))
+    cases = [c for c in verify.cases("test") if c.op == "linear_attention"]
+    with kernel_config(attention_forward="simt"):
+        with torch.no_grad():
+            for case in cases:
+                x = case.build(torch.Generator().manual_seed(0), torch.device("cpu"), torch.float64)
+                got = case.call(x, "warp")
+                torch.testing.assert_close(got, case.reference(x), atol=1e-10, rtol=1e-10, msg=lambda m: f"{case.id}: {m}")
+        assert {"state_simt", "attend_simt"} <= set(taken) and not {"state", "attend"} & set(taken), sorted(set(taken))
+        assert not cats  # the forward makes no [V | 1] copy
+        results = [verify.compare(case, "warp", device="cpu", dtype=torch.float32) for case in cases]
+    failed = [f"{r.case}: {r.message or r.worst_rel}" for r in results if not r.passed]
+    assert not failed and len(results) == len(cases) >= 4, failed
+
+
+def test_simt_linear_attention_float16_and_non_finite_inputs(monkeypatch):
+    """float16 as CUDA runs it (accumulated in float32; the registry keeps float16 off Warp's CPU
+    backend, allowed here) against the float32 reference, and non-finite inputs: a NaN key
+    makes every output NaN, a NaN or infinite query only its own row, as in the reference."""
+    import torch
+
+    from twins_rt import ops
+    from twins_rt.kernel_config import kernel_config
+    from twins_rt.ops import _registry
+    from twins_rt.ops.linear_attention import reference, warp as impl
+
+    monkeypatch.setattr(impl, "SIMT_ROWS", 8)
+    monkeypatch.setitem(_registry.BACKENDS["warp"].dtypes, "cpu", (torch.float32, torch.float64, torch.float16))
+    gen = torch.Generator().manual_seed(2)
+    q, k = (torch.randn((2, 19, 10), generator=gen) for _ in range(2))
+    v = torch.randn((2, 19, 13), generator=gen)
+    with kernel_config(attention_forward="simt"):
+        got = ops.linear_attention(q.half(), k.half(), v.half(), backend="warp")
+        want = reference.linear_attention(q.half().float(), k.half().float(), v.half().float())
+        assert got.dtype == torch.float16
+        torch.testing.assert_close(got.float(), want, atol=2e-3, rtol=2e-3)
+        for name, (b, n, d), bad in (("q", (1, 4, 2), float("nan")), ("q", (0, 7, 9), float("inf")),
+                                     ("k", (1, 3, 0), float("nan"))):
+            x = {"q": q.clone(), "k": k.clone(), "v": v}
+            x[name][b, n, d] = bad
+            got = ops.linear_attention(x["q"], x["k"], x["v"], backend="warp")
+            want = reference.linear_attention(x["q"], x["k"], x["v"])
+            assert torch.equal(torch.isfinite(got), torch.isfinite(want)) and not torch.isfinite(want).all(), name
+            both = torch.isfinite(got)
+            torch.testing.assert_close(got[both], want[both], atol=1e-5, rtol=1e-5)

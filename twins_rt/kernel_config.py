@@ -19,8 +19,8 @@ When a value is read (decision; each switch's ``policy`` in :data:`SWITCHES`):
   (run that setting in its own process, with a kernel bundle built for it).
 - ``process``: ``recorded_launches`` (``TWINS_RT_WARP_RECORDED_LAUNCH``) and
   ``pairwise_forward`` (``TWINS_RT_PAIRWISE_FORWARD``), ``stereo_forward`` and
-  ``stereo_backward`` (``TWINS_RT_STEREO_FORWARD`` / ``_BACKWARD``) and ``deform_forward``
-  (``TWINS_RT_DEFORM_FORWARD``) pick between launch paths or
+  ``stereo_backward`` (``TWINS_RT_STEREO_FORWARD`` / ``_BACKWARD``), ``deform_forward``
+  (``TWINS_RT_DEFORM_FORWARD``) and ``attention_forward`` (``TWINS_RT_ATTENTION_FORWARD``) pick between launch paths or
   kernels that are all loaded, so an override changes them at run time; the environment
   is read once per process (:func:`reload` reads it again).
 - ``call``: ``kernel_bundle`` (``TWINS_RT_KERNEL_BUNDLE``), ``opencl_platform`` and
@@ -74,6 +74,9 @@ class KernelConfig:
     #: the pairwise layer's forward kernel: ``"wide"`` (register-blocked, any size), ``"tile"``
     #: (tile GEMMs where K*D <= 32) or ``"simt"`` (8 outputs a thread)
     pairwise_forward: str = "wide"
+    #: linear attention's forward: ``"tile"`` (Warp tile GEMMs, the measured one) or ``"simt"``
+    #: (register-blocked, no tiles; D-61, opt-in)
+    attention_forward: str = "tile"
     #: the fused stereo lookup's forward kernel: ``"gather"`` (a thread per pixel and level,
     #: packed levels; decision D-50, the fastest on the H100), ``"taps"`` (gather's work over
     #: three threads a pixel and level, a third of its outputs each; D-58, opt-in), ``"rows"``
@@ -197,6 +200,8 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
     Switch("pairwise_forward", "TWINS_RT_PAIRWISE_FORWARD", PROCESS,
            _choices(("wide", "wide"), ("tile", "tile"), ("simt", "simt")),
            _one_of("wide", "tile", "simt"), "'wide', 'tile' or 'simt'", profile=True),
+    Switch("attention_forward", "TWINS_RT_ATTENTION_FORWARD", PROCESS, _choices(("tile", "tile"), ("simt", "simt")),
+           _one_of("tile", "simt"), "'tile' or 'simt'", profile=True),
     Switch("stereo_forward", "TWINS_RT_STEREO_FORWARD", PROCESS,
            _choices(("gather", "gather"), ("taps", "taps"), ("rows", "rows"), ("pooled", "pooled")),
            _one_of("gather", "taps", "rows", "pooled"), "'gather', 'taps', 'rows' or 'pooled'", profile=True),

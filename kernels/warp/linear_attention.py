@@ -8,6 +8,9 @@ Shapes are 3-D ``(B, rows, cols)``. The state is kept as ``SZ = [S | z]`` ``(B, 
   few output tiles still fill the GPU); the launcher sums the ``P`` partials.
   Grid ``(B*P, ceil(D/T), ceil(E1/T))``. Padded rows give ``phi(0) * 0 = 0``.
 - ``attend``: ``out = (phi(Q) @ S) / (phi(Q) @ z + eps)``, grid ``(B, ceil(N/T), ceil(E/T))``.
+- ``state_simt`` and ``attend_simt`` (``attention_forward = "simt"``, opt-in, D-61): the same
+  two passes register-blocked without tiles or shared memory (``RI x RJ`` and ``RT x RJ``
+  outputs a thread), ``V`` extended by its ones column in the kernel.
 - ``rowstats`` (thread per row): ``den_n``, ``c_n = g_n . out_n / den_n``, writes
   ``Gext = [g / den | -c]`` ``(B, N, E+1)``.
 - ``gemm_nt_dphi``: ``out = (X @ Y^T) * phi'(Z)`` (``gq`` from ``Gext, SZ, q``; ``gk`` from
@@ -103,6 +106,89 @@ def gemm_phi_nn(a: wp.array3d(dtype=Any), y: wp.array3d(dtype=Any), out: wp.arra
     wp.tile_store(out[b], wp.tile_astype(acc, out.dtype), offset=(i * T, j * T))
 
 
+RI = wp.constant(4)  # rows of SZ (the D of phi(K)) a thread of state_simt sums
+RJ = wp.constant(8)  # columns a thread of state_simt and attend_simt holds (E, and 1 for z)
+RT = wp.constant(4)  # rows (queries) a thread of attend_simt computes
+
+
+@wp.kernel(enable_backward=False)
+def state_simt(a: wp.array3d(dtype=Any), v: wp.array3d(dtype=Any), part: wp.array4d(dtype=Any), steps: int,
+               scale: Any):
+    """``part[b, p] = phi(A_chunk)^T [V_chunk | 1]`` over rows ``p*steps ..`` (``deform``-free
+    SIMT, ``attention_forward = "simt"``, D-61): a thread per ``(b*P + p, RI rows of D, RJ
+    columns of E+1)`` (launch ``(B*P, ceil(D/RI), ceil((E+1)/RJ))``) holds its ``RI x RJ`` sums
+    in registers and reads, per row of the chunk, ``RI`` values of ``A`` and ``RJ`` of ``V`` (a
+    warp's lanes are consecutive column groups: one segment of ``V``'s row, ``A`` broadcast).
+    Column ``E`` is ``z``'s (``V`` extended by ones in the kernel, no concatenated copy). Reads
+    past ``D`` / ``E`` are clamped and selected to 0 (a non-finite value there cannot leak in)."""
+    bp, ib, jb = wp.tid()
+    nparts = part.shape[1]
+    bb = bp // nparts
+    p = bp - bb * nparts
+    d = a.shape[2]
+    e = v.shape[2]
+    i0 = ib * RI
+    j0 = jb * RJ
+    zero = type(scale)(0.0)
+    one = type(scale)(1.0)
+    acc = wp.matrix(dtype=type(scale), shape=(RI, RJ))
+    m0 = p * steps
+    for t in range(m0, wp.min(m0 + steps, a.shape[1])):
+        ka = wp.vector(dtype=type(scale), length=RI)
+        for r in range(RI):
+            x = type(scale)(a[bb, t, wp.min(i0 + r, d - 1)])
+            ka[r] = wp.where(i0 + r < d, _c.phi(x), zero)
+        vb = wp.vector(dtype=type(scale), length=RJ)
+        for c in range(RJ):
+            j = j0 + c
+            y = type(scale)(v[bb, t, wp.min(j, e - 1)])
+            vb[c] = wp.where(j < e, y, wp.where(j == e, one, zero))
+        for r in range(RI):
+            for c in range(RJ):
+                acc[r, c] += ka[r] * vb[c]
+    for r in range(RI):
+        for c in range(RJ):
+            if i0 + r < d and j0 + c <= e:
+                part[bb, p, i0 + r, j0 + c] = part.dtype(acc[r, c])
+
+
+@wp.kernel(enable_backward=False)
+def attend_simt(q: wp.array3d(dtype=Any), sz: wp.array3d(dtype=Any), out: wp.array3d(dtype=Any), eps: Any):
+    """``out = (phi(Q) @ S) / (phi(Q) @ z + eps)`` (``attention_forward = "simt"``, D-61): a thread
+    per ``(b, RT rows, RJ columns)`` (launch ``(B, ceil(N/RT), ceil(E/RJ))``) holds ``RT x RJ``
+    numerators and ``RT`` denominators in registers; per ``d`` it reads ``RT`` values of ``Q``
+    (broadcast in a warp), ``RJ`` of ``S`` (one segment over the lanes) and one of ``z``. Reads
+    past ``N`` / ``E`` are clamped and selected to 0."""
+    b, tb, jb = wp.tid()
+    n = q.shape[1]
+    d = q.shape[2]
+    e = out.shape[2]
+    t0 = tb * RT
+    j0 = jb * RJ
+    zero = type(eps)(0.0)
+    num = wp.matrix(dtype=type(eps), shape=(RT, RJ))
+    den = wp.vector(dtype=type(eps), length=RT)
+    for r in range(RT):
+        den[r] = eps
+    for i in range(d):
+        qa = wp.vector(dtype=type(eps), length=RT)
+        for r in range(RT):
+            x = type(eps)(q[b, wp.min(t0 + r, n - 1), i])
+            qa[r] = wp.where(t0 + r < n, _c.phi(x), zero)
+        sb = wp.vector(dtype=type(eps), length=RJ)
+        for c in range(RJ):
+            sb[c] = wp.where(j0 + c < e, sz[b, i, wp.min(j0 + c, e - 1)], zero)
+        zi = sz[b, i, e]
+        for r in range(RT):
+            den[r] += qa[r] * zi
+            for c in range(RJ):
+                num[r, c] += qa[r] * sb[c]
+    for r in range(RT):
+        for c in range(RJ):
+            if t0 + r < n and j0 + c < e:
+                out[b, t0 + r, j0 + c] = out.dtype(num[r, c] / den[r])
+
+
 def _a3(t):
     return wp.array3d(dtype=t)
 
@@ -118,4 +204,6 @@ for _io, _acc in _c.DTYPE_PAIRS:
     if _io != _acc:  # the float32 Gext of a float16 call: gq = (Gext @ SZ^T) * phi'(q), gSZ = phi(q)^T Gext
         wp.overload(gemm_nt_dphi, {"x": _a3(_acc), "y": _a3(_acc), "z": _a3(_io), "out": _a3(_io), "scale": _acc})
         wp.overload(state, {"a": _a3(_io), "b": _a3(_acc), "part": wp.array4d(dtype=_acc), "scale": _acc})
+_c.overload_all(state_simt, lambda io, acc: {"a": _a3(io), "v": _a3(io), "part": wp.array4d(dtype=acc), "scale": acc})
+_c.overload_all(attend_simt, lambda io, acc: {"q": _a3(io), "sz": _a3(acc), "out": _a3(io), "eps": acc})
 _c.overload_all(gemm_phi_nn, lambda io, acc: {"a": _a3(io), "y": _a3(acc), "out": _a3(io), "scale": acc})

@@ -1,7 +1,9 @@
 """Warp launchers of linear attention (kernels: ``kernels/warp/linear_attention.py``).
 
-Forward: 2 kernel launches + 1 torch sum (split-K partials of ``SZ = phi(K)^T [V | 1]``,
-reduced deterministically) + ``attend``. Backward gets the forward's output (saved for it,
+Forward, the ``attention_forward`` switch: ``tile`` (the default: 2 kernel launches + 1 torch sum,
+split-K partials of ``SZ = phi(K)^T [V | 1]`` reduced deterministically, + ``attend``) or
+``simt`` (opt-in, D-61: ``state_simt`` over row chunks, their partials summed, + ``attend_simt``;
+``V``'s ones column made in the kernel, no concatenated copy). Backward gets the forward's output (saved for it,
 ``BACKWARD_USES_OUTPUT``), recomputes only ``SZ`` (``(B, D, E+1)``, too small to be worth a
 second output of the op) and runs ``rowstats``, ``state`` (``gSZ = phi(Q)^T Gext``),
 ``gemm_nt_dphi`` twice (gq, gk) and ``gemm_phi_nn`` (gv). float16 I/O: state, partials and
@@ -13,9 +15,16 @@ from __future__ import annotations
 
 import torch
 
+from twins_rt import kernel_config
 from twins_rt.ops import _warp_runtime as rt
 
 BACKWARD_USES_OUTPUT = True
+
+#: threads the simt state pass aims at (its row chunks: enough partials to fill an H100)
+SIMT_THREADS = 65536
+#: rows a chunk of the simt state pass at most: None = :data:`SIMT_THREADS`' rule; tests set a
+#: small value to force several partials
+SIMT_ROWS: int | None = None
 
 
 def _sz(a: torch.Tensor, b1: torch.Tensor) -> torch.Tensor:
@@ -44,8 +53,40 @@ def _attend(q: torch.Tensor, sz: torch.Tensor, e: int, eps: float) -> torch.Tens
     return out
 
 
+def _sz_simt(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``phi(a)^T [v | 1]`` per batch, ``(B, D, E+1)`` in the accumulator dtype, by ``state_simt``
+    over row chunks (their partials summed here in a fixed order)."""
+    k = rt.kernels("linear_attention")
+    bsz, m, d = a.shape
+    e1 = v.shape[2] + 1
+    per = rt.cdiv(d, k.RI) * rt.cdiv(e1, k.RJ)  # threads a chunk
+    rows = max(16, rt.cdiv(m * per * bsz, SIMT_THREADS)) if SIMT_ROWS is None else SIMT_ROWS
+    parts = max(1, rt.cdiv(m, rows))
+    part = torch.empty((bsz, parts, d, e1), device=a.device, dtype=rt.acc_dtype(a.dtype))
+    rt.launch(k.state_simt, (bsz * parts, rt.cdiv(d, k.RI), rt.cdiv(e1, k.RJ)),
+              [rt.arr(a), rt.arr(v), rt.arr(part), rows, rt.acc(a.dtype, 1.0)], a.device)
+    return part[:, 0] if parts == 1 else part.sum(1)
+
+
+def forward_kernel(d: int, e: int) -> str:
+    """The forward this call runs: the ``attention_forward`` switch's choice (``tile``, the
+    default, or ``simt``); ``simt`` needs ``D, E >= 1`` (its clamped reads), else ``tile``."""
+    choice = kernel_config.get("attention_forward")
+    if choice not in ("tile", "simt"):
+        raise ValueError(f"attention_forward must be 'tile' or 'simt', got {choice!r}")
+    return "simt" if choice == "simt" and d >= 1 and e >= 1 else "tile"
+
+
 def forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, eps: float) -> torch.Tensor:
     """``(B,N,D), (B,M,D), (B,M,E) -> (B,N,E)``."""
+    if forward_kernel(q.shape[2], v.shape[2]) == "simt":
+        kk = rt.kernels("linear_attention")
+        sz = _sz_simt(k, v)
+        b, n, _ = q.shape
+        out = torch.empty((b, n, v.shape[2]), device=q.device, dtype=q.dtype)
+        rt.launch(kk.attend_simt, (b, rt.cdiv(n, kk.RT), rt.cdiv(v.shape[2], kk.RJ)),
+                  [rt.arr(q), rt.arr(sz), rt.arr(out), rt.acc(q.dtype, eps)], q.device)
+        return out
     sz = _sz(k, _ones_col(v))
     return _attend(q, sz, v.shape[2], eps)
 
