@@ -194,6 +194,37 @@ def test_launches_use_the_built_overloads() -> None:
     assert mod.get_module_hash(256).hex() == before
 
 
+def test_every_kernel_choice_launches_declared_overloads(monkeypatch) -> None:
+    """Every op's table, forward and backward, in float32 and float64, under each opt-in kernel
+    switch: no launch adds an overload to any kernel module (one would change the module's
+    hash and miss the bundle a GPU runs, which compiles nothing)."""
+    from twins_rt import verify
+    from twins_rt._kernel_loader import warp_module
+    from twins_rt.kernel_config import kernel_config
+    from twins_rt.ops._aot import kernel_module_names
+
+    mods = {n: wp.get_module(warp_module(n).__name__) for n, why in kernel_module_names().items() if why is None}
+
+    def counts():
+        return {n: {k: len(v.overloads) for k, v in m.kernels.items()} for n, m in mods.items()}
+
+    before = counts()
+    choices = [{}, {"stereo_forward": "taps"}, {"stereo_backward": "chunks"}, {"deform_forward": "split4"},
+               {"deform_forward": "lanes"}, {"deform_forward": "channels"}, {"attention_forward": "simt"}]
+    gen = torch.Generator().manual_seed(0)
+    cases = [c for c in verify.cases() if "warp" in verify.backends_for(c.op)]
+    for choice in choices:
+        with kernel_config(**choice):
+            for case in cases:
+                for dtype in (torch.float32, torch.float64):
+                    x = {n: t.requires_grad_(n in case.differentiable)
+                         for n, t in case.build(gen, torch.device("cpu"), dtype).items()}
+                    out = case.call(x, "warp")
+                    if case.differentiable:
+                        out.sum().backward()
+    assert counts() == before
+
+
 @pytest.mark.parametrize("argv, expect", [
     (["--arch", "9x"], "--arch: expected comma-separated CUDA architectures such as 80,86,89,90, got '9x'"),
     (["--arch", ""], "--arch: expected"),
