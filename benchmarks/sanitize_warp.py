@@ -190,8 +190,8 @@ def _bad_features(device: torch.device) -> int:
 STEREO_CHOICES = (("rows", "strips"), ("gather", "gather"), ("gather", "strips"), ("taps", "levels"), ("gather", "chunks"), ("pooled", "rows"))
 #: the deformable sampling's other forward kernels (``deform_forward``), on all of its cases
 DEFORM_CHOICES = ("channels", "lanes", "split4")
-#: linear attention's other forward (``attention_forward``), on all of its cases
-ATTENTION_CHOICES = ("simt",)
+#: linear attention's other forward and backward (``attention_forward``, ``_backward``), on all of its cases
+ATTENTION_CHOICES = (("simt", "tile"), ("tile", "simt"))
 
 
 def _drive(case, gen: torch.Generator, device: torch.device, label: str = "") -> bool:
@@ -228,9 +228,9 @@ def main() -> int:
             if not all(_drive(case, gen, device, f" {fwd}") for case in deform):
                 return 1
     attention = [c for c in verify.cases() if c.op == "linear_attention"]
-    for fwd in ATTENTION_CHOICES:
-        with kernel_config(attention_forward=fwd):
-            if not all(_drive(case, gen, device, f" {fwd}") for case in attention):
+    for fwd, bwd in ATTENTION_CHOICES:
+        with kernel_config(attention_forward=fwd, attention_backward=bwd):
+            if not all(_drive(case, gen, device, f" {fwd}/{bwd}") for case in attention):
                 return 1
     for dtype in (torch.float32, torch.float16):
         if bad_coordinates(device, dtype):

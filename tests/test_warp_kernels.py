@@ -537,3 +537,58 @@ def test_simt_linear_attention_float16_and_non_finite_inputs(monkeypatch):
             assert torch.equal(torch.isfinite(got), torch.isfinite(want)) and not torch.isfinite(want).all(), name
             both = torch.isfinite(got)
             torch.testing.assert_close(got[both], want[both], atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("rows", [None, 4])
+def test_simt_linear_attention_backward_matches_the_reference(monkeypatch, rows):
+    """``attention_backward = "simt"`` (D-61): every case of the op's table, gradients against the
+    reference (``verify.compare``), with one row chunk and with chunks of 4 rows; it launches
+    ``state_simt`` and ``gemm_simt`` and none of the backward's tile GEMMs; and float64 gradcheck."""
+    import torch
+
+    from twins_rt import ops, verify
+    from twins_rt.kernel_config import kernel_config
+    from twins_rt.ops import _warp_runtime as rt
+    from twins_rt.ops.linear_attention import warp as impl
+
+    monkeypatch.setattr(impl, "SIMT_ROWS", rows)
+    taken = []
+    for name in ("launch", "launch_tiled"):
+        real = getattr(rt, name)
+        monkeypatch.setattr(rt, name, lambda k, *a, _real=real, **kw: taken.append(k.key) or _real(k, *a, **kw))
+    cases = [c for c in verify.cases("test") if c.op == "linear_attention"]
+    with kernel_config(attention_backward="simt"):
+        results = [verify.compare(case, "warp", device="cpu", dtype=torch.float32) for case in cases]
+        gen = torch.Generator().manual_seed(4)
+        q, k = (torch.randn((2, 9, 5), generator=gen, dtype=torch.float64).requires_grad_() for _ in range(2))
+        v = torch.randn((2, 9, 6), generator=gen, dtype=torch.float64).requires_grad_()
+        assert torch.autograd.gradcheck(lambda a, b, c: ops.linear_attention(a, b, c, backend="warp"), (q, k, v),
+                                        eps=1e-6, atol=1e-7)
+    failed = [f"{r.case}: {r.message or r.worst_rel}" for r in results if not r.passed]
+    assert not failed and len(results) == len(cases) >= 4, failed
+    assert {"state_simt", "gemm_simt", "rowstats"} <= set(taken), sorted(set(taken))
+    assert not {"gemm_nt_dphi", "gemm_phi_nn"} & set(taken), sorted(set(taken))  # (the forward is the tile one)
+
+
+def test_simt_linear_attention_backward_in_float16_as_cuda_runs_it(monkeypatch):
+    """float16 I/O through the simt backward (a float32 ``Gext`` into ``gemm_simt`` and
+    ``state_simt``: their mixed overloads) against the float32 reference's gradients."""
+    import torch
+
+    from twins_rt import ops
+    from twins_rt.kernel_config import kernel_config
+    from twins_rt.ops import _registry
+    from twins_rt.ops.linear_attention import reference
+
+    monkeypatch.setitem(_registry.BACKENDS["warp"].dtypes, "cpu", (torch.float32, torch.float64, torch.float16))
+    gen = torch.Generator().manual_seed(6)
+    base = [torch.randn(s, generator=gen) * 0.5 for s in ((1, 21, 10), (1, 17, 10), (1, 17, 12))]
+    g = torch.randn((1, 21, 12), generator=gen)
+    half = [t.half().requires_grad_() for t in base]
+    full = [t.half().float().requires_grad_() for t in base]
+    with kernel_config(attention_backward="simt"):
+        got = torch.autograd.grad(ops.linear_attention(*half, backend="warp"), half, g.half())
+    want = torch.autograd.grad(reference.linear_attention(*full), full, g)
+    for a, b in zip(got, want):
+        assert a.dtype == torch.float16
+        torch.testing.assert_close(a.float(), b, atol=5e-3, rtol=5e-3)

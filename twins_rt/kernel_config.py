@@ -20,7 +20,7 @@ When a value is read (decision; each switch's ``policy`` in :data:`SWITCHES`):
 - ``process``: ``recorded_launches`` (``TWINS_RT_WARP_RECORDED_LAUNCH``) and
   ``pairwise_forward`` (``TWINS_RT_PAIRWISE_FORWARD``), ``stereo_forward`` and
   ``stereo_backward`` (``TWINS_RT_STEREO_FORWARD`` / ``_BACKWARD``), ``deform_forward``
-  (``TWINS_RT_DEFORM_FORWARD``) and ``attention_forward`` (``TWINS_RT_ATTENTION_FORWARD``) pick between launch paths or
+  (``TWINS_RT_DEFORM_FORWARD``) and ``attention_forward`` / ``_backward`` (``TWINS_RT_ATTENTION_FORWARD`` / ``_BACKWARD``) pick between launch paths or
   kernels that are all loaded, so an override changes them at run time; the environment
   is read once per process (:func:`reload` reads it again).
 - ``call``: ``kernel_bundle`` (``TWINS_RT_KERNEL_BUNDLE``), ``opencl_platform`` and
@@ -77,6 +77,9 @@ class KernelConfig:
     #: linear attention's forward: ``"tile"`` (Warp tile GEMMs, the measured one) or ``"simt"``
     #: (register-blocked, no tiles; D-61, opt-in)
     attention_forward: str = "tile"
+    #: its backward: ``"tile"`` (the measured one) or ``"simt"`` (``state_simt`` and
+    #: ``gemm_simt``; D-61, opt-in)
+    attention_backward: str = "tile"
     #: the fused stereo lookup's forward kernel: ``"gather"`` (a thread per pixel and level,
     #: packed levels; decision D-50, the fastest on the H100), ``"taps"`` (gather's work over
     #: three threads a pixel and level, a third of its outputs each; D-58, opt-in), ``"rows"``
@@ -201,6 +204,8 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
            _choices(("wide", "wide"), ("tile", "tile"), ("simt", "simt")),
            _one_of("wide", "tile", "simt"), "'wide', 'tile' or 'simt'", profile=True),
     Switch("attention_forward", "TWINS_RT_ATTENTION_FORWARD", PROCESS, _choices(("tile", "tile"), ("simt", "simt")),
+           _one_of("tile", "simt"), "'tile' or 'simt'", profile=True),
+    Switch("attention_backward", "TWINS_RT_ATTENTION_BACKWARD", PROCESS, _choices(("tile", "tile"), ("simt", "simt")),
            _one_of("tile", "simt"), "'tile' or 'simt'", profile=True),
     Switch("stereo_forward", "TWINS_RT_STEREO_FORWARD", PROCESS,
            _choices(("gather", "gather"), ("taps", "taps"), ("rows", "rows"), ("pooled", "pooled")),

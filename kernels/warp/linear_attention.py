@@ -11,6 +11,8 @@ Shapes are 3-D ``(B, rows, cols)``. The state is kept as ``SZ = [S | z]`` ``(B, 
 - ``state_simt`` and ``attend_simt`` (``attention_forward = "simt"``, opt-in, D-61): the same
   two passes register-blocked without tiles or shared memory (``RI x RJ`` and ``RT x RJ``
   outputs a thread), ``V`` extended by its ones column in the kernel.
+- ``gemm_simt`` (``attention_backward = "simt"``, opt-in, D-61): the backward's three GEMMs
+  register-blocked (``RT x RJ`` outputs a thread), ``phi`` / ones column / ``phi'`` by flags.
 - ``rowstats`` (thread per row): ``den_n``, ``c_n = g_n . out_n / den_n``, writes
   ``Gext = [g / den | -c]`` ``(B, N, E+1)``.
 - ``gemm_nt_dphi``: ``out = (X @ Y^T) * phi'(Z)`` (``gq`` from ``Gext, SZ, q``; ``gk`` from
@@ -113,14 +115,16 @@ RT = wp.constant(4)  # rows (queries) a thread of attend_simt computes
 
 @wp.kernel(enable_backward=False)
 def state_simt(a: wp.array3d(dtype=Any), v: wp.array3d(dtype=Any), part: wp.array4d(dtype=Any), steps: int,
-               scale: Any):
+               ones: int, scale: Any):
     """``part[b, p] = phi(A_chunk)^T [V_chunk | 1]`` over rows ``p*steps ..`` (``deform``-free
     SIMT, ``attention_forward = "simt"``, D-61): a thread per ``(b*P + p, RI rows of D, RJ
     columns of E+1)`` (launch ``(B*P, ceil(D/RI), ceil((E+1)/RJ))``) holds its ``RI x RJ`` sums
     in registers and reads, per row of the chunk, ``RI`` values of ``A`` and ``RJ`` of ``V`` (a
     warp's lanes are consecutive column groups: one segment of ``V``'s row, ``A`` broadcast).
-    Column ``E`` is ``z``'s (``V`` extended by ones in the kernel, no concatenated copy). Reads
-    past ``D`` / ``E`` are clamped and selected to 0 (a non-finite value there cannot leak in)."""
+    With ``ones``, column ``E`` is ``z``'s (``V`` extended by ones in the kernel, no concatenated
+    copy; ``part`` has ``E + 1`` columns), else ``part`` has ``V``'s ``E`` (the backward's
+    ``phi(Q)^T Gext``). Reads past ``D`` / ``E`` are clamped and selected to 0 (a non-finite value
+    there cannot leak in)."""
     bp, ib, jb = wp.tid()
     nparts = part.shape[1]
     bb = bp // nparts
@@ -142,13 +146,13 @@ def state_simt(a: wp.array3d(dtype=Any), v: wp.array3d(dtype=Any), part: wp.arra
         for c in range(RJ):
             j = j0 + c
             y = type(scale)(v[bb, t, wp.min(j, e - 1)])
-            vb[c] = wp.where(j < e, y, wp.where(j == e, one, zero))
+            vb[c] = wp.where(j < e, y, wp.where(j == e and ones != 0, one, zero))
         for r in range(RI):
             for c in range(RJ):
                 acc[r, c] += ka[r] * vb[c]
     for r in range(RI):
         for c in range(RJ):
-            if i0 + r < d and j0 + c <= e:
+            if i0 + r < d and j0 + c < part.shape[3]:
                 part[bb, p, i0 + r, j0 + c] = part.dtype(acc[r, c])
 
 
@@ -189,6 +193,47 @@ def attend_simt(q: wp.array3d(dtype=Any), sz: wp.array3d(dtype=Any), out: wp.arr
                 out[b, t0 + r, j0 + c] = out.dtype(num[r, c] / den[r])
 
 
+@wp.kernel(enable_backward=False)
+def gemm_simt(a: wp.array3d(dtype=Any), bm: wp.array3d(dtype=Any), z: wp.array3d(dtype=Any),
+              out: wp.array3d(dtype=Any), phi_a: int, ones_a: int, dphi_z: int, scale: Any):
+    """``out[b, r, c] = sum_k A'[b, r, k] Bm[b, k, c]``, times ``phi'(Z[b, r, c])`` with ``dphi_z``,
+    over ``k < Bm.shape[1]``; ``A'`` is ``A``, or ``phi(A)`` with ``phi_a``, extended by a column of
+    ones with ``ones_a`` (``attention_backward = "simt"``, D-61: ``gq``, ``gk``, ``gv``). A thread per
+    ``(b, RT rows, RJ columns)`` (launch ``(B, ceil(R/RT), ceil(C/RJ))``) holds ``RT x RJ`` sums;
+    per ``k`` it reads ``RT`` values of ``A`` (broadcast) and ``RJ`` of ``Bm``'s row (one segment
+    over the lanes). Reads past the edges are clamped and selected to 0."""
+    b, rb, cb = wp.tid()
+    rr = out.shape[1]
+    cc = out.shape[2]
+    ka = a.shape[2]
+    r0 = rb * RT
+    c0 = cb * RJ
+    zero = type(scale)(0.0)
+    one = type(scale)(1.0)
+    acc = wp.matrix(dtype=type(scale), shape=(RT, RJ))
+    for k in range(bm.shape[1]):
+        av = wp.vector(dtype=type(scale), length=RT)
+        for r in range(RT):
+            x = type(scale)(a[b, wp.min(r0 + r, rr - 1), wp.min(k, ka - 1)])
+            if phi_a != 0:
+                x = _c.phi(x)
+            x = wp.where(k < ka, x, wp.where(ones_a != 0 and k == ka, one, zero))
+            av[r] = wp.where(r0 + r < rr, x, zero)
+        bv = wp.vector(dtype=type(scale), length=RJ)
+        for c in range(RJ):
+            bv[c] = wp.where(c0 + c < cc, type(scale)(bm[b, k, wp.min(c0 + c, cc - 1)]), zero)
+        for r in range(RT):
+            for c in range(RJ):
+                acc[r, c] += av[r] * bv[c]
+    for r in range(RT):
+        for c in range(RJ):
+            if r0 + r < rr and c0 + c < cc:
+                val = acc[r, c]
+                if dphi_z != 0:
+                    val = val * _c.dphi(type(scale)(z[b, r0 + r, c0 + c]))
+                out[b, r0 + r, c0 + c] = out.dtype(val)
+
+
 def _a3(t):
     return wp.array3d(dtype=t)
 
@@ -205,5 +250,10 @@ for _io, _acc in _c.DTYPE_PAIRS:
         wp.overload(gemm_nt_dphi, {"x": _a3(_acc), "y": _a3(_acc), "z": _a3(_io), "out": _a3(_io), "scale": _acc})
         wp.overload(state, {"a": _a3(_io), "b": _a3(_acc), "part": wp.array4d(dtype=_acc), "scale": _acc})
 _c.overload_all(state_simt, lambda io, acc: {"a": _a3(io), "v": _a3(io), "part": wp.array4d(dtype=acc), "scale": acc})
+_c.overload_all(gemm_simt, lambda io, acc: {"a": _a3(io), "bm": _a3(acc), "z": _a3(io), "out": _a3(io), "scale": acc})
+for _io, _acc in _c.DTYPE_PAIRS:
+    if _io != _acc:  # the float32 Gext of a float16 call: gq's A, and gSZ = phi(q)^T Gext's V
+        wp.overload(gemm_simt, {"a": _a3(_acc), "bm": _a3(_acc), "z": _a3(_io), "out": _a3(_io), "scale": _acc})
+        wp.overload(state_simt, {"a": _a3(_io), "v": _a3(_acc), "part": wp.array4d(dtype=_acc), "scale": _acc})
 _c.overload_all(attend_simt, lambda io, acc: {"q": _a3(io), "sz": _a3(acc), "out": _a3(io), "eps": acc})
 _c.overload_all(gemm_phi_nn, lambda io, acc: {"a": _a3(io), "y": _a3(acc), "out": _a3(io), "scale": acc})

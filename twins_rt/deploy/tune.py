@@ -165,7 +165,8 @@ KERNEL_KNOBS: dict[str, list] = {"kernels.recorded_launches": [True, False],
                                  "kernels.stereo_forward": ["gather", "taps", "rows", "pooled"],
                                  "kernels.stereo_backward": ["levels", "chunks", "strips", "gather", "rows"],
                                  "kernels.deform_forward": ["split", "split4", "lanes", "channels"],
-                                 "kernels.attention_forward": ["tile", "simt"]}
+                                 "kernels.attention_forward": ["tile", "simt"],
+                                 "kernels.attention_backward": ["tile", "simt"]}
 
 #: ``[kernels]`` switches tune does not try, and why (each is reported as a trial with this error)
 SKIPPED_KNOBS: dict[str, str] = {

@@ -3,7 +3,9 @@
 Forward, the ``attention_forward`` switch: ``tile`` (the default: 2 kernel launches + 1 torch sum,
 split-K partials of ``SZ = phi(K)^T [V | 1]`` reduced deterministically, + ``attend``) or
 ``simt`` (opt-in, D-61: ``state_simt`` over row chunks, their partials summed, + ``attend_simt``;
-``V``'s ones column made in the kernel, no concatenated copy). Backward gets the forward's output (saved for it,
+``V``'s ones column made in the kernel, no concatenated copy). The ``attention_backward`` switch:
+``tile`` (the default, below) or ``simt`` (opt-in, D-61: ``state_simt`` and ``gemm_simt``,
+:func:`_backward_simt`). Backward gets the forward's output (saved for it,
 ``BACKWARD_USES_OUTPUT``), recomputes only ``SZ`` (``(B, D, E+1)``, too small to be worth a
 second output of the op) and runs ``rowstats``, ``state`` (``gSZ = phi(Q)^T Gext``),
 ``gemm_nt_dphi`` twice (gq, gk) and ``gemm_phi_nn`` (gv). float16 I/O: state, partials and
@@ -53,28 +55,69 @@ def _attend(q: torch.Tensor, sz: torch.Tensor, e: int, eps: float) -> torch.Tens
     return out
 
 
-def _sz_simt(a: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """``phi(a)^T [v | 1]`` per batch, ``(B, D, E+1)`` in the accumulator dtype, by ``state_simt``
-    over row chunks (their partials summed here in a fixed order)."""
+def _sz_simt(a: torch.Tensor, v: torch.Tensor, *, ones: bool = True) -> torch.Tensor:
+    """``phi(a)^T [v | 1]`` (``ones``) or ``phi(a)^T v`` per batch, ``(B, D, E+1)`` or ``(B, D, E)``
+    in the accumulator dtype, by ``state_simt`` over row chunks (their partials summed here in a
+    fixed order)."""
     k = rt.kernels("linear_attention")
     bsz, m, d = a.shape
-    e1 = v.shape[2] + 1
+    e1 = v.shape[2] + int(ones)
     per = rt.cdiv(d, k.RI) * rt.cdiv(e1, k.RJ)  # threads a chunk
     rows = max(16, rt.cdiv(m * per * bsz, SIMT_THREADS)) if SIMT_ROWS is None else SIMT_ROWS
     parts = max(1, rt.cdiv(m, rows))
     part = torch.empty((bsz, parts, d, e1), device=a.device, dtype=rt.acc_dtype(a.dtype))
     rt.launch(k.state_simt, (bsz * parts, rt.cdiv(d, k.RI), rt.cdiv(e1, k.RJ)),
-              [rt.arr(a), rt.arr(v), rt.arr(part), rows, rt.acc(a.dtype, 1.0)], a.device)
+              [rt.arr(a), rt.arr(v), rt.arr(part), rows, int(ones), rt.acc(a.dtype, 1.0)], a.device)
     return part[:, 0] if parts == 1 else part.sum(1)
 
 
-def forward_kernel(d: int, e: int) -> str:
-    """The forward this call runs: the ``attention_forward`` switch's choice (``tile``, the
-    default, or ``simt``); ``simt`` needs ``D, E >= 1`` (its clamped reads), else ``tile``."""
-    choice = kernel_config.get("attention_forward")
+def forward_kernel(d: int, e: int, *, switch: str = "attention_forward") -> str:
+    """The kernels this call runs: the ``attention_forward`` (or ``attention_backward``) switch's
+    choice (``tile``, the default, or ``simt``); ``simt`` needs ``D, E >= 1`` (its clamped
+    reads), else ``tile``."""
+    choice = kernel_config.get(switch)
     if choice not in ("tile", "simt"):
-        raise ValueError(f"attention_forward must be 'tile' or 'simt', got {choice!r}")
+        raise ValueError(f"{switch} must be 'tile' or 'simt', got {choice!r}")
     return "simt" if choice == "simt" and d >= 1 and e >= 1 else "tile"
+
+
+def _gemm_simt(a: torch.Tensor, bm: torch.Tensor, z: torch.Tensor, out: torch.Tensor, *, phi_a: bool = False,
+               ones_a: bool = False, dphi_z: bool = False) -> torch.Tensor:
+    """``out = A' @ Bm`` (``* phi'(Z)``) by ``gemm_simt``; ``out``'s shape gives the rows and columns."""
+    k = rt.kernels("linear_attention")
+    b, r, c = out.shape
+    rt.launch(k.gemm_simt, (b, rt.cdiv(r, k.RT), rt.cdiv(c, k.RJ)),
+              [rt.arr(a), rt.arr(bm), rt.arr(z), rt.arr(out), int(phi_a), int(ones_a), int(dphi_z),
+               rt.acc(out.dtype, 1.0)], out.device)
+    return out
+
+
+def _backward_simt(grad: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *,
+                   needs_grad: tuple[bool, ...], eps: float, output: torch.Tensor | None
+                   ) -> tuple[torch.Tensor | None, ...]:
+    """The backward with ``state_simt`` and ``gemm_simt`` (``attention_backward = "simt"``):
+    ``SZ`` without a ``[V | 1]`` copy, ``rowstats``, then ``gq = (Gext @ SZ^T) * phi'(q)``,
+    ``gSZ = phi(q)^T Gext``, ``gk = ([V | 1] @ gSZ^T) * phi'(k)``, ``gv = phi(K) @ gS`` (``SZ^T``
+    and ``gSZ^T`` are small copies: ``(B, E+1, D)``)."""
+    kk = rt.kernels("linear_attention")
+    b, n, d = q.shape
+    e = v.shape[2]
+    dev = q.device
+    sz = _sz_simt(k, v)
+    out = forward(q, k, v, eps=eps) if output is None else output
+    gext = torch.empty((b, n, e + 1), device=dev, dtype=rt.acc_dtype(q.dtype))
+    rt.launch(kk.rowstats, (b, n), [rt.arr(q), rt.arr(sz), rt.arr(out), rt.arr(grad), rt.arr(gext),
+                                   rt.acc(q.dtype, eps)], dev)
+    gq = gk = gv = None
+    if needs_grad[0]:
+        gq = _gemm_simt(gext, sz.transpose(1, 2).contiguous(), q, torch.empty_like(q), dphi_z=True)
+    if needs_grad[1] or needs_grad[2]:
+        gsz = _sz_simt(q, gext, ones=False)  # (B, D, E+1): gS | gz
+        if needs_grad[1]:
+            gk = _gemm_simt(v, gsz.transpose(1, 2).contiguous(), k, torch.empty_like(k), ones_a=True, dphi_z=True)
+        if needs_grad[2]:
+            gv = _gemm_simt(k, gsz, k, torch.empty_like(v), phi_a=True)  # gS = gSZ's first E columns
+    return gq, gk, gv
 
 
 def forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, eps: float) -> torch.Tensor:
@@ -95,6 +138,8 @@ def backward(grad: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tens
              needs_grad: tuple[bool, ...], eps: float, output: torch.Tensor | None = None
              ) -> tuple[torch.Tensor | None, ...]:
     """``(gq, gk, gv)``; ``output`` is the forward's (recomputed when not given)."""
+    if forward_kernel(q.shape[2], v.shape[2], switch="attention_backward") == "simt":
+        return _backward_simt(grad, q, k, v, needs_grad=needs_grad, eps=eps, output=output)
     kk = rt.kernels("linear_attention")
     b, n, d = q.shape
     e = v.shape[2]
