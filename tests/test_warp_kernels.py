@@ -566,7 +566,7 @@ def test_simt_linear_attention_backward_matches_the_reference(monkeypatch, rows)
                                         eps=1e-6, atol=1e-7)
     failed = [f"{r.case}: {r.message or r.worst_rel}" for r in results if not r.passed]
     assert not failed and len(results) == len(cases) >= 4, failed
-    assert {"state_simt", "gemm_simt", "rowstats"} <= set(taken), sorted(set(taken))
+    assert {"state_simt", "gemm_simt", "rowstats4"} <= set(taken), sorted(set(taken))
     assert not {"gemm_nt_dphi", "gemm_phi_nn"} & set(taken), sorted(set(taken))  # (the forward is the tile one)
 
 

@@ -13,7 +13,8 @@ Shapes are 3-D ``(B, rows, cols)``. The state is kept as ``SZ = [S | z]`` ``(B, 
   outputs a thread), ``V`` extended by its ones column in the kernel.
 - ``gemm_simt`` (``attention_backward = "simt"``, opt-in, D-61): the backward's three GEMMs
   register-blocked (``RT x RJ`` outputs a thread), ``phi`` / ones column / ``phi'`` by flags.
-- ``rowstats`` (thread per row): ``den_n``, ``c_n = g_n . out_n / den_n``, writes
+- ``rowstats`` (thread per row; ``rowstats4``, the simt backward's, four reads a step):
+  ``den_n``, ``c_n = g_n . out_n / den_n``, writes
   ``Gext = [g / den | -c]`` ``(B, N, E+1)``.
 - ``gemm_nt_dphi``: ``out = (X @ Y^T) * phi'(Z)`` (``gq`` from ``Gext, SZ, q``; ``gk`` from
   ``Vext, gSZ, k``; ``Gext`` in the accumulator dtype). ``gemm_phi_nn``: ``out = phi(A) @ Y[:, :E]`` (``gv = phi(K) @ gS``).
@@ -66,20 +67,54 @@ def attend(q: wp.array3d(dtype=Any), sz: wp.array3d(dtype=Any), out: wp.array3d(
     wp.tile_store(out[b], wp.tile_astype(r, out.dtype), offset=(i * T, j * T))
 
 
-@wp.kernel(enable_backward=False)
-def rowstats(q: wp.array3d(dtype=Any), sz: wp.array3d(dtype=Any), out: wp.array3d(dtype=Any),
-             g: wp.array3d(dtype=Any), gext: wp.array3d(dtype=Any), eps: Any):
-    b, n = wp.tid()
-    e = out.shape[2]
-    den = eps
-    for d in range(q.shape[2]):
-        den += _c.phi(type(eps)(q[b, n, d])) * sz[b, d, e]
-    c = type(eps)(0.0)
-    for k in range(e):
-        gv = type(eps)(g[b, n, k])
-        c += gv * type(eps)(out[b, n, k])
-        gext[b, n, k] = gext.dtype(gv / den)
-    gext[b, n, e] = gext.dtype(-c / den)
+def _rowstats_kernel(unroll: int, name: str, doc: str):
+    """``rowstats`` with its two loops ``unroll`` steps a time (a captured constant): the step's
+    reads first, in flight together, then the same sums in the same order."""
+    ku = wp.constant(unroll)
+
+    def kernel(q: wp.array3d(dtype=Any), sz: wp.array3d(dtype=Any), out: wp.array3d(dtype=Any),
+               g: wp.array3d(dtype=Any), gext: wp.array3d(dtype=Any), eps: Any):
+        b, n = wp.tid()
+        e = out.shape[2]
+        dd = q.shape[2]
+        den = eps
+        body = dd - dd % ku
+        for d0 in range(0, body, ku):
+            qv = wp.vector(dtype=type(eps), length=ku)
+            zv = wp.vector(dtype=type(eps), length=ku)
+            for u in range(ku):
+                qv[u] = type(eps)(q[b, n, d0 + u])
+                zv[u] = sz[b, d0 + u, e]
+            for u in range(ku):
+                den += _c.phi(qv[u]) * zv[u]
+        for d in range(body, dd):
+            den += _c.phi(type(eps)(q[b, n, d])) * sz[b, d, e]
+        c = type(eps)(0.0)
+        body = e - e % ku
+        for k0 in range(0, body, ku):
+            gv = wp.vector(dtype=type(eps), length=ku)
+            ov = wp.vector(dtype=type(eps), length=ku)
+            for u in range(ku):
+                gv[u] = type(eps)(g[b, n, k0 + u])
+                ov[u] = type(eps)(out[b, n, k0 + u])
+            for u in range(ku):
+                c += gv[u] * ov[u]
+                gext[b, n, k0 + u] = gext.dtype(gv[u] / den)
+        for k in range(body, e):
+            gw = type(eps)(g[b, n, k])
+            c += gw * type(eps)(out[b, n, k])
+            gext[b, n, k] = gext.dtype(gw / den)
+        gext[b, n, e] = gext.dtype(-c / den)
+
+    kernel.__name__ = kernel.__qualname__ = name
+    kernel.__doc__ = doc
+    return wp.kernel(enable_backward=False)(kernel)
+
+
+rowstats = _rowstats_kernel(1, "rowstats", """``Gext = [g / den | -c]`` of one row (a thread per row).""")
+rowstats4 = _rowstats_kernel(4, "rowstats4", """``rowstats`` four reads a step (the simt backward, D-61): a
+    thread per row makes 12,800 threads at the model's size, too few to hide one read's latency
+    at a time.""")
 
 
 @wp.kernel(enable_backward=False)
@@ -242,8 +277,9 @@ _c.overload_all(state, lambda io, acc: {"a": _a3(io), "b": _a3(io), "part": wp.a
 _c.overload_all(attend, lambda io, acc: {"q": _a3(io), "sz": _a3(acc), "out": _a3(io), "eps": acc})
 # ``Gext = [g / den | -c]`` is kept in the accumulator dtype: at N = 12800 rows ``g / den`` is about
 # 1e-6, in float16's subnormal range (below 6.1e-5), where float16 keeps 1-2 significant bits.
-_c.overload_all(rowstats, lambda io, acc: {"q": _a3(io), "sz": _a3(acc), "out": _a3(io), "g": _a3(io),
-                                           "gext": _a3(acc), "eps": acc})
+for _k in (rowstats, rowstats4):
+    _c.overload_all(_k, lambda io, acc: {"q": _a3(io), "sz": _a3(acc), "out": _a3(io), "g": _a3(io),
+                                         "gext": _a3(acc), "eps": acc})
 _c.overload_all(gemm_nt_dphi, lambda io, acc: {"x": _a3(io), "y": _a3(acc), "z": _a3(io), "out": _a3(io), "scale": acc})
 for _io, _acc in _c.DTYPE_PAIRS:
     if _io != _acc:  # the float32 Gext of a float16 call: gq = (Gext @ SZ^T) * phi'(q), gSZ = phi(q)^T Gext

@@ -96,7 +96,7 @@ def _backward_simt(grad: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torc
                    needs_grad: tuple[bool, ...], eps: float, output: torch.Tensor | None
                    ) -> tuple[torch.Tensor | None, ...]:
     """The backward with ``state_simt`` and ``gemm_simt`` (``attention_backward = "simt"``):
-    ``SZ`` without a ``[V | 1]`` copy, ``rowstats``, then ``gq = (Gext @ SZ^T) * phi'(q)``,
+    ``SZ`` without a ``[V | 1]`` copy, ``rowstats4``, then ``gq = (Gext @ SZ^T) * phi'(q)``,
     ``gSZ = phi(q)^T Gext``, ``gk = ([V | 1] @ gSZ^T) * phi'(k)``, ``gv = phi(K) @ gS`` (``SZ^T``
     and ``gSZ^T`` are small copies: ``(B, E+1, D)``)."""
     kk = rt.kernels("linear_attention")
@@ -106,8 +106,8 @@ def _backward_simt(grad: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torc
     sz = _sz_simt(k, v)
     out = forward(q, k, v, eps=eps) if output is None else output
     gext = torch.empty((b, n, e + 1), device=dev, dtype=rt.acc_dtype(q.dtype))
-    rt.launch(kk.rowstats, (b, n), [rt.arr(q), rt.arr(sz), rt.arr(out), rt.arr(grad), rt.arr(gext),
-                                   rt.acc(q.dtype, eps)], dev)
+    rt.launch(kk.rowstats4, (b, n), [rt.arr(q), rt.arr(sz), rt.arr(out), rt.arr(grad), rt.arr(gext),
+                                    rt.acc(q.dtype, eps)], dev)
     gq = gk = gv = None
     if needs_grad[0]:
         gq = _gemm_simt(gext, sz.transpose(1, 2).contiguous(), q, torch.empty_like(q), dphi_z=True)
