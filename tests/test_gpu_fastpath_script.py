@@ -93,7 +93,9 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     for written, base, change in (
             ("tiny-640x320-dwconv-cudnn.toml", "tiny-640x320.toml", {"backends": {"depthwise_conv2d": "torch"}}),
             ("tiny-640x320-compile-gather.toml", "tiny-640x320-compile.toml", {"kernels": {"stereo_forward": "gather"}}),
-            ("tiny-640x320-compile-split4.toml", "tiny-640x320-compile.toml", {"kernels": {"deform_forward": "split4"}})):
+            ("tiny-640x320-compile-split4.toml", "tiny-640x320-compile.toml", {"kernels": {"deform_forward": "split4"}}),
+            ("tiny-640x320-compile-attention-simt.toml", "tiny-640x320-compile.toml",
+             {"backends": {"linear_attention": "warp"}, "kernels": {"attention_forward": "simt"}})):
         ab = load_profile(out / "r" / written)
         shipped = load_profile(ROOT / "profiles" / base)
         for field, values in change.items():  # a plan's set replaces a table; "auto" is a backend's absence
@@ -114,6 +116,7 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
         "compile-gather.toml --no-reference --breakdown-calls 3", "ops-stereo-chunks", "ops-deform-split4",
         "ops-attention-simt",
         "--modes eager,aot-cold,aot-warm", "aoti_probe.py", "compile-split4.toml --no-reference --breakdown-calls 3",
+        "compile-attention-simt.toml --no-reference --breakdown-calls 3",
         "compile-volume.toml --no-reference --twin compiled",
         "compile-b8.toml --no-reference --out", "bench_ops.py --runs 20 --backends warp --out",
         "--backbones large,small,base,tiny", "ops-deform-channels",
@@ -122,7 +125,7 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
         "compile-regions.toml --no-reference --twin compiled", "/op-kernels.md", "op-kernels-stereo-gather",
         "op-kernels-stereo-strips", "bd-tiny-fp16-volume.txt", "bd-tiny-fp16-dwconv-cudnn.txt", "--clock-control none",
         "ncu_ops.py --summarise", "--backbones tiny,small,base,large", "first_output.py profiles/tiny-640x320-compile.toml --out")]
-    assert lead == list(range(lead[0], lead[0] + 33)), lead
+    assert lead == list(range(lead[0], lead[0] + 34)), lead
     # the probe times the package the aot-cold row built (its weights and folder), not a new build
     probe = calls[lead[9]]
     assert "--package" in probe and "first-output-aot/aot-package" in probe and "weights-seed0.pt" in probe
@@ -131,7 +134,7 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
     # the torch-only compiled twin only in the compiled profile steps (whole, volume, batch 8, regions)
-    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (3, 11, 16, 23)]
+    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (3, 12, 17, 24)]
     assert all("--twin" in c for c in calls if "twins_rt profile" in c)
     # the racecheck did not crash (stub rc 0): no Warp-only rerun
     assert "kns=cuda_kernel_" not in ran
