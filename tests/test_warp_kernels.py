@@ -338,7 +338,7 @@ def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes):
         # a gather backward past its limits runs the next kernel that fits (strips, then rows)
         others += {"gather": ("stereo_unpool_grad", "stereo_grad_chunks"),
                    "levels": ("stereo_grad_f2_rows", "stereo_grad_strips", "stereo_grad_chunks"),
-                   "chunks": ("stereo_grad_f2_rows", "stereo_grad_strips"),  # past GLMAX levels: levels
+                   "chunks": ("stereo_grad_f2_rows", "stereo_grad_strips", "stereo_grad_levels"),
                    "auto": ("stereo_grad_f2_rows", "stereo_grad_strips", "stereo_grad_chunks"),
                    "strips": ("stereo_grad_f2_rows", "stereo_unpool_grad", "stereo_grad_chunks"),
                    "rows": ("stereo_grad_f2_rows", "stereo_unpool_grad", "stereo_grad_chunks")}[bwd]
@@ -460,9 +460,8 @@ def test_stereo_backward_auto_is_levels_unless_torch_is_asked_for_determinism():
             assert impl.stereo_backward_kernel(4, 4, 160, tile) == want
             with kernel_config(stereo_backward="levels"):
                 assert impl.stereo_backward_kernel(4, 4, 160, tile) == "levels"
-            with kernel_config(stereo_backward="chunks"):  # at most GLMAX levels, then levels
-                assert impl.stereo_backward_kernel(4, 4, 160, tile) == "chunks"
-                assert impl.stereo_backward_kernel(4, 5, 160, tile) == "levels"
+            with kernel_config(stereo_backward="chunks"):
+                assert impl.stereo_backward_kernel(4, 5, 160, tile) == "chunks"
         torch.use_deterministic_algorithms(False)
         # a radius past levels' (and gather's) taps: strips where its window fits, else rows
         big = tile.TAPS // 2

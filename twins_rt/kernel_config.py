@@ -91,7 +91,7 @@ class KernelConfig:
     #: coefficients once per pixel, no atomics, deterministic), ``"levels"`` (a thread per
     #: element: ``g_f1`` gathered, ``g_f2`` by coalesced atomics into per-level rows, then the
     #: pooling's adjoint; D-50), ``"chunks"`` (``levels`` with a thread per 8 channels of a
-    #: pixel: its ``gD`` reads and positions once for them; D-59, opt-in), ``"gather"``
+    #: pixel, one after the other: its ``gD`` row from L1 after the first; D-59, opt-in), ``"gather"``
     #: (``g_f1`` a thread per element, ``g_f2`` a block per row with the levels in shared
     #: memory; D-50) or ``"rows"`` (a block per channel row, ``grad_rows`` / ``grad_pooled``)
     stereo_backward: str = "auto"

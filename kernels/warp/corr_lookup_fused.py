@@ -366,26 +366,12 @@ stereo_lookup_levels = _stereo_lookup_kernel(1, TAPS, "stereo_lookup_levels", _L
 stereo_lookup_taps = _stereo_lookup_kernel(PARTS, PTAPS, "stereo_lookup_taps", _TAPS_DOC)
 
 
-@wp.kernel(enable_backward=False)
-def stereo_grad_levels(gdots: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f1: wp.array4d(dtype=Any),
-                       f2: wp.array4d(dtype=Any), pooled: wp.array4d(dtype=Any), gf1: wp.array4d(dtype=Any),
-                       gl: wp.array4d(dtype=Any), radius: int, nl: int, write_f1: int, add_f2: int, s0: Any):
-    """The stereo gradients from ``gD`` ``(B, L*n, H, W)``, a thread per ``(b, c, h, w)`` (launch
-    ``(B, C, H, W)``), reading the target levels as :func:`stereo_lookup_levels` reads them
-    (level 0 ``f2``, level 1 pooled on the fly, levels ``PACK0 ..`` from ``pooled``).
-
-    ``write_f1``: ``g_f1[b, c, h, w] = sum_l sum_t gD[l*n + t] * f2_l[x0_l + t]`` over the taps
-    inside each level, a register sum written once (deterministic, no atomics). As in the
-    forward, every tap reads a clamped position (the ``gD`` row too) and a select drops the
-    taps outside the level or past ``n``: no branch between the reads.
-
-    ``add_f2``: each tap's ``gD * f1`` added with ``atomic_add`` to its level's gradient in ``gl``
-    ``(B, C, H, W_0 + .. + W_{nl-1})`` (accumulator dtype, zeroed; level ``l`` at
-    ``W_0 + .. + W_{l-1}``): one add a tap, where ``grad_pooled`` spreads it over ``2**l``
-    level-0 positions. The lanes of a warp are neighbouring pixels of one row and channel, so
-    their adds of one tap land on neighbouring positions. :func:`stereo_unpool_grad` then
-    applies the pooling's adjoint. Summation order of ``g_f2`` is not deterministic on CUDA."""
-    b, c, h, w = wp.tid()
+@wp.func
+def _grad_element(gdots: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f1: wp.array4d(dtype=Any),
+                  f2: wp.array4d(dtype=Any), pooled: wp.array4d(dtype=Any), gf1: wp.array4d(dtype=Any),
+                  gl: wp.array4d(dtype=Any), b: int, c: int, h: int, w: int, radius: int, nl: int, write_f1: int,
+                  add_f2: int, s0: Any):
+    """The gradients of element ``(b, c, h, w)`` as :func:`stereo_grad_levels` describes them."""
     n = 2 * radius + 2
     w2 = f2.shape[3]
     far = w2 + radius + 4
@@ -427,23 +413,30 @@ def stereo_grad_levels(gdots: wp.array4d(dtype=Any), coords: wp.array4d(dtype=An
         gf1[b, c, h, w] = gf1.dtype(acc)
 
 
+@wp.kernel(enable_backward=False)
+def stereo_grad_levels(gdots: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f1: wp.array4d(dtype=Any),
+                       f2: wp.array4d(dtype=Any), pooled: wp.array4d(dtype=Any), gf1: wp.array4d(dtype=Any),
+                       gl: wp.array4d(dtype=Any), radius: int, nl: int, write_f1: int, add_f2: int, s0: Any):
+    """The stereo gradients from ``gD`` ``(B, L*n, H, W)``, a thread per ``(b, c, h, w)`` (launch
+    ``(B, C, H, W)``), reading the target levels as :func:`stereo_lookup_levels` reads them
+    (level 0 ``f2``, level 1 pooled on the fly, levels ``PACK0 ..`` from ``pooled``).
+
+    ``write_f1``: ``g_f1[b, c, h, w] = sum_l sum_t gD[l*n + t] * f2_l[x0_l + t]`` over the taps
+    inside each level, a register sum written once (deterministic, no atomics). As in the
+    forward, every tap reads a clamped position (the ``gD`` row too) and a select drops the
+    taps outside the level or past ``n``: no branch between the reads.
+
+    ``add_f2``: each tap's ``gD * f1`` added with ``atomic_add`` to its level's gradient in ``gl``
+    ``(B, C, H, W_0 + .. + W_{nl-1})`` (accumulator dtype, zeroed; level ``l`` at
+    ``W_0 + .. + W_{l-1}``): one add a tap, where ``grad_pooled`` spreads it over ``2**l``
+    level-0 positions. The lanes of a warp are neighbouring pixels of one row and channel, so
+    their adds of one tap land on neighbouring positions. :func:`stereo_unpool_grad` then
+    applies the pooling's adjoint. Summation order of ``g_f2`` is not deterministic on CUDA."""
+    b, c, h, w = wp.tid()
+    _grad_element(gdots, coords, f1, f2, pooled, gf1, gl, b, c, h, w, radius, nl, write_f1, add_f2, s0)
+
+
 GCPT = wp.constant(8)  # channels a thread of stereo_grad_chunks
-GLMAX = wp.constant(4)  # levels whose gD rows a thread of stereo_grad_chunks holds
-
-
-@wp.func
-def _tap_value(f2: wp.array4d(dtype=Any), pooled: wp.array4d(dtype=Any), b: int, c: int, h: int, kind: int,
-               off: int, p: int, s0: Any):
-    """Level ``kind``'s target feature at (clamped) position ``p``, as :func:`stereo_grad_levels`
-    reads it: 0 level 0 of ``f2``, 1 level 1 pooled on the fly, 2 the packed ``pooled`` at ``off``."""
-    v = type(s0)(0.0)
-    if kind == 0:
-        v = type(s0)(f2[b, c, h, p])
-    elif kind == 1:
-        v = (type(s0)(f2[b, c, h, 2 * p]) + type(s0)(f2[b, c, h, 2 * p + 1])) * type(s0)(0.5)
-    else:
-        v = pooled[b, c, h, off + p]
-    return v
 
 
 @wp.kernel(enable_backward=False)
@@ -451,52 +444,13 @@ def stereo_grad_chunks(gdots: wp.array4d(dtype=Any), coords: wp.array4d(dtype=An
                        f2: wp.array4d(dtype=Any), pooled: wp.array4d(dtype=Any), gf1: wp.array4d(dtype=Any),
                        gl: wp.array4d(dtype=Any), radius: int, nl: int, write_f1: int, add_f2: int, s0: Any):
     """:func:`stereo_grad_levels` with a thread per ``GCPT`` channels of a pixel (launch ``(B,
-    ceil(C / GCPT), H, W)``, ``nl <= GLMAX``): the levels' ``gD`` rows, positions and bounds are
-    read and computed once, held in registers, then the thread's channels run one after the
-    other, where ``stereo_grad_levels`` reads them again in every channel's thread (``gD`` is as
-    many reads as the target taps). The same taps, selects, atomics and summation order as
-    ``stereo_grad_levels``."""
+    ceil(C / GCPT), H, W)``), one channel after the other: each reads the pixel's ``gD`` row
+    and coordinate again, from its own L1 after the first, where ``stereo_grad_levels``'
+    threads of one pixel are ``H * W`` threads apart in the launch and read them from L2 (``gD``
+    is as many reads as the target taps). The same element code (:func:`_grad_element`)."""
     b, cg, h, w = wp.tid()
-    chans = f1.shape[1]
-    c0 = cg * GCPT
-    n = 2 * radius + 2
-    w2 = f2.shape[3]
-    far = w2 + radius + 4
-    last = gdots.shape[1] - 1
-    x = type(s0)(coords[b, 0, h, w])
-    zero = type(s0)(0.0)
-    gd = wp.matrix(dtype=type(s0), shape=(GLMAX, TAPS))
-    x0s = wp.vector(dtype=int, length=GLMAX)
-    for l in range(GLMAX):
-        if l < nl:
-            x0s[l] = _c.floor_clamped(x * _level_scale(s0, l), far) - radius
-            for t in range(TAPS):
-                gd[l, t] = type(s0)(gdots[b, wp.min(l * n + t, last), h, w])
-    for c in range(c0, wp.min(c0 + GCPT, chans)):
-        f1v = zero
-        if add_f2 != 0:
-            f1v = type(s0)(f1[b, c, h, w])
-        acc = zero
-        off = int(0)
-        goff = int(0)
-        for l in range(GLMAX):
-            if l < nl:
-                wl = w2 // _span(l)
-                hi = wp.max(wl - 1, 0)
-                x0 = x0s[l]
-                kind = wp.min(l, 2)
-                for t in range(TAPS):
-                    inside = t < n and x0 + t >= 0 and x0 + t < wl
-                    if write_f1 != 0:
-                        acc += wp.where(inside, gd[l, t] * _tap_value(f2, pooled, b, c, h, kind, off,
-                                                                     wp.clamp(x0 + t, 0, hi), s0), zero)
-                    if add_f2 != 0 and inside:
-                        wp.atomic_add(gl, b, c, h, goff + x0 + t, gl.dtype(gd[l, t] * f1v))
-                if l >= PACK0:
-                    off += wl
-                goff += wl
-        if write_f1 != 0:
-            gf1[b, c, h, w] = gf1.dtype(acc)
+    for c in range(cg * GCPT, wp.min(cg * GCPT + GCPT, f1.shape[1])):
+        _grad_element(gdots, coords, f1, f2, pooled, gf1, gl, b, c, h, w, radius, nl, write_f1, add_f2, s0)
 
 
 @wp.kernel(enable_backward=False)

@@ -24,8 +24,8 @@ switch's choice, or past its limits the next of these that fits (:func:`stereo_b
 ``auto``, the default, is ``levels``, or ``strips`` under ``torch.use_deterministic_algorithms``):
 
 - ``chunks`` (opt-in, ``r <= 4``): ``levels`` with ``stereo_grad_chunks``, a thread per ``GCPT``
-  channels of a pixel, which reads each level's ``gD`` row and computes its position once for
-  them (D-59);
+  channels of a pixel, one after the other, so each pixel's ``gD`` row is read from L2 once
+  and from the thread's L1 after that (D-59);
 - ``levels`` (``r <= 4``): ``stereo_grad_levels`` (a thread per element: ``g_f1`` gathered from
   the levels the gather forward reads, the packed levels made again; each tap's ``gD * f1``
   added with coalesced ``atomic_add`` to its level's row of a zeroed accumulator buffer), then
@@ -157,7 +157,7 @@ def stereo_backward_kernel(radius: int, num_levels: int, target_width: int, tile
         raise ValueError(f"stereo_backward must be 'auto', 'chunks', 'levels', 'gather', 'strips' or 'rows', "
                          f"got {choice!r}")
     row_max = tile_module.WMAX if ROW_TILE_MAX is None else min(ROW_TILE_MAX, tile_module.WMAX)
-    fits = {"chunks": 2 * radius + 2 <= tile_module.TAPS and num_levels <= rt.kernels("corr_lookup_fused").GLMAX,
+    fits = {"chunks": 2 * radius + 2 <= tile_module.TAPS,
             "levels": 2 * radius + 2 <= tile_module.TAPS,
             "gather": _row_tiles_fit(radius, num_levels, target_width, tile_module),
             "strips": (2 * radius + 3) * 2 ** (num_levels - 1) - 1 <= tile_module.KMAX,
