@@ -144,32 +144,65 @@ def gemm_phi_nn(a: wp.array3d(dtype=Any), y: wp.array3d(dtype=Any), out: wp.arra
 
 
 RI = wp.constant(4)  # rows of SZ (the D of phi(K)) a thread of state_simt sums
-RJ = wp.constant(8)  # columns a thread of state_simt and attend_simt holds (E, and 1 for z)
-RT = wp.constant(4)  # rows (queries) a thread of attend_simt computes
+RJ = wp.constant(8)  # columns a thread of the simt kernels holds
+RT = wp.constant(4)  # rows a thread of attend_simt and gemm_simt computes
+
+
+@wp.func
+def _along_row(a: wp.array3d(dtype=Any), b: int, row: int, c0: int, cc: int, phi: int, scale: Any):
+    """``a[b, row, c0 ..]``: the ``RJ`` values of columns ``c0 .. c0 + RJ - 1`` below ``cc``, through
+    ``phi`` with ``phi``; the column at ``a``'s width (when ``cc`` reaches past it) is 1, the ones
+    column of ``[V | 1]``; the rest 0. Reads are clamped into ``a`` and selected (a non-finite
+    value outside cannot leak in)."""
+    width = a.shape[2]
+    zero = type(scale)(0.0)
+    one = type(scale)(1.0)
+    v = wp.vector(dtype=type(scale), length=RJ)
+    for c in range(RJ):
+        j = c0 + c
+        x = type(scale)(a[b, row, wp.min(j, width - 1)])
+        if phi != 0:
+            x = _c.phi(x)
+        v[c] = wp.where(j < cc and j < width, x, wp.where(j == width and j < cc, one, zero))
+    return v
+
+
+@wp.func
+def _down_col(a: wp.array3d(dtype=Any), b: int, r0: int, rr: int, k: int, phi: int, ones: int, scale: Any):
+    """``a[b, r0 .., k]``: the ``RT`` values of rows ``r0 .. r0 + RT - 1`` below ``rr`` in column
+    ``k``, through ``phi`` with ``phi``; with ``ones``, column ``k`` = ``a``'s width is ones; the
+    rest 0 (reads clamped and selected)."""
+    width = a.shape[2]
+    zero = type(scale)(0.0)
+    one = type(scale)(1.0)
+    v = wp.vector(dtype=type(scale), length=RT)
+    for r in range(RT):
+        x = type(scale)(a[b, wp.min(r0 + r, rr - 1), wp.min(k, width - 1)])
+        if phi != 0:
+            x = _c.phi(x)
+        x = wp.where(k < width, x, wp.where(ones != 0 and k == width, one, zero))
+        v[r] = wp.where(r0 + r < rr, x, zero)
+    return v
 
 
 @wp.kernel(enable_backward=False)
 def state_simt(a: wp.array3d(dtype=Any), v: wp.array3d(dtype=Any), part: wp.array4d(dtype=Any), steps: int,
-               ones: int, scale: Any):
-    """``part[b, p] = phi(A_chunk)^T [V_chunk | 1]`` over rows ``p*steps ..`` (``deform``-free
-    SIMT, ``attention_forward = "simt"``, D-61): a thread per ``(b*P + p, RI rows of D, RJ
-    columns of E+1)`` (launch ``(B*P, ceil(D/RI), ceil((E+1)/RJ))``) holds its ``RI x RJ`` sums
-    in registers and reads, per row of the chunk, ``RI`` values of ``A`` and ``RJ`` of ``V`` (a
-    warp's lanes are consecutive column groups: one segment of ``V``'s row, ``A`` broadcast).
-    With ``ones``, column ``E`` is ``z``'s (``V`` extended by ones in the kernel, no concatenated
-    copy; ``part`` has ``E + 1`` columns), else ``part`` has ``V``'s ``E`` (the backward's
-    ``phi(Q)^T Gext``). Reads past ``D`` / ``E`` are clamped and selected to 0 (a non-finite value
-    there cannot leak in)."""
+               scale: Any):
+    """``part[b, p] = phi(A_chunk)^T [V_chunk | 1]`` over rows ``p*steps ..`` (SIMT,
+    ``attention_forward = "simt"``, D-61): a thread per ``(b*P + p, RI rows of D, RJ columns of
+    E+1)`` (launch ``(B*P, ceil(D/RI), ceil((E+1)/RJ))``) holds its ``RI x RJ`` sums in registers
+    and reads, per row of the chunk, ``RI`` values of ``A`` and ``RJ`` of ``V`` (a warp's lanes
+    are consecutive column groups: one segment of ``V``'s row, ``A`` broadcast). Where ``part`` has
+    ``E + 1`` columns the last is ``z``'s (``V`` extended by ones in the kernel, no concatenated
+    copy); with ``V``'s ``E`` it is ``phi(A)^T V`` (the backward's ``phi(Q)^T Gext``)."""
     bp, ib, jb = wp.tid()
     nparts = part.shape[1]
     bb = bp // nparts
     p = bp - bb * nparts
     d = a.shape[2]
-    e = v.shape[2]
     i0 = ib * RI
     j0 = jb * RJ
     zero = type(scale)(0.0)
-    one = type(scale)(1.0)
     acc = wp.matrix(dtype=type(scale), shape=(RI, RJ))
     m0 = p * steps
     for t in range(m0, wp.min(m0 + steps, a.shape[1])):
@@ -177,14 +210,7 @@ def state_simt(a: wp.array3d(dtype=Any), v: wp.array3d(dtype=Any), part: wp.arra
         for r in range(RI):
             x = type(scale)(a[bb, t, wp.min(i0 + r, d - 1)])
             ka[r] = wp.where(i0 + r < d, _c.phi(x), zero)
-        vb = wp.vector(dtype=type(scale), length=RJ)
-        for c in range(RJ):
-            j = j0 + c
-            y = type(scale)(v[bb, t, wp.min(j, e - 1)])
-            vb[c] = wp.where(j < e, y, wp.where(j == e and ones != 0, one, zero))
-        for r in range(RI):
-            for c in range(RJ):
-                acc[r, c] += ka[r] * vb[c]
+        acc += wp.outer(ka, _along_row(v, bb, t, j0, part.shape[3], 0, scale))
     for r in range(RI):
         for c in range(RJ):
             if i0 + r < d and j0 + c < part.shape[3]:
@@ -196,32 +222,20 @@ def attend_simt(q: wp.array3d(dtype=Any), sz: wp.array3d(dtype=Any), out: wp.arr
     """``out = (phi(Q) @ S) / (phi(Q) @ z + eps)`` (``attention_forward = "simt"``, D-61): a thread
     per ``(b, RT rows, RJ columns)`` (launch ``(B, ceil(N/RT), ceil(E/RJ))``) holds ``RT x RJ``
     numerators and ``RT`` denominators in registers; per ``d`` it reads ``RT`` values of ``Q``
-    (broadcast in a warp), ``RJ`` of ``S`` (one segment over the lanes) and one of ``z``. Reads
-    past ``N`` / ``E`` are clamped and selected to 0."""
+    (broadcast in a warp), ``RJ`` of ``S`` (one segment over the lanes) and one of ``z``."""
     b, tb, jb = wp.tid()
     n = q.shape[1]
-    d = q.shape[2]
     e = out.shape[2]
     t0 = tb * RT
     j0 = jb * RJ
-    zero = type(eps)(0.0)
     num = wp.matrix(dtype=type(eps), shape=(RT, RJ))
     den = wp.vector(dtype=type(eps), length=RT)
     for r in range(RT):
         den[r] = eps
-    for i in range(d):
-        qa = wp.vector(dtype=type(eps), length=RT)
-        for r in range(RT):
-            x = type(eps)(q[b, wp.min(t0 + r, n - 1), i])
-            qa[r] = wp.where(t0 + r < n, _c.phi(x), zero)
-        sb = wp.vector(dtype=type(eps), length=RJ)
-        for c in range(RJ):
-            sb[c] = wp.where(j0 + c < e, sz[b, i, wp.min(j0 + c, e - 1)], zero)
-        zi = sz[b, i, e]
-        for r in range(RT):
-            den[r] += qa[r] * zi
-            for c in range(RJ):
-                num[r, c] += qa[r] * sb[c]
+    for i in range(q.shape[2]):
+        qa = _down_col(q, b, t0, n, i, 1, 0, eps)
+        den += qa * sz[b, i, e]
+        num += wp.outer(qa, _along_row(sz, b, i, j0, e, 0, eps))
     for r in range(RT):
         for c in range(RJ):
             if t0 + r < n and j0 + c < e:
@@ -236,30 +250,15 @@ def gemm_simt(a: wp.array3d(dtype=Any), bm: wp.array3d(dtype=Any), z: wp.array3d
     ones with ``ones_a`` (``attention_backward = "simt"``, D-61: ``gq``, ``gk``, ``gv``). A thread per
     ``(b, RT rows, RJ columns)`` (launch ``(B, ceil(R/RT), ceil(C/RJ))``) holds ``RT x RJ`` sums;
     per ``k`` it reads ``RT`` values of ``A`` (broadcast) and ``RJ`` of ``Bm``'s row (one segment
-    over the lanes). Reads past the edges are clamped and selected to 0."""
+    over the lanes)."""
     b, rb, cb = wp.tid()
     rr = out.shape[1]
     cc = out.shape[2]
-    ka = a.shape[2]
     r0 = rb * RT
     c0 = cb * RJ
-    zero = type(scale)(0.0)
-    one = type(scale)(1.0)
     acc = wp.matrix(dtype=type(scale), shape=(RT, RJ))
     for k in range(bm.shape[1]):
-        av = wp.vector(dtype=type(scale), length=RT)
-        for r in range(RT):
-            x = type(scale)(a[b, wp.min(r0 + r, rr - 1), wp.min(k, ka - 1)])
-            if phi_a != 0:
-                x = _c.phi(x)
-            x = wp.where(k < ka, x, wp.where(ones_a != 0 and k == ka, one, zero))
-            av[r] = wp.where(r0 + r < rr, x, zero)
-        bv = wp.vector(dtype=type(scale), length=RJ)
-        for c in range(RJ):
-            bv[c] = wp.where(c0 + c < cc, type(scale)(bm[b, k, wp.min(c0 + c, cc - 1)]), zero)
-        for r in range(RT):
-            for c in range(RJ):
-                acc[r, c] += av[r] * bv[c]
+        acc += wp.outer(_down_col(a, b, r0, rr, k, phi_a, ones_a, scale), _along_row(bm, b, k, c0, cc, 0, scale))
     for r in range(RT):
         for c in range(RJ):
             if r0 + r < rr and c0 + c < cc:
@@ -281,14 +280,12 @@ for _k in (rowstats, rowstats4):
     _c.overload_all(_k, lambda io, acc: {"q": _a3(io), "sz": _a3(acc), "out": _a3(io), "g": _a3(io),
                                          "gext": _a3(acc), "eps": acc})
 _c.overload_all(gemm_nt_dphi, lambda io, acc: {"x": _a3(io), "y": _a3(acc), "z": _a3(io), "out": _a3(io), "scale": acc})
+_c.overload_all(state_simt, lambda io, acc: {"a": _a3(io), "v": _a3(io), "part": wp.array4d(dtype=acc), "scale": acc})
+_c.overload_all(gemm_simt, lambda io, acc: {"a": _a3(io), "bm": _a3(acc), "z": _a3(io), "out": _a3(io), "scale": acc})
 for _io, _acc in _c.DTYPE_PAIRS:
     if _io != _acc:  # the float32 Gext of a float16 call: gq = (Gext @ SZ^T) * phi'(q), gSZ = phi(q)^T Gext
         wp.overload(gemm_nt_dphi, {"x": _a3(_acc), "y": _a3(_acc), "z": _a3(_io), "out": _a3(_io), "scale": _acc})
         wp.overload(state, {"a": _a3(_io), "b": _a3(_acc), "part": wp.array4d(dtype=_acc), "scale": _acc})
-_c.overload_all(state_simt, lambda io, acc: {"a": _a3(io), "v": _a3(io), "part": wp.array4d(dtype=acc), "scale": acc})
-_c.overload_all(gemm_simt, lambda io, acc: {"a": _a3(io), "bm": _a3(acc), "z": _a3(io), "out": _a3(io), "scale": acc})
-for _io, _acc in _c.DTYPE_PAIRS:
-    if _io != _acc:  # the float32 Gext of a float16 call: gq's A, and gSZ = phi(q)^T Gext's V
         wp.overload(gemm_simt, {"a": _a3(_acc), "bm": _a3(_acc), "z": _a3(_io), "out": _a3(_io), "scale": _acc})
         wp.overload(state_simt, {"a": _a3(_io), "v": _a3(_acc), "part": wp.array4d(dtype=_acc), "scale": _acc})
 _c.overload_all(attend_simt, lambda io, acc: {"q": _a3(io), "sz": _a3(acc), "out": _a3(io), "eps": acc})

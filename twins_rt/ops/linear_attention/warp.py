@@ -67,12 +67,12 @@ def _sz_simt(a: torch.Tensor, v: torch.Tensor, *, ones: bool = True) -> torch.Te
     parts = max(1, rt.cdiv(m, rows))
     part = torch.empty((bsz, parts, d, e1), device=a.device, dtype=rt.acc_dtype(a.dtype))
     rt.launch(k.state_simt, (bsz * parts, rt.cdiv(d, k.RI), rt.cdiv(e1, k.RJ)),
-              [rt.arr(a), rt.arr(v), rt.arr(part), rows, int(ones), rt.acc(a.dtype, 1.0)], a.device)
+              [rt.arr(a), rt.arr(v), rt.arr(part), rows, rt.acc(a.dtype, 1.0)], a.device)
     return part[:, 0] if parts == 1 else part.sum(1)
 
 
-def forward_kernel(d: int, e: int, *, switch: str = "attention_forward") -> str:
-    """The kernels this call runs: the ``attention_forward`` (or ``attention_backward``) switch's
+def kernels_for(switch: str, d: int, e: int) -> str:
+    """The kernels a call runs: the ``attention_forward`` or ``attention_backward`` switch's
     choice (``tile``, the default, or ``simt``); ``simt`` needs ``D, E >= 1`` (its clamped
     reads), else ``tile``."""
     choice = kernel_config.get(switch)
@@ -122,7 +122,7 @@ def _backward_simt(grad: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torc
 
 def forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, eps: float) -> torch.Tensor:
     """``(B,N,D), (B,M,D), (B,M,E) -> (B,N,E)``."""
-    if forward_kernel(q.shape[2], v.shape[2]) == "simt":
+    if kernels_for("attention_forward", q.shape[2], v.shape[2]) == "simt":
         kk = rt.kernels("linear_attention")
         sz = _sz_simt(k, v)
         b, n, _ = q.shape
@@ -138,7 +138,7 @@ def backward(grad: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tens
              needs_grad: tuple[bool, ...], eps: float, output: torch.Tensor | None = None
              ) -> tuple[torch.Tensor | None, ...]:
     """``(gq, gk, gv)``; ``output`` is the forward's (recomputed when not given)."""
-    if forward_kernel(q.shape[2], v.shape[2], switch="attention_backward") == "simt":
+    if kernels_for("attention_backward", q.shape[2], v.shape[2]) == "simt":
         return _backward_simt(grad, q, k, v, needs_grad=needs_grad, eps=eps, output=output)
     kk = rt.kernels("linear_attention")
     b, n, d = q.shape
