@@ -147,6 +147,21 @@ def _corner_factors(fx: Any, fy: Any):
 
 
 @wp.func
+def _corner_sum(base: Any, k00: bool, k01: bool, k10: bool, k11: bool, c00: Any, c01: Any, c10: Any, c11: Any,
+                v00: Any, v01: Any, v10: Any, v11: Any):
+    """``base`` plus each corner's factor times its value, corner by corner in :func:`_cell_rows`'
+    order, 0 for a corner outside the map (a select after the product: a non-finite value read
+    at its clamped position cannot leak in)."""
+    zero = type(base)(0.0)
+    s = base
+    s += wp.where(k00, c00 * v00, zero)
+    s += wp.where(k01, c01 * v01, zero)
+    s += wp.where(k10, c10 * v10, zero)
+    s += wp.where(k11, c11 * v11, zero)
+    return s
+
+
+@wp.func
 def _sample(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wgt: wp.array3d(dtype=Any), n: int, qm: int,
             m: int, d: int, i: int, ww: int, hh: int, start: int, z: Any):
     """Weight times bilinear sample of channel ``d`` at sample ``i`` of (query, head) ``qm``.
@@ -155,7 +170,6 @@ def _sample(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wgt: wp.ar
     guarded form makes, term for term, and a non-finite value at a clamped corner cannot leak
     in. Maps are at least 1 x 1 (the public function checks)."""
     x, y, a, x0, y0, fx, fy = _point(loc, wgt, n, qm, i, ww, hh, z)
-    zero = type(z)(0.0)
     r00, r01, r10, r11 = _cell_rows(x0, y0, ww, hh, start)
     k00, k01, k10, k11 = _cell_inside(x0, y0, ww, hh)
     c00, c01, c10, c11 = _corner_factors(fx, fy)
@@ -163,11 +177,7 @@ def _sample(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wgt: wp.ar
     v01 = type(z)(value[n, r01, m, d])
     v10 = type(z)(value[n, r10, m, d])
     v11 = type(z)(value[n, r11, m, d])
-    sample = _nonfinite(x, y)
-    sample += wp.where(k00, c00 * v00, zero)
-    sample += wp.where(k01, c01 * v01, zero)
-    sample += wp.where(k10, c10 * v10, zero)
-    sample += wp.where(k11, c11 * v11, zero)
+    sample = _corner_sum(_nonfinite(x, y), k00, k01, k10, k11, c00, c01, c10, c11, v00, v01, v10, v11)
     return a * sample
 
 
@@ -206,7 +216,6 @@ def forward_channels(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), w
     dd = value.shape[3]
     d0 = g * DG
     qm = q * value.shape[2] + m
-    zero = type(z)(0.0)
     acc = wp.vector(z, z, z, z, z, z, z, z)
     for l in range(nl):
         hh, ww, start = _level(l, h0, w0, h1, w1, h2, w2, h3, w3, s0, s1, s2, s3)
@@ -222,11 +231,7 @@ def forward_channels(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), w
                 v01 = type(z)(value[n, r01, m, dj])
                 v10 = type(z)(value[n, r10, m, dj])
                 v11 = type(z)(value[n, r11, m, dj])
-                sample = bad
-                sample += wp.where(k00, c00 * v00, zero)
-                sample += wp.where(k01, c01 * v01, zero)
-                sample += wp.where(k10, c10 * v10, zero)
-                sample += wp.where(k11, c11 * v11, zero)
+                sample = _corner_sum(bad, k00, k01, k10, k11, c00, c01, c10, c11, v00, v01, v10, v11)
                 acc[j] += a * sample
     for j in range(DG):
         if d0 + j < dd:
@@ -418,22 +423,10 @@ def backward_points(value: wp.array4d(dtype=Any), loc: wp.array4d(dtype=Any), wg
         v01 = type(z)(value[n, r01, m, d])
         v10 = type(z)(value[n, r10, m, d])
         v11 = type(z)(value[n, r11, m, d])
-        sample = _nonfinite(x, y)
-        sample += wp.where(k00, c00 * v00, zero)
-        sample += wp.where(k01, c01 * v01, zero)
-        sample += wp.where(k10, c10 * v10, zero)
-        sample += wp.where(k11, c11 * v11, zero)
+        sample = _corner_sum(_nonfinite(x, y), k00, k01, k10, k11, c00, c01, c10, c11, v00, v01, v10, v11)
         # d sample / d x and d y (pixels), corner by corner as the forward adds them
-        dx = y - y
-        dx += wp.where(k00, -(one - fy) * v00, zero)
-        dx += wp.where(k01, (one - fy) * v01, zero)
-        dx += wp.where(k10, -fy * v10, zero)
-        dx += wp.where(k11, fy * v11, zero)
-        dy = x - x
-        dy += wp.where(k00, -(one - fx) * v00, zero)
-        dy += wp.where(k01, -fx * v01, zero)
-        dy += wp.where(k10, (one - fx) * v10, zero)
-        dy += wp.where(k11, fx * v11, zero)
+        dx = _corner_sum(y - y, k00, k01, k10, k11, -(one - fy), one - fy, -fy, fy, v00, v01, v10, v11)
+        dy = _corner_sum(x - x, k00, k01, k10, k11, -(one - fx), -fx, one - fx, fx, v00, v01, v10, v11)
         gw += g * sample
         gx += g * a * dx
         gy += g * a * dy

@@ -157,8 +157,8 @@ def stereo_backward_kernel(radius: int, num_levels: int, target_width: int, tile
         raise ValueError(f"stereo_backward must be 'auto', 'chunks', 'levels', 'gather', 'strips' or 'rows', "
                          f"got {choice!r}")
     row_max = tile_module.WMAX if ROW_TILE_MAX is None else min(ROW_TILE_MAX, tile_module.WMAX)
-    fits = {"chunks": 2 * radius + 2 <= tile_module.TAPS,
-            "levels": 2 * radius + 2 <= tile_module.TAPS,
+    gathered = 2 * radius + 2 <= tile_module.TAPS  # chunks and levels run the same element code
+    fits = {"chunks": gathered, "levels": gathered,
             "gather": _row_tiles_fit(radius, num_levels, target_width, tile_module),
             "strips": (2 * radius + 3) * 2 ** (num_levels - 1) - 1 <= tile_module.KMAX,
             "rows": target_width <= row_max}
