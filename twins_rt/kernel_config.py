@@ -74,12 +74,6 @@ class KernelConfig:
     #: the pairwise layer's forward kernel: ``"wide"`` (register-blocked, any size), ``"tile"``
     #: (tile GEMMs where K*D <= 32) or ``"simt"`` (8 outputs a thread)
     pairwise_forward: str = "wide"
-    #: linear attention's forward: ``"tile"`` (Warp tile GEMMs, the measured one) or ``"simt"``
-    #: (register-blocked, no tiles; D-61, opt-in)
-    attention_forward: str = "tile"
-    #: its backward: ``"tile"`` (the measured one) or ``"simt"`` (``state_simt`` and
-    #: ``gemm_simt``; D-61, opt-in)
-    attention_backward: str = "tile"
     #: the fused stereo lookup's forward kernel: ``"gather"`` (a thread per pixel and level,
     #: packed levels; decision D-50, the fastest on the H100), ``"taps"`` (gather's work over
     #: three threads a pixel and level, a third of its outputs each; D-58, opt-in), ``"rows"``
@@ -101,6 +95,12 @@ class KernelConfig:
     #: per channel, each lane repeating its head's arithmetic) or ``"channels"`` (a thread per 8
     #: channels: each sample's arithmetic once for them)
     deform_forward: str = "split"
+    #: linear attention's forward: ``"tile"`` (Warp tile GEMMs, the measured one) or ``"simt"``
+    #: (register-blocked, no tiles; D-61, opt-in)
+    attention_forward: str = "tile"
+    #: its backward: ``"tile"`` (the measured one) or ``"simt"`` (``state_simt`` and
+    #: ``gemm_simt``; D-61, opt-in)
+    attention_backward: str = "tile"
     #: kernel bundle folders: ``None`` searches the default place, ``()`` uses none
     kernel_bundle: tuple[Path, ...] | None = None
     #: case-insensitive substring of the OpenCL platform name ("": the default choice)
@@ -170,6 +170,7 @@ class Switch:
     valid: Callable[[Any], bool]          # is this a value the field takes (overrides, profiles)
     expected: str                         # what ``valid`` accepts, for messages
     profile: bool = False                 # settable in a deployment profile's [kernels] table
+    choices: tuple[str, ...] = ()         # a named switch's names (:func:`_named`), in order
 
     @property
     def default(self) -> Any:
@@ -192,6 +193,15 @@ class Switch:
 
 _BOOL_01 = _choices(("0", False), ("1", True))
 
+
+def _named(field: str, env: str, *names: str) -> Switch:
+    """A run-time switch between named kernels (``process``, settable in a profile): its variable,
+    overrides and profiles take exactly ``names``, listed in this order in messages and in
+    ``Switch.choices``."""
+    *first, last = [repr(n) for n in names]
+    return Switch(field, env, PROCESS, _choices(*((n, n) for n in names)), _one_of(*names),
+                  f"{', '.join(first)} or {last}", profile=True, choices=names)
+
 #: every switch, in :class:`KernelConfig`'s field order
 SWITCHES: dict[str, Switch] = {s.field: s for s in (
     Switch("tile_block_dim", "TWINS_RT_TILE_BLOCK_DIM", LOAD, _choices(("128", 128), ("256", 256)),
@@ -200,25 +210,12 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
            profile=True),
     Switch("recorded_launches", "TWINS_RT_WARP_RECORDED_LAUNCH", PROCESS, _BOOL_01, _one_of(False, True),
            "true or false", profile=True),
-    Switch("pairwise_forward", "TWINS_RT_PAIRWISE_FORWARD", PROCESS,
-           _choices(("wide", "wide"), ("tile", "tile"), ("simt", "simt")),
-           _one_of("wide", "tile", "simt"), "'wide', 'tile' or 'simt'", profile=True),
-    Switch("attention_forward", "TWINS_RT_ATTENTION_FORWARD", PROCESS, _choices(("tile", "tile"), ("simt", "simt")),
-           _one_of("tile", "simt"), "'tile' or 'simt'", profile=True),
-    Switch("attention_backward", "TWINS_RT_ATTENTION_BACKWARD", PROCESS, _choices(("tile", "tile"), ("simt", "simt")),
-           _one_of("tile", "simt"), "'tile' or 'simt'", profile=True),
-    Switch("stereo_forward", "TWINS_RT_STEREO_FORWARD", PROCESS,
-           _choices(("gather", "gather"), ("taps", "taps"), ("rows", "rows"), ("pooled", "pooled")),
-           _one_of("gather", "taps", "rows", "pooled"), "'gather', 'taps', 'rows' or 'pooled'", profile=True),
-    Switch("stereo_backward", "TWINS_RT_STEREO_BACKWARD", PROCESS,
-           _choices(("auto", "auto"), ("strips", "strips"), ("levels", "levels"), ("chunks", "chunks"),
-                    ("gather", "gather"), ("rows", "rows")),
-           _one_of("auto", "strips", "levels", "chunks", "gather", "rows"),
-           "'auto', 'strips', 'levels', 'chunks', 'gather' or 'rows'",
-           profile=True),
-    Switch("deform_forward", "TWINS_RT_DEFORM_FORWARD", PROCESS,
-           _choices(("split", "split"), ("split4", "split4"), ("lanes", "lanes"), ("channels", "channels")),
-           _one_of("split", "split4", "lanes", "channels"), "'split', 'split4', 'lanes' or 'channels'", profile=True),
+    _named("pairwise_forward", "TWINS_RT_PAIRWISE_FORWARD", "wide", "tile", "simt"),
+    _named("stereo_forward", "TWINS_RT_STEREO_FORWARD", "gather", "taps", "rows", "pooled"),
+    _named("stereo_backward", "TWINS_RT_STEREO_BACKWARD", "auto", "levels", "chunks", "strips", "gather", "rows"),
+    _named("deform_forward", "TWINS_RT_DEFORM_FORWARD", "split", "split4", "lanes", "channels"),
+    _named("attention_forward", "TWINS_RT_ATTENTION_FORWARD", "tile", "simt"),
+    _named("attention_backward", "TWINS_RT_ATTENTION_BACKWARD", "tile", "simt"),
     Switch("kernel_bundle", "TWINS_RT_KERNEL_BUNDLE", CALL, _bundle_dirs, _paths_or_none,
            "None or a list of folders"),
     Switch("opencl_platform", "TWINS_RT_OPENCL_PLATFORM", CALL, lambda env, raw: raw.strip(),

@@ -161,12 +161,9 @@ OPS_IN_MODEL = _spec.name_view(lambda specs: [s.name for s in sorted((s for s in
 #: ``[kernels]`` switches tune tries, with their values: they act at run time, and only on
 #: the Warp kernels (searched where the Warp backend is available)
 KERNEL_KNOBS: dict[str, list] = {"kernels.recorded_launches": [True, False],
-                                 "kernels.pairwise_forward": ["wide", "tile", "simt"],
-                                 "kernels.stereo_forward": ["gather", "taps", "rows", "pooled"],
-                                 "kernels.stereo_backward": ["levels", "chunks", "strips", "gather", "rows"],
-                                 "kernels.deform_forward": ["split", "split4", "lanes", "channels"],
-                                 "kernels.attention_forward": ["tile", "simt"],
-                                 "kernels.attention_backward": ["tile", "simt"]}
+                                 # every named kernel switch with its names (auto is one of the others)
+                                 **{f"kernels.{name}": [c for c in s.choices if c != "auto"]
+                                    for name, s in kernel_config.SWITCHES.items() if s.choices}}
 
 #: ``[kernels]`` switches tune does not try, and why (each is reported as a trial with this error)
 SKIPPED_KNOBS: dict[str, str] = {

@@ -112,7 +112,7 @@ def stereo_forward_kernel(radius: int, num_levels: int, target_width: int, modul
     elif choice == "pooled":
         fits = True
     else:
-        raise ValueError(f"stereo_forward must be 'gather', 'taps', 'rows' or 'pooled', got {choice!r}")
+        raise ValueError(f"stereo_forward must be {kernel_config.SWITCHES['stereo_forward'].expected}, got {choice!r}")
     return choice if fits else "pooled"
 
 
@@ -154,8 +154,7 @@ def stereo_backward_kernel(radius: int, num_levels: int, target_width: int, tile
         # CUDA, so a process that asked torch for deterministic algorithms gets strips
         choice = "strips" if torch.are_deterministic_algorithms_enabled() else "levels"
     elif choice not in order:
-        raise ValueError(f"stereo_backward must be 'auto', 'chunks', 'levels', 'gather', 'strips' or 'rows', "
-                         f"got {choice!r}")
+        raise ValueError(f"stereo_backward must be {kernel_config.SWITCHES['stereo_backward'].expected}, got {choice!r}")
     row_max = tile_module.WMAX if ROW_TILE_MAX is None else min(ROW_TILE_MAX, tile_module.WMAX)
     gathered = 2 * radius + 2 <= tile_module.TAPS  # chunks and levels run the same element code
     fits = {"chunks": gathered, "levels": gathered,

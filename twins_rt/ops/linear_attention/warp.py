@@ -77,7 +77,7 @@ def kernels_for(switch: str, d: int, e: int) -> str:
     reads), else ``tile``."""
     choice = kernel_config.get(switch)
     if choice not in ("tile", "simt"):
-        raise ValueError(f"{switch} must be 'tile' or 'simt', got {choice!r}")
+        raise ValueError(f"{switch} must be {kernel_config.SWITCHES[switch].expected}, got {choice!r}")
     return "simt" if choice == "simt" and d >= 1 and e >= 1 else "tile"
 
 

@@ -84,7 +84,7 @@ def forward(value: torch.Tensor, locations: torch.Tensor, weights: torch.Tensor,
         rt.launch(second, (n, q, m, d), [rt.arr(value), rt.arr(cw), rt.arr(cr), rt.arr(out), rt.acc(value.dtype, 0.0)],
                   value.device)
     else:
-        raise ValueError(f"deform_forward must be 'split', 'split4', 'lanes' or 'channels', got {choice!r}")
+        raise ValueError(f"deform_forward must be {kernel_config.SWITCHES['deform_forward'].expected}, got {choice!r}")
     return out
 
 
