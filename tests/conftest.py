@@ -20,6 +20,18 @@ def _no_backend_env(monkeypatch):
     monkeypatch.delenv("TWINS_RT_BACKEND", raising=False)
 
 
+@pytest.fixture
+def warp_launches(monkeypatch) -> list[str]:
+    """The keys of the Warp kernels the test launches (plain and tiled), in launch order."""
+    from twins_rt.ops import _warp_runtime as rt
+
+    taken: list[str] = []
+    for name in ("launch", "launch_tiled"):
+        real = getattr(rt, name)
+        monkeypatch.setattr(rt, name, lambda k, *a, _real=real, **kw: taken.append(k.key) or _real(k, *a, **kw))
+    return taken
+
+
 def _needs_opencl(item: pytest.Item) -> bool:
     """A test of the OpenCL backend: parametrised with it, in its own file, or marked."""
     callspec = getattr(item, "callspec", None)

@@ -173,14 +173,11 @@ def test_the_model_samples_as_before_on_torch_and_bfloat16_in_float32_on_warp(ba
 
 @pytest.mark.parametrize("need", [(True, False, False), (False, True, False), (False, False, True),
                                   (False, True, True)], ids=["value", "locations", "weights", "locations+weights"])
-def test_the_backward_computes_and_launches_only_what_is_asked(monkeypatch, need):
+def test_the_backward_computes_and_launches_only_what_is_asked(need, warp_launches):
     """Each gradient alone matches the reference; ``backward_value`` runs only for ``value``'s
     gradient and ``backward_points`` only for the positions' or the weights'."""
-    from twins_rt.ops import _warp_runtime as rt
 
-    taken = []
-    real = rt.launch
-    monkeypatch.setattr(rt, "launch", lambda k, *a, **kw: taken.append(k.key) or real(k, *a, **kw))
+    taken = warp_launches
     case = CASES[0]
     x = case.build(torch.Generator().manual_seed(4), torch.device("cpu"), torch.float64)
     names = case.differentiable
@@ -198,7 +195,7 @@ def test_the_backward_computes_and_launches_only_what_is_asked(monkeypatch, need
 @pytest.mark.parametrize("choice,kernel", [("channels", "forward_channels"), ("split", "forward_split"),
                                            ("split4", "forward_split4")])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16])
-def test_the_other_forwards_match_the_reference_and_the_lane_forward(dtype, choice, kernel, monkeypatch):
+def test_the_other_forwards_match_the_reference_and_the_lane_forward(dtype, choice, kernel, monkeypatch, warp_launches):
     """``deform_forward = "channels"`` (a thread per 8 channels, opt-in) and ``"split"`` (a pass
     per sample, then a thread per channel; the default): every case of the table (channel counts below, at
     and past 8: the last group of ``channels`` reads channel D-1 and writes nothing past D)
@@ -206,13 +203,11 @@ def test_the_other_forwards_match_the_reference_and_the_lane_forward(dtype, choi
     sums term for term; float16 as CUDA runs it (the registry keeps float16 off Warp's CPU
     backend; allowed here), against the float32 reference."""
     from twins_rt.kernel_config import kernel_config
-    from twins_rt.ops import _registry, _warp_runtime as rt
+    from twins_rt.ops import _registry
 
     if dtype == torch.float16:
         monkeypatch.setitem(_registry.BACKENDS["warp"].dtypes, "cpu", (torch.float32, torch.float64, torch.float16))
-    launched = []
-    real = rt.launch
-    monkeypatch.setattr(rt, "launch", lambda k, *a, **kw: launched.append(k.key) or real(k, *a, **kw))
+    launched = warp_launches
     channels = {c.build(torch.Generator().manual_seed(0), torch.device("cpu"), torch.float32)["value"].shape[3]
                 for c in CASES}
     assert {d % 8 == 0 for d in channels} == {True, False} and max(channels) > 8  # partial and several groups
@@ -252,16 +247,13 @@ def test_the_other_forwards_spread_non_finite_positions_as_the_reference(bad, ch
 
 
 @pytest.mark.parametrize("levels,points", [(1, 7), (2, 3), (3, 2), (1, 2)])
-def test_split4_steps_and_tail_add_the_samples_in_order(levels, points, monkeypatch):
+def test_split4_steps_and_tail_add_the_samples_in_order(levels, points, warp_launches):
     """``deform_forward = "split4"``: four samples a step, then the rest one by one (7, 6, 6 and 2
     samples: a step and a tail, a tail alone); float64 against the ``split`` forward, whose sums
     it adds in the same order, and against the reference."""
     from twins_rt.kernel_config import kernel_config
-    from twins_rt.ops import _warp_runtime as rt
 
-    launched = []
-    real = rt.launch
-    monkeypatch.setattr(rt, "launch", lambda k, *a, **kw: launched.append(k.key) or real(k, *a, **kw))
+    launched = warp_launches
     sizes = ((5, 6), (3, 4), (2, 1))[:levels]
     gen = torch.Generator().manual_seed(levels * 10 + points)
     value = torch.randn((2, sum(h * w for h, w in sizes), 3, 5), generator=gen, dtype=torch.float64)

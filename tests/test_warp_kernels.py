@@ -213,7 +213,7 @@ def test_warp_float16_matrix_on_the_cpu(monkeypatch):
 
 
 @pytest.mark.parametrize("row_max", [1024, 8])
-def test_fused_stereo_backward_row_tiles_and_atomic_fallback(monkeypatch, row_max):
+def test_fused_stereo_backward_row_tiles_and_atomic_fallback(monkeypatch, row_max, warp_launches):
     """The stereo fused lookup's backward: a block per target row (``fused_tile.grad_rows``) up
     to ``ROW_TILE_MAX`` positions, global atomics (``fused.grad_pooled``) above; both match the
     reference's gradients, with NaN / huge coordinates and 5 levels (one launch for all). The
@@ -222,14 +222,10 @@ def test_fused_stereo_backward_row_tiles_and_atomic_fallback(monkeypatch, row_ma
 
     from twins_rt import ops
     from twins_rt.kernel_config import kernel_config
-    from twins_rt.ops import _warp_runtime as rt
     from twins_rt.ops.corr_lookup_fused import warp as impl
 
     monkeypatch.setattr(impl, "ROW_TILE_MAX", row_max)
-    taken = []
-    for name in ("launch", "launch_tiled"):
-        real = getattr(rt, name)
-        monkeypatch.setattr(rt, name, lambda k, *a, _real=real, **kw: taken.append(k.key) or _real(k, *a, **kw))
+    taken = warp_launches
     gen = torch.Generator().manual_seed(5)
     b, c, h, w, levels, radius = 2, 6, 3, 37, 5, 2
     f1, f2 = (torch.randn((b, c, h, w), generator=gen, dtype=torch.float64) for _ in range(2))
@@ -296,7 +292,7 @@ def test_linear_attention_fp16_backward_keeps_gext_in_float32() -> None:
 
 
 @pytest.mark.parametrize("lanes", [1, 8])
-def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes):
+def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes, warp_launches):
     """The fused stereo lookup's forward (``stereo_forward``: ``gather``, the default, ``taps``,
     ``rows`` or ``pooled``) and backward (``stereo_backward``: ``auto``, the default, ``strips``, ``levels``, ``gather`` or ``rows``) kernels: each pair
     passes every stereo case of the op's table against the reference, forward and gradients,
@@ -307,13 +303,9 @@ def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes):
 
     from twins_rt import verify
     from twins_rt.kernel_config import kernel_config
-    from twins_rt.ops import _warp_runtime as rt
 
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", lanes > 1)
-    taken = []
-    for name in ("launch", "launch_tiled"):
-        real = getattr(rt, name)
-        monkeypatch.setattr(rt, name, lambda k, *a, _real=real, **kw: taken.append(k.key) or _real(k, *a, **kw))
+    taken = warp_launches
     cases = [c for c in verify.cases("test") if c.op == "corr_lookup_fused" and c.id.startswith("stereo")]
     expect = {("gather", "auto"): {"stereo_lookup_levels", "stereo_grad_levels", "stereo_unpool_grad"},
               ("gather", "strips"): {"stereo_pool_levels", "stereo_lookup_levels", "stereo_grad_strips"},
@@ -396,7 +388,7 @@ def test_stereo_kernels_gradcheck_in_float64(fwd, bwd):
             eps=1e-6, atol=1e-7)
 
 
-def test_every_pairwise_forward_choice_matches_the_reference(monkeypatch):
+def test_every_pairwise_forward_choice_matches_the_reference(warp_launches):
     """``pairwise_forward``: ``wide`` (the default: 64 register accumulators a thread, vec4
     weights), ``tile`` and ``simt`` each pass every case of the op's table against the
     reference (forward and gradients), and each launches the kernel it names where it fits."""
@@ -404,12 +396,8 @@ def test_every_pairwise_forward_choice_matches_the_reference(monkeypatch):
 
     from twins_rt import verify
     from twins_rt.kernel_config import kernel_config
-    from twins_rt.ops import _warp_runtime as rt
 
-    taken = []
-    for name in ("launch", "launch_tiled"):
-        real = getattr(rt, name)
-        monkeypatch.setattr(rt, name, lambda k, *a, _real=real, **kw: taken.append(k.key) or _real(k, *a, **kw))
+    taken = warp_launches
     cases = [c for c in verify.cases("test") if c.op == "pairwise_sqdiff_linear"]
     for choice, kernel in (("wide", "lin_fwd_wide"), ("tile", None), ("simt", "lin_fwd")):
         taken.clear()
@@ -473,7 +461,7 @@ def test_stereo_backward_auto_is_levels_unless_torch_is_asked_for_determinism():
 
 
 @pytest.mark.parametrize("rows", [None, 4])
-def test_simt_linear_attention_forward_matches_the_reference(monkeypatch, rows):
+def test_simt_linear_attention_forward_matches_the_reference(monkeypatch, rows, warp_launches):
     """``attention_forward = "simt"`` (D-61): every case of the op's table (odd sizes, batch > 1,
     heads) against the reference, forward and gradients (the backward is the tile one), with
     one row chunk and with chunks of 4 rows (several partials summed); it launches
@@ -482,14 +470,10 @@ def test_simt_linear_attention_forward_matches_the_reference(monkeypatch, rows):
 
     from twins_rt import verify
     from twins_rt.kernel_config import kernel_config
-    from twins_rt.ops import _warp_runtime as rt
     from twins_rt.ops.linear_attention import warp as impl
 
     monkeypatch.setattr(impl, "SIMT_ROWS", rows)
-    taken, cats = [], []
-    for name in ("launch", "launch_tiled"):
-        real = getattr(rt, name)
-        monkeypatch.setattr(rt, name, lambda k, *a, _real=real, **kw: taken.append(k.key) or _real(k, *a, **kw))
+    taken, cats = warp_launches, []
     real_cat = impl._ones_col
     monkeypatch.setattr(impl, "_ones_col", lambda v: cats.append(v.shape) or real_cat(v))
     cases = [c for c in verify.cases("test") if c.op == "linear_attention"]
@@ -539,7 +523,7 @@ def test_simt_linear_attention_float16_and_non_finite_inputs(monkeypatch):
 
 
 @pytest.mark.parametrize("rows", [None, 4])
-def test_simt_linear_attention_backward_matches_the_reference(monkeypatch, rows):
+def test_simt_linear_attention_backward_matches_the_reference(monkeypatch, rows, warp_launches):
     """``attention_backward = "simt"`` (D-61): every case of the op's table, gradients against the
     reference (``verify.compare``), with one row chunk and with chunks of 4 rows; it launches
     ``state_simt`` and ``gemm_simt`` and none of the backward's tile GEMMs; and float64 gradcheck."""
@@ -547,14 +531,10 @@ def test_simt_linear_attention_backward_matches_the_reference(monkeypatch, rows)
 
     from twins_rt import ops, verify
     from twins_rt.kernel_config import kernel_config
-    from twins_rt.ops import _warp_runtime as rt
     from twins_rt.ops.linear_attention import warp as impl
 
     monkeypatch.setattr(impl, "SIMT_ROWS", rows)
-    taken = []
-    for name in ("launch", "launch_tiled"):
-        real = getattr(rt, name)
-        monkeypatch.setattr(rt, name, lambda k, *a, _real=real, **kw: taken.append(k.key) or _real(k, *a, **kw))
+    taken = warp_launches
     cases = [c for c in verify.cases("test") if c.op == "linear_attention"]
     with kernel_config(attention_backward="simt"):
         results = [verify.compare(case, "warp", device="cpu", dtype=torch.float32) for case in cases]
