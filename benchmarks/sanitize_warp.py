@@ -5,8 +5,9 @@ Each op of the correctness matrix runs on a few small shapes through ``backend="
 the sanitizer reports any out-of-bounds access or shared-memory race. The script itself
 also checks the outputs are finite, so a silent failure is visible too.
 
-The fused stereo lookup's other kernels (:data:`STEREO_CHOICES`) run its stereo cases too, and
-the deformable sampling's other forward (:data:`DEFORM_CHOICES`) all of its cases.
+The fused stereo lookup's other kernels (:data:`STEREO_CHOICES`) run its stereo cases too, the
+deformable sampling's other forward (:data:`DEFORM_CHOICES`) all of its cases, and the depthwise
+convolution's ``rows`` kernels (:data:`DWCONV_CHOICES`) all of its cases.
 
 Then the lookups (``corr_lookup``, ``corr_lookup_fused``, stereo and flow, forward and
 backward) run on coordinates holding NaN, +-Inf, +-3e9, 1e30 and float32's +-max (these
@@ -192,6 +193,8 @@ STEREO_CHOICES = (("rows", "strips"), ("gather", "gather"), ("gather", "strips")
 DEFORM_CHOICES = ("channels", "lanes", "split4")
 #: linear attention's other forward and backward (``attention_forward``, ``_backward``), on all of its cases
 ATTENTION_CHOICES = (("simt", "tile"), ("tile", "simt"))
+#: the depthwise convolution's ``rows`` kernels, each at every size
+DWCONV_CHOICES = ("rows4", "rows2")
 
 
 def _drive(case, gen: torch.Generator, device: torch.device, label: str = "") -> bool:
@@ -231,6 +234,11 @@ def main() -> int:
     for fwd, bwd in ATTENTION_CHOICES:
         with kernel_config(attention_forward=fwd, attention_backward=bwd):
             if not all(_drive(case, gen, device, f" {fwd}/{bwd}") for case in attention):
+                return 1
+    dwconv = [c for c in verify.cases() if c.op == "depthwise_conv2d"]
+    for fwd in DWCONV_CHOICES:
+        with kernel_config(dwconv_forward=fwd):
+            if not all(_drive(case, gen, device, f" {fwd}") for case in dwconv):
                 return 1
     for dtype in (torch.float32, torch.float16):
         if bad_coordinates(device, dtype):

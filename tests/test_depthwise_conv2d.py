@@ -250,3 +250,64 @@ def test_compiled_the_op_reads_a_channels_last_convolution_output_without_a_copy
     call = re.search(r"torch\.ops\.twins_rt\.depthwise_conv2d\.default\('warp', \[([^,]+)", code)
     assert conv and call, code[-3000:]
     assert call.group(1) == f"reinterpret_tensor({conv.group(1)}", call.group(0)  # a view of it, no copy
+
+
+@pytest.mark.parametrize("rows", [4, 2])
+def test_rows_forward_matches_the_reference(rows, warp_launches):
+    """``dwconv_forward = "rows4"`` / ``"rows2"`` (D-62: that kernel at every size): the op's
+    table, forward and every gradient (the input gradient runs the same kernel, flipped) by
+    ``verify.compare``, float64 gradcheck, and non-finite pixels at a corner and inside, where a
+    block's clamped rows and columns read them."""
+    from twins_rt.kernel_config import kernel_config
+
+    cases = [c for c in verify.cases("test") if c.op == "depthwise_conv2d"]
+    gen = torch.Generator().manual_seed(8)
+    with kernel_config(dwconv_forward=f"rows{rows}"):
+        results = [verify.compare(case, "warp", device="cpu", dtype=torch.float32) for case in cases]
+        leaves = [torch.randn(s, generator=gen, dtype=torch.float64).requires_grad_()
+                  for s in ((2, 6, 9, 3), (3, 1, 7, 7), (3,))]
+        assert torch.autograd.gradcheck(lambda a, b, c: ops.depthwise_conv2d(a, b, c, backend="warp"), leaves,
+                                        eps=1e-6, atol=1e-7)
+        x = torch.randn((2, 9, 11, 4), generator=gen, dtype=torch.float64)
+        x[0, 0, 0, 1], x[1, 5, 10, 2], x[1, 8, 3, 0] = float("nan"), float("inf"), -float("inf")
+        w, b = torch.randn((4, 1, 7, 7), generator=gen, dtype=torch.float64), torch.randn(4, generator=gen,
+                                                                                         dtype=torch.float64)
+        torch.testing.assert_close(ops.depthwise_conv2d(x, w, b, backend="warp"), REF(x, w, b), equal_nan=True)
+    failed = [f"{r.case}: {r.message or r.worst_rel}" for r in results if not r.passed]
+    assert not failed and len(results) == len(cases) >= 6, failed
+    assert set(warp_launches) >= {f"forward_rows{rows}"} and "forward" not in warp_launches, sorted(set(warp_launches))
+
+
+def test_rows_forward_takes_fewer_rows_where_the_launch_would_be_small(monkeypatch):
+    """The launcher's pick under ``rows``: 4 rows a thread while the launch keeps
+    ``_ROWS_MIN_THREADS`` threads, then 2, then the strips kernel; ConvNeXt-T's four stages at
+    batch 2, 640x320, as the module constant's comment says; ``strips``, ``rows4`` and ``rows2``
+    whatever the size."""
+    from twins_rt.kernel_config import kernel_config
+    from twins_rt.ops.depthwise_conv2d import warp as impl
+
+    k = impl.rt.kernels("depthwise_conv2d")
+    stages = [(2, 80, 160, 96), (2, 40, 80, 192), (2, 20, 40, 384), (2, 10, 20, 768)]
+    with kernel_config(dwconv_forward="rows"):
+        picks = [impl._forward_kernel(k, n, h, -(-w // k.XT), c) for n, h, w, c in stages]
+    assert [(kern.key, rows) for kern, rows in picks] == [("forward_rows4", 4), ("forward_rows4", 4),
+                                                        ("forward_rows2", 2), ("forward", 1)]
+    for choice, want in (("strips", (k.forward, 1)), ("rows4", (k.forward_rows4, 4)),
+                         ("rows2", (k.forward_rows2, 2))):
+        with kernel_config(dwconv_forward=choice):
+            assert impl._forward_kernel(k, 2, 80, 20, 96) == want
+            assert impl._forward_kernel(k, 1, 3, 1, 2) == want
+
+
+def test_rows_forward_in_float16_as_cuda_runs_it(warp_float16_on_cpu):
+    """The float16 overload of the rows kernel (accumulated in float32) against the reference in
+    float64 on the same float16 inputs: one rounding to float16 apart."""
+    from twins_rt.kernel_config import kernel_config
+
+    gen = torch.Generator().manual_seed(9)
+    x = torch.randn((2, 13, 19, 24), generator=gen).half()
+    w, b = (torch.randn((24, 1, 7, 7), generator=gen) / 7).half(), torch.randn(24, generator=gen).half()
+    with kernel_config(dwconv_forward="rows4"):
+        got = ops.depthwise_conv2d(x, w, b, backend="warp")
+    assert got.dtype == torch.float16
+    torch.testing.assert_close(got.double(), REF(x.double(), w.double(), b.double()), atol=2e-3, rtol=1e-3)

@@ -28,6 +28,7 @@ ENV_CASES = [
     ("deform_forward", "TWINS_RT_DEFORM_FORWARD", "channels", "channels", "fast"),
     ("attention_forward", "TWINS_RT_ATTENTION_FORWARD", "simt", "simt", "wide"),
     ("attention_backward", "TWINS_RT_ATTENTION_BACKWARD", "simt", "simt", "fast"),
+    ("dwconv_forward", "TWINS_RT_DWCONV_FORWARD", "rows", "rows", "tiles"),
     ("opencl_device", "TWINS_RT_OPENCL_DEVICE", "2", 2, "-1"),
     ("eager_custom_op", "TWINS_RT_EAGER_CUSTOM_OP", "1", True, "yes"),
 ]
@@ -50,7 +51,7 @@ def test_defaults_are_the_documented_ones(fresh):
     assert kc.current() == kc.KernelConfig(tile_block_dim=128, warp_mathdx=False, recorded_launches=True,
                                            pairwise_forward="wide", stereo_forward="gather",
                                            stereo_backward="auto", deform_forward="split", attention_forward="tile",
-                                           attention_backward="tile",
+                                           attention_backward="tile", dwconv_forward="strips",
                                            kernel_bundle=None, opencl_platform="",
                                            opencl_device=None)
 
@@ -305,7 +306,7 @@ def test_tune_searches_the_kernel_knobs():
     by_knob = {t.knob: t for t in result.trials}
     run_time = ("kernels.recorded_launches", "kernels.pairwise_forward", "kernels.stereo_forward",
                 "kernels.stereo_backward", "kernels.deform_forward", "kernels.attention_forward",
-                "kernels.attention_backward")
+                "kernels.attention_backward", "kernels.dwconv_forward")
     assert set(by_knob) == {"start", *run_time, "kernels.tile_block_dim", "kernels.warp_mathdx"}
     for knob in run_time:
         t = by_knob[knob]

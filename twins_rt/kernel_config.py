@@ -20,7 +20,8 @@ When a value is read (decision; each switch's ``policy`` in :data:`SWITCHES`):
 - ``process``: ``recorded_launches`` (``TWINS_RT_WARP_RECORDED_LAUNCH``) and
   ``pairwise_forward`` (``TWINS_RT_PAIRWISE_FORWARD``), ``stereo_forward`` and
   ``stereo_backward`` (``TWINS_RT_STEREO_FORWARD`` / ``_BACKWARD``), ``deform_forward``
-  (``TWINS_RT_DEFORM_FORWARD``) and ``attention_forward`` / ``_backward`` (``TWINS_RT_ATTENTION_FORWARD`` / ``_BACKWARD``) pick between launch paths or
+  (``TWINS_RT_DEFORM_FORWARD``), ``attention_forward`` / ``_backward`` (``TWINS_RT_ATTENTION_FORWARD`` /
+  ``_BACKWARD``) and ``dwconv_forward`` (``TWINS_RT_DWCONV_FORWARD``) pick between launch paths or
   kernels that are all loaded, so an override changes them at run time; the environment
   is read once per process (:func:`reload` reads it again).
 - ``call``: ``kernel_bundle`` (``TWINS_RT_KERNEL_BUNDLE``), ``opencl_platform`` and
@@ -101,6 +102,11 @@ class KernelConfig:
     #: its backward: ``"tile"`` (the measured one) or ``"simt"`` (``state_simt`` and
     #: ``gemm_simt``; D-61, opt-in)
     attention_backward: str = "tile"
+    #: the depthwise convolution's forward kernel (also its input gradient's): ``"strips"`` (a
+    #: thread per 8 outputs of a row, the measured one), ``"rows"`` (a thread per 4 or 2 rows of
+    #: 8 outputs, the taps in registers, by the launch's size; D-62, opt-in) or ``"rows4"`` /
+    #: ``"rows2"`` (that one at every size)
+    dwconv_forward: str = "strips"
     #: kernel bundle folders: ``None`` searches the default place, ``()`` uses none
     kernel_bundle: tuple[Path, ...] | None = None
     #: case-insensitive substring of the OpenCL platform name ("": the default choice)
@@ -216,6 +222,7 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
     _named("deform_forward", "TWINS_RT_DEFORM_FORWARD", "split", "split4", "lanes", "channels"),
     _named("attention_forward", "TWINS_RT_ATTENTION_FORWARD", "tile", "simt"),
     _named("attention_backward", "TWINS_RT_ATTENTION_BACKWARD", "tile", "simt"),
+    _named("dwconv_forward", "TWINS_RT_DWCONV_FORWARD", "strips", "rows", "rows4", "rows2"),
     Switch("kernel_bundle", "TWINS_RT_KERNEL_BUNDLE", CALL, _bundle_dirs, _paths_or_none,
            "None or a list of folders"),
     Switch("opencl_platform", "TWINS_RT_OPENCL_PLATFORM", CALL, lambda env, raw: raw.strip(),

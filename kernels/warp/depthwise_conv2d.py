@@ -44,17 +44,29 @@ XIN = wp.constant(14)  # XT + KS - 1 input columns a kernel row
 
 @wp.func
 def _row_cols(x: wp.array4d(dtype=Any), n: int, yy: int, x0: int, c: int, z: Any):
-    """The ``XIN`` input columns ``x0 - PAD ..`` of row ``yy`` that a strip of ``XT`` outputs
-    starting at ``x0`` reads, in the accumulator dtype: clamped positions, a select for the zero
-    padding (no branch between the reads; a non-finite value outside the row cannot leak in)."""
+    """The ``XIN`` input columns ``x0 - PAD ..`` of row ``yy`` (inside the image) that a strip of
+    ``XT`` outputs starting at ``x0`` reads, in the accumulator dtype: clamped positions, a select
+    for the zero padding (no branch between the reads; a non-finite value outside the row cannot
+    leak in). Clamped as ``max(min(i, size - 1), 0)``, an index the compiler sees is never
+    negative, so the wrap of negative indices Warp's array access makes costs nothing."""
     ww = x.shape[2]
     zero = type(z)(0.0)
     cols = wp.vector(z, z, z, z, z, z, z, z, z, z, z, z, z, z)
     for j in range(XIN):
         xx = x0 + j - PAD
-        v = type(z)(x[n, yy, wp.clamp(xx, 0, ww - 1), c])
+        v = type(z)(x[n, yy, wp.max(wp.min(xx, ww - 1), 0), c])
         cols[j] = wp.where(xx >= 0 and xx < ww, v, zero)
     return cols
+
+
+@wp.func
+def _any_row_cols(x: wp.array4d(dtype=Any), n: int, yy: int, x0: int, c: int, z: Any):
+    """:func:`_row_cols` of any row: one outside the image reads the nearest row and gives zeros
+    (a select, so its values cannot leak in). Apart, so the strips kernel, whose rows are all
+    inside, pays no row test per column."""
+    hh = x.shape[1]
+    cols = _row_cols(x, n, wp.max(wp.min(yy, hh - 1), 0), x0, c, z)
+    return wp.where(yy >= 0 and yy < hh, cols, type(cols)())
 
 
 @wp.kernel(enable_backward=False)
@@ -82,6 +94,66 @@ def forward(x: wp.array4d(dtype=Any), wt: wp.array2d(dtype=Any), b: wp.array1d(d
     for t in range(XT):
         if x0 + t < ww:
             out[n, y, x0 + t, c] = out.dtype(acc[t] + bias)
+
+
+_ROWS_DOC = """``forward``'s work with ``YT`` output rows a thread: a thread per ``(n*ceil(H/YT) + yb,
+strip, c)`` (launch ``(N*ceil(H/YT), ceil(W/XT), C)``) computes the ``YT x XT`` outputs of rows
+``yb*YT ..`` and columns ``strip*XT ..``. Its ``KS*KS`` taps are read once into registers; each
+of the ``YT + KS - 1`` input rows the block needs is read once (``XIN`` columns) and feeds every
+output row it reaches, all loops unrolled (constant tap indices: registers). Per ``YT = 4``
+block: 49 tap reads and 10 x 14 input reads for 1568 multiply-adds, where ``forward`` makes 4 x
+7 x 21 reads for the same work, and one thread's index arithmetic and stores serve 32 outputs,
+not 8. Same padding, accumulation order (kernel rows, then columns), bias and ``flip`` as
+``forward``."""
+
+
+def _forward_rows_kernel(rows: int, name: str):
+    """``forward`` with ``rows`` output rows a thread (a captured constant): one code for every
+    row count."""
+    yt = wp.constant(rows)
+    yin = wp.constant(rows + KS - 1)  # input rows a block
+
+    def kernel(x: wp.array4d(dtype=Any), wt: wp.array2d(dtype=Any), b: wp.array1d(dtype=Any),
+               out: wp.array4d(dtype=Any), use_bias: int, flip: int, z: Any):
+        nb, s, c = wp.tid()
+        hh = x.shape[1]
+        ww = x.shape[2]
+        blocks = (hh + yt - 1) // yt
+        n = nb // blocks
+        y0 = (nb - n * blocks) * yt
+        x0 = s * XT
+        zero = type(z)(0.0)
+        taps = wp.matrix(dtype=type(z), shape=(KS, KS))
+        for ky in range(KS):
+            for kx in range(KS):
+                tap = ky * KS + kx
+                taps[ky, kx] = type(z)(wt[wp.where(flip != 0, KS * KS - 1 - tap, tap), c])
+        acc = wp.matrix(dtype=type(z), shape=(yt, XT))
+        for r in range(yin):
+            cols = _any_row_cols(x, n, y0 + r - PAD, x0, c, z)
+            for t in range(yt):
+                ky = r - t  # a constant once unrolled: the branch folds away
+                if ky >= 0 and ky < KS:
+                    for kx in range(KS):
+                        for u in range(XT):
+                            acc[t, u] += taps[ky, kx] * cols[u + kx]
+        bias = wp.where(use_bias != 0, type(z)(b[c]), zero)
+        for t in range(yt):
+            if y0 + t < hh:
+                for u in range(XT):
+                    if x0 + u < ww:
+                        out[n, y0 + t, x0 + u, c] = out.dtype(acc[t, u] + bias)
+
+    kernel.__name__ = kernel.__qualname__ = name
+    kernel.__doc__ = _ROWS_DOC.replace("``YT``", f"``YT = {rows}``", 1)
+    return wp.kernel(enable_backward=False)(kernel)
+
+
+#: the row counts of the ``rows`` kernels, largest first (the launcher takes the first that fills
+#: the card)
+ROWS = (4, 2)
+forward_rows4 = _forward_rows_kernel(4, "forward_rows4")
+forward_rows2 = _forward_rows_kernel(2, "forward_rows2")
 
 
 @wp.kernel(enable_backward=False)
@@ -126,6 +198,7 @@ def _types(io, acc):
             "out": wp.array4d(dtype=io), "grad": wp.array4d(dtype=io), "part": wp.array3d(dtype=acc), "z": acc}
 
 
-_c.overload_all(forward, lambda io, acc: {k: v for k, v in _types(io, acc).items() if k not in ("grad", "part")})
+for _k in (forward, forward_rows4, forward_rows2):
+    _c.overload_all(_k, lambda io, acc: {k: v for k, v in _types(io, acc).items() if k not in ("grad", "part")})
 _c.overload_all(backward_weight, lambda io, acc: {k: v for k, v in _types(io, acc).items()
                                                   if k in ("x", "grad", "part", "z")})

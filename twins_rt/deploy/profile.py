@@ -36,6 +36,7 @@ came. Example (``profiles/tiny-640x320.toml``)::
     deform_forward = "split"    # split | split4 | lanes | channels: the deformable sampling's forward kernel
     attention_forward = "tile"  # tile | simt: linear attention's forward
     attention_backward = "tile" # tile | simt: its backward
+    dwconv_forward = "strips"   # strips | rows | rows4 | rows2: the depthwise convolution's forward kernel
 
 A ``[kernels]`` key overrides its ``TWINS_RT_*`` variable inside the engine's calls.
 ``tile_block_dim`` and ``warp_mathdx`` are fixed for the process when Warp loads its first

@@ -1,7 +1,11 @@
 """Warp launchers of the depthwise 7x7 convolution (kernels: ``kernels/warp/depthwise_conv2d.py``).
 
 Forward: the weight transposed to ``(K*K, C)`` (one small copy, so a warp's tap reads are one
-contiguous segment), then one launch, a thread per ``XT`` outputs of a row. Backward, each
+contiguous segment), then one launch. The ``dwconv_forward`` switch picks its kernel:
+``strips`` (the default: ``forward``, a thread per ``XT`` outputs of a row), ``rows`` (D-62,
+opt-in: ``forward_rows4`` / ``forward_rows2``, a thread per 4 or 2 rows of them; the launcher
+takes the most rows whose launch still has :data:`_ROWS_MIN_THREADS` threads, and ``forward``
+where none has), or ``rows4`` / ``rows2`` (that kernel at every size). Backward, each
 launch only where its gradient is needed: ``g_x`` is the forward kernel on ``grad`` with the
 taps reversed; ``g_weight`` and ``g_bias`` come from one ``backward_weight`` launch (a thread per
 chunk of rows, kernel row and channel; partials per chunk, in the accumulator dtype, added here:
@@ -13,12 +17,19 @@ from __future__ import annotations
 
 import torch
 
+from twins_rt import kernel_config
 from twins_rt.ops import _warp_runtime as rt
 
 # chunks of image rows of the weight-gradient launch at most: one row a chunk up to here (ConvNeXt-T
 # stage 1 at batch 2, 640x320: 320 chunks x 7 kernel rows x 96 channels, 215,040 threads), and the
 # partials the launcher adds stay at most 1024 x (K*K + 1) x C accumulators
 _WEIGHT_GRAD_CHUNKS = 1024
+
+# threads a ``rows`` launch keeps at least (else fewer rows a thread): 128 a multiprocessor of a
+# 132-SM H100 at two blocks of 128 threads, where a thread holds about 128 registers. ConvNeXt-T
+# at batch 2, 640x320: stages 1 and 2 take 4 rows a thread (76,800 and 38,400 threads), stage 3
+# 2 rows (38,400), stage 4 the strips kernel (46,080)
+_ROWS_MIN_THREADS = 32768
 
 
 def _ks() -> int:
@@ -37,15 +48,33 @@ def _taps(weight: torch.Tensor) -> torch.Tensor:
     return weight.reshape(weight.shape[0], -1).t().contiguous()
 
 
+def _forward_kernel(k, n: int, h: int, strips: int, c: int) -> tuple[object, int]:
+    """The forward kernel ``dwconv_forward`` picks for an ``(n, h, w, c)`` input, and its rows a
+    thread (the launch's first dimension is ``n * ceil(h / rows)``)."""
+    choice = kernel_config.get("dwconv_forward")
+    if choice == "strips":
+        return k.forward, 1
+    if choice == "rows":
+        for rows in k.ROWS:
+            if n * -(-h // rows) * strips * c >= _ROWS_MIN_THREADS:
+                return getattr(k, f"forward_rows{rows}"), rows
+        return k.forward, 1
+    if choice in ("rows4", "rows2"):  # one kernel whatever the size (checks, sanitizers, A/B)
+        rows = int(choice[4:])
+        return getattr(k, choice.replace("rows", "forward_rows")), rows
+    raise ValueError(f"dwconv_forward must be {kernel_config.SWITCHES['dwconv_forward'].expected}, got {choice!r}")
+
+
 def _conv(x: torch.Tensor, wt: torch.Tensor, bias: torch.Tensor | None, *, flip: int) -> torch.Tensor:
     k = rt.kernels("depthwise_conv2d")
     n, h, w, c = x.shape
     out = torch.empty_like(x)
     strips = -(-w // k.XT)
+    kernel, rows = _forward_kernel(k, n, h, strips, c)
     # without a bias the kernel reads none (use_bias = 0); ``wt`` stands in for the argument
     b = bias if bias is not None else wt.reshape(-1)
-    rt.launch(k.forward, (n * h, strips, c), [rt.arr(x), rt.arr(wt), rt.arr(b), rt.arr(out), int(bias is not None),
-                                              flip, rt.acc(x.dtype, 0.0)], x.device)
+    rt.launch(kernel, (n * -(-h // rows), strips, c), [rt.arr(x), rt.arr(wt), rt.arr(b), rt.arr(out),
+                                                       int(bias is not None), flip, rt.acc(x.dtype, 0.0)], x.device)
     return out
 
 
