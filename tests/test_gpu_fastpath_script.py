@@ -99,7 +99,7 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
             ("tiny-640x320-compile-dwconv-rows.toml", "tiny-640x320-compile.toml", {"kernels": {"dwconv_forward": "rows"}}),
             ("tiny-640x320-compile-new.toml", "tiny-640x320-compile.toml",
              {"backends": {"linear_attention": "warp"},
-              "kernels": {"deform_forward": "split4", "attention_forward": "simt", "dwconv_forward": "rows"}})):
+              "kernels": {"deform_forward": "split4x2", "attention_forward": "simt", "dwconv_forward": "rows"}})):
         ab = load_profile(out / "r" / written)
         shipped = load_profile(ROOT / "profiles" / base)
         for field, values in change.items():  # a plan's set replaces a table; "auto" is a backend's absence
@@ -116,7 +116,8 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     # compiled regions beside their twin, then what the last run measured, one after the other (a
     # short lease gets the first of them)
     lead = [next(i for i, c in enumerate(calls) if what in c) for what in (
-        "ops-defaults", "ops-stereo-chunks", "ops-deform-split4", "ops-attention-simt", "ops-dwconv-rows",
+        "ops-defaults", "ops-stereo-chunks", "ops-deform-split4", "ops-deform-split4x2", "ops-attention-simt",
+        "ops-dwconv-rows",
         "--tool memcheck", " --version", "--tool racecheck",
         "profiles/tiny-640x320-compile.toml --no-reference --twin compiled --breakdown-calls 3",
         "compile-new.toml --no-reference --breakdown-calls 3",
@@ -132,16 +133,16 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
         "compile-regions.toml --no-reference --twin compiled", "/op-kernels.md", "op-kernels-stereo-gather",
         "op-kernels-stereo-strips", "bd-tiny-fp16-volume.txt", "bd-tiny-fp16-dwconv-cudnn.txt", "--clock-control none",
         "ncu_ops.py --summarise", "--backbones tiny,small,base,large", "first_output.py profiles/tiny-640x320-compile.toml --out")]
-    assert lead == list(range(lead[0], lead[0] + 38)), lead
+    assert lead == list(range(lead[0], lead[0] + 39)), lead
     # the probe times the package the aot-cold row built (its weights and folder), not a new build
-    probe = calls[lead[12]]
+    probe = calls[lead[13]]
     assert "--package" in probe and "first-output-aot/aot-package" in probe and "weights-seed0.pt" in probe
     # the profile the compiled tune wrote is profiled at batch 1 and 8 right after it
     tuned = [c for c in calls if "tiny-640x320-compile-tuned.toml --no-reference --batch-sizes 8" in c]
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
     # the torch-only compiled twin only in the compiled profile steps (whole, volume, batch 8, regions)
-    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (8, 16, 21, 28)]
+    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (9, 17, 22, 29)]
     assert all("--twin" in c for c in calls if "twins_rt profile" in c)
     # the racecheck did not crash (stub rc 0): no Warp-only rerun
     assert "kns=cuda_kernel_" not in ran

@@ -193,7 +193,7 @@ def test_the_backward_computes_and_launches_only_what_is_asked(need, warp_launch
 
 
 @pytest.mark.parametrize("choice,kernel", [("channels", "forward_channels"), ("split", "forward_split"),
-                                           ("split4", "forward_split4")])
+                                           ("split4", "forward_split4"), ("split4x2", "forward_split4x2")])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16])
 def test_the_other_forwards_match_the_reference_and_the_lane_forward(dtype, choice, kernel, monkeypatch, warp_launches):
     """``deform_forward = "channels"`` (a thread per 8 channels, opt-in) and ``"split"`` (a pass
@@ -226,7 +226,7 @@ def test_the_other_forwards_match_the_reference_and_the_lane_forward(dtype, choi
     assert kernel in launched and "forward" in launched
 
 
-@pytest.mark.parametrize("choice", ["channels", "split", "split4", "lanes"])
+@pytest.mark.parametrize("choice", ["channels", "split", "split4", "split4x2", "lanes"])
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), 1e30])
 def test_the_other_forwards_spread_non_finite_positions_as_the_reference(bad, choice):
     from twins_rt.kernel_config import kernel_config
@@ -246,11 +246,13 @@ def test_the_other_forwards_spread_non_finite_positions_as_the_reference(bad, ch
     torch.testing.assert_close(got[both], want[both], atol=1e-12, rtol=1e-12)
 
 
+@pytest.mark.parametrize("choice", ["split4", "split4x2"])
 @pytest.mark.parametrize("levels,points", [(1, 7), (2, 3), (3, 2), (1, 2)])
-def test_split4_steps_and_tail_add_the_samples_in_order(levels, points, warp_launches):
-    """``deform_forward = "split4"``: four samples a step, then the rest one by one (7, 6, 6 and 2
-    samples: a step and a tail, a tail alone); float64 against the ``split`` forward, whose sums
-    it adds in the same order, and against the reference."""
+def test_split4_steps_and_tail_add_the_samples_in_order(levels, points, choice, warp_launches):
+    """``deform_forward = "split4"`` and ``"split4x2"``: four samples a step, then the rest one by
+    one (7, 6, 6 and 2 samples: a step and a tail, a tail alone), and for split4x2 two channels a
+    thread over 5 channels (the last pair half past the head's end); float64 against the
+    ``split`` forward, whose sums they add in the same order, and against the reference."""
     from twins_rt.kernel_config import kernel_config
 
     launched = warp_launches
@@ -259,10 +261,10 @@ def test_split4_steps_and_tail_add_the_samples_in_order(levels, points, warp_lau
     value = torch.randn((2, sum(h * w for h, w in sizes), 3, 5), generator=gen, dtype=torch.float64)
     locations = torch.rand((2, 4, 3, levels, points, 2), generator=gen, dtype=torch.float64) * 1.2 - 0.1
     weights = torch.rand((2, 4, 3, levels, points), generator=gen, dtype=torch.float64)
-    with kernel_config(deform_forward="split4"):
+    with kernel_config(deform_forward=choice):
         got = _warp(value, locations, weights, shapes=sizes)
     with kernel_config(deform_forward="split"):
         split = _warp(value, locations, weights, shapes=sizes)
     torch.testing.assert_close(got, split, atol=1e-12, rtol=1e-12)
-    assert launched == ["sample_cells_t", "forward_split4", "sample_cells", "forward_split"], launched
+    assert launched == ["sample_cells_t", f"forward_{choice}", "sample_cells", "forward_split"], launched
     torch.testing.assert_close(got, REF(value, locations, weights, shapes=sizes), atol=1e-10, rtol=1e-10)

@@ -92,7 +92,8 @@ class KernelConfig:
     stereo_backward: str = "auto"
     #: the deformable sampling's forward kernel: ``"split"`` (each sample's arithmetic in a
     #: first pass, then a thread per channel; the fastest measured, D-57), ``"split4"`` (its
-    #: second pass four samples a step; D-60, opt-in), ``"lanes"`` (a thread
+    #: second pass four samples a step; D-60, opt-in), ``"split4x2"`` (split4 with two channels a
+    #: thread; D-63, opt-in), ``"lanes"`` (a thread
     #: per channel, each lane repeating its head's arithmetic) or ``"channels"`` (a thread per 8
     #: channels: each sample's arithmetic once for them)
     deform_forward: str = "split"
@@ -219,7 +220,7 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
     _named("pairwise_forward", "TWINS_RT_PAIRWISE_FORWARD", "wide", "tile", "simt"),
     _named("stereo_forward", "TWINS_RT_STEREO_FORWARD", "gather", "taps", "rows", "pooled"),
     _named("stereo_backward", "TWINS_RT_STEREO_BACKWARD", "auto", "levels", "chunks", "strips", "gather", "rows"),
-    _named("deform_forward", "TWINS_RT_DEFORM_FORWARD", "split", "split4", "lanes", "channels"),
+    _named("deform_forward", "TWINS_RT_DEFORM_FORWARD", "split", "split4", "split4x2", "lanes", "channels"),
     _named("attention_forward", "TWINS_RT_ATTENTION_FORWARD", "tile", "simt"),
     _named("attention_backward", "TWINS_RT_ATTENTION_BACKWARD", "tile", "simt"),
     _named("dwconv_forward", "TWINS_RT_DWCONV_FORWARD", "strips", "rows", "rows4", "rows2"),

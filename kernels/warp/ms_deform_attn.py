@@ -334,40 +334,58 @@ _SPLIT4_DOC = """``forward_split`` four samples a step, from ``sample_cells_t``'
     12 samples; added in sample order."""
 
 
-def _forward_split_kernel(unroll: int, transposed: int, name: str, doc: str):
+_SPLIT4X2_DOC = """``forward_split4`` with two consecutive channels a thread (launch ``(N, Q, M, ceil(D/2))``;
+    ``deform_forward = "split4x2"``, D-63): each sample's factor, weight and row reads (the same
+    for both channels) are made once for both, so a thread's index arithmetic and those reads
+    serve two channels; a warp spans two heads, one row segment of each per corner read."""
+
+def _forward_split_kernel(unroll: int, transposed: int, chans: int, name: str, doc: str):
     """The split forward's second pass with ``unroll`` samples a step from ``[n, qm, i, k]`` or
-    (``transposed``) ``[n, qm, k, i]`` buffers (captured constants): ``forward_split`` (1, plain)
-    and ``forward_split4`` (4, transposed), the one code of both."""
+    (``transposed``) ``[n, qm, k, i]`` buffers, ``chans`` consecutive channels a thread (captured
+    constants): ``forward_split`` (1, plain, 1), ``forward_split4`` (4, transposed, 1) and
+    ``forward_split4x2`` (4, transposed, 2), the one code of all three."""
     k_unroll = wp.constant(unroll)
     tr = wp.constant(transposed)
+    k_chans = wp.constant(chans)
 
     def kernel(value: wp.array4d(dtype=Any), cw: wp.array4d(dtype=Any), cr: wp.array4d(dtype=wp.int32),
                out: wp.array3d(dtype=Any), z: Any):
-        n, q, m, d = wp.tid()
+        n, q, m, dt = wp.tid()
         dd = value.shape[3]
         qm = q * value.shape[2] + m
-        acc = type(z)(0.0)
+        # the thread's channels d0 .. d0 + chans - 1; past the head's last one it repeats that
+        # channel (clamped reads) and stores nothing
+        d0 = dt * k_chans
+        acc = wp.vector(dtype=type(z), length=k_chans)
         samples = cw.shape[2]
         if tr != 0:
             samples = cw.shape[3]
         body = samples - samples % k_unroll
         for i0 in range(0, body, k_unroll):
-            s = wp.vector(dtype=type(z), length=k_unroll)
+            s = wp.matrix(dtype=type(z), shape=(k_unroll, k_chans))
             for u in range(k_unroll):  # independent until they are added
-                s[u] = _split_sample(value, cw, cr, n, qm, i0 + u, m, d, tr, z)
+                for c in range(k_chans):  # the same factor and row reads: loaded once
+                    s[u, c] = _split_sample(value, cw, cr, n, qm, i0 + u, m, wp.min(d0 + c, dd - 1), tr, z)
             for u in range(k_unroll):
-                acc += s[u]
+                for c in range(k_chans):
+                    acc[c] += s[u, c]
         for i in range(body, samples):
-            acc += _split_sample(value, cw, cr, n, qm, i, m, d, tr, z)
-        out[n, q, m * dd + d] = out.dtype(acc)
+            for c in range(k_chans):
+                acc[c] += _split_sample(value, cw, cr, n, qm, i, m, wp.min(d0 + c, dd - 1), tr, z)
+        for c in range(k_chans):
+            if d0 + c < dd:
+                out[n, q, m * dd + d0 + c] = out.dtype(acc[c])
 
     kernel.__name__ = kernel.__qualname__ = name
     kernel.__doc__ = doc
     return wp.kernel(enable_backward=False)(kernel)
 
 
-forward_split = _forward_split_kernel(1, 0, "forward_split", _SPLIT_DOC)
-forward_split4 = _forward_split_kernel(4, 1, "forward_split4", _SPLIT4_DOC)
+forward_split = _forward_split_kernel(1, 0, 1, "forward_split", _SPLIT_DOC)
+forward_split4 = _forward_split_kernel(4, 1, 1, "forward_split4", _SPLIT4_DOC)
+#: channels a thread of ``forward_split4x2``
+SPLIT_CHANS = 2
+forward_split4x2 = _forward_split_kernel(4, 1, SPLIT_CHANS, "forward_split4x2", _SPLIT4X2_DOC)
 
 
 @wp.kernel(enable_backward=False)
@@ -451,7 +469,7 @@ _c.overload_all(forward_channels, _forward_types)
 for _k in (sample_cells, sample_cells_t):
     _c.overload_all(_k, lambda io, acc: {"loc": wp.array4d(dtype=acc), "wgt": wp.array3d(dtype=io),
                                          "cw": wp.array4d(dtype=acc), "cr": wp.array4d(dtype=wp.int32), "z": acc})
-for _k in (forward_split, forward_split4):
+for _k in (forward_split, forward_split4, forward_split4x2):
     _c.overload_all(_k, lambda io, acc: {"value": wp.array4d(dtype=io), "cw": wp.array4d(dtype=acc),
                                          "cr": wp.array4d(dtype=wp.int32), "out": wp.array3d(dtype=io), "z": acc})
 _c.overload_all(backward_value, lambda io, acc: {k: v for k, v in _types(io, acc).items()

@@ -3,8 +3,8 @@
 Forward, the ``deform_forward`` switch: ``split`` (the default, D-57: ``sample_cells``, a thread
 per sample writing its corner factors, weight and rows, then ``forward_split``, a thread per
 ``(n, q, m, d)``), ``split4`` (the same, its second pass four samples a step; opt-in, D-60),
-``lanes`` (one launch, a thread per ``(n, q, m, d)``) or ``channels`` (a
-thread per ``DG`` channels). Backward, each launch only where its
+``split4x2`` (split4 with two channels a thread; opt-in, D-63), ``lanes`` (one launch, a thread
+per ``(n, q, m, d)``) or ``channels`` (a thread per ``DG`` channels). Backward, each launch only where its
 gradient is needed: ``backward_value`` (a thread per ``(n, q, m, d)``, ``g_value`` by
 ``atomic_add`` into a zeroed accumulator-dtype buffer), ``backward_points`` (a thread per
 sample, ``g_loc`` and ``g_wgt`` written once, deterministic); float16 inputs get float32
@@ -70,19 +70,22 @@ def forward(value: torch.Tensor, locations: torch.Tensor, weights: torch.Tensor,
     elif choice == "channels":
         rt.launch(k.forward_channels, (n, q, m, -(-d // k.DG)),
                   [rt.arr(value), rt.arr(loc), rt.arr(wgt), rt.arr(out), *levels], value.device)
-    elif choice in ("split", "split4"):
+    elif choice in ("split", "split4", "split4x2"):
         samples = loc.shape[2]
         # split4's buffers are [n, qm, k, i] (a sample's values apart, the samples' together: its
-        # first pass writes coalesced), split's [n, qm, i, k]
-        first, second, per = ((k.sample_cells_t, k.forward_split4, lambda j: (j, samples)) if choice == "split4"
-                              else (k.sample_cells, k.forward_split, lambda j: (samples, j)))
+        # first pass writes coalesced), split's [n, qm, i, k]; split4x2 is split4 with two
+        # channels a thread
+        chans = k.SPLIT_CHANS if choice == "split4x2" else 1
+        first, second, per = ((k.sample_cells, k.forward_split, lambda j: (samples, j)) if choice == "split"
+                              else (k.sample_cells_t, k.forward_split4 if chans == 1 else k.forward_split4x2,
+                                    lambda j: (j, samples)))
         cw = torch.empty((n, q * m, *per(6)), device=value.device, dtype=loc.dtype)
         cr = torch.empty((n, q * m, *per(4)), device=value.device, dtype=torch.int32)
         # the first pass takes no level count: a sample's level is its index // points per level
         rt.launch(first, (n, q * m, samples), [rt.arr(loc), rt.arr(wgt), rt.arr(cw), rt.arr(cr), *levels[1:]],
                   value.device)
-        rt.launch(second, (n, q, m, d), [rt.arr(value), rt.arr(cw), rt.arr(cr), rt.arr(out), rt.acc(value.dtype, 0.0)],
-                  value.device)
+        rt.launch(second, (n, q, m, -(-d // chans)), [rt.arr(value), rt.arr(cw), rt.arr(cr), rt.arr(out),
+                                                    rt.acc(value.dtype, 0.0)], value.device)
     else:
         raise ValueError(f"deform_forward must be {kernel_config.SWITCHES['deform_forward'].expected}, got {choice!r}")
     return out
