@@ -230,6 +230,10 @@ def first_output_targets(root: Path) -> list[Target]:
     return [Target(29, what, f"<= {FIRST_OUTPUT_S:g}", *best.get(mode, (None, ""))) for mode, what in whats.items()]
 
 
+#: the op tables the kernel targets are read from, first found first (folder names of a plan's steps)
+MAIN_OPS = ("ops", "ops-defaults")
+
+
 def collect(root: Path) -> tuple[list[Ops], list[tuple[dict, str]], list[tuple[dict, str]]]:
     ops = [Ops(json.loads(p.read_text())["rows"], str(p.relative_to(root))) for p in sorted(root.rglob("ops.json"))]
     profiles = [(r, str(p.relative_to(root))) for p in sorted(root.rglob("profile.json"))
@@ -242,7 +246,10 @@ def collect(root: Path) -> tuple[list[Ops], list[tuple[dict, str]], list[tuple[d
 def report(root: Path) -> str:
     ops, profiles, tunes = collect(root)
     targets = fps_targets(profiles, tunes) + first_output_targets(root)
-    main_ops = next((o for o in ops if Path(o.source).parent.name == "ops"), ops[0] if ops else Ops([], "-"))
+    # the full op table, else the table of the default kernels (a short lease's), else the first:
+    # an opt-in kernel's table is not what a user runs
+    named = {Path(o.source).parent.name: o for o in ops}
+    main_ops = next((named[n] for n in MAIN_OPS if n in named), ops[0] if ops else Ops([], "-"))
     targets += op_targets(main_ops)
     lines = [f"# Fast-path and kernel targets: {root}", "",
              "| issue | target | goal | measured | result | source |", "|---|---|---|---|---|---|"]

@@ -115,3 +115,16 @@ def test_first_output_targets_take_each_warm_modes_fastest_successful_row(tmp_pa
     assert (aot.value, aot.met, aot.source) == (12.5, True, "b/first_output.json: aot-warm")
     assert (fresh.value, fresh.met) == (51.0, False)
     assert all(t.value is None for t in targets.first_output_targets(tmp_path / "a" / "nothing-here"))
+
+
+def test_kernel_targets_read_the_default_kernels_table_before_an_opt_in_ones(tmp_path):
+    """Without the full op table (``ops``), the kernel targets come from ``ops-defaults``, not from
+    an opt-in kernel's table that sorts first."""
+    case = ("depthwise_conv2d", "convnext-t-s1-640x320-N2")
+    for folder, warp_ms in (("ops-attention-simt", 9.0), ("ops-defaults", 0.5)):
+        (tmp_path / folder).mkdir()
+        rows = [_row(*case, "reference", 1.0, 3.0), _row(*case, "warp", warp_ms, warp_ms + 1.0)]
+        (tmp_path / folder / "ops.json").write_text(json.dumps({"meta": {}, "rows": rows}))
+    text = targets.report(tmp_path)
+    line = next(ln for ln in text.splitlines() if "depthwise_conv2d float32 backward / reference backward, eager" in ln)
+    assert "| 0.5 | met | ops-defaults/ops.json |" in line, line  # (1.5 - 0.5) / (3.0 - 1.0)
