@@ -190,7 +190,7 @@ def _bad_features(device: torch.device) -> int:
 #: op's stereo cases beside the defaults
 STEREO_CHOICES = (("rows", "strips"), ("gather", "gather"), ("gather", "strips"), ("taps", "levels"), ("gather", "chunks"), ("pooled", "rows"))
 #: the deformable sampling's other forward kernels (``deform_forward``), on all of its cases
-DEFORM_CHOICES = ("channels", "lanes", "split4", "split4x2")
+DEFORM_CHOICES = ("channels", "lanes", "split", "split4")
 #: linear attention's other forward and backward (``attention_forward``, ``_backward``), on all of its cases
 ATTENTION_CHOICES = (("simt", "tile"), ("tile", "simt"))
 #: the depthwise convolution's ``rows`` kernels, each at every size

@@ -279,10 +279,11 @@ def test_rows_forward_matches_the_reference(rows, warp_launches):
 
 
 def test_rows_forward_takes_fewer_rows_where_the_launch_would_be_small(monkeypatch):
-    """The launcher's pick under ``rows``: 4 rows a thread while the launch keeps
-    ``_ROWS_MIN_THREADS`` threads, then 2, then the strips kernel; ConvNeXt-T's four stages at
-    batch 2, 640x320, as the module constant's comment says; ``strips``, ``rows4`` and ``rows2``
-    whatever the size."""
+    """The launcher's pick under ``rows`` (the default): 4 rows a thread while the launch keeps
+    ``_ROWS_MIN_THREADS`` threads, else the strips kernel, for ConvNeXt-T's four stages at batch 2,
+    640x320 as the module constant's comment says (and 2 rows a thread where ``ROWS`` offers
+    them); ``strips``, ``rows4`` and ``rows2`` whatever the size."""
+    from twins_rt import kernel_config as kc
     from twins_rt.kernel_config import kernel_config
     from twins_rt.ops.depthwise_conv2d import warp as impl
 
@@ -290,8 +291,12 @@ def test_rows_forward_takes_fewer_rows_where_the_launch_would_be_small(monkeypat
     stages = [(2, 80, 160, 96), (2, 40, 80, 192), (2, 20, 40, 384), (2, 10, 20, 768)]
     with kernel_config(dwconv_forward="rows"):
         picks = [impl._forward_kernel(k, n, h, -(-w // k.XT), c) for n, h, w, c in stages]
-    assert [(kern.key, rows) for kern, rows in picks] == [("forward_rows4", 4), ("forward_rows4", 4),
-                                                        ("forward_rows2", 2), ("forward", 1)]
+    assert [(kern.key, rows) for kern, rows in picks] == [("forward_rows4", 4), ("forward", 1),
+                                                        ("forward", 1), ("forward", 1)]
+    assert kc.current().dwconv_forward == "rows"
+    monkeypatch.setattr(k, "ROWS", (4, 2))
+    with kernel_config(dwconv_forward="rows"):
+        assert impl._forward_kernel(k, 2, 40, 10, 192) == (k.forward_rows2, 2)  # 76,800 threads of 2 rows
     for choice, want in (("strips", (k.forward, 1)), ("rows4", (k.forward_rows4, 4)),
                          ("rows2", (k.forward_rows2, 2))):
         with kernel_config(dwconv_forward=choice):

@@ -50,8 +50,8 @@ def test_defaults_are_the_documented_ones(fresh):
     assert kc.current() == kc.KernelConfig()
     assert kc.current() == kc.KernelConfig(tile_block_dim=128, warp_mathdx=False, recorded_launches=True,
                                            pairwise_forward="wide", stereo_forward="gather",
-                                           stereo_backward="auto", deform_forward="split", attention_forward="tile",
-                                           attention_backward="tile", dwconv_forward="strips",
+                                           stereo_backward="auto", deform_forward="split4x2", attention_forward="tile",
+                                           attention_backward="tile", dwconv_forward="rows",
                                            kernel_bundle=None, opencl_platform="",
                                            opencl_device=None)
 

@@ -90,24 +90,24 @@ class KernelConfig:
     #: (``g_f1`` a thread per element, ``g_f2`` a block per row with the levels in shared
     #: memory; D-50) or ``"rows"`` (a block per channel row, ``grad_rows`` / ``grad_pooled``)
     stereo_backward: str = "auto"
-    #: the deformable sampling's forward kernel: ``"split"`` (each sample's arithmetic in a
-    #: first pass, then a thread per channel; the fastest measured, D-57), ``"split4"`` (its
-    #: second pass four samples a step; D-60, opt-in), ``"split4x2"`` (split4 with two channels a
-    #: thread; D-63, opt-in), ``"lanes"`` (a thread
-    #: per channel, each lane repeating its head's arithmetic) or ``"channels"`` (a thread per 8
-    #: channels: each sample's arithmetic once for them)
-    deform_forward: str = "split"
+    #: the deformable sampling's forward kernel: ``"split4x2"`` (each sample's arithmetic in a
+    #: first pass, then a thread per two channels, four samples a step; the fastest measured,
+    #: D-63), ``"split"`` (the first pass, then a thread per channel; D-57), ``"split4"`` (split's
+    #: second pass four samples a step; D-60), ``"lanes"`` (a thread per channel, each lane
+    #: repeating its head's arithmetic) or ``"channels"`` (a thread per 8 channels: each sample's
+    #: arithmetic once for them)
+    deform_forward: str = "split4x2"
     #: linear attention's forward: ``"tile"`` (Warp tile GEMMs, the measured one) or ``"simt"``
     #: (register-blocked, no tiles; D-61, opt-in)
     attention_forward: str = "tile"
     #: its backward: ``"tile"`` (the measured one) or ``"simt"`` (``state_simt`` and
     #: ``gemm_simt``; D-61, opt-in)
     attention_backward: str = "tile"
-    #: the depthwise convolution's forward kernel (also its input gradient's): ``"strips"`` (a
-    #: thread per 8 outputs of a row, the measured one), ``"rows"`` (a thread per 4 or 2 rows of
-    #: 8 outputs, the taps in registers, by the launch's size; D-62, opt-in) or ``"rows4"`` /
-    #: ``"rows2"`` (that one at every size)
-    dwconv_forward: str = "strips"
+    #: the depthwise convolution's forward kernel (also its input gradient's): ``"rows"`` (by the
+    #: launch's size: 4 rows of 8 outputs a thread, the taps in registers, where the launch is
+    #: large, else ``strips``; the fastest measured, D-62), ``"strips"`` (a thread per 8 outputs of
+    #: a row) or ``"rows4"`` / ``"rows2"`` (4 or 2 rows a thread at every size)
+    dwconv_forward: str = "rows"
     #: kernel bundle folders: ``None`` searches the default place, ``()`` uses none
     kernel_bundle: tuple[Path, ...] | None = None
     #: case-insensitive substring of the OpenCL platform name ("": the default choice)
@@ -220,10 +220,10 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
     _named("pairwise_forward", "TWINS_RT_PAIRWISE_FORWARD", "wide", "tile", "simt"),
     _named("stereo_forward", "TWINS_RT_STEREO_FORWARD", "gather", "taps", "rows", "pooled"),
     _named("stereo_backward", "TWINS_RT_STEREO_BACKWARD", "auto", "levels", "chunks", "strips", "gather", "rows"),
-    _named("deform_forward", "TWINS_RT_DEFORM_FORWARD", "split", "split4", "split4x2", "lanes", "channels"),
+    _named("deform_forward", "TWINS_RT_DEFORM_FORWARD", "split4x2", "split", "split4", "lanes", "channels"),
     _named("attention_forward", "TWINS_RT_ATTENTION_FORWARD", "tile", "simt"),
     _named("attention_backward", "TWINS_RT_ATTENTION_BACKWARD", "tile", "simt"),
-    _named("dwconv_forward", "TWINS_RT_DWCONV_FORWARD", "strips", "rows", "rows4", "rows2"),
+    _named("dwconv_forward", "TWINS_RT_DWCONV_FORWARD", "rows", "strips", "rows4", "rows2"),
     Switch("kernel_bundle", "TWINS_RT_KERNEL_BUNDLE", CALL, _bundle_dirs, _paths_or_none,
            "None or a list of folders"),
     Switch("opencl_platform", "TWINS_RT_OPENCL_PLATFORM", CALL, lambda env, raw: raw.strip(),

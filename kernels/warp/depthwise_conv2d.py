@@ -149,9 +149,10 @@ def _forward_rows_kernel(rows: int, name: str):
     return wp.kernel(enable_backward=False)(kernel)
 
 
-#: the row counts of the ``rows`` kernels, largest first (the launcher takes the first that fills
-#: the card)
-ROWS = (4, 2)
+#: the row counts the ``rows`` choice takes, largest first (the launcher takes the first whose
+#: launch fills the card): ``forward_rows4`` only, the one timed faster than ``forward``;
+#: ``forward_rows2`` is the ``rows2`` choice's
+ROWS = (4,)
 forward_rows4 = _forward_rows_kernel(4, "forward_rows4")
 forward_rows2 = _forward_rows_kernel(2, "forward_rows2")
 

@@ -20,17 +20,21 @@ views the op's ``(N, Q, M, L, P[, 2])`` tensors so, without a copy). The output 
   where ``forward`` computes them in each of its ``D`` lanes (on the H100 of 2026-12-25
   ``forward`` ran at 76 % of the SMs' issue rate and 3 % of DRAM: the per-lane arithmetic, not
   the reads, bounds it), then ``4 * DG`` independent corner reads.
-- ``sample_cells`` + ``forward_split`` (``deform_forward = "split"``, the default since the
-  H100 run of 2026-12-25, session 19: 0.082 against ``forward``'s 0.096 ms in graph replay at
-  640x320, same call; D-57): the arithmetic of each
+- ``sample_cells`` + ``forward_split`` (``deform_forward = "split"``; on the H100 of 2026-12-25,
+  session 19, 0.082 against ``forward``'s 0.096 ms in graph replay at 640x320, same call; D-57):
+  the arithmetic of each
   sample once, in a thread per sample that writes its corner factors, weight and rows (the
   accumulator dtype, 6 + 4 values a sample); then a thread per channel as in ``forward``, whose
   reads of them are the same in every lane of a warp, and whose corner reads stay one
   coalesced segment each (``forward_channels`` gives that up: a warp spans 8 heads, so one
   corner read touches 8 rows).
-- ``sample_cells_t`` + ``forward_split4`` (``deform_forward = "split4"``, opt-in, D-60): the
-  first pass into ``[n, qm, k, i]`` buffers (coalesced stores), the second four samples a
-  step, their reads in flight together.
+- ``sample_cells_t`` + ``forward_split4`` (``deform_forward = "split4"``, D-60): the first pass
+  into ``[n, qm, k, i]`` buffers (coalesced stores), the second four samples a step, their
+  reads in flight together.
+- ``sample_cells_t`` + ``forward_split4x2`` (``deform_forward = "split4x2"``, the default since
+  the H200 run of 2026-12-25, session 20: 0.054 against split's 0.081 and split4's 0.075 ms in
+  graph replay at 640x320, same call; D-63): split4 with two channels a thread, so each
+  sample's factor and row reads and their index arithmetic serve two channels.
 - ``backward_value``: the same threads; ``g_value`` by ``atomic_add`` (coalesced over ``d``: the
   queries that sample one corner overlap in a data-dependent way) into an accumulator-dtype buffer.
 - ``backward_points``: a thread per sample; ``g_loc`` and ``g_wgt``, sums over the head's ``D``

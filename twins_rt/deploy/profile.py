@@ -33,10 +33,10 @@ came. Example (``profiles/tiny-640x320.toml``)::
     pairwise_forward = "wide"   # wide | tile | simt
     stereo_forward = "gather"   # gather | taps | rows | pooled: the fused stereo lookup's forward kernel
     stereo_backward = "auto"    # auto | strips | levels | chunks | gather | rows: its backward
-    deform_forward = "split"    # split | split4 | split4x2 | lanes | channels: the deformable sampling's forward kernel
+    deform_forward = "split4x2" # split4x2 | split | split4 | lanes | channels: the deformable sampling's forward kernel
     attention_forward = "tile"  # tile | simt: linear attention's forward
     attention_backward = "tile" # tile | simt: its backward
-    dwconv_forward = "strips"   # strips | rows | rows4 | rows2: the depthwise convolution's forward kernel
+    dwconv_forward = "rows"     # rows | strips | rows4 | rows2: the depthwise convolution's forward kernel
 
 A ``[kernels]`` key overrides its ``TWINS_RT_*`` variable inside the engine's calls.
 ``tile_block_dim`` and ``warp_mathdx`` are fixed for the process when Warp loads its first

@@ -1,11 +1,11 @@
 """Warp launchers of the depthwise 7x7 convolution (kernels: ``kernels/warp/depthwise_conv2d.py``).
 
 Forward: the weight transposed to ``(K*K, C)`` (one small copy, so a warp's tap reads are one
-contiguous segment), then one launch. The ``dwconv_forward`` switch picks its kernel:
-``strips`` (the default: ``forward``, a thread per ``XT`` outputs of a row), ``rows`` (D-62,
-opt-in: ``forward_rows4`` / ``forward_rows2``, a thread per 4 or 2 rows of them; the launcher
-takes the most rows whose launch still has :data:`_ROWS_MIN_THREADS` threads, and ``forward``
-where none has), or ``rows4`` / ``rows2`` (that kernel at every size). Backward, each
+contiguous segment), then one launch. The ``dwconv_forward`` switch picks its kernel: ``rows``
+(the default, D-62: the first kernel of ``ROWS``, ``forward_rows4``, a thread per 4 rows of
+``XT`` outputs, whose launch still has :data:`_ROWS_MIN_THREADS` threads, else ``forward``),
+``strips`` (``forward``, a thread per ``XT`` outputs of a row), or ``rows4`` / ``rows2``
+(``forward_rows4`` / ``forward_rows2`` at every size). Backward, each
 launch only where its gradient is needed: ``g_x`` is the forward kernel on ``grad`` with the
 taps reversed; ``g_weight`` and ``g_bias`` come from one ``backward_weight`` launch (a thread per
 chunk of rows, kernel row and channel; partials per chunk, in the accumulator dtype, added here:
@@ -25,11 +25,11 @@ from twins_rt.ops import _warp_runtime as rt
 # partials the launcher adds stay at most 1024 x (K*K + 1) x C accumulators
 _WEIGHT_GRAD_CHUNKS = 1024
 
-# threads a ``rows`` launch keeps at least (else fewer rows a thread): 128 a multiprocessor of a
-# 132-SM H100 at two blocks of 128 threads, where a thread holds about 128 registers. ConvNeXt-T
-# at batch 2, 640x320: stages 1 and 2 take 4 rows a thread (76,800 and 38,400 threads), stage 3
-# 2 rows (38,400), stage 4 the strips kernel (46,080)
-_ROWS_MIN_THREADS = 32768
+# threads a ``rows`` launch keeps at least, else the strips kernel: the launch measured faster than
+# strips on the H200 of 2026-12-25 (ConvNeXt-T stage 1 at batch 2, 640x320: 76,800 threads of 4
+# rows) and no smaller one. At batch 2, 640x320, stage 1 takes 4 rows a thread, stages 2-4 (38,400,
+# 19,200 and 11,520 threads of 4 rows) the strips kernel
+_ROWS_MIN_THREADS = 65536
 
 
 def _ks() -> int:

@@ -1,10 +1,11 @@
 """Warp launchers of deformable attention sampling (kernels: ``kernels/warp/ms_deform_attn.py``).
 
-Forward, the ``deform_forward`` switch: ``split`` (the default, D-57: ``sample_cells``, a thread
-per sample writing its corner factors, weight and rows, then ``forward_split``, a thread per
-``(n, q, m, d)``), ``split4`` (the same, its second pass four samples a step; opt-in, D-60),
-``split4x2`` (split4 with two channels a thread; opt-in, D-63), ``lanes`` (one launch, a thread
-per ``(n, q, m, d)``) or ``channels`` (a thread per ``DG`` channels). Backward, each launch only where its
+Forward, the ``deform_forward`` switch: ``split4x2`` (the default, D-63: ``sample_cells_t``, a
+thread per sample writing its corner factors, weight and rows, then ``forward_split4x2``, a
+thread per two channels, four samples a step), ``split`` (D-57: ``sample_cells``, then
+``forward_split``, a thread per ``(n, q, m, d)``), ``split4`` (D-60: split's second pass four
+samples a step), ``lanes`` (one launch, a thread per ``(n, q, m, d)``) or ``channels`` (a
+thread per ``DG`` channels). Backward, each launch only where its
 gradient is needed: ``backward_value`` (a thread per ``(n, q, m, d)``, ``g_value`` by
 ``atomic_add`` into a zeroed accumulator-dtype buffer), ``backward_points`` (a thread per
 sample, ``g_loc`` and ``g_wgt`` written once, deterministic); float16 inputs get float32
