@@ -212,6 +212,15 @@ def _drive(case, gen: torch.Generator, device: torch.device, label: str = "") ->
     return True
 
 
+def _other_kernels() -> list[tuple[str, str, list[dict[str, str]]]]:
+    """(op, case id prefix, the kernel switches of each run) of the kernels the defaults do not
+    reach: each op's cases whose id starts with the prefix, again under each run's switches."""
+    return [("corr_lookup_fused", "stereo", [dict(stereo_forward=f, stereo_backward=b) for f, b in STEREO_CHOICES]),
+            ("ms_deform_attn", "", [dict(deform_forward=f) for f in DEFORM_CHOICES]),
+            ("linear_attention", "", [dict(attention_forward=f, attention_backward=b) for f, b in ATTENTION_CHOICES]),
+            ("depthwise_conv2d", "", [dict(dwconv_forward=f) for f in DWCONV_CHOICES])]
+
+
 def main() -> int:
     from twins_rt.kernel_config import kernel_config
 
@@ -220,26 +229,13 @@ def main() -> int:
     for case in verify.cases()[::2]:  # ordered by op, >= 2 cases each: every op is covered
         if not _drive(case, gen, device):
             return 1
-    stereo = [c for c in verify.cases() if c.op == "corr_lookup_fused" and c.id.startswith("stereo")]
-    for fwd, bwd in STEREO_CHOICES:
-        with kernel_config(stereo_forward=fwd, stereo_backward=bwd):
-            if not all(_drive(case, gen, device, f" {fwd}/{bwd}") for case in stereo):
-                return 1
-    deform = [c for c in verify.cases() if c.op == "ms_deform_attn"]
-    for fwd in DEFORM_CHOICES:
-        with kernel_config(deform_forward=fwd):
-            if not all(_drive(case, gen, device, f" {fwd}") for case in deform):
-                return 1
-    attention = [c for c in verify.cases() if c.op == "linear_attention"]
-    for fwd, bwd in ATTENTION_CHOICES:
-        with kernel_config(attention_forward=fwd, attention_backward=bwd):
-            if not all(_drive(case, gen, device, f" {fwd}/{bwd}") for case in attention):
-                return 1
-    dwconv = [c for c in verify.cases() if c.op == "depthwise_conv2d"]
-    for fwd in DWCONV_CHOICES:
-        with kernel_config(dwconv_forward=fwd):
-            if not all(_drive(case, gen, device, f" {fwd}") for case in dwconv):
-                return 1
+    for op, prefix, runs in _other_kernels():
+        cases = [c for c in verify.cases() if c.op == op and c.id.startswith(prefix)]
+        for switches in runs:
+            label = " " + "/".join(switches.values())
+            with kernel_config(**switches):
+                if not all(_drive(case, gen, device, label) for case in cases):
+                    return 1
     for dtype in (torch.float32, torch.float16):
         if bad_coordinates(device, dtype):
             return 1

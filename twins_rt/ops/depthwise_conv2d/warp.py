@@ -60,8 +60,8 @@ def _forward_kernel(k, n: int, h: int, strips: int, c: int) -> tuple[object, int
                 return getattr(k, f"forward_rows{rows}"), rows
         return k.forward, 1
     if choice in ("rows4", "rows2"):  # one kernel whatever the size (checks, sanitizers, A/B)
-        rows = int(choice[4:])
-        return getattr(k, choice.replace("rows", "forward_rows")), rows
+        rows = int(choice.removeprefix("rows"))
+        return getattr(k, f"forward_rows{rows}"), rows
     raise ValueError(f"dwconv_forward must be {kernel_config.SWITCHES['dwconv_forward'].expected}, got {choice!r}")
 
 

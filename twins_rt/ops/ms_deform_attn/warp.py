@@ -56,6 +56,18 @@ def _views(locations: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor
     return locations.reshape(n, q * m, nl * p, 2), weights.reshape(n, q * m, nl * p)
 
 
+_SPLIT_CHOICES = ("split4x2", "split", "split4")
+
+
+def _split_passes(k, choice: str) -> tuple[object, object, bool, int]:
+    """A split forward's two kernels, whether its buffers are ``[n, qm, k, i]`` (a sample's values
+    apart, the samples' together: the first pass writes coalesced) rather than ``[n, qm, i, k]``,
+    and the second pass's channels a thread."""
+    return {"split4x2": (k.sample_cells_t, k.forward_split4x2, True, k.SPLIT_CHANS),
+            "split": (k.sample_cells, k.forward_split, False, 1),
+            "split4": (k.sample_cells_t, k.forward_split4, True, 1)}[choice]
+
+
 def forward(value: torch.Tensor, locations: torch.Tensor, weights: torch.Tensor, *,
             shapes: list[list[int]]) -> torch.Tensor:
     k = rt.kernels("ms_deform_attn")
@@ -71,15 +83,10 @@ def forward(value: torch.Tensor, locations: torch.Tensor, weights: torch.Tensor,
     elif choice == "channels":
         rt.launch(k.forward_channels, (n, q, m, -(-d // k.DG)),
                   [rt.arr(value), rt.arr(loc), rt.arr(wgt), rt.arr(out), *levels], value.device)
-    elif choice in ("split", "split4", "split4x2"):
+    elif choice in _SPLIT_CHOICES:
         samples = loc.shape[2]
-        # split4's buffers are [n, qm, k, i] (a sample's values apart, the samples' together: its
-        # first pass writes coalesced), split's [n, qm, i, k]; split4x2 is split4 with two
-        # channels a thread
-        chans = k.SPLIT_CHANS if choice == "split4x2" else 1
-        first, second, per = ((k.sample_cells, k.forward_split, lambda j: (samples, j)) if choice == "split"
-                              else (k.sample_cells_t, k.forward_split4 if chans == 1 else k.forward_split4x2,
-                                    lambda j: (j, samples)))
+        first, second, transposed, chans = _split_passes(k, choice)
+        per = (lambda j: (j, samples)) if transposed else (lambda j: (samples, j))
         cw = torch.empty((n, q * m, *per(6)), device=value.device, dtype=loc.dtype)
         cr = torch.empty((n, q * m, *per(4)), device=value.device, dtype=torch.int32)
         # the first pass takes no level count: a sample's level is its index // points per level
