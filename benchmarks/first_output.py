@@ -68,7 +68,13 @@ def measure(argv: list[str], env: dict, *, timeout_s: float) -> dict:
     wall = time.perf_counter() - t0
     found = PAIR_LINE.search(res.stdout + res.stderr)
     return {"rc": res.returncode, "wall_s": wall, "pair_s": float(found.group(1)) if found else None,
-            "error": "" if res.returncode == 0 else (res.stderr.strip().splitlines() or ["?"])[-1][:300]}
+            "error": "" if res.returncode == 0 else (res.stderr.strip().splitlines() or ["?"])[-1][:300],
+            "stderr": res.stderr}
+
+
+#: lines of a failed row's stderr kept in ``<mode>.stderr.txt`` (its traceback; the error line
+#: alone, which the report shows, rarely says where)
+STDERR_LINES = 400
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -117,8 +123,11 @@ def main(argv: list[str] | None = None) -> int:
                    PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
         cmd = [a.python, "-m", "twins_rt", "infer", "--profile", str(profile_path), "--left", str(left), "--right",
                str(right), "--no-progress", "--out", str(a.out / f"out-{mode}"), *flags]
-        row = {"mode": mode, "profile": str(profile_path), **measure(cmd, env, timeout_s=a.timeout),
-               **startup_of(a.out / f"out-{mode}" / "infer.json")}
+        measured = measure(cmd, env, timeout_s=a.timeout)
+        stderr = measured.pop("stderr", "")
+        if measured["rc"] != 0 and stderr:
+            (a.out / f"{mode}.stderr.txt").write_text("\n".join(stderr.splitlines()[-STDERR_LINES:]) + "\n")
+        row = {"mode": mode, "profile": str(profile_path), **measured, **startup_of(a.out / f"out-{mode}" / "infer.json")}
         rows.append(row)
         print(f"{mode}: {row}", flush=True)
         write_report(rows, a.out, bundle=os.environ.get("TWINS_RT_KERNEL_BUNDLE", ""))

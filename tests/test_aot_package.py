@@ -191,3 +191,59 @@ def test_a_package_loads_through_the_loader_class_single_threaded(tmp_path, monk
     runner = aot_package.load_package(tmp_path / "x.pt2", torch.device("cpu"))
     assert _FakeLoader.made == [(str(tmp_path / "x.pt2"), "model", True, 1, -1)]
     assert callable(runner)
+
+
+_AUTOCAST_CHILD = r'''
+import sys
+import torch
+from torch import nn
+from twins_rt.deploy import aot_package
+
+
+@torch.library.custom_op("twins_rt_test::gram", mutates_args=())
+def gram(x: torch.Tensor) -> torch.Tensor:  # its body runs an op on autocast's lists
+    return torch.mm(x, x.t())
+
+
+@gram.register_fake
+def _(x):
+    return x.new_empty((x.shape[0], x.shape[0]))
+
+
+class Island(nn.Module):  # a float32 island of a half-precision model, as the correlation is
+    def forward(self, x):
+        return {"gram": gram(x) * 2.0 + 1.0}
+
+
+x = torch.rand((64, 32), generator=torch.Generator().manual_seed(0))
+with torch.no_grad():
+    expected = Island()(x)["gram"]
+    path = aot_package.package_program(torch.export.export(Island(), (x,)), __import__("pathlib").Path(sys.argv[1]))
+    runner = aot_package.load_package(path, torch.device("cpu"))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = runner(x)["gram"]
+        got2 = runner(x)["gram"]
+assert got.dtype == torch.float32, got.dtype
+torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+torch.testing.assert_close(got2, expected, rtol=1e-5, atol=1e-5)
+print("ok")
+'''
+
+
+def test_a_loaded_package_runs_with_autocast_off_inside_a_callers_autocast(tmp_path):
+    """A package called inside an autocast (the engine's half-precision context) computes what
+    it was built to: its custom op's body, called back through the dispatcher, is not autocast
+    again (decision D-64). Without the runner's guard the op's ``mm`` comes back in bfloat16
+    into a buffer planned for float32 and the process reads past it (a corrupted heap on the
+    CPU, an illegal memory access on CUDA), so this runs in a child process."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=str(tmp_path / "inductor"),
+               PYTHONPATH=os.pathsep.join(filter(None, [str(root), os.environ.get("PYTHONPATH")])))
+    res = subprocess.run([sys.executable, "-c", _AUTOCAST_CHILD, str(tmp_path / "island.pt2")], env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0 and res.stdout.strip().endswith("ok"), res.stderr[-3000:]

@@ -30,6 +30,10 @@ if "--compile-cache" in args:
     cache = Path(args[args.index("--compile-cache") + 1])
     cache.mkdir(parents=True, exist_ok=True)
     (cache / "entry.bin").write_bytes(b"x")
+if "--aot-package" in args and os.environ.get("STUB_FAIL_AOT"):
+    sys.stderr.write("Traceback (most recent call last):\\n  File 'engine.py', line 1\\n" * 300
+                     + "RuntimeError: CUDA error: an illegal memory access was encountered\\n")
+    sys.exit(1)
 print("pair 1/1 left: 0.25 s")
 out = Path(args[args.index("--out") + 1])
 out.mkdir(parents=True, exist_ok=True)
@@ -112,3 +116,20 @@ def test_an_eager_profile_is_refused(tmp_path):
     toml.write_text(DeployProfile(name="e", device="cpu").to_toml())
     with pytest.raises(SystemExit):
         mod.main([str(toml), "--out", str(tmp_path / "out")])
+
+
+def test_a_failed_row_keeps_its_stderr_tail_beside_the_report(tmp_path, monkeypatch):
+    """The report shows a failed row's last stderr line; its traceback goes to ``<mode>.stderr.txt``
+    (the last ``STDERR_LINES`` lines), and a row that passed leaves no such file."""
+    mod = load_benchmark("first_output")
+    launcher, toml = _stub_interpreter(tmp_path, monkeypatch)
+    monkeypatch.setenv("STUB_FAIL_AOT", "1")
+    out = tmp_path / "out"
+    assert mod.main([str(toml), "--out", str(out), "--python", str(launcher), "--modes", "eager,aot-cold"]) == 1
+    rows = json.loads((out / "first_output.json").read_text())["rows"]
+    assert [(r["mode"], r["rc"]) for r in rows] == [("eager", 0), ("aot-cold", 1)]
+    assert rows[1]["error"] == "RuntimeError: CUDA error: an illegal memory access was encountered"
+    assert "stderr" not in rows[1]  # the tail is in its file, not in the JSON
+    kept = (out / "aot-cold.stderr.txt").read_text().splitlines()
+    assert len(kept) == mod.STDERR_LINES and kept[-1] == rows[1]["error"] and kept[0].startswith("  File")
+    assert not (out / "eager.stderr.txt").exists()

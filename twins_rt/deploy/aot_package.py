@@ -134,11 +134,32 @@ def load_package(path: Path, device: torch.device, *, timings: dict | None = Non
                              f"the device {index} has {have}")
     compiled_model = _compiled_model_class()
     if compiled_model is None:  # a torch without the wrapper class: its public loader, ISA probe and all
-        return torch._inductor.aoti_load_package(str(path), run_single_threaded=True, device_index=index)
+        return PackageRunner(torch._inductor.aoti_load_package(str(path), run_single_threaded=True,
+                                                               device_index=index), device.type)
     runner = compiled_model(loader_cls(str(path), "model", True, 1, index))
     if timings is not None:
         timings.update(metadata_s=t1 - t0, loader_s=time.perf_counter() - t1)
-    return runner
+    return PackageRunner(runner, device.type)
+
+
+class PackageRunner:
+    """A loaded package, called with autocast off (decision D-64).
+
+    The package holds its casts already (:class:`ExportedForward` traced them). Called inside a
+    caller's autocast, every op of it that goes back through the dispatcher (the runtime's
+    custom ops, which the package calls into Python for, and the library ops a fallback
+    reaches that way) would be autocast a second time: a float32 island such as the
+    correlation comes back in half precision into a buffer planned for float32, and the
+    kernels after it read past its end (on the H100: "an illegal memory access"; on the CPU:
+    a corrupted heap). ``torch.compile``'s runtime wrapper turns autocast off around its
+    compiled graphs for the same reason; this is that wrapper for a package."""
+
+    def __init__(self, runner: Callable, device_type: str) -> None:
+        self.runner, self.device_type = runner, device_type
+
+    def __call__(self, *args, **kwargs):
+        with torch.autocast(self.device_type, enabled=False), torch.autocast("cpu", enabled=False):
+            return self.runner(*args, **kwargs)
 
 
 def _compiled_model_class() -> type | None:
