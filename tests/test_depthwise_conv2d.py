@@ -291,12 +291,13 @@ def test_rows_forward_takes_fewer_rows_where_the_launch_would_be_small(monkeypat
     stages = [(2, 80, 160, 96), (2, 40, 80, 192), (2, 20, 40, 384), (2, 10, 20, 768)]
     with kernel_config(dwconv_forward="rows"):
         picks = [impl._forward_kernel(k, n, h, -(-w // k.XT), c) for n, h, w, c in stages]
-    assert [(kern.key, rows) for kern, rows in picks] == [("forward_rows4", 4), ("forward", 1),
-                                                        ("forward", 1), ("forward", 1)]
+    assert [(kern.key, rows) for kern, rows in picks] == [("forward_rows4", 4), ("forward_rows4", 4),
+                                                        ("forward_rows4", 4), ("forward", 1)]
     assert kc.current().dwconv_forward == "rows"
     monkeypatch.setattr(k, "ROWS", (4, 2))
-    with kernel_config(dwconv_forward="rows"):
-        assert impl._forward_kernel(k, 2, 40, 10, 192) == (k.forward_rows2, 2)  # 76,800 threads of 2 rows
+    with kernel_config(dwconv_forward="rows"):  # stage 4: 13,824 threads of 4 rows, 23,040 of 2
+        assert impl._forward_kernel(k, 2, 10, 3, 768) == (k.forward_rows2, 2)
+        assert impl._forward_kernel(k, 2, 80, 20, 96) == (k.forward_rows4, 4)
     for choice, want in (("strips", (k.forward, 1)), ("rows4", (k.forward_rows4, 4)),
                          ("rows2", (k.forward_rows2, 2))):
         with kernel_config(dwconv_forward=choice):

@@ -25,11 +25,12 @@ from twins_rt.ops import _warp_runtime as rt
 # partials the launcher adds stay at most 1024 x (K*K + 1) x C accumulators
 _WEIGHT_GRAD_CHUNKS = 1024
 
-# threads a ``rows`` launch keeps at least, else the strips kernel: the launch measured faster than
-# strips on the H200 of 2026-12-25 (ConvNeXt-T stage 1 at batch 2, 640x320: 76,800 threads of 4
-# rows) and no smaller one. At batch 2, 640x320, stage 1 takes 4 rows a thread, stages 2-4 (38,400,
-# 19,200 and 11,520 threads of 4 rows) the strips kernel
-_ROWS_MIN_THREADS = 65536
+# threads a ``rows`` launch keeps at least, else the strips kernel: the smallest launch measured
+# faster than strips (ConvNeXt-T stage 3 at batch 2, 640x320: 19,200 threads of 4 rows, 0.013
+# against 0.017 ms in graph replay on the H100 of 2026-12-25, session 21, where stages 1 and 2,
+# 76,800 and 38,400 threads, were faster too). At batch 2, 640x320, stages 1-3 take 4 rows a
+# thread, stage 4 (13,824 threads of 4 rows, untimed) the strips kernel
+_ROWS_MIN_THREADS = 19200
 
 
 def _ks() -> int:
