@@ -241,7 +241,10 @@ def test_bench_rows_keep_their_cases_order_and_variants(bench, monkeypatch):
     assert [r.case for r in bench.bench_attention(limits, runs=1, backends=[], quick=False)] == [
         "N12800-C96", "N12800-C192", "N3200-C192", "N3200-C384", "N800-C384", "N800-C768"]
     assert [r.case for r in bench.bench_pairwise(limits, runs=1, backends=[], quick=False)] == [
-        "K8-O64-640x320", "K22-O64-640x320", "K32-O64-640x320", "K22-O64-640x320-fp16"]
+        "K8-O64-640x320", "K12-O64-640x320", "K22-O64-640x320", "K32-O64-640x320", "K22-O64-640x320-fp16"]
+    # the quick rows: the model's K12 and the paper's K22
+    assert [r.case for r in bench.bench_pairwise(limits, runs=1, backends=[], quick=True)] == [
+        "K12-O64-640x320", "K22-O64-640x320"]
     fused = rows[0]
     assert fused.bytes_min == (2 * 96 * 80 * 160 + 80 * 160 + 27 * 80 * 160) * 4 and fused.flops is None
     assert fused.extra["volume_MB"] == 80 * 160 * 160 * 4 / 2**20

@@ -94,7 +94,9 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
             ("tiny-640x320-dwconv-cudnn.toml", "tiny-640x320.toml", {"backends": {"depthwise_conv2d": "torch"}}),
             ("tiny-640x320-compile-gather.toml", "tiny-640x320-compile.toml", {"kernels": {"stereo_forward": "gather"}}),
             ("tiny-640x320-compile-previous.toml", "tiny-640x320-compile.toml",
-             {"kernels": {"deform_forward": "split", "dwconv_forward": "strips"}})):
+             {"kernels": {"deform_forward": "split", "dwconv_forward": "strips"}}),
+            ("tiny-640x320-compile-pairwise.toml", "tiny-640x320-compile.toml",
+             {"backends": {"pairwise_sqdiff_linear": "warp"}})):
         ab = load_profile(out / "r" / written)
         shipped = load_profile(ROOT / "profiles" / base)
         for field, values in change.items():  # a plan's set replaces a table; "auto" is a backend's absence
@@ -103,21 +105,19 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
             assert chosen(getattr(ab, field)) == chosen({**getattr(shipped, field), **values}), (written, getattr(ab, field))
             assert any(getattr(shipped, field).get(k, "auto") != v for k, v in values.items())  # it does change
         assert ab.replace(name=shipped.name, backends=shipped.backends, kernels=shipped.kernels) == shipped, ab
-    # CUDA correctness, the op rows of the defaults, of the previous defaults and of the untimed
-    # kernels, the shipped compiled profile beside its twin, with the previous defaults and with
-    # the gather stereo forward, the sanitizers, then what the last runs left open (the AOT package's load and first
-    # output, the compiled volume path beside its twin), the never-measured full op table,
-    # compiled backbones and batch 8 beside its twin, the in-model breakdowns, the other backwards, the earlier kernels, the 256-thread tile ops,
-    # compiled regions beside their twin, then what the last run measured, one after the other (a
-    # short lease gets the first of them)
+    # CUDA correctness of the defaults and capture, the op rows of the defaults, the shipped
+    # compiled profile beside its twin and with the Warp pairwise layer, the AOT package's first
+    # output and probe, the compiled volume path beside its twin, rows4 at every stage, the
+    # sanitizers, the never-measured batch 8, full op table and compiled backbones, batch 8 beside
+    # its twin, the in-model breakdowns, the other backwards, the earlier kernels, the 256-thread
+    # tile ops, compiled regions beside their twin, then what the last runs measured, one after the
+    # other (a short lease gets the first of them)
     lead = [next(i for i, c in enumerate(calls) if what in c) for what in (
-        "ops-defaults", "ops-previous-defaults", "ops-stereo-chunks", "ops-dwconv-rows4", "ops-dwconv-rows2",
-        "profiles/tiny-640x320-compile.toml --no-reference --twin compiled --breakdown-calls 3",
-        "compile-previous.toml --no-reference --breakdown-calls 3",
-        "compile-gather.toml --no-reference --breakdown-calls 3",
-        "--tool memcheck", " --version", "--tool racecheck",
+        "ops-defaults", "profiles/tiny-640x320-compile.toml --no-reference --twin compiled --breakdown-calls 3",
+        "compile-pairwise.toml --no-reference --breakdown-calls 3",
         "--modes eager,aot-cold,aot-warm", "aoti_probe.py",
-        "compile-volume.toml --no-reference --twin compiled",
+        "compile-volume.toml --no-reference --twin compiled", "ops-dwconv-rows4",
+        "--tool memcheck", " --version", "--tool racecheck",
         "compile-b8.toml --no-reference --out", "bench_ops.py --runs 20 --backends warp --out",
         "--backbones large,small,base,tiny", "ops-deform-channels",
         "compile-b8.toml --no-reference --twin compiled", "bd-tiny-fp16.txt", "bd-tiny-fp16-stereo-rows.txt",
@@ -125,22 +125,28 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
         "compile-regions.toml --no-reference --twin compiled", "/op-kernels.md", "op-kernels-stereo-gather",
         "op-kernels-stereo-strips", "bd-tiny-fp16-volume.txt", "bd-tiny-fp16-dwconv-cudnn.txt", "--clock-control none",
         "ncu_ops.py --summarise", "--backbones tiny,small,base,large", "first_output.py profiles/tiny-640x320-compile.toml --out")]
-    assert lead == list(range(lead[0], lead[0] + 35)), lead
+    assert lead == list(range(lead[0], lead[0] + 31)), lead
+    assert "--groups corr,attention,depthwise_conv2d,ms_deform_attn,pairwise" in calls[lead[0]]
+    # the opt-in kernels' checks and what sessions 20 and 21 measured come last
+    last = [next(i for i, c in enumerate(calls) if what in c) for what in (
+        "check_cuda_stereo_gather.json", "check_cuda_dwconv_rows2.json", "ops-previous-defaults", "ops-stereo-chunks",
+        "ops-dwconv-rows2", "compile-previous.toml --no-reference", "compile-gather.toml --no-reference")]
+    assert last == sorted(last) and last[0] > lead[-1] and not [c for c in calls[last[-1] + 1:] if "/out/r/" in c], calls[last[-1]:]
     # the probe times the package the aot-cold row built (its weights and folder), not a new build
-    probe = calls[lead[12]]
+    probe = calls[lead[4]]
     assert "--package" in probe and "first-output-aot/aot-package" in probe and "weights-seed0.pt" in probe
     # the profile the compiled tune wrote is profiled at batch 1 and 8 right after it
     tuned = [c for c in calls if "tiny-640x320-compile-tuned.toml --no-reference --batch-sizes 8" in c]
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
     # the torch-only compiled twin only in the compiled profile steps (whole, volume, batch 8, regions)
-    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (5, 13, 18, 25)]
+    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (1, 5, 14, 21)]
     assert all("--twin" in c for c in calls if "twins_rt profile" in c)
     # the racecheck did not crash (stub rc 0): no Warp-only rerun
     assert "kns=cuda_kernel_" not in ran
     rows = json.loads((out / "r" / "steps.json").read_text())
     # nor did the given-package probe fail: no probe of its own build
-    assert [r["name"] for r in rows if r["skipped"] == "when"] == ["racecheck-warp", "aoti-probe-build"]
+    assert [r["name"] for r in rows if r["skipped"] == "when"] == ["aoti-probe-build", "racecheck-warp"]
     assert next(r for r in rows if r["name"] == "check")["rc"] == 5
     with tarfile.open(out / "results.tar.gz") as tar:
         assert {"./steps.log", "./steps.json", "./device.txt"} <= set(tar.getnames())

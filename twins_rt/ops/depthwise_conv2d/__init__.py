@@ -102,10 +102,11 @@ def _bench(stage: int, n: int, h: int, w: int, c: int, *, half: bool = False, **
 
 BENCH_CASES = (_bench(1, 2, 80, 160, 96, quick=True, benchmarks=frozenset({"ops", "ncu"})),
                _bench(1, 2, 80, 160, 96, half=True, quick=True, benchmarks=frozenset({"ops"})),
-               # stages 2 and 3 in quick runs too: where the default ``rows`` takes the strips
-               # kernel (D-62), the forced rows4 / rows2 choices are timed against it there
+               # stages 2-4 in quick runs too: the default ``rows`` takes rows4 at stages 1-3 and
+               # the strips kernel at stage 4 (D-62), where the forced rows4 choice is timed against it
                _bench(2, 2, 40, 80, 192, half=True, quick=True, benchmarks=frozenset({"ops"})),
-               _bench(3, 2, 20, 40, 384, half=True, quick=True, benchmarks=frozenset({"ops"})))
+               _bench(3, 2, 20, 40, 384, half=True, quick=True, benchmarks=frozenset({"ops"})),
+               _bench(4, 2, 10, 20, 768, half=True, quick=True, benchmarks=frozenset({"ops"})))
 
 SPEC = register(OpSpec(
     name="depthwise_conv2d", package=__name__, function=depthwise_conv2d, reference=reference.depthwise_conv2d,

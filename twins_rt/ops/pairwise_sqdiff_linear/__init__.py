@@ -91,10 +91,13 @@ def _bench(k: int, *, h: int = 320, w: int = 640, half: bool = False, **more) ->
                      bytes_min=(k * h * w + o * h * w) * elem, flops=3 * p * h * w + 2 * p * o * h * w, **more)
 
 
-# K22 is the model's ensemble size (8 and 32 around it); K22 also in float16 (target: >= 5x
-# the reference). Memory target: the forward within 1/10 of the reference's (no P*D channels).
+# K12 is the model's (``uncertainty_k``: the compiled Tiny profile's 12 iterations), in quick runs
+# too: the deployed forward's shape; K22 the paper's iteration count (8 and 32 around it), also in
+# float16 (target: >= 5x the reference). Memory target: the forward within 1/10 of the
+# reference's (no P*D channels).
 BENCH_CASES = (
     _bench(8, benchmarks=frozenset({"ops"})),
+    _bench(12, quick=True, benchmarks=frozenset({"ops"})),
     _bench(22, quick=True, labels={"ncu": "pairwise_sqdiff_linear-K22-O64"}, memory_target=0.1,
            small=_bench(22, h=80, w=160)),
     _bench(32, benchmarks=frozenset({"ops"})),
