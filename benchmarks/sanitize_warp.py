@@ -7,7 +7,8 @@ also checks the outputs are finite, so a silent failure is visible too.
 
 The fused stereo lookup's other kernels (:data:`STEREO_CHOICES`) run its stereo cases too, the
 deformable sampling's other forward (:data:`DEFORM_CHOICES`) all of its cases, and the depthwise
-convolution's ``rows`` kernels (:data:`DWCONV_CHOICES`) all of its cases.
+convolution's ``rows`` kernels (:data:`DWCONV_CHOICES`) and the pairwise layer's other forwards
+(:data:`PAIRWISE_CHOICES`) all of their cases.
 
 Then the lookups (``corr_lookup``, ``corr_lookup_fused``, stereo and flow, forward and
 backward) run on coordinates holding NaN, +-Inf, +-3e9, 1e30 and float32's +-max (these
@@ -195,6 +196,8 @@ DEFORM_CHOICES = ("channels", "lanes", "split", "split4")
 ATTENTION_CHOICES = (("simt", "tile"), ("tile", "simt"))
 #: the depthwise convolution's ``rows`` kernels, each at every size
 DWCONV_CHOICES = ("rows4", "rows2")
+#: the pairwise layer's other forward kernels (``pairwise_forward``), on all of its cases
+PAIRWISE_CHOICES = ("px4",)
 
 
 def _drive(case, gen: torch.Generator, device: torch.device, label: str = "") -> bool:
@@ -218,7 +221,8 @@ def _other_kernels() -> list[tuple[str, str, list[dict[str, str]]]]:
     return [("corr_lookup_fused", "stereo", [dict(stereo_forward=f, stereo_backward=b) for f, b in STEREO_CHOICES]),
             ("ms_deform_attn", "", [dict(deform_forward=f) for f in DEFORM_CHOICES]),
             ("linear_attention", "", [dict(attention_forward=f, attention_backward=b) for f, b in ATTENTION_CHOICES]),
-            ("depthwise_conv2d", "", [dict(dwconv_forward=f) for f in DWCONV_CHOICES])]
+            ("depthwise_conv2d", "", [dict(dwconv_forward=f) for f in DWCONV_CHOICES]),
+            ("pairwise_sqdiff_linear", "", [dict(pairwise_forward=f) for f in PAIRWISE_CHOICES])]
 
 
 def main() -> int:

@@ -211,7 +211,8 @@ def test_every_kernel_choice_launches_declared_overloads(monkeypatch) -> None:
     before = counts()
     choices = [{}, {"stereo_forward": "taps"}, {"stereo_backward": "chunks"}, {"deform_forward": "split4"}, {"deform_forward": "split4x2"},
                {"deform_forward": "lanes"}, {"deform_forward": "channels"}, {"attention_forward": "simt"},
-               {"attention_backward": "simt"}, {"dwconv_forward": "rows4"}, {"dwconv_forward": "rows2"}]
+               {"attention_backward": "simt"}, {"dwconv_forward": "rows4"}, {"dwconv_forward": "rows2"},
+               {"pairwise_forward": "px4"}]
     gen = torch.Generator().manual_seed(0)
     cases = [c for c in verify.cases() if "warp" in verify.backends_for(c.op)]
     for choice in choices:

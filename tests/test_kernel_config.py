@@ -121,7 +121,7 @@ def test_override_wins_and_is_restored(fresh):
     ({"tile_block_dim": 200}, "tile_block_dim must be 128 or 256, got 200"),
     ({"tile_block_dim": True}, "tile_block_dim must be 128 or 256, got True"),
     ({"recorded_launches": 1}, "recorded_launches must be true or false, got 1"),
-    ({"pairwise_forward": "fast"}, "pairwise_forward must be 'wide', 'tile' or 'simt', got 'fast'"),
+    ({"pairwise_forward": "fast"}, "pairwise_forward must be 'wide', 'px4', 'tile' or 'simt', got 'fast'"),
     ({"opencl_device": -1}, "opencl_device must be None or a non-negative integer, got -1"),
     ({"turbo": True}, "turbo is not a kernel switch"),
 ])
@@ -185,7 +185,7 @@ def test_profile_kernels_table_round_trips(tmp_path):
     ({"tile_block_dim": 64}, "key 'kernels.tile_block_dim' must be 128 or 256, got 64"),
     ({"tile_block_dim": "256"}, "key 'kernels.tile_block_dim' must be 128 or 256, got '256'"),
     ({"recorded_launches": "no"}, "key 'kernels.recorded_launches' must be true or false, got 'no'"),
-    ({"pairwise_forward": "fast"}, "key 'kernels.pairwise_forward' must be 'wide', 'tile' or 'simt', got 'fast'"),
+    ({"pairwise_forward": "fast"}, "key 'kernels.pairwise_forward' must be 'wide', 'px4', 'tile' or 'simt', got 'fast'"),
 ])
 def test_profile_kernels_table_is_validated(tmp_path, table, match):
     path = tmp_path / "bad.toml"
@@ -236,7 +236,7 @@ def test_tune_lists_the_kernel_knobs():
     prof = profile_from_dict({"name": "t", "device": "cpu"})
     space = dict(tune.knob_space(prof, device=torch.device("cpu"), try_compile=False))
     assert space["kernels.recorded_launches"] == [True, False]
-    assert space["kernels.pairwise_forward"] == ["wide", "tile", "simt"]
+    assert space["kernels.pairwise_forward"] == ["wide", "px4", "tile", "simt"]
     # the switches fixed at module load are not searched in one process, and say why
     assert "kernels.tile_block_dim" not in space and "kernels.warp_mathdx" not in space
     skipped = tune.skipped_knobs(torch.device("cpu"))

@@ -57,7 +57,7 @@ def test_pairwise_linear_backward_over_several_pixel_chunks():
         torch.testing.assert_close(a, r, rtol=1e-10, atol=1e-10)
 
 
-@pytest.mark.parametrize("kernel", ["tile", "simt"])
+@pytest.mark.parametrize("kernel", ["tile", "simt", "px4"])
 @pytest.mark.parametrize("nk,b,d,h,w,o,dtype", [
     (12, 1, 1, 8, 8, 64, "float32"),    # the model's K, one output tile, HW = one pixel tile
     (5, 2, 2, 3, 7, 70, "float32"),     # flow D = 2, batch 2, O past one tile, odd HW
@@ -66,9 +66,9 @@ def test_pairwise_linear_backward_over_several_pixel_chunks():
     (9, 1, 4, 3, 5, 8, "float32"),      # K*D = 36: the tiled choice falls back to the scalar kernel
 ])
 def test_pairwise_linear_forward_kernels_match_reference(monkeypatch, kernel, nk, b, d, h, w, o, dtype):
-    """Both Warp paths of ``pairwise_sqdiff_linear`` (tiled GEMM kernels; scalar forward with
-    the chunked backward) equal the materialise + 1x1 conv reference, forward and every
-    gradient; the tiled one is taken exactly when K*D <= 32."""
+    """The Warp paths of ``pairwise_sqdiff_linear`` (tiled GEMM kernels; the scalar or the px4
+    forward with the chunked backward) equal the materialise + 1x1 conv reference, forward and
+    every gradient; the tiled one is taken exactly when K*D <= 32 and asked for."""
     import torch
 
     from twins_rt import ops
@@ -99,8 +99,8 @@ def test_pairwise_linear_forward_kernels_match_reference(monkeypatch, kernel, nk
     with torch.no_grad():
         torch.testing.assert_close(ops.pairwise_sqdiff_linear(preds, weight, None, backend="warp"),
                                    ops.REFERENCES["pairwise_sqdiff_linear"](preds, weight, None), **tol)
-    tiled = kernel == "tile" and nk * d <= 32
-    assert sorted(set(taken)) == (["bwd", "fwd"] if tiled else [])
+    fits = nk * d <= 32  # the tiled backward serves every forward but the scalar one
+    assert sorted(set(taken)) == (["bwd", "fwd"] if kernel == "tile" and fits else ["bwd"] if kernel == "px4" and fits else [])
 
 
 def test_pair_matrix_gives_the_differences_in_weight_order():
@@ -124,7 +124,7 @@ def test_pairwise_forward_switch_is_validated(monkeypatch):
     monkeypatch.setenv("TWINS_RT_PAIRWISE_FORWARD", "fast")
     kernel_config.reload()
     try:
-        with pytest.raises(ValueError, match="TWINS_RT_PAIRWISE_FORWARD must be 'wide', 'tile' or 'simt', got 'fast'"):
+        with pytest.raises(ValueError, match="TWINS_RT_PAIRWISE_FORWARD must be 'wide', 'px4', 'tile' or 'simt', got 'fast'"):
             impl.forward_kernel()
         with kernel_config.kernel_config(pairwise_forward="simt"):  # an override wins over the environment
             assert impl.forward_kernel() == "simt"
@@ -191,6 +191,46 @@ def test_tiled_pairwise_float16_overloads_on_the_cpu():
     for name, a, c in zip(("out", "g_preds", "g_weight", "g_bias"), (got, *got_grads), (want, *want_grads)):
         err = (a.double() - c).abs().max() / c.abs().max()
         assert err < 5e-3, f"{name}: relative error {err:.2e}"
+
+
+def test_px4_pairwise_forward_float16_overload_on_the_cpu():
+    """The float16 overload of ``lin_fwd_px4`` (CUDA's: half predictions and outputs, float32
+    weights and accumulation) through its launcher, within half precision of the float64
+    reference on the same half inputs; 210 pixels an image, not a multiple of 4."""
+    import torch
+
+    from twins_rt.ops import REFERENCES
+    from twins_rt.ops.pairwise_sqdiff_linear import warp as impl
+
+    g = torch.Generator().manual_seed(8)
+    nk, b, d, h, w, o = 12, 2, 1, 3, 70, 64
+    p = nk * (nk - 1) // 2
+    preds = (torch.randn(nk, b, d, h, w, generator=g) * 2).half()
+    weight = (torch.randn(o, p * d, generator=g) / p ** 0.5).half()
+    bias = torch.randn(o, generator=g).half()
+    want = REFERENCES["pairwise_sqdiff_linear"](preds.double(), weight.double(), bias.double())
+    got = impl._forward_px4(preds, weight, bias)
+    assert got.dtype == torch.float16
+    err = (got.double() - want).abs().max() / want.abs().max()
+    assert err < 2e-3, f"relative error {err:.2e}"
+
+
+def test_px4_pairwise_forward_reads_a_view_that_is_not_16_byte_aligned():
+    """Predictions that are a slice of a larger tensor (their first element 7 floats past an
+    allocation's start) are copied to an aligned buffer for the kernel's vector reads."""
+    import torch
+
+    from twins_rt.ops import REFERENCES
+    from twins_rt.ops.pairwise_sqdiff_linear import warp as impl
+
+    g = torch.Generator().manual_seed(9)
+    nk, o = 6, 20
+    big = torch.randn(nk + 1, 1, 1, 1, 7, generator=g)
+    preds = big[1:]
+    assert preds.is_contiguous() and preds.data_ptr() % 16
+    weight = torch.randn(o, nk * (nk - 1) // 2, generator=g)
+    torch.testing.assert_close(impl._forward_px4(preds, weight, None),
+                               REFERENCES["pairwise_sqdiff_linear"](preds, weight, None), rtol=1e-5, atol=1e-4)
 
 
 def test_warp_float16_matrix_on_the_cpu(monkeypatch):
@@ -390,7 +430,7 @@ def test_stereo_kernels_gradcheck_in_float64(fwd, bwd):
 
 def test_every_pairwise_forward_choice_matches_the_reference(warp_launches):
     """``pairwise_forward``: ``wide`` (the default: 64 register accumulators a thread, vec4
-    weights), ``tile`` and ``simt`` each pass every case of the op's table against the
+    weights), ``px4`` (4 pixels x 16 outputs a thread), ``tile`` and ``simt`` each pass every case of the op's table against the
     reference (forward and gradients), and each launches the kernel it names where it fits."""
     import torch
 
@@ -399,7 +439,7 @@ def test_every_pairwise_forward_choice_matches_the_reference(warp_launches):
 
     taken = warp_launches
     cases = [c for c in verify.cases("test") if c.op == "pairwise_sqdiff_linear"]
-    for choice, kernel in (("wide", "lin_fwd_wide"), ("tile", None), ("simt", "lin_fwd")):
+    for choice, kernel in (("wide", "lin_fwd_wide"), ("px4", "lin_fwd_px4"), ("tile", None), ("simt", "lin_fwd")):
         taken.clear()
         with kernel_config(pairwise_forward=choice):
             results = [verify.compare(case, "warp", device="cpu", dtype=torch.float32) for case in cases]
@@ -410,12 +450,16 @@ def test_every_pairwise_forward_choice_matches_the_reference(warp_launches):
         assert ("lin_fwd_wide" in taken) == (choice == "wide"), (choice, sorted(set(taken)))
 
 
-def test_wide_pairwise_forward_at_many_outputs_and_non_finite_predictions():
-    """``lin_fwd_wide`` past one block of 64 outputs (O = 70: a padded second block) and with a
-    NaN and an Inf prediction, against the float64 reference (NaN where the reference has NaN)."""
+@pytest.mark.parametrize("choice", ["wide", "px4"])
+def test_wide_pairwise_forward_at_many_outputs_and_non_finite_predictions(choice):
+    """``lin_fwd_wide`` past one block of 64 outputs (O = 70: a padded second block; ``lin_fwd_px4``:
+    five blocks of 16, the last padded, and 21 pixels an image: 4 a thread, the last thread's
+    last pixels past the image) and with a NaN and an Inf prediction, against the float64
+    reference (NaN where the reference has NaN)."""
     import torch
 
     from twins_rt import ops
+    from twins_rt.kernel_config import kernel_config
     from twins_rt.ops.pairwise_sqdiff_linear import reference
 
     gen = torch.Generator().manual_seed(1)
@@ -424,7 +468,8 @@ def test_wide_pairwise_forward_at_many_outputs_and_non_finite_predictions():
     preds[1, 0, 0, 1, 2], preds[3, 1, 1, 2, 6] = float("nan"), float("inf")
     weight = torch.randn((o, k * (k - 1) // 2 * d), generator=gen)
     bias = torch.randn(o, generator=gen)
-    got = ops.pairwise_sqdiff_linear(preds, weight, bias, backend="warp")
+    with kernel_config(pairwise_forward=choice):
+        got = ops.pairwise_sqdiff_linear(preds, weight, bias, backend="warp")
     want = reference.pairwise_sqdiff_linear(preds.double(), weight.double(), bias.double())
     assert torch.equal(got.isnan(), want.isnan()) and got.isnan().any()
     torch.testing.assert_close(got.double().nan_to_num(0), want.nan_to_num(0), rtol=1e-5, atol=1e-4)

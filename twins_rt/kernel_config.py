@@ -72,7 +72,8 @@ class KernelConfig:
     warp_mathdx: bool = False
     #: Warp launches replay a recorded command per kernel and argument signature
     recorded_launches: bool = True
-    #: the pairwise layer's forward kernel: ``"wide"`` (register-blocked, any size), ``"tile"``
+    #: the pairwise layer's forward kernel: ``"wide"`` (register-blocked, any size), ``"px4"`` (4
+    #: pixels x 16 outputs a thread, each weight read once for 4 pixels; D-65, opt-in), ``"tile"``
     #: (tile GEMMs where K*D <= 32) or ``"simt"`` (8 outputs a thread)
     pairwise_forward: str = "wide"
     #: the fused stereo lookup's forward kernel: ``"gather"`` (a thread per pixel and level,
@@ -217,7 +218,7 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
            profile=True),
     Switch("recorded_launches", "TWINS_RT_WARP_RECORDED_LAUNCH", PROCESS, _BOOL_01, _one_of(False, True),
            "true or false", profile=True),
-    _named("pairwise_forward", "TWINS_RT_PAIRWISE_FORWARD", "wide", "tile", "simt"),
+    _named("pairwise_forward", "TWINS_RT_PAIRWISE_FORWARD", "wide", "px4", "tile", "simt"),
     _named("stereo_forward", "TWINS_RT_STEREO_FORWARD", "gather", "taps", "rows", "pooled"),
     _named("stereo_backward", "TWINS_RT_STEREO_BACKWARD", "auto", "levels", "chunks", "strips", "gather", "rows"),
     _named("deform_forward", "TWINS_RT_DEFORM_FORWARD", "split4x2", "split", "split4", "lanes", "channels"),

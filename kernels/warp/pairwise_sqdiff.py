@@ -153,6 +153,55 @@ def lin_fwd_wide(x: wp.array4d(dtype=Any), wt: wp.array3d(dtype=Any), bias: wp.a
             _store_output(out, bias, has_bias, b, ob * OW + u, q, acc[u])
 
 
+PX = wp.constant(4)  # consecutive pixels a thread of lin_fwd_px4
+OB = wp.constant(16)  # outputs a thread of lin_fwd_px4
+
+
+@wp.kernel(enable_backward=False)
+def lin_fwd_px4(x: wp.array4d(dtype=Any), wt: wp.array2d(dtype=Any), bias: wp.array1d(dtype=Any),
+                has_bias: int, out: wp.array3d(dtype=Any), scale: Any):
+    """Thread per (b, block of ``OB`` outputs, ``PX`` consecutive pixels): each weight is read once
+    for ``PX`` pixels, so a pair's ``OB`` weight reads and ``PX`` prediction reads feed
+    ``PX * OB`` multiply-adds. ``x`` ``(K, B, D, ceil(HW / PX))`` holds vectors of ``PX``
+    consecutive pixels and ``wt`` ``(P*D, blocks)`` vectors of ``OB`` outputs (the weight
+    transposed and zero-padded past O, the launcher's), because Warp reads a vector element by
+    element at constant offsets from one address: one index computation for ``PX`` or ``OB``
+    values. ``lin_fwd_wide``'s vec4 weights are four loads and their address for four
+    multiply-adds (sm_90: 66 loads and 34 integer adds a pair for 64). The weight reads are
+    uniform across a warp. Pixels past the image (the launcher pads ``x`` to whole vectors)
+    store nothing."""
+    b, ob, t = wp.tid()
+    nk = x.shape[0]
+    nd = x.shape[2]
+    npix = out.shape[2]
+    no = out.shape[1]
+    acc = wp.matrix(dtype=type(scale), shape=(PX, OB))
+    for d in range(nd):
+        p = int(0)
+        for i in range(nk):
+            xv = x[i, b, d, t]
+            xi = wp.vector(dtype=type(scale), length=PX)
+            for u in range(PX):
+                xi[u] = type(scale)(xv[u])
+            for j in range(i + 1, nk):
+                xj = x[j, b, d, t]
+                t2 = wp.vector(dtype=type(scale), length=PX)
+                for u in range(PX):
+                    e = xi[u] - type(scale)(xj[u])
+                    t2[u] = e * e
+                wv = wt[p * nd + d, ob]
+                for g in range(OB):
+                    for u in range(PX):
+                        acc[u, g] += wv[g] * t2[u]
+                p += 1
+    for u in range(PX):
+        q = t * PX + u
+        if q < npix:
+            for g in range(OB):
+                if ob * OB + g < no:
+                    _store_output(out, bias, has_bias, b, ob * OB + g, q, acc[u, g])
+
+
 def _a(n, t):
     return wp.array(dtype=t, ndim=n)
 
@@ -163,3 +212,6 @@ _c.overload_all(lin_fwd, lambda io, acc: {"x": _a(4, io), "weight": _a(2, io), "
                                           "out": _a(3, io), "scale": acc})
 _c.overload_all(lin_fwd_wide, lambda io, acc: {"x": _a(4, io), "wt": wp.array3d(dtype=wp.types.vector(length=4, dtype=acc)),
                                                "bias": _a(1, io), "out": _a(3, io), "scale": acc})
+_c.overload_all(lin_fwd_px4, lambda io, acc: {"x": wp.array4d(dtype=wp.types.vector(length=4, dtype=io)),
+                                              "wt": wp.array2d(dtype=wp.types.vector(length=16, dtype=acc)),
+                                              "bias": _a(1, io), "out": _a(3, io), "scale": acc})

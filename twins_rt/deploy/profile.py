@@ -30,7 +30,7 @@ came. Example (``profiles/tiny-640x320.toml``)::
     tile_block_dim = 256        # 128 | 256: CUDA threads per block of the tile modules
     warp_mathdx = false         # tile_matmul through libmathdx (cuBLASDx)
     recorded_launches = true    # Warp launches replay recorded commands
-    pairwise_forward = "wide"   # wide | tile | simt
+    pairwise_forward = "wide"   # wide | px4 | tile | simt
     stereo_forward = "gather"   # gather | taps | rows | pooled: the fused stereo lookup's forward kernel
     stereo_backward = "auto"    # auto | strips | levels | chunks | gather | rows: its backward
     deform_forward = "split4x2" # split4x2 | split | split4 | lanes | channels: the deformable sampling's forward kernel

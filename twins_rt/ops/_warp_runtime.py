@@ -155,15 +155,23 @@ def arr(t: torch.Tensor) -> TensorArg:
 
 def arr_vec4(t: torch.Tensor) -> TensorArg:
     """Launch argument: a zero-copy Warp view of ``(..., 4)`` ``t`` as an array of ``vec4`` of
-    its float dtype (one 128-bit load per element in a kernel). The last dimension must be
-    contiguous and the tensor 16-byte aligned, as Warp's vector loads need."""
-    if t.dim() < 2 or t.shape[-1] != 4 or t.stride(-1) != 1 or t.data_ptr() % (4 * t.element_size()):
-        raise ValueError(f"arr_vec4 needs a 16-byte aligned (..., 4) tensor with a contiguous last "
+    its float dtype (:func:`arr_vec`)."""
+    return arr_vec(t, 4)
+
+
+def arr_vec(t: torch.Tensor, length: int) -> TensorArg:
+    """Launch argument: a zero-copy Warp view of ``(..., length)`` ``t`` as an array of vectors of
+    ``length`` of its dtype. A kernel reads such an element as ``length`` loads at constant
+    offsets from one address (Warp copies a vector element by element: sm_90 SASS shows scalar
+    loads, no 128-bit ones), so the index arithmetic is paid once for ``length`` values. The
+    last dimension must be contiguous and the tensor 16-byte aligned."""
+    if t.dim() < 2 or t.shape[-1] != length or t.stride(-1) != 1 or t.data_ptr() % 16:
+        raise ValueError(f"arr_vec needs a 16-byte aligned (..., {length}) tensor with a contiguous last "
                          f"dimension, got shape {tuple(t.shape)}, strides {t.stride()}")
     problem = int32_offset_problem(t)
     if problem is not None:
         raise ValueError(f"{problem}; use backend='torch' at this size")
-    return TensorArg(t.detach(), wp.types.vector(length=4, dtype=wp_dtype(t.dtype)))
+    return TensorArg(t.detach(), wp.types.vector(length=length, dtype=wp_dtype(t.dtype)))
 
 
 # (CUDA ordinal, raw stream handle) -> Warp stream. The ordinal is part of the key: every

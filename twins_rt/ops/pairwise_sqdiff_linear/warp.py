@@ -48,7 +48,7 @@ _CHUNK_BYTES = 16 * 2**20  # per (P*D, m) buffer of a backward chunk
 
 def forward_kernel() -> str:
     """The ``pairwise_forward`` switch (``TWINS_RT_PAIRWISE_FORWARD``, a profile's [kernels]
-    key or an override): ``wide`` (default), ``tile`` or ``simt``."""
+    key or an override): ``wide`` (default), ``px4`` (opt-in, D-65), ``tile`` or ``simt``."""
     return kernel_config.get("pairwise_forward")
 
 
@@ -107,8 +107,10 @@ def forward(preds: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None
     choice = forward_kernel()
     if choice == "wide":
         return _forward_wide(preds, weight, bias)
+    if choice == "px4":
+        return _forward_px4(preds, weight, bias)
     if choice not in ("tile", "simt"):
-        raise ValueError(f"pairwise_forward must be 'wide', 'tile' or 'simt', got {choice!r}")
+        raise ValueError(f"pairwise_forward must be {kernel_config.SWITCHES['pairwise_forward'].expected}, got {choice!r}")
     if _tile_path(preds):
         return _forward_tile(preds, weight, bias)
     k = rt.kernels("pairwise_sqdiff")
@@ -143,6 +145,36 @@ def _forward_wide(preds: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor 
     rt.launch(k.lin_fwd_wide, (b, wt.shape[0], h * w),
               [rt.arr(preds.reshape(nk, b, d, h * w)), rt.arr_vec4(wt), rt.arr(bias_arr), int(bias is not None),
                rt.arr(out.view(b, o, h * w)), rt.acc(preds.dtype, 1.0)], preds.device)
+    return out
+
+
+def px4_weight(weight: torch.Tensor, block: int) -> torch.Tensor:
+    """``(P*D, blocks, block)`` in the accumulator dtype: ``weight`` ``(O, P*D)`` transposed and
+    zero-padded to a multiple of ``block`` outputs (``lin_fwd_px4``'s operand, vectors of
+    ``block``; one small copy per call)."""
+    o, pd = weight.shape
+    blocks = -(-o // block)
+    padded = weight.new_zeros((pd, blocks * block), dtype=rt.acc_dtype(weight.dtype))
+    padded[:, :o] = weight.t()
+    return padded.view(pd, blocks, block)
+
+
+def _forward_px4(preds: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    k = rt.kernels("pairwise_sqdiff")
+    nk, b, d, h, w = preds.shape
+    o, n = weight.shape[0], h * w
+    wt = px4_weight(weight, k.OB)
+    x = preds.reshape(nk, b, d, n)
+    if n % k.PX:  # whole vectors of PX pixels (the padding's outputs are not stored)
+        x = torch.nn.functional.pad(x, (0, k.PX - n % k.PX))
+    x = x.contiguous().view(nk, b, d, -1, k.PX)
+    if x.data_ptr() % 16:  # a view into a larger tensor: the vectors need 16-byte alignment
+        x = x.clone()
+    out = torch.empty((b, o, h, w), device=preds.device, dtype=preds.dtype)
+    bias_arr = bias if bias is not None else weight.new_zeros(1)
+    rt.launch(k.lin_fwd_px4, (b, wt.shape[1], x.shape[3]),
+              [rt.arr_vec(x, k.PX), rt.arr_vec(wt, k.OB), rt.arr(bias_arr), int(bias is not None),
+               rt.arr(out.view(b, o, n)), rt.acc(preds.dtype, 1.0)], preds.device)
     return out
 
 
