@@ -5,7 +5,10 @@ Never allocates the ``P*D`` channels of a whole image. Forward (decision D-47): 
 ``pairwise_sqdiff.lin_fwd_wide``, any ``K``, ``D`` and ``O``: a thread per pixel and block of 64
 outputs forms each squared difference once and feeds 64 register accumulators, the weight
 read as vec4 from a transposed, padded copy (``wide_weight``: four multiply-adds per load, the
-loads uniform across a warp). With ``pairwise_forward = "tile"``, where
+loads uniform across a warp). ``pairwise_forward = "px4"`` (opt-in, D-65):
+``pairwise_sqdiff.lin_fwd_px4``, a thread per 16 outputs and 4 consecutive pixels, its operands
+Warp vectors (``px4_weight``; the predictions padded to whole vectors of 4 pixels), so each
+weight read serves four pixels. With ``pairwise_forward = "tile"``, where
 ``K*D <= 32`` (every model configuration: K = 12, D = 1 or 2; the benchmark's K = 22 and 32
 stereo), the tiled kernel ``pairwise_sqdiff_linear_tile.lin_fwd`` forms the differences of a pixel tile
 as one GEMM with the constant pair matrix ``E`` and feeds their squares to a second GEMM
