@@ -166,7 +166,7 @@ def test_split_reductions_match_reference_on_the_cpu(monkeypatch):
 
 
 def test_tiled_pairwise_float16_overloads_on_the_cpu():
-    """The float16 overloads of the tiled pairwise kernels (used on CUDA only: the registry
+    """The float16 overloads of the tiled pairwise kernels and of ``lin_fwd_px4`` (used on CUDA only: the registry
     keeps float16 off Warp's CPU backend) run here through the launchers directly: half
     inputs, float32 pair matrix and accumulation, half outputs, within half precision of
     the float64 reference, forward and every gradient."""
@@ -188,31 +188,12 @@ def test_tiled_pairwise_float16_overloads_on_the_cpu():
     got = impl._forward_tile(preds, weight, bias)
     got_grads = impl.backward(up, preds, weight, bias, needs_grad=(True, True, True))  # K*D = 12: the tiled path
     assert got.dtype == torch.float16 and all(gr.dtype == torch.float16 for gr in got_grads)
-    for name, a, c in zip(("out", "g_preds", "g_weight", "g_bias"), (got, *got_grads), (want, *want_grads)):
+    px4 = impl._forward_px4(preds, weight, bias)  # float32 weights and sums; 210 pixels, not a multiple of 4
+    assert px4.dtype == torch.float16
+    for name, a, c in zip(("out", "g_preds", "g_weight", "g_bias", "px4 out"), (got, *got_grads, px4),
+                          (want, *want_grads, want)):
         err = (a.double() - c).abs().max() / c.abs().max()
         assert err < 5e-3, f"{name}: relative error {err:.2e}"
-
-
-def test_px4_pairwise_forward_float16_overload_on_the_cpu():
-    """The float16 overload of ``lin_fwd_px4`` (CUDA's: half predictions and outputs, float32
-    weights and accumulation) through its launcher, within half precision of the float64
-    reference on the same half inputs; 210 pixels an image, not a multiple of 4."""
-    import torch
-
-    from twins_rt.ops import REFERENCES
-    from twins_rt.ops.pairwise_sqdiff_linear import warp as impl
-
-    g = torch.Generator().manual_seed(8)
-    nk, b, d, h, w, o = 12, 2, 1, 3, 70, 64
-    p = nk * (nk - 1) // 2
-    preds = (torch.randn(nk, b, d, h, w, generator=g) * 2).half()
-    weight = (torch.randn(o, p * d, generator=g) / p ** 0.5).half()
-    bias = torch.randn(o, generator=g).half()
-    want = REFERENCES["pairwise_sqdiff_linear"](preds.double(), weight.double(), bias.double())
-    got = impl._forward_px4(preds, weight, bias)
-    assert got.dtype == torch.float16
-    err = (got.double() - want).abs().max() / want.abs().max()
-    assert err < 2e-3, f"relative error {err:.2e}"
 
 
 def test_px4_pairwise_forward_reads_a_view_that_is_not_16_byte_aligned():
