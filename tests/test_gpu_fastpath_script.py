@@ -98,7 +98,8 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
             ("tiny-640x320-compile-pairwise.toml", "tiny-640x320-compile.toml",
              {"backends": {"pairwise_sqdiff_linear": "warp"}}),
             ("tiny-640x320-compile-pairwise-px4.toml", "tiny-640x320-compile.toml",
-             {"backends": {"pairwise_sqdiff_linear": "warp"}, "kernels": {"pairwise_forward": "px4"}})):
+             {"backends": {"pairwise_sqdiff_linear": "warp"}, "kernels": {"pairwise_forward": "px4"}}),
+            ("tiny-640x320-compile-window.toml", "tiny-640x320-compile.toml", {"kernels": {"stereo_forward": "window"}})):
         ab = load_profile(out / "r" / written)
         shipped = load_profile(ROOT / "profiles" / base)
         for field, values in change.items():  # a plan's set replaces a table; "auto" is a backend's absence
@@ -117,10 +118,11 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     lead = [next(i for i, c in enumerate(calls) if what in c) for what in (
         "ops-defaults", "profiles/tiny-640x320-compile.toml --no-reference --twin compiled --breakdown-calls 3",
         "compile-pairwise.toml --no-reference --breakdown-calls 3", "check_cuda_pairwise_px4.json", "ops-pairwise-px4",
-        "compile-pairwise-px4.toml --no-reference --breakdown-calls 3",
+        "compile-pairwise-px4.toml --no-reference --breakdown-calls 3", "check_cuda_stereo_window.json",
+        "compile-window.toml --no-reference --breakdown-calls 3",
         "--modes eager,aot-cold,aot-warm", "aoti_probe.py",
         "compile-volume.toml --no-reference --twin compiled", "ops-dwconv-rows4",
-        "--tool memcheck", " --version", "--tool racecheck",
+        "--tool memcheck", " --version", "--tool racecheck", "ops-stereo-window",
         "compile-b8.toml --no-reference --out", "bench_ops.py --runs 20 --backends warp --out",
         "--backbones large,small,base,tiny", "ops-deform-channels",
         "compile-b8.toml --no-reference --twin compiled", "bd-tiny-fp16.txt", "bd-tiny-fp16-stereo-rows.txt",
@@ -128,7 +130,7 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
         "compile-regions.toml --no-reference --twin compiled", "/op-kernels.md", "op-kernels-stereo-gather",
         "op-kernels-stereo-strips", "bd-tiny-fp16-volume.txt", "bd-tiny-fp16-dwconv-cudnn.txt", "--clock-control none",
         "ncu_ops.py --summarise", "--backbones tiny,small,base,large", "first_output.py profiles/tiny-640x320-compile.toml --out")]
-    assert lead == list(range(lead[0], lead[0] + 34)), lead
+    assert lead == list(range(lead[0], lead[0] + 37)), lead
     assert "--groups corr,attention,depthwise_conv2d,ms_deform_attn,pairwise" in calls[lead[0]]
     # the opt-in kernels' checks and what sessions 20 and 21 measured come last
     last = [next(i for i, c in enumerate(calls) if what in c) for what in (
@@ -136,14 +138,14 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
         "ops-dwconv-rows2", "compile-previous.toml --no-reference", "compile-gather.toml --no-reference")]
     assert last == sorted(last) and last[0] > lead[-1] and not [c for c in calls[last[-1] + 1:] if "/out/r/" in c], calls[last[-1]:]
     # the probe times the package the aot-cold row built (its weights and folder), not a new build
-    probe = calls[lead[7]]
+    probe = calls[lead[9]]
     assert "--package" in probe and "first-output-aot/aot-package" in probe and "weights-seed0.pt" in probe
     # the profile the compiled tune wrote is profiled at batch 1 and 8 right after it
     tuned = [c for c in calls if "tiny-640x320-compile-tuned.toml --no-reference --batch-sizes 8" in c]
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
     # the torch-only compiled twin only in the compiled profile steps (whole, volume, batch 8, regions)
-    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (1, 8, 17, 24)]
+    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (1, 10, 20, 27)]
     assert all("--twin" in c for c in calls if "twins_rt profile" in c)
     # the racecheck did not crash (stub rc 0): no Warp-only rerun
     assert "kns=cuda_kernel_" not in ran

@@ -233,6 +233,27 @@ def test_warp_float16_matrix_on_the_cpu(monkeypatch):
     assert not failed, failed
 
 
+@pytest.mark.parametrize("choice", [dict(stereo_forward="window"), dict(pairwise_forward="px4")])
+def test_opt_in_forwards_in_float16_as_cuda_runs_them(monkeypatch, choice):
+    """The float16 overloads of the window stereo forward (D-66: float16 features, the padded
+    levels and the sums in float32) and of the px4 pairwise forward (D-65), as CUDA runs them:
+    every case of their op in the correctness matrix, forward and gradients, against the
+    float32 reference (the emulation of the matrix test above)."""
+    import torch
+
+    from twins_rt import verify
+    from twins_rt.kernel_config import kernel_config
+    from twins_rt.ops import _registry
+
+    op = "corr_lookup_fused" if "stereo_forward" in choice else "pairwise_sqdiff_linear"
+    monkeypatch.setitem(_registry.BACKENDS["warp"].dtypes, "cpu", (torch.float32, torch.float64, torch.float16))
+    with kernel_config(**choice):
+        results = [verify.compare(case, "warp", device="cpu", dtype=torch.float16)
+                   for case in verify.cases("test") if case.op == op]
+    failed = [f"{r.case}: {r.message or r.worst_rel}" for r in results if not r.passed]
+    assert not failed and len(results) >= 3, failed
+
+
 @pytest.mark.parametrize("row_max", [1024, 8])
 def test_fused_stereo_backward_row_tiles_and_atomic_fallback(monkeypatch, row_max, warp_launches):
     """The stereo fused lookup's backward: a block per target row (``fused_tile.grad_rows``) up
@@ -315,7 +336,7 @@ def test_linear_attention_fp16_backward_keeps_gext_in_float32() -> None:
 @pytest.mark.parametrize("lanes", [1, 8])
 def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes, warp_launches):
     """The fused stereo lookup's forward (``stereo_forward``: ``gather``, the default, ``taps``,
-    ``rows`` or ``pooled``) and backward (``stereo_backward``: ``auto``, the default, ``strips``, ``levels``, ``gather`` or ``rows``) kernels: each pair
+    ``window``, ``rows`` or ``pooled``) and backward (``stereo_backward``: ``auto``, the default, ``strips``, ``levels``, ``gather`` or ``rows``) kernels: each pair
     passes every stereo case of the op's table against the reference, forward and gradients,
     with one lane per block and with 8 cooperative CPU lanes (partial strips, every thread at
     every barrier). Each choice launches the kernel it names where the case fits its limits."""
@@ -333,6 +354,7 @@ def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes, wa
               ("gather", "gather"): {"stereo_lookup_levels", "stereo_grad_levels", "stereo_grad_f2_rows"},
               ("gather", "levels"): {"stereo_lookup_levels", "stereo_grad_levels", "stereo_unpool_grad"},
               ("taps", "levels"): {"stereo_pool_levels", "stereo_lookup_taps", "stereo_grad_levels"},
+              ("window", "levels"): {"stereo_pool_window", "stereo_lookup_window", "stereo_grad_levels"},
               ("gather", "chunks"): {"stereo_lookup_levels", "stereo_grad_chunks", "stereo_unpool_grad"},
               ("rows", "strips"): {"stereo_lookup_rows", "stereo_grad_strips"},
               ("pooled", "rows"): {"stereo_lookup_pooled", "grad_rows"}}
@@ -345,6 +367,7 @@ def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes, wa
         assert kernels <= set(taken), (fwd, bwd, sorted(set(taken)))
         others = {"gather": ("stereo_lookup_rows", "stereo_lookup_pooled", "stereo_lookup_taps"),
                   "taps": ("stereo_lookup_rows", "stereo_lookup_pooled", "stereo_lookup_levels"),
+                  "window": ("stereo_lookup_rows", "stereo_lookup_levels", "stereo_lookup_taps"),  # past WLEVELS: pooled
                   "rows": ("stereo_lookup_levels", "stereo_lookup_taps"),  # rows past WROW run pooled
                   "pooled": ("stereo_lookup_rows", "stereo_lookup_levels", "stereo_lookup_taps",
                              "stereo_grad_strips")}[fwd]
@@ -356,6 +379,37 @@ def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes, wa
                    "strips": ("stereo_grad_f2_rows", "stereo_unpool_grad", "stereo_grad_chunks"),
                    "rows": ("stereo_grad_f2_rows", "stereo_unpool_grad", "stereo_grad_chunks")}[bwd]
         assert not set(others) & set(taken), (fwd, bwd, sorted(set(taken)))
+
+
+@pytest.mark.parametrize("w2,levels,radius", [(37, 4, 4), (160, 4, 4), (13, 3, 2), (9, 4, 1)])
+def test_stereo_window_forward_equals_the_taps_forward(w2, levels, radius):
+    """``stereo_forward = "window"`` (D-66) gives the taps forward's outputs in float64 (the same
+    products in the same channel order; the pooled levels' sums nested in pairs), and the
+    reference's: a width not a multiple of 8 (the pooling's last thread), levels down to one
+    or two positions, 11 channels (a partial channel step), windows past both ends and far
+    outside (clamped once), NaN and infinite coordinates, and a NaN feature in ``f1`` (only
+    its own pixel's outputs are NaN: the padding's zeros times it are selected away)."""
+    import torch
+
+    from twins_rt import ops
+    from twins_rt.kernel_config import kernel_config
+    from twins_rt.ops.corr_lookup_fused import reference
+
+    gen = torch.Generator().manual_seed(w2 + levels)
+    f1 = torch.randn((2, 11, 3, w2), generator=gen, dtype=torch.float64)
+    f2 = torch.randn((2, 11, 3, w2), generator=gen, dtype=torch.float64)
+    x = torch.rand((2, 1, 3, w2), generator=gen, dtype=torch.float64) * (w2 + 40) - 20
+    x[0, 0, 0, 0], x[0, 0, 0, 1], x[1, 0, 2, 5] = float("nan"), float("inf"), -1e30
+    x[1, 0, 1, 3], x[1, 0, 1, 4] = 3.0 * w2, -3.0 * w2
+    f1[1, 4, 2, 6] = float("nan")
+    outs = {}
+    for fwd in ("taps", "window"):
+        with kernel_config(stereo_forward=fwd):
+            outs[fwd] = ops.corr_lookup_fused(f1, f2, x, levels, radius, mode="stereo", backend="warp")
+    want = reference.corr_lookup_fused(f1, f2, x, levels, radius, mode="stereo")
+    assert torch.equal(outs["window"].isnan(), want.isnan()) and outs["window"].isnan().any()
+    torch.testing.assert_close(outs["window"], outs["taps"], rtol=1e-12, atol=1e-12, equal_nan=True)
+    torch.testing.assert_close(outs["window"], want, rtol=1e-10, atol=1e-10, equal_nan=True)
 
 
 @pytest.mark.parametrize("dtype_name", ["float32", "float64"])
@@ -388,7 +442,7 @@ def test_stereo_chunks_backward_sums_as_the_levels_backward(dtype_name):
 
 
 @pytest.mark.parametrize("fwd,bwd", [("gather", "strips"), ("rows", "strips"), ("gather", "gather"), ("gather", "levels"),
-                                     ("taps", "levels"), ("gather", "chunks")])
+                                     ("taps", "levels"), ("window", "levels"), ("gather", "chunks")])
 def test_stereo_kernels_gradcheck_in_float64(fwd, bwd):
     """float64 gradcheck of the stereo kernels (the ``gather`` forward, the default, ``taps`` or
     ``stereo_lookup_rows``; the ``stereo_grad_strips`` backward, the default, the ``gather`` or the

@@ -78,7 +78,9 @@ class KernelConfig:
     pairwise_forward: str = "wide"
     #: the fused stereo lookup's forward kernel: ``"gather"`` (a thread per pixel and level,
     #: packed levels; decision D-50, the fastest on the H100), ``"taps"`` (gather's work over
-    #: three threads a pixel and level, a third of its outputs each; D-58, opt-in), ``"rows"``
+    #: three threads a pixel and level, a third of its outputs each; D-58, opt-in), ``"window"``
+    #: (taps over every level pooled and padded once a call, each channel's targets read as one
+    #: window; D-66, opt-in), ``"rows"``
     #: (a block per row strip, pooled rows in shared memory) or ``"pooled"`` (a thread per four
     #: outputs)
     stereo_forward: str = "gather"
@@ -219,7 +221,7 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
     Switch("recorded_launches", "TWINS_RT_WARP_RECORDED_LAUNCH", PROCESS, _BOOL_01, _one_of(False, True),
            "true or false", profile=True),
     _named("pairwise_forward", "TWINS_RT_PAIRWISE_FORWARD", "wide", "px4", "tile", "simt"),
-    _named("stereo_forward", "TWINS_RT_STEREO_FORWARD", "gather", "taps", "rows", "pooled"),
+    _named("stereo_forward", "TWINS_RT_STEREO_FORWARD", "gather", "taps", "window", "rows", "pooled"),
     _named("stereo_backward", "TWINS_RT_STEREO_BACKWARD", "auto", "levels", "chunks", "strips", "gather", "rows"),
     _named("deform_forward", "TWINS_RT_DEFORM_FORWARD", "split4x2", "split", "split4", "lanes", "channels"),
     _named("attention_forward", "TWINS_RT_ATTENTION_FORWARD", "tile", "simt"),

@@ -366,6 +366,118 @@ stereo_lookup_levels = _stereo_lookup_kernel(1, TAPS, "stereo_lookup_levels", _L
 stereo_lookup_taps = _stereo_lookup_kernel(PARTS, PTAPS, "stereo_lookup_taps", _TAPS_DOC)
 
 
+PAD = wp.constant(4)  # zero positions each side of every level row of stereo_pool_window (= PTAPS)
+WLEVELS = wp.constant(4)  # levels stereo_pool_window builds at most (a thread's 8 level-0 positions)
+
+
+@wp.kernel(enable_backward=False)
+def stereo_pool_window(f2: wp.array4d(dtype=Any), pyr: wp.array4d(dtype=Any), nl: int, s0: Any):
+    """Every level ``0 .. nl-1`` (``nl <= WLEVELS``) of the stereo target pyramid side by side
+    along the last axis of ``pyr`` ``(B, C, H, sum(W_l + 2*PAD))``, each level row between
+    ``PAD`` zeros on both sides, in the accumulator dtype: level ``l`` at ``sum_{k<l}(W_k +
+    2*PAD)``, its position ``q`` the mean of level-0 ``q*2**l ..`` (one floor pooling by
+    ``2**l``, as ``stereo_pool_levels``; the sums nested, in pairs). A thread per 8 level-0
+    positions (launch ``(B, C, H, ceil(W / 8))``) reads each of them once and writes the
+    positions of every level they pool into; the first and last threads of a row write the
+    padding. What ``stereo_lookup_window`` reads."""
+    b, c, h, g = wp.tid()
+    w2 = f2.shape[3]
+    hi = w2 - 1
+    zero = type(s0)(0.0)
+    v = wp.vector(dtype=type(s0), length=8)
+    for u in range(8):
+        v[u] = type(s0)(f2[b, c, h, wp.min(8 * g + u, hi)])
+    s1 = wp.vector(dtype=type(s0), length=4)
+    for u in range(4):
+        s1[u] = v[2 * u] + v[2 * u + 1]
+    s2 = wp.vector(dtype=type(s0), length=2)
+    for u in range(2):
+        s2[u] = s1[2 * u] + s1[2 * u + 1]
+    s3 = s2[0] + s2[1]
+    last = g == (w2 + 7) // 8 - 1
+    off = int(0)
+    for l in range(nl):
+        wl = w2 // _span(l)
+        base = off + PAD
+        if l == 0:
+            for u in range(8):
+                if 8 * g + u < wl:
+                    pyr[b, c, h, base + 8 * g + u] = v[u]
+        elif l == 1:
+            for u in range(4):
+                if 4 * g + u < wl:
+                    pyr[b, c, h, base + 4 * g + u] = s1[u] * type(s0)(0.5)
+        elif l == 2:
+            for u in range(2):
+                if 2 * g + u < wl:
+                    pyr[b, c, h, base + 2 * g + u] = s2[u] * type(s0)(0.25)
+        else:
+            if g < wl:
+                pyr[b, c, h, base + g] = s3 * type(s0)(0.125)
+        if g == 0:
+            for u in range(PAD):
+                pyr[b, c, h, off + u] = zero
+        if last:
+            for u in range(PAD):
+                pyr[b, c, h, base + wl + u] = zero
+        off += wl + 2 * PAD
+
+
+@wp.kernel(enable_backward=False)
+def stereo_lookup_window(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), win: wp.array4d(dtype=Any),
+                         out: wp.array4d(dtype=Any), w2: int, radius: int, s0: Any, cscale: Any):
+    """The taps forward (``stereo_lookup_taps``: ``PARTS`` threads a pixel and level, ``PTAPS`` dot
+    products each) over :func:`stereo_pool_window`'s padded levels, read as windows: ``win``
+    views that buffer as overlapping vectors of ``PTAPS`` consecutive positions (element ``x``
+    holds positions ``x .. x + PTAPS - 1``), so a channel's ``PTAPS`` target reads are one
+    address and constant offsets (Warp reads a vector element by element), where the taps
+    kernel clamps and addresses each tap. A window start ``x0`` is clamped once to ``[-PAD,
+    W_l]``: within it the window reads its positions exactly (the padding's zeros past the
+    row); past it every tap is outside the level, and the select below zeroes them all, as it
+    zeroes every outside tap (so a non-finite ``f1`` cannot leak in). Level 1 reads its pooled
+    row, not two level-0 values. Same channel order and outputs as the taps kernel."""
+    b, lp, h, w = wp.tid()
+    l = lp // PARTS
+    part = lp - l * PARTS
+    m = 2 * radius + 1
+    q = (m + PARTS - 1) // PARTS
+    k0 = part * q
+    if k0 >= m:
+        return
+    wl = w2 // _span(l)
+    off = int(0)
+    for k in range(l):
+        off += w2 // _span(k) + 2 * PAD
+    x = type(s0)(coords[b, 0, h, w]) * _level_scale(s0, l)
+    a = x - wp.floor(x)
+    x0 = _c.floor_clamped(x, w2 + radius + 4) - radius + k0
+    pos = off + PAD + wp.max(wp.min(x0, wl), -PAD)
+    acc = wp.vector(dtype=type(s0), length=PTAPS)
+    chans = f1.shape[1]
+    tail = chans - chans % CUNROLL
+    for c4 in range(0, tail, CUNROLL):
+        for u in range(CUNROLL):
+            f = type(s0)(f1[b, c4 + u, h, w])
+            v = win[b, c4 + u, h, pos]
+            for t in range(PTAPS):
+                acc[t] = acc[t] + f * v[t]
+    for c in range(tail, chans):
+        f = type(s0)(f1[b, c, h, w])
+        v = win[b, c, h, pos]
+        for t in range(PTAPS):
+            acc[t] = acc[t] + f * v[t]
+    zero = type(s0)(0.0)
+    d = wp.vector(dtype=type(s0), length=PTAPS)
+    for t in range(PTAPS):
+        inside = x0 + t >= 0 and x0 + t < wl
+        d[t] = wp.where(inside, acc[t] * cscale, zero)
+    one = type(s0)(1.0)
+    base = l * m + k0
+    for k in range(PTAPS - 1):
+        if k < q and k0 + k < m:
+            out[b, base + k, h, w] = out.dtype((one - a) * d[k] + a * d[k + 1])
+
+
 @wp.func
 def _grad_element(gdots: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f1: wp.array4d(dtype=Any),
                   f2: wp.array4d(dtype=Any), pooled: wp.array4d(dtype=Any), gf1: wp.array4d(dtype=Any),
@@ -654,6 +766,11 @@ for _k in (stereo_lookup_levels, stereo_lookup_taps):
     _c.overload_all(_k, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
                                          "f2": wp.array4d(dtype=io), "pooled": wp.array4d(dtype=acc),
                                          "out": wp.array4d(dtype=io), "s0": acc, "cscale": acc})
+_c.overload_all(stereo_pool_window, lambda io, acc: {"f2": wp.array4d(dtype=io), "pyr": wp.array4d(dtype=acc),
+                                                     "s0": acc})
+_c.overload_all(stereo_lookup_window, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
+                                                       "win": wp.array4d(dtype=wp.types.vector(length=4, dtype=acc)),
+                                                       "out": wp.array4d(dtype=io), "s0": acc, "cscale": acc})
 for _k in (stereo_grad_levels, stereo_grad_chunks):
     _c.overload_all(_k, lambda io, acc: {"gdots": wp.array4d(dtype=acc), "coords": wp.array4d(dtype=acc),
                                          "f1": wp.array4d(dtype=io), "f2": wp.array4d(dtype=io),

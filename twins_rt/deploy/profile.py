@@ -31,7 +31,7 @@ came. Example (``profiles/tiny-640x320.toml``)::
     warp_mathdx = false         # tile_matmul through libmathdx (cuBLASDx)
     recorded_launches = true    # Warp launches replay recorded commands
     pairwise_forward = "wide"   # wide | px4 | tile | simt
-    stereo_forward = "gather"   # gather | taps | rows | pooled: the fused stereo lookup's forward kernel
+    stereo_forward = "gather"   # gather | taps | window | rows | pooled: the fused stereo lookup's forward kernel
     stereo_backward = "auto"    # auto | strips | levels | chunks | gather | rows: its backward
     deform_forward = "split4x2" # split4x2 | split | split4 | lanes | channels: the deformable sampling's forward kernel
     attention_forward = "tile"  # tile | simt: linear attention's forward

@@ -13,6 +13,10 @@ Forward, the ``stereo_forward`` switch (decision D-50):
   gather forward with each (pixel, level) split over ``PARTS`` threads, a third of its
   outputs each (the gather kernel's 51,200 threads at 640x320 / 4 leave an H100 latency-bound:
   16 % of its issue rate, 7 % of DRAM in ncu);
+- ``window`` (opt-in, ``r <= 4``, ``L <= 4``; D-66): ``stereo_pool_window`` writes every level
+  (level 0 too), each row between ``PAD`` zeros, into one buffer, then ``stereo_lookup_window``:
+  the taps forward reading each channel's ``PTAPS`` targets as one window (a vector view), no
+  per-tap clamp or address;
 - ``rows``: ``corr_lookup_fused_tile.stereo_lookup_rows`` (a block per row strip:
   the pooled target row in shared memory) where ``r <= 4``, ``L <= 4`` and the target row has
   at most ``WROW`` positions;
@@ -107,6 +111,8 @@ def stereo_forward_kernel(radius: int, num_levels: int, target_width: int, modul
         fits = 2 * radius + 2 <= module.TAPS
     elif choice == "taps":
         fits = -(-(2 * radius + 1) // module.PARTS) + 1 <= module.PTAPS
+    elif choice == "window":
+        fits = -(-(2 * radius + 1) // module.PARTS) + 1 <= module.PTAPS and num_levels <= module.WLEVELS
     elif choice == "rows":
         fits = _row_tiles_fit(radius, num_levels, target_width, tile_module)
     elif choice == "pooled":
@@ -139,6 +145,23 @@ def _stereo_gather(f1: torch.Tensor, coords: torch.Tensor, f2: torch.Tensor, out
     kernel, rows = (k.stereo_lookup_taps, num_levels * k.PARTS) if parts else (k.stereo_lookup_levels, num_levels)
     rt.launch(kernel, (b, rows, h, w),
               [rt.arr(f1), rt.arr(coords), rt.arr(f2), rt.arr(pooled), rt.arr(out), radius, *scales], f1.device)
+
+
+def _stereo_window(f1: torch.Tensor, coords: torch.Tensor, f2: torch.Tensor, out: torch.Tensor, radius: int,
+                   num_levels: int, scales: list) -> None:
+    """The ``window`` forward (D-66): ``stereo_pool_window`` writes every level, padded, into one
+    accumulator-dtype buffer, which ``stereo_lookup_window`` reads as overlapping vectors of
+    ``PTAPS`` positions (a strided view: element ``x`` starts at position ``x``)."""
+    k = rt.kernels("corr_lookup_fused")
+    b, c, h, w2 = f2.shape
+    total = sum((w2 >> l) + 2 * k.PAD for l in range(num_levels))
+    pyr = torch.empty((b, c, h, total), device=f2.device, dtype=rt.acc_dtype(f2.dtype))
+    rt.launch(k.stereo_pool_window, (b, c, h, -(-w2 // 8)), [rt.arr(f2), rt.arr(pyr), num_levels, scales[0]],
+              f2.device)
+    sb, sc, sh, _ = pyr.stride()
+    win = pyr.as_strided((b, c, h, total - k.PTAPS + 1, k.PTAPS), (sb, sc, sh, 1, 1))
+    rt.launch(k.stereo_lookup_window, (b, num_levels * k.PARTS, f1.shape[2], f1.shape[3]),
+              [rt.arr(f1), rt.arr(coords), rt.arr_vec(win, k.PTAPS), rt.arr(out), w2, radius, *scales], f1.device)
 
 
 def stereo_backward_kernel(radius: int, num_levels: int, target_width: int, tile_module) -> str:
@@ -208,6 +231,8 @@ def forward(f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor, radiu
         kernel = stereo_forward_kernel(radius, nl_all, levels[0].shape[3], k, kt)
         if kernel in ("gather", "taps"):
             _stereo_gather(f1, coords, levels[0], out, radius, nl_all, scales, parts=kernel == "taps")
+        elif kernel == "window":
+            _stereo_window(f1, coords, levels[0], out, radius, nl_all, scales)
         elif kernel == "rows":
             strip = rows_strip(rt.tiled_block_dim(f1.device), nl_all)
             rt.launch_tiled(kt.stereo_lookup_rows, (b, h, -(-w // strip)), [*args, nl_all, strip, *scales], f1.device)
