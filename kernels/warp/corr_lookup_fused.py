@@ -49,6 +49,7 @@ for a NaN or +-Inf ``x``, so the output is NaN there; a huge finite ``x`` gives 
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import warp as wp
@@ -276,12 +277,50 @@ _TAPS_DOC = """The gather forward (``stereo_lookup_levels``) with each (pixel, l
     channel order."""
 
 
+@wp.func
+def _window_part(lp: int, radius: int, parts: int):
+    """``(level, m, q, k0)`` of launch row ``lp`` of a stereo gather kernel with ``parts`` threads a
+    pixel and level: the level's ``m = 2r+1`` outputs, ``q = ceil(m / parts)`` of them a thread,
+    from output ``k0`` (``k0 >= m``: a thread with none)."""
+    l = lp // parts
+    m = 2 * radius + 1
+    q = (m + parts - 1) // parts
+    return l, m, q, (lp - l * parts) * q
+
+
+@functools.cache  # one func per tap count (the taps and window kernels share PTAPS')
+def _window_outputs(taps: int):
+    """The outputs of a stereo gather thread's ``taps`` dot products (one func per tap count, its
+    loops unrolled): taps outside the level zeroed by a select, not a multiply (an outside
+    tap's clamped or padded read times a non-finite ``f1`` would leak in), then ``(1 - a) D[k]
+    + a D[k + 1]`` for the thread's ``q`` outputs from output ``base`` (output ``k0 + k`` of
+    the level's ``m``)."""
+    ntaps = wp.constant(taps)
+
+    def write(out: wp.array4d(dtype=Any), acc: Any, b: int, h: int, w: int, base: int, k0: int, m: int, q: int,
+              x0: int, wl: int, a: Any, cscale: Any):
+        zero = type(a)(0.0)
+        d = wp.vector(dtype=type(a), length=ntaps)
+        for t in range(ntaps):
+            inside = x0 + t >= 0 and x0 + t < wl
+            d[t] = wp.where(inside, acc[t] * cscale, zero)
+        one = type(a)(1.0)
+        for k in range(ntaps - 1):
+            if k < q and k0 + k < m:
+                out[b, base + k, h, w] = out.dtype((one - a) * d[k] + a * d[k + 1])
+
+    # a name per tap count: funcs of one name and signature would be one overload
+    write.__name__ = write.__qualname__ = f"window_outputs{taps}"
+    return wp.func(write)
+
+
 def _stereo_lookup_kernel(parts: int, taps: int, name: str, doc: str):
     """A stereo gather forward with ``parts`` threads a (pixel, level), each holding ``taps``
     dot products: ``stereo_lookup_levels`` (1, ``TAPS``) and ``stereo_lookup_taps`` (``PARTS``,
     ``PTAPS``), the one code of both (the captured constants are the kernels' loop bounds)."""
     nparts = wp.constant(parts)
     ntaps = wp.constant(taps)
+    outputs = _window_outputs(taps)
 
     @wp.func
     def step(acc: Any, f1: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any), pooled: wp.array4d(dtype=Any),
@@ -322,11 +361,7 @@ def _stereo_lookup_kernel(parts: int, taps: int, name: str, doc: str):
     def kernel(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), f2: wp.array4d(dtype=Any),
                pooled: wp.array4d(dtype=Any), out: wp.array4d(dtype=Any), radius: int, s0: Any, cscale: Any):
         b, lp, h, w = wp.tid()
-        l = lp // nparts
-        part = lp - l * nparts
-        m = 2 * radius + 1
-        q = (m + nparts - 1) // nparts
-        k0 = part * q
+        l, m, q, k0 = _window_part(lp, radius, nparts)
         if k0 >= m:
             return
         w2 = f2.shape[3]
@@ -338,7 +373,6 @@ def _stereo_lookup_kernel(parts: int, taps: int, name: str, doc: str):
         a = x - wp.floor(x)
         x0 = _c.floor_clamped(x, w2 + radius + 4) - radius + k0
         hi = wp.max(wl - 1, 0)
-        zero = type(s0)(0.0)
         acc = wp.vector(dtype=type(s0), length=ntaps)
         # an empty level (wl == 0; the public function refuses such pyramids) reads nothing
         if wl > 0 and l == 0:
@@ -347,15 +381,7 @@ def _stereo_lookup_kernel(parts: int, taps: int, name: str, doc: str):
             acc = channels(acc, f1, f2, pooled, b, h, w, 1, off, x0, hi, s0)
         elif wl > 0:
             acc = channels(acc, f1, f2, pooled, b, h, w, 2, off, x0, hi, s0)
-        d = wp.vector(dtype=type(s0), length=ntaps)
-        for t in range(ntaps):
-            inside = x0 + t >= 0 and x0 + t < wl
-            d[t] = wp.where(inside, acc[t] * cscale, zero)
-        one = type(s0)(1.0)
-        base = l * m + k0
-        for k in range(ntaps - 1):
-            if k < q and k0 + k < m:
-                out[b, base + k, h, w] = out.dtype((one - a) * d[k] + a * d[k + 1])
+        outputs(out, acc, b, h, w, l * m + k0, k0, m, q, x0, wl, a, cscale)
 
     kernel.__name__ = kernel.__qualname__ = name
     kernel.__doc__ = doc
@@ -366,6 +392,7 @@ stereo_lookup_levels = _stereo_lookup_kernel(1, TAPS, "stereo_lookup_levels", _L
 stereo_lookup_taps = _stereo_lookup_kernel(PARTS, PTAPS, "stereo_lookup_taps", _TAPS_DOC)
 
 
+_taps_outputs = _window_outputs(4)  # stereo_lookup_window's (PTAPS dot products a thread)
 PAD = wp.constant(4)  # zero positions each side of every level row of stereo_pool_window (= PTAPS)
 WLEVELS = wp.constant(4)  # levels stereo_pool_window builds at most (a thread's 8 level-0 positions)
 
@@ -437,11 +464,7 @@ def stereo_lookup_window(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any
     zeroes every outside tap (so a non-finite ``f1`` cannot leak in). Level 1 reads its pooled
     row, not two level-0 values. Same channel order and outputs as the taps kernel."""
     b, lp, h, w = wp.tid()
-    l = lp // PARTS
-    part = lp - l * PARTS
-    m = 2 * radius + 1
-    q = (m + PARTS - 1) // PARTS
-    k0 = part * q
+    l, m, q, k0 = _window_part(lp, radius, PARTS)
     if k0 >= m:
         return
     wl = w2 // _span(l)
@@ -466,16 +489,7 @@ def stereo_lookup_window(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any
         v = win[b, c, h, pos]
         for t in range(PTAPS):
             acc[t] = acc[t] + f * v[t]
-    zero = type(s0)(0.0)
-    d = wp.vector(dtype=type(s0), length=PTAPS)
-    for t in range(PTAPS):
-        inside = x0 + t >= 0 and x0 + t < wl
-        d[t] = wp.where(inside, acc[t] * cscale, zero)
-    one = type(s0)(1.0)
-    base = l * m + k0
-    for k in range(PTAPS - 1):
-        if k < q and k0 + k < m:
-            out[b, base + k, h, w] = out.dtype((one - a) * d[k] + a * d[k + 1])
+    _taps_outputs(out, acc, b, h, w, l * m + k0, k0, m, q, x0, wl, a, cscale)
 
 
 @wp.func
