@@ -192,7 +192,7 @@ def _bad_features(device: torch.device) -> int:
 STEREO_CHOICES = (("rows", "strips"), ("gather", "gather"), ("gather", "strips"), ("taps", "levels"), ("window", "levels"),
                   ("gather", "chunks"), ("pooled", "rows"))
 #: the deformable sampling's other forward kernels (``deform_forward``), on all of its cases
-DEFORM_CHOICES = ("channels", "lanes", "split", "split4")
+DEFORM_CHOICES = ("channels", "lanes", "split", "split4", "split4x4")
 #: linear attention's other forward and backward (``attention_forward``, ``_backward``), on all of its cases
 ATTENTION_CHOICES = (("simt", "tile"), ("tile", "simt"))
 #: the depthwise convolution's ``rows`` kernels, each at every size

@@ -99,7 +99,11 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
              {"backends": {"pairwise_sqdiff_linear": "warp"}}),
             ("tiny-640x320-compile-pairwise-px4.toml", "tiny-640x320-compile.toml",
              {"backends": {"pairwise_sqdiff_linear": "warp"}, "kernels": {"pairwise_forward": "px4"}}),
-            ("tiny-640x320-compile-window.toml", "tiny-640x320-compile.toml", {"kernels": {"stereo_forward": "window"}})):
+            ("tiny-640x320-compile-window.toml", "tiny-640x320-compile.toml", {"kernels": {"stereo_forward": "window"}}),
+            ("tiny-640x320-compile-split4x4.toml", "tiny-640x320-compile.toml", {"kernels": {"deform_forward": "split4x4"}}),
+            ("tiny-640x320-compile-new.toml", "tiny-640x320-compile.toml",
+             {"backends": {"pairwise_sqdiff_linear": "warp"},
+              "kernels": {"stereo_forward": "window", "pairwise_forward": "px4", "deform_forward": "split4x4"}})):
         ab = load_profile(out / "r" / written)
         shipped = load_profile(ROOT / "profiles" / base)
         for field, values in change.items():  # a plan's set replaces a table; "auto" is a backend's absence
@@ -117,9 +121,11 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     # other (a short lease gets the first of them)
     lead = [next(i for i, c in enumerate(calls) if what in c) for what in (
         "ops-defaults", "profiles/tiny-640x320-compile.toml --no-reference --twin compiled --breakdown-calls 3",
-        "compile-pairwise.toml --no-reference --breakdown-calls 3", "check_cuda_pairwise_px4.json", "ops-pairwise-px4",
-        "compile-pairwise-px4.toml --no-reference --breakdown-calls 3", "check_cuda_stereo_window.json",
-        "compile-window.toml --no-reference --breakdown-calls 3",
+        "check_cuda_stereo_window.json", "check_cuda_pairwise_px4.json", "check_cuda_deform_split4x4.json",
+        "compile-new.toml --no-reference --breakdown-calls 3", "compile-window.toml --no-reference --breakdown-calls 3",
+        "compile-pairwise.toml --no-reference --breakdown-calls 3",
+        "compile-pairwise-px4.toml --no-reference --breakdown-calls 3",
+        "compile-split4x4.toml --no-reference --breakdown-calls 3", "ops-pairwise-px4", "ops-deform-split4x4",
         "--modes eager,aot-cold,aot-warm", "aoti_probe.py",
         "compile-volume.toml --no-reference --twin compiled", "ops-dwconv-rows4",
         "--tool memcheck", " --version", "--tool racecheck", "ops-stereo-window",
@@ -130,7 +136,7 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
         "compile-regions.toml --no-reference --twin compiled", "/op-kernels.md", "op-kernels-stereo-gather",
         "op-kernels-stereo-strips", "bd-tiny-fp16-volume.txt", "bd-tiny-fp16-dwconv-cudnn.txt", "--clock-control none",
         "ncu_ops.py --summarise", "--backbones tiny,small,base,large", "first_output.py profiles/tiny-640x320-compile.toml --out")]
-    assert lead == list(range(lead[0], lead[0] + 37)), lead
+    assert lead == list(range(lead[0], lead[0] + 41)), lead
     assert "--groups corr,attention,depthwise_conv2d,ms_deform_attn,pairwise" in calls[lead[0]]
     # the opt-in kernels' checks and what sessions 20 and 21 measured come last
     last = [next(i for i, c in enumerate(calls) if what in c) for what in (
@@ -138,14 +144,14 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
         "ops-dwconv-rows2", "compile-previous.toml --no-reference", "compile-gather.toml --no-reference")]
     assert last == sorted(last) and last[0] > lead[-1] and not [c for c in calls[last[-1] + 1:] if "/out/r/" in c], calls[last[-1]:]
     # the probe times the package the aot-cold row built (its weights and folder), not a new build
-    probe = calls[lead[9]]
+    probe = calls[lead[13]]
     assert "--package" in probe and "first-output-aot/aot-package" in probe and "weights-seed0.pt" in probe
     # the profile the compiled tune wrote is profiled at batch 1 and 8 right after it
     tuned = [c for c in calls if "tiny-640x320-compile-tuned.toml --no-reference --batch-sizes 8" in c]
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
     # the torch-only compiled twin only in the compiled profile steps (whole, volume, batch 8, regions)
-    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (1, 10, 20, 27)]
+    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (1, 14, 24, 31)]
     assert all("--twin" in c for c in calls if "twins_rt profile" in c)
     # the racecheck did not crash (stub rc 0): no Warp-only rerun
     assert "kns=cuda_kernel_" not in ran

@@ -193,7 +193,8 @@ def test_the_backward_computes_and_launches_only_what_is_asked(need, warp_launch
 
 
 @pytest.mark.parametrize("choice,kernel", [("channels", "forward_channels"), ("split", "forward_split"),
-                                           ("split4", "forward_split4"), ("split4x2", "forward_split4x2")])
+                                           ("split4", "forward_split4"), ("split4x2", "forward_split4x2"),
+                                           ("split4x4", "forward_split4x4")])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16])
 def test_the_other_forwards_match_the_reference_and_the_lane_forward(dtype, choice, kernel, monkeypatch, warp_launches):
     """``deform_forward = "channels"`` (a thread per 8 channels, opt-in) and ``"split"`` (a pass
@@ -226,14 +227,15 @@ def test_the_other_forwards_match_the_reference_and_the_lane_forward(dtype, choi
     assert kernel in launched and "forward" in launched
 
 
-@pytest.mark.parametrize("choice", ["channels", "split", "split4", "split4x2", "lanes"])
+@pytest.mark.parametrize("choice", ["channels", "split", "split4", "split4x2", "split4x4", "lanes"])
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), 1e30])
-def test_the_other_forwards_spread_non_finite_positions_as_the_reference(bad, choice):
+@pytest.mark.parametrize("chans", [11, 8])  # 11: a partial group (split4x4 runs split4x2); 8: two vectors
+def test_the_other_forwards_spread_non_finite_positions_as_the_reference(bad, choice, chans):
     from twins_rt.kernel_config import kernel_config
 
     shapes = ((4, 5), (2, 3))
     gen = torch.Generator().manual_seed(3)
-    value = torch.randn((2, 26, 2, 11), generator=gen, dtype=torch.float64)  # 11 channels: a partial group
+    value = torch.randn((2, 26, 2, chans), generator=gen, dtype=torch.float64)
     value[1, 3, 0, 4] = float("nan")  # a non-finite value at a clamped corner stays out where unsampled
     locations = torch.rand((2, 4, 2, 2, 2, 2), generator=gen, dtype=torch.float64)
     locations[0, 1, 0, 0, 0, 0] = bad
@@ -246,19 +248,20 @@ def test_the_other_forwards_spread_non_finite_positions_as_the_reference(bad, ch
     torch.testing.assert_close(got[both], want[both], atol=1e-12, rtol=1e-12)
 
 
-@pytest.mark.parametrize("choice", ["split4", "split4x2"])
+@pytest.mark.parametrize("choice,chans", [("split4", 5), ("split4x2", 5), ("split4x4", 8), ("split4x4", 5)])
 @pytest.mark.parametrize("levels,points", [(1, 7), (2, 3), (3, 2), (1, 2)])
-def test_split4_steps_and_tail_add_the_samples_in_order(levels, points, choice, warp_launches):
-    """``deform_forward = "split4"`` and ``"split4x2"``: four samples a step, then the rest one by
-    one (7, 6, 6 and 2 samples: a step and a tail, a tail alone), and for split4x2 two channels a
-    thread over 5 channels (the last pair half past the head's end); float64 against the
-    ``split`` forward, whose sums they add in the same order, and against the reference."""
+def test_split4_steps_and_tail_add_the_samples_in_order(levels, points, choice, chans, warp_launches):
+    """``deform_forward = "split4"``, ``"split4x2"`` and ``"split4x4"``: four samples a step, then
+    the rest one by one (7, 6, 6 and 2 samples: a step and a tail, a tail alone); split4x2 two
+    channels a thread over 5 channels (the last pair half past the head's end), split4x4 four
+    over 8 (two vectors), and over 5 (not whole vectors: it runs split4x2); float64 against
+    the ``split`` forward, whose sums they add in the same order, and against the reference."""
     from twins_rt.kernel_config import kernel_config
 
     launched = warp_launches
     sizes = ((5, 6), (3, 4), (2, 1))[:levels]
     gen = torch.Generator().manual_seed(levels * 10 + points)
-    value = torch.randn((2, sum(h * w for h, w in sizes), 3, 5), generator=gen, dtype=torch.float64)
+    value = torch.randn((2, sum(h * w for h, w in sizes), 3, chans), generator=gen, dtype=torch.float64)
     locations = torch.rand((2, 4, 3, levels, points, 2), generator=gen, dtype=torch.float64) * 1.2 - 0.1
     weights = torch.rand((2, 4, 3, levels, points), generator=gen, dtype=torch.float64)
     with kernel_config(deform_forward=choice):
@@ -266,5 +269,6 @@ def test_split4_steps_and_tail_add_the_samples_in_order(levels, points, choice, 
     with kernel_config(deform_forward="split"):
         split = _warp(value, locations, weights, shapes=sizes)
     torch.testing.assert_close(got, split, atol=1e-12, rtol=1e-12)
-    assert launched == ["sample_cells_t", f"forward_{choice}", "sample_cells", "forward_split"], launched
+    ran = "split4x2" if choice == "split4x4" and chans % 4 else choice
+    assert launched == ["sample_cells_t", f"forward_{ran}", "sample_cells", "forward_split"], launched
     torch.testing.assert_close(got, REF(value, locations, weights, shapes=sizes), atol=1e-10, rtol=1e-10)

@@ -95,7 +95,8 @@ class KernelConfig:
     stereo_backward: str = "auto"
     #: the deformable sampling's forward kernel: ``"split4x2"`` (each sample's arithmetic in a
     #: first pass, then a thread per two channels, four samples a step; the fastest measured,
-    #: D-63), ``"split"`` (the first pass, then a thread per channel; D-57), ``"split4"`` (split's
+    #: D-63), ``"split4x4"`` (split4x2 with four channels a thread read as one vector; D-67,
+    #: opt-in), ``"split"`` (the first pass, then a thread per channel; D-57), ``"split4"`` (split's
     #: second pass four samples a step; D-60), ``"lanes"`` (a thread per channel, each lane
     #: repeating its head's arithmetic) or ``"channels"`` (a thread per 8 channels: each sample's
     #: arithmetic once for them)
@@ -223,7 +224,7 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
     _named("pairwise_forward", "TWINS_RT_PAIRWISE_FORWARD", "wide", "px4", "tile", "simt"),
     _named("stereo_forward", "TWINS_RT_STEREO_FORWARD", "gather", "taps", "window", "rows", "pooled"),
     _named("stereo_backward", "TWINS_RT_STEREO_BACKWARD", "auto", "levels", "chunks", "strips", "gather", "rows"),
-    _named("deform_forward", "TWINS_RT_DEFORM_FORWARD", "split4x2", "split", "split4", "lanes", "channels"),
+    _named("deform_forward", "TWINS_RT_DEFORM_FORWARD", "split4x2", "split4x4", "split", "split4", "lanes", "channels"),
     _named("attention_forward", "TWINS_RT_ATTENTION_FORWARD", "tile", "simt"),
     _named("attention_backward", "TWINS_RT_ATTENTION_BACKWARD", "tile", "simt"),
     _named("dwconv_forward", "TWINS_RT_DWCONV_FORWARD", "rows", "strips", "rows4", "rows2"),

@@ -391,6 +391,63 @@ forward_split4 = _forward_split_kernel(4, 1, 1, "forward_split4", _SPLIT4_DOC)
 SPLIT_CHANS = 2
 forward_split4x2 = _forward_split_kernel(4, 1, SPLIT_CHANS, "forward_split4x2", _SPLIT4X2_DOC)
 
+#: channels a thread of ``forward_split4x4``: one vector read a corner
+VCHANS = wp.constant(4)
+
+
+@wp.func
+def _vec_sample(value: wp.array4d(dtype=Any), cw: wp.array4d(dtype=Any), cr: wp.array4d(dtype=wp.int32), n: int,
+                qm: int, i: int, m: int, dv: int, z: Any):
+    """:func:`_split_sample` for ``VCHANS`` consecutive channels at once (``value`` as vectors of
+    them, ``[n, qm, k, i]`` buffers): each corner is one address and ``VCHANS`` reads; the same
+    sums in the same order, channel by channel."""
+    zero = type(z)(0.0)
+    smp = wp.vector(dtype=type(z), length=VCHANS)
+    nf = type(z)(cw[n, qm, 5, i])
+    for c in range(VCHANS):
+        smp[c] = nf
+    for k in range(4):
+        r = cr[n, qm, k, i]
+        f = type(z)(cw[n, qm, k, i])
+        vv = value[n, wp.max(r, 0), m, dv]
+        for c in range(VCHANS):
+            smp[c] = smp[c] + wp.where(r >= 0, f * type(z)(vv[c]), zero)
+    return type(z)(cw[n, qm, 4, i]) * smp
+
+
+@wp.kernel(enable_backward=False)
+def forward_split4x4(value: wp.array4d(dtype=Any), cw: wp.array4d(dtype=Any), cr: wp.array4d(dtype=wp.int32),
+                     out: wp.array3d(dtype=Any), z: Any):
+    """``forward_split4x2`` with ``VCHANS`` = 4 consecutive channels a thread read as one vector
+    (``deform_forward = "split4x4"``, D-67; the launcher views ``value`` ``(N, S, M, D)`` as
+    ``(N, S, M, D/4)`` vectors, for ``D % 4 == 0``): launch ``(N, Q, M, D/4)``. A sample's factor,
+    weight and row reads serve four channels, and a corner's four values are one address and
+    constant offsets (Warp reads a vector element by element), where ``forward_split4x2``
+    indexes each channel's read. Four samples a step, then the rest; the sums of
+    ``forward_split`` in its order."""
+    n, q, m, dv = wp.tid()
+    qm = q * value.shape[2] + m
+    samples = cw.shape[3]
+    body = samples - samples % 4
+    acc = wp.vector(dtype=type(z), length=VCHANS)
+    for i0 in range(0, body, 4):
+        s = wp.matrix(dtype=type(z), shape=(4, VCHANS))
+        for u in range(4):  # independent until they are added
+            v = _vec_sample(value, cw, cr, n, qm, i0 + u, m, dv, z)
+            for c in range(VCHANS):
+                s[u, c] = v[c]
+        for u in range(4):
+            for c in range(VCHANS):
+                acc[c] += s[u, c]
+    for i in range(body, samples):
+        v = _vec_sample(value, cw, cr, n, qm, i, m, dv, z)
+        for c in range(VCHANS):
+            acc[c] += v[c]
+    dd = value.shape[3] * VCHANS
+    for c in range(VCHANS):
+        out[n, q, m * dd + dv * VCHANS + c] = out.dtype(acc[c])
+
+
 
 @wp.kernel(enable_backward=False)
 def backward_value(loc: wp.array4d(dtype=Any), wgt: wp.array3d(dtype=Any), grad: wp.array3d(dtype=Any),
@@ -476,6 +533,9 @@ for _k in (sample_cells, sample_cells_t):
 for _k in (forward_split, forward_split4, forward_split4x2):
     _c.overload_all(_k, lambda io, acc: {"value": wp.array4d(dtype=io), "cw": wp.array4d(dtype=acc),
                                          "cr": wp.array4d(dtype=wp.int32), "out": wp.array3d(dtype=io), "z": acc})
+_c.overload_all(forward_split4x4, lambda io, acc: {"value": wp.array4d(dtype=wp.types.vector(length=4, dtype=io)),
+                                                   "cw": wp.array4d(dtype=acc), "cr": wp.array4d(dtype=wp.int32),
+                                                   "out": wp.array3d(dtype=io), "z": acc})
 _c.overload_all(backward_value, lambda io, acc: {k: v for k, v in _types(io, acc).items()
                                                  if k in ("loc", "wgt", "grad", "g_value", "z")})
 _c.overload_all(backward_points, lambda io, acc: {k: v for k, v in _types(io, acc).items()

@@ -56,7 +56,7 @@ def _views(locations: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor
     return locations.reshape(n, q * m, nl * p, 2), weights.reshape(n, q * m, nl * p)
 
 
-_SPLIT_CHOICES = ("split4x2", "split", "split4")
+_SPLIT_CHOICES = ("split4x2", "split4x4", "split", "split4")
 
 
 def _split_passes(k, choice: str) -> tuple[object, object, bool, int]:
@@ -64,6 +64,7 @@ def _split_passes(k, choice: str) -> tuple[object, object, bool, int]:
     apart, the samples' together: the first pass writes coalesced) rather than ``[n, qm, i, k]``,
     and the second pass's channels a thread."""
     return {"split4x2": (k.sample_cells_t, k.forward_split4x2, True, k.SPLIT_CHANS),
+            "split4x4": (k.sample_cells_t, k.forward_split4x4, True, k.VCHANS),
             "split": (k.sample_cells, k.forward_split, False, 1),
             "split4": (k.sample_cells_t, k.forward_split4, True, 1)}[choice]
 
@@ -84,6 +85,8 @@ def forward(value: torch.Tensor, locations: torch.Tensor, weights: torch.Tensor,
         rt.launch(k.forward_channels, (n, q, m, -(-d // k.DG)),
                   [rt.arr(value), rt.arr(loc), rt.arr(wgt), rt.arr(out), *levels], value.device)
     elif choice in _SPLIT_CHOICES:
+        if choice == "split4x4" and d % k.VCHANS:  # whole vectors of channels only
+            choice = "split4x2"
         samples = loc.shape[2]
         first, second, transposed, chans = _split_passes(k, choice)
         per = (lambda j: (j, samples)) if transposed else (lambda j: (samples, j))
@@ -92,7 +95,12 @@ def forward(value: torch.Tensor, locations: torch.Tensor, weights: torch.Tensor,
         # the first pass takes no level count: a sample's level is its index // points per level
         rt.launch(first, (n, q * m, samples), [rt.arr(loc), rt.arr(wgt), rt.arr(cw), rt.arr(cr), *levels[1:]],
                   value.device)
-        rt.launch(second, (n, q, m, -(-d // chans)), [rt.arr(value), rt.arr(cw), rt.arr(cr), rt.arr(out),
+        if choice == "split4x4":
+            vec = value.view(n, value.shape[1], m, d // chans, chans)
+            values = rt.arr_vec(vec if vec.data_ptr() % 16 == 0 else vec.clone(), chans)
+        else:
+            values = rt.arr(value)
+        rt.launch(second, (n, q, m, -(-d // chans)), [values, rt.arr(cw), rt.arr(cr), rt.arr(out),
                                                     rt.acc(value.dtype, 0.0)], value.device)
     else:
         raise ValueError(f"deform_forward must be {kernel_config.SWITCHES['deform_forward'].expected}, got {choice!r}")
