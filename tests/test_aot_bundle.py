@@ -209,7 +209,8 @@ def test_every_kernel_choice_launches_declared_overloads(monkeypatch) -> None:
         return {n: {k: len(v.overloads) for k, v in m.kernels.items()} for n, m in mods.items()}
 
     before = counts()
-    choices = [{}, {"stereo_forward": "taps"}, {"stereo_forward": "window"}, {"stereo_backward": "chunks"}, {"deform_forward": "split4"}, {"deform_forward": "split4x2"}, {"deform_forward": "split4x4"},
+    choices = [{}, {"stereo_forward": "taps"}, {"stereo_forward": "window"}, {"stereo_backward": "chunks"},
+               {"deform_forward": "split4"}, {"deform_forward": "split4x2"}, {"deform_forward": "split4x4"},
                {"deform_forward": "lanes"}, {"deform_forward": "channels"}, {"attention_forward": "simt"},
                {"attention_backward": "simt"}, {"dwconv_forward": "rows4"}, {"dwconv_forward": "rows2"},
                {"pairwise_forward": "px4"}]

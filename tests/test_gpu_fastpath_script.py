@@ -142,7 +142,8 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     last = [next(i for i, c in enumerate(calls) if what in c) for what in (
         "check_cuda_stereo_gather.json", "check_cuda_dwconv_rows2.json", "ops-previous-defaults", "ops-stereo-chunks",
         "ops-dwconv-rows2", "compile-previous.toml --no-reference", "compile-gather.toml --no-reference")]
-    assert last == sorted(last) and last[0] > lead[-1] and not [c for c in calls[last[-1] + 1:] if "/out/r/" in c], calls[last[-1]:]
+    later = [c for c in calls[last[-1] + 1:] if "/out/r/" in c]
+    assert last == sorted(last) and last[0] > lead[-1] and not later, later
     # the probe times the package the aot-cold row built (its weights and folder), not a new build
     probe = calls[lead[13]]
     assert "--package" in probe and "first-output-aot/aot-package" in probe and "weights-seed0.pt" in probe

@@ -100,7 +100,8 @@ def test_pairwise_linear_forward_kernels_match_reference(monkeypatch, kernel, nk
         torch.testing.assert_close(ops.pairwise_sqdiff_linear(preds, weight, None, backend="warp"),
                                    ops.REFERENCES["pairwise_sqdiff_linear"](preds, weight, None), **tol)
     fits = nk * d <= 32  # the tiled backward serves every forward but the scalar one
-    assert sorted(set(taken)) == (["bwd", "fwd"] if kernel == "tile" and fits else ["bwd"] if kernel == "px4" and fits else [])
+    want = ["bwd", "fwd"] if kernel == "tile" else ["bwd"] if kernel == "px4" else []
+    assert sorted(set(taken)) == (want if fits else [])
 
 
 def test_pair_matrix_gives_the_differences_in_weight_order():
