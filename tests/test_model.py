@@ -114,6 +114,27 @@ def test_backends_agree(backend, geometry, corr_impl):
         torch.testing.assert_close(grads[name] / scale, g / scale, rtol=1e-3, atol=1e-3, msg=lambda m: f"{name}: {m}")
 
 
+def test_the_model_with_the_opt_in_forwards_agrees_with_torch(warp_launches):
+    """The whole model on Warp with the forwards the next GPU run times in it (the window stereo
+    lookup, the px4 pairwise layer, the split4x4 deformable sampling) gives the torch
+    backend's outputs and gradients, and each of those kernels runs in it."""
+    from twins_rt.kernel_config import kernel_config
+
+    model = _model("stereo", corr_impl="fused", uncertainty_detach=False)
+    t, s = _images(seed=5)
+    ref_out, ref_grads = _forward_backward(model.set_backend("torch"), t, s)
+    with kernel_config(stereo_forward="window", pairwise_forward="px4", deform_forward="split4x4"):
+        out, grads = _forward_backward(model.set_backend("warp"), t, s)
+    assert {"stereo_lookup_window", "lin_fwd_px4", "forward_split4x4"} <= set(warp_launches), sorted(set(warp_launches))
+    for a, b in zip(ref_out["geometry"], out["geometry"]):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-4)
+    for key in ("uncertainty", "pred_logits", "pred_masks"):
+        torch.testing.assert_close(out[key], ref_out[key], rtol=1e-4, atol=1e-4)
+    for name, g in ref_grads.items():
+        scale = g.abs().max().clamp(min=1.0)
+        torch.testing.assert_close(grads[name] / scale, g / scale, rtol=1e-3, atol=1e-3, msg=lambda m: f"{name}: {m}")
+
+
 def test_set_backend_reaches_every_op_module():
     model = _model()
     model.set_backend("warp")
