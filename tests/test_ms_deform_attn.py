@@ -272,3 +272,24 @@ def test_split4_steps_and_tail_add_the_samples_in_order(levels, points, choice, 
     ran = "split4x2" if choice == "split4x4" and chans % 4 else choice
     assert launched == ["sample_cells_t", f"forward_{ran}", "sample_cells", "forward_split"], launched
     torch.testing.assert_close(got, REF(value, locations, weights, shapes=sizes), atol=1e-10, rtol=1e-10)
+
+
+def test_split4x4_reads_a_value_view_that_is_not_16_byte_aligned():
+    """A ``value`` that is a slice of a larger tensor (its first element one float past an
+    allocation's start) is copied to an aligned buffer for the vector reads, and gives
+    ``split``'s result."""
+    from twins_rt.kernel_config import kernel_config
+
+    sizes = ((5, 6), (3, 4))
+    gen = torch.Generator().manual_seed(4)
+    big = torch.randn(2 * 42 * 3 * 8 + 1, generator=gen)
+    value = big[1:].view(2, 42, 3, 8)
+    assert value.is_contiguous() and value.data_ptr() % 16
+    locations = torch.rand((2, 4, 3, 2, 2, 2), generator=gen) * 1.2 - 0.1
+    weights = torch.rand((2, 4, 3, 2, 2), generator=gen)
+    with kernel_config(deform_forward="split4x4"):
+        got = _warp(value, locations, weights, shapes=sizes)
+    with kernel_config(deform_forward="split"):
+        want = _warp(value, locations, weights, shapes=sizes)
+    torch.testing.assert_close(got, want, atol=1e-6, rtol=1e-6)
+
