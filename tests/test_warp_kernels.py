@@ -413,6 +413,32 @@ def test_stereo_window_forward_equals_the_taps_forward(w2, levels, radius):
     torch.testing.assert_close(outs["window"], want, rtol=1e-10, atol=1e-10, equal_nan=True)
 
 
+@pytest.mark.parametrize("w2,levels", [(37, 4), (16, 4), (9, 3), (8, 1)])
+def test_stereo_pool_window_writes_every_position_of_its_buffer(w2, levels):
+    """``stereo_pool_window`` over a buffer filled with NaN: every position ends up written, each
+    level row the floor pooling of ``f2`` by ``2**l`` between ``PAD`` zeros on both sides (the
+    layout ``stereo_lookup_window`` reads), for widths not a multiple of 8."""
+    import torch
+    import torch.nn.functional as F
+
+    from twins_rt.ops import _warp_runtime as rt
+
+    k = rt.kernels("corr_lookup_fused")
+    gen = torch.Generator().manual_seed(w2)
+    f2 = torch.randn((2, 3, 2, w2), generator=gen, dtype=torch.float64)
+    total = sum((w2 >> l) + 2 * k.PAD for l in range(levels))
+    pyr = torch.full((2, 3, 2, total), float("nan"), dtype=torch.float64)
+    rt.launch(k.stereo_pool_window, (2, 3, 2, -(-w2 // 8)), [rt.arr(f2), rt.arr(pyr), levels, rt.acc(f2.dtype, 1.0)],
+              f2.device)
+    rows, level = [], f2
+    for l in range(levels):
+        if l:
+            level = F.avg_pool2d(level, (1, 2))  # floor pooling, nested as the reference's pyramid
+        pad = torch.zeros((2, 3, 2, k.PAD), dtype=torch.float64)
+        rows += [pad, level, pad]
+    torch.testing.assert_close(pyr, torch.cat(rows, dim=3), rtol=1e-12, atol=1e-12)
+
+
 @pytest.mark.parametrize("dtype_name", ["float32", "float64"])
 def test_stereo_chunks_backward_sums_as_the_levels_backward(dtype_name):
     """``stereo_backward = "chunks"`` (a thread per 8 channels) adds the same terms in the same
