@@ -392,8 +392,8 @@ stereo_lookup_levels = _stereo_lookup_kernel(1, TAPS, "stereo_lookup_levels", _L
 stereo_lookup_taps = _stereo_lookup_kernel(PARTS, PTAPS, "stereo_lookup_taps", _TAPS_DOC)
 
 
-_taps_outputs = _window_outputs(4)  # stereo_lookup_window's (PTAPS dot products a thread)
-PAD = wp.constant(4)  # zero positions each side of every level row of stereo_pool_window (= PTAPS)
+_taps_outputs = _window_outputs(PTAPS)  # stereo_lookup_window's (PTAPS dot products a thread)
+PAD = wp.constant(PTAPS)  # zero positions each side of every level row of stereo_pool_window: a window's length
 WLEVELS = wp.constant(4)  # levels stereo_pool_window builds at most (a thread's 8 level-0 positions)
 
 
@@ -783,7 +783,7 @@ for _k in (stereo_lookup_levels, stereo_lookup_taps):
 _c.overload_all(stereo_pool_window, lambda io, acc: {"f2": wp.array4d(dtype=io), "pyr": wp.array4d(dtype=acc),
                                                      "s0": acc})
 _c.overload_all(stereo_lookup_window, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
-                                                       "win": wp.array4d(dtype=wp.types.vector(length=4, dtype=acc)),
+                                                       "win": wp.array4d(dtype=wp.types.vector(length=PTAPS, dtype=acc)),
                                                        "out": wp.array4d(dtype=io), "s0": acc, "cscale": acc})
 for _k in (stereo_grad_levels, stereo_grad_chunks):
     _c.overload_all(_k, lambda io, acc: {"gdots": wp.array4d(dtype=acc), "coords": wp.array4d(dtype=acc),

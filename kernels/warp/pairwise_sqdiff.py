@@ -212,6 +212,6 @@ _c.overload_all(lin_fwd, lambda io, acc: {"x": _a(4, io), "weight": _a(2, io), "
                                           "out": _a(3, io), "scale": acc})
 _c.overload_all(lin_fwd_wide, lambda io, acc: {"x": _a(4, io), "wt": wp.array3d(dtype=wp.types.vector(length=4, dtype=acc)),
                                                "bias": _a(1, io), "out": _a(3, io), "scale": acc})
-_c.overload_all(lin_fwd_px4, lambda io, acc: {"x": wp.array4d(dtype=wp.types.vector(length=4, dtype=io)),
-                                              "wt": wp.array2d(dtype=wp.types.vector(length=16, dtype=acc)),
+_c.overload_all(lin_fwd_px4, lambda io, acc: {"x": wp.array4d(dtype=wp.types.vector(length=PX, dtype=io)),
+                                              "wt": wp.array2d(dtype=wp.types.vector(length=OB, dtype=acc)),
                                               "bias": _a(1, io), "out": _a(3, io), "scale": acc})

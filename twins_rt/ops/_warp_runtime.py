@@ -174,6 +174,12 @@ def arr_vec(t: torch.Tensor, length: int) -> TensorArg:
     return TensorArg(t.detach(), wp.types.vector(length=length, dtype=wp_dtype(t.dtype)))
 
 
+def aligned16(t: torch.Tensor) -> torch.Tensor:
+    """``t``, or a contiguous copy where its first element is not 16-byte aligned (a view into a
+    larger tensor): an operand :func:`arr_vec` takes."""
+    return t if t.data_ptr() % 16 == 0 else t.clone(memory_format=torch.contiguous_format)
+
+
 # (CUDA ordinal, raw stream handle) -> Warp stream. The ordinal is part of the key: every
 # device's default stream has the handle 0, and a Warp stream belongs to one device.
 _STREAMS: dict[tuple[int, int], wp.Stream] = {}

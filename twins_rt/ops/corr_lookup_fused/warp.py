@@ -107,12 +107,13 @@ def stereo_forward_kernel(radius: int, num_levels: int, target_width: int, modul
     case fits its limits (``gather`` and ``rows``: ``2r+2 <= TAPS``; ``rows`` also ``LMAX``
     levels and target rows of ``WROW`` positions), else ``pooled`` (any size)."""
     choice = kernel_config.get("stereo_forward")
+    parted = -(-(2 * radius + 1) // module.PARTS) + 1 <= module.PTAPS  # taps and window split a level alike
     if choice == "gather":
         fits = 2 * radius + 2 <= module.TAPS
     elif choice == "taps":
-        fits = -(-(2 * radius + 1) // module.PARTS) + 1 <= module.PTAPS
+        fits = parted
     elif choice == "window":
-        fits = -(-(2 * radius + 1) // module.PARTS) + 1 <= module.PTAPS and num_levels <= module.WLEVELS
+        fits = parted and num_levels <= module.WLEVELS
     elif choice == "rows":
         fits = _row_tiles_fit(radius, num_levels, target_width, tile_module)
     elif choice == "pooled":

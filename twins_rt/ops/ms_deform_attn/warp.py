@@ -96,8 +96,7 @@ def forward(value: torch.Tensor, locations: torch.Tensor, weights: torch.Tensor,
         rt.launch(first, (n, q * m, samples), [rt.arr(loc), rt.arr(wgt), rt.arr(cw), rt.arr(cr), *levels[1:]],
                   value.device)
         if choice == "split4x4":
-            vec = value.view(n, value.shape[1], m, d // chans, chans)
-            values = rt.arr_vec(vec if vec.data_ptr() % 16 == 0 else vec.clone(), chans)
+            values = rt.arr_vec(rt.aligned16(value.view(n, value.shape[1], m, d // chans, chans)), chans)
         else:
             values = rt.arr(value)
         rt.launch(second, (n, q, m, -(-d // chans)), [values, rt.arr(cw), rt.arr(cr), rt.arr(out),

@@ -127,15 +127,21 @@ def forward(preds: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None
     return out
 
 
-def wide_weight(weight: torch.Tensor, block: int) -> torch.Tensor:
-    """``(blocks, P*D, block/4, 4)`` in the accumulator dtype: ``weight`` ``(O, P*D)`` zero-padded to
-    a multiple of ``block`` rows and transposed so that each pair column's ``block`` outputs
-    are ``block/4`` consecutive vec4 (``lin_fwd_wide``'s operand; one small copy per call)."""
+def _padded_weight(weight: torch.Tensor, block: int) -> torch.Tensor:
+    """``weight`` ``(O, P*D)`` zero-padded to a multiple of ``block`` rows, in the accumulator
+    dtype: what the wide and px4 forwards' operands are laid out from."""
     o, pd = weight.shape
-    blocks = -(-o // block)
-    padded = weight.new_zeros((blocks * block, pd), dtype=rt.acc_dtype(weight.dtype))
+    padded = weight.new_zeros((-(-o // block) * block, pd), dtype=rt.acc_dtype(weight.dtype))
     padded[:o] = weight
-    return padded.view(blocks, block // 4, 4, pd).permute(0, 3, 1, 2).contiguous()
+    return padded
+
+
+def wide_weight(weight: torch.Tensor, block: int) -> torch.Tensor:
+    """``(blocks, P*D, block/4, 4)``: :func:`_padded_weight` transposed so that each pair column's
+    ``block`` outputs are ``block/4`` consecutive vec4 (``lin_fwd_wide``'s operand; one small copy
+    per call)."""
+    padded = _padded_weight(weight, block)
+    return padded.view(-1, block // 4, 4, weight.shape[1]).permute(0, 3, 1, 2).contiguous()
 
 
 def _forward_wide(preds: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
@@ -152,14 +158,9 @@ def _forward_wide(preds: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor 
 
 
 def px4_weight(weight: torch.Tensor, block: int) -> torch.Tensor:
-    """``(P*D, blocks, block)`` in the accumulator dtype: ``weight`` ``(O, P*D)`` transposed and
-    zero-padded to a multiple of ``block`` outputs (``lin_fwd_px4``'s operand, vectors of
-    ``block``; one small copy per call)."""
-    o, pd = weight.shape
-    blocks = -(-o // block)
-    padded = weight.new_zeros((pd, blocks * block), dtype=rt.acc_dtype(weight.dtype))
-    padded[:, :o] = weight.t()
-    return padded.view(pd, blocks, block)
+    """``(P*D, blocks, block)``: :func:`_padded_weight` transposed, each pair column's outputs in
+    vectors of ``block`` (``lin_fwd_px4``'s operand; one small copy per call)."""
+    return _padded_weight(weight, block).t().contiguous().view(weight.shape[1], -1, block)
 
 
 def _forward_px4(preds: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
@@ -170,9 +171,7 @@ def _forward_px4(preds: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor |
     x = preds.reshape(nk, b, d, n)
     if n % k.PX:  # whole vectors of PX pixels (the padding's outputs are not stored)
         x = torch.nn.functional.pad(x, (0, k.PX - n % k.PX))
-    x = x.contiguous().view(nk, b, d, -1, k.PX)
-    if x.data_ptr() % 16:  # a view into a larger tensor: the vectors need 16-byte alignment
-        x = x.clone()
+    x = rt.aligned16(x.contiguous().view(nk, b, d, -1, k.PX))
     out = torch.empty((b, o, h, w), device=preds.device, dtype=preds.dtype)
     bias_arr = bias if bias is not None else weight.new_zeros(1)
     rt.launch(k.lin_fwd_px4, (b, wt.shape[1], x.shape[3]),
