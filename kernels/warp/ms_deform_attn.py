@@ -343,41 +343,91 @@ _SPLIT4X2_DOC = """``forward_split4`` with two consecutive channels a thread (la
     for both channels) are made once for both, so a thread's index arithmetic and those reads
     serve two channels; a warp spans two heads, one row segment of each per corner read."""
 
-def _forward_split_kernel(unroll: int, transposed: int, chans: int, name: str, doc: str):
+_SPLIT4X4_DOC = """``forward_split4x2`` with ``VCHANS`` = 4 consecutive channels a thread read as one vector
+    (``deform_forward = "split4x4"``, D-67; the launcher views ``value`` ``(N, S, M, D)`` as
+    ``(N, S, M, D/4)`` vectors, for ``D % 4 == 0``): launch ``(N, Q, M, D/4)``. A sample's factor,
+    weight and row reads serve four channels, and a corner's four values are one address and
+    constant offsets (Warp reads a vector element by element), where ``forward_split4x2``
+    indexes each channel's read."""
+
+#: channels a thread of ``forward_split4x4``: one vector read a corner
+VCHANS = wp.constant(4)
+
+
+@wp.func
+def _vec_sample(value: wp.array4d(dtype=Any), cw: wp.array4d(dtype=Any), cr: wp.array4d(dtype=wp.int32), n: int,
+                qm: int, i: int, m: int, dv: int, tr: int, z: Any):
+    """:func:`_split_sample` for ``VCHANS`` consecutive channels at once (``value`` as vectors of
+    them, element ``dv``): each corner is one address and ``VCHANS`` reads; the same sums in the
+    same order, channel by channel."""
+    zero = type(z)(0.0)
+    smp = wp.vector(dtype=type(z), length=VCHANS)
+    nf = type(z)(_at(cw, n, qm, i, 5, tr))
+    for c in range(VCHANS):
+        smp[c] = nf
+    for k in range(4):
+        r = _at(cr, n, qm, i, k, tr)
+        f = type(z)(_at(cw, n, qm, i, k, tr))
+        vv = value[n, wp.max(r, 0), m, dv]
+        for c in range(VCHANS):
+            smp[c] = smp[c] + wp.where(r >= 0, f * type(z)(vv[c]), zero)
+    return type(z)(_at(cw, n, qm, i, 4, tr)) * smp
+
+
+def _forward_split_kernel(unroll: int, transposed: int, chans: int, name: str, doc: str, *, vec: bool = False):
     """The split forward's second pass with ``unroll`` samples a step from ``[n, qm, i, k]`` or
     (``transposed``) ``[n, qm, k, i]`` buffers, ``chans`` consecutive channels a thread (captured
-    constants): ``forward_split`` (1, plain, 1), ``forward_split4`` (4, transposed, 1) and
-    ``forward_split4x2`` (4, transposed, 2), the one code of all three."""
+    constants): ``forward_split`` (1, plain, 1), ``forward_split4`` (4, transposed, 1),
+    ``forward_split4x2`` (4, transposed, 2) and, with ``vec`` (``value`` as vectors of
+    ``VCHANS`` channels, a thread per vector), ``forward_split4x4``: the one code of all four."""
     k_unroll = wp.constant(unroll)
     tr = wp.constant(transposed)
     k_chans = wp.constant(chans)
+    per = wp.constant(chans if vec else 1)  # channels an element of ``value``
+
+    def samples(value: wp.array4d(dtype=Any), cw: wp.array4d(dtype=Any), cr: wp.array4d(dtype=wp.int32), n: int,
+                qm: int, i: int, m: int, dt: int, dd: int, z: Any):
+        # sample i of the thread's channels dt * chans ..; past the head's last channel the
+        # scalar form repeats that channel (clamped reads), which the kernel does not store
+        v = wp.vector(dtype=type(z), length=k_chans)
+        if wp.static(vec):
+            v = _vec_sample(value, cw, cr, n, qm, i, m, dt, tr, z)
+        else:
+            for c in range(k_chans):
+                v[c] = _split_sample(value, cw, cr, n, qm, i, m, wp.min(dt * k_chans + c, dd - 1), tr, z)
+        return v
+
+    samples.__name__ = samples.__qualname__ = f"{name}_samples"  # a func of its own per kernel
+    samples = wp.func(samples)
 
     def kernel(value: wp.array4d(dtype=Any), cw: wp.array4d(dtype=Any), cr: wp.array4d(dtype=wp.int32),
                out: wp.array3d(dtype=Any), z: Any):
         n, q, m, dt = wp.tid()
-        dd = value.shape[3]
+        dd = value.shape[3] * per
         qm = q * value.shape[2] + m
-        # the thread's channels d0 .. d0 + chans - 1; past the head's last one it repeats that
-        # channel (clamped reads) and stores nothing
         d0 = dt * k_chans
         acc = wp.vector(dtype=type(z), length=k_chans)
-        samples = cw.shape[2]
+        nsamples = cw.shape[2]
         if tr != 0:
-            samples = cw.shape[3]
-        body = samples - samples % k_unroll
+            nsamples = cw.shape[3]
+        body = nsamples - nsamples % k_unroll
         for i0 in range(0, body, k_unroll):
             s = wp.matrix(dtype=type(z), shape=(k_unroll, k_chans))
             for u in range(k_unroll):  # independent until they are added
-                for c in range(k_chans):  # the same factor and row reads: loaded once
-                    s[u, c] = _split_sample(value, cw, cr, n, qm, i0 + u, m, wp.min(d0 + c, dd - 1), tr, z)
+                v = samples(value, cw, cr, n, qm, i0 + u, m, dt, dd, z)  # one factor and row read a sample
+                for c in range(k_chans):
+                    s[u, c] = v[c]
             for u in range(k_unroll):
                 for c in range(k_chans):
                     acc[c] += s[u, c]
-        for i in range(body, samples):
+        for i in range(body, nsamples):
+            v = samples(value, cw, cr, n, qm, i, m, dt, dd, z)
             for c in range(k_chans):
-                acc[c] += _split_sample(value, cw, cr, n, qm, i, m, wp.min(d0 + c, dd - 1), tr, z)
+                acc[c] += v[c]
         for c in range(k_chans):
-            if d0 + c < dd:
+            if wp.static(vec):  # whole vectors: every channel is the head's
+                out[n, q, m * dd + d0 + c] = out.dtype(acc[c])
+            elif d0 + c < dd:
                 out[n, q, m * dd + d0 + c] = out.dtype(acc[c])
 
     kernel.__name__ = kernel.__qualname__ = name
@@ -390,63 +440,7 @@ forward_split4 = _forward_split_kernel(4, 1, 1, "forward_split4", _SPLIT4_DOC)
 #: channels a thread of ``forward_split4x2``
 SPLIT_CHANS = 2
 forward_split4x2 = _forward_split_kernel(4, 1, SPLIT_CHANS, "forward_split4x2", _SPLIT4X2_DOC)
-
-#: channels a thread of ``forward_split4x4``: one vector read a corner
-VCHANS = wp.constant(4)
-
-
-@wp.func
-def _vec_sample(value: wp.array4d(dtype=Any), cw: wp.array4d(dtype=Any), cr: wp.array4d(dtype=wp.int32), n: int,
-                qm: int, i: int, m: int, dv: int, z: Any):
-    """:func:`_split_sample` for ``VCHANS`` consecutive channels at once (``value`` as vectors of
-    them, ``[n, qm, k, i]`` buffers): each corner is one address and ``VCHANS`` reads; the same
-    sums in the same order, channel by channel."""
-    zero = type(z)(0.0)
-    smp = wp.vector(dtype=type(z), length=VCHANS)
-    nf = type(z)(cw[n, qm, 5, i])
-    for c in range(VCHANS):
-        smp[c] = nf
-    for k in range(4):
-        r = cr[n, qm, k, i]
-        f = type(z)(cw[n, qm, k, i])
-        vv = value[n, wp.max(r, 0), m, dv]
-        for c in range(VCHANS):
-            smp[c] = smp[c] + wp.where(r >= 0, f * type(z)(vv[c]), zero)
-    return type(z)(cw[n, qm, 4, i]) * smp
-
-
-@wp.kernel(enable_backward=False)
-def forward_split4x4(value: wp.array4d(dtype=Any), cw: wp.array4d(dtype=Any), cr: wp.array4d(dtype=wp.int32),
-                     out: wp.array3d(dtype=Any), z: Any):
-    """``forward_split4x2`` with ``VCHANS`` = 4 consecutive channels a thread read as one vector
-    (``deform_forward = "split4x4"``, D-67; the launcher views ``value`` ``(N, S, M, D)`` as
-    ``(N, S, M, D/4)`` vectors, for ``D % 4 == 0``): launch ``(N, Q, M, D/4)``. A sample's factor,
-    weight and row reads serve four channels, and a corner's four values are one address and
-    constant offsets (Warp reads a vector element by element), where ``forward_split4x2``
-    indexes each channel's read. Four samples a step, then the rest; the sums of
-    ``forward_split`` in its order."""
-    n, q, m, dv = wp.tid()
-    qm = q * value.shape[2] + m
-    samples = cw.shape[3]
-    body = samples - samples % 4
-    acc = wp.vector(dtype=type(z), length=VCHANS)
-    for i0 in range(0, body, 4):
-        s = wp.matrix(dtype=type(z), shape=(4, VCHANS))
-        for u in range(4):  # independent until they are added
-            v = _vec_sample(value, cw, cr, n, qm, i0 + u, m, dv, z)
-            for c in range(VCHANS):
-                s[u, c] = v[c]
-        for u in range(4):
-            for c in range(VCHANS):
-                acc[c] += s[u, c]
-    for i in range(body, samples):
-        v = _vec_sample(value, cw, cr, n, qm, i, m, dv, z)
-        for c in range(VCHANS):
-            acc[c] += v[c]
-    dd = value.shape[3] * VCHANS
-    for c in range(VCHANS):
-        out[n, q, m * dd + dv * VCHANS + c] = out.dtype(acc[c])
-
+forward_split4x4 = _forward_split_kernel(4, 1, VCHANS, "forward_split4x4", _SPLIT4X4_DOC, vec=True)
 
 
 @wp.kernel(enable_backward=False)
