@@ -195,9 +195,10 @@ def test_launches_use_the_built_overloads() -> None:
 
 
 def test_every_kernel_choice_launches_declared_overloads(monkeypatch) -> None:
-    """Every op's table, forward and backward, in float32 and float64, under each opt-in kernel
-    switch: no launch adds an overload to any kernel module (one would change the module's
+    """Every op's table, forward and backward, in float32 and float64, under every value of every
+    named kernel switch: no launch adds an overload to any kernel module (one would change the module's
     hash and miss the bundle a GPU runs, which compiles nothing)."""
+    from twins_rt import kernel_config as kc
     from twins_rt import verify
     from twins_rt._kernel_loader import warp_module
     from twins_rt.kernel_config import kernel_config
@@ -209,11 +210,9 @@ def test_every_kernel_choice_launches_declared_overloads(monkeypatch) -> None:
         return {n: {k: len(v.overloads) for k, v in m.kernels.items()} for n, m in mods.items()}
 
     before = counts()
-    choices = [{}, {"stereo_forward": "taps"}, {"stereo_forward": "window"}, {"stereo_backward": "chunks"},
-               {"deform_forward": "split4"}, {"deform_forward": "split4x2"}, {"deform_forward": "split4x4"},
-               {"deform_forward": "lanes"}, {"deform_forward": "channels"}, {"attention_forward": "simt"},
-               {"attention_backward": "simt"}, {"dwconv_forward": "rows4"}, {"dwconv_forward": "rows2"},
-               {"pairwise_forward": "px4"}]
+    # the defaults, then every other value of every named kernel switch, one at a time
+    choices = [{}, *({name: c} for name, sw in kc.SWITCHES.items() for c in sw.choices if c != sw.default)]
+    assert {"stereo_forward": "window"} in choices and {"deform_forward": "split4x4"} in choices
     gen = torch.Generator().manual_seed(0)
     cases = [c for c in verify.cases() if "warp" in verify.backends_for(c.op)]
     for choice in choices:
