@@ -32,6 +32,18 @@ def warp_launches(monkeypatch) -> list[str]:
     return taken
 
 
+@pytest.fixture
+def warp_float16_on_cpu(monkeypatch) -> None:
+    """CUDA's float16 Warp path on the CPU: the registry keeps float16 off Warp's CPU backend, but
+    the float16 kernel overloads and the launchers' dtype handling are the code CUDA runs, so
+    the test allows it."""
+    import torch
+
+    from twins_rt.ops import _registry
+
+    monkeypatch.setitem(_registry.BACKENDS["warp"].dtypes, "cpu", (torch.float32, torch.float64, torch.float16))
+
+
 def _needs_opencl(item: pytest.Item) -> bool:
     """A test of the OpenCL backend: parametrised with it, in its own file, or marked."""
     callspec = getattr(item, "callspec", None)

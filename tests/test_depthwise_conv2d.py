@@ -63,15 +63,6 @@ def test_non_finite_inputs_spread_as_the_reference_spreads_them(bad):
         torch.testing.assert_close(a, c, equal_nan=True)
 
 
-@pytest.fixture
-def warp_float16_on_cpu(monkeypatch):
-    """The registry keeps float16 off Warp's CPU backend; the float16 overloads and the
-    launcher are the code CUDA runs (as ``test_warp_kernels``' float16 matrix allows it)."""
-    from twins_rt.ops import _registry
-
-    monkeypatch.setitem(_registry.BACKENDS["warp"].dtypes, "cpu", (torch.float32, torch.float64, torch.float16))
-
-
 def test_float16_is_accumulated_in_float32(warp_float16_on_cpu):
     gen = torch.Generator().manual_seed(4)
     x = torch.randn((1, 12, 19, 40), generator=gen)

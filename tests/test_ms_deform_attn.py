@@ -196,7 +196,7 @@ def test_the_backward_computes_and_launches_only_what_is_asked(need, warp_launch
                                            ("split4", "forward_split4"), ("split4x2", "forward_split4x2"),
                                            ("split4x4", "forward_split4x4")])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16])
-def test_the_other_forwards_match_the_reference_and_the_lane_forward(dtype, choice, kernel, monkeypatch, warp_launches):
+def test_the_other_forwards_match_the_reference_and_the_lane_forward(dtype, choice, kernel, request, warp_launches):
     """``deform_forward = "channels"`` (a thread per 8 channels, opt-in) and ``"split"`` (a pass
     per sample, then a thread per channel; the default): every case of the table (channel counts below, at
     and past 8: the last group of ``channels`` reads channel D-1 and writes nothing past D)
@@ -204,10 +204,9 @@ def test_the_other_forwards_match_the_reference_and_the_lane_forward(dtype, choi
     sums term for term; float16 as CUDA runs it (the registry keeps float16 off Warp's CPU
     backend; allowed here), against the float32 reference."""
     from twins_rt.kernel_config import kernel_config
-    from twins_rt.ops import _registry
 
     if dtype == torch.float16:
-        monkeypatch.setitem(_registry.BACKENDS["warp"].dtypes, "cpu", (torch.float32, torch.float64, torch.float16))
+        request.getfixturevalue("warp_float16_on_cpu")
     launched = warp_launches
     channels = {c.build(torch.Generator().manual_seed(0), torch.device("cpu"), torch.float32)["value"].shape[3]
                 for c in CASES}

@@ -215,7 +215,7 @@ def test_px4_pairwise_forward_reads_a_view_that_is_not_16_byte_aligned():
                                REFERENCES["pairwise_sqdiff_linear"](preds, weight, None), rtol=1e-5, atol=1e-4)
 
 
-def test_warp_float16_matrix_on_the_cpu(monkeypatch):
+def test_warp_float16_matrix_on_the_cpu(warp_float16_on_cpu):
     """CUDA's float16 Warp path, emulated: the registry keeps float16 off Warp's CPU backend,
     but the float16 kernel overloads and the launchers' dtype handling are the same code on
     both devices. Allowed here for the test, every Warp case of the correctness matrix passes
@@ -224,9 +224,7 @@ def test_warp_float16_matrix_on_the_cpu(monkeypatch):
     import torch
 
     from twins_rt import verify
-    from twins_rt.ops import _registry
 
-    monkeypatch.setitem(_registry.BACKENDS["warp"].dtypes, "cpu", (torch.float32, torch.float64, torch.float16))
     results = [verify.compare(case, "warp", device="cpu", dtype=torch.float16)
                for case in verify.cases("test") if "warp" in verify.backends_for(case.op)]
     assert len(results) >= 20
@@ -235,7 +233,7 @@ def test_warp_float16_matrix_on_the_cpu(monkeypatch):
 
 
 @pytest.mark.parametrize("choice", [dict(stereo_forward="window"), dict(pairwise_forward="px4")])
-def test_opt_in_forwards_in_float16_as_cuda_runs_them(monkeypatch, choice):
+def test_opt_in_forwards_in_float16_as_cuda_runs_them(choice, warp_float16_on_cpu):
     """The float16 overloads of the window stereo forward (D-66: float16 features, the padded
     levels and the sums in float32) and of the px4 pairwise forward (D-65), as CUDA runs them:
     every case of their op in the correctness matrix, forward and gradients, against the
@@ -244,10 +242,8 @@ def test_opt_in_forwards_in_float16_as_cuda_runs_them(monkeypatch, choice):
 
     from twins_rt import verify
     from twins_rt.kernel_config import kernel_config
-    from twins_rt.ops import _registry
 
     op = "corr_lookup_fused" if "stereo_forward" in choice else "pairwise_sqdiff_linear"
-    monkeypatch.setitem(_registry.BACKENDS["warp"].dtypes, "cpu", (torch.float32, torch.float64, torch.float16))
     with kernel_config(**choice):
         results = [verify.compare(case, "warp", device="cpu", dtype=torch.float16)
                    for case in verify.cases("test") if case.op == op]
@@ -597,7 +593,7 @@ def test_simt_linear_attention_forward_matches_the_reference(monkeypatch, rows, 
     assert not failed and len(results) == len(cases) >= 4, failed
 
 
-def test_simt_linear_attention_float16_and_non_finite_inputs(monkeypatch):
+def test_simt_linear_attention_float16_and_non_finite_inputs(monkeypatch, warp_float16_on_cpu):
     """float16 as CUDA runs it (accumulated in float32; the registry keeps float16 off Warp's CPU
     backend, allowed here) against the float32 reference, and non-finite inputs: a NaN key
     makes every output NaN, a NaN or infinite query only its own row, as in the reference."""
@@ -605,11 +601,9 @@ def test_simt_linear_attention_float16_and_non_finite_inputs(monkeypatch):
 
     from twins_rt import ops
     from twins_rt.kernel_config import kernel_config
-    from twins_rt.ops import _registry
     from twins_rt.ops.linear_attention import reference, warp as impl
 
     monkeypatch.setattr(impl, "SIMT_ROWS", 8)
-    monkeypatch.setitem(_registry.BACKENDS["warp"].dtypes, "cpu", (torch.float32, torch.float64, torch.float16))
     gen = torch.Generator().manual_seed(2)
     q, k = (torch.randn((2, 19, 10), generator=gen) for _ in range(2))
     v = torch.randn((2, 19, 13), generator=gen)
@@ -656,17 +650,15 @@ def test_simt_linear_attention_backward_matches_the_reference(monkeypatch, rows,
     assert not {"gemm_nt_dphi", "gemm_phi_nn"} & set(taken), sorted(set(taken))  # (the forward is the tile one)
 
 
-def test_simt_linear_attention_backward_in_float16_as_cuda_runs_it(monkeypatch):
+def test_simt_linear_attention_backward_in_float16_as_cuda_runs_it(warp_float16_on_cpu):
     """float16 I/O through the simt backward (a float32 ``Gext`` into ``gemm_simt`` and
     ``state_simt``: their mixed overloads) against the float32 reference's gradients."""
     import torch
 
     from twins_rt import ops
     from twins_rt.kernel_config import kernel_config
-    from twins_rt.ops import _registry
     from twins_rt.ops.linear_attention import reference
 
-    monkeypatch.setitem(_registry.BACKENDS["warp"].dtypes, "cpu", (torch.float32, torch.float64, torch.float16))
     gen = torch.Generator().manual_seed(6)
     base = [torch.randn(s, generator=gen) * 0.5 for s in ((1, 21, 10), (1, 17, 10), (1, 17, 12))]
     g = torch.randn((1, 21, 12), generator=gen)
