@@ -101,6 +101,8 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
              {"backends": {"pairwise_sqdiff_linear": "warp"}, "kernels": {"pairwise_forward": "px4"}}),
             ("tiny-640x320-compile-window.toml", "tiny-640x320-compile.toml", {"kernels": {"stereo_forward": "window"}}),
             ("tiny-640x320-compile-split4x4.toml", "tiny-640x320-compile.toml", {"kernels": {"deform_forward": "split4x4"}}),
+            ("tiny-640x320-compile-attention-vec.toml", "tiny-640x320-compile.toml",
+             {"backends": {"linear_attention": "warp"}, "kernels": {"attention_forward": "vec"}}),
             ("tiny-640x320-compile-new.toml", "tiny-640x320-compile.toml",
              {"backends": {"pairwise_sqdiff_linear": "warp"},
               "kernels": {"stereo_forward": "window", "pairwise_forward": "px4", "deform_forward": "split4x4"}})):
@@ -122,11 +124,13 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     lead = [next(i for i, c in enumerate(calls) if what in c) for what in (
         "ops-defaults", "profiles/tiny-640x320-compile.toml --no-reference --twin compiled --breakdown-calls 3",
         "check_cuda_stereo_window.json", "check_cuda_pairwise_px4.json", "check_cuda_deform_split4x4.json",
+        "check_cuda_attention_vec.json",
         "compile-new.toml --no-reference --breakdown-calls 3", "compile-window.toml --no-reference --breakdown-calls 3",
         "compile-pairwise.toml --no-reference --breakdown-calls 3",
         "compile-pairwise-px4.toml --no-reference --breakdown-calls 3",
         "compile-split4x4.toml --no-reference --breakdown-calls 3", "ops-pairwise-px4", "ops-deform-split4x4",
-        "--modes eager,aot-cold,aot-warm", "aoti_probe.py",
+        "ops-attention-vec", "--modes eager,aot-cold,aot-warm", "aoti_probe.py",
+        "compile-attention-vec.toml --no-reference --breakdown-calls 3",
         "compile-volume.toml --no-reference --twin compiled", "ops-dwconv-rows4",
         "--tool memcheck", " --version", "--tool racecheck", "ops-stereo-window",
         "compile-b8.toml --no-reference --out", "bench_ops.py --runs 20 --backends warp --out",
@@ -136,7 +140,7 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
         "compile-regions.toml --no-reference --twin compiled", "/op-kernels.md", "op-kernels-stereo-gather",
         "op-kernels-stereo-strips", "bd-tiny-fp16-volume.txt", "bd-tiny-fp16-dwconv-cudnn.txt", "--clock-control none",
         "ncu_ops.py --summarise", "--backbones tiny,small,base,large", "first_output.py profiles/tiny-640x320-compile.toml --out")]
-    assert lead == list(range(lead[0], lead[0] + 41)), lead
+    assert lead == list(range(lead[0], lead[0] + 44)), lead
     assert "--groups corr,attention,depthwise_conv2d,ms_deform_attn,pairwise" in calls[lead[0]]
     # the opt-in kernels' checks and what sessions 20 and 21 measured come last
     last = [next(i for i, c in enumerate(calls) if what in c) for what in (
@@ -145,14 +149,14 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     later = [c for c in calls[last[-1] + 1:] if "/out/r/" in c]
     assert last == sorted(last) and last[0] > lead[-1] and not later, later
     # the probe times the package the aot-cold row built (its weights and folder), not a new build
-    probe = calls[lead[13]]
+    probe = calls[lead[15]]
     assert "--package" in probe and "first-output-aot/aot-package" in probe and "weights-seed0.pt" in probe
     # the profile the compiled tune wrote is profiled at batch 1 and 8 right after it
     tuned = [c for c in calls if "tiny-640x320-compile-tuned.toml --no-reference --batch-sizes 8" in c]
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
     # the torch-only compiled twin only in the compiled profile steps (whole, volume, batch 8, regions)
-    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (1, 14, 24, 31)]
+    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (1, 17, 27, 34)]
     assert all("--twin" in c for c in calls if "twins_rt profile" in c)
     # the racecheck did not crash (stub rc 0): no Warp-only rerun
     assert "kns=cuda_kernel_" not in ran

@@ -593,6 +593,80 @@ def test_simt_linear_attention_forward_matches_the_reference(monkeypatch, rows, 
     assert not failed and len(results) == len(cases) >= 4, failed
 
 
+@pytest.mark.parametrize("rows", [None, 4])
+def test_vec_linear_attention_forward_matches_the_reference(monkeypatch, rows, warp_launches):
+    """``attention_forward = "vec"`` (D-68): every case of the op's table against the reference,
+    forward and gradients (the backward is the tile one), in float64 to 1e-10 and through the
+    op's float32 comparison, with the default row chunks and chunks of 4 rows (several partials
+    summed). Cases whose D and E are multiples of 8 (batch > 1, N not a multiple of the 4 rows
+    a thread) launch ``state_vec`` and ``attend_vec``; the rest fall back to the tile kernels."""
+    import torch
+
+    from twins_rt import verify
+    from twins_rt.kernel_config import kernel_config
+    from twins_rt.ops.linear_attention import warp as impl
+
+    monkeypatch.setattr(impl, "VEC_ROWS", rows)
+    cases = [c for c in verify.cases("test") if c.op == "linear_attention"]
+    vec_cases = 0
+    with kernel_config(attention_forward="vec"):
+        with torch.no_grad():
+            for case in cases:
+                x = case.build(torch.Generator().manual_seed(0), torch.device("cpu"), torch.float64)
+                warp_launches.clear()
+                got = case.call(x, "warp")
+                torch.testing.assert_close(got, case.reference(x), atol=1e-10, rtol=1e-10, msg=lambda m: f"{case.id}: {m}")
+                fits = x["q"].shape[-1] % 8 == 0 and x["v"].shape[-1] % 8 == 0
+                vec_cases += fits
+                want = ["state_vec", "attend_vec"] if fits else ["state", "attend"]
+                assert warp_launches == want, (case.id, warp_launches)
+        results = [verify.compare(case, "warp", device="cpu", dtype=torch.float32) for case in cases]
+    failed = [f"{r.case}: {r.message or r.worst_rel}" for r in results if not r.passed]
+    assert not failed and len(results) == len(cases) >= 4, failed
+    assert vec_cases >= 2
+
+
+def test_vec_linear_attention_operands_strided_unaligned_float16_and_non_finite(monkeypatch, warp_float16_on_cpu):
+    """The vec forward (D-68) on operands it cannot view as they are (a transposed key, a value
+    sliced out of a wider tensor, a query one element into its storage: not 16-byte aligned)
+    gives the contiguous result; float16 as CUDA runs it (accumulated in float32) against the
+    float32 reference; and non-finite inputs: a NaN key makes every output NaN, a NaN or
+    infinite query only its own row, as in the reference."""
+    import torch
+
+    from twins_rt import ops
+    from twins_rt.kernel_config import kernel_config
+    from twins_rt.ops.linear_attention import reference, warp as impl
+
+    monkeypatch.setattr(impl, "VEC_ROWS", 8)
+    gen = torch.Generator().manual_seed(3)
+    q, k = (torch.randn((2, 21, 16), generator=gen) for _ in range(2))
+    v = torch.randn((2, 21, 24), generator=gen)
+    with kernel_config(attention_forward="vec"):
+        want = ops.linear_attention(q, k, v, backend="warp")
+        torch.testing.assert_close(want, reference.linear_attention(q, k, v), atol=1e-5, rtol=1e-5)
+        q_off = torch.randn(2 * 21 * 16 + 1, generator=gen)
+        q_off[1:] = q.flatten()
+        q_un = q_off[1:].view(2, 21, 16)
+        k_t = k.transpose(1, 2).contiguous().transpose(1, 2)
+        v_wide = torch.cat([v, torch.randn((2, 21, 5), generator=gen)], dim=2)[:, :, :24]
+        assert q_un.data_ptr() % 16 and k_t.stride(-1) != 1 and not v_wide.is_contiguous()
+        torch.testing.assert_close(ops.linear_attention(q_un, k_t, v_wide, backend="warp"), want, atol=1e-6, rtol=1e-6)
+        got = ops.linear_attention(q.half(), k.half(), v.half(), backend="warp")
+        assert got.dtype == torch.float16
+        torch.testing.assert_close(got.float(), reference.linear_attention(q.half().float(), k.half().float(),
+                                                                         v.half().float()), atol=2e-3, rtol=2e-3)
+        for name, (b, n, d), bad in (("q", (1, 4, 2), float("nan")), ("q", (0, 7, 9), float("inf")),
+                                     ("q", (0, 3, 1), float("-inf")), ("k", (1, 3, 0), float("nan"))):
+            x = {"q": q.clone(), "k": k.clone(), "v": v}
+            x[name][b, n, d] = bad
+            got = ops.linear_attention(x["q"], x["k"], x["v"], backend="warp")
+            want_bad = reference.linear_attention(x["q"], x["k"], x["v"])
+            assert torch.equal(torch.isfinite(got), torch.isfinite(want_bad)), name
+            both = torch.isfinite(got)
+            torch.testing.assert_close(got[both], want_bad[both], atol=1e-5, rtol=1e-5)
+
+
 def test_simt_linear_attention_float16_and_non_finite_inputs(monkeypatch, warp_float16_on_cpu):
     """float16 as CUDA runs it (accumulated in float32; the registry keeps float16 off Warp's CPU
     backend, allowed here) against the float32 reference, and non-finite inputs: a NaN key

@@ -101,8 +101,9 @@ class KernelConfig:
     #: repeating its head's arithmetic) or ``"channels"`` (a thread per 8 channels: each sample's
     #: arithmetic once for them)
     deform_forward: str = "split4x2"
-    #: linear attention's forward: ``"tile"`` (Warp tile GEMMs, the measured one) or ``"simt"``
-    #: (register-blocked, no tiles; D-61, opt-in)
+    #: linear attention's forward: ``"tile"`` (Warp tile GEMMs, the measured one), ``"simt"``
+    #: (register-blocked, no tiles; D-61, opt-in) or ``"vec"`` (operands read as vectors of 8,
+    #: ``D`` and ``E`` multiples of 8, else ``tile``; D-68, opt-in)
     attention_forward: str = "tile"
     #: its backward: ``"tile"`` (the measured one) or ``"simt"`` (``state_simt`` and
     #: ``gemm_simt``; D-61, opt-in)
@@ -225,7 +226,7 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
     _named("stereo_forward", "TWINS_RT_STEREO_FORWARD", "gather", "taps", "window", "rows", "pooled"),
     _named("stereo_backward", "TWINS_RT_STEREO_BACKWARD", "auto", "levels", "chunks", "strips", "gather", "rows"),
     _named("deform_forward", "TWINS_RT_DEFORM_FORWARD", "split4x2", "split4x4", "split", "split4", "lanes", "channels"),
-    _named("attention_forward", "TWINS_RT_ATTENTION_FORWARD", "tile", "simt"),
+    _named("attention_forward", "TWINS_RT_ATTENTION_FORWARD", "tile", "simt", "vec"),
     _named("attention_backward", "TWINS_RT_ATTENTION_BACKWARD", "tile", "simt"),
     _named("dwconv_forward", "TWINS_RT_DWCONV_FORWARD", "rows", "strips", "rows4", "rows2"),
     Switch("kernel_bundle", "TWINS_RT_KERNEL_BUNDLE", CALL, _bundle_dirs, _paths_or_none,

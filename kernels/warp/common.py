@@ -51,6 +51,14 @@ def phi(x: Any):
 
 
 @wp.func
+def phi_sel(x: Any):
+    """``phi`` without a branch: ``exp(x)`` is always computed and selected away where ``x > 0``
+    (an infinite ``exp`` included), so a warp whose lanes differ in sign does not diverge around
+    the exponential (sm_90: ``phi``'s branch is a convergence barrier pair a value)."""
+    return wp.where(x > type(x)(0.0), x + type(x)(1.0), wp.exp(x))
+
+
+@wp.func
 def dphi(x: Any):
     """Derivative of ``elu(x) + 1``: 1 for x > 0, exp(x) otherwise."""
     if x > type(x)(0.0):

@@ -13,6 +13,11 @@ Shapes are 3-D ``(B, rows, cols)``. The state is kept as ``SZ = [S | z]`` ``(B, 
   outputs a thread), ``V`` extended by its ones column in the kernel.
 - ``gemm_simt`` (``attention_backward = "simt"``, opt-in, D-61): the backward's three GEMMs
   register-blocked (``RT x RJ`` outputs a thread), ``phi`` / ones column / ``phi'`` by flags.
+- ``state_vec`` and ``attend_vec`` (``attention_forward = "vec"``, opt-in, D-68; ``D`` and ``E``
+  multiples of ``VW``): ``K``, ``V``, ``Q`` and ``S`` viewed as vectors of ``VW`` (one index
+  computation for ``VW`` values), ``VW x VW`` sums a thread of the state (``z``'s ``VW`` beside
+  them, no ones column), ``RV x VW`` outputs a thread of the attend pass; ``S`` and ``z`` in
+  one flat buffer ``[S (D*E) | z (D)]`` per partial.
 - ``rowstats`` (thread per row; ``rowstats4``, the simt backward's, four reads a step):
   ``den_n``, ``c_n = g_n . out_n / den_n``, writes
   ``Gext = [g / den | -c]`` ``(B, N, E+1)``.
@@ -268,8 +273,92 @@ def gemm_simt(a: wp.array3d(dtype=Any), bm: wp.array3d(dtype=Any), z: wp.array3d
                 out[b, r0 + r, c0 + c] = out.dtype(val)
 
 
+VW = wp.constant(8)  # vector width of state_vec / attend_vec: D and E are read in vectors of VW
+RV = wp.constant(4)  # rows of Q a thread of attend_vec computes
+
+
+@wp.kernel(enable_backward=False)
+def state_vec(a: wp.array3d(dtype=Any), v: wp.array3d(dtype=Any), part: wp.array3d(dtype=Any), steps: int,
+              scale: Any):
+    """``part[b, p] = [phi(A_chunk)^T V_chunk | phi(A_chunk)^T 1]`` flat (``D*E`` then ``D``) over
+    rows ``p*steps ..`` (``attention_forward = "vec"``, D-68). ``a`` ``(B, M, D/VW)`` and ``v``
+    ``(B, M, E/VW)`` hold vectors of ``VW``; a thread per ``(b*P + p, VW rows of D, VW columns of
+    E)`` (launch ``(B*P, D/VW, E/VW)``) keeps its ``VW x VW`` sums and ``VW`` sums of ``phi(A)``
+    in registers and reads one vector of each operand a row: ``VW * VW`` multiply-adds for two
+    index computations (``state_simt``: 32 for 12, each clamped and selected). The thread of
+    column block 0 writes ``z``."""
+    bp, ib, jb = wp.tid()
+    nparts = part.shape[1]
+    bb = bp // nparts
+    p = bp - bb * nparts
+    e = v.shape[2] * VW
+    d = a.shape[2] * VW
+    acc = wp.matrix(dtype=type(scale), shape=(VW, VW))
+    zs = wp.vector(dtype=type(scale), length=VW)
+    m0 = p * steps
+    for t in range(m0, wp.min(m0 + steps, a.shape[1])):
+        kv = a[bb, t, ib]
+        vv = v[bb, t, jb]
+        ka = wp.vector(dtype=type(scale), length=VW)
+        vb = wp.vector(dtype=type(scale), length=VW)
+        for r in range(VW):
+            ka[r] = _c.phi_sel(type(scale)(kv[r]))
+            vb[r] = type(scale)(vv[r])
+        acc += wp.outer(ka, vb)
+        zs += ka
+    base = ib * VW * e + jb * VW
+    for r in range(VW):
+        for c in range(VW):
+            part[bb, p, base + r * e + c] = acc[r, c]
+    if jb == 0:
+        for r in range(VW):
+            part[bb, p, d * e + ib * VW + r] = zs[r]
+
+
+@wp.kernel(enable_backward=False)
+def attend_vec(q: wp.array3d(dtype=Any), s: wp.array3d(dtype=Any), z: wp.array2d(dtype=Any),
+               out: wp.array3d(dtype=Any), eps: Any):
+    """``out = (phi(Q) @ S) / (phi(Q) @ z + eps)`` (``attention_forward = "vec"``, D-68). ``q``
+    ``(B, N, D/VW)`` and ``s`` ``(B, D, E/VW)`` hold vectors of ``VW``; a thread per ``(b, RV rows,
+    VW columns)`` (launch ``(B, ceil(N/RV), E/VW)``) keeps ``RV x VW`` numerators and ``RV``
+    denominators in registers. Per block of ``VW`` of ``D`` it reads a ``VW x VW`` block of ``S``
+    (``VW`` vectors), ``VW`` values of ``z`` and one vector of each of its ``RV`` rows of ``Q``:
+    ``RV * VW * VW`` multiply-adds. Rows past ``N`` read row ``N - 1`` and store nothing."""
+    b, tb, jb = wp.tid()
+    n = q.shape[1]
+    t0 = tb * RV
+    num = wp.matrix(dtype=type(eps), shape=(RV, VW))
+    den = wp.vector(dtype=type(eps), length=RV)
+    for r in range(RV):
+        den[r] = eps
+    for dc in range(q.shape[2]):
+        sm = wp.matrix(dtype=type(eps), shape=(VW, VW))
+        zc = wp.vector(dtype=type(eps), length=VW)
+        for u in range(VW):
+            sv = s[b, dc * VW + u, jb]
+            for c in range(VW):
+                sm[u, c] = sv[c]
+            zc[u] = z[b, dc * VW + u]
+        for r in range(RV):
+            qv = q[b, wp.min(t0 + r, n - 1), dc]
+            for u in range(VW):
+                x = _c.phi_sel(type(eps)(qv[u]))
+                den[r] += x * zc[u]
+                for c in range(VW):
+                    num[r, c] += x * sm[u, c]
+    for r in range(RV):
+        if t0 + r < n:
+            inv = type(eps)(1.0) / den[r]  # one division a row (each is a checked slow path on sm_90)
+            for c in range(VW):
+                out[b, t0 + r, jb * VW + c] = out.dtype(num[r, c] * inv)
+
+
 def _a3(t):
     return wp.array3d(dtype=t)
+
+
+def _va3(t):
+    return wp.array3d(dtype=wp.types.vector(length=VW, dtype=t))
 
 
 _c.overload_all(state, lambda io, acc: {"a": _a3(io), "b": _a3(io), "part": wp.array4d(dtype=acc), "scale": acc})
@@ -290,3 +379,6 @@ for _io, _acc in _c.DTYPE_PAIRS:
         wp.overload(state_simt, {"a": _a3(_io), "v": _a3(_acc), "part": wp.array4d(dtype=_acc), "scale": _acc})
 _c.overload_all(attend_simt, lambda io, acc: {"q": _a3(io), "sz": _a3(acc), "out": _a3(io), "eps": acc})
 _c.overload_all(gemm_phi_nn, lambda io, acc: {"a": _a3(io), "y": _a3(acc), "out": _a3(io), "scale": acc})
+_c.overload_all(state_vec, lambda io, acc: {"a": _va3(io), "v": _va3(io), "part": _a3(acc), "scale": acc})
+_c.overload_all(attend_vec, lambda io, acc: {"q": _va3(io), "s": _va3(acc), "z": wp.array2d(dtype=acc),
+                                             "out": _a3(io), "eps": acc})

@@ -1,9 +1,11 @@
 """Warp launchers of linear attention (kernels: ``kernels/warp/linear_attention.py``).
 
 Forward, the ``attention_forward`` switch: ``tile`` (the default: 2 kernel launches + 1 torch sum,
-split-K partials of ``SZ = phi(K)^T [V | 1]`` reduced deterministically, + ``attend``) or
+split-K partials of ``SZ = phi(K)^T [V | 1]`` reduced deterministically, + ``attend``),
 ``simt`` (opt-in, D-61: ``state_simt`` over row chunks, their partials summed, + ``attend_simt``;
-``V``'s ones column made in the kernel, no concatenated copy). The ``attention_backward`` switch:
+``V``'s ones column made in the kernel, no concatenated copy) or ``vec`` (opt-in, D-68, where
+``D`` and ``E`` are multiples of 8: ``state_vec`` over row chunks into flat ``[S | z]``
+partials, summed, + ``attend_vec``; every operand read as vectors of 8). The ``attention_backward`` switch:
 ``tile`` (the default, below) or ``simt`` (opt-in, D-61: ``state_simt`` and ``gemm_simt``,
 :func:`_backward_simt`). Backward gets the forward's output (saved for it,
 ``BACKWARD_USES_OUTPUT``), recomputes only ``SZ`` (``(B, D, E+1)``, too small to be worth a
@@ -24,6 +26,11 @@ BACKWARD_USES_OUTPUT = True
 
 #: threads the simt state pass aims at (its row chunks: enough partials to fill an H100)
 SIMT_THREADS = 65536
+#: threads the vec state pass aims at: its partials are ``D*(E+1)`` values each (3.7 MB written
+#: and read again at 100 chunks of the model's D = E = 96), so fewer than the simt pass's
+VEC_THREADS = 16384
+#: rows a chunk of the vec state pass: None = :data:`VEC_THREADS`' rule; tests set a small value
+VEC_ROWS: int | None = None
 #: rows a chunk of the simt state pass at most: None = :data:`SIMT_THREADS`' rule; tests set a
 #: small value to force several partials
 SIMT_ROWS: int | None = None
@@ -73,12 +80,20 @@ def _sz_simt(a: torch.Tensor, v: torch.Tensor, *, ones: bool = True) -> torch.Te
 
 def kernels_for(switch: str, d: int, e: int) -> str:
     """The kernels a call runs: the ``attention_forward`` or ``attention_backward`` switch's
-    choice (``tile``, the default, or ``simt``); ``simt`` needs ``D, E >= 1`` (its clamped
-    reads), else ``tile``."""
+    choice (``tile``, the default, ``simt`` or the forward's ``vec``); ``simt`` needs
+    ``D, E >= 1`` (its clamped reads) and ``vec`` ``D`` and ``E`` multiples of ``VW`` (8), else
+    ``tile``."""
     choice = kernel_config.get(switch)
-    if choice not in ("tile", "simt"):
+    if choice not in kernel_config.SWITCHES[switch].choices:
         raise ValueError(f"{switch} must be {kernel_config.SWITCHES[switch].expected}, got {choice!r}")
-    return "simt" if choice == "simt" and d >= 1 and e >= 1 else "tile"
+    if choice == "simt":
+        return "simt" if d >= 1 and e >= 1 else "tile"
+    if choice == "vec":
+        w = rt.kernels("linear_attention").VW
+        return "vec" if d >= 1 and e >= 1 and d % w == 0 and e % w == 0 else "tile"
+    if choice == "tile":
+        return "tile"
+    raise ValueError(f"{switch}: no kernels for {choice!r}")
 
 
 def _gemm_simt(a: torch.Tensor, bm: torch.Tensor, z: torch.Tensor, out: torch.Tensor, *, phi_a: bool = False,
@@ -120,9 +135,42 @@ def _backward_simt(grad: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torc
     return gq, gk, gv
 
 
+def _vecs(t: torch.Tensor, w: int) -> torch.Tensor:
+    """``(B, R, C)`` ``t`` as ``(B, R, C/w, w)`` with a contiguous, 16-byte aligned last
+    dimension (a copy only where ``t`` has neither), for :func:`rt.arr_vec`."""
+    t = t if t.stride(-1) == 1 else t.contiguous()
+    return rt.aligned16(t).unflatten(-1, (t.shape[-1] // w, w))
+
+
+def _forward_vec(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, eps: float) -> torch.Tensor:
+    """``state_vec`` over row chunks (about :data:`VEC_THREADS` threads), the partials summed in a
+    fixed order, then ``attend_vec`` (``attention_forward = "vec"``, D-68)."""
+    kk = rt.kernels("linear_attention")
+    w = kk.VW
+    bsz, m, d = k.shape
+    n, e = q.shape[1], v.shape[2]
+    per = (d // w) * (e // w)  # threads a chunk
+    rows = max(16, rt.cdiv(m * per * bsz, VEC_THREADS)) if VEC_ROWS is None else VEC_ROWS
+    parts = max(1, rt.cdiv(m, rows))
+    part = torch.empty((bsz, parts, d * e + d), device=q.device, dtype=rt.acc_dtype(q.dtype))
+    rt.launch(kk.state_vec, (bsz * parts, d // w, e // w),
+              [rt.arr_vec(_vecs(k, w), w), rt.arr_vec(_vecs(v, w), w), rt.arr(part), rows, rt.acc(q.dtype, 1.0)],
+              q.device)
+    sz = part[:, 0] if parts == 1 else part.sum(1)
+    s = sz[:, :d * e].view(bsz, d, e // w, w)
+    out = torch.empty((bsz, n, e), device=q.device, dtype=q.dtype)
+    rt.launch(kk.attend_vec, (bsz, rt.cdiv(n, kk.RV), e // w),
+              [rt.arr_vec(_vecs(q, w), w), rt.arr_vec(s, w), rt.arr(sz[:, d * e:]), rt.arr(out), rt.acc(q.dtype, eps)],
+              q.device)
+    return out
+
+
 def forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, eps: float) -> torch.Tensor:
     """``(B,N,D), (B,M,D), (B,M,E) -> (B,N,E)``."""
-    if kernels_for("attention_forward", q.shape[2], v.shape[2]) == "simt":
+    chosen = kernels_for("attention_forward", q.shape[2], v.shape[2])
+    if chosen == "vec":
+        return _forward_vec(q, k, v, eps=eps)
+    if chosen == "simt":
         kk = rt.kernels("linear_attention")
         sz = _sz_simt(k, v)
         b, n, _ = q.shape
