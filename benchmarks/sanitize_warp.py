@@ -194,7 +194,7 @@ STEREO_CHOICES = (("rows", "strips"), ("gather", "gather"), ("gather", "strips")
 #: the deformable sampling's other forward kernels (``deform_forward``), on all of its cases
 DEFORM_CHOICES = ("channels", "lanes", "split", "split4", "split4x4")
 #: linear attention's other forward and backward (``attention_forward``, ``_backward``), on all of its cases
-ATTENTION_CHOICES = (("simt", "tile"), ("tile", "simt"), ("vec", "tile"))
+ATTENTION_CHOICES = (("simt", "tile"), ("tile", "simt"), ("vec", "vec"))
 #: the depthwise convolution's ``rows`` kernels, each at every size
 DWCONV_CHOICES = ("rows4", "rows2")
 #: the pairwise layer's other forward kernels (``pairwise_forward``), on all of its cases

@@ -667,6 +667,95 @@ def test_vec_linear_attention_operands_strided_unaligned_float16_and_non_finite(
             torch.testing.assert_close(got[both], want_bad[both], atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.parametrize("rows", [None, 4])
+def test_vec_linear_attention_backward_matches_the_reference(monkeypatch, rows, warp_launches):
+    """``attention_backward = "vec"`` (D-69): every case of the op's table, gradients against the
+    reference in float64 to 1e-10 (cases whose D and E are multiples of 8 run ``rowstats_vec``,
+    ``grad_rows_vec``, ``state_vec_w`` and ``rows_phi_vec`` and none of the tile backward's
+    kernels; the rest the tile ones) and through ``verify.compare`` in float32, with the default
+    row chunks and chunks of 4; a gradient to one input runs only its kernels; float64
+    gradcheck; strided and expanded gradients."""
+    import torch
+
+    from twins_rt import ops, verify
+    from twins_rt.kernel_config import kernel_config
+    from twins_rt.ops.linear_attention import reference, warp as impl
+
+    monkeypatch.setattr(impl, "VEC_ROWS", rows)
+    cases = [c for c in verify.cases("test") if c.op == "linear_attention"]
+    vec_cases = 0
+    with kernel_config(attention_backward="vec"):
+        for case in cases:
+            x = case.build(torch.Generator().manual_seed(1), torch.device("cpu"), torch.float64)
+            leaves = [x[n].detach().requires_grad_() for n in ("q", "k", "v")]
+            out = ops.linear_attention(*leaves, backend="warp")
+            g = torch.randn(out.shape, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+            warp_launches.clear()
+            got = torch.autograd.grad(out, leaves, g)
+            fits = x["q"].shape[-1] % 8 == 0 and x["v"].shape[-1] % 8 == 0
+            vec_cases += fits
+            kernels = set(warp_launches)
+            if fits:
+                assert {"state_vec", "rowstats_vec", "grad_rows_vec", "state_vec_w", "rows_phi_vec"} == kernels, kernels
+            else:
+                assert not any(k.endswith("_vec") or k.endswith("_vec_w") for k in kernels), kernels
+            refs = [t.detach().requires_grad_() for t in leaves]
+            want = torch.autograd.grad(reference.linear_attention(*refs), refs, g)
+            for name, a, b in zip("qkv", got, want):
+                torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-10, msg=lambda m: f"{case.id} g{name}: {m}")
+        results = [verify.compare(case, "warp", device="cpu", dtype=torch.float32) for case in cases]
+        gen = torch.Generator().manual_seed(4)
+        q, k = (torch.randn((2, 9, 8), generator=gen, dtype=torch.float64).requires_grad_() for _ in range(2))
+        v = torch.randn((2, 9, 16), generator=gen, dtype=torch.float64).requires_grad_()
+        assert torch.autograd.gradcheck(lambda a, b, c: ops.linear_attention(a, b, c, backend="warp"), (q, k, v),
+                                        eps=1e-6, atol=1e-7)
+        warp_launches.clear()
+        gq, = torch.autograd.grad(ops.linear_attention(q, k.detach(), v.detach(), backend="warp"), [q],
+                                  torch.randn((2, 9, 16), generator=gen, dtype=torch.float64))
+        assert "state_vec_w" not in warp_launches and "rows_phi_vec" not in warp_launches, warp_launches
+        for g in (torch.randn((2, 16, 9), generator=gen, dtype=torch.float64).transpose(1, 2),  # strided
+                  torch.ones((), dtype=torch.float64).expand(2, 9, 16)):  # expanded (a sum's gradient)
+            out = ops.linear_attention(q, k, v, backend="warp")
+            got = torch.autograd.grad(out, [q, k, v], g)
+            want = torch.autograd.grad(reference.linear_attention(q, k, v), [q, k, v], g)
+            for a, b in zip(got, want):
+                torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-10)
+    failed = [f"{r.case}: {r.message or r.worst_rel}" for r in results if not r.passed]
+    assert not failed and len(results) == len(cases) >= 4, failed
+    assert vec_cases >= 2
+
+
+def test_vec_linear_attention_backward_in_float16_as_cuda_runs_it(warp_float16_on_cpu):
+    """float16 I/O through the vec forward and backward (float32 ``g / den`` into ``grad_rows_vec``
+    and ``state_vec_w``: their mixed overloads) against the float32 reference's gradients, and
+    a NaN key: every gradient NaN, as in the reference."""
+    import torch
+
+    from twins_rt import ops
+    from twins_rt.kernel_config import kernel_config
+    from twins_rt.ops.linear_attention import reference
+
+    gen = torch.Generator().manual_seed(6)
+    base = [torch.randn(s, generator=gen) * 0.5 for s in ((1, 21, 16), (1, 17, 16), (1, 17, 8))]
+    g = torch.randn((1, 21, 8), generator=gen)
+    half = [t.half().requires_grad_() for t in base]
+    full = [t.half().float().requires_grad_() for t in base]
+    with kernel_config(attention_forward="vec", attention_backward="vec"):
+        got = torch.autograd.grad(ops.linear_attention(*half, backend="warp"), half, g.half())
+        want = torch.autograd.grad(reference.linear_attention(*full), full, g)
+        for a, b in zip(got, want):
+            assert a.dtype == torch.float16
+            torch.testing.assert_close(a.float(), b, atol=5e-3, rtol=5e-3)
+        bad = [t.detach().clone().requires_grad_() for t in base]
+        with torch.no_grad():
+            bad[1][0, 3, 0] = float("nan")
+        got = torch.autograd.grad(ops.linear_attention(*bad, backend="warp"), bad, g)
+    refs = [t.detach().clone().requires_grad_() for t in bad]
+    want = torch.autograd.grad(reference.linear_attention(*refs), refs, g)
+    for a, b in zip(got, want):
+        assert torch.equal(torch.isfinite(a), torch.isfinite(b)) and not torch.isfinite(b).all()
+
+
 def test_simt_linear_attention_float16_and_non_finite_inputs(monkeypatch, warp_float16_on_cpu):
     """float16 as CUDA runs it (accumulated in float32; the registry keeps float16 off Warp's CPU
     backend, allowed here) against the float32 reference, and non-finite inputs: a NaN key

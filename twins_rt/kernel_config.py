@@ -105,8 +105,8 @@ class KernelConfig:
     #: (register-blocked, no tiles; D-61, opt-in) or ``"vec"`` (operands read as vectors of 8,
     #: ``D`` and ``E`` multiples of 8, else ``tile``; D-68, opt-in)
     attention_forward: str = "tile"
-    #: its backward: ``"tile"`` (the measured one) or ``"simt"`` (``state_simt`` and
-    #: ``gemm_simt``; D-61, opt-in)
+    #: its backward: ``"tile"`` (the measured one), ``"simt"`` (``state_simt`` and
+    #: ``gemm_simt``; D-61, opt-in) or ``"vec"`` (the vec kernels; D-69, opt-in)
     attention_backward: str = "tile"
     #: the depthwise convolution's forward kernel (also its input gradient's): ``"rows"`` (by the
     #: launch's size: 4 rows of 8 outputs a thread, the taps in registers, where the launch is
@@ -227,7 +227,7 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
     _named("stereo_backward", "TWINS_RT_STEREO_BACKWARD", "auto", "levels", "chunks", "strips", "gather", "rows"),
     _named("deform_forward", "TWINS_RT_DEFORM_FORWARD", "split4x2", "split4x4", "split", "split4", "lanes", "channels"),
     _named("attention_forward", "TWINS_RT_ATTENTION_FORWARD", "tile", "simt", "vec"),
-    _named("attention_backward", "TWINS_RT_ATTENTION_BACKWARD", "tile", "simt"),
+    _named("attention_backward", "TWINS_RT_ATTENTION_BACKWARD", "tile", "simt", "vec"),
     _named("dwconv_forward", "TWINS_RT_DWCONV_FORWARD", "rows", "strips", "rows4", "rows2"),
     Switch("kernel_bundle", "TWINS_RT_KERNEL_BUNDLE", CALL, _bundle_dirs, _paths_or_none,
            "None or a list of folders"),

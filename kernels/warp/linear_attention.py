@@ -18,6 +18,9 @@ Shapes are 3-D ``(B, rows, cols)``. The state is kept as ``SZ = [S | z]`` ``(B, 
   computation for ``VW`` values), ``VW x VW`` sums a thread of the state (``z``'s ``VW`` beside
   them, no ones column), ``RV x VW`` outputs a thread of the attend pass; ``S`` and ``z`` in
   one flat buffer ``[S (D*E) | z (D)]`` per partial.
+- ``state_vec_w``, ``rowstats_vec``, ``grad_rows_vec`` and ``rows_phi_vec``
+  (``attention_backward = "vec"``, opt-in, D-69): the backward's passes in the same layout,
+  ``attend_vec`` and they from one row-kernel factory.
 - ``rowstats`` (thread per row; ``rowstats4``, the simt backward's, four reads a step):
   ``den_n``, ``c_n = g_n . out_n / den_n``, writes
   ``Gext = [g / den | -c]`` ``(B, N, E+1)``.
@@ -273,85 +276,169 @@ def gemm_simt(a: wp.array3d(dtype=Any), bm: wp.array3d(dtype=Any), z: wp.array3d
                 out[b, r0 + r, c0 + c] = out.dtype(val)
 
 
-VW = wp.constant(8)  # vector width of state_vec / attend_vec: D and E are read in vectors of VW
-RV = wp.constant(4)  # rows of Q a thread of attend_vec computes
+VW = wp.constant(8)  # vector width of the vec kernels: D and E are read in vectors of VW
+RV = wp.constant(4)  # rows a thread of the vec row kernels (attend_vec, grad_rows_vec, rows_phi_vec) computes
 
 
-@wp.kernel(enable_backward=False)
-def state_vec(a: wp.array3d(dtype=Any), v: wp.array3d(dtype=Any), part: wp.array3d(dtype=Any), steps: int,
-              scale: Any):
-    """``part[b, p] = [phi(A_chunk)^T V_chunk | phi(A_chunk)^T 1]`` flat (``D*E`` then ``D``) over
-    rows ``p*steps ..`` (``attention_forward = "vec"``, D-68). ``a`` ``(B, M, D/VW)`` and ``v``
-    ``(B, M, E/VW)`` hold vectors of ``VW``; a thread per ``(b*P + p, VW rows of D, VW columns of
-    E)`` (launch ``(B*P, D/VW, E/VW)``) keeps its ``VW x VW`` sums and ``VW`` sums of ``phi(A)``
-    in registers and reads one vector of each operand a row: ``VW * VW`` multiply-adds for two
-    index computations (``state_simt``: 32 for 12, each clamped and selected). The thread of
-    column block 0 writes ``z``."""
-    bp, ib, jb = wp.tid()
-    nparts = part.shape[1]
-    bb = bp // nparts
-    p = bp - bb * nparts
-    e = v.shape[2] * VW
-    d = a.shape[2] * VW
-    acc = wp.matrix(dtype=type(scale), shape=(VW, VW))
-    zs = wp.vector(dtype=type(scale), length=VW)
-    m0 = p * steps
-    for t in range(m0, wp.min(m0 + steps, a.shape[1])):
-        kv = a[bb, t, ib]
-        vv = v[bb, t, jb]
-        ka = wp.vector(dtype=type(scale), length=VW)
-        vb = wp.vector(dtype=type(scale), length=VW)
+def _state_vec_kernel(weighted: bool, name: str, doc: str):
+    """The vec state pass; ``weighted``: ``z``'s sums are of ``phi(A) * w`` (one value of ``w`` a
+    row), else of ``phi(A)`` (a captured constant)."""
+
+    def kernel(a: wp.array3d(dtype=Any), v: wp.array3d(dtype=Any), w: wp.array2d(dtype=Any),
+               part: wp.array3d(dtype=Any), steps: int, scale: Any):
+        bp, ib, jb = wp.tid()
+        nparts = part.shape[1]
+        bb = bp // nparts
+        p = bp - bb * nparts
+        e = v.shape[2] * VW
+        d = a.shape[2] * VW
+        acc = wp.matrix(dtype=type(scale), shape=(VW, VW))
+        zs = wp.vector(dtype=type(scale), length=VW)
+        m0 = p * steps
+        for t in range(m0, wp.min(m0 + steps, a.shape[1])):
+            kv = a[bb, t, ib]
+            vv = v[bb, t, jb]
+            ka = wp.vector(dtype=type(scale), length=VW)
+            vb = wp.vector(dtype=type(scale), length=VW)
+            for r in range(VW):
+                ka[r] = _c.phi_sel(type(scale)(kv[r]))
+                vb[r] = type(scale)(vv[r])
+            acc += wp.outer(ka, vb)
+            if wp.static(weighted):
+                zs += ka * w[bb, t]
+            else:
+                zs += ka
+        base = ib * VW * e + jb * VW
         for r in range(VW):
-            ka[r] = _c.phi_sel(type(scale)(kv[r]))
-            vb[r] = type(scale)(vv[r])
-        acc += wp.outer(ka, vb)
-        zs += ka
-    base = ib * VW * e + jb * VW
-    for r in range(VW):
-        for c in range(VW):
-            part[bb, p, base + r * e + c] = acc[r, c]
-    if jb == 0:
-        for r in range(VW):
-            part[bb, p, d * e + ib * VW + r] = zs[r]
+            for c in range(VW):
+                part[bb, p, base + r * e + c] = acc[r, c]
+        if jb == 0:
+            for r in range(VW):
+                part[bb, p, d * e + ib * VW + r] = zs[r]
+
+    kernel.__name__ = kernel.__qualname__ = name
+    kernel.__doc__ = doc
+    return wp.kernel(enable_backward=False)(kernel)
 
 
-@wp.kernel(enable_backward=False)
-def attend_vec(q: wp.array3d(dtype=Any), s: wp.array3d(dtype=Any), z: wp.array2d(dtype=Any),
-               out: wp.array3d(dtype=Any), eps: Any):
-    """``out = (phi(Q) @ S) / (phi(Q) @ z + eps)`` (``attention_forward = "vec"``, D-68). ``q``
-    ``(B, N, D/VW)`` and ``s`` ``(B, D, E/VW)`` hold vectors of ``VW``; a thread per ``(b, RV rows,
-    VW columns)`` (launch ``(B, ceil(N/RV), E/VW)``) keeps ``RV x VW`` numerators and ``RV``
-    denominators in registers. Per block of ``VW`` of ``D`` it reads a ``VW x VW`` block of ``S``
-    (``VW`` vectors), ``VW`` values of ``z`` and one vector of each of its ``RV`` rows of ``Q``:
+state_vec = _state_vec_kernel(False, "state_vec", """``part[b, p] = [phi(A_chunk)^T V_chunk | phi(A_chunk)^T 1]``
+    flat (``D*E`` then ``D``) over rows ``p*steps ..`` (``attention_forward = "vec"``, D-68; ``w``
+    unread). ``a`` ``(B, M, D/VW)`` and ``v`` ``(B, M, E/VW)`` hold vectors of ``VW``; a thread per
+    ``(b*P + p, VW rows of D, VW columns of E)`` (launch ``(B*P, D/VW, E/VW)``) keeps its ``VW x VW``
+    sums and ``VW`` sums of ``phi(A)`` in registers and reads one vector of each operand a row:
+    ``VW * VW`` multiply-adds for two index computations (``state_simt``: 32 for 12, each clamped
+    and selected). The thread of column block 0 writes ``z``.""")
+state_vec_w = _state_vec_kernel(True, "state_vec_w", """``state_vec`` with ``z``'s part ``phi(A_chunk)^T w_chunk``
+    (``attention_backward = "vec"``, D-69: ``[gS | gz] = phi(Q)^T [g / den | -c]``, ``w`` ``(B, M)``
+    the ``-c`` column).""")
+
+
+def _rows_vec_kernel(phi_a: bool, trans: bool, epilogue: str, name: str, doc: str):
+    """A vec row kernel: ``out[b, n, j] = epilogue(sum_i f(A[b, n, i]) M[b, i, j])`` with ``f`` =
+    ``phi`` (``phi_a``) or the identity, ``M`` read as ``m[b, i, j]`` or, with ``trans``, as
+    ``m[b, j, i]`` (its 8x8 blocks transposed as they are read); ``epilogue``: ``"attend"``
+    (divided by ``f(A[b, n]) . zz[b] + eps``), ``"grad"`` (plus ``w[b, n] * zz[b, j]``, ``w`` = 1
+    where ``has_w`` is 0, times ``phi'(x[b, n, j])``) or ``"plain"``. ``a`` ``(B, N, I/VW)`` and
+    ``m`` hold vectors of ``VW``; a thread per ``(b, RV rows, VW columns)`` (launch ``(B,
+    ceil(N/RV), J/VW)``) keeps ``RV x VW`` sums in registers and reads per block of ``VW`` of ``I``
+    one ``VW x VW`` block of ``M`` (``VW`` vectors) and one vector of each of its rows of ``A``:
     ``RV * VW * VW`` multiply-adds. Rows past ``N`` read row ``N - 1`` and store nothing."""
-    b, tb, jb = wp.tid()
-    n = q.shape[1]
-    t0 = tb * RV
-    num = wp.matrix(dtype=type(eps), shape=(RV, VW))
-    den = wp.vector(dtype=type(eps), length=RV)
-    for r in range(RV):
-        den[r] = eps
-    for dc in range(q.shape[2]):
-        sm = wp.matrix(dtype=type(eps), shape=(VW, VW))
-        zc = wp.vector(dtype=type(eps), length=VW)
-        for u in range(VW):
-            sv = s[b, dc * VW + u, jb]
-            for c in range(VW):
-                sm[u, c] = sv[c]
-            zc[u] = z[b, dc * VW + u]
-        for r in range(RV):
-            qv = q[b, wp.min(t0 + r, n - 1), dc]
-            for u in range(VW):
-                x = _c.phi_sel(type(eps)(qv[u]))
-                den[r] += x * zc[u]
-                for c in range(VW):
-                    num[r, c] += x * sm[u, c]
-    for r in range(RV):
-        if t0 + r < n:
-            inv = type(eps)(1.0) / den[r]  # one division a row (each is a checked slow path on sm_90)
-            for c in range(VW):
-                out[b, t0 + r, jb * VW + c] = out.dtype(num[r, c] * inv)
+    attend = epilogue == "attend"
+    grad = epilogue == "grad"
+    if epilogue not in ("attend", "grad", "plain"):
+        raise ValueError(f"epilogue must be 'attend', 'grad' or 'plain', got {epilogue!r}")
 
+    def kernel(a: wp.array3d(dtype=Any), m: wp.array3d(dtype=Any), zz: wp.array2d(dtype=Any),
+               w: wp.array2d(dtype=Any), has_w: int, x: wp.array3d(dtype=Any), out: wp.array3d(dtype=Any),
+               eps: Any):
+        b, tb, jb = wp.tid()
+        n = a.shape[1]
+        t0 = tb * RV
+        num = wp.matrix(dtype=type(eps), shape=(RV, VW))
+        den = wp.vector(dtype=type(eps), length=RV)
+        for r in range(RV):
+            den[r] = eps
+        for dc in range(a.shape[2]):
+            sm = wp.matrix(dtype=type(eps), shape=(VW, VW))
+            zc = wp.vector(dtype=type(eps), length=VW)
+            for u in range(VW):
+                if wp.static(trans):
+                    sv = m[b, jb * VW + u, dc]
+                    for c in range(VW):
+                        sm[c, u] = type(eps)(sv[c])
+                else:
+                    sv = m[b, dc * VW + u, jb]
+                    for c in range(VW):
+                        sm[u, c] = type(eps)(sv[c])
+                if wp.static(attend):
+                    zc[u] = zz[b, dc * VW + u]
+            for r in range(RV):
+                qv = a[b, wp.min(t0 + r, n - 1), dc]
+                for u in range(VW):
+                    xv = type(eps)(qv[u])
+                    if wp.static(phi_a):
+                        xv = _c.phi_sel(xv)
+                    if wp.static(attend):
+                        den[r] += xv * zc[u]
+                    for c in range(VW):
+                        num[r, c] += xv * sm[u, c]
+        for r in range(RV):
+            row = t0 + r
+            if row < n:
+                if wp.static(attend):
+                    inv = type(eps)(1.0) / den[r]  # one division a row (each is a checked slow path on sm_90)
+                    for c in range(VW):
+                        out[b, row, jb * VW + c] = out.dtype(num[r, c] * inv)
+                elif wp.static(grad):
+                    wr = type(eps)(1.0)
+                    if has_w != 0:
+                        wr = w[b, row]
+                    for c in range(VW):
+                        j = jb * VW + c
+                        g = (num[r, c] + wr * zz[b, j]) * _c.dphi(type(eps)(x[b, row, j]))
+                        out[b, row, j] = out.dtype(g)
+                else:
+                    for c in range(VW):
+                        out[b, row, jb * VW + c] = out.dtype(num[r, c])
+
+    kernel.__name__ = kernel.__qualname__ = name
+    kernel.__doc__ = doc
+    return wp.kernel(enable_backward=False)(kernel)
+
+
+@wp.kernel(enable_backward=False)
+def rowstats_vec(q: wp.array3d(dtype=Any), z: wp.array2d(dtype=Any), out: wp.array3d(dtype=Any),
+                 g: wp.array3d(dtype=Any), gs: wp.array3d(dtype=Any), cneg: wp.array2d(dtype=Any), eps: Any):
+    """``rowstats`` of the vec backward (D-69), a thread per row: ``den = phi(q_n) . z + eps``,
+    ``c = g_n . out_n / den``; writes ``gs = g / den`` ``(B, N, E)`` and ``cneg = -c`` ``(B, N)``
+    (both in the accumulator dtype), ``q``, ``out`` and ``g`` read as vectors of ``VW``."""
+    b, n = wp.tid()
+    den = eps
+    for dc in range(q.shape[2]):
+        qv = q[b, n, dc]
+        for u in range(VW):
+            den += _c.phi_sel(type(eps)(qv[u])) * z[b, dc * VW + u]
+    inv = type(eps)(1.0) / den
+    c = type(eps)(0.0)
+    for jc in range(g.shape[2]):
+        gv = g[b, n, jc]
+        ov = out[b, n, jc]
+        for u in range(VW):
+            gg = type(eps)(gv[u])
+            c += gg * type(eps)(ov[u])
+            gs[b, n, jc * VW + u] = gg * inv
+    cneg[b, n] = -c * inv
+
+
+attend_vec = _rows_vec_kernel(True, False, "attend", "attend_vec", """``out = (phi(Q) @ S) / (phi(Q) @ z + eps)``
+    (``attention_forward = "vec"``, D-68): ``a`` = ``Q``, ``m`` = ``S`` ``(B, D, E/VW)``, ``zz`` = ``z``
+    ``(B, D)``; ``w``, ``has_w`` and ``x`` unread.""")
+grad_rows_vec = _rows_vec_kernel(False, True, "grad", "grad_rows_vec", """``out = (A @ M^T + w zz^T) * phi'(X)``
+    (``attention_backward = "vec"``, D-69): ``gq`` from ``A`` = ``g / den`` ``(B, N, E)``, ``M`` = ``S``
+    ``(B, D, E)``, ``w`` = ``-c``, ``zz`` = ``z``, ``X`` = ``Q``; ``gk`` from ``A`` = ``V``, ``M`` =
+    ``gS``, no ``w`` (ones), ``zz`` = ``gz``, ``X`` = ``K``.""")
+rows_phi_vec = _rows_vec_kernel(True, False, "plain", "rows_phi_vec", """``out = phi(A) @ M`` (``attention_backward
+    = "vec"``, D-69: ``gv = phi(K) @ gS``); ``zz``, ``w``, ``has_w`` and ``x`` unread.""")
 
 def _a3(t):
     return wp.array3d(dtype=t)
@@ -379,6 +466,13 @@ for _io, _acc in _c.DTYPE_PAIRS:
         wp.overload(state_simt, {"a": _a3(_io), "v": _a3(_acc), "part": wp.array4d(dtype=_acc), "scale": _acc})
 _c.overload_all(attend_simt, lambda io, acc: {"q": _a3(io), "sz": _a3(acc), "out": _a3(io), "eps": acc})
 _c.overload_all(gemm_phi_nn, lambda io, acc: {"a": _a3(io), "y": _a3(acc), "out": _a3(io), "scale": acc})
-_c.overload_all(state_vec, lambda io, acc: {"a": _va3(io), "v": _va3(io), "part": _a3(acc), "scale": acc})
-_c.overload_all(attend_vec, lambda io, acc: {"q": _va3(io), "s": _va3(acc), "z": wp.array2d(dtype=acc),
-                                             "out": _a3(io), "eps": acc})
+for _io, _acc in _c.DTYPE_PAIRS:
+    # the vec kernels' operands: io dtype, or the accumulator's where a float32 g / den or S comes in
+    for _k, _av in dict.fromkeys(((state_vec, _io), (state_vec_w, _io), (state_vec_w, _acc))):
+        wp.overload(_k, {"a": _va3(_io), "v": _va3(_av), "w": wp.array2d(dtype=_acc), "part": _a3(_acc),
+                         "scale": _acc})
+    for _k, _an in dict.fromkeys(((attend_vec, _io), (rows_phi_vec, _io), (grad_rows_vec, _io), (grad_rows_vec, _acc))):
+        wp.overload(_k, {"a": _va3(_an), "m": _va3(_acc), "zz": wp.array2d(dtype=_acc), "w": wp.array2d(dtype=_acc),
+                         "has_w": int, "x": _a3(_io), "out": _a3(_io), "eps": _acc})
+_c.overload_all(rowstats_vec, lambda io, acc: {"q": _va3(io), "z": wp.array2d(dtype=acc), "out": _va3(io), "g": _va3(io),
+                                               "gs": _a3(acc), "cneg": wp.array2d(dtype=acc), "eps": acc})

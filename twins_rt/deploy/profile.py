@@ -35,7 +35,7 @@ came. Example (``profiles/tiny-640x320.toml``)::
     stereo_backward = "auto"    # auto | strips | levels | chunks | gather | rows: its backward
     deform_forward = "split4x2" # split4x2 | split4x4 | split | split4 | lanes | channels: the deformable sampling's forward kernel
     attention_forward = "tile"  # tile | simt | vec: linear attention's forward
-    attention_backward = "tile" # tile | simt: its backward
+    attention_backward = "tile" # tile | simt | vec: its backward
     dwconv_forward = "rows"     # rows | strips | rows4 | rows2: the depthwise convolution's forward kernel
 
 A ``[kernels]`` key overrides its ``TWINS_RT_*`` variable inside the engine's calls.

@@ -6,8 +6,9 @@ split-K partials of ``SZ = phi(K)^T [V | 1]`` reduced deterministically, + ``att
 ``V``'s ones column made in the kernel, no concatenated copy) or ``vec`` (opt-in, D-68, where
 ``D`` and ``E`` are multiples of 8: ``state_vec`` over row chunks into flat ``[S | z]``
 partials, summed, + ``attend_vec``; every operand read as vectors of 8). The ``attention_backward`` switch:
-``tile`` (the default, below) or ``simt`` (opt-in, D-61: ``state_simt`` and ``gemm_simt``,
-:func:`_backward_simt`). Backward gets the forward's output (saved for it,
+``tile`` (the default, below), ``simt`` (opt-in, D-61: ``state_simt`` and ``gemm_simt``,
+:func:`_backward_simt`) or ``vec`` (opt-in, D-69, ``D`` and ``E`` multiples of 8:
+:func:`_backward_vec`). Backward gets the forward's output (saved for it,
 ``BACKWARD_USES_OUTPUT``), recomputes only ``SZ`` (``(B, D, E+1)``, too small to be worth a
 second output of the op) and runs ``rowstats``, ``state`` (``gSZ = phi(Q)^T Gext``),
 ``gemm_nt_dphi`` twice (gq, gk) and ``gemm_phi_nn`` (gv). float16 I/O: state, partials and
@@ -80,7 +81,7 @@ def _sz_simt(a: torch.Tensor, v: torch.Tensor, *, ones: bool = True) -> torch.Te
 
 def kernels_for(switch: str, d: int, e: int) -> str:
     """The kernels a call runs: the ``attention_forward`` or ``attention_backward`` switch's
-    choice (``tile``, the default, ``simt`` or the forward's ``vec``); ``simt`` needs
+    choice (``tile``, the default, ``simt`` or ``vec``); ``simt`` needs
     ``D, E >= 1`` (its clamped reads) and ``vec`` ``D`` and ``E`` multiples of ``VW`` (8), else
     ``tile``."""
     choice = kernel_config.get(switch)
@@ -142,27 +143,84 @@ def _vecs(t: torch.Tensor, w: int) -> torch.Tensor:
     return rt.aligned16(t).unflatten(-1, (t.shape[-1] // w, w))
 
 
-def _forward_vec(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, eps: float) -> torch.Tensor:
-    """``state_vec`` over row chunks (about :data:`VEC_THREADS` threads), the partials summed in a
-    fixed order, then ``attend_vec`` (``attention_forward = "vec"``, D-68)."""
+def _state_vec(a: torch.Tensor, v: torch.Tensor, w: torch.Tensor | None = None) -> torch.Tensor:
+    """``[phi(a)^T v | phi(a)^T 1]`` per batch (``w`` given: ``phi(a)^T w`` for ``z``'s part), flat
+    ``(B, D*E + D)`` in the accumulator dtype: ``state_vec`` / ``state_vec_w`` over row chunks of
+    about :data:`VEC_THREADS` threads, the partials summed in a fixed order."""
     kk = rt.kernels("linear_attention")
-    w = kk.VW
-    bsz, m, d = k.shape
-    n, e = q.shape[1], v.shape[2]
-    per = (d // w) * (e // w)  # threads a chunk
+    vw = kk.VW
+    bsz, m, d = a.shape
+    e = v.shape[2]
+    per = (d // vw) * (e // vw)  # threads a chunk
     rows = max(16, rt.cdiv(m * per * bsz, VEC_THREADS)) if VEC_ROWS is None else VEC_ROWS
     parts = max(1, rt.cdiv(m, rows))
-    part = torch.empty((bsz, parts, d * e + d), device=q.device, dtype=rt.acc_dtype(q.dtype))
-    rt.launch(kk.state_vec, (bsz * parts, d // w, e // w),
-              [rt.arr_vec(_vecs(k, w), w), rt.arr_vec(_vecs(v, w), w), rt.arr(part), rows, rt.acc(q.dtype, 1.0)],
-              q.device)
-    sz = part[:, 0] if parts == 1 else part.sum(1)
-    s = sz[:, :d * e].view(bsz, d, e // w, w)
-    out = torch.empty((bsz, n, e), device=q.device, dtype=q.dtype)
-    rt.launch(kk.attend_vec, (bsz, rt.cdiv(n, kk.RV), e // w),
-              [rt.arr_vec(_vecs(q, w), w), rt.arr_vec(s, w), rt.arr(sz[:, d * e:]), rt.arr(out), rt.acc(q.dtype, eps)],
-              q.device)
+    part = torch.empty((bsz, parts, d * e + d), device=a.device, dtype=rt.acc_dtype(a.dtype))
+    kernel = kk.state_vec if w is None else kk.state_vec_w
+    rt.launch(kernel, (bsz * parts, d // vw, e // vw),
+              [rt.arr_vec(_vecs(a, vw), vw), rt.arr_vec(_vecs(v, vw), vw),
+               rt.arr(part[:, :, 0] if w is None else w),  # unread by state_vec
+               rt.arr(part), rows, rt.acc(a.dtype, 1.0)], a.device)
+    return part[:, 0] if parts == 1 else part.sum(1)
+
+
+def _split_sz(sz: torch.Tensor, d: int, e: int, vw: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The flat ``[S | z]`` as ``S`` ``(B, D, E/vw, vw)`` and ``z`` ``(B, D)`` views."""
+    return sz[:, :d * e].view(sz.shape[0], d, e // vw, vw), sz[:, d * e:]
+
+
+def _rows_vec(kernel, a: torch.Tensor, m4: torch.Tensor, zz: torch.Tensor, out: torch.Tensor, *,
+              w: torch.Tensor | None = None, x: torch.Tensor | None = None, eps: float = 0.0) -> torch.Tensor:
+    """One of the vec row kernels into ``out`` ``(B, R, J)``; ``m4`` is ``M`` as vectors, ``w``
+    the grad epilogue's row weights (None: ones), ``x`` its ``phi'`` argument."""
+    kk = rt.kernels("linear_attention")
+    vw = kk.VW
+    b, r, j = out.shape
+    rt.launch(kernel, (b, rt.cdiv(r, kk.RV), j // vw),
+              [rt.arr_vec(_vecs(a, vw), vw), rt.arr_vec(m4, vw), rt.arr(zz), rt.arr(zz if w is None else w),
+               int(w is not None), rt.arr(out if x is None else x), rt.arr(out), rt.acc(out.dtype, eps)], out.device)
     return out
+
+
+def _forward_vec(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, eps: float) -> torch.Tensor:
+    """``state_vec`` then ``attend_vec`` (``attention_forward = "vec"``, D-68)."""
+    kk = rt.kernels("linear_attention")
+    d, e = k.shape[2], v.shape[2]
+    s4, z = _split_sz(_state_vec(k, v), d, e, kk.VW)
+    out = torch.empty((q.shape[0], q.shape[1], e), device=q.device, dtype=q.dtype)
+    return _rows_vec(kk.attend_vec, q, s4, z, out, eps=eps)
+
+
+def _backward_vec(grad: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *,
+                  needs_grad: tuple[bool, ...], eps: float, output: torch.Tensor | None
+                  ) -> tuple[torch.Tensor | None, ...]:
+    """The backward in the vec kernels (``attention_backward = "vec"``, D-69): ``[S | z]`` again
+    (``state_vec``), ``rowstats_vec`` (``gs = g / den``, ``cneg = -c``), then ``gq = (gs S^T +
+    cneg z^T) * phi'(q)`` and ``gk = (V gS^T + 1 gz^T) * phi'(k)`` (``grad_rows_vec``, ``S`` and
+    ``gS`` read transposed), ``[gS | gz] = phi(q)^T [gs | cneg]`` (``state_vec_w``) and ``gv =
+    phi(K) gS`` (``rows_phi_vec``): no ``[V | 1]``, ``Gext`` or transposed copies."""
+    kk = rt.kernels("linear_attention")
+    vw = kk.VW
+    b, n, d = q.shape
+    e = v.shape[2]
+    s4, z = _split_sz(_state_vec(k, v), d, e, vw)
+    out = _rows_vec(kk.attend_vec, q, s4, z, torch.empty((b, n, e), device=q.device, dtype=q.dtype),
+                    eps=eps) if output is None else output
+    acc = rt.acc_dtype(q.dtype)
+    gs = torch.empty((b, n, e), device=q.device, dtype=acc)
+    cneg = torch.empty((b, n), device=q.device, dtype=acc)
+    rt.launch(kk.rowstats_vec, (b, n), [rt.arr_vec(_vecs(q, vw), vw), rt.arr(z), rt.arr_vec(_vecs(out, vw), vw),
+                                       rt.arr_vec(_vecs(grad, vw), vw), rt.arr(gs), rt.arr(cneg), rt.acc(q.dtype, eps)],
+              q.device)
+    gq = gk = gv = None
+    if needs_grad[0]:
+        gq = _rows_vec(kk.grad_rows_vec, gs, s4, z, torch.empty_like(q), w=cneg, x=q)
+    if needs_grad[1] or needs_grad[2]:
+        gs4, gz = _split_sz(_state_vec(q, gs, cneg), d, e, vw)
+        if needs_grad[1]:
+            gk = _rows_vec(kk.grad_rows_vec, v, gs4, gz, torch.empty_like(k), x=k)
+        if needs_grad[2]:
+            gv = _rows_vec(kk.rows_phi_vec, k, gs4, gz, torch.empty_like(v))
+    return gq, gk, gv
 
 
 def forward(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, *, eps: float) -> torch.Tensor:
@@ -186,7 +244,10 @@ def backward(grad: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tens
              needs_grad: tuple[bool, ...], eps: float, output: torch.Tensor | None = None
              ) -> tuple[torch.Tensor | None, ...]:
     """``(gq, gk, gv)``; ``output`` is the forward's (recomputed when not given)."""
-    if kernels_for("attention_backward", q.shape[2], v.shape[2]) == "simt":
+    chosen = kernels_for("attention_backward", q.shape[2], v.shape[2])
+    if chosen == "vec":
+        return _backward_vec(grad, q, k, v, needs_grad=needs_grad, eps=eps, output=output)
+    if chosen == "simt":
         return _backward_simt(grad, q, k, v, needs_grad=needs_grad, eps=eps, output=output)
     kk = rt.kernels("linear_attention")
     b, n, d = q.shape
