@@ -115,25 +115,27 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
             assert any(getattr(shipped, field).get(k, "auto") != v for k, v in values.items())  # it does change
         assert ab.replace(name=shipped.name, backends=shipped.backends, kernels=shipped.kernels) == shipped, ab
     # CUDA correctness of the defaults and capture, the op rows of the defaults, the shipped
-    # compiled profile beside its twin and with the Warp pairwise layer, the AOT package's first
-    # output and probe, the compiled volume path beside its twin, rows4 at every stage, the
-    # sanitizers, the never-measured batch 8, full op table and compiled backbones, batch 8 beside
-    # its twin, the in-model breakdowns, the other backwards, the earlier kernels, the 256-thread
+    # compiled profile beside its twin, the new kernels' checks, the compiled profile with them,
+    # their op rows, the never-measured compiled batch 8, the AOT package's first output and
+    # probe, the profile with each new kernel (the Warp pairwise layer also wide, the vec linear
+    # attention), the compiled volume path beside its twin, rows4 at every stage, the
+    # sanitizers, the full op table and compiled backbones, batch 8 beside its twin, the in-model breakdowns, the other backwards, the earlier kernels, the 256-thread
     # tile ops, compiled regions beside their twin, then what the last runs measured, one after the
     # other (a short lease gets the first of them)
     lead = [next(i for i, c in enumerate(calls) if what in c) for what in (
         "ops-defaults", "profiles/tiny-640x320-compile.toml --no-reference --twin compiled --breakdown-calls 3",
         "check_cuda_stereo_window.json", "check_cuda_pairwise_px4.json", "check_cuda_deform_split4x4.json",
-        "check_cuda_attention_vec.json",
-        "compile-new.toml --no-reference --breakdown-calls 3", "compile-window.toml --no-reference --breakdown-calls 3",
+        "check_cuda_attention_vec.json", "compile-new.toml --no-reference --breakdown-calls 3",
+        "ops-pairwise-px4", "ops-deform-split4x4", "ops-attention-vec", "compile-b8.toml --no-reference --out",
+        "--modes eager,aot-cold,aot-warm", "aoti_probe.py",
+        "compile-window.toml --no-reference --breakdown-calls 3",
         "compile-pairwise.toml --no-reference --breakdown-calls 3",
         "compile-pairwise-px4.toml --no-reference --breakdown-calls 3",
-        "compile-split4x4.toml --no-reference --breakdown-calls 3", "ops-pairwise-px4", "ops-deform-split4x4",
-        "ops-attention-vec", "--modes eager,aot-cold,aot-warm", "aoti_probe.py",
+        "compile-split4x4.toml --no-reference --breakdown-calls 3",
         "compile-attention-vec.toml --no-reference --breakdown-calls 3",
         "compile-volume.toml --no-reference --twin compiled", "ops-dwconv-rows4",
         "--tool memcheck", " --version", "--tool racecheck", "ops-stereo-window",
-        "compile-b8.toml --no-reference --out", "bench_ops.py --runs 20 --backends warp --out",
+        "bench_ops.py --runs 20 --backends warp --out",
         "--backbones large,small,base,tiny", "ops-deform-channels",
         "compile-b8.toml --no-reference --twin compiled", "bd-tiny-fp16.txt", "bd-tiny-fp16-stereo-rows.txt",
         "ops-stereo-strips", "ops-stereo-gather", "ops-previous-kernels", "ops-tile256",
@@ -149,14 +151,14 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     later = [c for c in calls[last[-1] + 1:] if "/out/r/" in c]
     assert last == sorted(last) and last[0] > lead[-1] and not later, later
     # the probe times the package the aot-cold row built (its weights and folder), not a new build
-    probe = calls[lead[15]]
+    probe = calls[lead[12]]
     assert "--package" in probe and "first-output-aot/aot-package" in probe and "weights-seed0.pt" in probe
     # the profile the compiled tune wrote is profiled at batch 1 and 8 right after it
     tuned = [c for c in calls if "tiny-640x320-compile-tuned.toml --no-reference --batch-sizes 8" in c]
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
     # the torch-only compiled twin only in the compiled profile steps (whole, volume, batch 8, regions)
-    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (1, 17, 27, 34)]
+    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (1, 18, 27, 34)]
     assert all("--twin" in c for c in calls if "twins_rt profile" in c)
     # the racecheck did not crash (stub rc 0): no Warp-only rerun
     assert "kns=cuda_kernel_" not in ran
