@@ -667,6 +667,21 @@ def test_vec_linear_attention_operands_strided_unaligned_float16_and_non_finite(
             torch.testing.assert_close(got[both], want_bad[both], atol=1e-5, rtol=1e-5)
 
 
+def _attention_gradcheck(d: int, e: int):
+    """float64 gradcheck of the Warp linear attention (the kernel switches the caller set) on
+    ``(2, 9, d)`` queries and keys and ``(2, 9, e)`` values; returns those inputs."""
+    import torch
+
+    from twins_rt import ops
+
+    gen = torch.Generator().manual_seed(4)
+    q, k = (torch.randn((2, 9, d), generator=gen, dtype=torch.float64).requires_grad_() for _ in range(2))
+    v = torch.randn((2, 9, e), generator=gen, dtype=torch.float64).requires_grad_()
+    assert torch.autograd.gradcheck(lambda a, b, c: ops.linear_attention(a, b, c, backend="warp"), (q, k, v),
+                                    eps=1e-6, atol=1e-7)
+    return q, k, v
+
+
 @pytest.mark.parametrize("rows", [None, 4])
 def test_vec_linear_attention_backward_matches_the_reference(monkeypatch, rows, warp_launches):
     """``attention_backward = "vec"`` (D-69): every case of the op's table, gradients against the
@@ -704,11 +719,8 @@ def test_vec_linear_attention_backward_matches_the_reference(monkeypatch, rows, 
             for name, a, b in zip("qkv", got, want):
                 torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-10, msg=lambda m: f"{case.id} g{name}: {m}")
         results = [verify.compare(case, "warp", device="cpu", dtype=torch.float32) for case in cases]
-        gen = torch.Generator().manual_seed(4)
-        q, k = (torch.randn((2, 9, 8), generator=gen, dtype=torch.float64).requires_grad_() for _ in range(2))
-        v = torch.randn((2, 9, 16), generator=gen, dtype=torch.float64).requires_grad_()
-        assert torch.autograd.gradcheck(lambda a, b, c: ops.linear_attention(a, b, c, backend="warp"), (q, k, v),
-                                        eps=1e-6, atol=1e-7)
+        q, k, v = _attention_gradcheck(8, 16)
+        gen = torch.Generator().manual_seed(5)
         warp_launches.clear()
         gq, = torch.autograd.grad(ops.linear_attention(q, k.detach(), v.detach(), backend="warp"), [q],
                                   torch.randn((2, 9, 16), generator=gen, dtype=torch.float64))
@@ -793,7 +805,7 @@ def test_simt_linear_attention_backward_matches_the_reference(monkeypatch, rows,
     ``state_simt`` and ``gemm_simt`` and none of the backward's tile GEMMs; and float64 gradcheck."""
     import torch
 
-    from twins_rt import ops, verify
+    from twins_rt import verify
     from twins_rt.kernel_config import kernel_config
     from twins_rt.ops.linear_attention import warp as impl
 
@@ -802,11 +814,7 @@ def test_simt_linear_attention_backward_matches_the_reference(monkeypatch, rows,
     cases = [c for c in verify.cases("test") if c.op == "linear_attention"]
     with kernel_config(attention_backward="simt"):
         results = [verify.compare(case, "warp", device="cpu", dtype=torch.float32) for case in cases]
-        gen = torch.Generator().manual_seed(4)
-        q, k = (torch.randn((2, 9, 5), generator=gen, dtype=torch.float64).requires_grad_() for _ in range(2))
-        v = torch.randn((2, 9, 6), generator=gen, dtype=torch.float64).requires_grad_()
-        assert torch.autograd.gradcheck(lambda a, b, c: ops.linear_attention(a, b, c, backend="warp"), (q, k, v),
-                                        eps=1e-6, atol=1e-7)
+        _attention_gradcheck(5, 6)
     failed = [f"{r.case}: {r.message or r.worst_rel}" for r in results if not r.passed]
     assert not failed and len(results) == len(cases) >= 4, failed
     assert {"state_simt", "gemm_simt", "rowstats4"} <= set(taken), sorted(set(taken))
