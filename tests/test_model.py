@@ -129,6 +129,7 @@ def test_the_model_with_the_opt_in_forwards_agrees_with_torch(warp_launches):
         out, grads = _forward_backward(model.set_backend("warp"), t, s)
     assert {"stereo_lookup_window", "lin_fwd_px4", "forward_split4x4", "state_vec", "attend_vec",
             "grad_rows_vec", "state_vec_w", "rows_phi_vec"} <= set(warp_launches), sorted(set(warp_launches))
+    assert "stereo_pool_window" not in warp_launches  # the levels are pooled once, in torch (D-70)
     for a, b in zip(ref_out["geometry"], out["geometry"]):
         torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-4)
     for key in ("uncertainty", "pred_logits", "pred_masks"):

@@ -435,6 +435,106 @@ def test_stereo_pool_window_writes_every_position_of_its_buffer(w2, levels):
     torch.testing.assert_close(pyr, torch.cat(rows, dim=3), rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("forward", ["gather", "taps", "window", "rows", "pooled"])
+def test_stereo_target_levels_pool_once_for_many_lookups(forward, warp_launches):
+    """D-70: ``corr_lookup_fused_levels`` builds, in torch ops, the buffer the stereo forward
+    pools into at every call (gather and taps: ``stereo_pool_levels``' packed levels, window:
+    ``stereo_pool_window``'s padded ones; rows and pooled read none, nor gather and taps below 3
+    levels); equal to what the kernel pools, and a lookup given it launches no pooling kernel
+    and gives the same output and gradients (float64, 1e-12) on every stereo case of the op's
+    table, with a NaN feature and a NaN coordinate. A buffer made under another forward choice
+    is not read: that call pools itself and is still right."""
+    import torch
+
+    from twins_rt import ops, verify
+    from twins_rt.kernel_config import kernel_config
+    from twins_rt.ops import _warp_runtime as rt
+    from twins_rt.ops.corr_lookup_fused import warp as impl
+
+    k = rt.kernels("corr_lookup_fused")
+    pools = {"stereo_pool_levels", "stereo_pool_window"}
+    cases = [c for c in verify.cases("test") if c.op == "corr_lookup_fused" and c.id.startswith("stereo")]
+    built = 0
+    for case in cases:
+        levels, radius = (int(p[1:]) for p in case.id.split("-")[-2:])
+        x = case.build(torch.Generator().manual_seed(3), torch.device("cpu"), torch.float64)
+        x["f2"][0, 0, 0, 0] = float("nan")
+        x["coords"][-1, 0, -1, -1] = float("nan")
+        f1, f2 = (x[n].detach().requires_grad_() for n in ("f1", "f2"))
+        with kernel_config(stereo_forward=forward):
+            buf = ops.corr_lookup_fused_levels(f2, levels, radius, mode="stereo", backend="warp")
+            first, pad, used = impl.levels_layout(radius, levels, f2.shape[3])
+            assert (buf is not None) == bool(used), (case.id, forward)
+            warp_launches.clear()
+            want = ops.corr_lookup_fused(f1, f2, x["coords"], levels, radius, mode="stereo", backend="warp")
+            pooled_at_call = pools & set(warp_launches)
+            warp_launches.clear()
+            got = ops.corr_lookup_fused(f1, f2, x["coords"], levels, radius, mode="stereo", backend="warp",
+                                        target_levels=buf)
+            assert not pools & set(warp_launches), (case.id, warp_launches)
+            g = torch.randn(want.shape, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+            grads_want = torch.autograd.grad(want, [f1, f2], g)
+            grads_got = torch.autograd.grad(got, [f1, f2], g)
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12, equal_nan=True, msg=lambda m: f"{case.id}: {m}")
+        for a, b in zip(grads_got, grads_want):
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12, equal_nan=True)
+        if buf is None:
+            continue
+        built += 1
+        assert not buf.requires_grad and pooled_at_call  # the call without it pooled
+        w2 = f2.shape[3]
+        if forward == "window":
+            pyr = torch.empty_like(buf)
+            rt.launch(k.stereo_pool_window, (*f2.shape[:3], -(-w2 // 8)),
+                      [rt.arr(f2.detach()), rt.arr(pyr), levels, rt.acc(f2.dtype, 1.0)], f2.device)
+        else:
+            pyr = impl._packed_levels(f2.detach(), levels)
+        assert buf.shape[3] == sum((w2 >> l) + 2 * pad for l in range(first, levels))
+        torch.testing.assert_close(buf, pyr, rtol=1e-12, atol=1e-12, equal_nan=True)
+        other = "window" if forward != "window" else "taps"
+        with kernel_config(stereo_forward=other):
+            warp_launches.clear()
+            again = ops.corr_lookup_fused(f1, f2, x["coords"], levels, radius, mode="stereo", backend="warp",
+                                          target_levels=buf)
+            other_reads = impl.levels_layout(radius, levels, w2)[2]
+        assert bool(pools & set(warp_launches)) == bool(other_reads), (case.id, warp_launches)
+        torch.testing.assert_close(again, want, rtol=1e-10, atol=1e-10, equal_nan=True)
+    assert built >= (3 if forward in ("gather", "taps", "window") else 0), built
+
+
+def test_stereo_target_levels_where_no_kernel_reads_them(warp_float16_on_cpu):
+    """``corr_lookup_fused_levels`` is None on the torch backend and for flow (whose levels the
+    lookup's torch pooling gives), a lookup on torch ignores a Warp buffer, a buffer of another
+    image's shape is refused naming ``target_levels``, and float16 features get a float32
+    buffer (the kernels' accumulator dtype) that the float16 lookup reads."""
+    import torch
+
+    from twins_rt import ops
+    from twins_rt.kernel_config import kernel_config
+    from twins_rt.ops.corr_lookup_fused import reference
+
+    gen = torch.Generator().manual_seed(7)
+    f1, f2 = (torch.randn((1, 4, 3, 40), generator=gen) for _ in range(2))
+    coords = torch.rand((1, 1, 3, 40), generator=gen) * 40
+    assert ops.corr_lookup_fused_levels(f2, 4, 4, mode="stereo", backend="torch") is None
+    assert ops.corr_lookup_fused_levels(f2, 2, 4, mode="flow", backend="warp") is None
+    with kernel_config(stereo_forward="taps"):
+        buf = ops.corr_lookup_fused_levels(f2, 4, 4, mode="stereo", backend="warp")
+        assert buf is not None and buf.dtype == torch.float32
+        torch.testing.assert_close(ops.corr_lookup_fused(f1, f2, coords, 4, 4, mode="stereo", backend="torch",
+                                                         target_levels=buf),
+                                   ops.corr_lookup_fused(f1, f2, coords, 4, 4, mode="stereo", backend="torch"))
+        with pytest.raises(ValueError, match="target_levels must be"):
+            ops.corr_lookup_fused(f1, f2, coords, 4, 4, mode="stereo", backend="warp", target_levels=buf[:, :2])
+        half = [t.half() for t in (f1, f2)]
+        hbuf = ops.corr_lookup_fused_levels(half[1], 4, 4, mode="stereo", backend="warp")
+        assert hbuf.dtype == torch.float32
+        got = ops.corr_lookup_fused(*half, coords, 4, 4, mode="stereo", backend="warp", target_levels=hbuf)
+    want = reference.corr_lookup_fused(*[t.float() for t in half], coords, 4, 4, mode="stereo")
+    assert got.dtype == torch.float16
+    torch.testing.assert_close(got.float(), want, atol=2e-3, rtol=2e-3)
+
+
 @pytest.mark.parametrize("dtype_name", ["float32", "float64"])
 def test_stereo_chunks_backward_sums_as_the_levels_backward(dtype_name):
     """``stereo_backward = "chunks"`` (a thread per 8 channels) adds the same terms in the same

@@ -82,12 +82,17 @@ class CorrBlock(OpsModule, nn.Module):
             # contiguous once here: the op makes its inputs contiguous at every call, and the
             # features arrive as strided views, so each iteration copied both (two copies per
             # iteration in the H200 breakdown of the compiled Tiny forward)
-            self._state = ("fused", f1.contiguous(), f2.contiguous())
+            f1, f2 = f1.contiguous(), f2.contiguous()
+            # the pooling of f2 the lookup's kernels would make at every iteration, made once (D-70)
+            levels = ops.corr_lookup_fused_levels(f2, self.num_levels, self.radius, mode=self.mode,
+                                                  backend=self.backend_for("corr_lookup_fused"))
+            self._state = ("fused", f1, f2, levels)
         return impl
 
     @property
     def prepared(self) -> tuple:
-        """What :meth:`prepare` made: ``("volume", pyramid)`` or ``("fused", f1, f2)``, for
+        """What :meth:`prepare` made: ``("volume", pyramid)`` or ``("fused", f1, f2, levels)``
+        (``levels``: ``corr_lookup_fused_levels``' buffer or ``None``), for
         :meth:`lookup_from` (a compiled refinement step takes it as an explicit input)."""
         if self._state is None:
             raise RuntimeError("CorrBlock.lookup called before prepare(f1, f2)")
@@ -106,9 +111,10 @@ class CorrBlock(OpsModule, nn.Module):
             pyramid = prepared[1]
             return ops.corr_lookup(pyramid, _coords_for(coords, pyramid[0].dtype), self.radius,
                                    mode=self.mode, backend=self.backend_for("corr_lookup"))
-        _, f1, f2 = prepared
+        _, f1, f2, levels = prepared
         return ops.corr_lookup_fused(f1, f2, _coords_for(coords, f1.dtype), self.num_levels, self.radius,
-                                     mode=self.mode, backend=self.backend_for("corr_lookup_fused"))
+                                     mode=self.mode, backend=self.backend_for("corr_lookup_fused"),
+                                     target_levels=levels)
 
     def release(self) -> None:
         self._state = None

@@ -20,7 +20,7 @@ from twins_rt.ops import _spec
 from twins_rt.ops._registry import BACKENDS, OPS, BackendError, backend_report, op_backends, select_backend
 from twins_rt.ops.corr_volume import corr_volume
 from twins_rt.ops.corr_lookup import corr_lookup
-from twins_rt.ops.corr_lookup_fused import corr_lookup_fused
+from twins_rt.ops.corr_lookup_fused import corr_lookup_fused, corr_lookup_fused_levels
 from twins_rt.ops.corr_pyramid import corr_pyramid
 from twins_rt.ops.linear_attention import linear_attention
 from twins_rt.ops.pairwise_sqdiff import pairwise_sqdiff
@@ -30,7 +30,7 @@ REFERENCES = _spec.table_view(lambda s: s.reference)
 
 __all__ = [
     "BACKENDS", "OPS", "REFERENCES", "BackendError", "backend_report", "op_backends", "select_backend",
-    "corr_volume", "corr_pyramid", "corr_lookup", "corr_lookup_fused", "linear_attention",
+    "corr_volume", "corr_pyramid", "corr_lookup", "corr_lookup_fused", "corr_lookup_fused_levels", "linear_attention",
     "pairwise_sqdiff", "pairwise_sqdiff_linear",
 ]
 

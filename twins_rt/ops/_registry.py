@@ -72,6 +72,8 @@ class Backend:
     ``host_staged``: CUDA tensors are copied through host memory around each kernel.
     ``pooled_fused_modes``: modes in which its ``corr_lookup_fused`` kernels pool the level-0
     ``f2`` themselves (they get ``(f1, coords, f2)`` and ``num_levels``, not the pooled levels).
+    ``prepared_fused_modes``: of those, the modes in which its ``corr_lookup_fused`` module's
+    ``target_levels`` builds that pooling once for many calls (``corr_lookup_fused_levels``).
     """
 
     name: str
@@ -84,6 +86,7 @@ class Backend:
     graph_capturable: bool = True
     host_staged: bool = False
     pooled_fused_modes: tuple[str, ...] = ()
+    prepared_fused_modes: tuple[str, ...] = ()
 
     @property
     def devices(self) -> tuple[str, ...]:
@@ -233,6 +236,7 @@ BACKENDS: dict[str, Backend] = {
         probe=_probe_warp,
         description="NVIDIA Warp kernels on the tensor's device, hand-written backward",
         pooled_fused_modes=("stereo",),
+        prepared_fused_modes=("stereo",),
     ),
     "opencl": Backend(
         name="opencl",

@@ -18,10 +18,11 @@ backend module once that is imported (see ``corr_volume``).
 from __future__ import annotations
 
 import torch.nn.functional as F
-from torch import Tensor, bfloat16, float16, float32
+from torch import Tensor, bfloat16, cat, float16, float32
+from torch.compiler import assume_constant_result
 
 from twins_rt.ops import _cases, _checks
-from twins_rt.ops._registry import BACKENDS
+from twins_rt.ops._registry import BACKENDS, backend_module, select_backend
 from twins_rt.ops._spec import BenchCase, BenchInputs, Case, OpSpec, register
 from twins_rt.ops._wiring import KernelCall, dispatch
 from twins_rt.ops.corr_lookup import check_coords_dtype, lookup_shape
@@ -30,7 +31,8 @@ from twins_rt.ops.corr_volume.reference import check_channels
 
 
 def corr_lookup_fused(f1: Tensor, f2: Tensor, coords: Tensor, num_levels: int,
-                      radius: int, *, mode: str, backend: str | None = None) -> Tensor:
+                      radius: int, *, mode: str, backend: str | None = None,
+                      target_levels: Tensor | None = None) -> Tensor:
     """Correlation-pyramid lookup computed straight from features.
 
     Args:
@@ -44,6 +46,11 @@ def corr_lookup_fused(f1: Tensor, f2: Tensor, coords: Tensor, num_levels: int,
             coordinate inside the image, and the output grows as ``(2r+1)`` (flow
             ``(2r+1)**2``); 4 (RAFT's radius) is always accepted. Beyond either limit:
             ``ValueError`` naming the argument and the limit.
+        target_levels: what :func:`corr_lookup_fused_levels` returned for this ``f2`` and these
+            arguments: the pooling the chosen backend's kernels would make at this call, made once
+            for the many lookups of one ``f2`` (a RAFT-Stereo model's iterations; D-70). A cache,
+            not an input: no gradient flows through it, the results are the same without it, and
+            a backend (or kernel) that reads no such buffer ignores it. ``None``: pool at the call.
 
     Returns the tensor :func:`corr_lookup` would return. Gradients flow to ``f1``, ``f2``.
     """
@@ -66,15 +73,65 @@ def corr_lookup_fused(f1: Tensor, f2: Tensor, coords: Tensor, num_levels: int,
     _checks.num_levels(num_levels, sizes=target, what="f2 target size")
     _checks.radius(radius, extent=max(target), what="f2 target size")
 
+    if target_levels is not None:
+        _checks.tensor("target_levels", target_levels, ndim=4)
+        if target_levels.device != f2.device or target_levels.shape[:3] != f2.shape[:3]:
+            raise ValueError(f"target_levels must be (B, C, H, *) = {(*f2.shape[:3], '*')} on {f2.device} as "
+                             f"corr_lookup_fused_levels(f2, ...) returns it, got {tuple(target_levels.shape)} on "
+                             f"{target_levels.device}")
+
     def call(chosen: str) -> KernelCall:
         if mode in BACKENDS[chosen].pooled_fused_modes:
             check_pool_size(f2, num_levels, mode=mode)
+            if target_levels is not None and mode in BACKENDS[chosen].prepared_fused_modes:
+                return KernelCall((f1, coords.detach(), f2, target_levels.detach()),
+                                  dict(radius=radius, mode=mode, num_levels=num_levels, prepared=True))
             return KernelCall((f1, coords.detach(), f2), dict(radius=radius, mode=mode, num_levels=num_levels))
         return KernelCall((f1, coords.detach(), *pool_targets(f2, num_levels, mode=mode)),
                           dict(radius=radius, mode=mode))
 
     return dispatch("corr_lookup_fused", backend, device=f1.device, dtype=f1.dtype,
                     features=dict(mode=mode, radius=radius, num_levels=num_levels, channels=f1.shape[1]), call=call)
+
+
+def corr_lookup_fused_levels(f2: Tensor, num_levels: int, radius: int, *, mode: str,
+                             backend: str | None = None) -> Tensor | None:
+    """The pooling of ``f2`` that :func:`corr_lookup_fused` with these arguments would make at
+    every call on the backend it would choose, made once (decision D-70): pass it as that call's
+    ``target_levels``. ``None`` where that backend and kernel pool nothing ahead (the torch
+    backend, whose levels ``torch.compile`` fuses into the lookup; flow; a kernel that reads no
+    level buffer). Built in torch ops (``torch.compile`` traces and fuses them), detached (the
+    lookup's gradient to ``f2`` is complete without it), in the kernels' accumulator dtype: the
+    backend's ``levels_layout`` gives its first level and padding, each level position the mean
+    of the ``2**l`` level-0 values it pools (kernel 2**l, stride 2**l, floor)."""
+    _checks.mode(mode)
+    _checks.tensor("f2", f2, ndim=4)
+    _checks.non_negative_int("num_levels", num_levels, minimum=1)
+    _checks.non_negative_int("radius", radius)
+    chosen = select_backend("corr_lookup_fused", backend, f2.device, f2.dtype, mode=mode, radius=radius,
+                            num_levels=num_levels, channels=f2.shape[1])
+    if mode not in chosen.prepared_fused_modes:
+        return None
+    check_pool_size(f2, num_levels, mode=mode)
+    first, pad, used = _levels_layout(chosen.name, radius, num_levels, f2.shape[3])
+    if not used:
+        return None
+    x = f2.detach()
+    x = x.float() if x.dtype in (float16, bfloat16) else x  # the kernels' accumulator dtype
+    w2 = x.shape[3]
+    parts = []
+    for level in range(first, num_levels):
+        span, wl = 1 << level, w2 >> level
+        pooled = x if span == 1 else x[..., :wl * span].unflatten(-1, (wl, span)).mean(-1)
+        parts.append(F.pad(pooled, (pad, pad)) if pad else pooled)
+    return cat(parts, dim=-1)
+
+
+@assume_constant_result
+def _levels_layout(backend: str, radius: int, num_levels: int, target_width: int) -> tuple[int, int, int]:
+    """The backend's ``levels_layout`` (its module's switches, read once: a constant to
+    ``torch.compile``)."""
+    return backend_module("corr_lookup_fused", backend).levels_layout(radius, num_levels, target_width)
 
 
 def check_pool_size(f2: Tensor, num_levels: int, *, mode: str) -> None:
@@ -121,8 +178,9 @@ def launcher_levels(levels: tuple[Tensor, ...], num_levels: int | None, mode: st
     return len(levels)
 
 
-def _fake(f1: Tensor, coords: Tensor, *levels: Tensor, radius: int, mode: str, num_levels: int | None = None) -> Tensor:
-    # num_levels: the launcher pools the level-0 f2 itself (levels = (f2,))
+def _fake(f1: Tensor, coords: Tensor, *levels: Tensor, radius: int, mode: str, num_levels: int | None = None,
+          prepared: bool = False) -> Tensor:
+    # num_levels: the launcher pools the level-0 f2 itself (levels = (f2,), or (f2, buffer) prepared)
     count = len(levels) if num_levels is None else num_levels
     return f1.new_empty(lookup_shape(coords, count, radius=radius, mode=mode))
 

@@ -123,6 +123,37 @@ def stereo_forward_kernel(radius: int, num_levels: int, target_width: int, modul
     return choice if fits else "pooled"
 
 
+def levels_layout(radius: int, num_levels: int, target_width: int) -> tuple[int, int, int]:
+    """``(first level, padding, used)`` of the level buffer this stereo forward reads, for
+    ``corr_lookup_fused_levels`` (D-70): gather and taps read levels ``PACK0 ..`` side by side
+    (``stereo_pool_levels``), window every level between ``PAD`` zeros (``stereo_pool_window``);
+    ``used`` 0 where the kernel reads no buffer (rows, pooled; gather and taps below
+    ``PACK0 + 1`` levels). Each level position is the mean of the ``2**l`` level-0 values it pools."""
+    k = rt.kernels("corr_lookup_fused")
+    kernel = stereo_forward_kernel(radius, num_levels, target_width, k, rt.kernels("corr_lookup_fused_tile"))
+    if kernel in ("gather", "taps"):
+        return int(k.PACK0), 0, int(num_levels > k.PACK0)
+    if kernel == "window":
+        return 0, int(k.PAD), 1
+    if kernel in ("rows", "pooled"):
+        return 0, 0, 0
+    raise ValueError(f"unknown stereo forward kernel {kernel!r}")
+
+
+def _given_levels(given: torch.Tensor | None, f2: torch.Tensor, num_levels: int, radius: int) -> torch.Tensor | None:
+    """``given`` where it is the buffer :func:`levels_layout` describes for ``f2`` (its shape and
+    the accumulator dtype), else None: a buffer built for another kernel choice (a switch changed
+    between the two calls) is not read, and the kernels pool as without one."""
+    if given is None:
+        return None
+    first, pad, used = levels_layout(radius, num_levels, f2.shape[3])
+    b, c, h, w2 = f2.shape
+    width = sum((w2 >> l) + 2 * pad for l in range(first, num_levels))
+    if not used or given.shape != (b, c, h, width) or given.dtype != rt.acc_dtype(f2.dtype):
+        return None
+    return given
+
+
 def _packed_levels(f2: torch.Tensor, num_levels: int) -> torch.Tensor:
     """Levels ``PACK0 ..`` of ``f2`` packed by ``stereo_pool_levels`` (accumulator dtype; a
     one-position placeholder and no launch for fewer levels)."""
@@ -137,28 +168,34 @@ def _packed_levels(f2: torch.Tensor, num_levels: int) -> torch.Tensor:
 
 
 def _stereo_gather(f1: torch.Tensor, coords: torch.Tensor, f2: torch.Tensor, out: torch.Tensor, radius: int,
-                   num_levels: int, scales: list, *, parts: bool) -> None:
+                   num_levels: int, scales: list, *, parts: bool, given: torch.Tensor | None = None) -> None:
     """The ``gather`` forward (the packed levels, then ``stereo_lookup_levels``), or with
-    ``parts`` the ``taps`` forward (``stereo_lookup_taps``: ``PARTS`` threads a pixel and level)."""
+    ``parts`` the ``taps`` forward (``stereo_lookup_taps``: ``PARTS`` threads a pixel and level);
+    ``given``: the packed levels made already (``corr_lookup_fused_levels``)."""
     k = rt.kernels("corr_lookup_fused")
     b, _, h, w = f1.shape
-    pooled = _packed_levels(f2, num_levels)
+    pooled = _given_levels(given, f2, num_levels, radius)
+    pooled = _packed_levels(f2, num_levels) if pooled is None else pooled
     kernel, rows = (k.stereo_lookup_taps, num_levels * k.PARTS) if parts else (k.stereo_lookup_levels, num_levels)
     rt.launch(kernel, (b, rows, h, w),
               [rt.arr(f1), rt.arr(coords), rt.arr(f2), rt.arr(pooled), rt.arr(out), radius, *scales], f1.device)
 
 
 def _stereo_window(f1: torch.Tensor, coords: torch.Tensor, f2: torch.Tensor, out: torch.Tensor, radius: int,
-                   num_levels: int, scales: list) -> None:
+                   num_levels: int, scales: list, *, given: torch.Tensor | None = None) -> None:
     """The ``window`` forward (D-66): ``stereo_pool_window`` writes every level, padded, into one
-    accumulator-dtype buffer, which ``stereo_lookup_window`` reads as overlapping vectors of
-    ``PTAPS`` positions (a strided view: element ``x`` starts at position ``x``)."""
+    accumulator-dtype buffer (or ``given``, that buffer made already: ``corr_lookup_fused_levels``),
+    which ``stereo_lookup_window`` reads as overlapping vectors of ``PTAPS`` positions (a strided
+    view: element ``x`` starts at position ``x``)."""
     k = rt.kernels("corr_lookup_fused")
     b, c, h, w2 = f2.shape
     total = sum((w2 >> l) + 2 * k.PAD for l in range(num_levels))
-    pyr = torch.empty((b, c, h, total), device=f2.device, dtype=rt.acc_dtype(f2.dtype))
-    rt.launch(k.stereo_pool_window, (b, c, h, -(-w2 // 8)), [rt.arr(f2), rt.arr(pyr), num_levels, scales[0]],
-              f2.device)
+    pyr = _given_levels(given, f2, num_levels, radius)
+    if pyr is None:
+        pyr = torch.empty((b, c, h, total), device=f2.device, dtype=rt.acc_dtype(f2.dtype))
+        rt.launch(k.stereo_pool_window, (b, c, h, -(-w2 // 8)), [rt.arr(f2), rt.arr(pyr), num_levels, scales[0]],
+                  f2.device)
+    pyr = rt.aligned16(pyr)
     sb, sc, sh, _ = pyr.stride()
     win = pyr.as_strided((b, c, h, total - k.PTAPS + 1, k.PTAPS), (sb, sc, sh, 1, 1))
     rt.launch(k.stereo_lookup_window, (b, num_levels * k.PARTS, f1.shape[2], f1.shape[3]),
@@ -215,14 +252,16 @@ def _flow_dots(f1: torch.Tensor, coords: torch.Tensor, levels: tuple[torch.Tenso
 
 
 def forward(f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor, radius: int, mode: str,
-            num_levels: int | None = None) -> torch.Tensor:
+            num_levels: int | None = None, prepared: bool = False) -> torch.Tensor:
     """``(B, L*(2r+1)[**2], H, W)``, equal to volume + pyramid + lookup. ``levels``: stereo
-    ``(f2,)`` with ``num_levels``, flow the pooled target levels."""
+    ``(f2,)`` with ``num_levels`` (``prepared``: ``(f2, buffer)``, ``corr_lookup_fused_levels``'
+    buffer last), flow the pooled target levels."""
     check_channels(f1)
     coords = coords.to(rt.acc_dtype(f1.dtype))  # positions in the accumulator dtype (float32 for half)
     k = rt.kernels("corr_lookup_fused")
     b, c, h, w = f1.shape
     per = (2 * radius + 1) if mode == "stereo" else (2 * radius + 1) ** 2
+    levels, given = _split_prepared(levels, prepared)
     nl_all = launcher_levels(levels, num_levels, mode)
     out = torch.empty((b, nl_all * per, h, w), device=f1.device, dtype=f1.dtype)
     if mode == "stereo":  # one pass: dots and interpolation in registers, no D buffer
@@ -231,9 +270,9 @@ def forward(f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor, radiu
         kt = rt.kernels("corr_lookup_fused_tile")
         kernel = stereo_forward_kernel(radius, nl_all, levels[0].shape[3], k, kt)
         if kernel in ("gather", "taps"):
-            _stereo_gather(f1, coords, levels[0], out, radius, nl_all, scales, parts=kernel == "taps")
+            _stereo_gather(f1, coords, levels[0], out, radius, nl_all, scales, parts=kernel == "taps", given=given)
         elif kernel == "window":
-            _stereo_window(f1, coords, levels[0], out, radius, nl_all, scales)
+            _stereo_window(f1, coords, levels[0], out, radius, nl_all, scales, given=given)
         elif kernel == "rows":
             strip = rows_strip(rt.tiled_block_dim(f1.device), nl_all)
             rt.launch_tiled(kt.stereo_lookup_rows, (b, h, -(-w // strip)), [*args, nl_all, strip, *scales], f1.device)
@@ -246,10 +285,24 @@ def forward(f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor, radiu
     return out
 
 
+def _split_prepared(levels: tuple[torch.Tensor, ...], prepared: bool) -> tuple[tuple[torch.Tensor, ...],
+                                                                              torch.Tensor | None]:
+    """``(levels, buffer)``: with ``prepared`` the last input is ``corr_lookup_fused_levels``' buffer."""
+    if not prepared:
+        return levels, None
+    if len(levels) != 2:
+        raise ValueError(f"prepared stereo levels are (f2, buffer), got {len(levels)} target tensors")
+    return levels[:1], levels[1]
+
+
 def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor,
              needs_grad: tuple[bool, ...], radius: int, mode: str,
-             num_levels: int | None = None) -> tuple[torch.Tensor | None, ...]:
-    """Stereo ``(g_f1, None, g_f2)``; flow ``(g_f1, None, g_f2_0, g_f2_1, ...)``."""
+             num_levels: int | None = None, prepared: bool = False) -> tuple[torch.Tensor | None, ...]:
+    """Stereo ``(g_f1, None, g_f2)`` (``prepared``: and ``None`` for the buffer, which takes no
+    gradient: ``g_f2`` is complete without it); flow ``(g_f1, None, g_f2_0, g_f2_1, ...)``."""
+    if prepared:
+        return (*backward(grad, f1, coords, *_split_prepared(levels, True)[0], needs_grad=needs_grad[:3],
+                          radius=radius, mode=mode, num_levels=num_levels), None)
     coords = coords.to(rt.acc_dtype(f1.dtype))  # positions in the accumulator dtype (float32 for half)
     k = rt.kernels("corr_lookup_fused")
     b, c, h, w = f1.shape
