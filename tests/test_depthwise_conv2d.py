@@ -6,6 +6,8 @@ kernel sizes, the backends that do not implement it, and the encoder's Depthwise
 
 from __future__ import annotations
 
+import re
+
 import pytest
 import torch
 from torch import nn
@@ -241,6 +243,34 @@ def test_compiled_the_op_reads_a_channels_last_convolution_output_without_a_copy
     call = re.search(r"torch\.ops\.twins_rt\.depthwise_conv2d\.default\('warp', \[([^,]+)", code)
     assert conv and call, code[-3000:]
     assert call.group(1) == f"reinterpret_tensor({conv.group(1)}", call.group(0)  # a view of it, no copy
+
+
+def test_compiled_with_freezing_the_taps_are_a_constant(monkeypatch):
+    """The Warp launcher takes the weight as its ``(K*K, C)`` taps, transposed in the public
+    function (D-71): compiled, that transpose is a graph op, so inductor's freezing folds it
+    into a constant (the op's second input is a frozen parameter and no kernel copies it);
+    without freezing the graph copies it, where the launcher did before. Same results."""
+    import torch._inductor.config as inductor_config
+    from torch._inductor.utils import run_and_get_code
+
+    monkeypatch.setattr(inductor_config, "fx_graph_cache", False)
+    block, x = _Block().eval(), torch.randn(2, 16, 20, 24)
+    calls = {}
+    for freezing in (False, True):
+        torch._dynamo.reset()
+        with torch.inference_mode(), inductor_config.patch(freezing=freezing):
+            want = block(x)
+            got, codes = run_and_get_code(torch.compile(block, fullgraph=True, options={"freezing": freezing}), x)
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+        code = "\n".join(codes)
+        call = re.search(r"torch\.ops\.twins_rt\.depthwise_conv2d\.default\('warp', \[(.*)\], '", code)
+        assert call, code[-3000:]
+        taps = call.group(1).rsplit(", ", 2)[-2]  # the inputs: x's view, the taps, the bias
+        copies = re.findall(r"^\s*(\w*fused\w*depthwise_conv2d\w*)\(", code, flags=re.M)  # a kernel feeding the op
+        calls[freezing] = (taps, copies)
+    torch._dynamo.reset()
+    assert calls[True][0].startswith("_frozen_param") and not calls[True][1], calls[True]
+    assert not calls[False][0].startswith("_frozen_param") and calls[False][1], calls[False]
 
 
 @pytest.mark.parametrize("rows", [4, 2])

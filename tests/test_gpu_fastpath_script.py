@@ -133,6 +133,7 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
         "compile-pairwise-px4.toml --no-reference --breakdown-calls 3",
         "compile-split4x4.toml --no-reference --breakdown-calls 3",
         "compile-attention-vec.toml --no-reference --breakdown-calls 3",
+        "compile-freezing.toml --no-reference --breakdown-calls 3",
         "compile-volume.toml --no-reference --twin compiled", "ops-dwconv-rows4",
         "--tool memcheck", " --version", "--tool racecheck", "ops-stereo-window",
         "bench_ops.py --runs 20 --backends warp --out",
@@ -142,7 +143,7 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
         "compile-regions.toml --no-reference --twin compiled", "/op-kernels.md", "op-kernels-stereo-gather",
         "op-kernels-stereo-strips", "bd-tiny-fp16-volume.txt", "bd-tiny-fp16-dwconv-cudnn.txt", "--clock-control none",
         "ncu_ops.py --summarise", "--backbones tiny,small,base,large", "first_output.py profiles/tiny-640x320-compile.toml --out")]
-    assert lead == list(range(lead[0], lead[0] + 44)), lead
+    assert lead == list(range(lead[0], lead[0] + 45)), lead
     assert "--groups corr,attention,depthwise_conv2d,ms_deform_attn,pairwise" in calls[lead[0]]
     # the opt-in kernels' checks and what sessions 20 and 21 measured come last
     last = [next(i for i, c in enumerate(calls) if what in c) for what in (
@@ -158,7 +159,7 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
     # the torch-only compiled twin only in the compiled profile steps (whole, volume, batch 8, regions)
-    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (1, 18, 27, 34)]
+    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (1, 19, 28, 35)]
     assert all("--twin" in c for c in calls if "twins_rt profile" in c)
     # the racecheck did not crash (stub rc 0): no Warp-only rerun
     assert "kns=cuda_kernel_" not in ran

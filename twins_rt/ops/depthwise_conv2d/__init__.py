@@ -22,6 +22,7 @@ from __future__ import annotations
 from torch import Tensor, float16, float32
 
 from twins_rt.ops import _cases, _checks
+from twins_rt.ops._registry import BACKENDS
 from twins_rt.ops._spec import BenchCase, BenchInputs, Case, OpSpec, register
 from twins_rt.ops._wiring import KernelCall, dispatch
 from twins_rt.ops.depthwise_conv2d import reference
@@ -55,10 +56,15 @@ def depthwise_conv2d(x: Tensor, weight: Tensor, bias: Tensor | None = None, *,
         if bias.shape != (c,):
             raise ValueError(f"bias must be (C,) = ({c},), got {tuple(bias.shape)}")
 
-    def call(_backend: str) -> KernelCall | Tensor:
+    def call(chosen: str) -> KernelCall | Tensor:
         if x.numel() == 0:  # nothing to launch: the reference handles it
             return reference.depthwise_conv2d(x, weight, bias)
-        return KernelCall((x, weight, bias))
+        if BACKENDS[chosen].torch_autograd:
+            return KernelCall((x, weight, bias))
+        # kernel backends take the weight as its taps, (K*K, C) (D-71): a view here, so the
+        # transpose is a graph op, which torch.compile's freezing folds into a constant, and
+        # autograd carries the taps' gradient back to the (C, 1, K, K) weight
+        return KernelCall((x, weight.reshape(c, k * k).t().contiguous(), bias))
 
     return dispatch("depthwise_conv2d", backend, device=x.device, dtype=x.dtype,
                     features=dict(kernel=k, channels=c), call=call)

@@ -1,13 +1,14 @@
 """Warp launchers of the depthwise 7x7 convolution (kernels: ``kernels/warp/depthwise_conv2d.py``).
 
-Forward: the weight transposed to ``(K*K, C)`` (one small copy, so a warp's tap reads are one
-contiguous segment), then one launch. The ``dwconv_forward`` switch picks its kernel: ``rows``
+Forward: the weight comes as its taps, ``(K*K, C)`` (the public function's transposed view,
+made contiguous by the op's wiring or, compiled, by the graph: so a warp's tap reads are one
+contiguous segment; D-71), then one launch. The ``dwconv_forward`` switch picks its kernel: ``rows``
 (the default, D-62: the first kernel of ``ROWS``, ``forward_rows4``, a thread per 4 rows of
 ``XT`` outputs, whose launch still has :data:`_ROWS_MIN_THREADS` threads, else ``forward``),
 ``strips`` (``forward``, a thread per ``XT`` outputs of a row), or ``rows4`` / ``rows2``
 (``forward_rows4`` / ``forward_rows2`` at every size). Backward, each
 launch only where its gradient is needed: ``g_x`` is the forward kernel on ``grad`` with the
-taps reversed; ``g_weight`` and ``g_bias`` come from one ``backward_weight`` launch (a thread per
+taps reversed; ``g_taps`` and ``g_bias`` come from one ``backward_weight`` launch (a thread per
 chunk of rows, kernel row and channel; partials per chunk, in the accumulator dtype, added here:
 deterministic). Kernel size 7 only
 (``unsupported`` says so; auto takes the next backend).
@@ -44,11 +45,6 @@ def unsupported(*, kernel: int | None = None, **_features: object) -> list[str]:
     return []
 
 
-def _taps(weight: torch.Tensor) -> torch.Tensor:
-    """``(C, 1, K, K)`` -> ``(K*K, C)``, contiguous."""
-    return weight.reshape(weight.shape[0], -1).t().contiguous()
-
-
 def _forward_kernel(k, n: int, h: int, strips: int, c: int) -> tuple[object, int]:
     """The forward kernel ``dwconv_forward`` picks for an ``(n, h, w, c)`` input, and its rows a
     thread (the launch's first dimension is ``n * ceil(h / rows)``)."""
@@ -79,31 +75,32 @@ def _conv(x: torch.Tensor, wt: torch.Tensor, bias: torch.Tensor | None, *, flip:
     return out
 
 
-def forward(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
-    return _conv(x, _taps(weight), bias, flip=0)
+def forward(x: torch.Tensor, taps: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """``taps``: the weight as ``(K*K, C)``, contiguous."""
+    return _conv(x, taps, bias, flip=0)
 
 
-def backward(grad: torch.Tensor, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, *,
+def backward(grad: torch.Tensor, x: torch.Tensor, taps: torch.Tensor, bias: torch.Tensor | None, *,
              needs_grad: tuple[bool, ...]) -> tuple[torch.Tensor | None, ...]:
-    """``(g_x, g_weight, g_bias)``, each only where ``needs_grad`` asks for it."""
+    """``(g_x, g_taps, g_bias)`` (``g_taps`` ``(K*K, C)``, as ``taps``), each only where
+    ``needs_grad`` asks for it."""
     g_x = g_w = g_b = None
     if needs_grad[0]:
-        g_x = _conv(grad, _taps(weight), None, flip=1)
+        g_x = _conv(grad, taps, None, flip=1)
     if needs_grad[1] or (bias is not None and needs_grad[2]):
         k = rt.kernels("depthwise_conv2d")
         n, h, w, c = x.shape
-        taps = k.KS * k.KS
+        ntaps = k.KS * k.KS
         chunks = min(n * h, _WEIGHT_GRAD_CHUNKS)
         rows = -(-(n * h) // chunks)
         chunks = -(-(n * h) // rows)
-        part = torch.empty((chunks, taps + 1, c), device=x.device, dtype=rt.acc_dtype(x.dtype))
+        part = torch.empty((chunks, ntaps + 1, c), device=x.device, dtype=rt.acc_dtype(x.dtype))
         rt.launch(k.backward_weight, (chunks, k.KS, c), [rt.arr(x), rt.arr(grad), rt.arr(part), rows,
                                                         rt.acc(x.dtype, 0.0)], x.device)
         total = part.sum(0)
         if needs_grad[1]:
-            # a copy (C = 1 makes the transpose contiguous already, where .contiguous() would
-            # return a view sharing total's storage with g_b: custom ops refuse aliased outputs)
-            g_w = total[:taps].t().clone(memory_format=torch.contiguous_format).reshape(weight.shape).to(weight.dtype)
+            # a copy: a view would share total's storage with g_b (custom ops refuse aliased outputs)
+            g_w = total[:ntaps].to(taps.dtype, copy=True)
         if bias is not None and needs_grad[2]:
-            g_b = total[taps].to(bias.dtype)
+            g_b = total[ntaps].to(bias.dtype)
     return g_x, g_w, g_b
