@@ -765,6 +765,11 @@ def test_vec_linear_attention_operands_strided_unaligned_float16_and_non_finite(
             assert torch.equal(torch.isfinite(got), torch.isfinite(want_bad)), name
             both = torch.isfinite(got)
             torch.testing.assert_close(got[both], want_bad[both], atol=1e-5, rtol=1e-5)
+        # phi(q) . z underflows and a subnormal eps: the denominator's reciprocal is infinite, and
+        # the kernel divides as the reference does (0, where a multiply by it gave NaN)
+        low = torch.full_like(q, -200.0)
+        got = ops.linear_attention(low, low, v, eps=1e-39, backend="warp")
+        assert torch.equal(got, reference.linear_attention(low, low, v, eps=1e-39))
 
 
 def _attention_gradcheck(d: int, e: int):

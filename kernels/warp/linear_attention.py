@@ -386,9 +386,15 @@ def _rows_vec_kernel(phi_a: bool, trans: bool, epilogue: str, name: str, doc: st
             row = t0 + r
             if row < n:
                 if wp.static(attend):
-                    inv = type(eps)(1.0) / den[r]  # one division a row (each is a checked slow path on sm_90)
-                    for c in range(VW):
-                        out[b, row, jb * VW + c] = out.dtype(num[r, c] * inv)
+                    # one division a row (each is a checked slow path on sm_90); a denominator
+                    # below 1 / max (a subnormal eps) divides, as the reference does (0, not 0 * inf)
+                    inv = type(eps)(1.0) / den[r]
+                    if wp.isinf(inv):
+                        for c in range(VW):
+                            out[b, row, jb * VW + c] = out.dtype(num[r, c] / den[r])
+                    else:
+                        for c in range(VW):
+                            out[b, row, jb * VW + c] = out.dtype(num[r, c] * inv)
                 elif wp.static(grad):
                     wr = type(eps)(1.0)
                     if has_w != 0:
@@ -419,6 +425,7 @@ def rowstats_vec(q: wp.array3d(dtype=Any), z: wp.array2d(dtype=Any), out: wp.arr
         for u in range(VW):
             den += _c.phi_sel(type(eps)(qv[u])) * z[b, dc * VW + u]
     inv = type(eps)(1.0) / den
+    exact = wp.isinf(inv)  # a denominator below 1 / max divides (attend_vec's rule)
     c = type(eps)(0.0)
     for jc in range(g.shape[2]):
         gv = g[b, n, jc]
@@ -426,8 +433,8 @@ def rowstats_vec(q: wp.array3d(dtype=Any), z: wp.array2d(dtype=Any), out: wp.arr
         for u in range(VW):
             gg = type(eps)(gv[u])
             c += gg * type(eps)(ov[u])
-            gs[b, n, jc * VW + u] = gg * inv
-    cneg[b, n] = -c * inv
+            gs[b, n, jc * VW + u] = wp.where(exact, gg / den, gg * inv)
+    cneg[b, n] = wp.where(exact, -c / den, -c * inv)
 
 
 attend_vec = _rows_vec_kernel(True, False, "attend", "attend_vec", """``out = (phi(Q) @ S) / (phi(Q) @ z + eps)``

@@ -137,8 +137,9 @@ def _backward_simt(grad: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torc
 
 
 def _vecs(t: torch.Tensor, w: int) -> torch.Tensor:
-    """``(B, R, C)`` ``t`` as ``(B, R, C/w, w)`` with a contiguous, 16-byte aligned last
-    dimension (a copy only where ``t`` has neither), for :func:`rt.arr_vec`."""
+    """``(B, R, C)`` ``t`` as ``(B, R, C/w, w)`` with a contiguous last dimension and a 16-byte
+    aligned first element (a copy only where ``t`` has neither), for :func:`rt.arr_vec`. Warp
+    reads a vector element by element, so rows need no more than their element's alignment."""
     t = t if t.stride(-1) == 1 else t.contiguous()
     return rt.aligned16(t).unflatten(-1, (t.shape[-1] // w, w))
 
