@@ -442,8 +442,9 @@ def test_stereo_target_levels_pool_once_for_many_lookups(forward, warp_launches)
     ``stereo_pool_window``'s padded ones; rows and pooled read none, nor gather and taps below 3
     levels); equal to what the kernel pools, and a lookup given it launches no pooling kernel
     and gives the same output and gradients (float64, 1e-12) on every stereo case of the op's
-    table, with a NaN feature and a NaN coordinate. A buffer made under another forward choice
-    is not read: that call pools itself and is still right."""
+    table, with a NaN feature and a NaN coordinate; the levels backward reads given packed
+    levels too. A buffer made under another forward choice is not read: that call pools itself
+    and is still right."""
     import torch
 
     from twins_rt import ops, verify
@@ -474,7 +475,11 @@ def test_stereo_target_levels_pool_once_for_many_lookups(forward, warp_launches)
             assert not pools & set(warp_launches), (case.id, warp_launches)
             g = torch.randn(want.shape, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
             grads_want = torch.autograd.grad(want, [f1, f2], g)
+            warp_launches.clear()
             grads_got = torch.autograd.grad(got, [f1, f2], g)
+            # the levels backward's g_f1 reads the packed levels: given ones are not pooled again
+            if buf is not None and forward in ("gather", "taps"):
+                assert "stereo_grad_levels" in warp_launches and "stereo_pool_levels" not in warp_launches
         torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12, equal_nan=True, msg=lambda m: f"{case.id}: {m}")
         for a, b in zip(grads_got, grads_want):
             torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12, equal_nan=True)

@@ -140,13 +140,17 @@ def levels_layout(radius: int, num_levels: int, target_width: int) -> tuple[int,
     raise ValueError(f"unknown stereo forward kernel {kernel!r}")
 
 
-def _given_levels(given: torch.Tensor | None, f2: torch.Tensor, num_levels: int, radius: int) -> torch.Tensor | None:
+def _given_levels(given: torch.Tensor | None, f2: torch.Tensor, num_levels: int, radius: int, *,
+                  packed: bool = False) -> torch.Tensor | None:
     """``given`` where it is the buffer :func:`levels_layout` describes for ``f2`` (its shape and
-    the accumulator dtype), else None: a buffer built for another kernel choice (a switch changed
-    between the two calls) is not read, and the kernels pool as without one."""
+    the accumulator dtype; ``packed``: where it is the gather forward's packed levels, which the
+    levels backward reads), else None: a buffer built for another kernel choice (a switch
+    changed between the two calls) is not read, and the kernels pool as without one."""
     if given is None:
         return None
-    first, pad, used = levels_layout(radius, num_levels, f2.shape[3])
+    k = rt.kernels("corr_lookup_fused")
+    first, pad, used = ((int(k.PACK0), 0, int(num_levels > k.PACK0)) if packed
+                        else levels_layout(radius, num_levels, f2.shape[3]))
     b, c, h, w2 = f2.shape
     width = sum((w2 >> l) + 2 * pad for l in range(first, num_levels))
     if not used or given.shape != (b, c, h, width) or given.dtype != rt.acc_dtype(f2.dtype):
@@ -300,9 +304,19 @@ def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels
              num_levels: int | None = None, prepared: bool = False) -> tuple[torch.Tensor | None, ...]:
     """Stereo ``(g_f1, None, g_f2)`` (``prepared``: and ``None`` for the buffer, which takes no
     gradient: ``g_f2`` is complete without it); flow ``(g_f1, None, g_f2_0, g_f2_1, ...)``."""
+    levels, given = _split_prepared(levels, prepared)
     if prepared:
-        return (*backward(grad, f1, coords, *_split_prepared(levels, True)[0], needs_grad=needs_grad[:3],
-                          radius=radius, mode=mode, num_levels=num_levels), None)
+        return (*_backward(grad, f1, coords, *levels, needs_grad=needs_grad[:3], radius=radius, mode=mode,
+                           num_levels=num_levels, given=given), None)
+    return _backward(grad, f1, coords, *levels, needs_grad=needs_grad, radius=radius, mode=mode,
+                     num_levels=num_levels)
+
+
+def _backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor,
+              needs_grad: tuple[bool, ...], radius: int, mode: str, num_levels: int | None,
+              given: torch.Tensor | None = None) -> tuple[torch.Tensor | None, ...]:
+    """:func:`backward` on the target levels; ``given``: the prepared buffer, read where it holds
+    the packed levels the levels backward reads (``g_f1``)."""
     coords = coords.to(rt.acc_dtype(f1.dtype))  # positions in the accumulator dtype (float32 for half)
     k = rt.kernels("corr_lookup_fused")
     b, c, h, w = f1.shape
@@ -327,7 +341,10 @@ def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels
                 # g_f2 per level (levels 0 .. side by side), zeroed for the atomics; placeholders where unused
                 gl = torch.zeros((b, c, h, sum(f2.shape[3] >> l for l in range(nl_all))) if add_f2 else (1, 1, 1, 1),
                                  device=f1.device, dtype=acc_dt)
-                pooled = _packed_levels(f2, nl_all) if needs_grad[0] else gl
+                pooled = gl
+                if needs_grad[0]:
+                    pooled = _given_levels(given, f2, nl_all, radius, packed=True)
+                    pooled = _packed_levels(f2, nl_all) if pooled is None else pooled
                 grad_kernel, shape = ((k.stereo_grad_chunks, (b, -(-c // k.GCPT), h, w)) if kernel == "chunks"
                                       else (k.stereo_grad_levels, f1.shape))
                 rt.launch(grad_kernel, shape,
