@@ -435,16 +435,18 @@ def test_stereo_pool_window_writes_every_position_of_its_buffer(w2, levels):
     torch.testing.assert_close(pyr, torch.cat(rows, dim=3), rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("dtype_name", ["float32", "float64"])
 @pytest.mark.parametrize("forward", ["gather", "taps", "window", "rows", "pooled"])
-def test_stereo_target_levels_pool_once_for_many_lookups(forward, warp_launches):
+def test_stereo_target_levels_pool_once_for_many_lookups(forward, dtype_name, warp_launches):
     """D-70: ``corr_lookup_fused_levels`` builds, in torch ops, the buffer the stereo forward
     pools into at every call (gather and taps: ``stereo_pool_levels``' packed levels, window:
-    ``stereo_pool_window``'s padded ones; rows and pooled read none, nor gather and taps below 3
-    levels); equal to what the kernel pools, and a lookup given it launches no pooling kernel
-    and gives the same output and gradients (float64, 1e-12) on every stereo case of the op's
-    table, with a NaN feature and a NaN coordinate; the levels backward reads given packed
-    levels too. A buffer made under another forward choice is not read: that call pools itself
-    and is still right."""
+    ``stereo_pool_window``'s padded ones, up to its 4 levels; rows and pooled read none, nor
+    gather and taps below 3 levels), bit for bit what the kernel pools (its width from the
+    kernels' constants), and a lookup given it launches no pooling kernel and gives the same
+    output and gradients, bit for bit, on every stereo case of the op's table and three of 4
+    levels (odd and even widths), with a NaN feature and a NaN coordinate; the levels backward
+    reads given packed levels too. A buffer made under another forward choice is not read:
+    that call pools itself and is still right."""
     import torch
 
     from twins_rt import ops, verify
@@ -452,59 +454,70 @@ def test_stereo_target_levels_pool_once_for_many_lookups(forward, warp_launches)
     from twins_rt.ops import _warp_runtime as rt
     from twins_rt.ops.corr_lookup_fused import warp as impl
 
+    dtype = getattr(torch, dtype_name)
     k = rt.kernels("corr_lookup_fused")
     pools = {"stereo_pool_levels", "stereo_pool_window"}
-    cases = [c for c in verify.cases("test") if c.op == "corr_lookup_fused" and c.id.startswith("stereo")]
+    shapes = [tuple(int(p[1:]) for p in c.id.split("-")[1:]) for c in verify.cases("test")
+              if c.op == "corr_lookup_fused" and c.id.startswith("stereo")]
+    shapes += [(1, 3, 2, 37, 4, 3), (2, 4, 3, 16, 4, 4), (1, 2, 2, 13, 4, 0)]  # the window's 4 levels
+    exact = dict(rtol=0, atol=0, equal_nan=True)
     built = 0
-    for case in cases:
-        levels, radius = (int(p[1:]) for p in case.id.split("-")[-2:])
-        x = case.build(torch.Generator().manual_seed(3), torch.device("cpu"), torch.float64)
-        x["f2"][0, 0, 0, 0] = float("nan")
-        x["coords"][-1, 0, -1, -1] = float("nan")
-        f1, f2 = (x[n].detach().requires_grad_() for n in ("f1", "f2"))
+    for b, c, h, w2, levels, radius in shapes:
+        gen = torch.Generator().manual_seed(w2 * 10 + levels)
+        f1, f2 = (torch.randn((b, c, h, w2), generator=gen, dtype=dtype) for _ in range(2))
+        coords = torch.rand((b, 1, h, w2), generator=gen, dtype=dtype) * (w2 + 6) - 3
+        f2[0, 0, 0, 0] = float("nan")
+        coords[-1, 0, -1, -1] = float("nan")
+        f1, f2 = f1.requires_grad_(), f2.requires_grad_()
+        case = f"B{b}-C{c}-H{h}-W{w2}-L{levels}-r{radius}"
+        if forward in ("gather", "taps"):
+            width = sum(w2 >> l for l in range(k.PACK0, levels)) if levels > k.PACK0 else 0
+        elif forward == "window" and levels <= k.WLEVELS:
+            width = sum((w2 >> l) + 2 * k.PAD for l in range(levels))
+        else:
+            width = 0
         with kernel_config(stereo_forward=forward):
             buf = ops.corr_lookup_fused_levels(f2, levels, radius, mode="stereo", backend="warp")
-            first, pad, used = impl.levels_layout(radius, levels, f2.shape[3])
-            assert (buf is not None) == bool(used), (case.id, forward)
+            assert (buf is None) == (width == 0), case
             warp_launches.clear()
-            want = ops.corr_lookup_fused(f1, f2, x["coords"], levels, radius, mode="stereo", backend="warp")
+            want = ops.corr_lookup_fused(f1, f2, coords, levels, radius, mode="stereo", backend="warp")
             pooled_at_call = pools & set(warp_launches)
             warp_launches.clear()
-            got = ops.corr_lookup_fused(f1, f2, x["coords"], levels, radius, mode="stereo", backend="warp",
+            got = ops.corr_lookup_fused(f1, f2, coords, levels, radius, mode="stereo", backend="warp",
                                         target_levels=buf)
-            assert not pools & set(warp_launches), (case.id, warp_launches)
-            g = torch.randn(want.shape, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+            assert not pools & set(warp_launches), (case, warp_launches)
+            g = torch.randn(want.shape, generator=gen, dtype=dtype)
             grads_want = torch.autograd.grad(want, [f1, f2], g)
             warp_launches.clear()
             grads_got = torch.autograd.grad(got, [f1, f2], g)
             # the levels backward's g_f1 reads the packed levels: given ones are not pooled again
             if buf is not None and forward in ("gather", "taps"):
                 assert "stereo_grad_levels" in warp_launches and "stereo_pool_levels" not in warp_launches
-        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12, equal_nan=True, msg=lambda m: f"{case.id}: {m}")
-        for a, b in zip(grads_got, grads_want):
-            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12, equal_nan=True)
+        torch.testing.assert_close(got, want, **exact, msg=lambda m: f"{case}: {m}")
+        for a, b_ in zip(grads_got, grads_want):
+            torch.testing.assert_close(a, b_, **exact, msg=lambda m: f"{case}: {m}")
         if buf is None:
             continue
         built += 1
         assert not buf.requires_grad and pooled_at_call  # the call without it pooled
-        w2 = f2.shape[3]
+        assert buf.shape == (b, c, h, width), (case, tuple(buf.shape))
         if forward == "window":
-            pyr = torch.empty_like(buf)
-            rt.launch(k.stereo_pool_window, (*f2.shape[:3], -(-w2 // 8)),
-                      [rt.arr(f2.detach()), rt.arr(pyr), levels, rt.acc(f2.dtype, 1.0)], f2.device)
+            pyr = torch.full((b, c, h, width), float("nan"), dtype=dtype)
+            rt.launch(k.stereo_pool_window, (b, c, h, -(-w2 // 8)),
+                      [rt.arr(f2.detach()), rt.arr(pyr), levels, rt.acc(dtype, 1.0)], f2.device)
         else:
             pyr = impl._packed_levels(f2.detach(), levels)
-        assert buf.shape[3] == sum((w2 >> l) + 2 * pad for l in range(first, levels))
-        torch.testing.assert_close(buf, pyr, rtol=1e-12, atol=1e-12, equal_nan=True)
+        torch.testing.assert_close(buf, pyr, **exact, msg=lambda m: f"{case}: {m}")
         other = "window" if forward != "window" else "taps"
         with kernel_config(stereo_forward=other):
             warp_launches.clear()
-            again = ops.corr_lookup_fused(f1, f2, x["coords"], levels, radius, mode="stereo", backend="warp",
+            again = ops.corr_lookup_fused(f1, f2, coords, levels, radius, mode="stereo", backend="warp",
                                           target_levels=buf)
             other_reads = impl.levels_layout(radius, levels, w2)[2]
-        assert bool(pools & set(warp_launches)) == bool(other_reads), (case.id, warp_launches)
-        torch.testing.assert_close(again, want, rtol=1e-10, atol=1e-10, equal_nan=True)
-    assert built >= (3 if forward in ("gather", "taps", "window") else 0), built
+        assert bool(pools & set(warp_launches)) == bool(other_reads), (case, warp_launches)
+        tol = 1e-10 if dtype == torch.float64 else 1e-5
+        torch.testing.assert_close(again, want, rtol=tol, atol=tol, equal_nan=True)
+    assert built >= (6 if forward in ("gather", "taps", "window") else 0), built
 
 
 def test_stereo_target_levels_where_no_kernel_reads_them(warp_float16_on_cpu):

@@ -49,8 +49,10 @@ def corr_lookup_fused(f1: Tensor, f2: Tensor, coords: Tensor, num_levels: int,
         target_levels: what :func:`corr_lookup_fused_levels` returned for this ``f2`` and these
             arguments: the pooling the chosen backend's kernels would make at this call, made once
             for the many lookups of one ``f2`` (a RAFT-Stereo model's iterations; D-70). A cache,
-            not an input: no gradient flows through it, the results are the same without it, and
-            a backend (or kernel) that reads no such buffer ignores it. ``None``: pool at the call.
+            not an input: no gradient flows through it, the results are the same without it (the
+            same values, pooled in the kernels' order), and a backend (or kernel) that reads no
+            such buffer ignores it. It must be this ``f2``'s, unchanged since: a lookup cannot
+            tell another tensor's. ``None``: pool at the call.
 
     Returns the tensor :func:`corr_lookup` would return. Gradients flow to ``f1``, ``f2``.
     """
@@ -102,8 +104,13 @@ def corr_lookup_fused_levels(f2: Tensor, num_levels: int, radius: int, *, mode: 
     backend, whose levels ``torch.compile`` fuses into the lookup; flow; a kernel that reads no
     level buffer). Built in torch ops (``torch.compile`` traces and fuses them), detached (the
     lookup's gradient to ``f2`` is complete without it), in the kernels' accumulator dtype: the
-    backend's ``levels_layout`` gives its first level and padding, each level position the mean
-    of the ``2**l`` level-0 values it pools (kernel 2**l, stride 2**l, floor)."""
+    backend's ``levels_layout`` gives its first level, padding and summation order, so the
+    buffer holds the values the kernels would pool, bit for bit (each level position the mean
+    of the ``2**l`` level-0 values it pools: kernel 2**l, stride 2**l, floor).
+
+    The buffer stands for this ``f2`` as it is now: a lookup given it reads it as ``f2``'s
+    levels and cannot tell (one from another ``f2``, or from this one before an in-place
+    change, gives that tensor's levels)."""
     _checks.mode(mode)
     _checks.tensor("f2", f2, ndim=4)
     _checks.non_negative_int("num_levels", num_levels, minimum=1)
@@ -113,7 +120,7 @@ def corr_lookup_fused_levels(f2: Tensor, num_levels: int, radius: int, *, mode: 
     if mode not in chosen.prepared_fused_modes:
         return None
     check_pool_size(f2, num_levels, mode=mode)
-    first, pad, used = _levels_layout(chosen.name, radius, num_levels, f2.shape[3])
+    first, pad, used, nested = _levels_layout(chosen.name, radius, num_levels, f2.shape[3])
     if not used:
         return None
     x = f2.detach()
@@ -122,13 +129,23 @@ def corr_lookup_fused_levels(f2: Tensor, num_levels: int, radius: int, *, mode: 
     parts = []
     for level in range(first, num_levels):
         span, wl = 1 << level, w2 >> level
-        pooled = x if span == 1 else x[..., :wl * span].unflatten(-1, (wl, span)).mean(-1)
+        seg = x[..., :wl * span]
+        if nested:  # in pairs of pairs, as the kernel adds them
+            for _ in range(level):
+                seg = seg[..., 0::2] + seg[..., 1::2]
+            total = seg
+        else:  # left to right, as the kernel adds them
+            seg = seg.unflatten(-1, (wl, span))
+            total = seg[..., 0]
+            for j in range(1, span):
+                total = total + seg[..., j]
+        pooled = total * (1.0 / span)  # a power of two: the kernel's scaling, exact
         parts.append(F.pad(pooled, (pad, pad)) if pad else pooled)
     return cat(parts, dim=-1)
 
 
 @assume_constant_result
-def _levels_layout(backend: str, radius: int, num_levels: int, target_width: int) -> tuple[int, int, int]:
+def _levels_layout(backend: str, radius: int, num_levels: int, target_width: int) -> tuple[int, int, int, int]:
     """The backend's ``levels_layout`` (its module's switches, read once: a constant to
     ``torch.compile``)."""
     return backend_module("corr_lookup_fused", backend).levels_layout(radius, num_levels, target_width)

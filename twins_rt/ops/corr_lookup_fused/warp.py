@@ -123,20 +123,23 @@ def stereo_forward_kernel(radius: int, num_levels: int, target_width: int, modul
     return choice if fits else "pooled"
 
 
-def levels_layout(radius: int, num_levels: int, target_width: int) -> tuple[int, int, int]:
-    """``(first level, padding, used)`` of the level buffer this stereo forward reads, for
+def levels_layout(radius: int, num_levels: int, target_width: int) -> tuple[int, int, int, int]:
+    """``(first level, padding, used, nested)`` of the level buffer this stereo forward reads, for
     ``corr_lookup_fused_levels`` (D-70): gather and taps read levels ``PACK0 ..`` side by side
     (``stereo_pool_levels``), window every level between ``PAD`` zeros (``stereo_pool_window``);
     ``used`` 0 where the kernel reads no buffer (rows, pooled; gather and taps below
-    ``PACK0 + 1`` levels). Each level position is the mean of the ``2**l`` level-0 values it pools."""
+    ``PACK0 + 1`` levels). A level-``l`` position is the sum of the ``2**l`` level-0 values it
+    pools times ``2**-l``, summed as the kernel sums them: left to right (``stereo_pool_levels``)
+    or, ``nested``, in pairs of pairs (``stereo_pool_window``), so a buffer built to this layout
+    holds the kernel's values bit for bit."""
     k = rt.kernels("corr_lookup_fused")
     kernel = stereo_forward_kernel(radius, num_levels, target_width, k, rt.kernels("corr_lookup_fused_tile"))
     if kernel in ("gather", "taps"):
-        return int(k.PACK0), 0, int(num_levels > k.PACK0)
+        return int(k.PACK0), 0, int(num_levels > k.PACK0), 0
     if kernel == "window":
-        return 0, int(k.PAD), 1
+        return 0, int(k.PAD), 1, 1
     if kernel in ("rows", "pooled"):
-        return 0, 0, 0
+        return 0, 0, 0, 0
     raise ValueError(f"unknown stereo forward kernel {kernel!r}")
 
 
@@ -149,8 +152,8 @@ def _given_levels(given: torch.Tensor | None, f2: torch.Tensor, num_levels: int,
     if given is None:
         return None
     k = rt.kernels("corr_lookup_fused")
-    first, pad, used = ((int(k.PACK0), 0, int(num_levels > k.PACK0)) if packed
-                        else levels_layout(radius, num_levels, f2.shape[3]))
+    first, pad, used, _ = ((int(k.PACK0), 0, int(num_levels > k.PACK0), 0) if packed
+                           else levels_layout(radius, num_levels, f2.shape[3]))
     b, c, h, w2 = f2.shape
     width = sum((w2 >> l) + 2 * pad for l in range(first, num_levels))
     if not used or given.shape != (b, c, h, width) or given.dtype != rt.acc_dtype(f2.dtype):

@@ -61,9 +61,9 @@ def depthwise_conv2d(x: Tensor, weight: Tensor, bias: Tensor | None = None, *,
             return reference.depthwise_conv2d(x, weight, bias)
         if BACKENDS[chosen].torch_autograd:
             return KernelCall((x, weight, bias))
-        # kernel backends take the weight as its taps, (K*K, C) (D-71): a view here, so the
-        # transpose is a graph op, which torch.compile's freezing folds into a constant, and
-        # autograd carries the taps' gradient back to the (C, 1, K, K) weight
+        # kernel backends take the weight as its taps, (K*K, C) (D-71): transposed here (a copy
+        # in eager, as the launcher made; a graph op when compiled, which inductor's freezing
+        # folds into a constant), autograd carrying the taps' gradient back to the weight
         return KernelCall((x, weight.reshape(c, k * k).t().contiguous(), bias))
 
     return dispatch("depthwise_conv2d", backend, device=x.device, dtype=x.dtype,

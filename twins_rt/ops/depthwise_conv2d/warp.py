@@ -1,8 +1,7 @@
 """Warp launchers of the depthwise 7x7 convolution (kernels: ``kernels/warp/depthwise_conv2d.py``).
 
-Forward: the weight comes as its taps, ``(K*K, C)`` (the public function's transposed view,
-made contiguous by the op's wiring or, compiled, by the graph: so a warp's tap reads are one
-contiguous segment; D-71), then one launch. The ``dwconv_forward`` switch picks its kernel: ``rows``
+Forward: the weight comes as its taps, ``(K*K, C)``, contiguous (the public function transposes
+it, so a warp's tap reads are one contiguous segment; D-71), then one launch. The ``dwconv_forward`` switch picks its kernel: ``rows``
 (the default, D-62: the first kernel of ``ROWS``, ``forward_rows4``, a thread per 4 rows of
 ``XT`` outputs, whose launch still has :data:`_ROWS_MIN_THREADS` threads, else ``forward``),
 ``strips`` (``forward``, a thread per ``XT`` outputs of a row), or ``rows4`` / ``rows2``
