@@ -239,7 +239,7 @@ def test_bench_rows_keep_their_cases_order_and_variants(bench, monkeypatch):
         "stereo-KITTI1248x384-C96-L3-r4",
         "flow-640x320/s8-C96-L3-r4", "flow-640x320/s4-C96-L3-r4"]
     assert [r.case for r in bench.bench_attention(limits, runs=1, backends=[], quick=False)] == [
-        "N12800-C96", "N12800-C192", "N3200-C192", "N3200-C384", "N800-C384", "N800-C768"]
+        "N12800-C96", "N12800-C192", "N3200-C192", "N3200-C384", "N800-C384", "N800-C768", "N200-C768"]
     assert [r.case for r in bench.bench_pairwise(limits, runs=1, backends=[], quick=False)] == [
         "K8-O64-640x320", "K12-O64-640x320", "K22-O64-640x320", "K32-O64-640x320", "K22-O64-640x320-fp16"]
     # the quick rows: the model's K12 and the paper's K22

@@ -87,11 +87,14 @@ def _bench(n: int, c: int, **more) -> BenchCase:
                      flops=4 * n * c * c, **more)
 
 
-# The backbone's attention stages at 640x320: tokens and channels per stage.
+# The backbone's attention stages at 640x320: tokens and channels per stage. Quick: ConvNeXt-T's
+# four (the adapter's calls in the Tiny model: strides 4 to 32, C = 96 to 768), where the few
+# tokens of the late stages leave a kernel few threads
 BENCH_CASES = (
     _bench(12800, 96, quick=True, benchmarks=frozenset({"ops", "ncu"})), _bench(12800, 192, benchmarks=frozenset({"ops"})),
-    _bench(3200, 192, benchmarks=frozenset({"ops"})), _bench(3200, 384, benchmarks=frozenset({"ops"})),
-    _bench(800, 384, benchmarks=frozenset({"ops"})), _bench(800, 768, benchmarks=frozenset({"ops"})),
+    _bench(3200, 192, quick=True, benchmarks=frozenset({"ops"})), _bench(3200, 384, benchmarks=frozenset({"ops"})),
+    _bench(800, 384, quick=True, benchmarks=frozenset({"ops"})), _bench(800, 768, benchmarks=frozenset({"ops"})),
+    _bench(200, 768, quick=True, benchmarks=frozenset({"ops"})),
 )
 
 SPEC = register(OpSpec(
