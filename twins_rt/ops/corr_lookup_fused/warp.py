@@ -123,6 +123,18 @@ def stereo_forward_kernel(radius: int, num_levels: int, target_width: int, modul
     return choice if fits else "pooled"
 
 
+def _packed_layout(num_levels: int) -> tuple[int, int, int, int]:
+    """:func:`levels_layout` of the packed levels (``stereo_pool_levels``: gather, taps and the
+    levels backward read them)."""
+    k = rt.kernels("corr_lookup_fused")
+    return int(k.PACK0), 0, int(num_levels > k.PACK0), 0
+
+
+def _window_layout() -> tuple[int, int, int, int]:
+    """:func:`levels_layout` of the window forward's padded levels (``stereo_pool_window``)."""
+    return 0, int(rt.kernels("corr_lookup_fused").PAD), 1, 1
+
+
 def levels_layout(radius: int, num_levels: int, target_width: int) -> tuple[int, int, int, int]:
     """``(first level, padding, used, nested)`` of the level buffer this stereo forward reads, for
     ``corr_lookup_fused_levels`` (D-70): gather and taps read levels ``PACK0 ..`` side by side
@@ -135,38 +147,43 @@ def levels_layout(radius: int, num_levels: int, target_width: int) -> tuple[int,
     k = rt.kernels("corr_lookup_fused")
     kernel = stereo_forward_kernel(radius, num_levels, target_width, k, rt.kernels("corr_lookup_fused_tile"))
     if kernel in ("gather", "taps"):
-        return int(k.PACK0), 0, int(num_levels > k.PACK0), 0
+        return _packed_layout(num_levels)
     if kernel == "window":
-        return 0, int(k.PAD), 1, 1
+        return _window_layout()
     if kernel in ("rows", "pooled"):
         return 0, 0, 0, 0
     raise ValueError(f"unknown stereo forward kernel {kernel!r}")
 
 
-def _given_levels(given: torch.Tensor | None, f2: torch.Tensor, num_levels: int, radius: int, *,
-                  packed: bool = False) -> torch.Tensor | None:
-    """``given`` where it is the buffer :func:`levels_layout` describes for ``f2`` (its shape and
-    the accumulator dtype; ``packed``: where it is the gather forward's packed levels, which the
-    levels backward reads), else None: a buffer built for another kernel choice (a switch
-    changed between the two calls) is not read, and the kernels pool as without one."""
-    if given is None:
-        return None
-    k = rt.kernels("corr_lookup_fused")
-    first, pad, used, _ = ((int(k.PACK0), 0, int(num_levels > k.PACK0), 0) if packed
-                           else levels_layout(radius, num_levels, f2.shape[3]))
+def _layout_width(w2: int, num_levels: int, layout: tuple[int, int, int, int]) -> int:
+    """Positions a row of a ``layout`` buffer holds for a target row of ``w2``."""
+    first, pad, _, _ = layout
+    return sum((w2 >> l) + 2 * pad for l in range(first, num_levels))
+
+
+def _given_levels(given: torch.Tensor | None, f2: torch.Tensor, num_levels: int,
+                  layout: tuple[int, int, int, int]) -> torch.Tensor | None:
+    """``given`` where it is the ``layout`` buffer for ``f2`` (its shape and the accumulator
+    dtype), else None: a buffer built for another kernel choice (a switch changed between the
+    two calls) is not read, and the kernels pool as without one."""
     b, c, h, w2 = f2.shape
-    width = sum((w2 >> l) + 2 * pad for l in range(first, num_levels))
-    if not used or given.shape != (b, c, h, width) or given.dtype != rt.acc_dtype(f2.dtype):
+    if (given is None or not layout[2] or given.shape != (b, c, h, _layout_width(w2, num_levels, layout))
+            or given.dtype != rt.acc_dtype(f2.dtype)):
         return None
     return given
 
 
-def _packed_levels(f2: torch.Tensor, num_levels: int) -> torch.Tensor:
+def _packed_levels(f2: torch.Tensor, num_levels: int, given: torch.Tensor | None = None) -> torch.Tensor:
     """Levels ``PACK0 ..`` of ``f2`` packed by ``stereo_pool_levels`` (accumulator dtype; a
-    one-position placeholder and no launch for fewer levels)."""
+    one-position placeholder and no launch for fewer levels), or ``given`` where it holds them
+    already (``corr_lookup_fused_levels``)."""
+    layout = _packed_layout(num_levels)
+    made = _given_levels(given, f2, num_levels, layout)
+    if made is not None:
+        return made
     k = rt.kernels("corr_lookup_fused")
     b, c, h, w2 = f2.shape
-    packed = sum(w2 >> l for l in range(k.PACK0, num_levels))
+    packed = _layout_width(w2, num_levels, layout)
     pooled = torch.empty((b, c, h, max(packed, 1)), device=f2.device, dtype=rt.acc_dtype(f2.dtype))
     if packed:
         rt.launch(k.stereo_pool_levels, (b, c, h, packed), [rt.arr(f2), rt.arr(pooled), num_levels,
@@ -181,8 +198,7 @@ def _stereo_gather(f1: torch.Tensor, coords: torch.Tensor, f2: torch.Tensor, out
     ``given``: the packed levels made already (``corr_lookup_fused_levels``)."""
     k = rt.kernels("corr_lookup_fused")
     b, _, h, w = f1.shape
-    pooled = _given_levels(given, f2, num_levels, radius)
-    pooled = _packed_levels(f2, num_levels) if pooled is None else pooled
+    pooled = _packed_levels(f2, num_levels, given)
     kernel, rows = (k.stereo_lookup_taps, num_levels * k.PARTS) if parts else (k.stereo_lookup_levels, num_levels)
     rt.launch(kernel, (b, rows, h, w),
               [rt.arr(f1), rt.arr(coords), rt.arr(f2), rt.arr(pooled), rt.arr(out), radius, *scales], f1.device)
@@ -196,8 +212,8 @@ def _stereo_window(f1: torch.Tensor, coords: torch.Tensor, f2: torch.Tensor, out
     view: element ``x`` starts at position ``x``)."""
     k = rt.kernels("corr_lookup_fused")
     b, c, h, w2 = f2.shape
-    total = sum((w2 >> l) + 2 * k.PAD for l in range(num_levels))
-    pyr = _given_levels(given, f2, num_levels, radius)
+    total = _layout_width(w2, num_levels, _window_layout())
+    pyr = _given_levels(given, f2, num_levels, _window_layout())
     if pyr is None:
         pyr = torch.empty((b, c, h, total), device=f2.device, dtype=rt.acc_dtype(f2.dtype))
         rt.launch(k.stereo_pool_window, (b, c, h, -(-w2 // 8)), [rt.arr(f2), rt.arr(pyr), num_levels, scales[0]],
@@ -308,11 +324,9 @@ def backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels
     """Stereo ``(g_f1, None, g_f2)`` (``prepared``: and ``None`` for the buffer, which takes no
     gradient: ``g_f2`` is complete without it); flow ``(g_f1, None, g_f2_0, g_f2_1, ...)``."""
     levels, given = _split_prepared(levels, prepared)
-    if prepared:
-        return (*_backward(grad, f1, coords, *levels, needs_grad=needs_grad[:3], radius=radius, mode=mode,
-                           num_levels=num_levels, given=given), None)
-    return _backward(grad, f1, coords, *levels, needs_grad=needs_grad, radius=radius, mode=mode,
-                     num_levels=num_levels)
+    grads = _backward(grad, f1, coords, *levels, needs_grad=needs_grad[:2 + len(levels)], radius=radius,
+                      mode=mode, num_levels=num_levels, given=given)
+    return (*grads, None) if prepared else grads
 
 
 def _backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *levels: torch.Tensor,
@@ -344,10 +358,7 @@ def _backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *level
                 # g_f2 per level (levels 0 .. side by side), zeroed for the atomics; placeholders where unused
                 gl = torch.zeros((b, c, h, sum(f2.shape[3] >> l for l in range(nl_all))) if add_f2 else (1, 1, 1, 1),
                                  device=f1.device, dtype=acc_dt)
-                pooled = gl
-                if needs_grad[0]:
-                    pooled = _given_levels(given, f2, nl_all, radius, packed=True)
-                    pooled = _packed_levels(f2, nl_all) if pooled is None else pooled
+                pooled = _packed_levels(f2, nl_all, given) if needs_grad[0] else gl
                 grad_kernel, shape = ((k.stereo_grad_chunks, (b, -(-c // k.GCPT), h, w)) if kernel == "chunks"
                                       else (k.stereo_grad_levels, f1.shape))
                 rt.launch(grad_kernel, shape,

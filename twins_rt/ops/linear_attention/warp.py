@@ -37,6 +37,14 @@ VEC_ROWS: int | None = None
 SIMT_ROWS: int | None = None
 
 
+def _row_chunks(m: int, per_chunk: int, threads: int, rows: int | None) -> tuple[int, int]:
+    """``(rows, chunks)`` of a register-blocked state pass over ``m`` rows whose chunks launch
+    ``per_chunk`` threads each: about ``threads`` threads in all, at least 16 rows a chunk
+    (``rows``, a test's override, wins)."""
+    rows = max(16, rt.cdiv(m * per_chunk, threads)) if rows is None else rows
+    return rows, max(1, rt.cdiv(m, rows))
+
+
 def _sz(a: torch.Tensor, b1: torch.Tensor) -> torch.Tensor:
     """``phi(a)^T b1`` per batch, ``(B, D, E1)`` in the accumulator dtype."""
     k = rt.kernels("linear_attention")
@@ -70,9 +78,7 @@ def _sz_simt(a: torch.Tensor, v: torch.Tensor, *, ones: bool = True) -> torch.Te
     k = rt.kernels("linear_attention")
     bsz, m, d = a.shape
     e1 = v.shape[2] + int(ones)
-    per = rt.cdiv(d, k.RI) * rt.cdiv(e1, k.RJ)  # threads a chunk
-    rows = max(16, rt.cdiv(m * per * bsz, SIMT_THREADS)) if SIMT_ROWS is None else SIMT_ROWS
-    parts = max(1, rt.cdiv(m, rows))
+    rows, parts = _row_chunks(m, bsz * rt.cdiv(d, k.RI) * rt.cdiv(e1, k.RJ), SIMT_THREADS, SIMT_ROWS)
     part = torch.empty((bsz, parts, d, e1), device=a.device, dtype=rt.acc_dtype(a.dtype))
     rt.launch(k.state_simt, (bsz * parts, rt.cdiv(d, k.RI), rt.cdiv(e1, k.RJ)),
               [rt.arr(a), rt.arr(v), rt.arr(part), rows, rt.acc(a.dtype, 1.0)], a.device)
@@ -152,9 +158,7 @@ def _state_vec(a: torch.Tensor, v: torch.Tensor, w: torch.Tensor | None = None) 
     vw = kk.VW
     bsz, m, d = a.shape
     e = v.shape[2]
-    per = (d // vw) * (e // vw)  # threads a chunk
-    rows = max(16, rt.cdiv(m * per * bsz, VEC_THREADS)) if VEC_ROWS is None else VEC_ROWS
-    parts = max(1, rt.cdiv(m, rows))
+    rows, parts = _row_chunks(m, bsz * (d // vw) * (e // vw), VEC_THREADS, VEC_ROWS)
     part = torch.empty((bsz, parts, d * e + d), device=a.device, dtype=rt.acc_dtype(a.dtype))
     kernel = kk.state_vec if w is None else kk.state_vec_w
     rt.launch(kernel, (bsz * parts, d // vw, e // vw),
