@@ -349,10 +349,19 @@ def floor_ms(case: BenchCase, limits: dict) -> float | None:
     return max(parts) if parts else None
 
 
+def select_cases(found: list[BenchCase], prefixes: tuple[str, ...] | None) -> list[BenchCase]:
+    """The cases whose name starts with one of ``prefixes`` (all of them for ``None``)."""
+    if prefixes is None:
+        return found
+    return [c for c in found if c.name.startswith(prefixes)]
+
+
 def bench_group(group: str, limits: dict, *, runs: int, backends: list[str], quick: bool,
-                rows: list[Row] | None = None, device: torch.device = torch.device("cuda")) -> list[Row]:
+                rows: list[Row] | None = None, device: torch.device = torch.device("cuda"),
+                only: tuple[str, ...] | None = None) -> list[Row]:
+    """``only``: case-name prefixes (``--cases``); the group's other cases are not run."""
     rows = [] if rows is None else rows  # main's RowSink: the tables are rewritten after every row
-    for case in cases(group, quick=quick):
+    for case in select_cases(cases(group, quick=quick), only):
         bench_case(case, limits, runs=runs, backends=backends, rows=rows, device=device)
     return rows
 
@@ -530,7 +539,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--groups", default=None,
                    help="comma-separated (default: all: corr, attention, pairwise and any other op's own)")
     p.add_argument("--quick", action="store_true", help="one case per group")
+    p.add_argument("--cases", default=None,
+                   help="comma-separated case-name prefixes: only the chosen groups' cases they start (default: all)")
     a = p.parse_args(argv)
+    table = groups()
+    chosen = a.groups.split(",") if a.groups else list(table)
+    bad = [g for g in chosen if g not in table]
+    if bad:
+        raise SystemExit(f"--groups: expected names from {sorted(table)}, got {bad}")
+    only = tuple(c for c in a.cases.split(",") if c) if a.cases else None
+    if only is not None:
+        names = [c.name for g in chosen for c in cases(g, quick=a.quick)]
+        unmatched = [pre for pre in only if not any(n.startswith(pre) for n in names)]
+        if unmatched:
+            raise SystemExit(f"--cases: {unmatched} start no case of {chosen} (cases: {names})")
     if not torch.cuda.is_available():
         raise SystemExit("bench_ops.py needs a CUDA device")
     backends = [b for b in a.backends.split(",") if b]
@@ -557,13 +579,8 @@ def main(argv: list[str] | None = None) -> int:
         meta["opencl_device"] = f"{dev.name.strip()} ({dev.platform.name.strip()})"
     print(json.dumps(meta))
     rows = RowSink(meta, a.out)
-    table = groups()
-    chosen = a.groups.split(",") if a.groups else list(table)
-    bad = [g for g in chosen if g not in table]
-    if bad:
-        raise SystemExit(f"--groups: expected names from {sorted(table)}, got {bad}")
-    for g in chosen:
-        bench_group(g, limits, runs=a.runs, backends=backends, quick=a.quick, rows=rows)  # tables written per row
+    for g in chosen:  # tables written per row
+        bench_group(g, limits, runs=a.runs, backends=backends, quick=a.quick, rows=rows, only=only)
         print(to_markdown([r for r in rows if r.group in table[g]], meta).split("\n", 6)[-1][:6000])
     plot(rows, a.out / "ops.png", meta["device"])
     print(to_markdown(rows, meta))

@@ -190,7 +190,7 @@ def _bad_features(device: torch.device) -> int:
 #: the stereo lookup's other kernel pairs (``stereo_forward``, ``stereo_backward``), driven on the
 #: op's stereo cases beside the defaults
 STEREO_CHOICES = (("rows", "strips"), ("gather", "gather"), ("gather", "strips"), ("taps", "levels"), ("window", "levels"),
-                  ("gather", "chunks"), ("pooled", "rows"))
+                  ("gather", "chunks"), ("gather", "matrix"), ("pooled", "rows"))
 #: the deformable sampling's other forward kernels (``deform_forward``), on all of its cases
 DEFORM_CHOICES = ("channels", "lanes", "split", "split4", "split4x4")
 #: linear attention's other forward and backward (``attention_forward``, ``_backward``), on all of its cases

@@ -245,6 +245,12 @@ def test_bench_rows_keep_their_cases_order_and_variants(bench, monkeypatch):
     # the quick rows: the model's K12 and the paper's K22
     assert [r.case for r in bench.bench_pairwise(limits, runs=1, backends=[], quick=True)] == [
         "K12-O64-640x320", "K22-O64-640x320"]
+    # --cases: the stereo lookup rows at 640x320 alone (the volume rows beside them start otherwise)
+    assert [r.case for r in bench.bench_group("corr", limits, runs=1, backends=[], quick=True,
+                                              only=("stereo-640x320-C96-L3",))][::2] == [
+        "stereo-640x320-C96-L3-r4", "stereo-640x320-C96-L3-r4-fp16"]
+    with pytest.raises(SystemExit, match=r"--cases: \['stereo-9x9'\] start no case of \['corr'\]"):
+        bench.main(["--out", "unused", "--groups", "corr", "--quick", "--cases", "stereo-640x320,stereo-9x9"])
     fused = rows[0]
     assert fused.bytes_min == (2 * 96 * 80 * 160 + 80 * 160 + 27 * 80 * 160) * 4 and fused.flops is None
     assert fused.extra["volume_MB"] == 80 * 160 * 160 * 4 / 2**20

@@ -115,8 +115,8 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
             assert any(getattr(shipped, field).get(k, "auto") != v for k, v in values.items())  # it does change
         assert ab.replace(name=shipped.name, backends=shipped.backends, kernels=shipped.kernels) == shipped, ab
     # CUDA correctness of the defaults and capture, the op rows of the defaults, the shipped
-    # compiled profile beside its twin, the new kernels' checks, the compiled profile with them,
-    # their op rows, the never-measured compiled batch 8, the AOT package's first output and
+    # compiled profile beside its twin, the new kernels' checks (the matrix stereo backward's
+    # too), the compiled profile with them, their op rows, the never-measured compiled batch 8, the AOT package's first output and
     # probe, the profile with each new kernel (the Warp pairwise layer also wide, the vec linear
     # attention), the compiled volume path beside its twin, rows4 at every stage, the
     # sanitizers, the full op table and compiled backbones, batch 8 beside its twin, the in-model breakdowns, the other backwards, the earlier kernels, the 256-thread
@@ -125,8 +125,10 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     lead = [next(i for i, c in enumerate(calls) if what in c) for what in (
         "ops-defaults", "profiles/tiny-640x320-compile.toml --no-reference --twin compiled --breakdown-calls 3",
         "check_cuda_stereo_window.json", "check_cuda_pairwise_px4.json", "check_cuda_deform_split4x4.json",
-        "check_cuda_attention_vec.json", "compile-new.toml --no-reference --breakdown-calls 3",
-        "ops-pairwise-px4", "ops-deform-split4x4", "ops-attention-vec", "compile-b8.toml --no-reference --out",
+        "check_cuda_attention_vec.json", "check_cuda_stereo_matrix.json",
+        "compile-new.toml --no-reference --breakdown-calls 3",
+        "ops-pairwise-px4", "ops-deform-split4x4", "ops-attention-vec", "ops-stereo-matrix",
+        "compile-b8.toml --no-reference --out",
         "--modes eager,aot-cold,aot-warm", "aoti_probe.py",
         "compile-window.toml --no-reference --breakdown-calls 3",
         "compile-pairwise.toml --no-reference --breakdown-calls 3",
@@ -143,7 +145,7 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
         "compile-regions.toml --no-reference --twin compiled", "/op-kernels.md", "op-kernels-stereo-gather",
         "op-kernels-stereo-strips", "bd-tiny-fp16-volume.txt", "bd-tiny-fp16-dwconv-cudnn.txt", "--clock-control none",
         "ncu_ops.py --summarise", "--backbones tiny,small,base,large", "first_output.py profiles/tiny-640x320-compile.toml --out")]
-    assert lead == list(range(lead[0], lead[0] + 45)), lead
+    assert lead == list(range(lead[0], lead[0] + 47)), lead
     assert "--groups corr,attention,depthwise_conv2d,ms_deform_attn,pairwise" in calls[lead[0]]
     # the opt-in kernels' checks and what sessions 20 and 21 measured come last
     last = [next(i for i, c in enumerate(calls) if what in c) for what in (
@@ -152,14 +154,14 @@ def test_session_job_runs_every_step_and_falls_back_to_the_custom_op_path(tmp_pa
     later = [c for c in calls[last[-1] + 1:] if "/out/r/" in c]
     assert last == sorted(last) and last[0] > lead[-1] and not later, later
     # the probe times the package the aot-cold row built (its weights and folder), not a new build
-    probe = calls[lead[12]]
+    probe = calls[lead[14]]
     assert "--package" in probe and "first-output-aot/aot-package" in probe and "weights-seed0.pt" in probe
     # the profile the compiled tune wrote is profiled at batch 1 and 8 right after it
     tuned = [c for c in calls if "tiny-640x320-compile-tuned.toml --no-reference --batch-sizes 8" in c]
     assert len(tuned) == 1 and calls.index(tuned[0]) == 1 + next(
         i for i, c in enumerate(calls) if "--try-compile" in c)
     # the torch-only compiled twin only in the compiled profile steps (whole, volume, batch 8, regions)
-    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (1, 19, 28, 35)]
+    assert [c for c in calls if "--twin compiled" in c] == [calls[lead[k]] for k in (1, 21, 30, 37)]
     assert all("--twin" in c for c in calls if "twins_rt profile" in c)
     # the racecheck did not crash (stub rc 0): no Warp-only rerun
     assert "kns=cuda_kernel_" not in ran

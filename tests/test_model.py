@@ -116,18 +116,18 @@ def test_backends_agree(backend, geometry, corr_impl):
 
 def test_the_model_with_the_opt_in_forwards_agrees_with_torch(warp_launches):
     """The whole model on Warp with the opt-in kernels the next GPU run times in it (the window
-    stereo lookup, the px4 pairwise layer, the split4x4 deformable sampling, the vec linear
-    attention forward and backward) gives the torch backend's outputs and gradients, and each
-    of those kernels runs in it."""
+    stereo lookup and the matrix stereo backward, the px4 pairwise layer, the split4x4 deformable
+    sampling, the vec linear attention forward and backward) gives the torch backend's outputs
+    and gradients, and each of those kernels runs in it."""
     from twins_rt.kernel_config import kernel_config
 
     model = _model("stereo", corr_impl="fused", uncertainty_detach=False)
     t, s = _images(seed=5)
     ref_out, ref_grads = _forward_backward(model.set_backend("torch"), t, s)
-    with kernel_config(stereo_forward="window", pairwise_forward="px4", deform_forward="split4x4",
-                       attention_forward="vec", attention_backward="vec"):
+    with kernel_config(stereo_forward="window", stereo_backward="matrix", pairwise_forward="px4",
+                       deform_forward="split4x4", attention_forward="vec", attention_backward="vec"):
         out, grads = _forward_backward(model.set_backend("warp"), t, s)
-    assert {"stereo_lookup_window", "lin_fwd_px4", "forward_split4x4", "state_vec", "attend_vec",
+    assert {"stereo_lookup_window", "stereo_grad_matrix", "lin_fwd_px4", "forward_split4x4", "state_vec", "attend_vec",
             "grad_rows_vec", "state_vec_w", "rows_phi_vec"} <= set(warp_launches), sorted(set(warp_launches))
     assert "stereo_pool_window" not in warp_launches  # the levels are pooled once, in torch (D-70)
     for a, b in zip(ref_out["geometry"], out["geometry"]):

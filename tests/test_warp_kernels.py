@@ -333,7 +333,8 @@ def test_linear_attention_fp16_backward_keeps_gext_in_float32() -> None:
 @pytest.mark.parametrize("lanes", [1, 8])
 def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes, warp_launches):
     """The fused stereo lookup's forward (``stereo_forward``: ``gather``, the default, ``taps``,
-    ``window``, ``rows`` or ``pooled``) and backward (``stereo_backward``: ``auto``, the default, ``strips``, ``levels``, ``gather`` or ``rows``) kernels: each pair
+    ``window``, ``rows`` or ``pooled``) and backward (``stereo_backward``: ``auto``, the default, ``strips``, ``levels``,
+    ``chunks``, ``matrix``, ``gather`` or ``rows``) kernels: each pair
     passes every stereo case of the op's table against the reference, forward and gradients,
     with one lane per block and with 8 cooperative CPU lanes (partial strips, every thread at
     every barrier). Each choice launches the kernel it names where the case fits its limits."""
@@ -353,6 +354,7 @@ def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes, wa
               ("taps", "levels"): {"stereo_pool_levels", "stereo_lookup_taps", "stereo_grad_levels"},
               ("window", "levels"): {"stereo_pool_window", "stereo_lookup_window", "stereo_grad_levels"},
               ("gather", "chunks"): {"stereo_lookup_levels", "stereo_grad_chunks", "stereo_unpool_grad"},
+              ("gather", "matrix"): {"stereo_lookup_levels", "stereo_grad_matrix"},
               ("rows", "strips"): {"stereo_lookup_rows", "stereo_grad_strips"},
               ("pooled", "rows"): {"stereo_lookup_pooled", "grad_rows"}}
     for (fwd, bwd), kernels in expect.items():
@@ -372,9 +374,13 @@ def test_every_stereo_kernel_choice_matches_the_reference(monkeypatch, lanes, wa
         others += {"gather": ("stereo_unpool_grad", "stereo_grad_chunks"),
                    "levels": ("stereo_grad_f2_rows", "stereo_grad_strips", "stereo_grad_chunks"),
                    "chunks": ("stereo_grad_f2_rows", "stereo_grad_strips", "stereo_grad_levels"),
+                   # the table's row past MATRIX_WMAX runs chunks, the next that fits
+                   "matrix": ("stereo_grad_f2_rows", "stereo_grad_strips", "stereo_grad_levels", "grad_rows"),
                    "auto": ("stereo_grad_f2_rows", "stereo_grad_strips", "stereo_grad_chunks"),
                    "strips": ("stereo_grad_f2_rows", "stereo_unpool_grad", "stereo_grad_chunks"),
                    "rows": ("stereo_grad_f2_rows", "stereo_unpool_grad", "stereo_grad_chunks")}[bwd]
+        if bwd != "matrix":
+            others += ("stereo_grad_matrix",)
         assert not set(others) & set(taken), (fwd, bwd, sorted(set(taken)))
 
 
@@ -583,7 +589,8 @@ def test_stereo_chunks_backward_sums_as_the_levels_backward(dtype_name):
 
 
 @pytest.mark.parametrize("fwd,bwd", [("gather", "strips"), ("rows", "strips"), ("gather", "gather"), ("gather", "levels"),
-                                     ("taps", "levels"), ("window", "levels"), ("gather", "chunks")])
+                                     ("taps", "levels"), ("window", "levels"), ("gather", "chunks"),
+                                     ("gather", "matrix")])
 def test_stereo_kernels_gradcheck_in_float64(fwd, bwd):
     """float64 gradcheck of the stereo kernels (the ``gather`` forward, the default, ``taps`` or
     ``stereo_lookup_rows``; the ``stereo_grad_strips`` backward, the default, the ``gather`` or the
@@ -649,6 +656,100 @@ def test_wide_pairwise_forward_at_many_outputs_and_non_finite_predictions(choice
     want = reference.pairwise_sqdiff_linear(preds.double(), weight.double(), bias.double())
     assert torch.equal(got.isnan(), want.isnan()) and got.isnan().any()
     torch.testing.assert_close(got.double().nan_to_num(0), want.nan_to_num(0), rtol=1e-5, atol=1e-4)
+
+
+def _stereo_grads(f1, f2, x, g, levels, radius, bwd, wrt=(0, 1)):
+    """``(g_f1, g_f2)`` of the Warp stereo lookup with ``stereo_backward = bwd`` (None where not asked)."""
+    import torch
+
+    from twins_rt import ops
+    from twins_rt.kernel_config import kernel_config
+
+    leaves = [t.clone().requires_grad_(i in wrt) for i, t in enumerate((f1, f2))]
+    with kernel_config(stereo_backward=bwd):
+        out = ops.corr_lookup_fused(*leaves, x, levels, radius, mode="stereo", backend="warp")
+        got = torch.autograd.grad(out, [leaves[i] for i in wrt], torch.where(torch.isfinite(out), g, 0 * g))
+    grads = [None, None]
+    for i, v in zip(wrt, got):
+        grads[i] = v
+    return grads
+
+
+@pytest.mark.parametrize("dtype_name", ["float32", "float64"])
+@pytest.mark.parametrize("budget", [None, 1], ids=["one-chunk", "row-chunks"])
+def test_stereo_matrix_backward_equals_the_levels_backward(monkeypatch, dtype_name, budget, warp_launches):
+    """``stereo_backward = "matrix"`` (D-72: each row's coefficient matrix, then two GEMMs) gives the
+    ``levels`` backward's gradients: 11 channels, batch 2, odd widths, 4 levels (down to two
+    positions) and a radius past the coarse levels' width, coordinates past both ends, NaN and
+    infinite ones (no gradient from them), in one chunk of rows and in one row a chunk
+    (``MATRIX_BYTES``), to one input or both. Past ``MATRIX_WMAX`` the next backward runs."""
+    import torch
+
+    from twins_rt.ops.corr_lookup_fused import warp as impl
+
+    dtype = getattr(torch, dtype_name)
+    if budget is not None:
+        monkeypatch.setattr(impl, "MATRIX_BYTES", budget)
+    tol = {torch.float32: 2e-5, torch.float64: 1e-12}[dtype]
+    for (b, c, h, w, levels, radius) in ((2, 11, 3, 37, 4, 3), (1, 5, 4, 16, 3, 4), (2, 3, 2, 9, 4, 1)):
+        gen = torch.Generator().manual_seed(w + levels)
+        f1, f2 = (torch.randn((b, c, h, w), generator=gen, dtype=dtype) for _ in range(2))
+        x = torch.rand((b, 1, h, w), generator=gen, dtype=dtype) * (w + 13) - 8
+        x[0, 0, 1, 3], x[-1, 0, -1, w - 2], x[-1, 0, 0, 1] = float("nan"), float("inf"), -1e30
+        g = torch.randn((b, levels * (2 * radius + 1), h, w), generator=gen, dtype=dtype)
+        want = _stereo_grads(f1, f2, x, g, levels, radius, "levels")
+        for wrt in ((0, 1), (0,), (1,)):
+            warp_launches.clear()
+            got = _stereo_grads(f1, f2, x, g, levels, radius, "matrix", wrt)
+            assert "stereo_grad_matrix" in warp_launches and "stereo_grad_levels" not in warp_launches
+            assert warp_launches.count("stereo_grad_matrix") == (h if budget == 1 else 1)
+            for i in range(2):
+                if i not in wrt:
+                    assert got[i] is None
+                    continue
+                assert torch.isfinite(got[i]).all()
+                torch.testing.assert_close(got[i], want[i], atol=tol, rtol=tol)
+    monkeypatch.setattr(impl, "MATRIX_WMAX", 8)
+    warp_launches.clear()
+    _stereo_grads(f1, f2, x, g, levels, radius, "matrix")
+    assert "stereo_grad_matrix" not in warp_launches and "stereo_grad_chunks" in warp_launches
+
+
+def test_stereo_matrix_backward_in_float16_and_with_nonfinite_features(warp_float16_on_cpu):
+    """The ``matrix`` backward with float16 features (float32 coordinates, as the model calls it on
+    CUDA; float32 matrix and GEMMs, float16 gradients) against the float64 reference; and with a
+    NaN in ``f2`` and an Inf in ``f1``: its gradients are non-finite exactly where the
+    reference's are (whose dense volume's gradient, zero outside the windows, multiplies every
+    feature of the row: ``0 * NaN``) and equal to it elsewhere."""
+    import torch
+
+    from twins_rt.ops.corr_lookup_fused import reference
+
+    gen = torch.Generator().manual_seed(9)
+    b, c, h, w, levels, radius = 2, 6, 3, 24, 3, 2
+    f1, f2 = (torch.randn((b, c, h, w), generator=gen, dtype=torch.float64) for _ in range(2))
+    x = (torch.rand((b, 1, h, w), generator=gen, dtype=torch.float64) * (w + 6) - 3)
+    g = torch.randn((b, levels * (2 * radius + 1), h, w), generator=gen, dtype=torch.float64)
+
+    def ref_grads(a, bb):
+        a, bb = a.clone().requires_grad_(), bb.clone().requires_grad_()
+        out = reference.corr_lookup_fused(a, bb, x, levels, radius, mode="stereo")
+        return torch.autograd.grad(out, [a, bb], torch.where(torch.isfinite(out), g, 0 * g))  # as _stereo_grads
+
+    want = ref_grads(f1, f2)
+    got = _stereo_grads(f1.half(), f2.half(), x.float(), g.half(), levels, radius, "matrix")
+    for a, ref in zip(got, want):
+        assert a.dtype == torch.float16
+        err = ((a.double() - ref).norm() / ref.norm()).item()
+        assert err < 2e-3, err
+    f1[1, 2, 0, 5], f2[0, 4, 2, 11] = float("inf"), float("nan")
+    want = ref_grads(f1, f2)
+    got = _stereo_grads(f1, f2, x, g, levels, radius, "matrix")
+    for a, ref in zip(got, want):
+        assert not torch.isfinite(ref).all()
+        assert torch.equal(torch.isfinite(a), torch.isfinite(ref))
+        fin = torch.isfinite(ref)
+        torch.testing.assert_close(a[fin], ref[fin], atol=1e-10, rtol=1e-10)
 
 
 def test_stereo_backward_auto_is_levels_unless_torch_is_asked_for_determinism():

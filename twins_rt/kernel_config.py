@@ -89,7 +89,9 @@ class KernelConfig:
     #: coefficients once per pixel, no atomics, deterministic), ``"levels"`` (a thread per
     #: element: ``g_f1`` gathered, ``g_f2`` by coalesced atomics into per-level rows, then the
     #: pooling's adjoint; D-50), ``"chunks"`` (``levels`` with a thread per 8 channels of a
-    #: pixel, one after the other: its ``gD`` row from L1 after the first; D-59, opt-in), ``"gather"``
+    #: pixel, one after the other: its ``gD`` row from L1 after the first; D-59, opt-in),
+    #: ``"matrix"`` (each row's coefficient matrix, then two GEMMs a row; no atomics; D-72,
+    #: opt-in), ``"gather"``
     #: (``g_f1`` a thread per element, ``g_f2`` a block per row with the levels in shared
     #: memory; D-50) or ``"rows"`` (a block per channel row, ``grad_rows`` / ``grad_pooled``)
     stereo_backward: str = "auto"
@@ -224,7 +226,8 @@ SWITCHES: dict[str, Switch] = {s.field: s for s in (
            "true or false", profile=True),
     _named("pairwise_forward", "TWINS_RT_PAIRWISE_FORWARD", "wide", "px4", "tile", "simt"),
     _named("stereo_forward", "TWINS_RT_STEREO_FORWARD", "gather", "taps", "window", "rows", "pooled"),
-    _named("stereo_backward", "TWINS_RT_STEREO_BACKWARD", "auto", "levels", "chunks", "strips", "gather", "rows"),
+    _named("stereo_backward", "TWINS_RT_STEREO_BACKWARD", "auto", "levels", "chunks", "matrix", "strips", "gather",
+           "rows"),
     _named("deform_forward", "TWINS_RT_DEFORM_FORWARD", "split4x2", "split4x4", "split", "split4", "lanes", "channels"),
     _named("attention_forward", "TWINS_RT_ATTENTION_FORWARD", "tile", "simt", "vec"),
     _named("attention_backward", "TWINS_RT_ATTENTION_BACKWARD", "tile", "simt", "vec"),

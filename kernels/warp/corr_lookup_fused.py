@@ -34,7 +34,8 @@ is one launch over every level with no ``D`` buffer: a thread computes five dot 
 computed twice, by two neighbouring threads). Backward: ``stereo_interp_bwd`` into ``gD``
 ``(B, L*n, H, W)``, then (``ops/corr_lookup_fused/warp.py`` chooses) the gather pair
 (``stereo_grad_levels`` here, ``corr_lookup_fused_tile.stereo_grad_f2_rows``), the levels pair
-(``stereo_grad_levels``, ``stereo_unpool_grad``),
+(``stereo_grad_levels``, ``stereo_unpool_grad``), ``stereo_grad_matrix`` (each row's coefficient
+matrix, the launcher's two GEMMs after it),
 ``corr_lookup_fused_tile.stereo_grad_strips``, ``corr_lookup_fused_tile.grad_rows`` (a block per
 target row, no global atomics) for rows of up to 1024 positions, or above that ``grad_pooled``
 here, where ``g_f2`` (level 0, accumulator dtype) takes the ``2**l`` spread of each level-``l``
@@ -598,6 +599,48 @@ def stereo_unpool_grad(gl: wp.array4d(dtype=Any), g2: wp.array4d(dtype=Any), nl:
     g2[b, c, h, p] = g2.dtype(v)
 
 
+MP = wp.constant(8)  # consecutive matrix entries a thread of stereo_grad_matrix writes (one vector)
+
+
+@wp.kernel(enable_backward=False)
+def stereo_grad_matrix(gdots: wp.array(dtype=Any), coords: wp.array4d(dtype=Any), amat: wp.array4d(dtype=Any),
+                       y0: int, h: int, w2: int, radius: int, nl: int, s0: Any):
+    """The stereo backward's coefficient matrix of rows ``y0 ..``: ``amat[b, j, x, p]`` (row ``y =
+    y0 + j``, accumulator dtype) is ``sum_l 2**-l gD[b, l*n + t, y, x]`` with ``t = p // 2**l -
+    x0_l`` over the levels where ``0 <= t < n`` and ``p // 2**l < W_l`` (``x0_l`` as the forward's
+    window start), so that ``g_f1[:, y] = f2[:, y] @ A^T`` and ``g_f2[:, y] = f1[:, y] @ A``
+    (the launcher's two GEMMs; the pooling's adjoint is the ``2**-l`` spread). ``gdots``: the
+    contiguous ``gD`` ``(B, L*n, H, W)`` flattened; ``amat``: vectors of ``MP`` entries (rows
+    padded to a multiple of ``MP``; the padding is 0). A thread per vector (launch ``(B, R, W,
+    W_2p / MP)``), each level's window start and ``gD`` row offset computed once for its
+    ``MP`` entries. Every ``gD`` read is at a clamped index and a select drops the taps outside,
+    so a non-finite ``gD`` of a pixel whose window misses ``p`` (a NaN coordinate's) stays
+    out. Each entry written once: no atomics, deterministic."""
+    b, j, x, pg = wp.tid()
+    y = y0 + j
+    w = coords.shape[3]
+    p0 = pg * MP
+    n = 2 * radius + 2
+    far = w2 + radius + 4
+    plane = h * w
+    pix = (b * nl * n * h + y) * w + x  # gD[b, 0, y, x]
+    xc = type(s0)(coords[b, 0, y, x])
+    zero = type(s0)(0.0)
+    v = amat.dtype()
+    s = s0  # 2**-l, halved after each level: exactly the forward's level scale
+    for l in range(nl):
+        x0 = _c.floor_clamped(xc * s, far) - radius
+        wl = w2 >> l
+        row = pix + l * n * plane
+        for i in range(MP):
+            q = (p0 + i) >> l
+            t = q - x0
+            g = type(s0)(gdots[row + wp.max(wp.min(t, n - 1), 0) * plane])
+            v[i] += wp.where(q < wl and t >= 0 and t < n, g * s, zero)
+        s = s * type(s0)(0.5)
+    amat[b, j, x, pg] = v
+
+
 @wp.kernel(enable_backward=False)
 def grad_pooled(f1: wp.array4d(dtype=Any), coords: wp.array4d(dtype=Any), gdots: wp.array4d(dtype=Any),
                 f2: wp.array4d(dtype=Any), g2: wp.array4d(dtype=Any), gf1: wp.array4d(dtype=Any),
@@ -791,6 +834,10 @@ for _k in (stereo_grad_levels, stereo_grad_chunks):
                                          "pooled": wp.array4d(dtype=acc), "gf1": wp.array4d(dtype=io),
                                          "gl": wp.array4d(dtype=acc), "s0": acc})
 _c.overload_all(stereo_unpool_grad, lambda io, acc: {"gl": wp.array4d(dtype=acc), "g2": wp.array4d(dtype=io),
+                                                     "s0": acc})
+# the coefficient matrix is accumulator-dtype only: the float16 and float32 pairs give one overload
+_c.overload_all(stereo_grad_matrix, lambda io, acc: {"gdots": wp.array(dtype=acc), "coords": wp.array4d(dtype=acc),
+                                                     "amat": wp.array4d(dtype=wp.types.vector(length=MP, dtype=acc)),
                                                      "s0": acc})
 _c.overload_all(grad_pooled, lambda io, acc: {"f1": wp.array4d(dtype=io), "coords": wp.array4d(dtype=acc),
                                               "gdots": wp.array4d(dtype=acc), "f2": wp.array4d(dtype=io),

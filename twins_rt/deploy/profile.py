@@ -32,7 +32,7 @@ came. Example (``profiles/tiny-640x320.toml``)::
     recorded_launches = true    # Warp launches replay recorded commands
     pairwise_forward = "wide"   # wide | px4 | tile | simt
     stereo_forward = "gather"   # gather | taps | window | rows | pooled: the fused stereo lookup's forward kernel
-    stereo_backward = "auto"    # auto | strips | levels | chunks | gather | rows: its backward
+    stereo_backward = "auto"    # auto | strips | levels | chunks | matrix | gather | rows: its backward
     deform_forward = "split4x2" # split4x2 | split4x4 | split | split4 | lanes | channels: the deformable sampling's forward kernel
     attention_forward = "tile"  # tile | simt | vec: linear attention's forward
     attention_backward = "tile" # tile | simt | vec: its backward

@@ -27,6 +27,10 @@ No ``D`` buffer. Backward is ``stereo_interp_bwd`` into ``gD``, then the ``stere
 switch's choice, or past its limits the next of these that fits (:func:`stereo_backward_kernel`;
 ``auto``, the default, is ``levels``, or ``strips`` under ``torch.use_deterministic_algorithms``):
 
+- ``matrix`` (opt-in, target rows of at most :data:`MATRIX_WMAX` positions; D-72): per chunk of
+  rows, ``stereo_grad_matrix`` writes each row's ``(W, W_2)`` coefficient matrix (every level's
+  taps, the pooling's adjoint folded in), then two GEMMs a row (torch's ``bmm``: cuBLAS on
+  CUDA) give ``g_f1`` and ``g_f2``; no atomics;
 - ``chunks`` (opt-in, ``r <= 4``): ``levels`` with ``stereo_grad_chunks``, a thread per ``GCPT``
   channels of a pixel, one after the other, so each pixel's ``gD`` row is read from L2 once
   and from the thread's L1 after that (D-59);
@@ -76,6 +80,13 @@ STRIPS_CHANNELS = 16
 # widest level-0 target row whose stereo g_f2 one block reduces: None = kernels/warp/corr_lookup_fused_tile.py's
 # WMAX (its shared tile); tests set a smaller value to force the atomic fallback
 ROW_TILE_MAX: int | None = None
+
+#: the ``matrix`` backward: bytes of coefficient matrix a chunk of rows may hold at least (or
+#: ``f1``'s size, if larger; tests set a small value to force several chunks)
+MATRIX_BYTES = 32 * 2**20
+#: widest target row it serves; wider rows take the next backward (its dense GEMMs grow as
+#: ``W * W_2`` a row, the taps as ``W * L * (2r+2)``)
+MATRIX_WMAX = 1024
 
 
 def _taps(radius: int, mode: str) -> int:
@@ -232,7 +243,7 @@ def stereo_backward_kernel(radius: int, num_levels: int, target_width: int, tile
     positions), ``strips`` (a window of at most ``KMAX`` positions a pixel), ``rows`` (target
     rows of ``WMAX`` positions, or :data:`ROW_TILE_MAX`), ``atomic`` (any size)."""
     choice = kernel_config.get("stereo_backward")
-    order = ("chunks", "levels", "gather", "strips", "rows")
+    order = ("matrix", "chunks", "levels", "gather", "strips", "rows")
     if choice == "auto":
         # D-55: levels is the fastest measured; its g_f2 sums by atomics in no fixed order on
         # CUDA, so a process that asked torch for deterministic algorithms gets strips
@@ -241,7 +252,7 @@ def stereo_backward_kernel(radius: int, num_levels: int, target_width: int, tile
         raise ValueError(f"stereo_backward must be {kernel_config.SWITCHES['stereo_backward'].expected}, got {choice!r}")
     row_max = tile_module.WMAX if ROW_TILE_MAX is None else min(ROW_TILE_MAX, tile_module.WMAX)
     gathered = 2 * radius + 2 <= tile_module.TAPS  # chunks and levels run the same element code
-    fits = {"chunks": gathered, "levels": gathered,
+    fits = {"matrix": target_width <= MATRIX_WMAX, "chunks": gathered, "levels": gathered,
             "gather": _row_tiles_fit(radius, num_levels, target_width, tile_module),
             "strips": (2 * radius + 3) * 2 ** (num_levels - 1) - 1 <= tile_module.KMAX,
             "rows": target_width <= row_max}
@@ -249,6 +260,52 @@ def stereo_backward_kernel(radius: int, num_levels: int, target_width: int, tile
         if fits[kernel]:
             return kernel
     return "atomic"
+
+
+def matrix_rows(batch: int, height: int, width: int, target_width: int, itemsize: int, budget: int) -> int:
+    """Rows a chunk of the ``matrix`` backward: its ``(B, R, W, W_2)`` coefficient matrix within
+    ``budget`` bytes, at least one row."""
+    return max(1, min(height, budget // max(batch * width * target_width * itemsize, 1)))
+
+
+def _stereo_matrix_backward(gdots: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, f2: torch.Tensor, *,
+                            radius: int, num_levels: int,
+                            needs_grad: tuple[bool, ...]) -> tuple[torch.Tensor | None, None, torch.Tensor | None]:
+    """The ``matrix`` backward (D-72): per chunk of rows, ``stereo_grad_matrix`` writes each row's
+    ``(W, W_2)`` coefficient matrix ``A`` (every level's taps, the pooling's adjoint folded in),
+    then per image two batched GEMMs over the chunk's rows, ``g_f1 = f2 A^T`` and ``g_f2 = f1 A``
+    (torch's ``bmm``: cuBLAS on CUDA), in the accumulator dtype; the GEMMs read and write the
+    ``(B, C, H, W)`` tensors through strided views, no copy. The chunk's matrix stays within
+    :data:`MATRIX_BYTES` or ``f1``'s size in the accumulator dtype, whichever is larger, so memory
+    stays O(B*C*H*W). No atomics: deterministic for a fixed GEMM."""
+    k = rt.kernels("corr_lookup_fused")
+    acc = rt.acc_dtype(f1.dtype)
+    b, c, h, w = f1.shape
+    w2 = f2.shape[3]
+    want1, want2 = needs_grad[0], needs_grad[2]
+    if not (want1 or want2):
+        return None, None, None
+    itemsize = torch.finfo(acc).bits // 8
+    rows = matrix_rows(b, h, w, w2, itemsize, max(MATRIX_BYTES, f1.numel() * itemsize))
+    f2a = f2.to(acc) if want1 else None
+    f1a = f1.to(acc) if want2 else None
+    gf1 = torch.empty(f1.shape, device=f1.device, dtype=acc) if want1 else None
+    gf2 = torch.empty(f2.shape, device=f1.device, dtype=acc) if want2 else None
+    ga, ca = rt.arr(gdots.contiguous().view(-1)), rt.arr(coords)
+    vecs = -(-w2 // k.MP)
+    for y0 in range(0, h, rows):
+        r = min(rows, h - y0)
+        padded = torch.empty((b, r, w, vecs, k.MP), device=f1.device, dtype=acc)
+        rt.launch(k.stereo_grad_matrix, padded.shape[:4],
+                  [ga, ca, rt.arr_vec(padded, k.MP), y0, h, w2, radius, num_levels, rt.acc(f1.dtype, 1.0)], f1.device)
+        amat = padded.view(b, r, w, vecs * k.MP)[..., :w2]
+        for i in range(b):
+            ys = slice(y0, y0 + r)
+            if want1:  # (R, C, W2) @ (R, W2, W) into g_f1[i, :, ys] viewed (R, C, W)
+                torch.bmm(f2a[i, :, ys].transpose(0, 1), amat[i].transpose(1, 2), out=gf1[i, :, ys].transpose(0, 1))
+            if want2:  # (R, C, W) @ (R, W, W2) into g_f2[i, :, ys] viewed (R, C, W2)
+                torch.bmm(f1a[i, :, ys].transpose(0, 1), amat[i], out=gf2[i, :, ys].transpose(0, 1))
+    return (gf1.to(f1.dtype) if want1 else None), None, (gf2.to(f2.dtype) if want2 else None)
 
 
 def rows_strip(threads: int, num_levels: int) -> int:
@@ -350,6 +407,9 @@ def _backward(grad: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, *level
         args = [rt.arr(f1), rt.arr(coords), rt.arr(gdots), rt.arr(f2)]
         kt = rt.kernels("corr_lookup_fused_tile")
         kernel = stereo_backward_kernel(radius, nl_all, f2.shape[3], kt)
+        if kernel == "matrix":
+            return _stereo_matrix_backward(gdots, f1, coords, f2, radius=radius, num_levels=nl_all,
+                                           needs_grad=needs_grad)
         if kernel in ("chunks", "levels", "gather"):  # g_f1 gathered (levels, chunks: g_f2's level sums too)
             add_f2 = kernel in ("chunks", "levels") and needs_grad[2]
             gf1_out = g2_out = None
