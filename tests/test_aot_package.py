@@ -230,6 +230,20 @@ print("ok")
 '''
 
 
+# a fresh process that only loads the package the child above built (the deployment's path)
+_LOAD_CHILD = _AUTOCAST_CHILD.split("x = torch.rand", 1)[0] + r'''
+HEAVY = ("torch._dynamo", "timm", "twins_rt.deploy.engine", "torch.export.pt2_archive")
+x = torch.rand((64, 32), generator=torch.Generator().manual_seed(0))
+runner = aot_package.load_package(__import__("pathlib").Path(sys.argv[1]), torch.device("cpu"))
+loaded = sorted(m for m in HEAVY if m in sys.modules)
+with torch.no_grad():
+    got = runner(x)["gram"]
+torch.testing.assert_close(got, Island()(x)["gram"], rtol=1e-5, atol=1e-5)
+# a custom op's first call imports dynamo (torch wraps its kernels in _disable_dynamo)
+print(loaded, sorted(m for m in HEAVY if m in sys.modules))
+'''
+
+
 def test_a_loaded_package_runs_with_autocast_off_inside_a_callers_autocast(tmp_path):
     """A package called inside an autocast (the engine's half-precision context) computes what
     it was built to: its custom op's body, called back through the dispatcher, is not autocast
@@ -247,3 +261,9 @@ def test_a_loaded_package_runs_with_autocast_off_inside_a_callers_autocast(tmp_p
     res = subprocess.run([sys.executable, "-c", _AUTOCAST_CHILD, str(tmp_path / "island.pt2")], env=env,
                          capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and res.stdout.strip().endswith("ok"), res.stderr[-3000:]
+    # loading it in a fresh process imports neither dynamo nor the model nor torch's archive
+    # package; running it, dynamo (a custom op's first call) and nothing else of them (D-73)
+    res = subprocess.run([sys.executable, "-c", _LOAD_CHILD, str(tmp_path / "island.pt2")], env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0 and res.stdout.strip().endswith("[] ['torch._dynamo']"), (res.stdout[-500:],
+                                                                                        res.stderr[-3000:])

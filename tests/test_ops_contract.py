@@ -317,3 +317,34 @@ def test_a_volume_past_warps_32_bit_offsets_is_a_reason_for_warp():
     assert "2.0 GiB" in reason and "32-bit offsets" in reason
     cuda = torch.device("cuda")  # where Warp takes float16 (only the reasons are asked: no device needed)
     assert warp.not_supported_reasons("corr_volume", cuda, torch.float16, mode="flow", shape=big) == []
+
+
+def test_the_trace_time_constants_carry_dynamos_mark_without_importing_it():
+    """The backend choice, the kernel parameters' encoding and the lookup's level layout are
+    constants to ``torch.compile`` (``_registry.assume_constant_result``): marked as
+    ``torch.compiler.assume_constant_result`` marks a function, which is that one attribute
+    (if a torch changes its decorator, this fails), and without importing dynamo, which a
+    process that never compiles does not load (checked in a fresh interpreter)."""
+    import subprocess
+    from pathlib import Path
+
+    import torch._dynamo  # noqa: F401  (the decorator's own import, here on purpose)
+
+    def plain():
+        return 0
+
+    marked = torch.compiler.assume_constant_result(plain)
+    assert marked is plain and vars(plain) == {"_dynamo_marked_constant": True}
+    import importlib
+
+    from twins_rt.ops import _wiring
+
+    fused = importlib.import_module("twins_rt.ops.corr_lookup_fused")  # the package, not the op
+    constants = [_registry._select_at_trace_time, _wiring._encode, fused._levels_layout]
+    assert all(vars(f).get("_dynamo_marked_constant") is True for f in constants)
+    root = Path(__file__).resolve().parents[1]
+    code = ("import sys, torch, twins_rt.ops, twins_rt.deploy.aot_package, twins_rt.deploy, twins_rt.models\n"
+            "print(sorted(m for m in ('torch._dynamo', 'timm', 'torchvision', 'twins_rt.deploy.engine') if m in sys.modules))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=root,
+                         env={**__import__("os").environ, "PYTHONPATH": str(root)})
+    assert res.returncode == 0 and res.stdout.strip() == "[]", (res.stdout, res.stderr[-2000:])

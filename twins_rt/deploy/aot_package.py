@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import importlib
-import importlib.util
 import os
 import platform
 import tempfile
@@ -132,11 +130,7 @@ def load_package(path: Path, device: torch.device, *, timings: dict | None = Non
         if want and want != have:
             raise ValueError(f"AOT package {path} was built for compute capability {want}, "
                              f"the device {index} has {have}")
-    compiled_model = _compiled_model_class()
-    if compiled_model is None:  # a torch without the wrapper class: its public loader, ISA probe and all
-        return PackageRunner(torch._inductor.aoti_load_package(str(path), run_single_threaded=True,
-                                                               device_index=index), device.type)
-    runner = compiled_model(loader_cls(str(path), "model", True, 1, index))
+    runner = PackageCall(loader_cls(str(path), "model", True, 1, index))
     if timings is not None:
         timings.update(metadata_s=t1 - t0, loader_s=time.perf_counter() - t1)
     return PackageRunner(runner, device.type)
@@ -162,16 +156,27 @@ class PackageRunner:
             return self.runner(*args, **kwargs)
 
 
-def _compiled_model_class() -> type | None:
-    """torch's callable wrapper of a package loader (``AOTICompiledModel``), where this torch has
-    it: ``torch.export.pt2_archive._package`` (2.8 and later), else ``torch._inductor.package``."""
-    for module in ("torch.export.pt2_archive._package", "torch._inductor.package.package"):
-        if importlib.util.find_spec(module) is None:
-            continue
-        found = getattr(importlib.import_module(module), "AOTICompiledModel", None)
-        if found is not None:
-            return found
-    return None
+class PackageCall:
+    """A package loader made callable: the arguments flattened and the outputs rebuilt by the call
+    spec the package holds (``torch.utils._pytree``), as torch's ``AOTICompiledModel`` does for
+    positional arguments. That class lives in ``torch.export.pt2_archive``, whose import pulls
+    in dynamo (about 1.4 s of a 2-core machine's start-up), which a process that only loads
+    packages does not otherwise import (decision D-73)."""
+
+    def __init__(self, loader) -> None:
+        self.loader = loader
+        self._spec = None
+
+    def __call__(self, *args):
+        from torch.utils import _pytree as pytree
+
+        if self._spec is None:  # the spec and the loader's entry point, once
+            _, out_spec = self.loader.get_call_spec()
+            run = getattr(self.loader, "boxed_run", None) or self.loader.run  # boxed_run: torch 2.8 and later
+            self._spec = (pytree.treespec_loads(out_spec), run)
+        out_spec, run = self._spec
+        flat = [x for x in pytree.tree_leaves((args, {})) if isinstance(x, torch.Tensor)]
+        return pytree.tree_unflatten(run(flat), out_spec)
 
 
 @dataclass

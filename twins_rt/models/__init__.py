@@ -13,7 +13,17 @@ from torch import nn
 
 from twins_rt.models.config import (ALL_BACKBONES, BACKBONES, EXTRA_BACKBONES, PAPER_FPS, PAPER_PARAMS_M,
                                     TwinsConfig)
-from twins_rt.models.twins import TwinsModel
+
+
+def __getattr__(name: str):
+    # TwinsModel at first use: its modules import timm (and timm torchvision and dynamo), which a
+    # process that reads only the configuration (a deployment profile, an AOT package's loader)
+    # does not need at start-up
+    if name == "TwinsModel":
+        from twins_rt.models.twins import TwinsModel
+
+        return TwinsModel
+    raise AttributeError(f"module 'twins_rt.models' has no attribute {name!r}")
 
 
 def create_model(backbone: str = "tiny", geometry: str = "stereo", parsing: str = "semantic", num_classes: int = 19,
@@ -32,6 +42,8 @@ def create_model(backbone: str = "tiny", geometry: str = "stereo", parsing: str 
             offline without the file: one CheckpointError saying what to download and where),
             a path (``"convnext_tiny.pth"``) a local file, ``None`` random init.
     """
+    from twins_rt.models.twins import TwinsModel
+
     unknown = sorted(set(kwargs) - set(TwinsConfig.field_names()))
     if unknown:
         raise ValueError(f"unknown create_model arguments {unknown}; valid: {sorted(TwinsConfig.field_names())}")

@@ -30,6 +30,7 @@ import importlib
 import importlib.util
 import logging
 import os
+import sys
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cache
@@ -328,10 +329,25 @@ def select_backend(op: str, backend: str | None, device: torch.device, dtype: to
     return _select(op, backend, device, dtype, **inputs)
 
 
-@torch.compiler.assume_constant_result
 def _select_at_trace_time(op: str, backend: str | None, device: torch.device, dtype: torch.dtype,
                           inputs: tuple) -> str:
     return _select(op, backend, device, dtype, **dict(inputs)).name
+
+
+def assume_constant_result(fn: Callable) -> Callable:
+    """``torch.compiler.assume_constant_result(fn)`` without importing dynamo first: that decorator
+    imports ``torch._dynamo`` (1.3 s of a 2-core machine's 2.3 s import of this package), which a
+    process that never compiles (eager, a loaded AOT package) has no use for. Dynamo's own
+    decorator only marks the function, and dynamo reads the mark when it traces a call, so the
+    mark is set directly where dynamo is not loaded yet (``tests/test_ops_contract.py`` checks
+    that the decorator still sets exactly this mark)."""
+    if "torch._dynamo" in sys.modules:
+        return torch.compiler.assume_constant_result(fn)
+    fn._dynamo_marked_constant = True
+    return fn
+
+
+_select_at_trace_time = assume_constant_result(_select_at_trace_time)
 
 
 def _select(op: str, backend: str | None, device: torch.device, dtype: torch.dtype, **inputs: object) -> Backend:

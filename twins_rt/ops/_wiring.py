@@ -65,7 +65,7 @@ from torch._library import custom_ops as _custom_ops
 
 from twins_rt import kernel_config
 from twins_rt.ops import _spec
-from twins_rt.ops._registry import BACKENDS, backend_module, direct_module, select_backend
+from twins_rt.ops._registry import BACKENDS, assume_constant_result, backend_module, direct_module, select_backend
 
 _NAMESPACE = "twins_rt"
 #: the layout inductor gives the custom ops' tensor inputs (decision D-56): contiguous, as every
@@ -293,7 +293,7 @@ class _EagerKernel(torch.autograd.Function):
         return (None, None, None, None, *[g if n else None for g, n in zip(grads, needs)])
 
 
-@torch.compiler.assume_constant_result
+@assume_constant_result
 def _encode(items: tuple) -> str:
     """``params`` as sorted JSON (a constant string to ``torch.compile``)."""
     return json.dumps(dict(items), sort_keys=True)

@@ -19,10 +19,9 @@ from __future__ import annotations
 
 import torch.nn.functional as F
 from torch import Tensor, bfloat16, cat, float16, float32
-from torch.compiler import assume_constant_result
 
 from twins_rt.ops import _cases, _checks
-from twins_rt.ops._registry import BACKENDS, backend_module, select_backend
+from twins_rt.ops._registry import BACKENDS, assume_constant_result, backend_module, select_backend
 from twins_rt.ops._spec import BenchCase, BenchInputs, Case, OpSpec, register
 from twins_rt.ops._wiring import KernelCall, dispatch
 from twins_rt.ops.corr_lookup import check_coords_dtype, lookup_shape
