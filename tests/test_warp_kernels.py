@@ -709,10 +709,36 @@ def test_stereo_matrix_backward_equals_the_levels_backward(monkeypatch, dtype_na
                     continue
                 assert torch.isfinite(got[i]).all()
                 torch.testing.assert_close(got[i], want[i], atol=tol, rtol=tol)
-    monkeypatch.setattr(impl, "MATRIX_WMAX", 8)
+    for limit, runs in ((w, True), (w - 1, False)):  # rows of exactly MATRIX_WMAX positions run it
+        monkeypatch.setattr(impl, "MATRIX_WMAX", limit)
+        warp_launches.clear()
+        _stereo_grads(f1, f2, x, g, levels, radius, "matrix")
+        assert ("stereo_grad_matrix" in warp_launches) == runs and ("stereo_grad_chunks" in warp_launches) != runs
+
+
+@pytest.mark.parametrize("channels,budget_rows,launches", [(3, 2, 3), (3, 1.99, 5), (40, 0, 1)])
+def test_stereo_matrix_backward_chunks_rows_within_its_budget(monkeypatch, warp_launches, channels, budget_rows,
+                                                               launches):
+    """The ``matrix`` backward's chunks: as many rows as ``MATRIX_BYTES`` holds of the padded
+    ``(B, W, W_2p)`` row matrices (float64: 2 * 9 * 16 * 8 bytes a row here), or as ``f1``'s size
+    holds where that is larger (40 channels: every row in one chunk with a budget of 0 bytes);
+    the gradients the same either way."""
+    import torch
+
+    from twins_rt.ops.corr_lookup_fused import warp as impl
+
+    b, h, w, levels, radius = 2, 5, 9, 2, 1
+    monkeypatch.setattr(impl, "MATRIX_BYTES", int(budget_rows * b * w * 16 * 8))
+    gen = torch.Generator().manual_seed(channels)
+    f1, f2 = (torch.randn((b, channels, h, w), generator=gen, dtype=torch.float64) for _ in range(2))
+    x = torch.rand((b, 1, h, w), generator=gen, dtype=torch.float64) * (w + 4) - 2
+    g = torch.randn((b, levels * (2 * radius + 1), h, w), generator=gen, dtype=torch.float64)
+    want = _stereo_grads(f1, f2, x, g, levels, radius, "levels")
     warp_launches.clear()
-    _stereo_grads(f1, f2, x, g, levels, radius, "matrix")
-    assert "stereo_grad_matrix" not in warp_launches and "stereo_grad_chunks" in warp_launches
+    got = _stereo_grads(f1, f2, x, g, levels, radius, "matrix")
+    assert warp_launches.count("stereo_grad_matrix") == launches
+    for a, ref in zip(got, want):
+        torch.testing.assert_close(a, ref, atol=1e-12, rtol=1e-12)
 
 
 def test_stereo_matrix_backward_in_float16_and_with_nonfinite_features(warp_float16_on_cpu):
@@ -742,6 +768,16 @@ def test_stereo_matrix_backward_in_float16_and_with_nonfinite_features(warp_floa
         assert a.dtype == torch.float16
         err = ((a.double() - ref).norm() / ref.norm()).item()
         assert err < 2e-3, err
+    # the launcher itself hands back the I/O dtype (what the op's fake implementation promises;
+    # eager autograd would cast a float32 gradient silently)
+    from twins_rt.kernel_config import kernel_config
+    from twins_rt.ops.corr_lookup_fused import warp as impl
+
+    gd = torch.randn((b, levels * (2 * radius + 1), h, w), generator=gen).half()
+    with kernel_config(stereo_backward="matrix"):
+        raw = impl.backward(gd, f1.half(), x.float(), f2.half(), needs_grad=(True, False, True), radius=radius,
+                            mode="stereo", num_levels=levels)
+    assert raw[1] is None and raw[0].dtype == raw[2].dtype == torch.float16
     f1[1, 2, 0, 5], f2[0, 4, 2, 11] = float("inf"), float("nan")
     want = ref_grads(f1, f2)
     got = _stereo_grads(f1, f2, x, g, levels, radius, "matrix")

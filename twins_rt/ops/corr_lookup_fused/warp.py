@@ -262,10 +262,10 @@ def stereo_backward_kernel(radius: int, num_levels: int, target_width: int, tile
     return "atomic"
 
 
-def matrix_rows(batch: int, height: int, width: int, target_width: int, itemsize: int, budget: int) -> int:
-    """Rows a chunk of the ``matrix`` backward: its ``(B, R, W, W_2)`` coefficient matrix within
-    ``budget`` bytes, at least one row."""
-    return max(1, min(height, budget // max(batch * width * target_width * itemsize, 1)))
+def matrix_rows(batch: int, height: int, width: int, row_width: int, itemsize: int, budget: int) -> int:
+    """Rows a chunk of the ``matrix`` backward: its ``(B, R, W, row_width)`` coefficient matrix
+    (``row_width``: ``W_2`` padded to whole vectors) within ``budget`` bytes, at least one row."""
+    return max(1, min(height, budget // max(batch * width * row_width * itemsize, 1)))
 
 
 def _stereo_matrix_backward(gdots: torch.Tensor, f1: torch.Tensor, coords: torch.Tensor, f2: torch.Tensor, *,
@@ -274,10 +274,12 @@ def _stereo_matrix_backward(gdots: torch.Tensor, f1: torch.Tensor, coords: torch
     """The ``matrix`` backward (D-72): per chunk of rows, ``stereo_grad_matrix`` writes each row's
     ``(W, W_2)`` coefficient matrix ``A`` (every level's taps, the pooling's adjoint folded in),
     then per image two batched GEMMs over the chunk's rows, ``g_f1 = f2 A^T`` and ``g_f2 = f1 A``
-    (torch's ``bmm``: cuBLAS on CUDA), in the accumulator dtype; the GEMMs read and write the
-    ``(B, C, H, W)`` tensors through strided views, no copy. The chunk's matrix stays within
-    :data:`MATRIX_BYTES` or ``f1``'s size in the accumulator dtype, whichever is larger, so memory
-    stays O(B*C*H*W). No atomics: deterministic for a fixed GEMM."""
+    (torch's ``bmm``: cuBLAS on CUDA, at torch's float32 matmul precision, as the reference's
+    ``einsum``), in the accumulator dtype; the GEMMs read and write the ``(B, C, H, W)``
+    tensors through strided views, no copy. One buffer holds a chunk's matrices, at most
+    :data:`MATRIX_BYTES` or ``f1``'s size in the accumulator dtype, whichever is larger, and
+    always one row (``B * W * W_2p`` values), so memory stays O(B*C*H*W) for rows of up to
+    :data:`MATRIX_WMAX` positions. No atomics: deterministic for a fixed GEMM."""
     k = rt.kernels("corr_lookup_fused")
     acc = rt.acc_dtype(f1.dtype)
     b, c, h, w = f1.shape
@@ -286,19 +288,20 @@ def _stereo_matrix_backward(gdots: torch.Tensor, f1: torch.Tensor, coords: torch
     if not (want1 or want2):
         return None, None, None
     itemsize = torch.finfo(acc).bits // 8
-    rows = matrix_rows(b, h, w, w2, itemsize, max(MATRIX_BYTES, f1.numel() * itemsize))
+    vecs = -(-w2 // k.MP)
+    rows = matrix_rows(b, h, w, vecs * k.MP, itemsize, max(MATRIX_BYTES, f1.numel() * itemsize))
     f2a = f2.to(acc) if want1 else None
     f1a = f1.to(acc) if want2 else None
     gf1 = torch.empty(f1.shape, device=f1.device, dtype=acc) if want1 else None
     gf2 = torch.empty(f2.shape, device=f1.device, dtype=acc) if want2 else None
     ga, ca = rt.arr(gdots.contiguous().view(-1)), rt.arr(coords)
-    vecs = -(-w2 // k.MP)
+    padded = torch.empty((b, rows, w, vecs, k.MP), device=f1.device, dtype=acc)  # every chunk's, in turn
     for y0 in range(0, h, rows):
         r = min(rows, h - y0)
-        padded = torch.empty((b, r, w, vecs, k.MP), device=f1.device, dtype=acc)
-        rt.launch(k.stereo_grad_matrix, padded.shape[:4],
-                  [ga, ca, rt.arr_vec(padded, k.MP), y0, h, w2, radius, num_levels, rt.acc(f1.dtype, 1.0)], f1.device)
-        amat = padded.view(b, r, w, vecs * k.MP)[..., :w2]
+        chunk = padded[:, :r]
+        rt.launch(k.stereo_grad_matrix, chunk.shape[:4],
+                  [ga, ca, rt.arr_vec(chunk, k.MP), y0, h, w2, radius, num_levels, rt.acc(f1.dtype, 1.0)], f1.device)
+        amat = padded.view(b, rows, w, vecs * k.MP)[:, :r, :, :w2]
         for i in range(b):
             ys = slice(y0, y0 + r)
             if want1:  # (R, C, W2) @ (R, W2, W) into g_f1[i, :, ys] viewed (R, C, W)
