@@ -267,3 +267,99 @@ def test_a_loaded_package_runs_with_autocast_off_inside_a_callers_autocast(tmp_p
                          capture_output=True, text=True, timeout=600)
     assert res.returncode == 0 and res.stdout.strip().endswith("[] ['torch._dynamo']"), (res.stdout[-500:],
                                                                                         res.stderr[-3000:])
+
+
+def test_a_deferred_model_is_built_only_where_no_package_stands_for_it(tmp_path, fast_packaging):
+    """With a :class:`DeferredModel` (D-74) the package's key is its configuration and weights'
+    checksum: the engine builds the model for a shape without a package (and for ``eager``),
+    and an engine whose package loads never builds it; other weights get their own package;
+    without a package folder the model is built at once."""
+    from twins_rt._state import state_checksum
+    from twins_rt.deploy.engine import DeferredModel
+    from twins_rt.models.config import TwinsConfig
+
+    folder, builds = tmp_path / "pk", []
+
+    def deferred(seed: int) -> DeferredModel:
+        def build():
+            builds.append(seed)
+            return _Toy(seed)
+        return DeferredModel(build, TwinsConfig(), state_checksum(_Toy(seed).state_dict()))
+
+    first = InferenceEngine(_profile(), model=deferred(0), aot_package=folder)
+    assert not first.model_built and builds == []
+    t, s = first.example_inputs()
+    shape = (1, 3, 32, 64)
+    out = first(t, s)
+    assert builds == [0] and first.model_built and first.aot_loaded == {shape: False}
+    again = InferenceEngine(_profile(), model=deferred(0), aot_package=folder)
+    out2 = again(t, s)
+    assert builds == [0] and not again.model_built and again.aot_loaded == {shape: True}
+    for a, b in zip(_flat(out2), _flat(out), strict=True):
+        torch.testing.assert_close(a, b, atol=0, rtol=0)
+    other = InferenceEngine(_profile(), model=deferred(1), aot_package=folder)
+    other(t, s)
+    assert builds == [0, 1] and other.aot_loaded == {shape: False} and len(fast_packaging) == 2
+    for a, b in zip(_flat(again.eager(t, s)), _flat(out), strict=True):  # eager needs the model: built now
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    assert builds == [0, 1, 0] and again.model_built
+    plain = InferenceEngine(_profile(compile=False), model=deferred(2))
+    assert plain.model_built and builds == [0, 1, 0, 2]
+    with pytest.raises(ValueError, match="not both"):
+        InferenceEngine(_profile(), model=deferred(0), weights=tmp_path / "w.pt", aot_package=folder)
+
+
+def test_infer_with_a_package_builds_no_model_and_postprocesses_from_the_configuration(tmp_path, monkeypatch,
+                                                                                         fast_packaging):
+    """``infer --aot-package``: the first start builds the model and its package; the next start
+    loads the package and never builds the model (no timm import needed), and its outputs,
+    segmentation included (postprocessed from the model's configuration), are the first's."""
+    import cv2
+    import numpy as np
+
+    from twins_rt.cli import main
+    from twins_rt.deploy import engine as engine_mod
+
+    g = np.random.default_rng(0)
+    left, right = tmp_path / "l.png", tmp_path / "r.png"
+    for path in (left, right):
+        cv2.imwrite(str(path), g.integers(0, 255, (32, 64, 3), dtype=np.uint8))
+    model = engine_mod.build_model(_profile(backbone="atto"))
+    weights = tmp_path / "w.pt"
+    torch.save(model.state_dict(), weights)
+    toml = tmp_path / "p.toml"
+    toml.write_text(_profile(backbone="atto", iters=2).to_toml())
+    built = []
+    real = engine_mod.build_model
+    monkeypatch.setattr(engine_mod, "build_model", lambda *a, **k: built.append(1) or real(*a, **k))
+    import twins_rt.deploy.infer as infer_mod
+    monkeypatch.setattr(infer_mod, "build_model", engine_mod.build_model)
+    args = ["infer", "--profile", str(toml), "--weights", str(weights), "--left", str(left), "--right", str(right),
+            "--aot-package", str(tmp_path / "pk"), "--outputs", "npy,seg"]
+    assert main([*args, "--out", str(tmp_path / "a")]) == 0
+    assert built and len(fast_packaging) == 1
+    built.clear()
+    assert main([*args, "--out", str(tmp_path / "b")]) == 0
+    assert built == [] and len(fast_packaging) == 1
+    names = sorted(p.name for p in (tmp_path / "a").iterdir())
+    assert names == sorted(p.name for p in (tmp_path / "b").iterdir()) and "semantic.png" in names
+    for name in names:
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes() or name.endswith(".json"), name
+
+
+def test_model_config_is_the_config_of_the_model_build_model_makes():
+    """:func:`model_config` (a deferred model's key and postprocessing) equals the built model's
+    configuration for every shipped profile, with and without overrides."""
+    from pathlib import Path
+
+    from twins_rt.deploy import load_profile
+    from twins_rt.deploy.engine import build_model, model_config
+
+    shipped = sorted((Path(__file__).resolve().parents[1] / "profiles").glob("*.toml"))
+    assert len(shipped) >= 4
+    for path in shipped:
+        prof = load_profile(path)
+        for overrides in ({}, {"decoder_layers": 2, "uncertainty_k": 4}):
+            with torch.device("meta"):
+                model = build_model(prof, **overrides)
+            assert model.config == model_config(prof, **overrides), (path.name, overrides)

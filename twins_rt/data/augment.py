@@ -23,7 +23,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
-import torchvision.transforms.functional as TF
 
 Sample = dict
 Transform = Callable[[Sample, torch.Generator], Sample]
@@ -93,6 +92,10 @@ class ColorJitter:
 
     @staticmethod
     def _apply(img: torch.Tensor, p: tuple) -> torch.Tensor:
+        # imported here: torchvision imports dynamo (about 1.2 s of start-up), which a process
+        # that reads images without augmenting them (infer) does not need
+        import torchvision.transforms.functional as TF
+
         b, c, s, h, gm = p
         img = TF.adjust_brightness(img, b)
         img = TF.adjust_contrast(img, c)

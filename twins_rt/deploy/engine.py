@@ -44,6 +44,10 @@ and runs ``model(target, source, iters)`` the way the profile asks:
   (:mod:`twins_rt.deploy.aot_package`, decision D-54), one per input shape, loaded instead of
   compiling, or built at a shape's first call when the folder has none; it replaces
   ``torch.compile`` (whole-forward profiles only) and cannot be combined with a compile cache.
+  Given a :class:`DeferredModel` (``infer --aot-package`` does), the engine keys the package
+  by the model's configuration and its weights' checksum and builds the model only when it
+  needs it (a shape without a package, :meth:`InferenceEngine.eager`), so a start whose
+  package loads imports neither the model's modules nor timm (decision D-74).
 - ``cuda_graph``: the whole forward, refinement loop included, captured once per input
   shape into a CUDA graph with static input buffers; a call copies the inputs in and
   replays. Warp kernels launch on torch's current stream, so they are captured with the
@@ -59,6 +63,7 @@ import copy
 import dataclasses
 import functools
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -87,6 +92,34 @@ def load_weights(model: nn.Module, path: str | Path) -> None:
                          f"unexpected {result.unexpected_keys[:5]}")
 
 
+@dataclasses.dataclass(frozen=True)
+class DeferredModel:
+    """A model the engine builds only when it needs one (D-74): ``build()`` makes it, its weights
+    loaded; ``config`` is the :class:`~twins_rt.models.TwinsConfig` it will have and
+    ``weights_checksum`` the checksum of the weights it will hold (``_state.state_checksum``
+    of the file's state dict): with an AOT package those two stand for the model in the
+    package's key, so a process whose package loads never builds it."""
+
+    build: Callable[[], nn.Module]
+    config: object
+    weights_checksum: str
+
+
+def model_config(profile: DeployProfile, **overrides):
+    """The :class:`~twins_rt.models.TwinsConfig` of :func:`build_model`'s model, without building it."""
+    from twins_rt.models.config import TwinsConfig
+
+    return TwinsConfig(**_model_kwargs(profile, overrides))
+
+
+def _model_kwargs(profile: DeployProfile, overrides: dict) -> dict:
+    kwargs = dict(backbone=profile.backbone, geometry=profile.geometry, parsing=profile.parsing,
+                  num_classes=profile.num_classes, backend=None)
+    kwargs.update(overrides)  # e.g. small decoders in tests; the profile's corr_impl wins below
+    kwargs["corr_impl"] = "fused" if profile.fused_lookup else "volume"
+    return kwargs
+
+
 def build_model(profile: DeployProfile, **overrides) -> nn.Module:
     """The model a profile names (random init unless weights are loaded later).
 
@@ -95,17 +128,14 @@ def build_model(profile: DeployProfile, **overrides) -> nn.Module:
     """
     from twins_rt import create_model
 
-    kwargs = dict(backbone=profile.backbone, geometry=profile.geometry, parsing=profile.parsing,
-                  num_classes=profile.num_classes, backend=None)
-    kwargs.update(overrides)  # e.g. small decoders in tests; the profile's corr_impl wins below
-    kwargs["corr_impl"] = "fused" if profile.fused_lookup else "volume"
-    return create_model(**kwargs)
+    return create_model(**_model_kwargs(profile, overrides))
 
 
 class InferenceEngine:
     """Runs one deployment profile on one device. Call with ``(target, source)`` batches."""
 
-    def __init__(self, profile: DeployProfile, *, model: nn.Module | None = None, weights: str | Path | None = None,
+    def __init__(self, profile: DeployProfile, *, model: nn.Module | DeferredModel | None = None,
+                 weights: str | Path | None = None,
                  device: str | torch.device | None = None, model_overrides: dict | None = None,
                  precast: bool = True, compile_cache: str | Path | None = None,
                  aot_package: str | Path | None = None) -> None:
@@ -124,24 +154,23 @@ class InferenceEngine:
         self.dtype = _DTYPES[profile.precision]
         if self.dtype is torch.float16 and self.device.type == "cpu":
             raise ValueError(f"profile {profile.name!r}: precision fp16 is not supported on the CPU (use bf16)")
-        shared = model is not None
-        model = model if shared else build_model(profile, **(model_overrides or {}))
-        if weights is not None:
-            load_weights(model, weights)
         self.precast = bool(precast and self.dtype is not None)
-        if self.precast and shared:
-            model = copy.deepcopy(model)  # the caller's model stays float32 (tune shares one model)
-        self.model = model.eval().to(self.device)
-        if self.precast:
-            precast_weights(self.model, self.dtype)
-        # the profile's [backends] reach the ops through the model's own per-op table (one
-        # channel, models/_backends.py); a model without one gets them from ops.op_backends
-        self._backend_scope = profile.backends
-        if hasattr(self.model, "set_op_backends"):
-            self.model.set_op_backends(profile.backends)
-            self._backend_scope = {}
         self.memory_format = torch.channels_last if profile.channels_last else torch.contiguous_format
-        self.model.to(memory_format=self.memory_format)  # also undoes an earlier engine's channels-last
+        self._backend_scope = profile.backends
+        self._model: nn.Module | None = None
+        self._deferred = model if isinstance(model, DeferredModel) else None
+        if self._deferred is not None and weights is not None:
+            raise ValueError("a DeferredModel loads its own weights; give weights= or a DeferredModel, not both")
+        if self._deferred is not None and aot_package is None:
+            model = self._deferred.build()  # only an AOT package's key can stand for the model
+        if self._deferred is None or aot_package is None:
+            shared = model is not None and self._deferred is None
+            model = model if model is not None else build_model(profile, **(model_overrides or {}))
+            if weights is not None:
+                load_weights(model, weights)
+            if self.precast and shared:
+                model = copy.deepcopy(model)  # the caller's model stays float32 (tune shares one model)
+            self._prepare_model(model)
         # torch.compile wraps the model call only: the contexts (inference mode, autocast, the
         # per-op backend choices) are entered outside the compiled region, where dynamo reads
         # them as guards (an autocast context entered inside a compiled function broke
@@ -150,7 +179,7 @@ class InferenceEngine:
         # static compile (and CUDA graph); dynamo's automatic dynamic shapes would recompile the
         # whole model with a symbolic batch at the second batch size (on the H100 the batch-8
         # compile after batch 1 did not finish in 300 s; batch 1 alone took about 2 minutes)
-        self._model_call = self.model
+        self._model_call = self._model
         # aot_package (twins_rt.deploy.aot_package, decision D-54): the compiled forward as an
         # AOTInductor package per input shape, loaded from the folder or built at the shape's
         # first call, in place of torch.compile
@@ -168,21 +197,28 @@ class InferenceEngine:
             from twins_rt.deploy.compile_cache import cache_key
 
             # a package holds the weights as constants and the model's configuration and the
-            # trace-time backend choices baked in: all of them are part of its key
-            config = getattr(self.model, "config", None)
+            # trace-time backend choices baked in: all of them are part of its key (a deferred
+            # model: its configuration, its weights' checksum and the precast, D-74)
+            if self._deferred is not None:
+                config = self._deferred.config
+                weights_key = {"state": self._deferred.weights_checksum,
+                               "precast": str(self.dtype) if self.precast else None}
+            else:
+                config = getattr(self._model, "config", None)
+                weights_key = state_checksum(self._model.state_dict())
             arch = ({k: v for k, v in dataclasses.asdict(config).items() if k != "backend"}
                     if dataclasses.is_dataclass(config) else {})
             with kernel_config.kernel_config(**profile.kernels):
                 switches = dataclasses.asdict(kernel_config.current())
             key = {**cache_key(profile, self.device, model=model_overrides),
-                   "weights": state_checksum(self.model.state_dict()), "config": arch, "switches": switches}
+                   "weights": weights_key, "config": arch, "switches": switches}
             self.aot = AotPackage(Path(aot_package), json.loads(json.dumps(key, default=str)), self.device)
         elif profile.compile:
             # compile_freezing: inductor's freezing pass (parameters become graph constants;
             # the model is inference-only here and its weights are not changed after this)
             options = {"freezing": True} if profile.compile_freezing else None
             if not profile.compile_regions:
-                self._model_call = torch.compile(self.model, dynamic=False, options=options)
+                self._model_call = torch.compile(self._model, dynamic=False, options=options)
             elif hasattr(self.model, "with_compiled_regions"):
                 self._model_call = self.model.with_compiled_regions(dynamic=False, options=options)
             else:
@@ -204,6 +240,39 @@ class InferenceEngine:
         # one captured graph per (input shape, dtype): (graph, static inputs, static outputs)
         self._graphs: dict[tuple, tuple[torch.cuda.CUDAGraph, tuple[torch.Tensor, torch.Tensor], dict]] = {}
         self._capture_stream: torch.cuda.Stream | None = None
+
+    def _prepare_model(self, model: nn.Module) -> None:
+        """The model on the device, in eval mode, precast, with the profile's backends and memory format."""
+        self._model = model.eval().to(self.device)
+        if self.precast:
+            precast_weights(self._model, self.dtype)
+        # the profile's [backends] reach the ops through the model's own per-op table (one
+        # channel, models/_backends.py); a model without one gets them from ops.op_backends
+        if hasattr(self._model, "set_op_backends"):
+            self._model.set_op_backends(self.profile.backends)
+            self._backend_scope = {}
+        self._model.to(memory_format=self.memory_format)  # also undoes an earlier engine's channels-last
+
+    @property
+    def model(self) -> nn.Module:
+        """The engine's model; a :class:`DeferredModel` is built here, at the first use."""
+        if self._model is None:
+            self._prepare_model(self._deferred.build())
+        return self._model
+
+    @property
+    def model_built(self) -> bool:
+        """Whether the model exists (a :class:`DeferredModel` is built at its first use only)."""
+        return self._model is not None
+
+    def postprocess(self, out: dict, image_size: tuple[int, int] | None = None) -> dict:
+        """The model's ``postprocess`` of a forward's outputs; a deferred model that was never
+        built (its package loaded) is not built for it: the configuration is all it reads."""
+        if self._model is None:
+            from twins_rt.models.mask2former import postprocess_outputs
+
+            return postprocess_outputs(self._deferred.config, out, image_size)
+        return self._model.postprocess(out, image_size)
 
     # ------------------------------------------------------------------ eager
     def _context(self, *, exporting: bool = False):

@@ -60,9 +60,9 @@ from torch import nn
 
 from twins_rt._files import inside, make_dirs, remove_empty_dirs, safe_name, write_bytes_atomic
 from twins_rt._limits import MAX_ITERS, MIN_ITERS
-from twins_rt._state import check_state_fits, read_state_dict
+from twins_rt._state import check_state_fits, read_state_dict, state_checksum
 from twins_rt.data import formats
-from twins_rt.deploy.engine import InferenceEngine, build_model
+from twins_rt.deploy.engine import DeferredModel, InferenceEngine, build_model, model_config
 from twins_rt.deploy.profile import DeployProfile, ProfileError
 from twins_rt.imaging import pad_to_multiple
 from twins_rt.weights import LoadedWeights, load_model_file
@@ -121,11 +121,14 @@ def model_overrides_for(loaded: LoadedWeights | None) -> dict:
 
 
 def resolve_model(profile: DeployProfile, weights: str | Path | None, *, teacher: bool = False,
-                  model_overrides: dict | None = None, what: str = "--weights") -> tuple[DeployProfile, nn.Module, LoadedWeights | None]:
+                  model_overrides: dict | None = None, what: str = "--weights",
+                  deferred: bool = False) -> tuple[DeployProfile, nn.Module | DeferredModel, LoadedWeights | None]:
     """(profile with the file's architecture, the model with its weights loaded, what was read).
 
     Without ``weights``: the profile's model, random init (a one-line warning). A file without a
-    model configuration (bare state dict) must fit the profile's architecture.
+    model configuration (bare state dict) must fit the profile's architecture. ``deferred``
+    (with ``weights``): the model as a :class:`~twins_rt.deploy.engine.DeferredModel`, built
+    (and the file checked against it) when the engine first needs it (D-74).
     """
     if weights is None:
         log.warning("warning: no %s given: the model is randomly initialised (untrained), its outputs are noise; "
@@ -134,13 +137,19 @@ def resolve_model(profile: DeployProfile, weights: str | Path | None, *, teacher
     loaded = load_model_file(weights, teacher=teacher)
     prof = profile_for_weights(profile, loaded)
     overrides = {**model_overrides_for(loaded), **(model_overrides or {})}
-    with torch.device("meta"):
-        shapes = build_model(prof, **overrides)
-    check_state_fits(shapes, loaded.state, f"{what} {weights}" + ("" if loaded.spec else
-                     f" (a bare state dict, checked against profile {profile.name!r}'s architecture)"))
-    model = build_model(prof, **overrides)
-    model.load_state_dict(loaded.state)
-    return prof, model, loaded
+
+    def build() -> nn.Module:
+        with torch.device("meta"):
+            shapes = build_model(prof, **overrides)
+        check_state_fits(shapes, loaded.state, f"{what} {weights}" + ("" if loaded.spec else
+                         f" (a bare state dict, checked against profile {profile.name!r}'s architecture)"))
+        model = build_model(prof, **overrides)
+        model.load_state_dict(loaded.state)
+        return model
+
+    if deferred:
+        return prof, DeferredModel(build, model_config(prof, **overrides), state_checksum(loaded.state)), loaded
+    return prof, build(), loaded
 
 
 #: the kinds of file ``infer`` can write per pair (``--outputs``), and what each holds
@@ -263,7 +272,9 @@ def infer_pairs(profile: DeployProfile | None, pairs: list[tuple[str | Path, str
     check_device(profile, device)
     if not pairs:
         raise ValueError("infer: no image pairs to run")
-    prof, model, loaded = resolve_model(profile, weights, teacher=options.teacher, model_overrides=model_overrides)
+    # with an AOT package the model is built only if a package must be (D-74)
+    prof, model, loaded = resolve_model(profile, weights, teacher=options.teacher, model_overrides=model_overrides,
+                                        deferred=aot_package is not None and weights is not None)
     startup["model_s"] = time.perf_counter() - t_call  # the weights read and the model built
     if require_geometry is not None and prof.geometry != require_geometry:
         from twins_rt.errors import ConfigError
@@ -335,7 +346,7 @@ def _infer_one(engine: InferenceEngine, prof: DeployProfile, target: Path, sourc
     h, w = t.shape[-2:]
     tp, sp = pad_to_multiple(t, options.multiple), pad_to_multiple(s, options.multiple)
     out = engine(tp, sp, clone=True)
-    post = engine.model.postprocess(out)
+    post = engine.postprocess(out)
     hp, wp = tp.shape[-2:]
     geo = out["geometry"][-1].float()[..., :h, :w]
     unc = out["uncertainty"].float()[..., :h, :w]

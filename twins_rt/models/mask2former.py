@@ -300,6 +300,18 @@ class MaskedTransformerDecoder(nn.Module):
 
 
 # ---------------------------------------------------------------- inference
+def postprocess_outputs(config, out: dict, image_size: tuple[int, int] | None = None) -> dict:
+    """``TwinsModel.postprocess`` from the model's configuration alone (``parsing``,
+    ``instance_topk``, ``thing_classes``): Mask2Former inference at ``image_size`` (default 4x the
+    mask size). semantic: ``{"semantic": (B, H, W) int64}``; instance: ``{"instances": [...]}``."""
+    logits, masks = out["pred_logits"], out["pred_masks"]
+    size = tuple(image_size) if image_size is not None else (masks.shape[-2] * 4, masks.shape[-1] * 4)
+    if config.parsing == "semantic":
+        return {"semantic": semantic_inference(logits, masks, size)}
+    return {"instances": instance_inference(logits, masks, size, topk=config.instance_topk,
+                                            thing_classes=config.thing_classes)}
+
+
 def semantic_inference(pred_logits: torch.Tensor, pred_masks: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     """Mask2Former semantic inference: argmax_c sum_q softmax(cls)[q, c] * sigmoid(mask)[q] -> (B, H, W) int64."""
     masks = F.interpolate(pred_masks.float(), size=size, mode="bilinear", align_corners=False).sigmoid()

@@ -34,8 +34,7 @@ from twins_rt.models.config import TwinsConfig
 from twins_rt.models.corr import CorrBlock
 from twins_rt.models.encoder import ConvNeXtEncoder, DepthwiseConv
 from twins_rt.models.extractor import ContextEncoder, ConvAlign, FeatureEncoder
-from twins_rt.models.mask2former import (MaskedTransformerDecoder, MSDeformAttn, PixelDecoder, instance_inference,
-                                         semantic_inference)
+from twins_rt.models.mask2former import MaskedTransformerDecoder, MSDeformAttn, PixelDecoder, postprocess_outputs
 from twins_rt.models.refinement import IterativeRefinement, shallow_copy
 from twins_rt.models.uncertainty import UncertaintyHead
 
@@ -221,9 +220,4 @@ class TwinsModel(nn.Module):
         semantic: ``{"semantic": (B, H, W) int64}``; instance:
         ``{"instances": [{"masks": (N, H, W) bool, "labels": (N,) int64, "scores": (N,)}] per image}``.
         """
-        logits, masks = out["pred_logits"], out["pred_masks"]
-        size = tuple(image_size) if image_size is not None else (masks.shape[-2] * 4, masks.shape[-1] * 4)
-        if self.config.parsing == "semantic":
-            return {"semantic": semantic_inference(logits, masks, size)}
-        return {"instances": instance_inference(logits, masks, size, topk=self.config.instance_topk,
-                                                thing_classes=self.config.thing_classes)}
+        return postprocess_outputs(self.config, out, image_size)
