@@ -151,11 +151,16 @@ def seeded_weights(prof, path: Path) -> Path:
 
 def startup_of(infer_json: Path) -> dict:
     """``infer.json``'s ``startup`` seconds (the process's start to the infer call, the model, the
-    engine) as ``before_s`` / ``model_s`` / ``engine_s``; nothing for a row that wrote none."""
+    engine) as ``before_s`` / ``model_s`` / ``engine_s``, and ``model_built`` (False where an AOT
+    package stood for the model, D-74); nothing for a row that wrote none."""
     if not infer_json.is_file():
         return {}
-    startup = json.loads(infer_json.read_text()).get("startup") or {}
-    return {k: startup[k] for k in ("before_s", "model_s", "engine_s") if startup.get(k) is not None}
+    report = json.loads(infer_json.read_text())
+    startup = report.get("startup") or {}
+    found = {k: startup[k] for k in ("before_s", "model_s", "engine_s") if startup.get(k) is not None}
+    if isinstance(report.get("model_built"), bool):
+        found["model_built"] = report["model_built"]
+    return found
 
 
 def _s(row: dict, key: str) -> str:
@@ -176,6 +181,8 @@ def write_report(rows: list[dict], out: Path, *, bundle: str) -> None:
     for r in rows:
         warm = r["mode"] in ("warm", "aot-warm")
         note = r["error"] or ("target met" if warm and r["wall_s"] <= TARGET_S else "target missed" if warm else "")
+        if r.get("model_built") is False:
+            note = f"{note}; no model built (the package stood for it)".lstrip("; ")
         lines.append(f"| {r['mode']} | {r['wall_s']:.1f} | {_s(r, 'before_s')} | {_s(r, 'model_s')} | "
                      f"{_s(r, 'engine_s')} | {_s(r, 'pair_s')} | {r['rc']} | {note} |")
     (out / "first_output.md").write_text("\n".join(lines) + "\n")

@@ -341,6 +341,8 @@ def test_infer_with_a_package_builds_no_model_and_postprocesses_from_the_configu
     built.clear()
     assert main([*args, "--out", str(tmp_path / "b")]) == 0
     assert built == [] and len(fast_packaging) == 1
+    import json
+    assert [json.loads((tmp_path / d / "infer.json").read_text())["model_built"] for d in "ab"] == [True, False]
     names = sorted(p.name for p in (tmp_path / "a").iterdir())
     assert names == sorted(p.name for p in (tmp_path / "b").iterdir()) and "semantic.png" in names
     for name in names:

@@ -37,7 +37,8 @@ if "--aot-package" in args and os.environ.get("STUB_FAIL_AOT"):
 print("pair 1/1 left: 0.25 s")
 out = Path(args[args.index("--out") + 1])
 out.mkdir(parents=True, exist_ok=True)
-(out / "infer.json").write_text(json.dumps({"startup": {"before_s": 3.5, "model_s": 1.25, "engine_s": 0.5}}))
+(out / "infer.json").write_text(json.dumps({"startup": {"before_s": 3.5, "model_s": 1.25, "engine_s": 0.5},
+                                           "model_built": not str(out).endswith("aot-warm")}))
 '''
 
 
@@ -84,6 +85,9 @@ def test_cold_warm_and_eager_rows_in_fresh_processes(tmp_path, monkeypatch):
     md = (tmp_path / "out" / "first_output.md").read_text()
     assert "| warm | " in md and "| aot-warm | " in md and ("target met" in md or "target missed" in md)
     assert "| 3.50 | 1.25 | 0.50 | 0.25 | 0 |" in md
+    # whether the model was built rides along too (an AOT row's package can stand for it, D-74)
+    assert [r["model_built"] for r in report["rows"]] == [True, True, True, True, False]
+    assert md.count("no model built (the package stood for it)") == 1
 
 
 def test_modes_run_some_rows_in_order_and_a_warm_row_needs_its_cold_one(tmp_path, monkeypatch):

@@ -318,7 +318,8 @@ def infer_pairs(profile: DeployProfile | None, pairs: list[tuple[str | Path, str
         "num_classes": prof.num_classes, "iters": iters, "precision": prof.precision,
         "padding": f"replicate, right/bottom, to a multiple of {options.multiple}",
         "outputs": sorted(options.outputs), "seconds": round(total, 4),
-        "startup": {k: None if v is None else round(v, 4) for k, v in startup.items()}, "pairs": summary})
+        "startup": {k: None if v is None else round(v, 4) for k, v in startup.items()},
+        "model_built": engine.model_built, "pairs": summary})  # False: an AOT package stood for it (D-74)
     return written
 
 
