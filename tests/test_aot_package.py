@@ -305,6 +305,20 @@ def test_a_deferred_model_is_built_only_where_no_package_stands_for_it(tmp_path,
     assert builds == [0, 1, 0] and again.model_built
     plain = InferenceEngine(_profile(compile=False), model=deferred(2))
     assert plain.model_built and builds == [0, 1, 0, 2]
+    # built by eager (inside inference mode) first, then a shape without a package: it exports
+    # (a parameter made in inference mode could not be traced)
+    late = InferenceEngine(_profile(), model=deferred(3), aot_package=folder)
+    late.eager(t, s)
+    assert late.model_built and not late.model.pw.weight.is_inference()
+    late(t, s)
+    assert late.aot_loaded == {shape: False}
+    # built lazily, the model is prepared as an eager engine's: eval mode, precast (bf16)
+    half = InferenceEngine(_profile(precision="bf16"), model=deferred(4), aot_package=tmp_path / "pk16")
+    assert not half.model_built
+    with torch.inference_mode():  # a caller's inference mode does not reach the build
+        built_model = half.model
+    assert built_model.pw.weight.dtype == torch.bfloat16 and not built_model.training
+    assert not built_model.pw.weight.is_inference()
     with pytest.raises(ValueError, match="not both"):
         InferenceEngine(_profile(), model=deferred(0), weights=tmp_path / "w.pt", aot_package=folder)
 
@@ -343,6 +357,12 @@ def test_infer_with_a_package_builds_no_model_and_postprocesses_from_the_configu
     assert built == [] and len(fast_packaging) == 1
     import json
     assert [json.loads((tmp_path / d / "infer.json").read_text())["model_built"] for d in "ab"] == [True, False]
+    # other weights of the same architecture: the checksum of the file's tensors keys another package
+    with torch.no_grad():
+        next(model.parameters()).add_(1.0)
+    torch.save(model.state_dict(), weights)
+    assert main([*args, "--out", str(tmp_path / "c")]) == 0
+    assert built and len(fast_packaging) == 2
     names = sorted(p.name for p in (tmp_path / "a").iterdir())
     assert names == sorted(p.name for p in (tmp_path / "b").iterdir()) and "semantic.png" in names
     for name in names:
@@ -365,3 +385,20 @@ def test_model_config_is_the_config_of_the_model_build_model_makes():
             with torch.device("meta"):
                 model = build_model(prof, **overrides)
             assert model.config == model_config(prof, **overrides), (path.name, overrides)
+
+
+def test_postprocess_outputs_reads_the_configurations_instance_settings():
+    """:func:`postprocess_outputs` (what a deferred engine postprocesses with) keeps the
+    configuration's ``instance_topk`` and ``thing_classes``: only thing classes come back."""
+    import dataclasses
+
+    from twins_rt.models.config import TwinsConfig
+    from twins_rt.models.mask2former import postprocess_outputs
+
+    gen = torch.Generator().manual_seed(0)
+    out = {"pred_logits": torch.randn((1, 6, 4), generator=gen), "pred_masks": torch.randn((1, 6, 4, 5), generator=gen)}
+    config = dataclasses.replace(TwinsConfig(parsing="instance", num_classes=3), instance_topk=5, thing_classes=(1,))
+    got = postprocess_outputs(config, out)["instances"][0]
+    assert got["masks"].shape[1:] == (16, 20) and len(got["labels"]) <= 5 and set(got["labels"].tolist()) <= {1}
+    semantic = postprocess_outputs(TwinsConfig(num_classes=3), out)["semantic"]
+    assert semantic.shape == (1, 16, 20) and semantic.max() < 3

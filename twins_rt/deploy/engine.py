@@ -255,9 +255,12 @@ class InferenceEngine:
 
     @property
     def model(self) -> nn.Module:
-        """The engine's model; a :class:`DeferredModel` is built here, at the first use."""
+        """The engine's model; a :class:`DeferredModel` is built here, at the first use (outside
+        inference mode, whatever the caller is in: a parameter made inside it is an inference
+        tensor, which a later export could not trace)."""
         if self._model is None:
-            self._prepare_model(self._deferred.build())
+            with torch.inference_mode(False):
+                self._prepare_model(self._deferred.build())
         return self._model
 
     @property
@@ -299,9 +302,9 @@ class InferenceEngine:
     def eager(self, target: torch.Tensor, source: torch.Tensor) -> dict:
         """One forward of the uncompiled model in the profile's contexts, no graph (a
         reference for the compiled / captured paths)."""
+        model = self.model  # a deferred model built before the contexts: their backends are then its own
         with self._context():
-            return self.model(self._prepare(target, "target"), self._prepare(source, "source"),
-                              iters=self.profile.iters)
+            return model(self._prepare(target, "target"), self._prepare(source, "source"), iters=self.profile.iters)
 
     def forward_uncaptured(self, target: torch.Tensor, source: torch.Tensor) -> dict:
         """One forward as the profile runs it (compiled when it compiles), without the CUDA
