@@ -549,10 +549,10 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"--groups: expected names from {sorted(table)}, got {bad}")
     only = tuple(c for c in a.cases.split(",") if c) if a.cases else None
     if only is not None:
-        names = [c.name for g in chosen for c in cases(g, quick=a.quick)]
-        unmatched = [pre for pre in only if not any(n.startswith(pre) for n in names)]
+        found = [c for g in chosen for c in cases(g, quick=a.quick)]
+        unmatched = [pre for pre in only if not select_cases(found, (pre,))]
         if unmatched:
-            raise SystemExit(f"--cases: {unmatched} start no case of {chosen} (cases: {names})")
+            raise SystemExit(f"--cases: {unmatched} start no case of {chosen} (cases: {[c.name for c in found]})")
     if not torch.cuda.is_available():
         raise SystemExit("bench_ops.py needs a CUDA device")
     backends = [b for b in a.backends.split(",") if b]

@@ -175,7 +175,7 @@ class PackageCall:
             run = getattr(self.loader, "boxed_run", None) or self.loader.run  # boxed_run: torch 2.8 and later
             self._spec = (pytree.treespec_loads(out_spec), run)
         out_spec, run = self._spec
-        flat = [x for x in pytree.tree_leaves((args, {})) if isinstance(x, torch.Tensor)]
+        flat = [x for x in pytree.tree_leaves(args) if isinstance(x, torch.Tensor)]
         return pytree.tree_unflatten(run(flat), out_spec)
 
 

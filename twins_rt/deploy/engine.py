@@ -159,13 +159,14 @@ class InferenceEngine:
         self._backend_scope = profile.backends
         self._model: nn.Module | None = None
         self._deferred = model if isinstance(model, DeferredModel) else None
-        if self._deferred is not None and weights is not None:
-            raise ValueError("a DeferredModel loads its own weights; give weights= or a DeferredModel, not both")
-        if self._deferred is not None and aot_package is None:
-            model = self._deferred.build()  # only an AOT package's key can stand for the model
-        if self._deferred is None or aot_package is None:
-            shared = model is not None and self._deferred is None
-            model = model if model is not None else build_model(profile, **(model_overrides or {}))
+        if self._deferred is not None:
+            if weights is not None:
+                raise ValueError("a DeferredModel loads its own weights; give weights= or a DeferredModel, not both")
+            if aot_package is None:  # only an AOT package's key can stand for the model: built now
+                self._build_deferred()
+        else:
+            shared = model is not None
+            model = model if shared else build_model(profile, **(model_overrides or {}))
             if weights is not None:
                 load_weights(model, weights)
             if self.precast and shared:
@@ -259,9 +260,12 @@ class InferenceEngine:
         inference mode, whatever the caller is in: a parameter made inside it is an inference
         tensor, which a later export could not trace)."""
         if self._model is None:
-            with torch.inference_mode(False):
-                self._prepare_model(self._deferred.build())
+            self._build_deferred()
         return self._model
+
+    def _build_deferred(self) -> None:
+        with torch.inference_mode(False):
+            self._prepare_model(self._deferred.build())
 
     @property
     def model_built(self) -> bool:
